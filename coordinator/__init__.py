@@ -1,0 +1,1 @@
+"""phalanx coordinator package."""

@@ -1,0 +1,233 @@
+"""Reference 2D renderer and chamfer distances (seed Section 2.4.1, eq. 2.1-2.3).
+
+The hand is drawn in each camera as 15 capsules (phalanges) and two rounded
+polygons (the palm halves).  Everything is in pixel coordinates with the
+OpenCV convention: pixel ``(u, v)`` (column, row) has its centre at
+``x = u, y = v``.
+
+Primitive arrays, for P candidates and C cameras:
+
+- ``caps``  ``(P, C, 15, 5)``: ``[ax, ay, bx, by, r]`` per capsule.
+- ``polys`` ``(P, C, 2, 4, 2)``: two polygons of 4 vertices in order; the
+  triangle repeats its last vertex, which leaves a zero-length edge.
+- ``poly_r`` ``(P, C, 2)``: rounding radius of each polygon.
+
+This module is the slow, obviously-correct reference; ``worker.render_warp``
+must reproduce its numbers.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, fields
+from typing import Any
+
+import numpy as np
+from scipy import ndimage
+
+NUM_CAPSULES = 15
+NUM_POLYGONS = 2
+POLYGON_VERTICES = 4
+METRICS = ("chamfer", "half_rendered", "half_camera", "ssd")
+
+
+def check_shape(name: str, array: np.ndarray, expected: tuple[int | None, ...]) -> None:
+    """Raise ValueError naming expected and actual shapes; None matches any size."""
+    actual = tuple(np.shape(array))
+    ok = len(actual) == len(expected) and all(
+        e is None or e == a for e, a in zip(expected, actual)
+    )
+    if not ok:
+        shown = str(tuple("*" if e is None else e for e in expected)).replace("'*'", "*")
+        raise ValueError(f"{name}: expected shape {shown}, got {actual}")
+
+
+def empty_penalty(size: tuple[int, int]) -> float:
+    """Default penalty for an empty rendering: the image diagonal, in pixels.
+
+    No rendered pixel can be further than this from a silhouette pixel, so an
+    empty rendering always scores worse than any non-empty one (eq. 2.1).
+    """
+    width, height = size
+    return float(math.hypot(width, height))
+
+
+@dataclass(frozen=True, slots=True)
+class ChamferSettings:
+    """How a rendering is compared with a camera silhouette (DESIGN.md section 4).
+
+    metric: ``chamfer`` (w1 * d_half(rendered, camera) + w2 * d_half(camera,
+    rendered)), ``half_rendered`` (first term only, Fig 2.5), ``half_camera``
+    (second term only, Fig 2.6) or ``ssd`` (XOR pixel count).
+    empty_penalty: first-term value for an empty rendering, and the camera
+    distance everywhere when a silhouette is empty; None means the diagonal.
+    """
+
+    wire_name = "chamfer_settings"
+
+    metric: str = "chamfer"
+    w1: float = 1.0
+    w2: float = 1.0
+    empty_penalty: float | None = None
+
+    def __post_init__(self) -> None:
+        if self.metric not in METRICS:
+            raise ValueError(f"metric: expected one of {METRICS}, got {self.metric!r}")
+        for name in ("w1", "w2"):
+            value = getattr(self, name)
+            if not isinstance(value, (int, float)) or not math.isfinite(value) or value < 0:
+                raise ValueError(f"{name}: expected a finite number >= 0, got {value!r}")
+        penalty = self.empty_penalty
+        if penalty is not None and (
+            not isinstance(penalty, (int, float)) or not math.isfinite(penalty) or penalty <= 0
+        ):
+            raise ValueError(f"empty_penalty: expected None or a finite number > 0, got {penalty!r}")
+
+    def penalty_for(self, size: tuple[int, int]) -> float:
+        return empty_penalty(size) if self.empty_penalty is None else float(self.empty_penalty)
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> "ChamferSettings":
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(data) - known)
+        if unknown:
+            raise ValueError(f"ChamferSettings: unknown fields {unknown}")
+        return cls(**data)
+
+
+def _pixel_grid(size: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+    width, height = size
+    y, x = np.mgrid[0:height, 0:width].astype(np.float64)
+    return x, y
+
+
+def _segment_distance(x: np.ndarray, y: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Euclidean distance of points (x, y) to the segment a-b (a == b allowed)."""
+    ab = b - a
+    length2 = float(ab @ ab)
+    # t* = clamp(((p - a) . ab) / |ab|^2, 0, 1); a point segment has t* = 0
+    if length2 > 0.0:
+        t = np.clip(((x - a[0]) * ab[0] + (y - a[1]) * ab[1]) / length2, 0.0, 1.0)
+    else:
+        t = np.zeros_like(x)
+    return np.hypot(x - (a[0] + t * ab[0]), y - (a[1] + t * ab[1]))
+
+
+def _polygon_signed_distance(x: np.ndarray, y: np.ndarray, vertices: np.ndarray) -> np.ndarray:
+    """Signed distance to a closed polygon, negative inside (even-odd rule)."""
+    distance = np.full(x.shape, np.inf)
+    inside = np.zeros(x.shape, dtype=bool)
+    n = len(vertices)
+    for i in range(n):
+        a, b = vertices[i], vertices[(i + 1) % n]
+        distance = np.minimum(distance, _segment_distance(x, y, a, b))
+        # a crossing of the ray to +x; the half-open test skips horizontal and
+        # zero-length edges and counts a vertex on the ray once
+        straddles = (a[1] > y) != (b[1] > y)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            x_cross = a[0] + (y - a[1]) * (b[0] - a[0]) / (b[1] - a[1])
+        inside ^= straddles & (x < x_cross)
+    return np.where(inside, -distance, distance)
+
+
+def render_sdf(
+    caps: np.ndarray,
+    polys: np.ndarray,
+    poly_r: np.ndarray,
+    size: tuple[int, int],
+) -> np.ndarray:
+    """Implicit rendering R (H, W) of one hand in one camera (eq. 2.3).
+
+    R < 0 inside the hand; outside, R is the exact Euclidean distance to it.
+    """
+    check_shape("caps", caps, (NUM_CAPSULES, 5))
+    check_shape("polys", polys, (NUM_POLYGONS, POLYGON_VERTICES, 2))
+    check_shape("poly_r", poly_r, (NUM_POLYGONS,))
+    caps = np.asarray(caps, dtype=np.float64)
+    polys = np.asarray(polys, dtype=np.float64)
+    poly_r = np.asarray(poly_r, dtype=np.float64)
+    x, y = _pixel_grid(size)
+    sdf = np.full(x.shape, np.inf)
+    for ax, ay, bx, by, r in caps:
+        d = _segment_distance(x, y, np.array([ax, ay]), np.array([bx, by])) - r
+        sdf = np.minimum(sdf, d)
+    for vertices, r in zip(polys, poly_r):
+        sdf = np.minimum(sdf, _polygon_signed_distance(x, y, vertices) - r)
+    return sdf
+
+
+def camera_distance_transform(sil: np.ndarray, penalty: float | None = None) -> np.ndarray:
+    """Distance (H, W) float32 of each pixel to the nearest silhouette pixel.
+
+    An empty silhouette has no nearest pixel; every pixel then gets ``penalty``
+    (default: the image diagonal) so the first chamfer term stays finite.
+    """
+    check_shape("sil", sil, (None, None))
+    sil = np.asarray(sil, dtype=bool)
+    height, width = sil.shape
+    if not sil.any():
+        value = empty_penalty((width, height)) if penalty is None else float(penalty)
+        return np.full(sil.shape, value, dtype=np.float32)
+    return ndimage.distance_transform_edt(~sil).astype(np.float32)
+
+
+def distance_from_sdf(
+    sdf: np.ndarray,
+    dist_camera: np.ndarray,
+    sil: np.ndarray,
+    settings: ChamferSettings,
+) -> float:
+    """Distance between one rendering (its R) and one camera silhouette."""
+    check_shape("dist_camera", dist_camera, sdf.shape)
+    check_shape("sil", sil, sdf.shape)
+    height, width = sdf.shape
+    rendered = sdf < 0
+    sil = np.asarray(sil, dtype=bool)
+    if settings.metric == "ssd":
+        return float(np.count_nonzero(rendered != sil))
+    # d_half(rendered, camera): mean camera distance over rendered pixels
+    if rendered.any():
+        term_rendered = float(np.mean(dist_camera[rendered], dtype=np.float64))
+    else:
+        term_rendered = settings.penalty_for((width, height))
+    # d_half(camera, rendered): mean outside-distance of silhouette pixels
+    term_camera = float(np.mean(np.maximum(sdf[sil], 0.0))) if sil.any() else 0.0
+    if settings.metric == "half_rendered":
+        return settings.w1 * term_rendered
+    if settings.metric == "half_camera":
+        return settings.w2 * term_camera
+    return settings.w1 * term_rendered + settings.w2 * term_camera
+
+
+def check_primitives(caps: np.ndarray, polys: np.ndarray, poly_r: np.ndarray) -> tuple[int, int]:
+    """Validate batched primitive shapes; return (P, C)."""
+    check_shape("caps", caps, (None, None, NUM_CAPSULES, 5))
+    num_candidates, num_cameras = np.shape(caps)[:2]
+    check_shape("polys", polys, (num_candidates, num_cameras, NUM_POLYGONS, POLYGON_VERTICES, 2))
+    check_shape("poly_r", poly_r, (num_candidates, num_cameras, NUM_POLYGONS))
+    return num_candidates, num_cameras
+
+
+def reference_distances(
+    caps: np.ndarray,
+    polys: np.ndarray,
+    poly_r: np.ndarray,
+    sils: np.ndarray,
+    settings: ChamferSettings | None = None,
+) -> np.ndarray:
+    """Distances (C, P) float64 of every candidate to every camera silhouette."""
+    settings = ChamferSettings() if settings is None else settings
+    num_candidates, num_cameras = check_primitives(caps, polys, poly_r)
+    check_shape("sils", sils, (num_cameras, None, None))
+    height, width = np.shape(sils)[1:]
+    penalty = settings.penalty_for((width, height))
+    out = np.empty((num_cameras, num_candidates), dtype=np.float64)
+    for c in range(num_cameras):
+        sil = np.asarray(sils[c], dtype=bool)
+        dist_camera = camera_distance_transform(sil, penalty)
+        for p in range(num_candidates):
+            sdf = render_sdf(caps[p, c], polys[p, c], poly_r[p, c], (width, height))
+            out[c, p] = distance_from_sdf(sdf, dist_camera, sil, settings)
+    return out

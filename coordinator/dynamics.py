@@ -1,0 +1,573 @@
+"""System models p(x_k | x_{k-1}) of the seed (Section 4.3, eq. 4.1-4.11).
+
+Three models, each with ``propagate(particles (N,27) float64, rng) -> (N,27)``:
+
+- ``SimpleModel``      eq. 4.1-4.3: x + v, v ~ N(0, sigma * Sigma_global)
+- ``ConstrainedModel`` eq. 4.4-4.6: K(x + v), K clamps joints to the hard bounds
+- ``MotionModel``      eq. 4.7-4.11: K(x + sqrt(sigma) L_c v), L_c the Cholesky
+                       factor of the frame-difference covariance of the k-means
+                       cluster nearest to x
+
+K (``apply_hard_constraints``) clamps entries 0-20 to ``HARD_LOWER``/``HARD_UPPER``
+of ``common.pose`` (Table 3.1 widened by 20 degrees, DESIGN.md section 4), wraps
+the global rotations 21-23 to [-180, 180) and clamps the position 24-26 to the
+rig's working volume when one is given.
+
+``MotionModel.save``/``load`` use a plain ``.npz`` (no pickle), versioned by
+``MOTION_MODEL_FORMAT_VERSION``.
+"""
+from __future__ import annotations
+
+import os
+import zipfile
+from typing import Iterable, Protocol, Sequence, runtime_checkable
+
+import numpy as np
+from sklearn.cluster import KMeans
+
+from common.pose import (
+    DOF_NAMES,
+    HARD_LOWER,
+    HARD_UPPER,
+    NUM_DOF,
+    POS_SLICE,
+    WRAP_MASK,
+    check_poses,
+    wrap_degrees,
+)
+
+__all__ = [
+    "DEFAULT_VARIANCE",
+    "MOTION_MODEL_FORMAT_VERSION",
+    "MIN_CLUSTER_SAMPLES",
+    "Dynamics",
+    "apply_hard_constraints",
+    "check_position_bounds",
+    "SimpleModel",
+    "ConstrainedModel",
+    "MotionModel",
+    "DYNAMICS_NAMES",
+    "make_dynamics",
+]
+
+# Sigma_global of eq. 4.3 when no training set is at hand: the spread a
+# rock/paper/scissors session shows (world units ~ 1 cm, DESIGN.md section 4).
+DEFAULT_VARIANCE = np.empty(NUM_DOF, dtype=np.float64)
+DEFAULT_VARIANCE[:20] = 25.0**2  # finger joint angles
+DEFAULT_VARIANCE[20] = 10.0**2  # palm fold
+DEFAULT_VARIANCE[21:24] = 15.0**2  # global rotation
+DEFAULT_VARIANCE[24:27] = 3.0**2  # global position
+DEFAULT_VARIANCE.setflags(write=False)
+
+MOTION_MODEL_FORMAT_VERSION = 1
+# A full 27x27 covariance needs at least 28 samples (ddof = 1) to have full rank.
+MIN_CLUSTER_SAMPLES = NUM_DOF + 1
+
+_CLAMP_MASK = ~WRAP_MASK
+_CLAMP_MASK[POS_SLICE] = False
+
+
+@runtime_checkable
+class Dynamics(Protocol):
+    """What the particle filter needs from a system model."""
+
+    def propagate(self, particles: np.ndarray, rng: np.random.Generator) -> np.ndarray: ...
+
+
+def _check_particles(particles: np.ndarray) -> np.ndarray:
+    p = np.asarray(particles, dtype=np.float64)
+    if p.ndim != 2 or p.shape[1] != NUM_DOF:
+        raise ValueError(f"particles: expected shape (N, {NUM_DOF}), got {p.shape}")
+    return p
+
+
+def _check_rng(rng: np.random.Generator) -> None:
+    if not isinstance(rng, np.random.Generator):
+        raise TypeError(f"rng: expected numpy.random.Generator, got {type(rng).__name__}")
+
+
+def _check_sigma(sigma: float) -> float:
+    s = float(sigma)
+    if not np.isfinite(s) or s < 0:
+        raise ValueError(f"sigma: expected a finite value >= 0, got {sigma!r}")
+    return s
+
+
+def check_position_bounds(position_bounds: np.ndarray | Sequence | None) -> np.ndarray:
+    """Return the (3, 2) [lower, upper] box of the working volume (unbounded if None)."""
+    if position_bounds is None:
+        b = np.empty((3, 2), dtype=np.float64)
+        b[:, 0] = -np.inf
+        b[:, 1] = np.inf
+        return b
+    b = np.array(position_bounds, dtype=np.float64)
+    if b.shape != (3, 2):
+        raise ValueError(f"position_bounds: expected shape (3, 2), got {b.shape}")
+    if np.any(np.isnan(b)):
+        raise ValueError("position_bounds: contains NaN")
+    if np.any(b[:, 0] > b[:, 1]):
+        raise ValueError(f"position_bounds: lower bound above upper bound in {b.tolist()}")
+    return b
+
+
+def _check_variance(variance: np.ndarray | Sequence | None) -> np.ndarray:
+    if variance is None:
+        return DEFAULT_VARIANCE.copy()
+    v = np.array(variance, dtype=np.float64)
+    if v.shape != (NUM_DOF,):
+        raise ValueError(f"variance: expected shape ({NUM_DOF},), got {v.shape}")
+    if not np.all(np.isfinite(v)) or np.any(v < 0):
+        raise ValueError("variance: expected finite values >= 0")
+    return v
+
+
+def apply_hard_constraints(
+    poses: np.ndarray, position_bounds: np.ndarray | None = None
+) -> np.ndarray:
+    """K(x) of eq. 4.5-4.6 for every row of ``poses`` (returns a new array)."""
+    x = np.array(poses, dtype=np.float64)
+    if x.shape[-1:] != (NUM_DOF,):
+        raise ValueError(f"poses: expected shape (..., {NUM_DOF}), got {x.shape}")
+    # K_j(x_j) = min(max(x_j, l_j), h_j) for the joints   (eq. 4.6)
+    x[..., _CLAMP_MASK] = np.clip(x[..., _CLAMP_MASK], HARD_LOWER[_CLAMP_MASK], HARD_UPPER[_CLAMP_MASK])
+    # rotations are periodic: clamping would pin a spinning hand at +-180
+    x[..., WRAP_MASK] = wrap_degrees(x[..., WRAP_MASK])
+    b = check_position_bounds(position_bounds)
+    x[..., POS_SLICE] = np.clip(x[..., POS_SLICE], b[:, 0], b[:, 1])
+    return x
+
+
+def _bounds_to_dict(b: np.ndarray) -> list[list[float | None]]:
+    # JSON has no infinity; None stands for "unbounded"
+    return [[None if not np.isfinite(v) else float(v) for v in row] for row in b]
+
+
+class SimpleModel:
+    """Constant-position model, eq. 4.1-4.3: x_k = x_{k-1} + v, v ~ N(0, sigma Sigma_global)."""
+
+    name = "simple"
+
+    def __init__(self, sigma: float = 0.1, variance: np.ndarray | Sequence | None = None):
+        self.sigma = _check_sigma(sigma)
+        self.variance = _check_variance(variance)
+        # Sigma_global is diagonal, so its square root is elementwise
+        self._std = np.sqrt(self.sigma * self.variance)
+
+    @classmethod
+    def from_training(
+        cls,
+        poses: np.ndarray | Iterable[np.ndarray],
+        sigma: float = 0.1,
+        min_variance: float = 1e-6,
+        **kwargs,
+    ) -> "SimpleModel":
+        """Sigma_global = per-DoF variance of training poses (one array or a list of sequences).
+
+        Rotations are measured as wrapped deviations from their circular mean,
+        so a hand hovering around +-180 degrees does not look like it spins.
+        ``min_variance`` keeps a DoF that never moved in training from being
+        frozen for good.
+        """
+        p = _stack_poses(poses)
+        if p.shape[0] < 2:
+            raise ValueError(f"poses: need at least 2 training poses, got {p.shape[0]}")
+        dev = p - p.mean(axis=0)
+        rad = np.deg2rad(p[:, WRAP_MASK])
+        circ_mean = np.rad2deg(np.arctan2(np.sin(rad).mean(axis=0), np.cos(rad).mean(axis=0)))
+        dev[:, WRAP_MASK] = wrap_degrees(p[:, WRAP_MASK] - circ_mean)
+        variance = np.maximum(np.var(dev, axis=0, ddof=1), float(min_variance))
+        return cls(sigma=sigma, variance=variance, **kwargs)
+
+    def _noise(self, n: int, rng: np.random.Generator) -> np.ndarray:
+        # v ~ N(0, sigma * Sigma_global)                       (eq. 4.3)
+        return rng.standard_normal((n, NUM_DOF)) * self._std
+
+    def propagate(self, particles: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        x = _check_particles(particles)
+        _check_rng(rng)
+        # x_k = x_{k-1} + v_{k-1}                               (eq. 4.2)
+        return x + self._noise(x.shape[0], rng)
+
+    def to_dict(self) -> dict:
+        return {"name": self.name, "sigma": self.sigma, "variance": self.variance.tolist()}
+
+
+class ConstrainedModel(SimpleModel):
+    """Eq. 4.4-4.6: x_k = K(x_{k-1} + v), the simple model followed by the hard constraints."""
+
+    name = "constrained"
+
+    def __init__(
+        self,
+        sigma: float = 0.1,
+        variance: np.ndarray | Sequence | None = None,
+        position_bounds: np.ndarray | Sequence | None = None,
+    ):
+        super().__init__(sigma=sigma, variance=variance)
+        self.position_bounds = check_position_bounds(position_bounds)
+
+    def propagate(self, particles: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        x = _check_particles(particles)
+        _check_rng(rng)
+        # x_k = K(x_{k-1} + v_{k-1})                            (eq. 4.4)
+        return apply_hard_constraints(x + self._noise(x.shape[0], rng), self.position_bounds)
+
+    def to_dict(self) -> dict:
+        d = super().to_dict()
+        d["position_bounds"] = _bounds_to_dict(self.position_bounds)
+        return d
+
+
+def _stack_poses(poses: np.ndarray | Iterable[np.ndarray]) -> np.ndarray:
+    if isinstance(poses, np.ndarray):
+        seqs = [poses]
+    else:
+        seqs = list(poses)
+    arrays = []
+    for i, s in enumerate(seqs):
+        a = check_poses(np.asarray(s, dtype=np.float64), what=f"poses[{i}]")
+        arrays.append(a.reshape(-1, NUM_DOF))
+    if not arrays:
+        raise ValueError("poses: no training poses given")
+    return np.concatenate(arrays, axis=0)
+
+
+def _frame_differences(seq: np.ndarray) -> np.ndarray:
+    # p^{f+1} - p^f within one sequence                       (eq. 4.9)
+    d = np.diff(seq, axis=0)
+    # a rotation going 179 -> -179 moved 2 degrees, not -358
+    d[:, WRAP_MASK] = wrap_degrees(d[:, WRAP_MASK])
+    return d
+
+
+def _cluster_features(poses: np.ndarray) -> np.ndarray:
+    # Particles carry wrapped rotations (K wraps them), so clustering and the
+    # nearest-centre lookup both see rotations in [-180, 180).
+    f = np.array(poses, dtype=np.float64)
+    f[..., WRAP_MASK] = wrap_degrees(f[..., WRAP_MASK])
+    return f
+
+
+def _cholesky_with_ridge(cov: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
+    """Cholesky factor of ``cov``, adding the smallest ridge (of a ladder) that makes it PD.
+
+    Returns (covariance actually factored, its lower factor, ridge added).
+    """
+    cov = 0.5 * (cov + cov.T)
+    try:
+        return cov, np.linalg.cholesky(cov), 0.0
+    except np.linalg.LinAlgError:
+        pass
+    scale = max(float(np.trace(cov)) / cov.shape[0], 1e-6)
+    for exponent in range(-10, 1):
+        ridge = scale * 10.0**exponent
+        c = cov + ridge * np.eye(cov.shape[0])
+        try:
+            return c, np.linalg.cholesky(c), ridge
+        except np.linalg.LinAlgError:
+            continue
+    raise ValueError("covariance: could not be made positive definite")  # pragma: no cover
+
+
+class MotionModel:
+    """Cluster-conditioned motion model, eq. 4.7-4.11 (scikit-learn estimator style).
+
+    ``fit`` partitions the training poses by k-means (eq. 4.8) and estimates
+    for each cluster the full covariance of the frame-to-frame differences that
+    start in it (eq. 4.9).  ``propagate`` looks up the nearest centre of every
+    particle and adds ``sqrt(sigma) * L_c v`` with v ~ N(0, I) (eq. 4.10), then
+    applies the hard constraints K (eq. 4.11).
+
+    Small clusters: a cluster with fewer than ``MIN_CLUSTER_SAMPLES`` (28)
+    differences cannot give a full-rank 27x27 covariance.  Its covariance is
+    shrunk toward the pooled covariance of all differences,
+    ``S_c = a S_cluster + (1 - a) S_pooled`` with ``a = (n_c - 1) / 27`` (0 for
+    n_c <= 1), so it leans on the pooled estimate exactly as much as it lacks
+    samples.  Any covariance still not positive definite (e.g. a DoF that never
+    moved in training) gets the smallest ridge from a ladder of multiples of
+    its mean variance; ``ridges_`` records what was added and
+    ``covariances_`` is the matrix actually factored.
+
+    Fitted attributes: ``centers_ (k,27)``, ``covariances_ (k,27,27)``,
+    ``cholesky_ (k,27,27)`` lower-triangular, ``counts_ (k,)`` differences per
+    cluster, ``shrinkage_ (k,)`` the weight ``a`` used (1 = own estimate),
+    ``ridges_ (k,)``.
+    """
+
+    name = "motion"
+
+    def __init__(
+        self,
+        n_clusters: int = 3,
+        sigma: float = 1.0,
+        random_state: int | None = 0,
+        position_bounds: np.ndarray | Sequence | None = None,
+    ):
+        self.n_clusters = n_clusters
+        self.sigma = sigma
+        self.random_state = random_state
+        self.position_bounds = position_bounds
+
+    # -- fitting ----------------------------------------------------------
+    def fit(self, sequences: Sequence[np.ndarray]) -> "MotionModel":
+        if isinstance(sequences, np.ndarray):
+            raise ValueError(
+                "sequences: expected a list of (T_i, 27) pose arrays, got a single array "
+                f"of shape {sequences.shape}; wrap it in a list"
+            )
+        k = int(self.n_clusters)
+        if k < 1:
+            raise ValueError(f"n_clusters: expected >= 1, got {self.n_clusters!r}")
+        _check_sigma(self.sigma)
+        check_position_bounds(self.position_bounds)
+        seqs = []
+        for i, s in enumerate(sequences):
+            a = check_poses(np.asarray(s, dtype=np.float64), what=f"sequences[{i}]")
+            if a.ndim != 2:
+                raise ValueError(f"sequences[{i}]: expected shape (T, {NUM_DOF}), got {a.shape}")
+            seqs.append(a)
+        if not seqs:
+            raise ValueError("sequences: no training sequences given")
+        poses = np.concatenate(seqs, axis=0)
+        if poses.shape[0] < k:
+            raise ValueError(f"sequences: {poses.shape[0]} poses cannot form {k} clusters")
+
+        # c_1..c_k by k-means on all poses                        (eq. 4.8)
+        km = KMeans(n_clusters=k, n_init=10, random_state=self.random_state)
+        km.fit(_cluster_features(poses))
+        centers = km.cluster_centers_.astype(np.float64)
+
+        diffs, owners = [], []
+        for s in seqs:
+            if s.shape[0] < 2:
+                continue
+            feats = _cluster_features(s[:-1])
+            # f in F_i iff argmin_j ||p^f - c_j|| = i                 (eq. 4.8)
+            owners.append(_nearest(feats, centers))
+            diffs.append(_frame_differences(s))
+        if not diffs or sum(d.shape[0] for d in diffs) < 2:
+            raise ValueError("sequences: need at least 2 frame-to-frame differences in total")
+        diffs_all = np.concatenate(diffs, axis=0)
+        owners_all = np.concatenate(owners, axis=0)
+        pooled = np.cov(diffs_all, rowvar=False)
+
+        counts = np.bincount(owners_all, minlength=k)
+        covs = np.empty((k, NUM_DOF, NUM_DOF))
+        chol = np.empty_like(covs)
+        shrink = np.empty(k)
+        ridges = np.empty(k)
+        for c in range(k):
+            dc = diffs_all[owners_all == c]
+            n_c = dc.shape[0]
+            if n_c >= MIN_CLUSTER_SAMPLES:
+                a = 1.0
+                # Sigma_c = cov{p^{f+1} - p^f : f in F_c}          (eq. 4.9)
+                sc = np.cov(dc, rowvar=False)
+            else:
+                a = max(n_c - 1, 0) / float(NUM_DOF)
+                sc = pooled if n_c < 2 else a * np.cov(dc, rowvar=False) + (1.0 - a) * pooled
+            covs[c], chol[c], ridges[c] = _cholesky_with_ridge(sc)
+            shrink[c] = a
+
+        self.centers_ = centers
+        self.covariances_ = covs
+        self.cholesky_ = chol
+        self.counts_ = counts.astype(np.int64)
+        self.shrinkage_ = shrink
+        self.ridges_ = ridges
+        return self
+
+    def _check_fitted(self) -> None:
+        if not hasattr(self, "cholesky_"):
+            raise RuntimeError("MotionModel is not fitted: call fit() or MotionModel.load()")
+
+    # -- tracking ---------------------------------------------------------
+    def predict_cluster(self, poses: np.ndarray) -> np.ndarray:
+        """Index of the nearest centre for every pose (eq. 4.10's argmin)."""
+        self._check_fitted()
+        p = np.asarray(poses, dtype=np.float64)
+        if p.ndim != 2 or p.shape[1] != NUM_DOF:
+            raise ValueError(f"poses: expected shape (N, {NUM_DOF}), got {p.shape}")
+        return _nearest(_cluster_features(p), self.centers_)
+
+    def propagate(self, particles: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        self._check_fitted()
+        x = _check_particles(particles)
+        _check_rng(rng)
+        sigma = _check_sigma(self.sigma)
+        c = self.predict_cluster(x)
+        v = rng.standard_normal(x.shape)
+        # m(x, v) = sqrt(sigma) * L_{argmin_j ||x - c_j||} v           (eq. 4.10)
+        m = np.sqrt(sigma) * np.einsum("nij,nj->ni", self.cholesky_[c], v)
+        # x_k = K(x_{k-1} + m(x_{k-1}, v_{k-1}))                        (eq. 4.11)
+        return apply_hard_constraints(x + m, check_position_bounds(self.position_bounds))
+
+    def to_dict(self) -> dict:
+        return {
+            "name": self.name,
+            "n_clusters": int(self.n_clusters),
+            "sigma": float(self.sigma),
+            "random_state": self.random_state,
+            "position_bounds": _bounds_to_dict(check_position_bounds(self.position_bounds)),
+        }
+
+    # -- persistence ------------------------------------------------------
+    def save(self, path: str | os.PathLike) -> None:
+        """Write a plain ``.npz`` (no object arrays) to exactly ``path``."""
+        self._check_fitted()
+        rs = self.random_state
+        if rs is not None and not isinstance(rs, (int, np.integer)):
+            rs = None  # a RandomState instance cannot be stored; the fit is kept anyway
+        with open(path, "wb") as fh:
+            np.savez(
+                fh,
+                format_version=np.int64(MOTION_MODEL_FORMAT_VERSION),
+                kind=np.str_("phalanx.motion_model"),
+                n_clusters=np.int64(self.n_clusters),
+                sigma=np.float64(self.sigma),
+                random_state=np.int64(-1 if rs is None else rs),
+                position_bounds=check_position_bounds(self.position_bounds),
+                centers=self.centers_,
+                covariances=self.covariances_,
+                cholesky=self.cholesky_,
+                counts=self.counts_,
+                shrinkage=self.shrinkage_,
+                ridges=self.ridges_,
+                dof_names=np.array(DOF_NAMES, dtype=f"<U{max(map(len, DOF_NAMES))}"),
+            )
+
+    @classmethod
+    def load(cls, path: str | os.PathLike) -> "MotionModel":
+        """Read a file written by ``save``; raise ValueError naming the file and bad field."""
+        fields = _read_npz(path)
+
+        def fail(field: str, why: str):
+            raise ValueError(f"{os.fspath(path)}: field {field!r}: {why}")
+
+        def get(field: str) -> np.ndarray:
+            if field not in fields:
+                fail(field, "missing")
+            return fields[field]
+
+        def scalar(field: str, kind: str) -> np.ndarray:
+            a = get(field)
+            if a.shape != () or a.dtype.kind not in kind:
+                fail(field, f"expected a scalar of kind {kind!r}, got dtype {a.dtype} shape {a.shape}")
+            return a[()]
+
+        def array(field: str, shape: tuple, kind: str = "f") -> np.ndarray:
+            a = get(field)
+            if a.shape != shape:
+                fail(field, f"expected shape {shape}, got {a.shape}")
+            if a.dtype.kind not in kind:
+                fail(field, f"expected dtype kind {kind!r}, got {a.dtype}")
+            return a
+
+        kind = get("kind")
+        if kind.dtype.kind != "U" or kind.shape != () or str(kind) != "phalanx.motion_model":
+            fail("kind", f"expected 'phalanx.motion_model', got {kind!r}")
+        version = int(scalar("format_version", "iu"))
+        if version != MOTION_MODEL_FORMAT_VERSION:
+            fail("format_version", f"unsupported version {version} (expected {MOTION_MODEL_FORMAT_VERSION})")
+        k = int(scalar("n_clusters", "iu"))
+        if k < 1:
+            fail("n_clusters", f"expected >= 1, got {k}")
+        sigma = float(scalar("sigma", "f"))
+        if not np.isfinite(sigma) or sigma < 0:
+            fail("sigma", f"expected a finite value >= 0, got {sigma}")
+        rs = int(scalar("random_state", "iu"))
+        bounds = array("position_bounds", (3, 2))
+        if np.any(np.isnan(bounds)) or np.any(bounds[:, 0] > bounds[:, 1]):
+            fail("position_bounds", "NaN or lower bound above upper bound")
+        names = array("dof_names", (NUM_DOF,), "U")
+        if tuple(names.tolist()) != DOF_NAMES:
+            fail("dof_names", "do not match common.pose.DOF_NAMES (pose layout changed?)")
+        centers = array("centers", (k, NUM_DOF))
+        covs = array("covariances", (k, NUM_DOF, NUM_DOF))
+        chol = array("cholesky", (k, NUM_DOF, NUM_DOF))
+        counts = array("counts", (k,), "iu")
+        shrink = array("shrinkage", (k,))
+        ridges = array("ridges", (k,))
+        for name, a in (("centers", centers), ("covariances", covs), ("cholesky", chol),
+                        ("shrinkage", shrink), ("ridges", ridges)):
+            if not np.all(np.isfinite(a)):
+                fail(name, "contains non-finite values")
+        if np.any(np.triu(chol, k=1) != 0) or np.any(np.diagonal(chol, axis1=1, axis2=2) <= 0):
+            fail("cholesky", "not lower-triangular with a positive diagonal")
+        recon = chol @ np.swapaxes(chol, 1, 2)
+        if not np.allclose(recon, covs, rtol=1e-6, atol=1e-9 * max(1.0, float(np.abs(covs).max()))):
+            fail("cholesky", "L L^T does not reproduce 'covariances'")
+
+        model = cls(
+            n_clusters=k,
+            sigma=sigma,
+            random_state=None if rs == -1 else rs,
+            position_bounds=None if np.all(np.isinf(bounds)) else bounds,
+        )
+        model.centers_ = centers.astype(np.float64)
+        model.covariances_ = covs.astype(np.float64)
+        model.cholesky_ = chol.astype(np.float64)
+        model.counts_ = counts.astype(np.int64)
+        model.shrinkage_ = shrink.astype(np.float64)
+        model.ridges_ = ridges.astype(np.float64)
+        return model
+
+
+def _nearest(features: np.ndarray, centers: np.ndarray) -> np.ndarray:
+    # ||x - c||^2 = sum over entries; N x k x 27 is small for filter sizes
+    d2 = ((features[:, None, :] - centers[None, :, :]) ** 2).sum(axis=2)
+    return np.argmin(d2, axis=1)
+
+
+def _read_npz(path: str | os.PathLike) -> dict[str, np.ndarray]:
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            return {name: z[name] for name in z.files}
+    except FileNotFoundError:
+        raise
+    except (OSError, ValueError, zipfile.BadZipFile, EOFError, KeyError) as exc:
+        # ValueError here is also what allow_pickle=False raises on object arrays
+        raise ValueError(f"{os.fspath(path)}: not a readable .npz file ({exc})") from exc
+
+
+DYNAMICS_NAMES = ("simple", "constrained", "motion")
+_DEFAULT_SIGMA = {"simple": 0.1, "constrained": 0.1, "motion": 1.0}
+
+
+def make_dynamics(
+    name: str,
+    sigma: float | None = None,
+    motion_model_path: str | os.PathLike | None = None,
+    variance: np.ndarray | Sequence | None = None,
+    position_bounds: np.ndarray | Sequence | None = None,
+) -> SimpleModel | ConstrainedModel | MotionModel:
+    """Build a system model by name.
+
+    ``sigma`` defaults to the seed's values (0.1 for simple/constrained,
+    Figures 4.4/4.6; 1.0 for the motion model, Table 4.2); for the motion model
+    a given ``sigma`` or ``position_bounds`` overrides what the file holds.
+    """
+    if name not in DYNAMICS_NAMES:
+        raise ValueError(f"dynamics: unknown model {name!r}; expected one of {', '.join(DYNAMICS_NAMES)}")
+    if name == "motion":
+        if motion_model_path is None:
+            raise ValueError(
+                "dynamics 'motion' needs a trained motion model file (motion_model_path); "
+                "train one with `phalanx train motion`"
+            )
+        if variance is not None:
+            raise ValueError("variance: not used by the motion model (its covariances come from the file)")
+        model = MotionModel.load(motion_model_path)
+        if sigma is not None:
+            model.sigma = _check_sigma(sigma)
+        if position_bounds is not None:
+            model.position_bounds = check_position_bounds(position_bounds)
+        return model
+    if motion_model_path is not None:
+        raise ValueError(f"motion_model_path: only used by dynamics 'motion', not {name!r}")
+    s = _DEFAULT_SIGMA[name] if sigma is None else sigma
+    if name == "simple":
+        if position_bounds is not None:
+            raise ValueError("position_bounds: the simple model applies no constraints; use 'constrained'")
+        return SimpleModel(sigma=s, variance=variance)
+    return ConstrainedModel(sigma=s, variance=variance, position_bounds=position_bounds)

@@ -1,0 +1,324 @@
+"""The SIR particle filter of the seed's Algorithm 3 (Section 2.5), as pure state.
+
+Rendering and chamfer distances come from an ``Evaluator`` (in-process or over
+the network: DESIGN.md section 2); the filter itself owns only the particles,
+the random generator and the arithmetic, so one seed reproduces a run exactly.
+
+Per frame: ``set_frame`` once, then ``repeat`` times
+propagate (dynamics) -> evaluate d[c, i] -> weights (eq. 2.11) -> resample
+(Algorithm 2). The estimate is the weighted mean of the last iteration's
+particles, taken before they are resampled.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, field
+from typing import Any, Mapping, Protocol, Sequence, runtime_checkable
+
+import numpy as np
+
+from common.pose import ANGLE_MASK, NUM_DOF, WRAP_MASK, wrap_degrees
+from coordinator.dynamics import Dynamics
+from coordinator.resampling import RESAMPLERS, effective_sample_size
+
+__all__ = [
+    "Evaluator",
+    "FilterSettings",
+    "FrameResult",
+    "ParticleFilter",
+    "compute_weights",
+    "weighted_mean_pose",
+]
+
+
+@runtime_checkable
+class Evaluator(Protocol):
+    """Where candidate poses get rendered and compared (one distance per camera and pose)."""
+
+    def set_frame(self, frame: int, silhouettes: Any) -> None: ...
+
+    def evaluate(self, poses: np.ndarray) -> np.ndarray:
+        """poses (N, 27) float32 -> distances (C, N), C = number of cameras."""
+        ...
+
+
+@dataclass(slots=True)
+class FilterSettings:
+    """Algorithm 3's parameters: state_size (particles), repeat, gamma (eq. 2.11)."""
+
+    particles: int = 256
+    repeat: int = 5
+    gamma: float = 0.5
+    resampling: str = "multinomial"
+
+    def __post_init__(self) -> None:
+        for name in ("particles", "repeat"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
+                raise ValueError(f"{name}: expected an integer >= 1, got {v!r}")
+            setattr(self, name, int(v))
+        g = self.gamma
+        if isinstance(g, bool) or not isinstance(g, (int, float, np.integer, np.floating)):
+            raise ValueError(f"gamma: expected a positive number, got {g!r}")
+        if not math.isfinite(float(g)) or float(g) <= 0:
+            raise ValueError(f"gamma: expected a finite value > 0, got {g!r}")
+        self.gamma = float(g)
+        if self.resampling not in RESAMPLERS:
+            raise ValueError(
+                f"resampling: expected one of {', '.join(RESAMPLERS)}, got {self.resampling!r}"
+            )
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> "FilterSettings":
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(d) - known)
+        if unknown:
+            raise ValueError(f"filter settings: unknown field(s) {', '.join(unknown)}; expected {sorted(known)}")
+        return cls(**dict(d))
+
+
+def _finite_or_none(v: float) -> float | None:
+    return float(v) if math.isfinite(v) else None
+
+
+@dataclass(slots=True)
+class FrameResult:
+    """What one frame of Algorithm 3 produced.
+
+    ``camera_mean_distance[c]`` is the mean over the last iteration's particles
+    of their finite distances in camera c (NaN if none was finite).
+    ``min_summed_distance[r]`` is the smallest summed distance of iteration r
+    (inf if none was finite).  ``uniform_iterations`` lists the iterations in
+    which every summed distance was non-finite, so the weights stayed uniform.
+    """
+
+    frame: int
+    estimate: np.ndarray
+    ess: float
+    camera_mean_distance: np.ndarray
+    min_summed_distance: np.ndarray
+    comparisons: int
+    cameras_used: tuple[int, ...]
+    uniform_iterations: tuple[int, ...] = field(default_factory=tuple)
+
+    def to_dict(self) -> dict:
+        return {
+            "frame": int(self.frame),
+            "estimate": [float(v) for v in self.estimate],
+            "ess": float(self.ess),
+            "camera_mean_distance": [_finite_or_none(float(v)) for v in self.camera_mean_distance],
+            "min_summed_distance": [_finite_or_none(float(v)) for v in self.min_summed_distance],
+            "comparisons": int(self.comparisons),
+            "cameras_used": [int(c) for c in self.cameras_used],
+            "uniform_iterations": [int(r) for r in self.uniform_iterations],
+        }
+
+
+def compute_weights(
+    distances: np.ndarray, gamma: float, cameras_mask: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray, bool]:
+    """Normalised weights of eq. 2.11 from distances (C, N).
+
+    Returns (weights (N,), summed distances (N,), all_nonfinite).  A particle
+    whose summed distance is not finite gets weight 0; if none is finite the
+    weights are uniform and ``all_nonfinite`` is True.
+    """
+    d = np.asarray(distances, dtype=np.float64)
+    if d.ndim != 2 or d.shape[0] < 1 or d.shape[1] < 1:
+        raise ValueError(f"distances: expected shape (C, N) with C, N >= 1, got {d.shape}")
+    if cameras_mask is not None:
+        m = np.asarray(cameras_mask, dtype=bool)
+        if m.shape != (d.shape[0],):
+            raise ValueError(f"cameras_mask: expected shape ({d.shape[0]},), got {m.shape}")
+        if not m.any():
+            raise ValueError("cameras_mask: selects no camera")
+        d = d[m]
+    # s_i = sum_c d_{c,i}                                           (eq. 2.11)
+    with np.errstate(invalid="ignore", over="ignore"):
+        summed = d.sum(axis=0)
+    finite = np.isfinite(summed)
+    n = summed.shape[0]
+    if not finite.any():
+        return np.full(n, 1.0 / n), summed, True
+    # w_i = exp(-gamma s_i) / sum_j exp(-gamma s_j); shifting by min_j s_j
+    # cancels in the ratio and keeps the best particle at exp(0) = 1, so large
+    # chamfer sums cannot underflow every weight to 0   (Algorithm 3, lines 16-19)
+    s_min = summed[finite].min()
+    w = np.zeros(n)
+    w[finite] = np.exp(-gamma * (summed[finite] - s_min))
+    w /= w.sum()
+    return w, summed, False
+
+
+def weighted_mean_pose(particles: np.ndarray, weights: np.ndarray) -> np.ndarray:
+    """Weighted mean pose with circular means for the angles (DESIGN.md section 4).
+
+    Every angle entry is averaged as atan2(sum w sin, sum w cos), so 179 and
+    -179 average to 180, not 0.  The wrapping rotations are returned in
+    [-180, 180).  Joint angles are not periodic in the model (a finger at 110
+    degrees is not at -250), so their circular mean is moved by a multiple of
+    360 to the branch nearest the linear mean of the values wrapped to
+    [-180, 180).  Positions get the plain weighted mean.
+    """
+    p = np.asarray(particles, dtype=np.float64)
+    if p.ndim != 2 or p.shape[1] != NUM_DOF:
+        raise ValueError(f"particles: expected shape (N, {NUM_DOF}), got {p.shape}")
+    w = np.asarray(weights, dtype=np.float64)
+    if w.shape != (p.shape[0],):
+        raise ValueError(f"weights: expected shape ({p.shape[0]},), got {w.shape}")
+    if not np.all(np.isfinite(w)) or np.any(w < 0) or w.sum() <= 0:
+        raise ValueError("weights: expected finite, non-negative values with a positive sum")
+    w = w / w.sum()
+
+    # linear mean: x_bar = sum_i w_i x_i
+    mean = w @ p
+    rad = np.deg2rad(p[:, ANGLE_MASK])
+    # theta_bar = atan2(sum_i w_i sin theta_i, sum_i w_i cos theta_i)
+    circ = np.rad2deg(np.arctan2(w @ np.sin(rad), w @ np.cos(rad)))
+    lin_wrapped = w @ wrap_degrees(p[:, ANGLE_MASK])
+    # theta_bar + 360 round((lin - theta_bar) / 360): the branch nearest lin
+    unwrapped = circ + 360.0 * np.round((lin_wrapped - circ) / 360.0)
+    wrap_sel = WRAP_MASK[ANGLE_MASK]
+    mean[ANGLE_MASK] = np.where(wrap_sel, wrap_degrees(circ), unwrapped)
+    return mean
+
+
+class ParticleFilter:
+    """Algorithm 3: SIR with ``repeat`` iterations per frame and resampling after each."""
+
+    def __init__(
+        self,
+        settings: FilterSettings,
+        dynamics: Dynamics,
+        evaluator: Evaluator,
+        rng: np.random.Generator,
+    ):
+        if not isinstance(settings, FilterSettings):
+            raise TypeError(f"settings: expected FilterSettings, got {type(settings).__name__}")
+        if not isinstance(rng, np.random.Generator):
+            raise TypeError(f"rng: expected numpy.random.Generator, got {type(rng).__name__}")
+        self.settings = settings
+        self.dynamics = dynamics
+        self.evaluator = evaluator
+        self.rng = rng
+        self._resample = RESAMPLERS[settings.resampling]
+        self._particles: np.ndarray | None = None
+        self._last_particles: np.ndarray | None = None
+        self._last_weights: np.ndarray | None = None
+
+    @property
+    def initialized(self) -> bool:
+        return self._particles is not None
+
+    @property
+    def particles(self) -> np.ndarray:
+        """Current (resampled, equally weighted) particles, a copy (N, 27)."""
+        if self._particles is None:
+            raise RuntimeError("ParticleFilter: call initialize() first")
+        return self._particles.copy()
+
+    @property
+    def last_weights(self) -> np.ndarray | None:
+        """Weights of the last iteration, before resampling (None before the first step)."""
+        return None if self._last_weights is None else self._last_weights.copy()
+
+    @property
+    def last_particles(self) -> np.ndarray | None:
+        """The particles ``last_weights`` belong to."""
+        return None if self._last_particles is None else self._last_particles.copy()
+
+    def initialize(self, pose0: np.ndarray) -> None:
+        """Algorithm 3, lines 1-4: x^i <- x_0 for every particle."""
+        x0 = np.asarray(pose0, dtype=np.float64)
+        if x0.shape != (NUM_DOF,):
+            raise ValueError(f"pose0: expected shape ({NUM_DOF},), got {x0.shape}")
+        if not np.all(np.isfinite(x0)):
+            raise ValueError("pose0: contains non-finite values")
+        self._particles = np.tile(x0, (self.settings.particles, 1))
+        self._last_particles = None
+        self._last_weights = None
+
+    def step(
+        self, frame: int, silhouettes: Any, cameras_mask: Sequence[bool] | np.ndarray | None = None
+    ) -> FrameResult:
+        """Algorithm 3, lines 6-21, for one frame.
+
+        ``cameras_mask`` (C,) selects the cameras whose distances enter the
+        weights (e.g. leaving out a camera whose worker failed); all by default.
+        """
+        if self._particles is None:
+            raise RuntimeError("ParticleFilter: call initialize() before step()")
+        n = self.settings.particles
+        repeat = self.settings.repeat
+        gamma = self.settings.gamma
+
+        self.evaluator.set_frame(frame, silhouettes)  # line 6: acquire images
+        x = self._particles
+        mins = np.empty(repeat)
+        uniform: list[int] = []
+        comparisons = 0
+        mask: np.ndarray | None = None
+        for r in range(repeat):
+            # x_k^i ~ p(x_k | x_{k-1}^i)                        (lines 8-10)
+            x = np.asarray(self.dynamics.propagate(x, self.rng), dtype=np.float64)
+            if x.shape != (n, NUM_DOF):
+                raise ValueError(f"dynamics.propagate: expected shape ({n}, {NUM_DOF}), got {x.shape}")
+            # d_{c,i} = d_cfr(r_c(x^i), c_c)                     (lines 11-15)
+            d = np.asarray(self.evaluator.evaluate(x.astype(np.float32)), dtype=np.float64)
+            if d.ndim != 2 or d.shape[1] != n or d.shape[0] < 1:
+                raise ValueError(f"evaluator.evaluate: expected shape (C, {n}), got {d.shape}")
+            if mask is None:
+                mask = _camera_mask(cameras_mask, d.shape[0])
+            elif d.shape[0] != mask.shape[0]:
+                raise ValueError(
+                    f"evaluator.evaluate: camera count changed within frame {frame}: "
+                    f"{mask.shape[0]} then {d.shape[0]}"
+                )
+            comparisons += n * int(mask.sum())
+            # w_i ∝ exp(-gamma sum_c d_{c,i}), normalised         (lines 16-19)
+            w, summed, all_bad = compute_weights(d, gamma, mask)
+            finite = np.isfinite(summed)
+            mins[r] = summed[finite].min() if finite.any() else np.inf
+            if all_bad:
+                uniform.append(r)
+            if r == repeat - 1:
+                # the estimate uses the weighted particles before resampling
+                # throws the weights away
+                self._last_particles = x.copy()
+                self._last_weights = w.copy()
+            # resample (Algorithm 2)                                  (line 20)
+            x = x[self._resample(w, self.rng)]
+        self._particles = x
+
+        estimate = weighted_mean_pose(self._last_particles, self._last_weights)
+        with np.errstate(invalid="ignore"):
+            finite_d = np.where(np.isfinite(d), d, np.nan)
+            count = np.isfinite(finite_d).sum(axis=1)
+            cam_mean = np.where(count > 0, np.nansum(finite_d, axis=1) / np.maximum(count, 1), np.nan)
+        return FrameResult(
+            frame=int(frame),
+            estimate=estimate,
+            ess=effective_sample_size(self._last_weights),
+            camera_mean_distance=cam_mean,
+            min_summed_distance=mins,
+            comparisons=comparisons,
+            cameras_used=tuple(int(c) for c in np.flatnonzero(mask)),
+            uniform_iterations=tuple(uniform),
+        )
+
+
+def _camera_mask(cameras_mask: Sequence[bool] | np.ndarray | None, n_cameras: int) -> np.ndarray:
+    if cameras_mask is None:
+        return np.ones(n_cameras, dtype=bool)
+    m = np.asarray(cameras_mask)
+    if m.dtype != bool:
+        raise ValueError(f"cameras_mask: expected booleans, got dtype {m.dtype}")
+    if m.shape != (n_cameras,):
+        raise ValueError(f"cameras_mask: expected shape ({n_cameras},), got {m.shape}")
+    if not m.any():
+        raise ValueError("cameras_mask: selects no camera")
+    return m

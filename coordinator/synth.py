@@ -1,0 +1,341 @@
+"""Synthetic multi-camera sequences of the seed's protocols (3.1 and 5.0).
+
+Variants:
+- ``rps``: rock-paper-scissors, 60 transitions by default, each of the 6 ordered
+  transitions equally often, in a random order, while the hand also moves
+  globally (the seed's training and test takes);
+- ``easy``: the hand rotating in place while the fingers extend and flex (5.0);
+- ``pen``: the easy motion with a pen held between index and middle finger that
+  occludes the hand and breaks its silhouette (5.0).
+
+Everything is drawn from one ``numpy.random.Generator`` seeded by ``seed``.
+"""
+from __future__ import annotations
+
+import math
+import os
+import shutil
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import click
+import numpy as np
+
+from common.camera import Camera, save_calibration
+from common.gestures import GESTURES, gesture_local
+from common.hand import HandShape, forward_kinematics
+from common.pose import HARD_LOWER, HARD_UPPER, NUM_DOF
+from common.primitives import project_skeleton
+from common.render import render_sdf
+from common.rig import default_rig
+
+VARIANTS = ("rps", "easy", "pen")
+VISIBLE_WEIGHT = 1.0
+OCCLUDED_WEIGHT = 0.1  # the seed weighs visible points 10x occluded ones (3.3)
+
+
+@dataclass
+class SynthSettings:
+    variant: str = "rps"
+    num_cameras: int = 5
+    image_size: int = 128
+    transitions: int = 60
+    frames_per_transition: int = 12
+    frames: int | None = None  # total; overrides frames_per_transition when given
+    seed: int = 0
+    faults: bool = False
+    first_frame: int = 0
+    fps: float = 30.0
+    label_every: int = 5
+    keypoints_every: int = 15
+    keypoint_noise: float = 0.5  # pixels
+    name: str = "synthetic"
+
+    def __post_init__(self) -> None:
+        if self.variant not in VARIANTS:
+            raise ValueError(f"variant: expected one of {VARIANTS}, got {self.variant!r}")
+        if self.transitions < 6 or self.transitions % 6:
+            raise ValueError(f"transitions: expected a positive multiple of 6 (each ordered "
+                             f"transition equally often), got {self.transitions}")
+        if self.image_size < 16:
+            raise ValueError(f"image_size: expected at least 16, got {self.image_size}")
+        if self.num_cameras < 1:
+            raise ValueError(f"num_cameras: expected at least 1, got {self.num_cameras}")
+        if self.frames is not None and self.frames < 2:
+            raise ValueError(f"frames: expected at least 2, got {self.frames}")
+        if self.frames_per_transition < 3:
+            raise ValueError(f"frames_per_transition: expected at least 3, got {self.frames_per_transition}")
+
+    def total_frames(self) -> int:
+        return self.frames if self.frames is not None else self.transitions * self.frames_per_transition + self.frames_per_transition // 2
+
+
+# --- motion ------------------------------------------------------------------
+
+def gesture_order(transitions: int, rng: np.random.Generator) -> list[str]:
+    """A random walk over the three gestures using every ordered pair equally often.
+
+    Each gesture has as many ways in as out, so an Eulerian circuit of the
+    multigraph exists (Hierholzer's algorithm over shuffled edge lists)."""
+    per = transitions // 6
+    out: dict[int, list[int]] = {g: [h for h in range(3) if h != g] * per for g in range(3)}
+    for g in out:
+        rng.shuffle(out[g])
+    start = int(rng.integers(3))
+    stack, circuit = [start], []
+    while stack:
+        v = stack[-1]
+        if out[v]:
+            stack.append(out[v].pop())
+        else:
+            circuit.append(stack.pop())
+    circuit.reverse()
+    return [GESTURES[i] for i in circuit]
+
+
+def _smoothstep(t: np.ndarray) -> np.ndarray:
+    return t * t * (3 - 2 * t)
+
+
+def _global_motion(T: int, rng: np.random.Generator, amplitude_rot=(12.0, 18.0, 10.0),
+                   amplitude_pos=(3.0, 2.5, 3.0)) -> np.ndarray:
+    """Smooth global rotation and position (T, 6): sums of two slow sinusoids per value."""
+    t = np.arange(T, dtype=np.float64)
+    amp = np.array(list(amplitude_rot) + list(amplitude_pos))
+    out = np.zeros((T, 6))
+    for j in range(6):
+        for _ in range(2):
+            period = rng.uniform(120, 360)
+            out[:, j] += 0.5 * amp[j] * math.sqrt(2) * np.sin(2 * np.pi * t / period + rng.uniform(0, 2 * np.pi))
+    return out
+
+
+def rps_motion(s: SynthSettings, rng: np.random.Generator) -> tuple[np.ndarray, dict[int, str]]:
+    """Poses (T, 27) and labels for the rock-paper-scissors protocol."""
+    T = s.total_frames()
+    order = gesture_order(s.transitions, rng)
+    block = max(3, T // len(order))  # frames from one gesture's arrival to the next's
+    hold = max(1, int(round(0.35 * block)))
+    local = np.zeros((T, 21))
+    phase_label: list[str] = []
+    # every visit of a gesture gets its own small variation of the joint angles
+    visits = [gesture_local(g) + rng.normal(0, 4.0, 21) * (np.arange(21) < 20) for g in order]
+    for f in range(T):
+        k = min(f // block, len(order) - 1)
+        within = f - k * block
+        if k == len(order) - 1 or within < hold:
+            local[f] = visits[k]
+            phase_label.append(order[k])
+            continue
+        u = (within - hold + 1) / (block - hold + 1)
+        w = _smoothstep(np.asarray(u))
+        local[f] = (1 - w) * visits[k] + w * visits[k + 1]
+        phase_label.append(order[k] if w < 0.1 else order[k + 1] if w > 0.9 else "transition")
+    poses = np.concatenate([local, _global_motion(T, rng)], axis=1)
+    labels = {s.first_frame + f: phase_label[f] for f in range(0, T, s.label_every)}
+    return poses, labels
+
+
+def easy_motion(s: SynthSettings, rng: np.random.Generator) -> tuple[np.ndarray, dict[int, str]]:
+    """The hand rotating in place while the fingers extend and flex (seed 5.0)."""
+    T = s.total_frames()
+    t = np.arange(T, dtype=np.float64)
+    period = rng.uniform(36, 48)
+    w = 0.5 - 0.5 * np.cos(2 * np.pi * t / period)  # 0 open .. 1 closed
+    open_, closed = gesture_local("paper"), gesture_local("rock")
+    local = (1 - w)[:, None] * open_ + w[:, None] * closed
+    glob = _global_motion(T, rng, amplitude_rot=(15.0, 35.0, 12.0), amplitude_pos=(1.0, 1.0, 1.0))
+    poses = np.concatenate([local, glob], axis=1)
+    labels = {}
+    for f in range(0, T, s.label_every):
+        labels[s.first_frame + f] = "paper" if w[f] < 0.1 else "rock" if w[f] > 0.9 else "transition"
+    return poses, labels
+
+
+# --- images ------------------------------------------------------------------
+
+def rasterize(caps: np.ndarray, polys: np.ndarray, poly_r: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """Silhouette (H, W) bool of one candidate in one camera (R < 0), computed in its bounding box."""
+    W, H = size
+    pts = np.concatenate([caps[:, 0:2], caps[:, 2:4], polys.reshape(-1, 2)])
+    pad = float(max(caps[:, 4].max(), poly_r.max())) + 2
+    x0, y0 = np.floor(pts.min(axis=0) - pad).astype(int)
+    x1, y1 = np.ceil(pts.max(axis=0) + pad).astype(int)
+    x0, y0, x1, y1 = max(x0, 0), max(y0, 0), min(x1, W - 1), min(y1, H - 1)
+    mask = np.zeros((H, W), dtype=bool)
+    if x1 < x0 or y1 < y0:
+        return mask
+    off = np.array([x0, y0], dtype=np.float32)
+    c = caps.copy()
+    c[:, 0:2] -= off
+    c[:, 2:4] -= off
+    R = render_sdf(c, polys - off, poly_r, (x1 - x0 + 1, y1 - y0 + 1))
+    mask[y0:y1 + 1, x0:x1 + 1] = R < 0
+    return mask
+
+
+def _disk(shape, centre, radius) -> np.ndarray:
+    yy, xx = np.mgrid[0:shape[0], 0:shape[1]]
+    return (xx - centre[0]) ** 2 + (yy - centre[1]) ** 2 <= radius ** 2
+
+
+def add_faults(mask: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """Segmentation faults as a colour segmenter makes them: a ragged contour,
+    small holes inside the hand and small skin-coloured blobs beside it."""
+    import cv2
+
+    m = mask.astype(np.uint8)
+    edge = cv2.dilate(m, np.ones((3, 3), np.uint8)) - cv2.erode(m, np.ones((3, 3), np.uint8))
+    flip = (edge > 0) & (rng.random(mask.shape) < 0.25)
+    out = mask ^ flip
+    ys, xs = np.nonzero(mask)
+    if len(xs):
+        size = max(mask.shape)
+        for _ in range(int(rng.integers(0, 3))):
+            i = int(rng.integers(len(xs)))
+            out &= ~_disk(mask.shape, (xs[i], ys[i]), rng.uniform(0.6, 1.6) * size / 128)
+        for _ in range(int(rng.integers(0, 3))):
+            i = int(rng.integers(len(xs)))
+            centre = (xs[i] + rng.normal(0, 0.12 * size), ys[i] + rng.normal(0, 0.12 * size))
+            out |= _disk(mask.shape, centre, rng.uniform(0.8, 2.0) * size / 128)
+    return out
+
+
+def pen_segments(poses: np.ndarray, shape: HandShape) -> tuple[np.ndarray, float]:
+    """The pen (T, 2, 3) held between index and middle finger, turning slowly, and its radius."""
+    skel = forward_kinematics(poses, shape)
+    kp = skel.keypoints
+    grip = 0.5 * (kp[:, 5] + kp[:, 9])  # between the index and middle PIP joints
+    across = kp[:, 4] - kp[:, 16]  # index MCP minus little MCP: the hand's width direction
+    across /= np.linalg.norm(across, axis=1, keepdims=True)
+    along = kp[:, 8] - 0.5 * (kp[:, 20] + kp[:, 21])
+    along /= np.linalg.norm(along, axis=1, keepdims=True)
+    T = len(poses)
+    theta = np.radians(np.arange(T) * 4.0)
+    d = np.cos(theta)[:, None] * across + np.sin(theta)[:, None] * along
+    half = 7.0
+    return np.stack([grip - half * d, grip + half * d], axis=1), 0.35
+
+
+def _pen_mask(cam: Camera, seg: np.ndarray, radius: float, palm_depth: float, size) -> np.ndarray:
+    """Pixels hidden by the pen where it is in front of the hand."""
+    seg_cam = cam.to_camera(seg)
+    if seg_cam[:, 2].mean() >= palm_depth:
+        return np.zeros((size[1], size[0]), dtype=bool)
+    uv = cam.project_camera(seg_cam)
+    r = radius * cam.focal / seg_cam[:, 2].mean()
+    caps = np.zeros((1, 5), dtype=np.float32)
+    caps[0] = [uv[0, 0], uv[0, 1], uv[1, 0], uv[1, 1], r]
+    far = np.full((2, 4, 2), -1e4, dtype=np.float32)
+    return rasterize(np.repeat(caps, 15, axis=0), far, np.zeros(2, np.float32) + 0.01, size)
+
+
+def keypoint_labels(skel_kp: np.ndarray, segments: np.ndarray, radii: np.ndarray,
+                    cam: Camera, rng: np.random.Generator, noise_px: float) -> np.ndarray:
+    """(22, 3) rows [x, y, w] for one frame in one camera: projected keypoints with
+    label noise, weighted 1 when visible and 0.1 when something nearer covers them."""
+    kp_cam = cam.to_camera(skel_kp)
+    uv = cam.project_camera(kp_cam)
+    seg_cam = cam.to_camera(segments)  # (15, 2, 3)
+    a, b = seg_cam[:, 0], seg_cam[:, 1]
+    rows = np.zeros((22, 3))
+    for k in range(22):
+        # the closest point of every phalanx to the ray through the keypoint
+        p = kp_cam[k]
+        ray = p / np.linalg.norm(p)
+        occluded = False
+        for i in range(15):
+            ab = b[i] - a[i]
+            ts = np.linspace(0, 1, 9)
+            q = a[i] + ts[:, None] * ab
+            along = q @ ray
+            perp = np.linalg.norm(q - along[:, None] * ray, axis=1)
+            hit = (perp < radii[i]) & (along < np.linalg.norm(p) - radii[i] - 0.3)
+            if np.any(hit):
+                occluded = True
+                break
+        rows[k, :2] = uv[k] + rng.normal(0, noise_px, 2) if noise_px > 0 else uv[k]
+        rows[k, 2] = OCCLUDED_WEIGHT if occluded else VISIBLE_WEIGHT
+    return rows
+
+
+@dataclass
+class SynthResult:
+    poses: np.ndarray
+    labels: dict[int, str]
+    frames: np.ndarray
+    cameras: list[Camera]
+    silhouettes: np.ndarray | None = None  # (T, C, H, W) when kept in memory
+
+
+def make_truth(s: SynthSettings) -> tuple[np.ndarray, dict[int, str], np.random.Generator]:
+    rng = np.random.default_rng(s.seed)
+    if s.variant == "rps":
+        poses, labels = rps_motion(s, rng)
+    else:
+        poses, labels = easy_motion(s, rng)
+    # stay well inside the hard bounds so the tracker can reach every true pose
+    poses[:, :21] = np.clip(poses[:, :21], HARD_LOWER[:21] + 1, HARD_UPPER[:21] - 1)
+    assert poses.shape[1] == NUM_DOF
+    return poses, labels, rng
+
+
+def synthesize(out: str | Path, s: SynthSettings, shape: HandShape | None = None,
+               progress: bool = True) -> SynthResult:
+    """Write a whole sequence directory (DESIGN.md section 3) and return its truth."""
+    from common.sequence import Keypoints2D, SequenceInfo, SequenceWriter, Truth
+
+    shape = shape or HandShape.default()
+    poses, labels, rng = make_truth(s)
+    T = len(poses)
+    size = (s.image_size, s.image_size)
+    cams = default_rig(s.num_cameras, size)
+    frames = s.first_frame + np.arange(T)
+    info = SequenceInfo(name=s.name, fps=s.fps, first_frame=s.first_frame, num_frames=T,
+                        image_size=size, kind="silhouette", cameras=tuple(c.name for c in cams),
+                        units="cm")
+    skel = forward_kinematics(poses, shape)
+    prims = project_skeleton(skel, cams)
+    pen = pen_segments(poses, shape) if s.variant == "pen" else None
+    out = Path(out)
+    if out.exists() and any(out.iterdir()):
+        raise FileExistsError(f"{out}: exists and is not empty; choose another folder")
+    # build the sequence beside its destination and rename it into place at the
+    # end, so an interrupted synth leaves no half-written sequence behind
+    tmp = out.parent / f".{out.name}.partial"
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    writer = SequenceWriter(tmp, info)
+    kp2d: dict[int, dict[str, np.ndarray]] = {}
+    bar = click.progressbar(range(T), label=f"synth {s.variant}", file=None) if progress else None
+    it = bar.__enter__() if bar else range(T)
+    try:
+        for f in it:
+            for c, cam in enumerate(cams):
+                m = rasterize(prims.caps[f, c], prims.polys[f, c], prims.poly_r[f, c], size)
+                if pen is not None:
+                    palm_depth = float(cam.to_camera(skel.polygons[f, 0]).mean(axis=0)[2])
+                    m &= ~_pen_mask(cam, pen[0][f], pen[1], palm_depth, size)
+                if s.faults:
+                    m = add_faults(m, rng)
+                writer.write_frame(cam.name, int(frames[f]), m)
+            if f % s.keypoints_every == 0:
+                kp2d[int(frames[f])] = {cam.name: keypoint_labels(skel.keypoints[f], skel.segments[f],
+                                                                   shape.radii.reshape(15), cam, rng,
+                                                                   s.keypoint_noise)
+                                        for cam in cams}
+        if bar:
+            bar.__exit__(None, None, None)
+            bar = None
+        writer.write_labels(labels)
+        writer.write_keypoints2d(Keypoints2D(kp2d))
+        writer.write_truth(Truth(frames=frames, poses=poses, keypoints3d=skel.keypoints))
+        save_calibration(tmp / "calibration.toml", cams)
+        shape.save(tmp / "hand.toml")
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    if out.exists():
+        out.rmdir()
+    os.replace(tmp, out)
+    return SynthResult(poses, labels, frames, cams)

@@ -1,0 +1,188 @@
+"""Track a sequence: the service loop around the pure particle filter.
+
+Reads silhouettes frame by frame, steps the filter through any `Evaluator`
+(in-process here, ZeroMQ workers elsewhere), and appends each frame's estimate
+and diagnostics to ``tracks.npz`` as it goes.
+"""
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from common.camera import Camera, load_calibration, select_cameras
+from common.hand import HandShape, forward_kinematics
+from common.render import ChamferSettings
+from common.sequence import Sequence
+from common.tracks import TracksWriter
+
+from .dynamics import make_dynamics
+from .filter import Evaluator, FilterSettings, ParticleFilter
+
+MODELS = ("simple", "constrained", "motion")
+WORKING_VOLUME_HALF = 40.0  # world units around the initial position
+
+
+@dataclass
+class TrackSettings:
+    model: str = "motion"
+    particles: int = 256
+    repeat: int = 5
+    sigma: float | None = None  # None: the seed's default of the model
+    gamma: float = 0.5
+    resampling: str = "multinomial"
+    cameras: list[str] | None = None  # subset by name; None = all
+    stride: int = 1
+    seed: int = 0
+    metric: str = "chamfer"
+    motion_model: str | None = None
+    init: str = "auto"  # auto | truth | keypoints | path to a pose file
+    hand: str | None = None  # hand.toml; None: the sequence's hand.toml or the default hand
+    backend: str = "warp"
+    device: str = "cpu"
+    max_frames: int | None = None
+
+    def __post_init__(self) -> None:
+        if self.model not in MODELS:
+            raise ValueError(f"model: expected one of {MODELS}, got {self.model!r}")
+        if self.stride < 1:
+            raise ValueError(f"stride: expected a positive integer, got {self.stride}")
+        if self.model == "motion" and not self.motion_model:
+            raise ValueError("model 'motion' needs --motion-model FILE (make one with `phalanx train motion`)")
+        if self.max_frames is not None and self.max_frames < 1:
+            raise ValueError(f"max_frames: expected a positive integer, got {self.max_frames}")
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+@dataclass
+class TrackSummary:
+    frames: int
+    seconds: float
+    comparisons: int
+    out: str
+
+    @property
+    def comparisons_per_second(self) -> float:
+        return self.comparisons / self.seconds if self.seconds > 0 else float("nan")
+
+    def line(self) -> str:
+        return (f"tracked {self.frames} frames in {self.seconds:.1f} s "
+                f"({self.frames / max(self.seconds, 1e-9):.2f} frames/s, "
+                f"{self.comparisons_per_second:,.0f} comparisons/s) -> {self.out}")
+
+
+def load_hand(seq_dir: Path, hand: str | None) -> HandShape:
+    if hand:
+        return HandShape.load(hand)
+    p = seq_dir / "hand.toml"
+    return HandShape.load(p) if p.exists() else HandShape.default()
+
+
+def load_pose_file(path: str) -> np.ndarray:
+    """A pose from .npy (27,), .json (list of 27) or text (27 numbers)."""
+    p = Path(path)
+    if not p.exists():
+        raise ValueError(f"{path}: initial pose file not found")
+    try:
+        if p.suffix == ".npy":
+            pose = np.load(p, allow_pickle=False)
+        elif p.suffix == ".json":
+            pose = np.asarray(json.loads(p.read_text()), dtype=np.float64)
+        else:
+            pose = np.loadtxt(p, dtype=np.float64)
+    except (ValueError, OSError) as e:
+        raise ValueError(f"{path}: cannot read an initial pose: {e}") from None
+    pose = np.asarray(pose, dtype=np.float64).reshape(-1)
+    if pose.shape != (27,) or not np.all(np.isfinite(pose)):
+        raise ValueError(f"{path}: expected 27 finite pose values, got shape {pose.shape}")
+    return pose
+
+
+def initial_pose(seq: Sequence, frame: int, how: str, shape: HandShape,
+                 cameras: list[Camera], log: Callable[[str], None]) -> np.ndarray:
+    if how not in ("auto", "truth", "keypoints"):
+        log(f"initial pose from {how}")
+        return load_pose_file(how)
+    kp = seq.keypoints2d() if how in ("auto", "keypoints") else None
+    if kp is not None and frame in kp.frames:
+        from .keypoint_pose import fit_pose
+
+        fit = fit_pose(cameras, kp.stack(frame, [c.name for c in cameras]), shape)
+        log(f"initial pose from the keypoints of frame {frame} (eq. 3.2): "
+            f"RMS reprojection {fit.rms_px:.2f} px")
+        return fit.pose
+    if how == "keypoints":
+        raise ValueError(f"{seq.root}: no keypoints2d.json labels for the first tracked frame {frame}")
+    truth = seq.truth()
+    if truth is not None:
+        idx = np.flatnonzero(truth.frames == frame)
+        if idx.size:
+            log(f"initial pose from truth.npz, frame {frame}")
+            return truth.poses[idx[0]].copy()
+    raise ValueError(f"{seq.root}: no initial pose for frame {frame}: give --init FILE, or label the "
+                     f"frame in keypoints2d.json")
+
+
+def run_track(seq_dir: str | Path, out: str | Path, settings: TrackSettings,
+              evaluator: Evaluator | None = None, progress: bool = True,
+              log: Callable[[str], None] = print) -> TrackSummary:
+    """Track ``seq_dir`` with ``settings`` into ``out`` (tracks.npz)."""
+    import click
+
+    seq_dir = Path(seq_dir)
+    seq = Sequence.open(seq_dir)
+    cams_all = load_calibration(seq.calibration_path)
+    names = settings.cameras or list(seq.info.cameras)
+    cameras = select_cameras(cams_all, names)
+    for c in cameras:
+        if tuple(c.size) != tuple(seq.info.image_size):
+            raise ValueError(f"{seq.calibration_path}: camera {c.name} has size {c.size}, the sequence "
+                             f"{tuple(seq.info.image_size)}")
+    shape = load_hand(seq_dir, settings.hand)
+    frames = seq.frames[::settings.stride]
+    if settings.max_frames:
+        frames = frames[:settings.max_frames]
+    pose0 = initial_pose(seq, int(frames[0]), settings.init, shape, cameras, log)
+    volume = np.stack([pose0[24:27] - WORKING_VOLUME_HALF, pose0[24:27] + WORKING_VOLUME_HALF], axis=1)
+    dyn_kwargs = {}
+    if settings.model != "simple":
+        dyn_kwargs["position_bounds"] = volume
+    dynamics = make_dynamics(settings.model, sigma=settings.sigma,
+                             motion_model_path=settings.motion_model, **dyn_kwargs)
+    if evaluator is None:
+        from .evaluators import LocalEvaluator
+
+        evaluator = LocalEvaluator(shape, cameras, ChamferSettings(metric=settings.metric),
+                                   backend=settings.backend, device=settings.device)
+    rng = np.random.default_rng(settings.seed)
+    pf = ParticleFilter(FilterSettings(particles=settings.particles, repeat=settings.repeat,
+                                       gamma=settings.gamma, resampling=settings.resampling),
+                        dynamics, evaluator, rng)
+    pf.initialize(pose0)
+    comparisons = 0
+    t0 = time.perf_counter()
+    with TracksWriter(out, settings.to_dict(), settings.seed, [c.name for c in cameras]) as writer:
+        bar = click.progressbar(frames, label="tracking", show_pos=True, file=None) if progress else None
+        it = bar.__enter__() if bar is not None else frames
+        try:
+            for f in it:
+                sils = seq.read_silhouettes(int(f), [c.name for c in cameras])
+                res = pf.step(int(f), sils)
+                comparisons += res.comparisons
+                # the chamfer of the estimate itself, for the diagnostics
+                d_est = np.asarray(evaluator.evaluate(res.estimate[None].astype(np.float32)))[:, 0]
+                used = np.zeros(len(cameras), dtype=bool)
+                used[list(res.cameras_used)] = True
+                kp = forward_kinematics(res.estimate, shape).keypoints[0]
+                writer.append(int(f), res.estimate, kp, float(np.sum(d_est[used])), float(res.ess), used)
+        finally:
+            if bar is not None:
+                bar.__exit__(None, None, None)
+    seconds = time.perf_counter() - t0
+    return TrackSummary(len(frames), seconds, comparisons, str(out))

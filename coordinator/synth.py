@@ -40,7 +40,7 @@ class SynthSettings:
     num_cameras: int = 5
     image_size: int = 128
     transitions: int = 60
-    frames_per_transition: int = 12
+    frames_per_transition: int = 20
     frames: int | None = None  # total; overrides frames_per_transition when given
     seed: int = 0
     faults: bool = False
@@ -99,14 +99,16 @@ def _smoothstep(t: np.ndarray) -> np.ndarray:
 
 def _global_motion(T: int, rng: np.random.Generator, amplitude_rot=(12.0, 18.0, 10.0),
                    amplitude_pos=(3.0, 2.5, 3.0)) -> np.ndarray:
-    """Smooth global rotation and position (T, 6): sums of two slow sinusoids per value."""
+    """Smooth global rotation and position (T, 6): per value, a slow swing plus a
+    faster wobble, as a hand held up in front of a rig moves (a few degrees and a
+    few millimetres a frame at most)."""
     t = np.arange(T, dtype=np.float64)
     amp = np.array(list(amplitude_rot) + list(amplitude_pos))
     out = np.zeros((T, 6))
     for j in range(6):
-        for _ in range(2):
-            period = rng.uniform(120, 360)
-            out[:, j] += 0.5 * amp[j] * math.sqrt(2) * np.sin(2 * np.pi * t / period + rng.uniform(0, 2 * np.pi))
+        for lo, hi, share in ((90, 300, 0.8), (25, 60, 0.35)):
+            period = rng.uniform(lo, hi)
+            out[:, j] += share * amp[j] * np.sin(2 * np.pi * t / period + rng.uniform(0, 2 * np.pi))
     return out
 
 

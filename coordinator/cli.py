@@ -1,0 +1,244 @@
+"""The `phalanx` command line: one subcommand per stage.
+
+Imports of the heavy modules happen inside the commands so that `--help` is fast.
+Errors in users' files and settings end as one clear line and a non-zero exit.
+"""
+from __future__ import annotations
+
+import functools
+import json
+import sys
+import tomllib
+from pathlib import Path
+
+import click
+
+
+def _friendly(fn):
+    """Turn the errors a user can fix into a one-line message and exit status 1."""
+
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        from common.errors import FormatError
+
+        try:
+            return fn(*args, **kwargs)
+        except (FormatError, ValueError, FileExistsError, FileNotFoundError) as e:
+            raise click.ClickException(str(e)) from None
+
+    return wrapper
+
+
+def _load_config(ctx: click.Context, _param, value):
+    if value is None:
+        return None
+    try:
+        data = tomllib.loads(Path(value).read_text())
+    except (OSError, tomllib.TOMLDecodeError) as e:
+        raise click.BadParameter(f"{value}: {e}") from None
+    # [track] particles = 512 becomes the default of `phalanx track --particles`
+    ctx.default_map = {k.replace("_", "-"): v for k, v in data.items() if isinstance(v, dict)}
+    return value
+
+
+@click.group()
+@click.option("--config", type=click.Path(exists=True, dir_okay=False), callback=_load_config,
+              is_eager=True, expose_value=False,
+              help="TOML file of defaults, one table per subcommand (e.g. [track] particles = 512).")
+@click.version_option(package_name="phalanx")
+def main() -> None:
+    """phalanx: multi-camera model-based hand tracking (Lin 2011) as a distributed service."""
+
+
+# --- synth ------------------------------------------------------------------------
+
+@main.command()
+@click.argument("out", type=click.Path(file_okay=False))
+@click.option("--variant", type=click.Choice(["rps", "easy", "pen"]), default="rps", show_default=True)
+@click.option("--cameras", "num_cameras", type=click.IntRange(1, 16), default=5, show_default=True,
+              help="Number of cameras, spread around the hand.")
+@click.option("--size", "image_size", type=click.IntRange(16, 4096), default=128, show_default=True,
+              help="Image width and height in pixels.")
+@click.option("--transitions", type=click.IntRange(6), default=60, show_default=True,
+              help="Gesture transitions (rps; a multiple of 6).")
+@click.option("--frames-per-transition", type=click.IntRange(3), default=20, show_default=True)
+@click.option("--frames", type=click.IntRange(2), default=None, help="Total frames (overrides the above).")
+@click.option("--faults/--no-faults", default=False, show_default=True,
+              help="Segmentation faults: ragged contour, small holes and blobs.")
+@click.option("--keypoint-noise", type=click.FloatRange(0), default=0.5, show_default=True,
+              help="Label noise of keypoints2d.json, pixels.")
+@click.option("--seed", type=int, default=0, show_default=True)
+@_friendly
+def synth(out, variant, num_cameras, image_size, transitions, frames_per_transition, frames, faults,
+          keypoint_noise, seed):
+    """Write a synthetic multi-camera sequence to OUT (silhouettes, labels, keypoints, truth)."""
+    from .synth import SynthSettings, synthesize
+
+    s = SynthSettings(variant=variant, num_cameras=num_cameras, image_size=image_size,
+                      transitions=transitions, frames_per_transition=frames_per_transition,
+                      frames=frames, faults=faults, keypoint_noise=keypoint_noise, seed=seed,
+                      name=Path(out).name)
+    r = synthesize(out, s)
+    click.echo(f"wrote {len(r.poses)} frames x {num_cameras} cameras to {out}")
+
+
+# --- train ------------------------------------------------------------------------
+
+@main.group()
+def train() -> None:
+    """Train the motion model, the gesture classifier."""
+
+
+def _truth_of(seq_dir: str):
+    from common.sequence import Sequence
+
+    seq = Sequence.open(seq_dir)
+    truth = seq.truth()
+    if truth is None:
+        raise ValueError(f"{seq_dir}: no truth.npz (solve the ground truth first)")
+    return seq, truth
+
+
+@train.command("motion")
+@click.argument("sequences", nargs=-1, required=True, type=click.Path(exists=True, file_okay=False))
+@click.option("--out", required=True, type=click.Path(dir_okay=False), help="Motion model file (.npz).")
+@click.option("-k", "--clusters", type=click.IntRange(1), default=3, show_default=True)
+@click.option("--sigma", type=click.FloatRange(0, min_open=True), default=1.0, show_default=True)
+@click.option("--seed", type=int, default=0, show_default=True, help="k-means random state.")
+@_friendly
+def train_motion(sequences, out, clusters, sigma, seed):
+    """Fit the motion model (eq. 4.8-4.10) to the ground truth of SEQUENCES."""
+    from .dynamics import MotionModel
+
+    poses = [_truth_of(s)[1].poses for s in sequences]
+    mm = MotionModel(n_clusters=clusters, sigma=sigma, random_state=seed).fit(poses)
+    mm.save(out)
+    click.echo(f"motion model: {clusters} clusters from {sum(len(p) for p in poses)} poses, "
+               f"sizes {list(map(int, mm.counts_))} -> {out}")
+
+
+@train.command("classifier")
+@click.argument("sequences", nargs=-1, required=True, type=click.Path(exists=True, file_okay=False))
+@click.option("--out", required=True, type=click.Path(dir_okay=False), help="Classifier file (.npz).")
+@_friendly
+def train_classifier(sequences, out):
+    """Fit the rock/paper/scissors SVM (4.1) to the labelled ground-truth poses of SEQUENCES."""
+    import numpy as np
+
+    from .evaluation import GestureClassifier
+
+    X, y = [], []
+    for s in sequences:
+        seq, truth = _truth_of(s)
+        row = {int(f): i for i, f in enumerate(truth.frames)}
+        for f, lab in seq.labels().items():
+            if lab != "transition" and f in row:
+                X.append(truth.poses[row[f]])
+                y.append(lab)
+    if not X:
+        raise ValueError(f"no labelled rock/paper/scissors frames with truth in {list(sequences)}")
+    clf = GestureClassifier().fit(np.asarray(X), y)
+    clf.save(out)
+    counts = {g: y.count(g) for g in sorted(set(y))}
+    click.echo(f"classifier: {len(y)} labelled poses {counts} -> {out}")
+
+
+# --- track ------------------------------------------------------------------------
+
+def _track_options(fn):
+    opts = [
+        click.option("--model", type=click.Choice(["simple", "constrained", "motion"]), default="motion",
+                     show_default=True, help="System model (seed 4.3)."),
+        click.option("--motion-model", type=click.Path(exists=True, dir_okay=False), default=None,
+                     help="Motion model file from `phalanx train motion` (for --model motion)."),
+        click.option("--particles", type=click.IntRange(1), default=256, show_default=True),
+        click.option("--repeat", type=click.IntRange(1), default=5, show_default=True),
+        click.option("--sigma", type=click.FloatRange(0, min_open=True), default=None,
+                     help="Noise scale (default 0.1 simple/constrained, 1.0 motion)."),
+        click.option("--gamma", type=click.FloatRange(0, min_open=True), default=0.5, show_default=True),
+        click.option("--resampling", type=click.Choice(["multinomial", "systematic"]), default="multinomial",
+                     show_default=True),
+        click.option("--cameras", default=None, help="Comma-separated subset of camera names."),
+        click.option("--stride", type=click.IntRange(1), default=1, show_default=True,
+                     help="Process every n-th frame (4.4)."),
+        click.option("--metric", type=click.Choice(["chamfer", "half_rendered", "half_camera", "ssd"]),
+                     default="chamfer", show_default=True),
+        click.option("--init", default="auto", show_default=True,
+                     help="Initial pose: auto, truth, keypoints, or a file (.npy/.json/.txt, 27 values)."),
+        click.option("--hand", type=click.Path(exists=True, dir_okay=False), default=None,
+                     help="Hand shape (hand.toml); default: the sequence's, else Buchholz's proportions."),
+        click.option("--max-frames", type=click.IntRange(1), default=None),
+        click.option("--backend", type=click.Choice(["warp", "numpy"]), default="warp", show_default=True),
+        click.option("--device", default="cpu", show_default=True, help="Warp device: cpu, cuda, cuda:N."),
+        click.option("--seed", type=int, default=0, show_default=True),
+    ]
+    for o in reversed(opts):
+        fn = o(fn)
+    return fn
+
+
+def _track_settings(kw: dict):
+    from .track import TrackSettings
+
+    cams = kw.pop("cameras")
+    return TrackSettings(cameras=[c.strip() for c in cams.split(",") if c.strip()] if cams else None, **kw)
+
+
+@main.command()
+@click.argument("seq", type=click.Path(exists=True, file_okay=False))
+@click.option("--out", required=True, type=click.Path(dir_okay=False), help="Tracks file to write (.npz).")
+@_track_options
+@_friendly
+def track(seq, out, **kw):
+    """Track the hand through the sequence SEQ."""
+    from .track import run_track
+
+    settings = _track_settings(kw)
+    summary = run_track(seq, out, settings, log=lambda m: click.echo(m, err=True))
+    click.echo(summary.line())
+
+
+# --- evaluate ---------------------------------------------------------------------
+
+@main.command()
+@click.argument("tracks", type=click.Path(exists=True, dir_okay=False))
+@click.argument("seq", type=click.Path(exists=True, file_okay=False))
+@click.option("--classifier", type=click.Path(exists=True, dir_okay=False), default=None,
+              help="Gesture classifier from `phalanx train classifier`.")
+@click.option("--threshold", type=click.FloatRange(0, min_open=True), default=2.5, show_default=True,
+              help="Keypoint threshold, world units (5.1).")
+@click.option("--json", "json_out", type=click.Path(dir_okay=False), default=None, help="Also write the report as JSON.")
+@_friendly
+def evaluate(tracks, seq, classifier, threshold, json_out):
+    """Score TRACKS against the labels and ground truth of SEQ (4.1, 5.1)."""
+    from .report import evaluate_files, format_report
+
+    report = evaluate_files(tracks, seq, classifier, threshold)
+    click.echo(format_report(report))
+    if json_out:
+        from common.atomic import atomic_write_bytes
+
+        atomic_write_bytes(Path(json_out), json.dumps(report, indent=1).encode())
+
+
+# --- demo -------------------------------------------------------------------------
+
+@main.command()
+@click.option("--out", "out_dir", type=click.Path(file_okay=False), default=None,
+              help="Folder for everything the demo makes (default: a temporary folder).")
+@click.option("--seed", type=int, default=0, show_default=True)
+@click.option("--particles", type=click.IntRange(1), default=128, show_default=True)
+@click.option("--repeat", type=click.IntRange(1), default=3, show_default=True)
+@click.option("--transitions", type=click.IntRange(6), default=12, show_default=True,
+              help="Transitions of the test sequence (the training one has 5x as many).")
+@_friendly
+def demo(out_dir, seed, particles, repeat, transitions):
+    """Synthesise, train, track and evaluate, end to end, with a contact sheet."""
+    from .demo import run_demo
+
+    run_demo(out_dir, seed=seed, particles=particles, repeat=repeat, transitions=transitions,
+             echo=click.echo)
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])

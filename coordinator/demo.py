@@ -1,0 +1,70 @@
+"""`phalanx demo`: the whole seed protocol on synthetic data, small enough for a laptop.
+
+Synthesise a training and a test take, train the motion model and the gesture
+classifier on the training truth, track the test take from its first-frame
+keypoints, evaluate, and draw a contact sheet.
+"""
+from __future__ import annotations
+
+import tempfile
+import time
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+
+def run_demo(out_dir: str | None = None, seed: int = 0, particles: int = 128, repeat: int = 3,
+             transitions: int = 12, image_size: int = 128, echo: Callable[[str], None] = print) -> dict:
+    from common.camera import load_calibration
+    from common.sequence import Sequence
+
+    from .dynamics import MotionModel
+    from .evaluation import GestureClassifier
+    from .overlay import contact_sheet
+    from .report import evaluate_files, format_report
+    from .synth import SynthSettings, synthesize
+    from .track import TrackSettings, load_hand, run_track
+
+    t0 = time.perf_counter()
+    root = Path(out_dir) if out_dir else Path(tempfile.mkdtemp(prefix="phalanx-demo-"))
+    root.mkdir(parents=True, exist_ok=True)
+    train_dir, test_dir = root / "train", root / "test"
+    echo(f"demo folder: {root}")
+    for d, n, sd in ((train_dir, 5 * transitions, seed * 2 + 1), (test_dir, transitions, seed * 2 + 2)):
+        if not (d / "sequence.toml").exists():
+            synthesize(d, SynthSettings(transitions=n, image_size=image_size, seed=sd, name=d.name))
+    train = Sequence.open(train_dir)
+    truth = train.truth()
+    mm = MotionModel(n_clusters=3, random_state=seed).fit([truth.poses])
+    mm.save(root / "motion.npz")
+    labels = {f: l for f, l in train.labels().items() if l != "transition"}
+    rows = np.searchsorted(truth.frames, list(labels))
+    GestureClassifier().fit(truth.poses[rows], list(labels.values())).save(root / "classifier.npz")
+    echo(f"trained the motion model (k=3, {len(truth.poses)} poses) and the classifier "
+         f"({len(labels)} labelled poses)")
+    settings = TrackSettings(model="motion", motion_model=str(root / "motion.npz"), particles=particles,
+                             repeat=repeat, seed=seed, init="keypoints")
+    summary = run_track(test_dir, root / "tracks.npz", settings, log=echo)
+    echo(summary.line())
+    report = evaluate_files(str(root / "tracks.npz"), str(test_dir), str(root / "classifier.npz"))
+    echo(format_report(report))
+    # a few labelled frames, one of each gesture where possible
+    test = Sequence.open(test_dir)
+    cams = load_calibration(test.calibration_path)
+    from common.tracks import load_tracks
+
+    tracks = load_tracks(root / "tracks.npz")
+    picks: list[int] = []
+    for g in ("rock", "paper", "scissors"):
+        fs = [f for f, l in sorted(test.labels().items()) if l == g and f in set(tracks.frames.tolist())]
+        if fs:
+            picks.append(fs[len(fs) // 2])
+    picks.append(int(tracks.frames[-1]))
+    sheet_rows = [(f, test.read_silhouettes(f), tracks.poses[tracks.index_of(f)]) for f in picks]
+    sheet = contact_sheet(root / "contact_sheet.png", sheet_rows, load_hand(test_dir, None), cams,
+                          caption="phalanx demo: tracked hand (colours) over camera silhouettes (grey)")
+    echo(f"contact sheet: {sheet}")
+    echo(f"demo finished in {time.perf_counter() - t0:.0f} s")
+    report["seconds"] = time.perf_counter() - t0
+    return report

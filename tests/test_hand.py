@@ -1,0 +1,143 @@
+import numpy as np
+import pytest
+
+from common.errors import FormatError
+from common.gestures import GESTURES, gesture_pose
+from common.hand import (BUCHHOLZ_RATIOS, HandShape, euler_to_matrices, forward_kinematics,
+                         matrix_to_euler)
+from common.pose import (DOF_NAMES, HARD_LOWER, HARD_UPPER, KEYPOINT_NAMES, SOFT_LOWER, SOFT_UPPER,
+                         soft_penalty_residuals)
+
+
+def random_poses(rng, n):
+    lo = np.where(np.isfinite(SOFT_LOWER), SOFT_LOWER, -10)
+    hi = np.where(np.isfinite(SOFT_UPPER), SOFT_UPPER, 10)
+    return rng.uniform(lo, hi, size=(n, 27))
+
+
+def test_names_and_order():
+    assert len(DOF_NAMES) == 27 and len(set(DOF_NAMES)) == 27
+    assert DOF_NAMES[20] == "palm_fold" and DOF_NAMES[24:] == ("pos_x", "pos_y", "pos_z")
+    assert KEYPOINT_NAMES[:4] == ("thumb_cmc", "thumb_mcp", "thumb_ip", "thumb_tip")
+    assert KEYPOINT_NAMES[4:8] == ("index_mcp", "index_pip", "index_dip", "index_tip")
+    assert KEYPOINT_NAMES[20:] == ("wrist_radial", "wrist_ulnar")
+
+
+def test_hard_bounds_are_twenty_degrees_more_lax():
+    np.testing.assert_allclose(HARD_LOWER[:21], SOFT_LOWER[:21] - 20)
+    np.testing.assert_allclose(HARD_UPPER[:21], SOFT_UPPER[:21] + 20)
+    # Table 3.1 rows as printed
+    assert (SOFT_LOWER[4], SOFT_UPPER[4]) == (-40, 130)
+    assert (SOFT_LOWER[20], SOFT_UPPER[20]) == (-45, 20)
+
+
+def test_soft_penalty_eq_3_3():
+    p = np.zeros(27)
+    p[1] = 95.0  # 10 above 85
+    p[4] = -50.0  # 10 below -40
+    r = soft_penalty_residuals(p)
+    assert np.isclose(np.sum(r ** 2), (0.01 * 10) ** 2 * 2)
+    p[1] = 50.0
+    p[4] = 0.0
+    assert np.all(soft_penalty_residuals(p) == 0)
+
+
+def test_default_shape_follows_buchholz():
+    shape = HandShape.default()
+    assert np.isclose(shape.lengths[1, 0], 5.0)  # the seed's scale
+    np.testing.assert_allclose(shape.lengths / shape.hand_length, BUCHHOLZ_RATIOS[:, 1:])
+    big = HandShape.default(hand_length=25.0)
+    np.testing.assert_allclose(big.lengths, BUCHHOLZ_RATIOS[:, 1:] * 25.0)
+
+
+def test_segment_lengths_preserved_for_any_pose():
+    shape = HandShape.default()
+    rng = np.random.default_rng(0)
+    skel = forward_kinematics(random_poses(rng, 50), shape)
+    lengths = np.linalg.norm(skel.segments[:, :, 1] - skel.segments[:, :, 0], axis=-1)
+    np.testing.assert_allclose(lengths, np.broadcast_to(shape.lengths.reshape(15), lengths.shape), atol=1e-9)
+    # segments chain: each digit's segment starts where the previous ended, at its keypoints
+    kp = skel.keypoints
+    for d in range(5):
+        np.testing.assert_allclose(skel.segments[:, 3 * d, 0], kp[:, 4 * d])
+        np.testing.assert_allclose(skel.segments[:, 3 * d + 2, 1], kp[:, 4 * d + 3])
+
+
+def test_global_pose_is_a_rigid_motion():
+    shape = HandShape.default()
+    rng = np.random.default_rng(1)
+    p = random_poses(rng, 1)[0]
+    local = p.copy()
+    local[21:] = 0
+    kl = forward_kinematics(local, shape).keypoints[0]
+    kw = forward_kinematics(p, shape).keypoints[0]
+    R = euler_to_matrices(p[None, 21:24])[0]
+    np.testing.assert_allclose(kw, kl @ R.T + p[24:27], atol=1e-9)
+
+
+def test_euler_round_trip():
+    rng = np.random.default_rng(2)
+    for _ in range(20):
+        e = rng.uniform([-180, -80, -180], [180, 80, 180])
+        np.testing.assert_allclose(matrix_to_euler(euler_to_matrices(e[None])[0]), e, atol=1e-7)
+
+
+def test_flexion_curls_towards_the_palm_and_zero_pose_is_flat():
+    shape = HandShape.default()
+    flat = forward_kinematics(np.zeros(27), shape).keypoints[0]
+    # at rest the middle finger runs straight along +y, in the palm plane
+    mid = flat[8:12]
+    assert np.allclose(mid[:, 2], 0) and np.all(np.diff(mid[:, 1]) > 0)
+    p = np.zeros(27)
+    p[8] = 60.0  # middle MCP flexion
+    bent = forward_kinematics(p, shape).keypoints[0]
+    assert bent[11, 2] > 3.0  # the tip moves to the palm side (+z)
+    np.testing.assert_allclose(bent[:8], flat[:8])  # other digits untouched
+
+
+def test_palm_fold_moves_only_middle_ring_little():
+    shape = HandShape.default()
+    p = np.zeros(27)
+    p[20] = 15.0
+    flat = forward_kinematics(np.zeros(27), shape).keypoints[0]
+    folded = forward_kinematics(p, shape).keypoints[0]
+    moved = np.linalg.norm(folded - flat, axis=1) > 1e-9
+    assert not moved[:8].any() and not moved[20:].any()
+    assert moved[8:20].all()
+
+
+def test_gestures_within_soft_bounds_and_distinct():
+    poses = np.stack([gesture_pose(g) for g in GESTURES])
+    assert np.all(soft_penalty_residuals(poses) == 0)
+    d = np.linalg.norm(poses[:, None] - poses[None], axis=-1)
+    assert d[np.triu_indices(3, 1)].min() > 50
+
+
+def test_shape_toml_round_trip(tmp_path):
+    shape = HandShape.default(hand_length=19.0, hand_width=8.0)
+    shape.lengths[2, 1] += 0.3
+    shape.save(tmp_path / "hand.toml")
+    back = HandShape.load(tmp_path / "hand.toml")
+    for name in ("lengths", "bases", "wrist", "rest_rotation", "axes", "radii", "fold_axis"):
+        np.testing.assert_allclose(getattr(back, name), getattr(shape, name))
+    p = gesture_pose("scissors")
+    np.testing.assert_allclose(forward_kinematics(p, back).keypoints, forward_kinematics(p, shape).keypoints)
+
+
+@pytest.mark.parametrize("edit, field", [
+    (lambda d: d["index"].pop("lengths"), "index.lengths"),
+    (lambda d: d["ring"].__setitem__("axes", [[1, 0, 0]] * 3), "ring.axes"),
+    (lambda d: d.pop("palm_radius"), "palm_radius"),
+    (lambda d: d["thumb"].__setitem__("radii", [1, -1, 1]), "radii"),
+    (lambda d: d.pop("little"), "little"),
+])
+def test_shape_toml_errors_name_file_and_field(tmp_path, edit, field):
+    import tomli_w
+
+    d = HandShape.default().to_dict()
+    edit(d)
+    path = tmp_path / "bad_hand.toml"
+    path.write_text(tomli_w.dumps(d))
+    with pytest.raises(FormatError) as e:
+        HandShape.load(path)
+    assert "bad_hand.toml" in str(e.value) and field in str(e.value)

@@ -36,8 +36,13 @@ def _load_config(ctx: click.Context, _param, value):
         data = tomllib.loads(Path(value).read_text())
     except (OSError, tomllib.TOMLDecodeError) as e:
         raise click.BadParameter(f"{value}: {e}") from None
-    # [track] particles = 512 becomes the default of `phalanx track --particles`
-    ctx.default_map = {k.replace("_", "-"): v for k, v in data.items() if isinstance(v, dict)}
+    # [track] particles = 512 becomes the default of `phalanx track --particles`;
+    # tables are (sub)commands, keys are option names with - or _
+    def norm(d: dict) -> dict:
+        return {k if isinstance(v, dict) else k.replace("-", "_"): norm(v) if isinstance(v, dict) else v
+                for k, v in d.items()}
+
+    ctx.default_map = norm({k: v for k, v in data.items() if isinstance(v, dict)})
     return value
 
 

@@ -7,6 +7,9 @@ numbers; the remote evaluator must give them too.
 """
 from __future__ import annotations
 
+import os
+from concurrent.futures import ThreadPoolExecutor
+
 import numpy as np
 
 from common.camera import Camera
@@ -19,7 +22,7 @@ BACKENDS = ("warp", "numpy")
 
 class LocalEvaluator:
     def __init__(self, shape: HandShape, cameras: list[Camera], settings: ChamferSettings | None = None,
-                 backend: str = "warp", device: str = "cpu") -> None:
+                 backend: str = "warp", device: str = "cpu", threads: int | None = None) -> None:
         if backend not in BACKENDS:
             raise ValueError(f"backend: expected one of {BACKENDS}, got {backend!r}")
         if not cameras:
@@ -34,12 +37,21 @@ class LocalEvaluator:
         self.backend = backend
         self.device = device
         self._sils: np.ndarray | None = None
-        self._warp = None
+        self._warp: list = []
+        self._pool = None
         if backend == "warp":
             from worker.render_warp import WarpChamfer
 
-            self._warp = WarpChamfer(self.image_size, self.settings, device=device,
-                                     num_cameras=len(cameras))
+            # Warp's CPU device runs a launch on the calling thread with the GIL
+            # released, so one instance per thread uses every core
+            if threads is None:
+                threads = min(os.cpu_count() or 1, 8) if str(device).startswith("cpu") else 1
+            if threads < 1:
+                raise ValueError(f"threads: expected at least 1, got {threads}")
+            self._warp = [WarpChamfer(self.image_size, self.settings, device=device,
+                                      num_cameras=len(cameras)) for _ in range(threads)]
+            if threads > 1:
+                self._pool = ThreadPoolExecutor(threads, thread_name_prefix="phalanx-eval")
         self.comparisons = 0
 
     @property
@@ -53,17 +65,31 @@ class LocalEvaluator:
             raise ValueError(f"frame {frame}: silhouettes: expected shape "
                              f"({len(self.cameras)}, {H}, {W}), got {sils.shape}")
         self._sils = sils
-        if self._warp is not None:
-            self._warp.set_frame(sils)
+        if self._warp:
+            self._warp[0].set_frame(sils)
+            for w in self._warp[1:]:
+                w.adopt_frame(self._warp[0])
 
     def evaluate(self, poses: np.ndarray) -> np.ndarray:
         if self._sils is None:
             raise RuntimeError("LocalEvaluator: set_frame() must come before evaluate()")
-        prims = pose_primitives(np.asarray(poses, dtype=np.float64), self.shape, self.cameras)
-        self.comparisons += prims.caps.shape[0] * prims.caps.shape[1]
-        if self._warp is not None:
-            return self._warp.evaluate(prims.caps, prims.polys, prims.poly_r)
-        return reference_distances(prims.caps, prims.polys, prims.poly_r, self._sils, self.settings)
+        poses = np.asarray(poses, dtype=np.float64)
+        self.comparisons += len(poses) * len(self.cameras)
+        if not self._warp:
+            prims = pose_primitives(poses, self.shape, self.cameras)
+            return reference_distances(prims.caps, prims.polys, prims.poly_r, self._sils, self.settings)
+        if self._pool is None or len(poses) < 2 * len(self._warp):
+            return self._slice(self._warp[0], poses)
+        chunks = np.array_split(poses, len(self._warp))
+        parts = list(self._pool.map(self._slice, self._warp, chunks))
+        return np.concatenate(parts, axis=1)
+
+    def _slice(self, warp, poses: np.ndarray) -> np.ndarray:
+        prims = pose_primitives(poses, self.shape, self.cameras)
+        return warp.evaluate(prims.caps, prims.polys, prims.poly_r)
 
     def close(self) -> None:
-        self._warp = None
+        if self._pool is not None:
+            self._pool.shutdown()
+            self._pool = None
+        self._warp = []

@@ -367,6 +367,15 @@ class WarpChamfer:
             self._sil_tile_count = wp.array(tile_counts, dtype=wp.int32)
         self.num_cameras_ = num_cameras
 
+    def adopt_frame(self, other: "WarpChamfer") -> None:
+        """Use the frame ``other`` uploaded (same device, read-only in the kernel),
+        so several instances can evaluate slices of one batch in parallel threads."""
+        if other.device != self.device or other.image_size != self.image_size:
+            raise ValueError("adopt_frame: instances differ in device or image size")
+        self._dist, self._sil_pixels, self._sil_count = other._dist, other._sil_pixels, other._sil_count
+        self._sil_tiles, self._sil_tile_count = other._sil_tiles, other._sil_tile_count
+        self.num_cameras_ = other.num_cameras_
+
     def evaluate(self, caps: np.ndarray, polys: np.ndarray, poly_r: np.ndarray) -> np.ndarray:
         """Distances (C, P) float32 of P candidates' primitives to the frame."""
         if self.num_cameras_ == 0:

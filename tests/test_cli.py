@@ -1,0 +1,98 @@
+"""The command line, through click's CliRunner, on real files."""
+import json
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from common.tracks import load_tracks
+from coordinator.cli import main
+
+
+def run(*args):
+    r = CliRunner().invoke(main, [str(a) for a in args], catch_exceptions=False)
+    return r
+
+
+@pytest.fixture(scope="module")
+def workdir(tmp_path_factory):
+    d = tmp_path_factory.mktemp("cli")
+    r = run("synth", d / "train", "--transitions", 12, "--frames-per-transition", 8, "--cameras", 2,
+            "--size", 48, "--seed", 31)
+    assert r.exit_code == 0, r.output
+    r = run("synth", d / "test", "--transitions", 6, "--frames-per-transition", 8, "--cameras", 2,
+            "--size", 48, "--seed", 32)
+    assert r.exit_code == 0, r.output
+    return d
+
+
+def test_help_lists_the_stages():
+    r = run("--help")
+    for cmd in ("demo", "synth", "track", "evaluate", "train"):
+        assert cmd in r.output
+    assert "motion" in run("train", "--help").output
+
+
+def test_train_track_evaluate(workdir):
+    d = workdir
+    r = run("train", "motion", d / "train", "--out", d / "motion.npz", "-k", 2)
+    assert r.exit_code == 0, r.output
+    r = run("train", "classifier", d / "train", "--out", d / "classifier.npz")
+    assert r.exit_code == 0, r.output
+    r = run("track", d / "test", "--model", "motion", "--motion-model", d / "motion.npz",
+            "--particles", 24, "--repeat", 1, "--max-frames", 6, "--seed", 3, "--out", d / "tracks.npz")
+    assert r.exit_code == 0, r.output
+    assert "comparisons/s" in r.output
+    t = load_tracks(d / "tracks.npz")
+    assert len(t) == 6 and t.complete and t.settings["model"] == "motion"
+    r = run("evaluate", d / "tracks.npz", d / "test", "--classifier", d / "classifier.npz",
+            "--json", d / "report.json")
+    assert r.exit_code == 0, r.output
+    assert "gesture accuracy" in r.output and "frames under 2.5" in r.output
+    report = json.loads((d / "report.json").read_text())
+    assert report["n_frames"] == 6
+    assert len(report["truth"]["max_keypoint_distance"]) == 6
+
+
+def test_config_file_sets_defaults(workdir, tmp_path):
+    cfg = tmp_path / "defaults.toml"
+    cfg.write_text("[track]\nparticles = 8\nrepeat = 1\nmodel = 'constrained'\nmax-frames = 2\n")
+    r = run("--config", cfg, "track", workdir / "test", "--out", tmp_path / "t.npz")
+    assert r.exit_code == 0, r.output
+    t = load_tracks(tmp_path / "t.npz")
+    assert t.settings["particles"] == 8 and len(t) == 2
+
+
+def test_bad_sequence_file_names_file_and_field(workdir, tmp_path):
+    import shutil
+
+    bad = tmp_path / "bad"
+    shutil.copytree(workdir / "test", bad)
+    text = (bad / "sequence.toml").read_text().replace("num_frames = ", "num_frames = -")
+    (bad / "sequence.toml").write_text(text)
+    r = run("track", bad, "--model", "constrained", "--out", tmp_path / "t.npz")
+    assert r.exit_code != 0
+    assert "sequence.toml" in r.output and "num_frames" in r.output
+    assert not (tmp_path / "t.npz").exists()
+
+
+def test_motion_without_model_and_unknown_camera_fail_clearly(workdir, tmp_path):
+    r = run("track", workdir / "test", "--out", tmp_path / "t.npz")
+    assert r.exit_code != 0 and "motion-model" in r.output
+    r = run("track", workdir / "test", "--model", "constrained", "--cameras", "cam_0,cam_9",
+            "--out", tmp_path / "t.npz")
+    assert r.exit_code != 0 and "cam_9" in r.output
+    r = run("evaluate", tmp_path / "missing.npz", workdir / "test")
+    assert r.exit_code != 0
+
+
+def test_synth_refuses_existing_folder(workdir):
+    r = run("synth", workdir / "test", "--transitions", 6)
+    assert r.exit_code != 0 and "not empty" in r.output
+
+
+def test_corrupt_tracks_file_is_refused(workdir, tmp_path):
+    p = tmp_path / "tracks.npz"
+    np.savez(p, frames=np.arange(3))
+    r = run("evaluate", p, workdir / "test")
+    assert r.exit_code != 0 and "tracks.npz" in r.output

@@ -1,0 +1,104 @@
+"""The tracker end to end in one process, on small synthetic sequences (real files)."""
+import numpy as np
+import pytest
+
+from common.camera import load_calibration
+from common.hand import HandShape
+from common.sequence import Sequence
+from common.tracks import load_tracks
+from coordinator.dynamics import MotionModel
+from coordinator.evaluation import max_keypoint_distance
+from coordinator.evaluators import LocalEvaluator
+from coordinator.synth import SynthSettings, make_truth, synthesize
+from coordinator.track import TrackSettings, run_track
+
+QUIET = dict(progress=False, log=lambda m: None)
+
+
+@pytest.fixture(scope="module")
+def seq_dir(tmp_path_factory):
+    out = tmp_path_factory.mktemp("track") / "seq"
+    synthesize(out, SynthSettings(transitions=6, frames_per_transition=14, num_cameras=4, image_size=64,
+                                  seed=21), progress=False)
+    return out
+
+
+@pytest.fixture(scope="module")
+def motion_file(tmp_path_factory):
+    poses, _, _ = make_truth(SynthSettings(transitions=24, frames_per_transition=14, seed=22))
+    path = tmp_path_factory.mktemp("mm") / "motion.npz"
+    MotionModel(n_clusters=3).fit([poses]).save(path)
+    return path
+
+
+def test_warp_and_numpy_evaluators_agree(seq_dir):
+    seq = Sequence.open(seq_dir)
+    cams = load_calibration(seq.calibration_path)
+    shape = HandShape.load(seq_dir / "hand.toml")
+    truth = seq.truth()
+    rng = np.random.default_rng(0)
+    poses = truth.poses[10] + rng.normal(0, 4, (12, 27))
+    out = []
+    for backend in ("warp", "numpy"):
+        ev = LocalEvaluator(shape, cams, backend=backend)
+        ev.set_frame(10, seq.read_silhouettes(10))
+        out.append(ev.evaluate(poses.astype(np.float32)))
+    assert out[0].shape == (4, 12)
+    np.testing.assert_allclose(out[0], out[1], rtol=1e-4, atol=1e-3)
+
+
+def test_motion_tracker_follows_the_hand(seq_dir, motion_file, tmp_path):
+    s = TrackSettings(model="motion", motion_model=str(motion_file), particles=96, repeat=3,
+                      init="truth", seed=5)
+    summary = run_track(seq_dir, tmp_path / "tracks.npz", s, **QUIET)
+    tracks = load_tracks(tmp_path / "tracks.npz")
+    truth = Sequence.open(seq_dir).truth()
+    assert tracks.complete and summary.frames == len(truth.frames)
+    np.testing.assert_array_equal(tracks.frames, truth.frames)
+    err = max_keypoint_distance(tracks.keypoints3d, truth.keypoints3d)
+    # a frozen initial pose as the baseline the tracker must beat by far
+    frozen = max_keypoint_distance(np.broadcast_to(truth.keypoints3d[0], truth.keypoints3d.shape),
+                                   truth.keypoints3d)
+    assert np.median(err) < 0.5 * np.median(frozen)
+    print("median error", np.median(err), "frozen", np.median(frozen), "share", np.mean(err < 2.5))
+    assert np.mean(err < 2.5) > 0.6
+    assert tracks.cameras_used.all() and np.all(tracks.ess >= 1) and np.all(tracks.chamfer >= 0)
+
+
+def test_same_seed_same_track_other_seed_other_track(seq_dir, tmp_path):
+    kw = dict(model="constrained", particles=32, repeat=2, init="truth", max_frames=4)
+    run_track(seq_dir, tmp_path / "a.npz", TrackSettings(seed=1, **kw), **QUIET)
+    run_track(seq_dir, tmp_path / "b.npz", TrackSettings(seed=1, **kw), **QUIET)
+    run_track(seq_dir, tmp_path / "c.npz", TrackSettings(seed=2, **kw), **QUIET)
+    a, b, c = (load_tracks(tmp_path / f"{n}.npz") for n in "abc")
+    np.testing.assert_array_equal(a.poses, b.poses)
+    assert not np.allclose(a.poses, c.poses)
+    assert a.settings["seed"] == 1 and a.settings["particles"] == 32
+
+
+def test_stride_and_camera_subset(seq_dir, tmp_path):
+    s = TrackSettings(model="constrained", particles=16, repeat=1, init="truth", stride=5,
+                      cameras=["cam_0", "cam_2"], max_frames=3)
+    run_track(seq_dir, tmp_path / "t.npz", s, **QUIET)
+    t = load_tracks(tmp_path / "t.npz")
+    np.testing.assert_array_equal(t.frames, [0, 5, 10])
+    assert t.camera_names == ("cam_0", "cam_2") and t.cameras_used.shape == (3, 2)
+
+
+def test_init_from_keypoints_is_close_to_truth(seq_dir, tmp_path):
+    from coordinator.track import initial_pose
+    from common.hand import forward_kinematics
+
+    seq = Sequence.open(seq_dir)
+    cams = load_calibration(seq.calibration_path)
+    shape = HandShape.load(seq_dir / "hand.toml")
+    pose = initial_pose(seq, 0, "keypoints", shape, cams, log=lambda m: None)
+    kp = forward_kinematics(pose, shape).keypoints[0]
+    assert np.linalg.norm(kp - seq.truth().keypoints3d[0], axis=1).max() < 1.0
+    with pytest.raises(ValueError, match="no keypoints2d.json labels"):
+        initial_pose(seq, 3, "keypoints", shape, cams, log=lambda m: None)
+
+
+def test_motion_model_required_for_motion(seq_dir):
+    with pytest.raises(ValueError, match="motion-model"):
+        TrackSettings(model="motion")

@@ -235,14 +235,16 @@ def evaluate(tracks, seq, classifier, threshold, json_out):
 @click.option("--particles", type=click.IntRange(1), default=128, show_default=True)
 @click.option("--repeat", type=click.IntRange(1), default=3, show_default=True)
 @click.option("--transitions", type=click.IntRange(6), default=12, show_default=True,
-              help="Transitions of the test sequence (the training one has 5x as many).")
+              help="Transitions of the test sequence (the training one has 3x as many).")
+@click.option("--gamma", type=click.FloatRange(0, min_open=True), default=6.0, show_default=True,
+              help="Likelihood scale; at 128-pixel images the seed's 0.5 leaves the weights nearly uniform.")
 @_friendly
-def demo(out_dir, seed, particles, repeat, transitions):
+def demo(out_dir, seed, particles, repeat, transitions, gamma):
     """Synthesise, train, track and evaluate, end to end, with a contact sheet."""
     from .demo import run_demo
 
     run_demo(out_dir, seed=seed, particles=particles, repeat=repeat, transitions=transitions,
-             echo=click.echo)
+             gamma=gamma, echo=click.echo)
 
 
 if __name__ == "__main__":

@@ -15,7 +15,7 @@ import numpy as np
 
 
 def run_demo(out_dir: str | None = None, seed: int = 0, particles: int = 128, repeat: int = 3,
-             transitions: int = 12, image_size: int = 128, echo: Callable[[str], None] = print) -> dict:
+             transitions: int = 12, gamma: float = 6.0, image_size: int = 128, echo: Callable[[str], None] = print) -> dict:
     from common.camera import load_calibration
     from common.sequence import Sequence
 
@@ -31,7 +31,7 @@ def run_demo(out_dir: str | None = None, seed: int = 0, particles: int = 128, re
     root.mkdir(parents=True, exist_ok=True)
     train_dir, test_dir = root / "train", root / "test"
     echo(f"demo folder: {root}")
-    for d, n, sd in ((train_dir, 5 * transitions, seed * 2 + 1), (test_dir, transitions, seed * 2 + 2)):
+    for d, n, sd in ((train_dir, 3 * transitions, seed * 2 + 1), (test_dir, transitions, seed * 2 + 2)):
         if not (d / "sequence.toml").exists():
             synthesize(d, SynthSettings(transitions=n, image_size=image_size, seed=sd, name=d.name))
     train = Sequence.open(train_dir)
@@ -44,7 +44,7 @@ def run_demo(out_dir: str | None = None, seed: int = 0, particles: int = 128, re
     echo(f"trained the motion model (k=3, {len(truth.poses)} poses) and the classifier "
          f"({len(labels)} labelled poses)")
     settings = TrackSettings(model="motion", motion_model=str(root / "motion.npz"), particles=particles,
-                             repeat=repeat, seed=seed, init="keypoints")
+                             repeat=repeat, gamma=gamma, seed=seed, init="keypoints")
     summary = run_track(test_dir, root / "tracks.npz", settings, log=echo)
     echo(summary.line())
     report = evaluate_files(str(root / "tracks.npz"), str(test_dir), str(root / "classifier.npz"))

@@ -262,6 +262,7 @@ class ParticleFilter:
         uniform: list[int] = []
         comparisons = 0
         mask: np.ndarray | None = None
+        used: np.ndarray | None = None
         for r in range(repeat):
             # x_k^i ~ p(x_k | x_{k-1}^i)                        (lines 8-10)
             x = np.asarray(self.dynamics.propagate(x, self.rng), dtype=np.float64)
@@ -278,9 +279,16 @@ class ParticleFilter:
                     f"evaluator.evaluate: camera count changed within frame {frame}: "
                     f"{mask.shape[0]} then {d.shape[0]}"
                 )
-            comparisons += n * int(mask.sum())
+            # a row of NaN is a camera that did not answer (a remote worker lost,
+            # DESIGN.md section 6): it leaves this iteration's weights, and the
+            # frame records only the cameras that entered every iteration
+            answered = mask & ~np.all(np.isnan(d), axis=1)
+            if not answered.any():
+                raise RuntimeError(f"frame {frame}, iteration {r}: no selected camera answered")
+            used = answered if used is None else used & answered
+            comparisons += n * int(answered.sum())
             # w_i ∝ exp(-gamma sum_c d_{c,i}), normalised         (lines 16-19)
-            w, summed, all_bad = compute_weights(d, gamma, mask)
+            w, summed, all_bad = compute_weights(d, gamma, answered)
             finite = np.isfinite(summed)
             mins[r] = summed[finite].min() if finite.any() else np.inf
             if all_bad:
@@ -306,7 +314,7 @@ class ParticleFilter:
             camera_mean_distance=cam_mean,
             min_summed_distance=mins,
             comparisons=comparisons,
-            cameras_used=tuple(int(c) for c in np.flatnonzero(mask)),
+            cameras_used=tuple(int(c) for c in np.flatnonzero(used)),
             uniform_iterations=tuple(uniform),
         )
 

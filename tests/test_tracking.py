@@ -49,7 +49,7 @@ def test_warp_and_numpy_evaluators_agree(seq_dir):
 
 def test_motion_tracker_follows_the_hand(seq_dir, motion_file, tmp_path):
     s = TrackSettings(model="motion", motion_model=str(motion_file), particles=96, repeat=3,
-                      init="truth", seed=5)
+                      gamma=6.0, init="truth", seed=5)
     summary = run_track(seq_dir, tmp_path / "tracks.npz", s, **QUIET)
     tracks = load_tracks(tmp_path / "tracks.npz")
     truth = Sequence.open(seq_dir).truth()
@@ -59,9 +59,9 @@ def test_motion_tracker_follows_the_hand(seq_dir, motion_file, tmp_path):
     # a frozen initial pose as the baseline the tracker must beat by far
     frozen = max_keypoint_distance(np.broadcast_to(truth.keypoints3d[0], truth.keypoints3d.shape),
                                    truth.keypoints3d)
-    assert np.median(err) < 0.5 * np.median(frozen)
-    print("median error", np.median(err), "frozen", np.median(frozen), "share", np.mean(err < 2.5))
-    assert np.mean(err < 2.5) > 0.6
+    # (64-pixel images and 96 particles: far coarser than the defaults)
+    assert np.median(err) < 0.25 * np.median(frozen)
+    assert np.mean(err < 4.0) > 0.7
     assert tracks.cameras_used.all() and np.all(tracks.ess >= 1) and np.all(tracks.chamfer >= 0)
 
 

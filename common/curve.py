@@ -1,0 +1,116 @@
+"""CURVE key layout and ZAP set-up shared by the coordinator and the workers (DESIGN.md section 6).
+
+A key directory made by ``phalanx keys DIR``::
+
+    DIR/server.key          the coordinator's public key (every worker needs it)
+    DIR/server.key_secret   the coordinator's key pair (the coordinator only)
+    DIR/clients/NAME.key    public keys of the workers allowed in (the ZAP allow-list)
+    DIR/NAME.key_secret     a worker's key pair (default NAME: worker)
+
+CURVE encrypts, but on its own it admits any client that knows the server's
+public key; the ZAP authenticator on the coordinator's context is what refuses
+keys not in ``DIR/clients``.
+"""
+from __future__ import annotations
+
+import shutil
+import tempfile
+from pathlib import Path
+from typing import Callable
+
+import zmq
+
+SERVER = "server"
+DEFAULT_CLIENT = "worker"
+CLIENTS = "clients"
+
+
+def check_curve_support() -> None:
+    """Refuse to run CURVE on a libzmq that cannot do it safely."""
+    if zmq.zmq_version_info() < (4, 3, 3):
+        raise RuntimeError(f"CURVE authentication needs libzmq >= 4.3.3, this pyzmq has "
+                           f"{zmq.zmq_version()} (upgrade pyzmq)")
+    if not zmq.has("curve"):
+        raise RuntimeError("CURVE authentication needs libzmq built with CURVE (libsodium); this one is not")
+
+
+def make_keys(key_dir: str | Path, client: str = DEFAULT_CLIENT) -> list[Path]:
+    """Create the server key pair (if missing) and one client key pair; returns the files written."""
+    import zmq.auth
+
+    check_curve_support()
+    d = Path(key_dir)
+    (d / CLIENTS).mkdir(parents=True, exist_ok=True)
+    written: list[Path] = []
+    if not (d / f"{SERVER}.key_secret").exists():
+        pub, sec = zmq.auth.create_certificates(str(d), SERVER)
+        written += [Path(pub), Path(sec)]
+    if (d / f"{client}.key_secret").exists() or (d / CLIENTS / f"{client}.key").exists():
+        raise FileExistsError(f"{d}: client keys {client!r} already exist; choose another name")
+    with tempfile.TemporaryDirectory(dir=d) as tmp:
+        pub, sec = zmq.auth.create_certificates(tmp, client)
+        written += [Path(shutil.move(pub, d / CLIENTS / f"{client}.key")),
+                    Path(shutil.move(sec, d / f"{client}.key_secret"))]
+    return written
+
+
+def _load(path: Path) -> tuple[bytes, bytes | None]:
+    import zmq.auth
+
+    if not path.exists():
+        raise FileNotFoundError(f"{path}: missing CURVE key (make keys with `phalanx keys DIR`)")
+    return zmq.auth.load_certificate(str(path))
+
+
+class _ZapLog:
+    """pyzmq's authenticator logs refusals at debug level; a refusal is news, so say it."""
+
+    def __init__(self, log: Callable[[str], None], allowed_dir: Path):
+        self._log = log
+        self._dir = allowed_dir
+
+    def debug(self, fmt: str, *args) -> None:
+        text = fmt % args if args else fmt
+        if text.startswith("DENIED"):
+            self._log(f"CURVE: refused a client: {text} (its public key is not in {self._dir})")
+
+    info = debug
+
+    def warning(self, fmt: str, *args) -> None:
+        self._log("CURVE: " + (fmt % args if args else fmt))
+
+    error = exception = critical = warning
+
+
+def secure_server(sock: zmq.Socket, key_dir: str | Path, log: Callable[[str], None]):
+    """Make ``sock`` a CURVE server and start a ZAP authenticator for it; returns the authenticator."""
+    from zmq.auth.thread import ThreadAuthenticator
+
+    check_curve_support()
+    d = Path(key_dir)
+    public, secret = _load(d / f"{SERVER}.key_secret")
+    if secret is None:
+        raise ValueError(f"{d / SERVER}.key_secret: holds no secret key")
+    allowed = d / CLIENTS
+    if not allowed.is_dir() or not any(allowed.glob("*.key")):
+        raise FileNotFoundError(f"{allowed}: no client public keys, so no worker could join")
+    auth = ThreadAuthenticator(sock.context, log=_ZapLog(log, allowed))
+    auth.start()
+    auth.configure_curve(domain="*", location=str(allowed))
+    sock.curve_secretkey = secret
+    sock.curve_publickey = public
+    sock.curve_server = True
+    return auth
+
+
+def secure_client(sock: zmq.Socket, key_dir: str | Path, client: str = DEFAULT_CLIENT) -> None:
+    """Make ``sock`` a CURVE client of the coordinator whose public key is in ``key_dir``."""
+    check_curve_support()
+    d = Path(key_dir)
+    server_public, _ = _load(d / f"{SERVER}.key")
+    public, secret = _load(d / f"{client}.key_secret")
+    if secret is None:
+        raise ValueError(f"{d / client}.key_secret: holds no secret key")
+    sock.curve_secretkey = secret
+    sock.curve_publickey = public
+    sock.curve_serverkey = server_public

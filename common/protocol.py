@@ -1,0 +1,486 @@
+"""The coordinator <-> render worker wire protocol (DESIGN.md section 6), version 1.
+
+A message is one ZeroMQ multipart message: a msgpack header frame, then one raw
+frame per array payload (sent zero-copy, decoded with ``np.frombuffer``).  The
+header is a map with exactly these keys::
+
+    op        str    wire name of the message type (REGISTER, CONFIGURE, ...)
+    v         int    protocol version of the sender
+    session   str    session id from CONFIGURE ("" before it)
+    frame     int    sequence frame number (-1 where none)
+    req       int    request id (EVAL/RESULT; 0 where none)
+    attempt   int    0 for the first send of a request, +1 for every re-send
+    payloads  list   [dtype name, shape] for each array frame that follows
+    body      map    the message's other fields
+
+Nothing is pickled and no msgpack extension is accepted: decoding bounds the
+header's size and every msgpack length, allow-lists the dtypes of each message
+type, checks every shape against the bytes received and against the message's
+own fields, and rejects non-finite floats.  Any failure raises ``ProtocolError``
+with a ``code`` a peer can act on; a peer speaking another version gets
+``VersionMismatch``, whose text names both versions.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any, ClassVar
+
+import msgpack
+import numpy as np
+
+from .camera import Camera
+from .errors import FormatError
+from .hand import HandShape
+from .pose import NUM_DOF
+from .render import ChamferSettings
+
+PROTOCOL_VERSION = 1
+
+MAX_HEADER_BYTES = 256 * 1024
+MAX_CAMERAS = 64
+MAX_POSES = 1 << 16
+MAX_IMAGE_SIDE = 8192
+MAX_STR = 4096
+# msgpack limits of the header: nothing in it is binary, no string is long,
+# and the largest array is a camera list or a 3x3 matrix row
+MSGPACK_LIMITS = dict(max_bin_len=0, max_ext_len=0, max_str_len=MAX_STR,
+                      max_array_len=1024, max_map_len=64)
+HEADER_KEYS = ("op", "v", "session", "frame", "req", "attempt", "payloads", "body")
+DTYPES: dict[str, np.dtype] = {"float32": np.dtype(np.float32), "uint8": np.dtype(np.uint8),
+                               "bool": np.dtype(np.bool_)}
+
+
+def max_message_bytes(image_size: tuple[int, int], cameras: int) -> int:
+    """A bound on one frame of any message of a session (ZMQ_MAXMSGSIZE is per frame)."""
+    w, h = image_size
+    return max(MAX_HEADER_BYTES, cameras * w * h, 4 * MAX_POSES * max(NUM_DOF, cameras)) + 1024
+
+
+class ProtocolError(ValueError):
+    """A message that cannot be accepted; ``code`` says why in one word."""
+
+    def __init__(self, code: str, reason: str, op: str | None = None, req: int = 0):
+        super().__init__(reason)
+        self.code = code
+        self.reason = reason
+        self.op = op
+        self.req = req
+
+
+class VersionMismatch(ProtocolError):
+    def __init__(self, theirs: Any, op: str | None, body: Any):
+        super().__init__("version", f"peer speaks protocol version {theirs!r}, this side speaks "
+                                    f"version {PROTOCOL_VERSION}; upgrade the older side", op)
+        self.theirs = theirs
+        self.body = body if isinstance(body, dict) else {}
+
+
+# --- field checks -----------------------------------------------------------------
+
+def _int(d: dict, key: str, lo: int = -(1 << 62), hi: int = 1 << 62) -> int:
+    v = d.get(key)
+    if isinstance(v, bool) or not isinstance(v, int) or not lo <= v <= hi:
+        raise ProtocolError("field", f"{key}: expected an integer in [{lo}, {hi}], got {v!r}")
+    return v
+
+
+def _float(d: dict, key: str, lo: float = 0.0, hi: float = 1e12) -> float:
+    v = d.get(key)
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or not lo <= v <= hi:
+        raise ProtocolError("field", f"{key}: expected a finite number in [{lo}, {hi}], got {v!r}")
+    return float(v)
+
+
+def _str(d: dict, key: str, max_len: int = 256) -> str:
+    v = d.get(key)
+    if not isinstance(v, str) or len(v) > max_len:
+        raise ProtocolError("field", f"{key}: expected a string of at most {max_len} characters, got {v!r}")
+    return v
+
+
+def _dict(d: dict, key: str) -> dict:
+    v = d.get(key)
+    if not isinstance(v, dict) or not all(isinstance(k, str) for k in v):
+        raise ProtocolError("field", f"{key}: expected a map with string keys, got {type(v).__name__}")
+    return v
+
+
+def _indices(d: dict, key: str) -> tuple[int, ...]:
+    v = d.get(key)
+    if not isinstance(v, list) or not 1 <= len(v) <= MAX_CAMERAS:
+        raise ProtocolError("field", f"{key}: expected a list of 1 to {MAX_CAMERAS} camera indices, got {v!r}")
+    out = tuple(_int({key: i}, key, 0, MAX_CAMERAS - 1) for i in v)
+    if len(set(out)) != len(out) or list(out) != sorted(out):
+        raise ProtocolError("field", f"{key}: expected distinct camera indices in increasing order, got {v!r}")
+    return out
+
+
+def _finite(name: str, a: np.ndarray) -> None:
+    if a.dtype.kind == "f" and not np.all(np.isfinite(a)):
+        raise ProtocolError("nonfinite", f"{name}: contains NaN or infinite values")
+
+
+def _check_array(name: str, a: np.ndarray, dtypes: tuple[str, ...], shape: tuple[int, ...]) -> None:
+    if a.dtype.name not in dtypes:
+        raise ProtocolError("dtype", f"{name}: expected dtype {' or '.join(dtypes)}, got {a.dtype.name}")
+    if a.shape != shape:
+        raise ProtocolError("shape", f"{name}: expected shape {shape}, got {a.shape}")
+    _finite(name, a)
+
+
+# --- messages ---------------------------------------------------------------------
+# Each message class knows its wire name, the header fields it fills (frame,
+# req, attempt), its array payloads (in frame order) and how its body maps to
+# fields.  ``from_dict(body, arrays, header)`` validates everything.
+
+@dataclass(slots=True)
+class Register:
+    """worker -> coordinator: who I am and what I can do."""
+
+    wire_name: ClassVar[str] = "REGISTER"
+    arrays: ClassVar[tuple[str, ...]] = ()
+    name: str
+    device: str
+    capabilities: dict[str, Any] = field(default_factory=dict)
+    protocol: int = PROTOCOL_VERSION
+
+    def to_dict(self) -> dict:
+        return {"name": self.name, "device": self.device, "capabilities": dict(self.capabilities),
+                "protocol": self.protocol}
+
+    @classmethod
+    def from_dict(cls, d: dict, arrays: list[np.ndarray], header: dict) -> "Register":
+        caps = _dict(d, "capabilities")
+        for k, v in caps.items():
+            if not isinstance(v, (str, int, float, bool)) or (isinstance(v, str) and len(v) > 256):
+                raise ProtocolError("field", f"capabilities.{k}: expected a short scalar, got {v!r}")
+        proto = _int(d, "protocol")
+        if proto != header["v"]:
+            raise ProtocolError("field", f"protocol: body says {proto}, header says {header['v']}")
+        return cls(_str(d, "name"), _str(d, "device"), caps, proto)
+
+
+@dataclass(slots=True)
+class Configure:
+    """coordinator -> worker: the session, the model and this worker's share of the rig.
+
+    ``camera_names`` is the whole rig (for logs); ``cameras`` are the calibrations
+    of ``camera_indices`` only.  ``particle_slice`` = (k, K): this worker is the
+    k-th of K workers splitting the particles of its cameras.
+    """
+
+    wire_name: ClassVar[str] = "CONFIGURE"
+    arrays: ClassVar[tuple[str, ...]] = ()
+    session: str
+    worker_id: str
+    shape: HandShape
+    camera_names: list[str]
+    camera_indices: tuple[int, ...]
+    cameras: list[Camera]
+    image_size: tuple[int, int]
+    chamfer: ChamferSettings
+    particle_slice: tuple[int, int] = (0, 1)
+    heartbeat_s: float = 1.0
+
+    def to_dict(self) -> dict:
+        return {"session": self.session, "worker_id": self.worker_id, "shape": self.shape.to_dict(),
+                "camera_names": list(self.camera_names), "camera_indices": list(self.camera_indices),
+                "cameras": [c.to_dict() for c in self.cameras],
+                "image_size": [int(self.image_size[0]), int(self.image_size[1])],
+                "chamfer": self.chamfer.to_dict(), "particle_slice": list(self.particle_slice),
+                "heartbeat_s": float(self.heartbeat_s)}
+
+    @classmethod
+    def from_dict(cls, d: dict, arrays: list[np.ndarray], header: dict) -> "Configure":
+        session = _str(d, "session", 64)
+        if not session or session != header["session"]:
+            raise ProtocolError("field", f"session: body {session!r} and header {header['session']!r} differ")
+        names = d.get("camera_names")
+        if not isinstance(names, list) or not 1 <= len(names) <= MAX_CAMERAS or \
+                not all(isinstance(n, str) and len(n) <= 256 for n in names):
+            raise ProtocolError("field", f"camera_names: expected 1 to {MAX_CAMERAS} names, got {names!r}")
+        idx = _indices(d, "camera_indices")
+        if idx[-1] >= len(names):
+            raise ProtocolError("field", f"camera_indices: {list(idx)} beyond the {len(names)} cameras")
+        size = d.get("image_size")
+        if not isinstance(size, list) or len(size) != 2:
+            raise ProtocolError("field", f"image_size: expected [W, H], got {size!r}")
+        w, h = (_int({"image_size": v}, "image_size", 1, MAX_IMAGE_SIDE) for v in size)
+        raw_cams = d.get("cameras")
+        if not isinstance(raw_cams, list) or len(raw_cams) != len(idx):
+            raise ProtocolError("field", f"cameras: expected {len(idx)} calibrations, one per camera index")
+        ps = d.get("particle_slice")
+        if not isinstance(ps, list) or len(ps) != 2:
+            raise ProtocolError("field", f"particle_slice: expected [k, K], got {ps!r}")
+        k, n = _int({"k": ps[0]}, "k", 0, 1 << 20), _int({"K": ps[1]}, "K", 1, 1 << 20)
+        if k >= n:
+            raise ProtocolError("field", f"particle_slice: expected k < K, got {ps!r}")
+        try:
+            shape = HandShape.from_dict(_dict(d, "shape"), "CONFIGURE.shape")
+            cams = [Camera.from_dict(c, "CONFIGURE.cameras", names[i]) if isinstance(c, dict) else None
+                    for i, c in zip(idx, raw_cams)]
+            if any(c is None for c in cams):
+                raise ProtocolError("field", "cameras: expected one map per calibration")
+            chamfer = ChamferSettings.from_dict(_dict(d, "chamfer"))
+        except (FormatError, ValueError, TypeError) as e:
+            if isinstance(e, ProtocolError):
+                raise
+            raise ProtocolError("field", f"CONFIGURE: {e}") from None
+        for c in cams:
+            if tuple(c.size) != (w, h):
+                raise ProtocolError("field", f"cameras: {c.name} has size {c.size}, image_size is {(w, h)}")
+        return cls(session, _str(d, "worker_id", 64), shape, list(names), idx, cams, (w, h), chamfer,
+                   (k, n), _float(d, "heartbeat_s", 1e-3, 3600.0))
+
+
+@dataclass(slots=True)
+class Frame:
+    """coordinator -> worker: the silhouettes (C_w, H, W) of the worker's cameras for one frame."""
+
+    wire_name: ClassVar[str] = "FRAME"
+    arrays: ClassVar[tuple[str, ...]] = ("silhouettes",)
+    frame: int
+    camera_indices: tuple[int, ...]
+    silhouettes: np.ndarray
+
+    def to_dict(self) -> dict:
+        return {"camera_indices": list(self.camera_indices)}
+
+    @classmethod
+    def from_dict(cls, d: dict, arrays: list[np.ndarray], header: dict) -> "Frame":
+        idx = _indices(d, "camera_indices")
+        (sils,) = arrays
+        if sils.ndim != 3:
+            raise ProtocolError("shape", f"silhouettes: expected shape ({len(idx)}, H, W), got {sils.shape}")
+        _check_array("silhouettes", sils, ("uint8", "bool"), (len(idx),) + sils.shape[1:])
+        # a bool frame can carry any byte; nonzero is the hand either way
+        return cls(header["frame"], idx, sils.view(np.uint8) != 0)
+
+
+@dataclass(slots=True)
+class Eval:
+    """coordinator -> worker: render poses (N, 27) in ``camera_indices``.
+
+    ``offset`` is where these poses start in the filter's batch, echoed in the
+    RESULT so that a reply can be placed without trusting any other state.
+    """
+
+    wire_name: ClassVar[str] = "EVAL"
+    arrays: ClassVar[tuple[str, ...]] = ("poses",)
+    req: int
+    frame: int
+    camera_indices: tuple[int, ...]
+    offset: int
+    poses: np.ndarray
+    attempt: int = 0
+
+    def to_dict(self) -> dict:
+        return {"camera_indices": list(self.camera_indices), "offset": int(self.offset)}
+
+    @classmethod
+    def from_dict(cls, d: dict, arrays: list[np.ndarray], header: dict) -> "Eval":
+        (poses,) = arrays
+        n = poses.shape[0] if poses.ndim == 2 else -1
+        if not 1 <= n <= MAX_POSES:
+            raise ProtocolError("shape", f"poses: expected shape (N, {NUM_DOF}) with 1 <= N <= {MAX_POSES}, "
+                                         f"got {poses.shape}")
+        _check_array("poses", poses, ("float32",), (n, NUM_DOF))
+        return cls(header["req"], header["frame"], _indices(d, "camera_indices"),
+                   _int(d, "offset", 0, MAX_POSES), poses, header["attempt"])
+
+
+@dataclass(slots=True)
+class Result:
+    """worker -> coordinator: distances (len(camera_indices), N) for one EVAL."""
+
+    wire_name: ClassVar[str] = "RESULT"
+    arrays: ClassVar[tuple[str, ...]] = ("distances",)
+    req: int
+    frame: int
+    camera_indices: tuple[int, ...]
+    offset: int
+    distances: np.ndarray
+    attempt: int = 0
+    seconds: float = 0.0
+
+    def to_dict(self) -> dict:
+        return {"camera_indices": list(self.camera_indices), "offset": int(self.offset),
+                "seconds": float(self.seconds)}
+
+    @classmethod
+    def from_dict(cls, d: dict, arrays: list[np.ndarray], header: dict) -> "Result":
+        idx = _indices(d, "camera_indices")
+        (dist,) = arrays
+        n = dist.shape[1] if dist.ndim == 2 else -1
+        if not 1 <= n <= MAX_POSES:
+            raise ProtocolError("shape", f"distances: expected shape ({len(idx)}, N), got {dist.shape}")
+        _check_array("distances", dist, ("float32",), (len(idx), n))
+        return cls(header["req"], header["frame"], idx, _int(d, "offset", 0, MAX_POSES), dist,
+                   header["attempt"], _float(d, "seconds", 0.0, 1e6))
+
+
+@dataclass(slots=True)
+class Ping:
+    wire_name: ClassVar[str] = "PING"
+    arrays: ClassVar[tuple[str, ...]] = ()
+    seq: int
+
+    def to_dict(self) -> dict:
+        return {"seq": int(self.seq)}
+
+    @classmethod
+    def from_dict(cls, d: dict, arrays: list[np.ndarray], header: dict) -> "Ping":
+        return cls(_int(d, "seq", 0))
+
+
+@dataclass(slots=True)
+class Pong:
+    wire_name: ClassVar[str] = "PONG"
+    arrays: ClassVar[tuple[str, ...]] = ()
+    seq: int
+
+    def to_dict(self) -> dict:
+        return {"seq": int(self.seq)}
+
+    @classmethod
+    def from_dict(cls, d: dict, arrays: list[np.ndarray], header: dict) -> "Pong":
+        return cls(_int(d, "seq", 0))
+
+
+@dataclass(slots=True)
+class Error:
+    """Either side: a message was refused.  ``req`` names the request it concerns (0: none)."""
+
+    wire_name: ClassVar[str] = "ERROR"
+    arrays: ClassVar[tuple[str, ...]] = ()
+    code: str
+    reason: str
+    req: int = 0
+
+    def to_dict(self) -> dict:
+        return {"code": self.code, "reason": self.reason[:MAX_STR]}
+
+    @classmethod
+    def from_dict(cls, d: dict, arrays: list[np.ndarray], header: dict) -> "Error":
+        return cls(_str(d, "code", 64), _str(d, "reason", MAX_STR), header["req"])
+
+
+@dataclass(slots=True)
+class Bye:
+    """Either side: leaving now (the coordinator: the session is over)."""
+
+    wire_name: ClassVar[str] = "BYE"
+    arrays: ClassVar[tuple[str, ...]] = ()
+    reason: str = ""
+
+    def to_dict(self) -> dict:
+        return {"reason": self.reason[:MAX_STR]}
+
+    @classmethod
+    def from_dict(cls, d: dict, arrays: list[np.ndarray], header: dict) -> "Bye":
+        return cls(_str(d, "reason", MAX_STR))
+
+
+Message = Register | Configure | Frame | Eval | Result | Ping | Pong | Error | Bye
+MESSAGES: dict[str, type] = {m.wire_name: m for m in (Register, Configure, Frame, Eval, Result, Ping, Pong,
+                                                       Error, Bye)}
+
+
+# --- encoding ---------------------------------------------------------------------
+
+def encode(msg: Message, session: str = "", version: int = PROTOCOL_VERSION) -> list:
+    """Frames of ``msg``: the header bytes, then each payload as a contiguous array (zero-copy).
+
+    ``version`` exists so tests can speak another protocol version on purpose.
+    """
+    arrays = [np.ascontiguousarray(getattr(msg, name)) for name in msg.arrays]
+    for name, a in zip(msg.arrays, arrays):
+        if a.dtype.name not in DTYPES:
+            raise ProtocolError("dtype", f"{msg.wire_name}.{name}: dtype {a.dtype.name} is not sendable")
+    header = {
+        "op": msg.wire_name, "v": int(version), "session": session,
+        "frame": int(getattr(msg, "frame", -1)), "req": int(getattr(msg, "req", 0)),
+        "attempt": int(getattr(msg, "attempt", 0)),
+        "payloads": [[a.dtype.name, list(a.shape)] for a in arrays],
+        "body": msg.to_dict(),
+    }
+    packed = msgpack.packb(header, use_bin_type=True)
+    if len(packed) > MAX_HEADER_BYTES:
+        raise ProtocolError("oversize", f"{msg.wire_name}: header of {len(packed)} bytes exceeds "
+                                        f"{MAX_HEADER_BYTES}")
+    return [packed, *arrays]
+
+
+def _buffer(frame: Any) -> memoryview:
+    # zmq.Frame (recv copy=False) exposes .buffer; bytes and arrays are buffers themselves
+    return memoryview(getattr(frame, "buffer", frame)).cast("B")
+
+
+def decode_header(frame: Any) -> dict:
+    """The validated header map of a message's first frame."""
+    buf = _buffer(frame)
+    if len(buf) > MAX_HEADER_BYTES:
+        raise ProtocolError("oversize", f"header of {len(buf)} bytes exceeds the limit of {MAX_HEADER_BYTES}")
+    try:
+        header = msgpack.unpackb(buf, raw=False, strict_map_key=True, use_list=True, **MSGPACK_LIMITS)
+    except (msgpack.ExtraData, msgpack.FormatError, msgpack.StackError, ValueError, TypeError) as e:
+        raise ProtocolError("garbage", f"header is not a valid msgpack message within the limits: "
+                                       f"{type(e).__name__}: {e}") from None
+    if not isinstance(header, dict):
+        raise ProtocolError("garbage", f"header: expected a map, got {type(header).__name__}")
+    op = header.get("op") if isinstance(header.get("op"), str) else None
+    if "v" in header and header["v"] != PROTOCOL_VERSION:
+        raise VersionMismatch(header["v"], op, header.get("body"))
+    if set(header) != set(HEADER_KEYS):
+        raise ProtocolError("header", f"header: expected keys {list(HEADER_KEYS)}, got {sorted(header)}", op)
+    if op not in MESSAGES:
+        raise ProtocolError("op", f"unknown op {header['op']!r}; expected one of {sorted(MESSAGES)}")
+    req = _int(header, "req", 0)
+    _str(header, "session", 64)
+    _int(header, "frame", -1)
+    _int(header, "attempt", 0, 1 << 20)
+    _dict(header, "body")
+    header["req"] = req
+    return header
+
+
+def decode(frames: list) -> tuple[str, Message]:
+    """(session, message) from the frames of one multipart message, fully validated."""
+    if not frames:
+        raise ProtocolError("truncated", "empty message")
+    header = decode_header(frames[0])
+    op, req = header["op"], header["req"]
+    cls = MESSAGES[op]
+    specs = header["payloads"]
+    if not isinstance(specs, list) or len(specs) != len(cls.arrays):
+        raise ProtocolError("payloads", f"{op}: expected {len(cls.arrays)} payload descriptions, got {specs!r}",
+                            op, req)
+    if len(frames) - 1 != len(specs):
+        raise ProtocolError("truncated", f"{op}: header announces {len(specs)} payload frame(s), "
+                                         f"{len(frames) - 1} arrived", op, req)
+    arrays = []
+    for name, spec, frame in zip(cls.arrays, specs, frames[1:]):
+        if not (isinstance(spec, list) and len(spec) == 2 and isinstance(spec[0], str)
+                and isinstance(spec[1], list) and len(spec[1]) <= 4
+                and all(isinstance(s, int) and not isinstance(s, bool) and 0 <= s <= 1 << 30
+                        for s in spec[1])):
+            raise ProtocolError("payloads", f"{op}.{name}: expected [dtype, shape], got {spec!r}", op, req)
+        dtype = DTYPES.get(spec[0])
+        if dtype is None:
+            raise ProtocolError("dtype", f"{op}.{name}: dtype {spec[0]!r} is not allowed; "
+                                         f"allowed: {sorted(DTYPES)}", op, req)
+        buf = _buffer(frame)
+        expected = math.prod(spec[1]) * dtype.itemsize
+        if len(buf) != expected:
+            raise ProtocolError("length", f"{op}.{name}: shape {tuple(spec[1])} of {spec[0]} needs {expected} "
+                                          f"bytes, the frame has {len(buf)}", op, req)
+        arrays.append(np.frombuffer(buf, dtype=dtype).reshape(spec[1]))
+    try:
+        msg = cls.from_dict(header["body"], arrays, header)
+    except ProtocolError as e:
+        e.op, e.req = op, req
+        e.args = (f"{op}: {e.reason}",)
+        e.reason = f"{op}: {e.reason}"
+        raise
+    return header["session"], msg

@@ -7,7 +7,6 @@ x = u, y = v.  Distortion is OpenCV's 5-coefficient model (k1, k2, p1, p2, k3).
 from __future__ import annotations
 
 import math
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -176,13 +175,10 @@ class Camera:
 
 def load_calibration(path: str | Path) -> list[Camera]:
     """Cameras of an Anipose-style calibration.toml, in file order ([metadata] skipped)."""
+    from .atomic import read_toml
+
     path = Path(path)
-    try:
-        data = tomllib.loads(path.read_text())
-    except FileNotFoundError:
-        raise FormatError(str(path), None, "file not found") from None
-    except tomllib.TOMLDecodeError as e:
-        raise FormatError(str(path), None, f"not valid TOML: {e}") from None
+    data = read_toml(path)
     cams = [Camera.from_dict(v, str(path), k) for k, v in data.items()
             if isinstance(v, dict) and k != "metadata"]
     if not cams:

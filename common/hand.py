@@ -17,7 +17,6 @@ chains) about ``fold_axis`` through the thumb base.
 from __future__ import annotations
 
 import math
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -225,14 +224,9 @@ class HandShape:
 
     @classmethod
     def load(cls, path: str | Path) -> "HandShape":
-        path = Path(path)
-        try:
-            d = tomllib.loads(path.read_text())
-        except FileNotFoundError:
-            raise FormatError(str(path), None, "file not found") from None
-        except tomllib.TOMLDecodeError as e:
-            raise FormatError(str(path), None, f"not valid TOML: {e}") from None
-        return cls.from_dict(d, str(path))
+        from .atomic import read_toml
+
+        return cls.from_dict(read_toml(path), str(path))
 
 
 @dataclass

@@ -18,15 +18,12 @@ directory and ``os.replace`` so that a crash never leaves a half-written file.
 """
 from __future__ import annotations
 
-import contextlib
 import csv
 import io
 import json
 import math
 import os
-import tempfile
-import tomllib
-from collections.abc import Iterable, Iterator, Mapping
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -35,6 +32,7 @@ import cv2
 import numpy as np
 import tomli_w
 
+from .atomic import atomic_path, atomic_write_bytes, npz_bytes, read_toml
 from .errors import FormatError
 from .pose import DOF_NAMES, KEYPOINT_NAMES, NUM_DOF, NUM_KEYPOINTS
 
@@ -56,47 +54,7 @@ _FOURCC_BY_EXTENSION = {".avi": "FFV1", ".mkv": "FFV1", ".mp4": "mp4v"}
 VIDEO_SILHOUETTE_THRESHOLD = 127
 
 
-# --------------------------------------------------------------------------- atomic writes
-
-
-@contextlib.contextmanager
-def atomic_path(path: str | os.PathLike[str]) -> Iterator[Path]:
-    """Yield a temporary path beside ``path``; on success move it over ``path``.
-
-    The temporary keeps ``path``'s suffix because some writers (OpenCV's video
-    writer) pick the container from it.  On error the temporary is removed and
-    ``path`` is untouched.
-    """
-    target = Path(path)
-    fd, tmp_name = tempfile.mkstemp(
-        dir=target.parent, prefix=f".{target.stem}.", suffix=f".tmp{target.suffix}"
-    )
-    os.close(fd)
-    tmp = Path(tmp_name)
-    try:
-        yield tmp
-        os.replace(tmp, target)
-    except BaseException:
-        with contextlib.suppress(FileNotFoundError):
-            tmp.unlink()
-        raise
-
-
-def atomic_write_bytes(path: str | os.PathLike[str], data: bytes) -> None:
-    """Write ``data`` to ``path`` so that readers see the old file or the new one."""
-    with atomic_path(path) as tmp:
-        with open(tmp, "wb") as f:
-            f.write(data)
-            f.flush()
-            # without fsync a power cut after the rename can leave an empty file
-            os.fsync(f.fileno())
-
-
-def npz_bytes(arrays: Mapping[str, np.ndarray]) -> bytes:
-    """An uncompressed ``.npz`` archive of ``arrays`` as bytes."""
-    buf = io.BytesIO()
-    np.savez(buf, **arrays)
-    return buf.getvalue()
+# atomic writes live in common.atomic; re-exported here for older imports
 
 
 # --------------------------------------------------------------------------- field checks
@@ -229,16 +187,7 @@ class SequenceInfo:
     def read(cls, path: str | os.PathLike[str]) -> "SequenceInfo":
         """Read and validate a ``sequence.toml`` file."""
         p = Path(path)
-        try:
-            with open(p, "rb") as f:
-                d = tomllib.load(f)
-        except FileNotFoundError:
-            raise FormatError(p, None, "missing (every sequence directory needs one)") from None
-        except tomllib.TOMLDecodeError as e:
-            raise FormatError(p, None, f"invalid TOML: {e}") from None
-        except (OSError, UnicodeDecodeError) as e:
-            raise FormatError(p, None, f"unreadable: {e}") from None
-        return cls.from_dict(d, p)
+        return cls.from_dict(read_toml(p, missing="missing (every sequence directory needs one)"), p)
 
     def write(self, path: str | os.PathLike[str]) -> None:
         atomic_write_bytes(path, tomli_w.dumps(self.to_dict()).encode("utf-8"))

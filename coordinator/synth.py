@@ -12,10 +12,9 @@ Everything is drawn from one ``numpy.random.Generator`` seeded by ``seed``.
 """
 from __future__ import annotations
 
-import math
 import os
 import shutil
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import click

@@ -79,7 +79,7 @@ stop_daemons() {
 
 show_logs() {
     local f
-    for f in "$work"/log/*.log "$work"/job.out "$work"/run/*.log; do
+    for f in "$work"/log/*.log "$work"/run/*.log; do
         [[ -f "$f" ]] || continue
         printf '\n----- %s (last 60 lines) -----\n' "$f" >&2
         tail -n 60 "$f" >&2
@@ -172,7 +172,8 @@ say "node $host idle"
 
 say "synthesising a short sequence"
 seq_dir="$work/seq"
-"$phalanx_bin" synth "$seq_dir" --transitions 6 --frames-per-transition 6 --cameras 2 --size 48 --seed 0 >&2
+"$phalanx_bin" synth "$seq_dir" --transitions 6 --frames-per-transition 6 --cameras 2 --size 48 --seed 0 >&2 \
+    || fail "phalanx synth failed"
 
 say "sbatch --wait: coordinator + $workers CPU workers"
 out="$work/run/tracks.npz"
@@ -193,7 +194,7 @@ for ((i = 0; i < workers; i++)); do
     log="$(printf '%s/run/worker-%02d.log' "$work" "$i")"
     [[ -f "$log" ]] || fail "worker step $i left no log at $log (did it start?)"
 done
-"$python_bin" - "$out" "$seq_dir" <<'EOF'
+"$python_bin" - "$out" "$seq_dir" <<'EOF' || fail "the tracks file $out does not hold the whole run"
 import sys
 
 import numpy as np

@@ -51,6 +51,9 @@ def make_keys(key_dir: str | Path, client: str = DEFAULT_CLIENT) -> list[Path]:
         pub, sec = zmq.auth.create_certificates(tmp, client)
         written += [Path(shutil.move(pub, d / CLIENTS / f"{client}.key")),
                     Path(shutil.move(sec, d / f"{client}.key_secret"))]
+    for path in written:
+        if path.name.endswith("_secret"):
+            path.chmod(0o600)  # a secret key readable by others admits them
     return written
 
 

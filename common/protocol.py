@@ -483,4 +483,6 @@ def decode(frames: list) -> tuple[str, Message]:
         e.args = (f"{op}: {e.reason}",)
         e.reason = f"{op}: {e.reason}"
         raise
+    except Exception as e:  # a body that trips a model class's own parser is still just a bad message
+        raise ProtocolError("field", f"{op}: {type(e).__name__}: {e}", op, req) from None
     return header["session"], msg

@@ -189,18 +189,131 @@ def _track_settings(kw: dict):
     return TrackSettings(cameras=[c.strip() for c in cams.split(",") if c.strip()] if cams else None, **kw)
 
 
+def _remote_options(fn):
+    opts = [
+        click.option("--auth-dir", type=click.Path(file_okay=False), default=None,
+                     help="CURVE keys from `phalanx keys DIR`: only workers with keys in DIR/clients may join."),
+        click.option("--heartbeat", "heartbeat_s", type=click.FloatRange(0, min_open=True), default=1.0,
+                     show_default=True, help="Seconds between heartbeats to each worker."),
+        click.option("--heartbeat-timeout", "heartbeat_timeout_s", type=click.FloatRange(0, min_open=True),
+                     default=10.0, show_default=True, help="An idle worker silent this long is lost."),
+        click.option("--deadline", "deadline_s", type=click.FloatRange(0, min_open=True), default=60.0,
+                     show_default=True,
+                     help="Seconds a worker has to answer one filter iteration before its work is re-sent."),
+        click.option("--wait-workers", "wait_workers_s", type=click.FloatRange(0, min_open=True), default=300.0,
+                     show_default=True, help="Seconds to wait for the expected workers to register."),
+    ]
+    for o in reversed(opts):
+        fn = o(fn)
+    return fn
+
+
+def _remote_settings(kw: dict):
+    from .remote import RemoteSettings
+
+    return RemoteSettings(**{k: kw.pop(k) for k in ("heartbeat_s", "heartbeat_timeout_s", "deadline_s",
+                                                    "wait_workers_s")})
+
+
+def _echo_err(m: str) -> None:
+    click.echo(m, err=True)
+
+
 @main.command()
 @click.argument("seq", type=click.Path(exists=True, file_okay=False))
 @click.option("--out", required=True, type=click.Path(dir_okay=False), help="Tracks file to write (.npz).")
 @_track_options
+@click.option("--workers", type=click.IntRange(0), default=0, show_default=True,
+              help="Render on N local worker processes over ZeroMQ (0: in this process).")
+@click.option("--listen", default=None, help="Bind address for external workers, e.g. tcp://*:5555.")
+@click.option("--expect-workers", type=click.IntRange(1), default=None,
+              help="With --listen: wait for this many workers before tracking.")
+@_remote_options
 @_friendly
-def track(seq, out, **kw):
+def track(seq, out, workers, listen, expect_workers, auth_dir, **kw):
     """Track the hand through the sequence SEQ."""
-    from .track import run_track
-
+    remote = _remote_settings(kw)
     settings = _track_settings(kw)
-    summary = run_track(seq, out, settings, log=lambda m: click.echo(m, err=True))
+    if workers or listen:
+        from .launch import run_distributed
+
+        if listen and not workers and not expect_workers:
+            raise click.UsageError("--listen needs --expect-workers N (or --workers N to spawn them)")
+        summary = run_distributed(seq, out, settings, workers=workers, listen=listen,
+                                  expect_workers=expect_workers, auth_dir=auth_dir, remote=remote, log=_echo_err)
+    else:
+        from .track import run_track
+
+        summary = run_track(seq, out, settings, log=_echo_err)
     click.echo(summary.line())
+
+
+# --- cluster: coordinator, worker, keys ---------------------------------------------
+
+@main.command()
+@click.argument("seq", type=click.Path(exists=True, file_okay=False))
+@click.option("--listen", required=True, help="Bind address, e.g. tcp://*:5555 (tcp://*:0: any free port).")
+@click.option("--expect-workers", type=click.IntRange(1), required=True,
+              help="Workers to wait for before tracking (more may join later).")
+@click.option("--out", required=True, type=click.Path(dir_okay=False), help="Tracks file to write (.npz).")
+@click.option("--address-file", type=click.Path(dir_okay=False), default=None,
+              help="Write the address workers should connect to into this file (atomically) once bound.")
+@_track_options
+@_remote_options
+@_friendly
+def coordinator(seq, listen, expect_workers, out, address_file, auth_dir, **kw):
+    """Run the particle filter of SEQ for render workers that connect to --listen."""
+    from .launch import run_distributed
+
+    remote = _remote_settings(kw)
+    summary = run_distributed(seq, out, _track_settings(kw), listen=listen, expect_workers=expect_workers,
+                              auth_dir=auth_dir, remote=remote, address_file=address_file,
+                              progress=False, log=_echo_err)
+    click.echo(summary.line())
+
+
+@main.command()
+@click.option("--connect", required=True, help="The coordinator's address, e.g. tcp://node01:5555.")
+@click.option("--device", default="cpu", show_default=True, help="Warp device: cpu or cuda:N.")
+@click.option("--name", default=None, help="Worker name (also its identity: a restart takes its place).")
+@click.option("--auth-dir", type=click.Path(exists=True, file_okay=False), default=None,
+              help="CURVE keys: DIR/server.key and DIR/<key-name>.key_secret.")
+@click.option("--key-name", default="worker", show_default=True, help="Which client key pair of --auth-dir.")
+@click.option("--timeout", "timeout_s", type=click.FloatRange(0, min_open=True), default=60.0,
+              show_default=True, help="Exit when the coordinator has been silent this many seconds.")
+@click.option("--threads", type=click.IntRange(1), default=None,
+              help="Kernel threads on the CPU device (default: up to 8, one per core).")
+@click.option("--protocol-version", type=int, default=None, hidden=True,
+              help="Speak another protocol version (to test that coordinators refuse it).")
+def worker(connect, device, name, auth_dir, key_name, timeout_s, threads, protocol_version):
+    """Serve render requests of the coordinator at --connect until it says goodbye."""
+    from common.protocol import PROTOCOL_VERSION
+    from worker.server import WorkerOptions, run_worker
+
+    try:
+        opts = WorkerOptions(connect, device, name, auth_dir, key_name, threads, timeout_s,
+                             protocol_version=PROTOCOL_VERSION if protocol_version is None else protocol_version)
+        status = run_worker(opts)
+    except (ValueError, RuntimeError, FileNotFoundError) as e:
+        raise click.ClickException(str(e)) from None
+    sys.exit(status)
+
+
+@main.command()
+@click.argument("key_dir", type=click.Path(file_okay=False))
+@click.option("--client", default="worker", show_default=True,
+              help="Name of the client key pair to add (run again with another name for more).")
+@_friendly
+def keys(key_dir, client):
+    """Make CURVE keys in KEY_DIR: the coordinator's pair and one worker pair (see docs/distributed.md)."""
+    from common.curve import make_keys
+
+    try:
+        written = make_keys(key_dir, client)
+    except RuntimeError as e:
+        raise click.ClickException(str(e)) from None
+    for path in written:
+        click.echo(f"wrote {path}")
 
 
 # --- evaluate ---------------------------------------------------------------------

@@ -14,6 +14,10 @@
 # Usage:
 #   sbatch [SBATCH OPTIONS] phalanx-track.sbatch SEQ [COORDINATOR OPTIONS...]
 #
+#   The #SBATCH lines above are defaults (3 tasks: the coordinator and two
+#   workers); options on the sbatch command line override them. Add --time
+#   where the cluster's default limit is too short or too long.
+#
 #   SEQ                   sequence directory (or PHALANX_SEQ); relative paths
 #                         are taken from the submit directory.
 #   COORDINATOR OPTIONS   passed verbatim to `phalanx coordinator`, e.g.
@@ -38,8 +42,9 @@
 #                         every camera of the sequence. The coordinator spreads
 #                         cameras over workers (several per worker when fewer
 #                         workers, particle slices when more).
-#   PHALANX_PORT          coordinator TCP port (default 20000 + job id mod
-#                         10000, so concurrent jobs on one node rarely clash).
+#   PHALANX_PORT          coordinator TCP port (default 0: a free port chosen
+#                         when it binds, so jobs sharing a node never clash;
+#                         set one where a firewall allows only known ports).
 #   PHALANX_RUN_DIR       where the address file and step logs go (default
 #                         $SLURM_SUBMIT_DIR/phalanx-$SLURM_JOB_ID). Must be on
 #                         a filesystem every node of the job sees.
@@ -148,14 +153,8 @@ out="${PHALANX_OUT:-$run_dir/tracks.npz}"
 [[ "$out" == /* ]] || out="$submit_dir/$out"
 address_file="$run_dir/coordinator.address"
 
-if [[ -n "${PHALANX_PORT:-}" ]]; then
-    port="$PHALANX_PORT"
-elif is_uint "$job_id"; then
-    port=$((20000 + job_id % 10000))
-else
-    port=20000
-fi
-is_uint "$port" && [[ "$port" -ge 1 && "$port" -le 65535 ]] || die "PHALANX_PORT must be a TCP port, got '$port'"
+port="${PHALANX_PORT:-0}"
+is_uint "$port" && [[ "$port" -le 65535 ]] || die "PHALANX_PORT must be a TCP port (0: any free one), got '$port'"
 
 bin="${PHALANX_BIN:-phalanx}"
 if [[ "$bin" != /* ]]; then
@@ -209,7 +208,9 @@ print_cmd() { printf '%q ' "$@" | sed 's/ $//'; printf '\n'; }
 
 if [[ $dry_run -eq 1 ]]; then
     print_cmd "${coordinator_cmd[@]}"
-    addr="${PHALANX_DRY_RUN_ADDRESS:-tcp://$(hostname):$port}"
+    shown_port=$port
+    [[ $port -eq 0 ]] && shown_port=PORT
+    addr="${PHALANX_DRY_RUN_ADDRESS:-tcp://$(hostname):$shown_port}"
     printf '# wait for %s, then start the workers with the address it holds (dry run: %s)\n' "$address_file" "$addr"
     for ((i = 0; i < workers; i++)); do
         worker_cmd "$i" "$addr"

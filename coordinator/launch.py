@@ -1,0 +1,166 @@
+"""Start render workers on this machine as separate processes and always take them down.
+
+Each worker is a fresh interpreter running `phalanx worker` (``subprocess``,
+so nothing is ever forked from a process that may hold CUDA state).  Warp's
+kernel cache renames finished builds into place, so workers that compile the
+same kernel at once do not corrupt it and need no pre-warming.
+"""
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from contextlib import ExitStack, contextmanager
+from pathlib import Path
+from typing import Callable
+
+
+def worker_devices(n: int, device: str) -> list[str]:
+    """Devices of ``n`` workers: ``cuda`` spreads them over the visible GPUs; others are used as given."""
+    if device != "cuda":
+        return [device] * n
+    import warp as wp
+
+    wp.config.quiet = True
+    count = wp.get_cuda_device_count()
+    if count < 1:
+        raise ValueError("--device cuda: Warp sees no CUDA device here (use --device cpu)")
+    return [f"cuda:{i % count}" for i in range(n)]
+
+
+def worker_command(connect: str, device: str, name: str, auth_dir: str | None = None,
+                   timeout_s: float | None = None, threads: int | None = None) -> list[str]:
+    cmd = [sys.executable, "-m", "coordinator.cli", "worker", "--connect", connect, "--device", device,
+           "--name", name]
+    if threads is not None:
+        cmd += ["--threads", str(threads)]
+    if auth_dir:
+        cmd += ["--auth-dir", str(auth_dir)]
+    if timeout_s is not None:
+        cmd += ["--timeout", str(timeout_s)]
+    return cmd
+
+
+class LocalWorkers:
+    """``n`` worker processes connected to ``connect``; a context manager that ends them on exit.
+
+    On exit (normal, exception or Ctrl-C) each worker gets ``grace_s`` to leave
+    on its own (after the coordinator's BYE), then SIGTERM, then SIGKILL.
+    """
+
+    def __init__(self, n: int, connect: str, device: str = "cpu", auth_dir: str | None = None,
+                 log: Callable[[str], None] = print, grace_s: float = 5.0, prefix: str = "local",
+                 timeout_s: float | None = None):
+        if n < 1:
+            raise ValueError(f"workers: expected at least 1, got {n}")
+        self.devices = worker_devices(n, device)
+        self.connect = connect
+        self.auth_dir = auth_dir
+        self.log = log
+        self.grace_s = grace_s
+        self.prefix = prefix
+        self.timeout_s = timeout_s
+        self.procs: list[subprocess.Popen] = []
+
+    def start(self) -> "LocalWorkers":
+        try:
+            # CPU workers share the cores instead of each taking all of them
+            cpu_threads = max(1, (os.cpu_count() or 1) // len(self.devices))
+            for i, dev in enumerate(self.devices):
+                threads = cpu_threads if dev.startswith("cpu") else None
+                cmd = worker_command(self.connect, dev, f"{self.prefix}-{i}", self.auth_dir, self.timeout_s,
+                                     threads)
+                self.procs.append(subprocess.Popen(cmd, stdin=subprocess.DEVNULL))
+        except BaseException:
+            self.stop()
+            raise
+        self.log(f"[launch] started {len(self.procs)} workers on {sorted(set(self.devices))} "
+                 f"(pids {[p.pid for p in self.procs]})")
+        return self
+
+    def stop(self) -> None:
+        end = time.monotonic() + self.grace_s
+        for p in self.procs:
+            try:
+                p.wait(max(0.0, end - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                pass
+        alive = [p for p in self.procs if p.poll() is None]
+        for p in alive:
+            p.terminate()
+        for p in alive:
+            try:
+                p.wait(3.0)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait()
+        if alive:
+            self.log(f"[launch] terminated {len(alive)} workers that had not left")
+
+    def __enter__(self) -> "LocalWorkers":
+        return self.start()
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
+
+
+@contextmanager
+def _terminate_as_exit():
+    """SIGTERM (scancel, a service manager) unwinds like Ctrl-C, so workers get BYE and are reaped."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def handler(signum, _frame):
+        raise SystemExit(128 + signum)
+
+    previous = signal.signal(signal.SIGTERM, handler)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
+def run_distributed(seq_dir: str | Path, out: str | Path, settings, *, workers: int = 0,
+                    listen: str | None = None, expect_workers: int | None = None,
+                    auth_dir: str | None = None, remote=None, address_file: str | Path | None = None,
+                    progress: bool = True, log: Callable[[str], None] = print):
+    """``run_track`` with a ``RemoteEvaluator``: spawn ``workers`` local workers, or wait for
+    ``expect_workers`` external ones on ``listen``; returns the TrackSummary."""
+    from common.atomic import atomic_write_bytes
+    from common.camera import load_calibration, select_cameras
+    from common.render import ChamferSettings
+    from common.sequence import Sequence
+
+    from .remote import RemoteEvaluator, RemoteSettings
+    from .track import load_hand, run_track
+
+    if workers < 0 or (expect_workers is not None and expect_workers < 1):
+        raise ValueError("workers / expect_workers: expected positive counts")
+    seq_dir = Path(seq_dir)
+    seq = Sequence.open(seq_dir)
+    cameras = select_cameras(load_calibration(seq.calibration_path), settings.cameras or list(seq.info.cameras))
+    shape = load_hand(seq_dir, settings.hand)
+    listen = listen or "tcp://127.0.0.1:*"
+    n = expect_workers or workers
+    if n < 1:
+        raise ValueError("give --workers N (spawn local workers) or --expect-workers N (wait for them)")
+    with ExitStack() as stack:
+        stack.enter_context(_terminate_as_exit())
+        ev = stack.enter_context(RemoteEvaluator(listen, shape, cameras, ChamferSettings(metric=settings.metric),
+                                                 remote or RemoteSettings(), auth_dir, log))
+        if address_file:
+            atomic_write_bytes(Path(address_file), (ev.connect_address + "\n").encode())
+            log(f"[coordinator] wrote the address {ev.connect_address} to {address_file}")
+        if workers:
+            local = ev.endpoint.replace("0.0.0.0", "127.0.0.1").replace("//*:", "//127.0.0.1:")
+            stack.enter_context(LocalWorkers(workers, local, settings.device, auth_dir, log))
+            # BYE before the launcher waits for the workers to leave
+            stack.callback(ev.say_goodbye)
+        ev.wait_for_workers(n)
+        summary = run_track(seq_dir, out, settings, evaluator=ev, progress=progress, log=log)
+        log(f"[coordinator] {ev.stats_line()}")
+        return summary

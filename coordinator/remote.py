@@ -1,0 +1,563 @@
+"""`RemoteEvaluator`: the `Evaluator` interface over a ZeroMQ ROUTER socket (DESIGN.md section 6).
+
+The coordinator scatters each filter iteration's poses to the render workers
+and gathers their distances into the (C, N) array the filter expects, so the
+filter code is the same as in-process.
+
+Assignment: workers in registration order take the cameras nobody serves
+(``np.array_split`` of them, so one camera each when there are enough
+workers, several each when there are fewer); a worker that finds every camera
+served joins the camera with the fewest workers, and the workers of a camera
+split its particles.  A live worker keeps its cameras; a camera whose last
+worker is lost waits for the next worker to register.
+
+Failure handling (Paranoid Pirate): every request is numbered and remembered
+until answered; a RESULT that matches no open request is dropped.  A worker is
+lost when a send to it fails (its connection is gone), when it leaves the
+PINGs of an idle period unanswered for ``heartbeat_timeout_s``, or when a
+request of its misses the per-iteration ``deadline_s``.  Its open requests are
+re-sent to another worker of the same camera; a camera nobody else serves is
+returned as a row of NaN, which the filter leaves out of the weights and the
+tracks file records in ``cameras_used``.
+"""
+from __future__ import annotations
+
+import math
+import secrets
+import socket
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+import zmq
+
+from common.camera import Camera
+from common.hand import HandShape
+from common.pose import NUM_DOF
+from common.protocol import (
+    Bye,
+    Configure,
+    Error,
+    Eval,
+    Frame,
+    Ping,
+    Pong,
+    ProtocolError,
+    Register,
+    Result,
+    VersionMismatch,
+    decode,
+    encode,
+    max_message_bytes,
+)
+from common.render import ChamferSettings
+
+
+@dataclass
+class RemoteSettings:
+    heartbeat_s: float = 1.0  # PING period
+    heartbeat_timeout_s: float = 10.0  # an idle worker silent this long after a PING is lost
+    deadline_s: float = 60.0  # a request unanswered this long: its worker is lost, the work re-sent
+    max_attempts: int = 3  # sends of one piece of work before its cameras count as missing
+    wait_workers_s: float = 300.0  # how long to wait for workers to (re)appear
+
+    def __post_init__(self) -> None:
+        for name in ("heartbeat_s", "heartbeat_timeout_s", "deadline_s", "wait_workers_s"):
+            v = getattr(self, name)
+            if not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
+                raise ValueError(f"{name}: expected a finite number of seconds > 0, got {v!r}")
+        if self.max_attempts < 1:
+            raise ValueError(f"max_attempts: expected at least 1, got {self.max_attempts}")
+
+
+@dataclass
+class WorkerState:
+    ident: bytes
+    name: str
+    device: str
+    instance: str
+    order: int
+    cameras: tuple[int, ...] = ()
+    pending: set[int] = field(default_factory=set)
+    last_seen: float = 0.0
+    last_ping: float = -math.inf
+    ping_sent_at: float | None = None  # the oldest unanswered PING
+    ping_seq: int = 0
+    served: int = 0
+
+    def label(self) -> str:
+        return f"{self.name} ({self.device})"
+
+
+@dataclass
+class Part:
+    """An open request: poses [offset, offset + count) for ``cameras`` on one worker."""
+
+    req: int
+    worker: bytes
+    cameras: tuple[int, ...]
+    offset: int
+    count: int
+    attempt: int
+    sent_at: float
+
+
+_MONITOR_EVENTS = {
+    zmq.EVENT_HANDSHAKE_FAILED_AUTH: "refused a connection: CURVE authentication failed (client key not "
+                                     "allowed)",
+    zmq.EVENT_HANDSHAKE_FAILED_PROTOCOL: "refused a connection: security handshake failed (wrong server "
+                                         "key, or a peer without CURVE)",
+    zmq.EVENT_HANDSHAKE_FAILED_NO_DETAIL: "refused a connection: handshake failed",
+    zmq.EVENT_DISCONNECTED: "a connection closed (a worker left or died, or sent a frame over the "
+                            "MAXMSGSIZE limit)",
+}
+
+
+def connect_address(endpoint: str) -> str:
+    """What a worker on another host connects to when the coordinator bound ``endpoint``."""
+    for wildcard in ("0.0.0.0", "[::]", "*"):
+        if f"//{wildcard}:" in endpoint:
+            return endpoint.replace(wildcard, socket.gethostname(), 1)
+    return endpoint
+
+
+class RemoteEvaluator:
+    """Render workers behind one ROUTER socket, as an `Evaluator` (``set_frame``/``evaluate``)."""
+
+    def __init__(self, listen: str, shape: HandShape, cameras: list[Camera],
+                 chamfer: ChamferSettings | None = None, settings: RemoteSettings | None = None,
+                 auth_dir: str | Path | None = None, log: Callable[[str], None] = print):
+        if not cameras:
+            raise ValueError("cameras: at least one camera is needed")
+        sizes = {tuple(c.size) for c in cameras}
+        if len(sizes) != 1:
+            raise ValueError(f"cameras: all cameras must share one image size, got {sorted(sizes)}")
+        self.shape = shape
+        self.cameras = list(cameras)
+        self.image_size: tuple[int, int] = tuple(cameras[0].size)
+        self.chamfer = chamfer or ChamferSettings()
+        self.settings = settings or RemoteSettings()
+        self._log = log
+        self.session = secrets.token_hex(8)
+        self.comparisons = 0
+        self.eval_seconds = 0.0
+        self.stale_replies = 0
+        self.resent = 0
+        self.last_cameras_answered: np.ndarray | None = None
+        self._workers: dict[bytes, WorkerState] = {}
+        self._gone: dict[bytes, str] = {}
+        self._order = 0
+        self._req = 0
+        self._pending: dict[int, Part] = {}
+        self._started = False
+        self._frame: int | None = None
+        self._sils: np.ndarray | None = None
+        self._poses: np.ndarray | None = None
+        self._out: np.ndarray | None = None
+        self._missing: set[int] = set()
+        self._missing_logged: int | None = None
+        self._closed = False
+
+        self._ctx = zmq.Context()
+        self._auth = None
+        self._sock = self._ctx.socket(zmq.ROUTER)
+        # MANDATORY: a send to a vanished worker raises instead of vanishing;
+        # HANDOVER: a restarted worker with the same identity takes its place
+        self._sock.setsockopt(zmq.ROUTER_MANDATORY, 1)
+        self._sock.setsockopt(zmq.ROUTER_HANDOVER, 1)
+        self._sock.setsockopt(zmq.LINGER, 0)
+        self.max_frame_bytes = max_message_bytes(self.image_size, len(cameras))
+        self._sock.setsockopt(zmq.MAXMSGSIZE, self.max_frame_bytes)
+        try:
+            if auth_dir is not None:
+                from common.curve import secure_server
+
+                self._auth = secure_server(self._sock, auth_dir, self.log)
+            self._monitor = self._sock.get_monitor_socket(sum(_MONITOR_EVENTS))
+            self._sock.bind(listen)
+        except BaseException:
+            self.close()
+            raise
+        self.endpoint: str = self._sock.getsockopt_string(zmq.LAST_ENDPOINT)
+        self._poller = zmq.Poller()
+        self._poller.register(self._sock, zmq.POLLIN)
+        self._poller.register(self._monitor, zmq.POLLIN)
+        self.log(f"listening on {self.endpoint} (session {self.session}, {len(cameras)} cameras, "
+                 f"{'CURVE' if auth_dir else 'no authentication'}, frames up to {self.max_frame_bytes} bytes)")
+
+    # --- public -------------------------------------------------------------------
+
+    @property
+    def num_cameras(self) -> int:
+        return len(self.cameras)
+
+    @property
+    def connect_address(self) -> str:
+        return connect_address(self.endpoint)
+
+    @property
+    def workers(self) -> list[WorkerState]:
+        return sorted(self._workers.values(), key=lambda w: w.order)
+
+    @property
+    def comparisons_per_second(self) -> float:
+        return self.comparisons / self.eval_seconds if self.eval_seconds > 0 else float("nan")
+
+    def log(self, text: str) -> None:
+        self._log(f"[coordinator] {text}")
+
+    def wait_for_workers(self, n: int, timeout_s: float | None = None) -> None:
+        """Block until ``n`` workers have registered (answering their heartbeats meanwhile)."""
+        timeout_s = self.settings.wait_workers_s if timeout_s is None else timeout_s
+        end = time.monotonic() + timeout_s
+        while len(self._workers) < n:
+            left = end - time.monotonic()
+            if left <= 0:
+                raise RuntimeError(f"{len(self._workers)} of {n} expected workers registered at "
+                                   f"{self.connect_address} within {timeout_s:.0f} s")
+            self._pump(min(left, self.settings.heartbeat_s))
+        self.log(f"{len(self._workers)} workers registered")
+
+    def set_frame(self, frame: int, silhouettes: np.ndarray) -> None:
+        sils = np.asarray(silhouettes, dtype=bool)
+        W, H = self.image_size
+        if sils.shape != (self.num_cameras, H, W):
+            raise ValueError(f"frame {frame}: silhouettes: expected shape ({self.num_cameras}, {H}, {W}), "
+                             f"got {sils.shape}")
+        self._started = True
+        self._frame = int(frame)
+        self._sils = sils
+        self._pump(0)
+        self._ensure_workers()
+        self._assign()
+        for w in self.workers:
+            self._send_frame(w)
+
+    def evaluate(self, poses: np.ndarray) -> np.ndarray:
+        """poses (N, 27) float32 -> distances (C, N) float32; a camera no worker answered is NaN."""
+        if self._frame is None:
+            raise RuntimeError("RemoteEvaluator: set_frame() must come before evaluate()")
+        poses = np.ascontiguousarray(poses, dtype=np.float32)
+        if poses.ndim != 2 or poses.shape[1] != NUM_DOF or not 1 <= poses.shape[0] <= 1 << 16:
+            raise ValueError(f"poses: expected shape (N, {NUM_DOF}) with 1 <= N <= 65536, got {poses.shape}")
+        if not np.all(np.isfinite(poses)):
+            raise ValueError("poses: contains non-finite values")
+        t0 = time.perf_counter()
+        for tries in range(1, 4):
+            out = self._iterate(poses)
+            answered = ~np.any(np.isnan(out), axis=1)
+            if answered.any():
+                break
+            if tries == 3:
+                raise RuntimeError(f"frame {self._frame}: no camera answered in {tries} tries "
+                                   f"({len(self._workers)} workers registered)")
+            # every worker was lost within this iteration: wait for one, then do it again
+            self.log(f"frame {self._frame}: no camera answered; waiting for a worker")
+            self._ensure_workers()
+            for w in self.workers:
+                self._send_frame(w)
+        self.last_cameras_answered = answered
+        self.comparisons += poses.shape[0] * int(answered.sum())
+        self.eval_seconds += time.perf_counter() - t0
+        return out
+
+    def stats_line(self) -> str:
+        return (f"{self.comparisons:,} comparisons in {self.eval_seconds:.1f} s of evaluation "
+                f"({self.comparisons_per_second:,.0f} comparisons/s over {len(self._workers)} workers; "
+                f"{self.resent} requests re-sent, {self.stale_replies} stale replies dropped)")
+
+    def say_goodbye(self, reason: str = "session over") -> None:
+        """Tell every worker the session is over (they exit); idempotent."""
+        for w in self.workers:
+            self._send(w, Bye(reason))
+        self._workers.clear()
+
+    def close(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        try:
+            if getattr(self, "_sock", None) is not None and not self._sock.closed:
+                self.say_goodbye()
+                # give the BYEs a moment to leave before the socket goes
+                self._sock.close(linger=500)
+            if getattr(self, "_monitor", None) is not None:
+                self._monitor.close(0)
+        finally:
+            if self._auth is not None:
+                self._auth.stop()
+            self._ctx.term()
+
+    def __enter__(self) -> "RemoteEvaluator":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    # --- one iteration ------------------------------------------------------------
+
+    def _iterate(self, poses: np.ndarray) -> np.ndarray:
+        self._pump(0)
+        self._assign()
+        n = poses.shape[0]
+        self._poses = poses
+        self._out = np.full((self.num_cameras, n), np.nan, dtype=np.float32)
+        self._missing = set()
+        # each camera's particles split over its workers; pieces of one worker
+        # that cover the same slice travel as one request
+        groups: dict[tuple[bytes, int, int], list[int]] = {}
+        for c in range(self.num_cameras):
+            serving = [w for w in self.workers if c in w.cameras]
+            if not serving:
+                self._missing.add(c)
+                continue
+            bounds = np.linspace(0, n, len(serving) + 1).round().astype(int)
+            for w, lo, hi in zip(serving, bounds[:-1], bounds[1:]):
+                if hi > lo:
+                    groups.setdefault((w.ident, int(lo), int(hi - lo)), []).append(c)
+        for (ident, lo, count), cams in groups.items():
+            w = self._workers.get(ident)
+            if w is None:  # lost while earlier parts were sent; its cameras are re-planned
+                self._replan(tuple(cams), lo, count, 0, None)
+            else:
+                self._send_part(w, tuple(cams), lo, count, 0)
+        self._gather()
+        for c in self._missing:
+            self._out[c] = np.nan
+        if self._missing and self._frame != self._missing_logged:
+            # once per frame: a camera lost for good would otherwise log every iteration
+            self._missing_logged = self._frame
+            names = [self.cameras[c].name for c in sorted(self._missing)]
+            self.log(f"frame {self._frame}: completing without cameras {names} (no live worker serves them)")
+        return self._out
+
+    def _gather(self) -> None:
+        s = self.settings
+        while self._pending:
+            now = time.monotonic()
+            first_deadline = min(p.sent_at for p in self._pending.values()) + s.deadline_s
+            self._pump(max(0.0, min(first_deadline - now, s.heartbeat_s)))
+            now = time.monotonic()
+            for p in list(self._pending.values()):
+                if p.req in self._pending and now > p.sent_at + s.deadline_s:
+                    w = self._workers.get(p.worker)
+                    if w is not None:
+                        self._lose(w, f"request {p.req} (frame {self._frame}, cameras "
+                                      f"{list(p.cameras)}) missed the {s.deadline_s:g} s deadline")
+
+    def _send_part(self, w: WorkerState, cams: tuple[int, ...], offset: int, count: int, attempt: int) -> None:
+        self._req += 1
+        part = Part(self._req, w.ident, cams, offset, count, attempt, time.monotonic())
+        self._pending[part.req] = part
+        w.pending.add(part.req)
+        msg = Eval(part.req, self._frame, cams, offset, self._poses[offset:offset + count], attempt)
+        self._send(w, msg)  # a failure loses w, which re-plans this part
+
+    def _replan(self, cams: tuple[int, ...], offset: int, count: int, attempt: int,
+                exclude: WorkerState | None) -> None:
+        """Send [offset, offset + count) of ``cams`` to other workers of those cameras."""
+        by_worker: dict[bytes, list[int]] = {}
+        for c in cams:
+            others = [w for w in self.workers if c in w.cameras and w is not exclude]
+            if not others or attempt >= self.settings.max_attempts:
+                if c not in self._missing:
+                    why = "no other worker serves it" if not others else f"{attempt} attempts failed"
+                    self.log(f"frame {self._frame}: camera {self.cameras[c].name}: {why}")
+                self._missing.add(c)
+                continue
+            best = min(others, key=lambda w: (len(w.pending), w.order))
+            by_worker.setdefault(best.ident, []).append(c)
+        for ident, cs in by_worker.items():
+            w = self._workers.get(ident)
+            if w is not None:
+                self.resent += 1
+                self.log(f"frame {self._frame}: re-sending poses {offset}-{offset + count - 1} of cameras "
+                         f"{[self.cameras[c].name for c in cs]} to {w.label()} (attempt {attempt + 1})")
+                self._send_part(w, tuple(cs), offset, count, attempt)
+
+    # --- workers ------------------------------------------------------------------
+
+    def _assign(self) -> None:
+        if not self._started:
+            return
+        fresh = [w for w in self.workers if not w.cameras]
+        if not fresh:
+            return
+        served = {c for w in self._workers.values() for c in w.cameras}
+        orphans = [c for c in range(self.num_cameras) if c not in served]
+        groups = np.array_split(np.asarray(orphans, dtype=int), min(len(fresh), len(orphans))) if orphans else []
+        for w, g in zip(fresh, groups):
+            w.cameras = tuple(int(c) for c in g)
+        for w in fresh[len(groups):]:
+            load = [sum(c in v.cameras for v in self._workers.values()) for c in range(self.num_cameras)]
+            w.cameras = (int(np.argmin(load)),)
+        for w in fresh:
+            self._configure(w)
+            self._send_frame(w)
+
+    def _configure(self, w: WorkerState) -> None:
+        c0 = w.cameras[0]
+        sharing = [v for v in self.workers if c0 in v.cameras]
+        msg = Configure(self.session, w.ident.hex(), self.shape, [c.name for c in self.cameras], w.cameras,
+                        [self.cameras[c] for c in w.cameras], self.image_size, self.chamfer,
+                        (sharing.index(w), len(sharing)), self.settings.heartbeat_s)
+        if self._send(w, msg):
+            self.log(f"worker {w.label()} serves cameras {[self.cameras[c].name for c in w.cameras]}")
+
+    def _send_frame(self, w: WorkerState) -> None:
+        if self._sils is not None and w.cameras and w.ident in self._workers:
+            self._send(w, Frame(self._frame, w.cameras, self._sils[list(w.cameras)]))
+
+    def _ensure_workers(self) -> None:
+        """Wait (bounded) until some worker can serve a camera."""
+        end = time.monotonic() + self.settings.wait_workers_s
+        while not self._workers:
+            left = end - time.monotonic()
+            if left <= 0:
+                raise RuntimeError(f"no render worker connected to {self.connect_address} within "
+                                   f"{self.settings.wait_workers_s:.0f} s")
+            self._pump(min(left, self.settings.heartbeat_s))
+        self._assign()
+
+    def _lose(self, w: WorkerState, reason: str) -> None:
+        if self._workers.pop(w.ident, None) is None:
+            return
+        self._gone[w.ident] = w.name
+        self.log(f"lost worker {w.label()}: {reason}")
+        for req in sorted(w.pending):
+            part = self._pending.pop(req, None)
+            if part is not None:
+                self._replan(part.cameras, part.offset, part.count, part.attempt + 1, w)
+        w.pending.clear()
+
+    # --- I/O ----------------------------------------------------------------------
+
+    def _send(self, w: WorkerState, msg) -> bool:
+        try:
+            self._sock.send_multipart([w.ident, *encode(msg, self.session)], copy=False, flags=zmq.NOBLOCK)
+            return True
+        except zmq.ZMQError as e:
+            # EHOSTUNREACH: its connection is gone; EAGAIN: it stopped reading
+            self._lose(w, f"cannot send {msg.wire_name}: {e.strerror}")
+            return False
+
+    def _reply(self, ident: bytes, msg) -> None:
+        """Answer a peer that may not be a worker (yet); failures do not matter."""
+        try:
+            self._sock.send_multipart([ident, *encode(msg, self.session)], copy=False, flags=zmq.NOBLOCK)
+        except zmq.ZMQError:
+            pass
+
+    def _pump(self, timeout_s: float) -> None:
+        """Wait up to ``timeout_s`` for traffic, handle all of it, then keep the heartbeats going."""
+        events = dict(self._poller.poll(int(max(0.0, timeout_s) * 1000)))
+        if self._monitor in events:
+            from zmq.utils.monitor import recv_monitor_message
+
+            while self._monitor.poll(0):
+                ev = recv_monitor_message(self._monitor)
+                self.log(f"{_MONITOR_EVENTS.get(ev['event'], ev['event'])} on {ev['endpoint'].decode()}")
+        if self._sock in events:
+            while True:
+                try:
+                    frames = self._sock.recv_multipart(copy=False, flags=zmq.NOBLOCK)
+                except zmq.Again:
+                    break
+                self._on_message(frames[0].bytes, frames[1:])
+        self._heartbeat()
+
+    def _heartbeat(self) -> None:
+        now = time.monotonic()
+        s = self.settings
+        for w in self.workers:
+            if w.ping_sent_at is not None and not w.pending and now - w.ping_sent_at > s.heartbeat_timeout_s:
+                self._lose(w, f"no heartbeat reply for {now - w.ping_sent_at:.1f} s")
+                continue
+            if now - w.last_ping >= s.heartbeat_s:
+                # a ping to a busy worker is answered late, but a dead one fails
+                # the send at once (ROUTER_MANDATORY), which is news worth having
+                w.ping_seq += 1
+                w.last_ping = now
+                if self._send(w, Ping(w.ping_seq)) and w.ping_sent_at is None:
+                    w.ping_sent_at = now
+
+    def _on_message(self, ident: bytes, frames: list) -> None:
+        w = self._workers.get(ident)
+        who = w.label() if w else self._gone.get(ident, f"peer {ident.hex()[:12]}")
+        try:
+            session, msg = decode(frames)
+        except VersionMismatch as e:
+            self.log(f"refused {who}: {e}")
+            self._reply(ident, Error("version", str(e)))
+            if w is not None:
+                self._lose(w, "switched protocol version")
+            return
+        except ProtocolError as e:
+            self.log(f"refused a malformed {e.op or 'message'} from {who} ({e.code}): {e}")
+            self._reply(ident, Error(e.code, str(e), e.req))
+            return
+        if isinstance(msg, Register):
+            self._on_register(ident, msg)
+            return
+        if w is None:
+            if isinstance(msg, Result):
+                self.stale_replies += 1
+            self.log(f"{msg.wire_name} from {who} ignored: not a registered worker")
+            self._reply(ident, Error("not_registered", "register first (REGISTER)", getattr(msg, "req", 0)))
+            return
+        w.last_seen = time.monotonic()
+        w.ping_sent_at = None  # any message proves it is alive
+        # before its CONFIGURE a worker has no session to quote
+        if session != self.session and not (session == "" and isinstance(msg, (Pong, Error, Bye))):
+            self.log(f"{msg.wire_name} from {who} refused: session {session!r} is not {self.session!r}")
+            self._reply(ident, Error("session", f"session {session!r} is not {self.session!r}"))
+            return
+        if isinstance(msg, Result):
+            self._on_result(w, msg)
+        elif isinstance(msg, Pong):
+            pass
+        elif isinstance(msg, Error):
+            self.log(f"worker {who} reported ({msg.code}): {msg.reason}")
+            part = self._pending.pop(msg.req, None)
+            if part is not None and part.worker == ident:
+                w.pending.discard(part.req)
+                # it cannot do this piece; someone else of the camera may
+                self._replan(part.cameras, part.offset, part.count, part.attempt + 1, w)
+        elif isinstance(msg, Bye):
+            self._lose(w, f"it left ({msg.reason or 'no reason'})")
+        else:
+            self.log(f"{msg.wire_name} from {who} refused: not a worker's message")
+            self._reply(ident, Error("unexpected", f"a coordinator does not accept {msg.wire_name}"))
+
+    def _on_register(self, ident: bytes, reg: Register) -> None:
+        instance = str(reg.capabilities.get("instance", ""))
+        old = self._workers.get(ident)
+        if old is not None and old.instance == instance:
+            # a repeated REGISTER (it had not heard back yet): repeat the answer
+            if old.cameras:
+                self._configure(old)
+                self._send_frame(old)
+            return
+        if old is not None:
+            self._lose(old, "it registered again (restarted)")
+        self._order += 1
+        w = WorkerState(ident, reg.name, reg.device, instance, self._order, last_seen=time.monotonic())
+        self._workers[ident] = w
+        host = reg.capabilities.get("host", "?")
+        self.log(f"worker {w.label()} registered from host {host} (protocol {reg.protocol})")
+        self._assign()
+
+    def _on_result(self, w: WorkerState, msg: Result) -> None:
+        part = self._pending.get(msg.req)
+        expected = None if part is None else (part.worker, part.attempt, part.cameras, part.offset, part.count)
+        got = (w.ident, msg.attempt, msg.camera_indices, msg.offset, msg.distances.shape[1])
+        if part is None or msg.frame != self._frame or expected != got:
+            self.stale_replies += 1
+            self.log(f"dropped a stale RESULT {msg.req} (frame {msg.frame}) from {w.label()}")
+            return
+        del self._pending[msg.req]
+        w.pending.discard(msg.req)
+        w.served += 1
+        self._out[list(part.cameras), part.offset:part.offset + part.count] = msg.distances

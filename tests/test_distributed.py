@@ -1,0 +1,431 @@
+"""Distributed tracking over real ZeroMQ sockets on 127.0.0.1 with real worker processes (Warp CPU)."""
+from __future__ import annotations
+
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import msgpack
+import numpy as np
+import pytest
+import zmq
+from click.testing import CliRunner
+
+from common.camera import load_calibration
+from common.hand import HandShape
+from common.protocol import (
+    MAX_HEADER_BYTES,
+    PROTOCOL_VERSION,
+    Bye,
+    Configure,
+    Error,
+    Eval,
+    Frame,
+    Ping,
+    Pong,
+    Register,
+    Result,
+    decode,
+    encode,
+)
+from common.render import ChamferSettings
+from common.sequence import Sequence
+from common.tracks import load_tracks
+from coordinator.cli import main as cli
+from coordinator.evaluators import LocalEvaluator
+from coordinator.launch import LocalWorkers, run_distributed, worker_command
+from coordinator.remote import RemoteEvaluator, RemoteSettings
+from coordinator.synth import SynthSettings, synthesize
+from coordinator.track import TrackSettings, run_track
+
+pytestmark = pytest.mark.timeout(150)
+TRACK = dict(model="constrained", particles=24, repeat=2, init="truth", seed=3)
+FAST = RemoteSettings(heartbeat_s=0.2, heartbeat_timeout_s=5.0, deadline_s=20.0, wait_workers_s=60.0)
+
+
+class Log(list):
+    def __call__(self, line: str) -> None:
+        self.append(line)
+
+    def has(self, *parts: str) -> bool:
+        return any(all(p in line for p in parts) for line in self)
+
+
+@pytest.fixture(scope="module")
+def seq(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("dist") / "seq"
+    synthesize(out, SynthSettings(transitions=6, frames_per_transition=6, num_cameras=2, image_size=48, seed=11),
+               progress=False)
+    return out
+
+
+@pytest.fixture(scope="module")
+def local(seq, tmp_path_factory):
+    """In-process tracking: what every distributed run must reproduce."""
+    out = tmp_path_factory.mktemp("local") / "tracks.npz"
+    sq = Sequence.open(seq)
+    ev = LocalEvaluator(HandShape.load(seq / "hand.toml"), load_calibration(sq.calibration_path), threads=1)
+    run_track(seq, out, TrackSettings(max_frames=4, **TRACK), evaluator=ev, progress=False, log=lambda m: None)
+    return load_tracks(out)
+
+
+def _same_tracks(a, b) -> None:
+    np.testing.assert_array_equal(a.frames, b.frames)
+    np.testing.assert_allclose(a.poses, b.poses, rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(a.chamfer, b.chamfer, rtol=1e-6)
+    np.testing.assert_array_equal(a.cameras_used, b.cameras_used)
+    assert a.complete and b.complete
+
+
+def _wait(proc: subprocess.Popen, timeout: float) -> int:
+    try:
+        return proc.wait(timeout)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait()
+        raise
+
+
+def test_cluster_halves_one_camera_per_worker(seq, local, tmp_path):
+    addr, out = tmp_path / "addr.txt", tmp_path / "tracks.npz"
+    coord = subprocess.Popen(
+        [sys.executable, "-m", "coordinator.cli", "coordinator", str(seq), "--listen", "tcp://127.0.0.1:0",
+         "--expect-workers", "2", "--out", str(out), "--address-file", str(addr), "--max-frames", "4",
+         "--heartbeat", "0.2", *sum(([f"--{k.replace('_', '-')}", str(v)] for k, v in TRACK.items()), [])],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    workers = []
+    try:
+        end = time.monotonic() + 60
+        while not addr.exists():
+            assert coord.poll() is None, coord.stderr.read()
+            assert time.monotonic() < end, "the coordinator never wrote its address"
+            time.sleep(0.05)
+        address = addr.read_text().strip()
+        assert address.startswith("tcp://127.0.0.1:")
+        workers = [subprocess.Popen(worker_command(address, "cpu", f"node-{i}"), stderr=subprocess.PIPE,
+                                    text=True) for i in range(2)]
+        stdout, stderr = coord.communicate(timeout=120)
+        assert coord.returncode == 0, stderr
+        assert [_wait(w, 30) for w in workers] == [0, 0]
+    finally:
+        for p in [coord, *workers]:
+            if p.poll() is None:
+                p.kill()
+                p.wait()
+    assert "comparisons/s" in stdout
+    assert "serves cameras ['cam_0']" in stderr and "serves cameras ['cam_1']" in stderr
+    _same_tracks(local, load_tracks(out))
+
+
+def test_two_cameras_per_worker(seq, local, tmp_path):
+    log = Log()
+    out = tmp_path / "tracks.npz"
+    run_distributed(seq, out, TrackSettings(max_frames=4, **TRACK), workers=1, remote=FAST, progress=False,
+                    log=log)
+    assert log.has("serves cameras ['cam_0', 'cam_1']")
+    assert log.has("comparisons/s over 1 workers")
+    _same_tracks(local, load_tracks(out))
+
+
+def test_two_workers_per_camera_through_track_cli(seq, local, tmp_path):
+    out = tmp_path / "tracks.npz"
+    args = ["track", str(seq), "--out", str(out), "--max-frames", "4", "--workers", "4", "--heartbeat", "0.2",
+            *sum(([f"--{k.replace('_', '-')}", str(v)] for k, v in TRACK.items()), [])]
+    r = CliRunner().invoke(cli, args)
+    assert r.exit_code == 0, r.output
+    assert "comparisons/s" in r.output
+    assert r.output.count("serves cameras ['cam_0']") == 2 and r.output.count("serves cameras ['cam_1']") == 2
+    _same_tracks(local, load_tracks(out))
+
+
+class HookedEvaluator(RemoteEvaluator):
+    """A real RemoteEvaluator that runs ``hook`` just before a chosen frame starts."""
+
+    hook_frame: int = -1
+    hook = None
+
+    def set_frame(self, frame, silhouettes):
+        if frame == self.hook_frame and self.hook is not None:
+            self.hook()
+            self.hook = None
+        super().set_frame(frame, silhouettes)
+
+
+def _hooked_run(seq, out, n_workers, frames, hook_frame, make_hook, settings=FAST, finish=None):
+    sq = Sequence.open(seq)
+    cams = load_calibration(sq.calibration_path)
+    log = Log()
+    with HookedEvaluator("tcp://127.0.0.1:*", HandShape.load(seq / "hand.toml"), cams, ChamferSettings(),
+                         settings, log=log) as ev:
+        with LocalWorkers(n_workers, ev.endpoint, "cpu", log=log, grace_s=3) as lw:
+            try:
+                ev.wait_for_workers(n_workers)
+                ev.hook_frame = hook_frame
+                ev.hook = lambda: make_hook(ev, lw)
+                run_track(seq, out, TrackSettings(max_frames=frames, **TRACK), evaluator=ev, progress=False,
+                          log=log)
+            finally:
+                if finish is not None:
+                    finish()
+                ev.say_goodbye()
+    return log, load_tracks(out)
+
+
+def _proc_of(ev, lw, camera):
+    w = next(w for w in ev.workers if camera in w.cameras)
+    return lw.procs[int(w.name.rsplit("-", 1)[1])]
+
+
+def test_killed_worker_camera_is_recorded_missing(seq, tmp_path):
+    def kill(ev, lw):
+        p = _proc_of(ev, lw, 1)
+        p.kill()
+        p.wait()
+
+    log, tracks = _hooked_run(seq, tmp_path / "tracks.npz", 2, 6, 2, kill)
+    assert tracks.complete
+    np.testing.assert_array_equal(tracks.frames, np.arange(6))
+    assert tracks.cameras_used[:2].all()
+    assert tracks.cameras_used[2:, 0].all() and not tracks.cameras_used[2:, 1].any()
+    assert np.all(np.isfinite(tracks.poses)) and np.all(np.isfinite(tracks.chamfer))
+    assert log.has("lost worker local-")
+    assert log.has("frame 2: completing without cameras ['cam_1']")
+
+
+def test_hung_worker_misses_the_deadline_and_its_work_is_resent(seq, local, tmp_path):
+    stopped = []
+
+    def hang(ev, lw):
+        p = _proc_of(ev, lw, 0)
+        os.kill(p.pid, signal.SIGSTOP)
+        stopped.append(p)
+
+    def finish():
+        for p in stopped:
+            p.kill()
+            p.wait()
+
+    settings = RemoteSettings(heartbeat_s=0.2, heartbeat_timeout_s=1.5, deadline_s=1.5, wait_workers_s=60.0)
+    log, tracks = _hooked_run(seq, tmp_path / "tracks.npz", 4, 4, 1, hang, settings, finish)
+    assert len(stopped) == 1
+    assert log.has("lost worker", "missed the 1.5 s deadline") or log.has("lost worker", "no heartbeat reply")
+    assert log.has("re-sending poses", "cam_0", "attempt 2")
+    # the other worker of camera 0 took the work over: nothing changes
+    _same_tracks(local, tracks)
+
+
+def _dealer(ctx, endpoint: str) -> zmq.Socket:
+    s = ctx.socket(zmq.DEALER)
+    s.setsockopt(zmq.LINGER, 0)
+    s.connect(endpoint)
+    return s
+
+
+def _recv(sock: zmq.Socket, timeout_ms: int = 5000):
+    assert sock.poll(timeout_ms), "no answer"
+    return decode(sock.recv_multipart(copy=False))[1]
+
+
+def _pump_until(ev: RemoteEvaluator, cond, timeout: float = 10.0) -> None:
+    end = time.monotonic() + timeout
+    while not cond():
+        assert time.monotonic() < end, "timed out"
+        ev._pump(0.05)
+
+
+def test_bad_peers_are_refused_and_the_coordinator_keeps_serving(seq):
+    sq = Sequence.open(seq)
+    cams = load_calibration(sq.calibration_path)
+    shape = HandShape.load(seq / "hand.toml")
+    sils = sq.read_silhouettes(5)
+    poses = (sq.truth().poses[5] + np.random.default_rng(0).normal(0, 3, (10, 27))).astype(np.float32)
+    ref = LocalEvaluator(shape, cams, threads=1)
+    ref.set_frame(5, sils)
+    expected = ref.evaluate(poses)
+    log = Log()
+    ctx = zmq.Context()
+    with RemoteEvaluator("tcp://127.0.0.1:*", shape, cams, settings=FAST, log=log) as ev:
+        peer = _dealer(ctx, ev.endpoint)
+        try:
+            if True:
+                # another protocol version
+                peer.send_multipart(encode(Register("impostor", "cpu", {}, PROTOCOL_VERSION + 1),
+                                           version=PROTOCOL_VERSION + 1))
+                _pump_until(ev, lambda: peer.poll(0))
+                err = _recv(peer)
+                assert isinstance(err, Error) and err.code == "version"
+                assert f"version {PROTOCOL_VERSION + 1}" in err.reason and f"version {PROTOCOL_VERSION}" in err.reason
+                # garbage, a header over the limit, a truncated multipart message
+                for frames, code in [([b"\xc1garbage"], "garbage"),
+                                     ([b"\x00" * (MAX_HEADER_BYTES + 1)], "oversize"),
+                                     (encode(Eval(1, 5, (0,), 0, poses), ev.session)[:1], "truncated")]:
+                    peer.send_multipart(frames)
+                    _pump_until(ev, lambda: peer.poll(0))
+                    err = _recv(peer)
+                    assert isinstance(err, Error) and err.code == code, err
+                # a well-formed RESULT from a peer that never registered
+                peer.send_multipart(encode(Result(1, 5, (0,), 0, expected[:1]), ev.session))
+                _pump_until(ev, lambda: peer.poll(0))
+                assert _recv(peer).code == "not_registered"
+                # a frame over MAXMSGSIZE: libzmq drops that connection
+                big = ctx.socket(zmq.DEALER)
+                big.setsockopt(zmq.LINGER, 0)
+                big.connect(ev.endpoint)
+                big.send_multipart([b"x", b"\x00" * (ev.max_frame_bytes + 1)])
+                _pump_until(ev, lambda: log.has("a connection closed"))
+                big.close(0)
+            # a real worker that speaks another version, then one that speaks ours
+            old = subprocess.Popen(worker_command(ev.endpoint, "cpu", "old-worker") + ["--protocol-version", "99"],
+                                   stderr=subprocess.PIPE, text=True)
+            with LocalWorkers(1, ev.endpoint, "cpu", log=log, grace_s=3):
+                try:
+                    ev.wait_for_workers(1)
+                    _pump_until(ev, lambda: old.poll() is not None, 60)
+                    ev.set_frame(5, sils)
+                    got = ev.evaluate(poses)
+                finally:
+                    ev.say_goodbye()
+        finally:
+            peer.close(0)
+            ctx.term()
+    assert old.returncode == 2
+    assert "coordinator refused this worker: peer speaks protocol version 99, this side speaks version 1" \
+        in old.stderr.read()
+    np.testing.assert_array_equal(got, expected)
+    assert log.has("refused", "protocol version 99", "version 1")
+    assert log.has("refused", f"protocol version {PROTOCOL_VERSION + 1}")
+    for code in ("garbage", "oversize", "truncated"):
+        assert log.has("refused a malformed", f"({code})"), code
+    assert [w.name for w in ev.workers] == [] and ev.comparisons == 2 * 10
+
+
+def test_worker_answers_malformed_messages_and_keeps_working(seq):
+    sq = Sequence.open(seq)
+    cams = load_calibration(sq.calibration_path)
+    shape = HandShape.load(seq / "hand.toml")
+    sils = sq.read_silhouettes(3)
+    poses = (sq.truth().poses[3] + np.random.default_rng(1).normal(0, 3, (6, 27))).astype(np.float32)
+    ref = LocalEvaluator(shape, cams, threads=1)
+    ref.set_frame(3, sils)
+    expected = ref.evaluate(poses)
+    ctx = zmq.Context()
+    router = ctx.socket(zmq.ROUTER)
+    router.setsockopt(zmq.LINGER, 0)
+    port = router.bind_to_random_port("tcp://127.0.0.1")
+    proc = subprocess.Popen(worker_command(f"tcp://127.0.0.1:{port}", "cpu", "w0", timeout_s=30),
+                            stderr=subprocess.PIPE, text=True)
+    session = "feedfacecafebeef"
+
+    def send(*frames):
+        router.send_multipart([ident, *frames], copy=False)
+
+    def recv(timeout_ms=30000):
+        while True:
+            assert router.poll(timeout_ms), "the worker did not answer"
+            msg = decode(router.recv_multipart(copy=False)[1:])[1]
+            if not isinstance(msg, Register):  # it repeats REGISTER until CONFIGURE comes
+                return msg
+
+    try:
+        assert router.poll(60000)
+        ident, *frames = router.recv_multipart(copy=False)
+        ident = ident.bytes
+        reg = decode(frames)[1]
+        assert isinstance(reg, Register) and reg.name == "w0" and reg.protocol == PROTOCOL_VERSION
+        send(b"\x93\x01\x02")  # a msgpack array, not a header map
+        assert recv().code == "garbage"
+        send(*encode(Eval(7, 3, (0,), 0, poses), session))
+        err = recv()
+        assert err.code == "state" and err.req == 7 and "CONFIGURE" in err.reason
+        send(*encode(Configure(session, "w0", shape, [c.name for c in cams], (0, 1), cams, cams[0].size,
+                               ChamferSettings()), session))
+        send(*encode(Frame(3, (0, 1), sils), session))
+        h = msgpack.unpackb(encode(Eval(8, 3, (0, 1), 0, poses), session)[0])
+        h["payloads"] = [["float32", [6, 27]]]
+        send(msgpack.packb(h), poses.tobytes()[:-4])  # four bytes short
+        err = recv()
+        assert err.code == "length" and err.req == 8
+        send(*encode(Eval(9, 3, (0, 1), 0, poses), session))
+        res = recv()
+        assert isinstance(res, Result) and res.req == 9
+        np.testing.assert_array_equal(res.distances, expected)
+        send(*encode(Eval(10, 4, (1,), 0, poses), session))
+        assert recv().code == "state"  # frame 4 never arrived
+        send(*encode(Ping(5), session))
+        pong = recv()
+        assert isinstance(pong, Pong) and pong.seq == 5
+        send(*encode(Bye("test over"), session))
+        assert _wait(proc, 30) == 0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        router.close(0)
+        ctx.term()
+    err_text = proc.stderr.read()
+    assert "malformed message refused (garbage)" in err_text
+    assert "malformed message refused (length)" in err_text
+    assert "EVAL refused: not configured yet" in err_text
+
+
+def test_curve_admits_only_holders_of_the_session_keys(seq, tmp_path):
+    runner = CliRunner()
+    keys, other = tmp_path / "keys", tmp_path / "other"
+    for d in (keys, other):
+        r = runner.invoke(cli, ["keys", str(d)])
+        assert r.exit_code == 0, r.output
+    assert (keys / "server.key").exists() and (keys / "clients" / "worker.key").exists()
+    # the intruder knows the server's public key, but its own key was never allowed
+    shutil.copy(keys / "server.key", other / "server.key")
+    sq = Sequence.open(seq)
+    cams = load_calibration(sq.calibration_path)
+    shape = HandShape.load(seq / "hand.toml")
+    log = Log()
+    with RemoteEvaluator("tcp://127.0.0.1:*", shape, cams, settings=FAST, auth_dir=keys, log=log) as ev:
+        intruder = subprocess.Popen(worker_command(ev.endpoint, "cpu", "intruder", str(other)),
+                                    stderr=subprocess.PIPE, text=True)
+        with LocalWorkers(1, ev.endpoint, "cpu", auth_dir=str(keys), log=log, grace_s=3):
+            try:
+                ev.wait_for_workers(1)
+                _pump_until(ev, lambda: intruder.poll() is not None, 60)
+                ev.set_frame(0, sq.read_silhouettes(0))
+                d = ev.evaluate(sq.truth().poses[:3].astype(np.float32))
+            finally:
+                ev.say_goodbye()
+    assert intruder.returncode == 3
+    assert "coordinator refused our CURVE key" in intruder.stderr.read()
+    assert log.has("CURVE: refused a client", "DENIED")
+    assert log.has("CURVE authentication failed")
+    assert [w for w in ev.workers] == [] and np.all(np.isfinite(d)) and d.shape == (2, 3)
+
+
+def test_ctrl_c_takes_the_local_workers_down(seq, tmp_path):
+    cmd = [sys.executable, "-m", "coordinator.cli", "track", str(seq), "--out", str(tmp_path / "t.npz"),
+           "--workers", "2", "--model", "constrained", "--particles", "2048", "--repeat", "5", "--init", "truth"]
+    proc = subprocess.Popen(cmd, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    try:
+        seen = []
+        for line in proc.stderr:
+            seen.append(line)
+            if sum("serves cameras" in s for s in seen) == 2:
+                break
+        assert sum("serves cameras" in s for s in seen) == 2, "".join(seen)
+        time.sleep(0.5)
+        os.killpg(proc.pid, signal.SIGINT)  # what a terminal's Ctrl-C does
+        assert _wait(proc, 30) != 0
+        end = time.monotonic() + 15
+        while True:
+            try:
+                os.killpg(proc.pid, 0)
+            except ProcessLookupError:
+                break  # nothing of the session is left
+            assert time.monotonic() < end, "worker processes outlived the coordinator"
+            time.sleep(0.1)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()

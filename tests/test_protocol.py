@@ -1,0 +1,234 @@
+"""The wire protocol: every message round-trips, every malformed message is refused clearly."""
+from __future__ import annotations
+
+import msgpack
+import numpy as np
+import pytest
+import zmq
+
+from common.camera import Camera
+from common.hand import HandShape
+from common.protocol import (
+    MAX_HEADER_BYTES,
+    PROTOCOL_VERSION,
+    Bye,
+    Configure,
+    Error,
+    Eval,
+    Frame,
+    Ping,
+    Pong,
+    ProtocolError,
+    Register,
+    Result,
+    VersionMismatch,
+    decode,
+    encode,
+)
+from common.render import ChamferSettings
+
+pytestmark = pytest.mark.timeout(60)
+SESSION = "0123456789abcdef"
+
+
+def _configure() -> Configure:
+    cams = [Camera.look_at(f"cam_{i}", (48, 40), 50.0, [60.0 * i, 0, -80], [0, 0, 0]) for i in range(3)]
+    return Configure(SESSION, "w1", HandShape.default(), [c.name for c in cams], (0, 2), [cams[0], cams[2]],
+                     (48, 40), ChamferSettings(metric="half_camera", w1=2.0), (1, 2), 0.5)
+
+
+def _messages() -> list:
+    rng = np.random.default_rng(0)
+    return [
+        Register("w1", "cuda:1", {"warp": "1.19.0", "pid": 7, "gpu": True}),
+        _configure(),
+        Frame(12, (0, 2), rng.random((2, 40, 48)) > 0.5),
+        Eval(41, 12, (0, 2), 16, rng.normal(size=(8, 27)).astype(np.float32), attempt=1),
+        Result(41, 12, (0, 2), 16, rng.random((2, 8)).astype(np.float32), attempt=1, seconds=0.25),
+        Ping(3), Pong(3), Error("state", "EVAL before CONFIGURE", 41), Bye("done"),
+    ]
+
+
+def _wire(frames: list) -> list[bytes]:
+    """What a peer receives: plain bytes per frame."""
+    return [bytes(memoryview(f).cast("B")) if not isinstance(f, bytes) else f for f in frames]
+
+
+def _same(a, b) -> None:
+    assert type(a) is type(b)
+    for name in a.__slots__:
+        x, y = getattr(a, name), getattr(b, name)
+        if isinstance(x, np.ndarray):
+            assert x.dtype == y.dtype or (x.dtype == bool and y.dtype == bool)
+            np.testing.assert_array_equal(x, y)
+        elif isinstance(x, HandShape):
+            assert x.to_dict() == y.to_dict()
+        elif isinstance(x, list) and x and isinstance(x[0], Camera):
+            assert [c.to_dict() for c in x] == [c.to_dict() for c in y]
+        else:
+            assert x == y, name
+
+
+@pytest.mark.parametrize("msg", _messages(), ids=lambda m: m.wire_name)
+def test_round_trip(msg):
+    session, back = decode(_wire(encode(msg, SESSION)))
+    assert session == SESSION
+    _same(msg, back)
+    assert type(msg).from_dict is not None and msg.to_dict() == back.to_dict()
+
+
+def test_round_trip_over_a_real_socket_pair_zero_copy():
+    ctx = zmq.Context()
+    a, b = ctx.socket(zmq.PAIR), ctx.socket(zmq.PAIR)
+    try:
+        port = a.bind_to_random_port("tcp://127.0.0.1")
+        b.connect(f"tcp://127.0.0.1:{port}")
+        msg = Eval(9, 3, (1,), 0, np.arange(100 * 27, dtype=np.float32).reshape(100, 27))
+        a.send_multipart(encode(msg, SESSION), copy=False)
+        assert b.poll(5000)
+        _, back = decode(b.recv_multipart(copy=False))
+        _same(msg, back)
+    finally:
+        a.close(0)
+        b.close(0)
+        ctx.term()
+
+
+def _header(frames) -> dict:
+    return msgpack.unpackb(frames[0], raw=False)
+
+
+def _with_header(frames, **changes) -> list:
+    h = _header(frames)
+    h.update(changes)
+    return [msgpack.packb(h), *frames[1:]]
+
+
+def _eval_frames() -> list[bytes]:
+    return _wire(encode(Eval(5, 2, (0,), 0, np.zeros((4, 27), np.float32)), SESSION))
+
+
+def test_other_protocol_version_is_refused_naming_both():
+    frames = _wire(encode(Register("w", "cpu", {}, protocol=PROTOCOL_VERSION + 1), version=PROTOCOL_VERSION + 1))
+    with pytest.raises(VersionMismatch) as e:
+        decode(frames)
+    text = str(e.value)
+    assert f"version {PROTOCOL_VERSION + 1}" in text and f"version {PROTOCOL_VERSION}" in text
+    assert e.value.code == "version" and e.value.op == "REGISTER"
+
+
+def test_register_body_version_must_match_header():
+    h = _header(_wire(encode(Register("w", "cpu", {}))))
+    h["body"]["protocol"] = 99
+    with pytest.raises(ProtocolError, match="protocol"):
+        decode([msgpack.packb(h)])
+
+
+@pytest.mark.parametrize("frames, match", [
+    ([b"\xc1\xff\x00garbage"], "not a valid msgpack"),
+    ([msgpack.packb([1, 2, 3])], "expected a map"),
+    ([], "empty message"),
+    ([b"\x81\xa2op"], "not a valid msgpack"),  # a truncated map
+])
+def test_garbage_is_refused(frames, match):
+    with pytest.raises(ProtocolError, match=match):
+        decode(frames)
+
+
+def test_oversize_header_is_refused():
+    big = msgpack.packb({"op": "PING", "pad": "x" * 10}) + b"\x00" * MAX_HEADER_BYTES
+    with pytest.raises(ProtocolError, match="exceeds the limit") as e:
+        decode([big])
+    assert e.value.code == "oversize"
+
+
+def test_msgpack_limits_bound_lengths():
+    # a long string inside an otherwise small header
+    frames = _eval_frames()
+    h = _header(frames)
+    h["session"] = "s" * 5000
+    with pytest.raises(ProtocolError, match="msgpack"):
+        decode([msgpack.packb(h), frames[1]])
+    # binary data has no place in a header
+    h = _header(frames)
+    h["body"]["offset"] = b"\x00" * 4
+    with pytest.raises(ProtocolError, match="msgpack"):
+        decode([msgpack.packb(h, use_bin_type=True), frames[1]])
+
+
+def test_bad_dtype_is_refused():
+    frames = _eval_frames()
+    with pytest.raises(ProtocolError, match="not allowed") as e:
+        decode(_with_header(frames, payloads=[["object", [4, 27]]]))
+    assert e.value.code == "dtype"
+    # an allowed dtype, but not the one EVAL takes
+    u8 = np.zeros((4, 27), np.uint8).tobytes()
+    with pytest.raises(ProtocolError, match="expected dtype float32"):
+        decode([_with_header(frames, payloads=[["uint8", [4, 27]]])[0], u8])
+
+
+def test_shape_and_length_mismatch_is_refused():
+    frames = _eval_frames()
+    with pytest.raises(ProtocolError, match="needs 432 bytes, the frame has 400") as e:
+        decode([frames[0], frames[1][:400]])
+    assert e.value.code == "length"
+    with pytest.raises(ProtocolError, match=r"expected shape \(4, 27\), got \(4, 26\)"):
+        decode([_with_header(frames, payloads=[["float32", [4, 26]]])[0], frames[1][: 4 * 26 * 4]])
+    res = _wire(encode(Result(5, 2, (0, 1), 0, np.zeros((2, 3), np.float32)), SESSION))
+    with pytest.raises(ProtocolError, match=r"expected shape \(2, 6\), got \(1, 6\)"):
+        decode([_with_header(res, payloads=[["float32", [1, 6]]])[0], res[1]])
+
+
+def test_nonfinite_payload_is_refused():
+    poses = np.zeros((2, 27), np.float32)
+    poses[1, 3] = np.nan
+    with pytest.raises(ProtocolError, match="NaN") as e:
+        decode(_wire(encode(Eval(1, 0, (0,), 0, poses), SESSION)))
+    assert e.value.code == "nonfinite" and e.value.req == 1
+
+
+def test_truncated_multipart_is_refused():
+    frames = _wire(encode(Frame(3, (0,), np.ones((1, 8, 8), bool)), SESSION))
+    with pytest.raises(ProtocolError, match="announces 1 payload frame") as e:
+        decode(frames[:1])
+    assert e.value.code == "truncated"
+    with pytest.raises(ProtocolError, match="announces 1 payload frame"):
+        decode(frames + [b"extra"])
+
+
+@pytest.mark.parametrize("change, match", [
+    ({"op": "LAUNCH_MISSILES"}, "unknown op"),
+    ({"req": -4}, "req"),
+    ({"attempt": "two"}, "attempt"),
+    ({"extra": 1}, "expected keys"),
+])
+def test_bad_header_fields_are_refused(change, match):
+    with pytest.raises(ProtocolError, match=match):
+        decode(_with_header(_eval_frames(), **change))
+
+
+def test_bad_bodies_are_refused():
+    frames = _eval_frames()
+    h = _header(frames)
+    h["body"]["camera_indices"] = [2, 1]
+    with pytest.raises(ProtocolError, match="increasing order"):
+        decode([msgpack.packb(h), frames[1]])
+    cfg = _header(_wire(encode(_configure(), SESSION)))
+    cfg["body"]["cameras"][0]["matrix"] = [[1, 0], [0, 1]]
+    with pytest.raises(ProtocolError, match="matrix"):
+        decode([msgpack.packb(cfg)])
+    cfg = _header(_wire(encode(_configure(), SESSION)))
+    cfg["body"]["chamfer"]["metric"] = "psnr"
+    with pytest.raises(ProtocolError, match="metric"):
+        decode([msgpack.packb(cfg)])
+    cfg = _header(_wire(encode(_configure(), SESSION)))
+    cfg["session"] = "another"
+    with pytest.raises(ProtocolError, match="session"):
+        decode([msgpack.packb(cfg)])
+
+
+def test_bool_silhouettes_are_normalised():
+    frames = _wire(encode(Frame(3, (0,), np.zeros((1, 2, 2), bool)), SESSION))
+    _, msg = decode([frames[0], bytes([0, 7, 255, 1])])
+    assert msg.silhouettes.dtype == bool
+    np.testing.assert_array_equal(msg.silhouettes.view(np.uint8).ravel(), [0, 1, 1, 1])

@@ -17,7 +17,6 @@ import shutil
 from dataclasses import dataclass
 from pathlib import Path
 
-import click
 import numpy as np
 
 from common.camera import Camera, save_calibration
@@ -27,6 +26,8 @@ from common.pose import HARD_LOWER, HARD_UPPER, NUM_DOF
 from common.primitives import project_skeleton
 from common.render import render_sdf
 from common.rig import default_rig
+
+from .progress import progress as progress_of
 
 VARIANTS = ("rps", "easy", "pen")
 VISIBLE_WEIGHT = 1.0
@@ -308,10 +309,8 @@ def synthesize(out: str | Path, s: SynthSettings, shape: HandShape | None = None
         shutil.rmtree(tmp)
     writer = SequenceWriter(tmp, info)
     kp2d: dict[int, dict[str, np.ndarray]] = {}
-    bar = click.progressbar(range(T), label=f"synth {s.variant}", file=None) if progress else None
-    it = bar.__enter__() if bar else range(T)
     try:
-        for f in it:
+        for f in progress_of(range(T), T, f"synth {s.variant}", enabled=progress):
             for c, cam in enumerate(cams):
                 m = rasterize(prims.caps[f, c], prims.polys[f, c], prims.poly_r[f, c], size)
                 if pen is not None:
@@ -325,9 +324,6 @@ def synthesize(out: str | Path, s: SynthSettings, shape: HandShape | None = None
                                                                    shape.radii.reshape(15), cam, rng,
                                                                    s.keypoint_noise)
                                         for cam in cams}
-        if bar:
-            bar.__exit__(None, None, None)
-            bar = None
         writer.write_labels(labels)
         writer.write_keypoints2d(Keypoints2D(kp2d))
         writer.write_truth(Truth(frames=frames, poses=poses, keypoints3d=skel.keypoints))

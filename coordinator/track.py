@@ -22,6 +22,7 @@ from common.tracks import TracksWriter
 
 from .dynamics import make_dynamics
 from .filter import Evaluator, FilterSettings, ParticleFilter
+from .progress import progress as progress_of
 
 MODELS = ("simple", "constrained", "motion")
 WORKING_VOLUME_HALF = 40.0  # world units around the initial position
@@ -133,8 +134,6 @@ def run_track(seq_dir: str | Path, out: str | Path, settings: TrackSettings,
               evaluator: Evaluator | None = None, progress: bool = True,
               log: Callable[[str], None] = print) -> TrackSummary:
     """Track ``seq_dir`` with ``settings`` into ``out`` (tracks.npz)."""
-    import click
-
     seq_dir = Path(seq_dir)
     seq = Sequence.open(seq_dir)
     cams_all = load_calibration(seq.calibration_path)
@@ -168,21 +167,15 @@ def run_track(seq_dir: str | Path, out: str | Path, settings: TrackSettings,
     comparisons = 0
     t0 = time.perf_counter()
     with TracksWriter(out, settings.to_dict(), settings.seed, [c.name for c in cameras]) as writer:
-        bar = click.progressbar(frames, label="tracking", show_pos=True, file=None) if progress else None
-        it = bar.__enter__() if bar is not None else frames
-        try:
-            for f in it:
-                sils = seq.read_silhouettes(int(f), [c.name for c in cameras])
-                res = pf.step(int(f), sils)
-                comparisons += res.comparisons
-                # the chamfer of the estimate itself, for the diagnostics
-                d_est = np.asarray(evaluator.evaluate(res.estimate[None].astype(np.float32)))[:, 0]
-                used = np.zeros(len(cameras), dtype=bool)
-                used[list(res.cameras_used)] = True
-                kp = forward_kinematics(res.estimate, shape).keypoints[0]
-                writer.append(int(f), res.estimate, kp, float(np.sum(d_est[used])), float(res.ess), used)
-        finally:
-            if bar is not None:
-                bar.__exit__(None, None, None)
+        for f in progress_of(frames, len(frames), "tracking", enabled=progress):
+            sils = seq.read_silhouettes(int(f), [c.name for c in cameras])
+            res = pf.step(int(f), sils)
+            comparisons += res.comparisons
+            # the chamfer of the estimate itself, for the diagnostics
+            d_est = np.asarray(evaluator.evaluate(res.estimate[None].astype(np.float32)))[:, 0]
+            used = np.zeros(len(cameras), dtype=bool)
+            used[list(res.cameras_used)] = True
+            kp = forward_kinematics(res.estimate, shape).keypoints[0]
+            writer.append(int(f), res.estimate, kp, float(np.nansum(d_est[used])), float(res.ess), used)
     seconds = time.perf_counter() - t0
     return TrackSummary(len(frames), seconds, comparisons, str(out))

@@ -155,7 +155,8 @@ def _track_options(fn):
         click.option("--model", type=click.Choice(["simple", "constrained", "motion"]), default="motion",
                      show_default=True, help="System model (seed 4.3)."),
         click.option("--motion-model", type=click.Path(exists=True, dir_okay=False), default=None,
-                     help="Motion model file from `phalanx train motion` (for --model motion)."),
+                     help="Motion model file from `phalanx train motion`: the motion model itself, and for "
+                          "simple/constrained the training poses' variance (Sigma_global, eq. 4.3)."),
         click.option("--particles", type=click.IntRange(1), default=256, show_default=True),
         click.option("--repeat", type=click.IntRange(1), default=5, show_default=True),
         click.option("--sigma", type=click.FloatRange(0, min_open=True), default=None,
@@ -326,8 +327,10 @@ def keys(key_dir, client):
 @click.option("--threshold", type=click.FloatRange(0, min_open=True), default=2.5, show_default=True,
               help="Keypoint threshold, world units (5.1).")
 @click.option("--json", "json_out", type=click.Path(dir_okay=False), default=None, help="Also write the report as JSON.")
+@click.option("--plot", type=click.Path(dir_okay=False), default=None,
+              help="Also draw the per-frame keypoint error against the threshold (PNG).")
 @_friendly
-def evaluate(tracks, seq, classifier, threshold, json_out):
+def evaluate(tracks, seq, classifier, threshold, json_out, plot):
     """Score TRACKS against the labels and ground truth of SEQ (4.1, 5.1)."""
     from .report import evaluate_files, format_report
 
@@ -337,6 +340,10 @@ def evaluate(tracks, seq, classifier, threshold, json_out):
         from common.atomic import atomic_write_bytes
 
         atomic_write_bytes(Path(json_out), json.dumps(report, indent=1).encode())
+    if plot:
+        from .report import plot_report
+
+        plot_report(report, plot)
 
 
 # --- demo -------------------------------------------------------------------------

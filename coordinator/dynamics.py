@@ -375,6 +375,9 @@ class MotionModel:
         self.counts_ = counts.astype(np.int64)
         self.shrinkage_ = shrink
         self.ridges_ = ridges
+        # Sigma_global of eq. 4.3, so the simple and constrained models can use the
+        # same training statistics as the seed does
+        self.pose_variance_ = SimpleModel.from_training(seqs).variance.copy()
         return self
 
     def _check_fitted(self) -> None:
@@ -418,9 +421,9 @@ class MotionModel:
         rs = self.random_state
         if rs is not None and not isinstance(rs, (int, np.integer)):
             rs = None  # a RandomState instance cannot be stored; the fit is kept anyway
-        with open(path, "wb") as fh:
-            np.savez(
-                fh,
+        from common.atomic import atomic_write_bytes, npz_bytes
+
+        atomic_write_bytes(path, npz_bytes(dict(
                 format_version=np.int64(MOTION_MODEL_FORMAT_VERSION),
                 kind=np.str_("phalanx.motion_model"),
                 n_clusters=np.int64(self.n_clusters),
@@ -433,8 +436,9 @@ class MotionModel:
                 counts=self.counts_,
                 shrinkage=self.shrinkage_,
                 ridges=self.ridges_,
+                pose_variance=self.pose_variance_,
                 dof_names=np.array(DOF_NAMES, dtype=f"<U{max(map(len, DOF_NAMES))}"),
-            )
+            )))
 
     @classmethod
     def load(cls, path: str | os.PathLike) -> "MotionModel":
@@ -488,8 +492,11 @@ class MotionModel:
         counts = array("counts", (k,), "iu")
         shrink = array("shrinkage", (k,))
         ridges = array("ridges", (k,))
+        pose_var = array("pose_variance", (NUM_DOF,))
+        if np.any(pose_var <= 0):
+            fail("pose_variance", "variances must be positive")
         for name, a in (("centers", centers), ("covariances", covs), ("cholesky", chol),
-                        ("shrinkage", shrink), ("ridges", ridges)):
+                        ("shrinkage", shrink), ("ridges", ridges), ("pose_variance", pose_var)):
             if not np.all(np.isfinite(a)):
                 fail(name, "contains non-finite values")
         if np.any(np.triu(chol, k=1) != 0) or np.any(np.diagonal(chol, axis1=1, axis2=2) <= 0):
@@ -510,6 +517,7 @@ class MotionModel:
         model.counts_ = counts.astype(np.int64)
         model.shrinkage_ = shrink.astype(np.float64)
         model.ridges_ = ridges.astype(np.float64)
+        model.pose_variance_ = pose_var.astype(np.float64)
         return model
 
 
@@ -564,7 +572,11 @@ def make_dynamics(
             model.position_bounds = check_position_bounds(position_bounds)
         return model
     if motion_model_path is not None:
-        raise ValueError(f"motion_model_path: only used by dynamics 'motion', not {name!r}")
+        # the simple and constrained models take Sigma_global, the training poses'
+        # variance (eq. 4.3), from a motion model file when one is given
+        if variance is not None:
+            raise ValueError("variance: give either a variance or a motion model file, not both")
+        variance = MotionModel.load(motion_model_path).pose_variance_
     s = _DEFAULT_SIGMA[name] if sigma is None else sigma
     if name == "simple":
         if position_bounds is not None:

@@ -51,3 +51,37 @@ def format_report(report: dict) -> str:
     if report.get("mean_ess") is not None:
         lines.append(f"mean ESS {report['mean_ess']:.1f}, mean chamfer of the estimate {report['mean_chamfer']:.2f}")
     return "\n".join(lines)
+
+
+def plot_report(report: dict, path: str) -> None:
+    """Per-frame maximum keypoint distance against the threshold, and the ESS, as a PNG."""
+    import io
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from common.atomic import atomic_write_bytes
+
+    tr = report.get("truth") or {}
+    frames = tr.get("frames") or []
+    dist = [np.nan if v is None else v for v in (tr.get("max_keypoint_distance") or [])]
+    fig, ax = plt.subplots(figsize=(10, 3.2), dpi=110)
+    if frames and dist:
+        ax.plot(frames, dist, lw=1.0, color="tab:blue", label="max keypoint distance")
+        ax.axhline(report["threshold"], color="tab:red", lw=1.0, ls="--",
+                   label=f"threshold {report['threshold']:g} ({_pct(tr.get('share_under_threshold'))} under)")
+        ax.set_ylabel("world units")
+    else:
+        ax.text(0.5, 0.5, "no ground truth for these frames", ha="center", va="center", transform=ax.transAxes)
+    cls = report.get("classification") or {}
+    if cls.get("accuracy") is not None:
+        ax.set_title(f"gesture accuracy {_pct(cls['accuracy'])} of {cls.get('n_labelled')} labelled frames")
+    ax.set_xlabel("frame")
+    ax.legend(loc="upper right", fontsize=8)
+    fig.tight_layout()
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png")
+    plt.close(fig)
+    atomic_write_bytes(path, buf.getvalue())

@@ -46,12 +46,16 @@ def test_train_track_evaluate(workdir):
     t = load_tracks(d / "tracks.npz")
     assert len(t) == 6 and t.complete and t.settings["model"] == "motion"
     r = run("evaluate", d / "tracks.npz", d / "test", "--classifier", d / "classifier.npz",
-            "--json", d / "report.json")
+            "--json", d / "report.json", "--plot", d / "errors.png")
     assert r.exit_code == 0, r.output
     assert "gesture accuracy" in r.output and "frames under 2.5" in r.output
     report = json.loads((d / "report.json").read_text())
     assert report["n_frames"] == 6
     assert len(report["truth"]["max_keypoint_distance"]) == 6
+    import cv2
+
+    img = cv2.imread(str(d / "errors.png"))
+    assert img is not None and img.shape[1] > 500
 
 
 def test_config_file_sets_defaults(workdir, tmp_path):

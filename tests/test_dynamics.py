@@ -295,10 +295,16 @@ def test_make_dynamics(tmp_path, clustered):
         make_dynamics("motion")
     with pytest.raises(ValueError, match="unknown model 'kalman'"):
         make_dynamics("kalman")
-    with pytest.raises(ValueError, match="motion_model_path"):
-        make_dynamics("simple", motion_model_path=tmp_path / "m.npz")
     path = tmp_path / "m.npz"
-    MotionModel(n_clusters=3, sigma=1.0).fit(clustered[2]).save(path)
+    fitted = MotionModel(n_clusters=3, sigma=1.0).fit(clustered[2])
+    fitted.save(path)
+    # the simple and constrained models take Sigma_global from the training poses (eq. 4.3)
+    s = make_dynamics("simple", motion_model_path=path)
+    expected = SimpleModel.from_training(clustered[2]).variance
+    np.testing.assert_allclose(s.variance, expected)
+    np.testing.assert_allclose(make_dynamics("constrained", motion_model_path=path).variance, expected)
+    with pytest.raises(ValueError, match="not both"):
+        make_dynamics("constrained", motion_model_path=path, variance=np.ones(NUM_DOF))
     m = make_dynamics("motion", motion_model_path=path, sigma=0.5)
     assert isinstance(m, MotionModel) and m.sigma == 0.5
     assert make_dynamics("motion", motion_model_path=path).sigma == 1.0

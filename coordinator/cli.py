@@ -367,5 +367,15 @@ def demo(out_dir, seed, particles, repeat, transitions, gamma):
              gamma=gamma, echo=click.echo)
 
 
+def _register_lazy() -> None:
+    # `phalanx bench` lives with its helpers; its module imports nothing heavy at top level
+    from .bench import bench
+
+    main.add_command(bench)
+
+
+_register_lazy()
+
+
 if __name__ == "__main__":
     main(sys.argv[1:])

@@ -1,13 +1,14 @@
 """In-process evaluators: the `Evaluator` interface of DESIGN.md section 2 without sockets.
 
 ``evaluate(poses)`` runs forward kinematics and projection, then the
-render-and-chamfer of every (candidate, camera): on Warp (default; the worker's
-kernel on the CPU or a GPU) or on the numpy reference.  Both give the same
-numbers; the remote evaluator must give them too.
+render-and-chamfer of every (candidate, camera): on Warp (default; one fused
+launch, ``worker.pose_chamfer``, on the CPU or a GPU) or on the numpy
+reference.  Both give the same numbers; the remote evaluator must give them too.
 """
 from __future__ import annotations
 
 import os
+import time
 from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
@@ -40,7 +41,7 @@ class LocalEvaluator:
         self._warp: list = []
         self._pool = None
         if backend == "warp":
-            from worker.render_warp import WarpChamfer
+            from worker.pose_chamfer import WarpPoseChamfer
 
             # Warp's CPU device runs a launch on the calling thread with the GIL
             # released, so one instance per thread uses every core
@@ -48,15 +49,27 @@ class LocalEvaluator:
                 threads = min(os.cpu_count() or 1, 8) if str(device).startswith("cpu") else 1
             if threads < 1:
                 raise ValueError(f"threads: expected at least 1, got {threads}")
-            self._warp = [WarpChamfer(self.image_size, self.settings, device=device,
-                                      num_cameras=len(cameras)) for _ in range(threads)]
+            self._warp = [WarpPoseChamfer(shape, self.cameras, self.settings, device=device)
+                          for _ in range(threads)]
             if threads > 1:
                 self._pool = ThreadPoolExecutor(threads, thread_name_prefix="phalanx-eval")
         self.comparisons = 0
+        self._kernel_seconds = 0.0
+
+    def phase_seconds(self) -> dict[str, float]:
+        """Cumulative wall seconds inside ``evaluate`` by phase, for benchmarks
+        (``coordinator.bench_e2e``): "kernel" is the Warp launches with their
+        pose upload and distance download, threads running at once counted once."""
+        return {"kernel": self._kernel_seconds}
 
     @property
     def num_cameras(self) -> int:
         return len(self.cameras)
+
+    @property
+    def kernels(self) -> tuple:
+        """The Warp instances (one per thread) behind ``evaluate``; empty for numpy."""
+        return tuple(self._warp)
 
     def set_frame(self, frame: int, silhouettes: np.ndarray) -> None:
         sils = np.asarray(silhouettes, dtype=bool)
@@ -79,14 +92,18 @@ class LocalEvaluator:
             prims = pose_primitives(poses, self.shape, self.cameras)
             return reference_distances(prims.caps, prims.polys, prims.poly_r, self._sils, self.settings)
         if self._pool is None or len(poses) < 2 * len(self._warp):
-            return self._slice(self._warp[0], poses)
+            t0 = time.perf_counter()
+            out = self._slice(self._warp[0], poses)
+            self._kernel_seconds += time.perf_counter() - t0
+            return out
         chunks = np.array_split(poses, len(self._warp))
+        t0 = time.perf_counter()
         parts = list(self._pool.map(self._slice, self._warp, chunks))
+        self._kernel_seconds += time.perf_counter() - t0
         return np.concatenate(parts, axis=1)
 
     def _slice(self, warp, poses: np.ndarray) -> np.ndarray:
-        prims = pose_primitives(poses, self.shape, self.cameras)
-        return warp.evaluate(prims.caps, prims.polys, prims.poly_r)
+        return warp.evaluate_poses(poses)
 
     def close(self) -> None:
         if self._pool is not None:

@@ -281,8 +281,9 @@ class RemoteEvaluator:
         try:
             if getattr(self, "_sock", None) is not None and not self._sock.closed:
                 self.say_goodbye()
-                # give the BYEs a moment to leave before the socket goes
-                self._sock.close(linger=500)
+                # let the BYEs leave before the socket goes: linger only waits while
+                # messages are queued, and a loaded machine can need seconds
+                self._sock.close(linger=5000)
             if getattr(self, "_monitor", None) is not None:
                 self._monitor.close(0)
         finally:

@@ -1,0 +1,221 @@
+"""End-to-end tracking speed: ``run_track`` frames per second, and where an iteration goes.
+
+``TimedEvaluator`` wraps any ``Evaluator`` and times its calls.  The breakdown
+is pluggable: an evaluator that offers ``phase_seconds() -> dict[str, float]``
+(cumulative wall seconds inside ``evaluate`` by phase) gets those phases listed
+as parts of ``evaluate``; whatever they leave is "call overhead".
+``LocalEvaluator`` reports "kernel"; a distributed evaluator can report e.g.
+"transport" and "waiting" the same way, with no change here.
+
+The filter's own arithmetic (propagate + weights + resample) runs inside
+``ParticleFilter.step``, out of reach of a wrapper, so it is timed separately
+on the same model and particle count (``filter_step_seconds``).
+"""
+from __future__ import annotations
+
+import tempfile
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+
+class TimedEvaluator:
+    """Times ``set_frame`` and ``evaluate`` of ``inner``; filter batches (``particles``
+    poses) apart from the tracker's single-pose evaluation of each estimate."""
+
+    def __init__(self, inner: Any, particles: int) -> None:
+        self.inner = inner
+        self.particles = int(particles)
+        self.set_frame_seconds = 0.0
+        self.evaluate_seconds = 0.0
+        self.evaluate_calls = 0
+        self.other_seconds = 0.0
+        self.other_calls = 0
+        self._phases_at_start = self._phases()
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self.inner, name)
+
+    def _phases(self) -> dict[str, float]:
+        get = getattr(self.inner, "phase_seconds", None)
+        return dict(get()) if callable(get) else {}
+
+    def set_frame(self, frame: int, silhouettes: Any) -> None:
+        t0 = time.perf_counter()
+        self.inner.set_frame(frame, silhouettes)
+        self.set_frame_seconds += time.perf_counter() - t0
+
+    def evaluate(self, poses: np.ndarray) -> np.ndarray:
+        before = self._phases() if len(poses) != self.particles else None
+        t0 = time.perf_counter()
+        out = self.inner.evaluate(poses)
+        dt = time.perf_counter() - t0
+        if before is None:
+            self.evaluate_seconds += dt
+            self.evaluate_calls += 1
+        else:
+            self.other_seconds += dt
+            self.other_calls += 1
+            # keep the estimate's phases out of the filter batches' breakdown
+            for k, v in self._phases().items():
+                self._phases_at_start[k] = self._phases_at_start.get(k, 0.0) + v - before.get(k, 0.0)
+        return out
+
+    def phase_totals(self) -> dict[str, float]:
+        """Phase seconds spent in the filter batches since this wrapper was made."""
+        start = self._phases_at_start
+        return {k: v - start.get(k, 0.0) for k, v in self._phases().items()}
+
+
+def filter_step_seconds(model: str, particles: int, num_cameras: int, pose0: np.ndarray,
+                        repeats: int = 20, seed: int = 0) -> float:
+    """Mean wall seconds of propagate + weights (eq. 2.11) + resample for one iteration."""
+    from .dynamics import make_dynamics
+    from .filter import compute_weights
+    from .resampling import RESAMPLERS
+
+    rng = np.random.default_rng(seed)
+    kwargs = {}
+    if model != "simple":
+        kwargs["position_bounds"] = np.stack([pose0[24:27] - 40.0, pose0[24:27] + 40.0], axis=1)
+    dynamics = make_dynamics(model, **kwargs)
+    resample = RESAMPLERS["multinomial"]
+    x = np.tile(pose0, (particles, 1))
+    distances = rng.uniform(1.0, 20.0, (num_cameras, particles))
+    t0 = time.perf_counter()
+    for _ in range(repeats):
+        x = np.asarray(dynamics.propagate(x, rng), dtype=np.float64)
+        w, _, _ = compute_weights(distances, 0.5)
+        x = x[resample(w, rng)]
+    return (time.perf_counter() - t0) / repeats
+
+
+@dataclass
+class EndToEndResult:
+    frames: int
+    seconds: float
+    comparisons: int
+    iterations: int
+    cameras: int
+    particles: int
+    repeat: int
+    size: int
+    device: str
+    workers: int
+    # milliseconds per filter iteration, in print order; nested phases are "evaluate/<phase>"
+    breakdown_ms: dict[str, float] = field(default_factory=dict)
+    command: str = ""
+
+    @property
+    def frames_per_second(self) -> float:
+        return self.frames / self.seconds
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["frames_per_second"] = self.frames_per_second
+        d["comparisons_per_second"] = self.comparisons / self.seconds
+        return d
+
+
+def make_sequence(root: Path, size: int, cameras: int, frames: int, seed: int = 0) -> Path:
+    from .synth import SynthSettings, synthesize
+
+    out = root / f"bench_{size}px_{cameras}cam"
+    synthesize(out, SynthSettings(variant="rps", num_cameras=cameras, image_size=size, frames=frames,
+                                  seed=seed, name="bench"), progress=False)
+    return out
+
+
+def breakdown(timed: TimedEvaluator, total_seconds: float, frames: int, iterations: int,
+              filter_step_s: float) -> dict[str, float]:
+    """Milliseconds per iteration: evaluate (and its phases), filter step, set_frame
+    and the estimate's evaluation (per frame, spread over its iterations), rest."""
+    per = 1000.0 / max(iterations, 1)
+    rows: dict[str, float] = {"evaluate": timed.evaluate_seconds * per}
+    phases = timed.phase_totals()
+    for name, seconds in phases.items():
+        rows[f"evaluate/{name}"] = seconds * per
+    if phases:
+        rows["evaluate/call overhead"] = (timed.evaluate_seconds - sum(phases.values())) * per
+    rows["filter step (propagate + weights + resample)"] = filter_step_s * 1000.0
+    rows["set_frame (once a frame, spread over its iterations)"] = timed.set_frame_seconds * per
+    rows["estimate's own evaluation (once a frame, spread)"] = timed.other_seconds * per
+    accounted = timed.evaluate_seconds + filter_step_s * iterations + timed.set_frame_seconds + timed.other_seconds
+    rows["rest: silhouette I/O, tracks file, FK of the estimate"] = (total_seconds - accounted) * per
+    rows["total"] = total_seconds * per
+    return rows
+
+
+def run_end_to_end(*, size: int, cameras: int, particles: int, repeat: int, frames: int,
+                   device: str = "cpu", workers: int = 0, seq: str | None = None, seed: int = 0,
+                   command: str = "", log: Callable[[str], None] = print) -> EndToEndResult:
+    """Track ``frames`` frames of a synthetic rock-paper-scissors sequence (or ``seq``)."""
+    from .track import TrackSettings, run_track
+
+    settings = TrackSettings(model="constrained", particles=particles, repeat=repeat, init="truth",
+                             device=device, max_frames=frames, seed=seed)
+    with tempfile.TemporaryDirectory(prefix="phalanx-bench-") as tmp:
+        root = Path(tmp)
+        seq_dir = Path(seq) if seq else make_sequence(root, size, cameras, frames, seed)
+        evaluator, cleanup = _evaluator(seq_dir, settings, workers, log)
+        try:
+            timed = TimedEvaluator(evaluator, particles)
+            quiet = lambda _msg: None  # noqa: E731 - run_track's per-run chatter is not the benchmark's
+            summary = run_track(seq_dir, root / "tracks.npz", settings, evaluator=timed, progress=False,
+                                log=quiet)
+        finally:
+            cleanup()
+        pose0 = _truth_pose(seq_dir)
+        num_cameras = evaluator.num_cameras
+    iterations = summary.frames * repeat
+    step_s = filter_step_seconds(settings.model, particles, num_cameras, pose0, seed=seed)
+    rows = breakdown(timed, summary.seconds, summary.frames, iterations, step_s)
+    return EndToEndResult(summary.frames, summary.seconds, summary.comparisons, iterations, num_cameras,
+                          particles, repeat, size, device, workers, rows, command)
+
+
+def _truth_pose(seq_dir: Path) -> np.ndarray:
+    from common.sequence import Sequence
+
+    truth = Sequence.open(seq_dir).truth()
+    return truth.poses[0].copy()
+
+
+def _evaluator(seq_dir: Path, settings, workers: int, log: Callable[[str], None]):
+    """The in-process evaluator, or ``workers`` local worker processes behind a
+    RemoteEvaluator; returns it with its cleanup."""
+    from common.camera import load_calibration, select_cameras
+    from common.render import ChamferSettings
+    from common.sequence import Sequence
+
+    from .track import load_hand
+
+    seq = Sequence.open(seq_dir)
+    cameras = select_cameras(load_calibration(seq.calibration_path), list(seq.info.cameras))
+    shape = load_hand(seq_dir, None)
+    chamfer = ChamferSettings(metric=settings.metric)
+    if workers == 0:
+        from .evaluators import LocalEvaluator
+
+        ev = LocalEvaluator(shape, cameras, chamfer, device=settings.device)
+        return ev, ev.close
+    from contextlib import ExitStack
+
+    from .launch import LocalWorkers
+    from .remote import RemoteEvaluator, RemoteSettings
+
+    stack = ExitStack()
+    try:
+        ev = stack.enter_context(RemoteEvaluator("tcp://127.0.0.1:*", shape, cameras, chamfer,
+                                                 RemoteSettings(), None, log))
+        local = ev.endpoint.replace("0.0.0.0", "127.0.0.1")
+        stack.enter_context(LocalWorkers(workers, local, settings.device, None, log))
+        stack.callback(ev.say_goodbye)
+        ev.wait_for_workers(workers)
+    except BaseException:
+        stack.close()
+        raise
+    return ev, stack.close

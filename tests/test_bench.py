@@ -1,0 +1,111 @@
+"""`phalanx bench` runs, reports what it measured, and its yardstick is the right one.
+
+No timing is asserted anywhere: benchmarks are commands, not tests.
+"""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+from click.testing import CliRunner
+
+from common.primitives import pose_primitives
+from common.render import reference_distances
+from coordinator.bench import bench
+from coordinator.bench_e2e import TimedEvaluator, breakdown
+from coordinator.bench_scene import bench_scene
+from coordinator.opencv_pipeline import opencv_distances, rasterize
+
+MEASUREMENT_KEYS = {"backend", "device", "device_name", "size", "batch", "cameras", "evaluated", "repeats",
+                    "seconds", "cpu_seconds", "command", "details", "comparisons_per_second",
+                    "comparisons_per_cpu_second"}
+
+
+def test_quick_kernel_bench_writes_complete_json(tmp_path) -> None:
+    out = tmp_path / "bench.json"
+    result = CliRunner().invoke(bench, ["--quick", "--devices", "cpu", "--json", str(out)])
+    assert result.exit_code == 0, result.output
+    assert "ratio to the OpenCV pipeline" in result.output
+    report = json.loads(out.read_text())
+    assert report["schema"] == "phalanx-bench/1" and report["mode"] == "kernels"
+    for key in ("date", "cpu_model", "warp_version", "devices", "command", "load_average"):
+        assert report[key], key
+    assert report["devices"]["cpu"]
+    backends = [m["backend"] for m in report["measurements"]]
+    assert backends == ["numpy", "opencv", "warp-cpu", "warp-cpu-threads"]
+    for m in report["measurements"]:
+        assert MEASUREMENT_KEYS <= set(m), MEASUREMENT_KEYS - set(m)
+        assert (m["size"], m["batch"], m["cameras"], m["repeats"]) == (64, 16, 5, 1)
+        assert len(m["seconds"]) == 1 and m["comparisons_per_second"] > 0
+        assert m["details"]["reproduce"].startswith("phalanx bench --sizes 64 --batches 16")
+    by = {m["backend"]: m for m in report["measurements"]}
+    # the slow backends say they were timed on a sub-batch
+    assert by["numpy"]["evaluated"] == 2 < by["numpy"]["batch"]
+    assert by["warp-cpu"]["evaluated"] == 16
+    assert by["warp-cpu"]["details"]["block_dim"] >= 1
+
+
+def test_quick_end_to_end_reports_a_breakdown(tmp_path) -> None:
+    out = tmp_path / "e2e.json"
+    result = CliRunner().invoke(bench, ["--quick", "--end-to-end", "--json", str(out)])
+    assert result.exit_code == 0, result.output
+    assert "frames/s" in result.output and "filter step" in result.output
+    (run,) = json.loads(out.read_text())["end_to_end"]
+    assert run["frames"] == 2 and run["iterations"] == 4 and run["workers"] == 0
+    rows = run["breakdown_ms"]
+    assert {"evaluate", "evaluate/kernel", "evaluate/call overhead", "total"} <= set(rows)
+    parts = sum(v for k, v in rows.items() if not k.startswith("evaluate"))
+    parts -= rows["total"]
+    # the top-level rows add up to the total by construction (the last is the remainder)
+    assert np.isclose(rows["evaluate"] + parts, rows["total"])
+
+
+class _FakeRemote:
+    """An evaluator that reports transport and waiting phases, as a distributed one would."""
+
+    num_cameras = 2
+
+    def __init__(self) -> None:
+        self.phases = {"transport": 0.0, "waiting": 0.0}
+
+    def phase_seconds(self) -> dict[str, float]:
+        return dict(self.phases)
+
+    def set_frame(self, frame, silhouettes) -> None:
+        pass
+
+    def evaluate(self, poses):
+        self.phases["transport"] += 0.002 * len(poses)
+        self.phases["waiting"] += 0.001 * len(poses)
+        return np.zeros((2, len(poses)))
+
+
+def test_breakdown_takes_any_evaluators_phases() -> None:
+    fake = _FakeRemote()
+    timed = TimedEvaluator(fake, particles=4)
+    timed.set_frame(0, None)
+    for _ in range(3):
+        timed.evaluate(np.zeros((4, 27)))
+    timed.evaluate(np.zeros((1, 27)))  # the estimate: not a filter iteration
+    rows = breakdown(timed, total_seconds=1.0, frames=1, iterations=3, filter_step_s=0.0)
+    assert np.isclose(rows["evaluate/transport"], 8.0)  # 2 ms x 4 poses, per iteration
+    assert np.isclose(rows["evaluate/waiting"], 4.0)
+    assert timed.num_cameras == 2
+
+
+def test_opencv_pipeline_tracks_the_reference() -> None:
+    scene = bench_scene(96, 24, num_cameras=3, seed=3)
+    prims = pose_primitives(scene.poses.astype(np.float64), scene.shape, scene.cameras)
+    expected = reference_distances(prims.caps, prims.polys, prims.poly_r, scene.sils)
+    got = opencv_distances(prims.caps, prims.polys, prims.poly_r, scene.sils)
+    assert got.shape == expected.shape == (3, 24)
+    # rasterisation moves the boundary by about a pixel: close, never equal
+    assert np.corrcoef(got.ravel(), expected.ravel())[0, 1] > 0.97
+    assert np.median(np.abs(got - expected) / expected) < 0.1
+    # the rendered areas agree to within a boundary's width
+    rendered = rasterize(prims.caps[0, 0], prims.polys[0, 0], prims.poly_r[0, 0], (96, 96)).astype(bool)
+    from common.render import render_sdf
+
+    exact = render_sdf(prims.caps[0, 0], prims.polys[0, 0], prims.poly_r[0, 0], (96, 96)) < 0
+    assert abs(int(rendered.sum()) - int(exact.sum())) < 0.15 * exact.sum()
+    assert (rendered & exact).sum() > 0.85 * exact.sum()

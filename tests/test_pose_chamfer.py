@@ -1,0 +1,238 @@
+"""The fused pose kernel (forward kinematics + projection + render + chamfer in one launch)."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import warp as wp
+
+from common.camera import Camera
+from common.gestures import GESTURES, gesture_pose
+from common.hand import HandShape
+from common.primitives import pose_primitives
+from common.render import METRICS, ChamferSettings, empty_penalty, render_sdf
+from common.rig import default_rig
+from coordinator.evaluators import LocalEvaluator
+from worker.pose_chamfer import WarpPoseChamfer
+
+DEVICES = ["cpu"] + (["cuda:0"] if wp.get_cuda_device_count() > 0 else [])
+SIZE = (56, 44)  # not square, so a swapped width and height cannot pass
+
+
+def odd_rig(size: tuple[int, int] = SIZE) -> list[Camera]:
+    """Three cameras that exercise every term of the projection: strong radial
+    and tangential distortion, skew and an off-centre principal point, and a
+    camera close enough that depth varies a lot across the hand."""
+    cams = default_rig(3, size)
+    cams[0].distortions = np.array([-0.25, 0.08, 0.004, -0.003, 0.02])
+    cams[1].matrix[0, 1] = 0.8
+    cams[1].matrix[0, 2] += 3.5
+    cams[1].matrix[1, 2] -= 2.25
+    cams[2] = Camera.look_at("near", size, 40.0, (10.0, 12.0, 32.0), (0.0, 9.0, 0.0), up=(0, 1, 0))
+    cams[2].distortions = np.array([0.1, -0.02, 0.0, 0.001, 0.0])
+    return cams
+
+
+def random_poses(rng: np.random.Generator, count: int) -> np.ndarray:
+    """Gestures with large joint noise, palm folds over the whole hard range,
+    any global rotation about the rig's view and a shifted position."""
+    base = np.stack([gesture_pose(GESTURES[i % 3]) for i in range(count)])
+    noise = rng.normal(0.0, 15.0, (count, 27))
+    noise[:, 20] = 0.0
+    noise[:, 24:27] = rng.normal(0.0, 2.0, (count, 3))
+    poses = base + noise
+    poses[:, 20] = rng.uniform(-65.0, 40.0, count)
+    poses[:, 21:24] = rng.uniform(-40.0, 40.0, (count, 3))
+    return poses
+
+
+def frame_silhouettes(rng: np.random.Generator, shape: HandShape, cams: list[Camera]) -> np.ndarray:
+    """Camera 0 sees a nearby pose, camera 1 a random blob, camera 2 nothing."""
+    from scipy import ndimage
+
+    width, height = cams[0].size
+    near = gesture_pose("paper") + rng.normal(0.0, 3.0, 27) * np.r_[np.ones(24), np.zeros(3)]
+    prims = pose_primitives(near[None], shape, cams)
+    sils = np.zeros((len(cams), height, width), dtype=bool)
+    sils[0] = render_sdf(prims.caps[0, 0], prims.polys[0, 0], prims.poly_r[0, 0], (width, height)) < 0
+    sils[1] = ndimage.binary_opening(rng.random((height, width)) < 0.55, iterations=1)
+    assert sils[0].any() and sils[1].any()
+    return sils
+
+
+def test_primitives_equal_numpy_forward_kinematics() -> None:
+    rng = np.random.default_rng(11)
+    shape = HandShape.default(hand_length=19.0, hand_width=9.5)
+    cams = odd_rig()
+    poses = random_poses(rng, 24)
+    chamfer = WarpPoseChamfer(shape, cams)
+    got = chamfer.primitives(poses)
+    expected = pose_primitives(poses, shape, cams)
+    # float64 geometry on both sides, rounded to float32 at the end: a last-bit
+    # difference at most, never a different pixel
+    np.testing.assert_allclose(got.caps, expected.caps, rtol=1e-6, atol=1e-4)
+    np.testing.assert_allclose(got.polys, expected.polys, rtol=1e-6, atol=1e-4)
+    np.testing.assert_allclose(got.poly_r, expected.poly_r, rtol=1e-6)
+
+
+def test_palm_fold_moves_only_the_ulnar_digits() -> None:
+    # a guard on the test above: if the fold were ignored, both sides would
+    # have to be wrong the same way for it to pass
+    shape = HandShape.default()
+    cams = default_rig(1, SIZE)
+    chamfer = WarpPoseChamfer(shape, cams)
+    flat = gesture_pose("paper")
+    folded = flat.copy()
+    folded[20] = -40.0
+    a, b = chamfer.primitives(np.stack([flat, folded])).caps[:, 0]
+    moved = np.any(np.abs(a - b) > 1e-3, axis=1).reshape(5, 3)
+    assert not moved[:2].any()  # thumb and index stay
+    assert moved[2:].all()  # middle, ring and little turn with the fold
+
+
+@pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.parametrize("metric", METRICS)
+def test_pose_kernel_matches_numpy_evaluator(device: str, metric: str) -> None:
+    rng = np.random.default_rng(12)
+    shape = HandShape.default()
+    cams = odd_rig()
+    settings = ChamferSettings(metric=metric, w1=1.0, w2=0.5 if metric == "chamfer" else 1.0)
+    sils = frame_silhouettes(rng, shape, cams)
+    poses = random_poses(rng, 10)
+    # an empty rendering in every camera: the hand far off to the side
+    poses[-1, 24] = 5000.0
+    reference = LocalEvaluator(shape, cams, settings, backend="numpy")
+    reference.set_frame(0, sils)
+    expected = reference.evaluate(poses)
+    chamfer = WarpPoseChamfer(shape, cams, settings, device=device)
+    chamfer.set_frame(sils)
+    got = chamfer.evaluate_poses(poses)
+    assert got.shape == (3, 10) and got.dtype == np.float32
+    np.testing.assert_allclose(got, expected, rtol=1e-4, atol=1e-3)
+    if metric == "half_rendered":
+        np.testing.assert_allclose(got[:, -1], empty_penalty(SIZE), rtol=1e-6)
+    # replaying (a CUDA graph on CUDA) must not accumulate state
+    np.testing.assert_array_equal(chamfer.evaluate_poses(poses), got)
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_new_frame_reuses_buffers_and_changes_the_answer(device: str) -> None:
+    rng = np.random.default_rng(13)
+    shape = HandShape.default()
+    cams = odd_rig()
+    poses = random_poses(rng, 6)
+    first = frame_silhouettes(rng, shape, cams)
+    second = first[[1, 0, 2]].copy()
+    chamfer = WarpPoseChamfer(shape, cams, device=device)
+    chamfer.set_frame(first)
+    before = chamfer.evaluate_poses(poses)
+    chamfer.set_frame(second)
+    after = chamfer.evaluate_poses(poses)
+    fresh = WarpPoseChamfer(shape, cams, device=device)
+    fresh.set_frame(second)
+    np.testing.assert_allclose(after, fresh.evaluate_poses(poses), rtol=1e-6)
+    assert not np.allclose(before[:2], after[:2])
+    # an empty silhouette (camera 2): D is the penalty everywhere, the second term 0
+    rendered = after[2][after[2] < 1e3]
+    np.testing.assert_allclose(rendered, empty_penalty(SIZE), rtol=1e-6)
+
+
+@pytest.mark.parametrize(("coarse", "block_dim", "fused"), [(1, 1, True), (2, 1, True), (1, 8, True), (1, 8, False)])
+def test_tilings_and_block_widths_agree(coarse: int, block_dim: int, fused: bool) -> None:
+    """Every work split gives the default's numbers, fused or as two launches.
+    Block widths above 1 run on the CPU only with ``enable_cpu_blocks``: the
+    lanes-stride-and-reduce path a GPU takes, checked here without one."""
+    rng = np.random.default_rng(14)
+    shape = HandShape.default()
+    cams = odd_rig()
+    sils = frame_silhouettes(rng, shape, cams)
+    poses = random_poses(rng, 8)
+    default = WarpPoseChamfer(shape, cams)
+    default.set_frame(sils)
+    expected = default.evaluate_poses(poses)
+    saved = wp.config.enable_cpu_blocks
+    wp.config.enable_cpu_blocks = block_dim > 1
+    try:
+        chamfer = WarpPoseChamfer(shape, cams, coarse=coarse, block_dim=block_dim, fused=fused)
+        chamfer.set_frame(sils)
+        got = chamfer.evaluate_poses(poses)
+    finally:
+        wp.config.enable_cpu_blocks = saved
+    np.testing.assert_allclose(got, expected, rtol=1e-5, atol=1e-4)
+
+
+def test_adopted_frame_and_threaded_evaluator_match_one_instance() -> None:
+    rng = np.random.default_rng(15)
+    shape = HandShape.default()
+    cams = odd_rig()
+    sils = frame_silhouettes(rng, shape, cams)
+    poses = random_poses(rng, 12).astype(np.float32)
+    single = WarpPoseChamfer(shape, cams)
+    single.set_frame(sils)
+    expected = single.evaluate_poses(poses)
+    other = WarpPoseChamfer(shape, cams)
+    other.adopt_frame(single)
+    np.testing.assert_array_equal(other.evaluate_poses(poses), expected)
+    threaded = LocalEvaluator(shape, cams, threads=3)
+    threaded.set_frame(0, sils)
+    np.testing.assert_array_equal(threaded.evaluate(poses), expected)
+    threaded.close()
+
+
+def test_pose_chamfer_rejects_bad_input() -> None:
+    shape = HandShape.default()
+    cams = odd_rig()
+    chamfer = WarpPoseChamfer(shape, cams)
+    with pytest.raises(RuntimeError, match="before set_frame"):
+        chamfer.evaluate_poses(np.zeros((2, 27)))
+    with pytest.raises(ValueError, match=r"sils: expected shape \(3, 44, 56\)"):
+        chamfer.set_frame(np.zeros((3, 56, 44), dtype=bool))
+    chamfer.set_frame(np.zeros((3, 44, 56), dtype=bool))
+    with pytest.raises(ValueError, match=r"poses: expected shape \(\*, 27\), got \(2, 26\)"):
+        chamfer.evaluate_poses(np.zeros((2, 26)))
+    with pytest.raises(ValueError, match="non-finite"):
+        chamfer.evaluate_poses(np.full((1, 27), np.nan))
+    assert chamfer.evaluate_poses(np.zeros((0, 27))).shape == (3, 0)
+    with pytest.raises(ValueError, match="image size"):
+        WarpPoseChamfer(shape, [cams[0], default_rig(1, (32, 32))[0]])
+    with pytest.raises(ValueError, match="tiling"):
+        WarpPoseChamfer(shape, cams, coarse=1).adopt_frame(chamfer)
+
+
+@pytest.mark.parametrize(("coarse", "block_dim"), [(1, 1), (4, 1), (1, 8)])
+def test_primitive_input_kernel_agrees_with_the_pose_kernel(coarse: int, block_dim: int) -> None:
+    """``WarpChamfer`` (primitives in, as the workers used it) shares the block
+    body: given ``pose_primitives``, it must give the fused kernel's numbers."""
+    from worker.render_warp import WarpChamfer
+
+    rng = np.random.default_rng(16)
+    shape = HandShape.default()
+    cams = odd_rig()
+    sils = frame_silhouettes(rng, shape, cams)
+    poses = random_poses(rng, 8)
+    fused = WarpPoseChamfer(shape, cams)
+    fused.set_frame(sils)
+    expected = fused.evaluate_poses(poses)
+    prims = pose_primitives(poses, shape, cams)
+    saved = wp.config.enable_cpu_blocks
+    wp.config.enable_cpu_blocks = block_dim > 1
+    try:
+        chamfer = WarpChamfer(SIZE, num_cameras=3, coarse=coarse, block_dim=block_dim)
+        chamfer.set_frame(sils)
+        got = chamfer.evaluate(prims.caps, prims.polys, prims.poly_r)
+    finally:
+        wp.config.enable_cpu_blocks = saved
+    np.testing.assert_allclose(got, expected, rtol=1e-5, atol=1e-4)
+
+
+def test_summed_area_table_sums_any_box() -> None:
+    from worker.frame_tables import summed_area_table
+
+    rng = np.random.default_rng(17)
+    dist = (rng.random((37, 51)) * 300.0).astype(np.float32)
+    sat = summed_area_table(dist)
+    assert sat.shape == (38, 52) and sat.dtype == np.float64
+    for _ in range(20):
+        v0, v1 = sorted(rng.integers(0, 37, 2))
+        u0, u1 = sorted(rng.integers(0, 51, 2))
+        box = sat[v1 + 1, u1 + 1] - sat[v0, u1 + 1] - sat[v1 + 1, u0] + sat[v0, u0]
+        assert box == pytest.approx(dist[v0:v1 + 1, u0:u1 + 1].sum(dtype=np.float64), rel=1e-12, abs=1e-9)

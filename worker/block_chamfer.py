@@ -1,0 +1,363 @@
+"""Render + chamfer of one (candidate, camera) by one thread block (DESIGN.md section 5).
+
+The threads of a block stride over two lists of tiles and meet once, in a
+``tile_sum``; no global atomics.  R is 1-Lipschitz, so with a tile's
+half-diagonal h the value R(c) at its centre decides whole tiles:
+
+- d_half(rendered, camera), over the tiles of the candidate's bounding box:
+  R(c) < -h, fully inside: the tile adds sum(D) from the summed-area table and
+  its pixel count; R(c) > h, fully outside: nothing; otherwise each pixel is
+  tested, with only the primitives within h of c.
+- d_half(camera, rendered), over the camera's silhouette tiles: fully inside
+  adds only to the overlap count; otherwise each silhouette pixel gets
+  max(R, 0) from the primitives that can be nearest there (d_i(c) <= R(c) + 2h).
+
+Tiles come in two levels: a lane's work unit is a coarse tile of ``coarse`` x
+``coarse`` fine TILE x TILE tiles.  A coarse tile decided at its centre costs
+one evaluation of the 17 primitives; otherwise its fine tiles are decided the
+same way with only the primitives the coarse test kept.  Each evaluation at a
+centre computes every kept primitive once and derives both the decision and
+the reaching mask from those values.
+
+A thread's partial sums are (rendered sum, rendered count, camera sum, overlap
+count) in float64; counts stay exact far beyond any image size.
+
+The kernels share this body: ``pose_chamfer_kernel`` computes the primitives
+from poses inside the launch (forward kinematics and projection fused), and
+``prims_chamfer_kernel`` reads precomputed primitives.  On Warp's CPU device a
+block is one thread, which walks every tile; the ``*_serial_kernel`` twins are
+those one-thread blocks without the (then empty) tile reduction.
+"""
+from __future__ import annotations
+
+import os
+
+import warp as wp
+
+from common.render import METRICS
+
+from .frame_tables import TILE, FrameTables
+from .warp_kinematics import CameraRig, HandModel, pose_prims
+from .warp_sdf import ALL_PRIMS, HandPrims, hand_bbox, hand_sdf, load_prims, mask_within, prim_distances
+
+# forward-only kernels: no adjoint code to generate and compile
+wp.set_module_options({"enable_backward": False})
+
+# margin on the Lipschitz tile tests so float32 rounding at the tile centre can
+# never decide a tile that a per-pixel test would decide differently
+TILE_EPS = wp.constant(1.0e-3)
+
+METRIC_HALF_RENDERED = wp.constant(METRICS.index("half_rendered"))
+METRIC_HALF_CAMERA = wp.constant(METRICS.index("half_camera"))
+METRIC_SSD = wp.constant(METRICS.index("ssd"))
+
+
+@wp.func
+def bbox_edge(value: float, lower: float, upper: float) -> float:
+    return wp.min(wp.max(value, lower), upper)
+
+
+@wp.func
+def tile_box_sum(sat: wp.array3d(dtype=wp.float64), c: int, u0: int, v0: int, u1: int, v1: int) -> wp.float64:
+    """sum of D over pixels [u0, u1] x [v0, v1] from the summed-area table."""
+    return sat[c, v1 + 1, u1 + 1] - sat[c, v0, u1 + 1] - sat[c, v1 + 1, u0] + sat[c, v0, u0]
+
+
+@wp.func
+def half_diagonal(u0: int, v0: int, u1: int, v1: int) -> float:
+    hx = 0.5 * float(u1 - u0)
+    hy = 0.5 * float(v1 - v0)
+    return wp.sqrt(hx * hx + hy * hy)
+
+
+@wp.func
+def rendered_fine(
+    h: HandPrims, mask: int, frame: FrameTables, c: int, u0: int, v0: int, u1: int, v1: int
+) -> wp.vec2d:
+    """(sum of D, count) over the rendered pixels of one fine tile; mask holds
+    every primitive that can cover a pixel of it."""
+    half = half_diagonal(u0, v0, u1, v1)
+    d = prim_distances(h, mask, 0.5 * float(u0 + u1), 0.5 * float(v0 + v1))
+    centre = wp.min(d)
+    total = wp.float64(0.0)
+    count = int(0)
+    if centre < -half - TILE_EPS:
+        total = tile_box_sum(frame.sat, c, u0, v0, u1, v1)
+        count = (u1 - u0 + 1) * (v1 - v0 + 1)
+    elif centre <= half + TILE_EPS:
+        near = mask_within(d, half + TILE_EPS)
+        for v in range(v0, v1 + 1):
+            for u in range(u0, u1 + 1):
+                if hand_sdf(h, near, float(u), float(v), 0.0) < 0.0:
+                    count += 1
+                    total += wp.float64(frame.dist[c, v, u])
+    return wp.vec2d(total, wp.float64(count))
+
+
+@wp.func
+def rendered_partial(h: HandPrims, frame: FrameTables, c: int, lane: int, stride: int) -> wp.vec2d:
+    """(sum of D, count) over the rendered pixels of this thread's coarse bbox tiles."""
+    box = hand_bbox(h)
+    # clip in float first so off-image or huge coordinates cannot overflow int()
+    fx0 = bbox_edge(wp.ceil(box[0]), 0.0, float(frame.width))
+    fx1 = bbox_edge(wp.floor(box[2]), -1.0, float(frame.width - 1))
+    fy0 = bbox_edge(wp.ceil(box[1]), 0.0, float(frame.height))
+    fy1 = bbox_edge(wp.floor(box[3]), -1.0, float(frame.height - 1))
+    acc = wp.vec2d()
+    if fx0 <= fx1 and fy0 <= fy1:
+        x0 = int(fx0)
+        x1 = int(fx1)
+        y0 = int(fy0)
+        y1 = int(fy1)
+        span = TILE * frame.coarse
+        tiles_x = (x1 - x0) // span + 1
+        tiles = tiles_x * ((y1 - y0) // span + 1)
+        for t in range(lane, tiles, stride):
+            u0 = x0 + (t % tiles_x) * span
+            v0 = y0 + (t // tiles_x) * span
+            u1 = wp.min(u0 + span - 1, x1)
+            v1 = wp.min(v0 + span - 1, y1)
+            if frame.coarse == 1:
+                acc += rendered_fine(h, ALL_PRIMS, frame, c, u0, v0, u1, v1)
+            else:
+                half = half_diagonal(u0, v0, u1, v1)
+                d = prim_distances(h, ALL_PRIMS, 0.5 * float(u0 + u1), 0.5 * float(v0 + v1))
+                centre = wp.min(d)
+                if centre < -half - TILE_EPS:
+                    acc += wp.vec2d(tile_box_sum(frame.sat, c, u0, v0, u1, v1),
+                                    wp.float64((u1 - u0 + 1) * (v1 - v0 + 1)))
+                elif centre <= half + TILE_EPS:
+                    # only primitives within h of the centre can cover a pixel of the tile
+                    near = mask_within(d, half + TILE_EPS)
+                    for fv in range(v0, v1 + 1, TILE):
+                        for fu in range(u0, u1 + 1, TILE):
+                            acc += rendered_fine(h, near, frame, c, fu, fv,
+                                                 wp.min(fu + TILE - 1, x1), wp.min(fv + TILE - 1, y1))
+    return acc
+
+
+@wp.func
+def camera_fine(h: HandPrims, mask: int, frame: FrameTables, c: int, tile: wp.vec4i) -> wp.vec2d:
+    """(sum of max(R, 0), count with R < 0) over the silhouette pixels of one
+    fine tile; mask holds every primitive that can be nearest in it."""
+    u0 = tile[0]
+    v0 = tile[1]
+    u1 = wp.min(u0 + TILE - 1, frame.width - 1)
+    v1 = wp.min(v0 + TILE - 1, frame.height - 1)
+    half = half_diagonal(u0, v0, u1, v1)
+    d = prim_distances(h, mask, 0.5 * float(u0 + u1), 0.5 * float(v0 + v1))
+    centre = wp.min(d)
+    total = wp.float64(0.0)
+    both = int(0)
+    if centre < -half - TILE_EPS:
+        both = tile[3]
+    else:
+        # a primitive further than R(c) + 2h from c is beaten everywhere in the tile
+        near = mask_within(d, centre + 2.0 * half + TILE_EPS)
+        for s in range(tile[2], tile[2] + tile[3]):
+            packed = frame.sil_pixels[c, s]
+            sdf = hand_sdf(h, near, float(packed % frame.width), float(packed // frame.width), 0.0)
+            if sdf < 0.0:
+                both += 1
+            else:
+                total += wp.float64(sdf)
+    return wp.vec2d(total, wp.float64(both))
+
+
+@wp.func
+def camera_partial(h: HandPrims, frame: FrameTables, c: int, lane: int, stride: int) -> wp.vec2d:
+    """(sum of max(R, 0), count with R < 0) over this thread's coarse silhouette tiles."""
+    acc = wp.vec2d()
+    for t in range(lane, frame.sil_coarse_count[c], stride):
+        group = frame.sil_coarse[c, t]
+        first = group[2]
+        last = first + group[3] - 1
+        if frame.coarse == 1:
+            acc += camera_fine(h, ALL_PRIMS, frame, c, frame.sil_tiles[c, first])
+        else:
+            span = TILE * frame.coarse
+            u0 = group[0]
+            v0 = group[1]
+            u1 = wp.min(u0 + span - 1, frame.width - 1)
+            v1 = wp.min(v0 + span - 1, frame.height - 1)
+            half = half_diagonal(u0, v0, u1, v1)
+            d = prim_distances(h, ALL_PRIMS, 0.5 * float(u0 + u1), 0.5 * float(v0 + v1))
+            centre = wp.min(d)
+            if centre < -half - TILE_EPS:
+                end = frame.sil_tiles[c, last]
+                acc += wp.vec2d(wp.float64(0.0), wp.float64(end[2] + end[3] - frame.sil_tiles[c, first][2]))
+            else:
+                # the nearest primitive anywhere in the coarse tile is within R(c) + 2h of c
+                near = mask_within(d, centre + 2.0 * half + TILE_EPS)
+                for f in range(first, last + 1):
+                    acc += camera_fine(h, near, frame, c, frame.sil_tiles[c, f])
+    return acc
+
+
+@wp.func
+def partial_sums(h: HandPrims, frame: FrameTables, c: int, metric: int, lane: int, stride: int) -> wp.vec4d:
+    """This thread's (rendered sum, rendered count, camera sum, overlap count)."""
+    part = wp.vec4d()
+    if metric != METRIC_HALF_CAMERA:
+        r = rendered_partial(h, frame, c, lane, stride)
+        part[0] = r[0]
+        part[1] = r[1]
+    if metric != METRIC_HALF_RENDERED:
+        s = camera_partial(h, frame, c, lane, stride)
+        part[2] = s[0]
+        part[3] = s[1]
+    return part
+
+
+@wp.func
+def finish_distance(
+    sums: wp.vec4d, frame: FrameTables, c: int, metric: int, w1: float, w2: float, empty_penalty: float
+) -> float:
+    """The chamfer (or SSD) of one (candidate, camera) from its block's sums."""
+    rendered_count = sums[1]
+    n_sil = wp.float64(frame.sil_count[c])
+    term_rendered = wp.float64(empty_penalty)
+    if rendered_count > wp.float64(0.0):
+        term_rendered = sums[0] / rendered_count
+    term_camera = wp.float64(0.0)
+    if n_sil > wp.float64(0.0):
+        term_camera = sums[2] / n_sil
+    result = wp.float64(0.0)
+    if metric == METRIC_SSD:
+        # |rendered XOR sil| = |rendered| + |sil| - 2 |rendered AND sil|
+        result = rendered_count + n_sil - wp.float64(2.0) * sums[3]
+    elif metric == METRIC_HALF_RENDERED:
+        result = wp.float64(w1) * term_rendered
+    elif metric == METRIC_HALF_CAMERA:
+        result = wp.float64(w2) * term_camera
+    else:
+        result = wp.float64(w1) * term_rendered + wp.float64(w2) * term_camera
+    return wp.float32(result)
+
+
+@wp.func
+def block_sums(h: HandPrims, frame: FrameTables, c: int, metric: int, lane: int) -> wp.vec4d:
+    """Every thread of the block must call this: it ends in a block-wide reduction."""
+    part = partial_sums(h, frame, c, metric, lane, wp.block_dim())
+    return wp.tile_extract(wp.tile_sum(wp.tile(part, preserve_type=True)), 0)
+
+
+@wp.kernel
+def pose_chamfer_kernel(
+    poses: wp.array2d(dtype=wp.float64),
+    hand: HandModel,
+    rig: CameraRig,
+    frame: FrameTables,
+    metric: int,
+    w1: float,
+    w2: float,
+    empty_penalty: float,
+    out: wp.array2d(dtype=wp.float32),
+):
+    p, c, lane = wp.tid()
+    # every thread projects the hand itself: a few thousand flops, against
+    # the latency of sharing it through memory and a barrier
+    h = pose_prims(poses, p, hand, rig, c)
+    sums = block_sums(h, frame, c, metric, lane)
+    if lane == 0:
+        out[c, p] = finish_distance(sums, frame, c, metric, w1, w2, empty_penalty)
+
+
+@wp.kernel
+def prims_chamfer_kernel(
+    caps: wp.array4d(dtype=wp.float32),
+    polys: wp.array4d(dtype=wp.float32),
+    poly_r: wp.array3d(dtype=wp.float32),
+    frame: FrameTables,
+    metric: int,
+    w1: float,
+    w2: float,
+    empty_penalty: float,
+    out: wp.array2d(dtype=wp.float32),
+):
+    p, c, lane = wp.tid()
+    h = load_prims(caps, polys, poly_r, p, c)
+    sums = block_sums(h, frame, c, metric, lane)
+    if lane == 0:
+        out[c, p] = finish_distance(sums, frame, c, metric, w1, w2, empty_penalty)
+
+
+# One-thread blocks without tile operations, for Warp's CPU device.  On x86-64
+# Warp 1.19 keeps the CPU's emulated shared memory behind one static pointer
+# per module, so host threads launching a tile kernel at once use each other's
+# (even dead) stack memory for their reductions: a crash seen in testing.  A
+# block of one thread needs no reduction; these kernels touch that pointer only
+# in the prologue Warp emits for every CPU kernel, so they are exactly as safe
+# to launch from several threads (LocalEvaluator does) as any Warp CPU kernel.
+
+
+@wp.kernel
+def pose_chamfer_serial_kernel(
+    poses: wp.array2d(dtype=wp.float64),
+    hand: HandModel,
+    rig: CameraRig,
+    frame: FrameTables,
+    metric: int,
+    w1: float,
+    w2: float,
+    empty_penalty: float,
+    out: wp.array2d(dtype=wp.float32),
+):
+    p, c = wp.tid()
+    h = pose_prims(poses, p, hand, rig, c)
+    sums = partial_sums(h, frame, c, metric, 0, 1)
+    out[c, p] = finish_distance(sums, frame, c, metric, w1, w2, empty_penalty)
+
+
+@wp.kernel
+def prims_chamfer_serial_kernel(
+    caps: wp.array4d(dtype=wp.float32),
+    polys: wp.array4d(dtype=wp.float32),
+    poly_r: wp.array3d(dtype=wp.float32),
+    frame: FrameTables,
+    metric: int,
+    w1: float,
+    w2: float,
+    empty_penalty: float,
+    out: wp.array2d(dtype=wp.float32),
+):
+    p, c = wp.tid()
+    h = load_prims(caps, polys, poly_r, p, c)
+    sums = partial_sums(h, frame, c, metric, 0, 1)
+    out[c, p] = finish_distance(sums, frame, c, metric, w1, w2, empty_penalty)
+
+
+def launch_chamfer(block_kernel, serial_kernel, dim: tuple[int, int], inputs: list, out, block_dim: int, device) -> None:
+    """Launch one block per (candidate, camera): ``block_kernel`` with ``block_dim``
+    lanes on CUDA (or on the CPU with ``wp.config.enable_cpu_blocks``, to test
+    the GPU's path), else the thread-safe one-thread ``serial_kernel``."""
+    device = wp.get_device(device)
+    if device.is_cuda or (block_dim > 1 and wp.config.enable_cpu_blocks):
+        wp.launch_tiled(block_kernel, dim=dim, inputs=inputs, outputs=[out], block_dim=block_dim, device=device)
+    else:
+        wp.launch(serial_kernel, dim=dim, inputs=inputs, outputs=[out], device=device)
+
+
+def default_block_dim(device) -> int:
+    """Threads per (candidate, camera) block.
+
+    CPU: 1; Warp runs a CPU block serially, so more lanes only add the
+    reduction's overhead.  CUDA: 64 (two warps) for the 20-200 tiles of a
+    hand's bounding box.  ``PHALANX_BLOCK_DIM`` overrides it on CUDA, so a GPU
+    session can sweep it without editing code.
+    """
+    if not wp.get_device(device).is_cuda:
+        return 1
+    return int(os.environ.get("PHALANX_BLOCK_DIM", "64"))
+
+
+def default_coarse(device) -> int:
+    """Fine tiles per coarse tile side (the work unit a thread takes).
+
+    CPU: 4 (16 x 16 pixels): one serial thread decides empty and interior
+    regions 16 tiles at a time.  CUDA: 1, so a block's lanes have a tile each
+    even at 128 x 128; ``PHALANX_COARSE`` overrides it on CUDA.
+    """
+    if not wp.get_device(device).is_cuda:
+        return 4
+    return int(os.environ.get("PHALANX_COARSE", "1"))

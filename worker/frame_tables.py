@@ -1,0 +1,140 @@
+"""Per-frame lookup tables of the camera silhouettes, built on the host once per frame.
+
+- ``dist``: the camera distance transform D (C, H, W) float32, as the reference.
+- ``sat``: its summed-area table (C, H + 1, W + 1) in float64, so that a tile
+  fully inside a rendering adds sum(D) over the tile with four reads; float64
+  keeps the difference of two large prefix sums exact to ~1e-8 px.
+- silhouette pixels in a two-level tiling: ``sil_pixels`` (C, N) int32
+  packed as ``v * W + u``, ordered by coarse tile, then by TILE x TILE fine
+  tile; ``sil_tiles`` (C, T) of fine tiles ``(u0, v0, start, count)`` (a slice
+  of the pixels) and ``sil_coarse`` (C, K) of coarse tiles ``(u0, v0, first,
+  count)`` (a slice of the fine tiles).  A coarse tile is ``coarse`` x
+  ``coarse`` fine tiles; coarse = 1 makes the two levels one.
+
+Buffers have fixed capacity (every pixel could be a silhouette pixel), so a new
+frame is copied into the same device memory and a captured CUDA graph that
+reads them stays valid across frames.
+"""
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import warp as wp
+
+from common.render import camera_distance_transform, check_shape
+
+# forward-only kernels: no adjoint code to generate and compile
+wp.set_module_options({"enable_backward": False})
+
+TILE_SIZE = 4
+TILE = wp.constant(TILE_SIZE)
+
+
+@wp.struct
+class FrameTables:
+    dist: wp.array3d(dtype=wp.float32)
+    sat: wp.array3d(dtype=wp.float64)
+    sil_pixels: wp.array2d(dtype=wp.int32)
+    sil_count: wp.array(dtype=wp.int32)
+    sil_tiles: wp.array2d(dtype=wp.vec4i)
+    sil_coarse: wp.array2d(dtype=wp.vec4i)
+    sil_coarse_count: wp.array(dtype=wp.int32)
+    coarse: int  # fine tiles per coarse tile side
+    width: int
+    height: int
+
+
+def silhouette_tiles(sil: np.ndarray, coarse: int = 1) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Silhouette pixels grouped by TILE x TILE fine tile within coarse tiles.
+
+    Returns pixels (N, 2) int32 ``(u, v)`` ordered coarse tile by coarse tile
+    and, within one, fine tile by fine tile; fine tiles (T, 4) int32 ``(u0,
+    v0, start, count)``: the tile's first pixel and its slice of ``pixels``;
+    coarse tiles (K, 4) int32 ``(u0, v0, first, count)``: their slice of the
+    fine tiles.
+    """
+    v, u = np.nonzero(sil)
+    span = TILE_SIZE * coarse
+    fine_across = -(-sil.shape[1] // TILE_SIZE)
+    coarse_across = -(-sil.shape[1] // span)
+    fine_id = (v // TILE_SIZE) * fine_across + (u // TILE_SIZE)
+    coarse_id = (v // span) * coarse_across + (u // span)
+    order = np.lexsort((fine_id, coarse_id))
+    pixels = np.stack([u[order], v[order]], axis=1).astype(np.int32).reshape(-1, 2)
+    ids, start, count = np.unique(fine_id[order], return_index=True, return_counts=True)
+    # np.unique sorts by fine id; put the fine tiles back in pixel order
+    by_start = np.argsort(start, kind="stable")
+    ids, start, count = ids[by_start], start[by_start], count[by_start]
+    fine = np.stack(
+        [(ids % fine_across) * TILE_SIZE, (ids // fine_across) * TILE_SIZE, start, count], axis=1
+    ).astype(np.int32).reshape(-1, 4)
+    fine_coarse = coarse_id[order][start] if len(start) else np.zeros(0, dtype=np.int64)
+    cids, first, n_fine = np.unique(fine_coarse, return_index=True, return_counts=True)
+    coarse_tiles = np.stack(
+        [(cids % coarse_across) * span, (cids // coarse_across) * span, first, n_fine], axis=1
+    ).astype(np.int32).reshape(-1, 4)
+    return pixels, fine, coarse_tiles
+
+
+def summed_area_table(dist: np.ndarray) -> np.ndarray:
+    """S (H + 1, W + 1) float64 with S[y, x] = sum of dist[:y, :x] (accumulated in
+    double by cv2.integral, ~5x faster than two numpy cumsums)."""
+    return cv2.integral(np.ascontiguousarray(dist, dtype=np.float32), sdepth=cv2.CV_64F)
+
+
+class SilhouetteFrame:
+    """Device buffers of ``FrameTables`` for C cameras of one image size."""
+
+    def __init__(
+        self, image_size: tuple[int, int], num_cameras: int, penalty: float, device, coarse: int = 1
+    ) -> None:
+        width, height = int(image_size[0]), int(image_size[1])
+        self.image_size = (width, height)
+        self.num_cameras = int(num_cameras)
+        self.penalty = float(penalty)
+        self.device = wp.get_device(device)
+        self.coarse = int(coarse)
+        if self.coarse < 1:
+            raise ValueError(f"coarse: expected at least 1, got {coarse}")
+        tiles = -(-width // TILE_SIZE) * -(-height // TILE_SIZE)
+        t = FrameTables()
+        with wp.ScopedDevice(self.device):
+            t.dist = wp.full((num_cameras, height, width), self.penalty, dtype=wp.float32)
+            t.sat = wp.zeros((num_cameras, height + 1, width + 1), dtype=wp.float64)
+            t.sil_pixels = wp.zeros((num_cameras, width * height), dtype=wp.int32)
+            t.sil_count = wp.zeros(num_cameras, dtype=wp.int32)
+            t.sil_tiles = wp.zeros((num_cameras, tiles), dtype=wp.vec4i)
+            t.sil_coarse = wp.zeros((num_cameras, tiles), dtype=wp.vec4i)
+            t.sil_coarse_count = wp.zeros(num_cameras, dtype=wp.int32)
+        t.coarse = self.coarse
+        t.width = width
+        t.height = height
+        self.tables = t
+        self.loaded = False
+
+    def upload(self, sils: np.ndarray) -> None:
+        """Copy one frame's silhouettes (C, H, W) bool into the device tables."""
+        width, height = self.image_size
+        check_shape("sils", sils, (self.num_cameras, height, width))
+        sils = np.asarray(sils, dtype=bool)
+        t = self.tables
+        dist = np.stack([camera_distance_transform(s, self.penalty) for s in sils])
+        pixels = np.zeros(t.sil_pixels.shape, dtype=np.int32)
+        tiles = np.zeros((*t.sil_tiles.shape, 4), dtype=np.int32)
+        coarse = np.zeros((*t.sil_coarse.shape, 4), dtype=np.int32)
+        counts = np.zeros(self.num_cameras, dtype=np.int32)
+        coarse_counts = np.zeros(self.num_cameras, dtype=np.int32)
+        for c, sil in enumerate(sils):
+            px, fine, tl = silhouette_tiles(sil, self.coarse)
+            pixels[c, : len(px)] = px[:, 1] * width + px[:, 0]
+            tiles[c, : len(fine)] = fine
+            coarse[c, : len(tl)] = tl
+            counts[c], coarse_counts[c] = len(px), len(tl)
+        t.dist.assign(dist)
+        t.sat.assign(np.stack([summed_area_table(d) for d in dist]))
+        t.sil_pixels.assign(pixels)
+        t.sil_tiles.assign(tiles)
+        t.sil_coarse.assign(coarse)
+        t.sil_count.assign(counts)
+        t.sil_coarse_count.assign(coarse_counts)
+        self.loaded = True

@@ -1,0 +1,216 @@
+"""Poses in, distances out: forward kinematics, projection, render and chamfer in one launch.
+
+``WarpPoseChamfer`` computes what ``LocalEvaluator(backend="numpy")`` computes
+(``pose_primitives`` then ``reference_distances``), with the hand shape and the
+cameras resident on the device, so an iteration uploads only the poses
+(P x 27 float64) and downloads only the distances (C x P float32).
+
+On CUDA, upload + launch + download are captured once per batch size as a CUDA
+graph and replayed; the frame tables keep their device memory across frames
+(``frame_tables``), so a graph stays valid from frame to frame.
+"""
+from __future__ import annotations
+
+import os
+
+import numpy as np
+import warp as wp
+
+from common.camera import Camera
+from common.hand import HandShape
+from common.pose import NUM_DOF
+from common.primitives import Primitives
+from common.render import METRICS, ChamferSettings, check_shape
+
+from .block_chamfer import (
+    default_block_dim,
+    default_coarse,
+    launch_chamfer,
+    pose_chamfer_kernel,
+    pose_chamfer_serial_kernel,
+    prims_chamfer_kernel,
+    prims_chamfer_serial_kernel,
+)
+from .frame_tables import SilhouetteFrame
+from .warp_kinematics import CameraRig, HandModel, camera_rig, hand_model, pose_prims
+
+# forward-only kernels: no adjoint code to generate and compile
+wp.set_module_options({"enable_backward": False})
+
+
+@wp.kernel
+def pose_prims_kernel(
+    poses: wp.array2d(dtype=wp.float64),
+    hand: HandModel,
+    rig: CameraRig,
+    caps: wp.array4d(dtype=wp.float32),
+    polys: wp.array4d(dtype=wp.float32),
+    poly_r: wp.array3d(dtype=wp.float32),
+):
+    p, c = wp.tid()
+    h = pose_prims(poses, p, hand, rig, c)
+    for i in range(15):
+        caps[p, c, i, 0] = h.ax[i]
+        caps[p, c, i, 1] = h.ay[i]
+        caps[p, c, i, 2] = h.bx[i]
+        caps[p, c, i, 3] = h.by[i]
+        caps[p, c, i, 4] = h.r[i]
+    for j in range(8):
+        polys[p, c, j, 0] = h.px[j]
+        polys[p, c, j, 1] = h.py[j]
+    poly_r[p, c, 0] = h.pr[0]
+    poly_r[p, c, 1] = h.pr[1]
+
+
+class WarpPoseChamfer:
+    """Distances (C, P) of batches of poses to one frame's silhouettes.
+
+    ``set_frame`` once per frame, ``evaluate_poses`` once per filter iteration.
+    ``block_dim`` is the threads per (candidate, camera) and ``coarse`` the fine
+    tiles per side of a thread's work unit; None picks the device's default
+    (``block_chamfer``).  ``use_graphs`` None means: on CUDA devices only.
+    ``fused`` False splits the launch in two, forward kinematics once per
+    (candidate, camera) into a device buffer, then the block kernel reading
+    it, instead of every lane of a block projecting the hand itself; None
+    reads ``PHALANX_FUSED`` (default 1), so a GPU session can compare both.
+    """
+
+    def __init__(
+        self,
+        shape: HandShape,
+        cameras: list[Camera],
+        settings: ChamferSettings | None = None,
+        device: str = "cpu",
+        block_dim: int | None = None,
+        use_graphs: bool | None = None,
+        coarse: int | None = None,
+        fused: bool | None = None,
+    ) -> None:
+        if not cameras:
+            raise ValueError("cameras: at least one camera is needed")
+        sizes = {tuple(c.size) for c in cameras}
+        if len(sizes) != 1:
+            raise ValueError(f"cameras: all cameras must share one image size, got {sorted(sizes)}")
+        self.shape = shape
+        self.cameras = list(cameras)
+        self.image_size = tuple(cameras[0].size)
+        self.settings = ChamferSettings() if settings is None else settings
+        self.device = wp.get_device(device)
+        self.block_dim = default_block_dim(self.device) if block_dim is None else int(block_dim)
+        if self.block_dim < 1:
+            raise ValueError(f"block_dim: expected at least 1, got {self.block_dim}")
+        self.use_graphs = self.device.is_cuda if use_graphs is None else bool(use_graphs and self.device.is_cuda)
+        self.penalty = self.settings.penalty_for(self.image_size)
+        self.metric = METRICS.index(self.settings.metric)
+        with wp.ScopedDevice(self.device):
+            self._hand = hand_model(shape, self.device)
+            self._rig = camera_rig(self.cameras, self.device)
+        self.coarse = default_coarse(self.device) if coarse is None else int(coarse)
+        self.fused = os.environ.get("PHALANX_FUSED", "1") != "0" if fused is None else bool(fused)
+        self._prims = None
+        self.frame = SilhouetteFrame(self.image_size, len(self.cameras), self.penalty, self.device, self.coarse)
+        self._poses = None
+        self._out = None
+        self._host_poses = None
+        self._host_out = None
+        self._graph = None
+        self._graph_key = None
+
+    @property
+    def num_cameras(self) -> int:
+        return len(self.cameras)
+
+    def set_frame(self, sils: np.ndarray) -> None:
+        """Upload one frame: sils (C, H, W) bool, one silhouette per camera."""
+        self.frame.upload(sils)
+
+    def adopt_frame(self, other: "WarpPoseChamfer") -> None:
+        """Read the frame tables ``other`` uploaded (same device and rig; the kernel
+        only reads them), so several instances can split one batch over threads."""
+        if other.device != self.device or other.image_size != self.image_size \
+                or other.num_cameras != self.num_cameras or other.coarse != self.coarse:
+            raise ValueError("adopt_frame: instances differ in device, image size, camera count or tiling")
+        self.frame = other.frame
+
+    def evaluate_poses(self, poses: np.ndarray) -> np.ndarray:
+        """Distances (C, P) float32 of poses (P, 27) to the current frame."""
+        if not self.frame.loaded:
+            raise RuntimeError("WarpPoseChamfer.evaluate_poses called before set_frame")
+        check_shape("poses", poses, (None, NUM_DOF))
+        poses = np.asarray(poses, dtype=np.float64)
+        if not np.all(np.isfinite(poses)):
+            raise ValueError("poses: contains non-finite values")
+        num_poses = len(poses)
+        if num_poses == 0:
+            return np.zeros((self.num_cameras, 0), dtype=np.float32)
+        self._ensure_buffers(num_poses)
+        if not self.use_graphs:
+            self._poses.assign(poses)
+            self.launch()
+            # on the CPU numpy() is a view of the buffer the next launch overwrites
+            return self._out.numpy().copy()
+        self._host_poses.numpy()[...] = poses
+        key = (num_poses, id(self.frame))
+        if self._graph_key != key:
+            self._capture(key)
+        wp.capture_launch(self._graph)
+        wp.synchronize_device(self.device)
+        return self._host_out.numpy().copy()
+
+    def primitives(self, poses: np.ndarray) -> Primitives:
+        """The pixel primitives the kernel renders for poses (P, 27), as
+        ``common.primitives.pose_primitives`` returns them (for tests and overlays)."""
+        check_shape("poses", poses, (None, NUM_DOF))
+        num_poses, num_cameras = len(poses), self.num_cameras
+        with wp.ScopedDevice(self.device):
+            poses_dev = wp.array(np.asarray(poses, dtype=np.float64), dtype=wp.float64)
+            caps = wp.zeros((num_poses, num_cameras, 15, 5), dtype=wp.float32)
+            polys = wp.zeros((num_poses, num_cameras, 8, 2), dtype=wp.float32)
+            poly_r = wp.zeros((num_poses, num_cameras, 2), dtype=wp.float32)
+            wp.launch(pose_prims_kernel, dim=(num_poses, num_cameras),
+                      inputs=[poses_dev, self._hand, self._rig], outputs=[caps, polys, poly_r])
+        return Primitives(caps.numpy(), polys.numpy().reshape(num_poses, num_cameras, 2, 4, 2), poly_r.numpy())
+
+    def _ensure_buffers(self, num_poses: int) -> None:
+        if self._poses is not None and self._poses.shape[0] == num_poses:
+            return
+        with wp.ScopedDevice(self.device):
+            self._poses = wp.zeros((num_poses, NUM_DOF), dtype=wp.float64)
+            self._out = wp.zeros((self.num_cameras, num_poses), dtype=wp.float32)
+            if not self.fused:
+                self._prims = (
+                    wp.zeros((num_poses, self.num_cameras, 15, 5), dtype=wp.float32),
+                    wp.zeros((num_poses, self.num_cameras, 8, 2), dtype=wp.float32),
+                    wp.zeros((num_poses, self.num_cameras, 2), dtype=wp.float32),
+                )
+        if self.use_graphs:
+            # page-locked host buffers: the only host memory a graph may copy
+            self._host_poses = wp.zeros((num_poses, NUM_DOF), dtype=wp.float64, device="cpu", pinned=True)
+            self._host_out = wp.zeros((self.num_cameras, num_poses), dtype=wp.float32, device="cpu", pinned=True)
+        self._graph_key = None
+
+    def _capture(self, key) -> None:
+        # an eager run first loads the module, which a capture cannot do
+        wp.copy(self._poses, self._host_poses)
+        self.launch()
+        with wp.ScopedCapture(device=self.device) as capture:
+            wp.copy(self._poses, self._host_poses)
+            self.launch()
+            wp.copy(self._host_out, self._out)
+        self._graph = capture.graph
+        self._graph_key = key
+
+    def launch(self) -> None:
+        """Run the kernel on the poses already on the device (no host transfer)."""
+        frame_inputs = [self.frame.tables, self.metric, float(self.settings.w1), float(self.settings.w2),
+                        float(self.penalty)]
+        dim = (self._poses.shape[0], self.num_cameras)
+        if self.fused:
+            launch_chamfer(pose_chamfer_kernel, pose_chamfer_serial_kernel, dim,
+                           [self._poses, self._hand, self._rig, *frame_inputs], self._out,
+                           self.block_dim, self.device)
+            return
+        wp.launch(pose_prims_kernel, dim=dim, inputs=[self._poses, self._hand, self._rig],
+                  outputs=list(self._prims), device=self.device)
+        launch_chamfer(prims_chamfer_kernel, prims_chamfer_serial_kernel, dim,
+                       [*self._prims, *frame_inputs], self._out, self.block_dim, self.device)

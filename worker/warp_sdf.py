@@ -1,0 +1,178 @@
+"""The 2D hand of one (candidate, camera) as Warp values, and its implicit distance R.
+
+``HandPrims`` holds the 15 capsules and 2 rounded polygons of
+``common.render`` (same layout, pixel coordinates, float32) by value, so a
+kernel thread keeps them in registers instead of re-reading global memory for
+every pixel.  Every function here mirrors ``common.render`` term for term; the
+reference computes in float64, these in float32.
+"""
+from __future__ import annotations
+
+import warp as wp
+
+from common.render import NUM_CAPSULES, NUM_POLYGONS, POLYGON_VERTICES
+
+# forward-only kernels: no adjoint code to generate and compile
+wp.set_module_options({"enable_backward": False})
+
+NUM_CAPS = wp.constant(NUM_CAPSULES)
+NUM_POLYS = wp.constant(NUM_POLYGONS)
+POLY_VERTS = wp.constant(POLYGON_VERTICES)
+NUM_PRIMS = wp.constant(NUM_CAPSULES + NUM_POLYGONS)
+ALL_PRIMS = wp.constant((1 << (NUM_CAPSULES + NUM_POLYGONS)) - 1)
+
+vec15f = wp.types.vector(length=NUM_CAPSULES, dtype=wp.float32)
+vec8f = wp.types.vector(length=NUM_POLYGONS * POLYGON_VERTICES, dtype=wp.float32)
+vec17f = wp.types.vector(length=NUM_CAPSULES + NUM_POLYGONS, dtype=wp.float32)
+# "no primitive here": larger than any distance on any image
+FAR = wp.constant(1.0e30)
+
+
+@wp.struct
+class HandPrims:
+    """Capsule i: segment (ax[i], ay[i])-(bx[i], by[i]) of radius r[i]; polygon k:
+    vertices (px[4k + j], py[4k + j]) rounded by pr[k]."""
+
+    ax: vec15f
+    ay: vec15f
+    bx: vec15f
+    by: vec15f
+    r: vec15f
+    px: vec8f
+    py: vec8f
+    pr: wp.vec2
+
+
+@wp.func
+def segment_distance(px: float, py: float, ax: float, ay: float, bx: float, by: float) -> float:
+    """Distance of (px, py) to segment a-b; a == b is a point."""
+    abx = bx - ax
+    aby = by - ay
+    length2 = abx * abx + aby * aby
+    t = float(0.0)
+    if length2 > 0.0:
+        t = wp.clamp(((px - ax) * abx + (py - ay) * aby) / length2, 0.0, 1.0)
+    dx = px - (ax + t * abx)
+    dy = py - (ay + t * aby)
+    return wp.sqrt(dx * dx + dy * dy)
+
+
+@wp.func
+def polygon_signed_distance(h: HandPrims, k: int, px: float, py: float) -> float:
+    """Signed distance to polygon k, negative inside (even-odd rule)."""
+    best = float(FAR)
+    inside = int(0)
+    base = k * POLY_VERTS
+    for i in range(POLY_VERTS):
+        j = (i + 1) % POLY_VERTS
+        ax = h.px[base + i]
+        ay = h.py[base + i]
+        bx = h.px[base + j]
+        by = h.py[base + j]
+        best = wp.min(best, segment_distance(px, py, ax, ay, bx, by))
+        # half-open straddle test: zero-length and horizontal edges never cross
+        if (ay > py) != (by > py):
+            x_cross = ax + (py - ay) * (bx - ax) / (by - ay)
+            if px < x_cross:
+                inside = 1 - inside
+    if inside == 1:
+        return -best
+    return best
+
+
+@wp.func
+def capsule_sdf(h: HandPrims, i: int, px: float, py: float) -> float:
+    return segment_distance(px, py, h.ax[i], h.ay[i], h.bx[i], h.by[i]) - h.r[i]
+
+
+@wp.func
+def polygon_sdf(h: HandPrims, k: int, px: float, py: float) -> float:
+    return polygon_signed_distance(h, k, px, py) - h.pr[k]
+
+
+# Loops run over capsules (15) and polygons (2) separately: each stays under
+# Warp's unroll limit, so primitive indices are constants and the primitives
+# stay in registers instead of being indexed through memory.
+
+
+@wp.func
+def hand_sdf(h: HandPrims, mask: int, px: float, py: float, stop_below: float) -> float:
+    """R at (px, py) over the primitives in mask, returning early once R < stop_below."""
+    best = float(FAR)
+    for i in range(NUM_CAPS):
+        if ((mask >> i) & 1) == 1:
+            best = wp.min(best, capsule_sdf(h, i, px, py))
+            if best < stop_below:
+                return best
+    for k in range(NUM_POLYS):
+        if ((mask >> (NUM_CAPS + k)) & 1) == 1:
+            best = wp.min(best, polygon_sdf(h, k, px, py))
+    return best
+
+
+@wp.func
+def prim_distances(h: HandPrims, mask: int, px: float, py: float) -> vec17f:
+    """Implicit distance of every primitive in mask at (px, py); FAR for the others."""
+    d = vec17f(FAR)
+    for i in range(NUM_CAPS):
+        if ((mask >> i) & 1) == 1:
+            d[i] = capsule_sdf(h, i, px, py)
+    for k in range(NUM_POLYS):
+        if ((mask >> (NUM_CAPS + k)) & 1) == 1:
+            d[NUM_CAPS + k] = polygon_sdf(h, k, px, py)
+    return d
+
+
+@wp.func
+def mask_within(d: vec17f, reach: float) -> int:
+    """Bit i set where primitive i is within `reach` (d from prim_distances)."""
+    mask = int(0)
+    for i in range(NUM_PRIMS):
+        if d[i] <= reach:
+            mask = mask | (1 << i)
+    return mask
+
+
+@wp.func
+def hand_bbox(h: HandPrims) -> wp.vec4:
+    """(xmin, ymin, xmax, ymax) of every primitive grown by its radius; outside it R >= 0."""
+    xmin = float(1.0e30)
+    ymin = float(1.0e30)
+    xmax = float(-1.0e30)
+    ymax = float(-1.0e30)
+    for i in range(NUM_CAPS):
+        r = h.r[i]
+        xmin = wp.min(xmin, wp.min(h.ax[i], h.bx[i]) - r)
+        xmax = wp.max(xmax, wp.max(h.ax[i], h.bx[i]) + r)
+        ymin = wp.min(ymin, wp.min(h.ay[i], h.by[i]) - r)
+        ymax = wp.max(ymax, wp.max(h.ay[i], h.by[i]) + r)
+    for j in range(NUM_POLYS * POLY_VERTS):
+        r = h.pr[j // POLY_VERTS]
+        xmin = wp.min(xmin, h.px[j] - r)
+        xmax = wp.max(xmax, h.px[j] + r)
+        ymin = wp.min(ymin, h.py[j] - r)
+        ymax = wp.max(ymax, h.py[j] + r)
+    return wp.vec4(xmin, ymin, xmax, ymax)
+
+
+@wp.func
+def load_prims(
+    caps: wp.array4d(dtype=wp.float32),
+    polys: wp.array4d(dtype=wp.float32),
+    poly_r: wp.array3d(dtype=wp.float32),
+    p: int,
+    c: int,
+) -> HandPrims:
+    """The primitives of (p, c) from the batched arrays of ``common.render``."""
+    h = HandPrims()
+    for i in range(NUM_CAPS):
+        h.ax[i] = caps[p, c, i, 0]
+        h.ay[i] = caps[p, c, i, 1]
+        h.bx[i] = caps[p, c, i, 2]
+        h.by[i] = caps[p, c, i, 3]
+        h.r[i] = caps[p, c, i, 4]
+    for j in range(NUM_POLYS * POLY_VERTS):
+        h.px[j] = polys[p, c, j, 0]
+        h.py[j] = polys[p, c, j, 1]
+    h.pr = wp.vec2(poly_r[p, c, 0], poly_r[p, c, 1])
+    return h

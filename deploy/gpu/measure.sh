@@ -18,7 +18,19 @@ for pair in ${SWEEP:-"0:64 0:128 0:256 1:256"}; do
   python3 -m coordinator.bench --sizes 128,384 --batches 4096 --devices cuda --repeats 5 \
     --json "$OUT/sweep_f${PHALANX_FUSED}_bd${PHALANX_BLOCK_DIM}.json" 2>&1 | grep -E "^ *(128|384) " | tail -2
 done
-cfg "${BEST:-0:128}"
+# the fastest swept pair at 128 px, unless BEST names one
+best=$(python3 - "$OUT" <<'PY'
+import glob, json, sys
+rates = {}
+for f in glob.glob(sys.argv[1] + "/sweep_f*_bd*.json"):
+    ms = [m for m in json.load(open(f))["measurements"] if m["backend"] == "warp-cuda" and m["size"] == 128]
+    if ms:
+        tag = f.rsplit("/", 1)[1][len("sweep_f"):-len(".json")].replace("_bd", ":")
+        rates[tag] = ms[0]["comparisons_per_second"]
+print(max(rates, key=rates.get) if rates else "0:128")
+PY
+)
+cfg "${BEST:-$best}"
 log "correctness on CUDA (fused=$PHALANX_FUSED block_dim=$PHALANX_BLOCK_DIM; and fused=1)"
 python3 -m pytest -q -p no:cacheprovider -k cuda tests/test_pose_chamfer.py tests/test_render.py 2>&1 | tail -2
 PHALANX_FUSED=1 python3 -m pytest -q -p no:cacheprovider -k cuda tests/test_pose_chamfer.py 2>&1 | tail -1

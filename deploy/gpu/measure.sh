@@ -6,6 +6,7 @@
 #   SWEEP="0:64 0:128 1:256"  fused:block_dim pairs to sweep (PHALANX_FUSED, PHALANX_BLOCK_DIM)
 #   BEST="0:128"              the pair for the full table and the end-to-end runs
 #   WORKERS="1 2 5"           local worker counts for the end-to-end scaling
+#   FULL=0                    skip the batch-size table and the second correctness run
 set -u
 OUT=${OUT:-gpu-out}; mkdir -p "$OUT"
 export PYTHONPATH=$HOME/site:$PWD
@@ -33,10 +34,12 @@ PY
 cfg "${BEST:-$best}"
 log "correctness on CUDA (fused=$PHALANX_FUSED block_dim=$PHALANX_BLOCK_DIM; and fused=1)"
 python3 -m pytest -q -p no:cacheprovider -k cuda tests/test_pose_chamfer.py tests/test_render.py 2>&1 | tail -2
-PHALANX_FUSED=1 python3 -m pytest -q -p no:cacheprovider -k cuda tests/test_pose_chamfer.py 2>&1 | tail -1
-log "kernel bench, numpy + OpenCV + CUDA in one run"
-python3 -m coordinator.bench --sizes 128,384 --batches 256,1024,4096 --devices cuda --repeats 3 \
-  --json "$OUT/bench.json" 2>&1 | grep -E "^ *(size|128|384) "
+[ "${FULL:-1}" = 1 ] && PHALANX_FUSED=1 python3 -m pytest -q -p no:cacheprovider -k cuda tests/test_pose_chamfer.py 2>&1 | tail -1
+if [ "${FULL:-1}" = 1 ]; then
+  log "kernel bench, numpy + OpenCV + CUDA in one run"
+  python3 -m coordinator.bench --sizes 128,384 --batches 256,1024,4096 --devices cuda --repeats 3 \
+    --json "$OUT/bench.json" 2>&1 | grep -E "^ *(size|128|384) "
+fi
 for s in 128 384; do
   log "end to end, in process, 5 x 1024 x 10, ${s}px"
   python3 -m coordinator.bench --end-to-end --cameras 5 --particles 1024 --repeat 10 --size $s --frames 30 \

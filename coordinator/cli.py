@@ -60,6 +60,8 @@ def main() -> None:
 @main.command()
 @click.argument("out", type=click.Path(file_okay=False))
 @click.option("--variant", type=click.Choice(["rps", "easy", "pen"]), default="rps", show_default=True)
+@click.option("--kind", type=click.Choice(["silhouette", "rgb"]), default="silhouette", show_default=True,
+              help="Silhouette masks, or colour frames plus masks/ for training a segmenter.")
 @click.option("--cameras", "num_cameras", type=click.IntRange(1, 16), default=5, show_default=True,
               help="Number of cameras, spread around the hand.")
 @click.option("--size", "image_size", type=click.IntRange(16, 4096), default=128, show_default=True,
@@ -74,12 +76,12 @@ def main() -> None:
               help="Label noise of keypoints2d.json, pixels.")
 @click.option("--seed", type=int, default=0, show_default=True)
 @_friendly
-def synth(out, variant, num_cameras, image_size, transitions, frames_per_transition, frames, faults,
+def synth(out, variant, kind, num_cameras, image_size, transitions, frames_per_transition, frames, faults,
           keypoint_noise, seed):
     """Write a synthetic multi-camera sequence to OUT (silhouettes, labels, keypoints, truth)."""
     from .synth import SynthSettings, synthesize
 
-    s = SynthSettings(variant=variant, num_cameras=num_cameras, image_size=image_size,
+    s = SynthSettings(variant=variant, kind=kind, num_cameras=num_cameras, image_size=image_size,
                       transitions=transitions, frames_per_transition=frames_per_transition,
                       frames=frames, faults=faults, keypoint_noise=keypoint_noise, seed=seed,
                       name=Path(out).name)
@@ -174,6 +176,8 @@ def _track_options(fn):
         click.option("--hand", type=click.Path(exists=True, dir_okay=False), default=None,
                      help="Hand shape (hand.toml); default: the sequence's, else Buchholz's proportions."),
         click.option("--max-frames", type=click.IntRange(1), default=None),
+        click.option("--segmenter", type=click.Path(exists=True, dir_okay=False), default=None,
+                     help="Skin segmenter (.npz from `phalanx train segmenter`); needed for kind 'rgb' sequences."),
         click.option("--backend", type=click.Choice(["warp", "numpy"]), default="warp", show_default=True),
         click.option("--device", default="cpu", show_default=True, help="Warp device: cpu, cuda, cuda:N."),
         click.option("--seed", type=int, default=0, show_default=True),
@@ -370,8 +374,10 @@ def demo(out_dir, seed, particles, repeat, transitions, gamma):
 def _register_lazy() -> None:
     # `phalanx bench` lives with its helpers; its module imports nothing heavy at top level
     from .bench import bench
+    from .segment_cli import segmenter
 
     main.add_command(bench)
+    train.add_command(segmenter)
 
 
 _register_lazy()

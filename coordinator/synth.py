@@ -8,7 +8,17 @@ Variants:
 - ``pen``: the easy motion with a pen held between index and middle finger that
   occludes the hand and breaks its silhouette (5.0).
 
-Everything is drawn from one ``numpy.random.Generator`` seeded by ``seed``.
+Kinds:
+- ``silhouette``: 8-bit masks, the tracker's input as it is;
+- ``rgb``: colour frames as the seed's cameras give them (3.1): a skin-coloured,
+  shaded hand in front of a textured non-skin background, each camera with its
+  own gain and colour cast, plus the true masks in ``masks/<camera>/`` so that a
+  skin segmenter can be trained and scored on them.
+
+The motion, labels, keypoints and truth are drawn from one
+``numpy.random.Generator`` seeded by ``seed``; the rgb appearance draws from a
+second one, so the same seed gives the same hand in both kinds and an rgb
+sequence's masks equal the silhouette sequence's frames.
 """
 from __future__ import annotations
 
@@ -30,6 +40,7 @@ from common.rig import default_rig
 from .progress import progress as progress_of
 
 VARIANTS = ("rps", "easy", "pen")
+KINDS = ("silhouette", "rgb")
 VISIBLE_WEIGHT = 1.0
 OCCLUDED_WEIGHT = 0.1  # the seed weighs visible points 10x occluded ones (3.3)
 
@@ -50,10 +61,16 @@ class SynthSettings:
     keypoints_every: int = 15
     keypoint_noise: float = 0.5  # pixels
     name: str = "synthetic"
+    kind: str = "silhouette"
 
     def __post_init__(self) -> None:
         if self.variant not in VARIANTS:
             raise ValueError(f"variant: expected one of {VARIANTS}, got {self.variant!r}")
+        if self.kind not in KINDS:
+            raise ValueError(f"kind: expected one of {KINDS}, got {self.kind!r}")
+        if self.kind == "rgb" and self.faults:
+            raise ValueError("faults: simulated segmentation faults apply to silhouette sequences; an rgb "
+                             "sequence gets its faults from the skin segmenter")
         if self.transitions < 6 or self.transitions % 6:
             raise ValueError(f"transitions: expected a positive multiple of 6 (each ordered "
                              f"transition equally often), got {self.transitions}")
@@ -156,24 +173,29 @@ def easy_motion(s: SynthSettings, rng: np.random.Generator) -> tuple[np.ndarray,
 
 # --- images ------------------------------------------------------------------
 
-def rasterize(caps: np.ndarray, polys: np.ndarray, poly_r: np.ndarray, size: tuple[int, int]) -> np.ndarray:
-    """Silhouette (H, W) bool of one candidate in one camera (R < 0), computed in its bounding box."""
+def render_field(caps: np.ndarray, polys: np.ndarray, poly_r: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """Implicit rendering R (H, W) of one candidate in one camera (R < 0 inside),
+    computed in its bounding box only; +inf elsewhere, which lies outside the hand."""
     W, H = size
     pts = np.concatenate([caps[:, 0:2], caps[:, 2:4], polys.reshape(-1, 2)])
     pad = float(max(caps[:, 4].max(), poly_r.max())) + 2
     x0, y0 = np.floor(pts.min(axis=0) - pad).astype(int)
     x1, y1 = np.ceil(pts.max(axis=0) + pad).astype(int)
     x0, y0, x1, y1 = max(x0, 0), max(y0, 0), min(x1, W - 1), min(y1, H - 1)
-    mask = np.zeros((H, W), dtype=bool)
+    field = np.full((H, W), np.inf)
     if x1 < x0 or y1 < y0:
-        return mask
+        return field
     off = np.array([x0, y0], dtype=np.float32)
     c = caps.copy()
     c[:, 0:2] -= off
     c[:, 2:4] -= off
-    R = render_sdf(c, polys - off, poly_r, (x1 - x0 + 1, y1 - y0 + 1))
-    mask[y0:y1 + 1, x0:x1 + 1] = R < 0
-    return mask
+    field[y0:y1 + 1, x0:x1 + 1] = render_sdf(c, polys - off, poly_r, (x1 - x0 + 1, y1 - y0 + 1))
+    return field
+
+
+def rasterize(caps: np.ndarray, polys: np.ndarray, poly_r: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """Silhouette (H, W) bool of one candidate in one camera (R < 0), computed in its bounding box."""
+    return render_field(caps, polys, poly_r, size) < 0
 
 
 def _disk(shape, centre, radius) -> np.ndarray:
@@ -261,6 +283,92 @@ def keypoint_labels(skel_kp: np.ndarray, segments: np.ndarray, radii: np.ndarray
     return rows
 
 
+# --- colour frames ---------------------------------------------------------------
+
+# BGR, 0..255 before lighting.  Skin has red well above blue; every background
+# colour has blue at or above red, so no gain or cast below maps one onto the other.
+SKIN_BGR = np.array([118.0, 148.0, 208.0])
+BACKGROUND_BGR = (
+    np.array([150.0, 95.0, 60.0]),   # blue cloth
+    np.array([85.0, 135.0, 75.0]),   # green cloth
+    np.array([112.0, 104.0, 98.0]),  # grey wall
+)
+PEN_BGR = np.array([105.0, 45.0, 35.0])
+AMBIENT = 0.45  # share of the light that does not depend on the fake normal
+SENSOR_NOISE = 2.5  # grey levels, per pixel and frame
+
+
+@dataclass(frozen=True)
+class CameraLook:
+    """One camera's view of the scene: its static background and its lighting."""
+
+    background: np.ndarray  # (H, W, 3) float BGR before lighting
+    gain: float
+    cast: np.ndarray  # (3,) per-channel multiplier, BGR
+    light: np.ndarray  # (2,) image-plane direction the key light comes from
+
+
+def _smooth_noise(shape: tuple[int, int], scale: float, rng: np.random.Generator) -> np.ndarray:
+    import cv2
+
+    field = rng.normal(0.0, 1.0, shape).astype(np.float32)
+    field = cv2.GaussianBlur(field, (0, 0), scale)
+    return field / max(float(field.std()), 1e-6)
+
+
+def camera_looks(n: int, size: tuple[int, int], rng: np.random.Generator) -> list[CameraLook]:
+    """Backgrounds and lighting of ``n`` cameras; the seed's cameras each see different light."""
+    W, H = size
+    yy, xx = np.mgrid[0:H, 0:W] / max(W, H)
+    looks = []
+    for i in range(n):
+        base = BACKGROUND_BGR[i % len(BACKGROUND_BGR)] * rng.uniform(0.85, 1.15)
+        # cloth-like texture: a coarse blotch, a weave and fine grain
+        blotch = _smooth_noise((H, W), max(W, H) / 10, rng)
+        angle = rng.uniform(0, np.pi)
+        weave = np.sin(2 * np.pi * rng.uniform(6, 12) * (np.cos(angle) * xx + np.sin(angle) * yy))
+        grain = rng.normal(0.0, 1.0, (H, W))
+        texture = 1.0 + 0.12 * blotch + 0.06 * weave + 0.04 * grain
+        background = base[None, None, :] * texture[..., None]
+        theta = rng.uniform(0, 2 * np.pi)
+        looks.append(CameraLook(background=background, gain=float(rng.uniform(0.75, 1.2)),
+                                cast=rng.uniform(0.9, 1.1, 3), light=np.array([np.cos(theta), np.sin(theta)])))
+    return looks
+
+
+def colour_frame(field: np.ndarray, caps: np.ndarray, look: CameraLook, occluder: np.ndarray | None,
+                 rng: np.random.Generator) -> np.ndarray:
+    """A BGR uint8 frame of the hand whose implicit rendering is ``field`` (R < 0 inside).
+
+    Shading fakes a rounded surface from the signed distance: a capsule's
+    normal turns towards the camera with depth inside its outline, so
+    brightness rises from the contour to the axis over about one finger
+    radius, plus a gentle gradient towards the key light.  Edge pixels are
+    blended by their coverage, as a real lens blurs the contour.
+    """
+    H, W = field.shape
+    inside = np.clip(-field, 0.0, None)
+    radius = max(float(np.median(caps[:, 4])), 1.0)
+    u = np.clip(inside / radius, 0.0, 1.0)
+    facing = np.sqrt(u * (2.0 - u))
+    yy, xx = np.mgrid[0:H, 0:W]
+    hand = field < 0
+    if hand.any():
+        cy, cx = yy[hand].mean(), xx[hand].mean()
+        extent = max(float(np.sqrt(hand.sum())), 1.0)
+        towards = ((xx - cx) * look.light[0] + (yy - cy) * look.light[1]) / extent
+    else:
+        towards = np.zeros((H, W))
+    shade = (AMBIENT + (1.0 - AMBIENT) * facing) * (1.0 + 0.15 * np.clip(towards, -1.0, 1.0))
+    skin = SKIN_BGR[None, None, :] * shade[..., None] * (1.0 + 0.03 * rng.normal(0.0, 1.0, (H, W, 1)))
+    coverage = np.clip(0.5 - field, 0.0, 1.0)[..., None]
+    image = coverage * skin + (1.0 - coverage) * look.background
+    if occluder is not None:
+        image[occluder] = PEN_BGR
+    image = image * look.gain * look.cast[None, None, :] + rng.normal(0.0, SENSOR_NOISE, image.shape)
+    return np.clip(np.rint(image), 0, 255).astype(np.uint8)
+
+
 @dataclass
 class SynthResult:
     poses: np.ndarray
@@ -285,6 +393,7 @@ def make_truth(s: SynthSettings) -> tuple[np.ndarray, dict[int, str], np.random.
 def synthesize(out: str | Path, s: SynthSettings, shape: HandShape | None = None,
                progress: bool = True) -> SynthResult:
     """Write a whole sequence directory (DESIGN.md section 3) and return its truth."""
+    from common.segmentation import write_mask
     from common.sequence import Keypoints2D, SequenceInfo, SequenceWriter, Truth
 
     shape = shape or HandShape.default()
@@ -294,11 +403,14 @@ def synthesize(out: str | Path, s: SynthSettings, shape: HandShape | None = None
     cams = default_rig(s.num_cameras, size)
     frames = s.first_frame + np.arange(T)
     info = SequenceInfo(name=s.name, fps=s.fps, first_frame=s.first_frame, num_frames=T,
-                        image_size=size, kind="silhouette", cameras=tuple(c.name for c in cams),
+                        image_size=size, kind=s.kind, cameras=tuple(c.name for c in cams),
                         units="cm")
     skel = forward_kinematics(poses, shape)
     prims = project_skeleton(skel, cams)
     pen = pen_segments(poses, shape) if s.variant == "pen" else None
+    # a generator of its own keeps the truth and keypoint noise equal across kinds
+    look_rng = np.random.default_rng((s.seed, 1))
+    looks = camera_looks(len(cams), size, look_rng) if s.kind == "rgb" else []
     out = Path(out)
     if out.exists() and any(out.iterdir()):
         raise FileExistsError(f"{out}: exists and is not empty; choose another folder")
@@ -312,13 +424,21 @@ def synthesize(out: str | Path, s: SynthSettings, shape: HandShape | None = None
     try:
         for f in progress_of(range(T), T, f"synth {s.variant}", enabled=progress):
             for c, cam in enumerate(cams):
-                m = rasterize(prims.caps[f, c], prims.polys[f, c], prims.poly_r[f, c], size)
+                field = render_field(prims.caps[f, c], prims.polys[f, c], prims.poly_r[f, c], size)
+                m = field < 0
+                hidden = None
                 if pen is not None:
                     palm_depth = float(cam.to_camera(skel.polygons[f, 0]).mean(axis=0)[2])
-                    m &= ~_pen_mask(cam, pen[0][f], pen[1], palm_depth, size)
+                    hidden = _pen_mask(cam, pen[0][f], pen[1], palm_depth, size)
+                    m &= ~hidden
                 if s.faults:
                     m = add_faults(m, rng)
-                writer.write_frame(cam.name, int(frames[f]), m)
+                if s.kind == "rgb":
+                    image = colour_frame(field, prims.caps[f, c], looks[c], hidden, look_rng)
+                    writer.write_frame(cam.name, int(frames[f]), image)
+                    write_mask(tmp, cam.name, int(frames[f]), m)
+                else:
+                    writer.write_frame(cam.name, int(frames[f]), m)
             if f % s.keypoints_every == 0:
                 kp2d[int(frames[f])] = {cam.name: keypoint_labels(skel.keypoints[f], skel.segments[f],
                                                                    shape.radii.reshape(15), cam, rng,

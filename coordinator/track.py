@@ -1,6 +1,6 @@
 """Track a sequence: the service loop around the pure particle filter.
 
-Reads silhouettes frame by frame, steps the filter through any `Evaluator`
+Reads silhouettes frame by frame (segmenting colour sequences on the way), steps the filter through any `Evaluator`
 (in-process here, ZeroMQ workers elsewhere), and appends each frame's estimate
 and diagnostics to ``tracks.npz`` as it goes.
 """
@@ -17,6 +17,7 @@ import numpy as np
 from common.camera import Camera, load_calibration, select_cameras
 from common.hand import HandShape, forward_kinematics
 from common.render import ChamferSettings
+from common.segmentation import SkinSegmenter, check_segmentable, load_silhouettes
 from common.sequence import Sequence
 from common.tracks import TracksWriter
 
@@ -46,6 +47,7 @@ class TrackSettings:
     backend: str = "warp"
     device: str = "cpu"
     max_frames: int | None = None
+    segmenter: str | None = None  # skin segmenter file, needed for kind "rgb" sequences
 
     def __post_init__(self) -> None:
         if self.model not in MODELS:
@@ -143,6 +145,9 @@ def run_track(seq_dir: str | Path, out: str | Path, settings: TrackSettings,
         if tuple(c.size) != tuple(seq.info.image_size):
             raise ValueError(f"{seq.calibration_path}: camera {c.name} has size {c.size}, the sequence "
                              f"{tuple(seq.info.image_size)}")
+    segmenter = SkinSegmenter.load(settings.segmenter) if settings.segmenter else None
+    # an rgb sequence without a usable segmenter fails here, not after the set-up
+    check_segmentable(seq, [c.name for c in cameras], segmenter)
     shape = load_hand(seq_dir, settings.hand)
     frames = seq.frames[::settings.stride]
     if settings.max_frames:
@@ -168,7 +173,7 @@ def run_track(seq_dir: str | Path, out: str | Path, settings: TrackSettings,
     t0 = time.perf_counter()
     with TracksWriter(out, settings.to_dict(), settings.seed, [c.name for c in cameras]) as writer:
         for f in progress_of(frames, len(frames), "tracking", enabled=progress):
-            sils = seq.read_silhouettes(int(f), [c.name for c in cameras])
+            sils = load_silhouettes(seq, int(f), [c.name for c in cameras], segmenter)
             res = pf.step(int(f), sils)
             comparisons += res.comparisons
             # the chamfer of the estimate itself, for the diagnostics

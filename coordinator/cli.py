@@ -371,13 +371,23 @@ def demo(out_dir, seed, particles, repeat, transitions, gamma):
              gamma=gamma, echo=click.echo)
 
 
+@main.group()
+def calibrate() -> None:
+    """Calibrate the cameras and the hand shape from keypoint labels (seed 3.3-3.4)."""
+
+
 def _register_lazy() -> None:
     # `phalanx bench` lives with its helpers; its module imports nothing heavy at top level
     from .bench import bench
     from .segment_cli import segmenter
 
+    from .calibrate_cameras import calibrate_cameras_cmd
+    from .calibrate_hand import calibrate_hand_cmd
+
     main.add_command(bench)
     train.add_command(segmenter)
+    calibrate.add_command(calibrate_cameras_cmd)
+    calibrate.add_command(calibrate_hand_cmd)
 
 
 _register_lazy()

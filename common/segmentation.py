@@ -58,7 +58,7 @@ from scipy import ndimage
 
 from .atomic import atomic_write_bytes
 from .errors import FormatError
-from .sequence import FRAME_DIGITS, Sequence, check_array, load_npz
+from .sequence import FRAME_DIGITS, Sequence, check_array, load_npz, read_png
 
 FORMAT_VERSION = 1
 BINS = 64
@@ -299,15 +299,8 @@ def mask_path(seq: Sequence, camera: str, frame: int) -> Path:
 def read_mask(seq: Sequence, camera: str, frame: int) -> np.ndarray:
     """The training mask (H, W) bool of ``camera`` at ``frame``, True = hand."""
     path = mask_path(seq, camera, frame)
-    try:
-        data = np.fromfile(path, dtype=np.uint8)
-    except FileNotFoundError:
-        raise FormatError(path, None, "missing mask (rgb training sequences need masks/<camera>/NNNNNN.png)") from None
-    except OSError as e:
-        raise FormatError(path, None, f"unreadable mask: {e}") from None
-    image = cv2.imdecode(data, cv2.IMREAD_GRAYSCALE) if data.size else None
-    if image is None:
-        raise FormatError(path, None, "unreadable mask (not a decodable PNG)")
+    image = read_png(path, cv2.IMREAD_GRAYSCALE, "mask",
+                     missing="missing mask (rgb training sequences need masks/<camera>/NNNNNN.png)")
     w, h = seq.info.image_size
     if image.shape != (h, w):
         raise FormatError(path, None, f"expected mask size {w}x{h} (WxH) from sequence.toml, "

@@ -599,6 +599,20 @@ class _VideoReader:
 # --------------------------------------------------------------------------- reading
 
 
+def read_png(path: Path, flag: int, what: str = "image", missing: str | None = None) -> np.ndarray:
+    """Decode a PNG with OpenCV; every failure is a FormatError naming the file."""
+    try:
+        data = np.fromfile(path, dtype=np.uint8)
+    except FileNotFoundError:
+        raise FormatError(path, None, missing or f"missing {what}") from None
+    except OSError as e:
+        raise FormatError(path, None, f"unreadable {what}: {e}") from None
+    image = cv2.imdecode(data, flag) if data.size else None
+    if image is None:
+        raise FormatError(path, None, f"unreadable {what} (not a decodable PNG)")
+    return image
+
+
 class Sequence:
     """A sequence directory opened for reading.  Use as a context manager, or
     call :meth:`close`, to release cached video readers."""
@@ -692,16 +706,8 @@ class Sequence:
         return image
 
     def _read_png(self, path: Path) -> np.ndarray:
-        try:
-            data = np.fromfile(path, dtype=np.uint8)
-        except FileNotFoundError:
-            raise FormatError(path, None, "missing image") from None
-        except OSError as e:
-            raise FormatError(path, None, f"unreadable image: {e}") from None
         flag = cv2.IMREAD_UNCHANGED if self.info.kind == "silhouette" else cv2.IMREAD_COLOR
-        image = cv2.imdecode(data, flag) if data.size else None
-        if image is None:
-            raise FormatError(path, None, "unreadable image (not a decodable PNG)")
+        image = read_png(path, flag)
         if self.info.kind == "silhouette" and image.ndim == 3:
             # any colour channel marks the hand; alpha is ignored
             image = image[..., :3].max(axis=2)

@@ -384,7 +384,12 @@ def _register_lazy() -> None:
     from .calibrate_cameras import calibrate_cameras_cmd
     from .calibrate_hand import calibrate_hand_cmd
 
+    from .pipeline import pipeline_cmd
+    from .solve_truth import solve_truth_cmd
+
     main.add_command(bench)
+    main.add_command(solve_truth_cmd)
+    main.add_command(pipeline_cmd)
     train.add_command(segmenter)
     calibrate.add_command(calibrate_cameras_cmd)
     calibrate.add_command(calibrate_hand_cmd)

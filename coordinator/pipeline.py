@@ -1,0 +1,225 @@
+"""``phalanx pipeline TRAIN TEST --out DIR``: the seed's whole protocol on a captured data set.
+
+Steps, each writing one product into DIR and skipped when it is already there
+(so an interrupted pipeline continues where it stopped):
+
+1. segmenter.npz    skin histograms from TRAIN's masks (rgb sequences only; seed 3.1)
+2. calibration.toml the cameras from TRAIN's keypoints (only with --calibrate-cameras; eq. 3.1)
+3. hand.toml        the hand shape from TRAIN's keypoints (eq. 3.5)
+4. truth_train.npz  TRAIN's ground truth (seed 3.5, eq. 3.6)
+5. motion.npz       the motion model (eq. 4.8-4.10) on that truth
+6. classifier.npz   the rock/paper/scissors SVM (4.1) on the labelled truth poses
+7. tracks.npz       TEST tracked from its first-frame keypoints
+8. report.json      the evaluation, with summary.md and overlay images
+"""
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+from typing import Callable
+
+import click
+import numpy as np
+
+from common.atomic import atomic_write_bytes
+
+__all__ = ["run_pipeline", "pipeline_cmd", "STEPS"]
+
+STEPS = ("segmenter", "cameras", "hand", "truth", "motion", "classifier", "track", "report")
+
+
+def _test_view(test_dir: Path, calibration: Path, view: Path) -> Path:
+    """TEST seen through other cameras: a folder of links to TEST's files with our calibration.toml."""
+    view.mkdir(parents=True, exist_ok=True)
+    for entry in test_dir.iterdir():
+        if entry.name == "calibration.toml":
+            continue
+        link = view / entry.name
+        if not link.exists() and not link.is_symlink():
+            os.symlink(entry.resolve(), link)
+    target = view / "calibration.toml"
+    atomic_write_bytes(target, calibration.read_bytes())
+    return view
+
+
+def run_pipeline(train_dir: str | Path, test_dir: str | Path, out_dir: str | Path,
+                 calibrate_cameras_too: bool = False, segmenter_from_masks: bool | None = None,
+                 particles: int = 128, repeat: int = 3, gamma: float = 6.0, seed: int = 0,
+                 truth_particles: int = 64, truth_passes: int = 6, truth_iterations: int = 20,
+                 clusters: int = 3, log: Callable[[str], None] = print, progress: bool = True) -> dict:
+    from common.camera import load_calibration, save_calibration, select_cameras
+    from common.hand import HandShape
+    from common.segmentation import SkinSegmenter, load_silhouettes
+    from common.sequence import Sequence, Truth
+    from common.tracks import load_tracks
+
+    from .calibrate_cameras import calibrate_cameras, sequence_labels
+    from .calibrate_hand import calibrate_hand
+    from .dynamics import MotionModel
+    from .evaluation import GestureClassifier
+    from .overlay import contact_sheet
+    from .report import evaluate_files, format_report
+    from .segment_cli import train_segmenter
+    from .solve_truth import solve_truth
+    from .track import TrackSettings, run_track
+
+    train_dir, test_dir, out = Path(train_dir), Path(test_dir), Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    train = Sequence.open(train_dir)
+    test = Sequence.open(test_dir)
+    names = list(train.info.cameras)
+    rgb = train.info.kind == "rgb" or test.info.kind == "rgb"
+    if segmenter_from_masks is None:
+        segmenter_from_masks = rgb
+    done: list[str] = []
+    skipped: list[str] = []
+
+    def skip(step: str, product: Path) -> bool:
+        if product.exists():
+            log(f"skip {step}: {product.name} exists")
+            skipped.append(step)
+            return True
+        log(f"step {step} -> {product.name}")
+        done.append(step)
+        return False
+
+    # 1. segmenter
+    seg_path = out / "segmenter.npz"
+    if segmenter_from_masks:
+        if not skip("segmenter", seg_path):
+            scores = train_segmenter([train_dir], seg_path, SkinSegmenter(), log=log)
+            for cam in sorted(scores):
+                log(f"  {cam}: pixel accuracy {100 * scores[cam].accuracy:.2f}%, IoU {scores[cam].iou:.3f}")
+    segmenter = SkinSegmenter.load(seg_path) if seg_path.exists() else None
+
+    # 2. cameras
+    cal_path = out / "calibration.toml"
+    if calibrate_cameras_too:
+        if not skip("cameras", cal_path):
+            res = calibrate_cameras(sequence_labels(train, None), names, train.info.image_size)
+            save_calibration(cal_path, res.cameras)
+            for n, r in res.rms_px.items():
+                log(f"  {n}: RMS {r:.3f} px")
+        calibration = cal_path
+    else:
+        calibration = train.calibration_path
+    cameras = select_cameras(load_calibration(calibration), names)
+
+    # 3. hand
+    hand_path = out / "hand.toml"
+    if not skip("hand", hand_path):
+        res = calibrate_hand(cameras, sequence_labels(train, None))
+        res.shape.save(hand_path)
+        log(f"  {len(res.frames)} labelled frames, RMS " +
+            ", ".join(f"{n} {r:.2f} px" for n, r in res.rms_px.items()))
+    hand = HandShape.load(hand_path)
+
+    # 4. ground truth
+    truth_path = out / "truth_train.npz"
+    if not skip("truth", truth_path):
+        solve_truth(train_dir, hand, truth_path, segmenter=segmenter, particles=truth_particles,
+                    iterations=truth_iterations, max_passes=truth_passes, seed=seed, progress=progress,
+                    log=log, calibration=calibration)
+    truth = Truth.from_npz(truth_path)
+
+    # 5. motion model
+    motion_path = out / "motion.npz"
+    if not skip("motion", motion_path):
+        mm = MotionModel(n_clusters=clusters, random_state=seed).fit([truth.poses])
+        mm.save(motion_path)
+        log(f"  {clusters} clusters from {len(truth.poses)} poses, sizes {list(map(int, mm.counts_))}")
+
+    # 6. classifier
+    clf_path = out / "classifier.npz"
+    if not skip("classifier", clf_path):
+        row = {int(f): i for i, f in enumerate(truth.frames)}
+        X, y = [], []
+        for f, lab in train.labels().items():
+            if lab != "transition" and int(f) in row:
+                X.append(truth.poses[row[int(f)]])
+                y.append(lab)
+        if not X:
+            raise ValueError(f"{train_dir}: no labelled rock/paper/scissors frames to train the classifier")
+        GestureClassifier().fit(np.asarray(X), y).save(clf_path)
+        log(f"  {len(y)} labelled poses " + str({g: y.count(g) for g in sorted(set(y))}))
+
+    # 7. track
+    test_seq_dir = _test_view(test_dir, cal_path, out / "test_view") if calibrate_cameras_too else test_dir
+    tracks_path = out / "tracks.npz"
+    if tracks_path.exists() and not load_tracks(tracks_path).complete:
+        log(f"{tracks_path.name}: incomplete (interrupted run); tracking again")
+        tracks_path.unlink()
+    if not skip("track", tracks_path):
+        settings = TrackSettings(model="motion", motion_model=str(motion_path), particles=particles,
+                                 repeat=repeat, gamma=gamma, seed=seed, init="keypoints", hand=str(hand_path),
+                                 segmenter=str(seg_path) if segmenter is not None else None)
+        summary = run_track(test_seq_dir, tracks_path, settings, progress=progress, log=log)
+        log("  " + summary.line())
+
+    # 8. report, summary and overlays
+    report_path = out / "report.json"
+    if not skip("report", report_path):
+        report = evaluate_files(str(tracks_path), str(test_seq_dir), str(clf_path))
+        if calibrate_cameras_too:
+            report["note"] = ("cameras calibrated from keypoints: the world frame is camera 0's, so the "
+                              "keypoint distances to a synthetic truth are not comparable")
+        tracks = load_tracks(tracks_path)
+        view = Sequence.open(test_seq_dir)
+        cams = select_cameras(load_calibration(view.calibration_path), list(view.info.cameras))
+        tracked = set(int(f) for f in tracks.frames)
+        labels = view.labels()
+        picks: list[int] = []
+        for g in ("rock", "paper", "scissors"):
+            fs = [f for f, lab in sorted(labels.items()) if lab == g and f in tracked]
+            if fs:
+                picks.append(fs[len(fs) // 2])
+        if int(tracks.frames[-1]) not in picks:
+            picks.append(int(tracks.frames[-1]))
+        rows = [(f, load_silhouettes(view, f, [c.name for c in cams], segmenter),
+                 tracks.poses[tracks.index_of(f)]) for f in picks]
+        sheet = contact_sheet(out / "overlays.png", rows, hand, cams,
+                              caption="phalanx pipeline: tracked hand over the test silhouettes")
+        text = format_report(report)
+        md = ["# phalanx pipeline", "",
+              f"- training sequence: `{train_dir}`", f"- test sequence: `{test_dir}`",
+              f"- steps run this time: {', '.join(done) or 'none'}; skipped: {', '.join(skipped) or 'none'}",
+              "", "## Evaluation", "", "```", text, "```", "",
+              f"![overlays]({sheet.name})", "", f"Overlay frames: {', '.join(map(str, picks))}", ""]
+        atomic_write_bytes(out / "summary.md", "\n".join(md).encode())
+        atomic_write_bytes(report_path, json.dumps(report, indent=2, default=float).encode())
+        log(text)
+    report = json.loads(report_path.read_text())
+    report["pipeline"] = {"done": done, "skipped": skipped}
+    train.close()
+    test.close()
+    return report
+
+
+@click.command("pipeline")
+@click.argument("train", type=click.Path(exists=True, file_okay=False))
+@click.argument("test", type=click.Path(exists=True, file_okay=False))
+@click.option("--out", "out_dir", required=True, type=click.Path(file_okay=False),
+              help="Folder for every product (steps whose product exists are skipped).")
+@click.option("--calibrate-cameras", is_flag=True, help="Also calibrate the cameras from TRAIN's keypoints.")
+@click.option("--segmenter-from-masks/--no-segmenter-from-masks", default=None,
+              help="Train the skin segmenter on TRAIN's masks (default: when a sequence is rgb).")
+@click.option("--particles", type=click.IntRange(1), default=128, show_default=True)
+@click.option("--repeat", type=click.IntRange(1), default=3, show_default=True)
+@click.option("--gamma", type=click.FloatRange(0, min_open=True), default=6.0, show_default=True)
+@click.option("--truth-particles", type=click.IntRange(1), default=64, show_default=True)
+@click.option("--truth-passes", type=click.IntRange(0), default=6, show_default=True)
+@click.option("--seed", type=int, default=0, show_default=True)
+def pipeline_cmd(train, test, out_dir, calibrate_cameras, segmenter_from_masks, particles, repeat, gamma,
+                 truth_particles, truth_passes, seed):
+    """Calibrate, solve the ground truth, train, track and evaluate: TRAIN -> TEST (seed ch. 3-4)."""
+    from common.errors import FormatError
+
+    try:
+        run_pipeline(train, test, out_dir, calibrate_cameras_too=calibrate_cameras,
+                     segmenter_from_masks=segmenter_from_masks, particles=particles, repeat=repeat,
+                     gamma=gamma, seed=seed, truth_particles=truth_particles, truth_passes=truth_passes,
+                     log=click.echo)
+    except (FormatError, ValueError, FileNotFoundError) as e:
+        raise click.ClickException(str(e)) from None
+    click.echo(f"pipeline finished: {Path(out_dir) / 'summary.md'}")

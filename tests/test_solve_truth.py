@@ -1,0 +1,104 @@
+"""Ground truth from sparse keypoints (seed 3.5, eq. 3.6) and the whole pipeline (issue 5, items 5-6)."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from common.hand import HandShape, forward_kinematics
+from common.sequence import Truth
+from coordinator.synth import SynthSettings, synthesize
+
+
+def _synth(path, frames, keypoints_every, seed, kind="silhouette", size=64):
+    synthesize(path, SynthSettings(num_cameras=3, image_size=size, frames=frames, transitions=6,
+                                   frames_per_transition=6, keypoints_every=keypoints_every, seed=seed,
+                                   kind=kind, name=path.name), progress=False)
+
+
+@pytest.fixture(scope="module")
+def solved(tmp_path_factory):
+    from coordinator.solve_truth import solve_truth_detailed
+
+    root = tmp_path_factory.mktemp("solve_truth")
+    seq = root / "seq"
+    _synth(seq, 20, 6, seed=3)
+    # the solver must not see the answer
+    (seq / "truth.npz").rename(root / "hidden_truth.npz")
+    hand = HandShape.load(seq / "hand.toml")
+    logs: list[str] = []
+    res = solve_truth_detailed(seq, hand, root / "out.npz", particles=48, iterations=20, max_passes=3,
+                               seed=0, log=logs.append, threads=4)
+    return root, seq, hand, res, logs
+
+
+def test_solve_truth_beats_interpolated_labels(solved):
+    root, seq, hand, res, _ = solved
+    true = Truth.from_npz(root / "hidden_truth.npz")
+    assert not (seq / "truth.npz").exists()
+    written = Truth.from_npz(root / "out.npz")
+    np.testing.assert_array_equal(written.frames, true.frames)
+    np.testing.assert_allclose(written.poses, res.truth.poses)
+    start_kp = forward_kinematics(res.start_poses, hand).keypoints
+    e_start = np.linalg.norm(start_kp - true.keypoints3d, axis=-1).mean()
+    e_solved = np.linalg.norm(written.keypoints3d - true.keypoints3d, axis=-1).mean()
+    assert e_solved < e_start, (e_solved, e_start)
+    assert res.labelled_frames == [0, 6, 12, 18]
+
+
+def test_solve_truth_objective_never_increases(solved):
+    _, _, _, res, logs = solved
+    totals = np.asarray(res.pass_totals)
+    assert len(totals) >= 2
+    assert np.all(np.diff(totals) <= 1e-6 * np.abs(totals[:-1])), totals
+    assert res.accepted, "no frame was improved"
+    for _, _, old, new in res.accepted:
+        assert new < old  # a frame keeps a result only when it scores better
+    assert any(m.startswith("pass 1 (forward): objective total") for m in logs)
+
+
+def test_solve_truth_needs_labels(tmp_path):
+    from coordinator.solve_truth import initial_poses
+
+    with pytest.raises(ValueError, match="keypoint labels"):
+        initial_poses([], {}, HandShape.default(), np.arange(3))
+
+
+def test_solve_truth_cli(tmp_path):
+    from coordinator.solve_truth import solve_truth_cmd
+
+    seq = tmp_path / "seq"
+    _synth(seq, 6, 3, seed=5)
+    out = tmp_path / "t.npz"
+    r = CliRunner().invoke(solve_truth_cmd, [str(seq), "--hand", str(seq / "hand.toml"), "--out", str(out),
+                                             "--particles", "8", "--iterations", "3", "--passes", "1"])
+    assert r.exit_code == 0, r.output
+    assert "pass 1" in r.output and "frames improved" in r.output
+    assert len(Truth.from_npz(out).frames) == 6
+
+
+def test_pipeline_end_to_end_and_resume(tmp_path):
+    from coordinator.pipeline import pipeline_cmd
+
+    train, test, out = tmp_path / "train", tmp_path / "test", tmp_path / "out"
+    _synth(train, 24, 6, seed=11, kind="rgb")
+    (train / "truth.npz").unlink()  # the pipeline solves its own
+    _synth(test, 10, 1000, seed=12, kind="rgb")  # keypoints on the first frame only
+    args = [str(train), str(test), "--out", str(out), "--particles", "16", "--repeat", "1",
+            "--truth-particles", "12", "--truth-passes", "1"]
+    r = CliRunner().invoke(pipeline_cmd, args)
+    assert r.exit_code == 0, r.output
+    for name in ("segmenter.npz", "hand.toml", "truth_train.npz", "motion.npz", "classifier.npz",
+                 "tracks.npz", "report.json", "summary.md", "overlays.png"):
+        assert (out / name).exists(), name
+    report = json.loads((out / "report.json").read_text())
+    assert report["n_frames"] == 10
+    assert "classification" in report
+    assert "phalanx pipeline" in (out / "summary.md").read_text()
+    r2 = CliRunner().invoke(pipeline_cmd, args)
+    assert r2.exit_code == 0, r2.output
+    for step in ("segmenter", "hand", "truth", "motion", "classifier", "track", "report"):
+        assert f"skip {step}" in r2.output, r2.output
+    assert "step " not in r2.output

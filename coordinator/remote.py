@@ -268,11 +268,33 @@ class RemoteEvaluator:
                 f"({self.comparisons_per_second:,.0f} comparisons/s over {len(self._workers)} workers; "
                 f"{self.resent} requests re-sent, {self.stale_replies} stale replies dropped)")
 
-    def say_goodbye(self, reason: str = "session over") -> None:
-        """Tell every worker the session is over (they exit); idempotent."""
-        for w in self.workers:
-            self._send(w, Bye(reason))
+    def say_goodbye(self, reason: str = "session over", wait_s: float = 3.0) -> None:
+        """Tell every worker the session is over (they exit); idempotent.
+
+        A worker closes its connection when it leaves, so the BYEs are repeated
+        until as many connections have closed as workers were told (or ``wait_s``
+        passes): on a loaded machine a BYE was seen not to reach its worker, which
+        then waited out its own timeout.  A repeated BYE reaches nobody twice: a
+        worker that left is unroutable, and the send fails quietly."""
+        # a worker given up for lost (a late PONG on a loaded machine) may still be
+        # alive and waiting: tell it too
+        targets = [w.ident for w in self.workers] + [i for i in self._gone if i not in self._workers]
         self._workers.clear()
+        if not targets or getattr(self, "_sock", None) is None or self._sock.closed:
+            return
+        from zmq.utils.monitor import recv_monitor_message
+
+        monitor = getattr(self, "_monitor", None)
+        left, end, last_send = 0, time.monotonic() + wait_s, -np.inf
+        while left < len(targets) and time.monotonic() < end:
+            if time.monotonic() - last_send >= 0.5:
+                for ident in targets:
+                    self._reply(ident, Bye(reason))
+                last_send = time.monotonic()
+            if monitor is None:
+                time.sleep(0.1)
+            elif monitor.poll(100) and recv_monitor_message(monitor)["event"] == zmq.EVENT_DISCONNECTED:
+                left += 1
 
     def close(self) -> None:
         if self._closed:

@@ -132,16 +132,14 @@ def train_classifier(sequences, out):
     """Fit the rock/paper/scissors SVM (4.1) to the labelled ground-truth poses of SEQUENCES."""
     import numpy as np
 
-    from .evaluation import GestureClassifier
+    from .evaluation import GestureClassifier, labelled_poses
 
     X, y = [], []
     for s in sequences:
         seq, truth = _truth_of(s)
-        row = {int(f): i for i, f in enumerate(truth.frames)}
-        for f, lab in seq.labels().items():
-            if lab != "transition" and f in row:
-                X.append(truth.poses[row[f]])
-                y.append(lab)
+        Xs, ys = labelled_poses(seq.labels(), truth.frames, truth.poses)
+        X.extend(Xs)
+        y.extend(ys)
     if not X:
         raise ValueError(f"no labelled rock/paper/scissors frames with truth in {list(sequences)}")
     clf = GestureClassifier().fit(np.asarray(X), y)

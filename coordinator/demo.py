@@ -11,7 +11,6 @@ import time
 from pathlib import Path
 from typing import Callable
 
-import numpy as np
 
 
 def run_demo(out_dir: str | None = None, seed: int = 0, particles: int = 128, repeat: int = 3,
@@ -20,7 +19,7 @@ def run_demo(out_dir: str | None = None, seed: int = 0, particles: int = 128, re
     from common.sequence import Sequence
 
     from .dynamics import MotionModel
-    from .evaluation import GestureClassifier
+    from .evaluation import GestureClassifier, labelled_poses
     from .overlay import contact_sheet
     from .report import evaluate_files, format_report
     from .synth import SynthSettings, synthesize
@@ -38,11 +37,10 @@ def run_demo(out_dir: str | None = None, seed: int = 0, particles: int = 128, re
     truth = train.truth()
     mm = MotionModel(n_clusters=3, random_state=seed).fit([truth.poses])
     mm.save(root / "motion.npz")
-    labels = {f: l for f, l in train.labels().items() if l != "transition"}
-    rows = np.searchsorted(truth.frames, list(labels))
-    GestureClassifier().fit(truth.poses[rows], list(labels.values())).save(root / "classifier.npz")
+    X, y = labelled_poses(train.labels(), truth.frames, truth.poses)
+    GestureClassifier().fit(X, y).save(root / "classifier.npz")
     echo(f"trained the motion model (k=3, {len(truth.poses)} poses) and the classifier "
-         f"({len(labels)} labelled poses)")
+         f"({len(y)} labelled poses)")
     settings = TrackSettings(model="motion", motion_model=str(root / "motion.npz"), particles=particles,
                              repeat=repeat, gamma=gamma, seed=seed, init="keypoints")
     summary = run_track(test_dir, root / "tracks.npz", settings, log=echo)

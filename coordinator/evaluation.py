@@ -59,6 +59,15 @@ def _poses_2d(poses: np.ndarray, what: str) -> np.ndarray:
     return p
 
 
+def labelled_poses(labels: Mapping[int, str], frames: np.ndarray, poses: np.ndarray) -> tuple[np.ndarray, list[str]]:
+    """The rock/paper/scissors training set of 4.1: the poses of the labelled
+    frames that have one, "transition" rows left out."""
+    row = {int(f): i for i, f in enumerate(np.asarray(frames).tolist())}
+    keep = [(row[int(f)], lab) for f, lab in sorted(labels.items()) if lab != "transition" and int(f) in row]
+    X = np.asarray([poses[i] for i, _ in keep], dtype=np.float64).reshape(-1, NUM_DOF)
+    return X, [lab for _, lab in keep]
+
+
 class GestureClassifier:
     """Rock/paper/scissors RBF SVM of Section 4.1 (no normalisation of the poses)."""
 

@@ -20,7 +20,6 @@ from pathlib import Path
 from typing import Callable
 
 import click
-import numpy as np
 
 from common.atomic import atomic_write_bytes
 
@@ -57,7 +56,7 @@ def run_pipeline(train_dir: str | Path, test_dir: str | Path, out_dir: str | Pat
     from .calibrate_cameras import calibrate_cameras, sequence_labels
     from .calibrate_hand import calibrate_hand
     from .dynamics import MotionModel
-    from .evaluation import GestureClassifier
+    from .evaluation import GestureClassifier, labelled_poses
     from .overlay import contact_sheet
     from .report import evaluate_files, format_report
     from .segment_cli import train_segmenter
@@ -133,15 +132,10 @@ def run_pipeline(train_dir: str | Path, test_dir: str | Path, out_dir: str | Pat
     # 6. classifier
     clf_path = out / "classifier.npz"
     if not skip("classifier", clf_path):
-        row = {int(f): i for i, f in enumerate(truth.frames)}
-        X, y = [], []
-        for f, lab in train.labels().items():
-            if lab != "transition" and int(f) in row:
-                X.append(truth.poses[row[int(f)]])
-                y.append(lab)
-        if not X:
+        X, y = labelled_poses(train.labels(), truth.frames, truth.poses)
+        if not y:
             raise ValueError(f"{train_dir}: no labelled rock/paper/scissors frames to train the classifier")
-        GestureClassifier().fit(np.asarray(X), y).save(clf_path)
+        GestureClassifier().fit(X, y).save(clf_path)
         log(f"  {len(y)} labelled poses " + str({g: y.count(g) for g in sorted(set(y))}))
 
     # 7. track

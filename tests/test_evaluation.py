@@ -229,3 +229,15 @@ def test_evaluate_tracks_without_labels_or_truth():
     json.dumps(report, allow_nan=False)
     with pytest.raises(ValueError, match=r"poses: expected shape \(3, 27\)"):
         evaluate_tracks(frames, np.zeros((2, NUM_DOF)), None)
+
+
+def test_labelled_poses_skips_transitions_and_frames_without_truth():
+    from coordinator.evaluation import labelled_poses
+
+    frames = np.array([10, 15, 20])
+    poses = np.arange(3 * 27, dtype=float).reshape(3, 27)
+    X, y = labelled_poses({20: "rock", 10: "paper", 15: "transition", 25: "scissors"}, frames, poses)
+    assert y == ["paper", "rock"]
+    np.testing.assert_array_equal(X, poses[[0, 2]])
+    X, y = labelled_poses({15: "transition"}, frames, poses)
+    assert X.shape == (0, 27) and y == []

@@ -136,10 +136,16 @@ def test_new_frame_reuses_buffers_and_changes_the_answer(device: str) -> None:
     np.testing.assert_allclose(rendered, empty_penalty(SIZE), rtol=1e-6)
 
 
-@pytest.mark.parametrize(("coarse", "block_dim", "fused"), [(1, 1, True), (2, 1, True), (1, 8, True), (1, 8, False)])
-def test_tilings_and_block_widths_agree(coarse: int, block_dim: int, fused: bool) -> None:
-    """Every work split gives the default's numbers, fused or as two launches.
-    Block widths above 1 run on the CPU only with ``enable_cpu_blocks``: the
+@pytest.mark.parametrize(("coarse", "block_dim", "fused", "layout", "group"), [
+    (1, 1, True, "tiles", None), (2, 1, True, "tiles", None), (1, 8, True, "tiles", None),
+    (1, 8, False, "tiles", None), (4, 8, False, "pixels", 4), (2, 8, False, "pixels", 8),
+    (4, 6, False, "pixels", 1),
+])
+def test_tilings_and_block_widths_agree(coarse: int, block_dim: int, fused: bool, layout: str,
+                                        group: int | None) -> None:
+    """Every work split gives the default's numbers, fused or as two launches,
+    a lane per tile or lanes sharing a tile's pixels in groups.  Block widths
+    above 1 run on the CPU only with ``enable_cpu_blocks``: the
     lanes-stride-and-reduce path a GPU takes, checked here without one."""
     rng = np.random.default_rng(14)
     shape = HandShape.default()
@@ -152,7 +158,8 @@ def test_tilings_and_block_widths_agree(coarse: int, block_dim: int, fused: bool
     saved = wp.config.enable_cpu_blocks
     wp.config.enable_cpu_blocks = block_dim > 1
     try:
-        chamfer = WarpPoseChamfer(shape, cams, coarse=coarse, block_dim=block_dim, fused=fused)
+        chamfer = WarpPoseChamfer(shape, cams, coarse=coarse, block_dim=block_dim, fused=fused,
+                                  layout=layout, group_width=group)
         chamfer.set_frame(sils)
         got = chamfer.evaluate_poses(poses)
     finally:

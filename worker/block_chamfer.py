@@ -235,6 +235,129 @@ def finish_distance(
     return wp.float32(result)
 
 
+# Lane-per-pixel split ("pixels" layout): a block's lanes form groups of
+# ``group_width`` (a warp on CUDA); a group takes one coarse tile at a time and
+# its lanes decide the tile together (each computes the same centre test, so
+# the group never diverges there) and then share the tile's pixels, one lane
+# per pixel, instead of one lane walking a whole tile while the others wait.
+
+
+@wp.func
+def rendered_group(h: HandPrims, frame: FrameTables, c: int, group: int, groups: int, sub: int,
+                   width: int) -> wp.vec2d:
+    """(sum of D, count) over the rendered pixels of this group's coarse bbox tiles,
+    the pixels of a tile shared among the group's lanes."""
+    box = hand_bbox(h)
+    fx0 = bbox_edge(wp.ceil(box[0]), 0.0, float(frame.width))
+    fx1 = bbox_edge(wp.floor(box[2]), -1.0, float(frame.width - 1))
+    fy0 = bbox_edge(wp.ceil(box[1]), 0.0, float(frame.height))
+    fy1 = bbox_edge(wp.floor(box[3]), -1.0, float(frame.height - 1))
+    acc = wp.vec2d()
+    if fx0 <= fx1 and fy0 <= fy1:
+        x0 = int(fx0)
+        x1 = int(fx1)
+        y0 = int(fy0)
+        y1 = int(fy1)
+        span = TILE * frame.coarse
+        tiles_x = (x1 - x0) // span + 1
+        tiles = tiles_x * ((y1 - y0) // span + 1)
+        for t in range(group, tiles, groups):
+            u0 = x0 + (t % tiles_x) * span
+            v0 = y0 + (t // tiles_x) * span
+            u1 = wp.min(u0 + span - 1, x1)
+            v1 = wp.min(v0 + span - 1, y1)
+            half = half_diagonal(u0, v0, u1, v1)
+            d = prim_distances(h, ALL_PRIMS, 0.5 * float(u0 + u1), 0.5 * float(v0 + v1))
+            centre = wp.min(d)
+            if centre < -half - TILE_EPS:
+                if sub == 0:
+                    acc += wp.vec2d(tile_box_sum(frame.sat, c, u0, v0, u1, v1),
+                                    wp.float64((u1 - u0 + 1) * (v1 - v0 + 1)))
+            elif centre <= half + TILE_EPS:
+                near = mask_within(d, half + TILE_EPS)
+                tw = u1 - u0 + 1
+                for k in range(sub, tw * (v1 - v0 + 1), width):
+                    u = u0 + k % tw
+                    v = v0 + k // tw
+                    if hand_sdf(h, near, float(u), float(v), 0.0) < 0.0:
+                        acc += wp.vec2d(wp.float64(frame.dist[c, v, u]), wp.float64(1.0))
+    return acc
+
+
+@wp.func
+def camera_group(h: HandPrims, frame: FrameTables, c: int, group: int, groups: int, sub: int,
+                 width: int) -> wp.vec2d:
+    """(sum of max(R, 0), count with R < 0) over the silhouette pixels of this
+    group's coarse tiles, the pixels of a tile shared among the group's lanes."""
+    acc = wp.vec2d()
+    span = TILE * frame.coarse
+    for t in range(group, frame.sil_coarse_count[c], groups):
+        tile = frame.sil_coarse[c, t]
+        start = frame.sil_tiles[c, tile[2]][2]
+        end_tile = frame.sil_tiles[c, tile[2] + tile[3] - 1]
+        end = end_tile[2] + end_tile[3]
+        u0 = tile[0]
+        v0 = tile[1]
+        u1 = wp.min(u0 + span - 1, frame.width - 1)
+        v1 = wp.min(v0 + span - 1, frame.height - 1)
+        half = half_diagonal(u0, v0, u1, v1)
+        d = prim_distances(h, ALL_PRIMS, 0.5 * float(u0 + u1), 0.5 * float(v0 + v1))
+        centre = wp.min(d)
+        if centre < -half - TILE_EPS:
+            if sub == 0:
+                acc += wp.vec2d(wp.float64(0.0), wp.float64(end - start))
+        else:
+            near = mask_within(d, centre + 2.0 * half + TILE_EPS)
+            for s in range(start + sub, end, width):
+                packed = frame.sil_pixels[c, s]
+                sdf = hand_sdf(h, near, float(packed % frame.width), float(packed // frame.width), 0.0)
+                if sdf < 0.0:
+                    acc += wp.vec2d(wp.float64(0.0), wp.float64(1.0))
+                else:
+                    acc += wp.vec2d(wp.float64(sdf), wp.float64(0.0))
+    return acc
+
+
+@wp.func
+def group_sums(h: HandPrims, frame: FrameTables, c: int, metric: int, lane: int, lanes: int,
+               width: int) -> wp.vec4d:
+    """This lane's (rendered sum, rendered count, camera sum, overlap count) in the pixels layout."""
+    group = lane // width
+    sub = lane % width
+    groups = lanes // width
+    part = wp.vec4d()
+    if metric != METRIC_HALF_CAMERA:
+        r = rendered_group(h, frame, c, group, groups, sub, width)
+        part[0] = r[0]
+        part[1] = r[1]
+    if metric != METRIC_HALF_RENDERED:
+        s = camera_group(h, frame, c, group, groups, sub, width)
+        part[2] = s[0]
+        part[3] = s[1]
+    return part
+
+
+@wp.kernel
+def pixels_chamfer_kernel(
+    caps: wp.array4d(dtype=wp.float32),
+    polys: wp.array4d(dtype=wp.float32),
+    poly_r: wp.array3d(dtype=wp.float32),
+    frame: FrameTables,
+    metric: int,
+    w1: float,
+    w2: float,
+    empty_penalty: float,
+    group_width: int,
+    out: wp.array2d(dtype=wp.float32),
+):
+    p, c, lane = wp.tid()
+    h = load_prims(caps, polys, poly_r, p, c)
+    part = group_sums(h, frame, c, metric, lane, wp.block_dim(), group_width)
+    sums = wp.tile_extract(wp.tile_sum(wp.tile(part, preserve_type=True)), 0)
+    if lane == 0:
+        out[c, p] = finish_distance(sums, frame, c, metric, w1, w2, empty_penalty)
+
+
 @wp.func
 def block_sums(h: HandPrims, frame: FrameTables, c: int, metric: int, lane: int) -> wp.vec4d:
     """Every thread of the block must call this: it ends in a block-wide reduction."""
@@ -351,13 +474,15 @@ def default_block_dim(device) -> int:
     return int(os.environ.get("PHALANX_BLOCK_DIM", "64"))
 
 
-def default_coarse(device) -> int:
-    """Fine tiles per coarse tile side (the work unit a thread takes).
+def default_coarse(device, layout: str = "tiles") -> int:
+    """Fine tiles per coarse tile side (the work unit a thread, or in the
+    pixels layout a group of lanes, takes).
 
     CPU: 4 (16 x 16 pixels): one serial thread decides empty and interior
-    regions 16 tiles at a time.  CUDA: 1, so a block's lanes have a tile each
-    even at 128 x 128; ``PHALANX_COARSE`` overrides it on CUDA.
+    regions 16 tiles at a time.  CUDA: 1 in the tiles layout, so a block's
+    lanes have a tile each even at 128 x 128; 4 in the pixels layout (a 16 x 16
+    tile is 8 pixels a lane of a warp).  ``PHALANX_COARSE`` overrides it on CUDA.
     """
     if not wp.get_device(device).is_cuda:
         return 4
-    return int(os.environ.get("PHALANX_COARSE", "1"))
+    return int(os.environ.get("PHALANX_COARSE", "4" if layout == "pixels" else "1"))

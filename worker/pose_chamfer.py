@@ -27,6 +27,7 @@ from .block_chamfer import (
     default_coarse,
     launch_chamfer,
     pose_chamfer_kernel,
+    pixels_chamfer_kernel,
     pose_chamfer_serial_kernel,
     prims_chamfer_kernel,
     prims_chamfer_serial_kernel,
@@ -36,6 +37,8 @@ from .warp_kinematics import CameraRig, HandModel, camera_rig, hand_model, pose_
 
 # forward-only kernels: no adjoint code to generate and compile
 wp.set_module_options({"enable_backward": False})
+
+LAYOUTS = ("tiles", "pixels")
 
 
 @wp.kernel
@@ -73,6 +76,10 @@ class WarpPoseChamfer:
     (candidate, camera) into a device buffer, then the block kernel reading
     it, instead of every lane of a block projecting the hand itself; None
     reads ``PHALANX_FUSED`` (default 1), so a GPU session can compare both.
+    ``layout`` is how a block's lanes share the work: ``tiles`` (a lane walks
+    whole tiles) or ``pixels`` (lanes in groups of ``group_width``, a group
+    decides a coarse tile together and shares its pixels; always two
+    launches); None reads ``PHALANX_LAYOUT`` (default ``tiles``).
     """
 
     def __init__(
@@ -85,6 +92,8 @@ class WarpPoseChamfer:
         use_graphs: bool | None = None,
         coarse: int | None = None,
         fused: bool | None = None,
+        layout: str | None = None,
+        group_width: int | None = None,
     ) -> None:
         if not cameras:
             raise ValueError("cameras: at least one camera is needed")
@@ -105,8 +114,17 @@ class WarpPoseChamfer:
         with wp.ScopedDevice(self.device):
             self._hand = hand_model(shape, self.device)
             self._rig = camera_rig(self.cameras, self.device)
-        self.coarse = default_coarse(self.device) if coarse is None else int(coarse)
+        self.layout = os.environ.get("PHALANX_LAYOUT", "tiles") if layout is None else str(layout)
+        if self.layout not in LAYOUTS:
+            raise ValueError(f"layout: expected one of {LAYOUTS}, got {self.layout!r}")
+        self.coarse = default_coarse(self.device, self.layout) if coarse is None else int(coarse)
         self.fused = os.environ.get("PHALANX_FUSED", "1") != "0" if fused is None else bool(fused)
+        if self.layout == "pixels":
+            self.fused = False
+        self.group_width = min(self.block_dim, int(os.environ.get("PHALANX_GROUP", "32"))) \
+            if group_width is None else int(group_width)
+        if self.group_width < 1 or self.block_dim % self.group_width:
+            raise ValueError(f"group_width: expected a divisor of block_dim {self.block_dim}, got {self.group_width}")
         self._prims = None
         self.frame = SilhouetteFrame(self.image_size, len(self.cameras), self.penalty, self.device, self.coarse)
         self._poses = None
@@ -212,5 +230,9 @@ class WarpPoseChamfer:
             return
         wp.launch(pose_prims_kernel, dim=dim, inputs=[self._poses, self._hand, self._rig],
                   outputs=list(self._prims), device=self.device)
+        if self.layout == "pixels" and (self.device.is_cuda or (self.block_dim > 1 and wp.config.enable_cpu_blocks)):
+            wp.launch_tiled(pixels_chamfer_kernel, dim=dim, inputs=[*self._prims, *frame_inputs, self.group_width],
+                            outputs=[self._out], block_dim=self.block_dim, device=self.device)
+            return
         launch_chamfer(prims_chamfer_kernel, prims_chamfer_serial_kernel, dim,
                        [*self._prims, *frame_inputs], self._out, self.block_dim, self.device)

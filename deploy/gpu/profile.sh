@@ -1,0 +1,30 @@
+#!/usr/bin/env bash
+# Profile of the chamfer kernels on the GPU machine (after ../shared/gpu/README.md's
+# install): compiler resource usage, per-launch timings by variant, and one ncu
+# pass over each kernel kind.  Results go to $OUT (or ./gpu-out).
+#   SIZES=128,384 BLOCK_DIMS=32,64,128 VARIANTS=""  NCU=1
+set -u
+OUT=${OUT:-gpu-out}; mkdir -p "$OUT"
+export PYTHONPATH=$HOME/site:$PWD PYTHONUNBUFFERED=1
+log() { echo "### $*"; }
+log "device"; nvidia-smi --query-gpu=name,driver_version,clocks.sm,clocks.max.sm --format=csv,noheader; date -u
+log "timings"
+python3 deploy/gpu/profile_kernels.py --sizes "${SIZES:-128,384}" --block-dims "${BLOCK_DIMS:-32,64,128}" \
+  --variants "${VARIANTS:-}" --json "$OUT/prof.json" 2>&1 | grep -vE "^Module|^Warp" | tee "$OUT/prof.txt"
+log "resource usage (registers, stack, spills) of the compiled modules"
+cache=$(python3 -c "import warp as wp; wp.config.quiet=True; wp.init(); print(wp.config.kernel_cache_dir)")
+for f in $(find "$cache" -name "*.cubin" 2>/dev/null); do
+  cuobjdump -res-usage "$f" 2>&1 | grep -B1 -E "REG|STACK" | grep -E "chamfer|prims|REG" | sed 's/^ *//' | head -24
+done > "$OUT/resources.txt"
+for f in $(find "$cache" -name "*.ptx" 2>/dev/null); do
+  echo "== $f"; ptxas -arch=sm_90 -v "$f" -o /dev/null 2>&1 | grep -E "Compiling|registers|spill|stack" | grep -B2 -A2 -E "chamfer|prims" | head -40
+done >> "$OUT/resources.txt"
+grep -E "chamfer_kernel|pose_prims_kernel|REG|registers|spill" "$OUT/resources.txt" | grep -v serial | head -30
+if [ "${NCU:-1}" = 1 ]; then
+  log "ncu"
+  ncu --clock-control none -k regex:"chamfer_kernel|pose_prims_kernel" \
+    --section LaunchStats --section Occupancy --section SpeedOfLight --section WarpStateStats \
+    --section ComputeWorkloadAnalysis --section InstructionStats \
+    python3 deploy/gpu/profile_kernels.py --ncu --variants "${VARIANTS:-}" > "$OUT/ncu.txt" 2>&1
+  grep -E "^  [a-z_]+.*\(|Registers Per|Achieved Occupancy|Theoretical Occupancy|Duration|Compute \(SM\) Throughput|Memory Throughput|Block Limit|Local|Issued Ipc|Warp Cycles Per Issued|Stall|Executed Ipc" "$OUT/ncu.txt" | head -90
+fi

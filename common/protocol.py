@@ -19,6 +19,12 @@ type, checks every shape against the bytes received and against the message's
 own fields, and rejects non-finite floats.  Any failure raises ``ProtocolError``
 with a ``code`` a peer can act on; a peer speaking another version gets
 ``VersionMismatch``, whose text names both versions.
+
+Two payloads are optional, each announced by a body field, so that messages
+without them are byte for byte what they always were: CONFIGURE's
+``segmenter`` brings the skin decision tables of the worker's cameras, and
+FRAME's ``images = "colour"`` swaps the silhouettes for colour frames that the
+worker segments with them.
 """
 from __future__ import annotations
 
@@ -34,6 +40,7 @@ from .errors import FormatError
 from .hand import HandShape
 from .pose import NUM_DOF
 from .render import ChamferSettings
+from .segmentation import BINS as SKIN_BINS, SkinTables
 
 PROTOCOL_VERSION = 1
 
@@ -46,15 +53,25 @@ MAX_STR = 4096
 # and the largest array is a camera list or a 3x3 matrix row
 MSGPACK_LIMITS = dict(max_bin_len=0, max_ext_len=0, max_str_len=MAX_STR,
                       max_array_len=1024, max_map_len=64)
+# REGISTER capability "segmentation": the worker understands CONFIGURE.segmenter
+# (64-bin skin tables) and colour FRAMEs; a coordinator sends silhouettes to
+# a worker without it
+SEGMENTATION_CAPABILITY = "skin64"
 HEADER_KEYS = ("op", "v", "session", "frame", "req", "attempt", "payloads", "body")
 DTYPES: dict[str, np.dtype] = {"float32": np.dtype(np.float32), "uint8": np.dtype(np.uint8),
                                "bool": np.dtype(np.bool_)}
 
 
-def max_message_bytes(image_size: tuple[int, int], cameras: int) -> int:
-    """A bound on one frame of any message of a session (ZMQ_MAXMSGSIZE is per frame)."""
+def max_message_bytes(image_size: tuple[int, int], cameras: int, colour: bool = False) -> int:
+    """A bound on one frame of any message of a session (ZMQ_MAXMSGSIZE is per frame).
+
+    ``colour``: the session sends colour frames (3 bytes a pixel) and skin
+    decision tables (64^3 bytes a camera) to workers that segment them.
+    """
     w, h = image_size
-    return max(MAX_HEADER_BYTES, cameras * w * h, 4 * MAX_POSES * max(NUM_DOF, cameras)) + 1024
+    images = cameras * w * h * (3 if colour else 1)
+    tables = cameras * SKIN_BINS ** 3 if colour else 0
+    return max(MAX_HEADER_BYTES, images, tables, 4 * MAX_POSES * max(NUM_DOF, cameras)) + 1024
 
 
 class ProtocolError(ValueError):
@@ -129,6 +146,24 @@ def _check_array(name: str, a: np.ndarray, dtypes: tuple[str, ...], shape: tuple
     _finite(name, a)
 
 
+def _skin_tables(d: dict, arrays: list[np.ndarray], cameras: list[str]) -> SkinTables:
+    """CONFIGURE's ``segmenter`` map and its ``skin_tables`` payload, for the worker's ``cameras``."""
+    seg = _dict(d, "segmenter")
+    names = seg.get("cameras")
+    if names != cameras:
+        raise ProtocolError("field", f"segmenter.cameras: expected this worker's cameras {cameras} in order, "
+                                     f"got {names!r}")
+    _int({"segmenter.bins": seg.get("bins")}, "segmenter.bins", SKIN_BINS, SKIN_BINS)
+    median = _int({"segmenter.median": seg.get("median")}, "segmenter.median", 0, 255)
+    if median > 1 and median % 2 == 0:
+        raise ProtocolError("field", f"segmenter.median: expected 0, 1 or an odd filter size, got {median}")
+    (tables,) = arrays
+    _check_array("segmenter.skin_tables", tables, ("uint8", "bool"),
+                 (len(cameras), SKIN_BINS, SKIN_BINS, SKIN_BINS))
+    # a bool frame can carry any byte; nonzero is skin either way
+    return SkinTables(tuple(cameras), tables.view(np.uint8) != 0, median)
+
+
 # --- messages ---------------------------------------------------------------------
 # Each message class knows its wire name, the header fields it fills (frame,
 # req, attempt), its array payloads (in frame order) and how its body maps to
@@ -167,11 +202,14 @@ class Configure:
 
     ``camera_names`` is the whole rig (for logs); ``cameras`` are the calibrations
     of ``camera_indices`` only.  ``particle_slice`` = (k, K): this worker is the
-    k-th of K workers splitting the particles of its cameras.
+    k-th of K workers splitting the particles of its cameras.  ``segmenter``
+    (optional): the skin decision tables of the worker's cameras, which lets
+    it take colour FRAMEs; body ``segmenter = {cameras, bins, median}`` and one
+    payload ``skin_tables`` (C_w, 64, 64, 64) bool or uint8, nonzero = skin.
     """
 
     wire_name: ClassVar[str] = "CONFIGURE"
-    arrays: ClassVar[tuple[str, ...]] = ()
+    arrays: ClassVar[tuple[str, ...]] = ("skin_tables",)  # only with a segmenter
     session: str
     worker_id: str
     shape: HandShape
@@ -182,14 +220,27 @@ class Configure:
     chamfer: ChamferSettings
     particle_slice: tuple[int, int] = (0, 1)
     heartbeat_s: float = 1.0
+    segmenter: SkinTables | None = None
+
+    @property
+    def skin_tables(self) -> np.ndarray:
+        return self.segmenter.tables
+
+    @classmethod
+    def payload_names(cls, body: dict) -> tuple[str, ...]:
+        return cls.arrays if "segmenter" in body else ()
 
     def to_dict(self) -> dict:
-        return {"session": self.session, "worker_id": self.worker_id, "shape": self.shape.to_dict(),
-                "camera_names": list(self.camera_names), "camera_indices": list(self.camera_indices),
-                "cameras": [c.to_dict() for c in self.cameras],
-                "image_size": [int(self.image_size[0]), int(self.image_size[1])],
-                "chamfer": self.chamfer.to_dict(), "particle_slice": list(self.particle_slice),
-                "heartbeat_s": float(self.heartbeat_s)}
+        d = {"session": self.session, "worker_id": self.worker_id, "shape": self.shape.to_dict(),
+             "camera_names": list(self.camera_names), "camera_indices": list(self.camera_indices),
+             "cameras": [c.to_dict() for c in self.cameras],
+             "image_size": [int(self.image_size[0]), int(self.image_size[1])],
+             "chamfer": self.chamfer.to_dict(), "particle_slice": list(self.particle_slice),
+             "heartbeat_s": float(self.heartbeat_s)}
+        if self.segmenter is not None:
+            d["segmenter"] = {"cameras": list(self.segmenter.cameras), "bins": SKIN_BINS,
+                              "median": int(self.segmenter.median)}
+        return d
 
     @classmethod
     def from_dict(cls, d: dict, arrays: list[np.ndarray], header: dict) -> "Configure":
@@ -230,32 +281,58 @@ class Configure:
         for c in cams:
             if tuple(c.size) != (w, h):
                 raise ProtocolError("field", f"cameras: {c.name} has size {c.size}, image_size is {(w, h)}")
+        seg = _skin_tables(d, arrays, [names[i] for i in idx]) if "segmenter" in d else None
         return cls(session, _str(d, "worker_id", 64), shape, list(names), idx, cams, (w, h), chamfer,
-                   (k, n), _float(d, "heartbeat_s", 1e-3, 3600.0))
+                   (k, n), _float(d, "heartbeat_s", 1e-3, 3600.0), seg)
 
 
 @dataclass(slots=True)
 class Frame:
-    """coordinator -> worker: the silhouettes (C_w, H, W) of the worker's cameras for one frame."""
+    """coordinator -> worker: one frame of the worker's cameras.
+
+    Either ``silhouettes`` (C_w, H, W) bool, or ``colour`` (C_w, H, W, 3) BGR
+    uint8 frames (body ``images = "colour"``) for a worker whose CONFIGURE
+    carried a segmenter: it segments them itself.
+    """
 
     wire_name: ClassVar[str] = "FRAME"
-    arrays: ClassVar[tuple[str, ...]] = ("silhouettes",)
+    arrays: ClassVar[tuple[str, ...]] = ("silhouettes", "colour")  # exactly one, as body.images says
     frame: int
     camera_indices: tuple[int, ...]
-    silhouettes: np.ndarray
+    silhouettes: np.ndarray | None = None
+    colour: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        if (self.silhouettes is None) == (self.colour is None):
+            raise ValueError("FRAME: give either silhouettes or colour images")
+
+    @classmethod
+    def payload_names(cls, body: dict) -> tuple[str, ...]:
+        return ("colour",) if body.get("images") == "colour" else ("silhouettes",)
 
     def to_dict(self) -> dict:
-        return {"camera_indices": list(self.camera_indices)}
+        d: dict = {"camera_indices": list(self.camera_indices)}
+        if self.colour is not None:
+            d["images"] = "colour"
+        return d
 
     @classmethod
     def from_dict(cls, d: dict, arrays: list[np.ndarray], header: dict) -> "Frame":
         idx = _indices(d, "camera_indices")
-        (sils,) = arrays
-        if sils.ndim != 3:
-            raise ProtocolError("shape", f"silhouettes: expected shape ({len(idx)}, H, W), got {sils.shape}")
-        _check_array("silhouettes", sils, ("uint8", "bool"), (len(idx),) + sils.shape[1:])
+        images = d.get("images", "silhouettes")
+        if images not in ("silhouettes", "colour"):
+            raise ProtocolError("field", f"images: expected 'silhouettes' or 'colour', got {images!r}")
+        (a,) = arrays
+        if images == "colour":
+            if a.ndim != 4 or a.shape[3] != 3:
+                raise ProtocolError("shape", f"colour: expected shape ({len(idx)}, H, W, 3), got {a.shape}")
+            _check_array("colour", a, ("uint8",), (len(idx),) + a.shape[1:])
+            return cls(header["frame"], idx, colour=a)
+        if a.ndim != 3:
+            raise ProtocolError("shape", f"silhouettes: expected shape ({len(idx)}, H, W), got {a.shape}")
+        _check_array("silhouettes", a, ("uint8", "bool"), (len(idx),) + a.shape[1:])
         # a bool frame can carry any byte; nonzero is the hand either way
-        return cls(header["frame"], idx, sils.view(np.uint8) != 0)
+        return cls(header["frame"], idx, a.view(np.uint8) != 0)
 
 
 @dataclass(slots=True)
@@ -389,13 +466,21 @@ MESSAGES: dict[str, type] = {m.wire_name: m for m in (Register, Configure, Frame
 
 # --- encoding ---------------------------------------------------------------------
 
+def _payload_names(cls: type, body: dict) -> tuple[str, ...]:
+    """The payloads a message of ``cls`` with ``body`` carries, in frame order."""
+    pick = getattr(cls, "payload_names", None)
+    return cls.arrays if pick is None else pick(body)
+
+
 def encode(msg: Message, session: str = "", version: int = PROTOCOL_VERSION) -> list:
     """Frames of ``msg``: the header bytes, then each payload as a contiguous array (zero-copy).
 
     ``version`` exists so tests can speak another protocol version on purpose.
     """
-    arrays = [np.ascontiguousarray(getattr(msg, name)) for name in msg.arrays]
-    for name, a in zip(msg.arrays, arrays):
+    body = msg.to_dict()
+    names = _payload_names(type(msg), body)
+    arrays = [np.ascontiguousarray(getattr(msg, name)) for name in names]
+    for name, a in zip(names, arrays):
         if a.dtype.name not in DTYPES:
             raise ProtocolError("dtype", f"{msg.wire_name}.{name}: dtype {a.dtype.name} is not sendable")
     header = {
@@ -403,7 +488,7 @@ def encode(msg: Message, session: str = "", version: int = PROTOCOL_VERSION) -> 
         "frame": int(getattr(msg, "frame", -1)), "req": int(getattr(msg, "req", 0)),
         "attempt": int(getattr(msg, "attempt", 0)),
         "payloads": [[a.dtype.name, list(a.shape)] for a in arrays],
-        "body": msg.to_dict(),
+        "body": body,
     }
     packed = msgpack.packb(header, use_bin_type=True)
     if len(packed) > MAX_HEADER_BYTES:
@@ -452,15 +537,16 @@ def decode(frames: list) -> tuple[str, Message]:
     header = decode_header(frames[0])
     op, req = header["op"], header["req"]
     cls = MESSAGES[op]
+    names = _payload_names(cls, header["body"])
     specs = header["payloads"]
-    if not isinstance(specs, list) or len(specs) != len(cls.arrays):
-        raise ProtocolError("payloads", f"{op}: expected {len(cls.arrays)} payload descriptions, got {specs!r}",
+    if not isinstance(specs, list) or len(specs) != len(names):
+        raise ProtocolError("payloads", f"{op}: expected {len(names)} payload descriptions, got {specs!r}",
                             op, req)
     if len(frames) - 1 != len(specs):
         raise ProtocolError("truncated", f"{op}: header announces {len(specs)} payload frame(s), "
                                          f"{len(frames) - 1} arrived", op, req)
     arrays = []
-    for name, spec, frame in zip(cls.arrays, specs, frames[1:]):
+    for name, spec, frame in zip(names, specs, frames[1:]):
         if not (isinstance(spec, list) and len(spec) == 2 and isinstance(spec[0], str)
                 and isinstance(spec[1], list) and len(spec[1]) <= 4
                 and all(isinstance(s, int) and not isinstance(s, bool) and 0 <= s <= 1 << 30

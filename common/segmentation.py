@@ -40,6 +40,10 @@ Segmenter file (``.npz``, read without pickle), format version 1:
     smoothing       ()           float >= 0, bins
     median          ()           int, 0, 1 or an odd number >= 3
 
+A render worker that segments its cameras' colour frames itself gets the
+segmenter's decision tables (:class:`SkinTables`, :meth:`SkinSegmenter.decision_tables`)
+in CONFIGURE; both sides predict with :func:`apply_table`.
+
 Training masks of rgb sequences live beside the frames in
 ``masks/<camera>/NNNNNN.png`` (8-bit, nonzero = hand), the layout
 ``phalanx synth --kind rgb`` writes.
@@ -87,6 +91,60 @@ def _check_median(median: int) -> int:
             or (median > 1 and median % 2 == 0):
         raise ValueError(f"median: expected 0, 1 or an odd filter size >= 3, got {median!r}")
     return int(median)
+
+
+def apply_table(table: np.ndarray, median: int, image: np.ndarray) -> np.ndarray:
+    """Skin mask (H, W) bool of a checked BGR uint8 image from one camera's decision table.
+
+    ``table`` holds P(skin | bin) > threshold for every bin (64^3 entries, any
+    shape, indexed [r, g, b] >> 2); the one function behind every prediction,
+    on the coordinator and on a render worker alike.
+    """
+    mask = table.reshape(-1)[_bin_index(image)]
+    if median > 1:
+        mask = cv2.medianBlur(mask.astype(np.uint8), median).astype(bool)
+    return mask
+
+
+@dataclass(frozen=True)
+class SkinTables:
+    """The decision side of a :class:`SkinSegmenter`: per camera, skin or not for every colour bin.
+
+    This is what a render worker needs to segment colour frames itself (it
+    travels in CONFIGURE, ``common.protocol``): the tables are the segmenter's
+    own thresholded posteriors, so a worker's masks equal the coordinator's bit
+    for bit, whatever its SciPy.  ``tables`` is (C, 64, 64, 64) bool indexed
+    [r, g, b] >> 2, one table per name of ``cameras``.
+    """
+
+    cameras: tuple[str, ...]
+    tables: np.ndarray
+    median: int = 0
+
+    def __post_init__(self) -> None:
+        t = np.asarray(self.tables)
+        expected = (len(self.cameras), BINS, BINS, BINS)
+        if t.shape != expected:
+            raise ValueError(f"tables: expected shape {expected}, got {t.shape}")
+        if len(set(self.cameras)) != len(self.cameras) or not all(self.cameras):
+            raise ValueError(f"cameras: expected unique non-empty camera names, got {list(self.cameras)}")
+        object.__setattr__(self, "median", _check_median(self.median))
+        object.__setattr__(self, "tables", t if t.dtype == bool else t != 0)
+
+    def select(self, cameras: SequenceOf[str]) -> "SkinTables":
+        """The tables of ``cameras`` only, in that order."""
+        idx = [self._index(c) for c in cameras]
+        return SkinTables(tuple(cameras), self.tables[idx], self.median)
+
+    def _index(self, camera: str) -> int:
+        try:
+            return self.cameras.index(camera)
+        except ValueError:
+            raise ValueError(f"skin tables have no camera {camera!r}; they hold {list(self.cameras)}") from None
+
+    def predict(self, camera: str, image: np.ndarray) -> np.ndarray:
+        """Skin mask (H, W) bool of one BGR uint8 frame of ``camera``, as :meth:`SkinSegmenter.predict`."""
+        return apply_table(self.tables[self._index(camera)], self.median, _check_image(camera, image))
 
 
 @dataclass(frozen=True)
@@ -221,11 +279,14 @@ class SkinSegmenter:
 
     def predict(self, camera: str, image: np.ndarray) -> np.ndarray:
         """Skin mask (H, W) bool of one BGR uint8 frame of ``camera``."""
-        img = _check_image(camera, image)
-        mask = self._table(camera)[_bin_index(img)]
-        if self.median > 1:
-            mask = cv2.medianBlur(mask.astype(np.uint8), self.median).astype(bool)
-        return mask
+        return apply_table(self._table(camera), self.median, _check_image(camera, image))
+
+    def decision_tables(self, cameras: SequenceOf[str] | None = None) -> "SkinTables":
+        """What :meth:`predict` needs of ``cameras`` (all by default), for a render worker."""
+        cams = self.cameras if cameras is None else tuple(cameras)
+        tables = np.stack([self._table(c).reshape(BINS, BINS, BINS) for c in cams]) if cams else \
+            np.zeros((0, BINS, BINS, BINS), dtype=bool)
+        return SkinTables(tuple(cams), tables, self.median)
 
     # ------------------------------------------------------------------- files
 
@@ -362,6 +423,17 @@ def check_segmentable(seq: Sequence, cameras: Iterable[str], segmenter: SkinSegm
         where = segmenter.source or "the segmenter"
         raise ValueError(f"{where}: no histograms for camera(s) {missing} of {seq.root}; "
                          f"it was trained for {list(segmenter.cameras)}")
+
+
+def load_colour(seq: Sequence, frame: int, cameras: Iterable[str] | None = None) -> np.ndarray:
+    """(C, H, W, 3) BGR uint8 colour frames of ``frame`` of an rgb sequence, for workers that segment."""
+    _rgb_sequence(seq, "reading colour frames")
+    cams = seq.info.cameras if cameras is None else tuple(cameras)
+    w, h = seq.info.image_size
+    out = np.empty((len(cams), h, w, 3), dtype=np.uint8)
+    for i, cam in enumerate(cams):
+        out[i] = _check_image(cam, seq.read_frame(cam, frame))
+    return out
 
 
 def load_silhouettes(seq: Sequence, frame: int, cameras: Iterable[str] | None = None,

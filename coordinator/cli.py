@@ -176,6 +176,10 @@ def _track_options(fn):
         click.option("--max-frames", type=click.IntRange(1), default=None),
         click.option("--segmenter", type=click.Path(exists=True, dir_okay=False), default=None,
                      help="Skin segmenter (.npz from `phalanx train segmenter`); needed for kind 'rgb' sequences."),
+        click.option("--segment-on", type=click.Choice(["worker", "coordinator"]), default="worker",
+                     show_default=True,
+                     help="With render workers, where an rgb sequence's colour frames are segmented: on each "
+                          "worker (colour frames and the segmenter travel) or here (silhouettes travel)."),
         click.option("--backend", type=click.Choice(["warp", "numpy"]), default="warp", show_default=True),
         click.option("--device", default="cpu", show_default=True, help="Warp device: cpu, cuda, cuda:N."),
         click.option("--seed", type=int, default=0, show_default=True),

@@ -129,10 +129,14 @@ def run_distributed(seq_dir: str | Path, out: str | Path, settings, *, workers: 
                     auth_dir: str | None = None, remote=None, address_file: str | Path | None = None,
                     progress: bool = True, log: Callable[[str], None] = print):
     """``run_track`` with a ``RemoteEvaluator``: spawn ``workers`` local workers, or wait for
-    ``expect_workers`` external ones on ``listen``; returns the TrackSummary."""
+    ``expect_workers`` external ones on ``listen``; returns the TrackSummary.
+
+    An rgb sequence's colour frames are segmented on the workers (the segmenter's
+    tables go out in CONFIGURE) unless ``settings.segment_on`` is "coordinator"."""
     from common.atomic import atomic_write_bytes
     from common.camera import load_calibration, select_cameras
     from common.render import ChamferSettings
+    from common.segmentation import SkinSegmenter, check_segmentable
     from common.sequence import Sequence
 
     from .remote import RemoteEvaluator, RemoteSettings
@@ -144,6 +148,11 @@ def run_distributed(seq_dir: str | Path, out: str | Path, settings, *, workers: 
     seq = Sequence.open(seq_dir)
     cameras = select_cameras(load_calibration(seq.calibration_path), settings.cameras or list(seq.info.cameras))
     shape = load_hand(seq_dir, settings.hand)
+    segmenter = SkinSegmenter.load(settings.segmenter) if settings.segmenter and seq.info.kind == "rgb" else None
+    # before any worker starts: an rgb sequence needs a segmenter for every camera
+    check_segmentable(seq, [c.name for c in cameras], segmenter)
+    if settings.segment_on != "worker":
+        segmenter = None
     listen = listen or "tcp://127.0.0.1:*"
     n = expect_workers or workers
     if n < 1:
@@ -151,7 +160,7 @@ def run_distributed(seq_dir: str | Path, out: str | Path, settings, *, workers: 
     with ExitStack() as stack:
         stack.enter_context(_terminate_as_exit())
         ev = stack.enter_context(RemoteEvaluator(listen, shape, cameras, ChamferSettings(metric=settings.metric),
-                                                 remote or RemoteSettings(), auth_dir, log))
+                                                 remote or RemoteSettings(), auth_dir, log, segmenter))
         if address_file:
             atomic_write_bytes(Path(address_file), (ev.connect_address + "\n").encode())
             log(f"[coordinator] wrote the address {ev.connect_address} to {address_file}")

@@ -19,6 +19,12 @@ request of its misses the per-iteration ``deadline_s``.  Its open requests are
 re-sent to another worker of the same camera; a camera nobody else serves is
 returned as a row of NaN, which the filter leaves out of the weights and the
 tracks file records in ``cameras_used``.
+
+Colour frames: given a ``segmenter``, ``set_frame`` also takes (C, H, W, 3)
+BGR colour frames; every worker gets the skin decision tables of its cameras
+in CONFIGURE and the colour frames in FRAME, and segments them itself.  A
+worker that does not say it can (no ``segmentation`` capability, e.g. an
+older one) gets silhouettes segmented here, with the same tables.
 """
 from __future__ import annotations
 
@@ -37,6 +43,7 @@ from common.camera import Camera
 from common.hand import HandShape
 from common.pose import NUM_DOF
 from common.protocol import (
+    SEGMENTATION_CAPABILITY,
     Bye,
     Configure,
     Error,
@@ -53,6 +60,7 @@ from common.protocol import (
     max_message_bytes,
 )
 from common.render import ChamferSettings
+from common.segmentation import SkinSegmenter, SkinTables
 
 
 @dataclass
@@ -86,6 +94,7 @@ class WorkerState:
     ping_sent_at: float | None = None  # the oldest unanswered PING
     ping_seq: int = 0
     served: int = 0
+    segments: bool = False  # takes colour frames and segments them itself
 
     def label(self) -> str:
         return f"{self.name} ({self.device})"
@@ -128,7 +137,8 @@ class RemoteEvaluator:
 
     def __init__(self, listen: str, shape: HandShape, cameras: list[Camera],
                  chamfer: ChamferSettings | None = None, settings: RemoteSettings | None = None,
-                 auth_dir: str | Path | None = None, log: Callable[[str], None] = print):
+                 auth_dir: str | Path | None = None, log: Callable[[str], None] = print,
+                 segmenter: SkinSegmenter | SkinTables | None = None):
         if not cameras:
             raise ValueError("cameras: at least one camera is needed")
         sizes = {tuple(c.size) for c in cameras}
@@ -154,6 +164,19 @@ class RemoteEvaluator:
         self._started = False
         self._frame: int | None = None
         self._sils: np.ndarray | None = None
+        self._colour: np.ndarray | None = None
+        self._segmented: dict[int, np.ndarray] = {}
+        # the decision tables of every camera, in rig order; None: silhouettes only
+        self.segmenter: SkinTables | None = None
+        if segmenter is not None:
+            names = [c.name for c in cameras]
+            missing = [n for n in names if n not in segmenter.cameras]
+            if missing:
+                where = getattr(segmenter, "source", None) or "the segmenter"
+                raise ValueError(f"{where}: no histograms for camera(s) {missing}; it was trained for "
+                                 f"{list(segmenter.cameras)}")
+            self.segmenter = segmenter.decision_tables(names) if isinstance(segmenter, SkinSegmenter) \
+                else segmenter.select(names)
         self._poses: np.ndarray | None = None
         self._out: np.ndarray | None = None
         self._missing: set[int] = set()
@@ -168,7 +191,7 @@ class RemoteEvaluator:
         self._sock.setsockopt(zmq.ROUTER_MANDATORY, 1)
         self._sock.setsockopt(zmq.ROUTER_HANDOVER, 1)
         self._sock.setsockopt(zmq.LINGER, 0)
-        self.max_frame_bytes = max_message_bytes(self.image_size, len(cameras))
+        self.max_frame_bytes = max_message_bytes(self.image_size, len(cameras), colour=self.segmenter is not None)
         self._sock.setsockopt(zmq.MAXMSGSIZE, self.max_frame_bytes)
         try:
             if auth_dir is not None:
@@ -185,13 +208,19 @@ class RemoteEvaluator:
         self._poller.register(self._sock, zmq.POLLIN)
         self._poller.register(self._monitor, zmq.POLLIN)
         self.log(f"listening on {self.endpoint} (session {self.session}, {len(cameras)} cameras, "
-                 f"{'CURVE' if auth_dir else 'no authentication'}, frames up to {self.max_frame_bytes} bytes)")
+                 f"{'CURVE' if auth_dir else 'no authentication'}, frames up to {self.max_frame_bytes} bytes"
+                 f"{', colour frames segmented on the workers' if self.segmenter is not None else ''})")
 
     # --- public -------------------------------------------------------------------
 
     @property
     def num_cameras(self) -> int:
         return len(self.cameras)
+
+    @property
+    def segments_colour(self) -> bool:
+        """Whether ``set_frame`` takes colour frames (the workers segment them)."""
+        return self.segmenter is not None
 
     @property
     def connect_address(self) -> str:
@@ -221,14 +250,28 @@ class RemoteEvaluator:
         self.log(f"{len(self._workers)} workers registered")
 
     def set_frame(self, frame: int, silhouettes: np.ndarray) -> None:
-        sils = np.asarray(silhouettes, dtype=bool)
+        """Send ``frame`` to the workers: silhouettes (C, H, W), or with a segmenter
+        colour frames (C, H, W, 3) BGR uint8 that the workers segment."""
+        images = np.asarray(silhouettes)
         W, H = self.image_size
-        if sils.shape != (self.num_cameras, H, W):
-            raise ValueError(f"frame {frame}: silhouettes: expected shape ({self.num_cameras}, {H}, {W}), "
-                             f"got {sils.shape}")
+        if images.ndim == 4:
+            if self.segmenter is None:
+                raise ValueError(f"frame {frame}: colour frames need a segmenter (RemoteEvaluator(segmenter=...))")
+            if images.shape != (self.num_cameras, H, W, 3) or images.dtype != np.uint8:
+                raise ValueError(f"frame {frame}: colour: expected shape ({self.num_cameras}, {H}, {W}, 3) "
+                                 f"uint8, got {images.shape} {images.dtype}")
+            colour, sils = np.ascontiguousarray(images), None
+        else:
+            sils = images.astype(bool, copy=False)
+            if sils.shape != (self.num_cameras, H, W):
+                raise ValueError(f"frame {frame}: silhouettes: expected shape ({self.num_cameras}, {H}, {W}), "
+                                 f"got {sils.shape}")
+            colour = None
         self._started = True
         self._frame = int(frame)
         self._sils = sils
+        self._colour = colour
+        self._segmented = {}
         self._pump(0)
         self._ensure_workers()
         self._assign()
@@ -423,15 +466,35 @@ class RemoteEvaluator:
     def _configure(self, w: WorkerState) -> None:
         c0 = w.cameras[0]
         sharing = [v for v in self.workers if c0 in v.cameras]
+        names = [self.cameras[c].name for c in w.cameras]
+        tables = self.segmenter.select(names) if self.segmenter is not None and w.segments else None
         msg = Configure(self.session, w.ident.hex(), self.shape, [c.name for c in self.cameras], w.cameras,
                         [self.cameras[c] for c in w.cameras], self.image_size, self.chamfer,
-                        (sharing.index(w), len(sharing)), self.settings.heartbeat_s)
+                        (sharing.index(w), len(sharing)), self.settings.heartbeat_s, tables)
         if self._send(w, msg):
-            self.log(f"worker {w.label()} serves cameras {[self.cameras[c].name for c in w.cameras]}")
+            how = ""
+            if self.segmenter is not None:
+                how = ", segmenting its colour frames" if w.segments else \
+                    " (it cannot segment colour frames: its silhouettes are segmented here)"
+            self.log(f"worker {w.label()} serves cameras {names}{how}")
 
     def _send_frame(self, w: WorkerState) -> None:
-        if self._sils is not None and w.cameras and w.ident in self._workers:
-            self._send(w, Frame(self._frame, w.cameras, self._sils[list(w.cameras)]))
+        if self._frame is None or not w.cameras or w.ident not in self._workers:
+            return
+        cams = list(w.cameras)
+        if self._colour is None:
+            self._send(w, Frame(self._frame, w.cameras, self._sils[cams]))
+        elif w.segments:
+            self._send(w, Frame(self._frame, w.cameras, colour=self._colour[cams]))
+        else:
+            self._send(w, Frame(self._frame, w.cameras, np.stack([self._segment_here(c) for c in cams])))
+
+    def _segment_here(self, c: int) -> np.ndarray:
+        """Camera ``c``'s silhouette of the current colour frame, segmented once per frame."""
+        sil = self._segmented.get(c)
+        if sil is None:
+            sil = self._segmented[c] = self.segmenter.predict(self.cameras[c].name, self._colour[c])
+        return sil
 
     def _ensure_workers(self) -> None:
         """Wait (bounded) until some worker can serve a camera."""
@@ -566,7 +629,8 @@ class RemoteEvaluator:
         if old is not None:
             self._lose(old, "it registered again (restarted)")
         self._order += 1
-        w = WorkerState(ident, reg.name, reg.device, instance, self._order, last_seen=time.monotonic())
+        w = WorkerState(ident, reg.name, reg.device, instance, self._order, last_seen=time.monotonic(),
+                        segments=reg.capabilities.get("segmentation") == SEGMENTATION_CAPABILITY)
         self._workers[ident] = w
         host = reg.capabilities.get("host", "?")
         self.log(f"worker {w.label()} registered from host {host} (protocol {reg.protocol})")

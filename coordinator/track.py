@@ -2,7 +2,10 @@
 
 Reads silhouettes frame by frame (segmenting colour sequences on the way), steps the filter through any `Evaluator`
 (in-process here, ZeroMQ workers elsewhere), and appends each frame's estimate
-and diagnostics to ``tracks.npz`` as it goes.
+and diagnostics to ``tracks.npz`` as it goes.  An evaluator that segments
+colour frames itself (``segments_colour``: remote workers given the segmenter,
+``segment_on = "worker"``) is handed the colour frames of an rgb sequence
+instead.
 """
 from __future__ import annotations
 
@@ -17,7 +20,7 @@ import numpy as np
 from common.camera import Camera, load_calibration, select_cameras
 from common.hand import HandShape, forward_kinematics
 from common.render import ChamferSettings
-from common.segmentation import SkinSegmenter, check_segmentable, load_silhouettes
+from common.segmentation import SkinSegmenter, check_segmentable, load_colour, load_silhouettes
 from common.sequence import Sequence
 from common.tracks import TracksWriter
 
@@ -26,6 +29,7 @@ from .filter import Evaluator, FilterSettings, ParticleFilter
 from .progress import progress as progress_of
 
 MODELS = ("simple", "constrained", "motion")
+SEGMENT_ON = ("worker", "coordinator")
 WORKING_VOLUME_HALF = 40.0  # world units around the initial position
 
 
@@ -48,6 +52,10 @@ class TrackSettings:
     device: str = "cpu"
     max_frames: int | None = None
     segmenter: str | None = None  # skin segmenter file, needed for kind "rgb" sequences
+    # where colour frames are segmented when remote workers render: "worker" (colour
+    # frames and the segmenter's tables travel) or "coordinator" (silhouettes travel);
+    # in-process tracking segments in its own process either way
+    segment_on: str = "worker"
 
     def __post_init__(self) -> None:
         if self.model not in MODELS:
@@ -58,6 +66,8 @@ class TrackSettings:
             raise ValueError("model 'motion' needs --motion-model FILE (make one with `phalanx train motion`)")
         if self.max_frames is not None and self.max_frames < 1:
             raise ValueError(f"max_frames: expected a positive integer, got {self.max_frames}")
+        if self.segment_on not in SEGMENT_ON:
+            raise ValueError(f"segment_on: expected one of {SEGMENT_ON}, got {self.segment_on!r}")
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -145,9 +155,14 @@ def run_track(seq_dir: str | Path, out: str | Path, settings: TrackSettings,
         if tuple(c.size) != tuple(seq.info.image_size):
             raise ValueError(f"{seq.calibration_path}: camera {c.name} has size {c.size}, the sequence "
                              f"{tuple(seq.info.image_size)}")
-    segmenter = SkinSegmenter.load(settings.segmenter) if settings.segmenter else None
-    # an rgb sequence without a usable segmenter fails here, not after the set-up
-    check_segmentable(seq, [c.name for c in cameras], segmenter)
+    # the workers segment: they get the colour frames (their tables came in CONFIGURE)
+    colour = seq.info.kind == "rgb" and bool(getattr(evaluator, "segments_colour", False))
+    segmenter = SkinSegmenter.load(settings.segmenter) if settings.segmenter and not colour else None
+    if colour:
+        log("colour frames are segmented by the render workers")
+    else:
+        # an rgb sequence without a usable segmenter fails here, not after the set-up
+        check_segmentable(seq, [c.name for c in cameras], segmenter)
     shape = load_hand(seq_dir, settings.hand)
     frames = seq.frames[::settings.stride]
     if settings.max_frames:
@@ -173,8 +188,9 @@ def run_track(seq_dir: str | Path, out: str | Path, settings: TrackSettings,
     t0 = time.perf_counter()
     with TracksWriter(out, settings.to_dict(), settings.seed, [c.name for c in cameras]) as writer:
         for f in progress_of(frames, len(frames), "tracking", enabled=progress):
-            sils = load_silhouettes(seq, int(f), [c.name for c in cameras], segmenter)
-            res = pf.step(int(f), sils)
+            names = [c.name for c in cameras]
+            images = load_colour(seq, int(f), names) if colour else load_silhouettes(seq, int(f), names, segmenter)
+            res = pf.step(int(f), images)
             comparisons += res.comparisons
             # the chamfer of the estimate itself, for the diagnostics
             d_est = np.asarray(evaluator.evaluate(res.estimate[None].astype(np.float32)))[:, 0]

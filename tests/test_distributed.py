@@ -20,6 +20,7 @@ from common.hand import HandShape
 from common.protocol import (
     MAX_HEADER_BYTES,
     PROTOCOL_VERSION,
+    SEGMENTATION_CAPABILITY,
     Bye,
     Configure,
     Error,
@@ -33,6 +34,7 @@ from common.protocol import (
     encode,
 )
 from common.render import ChamferSettings
+from common.segmentation import SkinSegmenter, load_colour, load_silhouettes, training_frames
 from common.sequence import Sequence
 from common.tracks import load_tracks
 from coordinator.cli import main as cli
@@ -429,3 +431,210 @@ def test_ctrl_c_takes_the_local_workers_down(seq, tmp_path):
         if proc.poll() is None:
             os.killpg(proc.pid, signal.SIGKILL)
             proc.wait()
+
+
+# --- colour frames segmented on the workers -----------------------------------------
+
+
+@pytest.fixture(scope="module")
+def rgb(tmp_path_factory) -> tuple[Path, Path]:
+    """An rgb take of the rig of ``seq`` and a skin segmenter trained on every other frame of it."""
+    root = tmp_path_factory.mktemp("rgb")
+    synthesize(root / "seq", SynthSettings(kind="rgb", transitions=6, frames=8, num_cameras=2, image_size=48,
+                                           seed=11), progress=False)
+    SkinSegmenter().fit(training_frames(Sequence.open(root / "seq"), range(0, 8, 2))).save(root / "seg.npz")
+    return root / "seq", root / "seg.npz"
+
+
+def test_rgb_segmented_on_the_workers_tracks_like_in_process(rgb, tmp_path):
+    seq, seg = rgb
+    settings = TrackSettings(max_frames=4, segmenter=str(seg), **TRACK)
+    sq = Sequence.open(seq)
+    ev = LocalEvaluator(HandShape.load(seq / "hand.toml"), load_calibration(sq.calibration_path), threads=1)
+    run_track(seq, tmp_path / "local.npz", settings, evaluator=ev, progress=False, log=lambda m: None)
+    log = Log()
+    run_distributed(seq, tmp_path / "remote.npz", settings, workers=2, remote=FAST, progress=False, log=log)
+    assert log.has("colour frames segmented on the workers")
+    assert log.has("serves cameras ['cam_0'], segmenting its colour frames")
+    assert log.has("serves cameras ['cam_1'], segmenting its colour frames")
+    assert log.has("colour frames are segmented by the render workers")
+    local, remote = load_tracks(tmp_path / "local.npz"), load_tracks(tmp_path / "remote.npz")
+    np.testing.assert_array_equal(local.poses, remote.poses)
+    _same_tracks(local, remote)
+    assert remote.settings["segment_on"] == "worker"
+
+
+def test_rgb_segmented_on_the_coordinator_through_track_cli(rgb, tmp_path):
+    seq, seg = rgb
+    args = ["--max-frames", "3", "--segmenter", str(seg), "--heartbeat", "0.2",
+            *sum(([f"--{k.replace('_', '-')}", str(v)] for k, v in TRACK.items()), [])]
+    r = CliRunner().invoke(cli, ["track", str(seq), "--out", str(tmp_path / "local.npz"), *args])
+    assert r.exit_code == 0, r.output
+    r = CliRunner().invoke(cli, ["track", str(seq), "--out", str(tmp_path / "remote.npz"), "--workers", "1",
+                                 "--segment-on", "coordinator", *args])
+    assert r.exit_code == 0, r.output
+    assert "serves cameras ['cam_0', 'cam_1']\n" in r.output and "colour frames" not in r.output
+    remote = load_tracks(tmp_path / "remote.npz")
+    assert remote.settings["segment_on"] == "coordinator"
+    _same_tracks(load_tracks(tmp_path / "local.npz"), remote)
+
+
+def test_rgb_without_a_segmenter_fails_before_any_worker_starts(rgb, tmp_path):
+    log = Log()
+    with pytest.raises(ValueError, match="needs a skin segmenter"):
+        run_distributed(rgb[0], tmp_path / "t.npz", TrackSettings(**TRACK), workers=2, remote=FAST,
+                        progress=False, log=log)
+    assert not log.has("started") and not (tmp_path / "t.npz").exists()
+    with pytest.raises(ValueError, match="segment_on"):
+        TrackSettings(segment_on="gpu", **TRACK)
+
+
+def _until(sock: zmq.Socket, kind: type, ev: RemoteEvaluator):
+    """The next message of ``kind`` a fake worker gets (PINGs are skipped)."""
+    end = time.monotonic() + 10
+    while time.monotonic() < end:
+        ev._pump(0.01)
+        if sock.poll(50):
+            msg = decode(sock.recv_multipart(copy=False))[1]
+            if isinstance(msg, kind):
+                return msg
+            assert isinstance(msg, (Ping, Frame)), msg
+    raise AssertionError(f"no {kind.__name__} came")
+
+
+def test_only_workers_that_can_segment_get_colour_frames(rgb):
+    seq, seg_path = rgb
+    sq = Sequence.open(seq)
+    cams = load_calibration(sq.calibration_path)
+    seg = SkinSegmenter.load(seg_path)
+    colour = load_colour(sq, 5)
+    log = Log()
+    ctx = zmq.Context()
+    with RemoteEvaluator("tcp://127.0.0.1:*", HandShape.load(seq / "hand.toml"), cams, settings=FAST, log=log,
+                         segmenter=seg) as ev:
+        new, old = _dealer(ctx, ev.endpoint), _dealer(ctx, ev.endpoint)
+        try:
+            assert ev.segments_colour and ev.max_frame_bytes > 3 * 2 * 48 * 48
+            new.send_multipart(encode(Register("new", "cpu", {"instance": "1", "segmentation":
+                                                              SEGMENTATION_CAPABILITY})))
+            _pump_until(ev, lambda: len(ev.workers) == 1)
+            # a worker of before colour frames: no such capability
+            old.send_multipart(encode(Register("old", "cpu", {"instance": "2"})))
+            _pump_until(ev, lambda: len(ev.workers) == 2)
+            ev.set_frame(5, colour)
+            cfg_new, frame_new = _until(new, Configure, ev), _until(new, Frame, ev)
+            cfg_old, frame_old = _until(old, Configure, ev), _until(old, Frame, ev)
+            with pytest.raises(ValueError, match=r"colour: expected shape \(2, 48, 48, 3\) uint8"):
+                ev.set_frame(6, colour[:, :, :40])
+        finally:
+            new.close(0)
+            old.close(0)
+    ctx.term()
+    assert cfg_new.camera_indices == (0,) and cfg_new.segmenter.cameras == ("cam_0",)
+    np.testing.assert_array_equal(cfg_new.segmenter.tables, seg.decision_tables(["cam_0"]).tables)
+    assert frame_new.silhouettes is None and frame_new.frame == 5
+    np.testing.assert_array_equal(frame_new.colour, colour[:1])
+    assert cfg_old.camera_indices == (1,) and cfg_old.segmenter is None
+    assert frame_old.colour is None
+    np.testing.assert_array_equal(frame_old.silhouettes, load_silhouettes(sq, 5, ["cam_1"], seg))
+    assert log.has("worker new (cpu) serves cameras ['cam_0'], segmenting its colour frames")
+    assert log.has("worker old (cpu) serves cameras ['cam_1'] (it cannot segment colour frames")
+
+
+def test_worker_refuses_bad_segmenters_and_colour_frames_and_keeps_serving(rgb):
+    seq, seg_path = rgb
+    sq = Sequence.open(seq)
+    cams = load_calibration(sq.calibration_path)
+    shape = HandShape.load(seq / "hand.toml")
+    seg = SkinSegmenter.load(seg_path)
+    colour = load_colour(sq, 3)
+    poses = (sq.truth().poses[3] + np.random.default_rng(2).normal(0, 3, (6, 27))).astype(np.float32)
+    ref = LocalEvaluator(shape, cams, threads=1)
+    ref.set_frame(3, load_silhouettes(sq, 3, None, seg))
+    expected = ref.evaluate(poses)
+    ctx = zmq.Context()
+    router = ctx.socket(zmq.ROUTER)
+    router.setsockopt(zmq.LINGER, 0)
+    port = router.bind_to_random_port("tcp://127.0.0.1")
+    proc = subprocess.Popen(worker_command(f"tcp://127.0.0.1:{port}", "cpu", "w0", timeout_s=30),
+                            stderr=subprocess.PIPE, text=True)
+    session = "feedfacecafebeef"
+    names = [c.name for c in cams]
+
+    def configure(tables=None):
+        return encode(Configure(session, "w0", shape, names, (0, 1), cams, cams[0].size, ChamferSettings(),
+                                segmenter=tables), session)
+
+    def retyped(frames, dtype, shape_):
+        # the CONFIGURE of good tables, its payload announced and sent as another array
+        h = msgpack.unpackb(frames[0])
+        h["payloads"] = [[dtype, shape_]]
+        return [msgpack.packb(h), np.ones(shape_, np.dtype(dtype)).tobytes()]
+
+    def send(*frames):
+        router.send_multipart([ident, *frames], copy=False)
+
+    def recv(timeout_ms=30000):
+        while True:
+            assert router.poll(timeout_ms), "the worker did not answer"
+            msg = decode(router.recv_multipart(copy=False)[1:])[1]
+            if not isinstance(msg, Register):  # it repeats REGISTER until CONFIGURE comes
+                return msg
+
+    def ping(seq_no):
+        send(*encode(Ping(seq_no), session))
+        pong = recv()
+        assert isinstance(pong, Pong) and pong.seq == seq_no, pong
+
+    def refused(code, *parts):
+        err = recv()
+        assert isinstance(err, Error) and err.code == code and all(p in err.reason for p in parts), err
+        ping(len(parts))  # still serving
+
+    try:
+        assert router.poll(60000)
+        ident, *frames = router.recv_multipart(copy=False)
+        ident = ident.bytes
+        reg = decode(frames)[1]
+        assert reg.capabilities["segmentation"] == SEGMENTATION_CAPABILITY
+        good = configure(seg.decision_tables(names))
+        # a worker configured without a segmenter takes no colour frames
+        send(*configure())
+        send(*encode(Frame(3, (0, 1), colour=colour), session))
+        refused("state", "FRAME", "colour", "no segmenter")
+        # tables of the wrong dtype or shape, and for other cameras
+        send(*retyped(good, "float32", [2, 64, 64, 64]))
+        refused("dtype", "CONFIGURE", "segmenter.skin_tables", "float32")
+        send(*retyped(good, "uint8", [2, 64, 64, 32]))
+        refused("shape", "CONFIGURE", "segmenter.skin_tables", "(2, 64, 64, 32)")
+        send(*retyped(good, "uint8", [1, 64, 64, 64]))
+        refused("shape", "segmenter.skin_tables", "(1, 64, 64, 64)")
+        h = msgpack.unpackb(good[0])
+        h["body"]["segmenter"]["cameras"] = ["cam_1", "cam_0"]
+        send(msgpack.packb(h), good[1])
+        refused("field", "segmenter.cameras", "['cam_0', 'cam_1']")
+        # the same colour frames, once the tables came
+        send(*good)
+        h = msgpack.unpackb(encode(Frame(3, (0, 1), colour=colour), session)[0])
+        h["payloads"] = [["uint8", [2, 48, 48, 4]]]
+        send(msgpack.packb(h), np.zeros((2, 48, 48, 4), np.uint8).tobytes())
+        refused("shape", "FRAME", "colour", "(2, 48, 48, 4)")
+        send(*encode(Frame(3, (0, 1), colour=np.ascontiguousarray(colour[:, :40])), session))
+        refused("state", "FRAME", "colour", "48x48x3", "(40, 48, 3)")
+        send(*encode(Frame(3, (0, 1), colour=colour), session))
+        send(*encode(Eval(9, 3, (0, 1), 0, poses), session))
+        res = recv()
+        assert isinstance(res, Result) and res.req == 9, res
+        np.testing.assert_array_equal(res.distances, expected)
+        send(*encode(Bye("test over"), session))
+        assert _wait(proc, 30) == 0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        router.close(0)
+        ctx.term()
+    err_text = proc.stderr.read()
+    assert "FRAME refused: colour: this worker's CONFIGURE carried no segmenter" in err_text
+    assert "malformed message refused (dtype)" in err_text and "malformed message refused (shape)" in err_text
+    assert "segmenting colour frames here" in err_text

@@ -26,15 +26,22 @@ from common.protocol import (
     encode,
 )
 from common.render import ChamferSettings
+from common.segmentation import BINS, SkinTables
 
 pytestmark = pytest.mark.timeout(60)
 SESSION = "0123456789abcdef"
 
 
-def _configure() -> Configure:
+def _configure(segmenter: bool = False) -> Configure:
     cams = [Camera.look_at(f"cam_{i}", (48, 40), 50.0, [60.0 * i, 0, -80], [0, 0, 0]) for i in range(3)]
+    tables = SkinTables(("cam_0", "cam_2"), np.random.default_rng(5).random((2, BINS, BINS, BINS)) > 0.9, 3) \
+        if segmenter else None
     return Configure(SESSION, "w1", HandShape.default(), [c.name for c in cams], (0, 2), [cams[0], cams[2]],
-                     (48, 40), ChamferSettings(metric="half_camera", w1=2.0), (1, 2), 0.5)
+                     (48, 40), ChamferSettings(metric="half_camera", w1=2.0), (1, 2), 0.5, tables)
+
+
+def _colour_frame() -> Frame:
+    return Frame(12, (0, 2), colour=np.random.default_rng(6).integers(0, 256, (2, 40, 48, 3), dtype=np.uint8))
 
 
 def _messages() -> list:
@@ -42,7 +49,9 @@ def _messages() -> list:
     return [
         Register("w1", "cuda:1", {"warp": "1.19.0", "pid": 7, "gpu": True}),
         _configure(),
+        _configure(segmenter=True),
         Frame(12, (0, 2), rng.random((2, 40, 48)) > 0.5),
+        _colour_frame(),
         Eval(41, 12, (0, 2), 16, rng.normal(size=(8, 27)).astype(np.float32), attempt=1),
         Result(41, 12, (0, 2), 16, rng.random((2, 8)).astype(np.float32), attempt=1, seconds=0.25),
         Ping(3), Pong(3), Error("state", "EVAL before CONFIGURE", 41), Bye("done"),
@@ -65,6 +74,9 @@ def _same(a, b) -> None:
             assert x.to_dict() == y.to_dict()
         elif isinstance(x, list) and x and isinstance(x[0], Camera):
             assert [c.to_dict() for c in x] == [c.to_dict() for c in y]
+        elif isinstance(x, SkinTables):
+            assert (x.cameras, x.median) == (y.cameras, y.median) and y.tables.dtype == bool
+            np.testing.assert_array_equal(x.tables, y.tables)
         else:
             assert x == y, name
 
@@ -77,13 +89,17 @@ def test_round_trip(msg):
     assert type(msg).from_dict is not None and msg.to_dict() == back.to_dict()
 
 
-def test_round_trip_over_a_real_socket_pair_zero_copy():
+@pytest.mark.parametrize("msg", [
+    Eval(9, 3, (1,), 0, np.arange(100 * 27, dtype=np.float32).reshape(100, 27)),
+    _configure(segmenter=True),
+    _colour_frame(),
+], ids=["EVAL", "CONFIGURE+segmenter", "FRAME+colour"])
+def test_round_trip_over_a_real_socket_pair_zero_copy(msg):
     ctx = zmq.Context()
     a, b = ctx.socket(zmq.PAIR), ctx.socket(zmq.PAIR)
     try:
         port = a.bind_to_random_port("tcp://127.0.0.1")
         b.connect(f"tcp://127.0.0.1:{port}")
-        msg = Eval(9, 3, (1,), 0, np.arange(100 * 27, dtype=np.float32).reshape(100, 27))
         a.send_multipart(encode(msg, SESSION), copy=False)
         assert b.poll(5000)
         _, back = decode(b.recv_multipart(copy=False))
@@ -232,3 +248,85 @@ def test_bool_silhouettes_are_normalised():
     _, msg = decode([frames[0], bytes([0, 7, 255, 1])])
     assert msg.silhouettes.dtype == bool
     np.testing.assert_array_equal(msg.silhouettes.view(np.uint8).ravel(), [0, 1, 1, 1])
+
+
+def test_optional_payloads_leave_the_old_messages_as_they_were():
+    """A CONFIGURE without segmenter and a silhouette FRAME encode as before the optional payloads."""
+    cfg = _header(_wire(encode(_configure(), SESSION)))
+    assert "segmenter" not in cfg["body"] and cfg["payloads"] == []
+    frame = _header(_wire(encode(Frame(3, (0,), np.ones((1, 8, 8), bool)), SESSION)))
+    assert frame["body"] == {"camera_indices": [0]} and frame["payloads"] == [["bool", [1, 8, 8]]]
+    seg = _wire(encode(_configure(segmenter=True), SESSION))
+    h = _header(seg)
+    assert h["body"]["segmenter"] == {"cameras": ["cam_0", "cam_2"], "bins": BINS, "median": 3}
+    assert h["payloads"] == [["bool", [2, BINS, BINS, BINS]]]
+    with pytest.raises(ValueError, match="either silhouettes or colour"):
+        Frame(3, (0,))
+
+
+def _tables_frames(dtype: str, shape: list[int]) -> list[bytes]:
+    """A CONFIGURE with a segmenter whose tables are announced (and sent) as ``dtype``/``shape``."""
+    frames = _wire(encode(_configure(segmenter=True), SESSION))
+    data = np.zeros(shape, np.dtype(dtype)).tobytes()
+    return [_with_header(frames, payloads=[[dtype, shape]])[0], data]
+
+
+@pytest.mark.parametrize("frames, code, match", [
+    (lambda: _tables_frames("float32", [2, BINS, BINS, BINS]), "dtype",
+     r"CONFIGURE: segmenter.skin_tables: expected dtype uint8 or bool, got float32"),
+    (lambda: _tables_frames("uint8", [2, BINS // 2, BINS, BINS]), "shape",
+     r"segmenter.skin_tables: expected shape \(2, 64, 64, 64\), got \(2, 32, 64, 64\)"),
+    (lambda: _tables_frames("uint8", [3, BINS, BINS, BINS]), "shape", r"segmenter.skin_tables: expected shape"),
+    (lambda: _tables_frames("object", [2, BINS, BINS, BINS]), "dtype", r"skin_tables: dtype 'object' is not allowed"),
+    (lambda: _with_header(_wire(encode(_configure(segmenter=True), SESSION)), payloads=[])[:1], "payloads",
+     r"CONFIGURE: expected 1 payload descriptions"),
+    (lambda: _wire(encode(_configure(segmenter=True), SESSION))[:1], "truncated",
+     r"CONFIGURE: header announces 1 payload frame\(s\), 0 arrived"),
+    (lambda: [_wire(encode(_configure(), SESSION))[0], b"\x01" * BINS ** 3], "truncated",
+     r"CONFIGURE: header announces 0 payload frame\(s\), 1 arrived"),
+])
+def test_bad_skin_tables_are_refused_naming_the_field(frames, code, match):
+    with pytest.raises(ProtocolError, match=match) as e:
+        decode(frames())
+    assert e.value.code == code and e.value.op == "CONFIGURE"
+
+
+@pytest.mark.parametrize("change, match", [
+    ({"cameras": ["cam_0", "cam_1"]}, r"segmenter.cameras: expected this worker's cameras \['cam_0', 'cam_2'\]"),
+    ({"cameras": ["cam_2", "cam_0"]}, r"segmenter.cameras"),
+    ({"bins": 32}, r"segmenter.bins: expected an integer in \[64, 64\]"),
+    ({"median": 4}, r"segmenter.median: expected 0, 1 or an odd filter size"),
+    ({"median": -1}, r"segmenter.median"),
+])
+def test_bad_segmenter_bodies_are_refused_naming_the_field(change, match):
+    frames = _wire(encode(_configure(segmenter=True), SESSION))
+    h = _header(frames)
+    h["body"]["segmenter"].update(change)
+    with pytest.raises(ProtocolError, match=match) as e:
+        decode([msgpack.packb(h), frames[1]])
+    assert e.value.code == "field"
+    h["body"]["segmenter"] = "skin"
+    with pytest.raises(ProtocolError, match="segmenter: expected a map"):
+        decode([msgpack.packb(h), frames[1]])
+
+
+@pytest.mark.parametrize("dtype, shape, code, match", [
+    ("uint8", [2, 40, 48, 4], "shape", r"colour: expected shape \(2, H, W, 3\), got \(2, 40, 48, 4\)"),
+    ("uint8", [2, 40, 48], "shape", r"colour: expected shape \(2, H, W, 3\)"),
+    ("uint8", [1, 40, 48, 3], "shape", r"colour: expected shape \(2, 40, 48, 3\), got \(1, 40, 48, 3\)"),
+    ("bool", [2, 40, 48, 3], "dtype", r"colour: expected dtype uint8, got bool"),
+    ("float32", [2, 40, 48, 3], "dtype", r"colour: expected dtype uint8, got float32"),
+])
+def test_bad_colour_frames_are_refused_naming_the_field(dtype, shape, code, match):
+    frames = _wire(encode(_colour_frame(), SESSION))
+    with pytest.raises(ProtocolError, match=match) as e:
+        decode([_with_header(frames, payloads=[[dtype, shape]])[0], np.zeros(shape, np.dtype(dtype)).tobytes()])
+    assert e.value.code == code and e.value.op == "FRAME"
+
+
+def test_frame_images_must_be_known():
+    frames = _wire(encode(_colour_frame(), SESSION))
+    h = _header(frames)
+    h["body"]["images"] = "depth"
+    with pytest.raises(ProtocolError, match="images: expected 'silhouettes' or 'colour', got 'depth'"):
+        decode([msgpack.packb(h), frames[1]])

@@ -6,6 +6,11 @@ kernel); ``WorkerServer`` is the socket shell around it.  The kernels treat
 each (candidate, camera) on its own, so splitting the rig's cameras and
 particles over workers changes no number.
 
+A FRAME brings either silhouettes or, when CONFIGURE carried the skin
+segmenter's decision tables, colour frames, which the worker segments with
+the very function the coordinator uses (``common.segmentation.apply_table``)
+before its distance transform.
+
 The worker is single-threaded: a PING is answered between requests, so a
 worker busy in a kernel answers late, which is exactly what the coordinator's
 per-iteration deadline measures (DESIGN.md section 6).
@@ -26,6 +31,7 @@ import zmq
 
 from common.protocol import (
     PROTOCOL_VERSION,
+    SEGMENTATION_CAPABILITY,
     Bye,
     Configure,
     Error,
@@ -43,8 +49,8 @@ from common.protocol import (
 from coordinator.evaluators import LocalEvaluator
 
 EXIT_OK, EXIT_GONE, EXIT_REFUSED, EXIT_AUTH, EXIT_INTERRUPTED = 0, 1, 2, 3, 130
-# before CONFIGURE the worker does not know the rig; no honest message of any
-# rig it can render (64 cameras of 8192 x 8192 at most) has a bigger frame
+# before CONFIGURE the worker does not know the rig; 1 GiB holds a colour FRAME
+# of five 8192 x 8192 cameras (3 bytes a pixel)
 WORKER_MAX_FRAME_BYTES = 1 << 30
 _HANDSHAKE_FAILURES = {
     zmq.EVENT_HANDSHAKE_FAILED_AUTH: "the coordinator refused our CURVE key (not in its clients/ allow-list)",
@@ -91,12 +97,28 @@ class RenderWorker:
     def set_frame(self, msg: Frame) -> None:
         self._check_cameras(msg.camera_indices)
         w, h = self.config.image_size
-        if msg.silhouettes.shape[1:] != (h, w):
-            raise StateError(f"silhouettes: expected {h}x{w} images, got {msg.silhouettes.shape[1:]}")
+        if msg.colour is not None:
+            sils = self._segment(msg)
+        else:
+            sils = msg.silhouettes
+            if sils.shape[1:] != (h, w):
+                raise StateError(f"silhouettes: expected {h}x{w} images, got {sils.shape[1:]}")
         for j, c in enumerate(msg.camera_indices):
             # the camera's distance transform, computed here on the worker's device
-            self._evaluators[c].set_frame(msg.frame, msg.silhouettes[j:j + 1])
+            self._evaluators[c].set_frame(msg.frame, sils[j:j + 1])
             self._frame_of[c] = msg.frame
+
+    def _segment(self, msg: Frame) -> np.ndarray:
+        """Silhouettes (C, H, W) of a colour FRAME, with the tables CONFIGURE brought."""
+        seg = self.config.segmenter
+        if seg is None:
+            raise StateError("colour: this worker's CONFIGURE carried no segmenter, so it takes silhouettes "
+                             "only (send CONFIGURE with segmenter tables first)")
+        w, h = self.config.image_size
+        if msg.colour.shape[1:] != (h, w, 3):
+            raise StateError(f"colour: expected {h}x{w}x3 images, got {msg.colour.shape[1:]}")
+        names = [self.config.camera_names[c] for c in msg.camera_indices]
+        return np.stack([seg.predict(name, msg.colour[j]) for j, name in enumerate(names)])
 
     def evaluate(self, msg: Eval) -> np.ndarray:
         self._check_cameras(msg.camera_indices)
@@ -131,7 +153,7 @@ def capabilities(device: str) -> dict:
 
     return {"warp": wp.__version__, "cuda_devices": int(wp.get_cuda_device_count()),
             "host": socket.gethostname(), "pid": os.getpid(), "instance": secrets.token_hex(8),
-            "max_cameras": 64}
+            "max_cameras": 64, "segmentation": SEGMENTATION_CAPABILITY}
 
 
 class WorkerServer:
@@ -278,8 +300,9 @@ class WorkerServer:
             self.opt.coordinator_timeout_s = max(self.opt.coordinator_timeout_s, 10 * msg.heartbeat_s)
             names = [msg.camera_names[c] for c in msg.camera_indices]
             k, n = msg.particle_slice
+            seg = "segmenting colour frames here" if msg.segmenter is not None else "silhouettes only"
             self.log(f"session {msg.session}: cameras {names} ({msg.image_size[0]}x{msg.image_size[1]}), "
-                     f"particle slice {k + 1} of {n}")
+                     f"particle slice {k + 1} of {n}, {seg}")
         elif isinstance(msg, Bye):
             self.log(f"coordinator said goodbye ({msg.reason or 'no reason'}); {self.served} requests served")
             return EXIT_OK

@@ -3,38 +3,42 @@
 # (after ../shared/gpu/README.md's install). Results go to $OUT (or ./gpu-out).
 # The packed Warp has no CPU compiler, so the Warp CPU backend is timed on the
 # development machine; numpy and OpenCV run here beside CUDA for the ratios.
-#   SWEEP="0:64 0:128 1:256"  fused:block_dim pairs to sweep (PHALANX_FUSED, PHALANX_BLOCK_DIM)
-#   BEST="0:128"              the pair for the full table and the end-to-end runs
+#   SWEEP="tiles:1:1:64 pixels:0:4:32"  LAYOUT:FUSED:COARSE:BLOCK_DIM configurations to sweep
+#                             (PHALANX_LAYOUT, PHALANX_FUSED, PHALANX_COARSE, PHALANX_BLOCK_DIM)
+#   BEST="pixels:0:4:32"      the configuration for the full table and the end-to-end runs
 #   WORKERS="1 2 5"           local worker counts for the end-to-end scaling
 #   FULL=0                    skip the batch-size table and the second correctness run
 set -u
 OUT=${OUT:-gpu-out}; mkdir -p "$OUT"
 export PYTHONPATH=$HOME/site:$PWD
 log() { echo "### $*"; }
-cfg() { export PHALANX_FUSED=${1%%:*} PHALANX_BLOCK_DIM=${1##*:}; }
+cfg() { IFS=: read -r PHALANX_LAYOUT PHALANX_FUSED PHALANX_COARSE PHALANX_BLOCK_DIM <<<"$1"
+        export PHALANX_LAYOUT PHALANX_FUSED PHALANX_COARSE PHALANX_BLOCK_DIM; }
+tag() { echo "${PHALANX_LAYOUT}_f${PHALANX_FUSED}_c${PHALANX_COARSE}_bd${PHALANX_BLOCK_DIM}"; }
 log "device"; nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader; date -u
-for pair in ${SWEEP:-"0:64 0:128 0:256 1:256"}; do
-  cfg "$pair"
-  log "sweep fused=$PHALANX_FUSED block_dim=$PHALANX_BLOCK_DIM"
+for config in ${SWEEP:-"tiles:1:1:64 pixels:0:4:32"}; do
+  cfg "$config"
+  log "sweep $config"
   python3 -m coordinator.bench --sizes 128,384 --batches 4096 --devices cuda --repeats 5 \
-    --json "$OUT/sweep_f${PHALANX_FUSED}_bd${PHALANX_BLOCK_DIM}.json" 2>&1 | grep -E "^ *(128|384) " | tail -2
+    --json "$OUT/sweep_$(tag).json" 2>&1 | grep -E "^ *(128|384) " | tail -2
 done
 # the fastest swept pair at 128 px, unless BEST names one
 best=$(python3 - "$OUT" <<'PY'
 import glob, json, sys
 rates = {}
-for f in glob.glob(sys.argv[1] + "/sweep_f*_bd*.json"):
+for f in glob.glob(sys.argv[1] + "/sweep_*.json"):
     ms = [m for m in json.load(open(f))["measurements"] if m["backend"] == "warp-cuda" and m["size"] == 128]
     if ms:
-        tag = f.rsplit("/", 1)[1][len("sweep_f"):-len(".json")].replace("_bd", ":")
+        d = ms[0]["details"]
+        tag = f"{d['layout']}:{int(d['fused'])}:{d['coarse']}:{d['block_dim']}"
         rates[tag] = ms[0]["comparisons_per_second"]
-print(max(rates, key=rates.get) if rates else "0:128")
+print(max(rates, key=rates.get) if rates else "pixels:0:4:32")
 PY
 )
 cfg "${BEST:-$best}"
-log "correctness on CUDA (fused=$PHALANX_FUSED block_dim=$PHALANX_BLOCK_DIM; and fused=1)"
+log "correctness on CUDA ($(tag); and the tiles layout fused)"
 python3 -m pytest -q -p no:cacheprovider -k cuda tests/test_pose_chamfer.py tests/test_render.py 2>&1 | tail -2
-[ "${FULL:-1}" = 1 ] && PHALANX_FUSED=1 python3 -m pytest -q -p no:cacheprovider -k cuda tests/test_pose_chamfer.py 2>&1 | tail -1
+[ "${FULL:-1}" = 1 ] && PHALANX_LAYOUT=tiles PHALANX_COARSE=1 PHALANX_FUSED=1 python3 -m pytest -q -p no:cacheprovider -k cuda tests/test_pose_chamfer.py 2>&1 | tail -1
 if [ "${FULL:-1}" = 1 ]; then
   log "kernel bench, numpy + OpenCV + CUDA in one run"
   python3 -m coordinator.bench --sizes 128,384 --batches 256,1024,4096 --devices cuda --repeats 3 \

@@ -44,8 +44,9 @@ def _test_view(test_dir: Path, calibration: Path, view: Path) -> Path:
 
 def run_pipeline(train_dir: str | Path, test_dir: str | Path, out_dir: str | Path,
                  calibrate_cameras_too: bool = False, segmenter_from_masks: bool | None = None,
-                 particles: int = 128, repeat: int = 3, gamma: float = 6.0, seed: int = 0,
+                 particles: int = 256, repeat: int = 5, gamma: float = 6.0, seed: int = 0,
                  truth_particles: int = 64, truth_passes: int = 6, truth_iterations: int = 20,
+                 truth_smooth: float = 2.0,
                  clusters: int = 3, log: Callable[[str], None] = print, progress: bool = True) -> dict:
     from common.camera import load_calibration, save_calibration, select_cameras
     from common.hand import HandShape
@@ -119,7 +120,7 @@ def run_pipeline(train_dir: str | Path, test_dir: str | Path, out_dir: str | Pat
     if not skip("truth", truth_path):
         solve_truth(train_dir, hand, truth_path, segmenter=segmenter, particles=truth_particles,
                     iterations=truth_iterations, max_passes=truth_passes, seed=seed, progress=progress,
-                    log=log, calibration=calibration)
+                    log=log, calibration=calibration, smooth=truth_smooth)
     truth = Truth.from_npz(truth_path)
 
     # 5. motion model
@@ -198,14 +199,16 @@ def run_pipeline(train_dir: str | Path, test_dir: str | Path, out_dir: str | Pat
 @click.option("--calibrate-cameras", is_flag=True, help="Also calibrate the cameras from TRAIN's keypoints.")
 @click.option("--segmenter-from-masks/--no-segmenter-from-masks", default=None,
               help="Train the skin segmenter on TRAIN's masks (default: when a sequence is rgb).")
-@click.option("--particles", type=click.IntRange(1), default=128, show_default=True)
-@click.option("--repeat", type=click.IntRange(1), default=3, show_default=True)
+@click.option("--particles", type=click.IntRange(1), default=256, show_default=True)
+@click.option("--repeat", type=click.IntRange(1), default=5, show_default=True)
 @click.option("--gamma", type=click.FloatRange(0, min_open=True), default=6.0, show_default=True)
 @click.option("--truth-particles", type=click.IntRange(1), default=64, show_default=True)
 @click.option("--truth-passes", type=click.IntRange(0), default=6, show_default=True)
+@click.option("--truth-smooth", type=click.FloatRange(0), default=2.0, show_default=True,
+              help="Gaussian over time of the solved truth, in frames (0: off); see `phalanx solve-truth`.")
 @click.option("--seed", type=int, default=0, show_default=True)
 def pipeline_cmd(train, test, out_dir, calibrate_cameras, segmenter_from_masks, particles, repeat, gamma,
-                 truth_particles, truth_passes, seed):
+                 truth_particles, truth_passes, truth_smooth, seed):
     """Calibrate, solve the ground truth, train, track and evaluate: TRAIN -> TEST (seed ch. 3-4)."""
     from common.errors import FormatError
 
@@ -213,7 +216,7 @@ def pipeline_cmd(train, test, out_dir, calibrate_cameras, segmenter_from_masks, 
         run_pipeline(train, test, out_dir, calibrate_cameras_too=calibrate_cameras,
                      segmenter_from_masks=segmenter_from_masks, particles=particles, repeat=repeat,
                      gamma=gamma, seed=seed, truth_particles=truth_particles, truth_passes=truth_passes,
-                     log=click.echo)
+                     truth_smooth=truth_smooth, log=click.echo)
     except (FormatError, ValueError, FileNotFoundError) as e:
         raise click.ClickException(str(e)) from None
     click.echo(f"pipeline finished: {Path(out_dir) / 'summary.md'}")

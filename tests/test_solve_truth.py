@@ -102,3 +102,29 @@ def test_pipeline_end_to_end_and_resume(tmp_path):
     for step in ("segmenter", "hand", "truth", "motion", "classifier", "track", "report"):
         assert f"skip {step}" in r2.output, r2.output
     assert "step " not in r2.output
+
+
+def test_smooth_poses_removes_sampler_noise_and_respects_the_rotation_seam():
+    from coordinator.solve_truth import smooth_poses
+
+    rng = np.random.default_rng(4)
+    t = np.arange(120)
+    truth = np.zeros((120, 27))
+    truth[:, :20] = 30.0 * np.sin(t / 12.0)[:, None] * rng.uniform(0.5, 1.0, 20)
+    # a global rotation that turns through the +-180 seam
+    truth[:, 21] = ((170.0 + 0.5 * t) + 180.0) % 360.0 - 180.0
+    truth[:, 24:] = 0.05 * t[:, None]
+    noisy = truth + rng.normal(0.0, 3.0, truth.shape)
+    noisy[:, 21] = (noisy[:, 21] + 180.0) % 360.0 - 180.0
+    smoothed = smooth_poses(noisy, 2.0)
+
+    def err(a):
+        d = a - truth
+        d[:, 21] = (d[:, 21] + 180.0) % 360.0 - 180.0
+        return np.abs(d).mean(axis=0)
+
+    # every DoF closer to the truth, the seam included (a filter across it would
+    # average +179 and -179 to about 0: 180 degrees off)
+    assert np.all(err(smoothed) < 0.7 * err(noisy))
+    assert np.all(np.abs(smoothed[:, 21]) <= 180.0)
+    np.testing.assert_array_equal(smooth_poses(noisy, 0.0), noisy)

@@ -91,7 +91,8 @@ def test_palm_fold_moves_only_the_ulnar_digits() -> None:
 
 @pytest.mark.parametrize("device", DEVICES)
 @pytest.mark.parametrize("metric", METRICS)
-def test_pose_kernel_matches_numpy_evaluator(device: str, metric: str) -> None:
+@pytest.mark.parametrize("layout", ["tiles", "pixels", "compact"])
+def test_pose_kernel_matches_numpy_evaluator(device: str, metric: str, layout: str) -> None:
     rng = np.random.default_rng(12)
     shape = HandShape.default()
     cams = odd_rig()
@@ -103,7 +104,7 @@ def test_pose_kernel_matches_numpy_evaluator(device: str, metric: str) -> None:
     reference = LocalEvaluator(shape, cams, settings, backend="numpy")
     reference.set_frame(0, sils)
     expected = reference.evaluate(poses)
-    chamfer = WarpPoseChamfer(shape, cams, settings, device=device)
+    chamfer = WarpPoseChamfer(shape, cams, settings, device=device, layout=layout)
     chamfer.set_frame(sils)
     got = chamfer.evaluate_poses(poses)
     assert got.shape == (3, 10) and got.dtype == np.float32
@@ -139,7 +140,8 @@ def test_new_frame_reuses_buffers_and_changes_the_answer(device: str) -> None:
 @pytest.mark.parametrize(("coarse", "block_dim", "fused", "layout", "group"), [
     (1, 1, True, "tiles", None), (2, 1, True, "tiles", None), (1, 8, True, "tiles", None),
     (1, 8, False, "tiles", None), (4, 8, False, "pixels", 4), (2, 8, False, "pixels", 8),
-    (4, 6, False, "pixels", 1),
+    (4, 6, False, "pixels", 1), (4, 1, False, "compact", None), (2, 1, False, "compact", None),
+    (4, 8, False, "compact", 4), (2, 8, False, "compact", 8), (4, 6, False, "compact", 2),
 ])
 def test_tilings_and_block_widths_agree(coarse: int, block_dim: int, fused: bool, layout: str,
                                         group: int | None) -> None:

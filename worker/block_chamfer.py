@@ -485,4 +485,4 @@ def default_coarse(device, layout: str = "tiles") -> int:
     """
     if not wp.get_device(device).is_cuda:
         return 4
-    return int(os.environ.get("PHALANX_COARSE", "4" if layout == "pixels" else "1"))
+    return int(os.environ.get("PHALANX_COARSE", "1" if layout == "tiles" else "4"))

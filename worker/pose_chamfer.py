@@ -32,13 +32,15 @@ from .block_chamfer import (
     prims_chamfer_kernel,
     prims_chamfer_serial_kernel,
 )
+from .compact_chamfer import compact_buffers, compact_chamfer_kernel, compact_chamfer_serial_kernel, \
+    compact_prims_kernel
 from .frame_tables import SilhouetteFrame
 from .warp_kinematics import CameraRig, HandModel, camera_rig, hand_model, pose_prims
 
 # forward-only kernels: no adjoint code to generate and compile
 wp.set_module_options({"enable_backward": False})
 
-LAYOUTS = ("tiles", "pixels")
+LAYOUTS = ("tiles", "pixels", "compact")
 
 
 @wp.kernel
@@ -77,9 +79,11 @@ class WarpPoseChamfer:
     it, instead of every lane of a block projecting the hand itself; None
     reads ``PHALANX_FUSED`` (default 1), so a GPU session can compare both.
     ``layout`` is how a block's lanes share the work: ``tiles`` (a lane walks
-    whole tiles) or ``pixels`` (lanes in groups of ``group_width``, a group
+    whole tiles), ``pixels`` (lanes in groups of ``group_width``, a group
     decides a coarse tile together and shares its pixels; always two
-    launches); None reads ``PHALANX_LAYOUT`` (default ``tiles``).
+    launches) or ``compact`` (the pixels split with the primitives read from
+    a device buffer and rolled loops, ``compact_chamfer``); None reads
+    ``PHALANX_LAYOUT`` (default ``tiles``).
     """
 
     def __init__(
@@ -119,13 +123,14 @@ class WarpPoseChamfer:
             raise ValueError(f"layout: expected one of {LAYOUTS}, got {self.layout!r}")
         self.coarse = default_coarse(self.device, self.layout) if coarse is None else int(coarse)
         self.fused = os.environ.get("PHALANX_FUSED", "1") != "0" if fused is None else bool(fused)
-        if self.layout == "pixels":
+        if self.layout != "tiles":
             self.fused = False
         self.group_width = min(self.block_dim, int(os.environ.get("PHALANX_GROUP", "32"))) \
             if group_width is None else int(group_width)
         if self.group_width < 1 or self.block_dim % self.group_width:
             raise ValueError(f"group_width: expected a divisor of block_dim {self.block_dim}, got {self.group_width}")
         self._prims = None
+        self._compact = None
         self.frame = SilhouetteFrame(self.image_size, len(self.cameras), self.penalty, self.device, self.coarse)
         self._poses = None
         self._out = None
@@ -195,7 +200,9 @@ class WarpPoseChamfer:
         with wp.ScopedDevice(self.device):
             self._poses = wp.zeros((num_poses, NUM_DOF), dtype=wp.float64)
             self._out = wp.zeros((self.num_cameras, num_poses), dtype=wp.float32)
-            if not self.fused:
+            if self.layout == "compact":
+                self._compact = compact_buffers(num_poses, self.num_cameras, self.device)
+            elif not self.fused:
                 self._prims = (
                     wp.zeros((num_poses, self.num_cameras, 15, 5), dtype=wp.float32),
                     wp.zeros((num_poses, self.num_cameras, 8, 2), dtype=wp.float32),
@@ -228,9 +235,21 @@ class WarpPoseChamfer:
                            [self._poses, self._hand, self._rig, *frame_inputs], self._out,
                            self.block_dim, self.device)
             return
+        blocks = self.device.is_cuda or (self.block_dim > 1 and wp.config.enable_cpu_blocks)
+        if self.layout == "compact":
+            wp.launch(compact_prims_kernel, dim=dim, inputs=[self._poses, self._hand, self._rig, self._compact],
+                      device=self.device)
+            inputs = [self._compact, *frame_inputs, self.group_width]
+            if blocks:
+                wp.launch_tiled(compact_chamfer_kernel, dim=dim, inputs=inputs, outputs=[self._out],
+                                block_dim=self.block_dim, device=self.device)
+            else:
+                wp.launch(compact_chamfer_serial_kernel, dim=dim, inputs=inputs, outputs=[self._out],
+                          device=self.device)
+            return
         wp.launch(pose_prims_kernel, dim=dim, inputs=[self._poses, self._hand, self._rig],
                   outputs=list(self._prims), device=self.device)
-        if self.layout == "pixels" and (self.device.is_cuda or (self.block_dim > 1 and wp.config.enable_cpu_blocks)):
+        if self.layout == "pixels" and blocks:
             wp.launch_tiled(pixels_chamfer_kernel, dim=dim, inputs=[*self._prims, *frame_inputs, self.group_width],
                             outputs=[self._out], block_dim=self.block_dim, device=self.device)
             return

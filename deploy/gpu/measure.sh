@@ -16,7 +16,7 @@ cfg() { IFS=: read -r PHALANX_LAYOUT PHALANX_FUSED PHALANX_COARSE PHALANX_BLOCK_
         export PHALANX_LAYOUT PHALANX_FUSED PHALANX_COARSE PHALANX_BLOCK_DIM; }
 tag() { echo "${PHALANX_LAYOUT}_f${PHALANX_FUSED}_c${PHALANX_COARSE}_bd${PHALANX_BLOCK_DIM}"; }
 log "device"; nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader; date -u
-for config in ${SWEEP:-"tiles:1:1:64 pixels:0:4:32"}; do
+for config in ${SWEEP:-"tiles:1:1:64 compact:0:4:32 compact:0:8:32"}; do
   cfg "$config"
   log "sweep $config"
   python3 -m coordinator.bench --sizes 128,384 --batches 4096 --devices cuda --repeats 5 \

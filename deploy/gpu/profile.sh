@@ -25,6 +25,6 @@ if [ "${NCU:-1}" = 1 ]; then
   ncu --clock-control none -k regex:"chamfer_kernel|pose_prims_kernel" \
     --section LaunchStats --section Occupancy --section SpeedOfLight --section WarpStateStats \
     --section ComputeWorkloadAnalysis --section InstructionStats \
-    python3 deploy/gpu/profile_kernels.py --ncu --configs "${NCU_CONFIGS:-tiles:1:1:64,pixels:0:4:32}" > "$OUT/ncu.txt" 2>&1
+    python3 deploy/gpu/profile_kernels.py --ncu --configs "${NCU_CONFIGS:-compact:0:4:32}" > "$OUT/ncu.txt" 2>&1
   grep -E "^  [a-z_]+.*\(|Registers Per|Achieved Occupancy|Theoretical Occupancy|Duration|Compute \(SM\) Throughput|Memory Throughput|Block Limit|Local|Issued Ipc|Warp Cycles Per Issued|Stall|Executed Ipc" "$OUT/ncu.txt" | head -90
 fi

@@ -14,12 +14,9 @@ python3 deploy/gpu/profile_kernels.py --sizes "${SIZES:-128,384}" ${CONFIGS:+--c
 log "resource usage (registers, stack, spills) of the compiled modules"
 cache=$(python3 -c "import warp as wp; wp.config.quiet=True; wp.init(); print(wp.config.kernel_cache_dir)")
 for f in $(find "$cache" -name "*.cubin" 2>/dev/null); do
-  cuobjdump -res-usage "$f" 2>&1 | grep -B1 -E "REG|STACK" | grep -E "chamfer|prims|REG" | sed 's/^ *//' | head -24
+  cuobjdump -res-usage "$f" 2>&1 | grep -A1 "Function" | grep -v -- "--" | paste - - | grep -v serial | sed 's/  */ /g'
 done > "$OUT/resources.txt"
-for f in $(find "$cache" -name "*.ptx" 2>/dev/null); do
-  echo "== $f"; ptxas -arch=sm_90 -v "$f" -o /dev/null 2>&1 | grep -E "Compiling|registers|spill|stack" | grep -B2 -A2 -E "chamfer|prims" | head -40
-done >> "$OUT/resources.txt"
-grep -E "chamfer_kernel|pose_prims_kernel|REG|registers|spill" "$OUT/resources.txt" | grep -v serial | head -30
+cut -c1-160 "$OUT/resources.txt" | head -20
 if [ "${NCU:-1}" = 1 ]; then
   log "ncu"
   ncu --clock-control none -k regex:"chamfer_kernel|pose_prims_kernel" \

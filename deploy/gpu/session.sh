@@ -3,7 +3,7 @@
 # profile by layout, the fastest layout's CUDA correctness tests, the kernel
 # bench (numpy + OpenCV + CUDA in one run), end to end in process and through
 # local workers.  Each step has its own time limit; results go to $OUT.
-#   CONFIGS=tiles:1:1:64,compact:0:4:32,...  WORKERS="1 5"  FRAMES=30
+#   CONFIGS=tiles:1:1:64,compact:0:4:32,...  WORKERS="1 5"  FRAMES=30  BENCH=1 (0: skip the bench table)
 set -u
 OUT=${OUT:-gpu-out}; mkdir -p "$OUT"
 export PYTHONPATH=$HOME/site:$PWD PYTHONUNBUFFERED=1
@@ -25,7 +25,7 @@ export PHALANX_LAYOUT PHALANX_FUSED PHALANX_COARSE PHALANX_BLOCK_DIM
 log "best at 128 px: $best"
 log "correctness on CUDA"
 timeout 120 python3 -m pytest -q -p no:cacheprovider -k cuda tests/test_pose_chamfer.py 2>&1 | tail -2
-log "kernel bench ($best), numpy + OpenCV + CUDA in one run"
+[ "${BENCH:-1}" = 1 ] && log "kernel bench ($best), numpy + OpenCV + CUDA in one run" &&
 timeout 150 python3 -m coordinator.bench --sizes 128,384 --batches 256,1024,4096 --devices cuda --repeats 3 \
   --json "$OUT/bench.json" 2>&1 | grep -E "^ *(size|128|384) "
 for s in 128 384; do

@@ -90,6 +90,7 @@ def test_pipeline_end_to_end_and_resume(tmp_path):
             "--truth-particles", "12", "--truth-passes", "1"]
     r = CliRunner().invoke(pipeline_cmd, args)
     assert r.exit_code == 0, r.output
+    assert "smoothed over time (Gaussian, sigma 2 frames)" in r.output
     for name in ("segmenter.npz", "hand.toml", "truth_train.npz", "motion.npz", "classifier.npz",
                  "tracks.npz", "report.json", "summary.md", "overlays.png"):
         assert (out / name).exists(), name

@@ -14,7 +14,7 @@ quiet() { grep -vE "^Module|^Warp|^ +(CUDA|Devices|\"|Kernel cache|/)|^\[worker"
 e2e() {  # size workers
   log "end to end, 5 x 1024 x 10, ${1}px, $2 local workers (0: in process)"
   timeout 90 python3 -m coordinator.bench --end-to-end --cameras 5 --particles 1024 --repeat 10 --size $1 \
-    --frames ${FRAMES:-30} --device cuda --workers $2 --json "$OUT/e2e_${1}_w$2.json" 2>&1 | quiet | tail -4
+    --frames ${FRAMES:-30} --device cuda --workers $2 --json "$OUT/e2e_${1}_w$2.json" 2>&1 | quiet | tail -10
 }
 log "device"; nvidia-smi --query-gpu=name,driver_version --format=csv,noheader; date -u
 log "kernel profile (batch 4096 x 5, one launch, no graph)"

@@ -4,8 +4,9 @@
 is pluggable: an evaluator that offers ``phase_seconds() -> dict[str, float]``
 (cumulative wall seconds inside ``evaluate`` by phase) gets those phases listed
 as parts of ``evaluate``; whatever they leave is "call overhead".
-``LocalEvaluator`` reports "kernel"; a distributed evaluator can report e.g.
-"transport" and "waiting" the same way, with no change here.
+``LocalEvaluator`` reports "kernel"; ``RemoteEvaluator`` reports the slowest
+worker's own evaluation per call and names the rest (``overhead_label``)
+"transport, coordination and waiting".
 
 The filter's own arithmetic (propagate + weights + resample) runs inside
 ``ParticleFilter.step``, out of reach of a wrapper, so it is timed separately
@@ -139,7 +140,8 @@ def breakdown(timed: TimedEvaluator, total_seconds: float, frames: int, iteratio
     for name, seconds in phases.items():
         rows[f"evaluate/{name}"] = seconds * per
     if phases:
-        rows["evaluate/call overhead"] = (timed.evaluate_seconds - sum(phases.values())) * per
+        label = getattr(timed.inner, "overhead_label", "call overhead")
+        rows[f"evaluate/{label}"] = (timed.evaluate_seconds - sum(phases.values())) * per
     rows["filter step (propagate + weights + resample)"] = filter_step_s * 1000.0
     rows["set_frame (once a frame, spread over its iterations)"] = timed.set_frame_seconds * per
     rows["estimate's own evaluation (once a frame, spread)"] = timed.other_seconds * per

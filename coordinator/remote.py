@@ -153,6 +153,10 @@ class RemoteEvaluator:
         self.session = secrets.token_hex(8)
         self.comparisons = 0
         self.eval_seconds = 0.0
+        # the slowest worker's own evaluation seconds per evaluate() call, summed
+        # (RESULT.seconds: the time between a worker's EVAL and its RESULT)
+        self.worker_seconds = 0.0
+        self._call_worker_seconds: dict[bytes, float] = {}
         self.stale_replies = 0
         self.resent = 0
         self.last_cameras_answered: np.ndarray | None = None
@@ -288,6 +292,7 @@ class RemoteEvaluator:
         if not np.all(np.isfinite(poses)):
             raise ValueError("poses: contains non-finite values")
         t0 = time.perf_counter()
+        self._call_worker_seconds = {}
         for tries in range(1, 4):
             out = self._iterate(poses)
             answered = ~np.any(np.isnan(out), axis=1)
@@ -304,7 +309,17 @@ class RemoteEvaluator:
         self.last_cameras_answered = answered
         self.comparisons += poses.shape[0] * int(answered.sum())
         self.eval_seconds += time.perf_counter() - t0
+        self.worker_seconds += max(self._call_worker_seconds.values(), default=0.0)
         return out
+
+    # what bench_e2e calls the part of evaluate() that phase_seconds() leaves
+    overhead_label = "transport, coordination and waiting"
+
+    def phase_seconds(self) -> dict[str, float]:
+        """Cumulative seconds inside ``evaluate`` by phase, for benchmarks
+        (``coordinator.bench_e2e``): the slowest worker's own evaluation (its
+        kernels, as the worker timed them between EVAL and RESULT) per call."""
+        return {"workers' evaluation (slowest worker)": self.worker_seconds}
 
     def stats_line(self) -> str:
         return (f"{self.comparisons:,} comparisons in {self.eval_seconds:.1f} s of evaluation "
@@ -647,4 +662,5 @@ class RemoteEvaluator:
         del self._pending[msg.req]
         w.pending.discard(msg.req)
         w.served += 1
+        self._call_worker_seconds[w.ident] = self._call_worker_seconds.get(w.ident, 0.0) + msg.seconds
         self._out[list(part.cameras), part.offset:part.offset + part.count] = msg.distances

@@ -60,6 +60,19 @@ def test_quick_end_to_end_reports_a_breakdown(tmp_path) -> None:
     assert np.isclose(rows["evaluate"] + parts, rows["total"])
 
 
+def test_end_to_end_through_a_worker_splits_worker_time_from_transport(tmp_path) -> None:
+    out = tmp_path / "e2e.json"
+    result = CliRunner().invoke(bench, ["--quick", "--end-to-end", "--workers", "1", "--json", str(out)])
+    assert result.exit_code == 0, result.output
+    (run,) = json.loads(out.read_text())["end_to_end"]
+    rows = run["breakdown_ms"]
+    worker = rows["evaluate/workers' evaluation (slowest worker)"]
+    transport = rows["evaluate/transport, coordination and waiting"]
+    # the worker computes for a while every iteration, and the two parts make up evaluate
+    assert 0.0 < worker < rows["evaluate"] and transport > 0.0
+    assert np.isclose(worker + transport, rows["evaluate"])
+
+
 class _FakeRemote:
     """An evaluator that reports transport and waiting phases, as a distributed one would."""
 

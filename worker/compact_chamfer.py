@@ -25,20 +25,23 @@ from __future__ import annotations
 
 import warp as wp
 
-from common.render import METRICS
-
+from .block_chamfer import (
+    METRIC_HALF_CAMERA,
+    METRIC_HALF_RENDERED,
+    TILE_EPS,
+    bbox_edge,
+    finish_distance,
+    half_diagonal,
+    tile_box_sum,
+)
 from .frame_tables import TILE, FrameTables
 from .warp_kinematics import CameraRig, HandModel, pose_prims
-from .warp_sdf import FAR, NUM_CAPS, NUM_POLYS, POLY_VERTS, hand_bbox
+from .warp_sdf import FAR, NUM_CAPS, NUM_POLYS, POLY_VERTS, hand_bbox, segment_distance
 
 wp.set_module_options({"enable_backward": False, "max_unroll": 4})
 
 vec8f = wp.types.vector(length=8, dtype=wp.float32)
 
-TILE_EPS = wp.constant(1.0e-3)
-METRIC_HALF_RENDERED = wp.constant(METRICS.index("half_rendered"))
-METRIC_HALF_CAMERA = wp.constant(METRICS.index("half_camera"))
-METRIC_SSD = wp.constant(METRICS.index("ssd"))
 
 
 @wp.struct
@@ -83,19 +86,6 @@ def capsule_distance(q: vec8f, px: float, py: float) -> float:
 
 
 @wp.func
-def edge_distance(px: float, py: float, ax: float, ay: float, bx: float, by: float) -> float:
-    abx = bx - ax
-    aby = by - ay
-    length2 = abx * abx + aby * aby
-    t = float(0.0)
-    if length2 > 0.0:
-        t = wp.clamp(((px - ax) * abx + (py - ay) * aby) / length2, 0.0, 1.0)
-    dx = px - (ax + t * abx)
-    dy = py - (ay + t * aby)
-    return wp.sqrt(dx * dx + dy * dy)
-
-
-@wp.func
 def polygon_distance(q: vec8f, radius: float, px: float, py: float) -> float:
     """Implicit distance of polygon record q rounded by radius, as ``warp_sdf.polygon_sdf``."""
     best = float(FAR)
@@ -106,7 +96,7 @@ def polygon_distance(q: vec8f, radius: float, px: float, py: float) -> float:
         ay = q[2 * i + 1]
         bx = q[2 * j]
         by = q[2 * j + 1]
-        best = wp.min(best, edge_distance(px, py, ax, ay, bx, by))
+        best = wp.min(best, segment_distance(px, py, ax, ay, bx, by))
         if (ay > py) != (by > py):
             x_cross = ax + (py - ay) * (bx - ax) / (by - ay)
             if px < x_cross:
@@ -160,26 +150,14 @@ def masked_sdf(prims: CompactPrims, p: int, c: int, mask: int, px: float, py: fl
 
 
 @wp.func
-def box_sum(sat: wp.array3d(dtype=wp.float64), c: int, u0: int, v0: int, u1: int, v1: int) -> wp.float64:
-    return sat[c, v1 + 1, u1 + 1] - sat[c, v0, u1 + 1] - sat[c, v1 + 1, u0] + sat[c, v0, u0]
-
-
-@wp.func
-def half_diag(u0: int, v0: int, u1: int, v1: int) -> float:
-    hx = 0.5 * float(u1 - u0)
-    hy = 0.5 * float(v1 - v0)
-    return wp.sqrt(hx * hx + hy * hy)
-
-
-@wp.func
 def rendered_sums(prims: CompactPrims, p: int, c: int, frame: FrameTables, group: int, groups: int, sub: int,
                   width: int) -> wp.vec2d:
     """(sum of D, count) over the rendered pixels of this group's coarse bbox tiles."""
     box = prims.bbox[p, c]
-    fx0 = wp.min(wp.max(wp.ceil(box[0]), 0.0), float(frame.width))
-    fx1 = wp.min(wp.max(wp.floor(box[2]), -1.0), float(frame.width - 1))
-    fy0 = wp.min(wp.max(wp.ceil(box[1]), 0.0), float(frame.height))
-    fy1 = wp.min(wp.max(wp.floor(box[3]), -1.0), float(frame.height - 1))
+    fx0 = bbox_edge(wp.ceil(box[0]), 0.0, float(frame.width))
+    fx1 = bbox_edge(wp.floor(box[2]), -1.0, float(frame.width - 1))
+    fy0 = bbox_edge(wp.ceil(box[1]), 0.0, float(frame.height))
+    fy1 = bbox_edge(wp.floor(box[3]), -1.0, float(frame.height - 1))
     acc = wp.vec2d()
     if fx0 <= fx1 and fy0 <= fy1:
         x0 = int(fx0)
@@ -194,12 +172,12 @@ def rendered_sums(prims: CompactPrims, p: int, c: int, frame: FrameTables, group
             v0 = y0 + (t // tiles_x) * span
             u1 = wp.min(u0 + span - 1, x1)
             v1 = wp.min(v0 + span - 1, y1)
-            half = half_diag(u0, v0, u1, v1)
+            half = half_diagonal(u0, v0, u1, v1)
             test = centre_test(prims, p, c, 0.5 * float(u0 + u1), 0.5 * float(v0 + v1), half + TILE_EPS)
             centre = test[0]
             if centre < -half - TILE_EPS:
                 if sub == 0:
-                    acc += wp.vec2d(box_sum(frame.sat, c, u0, v0, u1, v1),
+                    acc += wp.vec2d(tile_box_sum(frame.sat, c, u0, v0, u1, v1),
                                     wp.float64((u1 - u0 + 1) * (v1 - v0 + 1)))
             elif centre <= half + TILE_EPS:
                 near = int(test[1])
@@ -227,7 +205,7 @@ def camera_sums(prims: CompactPrims, p: int, c: int, frame: FrameTables, group: 
         v0 = tile[1]
         u1 = wp.min(u0 + span - 1, frame.width - 1)
         v1 = wp.min(v0 + span - 1, frame.height - 1)
-        half = half_diag(u0, v0, u1, v1)
+        half = half_diagonal(u0, v0, u1, v1)
         cu = 0.5 * float(u0 + u1)
         cv = 0.5 * float(v0 + v1)
         centre = centre_test(prims, p, c, cu, cv, -FAR)[0]
@@ -265,30 +243,6 @@ def lane_sums(prims: CompactPrims, p: int, c: int, frame: FrameTables, metric: i
     return part
 
 
-@wp.func
-def distance_of(sums: wp.vec4d, frame: FrameTables, c: int, metric: int, w1: float, w2: float,
-                empty_penalty: float) -> float:
-    """The chamfer (or SSD) from the four sums, as ``block_chamfer.finish_distance``."""
-    rendered_count = sums[1]
-    n_sil = wp.float64(frame.sil_count[c])
-    term_rendered = wp.float64(empty_penalty)
-    if rendered_count > wp.float64(0.0):
-        term_rendered = sums[0] / rendered_count
-    term_camera = wp.float64(0.0)
-    if n_sil > wp.float64(0.0):
-        term_camera = sums[2] / n_sil
-    result = wp.float64(0.0)
-    if metric == METRIC_SSD:
-        result = rendered_count + n_sil - wp.float64(2.0) * sums[3]
-    elif metric == METRIC_HALF_RENDERED:
-        result = wp.float64(w1) * term_rendered
-    elif metric == METRIC_HALF_CAMERA:
-        result = wp.float64(w2) * term_camera
-    else:
-        result = wp.float64(w1) * term_rendered + wp.float64(w2) * term_camera
-    return wp.float32(result)
-
-
 @wp.kernel
 def compact_chamfer_kernel(
     prims: CompactPrims,
@@ -304,7 +258,7 @@ def compact_chamfer_kernel(
     part = lane_sums(prims, p, c, frame, metric, lane, wp.block_dim(), group_width)
     sums = wp.tile_extract(wp.tile_sum(wp.tile(part, preserve_type=True)), 0)
     if lane == 0:
-        out[c, p] = distance_of(sums, frame, c, metric, w1, w2, empty_penalty)
+        out[c, p] = finish_distance(sums, frame, c, metric, w1, w2, empty_penalty)
 
 
 @wp.kernel
@@ -321,7 +275,7 @@ def compact_chamfer_serial_kernel(
     # one thread per (candidate, camera), for Warp's CPU device (see block_chamfer)
     p, c = wp.tid()
     part = lane_sums(prims, p, c, frame, metric, 0, 1, 1)
-    out[c, p] = distance_of(part, frame, c, metric, w1, w2, empty_penalty)
+    out[c, p] = finish_distance(part, frame, c, metric, w1, w2, empty_penalty)
 
 
 def compact_buffers(num_poses: int, num_cameras: int, device) -> CompactPrims:

@@ -142,6 +142,7 @@ def test_new_frame_reuses_buffers_and_changes_the_answer(device: str) -> None:
     (1, 8, False, "tiles", None), (4, 8, False, "pixels", 4), (2, 8, False, "pixels", 8),
     (4, 6, False, "pixels", 1), (4, 1, False, "compact", None), (2, 1, False, "compact", None),
     (4, 8, False, "compact", 4), (2, 8, False, "compact", 8), (4, 6, False, "compact", 2),
+    (4, 8, False, "compact-split", 4), (2, 6, False, "compact-split", 3),
 ])
 def test_tilings_and_block_widths_agree(coarse: int, block_dim: int, fused: bool, layout: str,
                                         group: int | None) -> None:
@@ -164,6 +165,30 @@ def test_tilings_and_block_widths_agree(coarse: int, block_dim: int, fused: bool
                                   layout=layout, group_width=group)
         chamfer.set_frame(sils)
         got = chamfer.evaluate_poses(poses)
+    finally:
+        wp.config.enable_cpu_blocks = saved
+    np.testing.assert_allclose(got, expected, rtol=1e-5, atol=1e-4)
+
+
+@pytest.mark.parametrize("metric", METRICS)
+def test_split_halves_give_every_metric(metric: str) -> None:
+    """compact-split launches only the half a metric needs; the finish must still
+    give the one-launch numbers (the block path, on the CPU with blocks enabled)."""
+    rng = np.random.default_rng(16)
+    shape = HandShape.default()
+    cams = odd_rig()
+    settings = ChamferSettings(metric=metric, w1=0.7, w2=1.3)
+    sils = frame_silhouettes(rng, shape, cams)
+    poses = random_poses(rng, 6)
+    one = WarpPoseChamfer(shape, cams, settings)
+    one.set_frame(sils)
+    expected = one.evaluate_poses(poses)
+    saved = wp.config.enable_cpu_blocks
+    wp.config.enable_cpu_blocks = True
+    try:
+        split = WarpPoseChamfer(shape, cams, settings, layout="compact-split", block_dim=4, group_width=2)
+        split.set_frame(sils)
+        got = split.evaluate_poses(poses)
     finally:
         wp.config.enable_cpu_blocks = saved
     np.testing.assert_allclose(got, expected, rtol=1e-5, atol=1e-4)

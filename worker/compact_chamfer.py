@@ -278,6 +278,59 @@ def compact_chamfer_serial_kernel(
     out[c, p] = finish_distance(part, frame, c, metric, w1, w2, empty_penalty)
 
 
+# The two halves in launches of their own ("compact-split"): each kernel holds
+# one pass's code only, and the four sums meet in a (C, P, 4) buffer that a
+# thread per (candidate, camera) turns into the distance.
+
+
+@wp.kernel
+def compact_rendered_kernel(prims: CompactPrims, frame: FrameTables, group_width: int,
+                            sums: wp.array3d(dtype=wp.float64)):
+    p, c, lane = wp.tid()
+    lanes = wp.block_dim()
+    part = rendered_sums(prims, p, c, frame, lane // group_width, lanes // group_width, lane % group_width,
+                         group_width)
+    total = wp.tile_extract(wp.tile_sum(wp.tile(part, preserve_type=True)), 0)
+    if lane == 0:
+        sums[c, p, 0] = total[0]
+        sums[c, p, 1] = total[1]
+
+
+@wp.kernel
+def compact_camera_kernel(prims: CompactPrims, frame: FrameTables, group_width: int,
+                          sums: wp.array3d(dtype=wp.float64)):
+    p, c, lane = wp.tid()
+    lanes = wp.block_dim()
+    part = camera_sums(prims, p, c, frame, lane // group_width, lanes // group_width, lane % group_width,
+                       group_width)
+    total = wp.tile_extract(wp.tile_sum(wp.tile(part, preserve_type=True)), 0)
+    if lane == 0:
+        sums[c, p, 2] = total[0]
+        sums[c, p, 3] = total[1]
+
+
+@wp.kernel
+def compact_finish_kernel(sums: wp.array3d(dtype=wp.float64), frame: FrameTables, metric: int, w1: float,
+                          w2: float, empty_penalty: float, out: wp.array2d(dtype=wp.float32)):
+    p, c = wp.tid()
+    s = wp.vec4d(sums[c, p, 0], sums[c, p, 1], sums[c, p, 2], sums[c, p, 3])
+    out[c, p] = finish_distance(s, frame, c, metric, w1, w2, empty_penalty)
+
+
+def launch_compact_split(prims: CompactPrims, frame: FrameTables, metric: int, weights: tuple[float, float],
+                         empty_penalty: float, group_width: int, sums, out, block_dim: int, device) -> None:
+    """Both halves as launches of their own (only the one a half metric needs), then the finish."""
+    dim = (out.shape[1], out.shape[0])
+    if metric != int(METRIC_HALF_CAMERA):
+        wp.launch_tiled(compact_rendered_kernel, dim=dim, inputs=[prims, frame, group_width], outputs=[sums],
+                        block_dim=block_dim, device=device)
+    if metric != int(METRIC_HALF_RENDERED):
+        wp.launch_tiled(compact_camera_kernel, dim=dim, inputs=[prims, frame, group_width], outputs=[sums],
+                        block_dim=block_dim, device=device)
+    wp.launch(compact_finish_kernel, dim=dim, inputs=[sums, frame, metric, weights[0], weights[1], empty_penalty],
+              outputs=[out], device=device)
+
+
 def compact_buffers(num_poses: int, num_cameras: int, device) -> CompactPrims:
     prims = CompactPrims()
     with wp.ScopedDevice(device):

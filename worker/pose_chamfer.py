@@ -33,14 +33,14 @@ from .block_chamfer import (
     prims_chamfer_serial_kernel,
 )
 from .compact_chamfer import compact_buffers, compact_chamfer_kernel, compact_chamfer_serial_kernel, \
-    compact_prims_kernel
+    compact_prims_kernel, launch_compact_split
 from .frame_tables import SilhouetteFrame
 from .warp_kinematics import CameraRig, HandModel, camera_rig, hand_model, pose_prims
 
 # forward-only kernels: no adjoint code to generate and compile
 wp.set_module_options({"enable_backward": False})
 
-LAYOUTS = ("tiles", "pixels", "compact")
+LAYOUTS = ("tiles", "pixels", "compact", "compact-split")
 
 
 @wp.kernel
@@ -82,8 +82,9 @@ class WarpPoseChamfer:
     whole tiles), ``pixels`` (lanes in groups of ``group_width``, a group
     decides a coarse tile together and shares its pixels; always two
     launches) or ``compact`` (the pixels split with the primitives read from
-    a device buffer and rolled loops, ``compact_chamfer``); None reads
-    ``PHALANX_LAYOUT`` (default ``tiles``).
+    a device buffer and rolled loops, ``compact_chamfer``) or
+    ``compact-split`` (the same with each chamfer half in a launch of its
+    own); None reads ``PHALANX_LAYOUT`` (default ``tiles``).
     """
 
     def __init__(
@@ -200,8 +201,10 @@ class WarpPoseChamfer:
         with wp.ScopedDevice(self.device):
             self._poses = wp.zeros((num_poses, NUM_DOF), dtype=wp.float64)
             self._out = wp.zeros((self.num_cameras, num_poses), dtype=wp.float32)
-            if self.layout == "compact":
+            if self.layout.startswith("compact"):
                 self._compact = compact_buffers(num_poses, self.num_cameras, self.device)
+                # zeros: a half the metric leaves out adds nothing
+                self._sums = wp.zeros((self.num_cameras, num_poses, 4), dtype=wp.float64)
             elif not self.fused:
                 self._prims = (
                     wp.zeros((num_poses, self.num_cameras, 15, 5), dtype=wp.float32),
@@ -236,11 +239,15 @@ class WarpPoseChamfer:
                            self.block_dim, self.device)
             return
         blocks = self.device.is_cuda or (self.block_dim > 1 and wp.config.enable_cpu_blocks)
-        if self.layout == "compact":
+        if self.layout.startswith("compact"):
             wp.launch(compact_prims_kernel, dim=dim, inputs=[self._poses, self._hand, self._rig, self._compact],
                       device=self.device)
             inputs = [self._compact, *frame_inputs, self.group_width]
-            if blocks:
+            if blocks and self.layout == "compact-split":
+                launch_compact_split(self._compact, self.frame.tables, self.metric,
+                                     (float(self.settings.w1), float(self.settings.w2)), float(self.penalty),
+                                     self.group_width, self._sums, self._out, self.block_dim, self.device)
+            elif blocks:
                 wp.launch_tiled(compact_chamfer_kernel, dim=dim, inputs=inputs, outputs=[self._out],
                                 block_dim=self.block_dim, device=self.device)
             else:

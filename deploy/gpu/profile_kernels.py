@@ -27,7 +27,7 @@ from common.render import ChamferSettings  # noqa: E402
 from coordinator.bench_scene import bench_scene  # noqa: E402
 from worker.pose_chamfer import WarpPoseChamfer, pose_prims_kernel  # noqa: E402
 
-DEFAULT_CONFIGS = "tiles:1:1:64,compact:0:4:32,compact:0:8:32,compact:0:4:64"
+DEFAULT_CONFIGS = "tiles:1:1:64,compact:0:4:32,compact-split:0:4:32,compact:0:8:32,compact:0:4:64"
 
 
 def timed(fn, device, repeats: int) -> float:

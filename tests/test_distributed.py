@@ -638,3 +638,46 @@ def test_worker_refuses_bad_segmenters_and_colour_frames_and_keeps_serving(rgb):
     assert "FRAME refused: colour: this worker's CONFIGURE carried no segmenter" in err_text
     assert "malformed message refused (dtype)" in err_text and "malformed message refused (shape)" in err_text
     assert "segmenting colour frames here" in err_text
+
+
+def test_render_worker_whole_and_subset_requests_give_the_in_process_numbers():
+    """A worker answers an EVAL for all its cameras with one launch and one for a
+    subset with per-camera evaluators; frames may come for all cameras or some."""
+    from common.protocol import Configure, Eval, Frame
+    from coordinator.bench_scene import bench_scene
+    from coordinator.evaluators import LocalEvaluator
+    from worker.server import RenderWorker, StateError
+
+    scene = bench_scene(40, 12, num_cameras=4, seed=5)
+    second = bench_scene(40, 12, num_cameras=4, seed=6).sils
+    cams, names = scene.cameras, [c.name for c in scene.cameras]
+    own = (0, 2, 3)
+    rw = RenderWorker("cpu", threads=1)
+    rw.configure(Configure("s", "w0", scene.shape, names, own, [cams[c] for c in own], cams[0].size,
+                           ChamferSettings()))
+    local = LocalEvaluator(scene.shape, cams, ChamferSettings(), threads=1)
+    poses = scene.poses
+    try:
+        rw.set_frame(Frame(1, own, silhouettes=scene.sils[list(own)]))
+        local.set_frame(1, scene.sils)
+        expected = local.evaluate(poses)
+        np.testing.assert_array_equal(rw.evaluate(Eval(1, 1, own, 0, poses)), expected[list(own)])
+        np.testing.assert_array_equal(rw.evaluate(Eval(2, 1, (3, 0), 0, poses)), expected[[3, 0]])
+        # a new frame for one camera only: the others still hold frame 1
+        rw.set_frame(Frame(2, (2,), silhouettes=second[[2]]))
+        mixed = scene.sils.copy()
+        mixed[2] = second[2]
+        local.set_frame(2, mixed)
+        expected2 = local.evaluate(poses)
+        np.testing.assert_array_equal(rw.evaluate(Eval(3, 2, (2,), 0, poses)), expected2[[2]])
+        with pytest.raises(StateError, match="hold frame"):
+            rw.evaluate(Eval(4, 2, own, 0, poses))
+        # the rest of frame 2 in its own FRAME: a whole request now uploads all three at once
+        rw.set_frame(Frame(2, (0, 3), silhouettes=mixed[[0, 3]]))
+        np.testing.assert_array_equal(rw.evaluate(Eval(5, 2, own, 0, poses)), expected2[list(own)])
+        np.testing.assert_array_equal(rw.evaluate(Eval(6, 2, (0,), 0, poses)), expected2[[0]])
+        with pytest.raises(StateError, match="not this worker's"):
+            rw.evaluate(Eval(7, 2, (1,), 0, poses))
+    finally:
+        rw.close()
+        local.close()

@@ -65,32 +65,41 @@ class StateError(RuntimeError):
 
 
 class RenderWorker:
-    """The cameras of one CONFIGURE, each behind its own in-process evaluator.
+    """The cameras of one CONFIGURE, behind in-process evaluators.
 
-    One ``LocalEvaluator`` per camera, so that a request for any subset of the
-    worker's cameras runs the very code (and gives the very numbers) of
-    in-process tracking; the kernels treat every (candidate, camera) on its own.
+    An EVAL for all of the worker's cameras at one frame (the usual request)
+    runs as one launch over (candidate, camera) of an evaluator holding every
+    camera; a request for a subset (after a failover, or a camera split
+    differently) runs on per-camera evaluators, made and given their frame
+    when first needed.  The kernels treat every (candidate, camera) on its own,
+    so both give the very numbers of in-process tracking.
     """
 
     def __init__(self, device: str = "cpu", threads: int | None = None):
         self.device = device
         self.threads = threads
         self.config: Configure | None = None
-        self._evaluators: dict[int, LocalEvaluator] = {}
+        self._all: LocalEvaluator | None = None
+        self._all_frame: int | None = None
+        self._single: dict[int, LocalEvaluator] = {}
+        self._single_frame: dict[int, int] = {}
         self._frame_of: dict[int, int] = {}
+        self._sil_of: dict[int, np.ndarray] = {}
+
+    def _evaluator(self, cameras: list) -> LocalEvaluator:
+        cfg = self.config
+        return LocalEvaluator(cfg.shape, cameras, cfg.chamfer, backend="warp", device=self.device,
+                              threads=self.threads)
 
     def configure(self, cfg: Configure) -> None:
         self.close()
-        self._evaluators = {c: LocalEvaluator(cfg.shape, [cam], cfg.chamfer, backend="warp", device=self.device,
-                                              threads=self.threads)
-                            for c, cam in zip(cfg.camera_indices, cfg.cameras)}
-        self._frame_of = {}
         self.config = cfg
+        self._all = self._evaluator(list(cfg.cameras))
 
     def _check_cameras(self, cams: tuple[int, ...]) -> None:
         if self.config is None:
             raise StateError("not configured yet (no CONFIGURE received)")
-        foreign = sorted(set(cams) - set(self._evaluators))
+        foreign = sorted(set(cams) - set(self.config.camera_indices))
         if foreign:
             raise StateError(f"cameras {foreign} are not this worker's {list(self.config.camera_indices)}")
 
@@ -104,9 +113,16 @@ class RenderWorker:
             if sils.shape[1:] != (h, w):
                 raise StateError(f"silhouettes: expected {h}x{w} images, got {sils.shape[1:]}")
         for j, c in enumerate(msg.camera_indices):
-            # the camera's distance transform, computed here on the worker's device
-            self._evaluators[c].set_frame(msg.frame, sils[j:j + 1])
+            self._sil_of[c] = np.array(sils[j], dtype=bool)
             self._frame_of[c] = msg.frame
+            self._single_frame.pop(c, None)  # re-uploaded when a subset request needs it
+        own = self.config.camera_indices
+        if tuple(msg.camera_indices) == tuple(own):
+            # the camera distance transforms, computed here on the worker's device
+            self._all.set_frame(msg.frame, np.stack([self._sil_of[c] for c in own]))
+            self._all_frame = msg.frame
+        else:
+            self._all_frame = None
 
     def _segment(self, msg: Frame) -> np.ndarray:
         """Silhouettes (C, H, W) of a colour FRAME, with the tables CONFIGURE brought."""
@@ -120,19 +136,39 @@ class RenderWorker:
         names = [self.config.camera_names[c] for c in msg.camera_indices]
         return np.stack([seg.predict(name, msg.colour[j]) for j, name in enumerate(names)])
 
+    def _single_at(self, c: int, frame: int) -> LocalEvaluator:
+        ev = self._single.get(c)
+        if ev is None:
+            ev = self._single[c] = self._evaluator([self.config.cameras[self.config.camera_indices.index(c)]])
+        if self._single_frame.get(c) != frame:
+            ev.set_frame(frame, self._sil_of[c][None])
+            self._single_frame[c] = frame
+        return ev
+
     def evaluate(self, msg: Eval) -> np.ndarray:
         self._check_cameras(msg.camera_indices)
         stale = [c for c in msg.camera_indices if self._frame_of.get(c) != msg.frame]
         if stale:
             raise StateError(f"EVAL for frame {msg.frame}, but cameras {stale} hold frame "
                              f"{[self._frame_of.get(c) for c in stale]}")
-        rows = [self._evaluators[c].evaluate(msg.poses) for c in msg.camera_indices]
-        return np.ascontiguousarray(np.concatenate(rows, axis=0), dtype=np.float32)
+        own = tuple(self.config.camera_indices)
+        if tuple(msg.camera_indices) == own:
+            if self._all_frame != msg.frame:
+                # the cameras' frames came in separate FRAMEs: one upload for all of them
+                self._all.set_frame(msg.frame, np.stack([self._sil_of[c] for c in own]))
+                self._all_frame = msg.frame
+            out = self._all.evaluate(msg.poses)
+        else:
+            out = np.concatenate([self._single_at(c, msg.frame).evaluate(msg.poses) for c in msg.camera_indices])
+        return np.ascontiguousarray(out, dtype=np.float32)
 
     def close(self) -> None:
-        for ev in self._evaluators.values():
-            ev.close()
-        self._evaluators = {}
+        for ev in [self._all, *self._single.values()]:
+            if ev is not None:
+                ev.close()
+        self._all, self._all_frame = None, None
+        self._single, self._single_frame = {}, {}
+        self._frame_of, self._sil_of = {}, {}
 
 
 @dataclass

@@ -106,6 +106,26 @@ def test_outside_sdf_is_distance_to_rendered_silhouette() -> None:
         assert gap.max() <= 1.0
 
 
+def test_camera_distance_transform_equals_scipys_exact_edt() -> None:
+    rng = np.random.default_rng(3)
+    cases = [ndimage.binary_opening(rng.random((40, 57)) < 0.6, iterations=1)]
+    for size in ((48, 40), (97, 64)):
+        caps, polys, poly_r = hand_primitives(rng, size)
+        cases.append(render_sdf(caps, polys, poly_r, size) < 0)
+    single = np.zeros((33, 70), dtype=bool)
+    single[31, 2] = True  # the far corner is 68 px away: no chamfer-mask approximation survives
+    cases.append(single)
+    for sil in cases:
+        assert sil.any() and not sil.all()
+        got = camera_distance_transform(sil)
+        assert got.dtype == np.float32 and got.shape == sil.shape
+        # the same distances; float32 square roots may differ from scipy's rounded
+        # float64 ones in the last bit
+        np.testing.assert_allclose(got, ndimage.distance_transform_edt(~sil), rtol=2e-7, atol=0)
+    empty = camera_distance_transform(np.zeros((10, 20), dtype=bool), penalty=7.5)
+    np.testing.assert_array_equal(empty, np.full((10, 20), 7.5, dtype=np.float32))
+
+
 def test_capsule_distance_matches_dense_sampling() -> None:
     size = (48, 40)
     rng = np.random.default_rng(1)

@@ -31,6 +31,7 @@ those one-thread blocks without the (then empty) tile reduction.
 from __future__ import annotations
 
 import os
+from typing import Any
 
 import warp as wp
 
@@ -38,7 +39,19 @@ from common.render import METRICS
 
 from .frame_tables import TILE, FrameTables
 from .warp_kinematics import CameraRig, HandModel, pose_prims
-from .warp_sdf import ALL_PRIMS, HandPrims, hand_bbox, hand_sdf, load_prims, mask_within, prim_distances
+from .warp_sdf import (
+    ALL_PRIMS,
+    HandPrims,
+    box_of,
+    centre_nearest,
+    centre_within,
+    hand_bbox,
+    hand_sdf,
+    load_prims,
+    mask_within,
+    prim_distances,
+    sdf_in,
+)
 
 # forward-only kernels: no adjoint code to generate and compile
 wp.set_module_options({"enable_backward": False})
@@ -243,11 +256,12 @@ def finish_distance(
 
 
 @wp.func
-def rendered_group(h: HandPrims, frame: FrameTables, c: int, group: int, groups: int, sub: int,
-                   width: int) -> wp.vec2d:
+def rendered_walk(h: Any, p: int, c: int, frame: FrameTables, group: int, groups: int, sub: int,
+                  width: int) -> wp.vec2d:
     """(sum of D, count) over the rendered pixels of this group's coarse bbox tiles,
-    the pixels of a tile shared among the group's lanes."""
-    box = hand_bbox(h)
+    the pixels of a tile shared among the group's lanes.  ``h``: a HandPrims or
+    the CompactPrims buffer, read at (p, c) (``warp_sdf``)."""
+    box = box_of(h, p, c)
     fx0 = bbox_edge(wp.ceil(box[0]), 0.0, float(frame.width))
     fx1 = bbox_edge(wp.floor(box[2]), -1.0, float(frame.width - 1))
     fy0 = bbox_edge(wp.ceil(box[1]), 0.0, float(frame.height))
@@ -267,26 +281,27 @@ def rendered_group(h: HandPrims, frame: FrameTables, c: int, group: int, groups:
             u1 = wp.min(u0 + span - 1, x1)
             v1 = wp.min(v0 + span - 1, y1)
             half = half_diagonal(u0, v0, u1, v1)
-            d = prim_distances(h, ALL_PRIMS, 0.5 * float(u0 + u1), 0.5 * float(v0 + v1))
-            centre = wp.min(d)
+            test = centre_within(h, p, c, 0.5 * float(u0 + u1), 0.5 * float(v0 + v1), half + TILE_EPS)
+            centre = test[0]
             if centre < -half - TILE_EPS:
                 if sub == 0:
                     acc += wp.vec2d(tile_box_sum(frame.sat, c, u0, v0, u1, v1),
                                     wp.float64((u1 - u0 + 1) * (v1 - v0 + 1)))
             elif centre <= half + TILE_EPS:
-                near = mask_within(d, half + TILE_EPS)
+                # only primitives within h of the centre can cover a pixel of the tile
+                near = int(test[1])
                 tw = u1 - u0 + 1
                 for k in range(sub, tw * (v1 - v0 + 1), width):
                     u = u0 + k % tw
                     v = v0 + k // tw
-                    if hand_sdf(h, near, float(u), float(v), 0.0) < 0.0:
+                    if sdf_in(h, p, c, near, float(u), float(v), 0.0) < 0.0:
                         acc += wp.vec2d(wp.float64(frame.dist[c, v, u]), wp.float64(1.0))
     return acc
 
 
 @wp.func
-def camera_group(h: HandPrims, frame: FrameTables, c: int, group: int, groups: int, sub: int,
-                 width: int) -> wp.vec2d:
+def camera_walk(h: Any, p: int, c: int, frame: FrameTables, group: int, groups: int, sub: int,
+                width: int) -> wp.vec2d:
     """(sum of max(R, 0), count with R < 0) over the silhouette pixels of this
     group's coarse tiles, the pixels of a tile shared among the group's lanes."""
     acc = wp.vec2d()
@@ -301,16 +316,16 @@ def camera_group(h: HandPrims, frame: FrameTables, c: int, group: int, groups: i
         u1 = wp.min(u0 + span - 1, frame.width - 1)
         v1 = wp.min(v0 + span - 1, frame.height - 1)
         half = half_diagonal(u0, v0, u1, v1)
-        d = prim_distances(h, ALL_PRIMS, 0.5 * float(u0 + u1), 0.5 * float(v0 + v1))
-        centre = wp.min(d)
-        if centre < -half - TILE_EPS:
+        # a primitive further than R(c) + 2h from the centre is beaten everywhere in the tile
+        test = centre_nearest(h, p, c, 0.5 * float(u0 + u1), 0.5 * float(v0 + v1), 2.0 * half + TILE_EPS)
+        if test[0] < -half - TILE_EPS:
             if sub == 0:
                 acc += wp.vec2d(wp.float64(0.0), wp.float64(end - start))
         else:
-            near = mask_within(d, centre + 2.0 * half + TILE_EPS)
+            near = int(test[1])
             for s in range(start + sub, end, width):
                 packed = frame.sil_pixels[c, s]
-                sdf = hand_sdf(h, near, float(packed % frame.width), float(packed // frame.width), 0.0)
+                sdf = sdf_in(h, p, c, near, float(packed % frame.width), float(packed // frame.width), 0.0)
                 if sdf < 0.0:
                     acc += wp.vec2d(wp.float64(0.0), wp.float64(1.0))
                 else:
@@ -319,19 +334,19 @@ def camera_group(h: HandPrims, frame: FrameTables, c: int, group: int, groups: i
 
 
 @wp.func
-def group_sums(h: HandPrims, frame: FrameTables, c: int, metric: int, lane: int, lanes: int,
-               width: int) -> wp.vec4d:
-    """This lane's (rendered sum, rendered count, camera sum, overlap count) in the pixels layout."""
+def walk_sums(h: Any, p: int, c: int, frame: FrameTables, metric: int, lane: int, lanes: int,
+              width: int) -> wp.vec4d:
+    """This lane's (rendered sum, rendered count, camera sum, overlap count) in the pixels split."""
     group = lane // width
     sub = lane % width
     groups = lanes // width
     part = wp.vec4d()
     if metric != METRIC_HALF_CAMERA:
-        r = rendered_group(h, frame, c, group, groups, sub, width)
+        r = rendered_walk(h, p, c, frame, group, groups, sub, width)
         part[0] = r[0]
         part[1] = r[1]
     if metric != METRIC_HALF_RENDERED:
-        s = camera_group(h, frame, c, group, groups, sub, width)
+        s = camera_walk(h, p, c, frame, group, groups, sub, width)
         part[2] = s[0]
         part[3] = s[1]
     return part
@@ -352,7 +367,7 @@ def pixels_chamfer_kernel(
 ):
     p, c, lane = wp.tid()
     h = load_prims(caps, polys, poly_r, p, c)
-    part = group_sums(h, frame, c, metric, lane, wp.block_dim(), group_width)
+    part = walk_sums(h, p, c, frame, metric, lane, wp.block_dim(), group_width)
     sums = wp.tile_extract(wp.tile_sum(wp.tile(part, preserve_type=True)), 0)
     if lane == 0:
         out[c, p] = finish_distance(sums, frame, c, metric, w1, w2, empty_penalty)

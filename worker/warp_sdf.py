@@ -24,6 +24,7 @@ ALL_PRIMS = wp.constant((1 << (NUM_CAPSULES + NUM_POLYGONS)) - 1)
 vec15f = wp.types.vector(length=NUM_CAPSULES, dtype=wp.float32)
 vec8f = wp.types.vector(length=NUM_POLYGONS * POLYGON_VERTICES, dtype=wp.float32)
 vec17f = wp.types.vector(length=NUM_CAPSULES + NUM_POLYGONS, dtype=wp.float32)
+vec8f = wp.types.vector(length=8, dtype=wp.float32)
 # "no primitive here": larger than any distance on any image
 FAR = wp.constant(1.0e30)
 
@@ -176,3 +177,149 @@ def load_prims(
         h.py[j] = polys[p, c, j, 1]
     h.pr = wp.vec2(poly_r[p, c, 0], poly_r[p, c, 1])
     return h
+
+
+# The same 2D hand read from a device buffer (``compact_chamfer``): capsule
+# record (vec8) ax, ay, bx - ax, by - ay, |b - a|^2, r, 0, 0; polygon record
+# (vec8) x0, y0, ..., x3, y3, its rounding radius in ``poly_r``.  Loops over
+# these primitives run to a bound known only at run time.
+
+
+@wp.struct
+class CompactPrims:
+    caps: wp.array3d(dtype=vec8f)  # (P, C, 15)
+    polys: wp.array3d(dtype=vec8f)  # (P, C, 2)
+    poly_r: wp.array3d(dtype=wp.float32)  # (P, C, 2)
+    bbox: wp.array2d(dtype=wp.vec4)  # (P, C): xmin, ymin, xmax, ymax, radii included
+    num_caps: int  # 15, passed at run time so that loops over primitives stay rolled
+    num_polys: int  # 2
+
+
+@wp.func
+def capsule_distance(q: vec8f, px: float, py: float) -> float:
+    """Implicit distance of capsule record q at (px, py), as ``warp_sdf.capsule_sdf``."""
+    dx = px - q[0]
+    dy = py - q[1]
+    t = float(0.0)
+    if q[4] > 0.0:
+        t = wp.clamp((dx * q[2] + dy * q[3]) / q[4], 0.0, 1.0)
+    ex = px - (q[0] + t * q[2])
+    ey = py - (q[1] + t * q[3])
+    return wp.sqrt(ex * ex + ey * ey) - q[5]
+
+
+@wp.func
+def polygon_distance(q: vec8f, radius: float, px: float, py: float) -> float:
+    """Implicit distance of polygon record q rounded by radius, as ``warp_sdf.polygon_sdf``."""
+    best = float(FAR)
+    inside = int(0)
+    for i in range(POLY_VERTS):
+        j = (i + 1) % POLY_VERTS
+        ax = q[2 * i]
+        ay = q[2 * i + 1]
+        bx = q[2 * j]
+        by = q[2 * j + 1]
+        best = wp.min(best, segment_distance(px, py, ax, ay, bx, by))
+        if (ay > py) != (by > py):
+            x_cross = ax + (py - ay) * (bx - ax) / (by - ay)
+            if px < x_cross:
+                inside = 1 - inside
+    if inside == 1:
+        best = -best
+    return best - radius
+
+
+@wp.func
+def prim_distance(prims: CompactPrims, p: int, c: int, i: int, px: float, py: float) -> float:
+    """Primitive i (capsules first, then polygons) at (px, py)."""
+    if i < prims.num_caps:
+        return capsule_distance(prims.caps[p, c, i], px, py)
+    k = i - prims.num_caps
+    return polygon_distance(prims.polys[p, c, k], prims.poly_r[p, c, k], px, py)
+
+
+@wp.func
+def centre_test(prims: CompactPrims, p: int, c: int, px: float, py: float, reach: float) -> wp.vec2:
+    """(R at (px, py), mask of the primitives within ``reach`` there, as a float-cast int)."""
+    best = float(FAR)
+    mask = int(0)
+    for i in range(prims.num_caps + prims.num_polys):
+        d = prim_distance(prims, p, c, i, px, py)
+        best = wp.min(best, d)
+        if d <= reach:
+            mask = mask | (1 << i)
+    return wp.vec2(best, float(mask))
+
+
+@wp.func
+def mask_below(prims: CompactPrims, p: int, c: int, px: float, py: float, reach: float) -> int:
+    mask = int(0)
+    for i in range(prims.num_caps + prims.num_polys):
+        if prim_distance(prims, p, c, i, px, py) <= reach:
+            mask = mask | (1 << i)
+    return mask
+
+
+@wp.func
+def masked_sdf(prims: CompactPrims, p: int, c: int, mask: int, px: float, py: float, stop_below: float) -> float:
+    """R at (px, py) over the primitives in mask, returning once R < stop_below."""
+    best = float(FAR)
+    for i in range(prims.num_caps + prims.num_polys):
+        if ((mask >> i) & 1) == 1:
+            best = wp.min(best, prim_distance(prims, p, c, i, px, py))
+            if best < stop_below:
+                return best
+    return best
+
+
+
+# What the tile walk of ``block_chamfer`` asks of a hand, for both forms: a
+# HandPrims by value (p and c unused) or the CompactPrims buffer at (p, c).
+
+
+@wp.func
+def centre_within(h: HandPrims, p: int, c: int, px: float, py: float, reach: float) -> wp.vec2:
+    """(R at (px, py), mask of the primitives within ``reach`` of it, as a float)."""
+    d = prim_distances(h, ALL_PRIMS, px, py)
+    return wp.vec2(wp.min(d), float(mask_within(d, reach)))
+
+
+@wp.func
+def centre_within(h: CompactPrims, p: int, c: int, px: float, py: float, reach: float) -> wp.vec2:
+    return centre_test(h, p, c, px, py, reach)
+
+
+@wp.func
+def centre_nearest(h: HandPrims, p: int, c: int, px: float, py: float, slack: float) -> wp.vec2:
+    """(R at (px, py), mask of the primitives within R + ``slack`` there, as a float)."""
+    d = prim_distances(h, ALL_PRIMS, px, py)
+    centre = wp.min(d)
+    return wp.vec2(centre, float(mask_within(d, centre + slack)))
+
+
+@wp.func
+def centre_nearest(h: CompactPrims, p: int, c: int, px: float, py: float, slack: float) -> wp.vec2:
+    centre = centre_test(h, p, c, px, py, -FAR)[0]
+    return wp.vec2(centre, float(mask_below(h, p, c, px, py, centre + slack)))
+
+
+@wp.func
+def sdf_in(h: HandPrims, p: int, c: int, mask: int, px: float, py: float, stop_below: float) -> float:
+    """R at (px, py) over the primitives in mask, returning once R < stop_below."""
+    return hand_sdf(h, mask, px, py, stop_below)
+
+
+@wp.func
+def sdf_in(h: CompactPrims, p: int, c: int, mask: int, px: float, py: float, stop_below: float) -> float:
+    return masked_sdf(h, p, c, mask, px, py, stop_below)
+
+
+@wp.func
+def box_of(h: HandPrims, p: int, c: int) -> wp.vec4:
+    """(xmin, ymin, xmax, ymax) of the hand, radii included."""
+    return hand_bbox(h)
+
+
+@wp.func
+def box_of(h: CompactPrims, p: int, c: int) -> wp.vec4:
+    return h.bbox[p, c]

@@ -230,6 +230,19 @@ def test_pose_chamfer_rejects_bad_input() -> None:
         WarpPoseChamfer(shape, [cams[0], default_rig(1, (32, 32))[0]])
     with pytest.raises(ValueError, match="tiling"):
         WarpPoseChamfer(shape, cams, coarse=1).adopt_frame(chamfer)
+    with pytest.raises(ValueError, match="layout: expected one of"):
+        WarpPoseChamfer(shape, cams, layout="diagonal")
+    with pytest.raises(ValueError, match="group_width: expected a divisor of block_dim 6"):
+        WarpPoseChamfer(shape, cams, layout="pixels", block_dim=6, group_width=4)
+
+
+def test_device_defaults_pick_the_fastest_measured_layout(monkeypatch) -> None:
+    from worker.block_chamfer import default_block_dim, default_coarse, default_layout
+
+    monkeypatch.delenv("PHALANX_LAYOUT", raising=False)
+    assert (default_layout("cpu"), default_block_dim("cpu", "tiles"), default_coarse("cpu", "tiles")) == ("tiles", 1, 4)
+    monkeypatch.setenv("PHALANX_LAYOUT", "compact")
+    assert default_layout("cpu") == "compact" and WarpPoseChamfer(HandShape.default(), odd_rig()).layout == "compact"
 
 
 @pytest.mark.parametrize(("coarse", "block_dim"), [(1, 1), (4, 1), (1, 8)])

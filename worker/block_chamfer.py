@@ -476,17 +476,32 @@ def launch_chamfer(block_kernel, serial_kernel, dim: tuple[int, int], inputs: li
         wp.launch(serial_kernel, dim=dim, inputs=inputs, outputs=[out], device=device)
 
 
-def default_block_dim(device) -> int:
+def default_layout(device) -> str:
+    """How a block's lanes share the work (``pose_chamfer.LAYOUTS``).
+
+    CPU: ``tiles`` (primitives in registers, one serial lane: the fastest
+    there).  CUDA: ``pixels``, the fastest layout measured on an H200
+    (docs/benchmarks.md: 0.80 M comparisons/s at 128 px against 0.61 for
+    tiles, with the same distances).  ``PHALANX_LAYOUT`` overrides both.
+    """
+    layout = os.environ.get("PHALANX_LAYOUT")
+    if layout:
+        return layout
+    return "pixels" if wp.get_device(device).is_cuda else "tiles"
+
+
+def default_block_dim(device, layout: str = "tiles") -> int:
     """Threads per (candidate, camera) block.
 
     CPU: 1; Warp runs a CPU block serially, so more lanes only add the
-    reduction's overhead.  CUDA: 64 (two warps) for the 20-200 tiles of a
-    hand's bounding box.  ``PHALANX_BLOCK_DIM`` overrides it on CUDA, so a GPU
-    session can sweep it without editing code.
+    reduction's overhead.  CUDA: 64 (two warps) in the tiles layout, for the
+    20-200 tiles of a hand's bounding box; 32 (one warp) in the others, whose
+    lanes share a tile's pixels.  ``PHALANX_BLOCK_DIM`` overrides it on CUDA,
+    so a GPU session can sweep it without editing code.
     """
     if not wp.get_device(device).is_cuda:
         return 1
-    return int(os.environ.get("PHALANX_BLOCK_DIM", "64"))
+    return int(os.environ.get("PHALANX_BLOCK_DIM", "64" if layout == "tiles" else "32"))
 
 
 def default_coarse(device, layout: str = "tiles") -> int:
@@ -495,9 +510,11 @@ def default_coarse(device, layout: str = "tiles") -> int:
 
     CPU: 4 (16 x 16 pixels): one serial thread decides empty and interior
     regions 16 tiles at a time.  CUDA: 1 in the tiles layout, so a block's
-    lanes have a tile each even at 128 x 128; 4 in the pixels layout (a 16 x 16
-    tile is 8 pixels a lane of a warp).  ``PHALANX_COARSE`` overrides it on CUDA.
+    lanes have a tile each even at 128 x 128; 8 in the pixels layout (32 x 32
+    pixels a warp decides at once, the fastest coarse tile of the H200 sweep:
+    2, 4, 8); 4 in the compact layouts.  ``PHALANX_COARSE`` overrides it on CUDA.
     """
     if not wp.get_device(device).is_cuda:
         return 4
-    return int(os.environ.get("PHALANX_COARSE", "1" if layout == "tiles" else "4"))
+    default = {"tiles": "1", "pixels": "8"}.get(layout, "4")
+    return int(os.environ.get("PHALANX_COARSE", default))

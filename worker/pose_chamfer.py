@@ -25,6 +25,7 @@ from common.render import METRICS, ChamferSettings, check_shape
 from .block_chamfer import (
     default_block_dim,
     default_coarse,
+    default_layout,
     launch_chamfer,
     pose_chamfer_kernel,
     pixels_chamfer_kernel,
@@ -84,7 +85,8 @@ class WarpPoseChamfer:
     launches) or ``compact`` (the pixels split with the primitives read from
     a device buffer and rolled loops, ``compact_chamfer``) or
     ``compact-split`` (the same with each chamfer half in a launch of its
-    own); None reads ``PHALANX_LAYOUT`` (default ``tiles``).
+    own); None picks the device's default (``block_chamfer.default_layout``:
+    tiles on the CPU, pixels on CUDA; ``PHALANX_LAYOUT`` overrides it).
     """
 
     def __init__(
@@ -110,7 +112,10 @@ class WarpPoseChamfer:
         self.image_size = tuple(cameras[0].size)
         self.settings = ChamferSettings() if settings is None else settings
         self.device = wp.get_device(device)
-        self.block_dim = default_block_dim(self.device) if block_dim is None else int(block_dim)
+        self.layout = default_layout(self.device) if layout is None else str(layout)
+        if self.layout not in LAYOUTS:
+            raise ValueError(f"layout: expected one of {LAYOUTS}, got {self.layout!r}")
+        self.block_dim = default_block_dim(self.device, self.layout) if block_dim is None else int(block_dim)
         if self.block_dim < 1:
             raise ValueError(f"block_dim: expected at least 1, got {self.block_dim}")
         self.use_graphs = self.device.is_cuda if use_graphs is None else bool(use_graphs and self.device.is_cuda)
@@ -119,9 +124,6 @@ class WarpPoseChamfer:
         with wp.ScopedDevice(self.device):
             self._hand = hand_model(shape, self.device)
             self._rig = camera_rig(self.cameras, self.device)
-        self.layout = os.environ.get("PHALANX_LAYOUT", "tiles") if layout is None else str(layout)
-        if self.layout not in LAYOUTS:
-            raise ValueError(f"layout: expected one of {LAYOUTS}, got {self.layout!r}")
         self.coarse = default_coarse(self.device, self.layout) if coarse is None else int(coarse)
         self.fused = os.environ.get("PHALANX_FUSED", "1") != "0" if fused is None else bool(fused)
         if self.layout != "tiles":

@@ -21,8 +21,8 @@ import math
 from dataclasses import asdict, dataclass, fields
 from typing import Any
 
-import cv2
 import numpy as np
+from scipy import ndimage
 
 NUM_CAPSULES = 15
 NUM_POLYGONS = 2
@@ -163,9 +163,10 @@ def camera_distance_transform(sil: np.ndarray, penalty: float | None = None) -> 
 
     An empty silhouette has no nearest pixel; every pixel then gets ``penalty``
     (default: the image diagonal) so the first chamfer term stays finite.
-    The exact Euclidean transform of OpenCV (``DIST_MASK_PRECISE``): the
-    distances of ``scipy.ndimage.distance_transform_edt`` to the last bit of a
-    float32 (the tests compare them), 4-8 times faster at 128-384 px.
+    scipy's exact Euclidean transform.  OpenCV's (``DIST_MASK_PRECISE``) is
+    4-8 times faster at 128-384 px, but with several threads its last bits
+    change from call to call, and a tracker run must repeat to the bit for the
+    same seed (tests/test_tracking.py).
     """
     check_shape("sil", sil, (None, None))
     sil = np.asarray(sil, dtype=bool)
@@ -173,7 +174,7 @@ def camera_distance_transform(sil: np.ndarray, penalty: float | None = None) -> 
     if not sil.any():
         value = empty_penalty((width, height)) if penalty is None else float(penalty)
         return np.full(sil.shape, value, dtype=np.float32)
-    return cv2.distanceTransform((~sil).astype(np.uint8), cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+    return ndimage.distance_transform_edt(~sil).astype(np.float32)
 
 
 def distance_from_sdf(

@@ -106,7 +106,7 @@ def test_outside_sdf_is_distance_to_rendered_silhouette() -> None:
         assert gap.max() <= 1.0
 
 
-def test_camera_distance_transform_equals_scipys_exact_edt() -> None:
+def test_camera_distance_transform_is_exact_and_repeats_to_the_bit() -> None:
     rng = np.random.default_rng(3)
     cases = [ndimage.binary_opening(rng.random((40, 57)) < 0.6, iterations=1)]
     for size in ((48, 40), (97, 64)):
@@ -119,9 +119,14 @@ def test_camera_distance_transform_equals_scipys_exact_edt() -> None:
         assert sil.any() and not sil.all()
         got = camera_distance_transform(sil)
         assert got.dtype == np.float32 and got.shape == sil.shape
-        # the same distances; float32 square roots may differ from scipy's rounded
-        # float64 ones in the last bit
-        np.testing.assert_allclose(got, ndimage.distance_transform_edt(~sil), rtol=2e-7, atol=0)
+        # exact: brute force over every silhouette pixel
+        v, u = np.nonzero(sil)
+        yy, xx = np.mgrid[: sil.shape[0], : sil.shape[1]]
+        brute = np.sqrt(((yy[..., None] - v) ** 2 + (xx[..., None] - u) ** 2).min(axis=-1))
+        np.testing.assert_allclose(got, brute, rtol=1e-7, atol=0)
+        # and the same bits every call (a threaded transform once broke same-seed runs)
+        for _ in range(5):
+            np.testing.assert_array_equal(camera_distance_transform(sil), got)
     empty = camera_distance_transform(np.zeros((10, 20), dtype=bool), penalty=7.5)
     np.testing.assert_array_equal(empty, np.full((10, 20), 7.5, dtype=np.float32))
 

@@ -53,30 +53,26 @@ def silhouette_tiles(sil: np.ndarray, coarse: int = 1) -> tuple[np.ndarray, np.n
     coarse tiles (K, 4) int32 ``(u0, v0, first, count)``: their slice of the
     fine tiles.
     """
-    height, width = sil.shape
+    v, u = np.nonzero(sil)
     span = TILE_SIZE * coarse
-    coarse_x, coarse_y = -(-width // span), -(-height // span)
-    # pad to whole coarse tiles and lay the image out tile by tile: axes
-    # (coarse row, coarse col, fine row, fine col, pixel row, pixel col), so that
-    # one nonzero() lists the pixels in the order the kernels walk them
-    padded = np.zeros((coarse_y * span, coarse_x * span), dtype=bool)
-    padded[:height, :width] = sil
-    blocks = padded.reshape(coarse_y, coarse, TILE_SIZE, coarse_x, coarse, TILE_SIZE).transpose(0, 3, 1, 4, 2, 5)
-    cy, cx, fy, fx, py, px = np.nonzero(blocks)
-    u = (cx * coarse + fx) * TILE_SIZE + px
-    v = (cy * coarse + fy) * TILE_SIZE + py
-    pixels = np.stack([u, v], axis=1).astype(np.int32).reshape(-1, 2)
-    per_fine = blocks.sum(axis=(4, 5)).reshape(-1)  # fine tiles in walking order
-    fine_ids = np.flatnonzero(per_fine)
-    count = per_fine[fine_ids]
-    start = np.concatenate([[0], np.cumsum(count)[:-1]]) if len(count) else np.zeros(0, dtype=np.int64)
-    f_cy, f_cx, f_fy, f_fx = np.unravel_index(fine_ids, (coarse_y, coarse_x, coarse, coarse))
-    fine = np.stack([(f_cx * coarse + f_fx) * TILE_SIZE, (f_cy * coarse + f_fy) * TILE_SIZE, start, count],
-                    axis=1).astype(np.int32).reshape(-1, 4)
-    coarse_of_fine = f_cy * coarse_x + f_cx
-    cids, first, n_fine = np.unique(coarse_of_fine, return_index=True, return_counts=True)
-    coarse_tiles = np.stack([(cids % coarse_x) * span, (cids // coarse_x) * span, first, n_fine],
-                            axis=1).astype(np.int32).reshape(-1, 4)
+    fine_across = -(-sil.shape[1] // TILE_SIZE)
+    coarse_across = -(-sil.shape[1] // span)
+    fine_id = (v // TILE_SIZE) * fine_across + (u // TILE_SIZE)
+    coarse_id = (v // span) * coarse_across + (u // span)
+    order = np.lexsort((fine_id, coarse_id))
+    pixels = np.stack([u[order], v[order]], axis=1).astype(np.int32).reshape(-1, 2)
+    ids, start, count = np.unique(fine_id[order], return_index=True, return_counts=True)
+    # np.unique sorts by fine id; put the fine tiles back in pixel order
+    by_start = np.argsort(start, kind="stable")
+    ids, start, count = ids[by_start], start[by_start], count[by_start]
+    fine = np.stack(
+        [(ids % fine_across) * TILE_SIZE, (ids // fine_across) * TILE_SIZE, start, count], axis=1
+    ).astype(np.int32).reshape(-1, 4)
+    fine_coarse = coarse_id[order][start] if len(start) else np.zeros(0, dtype=np.int64)
+    cids, first, n_fine = np.unique(fine_coarse, return_index=True, return_counts=True)
+    coarse_tiles = np.stack(
+        [(cids % coarse_across) * span, (cids // coarse_across) * span, first, n_fine], axis=1
+    ).astype(np.int32).reshape(-1, 4)
     return pixels, fine, coarse_tiles
 
 

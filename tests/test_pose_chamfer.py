@@ -314,3 +314,29 @@ def test_silhouette_tiles_list_pixels_in_walking_order(coarse: int) -> None:
     np.testing.assert_array_equal(tiles, np.array(want_coarse, dtype=np.int32))
     empty = silhouette_tiles(np.zeros((9, 9), dtype=bool), coarse)
     assert [a.shape for a in empty] == [(0, 2), (0, 4), (0, 4)]
+
+
+def test_device_distance_transform_and_sat_equal_the_host_tables() -> None:
+    """The tables a CUDA device builds itself (run here on Warp's CPU device) equal
+    the host's: the distance transform to the bit, the summed-area table to float64
+    rounding; an empty camera gets the penalty everywhere."""
+    from worker.frame_tables import SilhouetteFrame
+
+    rng = np.random.default_rng(21)
+    shape = HandShape.default()
+    cams = odd_rig()
+    sils = frame_silhouettes(rng, shape, cams)  # camera 2 is empty
+    host = SilhouetteFrame(SIZE, 3, 77.0, "cpu", coarse=2, on_device=False)
+    dev = SilhouetteFrame(SIZE, 3, 77.0, "cpu", coarse=2, on_device=True)
+    host.upload(sils)
+    dev.upload(sils)
+    np.testing.assert_array_equal(dev.tables.dist.numpy(), host.tables.dist.numpy())
+    np.testing.assert_allclose(dev.tables.sat.numpy(), host.tables.sat.numpy(), rtol=1e-12, atol=1e-9)
+    assert np.all(dev.tables.dist.numpy()[2] == np.float32(77.0))
+    for name in ("sil_pixels", "sil_count", "sil_tiles", "sil_coarse", "sil_coarse_count"):
+        np.testing.assert_array_equal(getattr(dev.tables, name).numpy(), getattr(host.tables, name).numpy())
+    # a second frame into the same buffers: no state left from the first
+    sils2 = sils[[1, 0, 2]]
+    host.upload(sils2)
+    dev.upload(sils2)
+    np.testing.assert_array_equal(dev.tables.dist.numpy(), host.tables.dist.numpy())

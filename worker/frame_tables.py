@@ -82,11 +82,86 @@ def summed_area_table(dist: np.ndarray) -> np.ndarray:
     return cv2.integral(np.ascontiguousarray(dist, dtype=np.float32), sdepth=cv2.CV_64F)
 
 
+# The camera distance transform and its summed-area table on the device
+# (``SilhouetteFrame(on_device=True)``, the default on CUDA): the host then
+# sends only the silhouettes and their tile lists.  Exact, like the host's
+# scipy transform: per column the distance to the nearest silhouette pixel,
+# then per pixel the minimum over its row of dx^2 + column distance^2, the
+# square root taken in float64 and rounded once to float32.
+
+
+@wp.kernel
+def column_distance_kernel(sils: wp.array3d(dtype=wp.uint8), far: int, col: wp.array3d(dtype=wp.int32)):
+    """col[c, y, x]: rows to the nearest silhouette pixel of column x (``far`` if none)."""
+    c, x = wp.tid()
+    height = sils.shape[1]
+    d = far
+    for y in range(height):
+        if sils[c, y, x] != wp.uint8(0):
+            d = 0
+        elif d < far:
+            d += 1
+        col[c, y, x] = d
+    d = far
+    for k in range(height):
+        y = height - 1 - k
+        if sils[c, y, x] != wp.uint8(0):
+            d = 0
+        elif d < far:
+            d += 1
+        col[c, y, x] = wp.min(col[c, y, x], d)
+
+
+@wp.kernel
+def row_distance_kernel(col: wp.array3d(dtype=wp.int32), counts: wp.array(dtype=wp.int32), penalty: float,
+                        dist: wp.array3d(dtype=wp.float32)):
+    c, y, x = wp.tid()
+    if counts[c] == 0:
+        dist[c, y, x] = penalty
+        return
+    best = wp.int64(-1)
+    for q in range(col.shape[2]):
+        g = wp.int64(col[c, y, q])
+        dx = wp.int64(x - q)
+        d2 = dx * dx + g * g
+        if best < wp.int64(0) or d2 < best:
+            best = d2
+    dist[c, y, x] = wp.float32(wp.sqrt(wp.float64(best)))
+
+
+@wp.kernel
+def sat_rows_kernel(dist: wp.array3d(dtype=wp.float32), sat: wp.array3d(dtype=wp.float64)):
+    """sat[c, y + 1, x + 1] = sum of dist[c, y, :x + 1] (the row pass)."""
+    c, y = wp.tid()
+    acc = wp.float64(0.0)
+    sat[c, y + 1, 0] = wp.float64(0.0)
+    for x in range(dist.shape[2]):
+        acc += wp.float64(dist[c, y, x])
+        sat[c, y + 1, x + 1] = acc
+
+
+@wp.kernel
+def sat_columns_kernel(sat: wp.array3d(dtype=wp.float64)):
+    """Accumulate the row sums down each column: sat[c, y, x] = sum of dist[c, :y, :x]."""
+    c, x = wp.tid()
+    sat[c, 0, x] = wp.float64(0.0)
+    acc = wp.float64(0.0)
+    for y in range(1, sat.shape[1]):
+        acc += sat[c, y, x]
+        sat[c, y, x] = acc
+
+
 class SilhouetteFrame:
-    """Device buffers of ``FrameTables`` for C cameras of one image size."""
+    """Device buffers of ``FrameTables`` for C cameras of one image size.
+
+    ``on_device``: compute the distance transform and the summed-area table
+    with the kernels above instead of on the host; None means on CUDA devices
+    only (on Warp's CPU device the host's scipy and OpenCV are faster).
+    """
 
     def __init__(
-        self, image_size: tuple[int, int], num_cameras: int, penalty: float, device, coarse: int = 1
+        self, image_size: tuple[int, int], num_cameras: int, penalty: float, device, coarse: int = 1,
+        on_device: bool | None = None,
     ) -> None:
         width, height = int(image_size[0]), int(image_size[1])
         self.image_size = (width, height)
@@ -110,6 +185,11 @@ class SilhouetteFrame:
         t.width = width
         t.height = height
         self.tables = t
+        self.on_device = self.device.is_cuda if on_device is None else bool(on_device)
+        if self.on_device:
+            with wp.ScopedDevice(self.device):
+                self._sils = wp.zeros((num_cameras, height, width), dtype=wp.uint8)
+                self._col = wp.zeros((num_cameras, height, width), dtype=wp.int32)
         self.loaded = False
 
     def upload(self, sils: np.ndarray) -> None:
@@ -118,7 +198,6 @@ class SilhouetteFrame:
         check_shape("sils", sils, (self.num_cameras, height, width))
         sils = np.asarray(sils, dtype=bool)
         t = self.tables
-        dist = np.stack([camera_distance_transform(s, self.penalty) for s in sils])
         pixels = np.zeros(t.sil_pixels.shape, dtype=np.int32)
         tiles = np.zeros((*t.sil_tiles.shape, 4), dtype=np.int32)
         coarse = np.zeros((*t.sil_coarse.shape, 4), dtype=np.int32)
@@ -130,11 +209,23 @@ class SilhouetteFrame:
             tiles[c, : len(fine)] = fine
             coarse[c, : len(tl)] = tl
             counts[c], coarse_counts[c] = len(px), len(tl)
-        t.dist.assign(dist)
-        t.sat.assign(np.stack([summed_area_table(d) for d in dist]))
+        t.sil_count.assign(counts)
+        if self.on_device:
+            self._sils.assign(sils.astype(np.uint8))
+            C = self.num_cameras
+            far = width + height  # beyond any real distance: far^2 > W^2 + H^2
+            wp.launch(column_distance_kernel, dim=(C, width), inputs=[self._sils, far], outputs=[self._col],
+                      device=self.device)
+            wp.launch(row_distance_kernel, dim=(C, height, width), inputs=[self._col, t.sil_count, self.penalty],
+                      outputs=[t.dist], device=self.device)
+            wp.launch(sat_rows_kernel, dim=(C, height), inputs=[t.dist], outputs=[t.sat], device=self.device)
+            wp.launch(sat_columns_kernel, dim=(C, width + 1), inputs=[t.sat], device=self.device)
+        else:
+            dist = np.stack([camera_distance_transform(s, self.penalty) for s in sils])
+            t.dist.assign(dist)
+            t.sat.assign(np.stack([summed_area_table(d) for d in dist]))
         t.sil_pixels.assign(pixels)
         t.sil_tiles.assign(tiles)
         t.sil_coarse.assign(coarse)
-        t.sil_count.assign(counts)
         t.sil_coarse_count.assign(coarse_counts)
         self.loaded = True

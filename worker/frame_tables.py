@@ -119,12 +119,13 @@ def row_distance_kernel(col: wp.array3d(dtype=wp.int32), counts: wp.array(dtype=
     if counts[c] == 0:
         dist[c, y, x] = penalty
         return
-    best = wp.int64(-1)
+    # int32 holds every squared distance here: far^2 + W^2 < 2^31 up to 16384 x 16384
+    best = int(-1)
     for q in range(col.shape[2]):
-        g = wp.int64(col[c, y, q])
-        dx = wp.int64(x - q)
+        g = col[c, y, q]
+        dx = x - q
         d2 = dx * dx + g * g
-        if best < wp.int64(0) or d2 < best:
+        if best < 0 or d2 < best:
             best = d2
     dist[c, y, x] = wp.float32(wp.sqrt(wp.float64(best)))
 
@@ -185,7 +186,10 @@ class SilhouetteFrame:
         t.width = width
         t.height = height
         self.tables = t
-        self.on_device = self.device.is_cuda if on_device is None else bool(on_device)
+        fits = max(width, height) <= 16384  # the int32 squared distances of row_distance_kernel
+        self.on_device = (self.device.is_cuda and fits) if on_device is None else bool(on_device)
+        if self.on_device and not fits:
+            raise ValueError(f"on_device: images up to 16384 px a side, got {width}x{height}")
         if self.on_device:
             with wp.ScopedDevice(self.device):
                 self._sils = wp.zeros((num_cameras, height, width), dtype=wp.uint8)

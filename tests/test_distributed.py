@@ -305,6 +305,51 @@ def test_bad_peers_are_refused_and_the_coordinator_keeps_serving(seq):
     assert [w.name for w in ev.workers] == [] and ev.comparisons == 2 * 10
 
 
+class RawWorker:
+    """A real worker process facing a bare ROUTER socket, so that a test speaks the
+    protocol itself (garbage, refusals, odd payloads) and reads the worker's log."""
+
+    session = "feedfacecafebeef"
+
+    def __init__(self) -> None:
+        self.ctx = zmq.Context()
+        self.router = self.ctx.socket(zmq.ROUTER)
+        self.router.setsockopt(zmq.LINGER, 0)
+        port = self.router.bind_to_random_port("tcp://127.0.0.1")
+        self.proc = subprocess.Popen(worker_command(f"tcp://127.0.0.1:{port}", "cpu", "w0", timeout_s=30),
+                                     stderr=subprocess.PIPE, text=True)
+        self.ident = b""
+        self.log = ""
+
+    def register(self) -> Register:
+        """The worker's first REGISTER (it repeats it until CONFIGURE comes)."""
+        assert self.router.poll(60000)
+        ident, *frames = self.router.recv_multipart(copy=False)
+        self.ident = ident.bytes
+        return decode(frames)[1]
+
+    def send(self, *frames) -> None:
+        self.router.send_multipart([self.ident, *frames], copy=False)
+
+    def recv(self, timeout_ms: int = 30000):
+        while True:
+            assert self.router.poll(timeout_ms), "the worker did not answer"
+            msg = decode(self.router.recv_multipart(copy=False)[1:])[1]
+            if not isinstance(msg, Register):
+                return msg
+
+    def __enter__(self) -> "RawWorker":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if self.proc.poll() is None:
+            self.proc.kill()
+            self.proc.wait()
+        self.router.close(0)
+        self.ctx.term()
+        self.log = self.proc.stderr.read()
+
+
 def test_worker_answers_malformed_messages_and_keeps_working(seq):
     sq = Sequence.open(seq)
     cams = load_calibration(sq.calibration_path)
@@ -314,29 +359,9 @@ def test_worker_answers_malformed_messages_and_keeps_working(seq):
     ref = LocalEvaluator(shape, cams, threads=1)
     ref.set_frame(3, sils)
     expected = ref.evaluate(poses)
-    ctx = zmq.Context()
-    router = ctx.socket(zmq.ROUTER)
-    router.setsockopt(zmq.LINGER, 0)
-    port = router.bind_to_random_port("tcp://127.0.0.1")
-    proc = subprocess.Popen(worker_command(f"tcp://127.0.0.1:{port}", "cpu", "w0", timeout_s=30),
-                            stderr=subprocess.PIPE, text=True)
-    session = "feedfacecafebeef"
-
-    def send(*frames):
-        router.send_multipart([ident, *frames], copy=False)
-
-    def recv(timeout_ms=30000):
-        while True:
-            assert router.poll(timeout_ms), "the worker did not answer"
-            msg = decode(router.recv_multipart(copy=False)[1:])[1]
-            if not isinstance(msg, Register):  # it repeats REGISTER until CONFIGURE comes
-                return msg
-
-    try:
-        assert router.poll(60000)
-        ident, *frames = router.recv_multipart(copy=False)
-        ident = ident.bytes
-        reg = decode(frames)[1]
+    with RawWorker() as w:
+        send, recv, session, proc = w.send, w.recv, w.session, w.proc
+        reg = w.register()
         assert isinstance(reg, Register) and reg.name == "w0" and reg.protocol == PROTOCOL_VERSION
         send(b"\x93\x01\x02")  # a msgpack array, not a header map
         assert recv().code == "garbage"
@@ -362,13 +387,7 @@ def test_worker_answers_malformed_messages_and_keeps_working(seq):
         assert isinstance(pong, Pong) and pong.seq == 5
         send(*encode(Bye("test over"), session))
         assert _wait(proc, 30) == 0
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
-        router.close(0)
-        ctx.term()
-    err_text = proc.stderr.read()
+    err_text = w.log
     assert "malformed message refused (garbage)" in err_text
     assert "malformed message refused (length)" in err_text
     assert "EVAL refused: not configured yet" in err_text
@@ -555,14 +574,9 @@ def test_worker_refuses_bad_segmenters_and_colour_frames_and_keeps_serving(rgb):
     ref = LocalEvaluator(shape, cams, threads=1)
     ref.set_frame(3, load_silhouettes(sq, 3, None, seg))
     expected = ref.evaluate(poses)
-    ctx = zmq.Context()
-    router = ctx.socket(zmq.ROUTER)
-    router.setsockopt(zmq.LINGER, 0)
-    port = router.bind_to_random_port("tcp://127.0.0.1")
-    proc = subprocess.Popen(worker_command(f"tcp://127.0.0.1:{port}", "cpu", "w0", timeout_s=30),
-                            stderr=subprocess.PIPE, text=True)
-    session = "feedfacecafebeef"
     names = [c.name for c in cams]
+    w = RawWorker()
+    send, recv, session, proc = w.send, w.recv, w.session, w.proc
 
     def configure(tables=None):
         return encode(Configure(session, "w0", shape, names, (0, 1), cams, cams[0].size, ChamferSettings(),
@@ -574,16 +588,6 @@ def test_worker_refuses_bad_segmenters_and_colour_frames_and_keeps_serving(rgb):
         h["payloads"] = [[dtype, shape_]]
         return [msgpack.packb(h), np.ones(shape_, np.dtype(dtype)).tobytes()]
 
-    def send(*frames):
-        router.send_multipart([ident, *frames], copy=False)
-
-    def recv(timeout_ms=30000):
-        while True:
-            assert router.poll(timeout_ms), "the worker did not answer"
-            msg = decode(router.recv_multipart(copy=False)[1:])[1]
-            if not isinstance(msg, Register):  # it repeats REGISTER until CONFIGURE comes
-                return msg
-
     def ping(seq_no):
         send(*encode(Ping(seq_no), session))
         pong = recv()
@@ -594,11 +598,8 @@ def test_worker_refuses_bad_segmenters_and_colour_frames_and_keeps_serving(rgb):
         assert isinstance(err, Error) and err.code == code and all(p in err.reason for p in parts), err
         ping(len(parts))  # still serving
 
-    try:
-        assert router.poll(60000)
-        ident, *frames = router.recv_multipart(copy=False)
-        ident = ident.bytes
-        reg = decode(frames)[1]
+    with w:
+        reg = w.register()
         assert reg.capabilities["segmentation"] == SEGMENTATION_CAPABILITY
         good = configure(seg.decision_tables(names))
         # a worker configured without a segmenter takes no colour frames
@@ -631,13 +632,7 @@ def test_worker_refuses_bad_segmenters_and_colour_frames_and_keeps_serving(rgb):
         np.testing.assert_array_equal(res.distances, expected)
         send(*encode(Bye("test over"), session))
         assert _wait(proc, 30) == 0
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
-        router.close(0)
-        ctx.term()
-    err_text = proc.stderr.read()
+    err_text = w.log
     assert "FRAME refused: colour: this worker's CONFIGURE carried no segmenter" in err_text
     assert "malformed message refused (dtype)" in err_text and "malformed message refused (shape)" in err_text
     assert "segmenting colour frames here" in err_text

@@ -248,6 +248,12 @@ def finish_distance(
     return wp.float32(result)
 
 
+@wp.func
+def block_total(part: wp.vec4d) -> wp.vec4d:
+    """The sum over the block of every lane's part; every lane of the block must call it."""
+    return wp.tile_extract(wp.tile_sum(wp.tile(part, preserve_type=True)), 0)
+
+
 # Lane-per-pixel split ("pixels" layout): a block's lanes form groups of
 # ``group_width`` (a warp on CUDA); a group takes one coarse tile at a time and
 # its lanes decide the tile together (each computes the same centre test, so
@@ -367,8 +373,7 @@ def pixels_chamfer_kernel(
 ):
     p, c, lane = wp.tid()
     h = load_prims(caps, polys, poly_r, p, c)
-    part = walk_sums(h, p, c, frame, metric, lane, wp.block_dim(), group_width)
-    sums = wp.tile_extract(wp.tile_sum(wp.tile(part, preserve_type=True)), 0)
+    sums = block_total(walk_sums(h, p, c, frame, metric, lane, wp.block_dim(), group_width))
     if lane == 0:
         out[c, p] = finish_distance(sums, frame, c, metric, w1, w2, empty_penalty)
 
@@ -376,8 +381,7 @@ def pixels_chamfer_kernel(
 @wp.func
 def block_sums(h: HandPrims, frame: FrameTables, c: int, metric: int, lane: int) -> wp.vec4d:
     """Every thread of the block must call this: it ends in a block-wide reduction."""
-    part = partial_sums(h, frame, c, metric, lane, wp.block_dim())
-    return wp.tile_extract(wp.tile_sum(wp.tile(part, preserve_type=True)), 0)
+    return block_total(partial_sums(h, frame, c, metric, lane, wp.block_dim()))
 
 
 @wp.kernel
@@ -465,12 +469,19 @@ def prims_chamfer_serial_kernel(
     out[c, p] = finish_distance(sums, frame, c, metric, w1, w2, empty_penalty)
 
 
+def uses_blocks(device, block_dim: int) -> bool:
+    """Whether a launch on ``device`` runs blocks of ``block_dim`` lanes: always on
+    CUDA; on the CPU only with ``wp.config.enable_cpu_blocks`` (to test the GPU's
+    path), else the one-thread serial kernels."""
+    return wp.get_device(device).is_cuda or (block_dim > 1 and wp.config.enable_cpu_blocks)
+
+
 def launch_chamfer(block_kernel, serial_kernel, dim: tuple[int, int], inputs: list, out, block_dim: int, device) -> None:
     """Launch one block per (candidate, camera): ``block_kernel`` with ``block_dim``
     lanes on CUDA (or on the CPU with ``wp.config.enable_cpu_blocks``, to test
     the GPU's path), else the thread-safe one-thread ``serial_kernel``."""
     device = wp.get_device(device)
-    if device.is_cuda or (block_dim > 1 and wp.config.enable_cpu_blocks):
+    if uses_blocks(device, block_dim):
         wp.launch_tiled(block_kernel, dim=dim, inputs=inputs, outputs=[out], block_dim=block_dim, device=device)
     else:
         wp.launch(serial_kernel, dim=dim, inputs=inputs, outputs=[out], device=device)

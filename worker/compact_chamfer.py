@@ -29,9 +29,8 @@ import warp as wp
 from .block_chamfer import (
     METRIC_HALF_CAMERA,
     METRIC_HALF_RENDERED,
-    camera_walk,
+    block_total,
     finish_distance,
-    rendered_walk,
     walk_sums,
 )
 from .frame_tables import FrameTables
@@ -71,8 +70,7 @@ def compact_chamfer_kernel(
     out: wp.array2d(dtype=wp.float32),
 ):
     p, c, lane = wp.tid()
-    part = walk_sums(prims, p, c, frame, metric, lane, wp.block_dim(), group_width)
-    sums = wp.tile_extract(wp.tile_sum(wp.tile(part, preserve_type=True)), 0)
+    sums = block_total(walk_sums(prims, p, c, frame, metric, lane, wp.block_dim(), group_width))
     if lane == 0:
         out[c, p] = finish_distance(sums, frame, c, metric, w1, w2, empty_penalty)
 
@@ -94,35 +92,24 @@ def compact_chamfer_serial_kernel(
     out[c, p] = finish_distance(part, frame, c, metric, w1, w2, empty_penalty)
 
 
-# The two halves in launches of their own ("compact-split"): each kernel holds
-# one pass's code only, and the four sums meet in a (C, P, 4) buffer that a
-# thread per (candidate, camera) turns into the distance.
+# The two halves in launches of their own ("compact-split"): each launch runs
+# one pass's code only (the walk that the half metric selects), and the four
+# sums meet in a (C, P, 4) buffer that a thread per (candidate, camera) turns
+# into the distance.
 
 
 @wp.kernel
-def compact_rendered_kernel(prims: CompactPrims, frame: FrameTables, group_width: int,
-                            sums: wp.array3d(dtype=wp.float64)):
+def compact_half_kernel(prims: CompactPrims, frame: FrameTables, half: int, group_width: int,
+                        sums: wp.array3d(dtype=wp.float64)):
+    """``half``: METRIC_HALF_RENDERED fills sums[c, p, 0:2], METRIC_HALF_CAMERA sums[c, p, 2:4]."""
     p, c, lane = wp.tid()
-    lanes = wp.block_dim()
-    part = rendered_walk(prims, p, c, frame, lane // group_width, lanes // group_width, lane % group_width,
-                         group_width)
-    total = wp.tile_extract(wp.tile_sum(wp.tile(part, preserve_type=True)), 0)
+    total = block_total(walk_sums(prims, p, c, frame, half, lane, wp.block_dim(), group_width))
     if lane == 0:
-        sums[c, p, 0] = total[0]
-        sums[c, p, 1] = total[1]
-
-
-@wp.kernel
-def compact_camera_kernel(prims: CompactPrims, frame: FrameTables, group_width: int,
-                          sums: wp.array3d(dtype=wp.float64)):
-    p, c, lane = wp.tid()
-    lanes = wp.block_dim()
-    part = camera_walk(prims, p, c, frame, lane // group_width, lanes // group_width, lane % group_width,
-                       group_width)
-    total = wp.tile_extract(wp.tile_sum(wp.tile(part, preserve_type=True)), 0)
-    if lane == 0:
-        sums[c, p, 2] = total[0]
-        sums[c, p, 3] = total[1]
+        k = 0
+        if half == METRIC_HALF_CAMERA:
+            k = 2
+        sums[c, p, k] = total[k]
+        sums[c, p, k + 1] = total[k + 1]
 
 
 @wp.kernel
@@ -137,12 +124,10 @@ def launch_compact_split(prims: CompactPrims, frame: FrameTables, metric: int, w
                          empty_penalty: float, group_width: int, sums, out, block_dim: int, device) -> None:
     """Both halves as launches of their own (only the one a half metric needs), then the finish."""
     dim = (out.shape[1], out.shape[0])
-    if metric != int(METRIC_HALF_CAMERA):
-        wp.launch_tiled(compact_rendered_kernel, dim=dim, inputs=[prims, frame, group_width], outputs=[sums],
-                        block_dim=block_dim, device=device)
-    if metric != int(METRIC_HALF_RENDERED):
-        wp.launch_tiled(compact_camera_kernel, dim=dim, inputs=[prims, frame, group_width], outputs=[sums],
-                        block_dim=block_dim, device=device)
+    for half, skip in ((METRIC_HALF_RENDERED, METRIC_HALF_CAMERA), (METRIC_HALF_CAMERA, METRIC_HALF_RENDERED)):
+        if metric != int(skip):
+            wp.launch_tiled(compact_half_kernel, dim=dim, inputs=[prims, frame, int(half), group_width],
+                            outputs=[sums], block_dim=block_dim, device=device)
     wp.launch(compact_finish_kernel, dim=dim, inputs=[sums, frame, metric, weights[0], weights[1], empty_penalty],
               outputs=[out], device=device)
 

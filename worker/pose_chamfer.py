@@ -32,6 +32,7 @@ from .block_chamfer import (
     pose_chamfer_serial_kernel,
     prims_chamfer_kernel,
     prims_chamfer_serial_kernel,
+    uses_blocks,
 )
 from .compact_chamfer import compact_buffers, compact_chamfer_kernel, compact_chamfer_serial_kernel, \
     compact_prims_kernel, launch_compact_split
@@ -240,7 +241,7 @@ class WarpPoseChamfer:
                            [self._poses, self._hand, self._rig, *frame_inputs], self._out,
                            self.block_dim, self.device)
             return
-        blocks = self.device.is_cuda or (self.block_dim > 1 and wp.config.enable_cpu_blocks)
+        blocks = uses_blocks(self.device, self.block_dim)
         if self.layout.startswith("compact"):
             wp.launch(compact_prims_kernel, dim=dim, inputs=[self._poses, self._hand, self._rig, self._compact],
                       device=self.device)

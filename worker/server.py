@@ -112,14 +112,14 @@ class RenderWorker:
             sils = msg.silhouettes
             if sils.shape[1:] != (h, w):
                 raise StateError(f"silhouettes: expected {h}x{w} images, got {sils.shape[1:]}")
+        sils = np.asarray(sils, dtype=bool)
         for j, c in enumerate(msg.camera_indices):
-            self._sil_of[c] = np.array(sils[j], dtype=bool)
+            self._sil_of[c] = sils[j]
             self._frame_of[c] = msg.frame
             self._single_frame.pop(c, None)  # re-uploaded when a subset request needs it
-        own = self.config.camera_indices
-        if tuple(msg.camera_indices) == tuple(own):
+        if tuple(msg.camera_indices) == tuple(self.config.camera_indices):
             # the camera distance transforms, computed here on the worker's device
-            self._all.set_frame(msg.frame, np.stack([self._sil_of[c] for c in own]))
+            self._all.set_frame(msg.frame, sils)
             self._all_frame = msg.frame
         else:
             self._all_frame = None

@@ -200,3 +200,13 @@ def select_cameras(cameras: list[Camera], names: list[str]) -> list[Camera]:
     if missing:
         raise ValueError(f"cameras {missing} not in calibration (have {list(by_name)})")
     return [by_name[n] for n in names]
+
+
+def rig_image_size(cameras: list[Camera]) -> tuple[int, int]:
+    """The one (width, height) every camera of a rig shares, as the renderers need it."""
+    if not cameras:
+        raise ValueError("cameras: at least one camera is needed")
+    sizes = {tuple(c.size) for c in cameras}
+    if len(sizes) != 1:
+        raise ValueError(f"cameras: all cameras must share one image size, got {sorted(sizes)}")
+    return tuple(cameras[0].size)

@@ -13,7 +13,7 @@ from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 
-from common.camera import Camera
+from common.camera import Camera, rig_image_size
 from common.hand import HandShape
 from common.primitives import pose_primitives
 from common.render import ChamferSettings, reference_distances
@@ -26,14 +26,9 @@ class LocalEvaluator:
                  backend: str = "warp", device: str = "cpu", threads: int | None = None) -> None:
         if backend not in BACKENDS:
             raise ValueError(f"backend: expected one of {BACKENDS}, got {backend!r}")
-        if not cameras:
-            raise ValueError("cameras: at least one camera is needed")
-        sizes = {c.size for c in cameras}
-        if len(sizes) != 1:
-            raise ValueError(f"cameras: all cameras must share one image size, got {sorted(sizes)}")
+        self.image_size = rig_image_size(cameras)
         self.shape = shape
         self.cameras = list(cameras)
-        self.image_size = cameras[0].size
         self.settings = settings or ChamferSettings()
         self.backend = backend
         self.device = device

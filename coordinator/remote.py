@@ -39,7 +39,7 @@ from typing import Callable
 import numpy as np
 import zmq
 
-from common.camera import Camera
+from common.camera import Camera, rig_image_size
 from common.hand import HandShape
 from common.pose import NUM_DOF
 from common.protocol import (
@@ -139,14 +139,9 @@ class RemoteEvaluator:
                  chamfer: ChamferSettings | None = None, settings: RemoteSettings | None = None,
                  auth_dir: str | Path | None = None, log: Callable[[str], None] = print,
                  segmenter: SkinSegmenter | SkinTables | None = None):
-        if not cameras:
-            raise ValueError("cameras: at least one camera is needed")
-        sizes = {tuple(c.size) for c in cameras}
-        if len(sizes) != 1:
-            raise ValueError(f"cameras: all cameras must share one image size, got {sorted(sizes)}")
+        self.image_size: tuple[int, int] = rig_image_size(cameras)
         self.shape = shape
         self.cameras = list(cameras)
-        self.image_size: tuple[int, int] = tuple(cameras[0].size)
         self.chamfer = chamfer or ChamferSettings()
         self.settings = settings or RemoteSettings()
         self._log = log

@@ -16,7 +16,7 @@ import os
 import numpy as np
 import warp as wp
 
-from common.camera import Camera
+from common.camera import Camera, rig_image_size
 from common.hand import HandShape
 from common.pose import NUM_DOF
 from common.primitives import Primitives
@@ -103,14 +103,9 @@ class WarpPoseChamfer:
         layout: str | None = None,
         group_width: int | None = None,
     ) -> None:
-        if not cameras:
-            raise ValueError("cameras: at least one camera is needed")
-        sizes = {tuple(c.size) for c in cameras}
-        if len(sizes) != 1:
-            raise ValueError(f"cameras: all cameras must share one image size, got {sorted(sizes)}")
+        self.image_size = rig_image_size(cameras)
         self.shape = shape
         self.cameras = list(cameras)
-        self.image_size = tuple(cameras[0].size)
         self.settings = ChamferSettings() if settings is None else settings
         self.device = wp.get_device(device)
         self.layout = default_layout(self.device) if layout is None else str(layout)

@@ -91,7 +91,7 @@ def test_palm_fold_moves_only_the_ulnar_digits() -> None:
 
 @pytest.mark.parametrize("device", DEVICES)
 @pytest.mark.parametrize("metric", METRICS)
-@pytest.mark.parametrize("layout", ["tiles", "pixels", "compact"])
+@pytest.mark.parametrize("layout", ["tiles", "pixels", "compact", "sweep"])
 def test_pose_kernel_matches_numpy_evaluator(device: str, metric: str, layout: str) -> None:
     rng = np.random.default_rng(12)
     shape = HandShape.default()
@@ -143,6 +143,8 @@ def test_new_frame_reuses_buffers_and_changes_the_answer(device: str) -> None:
     (4, 6, False, "pixels", 1), (4, 1, False, "compact", None), (2, 1, False, "compact", None),
     (4, 8, False, "compact", 4), (2, 8, False, "compact", 8), (4, 6, False, "compact", 2),
     (4, 8, False, "compact-split", 4), (2, 6, False, "compact-split", 3),
+    (2, 1, False, "sweep", None), (1, 1, False, "sweep", None), (2, 32, False, "sweep", None),
+    (4, 8, False, "sweep", None), (1, 5, False, "sweep", None),
 ])
 def test_tilings_and_block_widths_agree(coarse: int, block_dim: int, fused: bool, layout: str,
                                         group: int | None) -> None:

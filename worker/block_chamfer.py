@@ -527,5 +527,5 @@ def default_coarse(device, layout: str = "tiles") -> int:
     """
     if not wp.get_device(device).is_cuda:
         return 4
-    default = {"tiles": "1", "pixels": "8"}.get(layout, "4")
+    default = {"tiles": "1", "pixels": "8", "sweep": "2"}.get(layout, "4")
     return int(os.environ.get("PHALANX_COARSE", default))

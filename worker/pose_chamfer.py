@@ -37,12 +37,13 @@ from .block_chamfer import (
 from .compact_chamfer import compact_buffers, compact_chamfer_kernel, compact_chamfer_serial_kernel, \
     compact_prims_kernel, launch_compact_split
 from .frame_tables import SilhouetteFrame
+from .sweep_chamfer import sweep_chamfer_kernel, sweep_chamfer_serial_kernel
 from .warp_kinematics import CameraRig, HandModel, camera_rig, hand_model, pose_prims
 
 # forward-only kernels: no adjoint code to generate and compile
 wp.set_module_options({"enable_backward": False})
 
-LAYOUTS = ("tiles", "pixels", "compact", "compact-split")
+LAYOUTS = ("tiles", "pixels", "compact", "compact-split", "sweep")
 
 
 @wp.kernel
@@ -199,7 +200,7 @@ class WarpPoseChamfer:
         with wp.ScopedDevice(self.device):
             self._poses = wp.zeros((num_poses, NUM_DOF), dtype=wp.float64)
             self._out = wp.zeros((self.num_cameras, num_poses), dtype=wp.float32)
-            if self.layout.startswith("compact"):
+            if self.layout.startswith("compact") or self.layout == "sweep":
                 self._compact = compact_buffers(num_poses, self.num_cameras, self.device)
                 # zeros: a half the metric leaves out adds nothing
                 self._sums = wp.zeros((self.num_cameras, num_poses, 4), dtype=wp.float64)
@@ -237,6 +238,12 @@ class WarpPoseChamfer:
                            self.block_dim, self.device)
             return
         blocks = uses_blocks(self.device, self.block_dim)
+        if self.layout == "sweep":
+            wp.launch(compact_prims_kernel, dim=dim, inputs=[self._poses, self._hand, self._rig, self._compact],
+                      device=self.device)
+            launch_chamfer(sweep_chamfer_kernel, sweep_chamfer_serial_kernel, dim,
+                           [self._compact, *frame_inputs], self._out, self.block_dim, self.device)
+            return
         if self.layout.startswith("compact"):
             wp.launch(compact_prims_kernel, dim=dim, inputs=[self._poses, self._hand, self._rig, self._compact],
                       device=self.device)

@@ -1,0 +1,238 @@
+"""The chamfer block that decides a tile with a lane per primitive ("sweep" layout).
+
+A block (one per candidate and camera) sweeps a list of square tiles of
+``span`` = TILE x ``coarse`` pixels, all lanes on the same tile at a time:
+
+1. **Decide the tile together.**  Lane i computes primitive i's implicit
+   distance at the tile's centre (a block of at least 17 lanes computes each
+   primitive once; fewer lanes take several); one block-wide minimum gives
+   R(centre), one block-wide sum of distinct bits gives the two masks: the
+   primitives within h of the centre (those that can cover a pixel of the
+   tile, h its half-diagonal) and those within R(centre) + 2h (those that can
+   be nearest anywhere in it).  The other layouts have every lane evaluate
+   all 17 primitives for every tile it decides.
+2. **Share its pixels, a lane per pixel.**  Each lane reads the camera
+   distance D at its pixels; D = 0 marks a silhouette pixel.  A tile fully
+   inside the hand (R(centre) < -h) adds D and a count for its pixels in the
+   hand's bounding box, and an overlap for its silhouette pixels, without
+   evaluating anything; otherwise a silhouette pixel gets R over the second
+   mask (it needs the nearest primitive: max(R, 0), or an overlap), and any
+   other pixel of the bounding box in a tile not fully outside gets the
+   inside test over the first mask.  Both stop at the first primitive that
+   covers the pixel.
+
+The tiles: the grid tiles over the candidate's bounding box, then the
+camera's silhouette tiles outside them (``FrameTables.sil_coarse``, built
+with the same span), so that every pixel either half needs is visited once.
+
+The primitives come from the buffer of ``compact_chamfer`` (written once per
+(candidate, camera) by ``compact_prims_kernel``), loops over them rolled.  On
+Warp's CPU device a block is one lane (``SerialLane``): the same walk, the
+reductions reduced to nothing, the kernel free of tile operations (see
+``block_chamfer`` on why that matters there).
+"""
+from __future__ import annotations
+
+from typing import Any
+
+import warp as wp
+
+from .block_chamfer import (
+    METRIC_HALF_CAMERA,
+    METRIC_HALF_RENDERED,
+    TILE_EPS,
+    bbox_edge,
+    block_total,
+    finish_distance,
+    half_diagonal,
+)
+from .frame_tables import TILE, FrameTables
+from .warp_sdf import FAR, CompactPrims, masked_sdf, prim_distance
+
+wp.set_module_options({"enable_backward": False, "max_unroll": 4})
+
+
+@wp.struct
+class BlockLanes:
+    """The lanes of a CUDA block (or of a CPU block with ``enable_cpu_blocks``)."""
+
+    lane: int
+    count: int
+
+
+@wp.struct
+class SerialLane:
+    """A block of one lane (Warp's CPU device): reductions are the identity."""
+
+    lane: int
+    count: int
+
+
+@wp.func
+def lanes_min(lanes: BlockLanes, x: float) -> float:
+    return wp.tile_extract(wp.tile_min(wp.tile(x)), 0)
+
+
+@wp.func
+def lanes_min(lanes: SerialLane, x: float) -> float:
+    return x
+
+
+@wp.func
+def lanes_bits(lanes: BlockLanes, bits: wp.vec2i) -> wp.vec2i:
+    """The OR over the block of disjoint bit sets (their sum)."""
+    return wp.tile_extract(wp.tile_sum(wp.tile(bits, preserve_type=True)), 0)
+
+
+@wp.func
+def lanes_bits(lanes: SerialLane, bits: wp.vec2i) -> wp.vec2i:
+    return bits
+
+
+@wp.func
+def tile_test(prims: CompactPrims, p: int, c: int, lanes: Any, cx: float, cy: float, half: float) -> wp.vec3:
+    """(R at (cx, cy), mask within half, mask within R + 2 half), masks as floats
+    (17 bits are exact in float32); every lane of the block must call it."""
+    n = prims.num_caps + prims.num_polys
+    own = float(FAR)
+    for i in range(lanes.lane, n, lanes.count):
+        own = wp.min(own, prim_distance(prims, p, c, i, cx, cy))
+    centre = lanes_min(lanes, own)
+    cover = half + TILE_EPS
+    nearest = centre + 2.0 * half + TILE_EPS
+    covering = int(0)
+    near = int(0)
+    for i in range(lanes.lane, n, lanes.count):
+        d = own
+        if lanes.count < n:
+            # several primitives a lane (the CPU's one lane): evaluate again
+            d = prim_distance(prims, p, c, i, cx, cy)
+        if d <= cover:
+            covering = covering | (1 << i)
+        if d <= nearest:
+            near = near | (1 << i)
+    bits = lanes_bits(lanes, wp.vec2i(covering, near))
+    return wp.vec3(centre, float(bits[0]), float(bits[1]))
+
+
+@wp.func
+def sweep_tile(prims: CompactPrims, p: int, c: int, lanes: Any, frame: FrameTables, u0: int, v0: int,
+               span: int, box: wp.vec4i, rendered_on: int, camera_on: int) -> wp.vec4d:
+    """This lane's (rendered sum, rendered count, camera sum, overlap count) over
+    its pixels of the tile at (u0, v0); ``box`` (x0, y0, x1, y1) is the hand's
+    bounding box in whole pixels (empty: x0 > x1)."""
+    u1 = wp.min(u0 + span - 1, frame.width - 1)
+    v1 = wp.min(v0 + span - 1, frame.height - 1)
+    half = half_diagonal(u0, v0, u1, v1)
+    test = tile_test(prims, p, c, lanes, 0.5 * float(u0 + u1), 0.5 * float(v0 + v1), half)
+    inside = test[0] < -half - TILE_EPS
+    outside = test[0] > half + TILE_EPS
+    covering = int(test[1])
+    near = int(test[2])
+    rendered_sum = wp.float64(0.0)
+    rendered_count = wp.float64(0.0)
+    camera_sum = wp.float64(0.0)
+    overlap = wp.float64(0.0)
+    width = u1 - u0 + 1
+    for k in range(lanes.lane, width * (v1 - v0 + 1), lanes.count):
+        u = u0 + k % width
+        v = v0 + k // width
+        dist = frame.dist[c, v, u]
+        sil = camera_on == 1 and dist == 0.0
+        in_box = rendered_on == 1 and u >= box[0] and u <= box[2] and v >= box[1] and v <= box[3]
+        if inside:
+            if in_box:
+                rendered_sum += wp.float64(dist)
+                rendered_count += wp.float64(1.0)
+            if sil:
+                overlap += wp.float64(1.0)
+        elif sil or (in_box and not outside):
+            mask = covering
+            if sil:
+                mask = near
+            r = masked_sdf(prims, p, c, mask, float(u), float(v), 0.0)
+            if sil:
+                if r < 0.0:
+                    overlap += wp.float64(1.0)
+                else:
+                    camera_sum += wp.float64(r)
+            if in_box and r < 0.0:
+                rendered_sum += wp.float64(dist)
+                rendered_count += wp.float64(1.0)
+    return wp.vec4d(rendered_sum, rendered_count, camera_sum, overlap)
+
+
+@wp.func
+def sweep_sums(prims: CompactPrims, p: int, c: int, lanes: Any, frame: FrameTables, metric: int) -> wp.vec4d:
+    """This lane's (rendered sum, rendered count, camera sum, overlap count)."""
+    rendered_on = int(metric != METRIC_HALF_CAMERA)
+    camera_on = int(metric != METRIC_HALF_RENDERED)
+    span = TILE * frame.coarse
+    box = prims.bbox[p, c]
+    fx0 = bbox_edge(wp.ceil(box[0]), 0.0, float(frame.width))
+    fx1 = bbox_edge(wp.floor(box[2]), -1.0, float(frame.width - 1))
+    fy0 = bbox_edge(wp.ceil(box[1]), 0.0, float(frame.height))
+    fy1 = bbox_edge(wp.floor(box[3]), -1.0, float(frame.height - 1))
+    pixels = wp.vec4i(1, 1, 0, 0)
+    # grid tiles over the box; none when the box is empty or only the camera half counts
+    tx0 = int(1)
+    tx1 = int(0)
+    ty0 = int(1)
+    ty1 = int(0)
+    if rendered_on == 1 and fx0 <= fx1 and fy0 <= fy1:
+        pixels = wp.vec4i(int(fx0), int(fy0), int(fx1), int(fy1))
+        tx0 = pixels[0] // span
+        tx1 = pixels[2] // span
+        ty0 = pixels[1] // span
+        ty1 = pixels[3] // span
+    acc = wp.vec4d()
+    across = tx1 - tx0 + 1
+    for t in range(wp.max(across, 0) * wp.max(ty1 - ty0 + 1, 0)):
+        tx = tx0 + t % across
+        ty = ty0 + t // across
+        acc += sweep_tile(prims, p, c, lanes, frame, tx * span, ty * span, span, pixels, rendered_on, camera_on)
+    if camera_on == 1:
+        for t in range(frame.sil_coarse_count[c]):
+            tile = frame.sil_coarse[c, t]
+            tx = tile[0] // span
+            ty = tile[1] // span
+            if tx < tx0 or tx > tx1 or ty < ty0 or ty > ty1:
+                acc += sweep_tile(prims, p, c, lanes, frame, tile[0], tile[1], span, pixels, 0, 1)
+    return acc
+
+
+@wp.kernel
+def sweep_chamfer_kernel(
+    prims: CompactPrims,
+    frame: FrameTables,
+    metric: int,
+    w1: float,
+    w2: float,
+    empty_penalty: float,
+    out: wp.array2d(dtype=wp.float32),
+):
+    p, c, lane = wp.tid()
+    lanes = BlockLanes()
+    lanes.lane = lane
+    lanes.count = wp.block_dim()
+    sums = block_total(sweep_sums(prims, p, c, lanes, frame, metric))
+    if lane == 0:
+        out[c, p] = finish_distance(sums, frame, c, metric, w1, w2, empty_penalty)
+
+
+@wp.kernel
+def sweep_chamfer_serial_kernel(
+    prims: CompactPrims,
+    frame: FrameTables,
+    metric: int,
+    w1: float,
+    w2: float,
+    empty_penalty: float,
+    out: wp.array2d(dtype=wp.float32),
+):
+    p, c = wp.tid()
+    lanes = SerialLane()
+    lanes.lane = 0
+    lanes.count = 1
+    out[c, p] = finish_distance(sweep_sums(prims, p, c, lanes, frame, metric), frame, c, metric, w1, w2,
+                                empty_penalty)

@@ -65,6 +65,19 @@ METRIC_HALF_CAMERA = wp.constant(METRICS.index("half_camera"))
 METRIC_SSD = wp.constant(METRICS.index("ssd"))
 
 
+def cuda_module_options() -> dict:
+    """Compiler options for the chamfer modules a GPU session can sweep without
+    editing code: ``PHALANX_MAX_REGISTERS`` (registers a thread, so that more
+    blocks fit on a multiprocessor) and ``PHALANX_FAST_MATH=1`` (approximate
+    division and square root).  Read once, when the module is imported."""
+    options = {}
+    if os.environ.get("PHALANX_MAX_REGISTERS"):
+        options["cuda_max_registers"] = int(os.environ["PHALANX_MAX_REGISTERS"])
+    if os.environ.get("PHALANX_FAST_MATH", "0") != "0":
+        options["fast_math"] = True
+    return options
+
+
 @wp.func
 def bbox_edge(value: float, lower: float, upper: float) -> float:
     return wp.min(wp.max(value, lower), upper)

@@ -30,14 +30,15 @@ from .block_chamfer import (
     METRIC_HALF_CAMERA,
     METRIC_HALF_RENDERED,
     block_total,
+    cuda_module_options,
     finish_distance,
     walk_sums,
 )
 from .frame_tables import FrameTables
 from .warp_kinematics import CameraRig, HandModel, pose_prims
-from .warp_sdf import NUM_CAPS, NUM_POLYS, POLY_VERTS, CompactPrims, hand_bbox, vec8f
+from .warp_sdf import NUM_CAPS, NUM_POLYS, POLY_VERTS, CompactPrims, capsule_record, edge_record, hand_bbox, vec8f
 
-wp.set_module_options({"enable_backward": False, "max_unroll": 4})
+wp.set_module_options({"enable_backward": False, "max_unroll": 4, **cuda_module_options()})
 
 
 @wp.kernel
@@ -47,13 +48,12 @@ def compact_prims_kernel(
     p, c = wp.tid()
     h = pose_prims(poses, p, hand, rig, c)
     for i in range(NUM_CAPS):
-        abx = h.bx[i] - h.ax[i]
-        aby = h.by[i] - h.ay[i]
-        prims.caps[p, c, i] = vec8f(h.ax[i], h.ay[i], abx, aby, abx * abx + aby * aby, h.r[i], 0.0, 0.0)
+        prims.caps[p, c, i] = capsule_record(h.ax[i], h.ay[i], h.bx[i], h.by[i], h.r[i])
     for k in range(NUM_POLYS):
-        b = k * POLY_VERTS
-        prims.polys[p, c, k] = vec8f(h.px[b], h.py[b], h.px[b + 1], h.py[b + 1],
-                                     h.px[b + 2], h.py[b + 2], h.px[b + 3], h.py[b + 3])
+        for j in range(POLY_VERTS):
+            a = k * POLY_VERTS + j
+            b = k * POLY_VERTS + (j + 1) % POLY_VERTS
+            prims.edges[p, c, a] = edge_record(h.px[a], h.py[a], h.px[b], h.py[b])
         prims.poly_r[p, c, k] = h.pr[k]
     prims.bbox[p, c] = hand_bbox(h)
 
@@ -136,7 +136,7 @@ def compact_buffers(num_poses: int, num_cameras: int, device) -> CompactPrims:
     prims = CompactPrims()
     with wp.ScopedDevice(device):
         prims.caps = wp.zeros((num_poses, num_cameras, 15), dtype=vec8f)
-        prims.polys = wp.zeros((num_poses, num_cameras, 2), dtype=vec8f)
+        prims.edges = wp.zeros((num_poses, num_cameras, 8), dtype=vec8f)
         prims.poly_r = wp.zeros((num_poses, num_cameras, 2), dtype=wp.float32)
         prims.bbox = wp.zeros((num_poses, num_cameras), dtype=wp.vec4)
     prims.num_caps = 15

@@ -18,8 +18,8 @@ A block (one per candidate and camera) sweeps a list of square tiles of
    evaluating anything; otherwise a silhouette pixel gets R over the second
    mask (it needs the nearest primitive: max(R, 0), or an overlap), and any
    other pixel of the bounding box in a tile not fully outside gets the
-   inside test over the first mask.  Both stop at the first primitive that
-   covers the pixel.
+   inside test over the first mask (squared distances, no square root).
+   Both stop at the first primitive that covers the pixel.
 
 The tiles: the grid tiles over the candidate's bounding box, then the
 camera's silhouette tiles outside them (``FrameTables.sil_coarse``, built
@@ -43,13 +43,14 @@ from .block_chamfer import (
     TILE_EPS,
     bbox_edge,
     block_total,
+    cuda_module_options,
     finish_distance,
     half_diagonal,
 )
 from .frame_tables import TILE, FrameTables
-from .warp_sdf import FAR, CompactPrims, masked_sdf, prim_distance
+from .warp_sdf import FAR, CompactPrims, masked_covers, masked_sdf, prim_distance
 
-wp.set_module_options({"enable_backward": False, "max_unroll": 4})
+wp.set_module_options({"enable_backward": False, "max_unroll": 4, **cuda_module_options()})
 
 
 @wp.struct
@@ -146,17 +147,17 @@ def sweep_tile(prims: CompactPrims, p: int, c: int, lanes: Any, frame: FrameTabl
                 rendered_count += wp.float64(1.0)
             if sil:
                 overlap += wp.float64(1.0)
-        elif sil or (in_box and not outside):
-            mask = covering
-            if sil:
-                mask = near
-            r = masked_sdf(prims, p, c, mask, float(u), float(v), 0.0)
-            if sil:
-                if r < 0.0:
-                    overlap += wp.float64(1.0)
-                else:
-                    camera_sum += wp.float64(r)
-            if in_box and r < 0.0:
+        elif sil:
+            # D = 0 here: the rendered half only counts it
+            r = masked_sdf(prims, p, c, near, float(u), float(v), 0.0)
+            if r < 0.0:
+                overlap += wp.float64(1.0)
+                if in_box:
+                    rendered_count += wp.float64(1.0)
+            else:
+                camera_sum += wp.float64(r)
+        elif in_box and not outside:
+            if masked_covers(prims, p, c, covering, float(u), float(v)):
                 rendered_sum += wp.float64(dist)
                 rendered_count += wp.float64(1.0)
     return wp.vec4d(rendered_sum, rendered_count, camera_sum, overlap)

@@ -179,16 +179,19 @@ def load_prims(
     return h
 
 
-# The same 2D hand read from a device buffer (``compact_chamfer``): capsule
-# record (vec8) ax, ay, bx - ax, by - ay, |b - a|^2, r, 0, 0; polygon record
-# (vec8) x0, y0, ..., x3, y3, its rounding radius in ``poly_r``.  Loops over
-# these primitives run to a bound known only at run time.
+# The same 2D hand read from a device buffer (``compact_chamfer``), with what
+# every pixel would otherwise divide by computed once: capsule record (vec8)
+# ax, ay, bx - ax, by - ay, 1 / |b - a|^2 (0 for a point), r, r^2, 0; polygon
+# edge record (vec8) ax, ay, bx, by, 1 / |b - a|^2 (0 for a point), (bx - ax)
+# / (by - ay) (0 for a horizontal edge), 0, 0, four a polygon, its rounding
+# radius in ``poly_r``.  Loops over these primitives run to a bound known only
+# at run time.
 
 
 @wp.struct
 class CompactPrims:
     caps: wp.array3d(dtype=vec8f)  # (P, C, 15)
-    polys: wp.array3d(dtype=vec8f)  # (P, C, 2)
+    edges: wp.array3d(dtype=vec8f)  # (P, C, 8): polygon k's edges are 4k .. 4k + 3
     poly_r: wp.array3d(dtype=wp.float32)  # (P, C, 2)
     bbox: wp.array2d(dtype=wp.vec4)  # (P, C): xmin, ymin, xmax, ymax, radii included
     num_caps: int  # 15, passed at run time so that loops over primitives stay rolled
@@ -196,37 +199,96 @@ class CompactPrims:
 
 
 @wp.func
-def capsule_distance(q: vec8f, px: float, py: float) -> float:
-    """Implicit distance of capsule record q at (px, py), as ``warp_sdf.capsule_sdf``."""
-    dx = px - q[0]
-    dy = py - q[1]
-    t = float(0.0)
-    if q[4] > 0.0:
-        t = wp.clamp((dx * q[2] + dy * q[3]) / q[4], 0.0, 1.0)
-    ex = px - (q[0] + t * q[2])
-    ey = py - (q[1] + t * q[3])
-    return wp.sqrt(ex * ex + ey * ey) - q[5]
+def capsule_record(ax: float, ay: float, bx: float, by: float, r: float) -> vec8f:
+    ex = bx - ax
+    ey = by - ay
+    length2 = ex * ex + ey * ey
+    inv = float(0.0)
+    if length2 > 0.0:
+        inv = 1.0 / length2
+    return vec8f(ax, ay, ex, ey, inv, r, r * r, 0.0)
 
 
 @wp.func
-def polygon_distance(q: vec8f, radius: float, px: float, py: float) -> float:
-    """Implicit distance of polygon record q rounded by radius, as ``warp_sdf.polygon_sdf``."""
-    best = float(FAR)
+def edge_record(ax: float, ay: float, bx: float, by: float) -> vec8f:
+    ex = bx - ax
+    ey = by - ay
+    length2 = ex * ex + ey * ey
+    inv = float(0.0)
+    if length2 > 0.0:
+        inv = 1.0 / length2
+    slope = float(0.0)
+    if ey != 0.0:
+        slope = ex / ey
+    return vec8f(ax, ay, bx, by, inv, slope, 0.0, 0.0)
+
+
+@wp.func
+def nearest_offset2(ax: float, ay: float, ex: float, ey: float, inv: float, px: float, py: float) -> float:
+    """Squared distance of (px, py) to the segment a to a + e (inv = 1 / |e|^2, or 0)."""
+    dx = px - ax
+    dy = py - ay
+    t = wp.clamp((dx * ex + dy * ey) * inv, 0.0, 1.0)
+    fx = dx - t * ex
+    fy = dy - t * ey
+    return fx * fx + fy * fy
+
+
+@wp.func
+def capsule_distance(q: vec8f, px: float, py: float) -> float:
+    """Implicit distance of capsule record q at (px, py), as ``warp_sdf.capsule_sdf``."""
+    return wp.sqrt(nearest_offset2(q[0], q[1], q[2], q[3], q[4], px, py)) - q[5]
+
+
+@wp.func
+def edge_crosses(q: vec8f, px: float, py: float) -> int:
+    """1 where edge q crosses the ray from (px, py) to +x (the reference's half-open test)."""
+    if (q[1] > py) != (q[3] > py):
+        if px < q[0] + (py - q[1]) * q[5]:
+            return 1
+    return 0
+
+
+@wp.func
+def polygon_distance(prims: CompactPrims, p: int, c: int, k: int, px: float, py: float) -> float:
+    """Implicit distance of polygon k, as ``warp_sdf.polygon_sdf``."""
+    best2 = float(FAR)
     inside = int(0)
-    for i in range(POLY_VERTS):
-        j = (i + 1) % POLY_VERTS
-        ax = q[2 * i]
-        ay = q[2 * i + 1]
-        bx = q[2 * j]
-        by = q[2 * j + 1]
-        best = wp.min(best, segment_distance(px, py, ax, ay, bx, by))
-        if (ay > py) != (by > py):
-            x_cross = ax + (py - ay) * (bx - ax) / (by - ay)
-            if px < x_cross:
-                inside = 1 - inside
+    for j in range(POLY_VERTS):
+        q = prims.edges[p, c, k * POLY_VERTS + j]
+        best2 = wp.min(best2, nearest_offset2(q[0], q[1], q[2] - q[0], q[3] - q[1], q[4], px, py))
+        inside = inside ^ edge_crosses(q, px, py)
+    best = wp.sqrt(best2)
     if inside == 1:
         best = -best
-    return best - radius
+    return best - prims.poly_r[p, c, k]
+
+
+@wp.func
+def prim_covers(prims: CompactPrims, p: int, c: int, i: int, px: float, py: float) -> bool:
+    """Whether primitive i has R < 0 at (px, py), without a square root."""
+    if i < prims.num_caps:
+        q = prims.caps[p, c, i]
+        return nearest_offset2(q[0], q[1], q[2], q[3], q[4], px, py) < q[6]
+    k = i - prims.num_caps
+    r = prims.poly_r[p, c, k]
+    best2 = float(FAR)
+    inside = int(0)
+    for j in range(POLY_VERTS):
+        q = prims.edges[p, c, k * POLY_VERTS + j]
+        best2 = wp.min(best2, nearest_offset2(q[0], q[1], q[2] - q[0], q[3] - q[1], q[4], px, py))
+        inside = inside ^ edge_crosses(q, px, py)
+    return inside == 1 or best2 < r * r
+
+
+@wp.func
+def masked_covers(prims: CompactPrims, p: int, c: int, mask: int, px: float, py: float) -> bool:
+    """Whether a primitive in mask covers (px, py) (R < 0 there)."""
+    for i in range(prims.num_caps + prims.num_polys):
+        if ((mask >> i) & 1) == 1:
+            if prim_covers(prims, p, c, i, px, py):
+                return True
+    return False
 
 
 @wp.func
@@ -234,8 +296,7 @@ def prim_distance(prims: CompactPrims, p: int, c: int, i: int, px: float, py: fl
     """Primitive i (capsules first, then polygons) at (px, py)."""
     if i < prims.num_caps:
         return capsule_distance(prims.caps[p, c, i], px, py)
-    k = i - prims.num_caps
-    return polygon_distance(prims.polys[p, c, k], prims.poly_r[p, c, k], px, py)
+    return polygon_distance(prims, p, c, i - prims.num_caps, px, py)
 
 
 @wp.func

@@ -282,12 +282,23 @@ def prim_covers(prims: CompactPrims, p: int, c: int, i: int, px: float, py: floa
 
 
 @wp.func
+def bit_index(low: int) -> int:
+    """The index of the one set bit of ``low`` (a power of two below 2^31)."""
+    return (int((low & 0x7FFF0000) != 0) * 16 + int((low & 0x7F00FF00) != 0) * 8
+            + int((low & 0x70F0F0F0) != 0) * 4 + int((low & 0x4CCCCCCC) != 0) * 2
+            + int((low & 0x2AAAAAAA) != 0))
+
+
+@wp.func
 def masked_covers(prims: CompactPrims, p: int, c: int, mask: int, px: float, py: float) -> bool:
-    """Whether a primitive in mask covers (px, py) (R < 0 there)."""
-    for i in range(prims.num_caps + prims.num_polys):
-        if ((mask >> i) & 1) == 1:
-            if prim_covers(prims, p, c, i, px, py):
-                return True
+    """Whether a primitive in mask covers (px, py) (R < 0 there); the loop visits
+    only the set bits of mask, lowest first."""
+    rest = mask
+    while rest != 0:
+        low = rest & (-rest)
+        rest = rest ^ low
+        if prim_covers(prims, p, c, bit_index(low), px, py):
+            return True
     return False
 
 
@@ -325,11 +336,13 @@ def mask_below(prims: CompactPrims, p: int, c: int, px: float, py: float, reach:
 def masked_sdf(prims: CompactPrims, p: int, c: int, mask: int, px: float, py: float, stop_below: float) -> float:
     """R at (px, py) over the primitives in mask, returning once R < stop_below."""
     best = float(FAR)
-    for i in range(prims.num_caps + prims.num_polys):
-        if ((mask >> i) & 1) == 1:
-            best = wp.min(best, prim_distance(prims, p, c, i, px, py))
-            if best < stop_below:
-                return best
+    rest = mask
+    while rest != 0:
+        low = rest & (-rest)
+        rest = rest ^ low
+        best = wp.min(best, prim_distance(prims, p, c, bit_index(low), px, py))
+        if best < stop_below:
+            return best
     return best
 
 

@@ -13,6 +13,7 @@ from common.render import METRICS, ChamferSettings, empty_penalty, render_sdf
 from common.rig import default_rig
 from coordinator.evaluators import LocalEvaluator
 from worker.pose_chamfer import WarpPoseChamfer
+from worker.warp_sdf import bit_index
 
 DEVICES = ["cpu"] + (["cuda:0"] if wp.get_cuda_device_count() > 0 else [])
 SIZE = (56, 44)  # not square, so a swapped width and height cannot pass
@@ -342,3 +343,17 @@ def test_device_distance_transform_and_sat_equal_the_host_tables() -> None:
     host.upload(sils2)
     dev.upload(sils2)
     np.testing.assert_array_equal(dev.tables.dist.numpy(), host.tables.dist.numpy())
+
+
+@wp.kernel
+def _bit_index_kernel(out: wp.array(dtype=int)):
+    i = wp.tid()
+    from_low = int(1) << i
+    out[i] = bit_index(from_low)
+
+
+def test_bit_index_finds_every_bit_a_mask_can_hold() -> None:
+    """The set-bit loops of the compact and sweep layouts index primitives by it."""
+    out = wp.zeros(31, dtype=int, device="cpu")
+    wp.launch(_bit_index_kernel, dim=31, outputs=[out], device="cpu")
+    np.testing.assert_array_equal(out.numpy(), np.arange(31))

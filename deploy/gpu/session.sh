@@ -19,7 +19,7 @@ e2e() {  # size workers
 log "device"; nvidia-smi --query-gpu=name,driver_version --format=csv,noheader; date -u
 log "kernel profile (batch 4096 x 5, one launch, no graph)"
 timeout 200 python3 deploy/gpu/profile_kernels.py --sizes 128,384 \
-  --configs "${CONFIGS:-tiles:1:1:64,compact:0:4:32,compact-split:0:4:32,compact:0:8:32,compact:0:4:64}" \
+  --configs "${CONFIGS:-pixels:0:8:32,compact:0:4:32,sweep:0:2:32,sweep:0:4:32}" \
   --json "$OUT/prof.json" 2>&1 | quiet | tee "$OUT/prof.txt"
 best=$(python3 - "$OUT/prof.json" <<'PY'
 import json, sys

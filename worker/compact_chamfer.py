@@ -36,7 +36,7 @@ from .block_chamfer import (
 )
 from .frame_tables import FrameTables
 from .warp_kinematics import CameraRig, HandModel, pose_prims
-from .warp_sdf import NUM_CAPS, NUM_POLYS, POLY_VERTS, CompactPrims, capsule_record, edge_record, hand_bbox, vec8f
+from .warp_sdf import NUM_CAPS, NUM_POLYS, POLY_VERTS, RECORDS, CompactPrims, capsule_record, edge_record, hand_bbox, vec8f
 
 wp.set_module_options({"enable_backward": False, "max_unroll": 4, **cuda_module_options()})
 
@@ -47,15 +47,16 @@ def compact_prims_kernel(
 ):
     p, c = wp.tid()
     h = pose_prims(poses, p, hand, rig, c)
+    row = (p * prims.num_cameras + c) * RECORDS
     for i in range(NUM_CAPS):
-        prims.caps[p, c, i] = capsule_record(h.ax[i], h.ay[i], h.bx[i], h.by[i], h.r[i])
+        prims.recs[row + i] = capsule_record(h.ax[i], h.ay[i], h.bx[i], h.by[i], h.r[i])
     for k in range(NUM_POLYS):
         for j in range(POLY_VERTS):
             a = k * POLY_VERTS + j
             b = k * POLY_VERTS + (j + 1) % POLY_VERTS
-            prims.edges[p, c, a] = edge_record(h.px[a], h.py[a], h.px[b], h.py[b])
-        prims.poly_r[p, c, k] = h.pr[k]
-    prims.bbox[p, c] = hand_bbox(h)
+            prims.recs[row + NUM_CAPS + a] = edge_record(h.px[a], h.py[a], h.px[b], h.py[b])
+    box = hand_bbox(h)
+    prims.recs[row + RECORDS - 1] = vec8f(h.pr[0], h.pr[1], box[0], box[1], box[2], box[3], 0.0, 0.0)
 
 
 @wp.kernel
@@ -134,11 +135,8 @@ def launch_compact_split(prims: CompactPrims, frame: FrameTables, metric: int, w
 
 def compact_buffers(num_poses: int, num_cameras: int, device) -> CompactPrims:
     prims = CompactPrims()
-    with wp.ScopedDevice(device):
-        prims.caps = wp.zeros((num_poses, num_cameras, 15), dtype=vec8f)
-        prims.edges = wp.zeros((num_poses, num_cameras, 8), dtype=vec8f)
-        prims.poly_r = wp.zeros((num_poses, num_cameras, 2), dtype=wp.float32)
-        prims.bbox = wp.zeros((num_poses, num_cameras), dtype=wp.vec4)
+    prims.recs = wp.zeros(num_poses * num_cameras * int(RECORDS), dtype=vec8f, device=device)
+    prims.num_cameras = num_cameras
     prims.num_caps = 15
     prims.num_polys = 2
     return prims

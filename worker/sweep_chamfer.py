@@ -48,7 +48,7 @@ from .block_chamfer import (
     half_diagonal,
 )
 from .frame_tables import TILE, FrameTables
-from .warp_sdf import FAR, CompactPrims, masked_covers, masked_sdf, prim_distance
+from .warp_sdf import FAR, CompactPrims, box_of, masked_covers, masked_sdf, prim_distance
 
 wp.set_module_options({"enable_backward": False, "max_unroll": 4, **cuda_module_options()})
 
@@ -169,7 +169,7 @@ def sweep_sums(prims: CompactPrims, p: int, c: int, lanes: Any, frame: FrameTabl
     rendered_on = int(metric != METRIC_HALF_CAMERA)
     camera_on = int(metric != METRIC_HALF_RENDERED)
     span = TILE * frame.coarse
-    box = prims.bbox[p, c]
+    box = box_of(prims, p, c)
     fx0 = bbox_edge(wp.ceil(box[0]), 0.0, float(frame.width))
     fx1 = bbox_edge(wp.floor(box[2]), -1.0, float(frame.width - 1))
     fy0 = bbox_edge(wp.ceil(box[1]), 0.0, float(frame.height))

@@ -188,14 +188,35 @@ def load_prims(
 # at run time.
 
 
+RECORDS = wp.constant(NUM_CAPSULES + NUM_POLYGONS * POLYGON_VERTICES + 1)
+
+
 @wp.struct
 class CompactPrims:
-    caps: wp.array3d(dtype=vec8f)  # (P, C, 15)
-    edges: wp.array3d(dtype=vec8f)  # (P, C, 8): polygon k's edges are 4k .. 4k + 3
-    poly_r: wp.array3d(dtype=wp.float32)  # (P, C, 2)
-    bbox: wp.array2d(dtype=wp.vec4)  # (P, C): xmin, ymin, xmax, ymax, radii included
+    """One row of RECORDS vec8 records a (candidate, camera), row p * num_cameras
+    + c: the 15 capsules, the 8 polygon edges (polygon k's are 4k .. 4k + 3) and
+    (rounding radius of polygon 0, of polygon 1, xmin, ymin, xmax, ymax of the
+    hand with radii, 0, 0)."""
+
+    recs: wp.array(dtype=vec8f)
+    num_cameras: int
     num_caps: int  # 15, passed at run time so that loops over primitives stay rolled
     num_polys: int  # 2
+
+
+@wp.func
+def record(prims: CompactPrims, p: int, c: int, i: int) -> vec8f:
+    return prims.recs[(p * prims.num_cameras + c) * RECORDS + i]
+
+
+@wp.func
+def edge_of(prims: CompactPrims, p: int, c: int, k: int, j: int) -> vec8f:
+    return record(prims, p, c, NUM_CAPS + k * POLY_VERTS + j)
+
+
+@wp.func
+def rounding_of(prims: CompactPrims, p: int, c: int, k: int) -> float:
+    return record(prims, p, c, RECORDS - 1)[k]
 
 
 @wp.func
@@ -255,27 +276,27 @@ def polygon_distance(prims: CompactPrims, p: int, c: int, k: int, px: float, py:
     best2 = float(FAR)
     inside = int(0)
     for j in range(POLY_VERTS):
-        q = prims.edges[p, c, k * POLY_VERTS + j]
+        q = edge_of(prims, p, c, k, j)
         best2 = wp.min(best2, nearest_offset2(q[0], q[1], q[2] - q[0], q[3] - q[1], q[4], px, py))
         inside = inside ^ edge_crosses(q, px, py)
     best = wp.sqrt(best2)
     if inside == 1:
         best = -best
-    return best - prims.poly_r[p, c, k]
+    return best - rounding_of(prims, p, c, k)
 
 
 @wp.func
 def prim_covers(prims: CompactPrims, p: int, c: int, i: int, px: float, py: float) -> bool:
     """Whether primitive i has R < 0 at (px, py), without a square root."""
     if i < prims.num_caps:
-        q = prims.caps[p, c, i]
+        q = record(prims, p, c, i)
         return nearest_offset2(q[0], q[1], q[2], q[3], q[4], px, py) < q[6]
     k = i - prims.num_caps
-    r = prims.poly_r[p, c, k]
+    r = rounding_of(prims, p, c, k)
     best2 = float(FAR)
     inside = int(0)
     for j in range(POLY_VERTS):
-        q = prims.edges[p, c, k * POLY_VERTS + j]
+        q = edge_of(prims, p, c, k, j)
         best2 = wp.min(best2, nearest_offset2(q[0], q[1], q[2] - q[0], q[3] - q[1], q[4], px, py))
         inside = inside ^ edge_crosses(q, px, py)
     return inside == 1 or best2 < r * r
@@ -306,7 +327,7 @@ def masked_covers(prims: CompactPrims, p: int, c: int, mask: int, px: float, py:
 def prim_distance(prims: CompactPrims, p: int, c: int, i: int, px: float, py: float) -> float:
     """Primitive i (capsules first, then polygons) at (px, py)."""
     if i < prims.num_caps:
-        return capsule_distance(prims.caps[p, c, i], px, py)
+        return capsule_distance(record(prims, p, c, i), px, py)
     return polygon_distance(prims, p, c, i - prims.num_caps, px, py)
 
 
@@ -396,4 +417,5 @@ def box_of(h: HandPrims, p: int, c: int) -> wp.vec4:
 
 @wp.func
 def box_of(h: CompactPrims, p: int, c: int) -> wp.vec4:
-    return h.bbox[p, c]
+    q = record(h, p, c, RECORDS - 1)
+    return wp.vec4(q[2], q[3], q[4], q[5])

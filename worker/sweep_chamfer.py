@@ -21,6 +21,10 @@ A block (one per candidate and camera) sweeps a list of square tiles of
    inside test over the first mask (squared distances, no square root).
    Both stop at the first primitive that covers the pixel.
 
+A lane sums one tile's pixels in float32 (at most span^2 terms, so the
+relative error stays near 1e-6; counts are exact) and the tiles' sums in
+float64; float32 there took 25 of the kernel's 121 registers.
+
 The tiles: the grid tiles over the candidate's bounding box, then the
 camera's silhouette tiles outside them (``FrameTables.sil_coarse``, built
 with the same span), so that every pixel either half needs is visited once.
@@ -130,10 +134,10 @@ def sweep_tile(prims: CompactPrims, p: int, c: int, lanes: Any, frame: FrameTabl
     outside = test[0] > half + TILE_EPS
     covering = int(test[1])
     near = int(test[2])
-    rendered_sum = wp.float64(0.0)
-    rendered_count = wp.float64(0.0)
-    camera_sum = wp.float64(0.0)
-    overlap = wp.float64(0.0)
+    rendered_sum = float(0.0)
+    rendered_count = float(0.0)
+    camera_sum = float(0.0)
+    overlap = float(0.0)
     width = u1 - u0 + 1
     for k in range(lanes.lane, width * (v1 - v0 + 1), lanes.count):
         u = u0 + k % width
@@ -143,24 +147,24 @@ def sweep_tile(prims: CompactPrims, p: int, c: int, lanes: Any, frame: FrameTabl
         in_box = rendered_on == 1 and u >= box[0] and u <= box[2] and v >= box[1] and v <= box[3]
         if inside:
             if in_box:
-                rendered_sum += wp.float64(dist)
-                rendered_count += wp.float64(1.0)
+                rendered_sum += dist
+                rendered_count += 1.0
             if sil:
-                overlap += wp.float64(1.0)
+                overlap += 1.0
         elif sil:
             # D = 0 here: the rendered half only counts it
             r = masked_sdf(prims, p, c, near, float(u), float(v), 0.0)
             if r < 0.0:
-                overlap += wp.float64(1.0)
+                overlap += 1.0
                 if in_box:
-                    rendered_count += wp.float64(1.0)
+                    rendered_count += 1.0
             else:
-                camera_sum += wp.float64(r)
+                camera_sum += r
         elif in_box and not outside:
             if masked_covers(prims, p, c, covering, float(u), float(v)):
-                rendered_sum += wp.float64(dist)
-                rendered_count += wp.float64(1.0)
-    return wp.vec4d(rendered_sum, rendered_count, camera_sum, overlap)
+                rendered_sum += dist
+                rendered_count += 1.0
+    return wp.vec4d(wp.float64(rendered_sum), wp.float64(rendered_count), wp.float64(camera_sum), wp.float64(overlap))
 
 
 @wp.func

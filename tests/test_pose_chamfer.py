@@ -235,6 +235,8 @@ def test_pose_chamfer_rejects_bad_input() -> None:
         WarpPoseChamfer(shape, cams, coarse=1).adopt_frame(chamfer)
     with pytest.raises(ValueError, match="layout: expected one of"):
         WarpPoseChamfer(shape, cams, layout="diagonal")
+    with pytest.raises(ValueError, match="coarse: the sweep layout needs a power of two, got 3"):
+        WarpPoseChamfer(shape, cams, layout="sweep", coarse=3)
     with pytest.raises(ValueError, match="group_width: expected a divisor of block_dim 6"):
         WarpPoseChamfer(shape, cams, layout="pixels", block_dim=6, group_width=4)
 

@@ -122,6 +122,8 @@ class WarpPoseChamfer:
             self._hand = hand_model(shape, self.device)
             self._rig = camera_rig(self.cameras, self.device)
         self.coarse = default_coarse(self.device, self.layout) if coarse is None else int(coarse)
+        if self.layout == "sweep" and (self.coarse < 1 or self.coarse & (self.coarse - 1)):
+            raise ValueError(f"coarse: the sweep layout needs a power of two, got {self.coarse}")
         self.fused = os.environ.get("PHALANX_FUSED", "1") != "0" if fused is None else bool(fused)
         if self.layout != "tiles":
             self.fused = False

@@ -1,7 +1,7 @@
 """The chamfer block that decides a tile with a lane per primitive ("sweep" layout).
 
 A block (one per candidate and camera) sweeps a list of square tiles of
-``span`` = TILE x ``coarse`` pixels, all lanes on the same tile at a time:
+``span`` = TILE x ``coarse`` pixels (a power of two), all lanes on the same tile at a time:
 
 1. **Decide the tile together.**  Lane i computes primitive i's implicit
    distance at the tile's centre (a block of at least 17 lanes computes each
@@ -122,10 +122,11 @@ def tile_test(prims: CompactPrims, p: int, c: int, lanes: Any, cx: float, cy: fl
 
 @wp.func
 def sweep_tile(prims: CompactPrims, p: int, c: int, lanes: Any, frame: FrameTables, u0: int, v0: int,
-               span: int, box: wp.vec4i, rendered_on: int, camera_on: int) -> wp.vec4d:
+               shift: int, box: wp.vec4i, rendered_on: int, camera_on: int) -> wp.vec4d:
     """This lane's (rendered sum, rendered count, camera sum, overlap count) over
     its pixels of the tile at (u0, v0); ``box`` (x0, y0, x1, y1) is the hand's
     bounding box in whole pixels (empty: x0 > x1)."""
+    span = 1 << shift
     u1 = wp.min(u0 + span - 1, frame.width - 1)
     v1 = wp.min(v0 + span - 1, frame.height - 1)
     half = half_diagonal(u0, v0, u1, v1)
@@ -138,10 +139,11 @@ def sweep_tile(prims: CompactPrims, p: int, c: int, lanes: Any, frame: FrameTabl
     rendered_count = float(0.0)
     camera_sum = float(0.0)
     overlap = float(0.0)
-    width = u1 - u0 + 1
-    for k in range(lanes.lane, width * (v1 - v0 + 1), lanes.count):
-        u = u0 + k % width
-        v = v0 + k // width
+    for k in range(lanes.lane, span * span, lanes.count):
+        u = u0 + (k & (span - 1))
+        v = v0 + (k >> shift)
+        if u > u1 or v > v1:
+            continue
         dist = frame.dist[c, v, u]
         sil = camera_on == 1 and dist == 0.0
         in_box = rendered_on == 1 and u >= box[0] and u <= box[2] and v >= box[1] and v <= box[3]
@@ -172,7 +174,10 @@ def sweep_sums(prims: CompactPrims, p: int, c: int, lanes: Any, frame: FrameTabl
     """This lane's (rendered sum, rendered count, camera sum, overlap count)."""
     rendered_on = int(metric != METRIC_HALF_CAMERA)
     camera_on = int(metric != METRIC_HALF_RENDERED)
-    span = TILE * frame.coarse
+    span = TILE * frame.coarse  # a power of two (WarpPoseChamfer checks)
+    shift = int(0)
+    while (1 << shift) < span:
+        shift += 1
     box = box_of(prims, p, c)
     fx0 = bbox_edge(wp.ceil(box[0]), 0.0, float(frame.width))
     fx1 = bbox_edge(wp.floor(box[2]), -1.0, float(frame.width - 1))
@@ -195,14 +200,14 @@ def sweep_sums(prims: CompactPrims, p: int, c: int, lanes: Any, frame: FrameTabl
     for t in range(wp.max(across, 0) * wp.max(ty1 - ty0 + 1, 0)):
         tx = tx0 + t % across
         ty = ty0 + t // across
-        acc += sweep_tile(prims, p, c, lanes, frame, tx * span, ty * span, span, pixels, rendered_on, camera_on)
+        acc += sweep_tile(prims, p, c, lanes, frame, tx * span, ty * span, shift, pixels, rendered_on, camera_on)
     if camera_on == 1:
         for t in range(frame.sil_coarse_count[c]):
             tile = frame.sil_coarse[c, t]
             tx = tile[0] // span
             ty = tile[1] // span
             if tx < tx0 or tx > tx1 or ty < ty0 or ty > ty1:
-                acc += sweep_tile(prims, p, c, lanes, frame, tile[0], tile[1], span, pixels, 0, 1)
+                acc += sweep_tile(prims, p, c, lanes, frame, tile[0], tile[1], shift, pixels, 0, 1)
     return acc
 
 

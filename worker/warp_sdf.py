@@ -220,28 +220,25 @@ def rounding_of(prims: CompactPrims, p: int, c: int, k: int) -> float:
 
 
 @wp.func
-def capsule_record(ax: float, ay: float, bx: float, by: float, r: float) -> vec8f:
-    ex = bx - ax
-    ey = by - ay
+def inverse_length2(ex: float, ey: float) -> float:
+    """1 / |e|^2, or 0 for a zero vector (a segment that is a point)."""
     length2 = ex * ex + ey * ey
-    inv = float(0.0)
     if length2 > 0.0:
-        inv = 1.0 / length2
-    return vec8f(ax, ay, ex, ey, inv, r, r * r, 0.0)
+        return 1.0 / length2
+    return 0.0
+
+
+@wp.func
+def capsule_record(ax: float, ay: float, bx: float, by: float, r: float) -> vec8f:
+    return vec8f(ax, ay, bx - ax, by - ay, inverse_length2(bx - ax, by - ay), r, r * r, 0.0)
 
 
 @wp.func
 def edge_record(ax: float, ay: float, bx: float, by: float) -> vec8f:
-    ex = bx - ax
-    ey = by - ay
-    length2 = ex * ex + ey * ey
-    inv = float(0.0)
-    if length2 > 0.0:
-        inv = 1.0 / length2
     slope = float(0.0)
-    if ey != 0.0:
-        slope = ex / ey
-    return vec8f(ax, ay, bx, by, inv, slope, 0.0, 0.0)
+    if by != ay:
+        slope = (bx - ax) / (by - ay)
+    return vec8f(ax, ay, bx, by, inverse_length2(bx - ax, by - ay), slope, 0.0, 0.0)
 
 
 @wp.func
@@ -271,16 +268,23 @@ def edge_crosses(q: vec8f, px: float, py: float) -> int:
 
 
 @wp.func
-def polygon_distance(prims: CompactPrims, p: int, c: int, k: int, px: float, py: float) -> float:
-    """Implicit distance of polygon k, as ``warp_sdf.polygon_sdf``."""
+def polygon_parts(prims: CompactPrims, p: int, c: int, k: int, px: float, py: float) -> wp.vec2:
+    """(squared distance to polygon k's outline, 1.0 inside it by the even-odd rule, else 0.0)."""
     best2 = float(FAR)
     inside = int(0)
     for j in range(POLY_VERTS):
         q = edge_of(prims, p, c, k, j)
         best2 = wp.min(best2, nearest_offset2(q[0], q[1], q[2] - q[0], q[3] - q[1], q[4], px, py))
         inside = inside ^ edge_crosses(q, px, py)
-    best = wp.sqrt(best2)
-    if inside == 1:
+    return wp.vec2(best2, float(inside))
+
+
+@wp.func
+def polygon_distance(prims: CompactPrims, p: int, c: int, k: int, px: float, py: float) -> float:
+    """Implicit distance of polygon k, as ``warp_sdf.polygon_sdf``."""
+    parts = polygon_parts(prims, p, c, k, px, py)
+    best = wp.sqrt(parts[0])
+    if parts[1] > 0.0:
         best = -best
     return best - rounding_of(prims, p, c, k)
 
@@ -293,13 +297,8 @@ def prim_covers(prims: CompactPrims, p: int, c: int, i: int, px: float, py: floa
         return nearest_offset2(q[0], q[1], q[2], q[3], q[4], px, py) < q[6]
     k = i - prims.num_caps
     r = rounding_of(prims, p, c, k)
-    best2 = float(FAR)
-    inside = int(0)
-    for j in range(POLY_VERTS):
-        q = edge_of(prims, p, c, k, j)
-        best2 = wp.min(best2, nearest_offset2(q[0], q[1], q[2] - q[0], q[3] - q[1], q[4], px, py))
-        inside = inside ^ edge_crosses(q, px, py)
-    return inside == 1 or best2 < r * r
+    parts = polygon_parts(prims, p, c, k, px, py)
+    return parts[1] > 0.0 or parts[0] < r * r
 
 
 @wp.func

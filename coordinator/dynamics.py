@@ -31,6 +31,7 @@ from common.pose import (
     HARD_UPPER,
     NUM_DOF,
     POS_SLICE,
+    ROT_SLICE,
     WRAP_MASK,
     check_poses,
     wrap_degrees,
@@ -63,8 +64,9 @@ MOTION_MODEL_FORMAT_VERSION = 1
 # A full 27x27 covariance needs at least 28 samples (ddof = 1) to have full rank.
 MIN_CLUSTER_SAMPLES = NUM_DOF + 1
 
-_CLAMP_MASK = ~WRAP_MASK
-_CLAMP_MASK[POS_SLICE] = False
+# the columns K clamps (eq. 4.6): every joint angle, not the rotations or the position
+_JOINTS = slice(0, ROT_SLICE.start)
+assert not WRAP_MASK[_JOINTS].any() and WRAP_MASK[ROT_SLICE].all() and ROT_SLICE.stop == POS_SLICE.start
 
 
 @runtime_checkable
@@ -128,12 +130,23 @@ def apply_hard_constraints(
     x = np.array(poses, dtype=np.float64)
     if x.shape[-1:] != (NUM_DOF,):
         raise ValueError(f"poses: expected shape (..., {NUM_DOF}), got {x.shape}")
+    return _constrain_in_place(x, check_position_bounds(position_bounds))
+
+
+def _constrain_in_place(x: np.ndarray, bounds: np.ndarray) -> np.ndarray:
+    """K applied to x (..., 27) float64 in place; ``bounds`` already checked.
+    The joints, rotations and position are contiguous columns, so each step works
+    on a view (the filter calls this for every particle of every iteration)."""
     # K_j(x_j) = min(max(x_j, l_j), h_j) for the joints   (eq. 4.6)
-    x[..., _CLAMP_MASK] = np.clip(x[..., _CLAMP_MASK], HARD_LOWER[_CLAMP_MASK], HARD_UPPER[_CLAMP_MASK])
+    joints = x[..., _JOINTS]
+    np.clip(joints, HARD_LOWER[_JOINTS], HARD_UPPER[_JOINTS], out=joints)
     # rotations are periodic: clamping would pin a spinning hand at +-180
-    x[..., WRAP_MASK] = wrap_degrees(x[..., WRAP_MASK])
-    b = check_position_bounds(position_bounds)
-    x[..., POS_SLICE] = np.clip(x[..., POS_SLICE], b[:, 0], b[:, 1])
+    rot = x[..., ROT_SLICE]
+    rot += 180.0
+    np.remainder(rot, 360.0, out=rot)
+    rot -= 180.0
+    pos = x[..., POS_SLICE]
+    np.clip(pos, bounds[:, 0], bounds[:, 1], out=pos)
     return x
 
 
@@ -210,7 +223,7 @@ class ConstrainedModel(SimpleModel):
         x = _check_particles(particles)
         _check_rng(rng)
         # x_k = K(x_{k-1} + v_{k-1})                            (eq. 4.4)
-        return apply_hard_constraints(x + self._noise(x.shape[0], rng), self.position_bounds)
+        return _constrain_in_place(x + self._noise(x.shape[0], rng), self.position_bounds)
 
     def to_dict(self) -> dict:
         d = super().to_dict()

@@ -250,6 +250,19 @@ def test_device_defaults_pick_the_fastest_measured_layout(monkeypatch) -> None:
     assert default_layout("cpu") == "compact" and WarpPoseChamfer(HandShape.default(), odd_rig()).layout == "compact"
 
 
+def test_cuda_module_options_take_the_environment_over_the_default(monkeypatch) -> None:
+    from worker.block_chamfer import cuda_module_options
+
+    monkeypatch.delenv("PHALANX_MAX_REGISTERS", raising=False)
+    monkeypatch.delenv("PHALANX_FAST_MATH", raising=False)
+    assert cuda_module_options(64) == {"cuda_max_registers": 64} and cuda_module_options() == {}
+    monkeypatch.setenv("PHALANX_MAX_REGISTERS", "0")
+    assert cuda_module_options(64) == {}
+    monkeypatch.setenv("PHALANX_MAX_REGISTERS", "80")
+    monkeypatch.setenv("PHALANX_FAST_MATH", "1")
+    assert cuda_module_options(64) == {"cuda_max_registers": 80, "fast_math": True}
+
+
 @pytest.mark.parametrize(("coarse", "block_dim"), [(1, 1), (4, 1), (1, 8)])
 def test_primitive_input_kernel_agrees_with_the_pose_kernel(coarse: int, block_dim: int) -> None:
     """``WarpChamfer`` (primitives in, as the workers used it) shares the block

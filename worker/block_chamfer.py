@@ -65,14 +65,18 @@ METRIC_HALF_CAMERA = wp.constant(METRICS.index("half_camera"))
 METRIC_SSD = wp.constant(METRICS.index("ssd"))
 
 
-def cuda_module_options() -> dict:
-    """Compiler options for the chamfer modules a GPU session can sweep without
-    editing code: ``PHALANX_MAX_REGISTERS`` (registers a thread, so that more
-    blocks fit on a multiprocessor) and ``PHALANX_FAST_MATH=1`` (approximate
-    division and square root).  Read once, when the module is imported."""
+def cuda_module_options(max_registers: int | None = None) -> dict:
+    """Compiler options of a chamfer module on CUDA: at most ``max_registers``
+    registers a thread (more blocks resident on a multiprocessor; None: the
+    compiler's choice) and, from the environment, so that a GPU session can
+    sweep them without editing code, ``PHALANX_MAX_REGISTERS`` (0: the
+    compiler's choice) and ``PHALANX_FAST_MATH=1`` (approximate division and
+    square root).  Read once, when the module is imported."""
     options = {}
-    if os.environ.get("PHALANX_MAX_REGISTERS"):
-        options["cuda_max_registers"] = int(os.environ["PHALANX_MAX_REGISTERS"])
+    limit = os.environ.get("PHALANX_MAX_REGISTERS")
+    limit = max_registers if limit is None or limit == "" else int(limit)
+    if limit:
+        options["cuda_max_registers"] = int(limit)
     if os.environ.get("PHALANX_FAST_MATH", "0") != "0":
         options["fast_math"] = True
     return options
@@ -504,14 +508,15 @@ def default_layout(device) -> str:
     """How a block's lanes share the work (``pose_chamfer.LAYOUTS``).
 
     CPU: ``tiles`` (primitives in registers, one serial lane: the fastest
-    there).  CUDA: ``pixels``, the fastest layout measured on an H200
-    (docs/benchmarks.md: 0.80 M comparisons/s at 128 px against 0.61 for
-    tiles, with the same distances).  ``PHALANX_LAYOUT`` overrides both.
+    there).  CUDA: ``sweep``, the fastest layout measured on an H100
+    (docs/benchmarks.md: 5.1 M comparisons/s at 128 px against 0.79 for
+    ``pixels``, the previous default, in the same run).  ``PHALANX_LAYOUT``
+    overrides both.
     """
     layout = os.environ.get("PHALANX_LAYOUT")
     if layout:
         return layout
-    return "pixels" if wp.get_device(device).is_cuda else "tiles"
+    return "sweep" if wp.get_device(device).is_cuda else "tiles"
 
 
 def default_block_dim(device, layout: str = "tiles") -> int:
@@ -520,25 +525,31 @@ def default_block_dim(device, layout: str = "tiles") -> int:
     CPU: 1; Warp runs a CPU block serially, so more lanes only add the
     reduction's overhead.  CUDA: 64 (two warps) in the tiles layout, for the
     20-200 tiles of a hand's bounding box; 32 (one warp) in the others, whose
-    lanes share a tile's pixels.  ``PHALANX_BLOCK_DIM`` overrides it on CUDA,
-    so a GPU session can sweep it without editing code.
+    lanes share a tile's pixels (sweep: a lane per primitive, then per pixel).
+    ``PHALANX_BLOCK_DIM`` overrides it on CUDA, so a GPU session can sweep it
+    without editing code.
     """
     if not wp.get_device(device).is_cuda:
         return 1
     return int(os.environ.get("PHALANX_BLOCK_DIM", "64" if layout == "tiles" else "32"))
 
 
-def default_coarse(device, layout: str = "tiles") -> int:
+def default_coarse(device, layout: str = "tiles", image_size: tuple[int, int] | None = None) -> int:
     """Fine tiles per coarse tile side (the work unit a thread, or in the
-    pixels layout a group of lanes, takes).
+    pixels and sweep layouts the whole group of lanes, takes).
 
     CPU: 4 (16 x 16 pixels): one serial thread decides empty and interior
     regions 16 tiles at a time.  CUDA: 1 in the tiles layout, so a block's
     lanes have a tile each even at 128 x 128; 8 in the pixels layout (32 x 32
-    pixels a warp decides at once, the fastest coarse tile of the H200 sweep:
-    2, 4, 8); 4 in the compact layouts.  ``PHALANX_COARSE`` overrides it on CUDA.
+    pixels a warp decides at once, the fastest of the H200 sweep: 2, 4, 8); 4
+    in the compact layouts; in the sweep layout 2 (8 x 8 pixels) for images up
+    to 256 px a side and 4 (16 x 16) above, the faster of the two measured at
+    128 and at 384 px on an H100.  ``PHALANX_COARSE`` overrides it on CUDA.
     """
     if not wp.get_device(device).is_cuda:
         return 4
-    default = {"tiles": "1", "pixels": "8", "sweep": "2"}.get(layout, "4")
+    if layout == "sweep":
+        default = "2" if image_size is None or max(image_size) <= 256 else "4"
+    else:
+        default = {"tiles": "1", "pixels": "8"}.get(layout, "4")
     return int(os.environ.get("PHALANX_COARSE", default))

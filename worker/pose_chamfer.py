@@ -87,8 +87,10 @@ class WarpPoseChamfer:
     launches) or ``compact`` (the pixels split with the primitives read from
     a device buffer and rolled loops, ``compact_chamfer``) or
     ``compact-split`` (the same with each chamfer half in a launch of its
-    own); None picks the device's default (``block_chamfer.default_layout``:
-    tiles on the CPU, pixels on CUDA; ``PHALANX_LAYOUT`` overrides it).
+    own) or ``sweep`` (a block decides each tile with a lane per primitive
+    and shares its pixels, ``sweep_chamfer``); None picks the device's
+    default (``block_chamfer.default_layout``: tiles on the CPU, sweep on
+    CUDA; ``PHALANX_LAYOUT`` overrides it).
     """
 
     def __init__(
@@ -121,7 +123,7 @@ class WarpPoseChamfer:
         with wp.ScopedDevice(self.device):
             self._hand = hand_model(shape, self.device)
             self._rig = camera_rig(self.cameras, self.device)
-        self.coarse = default_coarse(self.device, self.layout) if coarse is None else int(coarse)
+        self.coarse = default_coarse(self.device, self.layout, self.image_size) if coarse is None else int(coarse)
         if self.layout == "sweep" and (self.coarse < 1 or self.coarse & (self.coarse - 1)):
             raise ValueError(f"coarse: the sweep layout needs a power of two, got {self.coarse}")
         self.fused = os.environ.get("PHALANX_FUSED", "1") != "0" if fused is None else bool(fused)

@@ -54,7 +54,9 @@ from .block_chamfer import (
 from .frame_tables import TILE, FrameTables
 from .warp_sdf import FAR, CompactPrims, box_of, masked_covers, masked_sdf, prim_distance
 
-wp.set_module_options({"enable_backward": False, "max_unroll": 4, **cuda_module_options()})
+# 64 registers: 5.13 M comparisons/s at 128 px against 4.79 with the
+# compiler's 96 (H100, docs/benchmarks.md), some spilled to L1
+wp.set_module_options({"enable_backward": False, "max_unroll": 4, **cuda_module_options(64)})
 
 
 @wp.struct

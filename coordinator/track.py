@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Callable
@@ -186,17 +187,37 @@ def run_track(seq_dir: str | Path, out: str | Path, settings: TrackSettings,
     pf.initialize(pose0)
     comparisons = 0
     t0 = time.perf_counter()
-    with TracksWriter(out, settings.to_dict(), settings.seed, [c.name for c in cameras]) as writer:
-        for f in progress_of(frames, len(frames), "tracking", enabled=progress):
-            names = [c.name for c in cameras]
-            images = load_colour(seq, int(f), names) if colour else load_silhouettes(seq, int(f), names, segmenter)
+    names = [c.name for c in cameras]
+
+    def read(frame: int) -> np.ndarray:
+        return load_colour(seq, frame, names) if colour else load_silhouettes(seq, frame, names, segmenter)
+
+    def record(frame: int, res, d_est: np.ndarray, used: np.ndarray) -> None:
+        kp = forward_kinematics(res.estimate, shape).keypoints[0]
+        writer.append(frame, res.estimate, kp, float(np.nansum(d_est[used])), float(res.ess), used)
+
+    # One I/O thread reads the next frame and records the last one while this
+    # thread runs the filter (whose kernel waits release the GIL); a single
+    # thread keeps reads and appends in order, and each error surfaces at the
+    # frame it belongs to.
+    with TracksWriter(out, settings.to_dict(), settings.seed, names) as writer, \
+            ThreadPoolExecutor(1, thread_name_prefix="phalanx-io") as io:
+        upcoming = io.submit(read, int(frames[0]))
+        recorded = None
+        for i, f in enumerate(progress_of(frames, len(frames), "tracking", enabled=progress)):
+            images = upcoming.result()
+            if i + 1 < len(frames):
+                upcoming = io.submit(read, int(frames[i + 1]))
             res = pf.step(int(f), images)
             comparisons += res.comparisons
             # the chamfer of the estimate itself, for the diagnostics
             d_est = np.asarray(evaluator.evaluate(res.estimate[None].astype(np.float32)))[:, 0]
             used = np.zeros(len(cameras), dtype=bool)
             used[list(res.cameras_used)] = True
-            kp = forward_kinematics(res.estimate, shape).keypoints[0]
-            writer.append(int(f), res.estimate, kp, float(np.nansum(d_est[used])), float(res.ess), used)
+            if recorded is not None:
+                recorded.result()
+            recorded = io.submit(record, int(f), res, d_est, used)
+        if recorded is not None:
+            recorded.result()
     seconds = time.perf_counter() - t0
     return TrackSummary(len(frames), seconds, comparisons, str(out))

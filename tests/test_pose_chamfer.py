@@ -372,3 +372,30 @@ def test_bit_index_finds_every_bit_a_mask_can_hold() -> None:
     out = wp.zeros(31, dtype=int, device="cpu")
     wp.launch(_bit_index_kernel, dim=31, outputs=[out], device="cpu")
     np.testing.assert_array_equal(out.numpy(), np.arange(31))
+
+
+def test_alternating_batch_sizes_keep_their_buffers_and_answers() -> None:
+    """A tracker alternates its particle batch with one estimate a frame: each size
+    keeps its buffers (and on CUDA its graph), and the answers stay those of a
+    fresh instance, also after a new frame."""
+    rng = np.random.default_rng(17)
+    shape = HandShape.default()
+    cams = odd_rig()
+    sils = frame_silhouettes(rng, shape, cams)
+    batch, single = random_poses(rng, 9), random_poses(rng, 1)
+    chamfer = WarpPoseChamfer(shape, cams)
+    chamfer.set_frame(sils)
+    first = chamfer.evaluate_poses(batch)
+    buffers = chamfer._poses
+    one = chamfer.evaluate_poses(single)
+    np.testing.assert_array_equal(chamfer.evaluate_poses(batch), first)
+    assert chamfer._poses is buffers  # kept, not re-made
+    chamfer.set_frame(sils[[1, 0, 2]])
+    fresh = WarpPoseChamfer(shape, cams)
+    fresh.set_frame(sils[[1, 0, 2]])
+    np.testing.assert_array_equal(chamfer.evaluate_poses(single), fresh.evaluate_poses(single))
+    np.testing.assert_array_equal(chamfer.evaluate_poses(batch), fresh.evaluate_poses(batch))
+    assert not np.array_equal(one, chamfer.evaluate_poses(single))
+    for size in range(2, 2 + WarpPoseChamfer.BATCH_SIZES_KEPT + 1):
+        chamfer.evaluate_poses(random_poses(rng, size))
+    assert len(chamfer._kept_batches) == WarpPoseChamfer.BATCH_SIZES_KEPT

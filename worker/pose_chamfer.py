@@ -142,6 +142,8 @@ class WarpPoseChamfer:
         self._host_out = None
         self._graph = None
         self._graph_key = None
+        self._sums = None
+        self._kept_batches: dict[int, dict] = {}
 
     @property
     def num_cameras(self) -> int:
@@ -198,8 +200,24 @@ class WarpPoseChamfer:
                       inputs=[poses_dev, self._hand, self._rig], outputs=[caps, polys, poly_r])
         return Primitives(caps.numpy(), polys.numpy().reshape(num_poses, num_cameras, 2, 4, 2), poly_r.numpy())
 
+    # what belongs to one batch size; a tracker alternates between its particle
+    # batch and the single pose of each frame's estimate, so the last few sizes
+    # keep their buffers and captured graphs instead of re-making them each time
+    _BATCH_STATE = ("_poses", "_out", "_compact", "_sums", "_prims", "_host_poses", "_host_out", "_graph",
+                    "_graph_key")
+    BATCH_SIZES_KEPT = 4
+
     def _ensure_buffers(self, num_poses: int) -> None:
         if self._poses is not None and self._poses.shape[0] == num_poses:
+            return
+        kept = self._kept_batches
+        if self._poses is not None:
+            kept[self._poses.shape[0]] = {name: getattr(self, name, None) for name in self._BATCH_STATE}
+            while len(kept) > self.BATCH_SIZES_KEPT:
+                kept.pop(next(iter(kept)))
+        if num_poses in kept:
+            for name, value in kept.pop(num_poses).items():
+                setattr(self, name, value)
             return
         with wp.ScopedDevice(self.device):
             self._poses = wp.zeros((num_poses, NUM_DOF), dtype=wp.float64)

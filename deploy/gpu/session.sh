@@ -1,11 +1,11 @@
 #!/usr/bin/env bash
 # One lean GPU session (after ../shared/gpu/README.md's install), most wanted
 # first, each step under its own time limit, results in $OUT: the kernel
-# profile by layout, end to end in process at 128 px with the fastest layout,
-# its CUDA correctness tests, end to end at 384 px and through local workers,
-# the kernel bench (numpy + OpenCV + CUDA in one run), ncu of the fastest layout.
-#   CONFIGS=tiles:1:1:64,compact:0:4:32,...  SIZES_E2E="128 384"  WORKERS="1 5"  FRAMES=30
-#   BENCH=1 (0: skip the bench table)  NCU=1 (0: skip ncu)
+# profile by layout, end to end in process at 128 and 384 px with the device
+# defaults, the CUDA correctness tests, end to end through local workers, the
+# kernel bench (numpy + OpenCV + CUDA in one run), ncu of the default layout.
+#   CONFIGS=pixels:0:8:32,sweep:0:2:32,...  SIZES_E2E="128 384"  WORKERS="1 5"  FRAMES=20
+#   BENCH=1 (0: skip the bench table)  BENCH_BATCHES=256,4096  NCU=1 (0: skip ncu)
 set -u
 OUT=${OUT:-gpu-out}; mkdir -p "$OUT"
 export PYTHONPATH=$HOME/site:$PWD PYTHONUNBUFFERED=1
@@ -13,40 +13,27 @@ log() { echo "### $*"; }
 quiet() { grep -vE "^Module|^Warp|^ +(CUDA|Devices|\"|Kernel cache|/)|^\[worker"; }
 e2e() {  # size workers
   log "end to end, 5 x 1024 x 10, ${1}px, $2 local workers (0: in process)"
-  timeout 90 python3 -m coordinator.bench --end-to-end --cameras 5 --particles 1024 --repeat 10 --size $1 \
-    --frames ${FRAMES:-30} --device cuda --workers $2 --json "$OUT/e2e_${1}_w$2.json" 2>&1 | quiet | tail -10
+  timeout 75 python3 -m coordinator.bench --end-to-end --cameras 5 --particles 1024 --repeat 10 --size $1 \
+    --frames ${FRAMES:-20} --device cuda --workers $2 --json "$OUT/e2e_${1}_w$2.json" 2>&1 | quiet | tail -11
 }
 log "device"; nvidia-smi --query-gpu=name,driver_version --format=csv,noheader; date -u
 log "kernel profile (batch 4096 x 5, one launch, no graph)"
-timeout 200 python3 deploy/gpu/profile_kernels.py --sizes 128,384 \
-  --configs "${CONFIGS:-pixels:0:8:32,compact:0:4:32,sweep:0:2:32,sweep:0:4:32}" \
-  --json "$OUT/prof.json" 2>&1 | quiet | tee "$OUT/prof.txt"
-best=$(python3 - "$OUT/prof.json" <<'PY'
-import json, sys
-try:
-    rows = [r for r in json.load(open(sys.argv[1]))["rows"] if r.get("metric") == "chamfer" and r["size"] == 128]
-except (OSError, ValueError):
-    rows = []
-print(max(rows, key=lambda r: r["comparisons_per_second"])["config"] if rows else "compact:0:4:32")
-PY
-)
-IFS=: read -r PHALANX_LAYOUT PHALANX_FUSED PHALANX_COARSE PHALANX_BLOCK_DIM <<<"$best"
-export PHALANX_LAYOUT PHALANX_FUSED PHALANX_COARSE PHALANX_BLOCK_DIM
-log "best at 128 px: $best"
-e2e 128 0
+timeout 150 python3 deploy/gpu/profile_kernels.py --sizes 128,384 --metrics chamfer --repeats 5 \
+  --configs "${CONFIGS:-pixels:0:8:32,sweep:0:2:32,sweep:0:4:32}" \
+  --json "$OUT/prof.json" 2>&1 | grep -E "^ *[0-9]+ " | tee "$OUT/prof.txt"
+for s in ${SIZES_E2E:-128 384}; do e2e $s 0; done
 log "correctness on CUDA"
 timeout 120 python3 -m pytest -q -p no:cacheprovider -k cuda tests/test_pose_chamfer.py 2>&1 | tail -2
-for s in ${SIZES_E2E:-384}; do [ "$s" = 128 ] || e2e $s 0; done
 for w in ${WORKERS:-1 5}; do e2e 128 $w; done
 if [ "${BENCH:-1}" = 1 ]; then
-  log "kernel bench ($best), numpy + OpenCV + CUDA in one run"
-  timeout 150 python3 -m coordinator.bench --sizes 128,384 --batches 256,1024,4096 --devices cuda --repeats 3 \
-    --json "$OUT/bench.json" 2>&1 | grep -E "^ *(size|128|384) "
+  log "kernel bench (device default layout), numpy + OpenCV + CUDA in one run"
+  timeout 150 python3 -m coordinator.bench --sizes 128,384 --batches "${BENCH_BATCHES:-256,4096}" --devices cuda \
+    --repeats 3 --json "$OUT/bench.json" 2>&1 | grep -E "^ *(size|128|384) "
 fi
 if [ "${NCU:-1}" = 1 ]; then
-  log "ncu of $best"
-  timeout 60 ncu --clock-control none -k regex:"chamfer_kernel|prims_kernel" --section LaunchStats --section Occupancy \
-    --section SpeedOfLight --section WarpStateStats python3 deploy/gpu/profile_kernels.py --ncu --configs "$best" \
+  log "ncu of the default layout"
+  timeout 60 ncu --clock-control none -k regex:"chamfer_kernel" --section LaunchStats --section Occupancy \
+    --section SpeedOfLight --section WarpStateStats python3 deploy/gpu/profile_kernels.py --ncu --configs sweep:0:2:32 \
     > "$OUT/ncu.txt" 2>&1
-  grep -E "^  [a-z_]+.*\(|Registers Per|Achieved Occupancy|Duration|Warp Cycles Per Issued|Stack" "$OUT/ncu.txt" | head -20
+  grep -E "^  [a-z_]+.*\(|Registers Per|Achieved Occupancy|Duration|Warp Cycles Per Issued|Active Threads" "$OUT/ncu.txt" | head -20
 fi

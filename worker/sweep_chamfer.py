@@ -15,7 +15,9 @@ A block (one per candidate and camera) sweeps a list of square tiles of
    distance D at its pixels; D = 0 marks a silhouette pixel.  A tile fully
    inside the hand (R(centre) < -h) adds D and a count for its pixels in the
    hand's bounding box, and an overlap for its silhouette pixels, without
-   evaluating anything; otherwise a silhouette pixel gets R over the second
+   evaluating anything (nor the masks' reduction), a tile fully outside
+   with no silhouette pixel (D at its centre pixel says so) costs nothing
+   more; otherwise a silhouette pixel gets R over the second
    mask (it needs the nearest primitive: max(R, 0), or an overlap), and any
    other pixel of the bounding box in a tile not fully outside gets the
    inside test over the first mask (squared distances, no square root).
@@ -97,14 +99,20 @@ def lanes_bits(lanes: SerialLane, bits: wp.vec2i) -> wp.vec2i:
 
 
 @wp.func
-def tile_test(prims: CompactPrims, p: int, c: int, lanes: Any, cx: float, cy: float, half: float) -> wp.vec3:
+def tile_test(prims: CompactPrims, p: int, c: int, lanes: Any, cx: float, cy: float, half: float,
+              sil_possible: int) -> wp.vec3:
     """(R at (cx, cy), mask within half, mask within R + 2 half), masks as floats
-    (17 bits are exact in float32); every lane of the block must call it."""
+    (17 bits are exact in float32); every lane of the block must call it.  A
+    tile fully inside, or fully outside without a silhouette pixel
+    (``sil_possible`` 0), needs no masks: they come back 0 and the second
+    reduction is skipped (the branch is the same for every lane)."""
     n = prims.num_caps + prims.num_polys
     own = float(FAR)
     for i in range(lanes.lane, n, lanes.count):
         own = wp.min(own, prim_distance(prims, p, c, i, cx, cy))
     centre = lanes_min(lanes, own)
+    if centre < -half - TILE_EPS or (centre > half + TILE_EPS and sil_possible == 0):
+        return wp.vec3(centre, 0.0, 0.0)
     cover = half + TILE_EPS
     nearest = centre + 2.0 * half + TILE_EPS
     covering = int(0)
@@ -132,9 +140,19 @@ def sweep_tile(prims: CompactPrims, p: int, c: int, lanes: Any, frame: FrameTabl
     u1 = wp.min(u0 + span - 1, frame.width - 1)
     v1 = wp.min(v0 + span - 1, frame.height - 1)
     half = half_diagonal(u0, v0, u1, v1)
-    test = tile_test(prims, p, c, lanes, 0.5 * float(u0 + u1), 0.5 * float(v0 + v1), half)
+    cx = 0.5 * float(u0 + u1)
+    cy = 0.5 * float(v0 + v1)
+    # D is 1-Lipschitz too: at pixel q near the centre, D(q) > |q - c| + h means
+    # no silhouette pixel in the tile (every lane reads the same D: no reduction)
+    qu = (u0 + u1) // 2
+    qv = (v0 + v1) // 2
+    off = wp.sqrt((cx - float(qu)) * (cx - float(qu)) + (cy - float(qv)) * (cy - float(qv)))
+    sil_possible = int(camera_on == 1 and frame.dist[c, qv, qu] <= off + half + TILE_EPS)
+    test = tile_test(prims, p, c, lanes, cx, cy, half, sil_possible)
     inside = test[0] < -half - TILE_EPS
     outside = test[0] > half + TILE_EPS
+    if outside and sil_possible == 0:
+        return wp.vec4d()
     covering = int(test[1])
     near = int(test[2])
     rendered_sum = float(0.0)

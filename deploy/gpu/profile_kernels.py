@@ -1,14 +1,14 @@
 """Where the chamfer kernel's time goes on CUDA: one launch at a time, no graphs.
 
 Times ``WarpPoseChamfer.launch`` (poses already on the device, nothing copied)
-for each configuration ``LAYOUT:FUSED:COARSE:BLOCK_DIM`` (layout ``tiles`` or
-``pixels``, fused 1 or 0) and each chamfer metric (``half_rendered`` runs only
+for each configuration ``LAYOUT:FUSED:COARSE:BLOCK_DIM`` (a layout of
+``worker.pose_chamfer.LAYOUTS``, fused 1 or 0: only ``tiles`` fuses) and each chamfer metric (``half_rendered`` runs only
 the rendered pass, ``half_camera`` only the silhouette pass), and the
 forward-kinematics kernel alone; differences between rows place the time.
 Every configuration's distances are checked against the first one's.
 ``--ncu`` launches each configuration once, for ``ncu`` to profile.
 
-    python3 deploy/gpu/profile_kernels.py --sizes 128,384 --configs tiles:1:1:64,pixels:0:4:32 --json prof.json
+    python3 deploy/gpu/profile_kernels.py --sizes 128,384 --configs pixels:0:8:32,sweep:0:2:32 --json prof.json
 """
 from __future__ import annotations
 
@@ -27,7 +27,7 @@ from common.render import ChamferSettings  # noqa: E402
 from coordinator.bench_scene import bench_scene  # noqa: E402
 from worker.pose_chamfer import WarpPoseChamfer, pose_prims_kernel  # noqa: E402
 
-DEFAULT_CONFIGS = "tiles:1:1:64,compact:0:4:32,compact-split:0:4:32,compact:0:8:32,compact:0:4:64"
+DEFAULT_CONFIGS = "pixels:0:8:32,compact:0:4:32,sweep:0:2:32,sweep:0:4:32"
 
 
 def timed(fn, device, repeats: int) -> float:

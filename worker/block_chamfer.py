@@ -88,6 +88,17 @@ def bbox_edge(value: float, lower: float, upper: float) -> float:
 
 
 @wp.func
+def box_pixels(box: wp.vec4, width: int, height: int) -> wp.vec4i:
+    """(x0, y0, x1, y1): the whole pixels of the image inside box (xmin, ymin,
+    xmax, ymax); empty (x0 > x1 or y0 > y1) when none.  Clipped in float first,
+    so off-image or huge coordinates cannot overflow int()."""
+    return wp.vec4i(int(bbox_edge(wp.ceil(box[0]), 0.0, float(width))),
+                    int(bbox_edge(wp.ceil(box[1]), 0.0, float(height))),
+                    int(bbox_edge(wp.floor(box[2]), -1.0, float(width - 1))),
+                    int(bbox_edge(wp.floor(box[3]), -1.0, float(height - 1))))
+
+
+@wp.func
 def tile_box_sum(sat: wp.array3d(dtype=wp.float64), c: int, u0: int, v0: int, u1: int, v1: int) -> wp.float64:
     """sum of D over pixels [u0, u1] x [v0, v1] from the summed-area table."""
     return sat[c, v1 + 1, u1 + 1] - sat[c, v0, u1 + 1] - sat[c, v1 + 1, u0] + sat[c, v0, u0]
@@ -127,18 +138,13 @@ def rendered_fine(
 @wp.func
 def rendered_partial(h: HandPrims, frame: FrameTables, c: int, lane: int, stride: int) -> wp.vec2d:
     """(sum of D, count) over the rendered pixels of this thread's coarse bbox tiles."""
-    box = hand_bbox(h)
-    # clip in float first so off-image or huge coordinates cannot overflow int()
-    fx0 = bbox_edge(wp.ceil(box[0]), 0.0, float(frame.width))
-    fx1 = bbox_edge(wp.floor(box[2]), -1.0, float(frame.width - 1))
-    fy0 = bbox_edge(wp.ceil(box[1]), 0.0, float(frame.height))
-    fy1 = bbox_edge(wp.floor(box[3]), -1.0, float(frame.height - 1))
+    px = box_pixels(hand_bbox(h), frame.width, frame.height)
     acc = wp.vec2d()
-    if fx0 <= fx1 and fy0 <= fy1:
-        x0 = int(fx0)
-        x1 = int(fx1)
-        y0 = int(fy0)
-        y1 = int(fy1)
+    if px[0] <= px[2] and px[1] <= px[3]:
+        x0 = px[0]
+        x1 = px[2]
+        y0 = px[1]
+        y1 = px[3]
         span = TILE * frame.coarse
         tiles_x = (x1 - x0) // span + 1
         tiles = tiles_x * ((y1 - y0) // span + 1)
@@ -284,17 +290,13 @@ def rendered_walk(h: Any, p: int, c: int, frame: FrameTables, group: int, groups
     """(sum of D, count) over the rendered pixels of this group's coarse bbox tiles,
     the pixels of a tile shared among the group's lanes.  ``h``: a HandPrims or
     the CompactPrims buffer, read at (p, c) (``warp_sdf``)."""
-    box = box_of(h, p, c)
-    fx0 = bbox_edge(wp.ceil(box[0]), 0.0, float(frame.width))
-    fx1 = bbox_edge(wp.floor(box[2]), -1.0, float(frame.width - 1))
-    fy0 = bbox_edge(wp.ceil(box[1]), 0.0, float(frame.height))
-    fy1 = bbox_edge(wp.floor(box[3]), -1.0, float(frame.height - 1))
+    px = box_pixels(box_of(h, p, c), frame.width, frame.height)
     acc = wp.vec2d()
-    if fx0 <= fx1 and fy0 <= fy1:
-        x0 = int(fx0)
-        x1 = int(fx1)
-        y0 = int(fy0)
-        y1 = int(fy1)
+    if px[0] <= px[2] and px[1] <= px[3]:
+        x0 = px[0]
+        x1 = px[2]
+        y0 = px[1]
+        y1 = px[3]
         span = TILE * frame.coarse
         tiles_x = (x1 - x0) // span + 1
         tiles = tiles_x * ((y1 - y0) // span + 1)

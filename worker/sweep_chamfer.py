@@ -47,8 +47,8 @@ from .block_chamfer import (
     METRIC_HALF_CAMERA,
     METRIC_HALF_RENDERED,
     TILE_EPS,
-    bbox_edge,
     block_total,
+    box_pixels,
     cuda_module_options,
     finish_distance,
     half_diagonal,
@@ -198,19 +198,15 @@ def sweep_sums(prims: CompactPrims, p: int, c: int, lanes: Any, frame: FrameTabl
     shift = int(0)
     while (1 << shift) < span:
         shift += 1
-    box = box_of(prims, p, c)
-    fx0 = bbox_edge(wp.ceil(box[0]), 0.0, float(frame.width))
-    fx1 = bbox_edge(wp.floor(box[2]), -1.0, float(frame.width - 1))
-    fy0 = bbox_edge(wp.ceil(box[1]), 0.0, float(frame.height))
-    fy1 = bbox_edge(wp.floor(box[3]), -1.0, float(frame.height - 1))
+    box = box_pixels(box_of(prims, p, c), frame.width, frame.height)
     pixels = wp.vec4i(1, 1, 0, 0)
     # grid tiles over the box; none when the box is empty or only the camera half counts
     tx0 = int(1)
     tx1 = int(0)
     ty0 = int(1)
     ty1 = int(0)
-    if rendered_on == 1 and fx0 <= fx1 and fy0 <= fy1:
-        pixels = wp.vec4i(int(fx0), int(fy0), int(fx1), int(fy1))
+    if rendered_on == 1 and box[0] <= box[2] and box[1] <= box[3]:
+        pixels = box
         tx0 = pixels[0] // span
         tx1 = pixels[2] // span
         ty0 = pixels[1] // span

@@ -44,6 +44,50 @@ class FrameTables:
     height: int
 
 
+class TilingOrder:
+    """The walk order of every pixel of a W x H image: coarse tile by coarse
+    tile, fine tile by fine tile within one, row by row within a fine tile.
+    Fixed by the image size and ``coarse``, so a frame's tile lists are a
+    gather of its silhouette in this order (no sort per frame)."""
+
+    def __init__(self, width: int, height: int, coarse: int = 1) -> None:
+        self.width, self.height, self.coarse = int(width), int(height), int(coarse)
+        self.span = TILE_SIZE * self.coarse
+        self.fine_across = -(-self.width // TILE_SIZE)
+        self.coarse_across = -(-self.width // self.span)
+        v, u = np.divmod(np.arange(self.width * self.height), self.width)
+        fine_id = (v // TILE_SIZE) * self.fine_across + (u // TILE_SIZE)
+        coarse_id = (v // self.span) * self.coarse_across + (u // self.span)
+        order = np.lexsort((fine_id, coarse_id))  # stable: raster order within a fine tile
+        self.packed = order.astype(np.int32)  # v * W + u of each pixel, in walk order
+        self.fine_id = fine_id[order]
+        self.coarse_id = coarse_id[order]
+
+    def tiles(self, sil: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(packed pixels (N,) int32 ``v * W + u``, fine tiles (T, 4), coarse tiles
+        (K, 4)) of ``sil`` (H, W) bool, as ``silhouette_tiles`` describes them."""
+        keep = np.asarray(sil, dtype=bool).ravel()[self.packed]
+        packed = self.packed[keep]
+        fine = self.fine_id[keep]
+        starts = _run_starts(fine)
+        ids = fine[starts]
+        fine_tiles = np.stack([(ids % self.fine_across) * TILE_SIZE, (ids // self.fine_across) * TILE_SIZE,
+                               starts, np.diff(np.append(starts, len(fine)))], axis=1).astype(np.int32)
+        fine_coarse = self.coarse_id[keep][starts]
+        first = _run_starts(fine_coarse)
+        cids = fine_coarse[first]
+        coarse_tiles = np.stack([(cids % self.coarse_across) * self.span, (cids // self.coarse_across) * self.span,
+                                 first, np.diff(np.append(first, len(starts)))], axis=1).astype(np.int32)
+        return packed, fine_tiles.reshape(-1, 4), coarse_tiles.reshape(-1, 4)
+
+
+def _run_starts(ids: np.ndarray) -> np.ndarray:
+    """Indices where a run of equal values in ``ids`` begins."""
+    if len(ids) == 0:
+        return np.zeros(0, dtype=np.int64)
+    return np.flatnonzero(np.concatenate(([True], ids[1:] != ids[:-1])))
+
+
 def silhouette_tiles(sil: np.ndarray, coarse: int = 1) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Silhouette pixels grouped by TILE x TILE fine tile within coarse tiles.
 
@@ -51,28 +95,11 @@ def silhouette_tiles(sil: np.ndarray, coarse: int = 1) -> tuple[np.ndarray, np.n
     and, within one, fine tile by fine tile; fine tiles (T, 4) int32 ``(u0,
     v0, start, count)``: the tile's first pixel and its slice of ``pixels``;
     coarse tiles (K, 4) int32 ``(u0, v0, first, count)``: their slice of the
-    fine tiles.
+    fine tiles.  (``TilingOrder`` gives the same for many frames of one size.)
     """
-    v, u = np.nonzero(sil)
-    span = TILE_SIZE * coarse
-    fine_across = -(-sil.shape[1] // TILE_SIZE)
-    coarse_across = -(-sil.shape[1] // span)
-    fine_id = (v // TILE_SIZE) * fine_across + (u // TILE_SIZE)
-    coarse_id = (v // span) * coarse_across + (u // span)
-    order = np.lexsort((fine_id, coarse_id))
-    pixels = np.stack([u[order], v[order]], axis=1).astype(np.int32).reshape(-1, 2)
-    ids, start, count = np.unique(fine_id[order], return_index=True, return_counts=True)
-    # np.unique sorts by fine id; put the fine tiles back in pixel order
-    by_start = np.argsort(start, kind="stable")
-    ids, start, count = ids[by_start], start[by_start], count[by_start]
-    fine = np.stack(
-        [(ids % fine_across) * TILE_SIZE, (ids // fine_across) * TILE_SIZE, start, count], axis=1
-    ).astype(np.int32).reshape(-1, 4)
-    fine_coarse = coarse_id[order][start] if len(start) else np.zeros(0, dtype=np.int64)
-    cids, first, n_fine = np.unique(fine_coarse, return_index=True, return_counts=True)
-    coarse_tiles = np.stack(
-        [(cids % coarse_across) * span, (cids // coarse_across) * span, first, n_fine], axis=1
-    ).astype(np.int32).reshape(-1, 4)
+    height, width = np.shape(sil)
+    packed, fine, coarse_tiles = TilingOrder(width, height, coarse).tiles(sil)
+    pixels = np.stack([packed % width, packed // width], axis=1).astype(np.int32).reshape(-1, 2)
     return pixels, fine, coarse_tiles
 
 
@@ -182,6 +209,10 @@ class SilhouetteFrame:
             t.sil_tiles = wp.zeros((num_cameras, tiles), dtype=wp.vec4i)
             t.sil_coarse = wp.zeros((num_cameras, tiles), dtype=wp.vec4i)
             t.sil_coarse_count = wp.zeros(num_cameras, dtype=wp.int32)
+        self._order = TilingOrder(width, height, self.coarse)
+        self._host_lists = (np.zeros(t.sil_pixels.shape, dtype=np.int32),
+                            np.zeros((*t.sil_tiles.shape, 4), dtype=np.int32),
+                            np.zeros((*t.sil_coarse.shape, 4), dtype=np.int32))
         t.coarse = self.coarse
         t.width = width
         t.height = height
@@ -202,14 +233,14 @@ class SilhouetteFrame:
         check_shape("sils", sils, (self.num_cameras, height, width))
         sils = np.asarray(sils, dtype=bool)
         t = self.tables
-        pixels = np.zeros(t.sil_pixels.shape, dtype=np.int32)
-        tiles = np.zeros((*t.sil_tiles.shape, 4), dtype=np.int32)
-        coarse = np.zeros((*t.sil_coarse.shape, 4), dtype=np.int32)
+        # the kernels read only the listed prefix of each camera's rows, so the
+        # host copies are reused as they are, not cleared
+        pixels, tiles, coarse = self._host_lists
         counts = np.zeros(self.num_cameras, dtype=np.int32)
         coarse_counts = np.zeros(self.num_cameras, dtype=np.int32)
         for c, sil in enumerate(sils):
-            px, fine, tl = silhouette_tiles(sil, self.coarse)
-            pixels[c, : len(px)] = px[:, 1] * width + px[:, 0]
+            px, fine, tl = self._order.tiles(sil)
+            pixels[c, : len(px)] = px
             tiles[c, : len(fine)] = fine
             coarse[c, : len(tl)] = tl
             counts[c], coarse_counts[c] = len(px), len(tl)

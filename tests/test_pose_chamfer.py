@@ -237,6 +237,8 @@ def test_pose_chamfer_rejects_bad_input() -> None:
         WarpPoseChamfer(shape, cams, layout="diagonal")
     with pytest.raises(ValueError, match="coarse: the sweep layout needs a power of two, got 3"):
         WarpPoseChamfer(shape, cams, layout="sweep", coarse=3)
+    with pytest.raises(ValueError, match="parts: expected 1, or at least 1 with the sweep layout, got 2"):
+        WarpPoseChamfer(shape, cams, layout="tiles", parts=2)
     with pytest.raises(ValueError, match="group_width: expected a divisor of block_dim 6"):
         WarpPoseChamfer(shape, cams, layout="pixels", block_dim=6, group_width=4)
 
@@ -399,3 +401,29 @@ def test_alternating_batch_sizes_keep_their_buffers_and_answers() -> None:
     for size in range(2, 2 + WarpPoseChamfer.BATCH_SIZES_KEPT + 1):
         chamfer.evaluate_poses(random_poses(rng, size))
     assert len(chamfer._kept_batches) == WarpPoseChamfer.BATCH_SIZES_KEPT
+
+
+@pytest.mark.parametrize("metric", METRICS)
+@pytest.mark.parametrize(("parts", "block_dim"), [(2, 1), (3, 1), (3, 8)])
+def test_sweep_split_over_blocks_gives_the_one_block_numbers(metric: str, parts: int, block_dim: int) -> None:
+    """A (candidate, camera) split over several blocks, each every parts-th tile,
+    then added up: the same distances as one block walking every tile."""
+    rng = np.random.default_rng(18)
+    shape = HandShape.default()
+    cams = odd_rig()
+    settings = ChamferSettings(metric=metric, w1=0.8, w2=1.2)
+    sils = frame_silhouettes(rng, shape, cams)
+    poses = random_poses(rng, 7)
+    poses[-1, 24] = 5000.0  # nothing rendered
+    whole = WarpPoseChamfer(shape, cams, settings, layout="sweep", coarse=2)
+    whole.set_frame(sils)
+    expected = whole.evaluate_poses(poses)
+    saved = wp.config.enable_cpu_blocks
+    wp.config.enable_cpu_blocks = block_dim > 1
+    try:
+        split = WarpPoseChamfer(shape, cams, settings, layout="sweep", coarse=2, block_dim=block_dim, parts=parts)
+        split.set_frame(sils)
+        got = split.evaluate_poses(poses)
+    finally:
+        wp.config.enable_cpu_blocks = saved
+    np.testing.assert_allclose(got, expected, rtol=1e-6, atol=1e-6)

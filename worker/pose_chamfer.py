@@ -37,7 +37,8 @@ from .block_chamfer import (
 from .compact_chamfer import compact_buffers, compact_chamfer_kernel, compact_chamfer_serial_kernel, \
     compact_prims_kernel, launch_compact_split
 from .frame_tables import SilhouetteFrame
-from .sweep_chamfer import sweep_chamfer_kernel, sweep_chamfer_serial_kernel
+from .sweep_chamfer import sweep_chamfer_kernel, sweep_chamfer_serial_kernel, sweep_finish_kernel, \
+    sweep_part_kernel, sweep_part_serial_kernel
 from .warp_kinematics import CameraRig, HandModel, camera_rig, hand_model, pose_prims
 
 # forward-only kernels: no adjoint code to generate and compile
@@ -105,6 +106,7 @@ class WarpPoseChamfer:
         fused: bool | None = None,
         layout: str | None = None,
         group_width: int | None = None,
+        parts: int | None = None,
     ) -> None:
         self.image_size = rig_image_size(cameras)
         self.shape = shape
@@ -124,6 +126,9 @@ class WarpPoseChamfer:
             self._hand = hand_model(shape, self.device)
             self._rig = camera_rig(self.cameras, self.device)
         self.coarse = default_coarse(self.device, self.layout, self.image_size) if coarse is None else int(coarse)
+        self.parts = int(os.environ.get("PHALANX_PARTS", "1")) if parts is None else int(parts)
+        if self.parts < 1 or (self.parts > 1 and self.layout != "sweep"):
+            raise ValueError(f"parts: expected 1, or at least 1 with the sweep layout, got {self.parts}")
         if self.layout == "sweep" and (self.coarse < 1 or self.coarse & (self.coarse - 1)):
             raise ValueError(f"coarse: the sweep layout needs a power of two, got {self.coarse}")
         self.fused = os.environ.get("PHALANX_FUSED", "1") != "0" if fused is None else bool(fused)
@@ -225,7 +230,8 @@ class WarpPoseChamfer:
             if self.layout.startswith("compact") or self.layout == "sweep":
                 self._compact = compact_buffers(num_poses, self.num_cameras, self.device)
                 # zeros: a half the metric leaves out adds nothing
-                self._sums = wp.zeros((self.num_cameras, num_poses, 4), dtype=wp.float64)
+                self._sums = wp.zeros((self.num_cameras, num_poses, 4), dtype=wp.float64) if self.parts == 1 \
+                    else wp.zeros((self.num_cameras, num_poses, self.parts, 4), dtype=wp.float64)
             elif not self.fused:
                 self._prims = (
                     wp.zeros((num_poses, self.num_cameras, 15, 5), dtype=wp.float32),
@@ -263,8 +269,20 @@ class WarpPoseChamfer:
         if self.layout == "sweep":
             wp.launch(compact_prims_kernel, dim=dim, inputs=[self._poses, self._hand, self._rig, self._compact],
                       device=self.device)
-            launch_chamfer(sweep_chamfer_kernel, sweep_chamfer_serial_kernel, dim,
-                           [self._compact, *frame_inputs], self._out, self.block_dim, self.device)
+            if self.parts == 1:
+                launch_chamfer(sweep_chamfer_kernel, sweep_chamfer_serial_kernel, dim,
+                               [self._compact, *frame_inputs], self._out, self.block_dim, self.device)
+                return
+            split = (*dim, self.parts)
+            part_inputs = [self._compact, self.frame.tables, self.metric, self.parts]
+            if blocks:
+                wp.launch_tiled(sweep_part_kernel, dim=split, inputs=part_inputs, outputs=[self._sums],
+                                block_dim=self.block_dim, device=self.device)
+            else:
+                wp.launch(sweep_part_serial_kernel, dim=split, inputs=part_inputs, outputs=[self._sums],
+                          device=self.device)
+            wp.launch(sweep_finish_kernel, dim=dim, inputs=[self._sums, *frame_inputs], outputs=[self._out],
+                      device=self.device)
             return
         if self.layout.startswith("compact"):
             wp.launch(compact_prims_kernel, dim=dim, inputs=[self._poses, self._hand, self._rig, self._compact],

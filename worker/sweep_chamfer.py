@@ -190,8 +190,11 @@ def sweep_tile(prims: CompactPrims, p: int, c: int, lanes: Any, frame: FrameTabl
 
 
 @wp.func
-def sweep_sums(prims: CompactPrims, p: int, c: int, lanes: Any, frame: FrameTables, metric: int) -> wp.vec4d:
-    """This lane's (rendered sum, rendered count, camera sum, overlap count)."""
+def sweep_sums(prims: CompactPrims, p: int, c: int, lanes: Any, frame: FrameTables, metric: int, part: int,
+               parts: int) -> wp.vec4d:
+    """This lane's (rendered sum, rendered count, camera sum, overlap count) over
+    every ``parts``-th tile of each list from the ``part``-th on (the whole walk:
+    0 of 1)."""
     rendered_on = int(metric != METRIC_HALF_CAMERA)
     camera_on = int(metric != METRIC_HALF_RENDERED)
     span = TILE * frame.coarse  # a power of two (WarpPoseChamfer checks)
@@ -213,12 +216,12 @@ def sweep_sums(prims: CompactPrims, p: int, c: int, lanes: Any, frame: FrameTabl
         ty1 = pixels[3] // span
     acc = wp.vec4d()
     across = tx1 - tx0 + 1
-    for t in range(wp.max(across, 0) * wp.max(ty1 - ty0 + 1, 0)):
+    for t in range(part, wp.max(across, 0) * wp.max(ty1 - ty0 + 1, 0), parts):
         tx = tx0 + t % across
         ty = ty0 + t // across
         acc += sweep_tile(prims, p, c, lanes, frame, tx * span, ty * span, shift, pixels, rendered_on, camera_on)
     if camera_on == 1:
-        for t in range(frame.sil_coarse_count[c]):
+        for t in range(part, frame.sil_coarse_count[c], parts):
             tile = frame.sil_coarse[c, t]
             tx = tile[0] // span
             ty = tile[1] // span
@@ -241,7 +244,7 @@ def sweep_chamfer_kernel(
     lanes = BlockLanes()
     lanes.lane = lane
     lanes.count = wp.block_dim()
-    sums = block_total(sweep_sums(prims, p, c, lanes, frame, metric))
+    sums = block_total(sweep_sums(prims, p, c, lanes, frame, metric, 0, 1))
     if lane == 0:
         out[c, p] = finish_distance(sums, frame, c, metric, w1, w2, empty_penalty)
 
@@ -260,5 +263,46 @@ def sweep_chamfer_serial_kernel(
     lanes = SerialLane()
     lanes.lane = 0
     lanes.count = 1
-    out[c, p] = finish_distance(sweep_sums(prims, p, c, lanes, frame, metric), frame, c, metric, w1, w2,
+    out[c, p] = finish_distance(sweep_sums(prims, p, c, lanes, frame, metric, 0, 1), frame, c, metric, w1, w2,
                                 empty_penalty)
+
+
+# A (candidate, camera) split over ``parts`` blocks, each every parts-th tile:
+# more, shorter blocks for small batches (a 1024 x 5 batch is about 1.4 waves
+# of resident blocks on an H100, so its last wave runs part-empty), sums in a
+# (C, P, parts, 4) buffer that a thread per (candidate, camera) adds in order.
+
+
+@wp.kernel
+def sweep_part_kernel(prims: CompactPrims, frame: FrameTables, metric: int, parts: int,
+                      sums: wp.array4d(dtype=wp.float64)):
+    p, c, k, lane = wp.tid()
+    lanes = BlockLanes()
+    lanes.lane = lane
+    lanes.count = wp.block_dim()
+    total = block_total(sweep_sums(prims, p, c, lanes, frame, metric, k, parts))
+    if lane == 0:
+        for j in range(4):
+            sums[c, p, k, j] = total[j]
+
+
+@wp.kernel
+def sweep_part_serial_kernel(prims: CompactPrims, frame: FrameTables, metric: int, parts: int,
+                             sums: wp.array4d(dtype=wp.float64)):
+    p, c, k = wp.tid()
+    lanes = SerialLane()
+    lanes.lane = 0
+    lanes.count = 1
+    total = sweep_sums(prims, p, c, lanes, frame, metric, k, parts)
+    for j in range(4):
+        sums[c, p, k, j] = total[j]
+
+
+@wp.kernel
+def sweep_finish_kernel(sums: wp.array4d(dtype=wp.float64), frame: FrameTables, metric: int, w1: float,
+                        w2: float, empty_penalty: float, out: wp.array2d(dtype=wp.float32)):
+    p, c = wp.tid()
+    total = wp.vec4d()
+    for k in range(sums.shape[2]):
+        total += wp.vec4d(sums[c, p, k, 0], sums[c, p, k, 1], sums[c, p, k, 2], sums[c, p, k, 3])
+    out[c, p] = finish_distance(total, frame, c, metric, w1, w2, empty_penalty)

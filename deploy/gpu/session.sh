@@ -4,7 +4,7 @@
 # profile by layout, end to end in process at 128 and 384 px with the device
 # defaults, the CUDA correctness tests, end to end through local workers, the
 # kernel bench (numpy + OpenCV + CUDA in one run), ncu of the default layout.
-#   CONFIGS=pixels:0:8:32,sweep:0:2:32,...  SIZES_E2E="128 384"  WORKERS="1 5"  FRAMES=20
+#   CONFIGS=pixels:0:8:32,sweep:0:2:32,...  SIZES_E2E="128 384"  PARTS_E2E="2"  WORKERS="1 5"  FRAMES=20
 #   BENCH=1 (0: skip the bench table)  BENCH_BATCHES=256,4096  NCU=1 (0: skip ncu)
 set -u
 OUT=${OUT:-gpu-out}; mkdir -p "$OUT"
@@ -22,6 +22,7 @@ timeout 150 python3 deploy/gpu/profile_kernels.py --sizes 128,384 --metrics cham
   --configs "${CONFIGS:-pixels:0:8:32,sweep:0:2:32,sweep:0:4:32}" \
   --json "$OUT/prof.json" 2>&1 | grep -E "^ *[0-9]+ " | tee "$OUT/prof.txt"
 for s in ${SIZES_E2E:-128 384}; do e2e $s 0; done
+for k in ${PARTS_E2E:-2}; do log "PHALANX_PARTS=$k: each (candidate, camera) over $k blocks"; PHALANX_PARTS=$k e2e 128 0; done
 log "correctness on CUDA"
 timeout 120 python3 -m pytest -q -p no:cacheprovider -k cuda tests/test_pose_chamfer.py 2>&1 | tail -2
 for w in ${WORKERS:-1 5}; do e2e 128 $w; done

@@ -307,33 +307,43 @@ def test_summed_area_table_sums_any_box() -> None:
 
 @pytest.mark.parametrize("coarse", [1, 2, 4])
 def test_silhouette_tiles_list_pixels_in_walking_order(coarse: int) -> None:
-    from worker.frame_tables import TILE_SIZE, silhouette_tiles
+    from worker.frame_tables import silhouette_tiles
 
     rng = np.random.default_rng(coarse)
-    sil = rng.random((37, 53)) < 0.3  # sizes that are no multiple of any tile
-    sil[:, 40:] = False  # and empty tiles
+    for density in (0.3, 0.02, 1.0):
+        sil = rng.random((37, 53)) < density  # sizes that are no multiple of any tile
+        sil[:, 40:] = False  # and empty tiles
+        _check_walk_order(sil, coarse)
+    empty = silhouette_tiles(np.zeros((9, 9), dtype=bool), coarse)
+    assert [a.shape for a in empty] == [(0, 2), (0, 4), (0, 4)]
+    one = silhouette_tiles(np.ones((1, 1), dtype=bool), coarse)
+    assert [a.tolist() for a in one] == [[[0, 0]], [[0, 0, 0, 1]], [[0, 0, 0, 1]]]
+
+
+def _check_walk_order(sil: np.ndarray, coarse: int) -> None:
+    from worker.frame_tables import TILE_SIZE, silhouette_tiles
+
     span = TILE_SIZE * coarse
+    height, width = sil.shape
     # the walk written out: coarse tiles row by row, their fine tiles row by row,
     # their pixels row by row
     want_px, want_fine, want_coarse = [], [], []
-    for cv in range(0, 37, span):
-        for cu in range(0, 53, span):
+    for cv in range(0, height, span):
+        for cu in range(0, width, span):
             first = len(want_fine)
-            for fv in range(cv, min(cv + span, 37), TILE_SIZE):
-                for fu in range(cu, min(cu + span, 53), TILE_SIZE):
-                    px = [(u, v) for v in range(fv, min(fv + TILE_SIZE, 37))
-                          for u in range(fu, min(fu + TILE_SIZE, 53)) if sil[v, u]]
+            for fv in range(cv, min(cv + span, height), TILE_SIZE):
+                for fu in range(cu, min(cu + span, width), TILE_SIZE):
+                    px = [(u, v) for v in range(fv, min(fv + TILE_SIZE, height))
+                          for u in range(fu, min(fu + TILE_SIZE, width)) if sil[v, u]]
                     if px:
                         want_fine.append((fu, fv, len(want_px), len(px)))
                         want_px += px
             if len(want_fine) > first:
                 want_coarse.append((cu, cv, first, len(want_fine) - first))
     pixels, fine, tiles = silhouette_tiles(sil, coarse)
-    np.testing.assert_array_equal(pixels, np.array(want_px, dtype=np.int32))
-    np.testing.assert_array_equal(fine, np.array(want_fine, dtype=np.int32))
-    np.testing.assert_array_equal(tiles, np.array(want_coarse, dtype=np.int32))
-    empty = silhouette_tiles(np.zeros((9, 9), dtype=bool), coarse)
-    assert [a.shape for a in empty] == [(0, 2), (0, 4), (0, 4)]
+    np.testing.assert_array_equal(pixels, np.array(want_px, dtype=np.int32).reshape(-1, 2))
+    np.testing.assert_array_equal(fine, np.array(want_fine, dtype=np.int32).reshape(-1, 4))
+    np.testing.assert_array_equal(tiles, np.array(want_coarse, dtype=np.int32).reshape(-1, 4))
 
 
 def test_device_distance_transform_and_sat_equal_the_host_tables() -> None:

@@ -223,7 +223,7 @@ class ConstrainedModel(SimpleModel):
         x = _check_particles(particles)
         _check_rng(rng)
         # x_k = K(x_{k-1} + v_{k-1})                            (eq. 4.4)
-        return _constrain_in_place(x + self._noise(x.shape[0], rng), self.position_bounds)
+        return _constrain_in_place(x + self._noise(x.shape[0], rng), check_position_bounds(self.position_bounds))
 
     def to_dict(self) -> dict:
         d = super().to_dict()

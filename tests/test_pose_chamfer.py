@@ -437,3 +437,10 @@ def test_sweep_split_over_blocks_gives_the_one_block_numbers(metric: str, parts:
     finally:
         wp.config.enable_cpu_blocks = saved
     np.testing.assert_allclose(got, expected, rtol=1e-6, atol=1e-6)
+
+
+def test_parts_from_the_environment_apply_to_the_sweep_layout_only(monkeypatch) -> None:
+    monkeypatch.setenv("PHALANX_PARTS", "3")
+    shape, cams = HandShape.default(), odd_rig()
+    assert WarpPoseChamfer(shape, cams, layout="sweep").parts == 3
+    assert WarpPoseChamfer(shape, cams, layout="tiles").parts == 1

@@ -126,7 +126,9 @@ class WarpPoseChamfer:
             self._hand = hand_model(shape, self.device)
             self._rig = camera_rig(self.cameras, self.device)
         self.coarse = default_coarse(self.device, self.layout, self.image_size) if coarse is None else int(coarse)
-        self.parts = int(os.environ.get("PHALANX_PARTS", "1")) if parts is None else int(parts)
+        # the environment's split applies to the sweep layout only; an explicit one must fit the layout
+        self.parts = (int(os.environ.get("PHALANX_PARTS", "1")) if self.layout == "sweep" else 1) \
+            if parts is None else int(parts)
         if self.parts < 1 or (self.parts > 1 and self.layout != "sweep"):
             raise ValueError(f"parts: expected 1, or at least 1 with the sweep layout, got {self.parts}")
         if self.layout == "sweep" and (self.coarse < 1 or self.coarse & (self.coarse - 1)):
@@ -184,7 +186,9 @@ class WarpPoseChamfer:
             # on the CPU numpy() is a view of the buffer the next launch overwrites
             return self._out.numpy().copy()
         self._host_poses.numpy()[...] = poses
-        key = (num_poses, id(self.frame))
+        # the frame object itself, not its id: the key keeps it alive, so a later
+        # frame can never reuse its address and match a graph captured on it
+        key = (num_poses, self.frame)
         if self._graph_key != key:
             self._capture(key)
         wp.capture_launch(self._graph)

@@ -6,7 +6,12 @@
 # kernel bench (numpy + OpenCV + CUDA in one run), ncu of the default layout.
 #   CONFIGS=pixels:0:8:32,sweep:0:2:32,...  SIZES_E2E="128 384"  PARTS_E2E="2"  WORKERS="1 5"  FRAMES=20
 #   BENCH=1 (0: skip the bench table)  BENCH_BATCHES=256,4096  NCU=1 (0: skip ncu)
+#   STEPS="profile e2e tests workers bench ncu" (the default: all, about 10 minutes
+#   with first compiles; one device call runs at most 10, so split it over two:
+#   STEPS="profile e2e tests", then STEPS="workers bench ncu")
 set -u
+STEPS=" ${STEPS:-profile e2e tests workers bench ncu} "
+want() { [[ "$STEPS" == *" $1 "* ]]; }
 OUT=${OUT:-gpu-out}; mkdir -p "$OUT"
 export PYTHONPATH=$HOME/site:$PWD PYTHONUNBUFFERED=1
 log() { echo "### $*"; }
@@ -17,21 +22,29 @@ e2e() {  # size workers
     --frames ${FRAMES:-20} --device cuda --workers $2 --json "$OUT/e2e_${1}_w$2.json" 2>&1 | quiet | tail -11
 }
 log "device"; nvidia-smi --query-gpu=name,driver_version --format=csv,noheader; date -u
+if want profile; then
 log "kernel profile (batch 4096 x 5, one launch, no graph)"
 timeout 150 python3 deploy/gpu/profile_kernels.py --sizes 128,384 --metrics chamfer --repeats 5 \
   --configs "${CONFIGS:-pixels:0:8:32,sweep:0:2:32,sweep:0:4:32}" \
   --json "$OUT/prof.json" 2>&1 | grep -E "^ *[0-9]+ " | tee "$OUT/prof.txt"
+fi
+if want e2e; then
 for s in ${SIZES_E2E:-128 384}; do e2e $s 0; done
 for k in ${PARTS_E2E:-2}; do log "PHALANX_PARTS=$k: each (candidate, camera) over $k blocks"; PHALANX_PARTS=$k e2e 128 0; done
+fi
+if want tests; then
 log "correctness on CUDA"
-timeout 120 python3 -m pytest -q -p no:cacheprovider -k cuda tests/test_pose_chamfer.py 2>&1 | tail -2
+timeout 150 python3 -m pytest -q -p no:cacheprovider -k cuda tests/test_pose_chamfer.py 2>&1 | tail -2
+fi
+if want workers; then
 for w in ${WORKERS:-1 5}; do e2e 128 $w; done
-if [ "${BENCH:-1}" = 1 ]; then
+fi
+if want bench && [ "${BENCH:-1}" = 1 ]; then
   log "kernel bench (device default layout), numpy + OpenCV + CUDA in one run"
   timeout 150 python3 -m coordinator.bench --sizes 128,384 --batches "${BENCH_BATCHES:-256,4096}" --devices cuda \
     --repeats 3 --json "$OUT/bench.json" 2>&1 | grep -E "^ *(size|128|384) "
 fi
-if [ "${NCU:-1}" = 1 ]; then
+if want ncu && [ "${NCU:-1}" = 1 ]; then
   log "ncu of the default layout"
   timeout 60 ncu --clock-control none -k regex:"chamfer_kernel" --section LaunchStats --section Occupancy \
     --section SpeedOfLight --section WarpStateStats python3 deploy/gpu/profile_kernels.py --ncu --configs sweep:0:2:32 \

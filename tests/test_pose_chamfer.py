@@ -1,6 +1,8 @@
 """The fused pose kernel (forward kinematics + projection + render + chamfer in one launch)."""
 from __future__ import annotations
 
+from contextlib import contextmanager
+
 import numpy as np
 import pytest
 import warp as wp
@@ -31,6 +33,17 @@ def odd_rig(size: tuple[int, int] = SIZE) -> list[Camera]:
     cams[2] = Camera.look_at("near", size, 40.0, (10.0, 12.0, 32.0), (0.0, 9.0, 0.0), up=(0, 1, 0))
     cams[2].distortions = np.array([0.1, -0.02, 0.0, 0.001, 0.0])
     return cams
+
+
+@contextmanager
+def cpu_blocks(enabled: bool):
+    """Warp's CPU device runs blocks of several lanes (the GPU's path) while inside."""
+    saved = wp.config.enable_cpu_blocks
+    wp.config.enable_cpu_blocks = bool(enabled)
+    try:
+        yield
+    finally:
+        wp.config.enable_cpu_blocks = saved
 
 
 def random_poses(rng: np.random.Generator, count: int) -> np.ndarray:
@@ -161,15 +174,11 @@ def test_tilings_and_block_widths_agree(coarse: int, block_dim: int, fused: bool
     default = WarpPoseChamfer(shape, cams)
     default.set_frame(sils)
     expected = default.evaluate_poses(poses)
-    saved = wp.config.enable_cpu_blocks
-    wp.config.enable_cpu_blocks = block_dim > 1
-    try:
+    with cpu_blocks(block_dim > 1):
         chamfer = WarpPoseChamfer(shape, cams, coarse=coarse, block_dim=block_dim, fused=fused,
                                   layout=layout, group_width=group)
         chamfer.set_frame(sils)
         got = chamfer.evaluate_poses(poses)
-    finally:
-        wp.config.enable_cpu_blocks = saved
     np.testing.assert_allclose(got, expected, rtol=1e-5, atol=1e-4)
 
 
@@ -186,14 +195,10 @@ def test_split_halves_give_every_metric(metric: str) -> None:
     one = WarpPoseChamfer(shape, cams, settings)
     one.set_frame(sils)
     expected = one.evaluate_poses(poses)
-    saved = wp.config.enable_cpu_blocks
-    wp.config.enable_cpu_blocks = True
-    try:
+    with cpu_blocks(True):
         split = WarpPoseChamfer(shape, cams, settings, layout="compact-split", block_dim=4, group_width=2)
         split.set_frame(sils)
         got = split.evaluate_poses(poses)
-    finally:
-        wp.config.enable_cpu_blocks = saved
     np.testing.assert_allclose(got, expected, rtol=1e-5, atol=1e-4)
 
 
@@ -280,14 +285,10 @@ def test_primitive_input_kernel_agrees_with_the_pose_kernel(coarse: int, block_d
     fused.set_frame(sils)
     expected = fused.evaluate_poses(poses)
     prims = pose_primitives(poses, shape, cams)
-    saved = wp.config.enable_cpu_blocks
-    wp.config.enable_cpu_blocks = block_dim > 1
-    try:
+    with cpu_blocks(block_dim > 1):
         chamfer = WarpChamfer(SIZE, num_cameras=3, coarse=coarse, block_dim=block_dim)
         chamfer.set_frame(sils)
         got = chamfer.evaluate(prims.caps, prims.polys, prims.poly_r)
-    finally:
-        wp.config.enable_cpu_blocks = saved
     np.testing.assert_allclose(got, expected, rtol=1e-5, atol=1e-4)
 
 
@@ -428,14 +429,10 @@ def test_sweep_split_over_blocks_gives_the_one_block_numbers(metric: str, parts:
     whole = WarpPoseChamfer(shape, cams, settings, layout="sweep", coarse=2)
     whole.set_frame(sils)
     expected = whole.evaluate_poses(poses)
-    saved = wp.config.enable_cpu_blocks
-    wp.config.enable_cpu_blocks = block_dim > 1
-    try:
+    with cpu_blocks(block_dim > 1):
         split = WarpPoseChamfer(shape, cams, settings, layout="sweep", coarse=2, block_dim=block_dim, parts=parts)
         split.set_frame(sils)
         got = split.evaluate_poses(poses)
-    finally:
-        wp.config.enable_cpu_blocks = saved
     np.testing.assert_allclose(got, expected, rtol=1e-6, atol=1e-6)
 
 

@@ -271,6 +271,18 @@ def finish_distance(
     return wp.float32(result)
 
 
+@wp.kernel
+def sums_finish_kernel(sums: wp.array4d(dtype=wp.float64), frame: FrameTables, metric: int, w1: float,
+                       w2: float, empty_penalty: float, out: wp.array2d(dtype=wp.float32)):
+    """The distance of each (candidate, camera) from partial sums (C, P, K, 4)
+    that K launches or blocks left, added in order (split layouts)."""
+    p, c = wp.tid()
+    total = wp.vec4d()
+    for k in range(sums.shape[2]):
+        total += wp.vec4d(sums[c, p, k, 0], sums[c, p, k, 1], sums[c, p, k, 2], sums[c, p, k, 3])
+    out[c, p] = finish_distance(total, frame, c, metric, w1, w2, empty_penalty)
+
+
 @wp.func
 def block_total(part: wp.vec4d) -> wp.vec4d:
     """The sum over the block of every lane's part; every lane of the block must call it."""

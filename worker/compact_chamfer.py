@@ -32,6 +32,7 @@ from .block_chamfer import (
     block_total,
     cuda_module_options,
     finish_distance,
+    sums_finish_kernel,
     walk_sums,
 )
 from .frame_tables import FrameTables
@@ -95,30 +96,22 @@ def compact_chamfer_serial_kernel(
 
 # The two halves in launches of their own ("compact-split"): each launch runs
 # one pass's code only (the walk that the half metric selects), and the four
-# sums meet in a (C, P, 4) buffer that a thread per (candidate, camera) turns
-# into the distance.
+# sums meet in a (C, P, 1, 4) buffer that ``block_chamfer.sums_finish_kernel``
+# turns into the distance.
 
 
 @wp.kernel
 def compact_half_kernel(prims: CompactPrims, frame: FrameTables, half: int, group_width: int,
-                        sums: wp.array3d(dtype=wp.float64)):
-    """``half``: METRIC_HALF_RENDERED fills sums[c, p, 0:2], METRIC_HALF_CAMERA sums[c, p, 2:4]."""
+                        sums: wp.array4d(dtype=wp.float64)):
+    """``half``: METRIC_HALF_RENDERED fills sums[c, p, 0, 0:2], METRIC_HALF_CAMERA sums[c, p, 0, 2:4]."""
     p, c, lane = wp.tid()
     total = block_total(walk_sums(prims, p, c, frame, half, lane, wp.block_dim(), group_width))
     if lane == 0:
         k = 0
         if half == METRIC_HALF_CAMERA:
             k = 2
-        sums[c, p, k] = total[k]
-        sums[c, p, k + 1] = total[k + 1]
-
-
-@wp.kernel
-def compact_finish_kernel(sums: wp.array3d(dtype=wp.float64), frame: FrameTables, metric: int, w1: float,
-                          w2: float, empty_penalty: float, out: wp.array2d(dtype=wp.float32)):
-    p, c = wp.tid()
-    s = wp.vec4d(sums[c, p, 0], sums[c, p, 1], sums[c, p, 2], sums[c, p, 3])
-    out[c, p] = finish_distance(s, frame, c, metric, w1, w2, empty_penalty)
+        sums[c, p, 0, k] = total[k]
+        sums[c, p, 0, k + 1] = total[k + 1]
 
 
 def launch_compact_split(prims: CompactPrims, frame: FrameTables, metric: int, weights: tuple[float, float],
@@ -129,7 +122,7 @@ def launch_compact_split(prims: CompactPrims, frame: FrameTables, metric: int, w
         if metric != int(skip):
             wp.launch_tiled(compact_half_kernel, dim=dim, inputs=[prims, frame, int(half), group_width],
                             outputs=[sums], block_dim=block_dim, device=device)
-    wp.launch(compact_finish_kernel, dim=dim, inputs=[sums, frame, metric, weights[0], weights[1], empty_penalty],
+    wp.launch(sums_finish_kernel, dim=dim, inputs=[sums, frame, metric, weights[0], weights[1], empty_penalty],
               outputs=[out], device=device)
 
 

@@ -32,13 +32,14 @@ from .block_chamfer import (
     pose_chamfer_serial_kernel,
     prims_chamfer_kernel,
     prims_chamfer_serial_kernel,
+    sums_finish_kernel,
     uses_blocks,
 )
 from .compact_chamfer import compact_buffers, compact_chamfer_kernel, compact_chamfer_serial_kernel, \
     compact_prims_kernel, launch_compact_split
 from .frame_tables import SilhouetteFrame
-from .sweep_chamfer import sweep_chamfer_kernel, sweep_chamfer_serial_kernel, sweep_finish_kernel, \
-    sweep_part_kernel, sweep_part_serial_kernel
+from .sweep_chamfer import sweep_chamfer_kernel, sweep_chamfer_serial_kernel, sweep_part_kernel, \
+    sweep_part_serial_kernel
 from .warp_kinematics import CameraRig, HandModel, camera_rig, hand_model, pose_prims
 
 # forward-only kernels: no adjoint code to generate and compile
@@ -234,8 +235,7 @@ class WarpPoseChamfer:
             if self.layout.startswith("compact") or self.layout == "sweep":
                 self._compact = compact_buffers(num_poses, self.num_cameras, self.device)
                 # zeros: a half the metric leaves out adds nothing
-                self._sums = wp.zeros((self.num_cameras, num_poses, 4), dtype=wp.float64) if self.parts == 1 \
-                    else wp.zeros((self.num_cameras, num_poses, self.parts, 4), dtype=wp.float64)
+                self._sums = wp.zeros((self.num_cameras, num_poses, self.parts, 4), dtype=wp.float64)
             elif not self.fused:
                 self._prims = (
                     wp.zeros((num_poses, self.num_cameras, 15, 5), dtype=wp.float32),
@@ -270,44 +270,34 @@ class WarpPoseChamfer:
                            self.block_dim, self.device)
             return
         blocks = uses_blocks(self.device, self.block_dim)
-        if self.layout == "sweep":
+        if self._compact is not None:
             wp.launch(compact_prims_kernel, dim=dim, inputs=[self._poses, self._hand, self._rig, self._compact],
                       device=self.device)
-            if self.parts == 1:
-                launch_chamfer(sweep_chamfer_kernel, sweep_chamfer_serial_kernel, dim,
-                               [self._compact, *frame_inputs], self._out, self.block_dim, self.device)
-                return
-            split = (*dim, self.parts)
-            part_inputs = [self._compact, self.frame.tables, self.metric, self.parts]
-            if blocks:
-                wp.launch_tiled(sweep_part_kernel, dim=split, inputs=part_inputs, outputs=[self._sums],
+        if self.layout == "sweep" and self.parts == 1:
+            launch_chamfer(sweep_chamfer_kernel, sweep_chamfer_serial_kernel, dim,
+                           [self._compact, *frame_inputs], self._out, self.block_dim, self.device)
+        elif self.layout == "sweep":
+            launch_chamfer(sweep_part_kernel, sweep_part_serial_kernel, (*dim, self.parts),
+                           [self._compact, self.frame.tables, self.metric, self.parts], self._sums,
+                           self.block_dim, self.device)
+            wp.launch(sums_finish_kernel, dim=dim, inputs=[self._sums, *frame_inputs], outputs=[self._out],
+                      device=self.device)
+        elif blocks and self.layout == "compact-split":
+            launch_compact_split(self._compact, self.frame.tables, self.metric,
+                                 (float(self.settings.w1), float(self.settings.w2)), float(self.penalty),
+                                 self.group_width, self._sums, self._out, self.block_dim, self.device)
+        elif self.layout.startswith("compact"):
+            launch_chamfer(compact_chamfer_kernel, compact_chamfer_serial_kernel, dim,
+                           [self._compact, *frame_inputs, self.group_width], self._out, self.block_dim,
+                           self.device)
+        else:
+            # tiles (not fused) and pixels: every lane holds the primitives, read from a buffer
+            wp.launch(pose_prims_kernel, dim=dim, inputs=[self._poses, self._hand, self._rig],
+                      outputs=list(self._prims), device=self.device)
+            if self.layout == "pixels" and blocks:
+                wp.launch_tiled(pixels_chamfer_kernel, dim=dim,
+                                inputs=[*self._prims, *frame_inputs, self.group_width], outputs=[self._out],
                                 block_dim=self.block_dim, device=self.device)
             else:
-                wp.launch(sweep_part_serial_kernel, dim=split, inputs=part_inputs, outputs=[self._sums],
-                          device=self.device)
-            wp.launch(sweep_finish_kernel, dim=dim, inputs=[self._sums, *frame_inputs], outputs=[self._out],
-                      device=self.device)
-            return
-        if self.layout.startswith("compact"):
-            wp.launch(compact_prims_kernel, dim=dim, inputs=[self._poses, self._hand, self._rig, self._compact],
-                      device=self.device)
-            inputs = [self._compact, *frame_inputs, self.group_width]
-            if blocks and self.layout == "compact-split":
-                launch_compact_split(self._compact, self.frame.tables, self.metric,
-                                     (float(self.settings.w1), float(self.settings.w2)), float(self.penalty),
-                                     self.group_width, self._sums, self._out, self.block_dim, self.device)
-            elif blocks:
-                wp.launch_tiled(compact_chamfer_kernel, dim=dim, inputs=inputs, outputs=[self._out],
-                                block_dim=self.block_dim, device=self.device)
-            else:
-                wp.launch(compact_chamfer_serial_kernel, dim=dim, inputs=inputs, outputs=[self._out],
-                          device=self.device)
-            return
-        wp.launch(pose_prims_kernel, dim=dim, inputs=[self._poses, self._hand, self._rig],
-                  outputs=list(self._prims), device=self.device)
-        if self.layout == "pixels" and blocks:
-            wp.launch_tiled(pixels_chamfer_kernel, dim=dim, inputs=[*self._prims, *frame_inputs, self.group_width],
-                            outputs=[self._out], block_dim=self.block_dim, device=self.device)
-            return
-        launch_chamfer(prims_chamfer_kernel, prims_chamfer_serial_kernel, dim,
-                       [*self._prims, *frame_inputs], self._out, self.block_dim, self.device)
+                launch_chamfer(prims_chamfer_kernel, prims_chamfer_serial_kernel, dim,
+                               [*self._prims, *frame_inputs], self._out, self.block_dim, self.device)

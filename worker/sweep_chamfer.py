@@ -270,7 +270,7 @@ def sweep_chamfer_serial_kernel(
 # A (candidate, camera) split over ``parts`` blocks, each every parts-th tile:
 # more, shorter blocks for small batches (a 1024 x 5 batch is about 1.4 waves
 # of resident blocks on an H100, so its last wave runs part-empty), sums in a
-# (C, P, parts, 4) buffer that a thread per (candidate, camera) adds in order.
+# (C, P, parts, 4) buffer that ``block_chamfer.sums_finish_kernel`` adds in order.
 
 
 @wp.kernel
@@ -296,13 +296,3 @@ def sweep_part_serial_kernel(prims: CompactPrims, frame: FrameTables, metric: in
     total = sweep_sums(prims, p, c, lanes, frame, metric, k, parts)
     for j in range(4):
         sums[c, p, k, j] = total[j]
-
-
-@wp.kernel
-def sweep_finish_kernel(sums: wp.array4d(dtype=wp.float64), frame: FrameTables, metric: int, w1: float,
-                        w2: float, empty_penalty: float, out: wp.array2d(dtype=wp.float32)):
-    p, c = wp.tid()
-    total = wp.vec4d()
-    for k in range(sums.shape[2]):
-        total += wp.vec4d(sums[c, p, k, 0], sums[c, p, k, 1], sums[c, p, k, 2], sums[c, p, k, 3])
-    out[c, p] = finish_distance(total, frame, c, metric, w1, w2, empty_penalty)

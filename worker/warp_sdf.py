@@ -22,9 +22,10 @@ NUM_PRIMS = wp.constant(NUM_CAPSULES + NUM_POLYGONS)
 ALL_PRIMS = wp.constant((1 << (NUM_CAPSULES + NUM_POLYGONS)) - 1)
 
 vec15f = wp.types.vector(length=NUM_CAPSULES, dtype=wp.float32)
-vec8f = wp.types.vector(length=NUM_POLYGONS * POLYGON_VERTICES, dtype=wp.float32)
 vec17f = wp.types.vector(length=NUM_CAPSULES + NUM_POLYGONS, dtype=wp.float32)
+# a polygon pair's 8 vertex coordinates (HandPrims), or one compact record
 vec8f = wp.types.vector(length=8, dtype=wp.float32)
+assert NUM_POLYGONS * POLYGON_VERTICES == 8
 # "no primitive here": larger than any distance on any image
 FAR = wp.constant(1.0e30)
 

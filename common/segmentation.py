@@ -136,6 +136,10 @@ class SkinTables:
         idx = [self._index(c) for c in cameras]
         return SkinTables(tuple(cameras), self.tables[idx], self.median)
 
+    def decision_tables(self, cameras: SequenceOf[str] | None = None) -> "SkinTables":
+        """As :meth:`SkinSegmenter.decision_tables`: these tables, of ``cameras`` (all by default)."""
+        return self if cameras is None else self.select(cameras)
+
     def _index(self, camera: str) -> int:
         try:
             return self.cameras.index(camera)
@@ -418,10 +422,15 @@ def check_segmentable(seq: Sequence, cameras: Iterable[str], segmenter: SkinSegm
     if segmenter is None:
         raise ValueError(f"{seq.root}: kind 'rgb' sequence '{seq.info.name}' needs a skin segmenter: "
                          f"pass --segmenter FILE (train one with `phalanx train segmenter SEQ --out FILE`)")
+    require_cameras(segmenter, cameras, f" of {seq.root}")
+
+
+def require_cameras(segmenter: "SkinSegmenter | SkinTables", cameras: Iterable[str], of: str = "") -> None:
+    """Raise ValueError naming the segmenter and the cameras it has no histograms for."""
     missing = [c for c in cameras if c not in segmenter.cameras]
     if missing:
-        where = segmenter.source or "the segmenter"
-        raise ValueError(f"{where}: no histograms for camera(s) {missing} of {seq.root}; "
+        where = getattr(segmenter, "source", None) or "the segmenter"
+        raise ValueError(f"{where}: no histograms for camera(s) {missing}{of}; "
                          f"it was trained for {list(segmenter.cameras)}")
 
 

@@ -60,7 +60,7 @@ from common.protocol import (
     max_message_bytes,
 )
 from common.render import ChamferSettings
-from common.segmentation import SkinSegmenter, SkinTables
+from common.segmentation import SkinSegmenter, SkinTables, require_cameras
 
 
 @dataclass
@@ -169,13 +169,8 @@ class RemoteEvaluator:
         self.segmenter: SkinTables | None = None
         if segmenter is not None:
             names = [c.name for c in cameras]
-            missing = [n for n in names if n not in segmenter.cameras]
-            if missing:
-                where = getattr(segmenter, "source", None) or "the segmenter"
-                raise ValueError(f"{where}: no histograms for camera(s) {missing}; it was trained for "
-                                 f"{list(segmenter.cameras)}")
-            self.segmenter = segmenter.decision_tables(names) if isinstance(segmenter, SkinSegmenter) \
-                else segmenter.select(names)
+            require_cameras(segmenter, names)
+            self.segmenter = segmenter.decision_tables(names)
         self._poses: np.ndarray | None = None
         self._out: np.ndarray | None = None
         self._missing: set[int] = set()

@@ -150,8 +150,8 @@ def run_track(seq_dir: str | Path, out: str | Path, settings: TrackSettings,
     seq_dir = Path(seq_dir)
     seq = Sequence.open(seq_dir)
     cams_all = load_calibration(seq.calibration_path)
-    names = settings.cameras or list(seq.info.cameras)
-    cameras = select_cameras(cams_all, names)
+    cameras = select_cameras(cams_all, settings.cameras or list(seq.info.cameras))
+    names = [c.name for c in cameras]
     for c in cameras:
         if tuple(c.size) != tuple(seq.info.image_size):
             raise ValueError(f"{seq.calibration_path}: camera {c.name} has size {c.size}, the sequence "
@@ -163,7 +163,7 @@ def run_track(seq_dir: str | Path, out: str | Path, settings: TrackSettings,
         log("colour frames are segmented by the render workers")
     else:
         # an rgb sequence without a usable segmenter fails here, not after the set-up
-        check_segmentable(seq, [c.name for c in cameras], segmenter)
+        check_segmentable(seq, names, segmenter)
     shape = load_hand(seq_dir, settings.hand)
     frames = seq.frames[::settings.stride]
     if settings.max_frames:
@@ -187,8 +187,6 @@ def run_track(seq_dir: str | Path, out: str | Path, settings: TrackSettings,
     pf.initialize(pose0)
     comparisons = 0
     t0 = time.perf_counter()
-    names = [c.name for c in cameras]
-
     def read(frame: int) -> np.ndarray:
         return load_colour(seq, frame, names) if colour else load_silhouettes(seq, frame, names, segmenter)
 

@@ -249,3 +249,19 @@ def test_train_segmenter_command(twins, tmp_path):
     assert SkinSegmenter.load(out).cameras == ("cam_0", "cam_1")
     r = CliRunner().invoke(segmenter_command, [str(twins[1]), "--out", str(tmp_path / "x.npz")])
     assert r.exit_code == 1 and "kind is 'silhouette'" in r.output and not (tmp_path / "x.npz").exists()
+
+
+def test_tables_stand_in_for_the_segmenter_and_name_missing_cameras():
+    from common.rig import default_rig
+    from common.segmentation import SkinTables
+    from coordinator.remote import RemoteEvaluator
+
+    tables = SkinTables(("cam_0", "cam_1"), np.random.default_rng(6).random((2, BINS, BINS, BINS)) > 0.9, 3)
+    assert tables.decision_tables() is tables
+    picked = tables.decision_tables(["cam_1"])
+    assert picked.cameras == ("cam_1",) and np.array_equal(picked.tables[0], tables.tables[1])
+    # a rig camera the tables lack is refused before any socket is opened
+    with pytest.raises(ValueError, match=r"the segmenter: no histograms for camera\(s\) \['cam_2'\]; "
+                                         r"it was trained for \['cam_0', 'cam_1'\]"):
+        RemoteEvaluator("tcp://127.0.0.1:*", HandShape.default(), default_rig(3, (32, 32)), segmenter=tables,
+                        log=lambda _m: None)

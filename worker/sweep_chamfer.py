@@ -78,6 +78,22 @@ class SerialLane:
 
 
 @wp.func
+def block_lanes(lane: int) -> BlockLanes:
+    lanes = BlockLanes()
+    lanes.lane = lane
+    lanes.count = wp.block_dim()
+    return lanes
+
+
+@wp.func
+def serial_lane() -> SerialLane:
+    lanes = SerialLane()
+    lanes.lane = 0
+    lanes.count = 1
+    return lanes
+
+
+@wp.func
 def lanes_min(lanes: BlockLanes, x: float) -> float:
     return wp.tile_extract(wp.tile_min(wp.tile(x)), 0)
 
@@ -241,10 +257,7 @@ def sweep_chamfer_kernel(
     out: wp.array2d(dtype=wp.float32),
 ):
     p, c, lane = wp.tid()
-    lanes = BlockLanes()
-    lanes.lane = lane
-    lanes.count = wp.block_dim()
-    sums = block_total(sweep_sums(prims, p, c, lanes, frame, metric, 0, 1))
+    sums = block_total(sweep_sums(prims, p, c, block_lanes(lane), frame, metric, 0, 1))
     if lane == 0:
         out[c, p] = finish_distance(sums, frame, c, metric, w1, w2, empty_penalty)
 
@@ -260,11 +273,8 @@ def sweep_chamfer_serial_kernel(
     out: wp.array2d(dtype=wp.float32),
 ):
     p, c = wp.tid()
-    lanes = SerialLane()
-    lanes.lane = 0
-    lanes.count = 1
-    out[c, p] = finish_distance(sweep_sums(prims, p, c, lanes, frame, metric, 0, 1), frame, c, metric, w1, w2,
-                                empty_penalty)
+    sums = sweep_sums(prims, p, c, serial_lane(), frame, metric, 0, 1)
+    out[c, p] = finish_distance(sums, frame, c, metric, w1, w2, empty_penalty)
 
 
 # A (candidate, camera) split over ``parts`` blocks, each every parts-th tile:
@@ -277,10 +287,7 @@ def sweep_chamfer_serial_kernel(
 def sweep_part_kernel(prims: CompactPrims, frame: FrameTables, metric: int, parts: int,
                       sums: wp.array4d(dtype=wp.float64)):
     p, c, k, lane = wp.tid()
-    lanes = BlockLanes()
-    lanes.lane = lane
-    lanes.count = wp.block_dim()
-    total = block_total(sweep_sums(prims, p, c, lanes, frame, metric, k, parts))
+    total = block_total(sweep_sums(prims, p, c, block_lanes(lane), frame, metric, k, parts))
     if lane == 0:
         for j in range(4):
             sums[c, p, k, j] = total[j]
@@ -290,9 +297,6 @@ def sweep_part_kernel(prims: CompactPrims, frame: FrameTables, metric: int, part
 def sweep_part_serial_kernel(prims: CompactPrims, frame: FrameTables, metric: int, parts: int,
                              sums: wp.array4d(dtype=wp.float64)):
     p, c, k = wp.tid()
-    lanes = SerialLane()
-    lanes.lane = 0
-    lanes.count = 1
-    total = sweep_sums(prims, p, c, lanes, frame, metric, k, parts)
+    total = sweep_sums(prims, p, c, serial_lane(), frame, metric, k, parts)
     for j in range(4):
         sums[c, p, k, j] = total[j]

@@ -73,6 +73,15 @@ def frame_silhouettes(rng: np.random.Generator, shape: HandShape, cams: list[Cam
     return sils
 
 
+def scene(seed: int, count: int) -> tuple[HandShape, list[Camera], np.ndarray, np.ndarray]:
+    """The default hand, the odd rig, a frame of its silhouettes and ``count`` poses, from ``seed``."""
+    rng = np.random.default_rng(seed)
+    shape = HandShape.default()
+    cams = odd_rig()
+    sils = frame_silhouettes(rng, shape, cams)
+    return shape, cams, sils, random_poses(rng, count)
+
+
 def test_primitives_equal_numpy_forward_kinematics() -> None:
     rng = np.random.default_rng(11)
     shape = HandShape.default(hand_length=19.0, hand_width=9.5)
@@ -107,12 +116,8 @@ def test_palm_fold_moves_only_the_ulnar_digits() -> None:
 @pytest.mark.parametrize("metric", METRICS)
 @pytest.mark.parametrize("layout", ["tiles", "pixels", "compact", "sweep"])
 def test_pose_kernel_matches_numpy_evaluator(device: str, metric: str, layout: str) -> None:
-    rng = np.random.default_rng(12)
-    shape = HandShape.default()
-    cams = odd_rig()
     settings = ChamferSettings(metric=metric, w1=1.0, w2=0.5 if metric == "chamfer" else 1.0)
-    sils = frame_silhouettes(rng, shape, cams)
-    poses = random_poses(rng, 10)
+    shape, cams, sils, poses = scene(12, 10)
     # an empty rendering in every camera: the hand far off to the side
     poses[-1, 24] = 5000.0
     reference = LocalEvaluator(shape, cams, settings, backend="numpy")
@@ -166,11 +171,7 @@ def test_tilings_and_block_widths_agree(coarse: int, block_dim: int, fused: bool
     a lane per tile or lanes sharing a tile's pixels in groups.  Block widths
     above 1 run on the CPU only with ``enable_cpu_blocks``: the
     lanes-stride-and-reduce path a GPU takes, checked here without one."""
-    rng = np.random.default_rng(14)
-    shape = HandShape.default()
-    cams = odd_rig()
-    sils = frame_silhouettes(rng, shape, cams)
-    poses = random_poses(rng, 8)
+    shape, cams, sils, poses = scene(14, 8)
     default = WarpPoseChamfer(shape, cams)
     default.set_frame(sils)
     expected = default.evaluate_poses(poses)
@@ -186,12 +187,8 @@ def test_tilings_and_block_widths_agree(coarse: int, block_dim: int, fused: bool
 def test_split_halves_give_every_metric(metric: str) -> None:
     """compact-split launches only the half a metric needs; the finish must still
     give the one-launch numbers (the block path, on the CPU with blocks enabled)."""
-    rng = np.random.default_rng(16)
-    shape = HandShape.default()
-    cams = odd_rig()
     settings = ChamferSettings(metric=metric, w1=0.7, w2=1.3)
-    sils = frame_silhouettes(rng, shape, cams)
-    poses = random_poses(rng, 6)
+    shape, cams, sils, poses = scene(16, 6)
     one = WarpPoseChamfer(shape, cams, settings)
     one.set_frame(sils)
     expected = one.evaluate_poses(poses)
@@ -276,11 +273,7 @@ def test_primitive_input_kernel_agrees_with_the_pose_kernel(coarse: int, block_d
     body: given ``pose_primitives``, it must give the fused kernel's numbers."""
     from worker.render_warp import WarpChamfer
 
-    rng = np.random.default_rng(16)
-    shape = HandShape.default()
-    cams = odd_rig()
-    sils = frame_silhouettes(rng, shape, cams)
-    poses = random_poses(rng, 8)
+    shape, cams, sils, poses = scene(16, 8)
     fused = WarpPoseChamfer(shape, cams)
     fused.set_frame(sils)
     expected = fused.evaluate_poses(poses)
@@ -419,12 +412,8 @@ def test_alternating_batch_sizes_keep_their_buffers_and_answers() -> None:
 def test_sweep_split_over_blocks_gives_the_one_block_numbers(metric: str, parts: int, block_dim: int) -> None:
     """A (candidate, camera) split over several blocks, each every parts-th tile,
     then added up: the same distances as one block walking every tile."""
-    rng = np.random.default_rng(18)
-    shape = HandShape.default()
-    cams = odd_rig()
     settings = ChamferSettings(metric=metric, w1=0.8, w2=1.2)
-    sils = frame_silhouettes(rng, shape, cams)
-    poses = random_poses(rng, 7)
+    shape, cams, sils, poses = scene(18, 7)
     poses[-1, 24] = 5000.0  # nothing rendered
     whole = WarpPoseChamfer(shape, cams, settings, layout="sweep", coarse=2)
     whole.set_frame(sils)

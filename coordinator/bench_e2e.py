@@ -8,9 +8,10 @@ as parts of ``evaluate``; whatever they leave is "call overhead".
 worker's own evaluation per call and names the rest (``overhead_label``)
 "transport, coordination and waiting".
 
-The filter's own arithmetic (propagate + weights + resample) runs inside
-``ParticleFilter.step``, out of reach of a wrapper, so it is timed separately
-on the same model and particle count (``filter_step_seconds``).
+The filter's own arithmetic (propagate + weights + resample, and the
+estimate) runs inside ``ParticleFilter.step``, out of reach of a wrapper; the
+filter times it on the tracking thread in the same run
+(``TrackSummary.filter_seconds``).
 """
 from __future__ import annotations
 
@@ -71,29 +72,6 @@ class TimedEvaluator:
         return {k: v - start.get(k, 0.0) for k, v in self._phases().items()}
 
 
-def filter_step_seconds(model: str, particles: int, num_cameras: int, pose0: np.ndarray,
-                        repeats: int = 20, seed: int = 0) -> float:
-    """Mean wall seconds of propagate + weights (eq. 2.11) + resample for one iteration."""
-    from .dynamics import make_dynamics
-    from .filter import compute_weights
-    from .resampling import RESAMPLERS
-
-    rng = np.random.default_rng(seed)
-    kwargs = {}
-    if model != "simple":
-        kwargs["position_bounds"] = np.stack([pose0[24:27] - 40.0, pose0[24:27] + 40.0], axis=1)
-    dynamics = make_dynamics(model, **kwargs)
-    resample = RESAMPLERS["multinomial"]
-    x = np.tile(pose0, (particles, 1))
-    distances = rng.uniform(1.0, 20.0, (num_cameras, particles))
-    t0 = time.perf_counter()
-    for _ in range(repeats):
-        x = np.asarray(dynamics.propagate(x, rng), dtype=np.float64)
-        w, _, _ = compute_weights(distances, 0.5)
-        x = x[resample(w, rng)]
-    return (time.perf_counter() - t0) / repeats
-
-
 @dataclass
 class EndToEndResult:
     frames: int
@@ -131,7 +109,7 @@ def make_sequence(root: Path, size: int, cameras: int, frames: int, seed: int = 
 
 
 def breakdown(timed: TimedEvaluator, total_seconds: float, frames: int, iterations: int,
-              filter_step_s: float) -> dict[str, float]:
+              filter_seconds: float) -> dict[str, float]:
     """Milliseconds per iteration: evaluate (and its phases), filter step, set_frame
     and the estimate's evaluation (per frame, spread over its iterations), rest."""
     per = 1000.0 / max(iterations, 1)
@@ -142,10 +120,10 @@ def breakdown(timed: TimedEvaluator, total_seconds: float, frames: int, iteratio
     if phases:
         label = getattr(timed.inner, "overhead_label", "call overhead")
         rows[f"evaluate/{label}"] = (timed.evaluate_seconds - sum(phases.values())) * per
-    rows["filter step (propagate + weights + resample)"] = filter_step_s * 1000.0
+    rows["filter step (propagate + weights + resample + estimate)"] = filter_seconds * per
     rows["set_frame (once a frame, spread over its iterations)"] = timed.set_frame_seconds * per
     rows["estimate's own evaluation (once a frame, spread)"] = timed.other_seconds * per
-    accounted = timed.evaluate_seconds + filter_step_s * iterations + timed.set_frame_seconds + timed.other_seconds
+    accounted = timed.evaluate_seconds + filter_seconds + timed.set_frame_seconds + timed.other_seconds
     rows["rest: silhouette I/O, tracks file, FK of the estimate"] = (total_seconds - accounted) * per
     rows["total"] = total_seconds * per
     return rows
@@ -170,20 +148,11 @@ def run_end_to_end(*, size: int, cameras: int, particles: int, repeat: int, fram
                                 log=quiet)
         finally:
             cleanup()
-        pose0 = _truth_pose(seq_dir)
         num_cameras = evaluator.num_cameras
     iterations = summary.frames * repeat
-    step_s = filter_step_seconds(settings.model, particles, num_cameras, pose0, seed=seed)
-    rows = breakdown(timed, summary.seconds, summary.frames, iterations, step_s)
+    rows = breakdown(timed, summary.seconds, summary.frames, iterations, summary.filter_seconds)
     return EndToEndResult(summary.frames, summary.seconds, summary.comparisons, iterations, num_cameras,
                           particles, repeat, size, device, workers, rows, command)
-
-
-def _truth_pose(seq_dir: Path) -> np.ndarray:
-    from common.sequence import Sequence
-
-    truth = Sequence.open(seq_dir).truth()
-    return truth.poses[0].copy()
 
 
 def _evaluator(seq_dir: Path, settings, workers: int, log: Callable[[str], None]):

@@ -1,6 +1,8 @@
 """System models p(x_k | x_{k-1}) of the seed (Section 4.3, eq. 4.1-4.11).
 
-Three models, each with ``propagate(particles (N,27) float64, rng) -> (N,27)``:
+Three models, each with ``propagate(particles (N,27) float64, rng, normals=None) -> (N,27)``;
+each draws one (N, 27) block of standard normal deviates a call, or takes it as
+``normals`` (the filter draws the next block ahead, while the evaluator works):
 
 - ``SimpleModel``      eq. 4.1-4.3: x + v, v ~ N(0, sigma * Sigma_global)
 - ``ConstrainedModel`` eq. 4.4-4.6: K(x + v), K clamps joints to the hard bounds
@@ -73,7 +75,18 @@ assert not WRAP_MASK[_JOINTS].any() and WRAP_MASK[ROT_SLICE].all() and ROT_SLICE
 class Dynamics(Protocol):
     """What the particle filter needs from a system model."""
 
-    def propagate(self, particles: np.ndarray, rng: np.random.Generator) -> np.ndarray: ...
+    def propagate(self, particles: np.ndarray, rng: np.random.Generator,
+                  normals: np.ndarray | None = None) -> np.ndarray: ...
+
+
+def _standard_normals(n: int, rng: np.random.Generator, normals: np.ndarray | None) -> np.ndarray:
+    """The (n, 27) standard normal deviates of one propagate: ``normals`` when given, else drawn."""
+    if normals is None:
+        return rng.standard_normal((n, NUM_DOF))
+    z = np.asarray(normals, dtype=np.float64)
+    if z.shape != (n, NUM_DOF):
+        raise ValueError(f"normals: expected shape ({n}, {NUM_DOF}), got {z.shape}")
+    return z
 
 
 def _check_particles(particles: np.ndarray) -> np.ndarray:
@@ -191,15 +204,16 @@ class SimpleModel:
         variance = np.maximum(np.var(dev, axis=0, ddof=1), float(min_variance))
         return cls(sigma=sigma, variance=variance, **kwargs)
 
-    def _noise(self, n: int, rng: np.random.Generator) -> np.ndarray:
+    def _noise(self, n: int, rng: np.random.Generator, normals: np.ndarray | None) -> np.ndarray:
         # v ~ N(0, sigma * Sigma_global)                       (eq. 4.3)
-        return rng.standard_normal((n, NUM_DOF)) * self._std
+        return _standard_normals(n, rng, normals) * self._std
 
-    def propagate(self, particles: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    def propagate(self, particles: np.ndarray, rng: np.random.Generator,
+                  normals: np.ndarray | None = None) -> np.ndarray:
         x = _check_particles(particles)
         _check_rng(rng)
         # x_k = x_{k-1} + v_{k-1}                               (eq. 4.2)
-        return x + self._noise(x.shape[0], rng)
+        return x + self._noise(x.shape[0], rng, normals)
 
     def to_dict(self) -> dict:
         return {"name": self.name, "sigma": self.sigma, "variance": self.variance.tolist()}
@@ -219,11 +233,13 @@ class ConstrainedModel(SimpleModel):
         super().__init__(sigma=sigma, variance=variance)
         self.position_bounds = check_position_bounds(position_bounds)
 
-    def propagate(self, particles: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    def propagate(self, particles: np.ndarray, rng: np.random.Generator,
+                  normals: np.ndarray | None = None) -> np.ndarray:
         x = _check_particles(particles)
         _check_rng(rng)
         # x_k = K(x_{k-1} + v_{k-1})                            (eq. 4.4)
-        return _constrain_in_place(x + self._noise(x.shape[0], rng), check_position_bounds(self.position_bounds))
+        return _constrain_in_place(x + self._noise(x.shape[0], rng, normals),
+                                   check_position_bounds(self.position_bounds))
 
     def to_dict(self) -> dict:
         d = super().to_dict()
@@ -406,13 +422,14 @@ class MotionModel:
             raise ValueError(f"poses: expected shape (N, {NUM_DOF}), got {p.shape}")
         return _nearest(_cluster_features(p), self.centers_)
 
-    def propagate(self, particles: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    def propagate(self, particles: np.ndarray, rng: np.random.Generator,
+                  normals: np.ndarray | None = None) -> np.ndarray:
         self._check_fitted()
         x = _check_particles(particles)
         _check_rng(rng)
         sigma = _check_sigma(self.sigma)
         c = self.predict_cluster(x)
-        v = rng.standard_normal(x.shape)
+        v = _standard_normals(x.shape[0], rng, normals)
         # m(x, v) = sqrt(sigma) * L_{argmin_j ||x - c_j||} v           (eq. 4.10)
         m = np.sqrt(sigma) * np.einsum("nij,nj->ni", self.cholesky_[c], v)
         # x_k = K(x_{k-1} + m(x_{k-1}, v_{k-1}))                        (eq. 4.11)

@@ -8,11 +8,20 @@ Per frame: ``set_frame`` once, then ``repeat`` times
 propagate (dynamics) -> evaluate d[c, i] -> weights (eq. 2.11) -> resample
 (Algorithm 2). The estimate is the weighted mean of the last iteration's
 particles, taken before they are resampled.
+
+The system noise of the next propagate does not depend on this iteration's
+weights, so its standard normal deviates are drawn on a helper thread while
+the evaluator works (NumPy releases the GIL while it fills them). They come
+from their own stream, seeded from the filter's generator when the filter is
+made, so a seed still reproduces a run exactly, whatever the threads do.
 """
 from __future__ import annotations
 
 import dataclasses
+import inspect
 import math
+import time
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Any, Mapping, Protocol, Sequence, runtime_checkable
 
@@ -209,6 +218,15 @@ class ParticleFilter:
         self._particles: np.ndarray | None = None
         self._last_particles: np.ndarray | None = None
         self._last_weights: np.ndarray | None = None
+        # the system noise's own stream (drawn ahead, see the module's docstring);
+        # a model without ``normals`` draws from ``rng`` inside propagate instead
+        self._takes_normals = "normals" in inspect.signature(dynamics.propagate).parameters
+        self._noise_rng = np.random.default_rng(rng.integers(0, 2**63)) if self._takes_normals else None
+        self._ahead: ThreadPoolExecutor | None = None
+        self._next_normals: Future | None = None
+        # seconds of the filter's own arithmetic on the tracking thread (propagate,
+        # weights, resample; the estimate), for benchmarks
+        self.arithmetic_seconds = 0.0
 
     @property
     def initialized(self) -> bool:
@@ -230,6 +248,26 @@ class ParticleFilter:
     def last_particles(self) -> np.ndarray | None:
         """The particles ``last_weights`` belong to."""
         return None if self._last_particles is None else self._last_particles.copy()
+
+    def _draw_normals(self) -> np.ndarray:
+        return self._noise_rng.standard_normal((self.settings.particles, NUM_DOF))
+
+    def _take_normals(self) -> np.ndarray | None:
+        """This propagate's deviates (drawn ahead when a helper thread could), and
+        the next block started on the helper thread."""
+        if not self._takes_normals:
+            return None
+        z = self._next_normals.result() if self._next_normals is not None else self._draw_normals()
+        if self._ahead is None:
+            self._ahead = ThreadPoolExecutor(1, thread_name_prefix="phalanx-noise")
+        self._next_normals = self._ahead.submit(self._draw_normals)
+        return z
+
+    def close(self) -> None:
+        """Stop the helper thread (it also ends with the filter)."""
+        if self._ahead is not None:
+            self._ahead.shutdown(wait=True)
+            self._ahead = None
 
     def initialize(self, pose0: np.ndarray) -> None:
         """Algorithm 3, lines 1-4: x^i <- x_0 for every particle."""
@@ -263,13 +301,19 @@ class ParticleFilter:
         comparisons = 0
         mask: np.ndarray | None = None
         used: np.ndarray | None = None
+        t_arith = time.perf_counter()
         for r in range(repeat):
             # x_k^i ~ p(x_k | x_{k-1}^i)                        (lines 8-10)
-            x = np.asarray(self.dynamics.propagate(x, self.rng), dtype=np.float64)
+            z = self._take_normals()
+            x = np.asarray(self.dynamics.propagate(x, self.rng, normals=z) if z is not None
+                           else self.dynamics.propagate(x, self.rng), dtype=np.float64)
             if x.shape != (n, NUM_DOF):
                 raise ValueError(f"dynamics.propagate: expected shape ({n}, {NUM_DOF}), got {x.shape}")
             # d_{c,i} = d_cfr(r_c(x^i), c_c)                     (lines 11-15)
-            d = np.asarray(self.evaluator.evaluate(x.astype(np.float32)), dtype=np.float64)
+            poses = x.astype(np.float32)
+            self.arithmetic_seconds += time.perf_counter() - t_arith
+            d = np.asarray(self.evaluator.evaluate(poses), dtype=np.float64)
+            t_arith = time.perf_counter()
             if d.ndim != 2 or d.shape[1] != n or d.shape[0] < 1:
                 raise ValueError(f"evaluator.evaluate: expected shape (C, {n}), got {d.shape}")
             if mask is None:
@@ -307,6 +351,7 @@ class ParticleFilter:
             finite_d = np.where(np.isfinite(d), d, np.nan)
             count = np.isfinite(finite_d).sum(axis=1)
             cam_mean = np.where(count > 0, np.nansum(finite_d, axis=1) / np.maximum(count, 1), np.nan)
+        self.arithmetic_seconds += time.perf_counter() - t_arith
         return FrameResult(
             frame=int(frame),
             estimate=estimate,

@@ -12,6 +12,7 @@ from __future__ import annotations
 import json
 import time
 from concurrent.futures import ThreadPoolExecutor
+from contextlib import closing
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Callable
@@ -80,6 +81,9 @@ class TrackSummary:
     seconds: float
     comparisons: int
     out: str
+    # the particle filter's own arithmetic on the tracking thread (propagate,
+    # weights, resample, the estimate), for benchmarks
+    filter_seconds: float = 0.0
 
     @property
     def comparisons_per_second(self) -> float:
@@ -198,7 +202,7 @@ def run_track(seq_dir: str | Path, out: str | Path, settings: TrackSettings,
     # thread runs the filter (whose kernel waits release the GIL); a single
     # thread keeps reads and appends in order, and each error surfaces at the
     # frame it belongs to.
-    with TracksWriter(out, settings.to_dict(), settings.seed, names) as writer, \
+    with TracksWriter(out, settings.to_dict(), settings.seed, names) as writer, closing(pf), \
             ThreadPoolExecutor(1, thread_name_prefix="phalanx-io") as io:
         upcoming = io.submit(read, int(frames[0]))
         recorded = None
@@ -218,4 +222,4 @@ def run_track(seq_dir: str | Path, out: str | Path, settings: TrackSettings,
         if recorded is not None:
             recorded.result()
     seconds = time.perf_counter() - t0
-    return TrackSummary(len(frames), seconds, comparisons, str(out))
+    return TrackSummary(len(frames), seconds, comparisons, str(out), pf.arithmetic_seconds)

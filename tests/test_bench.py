@@ -100,7 +100,7 @@ def test_breakdown_takes_any_evaluators_phases() -> None:
     for _ in range(3):
         timed.evaluate(np.zeros((4, 27)))
     timed.evaluate(np.zeros((1, 27)))  # the estimate: not a filter iteration
-    rows = breakdown(timed, total_seconds=1.0, frames=1, iterations=3, filter_step_s=0.0)
+    rows = breakdown(timed, total_seconds=1.0, frames=1, iterations=3, filter_seconds=0.0)
     assert np.isclose(rows["evaluate/transport"], 8.0)  # 2 ms x 4 poses, per iteration
     assert np.isclose(rows["evaluate/waiting"], 4.0)
     assert timed.num_cameras == 2

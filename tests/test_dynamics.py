@@ -228,6 +228,9 @@ def test_save_load_round_trip(tmp_path, clustered):
     a = model.propagate(x, np.random.default_rng(99))
     b = loaded.propagate(x, np.random.default_rng(99))
     np.testing.assert_array_equal(a, b)
+    # the deviates given as ``normals`` stand for the draw
+    z = np.random.default_rng(99).standard_normal((64, NUM_DOF))
+    np.testing.assert_array_equal(loaded.propagate(x, np.random.default_rng(0), normals=z), a)
     with np.load(path, allow_pickle=False) as z:
         assert tuple(z["dof_names"].tolist()) == DOF_NAMES
         assert int(z["format_version"]) == 1
@@ -310,3 +313,15 @@ def test_make_dynamics(tmp_path, clustered):
     assert make_dynamics("motion", motion_model_path=path).sigma == 1.0
     with pytest.raises(FileNotFoundError):
         make_dynamics("motion", motion_model_path=tmp_path / "missing.npz")
+
+
+def test_given_normals_replace_the_draw() -> None:
+    x = np.zeros((5, NUM_DOF))
+    z = np.random.default_rng(3).standard_normal((5, NUM_DOF))
+    simple = SimpleModel(sigma=0.5)
+    np.testing.assert_array_equal(simple.propagate(x, np.random.default_rng(0), normals=z), z * simple._std)
+    # a drawn block is the same as that block given
+    np.testing.assert_array_equal(simple.propagate(x, np.random.default_rng(3)),
+                                  simple.propagate(x, np.random.default_rng(99), normals=z))
+    with pytest.raises(ValueError, match=r"normals: expected shape \(5, 27\)"):
+        ConstrainedModel().propagate(x, np.random.default_rng(0), normals=z[:4])

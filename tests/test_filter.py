@@ -267,3 +267,47 @@ def test_step_before_initialize_and_bad_evaluator_shape():
     pf.initialize(np.zeros(NUM_DOF))
     with pytest.raises(ValueError, match=r"\(C, 8\)"):
         pf.step(0, None)
+
+
+def test_noise_drawn_ahead_is_its_own_stream_in_order():
+    """The helper thread's deviates are the noise stream's blocks in order and the
+    resampling draws stay on the filter's generator: the filter equals a plain loop
+    that draws both in line."""
+    target = _target()
+    settings = FilterSettings(particles=64, repeat=3, gamma=0.5)
+    model = ConstrainedModel(sigma=1.0, variance=np.full(NUM_DOF, 4.0))
+    ev = BowlEvaluator(target)
+    pf = ParticleFilter(settings, model, ev, np.random.default_rng(11))
+    pf.initialize(target + 6.0)
+    got = [pf.step(f, None).estimate for f in range(4)]
+    pf.close()
+
+    rng = np.random.default_rng(11)
+    noise = np.random.default_rng(rng.integers(0, 2**63))
+    x = np.tile(target + 6.0, (64, 1))
+    ref = BowlEvaluator(target)
+    expected = []
+    for _ in range(4):
+        for r in range(3):
+            x = model.propagate(x, rng, normals=noise.standard_normal((64, NUM_DOF)))
+            w, _, _ = compute_weights(ref.evaluate(x.astype(np.float32)), 0.5)
+            if r == 2:
+                expected.append(weighted_mean_pose(x, w))
+            x = x[np.searchsorted(np.minimum(np.cumsum(w / w.sum()), 1.0), rng.random(64), side="right")]
+    np.testing.assert_array_equal(np.array(got), np.array(expected))
+    assert pf.arithmetic_seconds > 0
+
+
+def test_a_model_without_normals_draws_from_the_filter_generator():
+    class OwnNoise:
+        def propagate(self, particles, rng):
+            return particles + rng.standard_normal(particles.shape)
+
+    runs = []
+    for _ in range(2):
+        pf = ParticleFilter(FilterSettings(particles=16, repeat=2), OwnNoise(), ConstantEvaluator(1.0),
+                            np.random.default_rng(5))
+        pf.initialize(_target())
+        runs.append(pf.step(0, None).estimate)
+        assert pf._ahead is None  # nothing drawn ahead for it
+    np.testing.assert_array_equal(runs[0], runs[1])

@@ -109,8 +109,14 @@ def _table(measurements: list, backends: list[str]) -> str:
               help="End-to-end only: render on N local worker processes over ZeroMQ (0: in process).")
 @click.option("--seq", type=click.Path(exists=True, file_okay=False), default=None,
               help="End-to-end only: track this sequence instead of a fresh synthetic one.")
+@click.option("--spin-ms", "spin_ms", type=click.FloatRange(0, 1000), default=0.0, show_default=True,
+              help="End-to-end with --workers: coordinator and workers poll this long without sleeping; "
+                   "--transport: the spinning rows' window (default there 5).")
+@click.option("--transport", is_flag=True,
+              help="Time the round trip of one EVAL and its RESULT (--particles poses, --cameras) to a "
+                   "stand-in worker process: TCP and IPC, blocking and spinning.")
 def bench(sizes, batches, cameras, devices, repeats, numpy_batch, opencv_batch, threads, json_out, quick,
-          end_to_end, particles, repeat, size, frames, device, workers, seq):
+          end_to_end, particles, repeat, size, frames, device, workers, seq, spin_ms, transport):
     """Comparisons per second of the numpy reference, the naive OpenCV pipeline and the
     Warp kernel (CPU, CUDA), or with --end-to-end the tracker's frames per second."""
     import warp as wp
@@ -128,12 +134,24 @@ def bench(sizes, batches, cameras, devices, repeats, numpy_batch, opencv_batch, 
             size, particles, repeat, frames = 32, 16, 2, 2
     has_cuda = wp.get_cuda_device_count() > 0
     warp_devices = ["cpu"] + (["cuda:0"] if "cuda" in device_list and has_cuda else [])
-    if end_to_end:
+    if end_to_end and transport:
+        raise click.UsageError("--end-to-end and --transport are two modes: give one")
+    if transport:
+        from .bench_transport import run_transport
+
+        report = {"schema": "phalanx-bench/1", "mode": "transport", "command": command,
+                  **environment(["cpu"])}
+        trips = 30 if quick else 500
+        click.echo(f"phalanx bench --transport: EVAL of {particles} poses, RESULT for {cameras} cameras, "
+                   f"{trips} round trips a row")
+        report["transport"] = run_transport(particles, cameras, trips, spin_ms or 5.0, log=click.echo)
+    elif end_to_end:
         if device.startswith("cuda") and has_cuda and device not in warp_devices:
             warp_devices.append(device)
         report = {"schema": "phalanx-bench/1", "mode": "end-to-end", "command": command,
                   **environment(warp_devices)}
-        result = _end_to_end(size, cameras, particles, repeat, frames, device, workers, seq, command)
+        result = _end_to_end(size, cameras, particles, repeat, frames, device, workers, seq, spin_ms / 1e3,
+                             command)
         report["end_to_end"] = [result.to_dict()]
     else:
         report = {"schema": "phalanx-bench/1", "mode": "kernels", "command": command,
@@ -175,15 +193,16 @@ def _kernels(sizes, batches, cameras, devices, repeats, numpy_batch, opencv_batc
     return measurements
 
 
-def _end_to_end(size, cameras, particles, repeat, frames, device, workers, seq, command):
+def _end_to_end(size, cameras, particles, repeat, frames, device, workers, seq, spin_s, command):
     from .bench_e2e import run_end_to_end
 
     click.echo(f"phalanx bench --end-to-end: {cameras} cameras x {particles} particles x repeat {repeat}, "
                f"{size} px, {frames} frames, device {device}, "
-               f"{f'{workers} local workers' if workers else 'in-process evaluator'}")
+               f"{f'{workers} local workers' if workers else 'in-process evaluator'}"
+               f"{f', spinning {spin_s * 1e3:g} ms' if workers and spin_s else ''}")
     log = (lambda m: click.echo(m, err=True))
     r = run_end_to_end(size=size, cameras=cameras, particles=particles, repeat=repeat, frames=frames,
-                       device=device, workers=workers, seq=seq, command=command, log=log)
+                       device=device, workers=workers, seq=seq, spin_s=spin_s, command=command, log=log)
     click.echo(f"{r.frames} frames in {r.seconds:.2f} s: {r.frames_per_second:.2f} frames/s, "
                f"{r.comparisons / r.seconds:,.0f} comparisons/s")
     click.echo("one filter iteration, milliseconds:")

@@ -131,7 +131,8 @@ def breakdown(timed: TimedEvaluator, total_seconds: float, frames: int, iteratio
 
 def run_end_to_end(*, size: int, cameras: int, particles: int, repeat: int, frames: int,
                    device: str = "cpu", workers: int = 0, seq: str | None = None, seed: int = 0,
-                   command: str = "", log: Callable[[str], None] = print) -> EndToEndResult:
+                   spin_s: float = 0.0, command: str = "",
+                   log: Callable[[str], None] = print) -> EndToEndResult:
     """Track ``frames`` frames of a synthetic rock-paper-scissors sequence (or ``seq``)."""
     from .track import TrackSettings, run_track
 
@@ -140,7 +141,7 @@ def run_end_to_end(*, size: int, cameras: int, particles: int, repeat: int, fram
     with tempfile.TemporaryDirectory(prefix="phalanx-bench-") as tmp:
         root = Path(tmp)
         seq_dir = Path(seq) if seq else make_sequence(root, size, cameras, frames, seed)
-        evaluator, cleanup = _evaluator(seq_dir, settings, workers, log)
+        evaluator, cleanup = _evaluator(seq_dir, settings, workers, spin_s, log)
         try:
             timed = TimedEvaluator(evaluator, particles)
             quiet = lambda _msg: None  # noqa: E731 - run_track's per-run chatter is not the benchmark's
@@ -155,9 +156,9 @@ def run_end_to_end(*, size: int, cameras: int, particles: int, repeat: int, fram
                           particles, repeat, size, device, workers, rows, command)
 
 
-def _evaluator(seq_dir: Path, settings, workers: int, log: Callable[[str], None]):
+def _evaluator(seq_dir: Path, settings, workers: int, spin_s: float, log: Callable[[str], None]):
     """The in-process evaluator, or ``workers`` local worker processes behind a
-    RemoteEvaluator; returns it with its cleanup."""
+    RemoteEvaluator (both sides spinning ``spin_s``); returns it with its cleanup."""
     from common.camera import load_calibration, select_cameras
     from common.render import ChamferSettings
     from common.sequence import Sequence
@@ -181,9 +182,9 @@ def _evaluator(seq_dir: Path, settings, workers: int, log: Callable[[str], None]
     stack = ExitStack()
     try:
         ev = stack.enter_context(RemoteEvaluator("tcp://127.0.0.1:*", shape, cameras, chamfer,
-                                                 RemoteSettings(), None, log))
+                                                 RemoteSettings(spin_s=spin_s), None, log))
         local = ev.endpoint.replace("0.0.0.0", "127.0.0.1")
-        stack.enter_context(LocalWorkers(workers, local, settings.device, None, log))
+        stack.enter_context(LocalWorkers(workers, local, settings.device, None, log, spin_s=spin_s))
         stack.callback(ev.say_goodbye)
         ev.wait_for_workers(workers)
     except BaseException:

@@ -32,11 +32,14 @@ def worker_devices(n: int, device: str) -> list[str]:
 
 
 def worker_command(connect: str, device: str, name: str, auth_dir: str | None = None,
-                   timeout_s: float | None = None, threads: int | None = None) -> list[str]:
+                   timeout_s: float | None = None, threads: int | None = None,
+                   spin_s: float = 0.0) -> list[str]:
     cmd = [sys.executable, "-m", "coordinator.cli", "worker", "--connect", connect, "--device", device,
            "--name", name]
     if threads is not None:
         cmd += ["--threads", str(threads)]
+    if spin_s:
+        cmd += ["--spin-ms", f"{spin_s * 1e3:g}"]
     if auth_dir:
         cmd += ["--auth-dir", str(auth_dir)]
     if timeout_s is not None:
@@ -53,10 +56,11 @@ class LocalWorkers:
 
     def __init__(self, n: int, connect: str, device: str = "cpu", auth_dir: str | None = None,
                  log: Callable[[str], None] = print, grace_s: float = 5.0, prefix: str = "local",
-                 timeout_s: float | None = None):
+                 timeout_s: float | None = None, spin_s: float = 0.0):
         if n < 1:
             raise ValueError(f"workers: expected at least 1, got {n}")
         self.devices = worker_devices(n, device)
+        self.spin_s = spin_s
         self.connect = connect
         self.auth_dir = auth_dir
         self.log = log
@@ -72,7 +76,7 @@ class LocalWorkers:
             for i, dev in enumerate(self.devices):
                 threads = cpu_threads if dev.startswith("cpu") else None
                 cmd = worker_command(self.connect, dev, f"{self.prefix}-{i}", self.auth_dir, self.timeout_s,
-                                     threads)
+                                     threads, self.spin_s)
                 self.procs.append(subprocess.Popen(cmd, stdin=subprocess.DEVNULL))
         except BaseException:
             self.stop()
@@ -159,14 +163,17 @@ def run_distributed(seq_dir: str | Path, out: str | Path, settings, *, workers: 
         raise ValueError("give --workers N (spawn local workers) or --expect-workers N (wait for them)")
     with ExitStack() as stack:
         stack.enter_context(_terminate_as_exit())
+        remote = remote or RemoteSettings()
         ev = stack.enter_context(RemoteEvaluator(listen, shape, cameras, ChamferSettings(metric=settings.metric),
-                                                 remote or RemoteSettings(), auth_dir, log, segmenter))
+                                                 remote, auth_dir, log, segmenter))
         if address_file:
             atomic_write_bytes(Path(address_file), (ev.connect_address + "\n").encode())
             log(f"[coordinator] wrote the address {ev.connect_address} to {address_file}")
         if workers:
             local = ev.endpoint.replace("0.0.0.0", "127.0.0.1").replace("//*:", "//127.0.0.1:")
-            stack.enter_context(LocalWorkers(workers, local, settings.device, auth_dir, log))
+            # the local workers spin as long as the coordinator does
+            stack.enter_context(LocalWorkers(workers, local, settings.device, auth_dir, log,
+                                             spin_s=remote.spin_s))
             # BYE before the launcher waits for the workers to leave
             stack.callback(ev.say_goodbye)
         ev.wait_for_workers(n)

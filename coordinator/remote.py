@@ -41,6 +41,7 @@ import zmq
 
 from common.camera import Camera, rig_image_size
 from common.hand import HandShape
+from common.netpoll import check_spin, poll
 from common.pose import NUM_DOF
 from common.protocol import (
     SEGMENTATION_CAPABILITY,
@@ -70,6 +71,9 @@ class RemoteSettings:
     deadline_s: float = 60.0  # a request unanswered this long: its worker is lost, the work re-sent
     max_attempts: int = 3  # sends of one piece of work before its cameras count as missing
     wait_workers_s: float = 300.0  # how long to wait for workers to (re)appear
+    # while results are due, poll without sleeping this long before blocking
+    # (common.netpoll: saves the wake-ups of a sleeping thread; burns a core)
+    spin_s: float = 0.0
 
     def __post_init__(self) -> None:
         for name in ("heartbeat_s", "heartbeat_timeout_s", "deadline_s", "wait_workers_s"):
@@ -78,6 +82,7 @@ class RemoteSettings:
                 raise ValueError(f"{name}: expected a finite number of seconds > 0, got {v!r}")
         if self.max_attempts < 1:
             raise ValueError(f"max_attempts: expected at least 1, got {self.max_attempts}")
+        self.spin_s = check_spin(self.spin_s, "spin_s")
 
 
 @dataclass
@@ -409,7 +414,7 @@ class RemoteEvaluator:
         while self._pending:
             now = time.monotonic()
             first_deadline = min(p.sent_at for p in self._pending.values()) + s.deadline_s
-            self._pump(max(0.0, min(first_deadline - now, s.heartbeat_s)))
+            self._pump(max(0.0, min(first_deadline - now, s.heartbeat_s)), s.spin_s)
             now = time.monotonic()
             for p in list(self._pending.values()):
                 if p.req in self._pending and now > p.sent_at + s.deadline_s:
@@ -541,9 +546,10 @@ class RemoteEvaluator:
         except zmq.ZMQError:
             pass
 
-    def _pump(self, timeout_s: float) -> None:
-        """Wait up to ``timeout_s`` for traffic, handle all of it, then keep the heartbeats going."""
-        events = dict(self._poller.poll(int(max(0.0, timeout_s) * 1000)))
+    def _pump(self, timeout_s: float, spin_s: float = 0.0) -> None:
+        """Wait up to ``timeout_s`` (the first ``spin_s`` of it awake) for traffic, handle
+        all of it, then keep the heartbeats going."""
+        events = dict(poll(self._poller, timeout_s, spin_s))
         if self._monitor in events:
             from zmq.utils.monitor import recv_monitor_message
 

@@ -29,6 +29,7 @@ from typing import Callable
 import numpy as np
 import zmq
 
+from common.netpoll import check_spin, poll
 from common.protocol import (
     PROTOCOL_VERSION,
     SEGMENTATION_CAPABILITY,
@@ -182,6 +183,12 @@ class WorkerOptions:
     coordinator_timeout_s: float = 60.0  # exit when nothing came from the coordinator this long
     register_interval_s: float = 2.0  # re-send REGISTER until CONFIGURE comes
     protocol_version: int = PROTOCOL_VERSION  # another value only to test refusals
+    # after each message, poll without sleeping this long before blocking
+    # (common.netpoll: the next EVAL of a tracking loop is due in a millisecond or two)
+    spin_s: float = 0.0
+
+    def __post_init__(self) -> None:
+        self.spin_s = check_spin(self.spin_s, "spin_s")
 
 
 def capabilities(device: str) -> dict:
@@ -263,13 +270,17 @@ class WorkerServer:
         last_heard = time.monotonic()
         last_register = -np.inf
         timeout = self.opt.coordinator_timeout_s
+        spin = self.opt.spin_s
+        last_active = -np.inf  # when the last message was handled
         while True:
             now = time.monotonic()
             if self.worker.config is None and now - last_register >= self.opt.register_interval_s:
                 # with IMMEDIATE this fails until the connection is up; try again later
                 if self._send(sock, register, block=False):
                     last_register = now
-            for s, _ in poller.poll(100):
+            # awake for the rest of the spin window after the last message, then asleep
+            window = max(0.0, last_active + spin - now) if spin else 0.0
+            for s, _ in poll(poller, 0.1, window):
                 if s is monitor:
                     from zmq.utils.monitor import recv_monitor_message
 
@@ -284,6 +295,7 @@ class WorkerServer:
                 status = self._handle(sock, frames)
                 if status is not None:
                     return status
+                last_active = time.monotonic()
             if time.monotonic() - last_heard > timeout:
                 self.log(f"nothing from the coordinator for {timeout:.0f} s; exiting "
                          f"({self.served} requests served)")

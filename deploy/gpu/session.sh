@@ -5,23 +5,29 @@
 # defaults, the CUDA correctness tests, end to end through local workers, the
 # kernel bench (numpy + OpenCV + CUDA in one run), ncu of the default layout.
 #   CONFIGS=pixels:0:8:32,sweep:0:2:32,...  SIZES_E2E="128 384"  PARTS_E2E="2"  WORKERS="1 5"  FRAMES=20
+#   SPINS="0 2" (workers: ms the coordinator and workers poll awake, common/netpoll.py)
 #   BENCH=1 (0: skip the bench table)  BENCH_BATCHES=256,4096  NCU=1 (0: skip ncu)
-#   STEPS="profile e2e tests workers bench ncu" (the default: all, about 10 minutes
-#   with first compiles; one device call runs at most 10, so split it over two:
-#   STEPS="profile e2e tests", then STEPS="workers bench ncu")
+#   STEPS="transport profile e2e tests workers bench ncu" (the default: all, about 10
+#   minutes with first compiles; one device call runs at most 10, so split it over two:
+#   STEPS="transport e2e workers", then STEPS="profile tests bench ncu")
 set -u
-STEPS=" ${STEPS:-profile e2e tests workers bench ncu} "
+STEPS=" ${STEPS:-transport profile e2e tests workers bench ncu} "
 want() { [[ "$STEPS" == *" $1 "* ]]; }
 OUT=${OUT:-gpu-out}; mkdir -p "$OUT"
 export PYTHONPATH=$HOME/site:$PWD PYTHONUNBUFFERED=1
 log() { echo "### $*"; }
 quiet() { grep -vE "^Module|^Warp|^ +(CUDA|Devices|\"|Kernel cache|/)|^\[worker"; }
-e2e() {  # size workers
-  log "end to end, 5 x 1024 x 10, ${1}px, $2 local workers (0: in process)"
+e2e() {  # size workers [spin ms]
+  log "end to end, 5 x 1024 x 10, ${1}px, $2 local workers (0: in process), spin ${3:-0} ms"
   timeout 75 python3 -m coordinator.bench --end-to-end --cameras 5 --particles 1024 --repeat 10 --size $1 \
-    --frames ${FRAMES:-20} --device cuda --workers $2 --json "$OUT/e2e_${1}_w$2.json" 2>&1 | quiet | tail -11
+    --frames ${FRAMES:-20} --device cuda --workers $2 --spin-ms ${3:-0} \
+    --json "$OUT/e2e_${1}_w$2_s${3:-0}.json" 2>&1 | quiet | tail -11
 }
-log "device"; nvidia-smi --query-gpu=name,driver_version --format=csv,noheader; date -u
+log "device"; nvidia-smi --query-gpu=name,driver_version --format=csv,noheader; date -u; nproc
+if want transport; then
+log "transport: EVAL of 1024 poses -> RESULT for 5 cameras, stand-in worker"
+timeout 90 python3 -m coordinator.bench --transport --json "$OUT/transport.json" 2>&1 | quiet
+fi
 if want profile; then
 log "kernel profile (batch 4096 x 5, one launch, no graph)"
 timeout 150 python3 deploy/gpu/profile_kernels.py --sizes 128,384 --metrics chamfer --repeats 5 \
@@ -37,7 +43,7 @@ log "correctness on CUDA"
 timeout 150 python3 -m pytest -q -p no:cacheprovider -k cuda tests/test_pose_chamfer.py 2>&1 | tail -2
 fi
 if want workers; then
-for w in ${WORKERS:-1 5}; do e2e 128 $w; done
+for w in ${WORKERS:-1 5}; do for sp in ${SPINS:-0 2}; do e2e 128 $w $sp; done; done
 fi
 if want bench && [ "${BENCH:-1}" = 1 ]; then
   log "kernel bench (device default layout), numpy + OpenCV + CUDA in one run"

@@ -1,0 +1,47 @@
+"""Waiting for ZeroMQ traffic, optionally spinning first.
+
+A thread that blocks in ``poll`` is put to sleep, and waking it when a message
+arrives costs the scheduler's wake-up: microseconds on an idle bare-metal core,
+but on a virtual machine whose idle CPUs halt it can be a large part of a
+millisecond, several times per round trip (ZeroMQ's I/O threads and the
+application threads on both sides).  ``poll`` with ``spin_s > 0`` first polls
+without blocking for up to ``spin_s`` seconds, so a reply that comes within
+that window is picked up by a thread that never slept; then it blocks for the
+rest of the timeout.  Spinning burns one CPU while it lasts: worth it for a
+worker or coordinator whose next message is due in a millisecond or two and
+that has a core of its own, not on a machine whose cores run CPU kernels.
+"""
+from __future__ import annotations
+
+import math
+import time
+
+import zmq
+
+__all__ = ["poll", "check_spin"]
+
+
+def check_spin(spin_s: float, what: str = "spin_s") -> float:
+    s = float(spin_s)
+    if not math.isfinite(s) or s < 0 or s > 1.0:
+        raise ValueError(f"{what}: expected seconds in [0, 1], got {spin_s!r}")
+    return s
+
+
+def poll(poller: zmq.Poller, timeout_s: float, spin_s: float = 0.0) -> list:
+    """``poller.poll`` for up to ``timeout_s`` seconds, the first ``spin_s`` of them without sleeping."""
+    timeout_s = max(0.0, float(timeout_s))
+    if spin_s > 0.0 and timeout_s > 0.0:
+        start = time.perf_counter()
+        end = start + min(spin_s, timeout_s)
+        while True:
+            events = poller.poll(0)
+            if events:
+                return events
+            now = time.perf_counter()
+            if now >= end:
+                break
+        timeout_s -= now - start
+        if timeout_s <= 0.0:
+            return []
+    return poller.poll(int(math.ceil(timeout_s * 1000.0)))

@@ -1,0 +1,152 @@
+"""`phalanx bench --transport`: the round trip of one EVAL and its RESULT.
+
+A child process stands in for a render worker: it decodes each EVAL with the
+real protocol and answers a RESULT of zeros at once, so what is timed is the
+transport alone (encode, ZeroMQ, the wake-ups of both processes, decode), for
+TCP on the loopback and IPC, with both sides blocking in ``poll`` or spinning
+first (``common.netpoll``).  The in-process encode + decode of the same two
+messages is timed too, so the rest is ZeroMQ and the scheduler.
+"""
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import asdict, dataclass
+
+import numpy as np
+import zmq
+
+from common.netpoll import poll
+from common.pose import NUM_DOF
+from common.protocol import Bye, Eval, Pong, Result, decode, encode
+
+SESSION = "bench"
+
+
+@dataclass
+class TransportResult:
+    transport: str
+    spin_ms: float
+    poses: int
+    cameras: int
+    round_trips: int
+    median_us: float
+    p10_us: float
+    p90_us: float
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def serve(endpoint: str, spin_s: float) -> int:
+    """The stand-in worker: answer every EVAL with zeros until a BYE."""
+    ctx = zmq.Context()
+    sock = ctx.socket(zmq.DEALER)
+    sock.setsockopt(zmq.LINGER, 0)
+    sock.connect(endpoint)
+    poller = zmq.Poller()
+    poller.register(sock, zmq.POLLIN)
+    sock.send_multipart(encode(Pong(0), SESSION), copy=False)
+    last = time.perf_counter()
+    try:
+        while True:
+            # spin only while the next EVAL is due soon: right after the last one
+            window = max(0.0, last + spin_s - time.perf_counter()) if spin_s else 0.0
+            if not poll(poller, 10.0, window):
+                return 1  # the bench went away
+            _, msg = decode(sock.recv_multipart(copy=False))
+            if isinstance(msg, Bye):
+                return 0
+            if isinstance(msg, Eval):
+                d = np.zeros((len(msg.camera_indices), msg.poses.shape[0]), dtype=np.float32)
+                sock.send_multipart(encode(Result(msg.req, msg.frame, msg.camera_indices, msg.offset, d,
+                                                  msg.attempt), SESSION), copy=False)
+                last = time.perf_counter()
+    finally:
+        sock.close(0)
+        ctx.term()
+
+
+def _codec_us(poses: np.ndarray, cameras: int, repeats: int) -> float:
+    """In-process encode + decode of one EVAL and one RESULT, microseconds."""
+    cams = tuple(range(cameras))
+    d = np.zeros((cameras, poses.shape[0]), dtype=np.float32)
+    times = []
+    for i in range(repeats):
+        t0 = time.perf_counter()
+        # bytes of every frame, as the socket would carry them
+        _, m = decode([bytes(f) for f in encode(Eval(i + 1, 0, cams, 0, poses), SESSION)])
+        decode([bytes(f) for f in encode(Result(m.req, 0, cams, 0, d), SESSION)])
+        times.append(time.perf_counter() - t0)
+    return float(np.median(times) * 1e6)
+
+
+def round_trips(transport: str, spin_s: float, poses: np.ndarray, cameras: int, repeats: int,
+                warmup: int = 50) -> TransportResult:
+    """``repeats`` timed EVAL -> RESULT round trips to a fresh stand-in worker."""
+    with tempfile.TemporaryDirectory(prefix="phalanx-transport-") as tmp:
+        ctx = zmq.Context()
+        sock = ctx.socket(zmq.ROUTER)
+        sock.setsockopt(zmq.LINGER, 0)
+        if transport == "tcp":
+            sock.bind("tcp://127.0.0.1:*")
+        elif transport == "ipc":
+            sock.bind(f"ipc://{os.path.join(tmp, 'bench.sock')}")
+        else:
+            raise ValueError(f"transport: expected tcp or ipc, got {transport!r}")
+        endpoint = sock.getsockopt(zmq.LAST_ENDPOINT).decode()
+        child = subprocess.Popen([sys.executable, "-m", "coordinator.bench_transport", endpoint, str(spin_s)])
+        poller = zmq.Poller()
+        poller.register(sock, zmq.POLLIN)
+        try:
+            if not poll(poller, 60.0):
+                raise RuntimeError(f"the stand-in worker did not connect to {endpoint} within 60 s")
+            ident = sock.recv_multipart()[0]
+            cams = tuple(range(cameras))
+            times = []
+            for i in range(warmup + repeats):
+                t0 = time.perf_counter()
+                sock.send_multipart([ident, *encode(Eval(i + 1, 0, cams, 0, poses), SESSION)], copy=False)
+                if not poll(poller, 10.0, spin_s):
+                    raise RuntimeError(f"no RESULT from the stand-in worker within 10 s ({transport})")
+                frames = sock.recv_multipart(copy=False)
+                _, res = decode(frames[1:])
+                if not isinstance(res, Result) or res.req != i + 1:
+                    raise RuntimeError(f"unexpected reply {res!r}")
+                if i >= warmup:
+                    times.append(time.perf_counter() - t0)
+            sock.send_multipart([ident, *encode(Bye("bench over"), SESSION)])
+            child.wait(10)
+        finally:
+            if child.poll() is None:
+                child.kill()
+                child.wait()
+            sock.close(0)
+            ctx.term()
+    us = np.asarray(times) * 1e6
+    return TransportResult(transport, spin_s * 1e3, poses.shape[0], cameras, repeats,
+                           float(np.median(us)), float(np.percentile(us, 10)), float(np.percentile(us, 90)))
+
+
+def run_transport(poses: int = 1024, cameras: int = 5, repeats: int = 500, spin_ms: float = 5.0,
+                  log=print) -> dict:
+    rng = np.random.default_rng(0)
+    p = rng.uniform(-30, 30, (poses, NUM_DOF)).astype(np.float32)
+    out = {"codec_us": _codec_us(p, cameras, 200), "round_trips": []}
+    log(f"encode + decode of an EVAL of {poses} poses and its RESULT for {cameras} cameras, in process: "
+        f"{out['codec_us']:.0f} us")
+    for transport in ("tcp", "ipc"):
+        for spin in (0.0, spin_ms / 1e3):
+            r = round_trips(transport, spin, p, cameras, repeats)
+            out["round_trips"].append(r.to_dict())
+            how = f"spinning {spin * 1e3:g} ms" if spin else "blocking"
+            log(f"  {transport:<4} {how:<16} round trip median {r.median_us:7.0f} us "
+                f"(10%: {r.p10_us:.0f}, 90%: {r.p90_us:.0f}; {repeats} trips)")
+    return out
+
+
+if __name__ == "__main__":
+    sys.exit(serve(sys.argv[1], float(sys.argv[2])))

@@ -122,3 +122,21 @@ def test_opencv_pipeline_tracks_the_reference() -> None:
     exact = render_sdf(prims.caps[0, 0], prims.polys[0, 0], prims.poly_r[0, 0], (96, 96)) < 0
     assert abs(int(rendered.sum()) - int(exact.sum())) < 0.15 * exact.sum()
     assert (rendered & exact).sum() > 0.85 * exact.sum()
+
+
+def test_transport_bench_times_real_round_trips(tmp_path) -> None:
+    out = tmp_path / "transport.json"
+    result = CliRunner().invoke(bench, ["--transport", "--quick", "--particles", "64", "--cameras", "3",
+                                        "--json", str(out)])
+    assert result.exit_code == 0, result.output
+    report = json.loads(out.read_text())
+    assert report["mode"] == "transport"
+    rows = report["transport"]["round_trips"]
+    assert [(r["transport"], r["spin_ms"] > 0) for r in rows] == [("tcp", False), ("tcp", True),
+                                                                   ("ipc", False), ("ipc", True)]
+    for r in rows:
+        assert r["poses"] == 64 and r["cameras"] == 3 and r["round_trips"] == 30
+        # a round trip through another process costs more than the codec alone
+        assert 0 < r["p10_us"] <= r["median_us"] <= r["p90_us"]
+        assert r["median_us"] > report["transport"]["codec_us"] > 0
+    assert CliRunner().invoke(bench, ["--transport", "--end-to-end"]).exit_code != 0

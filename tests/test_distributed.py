@@ -1,6 +1,8 @@
 """Distributed tracking over real ZeroMQ sockets on 127.0.0.1 with real worker processes (Warp CPU)."""
 from __future__ import annotations
 
+import dataclasses
+
 import os
 import shutil
 import signal
@@ -123,11 +125,16 @@ def test_cluster_halves_one_camera_per_worker(seq, local, tmp_path):
     _same_tracks(local, load_tracks(out))
 
 
-def test_two_cameras_per_worker(seq, local, tmp_path):
+@pytest.mark.parametrize("spin_s", [0.0, 0.002])
+def test_two_cameras_per_worker(seq, local, tmp_path, spin_s):
     log = Log()
     out = tmp_path / "tracks.npz"
-    run_distributed(seq, out, TrackSettings(max_frames=4, **TRACK), workers=1, remote=FAST, progress=False,
-                    log=log)
+    # spinning (coordinator and its local worker, common.netpoll) changes no number
+    run_distributed(seq, out, TrackSettings(max_frames=4, **TRACK), workers=1,
+                    remote=dataclasses.replace(FAST, spin_s=spin_s), progress=False, log=log)
+    # the local workers are told to spin as long
+    cmd = worker_command("tcp://127.0.0.1:1", "cpu", "w", spin_s=spin_s)
+    assert ("--spin-ms" in cmd) == bool(spin_s) and (not spin_s or cmd[cmd.index("--spin-ms") + 1] == "2")
     assert log.has("serves cameras ['cam_0', 'cam_1']")
     assert log.has("comparisons/s over 1 workers")
     _same_tracks(local, load_tracks(out))

@@ -241,7 +241,8 @@ class WorkerServer:
                                               | zmq.EVENT_HANDSHAKE_FAILED_NO_DETAIL)
             sock.connect(self.opt.connect)
             self.log(f"connecting to {self.opt.connect} (device {self.opt.device}, protocol "
-                     f"{self.opt.protocol_version}{', CURVE' if self.opt.auth_dir else ''})")
+                     f"{self.opt.protocol_version}{', CURVE' if self.opt.auth_dir else ''}"
+                     f"{f', spinning {self.opt.spin_s * 1e3:g} ms' if self.opt.spin_s else ''})")
             return self._loop(sock, monitor, Register(self.name, self.opt.device, caps,
                                                       self.opt.protocol_version))
         except KeyboardInterrupt:

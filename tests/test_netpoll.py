@@ -1,0 +1,73 @@
+"""common.netpoll: a poll that spins before it sleeps, on real ZeroMQ sockets."""
+from __future__ import annotations
+
+import threading
+import time
+
+import pytest
+import zmq
+
+from common.netpoll import check_spin, poll
+
+
+@pytest.fixture()
+def pair():
+    ctx = zmq.Context()
+    a, b = ctx.socket(zmq.PAIR), ctx.socket(zmq.PAIR)
+    a.bind("inproc://netpoll")
+    b.connect("inproc://netpoll")
+    poller = zmq.Poller()
+    poller.register(b, zmq.POLLIN)
+    yield a, b, poller
+    a.close(0)
+    b.close(0)
+    ctx.term()
+
+
+@pytest.mark.parametrize("spin_s", [0.0, 0.5])
+def test_a_message_during_the_wait_is_returned(pair, spin_s) -> None:
+    a, b, poller = pair
+    sender = threading.Timer(0.02, lambda: a.send(b"x"))
+    sender.start()
+    t0 = time.perf_counter()
+    events = poll(poller, 5.0, spin_s)
+    sender.join()
+    assert events == [(b, zmq.POLLIN)] and b.recv() == b"x"
+    # not the timeout, nor (while spinning) the end of the spin window
+    assert time.perf_counter() - t0 < (0.4 if spin_s else 4.0)
+
+
+def test_the_spin_stays_awake_and_the_block_sleeps(pair) -> None:
+    _, _, poller = pair
+    t0 = time.thread_time()
+    poll(poller, 0.1, 0.1)
+    spinning = time.thread_time() - t0
+    t0 = time.thread_time()
+    poll(poller, 0.1, 0.0)
+    blocking = time.thread_time() - t0
+    # CPU seconds of this thread: about the window while spinning, next to none asleep
+    assert spinning > 0.03 and blocking < 0.02
+
+
+@pytest.mark.parametrize("spin_s,timeout_s", [(0.0, 0.05), (0.02, 0.05), (0.2, 0.05), (0.05, 0.0)])
+def test_nothing_comes_back_after_the_timeout(pair, spin_s, timeout_s) -> None:
+    _, _, poller = pair
+    t0 = time.perf_counter()
+    assert poll(poller, timeout_s, spin_s) == []
+    elapsed = time.perf_counter() - t0
+    # it waits the timeout (a spin longer than it does not stretch it)
+    assert timeout_s * 0.9 <= elapsed < timeout_s + 1.0
+
+
+def test_a_queued_message_is_seen_at_once_with_no_timeout(pair) -> None:
+    a, b, poller = pair
+    a.send(b"y")
+    time.sleep(0.01)
+    assert poll(poller, 0.0, 0.1) == [(b, zmq.POLLIN)]
+
+
+def test_spin_must_be_seconds_in_range() -> None:
+    assert check_spin(0.002) == 0.002
+    for bad in (-0.001, float("nan"), float("inf"), 2.0):
+        with pytest.raises(ValueError, match="spin_s"):
+            check_spin(bad)

@@ -1,11 +1,15 @@
 """`phalanx bench --transport`: the round trip of one EVAL and its RESULT.
 
 A child process stands in for a render worker: it decodes each EVAL with the
-real protocol and answers a RESULT of zeros at once, so what is timed is the
-transport alone (encode, ZeroMQ, the wake-ups of both processes, decode), for
-TCP on the loopback and IPC, with both sides blocking in ``poll`` or spinning
-first (``common.netpoll``).  The in-process encode + decode of the same two
-messages is timed too, so the rest is ZeroMQ and the scheduler.
+real protocol and answers a RESULT of zeros, at once or after keeping its CPU
+busy for ``work_ms`` (as a CUDA worker does while it waits for its kernel,
+and while the coordinator sleeps in ``poll``: long enough for idle CPUs to
+go to sleep); the rows give the round trip less that work, so what is timed
+is the transport alone (encode, ZeroMQ, the wake-ups of both processes,
+decode), for TCP on the loopback and IPC, with both sides blocking in
+``poll`` or spinning first (``common.netpoll``).  The in-process encode +
+decode of the same two messages is timed too, so the rest is ZeroMQ and the
+scheduler.
 """
 from __future__ import annotations
 
@@ -30,6 +34,7 @@ SESSION = "bench"
 class TransportResult:
     transport: str
     spin_ms: float
+    work_ms: float
     poses: int
     cameras: int
     round_trips: int
@@ -41,8 +46,9 @@ class TransportResult:
         return asdict(self)
 
 
-def serve(endpoint: str, spin_s: float) -> int:
-    """The stand-in worker: answer every EVAL with zeros until a BYE."""
+def serve(endpoint: str, spin_s: float, work_s: float = 0.0) -> int:
+    """The stand-in worker: answer every EVAL with zeros, after ``work_s`` of busy
+    CPU, until a BYE."""
     ctx = zmq.Context()
     sock = ctx.socket(zmq.DEALER)
     sock.setsockopt(zmq.LINGER, 0)
@@ -61,6 +67,9 @@ def serve(endpoint: str, spin_s: float) -> int:
             if isinstance(msg, Bye):
                 return 0
             if isinstance(msg, Eval):
+                busy_until = time.perf_counter() + work_s
+                while time.perf_counter() < busy_until:
+                    pass
                 d = np.zeros((len(msg.camera_indices), msg.poses.shape[0]), dtype=np.float32)
                 sock.send_multipart(encode(Result(msg.req, msg.frame, msg.camera_indices, msg.offset, d,
                                                   msg.attempt), SESSION), copy=False)
@@ -85,8 +94,9 @@ def _codec_us(poses: np.ndarray, cameras: int, repeats: int) -> float:
 
 
 def round_trips(transport: str, spin_s: float, poses: np.ndarray, cameras: int, repeats: int,
-                warmup: int = 50) -> TransportResult:
-    """``repeats`` timed EVAL -> RESULT round trips to a fresh stand-in worker."""
+                work_s: float = 0.0, warmup: int = 50) -> TransportResult:
+    """``repeats`` timed EVAL -> RESULT round trips to a fresh stand-in worker
+    that works ``work_s`` on each; the times are less that work."""
     with tempfile.TemporaryDirectory(prefix="phalanx-transport-") as tmp:
         ctx = zmq.Context()
         sock = ctx.socket(zmq.ROUTER)
@@ -98,7 +108,8 @@ def round_trips(transport: str, spin_s: float, poses: np.ndarray, cameras: int, 
         else:
             raise ValueError(f"transport: expected tcp or ipc, got {transport!r}")
         endpoint = sock.getsockopt(zmq.LAST_ENDPOINT).decode()
-        child = subprocess.Popen([sys.executable, "-m", "coordinator.bench_transport", endpoint, str(spin_s)])
+        child = subprocess.Popen([sys.executable, "-m", "coordinator.bench_transport", endpoint, str(spin_s),
+                                  str(work_s)])
         poller = zmq.Poller()
         poller.register(sock, zmq.POLLIN)
         try:
@@ -117,7 +128,7 @@ def round_trips(transport: str, spin_s: float, poses: np.ndarray, cameras: int, 
                 if not isinstance(res, Result) or res.req != i + 1:
                     raise RuntimeError(f"unexpected reply {res!r}")
                 if i >= warmup:
-                    times.append(time.perf_counter() - t0)
+                    times.append(time.perf_counter() - t0 - work_s)
             sock.send_multipart([ident, *encode(Bye("bench over"), SESSION)])
             child.wait(10)
         finally:
@@ -127,26 +138,27 @@ def round_trips(transport: str, spin_s: float, poses: np.ndarray, cameras: int, 
             sock.close(0)
             ctx.term()
     us = np.asarray(times) * 1e6
-    return TransportResult(transport, spin_s * 1e3, poses.shape[0], cameras, repeats,
+    return TransportResult(transport, spin_s * 1e3, work_s * 1e3, poses.shape[0], cameras, repeats,
                            float(np.median(us)), float(np.percentile(us, 10)), float(np.percentile(us, 90)))
 
 
 def run_transport(poses: int = 1024, cameras: int = 5, repeats: int = 500, spin_ms: float = 5.0,
-                  log=print) -> dict:
+                  work_ms: tuple[float, ...] = (0.0, 1.5), log=print) -> dict:
     rng = np.random.default_rng(0)
     p = rng.uniform(-30, 30, (poses, NUM_DOF)).astype(np.float32)
     out = {"codec_us": _codec_us(p, cameras, 200), "round_trips": []}
     log(f"encode + decode of an EVAL of {poses} poses and its RESULT for {cameras} cameras, in process: "
         f"{out['codec_us']:.0f} us")
-    for transport in ("tcp", "ipc"):
-        for spin in (0.0, spin_ms / 1e3):
-            r = round_trips(transport, spin, p, cameras, repeats)
-            out["round_trips"].append(r.to_dict())
-            how = f"spinning {spin * 1e3:g} ms" if spin else "blocking"
-            log(f"  {transport:<4} {how:<16} round trip median {r.median_us:7.0f} us "
-                f"(10%: {r.p10_us:.0f}, 90%: {r.p90_us:.0f}; {repeats} trips)")
+    for work in work_ms:
+        for transport in ("tcp", "ipc"):
+            for spin in (0.0, spin_ms / 1e3):
+                r = round_trips(transport, spin, p, cameras, repeats, work / 1e3)
+                out["round_trips"].append(r.to_dict())
+                how = f"spinning {spin * 1e3:g} ms" if spin else "blocking"
+                log(f"  worker busy {work:g} ms  {transport:<4} {how:<16} round trip less the work: median "
+                    f"{r.median_us:7.0f} us (10%: {r.p10_us:.0f}, 90%: {r.p90_us:.0f}; {repeats} trips)")
     return out
 
 
 if __name__ == "__main__":
-    sys.exit(serve(sys.argv[1], float(sys.argv[2])))
+    sys.exit(serve(sys.argv[1], float(sys.argv[2]), float(sys.argv[3])))

@@ -165,6 +165,7 @@ class RemoteEvaluator:
         self._order = 0
         self._req = 0
         self._pending: dict[int, Part] = {}
+        self._plan_cache: tuple | None = None  # (key, plan) of _plan
         self._started = False
         self._frame: int | None = None
         self._sils: np.ndarray | None = None
@@ -380,19 +381,8 @@ class RemoteEvaluator:
         n = poses.shape[0]
         self._poses = poses
         self._out = np.full((self.num_cameras, n), np.nan, dtype=np.float32)
-        self._missing = set()
-        # each camera's particles split over its workers; pieces of one worker
-        # that cover the same slice travel as one request
-        groups: dict[tuple[bytes, int, int], list[int]] = {}
-        for c in range(self.num_cameras):
-            serving = [w for w in self.workers if c in w.cameras]
-            if not serving:
-                self._missing.add(c)
-                continue
-            bounds = np.linspace(0, n, len(serving) + 1).round().astype(int)
-            for w, lo, hi in zip(serving, bounds[:-1], bounds[1:]):
-                if hi > lo:
-                    groups.setdefault((w.ident, int(lo), int(hi - lo)), []).append(c)
+        groups, missing = self._plan(n)
+        self._missing = set(missing)
         for (ident, lo, count), cams in groups.items():
             w = self._workers.get(ident)
             if w is None:  # lost while earlier parts were sent; its cameras are re-planned
@@ -408,6 +398,30 @@ class RemoteEvaluator:
             names = [self.cameras[c].name for c in sorted(self._missing)]
             self.log(f"frame {self._frame}: completing without cameras {names} (no live worker serves them)")
         return self._out
+
+    def _plan(self, n: int) -> tuple[dict[tuple[bytes, int, int], tuple[int, ...]], tuple[int, ...]]:
+        """Which worker gets which slice of which cameras for a batch of ``n``, and the
+        cameras nobody serves; the same until the workers or their cameras change."""
+        workers = self.workers
+        key = (n, tuple((w.ident, w.cameras) for w in workers))
+        if self._plan_cache is not None and self._plan_cache[0] == key:
+            return self._plan_cache[1]
+        # each camera's particles split over its workers; pieces of one worker
+        # that cover the same slice travel as one request
+        groups: dict[tuple[bytes, int, int], list[int]] = {}
+        missing = []
+        for c in range(self.num_cameras):
+            serving = [w for w in workers if c in w.cameras]
+            if not serving:
+                missing.append(c)
+                continue
+            bounds = np.linspace(0, n, len(serving) + 1).round().astype(int)
+            for w, lo, hi in zip(serving, bounds[:-1], bounds[1:]):
+                if hi > lo:
+                    groups.setdefault((w.ident, int(lo), int(hi - lo)), []).append(c)
+        plan = ({k: tuple(v) for k, v in groups.items()}, tuple(missing))
+        self._plan_cache = (key, plan)
+        return plan
 
     def _gather(self) -> None:
         s = self.settings

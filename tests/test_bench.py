@@ -132,8 +132,8 @@ def test_transport_bench_times_real_round_trips(tmp_path) -> None:
     report = json.loads(out.read_text())
     assert report["mode"] == "transport"
     rows = report["transport"]["round_trips"]
-    assert [(r["transport"], r["spin_ms"] > 0) for r in rows] == [("tcp", False), ("tcp", True),
-                                                                   ("ipc", False), ("ipc", True)]
+    assert [(r["work_ms"] > 0, r["transport"], r["spin_ms"] > 0) for r in rows] == [
+        (w, t, s) for w in (False, True) for t in ("tcp", "ipc") for s in (False, True)]
     for r in rows:
         assert r["poses"] == 64 and r["cameras"] == 3 and r["round_trips"] == 30
         # a round trip through another process costs more than the codec alone

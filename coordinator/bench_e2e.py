@@ -143,6 +143,7 @@ def run_end_to_end(*, size: int, cameras: int, particles: int, repeat: int, fram
         seq_dir = Path(seq) if seq else make_sequence(root, size, cameras, frames, seed)
         evaluator, cleanup = _evaluator(seq_dir, settings, workers, spin_s, log)
         try:
+            _warm_up(evaluator, seq_dir, particles, log)
             timed = TimedEvaluator(evaluator, particles)
             quiet = lambda _msg: None  # noqa: E731 - run_track's per-run chatter is not the benchmark's
             summary = run_track(seq_dir, root / "tracks.npz", settings, evaluator=timed, progress=False,
@@ -154,6 +155,24 @@ def run_end_to_end(*, size: int, cameras: int, particles: int, repeat: int, fram
     rows = breakdown(timed, summary.seconds, summary.frames, iterations, summary.filter_seconds)
     return EndToEndResult(summary.frames, summary.seconds, summary.comparisons, iterations, num_cameras,
                           particles, repeat, size, device, workers, rows, command)
+
+
+def _warm_up(evaluator, seq_dir: Path, particles: int, log: Callable[[str], None]) -> None:
+    """One filter batch and one estimate on the first frame, untimed: a fresh
+    machine compiles the kernels (seconds to a minute) and captures the graphs
+    on its first evaluations, which are not the tracker's speed."""
+    from common.segmentation import load_silhouettes
+    from common.sequence import Sequence
+
+    seq = Sequence.open(seq_dir)
+    frame = int(seq.frames[0])
+    truth = seq.truth()
+    pose = (truth.poses[0] if truth is not None else np.zeros(27)).astype(np.float32)
+    t0 = time.perf_counter()
+    evaluator.set_frame(frame, load_silhouettes(seq, frame, list(seq.info.cameras), None))
+    evaluator.evaluate(np.tile(pose, (particles, 1)))
+    evaluator.evaluate(pose[None])
+    log(f"warmed up (compiles, graph captures) in {time.perf_counter() - t0:.1f} s, untimed")
 
 
 def _evaluator(seq_dir: Path, settings, workers: int, spin_s: float, log: Callable[[str], None]):

@@ -21,7 +21,7 @@ e2e() {  # size workers [spin ms]
   log "end to end, 5 x 1024 x 10, ${1}px, $2 local workers (0: in process), spin ${3:-0} ms"
   timeout 75 python3 -m coordinator.bench --end-to-end --cameras 5 --particles 1024 --repeat 10 --size $1 \
     --frames ${FRAMES:-20} --device cuda --workers $2 --spin-ms ${3:-0} \
-    --json "$OUT/e2e_${1}_w$2_s${3:-0}.json" 2>&1 | quiet | tail -11
+    --json "$OUT/e2e_${1}_w$2_s${3:-0}${PHALANX_PARTS:+_p$PHALANX_PARTS}.json" 2>&1 | quiet | tail -11
 }
 log "device"; nvidia-smi --query-gpu=name,driver_version --format=csv,noheader; date -u; nproc
 if want transport; then

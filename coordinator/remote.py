@@ -42,6 +42,7 @@ import zmq
 from common.camera import Camera, rig_image_size
 from common.hand import HandShape
 from common.netpoll import check_spin, poll
+from common.trace import Trace
 from common.pose import NUM_DOF
 from common.protocol import (
     SEGMENTATION_CAPABILITY,
@@ -166,6 +167,7 @@ class RemoteEvaluator:
         self._req = 0
         self._pending: dict[int, Part] = {}
         self._plan_cache: tuple | None = None  # (key, plan) of _plan
+        self.trace = Trace("coordinator")  # PHALANX_TRACE (common/trace.py)
         self._started = False
         self._frame: int | None = None
         self._sils: np.ndarray | None = None
@@ -288,6 +290,7 @@ class RemoteEvaluator:
         if not np.all(np.isfinite(poses)):
             raise ValueError("poses: contains non-finite values")
         t0 = time.perf_counter()
+        self.trace.mark("c_call", self._req + 1, t0)
         self._call_worker_seconds = {}
         for tries in range(1, 4):
             out = self._iterate(poses)
@@ -306,6 +309,7 @@ class RemoteEvaluator:
         self.comparisons += poses.shape[0] * int(answered.sum())
         self.eval_seconds += time.perf_counter() - t0
         self.worker_seconds += max(self._call_worker_seconds.values(), default=0.0)
+        self.trace.mark("c_return", self._req)
         return out
 
     # what bench_e2e calls the part of evaluate() that phase_seconds() leaves
@@ -363,6 +367,8 @@ class RemoteEvaluator:
             if getattr(self, "_monitor", None) is not None:
                 self._monitor.close(0)
         finally:
+            if getattr(self, "trace", None) is not None:
+                self.trace.close()
             if self._auth is not None:
                 self._auth.stop()
             self._ctx.term()
@@ -443,6 +449,7 @@ class RemoteEvaluator:
         self._pending[part.req] = part
         w.pending.add(part.req)
         msg = Eval(part.req, self._frame, cams, offset, self._poses[offset:offset + count], attempt)
+        self.trace.mark("c_send", part.req)
         self._send(w, msg)  # a failure loses w, which re-plans this part
 
     def _replan(self, cams: tuple[int, ...], offset: int, count: int, attempt: int,
@@ -595,6 +602,7 @@ class RemoteEvaluator:
                     w.ping_sent_at = now
 
     def _on_message(self, ident: bytes, frames: list) -> None:
+        received_at = time.perf_counter()
         w = self._workers.get(ident)
         who = w.label() if w else self._gone.get(ident, f"peer {ident.hex()[:12]}")
         try:
@@ -626,7 +634,9 @@ class RemoteEvaluator:
             self._reply(ident, Error("session", f"session {session!r} is not {self.session!r}"))
             return
         if isinstance(msg, Result):
+            self.trace.mark("c_recv", msg.req, received_at)
             self._on_result(w, msg)
+            self.trace.mark("c_done", msg.req)
         elif isinstance(msg, Pong):
             pass
         elif isinstance(msg, Error):

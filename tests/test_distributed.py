@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import dataclasses
+import json
 
 import os
 import shutil
@@ -686,3 +687,30 @@ def test_render_worker_whole_and_subset_requests_give_the_in_process_numbers():
     finally:
         rw.close()
         local.close()
+
+
+def test_traced_run_splits_each_round_trip_into_steps(seq, local, tmp_path, monkeypatch):
+    from coordinator.trace_report import STEPS, load_marks, main as trace_report, steps_ms
+
+    where = tmp_path / "trace"
+    monkeypatch.setenv("PHALANX_TRACE", str(where))  # the coordinator here and its local worker
+    out = tmp_path / "tracks.npz"
+    run_distributed(seq, out, TrackSettings(max_frames=4, **TRACK), workers=1, remote=FAST, progress=False,
+                    log=Log())
+    _same_tracks(local, load_tracks(out))  # tracing changes nothing
+    assert sorted(p.name.split("-")[0] for p in where.glob("*.jsonl")) == ["coordinator", "worker"]
+    marks = load_marks(where)
+    steps = steps_ms(marks)
+    iterations = 4 * TRACK["repeat"] + 4  # the filter's batches and each frame's estimate
+    chain = [label for label, _, _ in STEPS[:-1]]
+    assert all(steps[k]["requests"] == iterations for k in chain + ["the whole evaluate"])
+    # one worker, one request a call: the steps follow each other and add up to the call
+    assert sum(steps[k]["mean_ms"] for k in chain) == pytest.approx(steps["the whole evaluate"]["mean_ms"])
+    assert all(steps[k]["median_ms"] >= 0 for k in chain)
+    assert steps["worker: a FRAME (silhouettes in, tables built)"]["requests"] == 4
+    r = CliRunner().invoke(trace_report, [str(where), "--json", str(tmp_path / "steps.json")])
+    assert r.exit_code == 0 and "worker: evaluation" in r.output
+    assert json.loads((tmp_path / "steps.json").read_text()).keys() == steps.keys()
+    (tmp_path / "empty").mkdir()
+    r = CliRunner().invoke(trace_report, [str(tmp_path / "empty")])
+    assert r.exit_code != 0 and "no *.jsonl trace files" in r.output

@@ -30,6 +30,7 @@ import numpy as np
 import zmq
 
 from common.netpoll import check_spin, poll
+from common.trace import Trace
 from common.protocol import (
     PROTOCOL_VERSION,
     SEGMENTATION_CAPABILITY,
@@ -209,6 +210,8 @@ class WorkerServer:
         self.worker = RenderWorker(options.device, options.threads)
         self.session = ""
         self.served = 0
+        self.trace = Trace("worker")  # PHALANX_TRACE (common/trace.py)
+        self._received_at = 0.0  # perf_counter of the message being handled
 
     def log(self, text: str) -> None:
         self._log(f"[worker {self.name}] {text}")
@@ -250,6 +253,7 @@ class WorkerServer:
             return EXIT_INTERRUPTED
         finally:
             self.worker.close()
+            self.trace.close()
             if monitor is not None:
                 sock.disable_monitor()
                 monitor.close(0)
@@ -293,6 +297,7 @@ class WorkerServer:
                     continue
                 frames = sock.recv_multipart(copy=False)
                 last_heard = time.monotonic()
+                self._received_at = time.perf_counter()
                 status = self._handle(sock, frames)
                 if status is not None:
                     return status
@@ -336,12 +341,18 @@ class WorkerServer:
             self._send(sock, Pong(msg.seq))
         elif isinstance(msg, Eval):
             t0 = time.perf_counter()
+            self.trace.mark("w_recv", msg.req, self._received_at)
+            self.trace.mark("w_eval_start", msg.req, t0)
             d = self.worker.evaluate(msg)
             self.served += 1
-            self._send(sock, Result(msg.req, msg.frame, msg.camera_indices, msg.offset, d, msg.attempt,
-                                    time.perf_counter() - t0))
+            t1 = time.perf_counter()
+            self.trace.mark("w_eval_end", msg.req, t1)
+            self._send(sock, Result(msg.req, msg.frame, msg.camera_indices, msg.offset, d, msg.attempt, t1 - t0))
         elif isinstance(msg, Frame):
+            self.trace.mark("w_frame_recv", msg.frame, self._received_at)
+            self.trace.mark("w_frame_start", msg.frame)
             self.worker.set_frame(msg)
+            self.trace.mark("w_frame_end", msg.frame)
         elif isinstance(msg, Configure):
             self.worker.configure(msg)
             self.session = msg.session

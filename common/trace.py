@@ -1,0 +1,43 @@
+"""Timestamps of each request on both sides of the socket, for finding where a
+distributed iteration's time goes.
+
+With ``PHALANX_TRACE=DIR`` in its environment, every coordinator and render
+worker process keeps (time, event, request id) marks in memory and writes them,
+when it closes, to ``DIR/<role>-<pid>.jsonl`` (one JSON list per line).  The
+clock is ``time.perf_counter`` (CLOCK_MONOTONIC on Linux, one clock for every
+process of a machine), so the marks of local workers and their coordinator
+line up; ``python -m coordinator.trace_report DIR`` splits each request's
+round trip into its steps.  Unset (the default), ``mark`` is one attribute test.
+"""
+from __future__ import annotations
+
+import json
+import os
+import time
+from pathlib import Path
+
+__all__ = ["Trace", "TRACE_ENV"]
+
+TRACE_ENV = "PHALANX_TRACE"
+
+
+class Trace:
+    def __init__(self, role: str) -> None:
+        where = os.environ.get(TRACE_ENV)
+        self.enabled = bool(where)
+        self.path = Path(where) / f"{role}-{os.getpid()}.jsonl" if where else None
+        self.rows: list[tuple[float, str, int]] = []
+
+    def mark(self, event: str, req: int = 0, t: float | None = None) -> None:
+        if self.enabled:
+            self.rows.append((time.perf_counter() if t is None else t, event, int(req)))
+
+    def close(self) -> None:
+        """Write the marks (once; nothing when tracing is off)."""
+        if not self.enabled or self.path is None:
+            return
+        from common.atomic import atomic_write_bytes
+
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        atomic_write_bytes(self.path, "".join(json.dumps(r) + "\n" for r in self.rows).encode())
+        self.enabled = False

@@ -6,12 +6,13 @@
 # kernel bench (numpy + OpenCV + CUDA in one run), ncu of the default layout.
 #   CONFIGS=pixels:0:8:32,sweep:0:2:32,...  SIZES_E2E="128 384"  PARTS_E2E="2"  WORKERS="1 5"  FRAMES=20
 #   SPINS="0 2" (workers: ms the coordinator and workers poll awake, common/netpoll.py)
+#   trace: one local worker with PHALANX_TRACE for each of SPINS, split by coordinator.trace_report
 #   BENCH=1 (0: skip the bench table)  BENCH_BATCHES=256,4096  NCU=1 (0: skip ncu)
 #   STEPS="transport profile e2e tests workers bench ncu" (the default: all, about 10
 #   minutes with first compiles; one device call runs at most 10, so split it over two:
 #   STEPS="transport e2e workers", then STEPS="profile tests bench ncu")
 set -u
-STEPS=" ${STEPS:-transport profile e2e tests workers bench ncu} "
+STEPS=" ${STEPS:-transport profile e2e tests workers trace bench ncu} "
 want() { [[ "$STEPS" == *" $1 "* ]]; }
 OUT=${OUT:-gpu-out}; mkdir -p "$OUT"
 export PYTHONPATH=$HOME/site:$PWD PYTHONUNBUFFERED=1
@@ -44,6 +45,12 @@ timeout 150 python3 -m pytest -q -p no:cacheprovider -k cuda tests/test_pose_cha
 fi
 if want workers; then
 for w in ${WORKERS:-1 5}; do for sp in ${SPINS:-0 2}; do e2e 128 $w $sp; done; done
+fi
+if want trace; then
+for sp in ${SPINS:-0 2}; do
+  PHALANX_TRACE="$OUT/trace_s$sp" e2e 128 1 $sp
+  python3 -m coordinator.trace_report "$OUT/trace_s$sp" --json "$OUT/trace_s$sp.json"
+done
 fi
 if want bench && [ "${BENCH:-1}" = 1 ]; then
   log "kernel bench (device default layout), numpy + OpenCV + CUDA in one run"

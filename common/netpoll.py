@@ -18,7 +18,12 @@ import time
 
 import zmq
 
-__all__ = ["poll", "check_spin"]
+__all__ = ["AUTO_SPIN_S", "check_spin", "coordinator_auto_spin", "parse_spin_ms", "poll", "worker_auto_spin"]
+
+# the spin window "auto" picks where it spins: an iteration's next message is
+# due within a millisecond or two (docs/benchmarks.md: 5 ms took one local CUDA
+# worker at 128 px from 27.5 to 32 frames/s on an H100 host)
+AUTO_SPIN_S = 0.005
 
 
 def check_spin(spin_s: float, what: str = "spin_s") -> float:
@@ -26,6 +31,31 @@ def check_spin(spin_s: float, what: str = "spin_s") -> float:
     if not math.isfinite(s) or s < 0 or s > 1.0:
         raise ValueError(f"{what}: expected seconds in [0, 1], got {spin_s!r}")
     return s
+
+
+def parse_spin_ms(text: str | float, what: str = "--spin-ms") -> float | None:
+    """A ``--spin-ms`` value: "auto" -> None (decided by the process), else seconds."""
+    if isinstance(text, str) and text.strip().lower() == "auto":
+        return None
+    try:
+        ms = float(text)
+    except (TypeError, ValueError):
+        raise ValueError(f"{what}: expected milliseconds or 'auto', got {text!r}") from None
+    return check_spin(ms / 1e3, what)
+
+
+def worker_auto_spin(device: str) -> float:
+    """A worker's "auto": spin on a CUDA device (its CPU only waits for the GPU),
+    not on the CPU device (a spinning core is one its kernels lose)."""
+    return AUTO_SPIN_S if str(device).startswith("cuda") else 0.0
+
+
+def coordinator_auto_spin(worker_devices: list[str], local_workers: int, cores: int | None) -> float:
+    """A coordinator's "auto": spin when every worker renders on CUDA and this
+    machine keeps a core for itself beside each local worker's spinning one."""
+    if not worker_devices or not all(str(d).startswith("cuda") for d in worker_devices):
+        return 0.0
+    return AUTO_SPIN_S if (cores or 1) >= local_workers + 2 else 0.0
 
 
 def poll(poller: zmq.Poller, timeout_s: float, spin_s: float = 0.0) -> list:

@@ -109,9 +109,9 @@ def _table(measurements: list, backends: list[str]) -> str:
               help="End-to-end only: render on N local worker processes over ZeroMQ (0: in process).")
 @click.option("--seq", type=click.Path(exists=True, file_okay=False), default=None,
               help="End-to-end only: track this sequence instead of a fresh synthetic one.")
-@click.option("--spin-ms", "spin_ms", type=click.FloatRange(0, 1000), default=0.0, show_default=True,
-              help="End-to-end with --workers: coordinator and workers poll this long without sleeping; "
-                   "--transport: the spinning rows' window (default there 5).")
+@click.option("--spin-ms", "spin_ms", default="auto", show_default=True,
+              help="End-to-end with --workers: coordinator and workers poll this long without sleeping (auto: "
+                   "as phalanx track decides); --transport: the spinning rows' window (auto: 5).")
 @click.option("--transport", is_flag=True,
               help="Time the round trip of one EVAL and its RESULT (--particles poses, --cameras) to a "
                    "stand-in worker process: TCP and IPC, blocking and spinning.")
@@ -136,6 +136,12 @@ def bench(sizes, batches, cameras, devices, repeats, numpy_batch, opencv_batch, 
     warp_devices = ["cpu"] + (["cuda:0"] if "cuda" in device_list and has_cuda else [])
     if end_to_end and transport:
         raise click.UsageError("--end-to-end and --transport are two modes: give one")
+    from common.netpoll import AUTO_SPIN_S, parse_spin_ms
+
+    try:
+        spin_s = parse_spin_ms(spin_ms)
+    except ValueError as e:
+        raise click.BadParameter(str(e), param_hint="--spin-ms") from None
     if transport:
         from .bench_transport import run_transport
 
@@ -144,14 +150,14 @@ def bench(sizes, batches, cameras, devices, repeats, numpy_batch, opencv_batch, 
         trips = 30 if quick else 500
         click.echo(f"phalanx bench --transport: EVAL of {particles} poses, RESULT for {cameras} cameras, "
                    f"{trips} round trips a row")
-        report["transport"] = run_transport(particles, cameras, trips, spin_ms or 5.0, log=click.echo)
+        window = AUTO_SPIN_S if not spin_s else spin_s
+        report["transport"] = run_transport(particles, cameras, trips, window * 1e3, log=click.echo)
     elif end_to_end:
         if device.startswith("cuda") and has_cuda and device not in warp_devices:
             warp_devices.append(device)
         report = {"schema": "phalanx-bench/1", "mode": "end-to-end", "command": command,
                   **environment(warp_devices)}
-        result = _end_to_end(size, cameras, particles, repeat, frames, device, workers, seq, spin_ms / 1e3,
-                             command)
+        result = _end_to_end(size, cameras, particles, repeat, frames, device, workers, seq, spin_s, command)
         report["end_to_end"] = [result.to_dict()]
     else:
         report = {"schema": "phalanx-bench/1", "mode": "kernels", "command": command,
@@ -199,7 +205,7 @@ def _end_to_end(size, cameras, particles, repeat, frames, device, workers, seq, 
     click.echo(f"phalanx bench --end-to-end: {cameras} cameras x {particles} particles x repeat {repeat}, "
                f"{size} px, {frames} frames, device {device}, "
                f"{f'{workers} local workers' if workers else 'in-process evaluator'}"
-               f"{f', spinning {spin_s * 1e3:g} ms' if workers and spin_s else ''}")
+               f"{'' if not workers else ', spin auto' if spin_s is None else f', spin {spin_s * 1e3:g} ms'}")
     log = (lambda m: click.echo(m, err=True))
     r = run_end_to_end(size=size, cameras=cameras, particles=particles, repeat=repeat, frames=frames,
                        device=device, workers=workers, seq=seq, spin_s=spin_s, command=command, log=log)

@@ -131,7 +131,7 @@ def breakdown(timed: TimedEvaluator, total_seconds: float, frames: int, iteratio
 
 def run_end_to_end(*, size: int, cameras: int, particles: int, repeat: int, frames: int,
                    device: str = "cpu", workers: int = 0, seq: str | None = None, seed: int = 0,
-                   spin_s: float = 0.0, command: str = "",
+                   spin_s: float | None = None, command: str = "",
                    log: Callable[[str], None] = print) -> EndToEndResult:
     """Track ``frames`` frames of a synthetic rock-paper-scissors sequence (or ``seq``)."""
     from .track import TrackSettings, run_track
@@ -175,9 +175,10 @@ def _warm_up(evaluator, seq_dir: Path, particles: int, log: Callable[[str], None
     log(f"warmed up (compiles, graph captures) in {time.perf_counter() - t0:.1f} s, untimed")
 
 
-def _evaluator(seq_dir: Path, settings, workers: int, spin_s: float, log: Callable[[str], None]):
+def _evaluator(seq_dir: Path, settings, workers: int, spin_s: float | None, log: Callable[[str], None]):
     """The in-process evaluator, or ``workers`` local worker processes behind a
-    RemoteEvaluator (both sides spinning ``spin_s``); returns it with its cleanup."""
+    RemoteEvaluator (both sides spinning ``spin_s``, None: their "auto"); returns
+    it with its cleanup."""
     from common.camera import load_calibration, select_cameras
     from common.render import ChamferSettings
     from common.sequence import Sequence

@@ -33,12 +33,12 @@ def worker_devices(n: int, device: str) -> list[str]:
 
 def worker_command(connect: str, device: str, name: str, auth_dir: str | None = None,
                    timeout_s: float | None = None, threads: int | None = None,
-                   spin_s: float = 0.0) -> list[str]:
+                   spin_s: float | None = None) -> list[str]:
     cmd = [sys.executable, "-m", "coordinator.cli", "worker", "--connect", connect, "--device", device,
            "--name", name]
     if threads is not None:
         cmd += ["--threads", str(threads)]
-    if spin_s:
+    if spin_s is not None:  # None: the worker's "auto"
         cmd += ["--spin-ms", f"{spin_s * 1e3:g}"]
     if auth_dir:
         cmd += ["--auth-dir", str(auth_dir)]
@@ -56,7 +56,7 @@ class LocalWorkers:
 
     def __init__(self, n: int, connect: str, device: str = "cpu", auth_dir: str | None = None,
                  log: Callable[[str], None] = print, grace_s: float = 5.0, prefix: str = "local",
-                 timeout_s: float | None = None, spin_s: float = 0.0):
+                 timeout_s: float | None = None, spin_s: float | None = None):
         if n < 1:
             raise ValueError(f"workers: expected at least 1, got {n}")
         self.devices = worker_devices(n, device)
@@ -171,7 +171,7 @@ def run_distributed(seq_dir: str | Path, out: str | Path, settings, *, workers: 
             log(f"[coordinator] wrote the address {ev.connect_address} to {address_file}")
         if workers:
             local = ev.endpoint.replace("0.0.0.0", "127.0.0.1").replace("//*:", "//127.0.0.1:")
-            # the local workers spin as long as the coordinator does
+            # the local workers spin as long as the coordinator does (None: each its "auto")
             stack.enter_context(LocalWorkers(workers, local, settings.device, auth_dir, log,
                                              spin_s=remote.spin_s))
             # BYE before the launcher waits for the workers to leave

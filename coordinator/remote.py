@@ -29,6 +29,7 @@ older one) gets silhouettes segmented here, with the same tables.
 from __future__ import annotations
 
 import math
+import os
 import secrets
 import socket
 import time
@@ -41,7 +42,7 @@ import zmq
 
 from common.camera import Camera, rig_image_size
 from common.hand import HandShape
-from common.netpoll import check_spin, poll
+from common.netpoll import check_spin, coordinator_auto_spin, poll
 from common.trace import Trace
 from common.pose import NUM_DOF
 from common.protocol import (
@@ -73,8 +74,9 @@ class RemoteSettings:
     max_attempts: int = 3  # sends of one piece of work before its cameras count as missing
     wait_workers_s: float = 300.0  # how long to wait for workers to (re)appear
     # while results are due, poll without sleeping this long before blocking
-    # (common.netpoll: saves the wake-ups of a sleeping thread; burns a core)
-    spin_s: float = 0.0
+    # (common.netpoll: saves the wake-ups of a sleeping thread; burns a core);
+    # None: coordinator_auto_spin over the registered workers
+    spin_s: float | None = None
 
     def __post_init__(self) -> None:
         for name in ("heartbeat_s", "heartbeat_timeout_s", "deadline_s", "wait_workers_s"):
@@ -83,7 +85,8 @@ class RemoteSettings:
                 raise ValueError(f"{name}: expected a finite number of seconds > 0, got {v!r}")
         if self.max_attempts < 1:
             raise ValueError(f"max_attempts: expected at least 1, got {self.max_attempts}")
-        self.spin_s = check_spin(self.spin_s, "spin_s")
+        if self.spin_s is not None:
+            self.spin_s = check_spin(self.spin_s, "spin_s")
 
 
 @dataclass
@@ -101,6 +104,7 @@ class WorkerState:
     ping_seq: int = 0
     served: int = 0
     segments: bool = False  # takes colour frames and segments them itself
+    host: str = ""  # its REGISTER's host name
 
     def label(self) -> str:
         return f"{self.name} ({self.device})"
@@ -167,6 +171,7 @@ class RemoteEvaluator:
         self._req = 0
         self._pending: dict[int, Part] = {}
         self._plan_cache: tuple | None = None  # (key, plan) of _plan
+        self._auto_spin: tuple | None = None  # (key, seconds) of _spin_s
         self.trace = Trace("coordinator")  # PHALANX_TRACE (common/trace.py)
         self._started = False
         self._frame: int | None = None
@@ -429,12 +434,31 @@ class RemoteEvaluator:
         self._plan_cache = (key, plan)
         return plan
 
+    def _spin_s(self) -> float:
+        """The spin window while results are due: the setting, or "auto" over the
+        workers registered now (logged when it changes)."""
+        if self.settings.spin_s is not None:
+            return self.settings.spin_s
+        workers = self.workers
+        key = tuple(w.ident for w in workers)
+        if self._auto_spin is None or self._auto_spin[0] != key:
+            here = socket.gethostname()
+            spin = coordinator_auto_spin([w.device for w in workers], sum(w.host == here for w in workers),
+                                         os.cpu_count())
+            before = 0.0 if self._auto_spin is None else self._auto_spin[1]
+            if spin != before:
+                self.log(f"spinning {spin * 1e3:g} ms while results are due (every worker renders on CUDA; "
+                         f"--spin-ms 0 turns it off)" if spin else
+                         "no longer spinning while results are due (not every worker renders on CUDA)")
+            self._auto_spin = (key, spin)
+        return self._auto_spin[1]
+
     def _gather(self) -> None:
         s = self.settings
         while self._pending:
             now = time.monotonic()
             first_deadline = min(p.sent_at for p in self._pending.values()) + s.deadline_s
-            self._pump(max(0.0, min(first_deadline - now, s.heartbeat_s)), s.spin_s)
+            self._pump(max(0.0, min(first_deadline - now, s.heartbeat_s)), self._spin_s())
             now = time.monotonic()
             for p in list(self._pending.values()):
                 if p.req in self._pending and now > p.sent_at + s.deadline_s:
@@ -665,7 +689,8 @@ class RemoteEvaluator:
             self._lose(old, "it registered again (restarted)")
         self._order += 1
         w = WorkerState(ident, reg.name, reg.device, instance, self._order, last_seen=time.monotonic(),
-                        segments=reg.capabilities.get("segmentation") == SEGMENTATION_CAPABILITY)
+                        segments=reg.capabilities.get("segmentation") == SEGMENTATION_CAPABILITY,
+                        host=str(reg.capabilities.get("host", "")))
         self._workers[ident] = w
         host = reg.capabilities.get("host", "?")
         self.log(f"worker {w.label()} registered from host {host} (protocol {reg.protocol})")

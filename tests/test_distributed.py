@@ -126,16 +126,17 @@ def test_cluster_halves_one_camera_per_worker(seq, local, tmp_path):
     _same_tracks(local, load_tracks(out))
 
 
-@pytest.mark.parametrize("spin_s", [0.0, 0.002])
+@pytest.mark.parametrize("spin_s", [None, 0.002])
 def test_two_cameras_per_worker(seq, local, tmp_path, spin_s):
     log = Log()
     out = tmp_path / "tracks.npz"
     # spinning (coordinator and its local worker, common.netpoll) changes no number
     run_distributed(seq, out, TrackSettings(max_frames=4, **TRACK), workers=1,
                     remote=dataclasses.replace(FAST, spin_s=spin_s), progress=False, log=log)
-    # the local workers are told to spin as long
+    # the local workers are told to spin as long (None: each decides, and CPU workers do not)
     cmd = worker_command("tcp://127.0.0.1:1", "cpu", "w", spin_s=spin_s)
-    assert ("--spin-ms" in cmd) == bool(spin_s) and (not spin_s or cmd[cmd.index("--spin-ms") + 1] == "2")
+    assert ("--spin-ms" in cmd) == (spin_s is not None) and (not spin_s or cmd[cmd.index("--spin-ms") + 1] == "2")
+    assert not log.has("spinning")  # "auto" over CPU workers does not spin
     assert log.has("serves cameras ['cam_0', 'cam_1']")
     assert log.has("comparisons/s over 1 workers")
     _same_tracks(local, load_tracks(out))
@@ -714,3 +715,33 @@ def test_traced_run_splits_each_round_trip_into_steps(seq, local, tmp_path, monk
     (tmp_path / "empty").mkdir()
     r = CliRunner().invoke(trace_report, [str(tmp_path / "empty")])
     assert r.exit_code != 0 and "no *.jsonl trace files" in r.output
+
+
+def test_auto_spin_follows_the_registered_workers(seq):
+    from common.netpoll import AUTO_SPIN_S
+
+    sq = Sequence.open(seq)
+    log = Log()
+    ctx = zmq.Context()
+    with RemoteEvaluator("tcp://127.0.0.1:*", HandShape.load(seq / "hand.toml"), load_calibration(sq.calibration_path),
+                         settings=FAST, log=log) as ev:
+        peers = []
+        try:
+            for name, device in [("gpu-a", "cuda:0"), ("gpu-b", "cuda:1")]:
+                peers.append(_dealer(ctx, ev.endpoint))
+                peers[-1].send_multipart(encode(Register(name, device, {"host": "elsewhere", "instance": name})))
+                _pump_until(ev, lambda: len(ev.workers) == len(peers))
+            # every worker renders on CUDA (on another host): spin while results are due
+            assert ev._spin_s() == AUTO_SPIN_S and log.has("spinning 5 ms")
+            peers.append(_dealer(ctx, ev.endpoint))
+            peers[-1].send_multipart(encode(Register("cpu-c", "cpu", {"host": "elsewhere", "instance": "c"})))
+            _pump_until(ev, lambda: len(ev.workers) == 3)
+            # a CPU worker joined: its kernels want the cores
+            assert ev._spin_s() == 0.0 and log.has("no longer spinning")
+        finally:
+            for p in peers:
+                p.close(0)
+    ctx.term()
+    with RemoteEvaluator("tcp://127.0.0.1:*", HandShape.load(seq / "hand.toml"), load_calibration(sq.calibration_path),
+                         settings=dataclasses.replace(FAST, spin_s=0.0), log=log) as ev:
+        assert ev._spin_s() == 0.0  # a given value is kept

@@ -7,7 +7,7 @@ import time
 import pytest
 import zmq
 
-from common.netpoll import check_spin, poll
+from common.netpoll import AUTO_SPIN_S, check_spin, coordinator_auto_spin, parse_spin_ms, poll, worker_auto_spin
 
 
 @pytest.fixture()
@@ -71,3 +71,29 @@ def test_spin_must_be_seconds_in_range() -> None:
     for bad in (-0.001, float("nan"), float("inf"), 2.0):
         with pytest.raises(ValueError, match="spin_s"):
             check_spin(bad)
+
+
+def test_spin_ms_and_auto() -> None:
+    assert parse_spin_ms("auto") is None and parse_spin_ms(" AUTO ") is None
+    assert parse_spin_ms("5") == 0.005 and parse_spin_ms(0) == 0.0
+    for bad in ("fast", "-1", "5000", "nan"):
+        with pytest.raises(ValueError, match="--spin-ms"):
+            parse_spin_ms(bad)
+    # a worker spins on CUDA only: on the CPU its kernels need every core
+    assert worker_auto_spin("cuda:1") == AUTO_SPIN_S and worker_auto_spin("cpu") == 0.0
+    # a coordinator spins when every worker is CUDA and cores are left for it
+    assert coordinator_auto_spin(["cuda:0", "cuda:1"], local_workers=2, cores=16) == AUTO_SPIN_S
+    assert coordinator_auto_spin(["cuda:0", "cpu"], local_workers=0, cores=16) == 0.0
+    assert coordinator_auto_spin(["cuda:0"] * 4, local_workers=4, cores=5) == 0.0
+    assert coordinator_auto_spin(["cuda:0"] * 4, local_workers=0, cores=2) == AUTO_SPIN_S
+    assert coordinator_auto_spin([], local_workers=0, cores=16) == 0.0
+
+
+def test_worker_options_default_to_auto() -> None:
+    from worker.server import WorkerOptions
+
+    assert WorkerOptions("tcp://127.0.0.1:1", "cpu").spin_s == 0.0
+    assert WorkerOptions("tcp://127.0.0.1:1", "cuda:0").spin_s == AUTO_SPIN_S
+    assert WorkerOptions("tcp://127.0.0.1:1", "cuda:0", spin_s=0.0).spin_s == 0.0
+    with pytest.raises(ValueError, match="spin_s"):
+        WorkerOptions("tcp://127.0.0.1:1", "cpu", spin_s=-1.0)

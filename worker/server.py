@@ -29,7 +29,7 @@ from typing import Callable
 import numpy as np
 import zmq
 
-from common.netpoll import check_spin, poll
+from common.netpoll import check_spin, poll, worker_auto_spin
 from common.trace import Trace
 from common.protocol import (
     PROTOCOL_VERSION,
@@ -185,11 +185,12 @@ class WorkerOptions:
     register_interval_s: float = 2.0  # re-send REGISTER until CONFIGURE comes
     protocol_version: int = PROTOCOL_VERSION  # another value only to test refusals
     # after each message, poll without sleeping this long before blocking
-    # (common.netpoll: the next EVAL of a tracking loop is due in a millisecond or two)
-    spin_s: float = 0.0
+    # (common.netpoll: the next EVAL of a tracking loop is due in a millisecond
+    # or two); None: worker_auto_spin, 5 ms on CUDA, none on the CPU
+    spin_s: float | None = None
 
     def __post_init__(self) -> None:
-        self.spin_s = check_spin(self.spin_s, "spin_s")
+        self.spin_s = worker_auto_spin(self.device) if self.spin_s is None else check_spin(self.spin_s, "spin_s")
 
 
 def capabilities(device: str) -> dict:

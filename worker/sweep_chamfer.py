@@ -54,7 +54,7 @@ from .block_chamfer import (
     half_diagonal,
 )
 from .frame_tables import TILE, FrameTables
-from .warp_sdf import FAR, CompactPrims, box_of, masked_covers_from, masked_sdf_from, prim_distance
+from .warp_sdf import FAR, CompactPrims, box_of, masked_covers, masked_sdf, prim_distance
 
 # 64 registers: 5.13 M comparisons/s at 128 px against 4.79 with the
 # compiler's 96 (H100, docs/benchmarks.md), some spilled to L1
@@ -104,37 +104,35 @@ def lanes_min(lanes: SerialLane, x: float) -> float:
 
 
 @wp.func
-def lanes_bits(lanes: BlockLanes, bits: wp.vec3i) -> wp.vec3i:
+def lanes_bits(lanes: BlockLanes, bits: wp.vec2i) -> wp.vec2i:
     """The OR over the block of disjoint bit sets (their sum)."""
     return wp.tile_extract(wp.tile_sum(wp.tile(bits, preserve_type=True)), 0)
 
 
 @wp.func
-def lanes_bits(lanes: SerialLane, bits: wp.vec3i) -> wp.vec3i:
+def lanes_bits(lanes: SerialLane, bits: wp.vec2i) -> wp.vec2i:
     return bits
 
 
 @wp.func
 def tile_test(prims: CompactPrims, p: int, c: int, lanes: Any, cx: float, cy: float, half: float,
-              sil_possible: int) -> wp.vec4:
-    """(R at (cx, cy), mask within half, mask within R + 2 half, the bit of the
-    primitive nearest the centre), masks as floats (17 bits are exact in
-    float32); every lane of the block must call it.  A tile fully inside, or
-    fully outside without a silhouette pixel (``sil_possible`` 0), needs no
-    masks: they come back 0 and the second reduction is skipped (the branch is
-    the same for every lane)."""
+              sil_possible: int) -> wp.vec3:
+    """(R at (cx, cy), mask within half, mask within R + 2 half), masks as floats
+    (17 bits are exact in float32); every lane of the block must call it.  A
+    tile fully inside, or fully outside without a silhouette pixel
+    (``sil_possible`` 0), needs no masks: they come back 0 and the second
+    reduction is skipped (the branch is the same for every lane)."""
     n = prims.num_caps + prims.num_polys
     own = float(FAR)
     for i in range(lanes.lane, n, lanes.count):
         own = wp.min(own, prim_distance(prims, p, c, i, cx, cy))
     centre = lanes_min(lanes, own)
     if centre < -half - TILE_EPS or (centre > half + TILE_EPS and sil_possible == 0):
-        return wp.vec4(centre, 0.0, 0.0, 0.0)
+        return wp.vec3(centre, 0.0, 0.0)
     cover = half + TILE_EPS
     nearest = centre + 2.0 * half + TILE_EPS
     covering = int(0)
     near = int(0)
-    closest = int(0)
     for i in range(lanes.lane, n, lanes.count):
         d = own
         if lanes.count < n:
@@ -144,12 +142,8 @@ def tile_test(prims: CompactPrims, p: int, c: int, lanes: Any, cx: float, cy: fl
             covering = covering | (1 << i)
         if d <= nearest:
             near = near | (1 << i)
-        if d == centre:
-            closest = closest | (1 << i)
-    bits = lanes_bits(lanes, wp.vec3i(covering, near, closest))
-    # ties: the lowest of the nearest
-    first = bits[2] & (-bits[2])
-    return wp.vec4(centre, float(bits[0]), float(bits[1]), float(first))
+    bits = lanes_bits(lanes, wp.vec2i(covering, near))
+    return wp.vec3(centre, float(bits[0]), float(bits[1]))
 
 
 @wp.func
@@ -177,9 +171,6 @@ def sweep_tile(prims: CompactPrims, p: int, c: int, lanes: Any, frame: FrameTabl
         return wp.vec4d()
     covering = int(test[1])
     near = int(test[2])
-    # the primitive nearest the centre goes first: it covers most covered pixels
-    first = int(test[3])
-    first_covering = first & covering
     rendered_sum = float(0.0)
     rendered_count = float(0.0)
     camera_sum = float(0.0)
@@ -200,7 +191,7 @@ def sweep_tile(prims: CompactPrims, p: int, c: int, lanes: Any, frame: FrameTabl
                 overlap += 1.0
         elif sil:
             # D = 0 here: the rendered half only counts it
-            r = masked_sdf_from(prims, p, c, first, near, float(u), float(v), 0.0)
+            r = masked_sdf(prims, p, c, near, float(u), float(v), 0.0)
             if r < 0.0:
                 overlap += 1.0
                 if in_box:
@@ -208,7 +199,7 @@ def sweep_tile(prims: CompactPrims, p: int, c: int, lanes: Any, frame: FrameTabl
             else:
                 camera_sum += r
         elif in_box and not outside:
-            if masked_covers_from(prims, p, c, first_covering, covering, float(u), float(v)):
+            if masked_covers(prims, p, c, covering, float(u), float(v)):
                 rendered_sum += dist
                 rendered_count += 1.0
     return wp.vec4d(wp.float64(rendered_sum), wp.float64(rendered_count), wp.float64(camera_sum), wp.float64(overlap))

@@ -311,34 +311,16 @@ def bit_index(low: int) -> int:
 
 
 @wp.func
-def next_bit(first: int, rest: int) -> wp.vec2i:
-    """(the bit to visit now, the bits left after it): ``first`` when it is set,
-    then the lowest bit of ``rest``; (0, 0) when none is left."""
-    if first != 0:
-        return wp.vec2i(first, rest - (rest & first))
-    low = rest & (-rest)
-    return wp.vec2i(low, rest ^ low)
-
-
-@wp.func
-def masked_covers_from(prims: CompactPrims, p: int, c: int, first: int, mask: int, px: float, py: float) -> bool:
-    """Whether a primitive in mask covers (px, py) (R < 0 there); the loop visits
-    only the set bits of mask: the bit ``first`` (one bit of mask, or 0) before
-    the others, then lowest first.  The primitive nearest a tile's centre,
-    tried first, covers most of the tile's covered pixels, so most of them cost
-    one evaluation."""
-    step = next_bit(first, mask)
-    while step[0] != 0:
-        if prim_covers(prims, p, c, bit_index(step[0]), px, py):
-            return True
-        step = next_bit(0, step[1])
-    return False
-
-
-@wp.func
 def masked_covers(prims: CompactPrims, p: int, c: int, mask: int, px: float, py: float) -> bool:
-    """``masked_covers_from`` lowest bit first."""
-    return masked_covers_from(prims, p, c, 0, mask, px, py)
+    """Whether a primitive in mask covers (px, py) (R < 0 there); the loop visits
+    only the set bits of mask, lowest first."""
+    rest = mask
+    while rest != 0:
+        low = rest & (-rest)
+        rest = rest ^ low
+        if prim_covers(prims, p, c, bit_index(low), px, py):
+            return True
+    return False
 
 
 @wp.func
@@ -372,24 +354,17 @@ def mask_below(prims: CompactPrims, p: int, c: int, px: float, py: float, reach:
 
 
 @wp.func
-def masked_sdf_from(prims: CompactPrims, p: int, c: int, first: int, mask: int, px: float, py: float,
-                    stop_below: float) -> float:
-    """R at (px, py) over the primitives in mask, returning once R < stop_below;
-    the bit ``first`` (one bit of mask, or 0) visited before the others."""
+def masked_sdf(prims: CompactPrims, p: int, c: int, mask: int, px: float, py: float, stop_below: float) -> float:
+    """R at (px, py) over the primitives in mask, returning once R < stop_below."""
     best = float(FAR)
-    step = next_bit(first, mask)
-    while step[0] != 0:
-        best = wp.min(best, prim_distance(prims, p, c, bit_index(step[0]), px, py))
+    rest = mask
+    while rest != 0:
+        low = rest & (-rest)
+        rest = rest ^ low
+        best = wp.min(best, prim_distance(prims, p, c, bit_index(low), px, py))
         if best < stop_below:
             return best
-        step = next_bit(0, step[1])
     return best
-
-
-@wp.func
-def masked_sdf(prims: CompactPrims, p: int, c: int, mask: int, px: float, py: float, stop_below: float) -> float:
-    """``masked_sdf_from`` lowest bit first."""
-    return masked_sdf_from(prims, p, c, 0, mask, px, py, stop_below)
 
 
 

@@ -253,15 +253,21 @@ class ParticleFilter:
         return self._noise_rng.standard_normal((self.settings.particles, NUM_DOF))
 
     def _take_normals(self) -> np.ndarray | None:
-        """This propagate's deviates (drawn ahead when a helper thread could), and
-        the next block started on the helper thread."""
+        """This propagate's deviates: the block drawn ahead, or drawn now."""
         if not self._takes_normals:
             return None
         z = self._next_normals.result() if self._next_normals is not None else self._draw_normals()
+        self._next_normals = None
+        return z
+
+    def _draw_ahead(self) -> None:
+        """Start the next block on the helper thread (called as the evaluator starts:
+        the helper then works while this thread waits, not beside its arithmetic)."""
+        if not self._takes_normals:
+            return
         if self._ahead is None:
             self._ahead = ThreadPoolExecutor(1, thread_name_prefix="phalanx-noise")
         self._next_normals = self._ahead.submit(self._draw_normals)
-        return z
 
     def close(self) -> None:
         """Stop the helper thread (it also ends with the filter)."""
@@ -312,6 +318,7 @@ class ParticleFilter:
             # d_{c,i} = d_cfr(r_c(x^i), c_c)                     (lines 11-15)
             poses = x.astype(np.float32)
             self.arithmetic_seconds += time.perf_counter() - t_arith
+            self._draw_ahead()
             d = np.asarray(self.evaluator.evaluate(poses), dtype=np.float64)
             t_arith = time.perf_counter()
             if d.ndim != 2 or d.shape[1] != n or d.shape[0] < 1:

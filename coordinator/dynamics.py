@@ -146,20 +146,27 @@ def apply_hard_constraints(
     return _constrain_in_place(x, check_position_bounds(position_bounds))
 
 
+# K's per-column bounds, the position's filled in per call
+_CLAMP_LOWER = np.full(NUM_DOF, -np.inf)
+_CLAMP_UPPER = np.full(NUM_DOF, np.inf)
+_CLAMP_LOWER[_JOINTS], _CLAMP_UPPER[_JOINTS] = HARD_LOWER[_JOINTS], HARD_UPPER[_JOINTS]
+
+
 def _constrain_in_place(x: np.ndarray, bounds: np.ndarray) -> np.ndarray:
-    """K applied to x (..., 27) float64 in place; ``bounds`` already checked.
-    The joints, rotations and position are contiguous columns, so each step works
-    on a view (the filter calls this for every particle of every iteration)."""
-    # K_j(x_j) = min(max(x_j, l_j), h_j) for the joints   (eq. 4.6)
-    joints = x[..., _JOINTS]
-    np.clip(joints, HARD_LOWER[_JOINTS], HARD_UPPER[_JOINTS], out=joints)
+    """K applied to x (..., 27) float64 in place; ``bounds`` already checked
+    (the filter calls this for every particle of every iteration)."""
+    # K_j(x_j) = min(max(x_j, l_j), h_j) for the joints (eq. 4.6) and the
+    # position (the working volume), in one pass over the whole array: the
+    # rotations' bounds are infinite here
+    lower, upper = _CLAMP_LOWER.copy(), _CLAMP_UPPER.copy()
+    lower[POS_SLICE], upper[POS_SLICE] = bounds[:, 0], bounds[:, 1]
+    np.maximum(x, lower, out=x)
+    np.minimum(x, upper, out=x)
     # rotations are periodic: clamping would pin a spinning hand at +-180
     rot = x[..., ROT_SLICE]
     rot += 180.0
     np.remainder(rot, 360.0, out=rot)
     rot -= 180.0
-    pos = x[..., POS_SLICE]
-    np.clip(pos, bounds[:, 0], bounds[:, 1], out=pos)
     return x
 
 
@@ -213,7 +220,9 @@ class SimpleModel:
         x = _check_particles(particles)
         _check_rng(rng)
         # x_k = x_{k-1} + v_{k-1}                               (eq. 4.2)
-        return x + self._noise(x.shape[0], rng, normals)
+        v = self._noise(x.shape[0], rng, normals)
+        v += x
+        return v
 
     def to_dict(self) -> dict:
         return {"name": self.name, "sigma": self.sigma, "variance": self.variance.tolist()}
@@ -238,8 +247,9 @@ class ConstrainedModel(SimpleModel):
         x = _check_particles(particles)
         _check_rng(rng)
         # x_k = K(x_{k-1} + v_{k-1})                            (eq. 4.4)
-        return _constrain_in_place(x + self._noise(x.shape[0], rng, normals),
-                                   check_position_bounds(self.position_bounds))
+        v = self._noise(x.shape[0], rng, normals)
+        v += x
+        return _constrain_in_place(v, check_position_bounds(self.position_bounds))
 
     def to_dict(self) -> dict:
         d = super().to_dict()

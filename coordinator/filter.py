@@ -350,7 +350,7 @@ class ParticleFilter:
                 self._last_particles = x.copy()
                 self._last_weights = w.copy()
             # resample (Algorithm 2)                                  (line 20)
-            x = x[self._resample(w, self.rng)]
+            x = np.take(x, self._resample(w, self.rng), axis=0)
         self._particles = x
 
         estimate = weighted_mean_pose(self._last_particles, self._last_weights)

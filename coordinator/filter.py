@@ -23,7 +23,7 @@ import math
 import time
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
-from typing import Any, Mapping, Protocol, Sequence, runtime_checkable
+from typing import Any, Callable, Mapping, Protocol, Sequence, runtime_checkable
 
 import numpy as np
 
@@ -287,12 +287,16 @@ class ParticleFilter:
         self._last_weights = None
 
     def step(
-        self, frame: int, silhouettes: Any, cameras_mask: Sequence[bool] | np.ndarray | None = None
+        self, frame: int, silhouettes: Any, cameras_mask: Sequence[bool] | np.ndarray | None = None,
+        after_set_frame: Callable[[], None] | None = None,
     ) -> FrameResult:
         """Algorithm 3, lines 6-21, for one frame.
 
         ``cameras_mask`` (C,) selects the cameras whose distances enter the
         weights (e.g. leaving out a camera whose worker failed); all by default.
+        ``after_set_frame`` is called once the evaluator has the frame, before
+        the first iteration: work started there (the tracker's I/O) runs while
+        this thread waits on the evaluator, not beside ``set_frame``'s own.
         """
         if self._particles is None:
             raise RuntimeError("ParticleFilter: call initialize() before step()")
@@ -301,6 +305,8 @@ class ParticleFilter:
         gamma = self.settings.gamma
 
         self.evaluator.set_frame(frame, silhouettes)  # line 6: acquire images
+        if after_set_frame is not None:
+            after_set_frame()
         x = self._particles
         mins = np.empty(repeat)
         uniform: list[int] = []

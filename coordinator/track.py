@@ -201,25 +201,39 @@ def run_track(seq_dir: str | Path, out: str | Path, settings: TrackSettings,
     # One I/O thread reads the next frame and records the last one while this
     # thread runs the filter (whose kernel waits release the GIL); a single
     # thread keeps reads and appends in order, and each error surfaces at the
-    # frame it belongs to.
+    # frame it belongs to.  Both start once a frame is set (``after_set_frame``),
+    # so that they overlap the filter's waits, not the frame upload's own work.
     with TracksWriter(out, settings.to_dict(), settings.seed, names) as writer, closing(pf), \
             ThreadPoolExecutor(1, thread_name_prefix="phalanx-io") as io:
         upcoming = io.submit(read, int(frames[0]))
         recorded = None
-        for i, f in enumerate(progress_of(frames, len(frames), "tracking", enabled=progress)):
-            images = upcoming.result()
+        to_record = None  # the last frame's (frame, result, d_est, used), recorded after the next set_frame
+
+        def start_io(i: int) -> None:
+            nonlocal upcoming, recorded, to_record
+            if to_record is not None:
+                if recorded is not None:
+                    recorded.result()
+                recorded, to_record = io.submit(record, *to_record), None
             if i + 1 < len(frames):
                 upcoming = io.submit(read, int(frames[i + 1]))
-            res = pf.step(int(f), images)
-            comparisons += res.comparisons
-            # the chamfer of the estimate itself, for the diagnostics
-            d_est = np.asarray(evaluator.evaluate(res.estimate[None].astype(np.float32)))[:, 0]
-            used = np.zeros(len(cameras), dtype=bool)
-            used[list(res.cameras_used)] = True
+
+        try:
+            for i, f in enumerate(progress_of(frames, len(frames), "tracking", enabled=progress)):
+                images = upcoming.result()
+                res = pf.step(int(f), images, after_set_frame=lambda i=i: start_io(i))
+                comparisons += res.comparisons
+                # the chamfer of the estimate itself, for the diagnostics
+                d_est = np.asarray(evaluator.evaluate(res.estimate[None].astype(np.float32)))[:, 0]
+                used = np.zeros(len(cameras), dtype=bool)
+                used[list(res.cameras_used)] = True
+                to_record = (int(f), res, d_est, used)
+        finally:
+            # every frame tracked is recorded, also when a later one failed or
+            # the run was interrupted
             if recorded is not None:
                 recorded.result()
-            recorded = io.submit(record, int(f), res, d_est, used)
-        if recorded is not None:
-            recorded.result()
+            if to_record is not None:
+                record(*to_record)
     seconds = time.perf_counter() - t0
     return TrackSummary(len(frames), seconds, comparisons, str(out), pf.arithmetic_seconds)

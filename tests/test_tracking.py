@@ -102,3 +102,22 @@ def test_init_from_keypoints_is_close_to_truth(seq_dir, tmp_path):
 def test_motion_model_required_for_motion(seq_dir):
     with pytest.raises(ValueError, match="motion-model"):
         TrackSettings(model="motion")
+
+
+def test_a_bad_frame_keeps_every_frame_tracked_before_it(tmp_path):
+    """The I/O thread records a frame once the next one is set; a frame that
+    cannot be read still leaves every frame before it in the tracks file."""
+    import shutil
+
+    seq = tmp_path / "seq"
+    synthesize(seq, SynthSettings(frames=8, num_cameras=2, image_size=32, seed=5), progress=False)
+    bad = sorted((seq / "cam_1").glob("*.png"))[5]
+    bad.write_bytes(b"not a png")
+    out = tmp_path / "tracks.npz"
+    with pytest.raises(Exception, match=bad.name):
+        run_track(seq, out, TrackSettings(model="constrained", particles=16, repeat=1, init="truth", seed=1),
+                  progress=False, log=lambda m: None)
+    tracks = load_tracks(out)
+    assert not tracks.complete
+    np.testing.assert_array_equal(tracks.frames, Sequence.open(seq).frames[:5])
+    shutil.rmtree(seq)

@@ -8,6 +8,9 @@ clock is ``time.perf_counter`` (CLOCK_MONOTONIC on Linux, one clock for every
 process of a machine), so the marks of local workers and their coordinator
 line up; ``python -m coordinator.trace_report DIR`` splits each request's
 round trip into its steps.  Unset (the default), ``mark`` is one attribute test.
+The marks stay in memory until then (about 100 bytes each, a few a request:
+some megabytes for a minute of tracking at 30 frames/s), so this is for runs
+of minutes, not for a service left running.
 """
 from __future__ import annotations
 

@@ -220,7 +220,10 @@ class ParticleFilter:
         self._last_weights: np.ndarray | None = None
         # the system noise's own stream (drawn ahead, see the module's docstring);
         # a model without ``normals`` draws from ``rng`` inside propagate instead
-        self._takes_normals = "normals" in inspect.signature(dynamics.propagate).parameters
+        try:
+            self._takes_normals = "normals" in inspect.signature(dynamics.propagate).parameters
+        except (TypeError, ValueError):  # a propagate without a signature to read
+            self._takes_normals = False
         self._noise_rng = np.random.default_rng(rng.integers(0, 2**63)) if self._takes_normals else None
         self._ahead: ThreadPoolExecutor | None = None
         self._next_normals: Future | None = None

@@ -244,7 +244,13 @@ class SilhouetteFrame:
             tiles[c, : len(fine)] = fine
             coarse[c, : len(tl)] = tl
             counts[c], coarse_counts[c] = len(px), len(tl)
+        # every host -> device copy before the distance kernels are queued: a
+        # copy from pageable memory waits for the work queued before it
         t.sil_count.assign(counts)
+        t.sil_pixels.assign(pixels)
+        t.sil_tiles.assign(tiles)
+        t.sil_coarse.assign(coarse)
+        t.sil_coarse_count.assign(coarse_counts)
         if self.on_device:
             self._sils.assign(sils.astype(np.uint8))
             C = self.num_cameras
@@ -259,8 +265,4 @@ class SilhouetteFrame:
             dist = np.stack([camera_distance_transform(s, self.penalty) for s in sils])
             t.dist.assign(dist)
             t.sat.assign(np.stack([summed_area_table(d) for d in dist]))
-        t.sil_pixels.assign(pixels)
-        t.sil_tiles.assign(tiles)
-        t.sil_coarse.assign(coarse)
-        t.sil_coarse_count.assign(coarse_counts)
         self.loaded = True

@@ -14,11 +14,13 @@ that has a core of its own, not on a machine whose cores run CPU kernels.
 from __future__ import annotations
 
 import math
+import os
 import time
 
 import zmq
 
-__all__ = ["AUTO_SPIN_S", "check_spin", "coordinator_auto_spin", "parse_spin_ms", "poll", "worker_auto_spin"]
+__all__ = ["AUTO_SPIN_S", "check_spin", "coordinator_auto_spin", "parse_spin_ms", "poll", "usable_cores",
+           "worker_auto_spin"]
 
 # the spin window "auto" picks where it spins: an iteration's next message is
 # due within a millisecond or two (docs/benchmarks.md: 5 ms took one local CUDA
@@ -48,6 +50,15 @@ def worker_auto_spin(device: str) -> float:
     """A worker's "auto": spin on a CUDA device (its CPU only waits for the GPU),
     not on the CPU device (a spinning core is one its kernels lose)."""
     return AUTO_SPIN_S if str(device).startswith("cuda") else 0.0
+
+
+def usable_cores() -> int:
+    """The CPUs this process may run on (its affinity: a container's or a job's
+    share, not the whole host's), else the host's count."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        return os.cpu_count() or 1
 
 
 def coordinator_auto_spin(worker_devices: list[str], local_workers: int, cores: int | None) -> float:

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import json
 import os
+import sys
 import time
 from pathlib import Path
 
@@ -29,18 +30,25 @@ class Trace:
         where = os.environ.get(TRACE_ENV)
         self.enabled = bool(where)
         self.path = Path(where) / f"{role}-{os.getpid()}.jsonl" if where else None
-        self.rows: list[tuple[float, str, int]] = []
+        self.rows: list[tuple] = []
 
-    def mark(self, event: str, req: int = 0, t: float | None = None) -> None:
+    def mark(self, event: str, req: int = 0, t: float | None = None, last: int | None = None) -> None:
+        """Mark ``event`` of request ``req`` (``last``: a call's last request id)."""
         if self.enabled:
-            self.rows.append((time.perf_counter() if t is None else t, event, int(req)))
+            row = (time.perf_counter() if t is None else t, event, int(req))
+            self.rows.append(row if last is None else (*row, int(last)))
 
     def close(self) -> None:
-        """Write the marks (once; nothing when tracing is off)."""
+        """Write the marks (once; nothing when tracing is off).  A trace that cannot
+        be written is reported on stderr, never raised: it must not keep the
+        process from closing its sockets, nor replace the error it is closing on."""
         if not self.enabled or self.path is None:
             return
+        self.enabled = False
         from common.atomic import atomic_write_bytes
 
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        atomic_write_bytes(self.path, "".join(json.dumps(r) + "\n" for r in self.rows).encode())
-        self.enabled = False
+        try:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            atomic_write_bytes(self.path, "".join(json.dumps(r) + "\n" for r in self.rows).encode())
+        except OSError as e:
+            print(f"{TRACE_ENV}: cannot write {self.path}: {e}", file=sys.stderr)

@@ -150,7 +150,10 @@ def bench(sizes, batches, cameras, devices, repeats, numpy_batch, opencv_batch, 
         trips = 30 if quick else 500
         click.echo(f"phalanx bench --transport: EVAL of {particles} poses, RESULT for {cameras} cameras, "
                    f"{trips} round trips a row")
-        window = AUTO_SPIN_S if not spin_s else spin_s
+        window = AUTO_SPIN_S if spin_s is None else spin_s
+        if window <= 0:
+            raise click.BadParameter("--transport compares blocking with spinning: give a window > 0 (or auto)",
+                                     param_hint="--spin-ms")
         report["transport"] = run_transport(particles, cameras, trips, window * 1e3, log=click.echo)
     elif end_to_end:
         if device.startswith("cuda") and has_cuda and device not in warp_devices:

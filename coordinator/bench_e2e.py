@@ -164,12 +164,13 @@ def _warm_up(evaluator, seq_dir: Path, particles: int, log: Callable[[str], None
     from common.segmentation import load_silhouettes
     from common.sequence import Sequence
 
-    seq = Sequence.open(seq_dir)
-    frame = int(seq.frames[0])
-    truth = seq.truth()
+    with Sequence.open(seq_dir) as seq:
+        frame = int(seq.frames[0])
+        truth = seq.truth()
+        sils = load_silhouettes(seq, frame, list(seq.info.cameras), None)
     pose = (truth.poses[0] if truth is not None else np.zeros(27)).astype(np.float32)
     t0 = time.perf_counter()
-    evaluator.set_frame(frame, load_silhouettes(seq, frame, list(seq.info.cameras), None))
+    evaluator.set_frame(frame, sils)
     evaluator.evaluate(np.tile(pose, (particles, 1)))
     evaluator.evaluate(pose[None])
     log(f"warmed up (compiles, graph captures) in {time.perf_counter() - t0:.1f} s, untimed")
@@ -185,8 +186,8 @@ def _evaluator(seq_dir: Path, settings, workers: int, spin_s: float | None, log:
 
     from .track import load_hand
 
-    seq = Sequence.open(seq_dir)
-    cameras = select_cameras(load_calibration(seq.calibration_path), list(seq.info.cameras))
+    with Sequence.open(seq_dir) as seq:
+        cameras = select_cameras(load_calibration(seq.calibration_path), list(seq.info.cameras))
     shape = load_hand(seq_dir, None)
     chamfer = ChamferSettings(metric=settings.metric)
     if workers == 0:

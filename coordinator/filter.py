@@ -259,9 +259,8 @@ class ParticleFilter:
         """This propagate's deviates: the block drawn ahead, or drawn now."""
         if not self._takes_normals:
             return None
-        z = self._next_normals.result() if self._next_normals is not None else self._draw_normals()
-        self._next_normals = None
-        return z
+        pending, self._next_normals = self._next_normals, None
+        return pending.result() if pending is not None else self._draw_normals()
 
     def _draw_ahead(self) -> None:
         """Start the next block on the helper thread (called as the evaluator starts:

@@ -42,7 +42,7 @@ import zmq
 
 from common.camera import Camera, rig_image_size
 from common.hand import HandShape
-from common.netpoll import check_spin, coordinator_auto_spin, poll
+from common.netpoll import check_spin, coordinator_auto_spin, poll, usable_cores
 from common.trace import Trace
 from common.pose import NUM_DOF
 from common.protocol import (
@@ -170,7 +170,7 @@ class RemoteEvaluator:
         self._order = 0
         self._req = 0
         self._pending: dict[int, Part] = {}
-        self._plan_cache: tuple | None = None  # (key, plan) of _plan
+        self._plan_cache: tuple | None = None  # (workers key, {batch size: plan}) of _plan
         self._auto_spin: tuple | None = None  # (key, seconds) of _spin_s
         self.trace = Trace("coordinator")  # PHALANX_TRACE (common/trace.py)
         self._started = False
@@ -295,7 +295,8 @@ class RemoteEvaluator:
         if not np.all(np.isfinite(poses)):
             raise ValueError("poses: contains non-finite values")
         t0 = time.perf_counter()
-        self.trace.mark("c_call", self._req + 1, t0)
+        first_req = self._req + 1  # the trace names a call by its first request
+        self.trace.mark("c_call", first_req, t0)
         self._call_worker_seconds = {}
         for tries in range(1, 4):
             out = self._iterate(poses)
@@ -314,7 +315,7 @@ class RemoteEvaluator:
         self.comparisons += poses.shape[0] * int(answered.sum())
         self.eval_seconds += time.perf_counter() - t0
         self.worker_seconds += max(self._call_worker_seconds.values(), default=0.0)
-        self.trace.mark("c_return", self._req)
+        self.trace.mark("c_return", first_req, last=self._req)
         return out
 
     # what bench_e2e calls the part of evaluate() that phase_seconds() leaves
@@ -414,9 +415,14 @@ class RemoteEvaluator:
         """Which worker gets which slice of which cameras for a batch of ``n``, and the
         cameras nobody serves; the same until the workers or their cameras change."""
         workers = self.workers
-        key = (n, tuple((w.ident, w.cameras) for w in workers))
-        if self._plan_cache is not None and self._plan_cache[0] == key:
-            return self._plan_cache[1]
+        # one plan per batch size (the filter's batch and the estimate's single
+        # pose alternate), all dropped when the workers or their cameras change
+        key = tuple((w.ident, w.cameras) for w in workers)
+        if self._plan_cache is None or self._plan_cache[0] != key:
+            self._plan_cache = (key, {})
+        plans = self._plan_cache[1]
+        if n in plans:
+            return plans[n]
         # each camera's particles split over its workers; pieces of one worker
         # that cover the same slice travel as one request
         groups: dict[tuple[bytes, int, int], list[int]] = {}
@@ -430,8 +436,7 @@ class RemoteEvaluator:
             for w, lo, hi in zip(serving, bounds[:-1], bounds[1:]):
                 if hi > lo:
                     groups.setdefault((w.ident, int(lo), int(hi - lo)), []).append(c)
-        plan = ({k: tuple(v) for k, v in groups.items()}, tuple(missing))
-        self._plan_cache = (key, plan)
+        plan = plans[n] = ({k: tuple(v) for k, v in groups.items()}, tuple(missing))
         return plan
 
     def _spin_s(self) -> float:
@@ -440,11 +445,12 @@ class RemoteEvaluator:
         if self.settings.spin_s is not None:
             return self.settings.spin_s
         workers = self.workers
-        key = tuple(w.ident for w in workers)
+        # a named worker can come back on another device or host under its old identity
+        key = tuple((w.ident, w.device, w.host) for w in workers)
         if self._auto_spin is None or self._auto_spin[0] != key:
             here = socket.gethostname()
             spin = coordinator_auto_spin([w.device for w in workers], sum(w.host == here for w in workers),
-                                         os.cpu_count())
+                                         usable_cores())
             before = 0.0 if self._auto_spin is None else self._auto_spin[1]
             if spin != before:
                 self.log(f"spinning {spin * 1e3:g} ms while results are due (every worker renders on CUDA; "

@@ -20,9 +20,12 @@ from pathlib import Path
 import click
 import numpy as np
 
-# (label, from event, to event); per request id
-# (the marks before a send: a sender's thread may run again only after the
-# receiver has the message, so a mark after its send would not be in order)
+# (label, from event, to event); per request id.  A call (one evaluate) is
+# named by its first request: c_call and c_return carry that id, c_return
+# also the call's last request id, and "after the last result" runs from
+# the last of its requests' c_done marks.  (The marks come before each send:
+# a sender's thread may run again only after the receiver has the message,
+# so a mark after its send would not be in order.)
 STEPS = (
     ("coordinator: checks, plan", "c_call", "c_send"),
     ("encode, ZeroMQ, worker wakes, its queue", "c_send", "w_recv"),
@@ -30,28 +33,39 @@ STEPS = (
     ("worker: evaluation (its kernels)", "w_eval_start", "w_eval_end"),
     ("result, encode, ZeroMQ, coordinator wakes", "w_eval_end", "c_recv"),
     ("coordinator: decode, place the result", "c_recv", "c_done"),
-    ("coordinator: after the last result", "c_done", "c_return"),
+    ("coordinator: after the last result", "c_last_done", "c_return"),
     ("the whole evaluate", "c_call", "c_return"),
 )
 
 
-def load_marks(where: Path) -> dict[str, dict[int, float]]:
-    """{event: {request id: time}} over every trace file in ``where``."""
+def load_marks(where: Path) -> dict[str, dict]:
+    """{event: {request id: time}} over every trace file in ``where`` (a worker's
+    FRAME marks keyed by (file, frame)), with each call's last ``c_done``."""
     files = sorted(Path(where).glob("*.jsonl"))
     if not files:
         raise click.ClickException(f"{where}: no *.jsonl trace files (was PHALANX_TRACE set for the run?)")
-    marks: dict[str, dict[int, float]] = {}
+    marks: dict[str, dict] = {}
+    spans: dict[int, int] = {}  # a call's first request -> its last
     for f in files:
         for n, line in enumerate(f.read_text().splitlines(), 1):
             try:
-                t, event, req = json.loads(line)
-                marks.setdefault(str(event), {})[int(req)] = float(t)
+                t, event, req, *last = json.loads(line)
+                event, req = str(event), int(req)
+                # a FRAME is named by its frame number, which every worker shares
+                key = (f.name, req) if event.startswith("w_frame") else req
+                marks.setdefault(event, {})[key] = float(t)
+                if last:
+                    spans[req] = int(last[0])
             except (ValueError, TypeError) as e:
                 raise click.ClickException(f"{f}:{n}: not a trace mark ({e})") from None
+    done = marks.get("c_done", {})
+    marks["c_last_done"] = {first: max(done[r] for r in range(first, last + 1) if r in done)
+                            for first, last in spans.items()
+                            if any(r in done for r in range(first, last + 1))}
     return marks
 
 
-def steps_ms(marks: dict[str, dict[int, float]]) -> dict[str, dict[str, float]]:
+def steps_ms(marks: dict[str, dict]) -> dict[str, dict[str, float]]:
     """Median and mean milliseconds of every step, over the requests that have its marks."""
     out: dict[str, dict[str, float]] = {}
     for label, a, b in STEPS:

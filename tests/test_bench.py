@@ -140,3 +140,5 @@ def test_transport_bench_times_real_round_trips(tmp_path) -> None:
         assert 0 < r["p10_us"] <= r["median_us"] <= r["p90_us"]
         assert r["median_us"] > report["transport"]["codec_us"] > 0
     assert CliRunner().invoke(bench, ["--transport", "--end-to-end"]).exit_code != 0
+    zero = CliRunner().invoke(bench, ["--transport", "--spin-ms", "0"])
+    assert zero.exit_code != 0 and "window > 0" in zero.output

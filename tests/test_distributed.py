@@ -717,6 +717,35 @@ def test_traced_run_splits_each_round_trip_into_steps(seq, local, tmp_path, monk
     assert r.exit_code != 0 and "no *.jsonl trace files" in r.output
 
 
+def test_traced_run_with_two_workers_names_calls_and_frames_apart(seq, tmp_path, monkeypatch):
+    from coordinator.trace_report import load_marks, steps_ms
+
+    where = tmp_path / "trace"
+    monkeypatch.setenv("PHALANX_TRACE", str(where))
+    run_distributed(seq, tmp_path / "tracks.npz", TrackSettings(max_frames=3, **TRACK), workers=2, remote=FAST,
+                    progress=False, log=Log())
+    steps = steps_ms(load_marks(where))
+    calls = 3 * TRACK["repeat"] + 3
+    # a call sends a request to each worker: every call still has its whole and its after-the-last rows
+    assert steps["the whole evaluate"]["requests"] == steps["coordinator: after the last result"]["requests"] == calls
+    assert steps["worker: evaluation (its kernels)"]["requests"] == 2 * calls
+    assert steps["coordinator: after the last result"]["median_ms"] >= 0
+    # each worker's FRAMEs are its own
+    assert steps["worker: a FRAME (silhouettes in, tables built)"]["requests"] == 2 * 3
+
+
+def test_a_trace_that_cannot_be_written_is_reported_not_raised(tmp_path, monkeypatch, capsys):
+    from common.trace import Trace
+
+    blocker = tmp_path / "file"
+    blocker.write_text("not a directory")
+    monkeypatch.setenv("PHALANX_TRACE", str(blocker / "trace"))
+    t = Trace("worker")
+    t.mark("w_recv", 1)
+    t.close()  # no exception
+    assert "cannot write" in capsys.readouterr().err and not t.enabled
+
+
 def test_auto_spin_follows_the_registered_workers(seq):
     from common.netpoll import AUTO_SPIN_S
 

@@ -7,7 +7,8 @@ import time
 import pytest
 import zmq
 
-from common.netpoll import AUTO_SPIN_S, check_spin, coordinator_auto_spin, parse_spin_ms, poll, worker_auto_spin
+from common.netpoll import (AUTO_SPIN_S, check_spin, coordinator_auto_spin, parse_spin_ms, poll, usable_cores,
+                            worker_auto_spin)
 
 
 @pytest.fixture()
@@ -97,3 +98,10 @@ def test_worker_options_default_to_auto() -> None:
     assert WorkerOptions("tcp://127.0.0.1:1", "cuda:0", spin_s=0.0).spin_s == 0.0
     with pytest.raises(ValueError, match="spin_s"):
         WorkerOptions("tcp://127.0.0.1:1", "cpu", spin_s=-1.0)
+
+
+def test_usable_cores_is_this_process_share() -> None:
+    import os
+
+    n = usable_cores()
+    assert 1 <= n <= (os.cpu_count() or n)

@@ -22,7 +22,7 @@ e2e() {  # size workers [spin ms]
   log "end to end, 5 x 1024 x 10, ${1}px, $2 local workers (0: in process), spin ${3:-0} ms"
   timeout 75 python3 -m coordinator.bench --end-to-end --cameras 5 --particles 1024 --repeat 10 --size $1 \
     --frames ${FRAMES:-20} --device cuda --workers $2 --spin-ms ${3:-0} \
-    --json "$OUT/e2e_${1}_w$2_s${3:-0}${PHALANX_PARTS:+_p$PHALANX_PARTS}.json" 2>&1 | quiet | tail -11
+    --json "$OUT/e2e_${1}_w$2_s${3:-0}${PHALANX_PARTS:+_p$PHALANX_PARTS}${PHALANX_TRACE:+_traced}.json" 2>&1 | quiet | tail -11
 }
 log "device"; nvidia-smi --query-gpu=name,driver_version --format=csv,noheader; date -u; nproc
 if want transport; then
@@ -48,6 +48,7 @@ for w in ${WORKERS:-1 5}; do for sp in ${SPINS:-0 2}; do e2e 128 $w $sp; done; d
 fi
 if want trace; then
 for sp in ${SPINS:-0 2}; do
+  rm -rf "$OUT/trace_s$sp"  # request ids start at 1 in every run: never mix two runs' marks
   PHALANX_TRACE="$OUT/trace_s$sp" e2e 128 1 $sp
   python3 -m coordinator.trace_report "$OUT/trace_s$sp" --json "$OUT/trace_s$sp.json"
 done

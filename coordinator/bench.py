@@ -212,6 +212,9 @@ def _end_to_end(size, cameras, particles, repeat, frames, device, workers, seq, 
     log = (lambda m: click.echo(m, err=True))
     r = run_end_to_end(size=size, cameras=cameras, particles=particles, repeat=repeat, frames=frames,
                        device=device, workers=workers, seq=seq, spin_s=spin_s, command=command, log=log)
+    if r.spin_ms is not None:
+        click.echo(f"the coordinator spun {r.spin_ms:g} ms while results were due"
+                   f"{' (--spin-ms auto)' if spin_s is None else ''}")
     click.echo(f"{r.frames} frames in {r.seconds:.2f} s: {r.frames_per_second:.2f} frames/s, "
                f"{r.comparisons / r.seconds:,.0f} comparisons/s")
     click.echo("one filter iteration, milliseconds:")

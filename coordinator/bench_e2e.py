@@ -87,6 +87,8 @@ class EndToEndResult:
     # milliseconds per filter iteration, in print order; nested phases are "evaluate/<phase>"
     breakdown_ms: dict[str, float] = field(default_factory=dict)
     command: str = ""
+    # the coordinator's spin window while results were due (through workers; "auto" resolved)
+    spin_ms: float | None = None
 
     @property
     def frames_per_second(self) -> float:
@@ -148,13 +150,15 @@ def run_end_to_end(*, size: int, cameras: int, particles: int, repeat: int, fram
             quiet = lambda _msg: None  # noqa: E731 - run_track's per-run chatter is not the benchmark's
             summary = run_track(seq_dir, root / "tracks.npz", settings, evaluator=timed, progress=False,
                                 log=quiet)
+            spin = getattr(evaluator, "spin_s", None)
         finally:
             cleanup()
         num_cameras = evaluator.num_cameras
     iterations = summary.frames * repeat
     rows = breakdown(timed, summary.seconds, summary.frames, iterations, summary.filter_seconds)
     return EndToEndResult(summary.frames, summary.seconds, summary.comparisons, iterations, num_cameras,
-                          particles, repeat, size, device, workers, rows, command)
+                          particles, repeat, size, device, workers, rows, command,
+                          None if spin is None else spin * 1e3)
 
 
 def _warm_up(evaluator, seq_dir: Path, particles: int, log: Callable[[str], None]) -> None:

@@ -439,6 +439,12 @@ class RemoteEvaluator:
         plan = plans[n] = ({k: tuple(v) for k, v in groups.items()}, tuple(missing))
         return plan
 
+    @property
+    def spin_s(self) -> float:
+        """The spin window in use now while results are due (``RemoteSettings.spin_s``
+        or its "auto" over the registered workers), seconds."""
+        return self._spin_s()
+
     def _spin_s(self) -> float:
         """The spin window while results are due: the setting, or "auto" over the
         workers registered now (logged when it changes)."""

@@ -51,7 +51,7 @@ def test_quick_end_to_end_reports_a_breakdown(tmp_path) -> None:
     assert result.exit_code == 0, result.output
     assert "frames/s" in result.output and "filter step" in result.output
     (run,) = json.loads(out.read_text())["end_to_end"]
-    assert run["frames"] == 2 and run["iterations"] == 4 and run["workers"] == 0
+    assert run["frames"] == 2 and run["iterations"] == 4 and run["workers"] == 0 and run["spin_ms"] is None
     rows = run["breakdown_ms"]
     assert {"evaluate", "evaluate/kernel", "evaluate/call overhead", "total"} <= set(rows)
     parts = sum(v for k, v in rows.items() if not k.startswith("evaluate"))
@@ -71,6 +71,8 @@ def test_end_to_end_through_a_worker_splits_worker_time_from_transport(tmp_path)
     # the worker computes for a while every iteration, and the two parts make up evaluate
     assert 0.0 < worker < rows["evaluate"] and transport > 0.0
     assert np.isclose(worker + transport, rows["evaluate"])
+    # "auto" over a CPU worker: the coordinator did not spin, and the report says so
+    assert run["spin_ms"] == 0.0 and "spun 0 ms while results were due (--spin-ms auto)" in result.output
 
 
 class _FakeRemote:

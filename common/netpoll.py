@@ -42,8 +42,10 @@ def parse_spin_ms(text: str | float, what: str = "--spin-ms") -> float | None:
     try:
         ms = float(text)
     except (TypeError, ValueError):
-        raise ValueError(f"{what}: expected milliseconds or 'auto', got {text!r}") from None
-    return check_spin(ms / 1e3, what)
+        ms = math.nan
+    if not 0.0 <= ms <= 1000.0:
+        raise ValueError(f"{what}: expected milliseconds in [0, 1000] or 'auto', got {text!r}")
+    return ms / 1e3
 
 
 def worker_auto_spin(device: str) -> float:

@@ -15,6 +15,8 @@ import sys
 
 import click
 
+from .options import SPIN_MS
+
 QUICK = {"sizes": "64", "batches": "16", "repeats": 1, "numpy_batch": 2, "opencv_batch": 16}
 
 
@@ -109,14 +111,14 @@ def _table(measurements: list, backends: list[str]) -> str:
               help="End-to-end only: render on N local worker processes over ZeroMQ (0: in process).")
 @click.option("--seq", type=click.Path(exists=True, file_okay=False), default=None,
               help="End-to-end only: track this sequence instead of a fresh synthetic one.")
-@click.option("--spin-ms", "spin_ms", default="auto", show_default=True,
+@click.option("--spin-ms", "spin_s", type=SPIN_MS, default="auto", show_default=True,
               help="End-to-end with --workers: coordinator and workers poll this long without sleeping (auto: "
                    "as phalanx track decides); --transport: the spinning rows' window (auto: 5).")
 @click.option("--transport", is_flag=True,
               help="Time the round trip of one EVAL and its RESULT (--particles poses, --cameras) to a "
                    "stand-in worker process: TCP and IPC, blocking and spinning.")
 def bench(sizes, batches, cameras, devices, repeats, numpy_batch, opencv_batch, threads, json_out, quick,
-          end_to_end, particles, repeat, size, frames, device, workers, seq, spin_ms, transport):
+          end_to_end, particles, repeat, size, frames, device, workers, seq, spin_s, transport):
     """Comparisons per second of the numpy reference, the naive OpenCV pipeline and the
     Warp kernel (CPU, CUDA), or with --end-to-end the tracker's frames per second."""
     import warp as wp
@@ -136,12 +138,7 @@ def bench(sizes, batches, cameras, devices, repeats, numpy_batch, opencv_batch, 
     warp_devices = ["cpu"] + (["cuda:0"] if "cuda" in device_list and has_cuda else [])
     if end_to_end and transport:
         raise click.UsageError("--end-to-end and --transport are two modes: give one")
-    from common.netpoll import AUTO_SPIN_S, parse_spin_ms
-
-    try:
-        spin_s = parse_spin_ms(spin_ms)
-    except ValueError as e:
-        raise click.BadParameter(str(e), param_hint="--spin-ms") from None
+    from common.netpoll import AUTO_SPIN_S
     if transport:
         from .bench_transport import run_transport
 

@@ -13,6 +13,8 @@ from pathlib import Path
 
 import click
 
+from .options import SPIN_MS
+
 
 def _friendly(fn):
     """Turn the errors a user can fix into a one-line message and exit status 1."""
@@ -209,7 +211,7 @@ def _remote_options(fn):
                      help="Seconds a worker has to answer one filter iteration before its work is re-sent."),
         click.option("--wait-workers", "wait_workers_s", type=click.FloatRange(0, min_open=True), default=300.0,
                      show_default=True, help="Seconds to wait for the expected workers to register."),
-        click.option("--spin-ms", "spin_ms", default="auto", show_default=True,
+        click.option("--spin-ms", "spin_s", type=SPIN_MS, default="auto", show_default=True,
                      help="While results are due, poll this many ms without sleeping before blocking (and so "
                           "do --workers' local workers): saves thread wake-ups per round trip, costs a core each. "
                           "auto: 5 when every worker renders on CUDA and cores are left, else 0."),
@@ -223,16 +225,7 @@ def _remote_settings(kw: dict):
     from .remote import RemoteSettings
 
     return RemoteSettings(**{k: kw.pop(k) for k in ("heartbeat_s", "heartbeat_timeout_s", "deadline_s",
-                                                    "wait_workers_s")}, spin_s=_spin(kw.pop("spin_ms")))
-
-
-def _spin(text: str) -> float | None:
-    from common.netpoll import parse_spin_ms
-
-    try:
-        return parse_spin_ms(text)
-    except ValueError as e:
-        raise click.BadParameter(str(e), param_hint="--spin-ms") from None
+                                                    "wait_workers_s", "spin_s")})
 
 
 def _echo_err(m: str) -> None:
@@ -303,13 +296,13 @@ def coordinator(seq, listen, expect_workers, out, address_file, auth_dir, **kw):
               show_default=True, help="Exit when the coordinator has been silent this many seconds.")
 @click.option("--threads", type=click.IntRange(1), default=None,
               help="Kernel threads on the CPU device (default: up to 8, one per core).")
-@click.option("--spin-ms", "spin_ms", default="auto", show_default=True,
+@click.option("--spin-ms", "spin_s", type=SPIN_MS, default="auto", show_default=True,
               help="After each message, poll this many ms without sleeping before blocking: the next request "
                    "of a tracking loop is picked up without a thread wake-up, at the cost of a core. "
                    "auto: 5 on a CUDA device, 0 on the CPU.")
 @click.option("--protocol-version", type=int, default=None, hidden=True,
               help="Speak another protocol version (to test that coordinators refuse it).")
-def worker(connect, device, name, auth_dir, key_name, timeout_s, threads, spin_ms, protocol_version):
+def worker(connect, device, name, auth_dir, key_name, timeout_s, threads, spin_s, protocol_version):
     """Serve render requests of the coordinator at --connect until it says goodbye."""
     from common.protocol import PROTOCOL_VERSION
     from worker.server import WorkerOptions, run_worker
@@ -317,7 +310,7 @@ def worker(connect, device, name, auth_dir, key_name, timeout_s, threads, spin_m
     try:
         opts = WorkerOptions(connect, device, name, auth_dir, key_name, threads, timeout_s,
                              protocol_version=PROTOCOL_VERSION if protocol_version is None else protocol_version,
-                             spin_s=_spin(spin_ms))
+                             spin_s=spin_s)
         status = run_worker(opts)
     except (ValueError, RuntimeError, FileNotFoundError) as e:
         raise click.ClickException(str(e)) from None

@@ -19,7 +19,7 @@ import time
 
 import zmq
 
-__all__ = ["AUTO_SPIN_S", "check_spin", "coordinator_auto_spin", "parse_spin_ms", "poll", "usable_cores",
+__all__ = ["AUTO_SPIN_S", "check_spin", "coordinator_auto_spin", "parse_spin_ms", "poll", "spin_left", "usable_cores",
            "worker_auto_spin"]
 
 # the spin window "auto" picks where it spins: an iteration's next message is
@@ -69,6 +69,13 @@ def coordinator_auto_spin(worker_devices: list[str], local_workers: int, cores: 
     if not worker_devices or not all(str(d).startswith("cuda") for d in worker_devices):
         return 0.0
     return AUTO_SPIN_S if (cores or 1) >= local_workers + 2 else 0.0
+
+
+def spin_left(last_active: float, spin_s: float, now: float) -> float:
+    """What is left of a spin window of ``spin_s`` opened at ``last_active`` (the
+    last message handled), at ``now``: a server spins only while its next request
+    is due soon."""
+    return max(0.0, last_active + spin_s - now) if spin_s else 0.0
 
 
 def poll(poller: zmq.Poller, timeout_s: float, spin_s: float = 0.0) -> list:

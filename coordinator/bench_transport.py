@@ -23,7 +23,7 @@ from dataclasses import asdict, dataclass
 import numpy as np
 import zmq
 
-from common.netpoll import poll
+from common.netpoll import poll, spin_left
 from common.pose import NUM_DOF
 from common.protocol import Bye, Eval, Pong, Result, decode, encode
 
@@ -60,8 +60,7 @@ def serve(endpoint: str, spin_s: float, work_s: float = 0.0) -> int:
     try:
         while True:
             # spin only while the next EVAL is due soon: right after the last one
-            window = max(0.0, last + spin_s - time.perf_counter()) if spin_s else 0.0
-            if not poll(poller, 10.0, window):
+            if not poll(poller, 10.0, spin_left(last, spin_s, time.perf_counter())):
                 return 1  # the bench went away
             _, msg = decode(sock.recv_multipart(copy=False))
             if isinstance(msg, Bye):

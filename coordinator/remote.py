@@ -29,7 +29,6 @@ older one) gets silhouettes segmented here, with the same tables.
 from __future__ import annotations
 
 import math
-import os
 import secrets
 import socket
 import time
@@ -171,7 +170,7 @@ class RemoteEvaluator:
         self._req = 0
         self._pending: dict[int, Part] = {}
         self._plan_cache: tuple | None = None  # (workers key, {batch size: plan}) of _plan
-        self._auto_spin: tuple | None = None  # (key, seconds) of _spin_s
+        self._auto_spin: tuple | None = None  # (key, seconds) of spin_s
         self.trace = Trace("coordinator")  # PHALANX_TRACE (common/trace.py)
         self._started = False
         self._frame: int | None = None
@@ -441,13 +440,8 @@ class RemoteEvaluator:
 
     @property
     def spin_s(self) -> float:
-        """The spin window in use now while results are due (``RemoteSettings.spin_s``
-        or its "auto" over the registered workers), seconds."""
-        return self._spin_s()
-
-    def _spin_s(self) -> float:
-        """The spin window while results are due: the setting, or "auto" over the
-        workers registered now (logged when it changes)."""
+        """The spin window while results are due, seconds: ``RemoteSettings.spin_s``,
+        or its "auto" over the workers registered now (logged when it changes)."""
         if self.settings.spin_s is not None:
             return self.settings.spin_s
         workers = self.workers
@@ -467,10 +461,11 @@ class RemoteEvaluator:
 
     def _gather(self) -> None:
         s = self.settings
+        spin = self.spin_s
         while self._pending:
             now = time.monotonic()
             first_deadline = min(p.sent_at for p in self._pending.values()) + s.deadline_s
-            self._pump(max(0.0, min(first_deadline - now, s.heartbeat_s)), self._spin_s())
+            self._pump(max(0.0, min(first_deadline - now, s.heartbeat_s)), spin)
             now = time.monotonic()
             for p in list(self._pending.values()):
                 if p.req in self._pending and now > p.sent_at + s.deadline_s:

@@ -761,16 +761,16 @@ def test_auto_spin_follows_the_registered_workers(seq):
                 peers[-1].send_multipart(encode(Register(name, device, {"host": "elsewhere", "instance": name})))
                 _pump_until(ev, lambda: len(ev.workers) == len(peers))
             # every worker renders on CUDA (on another host): spin while results are due
-            assert ev._spin_s() == AUTO_SPIN_S and log.has("spinning 5 ms")
+            assert ev.spin_s == AUTO_SPIN_S and log.has("spinning 5 ms")
             peers.append(_dealer(ctx, ev.endpoint))
             peers[-1].send_multipart(encode(Register("cpu-c", "cpu", {"host": "elsewhere", "instance": "c"})))
             _pump_until(ev, lambda: len(ev.workers) == 3)
             # a CPU worker joined: its kernels want the cores
-            assert ev._spin_s() == 0.0 and log.has("no longer spinning")
+            assert ev.spin_s == 0.0 and log.has("no longer spinning")
         finally:
             for p in peers:
                 p.close(0)
     ctx.term()
     with RemoteEvaluator("tcp://127.0.0.1:*", HandShape.load(seq / "hand.toml"), load_calibration(sq.calibration_path),
                          settings=dataclasses.replace(FAST, spin_s=0.0), log=log) as ev:
-        assert ev._spin_s() == 0.0  # a given value is kept
+        assert ev.spin_s == 0.0  # a given value is kept

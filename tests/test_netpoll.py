@@ -105,3 +105,10 @@ def test_usable_cores_is_this_process_share() -> None:
 
     n = usable_cores()
     assert 1 <= n <= (os.cpu_count() or n)
+
+
+def test_spin_left_is_what_remains_of_the_window() -> None:
+    from common.netpoll import spin_left
+
+    assert spin_left(10.0, 0.005, 10.002) == pytest.approx(0.003)
+    assert spin_left(10.0, 0.005, 10.01) == 0.0 and spin_left(10.0, 0.0, 10.0) == 0.0

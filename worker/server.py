@@ -29,7 +29,7 @@ from typing import Callable
 import numpy as np
 import zmq
 
-from common.netpoll import check_spin, poll, worker_auto_spin
+from common.netpoll import check_spin, poll, spin_left, worker_auto_spin
 from common.trace import Trace
 from common.protocol import (
     PROTOCOL_VERSION,
@@ -212,7 +212,6 @@ class WorkerServer:
         self.session = ""
         self.served = 0
         self.trace = Trace("worker")  # PHALANX_TRACE (common/trace.py)
-        self._received_at = 0.0  # perf_counter of the message being handled
 
     def log(self, text: str) -> None:
         self._log(f"[worker {self.name}] {text}")
@@ -285,8 +284,7 @@ class WorkerServer:
                 if self._send(sock, register, block=False):
                     last_register = now
             # awake for the rest of the spin window after the last message, then asleep
-            window = max(0.0, last_active + spin - now) if spin else 0.0
-            for s, _ in poll(poller, 0.1, window):
+            for s, _ in poll(poller, 0.1, spin_left(last_active, spin, now)):
                 if s is monitor:
                     from zmq.utils.monitor import recv_monitor_message
 
@@ -298,8 +296,7 @@ class WorkerServer:
                     continue
                 frames = sock.recv_multipart(copy=False)
                 last_heard = time.monotonic()
-                self._received_at = time.perf_counter()
-                status = self._handle(sock, frames)
+                status = self._handle(sock, frames, time.perf_counter())
                 if status is not None:
                     return status
                 last_active = time.monotonic()
@@ -308,7 +305,7 @@ class WorkerServer:
                          f"({self.served} requests served)")
                 return EXIT_GONE
 
-    def _handle(self, sock: zmq.Socket, frames: list) -> int | None:
+    def _handle(self, sock: zmq.Socket, frames: list, received_at: float) -> int | None:
         try:
             session, msg = decode(frames)
         except VersionMismatch as e:
@@ -327,7 +324,7 @@ class WorkerServer:
                                    getattr(msg, "req", 0)))
             return None
         try:
-            return self._dispatch(sock, msg)
+            return self._dispatch(sock, msg, received_at)
         except StateError as e:
             self.log(f"{msg.wire_name} refused: {e}")
             self._send(sock, Error("state", f"{msg.wire_name}: {e}", getattr(msg, "req", 0)))
@@ -337,12 +334,13 @@ class WorkerServer:
                                    getattr(msg, "req", 0)))
         return None
 
-    def _dispatch(self, sock: zmq.Socket, msg) -> int | None:
+    def _dispatch(self, sock: zmq.Socket, msg, received_at: float) -> int | None:
+        """Act on one decoded message (``received_at``: its perf_counter, for the trace)."""
         if isinstance(msg, Ping):
             self._send(sock, Pong(msg.seq))
         elif isinstance(msg, Eval):
             t0 = time.perf_counter()
-            self.trace.mark("w_recv", msg.req, self._received_at)
+            self.trace.mark("w_recv", msg.req, received_at)
             self.trace.mark("w_eval_start", msg.req, t0)
             d = self.worker.evaluate(msg)
             self.served += 1
@@ -350,7 +348,7 @@ class WorkerServer:
             self.trace.mark("w_eval_end", msg.req, t1)
             self._send(sock, Result(msg.req, msg.frame, msg.camera_indices, msg.offset, d, msg.attempt, t1 - t0))
         elif isinstance(msg, Frame):
-            self.trace.mark("w_frame_recv", msg.frame, self._received_at)
+            self.trace.mark("w_frame_recv", msg.frame, received_at)
             self.trace.mark("w_frame_start", msg.frame)
             self.worker.set_frame(msg)
             self.trace.mark("w_frame_end", msg.frame)

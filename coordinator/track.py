@@ -212,8 +212,9 @@ def run_track(seq_dir: str | Path, out: str | Path, settings: TrackSettings,
         def start_io(i: int) -> None:
             nonlocal upcoming, recorded, to_record
             if to_record is not None:
-                if recorded is not None:
-                    recorded.result()
+                previous, recorded = recorded, None
+                if previous is not None:
+                    previous.result()  # its error surfaces here, once
                 recorded, to_record = io.submit(record, *to_record), None
             if i + 1 < len(frames):
                 upcoming = io.submit(read, int(frames[i + 1]))

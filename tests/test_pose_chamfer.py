@@ -259,12 +259,15 @@ def test_cuda_module_options_take_the_environment_over_the_default(monkeypatch) 
 
     monkeypatch.delenv("PHALANX_MAX_REGISTERS", raising=False)
     monkeypatch.delenv("PHALANX_FAST_MATH", raising=False)
+    monkeypatch.delenv("PHALANX_LINEINFO", raising=False)
     assert cuda_module_options(64) == {"cuda_max_registers": 64} and cuda_module_options() == {}
     monkeypatch.setenv("PHALANX_MAX_REGISTERS", "0")
     assert cuda_module_options(64) == {}
     monkeypatch.setenv("PHALANX_MAX_REGISTERS", "80")
     monkeypatch.setenv("PHALANX_FAST_MATH", "1")
     assert cuda_module_options(64) == {"cuda_max_registers": 80, "fast_math": True}
+    monkeypatch.setenv("PHALANX_LINEINFO", "1")
+    assert cuda_module_options()["lineinfo"] is True
 
 
 @pytest.mark.parametrize(("coarse", "block_dim"), [(1, 1), (4, 1), (1, 8)])

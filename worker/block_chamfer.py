@@ -70,8 +70,10 @@ def cuda_module_options(max_registers: int | None = None) -> dict:
     registers a thread (more blocks resident on a multiprocessor; None: the
     compiler's choice) and, from the environment, so that a GPU session can
     sweep them without editing code, ``PHALANX_MAX_REGISTERS`` (0: the
-    compiler's choice) and ``PHALANX_FAST_MATH=1`` (approximate division and
-    square root).  Read once, when the module is imported."""
+    compiler's choice), ``PHALANX_FAST_MATH=1`` (approximate division and
+    square root) and ``PHALANX_LINEINFO=1`` (line information, so that a
+    profiler attributes each instruction to its Python line).  Read once, when
+    the module is imported."""
     options = {}
     limit = os.environ.get("PHALANX_MAX_REGISTERS")
     limit = max_registers if limit is None or limit == "" else int(limit)
@@ -79,6 +81,8 @@ def cuda_module_options(max_registers: int | None = None) -> dict:
         options["cuda_max_registers"] = int(limit)
     if os.environ.get("PHALANX_FAST_MATH", "0") != "0":
         options["fast_math"] = True
+    if os.environ.get("PHALANX_LINEINFO", "0") != "0":
+        options["lineinfo"] = True
     return options
 
 

@@ -37,7 +37,7 @@ from .block_chamfer import (
 )
 from .frame_tables import FrameTables
 from .warp_kinematics import CameraRig, HandModel, pose_prims
-from .warp_sdf import NUM_CAPS, NUM_POLYS, POLY_VERTS, RECORDS, CompactPrims, capsule_record, edge_record, hand_bbox, vec8f
+from .warp_sdf import RECORDS, CompactPrims, vec8f, write_records
 
 wp.set_module_options({"enable_backward": False, "max_unroll": 4, **cuda_module_options()})
 
@@ -47,17 +47,7 @@ def compact_prims_kernel(
     poses: wp.array2d(dtype=wp.float64), hand: HandModel, rig: CameraRig, prims: CompactPrims
 ):
     p, c = wp.tid()
-    h = pose_prims(poses, p, hand, rig, c)
-    row = (p * prims.num_cameras + c) * RECORDS
-    for i in range(NUM_CAPS):
-        prims.recs[row + i] = capsule_record(h.ax[i], h.ay[i], h.bx[i], h.by[i], h.r[i])
-    for k in range(NUM_POLYS):
-        for j in range(POLY_VERTS):
-            a = k * POLY_VERTS + j
-            b = k * POLY_VERTS + (j + 1) % POLY_VERTS
-            prims.recs[row + NUM_CAPS + a] = edge_record(h.px[a], h.py[a], h.px[b], h.py[b])
-    box = hand_bbox(h)
-    prims.recs[row + RECORDS - 1] = vec8f(h.pr[0], h.pr[1], box[0], box[1], box[2], box[3], 0.0, 0.0)
+    write_records(prims.recs, (p * prims.num_cameras + c) * RECORDS, pose_prims(poses, p, hand, rig, c))
 
 
 @wp.kernel

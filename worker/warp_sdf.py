@@ -216,6 +216,20 @@ def edge_of(prims: CompactPrims, p: int, c: int, k: int, j: int) -> vec8f:
 
 
 @wp.func
+def write_records(recs: wp.array(dtype=vec8f), row: int, h: HandPrims):
+    """The RECORDS records of one (candidate, camera) from its primitives, from ``row`` on."""
+    for i in range(NUM_CAPS):
+        recs[row + i] = capsule_record(h.ax[i], h.ay[i], h.bx[i], h.by[i], h.r[i])
+    for k in range(NUM_POLYS):
+        for j in range(POLY_VERTS):
+            a = k * POLY_VERTS + j
+            b = k * POLY_VERTS + (j + 1) % POLY_VERTS
+            recs[row + NUM_CAPS + a] = edge_record(h.px[a], h.py[a], h.px[b], h.py[b])
+    box = hand_bbox(h)
+    recs[row + RECORDS - 1] = vec8f(h.pr[0], h.pr[1], box[0], box[1], box[2], box[3], 0.0, 0.0)
+
+
+@wp.func
 def rounding_of(prims: CompactPrims, p: int, c: int, k: int) -> float:
     return record(prims, p, c, RECORDS - 1)[k]
 

@@ -266,6 +266,10 @@ def test_cuda_module_options_take_the_environment_over_the_default(monkeypatch) 
     monkeypatch.setenv("PHALANX_MAX_REGISTERS", "80")
     monkeypatch.setenv("PHALANX_FAST_MATH", "1")
     assert cuda_module_options(64) == {"cuda_max_registers": 80, "fast_math": True}
+    monkeypatch.setenv("PHALANX_FAST_MATH", "0")
+    assert cuda_module_options(64, fast_math=True) == {"cuda_max_registers": 80}
+    monkeypatch.delenv("PHALANX_FAST_MATH")
+    assert cuda_module_options(fast_math=True) == {"cuda_max_registers": 80, "fast_math": True}
     monkeypatch.setenv("PHALANX_LINEINFO", "1")
     assert cuda_module_options()["lineinfo"] is True
 

@@ -65,21 +65,22 @@ METRIC_HALF_CAMERA = wp.constant(METRICS.index("half_camera"))
 METRIC_SSD = wp.constant(METRICS.index("ssd"))
 
 
-def cuda_module_options(max_registers: int | None = None) -> dict:
+def cuda_module_options(max_registers: int | None = None, fast_math: bool = False) -> dict:
     """Compiler options of a chamfer module on CUDA: at most ``max_registers``
     registers a thread (more blocks resident on a multiprocessor; None: the
-    compiler's choice) and, from the environment, so that a GPU session can
-    sweep them without editing code, ``PHALANX_MAX_REGISTERS`` (0: the
-    compiler's choice), ``PHALANX_FAST_MATH=1`` (approximate division and
-    square root) and ``PHALANX_LINEINFO=1`` (line information, so that a
-    profiler attributes each instruction to its Python line).  Read once, when
-    the module is imported."""
+    compiler's choice), approximate division and square root with
+    ``fast_math`` (CUDA only in Warp) and, from the environment, so that a GPU
+    session can sweep them without editing code, ``PHALANX_MAX_REGISTERS`` (0:
+    the compiler's choice), ``PHALANX_FAST_MATH`` (1 or 0, over ``fast_math``)
+    and ``PHALANX_LINEINFO=1`` (line information, so that a profiler
+    attributes each instruction to its Python line).  Read once, when the
+    module is imported."""
     options = {}
     limit = os.environ.get("PHALANX_MAX_REGISTERS")
     limit = max_registers if limit is None or limit == "" else int(limit)
     if limit:
         options["cuda_max_registers"] = int(limit)
-    if os.environ.get("PHALANX_FAST_MATH", "0") != "0":
+    if os.environ.get("PHALANX_FAST_MATH", "1" if fast_math else "0") != "0":
         options["fast_math"] = True
     if os.environ.get("PHALANX_LINEINFO", "0") != "0":
         options["lineinfo"] = True

@@ -54,11 +54,14 @@ from .block_chamfer import (
     half_diagonal,
 )
 from .frame_tables import TILE, FrameTables
-from .warp_sdf import FAR, CompactPrims, box_of, masked_covers, masked_sdf, prim_distance
+from .warp_sdf import FAR, RECORDS, CompactPrims, box_of, masked_covers, masked_sdf, prim_distance, prims_of
 
 # 64 registers: 5.13 M comparisons/s at 128 px against 4.79 with the
-# compiler's 96 (H100, docs/benchmarks.md), some spilled to L1
-wp.set_module_options({"enable_backward": False, "max_unroll": 4, **cuda_module_options(64)})
+# compiler's 96 (H100, docs/benchmarks.md), some spilled to L1; fast math: 9%
+# more (square roots and divisions within 2 ulp: a pixel's coverage compares
+# squared distances, without either, a tile's decisions keep TILE_EPS, far
+# above that, and the CUDA tests hold the numpy reference)
+wp.set_module_options({"enable_backward": False, "max_unroll": 4, **cuda_module_options(64, fast_math=True)})
 
 
 @wp.struct
@@ -115,14 +118,14 @@ def lanes_bits(lanes: SerialLane, bits: wp.vec2i) -> wp.vec2i:
 
 
 @wp.func
-def tile_test(prims: CompactPrims, p: int, c: int, lanes: Any, cx: float, cy: float, half: float,
+def tile_test(prims: Any, p: int, c: int, lanes: Any, cx: float, cy: float, half: float,
               sil_possible: int) -> wp.vec3:
     """(R at (cx, cy), mask within half, mask within R + 2 half), masks as floats
     (17 bits are exact in float32); every lane of the block must call it.  A
     tile fully inside, or fully outside without a silhouette pixel
     (``sil_possible`` 0), needs no masks: they come back 0 and the second
     reduction is skipped (the branch is the same for every lane)."""
-    n = prims.num_caps + prims.num_polys
+    n = prims_of(prims)
     own = float(FAR)
     for i in range(lanes.lane, n, lanes.count):
         own = wp.min(own, prim_distance(prims, p, c, i, cx, cy))
@@ -147,7 +150,7 @@ def tile_test(prims: CompactPrims, p: int, c: int, lanes: Any, cx: float, cy: fl
 
 
 @wp.func
-def sweep_tile(prims: CompactPrims, p: int, c: int, lanes: Any, frame: FrameTables, u0: int, v0: int,
+def sweep_tile(prims: Any, p: int, c: int, lanes: Any, frame: FrameTables, u0: int, v0: int,
                shift: int, box: wp.vec4i, rendered_on: int, camera_on: int) -> wp.vec4d:
     """This lane's (rendered sum, rendered count, camera sum, overlap count) over
     its pixels of the tile at (u0, v0); ``box`` (x0, y0, x1, y1) is the hand's
@@ -206,7 +209,7 @@ def sweep_tile(prims: CompactPrims, p: int, c: int, lanes: Any, frame: FrameTabl
 
 
 @wp.func
-def sweep_sums(prims: CompactPrims, p: int, c: int, lanes: Any, frame: FrameTables, metric: int, part: int,
+def sweep_sums(prims: Any, p: int, c: int, lanes: Any, frame: FrameTables, metric: int, part: int,
                parts: int) -> wp.vec4d:
     """This lane's (rendered sum, rendered count, camera sum, overlap count) over
     every ``parts``-th tile of each list from the ``part``-th on (the whole walk:
@@ -246,6 +249,15 @@ def sweep_sums(prims: CompactPrims, p: int, c: int, lanes: Any, frame: FrameTabl
     return acc
 
 
+@wp.func
+def shared_records(prims: CompactPrims, p: int, c: int):
+    """(p, c)'s records in a shared-memory tile, loaded by the whole block: the
+    sweep reads a record for every primitive of every pixel it tests, and a
+    shared-memory read at a fixed offset costs one instruction where a global
+    one took the 64-bit address arithmetic of a Warp array."""
+    return wp.tile_load(prims.recs, shape=RECORDS, offset=(p * prims.num_cameras + c) * RECORDS, storage="shared")
+
+
 @wp.kernel
 def sweep_chamfer_kernel(
     prims: CompactPrims,
@@ -257,7 +269,7 @@ def sweep_chamfer_kernel(
     out: wp.array2d(dtype=wp.float32),
 ):
     p, c, lane = wp.tid()
-    sums = block_total(sweep_sums(prims, p, c, block_lanes(lane), frame, metric, 0, 1))
+    sums = block_total(sweep_sums(shared_records(prims, p, c), p, c, block_lanes(lane), frame, metric, 0, 1))
     if lane == 0:
         out[c, p] = finish_distance(sums, frame, c, metric, w1, w2, empty_penalty)
 
@@ -287,7 +299,7 @@ def sweep_chamfer_serial_kernel(
 def sweep_part_kernel(prims: CompactPrims, frame: FrameTables, metric: int, parts: int,
                       sums: wp.array4d(dtype=wp.float64)):
     p, c, k, lane = wp.tid()
-    total = block_total(sweep_sums(prims, p, c, block_lanes(lane), frame, metric, k, parts))
+    total = block_total(sweep_sums(shared_records(prims, p, c), p, c, block_lanes(lane), frame, metric, k, parts))
     if lane == 0:
         for j in range(4):
             sums[c, p, k, j] = total[j]

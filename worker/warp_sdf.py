@@ -8,6 +8,8 @@ reference computes in float64, these in float32.
 """
 from __future__ import annotations
 
+from typing import Any
+
 import warp as wp
 
 from common.render import NUM_CAPSULES, NUM_POLYGONS, POLYGON_VERTICES
@@ -211,7 +213,35 @@ def record(prims: CompactPrims, p: int, c: int, i: int) -> vec8f:
 
 
 @wp.func
-def edge_of(prims: CompactPrims, p: int, c: int, k: int, j: int) -> vec8f:
+def record(prims: Any, p: int, c: int, i: int) -> vec8f:
+    """Record i of a shared-memory tile that holds one (candidate, camera)'s
+    RECORDS records (``sweep_chamfer`` loads it once a block; p and c unused)."""
+    return prims[i]
+
+
+@wp.func
+def caps_of(prims: CompactPrims) -> int:
+    return prims.num_caps
+
+
+@wp.func
+def caps_of(prims: Any) -> int:
+    return NUM_CAPS
+
+
+@wp.func
+def prims_of(prims: CompactPrims) -> int:
+    """How many primitives, capsules first (a run-time bound keeps their loops rolled)."""
+    return prims.num_caps + prims.num_polys
+
+
+@wp.func
+def prims_of(prims: Any) -> int:
+    return NUM_PRIMS
+
+
+@wp.func
+def edge_of(prims: Any, p: int, c: int, k: int, j: int) -> vec8f:
     return record(prims, p, c, NUM_CAPS + k * POLY_VERTS + j)
 
 
@@ -230,7 +260,7 @@ def write_records(recs: wp.array(dtype=vec8f), row: int, h: HandPrims):
 
 
 @wp.func
-def rounding_of(prims: CompactPrims, p: int, c: int, k: int) -> float:
+def rounding_of(prims: Any, p: int, c: int, k: int) -> float:
     return record(prims, p, c, RECORDS - 1)[k]
 
 
@@ -276,14 +306,12 @@ def capsule_distance(q: vec8f, px: float, py: float) -> float:
 @wp.func
 def edge_crosses(q: vec8f, px: float, py: float) -> int:
     """1 where edge q crosses the ray from (px, py) to +x (the reference's half-open test)."""
-    if (q[1] > py) != (q[3] > py):
-        if px < q[0] + (py - q[1]) * q[5]:
-            return 1
-    return 0
+    # without branches: 5% more comparisons a second on an H100 (docs/benchmarks.md)
+    return int((q[1] > py) != (q[3] > py)) & int(px < q[0] + (py - q[1]) * q[5])
 
 
 @wp.func
-def polygon_parts(prims: CompactPrims, p: int, c: int, k: int, px: float, py: float) -> wp.vec2:
+def polygon_parts(prims: Any, p: int, c: int, k: int, px: float, py: float) -> wp.vec2:
     """(squared distance to polygon k's outline, 1.0 inside it by the even-odd rule, else 0.0)."""
     best2 = float(FAR)
     inside = int(0)
@@ -295,7 +323,7 @@ def polygon_parts(prims: CompactPrims, p: int, c: int, k: int, px: float, py: fl
 
 
 @wp.func
-def polygon_distance(prims: CompactPrims, p: int, c: int, k: int, px: float, py: float) -> float:
+def polygon_distance(prims: Any, p: int, c: int, k: int, px: float, py: float) -> float:
     """Implicit distance of polygon k, as ``warp_sdf.polygon_sdf``."""
     parts = polygon_parts(prims, p, c, k, px, py)
     best = wp.sqrt(parts[0])
@@ -305,12 +333,12 @@ def polygon_distance(prims: CompactPrims, p: int, c: int, k: int, px: float, py:
 
 
 @wp.func
-def prim_covers(prims: CompactPrims, p: int, c: int, i: int, px: float, py: float) -> bool:
+def prim_covers(prims: Any, p: int, c: int, i: int, px: float, py: float) -> bool:
     """Whether primitive i has R < 0 at (px, py), without a square root."""
-    if i < prims.num_caps:
+    if i < caps_of(prims):
         q = record(prims, p, c, i)
         return nearest_offset2(q[0], q[1], q[2], q[3], q[4], px, py) < q[6]
-    k = i - prims.num_caps
+    k = i - caps_of(prims)
     r = rounding_of(prims, p, c, k)
     parts = polygon_parts(prims, p, c, k, px, py)
     return parts[1] > 0.0 or parts[0] < r * r
@@ -325,7 +353,7 @@ def bit_index(low: int) -> int:
 
 
 @wp.func
-def masked_covers(prims: CompactPrims, p: int, c: int, mask: int, px: float, py: float) -> bool:
+def masked_covers(prims: Any, p: int, c: int, mask: int, px: float, py: float) -> bool:
     """Whether a primitive in mask covers (px, py) (R < 0 there); the loop visits
     only the set bits of mask, lowest first."""
     rest = mask
@@ -338,11 +366,11 @@ def masked_covers(prims: CompactPrims, p: int, c: int, mask: int, px: float, py:
 
 
 @wp.func
-def prim_distance(prims: CompactPrims, p: int, c: int, i: int, px: float, py: float) -> float:
+def prim_distance(prims: Any, p: int, c: int, i: int, px: float, py: float) -> float:
     """Primitive i (capsules first, then polygons) at (px, py)."""
-    if i < prims.num_caps:
+    if i < caps_of(prims):
         return capsule_distance(record(prims, p, c, i), px, py)
-    return polygon_distance(prims, p, c, i - prims.num_caps, px, py)
+    return polygon_distance(prims, p, c, i - caps_of(prims), px, py)
 
 
 @wp.func
@@ -368,7 +396,7 @@ def mask_below(prims: CompactPrims, p: int, c: int, px: float, py: float, reach:
 
 
 @wp.func
-def masked_sdf(prims: CompactPrims, p: int, c: int, mask: int, px: float, py: float, stop_below: float) -> float:
+def masked_sdf(prims: Any, p: int, c: int, mask: int, px: float, py: float, stop_below: float) -> float:
     """R at (px, py) over the primitives in mask, returning once R < stop_below."""
     best = float(FAR)
     rest = mask
@@ -431,5 +459,11 @@ def box_of(h: HandPrims, p: int, c: int) -> wp.vec4:
 
 @wp.func
 def box_of(h: CompactPrims, p: int, c: int) -> wp.vec4:
+    q = record(h, p, c, RECORDS - 1)
+    return wp.vec4(q[2], q[3], q[4], q[5])
+
+
+@wp.func
+def box_of(h: Any, p: int, c: int) -> wp.vec4:
     q = record(h, p, c, RECORDS - 1)
     return wp.vec4(q[2], q[3], q[4], q[5])

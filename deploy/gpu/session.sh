@@ -8,7 +8,8 @@
 #   SPINS="0 2" (workers: ms the coordinator and workers poll awake, common/netpoll.py)
 #   trace: one local worker with PHALANX_TRACE for each of SPINS, split by coordinator.trace_report
 #   BENCH=1 (0: skip the bench table)  BENCH_BATCHES=256,4096  NCU=1 (0: skip ncu)
-#   STEPS="transport profile e2e tests workers bench ncu" (the default: all, about 10
+#   source: ncu SourceCounters of the default layout, summarised by deploy/gpu/source_profile.py
+#   STEPS="transport profile e2e tests workers bench ncu" (the default: all but source, about 10
 #   minutes with first compiles; one device call runs at most 10, so split it over two:
 #   STEPS="transport e2e workers", then STEPS="profile tests bench ncu")
 set -u
@@ -57,6 +58,15 @@ if want bench && [ "${BENCH:-1}" = 1 ]; then
   log "kernel bench (device default layout), numpy + OpenCV + CUDA in one run"
   timeout 150 python3 -m coordinator.bench --sizes 128,384 --batches "${BENCH_BATCHES:-256,4096}" --devices cuda \
     --repeats 3 --json "$OUT/bench.json" 2>&1 | grep -E "^ *(size|128|384) "
+fi
+if want source; then
+  log "source-level profile of the default layout at 128 px (deploy/gpu/source_profile.py)"
+  PHALANX_LINEINFO=1 timeout 240 ncu --clock-control none -k regex:sweep_chamfer -c 1 --section SourceCounters \
+    --section InstructionStats --import-source yes -o "$OUT/source" \
+    python3 deploy/gpu/profile_kernels.py --ncu --configs sweep:0:2:32 > "$OUT/source_log.txt" 2>&1
+  ncu -i "$OUT/source.ncu-rep" --page source --csv --print-source sass > "$OUT/source_sass.csv" 2>&1
+  python3 deploy/gpu/source_profile.py "$OUT/source_sass.csv" --comparisons 20480 | tee "$OUT/source_profile.txt"
+  rm -f "$OUT/source.ncu-rep"
 fi
 if want ncu && [ "${NCU:-1}" = 1 ]; then
   log "ncu of the default layout"

@@ -5,7 +5,7 @@
 # defaults, the CUDA correctness tests, end to end through local workers, the
 # kernel bench (numpy + OpenCV + CUDA in one run), ncu of the default layout.
 #   CONFIGS=pixels:0:8:32,sweep:0:2:32,...  SIZES_E2E="128 384"  PARTS_E2E="2"  WORKERS="1 5"  FRAMES=20
-#   SPINS="0 2" (workers: ms the coordinator and workers poll awake, common/netpoll.py)
+#   SPINS="0 2" (workers: ms the coordinator and workers poll awake, common/netpoll.py)  SIZES_WORKERS="128"
 #   trace: one local worker with PHALANX_TRACE for each of SPINS, split by coordinator.trace_report
 #   BENCH=1 (0: skip the bench table)  BENCH_BATCHES=256,4096  NCU=1 (0: skip ncu)
 #   source: ncu SourceCounters of the default layout, summarised by deploy/gpu/source_profile.py
@@ -45,7 +45,7 @@ log "correctness on CUDA"
 timeout 150 python3 -m pytest -q -p no:cacheprovider -k cuda tests/test_pose_chamfer.py 2>&1 | tail -2
 fi
 if want workers; then
-for w in ${WORKERS:-1 5}; do for sp in ${SPINS:-0 2}; do e2e 128 $w $sp; done; done
+for s in ${SIZES_WORKERS:-128}; do for w in ${WORKERS:-1 5}; do for sp in ${SPINS:-0 2}; do e2e $s $w $sp; done; done; done
 fi
 if want trace; then
 for sp in ${SPINS:-0 2}; do

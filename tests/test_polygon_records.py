@@ -1,10 +1,12 @@
 """The compact records' polygons (``worker.warp_sdf``, the buffer of the sweep
-and compact layouts): written by ``write_records``, read by the distance and
-coverage functions, they give the reference's implicit distance and coverage
-at every point, for convex polygons of either turn and for the shapes a
-projected palm can take besides: non-convex, self-crossing, edge on, a
-repeated vertex."""
+and compact layouts): written by ``write_records`` and read by the distance and
+coverage functions, from the device buffer or from a block's shared-memory tile
+of them, they give the reference's implicit distance and coverage at every
+point, for convex polygons of either turn and for the shapes a projected palm
+can take besides: non-convex, self-crossing, edge on, a repeated vertex."""
 from __future__ import annotations
+
+from typing import Any
 
 import numpy as np
 import pytest
@@ -15,6 +17,7 @@ from worker.warp_sdf import (
     FAR,
     RECORDS,
     CompactPrims,
+    box_of,
     load_prims,
     masked_sdf,
     polygon_distance,
@@ -23,7 +26,7 @@ from worker.warp_sdf import (
     write_records,
 )
 
-POLY_BITS = ((1 << 1) - 1) << NUM_CAPSULES  # polygon 0 only
+DEVICES = ["cpu"] + (["cuda:0"] if wp.get_cuda_device_count() > 0 else [])
 
 
 @wp.kernel
@@ -32,31 +35,55 @@ def records_kernel(caps: wp.array4d(dtype=wp.float32), polys: wp.array4d(dtype=w
     write_records(recs, 0, load_prims(caps, polys, poly_r, 0, 0))
 
 
+@wp.func
+def probe_point(prims: Any, k: int, x: float, y: float) -> wp.vec4:
+    """(polygon k's distance, R over polygon k alone, coverage, the box's xmin)."""
+    return wp.vec4(polygon_distance(prims, 0, 0, k, x, y),
+                   masked_sdf(prims, 0, 0, 1 << (NUM_CAPSULES + k), x, y, -FAR),
+                   float(int(prim_covers(prims, 0, 0, NUM_CAPSULES + k, x, y))),
+                   box_of(prims, 0, 0)[0])
+
+
 @wp.kernel
-def probe_kernel(prims: CompactPrims, points: wp.array(dtype=wp.vec2), out: wp.array2d(dtype=float)):
+def buffer_probe_kernel(prims: CompactPrims, k: int, points: wp.array(dtype=wp.vec2), out: wp.array(dtype=wp.vec4)):
     t = wp.tid()
-    x = points[t][0]
-    y = points[t][1]
-    out[t, 0] = polygon_distance(prims, 0, 0, 0, x, y)
-    out[t, 1] = masked_sdf(prims, 0, 0, POLY_BITS, x, y, -FAR)
-    out[t, 2] = float(int(prim_covers(prims, 0, 0, NUM_CAPSULES, x, y)))
+    out[t] = probe_point(prims, k, points[t][0], points[t][1])
 
 
-def probe(vertices: np.ndarray, r: float, points: np.ndarray) -> np.ndarray:
-    caps = np.zeros((1, 1, 15, 5), np.float32)
-    polys = np.zeros((1, 1, 8, 2), np.float32)
-    polys[0, 0, :4] = vertices
-    polys[0, 0, 4:] = vertices + 100.0  # polygon 1, far away and never asked
-    poly_r = np.array([[[r, 0.5]]], np.float32)
+@wp.kernel
+def tile_probe_kernel(prims: CompactPrims, k: int, points: wp.array(dtype=wp.vec2), out: wp.array(dtype=wp.vec4)):
+    t, lane = wp.tid()
+    # every lane loads, as in the sweep's block kernels; one lane answers
+    recs = wp.tile_load(prims.recs, shape=RECORDS, offset=0, storage="shared")
+    if lane == 0:
+        out[t] = probe_point(recs, k, points[t][0], points[t][1])
+
+
+def probe(vertices: np.ndarray, r: float, k: int, points: np.ndarray, device: str) -> tuple[np.ndarray, np.ndarray]:
+    """Polygon k of a hand whose other polygon lies far away: the probe's rows
+    from the buffer and from a shared tile."""
+    caps = np.tile(np.array([100.0, 100.0, 101.0, 100.0, 0.5], np.float32), (1, 1, 15, 1))  # far away too
+    polys = np.full((1, 1, 8, 2), 100.0, np.float32)
+    polys[0, 0, 4 * k:4 * k + 4] = vertices
+    polys[0, 0, 4 * (1 - k):4 * (1 - k) + 4] += np.array([[0, 0], [1, 0], [1, 1], [0, 1]], np.float32)
+    poly_r = np.full((1, 1, 2), 0.5, np.float32)
+    poly_r[0, 0, k] = r
     prims = CompactPrims()
-    prims.recs = wp.zeros(int(RECORDS), dtype=vec8f, device="cpu")
+    prims.recs = wp.zeros(int(RECORDS), dtype=vec8f, device=device)
     prims.num_cameras, prims.num_caps, prims.num_polys = 1, 15, 2
-    wp.launch(records_kernel, dim=1, inputs=[wp.array(caps, device="cpu"), wp.array(polys, device="cpu"),
-                                             wp.array(poly_r, device="cpu"), prims.recs], device="cpu")
-    out = wp.zeros((len(points), 3), dtype=float, device="cpu")
-    wp.launch(probe_kernel, dim=len(points), inputs=[prims, wp.array(points, dtype=wp.vec2, device="cpu"), out],
-              device="cpu")
-    return out.numpy()
+    wp.launch(records_kernel, dim=1, inputs=[wp.array(caps, device=device), wp.array(polys, device=device),
+                                             wp.array(poly_r, device=device), prims.recs], device=device)
+    pts = wp.array(points, dtype=wp.vec2, device=device)
+    buffered = wp.zeros(len(points), dtype=wp.vec4, device=device)
+    wp.launch(buffer_probe_kernel, dim=len(points), inputs=[prims, k, pts, buffered], device=device)
+    tiled = wp.zeros(len(points), dtype=wp.vec4, device=device)
+    saved = wp.config.enable_cpu_blocks
+    wp.config.enable_cpu_blocks = True
+    try:
+        wp.launch_tiled(tile_probe_kernel, dim=[len(points)], inputs=[prims, k, pts, tiled], block_dim=8, device=device)
+    finally:
+        wp.config.enable_cpu_blocks = saved
+    return buffered.numpy(), tiled.numpy()
 
 
 SHAPES = {
@@ -70,8 +97,10 @@ SHAPES = {
 }
 
 
+@pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.parametrize("k", [0, 1])
 @pytest.mark.parametrize("name", list(SHAPES))
-def test_polygon_records_equal_the_reference_everywhere(name: str) -> None:
+def test_polygon_records_equal_the_reference_everywhere(name: str, k: int, device: str) -> None:
     vertices, r = SHAPES[name]
     vertices = np.array(vertices, np.float32)
     rng = np.random.default_rng(3)
@@ -84,9 +113,12 @@ def test_polygon_records_equal_the_reference_everywhere(name: str) -> None:
                              rng.uniform(-3.0, 13.0, (2000, 2))]).astype(np.float32)
     expected = _polygon_signed_distance(points[:, 0].astype(np.float64), points[:, 1].astype(np.float64),
                                         vertices.astype(np.float64)) - r
-    got = probe(vertices, r, points)
-    np.testing.assert_allclose(got[:, 0], expected, atol=2e-5 * 12)
-    np.testing.assert_allclose(got[:, 1], expected, atol=2e-5 * 12)
-    # coverage where the reference is not within rounding of zero
-    clear = np.abs(expected) > 1e-4
-    np.testing.assert_array_equal(got[clear, 2] == 1.0, expected[clear] < 0.0)
+    clear = np.abs(expected) > 1e-4  # coverage where the reference is not within rounding of zero
+    buffered, tiled = probe(vertices, r, k, points, device)
+    for got in (buffered, tiled):
+        np.testing.assert_allclose(got[:, 0], expected, atol=2e-5 * 12)
+        np.testing.assert_allclose(got[:, 1], expected, atol=2e-5 * 12)
+        np.testing.assert_array_equal(got[clear, 2] == 1.0, expected[clear] < 0.0)
+        # the hand's box: the smallest x of every primitive grown by its radius
+        np.testing.assert_allclose(got[:, 3], min(vertices[:, 0].min() - r, 100.0 - 0.5), rtol=1e-6)
+    np.testing.assert_array_equal(tiled, buffered)

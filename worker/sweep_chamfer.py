@@ -32,8 +32,10 @@ camera's silhouette tiles outside them (``FrameTables.sil_coarse``, built
 with the same span), so that every pixel either half needs is visited once.
 
 The primitives come from the buffer of ``compact_chamfer`` (written once per
-(candidate, camera) by ``compact_prims_kernel``), loops over them rolled.  On
-Warp's CPU device a block is one lane (``SerialLane``): the same walk, the
+(candidate, camera) by ``compact_prims_kernel``), loops over them rolled; a
+block first loads its (candidate, camera)'s 24 records into shared memory
+(``shared_records``) and the walk reads them there.  On Warp's CPU device a
+block is one lane (``SerialLane``): the same walk on the buffer itself, the
 reductions reduced to nothing, the kernel free of tile operations (see
 ``block_chamfer`` on why that matters there).
 """
@@ -56,11 +58,13 @@ from .block_chamfer import (
 from .frame_tables import TILE, FrameTables
 from .warp_sdf import FAR, RECORDS, CompactPrims, box_of, masked_covers, masked_sdf, prim_distance, prims_of
 
-# 64 registers: 5.13 M comparisons/s at 128 px against 4.79 with the
-# compiler's 96 (H100, docs/benchmarks.md), some spilled to L1; fast math: 9%
-# more (square roots and divisions within 2 ulp: a pixel's coverage compares
-# squared distances, without either, a tile's decisions keep TILE_EPS, far
-# above that, and the CUDA tests hold the numpy reference)
+# 64 registers: 7.22 M comparisons/s at 128 px against 6.87 with 80 and 6.45
+# with 96 (H100, docs/benchmarks.md), some spilled to L1; fast math: 9% more
+# (square roots and divisions within 2 ulp).  A pixel's coverage test compares
+# squared distances and needs neither, a tile's decisions keep TILE_EPS, far
+# above that; a silhouette pixel's R and the camera half's sum do take the
+# approximate square root, within float32 rounding of the exact one, and the
+# CUDA tests hold the numpy reference.
 wp.set_module_options({"enable_backward": False, "max_unroll": 4, **cuda_module_options(64, fast_math=True)})
 
 

@@ -215,7 +215,10 @@ def record(prims: CompactPrims, p: int, c: int, i: int) -> vec8f:
 @wp.func
 def record(prims: Any, p: int, c: int, i: int) -> vec8f:
     """Record i of a shared-memory tile that holds one (candidate, camera)'s
-    RECORDS records (``sweep_chamfer`` loads it once a block; p and c unused)."""
+    RECORDS records (``sweep_chamfer`` loads it once a block; p and c unused).
+    Warp 1.19 has no public tile type to annotate with, so this overload takes
+    whatever indexes like a tile: a bare array would be read from its first
+    row on, whatever p and c say; pass a CompactPrims for the whole buffer."""
     return prims[i]
 
 

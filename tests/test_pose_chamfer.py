@@ -114,7 +114,7 @@ def test_palm_fold_moves_only_the_ulnar_digits() -> None:
 
 @pytest.mark.parametrize("device", DEVICES)
 @pytest.mark.parametrize("metric", METRICS)
-@pytest.mark.parametrize("layout", ["tiles", "pixels", "compact", "sweep"])
+@pytest.mark.parametrize("layout", ["tiles", "pixels", "compact", "sweep", "sweep-ahead"])
 def test_pose_kernel_matches_numpy_evaluator(device: str, metric: str, layout: str) -> None:
     settings = ChamferSettings(metric=metric, w1=1.0, w2=0.5 if metric == "chamfer" else 1.0)
     shape, cams, sils, poses = scene(12, 10)
@@ -164,6 +164,7 @@ def test_new_frame_reuses_buffers_and_changes_the_answer(device: str) -> None:
     (4, 8, False, "compact-split", 4), (2, 6, False, "compact-split", 3),
     (2, 1, False, "sweep", None), (1, 1, False, "sweep", None), (2, 32, False, "sweep", None),
     (4, 8, False, "sweep", None), (1, 5, False, "sweep", None),
+    (2, 8, False, "sweep-ahead", None), (4, 5, False, "sweep-ahead", None),
 ])
 def test_tilings_and_block_widths_agree(coarse: int, block_dim: int, fused: bool, layout: str,
                                         group: int | None) -> None:
@@ -181,6 +182,23 @@ def test_tilings_and_block_widths_agree(coarse: int, block_dim: int, fused: bool
         chamfer.set_frame(sils)
         got = chamfer.evaluate_poses(poses)
     np.testing.assert_allclose(got, expected, rtol=1e-5, atol=1e-4)
+
+
+@pytest.mark.parametrize("metric", METRICS)
+@pytest.mark.parametrize(("coarse", "block_dim"), [(1, 8), (2, 32), (4, 5)])
+def test_tiles_decided_ahead_give_the_sweeps_numbers_exactly(metric: str, coarse: int, block_dim: int) -> None:
+    """sweep-ahead decides each tile on a lane of its own, up to 32 at a time,
+    where the sweep decides it with a lane per primitive: the same tiles, masks
+    and pixel pass, so the same sums to the last bit (the block path, on the CPU
+    with blocks enabled; 5 lanes leave the last round of decisions part-empty)."""
+    settings = ChamferSettings(metric=metric)
+    shape, cams, sils, poses = scene(21, 12)
+    with cpu_blocks(True):
+        sweep = WarpPoseChamfer(shape, cams, settings, layout="sweep", coarse=coarse, block_dim=block_dim)
+        ahead = WarpPoseChamfer(shape, cams, settings, layout="sweep-ahead", coarse=coarse, block_dim=block_dim)
+        for chamfer in (sweep, ahead):
+            chamfer.set_frame(sils)
+        np.testing.assert_array_equal(ahead.evaluate_poses(poses), sweep.evaluate_poses(poses))
 
 
 @pytest.mark.parametrize("metric", METRICS)
@@ -239,6 +257,10 @@ def test_pose_chamfer_rejects_bad_input() -> None:
         WarpPoseChamfer(shape, cams, layout="diagonal")
     with pytest.raises(ValueError, match="coarse: the sweep layout needs a power of two, got 3"):
         WarpPoseChamfer(shape, cams, layout="sweep", coarse=3)
+    with pytest.raises(ValueError, match="coarse: the sweep-ahead layout needs a power of two, got 6"):
+        WarpPoseChamfer(shape, cams, layout="sweep-ahead", coarse=6)
+    with pytest.raises(ValueError, match="block_dim: the sweep-ahead layout takes at most 32 lanes, got 64"):
+        WarpPoseChamfer(shape, cams, layout="sweep-ahead", block_dim=64)
     with pytest.raises(ValueError, match="parts: expected 1, or at least 1 with the sweep layout, got 2"):
         WarpPoseChamfer(shape, cams, layout="tiles", parts=2)
     with pytest.raises(ValueError, match="group_width: expected a divisor of block_dim 6"):

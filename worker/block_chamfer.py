@@ -561,13 +561,13 @@ def default_coarse(device, layout: str = "tiles", image_size: tuple[int, int] | 
     regions 16 tiles at a time.  CUDA: 1 in the tiles layout, so a block's
     lanes have a tile each even at 128 x 128; 8 in the pixels layout (32 x 32
     pixels a warp decides at once, the fastest of the H200 sweep: 2, 4, 8); 4
-    in the compact layouts; in the sweep layout 2 (8 x 8 pixels) for images up
+    in the compact layouts; in the sweep layouts 2 (8 x 8 pixels) for images up
     to 256 px a side and 4 (16 x 16) above, the faster of the two measured at
     128 and at 384 px on an H100.  ``PHALANX_COARSE`` overrides it on CUDA.
     """
     if not wp.get_device(device).is_cuda:
         return 4
-    if layout == "sweep":
+    if layout.startswith("sweep"):
         default = "2" if image_size is None or max(image_size) <= 256 else "4"
     else:
         default = {"tiles": "1", "pixels": "8"}.get(layout, "4")

@@ -38,14 +38,14 @@ from .block_chamfer import (
 from .compact_chamfer import compact_buffers, compact_chamfer_kernel, compact_chamfer_serial_kernel, \
     compact_prims_kernel, launch_compact_split
 from .frame_tables import SilhouetteFrame
-from .sweep_chamfer import sweep_chamfer_kernel, sweep_chamfer_serial_kernel, sweep_part_kernel, \
-    sweep_part_serial_kernel
+from .sweep_chamfer import AHEAD, sweep_ahead_kernel, sweep_chamfer_kernel, sweep_chamfer_serial_kernel, \
+    sweep_part_kernel, sweep_part_serial_kernel
 from .warp_kinematics import CameraRig, HandModel, camera_rig, hand_model, pose_prims
 
 # forward-only kernels: no adjoint code to generate and compile
 wp.set_module_options({"enable_backward": False})
 
-LAYOUTS = ("tiles", "pixels", "compact", "compact-split", "sweep")
+LAYOUTS = ("tiles", "pixels", "compact", "compact-split", "sweep", "sweep-ahead")
 
 
 @wp.kernel
@@ -90,7 +90,10 @@ class WarpPoseChamfer:
     a device buffer and rolled loops, ``compact_chamfer``) or
     ``compact-split`` (the same with each chamfer half in a launch of its
     own) or ``sweep`` (a block decides each tile with a lane per primitive
-    and shares its pixels, ``sweep_chamfer``); None picks the device's
+    and shares its pixels, ``sweep_chamfer``) or ``sweep-ahead`` (the same
+    tiles and pixels, each lane deciding a tile of its own, up to 32 at a
+    time, at most 32 lanes; on the CPU without blocks the sweep itself);
+    None picks the device's
     default (``block_chamfer.default_layout``: tiles on the CPU, sweep on
     CUDA; ``PHALANX_LAYOUT`` overrides it).
     """
@@ -132,8 +135,10 @@ class WarpPoseChamfer:
             if parts is None else int(parts)
         if self.parts < 1 or (self.parts > 1 and self.layout != "sweep"):
             raise ValueError(f"parts: expected 1, or at least 1 with the sweep layout, got {self.parts}")
-        if self.layout == "sweep" and (self.coarse < 1 or self.coarse & (self.coarse - 1)):
-            raise ValueError(f"coarse: the sweep layout needs a power of two, got {self.coarse}")
+        if self.layout.startswith("sweep") and (self.coarse < 1 or self.coarse & (self.coarse - 1)):
+            raise ValueError(f"coarse: the {self.layout} layout needs a power of two, got {self.coarse}")
+        if self.layout == "sweep-ahead" and self.block_dim > int(AHEAD):
+            raise ValueError(f"block_dim: the sweep-ahead layout takes at most {int(AHEAD)} lanes, got {self.block_dim}")
         self.fused = os.environ.get("PHALANX_FUSED", "1") != "0" if fused is None else bool(fused)
         if self.layout != "tiles":
             self.fused = False
@@ -232,7 +237,7 @@ class WarpPoseChamfer:
         with wp.ScopedDevice(self.device):
             self._poses = wp.zeros((num_poses, NUM_DOF), dtype=wp.float64)
             self._out = wp.zeros((self.num_cameras, num_poses), dtype=wp.float32)
-            if self.layout.startswith("compact") or self.layout == "sweep":
+            if self.layout.startswith("compact") or self.layout.startswith("sweep"):
                 self._compact = compact_buffers(num_poses, self.num_cameras, self.device)
                 # zeros: a half the metric leaves out adds nothing
                 self._sums = wp.zeros((self.num_cameras, num_poses, self.parts, 4), dtype=wp.float64)
@@ -273,7 +278,10 @@ class WarpPoseChamfer:
         if self._compact is not None:
             wp.launch(compact_prims_kernel, dim=dim, inputs=[self._poses, self._hand, self._rig, self._compact],
                       device=self.device)
-        if self.layout == "sweep" and self.parts == 1:
+        if self.layout == "sweep-ahead":
+            launch_chamfer(sweep_ahead_kernel, sweep_chamfer_serial_kernel, dim,
+                           [self._compact, *frame_inputs], self._out, self.block_dim, self.device)
+        elif self.layout == "sweep" and self.parts == 1:
             launch_chamfer(sweep_chamfer_kernel, sweep_chamfer_serial_kernel, dim,
                            [self._compact, *frame_inputs], self._out, self.block_dim, self.device)
         elif self.layout == "sweep":

@@ -154,30 +154,53 @@ def tile_test(prims: Any, p: int, c: int, lanes: Any, cx: float, cy: float, half
 
 
 @wp.func
+def tile_corner(u0: int, v0: int, shift: int, frame: FrameTables) -> wp.vec2i:
+    """(u1, v1): the last pixel of the tile at (u0, v0), clipped to the image."""
+    span = 1 << shift
+    return wp.vec2i(wp.min(u0 + span - 1, frame.width - 1), wp.min(v0 + span - 1, frame.height - 1))
+
+
+@wp.func
+def sil_possible_in(frame: FrameTables, c: int, u0: int, v0: int, u1: int, v1: int, camera_on: int) -> int:
+    """0 where the tile holds no silhouette pixel for certain.  D is 1-Lipschitz
+    too: at pixel q near the centre, D(q) > |q - c| + h means no silhouette pixel
+    in the tile (every lane reads the same D: no reduction)."""
+    half = half_diagonal(u0, v0, u1, v1)
+    cx = 0.5 * float(u0 + u1)
+    cy = 0.5 * float(v0 + v1)
+    qu = (u0 + u1) // 2
+    qv = (v0 + v1) // 2
+    off = wp.sqrt((cx - float(qu)) * (cx - float(qu)) + (cy - float(qv)) * (cy - float(qv)))
+    return int(camera_on == 1 and frame.dist[c, qv, qu] <= off + half + TILE_EPS)
+
+
+@wp.func
 def sweep_tile(prims: Any, p: int, c: int, lanes: Any, frame: FrameTables, u0: int, v0: int,
                shift: int, box: wp.vec4i, rendered_on: int, camera_on: int) -> wp.vec4d:
     """This lane's (rendered sum, rendered count, camera sum, overlap count) over
     its pixels of the tile at (u0, v0); ``box`` (x0, y0, x1, y1) is the hand's
     bounding box in whole pixels (empty: x0 > x1)."""
-    span = 1 << shift
-    u1 = wp.min(u0 + span - 1, frame.width - 1)
-    v1 = wp.min(v0 + span - 1, frame.height - 1)
+    corner = tile_corner(u0, v0, shift, frame)
+    u1 = corner[0]
+    v1 = corner[1]
     half = half_diagonal(u0, v0, u1, v1)
-    cx = 0.5 * float(u0 + u1)
-    cy = 0.5 * float(v0 + v1)
-    # D is 1-Lipschitz too: at pixel q near the centre, D(q) > |q - c| + h means
-    # no silhouette pixel in the tile (every lane reads the same D: no reduction)
-    qu = (u0 + u1) // 2
-    qv = (v0 + v1) // 2
-    off = wp.sqrt((cx - float(qu)) * (cx - float(qu)) + (cy - float(qv)) * (cy - float(qv)))
-    sil_possible = int(camera_on == 1 and frame.dist[c, qv, qu] <= off + half + TILE_EPS)
-    test = tile_test(prims, p, c, lanes, cx, cy, half, sil_possible)
+    sil_possible = sil_possible_in(frame, c, u0, v0, u1, v1, camera_on)
+    test = tile_test(prims, p, c, lanes, 0.5 * float(u0 + u1), 0.5 * float(v0 + v1), half, sil_possible)
     inside = test[0] < -half - TILE_EPS
     outside = test[0] > half + TILE_EPS
     if outside and sil_possible == 0:
         return wp.vec4d()
-    covering = int(test[1])
-    near = int(test[2])
+    return sweep_pixels(prims, p, c, lanes, frame, u0, v0, u1, v1, shift, box, rendered_on, camera_on,
+                        inside, outside, int(test[1]), int(test[2]))
+
+
+@wp.func
+def sweep_pixels(prims: Any, p: int, c: int, lanes: Any, frame: FrameTables, u0: int, v0: int, u1: int, v1: int,
+                 shift: int, box: wp.vec4i, rendered_on: int, camera_on: int, inside: bool, outside: bool,
+                 covering: int, near: int) -> wp.vec4d:
+    """This lane's sums over its pixels of a tile decided at its centre
+    (``tile_test``: fully inside, fully outside, the two masks)."""
+    span = 1 << shift
     rendered_sum = float(0.0)
     rendered_count = float(0.0)
     camera_sum = float(0.0)
@@ -251,6 +274,119 @@ def sweep_sums(prims: Any, p: int, c: int, lanes: Any, frame: FrameTables, metri
             if tx < tx0 or tx > tx1 or ty < ty0 or ty > ty1:
                 acc += sweep_tile(prims, p, c, lanes, frame, tile[0], tile[1], shift, pixels, 0, 1)
     return acc
+
+
+# The sweep with its tiles decided ahead ("sweep-ahead" layout): where the
+# sweep decides one tile at a time with a lane per primitive (a pass over the
+# primitives on 17 of its 32 lanes, the two polygons' lanes four edges long,
+# then two block-wide reductions), here each lane decides a tile of its own,
+# all primitives in turn, AHEAD tiles at once; the decisions meet in a shared
+# tile, and the lanes then share each undecided tile's pixels as the sweep
+# does.  Same tiles, same masks, same pixel pass: the same sums.
+AHEAD = wp.constant(32)
+# a decision: (u0 | v0 << 16, flags, mask within h, mask within R(centre) + 2h)
+VISIT = wp.constant(1)
+INSIDE = wp.constant(2)
+OUTSIDE = wp.constant(4)
+BOX_TILE = wp.constant(8)
+
+
+@wp.func
+def lane_decision(prims: Any, p: int, c: int, frame: FrameTables, u0: int, v0: int, shift: int,
+                  box_tile: int, camera_on: int) -> wp.vec4i:
+    """This lane's decision of the tile at (u0, v0), from every primitive at its
+    centre (``tile_test`` on one lane)."""
+    corner = tile_corner(u0, v0, shift, frame)
+    u1 = corner[0]
+    v1 = corner[1]
+    half = half_diagonal(u0, v0, u1, v1)
+    sil_possible = sil_possible_in(frame, c, u0, v0, u1, v1, camera_on)
+    test = tile_test(prims, p, c, serial_lane(), 0.5 * float(u0 + u1), 0.5 * float(v0 + v1), half, sil_possible)
+    flags = box_tile * BOX_TILE
+    if test[0] < -half - TILE_EPS:
+        flags = flags | INSIDE | VISIT
+    elif test[0] > half + TILE_EPS:
+        flags = flags | OUTSIDE
+        if sil_possible == 1:
+            flags = flags | VISIT
+    else:
+        flags = flags | VISIT
+    return wp.vec4i(u0 | (v0 << 16), flags, int(test[1]), int(test[2]))
+
+
+@wp.func
+def ahead_sums(prims: Any, p: int, c: int, lanes: BlockLanes, frame: FrameTables, metric: int,
+               decisions: Any) -> wp.vec4d:
+    """This lane's (rendered sum, rendered count, camera sum, overlap count): the
+    walk of ``sweep_sums``, its tiles decided AHEAD at a time into ``decisions``
+    (a shared tile of AHEAD vec4i; the block has at most AHEAD lanes)."""
+    rendered_on = int(metric != METRIC_HALF_CAMERA)
+    camera_on = int(metric != METRIC_HALF_RENDERED)
+    span = TILE * frame.coarse
+    shift = int(0)
+    while (1 << shift) < span:
+        shift += 1
+    box = box_pixels(box_of(prims, p, c), frame.width, frame.height)
+    pixels = wp.vec4i(1, 1, 0, 0)
+    tx0 = int(1)
+    tx1 = int(0)
+    ty0 = int(1)
+    ty1 = int(0)
+    if rendered_on == 1 and box[0] <= box[2] and box[1] <= box[3]:
+        pixels = box
+        tx0 = pixels[0] // span
+        tx1 = pixels[2] // span
+        ty0 = pixels[1] // span
+        ty1 = pixels[3] // span
+    across = tx1 - tx0 + 1
+    grid = wp.max(across, 0) * wp.max(ty1 - ty0 + 1, 0)
+    total = grid
+    if camera_on == 1:
+        total += frame.sil_coarse_count[c]
+    acc = wp.vec4d()
+    for start in range(0, total, lanes.count):
+        t = start + lanes.lane
+        decision = wp.vec4i()
+        if t < grid:
+            decision = lane_decision(prims, p, c, frame, (tx0 + t % across) * span, (ty0 + t // across) * span,
+                                     shift, 1, camera_on)
+        elif t < total:
+            tile = frame.sil_coarse[c, t - grid]
+            tx = tile[0] // span
+            ty = tile[1] // span
+            # a silhouette tile inside the grid was the grid's already
+            if tx < tx0 or tx > tx1 or ty < ty0 or ty > ty1:
+                decision = lane_decision(prims, p, c, frame, tile[0], tile[1], shift, 0, camera_on)
+        # a barrier first: every lane is done reading the last round's decisions
+        wp.tile_scatter_masked(decisions, 0, decision, False)
+        wp.tile_scatter_masked(decisions, lanes.lane, decision, lanes.lane < AHEAD)
+        for j in range(wp.min(lanes.count, total - start)):
+            d = decisions[j]
+            if (d[1] & VISIT) != 0:
+                u0 = d[0] & 0xFFFF
+                v0 = d[0] >> 16
+                corner = tile_corner(u0, v0, shift, frame)
+                acc += sweep_pixels(prims, p, c, lanes, frame, u0, v0, corner[0], corner[1], shift, pixels,
+                                    int((d[1] & BOX_TILE) != 0) * rendered_on, camera_on, (d[1] & INSIDE) != 0,
+                                    (d[1] & OUTSIDE) != 0, d[2], d[3])
+    return acc
+
+
+@wp.kernel
+def sweep_ahead_kernel(
+    prims: CompactPrims,
+    frame: FrameTables,
+    metric: int,
+    w1: float,
+    w2: float,
+    empty_penalty: float,
+    out: wp.array2d(dtype=wp.float32),
+):
+    p, c, lane = wp.tid()
+    decisions = wp.tile_zeros(shape=AHEAD, dtype=wp.vec4i, storage="shared")
+    sums = block_total(ahead_sums(shared_records(prims, p, c), p, c, block_lanes(lane), frame, metric, decisions))
+    if lane == 0:
+        out[c, p] = finish_distance(sums, frame, c, metric, w1, w2, empty_penalty)
 
 
 @wp.func

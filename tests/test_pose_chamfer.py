@@ -114,7 +114,7 @@ def test_palm_fold_moves_only_the_ulnar_digits() -> None:
 
 @pytest.mark.parametrize("device", DEVICES)
 @pytest.mark.parametrize("metric", METRICS)
-@pytest.mark.parametrize("layout", ["tiles", "pixels", "compact", "sweep", "sweep-ahead"])
+@pytest.mark.parametrize("layout", ["tiles", "pixels", "compact", "sweep", "sweep-ahead", "sweep-lists"])
 def test_pose_kernel_matches_numpy_evaluator(device: str, metric: str, layout: str) -> None:
     settings = ChamferSettings(metric=metric, w1=1.0, w2=0.5 if metric == "chamfer" else 1.0)
     shape, cams, sils, poses = scene(12, 10)
@@ -165,6 +165,7 @@ def test_new_frame_reuses_buffers_and_changes_the_answer(device: str) -> None:
     (2, 1, False, "sweep", None), (1, 1, False, "sweep", None), (2, 32, False, "sweep", None),
     (4, 8, False, "sweep", None), (1, 5, False, "sweep", None),
     (2, 8, False, "sweep-ahead", None), (4, 5, False, "sweep-ahead", None),
+    (2, 8, False, "sweep-lists", None), (4, 5, False, "sweep-lists", None), (1, 32, False, "sweep-lists", None),
 ])
 def test_tilings_and_block_widths_agree(coarse: int, block_dim: int, fused: bool, layout: str,
                                         group: int | None) -> None:
@@ -184,21 +185,30 @@ def test_tilings_and_block_widths_agree(coarse: int, block_dim: int, fused: bool
     np.testing.assert_allclose(got, expected, rtol=1e-5, atol=1e-4)
 
 
+@pytest.mark.parametrize("layout", ["sweep-ahead", "sweep-lists"])
 @pytest.mark.parametrize("metric", METRICS)
 @pytest.mark.parametrize(("coarse", "block_dim"), [(1, 8), (2, 32), (4, 5)])
-def test_tiles_decided_ahead_give_the_sweeps_numbers_exactly(metric: str, coarse: int, block_dim: int) -> None:
+def test_tiles_decided_ahead_give_the_sweeps_numbers(layout: str, metric: str, coarse: int, block_dim: int) -> None:
     """sweep-ahead decides each tile on a lane of its own, up to 32 at a time,
     where the sweep decides it with a lane per primitive: the same tiles, masks
-    and pixel pass, so the same sums to the last bit (the block path, on the CPU
-    with blocks enabled; 5 lanes leave the last round of decisions part-empty)."""
+    and pixel pass, so the same sums to the last bit.  sweep-lists walks a
+    tile's silhouette pixels from their list and sums fully inside tiles from
+    the summed-area table: the same terms in another order, so the same counts
+    (the SSD exactly) and sums within float32 rounding.  The block path, on the
+    CPU with blocks enabled; 5 lanes leave the last round of decisions part-empty."""
     settings = ChamferSettings(metric=metric)
     shape, cams, sils, poses = scene(21, 12)
     with cpu_blocks(True):
         sweep = WarpPoseChamfer(shape, cams, settings, layout="sweep", coarse=coarse, block_dim=block_dim)
-        ahead = WarpPoseChamfer(shape, cams, settings, layout="sweep-ahead", coarse=coarse, block_dim=block_dim)
-        for chamfer in (sweep, ahead):
+        other = WarpPoseChamfer(shape, cams, settings, layout=layout, coarse=coarse, block_dim=block_dim)
+        for chamfer in (sweep, other):
             chamfer.set_frame(sils)
-        np.testing.assert_array_equal(ahead.evaluate_poses(poses), sweep.evaluate_poses(poses))
+        expected = sweep.evaluate_poses(poses)
+        got = other.evaluate_poses(poses)
+    if layout == "sweep-ahead" or metric == "ssd":
+        np.testing.assert_array_equal(got, expected)
+    else:
+        np.testing.assert_allclose(got, expected, rtol=1e-6, atol=1e-5)
 
 
 @pytest.mark.parametrize("metric", METRICS)
@@ -341,6 +351,35 @@ def test_silhouette_tiles_list_pixels_in_walking_order(coarse: int) -> None:
     assert [a.shape for a in empty] == [(0, 2), (0, 4), (0, 4)]
     one = silhouette_tiles(np.ones((1, 1), dtype=bool), coarse)
     assert [a.tolist() for a in one] == [[[0, 0]], [[0, 0, 0, 1]], [[0, 0, 0, 1]]]
+
+
+@pytest.mark.parametrize("coarse", [1, 2, 4])
+def test_coarse_tile_index_finds_each_tiles_silhouette_list(coarse: int) -> None:
+    """``sil_coarse_at`` names, for every coarse tile of the image, its entry in
+    ``sil_coarse`` (-1 where the tile holds no silhouette pixel), for every
+    camera of a frame, and a later frame's index replaces the earlier one's."""
+    from worker.frame_tables import TILE_SIZE, SilhouetteFrame
+
+    rng = np.random.default_rng(40 + coarse)
+    height, width = 37, 53  # no multiple of any tile
+    span = TILE_SIZE * coarse
+    frame = SilhouetteFrame((width, height), 2, 99.0, "cpu", coarse=coarse)
+    for density in (0.05, 0.4):
+        sils = rng.random((2, height, width)) < density
+        sils[1, :, 30:] = False
+        frame.upload(sils)
+        at = frame.tables.sil_coarse_at.numpy()
+        coarse_tiles = frame.tables.sil_coarse.numpy()
+        across = -(-width // span)
+        assert frame.tables.coarse_across == across and at.shape == (2, across * -(-height // span))
+        for c in range(2):
+            for cell in range(at.shape[1]):
+                tx, ty = cell % across, cell // across
+                holds = sils[c, ty * span:(ty + 1) * span, tx * span:(tx + 1) * span].any()
+                if not holds:
+                    assert at[c, cell] == -1
+                else:
+                    assert tuple(coarse_tiles[c, at[c, cell], :2]) == (tx * span, ty * span)
 
 
 def _check_walk_order(sil: np.ndarray, coarse: int) -> None:

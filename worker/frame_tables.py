@@ -10,6 +10,9 @@
   of the pixels) and ``sil_coarse`` (C, K) of coarse tiles ``(u0, v0, first,
   count)`` (a slice of the fine tiles).  A coarse tile is ``coarse`` x
   ``coarse`` fine tiles; coarse = 1 makes the two levels one.
+- ``sil_coarse_at`` (C, rows x ``coarse_across``) int32: for every coarse tile
+  of the image, row by row, its index in ``sil_coarse``, -1 where it holds no
+  silhouette pixel.
 
 Buffers have fixed capacity (every pixel could be a silhouette pixel), so a new
 frame is copied into the same device memory and a captured CUDA graph that
@@ -39,7 +42,9 @@ class FrameTables:
     sil_tiles: wp.array2d(dtype=wp.vec4i)
     sil_coarse: wp.array2d(dtype=wp.vec4i)
     sil_coarse_count: wp.array(dtype=wp.int32)
+    sil_coarse_at: wp.array2d(dtype=wp.int32)
     coarse: int  # fine tiles per coarse tile side
+    coarse_across: int  # coarse tiles per image row
     width: int
     height: int
 
@@ -210,10 +215,15 @@ class SilhouetteFrame:
             t.sil_coarse = wp.zeros((num_cameras, tiles), dtype=wp.vec4i)
             t.sil_coarse_count = wp.zeros(num_cameras, dtype=wp.int32)
         self._order = TilingOrder(width, height, self.coarse)
+        cells = self._order.coarse_across * -(-height // self._order.span)
+        with wp.ScopedDevice(self.device):
+            t.sil_coarse_at = wp.full((num_cameras, cells), -1, dtype=wp.int32)
+        self._host_at = np.full((num_cameras, cells), -1, dtype=np.int32)
         self._host_lists = (np.zeros(t.sil_pixels.shape, dtype=np.int32),
                             np.zeros((*t.sil_tiles.shape, 4), dtype=np.int32),
                             np.zeros((*t.sil_coarse.shape, 4), dtype=np.int32))
         t.coarse = self.coarse
+        t.coarse_across = self._order.coarse_across
         t.width = width
         t.height = height
         self.tables = t
@@ -238,12 +248,16 @@ class SilhouetteFrame:
         pixels, tiles, coarse = self._host_lists
         counts = np.zeros(self.num_cameras, dtype=np.int32)
         coarse_counts = np.zeros(self.num_cameras, dtype=np.int32)
+        at = self._host_at
+        at.fill(-1)
+        span = self._order.span
         for c, sil in enumerate(sils):
             px, fine, tl = self._order.tiles(sil)
             pixels[c, : len(px)] = px
             tiles[c, : len(fine)] = fine
             coarse[c, : len(tl)] = tl
             counts[c], coarse_counts[c] = len(px), len(tl)
+            at[c, (tl[:, 1] // span) * self._order.coarse_across + tl[:, 0] // span] = np.arange(len(tl))
         # every host -> device copy before the distance kernels are queued: a
         # copy from pageable memory waits for the work queued before it
         t.sil_count.assign(counts)
@@ -251,6 +265,7 @@ class SilhouetteFrame:
         t.sil_tiles.assign(tiles)
         t.sil_coarse.assign(coarse)
         t.sil_coarse_count.assign(coarse_counts)
+        t.sil_coarse_at.assign(at)
         if self.on_device:
             self._sils.assign(sils.astype(np.uint8))
             C = self.num_cameras

@@ -45,7 +45,7 @@ from .warp_kinematics import CameraRig, HandModel, camera_rig, hand_model, pose_
 # forward-only kernels: no adjoint code to generate and compile
 wp.set_module_options({"enable_backward": False})
 
-LAYOUTS = ("tiles", "pixels", "compact", "compact-split", "sweep", "sweep-ahead")
+LAYOUTS = ("tiles", "pixels", "compact", "compact-split", "sweep", "sweep-ahead", "sweep-lists")
 
 
 @wp.kernel
@@ -92,7 +92,10 @@ class WarpPoseChamfer:
     own) or ``sweep`` (a block decides each tile with a lane per primitive
     and shares its pixels, ``sweep_chamfer``) or ``sweep-ahead`` (the same
     tiles and pixels, each lane deciding a tile of its own, up to 32 at a
-    time, at most 32 lanes; on the CPU without blocks the sweep itself);
+    time, at most 32 lanes; on the CPU without blocks the sweep itself) or
+    ``sweep-lists`` (sweep-ahead with each tile's silhouette pixels taken from
+    their list, a lane each, and fully inside tiles from the summed-area
+    table);
     None picks the device's
     default (``block_chamfer.default_layout``: tiles on the CPU, sweep on
     CUDA; ``PHALANX_LAYOUT`` overrides it).
@@ -137,8 +140,9 @@ class WarpPoseChamfer:
             raise ValueError(f"parts: expected 1, or at least 1 with the sweep layout, got {self.parts}")
         if self.layout.startswith("sweep") and (self.coarse < 1 or self.coarse & (self.coarse - 1)):
             raise ValueError(f"coarse: the {self.layout} layout needs a power of two, got {self.coarse}")
-        if self.layout == "sweep-ahead" and self.block_dim > int(AHEAD):
-            raise ValueError(f"block_dim: the sweep-ahead layout takes at most {int(AHEAD)} lanes, got {self.block_dim}")
+        if self.layout in ("sweep-ahead", "sweep-lists") and self.block_dim > int(AHEAD):
+            raise ValueError(f"block_dim: the {self.layout} layout takes at most {int(AHEAD)} lanes, "
+                             f"got {self.block_dim}")
         self.fused = os.environ.get("PHALANX_FUSED", "1") != "0" if fused is None else bool(fused)
         if self.layout != "tiles":
             self.fused = False
@@ -278,7 +282,11 @@ class WarpPoseChamfer:
         if self._compact is not None:
             wp.launch(compact_prims_kernel, dim=dim, inputs=[self._poses, self._hand, self._rig, self._compact],
                       device=self.device)
-        if self.layout == "sweep-ahead":
+        if self.layout in ("sweep-ahead", "sweep-lists") and blocks:
+            wp.launch_tiled(sweep_ahead_kernel, dim=dim,
+                            inputs=[self._compact, *frame_inputs, int(self.layout == "sweep-lists")],
+                            outputs=[self._out], block_dim=self.block_dim, device=self.device)
+        elif self.layout in ("sweep-ahead", "sweep-lists"):
             launch_chamfer(sweep_ahead_kernel, sweep_chamfer_serial_kernel, dim,
                            [self._compact, *frame_inputs], self._out, self.block_dim, self.device)
         elif self.layout == "sweep" and self.parts == 1:

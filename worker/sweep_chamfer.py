@@ -51,6 +51,7 @@ from .block_chamfer import (
     TILE_EPS,
     block_total,
     box_pixels,
+    tile_box_sum,
     cuda_module_options,
     finish_distance,
     half_diagonal,
@@ -276,6 +277,69 @@ def sweep_sums(prims: Any, p: int, c: int, lanes: Any, frame: FrameTables, metri
     return acc
 
 
+@wp.func
+def list_pixels(prims: Any, p: int, c: int, lanes: Any, frame: FrameTables, u0: int, v0: int, u1: int, v1: int,
+                shift: int, box: wp.vec4i, rendered_on: int, camera_on: int, inside: bool, outside: bool,
+                covering: int, near: int) -> wp.vec4d:
+    """This lane's sums over a decided tile in two passes ("sweep-lists"
+    layout): the tile's silhouette pixels from their list
+    (``FrameTables.sil_coarse_at``), a lane each, every lane then busy with the
+    same test; then the rendered half over the tile's part of the hand's box,
+    its silhouette pixels left to the first pass.  A tile fully inside adds
+    sum(D) over that part from the summed-area table and counts its silhouette
+    pixels from the list, without a pixel visited."""
+    rendered_sum = float(0.0)
+    rendered_count = float(0.0)
+    camera_sum = float(0.0)
+    overlap = float(0.0)
+    whole = wp.vec4d()
+    entry = int(-1)
+    if camera_on == 1:
+        entry = frame.sil_coarse_at[c, (v0 >> shift) * frame.coarse_across + (u0 >> shift)]
+    if entry >= 0:
+        group = frame.sil_coarse[c, entry]
+        start = frame.sil_tiles[c, group[2]][2]
+        last = frame.sil_tiles[c, group[2] + group[3] - 1]
+        end = last[2] + last[3]
+        if inside:
+            if lanes.lane == 0:
+                overlap = float(end - start)
+        else:
+            for s in range(start + lanes.lane, end, lanes.count):
+                packed = frame.sil_pixels[c, s]
+                u = packed % frame.width
+                v = packed // frame.width
+                r = masked_sdf(prims, p, c, near, float(u), float(v), 0.0)
+                if r < 0.0:
+                    overlap += 1.0
+                    if rendered_on == 1 and u >= box[0] and u <= box[2] and v >= box[1] and v <= box[3]:
+                        rendered_count += 1.0
+                else:
+                    camera_sum += r
+    x0 = wp.max(u0, box[0])
+    x1 = wp.min(u1, box[2])
+    y0 = wp.max(v0, box[1])
+    y1 = wp.min(v1, box[3])
+    if rendered_on == 1 and x0 <= x1 and y0 <= y1:
+        if inside:
+            if lanes.lane == 0:
+                whole[0] = tile_box_sum(frame.sat, c, x0, y0, x1, y1)
+                whole[1] = wp.float64((x1 - x0 + 1) * (y1 - y0 + 1))
+        elif not outside:
+            w = x1 - x0 + 1
+            for k in range(lanes.lane, w * (y1 - y0 + 1), lanes.count):
+                u = x0 + k % w
+                v = y0 + k // w
+                dist = frame.dist[c, v, u]
+                # D = 0 marks a silhouette pixel, the first pass's where the camera half is on
+                if dist != 0.0 or camera_on == 0:
+                    if masked_covers(prims, p, c, covering, float(u), float(v)):
+                        rendered_sum += dist
+                        rendered_count += 1.0
+    return whole + wp.vec4d(wp.float64(rendered_sum), wp.float64(rendered_count), wp.float64(camera_sum),
+                            wp.float64(overlap))
+
+
 # The sweep with its tiles decided ahead ("sweep-ahead" layout): where the
 # sweep decides one tile at a time with a lane per primitive (a pass over the
 # primitives on 17 of its 32 lanes, the two polygons' lanes four edges long,
@@ -316,10 +380,11 @@ def lane_decision(prims: Any, p: int, c: int, frame: FrameTables, u0: int, v0: i
 
 @wp.func
 def ahead_sums(prims: Any, p: int, c: int, lanes: BlockLanes, frame: FrameTables, metric: int,
-               decisions: Any) -> wp.vec4d:
+               decisions: Any, lists: int) -> wp.vec4d:
     """This lane's (rendered sum, rendered count, camera sum, overlap count): the
     walk of ``sweep_sums``, its tiles decided AHEAD at a time into ``decisions``
-    (a shared tile of AHEAD vec4i; the block has at most AHEAD lanes)."""
+    (a shared tile of AHEAD vec4i; the block has at most AHEAD lanes), each
+    decided tile's pixels by ``sweep_pixels`` or, ``lists`` 1, ``list_pixels``."""
     rendered_on = int(metric != METRIC_HALF_CAMERA)
     camera_on = int(metric != METRIC_HALF_RENDERED)
     span = TILE * frame.coarse
@@ -366,9 +431,15 @@ def ahead_sums(prims: Any, p: int, c: int, lanes: BlockLanes, frame: FrameTables
                 u0 = d[0] & 0xFFFF
                 v0 = d[0] >> 16
                 corner = tile_corner(u0, v0, shift, frame)
-                acc += sweep_pixels(prims, p, c, lanes, frame, u0, v0, corner[0], corner[1], shift, pixels,
-                                    int((d[1] & BOX_TILE) != 0) * rendered_on, camera_on, (d[1] & INSIDE) != 0,
-                                    (d[1] & OUTSIDE) != 0, d[2], d[3])
+                tile_rendered = int((d[1] & BOX_TILE) != 0) * rendered_on
+                if lists == 1:
+                    acc += list_pixels(prims, p, c, lanes, frame, u0, v0, corner[0], corner[1], shift, pixels,
+                                       tile_rendered, camera_on, (d[1] & INSIDE) != 0, (d[1] & OUTSIDE) != 0,
+                                       d[2], d[3])
+                else:
+                    acc += sweep_pixels(prims, p, c, lanes, frame, u0, v0, corner[0], corner[1], shift, pixels,
+                                        tile_rendered, camera_on, (d[1] & INSIDE) != 0, (d[1] & OUTSIDE) != 0,
+                                        d[2], d[3])
     return acc
 
 
@@ -380,11 +451,14 @@ def sweep_ahead_kernel(
     w1: float,
     w2: float,
     empty_penalty: float,
+    lists: int,
     out: wp.array2d(dtype=wp.float32),
 ):
+    """``lists`` 0: the "sweep-ahead" layout; 1: "sweep-lists" (``list_pixels``)."""
     p, c, lane = wp.tid()
     decisions = wp.tile_zeros(shape=AHEAD, dtype=wp.vec4i, storage="shared")
-    sums = block_total(ahead_sums(shared_records(prims, p, c), p, c, block_lanes(lane), frame, metric, decisions))
+    sums = block_total(ahead_sums(shared_records(prims, p, c), p, c, block_lanes(lane), frame, metric, decisions,
+                                  lists))
     if lane == 0:
         out[c, p] = finish_distance(sums, frame, c, metric, w1, w2, empty_penalty)
 

@@ -271,6 +271,8 @@ def test_pose_chamfer_rejects_bad_input() -> None:
         WarpPoseChamfer(shape, cams, layout="sweep-ahead", coarse=6)
     with pytest.raises(ValueError, match="block_dim: the sweep-ahead layout takes at most 32 lanes, got 64"):
         WarpPoseChamfer(shape, cams, layout="sweep-ahead", block_dim=64)
+    with pytest.raises(ValueError, match="image size: the sweep-lists layout takes up to 32767 px a side, got 8x40000"):
+        WarpPoseChamfer(shape, default_rig(1, (8, 40000)), layout="sweep-lists")
     with pytest.raises(ValueError, match="parts: expected 1, or at least 1 with the sweep layout, got 2"):
         WarpPoseChamfer(shape, cams, layout="tiles", parts=2)
     with pytest.raises(ValueError, match="group_width: expected a divisor of block_dim 6"):

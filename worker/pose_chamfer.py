@@ -140,6 +140,10 @@ class WarpPoseChamfer:
             raise ValueError(f"parts: expected 1, or at least 1 with the sweep layout, got {self.parts}")
         if self.layout.startswith("sweep") and (self.coarse < 1 or self.coarse & (self.coarse - 1)):
             raise ValueError(f"coarse: the {self.layout} layout needs a power of two, got {self.coarse}")
+        if self.layout in ("sweep-ahead", "sweep-lists") and max(self.image_size) > 32767:
+            # a decision packs a tile's origin as u0 | v0 << 16 in an int32
+            raise ValueError(f"image size: the {self.layout} layout takes up to 32767 px a side, "
+                             f"got {self.image_size[0]}x{self.image_size[1]}")
         if self.layout in ("sweep-ahead", "sweep-lists") and self.block_dim > int(AHEAD):
             raise ValueError(f"block_dim: the {self.layout} layout takes at most {int(AHEAD)} lanes, "
                              f"got {self.block_dim}")

@@ -114,8 +114,13 @@ def test_palm_fold_moves_only_the_ulnar_digits() -> None:
 
 @pytest.mark.parametrize("device", DEVICES)
 @pytest.mark.parametrize("metric", METRICS)
-@pytest.mark.parametrize("layout", ["tiles", "pixels", "compact", "sweep", "sweep-ahead", "sweep-lists"])
+@pytest.mark.parametrize("layout", ["tiles", "pixels", "compact", "sweep", "sweep-ahead", "sweep-lists",
+                                    "sweep-ahead/blocks", "sweep-lists/blocks"])
 def test_pose_kernel_matches_numpy_evaluator(device: str, metric: str, layout: str) -> None:
+    """Every layout against the numpy reference; "/blocks": with 8-lane blocks on
+    the CPU too (``enable_cpu_blocks``: the GPU's path, which the CPU's one-lane
+    blocks of those layouts leave to the sweep's serial kernel)."""
+    layout, _, blocks = layout.partition("/")
     settings = ChamferSettings(metric=metric, w1=1.0, w2=0.5 if metric == "chamfer" else 1.0)
     shape, cams, sils, poses = scene(12, 10)
     # an empty rendering in every camera: the hand far off to the side
@@ -123,15 +128,18 @@ def test_pose_kernel_matches_numpy_evaluator(device: str, metric: str, layout: s
     reference = LocalEvaluator(shape, cams, settings, backend="numpy")
     reference.set_frame(0, sils)
     expected = reference.evaluate(poses)
-    chamfer = WarpPoseChamfer(shape, cams, settings, device=device, layout=layout)
-    chamfer.set_frame(sils)
-    got = chamfer.evaluate_poses(poses)
+    with cpu_blocks(bool(blocks)):
+        chamfer = WarpPoseChamfer(shape, cams, settings, device=device, layout=layout,
+                                  block_dim=8 if blocks else None)
+        chamfer.set_frame(sils)
+        got = chamfer.evaluate_poses(poses)
     assert got.shape == (3, 10) and got.dtype == np.float32
     np.testing.assert_allclose(got, expected, rtol=1e-4, atol=1e-3)
     if metric == "half_rendered":
         np.testing.assert_allclose(got[:, -1], empty_penalty(SIZE), rtol=1e-6)
     # replaying (a CUDA graph on CUDA) must not accumulate state
-    np.testing.assert_array_equal(chamfer.evaluate_poses(poses), got)
+    with cpu_blocks(bool(blocks)):
+        np.testing.assert_array_equal(chamfer.evaluate_poses(poses), got)
 
 
 @pytest.mark.parametrize("device", DEVICES)

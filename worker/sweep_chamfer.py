@@ -383,7 +383,7 @@ def ahead_sums(prims: Any, p: int, c: int, lanes: BlockLanes, frame: FrameTables
                decisions: Any, lists: int) -> wp.vec4d:
     """This lane's (rendered sum, rendered count, camera sum, overlap count): the
     walk of ``sweep_sums``, its tiles decided AHEAD at a time into ``decisions``
-    (a shared tile of AHEAD vec4i; the block has at most AHEAD lanes), each
+    (a shared tile of AHEAD vec4i; lanes past AHEAD decide nothing), each
     decided tile's pixels by ``sweep_pixels`` or, ``lists`` 1, ``list_pixels``."""
     rendered_on = int(metric != METRIC_HALF_CAMERA)
     camera_on = int(metric != METRIC_HALF_RENDERED)
@@ -409,13 +409,15 @@ def ahead_sums(prims: Any, p: int, c: int, lanes: BlockLanes, frame: FrameTables
     if camera_on == 1:
         total += frame.sil_coarse_count[c]
     acc = wp.vec4d()
-    for start in range(0, total, lanes.count):
+    # a round of at most AHEAD decisions (the shared tile's length), whatever the block
+    rounds = wp.min(lanes.count, AHEAD)
+    for start in range(0, total, rounds):
         t = start + lanes.lane
         decision = wp.vec4i()
-        if t < grid:
+        if t < grid and lanes.lane < AHEAD:
             decision = lane_decision(prims, p, c, frame, (tx0 + t % across) * span, (ty0 + t // across) * span,
                                      shift, 1, camera_on)
-        elif t < total:
+        elif t < total and lanes.lane < AHEAD:
             tile = frame.sil_coarse[c, t - grid]
             tx = tile[0] // span
             ty = tile[1] // span
@@ -425,7 +427,7 @@ def ahead_sums(prims: Any, p: int, c: int, lanes: BlockLanes, frame: FrameTables
         # a barrier first: every lane is done reading the last round's decisions
         wp.tile_scatter_masked(decisions, 0, decision, False)
         wp.tile_scatter_masked(decisions, lanes.lane, decision, lanes.lane < AHEAD)
-        for j in range(wp.min(lanes.count, total - start)):
+        for j in range(wp.min(rounds, total - start)):
             d = decisions[j]
             if (d[1] & VISIT) != 0:
                 u0 = d[0] & 0xFFFF

@@ -47,5 +47,22 @@ def test_worker_kernels_compile_for_sm90(tmp_path: Path) -> None:
         data = Path(cubin).read_bytes()
         assert data[:4] == b"\x7fELF"  # a CUDA binary is an ELF image
         if module == "worker.sweep_chamfer":
-            for kernel in (b"sweep_chamfer_kernel", b"sweep_part_kernel", b"sweep_ahead_kernel"):
-                assert kernel in data, kernel
+            sizes = cubin_sizes().text_sizes(data)
+            for kernel in ("sweep_chamfer_kernel", "sweep_part_kernel", "sweep_ahead_kernel"):
+                (size,) = [v for k, v in sizes.items() if k.startswith(kernel + "_")]
+                # SASS instructions are 16 bytes; a block kernel is thousands of them
+                assert size % 16 == 0 and size // 16 > 1000, (kernel, size)
+
+
+def cubin_sizes():
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("cubin_sizes", ROOT / "deploy" / "gpu" / "cubin_sizes.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_cubin_sizes_refuses_what_is_no_elf64_image() -> None:
+    with pytest.raises(ValueError, match="not an ELF64 image"):
+        cubin_sizes().text_sizes(b"\x7fELF\x01" + bytes(60))

@@ -237,6 +237,33 @@ def sweep_pixels(prims: Any, p: int, c: int, lanes: Any, frame: FrameTables, u0:
 
 
 @wp.func
+def span_shift(span: int) -> int:
+    """log2 of the tile span (a power of two: WarpPoseChamfer checks)."""
+    shift = int(0)
+    while (1 << shift) < span:
+        shift += 1
+    return shift
+
+
+@wp.func
+def walk_box(prims: Any, p: int, c: int, frame: FrameTables, rendered_on: int) -> wp.vec4i:
+    """(x0, y0, x1, y1): the hand's bounding box in whole pixels, which the grid
+    tiles cover; empty (1, 1, 0, 0) where the box is or only the camera half counts."""
+    box = box_pixels(box_of(prims, p, c), frame.width, frame.height)
+    if rendered_on == 1 and box[0] <= box[2] and box[1] <= box[3]:
+        return box
+    return wp.vec4i(1, 1, 0, 0)
+
+
+@wp.func
+def walk_tiles(pixels: wp.vec4i, span: int) -> wp.vec4i:
+    """(tx0, ty0, tx1, ty1): the grid tiles over ``pixels``; none (1, 1, 0, 0) for an empty box."""
+    if pixels[0] > pixels[2]:
+        return wp.vec4i(1, 1, 0, 0)
+    return wp.vec4i(pixels[0] // span, pixels[1] // span, pixels[2] // span, pixels[3] // span)
+
+
+@wp.func
 def sweep_sums(prims: Any, p: int, c: int, lanes: Any, frame: FrameTables, metric: int, part: int,
                parts: int) -> wp.vec4d:
     """This lane's (rendered sum, rendered count, camera sum, overlap count) over
@@ -244,23 +271,14 @@ def sweep_sums(prims: Any, p: int, c: int, lanes: Any, frame: FrameTables, metri
     0 of 1)."""
     rendered_on = int(metric != METRIC_HALF_CAMERA)
     camera_on = int(metric != METRIC_HALF_RENDERED)
-    span = TILE * frame.coarse  # a power of two (WarpPoseChamfer checks)
-    shift = int(0)
-    while (1 << shift) < span:
-        shift += 1
-    box = box_pixels(box_of(prims, p, c), frame.width, frame.height)
-    pixels = wp.vec4i(1, 1, 0, 0)
-    # grid tiles over the box; none when the box is empty or only the camera half counts
-    tx0 = int(1)
-    tx1 = int(0)
-    ty0 = int(1)
-    ty1 = int(0)
-    if rendered_on == 1 and box[0] <= box[2] and box[1] <= box[3]:
-        pixels = box
-        tx0 = pixels[0] // span
-        tx1 = pixels[2] // span
-        ty0 = pixels[1] // span
-        ty1 = pixels[3] // span
+    span = TILE * frame.coarse
+    shift = span_shift(span)
+    pixels = walk_box(prims, p, c, frame, rendered_on)
+    tiles = walk_tiles(pixels, span)
+    tx0 = tiles[0]
+    ty0 = tiles[1]
+    tx1 = tiles[2]
+    ty1 = tiles[3]
     acc = wp.vec4d()
     across = tx1 - tx0 + 1
     for t in range(part, wp.max(across, 0) * wp.max(ty1 - ty0 + 1, 0), parts):
@@ -388,21 +406,13 @@ def ahead_sums(prims: Any, p: int, c: int, lanes: BlockLanes, frame: FrameTables
     rendered_on = int(metric != METRIC_HALF_CAMERA)
     camera_on = int(metric != METRIC_HALF_RENDERED)
     span = TILE * frame.coarse
-    shift = int(0)
-    while (1 << shift) < span:
-        shift += 1
-    box = box_pixels(box_of(prims, p, c), frame.width, frame.height)
-    pixels = wp.vec4i(1, 1, 0, 0)
-    tx0 = int(1)
-    tx1 = int(0)
-    ty0 = int(1)
-    ty1 = int(0)
-    if rendered_on == 1 and box[0] <= box[2] and box[1] <= box[3]:
-        pixels = box
-        tx0 = pixels[0] // span
-        tx1 = pixels[2] // span
-        ty0 = pixels[1] // span
-        ty1 = pixels[3] // span
+    shift = span_shift(span)
+    pixels = walk_box(prims, p, c, frame, rendered_on)
+    tiles = walk_tiles(pixels, span)
+    tx0 = tiles[0]
+    ty0 = tiles[1]
+    tx1 = tiles[2]
+    ty1 = tiles[3]
     across = tx1 - tx0 + 1
     grid = wp.max(across, 0) * wp.max(ty1 - ty0 + 1, 0)
     total = grid

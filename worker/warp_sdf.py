@@ -461,12 +461,7 @@ def box_of(h: HandPrims, p: int, c: int) -> wp.vec4:
 
 
 @wp.func
-def box_of(h: CompactPrims, p: int, c: int) -> wp.vec4:
-    q = record(h, p, c, RECORDS - 1)
-    return wp.vec4(q[2], q[3], q[4], q[5])
-
-
-@wp.func
 def box_of(h: Any, p: int, c: int) -> wp.vec4:
+    """The box of the records: the CompactPrims buffer at (p, c), or a shared tile of them."""
     q = record(h, p, c, RECORDS - 1)
     return wp.vec4(q[2], q[3], q[4], q[5])

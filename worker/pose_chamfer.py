@@ -95,10 +95,8 @@ class WarpPoseChamfer:
     time, at most 32 lanes; on the CPU without blocks the sweep itself) or
     ``sweep-lists`` (sweep-ahead with each tile's silhouette pixels taken from
     their list, a lane each, and fully inside tiles from the summed-area
-    table);
-    None picks the device's
-    default (``block_chamfer.default_layout``: tiles on the CPU, sweep on
-    CUDA; ``PHALANX_LAYOUT`` overrides it).
+    table); None picks the device's default (``block_chamfer.default_layout``:
+    tiles on the CPU, sweep on CUDA; ``PHALANX_LAYOUT`` overrides it).
     """
 
     def __init__(
@@ -291,8 +289,9 @@ class WarpPoseChamfer:
                             inputs=[self._compact, *frame_inputs, int(self.layout == "sweep-lists")],
                             outputs=[self._out], block_dim=self.block_dim, device=self.device)
         elif self.layout in ("sweep-ahead", "sweep-lists"):
-            launch_chamfer(sweep_ahead_kernel, sweep_chamfer_serial_kernel, dim,
-                           [self._compact, *frame_inputs], self._out, self.block_dim, self.device)
+            # one-lane blocks (the CPU): deciding ahead is the sweep itself
+            wp.launch(sweep_chamfer_serial_kernel, dim=dim, inputs=[self._compact, *frame_inputs],
+                      outputs=[self._out], device=self.device)
         elif self.layout == "sweep" and self.parts == 1:
             launch_chamfer(sweep_chamfer_kernel, sweep_chamfer_serial_kernel, dim,
                            [self._compact, *frame_inputs], self._out, self.block_dim, self.device)

@@ -220,6 +220,24 @@ def test_tiles_decided_ahead_give_the_sweeps_numbers(layout: str, metric: str, c
 
 
 @pytest.mark.parametrize("metric", METRICS)
+def test_silhouette_lists_hold_a_camera_that_sees_the_hand_everywhere(metric: str) -> None:
+    """sweep-lists walks every pixel of such a camera from its lists, and a hand
+    far off to the side leaves its box empty: the reference's numbers still."""
+    settings = ChamferSettings(metric=metric)
+    shape, cams, sils, poses = scene(5, 6)
+    sils = sils.copy()
+    sils[1] = True
+    poses[0, 24] = 5000.0
+    reference = LocalEvaluator(shape, cams, settings, backend="numpy")
+    reference.set_frame(0, sils)
+    with cpu_blocks(True):
+        chamfer = WarpPoseChamfer(shape, cams, settings, layout="sweep-lists", coarse=4, block_dim=8)
+        chamfer.set_frame(sils)
+        got = chamfer.evaluate_poses(poses)
+    np.testing.assert_allclose(got, reference.evaluate(poses), rtol=1e-4, atol=1e-3)
+
+
+@pytest.mark.parametrize("metric", METRICS)
 def test_split_halves_give_every_metric(metric: str) -> None:
     """compact-split launches only the half a metric needs; the finish must still
     give the one-launch numbers (the block path, on the CPU with blocks enabled)."""

@@ -84,14 +84,27 @@ class TrackSummary:
     # the particle filter's own arithmetic on the tracking thread (propagate,
     # weights, resample, the estimate), for benchmarks
     filter_seconds: float = 0.0
+    # the first frame alone: it carries the evaluator's first launches (kernel
+    # loads, CUDA graph captures, a worker's first FRAME)
+    first_frame_seconds: float = 0.0
 
     @property
     def comparisons_per_second(self) -> float:
         return self.comparisons / self.seconds if self.seconds > 0 else float("nan")
 
+    @property
+    def steady_frames_per_second(self) -> float:
+        """Frames a second after the first frame (nan for a one-frame run)."""
+        rest = self.seconds - self.first_frame_seconds
+        return (self.frames - 1) / rest if self.frames > 1 and rest > 0 else float("nan")
+
     def line(self) -> str:
+        steady = ""
+        if self.frames > 1:
+            steady = (f"; {self.steady_frames_per_second:.2f} after the first frame, which took "
+                      f"{self.first_frame_seconds:.2f} s")
         return (f"tracked {self.frames} frames in {self.seconds:.1f} s "
-                f"({self.frames / max(self.seconds, 1e-9):.2f} frames/s, "
+                f"({self.frames / max(self.seconds, 1e-9):.2f} frames/s{steady}, "
                 f"{self.comparisons_per_second:,.0f} comparisons/s) -> {self.out}")
 
 
@@ -190,7 +203,9 @@ def run_track(seq_dir: str | Path, out: str | Path, settings: TrackSettings,
                         dynamics, evaluator, rng)
     pf.initialize(pose0)
     comparisons = 0
+    first_frame = 0.0
     t0 = time.perf_counter()
+
     def read(frame: int) -> np.ndarray:
         return load_colour(seq, frame, names) if colour else load_silhouettes(seq, frame, names, segmenter)
 
@@ -229,6 +244,8 @@ def run_track(seq_dir: str | Path, out: str | Path, settings: TrackSettings,
                 used = np.zeros(len(cameras), dtype=bool)
                 used[list(res.cameras_used)] = True
                 to_record = (int(f), res, d_est, used)
+                if i == 0:
+                    first_frame = time.perf_counter() - t0
         finally:
             # every frame tracked is recorded, also when a later one failed or
             # the run was interrupted
@@ -237,4 +254,4 @@ def run_track(seq_dir: str | Path, out: str | Path, settings: TrackSettings,
             if to_record is not None:
                 record(*to_record)
     seconds = time.perf_counter() - t0
-    return TrackSummary(len(frames), seconds, comparisons, str(out), pf.arithmetic_seconds)
+    return TrackSummary(len(frames), seconds, comparisons, str(out), pf.arithmetic_seconds, first_frame)

@@ -54,6 +54,11 @@ def test_motion_tracker_follows_the_hand(seq_dir, motion_file, tmp_path):
     tracks = load_tracks(tmp_path / "tracks.npz")
     truth = Sequence.open(seq_dir).truth()
     assert tracks.complete and summary.frames == len(truth.frames)
+    # the summary's steady rate leaves the first frame (its first launches) out
+    assert 0.0 < summary.first_frame_seconds < summary.seconds
+    rest = summary.seconds - summary.first_frame_seconds
+    assert summary.steady_frames_per_second == pytest.approx((summary.frames - 1) / rest)
+    assert f"{summary.steady_frames_per_second:.2f} after the first frame, which took" in summary.line()
     np.testing.assert_array_equal(tracks.frames, truth.frames)
     err = max_keypoint_distance(tracks.keypoints3d, truth.keypoints3d)
     # a frozen initial pose as the baseline the tracker must beat by far
@@ -121,3 +126,14 @@ def test_a_bad_frame_keeps_every_frame_tracked_before_it(tmp_path):
     assert not tracks.complete
     np.testing.assert_array_equal(tracks.frames, Sequence.open(seq).frames[:5])
     shutil.rmtree(seq)
+
+
+def test_summary_line_gives_the_rate_after_the_first_frame():
+    from coordinator.track import TrackSummary
+
+    summary = TrackSummary(frames=11, seconds=1.5, comparisons=30_000, out="t.npz", first_frame_seconds=0.5)
+    assert summary.steady_frames_per_second == pytest.approx(10.0)
+    assert summary.line() == ("tracked 11 frames in 1.5 s (7.33 frames/s; 10.00 after the first frame, which took "
+                              "0.50 s, 20,000 comparisons/s) -> t.npz")
+    one = TrackSummary(frames=1, seconds=0.4, comparisons=100, out="t.npz", first_frame_seconds=0.4)
+    assert np.isnan(one.steady_frames_per_second) and "after the first frame" not in one.line()

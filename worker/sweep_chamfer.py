@@ -161,18 +161,63 @@ def tile_corner(u0: int, v0: int, shift: int, frame: FrameTables) -> wp.vec2i:
     return wp.vec2i(wp.min(u0 + span - 1, frame.width - 1), wp.min(v0 + span - 1, frame.height - 1))
 
 
+# A tile's decision at its centre, as a vec4i: (u0 | v0 << 16, flags, mask
+# within h, mask within R(centre) + 2h); the sweep takes it for one tile at a
+# time, sweep-ahead (below) for AHEAD tiles at once, a lane each.
+VISIT = wp.constant(1)
+INSIDE = wp.constant(2)
+OUTSIDE = wp.constant(4)
+BOX_TILE = wp.constant(8)
+
+
 @wp.func
-def sil_possible_in(frame: FrameTables, c: int, u0: int, v0: int, u1: int, v1: int, camera_on: int) -> int:
-    """0 where the tile holds no silhouette pixel for certain.  D is 1-Lipschitz
-    too: at pixel q near the centre, D(q) > |q - c| + h means no silhouette pixel
-    in the tile (every lane reads the same D: no reduction)."""
+def tile_decision(prims: Any, p: int, c: int, lanes: Any, frame: FrameTables, u0: int, v0: int, shift: int,
+                  box_tile: int, camera_on: int) -> wp.vec4i:
+    """The decision of the tile at (u0, v0) from every primitive at its centre
+    (``tile_test``, all of ``lanes`` together); VISIT unless the tile is fully
+    outside with no silhouette pixel.  ``box_tile`` 1: a tile of the grid over
+    the hand's box (the rendered half's), 0: a silhouette tile beside it."""
+    corner = tile_corner(u0, v0, shift, frame)
+    u1 = corner[0]
+    v1 = corner[1]
     half = half_diagonal(u0, v0, u1, v1)
     cx = 0.5 * float(u0 + u1)
     cy = 0.5 * float(v0 + v1)
+    # D is 1-Lipschitz too: at pixel q near the centre, D(q) > |q - c| + h means
+    # no silhouette pixel in the tile (every lane reads the same D: no reduction)
     qu = (u0 + u1) // 2
     qv = (v0 + v1) // 2
     off = wp.sqrt((cx - float(qu)) * (cx - float(qu)) + (cy - float(qv)) * (cy - float(qv)))
-    return int(camera_on == 1 and frame.dist[c, qv, qu] <= off + half + TILE_EPS)
+    sil_possible = int(camera_on == 1 and frame.dist[c, qv, qu] <= off + half + TILE_EPS)
+    test = tile_test(prims, p, c, lanes, cx, cy, half, sil_possible)
+    flags = box_tile * BOX_TILE
+    if test[0] < -half - TILE_EPS:
+        flags = flags | INSIDE | VISIT
+    elif test[0] > half + TILE_EPS:
+        flags = flags | OUTSIDE
+        if sil_possible == 1:
+            flags = flags | VISIT
+    else:
+        flags = flags | VISIT
+    return wp.vec4i(u0 | (v0 << 16), flags, int(test[1]), int(test[2]))
+
+
+@wp.func
+def decided_pixels(prims: Any, p: int, c: int, lanes: Any, frame: FrameTables, d: wp.vec4i, shift: int,
+                   box: wp.vec4i, rendered_on: int, camera_on: int, lists: int) -> wp.vec4d:
+    """This lane's sums over the pixels of a visited tile's decision ``d``:
+    ``sweep_pixels`` or, ``lists`` 1, ``list_pixels``."""
+    u0 = d[0] & 0xFFFF
+    v0 = d[0] >> 16
+    corner = tile_corner(u0, v0, shift, frame)
+    tile_rendered = int((d[1] & BOX_TILE) != 0) * rendered_on
+    inside = (d[1] & INSIDE) != 0
+    outside = (d[1] & OUTSIDE) != 0
+    if lists == 1:
+        return list_pixels(prims, p, c, lanes, frame, u0, v0, corner[0], corner[1], shift, box, tile_rendered,
+                           camera_on, inside, outside, d[2], d[3])
+    return sweep_pixels(prims, p, c, lanes, frame, u0, v0, corner[0], corner[1], shift, box, tile_rendered,
+                        camera_on, inside, outside, d[2], d[3])
 
 
 @wp.func
@@ -181,18 +226,10 @@ def sweep_tile(prims: Any, p: int, c: int, lanes: Any, frame: FrameTables, u0: i
     """This lane's (rendered sum, rendered count, camera sum, overlap count) over
     its pixels of the tile at (u0, v0); ``box`` (x0, y0, x1, y1) is the hand's
     bounding box in whole pixels (empty: x0 > x1)."""
-    corner = tile_corner(u0, v0, shift, frame)
-    u1 = corner[0]
-    v1 = corner[1]
-    half = half_diagonal(u0, v0, u1, v1)
-    sil_possible = sil_possible_in(frame, c, u0, v0, u1, v1, camera_on)
-    test = tile_test(prims, p, c, lanes, 0.5 * float(u0 + u1), 0.5 * float(v0 + v1), half, sil_possible)
-    inside = test[0] < -half - TILE_EPS
-    outside = test[0] > half + TILE_EPS
-    if outside and sil_possible == 0:
+    d = tile_decision(prims, p, c, lanes, frame, u0, v0, shift, rendered_on, camera_on)
+    if (d[1] & VISIT) == 0:
         return wp.vec4d()
-    return sweep_pixels(prims, p, c, lanes, frame, u0, v0, u1, v1, shift, box, rendered_on, camera_on,
-                        inside, outside, int(test[1]), int(test[2]))
+    return decided_pixels(prims, p, c, lanes, frame, d, shift, box, rendered_on, camera_on, 0)
 
 
 @wp.func
@@ -256,11 +293,32 @@ def walk_box(prims: Any, p: int, c: int, frame: FrameTables, rendered_on: int) -
 
 
 @wp.func
+def grid_count(tiles: wp.vec4i) -> int:
+    """How many grid tiles ``tiles`` spans (0 for the empty (1, 1, 0, 0))."""
+    return wp.max(tiles[2] - tiles[0] + 1, 0) * wp.max(tiles[3] - tiles[1] + 1, 0)
+
+
+@wp.func
 def walk_tiles(pixels: wp.vec4i, span: int) -> wp.vec4i:
     """(tx0, ty0, tx1, ty1): the grid tiles over ``pixels``; none (1, 1, 0, 0) for an empty box."""
     if pixels[0] > pixels[2]:
         return wp.vec4i(1, 1, 0, 0)
     return wp.vec4i(pixels[0] // span, pixels[1] // span, pixels[2] // span, pixels[3] // span)
+
+
+@wp.func
+def grid_origin(t: int, tiles: wp.vec4i, span: int) -> wp.vec2i:
+    """(u0, v0) of grid tile t, row by row over ``tiles`` (``walk_tiles``)."""
+    across = tiles[2] - tiles[0] + 1
+    return wp.vec2i((tiles[0] + t % across) * span, (tiles[1] + t // across) * span)
+
+
+@wp.func
+def beside_grid(tile: wp.vec4i, tiles: wp.vec4i, span: int) -> bool:
+    """Whether a silhouette tile lies outside the grid (inside, the grid walked it already)."""
+    tx = tile[0] // span
+    ty = tile[1] // span
+    return tx < tiles[0] or tx > tiles[2] or ty < tiles[1] or ty > tiles[3]
 
 
 @wp.func
@@ -275,22 +333,14 @@ def sweep_sums(prims: Any, p: int, c: int, lanes: Any, frame: FrameTables, metri
     shift = span_shift(span)
     pixels = walk_box(prims, p, c, frame, rendered_on)
     tiles = walk_tiles(pixels, span)
-    tx0 = tiles[0]
-    ty0 = tiles[1]
-    tx1 = tiles[2]
-    ty1 = tiles[3]
     acc = wp.vec4d()
-    across = tx1 - tx0 + 1
-    for t in range(part, wp.max(across, 0) * wp.max(ty1 - ty0 + 1, 0), parts):
-        tx = tx0 + t % across
-        ty = ty0 + t // across
-        acc += sweep_tile(prims, p, c, lanes, frame, tx * span, ty * span, shift, pixels, rendered_on, camera_on)
+    for t in range(part, grid_count(tiles), parts):
+        origin = grid_origin(t, tiles, span)
+        acc += sweep_tile(prims, p, c, lanes, frame, origin[0], origin[1], shift, pixels, rendered_on, camera_on)
     if camera_on == 1:
         for t in range(part, frame.sil_coarse_count[c], parts):
             tile = frame.sil_coarse[c, t]
-            tx = tile[0] // span
-            ty = tile[1] // span
-            if tx < tx0 or tx > tx1 or ty < ty0 or ty > ty1:
+            if beside_grid(tile, tiles, span):
                 acc += sweep_tile(prims, p, c, lanes, frame, tile[0], tile[1], shift, pixels, 0, 1)
     return acc
 
@@ -366,34 +416,6 @@ def list_pixels(prims: Any, p: int, c: int, lanes: Any, frame: FrameTables, u0: 
 # tile, and the lanes then share each undecided tile's pixels as the sweep
 # does.  Same tiles, same masks, same pixel pass: the same sums.
 AHEAD = wp.constant(32)
-# a decision: (u0 | v0 << 16, flags, mask within h, mask within R(centre) + 2h)
-VISIT = wp.constant(1)
-INSIDE = wp.constant(2)
-OUTSIDE = wp.constant(4)
-BOX_TILE = wp.constant(8)
-
-
-@wp.func
-def lane_decision(prims: Any, p: int, c: int, frame: FrameTables, u0: int, v0: int, shift: int,
-                  box_tile: int, camera_on: int) -> wp.vec4i:
-    """This lane's decision of the tile at (u0, v0), from every primitive at its
-    centre (``tile_test`` on one lane)."""
-    corner = tile_corner(u0, v0, shift, frame)
-    u1 = corner[0]
-    v1 = corner[1]
-    half = half_diagonal(u0, v0, u1, v1)
-    sil_possible = sil_possible_in(frame, c, u0, v0, u1, v1, camera_on)
-    test = tile_test(prims, p, c, serial_lane(), 0.5 * float(u0 + u1), 0.5 * float(v0 + v1), half, sil_possible)
-    flags = box_tile * BOX_TILE
-    if test[0] < -half - TILE_EPS:
-        flags = flags | INSIDE | VISIT
-    elif test[0] > half + TILE_EPS:
-        flags = flags | OUTSIDE
-        if sil_possible == 1:
-            flags = flags | VISIT
-    else:
-        flags = flags | VISIT
-    return wp.vec4i(u0 | (v0 << 16), flags, int(test[1]), int(test[2]))
 
 
 @wp.func
@@ -402,19 +424,14 @@ def ahead_sums(prims: Any, p: int, c: int, lanes: BlockLanes, frame: FrameTables
     """This lane's (rendered sum, rendered count, camera sum, overlap count): the
     walk of ``sweep_sums``, its tiles decided AHEAD at a time into ``decisions``
     (a shared tile of AHEAD vec4i; lanes past AHEAD decide nothing), each
-    decided tile's pixels by ``sweep_pixels`` or, ``lists`` 1, ``list_pixels``."""
+    visited tile's pixels by ``decided_pixels``."""
     rendered_on = int(metric != METRIC_HALF_CAMERA)
     camera_on = int(metric != METRIC_HALF_RENDERED)
     span = TILE * frame.coarse
     shift = span_shift(span)
     pixels = walk_box(prims, p, c, frame, rendered_on)
     tiles = walk_tiles(pixels, span)
-    tx0 = tiles[0]
-    ty0 = tiles[1]
-    tx1 = tiles[2]
-    ty1 = tiles[3]
-    across = tx1 - tx0 + 1
-    grid = wp.max(across, 0) * wp.max(ty1 - ty0 + 1, 0)
+    grid = grid_count(tiles)
     total = grid
     if camera_on == 1:
         total += frame.sil_coarse_count[c]
@@ -425,33 +442,19 @@ def ahead_sums(prims: Any, p: int, c: int, lanes: BlockLanes, frame: FrameTables
         t = start + lanes.lane
         decision = wp.vec4i()
         if t < grid and lanes.lane < AHEAD:
-            decision = lane_decision(prims, p, c, frame, (tx0 + t % across) * span, (ty0 + t // across) * span,
-                                     shift, 1, camera_on)
+            origin = grid_origin(t, tiles, span)
+            decision = tile_decision(prims, p, c, serial_lane(), frame, origin[0], origin[1], shift, 1, camera_on)
         elif t < total and lanes.lane < AHEAD:
             tile = frame.sil_coarse[c, t - grid]
-            tx = tile[0] // span
-            ty = tile[1] // span
-            # a silhouette tile inside the grid was the grid's already
-            if tx < tx0 or tx > tx1 or ty < ty0 or ty > ty1:
-                decision = lane_decision(prims, p, c, frame, tile[0], tile[1], shift, 0, camera_on)
+            if beside_grid(tile, tiles, span):
+                decision = tile_decision(prims, p, c, serial_lane(), frame, tile[0], tile[1], shift, 0, camera_on)
         # a barrier first: every lane is done reading the last round's decisions
         wp.tile_scatter_masked(decisions, 0, decision, False)
         wp.tile_scatter_masked(decisions, lanes.lane, decision, lanes.lane < AHEAD)
         for j in range(wp.min(rounds, total - start)):
             d = decisions[j]
             if (d[1] & VISIT) != 0:
-                u0 = d[0] & 0xFFFF
-                v0 = d[0] >> 16
-                corner = tile_corner(u0, v0, shift, frame)
-                tile_rendered = int((d[1] & BOX_TILE) != 0) * rendered_on
-                if lists == 1:
-                    acc += list_pixels(prims, p, c, lanes, frame, u0, v0, corner[0], corner[1], shift, pixels,
-                                       tile_rendered, camera_on, (d[1] & INSIDE) != 0, (d[1] & OUTSIDE) != 0,
-                                       d[2], d[3])
-                else:
-                    acc += sweep_pixels(prims, p, c, lanes, frame, u0, v0, corner[0], corner[1], shift, pixels,
-                                        tile_rendered, camera_on, (d[1] & INSIDE) != 0, (d[1] & OUTSIDE) != 0,
-                                        d[2], d[3])
+                acc += decided_pixels(prims, p, c, lanes, frame, d, shift, pixels, rendered_on, camera_on, lists)
     return acc
 
 

@@ -45,7 +45,9 @@ from .warp_kinematics import CameraRig, HandModel, camera_rig, hand_model, pose_
 # forward-only kernels: no adjoint code to generate and compile
 wp.set_module_options({"enable_backward": False})
 
-LAYOUTS = ("tiles", "pixels", "compact", "compact-split", "sweep", "sweep-ahead", "sweep-lists")
+# the sweep's tiles decided a lane each, AHEAD at a time (``sweep_ahead_kernel``)
+AHEAD_LAYOUTS = ("sweep-ahead", "sweep-lists")
+LAYOUTS = ("tiles", "pixels", "compact", "compact-split", "sweep", *AHEAD_LAYOUTS)
 
 
 @wp.kernel
@@ -138,11 +140,11 @@ class WarpPoseChamfer:
             raise ValueError(f"parts: expected 1, or at least 1 with the sweep layout, got {self.parts}")
         if self.layout.startswith("sweep") and (self.coarse < 1 or self.coarse & (self.coarse - 1)):
             raise ValueError(f"coarse: the {self.layout} layout needs a power of two, got {self.coarse}")
-        if self.layout in ("sweep-ahead", "sweep-lists") and max(self.image_size) > 32767:
+        if self.layout in AHEAD_LAYOUTS and max(self.image_size) > 32767:
             # a decision packs a tile's origin as u0 | v0 << 16 in an int32
             raise ValueError(f"image size: the {self.layout} layout takes up to 32767 px a side, "
                              f"got {self.image_size[0]}x{self.image_size[1]}")
-        if self.layout in ("sweep-ahead", "sweep-lists") and self.block_dim > int(AHEAD):
+        if self.layout in AHEAD_LAYOUTS and self.block_dim > int(AHEAD):
             raise ValueError(f"block_dim: the {self.layout} layout takes at most {int(AHEAD)} lanes, "
                              f"got {self.block_dim}")
         self.fused = os.environ.get("PHALANX_FUSED", "1") != "0" if fused is None else bool(fused)
@@ -284,11 +286,11 @@ class WarpPoseChamfer:
         if self._compact is not None:
             wp.launch(compact_prims_kernel, dim=dim, inputs=[self._poses, self._hand, self._rig, self._compact],
                       device=self.device)
-        if self.layout in ("sweep-ahead", "sweep-lists") and blocks:
+        if self.layout in AHEAD_LAYOUTS and blocks:
             wp.launch_tiled(sweep_ahead_kernel, dim=dim,
                             inputs=[self._compact, *frame_inputs, int(self.layout == "sweep-lists")],
                             outputs=[self._out], block_dim=self.block_dim, device=self.device)
-        elif self.layout in ("sweep-ahead", "sweep-lists"):
+        elif self.layout in AHEAD_LAYOUTS:
             # one-lane blocks (the CPU): deciding ahead is the sweep itself
             wp.launch(sweep_chamfer_serial_kernel, dim=dim, inputs=[self._compact, *frame_inputs],
                       outputs=[self._out], device=self.device)

@@ -1,19 +1,10 @@
 """deploy/gpu/source_profile.py: the instruction classes of an ncu source page."""
 from __future__ import annotations
 
-import importlib.util
 from pathlib import Path
 
 import pytest
-
-ROOT = Path(__file__).resolve().parents[1]
-
-
-def load():
-    spec = importlib.util.spec_from_file_location("source_profile", ROOT / "deploy" / "gpu" / "source_profile.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+from gpu_tools import load
 
 
 PAGE = '''"Kernel Name","sweep_chamfer_kernel_cuda_kernel_forward",
@@ -26,7 +17,7 @@ PAGE = '''"Kernel Name","sweep_chamfer_kernel_cuda_kernel_forward",
 
 
 def test_classes_and_lanes_of_a_source_page(tmp_path: Path, capsys) -> None:
-    module = load()
+    module = load("source_profile")
     path = tmp_path / "page.csv"
     path.write_text(PAGE)
     warp, lanes, by_class = module.summarise(str(path))
@@ -42,4 +33,4 @@ def test_a_page_without_counters_is_refused(tmp_path: Path) -> None:
     path = tmp_path / "source.csv"
     path.write_text('"File Name","x.py"\n"Line No","Source"\n"1","pass"\n')
     with pytest.raises(SystemExit, match="no 'Instructions Executed' column"):
-        load().summarise(str(path))
+        load("source_profile").summarise(str(path))

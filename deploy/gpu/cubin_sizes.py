@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import json
 import os
 import struct
 import sys
@@ -42,25 +43,36 @@ def text_sizes(cubin: bytes) -> dict[str, int]:
     return sizes
 
 
+def compile_sizes(module_name: str, block_dim: int = 32, arch: int = 90) -> tuple[str, dict[str, int]]:
+    """(the module's file, {kernel: SASS instructions}) of ``module_name`` compiled for sm_``arch``
+    with blocks of ``block_dim`` lanes (this process's module options change: run it alone)."""
+    import warp as wp
+
+    wp.config.quiet = True
+    wp.init()
+    module = importlib.import_module(module_name)
+    wp.set_module_options({"block_dim": block_dim}, module=module)
+    with tempfile.TemporaryDirectory() as folder:
+        paths = wp.compile_aot_module(module, arch=arch, use_ptx=False, module_dir=folder)
+        with open(paths[0], "rb") as f:
+            sizes = text_sizes(f.read())
+    return module.__file__, {name: size // 16 for name, size in sizes.items()}
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("module", help="e.g. worker.sweep_chamfer")
     ap.add_argument("--block-dim", type=int, default=32, help="lanes a block, as the launches use")
     ap.add_argument("--arch", type=int, default=90)
+    ap.add_argument("--json", action="store_true", help="print {kernel: instructions} as JSON")
     args = ap.parse_args(argv)
-    import warp as wp
-
-    wp.config.quiet = True
-    wp.init()
-    module = importlib.import_module(args.module)
-    wp.set_module_options({"block_dim": args.block_dim}, module=module)
-    with tempfile.TemporaryDirectory() as folder:
-        paths = wp.compile_aot_module(module, arch=args.arch, use_ptx=False, module_dir=folder)
-        with open(paths[0], "rb") as f:
-            sizes = text_sizes(f.read())
-    print(f"{module.__file__} (sm_{args.arch}, {args.block_dim} lanes a block): SASS instructions")
+    path, sizes = compile_sizes(args.module, args.block_dim, args.arch)
+    if args.json:
+        print(json.dumps(sizes))
+        return 0
+    print(f"{path} (sm_{args.arch}, {args.block_dim} lanes a block): SASS instructions")
     for name, size in sorted(sizes.items()):
-        print(f"  {name.split('_cuda_kernel')[0]:48s} {size // 16:7,d}")
+        print(f"  {name.split('_cuda_kernel')[0]:48s} {size:7,d}")
     return 0
 
 

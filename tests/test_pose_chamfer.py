@@ -115,11 +115,13 @@ def test_palm_fold_moves_only_the_ulnar_digits() -> None:
 @pytest.mark.parametrize("device", DEVICES)
 @pytest.mark.parametrize("metric", METRICS)
 @pytest.mark.parametrize("layout", ["tiles", "pixels", "compact", "sweep", "sweep-ahead", "sweep-lists",
-                                    "sweep-ahead/blocks", "sweep-lists/blocks"])
+                                    "sweep-ahead/8", "sweep-lists/8", "sweep/32", "sweep-lists/32"])
 def test_pose_kernel_matches_numpy_evaluator(device: str, metric: str, layout: str) -> None:
-    """Every layout against the numpy reference; "/blocks": with 8-lane blocks on
-    the CPU too (``enable_cpu_blocks``: the GPU's path, which the CPU's one-lane
-    blocks of those layouts leave to the sweep's serial kernel)."""
+    """Every layout against the numpy reference; "/8", "/32": with blocks of that
+    many lanes on the CPU too (``enable_cpu_blocks``: the GPU's path, which the
+    CPU's one-lane blocks of those layouts leave to the sweep's serial kernel).
+    32 lanes hold a primitive each, so the sweep's pixels take their bounds
+    from the tiles' centres (``keep_centres``); 8 lanes hold several and take none."""
     layout, _, blocks = layout.partition("/")
     settings = ChamferSettings(metric=metric, w1=1.0, w2=0.5 if metric == "chamfer" else 1.0)
     shape, cams, sils, poses = scene(12, 10)
@@ -130,7 +132,7 @@ def test_pose_kernel_matches_numpy_evaluator(device: str, metric: str, layout: s
     expected = reference.evaluate(poses)
     with cpu_blocks(bool(blocks)):
         chamfer = WarpPoseChamfer(shape, cams, settings, device=device, layout=layout,
-                                  block_dim=8 if blocks else None)
+                                  block_dim=int(blocks) if blocks else None)
         chamfer.set_frame(sils)
         got = chamfer.evaluate_poses(poses)
     assert got.shape == (3, 10) and got.dtype == np.float32

@@ -57,7 +57,7 @@ from .block_chamfer import (
     half_diagonal,
 )
 from .frame_tables import TILE, FrameTables
-from .warp_sdf import FAR, RECORDS, CompactPrims, box_of, masked_covers, masked_sdf, prim_distance, prims_of
+from .warp_sdf import FAR, RECORDS, CompactPrims, bit_index, box_of, prim_covers, prim_distance, prims_of
 
 # 64 registers: 7.22 M comparisons/s at 128 px against 6.87 with 80 and 6.45
 # with 96 (H100, docs/benchmarks.md), some spilled to L1; fast math: 9% more
@@ -112,35 +112,117 @@ def lanes_min(lanes: SerialLane, x: float) -> float:
 
 
 @wp.func
-def lanes_bits(lanes: BlockLanes, bits: wp.vec2i) -> wp.vec2i:
+def lanes_bits(lanes: BlockLanes, bits: wp.vec3i) -> wp.vec3i:
     """The OR over the block of disjoint bit sets (their sum)."""
     return wp.tile_extract(wp.tile_sum(wp.tile(bits, preserve_type=True)), 0)
 
 
 @wp.func
-def lanes_bits(lanes: SerialLane, bits: wp.vec2i) -> wp.vec2i:
+def lanes_bits(lanes: SerialLane, bits: wp.vec3i) -> wp.vec3i:
     return bits
+
+
+# The pixels' bounds.  Every primitive's R is 1-Lipschitz, so at a pixel q of a
+# tile with centre o, R_i(q) >= R_i(o) - |q - o|: a pixel skips primitive i
+# where that bound cannot beat the nearest primitive so far (or, in the
+# coverage test, cannot reach below 0), and it starts from the primitive
+# nearest to the centre.  The sweep's lanes keep R_i(o) in a shared tile of
+# CENTRES (lane i, primitive i); a lane of several primitives (a small block)
+# keeps -FAR, no bound, and so does the CPU's one lane (nothing to share).
+CENTRES = wp.constant(32)
+
+
+@wp.func
+def keep_centres(lanes: BlockLanes, centres: Any, own: float, n: int):
+    """Lane i's R_i at the tile's centre into ``centres`` (which starts as -FAR
+    everywhere); every lane of the block must call it."""
+    # a barrier first: every lane is done with the last tile's bounds
+    wp.tile_scatter_masked(centres, 0, own, False)
+    wp.tile_scatter_masked(centres, lanes.lane, own, lanes.lane < CENTRES and lanes.count >= n)
+
+
+@wp.func
+def keep_centres(lanes: SerialLane, centres: Any, own: float, n: int):
+    return
+
+
+@wp.func
+def centre_of(lanes: BlockLanes, centres: Any, i: int) -> float:
+    return centres[i]
+
+
+@wp.func
+def centre_of(lanes: SerialLane, centres: Any, i: int) -> float:
+    return -FAR
+
+
+@wp.func
+def pixel_reach(px: float, py: float, cx: float, cy: float) -> float:
+    """|q - o| for pixel q = (px, py) and centre o = (cx, cy), with the tiles'
+    decision margin (the centre distances and the pixel's are float32)."""
+    return wp.sqrt((px - cx) * (px - cx) + (py - cy) * (py - cy)) + TILE_EPS
+
+
+@wp.func
+def bounded_sdf(prims: Any, p: int, c: int, lanes: Any, centres: Any, first: int, mask: int, px: float, py: float,
+                reach: float) -> float:
+    """R at (px, py) over the primitives in mask, returning once R < 0 (as
+    ``masked_sdf``): primitive ``first`` (in mask) first, then each other whose
+    bound R_i(o) - ``reach`` (|q - o| and a margin) is below the nearest so far."""
+    best = prim_distance(prims, p, c, first, px, py)
+    rest = mask ^ (1 << first)
+    while rest != 0 and best >= 0.0:
+        low = rest & (-rest)
+        rest = rest ^ low
+        i = bit_index(low)
+        if centre_of(lanes, centres, i) - reach < best:
+            best = wp.min(best, prim_distance(prims, p, c, i, px, py))
+    return best
+
+
+@wp.func
+def bounded_covers(prims: Any, p: int, c: int, lanes: Any, centres: Any, first: int, mask: int, px: float,
+                   py: float, reach: float) -> bool:
+    """Whether a primitive in mask covers (px, py) (as ``masked_covers``):
+    ``first`` first where it is in mask, then each other whose bound
+    R_i(o) - ``reach`` is below 0."""
+    rest = mask
+    if ((mask >> first) & 1) != 0:
+        if prim_covers(prims, p, c, first, px, py):
+            return True
+        rest = rest ^ (1 << first)
+    while rest != 0:
+        low = rest & (-rest)
+        rest = rest ^ low
+        i = bit_index(low)
+        if centre_of(lanes, centres, i) - reach < 0.0:
+            if prim_covers(prims, p, c, i, px, py):
+                return True
+    return False
 
 
 @wp.func
 def tile_test(prims: Any, p: int, c: int, lanes: Any, cx: float, cy: float, half: float,
-              sil_possible: int) -> wp.vec3:
-    """(R at (cx, cy), mask within half, mask within R + 2 half), masks as floats
-    (17 bits are exact in float32); every lane of the block must call it.  A
-    tile fully inside, or fully outside without a silhouette pixel
-    (``sil_possible`` 0), needs no masks: they come back 0 and the second
-    reduction is skipped (the branch is the same for every lane)."""
+              sil_possible: int, centres: Any) -> wp.vec4:
+    """(R at (cx, cy), mask within half, mask within R + 2 half, the lowest
+    primitive with R there), masks as floats (17 bits are exact in float32);
+    every lane of the block must call it.  A tile fully inside, or fully
+    outside without a silhouette pixel (``sil_possible`` 0), needs no masks:
+    they come back 0 (the primitive -1) and the second reduction is skipped (the
+    branch is the same for every lane).  Otherwise each primitive's distance at
+    the centre goes to ``centres`` (``keep_centres``) for the pixels' bounds."""
     n = prims_of(prims)
     own = float(FAR)
     for i in range(lanes.lane, n, lanes.count):
         own = wp.min(own, prim_distance(prims, p, c, i, cx, cy))
     centre = lanes_min(lanes, own)
     if centre < -half - TILE_EPS or (centre > half + TILE_EPS and sil_possible == 0):
-        return wp.vec3(centre, 0.0, 0.0)
+        return wp.vec4(centre, 0.0, 0.0, -1.0)
     cover = half + TILE_EPS
     nearest = centre + 2.0 * half + TILE_EPS
     covering = int(0)
     near = int(0)
+    lowest = int(0)
     for i in range(lanes.lane, n, lanes.count):
         d = own
         if lanes.count < n:
@@ -150,8 +232,11 @@ def tile_test(prims: Any, p: int, c: int, lanes: Any, cx: float, cy: float, half
             covering = covering | (1 << i)
         if d <= nearest:
             near = near | (1 << i)
-    bits = lanes_bits(lanes, wp.vec2i(covering, near))
-    return wp.vec3(centre, float(bits[0]), float(bits[1]))
+        if d == centre:
+            lowest = lowest | (1 << i)
+    keep_centres(lanes, centres, own, n)
+    bits = lanes_bits(lanes, wp.vec3i(covering, near, lowest))
+    return wp.vec4(centre, float(bits[0]), float(bits[1]), float(bit_index(bits[2] & (-bits[2]))))
 
 
 @wp.func
@@ -161,18 +246,20 @@ def tile_corner(u0: int, v0: int, shift: int, frame: FrameTables) -> wp.vec2i:
     return wp.vec2i(wp.min(u0 + span - 1, frame.width - 1), wp.min(v0 + span - 1, frame.height - 1))
 
 
-# A tile's decision at its centre, as a vec4i: (u0 | v0 << 16, flags, mask
-# within h, mask within R(centre) + 2h); the sweep takes it for one tile at a
-# time, sweep-ahead (below) for AHEAD tiles at once, a lane each.
+# A tile's decision at its centre, as a vec4i: (u0 | v0 << 16, flags and the
+# primitive nearest the centre << FIRST, mask within h, mask within R(centre) +
+# 2h); the sweep takes it for one tile at a time, sweep-ahead (below) for AHEAD
+# tiles at once, a lane each.
 VISIT = wp.constant(1)
 INSIDE = wp.constant(2)
 OUTSIDE = wp.constant(4)
 BOX_TILE = wp.constant(8)
+FIRST = wp.constant(8)
 
 
 @wp.func
 def tile_decision(prims: Any, p: int, c: int, lanes: Any, frame: FrameTables, u0: int, v0: int, shift: int,
-                  box_tile: int, camera_on: int) -> wp.vec4i:
+                  box_tile: int, camera_on: int, centres: Any) -> wp.vec4i:
     """The decision of the tile at (u0, v0) from every primitive at its centre
     (``tile_test``, all of ``lanes`` together); VISIT unless the tile is fully
     outside with no silhouette pixel.  ``box_tile`` 1: a tile of the grid over
@@ -189,8 +276,8 @@ def tile_decision(prims: Any, p: int, c: int, lanes: Any, frame: FrameTables, u0
     qv = (v0 + v1) // 2
     off = wp.sqrt((cx - float(qu)) * (cx - float(qu)) + (cy - float(qv)) * (cy - float(qv)))
     sil_possible = int(camera_on == 1 and frame.dist[c, qv, qu] <= off + half + TILE_EPS)
-    test = tile_test(prims, p, c, lanes, cx, cy, half, sil_possible)
-    flags = box_tile * BOX_TILE
+    test = tile_test(prims, p, c, lanes, cx, cy, half, sil_possible, centres)
+    flags = box_tile * BOX_TILE | (wp.max(int(test[3]), 0) << FIRST)
     if test[0] < -half - TILE_EPS:
         flags = flags | INSIDE | VISIT
     elif test[0] > half + TILE_EPS:
@@ -204,41 +291,46 @@ def tile_decision(prims: Any, p: int, c: int, lanes: Any, frame: FrameTables, u0
 
 @wp.func
 def decided_pixels(prims: Any, p: int, c: int, lanes: Any, frame: FrameTables, d: wp.vec4i, shift: int,
-                   box: wp.vec4i, rendered_on: int, camera_on: int, lists: int) -> wp.vec4d:
+                   box: wp.vec4i, rendered_on: int, camera_on: int, lists: int, centres: Any) -> wp.vec4d:
     """This lane's sums over the pixels of a visited tile's decision ``d``:
-    ``sweep_pixels`` or, ``lists`` 1, ``list_pixels``."""
+    ``sweep_pixels`` or, ``lists`` 1, ``list_pixels``; ``centres`` the bounds
+    (``keep_centres``)."""
     u0 = d[0] & 0xFFFF
     v0 = d[0] >> 16
     corner = tile_corner(u0, v0, shift, frame)
     tile_rendered = int((d[1] & BOX_TILE) != 0) * rendered_on
     inside = (d[1] & INSIDE) != 0
     outside = (d[1] & OUTSIDE) != 0
+    first = d[1] >> FIRST
     if lists == 1:
         return list_pixels(prims, p, c, lanes, frame, u0, v0, corner[0], corner[1], shift, box, tile_rendered,
-                           camera_on, inside, outside, d[2], d[3])
+                           camera_on, inside, outside, d[2], d[3], centres, first)
     return sweep_pixels(prims, p, c, lanes, frame, u0, v0, corner[0], corner[1], shift, box, tile_rendered,
-                        camera_on, inside, outside, d[2], d[3])
+                        camera_on, inside, outside, d[2], d[3], centres, first)
 
 
 @wp.func
 def sweep_tile(prims: Any, p: int, c: int, lanes: Any, frame: FrameTables, u0: int, v0: int,
-               shift: int, box: wp.vec4i, rendered_on: int, camera_on: int) -> wp.vec4d:
+               shift: int, box: wp.vec4i, rendered_on: int, camera_on: int, centres: Any) -> wp.vec4d:
     """This lane's (rendered sum, rendered count, camera sum, overlap count) over
     its pixels of the tile at (u0, v0); ``box`` (x0, y0, x1, y1) is the hand's
     bounding box in whole pixels (empty: x0 > x1)."""
-    d = tile_decision(prims, p, c, lanes, frame, u0, v0, shift, rendered_on, camera_on)
+    d = tile_decision(prims, p, c, lanes, frame, u0, v0, shift, rendered_on, camera_on, centres)
     if (d[1] & VISIT) == 0:
         return wp.vec4d()
-    return decided_pixels(prims, p, c, lanes, frame, d, shift, box, rendered_on, camera_on, 0)
+    return decided_pixels(prims, p, c, lanes, frame, d, shift, box, rendered_on, camera_on, 0, centres)
 
 
 @wp.func
 def sweep_pixels(prims: Any, p: int, c: int, lanes: Any, frame: FrameTables, u0: int, v0: int, u1: int, v1: int,
                  shift: int, box: wp.vec4i, rendered_on: int, camera_on: int, inside: bool, outside: bool,
-                 covering: int, near: int) -> wp.vec4d:
+                 covering: int, near: int, centres: Any, first: int) -> wp.vec4d:
     """This lane's sums over its pixels of a tile decided at its centre
-    (``tile_test``: fully inside, fully outside, the two masks)."""
+    (``tile_test``: fully inside, fully outside, the two masks, the nearest
+    primitive there, the bounds in ``centres``)."""
     span = 1 << shift
+    cx = 0.5 * float(u0 + u1)
+    cy = 0.5 * float(v0 + v1)
     rendered_sum = float(0.0)
     rendered_count = float(0.0)
     camera_sum = float(0.0)
@@ -259,7 +351,8 @@ def sweep_pixels(prims: Any, p: int, c: int, lanes: Any, frame: FrameTables, u0:
                 overlap += 1.0
         elif sil:
             # D = 0 here: the rendered half only counts it
-            r = masked_sdf(prims, p, c, near, float(u), float(v), 0.0)
+            r = bounded_sdf(prims, p, c, lanes, centres, first, near, float(u), float(v),
+                            pixel_reach(float(u), float(v), cx, cy))
             if r < 0.0:
                 overlap += 1.0
                 if in_box:
@@ -267,7 +360,8 @@ def sweep_pixels(prims: Any, p: int, c: int, lanes: Any, frame: FrameTables, u0:
             else:
                 camera_sum += r
         elif in_box and not outside:
-            if masked_covers(prims, p, c, covering, float(u), float(v)):
+            if bounded_covers(prims, p, c, lanes, centres, first, covering, float(u), float(v),
+                              pixel_reach(float(u), float(v), cx, cy)):
                 rendered_sum += dist
                 rendered_count += 1.0
     return wp.vec4d(wp.float64(rendered_sum), wp.float64(rendered_count), wp.float64(camera_sum), wp.float64(overlap))
@@ -323,10 +417,10 @@ def beside_grid(tile: wp.vec4i, tiles: wp.vec4i, span: int) -> bool:
 
 @wp.func
 def sweep_sums(prims: Any, p: int, c: int, lanes: Any, frame: FrameTables, metric: int, part: int,
-               parts: int) -> wp.vec4d:
+               parts: int, centres: Any) -> wp.vec4d:
     """This lane's (rendered sum, rendered count, camera sum, overlap count) over
     every ``parts``-th tile of each list from the ``part``-th on (the whole walk:
-    0 of 1)."""
+    0 of 1); ``centres`` the block's shared tile of bounds (``keep_centres``)."""
     rendered_on = int(metric != METRIC_HALF_CAMERA)
     camera_on = int(metric != METRIC_HALF_RENDERED)
     span = TILE * frame.coarse
@@ -336,19 +430,20 @@ def sweep_sums(prims: Any, p: int, c: int, lanes: Any, frame: FrameTables, metri
     acc = wp.vec4d()
     for t in range(part, grid_count(tiles), parts):
         origin = grid_origin(t, tiles, span)
-        acc += sweep_tile(prims, p, c, lanes, frame, origin[0], origin[1], shift, pixels, rendered_on, camera_on)
+        acc += sweep_tile(prims, p, c, lanes, frame, origin[0], origin[1], shift, pixels, rendered_on, camera_on,
+                          centres)
     if camera_on == 1:
         for t in range(part, frame.sil_coarse_count[c], parts):
             tile = frame.sil_coarse[c, t]
             if beside_grid(tile, tiles, span):
-                acc += sweep_tile(prims, p, c, lanes, frame, tile[0], tile[1], shift, pixels, 0, 1)
+                acc += sweep_tile(prims, p, c, lanes, frame, tile[0], tile[1], shift, pixels, 0, 1, centres)
     return acc
 
 
 @wp.func
 def list_pixels(prims: Any, p: int, c: int, lanes: Any, frame: FrameTables, u0: int, v0: int, u1: int, v1: int,
                 shift: int, box: wp.vec4i, rendered_on: int, camera_on: int, inside: bool, outside: bool,
-                covering: int, near: int) -> wp.vec4d:
+                covering: int, near: int, centres: Any, first: int) -> wp.vec4d:
     """This lane's sums over a decided tile in two passes ("sweep-lists"
     layout): the tile's silhouette pixels from their list
     (``FrameTables.sil_coarse_at``), a lane each, every lane then busy with the
@@ -361,6 +456,8 @@ def list_pixels(prims: Any, p: int, c: int, lanes: Any, frame: FrameTables, u0: 
     camera_sum = float(0.0)
     overlap = float(0.0)
     whole = wp.vec4d()
+    cx = 0.5 * float(u0 + u1)
+    cy = 0.5 * float(v0 + v1)
     entry = int(-1)
     if camera_on == 1:
         entry = frame.sil_coarse_at[c, (v0 >> shift) * frame.coarse_across + (u0 >> shift)]
@@ -377,7 +474,8 @@ def list_pixels(prims: Any, p: int, c: int, lanes: Any, frame: FrameTables, u0: 
                 packed = frame.sil_pixels[c, s]
                 u = packed % frame.width
                 v = packed // frame.width
-                r = masked_sdf(prims, p, c, near, float(u), float(v), 0.0)
+                r = bounded_sdf(prims, p, c, lanes, centres, first, near, float(u), float(v),
+                                pixel_reach(float(u), float(v), cx, cy))
                 if r < 0.0:
                     overlap += 1.0
                     if rendered_on == 1 and u >= box[0] and u <= box[2] and v >= box[1] and v <= box[3]:
@@ -401,7 +499,8 @@ def list_pixels(prims: Any, p: int, c: int, lanes: Any, frame: FrameTables, u0: 
                 dist = frame.dist[c, v, u]
                 # D = 0 marks a silhouette pixel, the first pass's where the camera half is on
                 if dist != 0.0 or camera_on == 0:
-                    if masked_covers(prims, p, c, covering, float(u), float(v)):
+                    if bounded_covers(prims, p, c, lanes, centres, first, covering, float(u), float(v),
+                                      pixel_reach(float(u), float(v), cx, cy)):
                         rendered_sum += dist
                         rendered_count += 1.0
     return whole + wp.vec4d(wp.float64(rendered_sum), wp.float64(rendered_count), wp.float64(camera_sum),
@@ -420,11 +519,13 @@ AHEAD = wp.constant(32)
 
 @wp.func
 def ahead_sums(prims: Any, p: int, c: int, lanes: BlockLanes, frame: FrameTables, metric: int,
-               decisions: Any, lists: int) -> wp.vec4d:
+               decisions: Any, lists: int, no_bounds: Any) -> wp.vec4d:
     """This lane's (rendered sum, rendered count, camera sum, overlap count): the
     walk of ``sweep_sums``, its tiles decided AHEAD at a time into ``decisions``
     (a shared tile of AHEAD vec4i; lanes past AHEAD decide nothing), each
-    visited tile's pixels by ``decided_pixels``."""
+    visited tile's pixels by ``decided_pixels``; a lane deciding a tile alone
+    keeps no centre distances, so the pixels start from the nearest primitive
+    with the bounds of ``no_bounds`` (CENTRES of -FAR)."""
     rendered_on = int(metric != METRIC_HALF_CAMERA)
     camera_on = int(metric != METRIC_HALF_RENDERED)
     span = TILE * frame.coarse
@@ -443,18 +544,21 @@ def ahead_sums(prims: Any, p: int, c: int, lanes: BlockLanes, frame: FrameTables
         decision = wp.vec4i()
         if t < grid and lanes.lane < AHEAD:
             origin = grid_origin(t, tiles, span)
-            decision = tile_decision(prims, p, c, serial_lane(), frame, origin[0], origin[1], shift, 1, camera_on)
+            decision = tile_decision(prims, p, c, serial_lane(), frame, origin[0], origin[1], shift, 1, camera_on,
+                                     0)
         elif t < total and lanes.lane < AHEAD:
             tile = frame.sil_coarse[c, t - grid]
             if beside_grid(tile, tiles, span):
-                decision = tile_decision(prims, p, c, serial_lane(), frame, tile[0], tile[1], shift, 0, camera_on)
+                decision = tile_decision(prims, p, c, serial_lane(), frame, tile[0], tile[1], shift, 0,
+                                         camera_on, 0)
         # a barrier first: every lane is done reading the last round's decisions
         wp.tile_scatter_masked(decisions, 0, decision, False)
         wp.tile_scatter_masked(decisions, lanes.lane, decision, lanes.lane < AHEAD)
         for j in range(wp.min(rounds, total - start)):
             d = decisions[j]
             if (d[1] & VISIT) != 0:
-                acc += decided_pixels(prims, p, c, lanes, frame, d, shift, pixels, rendered_on, camera_on, lists)
+                acc += decided_pixels(prims, p, c, lanes, frame, d, shift, pixels, rendered_on, camera_on, lists,
+                                      no_bounds)
     return acc
 
 
@@ -473,7 +577,7 @@ def sweep_ahead_kernel(
     p, c, lane = wp.tid()
     decisions = wp.tile_zeros(shape=AHEAD, dtype=wp.vec4i, storage="shared")
     sums = block_total(ahead_sums(shared_records(prims, p, c), p, c, block_lanes(lane), frame, metric, decisions,
-                                  lists))
+                                  lists, no_centres()))
     if lane == 0:
         out[c, p] = finish_distance(sums, frame, c, metric, w1, w2, empty_penalty)
 
@@ -487,6 +591,12 @@ def shared_records(prims: CompactPrims, p: int, c: int):
     return wp.tile_load(prims.recs, shape=RECORDS, offset=(p * prims.num_cameras + c) * RECORDS, storage="shared")
 
 
+@wp.func
+def no_centres():
+    """A block's shared tile of CENTRES bounds, each -FAR (none) until ``keep_centres``."""
+    return wp.tile_full(shape=CENTRES, value=-FAR, dtype=float, storage="shared")
+
+
 @wp.kernel
 def sweep_chamfer_kernel(
     prims: CompactPrims,
@@ -498,7 +608,8 @@ def sweep_chamfer_kernel(
     out: wp.array2d(dtype=wp.float32),
 ):
     p, c, lane = wp.tid()
-    sums = block_total(sweep_sums(shared_records(prims, p, c), p, c, block_lanes(lane), frame, metric, 0, 1))
+    sums = block_total(sweep_sums(shared_records(prims, p, c), p, c, block_lanes(lane), frame, metric, 0, 1,
+                                  no_centres()))
     if lane == 0:
         out[c, p] = finish_distance(sums, frame, c, metric, w1, w2, empty_penalty)
 
@@ -514,7 +625,7 @@ def sweep_chamfer_serial_kernel(
     out: wp.array2d(dtype=wp.float32),
 ):
     p, c = wp.tid()
-    sums = sweep_sums(prims, p, c, serial_lane(), frame, metric, 0, 1)
+    sums = sweep_sums(prims, p, c, serial_lane(), frame, metric, 0, 1, 0)
     out[c, p] = finish_distance(sums, frame, c, metric, w1, w2, empty_penalty)
 
 
@@ -528,7 +639,8 @@ def sweep_chamfer_serial_kernel(
 def sweep_part_kernel(prims: CompactPrims, frame: FrameTables, metric: int, parts: int,
                       sums: wp.array4d(dtype=wp.float64)):
     p, c, k, lane = wp.tid()
-    total = block_total(sweep_sums(shared_records(prims, p, c), p, c, block_lanes(lane), frame, metric, k, parts))
+    total = block_total(sweep_sums(shared_records(prims, p, c), p, c, block_lanes(lane), frame, metric, k, parts,
+                                   no_centres()))
     if lane == 0:
         for j in range(4):
             sums[c, p, k, j] = total[j]
@@ -538,6 +650,6 @@ def sweep_part_kernel(prims: CompactPrims, frame: FrameTables, metric: int, part
 def sweep_part_serial_kernel(prims: CompactPrims, frame: FrameTables, metric: int, parts: int,
                              sums: wp.array4d(dtype=wp.float64)):
     p, c, k = wp.tid()
-    total = sweep_sums(prims, p, c, serial_lane(), frame, metric, k, parts)
+    total = sweep_sums(prims, p, c, serial_lane(), frame, metric, k, parts, 0)
     for j in range(4):
         sums[c, p, k, j] = total[j]

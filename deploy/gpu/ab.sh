@@ -2,8 +2,9 @@
 # A/B of worker variants on one machine, kernel profile and end to end in process.
 #   VARIANTS="ab/old ab/new ab/old+PHALANX_FAST_MATH=0+PHALANX_MAX_REGISTERS=80": directories
 #   that hold a worker/ package (put first on PYTHONPATH), each optionally followed by
-#   environment settings, each after a "+";  ROUNDS=2 (profile rounds, variants
-#   interleaved);  E2E=1;  SIZES=128,384;  CONFIGS=sweep:0:2:32,sweep:0:4:32
+#   environment settings, each after a "+" (a setting CONFIGS=... takes the place of
+#   CONFIGS for that variant, e.g. for an older tree without a newer layout);  ROUNDS=2
+#   (profile rounds, variants interleaved);  E2E=1;  SIZES=128,384;  CONFIGS=sweep:0:2:32,sweep:0:4:32
 # Results in $OUT: prof_<variant>_<round>.json, e2e_<variant>.json and each run's whole
 # output in ab_<variant>_<round>.log / ab_e2e_<variant>.log (the screen shows the rates).
 set -u
@@ -21,8 +22,10 @@ variant() {  # variant command...: run with the variant's package and environmen
 name() { echo "$1" | tr -c 'A-Za-z0-9\n' _; }
 for round in $(seq "${ROUNDS:-2}"); do for v in ${VARIANTS:-ab/old .}; do
   log="$OUT/ab_$(name "$v")_$round.log"
+  configs=${CONFIGS:-sweep:0:2:32,sweep:0:4:32}
+  [[ "$v" =~ \+CONFIGS=([^+]*) ]] && configs=${BASH_REMATCH[1]}
   variant "$v" timeout 120 python3 deploy/gpu/profile_kernels.py --sizes "${SIZES:-128,384}" \
-    --configs "${CONFIGS:-sweep:0:2:32,sweep:0:4:32}" --metrics chamfer --repeats 5 \
+    --configs "$configs" --metrics chamfer --repeats 5 \
     --json "$OUT/prof_$(name "$v")_$round.json" > "$log" 2>&1 || echo "$v r$round: failed, see $log"
   grep -E "^ *[0-9]+ sweep" "$log" | sed "s|^|$v r$round |"
 done; done

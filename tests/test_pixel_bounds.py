@@ -1,0 +1,141 @@
+"""The sweep's pixel bounds (``worker.sweep_chamfer.bounded_sdf`` and
+``bounded_covers``): a pixel starts from the primitive nearest its tile's
+centre and skips every other whose bound R_i(centre) - |pixel - centre| cannot
+beat the nearest so far.  At every pixel of many tiles, of hands in every
+camera of the odd rig, they must give what the plain loops over the same masks
+give (``warp_sdf.masked_sdf`` and ``masked_covers``): the same R wherever it is
+not negative, the same side of zero everywhere, the same coverage.  The tiles
+are decided as the sweep decides them (its margin ``TILE_EPS``), at spans of 4
+to 32 pixels, their corners where the bound is weakest."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import warp as wp
+
+from common.hand import HandShape
+from common.primitives import pose_primitives
+from tests.test_pose_chamfer import odd_rig, random_poses
+from worker.block_chamfer import TILE_EPS
+from worker.sweep_chamfer import CENTRES, BlockLanes, bounded_covers, bounded_sdf
+from worker.warp_sdf import FAR, RECORDS, CompactPrims, load_prims, masked_covers, masked_sdf, prim_distance, \
+    vec8f, write_records
+
+DEVICES = ["cpu"] + (["cuda:0"] if wp.get_cuda_device_count() > 0 else [])
+NUM_PRIMS = 17
+
+
+@wp.kernel
+def records_kernel(caps: wp.array4d(dtype=wp.float32), polys: wp.array4d(dtype=wp.float32),
+                   poly_r: wp.array3d(dtype=wp.float32), recs: wp.array(dtype=vec8f)):
+    p, c = wp.tid()
+    write_records(recs, (p * caps.shape[1] + c) * RECORDS, load_prims(caps, polys, poly_r, p, c))
+
+
+@wp.kernel
+def decide_kernel(prims: CompactPrims, tiles: wp.array(dtype=wp.vec4i), centres: wp.array2d(dtype=float),
+                  masks: wp.array(dtype=wp.vec3i)):
+    """Tile t = (candidate, camera, u0 | v0 << 16, span): R_i at its centre, the
+    masks within h and within R + 2h, and the lowest primitive nearest there."""
+    t = wp.tid()
+    tile = tiles[t]
+    u0 = tile[2] & 0xFFFF
+    v0 = tile[2] >> 16
+    half = 0.5 * wp.sqrt(2.0) * float(tile[3] - 1)
+    cx = float(u0) + 0.5 * float(tile[3] - 1)
+    cy = float(v0) + 0.5 * float(tile[3] - 1)
+    centre = float(FAR)
+    for i in range(NUM_PRIMS):
+        d = prim_distance(prims, tile[0], tile[1], i, cx, cy)
+        centres[t, i] = d
+        centre = wp.min(centre, d)
+    cover = int(0)
+    near = int(0)
+    first = int(-1)
+    for i in range(NUM_PRIMS):
+        d = centres[t, i]
+        if d <= half + TILE_EPS:
+            cover = cover | (1 << i)
+        if d <= centre + 2.0 * half + TILE_EPS:
+            near = near | (1 << i)
+        if d == centre and first < 0:
+            first = i
+    masks[t] = wp.vec3i(cover, near, first)
+
+
+@wp.kernel
+def pixels_kernel(prims: CompactPrims, tiles: wp.array(dtype=wp.vec4i), centres: wp.array2d(dtype=float),
+                  masks: wp.array(dtype=wp.vec3i), out: wp.array2d(dtype=wp.vec4)):
+    """Pixel k of tile t: (bounded R, plain R, bounded coverage, plain coverage)."""
+    t, k = wp.tid()
+    tile = tiles[t]
+    span = tile[3]
+    if k >= span * span:
+        return
+    u0 = tile[2] & 0xFFFF
+    v0 = tile[2] >> 16
+    px = float(u0 + k % span)
+    py = float(v0 + k // span)
+    cx = float(u0) + 0.5 * float(span - 1)
+    cy = float(v0) + 0.5 * float(span - 1)
+    reach = wp.sqrt((px - cx) * (px - cx) + (py - cy) * (py - cy)) + TILE_EPS
+    lanes = BlockLanes()
+    lanes.lane = 0
+    lanes.count = CENTRES
+    m = masks[t]
+    p = tile[0]
+    c = tile[1]
+    row = centres[t]
+    out[t, k] = wp.vec4(bounded_sdf(prims, p, c, lanes, row, m[2], m[1], px, py, reach),
+                        masked_sdf(prims, p, c, m[1], px, py, 0.0),
+                        float(int(bounded_covers(prims, p, c, lanes, row, m[2], m[0], px, py, reach))),
+                        float(int(masked_covers(prims, p, c, m[0], px, py))))
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_bounded_pixels_give_the_plain_loops_answers(device: str) -> None:
+    rng = np.random.default_rng(41)
+    shape = HandShape.default()
+    cams = odd_rig()
+    poses = random_poses(rng, 12)
+    prims_np = pose_primitives(poses.astype(np.float64), shape, cams)
+    num_p, num_c = prims_np.caps.shape[:2]
+    prims = CompactPrims()
+    prims.recs = wp.zeros(num_p * num_c * int(RECORDS), dtype=vec8f, device=device)
+    prims.num_cameras, prims.num_caps, prims.num_polys = num_c, 15, 2
+    wp.launch(records_kernel, dim=(num_p, num_c), device=device, inputs=[
+        wp.array(prims_np.caps.astype(np.float32), device=device),
+        wp.array(prims_np.polys.reshape(num_p, num_c, -1, 2).astype(np.float32), device=device),
+        wp.array(prims_np.poly_r.astype(np.float32), device=device), prims.recs])
+    # tiles over each hand's box (the sweep's grid and the silhouette tiles near it)
+    width, height = cams[0].size
+    tiles = []
+    for p in range(num_p):
+        for c in range(num_c):
+            xy = np.concatenate([prims_np.caps[p, c, :, :2], prims_np.caps[p, c, :, 2:4],
+                                 prims_np.polys[p, c].reshape(-1, 2)])
+            lo = np.clip(xy.min(0) - 8, 0, None).astype(int)
+            hi = np.minimum(xy.max(0) + 8, [width - 1, height - 1]).astype(int)
+            for span in (4, 8, 16, 32):
+                for _ in range(6):
+                    u0 = int(rng.integers(lo[0], max(lo[0] + 1, hi[0] - span)))
+                    v0 = int(rng.integers(lo[1], max(lo[1] + 1, hi[1] - span)))
+                    tiles.append((p, c, u0 | (v0 << 16), span))
+    tiles_wp = wp.array(np.array(tiles, np.int32), dtype=wp.vec4i, device=device)
+    centres = wp.zeros((len(tiles), CENTRES), dtype=float, device=device)
+    masks = wp.zeros(len(tiles), dtype=wp.vec3i, device=device)
+    wp.launch(decide_kernel, dim=len(tiles), inputs=[prims, tiles_wp, centres, masks], device=device)
+    out = wp.zeros((len(tiles), 32 * 32), dtype=wp.vec4, device=device)
+    wp.launch(pixels_kernel, dim=(len(tiles), 32 * 32), inputs=[prims, tiles_wp, centres, masks, out],
+              device=device)
+    got = out.numpy()
+    spans = np.array([t[3] for t in tiles])
+    valid = np.arange(32 * 32)[None, :] < (spans ** 2)[:, None]
+    bounded, plain, bounded_cover, plain_cover = (got[..., i][valid] for i in range(4))
+    # R < 0 at a pixel: both stop at a covering primitive, their values may differ
+    np.testing.assert_array_equal(bounded < 0.0, plain < 0.0)
+    outside = plain >= 0.0
+    np.testing.assert_array_equal(bounded[outside], plain[outside])
+    np.testing.assert_array_equal(bounded_cover, plain_cover)
+    # the cases that matter are there: pixels inside and outside, covered and not
+    assert 0.05 < np.mean(outside) < 0.95 and 0.05 < np.mean(plain_cover) < 0.95

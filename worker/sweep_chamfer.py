@@ -57,7 +57,7 @@ from .block_chamfer import (
     half_diagonal,
 )
 from .frame_tables import TILE, FrameTables
-from .warp_sdf import FAR, RECORDS, CompactPrims, bit_index, box_of, prim_covers, prim_distance, prims_of
+from .warp_sdf import FAR, NUM_PRIMS, RECORDS, CompactPrims, bit_index, box_of, prim_covers, prim_distance, prims_of
 
 # 64 registers: 7.22 M comparisons/s at 128 px against 6.87 with 80 and 6.45
 # with 96 (H100, docs/benchmarks.md), some spilled to L1; fast math: 9% more
@@ -202,7 +202,7 @@ def bounded_covers(prims: Any, p: int, c: int, lanes: Any, centres: Any, first: 
 
 
 @wp.func
-def tile_test(prims: Any, p: int, c: int, lanes: Any, cx: float, cy: float, half: float,
+def tile_test(prims: Any, p: int, c: int, lanes: BlockLanes, cx: float, cy: float, half: float,
               sil_possible: int, centres: Any) -> wp.vec4:
     """(R at (cx, cy), mask within half, mask within R + 2 half, the lowest
     primitive with R there), masks as floats (17 bits are exact in float32);
@@ -237,6 +237,40 @@ def tile_test(prims: Any, p: int, c: int, lanes: Any, cx: float, cy: float, half
     keep_centres(lanes, centres, own, n)
     bits = lanes_bits(lanes, wp.vec3i(covering, near, lowest))
     return wp.vec4(centre, float(bits[0]), float(bits[1]), float(bit_index(bits[2] & (-bits[2]))))
+
+
+# One lane's distances at a tile's centre, kept for the masks (a lane of the
+# sweep-ahead or the CPU's one lane evaluates every primitive once, not twice).
+centre_distances = wp.types.vector(length=NUM_PRIMS, dtype=wp.float32)
+
+
+@wp.func
+def tile_test(prims: Any, p: int, c: int, lanes: SerialLane, cx: float, cy: float, half: float,
+              sil_possible: int, centres: Any) -> wp.vec4:
+    """``tile_test`` of one lane that decides the tile alone (keeps no bounds)."""
+    n = prims_of(prims)
+    ds = centre_distances()
+    centre = float(FAR)
+    for i in range(n):
+        d = prim_distance(prims, p, c, i, cx, cy)
+        ds[i] = d
+        centre = wp.min(centre, d)
+    if centre < -half - TILE_EPS or (centre > half + TILE_EPS and sil_possible == 0):
+        return wp.vec4(centre, 0.0, 0.0, -1.0)
+    cover = half + TILE_EPS
+    nearest = centre + 2.0 * half + TILE_EPS
+    covering = int(0)
+    near = int(0)
+    first = int(-1)
+    for i in range(n):
+        d = ds[i]
+        if d <= cover:
+            covering = covering | (1 << i)
+        if d <= nearest:
+            near = near | (1 << i)
+        if d == centre and first < 0:
+            first = i
+    return wp.vec4(centre, float(covering), float(near), float(first))
 
 
 @wp.func

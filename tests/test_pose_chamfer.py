@@ -115,7 +115,8 @@ def test_palm_fold_moves_only_the_ulnar_digits() -> None:
 @pytest.mark.parametrize("device", DEVICES)
 @pytest.mark.parametrize("metric", METRICS)
 @pytest.mark.parametrize("layout", ["tiles", "pixels", "compact", "sweep", "sweep-ahead", "sweep-lists",
-                                    "sweep-ahead/8", "sweep-lists/8", "sweep/32", "sweep-lists/32"])
+                                    "sweep-sil", "sweep-ahead/8", "sweep-lists/8", "sweep/32", "sweep-lists/32",
+                                    "sweep-sil/32"])
 def test_pose_kernel_matches_numpy_evaluator(device: str, metric: str, layout: str) -> None:
     """Every layout against the numpy reference; "/8", "/32": with blocks of that
     many lanes on the CPU too (``enable_cpu_blocks``: the GPU's path, which the
@@ -176,6 +177,7 @@ def test_new_frame_reuses_buffers_and_changes_the_answer(device: str) -> None:
     (4, 8, False, "sweep", None), (1, 5, False, "sweep", None),
     (2, 8, False, "sweep-ahead", None), (4, 5, False, "sweep-ahead", None),
     (2, 8, False, "sweep-lists", None), (4, 5, False, "sweep-lists", None), (1, 32, False, "sweep-lists", None),
+    (2, 1, False, "sweep-sil", None), (2, 32, False, "sweep-sil", None), (4, 8, False, "sweep-sil", None),
 ])
 def test_tilings_and_block_widths_agree(coarse: int, block_dim: int, fused: bool, layout: str,
                                         group: int | None) -> None:
@@ -195,17 +197,19 @@ def test_tilings_and_block_widths_agree(coarse: int, block_dim: int, fused: bool
     np.testing.assert_allclose(got, expected, rtol=1e-5, atol=1e-4)
 
 
-@pytest.mark.parametrize("layout", ["sweep-ahead", "sweep-lists"])
+@pytest.mark.parametrize("layout", ["sweep-ahead", "sweep-lists", "sweep-sil"])
 @pytest.mark.parametrize("metric", METRICS)
 @pytest.mark.parametrize(("coarse", "block_dim"), [(1, 8), (2, 32), (4, 5)])
 def test_tiles_decided_ahead_give_the_sweeps_numbers(layout: str, metric: str, coarse: int, block_dim: int) -> None:
     """sweep-ahead decides each tile on a lane of its own, up to 32 at a time,
     where the sweep decides it with a lane per primitive: the same tiles, masks
-    and pixel pass, so the same sums to the last bit.  sweep-lists walks a
-    tile's silhouette pixels from their list and sums fully inside tiles from
-    the summed-area table: the same terms in another order, so the same counts
-    (the SSD exactly) and sums within float32 rounding.  The block path, on the
-    CPU with blocks enabled; 5 lanes leave the last round of decisions part-empty."""
+    and pixel pass, so the same sums to the last bit (the pixels' bounds skip
+    only primitives that cannot change them).  sweep-lists walks a tile's
+    silhouette pixels from their list and sums fully inside tiles from the
+    summed-area table, and sweep-sil does so after the sweep's own decisions:
+    the same terms in another order, so the same counts (the SSD exactly) and
+    sums within float32 rounding.  The block path, on the CPU with blocks
+    enabled; 5 lanes leave the last round of decisions part-empty."""
     settings = ChamferSettings(metric=metric)
     shape, cams, sils, poses = scene(21, 12)
     with cpu_blocks(True):

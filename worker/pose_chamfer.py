@@ -47,7 +47,9 @@ wp.set_module_options({"enable_backward": False})
 
 # the sweep's tiles decided a lane each, AHEAD at a time (``sweep_ahead_kernel``)
 AHEAD_LAYOUTS = ("sweep-ahead", "sweep-lists")
-LAYOUTS = ("tiles", "pixels", "compact", "compact-split", "sweep", *AHEAD_LAYOUTS)
+# the sweep's walk (``sweep_chamfer_kernel``): "sweep-sil" takes a tile's silhouette pixels from their lists
+SWEEP_LAYOUTS = ("sweep", "sweep-sil")
+LAYOUTS = ("tiles", "pixels", "compact", "compact-split", *SWEEP_LAYOUTS, *AHEAD_LAYOUTS)
 
 
 @wp.kernel
@@ -140,7 +142,7 @@ class WarpPoseChamfer:
             raise ValueError(f"parts: expected 1, or at least 1 with the sweep layout, got {self.parts}")
         if self.layout.startswith("sweep") and (self.coarse < 1 or self.coarse & (self.coarse - 1)):
             raise ValueError(f"coarse: the {self.layout} layout needs a power of two, got {self.coarse}")
-        if self.layout in AHEAD_LAYOUTS and max(self.image_size) > 32767:
+        if self.layout.startswith("sweep") and max(self.image_size) > 32767:
             # a decision packs a tile's origin as u0 | v0 << 16 in an int32
             raise ValueError(f"image size: the {self.layout} layout takes up to 32767 px a side, "
                              f"got {self.image_size[0]}x{self.image_size[1]}")
@@ -292,15 +294,16 @@ class WarpPoseChamfer:
                             outputs=[self._out], block_dim=self.block_dim, device=self.device)
         elif self.layout in AHEAD_LAYOUTS:
             # one-lane blocks (the CPU): deciding ahead is the sweep itself
-            wp.launch(sweep_chamfer_serial_kernel, dim=dim, inputs=[self._compact, *frame_inputs],
+            wp.launch(sweep_chamfer_serial_kernel, dim=dim, inputs=[self._compact, *frame_inputs, 0],
                       outputs=[self._out], device=self.device)
-        elif self.layout == "sweep" and self.parts == 1:
+        elif self.layout in SWEEP_LAYOUTS and self.parts == 1:
             launch_chamfer(sweep_chamfer_kernel, sweep_chamfer_serial_kernel, dim,
-                           [self._compact, *frame_inputs], self._out, self.block_dim, self.device)
-        elif self.layout == "sweep":
+                           [self._compact, *frame_inputs, int(self.layout == "sweep-sil")], self._out, self.block_dim,
+                           self.device)
+        elif self.layout in SWEEP_LAYOUTS:
             launch_chamfer(sweep_part_kernel, sweep_part_serial_kernel, (*dim, self.parts),
-                           [self._compact, self.frame.tables, self.metric, self.parts], self._sums,
-                           self.block_dim, self.device)
+                           [self._compact, self.frame.tables, self.metric, self.parts, int(self.layout == "sweep-sil")],
+                           self._sums, self.block_dim, self.device)
             wp.launch(sums_finish_kernel, dim=dim, inputs=[self._sums, *frame_inputs], outputs=[self._out],
                       device=self.device)
         elif blocks and self.layout == "compact-split":

@@ -345,14 +345,14 @@ def decided_pixels(prims: Any, p: int, c: int, lanes: Any, frame: FrameTables, d
 
 @wp.func
 def sweep_tile(prims: Any, p: int, c: int, lanes: Any, frame: FrameTables, u0: int, v0: int,
-               shift: int, box: wp.vec4i, rendered_on: int, camera_on: int, centres: Any) -> wp.vec4d:
+               shift: int, box: wp.vec4i, rendered_on: int, camera_on: int, lists: int, centres: Any) -> wp.vec4d:
     """This lane's (rendered sum, rendered count, camera sum, overlap count) over
     its pixels of the tile at (u0, v0); ``box`` (x0, y0, x1, y1) is the hand's
     bounding box in whole pixels (empty: x0 > x1)."""
     d = tile_decision(prims, p, c, lanes, frame, u0, v0, shift, rendered_on, camera_on, centres)
     if (d[1] & VISIT) == 0:
         return wp.vec4d()
-    return decided_pixels(prims, p, c, lanes, frame, d, shift, box, rendered_on, camera_on, 0, centres)
+    return decided_pixels(prims, p, c, lanes, frame, d, shift, box, rendered_on, camera_on, lists, centres)
 
 
 @wp.func
@@ -451,10 +451,11 @@ def beside_grid(tile: wp.vec4i, tiles: wp.vec4i, span: int) -> bool:
 
 @wp.func
 def sweep_sums(prims: Any, p: int, c: int, lanes: Any, frame: FrameTables, metric: int, part: int,
-               parts: int, centres: Any) -> wp.vec4d:
+               parts: int, lists: int, centres: Any) -> wp.vec4d:
     """This lane's (rendered sum, rendered count, camera sum, overlap count) over
     every ``parts``-th tile of each list from the ``part``-th on (the whole walk:
-    0 of 1); ``centres`` the block's shared tile of bounds (``keep_centres``)."""
+    0 of 1); ``centres`` the block's shared tile of bounds (``keep_centres``);
+    ``lists`` 1: each tile's pixels by ``list_pixels`` (the "sweep-sil" layout)."""
     rendered_on = int(metric != METRIC_HALF_CAMERA)
     camera_on = int(metric != METRIC_HALF_RENDERED)
     span = TILE * frame.coarse
@@ -465,12 +466,12 @@ def sweep_sums(prims: Any, p: int, c: int, lanes: Any, frame: FrameTables, metri
     for t in range(part, grid_count(tiles), parts):
         origin = grid_origin(t, tiles, span)
         acc += sweep_tile(prims, p, c, lanes, frame, origin[0], origin[1], shift, pixels, rendered_on, camera_on,
-                          centres)
+                          lists, centres)
     if camera_on == 1:
         for t in range(part, frame.sil_coarse_count[c], parts):
             tile = frame.sil_coarse[c, t]
             if beside_grid(tile, tiles, span):
-                acc += sweep_tile(prims, p, c, lanes, frame, tile[0], tile[1], shift, pixels, 0, 1, centres)
+                acc += sweep_tile(prims, p, c, lanes, frame, tile[0], tile[1], shift, pixels, 0, 1, lists, centres)
     return acc
 
 
@@ -639,11 +640,13 @@ def sweep_chamfer_kernel(
     w1: float,
     w2: float,
     empty_penalty: float,
+    lists: int,
     out: wp.array2d(dtype=wp.float32),
 ):
+    """``lists`` 0: the "sweep" layout; 1: "sweep-sil" (``list_pixels``)."""
     p, c, lane = wp.tid()
     sums = block_total(sweep_sums(shared_records(prims, p, c), p, c, block_lanes(lane), frame, metric, 0, 1,
-                                  no_centres()))
+                                  lists, no_centres()))
     if lane == 0:
         out[c, p] = finish_distance(sums, frame, c, metric, w1, w2, empty_penalty)
 
@@ -656,10 +659,11 @@ def sweep_chamfer_serial_kernel(
     w1: float,
     w2: float,
     empty_penalty: float,
+    lists: int,
     out: wp.array2d(dtype=wp.float32),
 ):
     p, c = wp.tid()
-    sums = sweep_sums(prims, p, c, serial_lane(), frame, metric, 0, 1, 0)
+    sums = sweep_sums(prims, p, c, serial_lane(), frame, metric, 0, 1, lists, 0)
     out[c, p] = finish_distance(sums, frame, c, metric, w1, w2, empty_penalty)
 
 
@@ -670,20 +674,20 @@ def sweep_chamfer_serial_kernel(
 
 
 @wp.kernel
-def sweep_part_kernel(prims: CompactPrims, frame: FrameTables, metric: int, parts: int,
+def sweep_part_kernel(prims: CompactPrims, frame: FrameTables, metric: int, parts: int, lists: int,
                       sums: wp.array4d(dtype=wp.float64)):
     p, c, k, lane = wp.tid()
     total = block_total(sweep_sums(shared_records(prims, p, c), p, c, block_lanes(lane), frame, metric, k, parts,
-                                   no_centres()))
+                                   lists, no_centres()))
     if lane == 0:
         for j in range(4):
             sums[c, p, k, j] = total[j]
 
 
 @wp.kernel
-def sweep_part_serial_kernel(prims: CompactPrims, frame: FrameTables, metric: int, parts: int,
+def sweep_part_serial_kernel(prims: CompactPrims, frame: FrameTables, metric: int, parts: int, lists: int,
                              sums: wp.array4d(dtype=wp.float64)):
     p, c, k = wp.tid()
-    total = sweep_sums(prims, p, c, serial_lane(), frame, metric, k, parts, 0)
+    total = sweep_sums(prims, p, c, serial_lane(), frame, metric, k, parts, lists, 0)
     for j in range(4):
         sums[c, p, k, j] = total[j]

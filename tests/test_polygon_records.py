@@ -13,12 +13,15 @@ import pytest
 import warp as wp
 
 from common.render import NUM_CAPSULES, _polygon_signed_distance
+from worker.frame_tables import FrameTables, SilhouetteFrame
+from worker.span_rows import row_sums
 from worker.warp_sdf import (
     FAR,
     RECORDS,
     CompactPrims,
     box_of,
     load_prims,
+    masked_covers,
     masked_sdf,
     polygon_distance,
     prim_covers,
@@ -59,9 +62,8 @@ def tile_probe_kernel(prims: CompactPrims, k: int, points: wp.array(dtype=wp.vec
         out[t] = probe_point(recs, k, points[t][0], points[t][1])
 
 
-def probe(vertices: np.ndarray, r: float, k: int, points: np.ndarray, device: str) -> tuple[np.ndarray, np.ndarray]:
-    """Polygon k of a hand whose other polygon lies far away: the probe's rows
-    from the buffer and from a shared tile."""
+def lone_polygon(vertices: np.ndarray, r: float, k: int, device: str) -> CompactPrims:
+    """The records of a hand whose polygon k is the one given, everything else far away."""
     caps = np.tile(np.array([100.0, 100.0, 101.0, 100.0, 0.5], np.float32), (1, 1, 15, 1))  # far away too
     polys = np.full((1, 1, 8, 2), 100.0, np.float32)
     polys[0, 0, 4 * k:4 * k + 4] = vertices
@@ -73,6 +75,13 @@ def probe(vertices: np.ndarray, r: float, k: int, points: np.ndarray, device: st
     prims.num_cameras, prims.num_caps, prims.num_polys = 1, 15, 2
     wp.launch(records_kernel, dim=1, inputs=[wp.array(caps, device=device), wp.array(polys, device=device),
                                              wp.array(poly_r, device=device), prims.recs], device=device)
+    return prims
+
+
+def probe(vertices: np.ndarray, r: float, k: int, points: np.ndarray, device: str) -> tuple[np.ndarray, np.ndarray]:
+    """Polygon k of a hand whose other polygon lies far away: the probe's rows
+    from the buffer and from a shared tile."""
+    prims = lone_polygon(vertices, r, k, device)
     pts = wp.array(points, dtype=wp.vec2, device=device)
     buffered = wp.zeros(len(points), dtype=wp.vec4, device=device)
     wp.launch(buffer_probe_kernel, dim=len(points), inputs=[prims, k, pts, buffered], device=device)
@@ -122,3 +131,42 @@ def test_polygon_records_equal_the_reference_everywhere(name: str, k: int, devic
         # the hand's box: the smallest x of every primitive grown by its radius
         np.testing.assert_allclose(got[:, 3], min(vertices[:, 0].min() - r, 100.0 - 0.5), rtol=1e-6)
     np.testing.assert_array_equal(tiled, buffered)
+
+
+@wp.kernel
+def rows_kernel(prims: CompactPrims, frame: FrameTables, out: wp.array(dtype=wp.vec4d)):
+    """Row y: (sum of D, count) of its covered pixels by the row's runs, and by every pixel's own test."""
+    y = wp.tid()
+    runs = row_sums(prims, 0, 0, frame, y, 0, frame.width - 1)
+    total = wp.float64(0.0)
+    count = int(0)
+    for x in range(frame.width):
+        if masked_covers(prims, 0, 0, (1 << 17) - 1, float(x), float(y)):
+            total += wp.float64(frame.dist[0, y, x])
+            count += 1
+    out[y] = wp.vec4d(runs[0], runs[1], total, wp.float64(count))
+
+
+@pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.parametrize("k", [0, 1])
+@pytest.mark.parametrize("name", list(SHAPES))
+def test_row_runs_cover_what_each_pixel_covers(name: str, k: int, device: str) -> None:
+    """``span_rows.row_sums`` (the sweep-spans layout's rendered half): the same
+    pixels on every row as the per-pixel test, for every shape, scaled to
+    about 40 px and moved off the pixel grid; their sum of D from the
+    summed-area table equals the pixels' own."""
+    vertices, r = SHAPES[name]
+    vertices = np.array(vertices, np.float32) * 4.0 + np.float32(0.37)
+    size = (48, 48)
+    prims = lone_polygon(vertices, 4.0 * r, k, device)
+    rng = np.random.default_rng(5)
+    sil = np.zeros((1, size[1], size[0]), bool)
+    sil[0, rng.integers(0, 48, 30), rng.integers(0, 48, 30)] = True
+    frame = SilhouetteFrame(size, 1, 100.0, device)
+    frame.upload(sil)
+    out = wp.zeros(size[1], dtype=wp.vec4d, device=device)
+    wp.launch(rows_kernel, dim=size[1], inputs=[prims, frame.tables, out], device=device)
+    got = out.numpy()
+    np.testing.assert_array_equal(got[:, 1], got[:, 3])
+    np.testing.assert_allclose(got[:, 0], got[:, 2], rtol=1e-9, atol=1e-6)
+    assert got[:, 3].sum() > 20  # the shape covers pixels, not the empty rows alone

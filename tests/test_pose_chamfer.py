@@ -116,7 +116,8 @@ def test_palm_fold_moves_only_the_ulnar_digits() -> None:
 @pytest.mark.parametrize("metric", METRICS)
 @pytest.mark.parametrize("layout", ["tiles", "pixels", "compact", "sweep", "sweep-ahead", "sweep-lists",
                                     "sweep-sil", "sweep-ahead/8", "sweep-lists/8", "sweep/32", "sweep-lists/32",
-                                    "sweep-sil/32"])
+                                    "sweep-sil/32", "sweep-spans", "sweep-spans-sil", "sweep-spans/32",
+                                    "sweep-spans-sil/32"])
 def test_pose_kernel_matches_numpy_evaluator(device: str, metric: str, layout: str) -> None:
     """Every layout against the numpy reference; "/8", "/32": with blocks of that
     many lanes on the CPU too (``enable_cpu_blocks``: the GPU's path, which the
@@ -197,7 +198,7 @@ def test_tilings_and_block_widths_agree(coarse: int, block_dim: int, fused: bool
     np.testing.assert_allclose(got, expected, rtol=1e-5, atol=1e-4)
 
 
-@pytest.mark.parametrize("layout", ["sweep-ahead", "sweep-lists", "sweep-sil"])
+@pytest.mark.parametrize("layout", ["sweep-ahead", "sweep-lists", "sweep-sil", "sweep-spans", "sweep-spans-sil"])
 @pytest.mark.parametrize("metric", METRICS)
 @pytest.mark.parametrize(("coarse", "block_dim"), [(1, 8), (2, 32), (4, 5)])
 def test_tiles_decided_ahead_give_the_sweeps_numbers(layout: str, metric: str, coarse: int, block_dim: int) -> None:

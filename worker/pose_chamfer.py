@@ -38,7 +38,7 @@ from .block_chamfer import (
 from .compact_chamfer import compact_buffers, compact_chamfer_kernel, compact_chamfer_serial_kernel, \
     compact_prims_kernel, launch_compact_split
 from .frame_tables import SilhouetteFrame
-from .sweep_chamfer import AHEAD, sweep_ahead_kernel, sweep_chamfer_kernel, sweep_chamfer_serial_kernel, \
+from .sweep_chamfer import AHEAD, LISTS, SPANS, sweep_ahead_kernel, sweep_chamfer_kernel, sweep_chamfer_serial_kernel, \
     sweep_part_kernel, sweep_part_serial_kernel
 from .warp_kinematics import CameraRig, HandModel, camera_rig, hand_model, pose_prims
 
@@ -47,8 +47,10 @@ wp.set_module_options({"enable_backward": False})
 
 # the sweep's tiles decided a lane each, AHEAD at a time (``sweep_ahead_kernel``)
 AHEAD_LAYOUTS = ("sweep-ahead", "sweep-lists")
-# the sweep's walk (``sweep_chamfer_kernel``): "sweep-sil" takes a tile's silhouette pixels from their lists
-SWEEP_LAYOUTS = ("sweep", "sweep-sil")
+# the sweep's walk (``sweep_chamfer_kernel``) and its modes: "-sil" takes a
+# tile's silhouette pixels from their lists, "-spans" the rendered half by rows
+SWEEP_LAYOUTS = {"sweep": 0, "sweep-sil": int(LISTS), "sweep-spans": int(SPANS),
+                 "sweep-spans-sil": int(SPANS) | int(LISTS)}
 LAYOUTS = ("tiles", "pixels", "compact", "compact-split", *SWEEP_LAYOUTS, *AHEAD_LAYOUTS)
 
 
@@ -298,11 +300,11 @@ class WarpPoseChamfer:
                       outputs=[self._out], device=self.device)
         elif self.layout in SWEEP_LAYOUTS and self.parts == 1:
             launch_chamfer(sweep_chamfer_kernel, sweep_chamfer_serial_kernel, dim,
-                           [self._compact, *frame_inputs, int(self.layout == "sweep-sil")], self._out, self.block_dim,
+                           [self._compact, *frame_inputs, SWEEP_LAYOUTS[self.layout]], self._out, self.block_dim,
                            self.device)
         elif self.layout in SWEEP_LAYOUTS:
             launch_chamfer(sweep_part_kernel, sweep_part_serial_kernel, (*dim, self.parts),
-                           [self._compact, self.frame.tables, self.metric, self.parts, int(self.layout == "sweep-sil")],
+                           [self._compact, self.frame.tables, self.metric, self.parts, SWEEP_LAYOUTS[self.layout]],
                            self._sums, self.block_dim, self.device)
             wp.launch(sums_finish_kernel, dim=dim, inputs=[self._sums, *frame_inputs], outputs=[self._out],
                       device=self.device)

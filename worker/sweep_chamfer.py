@@ -57,6 +57,7 @@ from .block_chamfer import (
     half_diagonal,
 )
 from .frame_tables import TILE, FrameTables
+from .span_rows import span_sums
 from .warp_sdf import FAR, NUM_PRIMS, RECORDS, CompactPrims, bit_index, box_of, prim_covers, prim_distance, prims_of
 
 # 64 registers: 7.22 M comparisons/s at 128 px against 6.87 with 80 and 6.45
@@ -449,20 +450,32 @@ def beside_grid(tile: wp.vec4i, tiles: wp.vec4i, span: int) -> bool:
     return tx < tiles[0] or tx > tiles[2] or ty < tiles[1] or ty > tiles[3]
 
 
+# The sweep's modes (bits; ``pose_chamfer.SWEEP_LAYOUTS`` names them)
+LISTS = wp.constant(1)
+SPANS = wp.constant(2)
+
+
 @wp.func
 def sweep_sums(prims: Any, p: int, c: int, lanes: Any, frame: FrameTables, metric: int, part: int,
-               parts: int, lists: int, centres: Any) -> wp.vec4d:
+               parts: int, mode: int, centres: Any) -> wp.vec4d:
     """This lane's (rendered sum, rendered count, camera sum, overlap count) over
     every ``parts``-th tile of each list from the ``part``-th on (the whole walk:
-    0 of 1); ``centres`` the block's shared tile of bounds (``keep_centres``);
-    ``lists`` 1: each tile's pixels by ``list_pixels`` (the "sweep-sil" layout)."""
+    0 of 1); ``centres`` the block's shared tile of bounds (``keep_centres``).
+    ``mode`` (``SWEEP_MODES``): LISTS, each tile's pixels by ``list_pixels``;
+    SPANS, the rendered half by rows (``span_rows``), every ``parts``-th row
+    group, and the walk over the silhouette's tiles alone for the camera half."""
     rendered_on = int(metric != METRIC_HALF_CAMERA)
     camera_on = int(metric != METRIC_HALF_RENDERED)
+    lists = int((mode & LISTS) != 0)
+    acc = wp.vec4d()
+    if (mode & SPANS) != 0 and rendered_on == 1:
+        acc += span_sums(prims, p, c, part * lanes.count + lanes.lane, parts * lanes.count, frame,
+                         walk_box(prims, p, c, frame, 1))
+        rendered_on = 0
     span = TILE * frame.coarse
     shift = span_shift(span)
     pixels = walk_box(prims, p, c, frame, rendered_on)
     tiles = walk_tiles(pixels, span)
-    acc = wp.vec4d()
     for t in range(part, grid_count(tiles), parts):
         origin = grid_origin(t, tiles, span)
         acc += sweep_tile(prims, p, c, lanes, frame, origin[0], origin[1], shift, pixels, rendered_on, camera_on,
@@ -640,13 +653,13 @@ def sweep_chamfer_kernel(
     w1: float,
     w2: float,
     empty_penalty: float,
-    lists: int,
+    mode: int,
     out: wp.array2d(dtype=wp.float32),
 ):
-    """``lists`` 0: the "sweep" layout; 1: "sweep-sil" (``list_pixels``)."""
+    """``mode``: the bits of ``sweep_sums`` (LISTS, SPANS)."""
     p, c, lane = wp.tid()
     sums = block_total(sweep_sums(shared_records(prims, p, c), p, c, block_lanes(lane), frame, metric, 0, 1,
-                                  lists, no_centres()))
+                                  mode, no_centres()))
     if lane == 0:
         out[c, p] = finish_distance(sums, frame, c, metric, w1, w2, empty_penalty)
 
@@ -659,11 +672,11 @@ def sweep_chamfer_serial_kernel(
     w1: float,
     w2: float,
     empty_penalty: float,
-    lists: int,
+    mode: int,
     out: wp.array2d(dtype=wp.float32),
 ):
     p, c = wp.tid()
-    sums = sweep_sums(prims, p, c, serial_lane(), frame, metric, 0, 1, lists, 0)
+    sums = sweep_sums(prims, p, c, serial_lane(), frame, metric, 0, 1, mode, 0)
     out[c, p] = finish_distance(sums, frame, c, metric, w1, w2, empty_penalty)
 
 
@@ -674,20 +687,20 @@ def sweep_chamfer_serial_kernel(
 
 
 @wp.kernel
-def sweep_part_kernel(prims: CompactPrims, frame: FrameTables, metric: int, parts: int, lists: int,
+def sweep_part_kernel(prims: CompactPrims, frame: FrameTables, metric: int, parts: int, mode: int,
                       sums: wp.array4d(dtype=wp.float64)):
     p, c, k, lane = wp.tid()
     total = block_total(sweep_sums(shared_records(prims, p, c), p, c, block_lanes(lane), frame, metric, k, parts,
-                                   lists, no_centres()))
+                                   mode, no_centres()))
     if lane == 0:
         for j in range(4):
             sums[c, p, k, j] = total[j]
 
 
 @wp.kernel
-def sweep_part_serial_kernel(prims: CompactPrims, frame: FrameTables, metric: int, parts: int, lists: int,
+def sweep_part_serial_kernel(prims: CompactPrims, frame: FrameTables, metric: int, parts: int, mode: int,
                              sums: wp.array4d(dtype=wp.float64)):
     p, c, k = wp.tid()
-    total = sweep_sums(prims, p, c, serial_lane(), frame, metric, k, parts, lists, 0)
+    total = sweep_sums(prims, p, c, serial_lane(), frame, metric, k, parts, mode, 0)
     for j in range(4):
         sums[c, p, k, j] = total[j]

@@ -295,7 +295,7 @@ def test_pose_chamfer_rejects_bad_input() -> None:
     with pytest.raises(ValueError, match="image size"):
         WarpPoseChamfer(shape, [cams[0], default_rig(1, (32, 32))[0]])
     with pytest.raises(ValueError, match="tiling"):
-        WarpPoseChamfer(shape, cams, coarse=1).adopt_frame(chamfer)
+        WarpPoseChamfer(shape, cams, coarse=chamfer.coarse * 2).adopt_frame(chamfer)
     with pytest.raises(ValueError, match="layout: expected one of"):
         WarpPoseChamfer(shape, cams, layout="diagonal")
     with pytest.raises(ValueError, match="coarse: the sweep layout needs a power of two, got 3"):
@@ -316,7 +316,9 @@ def test_device_defaults_pick_the_fastest_measured_layout(monkeypatch) -> None:
     from worker.block_chamfer import default_block_dim, default_coarse, default_layout
 
     monkeypatch.delenv("PHALANX_LAYOUT", raising=False)
-    assert (default_layout("cpu"), default_block_dim("cpu", "tiles"), default_coarse("cpu", "tiles")) == ("tiles", 1, 4)
+    assert (default_layout("cpu"), default_block_dim("cpu", "sweep-spans")) == ("sweep-spans", 1)
+    assert [default_coarse("cpu", "sweep-spans", (s, s)) for s in (128, 256, 384)] == [1, 1, 2]
+    assert default_coarse("cpu", "tiles") == 4
     monkeypatch.setenv("PHALANX_LAYOUT", "compact")
     assert default_layout("cpu") == "compact" and WarpPoseChamfer(HandShape.default(), odd_rig()).layout == "compact"
 

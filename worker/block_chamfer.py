@@ -526,8 +526,9 @@ def launch_chamfer(block_kernel, serial_kernel, dim: tuple[int, int], inputs: li
 def default_layout(device) -> str:
     """How a block's lanes share the work (``pose_chamfer.LAYOUTS``).
 
-    CPU: ``tiles`` (primitives in registers, one serial lane: the fastest
-    there).  CUDA: ``sweep``, the fastest layout measured on an H100
+    CPU: ``sweep-spans`` (its one serial lane 1.2-1.35 times as fast as with
+    ``tiles``, the previous default, at 128 and 384 px: docs/benchmarks.md).
+    CUDA: ``sweep``, the fastest layout measured on an H100
     (docs/benchmarks.md: 5.1 M comparisons/s at 128 px against 0.79 for
     ``pixels``, the previous default, in the same run).  ``PHALANX_LAYOUT``
     overrides both.
@@ -535,7 +536,7 @@ def default_layout(device) -> str:
     layout = os.environ.get("PHALANX_LAYOUT")
     if layout:
         return layout
-    return "sweep" if wp.get_device(device).is_cuda else "tiles"
+    return "sweep" if wp.get_device(device).is_cuda else "sweep-spans"
 
 
 def default_block_dim(device, layout: str = "tiles") -> int:
@@ -558,17 +559,20 @@ def default_coarse(device, layout: str = "tiles", image_size: tuple[int, int] | 
     pixels and sweep layouts the whole group of lanes, takes).
 
     CPU: 4 (16 x 16 pixels): one serial thread decides empty and interior
-    regions 16 tiles at a time.  CUDA: 1 in the tiles layout, so a block's
+    regions 16 tiles at a time; in the sweep layouts 1 (4 x 4 pixels) up to
+    256 px a side and 2 above, where their serial lane was fastest (the
+    pixels' bounds keep small tiles cheap).  CUDA: 1 in the tiles layout, so a block's
     lanes have a tile each even at 128 x 128; 8 in the pixels layout (32 x 32
     pixels a warp decides at once, the fastest of the H200 sweep: 2, 4, 8); 4
     in the compact layouts; in the sweep layouts 2 (8 x 8 pixels) for images up
     to 256 px a side and 4 (16 x 16) above, the faster of the two measured at
     128 and at 384 px on an H100.  ``PHALANX_COARSE`` overrides it on CUDA.
     """
+    small = image_size is None or max(image_size) <= 256
     if not wp.get_device(device).is_cuda:
-        return 4
+        return (1 if small else 2) if layout.startswith("sweep") else 4
     if layout.startswith("sweep"):
-        default = "2" if image_size is None or max(image_size) <= 256 else "4"
+        default = "2" if small else "4"
     else:
         default = {"tiles": "1", "pixels": "8"}.get(layout, "4")
     return int(os.environ.get("PHALANX_COARSE", default))

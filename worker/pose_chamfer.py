@@ -38,8 +38,8 @@ from .block_chamfer import (
 from .compact_chamfer import compact_buffers, compact_chamfer_kernel, compact_chamfer_serial_kernel, \
     compact_prims_kernel, launch_compact_split
 from .frame_tables import SilhouetteFrame
-from .sweep_chamfer import AHEAD, LISTS, SPANS, sweep_ahead_kernel, sweep_chamfer_kernel, sweep_chamfer_serial_kernel, \
-    sweep_part_kernel, sweep_part_serial_kernel
+from .sweep_chamfer import AHEAD, LISTS, SPANS, SWEEP_BLOCK_KERNELS, sweep_ahead_kernel, \
+    sweep_chamfer_serial_kernel, sweep_part_kernel, sweep_part_serial_kernel
 from .warp_kinematics import CameraRig, HandModel, camera_rig, hand_model, pose_prims
 
 # forward-only kernels: no adjoint code to generate and compile
@@ -299,7 +299,7 @@ class WarpPoseChamfer:
             wp.launch(sweep_chamfer_serial_kernel, dim=dim, inputs=[self._compact, *frame_inputs, 0],
                       outputs=[self._out], device=self.device)
         elif self.layout in SWEEP_LAYOUTS and self.parts == 1:
-            launch_chamfer(sweep_chamfer_kernel, sweep_chamfer_serial_kernel, dim,
+            launch_chamfer(SWEEP_BLOCK_KERNELS[SWEEP_LAYOUTS[self.layout]], sweep_chamfer_serial_kernel, dim,
                            [self._compact, *frame_inputs, SWEEP_LAYOUTS[self.layout]], self._out, self.block_dim,
                            self.device)
         elif self.layout in SWEEP_LAYOUTS:

@@ -645,23 +645,35 @@ def no_centres():
     return wp.tile_full(shape=CENTRES, value=-FAR, dtype=float, storage="shared")
 
 
-@wp.kernel
-def sweep_chamfer_kernel(
-    prims: CompactPrims,
-    frame: FrameTables,
-    metric: int,
-    w1: float,
-    w2: float,
-    empty_penalty: float,
-    mode: int,
-    out: wp.array2d(dtype=wp.float32),
-):
-    """``mode``: the bits of ``sweep_sums`` (LISTS, SPANS)."""
-    p, c, lane = wp.tid()
-    sums = block_total(sweep_sums(shared_records(prims, p, c), p, c, block_lanes(lane), frame, metric, 0, 1,
-                                  mode, no_centres()))
-    if lane == 0:
-        out[c, p] = finish_distance(sums, frame, c, metric, w1, w2, empty_penalty)
+def sweep_block_kernel(fixed: int):
+    """The sweep's block kernel of one mode (``sweep_sums``), its walk compiled
+    for that mode alone: the code of the others is not in it, nor their
+    registers.  It takes ``mode`` as the serial kernel does, so that both
+    launch alike; the launch passes the kernel's own."""
+
+    @wp.kernel(name=f"sweep_chamfer_kernel_mode{fixed}")
+    def kernel(
+        prims: CompactPrims,
+        frame: FrameTables,
+        metric: int,
+        w1: float,
+        w2: float,
+        empty_penalty: float,
+        mode: int,
+        out: wp.array2d(dtype=wp.float32),
+    ):
+        p, c, lane = wp.tid()
+        sums = block_total(sweep_sums(shared_records(prims, p, c), p, c, block_lanes(lane), frame, metric, 0, 1,
+                                      wp.static(fixed), no_centres()))
+        if lane == 0:
+            out[c, p] = finish_distance(sums, frame, c, metric, w1, w2, empty_penalty)
+
+    return kernel
+
+
+# one block kernel a mode: the default sweep's kernel holds the default's code only
+SWEEP_BLOCK_KERNELS = {mode: sweep_block_kernel(mode) for mode in (0, LISTS, SPANS, SPANS | LISTS)}
+sweep_chamfer_kernel = SWEEP_BLOCK_KERNELS[0]
 
 
 @wp.kernel

@@ -26,7 +26,7 @@ import warp as wp
 
 from .block_chamfer import tile_box_sum
 from .frame_tables import FrameTables
-from .warp_sdf import FAR, POLY_VERTS, caps_of, edge_of, nearest_offset2, record, rounding_of
+from .warp_sdf import FAR, NUM_POLYS, POLY_VERTS, caps_of, edge_of, nearest_offset2, record, rounding_of
 
 # at most 15 capsule runs, two interior and four edge runs for each of two polygons
 MAX_RUNS = 32
@@ -139,7 +139,7 @@ def row_sums(prims: Any, p: int, c: int, frame: FrameTables, y: int, x0: int, x1
             starts[n] = run[0]
             ends[n] = run[1]
             n += int(run[0] <= run[1])
-    for k in range(2):
+    for k in range(NUM_POLYS):
         r = rounding_of(prims, p, c, k)
         xs = crossings()
         m = int(0)

@@ -15,9 +15,12 @@ import warp as wp
 
 from common.hand import HandShape
 from common.primitives import pose_primitives
+from common.render import METRICS
 from tests.test_pose_chamfer import odd_rig, random_poses
 from worker.block_chamfer import TILE_EPS
-from worker.sweep_chamfer import CENTRES, BlockLanes, bounded_covers, bounded_sdf
+from worker.frame_tables import SilhouetteFrame
+from worker.sweep_chamfer import CENTRES, LISTS, SPANS, BlockLanes, bounded_covers, bounded_sdf, \
+    sweep_chamfer_serial_kernel
 from worker.warp_sdf import FAR, RECORDS, CompactPrims, load_prims, masked_covers, masked_sdf, prim_distance, \
     vec8f, write_records
 
@@ -139,3 +142,47 @@ def test_bounded_pixels_give_the_plain_loops_answers(device: str) -> None:
     np.testing.assert_array_equal(bounded_cover, plain_cover)
     # the cases that matter are there: pixels inside and outside, covered and not
     assert 0.05 < np.mean(outside) < 0.95 and 0.05 < np.mean(plain_cover) < 0.95
+
+
+@pytest.mark.parametrize("coarse", [1, 2])
+def test_coverage_and_overlap_are_one_test(coarse: int) -> None:
+    """A silhouette pixel whose squared distance to a capsule is below r^2 while
+    the capsule's R there (sqrt(d^2) - r in float32) is not below 0: every mode
+    of the sweep must count it the same way for the rendered half (coverage)
+    and for the overlap (R < 0), whatever path takes it, so the SSD and the
+    rendered half agree across modes (the rows of sweep-spans test coverage,
+    the sweep's pixels R)."""
+    f = np.float32
+    rng = np.random.default_rng(1)
+    pixel = 20
+    ax, ay = (rng.uniform(pixel - 6, pixel + 6, 100000).astype(f) for _ in range(2))
+    d2 = ((f(pixel) - ax) ** 2 + (f(pixel) - ay) ** 2).astype(f)
+    r = np.sqrt(d2).astype(f)
+    band = (d2 < (r * r).astype(f)) & (np.sqrt(d2).astype(f) - r >= 0) & (r > 1.5)
+    assert band.any()
+    i = int(np.argmax(band))
+    caps = np.tile(np.array([50, 50, 51, 50, 0.5], f), (1, 1, 15, 1))
+    caps[0, 0, 0] = [ax[i], ay[i], ax[i], ay[i], r[i]]
+    polys = np.full((1, 1, 8, 2), 50.0, f)
+    polys[0, 0, :, 0] += np.arange(8) % 2
+    polys[0, 0, :, 1] += (np.arange(8) // 2) % 2
+    prims = CompactPrims()
+    prims.recs = wp.zeros(int(RECORDS), dtype=vec8f, device="cpu")
+    prims.num_cameras, prims.num_caps, prims.num_polys = 1, 15, 2
+    wp.launch(records_kernel, dim=(1, 1), inputs=[wp.array(caps), wp.array(polys), wp.array(np.full((1, 1, 2), 0.5, f)),
+                                                  prims.recs], device="cpu")
+    frame = SilhouetteFrame((64, 64), 1, 100.0, "cpu", coarse=coarse)
+    sil = np.zeros((1, 64, 64), bool)
+    sil[0, pixel, pixel:pixel + 2] = True
+    frame.upload(sil)
+    for metric in ("ssd", "half_rendered", "chamfer"):
+        got = []
+        for mode in (0, int(LISTS), int(SPANS), int(SPANS) | int(LISTS)):
+            out = wp.zeros((1, 1), dtype=float, device="cpu")
+            wp.launch(sweep_chamfer_serial_kernel, dim=(1, 1), device="cpu",
+                      inputs=[prims, frame.tables, METRICS.index(metric), 1.0, 1.0, 100.0, mode, out])
+            got.append(float(out.numpy()[0, 0]))
+        if metric == "ssd":
+            assert len(set(got)) == 1, got
+        else:
+            np.testing.assert_allclose(got, got[0], rtol=1e-6)

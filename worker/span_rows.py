@@ -10,8 +10,9 @@ within the radius of its outline).  The union of a row's runs, sorted and
 merged, gives the row's rendered pixels, and the summed-area table gives
 their sum of D, four terms a run: no pixel is visited.
 
-The runs are exact for the per-pixel tests the other layouts make
-(``warp_sdf.prim_covers``): a capsule's (or grown edge's) run comes from the
+The runs are exact for the per-pixel test of the other sweep layouts
+(``warp_sdf.prim_covers``, R < 0; the polygon's R is -d - r inside, d - r
+outside, d the distance to its outline): a capsule's (or grown edge's) run comes from the
 closed form of its chord on the row with a slightly larger radius, then
 each end moves in to where the pixel test itself holds (a step at most, as
 a rule); the interior runs use the
@@ -39,9 +40,10 @@ SLACK = wp.constant(1.0e-2)
 
 
 @wp.func
-def covers_at(ax: float, ay: float, ex: float, ey: float, inv: float, r2: float, x: int, y: float) -> bool:
-    """The per-pixel test of a capsule (or grown edge): squared distance below r^2."""
-    return nearest_offset2(ax, ay, ex, ey, inv, float(x), y) < r2
+def covers_at(ax: float, ay: float, ex: float, ey: float, inv: float, r: float, x: int, y: float) -> bool:
+    """The per-pixel test of a capsule (or grown edge): its R below 0, computed as
+    ``warp_sdf.capsule_distance`` (and a polygon's outside its outline) does."""
+    return wp.sqrt(nearest_offset2(ax, ay, ex, ey, inv, float(x), y)) - r < 0.0
 
 
 @wp.func
@@ -100,12 +102,11 @@ def capsule_run(ax: float, ay: float, ex: float, ey: float, inv: float, r: float
     c = chord(ax, ay, ex, ey, r + SLACK, y)
     if c[0] > c[1]:
         return wp.vec2i(1, 0)
-    r2 = r * r
     first = int(wp.clamp(wp.floor(c[0]), float(x0), float(x1) + 1.0))
     last = int(wp.clamp(wp.ceil(c[1]), float(x0) - 1.0, float(x1)))
-    while first <= last and not covers_at(ax, ay, ex, ey, inv, r2, first, y):
+    while first <= last and not covers_at(ax, ay, ex, ey, inv, r, first, y):
         first += 1
-    while last >= first and not covers_at(ax, ay, ex, ey, inv, r2, last, y):
+    while last >= first and not covers_at(ax, ay, ex, ey, inv, r, last, y):
         last -= 1
     return wp.vec2i(first, last)
 

@@ -461,7 +461,7 @@ def sweep_sums(prims: Any, p: int, c: int, lanes: Any, frame: FrameTables, metri
     """This lane's (rendered sum, rendered count, camera sum, overlap count) over
     every ``parts``-th tile of each list from the ``part``-th on (the whole walk:
     0 of 1); ``centres`` the block's shared tile of bounds (``keep_centres``).
-    ``mode`` (``SWEEP_MODES``): LISTS, each tile's pixels by ``list_pixels``;
+    ``mode`` (``pose_chamfer.SWEEP_LAYOUTS`` names them): LISTS, each tile's pixels by ``list_pixels``;
     SPANS, the rendered half by rows (``span_rows``), every ``parts``-th row
     group, and the walk over the silhouette's tiles alone for the camera half."""
     rendered_on = int(metric != METRIC_HALF_CAMERA)
@@ -701,9 +701,12 @@ def sweep_chamfer_serial_kernel(
 @wp.kernel
 def sweep_part_kernel(prims: CompactPrims, frame: FrameTables, metric: int, parts: int, mode: int,
                       sums: wp.array4d(dtype=wp.float64)):
+    """The plain sweep's walk (mode 0, the only one ``WarpPoseChamfer`` splits),
+    compiled without the other modes' code; ``mode`` is taken for the serial
+    kernel's signature."""
     p, c, k, lane = wp.tid()
     total = block_total(sweep_sums(shared_records(prims, p, c), p, c, block_lanes(lane), frame, metric, k, parts,
-                                   mode, no_centres()))
+                                   0, no_centres()))
     if lane == 0:
         for j in range(4):
             sums[c, p, k, j] = total[j]

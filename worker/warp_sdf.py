@@ -337,14 +337,12 @@ def polygon_distance(prims: Any, p: int, c: int, k: int, px: float, py: float) -
 
 @wp.func
 def prim_covers(prims: Any, p: int, c: int, i: int, px: float, py: float) -> bool:
-    """Whether primitive i has R < 0 at (px, py), without a square root."""
-    if i < caps_of(prims):
-        q = record(prims, p, c, i)
-        return nearest_offset2(q[0], q[1], q[2], q[3], q[4], px, py) < q[6]
-    k = i - caps_of(prims)
-    r = rounding_of(prims, p, c, k)
-    parts = polygon_parts(prims, p, c, k, px, py)
-    return parts[1] > 0.0 or parts[0] < r * r
+    """Whether primitive i has R < 0 at (px, py), R as ``prim_distance`` computes
+    it: the one test for a pixel's coverage and a silhouette pixel's overlap, so
+    that a pixel within rounding of the outline is rendered and overlapping, or
+    neither, whichever path takes it (squared distances against r^2, without
+    the square root, disagreed in the last bit there)."""
+    return prim_distance(prims, p, c, i, px, py) < 0.0
 
 
 @wp.func

@@ -20,8 +20,10 @@ A block (one per candidate and camera) sweeps a list of square tiles of
    more; otherwise a silhouette pixel gets R over the second
    mask (it needs the nearest primitive: max(R, 0), or an overlap), and any
    other pixel of the bounding box in a tile not fully outside gets the
-   inside test over the first mask (squared distances, no square root).
-   Both stop at the first primitive that covers the pixel.
+   inside test (R < 0) over the first mask.  Both start from the primitive
+   nearest the tile's centre, skip each other whose Lipschitz bound cannot
+   beat the nearest so far (``bounded_sdf``, ``bounded_covers``) and stop at
+   the first primitive that covers the pixel.
 
 A lane sums one tile's pixels in float32 (at most span^2 terms, so the
 relative error stays near 1e-6; counts are exact) and the tiles' sums in
@@ -30,6 +32,8 @@ float64; float32 there took 25 of the kernel's 121 registers.
 The tiles: the grid tiles over the candidate's bounding box, then the
 camera's silhouette tiles outside them (``FrameTables.sil_coarse``, built
 with the same span), so that every pixel either half needs is visited once.
+The SPANS mode takes the rendered half by rows instead (``span_rows``) and
+walks the silhouette's tiles alone.
 
 The primitives come from the buffer of ``compact_chamfer`` (written once per
 (candidate, camera) by ``compact_prims_kernel``), loops over them rolled; a

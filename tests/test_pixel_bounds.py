@@ -3,7 +3,7 @@
 centre and skips every other whose bound R_i(centre) - |pixel - centre| cannot
 beat the nearest so far.  At every pixel of many tiles, of hands in every
 camera of the odd rig, they must give what the plain loops over the same masks
-give (``warp_sdf.masked_sdf`` and ``masked_covers``): the same R wherever it is
+give (``warp_sdf.masked_sdf`` and ``masked_covers`` here): the same R wherever it is
 not negative, the same side of zero everywhere, the same coverage.  The tiles
 are decided as the sweep decides them (its margin ``TILE_EPS``), at spans of 4
 to 32 pixels, their corners where the bound is weakest."""
@@ -21,11 +21,23 @@ from worker.block_chamfer import TILE_EPS
 from worker.frame_tables import SilhouetteFrame
 from worker.sweep_chamfer import CENTRES, LISTS, SPANS, BlockLanes, bounded_covers, bounded_sdf, \
     sweep_chamfer_serial_kernel
-from worker.warp_sdf import FAR, RECORDS, CompactPrims, load_prims, masked_covers, masked_sdf, prim_distance, \
+from worker.warp_sdf import FAR, RECORDS, CompactPrims, bit_index, load_prims, masked_sdf, prim_covers, prim_distance, \
     vec8f, write_records
 
 DEVICES = ["cpu"] + (["cuda:0"] if wp.get_cuda_device_count() > 0 else [])
 NUM_PRIMS = 17
+
+
+@wp.func
+def masked_covers(prims: CompactPrims, p: int, c: int, mask: int, px: float, py: float) -> bool:
+    """The plain coverage loop: whether a primitive in mask covers (px, py), every set bit in turn."""
+    rest = mask
+    while rest != 0:
+        low = rest & (-rest)
+        rest = rest ^ low
+        if prim_covers(prims, p, c, bit_index(low), px, py):
+            return True
+    return False
 
 
 @wp.kernel

@@ -15,13 +15,13 @@ import warp as wp
 from common.render import NUM_CAPSULES, _polygon_signed_distance
 from worker.frame_tables import FrameTables, SilhouetteFrame
 from worker.span_rows import row_sums
+from tests.test_pixel_bounds import masked_covers
 from worker.warp_sdf import (
     FAR,
     RECORDS,
     CompactPrims,
     box_of,
     load_prims,
-    masked_covers,
     masked_sdf,
     polygon_distance,
     prim_covers,

@@ -31,8 +31,7 @@ from .warp_sdf import FAR, NUM_POLYS, POLY_VERTS, caps_of, edge_of, nearest_offs
 
 # at most 15 capsule runs, two interior and four edge runs for each of two polygons
 MAX_RUNS = 32
-run_starts = wp.types.vector(length=MAX_RUNS, dtype=wp.int32)
-run_ends = wp.types.vector(length=MAX_RUNS, dtype=wp.int32)
+run_list = wp.types.vector(length=MAX_RUNS, dtype=wp.int32)
 crossings = wp.types.vector(length=POLY_VERTS, dtype=wp.float32)
 # how much larger a radius the closed form of a run takes (pixels): far above
 # its float32 rounding, so the pixel test alone decides a run's ends
@@ -112,10 +111,10 @@ def capsule_run(ax: float, ay: float, ex: float, ey: float, inv: float, r: float
 
 
 @wp.func
-def sorted_runs(starts: run_starts, ends: run_ends, n: int) -> run_starts:
+def sorted_runs(starts: run_list, n: int) -> run_list:
     """The order of the first n runs by their first pixel (insertion sort of
     their indices; a dozen runs a row at most, most rows a few)."""
-    order = run_starts()
+    order = run_list()
     for i in range(n):
         j = i
         while j > 0 and starts[order[j - 1]] > starts[i]:
@@ -128,8 +127,8 @@ def sorted_runs(starts: run_starts, ends: run_ends, n: int) -> run_starts:
 @wp.func
 def row_sums(prims: Any, p: int, c: int, frame: FrameTables, y: int, x0: int, x1: int) -> wp.vec2d:
     """(sum of D, count) over the pixels of row y in [x0, x1] that the hand covers."""
-    starts = run_starts()
-    ends = run_ends()
+    starts = run_list()
+    ends = run_list()
     n = int(0)
     py = float(y)
     for i in range(caps_of(prims)):
@@ -167,7 +166,7 @@ def row_sums(prims: Any, p: int, c: int, frame: FrameTables, y: int, x0: int, x1
             starts[n] = first
             ends[n] = last
             n += int(first <= last)
-    order = sorted_runs(starts, ends, n)
+    order = sorted_runs(starts, n)
     total = wp.float64(0.0)
     count = int(0)
     if n > 0:

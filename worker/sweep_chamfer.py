@@ -188,9 +188,9 @@ def bounded_sdf(prims: Any, p: int, c: int, lanes: Any, centres: Any, first: int
 @wp.func
 def bounded_covers(prims: Any, p: int, c: int, lanes: Any, centres: Any, first: int, mask: int, px: float,
                    py: float, reach: float) -> bool:
-    """Whether a primitive in mask covers (px, py) (as ``masked_covers``):
-    ``first`` first where it is in mask, then each other whose bound
-    R_i(o) - ``reach`` is below 0."""
+    """Whether a primitive in mask covers (px, py) (``prim_covers``): ``first``
+    first where it is in mask, then each other whose bound R_i(o) - ``reach``
+    is below 0."""
     rest = mask
     if ((mask >> first) & 1) != 0:
         if prim_covers(prims, p, c, first, px, py):
@@ -204,6 +204,27 @@ def bounded_covers(prims: Any, p: int, c: int, lanes: Any, centres: Any, first: 
             if prim_covers(prims, p, c, i, px, py):
                 return True
     return False
+
+
+@wp.func
+def tile_settled(centre: float, half: float, sil_possible: int) -> bool:
+    """Whether R at the centre decides a tile without its masks: fully inside,
+    or fully outside with no silhouette pixel."""
+    return centre < -half - TILE_EPS or (centre > half + TILE_EPS and sil_possible == 0)
+
+
+@wp.func
+def centre_bits(d: float, i: int, centre: float, half: float) -> wp.vec3i:
+    """Primitive i's bits, at distance d from the centre where R is ``centre``:
+    (within half, within R + 2 half, at R)."""
+    return wp.vec3i(int(d <= half + TILE_EPS) << i, int(d <= centre + 2.0 * half + TILE_EPS) << i,
+                    int(d == centre) << i)
+
+
+@wp.func
+def tile_answer(centre: float, bits: wp.vec3i) -> wp.vec4:
+    """``tile_test``'s answer from R at the centre and the bits of every primitive."""
+    return wp.vec4(centre, float(bits[0]), float(bits[1]), float(bit_index(bits[2] & (-bits[2]))))
 
 
 @wp.func
@@ -221,27 +242,17 @@ def tile_test(prims: Any, p: int, c: int, lanes: BlockLanes, cx: float, cy: floa
     for i in range(lanes.lane, n, lanes.count):
         own = wp.min(own, prim_distance(prims, p, c, i, cx, cy))
     centre = lanes_min(lanes, own)
-    if centre < -half - TILE_EPS or (centre > half + TILE_EPS and sil_possible == 0):
+    if tile_settled(centre, half, sil_possible):
         return wp.vec4(centre, 0.0, 0.0, -1.0)
-    cover = half + TILE_EPS
-    nearest = centre + 2.0 * half + TILE_EPS
-    covering = int(0)
-    near = int(0)
-    lowest = int(0)
+    bits = wp.vec3i()
     for i in range(lanes.lane, n, lanes.count):
         d = own
         if lanes.count < n:
-            # several primitives a lane (the CPU's one lane): evaluate again
+            # several primitives a lane (a small block): evaluate again
             d = prim_distance(prims, p, c, i, cx, cy)
-        if d <= cover:
-            covering = covering | (1 << i)
-        if d <= nearest:
-            near = near | (1 << i)
-        if d == centre:
-            lowest = lowest | (1 << i)
+        bits += centre_bits(d, i, centre, half)
     keep_centres(lanes, centres, own, n)
-    bits = lanes_bits(lanes, wp.vec3i(covering, near, lowest))
-    return wp.vec4(centre, float(bits[0]), float(bits[1]), float(bit_index(bits[2] & (-bits[2]))))
+    return tile_answer(centre, lanes_bits(lanes, bits))
 
 
 # One lane's distances at a tile's centre, kept for the masks (a lane of the
@@ -260,22 +271,12 @@ def tile_test(prims: Any, p: int, c: int, lanes: SerialLane, cx: float, cy: floa
         d = prim_distance(prims, p, c, i, cx, cy)
         ds[i] = d
         centre = wp.min(centre, d)
-    if centre < -half - TILE_EPS or (centre > half + TILE_EPS and sil_possible == 0):
+    if tile_settled(centre, half, sil_possible):
         return wp.vec4(centre, 0.0, 0.0, -1.0)
-    cover = half + TILE_EPS
-    nearest = centre + 2.0 * half + TILE_EPS
-    covering = int(0)
-    near = int(0)
-    first = int(-1)
+    bits = wp.vec3i()
     for i in range(n):
-        d = ds[i]
-        if d <= cover:
-            covering = covering | (1 << i)
-        if d <= nearest:
-            near = near | (1 << i)
-        if d == centre and first < 0:
-            first = i
-    return wp.vec4(centre, float(covering), float(near), float(first))
+        bits += centre_bits(ds[i], i, centre, half)
+    return tile_answer(centre, bits)
 
 
 @wp.func

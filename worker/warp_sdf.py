@@ -354,19 +354,6 @@ def bit_index(low: int) -> int:
 
 
 @wp.func
-def masked_covers(prims: Any, p: int, c: int, mask: int, px: float, py: float) -> bool:
-    """Whether a primitive in mask covers (px, py) (R < 0 there); the loop visits
-    only the set bits of mask, lowest first."""
-    rest = mask
-    while rest != 0:
-        low = rest & (-rest)
-        rest = rest ^ low
-        if prim_covers(prims, p, c, bit_index(low), px, py):
-            return True
-    return False
-
-
-@wp.func
 def prim_distance(prims: Any, p: int, c: int, i: int, px: float, py: float) -> float:
     """Primitive i (capsules first, then polygons) at (px, py)."""
     if i < caps_of(prims):

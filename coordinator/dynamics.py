@@ -37,6 +37,7 @@ from common.pose import (
     WRAP_MASK,
     check_poses,
     wrap_degrees,
+    wrap_in_place,
 )
 
 __all__ = [
@@ -162,11 +163,9 @@ def _constrain_in_place(x: np.ndarray, bounds: np.ndarray) -> np.ndarray:
     lower[POS_SLICE], upper[POS_SLICE] = bounds[:, 0], bounds[:, 1]
     np.maximum(x, lower, out=x)
     np.minimum(x, upper, out=x)
-    # rotations are periodic: clamping would pin a spinning hand at +-180
-    rot = x[..., ROT_SLICE]
-    rot += 180.0
-    np.remainder(rot, 360.0, out=rot)
-    rot -= 180.0
+    # rotations are periodic: clamping would pin a spinning hand at +-180;
+    # only the few a step's noise took outside [-180, 180) are wrapped
+    wrap_in_place(x[..., ROT_SLICE])
     return x
 
 

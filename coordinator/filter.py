@@ -27,7 +27,7 @@ from typing import Any, Callable, Mapping, Protocol, Sequence, runtime_checkable
 
 import numpy as np
 
-from common.pose import ANGLE_MASK, NUM_DOF, WRAP_MASK, wrap_degrees
+from common.pose import ANGLE_MASK, NUM_DOF, WRAP_MASK, wrap_degrees, wrap_in_place
 from coordinator.dynamics import Dynamics
 from coordinator.resampling import RESAMPLERS, effective_sample_size
 
@@ -185,10 +185,11 @@ def weighted_mean_pose(particles: np.ndarray, weights: np.ndarray) -> np.ndarray
 
     # linear mean: x_bar = sum_i w_i x_i
     mean = w @ p
-    rad = np.deg2rad(p[:, ANGLE_MASK])
+    angles = wrap_in_place(p[:, ANGLE_MASK])  # a copy (boolean index), in [-180, 180)
+    rad = np.deg2rad(angles)
     # theta_bar = atan2(sum_i w_i sin theta_i, sum_i w_i cos theta_i)
     circ = np.rad2deg(np.arctan2(w @ np.sin(rad), w @ np.cos(rad)))
-    lin_wrapped = w @ wrap_degrees(p[:, ANGLE_MASK])
+    lin_wrapped = w @ angles
     # theta_bar + 360 round((lin - theta_bar) / 360): the branch nearest lin
     unwrapped = circ + 360.0 * np.round((lin_wrapped - circ) / 360.0)
     wrap_sel = WRAP_MASK[ANGLE_MASK]

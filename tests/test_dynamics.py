@@ -94,6 +94,23 @@ def test_apply_hard_constraints_per_joint():
     assert x[0] == HARD_LOWER[0] - 5.0, "input was modified"
 
 
+def test_rotations_inside_the_range_are_left_bit_for_bit():
+    rng = np.random.default_rng(11)
+    x = np.tile(_mid_pose(), (4000, 1))
+    x[:, ROT] = rng.uniform(-400.0, 400.0, size=(4000, 3))
+    x[:7, 21] = [-180.0, 180.0, 1e-17, -1e-17, 540.0, np.nextafter(180.0, 0.0), -180.0 - 1e-13]
+    k = apply_hard_constraints(x)
+    inside = (x[:, ROT] >= -180.0) & (x[:, ROT] < 180.0)
+    assert inside.any() and (~inside).any()
+    # an angle already in [-180, 180) is not moved by the round trip through
+    # +180, mod 360, -180 (which would turn 1e-17 into 0)
+    np.testing.assert_array_equal(k[:, ROT][inside], x[:, ROT][inside])
+    # the others are wrapped as wrap_degrees does, into [-180, 180)
+    np.testing.assert_array_equal(k[:, ROT][~inside], (x[:, ROT][~inside] + 180.0) % 360.0 - 180.0)
+    assert np.all(k[:, ROT] >= -180.0) and np.all(k[:, ROT] < 180.0)
+    assert k[0, 21] == -180.0 and k[1, 21] == -180.0 and k[2, 21] == 1e-17 and k[4, 21] == -180.0
+
+
 def test_constrained_rejects_bad_bounds_and_shapes():
     with pytest.raises(ValueError, match="position_bounds"):
         ConstrainedModel(position_bounds=np.zeros((2, 2)))

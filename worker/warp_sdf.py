@@ -347,10 +347,9 @@ def prim_covers(prims: Any, p: int, c: int, i: int, px: float, py: float) -> boo
 
 @wp.func
 def bit_index(low: int) -> int:
-    """The index of the one set bit of ``low`` (a power of two below 2^31)."""
-    return (int((low & 0x7FFF0000) != 0) * 16 + int((low & 0x7F00FF00) != 0) * 8
-            + int((low & 0x70F0F0F0) != 0) * 4 + int((low & 0x4CCCCCCC) != 0) * 2
-            + int((low & 0x2AAAAAAA) != 0))
+    """The index of the one set bit of ``low`` (a power of two below 2^31): the
+    count of the bits below it (one population count on CUDA)."""
+    return wp.bit_count(low - 1)
 
 
 @wp.func

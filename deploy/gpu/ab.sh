@@ -4,7 +4,9 @@
 #   that hold a worker/ package (put first on PYTHONPATH), each optionally followed by
 #   environment settings, each after a "+" (a setting CONFIGS=... takes the place of
 #   CONFIGS for that variant, e.g. for an older tree without a newer layout);  ROUNDS=2
-#   (profile rounds, variants interleaved);  E2E=1;  SIZES=128,384;  CONFIGS=sweep:0:2:32,sweep:0:4:32
+#   (profile rounds, variants interleaved);  E2E=1;  E2E_VARIANTS (default: VARIANTS, e.g.
+#   ". .+PHALANX_LAYOUT=sweep-spans" to run one tree end to end with two layouts);
+#   SIZES=128,384;  CONFIGS=sweep:0:2:32,sweep:0:4:32
 # Results in $OUT: prof_<variant>_<round>.json, e2e_<variant>.json and each run's whole
 # output in ab_<variant>_<round>.log / ab_e2e_<variant>.log (the screen shows the rates).
 set -u
@@ -29,7 +31,7 @@ for round in $(seq "${ROUNDS:-2}"); do for v in ${VARIANTS:-ab/old .}; do
     --json "$OUT/prof_$(name "$v")_$round.json" > "$log" 2>&1 || echo "$v r$round: failed, see $log"
   grep -E "^ *[0-9]+ sweep" "$log" | sed "s|^|$v r$round |"
 done; done
-if [ "${E2E:-1}" = 1 ]; then for v in ${VARIANTS:-ab/old .}; do
+if [ "${E2E:-1}" = 1 ]; then for v in ${E2E_VARIANTS:-${VARIANTS:-ab/old .}}; do
   log="$OUT/ab_e2e_$(name "$v").log"
   # from another directory: python -m puts the working directory first on sys.path
   (cd /tmp && variant "$v" timeout 90 python3 -m coordinator.bench --end-to-end --cameras 5 --particles 1024 \

@@ -117,8 +117,15 @@ def _table(measurements: list, backends: list[str]) -> str:
 @click.option("--transport", is_flag=True,
               help="Time the round trip of one EVAL and its RESULT (--particles poses, --cameras) to a "
                    "stand-in worker process: TCP and IPC, blocking and spinning.")
+@click.option("--filter", "filter_only", is_flag=True,
+              help="Time the particle filter's own arithmetic an iteration (propagate, weights, resample, "
+                   "estimate) for each system model, with a stand-in evaluator (--particles, --repeat, "
+                   "--cameras, --frames; --repeats trials).")
+@click.option("--busy-ms", type=click.FloatRange(0), default=1.2, show_default=True,
+              help="--filter only: how long the stand-in evaluator sleeps a batch (not in the figure).")
 def bench(sizes, batches, cameras, devices, repeats, numpy_batch, opencv_batch, threads, json_out, quick,
-          end_to_end, particles, repeat, size, frames, device, workers, seq, spin_s, transport):
+          end_to_end, particles, repeat, size, frames, device, workers, seq, spin_s, transport, filter_only,
+          busy_ms):
     """Comparisons per second of the numpy reference, the naive OpenCV pipeline and the
     Warp kernel (CPU, CUDA), or with --end-to-end the tracker's frames per second."""
     import warp as wp
@@ -136,10 +143,20 @@ def bench(sizes, batches, cameras, devices, repeats, numpy_batch, opencv_batch, 
             size, particles, repeat, frames = 32, 16, 2, 2
     has_cuda = wp.get_cuda_device_count() > 0
     warp_devices = ["cpu"] + (["cuda:0"] if "cuda" in device_list and has_cuda else [])
-    if end_to_end and transport:
-        raise click.UsageError("--end-to-end and --transport are two modes: give one")
+    if end_to_end + transport + filter_only > 1:
+        raise click.UsageError("--end-to-end, --transport and --filter are modes: give one")
     from common.netpoll import AUTO_SPIN_S
-    if transport:
+    if filter_only:
+        from .bench_filter import run_filter
+
+        report = {"schema": "phalanx-bench/1", "mode": "filter", "command": command, **environment(["cpu"])}
+        if quick:
+            particles, repeat, frames, repeats = 64, 2, 2, 1
+        click.echo(f"phalanx bench --filter: {particles} particles x repeat {repeat}, {cameras} cameras, "
+                   f"{frames} frames a trial, the stand-in evaluator busy {busy_ms:g} ms a batch (not counted)")
+        report["filter"] = [r.to_dict() for r in run_filter(particles, repeat, cameras, frames, repeats, busy_ms,
+                                                            log=click.echo)]
+    elif transport:
         from .bench_transport import run_transport
 
         report = {"schema": "phalanx-bench/1", "mode": "transport", "command": command,

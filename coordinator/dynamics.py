@@ -282,7 +282,7 @@ def _cluster_features(poses: np.ndarray) -> np.ndarray:
     # Particles carry wrapped rotations (K wraps them), so clustering and the
     # nearest-centre lookup both see rotations in [-180, 180).
     f = np.array(poses, dtype=np.float64)
-    f[..., WRAP_MASK] = wrap_degrees(f[..., WRAP_MASK])
+    f[..., WRAP_MASK] = wrap_in_place(f[..., WRAP_MASK])
     return f
 
 
@@ -439,10 +439,17 @@ class MotionModel:
         sigma = _check_sigma(self.sigma)
         c = self.predict_cluster(x)
         v = _standard_normals(x.shape[0], rng, normals)
-        # m(x, v) = sqrt(sigma) * L_{argmin_j ||x - c_j||} v           (eq. 4.10)
-        m = np.sqrt(sigma) * np.einsum("nij,nj->ni", self.cholesky_[c], v)
+        # m(x, v) = sqrt(sigma) * L_{argmin_j ||x - c_j||} v           (eq. 4.10),
+        # a product a cluster (rows v L_j^T) rather than a factor gathered for
+        # every particle (an (N, 27, 27) copy)
+        m = np.empty_like(x)
+        for j in np.unique(c):
+            rows = c == j
+            m[rows] = v[rows] @ self.cholesky_[j].T
+        m *= np.sqrt(sigma)
+        m += x
         # x_k = K(x_{k-1} + m(x_{k-1}, v_{k-1}))                        (eq. 4.11)
-        return apply_hard_constraints(x + m, check_position_bounds(self.position_bounds))
+        return _constrain_in_place(m, check_position_bounds(self.position_bounds))
 
     def to_dict(self) -> dict:
         return {
@@ -561,8 +568,13 @@ class MotionModel:
 
 
 def _nearest(features: np.ndarray, centers: np.ndarray) -> np.ndarray:
-    # ||x - c||^2 = sum over entries; N x k x 27 is small for filter sizes
-    d2 = ((features[:, None, :] - centers[None, :, :]) ** 2).sum(axis=2)
+    """argmin_j ||x - c_j||^2 for every row, as ||x||^2 - 2 x.c_j + ||c_j||^2
+    (one matrix product, a tenth of the time of an (N, k, 27) array of
+    differences at the filter's 1024 x 3; poses are within a few thousand
+    units of the origin, where the expansion loses nothing an argmin sees)."""
+    f = np.asarray(features, dtype=np.float64)
+    c = np.asarray(centers, dtype=np.float64)
+    d2 = np.einsum("ij,ij->i", f, f)[:, None] - 2.0 * (f @ c.T) + np.einsum("ij,ij->i", c, c)[None, :]
     return np.argmin(d2, axis=1)
 
 

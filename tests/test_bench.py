@@ -144,3 +144,38 @@ def test_transport_bench_times_real_round_trips(tmp_path) -> None:
     assert CliRunner().invoke(bench, ["--transport", "--end-to-end"]).exit_code != 0
     zero = CliRunner().invoke(bench, ["--transport", "--spin-ms", "0"])
     assert zero.exit_code != 0 and "window > 0" in zero.output
+
+
+def test_filter_bench_times_each_model_without_the_evaluators_wait(tmp_path) -> None:
+    out = tmp_path / "filter.json"
+    result = CliRunner().invoke(bench, ["--filter", "--quick", "--busy-ms", "50", "--cameras", "3",
+                                        "--json", str(out)])
+    assert result.exit_code == 0, result.output
+    report = json.loads(out.read_text())
+    assert report["mode"] == "filter"
+    rows = report["filter"]
+    assert [r["model"] for r in rows] == ["simple", "constrained", "motion"]
+    for r in rows:
+        assert (r["particles"], r["repeat"], r["cameras"], r["frames"], r["trials"]) == (64, 2, 3, 2, 1)
+        assert 0 < r["min_us"] <= r["median_us"] <= r["max_us"]
+        # the stand-in sleeps 50 ms a batch: were its wait counted, an iteration would be above 50,000 us
+        assert r["median_us"] < 50_000
+    both = CliRunner().invoke(bench, ["--filter", "--transport"])
+    assert both.exit_code != 0 and "modes" in both.output
+
+
+def test_filter_bench_stand_in_answers_every_batch_of_the_filter() -> None:
+    from coordinator.bench_filter import StandIn, run_filter
+
+    calls = []
+    rows = run_filter(32, 3, 2, 4, 2, 0.0, models=("constrained",), log=calls.append)
+    assert len(rows) == 1 and len(calls) == 1 and "constrained" in calls[0]
+    s = StandIn(4, 16, 0.0)
+    d = s.evaluate(np.zeros((10, 27), dtype=np.float32))
+    assert d.shape == (4, 10) and s.batches == 1 and np.all(d >= 20.0)
+    try:
+        run_filter(8, 1, 1, 2, 1, 0.0, models=("kalman",))
+    except ValueError as exc:
+        assert "kalman" in str(exc) and "motion" in str(exc)
+    else:
+        raise AssertionError("an unknown model was accepted")

@@ -181,6 +181,24 @@ def test_motion_model_propagation_follows_the_nearest_cluster(clustered):
     np.testing.assert_allclose(emp, 2.0 * model.covariances_[c][24:, 24:], rtol=0.1, atol=0.05)
 
 
+def test_motion_model_step_is_each_particles_own_cluster_factor(clustered):
+    """Eq. 4.10-4.11 particle by particle, brute force: the nearest centre by
+    its squared distance, K(x + sqrt(sigma) L_c v) with the given deviates."""
+    centres, covs, seqs = clustered
+    model = MotionModel(n_clusters=3, sigma=2.0, random_state=0).fit(seqs)
+    rng = np.random.default_rng(21)
+    x = np.vstack([s[rng.integers(0, len(s), 300)] for s in seqs])
+    x[:3] = model.centers_  # on a centre exactly
+    x[:, ROT] = rng.uniform(-179.0, 179.0, size=(len(x), 3))
+    v = rng.standard_normal(x.shape)
+    nearest = np.array([np.argmin([np.sum((row - cj) ** 2) for cj in model.centers_]) for row in x])
+    assert set(nearest) == {0, 1, 2}
+    np.testing.assert_array_equal(model.predict_cluster(x), nearest)
+    want = np.array([row + np.sqrt(2.0) * (model.cholesky_[j] @ z) for row, j, z in zip(x, nearest, v)])
+    got = model.propagate(x, np.random.default_rng(0), normals=v)
+    np.testing.assert_allclose(got, apply_hard_constraints(want, model.position_bounds), rtol=1e-12, atol=1e-9)
+
+
 def test_differences_do_not_cross_sequence_boundaries():
     rng = np.random.default_rng(11)
     cov = np.eye(NUM_DOF)

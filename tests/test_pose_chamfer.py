@@ -323,6 +323,26 @@ def test_device_defaults_pick_the_fastest_measured_layout(monkeypatch) -> None:
     assert default_layout("cpu") == "compact" and WarpPoseChamfer(HandShape.default(), odd_rig()).layout == "compact"
 
 
+def test_cuda_defaults_follow_the_image_size(monkeypatch) -> None:
+    """The CUDA choices (H100, docs/benchmarks.md 2026-12-14), read without a GPU:
+    the device lookup answers a CUDA device."""
+    import types
+
+    import worker.block_chamfer as bc
+
+    monkeypatch.delenv("PHALANX_LAYOUT", raising=False)
+    monkeypatch.delenv("PHALANX_COARSE", raising=False)
+    monkeypatch.setattr(bc.wp, "get_device", lambda device=None: types.SimpleNamespace(is_cuda=True))
+    picks = {s: bc.default_layout("cuda:0", (s, s)) for s in (128, 256, 384, 1024)}
+    assert picks == {128: "sweep-sil", 256: "sweep-sil", 384: "sweep-spans-sil", 1024: "sweep-spans-sil"}
+    assert [bc.default_coarse("cuda:0", picks[s], (s, s)) for s in (128, 256, 384)] == [4, 4, 8]
+    # above 256 px the layouts that walk the rendered half's tiles keep 16 px tiles
+    assert [bc.default_coarse("cuda:0", lay, (384, 384)) for lay in ("sweep", "sweep-sil")] == [4, 4]
+    assert bc.default_layout("cuda:0") == "sweep-sil"  # no size given: the small images' choice
+    monkeypatch.setenv("PHALANX_COARSE", "2")
+    assert bc.default_coarse("cuda:0", "sweep-spans-sil", (384, 384)) == 2
+
+
 def test_cuda_module_options_take_the_environment_over_the_default(monkeypatch) -> None:
     from worker.block_chamfer import cuda_module_options
 

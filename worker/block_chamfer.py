@@ -523,20 +523,23 @@ def launch_chamfer(block_kernel, serial_kernel, dim: tuple[int, int], inputs: li
         wp.launch(serial_kernel, dim=dim, inputs=inputs, outputs=[out], device=device)
 
 
-def default_layout(device) -> str:
+def default_layout(device, image_size: tuple[int, int] | None = None) -> str:
     """How a block's lanes share the work (``pose_chamfer.LAYOUTS``).
 
     CPU: ``sweep-spans`` (its one serial lane 1.2-1.35 times as fast as with
     ``tiles``, the previous default, at 128 and 384 px: docs/benchmarks.md).
-    CUDA: ``sweep``, the fastest layout measured on an H100
-    (docs/benchmarks.md: 5.1 M comparisons/s at 128 px against 0.79 for
-    ``pixels``, the previous default, in the same run).  ``PHALANX_LAYOUT``
-    overrides both.
+    CUDA, the fastest of one H100 run (docs/benchmarks.md, 2026-12-14):
+    ``sweep-sil`` for images up to 256 px a side (8.6 M comparisons/s at 128
+    px against 7.6 for ``sweep``), ``sweep-spans-sil`` above (2.7 M at 384 px
+    against 1.9).  ``PHALANX_LAYOUT`` overrides both.
     """
     layout = os.environ.get("PHALANX_LAYOUT")
     if layout:
         return layout
-    return "sweep" if wp.get_device(device).is_cuda else "sweep-spans"
+    if not wp.get_device(device).is_cuda:
+        return "sweep-spans"
+    small = image_size is None or max(image_size) <= 256
+    return "sweep-sil" if small else "sweep-spans-sil"
 
 
 def default_block_dim(device, layout: str = "tiles") -> int:
@@ -564,15 +567,17 @@ def default_coarse(device, layout: str = "tiles", image_size: tuple[int, int] | 
     pixels' bounds keep small tiles cheap).  CUDA: 1 in the tiles layout, so a block's
     lanes have a tile each even at 128 x 128; 8 in the pixels layout (32 x 32
     pixels a warp decides at once, the fastest of the H200 sweep: 2, 4, 8); 4
-    in the compact layouts; in the sweep layouts 2 (8 x 8 pixels) for images up
-    to 256 px a side and 4 (16 x 16) above, the faster of the two measured at
-    128 and at 384 px on an H100.  ``PHALANX_COARSE`` overrides it on CUDA.
+    in the compact layouts; in the sweep layouts 4 (16 x 16 pixels) for images
+    up to 256 px a side, and above 8 (32 x 32) in those that take the rendered
+    half by rows, 4 in the others: the fastest of 2, 4 and 8 at 128 and at 384
+    px on an H100 (docs/benchmarks.md, 2026-12-14).  ``PHALANX_COARSE``
+    overrides it on CUDA.
     """
     small = image_size is None or max(image_size) <= 256
     if not wp.get_device(device).is_cuda:
         return (1 if small else 2) if layout.startswith("sweep") else 4
     if layout.startswith("sweep"):
-        default = "2" if small else "4"
+        default = "4" if small or not layout.startswith("sweep-spans") else "8"
     else:
         default = {"tiles": "1", "pixels": "8"}.get(layout, "4")
     return int(os.environ.get("PHALANX_COARSE", default))

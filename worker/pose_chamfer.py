@@ -124,7 +124,7 @@ class WarpPoseChamfer:
         self.cameras = list(cameras)
         self.settings = ChamferSettings() if settings is None else settings
         self.device = wp.get_device(device)
-        self.layout = default_layout(self.device) if layout is None else str(layout)
+        self.layout = default_layout(self.device, self.image_size) if layout is None else str(layout)
         if self.layout not in LAYOUTS:
             raise ValueError(f"layout: expected one of {LAYOUTS}, got {self.layout!r}")
         self.block_dim = default_block_dim(self.device, self.layout) if block_dim is None else int(block_dim)

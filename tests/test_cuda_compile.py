@@ -23,8 +23,7 @@ def nvrtc_archs() -> tuple:
 @pytest.mark.skipif(90 not in nvrtc_archs(), reason="this Warp build cannot compile CUDA code for sm_90")
 @pytest.mark.parametrize(("module", "kernels"), [
     ("worker.sweep_chamfer", ("sweep_chamfer_kernel_mode0", "sweep_chamfer_kernel_mode1", "sweep_chamfer_kernel_mode2",
-                              "sweep_chamfer_kernel_mode3", "sweep_chamfer_kernel_mode5", "sweep_chamfer_kernel_mode7",
-                              "sweep_part_kernel", "sweep_ahead_kernel")),
+                              "sweep_chamfer_kernel_mode3", "sweep_part_kernel", "sweep_ahead_kernel")),
     ("worker.compact_chamfer", ("compact_prims_kernel", "compact_chamfer_kernel")),
     ("worker.frame_tables", ("column_distance_kernel", "sat_rows_kernel")),
 ])

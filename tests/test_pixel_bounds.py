@@ -101,9 +101,9 @@ def pixels_kernel(prims: CompactPrims, tiles: wp.array(dtype=wp.vec4i), centres:
     p = tile[0]
     c = tile[1]
     row = centres[t]
-    out[t, k] = wp.vec4(bounded_sdf(prims, p, c, lanes, row, 0, m[2], m[1], px, py, reach),
+    out[t, k] = wp.vec4(bounded_sdf(prims, p, c, lanes, row, m[2], m[1], px, py, reach),
                         masked_sdf(prims, p, c, m[1], px, py, 0.0),
-                        float(int(bounded_covers(prims, p, c, lanes, row, 0, m[2], m[0], px, py, reach))),
+                        float(int(bounded_covers(prims, p, c, lanes, row, m[2], m[0], px, py, reach))),
                         float(int(masked_covers(prims, p, c, m[0], px, py))))
 
 

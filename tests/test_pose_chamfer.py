@@ -117,7 +117,7 @@ def test_palm_fold_moves_only_the_ulnar_digits() -> None:
 @pytest.mark.parametrize("layout", ["tiles", "pixels", "compact", "sweep", "sweep-ahead", "sweep-lists",
                                     "sweep-sil", "sweep-ahead/8", "sweep-lists/8", "sweep/32", "sweep-lists/32",
                                     "sweep-sil/32", "sweep-spans", "sweep-spans-sil", "sweep-spans/32",
-                                    "sweep-spans-sil/32", "sweep-sil-quads/32", "sweep-spans-sil-quads/32"])
+                                    "sweep-spans-sil/32"])
 def test_pose_kernel_matches_numpy_evaluator(device: str, metric: str, layout: str) -> None:
     """Every layout against the numpy reference; "/8", "/32": with blocks of that
     many lanes on the CPU too (``enable_cpu_blocks``: the GPU's path, which the
@@ -198,10 +198,9 @@ def test_tilings_and_block_widths_agree(coarse: int, block_dim: int, fused: bool
     np.testing.assert_allclose(got, expected, rtol=1e-5, atol=1e-4)
 
 
-@pytest.mark.parametrize("layout", ["sweep-ahead", "sweep-lists", "sweep-sil", "sweep-spans", "sweep-spans-sil",
-                                    "sweep-sil-quads", "sweep-spans-sil-quads"])
+@pytest.mark.parametrize("layout", ["sweep-ahead", "sweep-lists", "sweep-sil", "sweep-spans", "sweep-spans-sil"])
 @pytest.mark.parametrize("metric", METRICS)
-@pytest.mark.parametrize(("coarse", "block_dim"), [(1, 8), (2, 32), (4, 5), (8, 32)])
+@pytest.mark.parametrize(("coarse", "block_dim"), [(1, 8), (2, 32), (4, 5)])
 def test_tiles_decided_ahead_give_the_sweeps_numbers(layout: str, metric: str, coarse: int, block_dim: int) -> None:
     """sweep-ahead decides each tile on a lane of its own, up to 32 at a time,
     where the sweep decides it with a lane per primitive: the same tiles, masks
@@ -210,9 +209,7 @@ def test_tiles_decided_ahead_give_the_sweeps_numbers(layout: str, metric: str, c
     silhouette pixels from their list and sums fully inside tiles from the
     summed-area table, and sweep-sil does so after the sweep's own decisions:
     the same terms in another order, so the same counts (the SSD exactly) and
-    sums within float32 rounding; "-quads" bounds each pixel from its quarter's
-    centre instead of the tile's (32 lanes: a lane a primitive), which skips
-    only primitives that cannot change its R.  The block path, on the CPU with blocks
+    sums within float32 rounding.  The block path, on the CPU with blocks
     enabled; 5 lanes leave the last round of decisions part-empty."""
     settings = ChamferSettings(metric=metric)
     shape, cams, sils, poses = scene(21, 12)

@@ -38,7 +38,7 @@ from .block_chamfer import (
 from .compact_chamfer import compact_buffers, compact_chamfer_kernel, compact_chamfer_serial_kernel, \
     compact_prims_kernel, launch_compact_split
 from .frame_tables import SilhouetteFrame
-from .sweep_chamfer import AHEAD, LISTS, QUADS, SPANS, SWEEP_BLOCK_KERNELS, sweep_ahead_kernel, \
+from .sweep_chamfer import AHEAD, LISTS, SPANS, SWEEP_BLOCK_KERNELS, sweep_ahead_kernel, \
     sweep_chamfer_serial_kernel, sweep_part_kernel, sweep_part_serial_kernel
 from .warp_kinematics import CameraRig, HandModel, camera_rig, hand_model, pose_prims
 
@@ -48,11 +48,9 @@ wp.set_module_options({"enable_backward": False})
 # the sweep's tiles decided a lane each, AHEAD at a time (``sweep_ahead_kernel``)
 AHEAD_LAYOUTS = ("sweep-ahead", "sweep-lists")
 # the sweep's walk (``sweep_chamfer_kernel``) and its modes: "-sil" takes a
-# tile's silhouette pixels from their lists, "-spans" the rendered half by rows,
-# "-quads" bounds a pixel's primitives from its quarter of the tile
+# tile's silhouette pixels from their lists, "-spans" the rendered half by rows
 SWEEP_LAYOUTS = {"sweep": 0, "sweep-sil": int(LISTS), "sweep-spans": int(SPANS),
-                 "sweep-spans-sil": int(SPANS) | int(LISTS), "sweep-sil-quads": int(LISTS) | int(QUADS),
-                 "sweep-spans-sil-quads": int(SPANS) | int(LISTS) | int(QUADS)}
+                 "sweep-spans-sil": int(SPANS) | int(LISTS)}
 LAYOUTS = ("tiles", "pixels", "compact", "compact-split", *SWEEP_LAYOUTS, *AHEAD_LAYOUTS)
 
 

@@ -161,82 +161,6 @@ def centre_of(lanes: SerialLane, centres: Any, i: int) -> float:
     return -FAR
 
 
-# QUADS: a visited tile also keeps R_i at the centres of its four quarters,
-# rows 1-4 of CENTRES each after the tile's own, and each quarter's nearest
-# primitive in the row after them (-1: none kept, a block of fewer lanes than
-# primitives); a pixel then bounds its primitives from its quarter's centre,
-# half as far as the tile's (``pixel_bounds``).
-QUAD_FIRSTS = wp.constant(5 * 32)
-QUAD_CENTRES = wp.constant(6 * 32)
-
-
-@wp.func
-def quad_of(u: int, v: int, u0: int, v0: int, u1: int, v1: int) -> wp.vec3:
-    """(quarter, its centre x, its centre y) of pixel (u, v) in the tile (u0, v0)-(u1, v1)."""
-    xm = (u0 + u1 + 1) // 2
-    ym = (v0 + v1 + 1) // 2
-    right = int(u >= xm)
-    lower = int(v >= ym)
-    x_lo = wp.where(right == 1, xm, u0)
-    x_hi = wp.where(right == 1, u1, xm - 1)
-    y_lo = wp.where(lower == 1, ym, v0)
-    y_hi = wp.where(lower == 1, v1, ym - 1)
-    return wp.vec3(float(right + 2 * lower), 0.5 * float(x_lo + x_hi), 0.5 * float(y_lo + y_hi))
-
-
-@wp.func
-def keep_quads(prims: Any, p: int, c: int, lanes: BlockLanes, centres: Any, u0: int, v0: int, u1: int, v1: int):
-    """Lane i's R_i at each quarter's centre into ``centres`` (rows 1-4), then
-    each quarter's nearest primitive (QUAD_FIRSTS); every lane must call it,
-    after ``keep_centres`` (whose barriers end the last tile's reads)."""
-    n = prims_of(prims)
-    on = lanes.lane < n and lanes.count >= n
-    xm = (u0 + u1 + 1) // 2
-    ym = (v0 + v1 + 1) // 2
-    for q in range(4):
-        corner = wp.vec2i(wp.where((q & 1) == 1, xm, u0), wp.where((q & 2) == 2, ym, v0))
-        centre = quad_of(corner[0], corner[1], u0, v0, u1, v1)
-        d = float(-FAR)
-        if on:
-            d = prim_distance(prims, p, c, lanes.lane, centre[1], centre[2])
-        wp.tile_scatter_masked(centres, CENTRES * (1 + q) + wp.min(lanes.lane, CENTRES - 1), d, on)
-    nearest = float(-1.0)
-    if lanes.lane < 4 and lanes.count >= n:
-        best = float(FAR)
-        for i in range(n):
-            d = centres[CENTRES * (1 + lanes.lane) + i]
-            if d < best:
-                best = d
-                nearest = float(i)
-    wp.tile_scatter_masked(centres, QUAD_FIRSTS + wp.min(lanes.lane, 3), nearest, lanes.lane < 4)
-
-
-@wp.func
-def keep_quads(prims: Any, p: int, c: int, lanes: SerialLane, centres: Any, u0: int, v0: int, u1: int, v1: int):
-    return
-
-
-@wp.func
-def pixel_bounds(lanes: BlockLanes, centres: Any, quads: int, first: int, u: int, v: int, u0: int, v0: int, u1: int,
-                 v1: int, cx: float, cy: float) -> wp.vec3:
-    """(where in ``centres`` the pixel's bounds start, the primitive it tries
-    first, its reach): the tile's centre, or with ``quads`` its quarter's."""
-    if quads == 0:
-        return wp.vec3(0.0, float(first), pixel_reach(float(u), float(v), cx, cy))
-    quad = quad_of(u, v, u0, v0, u1, v1)
-    q = int(quad[0])
-    nearest = centres[QUAD_FIRSTS + q]
-    if nearest < 0.0:
-        nearest = float(first)
-    return wp.vec3(float(CENTRES * (1 + q)), nearest, pixel_reach(float(u), float(v), quad[1], quad[2]))
-
-
-@wp.func
-def pixel_bounds(lanes: SerialLane, centres: Any, quads: int, first: int, u: int, v: int, u0: int, v0: int, u1: int,
-                 v1: int, cx: float, cy: float) -> wp.vec3:
-    return wp.vec3(0.0, float(first), pixel_reach(float(u), float(v), cx, cy))
-
-
 @wp.func
 def pixel_reach(px: float, py: float, cx: float, cy: float) -> float:
     """|q - o| for pixel q = (px, py) and centre o = (cx, cy), with the tiles'
@@ -245,26 +169,25 @@ def pixel_reach(px: float, py: float, cx: float, cy: float) -> float:
 
 
 @wp.func
-def bounded_sdf(prims: Any, p: int, c: int, lanes: Any, centres: Any, base: int, first: int, mask: int, px: float,
-                py: float, reach: float) -> float:
+def bounded_sdf(prims: Any, p: int, c: int, lanes: Any, centres: Any, first: int, mask: int, px: float, py: float,
+                reach: float) -> float:
     """R at (px, py) over the primitives in mask, returning once R < 0 (as
     ``masked_sdf``): primitive ``first`` (in mask) first, then each other whose
-    bound R_i(o) - ``reach`` (|q - o| and a margin) is below the nearest so far;
-    R_i(o) is ``centres[base + i]``."""
+    bound R_i(o) - ``reach`` (|q - o| and a margin) is below the nearest so far."""
     best = prim_distance(prims, p, c, first, px, py)
     rest = mask ^ (1 << first)
     while rest != 0 and best >= 0.0:
         low = rest & (-rest)
         rest = rest ^ low
         i = bit_index(low)
-        if centre_of(lanes, centres, base + i) - reach < best:
+        if centre_of(lanes, centres, i) - reach < best:
             best = wp.min(best, prim_distance(prims, p, c, i, px, py))
     return best
 
 
 @wp.func
-def bounded_covers(prims: Any, p: int, c: int, lanes: Any, centres: Any, base: int, first: int, mask: int,
-                   px: float, py: float, reach: float) -> bool:
+def bounded_covers(prims: Any, p: int, c: int, lanes: Any, centres: Any, first: int, mask: int, px: float,
+                   py: float, reach: float) -> bool:
     """Whether a primitive in mask covers (px, py) (``prim_covers``): ``first``
     first where it is in mask, then each other whose bound R_i(o) - ``reach``
     is below 0."""
@@ -277,7 +200,7 @@ def bounded_covers(prims: Any, p: int, c: int, lanes: Any, centres: Any, base: i
         low = rest & (-rest)
         rest = rest ^ low
         i = bit_index(low)
-        if centre_of(lanes, centres, base + i) - reach < 0.0:
+        if centre_of(lanes, centres, i) - reach < 0.0:
             if prim_covers(prims, p, c, i, px, py):
                 return True
     return False
@@ -408,7 +331,7 @@ def tile_decision(prims: Any, p: int, c: int, lanes: Any, frame: FrameTables, u0
 
 @wp.func
 def decided_pixels(prims: Any, p: int, c: int, lanes: Any, frame: FrameTables, d: wp.vec4i, shift: int,
-                   box: wp.vec4i, rendered_on: int, camera_on: int, lists: int, centres: Any, quads: int) -> wp.vec4d:
+                   box: wp.vec4i, rendered_on: int, camera_on: int, lists: int, centres: Any) -> wp.vec4d:
     """This lane's sums over the pixels of a visited tile's decision ``d``:
     ``sweep_pixels`` or, ``lists`` 1, ``list_pixels``; ``centres`` the bounds
     (``keep_centres``)."""
@@ -421,22 +344,21 @@ def decided_pixels(prims: Any, p: int, c: int, lanes: Any, frame: FrameTables, d
     first = d[1] >> FIRST
     if lists == 1:
         return list_pixels(prims, p, c, lanes, frame, u0, v0, corner[0], corner[1], shift, box, tile_rendered,
-                           camera_on, inside, outside, d[2], d[3], centres, first, quads)
+                           camera_on, inside, outside, d[2], d[3], centres, first)
     return sweep_pixels(prims, p, c, lanes, frame, u0, v0, corner[0], corner[1], shift, box, tile_rendered,
                         camera_on, inside, outside, d[2], d[3], centres, first)
 
 
 @wp.func
 def sweep_tile(prims: Any, p: int, c: int, lanes: Any, frame: FrameTables, u0: int, v0: int,
-               shift: int, box: wp.vec4i, rendered_on: int, camera_on: int, lists: int, centres: Any,
-               quads: int) -> wp.vec4d:
+               shift: int, box: wp.vec4i, rendered_on: int, camera_on: int, lists: int, centres: Any) -> wp.vec4d:
     """This lane's (rendered sum, rendered count, camera sum, overlap count) over
     its pixels of the tile at (u0, v0); ``box`` (x0, y0, x1, y1) is the hand's
     bounding box in whole pixels (empty: x0 > x1)."""
     d = tile_decision(prims, p, c, lanes, frame, u0, v0, shift, rendered_on, camera_on, centres)
     if (d[1] & VISIT) == 0:
         return wp.vec4d()
-    return decided_pixels(prims, p, c, lanes, frame, d, shift, box, rendered_on, camera_on, lists, centres, quads)
+    return decided_pixels(prims, p, c, lanes, frame, d, shift, box, rendered_on, camera_on, lists, centres)
 
 
 @wp.func
@@ -469,7 +391,7 @@ def sweep_pixels(prims: Any, p: int, c: int, lanes: Any, frame: FrameTables, u0:
                 overlap += 1.0
         elif sil:
             # D = 0 here: the rendered half only counts it
-            r = bounded_sdf(prims, p, c, lanes, centres, 0, first, near, float(u), float(v),
+            r = bounded_sdf(prims, p, c, lanes, centres, first, near, float(u), float(v),
                             pixel_reach(float(u), float(v), cx, cy))
             if r < 0.0:
                 overlap += 1.0
@@ -478,7 +400,7 @@ def sweep_pixels(prims: Any, p: int, c: int, lanes: Any, frame: FrameTables, u0:
             else:
                 camera_sum += r
         elif in_box and not outside:
-            if bounded_covers(prims, p, c, lanes, centres, 0, first, covering, float(u), float(v),
+            if bounded_covers(prims, p, c, lanes, centres, first, covering, float(u), float(v),
                               pixel_reach(float(u), float(v), cx, cy)):
                 rendered_sum += dist
                 rendered_count += 1.0
@@ -536,7 +458,6 @@ def beside_grid(tile: wp.vec4i, tiles: wp.vec4i, span: int) -> bool:
 # The sweep's modes (bits; ``pose_chamfer.SWEEP_LAYOUTS`` names them)
 LISTS = wp.constant(1)
 SPANS = wp.constant(2)
-QUADS = wp.constant(4)
 
 
 @wp.func
@@ -547,12 +468,10 @@ def sweep_sums(prims: Any, p: int, c: int, lanes: Any, frame: FrameTables, metri
     0 of 1); ``centres`` the block's shared tile of bounds (``keep_centres``).
     ``mode`` (``pose_chamfer.SWEEP_LAYOUTS`` names them): LISTS, each tile's pixels by ``list_pixels``;
     SPANS, the rendered half by rows (``span_rows``), every ``parts``-th row
-    group, and the walk over the silhouette's tiles alone for the camera half;
-    QUADS (with LISTS), the pixels' bounds from their quarter's centre."""
+    group, and the walk over the silhouette's tiles alone for the camera half."""
     rendered_on = int(metric != METRIC_HALF_CAMERA)
     camera_on = int(metric != METRIC_HALF_RENDERED)
     lists = int((mode & LISTS) != 0)
-    quads = int((mode & QUADS) != 0 and lists == 1)
     acc = wp.vec4d()
     if (mode & SPANS) != 0 and rendered_on == 1:
         acc += span_sums(prims, p, c, part * lanes.count + lanes.lane, parts * lanes.count, frame,
@@ -565,28 +484,26 @@ def sweep_sums(prims: Any, p: int, c: int, lanes: Any, frame: FrameTables, metri
     for t in range(part, grid_count(tiles), parts):
         origin = grid_origin(t, tiles, span)
         acc += sweep_tile(prims, p, c, lanes, frame, origin[0], origin[1], shift, pixels, rendered_on, camera_on,
-                          lists, centres, quads)
+                          lists, centres)
     if camera_on == 1:
         for t in range(part, frame.sil_coarse_count[c], parts):
             tile = frame.sil_coarse[c, t]
             if beside_grid(tile, tiles, span):
-                acc += sweep_tile(prims, p, c, lanes, frame, tile[0], tile[1], shift, pixels, 0, 1, lists, centres,
-                                  quads)
+                acc += sweep_tile(prims, p, c, lanes, frame, tile[0], tile[1], shift, pixels, 0, 1, lists, centres)
     return acc
 
 
 @wp.func
 def list_pixels(prims: Any, p: int, c: int, lanes: Any, frame: FrameTables, u0: int, v0: int, u1: int, v1: int,
                 shift: int, box: wp.vec4i, rendered_on: int, camera_on: int, inside: bool, outside: bool,
-                covering: int, near: int, centres: Any, first: int, quads: int) -> wp.vec4d:
+                covering: int, near: int, centres: Any, first: int) -> wp.vec4d:
     """This lane's sums over a decided tile in two passes ("sweep-lists"
     layout): the tile's silhouette pixels from their list
     (``FrameTables.sil_coarse_at``), a lane each, every lane then busy with the
     same test; then the rendered half over the tile's part of the hand's box,
     its silhouette pixels left to the first pass.  A tile fully inside adds
     sum(D) over that part from the summed-area table and counts its silhouette
-    pixels from the list, without a pixel visited.  ``quads`` 1: a pixel takes
-    its bounds from the centre of its quarter of the tile (``keep_quads``)."""
+    pixels from the list, without a pixel visited."""
     rendered_sum = float(0.0)
     rendered_count = float(0.0)
     camera_sum = float(0.0)
@@ -595,8 +512,6 @@ def list_pixels(prims: Any, p: int, c: int, lanes: Any, frame: FrameTables, u0: 
     cx = 0.5 * float(u0 + u1)
     cy = 0.5 * float(v0 + v1)
     entry = int(-1)
-    if quads == 1 and not inside:
-        keep_quads(prims, p, c, lanes, centres, u0, v0, u1, v1)
     if camera_on == 1:
         entry = frame.sil_coarse_at[c, (v0 >> shift) * frame.coarse_across + (u0 >> shift)]
     if entry >= 0:
@@ -612,8 +527,8 @@ def list_pixels(prims: Any, p: int, c: int, lanes: Any, frame: FrameTables, u0: 
                 packed = frame.sil_pixels[c, s]
                 u = packed % frame.width
                 v = packed // frame.width
-                at = pixel_bounds(lanes, centres, quads, first, u, v, u0, v0, u1, v1, cx, cy)
-                r = bounded_sdf(prims, p, c, lanes, centres, int(at[0]), int(at[1]), near, float(u), float(v), at[2])
+                r = bounded_sdf(prims, p, c, lanes, centres, first, near, float(u), float(v),
+                                pixel_reach(float(u), float(v), cx, cy))
                 if r < 0.0:
                     overlap += 1.0
                     if rendered_on == 1 and u >= box[0] and u <= box[2] and v >= box[1] and v <= box[3]:
@@ -637,9 +552,8 @@ def list_pixels(prims: Any, p: int, c: int, lanes: Any, frame: FrameTables, u0: 
                 dist = frame.dist[c, v, u]
                 # D = 0 marks a silhouette pixel, the first pass's where the camera half is on
                 if dist != 0.0 or camera_on == 0:
-                    at = pixel_bounds(lanes, centres, quads, first, u, v, u0, v0, u1, v1, cx, cy)
-                    if bounded_covers(prims, p, c, lanes, centres, int(at[0]), int(at[1]), covering, float(u),
-                                      float(v), at[2]):
+                    if bounded_covers(prims, p, c, lanes, centres, first, covering, float(u), float(v),
+                                      pixel_reach(float(u), float(v), cx, cy)):
                         rendered_sum += dist
                         rendered_count += 1.0
     return whole + wp.vec4d(wp.float64(rendered_sum), wp.float64(rendered_count), wp.float64(camera_sum),
@@ -697,7 +611,7 @@ def ahead_sums(prims: Any, p: int, c: int, lanes: BlockLanes, frame: FrameTables
             d = decisions[j]
             if (d[1] & VISIT) != 0:
                 acc += decided_pixels(prims, p, c, lanes, frame, d, shift, pixels, rendered_on, camera_on, lists,
-                                      no_bounds, 0)
+                                      no_bounds)
     return acc
 
 
@@ -736,18 +650,11 @@ def no_centres():
     return wp.tile_full(shape=CENTRES, value=-FAR, dtype=float, storage="shared")
 
 
-@wp.func
-def no_quad_centres():
-    """The same with room for the quarters' bounds and nearest primitives (QUADS)."""
-    return wp.tile_full(shape=QUAD_CENTRES, value=-FAR, dtype=float, storage="shared")
-
-
 def sweep_block_kernel(fixed: int):
     """The sweep's block kernel of one mode (``sweep_sums``), its walk compiled
     for that mode alone: the code of the others is not in it, nor their
     registers.  It takes ``mode`` as the serial kernel does, so that both
     launch alike; the launch passes the kernel's own."""
-    bounds_tile = no_quad_centres if fixed & QUADS else no_centres
 
     @wp.kernel(name=f"sweep_chamfer_kernel_mode{fixed}")
     def kernel(
@@ -762,7 +669,7 @@ def sweep_block_kernel(fixed: int):
     ):
         p, c, lane = wp.tid()
         sums = block_total(sweep_sums(shared_records(prims, p, c), p, c, block_lanes(lane), frame, metric, 0, 1,
-                                      wp.static(fixed), wp.static(bounds_tile)()))
+                                      wp.static(fixed), no_centres()))
         if lane == 0:
             out[c, p] = finish_distance(sums, frame, c, metric, w1, w2, empty_penalty)
 
@@ -770,8 +677,7 @@ def sweep_block_kernel(fixed: int):
 
 
 # one block kernel a mode: the default sweep's kernel holds the default's code only
-SWEEP_BLOCK_KERNELS = {mode: sweep_block_kernel(mode)
-                       for mode in (0, LISTS, SPANS, SPANS | LISTS, LISTS | QUADS, SPANS | LISTS | QUADS)}
+SWEEP_BLOCK_KERNELS = {mode: sweep_block_kernel(mode) for mode in (0, LISTS, SPANS, SPANS | LISTS)}
 sweep_chamfer_kernel = SWEEP_BLOCK_KERNELS[0]
 
 

@@ -306,6 +306,8 @@ def test_pose_chamfer_rejects_bad_input() -> None:
         WarpPoseChamfer(shape, cams, layout="sweep-ahead", block_dim=64)
     with pytest.raises(ValueError, match="image size: the sweep-lists layout takes up to 32767 px a side, got 8x40000"):
         WarpPoseChamfer(shape, default_rig(1, (8, 40000)), layout="sweep-lists")
+    with pytest.raises(ValueError, match="image size: the silhouette tables take up to 32767 px a side, got 40000x8"):
+        WarpPoseChamfer(shape, default_rig(1, (40000, 8)), layout="tiles")
     with pytest.raises(ValueError, match="parts: expected 1, or at least 1 with the sweep layout, got 2"):
         WarpPoseChamfer(shape, cams, layout="tiles", parts=2)
     with pytest.raises(ValueError, match="group_width: expected a divisor of block_dim 6"):
@@ -484,6 +486,11 @@ def test_device_distance_transform_and_sat_equal_the_host_tables() -> None:
     assert np.all(dev.tables.dist.numpy()[2] == np.float32(77.0))
     for name in ("sil_pixels", "sil_count", "sil_tiles", "sil_coarse", "sil_coarse_count"):
         np.testing.assert_array_equal(getattr(dev.tables, name).numpy(), getattr(host.tables, name).numpy())
+    # each camera's list holds its silhouette's pixels once each, packed u | v << 16
+    for c in range(3):
+        codes = dev.tables.sil_pixels.numpy()[c, : dev.tables.sil_count.numpy()[c]]
+        v, u = np.nonzero(sils[c])
+        assert sorted((codes & 0xFFFF).astype(int) + 100_000 * (codes >> 16)) == sorted(u + 100_000 * v)
     # a second frame into the same buffers: no state left from the first
     sils2 = sils[[1, 0, 2]]
     host.upload(sils2)

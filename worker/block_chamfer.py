@@ -37,7 +37,7 @@ import warp as wp
 
 from common.render import METRICS
 
-from .frame_tables import TILE, FrameTables
+from .frame_tables import PIXEL_MASK, PIXEL_SHIFT, TILE, FrameTables
 from .warp_kinematics import CameraRig, HandModel, pose_prims
 from .warp_sdf import (
     ALL_PRIMS,
@@ -197,7 +197,7 @@ def camera_fine(h: HandPrims, mask: int, frame: FrameTables, c: int, tile: wp.ve
         near = mask_within(d, centre + 2.0 * half + TILE_EPS)
         for s in range(tile[2], tile[2] + tile[3]):
             packed = frame.sil_pixels[c, s]
-            sdf = hand_sdf(h, near, float(packed % frame.width), float(packed // frame.width), 0.0)
+            sdf = hand_sdf(h, near, float(packed & PIXEL_MASK), float(packed >> PIXEL_SHIFT), 0.0)
             if sdf < 0.0:
                 both += 1
             else:
@@ -367,7 +367,7 @@ def camera_walk(h: Any, p: int, c: int, frame: FrameTables, group: int, groups: 
             near = int(test[1])
             for s in range(start + sub, end, width):
                 packed = frame.sil_pixels[c, s]
-                sdf = sdf_in(h, p, c, near, float(packed % frame.width), float(packed // frame.width), 0.0)
+                sdf = sdf_in(h, p, c, near, float(packed & PIXEL_MASK), float(packed >> PIXEL_SHIFT), 0.0)
                 if sdf < 0.0:
                     acc += wp.vec2d(wp.float64(0.0), wp.float64(1.0))
                 else:

@@ -5,7 +5,9 @@
   fully inside a rendering adds sum(D) over the tile with four reads; float64
   keeps the difference of two large prefix sums exact to ~1e-8 px.
 - silhouette pixels in a two-level tiling: ``sil_pixels`` (C, N) int32
-  packed as ``v * W + u``, ordered by coarse tile, then by TILE x TILE fine
+  packed as ``u | v << 16`` (``PIXEL_SHIFT``: a shift and a mask to unpack on
+  the device, where ``v * W + u`` took an integer division by the width),
+  ordered by coarse tile, then by TILE x TILE fine
   tile; ``sil_tiles`` (C, T) of fine tiles ``(u0, v0, start, count)`` (a slice
   of the pixels) and ``sil_coarse`` (C, K) of coarse tiles ``(u0, v0, first,
   count)`` (a slice of the fine tiles).  A coarse tile is ``coarse`` x
@@ -28,6 +30,11 @@ from common.render import camera_distance_transform, check_shape
 
 # forward-only kernels: no adjoint code to generate and compile
 wp.set_module_options({"enable_backward": False})
+
+# a silhouette pixel in ``sil_pixels``: u | v << PIXEL_SHIFT (images below
+# 32768 px a side, which the kernels' packed tile origins need anyway)
+PIXEL_SHIFT = wp.constant(16)
+PIXEL_MASK = wp.constant(0xFFFF)
 
 TILE_SIZE = 4
 TILE = wp.constant(TILE_SIZE)
@@ -65,14 +72,15 @@ class TilingOrder:
         coarse_id = (v // self.span) * self.coarse_across + (u // self.span)
         order = np.lexsort((fine_id, coarse_id))  # stable: raster order within a fine tile
         self.packed = order.astype(np.int32)  # v * W + u of each pixel, in walk order
+        self.codes = (u[order] | (v[order] << PIXEL_SHIFT)).astype(np.int32)  # u | v << 16, the same order
         self.fine_id = fine_id[order]
         self.coarse_id = coarse_id[order]
 
     def tiles(self, sil: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(packed pixels (N,) int32 ``v * W + u``, fine tiles (T, 4), coarse tiles
+        """(pixels (N,) int32 packed ``u | v << 16``, fine tiles (T, 4), coarse tiles
         (K, 4)) of ``sil`` (H, W) bool, as ``silhouette_tiles`` describes them."""
         keep = np.asarray(sil, dtype=bool).ravel()[self.packed]
-        packed = self.packed[keep]
+        packed = self.codes[keep]
         fine = self.fine_id[keep]
         starts = _run_starts(fine)
         ids = fine[starts]
@@ -104,7 +112,7 @@ def silhouette_tiles(sil: np.ndarray, coarse: int = 1) -> tuple[np.ndarray, np.n
     """
     height, width = np.shape(sil)
     packed, fine, coarse_tiles = TilingOrder(width, height, coarse).tiles(sil)
-    pixels = np.stack([packed % width, packed // width], axis=1).astype(np.int32).reshape(-1, 2)
+    pixels = np.stack([packed & PIXEL_MASK, packed >> PIXEL_SHIFT], axis=1).astype(np.int32).reshape(-1, 2)
     return pixels, fine, coarse_tiles
 
 
@@ -204,6 +212,9 @@ class SilhouetteFrame:
         self.coarse = int(coarse)
         if self.coarse < 1:
             raise ValueError(f"coarse: expected at least 1, got {coarse}")
+        if max(width, height) > 32767:
+            # a silhouette pixel is packed as u | v << 16 in an int32
+            raise ValueError(f"image size: the silhouette tables take up to 32767 px a side, got {width}x{height}")
         tiles = -(-width // TILE_SIZE) * -(-height // TILE_SIZE)
         t = FrameTables()
         with wp.ScopedDevice(self.device):

@@ -60,7 +60,7 @@ from .block_chamfer import (
     finish_distance,
     half_diagonal,
 )
-from .frame_tables import TILE, FrameTables
+from .frame_tables import PIXEL_MASK, PIXEL_SHIFT, TILE, FrameTables
 from .span_rows import span_sums
 from .warp_sdf import FAR, NUM_PRIMS, RECORDS, CompactPrims, bit_index, box_of, prim_covers, prim_distance, prims_of
 
@@ -525,8 +525,8 @@ def list_pixels(prims: Any, p: int, c: int, lanes: Any, frame: FrameTables, u0: 
         else:
             for s in range(start + lanes.lane, end, lanes.count):
                 packed = frame.sil_pixels[c, s]
-                u = packed % frame.width
-                v = packed // frame.width
+                u = packed & PIXEL_MASK
+                v = packed >> PIXEL_SHIFT
                 r = bounded_sdf(prims, p, c, lanes, centres, first, near, float(u), float(v),
                                 pixel_reach(float(u), float(v), cx, cy))
                 if r < 0.0:

@@ -126,12 +126,16 @@ def test_opencv_pipeline_tracks_the_reference() -> None:
     assert (rendered & exact).sum() > 0.85 * exact.sum()
 
 
-def test_transport_bench_times_real_round_trips(tmp_path) -> None:
-    out = tmp_path / "transport.json"
-    result = CliRunner().invoke(bench, ["--transport", "--quick", "--particles", "64", "--cameras", "3",
-                                        "--json", str(out)])
+def _bench_report(tmp_path, args: list[str]) -> dict:
+    """Run ``phalanx bench ARGS --json F`` and return what it wrote to F."""
+    out = tmp_path / "bench.json"
+    result = CliRunner().invoke(bench, [*args, "--json", str(out)])
     assert result.exit_code == 0, result.output
-    report = json.loads(out.read_text())
+    return json.loads(out.read_text())
+
+
+def test_transport_bench_times_real_round_trips(tmp_path) -> None:
+    report = _bench_report(tmp_path, ["--transport", "--quick", "--particles", "64", "--cameras", "3"])
     assert report["mode"] == "transport"
     rows = report["transport"]["round_trips"]
     assert [(r["work_ms"] > 0, r["transport"], r["spin_ms"] > 0) for r in rows] == [
@@ -147,11 +151,7 @@ def test_transport_bench_times_real_round_trips(tmp_path) -> None:
 
 
 def test_filter_bench_times_each_model_without_the_evaluators_wait(tmp_path) -> None:
-    out = tmp_path / "filter.json"
-    result = CliRunner().invoke(bench, ["--filter", "--quick", "--busy-ms", "50", "--cameras", "3",
-                                        "--json", str(out)])
-    assert result.exit_code == 0, result.output
-    report = json.loads(out.read_text())
+    report = _bench_report(tmp_path, ["--filter", "--quick", "--busy-ms", "50", "--cameras", "3"])
     assert report["mode"] == "filter"
     rows = report["filter"]
     assert [r["model"] for r in rows] == ["simple", "constrained", "motion"]

@@ -71,22 +71,25 @@ class TilingOrder:
         fine_id = (v // TILE_SIZE) * self.fine_across + (u // TILE_SIZE)
         coarse_id = (v // self.span) * self.coarse_across + (u // self.span)
         order = np.lexsort((fine_id, coarse_id))  # stable: raster order within a fine tile
-        self.packed = order.astype(np.int32)  # v * W + u of each pixel, in walk order
+        # v * W + u of each pixel in walk order, as the platform's index type: a
+        # gather with int32 indices converts them first, and took twice as long
+        self.packed = order.astype(np.intp)
         self.codes = (u[order] | (v[order] << PIXEL_SHIFT)).astype(np.int32)  # u | v << 16, the same order
-        self.fine_id = fine_id[order]
-        self.coarse_id = coarse_id[order]
+        self.fine_id = fine_id[order].astype(np.int32)
 
     def tiles(self, sil: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(pixels (N,) int32 packed ``u | v << 16``, fine tiles (T, 4), coarse tiles
         (K, 4)) of ``sil`` (H, W) bool, as ``silhouette_tiles`` describes them."""
-        keep = np.asarray(sil, dtype=bool).ravel()[self.packed]
+        keep = np.take(np.asarray(sil, dtype=bool).ravel(), self.packed)
         packed = self.codes[keep]
         fine = self.fine_id[keep]
         starts = _run_starts(fine)
-        ids = fine[starts]
-        fine_tiles = np.stack([(ids % self.fine_across) * TILE_SIZE, (ids // self.fine_across) * TILE_SIZE,
+        ids = fine[starts].astype(np.int64)
+        fu, fv = ids % self.fine_across, ids // self.fine_across
+        fine_tiles = np.stack([fu * TILE_SIZE, fv * TILE_SIZE,
                                starts, np.diff(np.append(starts, len(fine)))], axis=1).astype(np.int32)
-        fine_coarse = self.coarse_id[keep][starts]
+        # each fine tile's coarse tile, from its own position (not a second gather of every pixel)
+        fine_coarse = (fv // self.coarse) * self.coarse_across + fu // self.coarse
         first = _run_starts(fine_coarse)
         cids = fine_coarse[first]
         coarse_tiles = np.stack([(cids % self.coarse_across) * self.span, (cids // self.coarse_across) * self.span,

@@ -281,8 +281,11 @@ def _frame_differences(seq: np.ndarray) -> np.ndarray:
 def _cluster_features(poses: np.ndarray) -> np.ndarray:
     # Particles carry wrapped rotations (K wraps them), so clustering and the
     # nearest-centre lookup both see rotations in [-180, 180).
-    f = np.array(poses, dtype=np.float64)
-    f[..., WRAP_MASK] = wrap_in_place(f[..., WRAP_MASK])
+    f = np.asarray(poses, dtype=np.float64)
+    rot = f[..., ROT_SLICE]  # WRAP_MASK's entries
+    if np.any((rot < -180.0) | (rot >= 180.0)):
+        f = f.copy()
+        wrap_in_place(f[..., ROT_SLICE])
     return f
 
 
@@ -443,9 +446,10 @@ class MotionModel:
         # a product a cluster (rows v L_j^T) rather than a factor gathered for
         # every particle (an (N, 27, 27) copy)
         m = np.empty_like(x)
-        for j in np.unique(c):
+        for j in range(self.cholesky_.shape[0]):
             rows = c == j
-            m[rows] = v[rows] @ self.cholesky_[j].T
+            if rows.any():
+                m[rows] = v[rows] @ self.cholesky_[j].T
         m *= np.sqrt(sigma)
         m += x
         # x_k = K(x_{k-1} + m(x_{k-1}, v_{k-1}))                        (eq. 4.11)
@@ -568,14 +572,14 @@ class MotionModel:
 
 
 def _nearest(features: np.ndarray, centers: np.ndarray) -> np.ndarray:
-    """argmin_j ||x - c_j||^2 for every row, as ||x||^2 - 2 x.c_j + ||c_j||^2
-    (one matrix product, a tenth of the time of an (N, k, 27) array of
-    differences at the filter's 1024 x 3; poses are within a few thousand
-    units of the origin, where the expansion loses nothing an argmin sees)."""
+    """argmin_j ||x - c_j||^2 for every row, as argmin_j ||c_j||^2 - 2 x.c_j
+    (||x||^2 is the same for every j): one matrix product, a tenth of the
+    time of an (N, k, 27) array of differences at the filter's 1024 x 3; poses
+    are within a few thousand units of the origin, where the expansion loses
+    nothing an argmin sees."""
     f = np.asarray(features, dtype=np.float64)
     c = np.asarray(centers, dtype=np.float64)
-    d2 = np.einsum("ij,ij->i", f, f)[:, None] - 2.0 * (f @ c.T) + np.einsum("ij,ij->i", c, c)[None, :]
-    return np.argmin(d2, axis=1)
+    return np.argmin(np.einsum("ij,ij->i", c, c)[None, :] - 2.0 * (f @ c.T), axis=1)
 
 
 def _read_npz(path: str | os.PathLike) -> dict[str, np.ndarray]:

@@ -69,12 +69,17 @@ def wrap_degrees(a: np.ndarray) -> np.ndarray:
     return (np.asarray(a) + 180.0) % 360.0 - 180.0
 
 
+def outside_wrap_range(a: np.ndarray) -> np.ndarray:
+    """Where an angle lies outside [-180, 180), the range ``wrap_degrees`` maps to."""
+    return (a < -180.0) | (a >= 180.0)
+
+
 def wrap_in_place(a: np.ndarray) -> np.ndarray:
     """``wrap_degrees`` of a float array, in place and only where an entry is
     outside [-180, 180): the others stay as they are, bit for bit (the round
     trip through +180, mod 360, -180 rounds them, e.g. 1e-17 to 0), and an
     array that needs no wrap costs two comparisons, not a remainder an entry."""
-    outside = (a < -180.0) | (a >= 180.0)
+    outside = outside_wrap_range(a)
     if outside.any():
         a[outside] = wrap_degrees(a[outside])
     return a

@@ -36,6 +36,7 @@ from common.pose import (
     ROT_SLICE,
     WRAP_MASK,
     check_poses,
+    outside_wrap_range,
     wrap_degrees,
     wrap_in_place,
 )
@@ -282,8 +283,7 @@ def _cluster_features(poses: np.ndarray) -> np.ndarray:
     # Particles carry wrapped rotations (K wraps them), so clustering and the
     # nearest-centre lookup both see rotations in [-180, 180).
     f = np.asarray(poses, dtype=np.float64)
-    rot = f[..., ROT_SLICE]  # WRAP_MASK's entries
-    if np.any((rot < -180.0) | (rot >= 180.0)):
+    if outside_wrap_range(f[..., ROT_SLICE]).any():  # ROT_SLICE: WRAP_MASK's entries
         f = f.copy()
         wrap_in_place(f[..., ROT_SLICE])
     return f

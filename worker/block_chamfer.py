@@ -538,8 +538,13 @@ def default_layout(device, image_size: tuple[int, int] | None = None) -> str:
         return layout
     if not wp.get_device(device).is_cuda:
         return "sweep-spans"
-    small = image_size is None or max(image_size) <= 256
-    return "sweep-sil" if small else "sweep-spans-sil"
+    return "sweep-sil" if small_image(image_size) else "sweep-spans-sil"
+
+
+def small_image(image_size: tuple[int, int] | None) -> bool:
+    """Up to 256 px a side (or no size given), where the device defaults pick
+    the small images' layout and tiles."""
+    return image_size is None or max(image_size) <= 256
 
 
 def default_block_dim(device, layout: str = "tiles") -> int:
@@ -573,7 +578,7 @@ def default_coarse(device, layout: str = "tiles", image_size: tuple[int, int] | 
     px on an H100 (docs/benchmarks.md, 2026-12-14).  ``PHALANX_COARSE``
     overrides it on CUDA.
     """
-    small = image_size is None or max(image_size) <= 256
+    small = small_image(image_size)
     if not wp.get_device(device).is_cuda:
         return (1 if small else 2) if layout.startswith("sweep") else 4
     if layout.startswith("sweep"):

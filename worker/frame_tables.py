@@ -31,10 +31,11 @@ from common.render import camera_distance_transform, check_shape
 # forward-only kernels: no adjoint code to generate and compile
 wp.set_module_options({"enable_backward": False})
 
-# a silhouette pixel in ``sil_pixels``: u | v << PIXEL_SHIFT (images below
-# 32768 px a side, which the kernels' packed tile origins need anyway)
+# a silhouette pixel in ``sil_pixels``: u | v << PIXEL_SHIFT in an int32, so
+# images up to MAX_IMAGE_SIDE px a side (the sweep packs its tiles' origins so too)
 PIXEL_SHIFT = wp.constant(16)
 PIXEL_MASK = wp.constant(0xFFFF)
+MAX_IMAGE_SIDE = 32767
 
 TILE_SIZE = 4
 TILE = wp.constant(TILE_SIZE)
@@ -215,9 +216,9 @@ class SilhouetteFrame:
         self.coarse = int(coarse)
         if self.coarse < 1:
             raise ValueError(f"coarse: expected at least 1, got {coarse}")
-        if max(width, height) > 32767:
-            # a silhouette pixel is packed as u | v << 16 in an int32
-            raise ValueError(f"image size: the silhouette tables take up to 32767 px a side, got {width}x{height}")
+        if max(width, height) > MAX_IMAGE_SIDE:
+            raise ValueError(f"image size: the silhouette tables take up to {MAX_IMAGE_SIDE} px a side, "
+                             f"got {width}x{height}")
         tiles = -(-width // TILE_SIZE) * -(-height // TILE_SIZE)
         t = FrameTables()
         with wp.ScopedDevice(self.device):

@@ -37,7 +37,7 @@ from .block_chamfer import (
 )
 from .compact_chamfer import compact_buffers, compact_chamfer_kernel, compact_chamfer_serial_kernel, \
     compact_prims_kernel, launch_compact_split
-from .frame_tables import SilhouetteFrame
+from .frame_tables import MAX_IMAGE_SIDE, SilhouetteFrame
 from .sweep_chamfer import AHEAD, LISTS, SPANS, SWEEP_BLOCK_KERNELS, sweep_ahead_kernel, \
     sweep_chamfer_serial_kernel, sweep_part_kernel, sweep_part_serial_kernel
 from .warp_kinematics import CameraRig, HandModel, camera_rig, hand_model, pose_prims
@@ -144,9 +144,9 @@ class WarpPoseChamfer:
             raise ValueError(f"parts: expected 1, or at least 1 with the sweep layout, got {self.parts}")
         if self.layout.startswith("sweep") and (self.coarse < 1 or self.coarse & (self.coarse - 1)):
             raise ValueError(f"coarse: the {self.layout} layout needs a power of two, got {self.coarse}")
-        if self.layout.startswith("sweep") and max(self.image_size) > 32767:
+        if self.layout.startswith("sweep") and max(self.image_size) > MAX_IMAGE_SIDE:
             # a decision packs a tile's origin as u0 | v0 << 16 in an int32
-            raise ValueError(f"image size: the {self.layout} layout takes up to 32767 px a side, "
+            raise ValueError(f"image size: the {self.layout} layout takes up to {MAX_IMAGE_SIDE} px a side, "
                              f"got {self.image_size[0]}x{self.image_size[1]}")
         if self.layout in AHEAD_LAYOUTS and self.block_dim > int(AHEAD):
             raise ValueError(f"block_dim: the {self.layout} layout takes at most {int(AHEAD)} lanes, "

@@ -116,10 +116,16 @@ def launch_compact_split(prims: CompactPrims, frame: FrameTables, metric: int, w
               outputs=[out], device=device)
 
 
-def compact_buffers(num_poses: int, num_cameras: int, device) -> CompactPrims:
+def compact_buffers(num_poses: int, num_cameras: int, device, scratch_words: int = 0,
+                    row_words: int = 0) -> CompactPrims:
+    """The records of a batch and, for the raster layouts, ``scratch_words``
+    zeroed words a (candidate, camera) for their bitmask bands (``raster_rows``)."""
     prims = CompactPrims()
     prims.recs = wp.zeros(num_poses * num_cameras * int(RECORDS), dtype=vec8f, device=device)
     prims.num_cameras = num_cameras
     prims.num_caps = 15
     prims.num_polys = 2
+    prims.scratch = wp.zeros(max(num_poses * num_cameras * scratch_words, 1), dtype=wp.uint32, device=device)
+    prims.scratch_words = scratch_words
+    prims.row_words = row_words
     return prims

@@ -38,7 +38,8 @@ from .block_chamfer import (
 from .compact_chamfer import compact_buffers, compact_chamfer_kernel, compact_chamfer_serial_kernel, \
     compact_prims_kernel, launch_compact_split
 from .frame_tables import MAX_IMAGE_SIDE, SilhouetteFrame
-from .sweep_chamfer import AHEAD, LISTS, SPANS, SWEEP_BLOCK_KERNELS, sweep_ahead_kernel, \
+from .raster_rows import ITEMS, ROW_WORDS, SCRATCH_WORDS
+from .sweep_chamfer import AHEAD, LISTS, RASTER, SPANS, SWEEP_BLOCK_KERNELS, sweep_ahead_kernel, \
     sweep_chamfer_serial_kernel, sweep_part_kernel, sweep_part_serial_kernel
 from .warp_kinematics import CameraRig, HandModel, camera_rig, hand_model, pose_prims
 
@@ -50,7 +51,10 @@ AHEAD_LAYOUTS = ("sweep-ahead", "sweep-lists")
 # the sweep's walk (``sweep_chamfer_kernel``) and its modes: "-sil" takes a
 # tile's silhouette pixels from their lists, "-spans" the rendered half by rows
 SWEEP_LAYOUTS = {"sweep": 0, "sweep-sil": int(LISTS), "sweep-spans": int(SPANS),
-                 "sweep-spans-sil": int(SPANS) | int(LISTS)}
+                 "sweep-spans-sil": int(SPANS) | int(LISTS), "sweep-raster": int(RASTER),
+                 "sweep-raster-sil": int(RASTER) | int(LISTS)}
+# the layouts whose rendered half is a bitmask of the rows (``raster_rows``)
+RASTER_LAYOUTS = ("sweep-raster", "sweep-raster-sil")
 LAYOUTS = ("tiles", "pixels", "compact", "compact-split", *SWEEP_LAYOUTS, *AHEAD_LAYOUTS)
 
 
@@ -151,6 +155,11 @@ class WarpPoseChamfer:
         if self.layout in AHEAD_LAYOUTS and self.block_dim > int(AHEAD):
             raise ValueError(f"block_dim: the {self.layout} layout takes at most {int(AHEAD)} lanes, "
                              f"got {self.block_dim}")
+        if self.layout in RASTER_LAYOUTS and uses_blocks(self.device, self.block_dim) \
+                and self.block_dim < int(ITEMS):
+            # a lane counts each piece's rows (``raster_rows.mark_band``)
+            raise ValueError(f"block_dim: the {self.layout} layout takes blocks of one lane or of at least "
+                             f"{int(ITEMS)}, got {self.block_dim}")
         self.fused = os.environ.get("PHALANX_FUSED", "1") != "0" if fused is None else bool(fused)
         if self.layout != "tiles":
             self.fused = False
@@ -230,6 +239,10 @@ class WarpPoseChamfer:
     # what belongs to one batch size; a tracker alternates between its particle
     # batch and the single pose of each frame's estimate, so the last few sizes
     # keep their buffers and captured graphs instead of re-making them each time
+    # the raster layouts' band: scratch words a (candidate, camera), at most so
+    # many words a row (``raster_rows``; a test narrows them to reach the band
+    # and column-chunk loops on small images)
+    raster_words = (SCRATCH_WORDS, ROW_WORDS)
     _BATCH_STATE = ("_poses", "_out", "_compact", "_sums", "_prims", "_host_poses", "_host_out", "_graph",
                     "_graph_key")
     BATCH_SIZES_KEPT = 4
@@ -250,7 +263,8 @@ class WarpPoseChamfer:
             self._poses = wp.zeros((num_poses, NUM_DOF), dtype=wp.float64)
             self._out = wp.zeros((self.num_cameras, num_poses), dtype=wp.float32)
             if self.layout.startswith("compact") or self.layout.startswith("sweep"):
-                self._compact = compact_buffers(num_poses, self.num_cameras, self.device)
+                words = self.raster_words if self.layout in RASTER_LAYOUTS else (0, 0)
+                self._compact = compact_buffers(num_poses, self.num_cameras, self.device, *words)
                 # zeros: a half the metric leaves out adds nothing
                 self._sums = wp.zeros((self.num_cameras, num_poses, self.parts, 4), dtype=wp.float64)
             elif not self.fused:

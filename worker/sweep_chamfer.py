@@ -60,7 +60,9 @@ from .block_chamfer import (
     finish_distance,
     half_diagonal,
 )
+from .lanes import BlockLanes, SerialLane, block_lanes, serial_lane
 from .frame_tables import PIXEL_MASK, PIXEL_SHIFT, TILE, FrameTables
+from .raster_rows import raster_half
 from .span_rows import span_sums
 from .warp_sdf import FAR, NUM_PRIMS, RECORDS, CompactPrims, bit_index, box_of, prim_covers, prim_distance, prims_of
 
@@ -72,38 +74,6 @@ from .warp_sdf import FAR, NUM_PRIMS, RECORDS, CompactPrims, bit_index, box_of, 
 # approximate square root, within float32 rounding of the exact one, and the
 # CUDA tests hold the numpy reference.
 wp.set_module_options({"enable_backward": False, "max_unroll": 4, **cuda_module_options(64, fast_math=True)})
-
-
-@wp.struct
-class BlockLanes:
-    """The lanes of a CUDA block (or of a CPU block with ``enable_cpu_blocks``)."""
-
-    lane: int
-    count: int
-
-
-@wp.struct
-class SerialLane:
-    """A block of one lane (Warp's CPU device): reductions are the identity."""
-
-    lane: int
-    count: int
-
-
-@wp.func
-def block_lanes(lane: int) -> BlockLanes:
-    lanes = BlockLanes()
-    lanes.lane = lane
-    lanes.count = wp.block_dim()
-    return lanes
-
-
-@wp.func
-def serial_lane() -> SerialLane:
-    lanes = SerialLane()
-    lanes.lane = 0
-    lanes.count = 1
-    return lanes
 
 
 @wp.func
@@ -458,17 +428,20 @@ def beside_grid(tile: wp.vec4i, tiles: wp.vec4i, span: int) -> bool:
 # The sweep's modes (bits; ``pose_chamfer.SWEEP_LAYOUTS`` names them)
 LISTS = wp.constant(1)
 SPANS = wp.constant(2)
+RASTER = wp.constant(4)
 
 
 @wp.func
 def sweep_sums(prims: Any, p: int, c: int, lanes: Any, frame: FrameTables, metric: int, part: int,
-               parts: int, mode: int, centres: Any) -> wp.vec4d:
+               parts: int, mode: int, centres: Any, store: CompactPrims) -> wp.vec4d:
     """This lane's (rendered sum, rendered count, camera sum, overlap count) over
     every ``parts``-th tile of each list from the ``part``-th on (the whole walk:
     0 of 1); ``centres`` the block's shared tile of bounds (``keep_centres``).
     ``mode`` (``pose_chamfer.SWEEP_LAYOUTS`` names them): LISTS, each tile's pixels by ``list_pixels``;
     SPANS, the rendered half by rows (``span_rows``), every ``parts``-th row
-    group, and the walk over the silhouette's tiles alone for the camera half."""
+    group, and the walk over the silhouette's tiles alone for the camera half;
+    RASTER, the rendered half from a bitmask of the rows (``raster_rows``, in
+    ``store``'s scratch; the whole walk only), the camera half as with SPANS."""
     rendered_on = int(metric != METRIC_HALF_CAMERA)
     camera_on = int(metric != METRIC_HALF_RENDERED)
     lists = int((mode & LISTS) != 0)
@@ -476,6 +449,9 @@ def sweep_sums(prims: Any, p: int, c: int, lanes: Any, frame: FrameTables, metri
     if (mode & SPANS) != 0 and rendered_on == 1:
         acc += span_sums(prims, p, c, part * lanes.count + lanes.lane, parts * lanes.count, frame,
                          walk_box(prims, p, c, frame, 1))
+        rendered_on = 0
+    if (mode & RASTER) != 0 and rendered_on == 1:
+        acc += raster_half(prims, p, c, lanes, frame, walk_box(prims, p, c, frame, 1), store)
         rendered_on = 0
     span = TILE * frame.coarse
     shift = span_shift(span)
@@ -669,7 +645,7 @@ def sweep_block_kernel(fixed: int):
     ):
         p, c, lane = wp.tid()
         sums = block_total(sweep_sums(shared_records(prims, p, c), p, c, block_lanes(lane), frame, metric, 0, 1,
-                                      wp.static(fixed), no_centres()))
+                                      wp.static(fixed), no_centres(), prims))
         if lane == 0:
             out[c, p] = finish_distance(sums, frame, c, metric, w1, w2, empty_penalty)
 
@@ -677,7 +653,8 @@ def sweep_block_kernel(fixed: int):
 
 
 # one block kernel a mode: the default sweep's kernel holds the default's code only
-SWEEP_BLOCK_KERNELS = {mode: sweep_block_kernel(mode) for mode in (0, LISTS, SPANS, SPANS | LISTS)}
+SWEEP_BLOCK_KERNELS = {mode: sweep_block_kernel(mode) for mode in (0, LISTS, SPANS, SPANS | LISTS, RASTER,
+                                                                  RASTER | LISTS)}
 sweep_chamfer_kernel = SWEEP_BLOCK_KERNELS[0]
 
 
@@ -693,7 +670,7 @@ def sweep_chamfer_serial_kernel(
     out: wp.array2d(dtype=wp.float32),
 ):
     p, c = wp.tid()
-    sums = sweep_sums(prims, p, c, serial_lane(), frame, metric, 0, 1, mode, 0)
+    sums = sweep_sums(prims, p, c, serial_lane(), frame, metric, 0, 1, mode, 0, prims)
     out[c, p] = finish_distance(sums, frame, c, metric, w1, w2, empty_penalty)
 
 
@@ -711,7 +688,7 @@ def sweep_part_kernel(prims: CompactPrims, frame: FrameTables, metric: int, part
     kernel's signature."""
     p, c, k, lane = wp.tid()
     total = block_total(sweep_sums(shared_records(prims, p, c), p, c, block_lanes(lane), frame, metric, k, parts,
-                                   0, no_centres()))
+                                   0, no_centres(), prims))
     if lane == 0:
         for j in range(4):
             sums[c, p, k, j] = total[j]
@@ -721,6 +698,6 @@ def sweep_part_kernel(prims: CompactPrims, frame: FrameTables, metric: int, part
 def sweep_part_serial_kernel(prims: CompactPrims, frame: FrameTables, metric: int, parts: int, mode: int,
                              sums: wp.array4d(dtype=wp.float64)):
     p, c, k = wp.tid()
-    total = sweep_sums(prims, p, c, serial_lane(), frame, metric, k, parts, mode, 0)
+    total = sweep_sums(prims, p, c, serial_lane(), frame, metric, k, parts, mode, 0, prims)
     for j in range(4):
         sums[c, p, k, j] = total[j]

@@ -205,6 +205,12 @@ class CompactPrims:
     num_cameras: int
     num_caps: int  # 15, passed at run time so that loops over primitives stay rolled
     num_polys: int  # 2
+    # the raster layouts' bitmask bands (``raster_rows``): scratch_words zeros a
+    # (candidate, camera) from (p * num_cameras + c) * scratch_words on, at most
+    # row_words words a row; an empty array for the other layouts
+    scratch: wp.array(dtype=wp.uint32)
+    scratch_words: int
+    row_words: int
 
 
 @wp.func

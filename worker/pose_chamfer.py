@@ -37,8 +37,9 @@ from .block_chamfer import (
 )
 from .compact_chamfer import compact_buffers, compact_chamfer_kernel, compact_chamfer_serial_kernel, \
     compact_prims_kernel, launch_compact_split
-from .frame_tables import MAX_IMAGE_SIDE, SilhouetteFrame
+from .frame_tables import MAX_IMAGE_SIDE, TILE_SIZE, SilhouetteFrame
 from .raster_rows import ITEMS, ROW_WORDS, SCRATCH_WORDS
+from .raster_walk import BAND_WORDS, QUEUE, masked_block_kernel, masked_serial_kernel
 from .sweep_chamfer import AHEAD, LISTS, RASTER, SPANS, SWEEP_BLOCK_KERNELS, sweep_ahead_kernel, \
     sweep_chamfer_serial_kernel, sweep_part_kernel, sweep_part_serial_kernel
 from .warp_kinematics import CameraRig, HandModel, camera_rig, hand_model, pose_prims
@@ -53,9 +54,11 @@ AHEAD_LAYOUTS = ("sweep-ahead", "sweep-lists")
 SWEEP_LAYOUTS = {"sweep": 0, "sweep-sil": int(LISTS), "sweep-spans": int(SPANS),
                  "sweep-spans-sil": int(SPANS) | int(LISTS), "sweep-raster": int(RASTER),
                  "sweep-raster-sil": int(RASTER) | int(LISTS)}
-# the layouts whose rendered half is a bitmask of the rows (``raster_rows``)
-RASTER_LAYOUTS = ("sweep-raster", "sweep-raster-sil")
-LAYOUTS = ("tiles", "pixels", "compact", "compact-split", *SWEEP_LAYOUTS, *AHEAD_LAYOUTS)
+# the layouts whose rendered half is a bitmask of the rows (``raster_rows``);
+# "-mask" keeps it for the camera half too (``raster_walk``)
+MASK_LAYOUT = "sweep-raster-mask"
+RASTER_LAYOUTS = ("sweep-raster", "sweep-raster-sil", MASK_LAYOUT)
+LAYOUTS = ("tiles", "pixels", "compact", "compact-split", *SWEEP_LAYOUTS, MASK_LAYOUT, *AHEAD_LAYOUTS)
 
 
 @wp.kernel
@@ -160,6 +163,8 @@ class WarpPoseChamfer:
             # a lane counts each piece's rows (``raster_rows.mark_band``)
             raise ValueError(f"block_dim: the {self.layout} layout takes blocks of one lane or of at least "
                              f"{int(ITEMS)}, got {self.block_dim}")
+        if self.layout == MASK_LAYOUT:
+            self._check_mask_band()
         self.fused = os.environ.get("PHALANX_FUSED", "1") != "0" if fused is None else bool(fused)
         if self.layout != "tiles":
             self.fused = False
@@ -243,6 +248,25 @@ class WarpPoseChamfer:
     # many words a row (``raster_rows``; a test narrows them to reach the band
     # and column-chunk loops on small images)
     raster_words = (SCRATCH_WORDS, ROW_WORDS)
+    # the mask layout's band (``raster_walk``): words of the scratch band and of
+    # its shared copy, a whole number of silhouette tile rows (a test narrows it)
+    mask_words = int(BAND_WORDS)
+
+    def _check_mask_band(self) -> None:
+        """The mask layout's limits: a band of whole tile rows of the widest box
+        (the image's width) in ``mask_words``, and a queue of two blocks."""
+        blocks = uses_blocks(self.device, self.block_dim)
+        if blocks and self.block_dim > int(QUEUE) // 2:
+            raise ValueError(f"block_dim: the {self.layout} layout takes at most {int(QUEUE) // 2} lanes, "
+                             f"got {self.block_dim}")
+        if not 0 < self.mask_words <= int(BAND_WORDS):
+            raise ValueError(f"mask_words: expected 1 to {int(BAND_WORDS)}, got {self.mask_words}")
+        stride = 1 << max(0, int(np.ceil(np.log2(-(-self.image_size[0] // 32)))))
+        span = TILE_SIZE * self.coarse
+        if self.mask_words // stride < span:
+            raise ValueError(f"image size: the {self.layout} layout's band of {self.mask_words} words holds "
+                             f"{self.mask_words // stride} rows of a {self.image_size[0]} px wide image, fewer than "
+                             f"its {span} px tiles; use coarse {max(1, self.mask_words // stride // 4)} or less")
     _BATCH_STATE = ("_poses", "_out", "_compact", "_sums", "_prims", "_host_poses", "_host_out", "_graph",
                     "_graph_key")
     BATCH_SIZES_KEPT = 4
@@ -264,6 +288,9 @@ class WarpPoseChamfer:
             self._out = wp.zeros((self.num_cameras, num_poses), dtype=wp.float32)
             if self.layout.startswith("compact") or self.layout.startswith("sweep"):
                 words = self.raster_words if self.layout in RASTER_LAYOUTS else (0, 0)
+                if self.layout == MASK_LAYOUT:
+                    self._check_mask_band()
+                    words = (self.mask_words, 0)
                 self._compact = compact_buffers(num_poses, self.num_cameras, self.device, *words)
                 # zeros: a half the metric leaves out adds nothing
                 self._sums = wp.zeros((self.num_cameras, num_poses, self.parts, 4), dtype=wp.float64)
@@ -312,6 +339,9 @@ class WarpPoseChamfer:
             # one-lane blocks (the CPU): deciding ahead is the sweep itself
             wp.launch(sweep_chamfer_serial_kernel, dim=dim, inputs=[self._compact, *frame_inputs, 0],
                       outputs=[self._out], device=self.device)
+        elif self.layout == MASK_LAYOUT:
+            launch_chamfer(masked_block_kernel, masked_serial_kernel, dim, [self._compact, *frame_inputs, 0],
+                           self._out, self.block_dim, self.device)
         elif self.layout in SWEEP_LAYOUTS and self.parts == 1:
             launch_chamfer(SWEEP_BLOCK_KERNELS[SWEEP_LAYOUTS[self.layout]], sweep_chamfer_serial_kernel, dim,
                            [self._compact, *frame_inputs, SWEEP_LAYOUTS[self.layout]], self._out, self.block_dim,

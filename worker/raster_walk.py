@@ -1,0 +1,289 @@
+"""Both chamfer halves band by band from the raster's bitmask ("sweep-raster-mask" layout).
+
+``sweep-raster-sil`` takes the rendered half from a bitmask of the rows
+(``raster_rows``) and then walks the silhouette's tiles as ``sweep-sil`` does,
+every silhouette pixel getting R from the primitives (returning at the first
+that covers it).  Here the walk keeps the bitmask: bands of rows aligned to the
+silhouette's tile rows, and after a band's words are read (the rendered sums,
+as before) they stay in a shared tile while the band's silhouette tiles are
+walked.  A silhouette pixel whose bit is set counts as overlap with no
+primitive evaluated; the others, the ones the camera half sums R over, go
+into a shared queue (a scan of the lanes' flags numbers them) and are taken a
+block-wide round at a time, so that the lanes evaluating R are all busy
+rather than waiting on the covered pixels of their round.  A silhouette tile
+still gets its decision at the centre (the masks and the bounds of
+``sweep_chamfer``); a fully inside one counts its pixels from its list.
+
+Tiles above or below the hand's box have no bit set: every pixel there goes
+to the queue.  On Warp's CPU device (one lane) the bitmask stays in the
+scratch band instead, each uncovered pixel evaluated at once.
+"""
+from __future__ import annotations
+
+from typing import Any
+
+import warp as wp
+
+from .block_chamfer import METRIC_HALF_CAMERA, METRIC_HALF_RENDERED, block_total, cuda_module_options, \
+    finish_distance
+from .frame_tables import PIXEL_MASK, PIXEL_SHIFT, TILE, FrameTables
+from .lanes import BlockLanes, SerialLane, block_lanes, serial_lane
+from .raster_rows import PIECE_SLOTS, WORD_BITS, mark_band, word_sums
+from .sweep_chamfer import FIRST, INSIDE, VISIT, bounded_sdf, no_centres, pixel_reach, shared_records, span_shift, \
+    tile_corner, tile_decision, walk_box
+from .warp_sdf import CompactPrims
+
+# the sweep's options (docs/benchmarks.md): 64 registers, fast math, short unrolls
+wp.set_module_options({"enable_backward": False, "max_unroll": 4, **cuda_module_options(64, fast_math=True)})
+
+# a band's words (the shared tile and the scratch band) and the queue's length:
+# a round adds at most a block of pixels to fewer than a block, so blocks of at
+# most QUEUE / 2 lanes
+BAND_WORDS = wp.constant(512)
+QUEUE = wp.constant(128)
+
+
+@wp.func
+def band_bit(lanes: BlockLanes, bits: Any, scratch: wp.array(dtype=wp.uint32), base: int, y0: int, rows: int,
+             word0: int, shift: int, u: int, v: int) -> int:
+    """1 where pixel (u, v) is covered: its bit in the band of ``rows`` rows from y0
+    (0 outside the band and its words)."""
+    r = v - y0
+    w = (u >> 5) - word0
+    if r < 0 or r >= rows or w < 0 or w >= (1 << shift):
+        return 0
+    return int((bits[(r << shift) + w] >> wp.uint32(u & 31)) & wp.uint32(1))
+
+
+@wp.func
+def band_bit(lanes: SerialLane, bits: Any, scratch: wp.array(dtype=wp.uint32), base: int, y0: int, rows: int,
+             word0: int, shift: int, u: int, v: int) -> int:
+    r = v - y0
+    w = (u >> 5) - word0
+    if r < 0 or r >= rows or w < 0 or w >= (1 << shift):
+        return 0
+    return int((scratch[base + (r << shift) + w] >> wp.uint32(u & 31)) & wp.uint32(1))
+
+
+@wp.func
+def band_words(lanes: BlockLanes, frame: FrameTables, c: int, scratch: wp.array(dtype=wp.uint32), base: int, n: int,
+               words: int, shift: int, word0: int, y0: int, rendered_on: int, bits: Any) -> wp.vec2d:
+    """This lane's (sum of D, count) over its words of the band's n, each read
+    back (and cleared) from the scratch band into ``bits``; every lane of the
+    block must call it."""
+    acc = wp.vec2d()
+    for j0 in range(0, n, lanes.count):
+        j = j0 + lanes.lane
+        w = j & ((1 << shift) - 1)
+        word = wp.uint32(0)
+        if j < n and w < words:
+            word = wp.atomic_exch(scratch, base + j, wp.uint32(0))
+            if word != wp.uint32(0) and rendered_on == 1:
+                acc += word_sums(frame.sat, c, y0 + (j >> shift), (word0 + w) * WORD_BITS, word)
+        wp.tile_scatter_masked(bits, j, word, j < n)
+    return acc
+
+
+@wp.func
+def band_words(lanes: SerialLane, frame: FrameTables, c: int, scratch: wp.array(dtype=wp.uint32), base: int, n: int,
+               words: int, shift: int, word0: int, y0: int, rendered_on: int, bits: Any) -> wp.vec2d:
+    """The one lane's words, left in the scratch band for the walk (``band_clear``)."""
+    acc = wp.vec2d()
+    for j in range(n):
+        word = scratch[base + j]
+        if word != wp.uint32(0) and rendered_on == 1:
+            acc += word_sums(frame.sat, c, y0 + (j >> shift), (word0 + (j & ((1 << shift) - 1))) * WORD_BITS, word)
+    return acc
+
+
+@wp.func
+def band_clear(lanes: BlockLanes, scratch: wp.array(dtype=wp.uint32), base: int, n: int):
+    return
+
+
+@wp.func
+def band_clear(lanes: SerialLane, scratch: wp.array(dtype=wp.uint32), base: int, n: int):
+    for j in range(n):
+        scratch[base + j] = wp.uint32(0)
+
+
+@wp.func
+def queued_distance(prims: Any, p: int, c: int, lanes: Any, centres: Any, first: int, near: int, packed: int,
+                    cx: float, cy: float) -> float:
+    """max(R, 0) at an uncovered silhouette pixel (packed u | v << 16)."""
+    u = float(packed & PIXEL_MASK)
+    v = float(packed >> PIXEL_SHIFT)
+    return wp.max(bounded_sdf(prims, p, c, lanes, centres, first, near, u, v, pixel_reach(u, v, cx, cy)), 0.0)
+
+
+@wp.func
+def uncovered_sum(prims: Any, p: int, c: int, lanes: BlockLanes, frame: FrameTables, start: int, end: int,
+                  first: int, near: int, cx: float, cy: float, centres: Any, queue: Any, bits: Any,
+                  scratch: wp.array(dtype=wp.uint32), base: int, y0: int, rows: int, word0: int,
+                  shift: int) -> wp.vec2:
+    """This lane's (camera sum, overlap) over silhouette pixels start..end of a
+    decided tile: the covered counted, the others queued and taken a block
+    at a time; every lane of the block must call it."""
+    camera = float(0.0)
+    overlap = float(0.0)
+    queued = int(0)
+    for s0 in range(start, end, lanes.count):
+        s = s0 + lanes.lane
+        packed = int(0)
+        uncovered = int(0)
+        if s < end:
+            packed = frame.sil_pixels[c, s]
+            if band_bit(lanes, bits, scratch, base, y0, rows, word0, shift, packed & PIXEL_MASK,
+                        packed >> PIXEL_SHIFT) == 1:
+                overlap += 1.0
+            else:
+                uncovered = 1
+        ahead = wp.tile_scan_inclusive(wp.tile(uncovered))
+        wp.tile_scatter_masked(queue, queued + wp.untile(ahead) - 1, packed, uncovered == 1)
+        queued += wp.tile_extract(ahead, lanes.count - 1)
+        if queued >= lanes.count:
+            queued -= lanes.count
+            mine = queue[queued + lanes.lane]
+            # every lane has its pixel before the next round queues over it
+            wp.tile_scatter_masked(queue, 0, 0, False)
+            camera += queued_distance(prims, p, c, lanes, centres, first, near, mine, cx, cy)
+    if queued > 0:
+        mine = int(0)
+        if lanes.lane < queued:
+            mine = queue[lanes.lane]
+        wp.tile_scatter_masked(queue, 0, 0, False)
+        if lanes.lane < queued:
+            camera += queued_distance(prims, p, c, lanes, centres, first, near, mine, cx, cy)
+    return wp.vec2(camera, overlap)
+
+
+@wp.func
+def uncovered_sum(prims: Any, p: int, c: int, lanes: SerialLane, frame: FrameTables, start: int, end: int,
+                  first: int, near: int, cx: float, cy: float, centres: Any, queue: Any, bits: Any,
+                  scratch: wp.array(dtype=wp.uint32), base: int, y0: int, rows: int, word0: int,
+                  shift: int) -> wp.vec2:
+    camera = float(0.0)
+    overlap = float(0.0)
+    for s in range(start, end):
+        packed = frame.sil_pixels[c, s]
+        if band_bit(lanes, bits, scratch, base, y0, rows, word0, shift, packed & PIXEL_MASK,
+                    packed >> PIXEL_SHIFT) == 1:
+            overlap += 1.0
+        else:
+            camera += queued_distance(prims, p, c, lanes, centres, first, near, packed, cx, cy)
+    return wp.vec2(camera, overlap)
+
+
+@wp.func
+def masked_tile(prims: Any, p: int, c: int, lanes: Any, frame: FrameTables, t: int, shift_t: int, centres: Any,
+                queue: Any, bits: Any, scratch: wp.array(dtype=wp.uint32), base: int, y0: int, rows: int,
+                word0: int, shift: int) -> wp.vec4d:
+    """This lane's (0, 0, camera sum, overlap) over silhouette tile t, its
+    coverage from the band of ``rows`` rows from y0 (none: rows 0)."""
+    tile = frame.sil_coarse[c, t]
+    d = tile_decision(prims, p, c, lanes, frame, tile[0], tile[1], shift_t, 0, 1, centres)
+    acc = wp.vec4d()
+    if (d[1] & VISIT) == 0:
+        return acc
+    start = frame.sil_tiles[c, tile[2]][2]
+    last = frame.sil_tiles[c, tile[2] + tile[3] - 1]
+    end = last[2] + last[3]
+    if (d[1] & INSIDE) != 0:
+        if lanes.lane == 0:
+            acc[3] = wp.float64(end - start)
+        return acc
+    corner = tile_corner(tile[0], tile[1], shift_t, frame)
+    sums = uncovered_sum(prims, p, c, lanes, frame, start, end, d[1] >> FIRST, d[3],
+                         0.5 * float(tile[0] + corner[0]), 0.5 * float(tile[1] + corner[1]), centres, queue, bits,
+                         scratch, base, y0, rows, word0, shift)
+    acc[2] = wp.float64(sums[0])
+    acc[3] = wp.float64(sums[1])
+    return acc
+
+
+@wp.func
+def masked_sums(prims: Any, p: int, c: int, lanes: Any, frame: FrameTables, metric: int, centres: Any,
+                store: CompactPrims, bits: Any, queue: Any, starts: Any, origins: Any) -> wp.vec4d:
+    """This lane's (rendered sum, rendered count, camera sum, overlap count): the
+    silhouette tiles above the hand's box, then band by band the box's bitmask
+    (marked, its words read) and the band's silhouette tiles, then the tiles
+    below.  ``store.scratch_words`` words a band: a power of two of words a row
+    and a whole number of tile rows (``WarpPoseChamfer`` checks)."""
+    rendered_on = int(metric != METRIC_HALF_CAMERA)
+    camera_on = int(metric != METRIC_HALF_RENDERED)
+    shift_t = span_shift(TILE * frame.coarse)
+    base = (p * store.num_cameras + c) * store.scratch_words
+    box = walk_box(prims, p, c, frame, 1)
+    tiles = int(0)
+    if camera_on == 1:
+        tiles = frame.sil_coarse_count[c]
+    acc = wp.vec4d()
+    t = int(0)
+    if box[0] <= box[2]:
+        word0 = box[0] >> 5
+        words = (box[2] >> 5) - word0 + 1
+        shift = int(0)
+        while (1 << shift) < words:
+            shift += 1
+        band = ((store.scratch_words >> shift) >> shift_t) << shift_t
+        top = (box[1] >> shift_t) << shift_t
+        while t < tiles and frame.sil_coarse[c, t][1] < top:
+            acc += masked_tile(prims, p, c, lanes, frame, t, shift_t, centres, queue, bits, store.scratch, base, 0, 0,
+                               0, 0)
+            t += 1
+        for y0 in range(top, box[3] + 1, band):
+            first_row = wp.max(y0, box[1])
+            mark_band(prims, p, c, lanes, first_row, wp.min(y0 + band - 1, box[3]), box[0], box[2], store.scratch,
+                      base + ((first_row - y0) << shift), shift, word0, starts, origins)
+            sums = band_words(lanes, frame, c, store.scratch, base, band << shift, words, shift, word0, y0,
+                              rendered_on, bits)
+            acc[0] += sums[0]
+            acc[1] += sums[1]
+            while t < tiles and frame.sil_coarse[c, t][1] < y0 + band:
+                acc += masked_tile(prims, p, c, lanes, frame, t, shift_t, centres, queue, bits, store.scratch, base,
+                                   y0, band, word0, shift)
+                t += 1
+            band_clear(lanes, store.scratch, base, band << shift)
+    while t < tiles:
+        acc += masked_tile(prims, p, c, lanes, frame, t, shift_t, centres, queue, bits, store.scratch, base, 0, 0, 0, 0)
+        t += 1
+    return acc
+
+
+@wp.kernel
+def masked_block_kernel(
+    prims: CompactPrims,
+    frame: FrameTables,
+    metric: int,
+    w1: float,
+    w2: float,
+    empty_penalty: float,
+    mode: int,
+    out: wp.array2d(dtype=wp.float32),
+):
+    """``mode`` is taken for the sweep kernels' signature."""
+    p, c, lane = wp.tid()
+    starts = wp.tile_zeros(shape=PIECE_SLOTS, dtype=int, storage="shared")
+    origins = wp.tile_zeros(shape=PIECE_SLOTS, dtype=int, storage="shared")
+    bits = wp.tile_zeros(shape=BAND_WORDS, dtype=wp.uint32, storage="shared")
+    queue = wp.tile_zeros(shape=QUEUE, dtype=int, storage="shared")
+    sums = block_total(masked_sums(shared_records(prims, p, c), p, c, block_lanes(lane), frame, metric, no_centres(),
+                                   prims, bits, queue, starts, origins))
+    if lane == 0:
+        out[c, p] = finish_distance(sums, frame, c, metric, w1, w2, empty_penalty)
+
+
+@wp.kernel
+def masked_serial_kernel(
+    prims: CompactPrims,
+    frame: FrameTables,
+    metric: int,
+    w1: float,
+    w2: float,
+    empty_penalty: float,
+    mode: int,
+    out: wp.array2d(dtype=wp.float32),
+):
+    p, c = wp.tid()
+    sums = masked_sums(prims, p, c, serial_lane(), frame, metric, 0, prims, 0, 0, 0, 0)
+    out[c, p] = finish_distance(sums, frame, c, metric, w1, w2, empty_penalty)

@@ -182,3 +182,38 @@ def test_blocks_too_narrow_to_count_the_pieces_are_refused() -> None:
                                              "least 25, got 16"):
             WarpPoseChamfer(shape, cams, layout="sweep-raster", block_dim=16)
         WarpPoseChamfer(shape, cams, layout="sweep-raster", block_dim=25)
+
+
+@pytest.mark.parametrize("lanes", [1, 32])
+@pytest.mark.parametrize(("words", "coarse"), [(32, 4), (16, 2), (64, 1), (512, 8)])
+def test_mask_bands_change_nothing(words: int, coarse: int, lanes: int) -> None:
+    """The mask layout's bands of one or more silhouette tile rows (the odd rig's
+    56 px rows take two words, so 32 words are 16 rows): every metric as with
+    one band over the whole image, and each band's scratch left cleared."""
+    shape, cams, sils, poses = scene(18, 8)
+    for metric in ("chamfer", "ssd", "half_camera"):
+        settings = ChamferSettings(metric=metric)
+        with cpu_blocks(lanes > 1):
+            default = WarpPoseChamfer(shape, cams, settings, layout="sweep-raster-sil", block_dim=lanes)
+            default.set_frame(sils)
+            expected = default.evaluate_poses(poses)
+            banded = WarpPoseChamfer(shape, cams, settings, layout="sweep-raster-mask", block_dim=lanes,
+                                     coarse=coarse)
+            banded.mask_words = words
+            banded.set_frame(sils)
+            got = banded.evaluate_poses(poses)
+        np.testing.assert_allclose(got, expected, rtol=1e-5, atol=1e-5)
+        assert not banded._compact.scratch.numpy().any()
+
+
+def test_mask_bands_too_short_for_the_tiles_are_refused() -> None:
+    shape, cams, sils, poses = scene(19, 2)
+    narrow = WarpPoseChamfer(shape, cams, layout="sweep-raster-mask", coarse=4)
+    narrow.mask_words = 16
+    narrow.set_frame(sils)
+    with pytest.raises(ValueError, match="band of 16 words holds 8 rows of a 56 px wide image, fewer than its "
+                                         "16 px tiles; use coarse 2 or less"):
+        narrow.evaluate_poses(poses)
+    with cpu_blocks(True):
+        with pytest.raises(ValueError, match="takes at most 64 lanes, got 96"):
+            WarpPoseChamfer(shape, cams, layout="sweep-raster-mask", block_dim=96)

@@ -67,16 +67,16 @@ def band_bit(lanes: SerialLane, bits: Any, scratch: wp.array(dtype=wp.uint32), b
 
 @wp.func
 def band_words(lanes: BlockLanes, frame: FrameTables, c: int, scratch: wp.array(dtype=wp.uint32), base: int, n: int,
-               words: int, shift: int, word0: int, y0: int, rendered_on: int, bits: Any) -> wp.vec2d:
+               words: int, shift: int, word0: int, y0: int, marked: int, rendered_on: int, bits: Any) -> wp.vec2d:
     """This lane's (sum of D, count) over its words of the band's n, each read
-    back (and cleared) from the scratch band into ``bits``; every lane of the
-    block must call it."""
+    back (and cleared) from the scratch band into ``bits``, the first ``marked``
+    rows (the box's) only; every lane of the block must call it."""
     acc = wp.vec2d()
     for j0 in range(0, n, lanes.count):
         j = j0 + lanes.lane
         w = j & ((1 << shift) - 1)
         word = wp.uint32(0)
-        if j < n and w < words:
+        if j < (marked << shift) and w < words:
             word = wp.atomic_exch(scratch, base + j, wp.uint32(0))
             if word != wp.uint32(0) and rendered_on == 1:
                 acc += word_sums(frame.sat, c, y0 + (j >> shift), (word0 + w) * WORD_BITS, word)
@@ -86,10 +86,10 @@ def band_words(lanes: BlockLanes, frame: FrameTables, c: int, scratch: wp.array(
 
 @wp.func
 def band_words(lanes: SerialLane, frame: FrameTables, c: int, scratch: wp.array(dtype=wp.uint32), base: int, n: int,
-               words: int, shift: int, word0: int, y0: int, rendered_on: int, bits: Any) -> wp.vec2d:
+               words: int, shift: int, word0: int, y0: int, marked: int, rendered_on: int, bits: Any) -> wp.vec2d:
     """The one lane's words, left in the scratch band for the walk (``band_clear``)."""
     acc = wp.vec2d()
-    for j in range(n):
+    for j in range(marked << shift):
         word = scratch[base + j]
         if word != wp.uint32(0) and rendered_on == 1:
             acc += word_sums(frame.sat, c, y0 + (j >> shift), (word0 + (j & ((1 << shift) - 1))) * WORD_BITS, word)
@@ -236,7 +236,7 @@ def masked_sums(prims: Any, p: int, c: int, lanes: Any, frame: FrameTables, metr
             mark_band(prims, p, c, lanes, first_row, wp.min(y0 + band - 1, box[3]), box[0], box[2], store.scratch,
                       base + ((first_row - y0) << shift), shift, word0, starts, origins)
             sums = band_words(lanes, frame, c, store.scratch, base, band << shift, words, shift, word0, y0,
-                              rendered_on, bits)
+                              wp.min(y0 + band - 1, box[3]) - y0 + 1, rendered_on, bits)
             acc[0] += sums[0]
             acc[1] += sums[1]
             while t < tiles and frame.sil_coarse[c, t][1] < y0 + band:

@@ -29,7 +29,7 @@ from .block_chamfer import METRIC_HALF_CAMERA, METRIC_HALF_RENDERED, block_total
 from .frame_tables import PIXEL_MASK, PIXEL_SHIFT, TILE, FrameTables
 from .lanes import BlockLanes, SerialLane, block_lanes, serial_lane
 from .raster_rows import PIECE_SLOTS, WORD_BITS, mark_band, word_sums
-from .sweep_chamfer import FIRST, INSIDE, VISIT, bounded_sdf, no_centres, pixel_reach, shared_records, span_shift, \
+from .sweep_chamfer import FIRST, bounded_sdf, no_centres, pixel_reach, shared_records, span_shift, \
     tile_corner, tile_decision, walk_box
 from .warp_sdf import CompactPrims
 
@@ -110,20 +110,43 @@ def band_clear(lanes: SerialLane, scratch: wp.array(dtype=wp.uint32), base: int,
 @wp.func
 def queued_distance(prims: Any, p: int, c: int, lanes: Any, centres: Any, first: int, near: int, packed: int,
                     cx: float, cy: float) -> float:
-    """max(R, 0) at an uncovered silhouette pixel (packed u | v << 16)."""
+    """max(R, 0) at an uncovered silhouette pixel (packed u | v << 16); 0 in a
+    tile decided fully inside (no mask ``near``, nor bounds): R < 0 at every
+    pixel there by the bound, whatever the bitmask's float32 edge says."""
+    if near == 0:
+        return 0.0
     u = float(packed & PIXEL_MASK)
     v = float(packed >> PIXEL_SHIFT)
     return wp.max(bounded_sdf(prims, p, c, lanes, centres, first, near, u, v, pixel_reach(u, v, cx, cy)), 0.0)
 
 
 @wp.func
-def uncovered_sum(prims: Any, p: int, c: int, lanes: BlockLanes, frame: FrameTables, start: int, end: int,
-                  first: int, near: int, cx: float, cy: float, centres: Any, queue: Any, bits: Any,
-                  scratch: wp.array(dtype=wp.uint32), base: int, y0: int, rows: int, word0: int,
-                  shift: int) -> wp.vec2:
-    """This lane's (camera sum, overlap) over silhouette pixels start..end of a
-    decided tile: the covered counted, the others queued and taken a block
-    at a time; every lane of the block must call it."""
+def tile_plan(prims: Any, p: int, c: int, lanes: Any, frame: FrameTables, tile: wp.vec4i, shift_t: int,
+              centres: Any) -> wp.vec4:
+    """(first primitive, mask near, centre x, centre y) of silhouette tile ``tile``
+    from its decision (``sweep_chamfer.tile_decision``, the bounds into
+    ``centres``); all of ``lanes`` together."""
+    d = tile_decision(prims, p, c, lanes, frame, tile[0], tile[1], shift_t, 0, 1, centres)
+    corner = tile_corner(tile[0], tile[1], shift_t, frame)
+    return wp.vec4(float(d[1] >> FIRST), float(d[3]), 0.5 * float(tile[0] + corner[0]),
+                   0.5 * float(tile[1] + corner[1]))
+
+
+@wp.func
+def masked_tile(prims: Any, p: int, c: int, lanes: BlockLanes, frame: FrameTables, t: int, shift_t: int,
+                centres: Any, queue: Any, bits: Any, scratch: wp.array(dtype=wp.uint32), base: int, y0: int,
+                rows: int, word0: int, shift: int) -> wp.vec4d:
+    """This lane's (0, 0, camera sum, overlap) over silhouette tile t, its
+    coverage from the band of ``rows`` rows from y0 (none: rows 0): the
+    covered pixels counted, the others queued and taken a block at a time; the
+    tile decided (its masks and bounds) when the first pixel is queued, so a
+    tile whose pixels are all covered needs none.  Every lane of the block must
+    call it."""
+    tile = frame.sil_coarse[c, t]
+    start = frame.sil_tiles[c, tile[2]][2]
+    last = frame.sil_tiles[c, tile[2] + tile[3] - 1]
+    end = last[2] + last[3]
+    plan = wp.vec4(-1.0, 0.0, 0.0, 0.0)
     camera = float(0.0)
     overlap = float(0.0)
     queued = int(0)
@@ -141,27 +164,34 @@ def uncovered_sum(prims: Any, p: int, c: int, lanes: BlockLanes, frame: FrameTab
         ahead = wp.tile_scan_inclusive(wp.tile(uncovered))
         wp.tile_scatter_masked(queue, queued + wp.untile(ahead) - 1, packed, uncovered == 1)
         queued += wp.tile_extract(ahead, lanes.count - 1)
+        if queued > 0 and plan[0] < 0.0:
+            plan = tile_plan(prims, p, c, lanes, frame, tile, shift_t, centres)
         if queued >= lanes.count:
             queued -= lanes.count
             mine = queue[queued + lanes.lane]
             # every lane has its pixel before the next round queues over it
             wp.tile_scatter_masked(queue, 0, 0, False)
-            camera += queued_distance(prims, p, c, lanes, centres, first, near, mine, cx, cy)
+            camera += queued_distance(prims, p, c, lanes, centres, int(plan[0]), int(plan[1]), mine, plan[2], plan[3])
     if queued > 0:
         mine = int(0)
         if lanes.lane < queued:
             mine = queue[lanes.lane]
         wp.tile_scatter_masked(queue, 0, 0, False)
         if lanes.lane < queued:
-            camera += queued_distance(prims, p, c, lanes, centres, first, near, mine, cx, cy)
-    return wp.vec2(camera, overlap)
+            camera += queued_distance(prims, p, c, lanes, centres, int(plan[0]), int(plan[1]), mine, plan[2], plan[3])
+    return wp.vec4d(wp.float64(0.0), wp.float64(0.0), wp.float64(camera), wp.float64(overlap))
 
 
 @wp.func
-def uncovered_sum(prims: Any, p: int, c: int, lanes: SerialLane, frame: FrameTables, start: int, end: int,
-                  first: int, near: int, cx: float, cy: float, centres: Any, queue: Any, bits: Any,
-                  scratch: wp.array(dtype=wp.uint32), base: int, y0: int, rows: int, word0: int,
-                  shift: int) -> wp.vec2:
+def masked_tile(prims: Any, p: int, c: int, lanes: SerialLane, frame: FrameTables, t: int, shift_t: int,
+                centres: Any, queue: Any, bits: Any, scratch: wp.array(dtype=wp.uint32), base: int, y0: int,
+                rows: int, word0: int, shift: int) -> wp.vec4d:
+    """The one lane's tile: each uncovered pixel evaluated at once."""
+    tile = frame.sil_coarse[c, t]
+    start = frame.sil_tiles[c, tile[2]][2]
+    last = frame.sil_tiles[c, tile[2] + tile[3] - 1]
+    end = last[2] + last[3]
+    plan = wp.vec4(-1.0, 0.0, 0.0, 0.0)
     camera = float(0.0)
     overlap = float(0.0)
     for s in range(start, end):
@@ -170,35 +200,11 @@ def uncovered_sum(prims: Any, p: int, c: int, lanes: SerialLane, frame: FrameTab
                     packed >> PIXEL_SHIFT) == 1:
             overlap += 1.0
         else:
-            camera += queued_distance(prims, p, c, lanes, centres, first, near, packed, cx, cy)
-    return wp.vec2(camera, overlap)
-
-
-@wp.func
-def masked_tile(prims: Any, p: int, c: int, lanes: Any, frame: FrameTables, t: int, shift_t: int, centres: Any,
-                queue: Any, bits: Any, scratch: wp.array(dtype=wp.uint32), base: int, y0: int, rows: int,
-                word0: int, shift: int) -> wp.vec4d:
-    """This lane's (0, 0, camera sum, overlap) over silhouette tile t, its
-    coverage from the band of ``rows`` rows from y0 (none: rows 0)."""
-    tile = frame.sil_coarse[c, t]
-    d = tile_decision(prims, p, c, lanes, frame, tile[0], tile[1], shift_t, 0, 1, centres)
-    acc = wp.vec4d()
-    if (d[1] & VISIT) == 0:
-        return acc
-    start = frame.sil_tiles[c, tile[2]][2]
-    last = frame.sil_tiles[c, tile[2] + tile[3] - 1]
-    end = last[2] + last[3]
-    if (d[1] & INSIDE) != 0:
-        if lanes.lane == 0:
-            acc[3] = wp.float64(end - start)
-        return acc
-    corner = tile_corner(tile[0], tile[1], shift_t, frame)
-    sums = uncovered_sum(prims, p, c, lanes, frame, start, end, d[1] >> FIRST, d[3],
-                         0.5 * float(tile[0] + corner[0]), 0.5 * float(tile[1] + corner[1]), centres, queue, bits,
-                         scratch, base, y0, rows, word0, shift)
-    acc[2] = wp.float64(sums[0])
-    acc[3] = wp.float64(sums[1])
-    return acc
+            if plan[0] < 0.0:
+                plan = tile_plan(prims, p, c, lanes, frame, tile, shift_t, centres)
+            camera += queued_distance(prims, p, c, lanes, centres, int(plan[0]), int(plan[1]), packed, plan[2],
+                                      plan[3])
+    return wp.vec4d(wp.float64(0.0), wp.float64(0.0), wp.float64(camera), wp.float64(overlap))
 
 
 @wp.func

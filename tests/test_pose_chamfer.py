@@ -320,8 +320,10 @@ def test_device_defaults_pick_the_fastest_measured_layout(monkeypatch) -> None:
     from worker.block_chamfer import default_block_dim, default_coarse, default_layout
 
     monkeypatch.delenv("PHALANX_LAYOUT", raising=False)
-    assert (default_layout("cpu"), default_block_dim("cpu", "sweep-spans")) == ("sweep-spans", 1)
-    assert [default_coarse("cpu", "sweep-spans", (s, s)) for s in (128, 256, 384)] == [1, 1, 2]
+    assert (default_layout("cpu"), default_block_dim("cpu", "sweep-raster-mask")) == ("sweep-raster-mask", 1)
+    assert [default_coarse("cpu", "sweep-raster-mask", (s, s)) for s in (128, 256, 384)] == [1, 1, 2]
+    # an image too wide for the mask layout's band of 8 px tiles takes the rows of sweep-spans
+    assert [default_layout("cpu", (w, 64)) for w in (2048, 2049)] == ["sweep-raster-mask", "sweep-spans"]
     assert default_coarse("cpu", "tiles") == 4
     monkeypatch.setenv("PHALANX_LAYOUT", "compact")
     assert default_layout("cpu") == "compact" and WarpPoseChamfer(HandShape.default(), odd_rig()).layout == "compact"

@@ -33,6 +33,7 @@ from __future__ import annotations
 import os
 from typing import Any
 
+import numpy as np
 import warp as wp
 
 from common.render import METRICS
@@ -526,8 +527,10 @@ def launch_chamfer(block_kernel, serial_kernel, dim: tuple[int, int], inputs: li
 def default_layout(device, image_size: tuple[int, int] | None = None) -> str:
     """How a block's lanes share the work (``pose_chamfer.LAYOUTS``).
 
-    CPU: ``sweep-spans`` (its one serial lane 1.2-1.35 times as fast as with
-    ``tiles``, the previous default, at 128 and 384 px: docs/benchmarks.md).
+    CPU: ``sweep-raster-mask`` (its one serial lane 1.28 times as fast as
+    ``sweep-spans``, the previous default, at 128 px and 1.12 times at 384 px in
+    one ``phalanx bench`` run each on the 2-core machine: docs/benchmarks.md),
+    ``sweep-spans`` for images too wide for its band (``mask_band_rows``).
     CUDA, the fastest of one H100 run (docs/benchmarks.md, 2026-12-14):
     ``sweep-sil`` for images up to 256 px a side (8.6 M comparisons/s at 128
     px against 7.6 for ``sweep``), ``sweep-spans-sil`` above (2.7 M at 384 px
@@ -537,8 +540,21 @@ def default_layout(device, image_size: tuple[int, int] | None = None) -> str:
     if layout:
         return layout
     if not wp.get_device(device).is_cuda:
-        return "sweep-spans"
+        # the widest images' band would hold fewer rows than the CPU's 8 px tiles
+        wide = image_size is not None and mask_band_rows(image_size[0]) < 8
+        return "sweep-spans" if wide else "sweep-raster-mask"
     return "sweep-sil" if small_image(image_size) else "sweep-spans-sil"
+
+
+# the words of the mask layout's band (``raster_walk``): its scratch band and its shared copy
+MASK_BAND_WORDS = 512
+
+
+def mask_band_rows(width: int, words: int = MASK_BAND_WORDS) -> int:
+    """The rows of a mask-layout band of ``words`` words for an image ``width`` px
+    wide: a row takes the power of two of words at or above its 32 px columns."""
+    stride = 1 << max(0, int(np.ceil(np.log2(-(-int(width) // 32)))))
+    return int(words) // stride
 
 
 def small_image(image_size: tuple[int, int] | None) -> bool:

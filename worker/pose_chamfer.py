@@ -27,6 +27,7 @@ from .block_chamfer import (
     default_coarse,
     default_layout,
     launch_chamfer,
+    mask_band_rows,
     pose_chamfer_kernel,
     pixels_chamfer_kernel,
     pose_chamfer_serial_kernel,
@@ -261,12 +262,12 @@ class WarpPoseChamfer:
                              f"got {self.block_dim}")
         if not 0 < self.mask_words <= int(BAND_WORDS):
             raise ValueError(f"mask_words: expected 1 to {int(BAND_WORDS)}, got {self.mask_words}")
-        stride = 1 << max(0, int(np.ceil(np.log2(-(-self.image_size[0] // 32)))))
+        rows = mask_band_rows(self.image_size[0], self.mask_words)
         span = TILE_SIZE * self.coarse
-        if self.mask_words // stride < span:
+        if rows < span:
             raise ValueError(f"image size: the {self.layout} layout's band of {self.mask_words} words holds "
-                             f"{self.mask_words // stride} rows of a {self.image_size[0]} px wide image, fewer than "
-                             f"its {span} px tiles; use coarse {max(1, self.mask_words // stride // 4)} or less")
+                             f"{rows} rows of a {self.image_size[0]} px wide image, fewer than its {span} px tiles; "
+                             f"use coarse {max(1, rows // TILE_SIZE)} or less")
     _BATCH_STATE = ("_poses", "_out", "_compact", "_sums", "_prims", "_host_poses", "_host_out", "_graph",
                     "_graph_key")
     BATCH_SIZES_KEPT = 4

@@ -24,8 +24,8 @@ from typing import Any
 
 import warp as wp
 
-from .block_chamfer import METRIC_HALF_CAMERA, METRIC_HALF_RENDERED, block_total, cuda_module_options, \
-    finish_distance
+from .block_chamfer import MASK_BAND_WORDS, METRIC_HALF_CAMERA, METRIC_HALF_RENDERED, block_total, \
+    cuda_module_options, finish_distance
 from .frame_tables import PIXEL_MASK, PIXEL_SHIFT, TILE, FrameTables
 from .lanes import BlockLanes, SerialLane, block_lanes, serial_lane
 from .raster_rows import PIECE_SLOTS, WORD_BITS, mark_band, word_sums
@@ -39,7 +39,7 @@ wp.set_module_options({"enable_backward": False, "max_unroll": 4, **cuda_module_
 # a band's words (the shared tile and the scratch band) and the queue's length:
 # a round adds at most a block of pixels to fewer than a block, so blocks of at
 # most QUEUE / 2 lanes
-BAND_WORDS = wp.constant(512)
+BAND_WORDS = wp.constant(MASK_BAND_WORDS)
 QUEUE = wp.constant(128)
 
 

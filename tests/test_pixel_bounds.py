@@ -47,6 +47,19 @@ def records_kernel(caps: wp.array4d(dtype=wp.float32), polys: wp.array4d(dtype=w
     write_records(recs, (p * caps.shape[1] + c) * RECORDS, load_prims(caps, polys, poly_r, p, c))
 
 
+def records_of(prims_np, device: str) -> CompactPrims:
+    """The compact records (``CompactPrims``) of ``common.primitives.Primitives``, on ``device``."""
+    num_p, num_c = prims_np.caps.shape[:2]
+    prims = CompactPrims()
+    prims.recs = wp.zeros(num_p * num_c * int(RECORDS), dtype=vec8f, device=device)
+    prims.num_cameras, prims.num_caps, prims.num_polys = num_c, 15, 2
+    wp.launch(records_kernel, dim=(num_p, num_c), device=device, inputs=[
+        wp.array(prims_np.caps.astype(np.float32), device=device),
+        wp.array(prims_np.polys.reshape(num_p, num_c, -1, 2).astype(np.float32), device=device),
+        wp.array(prims_np.poly_r.astype(np.float32), device=device), prims.recs])
+    return prims
+
+
 @wp.kernel
 def decide_kernel(prims: CompactPrims, tiles: wp.array(dtype=wp.vec4i), centres: wp.array2d(dtype=float),
                   masks: wp.array(dtype=wp.vec3i)):
@@ -115,13 +128,7 @@ def test_bounded_pixels_give_the_plain_loops_answers(device: str) -> None:
     poses = random_poses(rng, 12)
     prims_np = pose_primitives(poses.astype(np.float64), shape, cams)
     num_p, num_c = prims_np.caps.shape[:2]
-    prims = CompactPrims()
-    prims.recs = wp.zeros(num_p * num_c * int(RECORDS), dtype=vec8f, device=device)
-    prims.num_cameras, prims.num_caps, prims.num_polys = num_c, 15, 2
-    wp.launch(records_kernel, dim=(num_p, num_c), device=device, inputs=[
-        wp.array(prims_np.caps.astype(np.float32), device=device),
-        wp.array(prims_np.polys.reshape(num_p, num_c, -1, 2).astype(np.float32), device=device),
-        wp.array(prims_np.poly_r.astype(np.float32), device=device), prims.recs])
+    prims = records_of(prims_np, device)
     # tiles over each hand's box (the sweep's grid and the silhouette tiles near it)
     width, height = cams[0].size
     tiles = []

@@ -11,14 +11,14 @@ import warp as wp
 from common.hand import HandShape
 from common.primitives import pose_primitives
 from common.render import ChamferSettings
-from tests.test_pixel_bounds import masked_covers, records_kernel
+from tests.test_pixel_bounds import masked_covers, records_of
 from tests.test_polygon_records import SHAPES, lone_polygon
 from tests.test_pose_chamfer import cpu_blocks, odd_rig, random_poses, scene
 from worker.frame_tables import SilhouetteFrame
 from worker.lanes import block_lanes, serial_lane
 from worker.pose_chamfer import WarpPoseChamfer
 from worker.raster_rows import PIECE_SLOTS, mark_band, word_sums
-from worker.warp_sdf import RECORDS, CompactPrims, vec8f
+from worker.warp_sdf import RECORDS, CompactPrims
 
 DEVICES = ["cpu"] + (["cuda:0"] if wp.get_cuda_device_count() > 0 else [])
 
@@ -83,15 +83,7 @@ def hand_records(seed: int, count: int, device: str) -> tuple[CompactPrims, tupl
     rng = np.random.default_rng(seed)
     cams = odd_rig()
     prims_np = pose_primitives(random_poses(rng, count).astype(np.float64), HandShape.default(), cams)
-    num_p, num_c = prims_np.caps.shape[:2]
-    prims = CompactPrims()
-    prims.recs = wp.zeros(num_p * num_c * int(RECORDS), dtype=vec8f, device=device)
-    prims.num_cameras, prims.num_caps, prims.num_polys = num_c, 15, 2
-    wp.launch(records_kernel, dim=(num_p, num_c), device=device, inputs=[
-        wp.array(prims_np.caps.astype(np.float32), device=device),
-        wp.array(prims_np.polys.reshape(num_p, num_c, -1, 2).astype(np.float32), device=device),
-        wp.array(prims_np.poly_r.astype(np.float32), device=device), prims.recs])
-    return prims, cams[0].size
+    return records_of(prims_np, device), cams[0].size
 
 
 @pytest.mark.parametrize("device", DEVICES)

@@ -330,8 +330,8 @@ def test_device_defaults_pick_the_fastest_measured_layout(monkeypatch) -> None:
 
 
 def test_cuda_defaults_follow_the_image_size(monkeypatch) -> None:
-    """The CUDA choices (H100, docs/benchmarks.md 2026-12-14), read without a GPU:
-    the device lookup answers a CUDA device."""
+    """The CUDA choices (H100 and H200, docs/benchmarks.md 2026-12-14), read
+    without a GPU: the device lookup answers a CUDA device."""
     import types
 
     import worker.block_chamfer as bc
@@ -340,11 +340,11 @@ def test_cuda_defaults_follow_the_image_size(monkeypatch) -> None:
     monkeypatch.delenv("PHALANX_COARSE", raising=False)
     monkeypatch.setattr(bc.wp, "get_device", lambda device=None: types.SimpleNamespace(is_cuda=True))
     picks = {s: bc.default_layout("cuda:0", (s, s)) for s in (128, 256, 384, 1024)}
-    assert picks == {128: "sweep-sil", 256: "sweep-sil", 384: "sweep-spans-sil", 1024: "sweep-spans-sil"}
-    assert [bc.default_coarse("cuda:0", picks[s], (s, s)) for s in (128, 256, 384)] == [4, 4, 8]
-    # above 256 px the layouts that walk the rendered half's tiles keep 16 px tiles
-    assert [bc.default_coarse("cuda:0", lay, (384, 384)) for lay in ("sweep", "sweep-sil")] == [4, 4]
-    assert bc.default_layout("cuda:0") == "sweep-sil"  # no size given: the small images' choice
+    assert set(picks.values()) == {"sweep-raster-sil"} and bc.default_layout("cuda:0") == "sweep-raster-sil"
+    assert [bc.default_coarse("cuda:0", picks[s], (s, s)) for s in (128, 256, 384)] == [8, 8, 8]
+    # the other sweep layouts: 16 px tiles up to 256 px, 32 px above where the rows take the rendered half
+    assert [bc.default_coarse("cuda:0", lay, (s, s)) for lay in ("sweep-sil", "sweep-spans-sil")
+            for s in (128, 384)] == [4, 4, 4, 8]
     monkeypatch.setenv("PHALANX_COARSE", "2")
     assert bc.default_coarse("cuda:0", "sweep-spans-sil", (384, 384)) == 2
 

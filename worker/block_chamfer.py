@@ -531,10 +531,11 @@ def default_layout(device, image_size: tuple[int, int] | None = None) -> str:
     ``sweep-spans``, the previous default, at 128 px and 1.12 times at 384 px in
     one ``phalanx bench`` run each on the 2-core machine: docs/benchmarks.md),
     ``sweep-spans`` for images too wide for its band (``mask_band_rows``).
-    CUDA, the fastest of one H100 run (docs/benchmarks.md, 2026-12-14):
-    ``sweep-sil`` for images up to 256 px a side (8.6 M comparisons/s at 128
-    px against 7.6 for ``sweep``), ``sweep-spans-sil`` above (2.7 M at 384 px
-    against 1.9).  ``PHALANX_LAYOUT`` overrides both.
+    CUDA: ``sweep-raster-sil``, the fastest of one H200 run (docs/benchmarks.md,
+    2026-12-14 04:10): 12.0-12.5 M comparisons/s at 128 px against 8.6-8.9 for
+    ``sweep-sil`` (the default before, up to 256 px), 3.2-3.3 M at 384 px
+    against 2.9 for ``sweep-spans-sil`` (the default before, above).
+    ``PHALANX_LAYOUT`` overrides both.
     """
     layout = os.environ.get("PHALANX_LAYOUT")
     if layout:
@@ -543,7 +544,7 @@ def default_layout(device, image_size: tuple[int, int] | None = None) -> str:
         # the widest images' band would hold fewer rows than the CPU's 8 px tiles
         wide = image_size is not None and mask_band_rows(image_size[0]) < 8
         return "sweep-spans" if wide else "sweep-raster-mask"
-    return "sweep-sil" if small_image(image_size) else "sweep-spans-sil"
+    return "sweep-raster-sil"
 
 
 # the words of the mask layout's band (``raster_walk``): its scratch band and its shared copy
@@ -588,16 +589,20 @@ def default_coarse(device, layout: str = "tiles", image_size: tuple[int, int] | 
     pixels' bounds keep small tiles cheap).  CUDA: 1 in the tiles layout, so a block's
     lanes have a tile each even at 128 x 128; 8 in the pixels layout (32 x 32
     pixels a warp decides at once, the fastest of the H200 sweep: 2, 4, 8); 4
-    in the compact layouts; in the sweep layouts 4 (16 x 16 pixels) for images
-    up to 256 px a side, and above 8 (32 x 32) in those that take the rendered
-    half by rows, 4 in the others: the fastest of 2, 4 and 8 at 128 and at 384
-    px on an H100 (docs/benchmarks.md, 2026-12-14).  ``PHALANX_COARSE``
-    overrides it on CUDA.
+    in the compact layouts; in the raster layouts 8 (32 x 32 pixels) at any
+    size, the fastest of 4, 8 and 16 for ``sweep-raster-sil`` at 128 and 384 px
+    on an H200 (docs/benchmarks.md, 2026-12-14 04:10); in the other sweep
+    layouts 4 (16 x 16 pixels) for images up to 256 px a side, and above 8 (32
+    x 32) in those that take the rendered half by rows, 4 in the others: the
+    fastest of 2, 4 and 8 at 128 and at 384 px on an H100 (docs/benchmarks.md,
+    2026-12-14).  ``PHALANX_COARSE`` overrides it on CUDA.
     """
     small = small_image(image_size)
     if not wp.get_device(device).is_cuda:
         return (1 if small else 2) if layout.startswith("sweep") else 4
-    if layout.startswith("sweep"):
+    if layout.startswith("sweep-raster"):
+        default = "8"
+    elif layout.startswith("sweep"):
         default = "4" if small or not layout.startswith("sweep-spans") else "8"
     else:
         default = {"tiles": "1", "pixels": "8"}.get(layout, "4")

@@ -7,7 +7,7 @@
 #   CONFIGS=sweep:0:4:32,sweep-sil:0:4:32,...  SIZES_E2E="128 384"  PARTS_E2E="2"  WORKERS="1 5"  FRAMES=20
 #   SPINS="0 2" (workers: ms the coordinator and workers poll awake, common/netpoll.py)  SIZES_WORKERS="128"
 #   trace: one local worker with PHALANX_TRACE for each of SPINS, split by coordinator.trace_report
-#   BENCH=1 (0: skip the bench table)  BENCH_BATCHES=256,4096  NCU=1 (0: skip ncu)  CONFIG_NCU=sweep-sil:0:4:32
+#   BENCH=1 (0: skip the bench table)  BENCH_BATCHES=256,4096  NCU=1 (0: skip ncu)  CONFIG_NCU=sweep-raster-sil:0:8:32
 #   source: ncu SourceCounters of the default layout, summarised by deploy/gpu/source_profile.py
 #   filter: phalanx bench --filter (the particle filter's own arithmetic, this host's CPU)
 #   halves: the default layouts' profile with each chamfer half alone (CONFIGS_HALVES)
@@ -35,7 +35,7 @@ fi
 if want profile; then
 log "kernel profile (batch 4096 x 5, one launch, no graph)"
 timeout 150 python3 deploy/gpu/profile_kernels.py --sizes 128,384 --metrics chamfer --repeats 5 \
-  --configs "${CONFIGS:-sweep:0:4:32,sweep-sil:0:4:32,sweep-spans-sil:0:8:32}" \
+  --configs "${CONFIGS:-sweep-sil:0:4:32,sweep-spans-sil:0:8:32,sweep-raster-sil:0:8:32}" \
   --json "$OUT/prof.json" 2>&1 | grep -E "^ *[0-9]+ " | tee "$OUT/prof.txt"
 fi
 if want e2e; then
@@ -68,14 +68,14 @@ fi
 if want halves; then
   log "kernel profile of the defaults, each chamfer half alone (batch 4096 x 5, one launch)"
   timeout 200 python3 deploy/gpu/profile_kernels.py --sizes 128,384 --metrics chamfer,half_rendered,half_camera \
-    --repeats 5 --configs "${CONFIGS_HALVES:-sweep-sil:0:4:32,sweep-spans-sil:0:8:32}" --json "$OUT/halves.json" 2>&1 \
+    --repeats 5 --configs "${CONFIGS_HALVES:-sweep-raster-sil:0:8:32,sweep-spans-sil:0:8:32}" --json "$OUT/halves.json" 2>&1 \
     | grep -E "^ *[0-9]+ " | tee "$OUT/halves.txt"
 fi
 if want source; then
   log "source-level profile of the default layout at 128 px (deploy/gpu/source_profile.py)"
   PHALANX_LINEINFO=1 timeout 240 ncu --clock-control none -k regex:sweep_chamfer -c 1 --section SourceCounters \
     --section InstructionStats --import-source yes -o "$OUT/source" \
-    python3 deploy/gpu/profile_kernels.py --ncu --configs "${CONFIG_NCU:-sweep-sil:0:4:32}" > "$OUT/source_log.txt" 2>&1
+    python3 deploy/gpu/profile_kernels.py --ncu --configs "${CONFIG_NCU:-sweep-raster-sil:0:8:32}" > "$OUT/source_log.txt" 2>&1
   ncu -i "$OUT/source.ncu-rep" --page source --csv --print-source sass > "$OUT/source_sass.csv" 2>&1
   python3 deploy/gpu/source_profile.py "$OUT/source_sass.csv" --comparisons 20480 | tee "$OUT/source_profile.txt"
   rm -f "$OUT/source.ncu-rep"
@@ -83,7 +83,7 @@ fi
 if want ncu && [ "${NCU:-1}" = 1 ]; then
   log "ncu of the default layout"
   timeout 60 ncu --clock-control none -k regex:"chamfer_kernel" --section LaunchStats --section Occupancy \
-    --section SpeedOfLight --section WarpStateStats python3 deploy/gpu/profile_kernels.py --ncu --configs "${CONFIG_NCU:-sweep-sil:0:4:32}" \
+    --section SpeedOfLight --section WarpStateStats python3 deploy/gpu/profile_kernels.py --ncu --configs "${CONFIG_NCU:-sweep-raster-sil:0:8:32}" \
     > "$OUT/ncu.txt" 2>&1
   grep -E "^  [a-z_]+.*\(|Registers Per|Achieved Occupancy|Duration|Warp Cycles Per Issued|Active Threads" "$OUT/ncu.txt" | head -20
 fi

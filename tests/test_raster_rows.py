@@ -167,6 +167,15 @@ def test_bands_and_column_chunks_change_nothing(band: tuple[int, int], lanes: in
     assert not narrow._compact.scratch.numpy().any()
 
 
+def test_a_band_without_a_whole_row_is_refused() -> None:
+    shape, cams, sils, poses = scene(17, 1)
+    chamfer = WarpPoseChamfer(shape, cams, layout="sweep-raster")
+    chamfer.raster_words = (2, 3)
+    chamfer.set_frame(sils)
+    with pytest.raises(ValueError, match="raster_words: a band of 2 words holds no row of 3 words"):
+        chamfer.evaluate_poses(poses)
+
+
 def test_blocks_too_narrow_to_count_the_pieces_are_refused() -> None:
     shape, cams, _, _ = scene(17, 1)
     with cpu_blocks(True):

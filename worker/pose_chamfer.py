@@ -253,6 +253,13 @@ class WarpPoseChamfer:
     # its shared copy, a whole number of silhouette tile rows (a test narrows it)
     mask_words = int(BAND_WORDS)
 
+    def _check_raster_band(self) -> None:
+        """The raster layouts' band: at least one row of ``row_words`` words (a
+        row takes the power of two at or above them)."""
+        scratch_words, row_words = self.raster_words
+        if row_words < 1 or scratch_words < 1 << int(np.ceil(np.log2(row_words))):
+            raise ValueError(f"raster_words: a band of {scratch_words} words holds no row of {row_words} words")
+
     def _check_mask_band(self) -> None:
         """The mask layout's limits: a band of whole tile rows of the widest box
         (the image's width) in ``mask_words``, and a queue of two blocks."""
@@ -289,6 +296,8 @@ class WarpPoseChamfer:
             self._out = wp.zeros((self.num_cameras, num_poses), dtype=wp.float32)
             if self.layout.startswith("compact") or self.layout.startswith("sweep"):
                 words = self.raster_words if self.layout in RASTER_LAYOUTS else (0, 0)
+                if self.layout in RASTER_LAYOUTS and self.layout != MASK_LAYOUT:
+                    self._check_raster_band()
                 if self.layout == MASK_LAYOUT:
                     self._check_mask_band()
                     words = (self.mask_words, 0)

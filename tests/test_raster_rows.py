@@ -13,7 +13,7 @@ from common.primitives import pose_primitives
 from common.render import ChamferSettings
 from tests.test_pixel_bounds import masked_covers, records_of
 from tests.test_polygon_records import SHAPES, lone_polygon
-from tests.test_pose_chamfer import cpu_blocks, odd_rig, random_poses, scene
+from tests.test_pose_chamfer import cpu_blocks, frame_silhouettes, odd_rig, random_poses, scene
 from worker.frame_tables import SilhouetteFrame
 from worker.lanes import block_lanes, serial_lane
 from worker.pose_chamfer import WarpPoseChamfer
@@ -21,6 +21,11 @@ from worker.raster_rows import PIECE_SLOTS, mark_band, word_sums
 from worker.warp_sdf import RECORDS, CompactPrims
 
 DEVICES = ["cpu"] + (["cuda:0"] if wp.get_cuda_device_count() > 0 else [])
+
+
+def lanes_on(device: str, lanes: int) -> int:
+    """A block of ``lanes``, or on CUDA (whose blocks always run as blocks) of 32 for one."""
+    return 32 if device != "cpu" and lanes == 1 else lanes
 
 
 @wp.kernel
@@ -145,18 +150,22 @@ def test_word_sums_are_the_pixels_own(device: str) -> None:
     np.testing.assert_allclose(got[:, 0], expected, rtol=1e-9, atol=1e-9)
 
 
+@pytest.mark.parametrize("device", DEVICES)
 @pytest.mark.parametrize("lanes", [1, 32])
 @pytest.mark.parametrize("band", [(8, 1), (16, 2), (12, 4), (2, 1)])
-def test_bands_and_column_chunks_change_nothing(band: tuple[int, int], lanes: int) -> None:
+def test_bands_and_column_chunks_change_nothing(band: tuple[int, int], lanes: int, device: str) -> None:
     """Scratch bands of a few rows and column chunks of one or two words (the
-    odd rig's boxes are up to 56 px wide): the default band's numbers."""
+    odd rig's boxes are up to 56 px wide): the default band's numbers (on
+    CUDA, where a block has 32 lanes, both runs take the GPU's path)."""
     shape, cams, sils, poses = scene(16, 8)
     settings = ChamferSettings(metric="half_rendered")
     with cpu_blocks(lanes > 1):
-        default = WarpPoseChamfer(shape, cams, settings, layout="sweep-raster", block_dim=lanes)
+        default = WarpPoseChamfer(shape, cams, settings, device=device, layout="sweep-raster",
+                                  block_dim=lanes_on(device, lanes))
         default.set_frame(sils)
         expected = default.evaluate_poses(poses)
-        narrow = WarpPoseChamfer(shape, cams, settings, layout="sweep-raster", block_dim=lanes)
+        narrow = WarpPoseChamfer(shape, cams, settings, device=device, layout="sweep-raster",
+                                 block_dim=lanes_on(device, lanes))
         narrow.raster_words = band
         narrow.set_frame(sils)
         got = narrow.evaluate_poses(poses)
@@ -182,24 +191,66 @@ def test_blocks_too_narrow_to_count_the_pieces_are_refused() -> None:
         with pytest.raises(ValueError, match="block_dim: the sweep-raster layout takes blocks of one lane or of at "
                                              "least 25, got 16"):
             WarpPoseChamfer(shape, cams, layout="sweep-raster", block_dim=16)
-        WarpPoseChamfer(shape, cams, layout="sweep-raster", block_dim=25)
+    # refused whether or not the CPU runs blocks when it is made
+    with pytest.raises(ValueError, match="at least 25, got 16"):
+        WarpPoseChamfer(shape, cams, layout="sweep-raster", block_dim=16)
+    with cpu_blocks(True):
+        shape, cams, sils, poses = scene(17, 4)
+        fewest = WarpPoseChamfer(shape, cams, layout="sweep-raster-sil", block_dim=25)
+        fewest.set_frame(sils)
+        serial = WarpPoseChamfer(shape, cams, layout="sweep-raster-sil", block_dim=1)
+        serial.set_frame(sils)
+        np.testing.assert_allclose(fewest.evaluate_poses(poses), serial.evaluate_poses(poses), rtol=1e-6)
 
 
+@pytest.mark.parametrize("device", DEVICES)
+def test_wide_images_and_hands_across_the_border(device: str) -> None:
+    """A 600 x 180 rig (19 words a row: column chunks of 8 words, a row stride of
+    32 in the mask layout, words past the box) with hands pushed across every
+    border: each raster layout at one and 32 lanes gives ``sweep-sil``'s numbers."""
+    rng = np.random.default_rng(31)
+    shape = HandShape.default()
+    cams = odd_rig((600, 180))
+    sils = frame_silhouettes(rng, shape, cams)
+    poses = random_poses(rng, 6)
+    poses[0, 24] += 14.0
+    poses[1, 24] -= 14.0
+    poses[2, 25] += 10.0
+    poses[3, 25] -= 12.0
+    for metric in ("chamfer", "ssd"):
+        settings = ChamferSettings(metric=metric)
+        reference = WarpPoseChamfer(shape, cams, settings, device=device, layout="sweep-sil")
+        reference.set_frame(sils)
+        expected = reference.evaluate_poses(poses)
+        for layout, lanes, coarse in [("sweep-raster", 1, 1), ("sweep-raster-sil", 32, 2), ("sweep-raster-mask", 1, 1),
+                                      ("sweep-raster-mask", 32, 2)]:
+            with cpu_blocks(lanes > 1):
+                chamfer = WarpPoseChamfer(shape, cams, settings, device=device, layout=layout,
+                                          block_dim=lanes_on(device, lanes), coarse=coarse)
+                chamfer.set_frame(sils)
+                got = chamfer.evaluate_poses(poses)
+            np.testing.assert_allclose(got, expected, rtol=1e-5, atol=1e-5, err_msg=f"{metric} {layout} {lanes}")
+            assert not chamfer._compact.scratch.numpy().any()
+
+
+@pytest.mark.parametrize("device", DEVICES)
 @pytest.mark.parametrize("lanes", [1, 32])
 @pytest.mark.parametrize(("words", "coarse"), [(32, 4), (16, 2), (64, 1), (512, 8)])
-def test_mask_bands_change_nothing(words: int, coarse: int, lanes: int) -> None:
+def test_mask_bands_change_nothing(words: int, coarse: int, lanes: int, device: str) -> None:
     """The mask layout's bands of one or more silhouette tile rows (the odd rig's
-    56 px rows take two words, so 32 words are 16 rows): every metric as with
-    one band over the whole image, and each band's scratch left cleared."""
+    56 px rows take two words, so 32 words are 16 rows): every metric as
+    ``sweep-spans-sil`` gives it (its own rows and tile walk), and each band's
+    scratch left cleared."""
     shape, cams, sils, poses = scene(18, 8)
     for metric in ("chamfer", "ssd", "half_camera"):
         settings = ChamferSettings(metric=metric)
         with cpu_blocks(lanes > 1):
-            default = WarpPoseChamfer(shape, cams, settings, layout="sweep-raster-sil", block_dim=lanes)
+            default = WarpPoseChamfer(shape, cams, settings, device=device, layout="sweep-spans-sil",
+                                      block_dim=lanes_on(device, lanes))
             default.set_frame(sils)
             expected = default.evaluate_poses(poses)
-            banded = WarpPoseChamfer(shape, cams, settings, layout="sweep-raster-mask", block_dim=lanes,
-                                     coarse=coarse)
+            banded = WarpPoseChamfer(shape, cams, settings, device=device, layout="sweep-raster-mask",
+                                     block_dim=lanes_on(device, lanes), coarse=coarse)
             banded.mask_words = words
             banded.set_frame(sils)
             got = banded.evaluate_poses(poses)

@@ -109,8 +109,11 @@ class WarpPoseChamfer:
     time, at most 32 lanes; on the CPU without blocks the sweep itself) or
     ``sweep-lists`` (sweep-ahead with each tile's silhouette pixels taken from
     their list, a lane each, and fully inside tiles from the summed-area
-    table); None picks the device's default (``block_chamfer.default_layout``:
-    tiles on the CPU, sweep on CUDA; ``PHALANX_LAYOUT`` overrides it).
+    table) or ``sweep-raster``, ``sweep-raster-sil`` (the rendered half from a
+    bitmask of the rows, ``raster_rows``) or ``sweep-raster-mask`` (the bitmask
+    kept for the camera half too, ``raster_walk``); None picks the device's
+    default (``block_chamfer.default_layout``: sweep-raster-mask on the CPU,
+    sweep-raster-sil on CUDA; ``PHALANX_LAYOUT`` overrides it).
     """
 
     def __init__(
@@ -159,9 +162,10 @@ class WarpPoseChamfer:
         if self.layout in AHEAD_LAYOUTS and self.block_dim > int(AHEAD):
             raise ValueError(f"block_dim: the {self.layout} layout takes at most {int(AHEAD)} lanes, "
                              f"got {self.block_dim}")
-        if self.layout in RASTER_LAYOUTS and uses_blocks(self.device, self.block_dim) \
-                and self.block_dim < int(ITEMS):
-            # a lane counts each piece's rows (``raster_rows.mark_band``)
+        if self.layout in RASTER_LAYOUTS and self.block_dim < int(ITEMS) \
+                and (self.block_dim > 1 or self.device.is_cuda):
+            # a lane counts each piece's rows (``raster_rows.mark_band``); refused
+            # on the CPU too, where cpu blocks may be turned on after this
             raise ValueError(f"block_dim: the {self.layout} layout takes blocks of one lane or of at least "
                              f"{int(ITEMS)}, got {self.block_dim}")
         if self.layout == MASK_LAYOUT:
@@ -242,9 +246,6 @@ class WarpPoseChamfer:
                       inputs=[poses_dev, self._hand, self._rig], outputs=[caps, polys, poly_r])
         return Primitives(caps.numpy(), polys.numpy().reshape(num_poses, num_cameras, 2, 4, 2), poly_r.numpy())
 
-    # what belongs to one batch size; a tracker alternates between its particle
-    # batch and the single pose of each frame's estimate, so the last few sizes
-    # keep their buffers and captured graphs instead of re-making them each time
     # the raster layouts' band: scratch words a (candidate, camera), at most so
     # many words a row (``raster_rows``; a test narrows them to reach the band
     # and column-chunk loops on small images)
@@ -274,7 +275,19 @@ class WarpPoseChamfer:
         if rows < span:
             raise ValueError(f"image size: the {self.layout} layout's band of {self.mask_words} words holds "
                              f"{rows} rows of a {self.image_size[0]} px wide image, fewer than its {span} px tiles; "
-                             f"use coarse {max(1, rows // TILE_SIZE)} or less")
+                             f"{self._coarser_hint(rows)}")
+
+    @staticmethod
+    def _coarser_hint(rows: int) -> str:
+        """What to do where a band holds fewer rows than a tile: the largest
+        power-of-two coarse whose tiles fit, or another layout."""
+        if rows < TILE_SIZE:
+            return "the image is too wide for this layout: use sweep-raster-sil"
+        return f"use coarse {1 << int(np.log2(rows // TILE_SIZE))} or less"
+
+    # what belongs to one batch size; a tracker alternates between its particle
+    # batch and the single pose of each frame's estimate, so the last few sizes
+    # keep their buffers and captured graphs instead of re-making them each time
     _BATCH_STATE = ("_poses", "_out", "_compact", "_sums", "_prims", "_host_poses", "_host_out", "_graph",
                     "_graph_key")
     BATCH_SIZES_KEPT = 4
@@ -301,6 +314,10 @@ class WarpPoseChamfer:
                 if self.layout == MASK_LAYOUT:
                     self._check_mask_band()
                     words = (self.mask_words, 0)
+                if num_poses * self.num_cameras * words[0] >= 2 ** 31:
+                    # the kernels index the scratch with int32
+                    raise ValueError(f"batch: {num_poses} poses x {self.num_cameras} cameras x {words[0]} scratch "
+                                     f"words exceed the {self.layout} layout's 2^31 words; split the batch")
                 self._compact = compact_buffers(num_poses, self.num_cameras, self.device, *words)
                 # zeros: a half the metric leaves out adds nothing
                 self._sums = wp.zeros((self.num_cameras, num_poses, self.parts, 4), dtype=wp.float64)

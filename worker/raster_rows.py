@@ -19,9 +19,16 @@ also clears it for the next band (and the next launch), and adds the word's
 pixels: its count, and the sum of D over each run of set bits from the
 summed-area table.
 
-A band is at most ``scratch_words`` words: the words of the box's columns in
-a row (a power of two, at most ``row_words``; wider boxes go in column chunks)
-times as many rows as fit.  Words align with the image's 32-pixel columns.
+A band is at most ``scratch_words`` words: a row of the power of two at or
+above the words of the box's columns (at most ``row_words`` of them; wider
+boxes go in column chunks) times as many rows as fit.  Words align with the
+image's 32-pixel columns.
+
+The pixels are ``span_rows``' to the pixel, so exact for the per-pixel test
+(``warp_sdf.prim_covers``) as those are, with one known exception the two
+share: a polygon with no rounding (r = 0) counts a pixel exactly on its
+outline by the crossings, where the pixel's own R is -0 - 0, not below zero
+(the hand's polygons are rounded).
 On Warp's CPU device (one lane, ``SerialLane``) the lane walks the pairs in
 order; the bitmask and the sums are the same.
 """

@@ -11,8 +11,8 @@ primitive evaluated; the others, the ones the camera half sums R over, go
 into a shared queue (a scan of the lanes' flags numbers them) and are taken a
 block-wide round at a time, so that the lanes evaluating R are all busy
 rather than waiting on the covered pixels of their round.  A silhouette tile
-still gets its decision at the centre (the masks and the bounds of
-``sweep_chamfer``); a fully inside one counts its pixels from its list.
+is decided at its centre (the masks and the bounds of ``sweep_chamfer``)
+when its first pixel is queued: a tile the hand covers needs no decision.
 
 Tiles above or below the hand's box have no bit set: every pixel there goes
 to the queue.  On Warp's CPU device (one lane) the bitmask stays in the
@@ -69,8 +69,10 @@ def band_bit(lanes: SerialLane, bits: Any, scratch: wp.array(dtype=wp.uint32), b
 def band_words(lanes: BlockLanes, frame: FrameTables, c: int, scratch: wp.array(dtype=wp.uint32), base: int, n: int,
                words: int, shift: int, word0: int, y0: int, marked: int, rendered_on: int, bits: Any) -> wp.vec2d:
     """This lane's (sum of D, count) over its words of the band's n, each read
-    back (and cleared) from the scratch band into ``bits``, the first ``marked``
-    rows (the box's) only; every lane of the block must call it."""
+    back (and cleared) from the scratch band into ``bits``: the words of the
+    band's first ``marked`` rows (to the box's last; rows above the box's first
+    are read, never marked, so zero), zeros for the rest; every lane of the
+    block must call it."""
     acc = wp.vec2d()
     for j0 in range(0, n, lanes.count):
         j = j0 + lanes.lane
@@ -108,16 +110,21 @@ def band_clear(lanes: SerialLane, scratch: wp.array(dtype=wp.uint32), base: int,
 
 
 @wp.func
-def queued_distance(prims: Any, p: int, c: int, lanes: Any, centres: Any, first: int, near: int, packed: int,
-                    cx: float, cy: float) -> float:
-    """max(R, 0) at an uncovered silhouette pixel (packed u | v << 16); 0 in a
-    tile decided fully inside (no mask ``near``, nor bounds): R < 0 at every
-    pixel there by the bound, whatever the bitmask's float32 edge says."""
+def queued_sums(prims: Any, p: int, c: int, lanes: Any, centres: Any, first: int, near: int, packed: int,
+                cx: float, cy: float) -> wp.vec2:
+    """(R, 0) at a silhouette pixel the bitmask leaves uncovered (packed u | v <<
+    16), or (0, 1), an overlap, where R < 0 after all (a float32 edge where the
+    bitmask and the pixel's own test part, as ``sweep-sil`` would count it) or
+    where the tile was decided fully inside (no mask ``near``, nor bounds: R <
+    0 at every pixel there by the bound)."""
     if near == 0:
-        return 0.0
+        return wp.vec2(0.0, 1.0)
     u = float(packed & PIXEL_MASK)
     v = float(packed >> PIXEL_SHIFT)
-    return wp.max(bounded_sdf(prims, p, c, lanes, centres, first, near, u, v, pixel_reach(u, v, cx, cy)), 0.0)
+    r = bounded_sdf(prims, p, c, lanes, centres, first, near, u, v, pixel_reach(u, v, cx, cy))
+    if r < 0.0:
+        return wp.vec2(0.0, 1.0)
+    return wp.vec2(r, 0.0)
 
 
 @wp.func
@@ -171,14 +178,18 @@ def masked_tile(prims: Any, p: int, c: int, lanes: BlockLanes, frame: FrameTable
             mine = queue[queued + lanes.lane]
             # every lane has its pixel before the next round queues over it
             wp.tile_scatter_masked(queue, 0, 0, False)
-            camera += queued_distance(prims, p, c, lanes, centres, int(plan[0]), int(plan[1]), mine, plan[2], plan[3])
+            sums = queued_sums(prims, p, c, lanes, centres, int(plan[0]), int(plan[1]), mine, plan[2], plan[3])
+            camera += sums[0]
+            overlap += sums[1]
     if queued > 0:
         mine = int(0)
         if lanes.lane < queued:
             mine = queue[lanes.lane]
         wp.tile_scatter_masked(queue, 0, 0, False)
         if lanes.lane < queued:
-            camera += queued_distance(prims, p, c, lanes, centres, int(plan[0]), int(plan[1]), mine, plan[2], plan[3])
+            sums = queued_sums(prims, p, c, lanes, centres, int(plan[0]), int(plan[1]), mine, plan[2], plan[3])
+            camera += sums[0]
+            overlap += sums[1]
     return wp.vec4d(wp.float64(0.0), wp.float64(0.0), wp.float64(camera), wp.float64(overlap))
 
 
@@ -202,8 +213,9 @@ def masked_tile(prims: Any, p: int, c: int, lanes: SerialLane, frame: FrameTable
         else:
             if plan[0] < 0.0:
                 plan = tile_plan(prims, p, c, lanes, frame, tile, shift_t, centres)
-            camera += queued_distance(prims, p, c, lanes, centres, int(plan[0]), int(plan[1]), packed, plan[2],
-                                      plan[3])
+            sums = queued_sums(prims, p, c, lanes, centres, int(plan[0]), int(plan[1]), packed, plan[2], plan[3])
+            camera += sums[0]
+            overlap += sums[1]
     return wp.vec4d(wp.float64(0.0), wp.float64(0.0), wp.float64(camera), wp.float64(overlap))
 
 

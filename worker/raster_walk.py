@@ -140,6 +140,14 @@ def tile_plan(prims: Any, p: int, c: int, lanes: Any, frame: FrameTables, tile: 
 
 
 @wp.func
+def tile_pixels(frame: FrameTables, c: int, tile: wp.vec4i) -> wp.vec2i:
+    """(start, end): the slice of ``sil_pixels`` that silhouette tile ``tile`` (a
+    ``sil_coarse`` entry, a slice of the fine tiles) holds."""
+    last = frame.sil_tiles[c, tile[2] + tile[3] - 1]
+    return wp.vec2i(frame.sil_tiles[c, tile[2]][2], last[2] + last[3])
+
+
+@wp.func
 def masked_tile(prims: Any, p: int, c: int, lanes: BlockLanes, frame: FrameTables, t: int, shift_t: int,
                 centres: Any, queue: Any, bits: Any, scratch: wp.array(dtype=wp.uint32), base: int, y0: int,
                 rows: int, word0: int, shift: int) -> wp.vec4d:
@@ -150,9 +158,9 @@ def masked_tile(prims: Any, p: int, c: int, lanes: BlockLanes, frame: FrameTable
     tile whose pixels are all covered needs none.  Every lane of the block must
     call it."""
     tile = frame.sil_coarse[c, t]
-    start = frame.sil_tiles[c, tile[2]][2]
-    last = frame.sil_tiles[c, tile[2] + tile[3] - 1]
-    end = last[2] + last[3]
+    pixels = tile_pixels(frame, c, tile)
+    start = pixels[0]
+    end = pixels[1]
     plan = wp.vec4(-1.0, 0.0, 0.0, 0.0)
     camera = float(0.0)
     overlap = float(0.0)
@@ -199,9 +207,9 @@ def masked_tile(prims: Any, p: int, c: int, lanes: SerialLane, frame: FrameTable
                 rows: int, word0: int, shift: int) -> wp.vec4d:
     """The one lane's tile: each uncovered pixel evaluated at once."""
     tile = frame.sil_coarse[c, t]
-    start = frame.sil_tiles[c, tile[2]][2]
-    last = frame.sil_tiles[c, tile[2] + tile[3] - 1]
-    end = last[2] + last[3]
+    pixels = tile_pixels(frame, c, tile)
+    start = pixels[0]
+    end = pixels[1]
     plan = wp.vec4(-1.0, 0.0, 0.0, 0.0)
     camera = float(0.0)
     overlap = float(0.0)

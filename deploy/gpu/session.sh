@@ -44,7 +44,7 @@ for k in ${PARTS_E2E:-2}; do log "PHALANX_PARTS=$k: each (candidate, camera) ove
 fi
 if want tests; then
 log "correctness on CUDA"
-timeout 300 python3 -m pytest -q -p no:cacheprovider -k cuda tests/test_pose_chamfer.py tests/test_pixel_bounds.py tests/test_polygon_records.py 2>&1 | tail -2
+timeout 300 python3 -m pytest -q -p no:cacheprovider -k cuda tests/test_pose_chamfer.py tests/test_pixel_bounds.py tests/test_polygon_records.py tests/test_raster_rows.py 2>&1 | tail -2
 fi
 if want workers; then
 for s in ${SIZES_WORKERS:-128}; do for w in ${WORKERS:-1 5}; do for sp in ${SPINS:-0 2}; do e2e $s $w $sp; done; done; done

@@ -269,3 +269,20 @@ def test_mask_bands_too_short_for_the_tiles_are_refused() -> None:
     with cpu_blocks(True):
         with pytest.raises(ValueError, match="takes at most 64 lanes, got 96"):
             WarpPoseChamfer(shape, cams, layout="sweep-raster-mask", block_dim=96)
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_plain_masks_give_the_bounds_numbers(device: str) -> None:
+    """``sweep-raster-sil-plain`` evaluates every primitive of a tile's mask where
+    the pixels' bounds skip the ones that cannot be nearest: the same minimum,
+    so the same distances to the bit, for every metric."""
+    shape, cams, sils, poses = scene(20, 10)
+    for metric in ("chamfer", "ssd", "half_camera"):
+        settings = ChamferSettings(metric=metric)
+        with cpu_blocks(True):
+            bounded = WarpPoseChamfer(shape, cams, settings, device=device, layout="sweep-raster-sil", block_dim=32)
+            bounded.set_frame(sils)
+            plain = WarpPoseChamfer(shape, cams, settings, device=device, layout="sweep-raster-sil-plain",
+                                    block_dim=32)
+            plain.set_frame(sils)
+            np.testing.assert_array_equal(plain.evaluate_poses(poses), bounded.evaluate_poses(poses))

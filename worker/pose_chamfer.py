@@ -41,7 +41,7 @@ from .compact_chamfer import compact_buffers, compact_chamfer_kernel, compact_ch
 from .frame_tables import MAX_IMAGE_SIDE, TILE_SIZE, SilhouetteFrame
 from .raster_rows import ITEMS, ROW_WORDS, SCRATCH_WORDS
 from .raster_walk import BAND_WORDS, QUEUE, masked_block_kernel, masked_serial_kernel
-from .sweep_chamfer import AHEAD, LISTS, RASTER, SPANS, SWEEP_BLOCK_KERNELS, sweep_ahead_kernel, \
+from .sweep_chamfer import AHEAD, LISTS, PLAIN, RASTER, SPANS, SWEEP_BLOCK_KERNELS, sweep_ahead_kernel, \
     sweep_chamfer_serial_kernel, sweep_part_kernel, sweep_part_serial_kernel
 from .warp_kinematics import CameraRig, HandModel, camera_rig, hand_model, pose_prims
 
@@ -54,11 +54,12 @@ AHEAD_LAYOUTS = ("sweep-ahead", "sweep-lists")
 # tile's silhouette pixels from their lists, "-spans" the rendered half by rows
 SWEEP_LAYOUTS = {"sweep": 0, "sweep-sil": int(LISTS), "sweep-spans": int(SPANS),
                  "sweep-spans-sil": int(SPANS) | int(LISTS), "sweep-raster": int(RASTER),
-                 "sweep-raster-sil": int(RASTER) | int(LISTS)}
+                 "sweep-raster-sil": int(RASTER) | int(LISTS),
+                 "sweep-raster-sil-plain": int(RASTER) | int(LISTS) | int(PLAIN)}
 # the layouts whose rendered half is a bitmask of the rows (``raster_rows``);
 # "-mask" keeps it for the camera half too (``raster_walk``)
 MASK_LAYOUT = "sweep-raster-mask"
-RASTER_LAYOUTS = ("sweep-raster", "sweep-raster-sil", MASK_LAYOUT)
+RASTER_LAYOUTS = ("sweep-raster", "sweep-raster-sil", "sweep-raster-sil-plain", MASK_LAYOUT)
 LAYOUTS = ("tiles", "pixels", "compact", "compact-split", *SWEEP_LAYOUTS, MASK_LAYOUT, *AHEAD_LAYOUTS)
 
 

@@ -156,6 +156,20 @@ def bounded_sdf(prims: Any, p: int, c: int, lanes: Any, centres: Any, first: int
 
 
 @wp.func
+def plain_sdf(prims: Any, p: int, c: int, first: int, mask: int, px: float, py: float) -> float:
+    """R at (px, py) over the primitives in mask, returning once R < 0, as
+    ``bounded_sdf`` without the bounds ("-plain" layouts): ``first`` first, then
+    every other in turn, the same primitives for every lane of a tile."""
+    best = prim_distance(prims, p, c, first, px, py)
+    rest = mask ^ (1 << first)
+    while rest != 0 and best >= 0.0:
+        low = rest & (-rest)
+        rest = rest ^ low
+        best = wp.min(best, prim_distance(prims, p, c, bit_index(low), px, py))
+    return best
+
+
+@wp.func
 def bounded_covers(prims: Any, p: int, c: int, lanes: Any, centres: Any, first: int, mask: int, px: float,
                    py: float, reach: float) -> bool:
     """Whether a primitive in mask covers (px, py) (``prim_covers``): ``first``
@@ -312,9 +326,9 @@ def decided_pixels(prims: Any, p: int, c: int, lanes: Any, frame: FrameTables, d
     inside = (d[1] & INSIDE) != 0
     outside = (d[1] & OUTSIDE) != 0
     first = d[1] >> FIRST
-    if lists == 1:
+    if lists >= 1:
         return list_pixels(prims, p, c, lanes, frame, u0, v0, corner[0], corner[1], shift, box, tile_rendered,
-                           camera_on, inside, outside, d[2], d[3], centres, first)
+                           camera_on, inside, outside, d[2], d[3], centres, first, lists == 2)
     return sweep_pixels(prims, p, c, lanes, frame, u0, v0, corner[0], corner[1], shift, box, tile_rendered,
                         camera_on, inside, outside, d[2], d[3], centres, first)
 
@@ -429,6 +443,7 @@ def beside_grid(tile: wp.vec4i, tiles: wp.vec4i, span: int) -> bool:
 LISTS = wp.constant(1)
 SPANS = wp.constant(2)
 RASTER = wp.constant(4)
+PLAIN = wp.constant(8)
 
 
 @wp.func
@@ -441,10 +456,14 @@ def sweep_sums(prims: Any, p: int, c: int, lanes: Any, frame: FrameTables, metri
     SPANS, the rendered half by rows (``span_rows``), every ``parts``-th row
     group, and the walk over the silhouette's tiles alone for the camera half;
     RASTER, the rendered half from a bitmask of the rows (``raster_rows``, in
-    ``store``'s scratch; the whole walk only), the camera half as with SPANS."""
+    ``store``'s scratch; the whole walk only), the camera half as with SPANS;
+    PLAIN (with LISTS), a silhouette pixel's R from every primitive of its
+    tile's mask in turn (``plain_sdf``), without the pixels' bounds."""
     rendered_on = int(metric != METRIC_HALF_CAMERA)
     camera_on = int(metric != METRIC_HALF_RENDERED)
     lists = int((mode & LISTS) != 0)
+    if lists == 1 and (mode & PLAIN) != 0:
+        lists = 2
     acc = wp.vec4d()
     if (mode & SPANS) != 0 and rendered_on == 1:
         acc += span_sums(prims, p, c, part * lanes.count + lanes.lane, parts * lanes.count, frame,
@@ -472,7 +491,7 @@ def sweep_sums(prims: Any, p: int, c: int, lanes: Any, frame: FrameTables, metri
 @wp.func
 def list_pixels(prims: Any, p: int, c: int, lanes: Any, frame: FrameTables, u0: int, v0: int, u1: int, v1: int,
                 shift: int, box: wp.vec4i, rendered_on: int, camera_on: int, inside: bool, outside: bool,
-                covering: int, near: int, centres: Any, first: int) -> wp.vec4d:
+                covering: int, near: int, centres: Any, first: int, plain: bool) -> wp.vec4d:
     """This lane's sums over a decided tile in two passes ("sweep-lists"
     layout): the tile's silhouette pixels from their list
     (``FrameTables.sil_coarse_at``), a lane each, every lane then busy with the
@@ -503,8 +522,12 @@ def list_pixels(prims: Any, p: int, c: int, lanes: Any, frame: FrameTables, u0: 
                 packed = frame.sil_pixels[c, s]
                 u = packed & PIXEL_MASK
                 v = packed >> PIXEL_SHIFT
-                r = bounded_sdf(prims, p, c, lanes, centres, first, near, float(u), float(v),
-                                pixel_reach(float(u), float(v), cx, cy))
+                r = float(0.0)
+                if plain:
+                    r = plain_sdf(prims, p, c, first, near, float(u), float(v))
+                else:
+                    r = bounded_sdf(prims, p, c, lanes, centres, first, near, float(u), float(v),
+                                    pixel_reach(float(u), float(v), cx, cy))
                 if r < 0.0:
                     overlap += 1.0
                     if rendered_on == 1 and u >= box[0] and u <= box[2] and v >= box[1] and v <= box[3]:
@@ -654,7 +677,7 @@ def sweep_block_kernel(fixed: int):
 
 # one block kernel a mode: the default sweep's kernel holds the default's code only
 SWEEP_BLOCK_KERNELS = {mode: sweep_block_kernel(mode) for mode in (0, LISTS, SPANS, SPANS | LISTS, RASTER,
-                                                                  RASTER | LISTS)}
+                                                                  RASTER | LISTS, RASTER | LISTS | PLAIN)}
 sweep_chamfer_kernel = SWEEP_BLOCK_KERNELS[0]
 
 

@@ -18,6 +18,7 @@ from worker.frame_tables import SilhouetteFrame
 from worker.lanes import block_lanes, serial_lane
 from worker.pose_chamfer import WarpPoseChamfer
 from worker.raster_rows import PIECE_SLOTS, mark_band, word_sums
+from worker.raster_walk import nth_set_bit
 from worker.warp_sdf import RECORDS, CompactPrims
 
 DEVICES = ["cpu"] + (["cuda:0"] if wp.get_cuda_device_count() > 0 else [])
@@ -286,3 +287,51 @@ def test_plain_masks_give_the_bounds_numbers(device: str) -> None:
                                     block_dim=32)
             plain.set_frame(sils)
             np.testing.assert_array_equal(plain.evaluate_poses(poses), bounded.evaluate_poses(poses))
+
+
+@wp.kernel
+def nth_set_bit_kernel(masks: wp.array(dtype=wp.uint32), out: wp.array2d(dtype=wp.int32)):
+    i, n = wp.tid()
+    if n < wp.bit_count(masks[i]):
+        out[i, n] = nth_set_bit(masks[i], n)
+
+
+def test_nth_set_bit_is_the_ranks_inverse() -> None:
+    """The vote layout's pull: the n-th set bit of a ballot, for every n below
+    its count, against numpy's list of the set bits."""
+    rng = np.random.default_rng(9)
+    masks = np.concatenate([rng.integers(0, 2 ** 32, 300, dtype=np.uint64),
+                            [1, 2 ** 31, 2 ** 32 - 1, 0x80000001, 0x55555555]]).astype(np.uint32)
+    out = wp.full((len(masks), 32), -1, dtype=wp.int32, device="cpu")
+    wp.launch(nth_set_bit_kernel, dim=(len(masks), 32), inputs=[wp.array(masks, device="cpu"), out], device="cpu")
+    got = out.numpy()
+    for mask, row in zip(masks, got):
+        expected = [b for b in range(32) if (int(mask) >> b) & 1]
+        assert list(row[: len(expected)]) == expected and (row[len(expected):] == -1).all()
+
+
+@pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.parametrize(("words", "coarse"), [(32, 4), (64, 1), (512, 8)])
+def test_warp_votes_give_the_shared_queues_numbers(words: int, coarse: int, device: str) -> None:
+    """``sweep-raster-vote`` (the uncovered pixels queued in a warp's registers by
+    ballots and shuffles, CUDA's one-warp blocks) against ``sweep-raster-mask``
+    (the shared queue), every metric, over one and several bands; on the CPU
+    both take the one-lane walk, and the vote layout refuses CPU blocks."""
+    shape, cams, sils, poses = scene(22, 9)
+    for metric in ("chamfer", "ssd", "half_camera"):
+        settings = ChamferSettings(metric=metric)
+        expected = None
+        for layout in ("sweep-raster-mask", "sweep-raster-vote"):
+            chamfer = WarpPoseChamfer(shape, cams, settings, device=device, layout=layout, coarse=coarse)
+            chamfer.mask_words = words
+            chamfer.set_frame(sils)
+            got = chamfer.evaluate_poses(poses)
+            expected = got if expected is None else expected
+            np.testing.assert_allclose(got, expected, rtol=1e-6, atol=1e-6, err_msg=f"{metric} {layout}")
+            assert not chamfer._compact.scratch.numpy().any()
+    with cpu_blocks(True):
+        with pytest.raises(ValueError, match="warp votes run on CUDA only"):
+            WarpPoseChamfer(shape, cams, layout="sweep-raster-vote", block_dim=32)
+    if device != "cpu":
+        with pytest.raises(ValueError, match="one lane, or a warp of 32 lanes on CUDA, got 64"):
+            WarpPoseChamfer(shape, cams, device=device, layout="sweep-raster-vote", block_dim=64)

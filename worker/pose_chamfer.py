@@ -40,7 +40,7 @@ from .compact_chamfer import compact_buffers, compact_chamfer_kernel, compact_ch
     compact_prims_kernel, launch_compact_split
 from .frame_tables import MAX_IMAGE_SIDE, TILE_SIZE, SilhouetteFrame
 from .raster_rows import ITEMS, ROW_WORDS, SCRATCH_WORDS
-from .raster_walk import BAND_WORDS, QUEUE, masked_block_kernel, masked_serial_kernel
+from .raster_walk import BAND_WORDS, QUEUE, masked_block_kernel, masked_serial_kernel, vote_block_kernel
 from .sweep_chamfer import AHEAD, LISTS, PLAIN, RASTER, SPANS, SWEEP_BLOCK_KERNELS, sweep_ahead_kernel, \
     sweep_chamfer_serial_kernel, sweep_part_kernel, sweep_part_serial_kernel
 from .warp_kinematics import CameraRig, HandModel, camera_rig, hand_model, pose_prims
@@ -59,8 +59,11 @@ SWEEP_LAYOUTS = {"sweep": 0, "sweep-sil": int(LISTS), "sweep-spans": int(SPANS),
 # the layouts whose rendered half is a bitmask of the rows (``raster_rows``);
 # "-mask" keeps it for the camera half too (``raster_walk``)
 MASK_LAYOUT = "sweep-raster-mask"
-RASTER_LAYOUTS = ("sweep-raster", "sweep-raster-sil", "sweep-raster-sil-plain", MASK_LAYOUT)
-LAYOUTS = ("tiles", "pixels", "compact", "compact-split", *SWEEP_LAYOUTS, MASK_LAYOUT, *AHEAD_LAYOUTS)
+# the same with the queue in a warp's registers, by votes and shuffles (CUDA, one warp a block)
+VOTE_LAYOUT = "sweep-raster-vote"
+MASK_LAYOUTS = (MASK_LAYOUT, VOTE_LAYOUT)
+RASTER_LAYOUTS = ("sweep-raster", "sweep-raster-sil", "sweep-raster-sil-plain", *MASK_LAYOUTS)
+LAYOUTS = ("tiles", "pixels", "compact", "compact-split", *SWEEP_LAYOUTS, *MASK_LAYOUTS, *AHEAD_LAYOUTS)
 
 
 @wp.kernel
@@ -169,8 +172,15 @@ class WarpPoseChamfer:
             # on the CPU too, where cpu blocks may be turned on after this
             raise ValueError(f"block_dim: the {self.layout} layout takes blocks of one lane or of at least "
                              f"{int(ITEMS)}, got {self.block_dim}")
-        if self.layout == MASK_LAYOUT:
+        if self.layout in MASK_LAYOUTS:
             self._check_mask_band()
+        if self.layout == VOTE_LAYOUT and uses_blocks(self.device, self.block_dim) and self.block_dim != 32:
+            # the votes and shuffles of one warp (``raster_walk.vote_tile``); a CPU block cannot vote
+            raise ValueError(f"block_dim: the {self.layout} layout takes one lane, or a warp of 32 lanes on CUDA, "
+                             f"got {self.block_dim}")
+        if self.layout == VOTE_LAYOUT and uses_blocks(self.device, self.block_dim) and not self.device.is_cuda:
+            raise ValueError(f"block_dim: the {self.layout} layout's warp votes run on CUDA only; on the CPU it "
+                             f"takes one lane, got {self.block_dim}")
         self.fused = os.environ.get("PHALANX_FUSED", "1") != "0" if fused is None else bool(fused)
         if self.layout != "tiles":
             self.fused = False
@@ -310,9 +320,9 @@ class WarpPoseChamfer:
             self._out = wp.zeros((self.num_cameras, num_poses), dtype=wp.float32)
             if self.layout.startswith("compact") or self.layout.startswith("sweep"):
                 words = self.raster_words if self.layout in RASTER_LAYOUTS else (0, 0)
-                if self.layout in RASTER_LAYOUTS and self.layout != MASK_LAYOUT:
+                if self.layout in RASTER_LAYOUTS and self.layout not in MASK_LAYOUTS:
                     self._check_raster_band()
-                if self.layout == MASK_LAYOUT:
+                if self.layout in MASK_LAYOUTS:
                     self._check_mask_band()
                     words = (self.mask_words, 0)
                 if num_poses * self.num_cameras * words[0] >= 2 ** 31:
@@ -367,9 +377,10 @@ class WarpPoseChamfer:
             # one-lane blocks (the CPU): deciding ahead is the sweep itself
             wp.launch(sweep_chamfer_serial_kernel, dim=dim, inputs=[self._compact, *frame_inputs, 0],
                       outputs=[self._out], device=self.device)
-        elif self.layout == MASK_LAYOUT:
-            launch_chamfer(masked_block_kernel, masked_serial_kernel, dim, [self._compact, *frame_inputs, 0],
-                           self._out, self.block_dim, self.device)
+        elif self.layout in MASK_LAYOUTS:
+            launch_chamfer(vote_block_kernel if self.layout == VOTE_LAYOUT else masked_block_kernel,
+                           masked_serial_kernel, dim, [self._compact, *frame_inputs, 0], self._out, self.block_dim,
+                           self.device)
         elif self.layout in SWEEP_LAYOUTS and self.parts == 1:
             launch_chamfer(SWEEP_BLOCK_KERNELS[SWEEP_LAYOUTS[self.layout]], sweep_chamfer_serial_kernel, dim,
                            [self._compact, *frame_inputs, SWEEP_LAYOUTS[self.layout]], self._out, self.block_dim,

@@ -28,7 +28,7 @@ from .block_chamfer import MASK_BAND_WORDS, METRIC_HALF_CAMERA, METRIC_HALF_REND
     cuda_module_options, finish_distance
 from .frame_tables import PIXEL_MASK, PIXEL_SHIFT, TILE, FrameTables
 from .lanes import BlockLanes, SerialLane, block_lanes, serial_lane
-from .raster_rows import PIECE_SLOTS, WORD_BITS, mark_band, word_sums
+from .raster_rows import PIECE_SLOTS, WORD_BITS, bits_between, mark_band, word_sums
 from .sweep_chamfer import FIRST, bounded_sdf, no_centres, pixel_reach, shared_records, span_shift, \
     tile_corner, tile_decision, walk_box
 from .warp_sdf import CompactPrims
@@ -147,16 +147,113 @@ def tile_pixels(frame: FrameTables, c: int, tile: wp.vec4i) -> wp.vec2i:
     return wp.vec2i(frame.sil_tiles[c, tile[2]][2], last[2] + last[3])
 
 
+# Warp votes and shuffles (``vote_tile``): CUDA intrinsics of one warp, all 32
+# lanes together; the CPU's stand-ins only compile (the layout refuses CPU
+# blocks of several lanes, and its one-lane walk never calls them).
+@wp.func_native("""
+#if defined(__CUDA_ARCH__)
+return __ballot_sync(0xFFFFFFFFu, flag != 0);
+#else
+return flag != 0 ? 1u : 0u;
+#endif
+""")
+def warp_ballot(flag: int) -> wp.uint32: ...
+
+
+@wp.func_native("""
+#if defined(__CUDA_ARCH__)
+return __shfl_sync(0xFFFFFFFFu, value, src);
+#else
+return value;
+#endif
+""")
+def warp_shuffle(value: int, src: int) -> int: ...
+
+
+@wp.func
+def nth_set_bit(mask: wp.uint32, n: int) -> int:
+    """The index of the n-th (from 0) set bit of mask, n below its count: the
+    lowest m with more than n bits set in mask's bits 0..m (five halvings)."""
+    lo = int(0)
+    hi = int(31)
+    while lo < hi:
+        mid = (lo + hi) >> 1
+        if wp.bit_count(mask & bits_between(0, mid)) > n:
+            hi = mid
+        else:
+            lo = mid + 1
+    return lo
+
+
+@wp.func
+def vote_tile(prims: Any, p: int, c: int, lanes: BlockLanes, frame: FrameTables, t: int, shift_t: int,
+              centres: Any, bits: Any, scratch: wp.array(dtype=wp.uint32), base: int, y0: int, rows: int,
+              word0: int, shift: int) -> wp.vec4d:
+    """``masked_tile`` for a block of one warp, its queue in registers: lane k
+    holds the k-th queued pixel.  A round's uncovered pixels are numbered by
+    a ballot (their rank: the set bits below their lane) and each queue lane
+    pulls its pixel from the lane that holds it with a shuffle; a full warp of
+    queued pixels is evaluated at once and the round's overflow becomes the
+    next queue.  No shared memory and no barrier but the tile's decision."""
+    tile = frame.sil_coarse[c, t]
+    pixels = tile_pixels(frame, c, tile)
+    plan = wp.vec4(-1.0, 0.0, 0.0, 0.0)
+    camera = float(0.0)
+    overlap = float(0.0)
+    queued = int(0)
+    held = int(0)
+    for s0 in range(pixels[0], pixels[1], WORD_BITS):
+        s = s0 + lanes.lane
+        packed = int(0)
+        uncovered = int(0)
+        if s < pixels[1]:
+            packed = frame.sil_pixels[c, s]
+            if band_bit(lanes, bits, scratch, base, y0, rows, word0, shift, packed & PIXEL_MASK,
+                        packed >> PIXEL_SHIFT) == 1:
+                overlap += 1.0
+            else:
+                uncovered = 1
+        ballot = warp_ballot(uncovered)
+        count = wp.bit_count(ballot)
+        if count > 0:
+            if plan[0] < 0.0:
+                plan = tile_plan(prims, p, c, lanes, frame, tile, shift_t, centres)
+            # lanes queued .. queued + count - 1 (those below 32) take the round's pixels in rank order
+            rank = lanes.lane - queued
+            pulled = warp_shuffle(packed, nth_set_bit(ballot, wp.clamp(rank, 0, count - 1)))
+            if rank >= 0 and rank < count:
+                held = pulled
+            if queued + count >= WORD_BITS:
+                sums = queued_sums(prims, p, c, lanes, centres, int(plan[0]), int(plan[1]), held, plan[2], plan[3])
+                camera += sums[0]
+                overlap += sums[1]
+                # the ranks past the warp start the next queue
+                rank = WORD_BITS - queued + lanes.lane
+                pulled = warp_shuffle(packed, nth_set_bit(ballot, wp.min(rank, count - 1)))
+                if rank < count:
+                    held = pulled
+                queued = queued + count - WORD_BITS
+            else:
+                queued = queued + count
+    if lanes.lane < queued:
+        sums = queued_sums(prims, p, c, lanes, centres, int(plan[0]), int(plan[1]), held, plan[2], plan[3])
+        camera += sums[0]
+        overlap += sums[1]
+    return wp.vec4d(wp.float64(0.0), wp.float64(0.0), wp.float64(camera), wp.float64(overlap))
+
+
 @wp.func
 def masked_tile(prims: Any, p: int, c: int, lanes: BlockLanes, frame: FrameTables, t: int, shift_t: int,
                 centres: Any, queue: Any, bits: Any, scratch: wp.array(dtype=wp.uint32), base: int, y0: int,
-                rows: int, word0: int, shift: int) -> wp.vec4d:
+                rows: int, word0: int, shift: int, vote: int) -> wp.vec4d:
     """This lane's (0, 0, camera sum, overlap) over silhouette tile t, its
     coverage from the band of ``rows`` rows from y0 (none: rows 0): the
     covered pixels counted, the others queued and taken a block at a time; the
     tile decided (its masks and bounds) when the first pixel is queued, so a
     tile whose pixels are all covered needs none.  Every lane of the block must
     call it."""
+    if vote == 1:
+        return vote_tile(prims, p, c, lanes, frame, t, shift_t, centres, bits, scratch, base, y0, rows, word0, shift)
     tile = frame.sil_coarse[c, t]
     pixels = tile_pixels(frame, c, tile)
     start = pixels[0]
@@ -204,7 +301,7 @@ def masked_tile(prims: Any, p: int, c: int, lanes: BlockLanes, frame: FrameTable
 @wp.func
 def masked_tile(prims: Any, p: int, c: int, lanes: SerialLane, frame: FrameTables, t: int, shift_t: int,
                 centres: Any, queue: Any, bits: Any, scratch: wp.array(dtype=wp.uint32), base: int, y0: int,
-                rows: int, word0: int, shift: int) -> wp.vec4d:
+                rows: int, word0: int, shift: int, vote: int) -> wp.vec4d:
     """The one lane's tile: each uncovered pixel evaluated at once."""
     tile = frame.sil_coarse[c, t]
     pixels = tile_pixels(frame, c, tile)
@@ -229,12 +326,14 @@ def masked_tile(prims: Any, p: int, c: int, lanes: SerialLane, frame: FrameTable
 
 @wp.func
 def masked_sums(prims: Any, p: int, c: int, lanes: Any, frame: FrameTables, metric: int, centres: Any,
-                store: CompactPrims, bits: Any, queue: Any, starts: Any, origins: Any) -> wp.vec4d:
+                store: CompactPrims, bits: Any, queue: Any, starts: Any, origins: Any, vote: int) -> wp.vec4d:
     """This lane's (rendered sum, rendered count, camera sum, overlap count): the
     silhouette tiles above the hand's box, then band by band the box's bitmask
     (marked, its words read) and the band's silhouette tiles, then the tiles
     below.  ``store.scratch_words`` words a band: a power of two of words a row
-    and a whole number of tile rows (``WarpPoseChamfer`` checks)."""
+    and a whole number of tile rows (``WarpPoseChamfer`` checks).  ``vote`` 1:
+    a block of one warp queues its uncovered pixels by warp votes
+    (``vote_tile``) instead of the shared queue."""
     rendered_on = int(metric != METRIC_HALF_CAMERA)
     camera_on = int(metric != METRIC_HALF_RENDERED)
     shift_t = span_shift(TILE * frame.coarse)
@@ -255,7 +354,7 @@ def masked_sums(prims: Any, p: int, c: int, lanes: Any, frame: FrameTables, metr
         top = (box[1] >> shift_t) << shift_t
         while t < tiles and frame.sil_coarse[c, t][1] < top:
             acc += masked_tile(prims, p, c, lanes, frame, t, shift_t, centres, queue, bits, store.scratch, base, 0, 0,
-                               0, 0)
+                               0, 0, vote)
             t += 1
         for y0 in range(top, box[3] + 1, band):
             first_row = wp.max(y0, box[1])
@@ -267,36 +366,48 @@ def masked_sums(prims: Any, p: int, c: int, lanes: Any, frame: FrameTables, metr
             acc[1] += sums[1]
             while t < tiles and frame.sil_coarse[c, t][1] < y0 + band:
                 acc += masked_tile(prims, p, c, lanes, frame, t, shift_t, centres, queue, bits, store.scratch, base,
-                                   y0, band, word0, shift)
+                                   y0, band, word0, shift, vote)
                 t += 1
             band_clear(lanes, store.scratch, base, band << shift)
     while t < tiles:
-        acc += masked_tile(prims, p, c, lanes, frame, t, shift_t, centres, queue, bits, store.scratch, base, 0, 0, 0, 0)
+        acc += masked_tile(prims, p, c, lanes, frame, t, shift_t, centres, queue, bits, store.scratch, base, 0, 0, 0, 0,
+                           vote)
         t += 1
     return acc
 
 
-@wp.kernel
-def masked_block_kernel(
-    prims: CompactPrims,
-    frame: FrameTables,
-    metric: int,
-    w1: float,
-    w2: float,
-    empty_penalty: float,
-    mode: int,
-    out: wp.array2d(dtype=wp.float32),
-):
-    """``mode`` is taken for the sweep kernels' signature."""
-    p, c, lane = wp.tid()
-    starts = wp.tile_zeros(shape=PIECE_SLOTS, dtype=int, storage="shared")
-    origins = wp.tile_zeros(shape=PIECE_SLOTS, dtype=int, storage="shared")
-    bits = wp.tile_zeros(shape=BAND_WORDS, dtype=wp.uint32, storage="shared")
-    queue = wp.tile_zeros(shape=QUEUE, dtype=int, storage="shared")
-    sums = block_total(masked_sums(shared_records(prims, p, c), p, c, block_lanes(lane), frame, metric, no_centres(),
-                                   prims, bits, queue, starts, origins))
-    if lane == 0:
-        out[c, p] = finish_distance(sums, frame, c, metric, w1, w2, empty_penalty)
+def masked_kernel(vote: int):
+    """The mask layout's block kernel: ``vote`` 0 the shared queue
+    (``sweep-raster-mask``), 1 the warp's votes (``sweep-raster-vote``, blocks of
+    one warp on CUDA), the other's code not in it."""
+
+    @wp.kernel(name=f"masked_block_kernel_vote{vote}")
+    def kernel(
+        prims: CompactPrims,
+        frame: FrameTables,
+        metric: int,
+        w1: float,
+        w2: float,
+        empty_penalty: float,
+        mode: int,
+        out: wp.array2d(dtype=wp.float32),
+    ):
+        """``mode`` is taken for the sweep kernels' signature."""
+        p, c, lane = wp.tid()
+        starts = wp.tile_zeros(shape=PIECE_SLOTS, dtype=int, storage="shared")
+        origins = wp.tile_zeros(shape=PIECE_SLOTS, dtype=int, storage="shared")
+        bits = wp.tile_zeros(shape=BAND_WORDS, dtype=wp.uint32, storage="shared")
+        queue = wp.tile_zeros(shape=QUEUE, dtype=int, storage="shared")
+        sums = block_total(masked_sums(shared_records(prims, p, c), p, c, block_lanes(lane), frame, metric,
+                                       no_centres(), prims, bits, queue, starts, origins, wp.static(vote)))
+        if lane == 0:
+            out[c, p] = finish_distance(sums, frame, c, metric, w1, w2, empty_penalty)
+
+    return kernel
+
+
+masked_block_kernel = masked_kernel(0)
+vote_block_kernel = masked_kernel(1)
 
 
 @wp.kernel
@@ -311,5 +422,5 @@ def masked_serial_kernel(
     out: wp.array2d(dtype=wp.float32),
 ):
     p, c = wp.tid()
-    sums = masked_sums(prims, p, c, serial_lane(), frame, metric, 0, prims, 0, 0, 0, 0)
+    sums = masked_sums(prims, p, c, serial_lane(), frame, metric, 0, prims, 0, 0, 0, 0, 0)
     out[c, p] = finish_distance(sums, frame, c, metric, w1, w2, empty_penalty)

@@ -35,7 +35,7 @@ fi
 if want profile; then
 log "kernel profile (batch 4096 x 5, one launch, no graph)"
 timeout 150 python3 deploy/gpu/profile_kernels.py --sizes 128,384 --metrics chamfer --repeats 5 \
-  --configs "${CONFIGS:-sweep-sil:0:4:32,sweep-raster-sil:0:8:32,sweep-raster-sil-plain:0:8:32,sweep-raster-sil-plain:0:4:32}" \
+  --configs "${CONFIGS:-sweep-sil:0:4:32,sweep-raster-sil:0:8:32,sweep-raster-sil-plain:0:8:32,sweep-raster-vote:0:8:32,sweep-raster-vote:0:4:32}" \
   --json "$OUT/prof.json" 2>&1 | grep -E "^ *[0-9]+ " | tee "$OUT/prof.txt"
 fi
 if want e2e; then

@@ -198,8 +198,7 @@ def vote_tile(prims: Any, p: int, c: int, lanes: BlockLanes, frame: FrameTables,
     tile = frame.sil_coarse[c, t]
     pixels = tile_pixels(frame, c, tile)
     plan = wp.vec4(-1.0, 0.0, 0.0, 0.0)
-    camera = float(0.0)
-    overlap = float(0.0)
+    tally = wp.vec2()  # (camera sum, overlap)
     queued = int(0)
     held = int(0)
     for s0 in range(pixels[0], pixels[1], WORD_BITS):
@@ -210,7 +209,7 @@ def vote_tile(prims: Any, p: int, c: int, lanes: BlockLanes, frame: FrameTables,
             packed = frame.sil_pixels[c, s]
             if band_bit(lanes, bits, scratch, base, y0, rows, word0, shift, packed & PIXEL_MASK,
                         packed >> PIXEL_SHIFT) == 1:
-                overlap += 1.0
+                tally[1] += 1.0
             else:
                 uncovered = 1
         ballot = warp_ballot(uncovered)
@@ -224,9 +223,8 @@ def vote_tile(prims: Any, p: int, c: int, lanes: BlockLanes, frame: FrameTables,
             if rank >= 0 and rank < count:
                 held = pulled
             if queued + count >= WORD_BITS:
-                sums = queued_sums(prims, p, c, lanes, centres, int(plan[0]), int(plan[1]), held, plan[2], plan[3])
-                camera += sums[0]
-                overlap += sums[1]
+                tally += queued_sums(prims, p, c, lanes, centres, int(plan[0]), int(plan[1]), held, plan[2],
+                                     plan[3])
                 # the ranks past the warp start the next queue
                 rank = WORD_BITS - queued + lanes.lane
                 pulled = warp_shuffle(packed, nth_set_bit(ballot, wp.min(rank, count - 1)))
@@ -236,10 +234,8 @@ def vote_tile(prims: Any, p: int, c: int, lanes: BlockLanes, frame: FrameTables,
             else:
                 queued = queued + count
     if lanes.lane < queued:
-        sums = queued_sums(prims, p, c, lanes, centres, int(plan[0]), int(plan[1]), held, plan[2], plan[3])
-        camera += sums[0]
-        overlap += sums[1]
-    return wp.vec4d(wp.float64(0.0), wp.float64(0.0), wp.float64(camera), wp.float64(overlap))
+        tally += queued_sums(prims, p, c, lanes, centres, int(plan[0]), int(plan[1]), held, plan[2], plan[3])
+    return wp.vec4d(wp.float64(0.0), wp.float64(0.0), wp.float64(tally[0]), wp.float64(tally[1]))
 
 
 @wp.func
@@ -259,8 +255,7 @@ def masked_tile(prims: Any, p: int, c: int, lanes: BlockLanes, frame: FrameTable
     start = pixels[0]
     end = pixels[1]
     plan = wp.vec4(-1.0, 0.0, 0.0, 0.0)
-    camera = float(0.0)
-    overlap = float(0.0)
+    tally = wp.vec2()  # (camera sum, overlap)
     queued = int(0)
     for s0 in range(start, end, lanes.count):
         s = s0 + lanes.lane
@@ -270,7 +265,7 @@ def masked_tile(prims: Any, p: int, c: int, lanes: BlockLanes, frame: FrameTable
             packed = frame.sil_pixels[c, s]
             if band_bit(lanes, bits, scratch, base, y0, rows, word0, shift, packed & PIXEL_MASK,
                         packed >> PIXEL_SHIFT) == 1:
-                overlap += 1.0
+                tally[1] += 1.0
             else:
                 uncovered = 1
         ahead = wp.tile_scan_inclusive(wp.tile(uncovered))
@@ -283,19 +278,15 @@ def masked_tile(prims: Any, p: int, c: int, lanes: BlockLanes, frame: FrameTable
             mine = queue[queued + lanes.lane]
             # every lane has its pixel before the next round queues over it
             wp.tile_scatter_masked(queue, 0, 0, False)
-            sums = queued_sums(prims, p, c, lanes, centres, int(plan[0]), int(plan[1]), mine, plan[2], plan[3])
-            camera += sums[0]
-            overlap += sums[1]
+            tally += queued_sums(prims, p, c, lanes, centres, int(plan[0]), int(plan[1]), mine, plan[2], plan[3])
     if queued > 0:
         mine = int(0)
         if lanes.lane < queued:
             mine = queue[lanes.lane]
         wp.tile_scatter_masked(queue, 0, 0, False)
         if lanes.lane < queued:
-            sums = queued_sums(prims, p, c, lanes, centres, int(plan[0]), int(plan[1]), mine, plan[2], plan[3])
-            camera += sums[0]
-            overlap += sums[1]
-    return wp.vec4d(wp.float64(0.0), wp.float64(0.0), wp.float64(camera), wp.float64(overlap))
+            tally += queued_sums(prims, p, c, lanes, centres, int(plan[0]), int(plan[1]), mine, plan[2], plan[3])
+    return wp.vec4d(wp.float64(0.0), wp.float64(0.0), wp.float64(tally[0]), wp.float64(tally[1]))
 
 
 @wp.func
@@ -308,20 +299,17 @@ def masked_tile(prims: Any, p: int, c: int, lanes: SerialLane, frame: FrameTable
     start = pixels[0]
     end = pixels[1]
     plan = wp.vec4(-1.0, 0.0, 0.0, 0.0)
-    camera = float(0.0)
-    overlap = float(0.0)
+    tally = wp.vec2()  # (camera sum, overlap)
     for s in range(start, end):
         packed = frame.sil_pixels[c, s]
         if band_bit(lanes, bits, scratch, base, y0, rows, word0, shift, packed & PIXEL_MASK,
                     packed >> PIXEL_SHIFT) == 1:
-            overlap += 1.0
+            tally[1] += 1.0
         else:
             if plan[0] < 0.0:
                 plan = tile_plan(prims, p, c, lanes, frame, tile, shift_t, centres)
-            sums = queued_sums(prims, p, c, lanes, centres, int(plan[0]), int(plan[1]), packed, plan[2], plan[3])
-            camera += sums[0]
-            overlap += sums[1]
-    return wp.vec4d(wp.float64(0.0), wp.float64(0.0), wp.float64(camera), wp.float64(overlap))
+            tally += queued_sums(prims, p, c, lanes, centres, int(plan[0]), int(plan[1]), packed, plan[2], plan[3])
+    return wp.vec4d(wp.float64(0.0), wp.float64(0.0), wp.float64(tally[0]), wp.float64(tally[1]))
 
 
 @wp.func

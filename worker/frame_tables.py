@@ -57,6 +57,17 @@ class FrameTables:
     height: int
 
 
+@wp.func
+def span_shift(span: int) -> int:
+    """The least shift with 1 << shift >= span: log2 of a tile span (a power of
+    two: ``WarpPoseChamfer`` checks), or of the power of two at or above a
+    row's words in the raster layouts' bands."""
+    shift = int(0)
+    while (1 << shift) < span:
+        shift += 1
+    return shift
+
+
 class TilingOrder:
     """The walk order of every pixel of a W x H image: coarse tile by coarse
     tile, fine tile by fine tile within one, row by row within a fine tile.

@@ -39,7 +39,7 @@ from typing import Any
 import warp as wp
 
 from .block_chamfer import tile_box_sum
-from .frame_tables import FrameTables
+from .frame_tables import FrameTables, span_shift
 from .lanes import BlockLanes, SerialLane
 from .span_rows import SLACK, capsule_run
 from .warp_sdf import FAR, NUM_CAPS, NUM_POLYS, POLY_VERTS, CompactPrims, edge_of, record, rounding_of
@@ -273,9 +273,7 @@ def raster_sums(prims: Any, p: int, c: int, lanes: Any, frame: FrameTables, box:
     last_word = box[2] >> 5
     for word0 in range(first_word, last_word + 1, row_words):
         words = wp.min(row_words, last_word - word0 + 1)
-        shift = int(0)
-        while (1 << shift) < words:
-            shift += 1
+        shift = span_shift(words)
         x0 = wp.max(box[0], word0 * WORD_BITS)
         x1 = wp.min(box[2], (word0 + words) * WORD_BITS - 1)
         band = scratch_words >> shift
@@ -295,18 +293,24 @@ def raster_sums(prims: Any, p: int, c: int, lanes: Any, frame: FrameTables, box:
 
 
 @wp.func
+def scratch_base(store: CompactPrims, p: int, c: int) -> int:
+    """The first word of (p, c)'s scratch band."""
+    return (p * store.num_cameras + c) * store.scratch_words
+
+
+@wp.func
 def raster_half(prims: Any, p: int, c: int, lanes: BlockLanes, frame: FrameTables, box: wp.vec4i,
                 store: CompactPrims) -> wp.vec4d:
     """``raster_sums`` of a block, its two shared tiles of piece offsets made here,
     in (p, c)'s region of ``store.scratch``."""
     starts = wp.tile_zeros(shape=PIECE_SLOTS, dtype=int, storage="shared")
     origins = wp.tile_zeros(shape=PIECE_SLOTS, dtype=int, storage="shared")
-    return raster_sums(prims, p, c, lanes, frame, box, store.scratch, (p * store.num_cameras + c) * store.scratch_words,
+    return raster_sums(prims, p, c, lanes, frame, box, store.scratch, scratch_base(store, p, c),
                        store.scratch_words, store.row_words, starts, origins)
 
 
 @wp.func
 def raster_half(prims: Any, p: int, c: int, lanes: SerialLane, frame: FrameTables, box: wp.vec4i,
                 store: CompactPrims) -> wp.vec4d:
-    return raster_sums(prims, p, c, lanes, frame, box, store.scratch, (p * store.num_cameras + c) * store.scratch_words,
+    return raster_sums(prims, p, c, lanes, frame, box, store.scratch, scratch_base(store, p, c),
                        store.scratch_words, store.row_words, 0, 0)

@@ -26,10 +26,10 @@ import warp as wp
 
 from .block_chamfer import MASK_BAND_WORDS, METRIC_HALF_CAMERA, METRIC_HALF_RENDERED, block_total, \
     cuda_module_options, finish_distance
-from .frame_tables import PIXEL_MASK, PIXEL_SHIFT, TILE, FrameTables
+from .frame_tables import PIXEL_MASK, PIXEL_SHIFT, TILE, FrameTables, span_shift
 from .lanes import BlockLanes, SerialLane, block_lanes, serial_lane
-from .raster_rows import PIECE_SLOTS, WORD_BITS, bits_between, mark_band, word_sums
-from .sweep_chamfer import FIRST, bounded_sdf, no_centres, pixel_reach, shared_records, span_shift, \
+from .raster_rows import PIECE_SLOTS, WORD_BITS, bits_between, mark_band, scratch_base, word_sums
+from .sweep_chamfer import FIRST, bounded_sdf, no_centres, pixel_reach, shared_records, \
     tile_corner, tile_decision, walk_box
 from .warp_sdf import CompactPrims
 
@@ -44,25 +44,48 @@ QUEUE = wp.constant(128)
 
 
 @wp.func
-def band_bit(lanes: BlockLanes, bits: Any, scratch: wp.array(dtype=wp.uint32), base: int, y0: int, rows: int,
-             word0: int, shift: int, u: int, v: int) -> int:
-    """1 where pixel (u, v) is covered: its bit in the band of ``rows`` rows from y0
-    (0 outside the band and its words)."""
+def band_word(y0: int, rows: int, word0: int, shift: int, u: int, v: int) -> int:
+    """The index in the band of ``rows`` rows from y0 of the word that holds pixel
+    (u, v); -1 outside the band and its words."""
     r = v - y0
     w = (u >> 5) - word0
     if r < 0 or r >= rows or w < 0 or w >= (1 << shift):
+        return -1
+    return (r << shift) + w
+
+
+@wp.func
+def band_bit(lanes: BlockLanes, bits: Any, scratch: wp.array(dtype=wp.uint32), base: int, y0: int, rows: int,
+             word0: int, shift: int, u: int, v: int) -> int:
+    """1 where pixel (u, v) is covered: its bit in the band's shared copy (0
+    outside the band and its words)."""
+    i = band_word(y0, rows, word0, shift, u, v)
+    if i < 0:
         return 0
-    return int((bits[(r << shift) + w] >> wp.uint32(u & 31)) & wp.uint32(1))
+    return int((bits[i] >> wp.uint32(u & 31)) & wp.uint32(1))
 
 
 @wp.func
 def band_bit(lanes: SerialLane, bits: Any, scratch: wp.array(dtype=wp.uint32), base: int, y0: int, rows: int,
              word0: int, shift: int, u: int, v: int) -> int:
-    r = v - y0
-    w = (u >> 5) - word0
-    if r < 0 or r >= rows or w < 0 or w >= (1 << shift):
+    """The same from the scratch band itself (one lane: no shared copy)."""
+    i = band_word(y0, rows, word0, shift, u, v)
+    if i < 0:
         return 0
-    return int((scratch[base + (r << shift) + w] >> wp.uint32(u & 31)) & wp.uint32(1))
+    return int((scratch[base + i] >> wp.uint32(u & 31)) & wp.uint32(1))
+
+
+@wp.func
+def round_pixel(lanes: Any, frame: FrameTables, c: int, s: int, end: int, bits: Any,
+                scratch: wp.array(dtype=wp.uint32), base: int, y0: int, rows: int, word0: int,
+                shift: int) -> wp.vec3i:
+    """(packed u | v << 16, uncovered, covered) of silhouette pixel s of a tile
+    whose pixels end at ``end`` (past it: (0, 0, 0)), its coverage the band's bit."""
+    if s >= end:
+        return wp.vec3i(0, 0, 0)
+    packed = frame.sil_pixels[c, s]
+    covered = band_bit(lanes, bits, scratch, base, y0, rows, word0, shift, packed & PIXEL_MASK, packed >> PIXEL_SHIFT)
+    return wp.vec3i(packed, 1 - covered, covered)
 
 
 @wp.func
@@ -202,16 +225,10 @@ def vote_tile(prims: Any, p: int, c: int, lanes: BlockLanes, frame: FrameTables,
     queued = int(0)
     held = int(0)
     for s0 in range(pixels[0], pixels[1], WORD_BITS):
-        s = s0 + lanes.lane
-        packed = int(0)
-        uncovered = int(0)
-        if s < pixels[1]:
-            packed = frame.sil_pixels[c, s]
-            if band_bit(lanes, bits, scratch, base, y0, rows, word0, shift, packed & PIXEL_MASK,
-                        packed >> PIXEL_SHIFT) == 1:
-                tally[1] += 1.0
-            else:
-                uncovered = 1
+        pixel = round_pixel(lanes, frame, c, s0 + lanes.lane, pixels[1], bits, scratch, base, y0, rows, word0, shift)
+        packed = pixel[0]
+        uncovered = pixel[1]
+        tally[1] += float(pixel[2])
         ballot = warp_ballot(uncovered)
         count = wp.bit_count(ballot)
         if count > 0:
@@ -258,16 +275,10 @@ def masked_tile(prims: Any, p: int, c: int, lanes: BlockLanes, frame: FrameTable
     tally = wp.vec2()  # (camera sum, overlap)
     queued = int(0)
     for s0 in range(start, end, lanes.count):
-        s = s0 + lanes.lane
-        packed = int(0)
-        uncovered = int(0)
-        if s < end:
-            packed = frame.sil_pixels[c, s]
-            if band_bit(lanes, bits, scratch, base, y0, rows, word0, shift, packed & PIXEL_MASK,
-                        packed >> PIXEL_SHIFT) == 1:
-                tally[1] += 1.0
-            else:
-                uncovered = 1
+        pixel = round_pixel(lanes, frame, c, s0 + lanes.lane, end, bits, scratch, base, y0, rows, word0, shift)
+        packed = pixel[0]
+        uncovered = pixel[1]
+        tally[1] += float(pixel[2])
         ahead = wp.tile_scan_inclusive(wp.tile(uncovered))
         wp.tile_scatter_masked(queue, queued + wp.untile(ahead) - 1, packed, uncovered == 1)
         queued += wp.tile_extract(ahead, lanes.count - 1)
@@ -301,14 +312,13 @@ def masked_tile(prims: Any, p: int, c: int, lanes: SerialLane, frame: FrameTable
     plan = wp.vec4(-1.0, 0.0, 0.0, 0.0)
     tally = wp.vec2()  # (camera sum, overlap)
     for s in range(start, end):
-        packed = frame.sil_pixels[c, s]
-        if band_bit(lanes, bits, scratch, base, y0, rows, word0, shift, packed & PIXEL_MASK,
-                    packed >> PIXEL_SHIFT) == 1:
-            tally[1] += 1.0
-        else:
+        pixel = round_pixel(lanes, frame, c, s, end, bits, scratch, base, y0, rows, word0, shift)
+        tally[1] += float(pixel[2])
+        if pixel[1] == 1:
             if plan[0] < 0.0:
                 plan = tile_plan(prims, p, c, lanes, frame, tile, shift_t, centres)
-            tally += queued_sums(prims, p, c, lanes, centres, int(plan[0]), int(plan[1]), packed, plan[2], plan[3])
+            tally += queued_sums(prims, p, c, lanes, centres, int(plan[0]), int(plan[1]), pixel[0], plan[2],
+                                 plan[3])
     return wp.vec4d(wp.float64(0.0), wp.float64(0.0), wp.float64(tally[0]), wp.float64(tally[1]))
 
 
@@ -325,7 +335,7 @@ def masked_sums(prims: Any, p: int, c: int, lanes: Any, frame: FrameTables, metr
     rendered_on = int(metric != METRIC_HALF_CAMERA)
     camera_on = int(metric != METRIC_HALF_RENDERED)
     shift_t = span_shift(TILE * frame.coarse)
-    base = (p * store.num_cameras + c) * store.scratch_words
+    base = scratch_base(store, p, c)
     box = walk_box(prims, p, c, frame, 1)
     tiles = int(0)
     if camera_on == 1:
@@ -335,9 +345,7 @@ def masked_sums(prims: Any, p: int, c: int, lanes: Any, frame: FrameTables, metr
     if box[0] <= box[2]:
         word0 = box[0] >> 5
         words = (box[2] >> 5) - word0 + 1
-        shift = int(0)
-        while (1 << shift) < words:
-            shift += 1
+        shift = span_shift(words)
         band = ((store.scratch_words >> shift) >> shift_t) << shift_t
         top = (box[1] >> shift_t) << shift_t
         while t < tiles and frame.sil_coarse[c, t][1] < top:

@@ -61,10 +61,11 @@ from .block_chamfer import (
     half_diagonal,
 )
 from .lanes import BlockLanes, SerialLane, block_lanes, serial_lane
-from .frame_tables import PIXEL_MASK, PIXEL_SHIFT, TILE, FrameTables
+from .frame_tables import PIXEL_MASK, PIXEL_SHIFT, TILE, FrameTables, span_shift
 from .raster_rows import raster_half
 from .span_rows import span_sums
-from .warp_sdf import FAR, NUM_PRIMS, RECORDS, CompactPrims, bit_index, box_of, prim_covers, prim_distance, prims_of
+from .warp_sdf import FAR, NUM_PRIMS, RECORDS, CompactPrims, bit_index, box_of, masked_sdf, prim_covers, \
+    prim_distance, prims_of
 
 # 64 registers: 7.22 M comparisons/s at 128 px against 6.87 with 80 and 6.45
 # with 96 (H100, docs/benchmarks.md), some spilled to L1; fast math: 9% more
@@ -159,14 +160,12 @@ def bounded_sdf(prims: Any, p: int, c: int, lanes: Any, centres: Any, first: int
 def plain_sdf(prims: Any, p: int, c: int, first: int, mask: int, px: float, py: float) -> float:
     """R at (px, py) over the primitives in mask, returning once R < 0, as
     ``bounded_sdf`` without the bounds ("-plain" layouts): ``first`` first, then
-    every other in turn, the same primitives for every lane of a tile."""
+    every other in turn (``warp_sdf.masked_sdf``), the same primitives for
+    every lane of a tile."""
     best = prim_distance(prims, p, c, first, px, py)
-    rest = mask ^ (1 << first)
-    while rest != 0 and best >= 0.0:
-        low = rest & (-rest)
-        rest = rest ^ low
-        best = wp.min(best, prim_distance(prims, p, c, bit_index(low), px, py))
-    return best
+    if best < 0.0:
+        return best
+    return wp.min(best, masked_sdf(prims, p, c, mask ^ (1 << first), px, py, 0.0))
 
 
 @wp.func
@@ -317,8 +316,8 @@ def tile_decision(prims: Any, p: int, c: int, lanes: Any, frame: FrameTables, u0
 def decided_pixels(prims: Any, p: int, c: int, lanes: Any, frame: FrameTables, d: wp.vec4i, shift: int,
                    box: wp.vec4i, rendered_on: int, camera_on: int, lists: int, centres: Any) -> wp.vec4d:
     """This lane's sums over the pixels of a visited tile's decision ``d``:
-    ``sweep_pixels`` or, ``lists`` 1, ``list_pixels``; ``centres`` the bounds
-    (``keep_centres``)."""
+    ``sweep_pixels`` or, ``lists`` 1 or 2 (``pixel_pass``), ``list_pixels``
+    (2: without the pixels' bounds); ``centres`` the bounds (``keep_centres``)."""
     u0 = d[0] & 0xFFFF
     v0 = d[0] >> 16
     corner = tile_corner(u0, v0, shift, frame)
@@ -392,15 +391,6 @@ def sweep_pixels(prims: Any, p: int, c: int, lanes: Any, frame: FrameTables, u0:
 
 
 @wp.func
-def span_shift(span: int) -> int:
-    """log2 of the tile span (a power of two: WarpPoseChamfer checks)."""
-    shift = int(0)
-    while (1 << shift) < span:
-        shift += 1
-    return shift
-
-
-@wp.func
 def walk_box(prims: Any, p: int, c: int, frame: FrameTables, rendered_on: int) -> wp.vec4i:
     """(x0, y0, x1, y1): the hand's bounding box in whole pixels, which the grid
     tiles cover; empty (1, 1, 0, 0) where the box is or only the camera half counts."""
@@ -447,6 +437,16 @@ PLAIN = wp.constant(8)
 
 
 @wp.func
+def pixel_pass(mode: int) -> int:
+    """How a visited tile's pixels are walked (``decided_pixels``): 0 every pixel
+    a lane (``sweep_pixels``), with LISTS 1 the silhouette's from their list
+    with the pixels' bounds (``list_pixels``), with LISTS and PLAIN 2 the same
+    without the bounds."""
+    lists = int((mode & LISTS) != 0)
+    return lists + lists * int((mode & PLAIN) != 0)
+
+
+@wp.func
 def sweep_sums(prims: Any, p: int, c: int, lanes: Any, frame: FrameTables, metric: int, part: int,
                parts: int, mode: int, centres: Any, store: CompactPrims) -> wp.vec4d:
     """This lane's (rendered sum, rendered count, camera sum, overlap count) over
@@ -461,9 +461,7 @@ def sweep_sums(prims: Any, p: int, c: int, lanes: Any, frame: FrameTables, metri
     tile's mask in turn (``plain_sdf``), without the pixels' bounds."""
     rendered_on = int(metric != METRIC_HALF_CAMERA)
     camera_on = int(metric != METRIC_HALF_RENDERED)
-    lists = int((mode & LISTS) != 0)
-    if lists == 1 and (mode & PLAIN) != 0:
-        lists = 2
+    lists = pixel_pass(mode)
     acc = wp.vec4d()
     if (mode & SPANS) != 0 and rendered_on == 1:
         acc += span_sums(prims, p, c, part * lanes.count + lanes.lane, parts * lanes.count, frame,

@@ -29,6 +29,19 @@ def lanes_on(device: str, lanes: int) -> int:
     return 32 if device != "cpu" and lanes == 1 else lanes
 
 
+def framed(shape, cams, sils, settings: ChamferSettings, device: str, layout: str, lanes: int,
+           coarse: int | None = None, **band) -> WarpPoseChamfer:
+    """A chamfer of ``layout`` with blocks of ``lanes`` (``lanes_on``), its band
+    attributes (``raster_words``, ``mask_words``) set, the frame loaded; call
+    inside ``cpu_blocks`` where lanes > 1 on the CPU."""
+    chamfer = WarpPoseChamfer(shape, cams, settings, device=device, layout=layout, block_dim=lanes_on(device, lanes),
+                              coarse=coarse)
+    for name, value in band.items():
+        setattr(chamfer, name, value)
+    chamfer.set_frame(sils)
+    return chamfer
+
+
 @wp.kernel
 def mark_serial_kernel(prims: CompactPrims, y0: int, y1: int, x0: int, x1: int, shift: int, words: int):
     p, c = wp.tid()
@@ -161,14 +174,8 @@ def test_bands_and_column_chunks_change_nothing(band: tuple[int, int], lanes: in
     shape, cams, sils, poses = scene(16, 8)
     settings = ChamferSettings(metric="half_rendered")
     with cpu_blocks(lanes > 1):
-        default = WarpPoseChamfer(shape, cams, settings, device=device, layout="sweep-raster",
-                                  block_dim=lanes_on(device, lanes))
-        default.set_frame(sils)
-        expected = default.evaluate_poses(poses)
-        narrow = WarpPoseChamfer(shape, cams, settings, device=device, layout="sweep-raster",
-                                 block_dim=lanes_on(device, lanes))
-        narrow.raster_words = band
-        narrow.set_frame(sils)
+        expected = framed(shape, cams, sils, settings, device, "sweep-raster", lanes).evaluate_poses(poses)
+        narrow = framed(shape, cams, sils, settings, device, "sweep-raster", lanes, raster_words=band)
         got = narrow.evaluate_poses(poses)
         again = narrow.evaluate_poses(poses)
     np.testing.assert_allclose(got, expected, rtol=1e-6)
@@ -226,9 +233,7 @@ def test_wide_images_and_hands_across_the_border(device: str) -> None:
         for layout, lanes, coarse in [("sweep-raster", 1, 1), ("sweep-raster-sil", 32, 2), ("sweep-raster-mask", 1, 1),
                                       ("sweep-raster-mask", 32, 2)]:
             with cpu_blocks(lanes > 1):
-                chamfer = WarpPoseChamfer(shape, cams, settings, device=device, layout=layout,
-                                          block_dim=lanes_on(device, lanes), coarse=coarse)
-                chamfer.set_frame(sils)
+                chamfer = framed(shape, cams, sils, settings, device, layout, lanes, coarse)
                 got = chamfer.evaluate_poses(poses)
             np.testing.assert_allclose(got, expected, rtol=1e-5, atol=1e-5, err_msg=f"{metric} {layout} {lanes}")
             assert not chamfer._compact.scratch.numpy().any()
@@ -246,14 +251,8 @@ def test_mask_bands_change_nothing(words: int, coarse: int, lanes: int, device: 
     for metric in ("chamfer", "ssd", "half_camera"):
         settings = ChamferSettings(metric=metric)
         with cpu_blocks(lanes > 1):
-            default = WarpPoseChamfer(shape, cams, settings, device=device, layout="sweep-spans-sil",
-                                      block_dim=lanes_on(device, lanes))
-            default.set_frame(sils)
-            expected = default.evaluate_poses(poses)
-            banded = WarpPoseChamfer(shape, cams, settings, device=device, layout="sweep-raster-mask",
-                                     block_dim=lanes_on(device, lanes), coarse=coarse)
-            banded.mask_words = words
-            banded.set_frame(sils)
+            expected = framed(shape, cams, sils, settings, device, "sweep-spans-sil", lanes).evaluate_poses(poses)
+            banded = framed(shape, cams, sils, settings, device, "sweep-raster-mask", lanes, coarse, mask_words=words)
             got = banded.evaluate_poses(poses)
         np.testing.assert_allclose(got, expected, rtol=1e-5, atol=1e-5)
         assert not banded._compact.scratch.numpy().any()
@@ -281,11 +280,8 @@ def test_plain_masks_give_the_bounds_numbers(device: str) -> None:
     for metric in ("chamfer", "ssd", "half_camera"):
         settings = ChamferSettings(metric=metric)
         with cpu_blocks(True):
-            bounded = WarpPoseChamfer(shape, cams, settings, device=device, layout="sweep-raster-sil", block_dim=32)
-            bounded.set_frame(sils)
-            plain = WarpPoseChamfer(shape, cams, settings, device=device, layout="sweep-raster-sil-plain",
-                                    block_dim=32)
-            plain.set_frame(sils)
+            bounded = framed(shape, cams, sils, settings, device, "sweep-raster-sil", 32)
+            plain = framed(shape, cams, sils, settings, device, "sweep-raster-sil-plain", 32)
             np.testing.assert_array_equal(plain.evaluate_poses(poses), bounded.evaluate_poses(poses))
 
 
@@ -322,9 +318,8 @@ def test_warp_votes_give_the_shared_queues_numbers(words: int, coarse: int, devi
         settings = ChamferSettings(metric=metric)
         expected = None
         for layout in ("sweep-raster-mask", "sweep-raster-vote"):
-            chamfer = WarpPoseChamfer(shape, cams, settings, device=device, layout=layout, coarse=coarse)
-            chamfer.mask_words = words
-            chamfer.set_frame(sils)
+            chamfer = framed(shape, cams, sils, settings, device, layout, 1, coarse,
+                             mask_words=words)
             got = chamfer.evaluate_poses(poses)
             expected = got if expected is None else expected
             np.testing.assert_allclose(got, expected, rtol=1e-6, atol=1e-6, err_msg=f"{metric} {layout}")

@@ -551,11 +551,16 @@ def default_layout(device, image_size: tuple[int, int] | None = None) -> str:
 MASK_BAND_WORDS = 512
 
 
+def row_stride(words: int) -> int:
+    """The words a band row takes for ``words`` words of pixels: the power of two
+    at or above them (``frame_tables.span_shift`` on the device)."""
+    return 1 << max(0, int(np.ceil(np.log2(max(int(words), 1)))))
+
+
 def mask_band_rows(width: int, words: int = MASK_BAND_WORDS) -> int:
     """The rows of a mask-layout band of ``words`` words for an image ``width`` px
-    wide: a row takes the power of two of words at or above its 32 px columns."""
-    stride = 1 << max(0, int(np.ceil(np.log2(-(-int(width) // 32)))))
-    return int(words) // stride
+    wide (the row stride of its 32 px columns)."""
+    return int(words) // row_stride(-(-int(width) // 32))
 
 
 def small_image(image_size: tuple[int, int] | None) -> bool:

@@ -28,6 +28,7 @@ from .block_chamfer import (
     default_layout,
     launch_chamfer,
     mask_band_rows,
+    row_stride,
     pose_chamfer_kernel,
     pixels_chamfer_kernel,
     pose_chamfer_serial_kernel,
@@ -265,11 +266,22 @@ class WarpPoseChamfer:
     # its shared copy, a whole number of silhouette tile rows (a test narrows it)
     mask_words = int(BAND_WORDS)
 
+    def _scratch_words(self) -> tuple[int, int]:
+        """(scratch words a (candidate, camera), at most so many words a row) of
+        this layout's band, checked: (0, 0) where the layout keeps no bitmask."""
+        if self.layout in MASK_LAYOUTS:
+            self._check_mask_band()
+            return self.mask_words, 0
+        if self.layout in RASTER_LAYOUTS:
+            self._check_raster_band()
+            return self.raster_words
+        return 0, 0
+
     def _check_raster_band(self) -> None:
         """The raster layouts' band: at least one row of ``row_words`` words (a
         row takes the power of two at or above them)."""
         scratch_words, row_words = self.raster_words
-        if row_words < 1 or scratch_words < 1 << int(np.ceil(np.log2(row_words))):
+        if row_words < 1 or scratch_words < row_stride(row_words):
             raise ValueError(f"raster_words: a band of {scratch_words} words holds no row of {row_words} words")
 
     def _check_mask_band(self) -> None:
@@ -319,12 +331,7 @@ class WarpPoseChamfer:
             self._poses = wp.zeros((num_poses, NUM_DOF), dtype=wp.float64)
             self._out = wp.zeros((self.num_cameras, num_poses), dtype=wp.float32)
             if self.layout.startswith("compact") or self.layout.startswith("sweep"):
-                words = self.raster_words if self.layout in RASTER_LAYOUTS else (0, 0)
-                if self.layout in RASTER_LAYOUTS and self.layout not in MASK_LAYOUTS:
-                    self._check_raster_band()
-                if self.layout in MASK_LAYOUTS:
-                    self._check_mask_band()
-                    words = (self.mask_words, 0)
+                words = self._scratch_words()
                 if num_poses * self.num_cameras * words[0] >= 2 ** 31:
                     # the kernels index the scratch with int32
                     raise ValueError(f"batch: {num_poses} poses x {self.num_cameras} cameras x {words[0]} scratch "

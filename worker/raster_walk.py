@@ -133,18 +133,18 @@ def band_clear(lanes: SerialLane, scratch: wp.array(dtype=wp.uint32), base: int,
 
 
 @wp.func
-def queued_sums(prims: Any, p: int, c: int, lanes: Any, centres: Any, first: int, near: int, packed: int,
-                cx: float, cy: float) -> wp.vec2:
+def queued_sums(prims: Any, p: int, c: int, lanes: Any, centres: Any, plan: wp.vec4, packed: int) -> wp.vec2:
     """(R, 0) at a silhouette pixel the bitmask leaves uncovered (packed u | v <<
     16), or (0, 1), an overlap, where R < 0 after all (a float32 edge where the
     bitmask and the pixel's own test part, as ``sweep-sil`` would count it) or
     where the tile was decided fully inside (no mask ``near``, nor bounds: R <
-    0 at every pixel there by the bound)."""
+    0 at every pixel there by the bound); ``plan`` the tile's (``tile_plan``)."""
+    near = int(plan[1])
     if near == 0:
         return wp.vec2(0.0, 1.0)
     u = float(packed & PIXEL_MASK)
     v = float(packed >> PIXEL_SHIFT)
-    r = bounded_sdf(prims, p, c, lanes, centres, first, near, u, v, pixel_reach(u, v, cx, cy))
+    r = bounded_sdf(prims, p, c, lanes, centres, int(plan[0]), near, u, v, pixel_reach(u, v, plan[2], plan[3]))
     if r < 0.0:
         return wp.vec2(0.0, 1.0)
     return wp.vec2(r, 0.0)
@@ -240,8 +240,7 @@ def vote_tile(prims: Any, p: int, c: int, lanes: BlockLanes, frame: FrameTables,
             if rank >= 0 and rank < count:
                 held = pulled
             if queued + count >= WORD_BITS:
-                tally += queued_sums(prims, p, c, lanes, centres, int(plan[0]), int(plan[1]), held, plan[2],
-                                     plan[3])
+                tally += queued_sums(prims, p, c, lanes, centres, plan, held)
                 # the ranks past the warp start the next queue
                 rank = WORD_BITS - queued + lanes.lane
                 pulled = warp_shuffle(packed, nth_set_bit(ballot, wp.min(rank, count - 1)))
@@ -251,7 +250,7 @@ def vote_tile(prims: Any, p: int, c: int, lanes: BlockLanes, frame: FrameTables,
             else:
                 queued = queued + count
     if lanes.lane < queued:
-        tally += queued_sums(prims, p, c, lanes, centres, int(plan[0]), int(plan[1]), held, plan[2], plan[3])
+        tally += queued_sums(prims, p, c, lanes, centres, plan, held)
     return wp.vec4d(wp.float64(0.0), wp.float64(0.0), wp.float64(tally[0]), wp.float64(tally[1]))
 
 
@@ -289,14 +288,14 @@ def masked_tile(prims: Any, p: int, c: int, lanes: BlockLanes, frame: FrameTable
             mine = queue[queued + lanes.lane]
             # every lane has its pixel before the next round queues over it
             wp.tile_scatter_masked(queue, 0, 0, False)
-            tally += queued_sums(prims, p, c, lanes, centres, int(plan[0]), int(plan[1]), mine, plan[2], plan[3])
+            tally += queued_sums(prims, p, c, lanes, centres, plan, mine)
     if queued > 0:
         mine = int(0)
         if lanes.lane < queued:
             mine = queue[lanes.lane]
         wp.tile_scatter_masked(queue, 0, 0, False)
         if lanes.lane < queued:
-            tally += queued_sums(prims, p, c, lanes, centres, int(plan[0]), int(plan[1]), mine, plan[2], plan[3])
+            tally += queued_sums(prims, p, c, lanes, centres, plan, mine)
     return wp.vec4d(wp.float64(0.0), wp.float64(0.0), wp.float64(tally[0]), wp.float64(tally[1]))
 
 
@@ -317,8 +316,7 @@ def masked_tile(prims: Any, p: int, c: int, lanes: SerialLane, frame: FrameTable
         if pixel[1] == 1:
             if plan[0] < 0.0:
                 plan = tile_plan(prims, p, c, lanes, frame, tile, shift_t, centres)
-            tally += queued_sums(prims, p, c, lanes, centres, int(plan[0]), int(plan[1]), pixel[0], plan[2],
-                                 plan[3])
+            tally += queued_sums(prims, p, c, lanes, centres, plan, pixel[0])
     return wp.vec4d(wp.float64(0.0), wp.float64(0.0), wp.float64(tally[0]), wp.float64(tally[1]))
 
 

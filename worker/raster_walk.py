@@ -310,13 +310,16 @@ def masked_tile(prims: Any, p: int, c: int, lanes: SerialLane, frame: FrameTable
     end = pixels[1]
     plan = wp.vec4(-1.0, 0.0, 0.0, 0.0)
     tally = wp.vec2()  # (camera sum, overlap)
+    # the bit test inline: through ``round_pixel`` this loop ran 1.3-1.5x slower on the CPU
     for s in range(start, end):
-        pixel = round_pixel(lanes, frame, c, s, end, bits, scratch, base, y0, rows, word0, shift)
-        tally[1] += float(pixel[2])
-        if pixel[1] == 1:
+        packed = frame.sil_pixels[c, s]
+        if band_bit(lanes, bits, scratch, base, y0, rows, word0, shift, packed & PIXEL_MASK,
+                    packed >> PIXEL_SHIFT) == 1:
+            tally[1] += 1.0
+        else:
             if plan[0] < 0.0:
                 plan = tile_plan(prims, p, c, lanes, frame, tile, shift_t, centres)
-            tally += queued_sums(prims, p, c, lanes, centres, plan, pixel[0])
+            tally += queued_sums(prims, p, c, lanes, centres, plan, packed)
     return wp.vec4d(wp.float64(0.0), wp.float64(0.0), wp.float64(tally[0]), wp.float64(tally[1]))
 
 

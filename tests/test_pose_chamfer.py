@@ -119,7 +119,8 @@ def test_palm_fold_moves_only_the_ulnar_digits() -> None:
                                     "sweep-sil/32", "sweep-spans", "sweep-spans-sil", "sweep-spans/32",
                                     "sweep-spans-sil/32", "sweep-raster", "sweep-raster-sil", "sweep-raster/32",
                                     "sweep-raster-sil/32", "sweep-raster-sil-plain/32", "sweep-raster-mask",
-                                    "sweep-raster-mask/32", "sweep-raster-mask/64", "sweep-raster-vote"])
+                                    "sweep-raster-mask/32", "sweep-raster-mask/64", "sweep-raster-vote",
+                                    "sweep-raster-patch", "sweep-raster-patch/32", "sweep-raster-patch/64"])
 def test_pose_kernel_matches_numpy_evaluator(device: str, metric: str, layout: str) -> None:
     """Every layout against the numpy reference; "/8", "/32": with blocks of that
     many lanes on the CPU too (``enable_cpu_blocks``: the GPU's path, which the

@@ -15,6 +15,12 @@
 - ``sil_coarse_at`` (C, rows x ``coarse_across``) int32: for every coarse tile
   of the image, row by row, its index in ``sil_coarse``, -1 where it holds no
   silhouette pixel.
+- patches of at most PATCH_PIXELS silhouette pixels (``silhouette_patches``):
+  the pixels of the two fine tiles side by side in a PATCH_WIDTH x TILE block,
+  a slice of ``sil_pixels``; ``sil_patch_ranges`` (C, G) ``(start, count)``,
+  ``sil_patch_discs`` (C, G) ``(cx, cy, radius, 0)``: the centre of the
+  pixels' bounding box and the largest distance of a pixel from it (the
+  camera half of ``patch_walk`` decides a patch at that centre).
 
 Buffers have fixed capacity (every pixel could be a silhouette pixel), so a new
 frame is copied into the same device memory and a captured CUDA graph that
@@ -39,6 +45,9 @@ MAX_IMAGE_SIDE = 32767
 
 TILE_SIZE = 4
 TILE = wp.constant(TILE_SIZE)
+# a patch: two fine tiles side by side, at most one warp's worth of pixels
+PATCH_WIDTH = 2 * TILE_SIZE
+PATCH_PIXELS = PATCH_WIDTH * TILE_SIZE
 
 
 @wp.struct
@@ -51,6 +60,9 @@ class FrameTables:
     sil_coarse: wp.array2d(dtype=wp.vec4i)
     sil_coarse_count: wp.array(dtype=wp.int32)
     sil_coarse_at: wp.array2d(dtype=wp.int32)
+    sil_patch_ranges: wp.array2d(dtype=wp.vec2i)
+    sil_patch_discs: wp.array2d(dtype=wp.vec4)
+    sil_patch_count: wp.array(dtype=wp.int32)
     coarse: int  # fine tiles per coarse tile side
     coarse_across: int  # coarse tiles per image row
     width: int
@@ -114,6 +126,35 @@ def _run_starts(ids: np.ndarray) -> np.ndarray:
     if len(ids) == 0:
         return np.zeros(0, dtype=np.int64)
     return np.flatnonzero(np.concatenate(([True], ids[1:] != ids[:-1])))
+
+
+def silhouette_patches(packed: np.ndarray, fine_tiles: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The silhouette's patches from its tile lists (``TilingOrder.tiles``):
+    ranges (G, 2) int32 ``(start, count)`` of ``packed`` and discs (G, 4)
+    float32 ``(cx, cy, radius, 0)``.  A patch is the fine tiles of one
+    PATCH_WIDTH x TILE block of the image; they follow each other in the walk
+    order (a coarse tile's span is a power of two of fine tiles, so both lie in
+    the same coarse tile, or the fine tiles are the coarse ones), so its pixels
+    are one slice.  The radius is exact for the pixels' integer coordinates
+    (float64, then rounded up to float32)."""
+    fine_tiles = np.asarray(fine_tiles).reshape(-1, 4)
+    if len(fine_tiles) == 0:
+        return np.zeros((0, 2), dtype=np.int32), np.zeros((0, 4), dtype=np.float32)
+    key = (fine_tiles[:, 1].astype(np.int64) // TILE_SIZE) * (MAX_IMAGE_SIDE + 1) + fine_tiles[:, 0] // PATCH_WIDTH
+    first = _run_starts(key)
+    start = fine_tiles[first, 2].astype(np.int64)
+    end = np.append(start[1:], fine_tiles[-1, 2] + fine_tiles[-1, 3])
+    u = (packed[: end[-1]] & PIXEL_MASK).astype(np.float64)
+    v = (packed[: end[-1]] >> PIXEL_SHIFT).astype(np.float64)
+    cx = 0.5 * (np.minimum.reduceat(u, start) + np.maximum.reduceat(u, start))
+    cy = 0.5 * (np.minimum.reduceat(v, start) + np.maximum.reduceat(v, start))
+    count = end - start
+    offset2 = (u - np.repeat(cx, count)) ** 2 + (v - np.repeat(cy, count)) ** 2
+    exact = np.sqrt(np.maximum.reduceat(offset2, start))
+    radius = exact.astype(np.float32)
+    radius = np.where(radius < exact, np.nextafter(radius, np.float32(np.inf)), radius)
+    discs = np.stack([cx, cy, radius, np.zeros_like(cx)], axis=1).astype(np.float32)
+    return np.stack([start, count], axis=1).astype(np.int32), discs
 
 
 def silhouette_tiles(sil: np.ndarray, coarse: int = 1) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -240,6 +281,10 @@ class SilhouetteFrame:
             t.sil_tiles = wp.zeros((num_cameras, tiles), dtype=wp.vec4i)
             t.sil_coarse = wp.zeros((num_cameras, tiles), dtype=wp.vec4i)
             t.sil_coarse_count = wp.zeros(num_cameras, dtype=wp.int32)
+            # at most one patch a fine tile
+            t.sil_patch_ranges = wp.zeros((num_cameras, tiles), dtype=wp.vec2i)
+            t.sil_patch_discs = wp.zeros((num_cameras, tiles), dtype=wp.vec4)
+            t.sil_patch_count = wp.zeros(num_cameras, dtype=wp.int32)
         self._order = TilingOrder(width, height, self.coarse)
         cells = self._order.coarse_across * -(-height // self._order.span)
         with wp.ScopedDevice(self.device):
@@ -248,6 +293,8 @@ class SilhouetteFrame:
         self._host_lists = (np.zeros(t.sil_pixels.shape, dtype=np.int32),
                             np.zeros((*t.sil_tiles.shape, 4), dtype=np.int32),
                             np.zeros((*t.sil_coarse.shape, 4), dtype=np.int32))
+        self._host_patches = (np.zeros((*t.sil_patch_ranges.shape, 2), dtype=np.int32),
+                              np.zeros((*t.sil_patch_discs.shape, 4), dtype=np.float32))
         t.coarse = self.coarse
         t.coarse_across = self._order.coarse_across
         t.width = width
@@ -274,6 +321,8 @@ class SilhouetteFrame:
         pixels, tiles, coarse = self._host_lists
         counts = np.zeros(self.num_cameras, dtype=np.int32)
         coarse_counts = np.zeros(self.num_cameras, dtype=np.int32)
+        patch_counts = np.zeros(self.num_cameras, dtype=np.int32)
+        ranges, discs = self._host_patches
         at = self._host_at
         at.fill(-1)
         span = self._order.span
@@ -283,6 +332,10 @@ class SilhouetteFrame:
             tiles[c, : len(fine)] = fine
             coarse[c, : len(tl)] = tl
             counts[c], coarse_counts[c] = len(px), len(tl)
+            patch_ranges, patch_discs = silhouette_patches(px, fine)
+            ranges[c, : len(patch_ranges)] = patch_ranges
+            discs[c, : len(patch_discs)] = patch_discs
+            patch_counts[c] = len(patch_ranges)
             at[c, (tl[:, 1] // span) * self._order.coarse_across + tl[:, 0] // span] = np.arange(len(tl))
         # every host -> device copy before the distance kernels are queued: a
         # copy from pageable memory waits for the work queued before it
@@ -292,6 +345,9 @@ class SilhouetteFrame:
         t.sil_coarse.assign(coarse)
         t.sil_coarse_count.assign(coarse_counts)
         t.sil_coarse_at.assign(at)
+        t.sil_patch_ranges.assign(ranges)
+        t.sil_patch_discs.assign(discs)
+        t.sil_patch_count.assign(patch_counts)
         if self.on_device:
             self._sils.assign(sils.astype(np.uint8))
             C = self.num_cameras

@@ -1,0 +1,172 @@
+"""The camera half by patches of the silhouette ("sweep-raster-patch" layout).
+
+``sweep-raster-sil`` walks the silhouette's 32 px tiles: a tile is decided at
+its centre (a lane per primitive, two block-wide reductions) and its
+silhouette pixels, a lane each, then test the primitives of the tile's mask
+each with its own bound.  Within a round of 32 pixels the lanes run different
+primitives, so the warp runs nearly every primitive of the mask for every
+round (docs/benchmarks.md, "What is left at 128 px").
+
+Here the silhouette comes in patches (``frame_tables.silhouette_patches``):
+the pixels of one 8 x 4 block of the image, at most a warp's worth, with the
+centre o of their bounding box and their largest distance rho from it.  A
+patch is decided at o by one lane, all primitives in turn: with c_i the
+primitive R_i at o and c its least, every R_i is 1-Lipschitz, so at a pixel q
+of the patch R(q) <= c + rho and R_i(q) >= c_i - rho: a primitive with c_i >=
+c + 2 rho can never be the nearest at any pixel of the patch, and where c +
+rho < 0 every pixel is covered (an overlap, nothing evaluated).  The lanes
+decide a round of patches at once, a patch each, into a shared tile, and then
+take each decided patch's pixels together, every lane testing the same few
+primitives (2-3 at 128 px against the 14 of a 32 px tile's mask), the one
+nearest the centre first, returning at the first that covers its pixel.  The
+patches' centres and radii depend on the frame only (the host computes them
+with the tile lists), so a decision costs no reduction and no barrier beyond
+the round's.
+
+The rendered half is the raster's (``raster_rows``).  On Warp's CPU device the
+one lane decides each patch and walks its pixels in turn.
+"""
+from __future__ import annotations
+
+from typing import Any
+
+import warp as wp
+
+from .block_chamfer import METRIC_HALF_CAMERA, METRIC_HALF_RENDERED, TILE_EPS, block_total, cuda_module_options, \
+    finish_distance
+from .frame_tables import PIXEL_MASK, PIXEL_SHIFT, FrameTables
+from .lanes import BlockLanes, SerialLane, block_lanes, serial_lane
+from .raster_rows import raster_half
+from .sweep_chamfer import plain_sdf, shared_records, walk_box
+from .warp_sdf import FAR, CompactPrims, prim_distance, prims_of
+
+# the sweep's options (docs/benchmarks.md): 64 registers, fast math, short unrolls
+wp.set_module_options({"enable_backward": False, "max_unroll": 4, **cuda_module_options(64, fast_math=True)})
+
+# patches decided a round (the shared tile's length)
+PATCH_ROUND = wp.constant(32)
+
+
+@wp.func
+def patch_decision(prims: Any, p: int, c: int, disc: wp.vec4) -> wp.vec2i:
+    """(mask of the primitives that can be nearest at a pixel of the patch, the
+    one nearest its centre) for the patch of ``disc`` (centre x, y, radius);
+    mask 0 where every pixel of the patch is covered."""
+    n = prims_of(prims)
+    reach = disc[2] + TILE_EPS
+    best = float(FAR)
+    first = int(0)
+    for i in range(n):
+        d = prim_distance(prims, p, c, i, disc[0], disc[1])
+        if d < best:
+            best = d
+            first = i
+    if best < -reach:
+        return wp.vec2i(0, first)
+    # a second pass rather than 17 distances kept: the loop stays rolled, in registers
+    limit = best + 2.0 * reach
+    mask = int(1) << first
+    for i in range(n):
+        if prim_distance(prims, p, c, i, disc[0], disc[1]) < limit:
+            mask = mask | (1 << i)
+    return wp.vec2i(mask, first)
+
+
+@wp.func
+def patch_pixels(prims: Any, p: int, c: int, lanes: Any, frame: FrameTables, g: int, d: wp.vec2i) -> wp.vec2d:
+    """This lane's (camera sum, overlap count) over its pixels of patch g, decided as ``d``."""
+    span = frame.sil_patch_ranges[c, g]
+    if d[0] == 0:
+        if lanes.lane == 0:
+            return wp.vec2d(wp.float64(0.0), wp.float64(span[1]))
+        return wp.vec2d()
+    camera_sum = float(0.0)
+    overlap = float(0.0)
+    for k in range(span[0] + lanes.lane, span[0] + span[1], lanes.count):
+        packed = frame.sil_pixels[c, k]
+        r = plain_sdf(prims, p, c, d[1], d[0], float(packed & PIXEL_MASK), float(packed >> PIXEL_SHIFT))
+        if r < 0.0:
+            overlap += 1.0
+        else:
+            camera_sum += r
+    return wp.vec2d(wp.float64(camera_sum), wp.float64(overlap))
+
+
+@wp.func
+def patch_walk(prims: Any, p: int, c: int, lanes: BlockLanes, frame: FrameTables, decisions: Any) -> wp.vec2d:
+    """This lane's (camera sum, overlap count) over camera c's patches, decided a
+    round at a time into ``decisions`` (a shared tile of PATCH_ROUND vec2i;
+    lanes past it decide nothing); every lane of the block must call it."""
+    total = frame.sil_patch_count[c]
+    rounds = wp.min(lanes.count, PATCH_ROUND)
+    acc = wp.vec2d()
+    for start in range(0, total, rounds):
+        g = start + lanes.lane
+        d = wp.vec2i()
+        if g < total and lanes.lane < PATCH_ROUND:
+            d = patch_decision(prims, p, c, frame.sil_patch_discs[c, g])
+        # a barrier first: every lane is done reading the last round's decisions
+        wp.tile_scatter_masked(decisions, 0, d, False)
+        wp.tile_scatter_masked(decisions, lanes.lane, d, lanes.lane < PATCH_ROUND)
+        for j in range(wp.min(rounds, total - start)):
+            acc += patch_pixels(prims, p, c, lanes, frame, start + j, decisions[j])
+    return acc
+
+
+@wp.func
+def patch_walk(prims: Any, p: int, c: int, lanes: SerialLane, frame: FrameTables, decisions: Any) -> wp.vec2d:
+    acc = wp.vec2d()
+    for g in range(frame.sil_patch_count[c]):
+        acc += patch_pixels(prims, p, c, lanes, frame, g, patch_decision(prims, p, c, frame.sil_patch_discs[c, g]))
+    return acc
+
+
+@wp.func
+def patch_sums(prims: Any, p: int, c: int, lanes: Any, frame: FrameTables, metric: int, store: CompactPrims,
+               decisions: Any) -> wp.vec4d:
+    """This lane's (rendered sum, rendered count, camera sum, overlap count): the
+    raster's rendered half, the patches' camera half."""
+    acc = wp.vec4d()
+    if metric != METRIC_HALF_CAMERA:
+        acc += raster_half(prims, p, c, lanes, frame, walk_box(prims, p, c, frame, 1), store)
+    if metric != METRIC_HALF_RENDERED:
+        camera = patch_walk(prims, p, c, lanes, frame, decisions)
+        acc[2] += camera[0]
+        acc[3] += camera[1]
+    return acc
+
+
+@wp.kernel
+def patch_block_kernel(
+    prims: CompactPrims,
+    frame: FrameTables,
+    metric: int,
+    w1: float,
+    w2: float,
+    empty_penalty: float,
+    mode: int,
+    out: wp.array2d(dtype=wp.float32),
+):
+    """``mode`` is taken for the sweep kernels' signature."""
+    p, c, lane = wp.tid()
+    decisions = wp.tile_zeros(shape=PATCH_ROUND, dtype=wp.vec2i, storage="shared")
+    sums = block_total(patch_sums(shared_records(prims, p, c), p, c, block_lanes(lane), frame, metric, prims,
+                                  decisions))
+    if lane == 0:
+        out[c, p] = finish_distance(sums, frame, c, metric, w1, w2, empty_penalty)
+
+
+@wp.kernel
+def patch_serial_kernel(
+    prims: CompactPrims,
+    frame: FrameTables,
+    metric: int,
+    w1: float,
+    w2: float,
+    empty_penalty: float,
+    mode: int,
+    out: wp.array2d(dtype=wp.float32),
+):
+    p, c = wp.tid()
+    sums = patch_sums(prims, p, c, serial_lane(), frame, metric, prims, 0)
+    out[c, p] = finish_distance(sums, frame, c, metric, w1, w2, empty_penalty)

@@ -20,7 +20,8 @@
   a slice of ``sil_pixels``; ``sil_patch_ranges`` (C, G) ``(start, count)``,
   ``sil_patch_discs`` (C, G) ``(cx, cy, radius, 0)``: the centre of the
   pixels' bounding box and the largest distance of a pixel from it (the
-  camera half of ``patch_walk`` decides a patch at that centre).
+  camera half of ``patch_walk`` decides a patch at that centre);
+  ``sil_pixel_patch`` (C, N) int32: each silhouette pixel's patch.
 
 Buffers have fixed capacity (every pixel could be a silhouette pixel), so a new
 frame is copied into the same device memory and a captured CUDA graph that
@@ -63,6 +64,7 @@ class FrameTables:
     sil_patch_ranges: wp.array2d(dtype=wp.vec2i)
     sil_patch_discs: wp.array2d(dtype=wp.vec4)
     sil_patch_count: wp.array(dtype=wp.int32)
+    sil_pixel_patch: wp.array2d(dtype=wp.int32)
     coarse: int  # fine tiles per coarse tile side
     coarse_across: int  # coarse tiles per image row
     width: int
@@ -285,6 +287,7 @@ class SilhouetteFrame:
             t.sil_patch_ranges = wp.zeros((num_cameras, tiles), dtype=wp.vec2i)
             t.sil_patch_discs = wp.zeros((num_cameras, tiles), dtype=wp.vec4)
             t.sil_patch_count = wp.zeros(num_cameras, dtype=wp.int32)
+            t.sil_pixel_patch = wp.zeros((num_cameras, width * height), dtype=wp.int32)
         self._order = TilingOrder(width, height, self.coarse)
         cells = self._order.coarse_across * -(-height // self._order.span)
         with wp.ScopedDevice(self.device):
@@ -294,7 +297,8 @@ class SilhouetteFrame:
                             np.zeros((*t.sil_tiles.shape, 4), dtype=np.int32),
                             np.zeros((*t.sil_coarse.shape, 4), dtype=np.int32))
         self._host_patches = (np.zeros((*t.sil_patch_ranges.shape, 2), dtype=np.int32),
-                              np.zeros((*t.sil_patch_discs.shape, 4), dtype=np.float32))
+                              np.zeros((*t.sil_patch_discs.shape, 4), dtype=np.float32),
+                              np.zeros(t.sil_pixel_patch.shape, dtype=np.int32))
         t.coarse = self.coarse
         t.coarse_across = self._order.coarse_across
         t.width = width
@@ -322,7 +326,7 @@ class SilhouetteFrame:
         counts = np.zeros(self.num_cameras, dtype=np.int32)
         coarse_counts = np.zeros(self.num_cameras, dtype=np.int32)
         patch_counts = np.zeros(self.num_cameras, dtype=np.int32)
-        ranges, discs = self._host_patches
+        ranges, discs, pixel_patch = self._host_patches
         at = self._host_at
         at.fill(-1)
         span = self._order.span
@@ -336,6 +340,7 @@ class SilhouetteFrame:
             ranges[c, : len(patch_ranges)] = patch_ranges
             discs[c, : len(patch_discs)] = patch_discs
             patch_counts[c] = len(patch_ranges)
+            pixel_patch[c, : len(px)] = np.repeat(np.arange(len(patch_ranges), dtype=np.int32), patch_ranges[:, 1])
             at[c, (tl[:, 1] // span) * self._order.coarse_across + tl[:, 0] // span] = np.arange(len(tl))
         # every host -> device copy before the distance kernels are queued: a
         # copy from pageable memory waits for the work queued before it
@@ -348,6 +353,7 @@ class SilhouetteFrame:
         t.sil_patch_ranges.assign(ranges)
         t.sil_patch_discs.assign(discs)
         t.sil_patch_count.assign(patch_counts)
+        t.sil_pixel_patch.assign(pixel_patch)
         if self.on_device:
             self._sils.assign(sils.astype(np.uint8))
             C = self.num_cameras

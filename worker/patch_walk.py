@@ -16,9 +16,11 @@ of the patch R(q) <= c + rho and R_i(q) >= c_i - rho: a primitive with c_i >=
 c + 2 rho can never be the nearest at any pixel of the patch, and where c +
 rho < 0 every pixel is covered (an overlap, nothing evaluated).  The lanes
 decide a round of patches at once, a patch each, into a shared tile, and then
-take each decided patch's pixels together, every lane testing the same few
+take the round's pixels a lane each, every pixel testing its own patch's few
 primitives (2-3 at 128 px against the 14 of a 32 px tile's mask), the one
-nearest the centre first, returning at the first that covers its pixel.  The
+nearest the centre first, returning at the first that covers it: the lanes
+differ in which capsule they evaluate but not in the code they run, and a
+warp waits only for its longest list.  The
 patches' centres and radii depend on the frame only (the host computes them
 with the tile lists), so a decision costs no reduction and no barrier beyond
 the round's.
@@ -96,7 +98,8 @@ def patch_pixels(prims: Any, p: int, c: int, lanes: Any, frame: FrameTables, g: 
 def patch_walk(prims: Any, p: int, c: int, lanes: BlockLanes, frame: FrameTables, decisions: Any) -> wp.vec2d:
     """This lane's (camera sum, overlap count) over camera c's patches, decided a
     round at a time into ``decisions`` (a shared tile of PATCH_ROUND vec2i;
-    lanes past it decide nothing); every lane of the block must call it."""
+    lanes past it decide nothing), then the round's pixels a lane each, every
+    pixel with its own patch's decision; every lane of the block must call it."""
     total = frame.sil_patch_count[c]
     rounds = wp.min(lanes.count, PATCH_ROUND)
     acc = wp.vec2d()
@@ -108,8 +111,20 @@ def patch_walk(prims: Any, p: int, c: int, lanes: BlockLanes, frame: FrameTables
         # a barrier first: every lane is done reading the last round's decisions
         wp.tile_scatter_masked(decisions, 0, d, False)
         wp.tile_scatter_masked(decisions, lanes.lane, d, lanes.lane < PATCH_ROUND)
-        for j in range(wp.min(rounds, total - start)):
-            acc += patch_pixels(prims, p, c, lanes, frame, start + j, decisions[j])
+        last = frame.sil_patch_ranges[c, wp.min(start + rounds, total) - 1]
+        camera_sum = float(0.0)
+        overlap = int(0)
+        for k in range(frame.sil_patch_ranges[c, start][0] + lanes.lane, last[0] + last[1], lanes.count):
+            own = decisions[frame.sil_pixel_patch[c, k] - start]
+            r = float(-1.0)
+            if own[0] != 0:
+                packed = frame.sil_pixels[c, k]
+                r = plain_sdf(prims, p, c, own[1], own[0], float(packed & PIXEL_MASK), float(packed >> PIXEL_SHIFT))
+            if r < 0.0:
+                overlap += 1
+            else:
+                camera_sum += r
+        acc += wp.vec2d(wp.float64(camera_sum), wp.float64(overlap))
     return acc
 
 

@@ -64,6 +64,7 @@ def main() -> int:
     ap.add_argument("--device", default="cuda:0")
     ap.add_argument("--json")
     ap.add_argument("--ncu", action="store_true", help="one launch of each configuration, 128 px")
+    ap.add_argument("--ncu-metric", default="chamfer", help="the metric of the --ncu launches (a half alone)")
     args = ap.parse_args()
     wp.init()
     device = args.device
@@ -71,7 +72,7 @@ def main() -> int:
     if args.ncu:
         scene = bench_scene(128, args.batch)
         for config in configs:
-            chamfer(scene, "chamfer", config, device).launch()
+            chamfer(scene, args.ncu_metric, config, device).launch()
             wp.synchronize_device(device)
         return 0
     rows = []

@@ -1,0 +1,159 @@
+"""The patch layout's camera half (``worker.patch_walk``): the silhouette's
+patches must hold every silhouette pixel once, each in its 8 x 4 block with a
+disc that holds it; a patch's decision must keep every primitive that is the
+nearest at one of its pixels and call a patch covered only where the hand
+covers all of it; and the layout must give the reference's numbers on
+silhouettes of many rounds of patches."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import warp as wp
+from scipy import ndimage
+
+from common.hand import HandShape
+from common.primitives import pose_primitives
+from common.render import METRICS, ChamferSettings, _pixel_grid, _polygon_signed_distance, _segment_distance
+from coordinator.evaluators import LocalEvaluator
+from tests.test_pixel_bounds import records_of
+from tests.test_pose_chamfer import cpu_blocks, odd_rig, random_poses, scene
+from tests.test_raster_rows import framed
+from worker.frame_tables import PATCH_PIXELS, PATCH_WIDTH, TILE_SIZE, FrameTables, SilhouetteFrame, TilingOrder, \
+    silhouette_patches
+from worker.patch_walk import patch_decision
+from worker.warp_sdf import CompactPrims
+
+DEVICES = ["cpu"] + (["cuda:0"] if wp.get_cuda_device_count() > 0 else [])
+
+
+def blob(rng: np.random.Generator, width: int, height: int, fill: float = 0.55) -> np.ndarray:
+    return ndimage.binary_opening(rng.random((height, width)) < fill, iterations=1)
+
+
+@pytest.mark.parametrize("coarse", [1, 2, 4, 8])
+@pytest.mark.parametrize(("width", "height"), [(37, 29), (56, 44), (130, 70)])
+def test_patches_hold_every_silhouette_pixel_once(width: int, height: int, coarse: int) -> None:
+    rng = np.random.default_rng(width * coarse)
+    sil = blob(rng, width, height)
+    packed, fine, _ = TilingOrder(width, height, coarse).tiles(sil)
+    ranges, discs = silhouette_patches(packed, fine)
+    u = packed & 0xFFFF
+    v = packed >> 16
+    # the slices follow each other and cover the list
+    assert ranges[0, 0] == 0 and np.all(ranges[1:, 0] == ranges[:-1, 0] + ranges[:-1, 1])
+    assert ranges[-1, 0] + ranges[-1, 1] == len(packed) == sil.sum()
+    assert np.all((ranges[:, 1] >= 1) & (ranges[:, 1] <= PATCH_PIXELS))
+    blocks = set()
+    for (start, count), (cx, cy, radius, _) in zip(ranges, discs):
+        pu, pv = u[start:start + count], v[start:start + count]
+        # one 8 x 4 block of the image, and no other patch of it
+        block = (int(pu[0]) // PATCH_WIDTH, int(pv[0]) // TILE_SIZE)
+        assert np.all(pu // PATCH_WIDTH == block[0]) and np.all(pv // TILE_SIZE == block[1])
+        assert block not in blocks
+        blocks.add(block)
+        assert cx == 0.5 * (pu.min() + pu.max()) and cy == 0.5 * (pv.min() + pv.max())
+        exact = np.sqrt(((pu - cx) ** 2 + (pv - cy) ** 2).max())
+        # rounded up to float32, no further
+        assert np.float64(radius) >= exact and np.float64(np.nextafter(radius, np.float32(0.0))) < exact \
+            or radius == exact == 0.0
+    # the device tables: the same patches, and each pixel's own
+    frame = SilhouetteFrame((width, height), 2, 100.0, "cpu", coarse)
+    frame.upload(np.stack([sil, np.zeros_like(sil)]))
+    t = frame.tables
+    assert t.sil_patch_count.numpy().tolist() == [len(ranges), 0]
+    np.testing.assert_array_equal(t.sil_patch_ranges.numpy()[0, :len(ranges)], ranges)
+    np.testing.assert_array_equal(t.sil_patch_discs.numpy()[0, :len(ranges)], discs)
+    owner = np.repeat(np.arange(len(ranges)), ranges[:, 1])
+    np.testing.assert_array_equal(t.sil_pixel_patch.numpy()[0, :len(packed)], owner)
+
+
+def test_no_silhouette_has_no_patches() -> None:
+    packed, fine, _ = TilingOrder(20, 12, 2).tiles(np.zeros((12, 20), dtype=bool))
+    ranges, discs = silhouette_patches(packed, fine)
+    assert ranges.shape == (0, 2) and discs.shape == (0, 4)
+
+
+@wp.kernel
+def patch_decisions_kernel(prims: CompactPrims, frame: FrameTables, out: wp.array3d(dtype=wp.vec2i)):
+    p, c, g = wp.tid()
+    if g < frame.sil_patch_count[c]:
+        out[p, c, g] = patch_decision(prims, p, c, frame.sil_patch_discs[c, g])
+
+
+def primitive_distances(prims, p: int, c: int, size: tuple[int, int]) -> np.ndarray:
+    """R_i (17, H, W) of every primitive of (candidate p, camera c), float64 as the reference."""
+    x, y = _pixel_grid(size)
+    out = [_segment_distance(x, y, np.array([ax, ay]), np.array([bx, by])) - r
+           for ax, ay, bx, by, r in prims.caps[p, c].astype(np.float64)]
+    out += [_polygon_signed_distance(x, y, vertices.astype(np.float64)) - r
+            for vertices, r in zip(prims.polys[p, c], prims.poly_r[p, c].astype(np.float64))]
+    return np.stack(out)
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_a_patch_keeps_every_primitive_nearest_at_its_pixels(device: str) -> None:
+    """For random hands over silhouettes that fill most of the odd rig's images:
+    at each pixel of a patch, R over the patch's mask is R over all primitives
+    (outside the hand) or below zero with it (inside); the patch's first
+    primitive is in its mask; a patch called covered is covered everywhere."""
+    rng = np.random.default_rng(3)
+    shape = HandShape.default()
+    cams = odd_rig()
+    width, height = cams[0].size
+    poses = random_poses(rng, 6)
+    prims_np = pose_primitives(poses, shape, cams)
+    sils = np.stack([blob(rng, width, height, 0.8) for _ in cams])
+    frame = SilhouetteFrame((width, height), len(cams), 100.0, device, 2)
+    frame.upload(sils)
+    t = frame.tables
+    count = int(t.sil_patch_count.numpy().max())
+    out = wp.zeros((len(poses), len(cams), count), dtype=wp.vec2i, device=device)
+    wp.launch(patch_decisions_kernel, dim=out.shape, inputs=[records_of(prims_np, device), t, out], device=device)
+    decisions = out.numpy()
+    ranges = t.sil_patch_ranges.numpy()
+    packed = t.sil_pixels.numpy()
+    covered_patches = dropped = 0
+    for c in range(len(cams)):
+        for p in range(len(poses)):
+            dist = primitive_distances(prims_np, p, c, (width, height))
+            for g in range(int(t.sil_patch_count.numpy()[c])):
+                mask, first = (int(x) for x in decisions[p, c, g])
+                start, n = ranges[c, g]
+                pu = packed[c, start:start + n] & 0xFFFF
+                pv = packed[c, start:start + n] >> 16
+                every = dist[:, pv, pu].min(axis=0)
+                if mask == 0:
+                    covered_patches += 1
+                    assert np.all(every < 0.0), (p, c, g)
+                    continue
+                assert (mask >> first) & 1
+                kept = [i for i in range(17) if (mask >> i) & 1]
+                dropped += 17 - len(kept)
+                own = dist[kept][:, pv, pu].min(axis=0)
+                outside = every >= 1e-3
+                np.testing.assert_allclose(own[outside], every[outside], rtol=1e-6, atol=1e-4)
+                assert np.all(own[every <= -1e-3] < 0.0)
+    # the scene decides both ways: neither check is empty
+    assert covered_patches > 20 and dropped > 1000
+
+
+@pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.parametrize("lanes", [1, 32, 64])
+@pytest.mark.parametrize("metric", METRICS)
+def test_many_rounds_of_patches_give_the_reference(metric: str, lanes: int, device: str) -> None:
+    """A camera whose silhouette is the whole image (hundreds of patches, many
+    rounds of 32 decisions), one of a random blob and one empty, with a hand far
+    off to the side among the candidates: the reference's numbers."""
+    rng = np.random.default_rng(11)
+    settings = ChamferSettings(metric=metric, w1=1.0, w2=0.5)
+    shape, cams, sils, poses = scene(7, 5)
+    width, height = cams[0].size
+    sils = np.stack([np.ones((height, width), dtype=bool), blob(rng, width, height), np.zeros((height, width), bool)])
+    poses[0, 24] = 5000.0
+    reference = LocalEvaluator(shape, cams, settings, backend="numpy")
+    reference.set_frame(0, sils)
+    with cpu_blocks(lanes > 1):
+        chamfer = framed(shape, cams, sils, settings, device, "sweep-raster-patch", lanes)
+        assert int(chamfer.frame.tables.sil_patch_count.numpy()[0]) > 2 * 32  # three rounds, the last part-full
+        got = chamfer.evaluate_poses(poses)
+    np.testing.assert_allclose(got, reference.evaluate(poses), rtol=1e-4, atol=1e-3)

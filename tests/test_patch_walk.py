@@ -21,6 +21,7 @@ from tests.test_raster_rows import framed
 from worker.frame_tables import PATCH_PIXELS, PATCH_WIDTH, TILE_SIZE, FrameTables, SilhouetteFrame, TilingOrder, \
     silhouette_patches
 from worker.patch_walk import patch_decision
+from worker.sweep_chamfer import centre_distances
 from worker.warp_sdf import CompactPrims
 
 DEVICES = ["cpu"] + (["cuda:0"] if wp.get_cuda_device_count() > 0 else [])
@@ -74,10 +75,15 @@ def test_no_silhouette_has_no_patches() -> None:
 
 
 @wp.kernel
-def patch_decisions_kernel(prims: CompactPrims, frame: FrameTables, out: wp.array3d(dtype=wp.vec2i)):
+def patch_decisions_kernel(prims: CompactPrims, frame: FrameTables, kept: int, out: wp.array3d(dtype=wp.vec2i)):
+    """Each patch's decision, its first pass's distances evaluated again (``kept``
+    0) or kept in a local array (1)."""
     p, c, g = wp.tid()
     if g < frame.sil_patch_count[c]:
-        out[p, c, g] = patch_decision(prims, p, c, frame.sil_patch_discs[c, g])
+        if kept == 1:
+            out[p, c, g] = patch_decision(prims, p, c, frame.sil_patch_discs[c, g], 0, centre_distances())
+        else:
+            out[p, c, g] = patch_decision(prims, p, c, frame.sil_patch_discs[c, g], 0, 0)
 
 
 def primitive_distances(prims, p: int, c: int, size: tuple[int, int]) -> np.ndarray:
@@ -91,7 +97,8 @@ def primitive_distances(prims, p: int, c: int, size: tuple[int, int]) -> np.ndar
 
 
 @pytest.mark.parametrize("device", DEVICES)
-def test_a_patch_keeps_every_primitive_nearest_at_its_pixels(device: str) -> None:
+@pytest.mark.parametrize("kept", [0, 1])
+def test_a_patch_keeps_every_primitive_nearest_at_its_pixels(kept: int, device: str) -> None:
     """For random hands over silhouettes that fill most of the odd rig's images:
     at each pixel of a patch, R over the patch's mask is R over all primitives
     (outside the hand) or below zero with it (inside); the patch's first
@@ -108,7 +115,7 @@ def test_a_patch_keeps_every_primitive_nearest_at_its_pixels(device: str) -> Non
     t = frame.tables
     count = int(t.sil_patch_count.numpy().max())
     out = wp.zeros((len(poses), len(cams), count), dtype=wp.vec2i, device=device)
-    wp.launch(patch_decisions_kernel, dim=out.shape, inputs=[records_of(prims_np, device), t, out], device=device)
+    wp.launch(patch_decisions_kernel, dim=out.shape, inputs=[records_of(prims_np, device), t, kept, out], device=device)
     decisions = out.numpy()
     ranges = t.sil_patch_ranges.numpy()
     packed = t.sil_pixels.numpy()

@@ -30,6 +30,7 @@ one lane decides each patch and walks its pixels in turn.
 """
 from __future__ import annotations
 
+import os
 from typing import Any
 
 import warp as wp
@@ -39,7 +40,7 @@ from .block_chamfer import METRIC_HALF_CAMERA, METRIC_HALF_RENDERED, TILE_EPS, b
 from .frame_tables import PIXEL_MASK, PIXEL_SHIFT, FrameTables
 from .lanes import BlockLanes, SerialLane, block_lanes, serial_lane
 from .raster_rows import raster_half
-from .sweep_chamfer import plain_sdf, shared_records, walk_box
+from .sweep_chamfer import centre_distances, plain_sdf, shared_records, walk_box
 from .warp_sdf import FAR, CompactPrims, prim_distance, prims_of
 
 # the sweep's options (docs/benchmarks.md): 64 registers, fast math, short unrolls
@@ -47,13 +48,16 @@ wp.set_module_options({"enable_backward": False, "max_unroll": 4, **cuda_module_
 
 # patches decided a round (the shared tile's length)
 PATCH_ROUND = wp.constant(32)
+KEEP_DISTANCES = int(os.environ.get("PHALANX_PATCH_KEEP", "0"))
 
 
 @wp.func
-def patch_decision(prims: Any, p: int, c: int, disc: wp.vec4) -> wp.vec2i:
+def patch_decision(prims: Any, p: int, c: int, disc: wp.vec4, lane: int, kept: int) -> wp.vec2i:
     """(mask of the primitives that can be nearest at a pixel of the patch, the
     one nearest its centre) for the patch of ``disc`` (centre x, y, radius);
-    mask 0 where every pixel of the patch is covered."""
+    mask 0 where every pixel of the patch is covered.  Two passes over the
+    primitives (the mask needs the least R first), the second evaluating them
+    again: one lane's 17 distances in an array would go to local memory."""
     n = prims_of(prims)
     reach = disc[2] + TILE_EPS
     best = float(FAR)
@@ -65,11 +69,35 @@ def patch_decision(prims: Any, p: int, c: int, disc: wp.vec4) -> wp.vec2i:
             first = i
     if best < -reach:
         return wp.vec2i(0, first)
-    # a second pass rather than 17 distances kept: the loop stays rolled, in registers
     limit = best + 2.0 * reach
     mask = int(1) << first
     for i in range(n):
         if prim_distance(prims, p, c, i, disc[0], disc[1]) < limit:
+            mask = mask | (1 << i)
+    return wp.vec2i(mask, first)
+
+
+@wp.func
+def patch_decision(prims: Any, p: int, c: int, disc: wp.vec4, lane: int, kept: centre_distances) -> wp.vec2i:
+    """``patch_decision`` with the distances of the first pass kept in ``kept``
+    (a lane's local array, in local memory: indexed at run time) for the
+    second, instead of evaluated again (PHALANX_PATCH_KEEP=1, an A/B on the GPU)."""
+    n = prims_of(prims)
+    reach = disc[2] + TILE_EPS
+    best = float(FAR)
+    first = int(0)
+    for i in range(n):
+        d = prim_distance(prims, p, c, i, disc[0], disc[1])
+        kept[i] = d
+        if d < best:
+            best = d
+            first = i
+    if best < -reach:
+        return wp.vec2i(0, first)
+    limit = best + 2.0 * reach
+    mask = int(1) << first
+    for i in range(n):
+        if kept[i] < limit:
             mask = mask | (1 << i)
     return wp.vec2i(mask, first)
 
@@ -95,7 +123,8 @@ def patch_pixels(prims: Any, p: int, c: int, lanes: Any, frame: FrameTables, g: 
 
 
 @wp.func
-def patch_walk(prims: Any, p: int, c: int, lanes: BlockLanes, frame: FrameTables, decisions: Any) -> wp.vec2d:
+def patch_walk(prims: Any, p: int, c: int, lanes: BlockLanes, frame: FrameTables, decisions: Any,
+               kept: Any) -> wp.vec2d:
     """This lane's (camera sum, overlap count) over camera c's patches, decided a
     round at a time into ``decisions`` (a shared tile of PATCH_ROUND vec2i;
     lanes past it decide nothing), then the round's pixels a lane each, every
@@ -107,7 +136,7 @@ def patch_walk(prims: Any, p: int, c: int, lanes: BlockLanes, frame: FrameTables
         g = start + lanes.lane
         d = wp.vec2i()
         if g < total and lanes.lane < PATCH_ROUND:
-            d = patch_decision(prims, p, c, frame.sil_patch_discs[c, g])
+            d = patch_decision(prims, p, c, frame.sil_patch_discs[c, g], lanes.lane, kept)
         # a barrier first: every lane is done reading the last round's decisions
         wp.tile_scatter_masked(decisions, 0, d, False)
         wp.tile_scatter_masked(decisions, lanes.lane, d, lanes.lane < PATCH_ROUND)
@@ -129,23 +158,36 @@ def patch_walk(prims: Any, p: int, c: int, lanes: BlockLanes, frame: FrameTables
 
 
 @wp.func
-def patch_walk(prims: Any, p: int, c: int, lanes: SerialLane, frame: FrameTables, decisions: Any) -> wp.vec2d:
+def patch_walk(prims: Any, p: int, c: int, lanes: SerialLane, frame: FrameTables, decisions: Any,
+               kept: Any) -> wp.vec2d:
     acc = wp.vec2d()
     for g in range(frame.sil_patch_count[c]):
-        acc += patch_pixels(prims, p, c, lanes, frame, g, patch_decision(prims, p, c, frame.sil_patch_discs[c, g]))
+        acc += patch_pixels(prims, p, c, lanes, frame, g,
+                            patch_decision(prims, p, c, frame.sil_patch_discs[c, g], 0, 0))
     return acc
 
 
 @wp.func
+def patch_distances():
+    """Where a deciding lane keeps its distances between the two passes
+    (``patch_decision``): a local array with PHALANX_PATCH_KEEP=1, else
+    nowhere (they are evaluated twice)."""
+    if wp.static(KEEP_DISTANCES == 1):
+        return centre_distances()
+    else:
+        return 0
+
+
+@wp.func
 def patch_sums(prims: Any, p: int, c: int, lanes: Any, frame: FrameTables, metric: int, store: CompactPrims,
-               decisions: Any) -> wp.vec4d:
+               decisions: Any, kept: Any) -> wp.vec4d:
     """This lane's (rendered sum, rendered count, camera sum, overlap count): the
     raster's rendered half, the patches' camera half."""
     acc = wp.vec4d()
     if metric != METRIC_HALF_CAMERA:
         acc += raster_half(prims, p, c, lanes, frame, walk_box(prims, p, c, frame, 1), store)
     if metric != METRIC_HALF_RENDERED:
-        camera = patch_walk(prims, p, c, lanes, frame, decisions)
+        camera = patch_walk(prims, p, c, lanes, frame, decisions, kept)
         acc[2] += camera[0]
         acc[3] += camera[1]
     return acc
@@ -166,7 +208,7 @@ def patch_block_kernel(
     p, c, lane = wp.tid()
     decisions = wp.tile_zeros(shape=PATCH_ROUND, dtype=wp.vec2i, storage="shared")
     sums = block_total(patch_sums(shared_records(prims, p, c), p, c, block_lanes(lane), frame, metric, prims,
-                                  decisions))
+                                  decisions, patch_distances()))
     if lane == 0:
         out[c, p] = finish_distance(sums, frame, c, metric, w1, w2, empty_penalty)
 
@@ -183,5 +225,5 @@ def patch_serial_kernel(
     out: wp.array2d(dtype=wp.float32),
 ):
     p, c = wp.tid()
-    sums = patch_sums(prims, p, c, serial_lane(), frame, metric, prims, 0)
+    sums = patch_sums(prims, p, c, serial_lane(), frame, metric, prims, 0, 0)
     out[c, p] = finish_distance(sums, frame, c, metric, w1, w2, empty_penalty)

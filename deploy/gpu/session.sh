@@ -35,7 +35,7 @@ fi
 if want profile; then
 log "kernel profile (batch 4096 x 5, one launch, no graph)"
 timeout 150 python3 deploy/gpu/profile_kernels.py --sizes 128,384 --metrics chamfer --repeats 5 \
-  --configs "${CONFIGS:-sweep-sil:0:4:32,sweep-raster-sil:0:8:32,sweep-raster-sil-plain:0:8:32,sweep-raster-vote:0:8:32,sweep-raster-vote:0:4:32}" \
+  --configs "${CONFIGS:-sweep-raster-sil:0:8:32,sweep-raster-patch:0:8:32}" \
   --json "$OUT/prof.json" 2>&1 | grep -E "^ *[0-9]+ " | tee "$OUT/prof.txt"
 fi
 if want e2e; then
@@ -44,7 +44,7 @@ for k in ${PARTS_E2E:-2}; do log "PHALANX_PARTS=$k: each (candidate, camera) ove
 fi
 if want tests; then
 log "correctness on CUDA"
-timeout 300 python3 -m pytest -q -p no:cacheprovider -k cuda tests/test_pose_chamfer.py tests/test_pixel_bounds.py tests/test_polygon_records.py tests/test_raster_rows.py 2>&1 | tail -2
+timeout 300 python3 -m pytest -q -p no:cacheprovider -k cuda tests/test_pose_chamfer.py tests/test_pixel_bounds.py tests/test_polygon_records.py tests/test_raster_rows.py tests/test_patch_walk.py 2>&1 | tail -2
 fi
 if want workers; then
 for s in ${SIZES_WORKERS:-128}; do for w in ${WORKERS:-1 5}; do for sp in ${SPINS:-0 2}; do e2e $s $w $sp; done; done; done
@@ -68,7 +68,7 @@ fi
 if want halves; then
   log "kernel profile of the defaults, each chamfer half alone (batch 4096 x 5, one launch)"
   timeout 200 python3 deploy/gpu/profile_kernels.py --sizes 128,384 --metrics chamfer,half_rendered,half_camera \
-    --repeats 5 --configs "${CONFIGS_HALVES:-sweep-raster-sil:0:8:32,sweep-spans-sil:0:8:32}" --json "$OUT/halves.json" 2>&1 \
+    --repeats 5 --configs "${CONFIGS_HALVES:-sweep-raster-sil:0:8:32,sweep-raster-patch:0:8:32}" --json "$OUT/halves.json" 2>&1 \
     | grep -E "^ *[0-9]+ " | tee "$OUT/halves.txt"
 fi
 if want source; then

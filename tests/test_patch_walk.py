@@ -31,26 +31,33 @@ def blob(rng: np.random.Generator, width: int, height: int, fill: float = 0.55) 
     return ndimage.binary_opening(rng.random((height, width)) < fill, iterations=1)
 
 
+@pytest.mark.parametrize("patch", [PATCH_WIDTH, 16])
 @pytest.mark.parametrize("coarse", [1, 2, 4, 8])
 @pytest.mark.parametrize(("width", "height"), [(37, 29), (56, 44), (130, 70)])
-def test_patches_hold_every_silhouette_pixel_once(width: int, height: int, coarse: int) -> None:
+def test_patches_hold_every_silhouette_pixel_once(width: int, height: int, coarse: int, patch: int,
+                                                  monkeypatch) -> None:
+    """Patches of the default width and twice it; where the coarse tiles are
+    narrower than a patch (and not the fine tiles), a block's pixels are not one
+    slice of the walk, and it may come in several patches."""
     rng = np.random.default_rng(width * coarse)
     sil = blob(rng, width, height)
     packed, fine, _ = TilingOrder(width, height, coarse).tiles(sil)
-    ranges, discs = silhouette_patches(packed, fine)
+    ranges, discs = silhouette_patches(packed, fine, patch)
+    split = 1 < coarse and TILE_SIZE * coarse < patch
     u = packed & 0xFFFF
     v = packed >> 16
     # the slices follow each other and cover the list
     assert ranges[0, 0] == 0 and np.all(ranges[1:, 0] == ranges[:-1, 0] + ranges[:-1, 1])
     assert ranges[-1, 0] + ranges[-1, 1] == len(packed) == sil.sum()
-    assert np.all((ranges[:, 1] >= 1) & (ranges[:, 1] <= PATCH_PIXELS))
+    assert np.all((ranges[:, 1] >= 1) & (ranges[:, 1] <= patch * TILE_SIZE))
+    assert PATCH_PIXELS == PATCH_WIDTH * TILE_SIZE == 32
     blocks = set()
     for (start, count), (cx, cy, radius, _) in zip(ranges, discs):
         pu, pv = u[start:start + count], v[start:start + count]
-        # one 8 x 4 block of the image, and no other patch of it
-        block = (int(pu[0]) // PATCH_WIDTH, int(pv[0]) // TILE_SIZE)
-        assert np.all(pu // PATCH_WIDTH == block[0]) and np.all(pv // TILE_SIZE == block[1])
-        assert block not in blocks
+        # one block of the image, and no other patch of it unless split
+        block = (int(pu[0]) // patch, int(pv[0]) // TILE_SIZE)
+        assert np.all(pu // patch == block[0]) and np.all(pv // TILE_SIZE == block[1])
+        assert split or block not in blocks
         blocks.add(block)
         assert cx == 0.5 * (pu.min() + pu.max()) and cy == 0.5 * (pv.min() + pv.max())
         exact = np.sqrt(((pu - cx) ** 2 + (pv - cy) ** 2).max())
@@ -58,6 +65,7 @@ def test_patches_hold_every_silhouette_pixel_once(width: int, height: int, coars
         assert np.float64(radius) >= exact and np.float64(np.nextafter(radius, np.float32(0.0))) < exact \
             or radius == exact == 0.0
     # the device tables: the same patches, and each pixel's own
+    monkeypatch.setenv("PHALANX_PATCH_WIDTH", str(patch))
     frame = SilhouetteFrame((width, height), 2, 100.0, "cpu", coarse)
     frame.upload(np.stack([sil, np.zeros_like(sil)]))
     t = frame.tables
@@ -68,10 +76,14 @@ def test_patches_hold_every_silhouette_pixel_once(width: int, height: int, coars
     np.testing.assert_array_equal(t.sil_pixel_patch.numpy()[0, :len(packed)], owner)
 
 
-def test_no_silhouette_has_no_patches() -> None:
+def test_no_silhouette_has_no_patches_and_widths_are_checked() -> None:
     packed, fine, _ = TilingOrder(20, 12, 2).tiles(np.zeros((12, 20), dtype=bool))
     ranges, discs = silhouette_patches(packed, fine)
     assert ranges.shape == (0, 2) and discs.shape == (0, 4)
+    packed, fine, _ = TilingOrder(20, 12, 2).tiles(np.ones((12, 20), dtype=bool))
+    for width in (0, 6):
+        with pytest.raises(ValueError, match="patch width"):
+            silhouette_patches(packed, fine, width)
 
 
 @wp.kernel
@@ -147,10 +159,11 @@ def test_a_patch_keeps_every_primitive_nearest_at_its_pixels(kept: int, device: 
 @pytest.mark.parametrize("device", DEVICES)
 @pytest.mark.parametrize("lanes", [1, 32, 64])
 @pytest.mark.parametrize("metric", METRICS)
-def test_many_rounds_of_patches_give_the_reference(metric: str, lanes: int, device: str) -> None:
-    """A camera whose silhouette is the whole image (hundreds of patches, many
-    rounds of 32 decisions), one of a random blob and one empty, with a hand far
-    off to the side among the candidates: the reference's numbers."""
+def test_many_rounds_of_patches_give_the_reference(metric: str, lanes: int, device: str, monkeypatch) -> None:
+    """A camera whose silhouette is the whole image (many patches, three rounds
+    of 32 decisions), one of a random blob and one empty, with a hand far off to
+    the side among the candidates: the reference's numbers."""
+    monkeypatch.delenv("PHALANX_PATCH_WIDTH", raising=False)
     rng = np.random.default_rng(11)
     settings = ChamferSettings(metric=metric, w1=1.0, w2=0.5)
     shape, cams, sils, poses = scene(7, 5)

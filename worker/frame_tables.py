@@ -15,9 +15,9 @@
 - ``sil_coarse_at`` (C, rows x ``coarse_across``) int32: for every coarse tile
   of the image, row by row, its index in ``sil_coarse``, -1 where it holds no
   silhouette pixel.
-- patches of at most PATCH_PIXELS silhouette pixels (``silhouette_patches``):
-  the pixels of the two fine tiles side by side in a PATCH_WIDTH x TILE block,
-  a slice of ``sil_pixels``; ``sil_patch_ranges`` (C, G) ``(start, count)``,
+- patches of the silhouette (``silhouette_patches``): the pixels of a
+  PATCH_WIDTH x TILE block (two fine tiles side by side, at most a warp's
+  PATCH_PIXELS), a slice of ``sil_pixels``; ``sil_patch_ranges`` (C, G) ``(start, count)``,
   ``sil_patch_discs`` (C, G) ``(cx, cy, radius, 0)``: the centre of the
   pixels' bounding box and the largest distance of a pixel from it (the
   camera half of ``patch_walk`` decides a patch at that centre);
@@ -28,6 +28,8 @@ frame is copied into the same device memory and a captured CUDA graph that
 reads them stays valid across frames.
 """
 from __future__ import annotations
+
+import os
 
 import cv2
 import numpy as np
@@ -46,7 +48,7 @@ MAX_IMAGE_SIDE = 32767
 
 TILE_SIZE = 4
 TILE = wp.constant(TILE_SIZE)
-# a patch: two fine tiles side by side, at most one warp's worth of pixels
+# a patch: two fine tiles side by side, at most one warp's worth of pixels (the default width)
 PATCH_WIDTH = 2 * TILE_SIZE
 PATCH_PIXELS = PATCH_WIDTH * TILE_SIZE
 
@@ -130,19 +132,23 @@ def _run_starts(ids: np.ndarray) -> np.ndarray:
     return np.flatnonzero(np.concatenate(([True], ids[1:] != ids[:-1])))
 
 
-def silhouette_patches(packed: np.ndarray, fine_tiles: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def silhouette_patches(packed: np.ndarray, fine_tiles: np.ndarray, width: int = PATCH_WIDTH,
+                       ) -> tuple[np.ndarray, np.ndarray]:
     """The silhouette's patches from its tile lists (``TilingOrder.tiles``):
     ranges (G, 2) int32 ``(start, count)`` of ``packed`` and discs (G, 4)
     float32 ``(cx, cy, radius, 0)``.  A patch is the fine tiles of one
-    PATCH_WIDTH x TILE block of the image; they follow each other in the walk
-    order (a coarse tile's span is a power of two of fine tiles, so both lie in
-    the same coarse tile, or the fine tiles are the coarse ones), so its pixels
-    are one slice.  The radius is exact for the pixels' integer coordinates
+    ``width`` x TILE block of the image (a multiple of TILE) that follow each
+    other in the walk order: all of the block's where the coarse tiles are at
+    least ``width`` wide (their span and ``width`` are powers of two, so the
+    block lies in one coarse tile) or are the fine tiles themselves (the order
+    is then row by row), so its pixels are one slice.  The radius is exact for the pixels' integer coordinates
     (float64, then rounded up to float32)."""
     fine_tiles = np.asarray(fine_tiles).reshape(-1, 4)
     if len(fine_tiles) == 0:
         return np.zeros((0, 2), dtype=np.int32), np.zeros((0, 4), dtype=np.float32)
-    key = (fine_tiles[:, 1].astype(np.int64) // TILE_SIZE) * (MAX_IMAGE_SIDE + 1) + fine_tiles[:, 0] // PATCH_WIDTH
+    if width < TILE_SIZE or width % TILE_SIZE:
+        raise ValueError(f"patch width: expected a multiple of {TILE_SIZE} px, got {width}")
+    key = (fine_tiles[:, 1].astype(np.int64) // TILE_SIZE) * (MAX_IMAGE_SIDE + 1) + fine_tiles[:, 0] // width
     first = _run_starts(key)
     start = fine_tiles[first, 2].astype(np.int64)
     end = np.append(start[1:], fine_tiles[-1, 2] + fine_tiles[-1, 3])
@@ -268,6 +274,8 @@ class SilhouetteFrame:
         self.penalty = float(penalty)
         self.device = wp.get_device(device)
         self.coarse = int(coarse)
+        # the patches' width (``silhouette_patches``); PHALANX_PATCH_WIDTH for an A/B on the GPU
+        self.patch_width = int(os.environ.get("PHALANX_PATCH_WIDTH", PATCH_WIDTH))
         if self.coarse < 1:
             raise ValueError(f"coarse: expected at least 1, got {coarse}")
         if max(width, height) > MAX_IMAGE_SIDE:
@@ -336,7 +344,7 @@ class SilhouetteFrame:
             tiles[c, : len(fine)] = fine
             coarse[c, : len(tl)] = tl
             counts[c], coarse_counts[c] = len(px), len(tl)
-            patch_ranges, patch_discs = silhouette_patches(px, fine)
+            patch_ranges, patch_discs = silhouette_patches(px, fine, self.patch_width)
             ranges[c, : len(patch_ranges)] = patch_ranges
             discs[c, : len(patch_discs)] = patch_discs
             patch_counts[c] = len(patch_ranges)

@@ -157,9 +157,12 @@ def test_a_patch_keeps_every_primitive_nearest_at_its_pixels(kept: int, device: 
 
 
 @pytest.mark.parametrize("device", DEVICES)
-@pytest.mark.parametrize("lanes", [1, 32, 64])
+@pytest.mark.parametrize(("layout", "lanes"), [("sweep-raster-patch", 1), ("sweep-raster-patch", 32),
+                                               ("sweep-raster-patch", 64), ("sweep-raster-patch-pixels", 32),
+                                               ("sweep-raster-patch-pixels", 64)])
 @pytest.mark.parametrize("metric", METRICS)
-def test_many_rounds_of_patches_give_the_reference(metric: str, lanes: int, device: str, monkeypatch) -> None:
+def test_many_rounds_of_patches_give_the_reference(metric: str, layout: str, lanes: int, device: str,
+                                                   monkeypatch) -> None:
     """A camera whose silhouette is the whole image (many patches, three rounds
     of 32 decisions), one of a random blob and one empty, with a hand far off to
     the side among the candidates: the reference's numbers."""
@@ -173,7 +176,7 @@ def test_many_rounds_of_patches_give_the_reference(metric: str, lanes: int, devi
     reference = LocalEvaluator(shape, cams, settings, backend="numpy")
     reference.set_frame(0, sils)
     with cpu_blocks(lanes > 1):
-        chamfer = framed(shape, cams, sils, settings, device, "sweep-raster-patch", lanes)
+        chamfer = framed(shape, cams, sils, settings, device, layout, lanes)
         assert int(chamfer.frame.tables.sil_patch_count.numpy()[0]) > 2 * 32  # three rounds, the last part-full
         got = chamfer.evaluate_poses(poses)
     np.testing.assert_allclose(got, reference.evaluate(poses), rtol=1e-4, atol=1e-3)

@@ -120,7 +120,8 @@ def test_palm_fold_moves_only_the_ulnar_digits() -> None:
                                     "sweep-spans-sil/32", "sweep-raster", "sweep-raster-sil", "sweep-raster/32",
                                     "sweep-raster-sil/32", "sweep-raster-sil-plain/32", "sweep-raster-mask",
                                     "sweep-raster-mask/32", "sweep-raster-mask/64", "sweep-raster-vote",
-                                    "sweep-raster-patch", "sweep-raster-patch/32", "sweep-raster-patch/64"])
+                                    "sweep-raster-patch", "sweep-raster-patch/32", "sweep-raster-patch/64",
+                                    "sweep-raster-patch-pixels/32", "sweep-raster-patch-pixels/64"])
 def test_pose_kernel_matches_numpy_evaluator(device: str, metric: str, layout: str) -> None:
     """Every layout against the numpy reference; "/8", "/32": with blocks of that
     many lanes on the CPU too (``enable_cpu_blocks``: the GPU's path, which the
@@ -341,7 +342,10 @@ def test_cuda_defaults_follow_the_image_size(monkeypatch) -> None:
     monkeypatch.delenv("PHALANX_COARSE", raising=False)
     monkeypatch.setattr(bc.wp, "get_device", lambda device=None: types.SimpleNamespace(is_cuda=True))
     picks = {s: bc.default_layout("cuda:0", (s, s)) for s in (128, 256, 384, 1024)}
-    assert set(picks.values()) == {"sweep-raster-sil"} and bc.default_layout("cuda:0") == "sweep-raster-sil"
+    assert picks == {128: "sweep-raster-patch", 256: "sweep-raster-patch", 384: "sweep-raster-sil",
+                     1024: "sweep-raster-sil"}
+    assert bc.default_layout("cuda:0") == "sweep-raster-patch" and bc.default_layout("cuda:0", (257, 64)) == \
+        "sweep-raster-sil"
     assert [bc.default_coarse("cuda:0", picks[s], (s, s)) for s in (128, 256, 384)] == [8, 8, 8]
     # the other sweep layouts: 16 px tiles up to 256 px, 32 px above where the rows take the rendered half
     assert [bc.default_coarse("cuda:0", lay, (s, s)) for lay in ("sweep-sil", "sweep-spans-sil")

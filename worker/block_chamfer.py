@@ -531,11 +531,12 @@ def default_layout(device, image_size: tuple[int, int] | None = None) -> str:
     ``sweep-spans``, the previous default, at 128 px and 1.12 times at 384 px in
     one ``phalanx bench`` run each on the 2-core machine: docs/benchmarks.md),
     ``sweep-spans`` for images too wide for its band (``mask_band_rows``).
-    CUDA: ``sweep-raster-sil``, the fastest of one H200 run (docs/benchmarks.md,
-    2026-12-14 04:10): 12.0-12.5 M comparisons/s at 128 px against 8.6-8.9 for
-    ``sweep-sil`` (the default before, up to 256 px), 3.2-3.3 M at 384 px
-    against 2.9 for ``sweep-spans-sil`` (the default before, above).
-    ``PHALANX_LAYOUT`` overrides both.
+    CUDA: ``sweep-raster-patch`` up to 256 px a side, 15.1 M comparisons/s at
+    128 px against 12.2 for ``sweep-raster-sil`` in one H100 run
+    (docs/benchmarks.md, 2026-12-14 05:41); ``sweep-raster-sil`` above, 3.31 M
+    at 384 px against the patches' 3.07 there (and 12.0-12.5 M at 128 px
+    against 8.6-8.9 for ``sweep-sil``, the default before it, on an H200 at
+    04:10).  ``PHALANX_LAYOUT`` overrides both.
     """
     layout = os.environ.get("PHALANX_LAYOUT")
     if layout:
@@ -544,7 +545,7 @@ def default_layout(device, image_size: tuple[int, int] | None = None) -> str:
         # the widest images' band would hold fewer rows than the CPU's 8 px tiles
         wide = image_size is not None and mask_band_rows(image_size[0]) < 8
         return "sweep-spans" if wide else "sweep-raster-mask"
-    return "sweep-raster-sil"
+    return "sweep-raster-patch" if small_image(image_size) else "sweep-raster-sil"
 
 
 # the words of the mask layout's band (``raster_walk``): its scratch band and its shared copy

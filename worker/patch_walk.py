@@ -16,14 +16,17 @@ of the patch R(q) <= c + rho and R_i(q) >= c_i - rho: a primitive with c_i >=
 c + 2 rho can never be the nearest at any pixel of the patch, and where c +
 rho < 0 every pixel is covered (an overlap, nothing evaluated).  The lanes
 decide a round of patches at once, a patch each, into a shared tile, and then
-take the round's pixels a lane each, every pixel testing its own patch's few
-primitives (2-3 at 128 px against the 14 of a 32 px tile's mask), the one
-nearest the centre first, returning at the first that covers it: the lanes
-differ in which capsule they evaluate but not in the code they run, and a
-warp waits only for its longest list.  The
-patches' centres and radii depend on the frame only (the host computes them
-with the tile lists), so a decision costs no reduction and no barrier beyond
-the round's.
+take each decided patch's pixels together, a lane a pixel, all testing the
+patch's few primitives (2-4 at 128 px against the 14 of a 32 px tile's mask),
+the one nearest the centre first, each lane returning at the first that
+covers its pixel.  The patches' centres and radii depend on the frame only
+(the host computes them with the tile lists), so a decision costs no
+reduction and no barrier beyond the round's.  (The "-pixels" layout takes
+the round's pixels a lane each instead, every pixel with its own
+patch's primitives: no lane idle on a patch of fewer than 32 pixels, the
+lanes differing in which capsule they evaluate but not in the code they run.
+"sweep-raster-patch-pixels"; not yet timed on a GPU; on the CPU's one lane
+both layouts are one walk.)
 
 The rendered half is the raster's (``raster_rows``).  On Warp's CPU device the
 one lane decides each patch and walks its pixels in turn.
@@ -48,6 +51,8 @@ wp.set_module_options({"enable_backward": False, "max_unroll": 4, **cuda_module_
 
 # patches decided a round (the shared tile's length)
 PATCH_ROUND = wp.constant(32)
+# an A/B switch for a GPU session (it compiles its own module): a deciding
+# lane's distances kept between its two passes (PHALANX_PATCH_KEEP=1)
 KEEP_DISTANCES = int(os.environ.get("PHALANX_PATCH_KEEP", "0"))
 
 
@@ -123,43 +128,64 @@ def patch_pixels(prims: Any, p: int, c: int, lanes: Any, frame: FrameTables, g: 
 
 
 @wp.func
+def patch_round(prims: Any, p: int, c: int, lanes: BlockLanes, frame: FrameTables, decisions: Any, kept: Any,
+                start: int, total: int, rounds: int):
+    """Patches ``start`` on, a lane each (lanes past PATCH_ROUND decide nothing),
+    decided into ``decisions``; every lane of the block must call it."""
+    g = start + lanes.lane
+    d = wp.vec2i()
+    if g < total and lanes.lane < PATCH_ROUND:
+        d = patch_decision(prims, p, c, frame.sil_patch_discs[c, g], lanes.lane, kept)
+    # a barrier first: every lane is done reading the last round's decisions
+    wp.tile_scatter_masked(decisions, 0, d, False)
+    wp.tile_scatter_masked(decisions, lanes.lane, d, lanes.lane < PATCH_ROUND)
+
+
+@wp.func
 def patch_walk(prims: Any, p: int, c: int, lanes: BlockLanes, frame: FrameTables, decisions: Any,
-               kept: Any) -> wp.vec2d:
+               kept: Any, pixel_walk: int) -> wp.vec2d:
     """This lane's (camera sum, overlap count) over camera c's patches, decided a
-    round at a time into ``decisions`` (a shared tile of PATCH_ROUND vec2i;
-    lanes past it decide nothing), then the round's pixels a lane each, every
-    pixel with its own patch's decision; every lane of the block must call it."""
+    round at a time (``patch_round``), then (``pixel_walk`` 0) each decided
+    patch's pixels shared by the lanes, all testing the patch's primitives, or
+    (1) the round's pixels a lane each, every pixel with its own patch's
+    decision; every lane of the block must call it."""
     total = frame.sil_patch_count[c]
     rounds = wp.min(lanes.count, PATCH_ROUND)
     acc = wp.vec2d()
     for start in range(0, total, rounds):
-        g = start + lanes.lane
-        d = wp.vec2i()
-        if g < total and lanes.lane < PATCH_ROUND:
-            d = patch_decision(prims, p, c, frame.sil_patch_discs[c, g], lanes.lane, kept)
-        # a barrier first: every lane is done reading the last round's decisions
-        wp.tile_scatter_masked(decisions, 0, d, False)
-        wp.tile_scatter_masked(decisions, lanes.lane, d, lanes.lane < PATCH_ROUND)
-        last = frame.sil_patch_ranges[c, wp.min(start + rounds, total) - 1]
-        camera_sum = float(0.0)
-        overlap = int(0)
-        for k in range(frame.sil_patch_ranges[c, start][0] + lanes.lane, last[0] + last[1], lanes.count):
-            own = decisions[frame.sil_pixel_patch[c, k] - start]
-            r = float(-1.0)
-            if own[0] != 0:
-                packed = frame.sil_pixels[c, k]
-                r = plain_sdf(prims, p, c, own[1], own[0], float(packed & PIXEL_MASK), float(packed >> PIXEL_SHIFT))
-            if r < 0.0:
-                overlap += 1
-            else:
-                camera_sum += r
-        acc += wp.vec2d(wp.float64(camera_sum), wp.float64(overlap))
+        patch_round(prims, p, c, lanes, frame, decisions, kept, start, total, rounds)
+        if pixel_walk == 0:
+            for j in range(wp.min(rounds, total - start)):
+                acc += patch_pixels(prims, p, c, lanes, frame, start + j, decisions[j])
+        else:
+            acc += round_pixels(prims, p, c, lanes, frame, decisions, start, wp.min(start + rounds, total))
     return acc
 
 
 @wp.func
+def round_pixels(prims: Any, p: int, c: int, lanes: BlockLanes, frame: FrameTables, decisions: Any, start: int,
+                 end: int) -> wp.vec2d:
+    """This lane's (camera sum, overlap count) over the pixels of patches
+    ``start`` to ``end`` - 1 (decided in ``decisions`` from ``start`` on), a lane a pixel."""
+    last = frame.sil_patch_ranges[c, end - 1]
+    camera_sum = float(0.0)
+    overlap = int(0)
+    for k in range(frame.sil_patch_ranges[c, start][0] + lanes.lane, last[0] + last[1], lanes.count):
+        own = decisions[frame.sil_pixel_patch[c, k] - start]
+        r = float(-1.0)
+        if own[0] != 0:
+            packed = frame.sil_pixels[c, k]
+            r = plain_sdf(prims, p, c, own[1], own[0], float(packed & PIXEL_MASK), float(packed >> PIXEL_SHIFT))
+        if r < 0.0:
+            overlap += 1
+        else:
+            camera_sum += r
+    return wp.vec2d(wp.float64(camera_sum), wp.float64(overlap))
+
+
+@wp.func
 def patch_walk(prims: Any, p: int, c: int, lanes: SerialLane, frame: FrameTables, decisions: Any,
-               kept: Any) -> wp.vec2d:
+               kept: Any, pixel_walk: int) -> wp.vec2d:
     acc = wp.vec2d()
     for g in range(frame.sil_patch_count[c]):
         acc += patch_pixels(prims, p, c, lanes, frame, g,
@@ -180,37 +206,47 @@ def patch_distances():
 
 @wp.func
 def patch_sums(prims: Any, p: int, c: int, lanes: Any, frame: FrameTables, metric: int, store: CompactPrims,
-               decisions: Any, kept: Any) -> wp.vec4d:
+               decisions: Any, kept: Any, pixel_walk: int) -> wp.vec4d:
     """This lane's (rendered sum, rendered count, camera sum, overlap count): the
-    raster's rendered half, the patches' camera half."""
+    raster's rendered half, the patches' camera half (``patch_walk``)."""
     acc = wp.vec4d()
     if metric != METRIC_HALF_CAMERA:
         acc += raster_half(prims, p, c, lanes, frame, walk_box(prims, p, c, frame, 1), store)
     if metric != METRIC_HALF_RENDERED:
-        camera = patch_walk(prims, p, c, lanes, frame, decisions, kept)
+        camera = patch_walk(prims, p, c, lanes, frame, decisions, kept, pixel_walk)
         acc[2] += camera[0]
         acc[3] += camera[1]
     return acc
 
 
-@wp.kernel
-def patch_block_kernel(
-    prims: CompactPrims,
-    frame: FrameTables,
-    metric: int,
-    w1: float,
-    w2: float,
-    empty_penalty: float,
-    mode: int,
-    out: wp.array2d(dtype=wp.float32),
-):
-    """``mode`` is taken for the sweep kernels' signature."""
-    p, c, lane = wp.tid()
-    decisions = wp.tile_zeros(shape=PATCH_ROUND, dtype=wp.vec2i, storage="shared")
-    sums = block_total(patch_sums(shared_records(prims, p, c), p, c, block_lanes(lane), frame, metric, prims,
-                                  decisions, patch_distances()))
-    if lane == 0:
-        out[c, p] = finish_distance(sums, frame, c, metric, w1, w2, empty_penalty)
+def patch_kernel(pixel_walk: int):
+    """The patch layouts' block kernel: ``pixel_walk`` 0 a patch's pixels at a
+    time ("sweep-raster-patch"), 1 the round's ("sweep-raster-patch-pixels"),
+    the other's code not in it."""
+
+    @wp.kernel(name=f"patch_block_kernel_pixels{pixel_walk}")
+    def kernel(
+        prims: CompactPrims,
+        frame: FrameTables,
+        metric: int,
+        w1: float,
+        w2: float,
+        empty_penalty: float,
+        mode: int,
+        out: wp.array2d(dtype=wp.float32),
+    ):
+        """``mode`` is taken for the sweep kernels' signature."""
+        p, c, lane = wp.tid()
+        decisions = wp.tile_zeros(shape=PATCH_ROUND, dtype=wp.vec2i, storage="shared")
+        sums = block_total(patch_sums(shared_records(prims, p, c), p, c, block_lanes(lane), frame, metric, prims,
+                                      decisions, patch_distances(), wp.static(pixel_walk)))
+        if lane == 0:
+            out[c, p] = finish_distance(sums, frame, c, metric, w1, w2, empty_penalty)
+
+    return kernel
+
+
+PATCH_BLOCK_KERNELS = (patch_kernel(0), patch_kernel(1))
 
 
 @wp.kernel
@@ -225,5 +261,5 @@ def patch_serial_kernel(
     out: wp.array2d(dtype=wp.float32),
 ):
     p, c = wp.tid()
-    sums = patch_sums(prims, p, c, serial_lane(), frame, metric, prims, 0, 0)
+    sums = patch_sums(prims, p, c, serial_lane(), frame, metric, prims, 0, 0, 0)
     out[c, p] = finish_distance(sums, frame, c, metric, w1, w2, empty_penalty)

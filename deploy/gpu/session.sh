@@ -7,10 +7,12 @@
 #   CONFIGS=sweep:0:4:32,sweep-sil:0:4:32,...  SIZES_E2E="128 384"  PARTS_E2E="2"  WORKERS="1 5"  FRAMES=20
 #   SPINS="0 2" (workers: ms the coordinator and workers poll awake, common/netpoll.py)  SIZES_WORKERS="128"
 #   trace: one local worker with PHALANX_TRACE for each of SPINS, split by coordinator.trace_report
-#   BENCH=1 (0: skip the bench table)  BENCH_BATCHES=256,4096  NCU=1 (0: skip ncu)  CONFIG_NCU=sweep-raster-sil:0:8:32
+#   BENCH=1 (0: skip the bench table)  BENCH_BATCHES=256,4096  NCU=1 (0: skip ncu)  CONFIG_NCU=sweep-raster-patch:0:8:32
 #   source: ncu SourceCounters of the default layout, summarised by deploy/gpu/source_profile.py
 #   filter: phalanx bench --filter (the particle filter's own arithmetic, this host's CPU)
 #   halves: the default layouts' profile with each chamfer half alone (CONFIGS_HALVES)
+#   patch: the patch layouts' A/B (profile_kernels, one process a variant): the decisions' distances
+#     kept (PHALANX_PATCH_KEEP=1), 16 px patches (PHALANX_PATCH_WIDTH=16), against the defaults
 #   STEPS="transport profile e2e tests workers bench ncu" (the default: all but source, filter and halves, about 10
 #   minutes with first compiles; one device call runs at most 10, so split it over two:
 #   STEPS="transport e2e workers", then STEPS="profile tests bench ncu")
@@ -35,7 +37,7 @@ fi
 if want profile; then
 log "kernel profile (batch 4096 x 5, one launch, no graph)"
 timeout 150 python3 deploy/gpu/profile_kernels.py --sizes 128,384 --metrics chamfer --repeats 5 \
-  --configs "${CONFIGS:-sweep-raster-sil:0:8:32,sweep-raster-patch:0:8:32}" \
+  --configs "${CONFIGS:-sweep-raster-sil:0:8:32,sweep-raster-patch:0:8:32,sweep-raster-patch-pixels:0:8:32}" \
   --json "$OUT/prof.json" 2>&1 | grep -E "^ *[0-9]+ " | tee "$OUT/prof.txt"
 fi
 if want e2e; then
@@ -61,6 +63,16 @@ if want bench && [ "${BENCH:-1}" = 1 ]; then
   timeout 150 python3 -m coordinator.bench --sizes 128,384 --batches "${BENCH_BATCHES:-256,4096}" --devices cuda \
     --repeats 3 --json "$OUT/bench.json" 2>&1 | grep -E "^ *(size|128|384) "
 fi
+if want patch; then
+  for v in "KEEP=0 WIDTH=8" "KEEP=1 WIDTH=8" "KEEP=0 WIDTH=16"; do
+    log "patch variant PHALANX_PATCH_$v (batch 4096 x 5, one launch)"
+    tag=$(echo "$v" | tr -d ' =')
+    env PHALANX_PATCH_${v% *} PHALANX_PATCH_${v#* } timeout 150 python3 deploy/gpu/profile_kernels.py --sizes 128,384 \
+      --metrics chamfer,half_camera --repeats 5 --json "$OUT/patch_$tag.json" \
+      --configs sweep-raster-sil:0:8:32,sweep-raster-patch:0:8:32,sweep-raster-patch-pixels:0:8:32 2>&1 \
+      | grep -E "^ *[0-9]+ " | tee "$OUT/patch_$tag.txt"
+  done
+fi
 if want filter; then
   log "the filter's own arithmetic an iteration (phalanx bench --filter)"
   timeout 120 python3 -m coordinator.bench --filter --frames 40 --repeats 5 --json "$OUT/filter.json" 2>&1 | grep " us "
@@ -75,7 +87,7 @@ if want source; then
   log "source-level profile of the default layout at 128 px (deploy/gpu/source_profile.py)"
   PHALANX_LINEINFO=1 timeout 240 ncu --clock-control none -k regex:sweep_chamfer -c 1 --section SourceCounters \
     --section InstructionStats --import-source yes -o "$OUT/source" \
-    python3 deploy/gpu/profile_kernels.py --ncu --configs "${CONFIG_NCU:-sweep-raster-sil:0:8:32}" > "$OUT/source_log.txt" 2>&1
+    python3 deploy/gpu/profile_kernels.py --ncu --configs "${CONFIG_NCU:-sweep-raster-patch:0:8:32}" > "$OUT/source_log.txt" 2>&1
   ncu -i "$OUT/source.ncu-rep" --page source --csv --print-source sass > "$OUT/source_sass.csv" 2>&1
   python3 deploy/gpu/source_profile.py "$OUT/source_sass.csv" --comparisons 20480 | tee "$OUT/source_profile.txt"
   rm -f "$OUT/source.ncu-rep"
@@ -83,7 +95,7 @@ fi
 if want ncu && [ "${NCU:-1}" = 1 ]; then
   log "ncu of the default layout"
   timeout 60 ncu --clock-control none -k regex:"chamfer_kernel" --section LaunchStats --section Occupancy \
-    --section SpeedOfLight --section WarpStateStats python3 deploy/gpu/profile_kernels.py --ncu --configs "${CONFIG_NCU:-sweep-raster-sil:0:8:32}" \
+    --section SpeedOfLight --section WarpStateStats python3 deploy/gpu/profile_kernels.py --ncu --configs "${CONFIG_NCU:-sweep-raster-patch:0:8:32}" \
     > "$OUT/ncu.txt" 2>&1
   grep -E "^  [a-z_]+.*\(|Registers Per|Achieved Occupancy|Duration|Warp Cycles Per Issued|Active Threads" "$OUT/ncu.txt" | head -20
 fi

@@ -159,7 +159,8 @@ def test_a_patch_keeps_every_primitive_nearest_at_its_pixels(kept: int, device: 
 @pytest.mark.parametrize("device", DEVICES)
 @pytest.mark.parametrize(("layout", "lanes"), [("sweep-raster-patch", 1), ("sweep-raster-patch", 32),
                                                ("sweep-raster-patch", 64), ("sweep-raster-patch-pixels", 32),
-                                               ("sweep-raster-patch-pixels", 64)])
+                                               ("sweep-raster-patch-pixels", 64), ("sweep-raster-patch-split", 32),
+                                               ("sweep-raster-patch-pixels-split", 64)])
 @pytest.mark.parametrize("metric", METRICS)
 def test_many_rounds_of_patches_give_the_reference(metric: str, layout: str, lanes: int, device: str,
                                                    monkeypatch) -> None:

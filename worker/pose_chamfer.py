@@ -41,7 +41,7 @@ from .compact_chamfer import compact_buffers, compact_chamfer_kernel, compact_ch
     compact_prims_kernel, launch_compact_split
 from .frame_tables import MAX_IMAGE_SIDE, TILE_SIZE, SilhouetteFrame
 from .raster_rows import ITEMS, ROW_WORDS, SCRATCH_WORDS
-from .patch_walk import PATCH_BLOCK_KERNELS, patch_serial_kernel
+from .patch_walk import PATCH_BLOCK_KERNELS, launch_patch_split, patch_serial_kernel
 from .raster_walk import BAND_WORDS, QUEUE, masked_block_kernel, masked_serial_kernel, vote_block_kernel
 from .sweep_chamfer import AHEAD, LISTS, PLAIN, RASTER, SPANS, SWEEP_BLOCK_KERNELS, sweep_ahead_kernel, \
     sweep_chamfer_serial_kernel, sweep_part_kernel, sweep_part_serial_kernel
@@ -65,8 +65,10 @@ MASK_LAYOUT = "sweep-raster-mask"
 VOTE_LAYOUT = "sweep-raster-vote"
 MASK_LAYOUTS = (MASK_LAYOUT, VOTE_LAYOUT)
 # the camera half by the silhouette's 8 x 4 patches, each decided by one lane
-# (``patch_walk``): their pixels a patch at a time, or a round of patches' at a time
-PATCH_LAYOUTS = ("sweep-raster-patch", "sweep-raster-patch-pixels")
+# (``patch_walk``): their pixels a patch at a time, or a round of patches' at a
+# time (pixel walk 0 or 1), in one launch or each half in its own ("-split")
+PATCH_LAYOUTS = {"sweep-raster-patch": (0, False), "sweep-raster-patch-pixels": (1, False),
+                 "sweep-raster-patch-split": (0, True), "sweep-raster-patch-pixels-split": (1, True)}
 RASTER_LAYOUTS = ("sweep-raster", "sweep-raster-sil", "sweep-raster-sil-plain", *MASK_LAYOUTS, *PATCH_LAYOUTS)
 LAYOUTS = ("tiles", "pixels", "compact", "compact-split", *SWEEP_LAYOUTS, *MASK_LAYOUTS, *PATCH_LAYOUTS,
            *AHEAD_LAYOUTS)
@@ -393,8 +395,12 @@ class WarpPoseChamfer:
             launch_chamfer(vote_block_kernel if self.layout == VOTE_LAYOUT else masked_block_kernel,
                            masked_serial_kernel, dim, [self._compact, *frame_inputs, 0], self._out, self.block_dim,
                            self.device)
+        elif self.layout in PATCH_LAYOUTS and blocks and PATCH_LAYOUTS[self.layout][1]:
+            launch_patch_split(self._compact, self.frame.tables, self.metric,
+                               (float(self.settings.w1), float(self.settings.w2)), float(self.penalty),
+                               PATCH_LAYOUTS[self.layout][0], self._sums, self._out, self.block_dim, self.device)
         elif self.layout in PATCH_LAYOUTS:
-            launch_chamfer(PATCH_BLOCK_KERNELS[PATCH_LAYOUTS.index(self.layout)], patch_serial_kernel, dim,
+            launch_chamfer(PATCH_BLOCK_KERNELS[PATCH_LAYOUTS[self.layout][0]], patch_serial_kernel, dim,
                            [self._compact, *frame_inputs, 0], self._out, self.block_dim, self.device)
         elif self.layout in SWEEP_LAYOUTS and self.parts == 1:
             launch_chamfer(SWEEP_BLOCK_KERNELS[SWEEP_LAYOUTS[self.layout]], sweep_chamfer_serial_kernel, dim,

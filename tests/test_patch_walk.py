@@ -21,6 +21,7 @@ from tests.test_raster_rows import framed
 from worker.frame_tables import PATCH_PIXELS, PATCH_WIDTH, TILE_SIZE, FrameTables, SilhouetteFrame, TilingOrder, \
     silhouette_patches
 from worker.patch_walk import patch_decision
+from worker.pose_chamfer import WarpPoseChamfer
 from worker.sweep_chamfer import centre_distances
 from worker.warp_sdf import CompactPrims
 
@@ -66,7 +67,7 @@ def test_patches_hold_every_silhouette_pixel_once(width: int, height: int, coars
             or radius == exact == 0.0
     # the device tables: the same patches, and each pixel's own
     monkeypatch.setenv("PHALANX_PATCH_WIDTH", str(patch))
-    frame = SilhouetteFrame((width, height), 2, 100.0, "cpu", coarse)
+    frame = SilhouetteFrame((width, height), 2, 100.0, "cpu", coarse, patches=True)
     frame.upload(np.stack([sil, np.zeros_like(sil)]))
     t = frame.tables
     assert t.sil_patch_count.numpy().tolist() == [len(ranges), 0]
@@ -122,7 +123,7 @@ def test_a_patch_keeps_every_primitive_nearest_at_its_pixels(kept: int, device: 
     poses = random_poses(rng, 6)
     prims_np = pose_primitives(poses, shape, cams)
     sils = np.stack([blob(rng, width, height, 0.8) for _ in cams])
-    frame = SilhouetteFrame((width, height), len(cams), 100.0, device, 2)
+    frame = SilhouetteFrame((width, height), len(cams), 100.0, device, 2, patches=True)
     frame.upload(sils)
     t = frame.tables
     count = int(t.sil_patch_count.numpy().max())
@@ -181,3 +182,20 @@ def test_many_rounds_of_patches_give_the_reference(metric: str, layout: str, lan
         assert int(chamfer.frame.tables.sil_patch_count.numpy()[0]) > 2 * 32  # three rounds, the last part-full
         got = chamfer.evaluate_poses(poses)
     np.testing.assert_allclose(got, reference.evaluate(poses), rtol=1e-4, atol=1e-3)
+
+
+def test_only_the_patch_layouts_build_patches_and_adopt_frames_with_them() -> None:
+    """Other layouts leave the patches out of a frame (their host time); a patch
+    layout refuses to read such a frame and reads a patch layout's."""
+    shape, cams, sils, poses = scene(9, 4)
+    mask = WarpPoseChamfer(shape, cams, layout="sweep-raster-mask")
+    mask.set_frame(sils)
+    assert not mask.frame.patches and mask.frame.tables.sil_patch_count.numpy().tolist() == [0, 0, 0]
+    patch = WarpPoseChamfer(shape, cams, layout="sweep-raster-patch", coarse=mask.coarse)
+    with pytest.raises(ValueError, match="no silhouette patches"):
+        patch.adopt_frame(mask)
+    patch.set_frame(sils)
+    assert patch.frame.patches and patch.frame.tables.sil_patch_count.numpy()[0] > 0
+    other = WarpPoseChamfer(shape, cams, layout="sweep-raster-patch", coarse=mask.coarse)
+    other.adopt_frame(patch)
+    np.testing.assert_array_equal(other.evaluate_poses(poses), patch.evaluate_poses(poses))

@@ -262,11 +262,14 @@ class SilhouetteFrame:
     ``on_device``: compute the distance transform and the summed-area table
     with the kernels above instead of on the host; None means on CUDA devices
     only (on Warp's CPU device the host's scipy and OpenCV are faster).
+    ``patches``: build the silhouette's patches too (the patch layouts read
+    them; 0.2 ms a camera of a frame at 384 px on the host); without, their
+    tables hold one entry a camera and no patch.
     """
 
     def __init__(
         self, image_size: tuple[int, int], num_cameras: int, penalty: float, device, coarse: int = 1,
-        on_device: bool | None = None,
+        on_device: bool | None = None, patches: bool = False,
     ) -> None:
         width, height = int(image_size[0]), int(image_size[1])
         self.image_size = (width, height)
@@ -276,6 +279,7 @@ class SilhouetteFrame:
         self.coarse = int(coarse)
         # the patches' width (``silhouette_patches``); PHALANX_PATCH_WIDTH for an A/B on the GPU
         self.patch_width = int(os.environ.get("PHALANX_PATCH_WIDTH", PATCH_WIDTH))
+        self.patches = bool(patches)
         if self.coarse < 1:
             raise ValueError(f"coarse: expected at least 1, got {coarse}")
         if max(width, height) > MAX_IMAGE_SIDE:
@@ -292,10 +296,11 @@ class SilhouetteFrame:
             t.sil_coarse = wp.zeros((num_cameras, tiles), dtype=wp.vec4i)
             t.sil_coarse_count = wp.zeros(num_cameras, dtype=wp.int32)
             # at most one patch a fine tile
-            t.sil_patch_ranges = wp.zeros((num_cameras, tiles), dtype=wp.vec2i)
-            t.sil_patch_discs = wp.zeros((num_cameras, tiles), dtype=wp.vec4)
+            patch_slots = tiles if self.patches else 1
+            t.sil_patch_ranges = wp.zeros((num_cameras, patch_slots), dtype=wp.vec2i)
+            t.sil_patch_discs = wp.zeros((num_cameras, patch_slots), dtype=wp.vec4)
             t.sil_patch_count = wp.zeros(num_cameras, dtype=wp.int32)
-            t.sil_pixel_patch = wp.zeros((num_cameras, width * height), dtype=wp.int32)
+            t.sil_pixel_patch = wp.zeros((num_cameras, width * height if self.patches else 1), dtype=wp.int32)
         self._order = TilingOrder(width, height, self.coarse)
         cells = self._order.coarse_across * -(-height // self._order.span)
         with wp.ScopedDevice(self.device):
@@ -344,11 +349,13 @@ class SilhouetteFrame:
             tiles[c, : len(fine)] = fine
             coarse[c, : len(tl)] = tl
             counts[c], coarse_counts[c] = len(px), len(tl)
-            patch_ranges, patch_discs = silhouette_patches(px, fine, self.patch_width)
-            ranges[c, : len(patch_ranges)] = patch_ranges
-            discs[c, : len(patch_discs)] = patch_discs
-            patch_counts[c] = len(patch_ranges)
-            pixel_patch[c, : len(px)] = np.repeat(np.arange(len(patch_ranges), dtype=np.int32), patch_ranges[:, 1])
+            if self.patches:
+                patch_ranges, patch_discs = silhouette_patches(px, fine, self.patch_width)
+                ranges[c, : len(patch_ranges)] = patch_ranges
+                discs[c, : len(patch_discs)] = patch_discs
+                patch_counts[c] = len(patch_ranges)
+                pixel_patch[c, : len(px)] = np.repeat(np.arange(len(patch_ranges), dtype=np.int32),
+                                                      patch_ranges[:, 1])
             at[c, (tl[:, 1] // span) * self._order.coarse_across + tl[:, 0] // span] = np.arange(len(tl))
         # every host -> device copy before the distance kernels are queued: a
         # copy from pageable memory waits for the work queued before it
@@ -358,10 +365,11 @@ class SilhouetteFrame:
         t.sil_coarse.assign(coarse)
         t.sil_coarse_count.assign(coarse_counts)
         t.sil_coarse_at.assign(at)
-        t.sil_patch_ranges.assign(ranges)
-        t.sil_patch_discs.assign(discs)
-        t.sil_patch_count.assign(patch_counts)
-        t.sil_pixel_patch.assign(pixel_patch)
+        if self.patches:
+            t.sil_patch_ranges.assign(ranges)
+            t.sil_patch_discs.assign(discs)
+            t.sil_patch_count.assign(patch_counts)
+            t.sil_pixel_patch.assign(pixel_patch)
         if self.on_device:
             self._sils.assign(sils.astype(np.uint8))
             C = self.num_cameras

@@ -198,7 +198,8 @@ class WarpPoseChamfer:
             raise ValueError(f"group_width: expected a divisor of block_dim {self.block_dim}, got {self.group_width}")
         self._prims = None
         self._compact = None
-        self.frame = SilhouetteFrame(self.image_size, len(self.cameras), self.penalty, self.device, self.coarse)
+        self.frame = SilhouetteFrame(self.image_size, len(self.cameras), self.penalty, self.device, self.coarse,
+                                     patches=self.layout in PATCH_LAYOUTS)
         self._poses = None
         self._out = None
         self._host_poses = None
@@ -220,8 +221,10 @@ class WarpPoseChamfer:
         """Read the frame tables ``other`` uploaded (same device and rig; the kernel
         only reads them), so several instances can split one batch over threads."""
         if other.device != self.device or other.image_size != self.image_size \
-                or other.num_cameras != self.num_cameras or other.coarse != self.coarse:
-            raise ValueError("adopt_frame: instances differ in device, image size, camera count or tiling")
+                or other.num_cameras != self.num_cameras or other.coarse != self.coarse \
+                or (self.layout in PATCH_LAYOUTS and not other.frame.patches):
+            raise ValueError("adopt_frame: instances differ in device, image size, camera count or tiling, or "
+                             "the frame has no silhouette patches for this layout")
         self.frame = other.frame
 
     def evaluate_poses(self, poses: np.ndarray) -> np.ndarray:

@@ -6,6 +6,10 @@ covers all of it; and the layout must give the reference's numbers on
 silhouettes of many rounds of patches."""
 from __future__ import annotations
 
+import os
+import subprocess
+import sys
+
 import numpy as np
 import pytest
 import warp as wp
@@ -77,14 +81,19 @@ def test_patches_hold_every_silhouette_pixel_once(width: int, height: int, coars
     np.testing.assert_array_equal(t.sil_pixel_patch.numpy()[0, :len(packed)], owner)
 
 
-def test_no_silhouette_has_no_patches_and_widths_are_checked() -> None:
+def test_no_silhouette_has_no_patches_and_widths_are_checked(monkeypatch) -> None:
     packed, fine, _ = TilingOrder(20, 12, 2).tiles(np.zeros((12, 20), dtype=bool))
     ranges, discs = silhouette_patches(packed, fine)
     assert ranges.shape == (0, 2) and discs.shape == (0, 4)
     packed, fine, _ = TilingOrder(20, 12, 2).tiles(np.ones((12, 20), dtype=bool))
-    for width in (0, 6):
-        with pytest.raises(ValueError, match="patch width"):
+    for width in (0, 2, 6, 12):
+        with pytest.raises(ValueError, match="patch width: expected a power of two"):
             silhouette_patches(packed, fine, width)
+    # the environment's width is read where patches are built, and checked there
+    monkeypatch.setenv("PHALANX_PATCH_WIDTH", "12")
+    with pytest.raises(ValueError, match="got 12"):
+        SilhouetteFrame((20, 12), 1, 100.0, "cpu", 2, patches=True)
+    assert SilhouetteFrame((20, 12), 1, 100.0, "cpu", 2).patch_width == PATCH_WIDTH
 
 
 @wp.kernel
@@ -94,9 +103,9 @@ def patch_decisions_kernel(prims: CompactPrims, frame: FrameTables, kept: int, o
     p, c, g = wp.tid()
     if g < frame.sil_patch_count[c]:
         if kept == 1:
-            out[p, c, g] = patch_decision(prims, p, c, frame.sil_patch_discs[c, g], 0, centre_distances())
+            out[p, c, g] = patch_decision(prims, p, c, frame.sil_patch_discs[c, g], centre_distances())
         else:
-            out[p, c, g] = patch_decision(prims, p, c, frame.sil_patch_discs[c, g], 0, 0)
+            out[p, c, g] = patch_decision(prims, p, c, frame.sil_patch_discs[c, g], 0)
 
 
 def primitive_distances(prims, p: int, c: int, size: tuple[int, int]) -> np.ndarray:
@@ -109,17 +118,33 @@ def primitive_distances(prims, p: int, c: int, size: tuple[int, int]) -> np.ndar
     return np.stack(out)
 
 
+def distances_at(prims, p: int, c: int, x: float, y: float) -> np.ndarray:
+    """R_i (17,) of every primitive of (candidate p, camera c) at one point, float64."""
+    px, py = np.array([x]), np.array([y])
+    out = [_segment_distance(px, py, np.array([ax, ay]), np.array([bx, by]))[0] - r
+           for ax, ay, bx, by, r in prims.caps[p, c].astype(np.float64)]
+    out += [_polygon_signed_distance(px, py, vertices.astype(np.float64))[0] - r
+            for vertices, r in zip(prims.polys[p, c], prims.poly_r[p, c].astype(np.float64))]
+    return np.array(out)
+
+
+ODD_SIZE = (53, 42)  # neither side a multiple of a patch's 8 x 4: the border patches are clipped
+
+
 @pytest.mark.parametrize("device", DEVICES)
 @pytest.mark.parametrize("kept", [0, 1])
 def test_a_patch_keeps_every_primitive_nearest_at_its_pixels(kept: int, device: str) -> None:
-    """For random hands over silhouettes that fill most of the odd rig's images:
-    at each pixel of a patch, R over the patch's mask is R over all primitives
-    (outside the hand) or below zero with it (inside); the patch's first
-    primitive is in its mask; a patch called covered is covered everywhere."""
+    """For random hands over silhouettes that fill most of the odd rig's images
+    (of a size that clips the border patches): at each pixel of a patch, R over
+    the patch's mask is R over all primitives (outside the hand) or below zero
+    with it (inside); the patch's first primitive is in its mask; a patch called
+    covered is covered everywhere; and the mask is the rule's own, rebuilt in
+    float64 at the patch's centre (R_i(o) < R(o) + 2 (rho + 1e-3)), wherever a
+    distance is not within rounding of the limit."""
     rng = np.random.default_rng(3)
     shape = HandShape.default()
-    cams = odd_rig()
-    width, height = cams[0].size
+    cams = odd_rig(ODD_SIZE)
+    width, height = ODD_SIZE
     poses = random_poses(rng, 6)
     prims_np = pose_primitives(poses, shape, cams)
     sils = np.stack([blob(rng, width, height, 0.8) for _ in cams])
@@ -131,6 +156,7 @@ def test_a_patch_keeps_every_primitive_nearest_at_its_pixels(kept: int, device: 
     wp.launch(patch_decisions_kernel, dim=out.shape, inputs=[records_of(prims_np, device), t, kept, out], device=device)
     decisions = out.numpy()
     ranges = t.sil_patch_ranges.numpy()
+    discs = t.sil_patch_discs.numpy()
     packed = t.sil_pixels.numpy()
     covered_patches = dropped = 0
     for c in range(len(cams)):
@@ -142,46 +168,85 @@ def test_a_patch_keeps_every_primitive_nearest_at_its_pixels(kept: int, device: 
                 pu = packed[c, start:start + n] & 0xFFFF
                 pv = packed[c, start:start + n] >> 16
                 every = dist[:, pv, pu].min(axis=0)
+                cx, cy, radius = (float(x) for x in discs[c, g, :3])
+                centre = distances_at(prims_np, p, c, cx, cy)
+                reach = radius + 1e-3
                 if mask == 0:
                     covered_patches += 1
                     assert np.all(every < 0.0), (p, c, g)
+                    assert centre.min() < -reach + 1e-4
                     continue
+                assert centre.min() > -reach - 1e-4
                 assert (mask >> first) & 1
-                kept = [i for i in range(17) if (mask >> i) & 1]
-                dropped += 17 - len(kept)
-                own = dist[kept][:, pv, pu].min(axis=0)
+                chosen = [i for i in range(17) if (mask >> i) & 1]
+                dropped += 17 - len(chosen)
+                own = dist[chosen][:, pv, pu].min(axis=0)
                 outside = every >= 1e-3
                 np.testing.assert_allclose(own[outside], every[outside], rtol=1e-6, atol=1e-4)
                 assert np.all(own[every <= -1e-3] < 0.0)
+                limit = centre.min() + 2.0 * reach
+                clear = np.abs(centre - limit) > 1e-4
+                bits = np.array([(mask >> i) & 1 for i in range(17)], dtype=bool)
+                np.testing.assert_array_equal(bits[clear], (centre < limit)[clear])
     # the scene decides both ways: neither check is empty
     assert covered_patches > 20 and dropped > 1000
 
 
-@pytest.mark.parametrize("device", DEVICES)
-@pytest.mark.parametrize(("layout", "lanes"), [("sweep-raster-patch", 1), ("sweep-raster-patch", 32),
-                                               ("sweep-raster-patch", 64), ("sweep-raster-patch-pixels", 32),
-                                               ("sweep-raster-patch-pixels", 64), ("sweep-raster-patch-split", 32),
-                                               ("sweep-raster-patch-pixels-split", 64)])
-@pytest.mark.parametrize("metric", METRICS)
-def test_many_rounds_of_patches_give_the_reference(metric: str, layout: str, lanes: int, device: str,
-                                                   monkeypatch) -> None:
-    """A camera whose silhouette is the whole image (many patches, three rounds
-    of 32 decisions), one of a random blob and one empty, with a hand far off to
-    the side among the candidates: the reference's numbers."""
-    monkeypatch.delenv("PHALANX_PATCH_WIDTH", raising=False)
-    rng = np.random.default_rng(11)
-    settings = ChamferSettings(metric=metric, w1=1.0, w2=0.5)
-    shape, cams, sils, poses = scene(7, 5)
-    width, height = cams[0].size
+def rounds_scene(seed: int, count: int) -> tuple:
+    """The odd rig at ODD_SIZE: a camera whose silhouette is the whole image, one
+    of a random blob and one empty; ``count`` poses, the first far off to the side."""
+    rng = np.random.default_rng(seed)
+    shape = HandShape.default()
+    cams = odd_rig(ODD_SIZE)
+    width, height = ODD_SIZE
     sils = np.stack([np.ones((height, width), dtype=bool), blob(rng, width, height), np.zeros((height, width), bool)])
+    poses = random_poses(rng, count)
     poses[0, 24] = 5000.0
+    return shape, cams, sils, poses
+
+
+ROUND_LAYOUTS = [("sweep-raster-patch", 1), ("sweep-raster-patch", 32), ("sweep-raster-patch", 64),
+                 ("sweep-raster-patch", 25), ("sweep-raster-patch-pixels", 32), ("sweep-raster-patch-pixels", 64),
+                 ("sweep-raster-patch-pixels", 96), ("sweep-raster-patch-split", 32),
+                 ("sweep-raster-patch-pixels-split", 64)]
+
+
+@pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.parametrize(("layout", "lanes"), ROUND_LAYOUTS)
+@pytest.mark.parametrize("metric", METRICS)
+def test_many_rounds_of_patches_give_the_reference(metric: str, layout: str, lanes: int, device: str) -> None:
+    """A camera whose silhouette is the whole image (three rounds of 32
+    decisions, the last part-full, clipped patches along two borders), one of a
+    random blob and one empty, with a hand far off to the side among the
+    candidates, blocks of 1 to 96 lanes: the reference's numbers.  Patches of the
+    width ``PHALANX_PATCH_WIDTH`` names, if set (``test_patch_variants...``)."""
+    settings = ChamferSettings(metric=metric, w1=1.0, w2=0.5)
+    shape, cams, sils, poses = rounds_scene(7, 5)
     reference = LocalEvaluator(shape, cams, settings, backend="numpy")
     reference.set_frame(0, sils)
     with cpu_blocks(lanes > 1):
         chamfer = framed(shape, cams, sils, settings, device, layout, lanes)
-        assert int(chamfer.frame.tables.sil_patch_count.numpy()[0]) > 2 * 32  # three rounds, the last part-full
+        patches = int(chamfer.frame.tables.sil_patch_count.numpy()[0])
+        if chamfer.frame.patch_width == PATCH_WIDTH:
+            assert 2 * 32 < patches < 3 * 32
         got = chamfer.evaluate_poses(poses)
     np.testing.assert_allclose(got, reference.evaluate(poses), rtol=1e-4, atol=1e-3)
+
+
+@pytest.mark.parametrize("variant", [{"PHALANX_PATCH_KEEP": "1"}, {"PHALANX_PATCH_WIDTH": "16"}])
+def test_patch_variants_give_the_reference(variant: dict) -> None:
+    """The A/B switches, read at import (the kept distances) or by each frame
+    (the width), in a process of their own: the many-rounds test under each, on
+    the CPU with blocks of 1, 32, 64 and 96 lanes."""
+    env = {**os.environ, **variant}
+    cases = ["chamfer-sweep-raster-patch-1-cpu", "chamfer-sweep-raster-patch-32-cpu",
+             "ssd-sweep-raster-patch-pixels-96-cpu", "half_camera-sweep-raster-patch-pixels-split-64-cpu"]
+    run = subprocess.run(
+        [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider",
+         *(f"{__file__}::test_many_rounds_of_patches_give_the_reference[{case}]" for case in cases)],
+        env=env, capture_output=True, text=True, timeout=600, cwd=os.path.dirname(os.path.dirname(__file__)))
+    assert run.returncode == 0, run.stdout[-3000:] + run.stderr[-3000:]
+    assert f"{len(cases)} passed" in run.stdout, run.stdout[-3000:]
 
 
 def test_only_the_patch_layouts_build_patches_and_adopt_frames_with_them() -> None:

@@ -132,13 +132,22 @@ def _run_starts(ids: np.ndarray) -> np.ndarray:
     return np.flatnonzero(np.concatenate(([True], ids[1:] != ids[:-1])))
 
 
+def check_patch_width(width: int) -> int:
+    """A patch's width: a power of two of at least TILE px (so that a coarse tile
+    of at least its width holds whole patches)."""
+    width = int(width)
+    if width < TILE_SIZE or width & (width - 1):
+        raise ValueError(f"patch width: expected a power of two of at least {TILE_SIZE} px, got {width}")
+    return width
+
+
 def silhouette_patches(packed: np.ndarray, fine_tiles: np.ndarray, width: int = PATCH_WIDTH,
                        ) -> tuple[np.ndarray, np.ndarray]:
     """The silhouette's patches from its tile lists (``TilingOrder.tiles``):
     ranges (G, 2) int32 ``(start, count)`` of ``packed`` and discs (G, 4)
     float32 ``(cx, cy, radius, 0)``.  A patch is the fine tiles of one
-    ``width`` x TILE block of the image (a multiple of TILE) that follow each
-    other in the walk order: all of the block's where the coarse tiles are at
+    ``width`` x TILE block of the image (``check_patch_width``) that follow
+    each other in the walk order: all of the block's where the coarse tiles are at
     least ``width`` wide (their span and ``width`` are powers of two, so the
     block lies in one coarse tile) or are the fine tiles themselves (the order
     is then row by row), so its pixels are one slice.  The radius is exact for the pixels' integer coordinates
@@ -146,8 +155,7 @@ def silhouette_patches(packed: np.ndarray, fine_tiles: np.ndarray, width: int = 
     fine_tiles = np.asarray(fine_tiles).reshape(-1, 4)
     if len(fine_tiles) == 0:
         return np.zeros((0, 2), dtype=np.int32), np.zeros((0, 4), dtype=np.float32)
-    if width < TILE_SIZE or width % TILE_SIZE:
-        raise ValueError(f"patch width: expected a multiple of {TILE_SIZE} px, got {width}")
+    check_patch_width(width)
     key = (fine_tiles[:, 1].astype(np.int64) // TILE_SIZE) * (MAX_IMAGE_SIDE + 1) + fine_tiles[:, 0] // width
     first = _run_starts(key)
     start = fine_tiles[first, 2].astype(np.int64)
@@ -277,9 +285,10 @@ class SilhouetteFrame:
         self.penalty = float(penalty)
         self.device = wp.get_device(device)
         self.coarse = int(coarse)
-        # the patches' width (``silhouette_patches``); PHALANX_PATCH_WIDTH for an A/B on the GPU
-        self.patch_width = int(os.environ.get("PHALANX_PATCH_WIDTH", PATCH_WIDTH))
         self.patches = bool(patches)
+        # the patches' width (``silhouette_patches``); PHALANX_PATCH_WIDTH for an A/B on the GPU
+        self.patch_width = check_patch_width(os.environ.get("PHALANX_PATCH_WIDTH", PATCH_WIDTH)) \
+            if self.patches else PATCH_WIDTH
         if self.coarse < 1:
             raise ValueError(f"coarse: expected at least 1, got {coarse}")
         if max(width, height) > MAX_IMAGE_SIDE:

@@ -57,12 +57,15 @@ KEEP_DISTANCES = int(os.environ.get("PHALANX_PATCH_KEEP", "0"))
 
 
 @wp.func
-def patch_decision(prims: Any, p: int, c: int, disc: wp.vec4, lane: int, kept: int) -> wp.vec2i:
+def patch_decision(prims: Any, p: int, c: int, disc: wp.vec4, kept: int) -> wp.vec2i:
     """(mask of the primitives that can be nearest at a pixel of the patch, the
     one nearest its centre) for the patch of ``disc`` (centre x, y, radius);
     mask 0 where every pixel of the patch is covered.  Two passes over the
     primitives (the mask needs the least R first), the second evaluating them
-    again: one lane's 17 distances in an array would go to local memory."""
+    again: one lane's 17 distances in an array would go to local memory.  The
+    margin TILE_EPS (1e-3 px, on rho) covers the float32 rounding of the
+    distances at the image sizes a rig has (its error grows with the
+    coordinates: some 1e-4 px at a few thousand), as the tiles' decisions do."""
     n = prims_of(prims)
     reach = disc[2] + TILE_EPS
     best = float(FAR)
@@ -83,7 +86,7 @@ def patch_decision(prims: Any, p: int, c: int, disc: wp.vec4, lane: int, kept: i
 
 
 @wp.func
-def patch_decision(prims: Any, p: int, c: int, disc: wp.vec4, lane: int, kept: centre_distances) -> wp.vec2i:
+def patch_decision(prims: Any, p: int, c: int, disc: wp.vec4, kept: centre_distances) -> wp.vec2i:
     """``patch_decision`` with the distances of the first pass kept in ``kept``
     (a lane's local array, in local memory: indexed at run time) for the
     second, instead of evaluated again (PHALANX_PATCH_KEEP=1, an A/B on the GPU)."""
@@ -130,15 +133,15 @@ def patch_pixels(prims: Any, p: int, c: int, lanes: Any, frame: FrameTables, g: 
 @wp.func
 def patch_round(prims: Any, p: int, c: int, lanes: BlockLanes, frame: FrameTables, decisions: Any, kept: Any,
                 start: int, total: int, rounds: int):
-    """Patches ``start`` on, a lane each (lanes past PATCH_ROUND decide nothing),
-    decided into ``decisions``; every lane of the block must call it."""
+    """Patches ``start`` on, a lane each (lanes from ``rounds`` on decide
+    nothing), decided into ``decisions``; every lane of the block must call it."""
     g = start + lanes.lane
     d = wp.vec2i()
-    if g < total and lanes.lane < PATCH_ROUND:
-        d = patch_decision(prims, p, c, frame.sil_patch_discs[c, g], lanes.lane, kept)
+    if g < total and lanes.lane < rounds:
+        d = patch_decision(prims, p, c, frame.sil_patch_discs[c, g], kept)
     # a barrier first: every lane is done reading the last round's decisions
     wp.tile_scatter_masked(decisions, 0, d, False)
-    wp.tile_scatter_masked(decisions, lanes.lane, d, lanes.lane < PATCH_ROUND)
+    wp.tile_scatter_masked(decisions, lanes.lane, d, lanes.lane < rounds)
 
 
 @wp.func
@@ -189,7 +192,7 @@ def patch_walk(prims: Any, p: int, c: int, lanes: SerialLane, frame: FrameTables
     acc = wp.vec2d()
     for g in range(frame.sil_patch_count[c]):
         acc += patch_pixels(prims, p, c, lanes, frame, g,
-                            patch_decision(prims, p, c, frame.sil_patch_discs[c, g], 0, 0))
+                            patch_decision(prims, p, c, frame.sil_patch_discs[c, g], 0))
     return acc
 
 

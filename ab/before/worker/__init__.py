@@ -1,0 +1,1 @@
+"""phalanx worker package."""

@@ -1,0 +1,309 @@
+"""Per-frame lookup tables of the camera silhouettes, built on the host once per frame.
+
+- ``dist``: the camera distance transform D (C, H, W) float32, as the reference.
+- ``sat``: its summed-area table (C, H + 1, W + 1) in float64, so that a tile
+  fully inside a rendering adds sum(D) over the tile with four reads; float64
+  keeps the difference of two large prefix sums exact to ~1e-8 px.
+- silhouette pixels in a two-level tiling: ``sil_pixels`` (C, N) int32
+  packed as ``u | v << 16`` (``PIXEL_SHIFT``: a shift and a mask to unpack on
+  the device, where ``v * W + u`` took an integer division by the width),
+  ordered by coarse tile, then by TILE x TILE fine
+  tile; ``sil_tiles`` (C, T) of fine tiles ``(u0, v0, start, count)`` (a slice
+  of the pixels) and ``sil_coarse`` (C, K) of coarse tiles ``(u0, v0, first,
+  count)`` (a slice of the fine tiles).  A coarse tile is ``coarse`` x
+  ``coarse`` fine tiles; coarse = 1 makes the two levels one.
+- ``sil_coarse_at`` (C, rows x ``coarse_across``) int32: for every coarse tile
+  of the image, row by row, its index in ``sil_coarse``, -1 where it holds no
+  silhouette pixel.
+
+Buffers have fixed capacity (every pixel could be a silhouette pixel), so a new
+frame is copied into the same device memory and a captured CUDA graph that
+reads them stays valid across frames.
+"""
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import warp as wp
+
+from common.render import camera_distance_transform, check_shape
+
+# forward-only kernels: no adjoint code to generate and compile
+wp.set_module_options({"enable_backward": False})
+
+# a silhouette pixel in ``sil_pixels``: u | v << PIXEL_SHIFT in an int32, so
+# images up to MAX_IMAGE_SIDE px a side (the sweep packs its tiles' origins so too)
+PIXEL_SHIFT = wp.constant(16)
+PIXEL_MASK = wp.constant(0xFFFF)
+MAX_IMAGE_SIDE = 32767
+
+TILE_SIZE = 4
+TILE = wp.constant(TILE_SIZE)
+
+
+@wp.struct
+class FrameTables:
+    dist: wp.array3d(dtype=wp.float32)
+    sat: wp.array3d(dtype=wp.float64)
+    sil_pixels: wp.array2d(dtype=wp.int32)
+    sil_count: wp.array(dtype=wp.int32)
+    sil_tiles: wp.array2d(dtype=wp.vec4i)
+    sil_coarse: wp.array2d(dtype=wp.vec4i)
+    sil_coarse_count: wp.array(dtype=wp.int32)
+    sil_coarse_at: wp.array2d(dtype=wp.int32)
+    coarse: int  # fine tiles per coarse tile side
+    coarse_across: int  # coarse tiles per image row
+    width: int
+    height: int
+
+
+@wp.func
+def span_shift(span: int) -> int:
+    """The least shift with 1 << shift >= span: log2 of a tile span (a power of
+    two: ``WarpPoseChamfer`` checks), or of the power of two at or above a
+    row's words in the raster layouts' bands."""
+    shift = int(0)
+    while (1 << shift) < span:
+        shift += 1
+    return shift
+
+
+class TilingOrder:
+    """The walk order of every pixel of a W x H image: coarse tile by coarse
+    tile, fine tile by fine tile within one, row by row within a fine tile.
+    Fixed by the image size and ``coarse``, so a frame's tile lists are a
+    gather of its silhouette in this order (no sort per frame)."""
+
+    def __init__(self, width: int, height: int, coarse: int = 1) -> None:
+        self.width, self.height, self.coarse = int(width), int(height), int(coarse)
+        self.span = TILE_SIZE * self.coarse
+        self.fine_across = -(-self.width // TILE_SIZE)
+        self.coarse_across = -(-self.width // self.span)
+        v, u = np.divmod(np.arange(self.width * self.height), self.width)
+        fine_id = (v // TILE_SIZE) * self.fine_across + (u // TILE_SIZE)
+        coarse_id = (v // self.span) * self.coarse_across + (u // self.span)
+        order = np.lexsort((fine_id, coarse_id))  # stable: raster order within a fine tile
+        # v * W + u of each pixel in walk order, as the platform's index type: a
+        # gather with int32 indices converts them first, and took twice as long
+        self.packed = order.astype(np.intp)
+        self.codes = (u[order] | (v[order] << PIXEL_SHIFT)).astype(np.int32)  # u | v << 16, the same order
+        self.fine_id = fine_id[order].astype(np.int32)
+
+    def tiles(self, sil: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(pixels (N,) int32 packed ``u | v << 16``, fine tiles (T, 4), coarse tiles
+        (K, 4)) of ``sil`` (H, W) bool, as ``silhouette_tiles`` describes them."""
+        keep = np.take(np.asarray(sil, dtype=bool).ravel(), self.packed)
+        packed = self.codes[keep]
+        fine = self.fine_id[keep]
+        starts = _run_starts(fine)
+        ids = fine[starts].astype(np.int64)
+        fu, fv = ids % self.fine_across, ids // self.fine_across
+        fine_tiles = np.stack([fu * TILE_SIZE, fv * TILE_SIZE,
+                               starts, np.diff(np.append(starts, len(fine)))], axis=1).astype(np.int32)
+        # each fine tile's coarse tile, from its own position (not a second gather of every pixel)
+        fine_coarse = (fv // self.coarse) * self.coarse_across + fu // self.coarse
+        first = _run_starts(fine_coarse)
+        cids = fine_coarse[first]
+        coarse_tiles = np.stack([(cids % self.coarse_across) * self.span, (cids // self.coarse_across) * self.span,
+                                 first, np.diff(np.append(first, len(starts)))], axis=1).astype(np.int32)
+        return packed, fine_tiles.reshape(-1, 4), coarse_tiles.reshape(-1, 4)
+
+
+def _run_starts(ids: np.ndarray) -> np.ndarray:
+    """Indices where a run of equal values in ``ids`` begins."""
+    if len(ids) == 0:
+        return np.zeros(0, dtype=np.int64)
+    return np.flatnonzero(np.concatenate(([True], ids[1:] != ids[:-1])))
+
+
+def silhouette_tiles(sil: np.ndarray, coarse: int = 1) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Silhouette pixels grouped by TILE x TILE fine tile within coarse tiles.
+
+    Returns pixels (N, 2) int32 ``(u, v)`` ordered coarse tile by coarse tile
+    and, within one, fine tile by fine tile; fine tiles (T, 4) int32 ``(u0,
+    v0, start, count)``: the tile's first pixel and its slice of ``pixels``;
+    coarse tiles (K, 4) int32 ``(u0, v0, first, count)``: their slice of the
+    fine tiles.  (``TilingOrder`` gives the same for many frames of one size.)
+    """
+    height, width = np.shape(sil)
+    packed, fine, coarse_tiles = TilingOrder(width, height, coarse).tiles(sil)
+    pixels = np.stack([packed & PIXEL_MASK, packed >> PIXEL_SHIFT], axis=1).astype(np.int32).reshape(-1, 2)
+    return pixels, fine, coarse_tiles
+
+
+def summed_area_table(dist: np.ndarray) -> np.ndarray:
+    """S (H + 1, W + 1) float64 with S[y, x] = sum of dist[:y, :x] (accumulated in
+    double by cv2.integral, ~5x faster than two numpy cumsums)."""
+    return cv2.integral(np.ascontiguousarray(dist, dtype=np.float32), sdepth=cv2.CV_64F)
+
+
+# The camera distance transform and its summed-area table on the device
+# (``SilhouetteFrame(on_device=True)``, the default on CUDA): the host then
+# sends only the silhouettes and their tile lists.  Exact, like the host's
+# scipy transform: per column the distance to the nearest silhouette pixel,
+# then per pixel the minimum over its row of dx^2 + column distance^2, the
+# square root taken in float64 and rounded once to float32.
+
+
+@wp.kernel
+def column_distance_kernel(sils: wp.array3d(dtype=wp.uint8), far: int, col: wp.array3d(dtype=wp.int32)):
+    """col[c, y, x]: rows to the nearest silhouette pixel of column x (``far`` if none)."""
+    c, x = wp.tid()
+    height = sils.shape[1]
+    d = far
+    for y in range(height):
+        if sils[c, y, x] != wp.uint8(0):
+            d = 0
+        elif d < far:
+            d += 1
+        col[c, y, x] = d
+    d = far
+    for k in range(height):
+        y = height - 1 - k
+        if sils[c, y, x] != wp.uint8(0):
+            d = 0
+        elif d < far:
+            d += 1
+        col[c, y, x] = wp.min(col[c, y, x], d)
+
+
+@wp.kernel
+def row_distance_kernel(col: wp.array3d(dtype=wp.int32), counts: wp.array(dtype=wp.int32), penalty: float,
+                        dist: wp.array3d(dtype=wp.float32)):
+    c, y, x = wp.tid()
+    if counts[c] == 0:
+        dist[c, y, x] = penalty
+        return
+    # int32 holds every squared distance here: far^2 + W^2 < 2^31 up to 16384 x 16384
+    best = int(-1)
+    for q in range(col.shape[2]):
+        g = col[c, y, q]
+        dx = x - q
+        d2 = dx * dx + g * g
+        if best < 0 or d2 < best:
+            best = d2
+    dist[c, y, x] = wp.float32(wp.sqrt(wp.float64(best)))
+
+
+@wp.kernel
+def sat_rows_kernel(dist: wp.array3d(dtype=wp.float32), sat: wp.array3d(dtype=wp.float64)):
+    """sat[c, y + 1, x + 1] = sum of dist[c, y, :x + 1] (the row pass)."""
+    c, y = wp.tid()
+    acc = wp.float64(0.0)
+    sat[c, y + 1, 0] = wp.float64(0.0)
+    for x in range(dist.shape[2]):
+        acc += wp.float64(dist[c, y, x])
+        sat[c, y + 1, x + 1] = acc
+
+
+@wp.kernel
+def sat_columns_kernel(sat: wp.array3d(dtype=wp.float64)):
+    """Accumulate the row sums down each column: sat[c, y, x] = sum of dist[c, :y, :x]."""
+    c, x = wp.tid()
+    sat[c, 0, x] = wp.float64(0.0)
+    acc = wp.float64(0.0)
+    for y in range(1, sat.shape[1]):
+        acc += sat[c, y, x]
+        sat[c, y, x] = acc
+
+
+class SilhouetteFrame:
+    """Device buffers of ``FrameTables`` for C cameras of one image size.
+
+    ``on_device``: compute the distance transform and the summed-area table
+    with the kernels above instead of on the host; None means on CUDA devices
+    only (on Warp's CPU device the host's scipy and OpenCV are faster).
+    """
+
+    def __init__(
+        self, image_size: tuple[int, int], num_cameras: int, penalty: float, device, coarse: int = 1,
+        on_device: bool | None = None,
+    ) -> None:
+        width, height = int(image_size[0]), int(image_size[1])
+        self.image_size = (width, height)
+        self.num_cameras = int(num_cameras)
+        self.penalty = float(penalty)
+        self.device = wp.get_device(device)
+        self.coarse = int(coarse)
+        if self.coarse < 1:
+            raise ValueError(f"coarse: expected at least 1, got {coarse}")
+        if max(width, height) > MAX_IMAGE_SIDE:
+            raise ValueError(f"image size: the silhouette tables take up to {MAX_IMAGE_SIDE} px a side, "
+                             f"got {width}x{height}")
+        tiles = -(-width // TILE_SIZE) * -(-height // TILE_SIZE)
+        t = FrameTables()
+        with wp.ScopedDevice(self.device):
+            t.dist = wp.full((num_cameras, height, width), self.penalty, dtype=wp.float32)
+            t.sat = wp.zeros((num_cameras, height + 1, width + 1), dtype=wp.float64)
+            t.sil_pixels = wp.zeros((num_cameras, width * height), dtype=wp.int32)
+            t.sil_count = wp.zeros(num_cameras, dtype=wp.int32)
+            t.sil_tiles = wp.zeros((num_cameras, tiles), dtype=wp.vec4i)
+            t.sil_coarse = wp.zeros((num_cameras, tiles), dtype=wp.vec4i)
+            t.sil_coarse_count = wp.zeros(num_cameras, dtype=wp.int32)
+        self._order = TilingOrder(width, height, self.coarse)
+        cells = self._order.coarse_across * -(-height // self._order.span)
+        with wp.ScopedDevice(self.device):
+            t.sil_coarse_at = wp.full((num_cameras, cells), -1, dtype=wp.int32)
+        self._host_at = np.full((num_cameras, cells), -1, dtype=np.int32)
+        self._host_lists = (np.zeros(t.sil_pixels.shape, dtype=np.int32),
+                            np.zeros((*t.sil_tiles.shape, 4), dtype=np.int32),
+                            np.zeros((*t.sil_coarse.shape, 4), dtype=np.int32))
+        t.coarse = self.coarse
+        t.coarse_across = self._order.coarse_across
+        t.width = width
+        t.height = height
+        self.tables = t
+        fits = max(width, height) <= 16384  # the int32 squared distances of row_distance_kernel
+        self.on_device = (self.device.is_cuda and fits) if on_device is None else bool(on_device)
+        if self.on_device and not fits:
+            raise ValueError(f"on_device: images up to 16384 px a side, got {width}x{height}")
+        if self.on_device:
+            with wp.ScopedDevice(self.device):
+                self._sils = wp.zeros((num_cameras, height, width), dtype=wp.uint8)
+                self._col = wp.zeros((num_cameras, height, width), dtype=wp.int32)
+        self.loaded = False
+
+    def upload(self, sils: np.ndarray) -> None:
+        """Copy one frame's silhouettes (C, H, W) bool into the device tables."""
+        width, height = self.image_size
+        check_shape("sils", sils, (self.num_cameras, height, width))
+        sils = np.asarray(sils, dtype=bool)
+        t = self.tables
+        # the kernels read only the listed prefix of each camera's rows, so the
+        # host copies are reused as they are, not cleared
+        pixels, tiles, coarse = self._host_lists
+        counts = np.zeros(self.num_cameras, dtype=np.int32)
+        coarse_counts = np.zeros(self.num_cameras, dtype=np.int32)
+        at = self._host_at
+        at.fill(-1)
+        span = self._order.span
+        for c, sil in enumerate(sils):
+            px, fine, tl = self._order.tiles(sil)
+            pixels[c, : len(px)] = px
+            tiles[c, : len(fine)] = fine
+            coarse[c, : len(tl)] = tl
+            counts[c], coarse_counts[c] = len(px), len(tl)
+            at[c, (tl[:, 1] // span) * self._order.coarse_across + tl[:, 0] // span] = np.arange(len(tl))
+        # every host -> device copy before the distance kernels are queued: a
+        # copy from pageable memory waits for the work queued before it
+        t.sil_count.assign(counts)
+        t.sil_pixels.assign(pixels)
+        t.sil_tiles.assign(tiles)
+        t.sil_coarse.assign(coarse)
+        t.sil_coarse_count.assign(coarse_counts)
+        t.sil_coarse_at.assign(at)
+        if self.on_device:
+            self._sils.assign(sils.astype(np.uint8))
+            C = self.num_cameras
+            far = width + height  # beyond any real distance: far^2 > W^2 + H^2
+            wp.launch(column_distance_kernel, dim=(C, width), inputs=[self._sils, far], outputs=[self._col],
+                      device=self.device)
+            wp.launch(row_distance_kernel, dim=(C, height, width), inputs=[self._col, t.sil_count, self.penalty],
+                      outputs=[t.dist], device=self.device)
+            wp.launch(sat_rows_kernel, dim=(C, height), inputs=[t.dist], outputs=[t.sat], device=self.device)
+            wp.launch(sat_columns_kernel, dim=(C, width + 1), inputs=[t.sat], device=self.device)
+        else:
+            dist = np.stack([camera_distance_transform(s, self.penalty) for s in sils])
+            t.dist.assign(dist)
+            t.sat.assign(np.stack([summed_area_table(d) for d in dist]))
+        self.loaded = True

@@ -1,0 +1,205 @@
+"""Forward kinematics and projection inside a Warp launch.
+
+Ports ``common.hand.forward_kinematics`` and ``common.primitives.project_skeleton``
+to ``@wp.func``s with the same conventions (Euler R = Rz Ry Rx in degrees; digit
+chains ``R_hand R_rest Rot(abd) Rot(flex_0)``, then ``Rot(flex_1)``,
+``Rot(flex_2)``; the palm fold turns the middle, ring and little digits about
+``fold_axis`` through the thumb base; OpenCV projection with 5-coefficient
+distortion; radius = r * focal / depth at the primitive centre, depths clamped
+to ``MIN_DEPTH``).  Geometry is float64, as in numpy, and only the finished
+pixel primitives are rounded to float32, so a kernel sees the same float32
+primitives ``pose_primitives`` hands to the reference renderer.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import warp as wp
+
+from common.camera import Camera
+from common.hand import HandShape, _rodrigues
+from common.primitives import MIN_DEPTH
+
+from .warp_sdf import HandPrims
+
+# forward-only kernels: no adjoint code to generate and compile
+wp.set_module_options({"enable_backward": False})
+
+DEG_TO_RAD = wp.constant(wp.float64(math.pi / 180.0))
+DEPTH_FLOOR = wp.constant(wp.float64(MIN_DEPTH))
+vec5d = wp.types.vector(length=5, dtype=wp.float64)
+
+
+@wp.struct
+class HandModel:
+    """A ``HandShape`` with the rest rotations already turned into matrices."""
+
+    rest: wp.array(dtype=wp.mat33d)  # (5,) hand -> digit frame
+    axes: wp.array2d(dtype=wp.vec3d)  # (5, 4): flex0, flex1, flex2, abd
+    bases: wp.array(dtype=wp.vec3d)  # (5,)
+    lengths: wp.array2d(dtype=wp.float64)  # (5, 3)
+    wrist: wp.array(dtype=wp.vec3d)  # (2,) radial, ulnar
+    radii: wp.array(dtype=wp.float64)  # (15,) digit-major
+    palm_radius: wp.float64
+    fold_axis: wp.vec3d
+
+
+@wp.struct
+class CameraRig:
+    R_cam_from_world: wp.array(dtype=wp.mat33d)
+    t: wp.array(dtype=wp.vec3d)
+    K: wp.array(dtype=wp.mat33d)
+    distortions: wp.array(dtype=vec5d)  # k1, k2, p1, p2, k3
+    focal: wp.array(dtype=wp.float64)  # mean focal length, scales radii
+
+
+def hand_model(shape: HandShape, device) -> HandModel:
+    """Upload ``shape`` to ``device``; built once, read by every launch."""
+    m = HandModel()
+    rest = np.stack([_rodrigues(np.radians(shape.rest_rotation[d])) for d in range(5)])
+    m.rest = wp.array(rest, dtype=wp.mat33d, device=device)
+    m.axes = wp.array(shape.axes, dtype=wp.vec3d, device=device)
+    m.bases = wp.array(shape.bases, dtype=wp.vec3d, device=device)
+    m.lengths = wp.array(shape.lengths, dtype=wp.float64, device=device)
+    m.wrist = wp.array(shape.wrist, dtype=wp.vec3d, device=device)
+    m.radii = wp.array(shape.radii.reshape(15), dtype=wp.float64, device=device)
+    m.palm_radius = wp.float64(shape.palm_radius)
+    m.fold_axis = wp.vec3d(*shape.fold_axis.tolist())
+    return m
+
+
+def camera_rig(cameras: list[Camera], device) -> CameraRig:
+    """Upload the cameras' intrinsics, extrinsics and distortion to ``device``."""
+    rig = CameraRig()
+    rig.R_cam_from_world = wp.array(np.stack([c.R_cam_from_world for c in cameras]), dtype=wp.mat33d, device=device)
+    rig.t = wp.array(np.stack([c.translation for c in cameras]), dtype=wp.vec3d, device=device)
+    rig.K = wp.array(np.stack([c.matrix for c in cameras]), dtype=wp.mat33d, device=device)
+    rig.distortions = wp.array(np.stack([c.distortions for c in cameras]), dtype=vec5d, device=device)
+    rig.focal = wp.array(np.array([c.focal for c in cameras]), dtype=wp.float64, device=device)
+    return rig
+
+
+@wp.func
+def axis_angle(axis: wp.vec3d, angle_deg: wp.float64) -> wp.mat33d:
+    """Rodrigues: I + sin(a) [k]x + (1 - cos(a)) [k]x^2 about a unit axis."""
+    a = angle_deg * DEG_TO_RAD
+    s = wp.sin(a)
+    co = wp.cos(a)
+    zero = wp.float64(0.0)
+    k = wp.mat33d(zero, -axis[2], axis[1], axis[2], zero, -axis[0], -axis[1], axis[0], zero)
+    return wp.identity(n=3, dtype=wp.float64) + s * k + (wp.float64(1.0) - co) * (k @ k)
+
+
+@wp.func
+def euler_matrix(rx_deg: wp.float64, ry_deg: wp.float64, rz_deg: wp.float64) -> wp.mat33d:
+    """R_world_from_hand = Rz Ry Rx."""
+    cx = wp.cos(rx_deg * DEG_TO_RAD)
+    sx = wp.sin(rx_deg * DEG_TO_RAD)
+    cy = wp.cos(ry_deg * DEG_TO_RAD)
+    sy = wp.sin(ry_deg * DEG_TO_RAD)
+    cz = wp.cos(rz_deg * DEG_TO_RAD)
+    sz = wp.sin(rz_deg * DEG_TO_RAD)
+    return wp.mat33d(
+        cz * cy, cz * sy * sx - sz * cx, cz * sy * cx + sz * sx,
+        sz * cy, sz * sy * sx + cz * cx, sz * sy * cx - cz * sx,
+        -sy, cy * sx, cy * cx,
+    )
+
+
+@wp.func
+def to_camera(rig: CameraRig, c: int, R_hand: wp.mat33d, pos: wp.vec3d, x_hand: wp.vec3d) -> wp.vec3d:
+    """Camera coordinates of a hand-frame point, depth clamped to MIN_DEPTH."""
+    x_world = R_hand @ x_hand + pos
+    x_cam = rig.R_cam_from_world[c] @ x_world + rig.t[c]
+    return wp.vec3d(x_cam[0], x_cam[1], wp.max(x_cam[2], DEPTH_FLOOR))
+
+
+@wp.func
+def project_camera(rig: CameraRig, c: int, x_cam: wp.vec3d) -> wp.vec2:
+    """Pixel of a camera-frame point (as ``Camera.project_camera``); zero
+    coefficients leave x and y unchanged, so distortion is applied always."""
+    x = x_cam[0] / x_cam[2]
+    y = x_cam[1] / x_cam[2]
+    d = rig.distortions[c]
+    r2 = x * x + y * y
+    radial = wp.float64(1.0) + d[0] * r2 + d[1] * r2 * r2 + d[4] * r2 * r2 * r2
+    two = wp.float64(2.0)
+    xd = x * radial + two * d[2] * x * y + d[3] * (r2 + two * x * x)
+    yd = y * radial + d[2] * (r2 + two * y * y) + two * d[3] * x * y
+    K = rig.K[c]
+    return wp.vec2(wp.float32(K[0, 0] * xd + K[0, 1] * yd + K[0, 2]), wp.float32(K[1, 1] * yd + K[1, 2]))
+
+
+@wp.func
+def pose_prims(
+    poses: wp.array2d(dtype=wp.float64), p: int, hand: HandModel, rig: CameraRig, c: int
+) -> HandPrims:
+    """The pixel primitives of pose p in camera c (``pose_primitives(poses)[p, c]``)."""
+    R_hand = euler_matrix(poses[p, 21], poses[p, 22], poses[p, 23])
+    pos = wp.vec3d(poses[p, 24], poses[p, 25], poses[p, 26])
+    fold = axis_angle(hand.fold_axis, poses[p, 20])
+    fold_centre = hand.bases[0]
+    focal = rig.focal[c]
+    y_axis = wp.vec3d(wp.float64(0.0), wp.float64(1.0), wp.float64(0.0))
+    h = HandPrims()
+    # palm keypoints (hand frame): thumb MCP, index MCP, little MCP
+    kp1 = wp.vec3d()
+    kp4 = wp.vec3d()
+    kp16 = wp.vec3d()
+    for d in range(5):
+        base = hand.bases[d]
+        R = hand.rest[d]
+        if d >= 2:
+            # palm fold: R_fold (x - c) + c, and the digit frame turns with it
+            base = fold @ (base - fold_centre) + fold_centre
+            R = fold @ R
+        R = R @ axis_angle(hand.axes[d, 3], poses[p, 4 * d + 3]) @ axis_angle(hand.axes[d, 0], poses[p, 4 * d])
+        joint = base
+        if d == 1:
+            kp4 = base
+        if d == 4:
+            kp16 = base
+        for s in range(3):
+            if s > 0:
+                R = R @ axis_angle(hand.axes[d, s], poses[p, 4 * d + s])
+            nxt = joint + (R @ y_axis) * hand.lengths[d, s]
+            if d == 0 and s == 0:
+                kp1 = nxt
+            i = 3 * d + s
+            a_cam = to_camera(rig, c, R_hand, pos, joint)
+            b_cam = to_camera(rig, c, R_hand, pos, nxt)
+            a_px = project_camera(rig, c, a_cam)
+            b_px = project_camera(rig, c, b_cam)
+            depth = (a_cam[2] + b_cam[2]) / wp.float64(2.0)
+            h.ax[i] = a_px[0]
+            h.ay[i] = a_px[1]
+            h.bx[i] = b_px[0]
+            h.by[i] = b_px[1]
+            h.r[i] = wp.float32(hand.radii[i] * focal / depth)
+            joint = nxt
+    # palm polygons (2.4.1): wrist points to index and little MCPs; index MCP,
+    # thumb MCP, radial wrist point (repeated: a triangle)
+    for k in range(2):
+        depth_sum = wp.float64(0.0)
+        for j in range(4):
+            v = hand.wrist[0]
+            if k == 0:
+                if j == 1:
+                    v = kp4
+                elif j == 2:
+                    v = kp16
+                elif j == 3:
+                    v = hand.wrist[1]
+            else:
+                if j == 0:
+                    v = kp4
+                elif j == 1:
+                    v = kp1
+            v_cam = to_camera(rig, c, R_hand, pos, v)
+            v_px = project_camera(rig, c, v_cam)
+            h.px[4 * k + j] = v_px[0]
+            h.py[4 * k + j] = v_px[1]
+            depth_sum += v_cam[2]
+        h.pr[k] = wp.float32(hand.palm_radius * focal / (depth_sum / wp.float64(4.0)))
+    return h

@@ -1,1 +1,0 @@
-"""phalanx worker package."""

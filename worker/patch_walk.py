@@ -87,9 +87,10 @@ def patch_decision(prims: Any, p: int, c: int, disc: wp.vec4, kept: int) -> wp.v
 
 @wp.func
 def patch_decision(prims: Any, p: int, c: int, disc: wp.vec4, kept: centre_distances) -> wp.vec2i:
-    """``patch_decision`` with the distances of the first pass kept in ``kept``
-    (a lane's local array, in local memory: indexed at run time) for the
-    second, instead of evaluated again (PHALANX_PATCH_KEEP=1, an A/B on the GPU)."""
+    """``patch_decision`` with the first pass's distances kept in ``kept`` (a
+    lane's local array, in local memory: indexed at run time) for the second,
+    instead of evaluated again (PHALANX_PATCH_KEEP=1, an A/B on the GPU; a
+    function's vector argument is a copy, so the loop writes it here itself)."""
     n = prims_of(prims)
     reach = disc[2] + TILE_EPS
     best = float(FAR)
@@ -111,6 +112,17 @@ def patch_decision(prims: Any, p: int, c: int, disc: wp.vec4, kept: centre_dista
 
 
 @wp.func
+def patch_r(prims: Any, p: int, c: int, frame: FrameTables, k: int, d: wp.vec2i) -> float:
+    """R at camera c's silhouette pixel k from its patch's decision ``d`` (over
+    the patch's mask, returning at the first primitive that covers it); -1 in
+    a patch the decision calls covered."""
+    if d[0] == 0:
+        return -1.0
+    packed = frame.sil_pixels[c, k]
+    return plain_sdf(prims, p, c, d[1], d[0], float(packed & PIXEL_MASK), float(packed >> PIXEL_SHIFT))
+
+
+@wp.func
 def patch_pixels(prims: Any, p: int, c: int, lanes: Any, frame: FrameTables, g: int, d: wp.vec2i) -> wp.vec2d:
     """This lane's (camera sum, overlap count) over its pixels of patch g, decided as ``d``."""
     span = frame.sil_patch_ranges[c, g]
@@ -119,12 +131,11 @@ def patch_pixels(prims: Any, p: int, c: int, lanes: Any, frame: FrameTables, g: 
             return wp.vec2d(wp.float64(0.0), wp.float64(span[1]))
         return wp.vec2d()
     camera_sum = float(0.0)
-    overlap = float(0.0)
+    overlap = int(0)
     for k in range(span[0] + lanes.lane, span[0] + span[1], lanes.count):
-        packed = frame.sil_pixels[c, k]
-        r = plain_sdf(prims, p, c, d[1], d[0], float(packed & PIXEL_MASK), float(packed >> PIXEL_SHIFT))
+        r = patch_r(prims, p, c, frame, k, d)
         if r < 0.0:
-            overlap += 1.0
+            overlap += 1
         else:
             camera_sum += r
     return wp.vec2d(wp.float64(camera_sum), wp.float64(overlap))
@@ -174,11 +185,7 @@ def round_pixels(prims: Any, p: int, c: int, lanes: BlockLanes, frame: FrameTabl
     camera_sum = float(0.0)
     overlap = int(0)
     for k in range(frame.sil_patch_ranges[c, start][0] + lanes.lane, last[0] + last[1], lanes.count):
-        own = decisions[frame.sil_pixel_patch[c, k] - start]
-        r = float(-1.0)
-        if own[0] != 0:
-            packed = frame.sil_pixels[c, k]
-            r = plain_sdf(prims, p, c, own[1], own[0], float(packed & PIXEL_MASK), float(packed >> PIXEL_SHIFT))
+        r = patch_r(prims, p, c, frame, k, decisions[frame.sil_pixel_patch[c, k] - start])
         if r < 0.0:
             overlap += 1
         else:

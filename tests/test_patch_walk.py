@@ -264,3 +264,19 @@ def test_only_the_patch_layouts_build_patches_and_adopt_frames_with_them() -> No
     other = WarpPoseChamfer(shape, cams, layout="sweep-raster-patch", coarse=mask.coarse)
     other.adopt_frame(patch)
     np.testing.assert_array_equal(other.evaluate_poses(poses), patch.evaluate_poses(poses))
+
+
+@pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.parametrize("metric", METRICS)
+@pytest.mark.parametrize(("one", "split"), [("sweep-raster-sil", "sweep-raster-sil-split"),
+                                            ("sweep-raster-patch", "sweep-raster-patch-split"),
+                                            ("sweep-raster-patch-pixels", "sweep-raster-patch-pixels-split")])
+def test_halves_in_two_launches_give_the_one_launchs_numbers(one: str, split: str, metric: str, device: str) -> None:
+    """Each half in a launch of its own (``split_halves``) sums the same lanes'
+    terms as the one launch, the other half's components zero: the same
+    distances to the bit, for every metric (a half metric launches one half)."""
+    settings = ChamferSettings(metric=metric, w1=0.7, w2=1.3)
+    shape, cams, sils, poses = rounds_scene(13, 6)
+    with cpu_blocks(True):
+        got = [framed(shape, cams, sils, settings, device, layout, 32).evaluate_poses(poses) for layout in (one, split)]
+    np.testing.assert_array_equal(got[1], got[0])

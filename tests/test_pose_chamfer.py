@@ -123,7 +123,8 @@ def test_palm_fold_moves_only_the_ulnar_digits() -> None:
                                     "sweep-raster-patch", "sweep-raster-patch/32", "sweep-raster-patch/64",
                                     "sweep-raster-patch-pixels/32", "sweep-raster-patch-pixels/64",
                                     "sweep-raster-patch-split", "sweep-raster-patch-split/32",
-                                    "sweep-raster-patch-pixels-split/32"])
+                                    "sweep-raster-patch-pixels-split/32", "sweep-raster-sil-split",
+                                    "sweep-raster-sil-split/32"])
 def test_pose_kernel_matches_numpy_evaluator(device: str, metric: str, layout: str) -> None:
     """Every layout against the numpy reference; "/8", "/32": with blocks of that
     many lanes on the CPU too (``enable_cpu_blocks``: the GPU's path, which the

@@ -39,7 +39,7 @@ from typing import Any
 import warp as wp
 
 from .block_chamfer import METRIC_HALF_CAMERA, METRIC_HALF_RENDERED, TILE_EPS, block_total, cuda_module_options, \
-    finish_distance, sums_finish_kernel
+    finish_distance
 from .frame_tables import PIXEL_MASK, PIXEL_SHIFT, FrameTables
 from .lanes import BlockLanes, SerialLane, block_lanes, serial_lane
 from .raster_rows import raster_half
@@ -259,24 +259,7 @@ def patch_kernel(pixel_walk: int):
 PATCH_BLOCK_KERNELS = (patch_kernel(0), patch_kernel(1))
 
 
-# The two halves in launches of their own (the "-split" layouts): compiled
-# with both halves, the kernel's registers are allocated for the raster's
-# band walk, and the patches' loops reload what it spilled (ncu at 128 px:
-# 25.5 M local-memory requests in the camera half alone, L2 80% busy); the
-# camera half alone needs no spill at 64 registers (``deploy/gpu/registers.py``).
-# Each writes its two sums of a (C, P, 1, 4) buffer, which
-# ``block_chamfer.sums_finish_kernel`` turns into the distance.
-
-
-@wp.kernel
-def patch_rendered_kernel(prims: CompactPrims, frame: FrameTables, sums: wp.array4d(dtype=wp.float64)):
-    """The raster's rendered half into sums[c, p, 0, 0:2]."""
-    p, c, lane = wp.tid()
-    recs = shared_records(prims, p, c)
-    total = block_total(raster_half(recs, p, c, block_lanes(lane), frame, walk_box(recs, p, c, frame, 1), prims))
-    if lane == 0:
-        sums[c, p, 0, 0] = total[0]
-        sums[c, p, 0, 1] = total[1]
+# The camera half alone, for the "-split" layouts (``split_halves``).
 
 
 def patch_camera_kernel(pixel_walk: int):
@@ -297,20 +280,6 @@ def patch_camera_kernel(pixel_walk: int):
 
 
 PATCH_CAMERA_KERNELS = (patch_camera_kernel(0), patch_camera_kernel(1))
-
-
-def launch_patch_split(prims: CompactPrims, frame: FrameTables, metric: int, weights: tuple[float, float],
-                       empty_penalty: float, pixel_walk: int, sums, out, block_dim: int, device) -> None:
-    """The halves a metric needs as launches of their own, then the finish."""
-    dim = (out.shape[1], out.shape[0])
-    if metric != int(METRIC_HALF_CAMERA):
-        wp.launch_tiled(patch_rendered_kernel, dim=dim, inputs=[prims, frame], outputs=[sums], block_dim=block_dim,
-                        device=device)
-    if metric != int(METRIC_HALF_RENDERED):
-        wp.launch_tiled(PATCH_CAMERA_KERNELS[pixel_walk], dim=dim, inputs=[prims, frame], outputs=[sums],
-                        block_dim=block_dim, device=device)
-    wp.launch(sums_finish_kernel, dim=dim, inputs=[sums, frame, metric, weights[0], weights[1], empty_penalty],
-              outputs=[out], device=device)
 
 
 @wp.kernel

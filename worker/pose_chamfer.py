@@ -41,7 +41,8 @@ from .compact_chamfer import compact_buffers, compact_chamfer_kernel, compact_ch
     compact_prims_kernel, launch_compact_split
 from .frame_tables import MAX_IMAGE_SIDE, TILE_SIZE, SilhouetteFrame
 from .raster_rows import ITEMS, ROW_WORDS, SCRATCH_WORDS
-from .patch_walk import PATCH_BLOCK_KERNELS, launch_patch_split, patch_serial_kernel
+from .patch_walk import PATCH_BLOCK_KERNELS, PATCH_CAMERA_KERNELS, patch_serial_kernel
+from .split_halves import launch_halves, sil_camera_kernel
 from .raster_walk import BAND_WORDS, QUEUE, masked_block_kernel, masked_serial_kernel, vote_block_kernel
 from .sweep_chamfer import AHEAD, LISTS, PLAIN, RASTER, SPANS, SWEEP_BLOCK_KERNELS, sweep_ahead_kernel, \
     sweep_chamfer_serial_kernel, sweep_part_kernel, sweep_part_serial_kernel
@@ -69,9 +70,12 @@ MASK_LAYOUTS = (MASK_LAYOUT, VOTE_LAYOUT)
 # time (pixel walk 0 or 1), in one launch or each half in its own ("-split")
 PATCH_LAYOUTS = {"sweep-raster-patch": (0, False), "sweep-raster-patch-pixels": (1, False),
                  "sweep-raster-patch-split": (0, True), "sweep-raster-patch-pixels-split": (1, True)}
-RASTER_LAYOUTS = ("sweep-raster", "sweep-raster-sil", "sweep-raster-sil-plain", *MASK_LAYOUTS, *PATCH_LAYOUTS)
-LAYOUTS = ("tiles", "pixels", "compact", "compact-split", *SWEEP_LAYOUTS, *MASK_LAYOUTS, *PATCH_LAYOUTS,
-           *AHEAD_LAYOUTS)
+# ``sweep-raster-sil`` with each half a launch of its own (``split_halves``)
+SIL_SPLIT_LAYOUT = "sweep-raster-sil-split"
+RASTER_LAYOUTS = ("sweep-raster", "sweep-raster-sil", "sweep-raster-sil-plain", SIL_SPLIT_LAYOUT, *MASK_LAYOUTS,
+                  *PATCH_LAYOUTS)
+LAYOUTS = ("tiles", "pixels", "compact", "compact-split", *SWEEP_LAYOUTS, SIL_SPLIT_LAYOUT, *MASK_LAYOUTS,
+           *PATCH_LAYOUTS, *AHEAD_LAYOUTS)
 
 
 @wp.kernel
@@ -398,10 +402,18 @@ class WarpPoseChamfer:
             launch_chamfer(vote_block_kernel if self.layout == VOTE_LAYOUT else masked_block_kernel,
                            masked_serial_kernel, dim, [self._compact, *frame_inputs, 0], self._out, self.block_dim,
                            self.device)
-        elif self.layout in PATCH_LAYOUTS and blocks and PATCH_LAYOUTS[self.layout][1]:
-            launch_patch_split(self._compact, self.frame.tables, self.metric,
-                               (float(self.settings.w1), float(self.settings.w2)), float(self.penalty),
-                               PATCH_LAYOUTS[self.layout][0], self._sums, self._out, self.block_dim, self.device)
+        elif blocks and (self.layout == SIL_SPLIT_LAYOUT
+                         or (self.layout in PATCH_LAYOUTS and PATCH_LAYOUTS[self.layout][1])):
+            camera = sil_camera_kernel if self.layout == SIL_SPLIT_LAYOUT \
+                else PATCH_CAMERA_KERNELS[PATCH_LAYOUTS[self.layout][0]]
+            launch_halves(camera, self._compact, self.frame.tables, self.metric,
+                          (float(self.settings.w1), float(self.settings.w2)), float(self.penalty), self._sums,
+                          self._out, self.block_dim, self.device)
+        elif self.layout == SIL_SPLIT_LAYOUT:
+            # one-lane blocks (the CPU): one walk does both halves
+            wp.launch(sweep_chamfer_serial_kernel, dim=dim,
+                      inputs=[self._compact, *frame_inputs, SWEEP_LAYOUTS["sweep-raster-sil"]], outputs=[self._out],
+                      device=self.device)
         elif self.layout in PATCH_LAYOUTS:
             launch_chamfer(PATCH_BLOCK_KERNELS[PATCH_LAYOUTS[self.layout][0]], patch_serial_kernel, dim,
                            [self._compact, *frame_inputs, 0], self._out, self.block_dim, self.device)

@@ -37,7 +37,7 @@ fi
 if want profile; then
 log "kernel profile (batch 4096 x 5, one launch, no graph)"
 timeout 150 python3 deploy/gpu/profile_kernels.py --sizes 128,384 --metrics chamfer --repeats 5 \
-  --configs "${CONFIGS:-sweep-raster-sil:0:8:32,sweep-raster-patch:0:8:32,sweep-raster-patch-pixels:0:8:32,sweep-raster-patch-split:0:8:32}" \
+  --configs "${CONFIGS:-sweep-raster-sil:0:8:32,sweep-raster-sil-split:0:8:32,sweep-raster-patch:0:8:32,sweep-raster-patch-pixels:0:8:32,sweep-raster-patch-split:0:8:32}" \
   --json "$OUT/prof.json" 2>&1 | grep -E "^ *[0-9]+ " | tee "$OUT/prof.txt"
 fi
 if want e2e; then
@@ -69,7 +69,7 @@ if want patch; then
     tag=$(echo "$v" | tr -d ' =')
     env PHALANX_PATCH_${v% *} PHALANX_PATCH_${v#* } timeout 150 python3 deploy/gpu/profile_kernels.py --sizes 128,384 \
       --metrics chamfer,half_camera --repeats 5 --json "$OUT/patch_$tag.json" \
-      --configs sweep-raster-sil:0:8:32,sweep-raster-patch:0:8:32,sweep-raster-patch-pixels:0:8:32,sweep-raster-patch-split:0:8:32,sweep-raster-patch-pixels-split:0:8:32 2>&1 \
+      --configs sweep-raster-sil:0:8:32,sweep-raster-sil-split:0:8:32,sweep-raster-patch:0:8:32,sweep-raster-patch-pixels:0:8:32,sweep-raster-patch-split:0:8:32,sweep-raster-patch-pixels-split:0:8:32 2>&1 \
       | grep -E "^ *[0-9]+ " | tee "$OUT/patch_$tag.txt"
   done
 fi

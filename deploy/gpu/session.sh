@@ -36,7 +36,7 @@ timeout 90 python3 -m coordinator.bench --transport --json "$OUT/transport.json"
 fi
 if want profile; then
 log "kernel profile (batch 4096 x 5, one launch, no graph)"
-timeout 150 python3 deploy/gpu/profile_kernels.py --sizes 128,384 --metrics chamfer --repeats 5 \
+timeout 240 python3 deploy/gpu/profile_kernels.py --sizes 128,384 --metrics chamfer --repeats 5 \
   --configs "${CONFIGS:-sweep-raster-sil:0:8:32,sweep-raster-sil-split:0:8:32,sweep-raster-patch:0:8:32,sweep-raster-patch-pixels:0:8:32,sweep-raster-patch-split:0:8:32}" \
   --json "$OUT/prof.json" 2>&1 | grep -E "^ *[0-9]+ " | tee "$OUT/prof.txt"
 fi
@@ -67,7 +67,7 @@ if want patch; then
   for v in "KEEP=0 WIDTH=8" "KEEP=1 WIDTH=8" "KEEP=0 WIDTH=16"; do
     log "patch variant PHALANX_PATCH_$v (batch 4096 x 5, one launch)"
     tag=$(echo "$v" | tr -d ' =')
-    env PHALANX_PATCH_${v% *} PHALANX_PATCH_${v#* } timeout 150 python3 deploy/gpu/profile_kernels.py --sizes 128,384 \
+    env PHALANX_PATCH_${v% *} PHALANX_PATCH_${v#* } timeout 240 python3 deploy/gpu/profile_kernels.py --sizes 128,384 \
       --metrics chamfer,half_camera --repeats 5 --json "$OUT/patch_$tag.json" \
       --configs sweep-raster-sil:0:8:32,sweep-raster-sil-split:0:8:32,sweep-raster-patch:0:8:32,sweep-raster-patch-pixels:0:8:32,sweep-raster-patch-split:0:8:32,sweep-raster-patch-pixels-split:0:8:32 2>&1 \
       | grep -E "^ *[0-9]+ " | tee "$OUT/patch_$tag.txt"

@@ -285,6 +285,25 @@ def test_adopted_frame_and_threaded_evaluator_match_one_instance() -> None:
     threaded.close()
 
 
+def test_staged_poses_convert_once_and_refuse_non_finite_values() -> None:
+    """The batch goes into the (pinned) float64 buffer in one pass, from float32,
+    float64, integers or nested lists alike, and a NaN or an infinity anywhere
+    is refused there, the buffer's other contents no matter."""
+    from worker.pose_chamfer import staged_poses
+
+    rng = np.random.default_rng(4)
+    poses = rng.normal(0.0, 30.0, (5, 27))
+    for given in (poses.astype(np.float32), poses, poses.astype(np.int64), poses.astype(np.float32).tolist()):
+        out = np.full((5, 27), np.nan)
+        assert staged_poses(given, out) is out
+        np.testing.assert_array_equal(out, np.asarray(given, dtype=np.float64))
+    for bad in (np.nan, np.inf, -np.inf):
+        given = poses.astype(np.float32)
+        given[3, 26] = bad
+        with pytest.raises(ValueError, match="poses: contains non-finite values"):
+            staged_poses(given, np.zeros((5, 27)))
+
+
 def test_pose_chamfer_rejects_bad_input() -> None:
     shape = HandShape.default()
     cams = odd_rig()

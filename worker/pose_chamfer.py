@@ -102,6 +102,20 @@ def pose_prims_kernel(
     poly_r[p, c, 1] = h.pr[1]
 
 
+def staged_poses(poses, out: np.ndarray) -> np.ndarray:
+    """``poses`` (P, 27) converted into ``out`` (P, 27) float64 in one pass (the
+    pinned buffer a CUDA graph uploads from), checked finite there; returns ``out``.
+    (A float32 batch of 4096 poses: 40 us on the 2-core machine, against 78 for
+    a converted copy, its check and a second copy.)"""
+    poses = np.asarray(poses)
+    if poses.dtype.kind not in "fiu":
+        poses = np.asarray(poses, dtype=np.float64)
+    out[...] = poses
+    if not np.isfinite(out).all():
+        raise ValueError("poses: contains non-finite values")
+    return out
+
+
 class WarpPoseChamfer:
     """Distances (C, P) of batches of poses to one frame's silhouettes.
 
@@ -236,19 +250,16 @@ class WarpPoseChamfer:
         if not self.frame.loaded:
             raise RuntimeError("WarpPoseChamfer.evaluate_poses called before set_frame")
         check_shape("poses", poses, (None, NUM_DOF))
-        poses = np.asarray(poses, dtype=np.float64)
-        if not np.all(np.isfinite(poses)):
-            raise ValueError("poses: contains non-finite values")
         num_poses = len(poses)
         if num_poses == 0:
             return np.zeros((self.num_cameras, 0), dtype=np.float32)
         self._ensure_buffers(num_poses)
         if not self.use_graphs:
-            self._poses.assign(poses)
+            self._poses.assign(staged_poses(poses, np.empty((num_poses, NUM_DOF))))
             self.launch()
             # on the CPU numpy() is a view of the buffer the next launch overwrites
             return self._out.numpy().copy()
-        self._host_poses.numpy()[...] = poses
+        staged_poses(poses, self._host_poses.numpy())
         # the frame object itself, not its id: the key keeps it alive, so a later
         # frame can never reuse its address and match a graph captured on it
         key = (num_poses, self.frame)

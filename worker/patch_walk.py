@@ -21,15 +21,20 @@ patch's few primitives (2-4 at 128 px against the 14 of a 32 px tile's mask),
 the one nearest the centre first, each lane returning at the first that
 covers its pixel.  The patches' centres and radii depend on the frame only
 (the host computes them with the tile lists), so a decision costs no
-reduction and no barrier beyond the round's.  (The "-pixels" layout takes
-the round's pixels a lane each instead, every pixel with its own
-patch's primitives: no lane idle on a patch of fewer than 32 pixels, the
-lanes differing in which capsule they evaluate but not in the code they run.
-"sweep-raster-patch-pixels"; not yet timed on a GPU; on the CPU's one lane
-both layouts are one walk.)
+reduction and no barrier beyond the round's.
+
+Beside it, for the GPU's A/B (docs/benchmarks.md; none timed yet):
+"sweep-raster-patch-pixels" takes the round's pixels a lane each instead,
+every pixel with its own patch's primitives (no lane idle on a patch of fewer
+than 32 pixels; the lanes differ in which capsule they evaluate, not in the
+code they run); the "-split" layouts launch each half alone
+(``split_halves``, with this module's camera kernels); PHALANX_PATCH_KEEP=1
+keeps a deciding lane's distances between its two passes, and
+PHALANX_PATCH_WIDTH=16 makes the patches 16 x 4 (``SilhouetteFrame``).
 
 The rendered half is the raster's (``raster_rows``).  On Warp's CPU device the
-one lane decides each patch and walks its pixels in turn.
+one lane decides each patch and walks its pixels in turn (the same walk for
+every patch layout).
 """
 from __future__ import annotations
 

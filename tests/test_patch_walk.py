@@ -23,7 +23,7 @@ from tests.test_pixel_bounds import records_of
 from tests.test_pose_chamfer import cpu_blocks, odd_rig, random_poses, scene
 from tests.test_raster_rows import framed
 from worker.frame_tables import PATCH_PIXELS, PATCH_WIDTH, TILE_SIZE, FrameTables, SilhouetteFrame, TilingOrder, \
-    silhouette_patches
+    frame_patches, silhouette_patches
 from worker.patch_walk import patch_decision
 from worker.pose_chamfer import WarpPoseChamfer
 from worker.sweep_chamfer import centre_distances
@@ -79,6 +79,22 @@ def test_patches_hold_every_silhouette_pixel_once(width: int, height: int, coars
     np.testing.assert_array_equal(t.sil_patch_discs.numpy()[0, :len(ranges)], discs)
     owner = np.repeat(np.arange(len(ranges)), ranges[:, 1])
     np.testing.assert_array_equal(t.sil_pixel_patch.numpy()[0, :len(packed)], owner)
+
+
+def test_a_frames_patches_in_one_pass_are_each_cameras_own() -> None:
+    """``frame_patches`` over cameras with empty silhouettes first, between and
+    last gives each camera the patches of a pass over it alone."""
+    rng = np.random.default_rng(5)
+    order = TilingOrder(37, 29, 2)
+    empty = np.zeros((29, 37), dtype=bool)
+    sils = [empty, blob(rng, 37, 29), empty, np.ones((29, 37), dtype=bool), blob(rng, 37, 29, 0.3), empty]
+    lists = [order.tiles(sil)[:2] for sil in sils]
+    together = frame_patches(lists)
+    for (packed, fine), (ranges, discs) in zip(lists, together):
+        alone = silhouette_patches(packed, fine) if len(packed) else frame_patches([(packed, fine)])[0]
+        np.testing.assert_array_equal(ranges, alone[0])
+        np.testing.assert_array_equal(discs, alone[1])
+    assert [len(together[i][0]) for i in (0, 2, 5)] == [0, 0, 0] and len(together[3][0]) == 5 * 8  # 37 x 29 whole
 
 
 def test_no_silhouette_has_no_patches_and_widths_are_checked(monkeypatch) -> None:

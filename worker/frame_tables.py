@@ -147,30 +147,53 @@ def silhouette_patches(packed: np.ndarray, fine_tiles: np.ndarray, width: int = 
     ranges (G, 2) int32 ``(start, count)`` of ``packed`` and discs (G, 4)
     float32 ``(cx, cy, radius, 0)``.  A patch is the fine tiles of one
     ``width`` x TILE block of the image (``check_patch_width``) that follow
-    each other in the walk order: all of the block's where the coarse tiles are at
-    least ``width`` wide (their span and ``width`` are powers of two, so the
-    block lies in one coarse tile) or are the fine tiles themselves (the order
-    is then row by row), so its pixels are one slice.  The radius is exact for the pixels' integer coordinates
-    (float64, then rounded up to float32)."""
-    fine_tiles = np.asarray(fine_tiles).reshape(-1, 4)
-    if len(fine_tiles) == 0:
-        return np.zeros((0, 2), dtype=np.int32), np.zeros((0, 4), dtype=np.float32)
+    each other in the walk order: all of the block's where the coarse tiles
+    are at least ``width`` wide (their span and ``width`` are powers of two, so
+    the block lies in one coarse tile) or are the fine tiles themselves (the
+    order is then row by row), so its pixels are one slice.  The radius is
+    exact for the pixels' integer coordinates (float64, then rounded up to
+    float32).  (``frame_patches``: the same for many cameras in one pass.)"""
+    return frame_patches([(packed, fine_tiles)], width)[0]
+
+
+def frame_patches(lists: list[tuple[np.ndarray, np.ndarray]], width: int = PATCH_WIDTH,
+                  ) -> list[tuple[np.ndarray, np.ndarray]]:
+    """``silhouette_patches`` of each camera's (pixels, fine tiles) in ``lists``,
+    computed over all of them at once (a frame's numpy calls once, not once a
+    camera: 5 cameras of 128 px took 0.66 ms camera by camera, 0.26 in one pass on the 2-core machine)."""
     check_patch_width(width)
-    key = (fine_tiles[:, 1].astype(np.int64) // TILE_SIZE) * (MAX_IMAGE_SIDE + 1) + fine_tiles[:, 0] // width
+    fines = [np.asarray(fine).reshape(-1, 4).astype(np.int64) for _, fine in lists]
+    sizes = np.array([len(packed) for packed, _ in lists], dtype=np.int64)
+    base = np.concatenate(([0], np.cumsum(sizes)[:-1]))
+    empty = (np.zeros((0, 2), dtype=np.int32), np.zeros((0, 4), dtype=np.float32))
+    if sum(len(f) for f in fines) == 0:
+        return [empty for _ in lists]
+    # one run of fine tiles a patch, never across two cameras
+    key = np.concatenate([(f[:, 1] // TILE_SIZE) * (MAX_IMAGE_SIDE + 1) + f[:, 0] // width
+                          + c * (MAX_IMAGE_SIDE + 1) ** 2 for c, f in enumerate(fines)])
+    tile_start = np.concatenate([f[:, 2] + base[c] for c, f in enumerate(fines)])
     first = _run_starts(key)
-    start = fine_tiles[first, 2].astype(np.int64)
-    end = np.append(start[1:], fine_tiles[-1, 2] + fine_tiles[-1, 3])
-    u = (packed[: end[-1]] & PIXEL_MASK).astype(np.float64)
-    v = (packed[: end[-1]] >> PIXEL_SHIFT).astype(np.float64)
+    start = tile_start[first]
+    end = np.append(start[1:], base[-1] + sizes[-1])
+    packed = np.concatenate([np.asarray(p) for p, _ in lists])
+    u = (packed & PIXEL_MASK).astype(np.float64)
+    v = (packed >> PIXEL_SHIFT).astype(np.float64)
+    count = end - start
     cx = 0.5 * (np.minimum.reduceat(u, start) + np.maximum.reduceat(u, start))
     cy = 0.5 * (np.minimum.reduceat(v, start) + np.maximum.reduceat(v, start))
-    count = end - start
     offset2 = (u - np.repeat(cx, count)) ** 2 + (v - np.repeat(cy, count)) ** 2
     exact = np.sqrt(np.maximum.reduceat(offset2, start))
     radius = exact.astype(np.float32)
     radius = np.where(radius < exact, np.nextafter(radius, np.float32(np.inf)), radius)
     discs = np.stack([cx, cy, radius, np.zeros_like(cx)], axis=1).astype(np.float32)
-    return np.stack([start, count], axis=1).astype(np.int32), discs
+    # each camera's patches: those whose first tile is one of its tiles
+    camera_of = np.repeat(np.arange(len(lists)), [len(f) for f in fines])[first]
+    out = []
+    for c in range(len(lists)):
+        mine = camera_of == c
+        out.append((np.stack([start[mine] - base[c], count[mine]], axis=1).astype(np.int32).reshape(-1, 2),
+                    discs[mine].reshape(-1, 4)))
+    return out
 
 
 def silhouette_tiles(sil: np.ndarray, coarse: int = 1) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -271,7 +294,7 @@ class SilhouetteFrame:
     with the kernels above instead of on the host; None means on CUDA devices
     only (on Warp's CPU device the host's scipy and OpenCV are faster).
     ``patches``: build the silhouette's patches too (the patch layouts read
-    them; 0.2 ms a camera of a frame at 384 px on the host); without, their
+    them; 0.26 ms a frame of 5 cameras at 128 px on the host, 1.1 at 384); without, their
     tables hold one entry a camera and no patch.
     """
 
@@ -352,20 +375,22 @@ class SilhouetteFrame:
         at = self._host_at
         at.fill(-1)
         span = self._order.span
+        lists = []
         for c, sil in enumerate(sils):
             px, fine, tl = self._order.tiles(sil)
             pixels[c, : len(px)] = px
             tiles[c, : len(fine)] = fine
             coarse[c, : len(tl)] = tl
             counts[c], coarse_counts[c] = len(px), len(tl)
-            if self.patches:
-                patch_ranges, patch_discs = silhouette_patches(px, fine, self.patch_width)
+            lists.append((px, fine))
+            at[c, (tl[:, 1] // span) * self._order.coarse_across + tl[:, 0] // span] = np.arange(len(tl))
+        if self.patches:
+            for c, (patch_ranges, patch_discs) in enumerate(frame_patches(lists, self.patch_width)):
                 ranges[c, : len(patch_ranges)] = patch_ranges
                 discs[c, : len(patch_discs)] = patch_discs
                 patch_counts[c] = len(patch_ranges)
-                pixel_patch[c, : len(px)] = np.repeat(np.arange(len(patch_ranges), dtype=np.int32),
-                                                      patch_ranges[:, 1])
-            at[c, (tl[:, 1] // span) * self._order.coarse_across + tl[:, 0] // span] = np.arange(len(tl))
+                pixel_patch[c, : counts[c]] = np.repeat(np.arange(len(patch_ranges), dtype=np.int32),
+                                                        patch_ranges[:, 1])
         # every host -> device copy before the distance kernels are queued: a
         # copy from pageable memory waits for the work queued before it
         t.sil_count.assign(counts)

@@ -285,6 +285,29 @@ def test_adopted_frame_and_threaded_evaluator_match_one_instance() -> None:
     threaded.close()
 
 
+@pytest.mark.parametrize("layout", ["sweep-raster-patch", "sweep-raster-mask", "compact"])
+def test_records_from_stored_joints_are_the_poses_own(layout: str, monkeypatch) -> None:
+    """PHALANX_RECORDS=joints (the joints a thread a (candidate, digit), then
+    the projection a (candidate, camera)) writes the records the one kernel
+    writes, to the bit, and so gives the same distances, at batches of two sizes."""
+    shape, cams, sils, poses = scene(21, 7)
+    monkeypatch.delenv("PHALANX_RECORDS", raising=False)
+    one = WarpPoseChamfer(shape, cams, layout=layout)
+    monkeypatch.setenv("PHALANX_RECORDS", "joints")
+    two = WarpPoseChamfer(shape, cams, layout=layout)
+    assert (one.records, two.records) == ("pose", "joints")
+    for chamfer in (one, two):
+        chamfer.set_frame(sils)
+    for batch in (poses, poses[:3]):
+        got = [chamfer.evaluate_poses(batch) for chamfer in (one, two)]
+        np.testing.assert_array_equal(got[1], got[0])
+        np.testing.assert_array_equal(two._compact.recs.numpy(), one._compact.recs.numpy())
+        assert np.abs(two._joints.numpy()).max() > 1.0
+    monkeypatch.setenv("PHALANX_RECORDS", "digits")
+    with pytest.raises(ValueError, match="PHALANX_RECORDS: expected one of"):
+        WarpPoseChamfer(shape, cams)
+
+
 def test_staged_poses_convert_once_and_refuse_non_finite_values() -> None:
     """The batch goes into the (pinned) float64 buffer in one pass, from float32,
     float64, integers or nested lists alike, and a NaN or an infinity anywhere

@@ -36,7 +36,7 @@ from .block_chamfer import (
     walk_sums,
 )
 from .frame_tables import FrameTables
-from .warp_kinematics import CameraRig, HandModel, pose_prims
+from .warp_kinematics import CameraRig, HandModel, joints_prims, pose_prims, stored_joints
 from .warp_sdf import RECORDS, CompactPrims, vec8f, write_records
 
 wp.set_module_options({"enable_backward": False, "max_unroll": 4, **cuda_module_options()})
@@ -48,6 +48,16 @@ def compact_prims_kernel(
 ):
     p, c = wp.tid()
     write_records(prims.recs, (p * prims.num_cameras + c) * RECORDS, pose_prims(poses, p, hand, rig, c))
+
+
+@wp.kernel
+def joint_records_kernel(poses: wp.array2d(dtype=wp.float64), joints: wp.array2d(dtype=wp.vec3d), hand: HandModel,
+                         rig: CameraRig, prims: CompactPrims):
+    """``compact_prims_kernel``'s records from the joints ``digit_joints_kernel``
+    left (PHALANX_RECORDS=joints): the projection alone a (candidate, camera)."""
+    p, c = wp.tid()
+    write_records(prims.recs, (p * prims.num_cameras + c) * RECORDS,
+                  joints_prims(stored_joints(joints, p), poses, p, hand, rig, c))
 
 
 @wp.kernel

@@ -38,7 +38,7 @@ from .block_chamfer import (
     uses_blocks,
 )
 from .compact_chamfer import compact_buffers, compact_chamfer_kernel, compact_chamfer_serial_kernel, \
-    compact_prims_kernel, launch_compact_split
+    compact_prims_kernel, joint_records_kernel, launch_compact_split
 from .frame_tables import MAX_IMAGE_SIDE, TILE_SIZE, SilhouetteFrame
 from .raster_rows import ITEMS, ROW_WORDS, SCRATCH_WORDS
 from .patch_walk import PATCH_BLOCK_KERNELS, PATCH_CAMERA_KERNELS, patch_serial_kernel
@@ -46,7 +46,7 @@ from .split_halves import launch_halves, sil_camera_kernel
 from .raster_walk import BAND_WORDS, QUEUE, masked_block_kernel, masked_serial_kernel, vote_block_kernel
 from .sweep_chamfer import AHEAD, LISTS, PLAIN, RASTER, SPANS, SWEEP_BLOCK_KERNELS, sweep_ahead_kernel, \
     sweep_chamfer_serial_kernel, sweep_part_kernel, sweep_part_serial_kernel
-from .warp_kinematics import CameraRig, HandModel, camera_rig, hand_model, pose_prims
+from .warp_kinematics import NUM_JOINTS, CameraRig, HandModel, camera_rig, digit_joints_kernel, hand_model, pose_prims
 
 # forward-only kernels: no adjoint code to generate and compile
 wp.set_module_options({"enable_backward": False})
@@ -68,6 +68,7 @@ MASK_LAYOUTS = (MASK_LAYOUT, VOTE_LAYOUT)
 # the camera half by the silhouette's 8 x 4 patches, each decided by one lane
 # (``patch_walk``): their pixels a patch at a time, or a round of patches' at a
 # time (pixel walk 0 or 1), in one launch or each half in its own ("-split")
+RECORDS_PATHS = ("pose", "joints")
 PATCH_LAYOUTS = {"sweep-raster-patch": (0, False), "sweep-raster-patch-pixels": (1, False),
                  "sweep-raster-patch-split": (0, True), "sweep-raster-patch-pixels-split": (1, True)}
 # ``sweep-raster-sil`` with each half a launch of its own (``split_halves``)
@@ -207,6 +208,12 @@ class WarpPoseChamfer:
         if self.layout == VOTE_LAYOUT and uses_blocks(self.device, self.block_dim) and not self.device.is_cuda:
             raise ValueError(f"block_dim: the {self.layout} layout's warp votes run on CUDA only; on the CPU it "
                              f"takes one lane, got {self.block_dim}")
+        # the records' kinematics: a thread a (candidate, camera) all through
+        # ("pose"), or the joints a thread a (candidate, digit) first, then the
+        # projection a (candidate, camera) ("joints"): an A/B for the GPU
+        self.records = os.environ.get("PHALANX_RECORDS", "pose")
+        if self.records not in RECORDS_PATHS:
+            raise ValueError(f"PHALANX_RECORDS: expected one of {RECORDS_PATHS}, got {self.records!r}")
         self.fused = os.environ.get("PHALANX_FUSED", "1") != "0" if fused is None else bool(fused)
         if self.layout != "tiles":
             self.fused = False
@@ -216,6 +223,7 @@ class WarpPoseChamfer:
             raise ValueError(f"group_width: expected a divisor of block_dim {self.block_dim}, got {self.group_width}")
         self._prims = None
         self._compact = None
+        self._joints = None
         self.frame = SilhouetteFrame(self.image_size, len(self.cameras), self.penalty, self.device, self.coarse,
                                      patches=self.layout in PATCH_LAYOUTS)
         self._poses = None
@@ -336,7 +344,7 @@ class WarpPoseChamfer:
     # what belongs to one batch size; a tracker alternates between its particle
     # batch and the single pose of each frame's estimate, so the last few sizes
     # keep their buffers and captured graphs instead of re-making them each time
-    _BATCH_STATE = ("_poses", "_out", "_compact", "_sums", "_prims", "_host_poses", "_host_out", "_graph",
+    _BATCH_STATE = ("_poses", "_out", "_compact", "_joints", "_sums", "_prims", "_host_poses", "_host_out", "_graph",
                     "_graph_key")
     BATCH_SIZES_KEPT = 4
 
@@ -362,6 +370,8 @@ class WarpPoseChamfer:
                     raise ValueError(f"batch: {num_poses} poses x {self.num_cameras} cameras x {words[0]} scratch "
                                      f"words exceed the {self.layout} layout's 2^31 words; split the batch")
                 self._compact = compact_buffers(num_poses, self.num_cameras, self.device, *words)
+                self._joints = wp.zeros((num_poses, int(NUM_JOINTS)) if self.records == "joints" else (1, 1),
+                                        dtype=wp.vec3d)
                 # zeros: a half the metric leaves out adds nothing
                 self._sums = wp.zeros((self.num_cameras, num_poses, self.parts, 4), dtype=wp.float64)
             elif not self.fused:
@@ -398,7 +408,12 @@ class WarpPoseChamfer:
                            self.block_dim, self.device)
             return
         blocks = uses_blocks(self.device, self.block_dim)
-        if self._compact is not None:
+        if self._compact is not None and self.records == "joints":
+            wp.launch(digit_joints_kernel, dim=(dim[0], 5), inputs=[self._poses, self._hand], outputs=[self._joints],
+                      device=self.device)
+            wp.launch(joint_records_kernel, dim=dim,
+                      inputs=[self._poses, self._joints, self._hand, self._rig, self._compact], device=self.device)
+        elif self._compact is not None:
             wp.launch(compact_prims_kernel, dim=dim, inputs=[self._poses, self._hand, self._rig, self._compact],
                       device=self.device)
         if self.layout in AHEAD_LAYOUTS and blocks:

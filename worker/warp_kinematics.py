@@ -131,55 +131,64 @@ def project_camera(rig: CameraRig, c: int, x_cam: wp.vec3d) -> wp.vec2:
     return wp.vec2(wp.float32(K[0, 0] * xd + K[0, 1] * yd + K[0, 2]), wp.float32(K[1, 1] * yd + K[1, 2]))
 
 
+# A pose's 20 joints in the hand frame, digit by digit: joint 4 d + s is the
+# start of digit d's segment s (s = 0, 1, 2) and 4 d + 3 its tip; the palm
+# takes the thumb's joint 1 and the index and little bases (joints 4, 16).
+NUM_JOINTS = wp.constant(20)
+joints20 = wp.types.matrix(shape=(20, 3), dtype=wp.float64)
+
+
 @wp.func
-def pose_prims(
-    poses: wp.array2d(dtype=wp.float64), p: int, hand: HandModel, rig: CameraRig, c: int
-) -> HandPrims:
-    """The pixel primitives of pose p in camera c (``pose_primitives(poses)[p, c]``)."""
-    R_hand = euler_matrix(poses[p, 21], poses[p, 22], poses[p, 23])
-    pos = wp.vec3d(poses[p, 24], poses[p, 25], poses[p, 26])
-    fold = axis_angle(hand.fold_axis, poses[p, 20])
-    fold_centre = hand.bases[0]
-    focal = rig.focal[c]
+def digit_frame(poses: wp.array2d(dtype=wp.float64), p: int, hand: HandModel, d: int, fold: wp.mat33d) -> wp.mat33d:
+    """Digit d's frame at its base: R_rest Rot(abd) Rot(flex_0), turned by the
+    palm fold (``fold``: Rot(fold_axis, pose[20])) for d >= 2."""
+    R = hand.rest[d]
+    if d >= 2:
+        R = fold @ R
+    return R @ axis_angle(hand.axes[d, 3], poses[p, 4 * d + 3]) @ axis_angle(hand.axes[d, 0], poses[p, 4 * d])
+
+
+@wp.func
+def digit_base(hand: HandModel, d: int, fold: wp.mat33d) -> wp.vec3d:
+    """Digit d's base in the hand frame, turned by the palm fold about the thumb's base for d >= 2."""
+    base = hand.bases[d]
+    if d >= 2:
+        base = fold @ (base - hand.bases[0]) + hand.bases[0]
+    return base
+
+
+@wp.func
+def segment_end(poses: wp.array2d(dtype=wp.float64), p: int, hand: HandModel, d: int, s: int, R: wp.mat33d,
+                joint: wp.vec3d) -> wp.vec3d:
+    """The end of digit d's segment s from its start ``joint`` in frame ``R`` (after its flexion)."""
     y_axis = wp.vec3d(wp.float64(0.0), wp.float64(1.0), wp.float64(0.0))
-    h = HandPrims()
-    # palm keypoints (hand frame): thumb MCP, index MCP, little MCP
-    kp1 = wp.vec3d()
-    kp4 = wp.vec3d()
-    kp16 = wp.vec3d()
-    for d in range(5):
-        base = hand.bases[d]
-        R = hand.rest[d]
-        if d >= 2:
-            # palm fold: R_fold (x - c) + c, and the digit frame turns with it
-            base = fold @ (base - fold_centre) + fold_centre
-            R = fold @ R
-        R = R @ axis_angle(hand.axes[d, 3], poses[p, 4 * d + 3]) @ axis_angle(hand.axes[d, 0], poses[p, 4 * d])
-        joint = base
-        if d == 1:
-            kp4 = base
-        if d == 4:
-            kp16 = base
-        for s in range(3):
-            if s > 0:
-                R = R @ axis_angle(hand.axes[d, s], poses[p, 4 * d + s])
-            nxt = joint + (R @ y_axis) * hand.lengths[d, s]
-            if d == 0 and s == 0:
-                kp1 = nxt
-            i = 3 * d + s
-            a_cam = to_camera(rig, c, R_hand, pos, joint)
-            b_cam = to_camera(rig, c, R_hand, pos, nxt)
-            a_px = project_camera(rig, c, a_cam)
-            b_px = project_camera(rig, c, b_cam)
-            depth = (a_cam[2] + b_cam[2]) / wp.float64(2.0)
-            h.ax[i] = a_px[0]
-            h.ay[i] = a_px[1]
-            h.bx[i] = b_px[0]
-            h.by[i] = b_px[1]
-            h.r[i] = wp.float32(hand.radii[i] * focal / depth)
-            joint = nxt
-    # palm polygons (2.4.1): wrist points to index and little MCPs; index MCP,
-    # thumb MCP, radial wrist point (repeated: a triangle)
+    return joint + (R @ y_axis) * hand.lengths[d, s]
+
+
+@wp.func
+def with_capsule(h: HandPrims, i: int, rig: CameraRig, c: int, R_hand: wp.mat33d, pos: wp.vec3d, a: wp.vec3d,
+                 b: wp.vec3d, radius: wp.float64, focal: wp.float64) -> HandPrims:
+    """``h`` with capsule i the segment from hand-frame a to b in camera c, its
+    radius scaled by focal / depth at its centre."""
+    a_cam = to_camera(rig, c, R_hand, pos, a)
+    b_cam = to_camera(rig, c, R_hand, pos, b)
+    a_px = project_camera(rig, c, a_cam)
+    b_px = project_camera(rig, c, b_cam)
+    depth = (a_cam[2] + b_cam[2]) / wp.float64(2.0)
+    h.ax[i] = a_px[0]
+    h.ay[i] = a_px[1]
+    h.bx[i] = b_px[0]
+    h.by[i] = b_px[1]
+    h.r[i] = wp.float32(radius * focal / depth)
+    return h
+
+
+@wp.func
+def with_palm(h: HandPrims, rig: CameraRig, c: int, R_hand: wp.mat33d, pos: wp.vec3d, hand: HandModel,
+              focal: wp.float64, kp1: wp.vec3d, kp4: wp.vec3d, kp16: wp.vec3d) -> HandPrims:
+    """``h`` with the palm polygons (2.4.1) in camera c: wrist points to index
+    and little MCPs (kp4, kp16); index MCP, thumb MCP (kp1), radial wrist point
+    (repeated: a triangle)."""
     for k in range(2):
         depth_sum = wp.float64(0.0)
         for j in range(4):
@@ -203,3 +212,91 @@ def pose_prims(
             depth_sum += v_cam[2]
         h.pr[k] = wp.float32(hand.palm_radius * focal / (depth_sum / wp.float64(4.0)))
     return h
+
+
+@wp.func
+def joints_prims(joints: joints20, poses: wp.array2d(dtype=wp.float64), p: int, hand: HandModel, rig: CameraRig,
+                 c: int) -> HandPrims:
+    """The pixel primitives in camera c of pose p whose hand-frame joints are
+    ``joints`` (PHALANX_RECORDS=joints; ``pose_prims`` computes each joint where
+    it projects it)."""
+    R_hand = euler_matrix(poses[p, 21], poses[p, 22], poses[p, 23])
+    pos = wp.vec3d(poses[p, 24], poses[p, 25], poses[p, 26])
+    focal = rig.focal[c]
+    h = HandPrims()
+    for d in range(5):
+        for s in range(3):
+            i = 3 * d + s
+            h = with_capsule(h, i, rig, c, R_hand, pos, joints[4 * d + s], joints[4 * d + s + 1], hand.radii[i], focal)
+    return with_palm(h, rig, c, R_hand, pos, hand, focal, joints[1], joints[4], joints[16])
+
+
+@wp.func
+def pose_prims(
+    poses: wp.array2d(dtype=wp.float64), p: int, hand: HandModel, rig: CameraRig, c: int
+) -> HandPrims:
+    """The pixel primitives of pose p in camera c (``pose_primitives(poses)[p, c]``),
+    each joint projected where the chain reaches it (``joints_prims`` takes
+    them stored: the same arithmetic)."""
+    R_hand = euler_matrix(poses[p, 21], poses[p, 22], poses[p, 23])
+    pos = wp.vec3d(poses[p, 24], poses[p, 25], poses[p, 26])
+    fold = axis_angle(hand.fold_axis, poses[p, 20])
+    focal = rig.focal[c]
+    h = HandPrims()
+    # palm keypoints (hand frame): thumb MCP, index MCP, little MCP
+    kp1 = wp.vec3d()
+    kp4 = wp.vec3d()
+    kp16 = wp.vec3d()
+    for d in range(5):
+        R = digit_frame(poses, p, hand, d, fold)
+        joint = digit_base(hand, d, fold)
+        if d == 1:
+            kp4 = joint
+        if d == 4:
+            kp16 = joint
+        for s in range(3):
+            if s > 0:
+                R = R @ axis_angle(hand.axes[d, s], poses[p, 4 * d + s])
+            nxt = segment_end(poses, p, hand, d, s, R, joint)
+            if d == 0 and s == 0:
+                kp1 = nxt
+            i = 3 * d + s
+            # with_capsule's arithmetic, inline: through the helper the
+            # struct's copies took 21 more registers and spilled (ptxas, sm_90)
+            a_cam = to_camera(rig, c, R_hand, pos, joint)
+            b_cam = to_camera(rig, c, R_hand, pos, nxt)
+            a_px = project_camera(rig, c, a_cam)
+            b_px = project_camera(rig, c, b_cam)
+            depth = (a_cam[2] + b_cam[2]) / wp.float64(2.0)
+            h.ax[i] = a_px[0]
+            h.ay[i] = a_px[1]
+            h.bx[i] = b_px[0]
+            h.by[i] = b_px[1]
+            h.r[i] = wp.float32(hand.radii[i] * focal / depth)
+            joint = nxt
+    return with_palm(h, rig, c, R_hand, pos, hand, focal, kp1, kp4, kp16)
+
+
+@wp.kernel
+def digit_joints_kernel(poses: wp.array2d(dtype=wp.float64), hand: HandModel, joints: wp.array2d(dtype=wp.vec3d)):
+    """joints[p, 4 d:4 d + 4]: digit d's joints of pose p in the hand frame, a
+    thread a (pose, digit) (``pose_joints``' arithmetic, a fifth of its chain)."""
+    p, d = wp.tid()
+    fold = axis_angle(hand.fold_axis, poses[p, 20])
+    R = digit_frame(poses, p, hand, d, fold)
+    joint = digit_base(hand, d, fold)
+    joints[p, 4 * d] = joint
+    for s in range(3):
+        if s > 0:
+            R = R @ axis_angle(hand.axes[d, s], poses[p, 4 * d + s])
+        joint = segment_end(poses, p, hand, d, s, R, joint)
+        joints[p, 4 * d + s + 1] = joint
+
+
+@wp.func
+def stored_joints(joints: wp.array2d(dtype=wp.vec3d), p: int) -> joints20:
+    """Pose p's joints from ``digit_joints_kernel``'s buffer."""
+    out = joints20()
+    for j in range(NUM_JOINTS):
+        out[j] = joints[p, j]
+    return out

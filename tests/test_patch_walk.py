@@ -87,14 +87,21 @@ def test_a_frames_patches_in_one_pass_are_each_cameras_own() -> None:
     rng = np.random.default_rng(5)
     order = TilingOrder(37, 29, 2)
     empty = np.zeros((29, 37), dtype=bool)
-    sils = [empty, blob(rng, 37, 29), empty, np.ones((29, 37), dtype=bool), blob(rng, 37, 29, 0.3), empty]
+    corner = empty.copy()
+    corner[0, 0] = True
+    # two cameras in a row whose last and first patches lie at the same place (the corner)
+    sils = [empty, blob(rng, 37, 29), empty, np.ones((29, 37), dtype=bool), blob(rng, 37, 29, 0.3), corner, corner,
+            empty]
     lists = [order.tiles(sil)[:2] for sil in sils]
     together = frame_patches(lists)
     for (packed, fine), (ranges, discs) in zip(lists, together):
-        alone = silhouette_patches(packed, fine) if len(packed) else frame_patches([(packed, fine)])[0]
+        alone = frame_patches([(packed, fine)])[0]
         np.testing.assert_array_equal(ranges, alone[0])
         np.testing.assert_array_equal(discs, alone[1])
-    assert [len(together[i][0]) for i in (0, 2, 5)] == [0, 0, 0] and len(together[3][0]) == 5 * 8  # 37 x 29 whole
+    assert [len(together[i][0]) for i in (0, 2, 7)] == [0, 0, 0] and len(together[3][0]) == 5 * 8  # 37 x 29 whole
+    for c in (5, 6):
+        np.testing.assert_array_equal(together[c][0], [[0, 1]])
+        np.testing.assert_array_equal(together[c][1], [[0.0, 0.0, 0.0, 0.0]])
 
 
 def test_no_silhouette_has_no_patches_and_widths_are_checked(monkeypatch) -> None:

@@ -298,7 +298,8 @@ def test_records_from_stored_joints_are_the_poses_own(layout: str, monkeypatch) 
     assert (one.records, two.records) == ("pose", "joints")
     for chamfer in (one, two):
         chamfer.set_frame(sils)
-    for batch in (poses, poses[:3]):
+    # a size, another, the first again (its kept buffers, the joints' among them)
+    for batch in (poses, poses[:3], poses):
         got = [chamfer.evaluate_poses(batch) for chamfer in (one, two)]
         np.testing.assert_array_equal(got[1], got[0])
         np.testing.assert_array_equal(two._compact.recs.numpy(), one._compact.recs.numpy())

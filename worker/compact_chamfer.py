@@ -36,7 +36,7 @@ from .block_chamfer import (
     walk_sums,
 )
 from .frame_tables import FrameTables
-from .warp_kinematics import CameraRig, HandModel, joints_prims, pose_prims, stored_joints
+from .warp_kinematics import CameraRig, HandModel, joints_prims, pose_prims
 from .warp_sdf import RECORDS, CompactPrims, vec8f, write_records
 
 wp.set_module_options({"enable_backward": False, "max_unroll": 4, **cuda_module_options()})
@@ -57,7 +57,7 @@ def joint_records_kernel(poses: wp.array2d(dtype=wp.float64), joints: wp.array2d
     left (PHALANX_RECORDS=joints): the projection alone a (candidate, camera)."""
     p, c = wp.tid()
     write_records(prims.recs, (p * prims.num_cameras + c) * RECORDS,
-                  joints_prims(stored_joints(joints, p), poses, p, hand, rig, c))
+                  joints_prims(joints, poses, p, hand, rig, c))
 
 
 @wp.kernel

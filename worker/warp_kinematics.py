@@ -131,11 +131,11 @@ def project_camera(rig: CameraRig, c: int, x_cam: wp.vec3d) -> wp.vec2:
     return wp.vec2(wp.float32(K[0, 0] * xd + K[0, 1] * yd + K[0, 2]), wp.float32(K[1, 1] * yd + K[1, 2]))
 
 
-# A pose's 20 joints in the hand frame, digit by digit: joint 4 d + s is the
-# start of digit d's segment s (s = 0, 1, 2) and 4 d + 3 its tip; the palm
-# takes the thumb's joint 1 and the index and little bases (joints 4, 16).
+# A pose's 20 joints in the hand frame, digit by digit (``digit_joints_kernel``):
+# joint 4 d + s is the start of digit d's segment s (s = 0, 1, 2) and 4 d + 3
+# its tip; the palm takes the thumb's joint 1 and the index and little bases
+# (joints 4, 16).
 NUM_JOINTS = wp.constant(20)
-joints20 = wp.types.matrix(shape=(20, 3), dtype=wp.float64)
 
 
 @wp.func
@@ -158,8 +158,7 @@ def digit_base(hand: HandModel, d: int, fold: wp.mat33d) -> wp.vec3d:
 
 
 @wp.func
-def segment_end(poses: wp.array2d(dtype=wp.float64), p: int, hand: HandModel, d: int, s: int, R: wp.mat33d,
-                joint: wp.vec3d) -> wp.vec3d:
+def segment_end(hand: HandModel, d: int, s: int, R: wp.mat33d, joint: wp.vec3d) -> wp.vec3d:
     """The end of digit d's segment s from its start ``joint`` in frame ``R`` (after its flexion)."""
     y_axis = wp.vec3d(wp.float64(0.0), wp.float64(1.0), wp.float64(0.0))
     return joint + (R @ y_axis) * hand.lengths[d, s]
@@ -215,11 +214,11 @@ def with_palm(h: HandPrims, rig: CameraRig, c: int, R_hand: wp.mat33d, pos: wp.v
 
 
 @wp.func
-def joints_prims(joints: joints20, poses: wp.array2d(dtype=wp.float64), p: int, hand: HandModel, rig: CameraRig,
-                 c: int) -> HandPrims:
-    """The pixel primitives in camera c of pose p whose hand-frame joints are
-    ``joints`` (PHALANX_RECORDS=joints; ``pose_prims`` computes each joint where
-    it projects it)."""
+def joints_prims(joints: wp.array2d(dtype=wp.vec3d), poses: wp.array2d(dtype=wp.float64), p: int, hand: HandModel,
+                 rig: CameraRig, c: int) -> HandPrims:
+    """The pixel primitives in camera c of pose p from its hand-frame joints in
+    ``joints`` (``digit_joints_kernel``'s buffer; PHALANX_RECORDS=joints);
+    ``pose_prims`` computes each joint where it projects it."""
     R_hand = euler_matrix(poses[p, 21], poses[p, 22], poses[p, 23])
     pos = wp.vec3d(poses[p, 24], poses[p, 25], poses[p, 26])
     focal = rig.focal[c]
@@ -227,8 +226,9 @@ def joints_prims(joints: joints20, poses: wp.array2d(dtype=wp.float64), p: int, 
     for d in range(5):
         for s in range(3):
             i = 3 * d + s
-            h = with_capsule(h, i, rig, c, R_hand, pos, joints[4 * d + s], joints[4 * d + s + 1], hand.radii[i], focal)
-    return with_palm(h, rig, c, R_hand, pos, hand, focal, joints[1], joints[4], joints[16])
+            h = with_capsule(h, i, rig, c, R_hand, pos, joints[p, 4 * d + s], joints[p, 4 * d + s + 1], hand.radii[i],
+                             focal)
+    return with_palm(h, rig, c, R_hand, pos, hand, focal, joints[p, 1], joints[p, 4], joints[p, 16])
 
 
 @wp.func
@@ -257,7 +257,7 @@ def pose_prims(
         for s in range(3):
             if s > 0:
                 R = R @ axis_angle(hand.axes[d, s], poses[p, 4 * d + s])
-            nxt = segment_end(poses, p, hand, d, s, R, joint)
+            nxt = segment_end(hand, d, s, R, joint)
             if d == 0 and s == 0:
                 kp1 = nxt
             i = 3 * d + s
@@ -280,23 +280,16 @@ def pose_prims(
 @wp.kernel
 def digit_joints_kernel(poses: wp.array2d(dtype=wp.float64), hand: HandModel, joints: wp.array2d(dtype=wp.vec3d)):
     """joints[p, 4 d:4 d + 4]: digit d's joints of pose p in the hand frame, a
-    thread a (pose, digit) (``pose_joints``' arithmetic, a fifth of its chain)."""
+    thread a (pose, digit): ``pose_prims``' chain, a fifth of it."""
     p, d = wp.tid()
-    fold = axis_angle(hand.fold_axis, poses[p, 20])
+    fold = wp.identity(n=3, dtype=wp.float64)
+    if d >= 2:
+        fold = axis_angle(hand.fold_axis, poses[p, 20])
     R = digit_frame(poses, p, hand, d, fold)
     joint = digit_base(hand, d, fold)
     joints[p, 4 * d] = joint
     for s in range(3):
         if s > 0:
             R = R @ axis_angle(hand.axes[d, s], poses[p, 4 * d + s])
-        joint = segment_end(poses, p, hand, d, s, R, joint)
+        joint = segment_end(hand, d, s, R, joint)
         joints[p, 4 * d + s + 1] = joint
-
-
-@wp.func
-def stored_joints(joints: wp.array2d(dtype=wp.vec3d), p: int) -> joints20:
-    """Pose p's joints from ``digit_joints_kernel``'s buffer."""
-    out = joints20()
-    for j in range(NUM_JOINTS):
-        out[j] = joints[p, j]
-    return out

@@ -12,8 +12,8 @@
 #   filter: phalanx bench --filter (the particle filter's own arithmetic, this host's CPU)
 #   halves: the default layouts' profile with each chamfer half alone (CONFIGS_HALVES)
 #   patch: the patch layouts' A/B (profile_kernels, one process a variant): the decisions' distances
-#     kept (PHALANX_PATCH_KEEP=1), 16 px patches (PHALANX_PATCH_WIDTH=16), against the defaults; then
-#     the records' kinematics by digit (PHALANX_RECORDS=joints)
+#     kept (PHALANX_PATCH_KEEP=1), 16 px patches (PHALANX_PATCH_WIDTH=16), against the defaults
+#   records: the records' kinematics a thread a (candidate, camera) against by digit (PHALANX_RECORDS)
 #   STEPS="transport profile e2e tests workers bench ncu" (the default: all but source, filter and halves, about 10
 #   minutes with first compiles; one device call runs at most 10, so split it over two:
 #   STEPS="transport e2e workers", then STEPS="profile tests bench ncu")
@@ -73,10 +73,14 @@ if want patch; then
       --configs sweep-raster-sil:0:8:32,sweep-raster-sil-split:0:8:32,sweep-raster-patch:0:8:32,sweep-raster-patch-pixels:0:8:32,sweep-raster-patch-split:0:8:32,sweep-raster-patch-pixels-split:0:8:32 2>&1 \
       | grep -E "^ *[0-9]+ " | tee "$OUT/patch_$tag.txt"
   done
-  log "records by digit, PHALANX_RECORDS=joints (batch 4096 x 5, one launch)"
-  PHALANX_RECORDS=joints timeout 200 python3 deploy/gpu/profile_kernels.py --sizes 128,384 --metrics chamfer \
-    --repeats 5 --json "$OUT/patch_records_joints.json" --configs sweep-raster-sil:0:8:32,sweep-raster-patch:0:8:32 2>&1 \
-    | grep -E "^ *[0-9]+ " | tee "$OUT/patch_records_joints.txt"
+fi
+if want records; then
+  for r in pose joints; do
+    log "the records' kinematics PHALANX_RECORDS=$r (batch 4096 x 5, one launch)"
+    PHALANX_RECORDS=$r timeout 200 python3 deploy/gpu/profile_kernels.py --sizes 128,384 --metrics chamfer \
+      --repeats 5 --json "$OUT/records_$r.json" --configs sweep-raster-sil:0:8:32,sweep-raster-patch:0:8:32 2>&1 \
+      | grep -E "^ *[0-9]+ " | tee "$OUT/records_$r.txt"
+  done
 fi
 if want filter; then
   log "the filter's own arithmetic an iteration (phalanx bench --filter)"

@@ -309,23 +309,35 @@ def test_records_from_stored_joints_are_the_poses_own(layout: str, monkeypatch) 
         WarpPoseChamfer(shape, cams)
 
 
-def test_staged_poses_convert_once_and_refuse_non_finite_values() -> None:
-    """The batch goes into the (pinned) float64 buffer in one pass, from float32,
-    float64, integers or nested lists alike, and a NaN or an infinity anywhere
-    is refused there, the buffer's other contents no matter."""
-    from worker.pose_chamfer import staged_poses
+def test_checked_poses_keep_their_type_and_refuse_non_finite_values() -> None:
+    """A batch is checked as it comes (float32, float64, integers or nested
+    lists), converted only by the copy into the batch's buffer, and a NaN or an
+    infinity anywhere is refused before any buffer is made: a refused batch of
+    a new size leaves the kept ones as they were."""
+    from worker.pose_chamfer import checked_poses
 
     rng = np.random.default_rng(4)
     poses = rng.normal(0.0, 30.0, (5, 27))
-    for given in (poses.astype(np.float32), poses, poses.astype(np.int64), poses.astype(np.float32).tolist()):
-        out = np.full((5, 27), np.nan)
-        assert staged_poses(given, out) is out
-        np.testing.assert_array_equal(out, np.asarray(given, dtype=np.float64))
+    for given, dtype in ((poses.astype(np.float32), np.float32), (poses, np.float64), (poses.astype(np.int64), np.int64),
+                         (poses.astype(np.float32).tolist(), np.float64)):
+        got = checked_poses(given)
+        assert got.dtype == dtype
+        np.testing.assert_array_equal(got, np.asarray(given))
     for bad in (np.nan, np.inf, -np.inf):
         given = poses.astype(np.float32)
         given[3, 26] = bad
         with pytest.raises(ValueError, match="poses: contains non-finite values"):
-            staged_poses(given, np.zeros((5, 27)))
+            checked_poses(given)
+    shape, cams, sils, batch = scene(22, 4)
+    chamfer = WarpPoseChamfer(shape, cams)
+    chamfer.set_frame(sils)
+    expected = chamfer.evaluate_poses(batch)
+    bad = np.zeros((9, 27))
+    bad[4, 0] = np.nan
+    with pytest.raises(ValueError, match="non-finite"):
+        chamfer.evaluate_poses(bad)
+    assert chamfer._poses.shape[0] == 4 and not chamfer._kept_batches
+    np.testing.assert_array_equal(chamfer.evaluate_poses(batch), expected)
 
 
 def test_pose_chamfer_rejects_bad_input() -> None:

@@ -103,18 +103,17 @@ def pose_prims_kernel(
     poly_r[p, c, 1] = h.pr[1]
 
 
-def staged_poses(poses, out: np.ndarray) -> np.ndarray:
-    """``poses`` (P, 27) converted into ``out`` (P, 27) float64 in one pass (the
-    pinned buffer a CUDA graph uploads from), checked finite there; returns ``out``.
-    (A float32 batch of 4096 poses: 40 us on the 2-core machine, against 78 for
-    a converted copy, its check and a second copy.)"""
+def checked_poses(poses) -> np.ndarray:
+    """``poses`` as a numeric array (float32 stays float32: the one conversion to
+    float64 is the copy into the batch's buffer), refused if a value is not
+    finite.  (4096 float32 poses: about 30 us on the 2-core machine with that
+    copy, against 78 for a converted copy, its check and a second copy.)"""
     poses = np.asarray(poses)
     if poses.dtype.kind not in "fiu":
         poses = np.asarray(poses, dtype=np.float64)
-    out[...] = poses
-    if not np.isfinite(out).all():
+    if not np.isfinite(poses).all():
         raise ValueError("poses: contains non-finite values")
-    return out
+    return poses
 
 
 class WarpPoseChamfer:
@@ -258,16 +257,18 @@ class WarpPoseChamfer:
         if not self.frame.loaded:
             raise RuntimeError("WarpPoseChamfer.evaluate_poses called before set_frame")
         check_shape("poses", poses, (None, NUM_DOF))
+        # checked before any buffer is made or written: a refused batch leaves the kept ones as they were
+        poses = checked_poses(poses)
         num_poses = len(poses)
         if num_poses == 0:
             return np.zeros((self.num_cameras, 0), dtype=np.float32)
         self._ensure_buffers(num_poses)
         if not self.use_graphs:
-            self._poses.assign(staged_poses(poses, np.empty((num_poses, NUM_DOF))))
+            self._poses.assign(np.asarray(poses, dtype=np.float64))
             self.launch()
             # on the CPU numpy() is a view of the buffer the next launch overwrites
             return self._out.numpy().copy()
-        staged_poses(poses, self._host_poses.numpy())
+        self._host_poses.numpy()[...] = poses  # converted to float64 in the copy
         # the frame object itself, not its id: the key keeps it alive, so a later
         # frame can never reuse its address and match a graph captured on it
         key = (num_poses, self.frame)

@@ -290,6 +290,28 @@ def sums_finish_kernel(sums: wp.array4d(dtype=wp.float64), frame: FrameTables, m
 
 
 @wp.func
+def store_half(sums: wp.array4d(dtype=wp.float64), c: int, p: int, k: int, total: wp.vec4d):
+    """A half's two sums of a split layout into sums[c, p, 0, k:k + 2] (k 0: the
+    rendered half's, 2: the camera half's) for ``sums_finish_kernel``."""
+    sums[c, p, 0, k] = total[k]
+    sums[c, p, 0, k + 1] = total[k + 1]
+
+
+def launch_halves(rendered: tuple, camera: tuple, frame: FrameTables, metric: int, weights: tuple[float, float],
+                  empty_penalty: float, sums, out, block_dim: int, device) -> None:
+    """The halves a metric needs as launches of their own, then the finish:
+    ``rendered`` and ``camera`` are each half's (block kernel, inputs), the
+    kernel writing its sums with ``store_half``; the half a metric leaves out
+    keeps its zeros."""
+    dim = (out.shape[1], out.shape[0])
+    for (kernel, inputs), skip in ((rendered, METRIC_HALF_CAMERA), (camera, METRIC_HALF_RENDERED)):
+        if metric != int(skip):
+            wp.launch_tiled(kernel, dim=dim, inputs=inputs, outputs=[sums], block_dim=block_dim, device=device)
+    wp.launch(sums_finish_kernel, dim=dim, inputs=[sums, frame, metric, weights[0], weights[1], empty_penalty],
+              outputs=[out], device=device)
+
+
+@wp.func
 def block_total(part: wp.vec4d) -> wp.vec4d:
     """The sum over the block of every lane's part; every lane of the block must call it."""
     return wp.tile_extract(wp.tile_sum(wp.tile(part, preserve_type=True)), 0)

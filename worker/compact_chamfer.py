@@ -32,7 +32,8 @@ from .block_chamfer import (
     block_total,
     cuda_module_options,
     finish_distance,
-    sums_finish_kernel,
+    launch_halves,
+    store_half,
     walk_sums,
 )
 from .frame_tables import FrameTables
@@ -107,23 +108,15 @@ def compact_half_kernel(prims: CompactPrims, frame: FrameTables, half: int, grou
     p, c, lane = wp.tid()
     total = block_total(walk_sums(prims, p, c, frame, half, lane, wp.block_dim(), group_width))
     if lane == 0:
-        k = 0
-        if half == METRIC_HALF_CAMERA:
-            k = 2
-        sums[c, p, 0, k] = total[k]
-        sums[c, p, 0, k + 1] = total[k + 1]
+        store_half(sums, c, p, 2 * int(half == METRIC_HALF_CAMERA), total)
 
 
 def launch_compact_split(prims: CompactPrims, frame: FrameTables, metric: int, weights: tuple[float, float],
                          empty_penalty: float, group_width: int, sums, out, block_dim: int, device) -> None:
     """Both halves as launches of their own (only the one a half metric needs), then the finish."""
-    dim = (out.shape[1], out.shape[0])
-    for half, skip in ((METRIC_HALF_RENDERED, METRIC_HALF_CAMERA), (METRIC_HALF_CAMERA, METRIC_HALF_RENDERED)):
-        if metric != int(skip):
-            wp.launch_tiled(compact_half_kernel, dim=dim, inputs=[prims, frame, int(half), group_width],
-                            outputs=[sums], block_dim=block_dim, device=device)
-    wp.launch(sums_finish_kernel, dim=dim, inputs=[sums, frame, metric, weights[0], weights[1], empty_penalty],
-              outputs=[out], device=device)
+    launch_halves((compact_half_kernel, [prims, frame, int(METRIC_HALF_RENDERED), group_width]),
+                  (compact_half_kernel, [prims, frame, int(METRIC_HALF_CAMERA), group_width]),
+                  frame, metric, weights, empty_penalty, sums, out, block_dim, device)
 
 
 def compact_buffers(num_poses: int, num_cameras: int, device, scratch_words: int = 0,

@@ -391,6 +391,10 @@ class SilhouetteFrame:
                 patch_counts[c] = len(patch_ranges)
                 pixel_patch[c, : counts[c]] = np.repeat(np.arange(len(patch_ranges), dtype=np.int32),
                                                         patch_ranges[:, 1])
+            t.sil_patch_ranges.assign(ranges)
+            t.sil_patch_discs.assign(discs)
+            t.sil_patch_count.assign(patch_counts)
+            t.sil_pixel_patch.assign(pixel_patch)
         # every host -> device copy before the distance kernels are queued: a
         # copy from pageable memory waits for the work queued before it
         t.sil_count.assign(counts)
@@ -399,11 +403,6 @@ class SilhouetteFrame:
         t.sil_coarse.assign(coarse)
         t.sil_coarse_count.assign(coarse_counts)
         t.sil_coarse_at.assign(at)
-        if self.patches:
-            t.sil_patch_ranges.assign(ranges)
-            t.sil_patch_discs.assign(discs)
-            t.sil_patch_count.assign(patch_counts)
-            t.sil_pixel_patch.assign(pixel_patch)
         if self.on_device:
             self._sils.assign(sils.astype(np.uint8))
             C = self.num_cameras

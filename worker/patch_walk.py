@@ -44,7 +44,7 @@ from typing import Any
 import warp as wp
 
 from .block_chamfer import METRIC_HALF_CAMERA, METRIC_HALF_RENDERED, TILE_EPS, block_total, cuda_module_options, \
-    finish_distance
+    finish_distance, store_half
 from .frame_tables import PIXEL_MASK, PIXEL_SHIFT, FrameTables
 from .lanes import BlockLanes, SerialLane, block_lanes, serial_lane
 from .raster_rows import raster_half
@@ -62,47 +62,46 @@ KEEP_DISTANCES = int(os.environ.get("PHALANX_PATCH_KEEP", "0"))
 
 
 @wp.func
-def patch_decision(prims: Any, p: int, c: int, disc: wp.vec4, kept: int) -> wp.vec2i:
-    """(mask of the primitives that can be nearest at a pixel of the patch, the
-    one nearest its centre) for the patch of ``disc`` (centre x, y, radius);
-    mask 0 where every pixel of the patch is covered.  Two passes over the
-    primitives (the mask needs the least R first), the second evaluating them
-    again: one lane's 17 distances in an array would go to local memory.  The
-    margin TILE_EPS (1e-3 px, on rho) covers the float32 rounding of the
-    distances at the image sizes a rig has (its error grows with the
-    coordinates: some 1e-4 px at a few thousand), as the tiles' decisions do."""
-    n = prims_of(prims)
-    reach = disc[2] + TILE_EPS
-    best = float(FAR)
-    first = int(0)
-    for i in range(n):
-        d = prim_distance(prims, p, c, i, disc[0], disc[1])
-        if d < best:
-            best = d
-            first = i
-    if best < -reach:
-        return wp.vec2i(0, first)
-    limit = best + 2.0 * reach
-    mask = int(1) << first
-    for i in range(n):
-        if prim_distance(prims, p, c, i, disc[0], disc[1]) < limit:
-            mask = mask | (1 << i)
-    return wp.vec2i(mask, first)
+def keep_distance(kept: int, i: int, d: float) -> int:
+    return kept
 
 
 @wp.func
-def patch_decision(prims: Any, p: int, c: int, disc: wp.vec4, kept: centre_distances) -> wp.vec2i:
-    """``patch_decision`` with the first pass's distances kept in ``kept`` (a
-    lane's local array, in local memory: indexed at run time) for the second,
-    instead of evaluated again (PHALANX_PATCH_KEEP=1, an A/B on the GPU; a
-    function's vector argument is a copy, so the loop writes it here itself)."""
+def keep_distance(kept: centre_distances, i: int, d: float) -> centre_distances:
+    kept[i] = d
+    return kept
+
+
+@wp.func
+def kept_distance(kept: int, prims: Any, p: int, c: int, i: int, x: float, y: float) -> float:
+    return prim_distance(prims, p, c, i, x, y)
+
+
+@wp.func
+def kept_distance(kept: centre_distances, prims: Any, p: int, c: int, i: int, x: float, y: float) -> float:
+    return kept[i]
+
+
+@wp.func
+def patch_decision(prims: Any, p: int, c: int, disc: wp.vec4, kept: Any) -> wp.vec2i:
+    """(mask of the primitives that can be nearest at a pixel of the patch, the
+    one nearest its centre) for the patch of ``disc`` (centre x, y, radius);
+    mask 0 where every pixel of the patch is covered.  Two passes over the
+    primitives (the mask needs the least R first): the second evaluates them
+    again (``kept`` 0: one lane's 17 distances in an array would go to local
+    memory) or reads them from ``kept``, a lane's ``centre_distances`` the first
+    pass filled (PHALANX_PATCH_KEEP=1, an A/B on the GPU).  The margin TILE_EPS
+    (1e-3 px, on rho) covers the float32 rounding of the distances at the image
+    sizes a rig has (its error grows with the coordinates: some 1e-4 px at a
+    few thousand), as the tiles' decisions do."""
     n = prims_of(prims)
     reach = disc[2] + TILE_EPS
     best = float(FAR)
     first = int(0)
     for i in range(n):
         d = prim_distance(prims, p, c, i, disc[0], disc[1])
-        kept[i] = d
+        # a vector argument is a copy: the filled one comes back
+        kept = keep_distance(kept, i, d)
         if d < best:
             best = d
             first = i
@@ -111,7 +110,7 @@ def patch_decision(prims: Any, p: int, c: int, disc: wp.vec4, kept: centre_dista
     limit = best + 2.0 * reach
     mask = int(1) << first
     for i in range(n):
-        if kept[i] < limit:
+        if kept_distance(kept, prims, p, c, i, disc[0], disc[1]) < limit:
             mask = mask | (1 << i)
     return wp.vec2i(mask, first)
 
@@ -278,8 +277,7 @@ def patch_camera_kernel(pixel_walk: int):
                             patch_distances(), wp.static(pixel_walk))
         total = block_total(wp.vec4d(wp.float64(0.0), wp.float64(0.0), camera[0], camera[1]))
         if lane == 0:
-            sums[c, p, 0, 2] = total[2]
-            sums[c, p, 0, 3] = total[3]
+            store_half(sums, c, p, 2, total)
 
     return kernel
 

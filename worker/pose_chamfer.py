@@ -42,7 +42,7 @@ from .compact_chamfer import compact_buffers, compact_chamfer_kernel, compact_ch
 from .frame_tables import MAX_IMAGE_SIDE, TILE_SIZE, SilhouetteFrame
 from .raster_rows import ITEMS, ROW_WORDS, SCRATCH_WORDS
 from .patch_walk import PATCH_BLOCK_KERNELS, PATCH_CAMERA_KERNELS, patch_serial_kernel
-from .split_halves import launch_halves, sil_camera_kernel
+from .split_halves import launch_raster_halves, sil_camera_kernel
 from .raster_walk import BAND_WORDS, QUEUE, masked_block_kernel, masked_serial_kernel, vote_block_kernel
 from .sweep_chamfer import AHEAD, LISTS, PLAIN, RASTER, SPANS, SWEEP_BLOCK_KERNELS, sweep_ahead_kernel, \
     sweep_chamfer_serial_kernel, sweep_part_kernel, sweep_part_serial_kernel
@@ -67,16 +67,20 @@ VOTE_LAYOUT = "sweep-raster-vote"
 MASK_LAYOUTS = (MASK_LAYOUT, VOTE_LAYOUT)
 # the camera half by the silhouette's 8 x 4 patches, each decided by one lane
 # (``patch_walk``): their pixels a patch at a time, or a round of patches' at a
-# time (pixel walk 0 or 1), in one launch or each half in its own ("-split")
-RECORDS_PATHS = ("pose", "joints")
-PATCH_LAYOUTS = {"sweep-raster-patch": (0, False), "sweep-raster-patch-pixels": (1, False),
-                 "sweep-raster-patch-split": (0, True), "sweep-raster-patch-pixels-split": (1, True)}
-# ``sweep-raster-sil`` with each half a launch of its own (``split_halves``)
+# time (the walk: 0 or 1), in one launch or each half in its own ("-split")
+PATCH_LAYOUTS = {"sweep-raster-patch": 0, "sweep-raster-patch-pixels": 1,
+                 "sweep-raster-patch-split": 0, "sweep-raster-patch-pixels-split": 1}
+# the raster layouts whose halves are launches of their own (``split_halves``): their camera half's kernel
+SPLIT_CAMERA_KERNELS = {"sweep-raster-sil-split": sil_camera_kernel,
+                        "sweep-raster-patch-split": PATCH_CAMERA_KERNELS[0],
+                        "sweep-raster-patch-pixels-split": PATCH_CAMERA_KERNELS[1]}
 SIL_SPLIT_LAYOUT = "sweep-raster-sil-split"
 RASTER_LAYOUTS = ("sweep-raster", "sweep-raster-sil", "sweep-raster-sil-plain", SIL_SPLIT_LAYOUT, *MASK_LAYOUTS,
                   *PATCH_LAYOUTS)
 LAYOUTS = ("tiles", "pixels", "compact", "compact-split", *SWEEP_LAYOUTS, SIL_SPLIT_LAYOUT, *MASK_LAYOUTS,
            *PATCH_LAYOUTS, *AHEAD_LAYOUTS)
+# the records' kinematics (``WarpPoseChamfer.records``)
+RECORDS_PATHS = ("pose", "joints")
 
 
 @wp.kernel
@@ -141,9 +145,13 @@ class WarpPoseChamfer:
     their list, a lane each, and fully inside tiles from the summed-area
     table) or ``sweep-raster``, ``sweep-raster-sil`` (the rendered half from a
     bitmask of the rows, ``raster_rows``) or ``sweep-raster-mask`` (the bitmask
-    kept for the camera half too, ``raster_walk``); None picks the device's
-    default (``block_chamfer.default_layout``: sweep-raster-mask on the CPU,
-    sweep-raster-sil on CUDA; ``PHALANX_LAYOUT`` overrides it).
+    kept for the camera half too, ``raster_walk``) or ``sweep-raster-patch``
+    (the camera half by the silhouette's patches, ``patch_walk``; with its
+    variants in PATCH_LAYOUTS, and the "-split" layouts each half a launch of
+    its own, ``split_halves``); None picks the device's default
+    (``block_chamfer.default_layout``: sweep-raster-mask on the CPU; on CUDA
+    sweep-raster-patch up to 256 px a side, sweep-raster-sil above;
+    ``PHALANX_LAYOUT`` overrides it).
     """
 
     def __init__(
@@ -429,20 +437,17 @@ class WarpPoseChamfer:
             launch_chamfer(vote_block_kernel if self.layout == VOTE_LAYOUT else masked_block_kernel,
                            masked_serial_kernel, dim, [self._compact, *frame_inputs, 0], self._out, self.block_dim,
                            self.device)
-        elif blocks and (self.layout == SIL_SPLIT_LAYOUT
-                         or (self.layout in PATCH_LAYOUTS and PATCH_LAYOUTS[self.layout][1])):
-            camera = sil_camera_kernel if self.layout == SIL_SPLIT_LAYOUT \
-                else PATCH_CAMERA_KERNELS[PATCH_LAYOUTS[self.layout][0]]
-            launch_halves(camera, self._compact, self.frame.tables, self.metric,
-                          (float(self.settings.w1), float(self.settings.w2)), float(self.penalty), self._sums,
-                          self._out, self.block_dim, self.device)
+        elif blocks and self.layout in SPLIT_CAMERA_KERNELS:
+            launch_raster_halves(SPLIT_CAMERA_KERNELS[self.layout], self._compact, self.frame.tables, self.metric,
+                                 (float(self.settings.w1), float(self.settings.w2)), float(self.penalty), self._sums,
+                                 self._out, self.block_dim, self.device)
         elif self.layout == SIL_SPLIT_LAYOUT:
             # one-lane blocks (the CPU): one walk does both halves
             wp.launch(sweep_chamfer_serial_kernel, dim=dim,
                       inputs=[self._compact, *frame_inputs, SWEEP_LAYOUTS["sweep-raster-sil"]], outputs=[self._out],
                       device=self.device)
         elif self.layout in PATCH_LAYOUTS:
-            launch_chamfer(PATCH_BLOCK_KERNELS[PATCH_LAYOUTS[self.layout][0]], patch_serial_kernel, dim,
+            launch_chamfer(PATCH_BLOCK_KERNELS[PATCH_LAYOUTS[self.layout]], patch_serial_kernel, dim,
                            [self._compact, *frame_inputs, 0], self._out, self.block_dim, self.device)
         elif self.layout in SWEEP_LAYOUTS and self.parts == 1:
             launch_chamfer(SWEEP_BLOCK_KERNELS[SWEEP_LAYOUTS[self.layout]], sweep_chamfer_serial_kernel, dim,

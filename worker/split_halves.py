@@ -8,16 +8,15 @@ half compiled alone fits 64 registers without a spill for the camera side
 (ptxas for sm_90 through ``deploy/gpu/registers.py``: 32 bytes of stack, no
 spill stores, for the patches' walk and for ``sweep-raster-sil``'s tile walk
 alike).  Here the rendered half (the raster's) and a layout's camera half
-each write their two sums of a (C, P, 1, 4) buffer, and
-``block_chamfer.sums_finish_kernel`` turns them into the distance; a metric
-that needs one half launches that one only (the other's sums stay zero).
+each write their two sums of a (C, P, 1, 4) buffer (``store_half``), and
+``block_chamfer.launch_halves`` launches the halves a metric needs and the
+finish that turns them into the distance.
 """
 from __future__ import annotations
 
 import warp as wp
 
-from .block_chamfer import METRIC_HALF_CAMERA, METRIC_HALF_RENDERED, block_total, cuda_module_options, \
-    sums_finish_kernel
+from .block_chamfer import METRIC_HALF_CAMERA, block_total, cuda_module_options, launch_halves, store_half
 from .frame_tables import FrameTables
 from .lanes import block_lanes
 from .raster_rows import raster_half
@@ -35,8 +34,7 @@ def raster_rendered_kernel(prims: CompactPrims, frame: FrameTables, sums: wp.arr
     recs = shared_records(prims, p, c)
     total = block_total(raster_half(recs, p, c, block_lanes(lane), frame, walk_box(recs, p, c, frame, 1), prims))
     if lane == 0:
-        sums[c, p, 0, 0] = total[0]
-        sums[c, p, 0, 1] = total[1]
+        store_half(sums, c, p, 0, total)
 
 
 @wp.kernel
@@ -49,20 +47,12 @@ def sil_camera_kernel(prims: CompactPrims, frame: FrameTables, sums: wp.array4d(
                                    wp.static(int(METRIC_HALF_CAMERA)), 0, 1, wp.static(int(RASTER) | int(LISTS)),
                                    no_centres(), prims))
     if lane == 0:
-        sums[c, p, 0, 2] = total[2]
-        sums[c, p, 0, 3] = total[3]
+        store_half(sums, c, p, 2, total)
 
 
-def launch_halves(camera_kernel, prims: CompactPrims, frame: FrameTables, metric: int, weights: tuple[float, float],
-                  empty_penalty: float, sums, out, block_dim: int, device) -> None:
-    """The halves a metric needs as launches of their own (the raster's rendered
-    half, ``camera_kernel``'s camera half), then the finish."""
-    dim = (out.shape[1], out.shape[0])
-    if metric != int(METRIC_HALF_CAMERA):
-        wp.launch_tiled(raster_rendered_kernel, dim=dim, inputs=[prims, frame], outputs=[sums],
-                        block_dim=block_dim, device=device)
-    if metric != int(METRIC_HALF_RENDERED):
-        wp.launch_tiled(camera_kernel, dim=dim, inputs=[prims, frame], outputs=[sums], block_dim=block_dim,
-                        device=device)
-    wp.launch(sums_finish_kernel, dim=dim, inputs=[sums, frame, metric, weights[0], weights[1], empty_penalty],
-              outputs=[out], device=device)
+def launch_raster_halves(camera_kernel, prims: CompactPrims, frame: FrameTables, metric: int,
+                         weights: tuple[float, float], empty_penalty: float, sums, out, block_dim: int, device) -> None:
+    """The raster's rendered half and ``camera_kernel``'s camera half, each a
+    launch of its own (``block_chamfer.launch_halves``), then the finish."""
+    launch_halves((raster_rendered_kernel, [prims, frame]), (camera_kernel, [prims, frame]), frame, metric, weights,
+                  empty_penalty, sums, out, block_dim, device)

@@ -13,6 +13,7 @@
 #   halves: the default layouts' profile with each chamfer half alone (CONFIGS_HALVES)
 #   patch: the patch layouts' A/B (profile_kernels, one process a variant): the decisions' distances
 #     kept (PHALANX_PATCH_KEEP=1), 16 px patches (PHALANX_PATCH_WIDTH=16), against the defaults
+#     (PATCH_VARIANTS="KEEP=0 WIDTH=8,KEEP=1 WIDTH=8,KEEP=0 WIDTH=16", comma-separated, the defaults' alone first)
 #   records: the records' kinematics a thread a (candidate, camera) against by digit (PHALANX_RECORDS)
 #   STEPS="transport profile e2e tests workers bench ncu" (the default: all but source, filter and halves, about 10
 #   minutes with first compiles; one device call runs at most 10, so split it over two:
@@ -65,7 +66,8 @@ if want bench && [ "${BENCH:-1}" = 1 ]; then
     --repeats 3 --json "$OUT/bench.json" 2>&1 | grep -E "^ *(size|128|384) "
 fi
 if want patch; then
-  for v in "KEEP=0 WIDTH=8" "KEEP=1 WIDTH=8" "KEEP=0 WIDTH=16"; do
+  IFS=, read -ra variants <<< "${PATCH_VARIANTS:-KEEP=0 WIDTH=8,KEEP=1 WIDTH=8,KEEP=0 WIDTH=16}"
+  for v in "${variants[@]}"; do
     log "patch variant PHALANX_PATCH_$v (batch 4096 x 5, one launch)"
     tag=$(echo "$v" | tr -d ' =')
     env PHALANX_PATCH_${v% *} PHALANX_PATCH_${v#* } timeout 240 python3 deploy/gpu/profile_kernels.py --sizes 128,384 \

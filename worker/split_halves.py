@@ -7,7 +7,8 @@ patches' camera half alone (L2 80% busy), five times the tiles' walk.  Each
 half compiled alone fits 64 registers without a spill for the camera side
 (ptxas for sm_90 through ``deploy/gpu/registers.py``: 32 bytes of stack, no
 spill stores, for the patches' walk and for ``sweep-raster-sil``'s tile walk
-alike).  Here the rendered half (the raster's) and a layout's camera half
+alike).  Here the rendered half (the raster's, ``rendered_half``: a module of
+its own for its own register cap) and a layout's camera half
 each write their two sums of a (C, P, 1, 4) buffer (``store_half``), and
 ``block_chamfer.launch_halves`` launches the halves a metric needs and the
 finish that turns them into the distance.
@@ -19,22 +20,12 @@ import warp as wp
 from .block_chamfer import METRIC_HALF_CAMERA, block_total, cuda_module_options, launch_halves, store_half
 from .frame_tables import FrameTables
 from .lanes import block_lanes
-from .raster_rows import raster_half
-from .sweep_chamfer import LISTS, RASTER, no_centres, shared_records, sweep_sums, walk_box
+from .rendered_half import raster_rendered_kernel
+from .sweep_chamfer import LISTS, RASTER, no_centres, shared_records, sweep_sums
 from .warp_sdf import CompactPrims
 
 # the sweep's options (docs/benchmarks.md): 64 registers, fast math, short unrolls
 wp.set_module_options({"enable_backward": False, "max_unroll": 4, **cuda_module_options(64, fast_math=True)})
-
-
-@wp.kernel
-def raster_rendered_kernel(prims: CompactPrims, frame: FrameTables, sums: wp.array4d(dtype=wp.float64)):
-    """The raster's rendered half into sums[c, p, 0, 0:2]."""
-    p, c, lane = wp.tid()
-    recs = shared_records(prims, p, c)
-    total = block_total(raster_half(recs, p, c, block_lanes(lane), frame, walk_box(recs, p, c, frame, 1), prims))
-    if lane == 0:
-        store_half(sums, c, p, 0, total)
 
 
 @wp.kernel

@@ -11,9 +11,10 @@
 #   source: ncu SourceCounters of the default layout, summarised by deploy/gpu/source_profile.py
 #   filter: phalanx bench --filter (the particle filter's own arithmetic, this host's CPU)
 #   halves: the default layouts' profile with each chamfer half alone (CONFIGS_HALVES)
-#   patch: the patch layouts' A/B (profile_kernels, one process a variant): the decisions' distances
-#     kept (PHALANX_PATCH_KEEP=1), 16 px patches (PHALANX_PATCH_WIDTH=16), against the defaults
-#     (PATCH_VARIANTS="KEEP=0 WIDTH=8,KEEP=1 WIDTH=8,KEEP=0 WIDTH=16", comma-separated, the defaults' alone first)
+#   patch: the patch layouts' A/B (profile_kernels, one process a variant): the defaults (-), the decisions'
+#     distances kept (PHALANX_PATCH_KEEP=1), 16 px patches (PHALANX_PATCH_WIDTH=16), the split layouts' rendered
+#     half at 96 registers (PHALANX_RENDERED_REGISTERS=96); PATCH_VARIANTS="-,PHALANX_PATCH_KEEP=1,..." (comma-
+#     separated, each the environment of one process), CONFIGS_PATCH (the layouts)
 #   records: the records' kinematics a thread a (candidate, camera) against by digit (PHALANX_RECORDS)
 #   STEPS="transport profile e2e tests workers bench ncu" (the default: all but source, filter and halves, about 10
 #   minutes with first compiles; one device call runs at most 10, so split it over two:
@@ -66,13 +67,13 @@ if want bench && [ "${BENCH:-1}" = 1 ]; then
     --repeats 3 --json "$OUT/bench.json" 2>&1 | grep -E "^ *(size|128|384) "
 fi
 if want patch; then
-  IFS=, read -ra variants <<< "${PATCH_VARIANTS:-KEEP=0 WIDTH=8,KEEP=1 WIDTH=8,KEEP=0 WIDTH=16}"
+  IFS=, read -ra variants <<< "${PATCH_VARIANTS:--,PHALANX_PATCH_KEEP=1,PHALANX_PATCH_WIDTH=16,PHALANX_RENDERED_REGISTERS=96}"
   for v in "${variants[@]}"; do
-    log "patch variant PHALANX_PATCH_$v (batch 4096 x 5, one launch)"
-    tag=$(echo "$v" | tr -d ' =')
-    env PHALANX_PATCH_${v% *} PHALANX_PATCH_${v#* } timeout 240 python3 deploy/gpu/profile_kernels.py --sizes 128,384 \
+    log "patch variant ${v} (batch 4096 x 5, one launch)"
+    tag=$(echo "$v" | sed 's/PHALANX_//g; s/[ =]//g; s/^-$/defaults/')
+    env ${v#-} timeout 240 python3 deploy/gpu/profile_kernels.py --sizes 128,384 \
       --metrics chamfer,half_camera --repeats 5 --json "$OUT/patch_$tag.json" \
-      --configs sweep-raster-sil:0:8:32,sweep-raster-sil-split:0:8:32,sweep-raster-patch:0:8:32,sweep-raster-patch-pixels:0:8:32,sweep-raster-patch-split:0:8:32,sweep-raster-patch-pixels-split:0:8:32 2>&1 \
+      --configs "${CONFIGS_PATCH:-sweep-raster-sil:0:8:32,sweep-raster-sil-split:0:8:32,sweep-raster-patch:0:8:32,sweep-raster-patch-pixels:0:8:32,sweep-raster-patch-split:0:8:32,sweep-raster-patch-pixels-split:0:8:32}" 2>&1 \
       | grep -E "^ *[0-9]+ " | tee "$OUT/patch_$tag.txt"
   done
 fi

@@ -4,6 +4,10 @@ per-pixel test covers, whichever lanes mark it and however the image is cut
 into bands and column chunks; a word's sums must be its pixels' own."""
 from __future__ import annotations
 
+import os
+import subprocess
+import sys
+
 import numpy as np
 import pytest
 import warp as wp
@@ -17,7 +21,7 @@ from tests.test_pose_chamfer import cpu_blocks, frame_silhouettes, odd_rig, rand
 from worker.frame_tables import SilhouetteFrame
 from worker.lanes import block_lanes, serial_lane
 from worker.pose_chamfer import WarpPoseChamfer
-from worker.raster_rows import PIECE_SLOTS, mark_band, word_sums
+from worker.raster_rows import PIECE_SLOTS, ROW_WORDS, SCRATCH_WORDS, SHARED_BAND, mark_band, word_sums
 from worker.raster_walk import nth_set_bit
 from worker.warp_sdf import RECORDS, CompactPrims
 
@@ -182,6 +186,50 @@ def test_bands_and_column_chunks_change_nothing(band: tuple[int, int], lanes: in
     # every band leaves its scratch cleared: the next launch starts from zeros
     np.testing.assert_array_equal(again, got)
     assert not narrow._compact.scratch.numpy().any()
+
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+@pytest.mark.skipif(not SHARED_BAND, reason="PHALANX_BAND=shared only (test_the_shared_band_gives_the_reference)")
+def test_a_band_wider_than_the_shared_one_is_refused() -> None:
+    shape, cams, sils, poses = scene(17, 1)
+    chamfer = WarpPoseChamfer(shape, cams, layout="sweep-raster")
+    chamfer.raster_words = (2 * SCRATCH_WORDS, ROW_WORDS)
+    chamfer.set_frame(sils)
+    with pytest.raises(ValueError, match=f"PHALANX_BAND=shared holds at most {SCRATCH_WORDS} words, got "
+                                         f"{2 * SCRATCH_WORDS}"):
+        chamfer.evaluate_poses(poses)
+
+
+def test_the_shared_band_gives_the_reference() -> None:
+    """PHALANX_BAND=shared (read at import: a block's band in shared memory,
+    whose words start undefined, all ones on the CPU) in a process of its own:
+    the numpy reference's distances through blocks of 32 and 64 lanes for the
+    raster and patch layouts, a split layout's halves the one launch's, narrow
+    bands and column chunks the default band's, a band wider than the shared
+    array refused."""
+    cases = ["test_raster_rows.py::test_bands_and_column_chunks_change_nothing[band0-32-cpu]",
+             "test_raster_rows.py::test_bands_and_column_chunks_change_nothing[band2-32-cpu]",
+             "test_raster_rows.py::test_a_band_wider_than_the_shared_one_is_refused",
+             "test_pose_chamfer.py::test_pose_kernel_matches_numpy_evaluator[sweep-raster-sil/32-chamfer-cpu]",
+             "test_pose_chamfer.py::test_pose_kernel_matches_numpy_evaluator[sweep-raster-patch/64-ssd-cpu]",
+             "test_patch_walk.py::test_many_rounds_of_patches_give_the_reference[chamfer-sweep-raster-patch-32-cpu]",
+             "test_patch_walk.py::test_halves_in_two_launches_give_the_one_launchs_numbers"
+             "[sweep-raster-sil-sweep-raster-sil-split-chamfer-cpu]"]
+    run = subprocess.run(
+        [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", *(f"tests/{case}" for case in cases)],
+        env={**os.environ, "PHALANX_BAND": "shared"}, capture_output=True, text=True, timeout=600, cwd=ROOT)
+    assert run.returncode == 0, run.stdout[-3000:] + run.stderr[-3000:]
+    assert f"{len(cases)} passed" in run.stdout, run.stdout[-3000:]
+
+
+def test_an_unknown_band_is_refused_at_import() -> None:
+    run = subprocess.run([sys.executable, "-c", "import worker.raster_rows"],
+                         env={**os.environ, "PHALANX_BAND": "texture"}, capture_output=True, text=True, timeout=120,
+                         cwd=ROOT)
+    assert run.returncode != 0
+    assert "PHALANX_BAND: expected global or shared, got 'texture'" in run.stderr
 
 
 def test_a_band_without_a_whole_row_is_refused() -> None:

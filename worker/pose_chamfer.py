@@ -40,7 +40,7 @@ from .block_chamfer import (
 from .compact_chamfer import compact_buffers, compact_chamfer_kernel, compact_chamfer_serial_kernel, \
     compact_prims_kernel, joint_records_kernel, launch_compact_split
 from .frame_tables import MAX_IMAGE_SIDE, TILE_SIZE, SilhouetteFrame
-from .raster_rows import ITEMS, ROW_WORDS, SCRATCH_WORDS
+from .raster_rows import ITEMS, ROW_WORDS, SCRATCH_WORDS, SHARED_BAND
 from .patch_walk import PATCH_BLOCK_KERNELS, PATCH_CAMERA_KERNELS, patch_serial_kernel
 from .split_halves import launch_raster_halves, sil_camera_kernel
 from .raster_walk import BAND_WORDS, QUEUE, masked_block_kernel, masked_serial_kernel, vote_block_kernel
@@ -325,6 +325,10 @@ class WarpPoseChamfer:
         scratch_words, row_words = self.raster_words
         if row_words < 1 or scratch_words < row_stride(row_words):
             raise ValueError(f"raster_words: a band of {scratch_words} words holds no row of {row_words} words")
+        if SHARED_BAND and scratch_words > SCRATCH_WORDS:
+            # PHALANX_BAND=shared: a block's band is a shared array of SCRATCH_WORDS words
+            raise ValueError(f"raster_words: PHALANX_BAND=shared holds at most {SCRATCH_WORDS} words, "
+                             f"got {scratch_words}")
 
     def _check_mask_band(self) -> None:
         """The mask layout's limits: a band of whole tile rows of the widest box

@@ -34,6 +34,7 @@ order; the bitmask and the sums are the same.
 """
 from __future__ import annotations
 
+import os
 from typing import Any
 
 import warp as wp
@@ -58,6 +59,12 @@ ALL_BITS = wp.constant(wp.uint32(0xFFFFFFFF))
 # scratch words a block (the default band) and at most this many words a row
 SCRATCH_WORDS = 256
 ROW_WORDS = 8
+# an A/B switch for a GPU session (import time): a block's band in shared
+# memory (``band_word``) instead of its region of the global scratch
+# (PHALANX_BAND=shared)
+SHARED_BAND = os.environ.get("PHALANX_BAND", "global") == "shared"
+if os.environ.get("PHALANX_BAND", "global") not in ("global", "shared"):
+    raise ValueError(f"PHALANX_BAND: expected global or shared, got {os.environ['PHALANX_BAND']!r}")
 
 
 @wp.func
@@ -70,6 +77,57 @@ def trailing_zeros(x: wp.uint32) -> int:
 def bits_between(lo: int, hi: int) -> wp.uint32:
     """Bits lo..hi set (0 <= lo <= hi <= 31)."""
     return (ALL_BITS >> wp.uint32(31 - (hi - lo))) << wp.uint32(lo)
+
+
+# A block's band in shared memory (PHALANX_BAND=shared): one array of
+# SCRATCH_WORDS words a block, the same for every call (a function's static
+# ``__shared__``), op 0 ORs ``bits`` into word ``index``, 1 reads the word and
+# clears it, 2 clears it.  Shared memory starts undefined, so a block clears
+# its band before its first mark (``raster_half``).  On the CPU (blocks of
+# several lanes, for the tests) a static array, all ones before its first
+# use: fibers switch only at barriers, and a CPU launch runs its blocks one
+# after another.
+@wp.func_native(f"""
+#if defined(__CUDA_ARCH__)
+__shared__ unsigned int band[{SCRATCH_WORDS}];
+if (op == 0) {{ atomicOr(&band[index], bits); return 0u; }}
+if (op == 1) return atomicExch(&band[index], 0u);
+band[index] = 0u;
+return 0u;
+#else
+static unsigned int band[{SCRATCH_WORDS}];
+static bool started = false;
+if (!started) {{
+    // undefined at a block's start, as on the GPU: a band not cleared fails the tests
+    for (int i = 0; i < {SCRATCH_WORDS}; ++i) band[i] = 0xFFFFFFFFu;
+    started = true;
+}}
+unsigned int word = band[index];
+band[index] = op == 0 ? (word | bits) : 0u;
+return op == 1 ? word : 0u;
+#endif
+""")
+def band_word(op: int, index: int, bits: wp.uint32) -> wp.uint32: ...
+
+
+@wp.func
+def or_word(scratch: wp.array(dtype=wp.uint32), index: int, bits: wp.uint32):
+    wp.atomic_or(scratch, index, bits)
+
+
+@wp.func
+def or_word(scratch: int, index: int, bits: wp.uint32):
+    band_word(0, index, bits)
+
+
+@wp.func
+def take_word(scratch: wp.array(dtype=wp.uint32), index: int) -> wp.uint32:
+    return wp.atomic_exch(scratch, index, wp.uint32(0))
+
+
+@wp.func
+def take_word(scratch: int, index: int) -> wp.uint32:
+    return band_word(1, index, wp.uint32(0))
 
 
 @wp.func
@@ -169,19 +227,19 @@ def piece_runs(prims: Any, p: int, c: int, i: int, y: int, x0: int, x1: int) -> 
 
 
 @wp.func
-def mark_run(scratch: wp.array(dtype=wp.uint32), row: int, word0: int, first: int, last: int):
+def mark_run(scratch: Any, row: int, word0: int, first: int, last: int):
     """Set the bits of pixels first..last in the band row whose first word is
-    ``row`` (its word 0 holds the image's columns 32 ``word0`` on)."""
+    ``row`` (its word 0 holds the image's columns 32 ``word0`` on); ``scratch``
+    the global band, or 0 for the block's shared one."""
     if first > last:
         return
     for w in range((first >> 5) - word0, (last >> 5) - word0 + 1):
         left = (w + word0) * WORD_BITS
-        wp.atomic_or(scratch, row + w, bits_between(wp.max(first - left, 0), wp.min(last - left, 31)))
+        or_word(scratch, row + w, bits_between(wp.max(first - left, 0), wp.min(last - left, 31)))
 
 
 @wp.func
-def mark_piece(prims: Any, p: int, c: int, i: int, y: int, x0: int, x1: int, scratch: wp.array(dtype=wp.uint32),
-               row: int, word0: int):
+def mark_piece(prims: Any, p: int, c: int, i: int, y: int, x0: int, x1: int, scratch: Any, row: int, word0: int):
     runs = piece_runs(prims, p, c, i, y, x0, x1)
     mark_run(scratch, row, word0, runs[0], runs[1])
     mark_run(scratch, row, word0, runs[2], runs[3])
@@ -189,7 +247,7 @@ def mark_piece(prims: Any, p: int, c: int, i: int, y: int, x0: int, x1: int, scr
 
 @wp.func
 def mark_band(prims: Any, p: int, c: int, lanes: BlockLanes, y0: int, y1: int, x0: int, x1: int,
-              scratch: wp.array(dtype=wp.uint32), base: int, shift: int, word0: int, starts: Any, origins: Any):
+              scratch: Any, base: int, shift: int, word0: int, starts: Any, origins: Any):
     """Every (piece, row) pair of rows y0..y1 marked, a lane a pair: lane i
     first counts piece i's rows, a scan numbers the pairs (``starts``: each
     piece's end in that numbering, ``origins``: its first row less its first
@@ -260,7 +318,7 @@ def word_sums(sat: wp.array3d(dtype=wp.float64), c: int, y: int, left: int, bits
 
 @wp.func
 def raster_sums(prims: Any, p: int, c: int, lanes: Any, frame: FrameTables, box: wp.vec4i,
-                scratch: wp.array(dtype=wp.uint32), base: int, scratch_words: int, row_words: int,
+                scratch: Any, base: int, scratch_words: int, row_words: int,
                 starts: Any, origins: Any) -> wp.vec4d:
     """This lane's (rendered sum, rendered count, 0, 0) over the hand's pixel box
     (x0, y0, x1, y1; empty x0 > x1), band by band, column chunk by column chunk;
@@ -283,7 +341,7 @@ def raster_sums(prims: Any, p: int, c: int, lanes: Any, frame: FrameTables, box:
             for j in range(lanes.lane, (y1 - y0 + 1) << shift, lanes.count):
                 w = j & ((1 << shift) - 1)
                 if w < words:
-                    bits = wp.atomic_exch(scratch, base + j, wp.uint32(0))
+                    bits = take_word(scratch, base + j)
                     if bits != wp.uint32(0):
                         s = word_sums(frame.sat, c, y0 + (j >> shift), (word0 + w) * WORD_BITS, bits)
                         acc[0] += s[0]
@@ -305,6 +363,13 @@ def raster_half(prims: Any, p: int, c: int, lanes: BlockLanes, frame: FrameTable
     in (p, c)'s region of ``store.scratch``."""
     starts = wp.tile_zeros(shape=PIECE_SLOTS, dtype=int, storage="shared")
     origins = wp.tile_zeros(shape=PIECE_SLOTS, dtype=int, storage="shared")
+    if wp.static(SHARED_BAND):
+        for j in range(lanes.lane, store.scratch_words, lanes.count):
+            band_word(2, j, wp.uint32(0))
+        # the band clear before any lane marks it (the barrier of a masked-out scatter)
+        wp.tile_scatter_masked(starts, 0, 0, False)
+        return raster_sums(prims, p, c, lanes, frame, box, 0, 0, store.scratch_words, store.row_words, starts,
+                           origins)
     return raster_sums(prims, p, c, lanes, frame, box, store.scratch, scratch_base(store, p, c),
                        store.scratch_words, store.row_words, starts, origins)
 

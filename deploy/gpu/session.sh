@@ -15,6 +15,8 @@
 #     distances kept (PHALANX_PATCH_KEEP=1), 16 px patches (PHALANX_PATCH_WIDTH=16), the split layouts' rendered
 #     half at 96 registers (PHALANX_RENDERED_REGISTERS=96); PATCH_VARIANTS="-,PHALANX_PATCH_KEEP=1,..." (comma-
 #     separated, each the environment of one process), CONFIGS_PATCH (the layouts)
+#   band: the CUDA tests of the raster layouts with a block's band in shared memory (PHALANX_BAND=shared;
+#     its timing: PATCH_VARIANTS="-,PHALANX_BAND=shared" in the patch step)
 #   records: the records' kinematics a thread a (candidate, camera) against by digit (PHALANX_RECORDS)
 #   STEPS="transport profile e2e tests workers bench ncu" (the default: all but source, filter and halves, about 10
 #   minutes with first compiles; one device call runs at most 10, so split it over two:
@@ -50,6 +52,11 @@ fi
 if want tests; then
 log "correctness on CUDA"
 timeout 300 python3 -m pytest -q -p no:cacheprovider -k cuda tests/test_pose_chamfer.py tests/test_pixel_bounds.py tests/test_polygon_records.py tests/test_raster_rows.py tests/test_patch_walk.py 2>&1 | tail -2
+fi
+if want band; then
+  log "correctness on CUDA with the band in shared memory (PHALANX_BAND=shared)"
+  PHALANX_BAND=shared timeout 240 python3 -m pytest -q -p no:cacheprovider -k "cuda and (bands_and_column or raster)" \
+    tests/test_raster_rows.py tests/test_pose_chamfer.py tests/test_patch_walk.py 2>&1 | tail -2
 fi
 if want workers; then
 for s in ${SIZES_WORKERS:-128}; do for w in ${WORKERS:-1 5}; do for sp in ${SPINS:-0 2}; do e2e $s $w $sp; done; done; done

@@ -14,7 +14,7 @@
 #   patch: the patch layouts' A/B (profile_kernels, one process a variant): the defaults (-), the decisions'
 #     distances kept (PHALANX_PATCH_KEEP=1), 16 px patches (PHALANX_PATCH_WIDTH=16), the split layouts' rendered
 #     half at 96 registers (PHALANX_RENDERED_REGISTERS=96); PATCH_VARIANTS="-,PHALANX_PATCH_KEEP=1,..." (comma-
-#     separated, each the environment of one process), CONFIGS_PATCH (the layouts)
+#     separated, each the environment of one process), CONFIGS_PATCH (the layouts), SIZES_PATCH (128,384)
 #   band: the CUDA tests of the raster layouts with a block's band in shared memory (PHALANX_BAND=shared;
 #     its timing: PATCH_VARIANTS="-,PHALANX_BAND=shared" in the patch step)
 #   records: the records' kinematics a thread a (candidate, camera) against by digit (PHALANX_RECORDS)
@@ -78,7 +78,7 @@ if want patch; then
   for v in "${variants[@]}"; do
     log "patch variant ${v} (batch 4096 x 5, one launch)"
     tag=$(echo "$v" | sed 's/PHALANX_//g; s/[ =]//g; s/^-$/defaults/')
-    env ${v#-} timeout 240 python3 deploy/gpu/profile_kernels.py --sizes 128,384 \
+    env ${v#-} timeout 240 python3 deploy/gpu/profile_kernels.py --sizes "${SIZES_PATCH:-128,384}" \
       --metrics chamfer,half_camera --repeats 5 --json "$OUT/patch_$tag.json" \
       --configs "${CONFIGS_PATCH:-sweep-raster-sil:0:8:32,sweep-raster-sil-split:0:8:32,sweep-raster-patch:0:8:32,sweep-raster-patch-pixels:0:8:32,sweep-raster-patch-split:0:8:32,sweep-raster-patch-pixels-split:0:8:32}" 2>&1 \
       | grep -E "^ *[0-9]+ " | tee "$OUT/patch_$tag.txt"

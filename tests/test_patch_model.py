@@ -59,10 +59,10 @@ def test_the_models_decisions_are_the_kernels() -> None:
 
 
 def test_the_counts_add_up() -> None:
-    """Every silhouette pixel is in one patch; a live patch's pixels cost at
-    least its first primitive each, at most its whole mask; a warp is as slow as
-    its slowest lane, so a walk costs at least the work of its busiest lane
-    and at most that of all its lanes."""
+    """Every silhouette pixel is in one patch; a live patch keeps one to 17
+    primitives, fewer or as many under the tightest bounds; a walk costs at
+    least one evaluation a live patch (a patch at a time) or a round of 32
+    live pixels (a lane each)."""
     size, count = 96, 3
     scene = bench_scene(size, count, 2)
     prims = pose_primitives(scene.poses, scene.shape, scene.cameras)
@@ -71,11 +71,13 @@ def test_the_counts_add_up() -> None:
     (ranges, discs), = frame_patches([(packed, fine)], 8)
     assert ranges[:, 1].sum() == len(packed) == int(scene.sils[0].sum())
     for p in range(count):
-        counts = model.camera_counts(prims, p, 0, packed, ranges, discs, cost)
+        counts = model.camera_counts(prims, p, 0, packed, ranges, discs, cost, tight=True)
         assert counts["pixels"] == len(packed) and counts["patches"] == len(ranges)
         assert counts["live_pixels"] <= counts["lane_slots"] <= counts["live_pixels"] + 31 * counts["patches"]
         live = counts["patches"] - counts["covered"]
         assert 0 < live and live <= counts["mask"] <= 17 * live
+        # the tightest bounds keep a subset of the rule's mask, never empty
+        assert live <= counts["mask_tight"] <= counts["mask"]
         assert counts["decide"] == 2 * cost.sum() * -(-len(ranges) // 32)
         assert counts["patch_walk"] >= live and counts["pixel_walk"] >= counts["live_pixels"] / 32
 

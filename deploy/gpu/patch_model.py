@@ -56,8 +56,9 @@ def patch_decisions(centre: np.ndarray, discs: np.ndarray) -> tuple[np.ndarray, 
 
 
 def camera_counts(prims, p: int, c: int, packed: np.ndarray, ranges: np.ndarray, discs: np.ndarray,
-                  cost: np.ndarray) -> dict:
-    """The counts of one (candidate, camera)."""
+                  cost: np.ndarray, tight: bool = False) -> dict:
+    """The counts of one (candidate, camera); with ``tight`` also the masks'
+    sizes under the tightest bounds a patch has (``mask_tight``)."""
     u = (packed & PIXEL_MASK).astype(np.float64)
     v = (packed >> PIXEL_SHIFT).astype(np.float64)
     centre = primitive_distances(prims, p, c, discs[:, 0].astype(np.float64), discs[:, 1].astype(np.float64))
@@ -65,13 +66,24 @@ def camera_counts(prims, p: int, c: int, packed: np.ndarray, ranges: np.ndarray,
     masks, firsts, _ = patch_decisions(centre, discs)
     rounds = -(-len(ranges) // LANES)
     counts = {"pixels": len(u), "patches": len(ranges), "covered": 0, "live_pixels": 0, "lane_slots": 0,
-              "mask": 0, "decide": 2.0 * cost.sum() * rounds, "patch_walk": 0.0, "pixel_walk": 0.0}
+              "mask": 0, "mask_tight": 0, "decide": 2.0 * cost.sum() * rounds, "patch_walk": 0.0, "pixel_walk": 0.0}
     pixel_cost = np.zeros(len(u))
     for g, (start, n) in enumerate(ranges):
         mask, first = masks[g], int(firsts[g])
         if not mask.any():
             counts["covered"] += 1
             continue
+        if tight:
+            # the patch's exact upper bound of R (the largest R_i over its box's
+            # corners, exact for a capsule, whose distance is convex; a polygon's
+            # R_i(o) + reach) and the exact least R_i over its pixels
+            pu, pv = u[start:start + n], v[start:start + n]
+            corners = primitive_distances(prims, p, c, np.array([pu.min(), pu.max(), pu.min(), pu.max()]),
+                                          np.array([pv.min(), pv.min(), pv.max(), pv.max()]))
+            reach = float(discs[g, 2]) + MARGIN
+            capsules = np.arange(len(cost)) < prims.caps.shape[2]
+            upper = np.where(capsules, corners.max(axis=1), centre[:, g] + reach).min()
+            counts["mask_tight"] += int((at_pixel[:, start:start + n].min(axis=1) < upper).sum())
         others = [i for i in np.flatnonzero(mask) if i != first]
         covered_first = at_pixel[first, start:start + n] < 0.0
         per = np.where(covered_first, cost[first], cost[first] + cost[others].sum())
@@ -91,6 +103,7 @@ def main() -> int:
     ap.add_argument("--candidates", type=int, default=48, help="candidates of the bench scene")
     ap.add_argument("--cameras", type=int, default=5)
     ap.add_argument("--polygon", type=float, default=4.5, help="a polygon's cost in capsule evaluations")
+    ap.add_argument("--tight", action="store_true", help="also the masks under the tightest bounds of a patch")
     args = ap.parse_args()
     scene = bench_scene(args.size, args.candidates, args.cameras)
     prims = pose_primitives(scene.poses, scene.shape, scene.cameras)
@@ -101,7 +114,7 @@ def main() -> int:
         packed, fine, _ = order.tiles(scene.sils[c])
         (ranges, discs), = frame_patches([(packed, fine)], args.width)
         for p in range(args.candidates):
-            for key, value in camera_counts(prims, p, c, packed, ranges, discs, cost).items():
+            for key, value in camera_counts(prims, p, c, packed, ranges, discs, cost, args.tight).items():
                 totals[key] = totals.get(key, 0.0) + value
     n = args.candidates * args.cameras
     mean = {key: value / n for key, value in totals.items()}
@@ -117,6 +130,9 @@ def main() -> int:
           f"{mean['patch_walk']:.0f} (sweep-raster-patch: {mean['decide'] + mean['patch_walk']:.0f}), the round's "
           f"pixels a lane each {mean['pixel_walk']:.0f} (sweep-raster-patch-pixels: "
           f"{mean['decide'] + mean['pixel_walk']:.0f})")
+    if args.tight:
+        print(f"  primitives a live patch under the tightest bounds (its corners' largest capsule R_i, each R_i's "
+              f"least over its pixels): {mean['mask_tight'] / live:.2f}")
     return 0
 
 

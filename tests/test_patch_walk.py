@@ -122,11 +122,13 @@ def test_no_silhouette_has_no_patches_and_widths_are_checked(monkeypatch) -> Non
 @wp.kernel
 def patch_decisions_kernel(prims: CompactPrims, frame: FrameTables, kept: int, out: wp.array3d(dtype=wp.vec2i)):
     """Each patch's decision, its first pass's distances evaluated again (``kept``
-    0) or kept in a local array (1)."""
+    0), kept in a local array (1), or the polygons' kept in a vector (2)."""
     p, c, g = wp.tid()
     if g < frame.sil_patch_count[c]:
         if kept == 1:
             out[p, c, g] = patch_decision(prims, p, c, frame.sil_patch_discs[c, g], centre_distances())
+        elif kept == 2:
+            out[p, c, g] = patch_decision(prims, p, c, frame.sil_patch_discs[c, g], wp.vec2())
         else:
             out[p, c, g] = patch_decision(prims, p, c, frame.sil_patch_discs[c, g], 0)
 
@@ -155,7 +157,7 @@ ODD_SIZE = (53, 42)  # neither side a multiple of a patch's 8 x 4: the border pa
 
 
 @pytest.mark.parametrize("device", DEVICES)
-@pytest.mark.parametrize("kept", [0, 1])
+@pytest.mark.parametrize("kept", [0, 1, 2])
 def test_a_patch_keeps_every_primitive_nearest_at_its_pixels(kept: int, device: str) -> None:
     """For random hands over silhouettes that fill most of the odd rig's images
     (of a size that clips the border patches): at each pixel of a patch, R over
@@ -256,7 +258,8 @@ def test_many_rounds_of_patches_give_the_reference(metric: str, layout: str, lan
     np.testing.assert_allclose(got, reference.evaluate(poses), rtol=1e-4, atol=1e-3)
 
 
-@pytest.mark.parametrize("variant", [{"PHALANX_PATCH_KEEP": "1"}, {"PHALANX_PATCH_WIDTH": "16"}])
+@pytest.mark.parametrize("variant", [{"PHALANX_PATCH_KEEP": "1"}, {"PHALANX_PATCH_KEEP": "2"},
+                                     {"PHALANX_PATCH_WIDTH": "16"}])
 def test_patch_variants_give_the_reference(variant: dict) -> None:
     """The A/B switches, read at import (the kept distances) or by each frame
     (the width), in a process of their own: the many-rounds test under each, on
@@ -270,6 +273,14 @@ def test_patch_variants_give_the_reference(variant: dict) -> None:
         env=env, capture_output=True, text=True, timeout=600, cwd=os.path.dirname(os.path.dirname(__file__)))
     assert run.returncode == 0, run.stdout[-3000:] + run.stderr[-3000:]
     assert f"{len(cases)} passed" in run.stdout, run.stdout[-3000:]
+
+
+def test_an_unknown_keep_is_refused_at_import() -> None:
+    run = subprocess.run([sys.executable, "-c", "import worker.patch_walk"],
+                         env={**os.environ, "PHALANX_PATCH_KEEP": "3"}, capture_output=True, text=True, timeout=120,
+                         cwd=os.path.dirname(os.path.dirname(__file__)))
+    assert run.returncode != 0
+    assert "PHALANX_PATCH_KEEP: expected 0, 1 or 2, got '3'" in run.stderr
 
 
 def test_only_the_patch_layouts_build_patches_and_adopt_frames_with_them() -> None:

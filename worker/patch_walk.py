@@ -49,7 +49,7 @@ from .frame_tables import PIXEL_MASK, PIXEL_SHIFT, FrameTables
 from .lanes import BlockLanes, SerialLane, block_lanes, serial_lane
 from .raster_rows import raster_half
 from .sweep_chamfer import centre_distances, plain_sdf, shared_records, walk_box
-from .warp_sdf import FAR, CompactPrims, prim_distance, prims_of
+from .warp_sdf import FAR, NUM_CAPS, CompactPrims, prim_distance, prims_of
 
 # the sweep's options (docs/benchmarks.md): 64 registers, fast math, short unrolls
 wp.set_module_options({"enable_backward": False, "max_unroll": 4, **cuda_module_options(64, fast_math=True)})
@@ -57,8 +57,12 @@ wp.set_module_options({"enable_backward": False, "max_unroll": 4, **cuda_module_
 # patches decided a round (the shared tile's length)
 PATCH_ROUND = wp.constant(32)
 # an A/B switch for a GPU session (it compiles its own module): a deciding
-# lane's distances kept between its two passes (PHALANX_PATCH_KEEP=1)
+# lane's distances kept between its two passes: all 17 in a local array
+# (PHALANX_PATCH_KEEP=1) or the two polygons' alone, the dearest, in two
+# registers (2); 0 evaluates every one again
 KEEP_DISTANCES = int(os.environ.get("PHALANX_PATCH_KEEP", "0"))
+if KEEP_DISTANCES not in (0, 1, 2):
+    raise ValueError(f"PHALANX_PATCH_KEEP: expected 0, 1 or 2, got {os.environ['PHALANX_PATCH_KEEP']!r}")
 
 
 @wp.func
@@ -73,6 +77,16 @@ def keep_distance(kept: centre_distances, i: int, d: float) -> centre_distances:
 
 
 @wp.func
+def keep_distance(kept: wp.vec2, i: int, d: float) -> wp.vec2:
+    # constant indices: the two stay in registers
+    if i == NUM_CAPS:
+        kept[0] = d
+    elif i == NUM_CAPS + 1:
+        kept[1] = d
+    return kept
+
+
+@wp.func
 def kept_distance(kept: int, prims: Any, p: int, c: int, i: int, x: float, y: float) -> float:
     return prim_distance(prims, p, c, i, x, y)
 
@@ -83,6 +97,15 @@ def kept_distance(kept: centre_distances, prims: Any, p: int, c: int, i: int, x:
 
 
 @wp.func
+def kept_distance(kept: wp.vec2, prims: Any, p: int, c: int, i: int, x: float, y: float) -> float:
+    if i == NUM_CAPS:
+        return kept[0]
+    if i == NUM_CAPS + 1:
+        return kept[1]
+    return prim_distance(prims, p, c, i, x, y)
+
+
+@wp.func
 def patch_decision(prims: Any, p: int, c: int, disc: wp.vec4, kept: Any) -> wp.vec2i:
     """(mask of the primitives that can be nearest at a pixel of the patch, the
     one nearest its centre) for the patch of ``disc`` (centre x, y, radius);
@@ -90,7 +113,9 @@ def patch_decision(prims: Any, p: int, c: int, disc: wp.vec4, kept: Any) -> wp.v
     primitives (the mask needs the least R first): the second evaluates them
     again (``kept`` 0: one lane's 17 distances in an array would go to local
     memory) or reads them from ``kept``, a lane's ``centre_distances`` the first
-    pass filled (PHALANX_PATCH_KEEP=1, an A/B on the GPU).  The margin TILE_EPS
+    pass filled (PHALANX_PATCH_KEEP=1), or the polygons' from ``kept``, a
+    ``wp.vec2``, and the capsules' again (2; A/Bs on the GPU): the same
+    distances, so the same decision.  The margin TILE_EPS
     (1e-3 px, on rho) covers the float32 rounding of the distances at the image
     sizes a rig has (its error grows with the coordinates: some 1e-4 px at a
     few thousand), as the tiles' decisions do."""
@@ -210,10 +235,12 @@ def patch_walk(prims: Any, p: int, c: int, lanes: SerialLane, frame: FrameTables
 @wp.func
 def patch_distances():
     """Where a deciding lane keeps its distances between the two passes
-    (``patch_decision``): a local array with PHALANX_PATCH_KEEP=1, else
-    nowhere (they are evaluated twice)."""
+    (``patch_decision``): a local array with PHALANX_PATCH_KEEP=1, the
+    polygons' two in a vector with 2, else nowhere (evaluated twice)."""
     if wp.static(KEEP_DISTANCES == 1):
         return centre_distances()
+    elif wp.static(KEEP_DISTANCES == 2):
+        return wp.vec2()
     else:
         return 0
 

@@ -12,8 +12,8 @@
 #   filter: phalanx bench --filter (the particle filter's own arithmetic, this host's CPU)
 #   halves: the default layouts' profile with each chamfer half alone (CONFIGS_HALVES)
 #   patch: the patch layouts' A/B (profile_kernels, one process a variant): the defaults (-), the decisions'
-#     distances kept (PHALANX_PATCH_KEEP=1), 16 px patches (PHALANX_PATCH_WIDTH=16), the split layouts' rendered
-#     half at 96 registers (PHALANX_RENDERED_REGISTERS=96); PATCH_VARIANTS="-,PHALANX_PATCH_KEEP=1,..." (comma-
+#     polygon distances kept (PHALANX_PATCH_KEEP=2) or all 17 (1), 16 px patches (PHALANX_PATCH_WIDTH=16), the
+#     split layouts' rendered half at 96 registers (PHALANX_RENDERED_REGISTERS=96), the band in shared memory; PATCH_VARIANTS="-,PHALANX_PATCH_KEEP=1,..." (comma-
 #     separated, each the environment of one process), CONFIGS_PATCH (the layouts), SIZES_PATCH (128,384)
 #   band: the CUDA tests of the raster layouts with a block's band in shared memory (PHALANX_BAND=shared;
 #     its timing: PATCH_VARIANTS="-,PHALANX_BAND=shared" in the patch step)
@@ -74,7 +74,7 @@ if want bench && [ "${BENCH:-1}" = 1 ]; then
     --repeats 3 --json "$OUT/bench.json" 2>&1 | grep -E "^ *(size|128|384) "
 fi
 if want patch; then
-  IFS=, read -ra variants <<< "${PATCH_VARIANTS:--,PHALANX_PATCH_KEEP=1,PHALANX_PATCH_WIDTH=16,PHALANX_RENDERED_REGISTERS=96}"
+  IFS=, read -ra variants <<< "${PATCH_VARIANTS:--,PHALANX_PATCH_KEEP=2,PHALANX_RENDERED_REGISTERS=96,PHALANX_BAND=shared,PHALANX_PATCH_KEEP=1,PHALANX_PATCH_WIDTH=16}"
   for v in "${variants[@]}"; do
     log "patch variant ${v} (batch 4096 x 5, one launch)"
     tag=$(echo "$v" | sed 's/PHALANX_//g; s/[ =]//g; s/^-$/defaults/')

@@ -258,12 +258,16 @@ def test_many_rounds_of_patches_give_the_reference(metric: str, layout: str, lan
     np.testing.assert_allclose(got, reference.evaluate(poses), rtol=1e-4, atol=1e-3)
 
 
-@pytest.mark.parametrize("variant", [{"PHALANX_PATCH_KEEP": "1"}, {"PHALANX_PATCH_KEEP": "2"},
+@pytest.mark.parametrize("variant", [pytest.param({"PHALANX_PATCH_KEEP": "1"}, marks=pytest.mark.slow),
+                                     pytest.param({"PHALANX_PATCH_KEEP": "2"}, marks=pytest.mark.slow),
                                      {"PHALANX_PATCH_WIDTH": "16"}])
 def test_patch_variants_give_the_reference(variant: dict) -> None:
     """The A/B switches, read at import (the kept distances) or by each frame
     (the width), in a process of their own: the many-rounds test under each, on
-    the CPU with blocks of 1, 32, 64 and 96 lanes."""
+    the CPU with blocks of 1, 32, 64 and 96 lanes.  The kept distances' cases
+    are slow (some 25 s each from a cold kernel cache, the patch kernels
+    compiled again); ``test_a_patch_keeps_every_primitive_nearest_at_its_pixels``
+    tests each kind of kept distances' decisions in this process."""
     env = {**os.environ, **variant}
     cases = ["chamfer-sweep-raster-patch-1-cpu", "chamfer-sweep-raster-patch-32-cpu",
              "ssd-sweep-raster-patch-pixels-96-cpu", "half_camera-sweep-raster-patch-pixels-split-64-cpu"]

@@ -18,10 +18,13 @@ from common.render import ChamferSettings
 from tests.test_pixel_bounds import masked_covers, records_of
 from tests.test_polygon_records import SHAPES, lone_polygon
 from tests.test_pose_chamfer import cpu_blocks, frame_silhouettes, odd_rig, random_poses, scene
-from worker.frame_tables import SilhouetteFrame
+from worker.frame_tables import FrameTables, SilhouetteFrame
 from worker.lanes import block_lanes, serial_lane
 from worker.pose_chamfer import WarpPoseChamfer
-from worker.raster_rows import PIECE_SLOTS, ROW_WORDS, SCRATCH_WORDS, SHARED_BAND, mark_band, word_sums
+from worker.block_chamfer import block_total
+from worker.raster_rows import PIECE_SLOTS, ROW_WORDS, SCRATCH_WORDS, SHARED_BAND, mark_band, raster_sums, \
+    scratch_base, shared_band_sums, word_sums
+from worker.sweep_chamfer import walk_box
 from worker.raster_walk import nth_set_bit
 from worker.warp_sdf import RECORDS, CompactPrims
 
@@ -202,13 +205,61 @@ def test_a_band_wider_than_the_shared_one_is_refused() -> None:
         chamfer.evaluate_poses(poses)
 
 
+@wp.kernel
+def band_sums_kernel(prims: CompactPrims, frame: FrameTables, shared: int, out: wp.array2d(dtype=wp.vec2d)):
+    """A block's (rendered sum, rendered count) through its band in shared memory
+    (``shared`` 1, ``shared_band_sums``) or its region of the global scratch (0)."""
+    p, c, lane = wp.tid()
+    lanes = block_lanes(lane)
+    starts = wp.tile_zeros(shape=PIECE_SLOTS, dtype=int, storage="shared")
+    origins = wp.tile_zeros(shape=PIECE_SLOTS, dtype=int, storage="shared")
+    box = walk_box(prims, p, c, frame, 1)
+    acc = wp.vec4d()
+    if shared == 1:
+        acc = shared_band_sums(prims, p, c, lanes, frame, box, prims, starts, origins)
+    else:
+        acc = raster_sums(prims, p, c, lanes, frame, box, prims.scratch, scratch_base(prims, p, c),
+                          prims.scratch_words, prims.row_words, starts, origins)
+    total = block_total(acc)
+    if lane == 0:
+        out[p, c] = wp.vec2d(total[0], total[1])
+
+
+@pytest.mark.parametrize("band", [(SCRATCH_WORDS, ROW_WORDS), (12, 4)])
+def test_a_shared_band_sums_the_global_ones_pixels(band: tuple[int, int]) -> None:
+    """The band in shared memory (PHALANX_BAND=shared's sums, here called
+    directly) on the CPU's blocks of 32 lanes: the global band's sums and
+    counts to the bit, block after block and launch after launch (the CPU's
+    shared band starts all ones, so a band not cleared first fails), at the
+    default band and at a narrow one that takes several bands and column
+    chunks; the global scratch left cleared."""
+    shape, cams, sils, poses = scene(16, 8)
+    settings = ChamferSettings(metric="half_rendered")
+    with cpu_blocks(True):
+        chamfer = framed(shape, cams, sils, settings, "cpu", "sweep-raster", 32, raster_words=band)
+        reference = chamfer.evaluate_poses(poses)  # the records and the scratch of the batch
+        sums = []
+        for shared in (0, 1, 1, 0):
+            out = wp.zeros((len(poses), len(cams)), dtype=wp.vec2d, device="cpu")
+            wp.launch_tiled(band_sums_kernel, dim=out.shape, inputs=[chamfer._compact, chamfer.frame.tables, shared,
+                                                                     out], block_dim=32, device="cpu")
+            sums.append(out.numpy())
+    assert np.all(sums[0][..., 1] > 0) and np.isfinite(reference).all()
+    for other in sums[1:]:
+        np.testing.assert_array_equal(other, sums[0])
+    assert not chamfer._compact.scratch.numpy().any()
+
+
+@pytest.mark.slow
 def test_the_shared_band_gives_the_reference() -> None:
     """PHALANX_BAND=shared (read at import: a block's band in shared memory,
     whose words start undefined, all ones on the CPU) in a process of its own:
     the numpy reference's distances through blocks of 32 and 64 lanes for the
     raster and patch layouts, a split layout's halves the one launch's, narrow
     bands and column chunks the default band's, a band wider than the shared
-    array refused."""
+    array refused.  Slow (about 40 s from a cold kernel cache: every raster
+    module compiled again); ``test_a_shared_band_sums_the_global_ones_pixels``
+    tests the shared band's sums in this process."""
     cases = ["test_raster_rows.py::test_bands_and_column_chunks_change_nothing[band0-32-cpu]",
              "test_raster_rows.py::test_bands_and_column_chunks_change_nothing[band2-32-cpu]",
              "test_raster_rows.py::test_a_band_wider_than_the_shared_one_is_refused",

@@ -357,6 +357,18 @@ def scratch_base(store: CompactPrims, p: int, c: int) -> int:
 
 
 @wp.func
+def shared_band_sums(prims: Any, p: int, c: int, lanes: BlockLanes, frame: FrameTables, box: wp.vec4i,
+                     store: CompactPrims, starts: Any, origins: Any) -> wp.vec4d:
+    """``raster_sums`` in the block's shared band (``band_word``, PHALANX_BAND=shared),
+    cleared first; every lane of the block must call it."""
+    for j in range(lanes.lane, store.scratch_words, lanes.count):
+        band_word(2, j, wp.uint32(0))
+    # the band clear before any lane marks it (the barrier of a masked-out scatter)
+    wp.tile_scatter_masked(starts, 0, 0, False)
+    return raster_sums(prims, p, c, lanes, frame, box, 0, 0, store.scratch_words, store.row_words, starts, origins)
+
+
+@wp.func
 def raster_half(prims: Any, p: int, c: int, lanes: BlockLanes, frame: FrameTables, box: wp.vec4i,
                 store: CompactPrims) -> wp.vec4d:
     """``raster_sums`` of a block, its two shared tiles of piece offsets made here,
@@ -364,12 +376,7 @@ def raster_half(prims: Any, p: int, c: int, lanes: BlockLanes, frame: FrameTable
     starts = wp.tile_zeros(shape=PIECE_SLOTS, dtype=int, storage="shared")
     origins = wp.tile_zeros(shape=PIECE_SLOTS, dtype=int, storage="shared")
     if wp.static(SHARED_BAND):
-        for j in range(lanes.lane, store.scratch_words, lanes.count):
-            band_word(2, j, wp.uint32(0))
-        # the band clear before any lane marks it (the barrier of a masked-out scatter)
-        wp.tile_scatter_masked(starts, 0, 0, False)
-        return raster_sums(prims, p, c, lanes, frame, box, 0, 0, store.scratch_words, store.row_words, starts,
-                           origins)
+        return shared_band_sums(prims, p, c, lanes, frame, box, store, starts, origins)
     return raster_sums(prims, p, c, lanes, frame, box, store.scratch, scratch_base(store, p, c),
                        store.scratch_words, store.row_words, starts, origins)
 

@@ -302,10 +302,12 @@ def test_blocks_too_narrow_to_count_the_pieces_are_refused() -> None:
     with pytest.raises(ValueError, match="at least 25, got 16"):
         WarpPoseChamfer(shape, cams, layout="sweep-raster", block_dim=16)
     with cpu_blocks(True):
+        # the fewest lanes that count the pieces, through the patch layout's raster
+        # (its kernels at 25 lanes are test_patch_walk's too: one compile)
         shape, cams, sils, poses = scene(17, 4)
-        fewest = WarpPoseChamfer(shape, cams, layout="sweep-raster-sil", block_dim=25)
+        fewest = WarpPoseChamfer(shape, cams, layout="sweep-raster-patch", block_dim=25)
         fewest.set_frame(sils)
-        serial = WarpPoseChamfer(shape, cams, layout="sweep-raster-sil", block_dim=1)
+        serial = WarpPoseChamfer(shape, cams, layout="sweep-raster-patch", block_dim=1)
         serial.set_frame(sils)
         np.testing.assert_allclose(fewest.evaluate_poses(poses), serial.evaluate_poses(poses), rtol=1e-6)
 

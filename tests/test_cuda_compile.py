@@ -25,6 +25,9 @@ def nvrtc_archs() -> tuple:
     ("worker.sweep_chamfer", ("sweep_chamfer_kernel_mode0", "sweep_chamfer_kernel_mode1", "sweep_chamfer_kernel_mode2",
                               "sweep_chamfer_kernel_mode3", "sweep_part_kernel", "sweep_ahead_kernel")),
     ("worker.compact_chamfer", ("compact_prims_kernel", "compact_chamfer_kernel")),
+    # the CUDA default up to 256 px a side (and the camera halves of its split A/B)
+    ("worker.patch_walk", ("patch_block_kernel_pixels0", "patch_block_kernel_pixels1", "patch_camera_kernel_pixels0",
+                           "patch_camera_kernel_pixels1")),
     ("worker.frame_tables", ("column_distance_kernel", "sat_rows_kernel")),
 ])
 def test_worker_kernels_compile_for_sm90(module: str, kernels: tuple[str, ...]) -> None:
@@ -35,7 +38,7 @@ def test_worker_kernels_compile_for_sm90(module: str, kernels: tuple[str, ...]) 
     for kernel in kernels:
         (size,) = [v for k, v in sizes.items() if k.startswith(kernel + "_")]
         assert size > 0, kernel
-    if module == "worker.sweep_chamfer":
+    if module in ("worker.sweep_chamfer", "worker.patch_walk"):
         # a chamfer kernel (forward kinematics and the whole walk inlined) is thousands of SASS instructions
         assert all(v > 1000 for v in sizes.values()), sizes
 

@@ -3,16 +3,16 @@ Warp's NVRTC builds it without a GPU, so a kernel that only the GPU path
 compiles (the block kernels, their tile operations) fails here instead of on
 the GPU machine.  ``deploy/gpu/cubin_sizes.py`` compiles each module in a
 process of its own, which keeps the compile's module settings out of the
-other tests."""
+other tests; the processes start when the run's tests are known
+(``conftest.py``) and run beside the other tests."""
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 
 import pytest
 import warp as wp
-from gpu_tools import ROOT, load
+from conftest import start_sm90_compile
+from gpu_tools import load
 
 
 def nvrtc_archs() -> tuple:
@@ -31,10 +31,12 @@ def nvrtc_archs() -> tuple:
     ("worker.frame_tables", ("column_distance_kernel", "sat_rows_kernel")),
 ])
 def test_worker_kernels_compile_for_sm90(module: str, kernels: tuple[str, ...]) -> None:
-    done = subprocess.run([sys.executable, str(ROOT / "deploy" / "gpu" / "cubin_sizes.py"), module, "--json"],
-                          cwd=ROOT, capture_output=True, text=True, timeout=600)
-    assert done.returncode == 0, done.stderr[-4000:]
-    sizes = json.loads(done.stdout.strip().splitlines()[-1])
+    # started when the run's tests were known (conftest.py), on a core the tests leave idle
+    proc, err = start_sm90_compile(module)
+    stdout, _ = proc.communicate(timeout=600)
+    err.seek(0)
+    assert proc.returncode == 0, err.read()[-4000:]
+    sizes = json.loads(stdout.strip().splitlines()[-1])
     for kernel in kernels:
         (size,) = [v for k, v in sizes.items() if k.startswith(kernel + "_")]
         assert size > 0, kernel

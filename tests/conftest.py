@@ -1,0 +1,40 @@
+"""Session hooks: the sm_90 compiles of ``test_cuda_compile.py`` start as soon as
+the run's tests are known, each in a process of its own, so that they run on a
+core the tests leave idle (the suite itself runs on one) instead of in turn."""
+from __future__ import annotations
+
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+# module -> (process, the file its stderr goes to), started by pytest_collection_finish
+SM90_COMPILES: dict = {}
+
+
+def start_sm90_compile(module: str):
+    """``deploy/gpu/cubin_sizes.py MODULE --json`` in the background (stderr to a
+    file: a pipe nobody reads could fill and stall it)."""
+    if module not in SM90_COMPILES:
+        err = tempfile.TemporaryFile(mode="w+")
+        proc = subprocess.Popen([sys.executable, str(ROOT / "deploy" / "gpu" / "cubin_sizes.py"), module, "--json"],
+                                cwd=ROOT, stdout=subprocess.PIPE, stderr=err, text=True)
+        SM90_COMPILES[module] = (proc, err)
+    return SM90_COMPILES[module]
+
+
+def pytest_collection_finish(session) -> None:
+    for item in session.items:
+        callspec = getattr(item, "callspec", None)
+        if item.name.startswith("test_worker_kernels_compile_for_sm90") and callspec is not None:
+            if not any(mark.name == "skipif" and mark.args and mark.args[0] for mark in item.iter_markers()):
+                start_sm90_compile(callspec.params["module"])
+
+
+def pytest_sessionfinish(session, exitstatus) -> None:
+    for proc, err in SM90_COMPILES.values():
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        err.close()

@@ -62,9 +62,10 @@ ROW_WORDS = 8
 # an A/B switch for a GPU session (import time): a block's band in shared
 # memory (``band_word``) instead of its region of the global scratch
 # (PHALANX_BAND=shared)
-SHARED_BAND = os.environ.get("PHALANX_BAND", "global") == "shared"
-if os.environ.get("PHALANX_BAND", "global") not in ("global", "shared"):
-    raise ValueError(f"PHALANX_BAND: expected global or shared, got {os.environ['PHALANX_BAND']!r}")
+BAND = os.environ.get("PHALANX_BAND", "global")
+if BAND not in ("global", "shared"):
+    raise ValueError(f"PHALANX_BAND: expected global or shared, got {BAND!r}")
+SHARED_BAND = BAND == "shared"
 
 
 @wp.func

@@ -1,10 +1,11 @@
 """The raster's rendered half alone (the "-split" layouts' first launch, ``split_halves``).
 
 A module of its own for its own register cap: compiled alone at the sweep's
-64 registers the raster's band walk spills (ptxas for sm_90: 224 bytes of
+64 registers the raster's band walk spills (ptxas for sm_90: 220 bytes of
 spill stores), at 96 it spills nothing (``deploy/gpu/registers.py
-worker.rendered_half``), while the camera halves beside it stay at 64
-registers without a spill, two more blocks' worth on a multiprocessor.
+worker.rendered_half``), while the camera halves, in their own modules, stay
+at 64 registers without a spill and so keep 32 one-warp blocks on a
+multiprocessor.
 ``PHALANX_RENDERED_REGISTERS`` sets the cap for a GPU session's A/B (default
 64, as the other sweep modules; ``PHALANX_MAX_REGISTERS`` still overrides
 every module).  Read once, when the module is imported.

@@ -132,6 +132,19 @@ def _polygon_signed_distance(x: np.ndarray, y: np.ndarray, vertices: np.ndarray)
     return np.where(inside, -distance, distance)
 
 
+def primitive_sdfs(caps: np.ndarray, polys: np.ndarray, poly_r: np.ndarray, x: np.ndarray,
+                   y: np.ndarray) -> np.ndarray:
+    """Each primitive's implicit distance R_i (15 capsules, then the 2 polygons)
+    at the points (x, y), float64, shape (17,) + x.shape: ``render_sdf``'s terms
+    before their minimum (for the tile and patch bounds' tests and models)."""
+    x = np.asarray(x, dtype=np.float64)
+    y = np.asarray(y, dtype=np.float64)
+    out = [_segment_distance(x, y, cap[0:2], cap[2:4]) - cap[4] for cap in np.asarray(caps, dtype=np.float64)]
+    out += [_polygon_signed_distance(x, y, vertices) - r
+            for vertices, r in zip(np.asarray(polys, dtype=np.float64), np.asarray(poly_r, dtype=np.float64))]
+    return np.stack(out)
+
+
 def render_sdf(
     caps: np.ndarray,
     polys: np.ndarray,

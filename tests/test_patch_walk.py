@@ -17,7 +17,7 @@ from scipy import ndimage
 
 from common.hand import HandShape
 from common.primitives import pose_primitives
-from common.render import METRICS, ChamferSettings, _pixel_grid, _polygon_signed_distance, _segment_distance
+from common.render import METRICS, ChamferSettings, _pixel_grid, primitive_sdfs
 from coordinator.evaluators import LocalEvaluator
 from tests.test_pixel_bounds import records_of
 from tests.test_pose_chamfer import cpu_blocks, odd_rig, random_poses, scene
@@ -135,22 +135,12 @@ def patch_decisions_kernel(prims: CompactPrims, frame: FrameTables, kept: int, o
 
 def primitive_distances(prims, p: int, c: int, size: tuple[int, int]) -> np.ndarray:
     """R_i (17, H, W) of every primitive of (candidate p, camera c), float64 as the reference."""
-    x, y = _pixel_grid(size)
-    out = [_segment_distance(x, y, np.array([ax, ay]), np.array([bx, by])) - r
-           for ax, ay, bx, by, r in prims.caps[p, c].astype(np.float64)]
-    out += [_polygon_signed_distance(x, y, vertices.astype(np.float64)) - r
-            for vertices, r in zip(prims.polys[p, c], prims.poly_r[p, c].astype(np.float64))]
-    return np.stack(out)
+    return primitive_sdfs(prims.caps[p, c], prims.polys[p, c], prims.poly_r[p, c], *_pixel_grid(size))
 
 
 def distances_at(prims, p: int, c: int, x: float, y: float) -> np.ndarray:
     """R_i (17,) of every primitive of (candidate p, camera c) at one point, float64."""
-    px, py = np.array([x]), np.array([y])
-    out = [_segment_distance(px, py, np.array([ax, ay]), np.array([bx, by]))[0] - r
-           for ax, ay, bx, by, r in prims.caps[p, c].astype(np.float64)]
-    out += [_polygon_signed_distance(px, py, vertices.astype(np.float64))[0] - r
-            for vertices, r in zip(prims.polys[p, c], prims.poly_r[p, c].astype(np.float64))]
-    return np.array(out)
+    return primitive_sdfs(prims.caps[p, c], prims.polys[p, c], prims.poly_r[p, c], np.array([x]), np.array([y]))[:, 0]
 
 
 ODD_SIZE = (53, 42)  # neither side a multiple of a patch's 8 x 4: the border patches are clipped

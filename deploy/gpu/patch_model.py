@@ -28,7 +28,7 @@ import numpy as np
 sys.path.insert(0, os.path.abspath(os.path.join(os.path.dirname(__file__), "..", "..")))
 
 from common.primitives import pose_primitives  # noqa: E402
-from common.render import _polygon_signed_distance, _segment_distance  # noqa: E402
+from common.render import primitive_sdfs  # noqa: E402
 from coordinator.bench_scene import bench_scene  # noqa: E402
 from worker.frame_tables import PIXEL_MASK, PIXEL_SHIFT, TilingOrder, frame_patches  # noqa: E402
 
@@ -38,10 +38,7 @@ MARGIN = 1.0e-3  # block_chamfer.TILE_EPS
 
 def primitive_distances(prims, p: int, c: int, x: np.ndarray, y: np.ndarray) -> np.ndarray:
     """R_i (17, N) of candidate p in camera c at the points (x, y), float64."""
-    out = [_segment_distance(x, y, cap[0:2], cap[2:4]) - cap[4] for cap in prims.caps[p, c].astype(np.float64)]
-    out += [_polygon_signed_distance(x, y, poly) - r
-            for poly, r in zip(prims.polys[p, c].astype(np.float64), prims.poly_r[p, c].astype(np.float64))]
-    return np.stack(out)
+    return primitive_sdfs(prims.caps[p, c], prims.polys[p, c], prims.poly_r[p, c], x, y)
 
 
 def patch_decisions(centre: np.ndarray, discs: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

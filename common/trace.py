@@ -6,7 +6,7 @@ worker process keeps (time, event, request id) marks in memory and writes them,
 when it closes, to ``DIR/<role>-<pid>.jsonl`` (one JSON list per line).  The
 clock is ``time.perf_counter`` (CLOCK_MONOTONIC on Linux, one clock for every
 process of a machine), so the marks of local workers and their coordinator
-line up; ``python -m coordinator.trace_report DIR`` splits each request's
+line up; ``python -m coordinator.bench.trace_report DIR`` splits each request's
 round trip into its steps.  Unset (the default), ``mark`` is one attribute test.
 The marks stay in memory until then (about 100 bytes each, a few a request:
 some megabytes for a minute of tracking at 30 frames/s), so this is for runs

@@ -18,12 +18,12 @@ def run_demo(out_dir: str | None = None, seed: int = 0, particles: int = 128, re
     from common.camera import load_calibration
     from common.sequence import Sequence
 
-    from .dynamics import MotionModel
-    from .evaluation import GestureClassifier, labelled_poses
-    from .overlay import contact_sheet
-    from .report import evaluate_files, format_report
-    from .synth import SynthSettings, synthesize
-    from .track import TrackSettings, load_hand, run_track
+    from coordinator.filter.dynamics import MotionModel
+    from coordinator.evaluation.metrics import GestureClassifier, labelled_poses
+    from coordinator.evaluation.overlay import contact_sheet
+    from coordinator.evaluation.report import evaluate_files, format_report
+    from coordinator.synthesis.synth import SynthSettings, synthesize
+    from coordinator.track import TrackSettings, load_hand, run_track
 
     t0 = time.perf_counter()
     root = Path(out_dir) if out_dir else Path(tempfile.mkdtemp(prefix="phalanx-demo-"))

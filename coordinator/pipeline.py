@@ -54,15 +54,15 @@ def run_pipeline(train_dir: str | Path, test_dir: str | Path, out_dir: str | Pat
     from common.sequence import Sequence, Truth
     from common.tracks import load_tracks
 
-    from .calibrate_cameras import calibrate_cameras, sequence_labels
-    from .calibrate_hand import calibrate_hand
-    from .dynamics import MotionModel
-    from .evaluation import GestureClassifier, labelled_poses
-    from .overlay import contact_sheet
-    from .report import evaluate_files, format_report
-    from .segment_cli import train_segmenter
-    from .solve_truth import solve_truth
-    from .track import TrackSettings, run_track
+    from coordinator.calibration.cameras import calibrate_cameras, sequence_labels
+    from coordinator.calibration.hand import calibrate_hand
+    from coordinator.filter.dynamics import MotionModel
+    from coordinator.evaluation.metrics import GestureClassifier, labelled_poses
+    from coordinator.evaluation.overlay import contact_sheet
+    from coordinator.evaluation.report import evaluate_files, format_report
+    from coordinator.cli.segment import train_segmenter
+    from coordinator.calibration.truth import solve_truth
+    from coordinator.track import TrackSettings, run_track
 
     train_dir, test_dir, out = Path(train_dir), Path(test_dir), Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)

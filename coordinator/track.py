@@ -26,9 +26,9 @@ from common.segmentation import SkinSegmenter, check_segmentable, load_colour, l
 from common.sequence import Sequence
 from common.tracks import TracksWriter
 
-from .dynamics import make_dynamics
-from .filter import Evaluator, FilterSettings, ParticleFilter
-from .progress import progress as progress_of
+from coordinator.filter.dynamics import make_dynamics
+from coordinator.filter.sir import Evaluator, FilterSettings, ParticleFilter
+from coordinator.progress import progress as progress_of
 
 MODELS = ("simple", "constrained", "motion")
 SEGMENT_ON = ("worker", "coordinator")
@@ -142,7 +142,7 @@ def initial_pose(seq: Sequence, frame: int, how: str, shape: HandShape,
         return load_pose_file(how)
     kp = seq.keypoints2d() if how in ("auto", "keypoints") else None
     if kp is not None and frame in kp.frames:
-        from .keypoint_pose import fit_pose
+        from coordinator.calibration.keypoint_pose import fit_pose
 
         fit = fit_pose(cameras, kp.stack(frame, [c.name for c in cameras]), shape)
         log(f"initial pose from the keypoints of frame {frame} (eq. 3.2): "
@@ -193,7 +193,7 @@ def run_track(seq_dir: str | Path, out: str | Path, settings: TrackSettings,
     dynamics = make_dynamics(settings.model, sigma=settings.sigma,
                              motion_model_path=settings.motion_model, **dyn_kwargs)
     if evaluator is None:
-        from .evaluators import LocalEvaluator
+        from worker.evaluators import LocalEvaluator
 
         evaluator = LocalEvaluator(shape, cameras, ChamferSettings(metric=settings.metric),
                                    backend=settings.backend, device=settings.device)

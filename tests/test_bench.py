@@ -11,10 +11,10 @@ from click.testing import CliRunner
 
 from common.primitives import pose_primitives
 from common.render import reference_distances
-from coordinator.bench import bench
-from coordinator.bench_e2e import TimedEvaluator, breakdown
-from coordinator.bench_scene import bench_scene
-from coordinator.opencv_pipeline import opencv_distances, rasterize
+from coordinator.bench.cli import bench
+from coordinator.bench.e2e import TimedEvaluator, breakdown
+from coordinator.bench.scene import bench_scene
+from coordinator.bench.opencv_pipeline import opencv_distances, rasterize
 
 MEASUREMENT_KEYS = {"backend", "device", "device_name", "size", "batch", "cameras", "evaluated", "repeats",
                     "seconds", "cpu_seconds", "command", "details", "comparisons_per_second",
@@ -165,7 +165,7 @@ def test_filter_bench_times_each_model_without_the_evaluators_wait(tmp_path) -> 
 
 
 def test_filter_bench_stand_in_answers_every_batch_of_the_filter() -> None:
-    from coordinator.bench_filter import StandIn, run_filter
+    from coordinator.bench.filter import StandIn, run_filter
 
     calls = []
     rows = run_filter(32, 3, 2, 4, 2, 0.0, models=("constrained",), log=calls.append)

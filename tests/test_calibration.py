@@ -11,9 +11,9 @@ from common.camera import Camera, load_calibration
 from common.gestures import GESTURES, gesture_pose
 from common.hand import HandShape, axis_angle_matrices, forward_kinematics
 from common.rig import default_rig
-from coordinator.calibrate_cameras import CalibrationError, calibrate_cameras, calibrate_cameras_cmd
-from coordinator.calibrate_hand import calibrate_hand, calibrate_hand_cmd
-from coordinator.keypoint_pose import fit_pose
+from coordinator.calibration.cameras import CalibrationError, calibrate_cameras, calibrate_cameras_cmd
+from coordinator.calibration.hand import calibrate_hand, calibrate_hand_cmd
+from coordinator.calibration.keypoint_pose import fit_pose
 
 SIZE = (384, 384)
 
@@ -186,7 +186,7 @@ def test_hand_calibration_needs_frames():
 # --------------------------------------------------------------------------- CLI
 
 def test_calibrate_commands_on_a_synthetic_sequence(tmp_path):
-    from coordinator.synth import SynthSettings, synthesize
+    from coordinator.synthesis.synth import SynthSettings, synthesize
 
     seq = tmp_path / "seq"
     synthesize(seq, SynthSettings(transitions=6, frames_per_transition=3, image_size=192, keypoints_every=4,

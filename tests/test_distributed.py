@@ -41,10 +41,10 @@ from common.segmentation import SkinSegmenter, load_colour, load_silhouettes, tr
 from common.sequence import Sequence
 from common.tracks import load_tracks
 from coordinator.cli import main as cli
-from coordinator.evaluators import LocalEvaluator
-from coordinator.launch import LocalWorkers, run_distributed, worker_command
-from coordinator.remote import RemoteEvaluator, RemoteSettings
-from coordinator.synth import SynthSettings, synthesize
+from worker.evaluators import LocalEvaluator
+from coordinator.service.launch import LocalWorkers, run_distributed, worker_command
+from coordinator.service.remote import RemoteEvaluator, RemoteSettings
+from coordinator.synthesis.synth import SynthSettings, synthesize
 from coordinator.track import TrackSettings, run_track
 
 pytestmark = pytest.mark.timeout(150)
@@ -651,8 +651,8 @@ def test_render_worker_whole_and_subset_requests_give_the_in_process_numbers():
     """A worker answers an EVAL for all its cameras with one launch and one for a
     subset with per-camera evaluators; frames may come for all cameras or some."""
     from common.protocol import Configure, Eval, Frame
-    from coordinator.bench_scene import bench_scene
-    from coordinator.evaluators import LocalEvaluator
+    from coordinator.bench.scene import bench_scene
+    from worker.evaluators import LocalEvaluator
     from worker.server import RenderWorker, StateError
 
     scene = bench_scene(40, 12, num_cameras=4, seed=5)
@@ -691,7 +691,7 @@ def test_render_worker_whole_and_subset_requests_give_the_in_process_numbers():
 
 
 def test_traced_run_splits_each_round_trip_into_steps(seq, local, tmp_path, monkeypatch):
-    from coordinator.trace_report import STEPS, load_marks, main as trace_report, steps_ms
+    from coordinator.bench.trace_report import STEPS, load_marks, main as trace_report, steps_ms
 
     where = tmp_path / "trace"
     monkeypatch.setenv("PHALANX_TRACE", str(where))  # the coordinator here and its local worker
@@ -718,7 +718,7 @@ def test_traced_run_splits_each_round_trip_into_steps(seq, local, tmp_path, monk
 
 
 def test_traced_run_with_two_workers_names_calls_and_frames_apart(seq, tmp_path, monkeypatch):
-    from coordinator.trace_report import load_marks, steps_ms
+    from coordinator.bench.trace_report import load_marks, steps_ms
 
     where = tmp_path / "trace"
     monkeypatch.setenv("PHALANX_TRACE", str(where))

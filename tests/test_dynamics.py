@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from common.pose import DOF_NAMES, HARD_LOWER, HARD_UPPER, NUM_DOF
-from coordinator.dynamics import (
+from coordinator.filter.dynamics import (
     DEFAULT_VARIANCE,
     ConstrainedModel,
     MotionModel,

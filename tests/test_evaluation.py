@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from common.pose import DOF_NAMES, NUM_DOF, NUM_KEYPOINTS
-from coordinator.evaluation import (
+from coordinator.evaluation.metrics import (
     GestureClassifier,
     confusion_counts,
     evaluate_tracks,
@@ -232,7 +232,7 @@ def test_evaluate_tracks_without_labels_or_truth():
 
 
 def test_labelled_poses_skips_transitions_and_frames_without_truth():
-    from coordinator.evaluation import labelled_poses
+    from coordinator.evaluation.metrics import labelled_poses
 
     frames = np.array([10, 15, 20])
     poses = np.arange(3 * 27, dtype=float).reshape(3, 27)

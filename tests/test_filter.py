@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 
 from common.pose import HARD_LOWER, HARD_UPPER, NUM_DOF
-from coordinator.dynamics import ConstrainedModel, SimpleModel
-from coordinator.filter import (
+from coordinator.filter.dynamics import ConstrainedModel, SimpleModel
+from coordinator.filter.sir import (
     Evaluator,
     FilterSettings,
     FrameResult,

@@ -4,7 +4,7 @@ import pytest
 from common.gestures import GESTURES, gesture_pose
 from common.hand import HandShape, forward_kinematics
 from common.rig import default_rig
-from coordinator.keypoint_pose import fit_pose, kabsch, triangulate
+from coordinator.calibration.keypoint_pose import fit_pose, kabsch, triangulate
 
 
 @pytest.fixture(scope="module")

@@ -5,8 +5,8 @@ from common.gestures import gesture_pose
 from common.hand import HandShape
 from common.primitives import pose_primitives
 from common.rig import default_rig
-from coordinator.overlay import contact_sheet, overlay
-from coordinator.synth import rasterize
+from coordinator.evaluation.overlay import contact_sheet, overlay
+from coordinator.synthesis.synth import rasterize
 
 
 def _coloured(img):

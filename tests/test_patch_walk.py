@@ -18,7 +18,7 @@ from scipy import ndimage
 from common.hand import HandShape
 from common.primitives import pose_primitives
 from common.render import METRICS, ChamferSettings, _pixel_grid, primitive_sdfs
-from coordinator.evaluators import LocalEvaluator
+from worker.evaluators import LocalEvaluator
 from tests.test_pixel_bounds import records_of
 from tests.test_pose_chamfer import cpu_blocks, odd_rig, random_poses, scene
 from tests.test_raster_rows import framed

@@ -13,7 +13,7 @@ from common.hand import HandShape
 from common.primitives import pose_primitives
 from common.render import METRICS, ChamferSettings, empty_penalty, render_sdf
 from common.rig import default_rig
-from coordinator.evaluators import LocalEvaluator
+from worker.evaluators import LocalEvaluator
 from worker.pose_chamfer import WarpPoseChamfer
 from worker.warp_sdf import bit_index
 

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from coordinator.resampling import (
+from coordinator.filter.resampling import (
     cumulative_weights,
     effective_sample_size,
     multinomial_resample,

@@ -10,9 +10,9 @@ from common.segmentation import (BINS, MaskScore, SkinSegmenter, load_silhouette
                                  training_frames)
 from common.sequence import Sequence
 from common.tracks import load_tracks
-from coordinator.evaluators import LocalEvaluator
-from coordinator.segment_cli import segmenter as segmenter_command
-from coordinator.synth import SynthSettings, synthesize
+from worker.evaluators import LocalEvaluator
+from coordinator.cli.segment import segmenter as segmenter_command
+from coordinator.synthesis.synth import SynthSettings, synthesize
 from coordinator.track import TrackSettings, run_track
 
 QUIET = dict(progress=False, log=lambda m: None)
@@ -254,7 +254,7 @@ def test_train_segmenter_command(twins, tmp_path):
 def test_tables_stand_in_for_the_segmenter_and_name_missing_cameras():
     from common.rig import default_rig
     from common.segmentation import SkinTables
-    from coordinator.remote import RemoteEvaluator
+    from coordinator.service.remote import RemoteEvaluator
 
     tables = SkinTables(("cam_0", "cam_1"), np.random.default_rng(6).random((2, BINS, BINS, BINS)) > 0.9, 3)
     assert tables.decision_tables() is tables

@@ -9,7 +9,7 @@ from click.testing import CliRunner
 
 from common.hand import HandShape, forward_kinematics
 from common.sequence import Truth
-from coordinator.synth import SynthSettings, synthesize
+from coordinator.synthesis.synth import SynthSettings, synthesize
 
 
 def _synth(path, frames, keypoints_every, seed, kind="silhouette", size=64):
@@ -20,7 +20,7 @@ def _synth(path, frames, keypoints_every, seed, kind="silhouette", size=64):
 
 @pytest.fixture(scope="module")
 def solved(tmp_path_factory):
-    from coordinator.solve_truth import solve_truth_detailed
+    from coordinator.calibration.truth import solve_truth_detailed
 
     root = tmp_path_factory.mktemp("solve_truth")
     seq = root / "seq"
@@ -60,14 +60,14 @@ def test_solve_truth_objective_never_increases(solved):
 
 
 def test_solve_truth_needs_labels(tmp_path):
-    from coordinator.solve_truth import initial_poses
+    from coordinator.calibration.truth import initial_poses
 
     with pytest.raises(ValueError, match="keypoint labels"):
         initial_poses([], {}, HandShape.default(), np.arange(3))
 
 
 def test_solve_truth_cli(tmp_path):
-    from coordinator.solve_truth import solve_truth_cmd
+    from coordinator.calibration.truth import solve_truth_cmd
 
     seq = tmp_path / "seq"
     _synth(seq, 6, 3, seed=5)
@@ -106,7 +106,7 @@ def test_pipeline_end_to_end_and_resume(tmp_path):
 
 
 def test_smooth_poses_removes_sampler_noise_and_respects_the_rotation_seam():
-    from coordinator.solve_truth import smooth_poses
+    from coordinator.calibration.truth import smooth_poses
 
     rng = np.random.default_rng(4)
     t = np.arange(120)

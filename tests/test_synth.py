@@ -8,7 +8,7 @@ from common.hand import HandShape
 from common.primitives import pose_primitives
 from common.render import ChamferSettings, reference_distances
 from common.sequence import Sequence
-from coordinator.synth import SynthSettings, add_faults, gesture_order, make_truth, synthesize
+from coordinator.synthesis.synth import SynthSettings, add_faults, gesture_order, make_truth, synthesize
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])

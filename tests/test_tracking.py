@@ -6,10 +6,10 @@ from common.camera import load_calibration
 from common.hand import HandShape
 from common.sequence import Sequence
 from common.tracks import load_tracks
-from coordinator.dynamics import MotionModel
-from coordinator.evaluation import max_keypoint_distance
-from coordinator.evaluators import LocalEvaluator
-from coordinator.synth import SynthSettings, make_truth, synthesize
+from coordinator.filter.dynamics import MotionModel
+from coordinator.evaluation.metrics import max_keypoint_distance
+from worker.evaluators import LocalEvaluator
+from coordinator.synthesis.synth import SynthSettings, make_truth, synthesize
 from coordinator.track import TrackSettings, run_track
 
 QUIET = dict(progress=False, log=lambda m: None)

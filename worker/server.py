@@ -48,7 +48,7 @@ from common.protocol import (
     decode,
     encode,
 )
-from coordinator.evaluators import LocalEvaluator
+from worker.evaluators import LocalEvaluator
 
 EXIT_OK, EXIT_GONE, EXIT_REFUSED, EXIT_AUTH, EXIT_INTERRUPTED = 0, 1, 2, 3, 130
 # before CONFIGURE the worker does not know the rig; 1 GiB holds a colour FRAME

@@ -1,7 +1,7 @@
 """A count of the patch layouts' camera-half work on the bench scene, no GPU needed.
 
 Rebuilds, in float64 with numpy, what ``worker/patch_walk.py`` decides for
-each (candidate, camera) of ``coordinator.bench_scene`` (the silhouette's
+each (candidate, camera) of ``coordinator.bench.scene`` (the silhouette's
 patches from ``frame_tables.frame_patches``, each decided at its centre by
 the rule R_i(o) < R(o) + 2 (rho + 1e-3), covered where R(o) < -(rho + 1e-3)),
 and counts what a warp of 32 lanes runs: the decisions (two passes over all
@@ -29,7 +29,7 @@ sys.path.insert(0, os.path.abspath(os.path.join(os.path.dirname(__file__), "..",
 
 from common.primitives import pose_primitives  # noqa: E402
 from common.render import primitive_sdfs  # noqa: E402
-from coordinator.bench_scene import bench_scene  # noqa: E402
+from coordinator.bench.scene import bench_scene  # noqa: E402
 from worker.frame_tables import PIXEL_MASK, PIXEL_SHIFT, TilingOrder, frame_patches  # noqa: E402
 
 LANES = 32

@@ -25,7 +25,7 @@ import numpy as np  # noqa: E402
 import warp as wp  # noqa: E402
 
 from common.render import ChamferSettings  # noqa: E402
-from coordinator.bench_scene import bench_scene  # noqa: E402
+from coordinator.bench.scene import bench_scene  # noqa: E402
 from worker.pose_chamfer import WarpPoseChamfer, pose_prims_kernel  # noqa: E402
 
 DEFAULT_CONFIGS = "pixels:0:8:32,compact:0:4:32,sweep:0:2:32,sweep:0:4:32"

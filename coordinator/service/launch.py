@@ -143,8 +143,8 @@ def run_distributed(seq_dir: str | Path, out: str | Path, settings, *, workers: 
     from common.segmentation import SkinSegmenter, check_segmentable
     from common.sequence import Sequence
 
-    from .remote import RemoteEvaluator, RemoteSettings
-    from .track import load_hand, run_track
+    from coordinator.service.remote import RemoteEvaluator, RemoteSettings
+    from coordinator.track import load_hand, run_track
 
     if workers < 0 or (expect_workers is not None and expect_workers < 1):
         raise ValueError("workers / expect_workers: expected positive counts")

@@ -37,7 +37,7 @@ from common.primitives import project_skeleton
 from common.render import render_sdf
 from common.rig import default_rig
 
-from .progress import progress as progress_of
+from coordinator.progress import progress as progress_of
 
 VARIANTS = ("rps", "easy", "pen")
 KINDS = ("silhouette", "rgb")

@@ -61,14 +61,14 @@ class StandIn:
 
 
 def _model(name: str):
-    from .dynamics import ConstrainedModel, MotionModel, SimpleModel
+    from coordinator.filter.dynamics import ConstrainedModel, MotionModel, SimpleModel
 
     bounds = [[-200.0, 200.0]] * 3
     if name == "simple":
         return SimpleModel()
     if name == "constrained":
         return ConstrainedModel(position_bounds=bounds)
-    from .synth import SynthSettings, make_truth
+    from coordinator.synthesis.synth import SynthSettings, make_truth
 
     poses, _, _ = make_truth(SynthSettings(transitions=12, frames_per_transition=20, seed=3))
     return MotionModel(position_bounds=bounds).fit([poses])
@@ -77,7 +77,7 @@ def _model(name: str):
 def run_filter(particles: int, repeat: int, cameras: int, frames: int, trials: int, busy_ms: float,
                models: tuple[str, ...] = MODELS, log: Callable[[str], None] = print) -> list[FilterResult]:
     """One row a model: microseconds of filter arithmetic an iteration."""
-    from .filter import FilterSettings, ParticleFilter
+    from coordinator.filter.sir import FilterSettings, ParticleFilter
 
     rows = []
     for name in models:

@@ -44,8 +44,8 @@ from common.gestures import GESTURES, gesture_local
 from common.hand import BUCHHOLZ_RATIOS, HandShape, axis_angle_matrices, forward_kinematics, matrix_to_euler
 from common.pose import NUM_DOF, soft_penalty_residuals
 
-from .calibrate_cameras import CalibrationError, parse_frames, sequence_labels
-from .keypoint_pose import fit_pose, kabsch, triangulate
+from coordinator.calibration.cameras import CalibrationError, parse_frames, sequence_labels
+from coordinator.calibration.keypoint_pose import fit_pose, kabsch, triangulate
 
 MIDDLE = 2
 # parameter blocks of the shape vector, in order

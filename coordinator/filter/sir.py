@@ -28,8 +28,8 @@ from typing import Any, Callable, Mapping, Protocol, Sequence, runtime_checkable
 import numpy as np
 
 from common.pose import ANGLE_MASK, NUM_DOF, WRAP_MASK, wrap_degrees, wrap_in_place
-from coordinator.dynamics import Dynamics
-from coordinator.resampling import RESAMPLERS, effective_sample_size
+from coordinator.filter.dynamics import Dynamics
+from coordinator.filter.resampling import RESAMPLERS, effective_sample_size
 
 __all__ = [
     "Evaluator",

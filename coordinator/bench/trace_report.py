@@ -1,7 +1,7 @@
 """Where a distributed iteration's time goes, from ``PHALANX_TRACE`` marks.
 
     PHALANX_TRACE=/tmp/trace phalanx track SEQ --out T.npz --workers 1 --device cuda
-    python -m coordinator.trace_report /tmp/trace [--json steps.json]
+    python -m coordinator.bench.trace_report /tmp/trace [--json steps.json]
 
 Reads every ``*.jsonl`` the coordinator and its workers wrote (``common/trace.py``)
 and splits each EVAL's round trip, matched by request id, into its steps:

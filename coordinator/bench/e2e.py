@@ -102,7 +102,7 @@ class EndToEndResult:
 
 
 def make_sequence(root: Path, size: int, cameras: int, frames: int, seed: int = 0) -> Path:
-    from .synth import SynthSettings, synthesize
+    from coordinator.synthesis.synth import SynthSettings, synthesize
 
     out = root / f"bench_{size}px_{cameras}cam"
     synthesize(out, SynthSettings(variant="rps", num_cameras=cameras, image_size=size, frames=frames,
@@ -136,7 +136,7 @@ def run_end_to_end(*, size: int, cameras: int, particles: int, repeat: int, fram
                    spin_s: float | None = None, command: str = "",
                    log: Callable[[str], None] = print) -> EndToEndResult:
     """Track ``frames`` frames of a synthetic rock-paper-scissors sequence (or ``seq``)."""
-    from .track import TrackSettings, run_track
+    from coordinator.track import TrackSettings, run_track
 
     settings = TrackSettings(model="constrained", particles=particles, repeat=repeat, init="truth",
                              device=device, max_frames=frames, seed=seed)
@@ -188,21 +188,21 @@ def _evaluator(seq_dir: Path, settings, workers: int, spin_s: float | None, log:
     from common.render import ChamferSettings
     from common.sequence import Sequence
 
-    from .track import load_hand
+    from coordinator.track import load_hand
 
     with Sequence.open(seq_dir) as seq:
         cameras = select_cameras(load_calibration(seq.calibration_path), list(seq.info.cameras))
     shape = load_hand(seq_dir, None)
     chamfer = ChamferSettings(metric=settings.metric)
     if workers == 0:
-        from .evaluators import LocalEvaluator
+        from worker.evaluators import LocalEvaluator
 
         ev = LocalEvaluator(shape, cameras, chamfer, device=settings.device)
         return ev, ev.close
     from contextlib import ExitStack
 
-    from .launch import LocalWorkers
-    from .remote import RemoteEvaluator, RemoteSettings
+    from coordinator.service.launch import LocalWorkers
+    from coordinator.service.remote import RemoteEvaluator, RemoteSettings
 
     stack = ExitStack()
     try:

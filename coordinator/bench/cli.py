@@ -15,7 +15,7 @@ import sys
 
 import click
 
-from .options import SPIN_MS
+from coordinator.cli.options import SPIN_MS
 
 QUICK = {"sizes": "64", "batches": "16", "repeats": 1, "numpy_batch": 2, "opencv_batch": 16}
 
@@ -132,7 +132,7 @@ def bench(sizes, batches, cameras, devices, repeats, numpy_batch, opencv_batch, 
 
     # Warp's banner and module-load lines would interleave with the table
     wp.config.log_level = wp.LOG_WARNING
-    from .bench_env import environment
+    from coordinator.bench.env import environment
 
     command = _command_line()
     device_list = [d.strip() for d in devices.split(",") if d.strip()]
@@ -147,7 +147,7 @@ def bench(sizes, batches, cameras, devices, repeats, numpy_batch, opencv_batch, 
         raise click.UsageError("--end-to-end, --transport and --filter are modes: give one")
     from common.netpoll import AUTO_SPIN_S
     if filter_only:
-        from .bench_filter import run_filter
+        from coordinator.bench.filter import run_filter
 
         report = {"schema": "phalanx-bench/1", "mode": "filter", "command": command, **environment(["cpu"])}
         if quick:
@@ -157,7 +157,7 @@ def bench(sizes, batches, cameras, devices, repeats, numpy_batch, opencv_batch, 
         report["filter"] = [r.to_dict() for r in run_filter(particles, repeat, cameras, frames, repeats, busy_ms,
                                                             log=click.echo)]
     elif transport:
-        from .bench_transport import run_transport
+        from coordinator.bench.transport import run_transport
 
         report = {"schema": "phalanx-bench/1", "mode": "transport", "command": command,
                   **environment(["cpu"])}
@@ -192,9 +192,9 @@ def bench(sizes, batches, cameras, devices, repeats, numpy_batch, opencv_batch, 
 
 
 def _kernels(sizes, batches, cameras, devices, repeats, numpy_batch, opencv_batch, threads, command):
-    from .bench_env import cpu_model
-    from .bench_kernels import measure
-    from .bench_scene import bench_scene
+    from coordinator.bench.env import cpu_model
+    from coordinator.bench.kernels import measure
+    from coordinator.bench.scene import bench_scene
 
     backends = _backends(devices)
     click.echo(f"phalanx bench: {cpu_model()}; backends {', '.join(backends)}; {repeats} repeats")
@@ -217,7 +217,7 @@ def _kernels(sizes, batches, cameras, devices, repeats, numpy_batch, opencv_batc
 
 
 def _end_to_end(size, cameras, particles, repeat, frames, device, workers, seq, spin_s, command):
-    from .bench_e2e import run_end_to_end
+    from coordinator.bench.e2e import run_end_to_end
 
     click.echo(f"phalanx bench --end-to-end: {cameras} cameras x {particles} particles x repeat {repeat}, "
                f"{size} px, {frames} frames, device {device}, "

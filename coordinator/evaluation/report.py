@@ -6,7 +6,7 @@ import numpy as np
 from common.sequence import Sequence
 from common.tracks import load_tracks
 
-from .evaluation import GestureClassifier, evaluate_tracks
+from coordinator.evaluation.metrics import GestureClassifier, evaluate_tracks
 
 
 def evaluate_files(tracks_path: str, seq_dir: str, classifier_path: str | None = None,

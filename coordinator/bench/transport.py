@@ -107,7 +107,7 @@ def round_trips(transport: str, spin_s: float, poses: np.ndarray, cameras: int, 
         else:
             raise ValueError(f"transport: expected tcp or ipc, got {transport!r}")
         endpoint = sock.getsockopt(zmq.LAST_ENDPOINT).decode()
-        child = subprocess.Popen([sys.executable, "-m", "coordinator.bench_transport", endpoint, str(spin_s),
+        child = subprocess.Popen([sys.executable, "-m", "coordinator.bench.transport", endpoint, str(spin_s),
                                   str(work_s)])
         poller = zmq.Poller()
         poller.register(sock, zmq.POLLIN)

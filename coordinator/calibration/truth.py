@@ -56,9 +56,9 @@ from common.render import ChamferSettings
 from common.segmentation import SkinSegmenter, check_segmentable, load_silhouettes
 from common.sequence import Sequence, Truth
 
-from .dynamics import ConstrainedModel, apply_hard_constraints
-from .filter import compute_weights, weighted_mean_pose
-from .keypoint_pose import fit_pose
+from coordinator.filter.dynamics import ConstrainedModel, apply_hard_constraints
+from coordinator.filter.sir import compute_weights, weighted_mean_pose
+from coordinator.calibration.keypoint_pose import fit_pose
 
 LIKELIHOOD_SCALE = 0.1  # the 0.1 of eq. 3.6
 POSITION_HALF_RANGE = 40.0
@@ -210,7 +210,7 @@ def solve_truth_detailed(seq_dir: str | Path, hand: HandShape, out_path: str | P
                          keypoint_weight: float = KEYPOINT_WEIGHT, anneal_to: float = 0.1,
                          smooth: float = 0.0) -> SolveResult:
     """Solve eq. 3.6 for every frame of ``seq_dir``; write ``out_path`` (truth.npz) if given."""
-    from .evaluators import LocalEvaluator
+    from worker.evaluators import LocalEvaluator
 
     if particles < 1 or iterations < 1 or max_passes < 0:
         raise ValueError("particles and iterations must be >= 1 and max_passes >= 0")
@@ -346,7 +346,7 @@ def solve_truth_cmd(seq, hand_path, out, segmenter, calibration, particles, iter
     """Solve every frame's pose of SEQ from its keypoint labels and images (seed 3.5, eq. 3.6)."""
     from common.errors import FormatError
 
-    from .track import load_hand
+    from coordinator.track import load_hand
 
     try:
         hand = load_hand(Path(seq), hand_path)

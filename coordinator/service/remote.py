@@ -322,7 +322,7 @@ class RemoteEvaluator:
 
     def phase_seconds(self) -> dict[str, float]:
         """Cumulative seconds inside ``evaluate`` by phase, for benchmarks
-        (``coordinator.bench_e2e``): the slowest worker's own evaluation (its
+        (``coordinator.bench.e2e``): the slowest worker's own evaluation (its
         kernels, as the worker timed them between EVAL and RESULT) per call."""
         return {"workers' evaluation (slowest worker)": self.worker_seconds}
 

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import click
 
-from .options import SPIN_MS
+from coordinator.cli.options import SPIN_MS
 
 
 def _friendly(fn):
@@ -81,7 +81,7 @@ def main() -> None:
 def synth(out, variant, kind, num_cameras, image_size, transitions, frames_per_transition, frames, faults,
           keypoint_noise, seed):
     """Write a synthetic multi-camera sequence to OUT (silhouettes, labels, keypoints, truth)."""
-    from .synth import SynthSettings, synthesize
+    from coordinator.synthesis.synth import SynthSettings, synthesize
 
     s = SynthSettings(variant=variant, kind=kind, num_cameras=num_cameras, image_size=image_size,
                       transitions=transitions, frames_per_transition=frames_per_transition,
@@ -117,7 +117,7 @@ def _truth_of(seq_dir: str):
 @_friendly
 def train_motion(sequences, out, clusters, sigma, seed):
     """Fit the motion model (eq. 4.8-4.10) to the ground truth of SEQUENCES."""
-    from .dynamics import MotionModel
+    from coordinator.filter.dynamics import MotionModel
 
     poses = [_truth_of(s)[1].poses for s in sequences]
     mm = MotionModel(n_clusters=clusters, sigma=sigma, random_state=seed).fit(poses)
@@ -134,7 +134,7 @@ def train_classifier(sequences, out):
     """Fit the rock/paper/scissors SVM (4.1) to the labelled ground-truth poses of SEQUENCES."""
     import numpy as np
 
-    from .evaluation import GestureClassifier, labelled_poses
+    from coordinator.evaluation.metrics import GestureClassifier, labelled_poses
 
     X, y = [], []
     for s in sequences:
@@ -192,7 +192,7 @@ def _track_options(fn):
 
 
 def _track_settings(kw: dict):
-    from .track import TrackSettings
+    from coordinator.track import TrackSettings
 
     cams = kw.pop("cameras")
     return TrackSettings(cameras=[c.strip() for c in cams.split(",") if c.strip()] if cams else None, **kw)
@@ -222,7 +222,7 @@ def _remote_options(fn):
 
 
 def _remote_settings(kw: dict):
-    from .remote import RemoteSettings
+    from coordinator.service.remote import RemoteSettings
 
     return RemoteSettings(**{k: kw.pop(k) for k in ("heartbeat_s", "heartbeat_timeout_s", "deadline_s",
                                                     "wait_workers_s", "spin_s")})
@@ -248,14 +248,14 @@ def track(seq, out, workers, listen, expect_workers, auth_dir, **kw):
     remote = _remote_settings(kw)
     settings = _track_settings(kw)
     if workers or listen:
-        from .launch import run_distributed
+        from coordinator.service.launch import run_distributed
 
         if listen and not workers and not expect_workers:
             raise click.UsageError("--listen needs --expect-workers N (or --workers N to spawn them)")
         summary = run_distributed(seq, out, settings, workers=workers, listen=listen,
                                   expect_workers=expect_workers, auth_dir=auth_dir, remote=remote, log=_echo_err)
     else:
-        from .track import run_track
+        from coordinator.track import run_track
 
         summary = run_track(seq, out, settings, log=_echo_err)
     click.echo(summary.line())
@@ -276,7 +276,7 @@ def track(seq, out, workers, listen, expect_workers, auth_dir, **kw):
 @_friendly
 def coordinator(seq, listen, expect_workers, out, address_file, auth_dir, **kw):
     """Run the particle filter of SEQ for render workers that connect to --listen."""
-    from .launch import run_distributed
+    from coordinator.service.launch import run_distributed
 
     remote = _remote_settings(kw)
     summary = run_distributed(seq, out, _track_settings(kw), listen=listen, expect_workers=expect_workers,
@@ -349,7 +349,7 @@ def keys(key_dir, client):
 @_friendly
 def evaluate(tracks, seq, classifier, threshold, json_out, plot):
     """Score TRACKS against the labels and ground truth of SEQ (4.1, 5.1)."""
-    from .report import evaluate_files, format_report
+    from coordinator.evaluation.report import evaluate_files, format_report
 
     report = evaluate_files(tracks, seq, classifier, threshold)
     click.echo(format_report(report))
@@ -358,7 +358,7 @@ def evaluate(tracks, seq, classifier, threshold, json_out, plot):
 
         atomic_write_bytes(Path(json_out), json.dumps(report, indent=1).encode())
     if plot:
-        from .report import plot_report
+        from coordinator.evaluation.report import plot_report
 
         plot_report(report, plot)
 
@@ -378,7 +378,7 @@ def evaluate(tracks, seq, classifier, threshold, json_out, plot):
 @_friendly
 def demo(out_dir, seed, particles, repeat, transitions, gamma):
     """Synthesise, train, track and evaluate, end to end, with a contact sheet."""
-    from .demo import run_demo
+    from coordinator.demo import run_demo
 
     run_demo(out_dir, seed=seed, particles=particles, repeat=repeat, transitions=transitions,
              gamma=gamma, echo=click.echo)
@@ -391,14 +391,14 @@ def calibrate() -> None:
 
 def _register_lazy() -> None:
     # `phalanx bench` lives with its helpers; its module imports nothing heavy at top level
-    from .bench import bench
-    from .segment_cli import segmenter
+    from coordinator.bench.cli import bench
+    from coordinator.cli.segment import segmenter
 
-    from .calibrate_cameras import calibrate_cameras_cmd
-    from .calibrate_hand import calibrate_hand_cmd
+    from coordinator.calibration.cameras import calibrate_cameras_cmd
+    from coordinator.calibration.hand import calibrate_hand_cmd
 
-    from .pipeline import pipeline_cmd
-    from .solve_truth import solve_truth_cmd
+    from coordinator.pipeline import pipeline_cmd
+    from coordinator.calibration.truth import solve_truth_cmd
 
     main.add_command(bench)
     main.add_command(solve_truth_cmd)

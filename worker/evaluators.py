@@ -53,7 +53,7 @@ class LocalEvaluator:
 
     def phase_seconds(self) -> dict[str, float]:
         """Cumulative wall seconds inside ``evaluate`` by phase, for benchmarks
-        (``coordinator.bench_e2e``): "kernel" is the Warp launches with their
+        (``coordinator.bench.e2e``): "kernel" is the Warp launches with their
         pose upload and distance download, threads running at once counted once."""
         return {"kernel": self._kernel_seconds}
 

@@ -5,7 +5,7 @@ camera's silhouette; every backend starts from poses (forward kinematics and
 projection included), as the filter calls it.
 
 - ``numpy``: ``common.render.reference_distances``, the obviously-correct one;
-- ``opencv``: ``coordinator.opencv_pipeline``, rasterise + distance transform
+- ``opencv``: ``coordinator.bench.opencv_pipeline``, rasterise + distance transform
   per candidate, single-threaded;
 - ``warp-cpu``: the fused Warp kernel on Warp's CPU device, one thread;
 - ``warp-cpu-threads``: the same split over every core (``LocalEvaluator``);
@@ -25,8 +25,8 @@ import numpy as np
 from common.primitives import pose_primitives
 from common.render import reference_distances
 
-from .bench_scene import BenchScene
-from .opencv_pipeline import opencv_distances
+from coordinator.bench.scene import BenchScene
+from coordinator.bench.opencv_pipeline import opencv_distances
 
 BACKENDS = ("numpy", "opencv", "warp-cpu", "warp-cpu-threads", "warp-cuda")
 
@@ -119,7 +119,7 @@ def measure(backend: str, scene: BenchScene, *, repeats: int, sub_batch: int, co
         device = "cuda:0" if backend == "warp-cuda" else "cpu"
         name = wp.get_device(device).name
         if backend == "warp-cpu-threads":
-            from .evaluators import LocalEvaluator
+            from worker.evaluators import LocalEvaluator
 
             ev = LocalEvaluator(scene.shape, scene.cameras, threads=threads)
             ev.set_frame(0, scene.sils)
@@ -159,6 +159,6 @@ def measure(backend: str, scene: BenchScene, *, repeats: int, sub_batch: int, co
 
 
 def _cpu_name() -> str:
-    from .bench_env import cpu_model
+    from coordinator.bench.env import cpu_model
 
     return cpu_model()

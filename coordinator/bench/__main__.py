@@ -1,0 +1,3 @@
+from coordinator.bench.cli import bench
+
+bench()

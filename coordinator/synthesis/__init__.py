@@ -1,0 +1,1 @@
+"""Synthetic takes: sequences drawn from a known hand with known poses."""

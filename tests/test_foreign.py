@@ -232,6 +232,24 @@ def test_contour_noise_moves_only_the_boundary(foreign_seq):
     assert seq.read_silhouettes(0).any(axis=(1, 2)).all()
 
 
+def test_rgb_take_and_settings_from_synth(tmp_path):
+    from coordinator.synthesis.synth import SynthSettings
+
+    s = ForeignSettings.from_synth(SynthSettings(variant="pen", kind="rgb", transitions=6, frames_per_transition=3,
+                                                 num_cameras=2, image_size=40, seed=2), contour_noise=0.0)
+    assert s.held_object == "pen" and s.name == "foreign" and s.num_cameras == 2
+    synthesize_foreign(tmp_path / "rgb", s, progress=False)
+    seq = Sequence.open(tmp_path / "rgb")
+    from common.segmentation import read_mask
+
+    frame = seq.read_frame("cam_1", 4)
+    mask = read_mask(seq, "cam_1", 4)
+    assert frame.shape == (40, 40, 3) and frame.dtype == np.uint8 and mask.any()
+    # skin is redder than blue inside the mask (BGR), the backgrounds are not
+    inside, outside = frame[mask].astype(float), frame[~mask].astype(float)
+    assert np.mean(inside[:, 2] - inside[:, 0]) > 40 > np.mean(outside[:, 2] - outside[:, 0])
+
+
 @pytest.mark.parametrize("field, value", [("held_object", "cup"), ("contour_noise", -1.0), ("scale", 0.1),
                                           ("girth", float("nan")), ("forearm_length", -2.0), ("lens_k1", 3.0),
                                           ("kind", "depth"), ("transitions", 5)])

@@ -758,6 +758,7 @@ def wander_contour(mask: np.ndarray, amplitude: float, rng: np.random.Generator,
     noise = rng.normal(0.0, 1.0, mask.shape).astype(np.float32)
     noise = cv2.GaussianBlur(noise, (0, 0), scale)
     noise *= amplitude / max(float(noise.std()), 1e-6)
+    np.clip(noise, -2.5 * amplitude, 2.5 * amplitude, out=noise)  # no thin finger cut through
     return (sdf + noise) > 0
 
 
@@ -880,6 +881,19 @@ class ForeignSettings(SynthSettings):
         if self.label_every < 1 or self.keypoints_every < 1:
             raise ValueError("label_every, keypoints_every: expected at least 1")
         self.hand = ForeignHand(self.scale, self.girth, self.forearm_length)  # checks its fields
+
+
+    @classmethod
+    def from_synth(cls, s: SynthSettings, **foreign) -> "ForeignSettings":
+        """The foreign take of ``s``'s motion, rig and labels (what ``phalanx
+        synth --renderer foreign`` builds from its options), plus this
+        renderer's own fields (``held_object``, ``contour_noise``, ...)."""
+        from dataclasses import fields
+
+        base = {f.name: getattr(s, f.name) for f in fields(SynthSettings)}
+        if base["name"] == SynthSettings.name:
+            base["name"] = cls.name
+        return cls(**base, **foreign)
 
 
 def foreign_rig(s: ForeignSettings) -> list[Camera]:

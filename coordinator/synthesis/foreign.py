@@ -904,6 +904,20 @@ def foreign_rig(s: ForeignSettings) -> list[Camera]:
     return cams
 
 
+def _write_png(writer, camera: str, frame: int, image: np.ndarray) -> None:
+    """A frame as ``SequenceWriter.write_frame`` names and encodes it, without
+    its flush to disk per file: the whole take is built in a folder beside its
+    destination and renamed into place only when complete."""
+    import cv2
+
+    from common.sequence import FRAME_DIGITS
+
+    ok, buf = cv2.imencode(".png", image)
+    if not ok:
+        raise RuntimeError(f"OpenCV failed to encode frame {frame} of {camera!r} as PNG")
+    (writer.root / camera / f"{frame:0{FRAME_DIGITS}d}.png").write_bytes(buf.tobytes())
+
+
 @dataclass
 class ForeignResult:
     poses: np.ndarray  # the driving values (T, 27)
@@ -962,10 +976,10 @@ def synthesize_foreign(out: str | Path, s: ForeignSettings | None = None, progre
                 if s.faults:
                     m = add_faults(m, rng)
                 if s.kind == "rgb":
-                    writer.write_frame(cam.name, int(frames[f]), shade_view(view, tris, cam, looks[c], look_rng))
+                    _write_png(writer, cam.name, int(frames[f]), shade_view(view, tris, cam, looks[c], look_rng))
                     write_mask(tmp, cam.name, int(frames[f]), m)
                 else:
-                    writer.write_frame(cam.name, int(frames[f]), m)
+                    _write_png(writer, cam.name, int(frames[f]), np.where(m, 255, 0).astype(np.uint8))
             if f % s.keypoints_every == 0:
                 kp2d[int(frames[f])] = {cam.name: foreign_keypoint_labels(kp_world[i], tris, mesh.parts, cam,
                                                                           rng, s.keypoint_noise)
@@ -975,6 +989,7 @@ def synthesize_foreign(out: str | Path, s: ForeignSettings | None = None, progre
         writer.write_keypoints2d(Keypoints2D(kp2d))
         writer.write_truth(Truth(frames=frames, poses=poses, keypoints3d=kp3d))
         save_calibration(tmp / "calibration.toml", cams)
+        os.sync()  # the frames were written without a flush each: one for all before the rename
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise

@@ -166,6 +166,34 @@ def test_surface_differs_from_phalanx_capsules():
             assert (ours & theirs).sum() / (ours | theirs).sum() < 0.85
 
 
+def test_dimensions_are_the_widths_the_cameras_see():
+    """Seen from straight in front of the palm, a finger's middle phalanx is
+    as broad in the image as ForeignHand.dimensions says (perspective at its depth)."""
+    from common.camera import Camera
+
+    cam = Camera.look_at("front", (512, 512), 28.0, (0.0, 12.0, 60.0), (0.0, 12.0, 0.0), up=(0, 1, 0))
+    pose = gesture_pose("paper")
+    mesh, sk = foreign_mesh(pose[None], ForeignHand(girth=1.1))
+    sil = render_view(mesh.triangles(0), mesh.parts, cam).hand
+    dims = ForeignHand(girth=1.1).dimensions()
+    kp = sk.keypoints[0]
+    for d in (1, 2, 3):
+        axis = cam.project(kp[4 * d + 2]) - cam.project(kp[4 * d + 1])
+        across = abs(axis[1]) / np.linalg.norm(axis)  # a row crosses the spread finger obliquely
+        widths = []
+        for u in np.linspace(0.15, 0.85, 8):  # rows along the phalanx, away from its joints
+            p = (1 - u) * kp[4 * d + 1] + u * kp[4 * d + 2]
+            x, y = np.round(cam.project(p)).astype(int)
+            row = sil[y]
+            left, right = x, x
+            while row[left - 1]:
+                left -= 1
+            while row[right + 1]:
+                right += 1
+            widths.append((right - left + 1) * across * cam.to_camera(p)[2] / cam.focal)
+        assert np.mean(widths) == pytest.approx(dims.segment_breadth[d, 1], rel=0.04), d
+
+
 def test_a_fist_hides_fingertips():
     cams = default_rig(5, (64, 64))
     hidden = {}

@@ -63,10 +63,10 @@ from coordinator.synthesis.synth import (AMBIENT, OCCLUDED_WEIGHT, PEN_BGR, SENS
 
 # --- anatomy -------------------------------------------------------------------
 # Hand frame as phalanx's (x radial for a right hand, y towards the fingers, z
-# palmar; origin between the wrist points), units cm.  Values are rounded adult
-# (male, 50th percentile) anthropometry: hand length about 19.5 cm, breadth at
-# the metacarpals about 8 cm, palm about 2.8 cm thick, index finger about 2.2 cm
-# broad at its PIP.
+# palmar; origin near the middle of the wrist points), units cm.  Values are
+# rounded adult male anthropometry of a sturdy hand: length about 19.5 cm from
+# the wrist crease to the middle fingertip, breadth at the metacarpals about
+# 7.7 cm, palm about 2.9 cm thick, index finger about 2.2 cm broad at its PIP.
 
 DIGITS = ("thumb", "index", "middle", "ring", "little")
 DIP_COUPLING = 2.0 / 3.0  # DIP flexion = DIP_COUPLING x PIP flexion (fingers)
@@ -233,6 +233,7 @@ class ForeignHand:
             palm_length=float(knuckle_y.mean() - PALM_WRIST_Y * sc),
             wrist_breadth=float(2 * FOREARM_HALF_BREADTH[1] * g),
             wrist_thickness=float(2 * FOREARM_HALF_THICKNESS[1] * g),
+            knuckle_span=float(np.linalg.norm(FINGER_MCP[0] - FINGER_MCP[3]) * sc),
             forearm_length=float(self.forearm_length))
 
 
@@ -244,7 +245,10 @@ class ForeignDimensions:
     the circular section that is as wide on average over the views around
     the segment: what a capsule's radius fitted to silhouettes should find).
     Palm breadth at the knuckles, thickness mid-palm (without the thenar
-    bulge), length from the wrist crease to the knuckle line."""
+    bulge), length from the wrist crease to the knuckle line; the knuckle
+    span is the distance between the index and little MCP centres at rest
+    (a palm polygon through them, rounded by r, looks knuckle_span + 2 r
+    broad)."""
 
     lengths: np.ndarray
     segment_breadth: np.ndarray
@@ -255,6 +259,7 @@ class ForeignDimensions:
     palm_length: float
     wrist_breadth: float
     wrist_thickness: float
+    knuckle_span: float
     forearm_length: float
 
     def to_dict(self) -> dict:

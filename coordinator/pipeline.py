@@ -19,11 +19,10 @@ import os
 from pathlib import Path
 from typing import Callable
 
-import click
 
 from common.atomic import atomic_write_bytes
 
-__all__ = ["run_pipeline", "pipeline_cmd", "STEPS"]
+__all__ = ["run_pipeline", "STEPS"]
 
 STEPS = ("segmenter", "cameras", "hand", "truth", "motion", "classifier", "track", "report")
 
@@ -60,7 +59,7 @@ def run_pipeline(train_dir: str | Path, test_dir: str | Path, out_dir: str | Pat
     from coordinator.evaluation.metrics import GestureClassifier, labelled_poses
     from coordinator.evaluation.overlay import contact_sheet
     from coordinator.evaluation.report import evaluate_files, format_report
-    from coordinator.cli.segment import train_segmenter
+    from coordinator.calibration.segmenter import train_segmenter
     from coordinator.calibration.truth import solve_truth
     from coordinator.track import TrackSettings, run_track
 
@@ -189,34 +188,3 @@ def run_pipeline(train_dir: str | Path, test_dir: str | Path, out_dir: str | Pat
     train.close()
     test.close()
     return report
-
-
-@click.command("pipeline")
-@click.argument("train", type=click.Path(exists=True, file_okay=False))
-@click.argument("test", type=click.Path(exists=True, file_okay=False))
-@click.option("--out", "out_dir", required=True, type=click.Path(file_okay=False),
-              help="Folder for every product (steps whose product exists are skipped).")
-@click.option("--calibrate-cameras", is_flag=True, help="Also calibrate the cameras from TRAIN's keypoints.")
-@click.option("--segmenter-from-masks/--no-segmenter-from-masks", default=None,
-              help="Train the skin segmenter on TRAIN's masks (default: when a sequence is rgb).")
-@click.option("--particles", type=click.IntRange(1), default=256, show_default=True)
-@click.option("--repeat", type=click.IntRange(1), default=5, show_default=True)
-@click.option("--gamma", type=click.FloatRange(0, min_open=True), default=6.0, show_default=True)
-@click.option("--truth-particles", type=click.IntRange(1), default=64, show_default=True)
-@click.option("--truth-passes", type=click.IntRange(0), default=6, show_default=True)
-@click.option("--truth-smooth", type=click.FloatRange(0), default=2.0, show_default=True,
-              help="Gaussian over time of the solved truth, in frames (0: off); see `phalanx solve-truth`.")
-@click.option("--seed", type=int, default=0, show_default=True)
-def pipeline_cmd(train, test, out_dir, calibrate_cameras, segmenter_from_masks, particles, repeat, gamma,
-                 truth_particles, truth_passes, truth_smooth, seed):
-    """Calibrate, solve the ground truth, train, track and evaluate: TRAIN -> TEST (seed ch. 3-4)."""
-    from common.errors import FormatError
-
-    try:
-        run_pipeline(train, test, out_dir, calibrate_cameras_too=calibrate_cameras,
-                     segmenter_from_masks=segmenter_from_masks, particles=particles, repeat=repeat,
-                     gamma=gamma, seed=seed, truth_particles=truth_particles, truth_passes=truth_passes,
-                     truth_smooth=truth_smooth, log=click.echo)
-    except (FormatError, ValueError, FileNotFoundError) as e:
-        raise click.ClickException(str(e)) from None
-    click.echo(f"pipeline finished: {Path(out_dir) / 'summary.md'}")

@@ -11,7 +11,7 @@ from click.testing import CliRunner
 
 from common.primitives import pose_primitives
 from common.render import reference_distances
-from coordinator.bench.cli import bench
+from coordinator.cli.bench import bench
 from coordinator.bench.e2e import TimedEvaluator, breakdown
 from coordinator.bench.scene import bench_scene
 from coordinator.bench.opencv_pipeline import opencv_distances, rasterize

@@ -11,8 +11,9 @@ from common.camera import Camera, load_calibration
 from common.gestures import GESTURES, gesture_pose
 from common.hand import HandShape, axis_angle_matrices, forward_kinematics
 from common.rig import default_rig
-from coordinator.calibration.cameras import CalibrationError, calibrate_cameras, calibrate_cameras_cmd
-from coordinator.calibration.hand import calibrate_hand, calibrate_hand_cmd
+from coordinator.calibration.cameras import CalibrationError, calibrate_cameras
+from coordinator.calibration.hand import calibrate_hand
+from coordinator.cli.calibrate import cameras as calibrate_cameras_cmd, hand as calibrate_hand_cmd
 from coordinator.calibration.keypoint_pose import fit_pose
 
 SIZE = (384, 384)

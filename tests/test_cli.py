@@ -1,5 +1,9 @@
 """The command line, through click's CliRunner, on real files."""
 import json
+import os
+import subprocess
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -31,6 +35,38 @@ def test_help_lists_the_stages():
     for cmd in ("demo", "synth", "track", "evaluate", "train"):
         assert cmd in r.output
     assert "motion" in run("train", "--help").output
+
+
+ROOT = Path(__file__).resolve().parents[1]
+HEAVY = ("numpy", "scipy", "sklearn", "cv2", "warp", "zmq", "matplotlib")
+
+
+def _python(*args, **kwargs):
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    return subprocess.run([sys.executable, *args], cwd=ROOT, env=env, capture_output=True, text=True,
+                          timeout=120, **kwargs)
+
+
+@pytest.mark.parametrize("argv", [["--help"], ["track", "--help"], ["train", "motion", "--help"],
+                                  ["calibrate", "hand", "--help"], ["bench", "--help"], ["--version"]])
+def test_help_imports_no_heavy_module(argv):
+    # what --help loads, in a fresh interpreter: the modules, not the time, so it holds on a busy machine
+    code = ("import sys\nfrom coordinator.cli import main\n"
+            "try:\n    main(sys.argv[1:], prog_name='phalanx')\nexcept SystemExit as e:\n    code = e.code\n"
+            "print('MODULES', ' '.join(sorted({m.split('.')[0] for m in sys.modules})))\nsys.exit(code)")
+    r = _python("-c", code, *argv)
+    assert r.returncode == 0, r.stderr
+    loaded = set(r.stdout.rsplit("MODULES", 1)[1].split())
+    assert not loaded & set(HEAVY), sorted(loaded & set(HEAVY))
+
+
+def test_every_command_loads_and_names_its_module():
+    from coordinator.cli import COMMANDS
+
+    ctx = main.make_context("phalanx", ["--help"], resilient_parsing=True)
+    assert sorted(main.list_commands(ctx)) == sorted(COMMANDS)
+    for name in COMMANDS:
+        assert main.get_command(ctx, name).name == name
 
 
 def test_train_track_evaluate(workdir):

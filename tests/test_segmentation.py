@@ -11,7 +11,7 @@ from common.segmentation import (BINS, MaskScore, SkinSegmenter, load_silhouette
 from common.sequence import Sequence
 from common.tracks import load_tracks
 from worker.evaluators import LocalEvaluator
-from coordinator.cli.segment import segmenter as segmenter_command
+from coordinator.cli.data import segmenter as segmenter_command
 from coordinator.synthesis.synth import SynthSettings, synthesize
 from coordinator.track import TrackSettings, run_track
 

@@ -67,7 +67,7 @@ def test_solve_truth_needs_labels(tmp_path):
 
 
 def test_solve_truth_cli(tmp_path):
-    from coordinator.calibration.truth import solve_truth_cmd
+    from coordinator.cli.calibrate import solve_truth as solve_truth_cmd
 
     seq = tmp_path / "seq"
     _synth(seq, 6, 3, seed=5)
@@ -80,7 +80,7 @@ def test_solve_truth_cli(tmp_path):
 
 
 def test_pipeline_end_to_end_and_resume(tmp_path):
-    from coordinator.pipeline import pipeline_cmd
+    from coordinator.cli.calibrate import pipeline as pipeline_cmd
 
     train, test, out = tmp_path / "train", tmp_path / "test", tmp_path / "out"
     _synth(train, 24, 6, seed=11, kind="rgb")

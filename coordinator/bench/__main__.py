@@ -1,3 +1,3 @@
-from coordinator.bench.cli import bench
+from coordinator.cli.bench import bench
 
 bench()

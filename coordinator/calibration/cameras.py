@@ -25,12 +25,11 @@ import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import click
 import numpy as np
 from scipy.optimize import least_squares
 from scipy.sparse import lil_matrix
 
-from common.camera import Camera, matrix_to_rodrigues, rodrigues_to_matrix, save_calibration
+from common.camera import Camera, matrix_to_rodrigues, rodrigues_to_matrix
 
 
 class CalibrationError(ValueError):
@@ -314,18 +313,6 @@ def calibrate_cameras(labels: dict[int, np.ndarray], camera_names: list[str], im
     return result
 
 
-# --------------------------------------------------------------------------- CLI
-
-def parse_frames(text: str | None) -> list[int] | None:
-    """"120,285,435" -> [120, 285, 435]; None stays None (all labelled frames)."""
-    if text is None:
-        return None
-    try:
-        return [int(t) for t in text.replace(" ", "").split(",") if t]
-    except ValueError:
-        raise click.BadParameter(f"expected comma-separated frame numbers, got {text!r}") from None
-
-
 def sequence_labels(seq, frames: list[int] | None) -> dict[int, np.ndarray]:
     """(C, 22, 3) labels per frame of an open Sequence (all labelled frames by default)."""
     kp = seq.keypoints2d()
@@ -338,37 +325,3 @@ def sequence_labels(seq, frames: list[int] | None) -> dict[int, np.ndarray]:
     if missing:
         raise CalibrationError(f"frames {missing} have no keypoint labels (labelled: {have})")
     return {f: kp.stack(f, seq.info.cameras) for f in frames}
-
-
-@click.command("cameras")
-@click.argument("seq", type=click.Path(exists=True, file_okay=False))
-@click.option("--frames", default=None, help="Comma-separated labelled frames to use (default: all).")
-@click.option("--fov", "fov_deg", type=float, default=28.0, show_default=True,
-              help="Field of view across the width, degrees (the start when --solve-fov).")
-@click.option("--solve-fov", is_flag=True, help="Also solve one field of view per camera.")
-@click.option("--scale-length", type=float, default=5.0, show_default=True,
-              help="Length of the index MCP-PIP segment in world units.")
-@click.option("--max-rms", type=float, default=4.0, show_default=True,
-              help="Fail when a camera's RMS reprojection error exceeds this (pixels).")
-@click.option("--out", type=click.Path(dir_okay=False), default="calibration.toml", show_default=True)
-def calibrate_cameras_cmd(seq: str, frames: str | None, fov_deg: float, solve_fov: bool,
-                          scale_length: float, max_rms: float, out: str) -> None:
-    """Solve the cameras of SEQ from its keypoint labels (seed eq. 3.1); camera 0 is the world frame."""
-    from common.errors import FormatError
-    from common.sequence import Sequence
-
-    try:
-        with Sequence.open(seq) as s:
-            labels = sequence_labels(s, parse_frames(frames))
-            result = calibrate_cameras(labels, list(s.info.cameras), s.info.image_size, fov_deg=fov_deg,
-                                       solve_fov=solve_fov, scale_length=scale_length, max_rms_px=max_rms)
-    except (FormatError, ValueError) as e:
-        raise click.ClickException(str(e)) from None
-    save_calibration(Path(out), result.cameras)
-    click.echo(f"{len(result.frames)} frames, {sum(result.num_points.values())} labelled keypoints")
-    for cam in result.cameras:
-        fov = math.degrees(2 * math.atan((cam.size[0] / 2) / cam.focal))
-        click.echo(f"  {cam.name}: RMS {result.rms_px[cam.name]:.3f} px over {result.num_points[cam.name]} "
-                   f"keypoints, fov {fov:.2f} deg, centre {np.round(cam.center_world, 2).tolist()}")
-    click.echo(f"scale segment: {np.mean(result.scale_lengths):.3f} +- {np.std(result.scale_lengths):.3f}")
-    click.echo(f"wrote {out}")

@@ -34,7 +34,6 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import click
 import numpy as np
 from scipy.optimize import least_squares
 from scipy.sparse import lil_matrix
@@ -44,7 +43,7 @@ from common.gestures import GESTURES, gesture_local
 from common.hand import BUCHHOLZ_RATIOS, HandShape, axis_angle_matrices, forward_kinematics, matrix_to_euler
 from common.pose import NUM_DOF, soft_penalty_residuals
 
-from coordinator.calibration.cameras import CalibrationError, parse_frames, sequence_labels
+from coordinator.calibration.cameras import CalibrationError
 from coordinator.calibration.keypoint_pose import fit_pose, kabsch, triangulate
 
 MIDDLE = 2
@@ -280,50 +279,4 @@ def calibrate_hand(cameras: list[Camera], labels: dict[int, np.ndarray], shape: 
     return result
 
 
-@click.command("hand")
-@click.argument("seq", type=click.Path(exists=True, file_okay=False))
-@click.option("--out", type=click.Path(dir_okay=False), required=True, help="hand.toml to write.")
-@click.option("--frames", default=None, help="Comma-separated labelled frames to use (default: all).")
-@click.option("--calibration", type=click.Path(exists=True, dir_okay=False), default=None,
-              help="Cameras (default: SEQ/calibration.toml).")
-@click.option("--shape", "shape_path", type=click.Path(exists=True, dir_okay=False), default=None,
-              help="Start from this hand.toml instead of Buchholz's proportions.")
-@click.option("--max-rms", type=float, default=5.0, show_default=True,
-              help="Fail when a camera's RMS reprojection error exceeds this (pixels).")
-def calibrate_hand_cmd(seq: str, out: str, frames: str | None, calibration: str | None,
-                       shape_path: str | None, max_rms: float) -> None:
-    """Solve the hand shape of SEQ and its labelled poses jointly (seed eq. 3.5)."""
-    from common.camera import load_calibration, select_cameras
-    from common.errors import FormatError
-    from common.sequence import Sequence
-
-    try:
-        with Sequence.open(seq) as s:
-            cams = select_cameras(load_calibration(calibration or s.calibration_path), list(s.info.cameras))
-            labels = sequence_labels(s, parse_frames(frames))
-            start = HandShape.load(shape_path) if shape_path else None
-            result = calibrate_hand(cams, labels, start, max_rms_px=max_rms)
-            truth = s.truth()
-    except (FormatError, ValueError) as e:
-        raise click.ClickException(str(e)) from None
-    result.shape.save(Path(out))
-    click.echo(f"{len(result.frames)} frames")
-    for name, r in result.rms_px.items():
-        click.echo(f"  {name}: RMS {r:.3f} px (start {result.rms_px_start[name]:.3f} px)")
-    err = np.array(list(result.keypoint_error.values()))
-    click.echo(f"model keypoints to triangulated labels: mean {np.nanmean(err):.3f}, max {np.nanmax(err):.3f} units")
-    if truth is not None and calibration is None:
-        # a synthetic sequence: compare with the true keypoints, which live in the world
-        # of the sequence's own calibration.toml (another calibration has another world)
-        at = {int(f): i for i, f in enumerate(truth.frames)}
-        fs = [f for f in result.frames if f in at]
-        if fs:
-            kp = forward_kinematics(np.stack([result.poses[f] for f in fs]), result.shape).keypoints
-            d = np.linalg.norm(kp - truth.keypoints3d[[at[f] for f in fs]], axis=-1)
-            click.echo(f"model keypoints to truth: mean {d.mean():.3f}, max {d.max():.3f} units")
-    lengths = result.shape.lengths
-    click.echo("segment lengths: " + "; ".join(" ".join(f"{v:.2f}" for v in row) for row in lengths))
-    click.echo(f"wrote {out}")
-
-
-__all__ = ["calibrate_hand", "calibrate_hand_cmd", "HandCalibrationResult", "initial_shape"]
+__all__ = ["calibrate_hand", "HandCalibrationResult", "initial_shape"]

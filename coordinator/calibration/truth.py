@@ -46,7 +46,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
 
-import click
 import numpy as np
 
 from common.camera import Camera, load_calibration, select_cameras
@@ -72,7 +71,7 @@ IMAGE_WEIGHT = 10.0
 NEIGHBOUR_WEIGHT = 0.01
 KEYPOINT_WEIGHT = 1.0  # world units around the labelled positions, as the tracker's working volume
 
-__all__ = ["SolveResult", "TruthObjective", "initial_poses", "smooth_poses", "solve_truth", "solve_truth_cmd",
+__all__ = ["SolveResult", "TruthObjective", "initial_poses", "smooth_poses", "solve_truth",
            "solve_truth_detailed"]
 
 
@@ -320,39 +319,3 @@ def solve_truth(seq_dir: str | Path, hand: HandShape, out_path: str | Path | Non
     return solve_truth_detailed(seq_dir, hand, out_path, segmenter=segmenter, particles=particles,
                                 iterations=iterations, max_passes=max_passes, seed=seed, progress=progress,
                                 log=log, **kwargs).truth
-
-
-@click.command("solve-truth")
-@click.argument("seq", type=click.Path(exists=True, file_okay=False))
-@click.option("--hand", "hand_path", type=click.Path(exists=True, dir_okay=False), default=None,
-              help="hand.toml (from `phalanx calibrate hand`); default: SEQ/hand.toml or the default hand.")
-@click.option("--out", required=True, type=click.Path(dir_okay=False), help="truth.npz to write.")
-@click.option("--segmenter", type=click.Path(exists=True, dir_okay=False), default=None,
-              help="Skin segmenter (.npz) for kind 'rgb' sequences.")
-@click.option("--calibration", type=click.Path(exists=True, dir_okay=False), default=None,
-              help="Cameras (default: SEQ/calibration.toml).")
-@click.option("--particles", type=click.IntRange(1), default=64, show_default=True)
-@click.option("--iterations", type=click.IntRange(1), default=20, show_default=True)
-@click.option("--passes", type=click.IntRange(0), default=6, show_default=True,
-              help="At most this many passes (forwards, backwards, ...).")
-@click.option("--sigma", type=click.FloatRange(0, min_open=True), default=0.1, show_default=True,
-              help="Noise scale of the constrained model at the first iteration (it shrinks to a tenth by the last).")
-@click.option("--smooth", type=click.FloatRange(0), default=2.0, show_default=True,
-              help="Filter the solution over time with a Gaussian of this many frames (0: off).")
-@click.option("--seed", type=int, default=0, show_default=True)
-@click.option("--device", default="cpu", show_default=True, help="Warp device: cpu or cuda:N.")
-def solve_truth_cmd(seq, hand_path, out, segmenter, calibration, particles, iterations, passes, sigma, smooth,
-                    seed, device):
-    """Solve every frame's pose of SEQ from its keypoint labels and images (seed 3.5, eq. 3.6)."""
-    from common.errors import FormatError
-
-    from coordinator.track import load_hand
-
-    try:
-        hand = load_hand(Path(seq), hand_path)
-        res = solve_truth_detailed(seq, hand, out, segmenter=segmenter, particles=particles,
-                                   iterations=iterations, max_passes=passes, seed=seed, sigma=sigma,
-                                   calibration=calibration, device=device, log=click.echo, smooth=smooth)
-    except (FormatError, ValueError, FileNotFoundError) as e:
-        raise click.ClickException(str(e)) from None
-    click.echo(f"wrote {out} ({len(res.truth.frames)} frames, final objective total {res.pass_totals[-1]:.2f})")

@@ -1,34 +1,36 @@
 """The `phalanx` command line: one subcommand per stage.
 
-Imports of the heavy modules happen inside the commands so that `--help` is fast.
-Errors in users' files and settings end as one clear line and a non-zero exit.
+The commands live in one module per group (``data``: synth, train;
+``track``: track, coordinator, worker, keys, evaluate, demo; ``calibrate``:
+calibrate, solve-truth, pipeline; ``bench``), loaded when a command is
+asked for; each imports its computation inside its function, so that
+``--help`` is fast.  Errors in users' files and settings end as one clear
+line and a non-zero exit (``coordinator.cli.base.friendly``).
 """
 from __future__ import annotations
 
-import functools
-import json
 import sys
 import tomllib
 from pathlib import Path
 
 import click
 
-from coordinator.cli.options import SPIN_MS
+from coordinator.cli.base import LazyGroup
 
-
-def _friendly(fn):
-    """Turn the errors a user can fix into a one-line message and exit status 1."""
-
-    @functools.wraps(fn)
-    def wrapper(*args, **kwargs):
-        from common.errors import FormatError
-
-        try:
-            return fn(*args, **kwargs)
-        except (FormatError, ValueError, FileExistsError, FileNotFoundError) as e:
-            raise click.ClickException(str(e)) from None
-
-    return wrapper
+COMMANDS = {
+    "synth": "coordinator.cli.data:synth",
+    "train": "coordinator.cli.data:train",
+    "track": "coordinator.cli.track:track",
+    "coordinator": "coordinator.cli.track:coordinator",
+    "worker": "coordinator.cli.track:worker",
+    "keys": "coordinator.cli.track:keys",
+    "evaluate": "coordinator.cli.track:evaluate",
+    "demo": "coordinator.cli.track:demo",
+    "calibrate": "coordinator.cli.calibrate:calibrate",
+    "solve-truth": "coordinator.cli.calibrate:solve_truth",
+    "pipeline": "coordinator.cli.calibrate:pipeline",
+    "bench": "coordinator.cli.bench:bench",
+}
 
 
 def _load_config(ctx: click.Context, _param, value):
@@ -48,367 +50,13 @@ def _load_config(ctx: click.Context, _param, value):
     return value
 
 
-@click.group()
+@click.group(cls=LazyGroup, lazy_subcommands=COMMANDS)
 @click.option("--config", type=click.Path(exists=True, dir_okay=False), callback=_load_config,
               is_eager=True, expose_value=False,
               help="TOML file of defaults, one table per subcommand (e.g. [track] particles = 512).")
 @click.version_option(package_name="phalanx")
 def main() -> None:
     """phalanx: multi-camera model-based hand tracking (Lin 2011) as a distributed service."""
-
-
-# --- synth ------------------------------------------------------------------------
-
-@main.command()
-@click.argument("out", type=click.Path(file_okay=False))
-@click.option("--variant", type=click.Choice(["rps", "easy", "pen"]), default="rps", show_default=True)
-@click.option("--kind", type=click.Choice(["silhouette", "rgb"]), default="silhouette", show_default=True,
-              help="Silhouette masks, or colour frames plus masks/ for training a segmenter.")
-@click.option("--cameras", "num_cameras", type=click.IntRange(1, 16), default=5, show_default=True,
-              help="Number of cameras, spread around the hand.")
-@click.option("--size", "image_size", type=click.IntRange(16, 4096), default=128, show_default=True,
-              help="Image width and height in pixels.")
-@click.option("--transitions", type=click.IntRange(6), default=60, show_default=True,
-              help="Gesture transitions (rps; a multiple of 6).")
-@click.option("--frames-per-transition", type=click.IntRange(3), default=20, show_default=True)
-@click.option("--frames", type=click.IntRange(2), default=None, help="Total frames (overrides the above).")
-@click.option("--faults/--no-faults", default=False, show_default=True,
-              help="Segmentation faults: ragged contour, small holes and blobs.")
-@click.option("--keypoint-noise", type=click.FloatRange(0), default=0.5, show_default=True,
-              help="Label noise of keypoints2d.json, pixels.")
-@click.option("--seed", type=int, default=0, show_default=True)
-@_friendly
-def synth(out, variant, kind, num_cameras, image_size, transitions, frames_per_transition, frames, faults,
-          keypoint_noise, seed):
-    """Write a synthetic multi-camera sequence to OUT (silhouettes, labels, keypoints, truth)."""
-    from coordinator.synthesis.synth import SynthSettings, synthesize
-
-    s = SynthSettings(variant=variant, kind=kind, num_cameras=num_cameras, image_size=image_size,
-                      transitions=transitions, frames_per_transition=frames_per_transition,
-                      frames=frames, faults=faults, keypoint_noise=keypoint_noise, seed=seed,
-                      name=Path(out).name)
-    r = synthesize(out, s)
-    click.echo(f"wrote {len(r.poses)} frames x {num_cameras} cameras to {out}")
-
-
-# --- train ------------------------------------------------------------------------
-
-@main.group()
-def train() -> None:
-    """Train the motion model, the gesture classifier."""
-
-
-def _truth_of(seq_dir: str):
-    from common.sequence import Sequence
-
-    seq = Sequence.open(seq_dir)
-    truth = seq.truth()
-    if truth is None:
-        raise ValueError(f"{seq_dir}: no truth.npz (solve the ground truth first)")
-    return seq, truth
-
-
-@train.command("motion")
-@click.argument("sequences", nargs=-1, required=True, type=click.Path(exists=True, file_okay=False))
-@click.option("--out", required=True, type=click.Path(dir_okay=False), help="Motion model file (.npz).")
-@click.option("-k", "--clusters", type=click.IntRange(1), default=3, show_default=True)
-@click.option("--sigma", type=click.FloatRange(0, min_open=True), default=1.0, show_default=True)
-@click.option("--seed", type=int, default=0, show_default=True, help="k-means random state.")
-@_friendly
-def train_motion(sequences, out, clusters, sigma, seed):
-    """Fit the motion model (eq. 4.8-4.10) to the ground truth of SEQUENCES."""
-    from coordinator.filter.dynamics import MotionModel
-
-    poses = [_truth_of(s)[1].poses for s in sequences]
-    mm = MotionModel(n_clusters=clusters, sigma=sigma, random_state=seed).fit(poses)
-    mm.save(out)
-    click.echo(f"motion model: {clusters} clusters from {sum(len(p) for p in poses)} poses, "
-               f"sizes {list(map(int, mm.counts_))} -> {out}")
-
-
-@train.command("classifier")
-@click.argument("sequences", nargs=-1, required=True, type=click.Path(exists=True, file_okay=False))
-@click.option("--out", required=True, type=click.Path(dir_okay=False), help="Classifier file (.npz).")
-@_friendly
-def train_classifier(sequences, out):
-    """Fit the rock/paper/scissors SVM (4.1) to the labelled ground-truth poses of SEQUENCES."""
-    import numpy as np
-
-    from coordinator.evaluation.metrics import GestureClassifier, labelled_poses
-
-    X, y = [], []
-    for s in sequences:
-        seq, truth = _truth_of(s)
-        Xs, ys = labelled_poses(seq.labels(), truth.frames, truth.poses)
-        X.extend(Xs)
-        y.extend(ys)
-    if not X:
-        raise ValueError(f"no labelled rock/paper/scissors frames with truth in {list(sequences)}")
-    clf = GestureClassifier().fit(np.asarray(X), y)
-    clf.save(out)
-    counts = {g: y.count(g) for g in sorted(set(y))}
-    click.echo(f"classifier: {len(y)} labelled poses {counts} -> {out}")
-
-
-# --- track ------------------------------------------------------------------------
-
-def _track_options(fn):
-    opts = [
-        click.option("--model", type=click.Choice(["simple", "constrained", "motion"]), default="motion",
-                     show_default=True, help="System model (seed 4.3)."),
-        click.option("--motion-model", type=click.Path(exists=True, dir_okay=False), default=None,
-                     help="Motion model file from `phalanx train motion`: the motion model itself, and for "
-                          "simple/constrained the training poses' variance (Sigma_global, eq. 4.3)."),
-        click.option("--particles", type=click.IntRange(1), default=256, show_default=True),
-        click.option("--repeat", type=click.IntRange(1), default=5, show_default=True),
-        click.option("--sigma", type=click.FloatRange(0, min_open=True), default=None,
-                     help="Noise scale (default 0.1 simple/constrained, 1.0 motion)."),
-        click.option("--gamma", type=click.FloatRange(0, min_open=True), default=0.5, show_default=True),
-        click.option("--resampling", type=click.Choice(["multinomial", "systematic"]), default="multinomial",
-                     show_default=True),
-        click.option("--cameras", default=None, help="Comma-separated subset of camera names."),
-        click.option("--stride", type=click.IntRange(1), default=1, show_default=True,
-                     help="Process every n-th frame (4.4)."),
-        click.option("--metric", type=click.Choice(["chamfer", "half_rendered", "half_camera", "ssd"]),
-                     default="chamfer", show_default=True),
-        click.option("--init", default="auto", show_default=True,
-                     help="Initial pose: auto, truth, keypoints, or a file (.npy/.json/.txt, 27 values)."),
-        click.option("--hand", type=click.Path(exists=True, dir_okay=False), default=None,
-                     help="Hand shape (hand.toml); default: the sequence's, else Buchholz's proportions."),
-        click.option("--max-frames", type=click.IntRange(1), default=None),
-        click.option("--segmenter", type=click.Path(exists=True, dir_okay=False), default=None,
-                     help="Skin segmenter (.npz from `phalanx train segmenter`); needed for kind 'rgb' sequences."),
-        click.option("--segment-on", type=click.Choice(["worker", "coordinator"]), default="worker",
-                     show_default=True,
-                     help="With render workers, where an rgb sequence's colour frames are segmented: on each "
-                          "worker (colour frames and the segmenter travel) or here (silhouettes travel)."),
-        click.option("--backend", type=click.Choice(["warp", "numpy"]), default="warp", show_default=True),
-        click.option("--device", default="cpu", show_default=True, help="Warp device: cpu, cuda, cuda:N."),
-        click.option("--seed", type=int, default=0, show_default=True),
-    ]
-    for o in reversed(opts):
-        fn = o(fn)
-    return fn
-
-
-def _track_settings(kw: dict):
-    from coordinator.track import TrackSettings
-
-    cams = kw.pop("cameras")
-    return TrackSettings(cameras=[c.strip() for c in cams.split(",") if c.strip()] if cams else None, **kw)
-
-
-def _remote_options(fn):
-    opts = [
-        click.option("--auth-dir", type=click.Path(file_okay=False), default=None,
-                     help="CURVE keys from `phalanx keys DIR`: only workers with keys in DIR/clients may join."),
-        click.option("--heartbeat", "heartbeat_s", type=click.FloatRange(0, min_open=True), default=1.0,
-                     show_default=True, help="Seconds between heartbeats to each worker."),
-        click.option("--heartbeat-timeout", "heartbeat_timeout_s", type=click.FloatRange(0, min_open=True),
-                     default=10.0, show_default=True, help="An idle worker silent this long is lost."),
-        click.option("--deadline", "deadline_s", type=click.FloatRange(0, min_open=True), default=60.0,
-                     show_default=True,
-                     help="Seconds a worker has to answer one filter iteration before its work is re-sent."),
-        click.option("--wait-workers", "wait_workers_s", type=click.FloatRange(0, min_open=True), default=300.0,
-                     show_default=True, help="Seconds to wait for the expected workers to register."),
-        click.option("--spin-ms", "spin_s", type=SPIN_MS, default="auto", show_default=True,
-                     help="While results are due, poll this many ms without sleeping before blocking (and so "
-                          "do --workers' local workers): saves thread wake-ups per round trip, costs a core each. "
-                          "auto: 5 when every worker renders on CUDA and cores are left, else 0."),
-    ]
-    for o in reversed(opts):
-        fn = o(fn)
-    return fn
-
-
-def _remote_settings(kw: dict):
-    from coordinator.service.remote import RemoteSettings
-
-    return RemoteSettings(**{k: kw.pop(k) for k in ("heartbeat_s", "heartbeat_timeout_s", "deadline_s",
-                                                    "wait_workers_s", "spin_s")})
-
-
-def _echo_err(m: str) -> None:
-    click.echo(m, err=True)
-
-
-@main.command()
-@click.argument("seq", type=click.Path(exists=True, file_okay=False))
-@click.option("--out", required=True, type=click.Path(dir_okay=False), help="Tracks file to write (.npz).")
-@_track_options
-@click.option("--workers", type=click.IntRange(0), default=0, show_default=True,
-              help="Render on N local worker processes over ZeroMQ (0: in this process).")
-@click.option("--listen", default=None, help="Bind address for external workers, e.g. tcp://*:5555.")
-@click.option("--expect-workers", type=click.IntRange(1), default=None,
-              help="With --listen: wait for this many workers before tracking.")
-@_remote_options
-@_friendly
-def track(seq, out, workers, listen, expect_workers, auth_dir, **kw):
-    """Track the hand through the sequence SEQ."""
-    remote = _remote_settings(kw)
-    settings = _track_settings(kw)
-    if workers or listen:
-        from coordinator.service.launch import run_distributed
-
-        if listen and not workers and not expect_workers:
-            raise click.UsageError("--listen needs --expect-workers N (or --workers N to spawn them)")
-        summary = run_distributed(seq, out, settings, workers=workers, listen=listen,
-                                  expect_workers=expect_workers, auth_dir=auth_dir, remote=remote, log=_echo_err)
-    else:
-        from coordinator.track import run_track
-
-        summary = run_track(seq, out, settings, log=_echo_err)
-    click.echo(summary.line())
-
-
-# --- cluster: coordinator, worker, keys ---------------------------------------------
-
-@main.command()
-@click.argument("seq", type=click.Path(exists=True, file_okay=False))
-@click.option("--listen", required=True, help="Bind address, e.g. tcp://*:5555 (tcp://*:0: any free port).")
-@click.option("--expect-workers", type=click.IntRange(1), required=True,
-              help="Workers to wait for before tracking (more may join later).")
-@click.option("--out", required=True, type=click.Path(dir_okay=False), help="Tracks file to write (.npz).")
-@click.option("--address-file", type=click.Path(dir_okay=False), default=None,
-              help="Write the address workers should connect to into this file (atomically) once bound.")
-@_track_options
-@_remote_options
-@_friendly
-def coordinator(seq, listen, expect_workers, out, address_file, auth_dir, **kw):
-    """Run the particle filter of SEQ for render workers that connect to --listen."""
-    from coordinator.service.launch import run_distributed
-
-    remote = _remote_settings(kw)
-    summary = run_distributed(seq, out, _track_settings(kw), listen=listen, expect_workers=expect_workers,
-                              auth_dir=auth_dir, remote=remote, address_file=address_file,
-                              progress=False, log=_echo_err)
-    click.echo(summary.line())
-
-
-@main.command()
-@click.option("--connect", required=True, help="The coordinator's address, e.g. tcp://node01:5555.")
-@click.option("--device", default="cpu", show_default=True, help="Warp device: cpu or cuda:N.")
-@click.option("--name", default=None, help="Worker name (also its identity: a restart takes its place).")
-@click.option("--auth-dir", type=click.Path(exists=True, file_okay=False), default=None,
-              help="CURVE keys: DIR/server.key and DIR/<key-name>.key_secret.")
-@click.option("--key-name", default="worker", show_default=True, help="Which client key pair of --auth-dir.")
-@click.option("--timeout", "timeout_s", type=click.FloatRange(0, min_open=True), default=60.0,
-              show_default=True, help="Exit when the coordinator has been silent this many seconds.")
-@click.option("--threads", type=click.IntRange(1), default=None,
-              help="Kernel threads on the CPU device (default: up to 8, one per core).")
-@click.option("--spin-ms", "spin_s", type=SPIN_MS, default="auto", show_default=True,
-              help="After each message, poll this many ms without sleeping before blocking: the next request "
-                   "of a tracking loop is picked up without a thread wake-up, at the cost of a core. "
-                   "auto: 5 on a CUDA device, 0 on the CPU.")
-@click.option("--protocol-version", type=int, default=None, hidden=True,
-              help="Speak another protocol version (to test that coordinators refuse it).")
-def worker(connect, device, name, auth_dir, key_name, timeout_s, threads, spin_s, protocol_version):
-    """Serve render requests of the coordinator at --connect until it says goodbye."""
-    from common.protocol import PROTOCOL_VERSION
-    from worker.server import WorkerOptions, run_worker
-
-    try:
-        opts = WorkerOptions(connect, device, name, auth_dir, key_name, threads, timeout_s,
-                             protocol_version=PROTOCOL_VERSION if protocol_version is None else protocol_version,
-                             spin_s=spin_s)
-        status = run_worker(opts)
-    except (ValueError, RuntimeError, FileNotFoundError) as e:
-        raise click.ClickException(str(e)) from None
-    sys.exit(status)
-
-
-@main.command()
-@click.argument("key_dir", type=click.Path(file_okay=False))
-@click.option("--client", default="worker", show_default=True,
-              help="Name of the client key pair to add (run again with another name for more).")
-@_friendly
-def keys(key_dir, client):
-    """Make CURVE keys in KEY_DIR: the coordinator's pair and one worker pair (see docs/distributed.md)."""
-    from common.curve import make_keys
-
-    try:
-        written = make_keys(key_dir, client)
-    except RuntimeError as e:
-        raise click.ClickException(str(e)) from None
-    for path in written:
-        click.echo(f"wrote {path}")
-
-
-# --- evaluate ---------------------------------------------------------------------
-
-@main.command()
-@click.argument("tracks", type=click.Path(exists=True, dir_okay=False))
-@click.argument("seq", type=click.Path(exists=True, file_okay=False))
-@click.option("--classifier", type=click.Path(exists=True, dir_okay=False), default=None,
-              help="Gesture classifier from `phalanx train classifier`.")
-@click.option("--threshold", type=click.FloatRange(0, min_open=True), default=2.5, show_default=True,
-              help="Keypoint threshold, world units (5.1).")
-@click.option("--json", "json_out", type=click.Path(dir_okay=False), default=None, help="Also write the report as JSON.")
-@click.option("--plot", type=click.Path(dir_okay=False), default=None,
-              help="Also draw the per-frame keypoint error against the threshold (PNG).")
-@_friendly
-def evaluate(tracks, seq, classifier, threshold, json_out, plot):
-    """Score TRACKS against the labels and ground truth of SEQ (4.1, 5.1)."""
-    from coordinator.evaluation.report import evaluate_files, format_report
-
-    report = evaluate_files(tracks, seq, classifier, threshold)
-    click.echo(format_report(report))
-    if json_out:
-        from common.atomic import atomic_write_bytes
-
-        atomic_write_bytes(Path(json_out), json.dumps(report, indent=1).encode())
-    if plot:
-        from coordinator.evaluation.report import plot_report
-
-        plot_report(report, plot)
-
-
-# --- demo -------------------------------------------------------------------------
-
-@main.command()
-@click.option("--out", "out_dir", type=click.Path(file_okay=False), default=None,
-              help="Folder for everything the demo makes (default: a temporary folder).")
-@click.option("--seed", type=int, default=0, show_default=True)
-@click.option("--particles", type=click.IntRange(1), default=128, show_default=True)
-@click.option("--repeat", type=click.IntRange(1), default=3, show_default=True)
-@click.option("--transitions", type=click.IntRange(6), default=12, show_default=True,
-              help="Transitions of the test sequence (the training one has 3x as many).")
-@click.option("--gamma", type=click.FloatRange(0, min_open=True), default=6.0, show_default=True,
-              help="Likelihood scale; at 128-pixel images the seed's 0.5 leaves the weights nearly uniform.")
-@_friendly
-def demo(out_dir, seed, particles, repeat, transitions, gamma):
-    """Synthesise, train, track and evaluate, end to end, with a contact sheet."""
-    from coordinator.demo import run_demo
-
-    run_demo(out_dir, seed=seed, particles=particles, repeat=repeat, transitions=transitions,
-             gamma=gamma, echo=click.echo)
-
-
-@main.group()
-def calibrate() -> None:
-    """Calibrate the cameras and the hand shape from keypoint labels (seed 3.3-3.4)."""
-
-
-def _register_lazy() -> None:
-    # `phalanx bench` lives with its helpers; its module imports nothing heavy at top level
-    from coordinator.bench.cli import bench
-    from coordinator.cli.segment import segmenter
-
-    from coordinator.calibration.cameras import calibrate_cameras_cmd
-    from coordinator.calibration.hand import calibrate_hand_cmd
-
-    from coordinator.pipeline import pipeline_cmd
-    from coordinator.calibration.truth import solve_truth_cmd
-
-    main.add_command(bench)
-    main.add_command(solve_truth_cmd)
-    main.add_command(pipeline_cmd)
-    train.add_command(segmenter)
-    calibrate.add_command(calibrate_cameras_cmd)
-    calibrate.add_command(calibrate_hand_cmd)
-
-
-_register_lazy()
 
 
 if __name__ == "__main__":

@@ -3,8 +3,8 @@
 Kernel mode (default) times, in one run so that ratios are honest, the numpy
 reference, the naive OpenCV pipeline, the Warp kernel on the CPU (one thread,
 and split over every core) and on CUDA when present, for each image size and
-batch, on the same bench scene (``bench_scene``).  ``--end-to-end`` times
-``run_track`` instead (``bench_e2e``).  Benchmarks are commands, not tests:
+batch, on the same bench scene (``coordinator.bench.scene``).  ``--end-to-end`` times
+``run_track`` instead (``coordinator.bench.e2e``).  Benchmarks are commands, not tests:
 nothing here asserts a speed.
 """
 from __future__ import annotations
@@ -15,6 +15,7 @@ import sys
 
 import click
 
+from coordinator.cli.base import friendly
 from coordinator.cli.options import SPIN_MS
 
 QUICK = {"sizes": "64", "batches": "16", "repeats": 1, "numpy_batch": 2, "opencv_batch": 16}
@@ -35,7 +36,7 @@ def _command_line() -> str:
     args = sys.argv[1:]
     if args[:1] == ["bench"]:
         return "phalanx bench " + " ".join(shlex.quote(a) for a in args[1:])
-    if sys.argv[0].endswith("bench.py"):
+    if sys.argv[0].endswith(("bench.py", "bench/__main__.py")):
         return "python -m coordinator.bench " + " ".join(shlex.quote(a) for a in args)
     return " ".join(shlex.quote(a) for a in sys.argv)
 
@@ -123,6 +124,7 @@ def _table(measurements: list, backends: list[str]) -> str:
                    "--cameras, --frames; --repeats trials).")
 @click.option("--busy-ms", type=click.FloatRange(0), default=1.2, show_default=True,
               help="--filter only: how long the stand-in evaluator sleeps a batch (not in the figure).")
+@friendly(warp=True)
 def bench(sizes, batches, cameras, devices, repeats, numpy_batch, opencv_batch, threads, json_out, quick,
           end_to_end, particles, repeat, size, frames, device, workers, seq, spin_s, transport, filter_only,
           busy_ms):
@@ -237,8 +239,3 @@ def _end_to_end(size, cameras, particles, repeat, frames, device, workers, seq, 
         label = ("    " + name[len("evaluate/"):]) if nested else ("  " + name)
         click.echo(f"{label:<56} {ms:>9.2f}")
     return r
-
-
-if __name__ == "__main__":
-    # runnable before (and besides) its registration on the main `phalanx` group
-    bench()

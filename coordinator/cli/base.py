@@ -1,0 +1,78 @@
+"""What every ``phalanx`` command shares: lazy subcommands, friendly errors, verbosity.
+
+The command modules (``coordinator.cli.data``, ``.track``, ``.calibrate``,
+``.bench``) import only click at the top; each command imports its
+computation inside its function, so that ``phalanx --help`` and
+``phalanx CMD --help`` never load numpy, scipy, scikit-learn, OpenCV or Warp.
+"""
+from __future__ import annotations
+
+import functools
+import importlib
+from collections.abc import Callable
+
+import click
+
+from common.errors import FormatError
+
+# the errors a user can act on: a file's format, a bad value, a file in the
+# way or missing
+EXPECTED = (FormatError, ValueError, FileExistsError, FileNotFoundError)
+
+
+class LazyGroup(click.Group):
+    """A group whose subcommands are imported when first asked for.
+
+    ``lazy_subcommands`` maps a command name to ``"module:attribute"``
+    (click's documented pattern for lazily loaded subcommands).
+    """
+
+    def __init__(self, *args, lazy_subcommands: dict[str, str] | None = None, **kwargs):
+        super().__init__(*args, **kwargs)
+        self.lazy_subcommands = dict(lazy_subcommands or {})
+
+    def list_commands(self, ctx: click.Context) -> list[str]:
+        return sorted(set(super().list_commands(ctx)) | set(self.lazy_subcommands))
+
+    def get_command(self, ctx: click.Context, cmd_name: str) -> click.Command | None:
+        if cmd_name in self.lazy_subcommands:
+            return self._load(cmd_name)
+        return super().get_command(ctx, cmd_name)
+
+    def _load(self, cmd_name: str) -> click.Command:
+        module_name, attr = self.lazy_subcommands[cmd_name].split(":")
+        cmd = getattr(importlib.import_module(module_name), attr)
+        if not isinstance(cmd, click.Command):
+            raise TypeError(f"{self.lazy_subcommands[cmd_name]} is not a click command")
+        return cmd
+
+
+def friendly(fn: Callable | None = None, *, warp: bool = False,
+             expected: tuple[type[BaseException], ...] = ()) -> Callable:
+    """Decorate a command: expected errors end as one line and exit status 1.
+
+    ``warp``: the command may initialise Warp.  ``expected``: more exception
+    types to report as one line.  Unexpected exceptions keep their traceback.
+    """
+
+    def decorate(f: Callable) -> Callable:
+        @functools.wraps(f)
+        def wrapper(*args, **kwargs):
+            try:
+                return f(*args, **kwargs)
+            except EXPECTED + expected as e:
+                raise click.ClickException(one_line(e)) from None
+
+        return wrapper
+
+    return decorate(fn) if fn is not None else decorate
+
+
+def one_line(e: BaseException) -> str:
+    """The message of ``e``, or its type where it has none (``KeyError()``)."""
+    text = str(e).strip()
+    return text if text else type(e).__name__
+
+
+def echo_err(message: str) -> None:
+    click.echo(message, err=True)

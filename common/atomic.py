@@ -4,7 +4,8 @@ from __future__ import annotations
 import contextlib
 import io
 import os
-import tempfile
+import secrets
+import time
 import tomllib
 from collections.abc import Iterator, Mapping
 from pathlib import Path
@@ -15,20 +16,68 @@ import numpy as np
 from .errors import FormatError
 
 
+TEMP_MARK = ".tmp-"
+# a temporary older than this whose writer is gone is left from a crash
+STALE_S = 3600.0
+
+
+def temp_name(target: Path) -> Path:
+    """``.NAME.tmp-PID-RANDOM.SUFFIX`` beside ``target``: hidden, the writer's pid
+    (so that a later run can tell a crashed writer's leftovers), and ``target``'s
+    suffix, because some writers (OpenCV's video writer) pick the format from it."""
+    return target.with_name(f".{target.name}{TEMP_MARK}{os.getpid()}-{secrets.token_hex(4)}{target.suffix}")
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # someone else's process
+        return True
+    return True
+
+
+def clean_stale(target: str | os.PathLike[str], older_than_s: float = STALE_S) -> list[Path]:
+    """Remove the temporaries of ``target`` that a crashed writer left: older than
+    ``older_than_s`` and named after a process that no longer runs here.  Returns
+    what was removed."""
+    target = Path(target)
+    prefix = f".{target.name}{TEMP_MARK}"
+    removed = []
+    now = time.time()
+    try:
+        entries = list(target.parent.iterdir())
+    except OSError:
+        return removed
+    for p in entries:
+        if not p.name.startswith(prefix):
+            continue
+        pid = p.name[len(prefix):].split("-", 1)[0]
+        try:
+            if not pid.isdigit() or _alive(int(pid)) or now - p.lstat().st_mtime < older_than_s:
+                continue
+            p.unlink()
+            removed.append(p)
+        except OSError:
+            continue
+    return removed
+
+
 @contextlib.contextmanager
-def atomic_path(path: str | os.PathLike[str]) -> Iterator[Path]:
+def atomic_path(path: str | os.PathLike[str], mode: int = 0o666) -> Iterator[Path]:
     """Yield a temporary path beside ``path``; on success move it over ``path``.
 
-    The temporary keeps ``path``'s suffix because some writers (OpenCV's video
-    writer) pick the container from it.  On error the temporary is removed and
-    ``path`` is untouched.
+    The temporary is created empty with ``mode`` (less the umask, as ``open``
+    does: the usual 0644 for 0666 under umask 022), before the caller writes
+    it, so a secret made with ``mode=0o600`` is never readable by others.
+    Writers that reopen the path keep its mode.  On error the temporary is
+    removed and ``path`` is untouched.
     """
     target = Path(path)
-    fd, tmp_name = tempfile.mkstemp(
-        dir=target.parent, prefix=f".{target.stem}.", suffix=f".tmp{target.suffix}"
-    )
-    os.close(fd)
-    tmp = Path(tmp_name)
+    clean_stale(target)
+    tmp = temp_name(target)
+    os.close(os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, mode))
     try:
         yield tmp
         os.replace(tmp, target)
@@ -38,9 +87,10 @@ def atomic_path(path: str | os.PathLike[str]) -> Iterator[Path]:
         raise
 
 
-def atomic_write_bytes(path: str | os.PathLike[str], data: bytes) -> None:
-    """Write ``data`` to ``path`` so that readers see the old file or the new one."""
-    with atomic_path(path) as tmp:
+def atomic_write_bytes(path: str | os.PathLike[str], data: bytes, mode: int = 0o666) -> None:
+    """Write ``data`` to ``path`` so that readers see the old file or the new one
+    (``mode``: as for ``atomic_path``)."""
+    with atomic_path(path, mode) as tmp:
         with open(tmp, "wb") as f:
             f.write(data)
             f.flush()

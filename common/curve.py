@@ -13,8 +13,6 @@ keys not in ``DIR/clients``.
 """
 from __future__ import annotations
 
-import shutil
-import tempfile
 from pathlib import Path
 from typing import Callable
 
@@ -34,26 +32,37 @@ def check_curve_support() -> None:
         raise RuntimeError("CURVE authentication needs libzmq built with CURVE (libsodium); this one is not")
 
 
+def _certificate(public: bytes, secret: bytes | None = None) -> bytes:
+    """A certificate in the layout ``zmq.auth.load_certificate`` reads."""
+    kind = "Secret" if secret else "Public"
+    lines = [f"#   ZeroMQ CURVE {kind} Certificate (phalanx keys)", "", "metadata", "curve",
+             f'    public-key = "{public.decode()}"']
+    if secret:
+        lines.append(f'    secret-key = "{secret.decode()}"')
+    return ("\n".join(lines) + "\n").encode()
+
+
+def _write_pair(public_path: Path, secret_path: Path) -> list[Path]:
+    from common.atomic import atomic_write_bytes
+
+    public, secret = zmq.curve_keypair()
+    # the secret is 0600 from its first byte: readable by others, it admits them
+    atomic_write_bytes(secret_path, _certificate(public, secret), mode=0o600)
+    atomic_write_bytes(public_path, _certificate(public))
+    return [public_path, secret_path]
+
+
 def make_keys(key_dir: str | Path, client: str = DEFAULT_CLIENT) -> list[Path]:
     """Create the server key pair (if missing) and one client key pair; returns the files written."""
-    import zmq.auth
-
     check_curve_support()
     d = Path(key_dir)
     (d / CLIENTS).mkdir(parents=True, exist_ok=True)
-    written: list[Path] = []
-    if not (d / f"{SERVER}.key_secret").exists():
-        pub, sec = zmq.auth.create_certificates(str(d), SERVER)
-        written += [Path(pub), Path(sec)]
     if (d / f"{client}.key_secret").exists() or (d / CLIENTS / f"{client}.key").exists():
         raise FileExistsError(f"{d}: client keys {client!r} already exist; choose another name")
-    with tempfile.TemporaryDirectory(dir=d) as tmp:
-        pub, sec = zmq.auth.create_certificates(tmp, client)
-        written += [Path(shutil.move(pub, d / CLIENTS / f"{client}.key")),
-                    Path(shutil.move(sec, d / f"{client}.key_secret"))]
-    for path in written:
-        if path.name.endswith("_secret"):
-            path.chmod(0o600)  # a secret key readable by others admits them
+    written: list[Path] = []
+    if not (d / f"{SERVER}.key_secret").exists():
+        written += _write_pair(d / f"{SERVER}.key", d / f"{SERVER}.key_secret")
+    written += _write_pair(d / CLIENTS / f"{client}.key", d / f"{client}.key_secret")
     return written
 
 

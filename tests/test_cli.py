@@ -116,9 +116,25 @@ def test_bad_sequence_file_names_file_and_field(workdir, tmp_path):
     assert not (tmp_path / "t.npz").exists()
 
 
+def test_a_broken_sequence_is_named_before_the_model_options(workdir, tmp_path):
+    import shutil
+
+    bad = tmp_path / "bad"
+    shutil.copytree(workdir / "test", bad)
+    text = (bad / "sequence.toml").read_text().replace("num_frames = ", "num_frames = -")
+    (bad / "sequence.toml").write_text(text)
+    # the README's line, no --motion-model: the sequence's fault comes first
+    r = run("track", bad, "--out", tmp_path / "t.npz")
+    assert r.exit_code == 1
+    assert "sequence.toml" in r.output and "num_frames" in r.output and "motion-model" not in r.output
+
+
 def test_motion_without_model_and_unknown_camera_fail_clearly(workdir, tmp_path):
     r = run("track", workdir / "test", "--out", tmp_path / "t.npz")
-    assert r.exit_code != 0 and "motion-model" in r.output
+    assert r.exit_code == 2
+    assert "--model motion (the default) needs --motion-model FILE" in r.output
+    assert "phalanx train motion" in r.output and "--model constrained" in r.output
+    assert not (tmp_path / "t.npz").exists()
     r = run("track", workdir / "test", "--model", "constrained", "--cameras", "cam_0,cam_9",
             "--out", tmp_path / "t.npz")
     assert r.exit_code != 0 and "cam_9" in r.output

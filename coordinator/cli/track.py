@@ -52,11 +52,26 @@ def _track_options(fn):
     return fn
 
 
-def _track_settings(kw: dict):
+NEEDS_MOTION_MODEL = (
+    "--model motion (the default) needs --motion-model FILE: add --motion-model motion.npz, made by "
+    "`phalanx train motion TRAIN_SEQ --out motion.npz`, or track without a learned model: --model constrained")
+
+
+def _track_settings(seq_dir: str, kw: dict):
+    """The TrackSettings of the options in ``kw``, once SEQ itself has been checked:
+    a broken sequence is the first thing to fix, whatever the options say."""
+    from common.camera import load_calibration, select_cameras
+    from common.sequence import Sequence
+
     from coordinator.track import TrackSettings
 
     cams = kw.pop("cameras")
-    return TrackSettings(cameras=[c.strip() for c in cams.split(",") if c.strip()] if cams else None, **kw)
+    names = [c.strip() for c in cams.split(",") if c.strip()] if cams else None
+    with Sequence.open(seq_dir) as seq:
+        select_cameras(load_calibration(seq.calibration_path), names or list(seq.info.cameras))
+    if kw["model"] == "motion" and not kw["motion_model"]:
+        raise click.UsageError(NEEDS_MOTION_MODEL)
+    return TrackSettings(cameras=names, **kw)
 
 
 def _remote_options(fn):
@@ -103,7 +118,7 @@ def _remote_settings(kw: dict):
 def track(seq, out, workers, listen, expect_workers, auth_dir, **kw):
     """Track the hand through the sequence SEQ."""
     remote = _remote_settings(kw)
-    settings = _track_settings(kw)
+    settings = _track_settings(seq, kw)
     if workers or listen:
         from coordinator.service.launch import run_distributed
 
@@ -136,7 +151,8 @@ def coordinator(seq, listen, expect_workers, out, address_file, auth_dir, **kw):
     from coordinator.service.launch import run_distributed
 
     remote = _remote_settings(kw)
-    summary = run_distributed(seq, out, _track_settings(kw), listen=listen, expect_workers=expect_workers,
+    settings = _track_settings(seq, kw)
+    summary = run_distributed(seq, out, settings, listen=listen, expect_workers=expect_workers,
                               auth_dir=auth_dir, remote=remote, address_file=address_file,
                               progress=False, log=echo_err)
     click.echo(summary.line())

@@ -69,6 +69,33 @@ def test_every_command_loads_and_names_its_module():
         assert main.get_command(ctx, name).name == name
 
 
+def test_warp_is_quiet_unless_verbose(tmp_path):
+    import re
+
+    seq = tmp_path / "tiny"
+    r = _python("-m", "coordinator.cli", "synth", str(seq), "--frames", "2", "--cameras", "2", "--size", "32")
+    assert r.returncode == 0, r.stderr
+    track = ["track", str(seq), "--model", "constrained", "--particles", "4", "--repeat", "1", "--device", "cpu"]
+    banner = re.compile(r"^Warp \d+\.\d+\.\d+ initialized", re.M)
+    module = re.compile(r"^Module \S+ \S+ load on device", re.M)
+    quiet = _python("-m", "coordinator.cli", *track, "--out", str(tmp_path / "a.npz"))
+    assert quiet.returncode == 0, quiet.stderr
+    out = quiet.stdout + quiet.stderr
+    assert not banner.search(out) and not module.search(out) and "CUDA driver" not in out
+    assert "tracked 2 frames" in out
+    loud = _python("-m", "coordinator.cli", "-v", *track, "--out", str(tmp_path / "b.npz"))
+    assert loud.returncode == 0, loud.stderr
+    assert banner.search(loud.stdout + loud.stderr) and module.search(loud.stdout + loud.stderr)
+
+
+def test_local_workers_inherit_verbose():
+    from coordinator.service.launch import worker_command
+
+    assert "--verbose" not in worker_command("tcp://127.0.0.1:1", "cpu", "w", verbose=False)
+    cmd = worker_command("tcp://127.0.0.1:1", "cpu", "w", verbose=True)
+    assert cmd.index("--verbose") < cmd.index("worker")
+
+
 def test_train_track_evaluate(workdir):
     d = workdir
     r = run("train", "motion", d / "train", "--out", d / "motion.npz", "-k", 2)

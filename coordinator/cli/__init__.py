@@ -54,9 +54,17 @@ def _load_config(ctx: click.Context, _param, value):
 @click.option("--config", type=click.Path(exists=True, dir_okay=False), callback=_load_config,
               is_eager=True, expose_value=False,
               help="TOML file of defaults, one table per subcommand (e.g. [track] particles = 512).")
+@click.option("-v", "--verbose", is_flag=True,
+              help="Show Warp's banner and module loads, Python's INFO log, and the traceback of every error.")
 @click.version_option(package_name="phalanx")
-def main() -> None:
+@click.pass_context
+def main(ctx: click.Context, verbose: bool) -> None:
     """phalanx: multi-camera model-based hand tracking (Lin 2011) as a distributed service."""
+    ctx.obj = {"verbose": verbose}
+    if verbose:
+        import logging
+
+        logging.basicConfig(level=logging.INFO, format="%(name)s: %(message)s")
 
 
 if __name__ == "__main__":

@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import functools
 import importlib
+import sys
+import traceback
 from collections.abc import Callable
 
 import click
@@ -47,20 +49,36 @@ class LazyGroup(click.Group):
         return cmd
 
 
+def is_verbose() -> bool:
+    """Whether ``phalanx -v`` was given (False outside a click context)."""
+    ctx = click.get_current_context(silent=True)
+    root = ctx.find_root() if ctx is not None else None
+    return bool(root is not None and isinstance(root.obj, dict) and root.obj.get("verbose"))
+
+
 def friendly(fn: Callable | None = None, *, warp: bool = False,
              expected: tuple[type[BaseException], ...] = ()) -> Callable:
     """Decorate a command: expected errors end as one line and exit status 1.
 
-    ``warp``: the command may initialise Warp.  ``expected``: more exception
-    types to report as one line.  Unexpected exceptions keep their traceback.
+    ``warp``: the command may initialise Warp, so set Warp's verbosity first
+    (``common.warp_setup``).  ``expected``: more exception types to report as
+    one line.  Unexpected exceptions keep their traceback; with ``-v`` the
+    expected ones print theirs too, above the line.
     """
 
     def decorate(f: Callable) -> Callable:
         @functools.wraps(f)
         def wrapper(*args, **kwargs):
+            verbose = is_verbose()
+            if warp:
+                from common.warp_setup import configure_warp
+
+                configure_warp(verbose)
             try:
                 return f(*args, **kwargs)
             except EXPECTED + expected as e:
+                if verbose:
+                    traceback.print_exc(file=sys.stderr)
                 raise click.ClickException(one_line(e)) from None
 
         return wrapper

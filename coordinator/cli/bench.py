@@ -132,8 +132,6 @@ def bench(sizes, batches, cameras, devices, repeats, numpy_batch, opencv_batch, 
     Warp kernel (CPU, CUDA), or with --end-to-end the tracker's frames per second."""
     import warp as wp
 
-    # Warp's banner and module-load lines would interleave with the table
-    wp.config.log_level = wp.LOG_WARNING
     from coordinator.bench.env import environment
 
     command = _command_line()

@@ -24,7 +24,6 @@ def worker_devices(n: int, device: str) -> list[str]:
         return [device] * n
     import warp as wp
 
-    wp.config.quiet = True
     count = wp.get_cuda_device_count()
     if count < 1:
         raise ValueError("--device cuda: Warp sees no CUDA device here (use --device cpu)")
@@ -33,9 +32,15 @@ def worker_devices(n: int, device: str) -> list[str]:
 
 def worker_command(connect: str, device: str, name: str, auth_dir: str | None = None,
                    timeout_s: float | None = None, threads: int | None = None,
-                   spin_s: float | None = None) -> list[str]:
-    cmd = [sys.executable, "-m", "coordinator.cli", "worker", "--connect", connect, "--device", device,
-           "--name", name]
+                   spin_s: float | None = None, verbose: bool | None = None) -> list[str]:
+    """The ``phalanx worker`` command line of a local worker (``verbose`` None: as
+    this process's Warp was set, common.warp_setup)."""
+    from common.warp_setup import warp_verbose
+
+    cmd = [sys.executable, "-m", "coordinator.cli"]
+    if warp_verbose() if verbose is None else verbose:
+        cmd.append("--verbose")
+    cmd += ["worker", "--connect", connect, "--device", device, "--name", name]
     if threads is not None:
         cmd += ["--threads", str(threads)]
     if spin_s is not None:  # None: the worker's "auto"

@@ -69,6 +69,31 @@ def test_every_command_loads_and_names_its_module():
         assert main.get_command(ctx, name).name == name
 
 
+def _commands(group, ctx, path=("phalanx",)):
+    import click
+
+    yield path, group
+    if isinstance(group, click.Group):
+        for name in group.list_commands(ctx):
+            yield from _commands(group.get_command(ctx, name), ctx, path + (name,))
+
+
+def test_every_option_and_argument_says_what_it_is():
+    ctx = main.make_context("phalanx", ["--help"], resilient_parsing=True)
+    missing = []
+    for path, cmd in _commands(main, ctx):
+        assert (cmd.help or "").strip(), " ".join(path)
+        for p in cmd.params:
+            if p.name == "help":
+                continue
+            # click has no help for arguments: a command's text names each of its ARGUMENTS
+            text = getattr(p, "help", None) if p.param_type_name == "option" else (
+                cmd.help if p.human_readable_name in (cmd.help or "") else None)
+            if not (text or "").strip():
+                missing.append(f"{' '.join(path)} {p.opts[0] if p.opts else p.name}")
+    assert not missing, missing
+
+
 def test_warp_is_quiet_unless_verbose(tmp_path):
     import re
 

@@ -86,7 +86,8 @@ def _table(measurements: list, backends: list[str]) -> str:
 @click.option("--sizes", default="128,384", show_default=True, help="Square image sizes, comma-separated.")
 @click.option("--batches", default="256,1024,4096", show_default=True,
               help="Candidates per evaluation, comma-separated.")
-@click.option("--cameras", type=click.IntRange(1), default=5, show_default=True)
+@click.option("--cameras", type=click.IntRange(1), default=5, show_default=True,
+              help="Cameras of the bench scene (and of --end-to-end's synthetic sequence).")
 @click.option("--devices", default="cpu,cuda", show_default=True,
               help="Warp devices to time (cuda is skipped where Warp sees none).")
 @click.option("--repeats", type=click.IntRange(1), default=3, show_default=True,

@@ -34,7 +34,8 @@ def calibrate() -> None:
               help="Length of the index MCP-PIP segment in world units.")
 @click.option("--max-rms", type=float, default=4.0, show_default=True,
               help="Fail when a camera's RMS reprojection error exceeds this (pixels).")
-@click.option("--out", type=click.Path(dir_okay=False), default="calibration.toml", show_default=True)
+@click.option("--out", type=click.Path(dir_okay=False), default="calibration.toml", show_default=True,
+              help="Calibration file to write.")
 @friendly
 def cameras(seq: str, frames: str | None, fov_deg: float, solve_fov: bool, scale_length: float, max_rms: float,
             out: str) -> None:
@@ -120,15 +121,17 @@ def hand(seq: str, out: str, frames: str | None, calibration: str | None, shape_
               help="Skin segmenter (.npz) for kind 'rgb' sequences.")
 @click.option("--calibration", type=click.Path(exists=True, dir_okay=False), default=None,
               help="Cameras (default: SEQ/calibration.toml).")
-@click.option("--particles", type=click.IntRange(1), default=64, show_default=True)
-@click.option("--iterations", type=click.IntRange(1), default=20, show_default=True)
+@click.option("--particles", type=click.IntRange(1), default=64, show_default=True,
+              help="Particles of the annealing solver per frame.")
+@click.option("--iterations", type=click.IntRange(1), default=20, show_default=True,
+              help="Annealing iterations per frame and pass.")
 @click.option("--passes", type=click.IntRange(0), default=6, show_default=True,
               help="At most this many passes (forwards, backwards, ...).")
 @click.option("--sigma", type=click.FloatRange(0, min_open=True), default=0.1, show_default=True,
               help="Noise scale of the constrained model at the first iteration (it shrinks to a tenth by the last).")
 @click.option("--smooth", type=click.FloatRange(0), default=2.0, show_default=True,
               help="Filter the solution over time with a Gaussian of this many frames (0: off).")
-@click.option("--seed", type=int, default=0, show_default=True)
+@click.option("--seed", type=int, default=0, show_default=True, help="Random seed of the solver.")
 @click.option("--device", default="cpu", show_default=True, help="Warp device: cpu or cuda:N.")
 @friendly(warp=True)
 def solve_truth(seq, hand_path, out, segmenter, calibration, particles, iterations, passes, sigma, smooth,
@@ -152,14 +155,20 @@ def solve_truth(seq, hand_path, out, segmenter, calibration, particles, iteratio
 @click.option("--calibrate-cameras", is_flag=True, help="Also calibrate the cameras from TRAIN's keypoints.")
 @click.option("--segmenter-from-masks/--no-segmenter-from-masks", default=None,
               help="Train the skin segmenter on TRAIN's masks (default: when a sequence is rgb).")
-@click.option("--particles", type=click.IntRange(1), default=256, show_default=True)
-@click.option("--repeat", type=click.IntRange(1), default=5, show_default=True)
-@click.option("--gamma", type=click.FloatRange(0, min_open=True), default=6.0, show_default=True)
-@click.option("--truth-particles", type=click.IntRange(1), default=64, show_default=True)
-@click.option("--truth-passes", type=click.IntRange(0), default=6, show_default=True)
+@click.option("--particles", type=click.IntRange(1), default=256, show_default=True,
+              help="Particles of the tracking step.")
+@click.option("--repeat", type=click.IntRange(1), default=5, show_default=True,
+              help="Filter iterations per frame of the tracking step.")
+@click.option("--gamma", type=click.FloatRange(0, min_open=True), default=6.0, show_default=True,
+              help="Likelihood scale of the tracking step (eq. 2.11); see `phalanx track --gamma`.")
+@click.option("--truth-particles", type=click.IntRange(1), default=64, show_default=True,
+              help="Particles of the ground-truth solver; see `phalanx solve-truth --particles`.")
+@click.option("--truth-passes", type=click.IntRange(0), default=6, show_default=True,
+              help="At most this many ground-truth passes; see `phalanx solve-truth --passes`.")
 @click.option("--truth-smooth", type=click.FloatRange(0), default=2.0, show_default=True,
               help="Gaussian over time of the solved truth, in frames (0: off); see `phalanx solve-truth`.")
-@click.option("--seed", type=int, default=0, show_default=True)
+@click.option("--seed", type=int, default=0, show_default=True,
+              help="Random seed of every step.")
 @friendly(warp=True)
 def pipeline(train, test, out_dir, calibrate_cameras, segmenter_from_masks, particles, repeat, gamma,
              truth_particles, truth_passes, truth_smooth, seed):

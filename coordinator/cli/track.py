@@ -20,32 +20,41 @@ def _track_options(fn):
         click.option("--motion-model", type=click.Path(exists=True, dir_okay=False), default=None,
                      help="Motion model file from `phalanx train motion`: the motion model itself, and for "
                           "simple/constrained the training poses' variance (Sigma_global, eq. 4.3)."),
-        click.option("--particles", type=click.IntRange(1), default=256, show_default=True),
-        click.option("--repeat", type=click.IntRange(1), default=5, show_default=True),
+        click.option("--particles", type=click.IntRange(1), default=256, show_default=True,
+                     help="Particles of the filter (its state size, Algorithm 3)."),
+        click.option("--repeat", type=click.IntRange(1), default=5, show_default=True,
+                     help="Filter iterations (propagate, weigh, resample) per frame."),
         click.option("--sigma", type=click.FloatRange(0, min_open=True), default=None,
                      help="Noise scale (default 0.1 simple/constrained, 1.0 motion)."),
-        click.option("--gamma", type=click.FloatRange(0, min_open=True), default=0.5, show_default=True),
+        click.option("--gamma", type=click.FloatRange(0, min_open=True), default=0.5, show_default=True,
+                     help="Likelihood scale of the weights, exp(-gamma * chamfer) (eq. 2.11); larger at low "
+                          "resolutions (the demo uses 6 at 128 px)."),
         click.option("--resampling", type=click.Choice(["multinomial", "systematic"]), default="multinomial",
-                     show_default=True),
+                     show_default=True, help="How particles are drawn after each iteration (Algorithm 2)."),
         click.option("--cameras", default=None, help="Comma-separated subset of camera names."),
         click.option("--stride", type=click.IntRange(1), default=1, show_default=True,
                      help="Process every n-th frame (4.4)."),
         click.option("--metric", type=click.Choice(["chamfer", "half_rendered", "half_camera", "ssd"]),
-                     default="chamfer", show_default=True),
+                     default="chamfer", show_default=True,
+                     help="Image distance: the two-sided chamfer, one of its terms alone (half_rendered: Fig. "
+                          "2.5, half_camera: Fig. 2.6), or the XOR pixel count (ssd)."),
         click.option("--init", default="auto", show_default=True,
                      help="Initial pose: auto, truth, keypoints, or a file (.npy/.json/.txt, 27 values)."),
         click.option("--hand", type=click.Path(exists=True, dir_okay=False), default=None,
                      help="Hand shape (hand.toml); default: the sequence's, else Buchholz's proportions."),
-        click.option("--max-frames", type=click.IntRange(1), default=None),
+        click.option("--max-frames", type=click.IntRange(1), default=None,
+                     help="Track at most this many frames (after --stride)."),
         click.option("--segmenter", type=click.Path(exists=True, dir_okay=False), default=None,
                      help="Skin segmenter (.npz from `phalanx train segmenter`); needed for kind 'rgb' sequences."),
         click.option("--segment-on", type=click.Choice(["worker", "coordinator"]), default="worker",
                      show_default=True,
                      help="With render workers, where an rgb sequence's colour frames are segmented: on each "
                           "worker (colour frames and the segmenter travel) or here (silhouettes travel)."),
-        click.option("--backend", type=click.Choice(["warp", "numpy"]), default="warp", show_default=True),
+        click.option("--backend", type=click.Choice(["warp", "numpy"]), default="warp", show_default=True,
+                     help="Render and compare with the Warp kernels, or the (slow) numpy reference."),
         click.option("--device", default="cpu", show_default=True, help="Warp device: cpu, cuda, cuda:N."),
-        click.option("--seed", type=int, default=0, show_default=True),
+        click.option("--seed", type=int, default=0, show_default=True,
+                     help="Random seed of the filter: one seed reproduces a run exactly."),
     ]
     for o in reversed(opts):
         fn = o(fn)
@@ -236,9 +245,12 @@ def evaluate(tracks, seq, classifier, threshold, json_out, plot):
 @click.command()
 @click.option("--out", "out_dir", type=click.Path(file_okay=False), default=None,
               help="Folder for everything the demo makes (default: a temporary folder).")
-@click.option("--seed", type=int, default=0, show_default=True)
-@click.option("--particles", type=click.IntRange(1), default=128, show_default=True)
-@click.option("--repeat", type=click.IntRange(1), default=3, show_default=True)
+@click.option("--seed", type=int, default=0, show_default=True,
+              help="Random seed of the sequences, the training and the filter.")
+@click.option("--particles", type=click.IntRange(1), default=128, show_default=True,
+              help="Particles of the filter.")
+@click.option("--repeat", type=click.IntRange(1), default=3, show_default=True,
+              help="Filter iterations per frame.")
 @click.option("--transitions", type=click.IntRange(6), default=12, show_default=True,
               help="Transitions of the test sequence (the training one has 3x as many).")
 @click.option("--gamma", type=click.FloatRange(0, min_open=True), default=6.0, show_default=True,

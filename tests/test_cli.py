@@ -121,6 +121,23 @@ def test_local_workers_inherit_verbose():
     assert cmd.index("--verbose") < cmd.index("worker")
 
 
+def test_trace_is_a_flag_passed_on_to_local_workers(workdir, tmp_path, monkeypatch):
+    from coordinator.service.launch import worker_command
+
+    cmd = worker_command("tcp://127.0.0.1:1", "cpu", "w", trace_dir=tmp_path / "t")
+    assert cmd[cmd.index("--trace") + 1] == str(tmp_path / "t")
+    assert "--trace" not in worker_command("tcp://127.0.0.1:1", "cpu", "w")
+    # no environment variable turns tracing on
+    monkeypatch.setenv("PHALANX_TRACE", str(tmp_path / "env"))
+    from common.trace import Trace
+
+    assert not Trace("worker").enabled and Trace("worker", tmp_path / "t").enabled
+    r = run("track", workdir / "test", "--model", "constrained", "--trace", tmp_path / "t", "--out", tmp_path / "a.npz")
+    assert r.exit_code == 2 and "--workers" in r.output
+    r = run("bench", "--trace", tmp_path / "t")
+    assert r.exit_code == 2 and "--end-to-end --workers" in r.output
+
+
 def test_train_track_evaluate(workdir):
     d = workdir
     r = run("train", "motion", d / "train", "--out", d / "motion.npz", "-k", 2)

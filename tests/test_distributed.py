@@ -690,14 +690,14 @@ def test_render_worker_whole_and_subset_requests_give_the_in_process_numbers():
         local.close()
 
 
-def test_traced_run_splits_each_round_trip_into_steps(seq, local, tmp_path, monkeypatch):
+def test_traced_run_splits_each_round_trip_into_steps(seq, local, tmp_path):
     from coordinator.bench.trace_report import STEPS, load_marks, main as trace_report, steps_ms
 
     where = tmp_path / "trace"
-    monkeypatch.setenv("PHALANX_TRACE", str(where))  # the coordinator here and its local worker
     out = tmp_path / "tracks.npz"
-    run_distributed(seq, out, TrackSettings(max_frames=4, **TRACK), workers=1, remote=FAST, progress=False,
-                    log=Log())
+    # the coordinator here and, through its --trace, its local worker
+    run_distributed(seq, out, TrackSettings(max_frames=4, **TRACK), workers=1,
+                    remote=dataclasses.replace(FAST, trace_dir=str(where)), progress=False, log=Log())
     _same_tracks(local, load_tracks(out))  # tracing changes nothing
     assert sorted(p.name.split("-")[0] for p in where.glob("*.jsonl")) == ["coordinator", "worker"]
     marks = load_marks(where)
@@ -717,13 +717,12 @@ def test_traced_run_splits_each_round_trip_into_steps(seq, local, tmp_path, monk
     assert r.exit_code != 0 and "no *.jsonl trace files" in r.output
 
 
-def test_traced_run_with_two_workers_names_calls_and_frames_apart(seq, tmp_path, monkeypatch):
+def test_traced_run_with_two_workers_names_calls_and_frames_apart(seq, tmp_path):
     from coordinator.bench.trace_report import load_marks, steps_ms
 
     where = tmp_path / "trace"
-    monkeypatch.setenv("PHALANX_TRACE", str(where))
-    run_distributed(seq, tmp_path / "tracks.npz", TrackSettings(max_frames=3, **TRACK), workers=2, remote=FAST,
-                    progress=False, log=Log())
+    run_distributed(seq, tmp_path / "tracks.npz", TrackSettings(max_frames=3, **TRACK), workers=2,
+                    remote=dataclasses.replace(FAST, trace_dir=str(where)), progress=False, log=Log())
     steps = steps_ms(load_marks(where))
     calls = 3 * TRACK["repeat"] + 3
     # a call sends a request to each worker: every call still has its whole and its after-the-last rows
@@ -734,13 +733,12 @@ def test_traced_run_with_two_workers_names_calls_and_frames_apart(seq, tmp_path,
     assert steps["worker: a FRAME (silhouettes in, tables built)"]["requests"] == 2 * 3
 
 
-def test_a_trace_that_cannot_be_written_is_reported_not_raised(tmp_path, monkeypatch, capsys):
+def test_a_trace_that_cannot_be_written_is_reported_not_raised(tmp_path, capsys):
     from common.trace import Trace
 
     blocker = tmp_path / "file"
     blocker.write_text("not a directory")
-    monkeypatch.setenv("PHALANX_TRACE", str(blocker / "trace"))
-    t = Trace("worker")
+    t = Trace("worker", blocker / "trace")
     t.mark("w_recv", 1)
     t.close()  # no exception
     assert "cannot write" in capsys.readouterr().err and not t.enabled

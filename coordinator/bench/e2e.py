@@ -133,9 +133,11 @@ def breakdown(timed: TimedEvaluator, total_seconds: float, frames: int, iteratio
 
 def run_end_to_end(*, size: int, cameras: int, particles: int, repeat: int, frames: int,
                    device: str = "cpu", workers: int = 0, seq: str | None = None, seed: int = 0,
-                   spin_s: float | None = None, command: str = "",
+                   spin_s: float | None = None, command: str = "", trace_dir: str | None = None,
                    log: Callable[[str], None] = print) -> EndToEndResult:
-    """Track ``frames`` frames of a synthetic rock-paper-scissors sequence (or ``seq``)."""
+    """Track ``frames`` frames of a synthetic rock-paper-scissors sequence (or ``seq``);
+    ``trace_dir``: the coordinator and its ``workers`` write their per-request marks
+    there (common/trace.py)."""
     from coordinator.track import TrackSettings, run_track
 
     settings = TrackSettings(model="constrained", particles=particles, repeat=repeat, init="truth",
@@ -143,7 +145,7 @@ def run_end_to_end(*, size: int, cameras: int, particles: int, repeat: int, fram
     with tempfile.TemporaryDirectory(prefix="phalanx-bench-") as tmp:
         root = Path(tmp)
         seq_dir = Path(seq) if seq else make_sequence(root, size, cameras, frames, seed)
-        evaluator, cleanup = _evaluator(seq_dir, settings, workers, spin_s, log)
+        evaluator, cleanup = _evaluator(seq_dir, settings, workers, spin_s, log, trace_dir)
         try:
             _warm_up(evaluator, seq_dir, particles, log)
             timed = TimedEvaluator(evaluator, particles)
@@ -180,7 +182,8 @@ def _warm_up(evaluator, seq_dir: Path, particles: int, log: Callable[[str], None
     log(f"warmed up (compiles, graph captures) in {time.perf_counter() - t0:.1f} s, untimed")
 
 
-def _evaluator(seq_dir: Path, settings, workers: int, spin_s: float | None, log: Callable[[str], None]):
+def _evaluator(seq_dir: Path, settings, workers: int, spin_s: float | None, log: Callable[[str], None],
+               trace_dir: str | None = None):
     """The in-process evaluator, or ``workers`` local worker processes behind a
     RemoteEvaluator (both sides spinning ``spin_s``, None: their "auto"); returns
     it with its cleanup."""
@@ -207,9 +210,10 @@ def _evaluator(seq_dir: Path, settings, workers: int, spin_s: float | None, log:
     stack = ExitStack()
     try:
         ev = stack.enter_context(RemoteEvaluator("tcp://127.0.0.1:*", shape, cameras, chamfer,
-                                                 RemoteSettings(spin_s=spin_s), None, log))
+                                                 RemoteSettings(spin_s=spin_s, trace_dir=trace_dir), None, log))
         local = ev.endpoint.replace("0.0.0.0", "127.0.0.1")
-        stack.enter_context(LocalWorkers(workers, local, settings.device, None, log, spin_s=spin_s))
+        stack.enter_context(LocalWorkers(workers, local, settings.device, None, log, spin_s=spin_s,
+                                         trace_dir=trace_dir))
         stack.callback(ev.say_goodbye)
         ev.wait_for_workers(workers)
     except BaseException:

@@ -1,7 +1,11 @@
-"""Where a distributed iteration's time goes, from ``PHALANX_TRACE`` marks.
+"""Where a distributed iteration's time goes, from the marks of ``--trace DIR``.
 
-    PHALANX_TRACE=/tmp/trace phalanx track SEQ --out T.npz --workers 1 --device cuda
+    phalanx track SEQ --motion-model M.npz --out T.npz --workers 1 --device cuda --trace /tmp/trace
     python -m coordinator.bench.trace_report /tmp/trace [--json steps.json]
+
+(``phalanx bench --end-to-end --workers N --trace DIR`` and ``phalanx
+coordinator``/``phalanx worker --trace DIR`` write the same marks; give each
+run a fresh DIR: request ids start again in every run.)
 
 Reads every ``*.jsonl`` the coordinator and its workers wrote (``common/trace.py``)
 and splits each EVAL's round trip, matched by request id, into its steps:
@@ -43,7 +47,7 @@ def load_marks(where: Path) -> dict[str, dict]:
     FRAME marks keyed by (file, frame)), with each call's last ``c_done``."""
     files = sorted(Path(where).glob("*.jsonl"))
     if not files:
-        raise click.ClickException(f"{where}: no *.jsonl trace files (was PHALANX_TRACE set for the run?)")
+        raise click.ClickException(f"{where}: no *.jsonl trace files (was the run given --trace DIR?)")
     marks: dict[str, dict] = {}
     spans: dict[int, int] = {}  # a call's first request -> its last
     for f in files:

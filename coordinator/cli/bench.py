@@ -116,6 +116,9 @@ def _table(measurements: list, backends: list[str]) -> str:
 @click.option("--spin-ms", "spin_s", type=SPIN_MS, default="auto", show_default=True,
               help="End-to-end with --workers: coordinator and workers poll this long without sleeping (auto: "
                    "as phalanx track decides); --transport: the spinning rows' window (auto: 5).")
+@click.option("--trace", "trace_dir", type=click.Path(file_okay=False), default=None,
+              help="End-to-end with --workers: the coordinator and its workers write per-request timestamps to "
+                   "DIR (split them with `python -m coordinator.bench.trace_report DIR`).")
 @click.option("--transport", is_flag=True,
               help="Time the round trip of one EVAL and its RESULT (--particles poses, --cameras) to a "
                    "stand-in worker process: TCP and IPC, blocking and spinning.")
@@ -127,8 +130,8 @@ def _table(measurements: list, backends: list[str]) -> str:
               help="--filter only: how long the stand-in evaluator sleeps a batch (not in the figure).")
 @friendly(warp=True)
 def bench(sizes, batches, cameras, devices, repeats, numpy_batch, opencv_batch, threads, json_out, quick,
-          end_to_end, particles, repeat, size, frames, device, workers, seq, spin_s, transport, filter_only,
-          busy_ms):
+          end_to_end, particles, repeat, size, frames, device, workers, seq, spin_s, trace_dir, transport,
+          filter_only, busy_ms):
     """Comparisons per second of the numpy reference, the naive OpenCV pipeline and the
     Warp kernel (CPU, CUDA), or with --end-to-end the tracker's frames per second."""
     import warp as wp
@@ -146,6 +149,8 @@ def bench(sizes, batches, cameras, devices, repeats, numpy_batch, opencv_batch, 
     warp_devices = ["cpu"] + (["cuda:0"] if "cuda" in device_list and has_cuda else [])
     if end_to_end + transport + filter_only > 1:
         raise click.UsageError("--end-to-end, --transport and --filter are modes: give one")
+    if trace_dir and not (end_to_end and workers):
+        raise click.UsageError("--trace times the round trips to render workers: give --end-to-end --workers N")
     from common.netpoll import AUTO_SPIN_S
     if filter_only:
         from coordinator.bench.filter import run_filter
@@ -175,7 +180,8 @@ def bench(sizes, batches, cameras, devices, repeats, numpy_batch, opencv_batch, 
             warp_devices.append(device)
         report = {"schema": "phalanx-bench/1", "mode": "end-to-end", "command": command,
                   **environment(warp_devices)}
-        result = _end_to_end(size, cameras, particles, repeat, frames, device, workers, seq, spin_s, command)
+        result = _end_to_end(size, cameras, particles, repeat, frames, device, workers, seq, spin_s, command,
+                             trace_dir)
         report["end_to_end"] = [result.to_dict()]
     else:
         report = {"schema": "phalanx-bench/1", "mode": "kernels", "command": command,
@@ -217,7 +223,7 @@ def _kernels(sizes, batches, cameras, devices, repeats, numpy_batch, opencv_batc
     return measurements
 
 
-def _end_to_end(size, cameras, particles, repeat, frames, device, workers, seq, spin_s, command):
+def _end_to_end(size, cameras, particles, repeat, frames, device, workers, seq, spin_s, command, trace_dir):
     from coordinator.bench.e2e import run_end_to_end
 
     click.echo(f"phalanx bench --end-to-end: {cameras} cameras x {particles} particles x repeat {repeat}, "
@@ -226,7 +232,8 @@ def _end_to_end(size, cameras, particles, repeat, frames, device, workers, seq, 
                f"{'' if not workers else ', spin auto' if spin_s is None else f', spin {spin_s * 1e3:g} ms'}")
     log = (lambda m: click.echo(m, err=True))
     r = run_end_to_end(size=size, cameras=cameras, particles=particles, repeat=repeat, frames=frames,
-                       device=device, workers=workers, seq=seq, spin_s=spin_s, command=command, log=log)
+                       device=device, workers=workers, seq=seq, spin_s=spin_s, command=command,
+                       trace_dir=trace_dir, log=log)
     if r.spin_ms is not None:
         click.echo(f"the coordinator spun {r.spin_ms:g} ms while results were due"
                    f"{' (--spin-ms auto)' if spin_s is None else ''}")

@@ -100,6 +100,10 @@ def _remote_options(fn):
                      help="While results are due, poll this many ms without sleeping before blocking (and so "
                           "do --workers' local workers): saves thread wake-ups per round trip, costs a core each. "
                           "auto: 5 when every worker renders on CUDA and cores are left, else 0."),
+        click.option("--trace", "trace_dir", type=click.Path(file_okay=False), default=None,
+                     help="Write per-request timestamps of the coordinator (and of --workers' local workers) "
+                          "to DIR/<role>-<pid>.jsonl; `python -m coordinator.bench.trace_report DIR` splits "
+                          "each round trip into its steps."),
     ]
     for o in reversed(opts):
         fn = o(fn)
@@ -110,7 +114,7 @@ def _remote_settings(kw: dict):
     from coordinator.service.remote import RemoteSettings
 
     return RemoteSettings(**{k: kw.pop(k) for k in ("heartbeat_s", "heartbeat_timeout_s", "deadline_s",
-                                                    "wait_workers_s", "spin_s")})
+                                                    "wait_workers_s", "spin_s", "trace_dir")})
 
 
 @click.command()
@@ -138,6 +142,8 @@ def track(seq, out, workers, listen, expect_workers, auth_dir, **kw):
     else:
         from coordinator.track import run_track
 
+        if remote.trace_dir:
+            raise click.UsageError("--trace times the round trips to render workers: give --workers N or --listen")
         summary = run_track(seq, out, settings, log=echo_err)
     click.echo(summary.line())
 
@@ -182,14 +188,20 @@ def coordinator(seq, listen, expect_workers, out, address_file, auth_dir, **kw):
               help="After each message, poll this many ms without sleeping before blocking: the next request "
                    "of a tracking loop is picked up without a thread wake-up, at the cost of a core. "
                    "auto: 5 on a CUDA device, 0 on the CPU.")
+@click.option("--trace", "trace_dir", type=click.Path(file_okay=False), default=None,
+              help="Write per-request timestamps to DIR/worker-<pid>.jsonl when the worker leaves "
+                   "(see `phalanx coordinator --trace`).")
 @click.option("--protocol-version", type=int, default=None, hidden=True,
               help="Speak another protocol version (to test that coordinators refuse it).")
 # the worker's own refusals (a coordinator that says no, a message out of turn) are RuntimeErrors
 @friendly(warp=True, expected=(RuntimeError,))
-def worker(connect, device, name, auth_dir, key_name, timeout_s, threads, spin_s, protocol_version):
+def worker(connect, device, name, auth_dir, key_name, timeout_s, threads, spin_s, trace_dir, protocol_version):
     """Serve render requests of the coordinator at --connect until it says goodbye."""
     from common.protocol import PROTOCOL_VERSION
+    from common.trace import trace_to
     from worker.server import WorkerOptions, run_worker
+
+    trace_to(trace_dir)  # the server makes its Trace without a directory
 
     opts = WorkerOptions(connect, device, name, auth_dir, key_name, threads, timeout_s,
                          protocol_version=PROTOCOL_VERSION if protocol_version is None else protocol_version,

@@ -32,7 +32,8 @@ def worker_devices(n: int, device: str) -> list[str]:
 
 def worker_command(connect: str, device: str, name: str, auth_dir: str | None = None,
                    timeout_s: float | None = None, threads: int | None = None,
-                   spin_s: float | None = None, verbose: bool | None = None) -> list[str]:
+                   spin_s: float | None = None, verbose: bool | None = None,
+                   trace_dir: str | os.PathLike[str] | None = None) -> list[str]:
     """The ``phalanx worker`` command line of a local worker (``verbose`` None: as
     this process's Warp was set, common.warp_setup)."""
     from common.warp_setup import warp_verbose
@@ -49,6 +50,8 @@ def worker_command(connect: str, device: str, name: str, auth_dir: str | None = 
         cmd += ["--auth-dir", str(auth_dir)]
     if timeout_s is not None:
         cmd += ["--timeout", str(timeout_s)]
+    if trace_dir:
+        cmd += ["--trace", str(trace_dir)]
     return cmd
 
 
@@ -61,7 +64,8 @@ class LocalWorkers:
 
     def __init__(self, n: int, connect: str, device: str = "cpu", auth_dir: str | None = None,
                  log: Callable[[str], None] = print, grace_s: float = 5.0, prefix: str = "local",
-                 timeout_s: float | None = None, spin_s: float | None = None):
+                 timeout_s: float | None = None, spin_s: float | None = None,
+                 trace_dir: str | os.PathLike[str] | None = None):
         if n < 1:
             raise ValueError(f"workers: expected at least 1, got {n}")
         self.devices = worker_devices(n, device)
@@ -72,6 +76,7 @@ class LocalWorkers:
         self.grace_s = grace_s
         self.prefix = prefix
         self.timeout_s = timeout_s
+        self.trace_dir = trace_dir
         self.procs: list[subprocess.Popen] = []
 
     def start(self) -> "LocalWorkers":
@@ -81,7 +86,7 @@ class LocalWorkers:
             for i, dev in enumerate(self.devices):
                 threads = cpu_threads if dev.startswith("cpu") else None
                 cmd = worker_command(self.connect, dev, f"{self.prefix}-{i}", self.auth_dir, self.timeout_s,
-                                     threads, self.spin_s)
+                                     threads, self.spin_s, trace_dir=self.trace_dir)
                 self.procs.append(subprocess.Popen(cmd, stdin=subprocess.DEVNULL))
         except BaseException:
             self.stop()
@@ -178,7 +183,7 @@ def run_distributed(seq_dir: str | Path, out: str | Path, settings, *, workers: 
             local = ev.endpoint.replace("0.0.0.0", "127.0.0.1").replace("//*:", "//127.0.0.1:")
             # the local workers spin as long as the coordinator does (None: each its "auto")
             stack.enter_context(LocalWorkers(workers, local, settings.device, auth_dir, log,
-                                             spin_s=remote.spin_s))
+                                             spin_s=remote.spin_s, trace_dir=remote.trace_dir))
             # BYE before the launcher waits for the workers to leave
             stack.callback(ev.say_goodbye)
         ev.wait_for_workers(n)

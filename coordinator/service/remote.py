@@ -76,6 +76,8 @@ class RemoteSettings:
     # (common.netpoll: saves the wake-ups of a sleeping thread; burns a core);
     # None: coordinator_auto_spin over the registered workers
     spin_s: float | None = None
+    # per-request marks of the coordinator (common/trace.py) into this directory; None: off
+    trace_dir: str | None = None
 
     def __post_init__(self) -> None:
         for name in ("heartbeat_s", "heartbeat_timeout_s", "deadline_s", "wait_workers_s"):
@@ -171,7 +173,7 @@ class RemoteEvaluator:
         self._pending: dict[int, Part] = {}
         self._plan_cache: tuple | None = None  # (workers key, {batch size: plan}) of _plan
         self._auto_spin: tuple | None = None  # (key, seconds) of spin_s
-        self.trace = Trace("coordinator")  # PHALANX_TRACE (common/trace.py)
+        self.trace = Trace("coordinator", self.settings.trace_dir)
         self._started = False
         self._frame: int | None = None
         self._sils: np.ndarray | None = None

@@ -6,7 +6,7 @@
 # kernel bench (numpy + OpenCV + CUDA in one run), ncu of the default layout.
 #   CONFIGS=sweep:0:4:32,sweep-sil:0:4:32,...  SIZES_E2E="128 384"  PARTS_E2E="2"  WORKERS="1 5"  FRAMES=20
 #   SPINS="0 2" (workers: ms the coordinator and workers poll awake, common/netpoll.py)  SIZES_WORKERS="128"
-#   trace: one local worker with PHALANX_TRACE for each of SPINS, split by coordinator.bench.trace_report
+#   trace: one local worker with --trace for each of SPINS, split by coordinator.bench.trace_report
 #   BENCH=1 (0: skip the bench table)  BENCH_BATCHES=256,4096  NCU=1 (0: skip ncu)  CONFIG_NCU=sweep-raster-patch:0:8:32
 #   source: ncu SourceCounters of the default layout, summarised by deploy/gpu/source_profile.py
 #   filter: phalanx bench --filter (the particle filter's own arithmetic, this host's CPU)
@@ -32,7 +32,8 @@ e2e() {  # size workers [spin ms]
   log "end to end, 5 x 1024 x 10, ${1}px, $2 local workers (0: in process), spin ${3:-0} ms"
   timeout 75 python3 -m coordinator.bench --end-to-end --cameras 5 --particles 1024 --repeat 10 --size $1 \
     --frames ${FRAMES:-20} --device cuda --workers $2 --spin-ms ${3:-0} \
-    --json "$OUT/e2e_${1}_w$2_s${3:-0}${PHALANX_PARTS:+_p$PHALANX_PARTS}${PHALANX_TRACE:+_traced}.json" 2>&1 | quiet | tail -11
+    --json "$OUT/e2e_${1}_w$2_s${3:-0}${PHALANX_PARTS:+_p$PHALANX_PARTS}${TRACE:+_traced}.json" ${TRACE:+--trace "$TRACE"} \
+    2>&1 | quiet | tail -11
 }
 log "device"; nvidia-smi --query-gpu=name,driver_version --format=csv,noheader; date -u; nproc
 if want transport; then
@@ -64,7 +65,7 @@ fi
 if want trace; then
 for sp in ${SPINS:-0 2}; do
   rm -rf "$OUT/trace_s$sp"  # request ids start at 1 in every run: never mix two runs' marks
-  PHALANX_TRACE="$OUT/trace_s$sp" e2e 128 1 $sp
+  TRACE="$OUT/trace_s$sp" e2e 128 1 $sp
   python3 -m coordinator.bench.trace_report "$OUT/trace_s$sp" --json "$OUT/trace_s$sp.json"
 done
 fi

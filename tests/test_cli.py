@@ -138,6 +138,22 @@ def test_trace_is_a_flag_passed_on_to_local_workers(workdir, tmp_path, monkeypat
     assert r.exit_code == 2 and "--end-to-end --workers" in r.output
 
 
+def test_demo_says_where_it_writes(tmp_path, monkeypatch):
+    seen = []
+    monkeypatch.setenv("TMPDIR", str(tmp_path))
+    monkeypatch.setattr("tempfile.tempdir", None)  # TMPDIR is read again
+    monkeypatch.setattr("coordinator.demo.run_demo", lambda out, **kw: seen.append(out))
+    r = run("demo")
+    assert r.exit_code == 0, r.output
+    (folder,) = seen
+    assert folder.startswith(str(tmp_path / "phalanx-demo-"))
+    assert f"writing to a temporary folder: {folder}" in r.output
+    assert "temporary folder" in run("demo", "--help").output
+    seen.clear()
+    r = run("demo", "--out", tmp_path / "mine")
+    assert seen == [str(tmp_path / "mine")] and "temporary" not in r.output
+
+
 def test_train_track_evaluate(workdir):
     d = workdir
     r = run("train", "motion", d / "train", "--out", d / "motion.npz", "-k", 2)

@@ -256,7 +256,8 @@ def evaluate(tracks, seq, classifier, threshold, json_out, plot):
 
 @click.command()
 @click.option("--out", "out_dir", type=click.Path(file_okay=False), default=None,
-              help="Folder for everything the demo makes (default: a temporary folder).")
+              help="Folder for everything the demo makes (default: a new temporary folder, which is kept "
+                   "and whose path the demo prints first).")
 @click.option("--seed", type=int, default=0, show_default=True,
               help="Random seed of the sequences, the training and the filter.")
 @click.option("--particles", type=click.IntRange(1), default=128, show_default=True,
@@ -269,8 +270,18 @@ def evaluate(tracks, seq, classifier, threshold, json_out, plot):
               help="Likelihood scale; at 128-pixel images the seed's 0.5 leaves the weights nearly uniform.")
 @friendly(warp=True)
 def demo(out_dir, seed, particles, repeat, transitions, gamma):
-    """Synthesise, train, track and evaluate, end to end, with a contact sheet."""
+    """Synthesise, train, track and evaluate, end to end, with a contact sheet.
+
+    Without --out everything goes to a new folder under the system's temporary
+    directory ($TMPDIR, else /tmp), named phalanx-demo-XXXXXXXX; the demo prints
+    its path first and leaves it in place.
+    """
     from coordinator.demo import run_demo
 
+    if out_dir is None:
+        import tempfile
+
+        out_dir = tempfile.mkdtemp(prefix="phalanx-demo-")
+        click.echo(f"writing to a temporary folder: {out_dir} (kept; --out DIR chooses the folder)")
     run_demo(out_dir, seed=seed, particles=particles, repeat=repeat, transitions=transitions,
              gamma=gamma, echo=click.echo)

@@ -18,6 +18,8 @@ from typing import Callable
 
 import zmq
 
+from common.errors import ServiceError
+
 SERVER = "server"
 DEFAULT_CLIENT = "worker"
 CLIENTS = "clients"
@@ -26,10 +28,10 @@ CLIENTS = "clients"
 def check_curve_support() -> None:
     """Refuse to run CURVE on a libzmq that cannot do it safely."""
     if zmq.zmq_version_info() < (4, 3, 3):
-        raise RuntimeError(f"CURVE authentication needs libzmq >= 4.3.3, this pyzmq has "
+        raise ServiceError(f"CURVE authentication needs libzmq >= 4.3.3, this pyzmq has "
                            f"{zmq.zmq_version()} (upgrade pyzmq)")
     if not zmq.has("curve"):
-        raise RuntimeError("CURVE authentication needs libzmq built with CURVE (libsodium); this one is not")
+        raise ServiceError("CURVE authentication needs libzmq built with CURVE (libsodium); this one is not")
 
 
 def _certificate(public: bytes, secret: bytes | None = None) -> bytes:

@@ -31,3 +31,9 @@ class FormatError(ValueError):
 
     def __reduce__(self):  # keep the attributes across pickling (multiprocessing)
         return (type(self), (self.path, self.field, self.reason, self.line))
+
+
+class ServiceError(RuntimeError):
+    """The distributed service cannot go on, for a reason the user can act on:
+    the expected workers did not register, no camera answered, no worker is
+    left, the libzmq at hand cannot do CURVE."""

@@ -154,6 +154,51 @@ def test_demo_says_where_it_writes(tmp_path, monkeypatch):
     assert seen == [str(tmp_path / "mine")] and "temporary" not in r.output
 
 
+def _expected_errors():
+    from common.errors import FormatError, ServiceError
+
+    return [FormatError("seq/sequence.toml", "num_frames", "expected a positive integer, got -3"),
+            ValueError("--cameras: no camera 'cam_9' in seq/calibration.toml"),
+            FileExistsError("keys: client keys 'worker' already exist; choose another name"),
+            FileNotFoundError("seq/truth.npz: file not found"),
+            ServiceError("frame 12: no camera answered in 3 tries (0 workers registered)")]
+
+
+@pytest.mark.parametrize("error", _expected_errors(), ids=lambda e: type(e).__name__)
+def test_expected_errors_are_one_line_without_traceback(error, tmp_path, monkeypatch):
+    def fail(*_args, **_kwargs):
+        raise error
+
+    monkeypatch.setattr("common.curve.make_keys", fail)
+    r = CliRunner().invoke(main, ["keys", str(tmp_path / "k")])
+    assert r.exit_code == 1
+    assert r.output == f"Error: {error}\n"
+    assert r.exception is None or isinstance(r.exception, SystemExit)
+    # -v: the traceback too, above the same line
+    r = CliRunner().invoke(main, ["-v", "keys", str(tmp_path / "k")])
+    assert r.exit_code == 1 and "Traceback" in r.stderr and r.stderr.endswith(f"Error: {error}\n")
+
+
+def test_unexpected_errors_keep_their_traceback(tmp_path, monkeypatch):
+    def fail(*_args, **_kwargs):
+        raise KeyError("a bug")
+
+    monkeypatch.setattr("common.curve.make_keys", fail)
+    r = CliRunner().invoke(main, ["keys", str(tmp_path / "k")])
+    assert r.exit_code == 1 and isinstance(r.exception, KeyError)
+    monkeypatch.setattr("common.curve.make_keys", lambda *a, **k: (_ for _ in ()).throw(ValueError()))
+    r = CliRunner().invoke(main, ["keys", str(tmp_path / "k")])
+    assert isinstance(r.exception, ValueError)  # no message: nothing a user could act on
+
+
+def test_a_users_error_in_a_real_process_is_one_line(tmp_path):
+    (tmp_path / "k").mkdir()
+    (tmp_path / "k" / "clients").write_text("a file where the folder of public keys should go")
+    r = _python("-m", "coordinator.cli", "keys", str(tmp_path / "k"))
+    assert r.returncode == 1 and "Traceback" not in r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1 and r.stderr.startswith("Error: ")
+
+
 def test_train_track_evaluate(workdir):
     d = workdir
     r = run("train", "motion", d / "train", "--out", d / "motion.npz", "-k", 2)

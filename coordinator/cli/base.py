@@ -15,11 +15,11 @@ from collections.abc import Callable
 
 import click
 
-from common.errors import FormatError
+from common.errors import FormatError, ServiceError
 
 # the errors a user can act on: a file's format, a bad value, a file in the
-# way or missing
-EXPECTED = (FormatError, ValueError, FileExistsError, FileNotFoundError)
+# way or missing, the distributed service giving up (no worker, no answer)
+EXPECTED = (FormatError, ValueError, FileExistsError, FileNotFoundError, ServiceError)
 
 
 class LazyGroup(click.Group):
@@ -77,19 +77,16 @@ def friendly(fn: Callable | None = None, *, warp: bool = False,
             try:
                 return f(*args, **kwargs)
             except EXPECTED + expected as e:
+                lines = [line.strip() for line in str(e).splitlines() if line.strip()]
+                if not lines:
+                    raise  # no message for the user: a bug, whose traceback helps
                 if verbose:
                     traceback.print_exc(file=sys.stderr)
-                raise click.ClickException(one_line(e)) from None
+                raise click.ClickException("; ".join(lines)) from None
 
         return wrapper
 
     return decorate(fn) if fn is not None else decorate
-
-
-def one_line(e: BaseException) -> str:
-    """The message of ``e``, or its type where it has none (``KeyError()``)."""
-    text = str(e).strip()
-    return text if text else type(e).__name__
 
 
 def echo_err(message: str) -> None:

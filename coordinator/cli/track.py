@@ -213,7 +213,7 @@ def worker(connect, device, name, auth_dir, key_name, timeout_s, threads, spin_s
 @click.argument("key_dir", type=click.Path(file_okay=False))
 @click.option("--client", default="worker", show_default=True,
               help="Name of the client key pair to add (run again with another name for more).")
-@friendly(expected=(RuntimeError,))
+@friendly
 def keys(key_dir, client):
     """Make CURVE keys in KEY_DIR: the coordinator's pair and one worker pair (see docs/distributed.md)."""
     from common.curve import make_keys

@@ -40,6 +40,7 @@ import numpy as np
 import zmq
 
 from common.camera import Camera, rig_image_size
+from common.errors import ServiceError
 from common.hand import HandShape
 from common.netpoll import check_spin, coordinator_auto_spin, poll, usable_cores
 from common.trace import Trace
@@ -252,7 +253,7 @@ class RemoteEvaluator:
         while len(self._workers) < n:
             left = end - time.monotonic()
             if left <= 0:
-                raise RuntimeError(f"{len(self._workers)} of {n} expected workers registered at "
+                raise ServiceError(f"{len(self._workers)} of {n} expected workers registered at "
                                    f"{self.connect_address} within {timeout_s:.0f} s")
             self._pump(min(left, self.settings.heartbeat_s))
         self.log(f"{len(self._workers)} workers registered")
@@ -305,7 +306,7 @@ class RemoteEvaluator:
             if answered.any():
                 break
             if tries == 3:
-                raise RuntimeError(f"frame {self._frame}: no camera answered in {tries} tries "
+                raise ServiceError(f"frame {self._frame}: no camera answered in {tries} tries "
                                    f"({len(self._workers)} workers registered)")
             # every worker was lost within this iteration: wait for one, then do it again
             self.log(f"frame {self._frame}: no camera answered; waiting for a worker")
@@ -566,7 +567,7 @@ class RemoteEvaluator:
         while not self._workers:
             left = end - time.monotonic()
             if left <= 0:
-                raise RuntimeError(f"no render worker connected to {self.connect_address} within "
+                raise ServiceError(f"no render worker connected to {self.connect_address} within "
                                    f"{self.settings.wait_workers_s:.0f} s")
             self._pump(min(left, self.settings.heartbeat_s))
         self._assign()

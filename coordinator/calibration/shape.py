@@ -1,0 +1,523 @@
+"""The widths the silhouettes see: shape calibration from solved poses (extends seed 3.4).
+
+Eq. 3.5 fits the hand's lengths and joint positions to labelled 2D keypoints;
+keypoints say nothing about how thick a finger is, how wide the palm is or how
+thick it looks edge-on, so those stay at Buchholz-scaled defaults.  When they
+are wrong the silhouette term of every later stage (eq. 2.1-2.3 inside
+solve-truth's eq. 3.6 and the tracker's likelihood) pulls correct poses away
+to make the wrong capsules cover the silhouette.  This stage fits them, on a
+set of frames whose poses are known (``truth.npz`` from ``solve-truth``),
+against those frames' silhouettes:
+
+    min_theta  (1 / FC) sum_f sum_c d_fc(h(theta), p^f) + K_taper(theta) + K_prior(theta)
+
+where ``d_fc`` is the two-sided chamfer of eq. 2.1 (``ChamferSettings``) of
+camera c in frame f, ``p^f`` the frame's pose held fixed, and ``h(theta)`` the
+start hand (eq. 3.5's result) with
+
+* the 15 capsule radii, ``r_ds = r0_ds exp(theta_ds)``;
+* the palm's rounding radius (half the palm's thickness seen edge-on),
+  ``palm_radius = palm_radius0 exp(theta_p)``;
+* the palm's width: the x coordinates (across the hand) of the wrist points and
+  of the thumb and finger bases scaled about the wrist midpoint by
+  ``exp(theta_w)`` (the fold axis and ``hand_width`` with them).  The segment
+  lengths of eq. 3.5 do not change; the keypoints across the palm do, so
+  ``width_prior`` can hold the scale near the start where the keypoints fixed it.
+
+The objective is the mean of d_fc (the sum the tracker's likelihood sees,
+eq. 2.1 summed over cameras), minimised by Hooke and Jeeves' pattern search in
+theta.  Measured on a take drawn from a known hand (5 cameras, 128 px, 40
+frames, radii off by 15-25% either way): the pattern search brings every
+width within 2% of the truth, while least squares on the per-(frame, camera)
+values with finite differences stopped with most radii at their start (trust
+region collapsed at 0.02 px): the chamfer is flat to within its pixel steps
+for a single radius shrunk inside the silhouette and steep for one grown out
+of it, which a linear model of the residuals cannot follow.
+
+K_taper (off by default) pulls the second difference of log-radius along each
+digit to the start's: a digit that tapers smoothly lets a segment that the
+silhouettes rarely see alone (a proximal phalanx beside the palm) borrow from
+its neighbours.  K_prior is a tie-break towards the start, so a width that no
+frame sees stays where it was.
+
+Optionally (``pose_rounds`` > 0) the shape fit alternates with a few rounds of
+local random search on each frame's pose against the current shape: poses
+solved with the wrong widths are biased towards them.
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable, Mapping
+
+import numpy as np
+
+from common.camera import Camera, load_calibration, select_cameras
+from common.errors import FormatError
+from common.hand import HandShape
+from common.pose import DIGITS, HARD_LOWER, HARD_UPPER, NUM_DOF, WRAP_MASK, wrap_degrees
+from common.render import ChamferSettings
+from common.sequence import Sequence, Truth
+
+
+DEFAULT_NUM_FRAMES = 40
+# K_taper per unit of log-radius second difference squared, K_prior per unit of
+# log-width squared, both in pixels of mean chamfer: K_prior is a tie-break
+# (a 10% change costs 1e-5 px), far below what one visible segment moves
+TAPER_WEIGHT = 0.0
+PRIOR_WEIGHT = 0.03
+WIDTH_PRIOR = 0.03
+# the pattern search's first and last steps in log-width (16% and 1%)
+STEP = 0.16
+MIN_STEP = 0.01
+MAX_EVALUATIONS = 1500
+# no width may leave [start / BOUND, start * BOUND]
+BOUND = 3.0
+# the local pose search's first spread: joint angles, global rotation (degrees), position (units)
+POSE_SIGMA = (2.0, 1.0, 0.15)
+
+
+# --------------------------------------------------------------------------- parameters
+
+
+@dataclass(frozen=True)
+class ShapeParameters:
+    """Which widths are fitted; the vector theta is laid out in this order."""
+
+    radii: bool = True
+    palm_radius: bool = True
+    width: bool = True
+
+    @property
+    def size(self) -> int:
+        return 15 * self.radii + self.palm_radius + self.width
+
+    def names(self) -> list[str]:
+        out: list[str] = []
+        if self.radii:
+            out += [f"{d}.radii[{s}]" for d in DIGITS for s in range(3)]
+        if self.palm_radius:
+            out.append("palm_radius")
+        if self.width:
+            out.append("width_scale")
+        return out
+
+
+def width_scaled(shape: HandShape, scale: float) -> HandShape:
+    """``shape`` with the palm spread across the hand by ``scale``: the x of the
+    wrist points and the digit bases about the wrist midpoint, the fold axis
+    with them (it stays the line it was through the same two points), and
+    ``hand_width``.  Segment lengths and everything along y and z stay."""
+    s = float(scale)
+    mid = float(shape.wrist[:, 0].mean())
+    wrist = shape.wrist.copy()
+    bases = shape.bases.copy()
+    wrist[:, 0] = mid + s * (wrist[:, 0] - mid)
+    bases[:, 0] = mid + s * (bases[:, 0] - mid)
+    fold = shape.fold_axis * np.array([s, 1.0, 1.0])
+    return HandShape(shape.lengths.copy(), bases, wrist, shape.rest_rotation.copy(), shape.axes.copy(),
+                     shape.radii.copy(), shape.palm_radius, fold, shape.hand_length, shape.hand_width * s)
+
+
+def apply_parameters(h0: HandShape, which: ShapeParameters, theta: np.ndarray) -> HandShape:
+    """h(theta): the start shape with the fitted widths (log-ratios to the start)."""
+    theta = np.asarray(theta, dtype=np.float64)
+    i = 0
+    radii = h0.radii.copy()
+    palm = h0.palm_radius
+    if which.radii:
+        radii = h0.radii * np.exp(theta[i:i + 15].reshape(5, 3))
+        i += 15
+    if which.palm_radius:
+        palm = h0.palm_radius * math.exp(float(theta[i]))
+        i += 1
+    h = HandShape(h0.lengths.copy(), h0.bases.copy(), h0.wrist.copy(), h0.rest_rotation.copy(),
+                  h0.axes.copy(), radii, palm, h0.fold_axis.copy(), h0.hand_length, h0.hand_width)
+    if which.width:
+        h = width_scaled(h, math.exp(float(theta[i])))
+    return h
+
+
+def palm_spread(shape: HandShape) -> float:
+    """Index to little MCP distance across the hand (the keypoint part of the palm's width)."""
+    return float(abs(shape.bases[1, 0] - shape.bases[4, 0]))
+
+
+# --------------------------------------------------------------------------- scoring
+
+
+class FrameScorer:
+    """Chamfer values (F, C) of fixed frames' poses for any hand shape.
+
+    The Warp evaluator holds the shape on the device, so a new shape needs a new
+    evaluator; each frame's silhouettes are uploaded once, into an evaluator of
+    their own, and the new shape's kernel reads them (``adopt_frame``) instead of
+    uploading them again (an upload costs some twenty launches at 128 px)."""
+
+    def __init__(self, cameras: list[Camera], silhouettes: list[np.ndarray], settings: ChamferSettings | None = None,
+                 backend: str = "warp", device: str = "cpu") -> None:
+        from worker.evaluators import LocalEvaluator
+
+        self.cameras = list(cameras)
+        self.settings = settings or ChamferSettings()
+        self.backend = backend
+        self.device = device
+        self.silhouettes = [np.asarray(s, dtype=bool) for s in silhouettes]
+        self.evaluations = 0
+        self._banks = []
+        if backend == "warp":
+            for j, sils in enumerate(self.silhouettes):
+                ev = LocalEvaluator(HandShape.default(), self.cameras, self.settings, backend="warp",
+                                    device=device, threads=1)
+                ev.set_frame(j, sils)
+                self._banks.append(ev)
+        else:
+            self._numpy = LocalEvaluator(HandShape.default(), self.cameras, self.settings, backend=backend)
+
+    @property
+    def num_frames(self) -> int:
+        return len(self.silhouettes)
+
+    def evaluate(self, shape: HandShape, poses: list[np.ndarray] | np.ndarray) -> list[np.ndarray]:
+        """Distances (C, P_j) of each frame j's candidate poses (P_j, 27) for ``shape``."""
+        from worker.evaluators import LocalEvaluator
+
+        self.evaluations += 1
+        out = []
+        if self.backend == "warp":
+            kernel = LocalEvaluator(shape, self.cameras, self.settings, backend="warp", device=self.device,
+                                    threads=1).kernels[0]
+            for j, p in enumerate(poses):
+                kernel.adopt_frame(self._banks[j].kernels[0])
+                out.append(np.asarray(kernel.evaluate_poses(np.atleast_2d(p)), dtype=np.float64))
+            return out
+        ev = self._numpy
+        ev.shape = shape  # the numpy path reads the shape at every call
+        for j, p in enumerate(poses):
+            ev.set_frame(j, self.silhouettes[j])
+            out.append(np.asarray(ev.evaluate(np.atleast_2d(p)), dtype=np.float64))
+        return out
+
+    def distances(self, shape: HandShape, poses: np.ndarray) -> np.ndarray:
+        """(F, C) chamfer of frame j's one pose ``poses[j]``."""
+        return np.stack([d[:, 0] for d in self.evaluate(shape, list(poses))])
+
+    def close(self) -> None:
+        for ev in self._banks:
+            ev.close()
+        self._banks = []
+
+
+# --------------------------------------------------------------------------- frames and poses
+
+
+def spread_frames(frames: np.ndarray, poses: np.ndarray, count: int) -> list[int]:
+    """``count`` frames whose poses are far apart (farthest-point order in the
+    joint angles and the global rotation, degrees): views and gestures as varied
+    as the take has, which a uniform step in time need not give."""
+    frames = np.asarray(frames)
+    if count >= len(frames):
+        return sorted(int(f) for f in frames)
+    ang = np.asarray(poses, dtype=np.float64)[:, :24]
+    chosen = [0]
+    d = np.full(len(frames), np.inf)
+    for _ in range(count - 1):
+        diff = ang - ang[chosen[-1]]
+        diff[:, 21:24] = wrap_degrees(diff[:, 21:24])
+        d = np.minimum(d, np.linalg.norm(diff, axis=1))
+        d[chosen] = -1.0
+        chosen.append(int(np.argmax(d)))
+    return sorted(int(frames[i]) for i in chosen)
+
+
+def _pose_table(poses, source: str) -> dict[int, np.ndarray]:
+    if isinstance(poses, Truth):
+        return {int(f): p for f, p in zip(poses.frames, poses.poses)}
+    if isinstance(poses, Mapping):
+        out = {}
+        for f, p in poses.items():
+            a = np.asarray(p, dtype=np.float64)
+            if a.shape != (NUM_DOF,) or not np.all(np.isfinite(a)):
+                raise FormatError(source, f"poses[{f}]", f"expected {NUM_DOF} finite numbers, got shape {a.shape}")
+            out[int(f)] = a
+        return out
+    raise TypeError(f"poses: expected a Truth or a mapping frame -> pose, got {type(poses).__name__}")
+
+
+def refine_poses(scorer: FrameScorer, shape: HandShape, poses: np.ndarray, rounds: int = 4, candidates: int = 32,
+                 sigma: tuple[float, float, float] = POSE_SIGMA, seed: int = 0) -> np.ndarray:
+    """A few rounds of local random search per frame against ``shape``: each
+    round draws ``candidates`` poses around the current one (the spread halving
+    every round) and keeps the best if its chamfer sum is lower."""
+    rng = np.random.default_rng(seed)
+    poses = np.array(poses, dtype=np.float64)
+    std = np.empty(NUM_DOF)
+    std[:21], std[21:24], std[24:27] = sigma
+    best = scorer.distances(shape, poses).sum(axis=1)
+    for r in range(rounds):
+        cand = poses[:, None, :] + rng.standard_normal((len(poses), candidates, NUM_DOF)) * (std * 0.5 ** r)
+        cand[..., :21] = np.clip(cand[..., :21], HARD_LOWER[:21], HARD_UPPER[:21])
+        cand[..., WRAP_MASK] = wrap_degrees(cand[..., WRAP_MASK])
+        d = scorer.evaluate(shape, list(cand))
+        for j in range(len(poses)):
+            s = d[j].sum(axis=0)
+            k = int(np.argmin(s))
+            if s[k] < best[j]:
+                best[j] = s[k]
+                poses[j] = cand[j, k]
+    return poses
+
+
+# --------------------------------------------------------------------------- the fit
+
+
+@dataclass
+class ShapeReport:
+    """What ``calibrate_shape`` did: per-camera chamfer (mean over the frames, pixels)
+    with the start shape and the fitted one, and the fitted values."""
+
+    cameras: list[str]
+    frames: list[int]
+    residual_before: dict[str, float]
+    residual_after: dict[str, float]
+    start: dict[str, object]
+    fitted: dict[str, object]
+    parameters: list[str]
+    cost_before: float
+    cost_after: float
+    evaluations: int
+    seconds: float
+    message: str = ""
+    pose_rounds: int = 0
+    pose_change: float = 0.0  # mean keypoint move of the refined poses, units
+
+    def lines(self) -> list[str]:
+        out = [f"shape from silhouettes: {len(self.frames)} frames x {len(self.cameras)} cameras, "
+               f"{len(self.parameters)} parameters, {self.evaluations} evaluations, {self.seconds:.1f} s"]
+        for c in self.cameras:
+            out.append(f"  {c}: chamfer {self.residual_before[c]:.3f} -> {self.residual_after[c]:.3f} px")
+        out.append(f"  palm_radius {self.start['palm_radius']:.3f} -> {self.fitted['palm_radius']:.3f}, "
+                   f"palm spread {self.start['palm_spread']:.3f} -> {self.fitted['palm_spread']:.3f}, "
+                   f"hand_width {self.start['hand_width']:.3f} -> {self.fitted['hand_width']:.3f}")
+        for d, name in enumerate(DIGITS):
+            r0, r1 = self.start["radii"][d], self.fitted["radii"][d]
+            out.append(f"  {name} radii " + ", ".join(f"{a:.3f} -> {b:.3f}" for a, b in zip(r0, r1)))
+        return out
+
+    def to_dict(self) -> dict:
+        return {k: getattr(self, k) for k in self.__dataclass_fields__}
+
+
+def _values(h: HandShape) -> dict[str, object]:
+    return {"radii": h.radii.tolist(), "palm_radius": float(h.palm_radius), "hand_width": float(h.hand_width),
+            "palm_spread": palm_spread(h), "wrist_width": float(abs(h.wrist[0, 0] - h.wrist[1, 0]))}
+
+
+def _camera_means(d: np.ndarray, cameras: list[Camera]) -> dict[str, float]:
+    return {cam.name: float(d[:, c].mean()) for c, cam in enumerate(cameras)}
+
+
+def pattern_search(f: Callable[[np.ndarray], float], x0: np.ndarray, step: float, min_step: float,
+                   max_evaluations: int, bound: float) -> tuple[np.ndarray, float, int, str]:
+    """Hooke and Jeeves' pattern search on [-bound, bound]^n: a sweep of one
+    step up or down in each coordinate (the direction that last worked first),
+    then moves along the sweep's whole displacement, doubling while they improve;
+    the step halves after a sweep that finds nothing.  No derivatives: the
+    chamfer moves in pixel steps, and its slopes on either side of the optimum
+    differ several-fold (a capsule grown past the silhouette pays the camera's
+    whole distance, one shrunk inside it only the thin strip it uncovers)."""
+    x = np.clip(np.asarray(x0, dtype=np.float64), -bound, bound)
+    fx = f(x)
+    evaluations = 1
+    sign = np.ones(len(x))
+    while step >= min_step:
+        base, f_base = x.copy(), fx
+        for k in range(len(x)):
+            for s in (sign[k], -sign[k]):
+                if evaluations >= max_evaluations:
+                    return x, fx, evaluations, "evaluation limit"
+                u = x.copy()
+                u[k] = np.clip(u[k] + s * step, -bound, bound)
+                if u[k] == x[k]:
+                    continue
+                fu = f(u)
+                evaluations += 1
+                if fu < fx:
+                    x, fx, sign[k] = u, fu, s
+                    break
+        if fx >= f_base:
+            step /= 2
+            continue
+        d = x - base
+        while evaluations < max_evaluations:
+            u = np.clip(x + d, -bound, bound)
+            fu = f(u)
+            evaluations += 1
+            if fu >= fx:
+                break
+            x, fx = u, fu
+            d = 2 * d
+    return x, fx, evaluations, "step below min_step"
+
+
+def fit_widths(scorer: FrameScorer, h0: HandShape, poses: np.ndarray, which: ShapeParameters = ShapeParameters(),
+               taper_weight: float = TAPER_WEIGHT, prior_weight: float = PRIOR_WEIGHT,
+               width_prior: float = WIDTH_PRIOR, step: float = STEP, min_step: float = MIN_STEP,
+               max_evaluations: int = MAX_EVALUATIONS,
+               theta0: np.ndarray | None = None) -> tuple[np.ndarray, float, int, str]:
+    """Solve for theta with the poses held fixed: the mean chamfer over frames and
+    cameras plus K_taper and K_prior, by ``pattern_search``.  Returns
+    (theta, objective, evaluations, why it stopped)."""
+    n = which.size
+    prior = np.full(n, prior_weight)
+    if which.width:
+        prior[-1] = max(prior_weight, width_prior)
+
+    def objective(theta: np.ndarray) -> float:
+        d = scorer.distances(apply_parameters(h0, which, theta), poses)
+        j = float(d.mean()) + float(np.sum((prior * theta) ** 2))
+        if which.radii and taper_weight > 0:
+            lr = theta[:15].reshape(5, 3)
+            j += taper_weight * float(np.sum((lr[:, 0] - 2 * lr[:, 1] + lr[:, 2]) ** 2))
+        return j
+
+    x0 = np.zeros(n) if theta0 is None else np.asarray(theta0, dtype=np.float64)
+    return pattern_search(objective, x0, step, min_step, max_evaluations, math.log(BOUND))
+
+
+def calibrate_shape(sequence: str | Path | Sequence, shape: HandShape, poses, frames: list[int] | None = None, *,
+                    num_frames: int = DEFAULT_NUM_FRAMES, cameras: list[Camera] | None = None,
+                    calibration: str | Path | None = None, segmenter=None,
+                    settings: ChamferSettings | None = None, backend: str = "warp", device: str = "cpu",
+                    which: ShapeParameters = ShapeParameters(), taper_weight: float = TAPER_WEIGHT,
+                    prior_weight: float = PRIOR_WEIGHT, width_prior: float = WIDTH_PRIOR,
+                    step: float = STEP, min_step: float = MIN_STEP,
+                    max_evaluations: int = MAX_EVALUATIONS, pose_rounds: int = 0,
+                    poses_source: str = "<poses>",
+                    log: Callable[[str], None] | None = None) -> tuple[HandShape, ShapeReport]:
+    """Fit the widths of ``shape`` to the silhouettes of ``sequence`` on frames with known poses.
+
+    ``poses``: a ``Truth`` (``truth.npz``) or a mapping frame -> pose (27,).
+    ``frames``: the frames to fit on (each must have a pose); default
+    ``num_frames`` of the posed frames, as far apart in pose as possible.
+    ``cameras``: default the sequence's cameras from ``calibration`` (default
+    the sequence's calibration.toml).  ``pose_rounds`` > 0 alternates the width
+    fit with that many rounds of local pose search per frame (twice).
+    Returns the new shape and a report; the shape differs from ``shape`` only in
+    the fitted widths."""
+    t0 = time.perf_counter()
+    say = log or (lambda m: None)
+    if which.size == 0:
+        raise ValueError("which: nothing to fit")
+    seq = sequence if isinstance(sequence, Sequence) else Sequence.open(sequence)
+    try:
+        names = list(seq.info.cameras)
+        cal_path = Path(calibration) if calibration is not None else seq.calibration_path
+        if cameras is None:
+            try:
+                cameras = select_cameras(load_calibration(cal_path), names)
+            except ValueError as e:
+                if isinstance(e, FormatError):
+                    raise
+                raise FormatError(cal_path, "cameras", f"{e}; the sequence {seq.root} has {names}") from None
+        cam_names = [c.name for c in cameras]
+        if cam_names != names:
+            raise FormatError(cal_path, "cameras", f"expected the sequence's cameras {names}, got {cam_names}")
+        sizes = {tuple(c.size) for c in cameras}
+        if sizes != {tuple(seq.info.image_size)}:
+            raise FormatError(cal_path, "image_size",
+                              f"the cameras' image sizes {sorted(sizes)} differ from the sequence's "
+                              f"{tuple(seq.info.image_size)} ({seq.root / 'sequence.toml'})")
+        table = _pose_table(poses, poses_source)
+        if not table:
+            raise FormatError(poses_source, "frames", "no posed frames")
+        if frames is None:
+            posed = np.array(sorted(f for f in table if seq.info.has_frame(f)), dtype=np.int64)
+            if len(posed) == 0:
+                raise FormatError(poses_source, "frames", f"no posed frame lies in the sequence {seq.root}")
+            frames = spread_frames(posed, np.stack([table[int(f)] for f in posed]), num_frames)
+        frames = [int(f) for f in frames]
+        missing = [f for f in frames if f not in table]
+        if missing:
+            raise FormatError(poses_source, "frames", f"frames {missing[:8]}{' ...' if len(missing) > 8 else ''} "
+                              f"have no pose (it has {len(table)} frames, {min(table)}..{max(table)})")
+        outside = [f for f in frames if not seq.info.has_frame(f)]
+        if outside:
+            raise FormatError(seq.root / "sequence.toml", "num_frames",
+                              f"frames {outside[:8]} are outside the sequence")
+        from common.segmentation import check_segmentable, load_silhouettes
+
+        check_segmentable(seq, names, segmenter)
+        sils = [load_silhouettes(seq, f, names, segmenter) for f in frames]
+    finally:
+        if not isinstance(sequence, Sequence):
+            seq.close()
+    P = np.stack([table[f] for f in frames])
+    say(f"shape: {len(frames)} frames x {len(cameras)} cameras, {which.size} parameters ({backend})")
+    scorer = FrameScorer(cameras, sils, settings, backend=backend, device=device)
+    try:
+        d0 = scorer.distances(shape, P)
+        P0 = P.copy()
+        theta = None
+        message = ""
+        stages = 1 + (2 if pose_rounds > 0 else 0)
+        for stage in range(stages):
+            if stage > 0:
+                P = refine_poses(scorer, apply_parameters(shape, which, theta), P, rounds=pose_rounds, seed=stage)
+            theta, _, _, message = fit_widths(scorer, shape, P, which, taper_weight, prior_weight, width_prior,
+                                              step if stage == 0 else step / 4, min_step, max_evaluations,
+                                              theta0=theta)
+            d_stage = scorer.distances(apply_parameters(shape, which, theta), P)
+            say(f"shape: stage {stage + 1}/{stages}: mean chamfer {d0.mean():.3f} -> {d_stage.mean():.3f} px")
+        fitted = apply_parameters(shape, which, theta)
+        d1 = scorer.distances(fitted, P)
+        evaluations = scorer.evaluations
+    finally:
+        scorer.close()
+    from common.hand import keypoints3d
+
+    move = float(np.linalg.norm(keypoints3d(P, fitted) - keypoints3d(P0, fitted), axis=-1).mean())
+    report = ShapeReport(cameras=[c.name for c in cameras], frames=frames,
+                         residual_before=_camera_means(d0, cameras), residual_after=_camera_means(d1, cameras),
+                         start=_values(shape), fitted=_values(fitted), parameters=which.names(),
+                         cost_before=float(np.mean(d0 ** 2)), cost_after=float(np.mean(d1 ** 2)),
+                         evaluations=evaluations, seconds=time.perf_counter() - t0, message=message,
+                         pose_rounds=int(pose_rounds), pose_change=move)
+    return fitted, report
+
+
+def calibrate_shape_files(seq: str | Path, hand: str | Path | None, truth: str | Path, out: str | Path, *,
+                          frames: list[int] | None = None, num_frames: int = DEFAULT_NUM_FRAMES,
+                          calibration: str | Path | None = None, segmenter: str | Path | None = None,
+                          backend: str = "warp", device: str = "cpu", pose_rounds: int = 0,
+                          log: Callable[[str], None] | None = None, **kwargs) -> ShapeReport:
+    """``phalanx calibrate shape SEQ --hand hand.toml --truth truth.npz --out hand.toml``:
+    read the inputs, fit, print the report through ``log`` (default click.echo)
+    and write the new hand.toml atomically (``out`` may be ``hand``)."""
+    import click
+
+    say = log or click.echo
+    seq = Path(seq)
+    hand_path = Path(hand) if hand is not None else seq / "hand.toml"
+    shape = HandShape.load(hand_path) if hand_path.exists() or hand is not None else HandShape.default()
+    truth_obj = Truth.from_npz(truth)
+    seg = None
+    if segmenter is not None:
+        from common.segmentation import SkinSegmenter
+
+        seg = SkinSegmenter.load(segmenter)
+    fitted, report = calibrate_shape(seq, shape, truth_obj, frames, num_frames=num_frames, calibration=calibration,
+                                     segmenter=seg, backend=backend, device=device, pose_rounds=pose_rounds,
+                                     poses_source=str(truth), log=say, **kwargs)
+    for line in report.lines():
+        say(line)
+    fitted.save(out)  # atomic
+    say(f"wrote {out}")
+    return report
+
+
+__all__ = ["calibrate_shape", "calibrate_shape_files", "ShapeReport", "ShapeParameters", "FrameScorer",
+           "apply_parameters", "width_scaled", "spread_frames", "refine_poses", "fit_widths",
+           "pattern_search", "palm_spread"]

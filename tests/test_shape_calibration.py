@@ -1,0 +1,137 @@
+"""Shape from silhouettes (coordinator.calibration.shape): a take drawn from a hand
+whose widths are known, calibrated from the default widths with the true poses."""
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from common.camera import load_calibration, save_calibration
+from common.errors import FormatError
+from common.hand import HandShape, forward_kinematics
+from common.sequence import Sequence, Truth
+
+from coordinator.calibration.shape import (
+    calibrate_shape,
+    calibrate_shape_files,
+    palm_spread,
+    pattern_search,
+    width_scaled,
+)
+from coordinator.synthesis.synth import SynthSettings, synthesize
+
+# per-segment radius factors of the drawn hand against the default: 15-25% either
+# way, thicker and thinner segments mixed within a digit
+RADIUS_FACTORS = np.array([[1.25, 1.15, 0.80],
+                           [0.80, 0.85, 1.20],
+                           [1.20, 1.25, 0.85],
+                           [0.78, 1.20, 1.15],
+                           [1.25, 0.80, 0.82]])
+PALM_FACTOR = 1.3
+WIDTH_FACTOR = 1.2
+
+
+def true_hand() -> HandShape:
+    h = width_scaled(HandShape.default(), WIDTH_FACTOR)
+    h.radii = HandShape.default().radii * RADIUS_FACTORS
+    h.palm_radius = HandShape.default().palm_radius * PALM_FACTOR
+    return h
+
+
+@pytest.fixture(scope="module")
+def take(tmp_path_factory):
+    """8 frames, 4 cameras, 80 px, drawn by phalanx's renderer from ``true_hand``."""
+    root = tmp_path_factory.mktemp("shape")
+    seq = root / "seq"
+    synthesize(seq, SynthSettings(num_cameras=4, image_size=80, transitions=6, frames=8, seed=3),
+               shape=true_hand(), progress=False)
+    start = root / "start.toml"
+    HandShape.default().save(start)
+    return seq, start
+
+
+def test_width_scaled_spreads_the_palm_and_keeps_lengths():
+    h = HandShape.default()
+    w = width_scaled(h, 1.2)
+    np.testing.assert_allclose(w.lengths, h.lengths)
+    np.testing.assert_allclose(w.bases[:, 1:], h.bases[:, 1:])
+    np.testing.assert_allclose(w.bases[:, 0], 1.2 * h.bases[:, 0])
+    np.testing.assert_allclose(w.wrist[:, 0], 1.2 * h.wrist[:, 0])
+    assert palm_spread(w) == pytest.approx(1.2 * palm_spread(h))
+    assert w.hand_width == pytest.approx(1.2 * h.hand_width)
+    # the fold axis still runs from the thumb base towards the index MCP
+    d = w.bases[1] - w.bases[0]
+    np.testing.assert_allclose(w.fold_axis, d / np.linalg.norm(d), atol=1e-12)
+    # a flat pose's phalanges keep their lengths
+    sk = forward_kinematics(np.zeros(27), w)
+    seg = np.linalg.norm(sk.segments[0, :, 1] - sk.segments[0, :, 0], axis=-1)
+    np.testing.assert_allclose(seg, h.lengths.ravel())
+
+
+def test_pattern_search_finds_an_asymmetric_kink():
+    # flat on one side of the optimum and steep on the other, as the chamfer is
+    target = np.array([0.3, -0.2, 0.1])
+
+    def f(x):
+        d = x - target
+        return float(np.sum(np.where(d > 0, 5.0 * d, -0.2 * d)))
+
+    x, fx, n, _ = pattern_search(f, np.zeros(3), 0.16, 0.005, 2000, 1.0)
+    np.testing.assert_allclose(x, target, atol=0.01)
+    assert n < 2000
+
+
+def test_recovers_radii_palm_thickness_and_width(take, tmp_path):
+    seq, start = take
+    out = tmp_path / "hand.toml"
+    lines: list[str] = []
+    report = calibrate_shape_files(seq, start, seq / "truth.npz", out, min_step=0.02, log=lines.append)
+    fitted = HandShape.load(out)
+    truth = true_hand()
+    default = HandShape.default()
+    # the start is 15-30% off in every width; the fit must come within 10% of each
+    assert np.abs(truth.radii / default.radii - 1).min() > 0.149
+    assert np.abs(default.radii / truth.radii - 1).min() > 0.13
+    err = np.abs(fitted.radii / truth.radii - 1)
+    assert err.max() < 0.10, f"radius errors per segment:\n{np.round(err, 3)}"
+    assert fitted.palm_radius == pytest.approx(truth.palm_radius, rel=0.10)
+    assert palm_spread(fitted) == pytest.approx(palm_spread(truth), rel=0.10)
+    assert fitted.hand_width == pytest.approx(truth.hand_width, rel=0.10)
+    # the keypoint shape (eq. 3.5) is not touched
+    np.testing.assert_allclose(fitted.lengths, default.lengths)
+    np.testing.assert_allclose(fitted.axes, default.axes)
+    np.testing.assert_allclose(fitted.bases[:, 1:], default.bases[:, 1:])
+    # every camera's residual falls to a small part of the start's
+    assert set(report.residual_after) == set(Sequence.open(seq).info.cameras)
+    for cam, before in report.residual_before.items():
+        assert before > 0.02
+        assert report.residual_after[cam] < 0.25 * before, (cam, before, report.residual_after[cam])
+    assert report.fitted["palm_radius"] == pytest.approx(fitted.palm_radius)
+    assert any("cam_0: chamfer" in line for line in lines) and any("wrote" in line for line in lines)
+
+
+def test_frames_missing_from_the_truth_name_the_file(take, tmp_path):
+    seq, start = take
+    truth = Truth.from_npz(seq / "truth.npz")
+    short = tmp_path / "short.npz"
+    Truth(truth.frames[:3], truth.poses[:3], truth.keypoints3d[:3]).to_npz(short)
+    with pytest.raises(FormatError, match=r"short\.npz.*field 'frames'.*have no pose") as e:
+        calibrate_shape_files(seq, start, short, tmp_path / "out.toml", frames=[int(truth.frames[5])])
+    assert e.value.field == "frames"
+    assert not (tmp_path / "out.toml").exists()
+
+
+def test_mismatched_cameras_name_the_calibration(take, tmp_path):
+    seq, start = take
+    cams = load_calibration(seq / "calibration.toml")
+    fewer = tmp_path / "fewer.toml"
+    save_calibration(fewer, cams[:2])
+    with pytest.raises(FormatError, match=r"fewer\.toml.*field 'cameras'.*cam_2"):
+        calibrate_shape(seq, HandShape.default(), Truth.from_npz(seq / "truth.npz"), calibration=fewer)
+    # a calibration for another image size than the sequence's
+    resized = [dataclasses.replace(c, size=(2 * c.size[0], 2 * c.size[1])) for c in cams]
+    other = tmp_path / "other.toml"
+    save_calibration(other, resized)
+    with pytest.raises(FormatError, match=r"other\.toml.*field 'image_size'"):
+        calibrate_shape(seq, HandShape.default(), Truth.from_npz(seq / "truth.npz"), calibration=other)

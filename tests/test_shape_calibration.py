@@ -13,10 +13,12 @@ from common.hand import HandShape, forward_kinematics
 from common.sequence import Sequence, Truth
 
 from coordinator.calibration.shape import (
+    FrameScorer,
     calibrate_shape,
     calibrate_shape_files,
     palm_spread,
     pattern_search,
+    refine_poses,
     width_scaled,
 )
 from coordinator.synthesis.synth import SynthSettings, synthesize
@@ -29,11 +31,12 @@ RADIUS_FACTORS = np.array([[1.25, 1.15, 0.80],
                            [0.78, 1.20, 1.15],
                            [1.25, 0.80, 0.82]])
 PALM_FACTOR = 1.3
-WIDTH_FACTOR = 1.2
+WIDTH_FACTOR = 1.2  # the knuckles' spread
+WRIST_FACTOR = 0.85  # the wrist's, narrower
 
 
 def true_hand() -> HandShape:
-    h = width_scaled(HandShape.default(), WIDTH_FACTOR)
+    h = width_scaled(HandShape.default(), WIDTH_FACTOR, WRIST_FACTOR)
     h.radii = HandShape.default().radii * RADIUS_FACTORS
     h.palm_radius = HandShape.default().palm_radius * PALM_FACTOR
     return h
@@ -60,6 +63,7 @@ def test_width_scaled_spreads_the_palm_and_keeps_lengths():
     np.testing.assert_allclose(w.wrist[:, 0], 1.2 * h.wrist[:, 0])
     assert palm_spread(w) == pytest.approx(1.2 * palm_spread(h))
     assert w.hand_width == pytest.approx(1.2 * h.hand_width)
+    np.testing.assert_allclose(width_scaled(h, 1.2, 0.9).wrist[:, 0], 0.9 * h.wrist[:, 0])
     # the fold axis still runs from the thumb base towards the index MCP
     d = w.bases[1] - w.bases[0]
     np.testing.assert_allclose(w.fold_axis, d / np.linalg.norm(d), atol=1e-12)
@@ -86,7 +90,10 @@ def test_recovers_radii_palm_thickness_and_width(take, tmp_path):
     seq, start = take
     out = tmp_path / "hand.toml"
     lines: list[str] = []
-    report = calibrate_shape_files(seq, start, seq / "truth.npz", out, min_step=0.02, log=lines.append)
+    # the true poses: nothing for the pose search to mend
+    report = calibrate_shape_files(seq, start, seq / "truth.npz", out, min_step=0.02, pose_rounds=0,
+                                   log=lines.append)
+    print("\n".join(lines))
     fitted = HandShape.load(out)
     truth = true_hand()
     default = HandShape.default()
@@ -94,10 +101,13 @@ def test_recovers_radii_palm_thickness_and_width(take, tmp_path):
     assert np.abs(truth.radii / default.radii - 1).min() > 0.149
     assert np.abs(default.radii / truth.radii - 1).min() > 0.13
     err = np.abs(fitted.radii / truth.radii - 1)
+    print("radius errors per segment\n", np.round(err, 3))
     assert err.max() < 0.10, f"radius errors per segment:\n{np.round(err, 3)}"
     assert fitted.palm_radius == pytest.approx(truth.palm_radius, rel=0.10)
     assert palm_spread(fitted) == pytest.approx(palm_spread(truth), rel=0.10)
     assert fitted.hand_width == pytest.approx(truth.hand_width, rel=0.10)
+    wrist = abs(fitted.wrist[0, 0] - fitted.wrist[1, 0])
+    assert wrist == pytest.approx(abs(truth.wrist[0, 0] - truth.wrist[1, 0]), rel=0.10)
     # the keypoint shape (eq. 3.5) is not touched
     np.testing.assert_allclose(fitted.lengths, default.lengths)
     np.testing.assert_allclose(fitted.axes, default.axes)
@@ -135,3 +145,32 @@ def test_mismatched_cameras_name_the_calibration(take, tmp_path):
     save_calibration(other, resized)
     with pytest.raises(FormatError, match=r"other\.toml.*field 'image_size'"):
         calibrate_shape(seq, HandShape.default(), Truth.from_npz(seq / "truth.npz"), calibration=other)
+
+
+def test_pose_search_mends_poses_solved_with_noise(take):
+    # poses off by a few degrees: the search against the true widths brings the
+    # keypoints nearer the truth and lowers every frame's chamfer
+    seq, _ = take
+    with Sequence.open(seq) as s:
+        truth = s.truth()
+        cams = [c for c in load_calibration(s.calibration_path)]
+        frames = [int(f) for f in truth.frames[:4]]
+        sils = [s.read_silhouettes(f) for f in frames]
+    rng = np.random.default_rng(5)
+    exact = truth.poses[:4]
+    noisy = exact.copy()
+    noisy[:, :21] += rng.normal(0, 4.0, (4, 21))
+    noisy[:, 21:24] += rng.normal(0, 1.5, (4, 3))
+    hand = true_hand()
+    scorer = FrameScorer(cams, sils)
+    try:
+        before = scorer.distances(hand, noisy).sum(axis=1)
+        mended = refine_poses(scorer, hand, noisy, rounds=3)
+        after = scorer.distances(hand, mended).sum(axis=1)
+    finally:
+        scorer.close()
+    assert np.all(after < 0.7 * before), (before, after)
+    kp = lambda p: forward_kinematics(p, hand).keypoints  # noqa: E731
+    err_before = np.linalg.norm(kp(noisy) - kp(exact), axis=-1).mean()
+    err_after = np.linalg.norm(kp(mended) - kp(exact), axis=-1).mean()
+    assert err_after < 0.7 * err_before, (err_before, err_after)

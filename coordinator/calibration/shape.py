@@ -18,9 +18,10 @@ start hand (eq. 3.5's result) with
 * the 15 capsule radii, ``r_ds = r0_ds exp(theta_ds)``;
 * the palm's rounding radius (half the palm's thickness seen edge-on),
   ``palm_radius = palm_radius0 exp(theta_p)``;
-* the palm's width: the x coordinates (across the hand) of the wrist points and
-  of the thumb and finger bases scaled about the wrist midpoint by
-  ``exp(theta_w)`` (the fold axis and ``hand_width`` with them).  The segment
+* the palm's width: the x coordinates (across the hand) of the thumb and
+  finger bases scaled about the wrist midpoint by ``exp(theta_w)`` (the fold
+  axis and ``hand_width`` with them), and those of the two wrist points by
+  ``exp(theta_wrist)``, on its own as a wrist is narrower than the knuckles.  The segment
   lengths of eq. 3.5 do not change; the keypoints across the palm do, so
   ``width_prior`` can hold the scale near the start where the keypoints fixed it.
 
@@ -40,9 +41,16 @@ silhouettes rarely see alone (a proximal phalanx beside the palm) borrow from
 its neighbours.  K_prior is a tie-break towards the start, so a width that no
 frame sees stays where it was.
 
-Optionally (``pose_rounds`` > 0) the shape fit alternates with a few rounds of
-local random search on each frame's pose against the current shape: poses
-solved with the wrong widths are biased towards them.
+Poses solved with the wrong widths are biased towards them, and a shape fitted
+to noisy poses comes out thin (a capsule that misses the silhouette's edge by
+a pose error costs more grown than shrunk).  So by default (``pose_rounds`` >
+0) the width fit alternates with a local random search on each frame's pose,
+a block of the pose at a time (``refine_poses``), against the current widths:
+fit, search, fit, search, fit.  Measured on the take above with poses off by
+5 degrees a joint (2.5 of global rotation, 0.25 units of position; the
+keypoints 1.07 units off): the fit alone left the radii 21% off on average
+(up to 54%), with the search 4.8% (up to 12%, the distal phalanges thin) and
+the keypoints 0.22 units off; at 2 degrees 5.6% against 4.5%.
 """
 from __future__ import annotations
 
@@ -76,7 +84,9 @@ MAX_EVALUATIONS = 1500
 # no width may leave [start / BOUND, start * BOUND]
 BOUND = 3.0
 # the local pose search's first spread: joint angles, global rotation (degrees), position (units)
-POSE_SIGMA = (2.0, 1.0, 0.15)
+POSE_SIGMA = (4.0, 2.0, 0.2)
+# rounds of that search between width fits (0: the poses stay as given)
+POSE_ROUNDS = 4
 
 
 # --------------------------------------------------------------------------- parameters
@@ -88,11 +98,12 @@ class ShapeParameters:
 
     radii: bool = True
     palm_radius: bool = True
-    width: bool = True
+    width: bool = True  # the digit bases' spread across the hand
+    wrist: bool = True  # the wrist points' spread, on its own: a wrist is narrower than the knuckles
 
     @property
     def size(self) -> int:
-        return 15 * self.radii + self.palm_radius + self.width
+        return 15 * self.radii + self.palm_radius + self.width + self.wrist
 
     def names(self) -> list[str]:
         out: list[str] = []
@@ -102,19 +113,23 @@ class ShapeParameters:
             out.append("palm_radius")
         if self.width:
             out.append("width_scale")
+        if self.wrist:
+            out.append("wrist_scale")
         return out
 
 
-def width_scaled(shape: HandShape, scale: float) -> HandShape:
-    """``shape`` with the palm spread across the hand by ``scale``: the x of the
-    wrist points and the digit bases about the wrist midpoint, the fold axis
-    with them (it stays the line it was through the same two points), and
-    ``hand_width``.  Segment lengths and everything along y and z stay."""
+def width_scaled(shape: HandShape, scale: float, wrist_scale: float | None = None) -> HandShape:
+    """``shape`` with the palm spread across the hand: the x of the digit bases
+    by ``scale`` and of the wrist points by ``wrist_scale`` (default ``scale``),
+    both about the wrist midpoint; the fold axis with the bases (it stays the
+    line through the same two points) and ``hand_width`` with ``scale``.
+    Segment lengths and everything along y and z stay."""
     s = float(scale)
+    sw = s if wrist_scale is None else float(wrist_scale)
     mid = float(shape.wrist[:, 0].mean())
     wrist = shape.wrist.copy()
     bases = shape.bases.copy()
-    wrist[:, 0] = mid + s * (wrist[:, 0] - mid)
+    wrist[:, 0] = mid + sw * (wrist[:, 0] - mid)
     bases[:, 0] = mid + s * (bases[:, 0] - mid)
     fold = shape.fold_axis * np.array([s, 1.0, 1.0])
     return HandShape(shape.lengths.copy(), bases, wrist, shape.rest_rotation.copy(), shape.axes.copy(),
@@ -135,8 +150,15 @@ def apply_parameters(h0: HandShape, which: ShapeParameters, theta: np.ndarray) -
         i += 1
     h = HandShape(h0.lengths.copy(), h0.bases.copy(), h0.wrist.copy(), h0.rest_rotation.copy(),
                   h0.axes.copy(), radii, palm, h0.fold_axis.copy(), h0.hand_length, h0.hand_width)
+    scale = wrist_scale = 1.0
     if which.width:
-        h = width_scaled(h, math.exp(float(theta[i])))
+        scale = math.exp(float(theta[i]))
+        i += 1
+    if which.wrist:
+        wrist_scale = math.exp(float(theta[i]))
+        i += 1
+    if which.width or which.wrist:
+        h = width_scaled(h, scale, wrist_scale)
     return h
 
 
@@ -246,27 +268,38 @@ def _pose_table(poses, source: str) -> dict[int, np.ndarray]:
     raise TypeError(f"poses: expected a Truth or a mapping frame -> pose, got {type(poses).__name__}")
 
 
-def refine_poses(scorer: FrameScorer, shape: HandShape, poses: np.ndarray, rounds: int = 4, candidates: int = 32,
+# the pose's blocks for the local search: the global rotation and position, then
+# each digit's four angles (the little finger's with the palm fold)
+POSE_BLOCKS = (np.arange(21, 27), np.arange(0, 4), np.arange(4, 8), np.arange(8, 12), np.arange(12, 16),
+               np.arange(16, 21))
+
+
+def refine_poses(scorer: FrameScorer, shape: HandShape, poses: np.ndarray, rounds: int = 4, candidates: int = 24,
                  sigma: tuple[float, float, float] = POSE_SIGMA, seed: int = 0) -> np.ndarray:
-    """A few rounds of local random search per frame against ``shape``: each
-    round draws ``candidates`` poses around the current one (the spread halving
-    every round) and keeps the best if its chamfer sum is lower."""
+    """A few rounds of local random search per frame against ``shape``, a block
+    of the pose at a time (``POSE_BLOCKS``: a digit's silhouette hardly depends
+    on the other digits' angles, so a block's candidates are not drowned by
+    noise in 27 dimensions): each block draws ``candidates`` poses around the
+    current one, the spread halving every round, and keeps the best if its
+    chamfer sum is lower."""
     rng = np.random.default_rng(seed)
     poses = np.array(poses, dtype=np.float64)
     std = np.empty(NUM_DOF)
     std[:21], std[21:24], std[24:27] = sigma
     best = scorer.distances(shape, poses).sum(axis=1)
     for r in range(rounds):
-        cand = poses[:, None, :] + rng.standard_normal((len(poses), candidates, NUM_DOF)) * (std * 0.5 ** r)
-        cand[..., :21] = np.clip(cand[..., :21], HARD_LOWER[:21], HARD_UPPER[:21])
-        cand[..., WRAP_MASK] = wrap_degrees(cand[..., WRAP_MASK])
-        d = scorer.evaluate(shape, list(cand))
-        for j in range(len(poses)):
-            s = d[j].sum(axis=0)
-            k = int(np.argmin(s))
-            if s[k] < best[j]:
-                best[j] = s[k]
-                poses[j] = cand[j, k]
+        for block in POSE_BLOCKS:
+            cand = np.repeat(poses[:, None, :], candidates, axis=1)
+            cand[..., block] += rng.standard_normal((len(poses), candidates, len(block))) * (std[block] * 0.5 ** r)
+            cand[..., :21] = np.clip(cand[..., :21], HARD_LOWER[:21], HARD_UPPER[:21])
+            cand[..., WRAP_MASK] = wrap_degrees(cand[..., WRAP_MASK])
+            d = scorer.evaluate(shape, list(cand))
+            for j in range(len(poses)):
+                s = d[j].sum(axis=0)
+                k = int(np.argmin(s))
+                if s[k] < best[j]:
+                    best[j] = s[k]
+                    poses[j] = cand[j, k]
     return poses
 
 
@@ -292,6 +325,8 @@ class ShapeReport:
     message: str = ""
     pose_rounds: int = 0
     pose_change: float = 0.0  # mean keypoint move of the refined poses, units
+    poses: np.ndarray | None = None  # (F, 27) the frames' poses the fit ended with
+
 
     def lines(self) -> list[str]:
         out = [f"shape from silhouettes: {len(self.frames)} frames x {len(self.cameras)} cameras, "
@@ -300,6 +335,7 @@ class ShapeReport:
             out.append(f"  {c}: chamfer {self.residual_before[c]:.3f} -> {self.residual_after[c]:.3f} px")
         out.append(f"  palm_radius {self.start['palm_radius']:.3f} -> {self.fitted['palm_radius']:.3f}, "
                    f"palm spread {self.start['palm_spread']:.3f} -> {self.fitted['palm_spread']:.3f}, "
+                   f"wrist width {self.start['wrist_width']:.3f} -> {self.fitted['wrist_width']:.3f}, "
                    f"hand_width {self.start['hand_width']:.3f} -> {self.fitted['hand_width']:.3f}")
         for d, name in enumerate(DIGITS):
             r0, r1 = self.start["radii"][d], self.fitted["radii"][d]
@@ -307,7 +343,9 @@ class ShapeReport:
         return out
 
     def to_dict(self) -> dict:
-        return {k: getattr(self, k) for k in self.__dataclass_fields__}
+        out = {k: getattr(self, k) for k in self.__dataclass_fields__ if k != "poses"}
+        out["poses"] = None if self.poses is None else self.poses.tolist()
+        return out
 
 
 def _values(h: HandShape) -> dict[str, object]:
@@ -372,8 +410,9 @@ def fit_widths(scorer: FrameScorer, h0: HandShape, poses: np.ndarray, which: Sha
     (theta, objective, evaluations, why it stopped)."""
     n = which.size
     prior = np.full(n, prior_weight)
-    if which.width:
-        prior[-1] = max(prior_weight, width_prior)
+    k = which.width + which.wrist
+    if k:
+        prior[n - k:] = max(prior_weight, width_prior)
 
     def objective(theta: np.ndarray) -> float:
         d = scorer.distances(apply_parameters(h0, which, theta), poses)
@@ -394,7 +433,7 @@ def calibrate_shape(sequence: str | Path | Sequence, shape: HandShape, poses, fr
                     which: ShapeParameters = ShapeParameters(), taper_weight: float = TAPER_WEIGHT,
                     prior_weight: float = PRIOR_WEIGHT, width_prior: float = WIDTH_PRIOR,
                     step: float = STEP, min_step: float = MIN_STEP,
-                    max_evaluations: int = MAX_EVALUATIONS, pose_rounds: int = 0,
+                    max_evaluations: int = MAX_EVALUATIONS, pose_rounds: int = POSE_ROUNDS, alternations: int = 2,
                     poses_source: str = "<poses>",
                     log: Callable[[str], None] | None = None) -> tuple[HandShape, ShapeReport]:
     """Fit the widths of ``shape`` to the silhouettes of ``sequence`` on frames with known poses.
@@ -462,7 +501,7 @@ def calibrate_shape(sequence: str | Path | Sequence, shape: HandShape, poses, fr
         P0 = P.copy()
         theta = None
         message = ""
-        stages = 1 + (2 if pose_rounds > 0 else 0)
+        stages = 1 + (int(alternations) if pose_rounds > 0 else 0)
         for stage in range(stages):
             if stage > 0:
                 P = refine_poses(scorer, apply_parameters(shape, which, theta), P, rounds=pose_rounds, seed=stage)
@@ -484,14 +523,14 @@ def calibrate_shape(sequence: str | Path | Sequence, shape: HandShape, poses, fr
                          start=_values(shape), fitted=_values(fitted), parameters=which.names(),
                          cost_before=float(np.mean(d0 ** 2)), cost_after=float(np.mean(d1 ** 2)),
                          evaluations=evaluations, seconds=time.perf_counter() - t0, message=message,
-                         pose_rounds=int(pose_rounds), pose_change=move)
+                         pose_rounds=int(pose_rounds), pose_change=move, poses=P)
     return fitted, report
 
 
 def calibrate_shape_files(seq: str | Path, hand: str | Path | None, truth: str | Path, out: str | Path, *,
                           frames: list[int] | None = None, num_frames: int = DEFAULT_NUM_FRAMES,
                           calibration: str | Path | None = None, segmenter: str | Path | None = None,
-                          backend: str = "warp", device: str = "cpu", pose_rounds: int = 0,
+                          backend: str = "warp", device: str = "cpu", pose_rounds: int = POSE_ROUNDS,
                           log: Callable[[str], None] | None = None, **kwargs) -> ShapeReport:
     """``phalanx calibrate shape SEQ --hand hand.toml --truth truth.npz --out hand.toml``:
     read the inputs, fit, print the report through ``log`` (default click.echo)

@@ -174,3 +174,27 @@ def test_pose_search_mends_poses_solved_with_noise(take):
     err_before = np.linalg.norm(kp(noisy) - kp(exact), axis=-1).mean()
     err_after = np.linalg.norm(kp(mended) - kp(exact), axis=-1).mean()
     assert err_after < 0.7 * err_before, (err_before, err_after)
+
+
+def test_scorer_gives_each_frame_its_own_silhouettes_on_both_backends(take):
+    # the Warp scorer's kernel for a new shape reads each frame's uploaded tables;
+    # the numpy reference renders from scratch: the two must agree frame by frame
+    seq, _ = take
+    with Sequence.open(seq) as s:
+        truth = s.truth()
+        cams = load_calibration(s.calibration_path)
+        sils = [s.read_silhouettes(int(f)) for f in truth.frames[:3]]
+    poses = truth.poses[:3]
+    hand = true_hand()
+    thick = HandShape.default()
+    warp = FrameScorer(cams, sils)
+    ref = FrameScorer(cams, sils, backend="numpy")
+    try:
+        d_warp = warp.distances(thick, poses)
+        np.testing.assert_allclose(d_warp, ref.distances(thick, poses), rtol=1e-4, atol=1e-4)
+        assert d_warp.shape == (3, len(cams)) and np.all(d_warp > 0)
+        # the true hand in its own frames scores zero, and in a neighbour's frame it does not
+        assert np.all(warp.distances(hand, poses) == 0)
+        assert np.all(warp.distances(hand, poses[[1, 2, 0]]).sum(axis=1) > 0)
+    finally:
+        warp.close()

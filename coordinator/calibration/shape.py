@@ -196,7 +196,7 @@ class FrameScorer:
                 ev.set_frame(j, sils)
                 self._banks.append(ev)
         else:
-            self._numpy = LocalEvaluator(HandShape.default(), self.cameras, self.settings, backend=backend)
+            LocalEvaluator(HandShape.default(), self.cameras, self.settings, backend=backend)  # checks the backend
 
     @property
     def num_frames(self) -> int:
@@ -215,8 +215,7 @@ class FrameScorer:
                 kernel.adopt_frame(self._banks[j].kernels[0])
                 out.append(np.asarray(kernel.evaluate_poses(np.atleast_2d(p)), dtype=np.float64))
             return out
-        ev = self._numpy
-        ev.shape = shape  # the numpy path reads the shape at every call
+        ev = LocalEvaluator(shape, self.cameras, self.settings, backend=self.backend)
         for j, p in enumerate(poses):
             ev.set_frame(j, self.silhouettes[j])
             out.append(np.asarray(ev.evaluate(np.atleast_2d(p)), dtype=np.float64))

@@ -3,6 +3,7 @@ whose widths are known, calibrated from the default widths with the true poses."
 from __future__ import annotations
 
 import dataclasses
+import json
 
 import numpy as np
 import pytest
@@ -92,7 +93,7 @@ def test_recovers_radii_palm_thickness_and_width(take, tmp_path):
     lines: list[str] = []
     # the true poses: nothing for the pose search to mend
     report = calibrate_shape_files(seq, start, seq / "truth.npz", out, min_step=0.02, pose_rounds=0,
-                                   log=lines.append)
+                                   report_out=tmp_path / "shape.json", log=lines.append)
     print("\n".join(lines))
     fitted = HandShape.load(out)
     truth = true_hand()
@@ -118,6 +119,9 @@ def test_recovers_radii_palm_thickness_and_width(take, tmp_path):
         assert before > 0.02
         assert report.residual_after[cam] < 0.25 * before, (cam, before, report.residual_after[cam])
     assert report.fitted["palm_radius"] == pytest.approx(fitted.palm_radius)
+    saved = json.loads((tmp_path / "shape.json").read_text())
+    assert saved["residual_after"] == pytest.approx(report.residual_after)
+    assert len(saved["poses"]) == len(saved["frames"]) == 8
     assert any("cam_0: chamfer" in line for line in lines) and any("wrote" in line for line in lines)
 
 

@@ -402,8 +402,8 @@ def pattern_search(f: Callable[[np.ndarray], float], x0: np.ndarray, step: float
 def fit_widths(scorer: FrameScorer, h0: HandShape, poses: np.ndarray, which: ShapeParameters = ShapeParameters(),
                taper_weight: float = TAPER_WEIGHT, prior_weight: float = PRIOR_WEIGHT,
                width_prior: float = WIDTH_PRIOR, step: float = STEP, min_step: float = MIN_STEP,
-               max_evaluations: int = MAX_EVALUATIONS,
-               theta0: np.ndarray | None = None) -> tuple[np.ndarray, float, int, str]:
+               max_evaluations: int = MAX_EVALUATIONS, theta0: np.ndarray | None = None,
+               log: Callable[[str], None] | None = None, every_s: float = 10.0) -> tuple[np.ndarray, float, int, str]:
     """Solve for theta with the poses held fixed: the mean chamfer over frames and
     cameras plus K_taper and K_prior, by ``pattern_search``.  Returns
     (theta, objective, evaluations, why it stopped)."""
@@ -413,12 +413,19 @@ def fit_widths(scorer: FrameScorer, h0: HandShape, poses: np.ndarray, which: Sha
     if k:
         prior[n - k:] = max(prior_weight, width_prior)
 
+    state = {"n": 0, "best": math.inf, "last": time.monotonic()}
+
     def objective(theta: np.ndarray) -> float:
         d = scorer.distances(apply_parameters(h0, which, theta), poses)
         j = float(d.mean()) + float(np.sum((prior * theta) ** 2))
         if which.radii and taper_weight > 0:
             lr = theta[:15].reshape(5, 3)
             j += taper_weight * float(np.sum((lr[:, 0] - 2 * lr[:, 1] + lr[:, 2]) ** 2))
+        state["n"] += 1
+        state["best"] = min(state["best"], j)
+        if log is not None and time.monotonic() - state["last"] >= every_s:
+            state["last"] = time.monotonic()
+            log(f"shape: {state['n']} evaluations, objective {state['best']:.4f}")
         return j
 
     x0 = np.zeros(n) if theta0 is None else np.asarray(theta0, dtype=np.float64)
@@ -506,7 +513,7 @@ def calibrate_shape(sequence: str | Path | Sequence, shape: HandShape, poses, fr
                 P = refine_poses(scorer, apply_parameters(shape, which, theta), P, rounds=pose_rounds, seed=stage)
             theta, _, _, message = fit_widths(scorer, shape, P, which, taper_weight, prior_weight, width_prior,
                                               step if stage == 0 else step / 4, min_step, max_evaluations,
-                                              theta0=theta)
+                                              theta0=theta, log=say)
             d_stage = scorer.distances(apply_parameters(shape, which, theta), P)
             say(f"shape: stage {stage + 1}/{stages}: mean chamfer {d0.mean():.3f} -> {d_stage.mean():.3f} px")
         fitted = apply_parameters(shape, which, theta)
@@ -530,10 +537,14 @@ def calibrate_shape_files(seq: str | Path, hand: str | Path | None, truth: str |
                           frames: list[int] | None = None, num_frames: int = DEFAULT_NUM_FRAMES,
                           calibration: str | Path | None = None, segmenter: str | Path | None = None,
                           backend: str = "warp", device: str = "cpu", pose_rounds: int = POSE_ROUNDS,
-                          log: Callable[[str], None] | None = None, **kwargs) -> ShapeReport:
+                          report_out: str | Path | None = None, log: Callable[[str], None] | None = None,
+                          **kwargs) -> ShapeReport:
     """``phalanx calibrate shape SEQ --hand hand.toml --truth truth.npz --out hand.toml``:
     read the inputs, fit, print the report through ``log`` (default click.echo)
-    and write the new hand.toml atomically (``out`` may be ``hand``)."""
+    and write the new hand.toml atomically (``out`` may be ``hand``), and the
+    report as JSON to ``report_out`` if given.  ``hand`` None means SEQ/hand.toml
+    if there is one, else the default hand (as ``track`` and ``solve-truth`` read it);
+    ``kwargs`` go to ``calibrate_shape``."""
     import click
 
     say = log or click.echo
@@ -553,6 +564,13 @@ def calibrate_shape_files(seq: str | Path, hand: str | Path | None, truth: str |
         say(line)
     fitted.save(out)  # atomic
     say(f"wrote {out}")
+    if report_out is not None:
+        import json
+
+        from common.atomic import atomic_write_bytes
+
+        atomic_write_bytes(Path(report_out), json.dumps(report.to_dict(), indent=1).encode())
+        say(f"wrote {report_out}")
     return report
 
 

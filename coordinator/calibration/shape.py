@@ -43,14 +43,29 @@ frame sees stays where it was.
 
 Poses solved with the wrong widths are biased towards them, and a shape fitted
 to noisy poses comes out thin (a capsule that misses the silhouette's edge by
-a pose error costs more grown than shrunk).  So by default (``pose_rounds`` >
-0) the width fit alternates with a local random search on each frame's pose,
-a block of the pose at a time (``refine_poses``), against the current widths:
-fit, search, fit, search, fit.  Measured on the take above with poses off by
-5 degrees a joint (2.5 of global rotation, 0.25 units of position; the
-keypoints 1.07 units off): the fit alone left the radii 21% off on average
-(up to 54%), with the search 4.8% (up to 12%, the distal phalanges thin) and
-the keypoints 0.22 units off; at 2 degrees 5.6% against 4.5%.
+a pose error costs more grown than shrunk).  So by default the width fit
+alternates with a local random search on each frame's pose, a block of the
+pose at a time (``refine_poses``), against the current widths (fit, then
+``alternations`` times search and fit), and each width fit leaves out the
+quarter of the frames that the current shape and poses explain worst
+(``trim``): there the pose is wrong by more than any width can mend.
+
+Measured on a take of 60 frames (5 cameras, 128 px) drawn from a hand with
+radii 15-25% off the default either way, palm 30% thicker, knuckles 20% wider
+and wrist 15% narrower, 40 frames used:
+
+* the true poses: every radius within 2.1% (mean 1.0%), palm radius 2.2%,
+  knuckle spread 0.2%, wrist 1.3%, without the pose search;
+* poses with 5 degrees of noise a joint (2.5 of global rotation, 0.25 units
+  of position): radii 21% off on average (up to 54%) by the width fit alone,
+  4.8% (up to 12%) with the search (4 rounds, 2 alternations, no trim);
+* poses from ``solve-truth`` with the default hand (32 particles, 3 passes;
+  keypoints 1.55 units off the truth): with 4 rounds, 2 alternations and no
+  trim the radii came out 10.9% off on average (up to 41%, the distal
+  phalanges thin); with 6 rounds, 3 alternations and the trim (the defaults)
+  6.4% (up to 19%; the thumb's metacarpal, which lies along the palm, 17%
+  thin), palm radius 4%, knuckle spread 5%, wrist 4%, and the poses' keypoints
+  0.64 units off.
 """
 from __future__ import annotations
 
@@ -85,8 +100,12 @@ MAX_EVALUATIONS = 1500
 BOUND = 3.0
 # the local pose search's first spread: joint angles, global rotation (degrees), position (units)
 POSE_SIGMA = (4.0, 2.0, 0.2)
-# rounds of that search between width fits (0: the poses stay as given)
-POSE_ROUNDS = 4
+# rounds of that search between width fits (0: the poses stay as given), how
+# many times the two alternate, and the share of the worst-explained frames
+# each width fit leaves out
+POSE_ROUNDS = 6
+ALTERNATIONS = 3
+TRIM = 0.25
 
 
 # --------------------------------------------------------------------------- parameters
@@ -202,28 +221,31 @@ class FrameScorer:
     def num_frames(self) -> int:
         return len(self.silhouettes)
 
-    def evaluate(self, shape: HandShape, poses: list[np.ndarray] | np.ndarray) -> list[np.ndarray]:
-        """Distances (C, P_j) of each frame j's candidate poses (P_j, 27) for ``shape``."""
+    def evaluate(self, shape: HandShape, poses: list[np.ndarray] | np.ndarray,
+                 frames: list[int] | None = None) -> list[np.ndarray]:
+        """Distances (C, P_j) of candidate poses (P_j, 27) for ``shape``: ``poses[i]``
+        in frame ``frames[i]`` (default: frame i)."""
         from worker.evaluators import LocalEvaluator
 
         self.evaluations += 1
+        frames = list(range(len(poses))) if frames is None else list(frames)
         out = []
         if self.backend == "warp":
             kernel = LocalEvaluator(shape, self.cameras, self.settings, backend="warp", device=self.device,
                                     threads=1).kernels[0]
-            for j, p in enumerate(poses):
+            for j, p in zip(frames, poses):
                 kernel.adopt_frame(self._banks[j].kernels[0])
                 out.append(np.asarray(kernel.evaluate_poses(np.atleast_2d(p)), dtype=np.float64))
             return out
         ev = LocalEvaluator(shape, self.cameras, self.settings, backend=self.backend)
-        for j, p in enumerate(poses):
+        for j, p in zip(frames, poses):
             ev.set_frame(j, self.silhouettes[j])
             out.append(np.asarray(ev.evaluate(np.atleast_2d(p)), dtype=np.float64))
         return out
 
-    def distances(self, shape: HandShape, poses: np.ndarray) -> np.ndarray:
-        """(F, C) chamfer of frame j's one pose ``poses[j]``."""
-        return np.stack([d[:, 0] for d in self.evaluate(shape, list(poses))])
+    def distances(self, shape: HandShape, poses: np.ndarray, frames: list[int] | None = None) -> np.ndarray:
+        """(F, C) chamfer of one pose a frame: ``poses[i]`` in frame ``frames[i]`` (default i)."""
+        return np.stack([d[:, 0] for d in self.evaluate(shape, list(poses), frames)])
 
     def close(self) -> None:
         for ev in self._banks:
@@ -403,10 +425,14 @@ def fit_widths(scorer: FrameScorer, h0: HandShape, poses: np.ndarray, which: Sha
                taper_weight: float = TAPER_WEIGHT, prior_weight: float = PRIOR_WEIGHT,
                width_prior: float = WIDTH_PRIOR, step: float = STEP, min_step: float = MIN_STEP,
                max_evaluations: int = MAX_EVALUATIONS, theta0: np.ndarray | None = None,
-               log: Callable[[str], None] | None = None, every_s: float = 10.0) -> tuple[np.ndarray, float, int, str]:
-    """Solve for theta with the poses held fixed: the mean chamfer over frames and
-    cameras plus K_taper and K_prior, by ``pattern_search``.  Returns
-    (theta, objective, evaluations, why it stopped)."""
+               log: Callable[[str], None] | None = None, every_s: float = 10.0,
+               frames: list[int] | None = None) -> tuple[np.ndarray, float, int, str]:
+    """Solve for theta with the poses held fixed: the mean chamfer over frames
+    (``frames``: those of the scorer's to use, default all) and cameras plus
+    K_taper and K_prior, by ``pattern_search``.  Returns (theta, objective,
+    evaluations, why it stopped)."""
+    frames = list(range(scorer.num_frames)) if frames is None else list(frames)
+    poses = np.asarray(poses)[frames]
     n = which.size
     prior = np.full(n, prior_weight)
     k = which.width + which.wrist
@@ -416,7 +442,7 @@ def fit_widths(scorer: FrameScorer, h0: HandShape, poses: np.ndarray, which: Sha
     state = {"n": 0, "best": math.inf, "last": time.monotonic()}
 
     def objective(theta: np.ndarray) -> float:
-        d = scorer.distances(apply_parameters(h0, which, theta), poses)
+        d = scorer.distances(apply_parameters(h0, which, theta), poses, frames)
         j = float(d.mean()) + float(np.sum((prior * theta) ** 2))
         if which.radii and taper_weight > 0:
             lr = theta[:15].reshape(5, 3)
@@ -439,7 +465,8 @@ def calibrate_shape(sequence: str | Path | Sequence, shape: HandShape, poses, fr
                     which: ShapeParameters = ShapeParameters(), taper_weight: float = TAPER_WEIGHT,
                     prior_weight: float = PRIOR_WEIGHT, width_prior: float = WIDTH_PRIOR,
                     step: float = STEP, min_step: float = MIN_STEP,
-                    max_evaluations: int = MAX_EVALUATIONS, pose_rounds: int = POSE_ROUNDS, alternations: int = 2,
+                    max_evaluations: int = MAX_EVALUATIONS, pose_rounds: int = POSE_ROUNDS, alternations: int = ALTERNATIONS,
+                    trim: float = TRIM,
                     poses_source: str = "<poses>",
                     log: Callable[[str], None] | None = None) -> tuple[HandShape, ShapeReport]:
     """Fit the widths of ``shape`` to the silhouettes of ``sequence`` on frames with known poses.
@@ -449,13 +476,17 @@ def calibrate_shape(sequence: str | Path | Sequence, shape: HandShape, poses, fr
     ``num_frames`` of the posed frames, as far apart in pose as possible.
     ``cameras``: default the sequence's cameras from ``calibration`` (default
     the sequence's calibration.toml).  ``pose_rounds`` > 0 alternates the width
-    fit with that many rounds of local pose search per frame (twice).
+    fit with that many rounds of local pose search per frame (``alternations``
+    times).  ``trim`` leaves the worst-explained fraction of the frames out of
+    each width fit (chosen afresh before each).
     Returns the new shape and a report; the shape differs from ``shape`` only in
     the fitted widths."""
     t0 = time.perf_counter()
     say = log or (lambda m: None)
     if which.size == 0:
         raise ValueError("which: nothing to fit")
+    if not 0 <= trim < 1:
+        raise ValueError(f"trim: expected a fraction in [0, 1), got {trim}")
     seq = sequence if isinstance(sequence, Sequence) else Sequence.open(sequence)
     try:
         names = list(seq.info.cameras)
@@ -511,9 +542,17 @@ def calibrate_shape(sequence: str | Path | Sequence, shape: HandShape, poses, fr
         for stage in range(stages):
             if stage > 0:
                 P = refine_poses(scorer, apply_parameters(shape, which, theta), P, rounds=pose_rounds, seed=stage)
+            used = list(range(len(P)))
+            if trim > 0:
+                # the frames the current shape and poses explain worst are the
+                # likeliest to hold a pose that no width can mend
+                per = scorer.distances(apply_parameters(shape, which, np.zeros(which.size) if theta is None
+                                                        else theta), P).mean(axis=1)
+                keep = max(1, int(round(len(P) * (1 - trim))))
+                used = sorted(int(j) for j in np.argsort(per)[:keep])
             theta, _, _, message = fit_widths(scorer, shape, P, which, taper_weight, prior_weight, width_prior,
                                               step if stage == 0 else step / 4, min_step, max_evaluations,
-                                              theta0=theta, log=say)
+                                              theta0=theta, log=say, frames=used)
             d_stage = scorer.distances(apply_parameters(shape, which, theta), P)
             say(f"shape: stage {stage + 1}/{stages}: mean chamfer {d0.mean():.3f} -> {d_stage.mean():.3f} px")
         fitted = apply_parameters(shape, which, theta)

@@ -118,6 +118,7 @@ def test_recovers_radii_palm_thickness_and_width(take, tmp_path):
     for cam, before in report.residual_before.items():
         assert before > 0.02
         assert report.residual_after[cam] < 0.25 * before, (cam, before, report.residual_after[cam])
+    assert report.residual_given_poses == report.residual_after  # no pose search
     assert report.fitted["palm_radius"] == pytest.approx(fitted.palm_radius)
     saved = json.loads((tmp_path / "shape.json").read_text())
     assert saved["residual_after"] == pytest.approx(report.residual_after)

@@ -334,12 +334,13 @@ class ShapeReport:
 
     cameras: list[str]
     frames: list[int]
-    residual_before: dict[str, float]
-    residual_after: dict[str, float]
+    residual_before: dict[str, float]  # the start shape, the given poses
+    residual_after: dict[str, float]  # the fitted shape, the poses the fit ended with
+    residual_given_poses: dict[str, float]  # the fitted shape, the given poses
     start: dict[str, object]
     fitted: dict[str, object]
     parameters: list[str]
-    cost_before: float
+    cost_before: float  # mean chamfer over frames and cameras, pixels
     cost_after: float
     evaluations: int
     seconds: float
@@ -353,7 +354,8 @@ class ShapeReport:
         out = [f"shape from silhouettes: {len(self.frames)} frames x {len(self.cameras)} cameras, "
                f"{len(self.parameters)} parameters, {self.evaluations} evaluations, {self.seconds:.1f} s"]
         for c in self.cameras:
-            out.append(f"  {c}: chamfer {self.residual_before[c]:.3f} -> {self.residual_after[c]:.3f} px")
+            out.append(f"  {c}: chamfer {self.residual_before[c]:.3f} -> {self.residual_after[c]:.3f} px"
+                       + (f" ({self.residual_given_poses[c]:.3f} with the given poses)" if self.pose_rounds else ""))
         out.append(f"  palm_radius {self.start['palm_radius']:.3f} -> {self.fitted['palm_radius']:.3f}, "
                    f"palm spread {self.start['palm_spread']:.3f} -> {self.fitted['palm_spread']:.3f}, "
                    f"wrist width {self.start['wrist_width']:.3f} -> {self.fitted['wrist_width']:.3f}, "
@@ -465,8 +467,8 @@ def calibrate_shape(sequence: str | Path | Sequence, shape: HandShape, poses, fr
                     which: ShapeParameters = ShapeParameters(), taper_weight: float = TAPER_WEIGHT,
                     prior_weight: float = PRIOR_WEIGHT, width_prior: float = WIDTH_PRIOR,
                     step: float = STEP, min_step: float = MIN_STEP,
-                    max_evaluations: int = MAX_EVALUATIONS, pose_rounds: int = POSE_ROUNDS, alternations: int = ALTERNATIONS,
-                    trim: float = TRIM,
+                    max_evaluations: int = MAX_EVALUATIONS, pose_rounds: int = POSE_ROUNDS,
+                    alternations: int = ALTERNATIONS, trim: float = TRIM,
                     poses_source: str = "<poses>",
                     log: Callable[[str], None] | None = None) -> tuple[HandShape, ShapeReport]:
     """Fit the widths of ``shape`` to the silhouettes of ``sequence`` on frames with known poses.
@@ -557,6 +559,7 @@ def calibrate_shape(sequence: str | Path | Sequence, shape: HandShape, poses, fr
             say(f"shape: stage {stage + 1}/{stages}: mean chamfer {d0.mean():.3f} -> {d_stage.mean():.3f} px")
         fitted = apply_parameters(shape, which, theta)
         d1 = scorer.distances(fitted, P)
+        d_shape = d1 if stages == 1 else scorer.distances(fitted, P0)
         evaluations = scorer.evaluations
     finally:
         scorer.close()
@@ -565,8 +568,9 @@ def calibrate_shape(sequence: str | Path | Sequence, shape: HandShape, poses, fr
     move = float(np.linalg.norm(keypoints3d(P, fitted) - keypoints3d(P0, fitted), axis=-1).mean())
     report = ShapeReport(cameras=[c.name for c in cameras], frames=frames,
                          residual_before=_camera_means(d0, cameras), residual_after=_camera_means(d1, cameras),
+                         residual_given_poses=_camera_means(d_shape, cameras),
                          start=_values(shape), fitted=_values(fitted), parameters=which.names(),
-                         cost_before=float(np.mean(d0 ** 2)), cost_after=float(np.mean(d1 ** 2)),
+                         cost_before=float(np.mean(d0)), cost_after=float(np.mean(d1)),
                          evaluations=evaluations, seconds=time.perf_counter() - t0, message=message,
                          pose_rounds=int(pose_rounds), pose_change=move, poses=P)
     return fitted, report

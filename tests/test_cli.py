@@ -282,3 +282,24 @@ def test_corrupt_tracks_file_is_refused(workdir, tmp_path):
     np.savez(p, frames=np.arange(3))
     r = run("evaluate", p, workdir / "test")
     assert r.exit_code != 0 and "tracks.npz" in r.output
+
+
+def test_synth_foreign_renderer_writes_a_take_without_a_hand_file(tmp_path):
+    out = tmp_path / "foreign"
+    r = run("synth", out, "--renderer", "foreign", "--frames", "4", "--cameras", "2", "--size", "48",
+            "--object", "ball", "--transitions", "6")
+    assert r.exit_code == 0, r.output
+    from common.sequence import Sequence
+
+    with Sequence.open(out) as s:
+        truth = s.truth()
+        assert s.info.num_frames == 4 and len(s.info.cameras) == 2
+        assert truth is not None and truth.keypoints3d.shape == (4, 22, 3)
+    # a foreign hand has no phalanx shape: the pipeline calibrates one
+    assert not (out / "hand.toml").exists()
+
+
+def test_synth_object_needs_the_foreign_renderer(tmp_path):
+    r = CliRunner().invoke(main, ["synth", str(tmp_path / "s"), "--frames", "4", "--object", "pen"])
+    assert r.exit_code != 0 and "--renderer foreign" in r.output
+    assert not (tmp_path / "s").exists()

@@ -29,9 +29,15 @@ from coordinator.cli.base import friendly
 @click.option("--keypoint-noise", type=click.FloatRange(0), default=0.5, show_default=True,
               help="Label noise of keypoints2d.json, pixels.")
 @click.option("--seed", type=int, default=0, show_default=True, help="Random seed of the poses and the noise.")
+@click.option("--renderer", type=click.Choice(["phalanx", "foreign"]), default="phalanx", show_default=True,
+              help="Who draws the hand: phalanx's own capsule model (the tracker's), or an independent mesh hand "
+                   "with its own kinematics and surface (tapered elliptical fingers, a thick palm, webs, a "
+                   "forearm stub), for scoring the tracker on a hand it did not draw.")
+@click.option("--object", "held_object", type=click.Choice(["none", "ball", "pen"]), default=None,
+              help="Foreign renderer only: an object held in the hand (default: a pen for --variant pen, else none).")
 @friendly
 def synth(out, variant, kind, num_cameras, image_size, transitions, frames_per_transition, frames, faults,
-          keypoint_noise, seed):
+          keypoint_noise, seed, renderer, held_object):
     """Write a synthetic multi-camera sequence to OUT (silhouettes, labels, keypoints, truth)."""
     from coordinator.synthesis.synth import SynthSettings, synthesize
 
@@ -39,7 +45,14 @@ def synth(out, variant, kind, num_cameras, image_size, transitions, frames_per_t
                       transitions=transitions, frames_per_transition=frames_per_transition,
                       frames=frames, faults=faults, keypoint_noise=keypoint_noise, seed=seed,
                       name=Path(out).name)
-    r = synthesize(out, s)
+    if renderer == "foreign":
+        from coordinator.synthesis.foreign import ForeignSettings, synthesize_foreign
+
+        r = synthesize_foreign(out, ForeignSettings.from_synth(s, held_object=held_object))
+    elif held_object is not None:
+        raise click.UsageError("--object: only the foreign renderer draws held objects (--renderer foreign)")
+    else:
+        r = synthesize(out, s)
     click.echo(f"wrote {len(r.poses)} frames x {num_cameras} cameras to {out}")
 
 

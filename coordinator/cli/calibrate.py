@@ -112,6 +112,36 @@ def hand(seq: str, out: str, frames: str | None, calibration: str | None, shape_
     click.echo(f"wrote {out}")
 
 
+@calibrate.command("shape")
+@click.argument("seq", type=click.Path(exists=True, file_okay=False))
+@click.option("--hand", "hand_path", type=click.Path(exists=True, dir_okay=False), default=None,
+              help="The hand to start from, e.g. from `phalanx calibrate hand` (default: SEQ/hand.toml, else "
+                   "Buchholz's proportions).")
+@click.option("--truth", "truth_path", type=click.Path(exists=True, dir_okay=False), required=True,
+              help="Poses of SEQ's frames (truth.npz, e.g. from `phalanx solve-truth`).")
+@click.option("--out", type=click.Path(dir_okay=False), required=True,
+              help="hand.toml to write (may be the --hand file itself).")
+@click.option("--frames", default=None, help="Comma-separated frames to fit on (default: --num-frames spread ones).")
+@click.option("--num-frames", type=click.IntRange(1), default=40, show_default=True,
+              help="Frames to fit on, chosen as far apart in pose as possible.")
+@click.option("--calibration", type=click.Path(exists=True, dir_okay=False), default=None,
+              help="Cameras (default: SEQ/calibration.toml).")
+@click.option("--segmenter", type=click.Path(exists=True, dir_okay=False), default=None,
+              help="Skin segmenter for rgb sequences (segmenter.npz).")
+@click.option("--device", default="cpu", show_default=True, help="Warp device of the chamfer: cpu or cuda:N.")
+@click.option("--report", "report_out", type=click.Path(dir_okay=False), default=None,
+              help="Also write the fit's report (per-camera residuals, fitted values) as JSON.")
+@friendly
+def shape(seq, hand_path, truth_path, out, frames, num_frames, calibration, segmenter, device, report_out):
+    """Fit the widths the silhouettes see (capsule radii, palm thickness and width) to SEQ's silhouettes at the
+    poses of --truth, the hand's lengths kept (extends seed eq. 3.5)."""
+    from coordinator.calibration.shape import calibrate_shape_files
+
+    calibrate_shape_files(seq, hand_path, truth_path, out, frames=parse_frames(frames), num_frames=num_frames,
+                          calibration=calibration, segmenter=segmenter, device=device, report_out=report_out,
+                          log=click.echo)
+
+
 @click.command("solve-truth")
 @click.argument("seq", type=click.Path(exists=True, file_okay=False))
 @click.option("--hand", "hand_path", type=click.Path(exists=True, dir_okay=False), default=None,

@@ -20,7 +20,10 @@ rig's working volume when one is given.
 """
 from __future__ import annotations
 
+import copy
+import math
 import os
+import threading
 import zipfile
 from typing import Iterable, Protocol, Sequence, runtime_checkable
 
@@ -78,7 +81,55 @@ class Dynamics(Protocol):
     """What the particle filter needs from a system model."""
 
     def propagate(self, particles: np.ndarray, rng: np.random.Generator,
-                  normals: np.ndarray | None = None) -> np.ndarray: ...
+                  normals: np.ndarray | None = None, out: np.ndarray | None = None) -> np.ndarray: ...
+
+
+# Rows of one BLAS product of the motion model: OpenBLAS runs a product of
+# m n k <= 262144 (here m <= 256 rows of 27 x 27) on the calling thread, where
+# a larger one wakes its other threads, which on a loaded 2-core machine costs
+# milliseconds against the product's tens of microseconds.  A multiple of every
+# kernel's row unroll, so that each row meets the same kernel as in one product
+# of all the rows (tests/test_filter_reference.py holds the two equal).
+_PRODUCT_ROWS = 256
+
+
+def _output(out: np.ndarray | None, x: np.ndarray) -> np.ndarray:
+    """Where a propagate writes: ``out`` (checked) or a new array like ``x``."""
+    if out is None:
+        return np.empty_like(x)
+    if out.shape != x.shape or out.dtype != np.float64 or not out.flags.c_contiguous:
+        raise ValueError(f"out: expected a C-contiguous float64 array of shape {x.shape}, "
+                         f"got {out.dtype} {out.shape}")
+    if np.may_share_memory(out, x):
+        raise ValueError("out: must not overlap the particles")
+    return out
+
+
+def _tiled(row: np.ndarray, n: int, cache: dict) -> np.ndarray:
+    """``row`` (27,) repeated to (n, 27), kept in ``cache`` for the next call: a
+    ufunc between an (n, 27) array and a (27,) row runs an inner loop of 27 a row,
+    three to four times slower than between two contiguous (n, 27) arrays."""
+    t = cache.get(n)
+    if t is None:
+        t = np.tile(row, (n, 1))
+        t.setflags(write=False)
+        cache.clear()
+        cache[n] = t
+    return t
+
+
+_MIN, _MAX = np.minimum.reduce, np.maximum.reduce
+
+
+def _rotations_in_range(x: np.ndarray) -> bool:
+    """True when every rotation of x (N, 27) lies in [-180, 180) (False with a NaN):
+    a min and a max a column, where the (N, 3) comparisons of ``outside_wrap_range``
+    run an inner loop of 3 a row."""
+    for j in range(ROT_SLICE.start, ROT_SLICE.stop):
+        col = x[:, j]
+        if not (_MIN(col) >= -180.0 and _MAX(col) < 180.0):
+            return False
+    return True
 
 
 def _standard_normals(n: int, rng: np.random.Generator, normals: np.ndarray | None) -> np.ndarray:
@@ -170,6 +221,62 @@ def _constrain_in_place(x: np.ndarray, bounds: np.ndarray) -> np.ndarray:
     return x
 
 
+class _Constraint:
+    """K for one working volume, with its per-column bounds built once (and tiled to
+    the particle count) rather than in every propagate.
+
+    ``serves(source)``: whether this was built from ``source`` as it is now (the
+    same object with the same values, since an array can change in place).
+    """
+
+    def __init__(self, source: np.ndarray | Sequence | None):
+        b = check_position_bounds(source)
+        self.source = source
+        self.snapshot = self._values(source)
+        self.lower, self.upper = _CLAMP_LOWER.copy(), _CLAMP_UPPER.copy()
+        self.lower[POS_SLICE], self.upper[POS_SLICE] = b[:, 0], b[:, 1]
+        self._lower_tiles: dict = {}
+        self._upper_tiles: dict = {}
+
+    @staticmethod
+    def _values(source):
+        if source is None:
+            return None
+        if isinstance(source, np.ndarray):
+            return source.tobytes()
+        return copy.deepcopy(source)  # a nested list or tuple, compared with ==
+
+    def serves(self, source) -> bool:
+        if source is not self.source:
+            return False
+        if source is None:
+            return True
+        if isinstance(source, np.ndarray):
+            return source.tobytes() == self.snapshot
+        try:
+            return bool(source == self.snapshot)
+        except (TypeError, ValueError):  # elements that do not compare to one truth value
+            return False
+
+    def apply(self, x: np.ndarray) -> np.ndarray:
+        """K applied to x (N, 27) float64 in place (as ``_constrain_in_place``)."""
+        n = x.shape[0]
+        # K_j(x_j) = min(max(x_j, l_j), h_j)                          (eq. 4.6)
+        np.maximum(x, _tiled(self.lower, n, self._lower_tiles), out=x)
+        np.minimum(x, _tiled(self.upper, n, self._upper_tiles), out=x)
+        if not _rotations_in_range(x):
+            wrap_in_place(x[:, ROT_SLICE])
+        return x
+
+
+def _constraint_for(model) -> _Constraint:
+    """The model's K for its current ``position_bounds`` (rebuilt when they change)."""
+    k = model.__dict__.get("_constraint")
+    if k is None or not k.serves(model.position_bounds):
+        k = model._constraint = _Constraint(model.position_bounds)
+    return k
+
+
 def _bounds_to_dict(b: np.ndarray) -> list[list[float | None]]:
     # JSON has no infinity; None stands for "unbounded"
     return [[None if not np.isfinite(v) else float(v) for v in row] for row in b]
@@ -185,6 +292,7 @@ class SimpleModel:
         self.variance = _check_variance(variance)
         # Sigma_global is diagonal, so its square root is elementwise
         self._std = np.sqrt(self.sigma * self.variance)
+        self._std_tiles: dict = {}
 
     @classmethod
     def from_training(
@@ -211,16 +319,18 @@ class SimpleModel:
         variance = np.maximum(np.var(dev, axis=0, ddof=1), float(min_variance))
         return cls(sigma=sigma, variance=variance, **kwargs)
 
-    def _noise(self, n: int, rng: np.random.Generator, normals: np.ndarray | None) -> np.ndarray:
+    def _noise_into(self, n: int, rng: np.random.Generator, normals: np.ndarray | None,
+                    out: np.ndarray) -> np.ndarray:
         # v ~ N(0, sigma * Sigma_global)                       (eq. 4.3)
-        return _standard_normals(n, rng, normals) * self._std
+        return np.multiply(_standard_normals(n, rng, normals), _tiled(self._std, n, self._std_tiles), out=out)
 
     def propagate(self, particles: np.ndarray, rng: np.random.Generator,
-                  normals: np.ndarray | None = None) -> np.ndarray:
+                  normals: np.ndarray | None = None, out: np.ndarray | None = None) -> np.ndarray:
+        """x_{k-1} (N, 27) -> x_k, into ``out`` when given (not overlapping the particles)."""
         x = _check_particles(particles)
         _check_rng(rng)
         # x_k = x_{k-1} + v_{k-1}                               (eq. 4.2)
-        v = self._noise(x.shape[0], rng, normals)
+        v = self._noise_into(x.shape[0], rng, normals, _output(out, x))
         v += x
         return v
 
@@ -243,13 +353,13 @@ class ConstrainedModel(SimpleModel):
         self.position_bounds = check_position_bounds(position_bounds)
 
     def propagate(self, particles: np.ndarray, rng: np.random.Generator,
-                  normals: np.ndarray | None = None) -> np.ndarray:
+                  normals: np.ndarray | None = None, out: np.ndarray | None = None) -> np.ndarray:
         x = _check_particles(particles)
         _check_rng(rng)
         # x_k = K(x_{k-1} + v_{k-1})                            (eq. 4.4)
-        v = self._noise(x.shape[0], rng, normals)
+        v = self._noise_into(x.shape[0], rng, normals, _output(out, x))
         v += x
-        return _constrain_in_place(v, check_position_bounds(self.position_bounds))
+        return _constraint_for(self).apply(v)
 
     def to_dict(self) -> dict:
         d = super().to_dict()
@@ -434,26 +544,68 @@ class MotionModel:
             raise ValueError(f"poses: expected shape (N, {NUM_DOF}), got {p.shape}")
         return _nearest(_cluster_features(p), self.centers_)
 
+    def _centre_terms(self) -> tuple[np.ndarray, np.ndarray]:
+        """(||c_j||^2 (k,), c^T (27, k)) of ``_nearest``, kept while ``centers_`` stays as it is."""
+        c = self.centers_
+        cached = self.__dict__.get("_centres")
+        if cached is None or cached[0] is not c or cached[1] != c.tobytes():
+            c64 = np.asarray(c, dtype=np.float64)
+            cached = self._centres = (c, c.tobytes(), np.einsum("ij,ij->i", c64, c64)[None, :], c64.T)
+        return cached[2], cached[3]
+
+    def _nearest_into(self, x: np.ndarray, work: "_MotionWork") -> np.ndarray:
+        """``predict_cluster(x)`` with the centre terms kept and the products in ``work``."""
+        f = x if _rotations_in_range(x) else _cluster_features(x)
+        norms, centres_t = self._centre_terms()
+        # ||c_j||^2 - 2 x.c_j, argmin over j                 (as _nearest)
+        d = np.matmul(f, centres_t, out=work.distances)
+        d *= 2.0
+        np.subtract(norms, d, out=d)
+        return d.argmin(axis=1)
+
+    def _noise_into(self, c: np.ndarray, v: np.ndarray, m: np.ndarray, work: "_MotionWork") -> None:
+        """m_i = L_{c_i} v_i for every particle (eq. 4.10 before sqrt(sigma))."""
+        chol = self.cholesky_
+        k, n = chol.shape[0], c.shape[0]
+        if n == 0:
+            return
+        counts = np.bincount(c, minlength=k)
+        first = c[0]
+        if counts[first] == n:  # the whole cloud near one centre
+            _product(v, chol[first].T, m)
+            return
+        # the particles grouped by cluster, in their own order within each
+        # (a stable sort: the rows of v[c == j], as one product a cluster sees them)
+        order = np.argsort(c.astype(np.uint8) if k <= 256 else c, kind="stable")
+        vs = np.take(v, order, axis=0, out=work.sorted_normals)
+        ms = work.sorted_noise
+        start = 0
+        for j in np.flatnonzero(counts):
+            stop = start + int(counts[j])
+            # rows v_i L_j^T of the particles nearest c_j          (eq. 4.10)
+            _product(vs[start:stop], chol[j].T, ms[start:stop])
+            start = stop
+        m[order] = ms
+
     def propagate(self, particles: np.ndarray, rng: np.random.Generator,
-                  normals: np.ndarray | None = None) -> np.ndarray:
+                  normals: np.ndarray | None = None, out: np.ndarray | None = None) -> np.ndarray:
         self._check_fitted()
         x = _check_particles(particles)
         _check_rng(rng)
         sigma = _check_sigma(self.sigma)
-        c = self.predict_cluster(x)
+        work = _motion_work(x.shape[0], self.centers_.shape[0])
+        c = self._nearest_into(x, work)
         v = _standard_normals(x.shape[0], rng, normals)
+        m = _output(out, x)
         # m(x, v) = sqrt(sigma) * L_{argmin_j ||x - c_j||} v           (eq. 4.10),
         # a product a cluster (rows v L_j^T) rather than a factor gathered for
         # every particle (an (N, 27, 27) copy)
-        m = np.empty_like(x)
-        for j in range(self.cholesky_.shape[0]):
-            rows = c == j
-            if rows.any():
-                m[rows] = v[rows] @ self.cholesky_[j].T
-        m *= np.sqrt(sigma)
+        self._noise_into(c, v, m, work)
+        if sigma != 1.0:  # x * 1.0 is x, bit for bit
+            m *= math.sqrt(sigma)
         m += x
         # x_k = K(x_{k-1} + m(x_{k-1}, v_{k-1}))                        (eq. 4.11)
-        return _constrain_in_place(m, check_position_bounds(self.position_bounds))
+        return _constraint_for(self).apply(m)
 
     def to_dict(self) -> dict:
         return {
@@ -569,6 +721,43 @@ class MotionModel:
         model.ridges_ = ridges.astype(np.float64)
         model.pose_variance_ = pose_var.astype(np.float64)
         return model
+
+
+class _MotionWork:
+    """One thread's scratch arrays of ``MotionModel.propagate`` for n particles, k clusters."""
+
+    def __init__(self, n: int, k: int):
+        self.key = (n, k)
+        self.distances = np.empty((n, k))
+        self.sorted_normals = np.empty((n, NUM_DOF))
+        self.sorted_noise = np.empty((n, NUM_DOF))
+
+
+_WORK = threading.local()
+
+
+def _motion_work(n: int, k: int) -> _MotionWork:
+    w = getattr(_WORK, "motion", None)
+    if w is None or w.key != (n, k):
+        w = _WORK.motion = _MotionWork(n, k)
+    return w
+
+
+def _product(a: np.ndarray, b: np.ndarray, out: np.ndarray) -> np.ndarray:
+    """out = a @ b, in blocks of ``_PRODUCT_ROWS`` rows (each on the calling thread).
+
+    A block of one row would be a vector-matrix product (NumPy calls gemv, whose
+    sums run in another order), so a last row left alone joins the block before.
+    """
+    m = a.shape[0]
+    s = 0
+    while s < m:
+        e = s + _PRODUCT_ROWS
+        if e >= m - 1:
+            e = m
+        np.matmul(a[s:e], b, out=out[s:e])
+        s = e
+    return out
 
 
 def _nearest(features: np.ndarray, centers: np.ndarray) -> np.ndarray:

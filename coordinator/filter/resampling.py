@@ -6,6 +6,8 @@ keep, so the filter stays reproducible from one seed.
 """
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 __all__ = [
@@ -15,65 +17,100 @@ __all__ = [
     "systematic_resample",
     "effective_sample_size",
     "RESAMPLERS",
+    "ResampleWork",
 ]
 
 
-def check_weights(weights: np.ndarray) -> np.ndarray:
-    """Return ``weights`` as a normalised float64 vector, or raise ValueError."""
+class ResampleWork:
+    """Arrays a resampler of n particles reuses from call to call (the filter keeps one)."""
+
+    def __init__(self, n: int):
+        self.n = n
+        self.normalised = np.empty(n)
+        self.cumulative = np.empty(n)
+        self.uniform = np.empty(n)
+        self.steps = np.arange(n, dtype=np.float64)
+
+    def fits(self, n: int) -> bool:
+        return self.n == n
+
+
+def check_weights(weights: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+    """Return ``weights`` as a normalised float64 vector (into ``out`` when given), or raise ValueError."""
     w = np.asarray(weights, dtype=np.float64)
     if w.ndim != 1 or w.shape[0] == 0:
         raise ValueError(f"weights: expected shape (N,) with N >= 1, got {w.shape}")
-    if not np.all(np.isfinite(w)):
-        raise ValueError("weights: contains non-finite values")
-    if np.any(w < 0):
-        raise ValueError("weights: contains negative values")
-    total = w.sum()
-    if total <= 0:
-        raise ValueError("weights: sum to zero")
-    return w / total
+    total = np.add.reduce(w)  # w.sum() without its Python wrapper
+    # finite, non-negative, a positive finite sum: two reductions; the
+    # elementwise checks below only name what is wrong
+    if not (np.minimum.reduce(w) >= 0.0 and math.isfinite(total) and total > 0):
+        if not np.all(np.isfinite(w)):
+            raise ValueError("weights: contains non-finite values")
+        if np.any(w < 0):
+            raise ValueError("weights: contains negative values")
+        if total <= 0:
+            raise ValueError("weights: sum to zero")
+    # w_i / sum_j w_j
+    return np.divide(w, total, out=out)
 
 
-def cumulative_weights(weights: np.ndarray) -> np.ndarray:
+def cumulative_weights(weights: np.ndarray, work: ResampleWork | None = None) -> np.ndarray:
     """c_i = sum_{j<=i} w_j, with c_N forced to exactly 1.
 
     Rounding can leave the sum at 1 - 1e-16; a uniform draw in that gap would
     then index past the end, so the last entry is pinned (as filterpy does).
+    ``work`` (for len(weights) particles): the arrays to write into.
     """
-    w = check_weights(weights)
+    if work is not None and not work.fits(np.shape(weights)[0]):
+        work = None
+    w = check_weights(weights, None if work is None else work.normalised)
     # c_i = c_{i-1} + w_i          (Algorithm 2, lines 2-4)
-    c = np.cumsum(w)
+    c = w.cumsum(out=None if work is None else work.cumulative)
     # c_N = 1                      (Algorithm 2, comment after line 4);
-    # the clip keeps c monotone when an earlier partial sum rounds above 1.
-    np.minimum(c, 1.0, out=c)
+    # the clip keeps c monotone when an earlier partial sum rounds above 1
+    # (a sum of non-negative terms never decreases, so c_{N-1} is the largest
+    # of the others: no pass over c when it is not above 1)
+    if c.shape[0] > 1 and not c[-2] <= 1.0:
+        np.minimum(c, 1.0, out=c)
     c[-1] = 1.0
     return c
 
 
-def multinomial_resample(weights: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+def multinomial_resample(weights: np.ndarray, rng: np.random.Generator,
+                         work: ResampleWork | None = None) -> np.ndarray:
     """Algorithm 2: N independent draws from the discrete distribution ``weights``."""
-    c = cumulative_weights(weights)
+    if work is not None and not work.fits(np.shape(weights)[0]):
+        work = None
+    c = cumulative_weights(weights, work)
     n = c.shape[0]
-    # r ~ U[0, 1)                  (Algorithm 2, line 6)
-    r = rng.random(n)
+    # r ~ U[0, 1)                  (Algorithm 2, line 6); the same stream as rng.random(n)
+    r = rng.random(n) if work is None else rng.random(out=work.uniform)
     # s such that c_{s-1} <= r < c_s  (binary search, Algorithm 2, line 7);
     # side="right" gives exactly that half-open interval, so zero-weight
     # particles (c_{s-1} == c_s) are never picked.
-    return np.searchsorted(c, r, side="right").astype(np.intp)
+    return c.searchsorted(r, side="right").astype(np.intp, copy=False)
 
 
-def systematic_resample(weights: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+def systematic_resample(weights: np.ndarray, rng: np.random.Generator,
+                        work: ResampleWork | None = None) -> np.ndarray:
     """Systematic resampling: one uniform offset, N evenly spaced positions.
 
     Lower variance than multinomial: particle i is kept floor(N w_i) or
     ceil(N w_i) times.
     """
-    c = cumulative_weights(weights)
+    if work is not None and not work.fits(np.shape(weights)[0]):
+        work = None
+    c = cumulative_weights(weights, work)
     n = c.shape[0]
     # u_j = (j + u) / N, u ~ U[0, 1)
-    positions = (np.arange(n) + rng.random()) / n
+    if work is None:
+        positions = (np.arange(n) + rng.random()) / n
+    else:
+        positions = np.add(work.steps, rng.random(), out=work.uniform)
+        np.divide(positions, n, out=positions)
     # (N - 1 + u) / N rounds to exactly 1.0 for u just below 1; keep it inside [0, 1)
     np.minimum(positions, np.nextafter(1.0, 0.0), out=positions)
-    return np.searchsorted(c, positions, side="right").astype(np.intp)
+    return c.searchsorted(positions, side="right").astype(np.intp, copy=False)
 
 
 def effective_sample_size(weights: np.ndarray) -> float:

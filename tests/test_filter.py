@@ -309,5 +309,5 @@ def test_a_model_without_normals_draws_from_the_filter_generator():
                             np.random.default_rng(5))
         pf.initialize(_target())
         runs.append(pf.step(0, None).estimate)
-        assert pf._ahead is None  # nothing drawn ahead for it
+        assert "noise" not in pf._helpers  # nothing drawn ahead for it
     np.testing.assert_array_equal(runs[0], runs[1])

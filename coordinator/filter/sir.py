@@ -13,15 +13,26 @@ The system noise of the next propagate does not depend on this iteration's
 weights, so its standard normal deviates are drawn on a helper thread while
 the evaluator works (NumPy releases the GIL while it fills them). They come
 from their own stream, seeded from the filter's generator when the filter is
-made, so a seed still reproduces a run exactly, whatever the threads do.
+made, so a seed still reproduces a run exactly, whatever the threads do.  In
+the same way the sines and cosines of the estimate (``weighted_mean_pose``'s
+circular means, the most costly part of a frame's arithmetic) are taken on a
+helper thread while the last iteration's particles are evaluated: they do not
+depend on the weights.
+
+The arrays of an iteration (particles before and after propagate, distances,
+weights, the resampler's) are made once per particle count and reused; only
+the float32 poses handed to the evaluator are new each iteration (it may keep
+them: a remote evaluator sends them zero-copy).
 """
 from __future__ import annotations
 
 import dataclasses
 import inspect
 import math
+import queue
+import threading
 import time
-from concurrent.futures import Future, ThreadPoolExecutor
+import weakref
 from dataclasses import dataclass, field
 from typing import Any, Callable, Mapping, Protocol, Sequence, runtime_checkable
 
@@ -29,7 +40,7 @@ import numpy as np
 
 from common.pose import ANGLE_MASK, NUM_DOF, WRAP_MASK, wrap_degrees, wrap_in_place
 from coordinator.filter.dynamics import Dynamics
-from coordinator.filter.resampling import RESAMPLERS, effective_sample_size
+from coordinator.filter.resampling import RESAMPLERS, ResampleWork, effective_sample_size
 
 __all__ = [
     "Evaluator",
@@ -179,22 +190,132 @@ def weighted_mean_pose(particles: np.ndarray, weights: np.ndarray) -> np.ndarray
     w = np.asarray(weights, dtype=np.float64)
     if w.shape != (p.shape[0],):
         raise ValueError(f"weights: expected shape ({p.shape[0]},), got {w.shape}")
+    return _weighted_mean_of_terms(p, w, _angle_terms(p))
+
+
+def _angle_terms(p: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The weight-free part of ``weighted_mean_pose``: the angles wrapped to
+    [-180, 180) and their sines and cosines, (N, 24) each."""
+    angles, rad = _angles(p)
+    return angles, np.sin(rad), np.cos(rad)
+
+
+def _angles(p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    angles = wrap_in_place(p[:, ANGLE_MASK])  # a copy (boolean index), in [-180, 180)
+    return angles, np.deg2rad(angles)
+
+
+def _sines(p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    angles, rad = _angles(p)
+    return angles, np.sin(rad)
+
+
+def _cosines(p: np.ndarray) -> np.ndarray:
+    return np.cos(_angles(p)[1])
+
+
+def _weighted_mean_of_terms(p: np.ndarray, w: np.ndarray,
+                            terms: tuple[np.ndarray, np.ndarray, np.ndarray]) -> np.ndarray:
     if not np.all(np.isfinite(w)) or np.any(w < 0) or w.sum() <= 0:
         raise ValueError("weights: expected finite, non-negative values with a positive sum")
     w = w / w.sum()
+    angles, sin, cos = terms
 
     # linear mean: x_bar = sum_i w_i x_i
     mean = w @ p
-    angles = wrap_in_place(p[:, ANGLE_MASK])  # a copy (boolean index), in [-180, 180)
-    rad = np.deg2rad(angles)
     # theta_bar = atan2(sum_i w_i sin theta_i, sum_i w_i cos theta_i)
-    circ = np.rad2deg(np.arctan2(w @ np.sin(rad), w @ np.cos(rad)))
+    circ = np.rad2deg(np.arctan2(w @ sin, w @ cos))
     lin_wrapped = w @ angles
     # theta_bar + 360 round((lin - theta_bar) / 360): the branch nearest lin
     unwrapped = circ + 360.0 * np.round((lin_wrapped - circ) / 360.0)
     wrap_sel = WRAP_MASK[ANGLE_MASK]
     mean[ANGLE_MASK] = np.where(wrap_sel, wrap_degrees(circ), unwrapped)
     return mean
+
+
+class _Buffers:
+    """The arrays a frame's iterations write into, made once for n particles.
+
+    The last iteration's particles and weights are kept by swapping buffers, not
+    copying: the propagated buffer becomes ``last_particles`` and the old one the
+    next propagate's target (a copy of 221 kB costs as much as an iteration's
+    weights).
+    """
+
+    def __init__(self, n: int):
+        self.n = n
+        self.propagated = np.empty((n, NUM_DOF))  # x_k after the system model
+        self.resampled = np.empty((n, NUM_DOF))  # x_k after resampling: the next propagate's input
+        self.spare_particles = np.empty((n, NUM_DOF))
+        self.summed = np.empty(n)
+        self.weights = np.empty(n)
+        self.spare_weights = np.empty(n)
+        self.resample = ResampleWork(n)
+        self.distances: np.ndarray | None = None  # (C, n) float64, made at the first evaluation
+
+    def keep_last(self, x: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(particles, weights) of the last iteration, kept until the next frame's last."""
+        if x is self.propagated:
+            self.propagated, self.spare_particles = self.spare_particles, x
+        else:
+            x = x.copy()
+        if w is self.weights:
+            self.weights, self.spare_weights = self.spare_weights, w
+        else:
+            w = w.copy()
+        return x, w
+
+
+class _Helper:
+    """One thread that runs ``fn(*args)`` jobs in order, handing results back through
+    C-level queues (lighter on the tracking thread than an executor's futures).
+    It ends with ``close`` or when its owner is collected."""
+
+    def __init__(self, name: str):
+        self._jobs: queue.SimpleQueue = queue.SimpleQueue()
+        self._results: queue.SimpleQueue = queue.SimpleQueue()
+        self.pending = 0
+        self._thread = threading.Thread(target=_serve, args=(self._jobs, self._results), name=name, daemon=True)
+        self._thread.start()
+
+    def submit(self, fn: Callable, *args) -> None:
+        self.pending += 1
+        self._jobs.put((fn, args))
+
+    def result(self):
+        """The oldest pending job's result (its exception raised here)."""
+        self.pending -= 1
+        ok, value = self._results.get()
+        if not ok:
+            raise value
+        return value
+
+    def drain(self) -> None:
+        """Forget the results of the jobs still pending (after a step that failed)."""
+        while self.pending:
+            self.pending -= 1
+            self._results.get()
+
+    def close(self) -> None:
+        self._jobs.put(None)
+        self._thread.join()
+
+
+def _serve(jobs: queue.SimpleQueue, results: queue.SimpleQueue) -> None:
+    while (job := jobs.get()) is not None:
+        fn, args = job
+        try:
+            results.put((True, fn(*args)))
+        except BaseException as e:  # handed to the tracking thread, raised there
+            results.put((False, e))
+        del job, fn, args
+
+
+def _takes(fn: Callable, name: str) -> bool:
+    try:
+        return name in inspect.signature(fn).parameters
+    except (TypeError, ValueError):  # a callable without a signature to read
+        return False
 
 
 class ParticleFilter:
@@ -221,13 +342,12 @@ class ParticleFilter:
         self._last_weights: np.ndarray | None = None
         # the system noise's own stream (drawn ahead, see the module's docstring);
         # a model without ``normals`` draws from ``rng`` inside propagate instead
-        try:
-            self._takes_normals = "normals" in inspect.signature(dynamics.propagate).parameters
-        except (TypeError, ValueError):  # a propagate without a signature to read
-            self._takes_normals = False
+        self._takes_normals = _takes(dynamics.propagate, "normals")
+        self._takes_out = _takes(dynamics.propagate, "out")
         self._noise_rng = np.random.default_rng(rng.integers(0, 2**63)) if self._takes_normals else None
-        self._ahead: ThreadPoolExecutor | None = None
-        self._next_normals: Future | None = None
+        self._helpers: dict[str, _Helper] = {}
+        self._buffers: _Buffers | None = None
+        self._normals: np.ndarray | None = None
         # seconds of the filter's own arithmetic on the tracking thread (propagate,
         # weights, resample; the estimate), for benchmarks
         self.arithmetic_seconds = 0.0
@@ -254,29 +374,37 @@ class ParticleFilter:
         return None if self._last_particles is None else self._last_particles.copy()
 
     def _draw_normals(self) -> np.ndarray:
-        return self._noise_rng.standard_normal((self.settings.particles, NUM_DOF))
+        # one block reused: the next is drawn only once propagate is done with this
+        # one; filling ``out`` draws what standard_normal((N, 27)) would
+        if self._normals is None:
+            self._normals = np.empty((self.settings.particles, NUM_DOF))
+        return self._noise_rng.standard_normal(out=self._normals)
+
+    def _helper(self, name: str) -> _Helper:
+        h = self._helpers.get(name)
+        if h is None:
+            h = self._helpers[name] = _Helper(f"phalanx-{name}")
+            weakref.finalize(self, h._jobs.put, None)
+        return h
 
     def _take_normals(self) -> np.ndarray | None:
         """This propagate's deviates: the block drawn ahead, or drawn now."""
         if not self._takes_normals:
             return None
-        pending, self._next_normals = self._next_normals, None
-        return pending.result() if pending is not None else self._draw_normals()
+        h = self._helpers.get("noise")
+        return h.result() if h is not None and h.pending else self._draw_normals()
 
     def _draw_ahead(self) -> None:
         """Start the next block on the helper thread (called as the evaluator starts:
         the helper then works while this thread waits, not beside its arithmetic)."""
-        if not self._takes_normals:
-            return
-        if self._ahead is None:
-            self._ahead = ThreadPoolExecutor(1, thread_name_prefix="phalanx-noise")
-        self._next_normals = self._ahead.submit(self._draw_normals)
+        if self._takes_normals:
+            self._helper("noise").submit(self._draw_normals)
 
     def close(self) -> None:
-        """Stop the helper thread (it also ends with the filter)."""
-        if self._ahead is not None:
-            self._ahead.shutdown(wait=True)
-            self._ahead = None
+        """Stop the helper threads (they also end with the filter)."""
+        helpers, self._helpers = self._helpers, {}
+        for h in helpers.values():
+            h.close()
 
     def initialize(self, pose0: np.ndarray) -> None:
         """Algorithm 3, lines 1-4: x^i <- x_0 for every particle."""
@@ -306,6 +434,12 @@ class ParticleFilter:
         n = self.settings.particles
         repeat = self.settings.repeat
         gamma = self.settings.gamma
+        if self._buffers is None or self._buffers.n != n:
+            self._buffers = _Buffers(n)
+        buf = self._buffers
+        dynamics, rng, resample = self.dynamics, self.rng, self._resample
+        add_reduce, min_reduce, max_reduce = np.add.reduce, np.minimum.reduce, np.maximum.reduce
+        isfinite = math.isfinite
 
         self.evaluator.set_frame(frame, silhouettes)  # line 6: acquire images
         if after_set_frame is not None:
@@ -315,58 +449,109 @@ class ParticleFilter:
         uniform: list[int] = []
         comparisons = 0
         mask: np.ndarray | None = None
+        every_camera = False
         used: np.ndarray | None = None
+        # the estimate's sines and cosines, one helper each
+        sines, cosines = self._helper("sin"), self._helper("cos")
+        sines.drain()
+        cosines.drain()
+        n_used = 0
         t_arith = time.perf_counter()
         for r in range(repeat):
+            last = r == repeat - 1
             # x_k^i ~ p(x_k | x_{k-1}^i)                        (lines 8-10)
+            kw: dict = {}
             z = self._take_normals()
-            x = np.asarray(self.dynamics.propagate(x, self.rng, normals=z) if z is not None
-                           else self.dynamics.propagate(x, self.rng), dtype=np.float64)
+            if z is not None:
+                kw["normals"] = z
+            if self._takes_out and x is not buf.propagated:
+                kw["out"] = buf.propagated
+            x = np.asarray(dynamics.propagate(x, rng, **kw), dtype=np.float64)
             if x.shape != (n, NUM_DOF):
                 raise ValueError(f"dynamics.propagate: expected shape ({n}, {NUM_DOF}), got {x.shape}")
             # d_{c,i} = d_cfr(r_c(x^i), c_c)                     (lines 11-15)
             poses = x.astype(np.float32)
             self.arithmetic_seconds += time.perf_counter() - t_arith
+            if last:
+                # the estimate's sines and cosines of these particles, while they are evaluated
+                sines.submit(_sines, x)
+                cosines.submit(_cosines, x)
             self._draw_ahead()
-            d = np.asarray(self.evaluator.evaluate(poses), dtype=np.float64)
+            raw = np.asarray(self.evaluator.evaluate(poses))
             t_arith = time.perf_counter()
-            if d.ndim != 2 or d.shape[1] != n or d.shape[0] < 1:
-                raise ValueError(f"evaluator.evaluate: expected shape (C, {n}), got {d.shape}")
+            if raw.ndim != 2 or raw.shape[1] != n or raw.shape[0] < 1:
+                raise ValueError(f"evaluator.evaluate: expected shape (C, {n}), got {raw.shape}")
             if mask is None:
-                mask = _camera_mask(cameras_mask, d.shape[0])
-            elif d.shape[0] != mask.shape[0]:
+                mask = _camera_mask(cameras_mask, raw.shape[0])
+                every_camera = bool(mask.all())
+            elif raw.shape[0] != mask.shape[0]:
                 raise ValueError(
                     f"evaluator.evaluate: camera count changed within frame {frame}: "
-                    f"{mask.shape[0]} then {d.shape[0]}"
+                    f"{mask.shape[0]} then {raw.shape[0]}"
                 )
-            # a row of NaN is a camera that did not answer (a remote worker lost,
-            # DESIGN.md section 6): it leaves this iteration's weights, and the
-            # frame records only the cameras that entered every iteration
-            answered = mask & ~np.all(np.isnan(d), axis=1)
-            if not answered.any():
-                raise RuntimeError(f"frame {frame}, iteration {r}: no selected camera answered")
-            used = answered if used is None else used & answered
-            comparisons += n * int(answered.sum())
-            # w_i ∝ exp(-gamma sum_c d_{c,i}), normalised         (lines 16-19)
-            w, summed, all_bad = compute_weights(d, gamma, answered)
-            finite = np.isfinite(summed)
-            mins[r] = summed[finite].min() if finite.any() else np.inf
-            if all_bad:
-                uniform.append(r)
-            if r == repeat - 1:
+            w = None
+            if every_camera and raw.dtype.kind == "f" and raw.flags.c_contiguous:
+                # as compute_weights with every camera selected, into the buffers
+                if raw.dtype == np.float64:
+                    d = raw
+                else:
+                    if buf.distances is None or buf.distances.shape != raw.shape:
+                        buf.distances = np.empty(raw.shape)
+                    d = buf.distances
+                    d[...] = raw
+                # s_i = sum_c d_{c,i}                                   (eq. 2.11)
+                summed = add_reduce(d, axis=0, out=buf.summed)
+                s_min = min_reduce(summed)
+                # every sum finite: every camera answered (a camera's row of NaN
+                # would make every sum NaN)
+                if isfinite(s_min) and isfinite(max_reduce(summed)):
+                    answered = mask
+                    # w_i = exp(-gamma (s_i - min_j s_j)) / sum_j exp(...)  (lines 16-19)
+                    w = np.subtract(summed, s_min, out=buf.weights)
+                    np.multiply(w, -gamma, out=w)
+                    np.exp(w, out=w)
+                    np.divide(w, add_reduce(w), out=w)
+                    mins[r] = s_min
+            if w is None:
+                d = np.asarray(raw, dtype=np.float64)
+                # a row of NaN is a camera that did not answer (a remote worker lost,
+                # DESIGN.md section 6): it leaves this iteration's weights, and the
+                # frame records only the cameras that entered every iteration
+                answered = mask & ~np.all(np.isnan(d), axis=1)
+                if not answered.any():
+                    raise RuntimeError(f"frame {frame}, iteration {r}: no selected camera answered")
+                # w_i ∝ exp(-gamma sum_c d_{c,i}), normalised         (lines 16-19)
+                w, summed, all_bad = compute_weights(d, gamma, answered)
+                finite = np.isfinite(summed)
+                mins[r] = summed[finite].min() if finite.any() else np.inf
+                if all_bad:
+                    uniform.append(r)
+            if answered is not used:
+                used = answered if used is None else used & answered
+                n_used = int(answered.sum())
+            comparisons += n * n_used
+            # resample (Algorithm 2)                                  (line 20)
+            idx = resample(w, rng, buf.resample)
+            if last:
                 # the estimate uses the weighted particles before resampling
                 # throws the weights away
-                self._last_particles = x.copy()
-                self._last_weights = w.copy()
-            # resample (Algorithm 2)                                  (line 20)
-            x = np.take(x, self._resample(w, self.rng), axis=0)
+                self._last_particles, self._last_weights = buf.keep_last(x, w)
+            if x is buf.resampled or np.may_share_memory(x, buf.resampled):
+                x = x.take(idx, axis=0)
+            else:
+                x = x.take(idx, axis=0, out=buf.resampled)
         self._particles = x
 
-        estimate = weighted_mean_pose(self._last_particles, self._last_weights)
-        with np.errstate(invalid="ignore"):
-            finite_d = np.where(np.isfinite(d), d, np.nan)
-            count = np.isfinite(finite_d).sum(axis=1)
-            cam_mean = np.where(count > 0, np.nansum(finite_d, axis=1) / np.maximum(count, 1), np.nan)
+        angles, sin = sines.result()
+        estimate = _weighted_mean_of_terms(self._last_particles, self._last_weights, (angles, sin, cosines.result()))
+        if d.flags.c_contiguous and np.isfinite(d).all():
+            # the mean of each camera's distances, all of them finite
+            cam_mean = add_reduce(d, axis=1) / n
+        else:
+            with np.errstate(invalid="ignore"):
+                finite_d = np.where(np.isfinite(d), d, np.nan)
+                count = np.isfinite(finite_d).sum(axis=1)
+                cam_mean = np.where(count > 0, np.nansum(finite_d, axis=1) / np.maximum(count, 1), np.nan)
         self.arithmetic_seconds += time.perf_counter() - t_arith
         return FrameResult(
             frame=int(frame),

@@ -29,6 +29,7 @@ worker segments with them.
 from __future__ import annotations
 
 import math
+import threading
 from dataclasses import dataclass, field
 from typing import Any, ClassVar
 
@@ -60,6 +61,10 @@ SEGMENTATION_CAPABILITY = "skin64"
 HEADER_KEYS = ("op", "v", "session", "frame", "req", "attempt", "payloads", "body")
 DTYPES: dict[str, np.dtype] = {"float32": np.dtype(np.float32), "uint8": np.dtype(np.uint8),
                                "bool": np.dtype(np.bool_)}
+# the allow-list the other way round: ``dtype.name`` is a Python property that
+# costs more than encoding a header, a lookup by dtype does not
+_DTYPE_NAMES: dict[np.dtype, str] = {d: name for name, d in DTYPES.items()}
+_HEADER_KEY_SET = frozenset(HEADER_KEYS)
 
 
 def max_message_bytes(image_size: tuple[int, int], cameras: int, colour: bool = False) -> int:
@@ -97,7 +102,8 @@ class VersionMismatch(ProtocolError):
 
 def _int(d: dict, key: str, lo: int = -(1 << 62), hi: int = 1 << 62) -> int:
     v = d.get(key)
-    if isinstance(v, bool) or not isinstance(v, int) or not lo <= v <= hi:
+    # msgpack gives exact ints (the common case, one test); bool is an int but not one here
+    if (type(v) is not int and (isinstance(v, bool) or not isinstance(v, int))) or not lo <= v <= hi:
         raise ProtocolError("field", f"{key}: expected an integer in [{lo}, {hi}], got {v!r}")
     return v
 
@@ -127,19 +133,29 @@ def _indices(d: dict, key: str) -> tuple[int, ...]:
     v = d.get(key)
     if not isinstance(v, list) or not 1 <= len(v) <= MAX_CAMERAS:
         raise ProtocolError("field", f"{key}: expected a list of 1 to {MAX_CAMERAS} camera indices, got {v!r}")
+    # distinct and increasing, each an int in [0, MAX_CAMERAS): one pass
+    prev = -1
+    for i in v:
+        if type(i) is not int or not prev < i < MAX_CAMERAS:
+            break
+        prev = i
+    else:
+        return tuple(v)
     out = tuple(_int({key: i}, key, 0, MAX_CAMERAS - 1) for i in v)
-    if len(set(out)) != len(out) or list(out) != sorted(out):
-        raise ProtocolError("field", f"{key}: expected distinct camera indices in increasing order, got {v!r}")
-    return out
+    raise ProtocolError("field", f"{key}: expected distinct camera indices in increasing order, got {v!r}")
+
+
+_ALL = np.logical_and.reduce
 
 
 def _finite(name: str, a: np.ndarray) -> None:
-    if a.dtype.kind == "f" and not np.all(np.isfinite(a)):
+    # isfinite then a reduction, both vectorised, without np.all's Python wrapper
+    if a.dtype.kind == "f" and not _ALL(np.isfinite(a), axis=None):
         raise ProtocolError("nonfinite", f"{name}: contains NaN or infinite values")
 
 
 def _check_array(name: str, a: np.ndarray, dtypes: tuple[str, ...], shape: tuple[int, ...]) -> None:
-    if a.dtype.name not in dtypes:
+    if _DTYPE_NAMES.get(a.dtype) not in dtypes:
         raise ProtocolError("dtype", f"{name}: expected dtype {' or '.join(dtypes)}, got {a.dtype.name}")
     if a.shape != shape:
         raise ProtocolError("shape", f"{name}: expected shape {shape}, got {a.shape}")
@@ -480,26 +496,66 @@ def encode(msg: Message, session: str = "", version: int = PROTOCOL_VERSION) -> 
     body = msg.to_dict()
     names = _payload_names(type(msg), body)
     arrays = [np.ascontiguousarray(getattr(msg, name)) for name in names]
+    payloads = []
     for name, a in zip(names, arrays):
-        if a.dtype.name not in DTYPES:
+        dtype = _DTYPE_NAMES.get(a.dtype)
+        if dtype is None:
             raise ProtocolError("dtype", f"{msg.wire_name}.{name}: dtype {a.dtype.name} is not sendable")
+        payloads.append([dtype, list(a.shape)])
     header = {
         "op": msg.wire_name, "v": int(version), "session": session,
         "frame": int(getattr(msg, "frame", -1)), "req": int(getattr(msg, "req", 0)),
         "attempt": int(getattr(msg, "attempt", 0)),
-        "payloads": [[a.dtype.name, list(a.shape)] for a in arrays],
+        "payloads": payloads,
         "body": body,
     }
-    packed = msgpack.packb(header, use_bin_type=True)
+    packed = _packer().pack(header)
     if len(packed) > MAX_HEADER_BYTES:
         raise ProtocolError("oversize", f"{msg.wire_name}: header of {len(packed)} bytes exceeds "
                                         f"{MAX_HEADER_BYTES}")
     return [packed, *arrays]
 
 
+_PACKERS = threading.local()
+
+
+def _packer() -> msgpack.Packer:
+    """This thread's packer (packb makes one a call; a Packer is not thread-safe)."""
+    p = getattr(_PACKERS, "packer", None)
+    if p is None:
+        p = _PACKERS.packer = msgpack.Packer(use_bin_type=True)
+    return p
+
+
+def _unpack(buf: memoryview) -> Any:
+    """unpackb(buf) within MSGPACK_LIMITS, through this thread's Unpacker (unpackb
+    builds one a call, its keyword arguments parsed anew): exactly one object
+    that uses all of ``buf``, or ProtocolError."""
+    up = getattr(_PACKERS, "unpacker", None)
+    if up is None:
+        up = _PACKERS.unpacker = msgpack.Unpacker(raw=False, strict_map_key=True, use_list=True,
+                                                  max_buffer_size=MAX_HEADER_BYTES, **MSGPACK_LIMITS)
+    start = up.tell()
+    try:
+        up.feed(buf)
+        obj = up.unpack()
+        if up.tell() - start != len(buf):
+            raise msgpack.ExtraData(obj, bytes(buf[up.tell() - start:]))
+        return obj
+    except (msgpack.UnpackException, ValueError, TypeError) as e:
+        _PACKERS.unpacker = None  # what is left in its buffer belongs to no message
+        if isinstance(e, msgpack.OutOfData):
+            e = ValueError("incomplete input")
+        raise ProtocolError("garbage", f"header is not a valid msgpack message within the limits: "
+                                       f"{type(e).__name__}: {e}") from None
+
+
 def _buffer(frame: Any) -> memoryview:
     # zmq.Frame (recv copy=False) exposes .buffer; bytes and arrays are buffers themselves
-    return memoryview(getattr(frame, "buffer", frame)).cast("B")
+    if type(frame) is not bytes and type(frame) is not memoryview:
+        frame = getattr(frame, "buffer", frame)
+    m = memoryview(frame)
+    return m if m.ndim == 1 and m.format == "B" else m.cast("B")
 
 
 def decode_header(frame: Any) -> dict:
@@ -507,17 +563,13 @@ def decode_header(frame: Any) -> dict:
     buf = _buffer(frame)
     if len(buf) > MAX_HEADER_BYTES:
         raise ProtocolError("oversize", f"header of {len(buf)} bytes exceeds the limit of {MAX_HEADER_BYTES}")
-    try:
-        header = msgpack.unpackb(buf, raw=False, strict_map_key=True, use_list=True, **MSGPACK_LIMITS)
-    except (msgpack.ExtraData, msgpack.FormatError, msgpack.StackError, ValueError, TypeError) as e:
-        raise ProtocolError("garbage", f"header is not a valid msgpack message within the limits: "
-                                       f"{type(e).__name__}: {e}") from None
+    header = _unpack(buf)
     if not isinstance(header, dict):
         raise ProtocolError("garbage", f"header: expected a map, got {type(header).__name__}")
     op = header.get("op") if isinstance(header.get("op"), str) else None
     if "v" in header and header["v"] != PROTOCOL_VERSION:
         raise VersionMismatch(header["v"], op, header.get("body"))
-    if set(header) != set(HEADER_KEYS):
+    if header.keys() != _HEADER_KEY_SET:
         raise ProtocolError("header", f"header: expected keys {list(HEADER_KEYS)}, got {sorted(header)}", op)
     if op not in MESSAGES:
         raise ProtocolError("op", f"unknown op {header['op']!r}; expected one of {sorted(MESSAGES)}")
@@ -528,6 +580,14 @@ def decode_header(frame: Any) -> dict:
     _dict(header, "body")
     header["req"] = req
     return header
+
+
+def _sizes(shape: list) -> bool:
+    """Every entry an int (not a bool) in [0, 2^30]: msgpack gives lists and exact ints."""
+    for v in shape:
+        if type(v) is not int or not 0 <= v <= 1 << 30:
+            return False
+    return True
 
 
 def decode(frames: list) -> tuple[str, Message]:
@@ -547,10 +607,8 @@ def decode(frames: list) -> tuple[str, Message]:
                                          f"{len(frames) - 1} arrived", op, req)
     arrays = []
     for name, spec, frame in zip(names, specs, frames[1:]):
-        if not (isinstance(spec, list) and len(spec) == 2 and isinstance(spec[0], str)
-                and isinstance(spec[1], list) and len(spec[1]) <= 4
-                and all(isinstance(s, int) and not isinstance(s, bool) and 0 <= s <= 1 << 30
-                        for s in spec[1])):
+        if not (type(spec) is list and len(spec) == 2 and type(spec[0]) is str
+                and type(spec[1]) is list and len(spec[1]) <= 4 and _sizes(spec[1])):
             raise ProtocolError("payloads", f"{op}.{name}: expected [dtype, shape], got {spec!r}", op, req)
         dtype = DTYPES.get(spec[0])
         if dtype is None:

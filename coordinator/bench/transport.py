@@ -85,9 +85,10 @@ def _codec_us(poses: np.ndarray, cameras: int, repeats: int) -> float:
     times = []
     for i in range(repeats):
         t0 = time.perf_counter()
-        # bytes of every frame, as the socket would carry them
-        _, m = decode([bytes(f) for f in encode(Eval(i + 1, 0, cams, 0, poses), SESSION)])
-        decode([bytes(f) for f in encode(Result(m.req, 0, cams, 0, d), SESSION)])
+        # every frame as the buffer a zero-copy receive hands over (recv_multipart(copy=False)
+        # gives zmq.Frame buffers); the socket's own copies are in the round-trip rows
+        _, m = decode([memoryview(f) for f in encode(Eval(i + 1, 0, cams, 0, poses), SESSION)])
+        decode([memoryview(f) for f in encode(Result(m.req, 0, cams, 0, d), SESSION)])
         times.append(time.perf_counter() - t0)
     return float(np.median(times) * 1e6)
 

@@ -35,6 +35,16 @@ class ResampleWork:
         return self.n == n
 
 
+def _usable(work: ResampleWork | None, weights) -> ResampleWork | None:
+    """``work`` when it is for as many particles as ``weights`` has."""
+    if work is None:
+        return None
+    try:
+        return work if work.n == len(weights) else None
+    except TypeError:  # a scalar: check_weights names the fault
+        return None
+
+
 def check_weights(weights: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
     """Return ``weights`` as a normalised float64 vector (into ``out`` when given), or raise ValueError."""
     w = np.asarray(weights, dtype=np.float64)
@@ -51,6 +61,8 @@ def check_weights(weights: np.ndarray, out: np.ndarray | None = None) -> np.ndar
         if total <= 0:
             raise ValueError("weights: sum to zero")
     # w_i / sum_j w_j
+    if out is not None and total == 1.0:
+        return w  # w / 1 is w, bit for bit: no pass
     return np.divide(w, total, out=out)
 
 
@@ -61,8 +73,10 @@ def cumulative_weights(weights: np.ndarray, work: ResampleWork | None = None) ->
     then index past the end, so the last entry is pinned (as filterpy does).
     ``work`` (for len(weights) particles): the arrays to write into.
     """
-    if work is not None and not work.fits(np.shape(weights)[0]):
-        work = None
+    return _cumulative(weights, _usable(work, weights))
+
+
+def _cumulative(weights: np.ndarray, work: ResampleWork | None) -> np.ndarray:
     w = check_weights(weights, None if work is None else work.normalised)
     # c_i = c_{i-1} + w_i          (Algorithm 2, lines 2-4)
     c = w.cumsum(out=None if work is None else work.cumulative)
@@ -79,9 +93,8 @@ def cumulative_weights(weights: np.ndarray, work: ResampleWork | None = None) ->
 def multinomial_resample(weights: np.ndarray, rng: np.random.Generator,
                          work: ResampleWork | None = None) -> np.ndarray:
     """Algorithm 2: N independent draws from the discrete distribution ``weights``."""
-    if work is not None and not work.fits(np.shape(weights)[0]):
-        work = None
-    c = cumulative_weights(weights, work)
+    work = _usable(work, weights)
+    c = _cumulative(weights, work)
     n = c.shape[0]
     # r ~ U[0, 1)                  (Algorithm 2, line 6); the same stream as rng.random(n)
     r = rng.random(n) if work is None else rng.random(out=work.uniform)
@@ -98,9 +111,8 @@ def systematic_resample(weights: np.ndarray, rng: np.random.Generator,
     Lower variance than multinomial: particle i is kept floor(N w_i) or
     ceil(N w_i) times.
     """
-    if work is not None and not work.fits(np.shape(weights)[0]):
-        work = None
-    c = cumulative_weights(weights, work)
+    work = _usable(work, weights)
+    c = _cumulative(weights, work)
     n = c.shape[0]
     # u_j = (j + u) / N, u ~ U[0, 1)
     if work is None:

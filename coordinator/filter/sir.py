@@ -510,7 +510,9 @@ class ParticleFilter:
                     w = np.subtract(summed, s_min, out=buf.weights)
                     np.multiply(w, -gamma, out=w)
                     np.exp(w, out=w)
-                    np.divide(w, add_reduce(w), out=w)
+                    total = add_reduce(w)
+                    if total != 1.0:  # w / 1 is w: no pass
+                        np.divide(w, total, out=w)
                     mins[r] = s_min
             if w is None:
                 d = np.asarray(raw, dtype=np.float64)

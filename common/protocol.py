@@ -110,7 +110,8 @@ def _int(d: dict, key: str, lo: int = -(1 << 62), hi: int = 1 << 62) -> int:
 
 def _float(d: dict, key: str, lo: float = 0.0, hi: float = 1e12) -> float:
     v = d.get(key)
-    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or not lo <= v <= hi:
+    if (type(v) is not float and (isinstance(v, bool) or not isinstance(v, (int, float)))) \
+            or not math.isfinite(v) or not lo <= v <= hi:
         raise ProtocolError("field", f"{key}: expected a finite number in [{lo}, {hi}], got {v!r}")
     return float(v)
 
@@ -122,9 +123,12 @@ def _str(d: dict, key: str, max_len: int = 256) -> str:
     return v
 
 
+_is_str = str.__instancecheck__  # isinstance(k, str), mapped without a generator
+
+
 def _dict(d: dict, key: str) -> dict:
     v = d.get(key)
-    if not isinstance(v, dict) or not all(isinstance(k, str) for k in v):
+    if not isinstance(v, dict) or not all(map(_is_str, v)):
         raise ProtocolError("field", f"{key}: expected a map with string keys, got {type(v).__name__}")
     return v
 
@@ -482,9 +486,14 @@ MESSAGES: dict[str, type] = {m.wire_name: m for m in (Register, Configure, Frame
 
 # --- encoding ---------------------------------------------------------------------
 
+# each message class's payload_names (None: always its ``arrays``), looked up once:
+# a getattr that misses costs an AttributeError raised and caught
+_PICKS = {cls: getattr(cls, "payload_names", None) for cls in MESSAGES.values()}
+
+
 def _payload_names(cls: type, body: dict) -> tuple[str, ...]:
     """The payloads a message of ``cls`` with ``body`` carries, in frame order."""
-    pick = getattr(cls, "payload_names", None)
+    pick = _PICKS[cls] if cls in _PICKS else getattr(cls, "payload_names", None)
     return cls.arrays if pick is None else pick(body)
 
 

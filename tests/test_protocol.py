@@ -151,6 +151,18 @@ def test_garbage_is_refused(frames, match):
         decode(frames)
 
 
+def test_a_refused_header_leaves_the_next_message_whole():
+    """Headers are read by one reused unpacker a thread: what a bad header left
+    behind (a truncated map, bytes after the map) must not reach the next one."""
+    good = encode(Eval(7, 2, (0, 1), 3, np.ones((4, 27), np.float32)), "s")
+    for bad, match in ((good[0][:-3], "not a valid msgpack"), (good[0] + b"\x01", "not a valid msgpack"),
+                       (b"\xc1", "not a valid msgpack"), (msgpack.packb("x" * 5000), "not a valid msgpack")):
+        with pytest.raises(ProtocolError, match=match):
+            decode([bad, *good[1:]])
+        session, msg = decode(good)
+        assert session == "s" and msg.req == 7 and msg.offset == 3 and msg.poses.shape == (4, 27)
+
+
 def test_oversize_header_is_refused():
     big = msgpack.packb({"op": "PING", "pad": "x" * 10}) + b"\x00" * MAX_HEADER_BYTES
     with pytest.raises(ProtocolError, match="exceeds the limit") as e:

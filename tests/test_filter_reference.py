@@ -282,3 +282,30 @@ def test_a_camera_that_did_not_answer_takes_the_general_path():
         np.testing.assert_array_equal(a.estimate, b.estimate)
         np.testing.assert_array_equal(a.min_summed_distance, b.min_summed_distance)
         assert b.cameras_used == (0, 1, 2) and b.comparisons == a.comparisons
+
+
+def test_infinite_sums_get_weight_zero_on_the_buffered_path():
+    """A particle whose distance is +inf (a pose no camera sees) stays on the
+    buffered path, with weight exp(-inf) = 0 as compute_weights gives it."""
+
+    class Blind(Bowl):
+        def evaluate(self, poses):
+            d = super().evaluate(poses)
+            d[1, ::7] = np.inf
+            return d
+
+    settings = FilterSettings(particles=300, repeat=3, gamma=0.4)
+    model = ConstrainedModel(sigma=0.5)
+    ref = _ref_run(model, Blind(_target()), 5, settings, _target(), frames=3)
+    pf = ParticleFilter(settings, model, Blind(_target()), np.random.default_rng(5))
+    pf.initialize(_target())
+    try:
+        for f, want in enumerate(ref):
+            got = pf.step(f, None)
+            assert np.all(pf.last_weights[::7] == 0.0)
+            np.testing.assert_array_equal(pf.last_weights, want["weights"])
+            np.testing.assert_array_equal(pf.particles, want["particles"])
+            np.testing.assert_array_equal(got.estimate, want["estimate"])
+            np.testing.assert_array_equal(got.min_summed_distance, want["mins"])
+    finally:
+        pf.close()

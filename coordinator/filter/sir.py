@@ -438,7 +438,7 @@ class ParticleFilter:
             self._buffers = _Buffers(n)
         buf = self._buffers
         dynamics, rng, resample = self.dynamics, self.rng, self._resample
-        add_reduce, min_reduce, max_reduce = np.add.reduce, np.minimum.reduce, np.maximum.reduce
+        add_reduce, min_reduce = np.add.reduce, np.minimum.reduce
         isfinite = math.isfinite
 
         self.evaluator.set_frame(frame, silhouettes)  # line 6: acquire images
@@ -494,17 +494,22 @@ class ParticleFilter:
                 # as compute_weights with every camera selected, into the buffers
                 if raw.dtype == np.float64:
                     d = raw
-                else:
+                    # s_i = sum_c d_{c,i}                               (eq. 2.11)
+                    summed = add_reduce(d, axis=0, out=buf.summed)
+                elif last:  # the frame's statistics read this iteration's distances
                     if buf.distances is None or buf.distances.shape != raw.shape:
                         buf.distances = np.empty(raw.shape)
                     d = buf.distances
                     d[...] = raw
-                # s_i = sum_c d_{c,i}                                   (eq. 2.11)
-                summed = add_reduce(d, axis=0, out=buf.summed)
+                    summed = add_reduce(d, axis=0, out=buf.summed)
+                else:  # the same sums, cast to float64 as they are read
+                    summed = add_reduce(raw, axis=0, dtype=np.float64, out=buf.summed)
                 s_min = min_reduce(summed)
-                # every sum finite: every camera answered (a camera's row of NaN
-                # would make every sum NaN)
-                if isfinite(s_min) and isfinite(max_reduce(summed)):
+                # no NaN (the minimum would be NaN: a camera's row of NaN, one
+                # that did not answer, makes every sum NaN) and not every sum
+                # infinite; a sum of +inf gets weight exp(-inf) = 0, as it does
+                # in compute_weights
+                if isfinite(s_min):
                     answered = mask
                     # w_i = exp(-gamma (s_i - min_j s_j)) / sum_j exp(...)  (lines 16-19)
                     w = np.subtract(summed, s_min, out=buf.weights)

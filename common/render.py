@@ -12,8 +12,8 @@ Primitive arrays, for P candidates and C cameras:
   triangle repeats its last vertex, which leaves a zero-length edge.
 - ``poly_r`` ``(P, C, 2)``: rounding radius of each polygon.
 
-This module is the slow, obviously-correct reference; ``worker.render_warp``
-must reproduce its numbers.
+This module is the slow, obviously-correct reference; the Warp kernels
+(``worker.pose_chamfer``) must reproduce its numbers.
 """
 from __future__ import annotations
 

@@ -9,19 +9,19 @@ import tempfile
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-# module -> (process, the file its stderr goes to), started by pytest_collection_finish
+# target -> (process, the file its stderr goes to), started by pytest_collection_finish
 SM90_COMPILES: dict = {}
 
 
-def start_sm90_compile(module: str):
-    """``deploy/gpu/cubin_sizes.py MODULE --json`` in the background (stderr to a
-    file: a pipe nobody reads could fill and stall it)."""
-    if module not in SM90_COMPILES:
+def start_sm90_compile(target: str):
+    """``deploy/gpu/cubin_sizes.py TARGET --json`` (a layout or a module) in the
+    background (stderr to a file: a pipe nobody reads could fill and stall it)."""
+    if target not in SM90_COMPILES:
         err = tempfile.TemporaryFile(mode="w+")
-        proc = subprocess.Popen([sys.executable, str(ROOT / "deploy" / "gpu" / "cubin_sizes.py"), module, "--json"],
+        proc = subprocess.Popen([sys.executable, str(ROOT / "deploy" / "gpu" / "cubin_sizes.py"), target, "--json"],
                                 cwd=ROOT, stdout=subprocess.PIPE, stderr=err, text=True)
-        SM90_COMPILES[module] = (proc, err)
-    return SM90_COMPILES[module]
+        SM90_COMPILES[target] = (proc, err)
+    return SM90_COMPILES[target]
 
 
 def pytest_collection_finish(session) -> None:
@@ -29,7 +29,7 @@ def pytest_collection_finish(session) -> None:
         callspec = getattr(item, "callspec", None)
         if item.name.startswith("test_worker_kernels_compile_for_sm90") and callspec is not None:
             if not any(mark.name == "skipif" and mark.args and mark.args[0] for mark in item.iter_markers()):
-                start_sm90_compile(callspec.params["module"])
+                start_sm90_compile(callspec.params["target"])
 
 
 def pytest_sessionfinish(session, exitstatus) -> None:

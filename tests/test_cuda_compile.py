@@ -1,8 +1,8 @@
 """The CUDA code of the kernels compiles for an H100 (sm_90) on any machine:
 Warp's NVRTC builds it without a GPU, so a kernel that only the GPU path
 compiles (the block kernels, their tile operations) fails here instead of on
-the GPU machine.  ``deploy/gpu/cubin_sizes.py`` compiles each module in a
-process of its own, which keeps the compile's module settings out of the
+the GPU machine.  ``deploy/gpu/cubin_sizes.py`` compiles each kernel (a
+layout's, with its CUDA defaults) or module in a process of its own, which keeps the compile's module settings out of the
 other tests; the processes start when the run's tests are known
 (``conftest.py``) and run beside the other tests."""
 from __future__ import annotations
@@ -21,18 +21,17 @@ def nvrtc_archs() -> tuple:
 
 
 @pytest.mark.skipif(90 not in nvrtc_archs(), reason="this Warp build cannot compile CUDA code for sm_90")
-@pytest.mark.parametrize(("module", "kernels"), [
-    ("worker.sweep_chamfer", ("sweep_chamfer_kernel_mode0", "sweep_chamfer_kernel_mode1", "sweep_chamfer_kernel_mode2",
-                              "sweep_chamfer_kernel_mode3", "sweep_part_kernel", "sweep_ahead_kernel")),
-    ("worker.compact_chamfer", ("compact_prims_kernel", "compact_chamfer_kernel")),
-    # the CUDA default up to 256 px a side (and the camera halves of its split A/B)
-    ("worker.patch_walk", ("patch_block_kernel_pixels0", "patch_block_kernel_pixels1", "patch_camera_kernel_pixels0",
-                           "patch_camera_kernel_pixels1")),
-    ("worker.frame_tables", ("column_distance_kernel", "sat_rows_kernel")),
+@pytest.mark.parametrize(("target", "kernels"), [
+    # the CUDA defaults: up to 256 px a side, and above
+    ("sweep-raster-patch", ("chamfer_sweep_raster_patch",)),
+    ("sweep-raster-sil", ("chamfer_sweep_raster_sil",)),
+    ("worker.kinematics", ("records_kernel",)),
+    ("worker.distance_transform", ("column_distance_kernel", "row_distance_kernel", "sat_rows_kernel",
+                                   "sat_columns_kernel")),
 ])
-def test_worker_kernels_compile_for_sm90(module: str, kernels: tuple[str, ...]) -> None:
+def test_worker_kernels_compile_for_sm90(target: str, kernels: tuple[str, ...]) -> None:
     # started when the run's tests were known (conftest.py), on a core the tests leave idle
-    proc, err = start_sm90_compile(module)
+    proc, err = start_sm90_compile(target)
     stdout, _ = proc.communicate(timeout=600)
     err.seek(0)
     assert proc.returncode == 0, err.read()[-4000:]
@@ -40,8 +39,8 @@ def test_worker_kernels_compile_for_sm90(module: str, kernels: tuple[str, ...]) 
     for kernel in kernels:
         (size,) = [v for k, v in sizes.items() if k.startswith(kernel + "_")]
         assert size > 0, kernel
-    if module in ("worker.sweep_chamfer", "worker.patch_walk"):
-        # a chamfer kernel (forward kinematics and the whole walk inlined) is thousands of SASS instructions
+    if target.startswith("sweep-raster"):
+        # a chamfer kernel (its whole walk inlined) is thousands of SASS instructions
         assert all(v > 1000 for v in sizes.values()), sizes
 
 

@@ -19,7 +19,7 @@ model = load("patch_model")
 
 def test_the_models_decisions_are_the_kernels() -> None:
     """On the bench scene at 128 px: every patch the CPU kernel's decision
-    (``patch_walk.patch_decision``) calls covered, the model does, and every
+    (``chamfer_cuda.patch_decision``) calls covered, the model does, and every
     live patch has the kernel's mask and first primitive, wherever no
     distance lies within float32 rounding of the rule's limit."""
     size, count = 128, 6
@@ -29,7 +29,7 @@ def test_the_models_decisions_are_the_kernels() -> None:
     frame.upload(scene.sils)
     patches = int(frame.tables.sil_patch_count.numpy().max())
     out = wp.zeros((count, len(scene.cameras), patches), dtype=wp.vec2i, device="cpu")
-    wp.launch(patch_decisions_kernel, dim=out.shape, inputs=[records_of(prims, "cpu"), frame.tables, 0, out],
+    wp.launch(patch_decisions_kernel, dim=out.shape, inputs=[records_of(prims, "cpu"), frame.tables, out],
               device="cpu")
     kernel = out.numpy()
     order = TilingOrder(size, size, 1)
@@ -87,4 +87,4 @@ def test_the_model_prints_its_counts() -> None:
                           "--candidates", "2", "--cameras", "2"], capture_output=True, text=True, timeout=300)
     assert run.returncode == 0, run.stderr
     assert "64 px, 8 x 4 patches, 2 candidates x 2 cameras" in run.stdout
-    assert "sweep-raster-patch:" in run.stdout and "sweep-raster-patch-pixels:" in run.stdout
+    assert "sweep-raster-patch:" in run.stdout and "with the decisions:" in run.stdout

@@ -1,14 +1,10 @@
-"""The patch layout's camera half (``worker.patch_walk``): the silhouette's
+"""The patch layout's camera half (``worker.chamfer_cuda``): the silhouette's
 patches must hold every silhouette pixel once, each in its 8 x 4 block with a
 disc that holds it; a patch's decision must keep every primitive that is the
 nearest at one of its pixels and call a patch covered only where the hand
 covers all of it; and the layout must give the reference's numbers on
 silhouettes of many rounds of patches."""
 from __future__ import annotations
-
-import os
-import subprocess
-import sys
 
 import numpy as np
 import pytest
@@ -20,14 +16,13 @@ from common.primitives import pose_primitives
 from common.render import METRICS, ChamferSettings, _pixel_grid, primitive_sdfs
 from worker.evaluators import LocalEvaluator
 from tests.test_pixel_bounds import records_of
-from tests.test_pose_chamfer import cpu_blocks, odd_rig, random_poses, scene
-from tests.test_raster_rows import framed
+from tests.test_pose_chamfer import cpu_blocks, layout_config, odd_rig, random_poses, scene
+from tests.test_raster import framed
 from worker.frame_tables import PATCH_PIXELS, PATCH_WIDTH, TILE_SIZE, FrameTables, SilhouetteFrame, TilingOrder, \
     frame_patches, silhouette_patches
-from worker.patch_walk import patch_decision
+from worker.chamfer_cuda import patch_decision
 from worker.pose_chamfer import WarpPoseChamfer
-from worker.sweep_chamfer import centre_distances
-from worker.warp_sdf import CompactPrims
+from worker.sdf import CompactPrims
 
 DEVICES = ["cpu"] + (["cuda:0"] if wp.get_cuda_device_count() > 0 else [])
 
@@ -39,8 +34,7 @@ def blob(rng: np.random.Generator, width: int, height: int, fill: float = 0.55) 
 @pytest.mark.parametrize("patch", [PATCH_WIDTH, 16])
 @pytest.mark.parametrize("coarse", [1, 2, 4, 8])
 @pytest.mark.parametrize(("width", "height"), [(37, 29), (56, 44), (130, 70)])
-def test_patches_hold_every_silhouette_pixel_once(width: int, height: int, coarse: int, patch: int,
-                                                  monkeypatch) -> None:
+def test_patches_hold_every_silhouette_pixel_once(width: int, height: int, coarse: int, patch: int) -> None:
     """Patches of the default width and twice it; where the coarse tiles are
     narrower than a patch (and not the fine tiles), a block's pixels are not one
     slice of the walk, and it may come in several patches."""
@@ -69,8 +63,9 @@ def test_patches_hold_every_silhouette_pixel_once(width: int, height: int, coars
         # rounded up to float32, no further
         assert np.float64(radius) >= exact and np.float64(np.nextafter(radius, np.float32(0.0))) < exact \
             or radius == exact == 0.0
-    # the device tables: the same patches, and each pixel's own
-    monkeypatch.setenv("PHALANX_PATCH_WIDTH", str(patch))
+    if patch != PATCH_WIDTH:
+        return
+    # the device tables (of the default width): the same patches, and each pixel's own
     frame = SilhouetteFrame((width, height), 2, 100.0, "cpu", coarse, patches=True)
     frame.upload(np.stack([sil, np.zeros_like(sil)]))
     t = frame.tables
@@ -104,7 +99,7 @@ def test_a_frames_patches_in_one_pass_are_each_cameras_own() -> None:
         np.testing.assert_array_equal(together[c][1], [[0.0, 0.0, 0.0, 0.0]])
 
 
-def test_no_silhouette_has_no_patches_and_widths_are_checked(monkeypatch) -> None:
+def test_no_silhouette_has_no_patches_and_widths_are_checked() -> None:
     packed, fine, _ = TilingOrder(20, 12, 2).tiles(np.zeros((12, 20), dtype=bool))
     ranges, discs = silhouette_patches(packed, fine)
     assert ranges.shape == (0, 2) and discs.shape == (0, 4)
@@ -112,25 +107,14 @@ def test_no_silhouette_has_no_patches_and_widths_are_checked(monkeypatch) -> Non
     for width in (0, 2, 6, 12):
         with pytest.raises(ValueError, match="patch width: expected a power of two"):
             silhouette_patches(packed, fine, width)
-    # the environment's width is read where patches are built, and checked there
-    monkeypatch.setenv("PHALANX_PATCH_WIDTH", "12")
-    with pytest.raises(ValueError, match="got 12"):
-        SilhouetteFrame((20, 12), 1, 100.0, "cpu", 2, patches=True)
-    assert SilhouetteFrame((20, 12), 1, 100.0, "cpu", 2).patch_width == PATCH_WIDTH
 
 
 @wp.kernel
-def patch_decisions_kernel(prims: CompactPrims, frame: FrameTables, kept: int, out: wp.array3d(dtype=wp.vec2i)):
-    """Each patch's decision, its first pass's distances evaluated again (``kept``
-    0), kept in a local array (1), or the polygons' kept in a vector (2)."""
+def patch_decisions_kernel(prims: CompactPrims, frame: FrameTables, out: wp.array3d(dtype=wp.vec2i)):
+    """Each patch's decision."""
     p, c, g = wp.tid()
     if g < frame.sil_patch_count[c]:
-        if kept == 1:
-            out[p, c, g] = patch_decision(prims, p, c, frame.sil_patch_discs[c, g], centre_distances())
-        elif kept == 2:
-            out[p, c, g] = patch_decision(prims, p, c, frame.sil_patch_discs[c, g], wp.vec2())
-        else:
-            out[p, c, g] = patch_decision(prims, p, c, frame.sil_patch_discs[c, g], 0)
+        out[p, c, g] = patch_decision(prims, p, c, frame.sil_patch_discs[c, g])
 
 
 def primitive_distances(prims, p: int, c: int, size: tuple[int, int]) -> np.ndarray:
@@ -147,8 +131,7 @@ ODD_SIZE = (53, 42)  # neither side a multiple of a patch's 8 x 4: the border pa
 
 
 @pytest.mark.parametrize("device", DEVICES)
-@pytest.mark.parametrize("kept", [0, 1, 2])
-def test_a_patch_keeps_every_primitive_nearest_at_its_pixels(kept: int, device: str) -> None:
+def test_a_patch_keeps_every_primitive_nearest_at_its_pixels(device: str) -> None:
     """For random hands over silhouettes that fill most of the odd rig's images
     (of a size that clips the border patches): at each pixel of a patch, R over
     the patch's mask is R over all primitives (outside the hand) or below zero
@@ -168,7 +151,7 @@ def test_a_patch_keeps_every_primitive_nearest_at_its_pixels(kept: int, device: 
     t = frame.tables
     count = int(t.sil_patch_count.numpy().max())
     out = wp.zeros((len(poses), len(cams), count), dtype=wp.vec2i, device=device)
-    wp.launch(patch_decisions_kernel, dim=out.shape, inputs=[records_of(prims_np, device), t, kept, out], device=device)
+    wp.launch(patch_decisions_kernel, dim=out.shape, inputs=[records_of(prims_np, device), t, out], device=device)
     decisions = out.numpy()
     ranges = t.sil_patch_ranges.numpy()
     discs = t.sil_patch_discs.numpy()
@@ -220,10 +203,8 @@ def rounds_scene(seed: int, count: int) -> tuple:
     return shape, cams, sils, poses
 
 
-ROUND_LAYOUTS = [("sweep-raster-patch", 1), ("sweep-raster-patch", 32), ("sweep-raster-patch", 64),
-                 ("sweep-raster-patch", 25), ("sweep-raster-patch-pixels", 32), ("sweep-raster-patch-pixels", 64),
-                 ("sweep-raster-patch-pixels", 96), ("sweep-raster-patch-split", 32),
-                 ("sweep-raster-patch-pixels-split", 64)]
+ROUND_LAYOUTS = [("sweep-raster-patch", 32), ("sweep-raster-patch", 64), ("sweep-raster-patch", 25),
+                 ("sweep-raster-patch", 96)]
 
 
 @pytest.mark.parametrize("device", DEVICES)
@@ -233,8 +214,7 @@ def test_many_rounds_of_patches_give_the_reference(metric: str, layout: str, lan
     """A camera whose silhouette is the whole image (three rounds of 32
     decisions, the last part-full, clipped patches along two borders), one of a
     random blob and one empty, with a hand far off to the side among the
-    candidates, blocks of 1 to 96 lanes: the reference's numbers.  Patches of the
-    width ``PHALANX_PATCH_WIDTH`` names, if set (``test_patch_variants...``)."""
+    candidates, blocks of 25 to 96 lanes: the reference's numbers."""
     settings = ChamferSettings(metric=metric, w1=1.0, w2=0.5)
     shape, cams, sils, poses = rounds_scene(7, 5)
     reference = LocalEvaluator(shape, cams, settings, backend="numpy")
@@ -242,69 +222,24 @@ def test_many_rounds_of_patches_give_the_reference(metric: str, layout: str, lan
     with cpu_blocks(lanes > 1):
         chamfer = framed(shape, cams, sils, settings, device, layout, lanes)
         patches = int(chamfer.frame.tables.sil_patch_count.numpy()[0])
-        if chamfer.frame.patch_width == PATCH_WIDTH:
-            assert 2 * 32 < patches < 3 * 32
+        assert 2 * 32 < patches < 3 * 32
         got = chamfer.evaluate_poses(poses)
     np.testing.assert_allclose(got, reference.evaluate(poses), rtol=1e-4, atol=1e-3)
-
-
-@pytest.mark.parametrize("variant", [pytest.param({"PHALANX_PATCH_KEEP": "1"}, marks=pytest.mark.slow),
-                                     pytest.param({"PHALANX_PATCH_KEEP": "2"}, marks=pytest.mark.slow),
-                                     {"PHALANX_PATCH_WIDTH": "16"}])
-def test_patch_variants_give_the_reference(variant: dict) -> None:
-    """The A/B switches, read at import (the kept distances) or by each frame
-    (the width), in a process of their own: the many-rounds test under each, on
-    the CPU with blocks of 1, 32, 64 and 96 lanes.  The kept distances' cases
-    are slow (some 25 s each from a cold kernel cache, the patch kernels
-    compiled again); ``test_a_patch_keeps_every_primitive_nearest_at_its_pixels``
-    tests each kind of kept distances' decisions in this process."""
-    env = {**os.environ, **variant}
-    cases = ["chamfer-sweep-raster-patch-1-cpu", "chamfer-sweep-raster-patch-32-cpu",
-             "ssd-sweep-raster-patch-pixels-96-cpu", "half_camera-sweep-raster-patch-pixels-split-64-cpu"]
-    run = subprocess.run(
-        [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider",
-         *(f"{__file__}::test_many_rounds_of_patches_give_the_reference[{case}]" for case in cases)],
-        env=env, capture_output=True, text=True, timeout=600, cwd=os.path.dirname(os.path.dirname(__file__)))
-    assert run.returncode == 0, run.stdout[-3000:] + run.stderr[-3000:]
-    assert f"{len(cases)} passed" in run.stdout, run.stdout[-3000:]
-
-
-def test_an_unknown_keep_is_refused_at_import() -> None:
-    run = subprocess.run([sys.executable, "-c", "import worker.patch_walk"],
-                         env={**os.environ, "PHALANX_PATCH_KEEP": "3"}, capture_output=True, text=True, timeout=120,
-                         cwd=os.path.dirname(os.path.dirname(__file__)))
-    assert run.returncode != 0
-    assert "PHALANX_PATCH_KEEP: expected 0, 1 or 2, got '3'" in run.stderr
 
 
 def test_only_the_patch_layouts_build_patches_and_adopt_frames_with_them() -> None:
     """Other layouts leave the patches out of a frame (their host time); a patch
     layout refuses to read such a frame and reads a patch layout's."""
     shape, cams, sils, poses = scene(9, 4)
-    mask = WarpPoseChamfer(shape, cams, layout="sweep-raster-mask")
-    mask.set_frame(sils)
-    assert not mask.frame.patches and mask.frame.tables.sil_patch_count.numpy().tolist() == [0, 0, 0]
-    patch = WarpPoseChamfer(shape, cams, layout="sweep-raster-patch", coarse=mask.coarse)
-    with pytest.raises(ValueError, match="no silhouette patches"):
-        patch.adopt_frame(mask)
-    patch.set_frame(sils)
-    assert patch.frame.patches and patch.frame.tables.sil_patch_count.numpy()[0] > 0
-    other = WarpPoseChamfer(shape, cams, layout="sweep-raster-patch", coarse=mask.coarse)
-    other.adopt_frame(patch)
-    np.testing.assert_array_equal(other.evaluate_poses(poses), patch.evaluate_poses(poses))
-
-
-@pytest.mark.parametrize("device", DEVICES)
-@pytest.mark.parametrize("metric", METRICS)
-@pytest.mark.parametrize(("one", "split"), [("sweep-raster-sil", "sweep-raster-sil-split"),
-                                            ("sweep-raster-patch", "sweep-raster-patch-split"),
-                                            ("sweep-raster-patch-pixels", "sweep-raster-patch-pixels-split")])
-def test_halves_in_two_launches_give_the_one_launchs_numbers(one: str, split: str, metric: str, device: str) -> None:
-    """Each half in a launch of its own (``split_halves``) sums the same lanes'
-    terms as the one launch, the other half's components zero: the same
-    distances to the bit, for every metric (a half metric launches one half)."""
-    settings = ChamferSettings(metric=metric, w1=0.7, w2=1.3)
-    shape, cams, sils, poses = rounds_scene(13, 6)
     with cpu_blocks(True):
-        got = [framed(shape, cams, sils, settings, device, layout, 32).evaluate_poses(poses) for layout in (one, split)]
-    np.testing.assert_array_equal(got[1], got[0])
+        sil = framed(shape, cams, sils, ChamferSettings(), "cpu", "sweep-raster-sil", 32)
+        assert not sil.frame.patches and sil.frame.tables.sil_patch_count.numpy().tolist() == [0, 0, 0]
+        config = layout_config("cpu", "sweep-raster-patch")
+        patch = WarpPoseChamfer(shape, cams, config=config)
+        with pytest.raises(ValueError, match="no silhouette patches"):
+            patch.adopt_frame(sil)
+        patch.set_frame(sils)
+        assert patch.frame.patches and patch.frame.tables.sil_patch_count.numpy()[0] > 0
+        other = WarpPoseChamfer(shape, cams, config=config)
+        other.adopt_frame(patch)
+        np.testing.assert_array_equal(other.evaluate_poses(poses), patch.evaluate_poses(poses))

@@ -1,11 +1,10 @@
-"""The sweep's pixel bounds (``worker.sweep_chamfer.bounded_sdf`` and
-``bounded_covers``): a pixel starts from the primitive nearest its tile's
+"""The pixels' bounds (``worker.tiles.bounded_sdf`` and ``bounded_covers``): a pixel starts from the primitive nearest its tile's
 centre and skips every other whose bound R_i(centre) - |pixel - centre| cannot
 beat the nearest so far.  At every pixel of many tiles, of hands in every
 camera of the odd rig, they must give what the plain loops over the same masks
-give (``warp_sdf.masked_sdf`` and ``masked_covers`` here): the same R wherever it is
+give (``sdf.masked_sdf`` and ``masked_covers`` here): the same R wherever it is
 not negative, the same side of zero everywhere, the same coverage.  The tiles
-are decided as the sweep decides them (its margin ``TILE_EPS``), at spans of 4
+are decided as the kernels decide them (their margin ``TILE_EPS``), at spans of 4
 to 32 pixels, their corners where the bound is weakest."""
 from __future__ import annotations
 
@@ -16,13 +15,13 @@ import warp as wp
 from common.hand import HandShape
 from common.primitives import pose_primitives
 from common.render import METRICS
-from tests.test_pose_chamfer import odd_rig, random_poses
-from worker.block_chamfer import TILE_EPS
+from tests.test_pose_chamfer import cpu_blocks, layout_config, odd_rig, random_poses
 from worker.frame_tables import SilhouetteFrame
-from worker.sweep_chamfer import CENTRES, LISTS, SPANS, BlockLanes, bounded_covers, bounded_sdf, \
-    sweep_chamfer_serial_kernel
-from worker.warp_sdf import FAR, RECORDS, CompactPrims, bit_index, load_prims, masked_sdf, prim_covers, prim_distance, \
-    vec8f, write_records
+from worker.lanes import BlockLanes
+from worker.pose_chamfer import LAYOUTS, layout_kernel
+from worker.sdf import FAR, NUM_CAPS, NUM_POLYS, POLY_VERTS, RECORDS, CompactPrims, HandPrims, bit_index, \
+    masked_sdf, prim_covers, prim_distance, vec8f, write_records
+from worker.tiles import CENTRES, TILE_EPS, bounded_covers, bounded_sdf
 
 DEVICES = ["cpu"] + (["cuda:0"] if wp.get_cuda_device_count() > 0 else [])
 NUM_PRIMS = 17
@@ -38,6 +37,24 @@ def masked_covers(prims: CompactPrims, p: int, c: int, mask: int, px: float, py:
         if prim_covers(prims, p, c, bit_index(low), px, py):
             return True
     return False
+
+
+@wp.func
+def load_prims(caps: wp.array4d(dtype=wp.float32), polys: wp.array4d(dtype=wp.float32),
+               poly_r: wp.array3d(dtype=wp.float32), p: int, c: int) -> HandPrims:
+    """The primitives of (p, c) from the batched arrays of ``common.render``."""
+    h = HandPrims()
+    for i in range(NUM_CAPS):
+        h.ax[i] = caps[p, c, i, 0]
+        h.ay[i] = caps[p, c, i, 1]
+        h.bx[i] = caps[p, c, i, 2]
+        h.by[i] = caps[p, c, i, 3]
+        h.r[i] = caps[p, c, i, 4]
+    for j in range(NUM_POLYS * POLY_VERTS):
+        h.px[j] = polys[p, c, j, 0]
+        h.py[j] = polys[p, c, j, 1]
+    h.pr = wp.vec2(poly_r[p, c, 0], poly_r[p, c, 1])
+    return h
 
 
 @wp.kernel
@@ -166,11 +183,10 @@ def test_bounded_pixels_give_the_plain_loops_answers(device: str) -> None:
 @pytest.mark.parametrize("coarse", [1, 2])
 def test_coverage_and_overlap_are_one_test(coarse: int) -> None:
     """A silhouette pixel whose squared distance to a capsule is below r^2 while
-    the capsule's R there (sqrt(d^2) - r in float32) is not below 0: every mode
-    of the sweep must count it the same way for the rendered half (coverage)
-    and for the overlap (R < 0), whatever path takes it, so the SSD and the
-    rendered half agree across modes (the rows of sweep-spans test coverage,
-    the sweep's pixels R)."""
+    the capsule's R there (sqrt(d^2) - r in float32) is not below 0: every
+    kernel must count it the same way for the rendered half (coverage, the
+    raster's runs) and for the overlap (R < 0), whatever path takes it, so the
+    SSD and the rendered half agree across kernels."""
     f = np.float32
     rng = np.random.default_rng(1)
     pixel = 20
@@ -190,16 +206,24 @@ def test_coverage_and_overlap_are_one_test(coarse: int) -> None:
     prims.num_cameras, prims.num_caps, prims.num_polys = 1, 15, 2
     wp.launch(records_kernel, dim=(1, 1), inputs=[wp.array(caps), wp.array(polys), wp.array(np.full((1, 1, 2), 0.5, f)),
                                                   prims.recs], device="cpu")
-    frame = SilhouetteFrame((64, 64), 1, 100.0, "cpu", coarse=coarse)
+    frame = SilhouetteFrame((64, 64), 1, 100.0, "cpu", coarse=coarse, patches=True)
     sil = np.zeros((1, 64, 64), bool)
     sil[0, pixel, pixel:pixel + 2] = True
     frame.upload(sil)
     for metric in ("ssd", "half_rendered", "chamfer"):
         got = []
-        for mode in (0, int(LISTS), int(SPANS), int(SPANS) | int(LISTS)):
+        for layout, spec in LAYOUTS.items():
+            config = layout_config("cpu", layout, "32" if spec.blocks else "", coarse)
+            prims.scratch = wp.zeros(spec.band[0], dtype=wp.uint32, device="cpu")
+            prims.scratch_words, prims.row_words = spec.band
             out = wp.zeros((1, 1), dtype=float, device="cpu")
-            wp.launch(sweep_chamfer_serial_kernel, dim=(1, 1), device="cpu",
-                      inputs=[prims, frame.tables, METRICS.index(metric), 1.0, 1.0, 100.0, mode, out])
+            inputs = [prims, frame.tables, METRICS.index(metric), 1.0, 1.0, 100.0]
+            with cpu_blocks(spec.blocks):
+                if spec.blocks:
+                    wp.launch_tiled(layout_kernel(config), dim=(1, 1), inputs=inputs, outputs=[out], block_dim=32,
+                                    device="cpu")
+                else:
+                    wp.launch(layout_kernel(config), dim=(1, 1, 1), inputs=inputs, outputs=[out], device="cpu")
             got.append(float(out.numpy()[0, 0]))
         if metric == "ssd":
             assert len(set(got)) == 1, got

@@ -1,5 +1,5 @@
-"""The compact records' polygons (``worker.warp_sdf``, the buffer of the sweep
-and compact layouts): written by ``write_records`` and read by the distance and
+"""The records' polygons (``worker.sdf``, the buffer the chamfer kernels
+read): written by ``write_records`` and read by the distance and
 coverage functions, from the device buffer or from a block's shared-memory tile
 of them, they give the reference's implicit distance and coverage at every
 point, for convex polygons of either turn and for the shapes a projected palm
@@ -13,21 +13,8 @@ import pytest
 import warp as wp
 
 from common.render import NUM_CAPSULES, _polygon_signed_distance
-from worker.frame_tables import FrameTables, SilhouetteFrame
-from worker.span_rows import row_sums
-from tests.test_pixel_bounds import masked_covers
-from worker.warp_sdf import (
-    FAR,
-    RECORDS,
-    CompactPrims,
-    box_of,
-    load_prims,
-    masked_sdf,
-    polygon_distance,
-    prim_covers,
-    vec8f,
-    write_records,
-)
+from tests.test_pixel_bounds import load_prims
+from worker.sdf import FAR, RECORDS, CompactPrims, box_of, masked_sdf, polygon_distance, prim_covers, vec8f, write_records
 
 DEVICES = ["cpu"] + (["cuda:0"] if wp.get_cuda_device_count() > 0 else [])
 
@@ -56,7 +43,7 @@ def buffer_probe_kernel(prims: CompactPrims, k: int, points: wp.array(dtype=wp.v
 @wp.kernel
 def tile_probe_kernel(prims: CompactPrims, k: int, points: wp.array(dtype=wp.vec2), out: wp.array(dtype=wp.vec4)):
     t, lane = wp.tid()
-    # every lane loads, as in the sweep's block kernels; one lane answers
+    # every lane loads, as in the CUDA kernels; one lane answers
     recs = wp.tile_load(prims.recs, shape=RECORDS, offset=0, storage="shared")
     if lane == 0:
         out[t] = probe_point(recs, k, points[t][0], points[t][1])
@@ -131,42 +118,3 @@ def test_polygon_records_equal_the_reference_everywhere(name: str, k: int, devic
         # the hand's box: the smallest x of every primitive grown by its radius
         np.testing.assert_allclose(got[:, 3], min(vertices[:, 0].min() - r, 100.0 - 0.5), rtol=1e-6)
     np.testing.assert_array_equal(tiled, buffered)
-
-
-@wp.kernel
-def rows_kernel(prims: CompactPrims, frame: FrameTables, out: wp.array(dtype=wp.vec4d)):
-    """Row y: (sum of D, count) of its covered pixels by the row's runs, and by every pixel's own test."""
-    y = wp.tid()
-    runs = row_sums(prims, 0, 0, frame, y, 0, frame.width - 1)
-    total = wp.float64(0.0)
-    count = int(0)
-    for x in range(frame.width):
-        if masked_covers(prims, 0, 0, (1 << 17) - 1, float(x), float(y)):
-            total += wp.float64(frame.dist[0, y, x])
-            count += 1
-    out[y] = wp.vec4d(runs[0], runs[1], total, wp.float64(count))
-
-
-@pytest.mark.parametrize("device", DEVICES)
-@pytest.mark.parametrize("k", [0, 1])
-@pytest.mark.parametrize("name", list(SHAPES))
-def test_row_runs_cover_what_each_pixel_covers(name: str, k: int, device: str) -> None:
-    """``span_rows.row_sums`` (the sweep-spans layout's rendered half): the same
-    pixels on every row as the per-pixel test, for every shape, scaled to
-    about 40 px and moved off the pixel grid; their sum of D from the
-    summed-area table equals the pixels' own."""
-    vertices, r = SHAPES[name]
-    vertices = np.array(vertices, np.float32) * 4.0 + np.float32(0.37)
-    size = (48, 48)
-    prims = lone_polygon(vertices, 4.0 * r, k, device)
-    rng = np.random.default_rng(5)
-    sil = np.zeros((1, size[1], size[0]), bool)
-    sil[0, rng.integers(0, 48, 30), rng.integers(0, 48, 30)] = True
-    frame = SilhouetteFrame(size, 1, 100.0, device)
-    frame.upload(sil)
-    out = wp.zeros(size[1], dtype=wp.vec4d, device=device)
-    wp.launch(rows_kernel, dim=size[1], inputs=[prims, frame.tables, out], device=device)
-    got = out.numpy()
-    np.testing.assert_array_equal(got[:, 1], got[:, 3])
-    np.testing.assert_allclose(got[:, 0], got[:, 2], rtol=1e-9, atol=1e-6)
-    assert got[:, 3].sum() > 20  # the shape covers pixels, not the empty rows alone

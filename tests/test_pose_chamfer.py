@@ -1,4 +1,4 @@
-"""The fused pose kernel (forward kinematics + projection + render + chamfer in one launch)."""
+"""WarpPoseChamfer (forward kinematics + projection + render + chamfer on the device) against the numpy reference."""
 from __future__ import annotations
 
 from contextlib import contextmanager
@@ -14,8 +14,10 @@ from common.primitives import pose_primitives
 from common.render import METRICS, ChamferSettings, empty_penalty, render_sdf
 from common.rig import default_rig
 from worker.evaluators import LocalEvaluator
+from worker.frame_tables import SilhouetteFrame
+from worker.kernel_config import KernelConfig
 from worker.pose_chamfer import WarpPoseChamfer
-from worker.warp_sdf import bit_index
+from worker.sdf import bit_index
 
 DEVICES = ["cpu"] + (["cuda:0"] if wp.get_cuda_device_count() > 0 else [])
 SIZE = (56, 44)  # not square, so a swapped width and height cannot pass
@@ -112,25 +114,24 @@ def test_palm_fold_moves_only_the_ulnar_digits() -> None:
     assert moved[2:].all()  # middle, ring and little turn with the fold
 
 
+def layout_config(device: str, layout: str, blocks: str = "", coarse: int | None = None) -> KernelConfig:
+    """``layout``'s config on ``device`` (its own defaults), with blocks of
+    ``blocks`` lanes and ``coarse`` where given."""
+    values = {"layout": layout}
+    if blocks:
+        values["block_dim"] = int(blocks)
+    if coarse is not None:
+        values["coarse"] = coarse
+    return KernelConfig.from_dict(values, device=device, image_size=SIZE)
+
+
 @pytest.mark.parametrize("device", DEVICES)
 @pytest.mark.parametrize("metric", METRICS)
-@pytest.mark.parametrize("layout", ["tiles", "pixels", "compact", "sweep", "sweep-ahead", "sweep-lists",
-                                    "sweep-sil", "sweep-ahead/8", "sweep-lists/8", "sweep/32", "sweep-lists/32",
-                                    "sweep-sil/32", "sweep-spans", "sweep-spans-sil", "sweep-spans/32",
-                                    "sweep-spans-sil/32", "sweep-raster", "sweep-raster-sil", "sweep-raster/32",
-                                    "sweep-raster-sil/32", "sweep-raster-sil-plain/32", "sweep-raster-mask",
-                                    "sweep-raster-mask/32", "sweep-raster-mask/64", "sweep-raster-vote",
-                                    "sweep-raster-patch", "sweep-raster-patch/32", "sweep-raster-patch/64",
-                                    "sweep-raster-patch-pixels/32", "sweep-raster-patch-pixels/64",
-                                    "sweep-raster-patch-split", "sweep-raster-patch-split/32",
-                                    "sweep-raster-patch-pixels-split/32", "sweep-raster-sil-split",
-                                    "sweep-raster-sil-split/32"])
+@pytest.mark.parametrize("layout", ["sweep-raster-mask", "sweep-raster-patch/32", "sweep-raster-patch/64",
+                                    "sweep-raster-sil/32", "sweep-raster-sil/64"])
 def test_pose_kernel_matches_numpy_evaluator(device: str, metric: str, layout: str) -> None:
-    """Every layout against the numpy reference; "/8", "/32": with blocks of that
-    many lanes on the CPU too (``enable_cpu_blocks``: the GPU's path, which the
-    CPU's one-lane blocks of those layouts leave to the sweep's serial kernel).
-    32 lanes hold a primitive each, so the sweep's pixels take their bounds
-    from the tiles' centres (``keep_centres``); 8 lanes hold several and take none."""
+    """Every kernel against the numpy reference; "/32", "/64": blocks of that
+    many lanes, on the CPU too (``enable_cpu_blocks``: the GPU's path)."""
     layout, _, blocks = layout.partition("/")
     settings = ChamferSettings(metric=metric, w1=1.0, w2=0.5 if metric == "chamfer" else 1.0)
     shape, cams, sils, poses = scene(12, 10)
@@ -140,8 +141,7 @@ def test_pose_kernel_matches_numpy_evaluator(device: str, metric: str, layout: s
     reference.set_frame(0, sils)
     expected = reference.evaluate(poses)
     with cpu_blocks(bool(blocks)):
-        chamfer = WarpPoseChamfer(shape, cams, settings, device=device, layout=layout,
-                                  block_dim=int(blocks) if blocks else None)
+        chamfer = WarpPoseChamfer(shape, cams, settings, device=device, config=layout_config(device, layout, blocks))
         chamfer.set_frame(sils)
         got = chamfer.evaluate_poses(poses)
     assert got.shape == (3, 10) and got.dtype == np.float32
@@ -175,68 +175,30 @@ def test_new_frame_reuses_buffers_and_changes_the_answer(device: str) -> None:
     np.testing.assert_allclose(rendered, empty_penalty(SIZE), rtol=1e-6)
 
 
-@pytest.mark.parametrize(("coarse", "block_dim", "fused", "layout", "group"), [
-    (1, 1, True, "tiles", None), (2, 1, True, "tiles", None), (1, 8, True, "tiles", None),
-    (1, 8, False, "tiles", None), (4, 8, False, "pixels", 4), (2, 8, False, "pixels", 8),
-    (4, 6, False, "pixels", 1), (4, 1, False, "compact", None), (2, 1, False, "compact", None),
-    (4, 8, False, "compact", 4), (2, 8, False, "compact", 8), (4, 6, False, "compact", 2),
-    (4, 8, False, "compact-split", 4), (2, 6, False, "compact-split", 3),
-    (2, 1, False, "sweep", None), (1, 1, False, "sweep", None), (2, 32, False, "sweep", None),
-    (4, 8, False, "sweep", None), (1, 5, False, "sweep", None),
-    (2, 8, False, "sweep-ahead", None), (4, 5, False, "sweep-ahead", None),
-    (2, 8, False, "sweep-lists", None), (4, 5, False, "sweep-lists", None), (1, 32, False, "sweep-lists", None),
-    (2, 1, False, "sweep-sil", None), (2, 32, False, "sweep-sil", None), (4, 8, False, "sweep-sil", None),
+@pytest.mark.parametrize(("layout", "coarse", "blocks"), [
+    ("sweep-raster-mask", 2, ""), ("sweep-raster-mask", 4, ""), ("sweep-raster-patch", 2, "32"),
+    ("sweep-raster-patch", 4, "32"), ("sweep-raster-sil", 1, "32"), ("sweep-raster-sil", 2, "32"),
+    ("sweep-raster-sil", 4, "32"),
 ])
-def test_tilings_and_block_widths_agree(coarse: int, block_dim: int, fused: bool, layout: str,
-                                        group: int | None) -> None:
-    """Every work split gives the default's numbers, fused or as two launches,
-    a lane per tile or lanes sharing a tile's pixels in groups.  Block widths
-    above 1 run on the CPU only with ``enable_cpu_blocks``: the
-    lanes-stride-and-reduce path a GPU takes, checked here without one."""
+def test_tilings_agree(layout: str, coarse: int, blocks: str) -> None:
+    """Every tile size gives the default's numbers; the block layouts on the CPU
+    with ``enable_cpu_blocks``: the lanes-stride-and-reduce path a GPU takes,
+    checked here without one."""
     shape, cams, sils, poses = scene(14, 8)
     default = WarpPoseChamfer(shape, cams)
     default.set_frame(sils)
     expected = default.evaluate_poses(poses)
-    with cpu_blocks(block_dim > 1):
-        chamfer = WarpPoseChamfer(shape, cams, coarse=coarse, block_dim=block_dim, fused=fused,
-                                  layout=layout, group_width=group)
+    with cpu_blocks(bool(blocks)):
+        chamfer = WarpPoseChamfer(shape, cams, config=layout_config("cpu", layout, blocks, coarse))
         chamfer.set_frame(sils)
         got = chamfer.evaluate_poses(poses)
     np.testing.assert_allclose(got, expected, rtol=1e-5, atol=1e-4)
 
 
-@pytest.mark.parametrize("layout", ["sweep-ahead", "sweep-lists", "sweep-sil", "sweep-spans", "sweep-spans-sil"])
-@pytest.mark.parametrize("metric", METRICS)
-@pytest.mark.parametrize(("coarse", "block_dim"), [(1, 8), (2, 32), (4, 5)])
-def test_tiles_decided_ahead_give_the_sweeps_numbers(layout: str, metric: str, coarse: int, block_dim: int) -> None:
-    """sweep-ahead decides each tile on a lane of its own, up to 32 at a time,
-    where the sweep decides it with a lane per primitive: the same tiles, masks
-    and pixel pass, so the same sums to the last bit (the pixels' bounds skip
-    only primitives that cannot change them).  sweep-lists walks a tile's
-    silhouette pixels from their list and sums fully inside tiles from the
-    summed-area table, and sweep-sil does so after the sweep's own decisions:
-    the same terms in another order, so the same counts (the SSD exactly) and
-    sums within float32 rounding.  The block path, on the CPU with blocks
-    enabled; 5 lanes leave the last round of decisions part-empty."""
-    settings = ChamferSettings(metric=metric)
-    shape, cams, sils, poses = scene(21, 12)
-    with cpu_blocks(True):
-        sweep = WarpPoseChamfer(shape, cams, settings, layout="sweep", coarse=coarse, block_dim=block_dim)
-        other = WarpPoseChamfer(shape, cams, settings, layout=layout, coarse=coarse, block_dim=block_dim)
-        for chamfer in (sweep, other):
-            chamfer.set_frame(sils)
-        expected = sweep.evaluate_poses(poses)
-        got = other.evaluate_poses(poses)
-    if layout == "sweep-ahead" or metric == "ssd":
-        np.testing.assert_array_equal(got, expected)
-    else:
-        np.testing.assert_allclose(got, expected, rtol=1e-6, atol=1e-5)
-
-
 @pytest.mark.parametrize("metric", METRICS)
 def test_silhouette_lists_hold_a_camera_that_sees_the_hand_everywhere(metric: str) -> None:
-    """sweep-lists walks every pixel of such a camera from its lists, and a hand
-    far off to the side leaves its box empty: the reference's numbers still."""
+    """sweep-raster-sil walks every pixel of such a camera from its lists, and a
+    hand far off to the side leaves its box empty: the reference's numbers still."""
     settings = ChamferSettings(metric=metric)
     shape, cams, sils, poses = scene(5, 6)
     sils = sils.copy()
@@ -245,26 +207,10 @@ def test_silhouette_lists_hold_a_camera_that_sees_the_hand_everywhere(metric: st
     reference = LocalEvaluator(shape, cams, settings, backend="numpy")
     reference.set_frame(0, sils)
     with cpu_blocks(True):
-        chamfer = WarpPoseChamfer(shape, cams, settings, layout="sweep-lists", coarse=4, block_dim=8)
+        chamfer = WarpPoseChamfer(shape, cams, settings, config=layout_config("cpu", "sweep-raster-sil", "32", 4))
         chamfer.set_frame(sils)
         got = chamfer.evaluate_poses(poses)
     np.testing.assert_allclose(got, reference.evaluate(poses), rtol=1e-4, atol=1e-3)
-
-
-@pytest.mark.parametrize("metric", METRICS)
-def test_split_halves_give_every_metric(metric: str) -> None:
-    """compact-split launches only the half a metric needs; the finish must still
-    give the one-launch numbers (the block path, on the CPU with blocks enabled)."""
-    settings = ChamferSettings(metric=metric, w1=0.7, w2=1.3)
-    shape, cams, sils, poses = scene(16, 6)
-    one = WarpPoseChamfer(shape, cams, settings)
-    one.set_frame(sils)
-    expected = one.evaluate_poses(poses)
-    with cpu_blocks(True):
-        split = WarpPoseChamfer(shape, cams, settings, layout="compact-split", block_dim=4, group_width=2)
-        split.set_frame(sils)
-        got = split.evaluate_poses(poses)
-    np.testing.assert_allclose(got, expected, rtol=1e-5, atol=1e-4)
 
 
 def test_adopted_frame_and_threaded_evaluator_match_one_instance() -> None:
@@ -283,30 +229,6 @@ def test_adopted_frame_and_threaded_evaluator_match_one_instance() -> None:
     threaded.set_frame(0, sils)
     np.testing.assert_array_equal(threaded.evaluate(poses), expected)
     threaded.close()
-
-
-@pytest.mark.parametrize("layout", ["sweep-raster-patch", "sweep-raster-mask", "compact"])
-def test_records_from_stored_joints_are_the_poses_own(layout: str, monkeypatch) -> None:
-    """PHALANX_RECORDS=joints (the joints a thread a (candidate, digit), then
-    the projection a (candidate, camera)) writes the records the one kernel
-    writes, to the bit, and so gives the same distances, at batches of two sizes."""
-    shape, cams, sils, poses = scene(21, 7)
-    monkeypatch.delenv("PHALANX_RECORDS", raising=False)
-    one = WarpPoseChamfer(shape, cams, layout=layout)
-    monkeypatch.setenv("PHALANX_RECORDS", "joints")
-    two = WarpPoseChamfer(shape, cams, layout=layout)
-    assert (one.records, two.records) == ("pose", "joints")
-    for chamfer in (one, two):
-        chamfer.set_frame(sils)
-    # a size, another, the first again (its kept buffers, the joints' among them)
-    for batch in (poses, poses[:3], poses):
-        got = [chamfer.evaluate_poses(batch) for chamfer in (one, two)]
-        np.testing.assert_array_equal(got[1], got[0])
-        np.testing.assert_array_equal(two._compact.recs.numpy(), one._compact.recs.numpy())
-        assert np.abs(two._joints.numpy()).max() > 1.0
-    monkeypatch.setenv("PHALANX_RECORDS", "digits")
-    with pytest.raises(ValueError, match="PHALANX_RECORDS: expected one of"):
-        WarpPoseChamfer(shape, cams)
 
 
 def test_checked_poses_keep_their_type_and_refuse_non_finite_values() -> None:
@@ -357,97 +279,19 @@ def test_pose_chamfer_rejects_bad_input() -> None:
     with pytest.raises(ValueError, match="image size"):
         WarpPoseChamfer(shape, [cams[0], default_rig(1, (32, 32))[0]])
     with pytest.raises(ValueError, match="tiling"):
-        WarpPoseChamfer(shape, cams, coarse=chamfer.coarse * 2).adopt_frame(chamfer)
-    with pytest.raises(ValueError, match="layout: expected one of"):
-        WarpPoseChamfer(shape, cams, layout="diagonal")
-    with pytest.raises(ValueError, match="coarse: the sweep layout needs a power of two, got 3"):
-        WarpPoseChamfer(shape, cams, layout="sweep", coarse=3)
-    with pytest.raises(ValueError, match="coarse: the sweep-ahead layout needs a power of two, got 6"):
-        WarpPoseChamfer(shape, cams, layout="sweep-ahead", coarse=6)
-    with pytest.raises(ValueError, match="block_dim: the sweep-ahead layout takes at most 32 lanes, got 64"):
-        WarpPoseChamfer(shape, cams, layout="sweep-ahead", block_dim=64)
-    with pytest.raises(ValueError, match="image size: the sweep-lists layout takes up to 32767 px a side, got 8x40000"):
-        WarpPoseChamfer(shape, default_rig(1, (8, 40000)), layout="sweep-lists")
+        WarpPoseChamfer(shape, cams, config=layout_config("cpu", "sweep-raster-mask", coarse=chamfer.coarse * 2)
+                        ).adopt_frame(chamfer)
+    with pytest.raises(ValueError, match="image size: the sweep-raster-mask layout takes up to 32767 px a side, "
+                                         "got 8x40000"):
+        WarpPoseChamfer(shape, default_rig(1, (8, 40000)))
     with pytest.raises(ValueError, match="image size: the silhouette tables take up to 32767 px a side, got 40000x8"):
-        WarpPoseChamfer(shape, default_rig(1, (40000, 8)), layout="tiles")
-    with pytest.raises(ValueError, match="parts: expected 1, or at least 1 with the sweep layout, got 2"):
-        WarpPoseChamfer(shape, cams, layout="tiles", parts=2)
-    with pytest.raises(ValueError, match="group_width: expected a divisor of block_dim 6"):
-        WarpPoseChamfer(shape, cams, layout="pixels", block_dim=6, group_width=4)
-
-
-def test_device_defaults_pick_the_fastest_measured_layout(monkeypatch) -> None:
-    from worker.block_chamfer import default_block_dim, default_coarse, default_layout
-
-    monkeypatch.delenv("PHALANX_LAYOUT", raising=False)
-    assert (default_layout("cpu"), default_block_dim("cpu", "sweep-raster-mask")) == ("sweep-raster-mask", 1)
-    assert [default_coarse("cpu", "sweep-raster-mask", (s, s)) for s in (128, 256, 384)] == [1, 1, 2]
-    # an image too wide for the mask layout's band of 8 px tiles takes the rows of sweep-spans
-    assert [default_layout("cpu", (w, 64)) for w in (2048, 2049)] == ["sweep-raster-mask", "sweep-spans"]
-    assert default_coarse("cpu", "tiles") == 4
-    monkeypatch.setenv("PHALANX_LAYOUT", "compact")
-    assert default_layout("cpu") == "compact" and WarpPoseChamfer(HandShape.default(), odd_rig()).layout == "compact"
-
-
-def test_cuda_defaults_follow_the_image_size(monkeypatch) -> None:
-    """The CUDA choices (H100 and H200, docs/benchmarks.md 2026-12-14), read
-    without a GPU: the device lookup answers a CUDA device."""
-    import types
-
-    import worker.block_chamfer as bc
-
-    monkeypatch.delenv("PHALANX_LAYOUT", raising=False)
-    monkeypatch.delenv("PHALANX_COARSE", raising=False)
-    monkeypatch.setattr(bc.wp, "get_device", lambda device=None: types.SimpleNamespace(is_cuda=True))
-    picks = {s: bc.default_layout("cuda:0", (s, s)) for s in (128, 256, 384, 1024)}
-    assert picks == {128: "sweep-raster-patch", 256: "sweep-raster-patch", 384: "sweep-raster-sil",
-                     1024: "sweep-raster-sil"}
-    assert bc.default_layout("cuda:0") == "sweep-raster-patch" and bc.default_layout("cuda:0", (257, 64)) == \
-        "sweep-raster-sil"
-    assert [bc.default_coarse("cuda:0", picks[s], (s, s)) for s in (128, 256, 384)] == [8, 8, 8]
-    # the other sweep layouts: 16 px tiles up to 256 px, 32 px above where the rows take the rendered half
-    assert [bc.default_coarse("cuda:0", lay, (s, s)) for lay in ("sweep-sil", "sweep-spans-sil")
-            for s in (128, 384)] == [4, 4, 4, 8]
-    monkeypatch.setenv("PHALANX_COARSE", "2")
-    assert bc.default_coarse("cuda:0", "sweep-spans-sil", (384, 384)) == 2
-
-
-def test_cuda_module_options_take_the_environment_over_the_default(monkeypatch) -> None:
-    from worker.block_chamfer import cuda_module_options
-
-    monkeypatch.delenv("PHALANX_MAX_REGISTERS", raising=False)
-    monkeypatch.delenv("PHALANX_FAST_MATH", raising=False)
-    monkeypatch.delenv("PHALANX_LINEINFO", raising=False)
-    assert cuda_module_options(64) == {"cuda_max_registers": 64} and cuda_module_options() == {}
-    monkeypatch.setenv("PHALANX_MAX_REGISTERS", "0")
-    assert cuda_module_options(64) == {}
-    monkeypatch.setenv("PHALANX_MAX_REGISTERS", "80")
-    monkeypatch.setenv("PHALANX_FAST_MATH", "1")
-    assert cuda_module_options(64) == {"cuda_max_registers": 80, "fast_math": True}
-    monkeypatch.setenv("PHALANX_FAST_MATH", "0")
-    assert cuda_module_options(64, fast_math=True) == {"cuda_max_registers": 80}
-    monkeypatch.delenv("PHALANX_FAST_MATH")
-    assert cuda_module_options(fast_math=True) == {"cuda_max_registers": 80, "fast_math": True}
-    monkeypatch.setenv("PHALANX_LINEINFO", "1")
-    assert cuda_module_options()["lineinfo"] is True
-
-
-@pytest.mark.parametrize(("coarse", "block_dim"), [(1, 1), (4, 1), (1, 8)])
-def test_primitive_input_kernel_agrees_with_the_pose_kernel(coarse: int, block_dim: int) -> None:
-    """``WarpChamfer`` (primitives in, as the workers used it) shares the block
-    body: given ``pose_primitives``, it must give the fused kernel's numbers."""
-    from worker.render_warp import WarpChamfer
-
-    shape, cams, sils, poses = scene(16, 8)
-    fused = WarpPoseChamfer(shape, cams)
-    fused.set_frame(sils)
-    expected = fused.evaluate_poses(poses)
-    prims = pose_primitives(poses, shape, cams)
-    with cpu_blocks(block_dim > 1):
-        chamfer = WarpChamfer(SIZE, num_cameras=3, coarse=coarse, block_dim=block_dim)
-        chamfer.set_frame(sils)
-        got = chamfer.evaluate(prims.caps, prims.polys, prims.poly_r)
-    np.testing.assert_allclose(got, expected, rtol=1e-5, atol=1e-4)
+        SilhouetteFrame((40000, 8), 1, 1.0, "cpu")
+    with pytest.raises(ValueError, match="sweep-raster-patch runs blocks of lanes, on the CPU only with "
+                                         "wp.config.enable_cpu_blocks"):
+        WarpPoseChamfer(shape, cams, config=layout_config("cpu", "sweep-raster-patch"))
+    # wider than 4096 px: no tile fits the CPU kernel's band
+    with pytest.raises(ValueError, match="takes images up to 4096 px wide; use a CUDA device"):
+        WarpPoseChamfer(shape, default_rig(1, (4100, 8)))
 
 
 def test_summed_area_table_sums_any_box() -> None:
@@ -573,7 +417,7 @@ def _bit_index_kernel(out: wp.array(dtype=int)):
 
 
 def test_bit_index_finds_every_bit_a_mask_can_hold() -> None:
-    """The set-bit loops of the compact and sweep layouts index primitives by it."""
+    """The kernels' set-bit loops index primitives by it."""
     out = wp.zeros(31, dtype=int, device="cpu")
     wp.launch(_bit_index_kernel, dim=31, outputs=[out], device="cpu")
     np.testing.assert_array_equal(out.numpy(), np.arange(31))
@@ -606,26 +450,3 @@ def test_alternating_batch_sizes_keep_their_buffers_and_answers() -> None:
     assert len(chamfer._kept_batches) == WarpPoseChamfer.BATCH_SIZES_KEPT
 
 
-@pytest.mark.parametrize("metric", METRICS)
-@pytest.mark.parametrize(("parts", "block_dim"), [(2, 1), (3, 1), (3, 8)])
-def test_sweep_split_over_blocks_gives_the_one_block_numbers(metric: str, parts: int, block_dim: int) -> None:
-    """A (candidate, camera) split over several blocks, each every parts-th tile,
-    then added up: the same distances as one block walking every tile."""
-    settings = ChamferSettings(metric=metric, w1=0.8, w2=1.2)
-    shape, cams, sils, poses = scene(18, 7)
-    poses[-1, 24] = 5000.0  # nothing rendered
-    whole = WarpPoseChamfer(shape, cams, settings, layout="sweep", coarse=2)
-    whole.set_frame(sils)
-    expected = whole.evaluate_poses(poses)
-    with cpu_blocks(block_dim > 1):
-        split = WarpPoseChamfer(shape, cams, settings, layout="sweep", coarse=2, block_dim=block_dim, parts=parts)
-        split.set_frame(sils)
-        got = split.evaluate_poses(poses)
-    np.testing.assert_allclose(got, expected, rtol=1e-6, atol=1e-6)
-
-
-def test_parts_from_the_environment_apply_to_the_sweep_layout_only(monkeypatch) -> None:
-    monkeypatch.setenv("PHALANX_PARTS", "3")
-    shape, cams = HandShape.default(), odd_rig()
-    assert WarpPoseChamfer(shape, cams, layout="sweep").parts == 3
-    assert WarpPoseChamfer(shape, cams, layout="tiles").parts == 1

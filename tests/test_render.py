@@ -1,6 +1,8 @@
 """Reference renderer, chamfer distances and their Warp kernel."""
 from __future__ import annotations
 
+import types
+
 import cv2
 import numpy as np
 import pytest
@@ -16,7 +18,6 @@ from common.render import (
     reference_distances,
     render_sdf,
 )
-from worker.render_warp import WarpChamfer, warp_distances
 
 DEVICES = ["cpu"] + (["cuda:0"] if wp.get_cuda_device_count() > 0 else [])
 
@@ -184,6 +185,41 @@ def test_polygon_sign_and_distance_match_opencv() -> None:
             np.testing.assert_array_equal(np.sign(sdf[decided]), np.sign(expected[decided]))
 
 
+def warp_distances(caps: np.ndarray, polys: np.ndarray, poly_r: np.ndarray, sils: np.ndarray,
+                   settings: ChamferSettings | None = None, device: str = "cpu",
+                   layout: str = "sweep-raster-mask") -> np.ndarray:
+    """(C, P) float32 of ``layout``'s chamfer kernel given primitives (not poses):
+    their records, the frame's tables and one launch, as ``WarpPoseChamfer``
+    makes them (a block layout on the CPU with ``enable_cpu_blocks``)."""
+    from tests.test_pixel_bounds import records_of
+    from tests.test_pose_chamfer import cpu_blocks
+    from worker.frame_tables import SilhouetteFrame
+    from worker.kernel_config import KernelConfig
+    from worker.pose_chamfer import LAYOUTS, layout_kernel
+
+    settings = settings or ChamferSettings()
+    num_cameras, height, width = np.shape(sils)
+    num_p = len(caps)
+    spec = LAYOUTS[layout]
+    config = KernelConfig.from_dict({"layout": layout}, device, (width, height))
+    penalty = settings.penalty_for((width, height))
+    prims = records_of(types.SimpleNamespace(caps=caps, polys=polys, poly_r=poly_r), device)
+    prims.scratch = wp.zeros(num_p * num_cameras * spec.band[0], dtype=wp.uint32, device=device)
+    prims.scratch_words, prims.row_words = spec.band
+    frame = SilhouetteFrame((width, height), num_cameras, penalty, device, config.coarse, patches=spec.patches)
+    frame.upload(sils)
+    out = wp.zeros((num_cameras, num_p), dtype=wp.float32, device=device)
+    inputs = [prims, frame.tables, METRICS.index(settings.metric), float(settings.w1), float(settings.w2),
+              float(penalty)]
+    with cpu_blocks(spec.blocks):
+        if spec.blocks:
+            wp.launch_tiled(layout_kernel(config), dim=(num_p, num_cameras), inputs=inputs, outputs=[out],
+                            block_dim=config.block_dim, device=device)
+        else:
+            wp.launch(layout_kernel(config), dim=(num_p, num_cameras, 1), inputs=inputs, outputs=[out], device=device)
+    return out.numpy()
+
+
 def _frame_and_batch(
     seed: int, size: tuple[int, int], num_cameras: int
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -203,21 +239,19 @@ def _frame_and_batch(
 
 
 @pytest.mark.parametrize("device", DEVICES)
-@pytest.mark.parametrize("metric", METRICS)
+@pytest.mark.parametrize(("metric", "layout"), [(metric, "sweep-raster-mask") for metric in METRICS]
+                         + [("chamfer", "sweep-raster-patch"), ("ssd", "sweep-raster-sil")])
 @pytest.mark.parametrize("size", [(48, 40), (64, 64)])
-def test_warp_matches_reference(device: str, metric: str, size: tuple[int, int]) -> None:
+def test_warp_matches_reference(device: str, metric: str, layout: str, size: tuple[int, int]) -> None:
+    """Hands and random primitives (not from poses) through each kernel."""
     settings = ChamferSettings(metric=metric, w1=1.0, w2=0.5 if metric == "chamfer" else 1.0)
     caps, polys, poly_r, sils = _frame_and_batch(3, size, num_cameras=3)
     assert not sils[2].any()
     expected = reference_distances(caps, polys, poly_r, sils, settings)
-    chamfer = WarpChamfer(size, settings, device=device)
-    chamfer.set_frame(sils)
-    got = chamfer.evaluate(caps, polys, poly_r)
+    got = warp_distances(caps, polys, poly_r, sils, settings, device, layout)
     assert got.shape == expected.shape == (3, len(caps))
     assert got.dtype == np.float32
     np.testing.assert_allclose(got, expected, rtol=1e-4, atol=1e-3)
-    # a second call reuses the buffers and must not accumulate state
-    np.testing.assert_allclose(chamfer.evaluate(caps, polys, poly_r), got)
 
 
 @pytest.mark.parametrize("device", DEVICES)
@@ -291,6 +325,3 @@ def test_shape_errors_name_expected_and_actual() -> None:
         reference_distances(bc, bp, br, sils)
     with pytest.raises(ValueError, match="polys: expected shape"):
         reference_distances(bc, bp[:, :, :1], br, sils[:2])
-    chamfer = WarpChamfer(size)
-    with pytest.raises(ValueError, match=r"sils: expected shape \(\*, 40, 48\)"):
-        chamfer.set_frame(np.zeros((2, 48, 40), dtype=bool))

@@ -20,7 +20,7 @@
   PATCH_PIXELS), a slice of ``sil_pixels``; ``sil_patch_ranges`` (C, G) ``(start, count)``,
   ``sil_patch_discs`` (C, G) ``(cx, cy, radius, 0)``: the centre of the
   pixels' bounding box and the largest distance of a pixel from it (the
-  camera half of ``patch_walk`` decides a patch at that centre);
+  camera half of ``chamfer_cuda``'s patch layout decides a patch at that centre);
   ``sil_pixel_patch`` (C, N) int32: each silhouette pixel's patch.
 
 Buffers have fixed capacity (every pixel could be a silhouette pixel), so a new
@@ -29,16 +29,13 @@ reads them stays valid across frames.
 """
 from __future__ import annotations
 
-import os
-
 import cv2
 import numpy as np
 import warp as wp
 
 from common.render import camera_distance_transform, check_shape
 
-# forward-only kernels: no adjoint code to generate and compile
-wp.set_module_options({"enable_backward": False})
+from . import distance_transform
 
 # a silhouette pixel in ``sil_pixels``: u | v << PIXEL_SHIFT in an int32, so
 # images up to MAX_IMAGE_SIDE px a side (the sweep packs its tiles' origins so too)
@@ -71,6 +68,12 @@ class FrameTables:
     coarse_across: int  # coarse tiles per image row
     width: int
     height: int
+
+
+@wp.func
+def tile_box_sum(sat: wp.array3d(dtype=wp.float64), c: int, u0: int, v0: int, u1: int, v1: int) -> wp.float64:
+    """sum of D over pixels [u0, u1] x [v0, v1] from the summed-area table."""
+    return sat[c, v1 + 1, u1 + 1] - sat[c, v0, u1 + 1] - sat[c, v1 + 1, u0] + sat[c, v0, u0]
 
 
 @wp.func
@@ -217,81 +220,11 @@ def summed_area_table(dist: np.ndarray) -> np.ndarray:
     return cv2.integral(np.ascontiguousarray(dist, dtype=np.float32), sdepth=cv2.CV_64F)
 
 
-# The camera distance transform and its summed-area table on the device
-# (``SilhouetteFrame(on_device=True)``, the default on CUDA): the host then
-# sends only the silhouettes and their tile lists.  Exact, like the host's
-# scipy transform: per column the distance to the nearest silhouette pixel,
-# then per pixel the minimum over its row of dx^2 + column distance^2, the
-# square root taken in float64 and rounded once to float32.
-
-
-@wp.kernel
-def column_distance_kernel(sils: wp.array3d(dtype=wp.uint8), far: int, col: wp.array3d(dtype=wp.int32)):
-    """col[c, y, x]: rows to the nearest silhouette pixel of column x (``far`` if none)."""
-    c, x = wp.tid()
-    height = sils.shape[1]
-    d = far
-    for y in range(height):
-        if sils[c, y, x] != wp.uint8(0):
-            d = 0
-        elif d < far:
-            d += 1
-        col[c, y, x] = d
-    d = far
-    for k in range(height):
-        y = height - 1 - k
-        if sils[c, y, x] != wp.uint8(0):
-            d = 0
-        elif d < far:
-            d += 1
-        col[c, y, x] = wp.min(col[c, y, x], d)
-
-
-@wp.kernel
-def row_distance_kernel(col: wp.array3d(dtype=wp.int32), counts: wp.array(dtype=wp.int32), penalty: float,
-                        dist: wp.array3d(dtype=wp.float32)):
-    c, y, x = wp.tid()
-    if counts[c] == 0:
-        dist[c, y, x] = penalty
-        return
-    # int32 holds every squared distance here: far^2 + W^2 < 2^31 up to 16384 x 16384
-    best = int(-1)
-    for q in range(col.shape[2]):
-        g = col[c, y, q]
-        dx = x - q
-        d2 = dx * dx + g * g
-        if best < 0 or d2 < best:
-            best = d2
-    dist[c, y, x] = wp.float32(wp.sqrt(wp.float64(best)))
-
-
-@wp.kernel
-def sat_rows_kernel(dist: wp.array3d(dtype=wp.float32), sat: wp.array3d(dtype=wp.float64)):
-    """sat[c, y + 1, x + 1] = sum of dist[c, y, :x + 1] (the row pass)."""
-    c, y = wp.tid()
-    acc = wp.float64(0.0)
-    sat[c, y + 1, 0] = wp.float64(0.0)
-    for x in range(dist.shape[2]):
-        acc += wp.float64(dist[c, y, x])
-        sat[c, y + 1, x + 1] = acc
-
-
-@wp.kernel
-def sat_columns_kernel(sat: wp.array3d(dtype=wp.float64)):
-    """Accumulate the row sums down each column: sat[c, y, x] = sum of dist[c, :y, :x]."""
-    c, x = wp.tid()
-    sat[c, 0, x] = wp.float64(0.0)
-    acc = wp.float64(0.0)
-    for y in range(1, sat.shape[1]):
-        acc += sat[c, y, x]
-        sat[c, y, x] = acc
-
-
 class SilhouetteFrame:
     """Device buffers of ``FrameTables`` for C cameras of one image size.
 
     ``on_device``: compute the distance transform and the summed-area table
-    with the kernels above instead of on the host; None means on CUDA devices
+    with the kernels of ``distance_transform`` instead of on the host; None means on CUDA devices
     only (on Warp's CPU device the host's scipy and OpenCV are faster).
     ``patches``: build the silhouette's patches too (the patch layouts read
     them; 0.26 ms a frame of 5 cameras at 128 px on the host, 1.1 at 384); without, their
@@ -309,9 +242,6 @@ class SilhouetteFrame:
         self.device = wp.get_device(device)
         self.coarse = int(coarse)
         self.patches = bool(patches)
-        # the patches' width (``silhouette_patches``); PHALANX_PATCH_WIDTH for an A/B on the GPU
-        self.patch_width = check_patch_width(os.environ.get("PHALANX_PATCH_WIDTH", PATCH_WIDTH)) \
-            if self.patches else PATCH_WIDTH
         if self.coarse < 1:
             raise ValueError(f"coarse: expected at least 1, got {coarse}")
         if max(width, height) > MAX_IMAGE_SIDE:
@@ -385,7 +315,7 @@ class SilhouetteFrame:
             lists.append((px, fine))
             at[c, (tl[:, 1] // span) * self._order.coarse_across + tl[:, 0] // span] = np.arange(len(tl))
         if self.patches:
-            for c, (patch_ranges, patch_discs) in enumerate(frame_patches(lists, self.patch_width)):
+            for c, (patch_ranges, patch_discs) in enumerate(frame_patches(lists)):
                 ranges[c, : len(patch_ranges)] = patch_ranges
                 discs[c, : len(patch_discs)] = patch_discs
                 patch_counts[c] = len(patch_ranges)
@@ -407,12 +337,12 @@ class SilhouetteFrame:
             self._sils.assign(sils.astype(np.uint8))
             C = self.num_cameras
             far = width + height  # beyond any real distance: far^2 > W^2 + H^2
-            wp.launch(column_distance_kernel, dim=(C, width), inputs=[self._sils, far], outputs=[self._col],
+            wp.launch(distance_transform.column_distance_kernel, dim=(C, width), inputs=[self._sils, far], outputs=[self._col],
                       device=self.device)
-            wp.launch(row_distance_kernel, dim=(C, height, width), inputs=[self._col, t.sil_count, self.penalty],
+            wp.launch(distance_transform.row_distance_kernel, dim=(C, height, width), inputs=[self._col, t.sil_count, self.penalty],
                       outputs=[t.dist], device=self.device)
-            wp.launch(sat_rows_kernel, dim=(C, height), inputs=[t.dist], outputs=[t.sat], device=self.device)
-            wp.launch(sat_columns_kernel, dim=(C, width + 1), inputs=[t.sat], device=self.device)
+            wp.launch(distance_transform.sat_rows_kernel, dim=(C, height), inputs=[t.dist], outputs=[t.sat], device=self.device)
+            wp.launch(distance_transform.sat_columns_kernel, dim=(C, width + 1), inputs=[t.sat], device=self.device)
         else:
             dist = np.stack([camera_distance_transform(s, self.penalty) for s in sils])
             t.dist.assign(dist)

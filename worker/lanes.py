@@ -1,9 +1,9 @@
 """Who runs a chamfer block's walk: the lanes of a CUDA block, or one serial lane.
 
-The walks of ``sweep_chamfer`` and ``raster_rows`` take either and overload
-their cooperative steps (reductions, barriers, shared tiles) on its type: on
-Warp's CPU device a block is one lane, and the same walk then runs without
-tile operations.
+The walks of ``tiles``, ``raster``, ``chamfer_cuda`` and ``chamfer_cpu`` take
+either and overload their cooperative steps (reductions, barriers, shared
+tiles) on its type: on Warp's CPU device a block is one lane, and the same
+walk then runs without tile operations.
 """
 from __future__ import annotations
 

@@ -136,8 +136,7 @@ def measure(backend: str, scene: BenchScene, *, repeats: int, sub_batch: int, co
 
             def fn():
                 return chamfer.evaluate_poses(scene.poses)
-        details.update(layout=chamfer.layout, block_dim=chamfer.block_dim, coarse=chamfer.coarse, fused=chamfer.fused,
-                       cuda_graphs=chamfer.use_graphs)
+        details.update(chamfer.config.to_dict(), cuda_graphs=chamfer.use_graphs)
     else:
         raise ValueError(f"backend: expected one of {BACKENDS}, got {backend!r}")
     fn()  # warm-up: kernel load, buffer allocation, graph capture

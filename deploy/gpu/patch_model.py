@@ -1,15 +1,15 @@
-"""A count of the patch layouts' camera-half work on the bench scene, no GPU needed.
+"""A count of the patch layout's camera-half work on the bench scene, no GPU needed.
 
-Rebuilds, in float64 with numpy, what ``worker/patch_walk.py`` decides for
+Rebuilds, in float64 with numpy, what ``worker/chamfer_cuda.py`` decides for
 each (candidate, camera) of ``coordinator.bench.scene`` (the silhouette's
 patches from ``frame_tables.frame_patches``, each decided at its centre by
 the rule R_i(o) < R(o) + 2 (rho + 1e-3), covered where R(o) < -(rho + 1e-3)),
 and counts what a warp of 32 lanes runs: the decisions (two passes over all
 17 primitives, a round of 32 patches at a time), and the pixels, either a
 patch at a time (``sweep-raster-patch``: a pass of the lanes a patch, the warp
-as slow as its slowest lane) or the round's pixels a lane each
-(``sweep-raster-patch-pixels``: every pixel with its own patch's mask, the
-covered patches' pixels included).  A pixel tests its patch's first
+as slow as its slowest lane) or, for comparison, the round's pixels a lane
+each (every pixel with its own patch's mask, the covered patches' pixels
+included).  A pixel tests its patch's first
 primitive, returns if it covers the pixel, else every other of the mask.
 Work is in capsule evaluations, a polygon counted as ``--polygon`` of them
 (four edges and their crossings).  A model, not a profile: it says where the
@@ -33,7 +33,7 @@ from coordinator.bench.scene import bench_scene  # noqa: E402
 from worker.frame_tables import PIXEL_MASK, PIXEL_SHIFT, TilingOrder, frame_patches  # noqa: E402
 
 LANES = 32
-MARGIN = 1.0e-3  # block_chamfer.TILE_EPS
+MARGIN = 1.0e-3  # tiles.TILE_EPS
 
 
 def primitive_distances(prims, p: int, c: int, x: np.ndarray, y: np.ndarray) -> np.ndarray:
@@ -96,7 +96,7 @@ def camera_counts(prims, p: int, c: int, packed: np.ndarray, ranges: np.ndarray,
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--size", type=int, default=128, help="image side, px")
-    ap.add_argument("--width", type=int, default=8, help="patch width (PHALANX_PATCH_WIDTH), px")
+    ap.add_argument("--width", type=int, default=8, help="patch width, px (the kernel's: 8)")
     ap.add_argument("--candidates", type=int, default=48, help="candidates of the bench scene")
     ap.add_argument("--cameras", type=int, default=5)
     ap.add_argument("--polygon", type=float, default=4.5, help="a polygon's cost in capsule evaluations")
@@ -125,7 +125,7 @@ def main() -> int:
           f"{mean['mask'] / live:.2f}")
     print(f"  warp work, capsule evaluations: decisions {mean['decide']:.0f}, pixels a patch at a time "
           f"{mean['patch_walk']:.0f} (sweep-raster-patch: {mean['decide'] + mean['patch_walk']:.0f}), the round's "
-          f"pixels a lane each {mean['pixel_walk']:.0f} (sweep-raster-patch-pixels: "
+          f"pixels a lane each {mean['pixel_walk']:.0f} (with the decisions: "
           f"{mean['decide'] + mean['pixel_walk']:.0f})")
     if args.tight:
         print(f"  primitives a live patch under the tightest bounds (its corners' largest capsule R_i, each R_i's "

@@ -1,4 +1,4 @@
-"""Forward kinematics and projection inside a Warp launch.
+"""Forward kinematics and projection inside a Warp launch: a batch's records.
 
 Ports ``common.hand.forward_kinematics`` and ``common.primitives.project_skeleton``
 to ``@wp.func``s with the same conventions (Euler R = Rz Ry Rx in degrees; digit
@@ -9,6 +9,10 @@ distortion; radius = r * focal / depth at the primitive centre, depths clamped
 to ``MIN_DEPTH``).  Geometry is float64, as in numpy, and only the finished
 pixel primitives are rounded to float32, so a kernel sees the same float32
 primitives ``pose_primitives`` hands to the reference renderer.
+
+``records_kernel`` writes them, once a (candidate, camera), into the batch's
+records (``sdf.CompactPrims``) that the chamfer kernels read;
+``prims_kernel`` returns them as ``common.primitives`` arrays (tests, overlays).
 """
 from __future__ import annotations
 
@@ -21,10 +25,11 @@ from common.camera import Camera
 from common.hand import HandShape, _rodrigues
 from common.primitives import MIN_DEPTH
 
-from .warp_sdf import HandPrims
+from .sdf import RECORDS, CompactPrims, HandPrims, vec8f, write_records
 
-# forward-only kernels: no adjoint code to generate and compile
-wp.set_module_options({"enable_backward": False})
+# forward-only kernels: no adjoint code to generate and compile; loops of at
+# most 4 iterations unrolled, as in the chamfer kernels (the records' code stays small)
+wp.set_module_options({"enable_backward": False, "max_unroll": 4})
 
 DEG_TO_RAD = wp.constant(wp.float64(math.pi / 180.0))
 DEPTH_FLOOR = wp.constant(wp.float64(MIN_DEPTH))
@@ -131,13 +136,6 @@ def project_camera(rig: CameraRig, c: int, x_cam: wp.vec3d) -> wp.vec2:
     return wp.vec2(wp.float32(K[0, 0] * xd + K[0, 1] * yd + K[0, 2]), wp.float32(K[1, 1] * yd + K[1, 2]))
 
 
-# A pose's 20 joints in the hand frame, digit by digit (``digit_joints_kernel``):
-# joint 4 d + s is the start of digit d's segment s (s = 0, 1, 2) and 4 d + 3
-# its tip; the palm takes the thumb's joint 1 and the index and little bases
-# (joints 4, 16).
-NUM_JOINTS = wp.constant(20)
-
-
 @wp.func
 def digit_frame(poses: wp.array2d(dtype=wp.float64), p: int, hand: HandModel, d: int, fold: wp.mat33d) -> wp.mat33d:
     """Digit d's frame at its base: R_rest Rot(abd) Rot(flex_0), turned by the
@@ -162,24 +160,6 @@ def segment_end(hand: HandModel, d: int, s: int, R: wp.mat33d, joint: wp.vec3d) 
     """The end of digit d's segment s from its start ``joint`` in frame ``R`` (after its flexion)."""
     y_axis = wp.vec3d(wp.float64(0.0), wp.float64(1.0), wp.float64(0.0))
     return joint + (R @ y_axis) * hand.lengths[d, s]
-
-
-@wp.func
-def with_capsule(h: HandPrims, i: int, rig: CameraRig, c: int, R_hand: wp.mat33d, pos: wp.vec3d, a: wp.vec3d,
-                 b: wp.vec3d, radius: wp.float64, focal: wp.float64) -> HandPrims:
-    """``h`` with capsule i the segment from hand-frame a to b in camera c, its
-    radius scaled by focal / depth at its centre."""
-    a_cam = to_camera(rig, c, R_hand, pos, a)
-    b_cam = to_camera(rig, c, R_hand, pos, b)
-    a_px = project_camera(rig, c, a_cam)
-    b_px = project_camera(rig, c, b_cam)
-    depth = (a_cam[2] + b_cam[2]) / wp.float64(2.0)
-    h.ax[i] = a_px[0]
-    h.ay[i] = a_px[1]
-    h.bx[i] = b_px[0]
-    h.by[i] = b_px[1]
-    h.r[i] = wp.float32(radius * focal / depth)
-    return h
 
 
 @wp.func
@@ -214,30 +194,11 @@ def with_palm(h: HandPrims, rig: CameraRig, c: int, R_hand: wp.mat33d, pos: wp.v
 
 
 @wp.func
-def joints_prims(joints: wp.array2d(dtype=wp.vec3d), poses: wp.array2d(dtype=wp.float64), p: int, hand: HandModel,
-                 rig: CameraRig, c: int) -> HandPrims:
-    """The pixel primitives in camera c of pose p from its hand-frame joints in
-    ``joints`` (``digit_joints_kernel``'s buffer; PHALANX_RECORDS=joints);
-    ``pose_prims`` computes each joint where it projects it."""
-    R_hand = euler_matrix(poses[p, 21], poses[p, 22], poses[p, 23])
-    pos = wp.vec3d(poses[p, 24], poses[p, 25], poses[p, 26])
-    focal = rig.focal[c]
-    h = HandPrims()
-    for d in range(5):
-        for s in range(3):
-            i = 3 * d + s
-            h = with_capsule(h, i, rig, c, R_hand, pos, joints[p, 4 * d + s], joints[p, 4 * d + s + 1], hand.radii[i],
-                             focal)
-    return with_palm(h, rig, c, R_hand, pos, hand, focal, joints[p, 1], joints[p, 4], joints[p, 16])
-
-
-@wp.func
 def pose_prims(
     poses: wp.array2d(dtype=wp.float64), p: int, hand: HandModel, rig: CameraRig, c: int
 ) -> HandPrims:
     """The pixel primitives of pose p in camera c (``pose_primitives(poses)[p, c]``),
-    each joint projected where the chain reaches it (``joints_prims`` takes
-    them stored: the same arithmetic)."""
+    each joint projected where the chain reaches it."""
     R_hand = euler_matrix(poses[p, 21], poses[p, 22], poses[p, 23])
     pos = wp.vec3d(poses[p, 24], poses[p, 25], poses[p, 26])
     fold = axis_angle(hand.fold_axis, poses[p, 20])
@@ -261,8 +222,8 @@ def pose_prims(
             if d == 0 and s == 0:
                 kp1 = nxt
             i = 3 * d + s
-            # with_capsule's arithmetic, inline: through the helper the
-            # struct's copies took 21 more registers and spilled (ptxas, sm_90)
+            # inline: through a helper taking and returning the struct, its
+            # copies took 21 more registers and spilled (ptxas, sm_90)
             a_cam = to_camera(rig, c, R_hand, pos, joint)
             b_cam = to_camera(rig, c, R_hand, pos, nxt)
             a_px = project_camera(rig, c, a_cam)
@@ -277,19 +238,50 @@ def pose_prims(
     return with_palm(h, rig, c, R_hand, pos, hand, focal, kp1, kp4, kp16)
 
 
+
 @wp.kernel
-def digit_joints_kernel(poses: wp.array2d(dtype=wp.float64), hand: HandModel, joints: wp.array2d(dtype=wp.vec3d)):
-    """joints[p, 4 d:4 d + 4]: digit d's joints of pose p in the hand frame, a
-    thread a (pose, digit): ``pose_prims``' chain, a fifth of it."""
-    p, d = wp.tid()
-    fold = wp.identity(n=3, dtype=wp.float64)
-    if d >= 2:
-        fold = axis_angle(hand.fold_axis, poses[p, 20])
-    R = digit_frame(poses, p, hand, d, fold)
-    joint = digit_base(hand, d, fold)
-    joints[p, 4 * d] = joint
-    for s in range(3):
-        if s > 0:
-            R = R @ axis_angle(hand.axes[d, s], poses[p, 4 * d + s])
-        joint = segment_end(hand, d, s, R, joint)
-        joints[p, 4 * d + s + 1] = joint
+def records_kernel(poses: wp.array2d(dtype=wp.float64), hand: HandModel, rig: CameraRig, prims: CompactPrims):
+    """The records of every (candidate, camera) of a batch, a thread each."""
+    p, c = wp.tid()
+    write_records(prims.recs, (p * prims.num_cameras + c) * RECORDS, pose_prims(poses, p, hand, rig, c))
+
+
+# a module of its own (Warp's default unroll, as before the records had their
+# kernel): only tests and overlays call it, so a tracker never compiles it
+@wp.kernel(module="unique", module_options={"enable_backward": False})
+def prims_kernel(
+    poses: wp.array2d(dtype=wp.float64),
+    hand: HandModel,
+    rig: CameraRig,
+    caps: wp.array4d(dtype=wp.float32),
+    polys: wp.array4d(dtype=wp.float32),
+    poly_r: wp.array3d(dtype=wp.float32),
+):
+    """The primitives of every (candidate, camera) in ``common.primitives``' arrays."""
+    p, c = wp.tid()
+    h = pose_prims(poses, p, hand, rig, c)
+    for i in range(15):
+        caps[p, c, i, 0] = h.ax[i]
+        caps[p, c, i, 1] = h.ay[i]
+        caps[p, c, i, 2] = h.bx[i]
+        caps[p, c, i, 3] = h.by[i]
+        caps[p, c, i, 4] = h.r[i]
+    for j in range(8):
+        polys[p, c, j, 0] = h.px[j]
+        polys[p, c, j, 1] = h.py[j]
+    poly_r[p, c, 0] = h.pr[0]
+    poly_r[p, c, 1] = h.pr[1]
+
+
+def record_buffers(num_poses: int, num_cameras: int, device, scratch_words: int, row_words: int = 0) -> CompactPrims:
+    """The records of a batch and ``scratch_words`` zeroed words a (candidate,
+    camera) for the bitmask bands of the rendered half (``raster``)."""
+    prims = CompactPrims()
+    prims.recs = wp.zeros(num_poses * num_cameras * int(RECORDS), dtype=vec8f, device=device)
+    prims.num_cameras = num_cameras
+    prims.num_caps = 15
+    prims.num_polys = 2
+    prims.scratch = wp.zeros(max(num_poses * num_cameras * scratch_words, 1), dtype=wp.uint32, device=device)
+    prims.scratch_words = scratch_words
+    prims.row_words = row_words
+    return prims

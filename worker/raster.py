@@ -1,15 +1,26 @@
-"""The rendered half of the chamfer from a coverage bitmask ("sweep-raster" layouts).
+"""The rendered half of the chamfer from a coverage bitmask of the hand's rows.
 
-The same pixels as ``span_rows`` (the runs of every primitive on every row,
-exact for the per-pixel test), split over a block's lanes the other way: a
-lane a (piece, row) pair instead of a lane a row.  The pieces are the 15
+The rendered half needs, over the pixels the hand covers, their count and the
+sum of the camera distance D.  A row of pixels meets each primitive in at
+most a few runs: a capsule (convex) in one, a rounded polygon in the runs of
+its interior by the even-odd rule (the crossings of its edges with the row,
+two or four, in order) together with one run for each edge grown by the
+rounding radius (R_poly < 0 exactly where a pixel is inside the polygon or
+within the radius of its outline).  The runs are exact for the per-pixel
+test (``sdf.prim_covers``, R < 0): a capsule's (or grown edge's) run comes
+from the closed form of its chord on the row with a slightly larger radius,
+then each end moves in to where the pixel test itself holds (a step at most,
+as a rule); the interior runs use the crossing test's own expression, whose
+sign at a whole pixel is its ``ceil``.
+
+The block's lanes take a (piece, row) pair each.  The pieces are the 15
 capsules, the 8 polygon edges grown by their polygon's rounding radius and
 the 2 polygon interiors (``ITEMS``); each has a range of rows it can reach, and
 the block numbers every (piece, row) pair of a band of rows in turn, so that
 every lane computes a run (at most two for an interior) and none waits on a
-row whose primitives differ from its neighbours'.  A lane a row
-(``span_rows``) ran every primitive that any of its warp's 32 rows meets, and
-sorted its runs in local memory.
+row whose primitives differ from its neighbours' (a lane a row ran every
+primitive that any of its warp's 32 rows meets, and sorted its runs in local
+memory).
 
 Runs meet in a bitmask of the band, a bit a pixel, in a per-block scratch
 region of global memory (``CompactPrims.scratch``): ``atomic_or`` takes the
@@ -24,26 +35,21 @@ above the words of the box's columns (at most ``row_words`` of them; wider
 boxes go in column chunks) times as many rows as fit.  Words align with the
 image's 32-pixel columns.
 
-The pixels are ``span_rows``' to the pixel, so exact for the per-pixel test
-(``warp_sdf.prim_covers``) as those are, with one known exception the two
-share: a polygon with no rounding (r = 0) counts a pixel exactly on its
-outline by the crossings, where the pixel's own R is -0 - 0, not below zero
-(the hand's polygons are rounded).
+One known exception to the runs' exactness: a polygon with no rounding (r =
+0) counts a pixel exactly on its outline by the crossings, where the pixel's
+own R is -0 - 0, not below zero (the hand's polygons are rounded).
 On Warp's CPU device (one lane, ``SerialLane``) the lane walks the pairs in
 order; the bitmask and the sums are the same.
 """
 from __future__ import annotations
 
-import os
 from typing import Any
 
 import warp as wp
 
-from .block_chamfer import tile_box_sum
-from .frame_tables import FrameTables, span_shift
+from .frame_tables import FrameTables, span_shift, tile_box_sum
 from .lanes import BlockLanes, SerialLane
-from .span_rows import SLACK, capsule_run
-from .warp_sdf import FAR, NUM_CAPS, NUM_POLYS, POLY_VERTS, CompactPrims, edge_of, record, rounding_of
+from .sdf import FAR, NUM_CAPS, NUM_POLYS, POLY_VERTS, CompactPrims, edge_of, nearest_offset2, record, rounding_of
 
 # forward-only kernels: no adjoint code to generate and compile
 wp.set_module_options({"enable_backward": False})
@@ -59,13 +65,9 @@ ALL_BITS = wp.constant(wp.uint32(0xFFFFFFFF))
 # scratch words a block (the default band) and at most this many words a row
 SCRATCH_WORDS = 256
 ROW_WORDS = 8
-# an A/B switch for a GPU session (import time): a block's band in shared
-# memory (``band_word``) instead of its region of the global scratch
-# (PHALANX_BAND=shared)
-BAND = os.environ.get("PHALANX_BAND", "global")
-if BAND not in ("global", "shared"):
-    raise ValueError(f"PHALANX_BAND: expected global or shared, got {BAND!r}")
-SHARED_BAND = BAND == "shared"
+# how much larger a radius the closed form of a run takes (pixels): far above
+# its float32 rounding, so the pixel test alone decides a run's ends
+SLACK = wp.constant(1.0e-2)
 
 
 @wp.func
@@ -80,45 +82,9 @@ def bits_between(lo: int, hi: int) -> wp.uint32:
     return (ALL_BITS >> wp.uint32(31 - (hi - lo))) << wp.uint32(lo)
 
 
-# A block's band in shared memory (PHALANX_BAND=shared): one array of
-# SCRATCH_WORDS words a block, the same for every call (a function's static
-# ``__shared__``), op 0 ORs ``bits`` into word ``index``, 1 reads the word and
-# clears it, 2 clears it.  Shared memory starts undefined, so a block clears
-# its band before its first mark (``raster_half``).  On the CPU (blocks of
-# several lanes, for the tests) a static array, all ones before its first
-# use: fibers switch only at barriers, and a CPU launch runs its blocks one
-# after another.
-@wp.func_native(f"""
-#if defined(__CUDA_ARCH__)
-__shared__ unsigned int band[{SCRATCH_WORDS}];
-if (op == 0) {{ atomicOr(&band[index], bits); return 0u; }}
-if (op == 1) return atomicExch(&band[index], 0u);
-band[index] = 0u;
-return 0u;
-#else
-static unsigned int band[{SCRATCH_WORDS}];
-static bool started = false;
-if (!started) {{
-    // undefined at a block's start, as on the GPU: a band not cleared fails the tests
-    for (int i = 0; i < {SCRATCH_WORDS}; ++i) band[i] = 0xFFFFFFFFu;
-    started = true;
-}}
-unsigned int word = band[index];
-band[index] = op == 0 ? (word | bits) : 0u;
-return op == 1 ? word : 0u;
-#endif
-""")
-def band_word(op: int, index: int, bits: wp.uint32) -> wp.uint32: ...
-
-
 @wp.func
 def or_word(scratch: wp.array(dtype=wp.uint32), index: int, bits: wp.uint32):
     wp.atomic_or(scratch, index, bits)
-
-
-@wp.func
-def or_word(scratch: int, index: int, bits: wp.uint32):
-    band_word(0, index, bits)
 
 
 @wp.func
@@ -127,14 +93,81 @@ def take_word(scratch: wp.array(dtype=wp.uint32), index: int) -> wp.uint32:
 
 
 @wp.func
-def take_word(scratch: int, index: int) -> wp.uint32:
-    return band_word(1, index, wp.uint32(0))
+def covers_at(ax: float, ay: float, ex: float, ey: float, inv: float, r: float, x: int, y: float) -> bool:
+    """The per-pixel test of a capsule (or grown edge): its R below 0, computed as
+    ``sdf.capsule_distance`` (and a polygon's outside its outline) does."""
+    return wp.sqrt(nearest_offset2(ax, ay, ex, ey, inv, float(x), y)) - r < 0.0
+
+
+@wp.func
+def chord(ax: float, ay: float, ex: float, ey: float, r: float, y: float) -> wp.vec2:
+    """(lo, hi): the x where the capsule a to a + e of radius r meets row y, in
+    closed form (lo > hi where it does not): the union of its end discs and
+    its straight part, one interval since the capsule is convex."""
+    lo = float(FAR)
+    hi = float(-FAR)
+    r2 = r * r
+    dy = y - ay
+    if dy * dy < r2:
+        w = wp.sqrt(r2 - dy * dy)
+        lo = wp.min(lo, ax - w)
+        hi = wp.max(hi, ax + w)
+    dyb = y - (ay + ey)
+    if dyb * dyb < r2:
+        w = wp.sqrt(r2 - dyb * dyb)
+        lo = wp.min(lo, ax + ex - w)
+        hi = wp.max(hi, ax + ex + w)
+    length2 = ex * ex + ey * ey
+    if length2 > 0.0:
+        # 0 <= (x - ax) ex + dy ey <= |e|^2 and |ex dy - ey (x - ax)| < r |e|
+        s0 = float(-FAR)
+        s1 = float(FAR)
+        along = dy * ey
+        if ex != 0.0:
+            t0 = -along / ex
+            t1 = (length2 - along) / ex
+            s0 = wp.max(s0, wp.min(t0, t1))
+            s1 = wp.min(s1, wp.max(t0, t1))
+        elif along < 0.0 or along > length2:
+            s1 = float(-FAR)
+        reach = r * wp.sqrt(length2)
+        across = ex * dy
+        if ey != 0.0:
+            t0 = (across - reach) / ey
+            t1 = (across + reach) / ey
+            s0 = wp.max(s0, wp.min(t0, t1))
+            s1 = wp.min(s1, wp.max(t0, t1))
+        elif wp.abs(across) >= reach:
+            s1 = float(-FAR)
+        if s0 <= s1:
+            lo = wp.min(lo, ax + s0)
+            hi = wp.max(hi, ax + s1)
+    return wp.vec2(lo, hi)
+
+
+@wp.func
+def capsule_run(ax: float, ay: float, ex: float, ey: float, inv: float, r: float, y: float, x0: int,
+                x1: int) -> wp.vec2i:
+    """The whole pixels of [x0, x1] on row y that the capsule covers by the
+    per-pixel test, as (first, last); first > last for none.  The closed form
+    takes the radius a little larger (``SLACK``), so that a pixel the test
+    covers is never outside it; each end then moves to the test's own edge."""
+    c = chord(ax, ay, ex, ey, r + SLACK, y)
+    if c[0] > c[1]:
+        return wp.vec2i(1, 0)
+    first = int(wp.clamp(wp.floor(c[0]), float(x0), float(x1) + 1.0))
+    last = int(wp.clamp(wp.ceil(c[1]), float(x0) - 1.0, float(x1)))
+    while first <= last and not covers_at(ax, ay, ex, ey, inv, r, first, y):
+        first += 1
+    while last >= first and not covers_at(ax, ay, ex, ey, inv, r, last, y):
+        last -= 1
+    return wp.vec2i(first, last)
 
 
 @wp.func
 def piece_reach(prims: Any, p: int, c: int, i: int) -> wp.vec2:
-    """(lo, hi): the rows where piece i can have a pixel (none: lo > hi), as
-    ``span_rows.row_sums`` bounds them, ends included."""
+    """(lo, hi): the rows where piece i can have a pixel (none: lo > hi), ends
+    included: its vertical reach, grown by SLACK."""
     if i < EDGES:
         q = record(prims, p, c, i)
         mid = q[1] + 0.5 * q[3]
@@ -184,8 +217,9 @@ def swap_up(v: wp.vec4, a: int, b: int) -> wp.vec4:
 @wp.func
 def interior_runs(prims: Any, p: int, c: int, k: int, y: int, x0: int, x1: int) -> wp.vec4i:
     """The pixels of [x0, x1] on row y inside polygon k by the even-odd rule, as
-    two runs (first, last, first, last): ``span_rows.row_sums``'s crossings, the
-    crossing test's own expression, sorted by a network of fixed indices."""
+    two runs (first, last, first, last): its edges' crossings with the row, by
+    the crossing test's own expression (``sdf.edge_crosses``), sorted by a
+    network of fixed indices."""
     py = float(y)
     xs = wp.vec4(FAR, FAR, FAR, FAR)
     m = int(0)
@@ -230,8 +264,7 @@ def piece_runs(prims: Any, p: int, c: int, i: int, y: int, x0: int, x1: int) -> 
 @wp.func
 def mark_run(scratch: Any, row: int, word0: int, first: int, last: int):
     """Set the bits of pixels first..last in the band row whose first word is
-    ``row`` (its word 0 holds the image's columns 32 ``word0`` on); ``scratch``
-    the global band, or 0 for the block's shared one."""
+    ``row`` (its word 0 holds the image's columns 32 ``word0`` on)."""
     if first > last:
         return
     for w in range((first >> 5) - word0, (last >> 5) - word0 + 1):
@@ -358,32 +391,12 @@ def scratch_base(store: CompactPrims, p: int, c: int) -> int:
 
 
 @wp.func
-def shared_band_sums(prims: Any, p: int, c: int, lanes: BlockLanes, frame: FrameTables, box: wp.vec4i,
-                     store: CompactPrims, starts: Any, origins: Any) -> wp.vec4d:
-    """``raster_sums`` in the block's shared band (``band_word``, PHALANX_BAND=shared),
-    cleared first; every lane of the block must call it."""
-    for j in range(lanes.lane, store.scratch_words, lanes.count):
-        band_word(2, j, wp.uint32(0))
-    # the band clear before any lane marks it (the barrier of a masked-out scatter)
-    wp.tile_scatter_masked(starts, 0, 0, False)
-    return raster_sums(prims, p, c, lanes, frame, box, 0, 0, store.scratch_words, store.row_words, starts, origins)
-
-
-@wp.func
 def raster_half(prims: Any, p: int, c: int, lanes: BlockLanes, frame: FrameTables, box: wp.vec4i,
                 store: CompactPrims) -> wp.vec4d:
     """``raster_sums`` of a block, its two shared tiles of piece offsets made here,
     in (p, c)'s region of ``store.scratch``."""
     starts = wp.tile_zeros(shape=PIECE_SLOTS, dtype=int, storage="shared")
     origins = wp.tile_zeros(shape=PIECE_SLOTS, dtype=int, storage="shared")
-    if wp.static(SHARED_BAND):
-        return shared_band_sums(prims, p, c, lanes, frame, box, store, starts, origins)
     return raster_sums(prims, p, c, lanes, frame, box, store.scratch, scratch_base(store, p, c),
                        store.scratch_words, store.row_words, starts, origins)
 
-
-@wp.func
-def raster_half(prims: Any, p: int, c: int, lanes: SerialLane, frame: FrameTables, box: wp.vec4i,
-                store: CompactPrims) -> wp.vec4d:
-    return raster_sums(prims, p, c, lanes, frame, box, store.scratch, scratch_base(store, p, c),
-                       store.scratch_words, store.row_words, 0, 0)

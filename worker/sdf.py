@@ -1,10 +1,12 @@
-"""The 2D hand of one (candidate, camera) as Warp values, and its implicit distance R.
+"""The 2D hand of one (candidate, camera) on the device, and its implicit distance R.
 
 ``HandPrims`` holds the 15 capsules and 2 rounded polygons of
-``common.render`` (same layout, pixel coordinates, float32) by value, so a
-kernel thread keeps them in registers instead of re-reading global memory for
-every pixel.  Every function here mirrors ``common.render`` term for term; the
-reference computes in float64, these in float32.
+``common.render`` (same layout, pixel coordinates, float32) by value: what the
+forward kinematics (``kinematics.pose_prims``) produces.  ``CompactPrims`` is
+the batch's buffer of records made from them once a (candidate, camera)
+(``write_records``), which the chamfer kernels read; the distance functions
+below mirror ``common.render`` term for term (the reference computes in
+float64, these in float32).
 """
 from __future__ import annotations
 
@@ -21,10 +23,8 @@ NUM_CAPS = wp.constant(NUM_CAPSULES)
 NUM_POLYS = wp.constant(NUM_POLYGONS)
 POLY_VERTS = wp.constant(POLYGON_VERTICES)
 NUM_PRIMS = wp.constant(NUM_CAPSULES + NUM_POLYGONS)
-ALL_PRIMS = wp.constant((1 << (NUM_CAPSULES + NUM_POLYGONS)) - 1)
 
 vec15f = wp.types.vector(length=NUM_CAPSULES, dtype=wp.float32)
-vec17f = wp.types.vector(length=NUM_CAPSULES + NUM_POLYGONS, dtype=wp.float32)
 # a polygon pair's 8 vertex coordinates (HandPrims), or one compact record
 vec8f = wp.types.vector(length=8, dtype=wp.float32)
 assert NUM_POLYGONS * POLYGON_VERTICES == 8
@@ -45,96 +45,6 @@ class HandPrims:
     px: vec8f
     py: vec8f
     pr: wp.vec2
-
-
-@wp.func
-def segment_distance(px: float, py: float, ax: float, ay: float, bx: float, by: float) -> float:
-    """Distance of (px, py) to segment a-b; a == b is a point."""
-    abx = bx - ax
-    aby = by - ay
-    length2 = abx * abx + aby * aby
-    t = float(0.0)
-    if length2 > 0.0:
-        t = wp.clamp(((px - ax) * abx + (py - ay) * aby) / length2, 0.0, 1.0)
-    dx = px - (ax + t * abx)
-    dy = py - (ay + t * aby)
-    return wp.sqrt(dx * dx + dy * dy)
-
-
-@wp.func
-def polygon_signed_distance(h: HandPrims, k: int, px: float, py: float) -> float:
-    """Signed distance to polygon k, negative inside (even-odd rule)."""
-    best = float(FAR)
-    inside = int(0)
-    base = k * POLY_VERTS
-    for i in range(POLY_VERTS):
-        j = (i + 1) % POLY_VERTS
-        ax = h.px[base + i]
-        ay = h.py[base + i]
-        bx = h.px[base + j]
-        by = h.py[base + j]
-        best = wp.min(best, segment_distance(px, py, ax, ay, bx, by))
-        # half-open straddle test: zero-length and horizontal edges never cross
-        if (ay > py) != (by > py):
-            x_cross = ax + (py - ay) * (bx - ax) / (by - ay)
-            if px < x_cross:
-                inside = 1 - inside
-    if inside == 1:
-        return -best
-    return best
-
-
-@wp.func
-def capsule_sdf(h: HandPrims, i: int, px: float, py: float) -> float:
-    return segment_distance(px, py, h.ax[i], h.ay[i], h.bx[i], h.by[i]) - h.r[i]
-
-
-@wp.func
-def polygon_sdf(h: HandPrims, k: int, px: float, py: float) -> float:
-    return polygon_signed_distance(h, k, px, py) - h.pr[k]
-
-
-# Loops run over capsules (15) and polygons (2) separately: each stays under
-# Warp's unroll limit, so primitive indices are constants and the primitives
-# stay in registers instead of being indexed through memory.
-
-
-@wp.func
-def hand_sdf(h: HandPrims, mask: int, px: float, py: float, stop_below: float) -> float:
-    """R at (px, py) over the primitives in mask, returning early once R < stop_below."""
-    best = float(FAR)
-    for i in range(NUM_CAPS):
-        if ((mask >> i) & 1) == 1:
-            best = wp.min(best, capsule_sdf(h, i, px, py))
-            if best < stop_below:
-                return best
-    for k in range(NUM_POLYS):
-        if ((mask >> (NUM_CAPS + k)) & 1) == 1:
-            best = wp.min(best, polygon_sdf(h, k, px, py))
-    return best
-
-
-@wp.func
-def prim_distances(h: HandPrims, mask: int, px: float, py: float) -> vec17f:
-    """Implicit distance of every primitive in mask at (px, py); FAR for the others."""
-    d = vec17f(FAR)
-    for i in range(NUM_CAPS):
-        if ((mask >> i) & 1) == 1:
-            d[i] = capsule_sdf(h, i, px, py)
-    for k in range(NUM_POLYS):
-        if ((mask >> (NUM_CAPS + k)) & 1) == 1:
-            d[NUM_CAPS + k] = polygon_sdf(h, k, px, py)
-    return d
-
-
-@wp.func
-def mask_within(d: vec17f, reach: float) -> int:
-    """Bit i set where primitive i is within `reach` (d from prim_distances)."""
-    mask = int(0)
-    for i in range(NUM_PRIMS):
-        if d[i] <= reach:
-            mask = mask | (1 << i)
-    return mask
 
 
 @wp.func
@@ -159,30 +69,9 @@ def hand_bbox(h: HandPrims) -> wp.vec4:
     return wp.vec4(xmin, ymin, xmax, ymax)
 
 
-@wp.func
-def load_prims(
-    caps: wp.array4d(dtype=wp.float32),
-    polys: wp.array4d(dtype=wp.float32),
-    poly_r: wp.array3d(dtype=wp.float32),
-    p: int,
-    c: int,
-) -> HandPrims:
-    """The primitives of (p, c) from the batched arrays of ``common.render``."""
-    h = HandPrims()
-    for i in range(NUM_CAPS):
-        h.ax[i] = caps[p, c, i, 0]
-        h.ay[i] = caps[p, c, i, 1]
-        h.bx[i] = caps[p, c, i, 2]
-        h.by[i] = caps[p, c, i, 3]
-        h.r[i] = caps[p, c, i, 4]
-    for j in range(NUM_POLYS * POLY_VERTS):
-        h.px[j] = polys[p, c, j, 0]
-        h.py[j] = polys[p, c, j, 1]
-    h.pr = wp.vec2(poly_r[p, c, 0], poly_r[p, c, 1])
-    return h
 
 
-# The same 2D hand read from a device buffer (``compact_chamfer``), with what
+# The same 2D hand as a device buffer of records, with what
 # every pixel would otherwise divide by computed once: capsule record (vec8)
 # ax, ay, bx - ax, by - ay, 1 / |b - a|^2 (0 for a point), r, r^2, 0; polygon
 # edge record (vec8) ax, ay, bx, by, 1 / |b - a|^2 (0 for a point), (bx - ax)
@@ -205,9 +94,9 @@ class CompactPrims:
     num_cameras: int
     num_caps: int  # 15, passed at run time so that loops over primitives stay rolled
     num_polys: int  # 2
-    # the raster layouts' bitmask bands (``raster_rows``): scratch_words zeros a
+    # the bitmask bands of the rendered half (``raster``): scratch_words zeros a
     # (candidate, camera) from (p * num_cameras + c) * scratch_words on, at most
-    # row_words words a row; an empty array for the other layouts
+    # row_words words a row
     scratch: wp.array(dtype=wp.uint32)
     scratch_words: int
     row_words: int
@@ -221,7 +110,7 @@ def record(prims: CompactPrims, p: int, c: int, i: int) -> vec8f:
 @wp.func
 def record(prims: Any, p: int, c: int, i: int) -> vec8f:
     """Record i of a shared-memory tile that holds one (candidate, camera)'s
-    RECORDS records (``sweep_chamfer`` loads it once a block; p and c unused).
+    RECORDS records (``chamfer_cuda.shared_records`` loads it once a block; p and c unused).
     Warp 1.19 has no public tile type to annotate with, so this overload takes
     whatever indexes like a tile: a bare array would be read from its first
     row on, whatever p and c say; pass a CompactPrims for the whole buffer."""
@@ -308,7 +197,7 @@ def nearest_offset2(ax: float, ay: float, ex: float, ey: float, inv: float, px: 
 
 @wp.func
 def capsule_distance(q: vec8f, px: float, py: float) -> float:
-    """Implicit distance of capsule record q at (px, py), as ``warp_sdf.capsule_sdf``."""
+    """Implicit distance of capsule record q at (px, py), as ``common.render`` computes a capsule's."""
     return wp.sqrt(nearest_offset2(q[0], q[1], q[2], q[3], q[4], px, py)) - q[5]
 
 
@@ -333,7 +222,7 @@ def polygon_parts(prims: Any, p: int, c: int, k: int, px: float, py: float) -> w
 
 @wp.func
 def polygon_distance(prims: Any, p: int, c: int, k: int, px: float, py: float) -> float:
-    """Implicit distance of polygon k, as ``warp_sdf.polygon_sdf``."""
+    """Implicit distance of polygon k, as ``common.render`` computes a rounded polygon's."""
     parts = polygon_parts(prims, p, c, k, px, py)
     best = wp.sqrt(parts[0])
     if parts[1] > 0.0:
@@ -366,26 +255,8 @@ def prim_distance(prims: Any, p: int, c: int, i: int, px: float, py: float) -> f
     return polygon_distance(prims, p, c, i - caps_of(prims), px, py)
 
 
-@wp.func
-def centre_test(prims: CompactPrims, p: int, c: int, px: float, py: float, reach: float) -> wp.vec2:
-    """(R at (px, py), mask of the primitives within ``reach`` there, as a float-cast int)."""
-    best = float(FAR)
-    mask = int(0)
-    for i in range(prims.num_caps + prims.num_polys):
-        d = prim_distance(prims, p, c, i, px, py)
-        best = wp.min(best, d)
-        if d <= reach:
-            mask = mask | (1 << i)
-    return wp.vec2(best, float(mask))
 
 
-@wp.func
-def mask_below(prims: CompactPrims, p: int, c: int, px: float, py: float, reach: float) -> int:
-    mask = int(0)
-    for i in range(prims.num_caps + prims.num_polys):
-        if prim_distance(prims, p, c, i, px, py) <= reach:
-            mask = mask | (1 << i)
-    return mask
 
 
 @wp.func
@@ -402,56 +273,9 @@ def masked_sdf(prims: Any, p: int, c: int, mask: int, px: float, py: float, stop
     return best
 
 
-
-# What the tile walk of ``block_chamfer`` asks of a hand, for both forms: a
-# HandPrims by value (p and c unused) or the CompactPrims buffer at (p, c).
-
-
-@wp.func
-def centre_within(h: HandPrims, p: int, c: int, px: float, py: float, reach: float) -> wp.vec2:
-    """(R at (px, py), mask of the primitives within ``reach`` of it, as a float)."""
-    d = prim_distances(h, ALL_PRIMS, px, py)
-    return wp.vec2(wp.min(d), float(mask_within(d, reach)))
-
-
-@wp.func
-def centre_within(h: CompactPrims, p: int, c: int, px: float, py: float, reach: float) -> wp.vec2:
-    return centre_test(h, p, c, px, py, reach)
-
-
-@wp.func
-def centre_nearest(h: HandPrims, p: int, c: int, px: float, py: float, slack: float) -> wp.vec2:
-    """(R at (px, py), mask of the primitives within R + ``slack`` there, as a float)."""
-    d = prim_distances(h, ALL_PRIMS, px, py)
-    centre = wp.min(d)
-    return wp.vec2(centre, float(mask_within(d, centre + slack)))
-
-
-@wp.func
-def centre_nearest(h: CompactPrims, p: int, c: int, px: float, py: float, slack: float) -> wp.vec2:
-    centre = centre_test(h, p, c, px, py, -FAR)[0]
-    return wp.vec2(centre, float(mask_below(h, p, c, px, py, centre + slack)))
-
-
-@wp.func
-def sdf_in(h: HandPrims, p: int, c: int, mask: int, px: float, py: float, stop_below: float) -> float:
-    """R at (px, py) over the primitives in mask, returning once R < stop_below."""
-    return hand_sdf(h, mask, px, py, stop_below)
-
-
-@wp.func
-def sdf_in(h: CompactPrims, p: int, c: int, mask: int, px: float, py: float, stop_below: float) -> float:
-    return masked_sdf(h, p, c, mask, px, py, stop_below)
-
-
-@wp.func
-def box_of(h: HandPrims, p: int, c: int) -> wp.vec4:
-    """(xmin, ymin, xmax, ymax) of the hand, radii included."""
-    return hand_bbox(h)
-
-
 @wp.func
 def box_of(h: Any, p: int, c: int) -> wp.vec4:
-    """The box of the records: the CompactPrims buffer at (p, c), or a shared tile of them."""
+    """(xmin, ymin, xmax, ymax) of the hand, radii included, from its records:
+    the CompactPrims buffer at (p, c), or a shared tile of them."""
     q = record(h, p, c, RECORDS - 1)
     return wp.vec4(q[2], q[3], q[4], q[5])

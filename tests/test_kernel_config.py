@@ -1,0 +1,74 @@
+"""``KernelConfig``: the measured defaults of each device, and the checks that name the field."""
+from __future__ import annotations
+
+import dataclasses
+
+import pytest
+
+from worker.kernel_config import LAYOUTS, MIN_BLOCK_LANES, KernelConfig
+
+
+def test_device_defaults_are_the_measured_kernels() -> None:
+    cpu = [KernelConfig.default("cpu", (s, s)) for s in (128, 256, 384)]
+    assert {c.layout for c in cpu} == {"sweep-raster-mask"} and {c.block_dim for c in cpu} == {1}
+    assert [c.coarse for c in cpu] == [1, 1, 2]
+    assert (cpu[0].max_registers, cpu[0].fast_math, cpu[0].lineinfo) == (None, False, False)
+    # a band of the image's width holds fewer rows than an 8 px tile: 4 px tiles
+    assert [KernelConfig.default("cpu", (w, 64)).coarse for w in (2048, 2049, 4096)] == [2, 1, 1]
+    cuda = {s: KernelConfig.default("cuda:0", (s, s)) for s in (128, 256, 384, 1024)}
+    assert {s: c.layout for s, c in cuda.items()} == {128: "sweep-raster-patch", 256: "sweep-raster-patch",
+                                                      384: "sweep-raster-sil", 1024: "sweep-raster-sil"}
+    assert KernelConfig.default("cuda", (257, 64)).layout == "sweep-raster-sil"
+    assert KernelConfig.default("cuda") == KernelConfig("sweep-raster-patch", 32, 8, 64, True, False)
+    assert {(c.block_dim, c.coarse, c.max_registers, c.fast_math) for c in cuda.values()} == {(32, 8, 64, True)}
+
+
+def test_a_warp_device_counts_by_its_kind() -> None:
+    import types
+
+    gpu = types.SimpleNamespace(is_cuda=True)
+    assert KernelConfig.default(gpu, (128, 128)).layout == "sweep-raster-patch"
+
+
+def test_from_dict_overrides_the_defaults_and_a_new_layout_starts_from_its_own() -> None:
+    assert KernelConfig.from_dict({}, "cuda", (384, 384)) == KernelConfig.default("cuda", (384, 384))
+    got = KernelConfig.from_dict({"max_registers": 80, "fast_math": False}, "cuda", (128, 128))
+    assert (got.layout, got.max_registers, got.fast_math) == ("sweep-raster-patch", 80, False)
+    # the CUDA kernel asked for on the CPU (to run with cpu blocks): its own block and tiles
+    patch = KernelConfig.from_dict({"layout": "sweep-raster-patch"}, "cpu", (128, 128))
+    assert (patch.block_dim, patch.coarse, patch.max_registers) == (32, 8, 64)
+    mask = KernelConfig.from_dict({"layout": "sweep-raster-mask"}, "cuda", (384, 384))
+    assert (mask.block_dim, mask.coarse, mask.fast_math) == (1, 2, False)
+    assert KernelConfig.from_dict({"max_registers": 0}, "cuda").max_registers is None
+    assert KernelConfig.from_dict(got.to_dict()) == got
+    assert dataclasses.replace(got, coarse=4).coarse == 4
+
+
+@pytest.mark.parametrize(("values", "message"), [
+    ({"layout": "tiles"}, "layout: expected one of sweep-raster-patch, sweep-raster-sil, sweep-raster-mask, "
+                          "got 'tiles'"),
+    ({"colour": 1}, "kernel config: unknown field"),
+    ({"coarse": 3}, "coarse: expected a power of two, got 3"),
+    ({"coarse": 0}, "coarse: expected a positive integer, got 0"),
+    ({"block_dim": "32"}, "block_dim: expected a positive integer, got '32'"),
+    ({"block_dim": 16}, f"block_dim: the sweep-raster-patch layout takes blocks of at least {MIN_BLOCK_LANES}"),
+    ({"layout": "sweep-raster-mask", "block_dim": 32}, "block_dim: the sweep-raster-mask layout runs one thread"),
+    ({"max_registers": -4}, "max_registers: expected a positive integer or None, got -4"),
+    ({"fast_math": "yes"}, "fast_math: expected true or false, got 'yes'"),
+])
+def test_bad_fields_are_refused_by_name(values: dict, message: str) -> None:
+    with pytest.raises(ValueError, match=message):
+        KernelConfig.from_dict(values, "cuda", (128, 128))
+
+
+def test_the_block_layouts_minimum_is_a_lane_a_piece_of_the_hand() -> None:
+    from worker.raster import ITEMS
+
+    assert MIN_BLOCK_LANES == int(ITEMS)
+    assert set(LAYOUTS) == set(__import__("worker.pose_chamfer", fromlist=["LAYOUTS"]).LAYOUTS)
+
+
+def test_module_options_come_from_the_config() -> None:
+    config = KernelConfig.from_dict({"lineinfo": True}, "cuda")
+    assert config.module_options() == {"enable_backward": False, "max_unroll": 4, "fast_math": True,
+                                       "lineinfo": True}

@@ -2,7 +2,7 @@
 # Profile of the chamfer kernels on the GPU machine (after ../shared/gpu/README.md's
 # install): compiler resource usage, per-launch timings by variant, and one ncu
 # pass over each kernel kind.  Results go to $OUT (or ./gpu-out).
-#   SIZES=128,384  CONFIGS=LAYOUT:FUSED:COARSE:BLOCK_DIM,...  NCU_CONFIGS=...  NCU=1
+#   SIZES=128,384  CONFIGS=default,LAYOUT[+NAME=VALUE...],...  NCU_CONFIGS=...  NCU=1
 set -u
 OUT=${OUT:-gpu-out}; mkdir -p "$OUT"
 export PYTHONPATH=$HOME/site:$PWD PYTHONUNBUFFERED=1
@@ -19,9 +19,9 @@ done > "$OUT/resources.txt"
 cut -c1-160 "$OUT/resources.txt" | head -20
 if [ "${NCU:-1}" = 1 ]; then
   log "ncu"
-  ncu --clock-control none -k regex:"chamfer_kernel|pose_prims_kernel" \
+  ncu --clock-control none -k regex:"chamfer_sweep|records_kernel" \
     --section LaunchStats --section Occupancy --section SpeedOfLight --section WarpStateStats \
     --section ComputeWorkloadAnalysis --section InstructionStats \
-    python3 deploy/gpu/profile_kernels.py --ncu --configs "${NCU_CONFIGS:-compact:0:4:32}" > "$OUT/ncu.txt" 2>&1
+    python3 deploy/gpu/profile_kernels.py --ncu --configs "${NCU_CONFIGS:-default}" > "$OUT/ncu.txt" 2>&1
   grep -E "^  [a-z_]+.*\(|Registers Per|Achieved Occupancy|Theoretical Occupancy|Duration|Compute \(SM\) Throughput|Memory Throughput|Block Limit|Local|Issued Ipc|Warp Cycles Per Issued|Stall|Executed Ipc" "$OUT/ncu.txt" | head -90
 fi

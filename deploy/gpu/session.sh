@@ -4,20 +4,15 @@
 # profile by layout, end to end in process at 128 and 384 px with the device
 # defaults, the CUDA correctness tests, end to end through local workers, the
 # kernel bench (numpy + OpenCV + CUDA in one run), ncu of the default layout.
-#   CONFIGS=sweep:0:4:32,sweep-sil:0:4:32,...  SIZES_E2E="128 384"  PARTS_E2E="2"  WORKERS="1 5"  FRAMES=20
+#   CONFIGS=default,sweep-raster-sil+coarse=4,... (profile_kernels.py: a layout and KernelConfig fields)
+#   SIZES_E2E="128 384"  WORKERS="1 5"  FRAMES=20
 #   SPINS="0 2" (workers: ms the coordinator and workers poll awake, common/netpoll.py)  SIZES_WORKERS="128"
 #   trace: one local worker with PHALANX_TRACE for each of SPINS, split by coordinator.bench.trace_report
-#   BENCH=1 (0: skip the bench table)  BENCH_BATCHES=256,4096  NCU=1 (0: skip ncu)  CONFIG_NCU=sweep-raster-patch:0:8:32
+#   BENCH=1 (0: skip the bench table)  BENCH_BATCHES=256,4096  NCU=1 (0: skip ncu)  CONFIG_NCU=sweep-raster-patch
 #   source: ncu SourceCounters of the default layout, summarised by deploy/gpu/source_profile.py
 #   filter: phalanx bench --filter (the particle filter's own arithmetic, this host's CPU)
 #   halves: the default layouts' profile with each chamfer half alone (CONFIGS_HALVES)
-#   patch: the patch layouts' A/B (profile_kernels, one process a variant): the defaults (-), the decisions'
-#     polygon distances kept (PHALANX_PATCH_KEEP=2) or all 17 (1), 16 px patches (PHALANX_PATCH_WIDTH=16), the
-#     split layouts' rendered half at 96 registers (PHALANX_RENDERED_REGISTERS=96), the band in shared memory; PATCH_VARIANTS="-,PHALANX_PATCH_KEEP=1,..." (comma-
-#     separated, each the environment of one process), CONFIGS_PATCH (the layouts), SIZES_PATCH (128,384)
-#   band: the CUDA tests of the raster layouts with a block's band in shared memory (PHALANX_BAND=shared;
-#     its timing: PATCH_VARIANTS="-,PHALANX_BAND=shared" in the patch step)
-#   records: the records' kinematics a thread a (candidate, camera) against by digit (PHALANX_RECORDS)
+#   options: compile-option variants of the defaults (CONFIGS_OPTIONS, e.g. sweep-raster-sil+max_registers=96)
 #   STEPS="transport profile e2e tests workers bench ncu" (the default: all but source, filter and halves, about 10
 #   minutes with first compiles; one device call runs at most 10, so split it over two:
 #   STEPS="transport e2e workers", then STEPS="profile tests bench ncu")
@@ -32,7 +27,7 @@ e2e() {  # size workers [spin ms]
   log "end to end, 5 x 1024 x 10, ${1}px, $2 local workers (0: in process), spin ${3:-0} ms"
   timeout 75 python3 -m coordinator.bench --end-to-end --cameras 5 --particles 1024 --repeat 10 --size $1 \
     --frames ${FRAMES:-20} --device cuda --workers $2 --spin-ms ${3:-0} \
-    --json "$OUT/e2e_${1}_w$2_s${3:-0}${PHALANX_PARTS:+_p$PHALANX_PARTS}${PHALANX_TRACE:+_traced}.json" 2>&1 | quiet | tail -11
+    --json "$OUT/e2e_${1}_w$2_s${3:-0}${PHALANX_TRACE:+_traced}.json" 2>&1 | quiet | tail -11
 }
 log "device"; nvidia-smi --query-gpu=name,driver_version --format=csv,noheader; date -u; nproc
 if want transport; then
@@ -42,21 +37,15 @@ fi
 if want profile; then
 log "kernel profile (batch 4096 x 5, one launch, no graph)"
 timeout 240 python3 deploy/gpu/profile_kernels.py --sizes 128,384 --metrics chamfer --repeats 5 \
-  --configs "${CONFIGS:-sweep-raster-sil:0:8:32,sweep-raster-sil-split:0:8:32,sweep-raster-patch:0:8:32,sweep-raster-patch-pixels:0:8:32,sweep-raster-patch-split:0:8:32}" \
+  --configs "${CONFIGS:-sweep-raster-sil,sweep-raster-patch}" \
   --json "$OUT/prof.json" 2>&1 | grep -E "^ *[0-9]+ " | tee "$OUT/prof.txt"
 fi
 if want e2e; then
 for s in ${SIZES_E2E:-128 384}; do e2e $s 0; done
-for k in ${PARTS_E2E:-2}; do log "PHALANX_PARTS=$k: each (candidate, camera) over $k blocks"; PHALANX_PARTS=$k e2e 128 0; done
 fi
 if want tests; then
 log "correctness on CUDA"
-timeout 300 python3 -m pytest -q -p no:cacheprovider -k cuda tests/test_pose_chamfer.py tests/test_pixel_bounds.py tests/test_polygon_records.py tests/test_raster_rows.py tests/test_patch_walk.py 2>&1 | tail -2
-fi
-if want band; then
-  log "correctness on CUDA with the band in shared memory (PHALANX_BAND=shared)"
-  PHALANX_BAND=shared timeout 240 python3 -m pytest -q -p no:cacheprovider -k "cuda and (bands_and_column or raster)" \
-    tests/test_raster_rows.py tests/test_pose_chamfer.py tests/test_patch_walk.py 2>&1 | tail -2
+timeout 300 python3 -m pytest -q -p no:cacheprovider -k cuda tests/test_pose_chamfer.py tests/test_pixel_bounds.py tests/test_polygon_records.py tests/test_raster.py tests/test_patch_walk.py tests/test_render.py 2>&1 | tail -2
 fi
 if want workers; then
 for s in ${SIZES_WORKERS:-128}; do for w in ${WORKERS:-1 5}; do for sp in ${SPINS:-0 2}; do e2e $s $w $sp; done; done; done
@@ -73,24 +62,11 @@ if want bench && [ "${BENCH:-1}" = 1 ]; then
   timeout 150 python3 -m coordinator.bench --sizes 128,384 --batches "${BENCH_BATCHES:-256,4096}" --devices cuda \
     --repeats 3 --json "$OUT/bench.json" 2>&1 | grep -E "^ *(size|128|384) "
 fi
-if want patch; then
-  IFS=, read -ra variants <<< "${PATCH_VARIANTS:--,PHALANX_PATCH_KEEP=2,PHALANX_RENDERED_REGISTERS=96,PHALANX_BAND=shared,PHALANX_PATCH_KEEP=1,PHALANX_PATCH_WIDTH=16}"
-  for v in "${variants[@]}"; do
-    log "patch variant ${v} (batch 4096 x 5, one launch)"
-    tag=$(echo "$v" | sed 's/PHALANX_//g; s/[ =]//g; s/^-$/defaults/')
-    env ${v#-} timeout 240 python3 deploy/gpu/profile_kernels.py --sizes "${SIZES_PATCH:-128,384}" \
-      --metrics chamfer,half_camera --repeats 5 --json "$OUT/patch_$tag.json" \
-      --configs "${CONFIGS_PATCH:-sweep-raster-sil:0:8:32,sweep-raster-sil-split:0:8:32,sweep-raster-patch:0:8:32,sweep-raster-patch-pixels:0:8:32,sweep-raster-patch-split:0:8:32,sweep-raster-patch-pixels-split:0:8:32}" 2>&1 \
-      | grep -E "^ *[0-9]+ " | tee "$OUT/patch_$tag.txt"
-  done
-fi
-if want records; then
-  for r in pose joints; do
-    log "the records' kinematics PHALANX_RECORDS=$r (batch 4096 x 5, one launch)"
-    PHALANX_RECORDS=$r timeout 200 python3 deploy/gpu/profile_kernels.py --sizes 128,384 --metrics chamfer \
-      --repeats 5 --json "$OUT/records_$r.json" --configs sweep-raster-sil:0:8:32,sweep-raster-patch:0:8:32 2>&1 \
-      | grep -E "^ *[0-9]+ " | tee "$OUT/records_$r.txt"
-  done
+if want options; then
+  log "compile-option variants of the defaults (batch 4096 x 5, one launch)"
+  timeout 240 python3 deploy/gpu/profile_kernels.py --sizes 128,384 --metrics chamfer --repeats 5 \
+    --configs "${CONFIGS_OPTIONS:-sweep-raster-sil,sweep-raster-sil+max_registers=96,sweep-raster-patch,sweep-raster-patch+fast_math=false}" \
+    --json "$OUT/options.json" 2>&1 | grep -E "^ *[0-9]+ " | tee "$OUT/options.txt"
 fi
 if want filter; then
   log "the filter's own arithmetic an iteration (phalanx bench --filter)"
@@ -99,22 +75,22 @@ fi
 if want halves; then
   log "kernel profile of the defaults, each chamfer half alone (batch 4096 x 5, one launch)"
   timeout 200 python3 deploy/gpu/profile_kernels.py --sizes 128,384 --metrics chamfer,half_rendered,half_camera \
-    --repeats 5 --configs "${CONFIGS_HALVES:-sweep-raster-sil:0:8:32,sweep-raster-patch:0:8:32}" --json "$OUT/halves.json" 2>&1 \
+    --repeats 5 --configs "${CONFIGS_HALVES:-sweep-raster-sil,sweep-raster-patch}" --json "$OUT/halves.json" 2>&1 \
     | grep -E "^ *[0-9]+ " | tee "$OUT/halves.txt"
 fi
 if want source; then
   log "source-level profile of the default layout at 128 px (deploy/gpu/source_profile.py)"
-  PHALANX_LINEINFO=1 timeout 240 ncu --clock-control none -k regex:sweep_chamfer -c 1 --section SourceCounters \
+  timeout 240 ncu --clock-control none -k regex:chamfer_sweep -c 1 --section SourceCounters \
     --section InstructionStats --import-source yes -o "$OUT/source" \
-    python3 deploy/gpu/profile_kernels.py --ncu --configs "${CONFIG_NCU:-sweep-raster-patch:0:8:32}" > "$OUT/source_log.txt" 2>&1
+    python3 deploy/gpu/profile_kernels.py --ncu --configs "${CONFIG_NCU:-sweep-raster-patch}+lineinfo=true" > "$OUT/source_log.txt" 2>&1
   ncu -i "$OUT/source.ncu-rep" --page source --csv --print-source sass > "$OUT/source_sass.csv" 2>&1
   python3 deploy/gpu/source_profile.py "$OUT/source_sass.csv" --comparisons 20480 | tee "$OUT/source_profile.txt"
   rm -f "$OUT/source.ncu-rep"
 fi
 if want ncu && [ "${NCU:-1}" = 1 ]; then
   log "ncu of the default layout"
-  timeout 60 ncu --clock-control none -k regex:"chamfer_kernel" --section LaunchStats --section Occupancy \
-    --section SpeedOfLight --section WarpStateStats python3 deploy/gpu/profile_kernels.py --ncu --configs "${CONFIG_NCU:-sweep-raster-patch:0:8:32}" \
+  timeout 60 ncu --clock-control none -k regex:"chamfer_sweep" --section LaunchStats --section Occupancy \
+    --section SpeedOfLight --section WarpStateStats python3 deploy/gpu/profile_kernels.py --ncu --configs "${CONFIG_NCU:-sweep-raster-patch}" \
     > "$OUT/ncu.txt" 2>&1
   grep -E "^  [a-z_]+.*\(|Registers Per|Achieved Occupancy|Duration|Warp Cycles Per Issued|Active Threads" "$OUT/ncu.txt" | head -20
 fi

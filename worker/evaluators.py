@@ -47,6 +47,9 @@ class LocalEvaluator:
             self._warp = [WarpPoseChamfer(shape, self.cameras, self.settings, device=device)
                           for _ in range(threads)]
             if threads > 1:
+                # the kernels loaded once here: from a cold kernel cache each
+                # thread's first launch would compile the same modules at once
+                self._warp[0].load()
                 self._pool = ThreadPoolExecutor(threads, thread_name_prefix="phalanx-eval")
         self.comparisons = 0
         self._kernel_seconds = 0.0

@@ -187,6 +187,14 @@ class WarpPoseChamfer:
                              f"{rows} rows of a {self.image_size[0]} px wide image, fewer than its {span} px "
                              f"tiles; {hint}")
 
+    def load(self) -> None:
+        """Compile (or read from the kernel cache) and load the records' and the
+        chamfer kernel's modules now rather than at the first launch, so that
+        instances launching from several threads find them loaded."""
+        wp.load_module(records_kernel.module, device=self.device)
+        wp.load_module(self._kernel.module, device=self.device,
+                       block_dim=self.block_dim if self._layout.blocks else None)
+
     def set_frame(self, sils: np.ndarray) -> None:
         """Upload one frame: sils (C, H, W) bool, one silhouette per camera."""
         self.frame.upload(sils)

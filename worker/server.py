@@ -211,7 +211,7 @@ class WorkerServer:
         self.worker = RenderWorker(options.device, options.threads)
         self.session = ""
         self.served = 0
-        self.trace = Trace("worker")  # PHALANX_TRACE (common/trace.py)
+        self.trace = Trace("worker")  # `phalanx worker --trace DIR` (common/trace.py: trace_to)
 
     def log(self, text: str) -> None:
         self._log(f"[worker {self.name}] {text}")
@@ -219,8 +219,7 @@ class WorkerServer:
     def run(self) -> int:
         import warp as wp
 
-        wp.config.quiet = True
-        wp.init()
+        wp.init()  # quiet unless `phalanx -v` (common/warp_setup.py)
         wp.get_device(self.opt.device)  # an unknown device fails here, before registering
         caps = capabilities(self.opt.device)
         ctx = zmq.Context()

@@ -5,12 +5,22 @@ Steps, each writing one product into DIR and skipped when it is already there
 
 1. segmenter.npz    skin histograms from TRAIN's masks (rgb sequences only; seed 3.1)
 2. calibration.toml the cameras from TRAIN's keypoints (only with --calibrate-cameras; eq. 3.1)
-3. hand.toml        the hand shape from TRAIN's keypoints (eq. 3.5)
-4. truth_train.npz  TRAIN's ground truth (seed 3.5, eq. 3.6)
-5. motion.npz       the motion model (eq. 4.8-4.10) on that truth
-6. classifier.npz   the rock/paper/scissors SVM (4.1) on the labelled truth poses
-7. tracks.npz       TEST tracked from its first-frame keypoints
-8. report.json      the evaluation, with summary.md and overlay images
+3. hand_keypoints.toml the hand's lengths and joints from TRAIN's keypoints (eq. 3.5)
+4. truth_train.npz  TRAIN's ground truth (seed 3.5, eq. 3.6) with that hand
+5. hand.toml        the widths the silhouettes see (capsule radii, palm thickness,
+                    knuckle and wrist width) fitted to TRAIN's silhouettes at those
+                    poses (``calibration.shape``); the hand the test take is tracked with
+6. motion.npz       the motion model (eq. 4.8-4.10) on the truth
+7. classifier.npz   the rock/paper/scissors SVM (4.1) on the labelled truth poses
+8. tracks.npz       TEST tracked from its first-frame keypoints
+9. report.json      the evaluation, with summary.md and overlay images
+
+Eq. 3.5 sees only keypoints, so it leaves every width at Buchholz's
+defaults; a user's hand is never those, and the silhouette term of every
+later step (the tracker's likelihood, eq. 2.11) would pull correct poses
+towards a silhouette that is not the hand's.  The widths are fitted after
+the truth because they need poses; the truth is not solved again with them
+(it would double the pipeline's longest step).
 """
 from __future__ import annotations
 
@@ -24,7 +34,7 @@ from common.atomic import atomic_write_bytes
 
 __all__ = ["run_pipeline", "STEPS"]
 
-STEPS = ("segmenter", "cameras", "hand", "truth", "motion", "classifier", "track", "report")
+STEPS = ("segmenter", "cameras", "hand", "truth", "shape", "motion", "classifier", "track", "report")
 
 
 def _test_view(test_dir: Path, calibration: Path, view: Path) -> Path:
@@ -45,7 +55,7 @@ def run_pipeline(train_dir: str | Path, test_dir: str | Path, out_dir: str | Pat
                  calibrate_cameras_too: bool = False, segmenter_from_masks: bool | None = None,
                  particles: int = 256, repeat: int = 5, gamma: float = 6.0, seed: int = 0,
                  truth_particles: int = 64, truth_passes: int = 6, truth_iterations: int = 20,
-                 truth_smooth: float = 2.0,
+                 truth_smooth: float = 2.0, fit_shape: bool = True, shape_frames: int = 40,
                  clusters: int = 3, log: Callable[[str], None] = print, progress: bool = True) -> dict:
     from common.camera import load_calibration, save_calibration, select_cameras
     from common.hand import HandShape
@@ -55,6 +65,7 @@ def run_pipeline(train_dir: str | Path, test_dir: str | Path, out_dir: str | Pat
 
     from coordinator.calibration.cameras import calibrate_cameras, sequence_labels
     from coordinator.calibration.hand import calibrate_hand
+    from coordinator.calibration.shape import calibrate_shape
     from coordinator.filter.dynamics import MotionModel
     from coordinator.evaluation.metrics import GestureClassifier, labelled_poses
     from coordinator.evaluation.overlay import contact_sheet
@@ -105,31 +116,45 @@ def run_pipeline(train_dir: str | Path, test_dir: str | Path, out_dir: str | Pat
         calibration = train.calibration_path
     cameras = select_cameras(load_calibration(calibration), names)
 
-    # 3. hand
-    hand_path = out / "hand.toml"
-    if not skip("hand", hand_path):
+    # 3. hand: lengths and joints from the keypoints
+    keypoint_hand_path = out / "hand_keypoints.toml"
+    if not skip("hand", keypoint_hand_path):
         res = calibrate_hand(cameras, sequence_labels(train, None))
-        res.shape.save(hand_path)
+        res.shape.save(keypoint_hand_path)
         log(f"  {len(res.frames)} labelled frames, RMS " +
             ", ".join(f"{n} {r:.2f} px" for n, r in res.rms_px.items()))
-    hand = HandShape.load(hand_path)
+    keypoint_hand = HandShape.load(keypoint_hand_path)
 
     # 4. ground truth
     truth_path = out / "truth_train.npz"
     if not skip("truth", truth_path):
-        solve_truth(train_dir, hand, truth_path, segmenter=segmenter, particles=truth_particles,
+        solve_truth(train_dir, keypoint_hand, truth_path, segmenter=segmenter, particles=truth_particles,
                     iterations=truth_iterations, max_passes=truth_passes, seed=seed, progress=progress,
                     log=log, calibration=calibration, smooth=truth_smooth)
     truth = Truth.from_npz(truth_path)
 
-    # 5. motion model
+    # 5. hand: the widths from the silhouettes at the solved poses
+    hand_path = out / "hand.toml"
+    if fit_shape and not skip("shape", hand_path):
+        fitted, shape_report = calibrate_shape(train, keypoint_hand, truth, num_frames=shape_frames,
+                                               calibration=calibration,
+                                               segmenter=segmenter, log=log)
+        for line in shape_report.lines():
+            log("  " + line)
+        atomic_write_bytes(out / "shape_report.json", json.dumps(shape_report.to_dict(), indent=1).encode())
+        fitted.save(hand_path)
+    elif not fit_shape and not hand_path.exists():
+        atomic_write_bytes(hand_path, keypoint_hand_path.read_bytes())
+    hand = HandShape.load(hand_path)
+
+    # 6. motion model
     motion_path = out / "motion.npz"
     if not skip("motion", motion_path):
         mm = MotionModel(n_clusters=clusters, random_state=seed).fit([truth.poses])
         mm.save(motion_path)
         log(f"  {clusters} clusters from {len(truth.poses)} poses, sizes {list(map(int, mm.counts_))}")
 
-    # 6. classifier
+    # 7. classifier
     clf_path = out / "classifier.npz"
     if not skip("classifier", clf_path):
         X, y = labelled_poses(train.labels(), truth.frames, truth.poses)
@@ -138,7 +163,7 @@ def run_pipeline(train_dir: str | Path, test_dir: str | Path, out_dir: str | Pat
         GestureClassifier().fit(X, y).save(clf_path)
         log(f"  {len(y)} labelled poses " + str({g: y.count(g) for g in sorted(set(y))}))
 
-    # 7. track
+    # 8. track
     test_seq_dir = _test_view(test_dir, cal_path, out / "test_view") if calibrate_cameras_too else test_dir
     tracks_path = out / "tracks.npz"
     if tracks_path.exists() and not load_tracks(tracks_path).complete:
@@ -151,7 +176,7 @@ def run_pipeline(train_dir: str | Path, test_dir: str | Path, out_dir: str | Pat
         summary = run_track(test_seq_dir, tracks_path, settings, progress=progress, log=log)
         log("  " + summary.line())
 
-    # 8. report, summary and overlays
+    # 9. report, summary and overlays
     report_path = out / "report.json"
     if not skip("report", report_path):
         report = evaluate_files(str(tracks_path), str(test_seq_dir), str(clf_path))

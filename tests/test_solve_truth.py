@@ -87,20 +87,26 @@ def test_pipeline_end_to_end_and_resume(tmp_path):
     (train / "truth.npz").unlink()  # the pipeline solves its own
     _synth(test, 10, 1000, seed=12, kind="rgb")  # keypoints on the first frame only
     args = [str(train), str(test), "--out", str(out), "--particles", "16", "--repeat", "1",
-            "--truth-particles", "12", "--truth-passes", "1"]
+            "--truth-particles", "12", "--truth-passes", "1", "--shape-frames", "3"]
     r = CliRunner().invoke(pipeline_cmd, args)
     assert r.exit_code == 0, r.output
     assert "smoothed over time (Gaussian, sigma 2 frames)" in r.output
-    for name in ("segmenter.npz", "hand.toml", "truth_train.npz", "motion.npz", "classifier.npz",
-                 "tracks.npz", "report.json", "summary.md", "overlays.png"):
+    for name in ("segmenter.npz", "hand_keypoints.toml", "truth_train.npz", "hand.toml", "shape_report.json",
+                 "motion.npz", "classifier.npz", "tracks.npz", "report.json", "summary.md", "overlays.png"):
         assert (out / name).exists(), name
+    # the tracked hand's widths are fitted to the training silhouettes: the chamfer at the solved poses falls
+    shape = json.loads((out / "shape_report.json").read_text())
+    assert shape["cost_after"] < shape["cost_before"]
+    keypoint_hand, hand = HandShape.load(out / "hand_keypoints.toml"), HandShape.load(out / "hand.toml")
+    np.testing.assert_array_equal(hand.lengths, keypoint_hand.lengths)
+    assert not np.allclose(hand.radii, keypoint_hand.radii)
     report = json.loads((out / "report.json").read_text())
     assert report["n_frames"] == 10
     assert "classification" in report
     assert "phalanx pipeline" in (out / "summary.md").read_text()
     r2 = CliRunner().invoke(pipeline_cmd, args)
     assert r2.exit_code == 0, r2.output
-    for step in ("segmenter", "hand", "truth", "motion", "classifier", "track", "report"):
+    for step in ("segmenter", "hand", "truth", "shape", "motion", "classifier", "track", "report"):
         assert f"skip {step}" in r2.output, r2.output
     assert "step " not in r2.output
 

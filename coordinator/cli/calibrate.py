@@ -185,6 +185,11 @@ def solve_truth(seq, hand_path, out, segmenter, calibration, particles, iteratio
 @click.option("--calibrate-cameras", is_flag=True, help="Also calibrate the cameras from TRAIN's keypoints.")
 @click.option("--segmenter-from-masks/--no-segmenter-from-masks", default=None,
               help="Train the skin segmenter on TRAIN's masks (default: when a sequence is rgb).")
+@click.option("--fit-shape/--no-fit-shape", default=True, show_default=True,
+              help="Fit the hand's widths to TRAIN's silhouettes at the solved poses (`phalanx calibrate shape`); "
+                   "without it the test take is tracked with the keypoint hand's default widths.")
+@click.option("--shape-frames", type=click.IntRange(1), default=40, show_default=True,
+              help="TRAIN frames the widths are fitted on, as far apart in pose as possible.")
 @click.option("--particles", type=click.IntRange(1), default=256, show_default=True,
               help="Particles of the tracking step.")
 @click.option("--repeat", type=click.IntRange(1), default=5, show_default=True,
@@ -200,7 +205,7 @@ def solve_truth(seq, hand_path, out, segmenter, calibration, particles, iteratio
 @click.option("--seed", type=int, default=0, show_default=True,
               help="Random seed of every step.")
 @friendly(warp=True)
-def pipeline(train, test, out_dir, calibrate_cameras, segmenter_from_masks, particles, repeat, gamma,
+def pipeline(train, test, out_dir, calibrate_cameras, segmenter_from_masks, fit_shape, shape_frames, particles, repeat, gamma,
              truth_particles, truth_passes, truth_smooth, seed):
     """Calibrate, solve the ground truth, train, track and evaluate: TRAIN -> TEST (seed ch. 3-4)."""
     from coordinator.pipeline import run_pipeline
@@ -208,5 +213,6 @@ def pipeline(train, test, out_dir, calibrate_cameras, segmenter_from_masks, part
     run_pipeline(train, test, out_dir, calibrate_cameras_too=calibrate_cameras,
                  segmenter_from_masks=segmenter_from_masks, particles=particles, repeat=repeat,
                  gamma=gamma, seed=seed, truth_particles=truth_particles, truth_passes=truth_passes,
-                 truth_smooth=truth_smooth, log=click.echo)
+                 truth_smooth=truth_smooth, fit_shape=fit_shape, shape_frames=shape_frames,
+                 log=click.echo)
     click.echo(f"pipeline finished: {Path(out_dir) / 'summary.md'}")

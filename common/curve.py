@@ -1,4 +1,4 @@
-"""CURVE key layout and ZAP set-up shared by the coordinator and the workers (DESIGN.md section 6).
+"""CURVE key layout and ZAP set-up shared by the coordinator and the workers (docs/distributed.md).
 
 A key directory made by ``phalanx keys DIR``::
 

@@ -52,7 +52,7 @@ HARD_UPPER = SOFT_UPPER.copy()
 HARD_LOWER[:21] -= HARD_MARGIN_DEG
 HARD_UPPER[:21] += HARD_MARGIN_DEG
 
-# 22 keypoints (Section 3.2) in the order fixed by DESIGN.md
+# 22 keypoints (Section 3.2) in the order the files keep (README.md, "File formats")
 _KP_FINGER = ("mcp", "pip", "dip", "tip")
 _KP_THUMB = ("cmc", "mcp", "ip", "tip")
 KEYPOINT_NAMES: tuple[str, ...] = tuple(

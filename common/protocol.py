@@ -1,4 +1,4 @@
-"""The coordinator <-> render worker wire protocol (DESIGN.md section 6), version 1.
+"""The coordinator <-> render worker wire protocol (docs/distributed.md, "Protocol"), version 1.
 
 A message is one ZeroMQ multipart message: a msgpack header frame, then one raw
 frame per array payload (sent zero-copy, decoded with ``np.frombuffer``).  The

@@ -53,7 +53,7 @@ def empty_penalty(size: tuple[int, int]) -> float:
 
 @dataclass(frozen=True, slots=True)
 class ChamferSettings:
-    """How a rendering is compared with a camera silhouette (DESIGN.md section 4).
+    """How a rendering is compared with a camera silhouette (docs/architecture.md, "The model").
 
     metric: ``chamfer`` (w1 * d_half(rendered, camera) + w2 * d_half(camera,
     rendered)), ``half_rendered`` (first term only, Fig 2.5), ``half_camera``

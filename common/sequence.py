@@ -1,4 +1,4 @@
-"""The sequence directory (DESIGN.md section 3): reading, validating and writing.
+"""The sequence directory (README.md, "File formats"): reading, validating and writing.
 
 Layout, format version 1::
 

@@ -1,4 +1,4 @@
-"""The tracks file ``tracks.npz`` (DESIGN.md section 3), format version 1.
+"""The tracks file ``tracks.npz`` (README.md, "File formats"), format version 1.
 
 Arrays (T frames, C cameras):
 

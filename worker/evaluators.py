@@ -1,4 +1,4 @@
-"""In-process evaluators: the `Evaluator` interface of DESIGN.md section 2 without sockets.
+"""In-process evaluators: the `Evaluator` interface (docs/architecture.md) without sockets.
 
 ``evaluate(poses)`` runs forward kinematics and projection, then the
 render-and-chamfer of every (candidate, camera): on Warp (default; one fused

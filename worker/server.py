@@ -13,7 +13,7 @@ before its distance transform.
 
 The worker is single-threaded: a PING is answered between requests, so a
 worker busy in a kernel answers late, which is exactly what the coordinator's
-per-iteration deadline measures (DESIGN.md section 6).
+per-iteration deadline measures (docs/distributed.md, "Failure handling").
 """
 from __future__ import annotations
 

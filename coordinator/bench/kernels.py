@@ -111,7 +111,7 @@ def measure(backend: str, scene: BenchScene, *, repeats: int, sub_batch: int, co
         if backend == "opencv":
             import cv2
 
-            # one core, like warp-cpu: the naive pipeline as DESIGN.md section 5 anchors it
+            # one core, like warp-cpu: the naive pipeline as docs/benchmarks.md measures it
             details["opencv_threads"] = 1
             details["opencv_version"] = cv2.__version__
     elif backend in ("warp-cpu", "warp-cpu-threads", "warp-cuda"):

@@ -11,7 +11,7 @@ each draws one (N, 27) block of standard normal deviates a call, or takes it as
                        cluster nearest to x
 
 K (``apply_hard_constraints``) clamps entries 0-20 to ``HARD_LOWER``/``HARD_UPPER``
-of ``common.pose`` (Table 3.1 widened by 20 degrees, DESIGN.md section 4), wraps
+of ``common.pose`` (Table 3.1 widened by 20 degrees, docs/architecture.md, "The model"), wraps
 the global rotations 21-23 to [-180, 180) and clamps the position 24-26 to the
 rig's working volume when one is given.
 
@@ -59,7 +59,7 @@ __all__ = [
 ]
 
 # Sigma_global of eq. 4.3 when no training set is at hand: the spread a
-# rock/paper/scissors session shows (world units ~ 1 cm, DESIGN.md section 4).
+# rock/paper/scissors session shows (world units ~ 1 cm, docs/architecture.md, "The model").
 DEFAULT_VARIANCE = np.empty(NUM_DOF, dtype=np.float64)
 DEFAULT_VARIANCE[:20] = 25.0**2  # finger joint angles
 DEFAULT_VARIANCE[20] = 10.0**2  # palm fold

@@ -1,8 +1,9 @@
 """The SIR particle filter of the seed's Algorithm 3 (Section 2.5), as pure state.
 
 Rendering and chamfer distances come from an ``Evaluator`` (in-process or over
-the network: DESIGN.md section 2); the filter itself owns only the particles,
-the random generator and the arithmetic, so one seed reproduces a run exactly.
+the network: docs/architecture.md, "The Evaluator interface"); the filter
+itself owns only the particles, the random generator and the arithmetic, so
+one seed reproduces a run exactly.
 
 Per frame: ``set_frame`` once, then ``repeat`` times
 propagate (dynamics) -> evaluate d[c, i] -> weights (eq. 2.11) -> resample
@@ -175,7 +176,7 @@ def compute_weights(
 
 
 def weighted_mean_pose(particles: np.ndarray, weights: np.ndarray) -> np.ndarray:
-    """Weighted mean pose with circular means for the angles (DESIGN.md section 4).
+    """Weighted mean pose with circular means for the angles (docs/architecture.md, "The model").
 
     Every angle entry is averaged as atan2(sum w sin, sum w cos), so 179 and
     -179 average to 180, not 0.  The wrapping rotations are returned in
@@ -522,8 +523,8 @@ class ParticleFilter:
             if w is None:
                 d = np.asarray(raw, dtype=np.float64)
                 # a row of NaN is a camera that did not answer (a remote worker lost,
-                # DESIGN.md section 6): it leaves this iteration's weights, and the
-                # frame records only the cameras that entered every iteration
+                # docs/distributed.md, "Failure handling"): it leaves this iteration's
+                # weights, and the frame records only the cameras that entered every iteration
                 answered = mask & ~np.all(np.isnan(d), axis=1)
                 if not answered.any():
                     raise RuntimeError(f"frame {frame}, iteration {r}: no selected camera answered")

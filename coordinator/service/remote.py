@@ -1,4 +1,4 @@
-"""`RemoteEvaluator`: the `Evaluator` interface over a ZeroMQ ROUTER socket (DESIGN.md section 6).
+"""`RemoteEvaluator`: the `Evaluator` interface over a ZeroMQ ROUTER socket (docs/distributed.md).
 
 The coordinator scatters each filter iteration's poses to the render workers
 and gathers their distances into the (C, N) array the filter expects, so the

@@ -392,7 +392,7 @@ def make_truth(s: SynthSettings) -> tuple[np.ndarray, dict[int, str], np.random.
 
 def synthesize(out: str | Path, s: SynthSettings, shape: HandShape | None = None,
                progress: bool = True) -> SynthResult:
-    """Write a whole sequence directory (DESIGN.md section 3) and return its truth."""
+    """Write a whole sequence directory (README.md, "File formats") and return its truth."""
     from common.segmentation import write_mask
     from common.sequence import Keypoints2D, SequenceInfo, SequenceWriter, Truth
 

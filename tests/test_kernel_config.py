@@ -72,3 +72,19 @@ def test_module_options_come_from_the_config() -> None:
     config = KernelConfig.from_dict({"lineinfo": True}, "cuda")
     assert config.module_options() == {"enable_backward": False, "max_unroll": 4, "fast_math": True,
                                        "lineinfo": True}
+
+
+def test_the_evaluator_builds_its_kernels_with_the_overrides() -> None:
+    from common.hand import HandShape
+    from common.rig import default_rig
+    from worker.evaluators import LocalEvaluator
+
+    cams = default_rig(2, (48, 48))
+    ev = LocalEvaluator(HandShape.default(), cams, threads=2, kernel={"coarse": 2})
+    assert [k.config for k in ev.kernels] == [ev.kernel_config] * 2
+    assert ev.kernel_config == KernelConfig("sweep-raster-mask", 1, 2)
+    # none given: the device's default for the rig's image size, as WarpPoseChamfer chooses alone
+    assert LocalEvaluator(HandShape.default(), cams, threads=1).kernel_config == KernelConfig.default("cpu", (48, 48))
+    with pytest.raises(ValueError, match="kernel: the numpy backend runs no Warp kernel"):
+        LocalEvaluator(HandShape.default(), cams, backend="numpy", kernel={"coarse": 2})
+    assert LocalEvaluator(HandShape.default(), cams, backend="numpy").kernel_config is None

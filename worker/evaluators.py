@@ -23,9 +23,12 @@ BACKENDS = ("warp", "numpy")
 
 class LocalEvaluator:
     def __init__(self, shape: HandShape, cameras: list[Camera], settings: ChamferSettings | None = None,
-                 backend: str = "warp", device: str = "cpu", threads: int | None = None) -> None:
+                 backend: str = "warp", device: str = "cpu", threads: int | None = None,
+                 kernel: dict | None = None) -> None:
         if backend not in BACKENDS:
             raise ValueError(f"backend: expected one of {BACKENDS}, got {backend!r}")
+        if kernel and backend != "warp":
+            raise ValueError(f"kernel: the {backend} backend runs no Warp kernel to configure")
         self.image_size = rig_image_size(cameras)
         self.shape = shape
         self.cameras = list(cameras)
@@ -35,8 +38,14 @@ class LocalEvaluator:
         self._sils: np.ndarray | None = None
         self._warp: list = []
         self._pool = None
+        # the kernel and its compile options: the device's measured default for
+        # the rig's image size, with the fields ``kernel`` names (``--kernel``)
+        self.kernel_config = None
         if backend == "warp":
+            from worker.kernel_config import KernelConfig
             from worker.pose_chamfer import WarpPoseChamfer
+
+            self.kernel_config = KernelConfig.from_dict(kernel or {}, device, self.image_size)
 
             # Warp's CPU device runs a launch on the calling thread with the GIL
             # released, so one instance per thread uses every core
@@ -44,8 +53,8 @@ class LocalEvaluator:
                 threads = min(os.cpu_count() or 1, 8) if str(device).startswith("cpu") else 1
             if threads < 1:
                 raise ValueError(f"threads: expected at least 1, got {threads}")
-            self._warp = [WarpPoseChamfer(shape, self.cameras, self.settings, device=device)
-                          for _ in range(threads)]
+            self._warp = [WarpPoseChamfer(shape, self.cameras, self.settings, device=device,
+                                          config=self.kernel_config) for _ in range(threads)]
             if threads > 1:
                 # the kernels loaded once here: from a cold kernel cache each
                 # thread's first launch would compile the same modules at once

@@ -13,7 +13,7 @@ import json
 import time
 from concurrent.futures import ThreadPoolExecutor
 from contextlib import closing
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Callable
 
@@ -58,6 +58,9 @@ class TrackSettings:
     # frames and the segmenter's tables travel) or "coordinator" (silhouettes travel);
     # in-process tracking segments in its own process either way
     segment_on: str = "worker"
+    # fields of the kernel's KernelConfig (``--kernel NAME=VALUE``), on top of the
+    # device's default for the rig's image size, in process and on local workers
+    kernel: dict = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         if self.model not in MODELS:
@@ -70,6 +73,15 @@ class TrackSettings:
             raise ValueError(f"max_frames: expected a positive integer, got {self.max_frames}")
         if self.segment_on not in SEGMENT_ON:
             raise ValueError(f"segment_on: expected one of {SEGMENT_ON}, got {self.segment_on!r}")
+        if self.kernel:
+            if self.backend != "warp":
+                raise ValueError(f"kernel: the {self.backend} backend runs no Warp kernel to configure")
+            from worker.kernel_config import KernelConfig
+
+            try:
+                KernelConfig.from_dict(self.kernel, self.device)  # a bad field fails here, by name
+            except ValueError as e:
+                raise ValueError(f"kernel {e}") from None
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -196,7 +208,7 @@ def run_track(seq_dir: str | Path, out: str | Path, settings: TrackSettings,
         from worker.evaluators import LocalEvaluator
 
         evaluator = LocalEvaluator(shape, cameras, ChamferSettings(metric=settings.metric),
-                                   backend=settings.backend, device=settings.device)
+                                   backend=settings.backend, device=settings.device, kernel=settings.kernel)
     rng = np.random.default_rng(settings.seed)
     pf = ParticleFilter(FilterSettings(particles=settings.particles, repeat=settings.repeat,
                                        gamma=settings.gamma, resampling=settings.resampling),
@@ -218,7 +230,13 @@ def run_track(seq_dir: str | Path, out: str | Path, settings: TrackSettings,
     # thread keeps reads and appends in order, and each error surfaces at the
     # frame it belongs to.  Both start once a frame is set (``after_set_frame``),
     # so that they overlap the filter's waits, not the frame upload's own work.
-    with TracksWriter(out, settings.to_dict(), settings.seed, names) as writer, closing(pf), \
+    record_settings = settings.to_dict()
+    kernels = getattr(evaluator, "kernels", ())
+    if kernels:
+        # the config the kernels of this process ran with, so that the run can be
+        # reproduced (remote workers keep theirs: each applies its own --kernel)
+        record_settings["kernel_config"] = kernels[0].config.to_dict()
+    with TracksWriter(out, record_settings, settings.seed, names) as writer, closing(pf), \
             ThreadPoolExecutor(1, thread_name_prefix="phalanx-io") as io:
         upcoming = io.submit(read, int(frames[0]))
         recorded = None

@@ -303,3 +303,50 @@ def test_synth_object_needs_the_foreign_renderer(tmp_path):
     r = CliRunner().invoke(main, ["synth", str(tmp_path / "s"), "--frames", "4", "--object", "pen"])
     assert r.exit_code != 0 and "--renderer foreign" in r.output
     assert not (tmp_path / "s").exists()
+
+
+TINY_TRACK = ("--model", "constrained", "--particles", 8, "--repeat", 1, "--max-frames", 2, "--init", "truth")
+
+
+def test_kernel_overrides_reach_the_kernel_and_the_tracks_file(workdir, tmp_path):
+    from worker.kernel_config import KernelConfig
+
+    r = run("track", workdir / "test", *TINY_TRACK, "--kernel", "coarse=2", "--kernel", "max_registers=none",
+            "--out", tmp_path / "t.npz")
+    assert r.exit_code == 0, r.output
+    settings = load_tracks(tmp_path / "t.npz").settings
+    assert settings["kernel"] == {"coarse": 2, "max_registers": None}
+    # the config of the WarpPoseChamfer that ran: the CPU's default at 48 px, coarse changed
+    assert settings["kernel_config"] == {**KernelConfig.default("cpu", (48, 48)).to_dict(), "coarse": 2}
+    # the coordinator renders nothing: its workers take their own --kernel
+    assert "--kernel" not in run("coordinator", "--help").output
+
+
+def test_kernel_overrides_from_the_config_file(workdir, tmp_path):
+    cfg = tmp_path / "defaults.toml"
+    cfg.write_text('[track]\nkernel = ["coarse=4"]\n')
+    r = run("--config", cfg, "track", workdir / "test", *TINY_TRACK, "--out", tmp_path / "a.npz")
+    assert r.exit_code == 0, r.output
+    settings = load_tracks(tmp_path / "a.npz").settings
+    assert settings["kernel"] == {"coarse": 4} and settings["kernel_config"]["coarse"] == 4
+    # one string is one flag (not a list of its characters)
+    cfg.write_text('[track]\nkernel = "coarse=2"\n')
+    r = run("--config", cfg, "track", workdir / "test", *TINY_TRACK, "--out", tmp_path / "b.npz")
+    assert r.exit_code == 0, r.output
+    assert load_tracks(tmp_path / "b.npz").settings["kernel"] == {"coarse": 2}
+    # the worker's table: read and checked before it connects
+    cfg.write_text('[worker]\nkernel = ["coarse=3"]\n')
+    r = run("--config", cfg, "worker", "--connect", "tcp://127.0.0.1:1")
+    assert r.exit_code == 1 and r.output == "Error: --kernel coarse: expected a power of two, got 3\n"
+
+
+@pytest.mark.parametrize("command", ["track", "worker"])
+def test_a_bad_kernel_field_is_one_line_naming_it(command, workdir, tmp_path):
+    seq = workdir / "test"
+    args = {"track": [seq, "--model", "constrained", "--out", tmp_path / "t.npz"],
+            "worker": ["--connect", "tcp://127.0.0.1:1"]}
+    r = run(*command.split(), *args.get(command, []), "--kernel", "coarse=2", "--kernel", "colour=1")
+    assert r.exit_code == 1
+    assert r.output == ("Error: --kernel colour: unknown field; expected one of layout, block_dim, coarse, "
+                        "max_registers, fast_math, lineinfo\n")
+    assert not list(tmp_path.iterdir())

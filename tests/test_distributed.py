@@ -772,3 +772,26 @@ def test_auto_spin_follows_the_registered_workers(seq):
     with RemoteEvaluator("tcp://127.0.0.1:*", HandShape.load(seq / "hand.toml"), load_calibration(sq.calibration_path),
                          settings=dataclasses.replace(FAST, spin_s=0.0), log=log) as ev:
         assert ev.spin_s == 0.0  # a given value is kept
+
+
+def test_local_workers_get_the_kernel_overrides(seq, local, tmp_path, capfd):
+    cmd = worker_command("tcp://127.0.0.1:1", "cpu", "w", kernel={"coarse": 2, "fast_math": False})
+    assert cmd[-4:] == ["--kernel", "coarse=2", "--kernel", "fast_math=false"] and cmd.index("worker") < len(cmd) - 4
+    assert "--kernel" not in worker_command("tcp://127.0.0.1:1", "cpu", "w")
+    # a real run: `phalanx track --workers 1 --kernel coarse=2` against the same flags in process
+    args = ["track", str(seq), "--max-frames", "4", "--heartbeat", "0.2", "--kernel", "coarse=2",
+            *sum(([f"--{k.replace('_', '-')}", str(v)] for k, v in TRACK.items()), [])]
+    r = CliRunner().invoke(cli, [*args, "--workers", "1", "--out", str(tmp_path / "remote.npz")])
+    assert r.exit_code == 0, r.output
+    # the worker's own log (its stderr is this process's): the config it built at the rig's 48 px
+    assert "kernel layout=sweep-raster-mask, block_dim=1, coarse=2," in capfd.readouterr().err
+    r = CliRunner().invoke(cli, [*args, "--out", str(tmp_path / "local.npz")])
+    assert r.exit_code == 0, r.output
+    remote, in_process = load_tracks(tmp_path / "remote.npz"), load_tracks(tmp_path / "local.npz")
+    _same_tracks(in_process, remote)
+    assert remote.settings["kernel"] == in_process.settings["kernel"] == {"coarse": 2}
+    assert in_process.settings["kernel_config"]["coarse"] == 2 and "kernel_config" not in remote.settings
+    # and as the default tiling (coarse 1 at 48 px) tracks: the tiles change the order of a
+    # distance's sums, so its last float bits (test_pose_chamfer.test_tilings_agree), which
+    # move the weighted estimate by about 3e-7 here, within _same_tracks' tolerance
+    _same_tracks(local, in_process)

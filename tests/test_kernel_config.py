@@ -74,6 +74,45 @@ def test_module_options_come_from_the_config() -> None:
                                        "lineinfo": True}
 
 
+# --- --kernel NAME=VALUE: what the commands hand to KernelConfig.from_dict ----------
+
+def test_kernel_flags_parse_by_type_and_read_back() -> None:
+    from coordinator.cli.options import kernel_arguments, kernel_overrides
+
+    got = kernel_overrides(["coarse=2", "fast_math=TRUE", "max_registers=none", "lineinfo=false",
+                            "layout=sweep-raster-sil", "block-dim=64"], "cuda")
+    assert got == {"coarse": 2, "fast_math": True, "max_registers": None, "lineinfo": False,
+                   "layout": "sweep-raster-sil", "block_dim": 64}
+    args = kernel_arguments(got)
+    assert args[::2] == ["--kernel"] * len(got) and "max_registers=none" in args and "fast_math=true" in args
+    assert kernel_overrides(args[1::2], "cuda") == got
+    # a later flag overrides an earlier one, and nothing given changes nothing
+    assert kernel_overrides(["coarse=2", "coarse=4"]) == {"coarse": 4} and kernel_overrides([]) == {}
+
+
+@pytest.mark.parametrize(("pairs", "message"), [
+    (["colour=1"], "--kernel colour: unknown field; expected one of layout, block_dim, coarse, max_registers, "
+                   "fast_math, lineinfo"),
+    (["coarse"], "--kernel coarse: expected NAME=VALUE"),
+    (["coarse=3"], "--kernel coarse: expected a power of two, got 3"),
+    (["coarse=two"], "--kernel coarse: expected a positive integer, got 'two'"),
+    # the CPU's kernel runs one thread a (candidate, camera)
+    (["block_dim=32"], "--kernel block_dim: the sweep-raster-mask layout runs one thread"),
+    (["fast_math=yes"], "--kernel fast_math: expected true or false, got 'yes'"),
+])
+def test_bad_kernel_flags_name_the_field(pairs: list, message: str) -> None:
+    from coordinator.cli.options import kernel_overrides
+
+    with pytest.raises(ValueError, match="^" + message.replace("(", r"\(")):
+        kernel_overrides(pairs, "cpu")
+
+
+def test_the_help_names_every_field() -> None:
+    from coordinator.cli.options import KERNEL_HELP
+
+    assert all(f.name in KERNEL_HELP for f in dataclasses.fields(KernelConfig))
+
+
 def test_the_evaluator_builds_its_kernels_with_the_overrides() -> None:
     from common.hand import HandShape
     from common.rig import default_rig
@@ -88,3 +127,13 @@ def test_the_evaluator_builds_its_kernels_with_the_overrides() -> None:
     with pytest.raises(ValueError, match="kernel: the numpy backend runs no Warp kernel"):
         LocalEvaluator(HandShape.default(), cams, backend="numpy", kernel={"coarse": 2})
     assert LocalEvaluator(HandShape.default(), cams, backend="numpy").kernel_config is None
+
+
+def test_track_settings_check_the_overrides() -> None:
+    from coordinator.track import TrackSettings
+
+    assert TrackSettings(model="constrained", kernel={"coarse": 2}).to_dict()["kernel"] == {"coarse": 2}
+    with pytest.raises(ValueError, match="^kernel coarse: expected a power of two"):
+        TrackSettings(model="constrained", kernel={"coarse": 3})
+    with pytest.raises(ValueError, match="numpy backend"):
+        TrackSettings(model="constrained", backend="numpy", kernel={"coarse": 2})

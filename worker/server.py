@@ -23,7 +23,7 @@ import socket
 import sys
 import time
 import traceback
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Callable
 
 import numpy as np
@@ -77,9 +77,12 @@ class RenderWorker:
     so both give the very numbers of in-process tracking.
     """
 
-    def __init__(self, device: str = "cpu", threads: int | None = None):
+    def __init__(self, device: str = "cpu", threads: int | None = None, kernel: dict | None = None):
         self.device = device
         self.threads = threads
+        # KernelConfig fields (``phalanx worker --kernel``), applied on top of the
+        # device's default for the image size that CONFIGURE brings
+        self.kernel = dict(kernel or {})
         self.config: Configure | None = None
         self._all: LocalEvaluator | None = None
         self._all_frame: int | None = None
@@ -91,12 +94,17 @@ class RenderWorker:
     def _evaluator(self, cameras: list) -> LocalEvaluator:
         cfg = self.config
         return LocalEvaluator(cfg.shape, cameras, cfg.chamfer, backend="warp", device=self.device,
-                              threads=self.threads)
+                              threads=self.threads, kernel=self.kernel)
 
     def configure(self, cfg: Configure) -> None:
         self.close()
         self.config = cfg
         self._all = self._evaluator(list(cfg.cameras))
+
+    @property
+    def kernel_config(self):
+        """The KernelConfig of the configured rig (None before CONFIGURE)."""
+        return self._all.kernel_config if self._all is not None else None
 
     def _check_cameras(self, cams: tuple[int, ...]) -> None:
         if self.config is None:
@@ -188,6 +196,8 @@ class WorkerOptions:
     # (common.netpoll: the next EVAL of a tracking loop is due in a millisecond
     # or two); None: worker_auto_spin, 5 ms on CUDA, none on the CPU
     spin_s: float | None = None
+    # KernelConfig fields of this worker's kernels (``--kernel NAME=VALUE``)
+    kernel: dict = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         self.spin_s = worker_auto_spin(self.device) if self.spin_s is None else check_spin(self.spin_s, "spin_s")
@@ -208,7 +218,7 @@ class WorkerServer:
         self.opt = options
         self.name = options.name or f"{socket.gethostname()}-{os.getpid()}"
         self._log = log or (lambda m: print(m, file=sys.stderr, flush=True))
-        self.worker = RenderWorker(options.device, options.threads)
+        self.worker = RenderWorker(options.device, options.threads, options.kernel)
         self.session = ""
         self.served = 0
         self.trace = Trace("worker")  # `phalanx worker --trace DIR` (common/trace.py: trace_to)
@@ -359,8 +369,9 @@ class WorkerServer:
             names = [msg.camera_names[c] for c in msg.camera_indices]
             k, n = msg.particle_slice
             seg = "segmenting colour frames here" if msg.segmenter is not None else "silhouettes only"
+            kernel = ", ".join(f"{name}={value}" for name, value in self.worker.kernel_config.to_dict().items())
             self.log(f"session {msg.session}: cameras {names} ({msg.image_size[0]}x{msg.image_size[1]}), "
-                     f"particle slice {k + 1} of {n}, {seg}")
+                     f"particle slice {k + 1} of {n}, {seg}; kernel {kernel}")
         elif isinstance(msg, Bye):
             self.log(f"coordinator said goodbye ({msg.reason or 'no reason'}); {self.served} requests served")
             return EXIT_OK

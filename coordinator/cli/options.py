@@ -1,4 +1,4 @@
-"""Click parameter types that several phalanx commands share."""
+"""Click parameter types and options that several phalanx commands share."""
 from __future__ import annotations
 
 import click
@@ -21,3 +21,77 @@ class SpinMs(click.ParamType):
 
 
 SPIN_MS = SpinMs()
+
+
+# --- --kernel NAME=VALUE ----------------------------------------------------------
+
+KERNEL_HELP = (
+    "One field of the render + chamfer kernel's config (layout, block_dim, coarse, max_registers, fast_math, "
+    "lineinfo), e.g. coarse=2; repeatable.  VALUE: an integer, true/false, none or a name; the other fields "
+    "keep the device's default for the image size.  In --config: kernel = [\"coarse=2\"].")
+
+
+class Repeatable(click.Option):
+    """A ``multiple`` option whose --config default may be one string as well as a list
+    (``kernel = "coarse=2"`` means ``kernel = ["coarse=2"]``, not its characters)."""
+
+    def type_cast_value(self, ctx, value):
+        if self.multiple and isinstance(value, str):
+            value = (value,)
+        return super().type_cast_value(ctx, value)
+
+
+def kernel_option(where: str):
+    """``--kernel NAME=VALUE`` (repeatable), its help ending with ``where`` it applies."""
+    return click.option("--kernel", "kernel", cls=Repeatable, multiple=True, metavar="NAME=VALUE",
+                        help=f"{KERNEL_HELP}  {where}")
+
+
+def kernel_value(text: str):
+    """A ``--kernel`` VALUE: an integer, true / false, none, else the text itself (a layout's name)."""
+    word = text.strip()
+    if word.lower() in ("true", "false"):
+        return word.lower() == "true"
+    if word.lower() == "none":
+        return None
+    try:
+        return int(word)
+    except ValueError:
+        return word
+
+
+def kernel_overrides(pairs, device: str = "cpu") -> dict:
+    """``--kernel NAME=VALUE`` pairs as the overrides ``KernelConfig.from_dict`` takes,
+    checked on ``device``'s defaults, so that a bad field fails before any work
+    (a ValueError naming it: one line, ``friendly``).  A field given twice keeps
+    its last value, as a later flag overrides an earlier one."""
+    import dataclasses
+
+    from worker.kernel_config import KernelConfig
+
+    names = [f.name for f in dataclasses.fields(KernelConfig)]
+    out = {}
+    for pair in pairs:
+        name, sep, text = str(pair).partition("=")
+        name = name.strip().replace("-", "_")
+        if not sep or not name:
+            raise ValueError(f"--kernel {pair}: expected NAME=VALUE, e.g. coarse=2")
+        if name not in names:
+            raise ValueError(f"--kernel {name}: unknown field; expected one of {', '.join(names)}")
+        out[name] = kernel_value(text)
+    try:
+        KernelConfig.from_dict(out, device)
+    except ValueError as e:
+        raise ValueError(f"--kernel {e}") from None
+    return out
+
+
+def kernel_arguments(overrides: dict) -> list[str]:
+    """The ``--kernel`` flags that ``kernel_overrides`` reads back as ``overrides``
+    (a local worker's command line, a benchmark's reproduce line)."""
+    def text(value) -> str:
+        if value is None:
+            return "none"
+        return str(value).lower() if isinstance(value, bool) else str(value)
+
+    return [arg for name, value in overrides.items() for arg in ("--kernel", f"{name}={text(value)}")]

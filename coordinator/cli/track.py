@@ -8,7 +8,7 @@ from pathlib import Path
 import click
 
 from coordinator.cli.base import echo_err, friendly
-from coordinator.cli.options import SPIN_MS
+from coordinator.cli.options import SPIN_MS, kernel_option, kernel_overrides
 
 
 # --- track ------------------------------------------------------------------------
@@ -80,6 +80,8 @@ def _track_settings(seq_dir: str, kw: dict):
         select_cameras(load_calibration(seq.calibration_path), names or list(seq.info.cameras))
     if kw["model"] == "motion" and not kw["motion_model"]:
         raise click.UsageError(NEEDS_MOTION_MODEL)
+    if "kernel" in kw:
+        kw["kernel"] = kernel_overrides(kw["kernel"], kw["device"])
     return TrackSettings(cameras=names, **kw)
 
 
@@ -126,6 +128,9 @@ def _remote_settings(kw: dict):
 @click.option("--listen", default=None, help="Bind address for external workers, e.g. tcp://*:5555.")
 @click.option("--expect-workers", type=click.IntRange(1), default=None,
               help="With --listen: wait for this many workers before tracking.")
+@kernel_option("In this process, or on the local workers of --workers (the same flags on their command "
+               "line); a worker that joins --listen applies its own `phalanx worker --kernel`: the kernel runs "
+               "where the worker runs.")
 @_remote_options
 @friendly(warp=True)
 def track(seq, out, workers, listen, expect_workers, auth_dir, **kw):
@@ -191,21 +196,26 @@ def coordinator(seq, listen, expect_workers, out, address_file, auth_dir, **kw):
 @click.option("--trace", "trace_dir", type=click.Path(file_okay=False), default=None,
               help="Write per-request timestamps to DIR/worker-<pid>.jsonl when the worker leaves "
                    "(see `phalanx coordinator --trace`).")
+@kernel_option("This worker's kernels: the kernel runs where the worker runs, and `phalanx track --kernel` "
+               "reaches only the workers that it starts itself (--workers); the image size comes with the "
+               "coordinator's set-up.")
 @click.option("--protocol-version", type=int, default=None, hidden=True,
               help="Speak another protocol version (to test that coordinators refuse it).")
 # the worker's own refusals (a coordinator that says no, a message out of turn) are RuntimeErrors
 @friendly(warp=True, expected=(RuntimeError,))
-def worker(connect, device, name, auth_dir, key_name, timeout_s, threads, spin_s, trace_dir, protocol_version):
+def worker(connect, device, name, auth_dir, key_name, timeout_s, threads, spin_s, trace_dir, kernel,
+           protocol_version):
     """Serve render requests of the coordinator at --connect until it says goodbye."""
     from common.protocol import PROTOCOL_VERSION
     from common.trace import trace_to
     from worker.server import WorkerOptions, run_worker
 
+    overrides = kernel_overrides(kernel, device)  # a bad field fails before connecting
     trace_to(trace_dir)  # the server makes its Trace without a directory
 
     opts = WorkerOptions(connect, device, name, auth_dir, key_name, threads, timeout_s,
                          protocol_version=PROTOCOL_VERSION if protocol_version is None else protocol_version,
-                         spin_s=spin_s)
+                         spin_s=spin_s, kernel=overrides)
     sys.exit(run_worker(opts))
 
 

@@ -33,10 +33,13 @@ def worker_devices(n: int, device: str) -> list[str]:
 def worker_command(connect: str, device: str, name: str, auth_dir: str | None = None,
                    timeout_s: float | None = None, threads: int | None = None,
                    spin_s: float | None = None, verbose: bool | None = None,
-                   trace_dir: str | os.PathLike[str] | None = None) -> list[str]:
+                   trace_dir: str | os.PathLike[str] | None = None, kernel: dict | None = None) -> list[str]:
     """The ``phalanx worker`` command line of a local worker (``verbose`` None: as
-    this process's Warp was set, common.warp_setup)."""
+    this process's Warp was set, common.warp_setup; ``kernel``: KernelConfig
+    fields, passed on as ``--kernel NAME=VALUE``)."""
     from common.warp_setup import warp_verbose
+
+    from coordinator.cli.options import kernel_arguments
 
     cmd = [sys.executable, "-m", "coordinator.cli"]
     if warp_verbose() if verbose is None else verbose:
@@ -52,12 +55,14 @@ def worker_command(connect: str, device: str, name: str, auth_dir: str | None = 
         cmd += ["--timeout", str(timeout_s)]
     if trace_dir:
         cmd += ["--trace", str(trace_dir)]
+    cmd += kernel_arguments(kernel or {})
     return cmd
 
 
 class LocalWorkers:
     """``n`` worker processes connected to ``connect``; a context manager that ends them on exit.
 
+    ``kernel``: KernelConfig fields every worker applies (``phalanx worker --kernel``).
     On exit (normal, exception or Ctrl-C) each worker gets ``grace_s`` to leave
     on its own (after the coordinator's BYE), then SIGTERM, then SIGKILL.
     """
@@ -65,7 +70,7 @@ class LocalWorkers:
     def __init__(self, n: int, connect: str, device: str = "cpu", auth_dir: str | None = None,
                  log: Callable[[str], None] = print, grace_s: float = 5.0, prefix: str = "local",
                  timeout_s: float | None = None, spin_s: float | None = None,
-                 trace_dir: str | os.PathLike[str] | None = None):
+                 trace_dir: str | os.PathLike[str] | None = None, kernel: dict | None = None):
         if n < 1:
             raise ValueError(f"workers: expected at least 1, got {n}")
         self.devices = worker_devices(n, device)
@@ -77,6 +82,7 @@ class LocalWorkers:
         self.prefix = prefix
         self.timeout_s = timeout_s
         self.trace_dir = trace_dir
+        self.kernel = dict(kernel or {})
         self.procs: list[subprocess.Popen] = []
 
     def start(self) -> "LocalWorkers":
@@ -86,7 +92,7 @@ class LocalWorkers:
             for i, dev in enumerate(self.devices):
                 threads = cpu_threads if dev.startswith("cpu") else None
                 cmd = worker_command(self.connect, dev, f"{self.prefix}-{i}", self.auth_dir, self.timeout_s,
-                                     threads, self.spin_s, trace_dir=self.trace_dir)
+                                     threads, self.spin_s, trace_dir=self.trace_dir, kernel=self.kernel)
                 self.procs.append(subprocess.Popen(cmd, stdin=subprocess.DEVNULL))
         except BaseException:
             self.stop()
@@ -167,6 +173,7 @@ def run_distributed(seq_dir: str | Path, out: str | Path, settings, *, workers: 
     check_segmentable(seq, [c.name for c in cameras], segmenter)
     if settings.segment_on != "worker":
         segmenter = None
+    external = listen is not None  # workers of other processes may join
     listen = listen or "tcp://127.0.0.1:*"
     n = expect_workers or workers
     if n < 1:
@@ -183,9 +190,14 @@ def run_distributed(seq_dir: str | Path, out: str | Path, settings, *, workers: 
             local = ev.endpoint.replace("0.0.0.0", "127.0.0.1").replace("//*:", "//127.0.0.1:")
             # the local workers spin as long as the coordinator does (None: each its "auto")
             stack.enter_context(LocalWorkers(workers, local, settings.device, auth_dir, log,
-                                             spin_s=remote.spin_s, trace_dir=remote.trace_dir))
+                                             spin_s=remote.spin_s, trace_dir=remote.trace_dir,
+                                             kernel=settings.kernel))
             # BYE before the launcher waits for the workers to leave
             stack.callback(ev.say_goodbye)
+        if settings.kernel and external:
+            # the kernel runs where the worker runs
+            log(f"[coordinator] the kernel overrides {settings.kernel} go to local workers only; workers that "
+                f"join {ev.connect_address} apply their own `phalanx worker --kernel`")
         ev.wait_for_workers(n)
         summary = run_track(seq_dir, out, settings, evaluator=ev, progress=progress, log=log)
         log(f"[coordinator] {ev.stats_line()}")

@@ -334,17 +334,22 @@ def test_kernel_overrides_from_the_config_file(workdir, tmp_path):
     r = run("--config", cfg, "track", workdir / "test", *TINY_TRACK, "--out", tmp_path / "b.npz")
     assert r.exit_code == 0, r.output
     assert load_tracks(tmp_path / "b.npz").settings["kernel"] == {"coarse": 2}
-    # the worker's table: read and checked before it connects
-    cfg.write_text('[worker]\nkernel = ["coarse=3"]\n')
+    # the other commands' tables, a subcommand's too: read and checked before any work
+    cfg.write_text('[worker]\nkernel = ["coarse=3"]\n[calibrate.shape]\nkernel = ["colour=1"]\n')
     r = run("--config", cfg, "worker", "--connect", "tcp://127.0.0.1:1")
     assert r.exit_code == 1 and r.output == "Error: --kernel coarse: expected a power of two, got 3\n"
+    seq = workdir / "test"
+    r = run("--config", cfg, "calibrate", "shape", seq, "--truth", seq / "truth.npz", "--out", tmp_path / "h.toml")
+    assert r.exit_code == 1 and r.output.startswith("Error: --kernel colour: unknown field")
 
 
-@pytest.mark.parametrize("command", ["track", "worker"])
+@pytest.mark.parametrize("command", ["track", "worker", "solve-truth", "calibrate shape"])
 def test_a_bad_kernel_field_is_one_line_naming_it(command, workdir, tmp_path):
     seq = workdir / "test"
     args = {"track": [seq, "--model", "constrained", "--out", tmp_path / "t.npz"],
-            "worker": ["--connect", "tcp://127.0.0.1:1"]}
+            "worker": ["--connect", "tcp://127.0.0.1:1"],
+            "solve-truth": [seq, "--out", tmp_path / "truth.npz"],
+            "calibrate shape": [seq, "--truth", seq / "truth.npz", "--out", tmp_path / "hand.toml"]}
     r = run(*command.split(), *args.get(command, []), "--kernel", "coarse=2", "--kernel", "colour=1")
     assert r.exit_code == 1
     assert r.output == ("Error: --kernel colour: unknown field; expected one of layout, block_dim, coarse, "

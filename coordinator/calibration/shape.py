@@ -198,9 +198,10 @@ class FrameScorer:
     uploading them again (an upload costs some twenty launches at 128 px)."""
 
     def __init__(self, cameras: list[Camera], silhouettes: list[np.ndarray], settings: ChamferSettings | None = None,
-                 backend: str = "warp", device: str = "cpu") -> None:
+                 backend: str = "warp", device: str = "cpu", kernel: dict | None = None) -> None:
         from worker.evaluators import LocalEvaluator
 
+        self.kernel = kernel  # KernelConfig fields (``--kernel``)
         self.cameras = list(cameras)
         self.settings = settings or ChamferSettings()
         self.backend = backend
@@ -211,7 +212,7 @@ class FrameScorer:
         if backend == "warp":
             for j, sils in enumerate(self.silhouettes):
                 ev = LocalEvaluator(HandShape.default(), self.cameras, self.settings, backend="warp",
-                                    device=device, threads=1)
+                                    device=device, threads=1, kernel=kernel)
                 ev.set_frame(j, sils)
                 self._banks.append(ev)
         else:
@@ -232,7 +233,7 @@ class FrameScorer:
         out = []
         if self.backend == "warp":
             kernel = LocalEvaluator(shape, self.cameras, self.settings, backend="warp", device=self.device,
-                                    threads=1).kernels[0]
+                                    threads=1, kernel=self.kernel).kernels[0]
             for j, p in zip(frames, poses):
                 kernel.adopt_frame(self._banks[j].kernels[0])
                 out.append(np.asarray(kernel.evaluate_poses(np.atleast_2d(p)), dtype=np.float64))
@@ -469,7 +470,7 @@ def calibrate_shape(sequence: str | Path | Sequence, shape: HandShape, poses, fr
                     step: float = STEP, min_step: float = MIN_STEP,
                     max_evaluations: int = MAX_EVALUATIONS, pose_rounds: int = POSE_ROUNDS,
                     alternations: int = ALTERNATIONS, trim: float = TRIM,
-                    poses_source: str = "<poses>",
+                    poses_source: str = "<poses>", kernel: dict | None = None,
                     log: Callable[[str], None] | None = None) -> tuple[HandShape, ShapeReport]:
     """Fit the widths of ``shape`` to the silhouettes of ``sequence`` on frames with known poses.
 
@@ -480,7 +481,8 @@ def calibrate_shape(sequence: str | Path | Sequence, shape: HandShape, poses, fr
     the sequence's calibration.toml).  ``pose_rounds`` > 0 alternates the width
     fit with that many rounds of local pose search per frame (``alternations``
     times).  ``trim`` leaves the worst-explained fraction of the frames out of
-    each width fit (chosen afresh before each).
+    each width fit (chosen afresh before each).  ``kernel``: KernelConfig fields
+    of the Warp chamfer (``--kernel``).
     Returns the new shape and a report; the shape differs from ``shape`` only in
     the fitted widths."""
     t0 = time.perf_counter()
@@ -534,7 +536,7 @@ def calibrate_shape(sequence: str | Path | Sequence, shape: HandShape, poses, fr
             seq.close()
     P = np.stack([table[f] for f in frames])
     say(f"shape: {len(frames)} frames x {len(cameras)} cameras, {which.size} parameters ({backend})")
-    scorer = FrameScorer(cameras, sils, settings, backend=backend, device=device)
+    scorer = FrameScorer(cameras, sils, settings, backend=backend, device=device, kernel=kernel)
     try:
         d0 = scorer.distances(shape, P)
         P0 = P.copy()

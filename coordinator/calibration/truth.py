@@ -207,8 +207,9 @@ def solve_truth_detailed(seq_dir: str | Path, hand: HandShape, out_path: str | P
                          threads: int | None = None, max_frames: int | None = None,
                          image_weight: float = IMAGE_WEIGHT, neighbour_weight: float = NEIGHBOUR_WEIGHT,
                          keypoint_weight: float = KEYPOINT_WEIGHT, anneal_to: float = 0.1,
-                         smooth: float = 0.0) -> SolveResult:
-    """Solve eq. 3.6 for every frame of ``seq_dir``; write ``out_path`` (truth.npz) if given."""
+                         smooth: float = 0.0, kernel: dict | None = None) -> SolveResult:
+    """Solve eq. 3.6 for every frame of ``seq_dir``; write ``out_path`` (truth.npz) if given
+    (``kernel``: KernelConfig fields of the Warp evaluator, ``--kernel``)."""
     from worker.evaluators import LocalEvaluator
 
     if particles < 1 or iterations < 1 or max_passes < 0:
@@ -236,7 +237,8 @@ def solve_truth_detailed(seq_dir: str | Path, hand: HandShape, out_path: str | P
             f"{' ...' if len(labels) > 8 else ''}), {particles} particles x {iterations} iterations")
         start = poses.copy()
         sils = [load_silhouettes(seq, int(f), names, segmenter) for f in frames]
-        ev = LocalEvaluator(hand, cameras, ChamferSettings(), backend=backend, device=device, threads=threads)
+        ev = LocalEvaluator(hand, cameras, ChamferSettings(), backend=backend, device=device, threads=threads,
+                            kernel=kernel)
         obj = TruthObjective(ev, hand, cameras, image_weight, neighbour_weight, keypoint_weight)
         centre = np.mean([p[24:27] for p in fits.values()], axis=0)
         bounds = np.stack([centre - POSITION_HALF_RANGE, centre + POSITION_HALF_RANGE], axis=1)

@@ -6,6 +6,7 @@ from pathlib import Path
 import click
 
 from coordinator.cli.base import friendly
+from coordinator.cli.options import kernel_option, kernel_overrides
 
 
 def parse_frames(text: str | None) -> list[int] | None:
@@ -131,15 +132,17 @@ def hand(seq: str, out: str, frames: str | None, calibration: str | None, shape_
 @click.option("--device", default="cpu", show_default=True, help="Warp device of the chamfer: cpu or cuda:N.")
 @click.option("--report", "report_out", type=click.Path(dir_okay=False), default=None,
               help="Also write the fit's report (per-camera residuals, fitted values) as JSON.")
+@kernel_option("Applies to the fit's chamfer evaluations on --device.")
 @friendly
-def shape(seq, hand_path, truth_path, out, frames, num_frames, calibration, segmenter, device, report_out):
+def shape(seq, hand_path, truth_path, out, frames, num_frames, calibration, segmenter, device, report_out, kernel):
     """Fit the widths the silhouettes see (capsule radii, palm thickness and width) to SEQ's silhouettes at the
     poses of --truth, the hand's lengths kept (extends seed eq. 3.5)."""
     from coordinator.calibration.shape import calibrate_shape_files
 
+    overrides = kernel_overrides(kernel, device)
     calibrate_shape_files(seq, hand_path, truth_path, out, frames=parse_frames(frames), num_frames=num_frames,
                           calibration=calibration, segmenter=segmenter, device=device, report_out=report_out,
-                          log=click.echo)
+                          log=click.echo, kernel=overrides)
 
 
 @click.command("solve-truth")
@@ -163,17 +166,20 @@ def shape(seq, hand_path, truth_path, out, frames, num_frames, calibration, segm
               help="Filter the solution over time with a Gaussian of this many frames (0: off).")
 @click.option("--seed", type=int, default=0, show_default=True, help="Random seed of the solver.")
 @click.option("--device", default="cpu", show_default=True, help="Warp device: cpu or cuda:N.")
+@kernel_option("Applies to the solver's chamfer evaluations on --device.")
 @friendly(warp=True)
 def solve_truth(seq, hand_path, out, segmenter, calibration, particles, iterations, passes, sigma, smooth,
-                seed, device):
+                seed, device, kernel):
     """Solve every frame's pose of SEQ from its keypoint labels and images (seed 3.5, eq. 3.6)."""
     from coordinator.calibration.truth import solve_truth_detailed
     from coordinator.track import load_hand
 
+    overrides = kernel_overrides(kernel, device)
     hand_shape = load_hand(Path(seq), hand_path)
     res = solve_truth_detailed(seq, hand_shape, out, segmenter=segmenter, particles=particles,
                                iterations=iterations, max_passes=passes, seed=seed, sigma=sigma,
-                               calibration=calibration, device=device, log=click.echo, smooth=smooth)
+                               calibration=calibration, device=device, log=click.echo, smooth=smooth,
+                               kernel=overrides)
     click.echo(f"wrote {out} ({len(res.truth.frames)} frames, final objective total {res.pass_totals[-1]:.2f})")
 
 

@@ -343,7 +343,8 @@ def test_kernel_overrides_from_the_config_file(workdir, tmp_path):
     assert r.exit_code == 1 and r.output.startswith("Error: --kernel colour: unknown field")
 
 
-@pytest.mark.parametrize("command", ["track", "worker", "solve-truth", "calibrate shape"])
+@pytest.mark.parametrize("command", ["track", "worker", "solve-truth", "calibrate shape", "bench",
+                                     "bench --end-to-end"])
 def test_a_bad_kernel_field_is_one_line_naming_it(command, workdir, tmp_path):
     seq = workdir / "test"
     args = {"track": [seq, "--model", "constrained", "--out", tmp_path / "t.npz"],

@@ -137,3 +137,13 @@ def test_track_settings_check_the_overrides() -> None:
         TrackSettings(model="constrained", kernel={"coarse": 3})
     with pytest.raises(ValueError, match="numpy backend"):
         TrackSettings(model="constrained", backend="numpy", kernel={"coarse": 2})
+
+
+def test_the_kernel_bench_times_the_overridden_kernel() -> None:
+    from coordinator.bench.kernels import measure
+    from coordinator.bench.scene import bench_scene
+
+    scene = bench_scene(32, 4, num_cameras=2)
+    for backend in ("warp-cpu", "warp-cpu-threads"):
+        m = measure(backend, scene, repeats=1, sub_batch=1, command="", threads=2, kernel={"coarse": 2})
+        assert (m.details["layout"], m.details["coarse"]) == ("sweep-raster-mask", 2)

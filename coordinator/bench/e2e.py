@@ -134,14 +134,15 @@ def breakdown(timed: TimedEvaluator, total_seconds: float, frames: int, iteratio
 def run_end_to_end(*, size: int, cameras: int, particles: int, repeat: int, frames: int,
                    device: str = "cpu", workers: int = 0, seq: str | None = None, seed: int = 0,
                    spin_s: float | None = None, command: str = "", trace_dir: str | None = None,
-                   log: Callable[[str], None] = print) -> EndToEndResult:
+                   kernel: dict | None = None, log: Callable[[str], None] = print) -> EndToEndResult:
     """Track ``frames`` frames of a synthetic rock-paper-scissors sequence (or ``seq``);
     ``trace_dir``: the coordinator and its ``workers`` write their per-request marks
-    there (common/trace.py)."""
+    there (common/trace.py); ``kernel``: KernelConfig fields of the evaluator or
+    of every worker (``--kernel``)."""
     from coordinator.track import TrackSettings, run_track
 
     settings = TrackSettings(model="constrained", particles=particles, repeat=repeat, init="truth",
-                             device=device, max_frames=frames, seed=seed)
+                             device=device, max_frames=frames, seed=seed, kernel=dict(kernel or {}))
     with tempfile.TemporaryDirectory(prefix="phalanx-bench-") as tmp:
         root = Path(tmp)
         seq_dir = Path(seq) if seq else make_sequence(root, size, cameras, frames, seed)
@@ -200,7 +201,7 @@ def _evaluator(seq_dir: Path, settings, workers: int, spin_s: float | None, log:
     if workers == 0:
         from worker.evaluators import LocalEvaluator
 
-        ev = LocalEvaluator(shape, cameras, chamfer, device=settings.device)
+        ev = LocalEvaluator(shape, cameras, chamfer, device=settings.device, kernel=settings.kernel)
         return ev, ev.close
     from contextlib import ExitStack
 
@@ -213,7 +214,7 @@ def _evaluator(seq_dir: Path, settings, workers: int, spin_s: float | None, log:
                                                  RemoteSettings(spin_s=spin_s, trace_dir=trace_dir), None, log))
         local = ev.endpoint.replace("0.0.0.0", "127.0.0.1")
         stack.enter_context(LocalWorkers(workers, local, settings.device, None, log, spin_s=spin_s,
-                                         trace_dir=trace_dir))
+                                         trace_dir=trace_dir, kernel=settings.kernel))
         stack.callback(ev.say_goodbye)
         ev.wait_for_workers(workers)
     except BaseException:

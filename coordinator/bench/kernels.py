@@ -97,8 +97,9 @@ def opencv_fn(scene: BenchScene, count: int):
 
 
 def measure(backend: str, scene: BenchScene, *, repeats: int, sub_batch: int, command: str,
-            threads: int | None = None) -> Measurement:
-    """Time ``backend`` on ``scene`` (after one untimed warm-up call)."""
+            threads: int | None = None, kernel: dict | None = None) -> Measurement:
+    """Time ``backend`` on ``scene`` (after one untimed warm-up call); ``kernel``:
+    KernelConfig fields of the Warp backends (``--kernel``)."""
     import warp as wp
 
     batch = len(scene.poses)
@@ -121,7 +122,7 @@ def measure(backend: str, scene: BenchScene, *, repeats: int, sub_batch: int, co
         if backend == "warp-cpu-threads":
             from worker.evaluators import LocalEvaluator
 
-            ev = LocalEvaluator(scene.shape, scene.cameras, threads=threads)
+            ev = LocalEvaluator(scene.shape, scene.cameras, threads=threads, kernel=kernel)
             ev.set_frame(0, scene.sils)
             details["threads"] = len(ev.kernels)
             chamfer = ev.kernels[0]
@@ -129,9 +130,11 @@ def measure(backend: str, scene: BenchScene, *, repeats: int, sub_batch: int, co
             def fn():
                 return ev.evaluate(scene.poses)
         else:
+            from worker.kernel_config import KernelConfig
             from worker.pose_chamfer import WarpPoseChamfer
 
-            chamfer = WarpPoseChamfer(scene.shape, scene.cameras, device=device)
+            config = KernelConfig.from_dict(kernel or {}, device, scene.image_size)
+            chamfer = WarpPoseChamfer(scene.shape, scene.cameras, device=device, config=config)
             chamfer.set_frame(scene.sils)
 
             def fn():

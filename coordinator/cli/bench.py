@@ -16,7 +16,7 @@ import sys
 import click
 
 from coordinator.cli.base import friendly
-from coordinator.cli.options import SPIN_MS
+from coordinator.cli.options import SPIN_MS, kernel_arguments, kernel_option, kernel_overrides
 
 QUICK = {"sizes": "64", "batches": "16", "repeats": 1, "numpy_batch": 2, "opencv_batch": 16}
 
@@ -128,10 +128,12 @@ def _table(measurements: list, backends: list[str]) -> str:
                    "--cameras, --frames; --repeats trials).")
 @click.option("--busy-ms", type=click.FloatRange(0), default=1.2, show_default=True,
               help="--filter only: how long the stand-in evaluator sleeps a batch (not in the figure).")
+@kernel_option("Applies to every Warp backend timed (a field only CUDA takes, e.g. block_dim, wants --devices "
+               "cuda), and --end-to-end to its evaluator or its --workers.")
 @friendly(warp=True)
 def bench(sizes, batches, cameras, devices, repeats, numpy_batch, opencv_batch, threads, json_out, quick,
           end_to_end, particles, repeat, size, frames, device, workers, seq, spin_s, trace_dir, transport,
-          filter_only, busy_ms):
+          filter_only, busy_ms, kernel):
     """Comparisons per second of the numpy reference, the naive OpenCV pipeline and the
     Warp kernel (CPU, CUDA), or with --end-to-end the tracker's frames per second."""
     import warp as wp
@@ -152,6 +154,10 @@ def bench(sizes, batches, cameras, devices, repeats, numpy_batch, opencv_batch, 
     if trace_dir and not (end_to_end and workers):
         raise click.UsageError("--trace times the round trips to render workers: give --end-to-end --workers N")
     from common.netpoll import AUTO_SPIN_S
+    # a bad field fails before anything is timed, on each kind of device that runs the kernel
+    overrides = {}
+    for d in [device] if end_to_end else [d for d in ("cpu", "cuda") if d in device_list] or ["cpu"]:
+        overrides = kernel_overrides(kernel, d)
     if filter_only:
         from coordinator.bench.filter import run_filter
 
@@ -181,14 +187,14 @@ def bench(sizes, batches, cameras, devices, repeats, numpy_batch, opencv_batch, 
         report = {"schema": "phalanx-bench/1", "mode": "end-to-end", "command": command,
                   **environment(warp_devices)}
         result = _end_to_end(size, cameras, particles, repeat, frames, device, workers, seq, spin_s, command,
-                             trace_dir)
+                             trace_dir, overrides)
         report["end_to_end"] = [result.to_dict()]
     else:
         report = {"schema": "phalanx-bench/1", "mode": "kernels", "command": command,
                   **environment(warp_devices)}
         report["measurements"] = [m.to_dict() for m in _kernels(
             _ints(sizes, "--sizes"), _ints(batches, "--batches"), cameras, device_list, repeats,
-            numpy_batch, opencv_batch, threads, command)]
+            numpy_batch, opencv_batch, threads, command, overrides)]
     if json_out:
         from pathlib import Path
 
@@ -198,7 +204,7 @@ def bench(sizes, batches, cameras, devices, repeats, numpy_batch, opencv_batch, 
         click.echo(f"wrote {json_out}")
 
 
-def _kernels(sizes, batches, cameras, devices, repeats, numpy_batch, opencv_batch, threads, command):
+def _kernels(sizes, batches, cameras, devices, repeats, numpy_batch, opencv_batch, threads, command, kernel):
     from coordinator.bench.env import cpu_model
     from coordinator.bench.kernels import measure
     from coordinator.bench.scene import bench_scene
@@ -212,9 +218,11 @@ def _kernels(sizes, batches, cameras, devices, repeats, numpy_batch, opencv_batc
             for backend in backends:
                 m = measure(backend, scene, repeats=repeats,
                             sub_batch=numpy_batch if backend == "numpy" else opencv_batch,
-                            command=command, threads=threads)
-                m.details["reproduce"] = (f"phalanx bench --sizes {size} --batches {batch} --cameras {cameras} "
-                                          f"--repeats {repeats} --devices {'cuda' if backend == 'warp-cuda' else 'cpu'}")
+                            command=command, threads=threads, kernel=kernel)
+                m.details["reproduce"] = " ".join([
+                    f"phalanx bench --sizes {size} --batches {batch} --cameras {cameras} --repeats {repeats} "
+                    f"--devices {'cuda' if backend == 'warp-cuda' else 'cpu'}",
+                    *(shlex.quote(a) for a in kernel_arguments(kernel))])
                 measurements.append(m)
                 click.echo(f"  {size:>4} px {batch:>5} x {cameras} {backend:<17} "
                            f"{m.comparisons_per_second:>12,.0f} comparisons/s  "
@@ -223,7 +231,8 @@ def _kernels(sizes, batches, cameras, devices, repeats, numpy_batch, opencv_batc
     return measurements
 
 
-def _end_to_end(size, cameras, particles, repeat, frames, device, workers, seq, spin_s, command, trace_dir):
+def _end_to_end(size, cameras, particles, repeat, frames, device, workers, seq, spin_s, command, trace_dir,
+                kernel):
     from coordinator.bench.e2e import run_end_to_end
 
     click.echo(f"phalanx bench --end-to-end: {cameras} cameras x {particles} particles x repeat {repeat}, "
@@ -233,7 +242,7 @@ def _end_to_end(size, cameras, particles, repeat, frames, device, workers, seq, 
     log = (lambda m: click.echo(m, err=True))
     r = run_end_to_end(size=size, cameras=cameras, particles=particles, repeat=repeat, frames=frames,
                        device=device, workers=workers, seq=seq, spin_s=spin_s, command=command,
-                       trace_dir=trace_dir, log=log)
+                       trace_dir=trace_dir, kernel=kernel, log=log)
     if r.spin_ms is not None:
         click.echo(f"the coordinator spun {r.spin_ms:g} ms while results were due"
                    f"{' (--spin-ms auto)' if spin_s is None else ''}")

@@ -22,6 +22,7 @@ import numpy as np
 from common.camera import Camera, load_calibration, select_cameras
 from common.hand import HandShape, forward_kinematics
 from common.render import ChamferSettings
+from common.wrist import cut_beyond_wrist
 from common.segmentation import SkinSegmenter, check_segmentable, load_colour, load_silhouettes
 from common.sequence import Sequence
 from common.tracks import TracksWriter
@@ -58,6 +59,9 @@ class TrackSettings:
     # frames and the segmenter's tables travel) or "coordinator" (silhouettes travel);
     # in-process tracking segments in its own process either way
     segment_on: str = "worker"
+    # world units beyond the wrist where the silhouettes are cut (common/wrist.py:
+    # the forearm no model part explains); None: the whole silhouette
+    wrist_cut: float | None = None
     # fields of the kernel's KernelConfig (``--kernel NAME=VALUE``), on top of the
     # device's default for the rig's image size, in process and on local workers
     kernel: dict = field(default_factory=dict)
@@ -73,6 +77,8 @@ class TrackSettings:
             raise ValueError(f"max_frames: expected a positive integer, got {self.max_frames}")
         if self.segment_on not in SEGMENT_ON:
             raise ValueError(f"segment_on: expected one of {SEGMENT_ON}, got {self.segment_on!r}")
+        if self.wrist_cut is not None and not (np.isfinite(self.wrist_cut) and self.wrist_cut >= 0):
+            raise ValueError(f"wrist_cut: expected a non-negative number of world units, got {self.wrist_cut!r}")
         if self.kernel:
             if self.backend != "warp":
                 raise ValueError(f"kernel: the {self.backend} backend runs no Warp kernel to configure")
@@ -189,6 +195,9 @@ def run_track(seq_dir: str | Path, out: str | Path, settings: TrackSettings,
     colour = seq.info.kind == "rgb" and bool(getattr(evaluator, "segments_colour", False))
     segmenter = SkinSegmenter.load(settings.segmenter) if settings.segmenter and not colour else None
     if colour:
+        if settings.wrist_cut is not None:
+            raise ValueError("wrist_cut: the silhouettes are cut where they are made; with colour frames "
+                             "segmented on the workers, use --segment-on coordinator")
         log("colour frames are segmented by the render workers")
     else:
         # an rgb sequence without a usable segmenter fails here, not after the set-up
@@ -253,8 +262,12 @@ def run_track(seq_dir: str | Path, out: str | Path, settings: TrackSettings,
                 upcoming = io.submit(read, int(frames[i + 1]))
 
         try:
+            last = pose0
             for i, f in enumerate(progress_of(frames, len(frames), "tracking", enabled=progress)):
                 images = upcoming.result()
+                if settings.wrist_cut is not None:
+                    # the forearm beyond the last estimate's wrist (common/wrist.py)
+                    images = cut_beyond_wrist(images, last, shape, cameras, settings.wrist_cut)
                 res = pf.step(int(f), images, after_set_frame=lambda i=i: start_io(i))
                 comparisons += res.comparisons
                 # the chamfer of the estimate itself, for the diagnostics
@@ -262,6 +275,7 @@ def run_track(seq_dir: str | Path, out: str | Path, settings: TrackSettings,
                 used = np.zeros(len(cameras), dtype=bool)
                 used[list(res.cameras_used)] = True
                 to_record = (int(f), res, d_est, used)
+                last = res.estimate
                 if i == 0:
                     first_frame = time.perf_counter() - t0
         finally:

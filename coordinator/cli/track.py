@@ -50,6 +50,10 @@ def _track_options(fn):
                      show_default=True,
                      help="With render workers, where an rgb sequence's colour frames are segmented: on each "
                           "worker (colour frames and the segmenter travel) or here (silhouettes travel)."),
+        click.option("--wrist-cut", type=click.FloatRange(0), default=None,
+                     help="Leave out of each silhouette the forearm beyond this many world units (cm) proximal "
+                          "of the last estimate's wrist (a cylinder about the hand's axis, common/wrist.py): the "
+                          "part of a camera's silhouette no part of the hand model explains. Default: off."),
         click.option("--backend", type=click.Choice(["warp", "numpy"]), default="warp", show_default=True,
                      help="Render and compare with the Warp kernels, or the (slow) numpy reference."),
         click.option("--device", default="cpu", show_default=True, help="Warp device: cpu, cuda, cuda:N."),

@@ -1,0 +1,99 @@
+"""The silhouette beyond the wrist: what every camera sees of the forearm.
+
+The hand model (seed 2.1.2) ends at the wrist, but a camera's silhouette goes
+on into the forearm as far as the sleeve or the image border.  Those pixels
+enter the camera half of the chamfer (eq. 2.1's d_half(camera, rendered):
+the mean over silhouette pixels of max(R, 0)) with no part of the model that
+could explain them, so every frame's likelihood (eq. 2.11) pulls the hand
+towards the forearm: on the foreign renderer's takes, whose hands have a
+forearm stub, the tracked keypoints sat 1.3-1.5 cm proximal of the truth on
+average (README, "Results").
+
+``cut_beyond_wrist`` removes from each silhouette the projection of a
+cylinder about the hand's axis (the wrist midpoint to the mean of the finger
+MCPs), placed with the previous frame's estimate: from ``margin`` world units
+proximal of the wrist to ``FOREARM_LENGTH`` beyond, of ``FOREARM_RADIUS``
+half wrist widths.  A cylinder is convex, so its image is the convex hull of
+the images of its two end circles.  The camera half is then taken over the
+silhouette pixels outside it; the rendered half is unchanged.  A pixel where
+a finger crosses in front of the forearm is lost too: the silhouette alone
+cannot tell the two apart.
+"""
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from .camera import Camera
+from .hand import HandShape, keypoints3d
+
+# keypoint indices (common.pose.KEYPOINT_NAMES): finger MCPs, the two wrist points
+FINGER_BASES = (4, 8, 12, 16)
+WRIST = (20, 21)
+# the forearm's radius in half wrist widths (a forearm is rounder and wider
+# than the wrist's radial-ulnar span), and its length in world units
+FOREARM_RADIUS = 1.6
+FOREARM_LENGTH = 40.0
+# points on each end circle of the cylinder
+RING = 32
+
+
+def forearm_outline(pose: np.ndarray, shape: HandShape, camera: Camera, margin: float) -> np.ndarray | None:
+    """The forearm cylinder's image (K, 2) pixels, a convex polygon; None
+    where no part of it lies in front of the camera."""
+    kp = keypoints3d(np.asarray(pose, dtype=np.float64), shape)
+    wrists = kp[list(WRIST)]
+    wrist = wrists.mean(axis=0)
+    axis = kp[list(FINGER_BASES)].mean(axis=0) - wrist
+    axis /= np.linalg.norm(axis)
+    radius = FOREARM_RADIUS * 0.5 * float(np.linalg.norm(wrists[0] - wrists[1]))
+    # two unit vectors across the axis
+    across = np.cross(axis, [1.0, 0.0, 0.0] if abs(axis[0]) < 0.9 else [0.0, 1.0, 0.0])
+    across /= np.linalg.norm(across)
+    other = np.cross(axis, across)
+    angles = np.linspace(0.0, 2.0 * np.pi, RING, endpoint=False)
+    circle = radius * (np.cos(angles)[:, None] * across + np.sin(angles)[:, None] * other)
+    near, far = wrist - margin * axis, wrist - (margin + FOREARM_LENGTH) * axis
+    # a forearm reaching towards the camera: keep the part in front of it
+    depth_near, depth_far = camera.to_camera(np.stack([near, far]))[:, 2]
+    front = 1.0  # world units in front of the camera centre
+    if depth_near <= front and depth_far <= front:
+        return None
+    if depth_far <= front or depth_near <= front:
+        t = (depth_near - front) / (depth_near - depth_far)
+        point = near + t * (far - near)
+        near, far = (near, point) if depth_near > front else (point, far)
+    points = np.concatenate([near + circle, far + circle])
+    if np.any(camera.to_camera(points)[:, 2] <= 0):
+        points = points[camera.to_camera(points)[:, 2] > 0]
+        if len(points) < 3:
+            return None
+    hull = cv2.convexHull(camera.project(points).astype(np.float32))
+    return hull.reshape(-1, 2).astype(np.float64)
+
+
+def cut_beyond_wrist(silhouettes: np.ndarray, pose: np.ndarray, shape: HandShape, cameras: list[Camera],
+                     margin: float) -> np.ndarray:
+    """A copy of ``silhouettes`` (C, H, W) bool without the image of the
+    forearm beyond ``margin`` world units proximal of the wrist of ``pose``
+    (see the module's docstring)."""
+    sils = np.asarray(silhouettes, dtype=bool)
+    if sils.ndim != 3 or sils.shape[0] != len(cameras):
+        raise ValueError(f"silhouettes: expected shape ({len(cameras)}, H, W), got {sils.shape}")
+    if not np.isfinite(margin) or margin < 0:
+        raise ValueError(f"margin: expected a non-negative number of world units, got {margin!r}")
+    out = sils.copy()
+    for c, cam in enumerate(cameras):
+        outline = forearm_outline(pose, shape, cam, margin)
+        if outline is None:
+            continue
+        arm = np.zeros(sils.shape[1:], dtype=np.uint8)
+        # 4 fractional bits: the polygon's corners to 1/16 px; a pixel is inside
+        # when its centre is (integer coordinates are pixel centres)
+        cv2.fillConvexPoly(arm, np.round(np.clip(outline, -1e4, 1e4) * 16).astype(np.int32), 1,
+                           lineType=cv2.LINE_8, shift=4)
+        out[c] &= arm == 0
+    return out
+
+
+__all__ = ["cut_beyond_wrist", "forearm_outline", "FOREARM_RADIUS", "FOREARM_LENGTH"]

@@ -56,6 +56,7 @@ def run_pipeline(train_dir: str | Path, test_dir: str | Path, out_dir: str | Pat
                  particles: int = 256, repeat: int = 5, gamma: float = 6.0, seed: int = 0,
                  truth_particles: int = 64, truth_passes: int = 6, truth_iterations: int = 20,
                  truth_smooth: float = 2.0, fit_shape: bool = True, shape_frames: int = 40,
+                 wrist_cut: float | None = None,
                  clusters: int = 3, log: Callable[[str], None] = print, progress: bool = True) -> dict:
     from common.camera import load_calibration, save_calibration, select_cameras
     from common.hand import HandShape
@@ -137,7 +138,7 @@ def run_pipeline(train_dir: str | Path, test_dir: str | Path, out_dir: str | Pat
     hand_path = out / "hand.toml"
     if fit_shape and not skip("shape", hand_path):
         fitted, shape_report = calibrate_shape(train, keypoint_hand, truth, num_frames=shape_frames,
-                                               calibration=calibration,
+                                               calibration=calibration, wrist_cut=wrist_cut,
                                                segmenter=segmenter, log=log)
         for line in shape_report.lines():
             log("  " + line)
@@ -172,6 +173,7 @@ def run_pipeline(train_dir: str | Path, test_dir: str | Path, out_dir: str | Pat
     if not skip("track", tracks_path):
         settings = TrackSettings(model="motion", motion_model=str(motion_path), particles=particles,
                                  repeat=repeat, gamma=gamma, seed=seed, init="keypoints", hand=str(hand_path),
+                                 wrist_cut=wrist_cut,
                                  segmenter=str(seg_path) if segmenter is not None else None)
         summary = run_track(test_seq_dir, tracks_path, settings, progress=progress, log=log)
         log("  " + summary.line())

@@ -470,7 +470,7 @@ def calibrate_shape(sequence: str | Path | Sequence, shape: HandShape, poses, fr
                     step: float = STEP, min_step: float = MIN_STEP,
                     max_evaluations: int = MAX_EVALUATIONS, pose_rounds: int = POSE_ROUNDS,
                     alternations: int = ALTERNATIONS, trim: float = TRIM,
-                    poses_source: str = "<poses>", kernel: dict | None = None,
+                    poses_source: str = "<poses>", kernel: dict | None = None, wrist_cut: float | None = None,
                     log: Callable[[str], None] | None = None) -> tuple[HandShape, ShapeReport]:
     """Fit the widths of ``shape`` to the silhouettes of ``sequence`` on frames with known poses.
 
@@ -531,6 +531,11 @@ def calibrate_shape(sequence: str | Path | Sequence, shape: HandShape, poses, fr
 
         check_segmentable(seq, names, segmenter)
         sils = [load_silhouettes(seq, f, names, segmenter) for f in frames]
+        if wrist_cut is not None:
+            from common.wrist import cut_beyond_wrist
+
+            # the forearm no width of the hand explains (common/wrist.py)
+            sils = [cut_beyond_wrist(s, table[f], shape, cameras, wrist_cut) for s, f in zip(sils, frames)]
     finally:
         if not isinstance(sequence, Sequence):
             seq.close()

@@ -131,7 +131,7 @@ def run_pipeline(train_dir: str | Path, test_dir: str | Path, out_dir: str | Pat
     if not skip("truth", truth_path):
         solve_truth(train_dir, keypoint_hand, truth_path, segmenter=segmenter, particles=truth_particles,
                     iterations=truth_iterations, max_passes=truth_passes, seed=seed, progress=progress,
-                    log=log, calibration=calibration, smooth=truth_smooth)
+                    log=log, calibration=calibration, smooth=truth_smooth, wrist_cut=wrist_cut)
     truth = Truth.from_npz(truth_path)
 
     # 5. hand: the widths from the silhouettes at the solved poses

@@ -135,3 +135,31 @@ def test_smooth_poses_removes_sampler_noise_and_respects_the_rotation_seam():
     assert np.all(err(smoothed) < 0.7 * err(noisy))
     assert np.all(np.abs(smoothed[:, 21]) <= 180.0)
     np.testing.assert_array_equal(smooth_poses(noisy, 0.0), noisy)
+
+
+def test_solve_truth_with_the_wrist_cut_sees_cut_silhouettes(tmp_path):
+    """The solver's images are the silhouettes less the forearm at each frame's current pose."""
+    from coordinator.calibration import truth as truth_module
+    from coordinator.cli.calibrate import solve_truth as solve_truth_cmd
+
+    seq = tmp_path / "seq"
+    _synth(seq, 4, 2, seed=7)
+    seen = []
+    real = truth_module.cut_beyond_wrist
+
+    def spy(sils, pose, shape, cameras, margin):
+        out = real(sils, pose, shape, cameras, margin)
+        seen.append((margin, int(sils.sum()), int(out.sum())))
+        return out
+
+    truth_module.cut_beyond_wrist = spy
+    try:
+        out = tmp_path / "t.npz"
+        r = CliRunner().invoke(solve_truth_cmd, [str(seq), "--hand", str(seq / "hand.toml"), "--out", str(out),
+                                                 "--particles", "8", "--iterations", "2", "--passes", "1",
+                                                 "--wrist-cut", "2.5"])
+    finally:
+        truth_module.cut_beyond_wrist = real
+    assert r.exit_code == 0, r.output
+    assert seen and all(m == 2.5 and after <= before for m, before, after in seen)
+    assert len(Truth.from_npz(out).frames) == 4

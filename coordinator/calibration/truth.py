@@ -53,6 +53,7 @@ from common.hand import HandShape, forward_kinematics
 from common.pose import NUM_DOF, WRAP_MASK, wrap_degrees
 from common.render import ChamferSettings
 from common.segmentation import SkinSegmenter, check_segmentable, load_silhouettes
+from common.wrist import cut_beyond_wrist
 from common.sequence import Sequence, Truth
 
 from coordinator.filter.dynamics import ConstrainedModel, apply_hard_constraints
@@ -207,7 +208,8 @@ def solve_truth_detailed(seq_dir: str | Path, hand: HandShape, out_path: str | P
                          threads: int | None = None, max_frames: int | None = None,
                          image_weight: float = IMAGE_WEIGHT, neighbour_weight: float = NEIGHBOUR_WEIGHT,
                          keypoint_weight: float = KEYPOINT_WEIGHT, anneal_to: float = 0.1,
-                         smooth: float = 0.0, kernel: dict | None = None) -> SolveResult:
+                         smooth: float = 0.0, kernel: dict | None = None,
+                         wrist_cut: float | None = None) -> SolveResult:
     """Solve eq. 3.6 for every frame of ``seq_dir``; write ``out_path`` (truth.npz) if given
     (``kernel``: KernelConfig fields of the Warp evaluator, ``--kernel``)."""
     from worker.evaluators import LocalEvaluator
@@ -236,7 +238,12 @@ def solve_truth_detailed(seq_dir: str | Path, hand: HandShape, out_path: str | P
         say(f"solve-truth: {T} frames, {len(labels)} labelled ({sorted(labels)[:8]}"
             f"{' ...' if len(labels) > 8 else ''}), {particles} particles x {iterations} iterations")
         start = poses.copy()
-        sils = [load_silhouettes(seq, int(f), names, segmenter) for f in frames]
+        raw = [load_silhouettes(seq, int(f), names, segmenter) for f in frames]
+
+        def sils_of(i: int) -> np.ndarray:
+            """Frame i's silhouettes, without the forearm beyond its current pose's wrist (common/wrist.py)."""
+            return raw[i] if wrist_cut is None else cut_beyond_wrist(raw[i], poses[i], hand, cameras, wrist_cut)
+
         ev = LocalEvaluator(hand, cameras, ChamferSettings(), backend=backend, device=device, threads=threads,
                             kernel=kernel)
         obj = TruthObjective(ev, hand, cameras, image_weight, neighbour_weight, keypoint_weight)
@@ -253,7 +260,7 @@ def solve_truth_detailed(seq_dir: str | Path, hand: HandShape, out_path: str | P
         # data terms (images + keypoints) of the current poses, for the total energy
         data = np.empty(T)
         for i, f in enumerate(frames):
-            obj.set_frame(int(f), sils[i], labels.get(int(f)))
+            obj.set_frame(int(f), sils_of(i), labels.get(int(f)))
             data[i] = obj(poses[i], [])[0]
         result = SolveResult(truth=None, objective=np.empty(T), start_poses=start,  # type: ignore[arg-type]
                              labelled_frames=sorted(labels))
@@ -265,7 +272,7 @@ def solve_truth_detailed(seq_dir: str | Path, hand: HandShape, out_path: str | P
             improved = 0
             for i in order:
                 f = int(frames[i])
-                obj.set_frame(f, sils[i], labels.get(f))
+                obj.set_frame(f, sils_of(i), labels.get(f))
                 nb = neighbours(i)
                 current = float(obj(poses[i], nb)[0])
                 # initialise from the current solutions of frames f-2..f+2 that exist
@@ -300,7 +307,7 @@ def solve_truth_detailed(seq_dir: str | Path, hand: HandShape, out_path: str | P
             poses[:] = apply_hard_constraints(smooth_poses(poses, smooth), bounds)
             say(f"smoothed over time (Gaussian, sigma {smooth:g} frames)")
         for i, f in enumerate(frames):
-            obj.set_frame(int(f), sils[i], labels.get(int(f)))
+            obj.set_frame(int(f), sils_of(i), labels.get(int(f)))
             result.objective[i] = float(obj(poses[i], neighbours(i))[0])
         ev.close()
     finally:

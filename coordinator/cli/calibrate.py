@@ -165,11 +165,14 @@ def shape(seq, hand_path, truth_path, out, frames, num_frames, calibration, segm
 @click.option("--smooth", type=click.FloatRange(0), default=2.0, show_default=True,
               help="Filter the solution over time with a Gaussian of this many frames (0: off).")
 @click.option("--seed", type=int, default=0, show_default=True, help="Random seed of the solver.")
+@click.option("--wrist-cut", type=click.FloatRange(0), default=None,
+              help="Leave out of each silhouette the forearm beyond this many world units (cm) proximal of the "
+                   "frame's current pose's wrist (common/wrist.py). Default: off.")
 @click.option("--device", default="cpu", show_default=True, help="Warp device: cpu or cuda:N.")
 @kernel_option("Applies to the solver's chamfer evaluations on --device.")
 @friendly(warp=True)
 def solve_truth(seq, hand_path, out, segmenter, calibration, particles, iterations, passes, sigma, smooth,
-                seed, device, kernel):
+                seed, wrist_cut, device, kernel):
     """Solve every frame's pose of SEQ from its keypoint labels and images (seed 3.5, eq. 3.6)."""
     from coordinator.calibration.truth import solve_truth_detailed
     from coordinator.track import load_hand
@@ -179,7 +182,7 @@ def solve_truth(seq, hand_path, out, segmenter, calibration, particles, iteratio
     res = solve_truth_detailed(seq, hand_shape, out, segmenter=segmenter, particles=particles,
                                iterations=iterations, max_passes=passes, seed=seed, sigma=sigma,
                                calibration=calibration, device=device, log=click.echo, smooth=smooth,
-                               kernel=overrides)
+                               kernel=overrides, wrist_cut=wrist_cut)
     click.echo(f"wrote {out} ({len(res.truth.frames)} frames, final objective total {res.pass_totals[-1]:.2f})")
 
 
@@ -194,6 +197,9 @@ def solve_truth(seq, hand_path, out, segmenter, calibration, particles, iteratio
 @click.option("--fit-shape/--no-fit-shape", default=True, show_default=True,
               help="Fit the hand's widths to TRAIN's silhouettes at the solved poses (`phalanx calibrate shape`); "
                    "without it the test take is tracked with the keypoint hand's default widths.")
+@click.option("--wrist-cut", type=click.FloatRange(0), default=None,
+              help="Leave out of each silhouette the forearm beyond this many world units (cm) proximal of the "
+                   "wrist (common/wrist.py; see `phalanx track --wrist-cut`). Default: off.")
 @click.option("--shape-frames", type=click.IntRange(1), default=40, show_default=True,
               help="TRAIN frames the widths are fitted on, as far apart in pose as possible.")
 @click.option("--particles", type=click.IntRange(1), default=256, show_default=True,
@@ -211,7 +217,8 @@ def solve_truth(seq, hand_path, out, segmenter, calibration, particles, iteratio
 @click.option("--seed", type=int, default=0, show_default=True,
               help="Random seed of every step.")
 @friendly(warp=True)
-def pipeline(train, test, out_dir, calibrate_cameras, segmenter_from_masks, fit_shape, shape_frames, particles, repeat, gamma,
+def pipeline(train, test, out_dir, calibrate_cameras, segmenter_from_masks, fit_shape, wrist_cut, shape_frames,
+             particles, repeat, gamma,
              truth_particles, truth_passes, truth_smooth, seed):
     """Calibrate, solve the ground truth, train, track and evaluate: TRAIN -> TEST (seed ch. 3-4)."""
     from coordinator.pipeline import run_pipeline
@@ -219,6 +226,6 @@ def pipeline(train, test, out_dir, calibrate_cameras, segmenter_from_masks, fit_
     run_pipeline(train, test, out_dir, calibrate_cameras_too=calibrate_cameras,
                  segmenter_from_masks=segmenter_from_masks, particles=particles, repeat=repeat,
                  gamma=gamma, seed=seed, truth_particles=truth_particles, truth_passes=truth_passes,
-                 truth_smooth=truth_smooth, fit_shape=fit_shape, shape_frames=shape_frames,
+                 truth_smooth=truth_smooth, fit_shape=fit_shape, shape_frames=shape_frames, wrist_cut=wrist_cut,
                  log=click.echo)
     click.echo(f"pipeline finished: {Path(out_dir) / 'summary.md'}")

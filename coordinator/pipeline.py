@@ -7,9 +7,10 @@ Steps, each writing one product into DIR and skipped when it is already there
 2. calibration.toml the cameras from TRAIN's keypoints (only with --calibrate-cameras; eq. 3.1)
 3. hand_keypoints.toml the hand's lengths and joints from TRAIN's keypoints (eq. 3.5)
 4. truth_train.npz  TRAIN's ground truth (seed 3.5, eq. 3.6) with that hand
-5. hand.toml        the widths the silhouettes see (capsule radii, palm thickness,
-                    knuckle and wrist width) fitted to TRAIN's silhouettes at those
-                    poses (``calibration.shape``); the hand the test take is tracked with
+5. hand.toml        the hand the test take is tracked with: with ``fit_shape``, the
+                    widths the silhouettes see (capsule radii, palm thickness, knuckle
+                    and wrist width) fitted to TRAIN's silhouettes at those poses
+                    (``calibration.shape``); without, the keypoint hand
 6. motion.npz       the motion model (eq. 4.8-4.10) on the truth
 7. classifier.npz   the rock/paper/scissors SVM (4.1) on the labelled truth poses
 8. tracks.npz       TEST tracked from its first-frame keypoints
@@ -20,7 +21,10 @@ defaults; a user's hand is never those, and the silhouette term of every
 later step (the tracker's likelihood, eq. 2.11) would pull correct poses
 towards a silhouette that is not the hand's.  The widths are fitted after
 the truth because they need poses; the truth is not solved again with them
-(it would double the pipeline's longest step).
+(it would double the pipeline's longest step).  Off by default: on the
+foreign renderer's takes the widths fitted at the solved training poses
+made the test take's keypoints worse, not better (README, "Results"), since
+those poses carry the same silhouette bias the widths should remove.
 """
 from __future__ import annotations
 
@@ -55,7 +59,7 @@ def run_pipeline(train_dir: str | Path, test_dir: str | Path, out_dir: str | Pat
                  calibrate_cameras_too: bool = False, segmenter_from_masks: bool | None = None,
                  particles: int = 256, repeat: int = 5, gamma: float = 6.0, seed: int = 0,
                  truth_particles: int = 64, truth_passes: int = 6, truth_iterations: int = 20,
-                 truth_smooth: float = 2.0, fit_shape: bool = True, shape_frames: int = 40,
+                 truth_smooth: float = 2.0, fit_shape: bool = False, shape_frames: int = 40,
                  wrist_cut: float | None = None,
                  clusters: int = 3, log: Callable[[str], None] = print, progress: bool = True) -> dict:
     from common.camera import load_calibration, save_calibration, select_cameras

@@ -87,7 +87,7 @@ def test_pipeline_end_to_end_and_resume(tmp_path):
     (train / "truth.npz").unlink()  # the pipeline solves its own
     _synth(test, 10, 1000, seed=12, kind="rgb")  # keypoints on the first frame only
     args = [str(train), str(test), "--out", str(out), "--particles", "16", "--repeat", "1",
-            "--truth-particles", "12", "--truth-passes", "1", "--shape-frames", "3"]
+            "--truth-particles", "12", "--truth-passes", "1", "--fit-shape", "--shape-frames", "3"]
     r = CliRunner().invoke(pipeline_cmd, args)
     assert r.exit_code == 0, r.output
     assert "smoothed over time (Gaussian, sigma 2 frames)" in r.output

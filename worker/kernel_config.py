@@ -15,8 +15,9 @@ One kernel a device, chosen by measurement (docs/benchmarks.md):
   ``MAX_CPU_WIDTH``.
 
 ``KernelConfig.default(device, image_size)`` gives these; any field can be
-changed (``dataclasses.replace``, ``KernelConfig.from_dict`` for a TOML
-``[kernel]`` table or command-line flags), checked when the config is made.
+changed (``dataclasses.replace``, ``KernelConfig.from_dict`` for the
+``--kernel NAME=VALUE`` flags, also as ``kernel = [...]`` in a ``--config``
+file's command table), checked when the config is made.
 Nothing here reads the environment, and nothing imports Warp: a command line
 can build a config before the worker starts.
 """
@@ -119,8 +120,8 @@ class KernelConfig:
     @classmethod
     def from_dict(cls, values: dict, device: Any = "cpu",
                   image_size: tuple[int, int] | None = None) -> "KernelConfig":
-        """``default(device, image_size)`` with the fields ``values`` names (a
-        TOML ``[kernel]`` table, command-line flags).  A new layout starts from
+        """``default(device, image_size)`` with the fields ``values`` names
+        (the ``--kernel`` flags).  A new layout starts from
         that layout's own defaults (the CUDA ones for a block layout, the
         CPU's for the mask), so ``{"layout": "sweep-raster-sil"}`` alone is a
         whole config; unknown names are refused, and each field is checked."""

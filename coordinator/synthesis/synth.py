@@ -262,24 +262,20 @@ def keypoint_labels(skel_kp: np.ndarray, segments: np.ndarray, radii: np.ndarray
     uv = cam.project_camera(kp_cam)
     seg_cam = cam.to_camera(segments)  # (15, 2, 3)
     a, b = seg_cam[:, 0], seg_cam[:, 1]
+    # nine points along every phalanx (15, 9, 3), tested against the ray through
+    # each keypoint (22, 3): a keypoint is covered where one of them lies within
+    # its phalanx's radius of the ray and nearer the camera than the keypoint
+    q = a[:, None] + np.linspace(0, 1, 9)[None, :, None] * (b - a)[:, None]
+    depth = np.linalg.norm(kp_cam, axis=1)
+    ray = kp_cam / depth[:, None]
+    along = np.einsum("ijc,kc->kij", q, ray)  # (22, 15, 9)
+    perp = np.linalg.norm(q[None] - along[..., None] * ray[:, None, None], axis=-1)
+    hit = (perp < radii[None, :, None]) & (along < depth[:, None, None] - radii[None, :, None] - 0.3)
+    occluded = hit.any(axis=(1, 2))
     rows = np.zeros((22, 3))
-    for k in range(22):
-        # the closest point of every phalanx to the ray through the keypoint
-        p = kp_cam[k]
-        ray = p / np.linalg.norm(p)
-        occluded = False
-        for i in range(15):
-            ab = b[i] - a[i]
-            ts = np.linspace(0, 1, 9)
-            q = a[i] + ts[:, None] * ab
-            along = q @ ray
-            perp = np.linalg.norm(q - along[:, None] * ray, axis=1)
-            hit = (perp < radii[i]) & (along < np.linalg.norm(p) - radii[i] - 0.3)
-            if np.any(hit):
-                occluded = True
-                break
-        rows[k, :2] = uv[k] + rng.normal(0, noise_px, 2) if noise_px > 0 else uv[k]
-        rows[k, 2] = OCCLUDED_WEIGHT if occluded else VISIBLE_WEIGHT
+    # one draw of (22, 2) is the same stream as 22 draws of 2
+    rows[:, :2] = uv + rng.normal(0, noise_px, (22, 2)) if noise_px > 0 else uv
+    rows[:, 2] = np.where(occluded, OCCLUDED_WEIGHT, VISIBLE_WEIGHT)
     return rows
 
 

@@ -14,10 +14,12 @@ cylinder about the hand's axis (the wrist midpoint to the mean of the finger
 MCPs), placed with the previous frame's estimate: from ``margin`` world units
 proximal of the wrist to ``FOREARM_LENGTH`` beyond, of ``FOREARM_RADIUS``
 half wrist widths.  A cylinder is convex, so its image is the convex hull of
-the images of its two end circles.  The camera half is then taken over the
-silhouette pixels outside it; the rendered half is unchanged.  A pixel where
-a finger crosses in front of the forearm is lost too: the silhouette alone
-cannot tell the two apart.
+the images of its two end circles.  Where the estimate's own rendering
+covers a pixel of that image (within ``KEEP_PX``), the hand lies in front of
+or beside the forearm there and the pixel stays: a camera looking along the
+arm from the fingers sees the whole hand inside the cylinder's image.  The
+camera half is then taken over the silhouette pixels left; the rendered half
+is unchanged.
 """
 from __future__ import annotations
 
@@ -26,6 +28,8 @@ import numpy as np
 
 from .camera import Camera
 from .hand import HandShape, keypoints3d
+from .primitives import pose_primitives
+from .render import primitive_sdfs
 
 # keypoint indices (common.pose.KEYPOINT_NAMES): finger MCPs, the two wrist points
 FINGER_BASES = (4, 8, 12, 16)
@@ -36,6 +40,8 @@ FOREARM_RADIUS = 1.6
 FOREARM_LENGTH = 40.0
 # points on each end circle of the cylinder
 RING = 32
+# pixels within this distance of the estimate's rendering are the hand's
+KEEP_PX = 2.0
 
 
 def forearm_outline(pose: np.ndarray, shape: HandShape, camera: Camera, margin: float) -> np.ndarray | None:
@@ -83,6 +89,7 @@ def cut_beyond_wrist(silhouettes: np.ndarray, pose: np.ndarray, shape: HandShape
     if not np.isfinite(margin) or margin < 0:
         raise ValueError(f"margin: expected a non-negative number of world units, got {margin!r}")
     out = sils.copy()
+    prims = None
     for c, cam in enumerate(cameras):
         outline = forearm_outline(pose, shape, cam, margin)
         if outline is None:
@@ -92,8 +99,16 @@ def cut_beyond_wrist(silhouettes: np.ndarray, pose: np.ndarray, shape: HandShape
         # when its centre is (integer coordinates are pixel centres)
         cv2.fillConvexPoly(arm, np.round(np.clip(outline, -1e4, 1e4) * 16).astype(np.int32), 1,
                            lineType=cv2.LINE_8, shift=4)
-        out[c] &= arm == 0
+        v, u = np.nonzero((arm != 0) & sils[c])
+        if len(v) == 0:
+            continue
+        if prims is None:
+            prims = pose_primitives(np.asarray(pose, dtype=np.float64)[None], shape, cameras)
+        # R of the estimate at those pixels (eq. 2.3): the hand's own pixels stay
+        r = primitive_sdfs(prims.caps[0, c], prims.polys[0, c], prims.poly_r[0, c], u, v).min(axis=0)
+        drop = r > KEEP_PX
+        out[c, v[drop], u[drop]] = False
     return out
 
 
-__all__ = ["cut_beyond_wrist", "forearm_outline", "FOREARM_RADIUS", "FOREARM_LENGTH"]
+__all__ = ["cut_beyond_wrist", "forearm_outline", "FOREARM_RADIUS", "FOREARM_LENGTH", "KEEP_PX"]

@@ -1,15 +1,14 @@
 """The silhouette cut beyond the wrist (common/wrist.py) against brute-force ray casting."""
 import numpy as np
 import pytest
-from scipy.ndimage import binary_dilation
 
 from common.camera import Camera
 from common.gestures import gesture_pose
 from common.hand import HandShape, keypoints3d
 from common.primitives import pose_primitives
 from common.rig import default_rig
-from common.wrist import FOREARM_LENGTH, FOREARM_RADIUS, cut_beyond_wrist
-from coordinator.synthesis.synth import rasterize
+from common.render import render_sdf
+from common.wrist import FOREARM_LENGTH, FOREARM_RADIUS, KEEP_PX, cut_beyond_wrist
 
 SIZE = (64, 64)
 
@@ -49,15 +48,16 @@ def test_the_cut_is_the_forearm_cylinders_image(gesture, rotation):
     prims = pose_primitives(pose[None], shape, cams)
     for c, cam in enumerate(cams):
         truth = _rays_hit_cylinder(cam, wrist - 1.5 * axis, wrist - (1.5 + FOREARM_LENGTH) * axis, radius)
+        field = render_sdf(prims.caps[0, c], prims.polys[0, c], prims.poly_r[0, c], SIZE)
+        hand = field < 0
+        # the removed pixels are those whose rays meet the cylinder, less the
+        # estimate's own pixels (within KEEP_PX), up to the outline's pixels
+        expected = truth & (field > KEEP_PX)
         removed = ~cut[c]
-        # the removed pixels are those whose rays meet the cylinder, up to its outline's pixels
-        assert (removed != truth).sum() <= 0.02 * truth.sum() + 4 * np.sqrt(truth.sum())
-        assert truth.sum() > 50
-        # the model's own hand is kept where the forearm does not lie behind it
-        # (more than a pixel from the cylinder's image)
-        hand = rasterize(prims.caps[0, c], prims.polys[0, c], prims.poly_r[0, c], SIZE)
-        near = binary_dilation(truth, iterations=1)
-        assert np.all(cut[c][hand & ~near])
+        assert (removed != expected).sum() <= 0.02 * expected.sum() + 4 * np.sqrt(expected.sum())
+        assert expected.sum() > 50
+        # the model's own hand is always kept
+        assert np.all(cut[c][hand])
 
 
 def test_a_forearm_behind_the_camera_cuts_nothing():

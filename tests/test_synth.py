@@ -99,3 +99,23 @@ def test_variants_differ():
     assert easy.shape == rps.shape and not np.allclose(easy, rps)
     with pytest.raises(ValueError, match="transitions"):
         SynthSettings(transitions=7)
+
+
+def test_rasterize_equals_the_rendered_field_to_the_bit():
+    """The silhouette drawn primitive by primitive is render_field's R < 0, pixel for pixel."""
+    from common.hand import HandShape
+    from common.primitives import pose_primitives
+    from common.rig import default_rig
+    from coordinator.synthesis.synth import SynthSettings, make_truth, rasterize, render_field
+
+    poses, _, _ = make_truth(SynthSettings(transitions=6, seed=9))
+    rng = np.random.default_rng(3)
+    poses = poses[rng.choice(len(poses), 12, replace=False)]
+    poses[:6, 24:27] += rng.normal(0, 25, (6, 3))  # some hands partly off the image
+    for size in ((96, 96), (64, 80)):
+        cams = default_rig(5, size)
+        prims = pose_primitives(poses, HandShape.default(), cams)
+        for p in range(len(poses)):
+            for c in range(len(cams)):
+                args = (prims.caps[p, c], prims.polys[p, c], prims.poly_r[p, c], size)
+                np.testing.assert_array_equal(rasterize(*args), render_field(*args) < 0)

@@ -34,7 +34,7 @@ from common.gestures import GESTURES, gesture_local
 from common.hand import HandShape, forward_kinematics
 from common.pose import HARD_LOWER, HARD_UPPER, NUM_DOF
 from common.primitives import project_skeleton
-from common.render import render_sdf
+from common.render import _polygon_signed_distance, _segment_distance, render_sdf
 from common.rig import default_rig
 
 from coordinator.progress import progress as progress_of
@@ -177,11 +177,7 @@ def render_field(caps: np.ndarray, polys: np.ndarray, poly_r: np.ndarray, size: 
     """Implicit rendering R (H, W) of one candidate in one camera (R < 0 inside),
     computed in its bounding box only; +inf elsewhere, which lies outside the hand."""
     W, H = size
-    pts = np.concatenate([caps[:, 0:2], caps[:, 2:4], polys.reshape(-1, 2)])
-    pad = float(max(caps[:, 4].max(), poly_r.max())) + 2
-    x0, y0 = np.floor(pts.min(axis=0) - pad).astype(int)
-    x1, y1 = np.ceil(pts.max(axis=0) + pad).astype(int)
-    x0, y0, x1, y1 = max(x0, 0), max(y0, 0), min(x1, W - 1), min(y1, H - 1)
+    x0, y0, x1, y1 = _hand_box(caps, polys, poly_r, size)
     field = np.full((H, W), np.inf)
     if x1 < x0 or y1 < y0:
         return field
@@ -193,9 +189,54 @@ def render_field(caps: np.ndarray, polys: np.ndarray, poly_r: np.ndarray, size: 
     return field
 
 
+def _hand_box(caps: np.ndarray, polys: np.ndarray, poly_r: np.ndarray, size: tuple[int, int]):
+    """The pixel box (x0, y0, x1, y1) ``render_field`` computes R in."""
+    W, H = size
+    pts = np.concatenate([caps[:, 0:2], caps[:, 2:4], polys.reshape(-1, 2)])
+    pad = float(max(caps[:, 4].max(), poly_r.max())) + 2
+    x0, y0 = np.floor(pts.min(axis=0) - pad).astype(int)
+    x1, y1 = np.ceil(pts.max(axis=0) + pad).astype(int)
+    return max(x0, 0), max(y0, 0), min(x1, W - 1), min(y1, H - 1)
+
+
 def rasterize(caps: np.ndarray, polys: np.ndarray, poly_r: np.ndarray, size: tuple[int, int]) -> np.ndarray:
-    """Silhouette (H, W) bool of one candidate in one camera (R < 0), computed in its bounding box."""
-    return render_field(caps, polys, poly_r, size) < 0
+    """Silhouette (H, W) bool of one candidate in one camera: ``render_field(...) < 0``
+    to the bit, each primitive's R_i evaluated only in its own box (R < 0 needs
+    some R_i < 0, which only a pixel within r of the primitive's outline has),
+    in the same local coordinates as ``render_field``'s, so every R_i is the
+    same float."""
+    W, H = size
+    mask = np.zeros((H, W), dtype=bool)
+    x0, y0, x1, y1 = _hand_box(caps, polys, poly_r, size)
+    if x1 < x0 or y1 < y0:
+        return mask
+    off = np.array([x0, y0], dtype=np.float32)
+    c = caps.copy()
+    c[:, 0:2] -= off
+    c[:, 2:4] -= off
+    local = mask[y0:y1 + 1, x0:x1 + 1]
+    w, h = x1 - x0 + 1, y1 - y0 + 1
+
+    def box(points: np.ndarray, r: float):
+        u0, v0 = np.floor(points.min(axis=0) - r - 1).astype(int)
+        u1, v1 = np.ceil(points.max(axis=0) + r + 1).astype(int)
+        u0, v0, u1, v1 = max(u0, 0), max(v0, 0), min(u1, w - 1), min(v1, h - 1)
+        if u1 < u0 or v1 < v0:
+            return None
+        y, x = np.mgrid[v0:v1 + 1, u0:u1 + 1].astype(np.float64)
+        return (slice(v0, v1 + 1), slice(u0, u1 + 1)), x, y
+
+    for ax, ay, bx, by, r in np.asarray(c, dtype=np.float64):
+        b = box(np.array([[ax, ay], [bx, by]]), r)
+        if b is not None:
+            where, x, y = b
+            local[where] |= _segment_distance(x, y, np.array([ax, ay]), np.array([bx, by])) - r < 0
+    for vertices, r in zip(np.asarray(polys - off, dtype=np.float64), np.asarray(poly_r, dtype=np.float64)):
+        b = box(vertices, r)
+        if b is not None:
+            where, x, y = b
+            local[where] |= _polygon_signed_distance(x, y, vertices) - r < 0
+    return mask
 
 
 def _disk(shape, centre, radius) -> np.ndarray:
@@ -420,8 +461,11 @@ def synthesize(out: str | Path, s: SynthSettings, shape: HandShape | None = None
     try:
         for f in progress_of(range(T), T, f"synth {s.variant}", enabled=progress):
             for c, cam in enumerate(cams):
-                field = render_field(prims.caps[f, c], prims.polys[f, c], prims.poly_r[f, c], size)
-                m = field < 0
+                if s.kind == "rgb":  # the shading needs R itself
+                    field = render_field(prims.caps[f, c], prims.polys[f, c], prims.poly_r[f, c], size)
+                    m = field < 0
+                else:
+                    m = rasterize(prims.caps[f, c], prims.polys[f, c], prims.poly_r[f, c], size)
                 hidden = None
                 if pen is not None:
                     palm_depth = float(cam.to_camera(skel.polygons[f, 0]).mean(axis=0)[2])

@@ -44,9 +44,9 @@ RING = 32
 KEEP_PX = 2.0
 
 
-def forearm_outline(pose: np.ndarray, shape: HandShape, camera: Camera, margin: float) -> np.ndarray | None:
-    """The forearm cylinder's image (K, 2) pixels, a convex polygon; None
-    where no part of it lies in front of the camera."""
+def forearm_cylinder(pose: np.ndarray, shape: HandShape, margin: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The forearm of ``pose`` in world units: (near, far, circle), the axis's
+    end points and the (RING, 3) offsets of an end circle from them."""
     kp = keypoints3d(np.asarray(pose, dtype=np.float64), shape)
     wrists = kp[list(WRIST)]
     wrist = wrists.mean(axis=0)
@@ -59,7 +59,13 @@ def forearm_outline(pose: np.ndarray, shape: HandShape, camera: Camera, margin: 
     other = np.cross(axis, across)
     angles = np.linspace(0.0, 2.0 * np.pi, RING, endpoint=False)
     circle = radius * (np.cos(angles)[:, None] * across + np.sin(angles)[:, None] * other)
-    near, far = wrist - margin * axis, wrist - (margin + FOREARM_LENGTH) * axis
+    return wrist - margin * axis, wrist - (margin + FOREARM_LENGTH) * axis, circle
+
+
+def forearm_outline(cylinder: tuple[np.ndarray, np.ndarray, np.ndarray], camera: Camera) -> np.ndarray | None:
+    """The image (K, 2) pixels of a ``forearm_cylinder``, a convex polygon;
+    None where no part of it lies in front of the camera."""
+    near, far, circle = cylinder
     # a forearm reaching towards the camera: keep the part in front of it
     depth_near, depth_far = camera.to_camera(np.stack([near, far]))[:, 2]
     front = 1.0  # world units in front of the camera centre
@@ -70,10 +76,9 @@ def forearm_outline(pose: np.ndarray, shape: HandShape, camera: Camera, margin: 
         point = near + t * (far - near)
         near, far = (near, point) if depth_near > front else (point, far)
     points = np.concatenate([near + circle, far + circle])
-    if np.any(camera.to_camera(points)[:, 2] <= 0):
-        points = points[camera.to_camera(points)[:, 2] > 0]
-        if len(points) < 3:
-            return None
+    points = points[camera.to_camera(points)[:, 2] > 0]
+    if len(points) < 3:
+        return None
     hull = cv2.convexHull(camera.project(points).astype(np.float32))
     return hull.reshape(-1, 2).astype(np.float64)
 
@@ -89,9 +94,10 @@ def cut_beyond_wrist(silhouettes: np.ndarray, pose: np.ndarray, shape: HandShape
     if not np.isfinite(margin) or margin < 0:
         raise ValueError(f"margin: expected a non-negative number of world units, got {margin!r}")
     out = sils.copy()
+    cylinder = forearm_cylinder(pose, shape, margin)
     prims = None
     for c, cam in enumerate(cameras):
-        outline = forearm_outline(pose, shape, cam, margin)
+        outline = forearm_outline(cylinder, cam)
         if outline is None:
             continue
         arm = np.zeros(sils.shape[1:], dtype=np.uint8)
@@ -111,4 +117,4 @@ def cut_beyond_wrist(silhouettes: np.ndarray, pose: np.ndarray, shape: HandShape
     return out
 
 
-__all__ = ["cut_beyond_wrist", "forearm_outline", "FOREARM_RADIUS", "FOREARM_LENGTH", "KEEP_PX"]
+__all__ = ["cut_beyond_wrist", "forearm_cylinder", "forearm_outline", "FOREARM_RADIUS", "FOREARM_LENGTH", "KEEP_PX"]

@@ -6,7 +6,7 @@ from pathlib import Path
 import click
 
 from coordinator.cli.base import friendly
-from coordinator.cli.options import kernel_option, kernel_overrides
+from coordinator.cli.options import kernel_option, kernel_overrides, wrist_cut_option
 
 
 def parse_frames(text: str | None) -> list[int] | None:
@@ -165,9 +165,7 @@ def shape(seq, hand_path, truth_path, out, frames, num_frames, calibration, segm
 @click.option("--smooth", type=click.FloatRange(0), default=2.0, show_default=True,
               help="Filter the solution over time with a Gaussian of this many frames (0: off).")
 @click.option("--seed", type=int, default=0, show_default=True, help="Random seed of the solver.")
-@click.option("--wrist-cut", type=click.FloatRange(0), default=None,
-              help="Leave out of each silhouette the forearm beyond this many world units (cm) proximal of the "
-                   "frame's current pose's wrist (common/wrist.py). Default: off.")
+@wrist_cut_option("the frame's current pose's")
 @click.option("--device", default="cpu", show_default=True, help="Warp device: cpu or cuda:N.")
 @kernel_option("Applies to the solver's chamfer evaluations on --device.")
 @friendly(warp=True)
@@ -198,9 +196,7 @@ def solve_truth(seq, hand_path, out, segmenter, calibration, particles, iteratio
               help="Fit the hand's widths to TRAIN's silhouettes at the solved poses (`phalanx calibrate shape`); "
                    "without it the test take is tracked with the keypoint hand's default widths (README, "
                    "\"Results\", has both measured).")
-@click.option("--wrist-cut", type=click.FloatRange(0), default=None,
-              help="Leave out of each silhouette the forearm beyond this many world units (cm) proximal of the "
-                   "wrist (common/wrist.py; see `phalanx track --wrist-cut`). Default: off.")
+@wrist_cut_option("the poses'")
 @click.option("--shape-frames", type=click.IntRange(1), default=40, show_default=True,
               help="TRAIN frames the widths are fitted on, as far apart in pose as possible.")
 @click.option("--particles", type=click.IntRange(1), default=256, show_default=True,

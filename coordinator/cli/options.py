@@ -47,6 +47,15 @@ def kernel_option(where: str):
                         help=f"{KERNEL_HELP}  {where}")
 
 
+def wrist_cut_option(whose: str):
+    """``--wrist-cut CM``: the forearm left out of the silhouettes (common/wrist.py),
+    beyond ``whose`` wrist."""
+    return click.option("--wrist-cut", type=click.FloatRange(0), default=None,
+                        help="Leave out of each silhouette the forearm beyond this many world units (cm) proximal "
+                             f"of {whose} wrist (a cylinder about the hand's axis, common/wrist.py): the part of a "
+                             "camera's silhouette no part of the hand model explains. Default: off.")
+
+
 def kernel_value(text: str):
     """A ``--kernel`` VALUE: an integer, true / false, none, else the text itself (a layout's name)."""
     word = text.strip()

@@ -8,7 +8,7 @@ from pathlib import Path
 import click
 
 from coordinator.cli.base import echo_err, friendly
-from coordinator.cli.options import SPIN_MS, kernel_option, kernel_overrides
+from coordinator.cli.options import SPIN_MS, kernel_option, kernel_overrides, wrist_cut_option
 
 
 # --- track ------------------------------------------------------------------------
@@ -50,10 +50,7 @@ def _track_options(fn):
                      show_default=True,
                      help="With render workers, where an rgb sequence's colour frames are segmented: on each "
                           "worker (colour frames and the segmenter travel) or here (silhouettes travel)."),
-        click.option("--wrist-cut", type=click.FloatRange(0), default=None,
-                     help="Leave out of each silhouette the forearm beyond this many world units (cm) proximal "
-                          "of the last estimate's wrist (a cylinder about the hand's axis, common/wrist.py): the "
-                          "part of a camera's silhouette no part of the hand model explains. Default: off."),
+        wrist_cut_option("the last estimate's"),
         click.option("--backend", type=click.Choice(["warp", "numpy"]), default="warp", show_default=True,
                      help="Render and compare with the Warp kernels, or the (slow) numpy reference."),
         click.option("--device", default="cpu", show_default=True, help="Warp device: cpu, cuda, cuda:N."),
@@ -287,8 +284,8 @@ def demo(out_dir, seed, particles, repeat, transitions, gamma):
     """Synthesise, train, track and evaluate, end to end, with a contact sheet.
 
     Without --out everything goes to a new folder under the system's temporary
-    directory ($TMPDIR, else /tmp), named phalanx-demo-XXXXXXXX; the demo prints
-    its path first and leaves it in place.
+    directory ($TMPDIR, else /tmp), named phalanx-demo- and eight random
+    characters; the demo prints its path first and leaves it in place.
     """
     from coordinator.demo import run_demo
 

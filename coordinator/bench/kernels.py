@@ -76,22 +76,14 @@ def _time(fn, repeats: int) -> tuple[list[float], list[float]]:
     return wall, cpu
 
 
-def reference_fn(scene: BenchScene, count: int):
+def primitives_fn(distances, scene: BenchScene, count: int):
+    """The first ``count`` candidates through the kinematics, then ``distances``
+    (the numpy reference or the OpenCV pipeline) on the scene's silhouettes."""
     poses = scene.poses[:count]
 
     def run():
         prims = pose_primitives(poses.astype(np.float64), scene.shape, scene.cameras)
-        return reference_distances(prims.caps, prims.polys, prims.poly_r, scene.sils)
-
-    return run
-
-
-def opencv_fn(scene: BenchScene, count: int):
-    poses = scene.poses[:count]
-
-    def run():
-        prims = pose_primitives(poses.astype(np.float64), scene.shape, scene.cameras)
-        return opencv_distances(prims.caps, prims.polys, prims.poly_r, scene.sils)
+        return distances(prims.caps, prims.polys, prims.poly_r, scene.sils)
 
     return run
 
@@ -107,7 +99,7 @@ def measure(backend: str, scene: BenchScene, *, repeats: int, sub_batch: int, co
     details: dict = {}
     if backend in ("numpy", "opencv"):
         count = min(sub_batch, batch)
-        fn = (reference_fn if backend == "numpy" else opencv_fn)(scene, count)
+        fn = primitives_fn(reference_distances if backend == "numpy" else opencv_distances, scene, count)
         device, name = "cpu", _cpu_name()
         if backend == "opencv":
             import cv2

@@ -373,14 +373,16 @@ def read_mask(seq: Sequence, camera: str, frame: int) -> np.ndarray:
     return image != 0
 
 
-def write_mask(root: str | os.PathLike[str], camera: str, frame: int, mask: np.ndarray) -> Path:
-    """Write a training mask in the layout :func:`read_mask` reads."""
+def write_mask(root: str | os.PathLike[str], camera: str, frame: int, mask: np.ndarray,
+               write=atomic_write_bytes) -> Path:
+    """Write a training mask in the layout :func:`read_mask` reads (``write``:
+    a staged ``SequenceWriter``'s ``write_bytes`` inside ``staged_sequence``)."""
     path = Path(root) / MASKS_DIR / camera / f"{int(frame):0{FRAME_DIGITS}d}.png"
     path.parent.mkdir(parents=True, exist_ok=True)
     ok, buf = cv2.imencode(".png", np.where(np.asarray(mask) != 0, 255, 0).astype(np.uint8))
     if not ok:
         raise RuntimeError(f"OpenCV failed to encode the mask of frame {frame} of {camera!r} as PNG")
-    atomic_write_bytes(path, buf.tobytes())
+    write(path, buf.tobytes())
     return path
 
 

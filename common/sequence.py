@@ -18,12 +18,14 @@ directory and ``os.replace`` so that a crash never leaves a half-written file.
 """
 from __future__ import annotations
 
+import contextlib
 import csv
 import io
 import json
 import math
 import os
-from collections.abc import Iterable, Mapping
+import shutil
+from collections.abc import Iterable, Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -759,12 +761,24 @@ class Sequence:
 # --------------------------------------------------------------------------- writing
 
 
-class SequenceWriter:
-    """Create (or add to) a sequence directory; ``sequence.toml`` is written at once."""
+def _write_plain(path: str | os.PathLike[str], data: bytes) -> None:
+    Path(path).write_bytes(data)
 
-    def __init__(self, path: str | os.PathLike[str], info: SequenceInfo) -> None:
+
+class SequenceWriter:
+    """Create (or add to) a sequence directory; ``sequence.toml`` is written at once.
+
+    Every file goes through a temporary and ``os.replace``, flushed to disk,
+    unless ``staged``: then the writer fills a folder that nobody reads yet
+    (``staged_sequence``'s), files are written plainly and one ``os.sync``
+    before the folder's rename makes them all durable at once.
+    """
+
+    def __init__(self, path: str | os.PathLike[str], info: SequenceInfo, *, staged: bool = False) -> None:
         self.root = Path(path)
         self.info = info
+        self.staged = staged
+        self.write_bytes = _write_plain if staged else atomic_write_bytes
         self.root.mkdir(parents=True, exist_ok=True)
         for cam in info.cameras:
             (self.root / cam).mkdir(exist_ok=True)
@@ -802,7 +816,7 @@ class SequenceWriter:
         if not ok:
             raise RuntimeError(f"OpenCV failed to encode frame {frame} of {camera!r} as PNG")
         path = self.root / camera / f"{int(frame):0{FRAME_DIGITS}d}.png"
-        atomic_write_bytes(path, buf.tobytes())
+        self.write_bytes(path, buf.tobytes())
         return path
 
     def write_labels(self, labels: Mapping[int, str]) -> Path:
@@ -825,3 +839,26 @@ class SequenceWriter:
             raise ValueError(f"truth frame {int(truth.frames[outside][0])} outside the sequence")
         truth.to_npz(path)
         return path
+
+
+@contextlib.contextmanager
+def staged_sequence(out: str | os.PathLike[str], info: SequenceInfo) -> Iterator[SequenceWriter]:
+    """A ``SequenceWriter`` over ``.OUT.partial`` beside ``out``, renamed to
+    ``out`` when the block completes: an interrupted writer leaves no
+    half-written sequence behind (the partial folder is removed), and the
+    frames need no flush each.  ``out`` must not exist or be an empty folder."""
+    out = Path(out)
+    if out.exists() and (not out.is_dir() or any(out.iterdir())):
+        raise FileExistsError(f"{out}: exists and is not an empty folder; choose another")
+    tmp = out.parent / f".{out.name}.partial"
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    try:
+        yield SequenceWriter(tmp, info, staged=True)
+        os.sync()  # every file at once, before the rename publishes them
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    if out.exists():
+        out.rmdir()
+    os.replace(tmp, out)

@@ -45,8 +45,6 @@ widths and thicknesses for tests of a calibrated shape.
 """
 from __future__ import annotations
 
-import os
-import shutil
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -909,20 +907,6 @@ def foreign_rig(s: ForeignSettings) -> list[Camera]:
     return cams
 
 
-def _write_png(writer, camera: str, frame: int, image: np.ndarray) -> None:
-    """A frame as ``SequenceWriter.write_frame`` names and encodes it, without
-    its flush to disk per file: the whole take is built in a folder beside its
-    destination and renamed into place only when complete."""
-    import cv2
-
-    from common.sequence import FRAME_DIGITS
-
-    ok, buf = cv2.imencode(".png", image)
-    if not ok:
-        raise RuntimeError(f"OpenCV failed to encode frame {frame} of {camera!r} as PNG")
-    (writer.root / camera / f"{frame:0{FRAME_DIGITS}d}.png").write_bytes(buf.tobytes())
-
-
 @dataclass
 class ForeignResult:
     poses: np.ndarray  # the driving values (T, 27)
@@ -940,14 +924,11 @@ def synthesize_foreign(out: str | Path, s: ForeignSettings | None = None, progre
     import time
 
     from common.segmentation import write_mask
-    from common.sequence import Keypoints2D, SequenceInfo, SequenceWriter, Truth
+    from common.sequence import Keypoints2D, SequenceInfo, Truth, staged_sequence
 
     s = s or ForeignSettings()
     if not isinstance(s, ForeignSettings):
         raise TypeError(f"settings: expected ForeignSettings, got {type(s).__name__}")
-    out = Path(out)
-    if out.exists() and (not out.is_dir() or any(out.iterdir())):
-        raise FileExistsError(f"{out}: exists and is not an empty folder; choose another")
     poses, labels, rng = make_truth(s)
     T = len(poses)
     size = (s.image_size, s.image_size)
@@ -958,14 +939,11 @@ def synthesize_foreign(out: str | Path, s: ForeignSettings | None = None, progre
     noise_rng = np.random.default_rng((s.seed, 2))
     look_rng = np.random.default_rng((s.seed, 1))
     looks = camera_looks(len(cams), size, look_rng) if s.kind == "rgb" else []
-    tmp = out.parent / f".{out.name}.partial"
-    if tmp.exists():
-        shutil.rmtree(tmp)
     kp3d = np.zeros((T, 22, 3))
     kp2d: dict[int, dict[str, np.ndarray]] = {}
     t0 = time.perf_counter()
-    try:
-        writer = SequenceWriter(tmp, info)
+    with staged_sequence(out, info) as writer:
+        tmp = writer.root
         mesh = sk = kp_world = None
         for f in progress_of(range(T), T, f"synth foreign {s.variant}", enabled=progress):
             i = f % s.chunk
@@ -981,10 +959,10 @@ def synthesize_foreign(out: str | Path, s: ForeignSettings | None = None, progre
                 if s.faults:
                     m = add_faults(m, rng)
                 if s.kind == "rgb":
-                    _write_png(writer, cam.name, int(frames[f]), shade_view(view, tris, cam, looks[c], look_rng))
-                    write_mask(tmp, cam.name, int(frames[f]), m)
+                    writer.write_frame(cam.name, int(frames[f]), shade_view(view, tris, cam, looks[c], look_rng))
+                    write_mask(tmp, cam.name, int(frames[f]), m, writer.write_bytes)
                 else:
-                    _write_png(writer, cam.name, int(frames[f]), np.where(m, 255, 0).astype(np.uint8))
+                    writer.write_frame(cam.name, int(frames[f]), m)
             if f % s.keypoints_every == 0:
                 kp2d[int(frames[f])] = {cam.name: foreign_keypoint_labels(kp_world[i], tris, mesh.parts, cam,
                                                                           rng, s.keypoint_noise)
@@ -994,13 +972,6 @@ def synthesize_foreign(out: str | Path, s: ForeignSettings | None = None, progre
         writer.write_keypoints2d(Keypoints2D(kp2d))
         writer.write_truth(Truth(frames=frames, poses=poses, keypoints3d=kp3d))
         save_calibration(tmp / "calibration.toml", cams)
-        os.sync()  # the frames were written without a flush each: one for all before the rename
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
-    if out.exists():
-        out.rmdir()
-    os.replace(tmp, out)
     return ForeignResult(poses, kp3d, labels, frames, cams, s.hand.dimensions(), T / max(elapsed, 1e-9))
 
 

@@ -22,8 +22,6 @@ sequence's masks equal the silhouette sequence's frames.
 """
 from __future__ import annotations
 
-import os
-import shutil
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -216,6 +214,9 @@ def rasterize(caps: np.ndarray, polys: np.ndarray, poly_r: np.ndarray, size: tup
     c[:, 2:4] -= off
     local = mask[y0:y1 + 1, x0:x1 + 1]
     w, h = x1 - x0 + 1, y1 - y0 + 1
+    # one grid of the box's pixel coordinates, sliced by each primitive's box
+    grid_x = np.broadcast_to(np.arange(w, dtype=np.float64), (h, w))
+    grid_y = np.broadcast_to(np.arange(h, dtype=np.float64)[:, None], (h, w))
 
     def box(points: np.ndarray, r: float):
         u0, v0 = np.floor(points.min(axis=0) - r - 1).astype(int)
@@ -223,8 +224,8 @@ def rasterize(caps: np.ndarray, polys: np.ndarray, poly_r: np.ndarray, size: tup
         u0, v0, u1, v1 = max(u0, 0), max(v0, 0), min(u1, w - 1), min(v1, h - 1)
         if u1 < u0 or v1 < v0:
             return None
-        y, x = np.mgrid[v0:v1 + 1, u0:u1 + 1].astype(np.float64)
-        return (slice(v0, v1 + 1), slice(u0, u1 + 1)), x, y
+        where = (slice(v0, v1 + 1), slice(u0, u1 + 1))
+        return where, grid_x[where], grid_y[where]
 
     for ax, ay, bx, by, r in np.asarray(c, dtype=np.float64):
         b = box(np.array([[ax, ay], [bx, by]]), r)
@@ -431,7 +432,7 @@ def synthesize(out: str | Path, s: SynthSettings, shape: HandShape | None = None
                progress: bool = True) -> SynthResult:
     """Write a whole sequence directory (README.md, "File formats") and return its truth."""
     from common.segmentation import write_mask
-    from common.sequence import Keypoints2D, SequenceInfo, SequenceWriter, Truth
+    from common.sequence import Keypoints2D, SequenceInfo, Truth, staged_sequence
 
     shape = shape or HandShape.default()
     poses, labels, rng = make_truth(s)
@@ -448,17 +449,11 @@ def synthesize(out: str | Path, s: SynthSettings, shape: HandShape | None = None
     # a generator of its own keeps the truth and keypoint noise equal across kinds
     look_rng = np.random.default_rng((s.seed, 1))
     looks = camera_looks(len(cams), size, look_rng) if s.kind == "rgb" else []
-    out = Path(out)
-    if out.exists() and any(out.iterdir()):
-        raise FileExistsError(f"{out}: exists and is not empty; choose another folder")
-    # build the sequence beside its destination and rename it into place at the
-    # end, so an interrupted synth leaves no half-written sequence behind
-    tmp = out.parent / f".{out.name}.partial"
-    if tmp.exists():
-        shutil.rmtree(tmp)
-    writer = SequenceWriter(tmp, info)
     kp2d: dict[int, dict[str, np.ndarray]] = {}
-    try:
+    # built beside its destination and renamed into place at the end, so an
+    # interrupted synth leaves no half-written sequence behind
+    with staged_sequence(out, info) as writer:
+        tmp = writer.root
         for f in progress_of(range(T), T, f"synth {s.variant}", enabled=progress):
             for c, cam in enumerate(cams):
                 if s.kind == "rgb":  # the shading needs R itself
@@ -476,7 +471,7 @@ def synthesize(out: str | Path, s: SynthSettings, shape: HandShape | None = None
                 if s.kind == "rgb":
                     image = colour_frame(field, prims.caps[f, c], looks[c], hidden, look_rng)
                     writer.write_frame(cam.name, int(frames[f]), image)
-                    write_mask(tmp, cam.name, int(frames[f]), m)
+                    write_mask(tmp, cam.name, int(frames[f]), m, writer.write_bytes)
                 else:
                     writer.write_frame(cam.name, int(frames[f]), m)
             if f % s.keypoints_every == 0:
@@ -489,10 +484,4 @@ def synthesize(out: str | Path, s: SynthSettings, shape: HandShape | None = None
         writer.write_truth(Truth(frames=frames, poses=poses, keypoints3d=skel.keypoints))
         save_calibration(tmp / "calibration.toml", cams)
         shape.save(tmp / "hand.toml")
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
-    if out.exists():
-        out.rmdir()
-    os.replace(tmp, out)
     return SynthResult(poses, labels, frames, cams)

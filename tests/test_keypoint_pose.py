@@ -64,3 +64,25 @@ def test_unlabelled_keypoints_are_refused(rig):
         fit_pose(cams, labels, shape)
     with pytest.raises(ValueError, match="expected shape"):
         fit_pose(cams, labels[:, :10], shape)
+
+
+def test_batched_jacobian_is_scipys_forward_difference(rig):
+    """The 27 shifted poses in one batch give the Jacobian that 27 separate
+    evaluations give, and the residuals of a batch are those of its rows."""
+    from scipy.optimize._numdiff import approx_derivative
+
+    from coordinator.calibration.keypoint_pose import _jacobian, _residuals
+
+    shape, cams = rig
+    rng = np.random.default_rng(11)
+    pose = gesture_pose("scissors", rotation=(30, -10, 5), position=(1.0, 0.5, -2.0))
+    pose[:20] += rng.normal(0, 8, 20)
+    pose[3] = -0.0  # the sign of the step at zero
+    labels, _ = labels_for(pose + rng.normal(0, 2, 27), shape, cams, rng)
+    labels[1, 4:9, 2] = 0.0  # some unlabelled keypoints
+    sqrt_w = np.sqrt(labels[:, :, 2])
+    args = (shape, cams, labels, sqrt_w)
+    batch = np.stack([pose, pose + 1.0, pose - 3.0])
+    np.testing.assert_array_equal(_residuals(batch, *args)[2], _residuals(batch[2], *args))
+    reference = approx_derivative(lambda p: _residuals(p, *args), pose, method="2-point")
+    np.testing.assert_array_equal(_jacobian(pose, *args), reference)

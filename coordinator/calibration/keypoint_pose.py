@@ -66,9 +66,29 @@ def kabsch(src: np.ndarray, dst: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 def _residuals(p: np.ndarray, shape: HandShape, cameras: list[Camera], labels: np.ndarray,
                sqrt_w: np.ndarray) -> np.ndarray:
-    kp = forward_kinematics(p, shape).keypoints[0]
-    res = [(cam.project(kp) - labels[c, :, :2]) * sqrt_w[c][:, None] for c, cam in enumerate(cameras)]
-    return np.concatenate([np.concatenate(res).ravel(), soft_penalty_residuals(p)])
+    """Eq. 3.2's weighted reprojection residuals and eq. 3.3's soft penalty of
+    the poses ``p`` (..., 27): (..., C * 22 * 2 + 27)."""
+    p = np.asarray(p, dtype=np.float64)
+    flat = p.reshape(-1, NUM_DOF)
+    kp = forward_kinematics(flat, shape).keypoints  # (n, 22, 3)
+    res = np.stack([(cam.project(kp) - labels[c, :, :2]) * sqrt_w[c][:, None] for c, cam in enumerate(cameras)],
+                   axis=1)
+    out = np.concatenate([res.reshape(len(flat), -1), soft_penalty_residuals(flat)], axis=1)
+    return out.reshape(p.shape[:-1] + (-1,))
+
+
+def _jacobian(p: np.ndarray, *args) -> np.ndarray:
+    """Forward differences of ``_residuals``, as ``least_squares``' "2-point"
+    takes them (step sqrt(eps) * max(1, |p|)), with the 27 shifted poses in one
+    batched forward kinematics instead of 27 calls."""
+    h = _FD_STEP * np.where(p >= 0, 1.0, -1.0) * np.maximum(1.0, np.abs(p))
+    h = (p + h) - p  # the step the shifted pose actually takes
+    r0 = _residuals(p, *args)
+    shifted = _residuals(p + np.diag(h), *args)  # row j: p with p_j moved by h_j
+    return ((shifted - r0) / h[:, None]).T
+
+
+_FD_STEP = float(np.sqrt(np.finfo(np.float64).eps))
 
 
 def fit_pose(cameras: list[Camera], labels: np.ndarray, shape: HandShape,
@@ -92,7 +112,7 @@ def fit_pose(cameras: list[Camera], labels: np.ndarray, shape: HandShape,
             starts.append(np.concatenate([gesture_local(g), matrix_to_euler(R), t]))
     best = None
     for s0 in starts:
-        r = least_squares(_residuals, s0, args=(shape, cameras, labels, sqrt_w),
+        r = least_squares(_residuals, s0, jac=_jacobian, args=(shape, cameras, labels, sqrt_w),
                           method="trf", x_scale=np.r_[np.full(24, 10.0), np.full(3, 1.0)],
                           max_nfev=max_nfev)
         if best is None or r.cost < best.cost:

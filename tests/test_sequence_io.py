@@ -18,6 +18,7 @@ from common.sequence import (
     SequenceWriter,
     Truth,
     atomic_path,
+    staged_sequence,
     write_video,
 )
 
@@ -532,3 +533,31 @@ def test_truth_not_npz(seq_dir: Path):
     with pytest.raises(FormatError, match="not a readable .npz") as err:
         Sequence.open(seq_dir).truth()
     assert_names(err, "truth.npz", None)
+
+
+def test_staged_sequence_appears_whole_or_not_at_all(tmp_path: Path):
+    """Frames written inside the block are invisible at ``out`` until it ends;
+    an error inside it leaves neither ``out`` nor the partial folder; an
+    occupied ``out`` is refused before anything is written."""
+    sil = np.zeros((H, W), bool)
+    sil[10:20, 5:30] = True
+    out = tmp_path / "take"
+    with pytest.raises(KeyboardInterrupt):
+        with staged_sequence(out, make_info()) as w:
+            w.write_frame("cam_0", FIRST, sil)
+            assert (w.root / "cam_0").is_dir() and not out.exists()
+            raise KeyboardInterrupt
+    assert list(tmp_path.iterdir()) == []
+    out.mkdir()  # an empty folder may be the destination
+    with staged_sequence(out, make_info()) as w:
+        for f in range(FIRST, FIRST + NUM):
+            for cam in CAMERAS:
+                w.write_frame(cam, f, sil)
+        w.write_labels({FIRST: "rock"})
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["take"]
+    seq = Sequence.open(out)
+    np.testing.assert_array_equal(seq.read_silhouettes(FIRST + NUM - 1)[1], sil)
+    assert seq.labels() == {FIRST: "rock"} and no_temp_files(out)
+    with pytest.raises(FileExistsError, match="not an empty folder"):
+        with staged_sequence(out, make_info()):
+            raise AssertionError("the block must not run")

@@ -6,8 +6,11 @@ keypoints, evaluate, and draw a contact sheet.
 """
 from __future__ import annotations
 
+import multiprocessing
+import os
 import tempfile
 import time
+from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 from typing import Callable
 
@@ -30,9 +33,20 @@ def run_demo(out_dir: str | None = None, seed: int = 0, particles: int = 128, re
     root.mkdir(parents=True, exist_ok=True)
     train_dir, test_dir = root / "train", root / "test"
     echo(f"demo folder: {root}")
-    for d, n, sd in ((train_dir, 3 * transitions, seed * 2 + 1), (test_dir, transitions, seed * 2 + 2)):
-        if not (d / "sequence.toml").exists():
-            synthesize(d, SynthSettings(transitions=n, image_size=image_size, seed=sd, name=d.name))
+    takes = [(d, SynthSettings(transitions=n, image_size=image_size, seed=sd, name=d.name))
+             for d, n, sd in ((train_dir, 3 * transitions, seed * 2 + 1), (test_dir, transitions, seed * 2 + 2))
+             if not (d / "sequence.toml").exists()]
+    if len(takes) == 2 and (os.cpu_count() or 1) > 1:
+        # the test take in a second process while this one draws the training
+        # take (the takes are independent; each is its own seed's)
+        with ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn")) as pool:
+            test_take = pool.submit(synthesize, *takes[1], progress=False)
+            synthesize(*takes[0])
+            test_take.result()
+        echo(f"synthesised the test take ({takes[1][1].transitions} transitions) beside the training take")
+    else:
+        for d, settings in takes:
+            synthesize(d, settings)
     train = Sequence.open(train_dir)
     truth = train.truth()
     mm = MotionModel(n_clusters=3, random_state=seed).fit([truth.poses])

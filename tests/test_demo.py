@@ -1,0 +1,30 @@
+"""``run_demo`` end to end at a small size: the takes it draws in two
+processes are the takes its settings name, and every product is on disk."""
+from __future__ import annotations
+
+import numpy as np
+
+from common.sequence import Sequence
+from coordinator.demo import run_demo
+from coordinator.synthesis.synth import SynthSettings, synthesize
+
+
+def test_small_demo_makes_every_product(tmp_path):
+    lines: list[str] = []
+    report = run_demo(str(tmp_path / "demo"), seed=3, particles=48, repeat=1, transitions=6, image_size=64,
+                      echo=lines.append)
+    root = tmp_path / "demo"
+    for name in ("motion.npz", "classifier.npz", "tracks.npz", "contact_sheet.png"):
+        assert (root / name).stat().st_size > 0, name
+    assert not list(root.glob(".*partial"))
+    # the test take from the second process is the one its seed draws here
+    synthesize(tmp_path / "again", SynthSettings(transitions=6, image_size=64, seed=3 * 2 + 2, name="test"),
+               progress=False)
+    mine, again = Sequence.open(root / "test"), Sequence.open(tmp_path / "again")
+    np.testing.assert_array_equal(mine.truth().poses, again.truth().poses)
+    f = int(mine.info.frames[len(mine.info.frames) // 2])
+    np.testing.assert_array_equal(mine.read_silhouettes(f), again.read_silhouettes(f))
+    assert len(Sequence.open(root / "train").info.frames) > len(mine.info.frames)
+    assert any("beside the training take" in line for line in lines)
+    assert report["n_frames"] == len(mine.info.frames) and report["complete"]
+    assert 0.0 <= report["classification"]["accuracy"] <= 1.0

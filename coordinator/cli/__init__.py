@@ -2,10 +2,11 @@
 
 The commands live in one module per group (``data``: synth, train;
 ``track``: track, coordinator, worker, keys, evaluate, demo; ``calibrate``:
-calibrate, solve-truth, pipeline; ``bench``), loaded when a command is
-asked for; each imports its computation inside its function, so that
-``--help`` is fast.  Errors in users' files and settings end as one clear
-line and a non-zero exit (``coordinator.cli.base.friendly``).
+calibrate, solve-truth, pipeline; ``export``: export; ``bench``),
+loaded when a command is asked for; each imports its computation inside
+its function, so that ``--help`` is fast.  Errors in users' files and
+settings end as one clear line and a non-zero exit
+(``coordinator.cli.base.friendly``).
 """
 from __future__ import annotations
 
@@ -30,6 +31,7 @@ COMMANDS = {
     "solve-truth": "coordinator.cli.calibrate:solve_truth",
     "pipeline": "coordinator.cli.calibrate:pipeline",
     "bench": "coordinator.cli.bench:bench",
+    "export": "coordinator.cli.export:export",
 }
 
 

@@ -2,7 +2,7 @@
 
 The commands live in one module per group (``data``: synth, train;
 ``track``: track, coordinator, worker, keys, evaluate, demo; ``calibrate``:
-calibrate, solve-truth, pipeline; ``export``: export; ``bench``),
+calibrate, solve-truth, pipeline; ``export``: export, video; ``bench``),
 loaded when a command is asked for; each imports its computation inside
 its function, so that ``--help`` is fast.  Errors in users' files and
 settings end as one clear line and a non-zero exit
@@ -32,6 +32,7 @@ COMMANDS = {
     "pipeline": "coordinator.cli.calibrate:pipeline",
     "bench": "coordinator.cli.bench:bench",
     "export": "coordinator.cli.export:export",
+    "video": "coordinator.cli.export:video",
 }
 
 

@@ -1,4 +1,4 @@
-"""``phalanx export``: tracks in the formats other tools read."""
+"""``phalanx export`` and ``phalanx video``: tracks in the formats other tools read, and overlay videos."""
 from __future__ import annotations
 
 import click
@@ -33,3 +33,23 @@ def export(tracks, fmt, out, hand, seq, fps):
 
     click.echo(export_tracks(tracks, fmt, out, hand=hand, seq=seq, fps=fps).line())
 
+
+@click.command()
+@click.argument("tracks", type=click.Path(exists=True, dir_okay=False))
+@click.argument("seq", type=click.Path(exists=True, file_okay=False))
+@click.option("--out", required=True, type=click.Path(dir_okay=False),
+              help="Video to write: .mp4 (MPEG-4), .mkv or .avi (FFV1); it appears only when complete.")
+@click.option("--classifier", type=click.Path(exists=True, dir_okay=False), default=None,
+              help="Gesture classifier from `phalanx train classifier`: labels the frames by the tracked pose "
+                   "where SEQ has no labels.csv.")
+@click.option("--hand", type=click.Path(exists=True, dir_okay=False), default=None,
+              help="Hand shape (hand.toml) the tracks were made with; default: SEQ's, else Buchholz's proportions.")
+@click.option("--scale", type=click.IntRange(1), default=None,
+              help="Pixels of a tile per image pixel (default: the smallest that makes a tile 256 pixels wide).")
+@friendly
+def video(tracks, seq, out, classifier, hand, scale):
+    """Draw TRACKS over the images of SEQ: every camera in a grid, frame number and gesture label on top."""
+    from coordinator.evaluation.video import overlay_video
+
+    click.echo(overlay_video(tracks, seq, out, classifier=classifier, hand=hand, scale=scale,
+                             progress=True).line())

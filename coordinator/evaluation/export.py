@@ -63,7 +63,7 @@ from common.atomic import atomic_write_bytes
 from common.errors import FormatError
 from common.hand import HandShape, _rodrigues, axis_angle_matrices, forward_kinematics
 from common.pose import DIGITS, DOF_NAMES, KEYPOINT_NAMES, NUM_KEYPOINTS
-from common.tracks import Tracks
+from common.tracks import Tracks, load_tracks
 
 FORMATS = ("csv", "mediapipe", "bvh")
 
@@ -271,14 +271,15 @@ def hand_mismatch(tracks: Tracks, shape: HandShape) -> float:
     return float(np.max(np.linalg.norm(kp - tracks.keypoints3d, axis=-1)))
 
 
-def check_hand(tracks: Tracks, shape: HandShape, tracks_path: str | os.PathLike[str], hand_name: str) -> None:
-    """FormatError naming the tracks' keypoints when ``shape`` is not the hand they were made with."""
+def check_hand(tracks: Tracks, shape: HandShape, tracks_path: str | os.PathLike[str], hand_name: str,
+               how: str = "--hand hand.toml") -> None:
+    """FormatError naming the tracks' keypoints when ``shape`` is not the hand they were made with
+    (``how``: the options that choose the hand, for the message)."""
     d = hand_mismatch(tracks, shape)
     if not d <= HAND_TOLERANCE:
         raise FormatError(tracks_path, "keypoints3d",
                           f"not made with {hand_name}: its forward kinematics of the stored poses is up to "
-                          f"{d:.3g} units away; give the hand the tracks were made with (--hand hand.toml, "
-                          "or --seq SEQ for the sequence's)")
+                          f"{d:.3g} units away; give the hand the tracks were made with ({how})")
 
 
 def resolve_hand(tracks: Tracks, hand: str | None = None, seq: str | None = None) -> tuple[HandShape, str]:
@@ -319,8 +320,6 @@ def export_tracks(tracks_path: str | os.PathLike[str], fmt: str, out: str | os.P
 
     ``hand``, ``seq`` (``resolve_hand``) and ``fps`` (default: the sequence's,
     else 30) matter for BVH only."""
-    from common.tracks import load_tracks
-
     if fmt not in FORMATS:
         raise ValueError(f"format: expected one of {', '.join(FORMATS)}, got {fmt!r}")
     out = Path(out)
@@ -335,7 +334,7 @@ def export_tracks(tracks_path: str | os.PathLike[str], fmt: str, out: str | os.P
         write_mediapipe(out, tracks)
     else:
         shape, name = resolve_hand(tracks, hand, seq)
-        check_hand(tracks, shape, tracks_path, name)
+        check_hand(tracks, shape, tracks_path, name, "--hand hand.toml, or --seq SEQ for the sequence's")
         if fps is None:
             if seq:
                 from common.sequence import Sequence

@@ -275,7 +275,7 @@ def test_motion_without_model_and_unknown_camera_fail_clearly(workdir, tmp_path)
 
 def test_synth_refuses_existing_folder(workdir):
     r = run("synth", workdir / "test", "--transitions", 6)
-    assert r.exit_code != 0 and "not empty" in r.output
+    assert r.exit_code != 0 and "not an empty folder" in r.output
 
 
 def test_corrupt_tracks_file_is_refused(workdir, tmp_path):

@@ -105,6 +105,15 @@ class TrackSummary:
     # the first frame alone: it carries the evaluator's first launches (kernel
     # loads, CUDA graph captures, a worker's first FRAME)
     first_frame_seconds: float = 0.0
+    # each frame's latency in seconds, in frame order: from the tracker taking
+    # its silhouettes (read, segmented, cut) to its pose appended to the tracks file
+    latencies: list[float] = field(default_factory=list)
+
+    def latency_ms(self, q: float) -> float:
+        """The q-th percentile of the frames' latencies after the first frame
+        (which carries the first launches), in ms; nan without such frames."""
+        rest = self.latencies[1:] if len(self.latencies) > 1 else []
+        return float(np.percentile(rest, q) * 1e3) if rest else float("nan")
 
     @property
     def comparisons_per_second(self) -> float:
@@ -121,9 +130,12 @@ class TrackSummary:
         if self.frames > 1:
             steady = (f"; {self.steady_frames_per_second:.2f} after the first frame, which took "
                       f"{self.first_frame_seconds:.2f} s")
+        latency = ""
+        if len(self.latencies) > 1:
+            latency = f"; latency p50 {self.latency_ms(50):.1f} ms, p99 {self.latency_ms(99):.1f} ms"
         return (f"tracked {self.frames} frames in {self.seconds:.1f} s "
                 f"({self.frames / max(self.seconds, 1e-9):.2f} frames/s{steady}, "
-                f"{self.comparisons_per_second:,.0f} comparisons/s) -> {self.out}")
+                f"{self.comparisons_per_second:,.0f} comparisons/s{latency}) -> {self.out}")
 
 
 def load_hand(seq_dir: Path, hand: str | None) -> HandShape:
@@ -230,9 +242,13 @@ def run_track(seq_dir: str | Path, out: str | Path, settings: TrackSettings,
     def read(frame: int) -> np.ndarray:
         return load_colour(seq, frame, names) if colour else load_silhouettes(seq, frame, names, segmenter)
 
+    taken: list[float] = []  # when the tracker took each frame's silhouettes
+    latencies: list[float] = []
+
     def record(frame: int, res, d_est: np.ndarray, used: np.ndarray) -> None:
         kp = forward_kinematics(res.estimate, shape).keypoints[0]
         writer.append(frame, res.estimate, kp, float(np.nansum(d_est[used])), float(res.ess), used)
+        latencies.append(time.perf_counter() - taken[len(latencies)])
 
     # One I/O thread reads the next frame and records the last one while this
     # thread runs the filter (whose kernel waits release the GIL); a single
@@ -265,6 +281,7 @@ def run_track(seq_dir: str | Path, out: str | Path, settings: TrackSettings,
             last = pose0
             for i, f in enumerate(progress_of(frames, len(frames), "tracking", enabled=progress)):
                 images = upcoming.result()
+                taken.append(time.perf_counter())
                 if settings.wrist_cut is not None:
                     # the forearm beyond the last estimate's wrist (common/wrist.py)
                     images = cut_beyond_wrist(images, last, shape, cameras, settings.wrist_cut)
@@ -286,4 +303,5 @@ def run_track(seq_dir: str | Path, out: str | Path, settings: TrackSettings,
             if to_record is not None:
                 record(*to_record)
     seconds = time.perf_counter() - t0
-    return TrackSummary(len(frames), seconds, comparisons, str(out), pf.arithmetic_seconds, first_frame)
+    return TrackSummary(len(frames), seconds, comparisons, str(out), pf.arithmetic_seconds, first_frame,
+                        latencies)

@@ -52,6 +52,9 @@ def test_quick_end_to_end_reports_a_breakdown(tmp_path) -> None:
     assert "frames/s" in result.output and "filter step" in result.output
     (run,) = json.loads(out.read_text())["end_to_end"]
     assert run["frames"] == 2 and run["iterations"] == 4 and run["workers"] == 0 and run["spin_ms"] is None
+    # one frame after the first: its latency is both percentiles, within the run
+    assert 0 < run["latency_p50_ms"] == run["latency_p99_ms"] < run["seconds"] * 1e3
+    assert "frame latency p50" in result.output
     rows = run["breakdown_ms"]
     assert {"evaluate", "evaluate/kernel", "evaluate/call overhead", "total"} <= set(rows)
     parts = sum(v for k, v in rows.items() if not k.startswith("evaluate"))

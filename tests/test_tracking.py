@@ -59,6 +59,11 @@ def test_motion_tracker_follows_the_hand(seq_dir, motion_file, tmp_path):
     rest = summary.seconds - summary.first_frame_seconds
     assert summary.steady_frames_per_second == pytest.approx((summary.frames - 1) / rest)
     assert f"{summary.steady_frames_per_second:.2f} after the first frame, which took" in summary.line()
+    # one latency a frame, each within the run, the first with the first launches
+    lat = np.asarray(summary.latencies)
+    assert len(lat) == summary.frames and np.all(lat > 0) and np.all(lat < summary.seconds)
+    assert lat[0] >= summary.first_frame_seconds * 0.5
+    assert f"latency p50 {summary.latency_ms(50):.1f} ms" in summary.line()
     np.testing.assert_array_equal(tracks.frames, truth.frames)
     err = max_keypoint_distance(tracks.keypoints3d, truth.keypoints3d)
     # a frozen initial pose as the baseline the tracker must beat by far
@@ -135,5 +140,11 @@ def test_summary_line_gives_the_rate_after_the_first_frame():
     assert summary.steady_frames_per_second == pytest.approx(10.0)
     assert summary.line() == ("tracked 11 frames in 1.5 s (7.33 frames/s; 10.00 after the first frame, which took "
                               "0.50 s, 20,000 comparisons/s) -> t.npz")
+    timed = TrackSummary(frames=4, seconds=1.2, comparisons=400, out="t.npz", first_frame_seconds=1.0,
+                         latencies=[1.0, 0.010, 0.030, 0.020])
+    # percentiles of the frames after the first: 10, 20, 30 ms
+    assert timed.latency_ms(50) == pytest.approx(20.0) and timed.latency_ms(99) == pytest.approx(29.8)
+    assert "latency p50 20.0 ms, p99 29.8 ms" in timed.line()
     one = TrackSummary(frames=1, seconds=0.4, comparisons=100, out="t.npz", first_frame_seconds=0.4)
     assert np.isnan(one.steady_frames_per_second) and "after the first frame" not in one.line()
+    assert np.isnan(one.latency_ms(50)) and "latency" not in one.line()

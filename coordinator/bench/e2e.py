@@ -89,6 +89,10 @@ class EndToEndResult:
     command: str = ""
     # the coordinator's spin window while results were due (through workers; "auto" resolved)
     spin_ms: float | None = None
+    # per-frame latency after the first frame, ms (TrackSummary.latencies: the
+    # tracker taking a frame's silhouettes -> its pose in the tracks file)
+    latency_p50_ms: float = float("nan")
+    latency_p99_ms: float = float("nan")
 
     @property
     def frames_per_second(self) -> float:
@@ -161,7 +165,7 @@ def run_end_to_end(*, size: int, cameras: int, particles: int, repeat: int, fram
     rows = breakdown(timed, summary.seconds, summary.frames, iterations, summary.filter_seconds)
     return EndToEndResult(summary.frames, summary.seconds, summary.comparisons, iterations, num_cameras,
                           particles, repeat, size, device, workers, rows, command,
-                          None if spin is None else spin * 1e3)
+                          None if spin is None else spin * 1e3, summary.latency_ms(50), summary.latency_ms(99))
 
 
 def _warm_up(evaluator, seq_dir: Path, particles: int, log: Callable[[str], None]) -> None:

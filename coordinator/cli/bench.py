@@ -247,7 +247,8 @@ def _end_to_end(size, cameras, particles, repeat, frames, device, workers, seq, 
         click.echo(f"the coordinator spun {r.spin_ms:g} ms while results were due"
                    f"{' (--spin-ms auto)' if spin_s is None else ''}")
     click.echo(f"{r.frames} frames in {r.seconds:.2f} s: {r.frames_per_second:.2f} frames/s, "
-               f"{r.comparisons / r.seconds:,.0f} comparisons/s")
+               f"{r.comparisons / r.seconds:,.0f} comparisons/s; frame latency p50 {r.latency_p50_ms:.2f} ms, "
+               f"p99 {r.latency_p99_ms:.2f} ms (silhouettes taken -> pose in the tracks file)")
     click.echo("one filter iteration, milliseconds:")
     for name, ms in r.breakdown_ms.items():
         nested = name.startswith("evaluate/")

@@ -60,6 +60,9 @@ class ChamferSettings:
     (second term only, Fig 2.6) or ``ssd`` (XOR pixel count).
     empty_penalty: first-term value for an empty rendering, and the camera
     distance everywhere when a silhouette is empty; None means the diagonal.
+    forearm: None, or world units: each candidate's forearm from that far
+    proximal of its wrist explains the silhouette pixels it covers in the
+    camera half (``common.wrist.forearm_capsules``; chamfer and half_camera).
     """
 
     wire_name = "chamfer_settings"
@@ -68,6 +71,7 @@ class ChamferSettings:
     w1: float = 1.0
     w2: float = 1.0
     empty_penalty: float | None = None
+    forearm: float | None = None
 
     def __post_init__(self) -> None:
         if self.metric not in METRICS:
@@ -81,6 +85,15 @@ class ChamferSettings:
             not isinstance(penalty, (int, float)) or not math.isfinite(penalty) or penalty <= 0
         ):
             raise ValueError(f"empty_penalty: expected None or a finite number > 0, got {penalty!r}")
+        arm = self.forearm
+        if arm is not None and (isinstance(arm, bool) or not isinstance(arm, (int, float))
+                                or not math.isfinite(arm) or arm < 0):
+            raise ValueError(f"forearm: expected None or a finite number of world units >= 0, got {arm!r}")
+
+    @property
+    def forearm_on(self) -> bool:
+        """Whether candidates' forearms enter this metric (its camera half)."""
+        return self.forearm is not None and self.metric in ("chamfer", "half_camera")
 
     def penalty_for(self, size: tuple[int, int]) -> float:
         return empty_penalty(size) if self.empty_penalty is None else float(self.empty_penalty)
@@ -195,8 +208,10 @@ def distance_from_sdf(
     dist_camera: np.ndarray,
     sil: np.ndarray,
     settings: ChamferSettings,
+    explained: np.ndarray | None = None,
 ) -> float:
-    """Distance between one rendering (its R) and one camera silhouette."""
+    """Distance between one rendering (its R) and one camera silhouette;
+    ``explained``: silhouette pixels the camera half leaves at 0 (a forearm's)."""
     check_shape("dist_camera", dist_camera, sdf.shape)
     check_shape("sil", sil, sdf.shape)
     height, width = sdf.shape
@@ -210,12 +225,40 @@ def distance_from_sdf(
     else:
         term_rendered = settings.penalty_for((width, height))
     # d_half(camera, rendered): mean outside-distance of silhouette pixels
-    term_camera = float(np.mean(np.maximum(sdf[sil], 0.0))) if sil.any() else 0.0
+    outside = np.maximum(sdf, 0.0)
+    if explained is not None:
+        outside = np.where(explained, 0.0, outside)
+    term_camera = float(np.mean(outside[sil])) if sil.any() else 0.0
     if settings.metric == "half_rendered":
         return settings.w1 * term_rendered
     if settings.metric == "half_camera":
         return settings.w2 * term_camera
     return settings.w1 * term_rendered + settings.w2 * term_camera
+
+
+def capsule_records(capsules: np.ndarray) -> np.ndarray:
+    """Capsules (..., 5) (ax, ay, bx, by, r) as the kernels' capsule records (..., 8) float32
+    (``worker.sdf.capsule_record``: ax, ay, ex, ey, 1 / |e|^2, r, r^2, 0)."""
+    q = np.asarray(capsules, dtype=np.float32)
+    ax, ay, bx, by, r = (q[..., i] for i in range(5))
+    ex, ey = bx - ax, by - ay
+    length2 = ex * ex + ey * ey
+    with np.errstate(divide="ignore"):
+        inv = np.where(length2 > 0, np.float32(1.0) / np.where(length2 > 0, length2, 1), 0).astype(np.float32)
+    zero = np.zeros_like(r)
+    return np.stack([ax, ay, ex, ey, inv, r, r * r, zero], axis=-1).astype(np.float32)
+
+
+def record_covers(record: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Pixels (u, v) inside one capsule record, in float32 as the kernels test
+    them (``worker.sdf.capsule_distance(record, u, v) < 0``)."""
+    q = np.asarray(record, dtype=np.float32)
+    dx = np.asarray(u, dtype=np.float32) - q[0]
+    dy = np.asarray(v, dtype=np.float32) - q[1]
+    t = np.clip((dx * q[2] + dy * q[3]) * q[4], np.float32(0), np.float32(1))
+    fx = dx - t * q[2]
+    fy = dy - t * q[3]
+    return np.sqrt(fx * fx + fy * fy) - q[5] < 0
 
 
 def check_primitives(caps: np.ndarray, polys: np.ndarray, poly_r: np.ndarray) -> tuple[int, int]:
@@ -233,18 +276,27 @@ def reference_distances(
     poly_r: np.ndarray,
     sils: np.ndarray,
     settings: ChamferSettings | None = None,
+    forearm: np.ndarray | None = None,
 ) -> np.ndarray:
-    """Distances (C, P) float64 of every candidate to every camera silhouette."""
+    """Distances (C, P) float64 of every candidate to every camera silhouette;
+    ``forearm``: (P, C, 8) capsule records (``capsule_records``) of the
+    candidates' forearms, used where ``settings.forearm_on``."""
     settings = ChamferSettings() if settings is None else settings
     num_candidates, num_cameras = check_primitives(caps, polys, poly_r)
     check_shape("sils", sils, (num_cameras, None, None))
     height, width = np.shape(sils)[1:]
     penalty = settings.penalty_for((width, height))
     out = np.empty((num_cameras, num_candidates), dtype=np.float64)
+    if settings.forearm_on:
+        if forearm is None:
+            raise ValueError("forearm: settings.forearm is set; pass the candidates' forearm records")
+        check_shape("forearm", forearm, (num_candidates, num_cameras, 8))
+    x, y = _pixel_grid((width, height))
     for c in range(num_cameras):
         sil = np.asarray(sils[c], dtype=bool)
         dist_camera = camera_distance_transform(sil, penalty)
         for p in range(num_candidates):
             sdf = render_sdf(caps[p, c], polys[p, c], poly_r[p, c], (width, height))
-            out[c, p] = distance_from_sdf(sdf, dist_camera, sil, settings)
+            explained = record_covers(forearm[p, c], x, y) if settings.forearm_on else None
+            out[c, p] = distance_from_sdf(sdf, dist_camera, sil, settings, explained)
     return out

@@ -117,4 +117,56 @@ def cut_beyond_wrist(silhouettes: np.ndarray, pose: np.ndarray, shape: HandShape
     return out
 
 
-__all__ = ["cut_beyond_wrist", "forearm_cylinder", "forearm_outline", "FOREARM_RADIUS", "FOREARM_LENGTH", "KEEP_PX"]
+
+
+# --- the forearm as part of every candidate's camera half ----------------------
+#
+# ``cut_beyond_wrist`` places one cylinder at the last estimate; when that
+# estimate has slid along the arm (at a fist, the model's palm stretched into
+# the forearm), the cut keeps the forearm under the estimate's rendering and
+# every candidate is scored on those pixels, the truth's too (README,
+# "Results").  ``ChamferSettings.forearm`` instead gives each candidate its own
+# forearm: in every camera, a capsule from ``margin`` world units proximal of
+# the candidate's wrist along its hand axis to beyond the image, of the
+# cylinder's radius projected at its near end.  A silhouette pixel inside it is
+# explained (it adds 0 to the camera half of eq. 2.1, as a pixel of the hand
+# does); nothing of it is rendered, so the rendered half does not ask for a
+# forearm the camera does not see (a sleeve, the image border).
+
+
+def forearm_capsules(poses: np.ndarray, shape: HandShape, cameras: list[Camera], margin: float) -> np.ndarray:
+    """Each candidate's forearm in each camera, (P, C, 5) float64 pixels
+    (ax, ay, bx, by, r): from the projection of the point ``margin`` world
+    units proximal of the wrist along the hand axis, 4 image diagonals along
+    the axis's image; r < 0 where that point is not in front of the camera
+    (then it explains nothing)."""
+    poses = np.asarray(poses, dtype=np.float64).reshape(-1, 27)
+    kp = keypoints3d(poses, shape)  # (P, 22, 3)
+    wrists = kp[:, list(WRIST)]
+    wrist = wrists.mean(axis=1)
+    axis = kp[:, list(FINGER_BASES)].mean(axis=1) - wrist
+    axis /= np.linalg.norm(axis, axis=1, keepdims=True)
+    radius = FOREARM_RADIUS * 0.5 * np.linalg.norm(wrists[:, 0] - wrists[:, 1], axis=1)
+    near = wrist - margin * axis
+    out = np.empty((len(poses), len(cameras), 5))
+    for c, cam in enumerate(cameras):
+        w, h = cam.size
+        reach = 4.0 * float(np.hypot(w, h))
+        near_c = cam.to_camera(near)
+        depth = near_c[:, 2]
+        ok = depth > 1.0
+        a = cam.project_camera(near_c)
+        # the image of the axis: one world unit further along the arm, kept in front
+        step = cam.to_camera(near - axis)
+        step[:, 2] = np.maximum(step[:, 2], 0.5)
+        d = cam.project_camera(step) - a
+        norm = np.linalg.norm(d, axis=1, keepdims=True)
+        d = np.where(norm > 1e-9, d / np.maximum(norm, 1e-9), 0.0)
+        out[:, c, 0:2] = a
+        out[:, c, 2:4] = a + reach * d
+        out[:, c, 4] = np.where(ok, cam.focal * radius / np.where(ok, depth, 1.0), -1.0)
+    return out
+
+
+__all__ = ["cut_beyond_wrist", "forearm_cylinder", "forearm_outline", "forearm_capsules", "FOREARM_RADIUS",
+           "FOREARM_LENGTH", "KEEP_PX"]

@@ -62,6 +62,9 @@ class TrackSettings:
     # world units beyond the wrist where the silhouettes are cut (common/wrist.py:
     # the forearm no model part explains); None: the whole silhouette
     wrist_cut: float | None = None
+    # world units proximal of each candidate's wrist where its own forearm starts
+    # (ChamferSettings.forearm); None: no forearm
+    forearm: float | None = None
     # fields of the kernel's KernelConfig (``--kernel NAME=VALUE``), on top of the
     # device's default for the rig's image size, in process and on local workers
     kernel: dict = field(default_factory=dict)
@@ -79,6 +82,11 @@ class TrackSettings:
             raise ValueError(f"segment_on: expected one of {SEGMENT_ON}, got {self.segment_on!r}")
         if self.wrist_cut is not None and not (np.isfinite(self.wrist_cut) and self.wrist_cut >= 0):
             raise ValueError(f"wrist_cut: expected a non-negative number of world units, got {self.wrist_cut!r}")
+        if self.forearm is not None:
+            self.chamfer_settings()  # a bad value fails here, by name
+            if str(self.device).startswith("cuda"):
+                raise ValueError("forearm: the CUDA kernels do not take candidates' forearms yet; track with "
+                                 "--device cpu, or use --wrist-cut")
         if self.kernel:
             if self.backend != "warp":
                 raise ValueError(f"kernel: the {self.backend} backend runs no Warp kernel to configure")
@@ -91,6 +99,10 @@ class TrackSettings:
 
     def to_dict(self) -> dict:
         return asdict(self)
+
+    def chamfer_settings(self) -> ChamferSettings:
+        """How the evaluators compare a candidate with the silhouettes."""
+        return ChamferSettings(metric=self.metric, forearm=self.forearm)
 
 
 @dataclass
@@ -228,7 +240,7 @@ def run_track(seq_dir: str | Path, out: str | Path, settings: TrackSettings,
     if evaluator is None:
         from worker.evaluators import LocalEvaluator
 
-        evaluator = LocalEvaluator(shape, cameras, ChamferSettings(metric=settings.metric),
+        evaluator = LocalEvaluator(shape, cameras, settings.chamfer_settings(),
                                    backend=settings.backend, device=settings.device, kernel=settings.kernel)
     rng = np.random.default_rng(settings.seed)
     pf = ParticleFilter(FilterSettings(particles=settings.particles, repeat=settings.repeat,

@@ -80,3 +80,133 @@ def test_bad_arguments_are_refused():
         cut_beyond_wrist(np.zeros((3, 64, 64), bool), gesture_pose("paper"), shape, cams, 1.0)
     with pytest.raises(ValueError, match="margin"):
         cut_beyond_wrist(np.zeros((2, 64, 64), bool), gesture_pose("paper"), shape, cams, -1.0)
+
+
+# --- each candidate's own forearm (ChamferSettings.forearm) ---------------------
+
+def _capsule_pixels(capsule, size=SIZE):
+    """(H, W) bool: pixels of a 2D capsule (ax, ay, bx, by, r), float64 brute force."""
+    from common.render import _segment_distance
+
+    v, u = np.mgrid[0:size[1], 0:size[0]].astype(float)
+    return _segment_distance(u, v, np.array(capsule[0:2]), np.array(capsule[2:4])) < capsule[4]
+
+
+@pytest.mark.parametrize("gesture,rotation", [("paper", (0, 0, 0)), ("rock", (20, -15, 30))])
+def test_each_candidates_forearm_is_its_cylinders_image(gesture, rotation):
+    """The 2D capsule of forearm_capsules covers what rays meeting the forearm
+    cylinder (from the margin on, as long as the cut's) cover, up to the
+    perspective its one radius leaves out."""
+    from common.wrist import forearm_capsules
+
+    shape = HandShape.default()
+    pose = gesture_pose(gesture, rotation)
+    other = gesture_pose("scissors", (-10, 25, 5), position=(2.0, -1.0, 0.5))
+    cams = default_rig(3, SIZE)
+    caps = forearm_capsules(np.stack([other, pose]), shape, cams, 1.5)
+    assert caps.shape == (2, 3, 5)
+    np.testing.assert_allclose(caps[1], forearm_capsules(pose, shape, cams, 1.5)[0])  # rows are independent
+    kp = keypoints3d(pose, shape)
+    wrist = kp[[20, 21]].mean(axis=0)
+    axis = kp[[4, 8, 12, 16]].mean(axis=0) - wrist
+    axis /= np.linalg.norm(axis)
+    radius = FOREARM_RADIUS * 0.5 * np.linalg.norm(kp[20] - kp[21])
+    for c, cam in enumerate(cams):
+        np.testing.assert_allclose(caps[1, c, 0:2], cam.project(wrist - 1.5 * axis), atol=1e-9)
+        truth = _rays_hit_cylinder(cam, wrist - 1.5 * axis, wrist - (1.5 + FOREARM_LENGTH) * axis, radius)
+        mine = _capsule_pixels(caps[1, c])
+        # the capsule's round near end reaches up to r beyond the cylinder's flat one
+        near_end = _capsule_pixels((*caps[1, c, 0:2], *caps[1, c, 0:2], caps[1, c, 4]))
+        inter, union = (truth & mine).sum(), (truth | (mine & ~near_end)).sum()
+        assert truth.sum() > 50 and inter / union > 0.85, (c, inter / union)
+
+
+def test_capsule_records_test_pixels_as_the_float64_distance_does():
+    from common.render import _segment_distance, capsule_records, record_covers
+
+    rng = np.random.default_rng(4)
+    v, u = np.mgrid[0:40, 0:50].astype(float)
+    for _ in range(20):
+        a, b = rng.uniform(-10, 60, 2), rng.uniform(-10, 60, 2)
+        if rng.random() < 0.2:
+            b = a.copy()  # a point
+        r = rng.uniform(0.5, 9.0)
+        rec = capsule_records(np.r_[a, b, r])
+        assert rec.shape == (8,) and rec.dtype == np.float32
+        d = _segment_distance(u, v, a, b) - r
+        away = np.abs(d) > 1e-3  # float32 may decide the pixels on the outline either way
+        np.testing.assert_array_equal(record_covers(rec, u, v)[away], (d < 0)[away])
+    assert not record_covers(capsule_records(np.array([5.0, 5.0, 30.0, 5.0, -1.0])), u, v).any()
+
+
+def test_a_silhouette_of_hand_and_forearm_is_explained_only_with_the_forearm():
+    """A candidate scored on its own rendering plus its forearm's pixels: 0
+    with ChamferSettings.forearm (every silhouette pixel is its hand's or its
+    forearm's), more without; the Warp CPU kernel gives the numpy reference's
+    numbers for other candidates too; metrics without a camera half ignore it."""
+    from common.render import ChamferSettings, capsule_records, record_covers
+    from common.wrist import forearm_capsules
+    from worker.evaluators import LocalEvaluator
+
+    shape = HandShape.default()
+    cams = default_rig(3, SIZE)
+    pose = gesture_pose("paper", (10, -5, 15))
+    prims = pose_primitives(pose[None], shape, cams)
+    rec = capsule_records(forearm_capsules(pose, shape, cams, 1.5))[0]
+    v, u = np.mgrid[0:SIZE[1], 0:SIZE[0]]
+    sils = np.stack([(render_sdf(prims.caps[0, c], prims.polys[0, c], prims.poly_r[0, c], SIZE) < 0)
+                     | record_covers(rec[c], u, v) for c in range(len(cams))])
+    rng = np.random.default_rng(8)
+    poses = np.vstack([pose, pose + rng.normal(0, 3, (5, 27))]).astype(np.float32)
+    out = {}
+    for name, settings in (("off", ChamferSettings()), ("on", ChamferSettings(forearm=1.5)),
+                           ("ssd", ChamferSettings(metric="ssd", forearm=1.5)), ("ssd off", ChamferSettings(metric="ssd"))):
+        for backend in ("warp", "numpy"):
+            ev = LocalEvaluator(shape, cams, settings, backend=backend)
+            ev.set_frame(0, sils)
+            out[name, backend] = ev.evaluate(poses)
+    assert np.all(out["on", "numpy"][:, 0] == 0.0) and np.all(out["off", "numpy"][:, 0] > 0.5)
+    assert np.all(out["on", "numpy"] <= out["off", "numpy"] + 1e-9)
+    for name in ("off", "on", "ssd"):
+        np.testing.assert_allclose(out[name, "warp"], out[name, "numpy"], rtol=1e-4, atol=1e-3)
+    np.testing.assert_array_equal(out["ssd", "warp"], out["ssd off", "warp"])
+
+
+def test_forearm_settings_are_checked_and_travel():
+    from common.render import ChamferSettings
+    from coordinator.track import TrackSettings
+
+    for bad in (-1.0, float("nan"), True, "2"):
+        with pytest.raises(ValueError, match="forearm"):
+            ChamferSettings(forearm=bad)
+    s = ChamferSettings(forearm=1.5)
+    assert ChamferSettings.from_dict(s.to_dict()) == s and s.forearm_on
+    assert not ChamferSettings(metric="half_rendered", forearm=1.5).forearm_on
+    assert TrackSettings(model="constrained", forearm=2.0).chamfer_settings() == ChamferSettings(forearm=2.0)
+    with pytest.raises(ValueError, match="forearm: the CUDA kernels"):
+        TrackSettings(model="constrained", forearm=1.5, device="cuda")
+
+
+def test_forearm_tracks_the_same_through_a_worker(tmp_path):
+    """ChamferSettings.forearm travels to the render workers: one local worker
+    tracks as the in-process evaluator does with it, and not as without it."""
+    from common.tracks import load_tracks
+    from coordinator.service.launch import run_distributed
+    from coordinator.service.remote import RemoteSettings
+    from coordinator.synthesis.synth import SynthSettings, synthesize
+    from coordinator.track import TrackSettings, run_track
+
+    seq = tmp_path / "seq"
+    synthesize(seq, SynthSettings(transitions=6, frames_per_transition=6, num_cameras=2, image_size=48, seed=11),
+               progress=False)
+    quiet = dict(progress=False, log=lambda _m: None)
+    track = dict(model="constrained", particles=24, repeat=2, init="truth", seed=3, max_frames=3)
+    run_track(seq, tmp_path / "in.npz", TrackSettings(forearm=1.5, **track), **quiet)
+    run_track(seq, tmp_path / "none.npz", TrackSettings(**track), **quiet)
+    run_distributed(seq, tmp_path / "worker.npz", TrackSettings(forearm=1.5, **track), workers=1,
+                    remote=RemoteSettings(heartbeat_s=0.2, heartbeat_timeout_s=5.0, deadline_s=20.0,
+                                          wait_workers_s=60.0), **quiet)
+    inproc, worker, none = (load_tracks(tmp_path / f"{n}.npz") for n in ("in", "worker", "none"))
+    np.testing.assert_allclose(worker.poses, inproc.poses, rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(worker.chamfer, inproc.chamfer, rtol=1e-6)
+    assert not np.allclose(none.chamfer, inproc.chamfer)

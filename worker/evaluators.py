@@ -16,7 +16,8 @@ import numpy as np
 from common.camera import Camera, rig_image_size
 from common.hand import HandShape
 from common.primitives import pose_primitives
-from common.render import ChamferSettings, reference_distances
+from common.render import ChamferSettings, capsule_records, reference_distances
+from common.wrist import forearm_capsules
 
 BACKENDS = ("warp", "numpy")
 
@@ -97,7 +98,10 @@ class LocalEvaluator:
         self.comparisons += len(poses) * len(self.cameras)
         if not self._warp:
             prims = pose_primitives(poses, self.shape, self.cameras)
-            return reference_distances(prims.caps, prims.polys, prims.poly_r, self._sils, self.settings)
+            forearm = None
+            if self.settings.forearm_on:
+                forearm = capsule_records(forearm_capsules(poses, self.shape, self.cameras, self.settings.forearm))
+            return reference_distances(prims.caps, prims.polys, prims.poly_r, self._sils, self.settings, forearm)
         if self._pool is None or len(poses) < 2 * len(self._warp):
             t0 = time.perf_counter()
             out = self._slice(self._warp[0], poses)

@@ -273,9 +273,11 @@ def prims_kernel(
     poly_r[p, c, 1] = h.pr[1]
 
 
-def record_buffers(num_poses: int, num_cameras: int, device, scratch_words: int, row_words: int = 0) -> CompactPrims:
+def record_buffers(num_poses: int, num_cameras: int, device, scratch_words: int, row_words: int = 0,
+                   forearm: bool = False) -> CompactPrims:
     """The records of a batch and ``scratch_words`` zeroed words a (candidate,
-    camera) for the bitmask bands of the rendered half (``raster``)."""
+    camera) for the bitmask bands of the rendered half (``raster``); with
+    ``forearm``, a forearm record a (candidate, camera), filled by the caller."""
     prims = CompactPrims()
     prims.recs = wp.zeros(num_poses * num_cameras * int(RECORDS), dtype=vec8f, device=device)
     prims.num_cameras = num_cameras
@@ -284,4 +286,6 @@ def record_buffers(num_poses: int, num_cameras: int, device, scratch_words: int,
     prims.scratch = wp.zeros(max(num_poses * num_cameras * scratch_words, 1), dtype=wp.uint32, device=device)
     prims.scratch_words = scratch_words
     prims.row_words = row_words
+    prims.forearm = wp.zeros(num_poses * num_cameras if forearm else 1, dtype=vec8f, device=device)
+    prims.forearm_on = int(forearm)
     return prims

@@ -25,7 +25,8 @@ from common.camera import Camera, rig_image_size
 from common.hand import HandShape
 from common.pose import NUM_DOF
 from common.primitives import Primitives
-from common.render import METRICS, ChamferSettings, check_shape
+from common.render import METRICS, ChamferSettings, capsule_records, check_shape
+from common.wrist import forearm_capsules
 
 from .chamfer import chamfer_kernel
 from .frame_tables import MAX_IMAGE_SIDE, TILE_SIZE, SilhouetteFrame
@@ -129,6 +130,10 @@ class WarpPoseChamfer:
         self.use_graphs = self.device.is_cuda if use_graphs is None else bool(use_graphs and self.device.is_cuda)
         self.penalty = self.settings.penalty_for(self.image_size)
         self.metric = METRICS.index(self.settings.metric)
+        self.forearm = self.settings.forearm_on
+        if self.forearm and self.device.is_cuda:
+            raise ValueError("forearm: the CUDA kernels do not take candidates' forearms yet; track with "
+                             "--device cpu, or use --wrist-cut")
         with wp.ScopedDevice(self.device):
             self._hand = hand_model(shape, self.device)
             self._rig = camera_rig(self.cameras, self.device)
@@ -220,6 +225,9 @@ class WarpPoseChamfer:
         if num_poses == 0:
             return np.zeros((self.num_cameras, 0), dtype=np.float32)
         self._ensure_buffers(num_poses)
+        if self.forearm:
+            caps = forearm_capsules(poses, self.shape, self.cameras, float(self.settings.forearm))
+            self._prims.forearm.assign(capsule_records(caps).reshape(-1, 8))
         if not self.use_graphs:
             self._poses.assign(np.asarray(poses, dtype=np.float64))
             self.launch()
@@ -276,7 +284,8 @@ class WarpPoseChamfer:
         with wp.ScopedDevice(self.device):
             self._poses = wp.zeros((num_poses, NUM_DOF), dtype=wp.float64)
             self._out = wp.zeros((self.num_cameras, num_poses), dtype=wp.float32)
-            self._prims = record_buffers(num_poses, self.num_cameras, self.device, scratch_words, row_words)
+            self._prims = record_buffers(num_poses, self.num_cameras, self.device, scratch_words, row_words,
+                                         forearm=self.forearm)
         if self.use_graphs:
             # page-locked host buffers: the only host memory a graph may copy
             self._host_poses = wp.zeros((num_poses, NUM_DOF), dtype=wp.float64, device="cpu", pinned=True)

@@ -100,6 +100,11 @@ class CompactPrims:
     scratch: wp.array(dtype=wp.uint32)
     scratch_words: int
     row_words: int
+    # each (candidate, camera)'s forearm as a capsule record, row p * num_cameras
+    # + c (``common.wrist.forearm_capsules``), read where forearm_on is 1 (the
+    # CPU kernel's camera half; ChamferSettings.forearm)
+    forearm: wp.array(dtype=vec8f)
+    forearm_on: int
 
 
 @wp.func

@@ -56,6 +56,14 @@ def wrist_cut_option(whose: str):
                              "camera's silhouette no part of the hand model explains. Default: off.")
 
 
+def forearm_option():
+    """``--forearm CM``: every candidate's own forearm in the camera half (ChamferSettings.forearm)."""
+    return click.option("--forearm", type=click.FloatRange(0), default=None,
+                        help="Let every candidate's own forearm, from this many world units (cm) proximal of its "
+                             "wrist to beyond the image, explain the silhouette pixels it covers (the camera "
+                             "half of the chamfer; common/wrist.py). CPU kernels and numpy. Default: off.")
+
+
 def kernel_value(text: str):
     """A ``--kernel`` VALUE: an integer, true / false, none, else the text itself (a layout's name)."""
     word = text.strip()

@@ -8,7 +8,7 @@ from pathlib import Path
 import click
 
 from coordinator.cli.base import echo_err, friendly
-from coordinator.cli.options import SPIN_MS, kernel_option, kernel_overrides, wrist_cut_option
+from coordinator.cli.options import SPIN_MS, forearm_option, kernel_option, kernel_overrides, wrist_cut_option
 
 
 # --- track ------------------------------------------------------------------------
@@ -51,6 +51,7 @@ def _track_options(fn):
                      help="With render workers, where an rgb sequence's colour frames are segmented: on each "
                           "worker (colour frames and the segmenter travel) or here (silhouettes travel)."),
         wrist_cut_option("the last estimate's"),
+        forearm_option(),
         click.option("--backend", type=click.Choice(["warp", "numpy"]), default="warp", show_default=True,
                      help="Render and compare with the Warp kernels, or the (slow) numpy reference."),
         click.option("--device", default="cpu", show_default=True, help="Warp device: cpu, cuda, cuda:N."),

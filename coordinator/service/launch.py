@@ -155,7 +155,6 @@ def run_distributed(seq_dir: str | Path, out: str | Path, settings, *, workers: 
     tables go out in CONFIGURE) unless ``settings.segment_on`` is "coordinator"."""
     from common.atomic import atomic_write_bytes
     from common.camera import load_calibration, select_cameras
-    from common.render import ChamferSettings
     from common.segmentation import SkinSegmenter, check_segmentable
     from common.sequence import Sequence
 
@@ -181,7 +180,7 @@ def run_distributed(seq_dir: str | Path, out: str | Path, settings, *, workers: 
     with ExitStack() as stack:
         stack.enter_context(_terminate_as_exit())
         remote = remote or RemoteSettings()
-        ev = stack.enter_context(RemoteEvaluator(listen, shape, cameras, ChamferSettings(metric=settings.metric),
+        ev = stack.enter_context(RemoteEvaluator(listen, shape, cameras, settings.chamfer_settings(),
                                                  remote, auth_dir, log, segmenter))
         if address_file:
             atomic_write_bytes(Path(address_file), (ev.connect_address + "\n").encode())

@@ -2,7 +2,7 @@
 
 The commands live in one module per group (``data``: synth, train;
 ``track``: track, coordinator, worker, keys, evaluate, demo; ``calibrate``:
-calibrate, solve-truth, pipeline; ``export``: export, video; ``bench``),
+calibrate, solve-truth, pipeline; ``export``: export, video; ``experiment``; ``bench``),
 loaded when a command is asked for; each imports its computation inside
 its function, so that ``--help`` is fast.  Errors in users' files and
 settings end as one clear line and a non-zero exit
@@ -33,6 +33,7 @@ COMMANDS = {
     "bench": "coordinator.cli.bench:bench",
     "export": "coordinator.cli.export:export",
     "video": "coordinator.cli.export:video",
+    "experiment": "coordinator.cli.experiment:experiment",
 }
 
 

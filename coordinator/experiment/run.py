@@ -1,0 +1,363 @@
+"""Prepare an experiment's data and run its trials, each into one JSON file.
+
+``DIR/data/``: the synthesised takes, the motion model of every k, the
+gesture classifier, the hands of the ``hand`` axis.  ``DIR/trials/CELL/NNN.json``:
+one trial, written atomically when it ends; a trial whose file exists is
+skipped, so a killed run loses at most the trials it was running and a rerun
+duplicates nothing.  ``DIR/plan.json``: the spec as resolved (for
+``phalanx experiment summarize``).  Trial ``t`` of every cell runs with seed
+``spec.seed + t``: the cells share their random numbers, which makes their
+differences less noisy, and a trial gives the same numbers wherever it runs.
+"""
+from __future__ import annotations
+
+import json
+import math
+import multiprocessing
+import os
+import platform
+import socket
+import subprocess
+import tempfile
+import time
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Callable
+
+from common.atomic import atomic_path, atomic_write_bytes
+
+from coordinator.experiment.spec import HAND_SCALED, Cell, Spec
+
+TRIAL_FORMAT = "phalanx.experiment.trial/1"
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def trial_path(out: Path, cell: Cell, t: int) -> Path:
+    return out / "trials" / cell.id / f"{t:03d}.json"
+
+
+def git_commit() -> str | None:
+    """The commit phalanx runs from (with "-dirty" when tracked files differ), else None."""
+    try:
+        head = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "HEAD"], capture_output=True, text=True,
+                              timeout=10)
+        if head.returncode != 0:
+            return None
+        dirty = subprocess.run(["git", "-C", str(ROOT), "status", "--porcelain", "--untracked-files=no"],
+                               capture_output=True, text=True, timeout=10)
+        return head.stdout.strip() + ("-dirty" if dirty.stdout.strip() else "")
+    except (OSError, subprocess.SubprocessError):
+        return None
+
+
+# --- the data --------------------------------------------------------------------
+
+def take_dir(spec: Spec, out: Path, name: str) -> Path:
+    t = spec.takes[name]
+    return t.path if t.path is not None else out / "data" / name
+
+
+def _synthesise(spec: Spec, out: Path, name: str, log: Callable[[str], None]) -> None:
+    from common.hand import HandShape
+
+    from coordinator.synthesis.synth import SynthSettings, synthesize
+
+    t = spec.takes[name]
+    d = out / "data" / name
+    if t.synth is None or (d / "sequence.toml").exists():
+        return
+    log(f"synthesising take {name!r} -> {d}")
+    shape = HandShape.load(t.hand) if t.hand else None
+    try:
+        synthesize(d, SynthSettings(name=name, **t.synth), shape=shape, progress=False)
+    except FileExistsError:
+        if not (d / "sequence.toml").exists():  # another process made it meanwhile: fine
+            raise
+
+
+def motion_path(spec: Spec, out: Path, k: int) -> Path:
+    return out / "data" / f"motion-k{k}.npz"
+
+
+def classifier_path(spec: Spec, out: Path) -> Path | None:
+    if spec.fixed.get("classifier"):
+        return (spec.path.parent / spec.fixed["classifier"]).resolve()
+    return out / "data" / "classifier.npz" if spec.train else None
+
+
+def hand_path(spec: Spec, out: Path, take: str, value: str) -> Path | None:
+    """The hand file of a ``hand`` value for ``take`` (None: the take's own)."""
+    if value == "calibrated":
+        return None
+    if value.endswith(".toml"):
+        return (spec.path.parent / value).resolve()
+    slug = value.replace("+", "p").replace("-", "m")
+    return out / "data" / "hands" / f"{take}-{slug}.toml"
+
+
+def make_hand(base, value: str):
+    """A ``hand`` axis value applied to the calibrated hand ``base`` (seed 4.6)."""
+    import numpy as np
+
+    from common.hand import BUCHHOLZ_RATIOS, HandShape
+
+    if value == "default":
+        return HandShape.default()
+    if value == "proportions":
+        # Buchholz's proportions (Table 1.1) with the calibrated digits' total length
+        lengths = BUCHHOLZ_RATIOS[:, 1:] / BUCHHOLZ_RATIOS[:, 1:].sum() * base.lengths.sum()
+        return HandShape(lengths, base.bases, base.wrist, base.rest_rotation, base.axes, base.radii,
+                         base.palm_radius, base.fold_axis, base.hand_length, base.hand_width)
+    s = 1.0 + float(HAND_SCALED.match(value).group(1)) / 100.0
+    return HandShape(base.lengths * s, base.bases * s, base.wrist * s, base.rest_rotation, base.axes,
+                     base.radii * s, base.palm_radius * s, np.asarray(base.fold_axis), base.hand_length * s,
+                     base.hand_width * s)
+
+
+def prepare(spec: Spec, out: Path, log: Callable[[str], None] = print) -> None:
+    """Everything the trials read: takes, motion models, classifier, hands, plan.json (skipping what exists)."""
+    from common.sequence import Sequence
+
+    from coordinator.filter.dynamics import MotionModel
+    from coordinator.evaluation.metrics import GestureClassifier, labelled_poses
+    from coordinator.track import load_hand
+
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "data").mkdir(exist_ok=True)
+    cells = spec.cells()
+    for name in sorted({c.take for c in cells} | ({spec.train} if spec.train else set())):
+        _synthesise(spec, out, name, log)
+    if spec.train:
+        truth = None
+        ks = sorted({c.settings["k"] for c in cells})
+        for k in ks:
+            p = motion_path(spec, out, k)
+            if spec.fixed.get("motion_model") or p.exists():
+                continue
+            if truth is None:
+                truth = _train_truth(spec, out)
+            MotionModel(n_clusters=k, random_state=spec.seed).fit([truth.poses]).save(p)
+            log(f"trained the motion model k={k} on {len(truth.poses)} poses of take {spec.train!r}")
+        clf = classifier_path(spec, out)
+        if clf is not None and not clf.exists():
+            if truth is None:
+                truth = _train_truth(spec, out)
+            with Sequence.open(take_dir(spec, out, spec.train)) as seq:
+                X, y = labelled_poses(seq.labels(), truth.frames, truth.poses)
+            labelled = [i for i, g in enumerate(y) if g in ("rock", "paper", "scissors")]
+            if len(set(y[i] for i in labelled)) >= 2:
+                with atomic_path(clf) as tmp:
+                    GestureClassifier().fit(X, y).save(tmp)
+                log(f"trained the gesture classifier on {len(y)} labelled poses of take {spec.train!r}")
+    for c in cells:
+        value = c.settings["hand"]
+        p = hand_path(spec, out, c.take, value)
+        if p is None or value.endswith(".toml") or p.exists():
+            continue
+        p.parent.mkdir(exist_ok=True)
+        make_hand(load_hand(take_dir(spec, out, c.take), None), value).save(p)
+    plan = {**spec.to_dict(), "cells": [{"id": c.id, "axes": c.axes, "settings": c.settings} for c in cells]}
+    text = json.dumps(plan, indent=1, sort_keys=True).encode()
+    p = out / "plan.json"
+    if not p.exists() or p.read_bytes() != text:
+        atomic_write_bytes(p, text)
+
+
+def _train_truth(spec: Spec, out: Path):
+    from common.sequence import Sequence
+
+    with Sequence.open(take_dir(spec, out, spec.train)) as seq:
+        truth = seq.truth()
+    if truth is None:
+        raise ValueError(f"{spec.path}: field 'train': take {spec.train!r} has no truth.npz to learn from")
+    return truth
+
+
+# --- one trial -------------------------------------------------------------------
+
+_COMMIT: list = []
+
+
+def track_settings(spec: Spec, out: Path, cell: Cell, t: int, device: str):
+    from coordinator.track import TrackSettings
+
+    s = cell.settings
+    names = spec.takes[cell.take].cameras
+    mm = s["motion_model"]
+    if mm:
+        mm = str((spec.path.parent / mm).resolve())
+    elif spec.train:
+        mm = str(motion_path(spec, out, s["k"]))
+    hand = hand_path(spec, out, cell.take, s["hand"])
+    return TrackSettings(model=s["model"], particles=s["particles"], repeat=s["repeat"], sigma=s["sigma"],
+                         gamma=s["gamma"], resampling=s["resampling"], cameras=[names[i] for i in s["cameras"]],
+                         stride=s["stride"], seed=spec.seed + t, metric=s["metric"], motion_model=mm,
+                         init=s["init"], hand=str(hand) if hand else None, device=device,
+                         max_frames=s["max_frames"], wrist_cut=s["wrist_cut"])
+
+
+def run_trial(spec: Spec, out: Path, cell: Cell, t: int, device: str = "cpu", keep_tracks: bool = False) -> dict:
+    """Track one trial, evaluate it and write its JSON; returns the record."""
+    import numpy as np
+
+    from coordinator.evaluation.report import evaluate_files
+    from coordinator.track import run_track
+
+    if not _COMMIT:
+        _COMMIT.append(git_commit())
+    settings = track_settings(spec, out, cell, t, device)
+    seq = take_dir(spec, out, cell.take)
+    clf = classifier_path(spec, out)
+    clf = clf if clf is not None and clf.exists() else None
+    if keep_tracks:
+        tracks = out / "tracks" / cell.id / f"{t:03d}.npz"
+        tracks.parent.mkdir(parents=True, exist_ok=True)
+        tmpdir = None
+    else:
+        tmpdir = tempfile.TemporaryDirectory(prefix="phalanx-trial-")
+        tracks = Path(tmpdir.name) / "tracks.npz"
+    try:
+        summary = run_track(seq, tracks, settings, progress=False, log=lambda _m: None)
+        report = evaluate_files(str(tracks), str(seq), str(clf) if clf else None, spec.threshold)
+    finally:
+        if tmpdir is not None:
+            tmpdir.cleanup()
+    cls = report.get("classification") or {}
+    tr = report.get("truth") or {}
+    dist = np.asarray([np.nan if v is None else v for v in (tr.get("max_keypoint_distance") or [])], dtype=float)
+
+    def stat(f) -> float | None:
+        if not dist.size or not np.isfinite(dist).any():
+            return None
+        return float(f(dist[np.isfinite(dist)]))
+
+    record = {
+        "format": TRIAL_FORMAT,
+        "cell": cell.id,
+        "trial": t,
+        "seed": settings.seed,
+        "take": cell.take,
+        "axes": cell.axes,
+        "settings": {**settings.to_dict(), "gamma_rule": cell.settings["gamma_rule"], "k": cell.settings["k"],
+                     "hand_value": cell.settings["hand"], "sequence": str(seq)},
+        "accuracy": cls.get("accuracy"),
+        "n_labelled": cls.get("n_labelled"),
+        "under_threshold": tr.get("share_under_threshold"),
+        "threshold": spec.threshold,
+        "rms_keypoint": tr.get("rms_keypoint_error"),
+        "rms_joint": tr.get("rms_joint_error"),
+        "max_keypoint_distance": {"median": stat(np.median), "mean": stat(np.mean),
+                                  "p90": stat(lambda d: np.percentile(d, 90)), "max": stat(np.max)},
+        "frames": summary.frames,
+        "seconds": summary.seconds,
+        "frames_per_second": summary.frames / summary.seconds if summary.seconds > 0 else None,
+        "comparisons": summary.comparisons,
+        "device": device,
+        "commit": _COMMIT[0],
+        "host": socket.gethostname(),
+        "python": platform.python_version(),
+        "finished": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+    }
+    p = trial_path(out, cell, t)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write_bytes(p, json.dumps(record, indent=1, default=_json_default).encode())
+    return record
+
+
+def _json_default(v):
+    if isinstance(v, Path):
+        return str(v)
+    if hasattr(v, "tolist"):
+        return v.tolist()
+    raise TypeError(f"not JSON: {type(v).__name__}")
+
+
+def trial_done(p: Path) -> bool:
+    try:
+        return json.loads(p.read_text()).get("format") == TRIAL_FORMAT
+    except (OSError, ValueError):
+        return False
+
+
+def _pool_trial(spec_path: str, quick: bool, out: str, cell_id: str, t: int, device: str, keep: bool) -> tuple:
+    """One trial in a pool process (spawned: it reads the spec itself)."""
+    from common.warp_setup import configure_warp
+
+    from coordinator.experiment.spec import load_spec
+
+    configure_warp(False)
+    spec = _SPECS.get((spec_path, quick))
+    if spec is None:
+        spec = _SPECS[(spec_path, quick)] = load_spec(spec_path, quick)
+    cell = next(c for c in spec.cells() if c.id == cell_id)
+    r = run_trial(spec, Path(out), cell, t, device, keep)
+    return cell_id, t, r["seconds"]
+
+
+_SPECS: dict = {}
+
+
+def chunk_of(trials: list, chunk: tuple[int, int] | None) -> list:
+    """Trial i belongs to chunk i mod n (the cells' costs spread evenly over a job array)."""
+    if chunk is None:
+        return trials
+    i, n = chunk
+    return [x for j, x in enumerate(trials) if j % n == i]
+
+
+def run_experiment(spec: Spec, out: str | Path, jobs: int = 1, device: str = "cpu",
+                   chunk: tuple[int, int] | None = None, keep_tracks: bool = False,
+                   log: Callable[[str], None] = print) -> dict:
+    """Prepare, then run every trial of ``spec`` (of ``chunk`` = (i, n) only) not yet in ``out``.
+
+    Returns counts: ``run``, ``skipped``, ``failed`` (the failures' messages in ``errors``).
+    """
+    out = Path(out)
+    prepare(spec, out, log)
+    mine = chunk_of(spec.trial_list(), chunk)
+    todo = [(c, t) for c, t in mine if not trial_done(trial_path(out, c, t))]
+    skipped = len(mine) - len(todo)
+    where = f" (chunk {chunk[0]} of {chunk[1]})" if chunk else ""
+    log(f"{len(mine)} trials{where}: {skipped} finished before, {len(todo)} to run"
+        + (f" in {jobs} processes" if jobs > 1 and len(todo) > 1 else ""))
+    errors: list[str] = []
+    done = 0
+    t0 = time.perf_counter()
+
+    def progress(cell_id: str, t: int, seconds: float) -> None:
+        nonlocal done
+        done += 1
+        log(f"[{done}/{len(todo)}] {cell_id} trial {t}: {seconds:.1f} s")
+
+    if jobs <= 1 or len(todo) <= 1:
+        for c, t in todo:
+            try:
+                r = run_trial(spec, out, c, t, device, keep_tracks)
+            except (ValueError, RuntimeError, OSError) as e:
+                errors.append(f"{c.id} trial {t}: {e}")
+                log(f"{c.id} trial {t} failed: {e}")
+                continue
+            progress(c.id, t, r["seconds"])
+    else:
+        ctx = multiprocessing.get_context("spawn")
+        with ProcessPoolExecutor(min(jobs, len(todo)), mp_context=ctx) as pool:
+            futures = {pool.submit(_pool_trial, str(spec.path), spec.quick, str(out), c.id, t, device,
+                                   keep_tracks): (c.id, t) for c, t in todo}
+            pending = set(futures)
+            while pending:
+                finished, pending = wait(pending, return_when=FIRST_COMPLETED)
+                for f in finished:
+                    cid, t = futures[f]
+                    try:
+                        progress(*f.result())
+                    except Exception as e:  # noqa: BLE001 - one failed trial must not stop the others
+                        errors.append(f"{cid} trial {t}: {e}")
+                        log(f"{cid} trial {t} failed: {e}")
+    elapsed = time.perf_counter() - t0
+    if todo:
+        log(f"ran {len(todo) - len(errors)} trials in {elapsed:.1f} s"
+            + (f" ({elapsed / max(1, len(todo)):.1f} s a trial)" if todo else ""))
+    return {"run": len(todo) - len(errors), "skipped": skipped, "failed": len(errors), "errors": errors,
+            "seconds": elapsed, "cpus": os.cpu_count(), "trials": len(mine),
+            "mean_trial_s": elapsed / len(todo) if todo else math.nan}

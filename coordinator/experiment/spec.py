@@ -1,0 +1,403 @@
+"""An experiment spec: takes, fixed settings, a grid, trials; checked field by field.
+
+The format (``experiments/*.toml`` are examples; top-level keys come before
+the tables, as TOML requires)::
+
+    title = "..."              # optional
+    trials = 31                # runs of every cell, trial t with seed `seed + t`
+    seed = 0                   # also the k-means seed of the motion models
+    measure = "accuracy"       # the headline: accuracy | under_threshold | rms_keypoint
+    threshold = 2.5            # world units, for under_threshold (seed 5.1)
+    seed_table = "4.2"         # optional: the seed's published numbers beside ours
+    train = "train"            # the take the motion models and the classifier learn from
+    test = ["test"]            # the takes tracked (several: the `take` axis)
+
+    [synth]                    # defaults of every synthesised take (SynthSettings fields)
+    image_size = 128
+
+    [takes.train]              # a take: `path = "DIR"` (relative to the spec) or SynthSettings
+    transitions = 60           # fields, and `hand = "FILE"`: the hand it is drawn with
+    seed = 101
+
+    [fixed]                    # settings of every cell (TrackSettings and k)
+    model = "motion"
+
+    [grid]                     # the axes: every combination is a cell (over [fixed])
+    k = [1, 3]
+    particles = [128, 256]
+
+    [quick]                    # --quick: merged over the spec, except that
+    trials = 3                 # [quick.grid], when given, replaces [grid]
+    [quick.grid]
+    k = [3]
+
+Settings (in ``[fixed]`` or as grid axes): model, k, particles, repeat, sigma,
+gamma (a number, or "X/C": X over the cell's camera count, eq. 4.13), cameras
+("all", a list of indices or names, and on the grid "subsets:N": every subset
+of N cameras), stride, hand ("calibrated": the take's own, "default":
+Buchholz's proportions at the default size, "proportions": Buchholz's
+proportions at the calibrated hand's size, "scaled+10" / "scaled-10": the
+calibrated hand 10 % larger or smaller, or a hand.toml), metric; in
+``[fixed]`` only: init, max_frames, resampling, wrist_cut, motion_model (a
+file; else trained from the `train` take per k), classifier (likewise).
+"""
+from __future__ import annotations
+
+import copy
+import hashlib
+import itertools
+import json
+import math
+import re
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from common.atomic import read_toml
+from common.errors import FormatError
+
+AXES = ("model", "k", "particles", "repeat", "sigma", "gamma", "cameras", "stride", "hand", "metric", "take")
+FIXED_ONLY = ("init", "max_frames", "resampling", "wrist_cut", "motion_model", "classifier")
+MEASURES = ("accuracy", "under_threshold", "rms_keypoint")
+SEED_TABLES = ("4.2", "4.3")
+TOP_KEYS = ("title", "trials", "seed", "measure", "threshold", "seed_table", "train", "test", "synth", "takes",
+            "fixed", "grid", "quick")
+SYNTH_FIELDS = ("variant", "num_cameras", "image_size", "transitions", "frames_per_transition", "frames", "seed",
+                "faults", "first_frame", "fps", "label_every", "keypoints_every", "keypoint_noise", "kind")
+HAND_WORDS = ("calibrated", "default", "proportions")
+HAND_SCALED = re.compile(r"^scaled([+-]\d+(?:\.\d+)?)$")
+GAMMA_PER_CAMERA = re.compile(r"^\s*(\d+(?:\.\d+)?)\s*/\s*C\s*$")
+SUBSETS = re.compile(r"^subsets:(\d+)$")
+
+# what a cell starts from before [fixed] and the grid: the seed's protocol at the
+# gamma that tracks at phalanx's image sizes (README, "gamma and the image size")
+DEFAULTS: dict[str, Any] = {"model": "motion", "k": 3, "particles": 256, "repeat": 5, "sigma": None,
+                            "gamma": 6.0, "cameras": "all", "stride": 1, "hand": "calibrated",
+                            "metric": "chamfer", "init": "keypoints", "max_frames": None,
+                            "resampling": "multinomial", "wrist_cut": None, "motion_model": None,
+                            "classifier": None}
+
+
+def merge_quick(data: dict) -> dict:
+    """The spec with its ``[quick]`` table merged over it (``[quick.grid]`` replaces ``[grid]``)."""
+    quick = data.get("quick") or {}
+    out = copy.deepcopy({k: v for k, v in data.items() if k != "quick"})
+
+    def merge(into: dict, over: dict) -> None:
+        for k, v in over.items():
+            if isinstance(v, dict) and isinstance(into.get(k), dict):
+                merge(into[k], v)
+            else:
+                into[k] = copy.deepcopy(v)
+
+    for k, v in quick.items():
+        if k == "grid":
+            out["grid"] = copy.deepcopy(v)
+        elif isinstance(v, dict) and isinstance(out.get(k), dict):
+            merge(out[k], v)
+        else:
+            out[k] = copy.deepcopy(v)
+    return out
+
+
+@dataclass
+class Take:
+    name: str
+    path: Path | None = None  # an existing sequence
+    synth: dict | None = None  # SynthSettings fields
+    hand: Path | None = None  # the hand a synthesised take is drawn with
+    cameras: list[str] = field(default_factory=list)
+
+
+@dataclass
+class Cell:
+    id: str
+    axes: dict  # the grid's values, as the spec gives them
+    settings: dict  # every setting, resolved: cameras as indices, gamma as a number
+    take: str
+
+    def label(self) -> str:
+        return ", ".join(f"{k}={format_value(v)}" for k, v in self.axes.items()) or "all"
+
+
+@dataclass
+class Spec:
+    path: Path
+    quick: bool
+    title: str
+    trials: int
+    seed: int
+    measure: str
+    threshold: float
+    seed_table: str | None
+    train: str | None
+    tests: list[str]
+    takes: dict[str, Take]
+    fixed: dict
+    grid: list[tuple[str, list]]
+    raw: dict
+
+    def cells(self) -> list[Cell]:
+        return expand(self)
+
+    def trial_list(self) -> list[tuple[Cell, int]]:
+        """Every (cell, trial index), cell by cell, in the grid's order."""
+        return [(c, t) for c in self.cells() for t in range(self.trials)]
+
+    def to_dict(self) -> dict:
+        return {"spec": str(self.path), "quick": self.quick, "title": self.title, "trials": self.trials,
+                "seed": self.seed, "measure": self.measure, "threshold": self.threshold,
+                "seed_table": self.seed_table, "train": self.train, "test": self.tests,
+                "axes": [a for a, _ in self.grid]}
+
+
+def format_value(v) -> str:
+    if isinstance(v, list):
+        return "{" + ",".join(map(str, v)) + "}"
+    return str(v)
+
+
+def _error(path: Path, field_name: str, message: str) -> FormatError:
+    return FormatError(path, field_name, message)
+
+
+def _int(path, name, v, low=1) -> int:
+    if isinstance(v, bool) or not isinstance(v, int) or v < low:
+        raise _error(path, name, f"expected an integer >= {low}, got {v!r}")
+    return v
+
+
+def _number(path, name, v, positive=True) -> float:
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or (positive and v <= 0):
+        raise _error(path, name, f"expected a {'positive ' if positive else ''}number, got {v!r}")
+    return float(v)
+
+
+def check_value(path: Path, name: str, axis: str, v, takes: dict[str, Take], tests: list[str], grid: bool):
+    """One setting's value, checked; ``name`` is the field for the message."""
+    from common.render import METRICS
+
+    from coordinator.track import MODELS
+
+    if axis == "model":
+        if v not in MODELS:
+            raise _error(path, name, f"expected one of {', '.join(MODELS)}, got {v!r}")
+    elif axis in ("k", "particles", "repeat", "stride"):
+        _int(path, name, v)
+    elif axis == "max_frames":
+        if v is not None:
+            _int(path, name, v)
+    elif axis == "sigma":
+        if v is not None:
+            _number(path, name, v)
+    elif axis == "wrist_cut":
+        if v is not None:
+            _number(path, name, v, positive=False)
+    elif axis == "gamma":
+        if isinstance(v, str):
+            if not GAMMA_PER_CAMERA.match(v) or float(GAMMA_PER_CAMERA.match(v).group(1)) <= 0:
+                raise _error(path, name, f"expected a positive number or \"X/C\" (X over the camera count), got {v!r}")
+        else:
+            _number(path, name, v)
+    elif axis == "metric":
+        if v not in METRICS:
+            raise _error(path, name, f"expected one of {', '.join(METRICS)}, got {v!r}")
+    elif axis == "hand":
+        if not isinstance(v, str) or not (v in HAND_WORDS or HAND_SCALED.match(v) or v.endswith(".toml")):
+            raise _error(path, name, f"expected calibrated, default, proportions, scaled+X, scaled-X (percent) "
+                                     f"or a hand .toml file, got {v!r}")
+        m = HAND_SCALED.match(v)
+        if m and not -100 < float(m.group(1)) < 1000:
+            raise _error(path, name, f"expected a scale above -100 %, got {v!r}")
+        if v.endswith(".toml") and not (path.parent / v).is_file():
+            raise _error(path, name, f"hand file {path.parent / v} not found")
+    elif axis == "cameras":
+        if v == "all":
+            return
+        m = SUBSETS.match(v) if isinstance(v, str) else None
+        if m:
+            if not grid:
+                raise _error(path, name, "\"subsets:N\" expands to several cells: give it on the grid")
+            n = int(m.group(1))
+            for t in tests:
+                if not 1 <= n <= len(takes[t].cameras):
+                    raise _error(path, name, f"take {t!r} has {len(takes[t].cameras)} cameras, no subsets of {n}")
+            return
+        if not isinstance(v, list) or not v:
+            raise _error(path, name, f"expected \"all\", \"subsets:N\" or a list of camera indices or names, "
+                                     f"got {v!r}")
+        for t in tests:
+            names = takes[t].cameras
+            for c in v:
+                ok = (isinstance(c, int) and not isinstance(c, bool) and 0 <= c < len(names)) or c in names
+                if not ok:
+                    raise _error(path, name, f"camera {c!r} is not one of take {t!r}'s {len(names)} cameras "
+                                             f"({', '.join(names)})")
+    elif axis == "take":
+        if v not in tests:
+            raise _error(path, name, f"expected one of the test takes {tests}, got {v!r}")
+    elif axis == "init":
+        if not isinstance(v, str):
+            raise _error(path, name, f"expected auto, truth, keypoints or a pose file, got {v!r}")
+    elif axis == "resampling":
+        if not isinstance(v, str):
+            raise _error(path, name, f"expected a resampling scheme's name, got {v!r}")
+    elif axis in ("motion_model", "classifier"):
+        if v is not None and not (isinstance(v, str) and (path.parent / v).is_file()):
+            raise _error(path, name, f"expected an existing file (relative to the spec), got {v!r}")
+
+
+def _take(path: Path, name: str, t, synth_defaults: dict) -> Take:
+    where = f"takes.{name}"
+    if not isinstance(t, dict):
+        raise _error(path, where, "expected a table")
+    if "path" in t:
+        extra = sorted(set(t) - {"path"})
+        if extra:
+            raise _error(path, f"{where}.{extra[0]}", "a take given by path takes no synthesis settings")
+        d = path.parent / str(t["path"])
+        if not (d / "sequence.toml").is_file():
+            raise _error(path, f"{where}.path", f"{d} is not a sequence (no sequence.toml)")
+        from common.sequence import Sequence
+
+        with Sequence.open(d) as s:
+            cams = list(s.info.cameras)
+        return Take(name, path=d.resolve(), cameras=cams)
+    fields = {**synth_defaults, **{k: v for k, v in t.items() if k != "hand"}}
+    for k in fields:
+        if k not in SYNTH_FIELDS:
+            raise _error(path, f"{where}.{k}", f"unknown synthesis setting; expected one of {', '.join(SYNTH_FIELDS)} "
+                                               "(or path = \"DIR\" for a recorded take)")
+    hand = None
+    if "hand" in t:
+        hand = path.parent / str(t["hand"])
+        if not hand.is_file():
+            raise _error(path, f"{where}.hand", f"hand file {hand} not found")
+    from coordinator.synthesis.synth import SynthSettings
+
+    try:
+        s = SynthSettings(name=name, **fields)
+    except (TypeError, ValueError) as e:
+        raise _error(path, where, str(e)) from None
+    from common.rig import default_rig
+
+    cams = [c.name for c in default_rig(s.num_cameras, (s.image_size, s.image_size))]
+    return Take(name, synth=fields, hand=hand, cameras=cams)
+
+
+def load_spec(path: str | Path, quick: bool = False) -> Spec:
+    """Read and check a spec; every problem is a FormatError naming the file and the field."""
+    path = Path(path)
+    raw = read_toml(path)
+    for k in raw:
+        if k not in TOP_KEYS:
+            raise _error(path, k, f"unknown field; expected one of {', '.join(TOP_KEYS)}")
+    if quick and not isinstance(raw.get("quick"), dict):
+        raise _error(path, "quick", "--quick needs a [quick] table in the spec")
+    data = merge_quick(raw) if quick else {k: v for k, v in raw.items() if k != "quick"}
+    title = str(data.get("title", path.stem))
+    trials = _int(path, "trials", data.get("trials", 31))
+    seed = data.get("seed", 0)
+    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+        raise _error(path, "seed", f"expected a non-negative integer, got {seed!r}")
+    measure = data.get("measure", "accuracy")
+    if measure not in MEASURES:
+        raise _error(path, "measure", f"expected one of {', '.join(MEASURES)}, got {measure!r}")
+    threshold = _number(path, "threshold", data.get("threshold", 2.5))
+    seed_table = data.get("seed_table")
+    if seed_table is not None:
+        seed_table = str(seed_table)
+        if seed_table not in SEED_TABLES:
+            raise _error(path, "seed_table", f"expected one of {', '.join(SEED_TABLES)}, got {data['seed_table']!r}")
+    synth_defaults = data.get("synth", {})
+    if not isinstance(synth_defaults, dict):
+        raise _error(path, "synth", "expected a table of synthesis settings")
+    takes_raw = data.get("takes")
+    if not isinstance(takes_raw, dict) or not takes_raw:
+        raise _error(path, "takes", "expected at least one [takes.NAME] table")
+    takes = {name: _take(path, name, t, synth_defaults) for name, t in takes_raw.items()}
+    train = data.get("train")
+    if train is not None and train not in takes:
+        raise _error(path, "train", f"expected one of the takes {sorted(takes)}, got {train!r}")
+    tests = data.get("test")
+    if isinstance(tests, str):
+        tests = [tests]
+    if not isinstance(tests, list) or not tests or any(t not in takes for t in tests):
+        raise _error(path, "test", f"expected a take or a list of takes of {sorted(takes)}, got {data.get('test')!r}")
+    fixed = data.get("fixed", {})
+    if not isinstance(fixed, dict):
+        raise _error(path, "fixed", "expected a table of settings")
+    for k, v in fixed.items():
+        if k not in AXES and k not in FIXED_ONLY or k == "take":
+            raise _error(path, f"fixed.{k}", f"unknown setting; expected one of {', '.join(a for a in AXES if a != 'take')}, "
+                                             f"{', '.join(FIXED_ONLY)}")
+        check_value(path, f"fixed.{k}", k, v, takes, tests, grid=False)
+    grid_raw = data.get("grid", {})
+    if not isinstance(grid_raw, dict):
+        raise _error(path, "grid", "expected a table of axes")
+    grid = []
+    for k, vs in grid_raw.items():
+        if k not in AXES:
+            raise _error(path, f"grid.{k}", f"unknown axis; expected one of {', '.join(AXES)}")
+        if not isinstance(vs, list) or not vs:
+            raise _error(path, f"grid.{k}", f"expected a non-empty list of values, got {vs!r}")
+        for i, v in enumerate(vs):
+            if v in vs[:i]:
+                raise _error(path, f"grid.{k}[{i}]", f"{v!r} is given twice")
+        for i, v in enumerate(vs):
+            check_value(path, f"grid.{k}[{i}]", k, v, takes, tests, grid=True)
+        grid.append((k, vs))
+    if len(tests) > 1 and "take" not in grid_raw:
+        grid.insert(0, ("take", list(tests)))
+    motion_needed = any(v == "motion" for v in [fixed.get("model", DEFAULTS["model"])] + dict(grid).get("model", []))
+    if motion_needed and train is None and not fixed.get("motion_model"):
+        raise _error(path, "train", "model \"motion\" needs a train take (or fixed.motion_model)")
+    spec = Spec(path, quick, title, trials, seed, measure, threshold, seed_table, train, tests, takes, fixed, grid, raw)
+    spec.cells()  # every cell resolves, or the message says which field does not
+    return spec
+
+
+def cell_id(axes: dict, settings: dict) -> str:
+    """A readable, stable name: the axes' values and a hash of every setting."""
+    slug = "-".join(f"{k}{format_value(v)}" for k, v in axes.items()) or "cell"
+    slug = re.sub(r"[^A-Za-z0-9.+=_-]+", "_", slug.replace("{", "").replace("}", "").replace(",", "_"))[:80]
+    digest = hashlib.sha256(json.dumps(settings, sort_keys=True).encode()).hexdigest()[:8]
+    return f"{slug}-{digest}"
+
+
+def _camera_sets(value, names: list[str]) -> list[list[int]]:
+    if value == "all":
+        return [list(range(len(names)))]
+    m = SUBSETS.match(value) if isinstance(value, str) else None
+    if m:
+        return [list(c) for c in itertools.combinations(range(len(names)), int(m.group(1)))]
+    return [sorted({c if isinstance(c, int) else names.index(c) for c in value})]
+
+
+def expand(spec: Spec) -> list[Cell]:
+    """The grid's cells in order (the first axis slowest); "subsets:N" gives one cell a subset."""
+    base = {**DEFAULTS, **spec.fixed}
+    cells: list[Cell] = []
+    axes = [a for a, _ in spec.grid]
+    for combo in itertools.product(*[vs for _, vs in spec.grid]):
+        values = dict(zip(axes, combo))
+        take = values.get("take", spec.tests[0])
+        names = spec.takes[take].cameras
+        cam_value = values.get("cameras", base["cameras"])
+        for cams in _camera_sets(cam_value, names):
+            shown = dict(values)
+            if "cameras" in shown:
+                shown["cameras"] = "all" if cam_value == "all" else cams
+            s = {**base, **{k: v for k, v in values.items() if k != "take"}}
+            s["cameras"] = cams
+            g = s["gamma"]
+            s["gamma_rule"] = "per_camera" if isinstance(g, str) else "fixed"
+            s["gamma"] = (float(GAMMA_PER_CAMERA.match(g).group(1)) / len(cams)) if isinstance(g, str) else float(g)
+            s["take"] = take
+            s["threshold"] = spec.threshold
+            cells.append(Cell(cell_id(shown, s), shown, s, take))
+    ids = [c.id for c in cells]
+    if len(set(ids)) != len(ids):
+        dup = next(i for i in ids if ids.count(i) > 1)
+        raise _error(spec.path, "grid", f"two cells have the same settings ({dup}): a value given twice?")
+    return cells

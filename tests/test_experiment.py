@@ -1,0 +1,252 @@
+"""``phalanx experiment``: specs, the grid, trials on disk, kill and resume, the summary, real tracking runs."""
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from common.errors import FormatError
+from coordinator.cli import main
+from coordinator.experiment.run import chunk_of, make_hand
+from coordinator.experiment.spec import load_spec
+from coordinator.experiment.summary import seed_tables, seed_value
+
+ROOT = Path(__file__).resolve().parents[1]
+
+TINY = """\
+title = "tiny"
+trials = 2
+seed = 5
+train = "train"
+test = "test"
+
+[synth]
+image_size = 32
+num_cameras = 2
+frames_per_transition = 4
+
+[takes.train]
+transitions = 12
+seed = 1
+
+[takes.test]
+transitions = 6
+seed = 2
+
+[fixed]
+model = "constrained"
+particles = 16
+{fixed}
+[grid]
+{grid}
+"""
+
+
+def write_spec(tmp_path: Path, fixed: str = "", grid: str = "repeat = [1, 2]", name: str = "spec.toml",
+               text: str | None = None) -> Path:
+    p = tmp_path / name
+    p.write_text(text if text is not None else TINY.format(fixed=fixed, grid=grid))
+    return p
+
+
+def run_cli(*args):
+    return CliRunner().invoke(main, [str(a) for a in args], catch_exceptions=False)
+
+
+# --- the spec ----------------------------------------------------------------------
+
+@pytest.mark.parametrize("fixed, grid, field", [
+    ("", "k = [0]", "grid.k[0]"),
+    ("", "frobnicate = [1]", "grid.frobnicate"),
+    ("", "cameras = [[0, 7]]", "grid.cameras[0]"),
+    ("", "cameras = [\"subsets:3\"]", "grid.cameras[0]"),
+    ("", "gamma = [\"x/C\"]", "grid.gamma[0]"),
+    ("", "hand = [\"bigger\"]", "grid.hand[0]"),
+    ("", "metric = [\"l2\"]", "grid.metric[0]"),
+    ("", "particles = []", "grid.particles"),
+    ("stride = 0", "repeat = [1]", "fixed.stride"),
+    ("cameras = \"subsets:1\"", "repeat = [1]", "fixed.cameras"),
+    ("", "repeat = [1, 1]", "grid.repeat[1]"),
+    ("", "particles = [8]\nrepeat = [1]\nmodel = [\"motion\"]\n[quick]\n[quick.grid]\nmodel = [\"nope\"]",
+     "grid.model[0]"),
+])
+def test_a_bad_spec_names_its_file_and_field(tmp_path, fixed, grid, field):
+    spec = write_spec(tmp_path, fixed, grid)
+    with pytest.raises(FormatError) as e:
+        load_spec(spec, quick="quick" in grid)
+    assert e.value.field == field and e.value.path == str(spec), str(e.value)
+    # the command line says it in one line, exit status 1
+    r = run_cli("experiment", spec, "--out", tmp_path / "out", *(["--quick"] if "quick" in grid else []))
+    assert r.exit_code == 1
+    last = r.output.strip().splitlines()[-1]
+    assert str(spec) in last and f"field '{field}'" in last, r.output
+    assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.parametrize("text, field", [
+    ("trials = 3\n[takes.a]\nvariant = \"rps\"\n", "test"),
+    ("test = \"a\"\ntrain = \"b\"\n[takes.a]\n", "train"),
+    ("test = \"a\"\n[takes.a]\ntransitions = 7\n", "takes.a"),
+    ("test = \"a\"\n[takes.a]\nzoom = 2\n", "takes.a.zoom"),
+    ("test = \"a\"\n[takes.a]\npath = \"nowhere\"\n", "takes.a.path"),
+    ("test = \"a\"\nseed_table = \"4.4\"\n[takes.a]\n", "seed_table"),
+    ("test = \"a\"\nmeasure = \"speed\"\n[takes.a]\n", "measure"),
+    ("test = \"a\"\n[takes.a]\n", "train"),  # the default model is the motion model: it needs a train take
+    ("test = \"a\"\n[takes.a]\n[fixed]\nmodel = \"simple\"\n", "quick"),  # --quick without [quick]
+    ("tirals = 3\n", "tirals"),
+])
+def test_bad_top_level_fields(tmp_path, text, field):
+    spec = write_spec(tmp_path, text=text)
+    with pytest.raises(FormatError) as e:
+        load_spec(spec, quick=field == "quick")
+    assert e.value.field == field, str(e.value)
+
+
+def test_the_grid_expands_camera_subsets_and_per_camera_gamma(tmp_path):
+    spec = load_spec(write_spec(tmp_path, grid='cameras = ["subsets:1", "all"]\ngamma = [0.5, "2.5/C"]'))
+    cells = spec.cells()
+    assert len(cells) == (2 + 1) * 2
+    by = {(tuple(c.settings["cameras"]), c.settings["gamma_rule"]): c for c in cells}
+    assert by[((0,), "per_camera")].settings["gamma"] == pytest.approx(2.5)
+    assert by[((0, 1), "per_camera")].settings["gamma"] == pytest.approx(1.25)
+    assert by[((0, 1), "fixed")].settings["gamma"] == 0.5
+    assert by[((0, 1), "fixed")].axes["cameras"] == "all" and by[((1,), "fixed")].axes["cameras"] == [1]
+    assert len({c.id for c in cells}) == len(cells)
+    # ids are stable: the same spec gives the same names; another fixed setting, others
+    assert [c.id for c in load_spec(spec.path).cells()] == [c.id for c in cells]
+    other = load_spec(write_spec(tmp_path, fixed="sigma = 0.2",
+                                 grid='cameras = ["subsets:1", "all"]\ngamma = [0.5, "2.5/C"]', name="b.toml"))
+    assert not {c.id for c in other.cells()} & {c.id for c in cells}
+    trials = spec.trial_list()
+    assert len(trials) == 6 * 2
+    chunks = [chunk_of(trials, (i, 5)) for i in range(5)]
+    assert sorted((c.id, t) for ch in chunks for c, t in ch) == sorted((c.id, t) for c, t in trials)
+
+
+def test_quick_merges_over_the_spec_and_replaces_the_grid(tmp_path):
+    spec = write_spec(tmp_path, grid="repeat = [1, 2]\nparticles = [8, 16]\n[quick]\ntrials = 1\n"
+                                     "[quick.synth]\nimage_size = 24\n[quick.grid]\nrepeat = [3]")
+    full, quick = load_spec(spec), load_spec(spec, quick=True)
+    assert (len(full.cells()), full.trials) == (4, 2)
+    assert (len(quick.cells()), quick.trials) == (1, 1)
+    assert quick.cells()[0].settings["repeat"] == 3 and quick.cells()[0].settings["particles"] == 16
+    assert quick.takes["test"].synth["image_size"] == 24 and quick.takes["test"].synth["num_cameras"] == 2
+
+
+def test_hand_variants():
+    from common.hand import BUCHHOLZ_RATIOS, HandShape
+
+    base = HandShape.default()
+    base.lengths[1] *= 1.2  # a hand that is not Buchholz's
+    big, small = make_hand(base, "scaled+10"), make_hand(base, "scaled-10")
+    assert np.allclose(big.lengths, base.lengths * 1.1) and np.allclose(small.radii, base.radii * 0.9)
+    prop = make_hand(base, "proportions")
+    assert prop.lengths.sum() == pytest.approx(base.lengths.sum())
+    ratio = prop.lengths / BUCHHOLZ_RATIOS[:, 1:]
+    assert np.allclose(ratio, ratio[0, 0])
+    assert np.allclose(make_hand(base, "default").lengths, HandShape.default().lengths)
+
+
+def test_seed_tables_hold_the_published_numbers():
+    t = seed_tables()
+    assert len(t["table_4_2"]["rows"]) == 16 and len(t["table_4_3"]["rows"]) == 31
+    assert seed_value("4.2", {"model": "motion", "k": 3, "particles": 128, "repeat": 1}) == (93.3, 92.89, 5)
+    assert seed_value("4.2", {"model": "motion", "k": 10, "particles": 1024, "repeat": 10}) == (100.0, 99.99, 16)
+    assert seed_value("4.2", {"model": "motion", "k": 3, "particles": 64, "repeat": 1}) is None
+    assert seed_value("4.2", {"model": "constrained", "k": 3, "particles": 128, "repeat": 1}) is None
+    assert seed_value("4.3", {"model": "motion", "gamma_rule": "per_camera", "cameras": [0, 4]}) == (99.6, 98.40, 9)
+    assert seed_value("4.3", {"model": "constrained", "gamma_rule": "fixed", "cameras": [0]}) == (42.7, 43.02, 1)
+
+
+# --- real runs ---------------------------------------------------------------------
+
+def _trial_files(out: Path) -> list[Path]:
+    return sorted(p for p in (out / "trials").glob("*/*.json"))
+
+
+def test_parallel_trials_match_serial_ones_and_a_rerun_runs_nothing(tmp_path):
+    spec = write_spec(tmp_path, grid="repeat = [1, 2]")
+    serial, parallel = tmp_path / "serial", tmp_path / "parallel"
+    r = run_cli("experiment", spec, "--out", serial)
+    assert r.exit_code == 0, r.output
+    r = run_cli("experiment", spec, "--out", parallel, "--jobs", "2")
+    assert r.exit_code == 0, r.output
+    a, b = _trial_files(serial), _trial_files(parallel)
+    assert [p.relative_to(serial) for p in a] == [p.relative_to(parallel) for p in b] and len(a) == 4
+    for pa, pb in zip(a, b):
+        ra, rb = json.loads(pa.read_text()), json.loads(pb.read_text())
+        for key in ("seed", "accuracy", "under_threshold", "rms_keypoint", "rms_joint", "frames", "comparisons"):
+            assert ra[key] == rb[key], (pa, key)
+        for key in ("settings", "commit", "device", "frames_per_second", "max_keypoint_distance", "n_labelled"):
+            assert key in ra
+    seeds = sorted({(json.loads(p.read_text())["trial"], json.loads(p.read_text())["seed"]) for p in a})
+    assert seeds == [(0, 5), (1, 5 + 1)]
+    before = {p: p.read_bytes() for p in a}
+    r = run_cli("experiment", spec, "--out", serial)
+    assert r.exit_code == 0 and "4 finished before, 0 to run" in r.output, r.output
+    assert {p: p.read_bytes() for p in _trial_files(serial)} == before
+    # a chunk of a job array runs its share only, and leaves the summary alone
+    chunked = tmp_path / "chunked"
+    r = run_cli("experiment", spec, "--out", chunked, "--chunk", "1/3")
+    assert r.exit_code == 0, r.output
+    assert len(_trial_files(chunked)) == 1 and not (chunked / "summary.md").exists()
+    got = json.loads(_trial_files(chunked)[0].read_text())
+    same = serial / _trial_files(chunked)[0].relative_to(chunked)
+    assert got["accuracy"] == json.loads(same.read_text())["accuracy"]
+    r = run_cli("experiment", "summarize", chunked)
+    assert r.exit_code == 0 and "1 of 4 trials" in r.output, r.output
+
+
+def test_table_4_2_quick_killed_and_resumed(tmp_path):
+    """The shipped spec end to end: killed mid-run (SIGKILL) and rerun, every trial is there exactly once,
+    the finished ones untouched; summary.md and .csv carry the seed's column; the box plot is a PNG."""
+    out = tmp_path / "t42"
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    cmd = [sys.executable, "-m", "coordinator.cli", "experiment", "experiments/table_4_2.toml", "--quick",
+           "--out", str(out)]
+    proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    try:
+        deadline = time.monotonic() + 120
+        while not _trial_files(out) and proc.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert proc.poll() is None, proc.stderr.read().decode()
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        proc.stderr.close()
+    first = {p: p.read_bytes() for p in _trial_files(out)}
+    assert 1 <= len(first) < 6
+    r = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    assert f"{len(first)} finished before, {6 - len(first)} to run" in r.stderr
+    files = _trial_files(out)
+    assert len(files) == 6
+    keys = [(json.loads(p.read_text())["cell"], json.loads(p.read_text())["trial"]) for p in files]
+    assert len(set(keys)) == 6 and sorted(t for _, t in keys) == [0, 0, 1, 1, 2, 2]
+    assert all(p.read_bytes() == b for p, b in first.items())
+    md = (out / "summary.md").read_text()
+    assert "seed Table 4.2 median/mean (row)" in md
+    assert "| 3 | 128 | 1 | 3/3 |" in md and "93.3/92.89 (5)" in md and "98.8/97.71 (5)" in md
+    import csv
+
+    rows = list(csv.DictReader((out / "summary.csv").open()))
+    assert [(r["repeat"], r["seed_median"], r["seed_mean"], r["trials"]) for r in rows] == \
+        [("1", "93.3", "92.89", "3"), ("2", "98.8", "97.71", "3")]
+    for r in rows:
+        assert float(r["accuracy_q1"]) <= float(r["accuracy_median"]) <= float(r["accuracy_q3"])
+        assert 0 <= float(r["accuracy_min"]) and float(r["accuracy_max"]) <= 100
+    png = out / "boxplot-repeat.png"
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert "![boxplot-repeat](boxplot-repeat.png)" in md

@@ -250,3 +250,34 @@ def test_table_4_2_quick_killed_and_resumed(tmp_path):
     png = out / "boxplot-repeat.png"
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert "![boxplot-repeat](boxplot-repeat.png)" in md
+
+
+SHIPPED = {"table_4_2.toml": (64, "4.2"), "table_4_3.toml": (124, "4.3"), "figure_4_6_to_4_8.toml": (64, None),
+           "figure_4_9.toml": (25, None), "chapter_5.toml": (10, None)}
+
+
+@pytest.mark.parametrize("name", sorted(SHIPPED))
+def test_shipped_specs_load_and_have_a_small_quick_reduction(name):
+    cells, table = SHIPPED[name]
+    full = load_spec(ROOT / "experiments" / name)
+    assert (len(full.cells()), full.trials, full.seed_table) == (cells, 31, table)
+    quick = load_spec(ROOT / "experiments" / name, quick=True)
+    assert len(quick.cells()) == 2 and quick.trials == 3
+    for take in quick.takes.values():
+        assert take.synth["image_size"] == 64
+        from coordinator.synthesis.synth import SynthSettings
+
+        assert SynthSettings(**take.synth).total_frames() <= 100
+    if table:  # the quick cells have the seed's numbers beside them
+        assert all(seed_value(table, c.settings) is not None for c in quick.cells())
+
+
+def test_table_4_3_cells_carry_their_trackers_settings():
+    spec = load_spec(ROOT / "experiments" / "table_4_3.toml")
+    cells = spec.cells()
+    assert len({tuple(c.settings["cameras"]) for c in cells}) == 31
+    constrained = [c for c in cells if c.settings["model"] == "constrained"]
+    assert {(c.settings["repeat"], c.settings["sigma"]) for c in constrained} == {(20, 0.1)}
+    one = next(c for c in cells if c.settings["cameras"] == [3] and c.settings["gamma_rule"] == "per_camera")
+    assert one.settings["gamma"] == 30.0
+    assert seed_value("4.3", one.settings)[2] == 4

@@ -31,7 +31,9 @@ the tables, as TOML requires)::
     [quick.grid]
     k = [3]
 
-Settings (in ``[fixed]`` or as grid axes): model, k, particles, repeat, sigma,
+Settings (in ``[fixed]`` or as grid axes): model (on the grid also a tracker:
+``{model = "constrained", repeat = 20, sigma = 0.1}``, the model with settings
+of its own, as the seed compares trackers tuned apart), k, particles, repeat, sigma,
 gamma (a number, or "X/C": X over the cell's camera count, eq. 4.13), cameras
 ("all", a list of indices or names, and on the grid "subsets:N": every subset
 of N cameras), stride, hand ("calibrated": the take's own, "default":
@@ -152,6 +154,9 @@ class Spec:
 
 
 def format_value(v) -> str:
+    if isinstance(v, dict):
+        rest = ",".join(f"{k}={format_value(x)}" for k, x in v.items() if k != "model")
+        return f"{v.get('model')}({rest})" if rest else str(v.get("model"))
     if isinstance(v, list):
         return "{" + ",".join(map(str, v)) + "}"
     return str(v)
@@ -179,7 +184,15 @@ def check_value(path: Path, name: str, axis: str, v, takes: dict[str, Take], tes
 
     from coordinator.track import MODELS
 
-    if axis == "model":
+    if axis == "model" and isinstance(v, dict) and grid:
+        # a tracker: the model with settings of its own, e.g. {model = "constrained", repeat = 20, sigma = 0.1}
+        if "model" not in v:
+            raise _error(path, name, "a table of the model axis needs model = NAME")
+        for k, x in v.items():
+            if k not in AXES or k in ("take", "cameras"):
+                raise _error(path, f"{name}.{k}", "not a setting a tracker of the model axis can carry")
+            check_value(path, f"{name}.{k}", k, x, takes, tests, grid=False)
+    elif axis == "model":
         if v not in MODELS:
             raise _error(path, name, f"expected one of {', '.join(MODELS)}, got {v!r}")
     elif axis in ("k", "particles", "repeat", "stride"):
@@ -349,7 +362,8 @@ def load_spec(path: str | Path, quick: bool = False) -> Spec:
         grid.append((k, vs))
     if len(tests) > 1 and "take" not in grid_raw:
         grid.insert(0, ("take", list(tests)))
-    motion_needed = any(v == "motion" for v in [fixed.get("model", DEFAULTS["model"])] + dict(grid).get("model", []))
+    models = [fixed.get("model", DEFAULTS["model"])] + dict(grid).get("model", [])
+    motion_needed = any((v.get("model") if isinstance(v, dict) else v) == "motion" for v in models)
     if motion_needed and train is None and not fixed.get("motion_model"):
         raise _error(path, "train", "model \"motion\" needs a train take (or fixed.motion_model)")
     spec = Spec(path, quick, title, trials, seed, measure, threshold, seed_table, train, tests, takes, fixed, grid, raw)
@@ -389,6 +403,8 @@ def expand(spec: Spec) -> list[Cell]:
             if "cameras" in shown:
                 shown["cameras"] = "all" if cam_value == "all" else cams
             s = {**base, **{k: v for k, v in values.items() if k != "take"}}
+            if isinstance(s["model"], dict):
+                s.update(s["model"])
             s["cameras"] = cams
             g = s["gamma"]
             s["gamma_rule"] = "per_camera" if isinstance(g, str) else "fixed"

@@ -61,7 +61,8 @@ def run_pipeline(train_dir: str | Path, test_dir: str | Path, out_dir: str | Pat
                  truth_particles: int = 64, truth_passes: int = 6, truth_iterations: int = 20,
                  truth_smooth: float = 2.0, fit_shape: bool = False, shape_frames: int = 40,
                  wrist_cut: float | None = None,
-                 clusters: int = 3, log: Callable[[str], None] = print, progress: bool = True) -> dict:
+                 clusters: int = 3, log: Callable[[str], None] = print, progress: bool = True,
+                 device: str = "cpu") -> dict:
     from common.camera import load_calibration, save_calibration, select_cameras
     from common.hand import HandShape
     from common.segmentation import SkinSegmenter, load_silhouettes
@@ -135,7 +136,7 @@ def run_pipeline(train_dir: str | Path, test_dir: str | Path, out_dir: str | Pat
     if not skip("truth", truth_path):
         solve_truth(train_dir, keypoint_hand, truth_path, segmenter=segmenter, particles=truth_particles,
                     iterations=truth_iterations, max_passes=truth_passes, seed=seed, progress=progress,
-                    log=log, calibration=calibration, smooth=truth_smooth, wrist_cut=wrist_cut)
+                    log=log, calibration=calibration, smooth=truth_smooth, wrist_cut=wrist_cut, device=device)
     truth = Truth.from_npz(truth_path)
 
     # 5. hand: the widths from the silhouettes at the solved poses
@@ -143,7 +144,7 @@ def run_pipeline(train_dir: str | Path, test_dir: str | Path, out_dir: str | Pat
     if fit_shape and not skip("shape", hand_path):
         fitted, shape_report = calibrate_shape(train, keypoint_hand, truth, num_frames=shape_frames,
                                                calibration=calibration, wrist_cut=wrist_cut,
-                                               segmenter=segmenter, log=log)
+                                               segmenter=segmenter, log=log, device=device)
         for line in shape_report.lines():
             log("  " + line)
         atomic_write_bytes(out / "shape_report.json", json.dumps(shape_report.to_dict(), indent=1).encode())
@@ -177,7 +178,7 @@ def run_pipeline(train_dir: str | Path, test_dir: str | Path, out_dir: str | Pat
     if not skip("track", tracks_path):
         settings = TrackSettings(model="motion", motion_model=str(motion_path), particles=particles,
                                  repeat=repeat, gamma=gamma, seed=seed, init="keypoints", hand=str(hand_path),
-                                 wrist_cut=wrist_cut,
+                                 wrist_cut=wrist_cut, device=device,
                                  segmenter=str(seg_path) if segmenter is not None else None)
         summary = run_track(test_seq_dir, tracks_path, settings, progress=progress, log=log)
         log("  " + summary.line())

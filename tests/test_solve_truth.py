@@ -87,9 +87,13 @@ def test_pipeline_end_to_end_and_resume(tmp_path):
     (train / "truth.npz").unlink()  # the pipeline solves its own
     _synth(test, 10, 1000, seed=12, kind="rgb")  # keypoints on the first frame only
     args = [str(train), str(test), "--out", str(out), "--particles", "16", "--repeat", "1",
-            "--truth-particles", "12", "--truth-passes", "1", "--fit-shape", "--shape-frames", "3"]
+            "--truth-particles", "12", "--truth-passes", "1", "--fit-shape", "--shape-frames", "3",
+            "--device", "cpu"]
     r = CliRunner().invoke(pipeline_cmd, args)
     assert r.exit_code == 0, r.output
+    from common.tracks import load_tracks
+
+    assert load_tracks(out / "tracks.npz").settings["device"] == "cpu"
     assert "smoothed over time (Gaussian, sigma 2 frames)" in r.output
     for name in ("segmenter.npz", "hand_keypoints.toml", "truth_train.npz", "hand.toml", "shape_report.json",
                  "motion.npz", "classifier.npz", "tracks.npz", "report.json", "summary.md", "overlays.png"):
@@ -109,6 +113,16 @@ def test_pipeline_end_to_end_and_resume(tmp_path):
     for step in ("segmenter", "hand", "truth", "shape", "motion", "classifier", "track", "report"):
         assert f"skip {step}" in r2.output, r2.output
     assert "step " not in r2.output
+
+
+def test_pipeline_refuses_an_unknown_device_before_any_step(tmp_path):
+    from coordinator.cli.calibrate import pipeline as pipeline_cmd
+
+    train, out = tmp_path / "train", tmp_path / "out"
+    _synth(train, 6, 6, seed=11)
+    r = CliRunner().invoke(pipeline_cmd, [str(train), str(train), "--out", str(out), "--device", "gpu0"])
+    assert r.exit_code == 2 and "--device" in r.output and "cuda:N" in r.output, r.output
+    assert not out.exists()
 
 
 def test_smooth_poses_removes_sampler_noise_and_respects_the_rotation_seam():

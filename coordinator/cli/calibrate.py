@@ -20,6 +20,15 @@ def parse_frames(text: str | None) -> list[int] | None:
                                  param_hint="--frames") from None
 
 
+def check_device(device: str) -> str:
+    """cpu, cuda or cuda:N, refused by name before any step runs."""
+    import re
+
+    if not re.fullmatch(r"cpu|cuda(:\d+)?", device):
+        raise click.BadParameter(f"expected cpu, cuda or cuda:N, got {device!r}", param_hint="--device")
+    return device
+
+
 @click.group()
 def calibrate() -> None:
     """Calibrate the cameras and the hand shape from keypoint labels (seed 3.3-3.4)."""
@@ -213,10 +222,12 @@ def solve_truth(seq, hand_path, out, segmenter, calibration, particles, iteratio
               help="Gaussian over time of the solved truth, in frames (0: off); see `phalanx solve-truth`.")
 @click.option("--seed", type=int, default=0, show_default=True,
               help="Random seed of every step.")
+@click.option("--device", default="cpu", show_default=True,
+              help="Warp device of every step that renders (ground truth, shape fit, tracking): cpu, cuda or cuda:N.")
 @friendly(warp=True)
 def pipeline(train, test, out_dir, calibrate_cameras, segmenter_from_masks, fit_shape, wrist_cut, shape_frames,
              particles, repeat, gamma,
-             truth_particles, truth_passes, truth_smooth, seed):
+             truth_particles, truth_passes, truth_smooth, seed, device):
     """Calibrate, solve the ground truth, train, track and evaluate: TRAIN -> TEST (seed ch. 3-4)."""
     from coordinator.pipeline import run_pipeline
 
@@ -224,5 +235,5 @@ def pipeline(train, test, out_dir, calibrate_cameras, segmenter_from_masks, fit_
                  segmenter_from_masks=segmenter_from_masks, particles=particles, repeat=repeat,
                  gamma=gamma, seed=seed, truth_particles=truth_particles, truth_passes=truth_passes,
                  truth_smooth=truth_smooth, fit_shape=fit_shape, shape_frames=shape_frames, wrist_cut=wrist_cut,
-                 log=click.echo)
+                 log=click.echo, device=check_device(device))
     click.echo(f"pipeline finished: {Path(out_dir) / 'summary.md'}")

@@ -1,6 +1,9 @@
 #!/usr/bin/env bash
 # CI: run deploy/slurm/phalanx-track.sbatch under a real one-node Slurm
-# cluster with CPU workers and check the tracks file it writes.
+# cluster with CPU workers and check the tracks file it writes; then submit
+# experiments/table_4_2.toml --quick through deploy/slurm/experiment.sbatch
+# (prepare, a job array, the summary) and check that its trials give the
+# numbers a local run gives.
 #
 # Runs as root inside the project's venv (phalanx installed). Installs
 # Debian's Slurm and MUNGE when missing, then starts private daemons: their
@@ -33,7 +36,7 @@ phalanx_bin="${PHALANX_BIN:-$(command -v phalanx || true)}"
 [[ -n "$phalanx_bin" && -x "$phalanx_bin" ]] || fail "phalanx is not on PATH (activate the venv after pip install -e .) and PHALANX_BIN is unset"
 python_bin="$(command -v python || command -v python3)"
 # The job needs both halves of the service; without them the sbatch run could only fail later, and less clearly.
-for sub in coordinator worker; do
+for sub in coordinator worker experiment; do
     "$phalanx_bin" "$sub" --help >/dev/null 2>&1 \
         || fail "'$phalanx_bin $sub --help' fails: this phalanx has no '$sub' command, so the Slurm job cannot run"
 done
@@ -219,5 +222,51 @@ if t.cameras_used.size == 0 or not t.cameras_used.all():
 if problems:
     sys.exit("tracks check failed: " + "; ".join(problems))
 print(f"ok: {len(t)} frames, complete, cameras {list(t.camera_names)} in every frame")
+EOF
+
+# --- the experiment job array ---------------------------------------------------------
+
+say "experiment.sbatch: experiments/table_4_2.toml --quick as prepare + a job array of 2 trials a task + summary"
+exp_dir="$work/run/experiment"
+exp_spec="$repo/experiments/table_4_2.toml"
+ids="$(cd "$work" && PHALANX_BIN="$phalanx_bin" PHALANX_TRIALS_PER_TASK=2 PHALANX_SBATCH_ARGS="--time=10" \
+    bash "$repo/deploy/slurm/experiment.sbatch" "$exp_spec" "$exp_dir" --quick)" \
+    || fail "experiment.sbatch could not submit the jobs"
+read -r prep_id array_id summary_id <<<"$ids"
+for _ in $(seq 600); do
+    [[ -z "$(squeue -h -j "$prep_id,$array_id,$summary_id" -o %i 2>/dev/null)" ]] && break
+    sleep 1
+done
+for f in "$exp_dir"/slurm/*.out; do
+    printf '\n----- %s -----\n' "$f" >&2
+    tail -n 20 "$f" >&2
+done
+[[ -z "$(squeue -h -j "$prep_id,$array_id,$summary_id" -o %i 2>/dev/null)" ]] \
+    || fail "the experiment's jobs still run after 10 minutes"
+[[ -f "$exp_dir/summary.md" && -f "$exp_dir/summary.csv" ]] || fail "the summary job wrote no summary.md / summary.csv"
+
+say "the same trials locally"
+"$phalanx_bin" experiment "$exp_spec" --quick --out "$work/run/experiment-local" >&2 \
+    || fail "the local run of the spec failed"
+"$python_bin" - "$exp_dir" "$work/run/experiment-local" <<'EOF' || fail "the job array's trials differ from the local run's"
+import json
+import sys
+from pathlib import Path
+
+slurm, local = Path(sys.argv[1]), Path(sys.argv[2])
+a = sorted(p.relative_to(slurm) for p in (slurm / "trials").glob("*/*.json"))
+b = sorted(p.relative_to(local) for p in (local / "trials").glob("*/*.json"))
+if a != b or len(a) != 6:
+    sys.exit(f"trial files: job array {list(map(str, a))}, local {list(map(str, b))}")
+keys = ("seed", "accuracy", "under_threshold", "rms_keypoint", "rms_joint", "frames", "comparisons")
+for p in a:
+    ra, rb = json.loads((slurm / p).read_text()), json.loads((local / p).read_text())
+    diff = [k for k in keys if ra[k] != rb[k]]
+    if diff:
+        sys.exit(f"{p}: {diff} differ: {[ra[k] for k in diff]} vs {[rb[k] for k in diff]}")
+md = (slurm / "summary.md").read_text()
+if "6 of 6 trials finished" not in md or "93.3/92.89 (5)" not in md:
+    sys.exit("summary.md lacks the trials or the seed's column:\n" + md)
+print(f"ok: {len(a)} trials, the same numbers from the job array and the local run")
 EOF
 say "passed"

@@ -49,7 +49,8 @@ def _python(*args, **kwargs):
 
 @pytest.mark.parametrize("argv", [["--help"], ["track", "--help"], ["train", "motion", "--help"],
                                   ["calibrate", "hand", "--help"], ["bench", "--help"], ["export", "--help"],
-                                  ["video", "--help"], ["--version"]])
+                                  ["video", "--help"], ["experiment", "--help"], ["experiment", "run", "--help"],
+                                  ["--version"]])
 def test_help_imports_no_heavy_module(argv):
     # what --help loads, in a fresh interpreter: the modules, not the time, so it holds on a busy machine
     code = ("import sys\nfrom coordinator.cli import main\n"

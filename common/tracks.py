@@ -208,11 +208,16 @@ class TracksWriter:
         seed: int | None,
         camera_names: SequenceABC[str],
         min_interval_s: float = 0.5,
+        previous: "Tracks | None" = None,
     ) -> None:
+        """``previous``: the frames of an interrupted file to go on from (its
+        camera names must be these); they are written first, as they were."""
         self.path = Path(path)
         names = [str(n) for n in camera_names]
         if not names or any(not n for n in names) or len(set(names)) != len(names):
             raise ValueError(f"camera_names must be non-empty and unique, got {names}")
+        if previous is not None and tuple(previous.camera_names) != tuple(names):
+            raise ValueError(f"{path}: cameras {list(previous.camera_names)}, not {names}")
         self.camera_names = tuple(names)
         self.settings_json = settings_to_json(settings, seed)
         self.min_interval_s = float(min_interval_s)
@@ -225,6 +230,15 @@ class TracksWriter:
         self._used: list[np.ndarray] = []
         self._dirty = False
         self._closed = False
+        if previous is not None:
+            for i, f in enumerate(previous.frames):
+                self._frames.append(int(f))
+                self._seen.add(int(f))
+                self._poses.append(previous.poses[i])
+                self._keypoints.append(previous.keypoints3d[i])
+                self._chamfer.append(float(previous.chamfer[i]))
+                self._ess.append(float(previous.ess[i]))
+                self._used.append(previous.cameras_used[i])
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._write(complete=False)
 

@@ -150,6 +150,30 @@ class TrackSummary:
                 f"{self.comparisons_per_second:,.0f} comparisons/s{latency}) -> {self.out}")
 
 
+def resumable(out: str | Path, settings: TrackSettings, names: list[str], frames: np.ndarray):
+    """The interrupted tracks file ``out`` to go on from (None if there is
+    none): its settings must be ``settings`` and its frames the first of
+    ``frames``; any difference is a ValueError naming it."""
+    from common.tracks import load_tracks
+
+    if not Path(out).exists():
+        return None
+    previous = load_tracks(out)
+    mine = json.loads(json.dumps(settings.to_dict(), default=str))
+    theirs = {k: v for k, v in previous.settings.items() if k != "kernel_config"}
+    differ = sorted(k for k in set(mine) | set(theirs) if mine.get(k) != theirs.get(k))
+    if differ:
+        k = differ[0]
+        raise ValueError(f"{out}: was tracked with {k} = {theirs.get(k)!r}, this run has {mine.get(k)!r}; "
+                         f"resume it with the same settings or track into another file")
+    if tuple(previous.camera_names) != tuple(names):
+        raise ValueError(f"{out}: cameras {list(previous.camera_names)}, this run's {names}")
+    done = previous.frames.astype(np.int64)
+    if len(done) > len(frames) or not np.array_equal(done, np.asarray(frames[:len(done)], dtype=np.int64)):
+        raise ValueError(f"{out}: its frames are not the first {len(done)} of this run's")
+    return previous
+
+
 def load_hand(seq_dir: Path, hand: str | None) -> HandShape:
     if hand:
         return HandShape.load(hand)
@@ -204,8 +228,15 @@ def initial_pose(seq: Sequence, frame: int, how: str, shape: HandShape,
 
 def run_track(seq_dir: str | Path, out: str | Path, settings: TrackSettings,
               evaluator: Evaluator | None = None, progress: bool = True,
-              log: Callable[[str], None] = print) -> TrackSummary:
-    """Track ``seq_dir`` with ``settings`` into ``out`` (tracks.npz)."""
+              log: Callable[[str], None] = print, resume: bool = False) -> TrackSummary:
+    """Track ``seq_dir`` with ``settings`` into ``out`` (tracks.npz).
+
+    ``resume``: where ``out`` holds an interrupted run of the same settings,
+    go on after its last frame (``resumable``): the filter restarts at that
+    frame's estimate, its particles drawn afresh there from a generator seeded
+    with (seed, frames done), so the frames after it follow the same model as
+    an uninterrupted run's but not the same random draws.  A complete ``out``
+    is left as it is."""
     seq_dir = Path(seq_dir)
     seq = Sequence.open(seq_dir)
     cams_all = load_calibration(seq.calibration_path)
@@ -230,8 +261,20 @@ def run_track(seq_dir: str | Path, out: str | Path, settings: TrackSettings,
     frames = seq.frames[::settings.stride]
     if settings.max_frames:
         frames = frames[:settings.max_frames]
+    previous = resumable(out, settings, names, frames) if resume else None
+    if previous is not None and previous.complete:
+        log(f"{out}: complete ({len(previous)} frames); nothing to resume")
+        return TrackSummary(0, 0.0, 0, str(out))
     pose0 = initial_pose(seq, int(frames[0]), settings.init, shape, cameras, log)
+    # the working volume is the run's, from its first frame, resumed or not
     volume = np.stack([pose0[24:27] - WORKING_VOLUME_HALF, pose0[24:27] + WORKING_VOLUME_HALF], axis=1)
+    rng = np.random.default_rng(settings.seed)
+    if previous is not None and len(previous):
+        pose0 = previous.poses[-1]
+        rng = np.random.default_rng([settings.seed, len(previous)])
+        frames = frames[len(previous):]
+        log(f"{out}: resuming after frame {int(previous.frames[-1])} ({len(previous)} frames done, "
+            f"{len(frames)} to go)")
     dyn_kwargs = {}
     if settings.model != "simple":
         dyn_kwargs["position_bounds"] = volume
@@ -242,7 +285,6 @@ def run_track(seq_dir: str | Path, out: str | Path, settings: TrackSettings,
 
         evaluator = LocalEvaluator(shape, cameras, settings.chamfer_settings(),
                                    backend=settings.backend, device=settings.device, kernel=settings.kernel)
-    rng = np.random.default_rng(settings.seed)
     pf = ParticleFilter(FilterSettings(particles=settings.particles, repeat=settings.repeat,
                                        gamma=settings.gamma, resampling=settings.resampling),
                         dynamics, evaluator, rng)
@@ -273,9 +315,13 @@ def run_track(seq_dir: str | Path, out: str | Path, settings: TrackSettings,
         # the config the kernels of this process ran with, so that the run can be
         # reproduced (remote workers keep theirs: each applies its own --kernel)
         record_settings["kernel_config"] = kernels[0].config.to_dict()
-    with TracksWriter(out, record_settings, settings.seed, names) as writer, closing(pf), \
+    if previous is not None and previous.settings.get("kernel_config", record_settings.get("kernel_config")) \
+            != record_settings.get("kernel_config"):
+        raise ValueError(f"{out}: was tracked with kernel config {previous.settings.get('kernel_config')}, "
+                         f"this run's is {record_settings.get('kernel_config')}; resume it with the same kernel")
+    with TracksWriter(out, record_settings, settings.seed, names, previous=previous) as writer, closing(pf), \
             ThreadPoolExecutor(1, thread_name_prefix="phalanx-io") as io:
-        upcoming = io.submit(read, int(frames[0]))
+        upcoming = io.submit(read, int(frames[0])) if len(frames) else None
         recorded = None
         to_record = None  # the last frame's (frame, result, d_est, used), recorded after the next set_frame
 

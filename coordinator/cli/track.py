@@ -52,6 +52,9 @@ def _track_options(fn):
                           "worker (colour frames and the segmenter travel) or here (silhouettes travel)."),
         wrist_cut_option("the last estimate's"),
         forearm_option(),
+        click.option("--resume", is_flag=True,
+                     help="Where --out holds an interrupted run with these settings, go on after its last frame "
+                          "(the filter restarts at that frame's estimate); a complete file is left as it is."),
         click.option("--backend", type=click.Choice(["warp", "numpy"]), default="warp", show_default=True,
                      help="Render and compare with the Warp kernels, or the (slow) numpy reference."),
         click.option("--device", default="cpu", show_default=True, help="Warp device: cpu, cuda, cuda:N."),
@@ -137,6 +140,7 @@ def _remote_settings(kw: dict):
 @friendly(warp=True)
 def track(seq, out, workers, listen, expect_workers, auth_dir, **kw):
     """Track the hand through the sequence SEQ."""
+    resume = kw.pop("resume")
     remote = _remote_settings(kw)
     settings = _track_settings(seq, kw)
     if workers or listen:
@@ -145,13 +149,14 @@ def track(seq, out, workers, listen, expect_workers, auth_dir, **kw):
         if listen and not workers and not expect_workers:
             raise click.UsageError("--listen needs --expect-workers N (or --workers N to spawn them)")
         summary = run_distributed(seq, out, settings, workers=workers, listen=listen,
-                                  expect_workers=expect_workers, auth_dir=auth_dir, remote=remote, log=echo_err)
+                                  expect_workers=expect_workers, auth_dir=auth_dir, remote=remote, log=echo_err,
+                                  resume=resume)
     else:
         from coordinator.track import run_track
 
         if remote.trace_dir:
             raise click.UsageError("--trace times the round trips to render workers: give --workers N or --listen")
-        summary = run_track(seq, out, settings, log=echo_err)
+        summary = run_track(seq, out, settings, log=echo_err, resume=resume)
     click.echo(summary.line())
 
 
@@ -172,11 +177,12 @@ def coordinator(seq, listen, expect_workers, out, address_file, auth_dir, **kw):
     """Run the particle filter of SEQ for render workers that connect to --listen."""
     from coordinator.service.launch import run_distributed
 
+    resume = kw.pop("resume")
     remote = _remote_settings(kw)
     settings = _track_settings(seq, kw)
     summary = run_distributed(seq, out, settings, listen=listen, expect_workers=expect_workers,
                               auth_dir=auth_dir, remote=remote, address_file=address_file,
-                              progress=False, log=echo_err)
+                              progress=False, log=echo_err, resume=resume)
     click.echo(summary.line())
 
 

@@ -147,7 +147,7 @@ def _terminate_as_exit():
 def run_distributed(seq_dir: str | Path, out: str | Path, settings, *, workers: int = 0,
                     listen: str | None = None, expect_workers: int | None = None,
                     auth_dir: str | None = None, remote=None, address_file: str | Path | None = None,
-                    progress: bool = True, log: Callable[[str], None] = print):
+                    progress: bool = True, log: Callable[[str], None] = print, resume: bool = False):
     """``run_track`` with a ``RemoteEvaluator``: spawn ``workers`` local workers, or wait for
     ``expect_workers`` external ones on ``listen``; returns the TrackSummary.
 
@@ -198,6 +198,6 @@ def run_distributed(seq_dir: str | Path, out: str | Path, settings, *, workers: 
             log(f"[coordinator] the kernel overrides {settings.kernel} go to local workers only; workers that "
                 f"join {ev.connect_address} apply their own `phalanx worker --kernel`")
         ev.wait_for_workers(n)
-        summary = run_track(seq_dir, out, settings, evaluator=ev, progress=progress, log=log)
+        summary = run_track(seq_dir, out, settings, evaluator=ev, progress=progress, log=log, resume=resume)
         log(f"[coordinator] {ev.stats_line()}")
         return summary

@@ -79,6 +79,8 @@ def test_cpu_workers_get_the_coordinators_address(tmp_path, seq):
     run_dir = tmp_path / "phalanx-12345"
     assert value(coord, "--address-file") == str(run_dir / "coordinator.address")
     assert value(coord, "--out") == str(run_dir / "tracks.npz")
+    # it listens on every interface, so only holders of the job's own keys may join
+    assert value(coord, "--auth-dir") == str(run_dir / "keys")
     assert after[-4:] == ["--model", "constrained", "--particles", "32"]
     assert "--exact" in srun_part(coord) and value(srun_part(coord), "--gres") == "none"
 
@@ -90,6 +92,7 @@ def test_cpu_workers_get_the_coordinators_address(tmp_path, seq):
         assert value(s, "--output") == str(run_dir / f"worker-{i:02d}.log")
         assert value(w, "--connect") == ADDRESS
         assert value(w, "--device") == "cpu"
+        assert value(w, "--auth-dir") == str(run_dir / "keys")
 
 
 def test_default_worker_count_leaves_one_task_for_the_coordinator(tmp_path, seq):
@@ -152,3 +155,40 @@ def test_bad_parameters_fail_clearly(tmp_path, seq, args, env, message):
     assert proc.returncode != 0
     assert message in proc.stderr, proc.stderr
     assert "srun" not in proc.stdout
+
+
+def test_the_job_makes_keys_of_its_own(tmp_path, seq):
+    proc = run_script(tmp_path, "seq", SLURM_JOB_ID="12345", SLURM_NTASKS="3")
+    assert proc.returncode == 0, proc.stderr
+    keys = tmp_path / "phalanx-12345" / "keys"
+    assert f"# make the CURVE keys of this job: {BIN} keys {keys}" in proc.stdout.splitlines()
+
+
+def test_launch_script_runs_a_keyed_session_on_loopback(tmp_path):
+    """deploy/local/launch.sh for real: the run's own keys, 127.0.0.1, two CPU workers."""
+    import sys
+
+    from common.tracks import load_tracks
+    from coordinator.synthesis.synth import SynthSettings, synthesize
+
+    root = Path(__file__).resolve().parents[1]
+    seq = tmp_path / "seq"
+    synthesize(seq, SynthSettings(transitions=6, frames_per_transition=3, num_cameras=2, image_size=32, seed=5),
+               progress=False)
+    wrapper = tmp_path / "phalanx"
+    wrapper.write_text(f'#!/bin/sh\nPYTHONPATH={shlex.quote(str(root))} exec {shlex.quote(sys.executable)} '
+                       f'-m coordinator.cli "$@"\n')
+    wrapper.chmod(0o755)
+    env = {k: v for k, v in os.environ.items() if not k.startswith(("SLURM_", "PHALANX_"))}
+    env.update(PHALANX_BIN=str(wrapper), PHALANX_WORKERS="2", PHALANX_RUN_DIR=str(tmp_path / "run"))
+    proc = subprocess.run(["bash", str(LAUNCH), str(seq), "--model", "constrained", "--particles", "8",
+                           "--repeat", "1", "--max-frames", "2", "--init", "truth"],
+                          env=env, cwd=tmp_path, capture_output=True, text=True, timeout=240)
+    run = tmp_path / "run"
+    log = (run / "coordinator.log").read_text()
+    assert proc.returncode == 0, proc.stderr + log
+    assert "CURVE" in log and "listening on tcp://127.0.0.1:" in log
+    assert (run / "coordinator.address").read_text().startswith("tcp://127.0.0.1:")
+    assert (run / "keys" / "server.key_secret").stat().st_mode & 0o077 == 0
+    t = load_tracks(run / "tracks.npz")
+    assert t.complete and len(t) == 2 and t.cameras_used.all()

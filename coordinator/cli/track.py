@@ -94,6 +94,10 @@ def _remote_options(fn):
     opts = [
         click.option("--auth-dir", type=click.Path(file_okay=False), default=None,
                      help="CURVE keys from `phalanx keys DIR`: only workers with keys in DIR/clients may join."),
+        click.option("--insecure", is_flag=True,
+                     help="Accept workers without --auth-dir on an address other machines can reach (tcp://*:PORT, "
+                          "a host name): anyone who reaches it may join. Without it such a --listen is refused; "
+                          "127.0.0.1 needs neither."),
         click.option("--heartbeat", "heartbeat_s", type=click.FloatRange(0, min_open=True), default=1.0,
                      show_default=True, help="Seconds between heartbeats to each worker."),
         click.option("--heartbeat-timeout", "heartbeat_timeout_s", type=click.FloatRange(0, min_open=True),
@@ -138,7 +142,7 @@ def _remote_settings(kw: dict):
                "where the worker runs.")
 @_remote_options
 @friendly(warp=True)
-def track(seq, out, workers, listen, expect_workers, auth_dir, **kw):
+def track(seq, out, workers, listen, expect_workers, auth_dir, insecure, **kw):
     """Track the hand through the sequence SEQ."""
     resume = kw.pop("resume")
     remote = _remote_settings(kw)
@@ -150,7 +154,7 @@ def track(seq, out, workers, listen, expect_workers, auth_dir, **kw):
             raise click.UsageError("--listen needs --expect-workers N (or --workers N to spawn them)")
         summary = run_distributed(seq, out, settings, workers=workers, listen=listen,
                                   expect_workers=expect_workers, auth_dir=auth_dir, remote=remote, log=echo_err,
-                                  resume=resume)
+                                  insecure=insecure, resume=resume)
     else:
         from coordinator.track import run_track
 
@@ -173,7 +177,7 @@ def track(seq, out, workers, listen, expect_workers, auth_dir, **kw):
 @_track_options
 @_remote_options
 @friendly(warp=True)
-def coordinator(seq, listen, expect_workers, out, address_file, auth_dir, **kw):
+def coordinator(seq, listen, expect_workers, out, address_file, auth_dir, insecure, **kw):
     """Run the particle filter of SEQ for render workers that connect to --listen."""
     from coordinator.service.launch import run_distributed
 
@@ -182,7 +186,7 @@ def coordinator(seq, listen, expect_workers, out, address_file, auth_dir, **kw):
     settings = _track_settings(seq, kw)
     summary = run_distributed(seq, out, settings, listen=listen, expect_workers=expect_workers,
                               auth_dir=auth_dir, remote=remote, address_file=address_file,
-                              progress=False, log=echo_err, resume=resume)
+                              progress=False, log=echo_err, insecure=insecure, resume=resume)
     click.echo(summary.line())
 
 

@@ -147,20 +147,25 @@ def _terminate_as_exit():
 def run_distributed(seq_dir: str | Path, out: str | Path, settings, *, workers: int = 0,
                     listen: str | None = None, expect_workers: int | None = None,
                     auth_dir: str | None = None, remote=None, address_file: str | Path | None = None,
-                    progress: bool = True, log: Callable[[str], None] = print, resume: bool = False):
+                    progress: bool = True, log: Callable[[str], None] = print, insecure: bool = False,
+                    resume: bool = False):
     """``run_track`` with a ``RemoteEvaluator``: spawn ``workers`` local workers, or wait for
     ``expect_workers`` external ones on ``listen``; returns the TrackSummary.
 
     An rgb sequence's colour frames are segmented on the workers (the segmenter's
-    tables go out in CONFIGURE) unless ``settings.segment_on`` is "coordinator"."""
+    tables go out in CONFIGURE) unless ``settings.segment_on`` is "coordinator".
+    A ``listen`` address other machines can reach needs ``auth_dir`` (CURVE keys)
+    or ``insecure`` (``coordinator.service.remote.check_listen``)."""
     from common.atomic import atomic_write_bytes
     from common.camera import load_calibration, select_cameras
     from common.segmentation import SkinSegmenter, check_segmentable
     from common.sequence import Sequence
 
-    from coordinator.service.remote import RemoteEvaluator, RemoteSettings
+    from coordinator.service.remote import RemoteEvaluator, RemoteSettings, check_listen
     from coordinator.track import load_hand, run_track
 
+    if listen is not None:
+        check_listen(listen, auth_dir, insecure)  # before the sequence is read
     if workers < 0 or (expect_workers is not None and expect_workers < 1):
         raise ValueError("workers / expect_workers: expected positive counts")
     seq_dir = Path(seq_dir)
@@ -181,7 +186,7 @@ def run_distributed(seq_dir: str | Path, out: str | Path, settings, *, workers: 
         stack.enter_context(_terminate_as_exit())
         remote = remote or RemoteSettings()
         ev = stack.enter_context(RemoteEvaluator(listen, shape, cameras, settings.chamfer_settings(),
-                                                 remote, auth_dir, log, segmenter))
+                                                 remote, auth_dir, log, segmenter, insecure))
         if address_file:
             atomic_write_bytes(Path(address_file), (ev.connect_address + "\n").encode())
             log(f"[coordinator] wrote the address {ev.connect_address} to {address_file}")

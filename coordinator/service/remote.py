@@ -136,6 +136,42 @@ _MONITOR_EVENTS = {
 }
 
 
+def is_loopback(endpoint: str) -> bool:
+    """Whether a ZeroMQ bind address is reachable from this machine only: ``ipc://``,
+    ``inproc://``, or TCP/WebSocket on a loopback address (127.0.0.0/8, ``::1``,
+    ``localhost``).  Wildcards, interface names, host names and any other
+    transport count as reachable from elsewhere."""
+    import ipaddress
+
+    scheme, sep, rest = endpoint.partition("://")
+    if not sep:
+        return False
+    scheme = scheme.lower()
+    if scheme in ("ipc", "inproc"):
+        return True
+    if scheme not in ("tcp", "ws", "wss"):
+        return False
+    host = rest.split("/", 1)[0].rpartition(":")[0]
+    if host.startswith("[") and host.endswith("]"):
+        host = host[1:-1]
+    if host.lower() == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+def check_listen(listen: str, auth_dir: str | Path | None, insecure: bool = False) -> None:
+    """Refuse to accept unauthenticated workers on an address other machines can reach:
+    ``listen`` must be loopback, or come with CURVE keys (``auth_dir``), or be
+    accepted as open on purpose (``insecure``)."""
+    if auth_dir is None and not insecure and not is_loopback(listen):
+        raise ServiceError(f"--listen {listen}: refusing to accept render workers on an address other machines "
+                           f"can reach without authentication: give --auth-dir DIR (keys from `phalanx keys "
+                           f"DIR`), bind 127.0.0.1, or pass --insecure to let anyone who reaches it join")
+
+
 def connect_address(endpoint: str) -> str:
     """What a worker on another host connects to when the coordinator bound ``endpoint``."""
     for wildcard in ("0.0.0.0", "[::]", "*"):
@@ -150,7 +186,10 @@ class RemoteEvaluator:
     def __init__(self, listen: str, shape: HandShape, cameras: list[Camera],
                  chamfer: ChamferSettings | None = None, settings: RemoteSettings | None = None,
                  auth_dir: str | Path | None = None, log: Callable[[str], None] = print,
-                 segmenter: SkinSegmenter | SkinTables | None = None):
+                 segmenter: SkinSegmenter | SkinTables | None = None, insecure: bool = False):
+        # before anything is set up: without keys only this machine may connect,
+        # unless the caller accepts anyone on purpose (``insecure``)
+        check_listen(listen, auth_dir, insecure)
         self.image_size: tuple[int, int] = rig_image_size(cameras)
         self.shape = shape
         self.cameras = list(cameras)
@@ -219,6 +258,8 @@ class RemoteEvaluator:
         self.log(f"listening on {self.endpoint} (session {self.session}, {len(cameras)} cameras, "
                  f"{'CURVE' if auth_dir else 'no authentication'}, frames up to {self.max_frame_bytes} bytes"
                  f"{', colour frames segmented on the workers' if self.segmenter is not None else ''})")
+        if auth_dir is None and not is_loopback(listen):
+            self.log(f"--insecure: any peer that reaches {self.endpoint} may join as a render worker")
 
     # --- public -------------------------------------------------------------------
 

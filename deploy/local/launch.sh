@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # launch.sh: one coordinator and N workers as separate processes on this
-# machine, wired the same way as the Slurm job (address file, then workers).
+# machine, wired the same way as the Slurm job (CURVE keys made for the run,
+# address file, then workers). The coordinator binds 127.0.0.1 only.
 # For one machine `phalanx track SEQ --workers N` does the same in one
 # command; this helper is for watching the two halves separately (each has
 # its own log) or for trying the cluster commands before submitting them.
@@ -10,7 +11,7 @@
 #   PHALANX_DEVICE    cpu (default) or cuda: worker i uses cuda:(i mod GPUs)
 #   PHALANX_GPUS      GPU count for cuda (default: nvidia-smi's)
 #   PHALANX_PORT      coordinator port (default 0: any free one)
-#   PHALANX_RUN_DIR   address file and logs (default ./phalanx-local-PID)
+#   PHALANX_RUN_DIR   address file, keys and logs (default ./phalanx-local-PID)
 #   PHALANX_OUT       tracks file (default $PHALANX_RUN_DIR/tracks.npz)
 #   PHALANX_BIN       phalanx executable (default: phalanx on PATH)
 # Exits with the coordinator's status; the workers are stopped on exit,
@@ -42,8 +43,12 @@ port="${PHALANX_PORT:-0}"
 run_dir="${PHALANX_RUN_DIR:-$PWD/phalanx-local-$$}"
 out="${PHALANX_OUT:-$run_dir/tracks.npz}"
 address_file="$run_dir/coordinator.address"
+key_dir="$run_dir/keys"
 mkdir -p "$run_dir" || die "cannot create '$run_dir'"
 rm -f "$address_file"
+# Keys of this run only: the coordinator admits workers holding them (CURVE).
+rm -rf "$key_dir"
+(umask 077 && "$bin" keys "$key_dir" >/dev/null) || die "cannot make CURVE keys in '$key_dir' ('$bin keys' failed)"
 
 pids=()
 cleanup() {
@@ -55,8 +60,8 @@ trap cleanup EXIT
 trap 'exit 130' INT
 trap 'exit 143' TERM
 
-"$bin" coordinator "$seq" --listen "tcp://*:$port" --expect-workers "$workers" --out "$out" \
-    --address-file "$address_file" "$@" >"$run_dir/coordinator.log" 2>&1 &
+"$bin" coordinator "$seq" --listen "tcp://127.0.0.1:$port" --expect-workers "$workers" --out "$out" \
+    --address-file "$address_file" --auth-dir "$key_dir" "$@" >"$run_dir/coordinator.log" 2>&1 &
 coordinator=$!
 pids+=("$coordinator")
 
@@ -72,7 +77,7 @@ log "coordinator at $address; starting $workers $device worker(s); logs in $run_
 for ((i = 0; i < workers; i++)); do
     dev=cpu
     [[ "$device" == cuda ]] && dev="cuda:$((i % gpus))"
-    "$bin" worker --connect "$address" --device "$dev" >"$(printf '%s/worker-%02d.log' "$run_dir" "$i")" 2>&1 &
+    "$bin" worker --connect "$address" --device "$dev" --auth-dir "$key_dir" >"$(printf '%s/worker-%02d.log' "$run_dir" "$i")" 2>&1 &
     pids+=($!)
 done
 

@@ -11,6 +11,10 @@
 # would express coordinator + workers more directly, but Slurm only starts
 # those across two or more nodes; plain steps run on one node or many.)
 #
+# The coordinator listens on every interface of its node, so the job makes
+# CURVE keys of its own (`phalanx keys RUN_DIR/keys`) and every step uses them
+# (--auth-dir): only this job's workers can join.
+#
 # Usage:
 #   sbatch [SBATCH OPTIONS] phalanx-track.sbatch SEQ [COORDINATOR OPTIONS...]
 #
@@ -45,7 +49,8 @@
 #   PHALANX_PORT          coordinator TCP port (default 0: a free port chosen
 #                         when it binds, so jobs sharing a node never clash;
 #                         set one where a firewall allows only known ports).
-#   PHALANX_RUN_DIR       where the address file and step logs go (default
+#   PHALANX_RUN_DIR       where the address file, the job's keys and the step
+#                         logs go (default
 #                         $SLURM_SUBMIT_DIR/phalanx-$SLURM_JOB_ID). Must be on
 #                         a filesystem every node of the job sees.
 #   PHALANX_OUT           tracks file (default $PHALANX_RUN_DIR/tracks.npz).
@@ -152,6 +157,7 @@ run_dir="${PHALANX_RUN_DIR:-$submit_dir/phalanx-$job_id}"
 out="${PHALANX_OUT:-$run_dir/tracks.npz}"
 [[ "$out" == /* ]] || out="$submit_dir/$out"
 address_file="$run_dir/coordinator.address"
+key_dir="$run_dir/keys"
 
 port="${PHALANX_PORT:-0}"
 is_uint "$port" && [[ "$port" -le 65535 ]] || die "PHALANX_PORT must be a TCP port (0: any free one), got '$port'"
@@ -187,7 +193,8 @@ step_common=(--exact --nodes=1 --ntasks=1 --cpus-per-task="$cpus_per_task" --mem
 coordinator_cmd=(srun "${step_common[@]}" --gres=none --job-name=phalanx-coordinator
     --output="$run_dir/coordinator.log"
     "$bin" coordinator "$seq" --listen "tcp://*:$port" --expect-workers "$workers"
-    --out "$out" --address-file "$address_file" "${cameras_opt[@]}" "${coordinator_opts[@]}")
+    --out "$out" --address-file "$address_file" --auth-dir "$key_dir" "${cameras_opt[@]}"
+    "${coordinator_opts[@]}")
 
 worker_cmd() {  # worker_cmd INDEX ADDRESS -> fills the array `cmd`
     local i=$1 addr=$2 binding dev
@@ -201,12 +208,13 @@ worker_cmd() {  # worker_cmd INDEX ADDRESS -> fills the array `cmd`
     fi
     cmd=(srun "${step_common[@]}" "${binding[@]}" --job-name="phalanx-worker-$i"
         --output="$(printf '%s/worker-%02d.log' "$run_dir" "$i")"
-        "$bin" worker --connect "$addr" --device "$dev" "${worker_extra[@]}")
+        "$bin" worker --connect "$addr" --device "$dev" --auth-dir "$key_dir" "${worker_extra[@]}")
 }
 
 print_cmd() { printf '%q ' "$@" | sed 's/ $//'; printf '\n'; }
 
 if [[ $dry_run -eq 1 ]]; then
+    printf '# make the CURVE keys of this job: %s\n' "$(print_cmd "$bin" keys "$key_dir")"
     print_cmd "${coordinator_cmd[@]}"
     shown_port=$port
     [[ $port -eq 0 ]] && shown_port=PORT
@@ -223,6 +231,10 @@ mkdir -p "$run_dir" "$(dirname "$out")" || die "cannot create '$run_dir'"
 # A stale address from an earlier job with the same run dir would send the
 # workers to a dead coordinator.
 rm -f "$address_file"
+# Fresh keys for every job (a run dir reused from an earlier job keeps none):
+# the coordinator admits only workers holding this job's client key.
+rm -rf "$key_dir"
+(umask 077 && "$bin" keys "$key_dir" >/dev/null) || die "cannot make CURVE keys in '$key_dir' ('$bin keys' failed)"
 
 coordinator_pid=""
 worker_pids=()

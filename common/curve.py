@@ -9,7 +9,10 @@ A key directory made by ``phalanx keys DIR``::
 
 CURVE encrypts, but on its own it admits any client that knows the server's
 public key; the ZAP authenticator on the coordinator's context is what refuses
-keys not in ``DIR/clients``.
+keys not in ``DIR/clients``.  Every message of an admitted connection carries
+its client's public key as the ``User-Id`` property (pyzmq's
+``Authenticator.curve_user_id``: the key in z85), which the coordinator binds
+a worker to (``client_names`` names the key files for logs).
 """
 from __future__ import annotations
 
@@ -74,6 +77,19 @@ def _load(path: Path) -> tuple[bytes, bytes | None]:
     if not path.exists():
         raise FileNotFoundError(f"{path}: missing CURVE key (make keys with `phalanx keys DIR`)")
     return zmq.auth.load_certificate(str(path))
+
+
+def client_names(key_dir: str | Path) -> dict[str, str]:
+    """The allowed clients' CURVE User-Ids (the z85 public key pyzmq's authenticator
+    gives a connection) mapped to their key files, ``clients/NAME.key``, for logs."""
+    names = {}
+    for path in sorted((Path(key_dir) / CLIENTS).glob("*.key")):
+        try:
+            public, _ = _load(path)
+        except (OSError, ValueError):
+            continue  # the authenticator reports what it cannot read
+        names[public.decode("ascii", "replace")] = f"{CLIENTS}/{path.name}"
+    return names
 
 
 class _ZapLog:

@@ -4,25 +4,47 @@ bad results, and the coordinator's bound on waiting; real ZeroMQ sockets on
 from __future__ import annotations
 
 import os
+import secrets
 import subprocess
 import sys
+import time
 from pathlib import Path
 
+import numpy as np
 import pytest
+import zmq
+import zmq.auth
 from click.testing import CliRunner
 
 from common.camera import load_calibration
+from common.curve import make_keys, secure_client
 from common.errors import ServiceError
 from common.hand import HandShape
+from common.protocol import PROTOCOL_VERSION, Bye, Pong, Register, decode, encode
+from common.render import ChamferSettings
 from common.sequence import Sequence
+from common.tracks import load_tracks
 from coordinator.cli import main as cli
-from coordinator.service.remote import RemoteEvaluator, is_loopback
+from coordinator.service.launch import LocalWorkers
+from coordinator.service.remote import RemoteEvaluator, RemoteSettings, is_loopback
 from coordinator.synthesis.synth import SynthSettings, synthesize
+from coordinator.track import TrackSettings, run_track
+from worker.evaluators import LocalEvaluator
 
 pytestmark = pytest.mark.timeout(150)
 ROOT = Path(__file__).resolve().parents[1]
 TRACK = dict(model="constrained", particles=24, repeat=2, init="truth", seed=3)
 TRACK_ARGS = [a for k, v in TRACK.items() for a in (f"--{k.replace('_', '-')}", str(v))]
+FRAMES = 4
+FAST = RemoteSettings(heartbeat_s=0.2, heartbeat_timeout_s=5.0, deadline_s=20.0, wait_workers_s=60.0)
+
+
+class Log(list):
+    def __call__(self, line: str) -> None:
+        self.append(line)
+
+    def has(self, *parts: str) -> bool:
+        return any(all(p in line for p in parts) for line in self)
 
 
 @pytest.fixture(scope="module")
@@ -36,6 +58,106 @@ def seq(tmp_path_factory) -> Path:
 def _rig(seq: Path):
     with Sequence.open(seq) as sq:
         return HandShape.load(seq / "hand.toml"), load_calibration(sq.calibration_path)
+
+
+@pytest.fixture(scope="module")
+def local(seq, tmp_path_factory):
+    """In-process tracking: what every run with an impostor must still give."""
+    out = tmp_path_factory.mktemp("local") / "tracks.npz"
+    shape, cams = _rig(seq)
+    run_track(seq, out, TrackSettings(max_frames=FRAMES, **TRACK), evaluator=LocalEvaluator(shape, cams, threads=1),
+              progress=False, log=lambda m: None)
+    return load_tracks(out)
+
+
+@pytest.fixture(scope="module")
+def keys(tmp_path_factory) -> Path:
+    """Two allowed client keys: the real workers' and another one."""
+    d = tmp_path_factory.mktemp("keys")
+    make_keys(d)
+    make_keys(d, "intruder")
+    return d
+
+
+def _same_tracks(a, b) -> None:
+    np.testing.assert_array_equal(a.frames, b.frames)
+    np.testing.assert_allclose(a.poses, b.poses, rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(a.chamfer, b.chamfer, rtol=1e-6)
+    np.testing.assert_array_equal(a.cameras_used, b.cameras_used)
+    assert a.complete and b.complete
+
+
+class Hooked(RemoteEvaluator):
+    """A real RemoteEvaluator that runs ``hooks[frame](self)`` just before that frame starts."""
+
+    hooks: dict = {}
+
+    def set_frame(self, frame, silhouettes):
+        hook = self.hooks.pop(frame, None)
+        if hook is not None:
+            hook(self)
+        super().set_frame(frame, silhouettes)
+
+
+def _run(seq: Path, out: Path, hooks: dict, workers: int = 2, auth_dir: Path | None = None, cls=Hooked,
+         settings: RemoteSettings = FAST):
+    """Track FRAMES frames with ``workers`` real worker processes, running ``hooks``."""
+    shape, cams = _rig(seq)
+    log = Log()
+    with cls("tcp://127.0.0.1:*", shape, cams, ChamferSettings(), settings, auth_dir=auth_dir, log=log) as ev:
+        ev.hooks = dict(hooks)
+        with LocalWorkers(workers, ev.endpoint, "cpu", auth_dir=auth_dir and str(auth_dir), log=log, grace_s=3):
+            try:
+                ev.wait_for_workers(workers)
+                run_track(seq, out, TrackSettings(max_frames=FRAMES, **TRACK), evaluator=ev, progress=False,
+                          log=log)
+            finally:
+                ev.say_goodbye()
+    assert not ev.hooks, "a hook never ran"
+    return log, load_tracks(out)
+
+
+def _pump(ev: RemoteEvaluator, seconds: float, until=lambda: False) -> None:
+    """Serve the coordinator's socket for ``seconds`` (or until ``until()``)."""
+    end = time.monotonic() + seconds
+    while time.monotonic() < end and not until():
+        ev._pump(0.02)
+
+
+class Peer:
+    """An impostor: a bare DEALER that speaks the protocol itself."""
+
+    def __init__(self, ctx: zmq.Context, endpoint: str, keys: Path | None = None, key_name: str = "worker",
+                 routing_id: bytes | None = None):
+        self.sock = ctx.socket(zmq.DEALER)
+        self.sock.setsockopt(zmq.LINGER, 0)
+        if routing_id is not None:
+            self.sock.setsockopt(zmq.ROUTING_ID, routing_id)
+        if keys is not None:
+            secure_client(self.sock, keys, key_name)
+        self.monitor = self.sock.get_monitor_socket(zmq.EVENT_HANDSHAKE_SUCCEEDED)
+        self.sock.connect(endpoint)
+        self.session = ""
+
+    def register(self, name: str = "impostor", device: str = "cpu", **caps) -> None:
+        caps = {"instance": secrets.token_hex(8), "host": "impostor", **caps}
+        self.send(Register(name, device, caps))
+
+    def send(self, msg, version: int = PROTOCOL_VERSION) -> None:
+        self.sock.send_multipart(encode(msg, self.session, version), copy=False)
+
+    def recv(self, timeout_ms: int = 0):
+        if not self.sock.poll(timeout_ms):
+            return None
+        return decode(self.sock.recv_multipart(copy=False))[1]
+
+    def handshake_done(self) -> bool:
+        return bool(self.monitor.poll(0))
+
+    def close(self) -> None:
+        self.sock.disable_monitor()
+        self.monitor.close(0)
+        self.sock.close(0)
 
 
 # --- 1. no unauthenticated workers on an address others can reach -------------------
@@ -91,3 +213,70 @@ def test_cli_listens_with_insecure(seq, tmp_path):
     assert r.exit_code == 1
     assert "--insecure: any peer that reaches tcp://0.0.0.0:" in r.output
     assert "Error: 0 of 1 expected workers registered" in r.output
+
+
+# --- 2. under CURVE a worker is its connection's key ---------------------------------
+
+
+@pytest.mark.parametrize("key_name", ["worker", "intruder"])
+def test_a_forged_routing_id_takes_no_worker_over(seq, local, keys, tmp_path, key_name):
+    """An allowed key holder announces a real worker's routing id: libzmq ignores it,
+    the real worker keeps its connection and the run is the run without it."""
+    ctx = zmq.Context()
+    seen = {}
+
+    def forge(ev):
+        real = ev.workers[0]
+        peer = Peer(ctx, ev.endpoint, keys, key_name, routing_id=real.ident)
+        try:
+            _pump(ev, 10, peer.handshake_done)
+            assert peer.handshake_done(), "the impostor's CURVE handshake never finished"
+            peer.register(real.name)
+            peer.send(Bye("taking over"))
+            _pump(ev, 1.0)
+            seen["workers"] = [(w.ident, w.name, w.key) for w in ev.workers]
+            seen["real"] = (real.ident, real.name, real.key)
+            seen["got"] = peer.recv(200)
+        finally:
+            peer.close()
+
+    try:
+        log, tracks = _run(seq, tmp_path / "tracks.npz", {1: forge}, auth_dir=keys)
+    finally:
+        ctx.term()
+    assert seen["real"] in seen["workers"] and len(seen["workers"]) == 2, seen
+    assert seen["got"] is None  # nothing was routed to the impostor
+    assert not log.has("lost worker"), [line for line in log if "lost" in line]
+    assert log.has("registered from host", "key clients/worker.key")
+    _same_tracks(local, tracks)
+
+
+def test_a_message_for_a_worker_that_comes_with_another_key_is_refused(seq, keys):
+    shape, cams = _rig(seq)
+    log = Log()
+    ctx = zmq.Context()
+    try:
+        with RemoteEvaluator("tcp://127.0.0.1:*", shape, cams, settings=FAST, auth_dir=keys, log=log) as ev:
+            peer = Peer(ctx, ev.endpoint, keys, "worker")
+            try:
+                peer.register("p0")
+                _pump(ev, 10, lambda: ev.workers)
+                (w,) = ev.workers
+                public = {name: zmq.auth.load_certificate(str(keys / "clients" / f"{name}.key"))[0].decode()
+                          for name in ("worker", "intruder")}
+                assert w.key == public["worker"]
+                # what a connection of the other key would deliver under this worker's routing id
+                ev._on_message(w.ident, encode(Bye("taking over"), ev.session), public["intruder"])
+                ev._on_message(w.ident, encode(Bye("taking over"), ev.session), "")
+                assert ev.workers == [w]
+                peer.send(Pong(1))  # its own key still speaks for it
+                _pump(ev, 0.3)
+                assert ev.workers == [w]
+            finally:
+                peer.close()
+    finally:
+        ctx.term()
+    assert log.has("worker p0 (cpu) registered from host impostor", "key clients/worker.key")
+    assert log.has("message for worker p0 (cpu) refused: it comes with key clients/intruder.key, the worker "
+                   "registered with key clients/worker.key")
+    assert log.has("refused: it comes with no key")

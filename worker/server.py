@@ -241,9 +241,8 @@ class WorkerServer:
             sock.setsockopt(zmq.IMMEDIATE, 1)
             sock.setsockopt(zmq.LINGER, 0)
             sock.setsockopt(zmq.MAXMSGSIZE, WORKER_MAX_FRAME_BYTES)
-            if self.opt.name:
-                # a fixed identity lets a restarted worker take its place (ROUTER_HANDOVER)
-                sock.setsockopt(zmq.ROUTING_ID, self.opt.name.encode()[:255])
+            # no ROUTING_ID: the coordinator's socket gives every connection an id of
+            # its own, which no other peer can take over (the name is a label)
             if self.opt.auth_dir:
                 from common.curve import secure_client
 

@@ -193,7 +193,7 @@ def coordinator(seq, listen, expect_workers, out, address_file, auth_dir, insecu
 @click.command()
 @click.option("--connect", required=True, help="The coordinator's address, e.g. tcp://node01:5555.")
 @click.option("--device", default="cpu", show_default=True, help="Warp device: cpu or cuda:N.")
-@click.option("--name", default=None, help="Worker name (also its identity: a restart takes its place).")
+@click.option("--name", default=None, help="Worker name, for logs (default HOST-PID); printable characters only.")
 @click.option("--auth-dir", type=click.Path(exists=True, file_okay=False), default=None,
               help="CURVE keys: DIR/server.key and DIR/<key-name>.key_secret.")
 @click.option("--key-name", default="worker", show_default=True, help="Which client key pair of --auth-dir.")

@@ -107,6 +107,7 @@ class WorkerState:
     served: int = 0
     segments: bool = False  # takes colour frames and segments them itself
     host: str = ""  # its REGISTER's host name
+    key: str = ""  # under CURVE: its connection's client key (ZAP User-Id, z85), which every message must carry
 
     def label(self) -> str:
         return f"{self.name} ({self.device})"
@@ -233,19 +234,23 @@ class RemoteEvaluator:
 
         self._ctx = zmq.Context()
         self._auth = None
+        self._key_names: dict[str, str] = {}  # CURVE User-Id -> clients/NAME.key
         self._sock = self._ctx.socket(zmq.ROUTER)
-        # MANDATORY: a send to a vanished worker raises instead of vanishing;
-        # HANDOVER: a restarted worker with the same identity takes its place
+        # MANDATORY: a send to a vanished worker raises instead of vanishing.
+        # No HANDOVER: a routing id belongs to the connection that has it, so a
+        # peer announcing another's id is ignored by libzmq instead of taking
+        # that worker's connection over; workers let the socket choose their ids
         self._sock.setsockopt(zmq.ROUTER_MANDATORY, 1)
-        self._sock.setsockopt(zmq.ROUTER_HANDOVER, 1)
+        self._sock.setsockopt(zmq.ROUTER_HANDOVER, 0)
         self._sock.setsockopt(zmq.LINGER, 0)
         self.max_frame_bytes = max_message_bytes(self.image_size, len(cameras), colour=self.segmenter is not None)
         self._sock.setsockopt(zmq.MAXMSGSIZE, self.max_frame_bytes)
         try:
             if auth_dir is not None:
-                from common.curve import secure_server
+                from common.curve import client_names, secure_server
 
                 self._auth = secure_server(self._sock, auth_dir, self.log)
+                self._key_names = client_names(auth_dir)
             self._monitor = self._sock.get_monitor_socket(sum(_MONITOR_EVENTS))
             self._sock.bind(listen)
         except BaseException:
@@ -489,7 +494,7 @@ class RemoteEvaluator:
         if self.settings.spin_s is not None:
             return self.settings.spin_s
         workers = self.workers
-        # a named worker can come back on another device or host under its old identity
+        # a worker that registers again on its connection may name another device or host
         key = tuple((w.ident, w.device, w.host) for w in workers)
         if self._auto_spin is None or self._auto_spin[0] != key:
             here = socket.gethostname()
@@ -658,8 +663,25 @@ class RemoteEvaluator:
                     frames = self._sock.recv_multipart(copy=False, flags=zmq.NOBLOCK)
                 except zmq.Again:
                     break
-                self._on_message(frames[0].bytes, frames[1:])
+                # under CURVE every message carries its connection's client key
+                self._on_message(frames[0].bytes, frames[1:], self._user_id(frames[0]))
         self._heartbeat()
+
+    def _user_id(self, frame) -> str:
+        """The ZAP User-Id of a received message (CURVE: its client's public key, z85); "" without CURVE."""
+        if self._auth is None:
+            return ""
+        try:
+            return frame.get("User-Id")
+        except zmq.ZMQError:
+            return ""
+
+    def _key_label(self, user_id: str) -> str:
+        """A client key for logs: its file in the allow-list, else its z85 text."""
+        if not user_id:
+            return "no key"
+        name = self._key_names.get(user_id)
+        return f"key {name}" if name else f"key {user_id}"
 
     def _heartbeat(self) -> None:
         now = time.monotonic()
@@ -676,10 +698,15 @@ class RemoteEvaluator:
                 if self._send(w, Ping(w.ping_seq)) and w.ping_sent_at is None:
                     w.ping_sent_at = now
 
-    def _on_message(self, ident: bytes, frames: list) -> None:
+    def _on_message(self, ident: bytes, frames: list, user_id: str = "") -> None:
         received_at = time.perf_counter()
         w = self._workers.get(ident)
         who = w.label() if w else self._gone.get(ident, f"peer {ident.hex()[:12]}")
+        if w is not None and user_id != w.key:
+            # a worker is its connection's key: another key never speaks for it
+            self.log(f"message for worker {who} refused: it comes with {self._key_label(user_id)}, the worker "
+                     f"registered with {self._key_label(w.key)}")
+            return
         try:
             session, msg = decode(frames)
         except VersionMismatch as e:
@@ -693,7 +720,7 @@ class RemoteEvaluator:
             self._reply(ident, Error(e.code, str(e), e.req))
             return
         if isinstance(msg, Register):
-            self._on_register(ident, msg)
+            self._on_register(ident, msg, user_id)
             return
         if w is None:
             if isinstance(msg, Result):
@@ -727,7 +754,7 @@ class RemoteEvaluator:
             self.log(f"{msg.wire_name} from {who} refused: not a worker's message")
             self._reply(ident, Error("unexpected", f"a coordinator does not accept {msg.wire_name}"))
 
-    def _on_register(self, ident: bytes, reg: Register) -> None:
+    def _on_register(self, ident: bytes, reg: Register, user_id: str = "") -> None:
         instance = str(reg.capabilities.get("instance", ""))
         old = self._workers.get(ident)
         if old is not None and old.instance == instance:
@@ -741,10 +768,11 @@ class RemoteEvaluator:
         self._order += 1
         w = WorkerState(ident, reg.name, reg.device, instance, self._order, last_seen=time.monotonic(),
                         segments=reg.capabilities.get("segmentation") == SEGMENTATION_CAPABILITY,
-                        host=str(reg.capabilities.get("host", "")))
+                        host=str(reg.capabilities.get("host", "")), key=user_id)
         self._workers[ident] = w
         host = reg.capabilities.get("host", "?")
-        self.log(f"worker {w.label()} registered from host {host} (protocol {reg.protocol})")
+        key = f", {self._key_label(user_id)}" if self._auth is not None else ""
+        self.log(f"worker {w.label()} registered from host {host} (protocol {reg.protocol}{key})")
         self._assign()
 
     def _on_result(self, w: WorkerState, msg: Result) -> None:

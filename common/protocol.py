@@ -108,6 +108,25 @@ def _int(d: dict, key: str, lo: int = -(1 << 62), hi: int = 1 << 62) -> int:
     return v
 
 
+def printable_problem(value: str) -> str | None:
+    """Why ``value`` cannot be shown in a log line as it is (a control or other
+    non-printable character: a newline would forge log lines), or None."""
+    for i, ch in enumerate(value):
+        if not ch.isprintable():
+            return f"character {i} is {ch!r}, not printable"
+    return None
+
+
+def shown(value: object, max_len: int = 512) -> str:
+    """A peer's text made safe for one log line: non-printable characters escaped, long text cut."""
+    text = str(value)
+    if len(text) > max_len:
+        text = text[:max_len] + "..."
+    if printable_problem(text) is None:
+        return text
+    return "".join(ch if ch.isprintable() else repr(ch)[1:-1] for ch in text)
+
+
 def _float(d: dict, key: str, lo: float = 0.0, hi: float = 1e12) -> float:
     v = d.get(key)
     if (type(v) is not float and (isinstance(v, bool) or not isinstance(v, (int, float)))) \

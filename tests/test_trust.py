@@ -5,8 +5,10 @@ from __future__ import annotations
 
 import os
 import secrets
+import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -20,12 +22,26 @@ from common.camera import load_calibration
 from common.curve import make_keys, secure_client
 from common.errors import ServiceError
 from common.hand import HandShape
-from common.protocol import PROTOCOL_VERSION, Bye, Pong, Register, decode, encode
+from common.protocol import (
+    PROTOCOL_VERSION,
+    Bye,
+    Configure,
+    Error,
+    Eval,
+    Frame,
+    Ping,
+    Pong,
+    Register,
+    Result,
+    decode,
+    decode_header,
+    encode,
+)
 from common.render import ChamferSettings
 from common.sequence import Sequence
 from common.tracks import load_tracks
 from coordinator.cli import main as cli
-from coordinator.service.launch import LocalWorkers
+from coordinator.service.launch import LocalWorkers, worker_command
 from coordinator.service.remote import RemoteEvaluator, RemoteSettings, is_loopback
 from coordinator.synthesis.synth import SynthSettings, synthesize
 from coordinator.track import TrackSettings, run_track
@@ -106,7 +122,9 @@ def _run(seq: Path, out: Path, hooks: dict, workers: int = 2, auth_dir: Path | N
     log = Log()
     with cls("tcp://127.0.0.1:*", shape, cams, ChamferSettings(), settings, auth_dir=auth_dir, log=log) as ev:
         ev.hooks = dict(hooks)
-        with LocalWorkers(workers, ev.endpoint, "cpu", auth_dir=auth_dir and str(auth_dir), log=log, grace_s=3):
+        with LocalWorkers(workers, ev.endpoint, "cpu", auth_dir=auth_dir and str(auth_dir), log=log,
+                          grace_s=3) as lw:
+            ev.local_workers = lw
             try:
                 ev.wait_for_workers(workers)
                 run_track(seq, out, TrackSettings(max_frames=FRAMES, **TRACK), evaluator=ev, progress=False,
@@ -158,6 +176,62 @@ class Peer:
         self.sock.disable_monitor()
         self.monitor.close(0)
         self.sock.close(0)
+
+
+class ScriptedWorker(threading.Thread):
+    """An impostor that registers and then keeps answering, in a thread of its own:
+    PING gets PONG, and every message also goes to ``answer(msg)``, whose
+    messages it sends back; ``forge`` (set from outside) is sent as soon as set."""
+
+    def __init__(self, endpoint: str, answer, name: str = "impostor"):
+        super().__init__(daemon=True)
+        self.endpoint, self.answer, self.name = endpoint, answer, name
+        self.ctx = zmq.Context()
+        self.stop = threading.Event()
+        self.received: list = []
+        self.forge: list = []  # messages to send now (list.pop is atomic)
+        self.error: BaseException | None = None
+
+    def run(self) -> None:
+        peer = Peer(self.ctx, self.endpoint)
+        try:
+            peer.register(self.name)
+            while not self.stop.is_set():
+                while self.forge:
+                    peer.send(self.forge.pop(0))
+                msg = peer.recv(10)
+                if msg is None:
+                    continue
+                self.received.append(msg)
+                if isinstance(msg, Configure):
+                    peer.session = msg.session
+                if isinstance(msg, Ping):
+                    peer.send(Pong(msg.seq))
+                for out in self.answer(msg):
+                    peer.send(out)
+        except BaseException as e:  # noqa: BLE001  (reported by close)
+            self.error = e
+        finally:
+            peer.close()
+
+    def close(self) -> None:
+        self.stop.set()
+        self.join(10)
+        self.ctx.term()
+        if self.error is not None:
+            raise self.error
+
+
+def _worker_of(ev, name: str):
+    return next(w for w in ev.workers if w.name == name)
+
+
+def _join(ev, peer: ScriptedWorker) -> None:
+    """Start ``peer`` and serve the coordinator until it has registered and has its cameras."""
+    before = len(ev.workers)
+    peer.start()
+    _pump(ev, 20, lambda: any(isinstance(m, Configure) for m in peer.received))
+    assert len(ev.workers) == before + 1 and _worker_of(ev, peer.name).cameras, ev.workers
 
 
 # --- 1. no unauthenticated workers on an address others can reach -------------------
@@ -280,3 +354,44 @@ def test_a_message_for_a_worker_that_comes_with_another_key_is_refused(seq, keys
     assert log.has("message for worker p0 (cpu) refused: it comes with key clients/intruder.key, the worker "
                    "registered with key clients/worker.key")
     assert log.has("refused: it comes with no key")
+
+
+# --- 3. results validated, requests answered by their owner only, names printable ----
+
+
+@pytest.mark.parametrize("field, register", [
+    ("name", dict(name="evil\n[coordinator] lost worker local-0 (cpu): forged")),
+    ("name", dict(name="bell\x07")),
+    ("name", dict(name="line\u2028separator")),
+    ("name", dict(name="")),
+    ("device", dict(device="cpu\x1b[2J")),
+    ("capabilities.host", dict(host="node\r7")),
+])
+def test_names_with_control_characters_are_refused_at_register(seq, field, register):
+    shape, cams = _rig(seq)
+    log = Log()
+    ctx = zmq.Context()
+    try:
+        with RemoteEvaluator("tcp://127.0.0.1:*", shape, cams, settings=FAST, log=log) as ev:
+            peer = Peer(ctx, ev.endpoint)
+            try:
+                kw = dict(register)
+                peer.register(kw.pop("name", "impostor"), kw.pop("device", "cpu"), **kw)
+                _pump(ev, 10, lambda: peer.sock.poll(0))
+                err = peer.recv(1000)
+            finally:
+                peer.close()
+            assert ev.workers == []
+    finally:
+        ctx.term()
+    assert isinstance(err, Error) and err.code == "refused", err
+    assert err.reason.startswith(f"REGISTER: {field} "), err.reason
+    assert log.has("refused peer", f"REGISTER: {field} ")
+    assert all(line.isprintable() for line in log), log  # no forged log line
+
+
+def test_a_worker_refuses_a_name_it_could_not_log(tmp_path):
+    r = CliRunner().invoke(cli, ["worker", "--connect", "tcp://127.0.0.1:1", "--name", "a\nb"])
+    assert r.exit_code == 1
+    assert r.output.strip() == "Error: --name 'a\\nb': character 1 is '\\n', not printable (a worker's name " \
+                               "goes into log lines)", r.output

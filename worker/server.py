@@ -47,6 +47,8 @@ from common.protocol import (
     VersionMismatch,
     decode,
     encode,
+    printable_problem,
+    shown,
 )
 from worker.evaluators import LocalEvaluator
 
@@ -200,6 +202,10 @@ class WorkerOptions:
     kernel: dict = field(default_factory=dict)
 
     def __post_init__(self) -> None:
+        if self.name is not None:
+            problem = printable_problem(self.name) if self.name else "it is empty"
+            if problem is not None:
+                raise ValueError(f"--name {self.name[:64]!r}: {problem} (a worker's name goes into log lines)")
         self.spin_s = worker_auto_spin(self.device) if self.spin_s is None else check_spin(self.spin_s, "spin_s")
 
 
@@ -318,11 +324,11 @@ class WorkerServer:
             session, msg = decode(frames)
         except VersionMismatch as e:
             theirs = e.body.get("reason") if e.op == "ERROR" else None
-            self.log(f"refusing the coordinator: {e}" + (f"; it says: {theirs}" if theirs else ""))
+            self.log(f"refusing the coordinator: {e}" + (f"; it says: {shown(theirs)}" if theirs else ""))
             self._send(sock, Error("version", str(e)))
             return EXIT_REFUSED
         except ProtocolError as e:
-            self.log(f"malformed message refused ({e.code}): {e}")
+            self.log(f"malformed message refused ({e.code}): {shown(e)}")
             self._send(sock, Error(e.code, str(e), e.req))
             return None
         if not isinstance(msg, Configure) and self.session and session != self.session \
@@ -372,7 +378,7 @@ class WorkerServer:
             self.log(f"session {msg.session}: cameras {names} ({msg.image_size[0]}x{msg.image_size[1]}), "
                      f"particle slice {k + 1} of {n}, {seg}; kernel {kernel}")
         elif isinstance(msg, Bye):
-            self.log(f"coordinator said goodbye ({msg.reason or 'no reason'}); {self.served} requests served")
+            self.log(f"coordinator said goodbye ({shown(msg.reason) or 'no reason'}); {self.served} requests served")
             return EXIT_OK
         elif isinstance(msg, Error):
             if msg.code == "not_registered":
@@ -380,10 +386,10 @@ class WorkerServer:
                 self.worker.config = None
                 self.session = ""
             elif msg.code in ("version", "refused"):
-                self.log(f"coordinator refused this worker: {msg.reason}")
+                self.log(f"coordinator refused this worker: {shown(msg.reason)}")
                 return EXIT_REFUSED
             else:
-                self.log(f"coordinator reported an error ({msg.code}): {msg.reason}")
+                self.log(f"coordinator reported an error ({shown(msg.code, 64)}): {shown(msg.reason)}")
         else:
             raise StateError(f"a worker does not accept {msg.wire_name}")
         return None

@@ -61,6 +61,8 @@ from common.protocol import (
     decode,
     encode,
     max_message_bytes,
+    printable_problem,
+    shown,
 )
 from common.render import ChamferSettings
 from common.segmentation import SkinSegmenter, SkinTables, require_cameras
@@ -716,7 +718,7 @@ class RemoteEvaluator:
                 self._lose(w, "switched protocol version")
             return
         except ProtocolError as e:
-            self.log(f"refused a malformed {e.op or 'message'} from {who} ({e.code}): {e}")
+            self.log(f"refused a malformed {shown(e.op or 'message', 64)} from {who} ({e.code}): {shown(e)}")
             self._reply(ident, Error(e.code, str(e), e.req))
             return
         if isinstance(msg, Register):
@@ -742,19 +744,32 @@ class RemoteEvaluator:
         elif isinstance(msg, Pong):
             pass
         elif isinstance(msg, Error):
-            self.log(f"worker {who} reported ({msg.code}): {msg.reason}")
+            self.log(f"worker {who} reported ({shown(msg.code, 64)}): {shown(msg.reason)}")
             part = self._pending.pop(msg.req, None)
             if part is not None and part.worker == ident:
                 w.pending.discard(part.req)
                 # it cannot do this piece; someone else of the camera may
                 self._replan(part.cameras, part.offset, part.count, part.attempt + 1, w)
         elif isinstance(msg, Bye):
-            self._lose(w, f"it left ({msg.reason or 'no reason'})")
+            self._lose(w, f"it left ({shown(msg.reason) or 'no reason'})")
         else:
             self.log(f"{msg.wire_name} from {who} refused: not a worker's message")
             self._reply(ident, Error("unexpected", f"a coordinator does not accept {msg.wire_name}"))
 
     def _on_register(self, ident: bytes, reg: Register, user_id: str = "") -> None:
+        # whatever a worker calls itself ends up in log lines: printable text only
+        for field, value in [("name", reg.name), ("device", reg.device),
+                             *((f"capabilities.{k}", v) for k, v in reg.capabilities.items() if isinstance(v, str))]:
+            problem = printable_problem(value) if value or field != "name" else "it is empty"
+            if problem is not None:
+                reason = f"REGISTER: {field} {value[:64]!r}: {problem}"
+                who = self._gone.get(ident, f"peer {ident.hex()[:12]}")
+                self.log(f"refused {who}: {reason}")
+                self._reply(ident, Error("refused", reason))
+                old = self._workers.get(ident)
+                if old is not None:
+                    self._lose(old, f"it registered again with a bad {field}")
+                return
         instance = str(reg.capabilities.get("instance", ""))
         old = self._workers.get(ident)
         if old is not None and old.instance == instance:

@@ -16,7 +16,7 @@ header is a map with exactly these keys::
 Nothing is pickled and no msgpack extension is accepted: decoding bounds the
 header's size and every msgpack length, allow-lists the dtypes of each message
 type, checks every shape against the bytes received and against the message's
-own fields, and rejects non-finite floats.  Any failure raises ``ProtocolError``
+own fields, rejects non-finite floats and negative distances.  Any failure raises ``ProtocolError``
 with a ``code`` a peer can act on; a peer speaking another version gets
 ``VersionMismatch``, whose text names both versions.
 
@@ -432,6 +432,10 @@ class Result:
         if not 1 <= n <= MAX_POSES:
             raise ProtocolError("shape", f"distances: expected shape ({len(idx)}, N), got {dist.shape}")
         _check_array("distances", dist, ("float32",), (len(idx), n))
+        # chamfer distances and pixel counts: a negative one is no distance at all
+        low = dist.min()
+        if low < 0:
+            raise ProtocolError("range", f"distances: expected values >= 0, got {float(low):g}")
         return cls(header["req"], header["frame"], idx, _int(d, "offset", 0, MAX_POSES), dist,
                    header["attempt"], _float(d, "seconds", 0.0, 1e6))
 

@@ -215,6 +215,16 @@ def test_nonfinite_payload_is_refused():
     assert e.value.code == "nonfinite" and e.value.req == 1
 
 
+def test_negative_distances_are_refused():
+    d = np.zeros((2, 3), np.float32)
+    d[1, 2] = -0.5
+    with pytest.raises(ProtocolError, match=r"RESULT: distances: expected values >= 0, got -0.5") as e:
+        decode(_wire(encode(Result(4, 2, (0, 1), 0, d), SESSION)))
+    assert e.value.code == "range" and e.value.req == 4 and e.value.op == "RESULT"
+    d[1, 2] = -0.0  # a zero distance, whatever its sign bit
+    assert decode(_wire(encode(Result(4, 2, (0, 1), 0, d), SESSION)))[1].distances.min() == 0
+
+
 def test_truncated_multipart_is_refused():
     frames = _wire(encode(Frame(3, (0,), np.ones((1, 8, 8), bool)), SESSION))
     with pytest.raises(ProtocolError, match="announces 1 payload frame") as e:

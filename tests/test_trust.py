@@ -359,6 +359,46 @@ def test_a_message_for_a_worker_that_comes_with_another_key_is_refused(seq, keys
 # --- 3. results validated, requests answered by their owner only, names printable ----
 
 
+def _bad_result(kind: str):
+    def answer(msg):
+        if not isinstance(msg, Eval):
+            return []
+        n, c = msg.poses.shape[0], len(msg.camera_indices)
+        d = np.full((c, n), 5.0, np.float32)
+        if kind == "negative":
+            d[0, -1] = -1.0
+        elif kind == "nan":
+            d[0, 0] = np.nan
+        elif kind == "shape":
+            d = d[:, :-1]
+        return [Result(msg.req, msg.frame, msg.camera_indices, msg.offset, d, msg.attempt)]
+    return answer
+
+
+@pytest.mark.parametrize("kind, reason", [
+    ("negative", "it sent a bad RESULT"), ("nan", "it sent a bad RESULT"),
+    ("shape", "does not answer the request: shape"),
+])
+def test_a_bad_result_drops_its_worker_not_the_run(seq, local, tmp_path, kind, reason):
+    """An impostor joins camera 0 beside a real worker and answers with unusable
+    distances: it is dropped at once, its share goes to the real worker."""
+    peers = []
+
+    def join(ev):
+        peers.append(ScriptedWorker(ev.endpoint, _bad_result(kind)))
+        _join(ev, peers[0])
+
+    try:
+        log, tracks = _run(seq, tmp_path / "tracks.npz", {1: join})
+    finally:
+        for p in peers:
+            p.close()
+    assert any(isinstance(m, Eval) for m in peers[0].received)
+    assert log.has("lost worker impostor (cpu)", reason), [line for line in log if "impostor" in line]
+    assert not log.has("lost worker local-") and not log.has("missed the")
+    _same_tracks(local, tracks)
+
+
 @pytest.mark.parametrize("field, register", [
     ("name", dict(name="evil\n[coordinator] lost worker local-0 (cpu): forged")),
     ("name", dict(name="bell\x07")),

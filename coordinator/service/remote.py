@@ -720,6 +720,10 @@ class RemoteEvaluator:
         except ProtocolError as e:
             self.log(f"refused a malformed {shown(e.op or 'message', 64)} from {who} ({e.code}): {shown(e)}")
             self._reply(ident, Error(e.code, str(e), e.req))
+            if w is not None and e.op == Result.wire_name:
+                # distances that cannot be used (non-finite, negative, mis-shaped):
+                # this worker's numbers are not to be trusted, its work goes elsewhere
+                self._lose(w, f"it sent a bad RESULT {e.req} ({e.code}: {shown(e.reason)})")
             return
         if isinstance(msg, Register):
             self._on_register(ident, msg, user_id)
@@ -792,11 +796,18 @@ class RemoteEvaluator:
 
     def _on_result(self, w: WorkerState, msg: Result) -> None:
         part = self._pending.get(msg.req)
-        expected = None if part is None else (part.worker, part.attempt, part.cameras, part.offset, part.count)
-        got = (w.ident, msg.attempt, msg.camera_indices, msg.offset, msg.distances.shape[1])
-        if part is None or msg.frame != self._frame or expected != got:
+        if part is None or part.worker != w.ident:
+            # a request answered already, re-sent, of an earlier frame, or another worker's
             self.stale_replies += 1
             self.log(f"dropped a stale RESULT {msg.req} (frame {msg.frame}) from {w.label()}")
+            return
+        expected = (self._frame, part.attempt, part.cameras, part.offset, (len(part.cameras), part.count))
+        got = (msg.frame, msg.attempt, msg.camera_indices, msg.offset, msg.distances.shape)
+        if got != expected:
+            # its own request answered with something else: its numbers are not to be trusted
+            fields = ("frame", "attempt", "cameras", "offset", "shape")
+            wrong = ", ".join(f"{f} {g} (expected {e})" for f, g, e in zip(fields, got, expected) if g != e)
+            self._lose(w, f"its RESULT {msg.req} does not answer the request: {wrong}")
             return
         del self._pending[msg.req]
         w.pending.discard(msg.req)

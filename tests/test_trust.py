@@ -399,6 +399,65 @@ def test_a_bad_result_drops_its_worker_not_the_run(seq, local, tmp_path, kind, r
     _same_tracks(local, tracks)
 
 
+class Stalled(Hooked):
+    """Holds one real worker stopped (SIGSTOP) from its next request until the
+    impostor's forged answers to that request have been handled."""
+
+    stalled = None  # (worker ident, its process, the impostor)
+    forged_reqs: set = frozenset()
+    handled = 0
+
+    def _send_part(self, w, cams, offset, count, attempt):
+        super()._send_part(w, cams, offset, count, attempt)
+        if self.stalled is not None and w.ident == self.stalled[0] and not self.forged_reqs:
+            req, peer = self._req, self.stalled[2]
+            self.forged_reqs = {req}
+            # an ERROR that would cancel it, and a RESULT that would answer it
+            peer.forge.extend([Error("internal", "forged", req),
+                               Result(req, self._frame, cams, offset, np.zeros((len(cams), count), np.float32),
+                                      attempt)])
+
+    def _on_message(self, ident, frames, user_id=""):
+        super()._on_message(ident, frames, user_id)
+        if self.stalled is not None and self.forged_reqs:
+            try:
+                header = decode_header(frames[0])
+            except Exception:  # noqa: BLE001
+                return
+            if header["req"] in self.forged_reqs and header["op"] in ("ERROR", "RESULT") \
+                    and ident != self.stalled[0]:
+                self.handled += 1
+                if self.handled == 2:
+                    os.kill(self.stalled[1].pid, signal.SIGCONT)  # now it may answer its request
+                    self.stalled = None
+
+
+def test_error_and_result_for_another_workers_request_are_refused(seq, local, tmp_path):
+    peers = []
+
+    def join(ev):
+        # the impostor gives up its own requests (legitimately: ERROR for its own
+        # req), and forges an ERROR and a RESULT for a request of worker local-1
+        peer = ScriptedWorker(ev.endpoint, lambda m: [Error("state", "cannot", m.req)] if isinstance(m, Eval)
+                              else [])
+        peers.append(peer)
+        _join(ev, peer)
+        victim = _worker_of(ev, "local-1")
+        proc = ev.local_workers.procs[1]
+        os.kill(proc.pid, signal.SIGSTOP)
+        ev.stalled = (victim.ident, proc, peer)
+
+    try:
+        log, tracks = _run(seq, tmp_path / "tracks.npz", {1: join}, cls=Stalled)
+    finally:
+        for p in peers:
+            p.close()
+    assert log.has("ERROR for request", "from impostor (cpu) refused: that request was sent to local-1 (cpu)")
+    assert log.has("RESULT", "from impostor (cpu) refused: that request was sent to local-1 (cpu)")
+    assert not log.has("lost worker local-")
+    _same_tracks(local, tracks)
+
+
 @pytest.mark.parametrize("field, register", [
     ("name", dict(name="evil\n[coordinator] lost worker local-0 (cpu): forged")),
     ("name", dict(name="bell\x07")),

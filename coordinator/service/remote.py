@@ -748,9 +748,16 @@ class RemoteEvaluator:
         elif isinstance(msg, Pong):
             pass
         elif isinstance(msg, Error):
+            part = self._pending.get(msg.req)
+            if part is not None and part.worker != ident:
+                # only the worker a request was sent to may give it up
+                owner = self._workers.get(part.worker)
+                self.log(f"ERROR for request {msg.req} from {who} refused: that request was sent to "
+                         f"{owner.label() if owner else 'another worker'}")
+                return
             self.log(f"worker {who} reported ({shown(msg.code, 64)}): {shown(msg.reason)}")
-            part = self._pending.pop(msg.req, None)
-            if part is not None and part.worker == ident:
+            if part is not None:
+                del self._pending[msg.req]
                 w.pending.discard(part.req)
                 # it cannot do this piece; someone else of the camera may
                 self._replan(part.cameras, part.offset, part.count, part.attempt + 1, w)
@@ -796,10 +803,17 @@ class RemoteEvaluator:
 
     def _on_result(self, w: WorkerState, msg: Result) -> None:
         part = self._pending.get(msg.req)
-        if part is None or part.worker != w.ident:
-            # a request answered already, re-sent, of an earlier frame, or another worker's
+        if part is None:
+            # a request answered already, re-sent, or of an earlier frame
             self.stale_replies += 1
             self.log(f"dropped a stale RESULT {msg.req} (frame {msg.frame}) from {w.label()}")
+            return
+        if part.worker != w.ident:
+            # only the worker a request was sent to may answer it
+            self.stale_replies += 1
+            owner = self._workers.get(part.worker)
+            self.log(f"RESULT {msg.req} from {w.label()} refused: that request was sent to "
+                     f"{owner.label() if owner else 'another worker'}")
             return
         expected = (self._frame, part.attempt, part.cameras, part.offset, (len(part.cameras), part.count))
         got = (msg.frame, msg.attempt, msg.camera_indices, msg.offset, msg.distances.shape)

@@ -494,3 +494,88 @@ def test_a_worker_refuses_a_name_it_could_not_log(tmp_path):
     assert r.exit_code == 1
     assert r.output.strip() == "Error: --name 'a\\nb': character 1 is '\\n', not printable (a worker's name " \
                                "goes into log lines)", r.output
+
+
+class BareCoordinator:
+    """A real worker process facing a bare ROUTER socket, which the test speaks for."""
+
+    session = "feedfacecafebeef"
+
+    def __init__(self) -> None:
+        self.ctx = zmq.Context()
+        self.router = self.ctx.socket(zmq.ROUTER)
+        self.router.setsockopt(zmq.LINGER, 0)
+        port = self.router.bind_to_random_port("tcp://127.0.0.1")
+        self.proc = subprocess.Popen(worker_command(f"tcp://127.0.0.1:{port}", "cpu", "w0", timeout_s=30),
+                                     stderr=subprocess.PIPE, text=True)
+        assert self.router.poll(60000), "the worker never registered"
+        self.ident = self.router.recv_multipart()[0]
+        self.log = ""
+
+    def send(self, msg, version: int = PROTOCOL_VERSION) -> None:
+        self.router.send_multipart([self.ident, *encode(msg, self.session, version)], copy=False)
+
+    def recv(self, timeout_ms: int = 30000):
+        while True:
+            assert self.router.poll(timeout_ms), "the worker did not answer"
+            msg = decode(self.router.recv_multipart(copy=False)[1:])[1]
+            if not isinstance(msg, Register):
+                return msg
+
+    def __enter__(self) -> "BareCoordinator":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if self.proc.poll() is None:
+            self.proc.kill()
+            self.proc.wait()
+        self.router.close(0)
+        self.ctx.term()
+        self.log = self.proc.stderr.read()
+
+
+OTHER_VERSION = PROTOCOL_VERSION + 98
+
+
+def test_a_worker_ignores_messages_of_an_unknown_version_and_keeps_serving(seq):
+    """Headers of another protocol version (any op) are reported and ignored;
+    the worker's numbers are unchanged."""
+    shape, cams = _rig(seq)
+    with Sequence.open(seq) as sq:
+        sils = sq.read_silhouettes(2)
+        poses = (sq.truth().poses[2] + np.random.default_rng(4).normal(0, 3, (6, 27))).astype(np.float32)
+    ref = LocalEvaluator(shape, cams, threads=1)
+    ref.set_frame(2, sils)
+    expected = ref.evaluate(poses)
+    other = OTHER_VERSION
+    with BareCoordinator() as c:
+        c.send(Ping(1), other)  # before CONFIGURE
+        err = c.recv()
+        assert isinstance(err, Error) and err.code == "version" and f"version {other}" in err.reason
+        c.send(Configure(c.session, "w0", shape, [cam.name for cam in cams], (0, 1), cams, cams[0].size,
+                         ChamferSettings()))
+        c.send(Frame(2, (0, 1), sils))
+        for msg in (Bye("forged goodbye"), Error("version", "forged refusal"), Eval(5, 2, (0, 1), 0, poses),
+                    Frame(2, (0, 1), ~sils)):
+            c.send(msg, other)
+        c.send(Ping(2))
+        answers = [c.recv() for _ in range(3)]  # ERROR for the EVAL and the FRAME, then the PONG
+        assert [type(a) for a in answers] == [Error, Error, Pong] and answers[2].seq == 2, answers
+        assert c.proc.poll() is None, "the worker exited"
+        c.send(Eval(6, 2, (0, 1), 0, poses))
+        res = c.recv()
+        assert isinstance(res, Result) and res.req == 6
+        np.testing.assert_array_equal(res.distances, expected)  # the forged FRAME was not taken
+        c.send(Bye("test over"))
+        assert c.proc.wait(30) == 0
+    for op in ("PING", "BYE", "ERROR", "EVAL", "FRAME"):
+        assert f"ignored a {op} it cannot read: peer speaks protocol version {other}" in c.log, (op, c.log)
+
+
+def test_a_coordinator_of_another_version_refusing_the_register_ends_the_worker():
+    with BareCoordinator() as c:
+        c.send(Error("version", f"peer speaks protocol version {PROTOCOL_VERSION}, this side speaks version "
+                                f"{OTHER_VERSION}"), OTHER_VERSION)
+        assert c.proc.wait(30) == 2
+    assert f"refused by the coordinator: peer speaks protocol version {OTHER_VERSION}" in c.log, c.log
+    assert f"it says: peer speaks protocol version {PROTOCOL_VERSION}" in c.log

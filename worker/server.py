@@ -323,10 +323,16 @@ class WorkerServer:
         try:
             session, msg = decode(frames)
         except VersionMismatch as e:
-            theirs = e.body.get("reason") if e.op == "ERROR" else None
-            self.log(f"refusing the coordinator: {e}" + (f"; it says: {shown(theirs)}" if theirs else ""))
-            self._send(sock, Error("version", str(e)))
-            return EXIT_REFUSED
+            if e.op == "ERROR" and e.body.get("code") == "version" and self.worker.config is None:
+                # the coordinator, answering our REGISTER, refuses this version
+                self.log(f"refused by the coordinator: {e}; it says: {shown(e.body.get('reason', ''))}")
+                return EXIT_REFUSED
+            # anything else of another version is a message this worker cannot read:
+            # say so and go on serving (a stray peer must not end it)
+            self.log(f"ignored a {shown(e.op or 'message', 64)} it cannot read: {e}")
+            if e.op not in ("ERROR", "BYE"):  # an ERROR for an ERROR could go back and forth for ever
+                self._send(sock, Error("version", str(e), e.req))
+            return None
         except ProtocolError as e:
             self.log(f"malformed message refused ({e.code}): {shown(e)}")
             self._send(sock, Error(e.code, str(e), e.req))

@@ -579,3 +579,116 @@ def test_a_coordinator_of_another_version_refusing_the_register_ends_the_worker(
         assert c.proc.wait(30) == 2
     assert f"refused by the coordinator: peer speaks protocol version {OTHER_VERSION}" in c.log, c.log
     assert f"it says: peer speaks protocol version {PROTOCOL_VERSION}" in c.log
+
+
+# --- 4. the coordinator waits for an answer as long as --wait-workers says ----------
+
+
+def test_evaluate_waits_past_many_failed_tries_within_the_wait_bound(seq):
+    """Five impostors in turn take every camera and answer with negative distances
+    (each is dropped: no camera answered); then a real worker joins, and the same
+    evaluate() returns its numbers instead of giving up after a fixed number of tries."""
+    shape, cams = _rig(seq)
+    with Sequence.open(seq) as sq:
+        sils = sq.read_silhouettes(2)
+        poses = (sq.truth().poses[2] + np.random.default_rng(5).normal(0, 3, (8, 27))).astype(np.float32)
+    ref = LocalEvaluator(shape, cams, threads=1)
+    ref.set_frame(2, sils)
+    expected = ref.evaluate(poses)
+    log = Log()
+    procs, errors = [], []
+
+    def impostors_then_a_worker(endpoint):
+        try:
+            for i in range(5):
+                peer = ScriptedWorker(endpoint, _bad_result("negative"), name=f"impostor-{i}")
+                peer.start()
+                end = time.monotonic() + 30
+                while not any(isinstance(m, Eval) for m in peer.received) and time.monotonic() < end:
+                    time.sleep(0.01)
+                time.sleep(0.2)  # its answer on the way
+                peer.close()
+            procs.append(subprocess.Popen(worker_command(endpoint, "cpu", "real", timeout_s=30)))
+        except BaseException as e:  # noqa: BLE001
+            errors.append(e)
+
+    with RemoteEvaluator("tcp://127.0.0.1:*", shape, cams, settings=FAST, log=log) as ev:
+        driver = threading.Thread(target=impostors_then_a_worker, args=(ev.endpoint,), daemon=True)
+        driver.start()
+        try:
+            ev.set_frame(2, sils)
+            got = ev.evaluate(poses)
+        finally:
+            ev.say_goodbye()
+            driver.join(30)
+            for p in procs:
+                try:
+                    p.wait(30)
+                except subprocess.TimeoutExpired:
+                    p.kill()
+                    p.wait()
+    assert not errors, errors
+    np.testing.assert_array_equal(got, expected)
+    assert sum("lost worker impostor-" in line for line in log) == 5
+    assert log.has("frame 2: no camera answered; waiting up to 60 s (--wait-workers)")
+    assert log.has("worker real (cpu) registered")
+
+
+def test_a_run_left_without_workers_ends_in_one_line_after_the_wait_bound(seq, tmp_path):
+    addr, out = tmp_path / "addr.txt", tmp_path / "tracks.npz"
+    coord = subprocess.Popen(
+        [sys.executable, "-m", "coordinator.cli", "coordinator", str(seq), "--listen", "tcp://127.0.0.1:0",
+         "--expect-workers", "1", "--wait-workers", "2", "--heartbeat", "0.2", "--out", str(out),
+         "--address-file", str(addr), "--max-frames", "2", *TRACK_ARGS],
+        cwd=ROOT, env={**os.environ, "PYTHONPATH": str(ROOT)}, stderr=subprocess.PIPE, text=True)
+    peer = None
+    try:
+        end = time.monotonic() + 60
+        while not addr.exists():
+            assert coord.poll() is None, coord.stderr.read()
+            assert time.monotonic() < end, "the coordinator never wrote its address"
+            time.sleep(0.05)
+        # the only worker answers with negative distances: it is dropped, none comes back
+        peer = ScriptedWorker(addr.read_text().strip(), _bad_result("negative"))
+        peer.start()
+        _, stderr = coord.communicate(timeout=60)
+    finally:
+        if coord.poll() is None:
+            coord.kill()
+            coord.wait()
+        if peer is not None:
+            peer.close()
+    assert coord.returncode == 1, stderr
+    assert "Traceback" not in stderr, stderr
+    last = stderr.strip().splitlines()[-1]
+    assert last.startswith("Error: frame 0: no camera answered: no render worker connected to tcp://127.0.0.1:")
+    assert last.endswith("within 2 s (--wait-workers)"), last
+    assert "lost worker impostor (cpu): it sent a bad RESULT" in stderr
+
+
+def test_evaluate_gives_up_on_workers_that_never_answer_after_the_wait_bound(seq):
+    """A worker that stays but answers every request with ERROR: tried again each
+    heartbeat until --wait-workers has passed, then one clear error."""
+    shape, cams = _rig(seq)
+    with Sequence.open(seq) as sq:
+        sils = sq.read_silhouettes(1)
+    log = Log()
+    settings = RemoteSettings(heartbeat_s=0.2, heartbeat_timeout_s=5.0, deadline_s=20.0, wait_workers_s=1.5)
+    peer = None
+    with RemoteEvaluator("tcp://127.0.0.1:*", shape, cams, settings=settings, log=log) as ev:
+        peer = ScriptedWorker(ev.endpoint, lambda m: [Error("state", "cannot", m.req)] if isinstance(m, Eval)
+                              else [])
+        peer.start()
+        try:
+            ev.set_frame(1, sils)
+            t0 = time.monotonic()
+            with pytest.raises(ServiceError, match=r"frame 1: no camera answered within 1.5 s \(--wait-workers; "
+                                                   r"\d+ tries, 1 workers registered at tcp://127.0.0.1:"):
+                ev.evaluate(np.zeros((4, 27), np.float32))
+            waited = time.monotonic() - t0
+        finally:
+            ev.say_goodbye(wait_s=0.5)
+            peer.close()
+    assert 1.5 <= waited < 10, waited
+    tries = sum(isinstance(m, Eval) for m in peer.received)
+    assert 3 < tries < 30, tries  # once a heartbeat, not a busy loop

@@ -106,7 +106,9 @@ def _remote_options(fn):
                      show_default=True,
                      help="Seconds a worker has to answer one filter iteration before its work is re-sent."),
         click.option("--wait-workers", "wait_workers_s", type=click.FloatRange(0, min_open=True), default=300.0,
-                     show_default=True, help="Seconds to wait for the expected workers to register."),
+                     show_default=True,
+                     help="Seconds to wait for the expected workers to register, and for a worker that answers "
+                          "when a frame has none left; then the run ends with an error."),
         click.option("--spin-ms", "spin_s", type=SPIN_MS, default="auto", show_default=True,
                      help="While results are due, poll this many ms without sleeping before blocking (and so "
                           "do --workers' local workers): saves thread wake-ups per round trip, costs a core each. "

@@ -348,17 +348,29 @@ class RemoteEvaluator:
         first_req = self._req + 1  # the trace names a call by its first request
         self.trace.mark("c_call", first_req, t0)
         self._call_worker_seconds = {}
-        for tries in range(1, 4):
+        give_up = None  # when the wait for an answer (RemoteSettings.wait_workers_s) ends
+        tries = 0
+        while True:
             out = self._iterate(poses)
+            tries += 1
             answered = ~np.any(np.isnan(out), axis=1)
             if answered.any():
                 break
-            if tries == 3:
-                raise ServiceError(f"frame {self._frame}: no camera answered in {tries} tries "
-                                   f"({len(self._workers)} workers registered)")
-            # every worker was lost within this iteration: wait for one, then do it again
-            self.log(f"frame {self._frame}: no camera answered; waiting for a worker")
-            self._ensure_workers()
+            wait = self.settings.wait_workers_s
+            now = time.monotonic()
+            if give_up is None:
+                give_up = now + wait
+                # every worker was lost or failed within this iteration: wait for one, then do it again
+                self.log(f"frame {self._frame}: no camera answered; waiting up to {wait:g} s (--wait-workers) "
+                         f"for a worker that does")
+            if now >= give_up:
+                raise ServiceError(f"frame {self._frame}: no camera answered within {wait:g} s (--wait-workers; "
+                                   f"{tries} tries, {len(self._workers)} workers registered at "
+                                   f"{self.connect_address})")
+            if self._workers:
+                # live workers that all failed: give them (or newcomers) a heartbeat before trying again
+                self._pump(min(self.settings.heartbeat_s, give_up - now))
+            self._ensure_workers(give_up, f"frame {self._frame}: no camera answered")
             for w in self.workers:
                 self._send_frame(w)
         self.last_cameras_answered = answered
@@ -609,14 +621,16 @@ class RemoteEvaluator:
             sil = self._segmented[c] = self.segmenter.predict(self.cameras[c].name, self._colour[c])
         return sil
 
-    def _ensure_workers(self) -> None:
-        """Wait (bounded) until some worker can serve a camera."""
-        end = time.monotonic() + self.settings.wait_workers_s
+    def _ensure_workers(self, end: float | None = None, why: str = "") -> None:
+        """Wait until some worker can serve a camera: until ``end`` (monotonic
+        seconds; default ``wait_workers_s`` from now), then ServiceError."""
+        wait = self.settings.wait_workers_s
+        end = time.monotonic() + wait if end is None else end
         while not self._workers:
             left = end - time.monotonic()
             if left <= 0:
-                raise ServiceError(f"no render worker connected to {self.connect_address} within "
-                                   f"{self.settings.wait_workers_s:.0f} s")
+                raise ServiceError(f"{why + ': ' if why else ''}no render worker connected to "
+                                   f"{self.connect_address} within {wait:g} s (--wait-workers)")
             self._pump(min(left, self.settings.heartbeat_s))
         self._assign()
 

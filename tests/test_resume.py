@@ -84,3 +84,57 @@ def test_resume_without_a_file_starts_the_run(seq, tmp_path):
     s = TrackSettings(model="constrained", particles=16, repeat=1, init="truth", seed=1, max_frames=3)
     run_track(seq, tmp_path / "new.npz", s, progress=False, log=lambda _m: None, resume=True)
     assert load_tracks(tmp_path / "new.npz").complete and len(load_tracks(tmp_path / "new.npz")) == 3
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_a_killed_coordinator_resumes_and_its_worker_rejoins(seq, tmp_path):
+    """SIGKILL `phalanx coordinator` mid-run and start it again with --resume on
+    the same address: the worker that served it registers again by itself and
+    the tracks file ends with every frame once."""
+    out = tmp_path / "tracks.npz"
+    address = f"tcp://127.0.0.1:{_free_port()}"
+    coordinator = [sys.executable, "-m", "coordinator.cli", "coordinator", str(seq), "--listen", address,
+                   "--expect-workers", "1", "--out", str(out), "--heartbeat", "0.2", "--max-frames", "60", *ARGS]
+    worker = subprocess.Popen([sys.executable, "-m", "coordinator.cli", "worker", "--connect", address,
+                               "--name", "steady", "--timeout", "60"], stderr=subprocess.PIPE, text=True)
+    first = second = None
+    try:
+        first = subprocess.Popen(coordinator, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        end = time.monotonic() + 120
+        while True:
+            assert time.monotonic() < end, "the first coordinator never wrote 5 frames"
+            assert first.poll() is None and worker.poll() is None
+            try:
+                if len(load_tracks(out)) >= 5:
+                    break
+            except (FormatError, OSError):
+                pass
+            time.sleep(0.05)
+        os.kill(first.pid, signal.SIGKILL)
+        first.wait(30)
+        killed = load_tracks(out)
+        assert not killed.complete
+        second = subprocess.Popen([*coordinator, "--resume"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                  text=True)
+        stdout, stderr = second.communicate(timeout=180)
+        assert second.returncode == 0, stderr
+        assert "resuming after frame" in stderr
+        assert worker.wait(60) == 0  # the second coordinator's goodbye ends it
+    finally:
+        for p in (first, second, worker):
+            if p is not None and p.poll() is None:
+                p.kill()
+                p.wait()
+    log = worker.stderr.read()
+    assert "went away; registering again" in log and log.count("session ") >= 2
+    done = load_tracks(out)
+    assert done.complete and len(done) == 60 and len(set(done.frames.tolist())) == 60
+    np.testing.assert_array_equal(done.poses[:len(killed)], killed.poses)
+    assert not [p for p in tmp_path.iterdir() if ".tmp-" in p.name]

@@ -56,6 +56,8 @@ EXIT_OK, EXIT_GONE, EXIT_REFUSED, EXIT_AUTH, EXIT_INTERRUPTED = 0, 1, 2, 3, 130
 # before CONFIGURE the worker does not know the rig; 1 GiB holds a colour FRAME
 # of five 8192 x 8192 cameras (3 bytes a pixel)
 WORKER_MAX_FRAME_BYTES = 1 << 30
+SEND_TIMEOUT_MS = 2000
+
 _HANDSHAKE_FAILURES = {
     zmq.EVENT_HANDSHAKE_FAILED_AUTH: "the coordinator refused our CURVE key (not in its clients/ allow-list)",
     zmq.EVENT_HANDSHAKE_FAILED_PROTOCOL: "the security handshake failed (wrong server key, or one side "
@@ -246,6 +248,10 @@ class WorkerServer:
             # LINGER 0: a worker that leaves drops what it has not sent
             sock.setsockopt(zmq.IMMEDIATE, 1)
             sock.setsockopt(zmq.LINGER, 0)
+            # every send gives up after this long (a coordinator gone mid-reply
+            # must not hold the worker past its --timeout); the coordinator
+            # sends an unanswered request again
+            sock.setsockopt(zmq.SNDTIMEO, SEND_TIMEOUT_MS)
             sock.setsockopt(zmq.MAXMSGSIZE, WORKER_MAX_FRAME_BYTES)
             # no ROUTING_ID: the coordinator's socket gives every connection an id of
             # its own, which no other peer can take over (the name is a label)
@@ -255,7 +261,8 @@ class WorkerServer:
                 secure_client(sock, self.opt.auth_dir, self.opt.key_name)
             monitor = sock.get_monitor_socket(zmq.EVENT_HANDSHAKE_FAILED_AUTH
                                               | zmq.EVENT_HANDSHAKE_FAILED_PROTOCOL
-                                              | zmq.EVENT_HANDSHAKE_FAILED_NO_DETAIL)
+                                              | zmq.EVENT_HANDSHAKE_FAILED_NO_DETAIL
+                                              | zmq.EVENT_DISCONNECTED)
             sock.connect(self.opt.connect)
             self.log(f"connecting to {self.opt.connect} (device {self.opt.device}, protocol "
                      f"{self.opt.protocol_version}{', CURVE' if self.opt.auth_dir else ''}"
@@ -307,6 +314,14 @@ class WorkerServer:
                     if reason:
                         self.log(f"refused by {self.opt.connect}: {reason}; exiting")
                         return EXIT_AUTH
+                    if event["event"] == zmq.EVENT_DISCONNECTED and self.worker.config is not None:
+                        # the coordinator is gone; ZeroMQ reconnects to the address, and a
+                        # coordinator started there again (--resume) gets a REGISTER
+                        self.log(f"the coordinator at {self.opt.connect} went away; registering again "
+                                 f"when one answers there (for up to {timeout:.0f} s)")
+                        self.worker.config = None
+                        self.session = ""
+                        last_register = -np.inf
                     continue
                 frames = sock.recv_multipart(copy=False)
                 last_heard = time.monotonic()

@@ -29,6 +29,10 @@ from coordinator.cli.base import friendly
 @click.option("--keypoint-noise", type=click.FloatRange(0), default=0.5, show_default=True,
               help="Label noise of keypoints2d.json, pixels.")
 @click.option("--seed", type=int, default=0, show_default=True, help="Random seed of the poses and the noise.")
+@click.option("--scene", type=click.IntRange(0), default=None,
+              help="rgb only: scene N's backgrounds and lighting, the same for every --seed (takes of one "
+                   "static rig; another N: other background cloths and a cooler or warmer light). Default: "
+                   "the seed's own scene.")
 @click.option("--renderer", type=click.Choice(["phalanx", "foreign"]), default="phalanx", show_default=True,
               help="Who draws the hand: phalanx's own capsule model (the tracker's), or an independent mesh hand "
                    "with its own kinematics and surface (tapered elliptical fingers, a thick palm, webs, a "
@@ -37,14 +41,14 @@ from coordinator.cli.base import friendly
               help="Foreign renderer only: an object held in the hand (default: a pen for --variant pen, else none).")
 @friendly
 def synth(out, variant, kind, num_cameras, image_size, transitions, frames_per_transition, frames, faults,
-          keypoint_noise, seed, renderer, held_object):
+          keypoint_noise, seed, scene, renderer, held_object):
     """Write a synthetic multi-camera sequence to OUT (silhouettes, labels, keypoints, truth)."""
     from coordinator.synthesis.synth import SynthSettings, synthesize
 
     s = SynthSettings(variant=variant, kind=kind, num_cameras=num_cameras, image_size=image_size,
                       transitions=transitions, frames_per_transition=frames_per_transition,
                       frames=frames, faults=faults, keypoint_noise=keypoint_noise, seed=seed,
-                      name=Path(out).name)
+                      scene=scene, name=Path(out).name)
     if renderer == "foreign":
         from coordinator.synthesis.foreign import ForeignSettings, synthesize_foreign
 

@@ -938,7 +938,7 @@ def synthesize_foreign(out: str | Path, s: ForeignSettings | None = None, progre
                         kind=s.kind, cameras=tuple(c.name for c in cams), units="cm")
     noise_rng = np.random.default_rng((s.seed, 2))
     look_rng = np.random.default_rng((s.seed, 1))
-    looks = camera_looks(len(cams), size, look_rng) if s.kind == "rgb" else []
+    looks = camera_looks(len(cams), size, look_rng, s.scene) if s.kind == "rgb" else []
     kp3d = np.zeros((T, 22, 3))
     kp2d: dict[int, dict[str, np.ndarray]] = {}
     t0 = time.perf_counter()

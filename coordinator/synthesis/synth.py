@@ -15,6 +15,14 @@ Kinds:
   own gain and colour cast, plus the true masks in ``masks/<camera>/`` so that a
   skin segmenter can be trained and scored on them.
 
+An rgb take's backgrounds and lighting (``camera_looks``) follow ``seed`` by
+default, so every take has a scene of its own.  ``scene = N`` gives instead
+scene N's backgrounds and lighting, the same for every seed: takes of one
+static rig in one session (a background model trained on one fits the others),
+while another N is another session (each camera's background cloth changes and
+the light turns cooler or warmer), for testing a segmenter on a scene it was
+not trained on.
+
 The motion, labels, keypoints and truth are drawn from one
 ``numpy.random.Generator`` seeded by ``seed``; the rgb appearance draws from a
 second one, so the same seed gives the same hand in both kinds and an rgb
@@ -60,6 +68,9 @@ class SynthSettings:
     keypoint_noise: float = 0.5  # pixels
     name: str = "synthetic"
     kind: str = "silhouette"
+    # rgb only: None, the backgrounds and lighting follow ``seed``; N >= 0, scene N's
+    # for every seed (``camera_looks``)
+    scene: int | None = None
 
     def __post_init__(self) -> None:
         if self.variant not in VARIANTS:
@@ -78,6 +89,11 @@ class SynthSettings:
             raise ValueError(f"num_cameras: expected at least 1, got {self.num_cameras}")
         if self.frames is not None and self.frames < 2:
             raise ValueError(f"frames: expected at least 2, got {self.frames}")
+        if self.scene is not None and (isinstance(self.scene, bool) or not isinstance(self.scene, int)
+                                       or self.scene < 0):
+            raise ValueError(f"scene: expected None or an integer >= 0, got {self.scene!r}")
+        if self.scene is not None and self.kind != "rgb":
+            raise ValueError("scene: backgrounds and lighting belong to colour takes (kind 'rgb')")
         if self.frames_per_transition < 3:
             raise ValueError(f"frames_per_transition: expected at least 3, got {self.frames_per_transition}")
 
@@ -332,6 +348,14 @@ BACKGROUND_BGR = (
     np.array([112.0, 104.0, 98.0]),  # grey wall
 )
 PEN_BGR = np.array([105.0, 45.0, 35.0])
+# per-channel (BGR) tint of a scene's light, by scene number modulo 3: neutral,
+# cool (bluer), warm (redder); a take without a scene keeps the neutral light
+SCENE_TINTS = (
+    np.array([1.0, 1.0, 1.0]),
+    np.array([1.12, 1.0, 0.88]),
+    np.array([0.85, 1.0, 1.15]),
+)
+_SCENE_STREAM = 7_351  # the generator of scene N is default_rng((_SCENE_STREAM, N))
 AMBIENT = 0.45  # share of the light that does not depend on the fake normal
 SENSOR_NOISE = 2.5  # grey levels, per pixel and frame
 
@@ -354,13 +378,25 @@ def _smooth_noise(shape: tuple[int, int], scale: float, rng: np.random.Generator
     return field / max(float(field.std()), 1e-6)
 
 
-def camera_looks(n: int, size: tuple[int, int], rng: np.random.Generator) -> list[CameraLook]:
-    """Backgrounds and lighting of ``n`` cameras; the seed's cameras each see different light."""
+def camera_looks(n: int, size: tuple[int, int], rng: np.random.Generator,
+                 scene: int | None = None) -> list[CameraLook]:
+    """Backgrounds and lighting of ``n`` cameras; the seed's cameras each see different light.
+
+    ``scene`` None draws them from ``rng`` (the take's own scene).  A scene
+    number draws them from a generator of that number alone, leaving ``rng``
+    untouched, so every take of scene N shares its backgrounds and lighting;
+    scene N gives camera i the background cloth ``BACKGROUND_BGR[(i + N) % 3]``
+    and a light tinted by ``SCENE_TINTS[N % 3]``.
+    """
     W, H = size
     yy, xx = np.mgrid[0:H, 0:W] / max(W, H)
+    shift, tint = 0, SCENE_TINTS[0]
+    if scene is not None:
+        rng = np.random.default_rng((_SCENE_STREAM, int(scene)))
+        shift, tint = int(scene), SCENE_TINTS[int(scene) % len(SCENE_TINTS)]
     looks = []
     for i in range(n):
-        base = BACKGROUND_BGR[i % len(BACKGROUND_BGR)] * rng.uniform(0.85, 1.15)
+        base = BACKGROUND_BGR[(i + shift) % len(BACKGROUND_BGR)] * rng.uniform(0.85, 1.15)
         # cloth-like texture: a coarse blotch, a weave and fine grain
         blotch = _smooth_noise((H, W), max(W, H) / 10, rng)
         angle = rng.uniform(0, np.pi)
@@ -370,7 +406,7 @@ def camera_looks(n: int, size: tuple[int, int], rng: np.random.Generator) -> lis
         background = base[None, None, :] * texture[..., None]
         theta = rng.uniform(0, 2 * np.pi)
         looks.append(CameraLook(background=background, gain=float(rng.uniform(0.75, 1.2)),
-                                cast=rng.uniform(0.9, 1.1, 3), light=np.array([np.cos(theta), np.sin(theta)])))
+                                cast=rng.uniform(0.9, 1.1, 3) * tint, light=np.array([np.cos(theta), np.sin(theta)])))
     return looks
 
 
@@ -448,7 +484,7 @@ def synthesize(out: str | Path, s: SynthSettings, shape: HandShape | None = None
     pen = pen_segments(poses, shape) if s.variant == "pen" else None
     # a generator of its own keeps the truth and keypoint noise equal across kinds
     look_rng = np.random.default_rng((s.seed, 1))
-    looks = camera_looks(len(cams), size, look_rng) if s.kind == "rgb" else []
+    looks = camera_looks(len(cams), size, look_rng, s.scene) if s.kind == "rgb" else []
     kp2d: dict[int, dict[str, np.ndarray]] = {}
     # built beside its destination and renamed into place at the end, so an
     # interrupted synth leaves no half-written sequence behind

@@ -33,6 +33,9 @@ from coordinator.cli.base import friendly
               help="rgb only: scene N's backgrounds and lighting, the same for every --seed (takes of one "
                    "static rig; another N: other background cloths and a cooler or warmer light). Default: "
                    "the seed's own scene.")
+@click.option("--plate", is_flag=True, default=False,
+              help="rgb only: the scene without the hand (a background plate, for `phalanx train segmenter "
+                   "--kind background`); the masks are empty.")
 @click.option("--renderer", type=click.Choice(["phalanx", "foreign"]), default="phalanx", show_default=True,
               help="Who draws the hand: phalanx's own capsule model (the tracker's), or an independent mesh hand "
                    "with its own kinematics and surface (tapered elliptical fingers, a thick palm, webs, a "
@@ -41,14 +44,14 @@ from coordinator.cli.base import friendly
               help="Foreign renderer only: an object held in the hand (default: a pen for --variant pen, else none).")
 @friendly
 def synth(out, variant, kind, num_cameras, image_size, transitions, frames_per_transition, frames, faults,
-          keypoint_noise, seed, scene, renderer, held_object):
+          keypoint_noise, seed, scene, plate, renderer, held_object):
     """Write a synthetic multi-camera sequence to OUT (silhouettes, labels, keypoints, truth)."""
     from coordinator.synthesis.synth import SynthSettings, synthesize
 
     s = SynthSettings(variant=variant, kind=kind, num_cameras=num_cameras, image_size=image_size,
                       transitions=transitions, frames_per_transition=frames_per_transition,
                       frames=frames, faults=faults, keypoint_noise=keypoint_noise, seed=seed,
-                      scene=scene, name=Path(out).name)
+                      scene=scene, plate=plate, name=Path(out).name)
     if renderer == "foreign":
         from coordinator.synthesis.foreign import ForeignSettings, synthesize_foreign
 

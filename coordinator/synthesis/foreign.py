@@ -879,6 +879,9 @@ class ForeignSettings(SynthSettings):
             raise ValueError(f"lens_k1: expected a radial distortion in [-0.5, 0.5], got {self.lens_k1!r}")
         if self.chunk < 1:
             raise ValueError(f"chunk: expected at least 1, got {self.chunk}")
+        if self.plate:
+            raise ValueError("plate: draw a background plate with the phalanx renderer (the scene's "
+                             "backgrounds and light are the same; it draws no hand)")
         if not np.isfinite(self.keypoint_noise) or self.keypoint_noise < 0:
             raise ValueError(f"keypoint_noise: expected a non-negative number of pixels, got {self.keypoint_noise!r}")
         if self.label_every < 1 or self.keypoints_every < 1:

@@ -21,7 +21,8 @@ scene N's backgrounds and lighting, the same for every seed: takes of one
 static rig in one session (a background model trained on one fits the others),
 while another N is another session (each camera's background cloth changes and
 the light turns cooler or warmer), for testing a segmenter on a scene it was
-not trained on.
+not trained on.  ``plate`` leaves the hand out of every frame: the scene's
+background plate.
 
 The motion, labels, keypoints and truth are drawn from one
 ``numpy.random.Generator`` seeded by ``seed``; the rgb appearance draws from a
@@ -71,6 +72,10 @@ class SynthSettings:
     # rgb only: None, the backgrounds and lighting follow ``seed``; N >= 0, scene N's
     # for every seed (``camera_looks``)
     scene: int | None = None
+    # rgb only: the scene without the hand (a background plate, as a static rig
+    # records before the session, for training a background model): empty
+    # masks; the motion, labels, keypoints and truth are the hand's all the same
+    plate: bool = False
 
     def __post_init__(self) -> None:
         if self.variant not in VARIANTS:
@@ -92,6 +97,8 @@ class SynthSettings:
         if self.scene is not None and (isinstance(self.scene, bool) or not isinstance(self.scene, int)
                                        or self.scene < 0):
             raise ValueError(f"scene: expected None or an integer >= 0, got {self.scene!r}")
+        if self.plate and self.kind != "rgb":
+            raise ValueError("plate: a background plate is a colour take (kind 'rgb')")
         if self.scene is not None and self.kind != "rgb":
             raise ValueError("scene: backgrounds and lighting belong to colour takes (kind 'rgb')")
         if self.frames_per_transition < 3:
@@ -494,11 +501,13 @@ def synthesize(out: str | Path, s: SynthSettings, shape: HandShape | None = None
             for c, cam in enumerate(cams):
                 if s.kind == "rgb":  # the shading needs R itself
                     field = render_field(prims.caps[f, c], prims.polys[f, c], prims.poly_r[f, c], size)
+                    if s.plate:  # everything outside the hand
+                        field = np.full_like(field, np.inf)
                     m = field < 0
                 else:
                     m = rasterize(prims.caps[f, c], prims.polys[f, c], prims.poly_r[f, c], size)
                 hidden = None
-                if pen is not None:
+                if pen is not None and not s.plate:
                     palm_depth = float(cam.to_camera(skel.polygons[f, 0]).mean(axis=0)[2])
                     hidden = _pen_mask(cam, pen[0][f], pen[1], palm_depth, size)
                     m &= ~hidden

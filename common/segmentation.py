@@ -28,21 +28,61 @@ Two optional steps make a few training frames generalise:
   decision boundary, at the cost of structures about a pixel thin, which small
   images' fingertips are (3x3 costs 2 points of IoU on 64-pixel frames).
 
-Segmenter file (``.npz``, read without pickle), format version 1:
+Background subtraction (``kind`` "background") suits static cameras, whose
+background each camera sees unchanged: every camera keeps a background image,
+the per-pixel median of its training frames over the pixels their masks call
+background (over all pixels where a take has no masks: the hand moves, so each
+pixel shows the background most of the time), and labels a pixel hand where a
+colour channel differs from the background by more than
+``background_threshold`` grey levels.  ``kind`` "both" labels hand only what
+both the skin histogram and the background call hand (skin AND foreground),
+which keeps a skin-coloured object that was in the background out of the
+mask.  The background model knows nothing of colour, so it survives a change
+of light that moves skin off its trained colours only if it is trained in that
+light: train it on the take's own frames, or on another take of the same
+session.
 
-    format_version  ()           int, 1
+Self-checks (:meth:`SkinSegmenter.check`, :class:`SegmentCheck`): the file keeps
+each camera's hand fraction in its training masks (the least, mean and most of
+a frame's pixels that were hand), and a segmented frame is implausible when
+
+- its hand fraction leaves ``[LOW_FACTOR * least, max(HIGH_FACTOR * most,
+  most + HIGH_SLACK)]`` (the hand of a static rig moves, but does not fill a
+  camera twice over: a mask of most of the image is a background taken for
+  skin; a camera whose training frames never showed the hand, a background
+  model trained on plates, allows ``[0, UNKNOWN_HIGH]``), or
+- more than ``UNSUPPORTED_LIMIT`` of its pixels have a colour that the
+  histograms have no count for within one bin (skin kinds only): the scene is
+  not the one the histograms were trained on, whatever the masks say.
+
+Segmenter file (``.npz``, read without pickle), format version 2:
+
+    format_version  ()           int, 2 (version 1 files, the skin fields alone,
+                                 are read as kind "skin" without hand fractions)
+    kind            ()           str, "skin", "background" or "both"
     bins            ()           int, 64
     cameras         (C,)         str, camera names
+    median          ()           int, 0, 1 or an odd number >= 3
+    hand_fraction   (C, 3)       float in [0, 1], per camera the least, mean and
+                                 most share of a training frame's pixels that
+                                 were hand (over frames that showed it; a row
+                                 of NaN: none did)
+  kinds "skin" and "both":
     skin            (C, 64, 64, 64) int, skin counts, indexed [r, g, b] >> 2
     other           (C, 64, 64, 64) int, non-skin counts
     threshold       ()           float in (0, 1)
     prior_strength  ()           float >= 0
     smoothing       ()           float >= 0, bins
-    median          ()           int, 0, 1 or an odd number >= 3
+  kinds "background" and "both":
+    background      (C, H, W, 3) uint8, each camera's background image (BGR)
+    background_threshold ()      float > 0, grey levels
 
 A render worker that segments its cameras' colour frames itself gets the
 segmenter's decision tables (:class:`SkinTables`, :meth:`SkinSegmenter.decision_tables`)
-in CONFIGURE; both sides predict with :func:`apply_table`.
+in CONFIGURE; both sides predict with :func:`apply_table`.  A background model
+does not travel that way (CONFIGURE carries colour tables only): a segmenter of
+kind "background" or "both" segments on the coordinator
+(``--segment-on coordinator``).
 
 Training masks of rgb sequences live beside the frames in
 ``masks/<camera>/NNNNNN.png`` (8-bit, nonzero = hand), the layout
@@ -52,7 +92,9 @@ from __future__ import annotations
 
 import io
 import os
-from collections.abc import Iterable, Mapping, Sequence as SequenceOf
+import warnings
+from collections import deque
+from collections.abc import Callable, Iterable, Mapping, Sequence as SequenceOf
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -64,12 +106,22 @@ from .atomic import atomic_write_bytes
 from .errors import FormatError
 from .sequence import FRAME_DIGITS, Sequence, check_array, load_npz, read_png
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
 BINS = 64
 _SHIFT = 2  # 256 levels / 64 bins
 MASKS_DIR = "masks"
-_KEYS = ("format_version", "bins", "cameras", "skin", "other", "threshold", "prior_strength",
-         "smoothing", "median")
+KINDS = ("skin", "background", "both")
+_COMMON_KEYS = ("kind", "bins", "cameras", "median", "hand_fraction")
+_SKIN_KEYS = ("skin", "other", "threshold", "prior_strength", "smoothing")
+_BACKGROUND_KEYS = ("background", "background_threshold")
+# the plausible hand fraction of a segmented frame, relative to the training masks'
+LOW_FACTOR = 0.25
+HIGH_FACTOR = 2.0
+HIGH_SLACK = 0.05
+# the largest plausible share of a frame's pixels whose colour the histograms never met
+UNSUPPORTED_LIMIT = 0.25
+# the most of a camera's image a hand of unknown size may plausibly cover
+UNKNOWN_HIGH = 0.5
 
 
 def _bin_index(image: np.ndarray) -> np.ndarray:
@@ -182,32 +234,100 @@ class MaskScore:
                    int(np.count_nonzero(p | t)))
 
 
+def _uses_skin(kind: str) -> bool:
+    return kind in ("skin", "both")
+
+
+def _uses_background(kind: str) -> bool:
+    return kind in ("background", "both")
+
+
+@dataclass(frozen=True)
+class FrameCheck:
+    """Whether one camera's segmented frame is plausible (:meth:`SkinSegmenter.check`)."""
+
+    camera: str
+    frame: int
+    fraction: float  # share of the camera's pixels segmented as hand
+    low: float  # the plausible range of ``fraction``
+    high: float
+    unsupported: float  # share of pixels of colours the histograms never met; nan without histograms
+
+    @property
+    def fraction_plausible(self) -> bool:
+        return self.low <= self.fraction <= self.high
+
+    @property
+    def colours_plausible(self) -> bool:
+        return not self.unsupported > UNSUPPORTED_LIMIT  # nan: nothing to say
+
+    @property
+    def plausible(self) -> bool:
+        return self.fraction_plausible and self.colours_plausible
+
+    def describe(self) -> str:
+        """What is wrong, in one clause (or what was measured, when nothing is)."""
+        parts = []
+        if not self.fraction_plausible:
+            parts.append(f"{100 * self.fraction:.1f}% of its pixels segmented as hand (plausible "
+                         f"{100 * self.low:.1f}-{100 * self.high:.1f}% from the training masks)")
+        if not self.colours_plausible:
+            parts.append(f"{100 * self.unsupported:.1f}% of its pixels of colours the histograms never met "
+                         f"(at most {100 * UNSUPPORTED_LIMIT:.0f}%)")
+        if not parts:
+            parts.append(f"{100 * self.fraction:.1f}% hand pixels")
+        return " and ".join(parts)
+
+
 class SkinSegmenter:
-    """Per-camera skin / non-skin RGB histograms with 64 bins a channel."""
+    """Per-camera skin / non-skin RGB histograms with 64 bins a channel, a
+    per-camera background model, or both (``kind``; module docstring)."""
 
     def __init__(self, threshold: float = 0.5, prior_strength: float = 0.01, smoothing: float = 1.0,
-                 median: int = 0) -> None:
+                 median: int = 0, kind: str = "skin", background_threshold: float = 30.0) -> None:
+        if kind not in KINDS:
+            raise ValueError(f"kind: expected one of {KINDS}, got {kind!r}")
         if not (0.0 < float(threshold) < 1.0):
             raise ValueError(f"threshold: expected a probability in (0, 1), got {threshold!r}")
         if not (float(prior_strength) >= 0.0 and np.isfinite(prior_strength)):
             raise ValueError(f"prior_strength: expected a finite number >= 0, got {prior_strength!r}")
         if not (float(smoothing) >= 0.0 and np.isfinite(smoothing)):
             raise ValueError(f"smoothing: expected a finite number of bins >= 0, got {smoothing!r}")
+        if not (float(background_threshold) > 0.0 and np.isfinite(background_threshold)):
+            raise ValueError(f"background_threshold: expected a positive number of grey levels, "
+                             f"got {background_threshold!r}")
+        self.kind = kind
         self.threshold = float(threshold)
         self.prior_strength = float(prior_strength)
         self.smoothing = float(smoothing)
         self.median = _check_median(median)
+        self.background_threshold = float(background_threshold)
         self.skin: dict[str, np.ndarray] = {}
         self.other: dict[str, np.ndarray] = {}
+        # each camera's background image (H, W, 3) uint8; built from _plates by check_trained
+        self.background: dict[str, np.ndarray] = {}
+        self._plates: dict[str, list[tuple[np.ndarray, np.ndarray | None]]] = {}
+        # each camera's (least, mean, most) hand fraction of its training masks
+        self.hand_fraction: dict[str, np.ndarray] = {}
+        self._fractions: dict[str, list[float]] = {}
+        self._cameras: list[str] = []
         # decision tables are derived from the counts; rebuilt lazily after every change
         self._lut: dict[str, np.ndarray] = {}
+        self._support: dict[str, np.ndarray] = {}
         self.source: str | None = None  # the file it was loaded from, for error messages
 
     # ----------------------------------------------------------------- training
 
     @property
     def cameras(self) -> tuple[str, ...]:
-        return tuple(self.skin)
+        return tuple(self._cameras)
+
+    def _where(self) -> str:
+        return f"{self.source}: " if self.source else ""
+
+    def _note_camera(self, camera: str) -> None:
+        if camera not in self._cameras:
+            self._cameras.append(camera)
 
     def add(self, camera: str, image: np.ndarray, mask: np.ndarray) -> None:
         """Count one training frame: ``image`` (H, W, 3) BGR uint8, ``mask`` (H, W), True = skin."""
@@ -216,6 +336,13 @@ class SkinSegmenter:
         if m.shape != img.shape[:2]:
             raise ValueError(f"camera {camera!r}: mask shape {m.shape} does not match image {img.shape[:2]}")
         m = m.astype(bool)
+        self._note_camera(camera)
+        if m.any():  # a frame without the hand (a plate) says nothing of its size
+            self._fractions.setdefault(camera, []).append(float(m.mean()))
+        if _uses_background(self.kind):
+            self._add_plate(camera, img, m)
+        if not _uses_skin(self.kind):
+            return
         idx = _bin_index(img)
         n = BINS ** 3
         skin = np.bincount(idx[m], minlength=n)
@@ -226,6 +353,24 @@ class SkinSegmenter:
         self.skin[camera] += skin
         self.other[camera] += other
         self._lut.pop(camera, None)
+        self._support.pop(camera, None)
+
+    def add_frame(self, camera: str, image: np.ndarray) -> None:
+        """A training frame without a mask, for the background model alone: the
+        background is then the per-pixel median over such frames."""
+        if _uses_skin(self.kind):
+            raise ValueError(f"camera {camera!r}: a {self.kind!r} segmenter trains on frames with masks")
+        img = _check_image(camera, image)
+        self._note_camera(camera)
+        self._add_plate(camera, img, None)
+
+    def _add_plate(self, camera: str, img: np.ndarray, mask: np.ndarray | None) -> None:
+        plates = self._plates.setdefault(camera, [])
+        if plates and plates[0][0].shape != img.shape:
+            raise ValueError(f"camera {camera!r}: frame size {img.shape[1]}x{img.shape[0]} differs from its "
+                             f"first training frame's {plates[0][0].shape[1]}x{plates[0][0].shape[0]}")
+        plates.append((img, mask))
+        self.background.pop(camera, None)
 
     def fit(self, frames_by_camera: Mapping[str, Iterable[tuple[np.ndarray, np.ndarray]]]) -> "SkinSegmenter":
         """Count every (image BGR uint8, mask bool) pair of every camera; returns self."""
@@ -240,14 +385,23 @@ class SkinSegmenter:
         return self
 
     def check_trained(self) -> None:
-        """Raise unless every camera has seen both skin and non-skin pixels."""
+        """Raise unless every camera can be segmented; builds the background
+        images and the hand fractions of what was added."""
         if not self.cameras:
             raise ValueError("segmenter has no training frames for any camera")
         for camera in self.cameras:
-            if self.skin[camera].sum() == 0 or self.other[camera].sum() == 0:
-                which = "skin" if self.skin[camera].sum() == 0 else "non-skin"
-                raise ValueError(f"camera {camera!r}: the training masks hold no {which} pixels, "
-                                 f"so its histogram cannot separate the two")
+            if _uses_skin(self.kind):
+                if camera not in self.skin:
+                    raise ValueError(f"camera {camera!r}: no training frames with masks for its histograms")
+                if self.skin[camera].sum() == 0 or self.other[camera].sum() == 0:
+                    which = "skin" if self.skin[camera].sum() == 0 else "non-skin"
+                    raise ValueError(f"camera {camera!r}: the training masks hold no {which} pixels, "
+                                     f"so its histogram cannot separate the two")
+            if _uses_background(self.kind) and camera not in self.background:
+                self.background[camera] = _median_background(self._plates[camera])
+        for camera, fractions in self._fractions.items():
+            f = np.asarray(fractions)
+            self.hand_fraction[camera] = np.array([f.min(), f.mean(), f.max()])
 
     # ---------------------------------------------------------------- prediction
 
@@ -267,11 +421,15 @@ class SkinSegmenter:
         # no counts and no prior weight: nothing says skin
         return np.where(denom > 0, p, 0.0)
 
+    def _missing(self, camera: str) -> ValueError:
+        return ValueError(f"{self._where()}segmenter has no histograms for camera {camera!r}; "
+                          f"it was trained for {list(self.cameras)}")
+
     def _counts(self, camera: str) -> tuple[np.ndarray, np.ndarray]:
         if camera not in self.skin:
-            where = f"{self.source}: " if self.source else ""
-            raise ValueError(f"{where}segmenter has no histograms for camera {camera!r}; "
-                             f"it was trained for {list(self.cameras)}")
+            if camera in self.cameras:
+                raise ValueError(f"{self._where()}a {self.kind!r} segmenter has no colour histograms")
+            raise self._missing(camera)
         return self.skin[camera], self.other[camera]
 
     def _table(self, camera: str) -> np.ndarray:
@@ -281,16 +439,80 @@ class SkinSegmenter:
             self._lut[camera] = lut
         return lut
 
+    def _background_of(self, camera: str, image: np.ndarray) -> np.ndarray:
+        bg = self.background.get(camera)
+        if bg is None:
+            if camera not in self.cameras:
+                raise self._missing(camera)
+            raise ValueError(f"camera {camera!r}: the background model is not built yet (check_trained)")
+        if bg.shape != image.shape:
+            raise ValueError(f"{self._where()}camera {camera!r}: the background model is "
+                             f"{bg.shape[1]}x{bg.shape[0]} pixels, the frame {image.shape[1]}x{image.shape[0]}")
+        return bg
+
+    def foreground(self, camera: str, image: np.ndarray) -> np.ndarray:
+        """(H, W) bool: where a colour channel of the frame differs from the camera's
+        background by more than ``background_threshold`` grey levels."""
+        img = _check_image(camera, image)
+        bg = self._background_of(camera, img)
+        diff = np.abs(img.astype(np.int16) - bg.astype(np.int16)).max(axis=2)
+        return diff > self.background_threshold
+
     def predict(self, camera: str, image: np.ndarray) -> np.ndarray:
-        """Skin mask (H, W) bool of one BGR uint8 frame of ``camera``."""
-        return apply_table(self._table(camera), self.median, _check_image(camera, image))
+        """Hand mask (H, W) bool of one BGR uint8 frame of ``camera``."""
+        img = _check_image(camera, image)
+        if self.kind == "skin":
+            return apply_table(self._table(camera), self.median, img)
+        if camera not in self.cameras:
+            raise self._missing(camera)
+        mask = self.foreground(camera, img)
+        if self.kind == "both":
+            mask &= apply_table(self._table(camera), 0, img)
+        if self.median > 1:
+            mask = cv2.medianBlur(mask.astype(np.uint8), self.median).astype(bool)
+        return mask
 
     def decision_tables(self, cameras: SequenceOf[str] | None = None) -> "SkinTables":
         """What :meth:`predict` needs of ``cameras`` (all by default), for a render worker."""
+        if self.kind != "skin":
+            raise ValueError(f"{self._where()}a {self.kind!r} segmenter cannot segment on the render workers "
+                             f"(they are sent skin colour tables only, not a background model): track with "
+                             f"--segment-on coordinator")
         cams = self.cameras if cameras is None else tuple(cameras)
         tables = np.stack([self._table(c).reshape(BINS, BINS, BINS) for c in cams]) if cams else \
             np.zeros((0, BINS, BINS, BINS), dtype=bool)
         return SkinTables(tuple(cams), tables, self.median)
+
+    # ------------------------------------------------------------------ checks
+
+    def support(self, camera: str) -> np.ndarray:
+        """(64^3,) bool: colour bins within one bin of a bin the histograms counted."""
+        sup = self._support.get(camera)
+        if sup is None:
+            skin, other = self._counts(camera)
+            seen = ((skin + other) > 0).reshape(BINS, BINS, BINS)
+            sup = ndimage.maximum_filter(seen, size=3, mode="constant").reshape(-1)
+            self._support[camera] = sup
+        return sup
+
+    def fraction_range(self, camera: str) -> tuple[float, float]:
+        """The plausible range of a frame's hand fraction (module docstring);
+        (0, ``UNKNOWN_HIGH``) for a camera whose training frames never showed
+        the hand (plates, frames without masks, format 1 files)."""
+        hf = self.hand_fraction.get(camera)
+        if hf is None or not np.all(np.isfinite(hf)):
+            return 0.0, UNKNOWN_HIGH
+        least, _, most = (float(v) for v in hf)
+        return LOW_FACTOR * least, min(1.0, max(HIGH_FACTOR * most, most + HIGH_SLACK))
+
+    def check(self, camera: str, image: np.ndarray, mask: np.ndarray, frame: int = -1) -> FrameCheck:
+        """How plausible ``mask``, this segmenter's mask of ``image``, is (module docstring)."""
+        img = _check_image(camera, image)
+        low, high = self.fraction_range(camera)
+        unsupported = float("nan")
+        if _uses_skin(self.kind):
+            unsupported = 1.0 - float(self.support(camera)[_bin_index(img)].mean())
+        return FrameCheck(camera, int(frame), float(np.asarray(mask).mean()), low, high, unsupported)
 
     # ------------------------------------------------------------------- files
 
@@ -298,18 +520,31 @@ class SkinSegmenter:
         """Write the segmenter file (compressed: most of the 64^3 bins are empty)."""
         if not self.cameras:
             raise ValueError("segmenter has no cameras: train it before saving")
+        self.check_trained()
         cams = self.cameras
         arrays = {
             "format_version": np.int64(FORMAT_VERSION),
+            "kind": np.array(self.kind),
             "bins": np.int64(BINS),
             "cameras": np.array(cams, dtype=str),
-            "skin": np.stack([self.skin[c] for c in cams]).reshape(len(cams), BINS, BINS, BINS),
-            "other": np.stack([self.other[c] for c in cams]).reshape(len(cams), BINS, BINS, BINS),
-            "threshold": np.float64(self.threshold),
-            "prior_strength": np.float64(self.prior_strength),
-            "smoothing": np.float64(self.smoothing),
             "median": np.int64(self.median),
+            "hand_fraction": np.stack([self.hand_fraction.get(c, np.full(3, np.nan)) for c in cams]),
         }
+        if _uses_skin(self.kind):
+            arrays.update({
+                "skin": np.stack([self.skin[c] for c in cams]).reshape(len(cams), BINS, BINS, BINS),
+                "other": np.stack([self.other[c] for c in cams]).reshape(len(cams), BINS, BINS, BINS),
+                "threshold": np.float64(self.threshold),
+                "prior_strength": np.float64(self.prior_strength),
+                "smoothing": np.float64(self.smoothing),
+            })
+        if _uses_background(self.kind):
+            shapes = {self.background[c].shape for c in cams}
+            if len(shapes) != 1:
+                raise ValueError(f"background: the cameras' images differ in size ({sorted(shapes)}); "
+                                 f"one file holds one rig's size")
+            arrays["background"] = np.stack([self.background[c] for c in cams])
+            arrays["background_threshold"] = np.float64(self.background_threshold)
         buf = io.BytesIO()
         np.savez_compressed(buf, **arrays)
         atomic_write_bytes(path, buf.getvalue())
@@ -318,10 +553,18 @@ class SkinSegmenter:
     def load(cls, path: str | os.PathLike[str]) -> "SkinSegmenter":
         """Read a segmenter file; every defect is a FormatError naming the file and field."""
         p = os.fspath(path)
-        a = load_npz(p, _KEYS)
-        version = check_array(a, "format_version", (), p, "int")
-        if int(version) != FORMAT_VERSION:
-            raise FormatError(p, "format_version", f"expected {FORMAT_VERSION}, got {int(version)}")
+        version = int(check_array(load_npz(p, ("format_version",)), "format_version", (), p, "int"))
+        if version not in (1, FORMAT_VERSION):
+            raise FormatError(p, "format_version", f"expected 1 or {FORMAT_VERSION}, got {version}")
+        if version == 1:
+            a = load_npz(p, ("bins", "cameras", "median") + _SKIN_KEYS)
+            kind = "skin"
+        else:
+            kind = str(check_array(load_npz(p, ("kind",)), "kind", (), p, "str"))
+            if kind not in KINDS:
+                raise FormatError(p, "kind", f"expected one of {list(KINDS)}, got {kind!r}")
+            a = load_npz(p, _COMMON_KEYS + (_SKIN_KEYS if _uses_skin(kind) else ())
+                         + (_BACKGROUND_KEYS if _uses_background(kind) else ()))
         bins = check_array(a, "bins", (), p, "int")
         if int(bins) != BINS:
             raise FormatError(p, "bins", f"expected {BINS} bins a channel, got {int(bins)}")
@@ -330,27 +573,64 @@ class SkinSegmenter:
         if not names or len(set(names)) != len(names) or not all(names):
             raise FormatError(p, "cameras", f"expected unique non-empty camera names, got {names}")
         C = len(names)
+        kw: dict = {"kind": kind, "median": int(check_array(a, "median", (), p, "int"))}
         counts = {}
-        for key in ("skin", "other"):
-            arr = check_array(a, key, (C, BINS, BINS, BINS), p, "int")
-            if np.any(arr < 0):
-                raise FormatError(p, key, "counts must be non-negative")
-            counts[key] = arr.astype(np.int64)
-        scalars = {}
-        for key in ("threshold", "prior_strength", "smoothing"):
-            scalars[key] = float(check_array(a, key, (), p, "float", finite=True))
-        median = int(check_array(a, "median", (), p, "int"))
+        if _uses_skin(kind):
+            for key in ("skin", "other"):
+                arr = check_array(a, key, (C, BINS, BINS, BINS), p, "int")
+                if np.any(arr < 0):
+                    raise FormatError(p, key, "counts must be non-negative")
+                counts[key] = arr.astype(np.int64)
+            for key in ("threshold", "prior_strength", "smoothing"):
+                kw[key] = float(check_array(a, key, (), p, "float", finite=True))
+        background = None
+        if _uses_background(kind):
+            background = check_array(a, "background", (C, None, None, 3), p, "int")
+            if background.dtype != np.uint8:
+                raise FormatError(p, "background", f"expected uint8 grey levels, got dtype {background.dtype}")
+            kw["background_threshold"] = float(check_array(a, "background_threshold", (), p, "float",
+                                                           finite=True))
+        fractions = None
+        if version > 1:
+            fractions = check_array(a, "hand_fraction", (C, 3), p, "float").astype(np.float64)
+            known = np.isfinite(fractions).all(axis=1)
+            if not np.all(known | np.isnan(fractions).all(axis=1)):
+                raise FormatError(p, "hand_fraction", "expected a row of three numbers or of three NaN a camera")
+            k = fractions[known]
+            if np.any(k < 0) or np.any(k > 1) or np.any(np.diff(k, axis=1) < 0):
+                raise FormatError(p, "hand_fraction", "expected least <= mean <= most, each in [0, 1]")
         try:
-            seg = cls(threshold=scalars["threshold"], prior_strength=scalars["prior_strength"],
-                      smoothing=scalars["smoothing"], median=median)
+            seg = cls(**kw)
         except ValueError as e:
             field = str(e).split(":", 1)[0]
             raise FormatError(p, field, str(e).split(": ", 1)[-1]) from None
         for i, cam in enumerate(names):
-            seg.skin[cam] = counts["skin"][i].reshape(-1)
-            seg.other[cam] = counts["other"][i].reshape(-1)
+            seg._cameras.append(cam)
+            if counts:
+                seg.skin[cam] = counts["skin"][i].reshape(-1)
+                seg.other[cam] = counts["other"][i].reshape(-1)
+            if background is not None:
+                seg.background[cam] = np.ascontiguousarray(background[i])
+            if fractions is not None and np.isfinite(fractions[i]).all():
+                seg.hand_fraction[cam] = fractions[i]
         seg.source = p
         return seg
+
+
+def _median_background(plates: SequenceOf[tuple[np.ndarray, np.ndarray | None]]) -> np.ndarray:
+    """Per-pixel median of the frames' background pixels (their masks' False);
+    a pixel that is hand in every masked frame takes the median of all frames."""
+    stack = np.stack([img for img, _ in plates]).astype(np.float32)
+    plain = np.median(stack, axis=0)
+    if all(m is None for _, m in plates):
+        return np.clip(np.rint(plain), 0, 255).astype(np.uint8)
+    hand = np.stack([np.zeros(img.shape[:2], bool) if m is None else m for img, m in plates])
+    masked = np.where(hand[..., None], np.nan, stack)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN pixels: handled below
+        med = np.nanmedian(masked, axis=0)
+    med = np.where(np.isnan(med), plain, med)
+    return np.clip(np.rint(med), 0, 255).astype(np.uint8)
 
 
 # ------------------------------------------------------------------ sequences
@@ -391,6 +671,11 @@ def _rgb_sequence(seq: Sequence, purpose: str) -> None:
         raise ValueError(f"{seq.root}: kind is {seq.info.kind!r}; {purpose} needs colour (kind 'rgb') frames")
 
 
+def has_masks(seq: Sequence) -> bool:
+    """Whether the sequence has a ``masks/`` folder of true masks."""
+    return (seq.root / MASKS_DIR).is_dir()
+
+
 def training_frames(seq: Sequence, frames: SequenceOf[int] | None = None,
                     cameras: SequenceOf[str] | None = None) -> dict[str, Iterable[tuple[np.ndarray, np.ndarray]]]:
     """(image, mask) pairs of an rgb sequence for :meth:`SkinSegmenter.fit`, read lazily."""
@@ -424,7 +709,15 @@ def check_segmentable(seq: Sequence, cameras: Iterable[str], segmenter: SkinSegm
     if segmenter is None:
         raise ValueError(f"{seq.root}: kind 'rgb' sequence '{seq.info.name}' needs a skin segmenter: "
                          f"pass --segmenter FILE (train one with `phalanx train segmenter SEQ --out FILE`)")
-    require_cameras(segmenter, cameras, f" of {seq.root}")
+    cams = list(cameras)
+    require_cameras(segmenter, cams, f" of {seq.root}")
+    w, h = seq.info.image_size
+    for cam in cams:
+        bg = getattr(segmenter, "background", {}).get(cam)
+        if bg is not None and bg.shape[:2] != (h, w):
+            where = getattr(segmenter, "source", None) or "the segmenter"
+            raise ValueError(f"{where}: the background model of camera {cam!r} is {bg.shape[1]}x{bg.shape[0]} "
+                             f"pixels, the frames of {seq.root} {w}x{h}: train it on this rig's frames")
 
 
 def require_cameras(segmenter: "SkinSegmenter | SkinTables", cameras: Iterable[str], of: str = "") -> None:
@@ -463,3 +756,85 @@ def load_silhouettes(seq: Sequence, frame: int, cameras: Iterable[str] | None = 
     for i, cam in enumerate(cams):
         out[i] = segmenter.predict(cam, seq.read_frame(cam, frame))
     return out
+
+
+def segment_frame(seq: Sequence, frame: int, cameras: SequenceOf[str], segmenter: SkinSegmenter,
+                  check: bool = True) -> tuple[np.ndarray, np.ndarray, list[FrameCheck] | None]:
+    """Colour frames (C, H, W, 3), their masks (C, H, W) and, with ``check``,
+    each camera's :class:`FrameCheck` of ``frame`` of an rgb sequence."""
+    colour = load_colour(seq, frame, cameras)
+    masks = np.stack([segmenter.predict(cam, colour[i]) for i, cam in enumerate(cameras)])
+    checks = [segmenter.check(cam, colour[i], masks[i], frame) for i, cam in enumerate(cameras)] \
+        if check else None
+    return colour, masks, checks
+
+
+class SegmentationImplausible(ValueError):
+    """The masks of a camera stayed implausible for too long and it could not be dropped."""
+
+
+class SegmentCheck:
+    """Watches every camera's :class:`FrameCheck` over the last ``2 * limit`` frames.
+
+    A camera's first implausible frame is logged at once, with the camera and
+    the figure (again after a whole window of plausible frames).  Once
+    ``limit`` frames of the window are implausible, the camera is dropped
+    (left out of the weights from that frame on, logged) if enough others
+    remain: at least two and at least half the rig, every one of them
+    plausible on this frame; otherwise :class:`SegmentationImplausible` ends
+    the run.  :meth:`observe` returns which cameras are still in use.
+    """
+
+    def __init__(self, cameras: SequenceOf[str], limit: int, log: Callable[[str], None] = print,
+                 source: str | None = None) -> None:
+        if limit < 1:
+            raise ValueError(f"limit: expected a positive number of frames, got {limit}")
+        self.cameras = list(cameras)
+        self.limit = int(limit)
+        self.window = 2 * self.limit
+        self.log = log
+        self.source = source or "the segmenter"
+        self.history: dict[str, deque[bool]] = {c: deque(maxlen=self.window) for c in self.cameras}
+        self.active = np.ones(len(self.cameras), dtype=bool)
+        self.dropped: dict[str, int] = {}  # camera: the first frame without it
+        self._warned: set[str] = set()
+
+    def observe(self, checks: SequenceOf[FrameCheck]) -> np.ndarray:
+        """Record one frame's checks (one a camera, rig order); the cameras still in use."""
+        if [c.camera for c in checks] != self.cameras:
+            raise ValueError(f"checks: expected the cameras {self.cameras}, got {[c.camera for c in checks]}")
+        failing = []
+        for i, chk in enumerate(checks):
+            if not self.active[i]:
+                continue
+            h = self.history[chk.camera]
+            h.append(chk.plausible)
+            if not chk.plausible and chk.camera not in self._warned:
+                self._warned.add(chk.camera)
+                self.log(f"warning: camera {chk.camera}, frame {chk.frame}: implausible segmentation, "
+                         f"{chk.describe()}; {self.limit} such frames of {self.window} end the run "
+                         f"or drop the camera (--segment-check)")
+            elif chk.plausible and len(h) == self.window and all(h):
+                self._warned.discard(chk.camera)
+            if h.count(False) >= self.limit:
+                failing.append(i)
+        if not failing:
+            return self.active.copy()
+        rest = [i for i in np.flatnonzero(self.active) if i not in failing]
+        enough = len(rest) >= max(2, -(-len(self.cameras) // 2))
+        if enough and all(checks[i].plausible for i in rest):
+            for i in failing:
+                chk, h = checks[i], self.history[checks[i].camera]
+                self.active[i] = False
+                self.dropped[chk.camera] = chk.frame
+                self.log(f"dropped camera {chk.camera} from frame {chk.frame} on: its segmentation was "
+                         f"implausible on {h.count(False)} of its last {len(h)} frames ({chk.describe()}); "
+                         f"tracking on with {[self.cameras[j] for j in rest]}")
+            return self.active.copy()
+        chk = checks[failing[0]]
+        h = self.history[chk.camera]
+        raise SegmentationImplausible(
+            f"{self.source}: camera {chk.camera}: implausible segmentation on {h.count(False)} of the last "
+            f"{len(h)} frames, up to frame {chk.frame} ({chk.describe()}), and too few cameras are left to "
+            f"drop it: the segmenter does not fit this take (other light or background?); train one on "
+            f"this scene (`phalanx train segmenter`) or a background model (--kind background)")

@@ -76,7 +76,7 @@ def run_pipeline(train_dir: str | Path, test_dir: str | Path, out_dir: str | Pat
     from coordinator.evaluation.metrics import GestureClassifier, labelled_poses
     from coordinator.evaluation.overlay import contact_sheet
     from coordinator.evaluation.report import evaluate_files, format_report
-    from coordinator.calibration.segmenter import train_segmenter
+    from coordinator.calibration.segmenter import report_line, train_segmenter
     from coordinator.calibration.truth import solve_truth
     from coordinator.track import TrackSettings, run_track
 
@@ -106,7 +106,7 @@ def run_pipeline(train_dir: str | Path, test_dir: str | Path, out_dir: str | Pat
         if not skip("segmenter", seg_path):
             scores = train_segmenter([train_dir], seg_path, SkinSegmenter(), log=log)
             for cam in sorted(scores):
-                log(f"  {cam}: pixel accuracy {100 * scores[cam].accuracy:.2f}%, IoU {scores[cam].iou:.3f}")
+                log(f"  {report_line(cam, scores[cam])}")
     segmenter = SkinSegmenter.load(seg_path) if seg_path.exists() else None
 
     # 2. cameras

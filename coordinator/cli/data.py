@@ -125,28 +125,39 @@ def train_classifier(sequences, out):
 @train.command("segmenter")
 @click.argument("seqs", nargs=-1, required=True, type=click.Path(exists=True, file_okay=False))
 @click.option("--out", required=True, type=click.Path(dir_okay=False), help="Segmenter file to write (.npz).")
+@click.option("--kind", type=click.Choice(["skin", "background", "both"]), default="skin", show_default=True,
+              help="Skin colour histograms (seed 3.1); a per-camera background image for static cameras "
+                   "(the median of the frames' background pixels; trains without masks/ too); or both, hand "
+                   "where skin AND foreground.")
 @click.option("--threshold", type=click.FloatRange(0, 1, min_open=True, max_open=True), default=0.5,
               show_default=True, help="A pixel is skin where P(skin | colour) exceeds this.")
 @click.option("--smoothing", type=click.FloatRange(0), default=1.0, show_default=True,
               help="Gaussian blur of the histograms, in bins (0: none).")
 @click.option("--prior-strength", type=click.FloatRange(0), default=0.01, show_default=True,
               help="Pseudo-count of the skin-fraction prior in every bin.")
+@click.option("--background-threshold", type=click.FloatRange(0, min_open=True), default=30.0,
+              show_default=True,
+              help="Background kinds: a pixel is foreground where a channel differs from the background "
+                   "image by more than this many grey levels.")
 @click.option("--median", type=click.IntRange(0), default=0, show_default=True,
               help="Median filter size applied to each mask (0: none; odd, e.g. 3).")
 @click.option("--every", type=click.IntRange(1), default=1, show_default=True,
               help="Train on every N-th frame only.")
+@click.option("--holdout", type=click.IntRange(0), default=4, show_default=True,
+              help="Hold every N-th frame out of training and report the scores on those frames (0: none).")
 @friendly
-def segmenter(seqs: tuple[str, ...], out: str, threshold: float, smoothing: float, prior_strength: float,
-              median: int, every: int) -> None:
-    """Train per-camera skin colour histograms (seed 3.1) from rgb sequences SEQS (with masks/)."""
+def segmenter(seqs: tuple[str, ...], out: str, kind: str, threshold: float, smoothing: float,
+              prior_strength: float, background_threshold: float, median: int, every: int,
+              holdout: int) -> None:
+    """Train a segmenter from rgb sequences SEQS (with masks/): per-camera skin colour
+    histograms (seed 3.1), a background model, or both; report its scores on held-out frames."""
     from common.segmentation import SkinSegmenter
 
-    from coordinator.calibration.segmenter import train_segmenter
+    from coordinator.calibration.segmenter import report_line, train_segmenter
 
-    seg = SkinSegmenter(threshold=threshold, prior_strength=prior_strength, smoothing=smoothing, median=median)
-    scores = train_segmenter(seqs, out, seg, every=every)
-    for cam in sorted(scores):
-        s = scores[cam]
-        click.echo(f"{cam}: pixel accuracy {100 * s.accuracy:.2f}%, IoU {s.iou:.3f} "
-                   f"({s.pixels:,} training pixels)")
-    click.echo(f"wrote {out} ({len(scores)} cameras)")
+    seg = SkinSegmenter(threshold=threshold, prior_strength=prior_strength, smoothing=smoothing, median=median,
+                        kind=kind, background_threshold=background_threshold)
+    reports = train_segmenter(seqs, out, seg, every=every, holdout=holdout)
+    for cam in sorted(reports):
+        click.echo(report_line(cam, reports[cam]))
+    click.echo(f"wrote {out} ({kind}, {len(reports)} cameras)")

@@ -5,7 +5,10 @@ Reads silhouettes frame by frame (segmenting colour sequences on the way), steps
 and diagnostics to ``tracks.npz`` as it goes.  An evaluator that segments
 colour frames itself (``segments_colour``: remote workers given the segmenter,
 ``segment_on = "worker"``) is handed the colour frames of an rgb sequence
-instead.
+instead.  Every segmented frame of an rgb sequence is checked for plausibility
+(``segment_check``, common.segmentation.SegmentCheck): a camera's implausible
+masks are logged at once, and drop the camera or end the run once they
+persist, on the coordinator also when the workers segment.
 """
 from __future__ import annotations
 
@@ -23,7 +26,7 @@ from common.camera import Camera, load_calibration, select_cameras
 from common.hand import HandShape, forward_kinematics
 from common.render import ChamferSettings
 from common.wrist import cut_beyond_wrist
-from common.segmentation import SkinSegmenter, check_segmentable, load_colour, load_silhouettes
+from common.segmentation import SegmentCheck, SkinSegmenter, check_segmentable, load_silhouettes, segment_frame
 from common.sequence import Sequence
 from common.tracks import TracksWriter
 
@@ -59,6 +62,10 @@ class TrackSettings:
     # frames and the segmenter's tables travel) or "coordinator" (silhouettes travel);
     # in-process tracking segments in its own process either way
     segment_on: str = "worker"
+    # rgb sequences: a camera whose masks are implausible on this many of its
+    # last 2N frames is dropped, or ends the run (common.segmentation.SegmentCheck);
+    # 0: no checks
+    segment_check: int = 5
     # world units beyond the wrist where the silhouettes are cut (common/wrist.py:
     # the forearm no model part explains); None: the whole silhouette
     wrist_cut: float | None = None
@@ -78,6 +85,9 @@ class TrackSettings:
             raise ValueError("model 'motion' needs --motion-model FILE (make one with `phalanx train motion`)")
         if self.max_frames is not None and self.max_frames < 1:
             raise ValueError(f"max_frames: expected a positive integer, got {self.max_frames}")
+        if isinstance(self.segment_check, bool) or not isinstance(self.segment_check, int) \
+                or self.segment_check < 0:
+            raise ValueError(f"segment_check: expected a number of frames >= 0, got {self.segment_check!r}")
         if self.segment_on not in SEGMENT_ON:
             raise ValueError(f"segment_on: expected one of {SEGMENT_ON}, got {self.segment_on!r}")
         if self.wrist_cut is not None and not (np.isfinite(self.wrist_cut) and self.wrist_cut >= 0):
@@ -247,16 +257,19 @@ def run_track(seq_dir: str | Path, out: str | Path, settings: TrackSettings,
             raise ValueError(f"{seq.calibration_path}: camera {c.name} has size {c.size}, the sequence "
                              f"{tuple(seq.info.image_size)}")
     # the workers segment: they get the colour frames (their tables came in CONFIGURE)
-    colour = seq.info.kind == "rgb" and bool(getattr(evaluator, "segments_colour", False))
-    segmenter = SkinSegmenter.load(settings.segmenter) if settings.segmenter and not colour else None
+    rgb = seq.info.kind == "rgb"
+    colour = rgb and bool(getattr(evaluator, "segments_colour", False))
+    segmenter = SkinSegmenter.load(settings.segmenter) if settings.segmenter and rgb else None
     if colour:
         if settings.wrist_cut is not None:
             raise ValueError("wrist_cut: the silhouettes are cut where they are made; with colour frames "
                              "segmented on the workers, use --segment-on coordinator")
-        log("colour frames are segmented by the render workers")
-    else:
-        # an rgb sequence without a usable segmenter fails here, not after the set-up
-        check_segmentable(seq, names, segmenter)
+        log("colour frames are segmented by the render workers" +
+            (" (and here, for the self-checks)" if settings.segment_check and segmenter else ""))
+    # an rgb sequence without a usable segmenter fails here, not after the set-up
+    check_segmentable(seq, names, segmenter)
+    checker = SegmentCheck(names, settings.segment_check, log, settings.segmenter) \
+        if rgb and segmenter is not None and settings.segment_check else None
     shape = load_hand(seq_dir, settings.hand)
     frames = seq.frames[::settings.stride]
     if settings.max_frames:
@@ -293,8 +306,16 @@ def run_track(seq_dir: str | Path, out: str | Path, settings: TrackSettings,
     first_frame = 0.0
     t0 = time.perf_counter()
 
-    def read(frame: int) -> np.ndarray:
-        return load_colour(seq, frame, names) if colour else load_silhouettes(seq, frame, names, segmenter)
+    def read(frame: int) -> tuple[np.ndarray, list | None]:
+        """The frame's images for the evaluator, and its cameras' self-checks (rgb)."""
+        if not rgb:
+            return load_silhouettes(seq, frame, names), None
+        if colour and checker is None:
+            from common.segmentation import load_colour
+
+            return load_colour(seq, frame, names), None
+        images, masks, checks = segment_frame(seq, frame, names, segmenter, checker is not None)
+        return (images if colour else masks), checks
 
     taken: list[float] = []  # when the tracker took each frame's silhouettes
     latencies: list[float] = []
@@ -337,13 +358,18 @@ def run_track(seq_dir: str | Path, out: str | Path, settings: TrackSettings,
 
         try:
             last = pose0
+            in_use = None  # every camera
             for i, f in enumerate(progress_of(frames, len(frames), "tracking", enabled=progress)):
-                images = upcoming.result()
+                images, checks = upcoming.result()
+                if checks is not None:
+                    # warns, drops a camera, or ends the run on implausible masks
+                    active = checker.observe(checks)
+                    in_use = None if active.all() else active
                 taken.append(time.perf_counter())
                 if settings.wrist_cut is not None:
                     # the forearm beyond the last estimate's wrist (common/wrist.py)
                     images = cut_beyond_wrist(images, last, shape, cameras, settings.wrist_cut)
-                res = pf.step(int(f), images, after_set_frame=lambda i=i: start_io(i))
+                res = pf.step(int(f), images, cameras_mask=in_use, after_set_frame=lambda i=i: start_io(i))
                 comparisons += res.comparisons
                 # the chamfer of the estimate itself, for the diagnostics
                 d_est = np.asarray(evaluator.evaluate(res.estimate[None].astype(np.float32)))[:, 0]

@@ -45,11 +45,19 @@ def _track_options(fn):
         click.option("--max-frames", type=click.IntRange(1), default=None,
                      help="Track at most this many frames (after --stride)."),
         click.option("--segmenter", type=click.Path(exists=True, dir_okay=False), default=None,
-                     help="Skin segmenter (.npz from `phalanx train segmenter`); needed for kind 'rgb' sequences."),
+                     help="Segmenter (.npz from `phalanx train segmenter`: skin, background or both); needed for "
+                          "kind 'rgb' sequences."),
         click.option("--segment-on", type=click.Choice(["worker", "coordinator"]), default="worker",
                      show_default=True,
                      help="With render workers, where an rgb sequence's colour frames are segmented: on each "
-                          "worker (colour frames and the segmenter travel) or here (silhouettes travel)."),
+                          "worker (colour frames and the segmenter travel; skin segmenters only) or here "
+                          "(silhouettes travel)."),
+        click.option("--segment-check", type=click.IntRange(0), default=5, show_default=True,
+                     help="rgb sequences: check every segmented frame for plausibility (its hand fraction "
+                          "against the training masks', its colours against the histograms'); warn at a "
+                          "camera's first implausible frame, and once N of its last 2N frames are "
+                          "implausible drop it (when at least two and half the cameras remain fine) or stop "
+                          "with an error, the tracks file holding the frames done. 0: no checks."),
         wrist_cut_option("the last estimate's"),
         forearm_option(),
         click.option("--resume", is_flag=True,

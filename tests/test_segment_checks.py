@@ -1,0 +1,256 @@
+"""Segmenters that know when they are wrong, and background subtraction (issue 24):
+scene-shifted synthetic takes, the self-checks in `track`, held-out scores, the
+background and combined kinds and their files."""
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from common.errors import FormatError
+from common.hand import HandShape
+from common.segmentation import SegmentationImplausible, SkinSegmenter, read_mask, score, training_frames
+from common.sequence import Sequence
+from common.tracks import load_tracks
+from coordinator.calibration.segmenter import train_segmenter
+from coordinator.cli.data import segmenter as segmenter_command
+from coordinator.cli.track import track as track_command
+from coordinator.synthesis.synth import SynthSettings, synthesize
+from coordinator.track import TrackSettings, run_track
+
+FRAMES = 12
+CHECK = 3  # --segment-check of the tracking tests
+# the background segmenter (trained on the test scene's plate) may agree with the
+# true masks of the shifted take by this much less IoU, per camera, than the skin
+# segmenter does on a take of its own scene
+IOU_MARGIN = 0.05
+TRACK = dict(model="constrained", particles=16, repeat=1, init="truth", seed=1, backend="numpy")
+
+
+def _take(root, name, seed, scene, frames=FRAMES, **kw):
+    s = SynthSettings(kind="rgb", num_cameras=3, image_size=48, transitions=6, frames_per_transition=3,
+                      frames=frames, seed=seed, scene=scene, name=name, **kw)
+    synthesize(root / name, s, progress=False)
+    return root / name
+
+
+@pytest.fixture(scope="module")
+def takes(tmp_path_factory):
+    """Scene 1: a training take and another take; scene 2 (other cloths, warmer
+    light): a test take and a background plate."""
+    root = tmp_path_factory.mktemp("scenes")
+    out = {"train": _take(root, "train", 0, 1), "same": _take(root, "same", 1, 1),
+           "shifted": _take(root, "shifted", 1, 2), "plate": _take(root, "plate", 2, 2, frames=4, plate=True)}
+    skin = SkinSegmenter()
+    train_segmenter([out["train"]], root / "skin.npz", skin, log=lambda m: None)
+    background = SkinSegmenter(kind="background")
+    train_segmenter([out["plate"]], root / "background.npz", background, log=lambda m: None)
+    out["skin"], out["background"] = root / "skin.npz", root / "background.npz"
+    return out
+
+
+def test_scenes_share_backgrounds_across_seeds_and_differ_between_scenes(takes, tmp_path):
+    plate, shifted, train = (Sequence.open(takes[k]) for k in ("plate", "shifted", "train"))
+    other_plate = Sequence.open(_take(tmp_path, "p", 9, 2, frames=2, plate=True))
+    for cam in plate.info.cameras:
+        a = plate.read_frame(cam, 0).astype(int)
+        assert np.abs(a - other_plate.read_frame(cam, 1)).mean() < 4  # sensor noise only
+        m = read_mask(shifted, cam, 0) | read_mask(train, cam, 0)
+        assert np.abs(a - train.read_frame(cam, 0))[~m].mean() > 10  # another cloth, another light
+        assert not read_mask(plate, cam, 0).any()
+    with pytest.raises(ValueError, match="scene: backgrounds and lighting belong to colour takes"):
+        SynthSettings(scene=1)
+    with pytest.raises(ValueError, match="plate"):
+        SynthSettings(plate=True)
+
+
+def test_default_synthesis_is_unchanged_by_the_scene_setting(tmp_path):
+    a = _take(tmp_path, "a", 4, None, frames=2)
+    b = _take(tmp_path, "b", 4, 0, frames=2)  # scene 0 is drawn from its own generator
+    sa, sb = Sequence.open(a), Sequence.open(b)
+    assert not np.array_equal(sa.read_frame("cam_0", 0), sb.read_frame("cam_0", 0))
+    # the default draws the backgrounds from the seed, as before the setting existed
+    from coordinator.synthesis.synth import camera_looks
+
+    rng1, rng2 = np.random.default_rng((4, 1)), np.random.default_rng((4, 1))
+    l1, l2 = camera_looks(3, (48, 48), rng1), camera_looks(3, (48, 48), rng2, None)
+    assert all(np.array_equal(x.background, y.background) and np.array_equal(x.cast, y.cast)
+               for x, y in zip(l1, l2))
+
+
+def test_training_reports_held_out_frames_it_did_not_train_on(takes, tmp_path):
+    seg = SkinSegmenter()
+    reports = train_segmenter([takes["train"]], tmp_path / "s.npz", seg, holdout=4, log=lambda m: None)
+    for cam, r in reports.items():
+        assert r.held_out_frames == FRAMES // 4
+        assert r.training.pixels == (FRAMES - FRAMES // 4) * 48 * 48
+        assert r.held_out.pixels == r.held_out_frames * 48 * 48
+        assert r.held_out.iou > 0.9 and r.implausible_frames == 0
+    # the held-out frames were not counted: the histograms hold the training frames' pixels only
+    assert sum(int(seg.skin[c].sum() + seg.other[c].sum()) for c in seg.cameras) == 3 * 9 * 48 * 48
+    r = CliRunner().invoke(segmenter_command, [str(takes["train"]), "--out", str(tmp_path / "c.npz")])
+    assert r.exit_code == 0, r.output
+    lines = [ln for ln in r.output.splitlines() if ln.startswith("cam_")]
+    assert len(lines) == 3 and all("held-out pixel accuracy" in ln and "(3 frames not trained on)" in ln
+                                   for ln in lines), r.output
+    # a skin segmenter trained on one scene tells on frames of another only through a
+    # score on them; the self-checks see it at once
+    seg = SkinSegmenter.load(takes["skin"])
+    shifted = Sequence.open(takes["shifted"])
+    checks = [seg.check(c, shifted.read_frame(c, 0), seg.predict(c, shifted.read_frame(c, 0)), 0)
+              for c in seg.cameras]
+    assert not any(c.plausible for c in checks)
+
+
+def _track(seq, out, segmenter, log, **kw):
+    return run_track(seq, out, TrackSettings(segmenter=str(segmenter), **{**TRACK, **kw}), progress=False,
+                     log=log)
+
+
+def test_shifted_scene_warns_at_once_then_fails_with_the_frames_done_kept(takes, tmp_path):
+    logged = []
+    out = tmp_path / "t.npz"
+    with pytest.raises(SegmentationImplausible) as e:
+        _track(takes["shifted"], out, takes["skin"], logged.append, segment_check=CHECK)
+    msg = str(e.value)
+    assert "\n" not in msg and "skin.npz: camera cam_0: implausible segmentation on 3 of the last 3 frames" in msg
+    assert "train one on this scene" in msg
+    warnings = [m for m in logged if m.startswith("warning: camera")]
+    # every camera warned on the first frame, with its figure
+    assert [w.split(",")[0] for w in warnings] == ["warning: camera cam_0", "warning: camera cam_1",
+                                                   "warning: camera cam_2"]
+    assert all(", frame 0: implausible segmentation" in w and "%" in w for w in warnings)
+    t = load_tracks(out)  # valid, with the frames tracked before the run ended
+    assert not t.complete and list(t.frames) == list(range(CHECK - 1))
+    # the command line: one line, exit status 1
+    r = CliRunner().invoke(track_command, [str(takes["shifted"]), "--out", str(tmp_path / "c.npz"),
+                                           "--segmenter", str(takes["skin"]), "--model", "constrained",
+                                           "--particles", "8", "--repeat", "1", "--init", "truth",
+                                           "--backend", "numpy", "--segment-check", "2"])
+    assert r.exit_code == 1
+    err = [ln for ln in r.output.splitlines() if ln.startswith("Error:")]
+    assert len(err) == 1 and "implausible segmentation on 2 of the last 2 frames, up to frame 1" in err[0]
+    assert list(load_tracks(tmp_path / "c.npz").frames) == [0]
+
+
+def test_same_scene_tracks_without_a_word_and_checks_can_be_off(takes, tmp_path):
+    logged = []
+    _track(takes["same"], tmp_path / "a.npz", takes["skin"], logged.append, segment_check=CHECK, max_frames=6)
+    assert not [m for m in logged if "warning" in m or "dropped" in m], logged
+    assert load_tracks(tmp_path / "a.npz").complete
+    logged.clear()
+    _track(takes["shifted"], tmp_path / "b.npz", takes["skin"], logged.append, segment_check=0, max_frames=4)
+    assert load_tracks(tmp_path / "b.npz").complete and not [m for m in logged if "warning" in m]
+
+
+def test_one_bad_camera_is_dropped_and_reported(takes, tmp_path):
+    seg = SkinSegmenter.load(takes["skin"])
+    # cam_2's training masks made it expect a hand five times its size
+    seg.hand_fraction["cam_2"] = np.array([0.5, 0.6, 0.7])
+    bad = tmp_path / "bad-cam2.npz"
+    seg.save(bad)
+    logged = []
+    summary = _track(takes["same"], tmp_path / "d.npz", bad, logged.append, segment_check=CHECK, max_frames=6)
+    t = load_tracks(summary.out)
+    assert t.complete and len(t.frames) == 6
+    dropped = [m for m in logged if m.startswith("dropped camera")]
+    assert len(dropped) == 1 and dropped[0].startswith(f"dropped camera cam_2 from frame {CHECK - 1} on:")
+    assert "['cam_0', 'cam_1']" in dropped[0]
+    assert t.cameras_used[:CHECK - 1].all()
+    assert not t.cameras_used[CHECK - 1:, 2].any() and t.cameras_used[:, :2].all()
+
+
+def test_background_segmenter_on_the_shifted_scene_agrees_like_same_scene_skin(takes):
+    skin, background = SkinSegmenter.load(takes["skin"]), SkinSegmenter.load(takes["background"])
+    assert background.kind == "background" and background.hand_fraction == {}
+    same = score(skin, Sequence.open(takes["same"]))
+    shifted = Sequence.open(takes["shifted"])
+    bg = score(background, shifted)
+    skin_shifted = score(skin, shifted)
+    for cam in skin.cameras:
+        assert bg[cam].iou >= same[cam].iou - IOU_MARGIN, (cam, bg[cam].iou, same[cam].iou)
+        assert skin_shifted[cam].iou < 0.5  # the skin histograms do not carry over
+        for f in shifted.frames:
+            image = shifted.read_frame(cam, int(f))
+            assert background.check(cam, image, background.predict(cam, image), int(f)).plausible
+
+
+def test_background_segmenter_tracks_the_shifted_take_silently(takes, tmp_path):
+    logged = []
+    _track(takes["shifted"], tmp_path / "bg.npz", takes["background"], logged.append, segment_check=CHECK,
+           max_frames=4)
+    assert load_tracks(tmp_path / "bg.npz").complete
+    assert not [m for m in logged if "warning" in m or "dropped" in m], logged
+
+
+def test_combined_segmenter_is_skin_and_foreground(takes, tmp_path):
+    from common.segmentation import _bin_index
+
+    both = SkinSegmenter(kind="both")
+    train_segmenter([takes["plate"], takes["train"]], tmp_path / "both.npz", both, log=lambda m: None)
+    back = SkinSegmenter.load(tmp_path / "both.npz")
+    assert back.kind == "both" and back.cameras == both.cameras
+    seq = Sequence.open(takes["train"])
+    for cam in both.cameras:
+        image = seq.read_frame(cam, 5)
+        fg = np.abs(image.astype(int) - both.background[cam].astype(int)).max(axis=2) > both.background_threshold
+        skin = (both.probability(cam) > both.threshold).reshape(-1)[_bin_index(image)]
+        assert np.array_equal(both.foreground(cam, image), fg) and 0 < fg.sum() and skin.sum() > 0
+        np.testing.assert_array_equal(both.predict(cam, image), fg & skin)
+        np.testing.assert_array_equal(back.predict(cam, image), both.predict(cam, image))
+    # the plate's empty masks say nothing of the hand's size; the take's do
+    np.testing.assert_allclose(both.hand_fraction["cam_0"],
+                               SkinSegmenter.load(takes["skin"]).hand_fraction["cam_0"])
+
+
+def test_background_cannot_segment_on_workers(takes):
+    from common.rig import default_rig
+    from coordinator.service.remote import RemoteEvaluator
+
+    seg = SkinSegmenter.load(takes["background"])
+    with pytest.raises(ValueError, match=r"background.npz: a 'background' segmenter cannot segment on the "
+                                         r"render workers .* --segment-on coordinator"):
+        RemoteEvaluator("tcp://127.0.0.1:*", HandShape.default(), default_rig(3, (48, 48)), segmenter=seg,
+                        log=lambda _m: None)
+
+
+def _arrays_of(path):
+    with np.load(path, allow_pickle=False) as z:
+        return {k: z[k] for k in z.files}
+
+
+@pytest.mark.parametrize("field, change, message", [
+    ("background", None, "missing"),
+    ("background", lambda a: a.astype(np.int32), "uint8"),
+    ("background", lambda a: a[..., :2], "expected shape"),
+    ("background_threshold", lambda a: np.float64(-1.0), "positive"),
+    ("kind", lambda a: np.array("depth"), "expected one of"),
+    ("hand_fraction", lambda a: np.array([[0.5, 0.2, 0.1]] * 3), "least <= mean <= most"),
+    ("hand_fraction", lambda a: np.array([[0.1, np.nan, 0.2]] * 3), "NaN"),
+])
+def test_bad_background_files_name_file_and_field(takes, tmp_path, field, change, message):
+    good = SkinSegmenter(kind="background")
+    train_segmenter([takes["plate"], takes["same"]], tmp_path / "good.npz", good, log=lambda m: None)
+    arrays = _arrays_of(tmp_path / "good.npz")
+    if change is None:
+        del arrays[field]
+    else:
+        arrays[field] = change(arrays[field])
+    bad = tmp_path / "bad.npz"
+    np.savez(bad, **arrays)
+    with pytest.raises(FormatError, match=message) as e:
+        SkinSegmenter.load(bad)
+    assert e.value.path == str(bad) and e.value.field == field and str(bad) in str(e.value)
+
+
+def test_background_of_another_size_is_refused_before_tracking(takes, tmp_path):
+    other = _take(tmp_path, "big", 0, 2, frames=2, plate=True)
+    from common.sequence import Sequence as S
+
+    SkinSegmenter(kind="background").fit(training_frames(S.open(other))).save(tmp_path / "b.npz")
+    # 48-pixel rig either way: resize by hand to stand for another rig
+    arrays = _arrays_of(tmp_path / "b.npz")
+    arrays["background"] = np.zeros((3, 32, 32, 3), np.uint8)
+    np.savez(tmp_path / "small.npz", **arrays)
+    with pytest.raises(ValueError, match=r"small.npz: the background model of camera 'cam_0' is 32x32 pixels, "
+                                         r"the frames of .* 48x48"):
+        _track(takes["shifted"], tmp_path / "x.npz", tmp_path / "small.npz", lambda m: None)
+    assert not (tmp_path / "x.npz").exists()

@@ -107,7 +107,9 @@ def train_segmenter(seq_dirs: SequenceOf[str | Path], out: str | Path, segmenter
 
 def report_line(camera: str, r: CameraReport) -> str:
     """One camera's scores, held-out first, as `phalanx train segmenter` prints them."""
-    if r.held_out is not None:
+    if r.held_out is not None and r.held_out.union == 0:
+        held = f"held-out masks show no hand ({r.held_out_frames} frames, a plate?): nothing to score"
+    elif r.held_out is not None:
         held = (f"held-out pixel accuracy {100 * r.held_out.accuracy:.2f}%, IoU {r.held_out.iou:.3f} "
                 f"({r.held_out_frames} frames not trained on")
         if r.implausible_frames:

@@ -2,9 +2,11 @@
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import io
 import os
 import secrets
+import socket
 import time
 import tomllib
 from collections.abc import Iterator, Mapping
@@ -17,15 +19,21 @@ from .errors import FormatError
 
 
 TEMP_MARK = ".tmp-"
-# a temporary older than this whose writer is gone is left from a crash
+# a temporary of another host (a shared file system) older than this whose
+# writer cannot be asked is left from a crash; one of this host whose writer
+# is gone is removed at once
 STALE_S = 3600.0
+# the writer's host in a temporary's name: 8 hex digits of its name's hash
+HOST_TAG = hashlib.blake2s(socket.gethostname().encode(), digest_size=4).hexdigest()
 
 
 def temp_name(target: Path) -> Path:
-    """``.NAME.tmp-PID-RANDOM.SUFFIX`` beside ``target``: hidden, the writer's pid
-    (so that a later run can tell a crashed writer's leftovers), and ``target``'s
-    suffix, because some writers (OpenCV's video writer) pick the format from it."""
-    return target.with_name(f".{target.name}{TEMP_MARK}{os.getpid()}-{secrets.token_hex(4)}{target.suffix}")
+    """``.NAME.tmp-PID-RANDOM-HOST.SUFFIX`` beside ``target``: hidden, the
+    writer's pid and host (so that a later run can tell a crashed writer's
+    leftovers), and ``target``'s suffix, because some writers (OpenCV's video
+    writer) pick the format from it."""
+    return target.with_name(f".{target.name}{TEMP_MARK}{os.getpid()}-{secrets.token_hex(4)}-{HOST_TAG}"
+                            f"{target.suffix}")
 
 
 def _alive(pid: int) -> bool:
@@ -39,9 +47,10 @@ def _alive(pid: int) -> bool:
 
 
 def clean_stale(target: str | os.PathLike[str], older_than_s: float = STALE_S) -> list[Path]:
-    """Remove the temporaries of ``target`` that a crashed writer left: older than
-    ``older_than_s`` and named after a process that no longer runs here.  Returns
-    what was removed."""
+    """Remove the temporaries of ``target`` that a crashed writer left: named
+    after a process of this host that no longer runs, or, of another host (or
+    named without one), older than ``older_than_s`` and not of a process
+    running here.  Returns what was removed."""
     target = Path(target)
     prefix = f".{target.name}{TEMP_MARK}"
     removed = []
@@ -53,9 +62,11 @@ def clean_stale(target: str | os.PathLike[str], older_than_s: float = STALE_S) -
     for p in entries:
         if not p.name.startswith(prefix):
             continue
-        pid = p.name[len(prefix):].split("-", 1)[0]
+        parts = p.name[len(prefix):].split("-")
+        pid = parts[0]
+        here = len(parts) >= 3 and parts[2][:len(HOST_TAG)] == HOST_TAG
         try:
-            if not pid.isdigit() or _alive(int(pid)) or now - p.lstat().st_mtime < older_than_s:
+            if not pid.isdigit() or _alive(int(pid)) or (not here and now - p.lstat().st_mtime < older_than_s):
                 continue
             p.unlink()
             removed.append(p)

@@ -107,3 +107,20 @@ def test_a_crashed_writers_temporary_is_cleaned_by_the_next_write(tmp_path):
     left = sorted(p.name for p in tmp_path.iterdir())
     assert left == sorted([fresh.name, mine.name, other.name, "tracks.npz"])
     assert clean_stale(tmp_path / "other.npz") == [other]
+
+
+def test_a_dead_writer_of_this_host_is_cleaned_at_once_another_hosts_after_an_hour(tmp_path):
+    from common.atomic import HOST_TAG
+
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"],
+                          capture_output=True, text=True).stdout.strip()
+    here = tmp_path / f".tracks.npz.tmp-{dead}-0a1b2c3d-{HOST_TAG}.npz"  # fresh, this host's
+    elsewhere = tmp_path / f".tracks.npz.tmp-{dead}-0a1b2c3d-{'0' * 8 if HOST_TAG != '0' * 8 else '1' * 8}.npz"
+    alive = tmp_path / f".tracks.npz.tmp-{os.getpid()}-0a1b2c3d-{HOST_TAG}.npz"
+    for p in (here, elsewhere, alive):
+        p.write_bytes(b"x")
+    assert clean_stale(tmp_path / "tracks.npz") == [here]
+    old = time.time() - 2 * 3600
+    os.utime(elsewhere, (old, old))
+    assert clean_stale(tmp_path / "tracks.npz") == [elsewhere] and alive.exists()
+    assert temp_name(tmp_path / "x.png").name.endswith(f"-{HOST_TAG}.png")

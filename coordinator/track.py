@@ -75,6 +75,9 @@ class TrackSettings:
     # fields of the kernel's KernelConfig (``--kernel NAME=VALUE``), on top of the
     # device's default for the rig's image size, in process and on local workers
     kernel: dict = field(default_factory=dict)
+    # a tracks file (a live run's) whose frames to track, each with the cameras it
+    # used; None: the sequence's frames, by stride and max_frames
+    frames_of: str | None = None
 
     def __post_init__(self) -> None:
         if self.model not in MODELS:
@@ -83,6 +86,8 @@ class TrackSettings:
             raise ValueError(f"stride: expected a positive integer, got {self.stride}")
         if self.model == "motion" and not self.motion_model:
             raise ValueError("model 'motion' needs --motion-model FILE (make one with `phalanx train motion`)")
+        if self.frames_of is not None and self.stride != 1:
+            raise ValueError("frames_of: the frames are the tracks file's; leave stride at 1")
         if self.max_frames is not None and self.max_frames < 1:
             raise ValueError(f"max_frames: expected a positive integer, got {self.max_frames}")
         if isinstance(self.segment_check, bool) or not isinstance(self.segment_check, int) \
@@ -236,6 +241,119 @@ def initial_pose(seq: Sequence, frame: int, how: str, shape: HandShape,
                      f"frame in keypoints2d.json")
 
 
+def working_volume(pose0: np.ndarray) -> np.ndarray:
+    """(3, 2) bounds of the hand's position: WORKING_VOLUME_HALF about the first pose's."""
+    return np.stack([pose0[24:27] - WORKING_VOLUME_HALF, pose0[24:27] + WORKING_VOLUME_HALF], axis=1)
+
+
+def tracking_dynamics(settings: TrackSettings, volume: np.ndarray):
+    """The system model of ``settings``, bounded to ``volume`` (all but the simple model)."""
+    dyn_kwargs = {}
+    if settings.model != "simple":
+        dyn_kwargs["position_bounds"] = volume
+    return make_dynamics(settings.model, sigma=settings.sigma, motion_model_path=settings.motion_model,
+                         **dyn_kwargs)
+
+
+def local_evaluator(settings: TrackSettings, shape: HandShape, cameras: list[Camera]) -> Evaluator:
+    """The in-process evaluator of ``settings`` (backend, device, kernel, chamfer)."""
+    from worker.evaluators import LocalEvaluator
+
+    return LocalEvaluator(shape, cameras, settings.chamfer_settings(), backend=settings.backend,
+                          device=settings.device, kernel=settings.kernel)
+
+
+def make_filter(settings: TrackSettings, dynamics, evaluator: Evaluator, rng: np.random.Generator,
+                pose0: np.ndarray) -> ParticleFilter:
+    """The particle filter of ``settings``, initialised at ``pose0``."""
+    pf = ParticleFilter(FilterSettings(particles=settings.particles, repeat=settings.repeat,
+                                       gamma=settings.gamma, resampling=settings.resampling),
+                        dynamics, evaluator, rng)
+    pf.initialize(pose0)
+    return pf
+
+
+def recorded_settings(settings: TrackSettings, evaluator: Evaluator) -> dict:
+    """The settings a tracks file records: ``settings`` and the kernel config this
+    process's kernels ran with, so that the run can be reproduced (remote workers
+    keep theirs: each applies its own --kernel)."""
+    out = settings.to_dict()
+    kernels = getattr(evaluator, "kernels", ())
+    if kernels:
+        out["kernel_config"] = kernels[0].config.to_dict()
+    return out
+
+
+@dataclass
+class Tracked:
+    """One frame's outcome: the filter's result, the estimate's own distance to each
+    camera's silhouette, and the cameras whose distances entered the weights."""
+    frame: int
+    result: object  # FrameResult
+    d_est: np.ndarray  # (C,)
+    used: np.ndarray  # (C,) bool
+
+    @property
+    def chamfer(self) -> float:
+        """The estimate's chamfer summed over the cameras used."""
+        return float(np.nansum(self.d_est[self.used]))
+
+
+class FrameTracker:
+    """The per-frame step shared by ``run_track`` and live tracking: the wrist cut
+    about the last estimate, the filter's step over a subset of the cameras, and
+    the estimate's own distances (the diagnostics)."""
+
+    def __init__(self, pf: ParticleFilter, evaluator: Evaluator, settings: TrackSettings, shape: HandShape,
+                 cameras: list[Camera], pose0: np.ndarray):
+        self.pf, self.evaluator, self.settings = pf, evaluator, settings
+        self.shape, self.cameras = shape, list(cameras)
+        self.last = np.asarray(pose0, dtype=np.float64)
+
+    def step(self, frame: int, images: np.ndarray, mask: np.ndarray | None = None,
+             after_set_frame: Callable[[], None] | None = None) -> Tracked:
+        """Track ``frame`` from ``images`` (one per camera); ``mask`` (C,) bool: the
+        cameras whose distances enter the weights (None: all)."""
+        if self.settings.wrist_cut is not None:
+            # the forearm beyond the last estimate's wrist (common/wrist.py)
+            images = cut_beyond_wrist(images, self.last, self.shape, self.cameras, self.settings.wrist_cut)
+        res = self.pf.step(int(frame), images, cameras_mask=mask, after_set_frame=after_set_frame)
+        # the chamfer of the estimate itself, for the diagnostics
+        d_est = np.asarray(self.evaluator.evaluate(res.estimate[None].astype(np.float32)))[:, 0]
+        used = np.zeros(len(self.cameras), dtype=bool)
+        used[list(res.cameras_used)] = True
+        self.last = res.estimate
+        return Tracked(int(frame), res, d_est, used)
+
+    def keypoints(self, tracked: Tracked) -> np.ndarray:
+        """(22, 3) world keypoints of ``tracked``'s estimate."""
+        return forward_kinematics(tracked.result.estimate, self.shape).keypoints[0]
+
+
+def frames_to_track(seq: Sequence, settings: TrackSettings, names: list[str]):
+    """The frames of ``seq`` that ``settings`` track and each one's camera mask (None: all
+    cameras): by stride, or a tracks file's frames with the cameras each used (``frames_of``)."""
+    if settings.frames_of is None:
+        frames = seq.frames[::settings.stride]
+        masks = None
+    else:
+        from common.tracks import load_tracks
+
+        of = load_tracks(settings.frames_of)
+        if tuple(of.camera_names) != tuple(names):
+            raise ValueError(f"{settings.frames_of}: cameras {list(of.camera_names)}, this run's {names}")
+        missing = [int(f) for f in of.frames if not seq.info.has_frame(int(f))]
+        if missing:
+            raise ValueError(f"{settings.frames_of}: frame {missing[0]} is not in {seq.root}")
+        if not len(of):
+            raise ValueError(f"{settings.frames_of}: holds no frame")
+        frames, masks = of.frames, of.cameras_used
+    if settings.max_frames:
+        frames = frames[:settings.max_frames]
+        masks = None if masks is None else masks[:settings.max_frames]
+    return frames, masks
+
+
 def run_track(seq_dir: str | Path, out: str | Path, settings: TrackSettings,
               evaluator: Evaluator | None = None, progress: bool = True,
               log: Callable[[str], None] = print, resume: bool = False) -> TrackSummary:
@@ -271,37 +389,27 @@ def run_track(seq_dir: str | Path, out: str | Path, settings: TrackSettings,
     checker = SegmentCheck(names, settings.segment_check, log, settings.segmenter) \
         if rgb and segmenter is not None and settings.segment_check else None
     shape = load_hand(seq_dir, settings.hand)
-    frames = seq.frames[::settings.stride]
-    if settings.max_frames:
-        frames = frames[:settings.max_frames]
+    frames, masks = frames_to_track(seq, settings, names)
     previous = resumable(out, settings, names, frames) if resume else None
     if previous is not None and previous.complete:
         log(f"{out}: complete ({len(previous)} frames); nothing to resume")
         return TrackSummary(0, 0.0, 0, str(out))
     pose0 = initial_pose(seq, int(frames[0]), settings.init, shape, cameras, log)
     # the working volume is the run's, from its first frame, resumed or not
-    volume = np.stack([pose0[24:27] - WORKING_VOLUME_HALF, pose0[24:27] + WORKING_VOLUME_HALF], axis=1)
+    volume = working_volume(pose0)
     rng = np.random.default_rng(settings.seed)
     if previous is not None and len(previous):
         pose0 = previous.poses[-1]
         rng = np.random.default_rng([settings.seed, len(previous)])
         frames = frames[len(previous):]
+        masks = None if masks is None else masks[len(previous):]
         log(f"{out}: resuming after frame {int(previous.frames[-1])} ({len(previous)} frames done, "
             f"{len(frames)} to go)")
-    dyn_kwargs = {}
-    if settings.model != "simple":
-        dyn_kwargs["position_bounds"] = volume
-    dynamics = make_dynamics(settings.model, sigma=settings.sigma,
-                             motion_model_path=settings.motion_model, **dyn_kwargs)
+    dynamics = tracking_dynamics(settings, volume)
     if evaluator is None:
-        from worker.evaluators import LocalEvaluator
-
-        evaluator = LocalEvaluator(shape, cameras, settings.chamfer_settings(),
-                                   backend=settings.backend, device=settings.device, kernel=settings.kernel)
-    pf = ParticleFilter(FilterSettings(particles=settings.particles, repeat=settings.repeat,
-                                       gamma=settings.gamma, resampling=settings.resampling),
-                        dynamics, evaluator, rng)
-    pf.initialize(pose0)
+        evaluator = local_evaluator(settings, shape, cameras)
+    pf = make_filter(settings, dynamics, evaluator, rng, pose0)
+    tracker = FrameTracker(pf, evaluator, settings, shape, cameras, pose0)
     comparisons = 0
     first_frame = 0.0
     t0 = time.perf_counter()
@@ -320,9 +428,8 @@ def run_track(seq_dir: str | Path, out: str | Path, settings: TrackSettings,
     taken: list[float] = []  # when the tracker took each frame's silhouettes
     latencies: list[float] = []
 
-    def record(frame: int, res, d_est: np.ndarray, used: np.ndarray) -> None:
-        kp = forward_kinematics(res.estimate, shape).keypoints[0]
-        writer.append(frame, res.estimate, kp, float(np.nansum(d_est[used])), float(res.ess), used)
+    def record(t: Tracked) -> None:
+        writer.append(t.frame, t.result.estimate, tracker.keypoints(t), t.chamfer, float(t.result.ess), t.used)
         latencies.append(time.perf_counter() - taken[len(latencies)])
 
     # One I/O thread reads the next frame and records the last one while this
@@ -330,12 +437,7 @@ def run_track(seq_dir: str | Path, out: str | Path, settings: TrackSettings,
     # thread keeps reads and appends in order, and each error surfaces at the
     # frame it belongs to.  Both start once a frame is set (``after_set_frame``),
     # so that they overlap the filter's waits, not the frame upload's own work.
-    record_settings = settings.to_dict()
-    kernels = getattr(evaluator, "kernels", ())
-    if kernels:
-        # the config the kernels of this process ran with, so that the run can be
-        # reproduced (remote workers keep theirs: each applies its own --kernel)
-        record_settings["kernel_config"] = kernels[0].config.to_dict()
+    record_settings = recorded_settings(settings, evaluator)
     if previous is not None and previous.settings.get("kernel_config", record_settings.get("kernel_config")) \
             != record_settings.get("kernel_config"):
         raise ValueError(f"{out}: was tracked with kernel config {previous.settings.get('kernel_config')}, "
@@ -344,7 +446,7 @@ def run_track(seq_dir: str | Path, out: str | Path, settings: TrackSettings,
             ThreadPoolExecutor(1, thread_name_prefix="phalanx-io") as io:
         upcoming = io.submit(read, int(frames[0])) if len(frames) else None
         recorded = None
-        to_record = None  # the last frame's (frame, result, d_est, used), recorded after the next set_frame
+        to_record = None  # the last frame's Tracked, recorded after the next set_frame
 
         def start_io(i: int) -> None:
             nonlocal upcoming, recorded, to_record
@@ -352,12 +454,11 @@ def run_track(seq_dir: str | Path, out: str | Path, settings: TrackSettings,
                 previous, recorded = recorded, None
                 if previous is not None:
                     previous.result()  # its error surfaces here, once
-                recorded, to_record = io.submit(record, *to_record), None
+                recorded, to_record = io.submit(record, to_record), None
             if i + 1 < len(frames):
                 upcoming = io.submit(read, int(frames[i + 1]))
 
         try:
-            last = pose0
             in_use = None  # every camera
             for i, f in enumerate(progress_of(frames, len(frames), "tracking", enabled=progress)):
                 images, checks = upcoming.result()
@@ -366,17 +467,12 @@ def run_track(seq_dir: str | Path, out: str | Path, settings: TrackSettings,
                     active = checker.observe(checks)
                     in_use = None if active.all() else active
                 taken.append(time.perf_counter())
-                if settings.wrist_cut is not None:
-                    # the forearm beyond the last estimate's wrist (common/wrist.py)
-                    images = cut_beyond_wrist(images, last, shape, cameras, settings.wrist_cut)
-                res = pf.step(int(f), images, cameras_mask=in_use, after_set_frame=lambda i=i: start_io(i))
-                comparisons += res.comparisons
-                # the chamfer of the estimate itself, for the diagnostics
-                d_est = np.asarray(evaluator.evaluate(res.estimate[None].astype(np.float32)))[:, 0]
-                used = np.zeros(len(cameras), dtype=bool)
-                used[list(res.cameras_used)] = True
-                to_record = (int(f), res, d_est, used)
-                last = res.estimate
+                mask = None if masks is None else masks[i]
+                if in_use is not None:
+                    mask = in_use if mask is None else mask & in_use
+                t = tracker.step(int(f), images, mask, after_set_frame=lambda i=i: start_io(i))
+                comparisons += t.result.comparisons
+                to_record = t
                 if i == 0:
                     first_frame = time.perf_counter() - t0
         finally:
@@ -385,7 +481,7 @@ def run_track(seq_dir: str | Path, out: str | Path, settings: TrackSettings,
             if recorded is not None:
                 recorded.result()
             if to_record is not None:
-                record(*to_record)
+                record(to_record)
     seconds = time.perf_counter() - t0
     return TrackSummary(len(frames), seconds, comparisons, str(out), pf.arithmetic_seconds, first_frame,
                         latencies)

@@ -44,6 +44,9 @@ def _track_options(fn):
                      help="Hand shape (hand.toml); default: the sequence's, else Buchholz's proportions."),
         click.option("--max-frames", type=click.IntRange(1), default=None,
                      help="Track at most this many frames (after --stride)."),
+        click.option("--frames-of", type=click.Path(exists=True, dir_okay=False), default=None,
+                     help="Track only the frames of this tracks file (a `phalanx live` run's), each with the "
+                          "cameras it used: the same frames and seed give the same poses."),
         click.option("--segmenter", type=click.Path(exists=True, dir_okay=False), default=None,
                      help="Segmenter (.npz from `phalanx train segmenter`: skin, background or both); needed for "
                           "kind 'rgb' sequences."),

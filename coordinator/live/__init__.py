@@ -1,0 +1,1 @@
+"""Live tracking: frame sources, the live session and replay (docs/live.md)."""

@@ -2,7 +2,8 @@
 
 The commands live in one module per group (``data``: synth, train;
 ``track``: track, coordinator, worker, keys, evaluate, demo; ``calibrate``:
-calibrate, solve-truth, pipeline; ``export``: export, video; ``experiment``; ``bench``),
+calibrate, solve-truth, pipeline; ``export``: export, video; ``live``: live, replay;
+``experiment``; ``bench``),
 loaded when a command is asked for; each imports its computation inside
 its function, so that ``--help`` is fast.  Errors in users' files and
 settings end as one clear line and a non-zero exit
@@ -34,6 +35,8 @@ COMMANDS = {
     "export": "coordinator.cli.export:export",
     "video": "coordinator.cli.export:video",
     "experiment": "coordinator.cli.experiment:experiment",
+    "live": "coordinator.cli.live:live",
+    "replay": "coordinator.cli.live:replay",
 }
 
 

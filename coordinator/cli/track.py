@@ -13,8 +13,13 @@ from coordinator.cli.options import SPIN_MS, forearm_option, kernel_option, kern
 
 # --- track ------------------------------------------------------------------------
 
-def _track_options(fn):
-    opts = [
+# the options of a sequence directory's frames; the rest are the filter's and its
+# evaluator's, shared with `phalanx live` (_filter_options)
+SEQUENCE_OPTIONS = ("--stride", "--max-frames", "--frames-of", "--segment-on", "--segment-check", "--resume")
+
+
+def _track_option_list() -> list:
+    return [
         click.option("--model", type=click.Choice(["simple", "constrained", "motion"]), default="motion",
                      show_default=True, help="System model (seed 4.3)."),
         click.option("--motion-model", type=click.Path(exists=True, dir_okay=False), default=None,
@@ -72,9 +77,26 @@ def _track_options(fn):
         click.option("--seed", type=int, default=0, show_default=True,
                      help="Random seed of the filter: one seed reproduces a run exactly."),
     ]
+
+
+def _apply(fn, opts):
     for o in reversed(opts):
         fn = o(fn)
     return fn
+
+
+def _option_name(o) -> str:
+    probe = o(lambda: None)
+    return probe.__click_params__[0].opts[0]
+
+
+def _track_options(fn):
+    return _apply(fn, _track_option_list())
+
+
+def _filter_options(fn):
+    """The filter's and evaluator's options of `phalanx track`, without those of a sequence's frames."""
+    return _apply(fn, [o for o in _track_option_list() if _option_name(o) not in SEQUENCE_OPTIONS])
 
 
 NEEDS_MOTION_MODEL = (

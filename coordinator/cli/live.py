@@ -99,8 +99,8 @@ def live(sources, publish, out, calibration, fps, group_by, tolerance_ms, wait_m
     options = LiveOptions(publish, out, group_by, tolerance_ms / 1e3, wait_ms / 1e3, max_frames, idle_s,
                           wait_subscribers)
     source, cameras, shape, pose0 = open_source(list(sources), settings, calibration, fps, video_kind, echo_err)
-    with _terminate_as_interrupt():
-        summary = run_live(source, cameras, shape, pose0, settings, options, log=echo_err)
+    # Ctrl-C and SIGTERM finish the frame at hand, then stop (run_live)
+    summary = run_live(source, cameras, shape, pose0, settings, options, log=echo_err)
     click.echo(summary.line())
     if summary.interrupted:
         sys.exit(130)

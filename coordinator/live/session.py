@@ -14,9 +14,10 @@ interruption (``TracksWriter``).
 from __future__ import annotations
 
 import collections
+import signal
 import threading
 import time
-from contextlib import ExitStack, closing
+from contextlib import ExitStack, closing, contextmanager
 from dataclasses import dataclass, field
 from typing import Callable
 
@@ -333,6 +334,28 @@ def open_source(specs: list[str], settings, calibration: str | None = None, fps:
     return CaptureSource({c.name: captures[c.name] for c in cameras}, video_kind), cameras, shape, pose0
 
 
+@contextmanager
+def stop_on_signals(halt: threading.Event):
+    """SIGINT and SIGTERM set ``halt``: the frame being tracked is finished,
+    published and recorded, then the session stops; a second signal raises
+    KeyboardInterrupt at once.  Off the main thread, signals are left as they are."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def handler(_signum, _frame):
+        if halt.is_set():
+            raise KeyboardInterrupt
+        halt.set()
+
+    previous = {sig: signal.signal(sig, handler) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield
+    finally:
+        for sig, h in previous.items():
+            signal.signal(sig, h)
+
+
 def run_live(source, cameras, shape, pose0: np.ndarray, settings, options: LiveOptions, evaluator=None,
              log: Callable[[str], None] = print) -> LiveSummary:
     """Track the camera-frames of ``source`` (a FrameSource) on the rig ``cameras``
@@ -372,6 +395,8 @@ def run_live(source, cameras, shape, pose0: np.ndarray, settings, options: LiveO
         grouper = Grouper(tuple(names), options.group_by, options.tolerance_s, options.wait_s)
         slot = LatestSlot()
         stop = threading.Event()
+        halt = threading.Event()  # Ctrl-C, SIGTERM
+        stack.enter_context(stop_on_signals(halt))
         failure: list[BaseException] = []
 
         def receive() -> None:
@@ -405,7 +430,7 @@ def run_live(source, cameras, shape, pose0: np.ndarray, settings, options: LiveO
         clean = False
         try:
             receiver.start()
-            while not slot.done:
+            while not slot.done and not halt.is_set():
                 g = slot.take(0.2)
                 if g is None:
                     continue
@@ -442,7 +467,8 @@ def run_live(source, cameras, shape, pose0: np.ndarray, settings, options: LiveO
                     break
             if failure:
                 raise failure[0]
-            clean = True
+            summary.interrupted = halt.is_set()
+            clean = not summary.interrupted
         except KeyboardInterrupt:
             summary.interrupted = True
         finally:

@@ -144,6 +144,22 @@ def _terminate_as_exit():
         signal.signal(signal.SIGTERM, previous)
 
 
+def local_listen(stack: ExitStack) -> str:
+    """Where a coordinator with only local workers binds: an ipc:// socket in a
+    private folder of its own (removed with ``stack``), where this platform's
+    ZeroMQ has ipc, else an ephemeral loopback TCP port."""
+    import shutil
+    import tempfile
+
+    import zmq
+
+    if not zmq.has("ipc"):
+        return "tcp://127.0.0.1:*"
+    folder = tempfile.mkdtemp(prefix="phalanx-")
+    stack.callback(shutil.rmtree, folder, True)
+    return f"ipc://{folder}/coordinator"
+
+
 def run_distributed(seq_dir: str | Path, out: str | Path, settings, *, workers: int = 0,
                     listen: str | None = None, expect_workers: int | None = None,
                     auth_dir: str | None = None, remote=None, address_file: str | Path | None = None,
@@ -178,12 +194,13 @@ def run_distributed(seq_dir: str | Path, out: str | Path, settings, *, workers: 
     if settings.segment_on != "worker":
         segmenter = None
     external = listen is not None  # workers of other processes may join
-    listen = listen or "tcp://127.0.0.1:*"
     n = expect_workers or workers
     if n < 1:
         raise ValueError("give --workers N (spawn local workers) or --expect-workers N (wait for them)")
     with ExitStack() as stack:
         stack.enter_context(_terminate_as_exit())
+        if listen is None:
+            listen = local_listen(stack)
         remote = remote or RemoteSettings()
         ev = stack.enter_context(RemoteEvaluator(listen, shape, cameras, settings.chamfer_settings(),
                                                  remote, auth_dir, log, segmenter, insecure))

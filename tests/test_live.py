@@ -396,3 +396,34 @@ def test_a_camera_that_goes_away_and_comes_back(take, tmp_path):
     assert by_frame[first_back]["t_capture"] - back < 2.0
     assert all("cam_2" in p["cameras_used"] for p in poses if p["frame"] >= first_back)
     assert load_tracks(out).complete
+
+
+def test_live_through_two_local_workers_tracks_as_in_process(take, tmp_path):
+    """`phalanx live --workers 2`: the render service of `phalanx track --workers`,
+    the poses those of the same frames tracked in process."""
+    seq, _, pose0 = take
+    source, poses_at = f"tcp://127.0.0.1:{_port()}", f"tcp://127.0.0.1:{_port()}"
+    out = tmp_path / "live.npz"
+    live = _live(seq, pose0, [source], poses_at, "--out", out, "--workers", 2, "--heartbeat", 0.2)
+    procs = [live]
+    try:
+        sub = _subscriber(poses_at)
+        replay = _phalanx("replay", seq, "--fps", 30, "--publish", source, "--drop", 0.02, "--seed", 1)
+        procs.append(replay)
+        poses, end = _collect(sub, procs, timeout_s=150)
+        assert _finish(replay)[0] == 0
+        lrc, lout, lerr = _finish(live)
+        assert lrc == 0, lerr
+    finally:
+        _kill_all(procs)
+    assert "serves cameras" in lerr  # two local workers registered
+    tracks = load_tracks(out)
+    assert tracks.complete and end is not None and end["frames_processed"] == len(tracks) == len(poses)
+    ref = tmp_path / "ref.npz"
+    r = CliRunner().invoke(cli, ["track", str(seq), "--out", str(ref), "--frames-of", str(out), "--init",
+                                 str(pose0), *FILTER])
+    assert r.exit_code == 0, r.output
+    offline = load_tracks(ref)
+    np.testing.assert_array_equal(offline.frames, tracks.frames)
+    np.testing.assert_array_equal(offline.cameras_used, tracks.cameras_used)
+    np.testing.assert_allclose(offline.poses, tracks.poses, rtol=1e-6, atol=1e-6)

@@ -3,13 +3,13 @@ from __future__ import annotations
 
 import signal
 import sys
-from contextlib import contextmanager
+from contextlib import ExitStack, contextmanager
 
 import click
 
 from coordinator.cli.base import echo_err, friendly
 from coordinator.cli.options import kernel_option, kernel_overrides
-from coordinator.cli.track import NEEDS_MOTION_MODEL, _filter_options
+from coordinator.cli.track import NEEDS_MOTION_MODEL, _filter_options, _remote_options, _remote_settings
 
 
 @contextmanager
@@ -82,14 +82,28 @@ def replay(seq, publish, fps, drop, seed, cameras, start_at, wait_s):
 @click.option("--video-kind", type=click.Choice(["rgb", "silhouette"]), default="rgb", show_default=True,
               help="What CAMERA=... captures show: colour frames (segmented with --segmenter) or silhouettes.")
 @_filter_options
-@kernel_option("In this process.")
+@click.option("--workers", type=click.IntRange(0), default=0, show_default=True,
+              help="Render on N local worker processes over ZeroMQ (0: in this process).")
+@click.option("--listen", default=None, help="Bind address for external workers, e.g. tcp://*:5555.")
+@click.option("--expect-workers", type=click.IntRange(1), default=None,
+              help="With --listen: wait for this many workers before tracking.")
+@kernel_option("In this process, or on the local workers of --workers; a worker that joins --listen applies "
+               "its own `phalanx worker --kernel`.")
+@_remote_options
 @friendly(warp=True)
 def live(sources, publish, out, calibration, fps, group_by, tolerance_ms, wait_ms, max_frames, idle_s,
-         wait_subscribers, video_kind, **kw):
+         wait_subscribers, video_kind, workers, listen, expect_workers, auth_dir, insecure, **kw):
     """Track the hand from live cameras and publish each pose as it is computed."""
     from coordinator.live.session import LiveOptions, open_source, run_live
     from coordinator.track import TrackSettings
 
+    remote = _remote_settings(kw)
+    if listen and not workers and not expect_workers:
+        raise click.UsageError("--listen needs --expect-workers N (or --workers N to spawn them)")
+    if listen:
+        from coordinator.service.remote import check_listen
+
+        check_listen(listen, auth_dir, insecure)  # before any camera is opened
     cams = kw.pop("cameras")
     names = [c.strip() for c in cams.split(",") if c.strip()] if cams else None
     if kw["model"] == "motion" and not kw["motion_model"]:
@@ -99,8 +113,16 @@ def live(sources, publish, out, calibration, fps, group_by, tolerance_ms, wait_m
     options = LiveOptions(publish, out, group_by, tolerance_ms / 1e3, wait_ms / 1e3, max_frames, idle_s,
                           wait_subscribers)
     source, cameras, shape, pose0 = open_source(list(sources), settings, calibration, fps, video_kind, echo_err)
-    # Ctrl-C and SIGTERM finish the frame at hand, then stop (run_live)
-    summary = run_live(source, cameras, shape, pose0, settings, options, log=echo_err)
+    with ExitStack() as stack:
+        evaluator = None
+        if workers or listen:
+            from coordinator.service.launch import render_service
+
+            evaluator = render_service(stack, shape, cameras, settings, workers=workers, listen=listen,
+                                       expect_workers=expect_workers, auth_dir=auth_dir, remote=remote,
+                                       log=echo_err, insecure=insecure)
+        # Ctrl-C and SIGTERM finish the frame at hand, then stop (run_live)
+        summary = run_live(source, cameras, shape, pose0, settings, options, evaluator=evaluator, log=echo_err)
     click.echo(summary.line())
     if summary.interrupted:
         sys.exit(130)

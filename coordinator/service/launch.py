@@ -160,6 +160,51 @@ def local_listen(stack: ExitStack) -> str:
     return f"ipc://{folder}/coordinator"
 
 
+def render_service(stack: ExitStack, shape, cameras, settings, *, workers: int = 0, listen: str | None = None,
+                   expect_workers: int | None = None, auth_dir: str | None = None, remote=None,
+                   address_file: str | Path | None = None, log: Callable[[str], None] = print,
+                   insecure: bool = False, segmenter=None):
+    """A ``RemoteEvaluator`` on ``listen`` (None: a private local socket) with
+    ``workers`` local worker processes or ``expect_workers`` registered, its
+    shutdown (BYE, the workers' exit) on ``stack``: the render service of
+    ``run_distributed`` and ``phalanx live``."""
+    from common.atomic import atomic_write_bytes
+
+    from coordinator.service.remote import RemoteEvaluator, RemoteSettings, check_listen
+
+    if listen is not None:
+        check_listen(listen, auth_dir, insecure)
+    if workers < 0 or (expect_workers is not None and expect_workers < 1):
+        raise ValueError("workers / expect_workers: expected positive counts")
+    external = listen is not None  # workers of other processes may join
+    n = expect_workers or workers
+    if n < 1:
+        raise ValueError("give --workers N (spawn local workers) or --expect-workers N (wait for them)")
+    stack.enter_context(_terminate_as_exit())
+    if listen is None:
+        listen = local_listen(stack)
+    remote = remote or RemoteSettings()
+    ev = stack.enter_context(RemoteEvaluator(listen, shape, cameras, settings.chamfer_settings(),
+                                             remote, auth_dir, log, segmenter, insecure))
+    if address_file:
+        atomic_write_bytes(Path(address_file), (ev.connect_address + "\n").encode())
+        log(f"[coordinator] wrote the address {ev.connect_address} to {address_file}")
+    if workers:
+        local = ev.endpoint.replace("0.0.0.0", "127.0.0.1").replace("//*:", "//127.0.0.1:")
+        # the local workers spin as long as the coordinator does (None: each its "auto")
+        stack.enter_context(LocalWorkers(workers, local, settings.device, auth_dir, log,
+                                         spin_s=remote.spin_s, trace_dir=remote.trace_dir,
+                                         kernel=settings.kernel))
+        # BYE before the launcher waits for the workers to leave
+        stack.callback(ev.say_goodbye)
+    if settings.kernel and external:
+        # the kernel runs where the worker runs
+        log(f"[coordinator] the kernel overrides {settings.kernel} go to local workers only; workers that "
+            f"join {ev.connect_address} apply their own `phalanx worker --kernel`")
+    ev.wait_for_workers(n)
+    return ev
+
+
 def run_distributed(seq_dir: str | Path, out: str | Path, settings, *, workers: int = 0,
                     listen: str | None = None, expect_workers: int | None = None,
                     auth_dir: str | None = None, remote=None, address_file: str | Path | None = None,
@@ -172,18 +217,19 @@ def run_distributed(seq_dir: str | Path, out: str | Path, settings, *, workers: 
     tables go out in CONFIGURE) unless ``settings.segment_on`` is "coordinator".
     A ``listen`` address other machines can reach needs ``auth_dir`` (CURVE keys)
     or ``insecure`` (``coordinator.service.remote.check_listen``)."""
-    from common.atomic import atomic_write_bytes
     from common.camera import load_calibration, select_cameras
     from common.segmentation import SkinSegmenter, check_segmentable
     from common.sequence import Sequence
 
-    from coordinator.service.remote import RemoteEvaluator, RemoteSettings, check_listen
+    from coordinator.service.remote import check_listen
     from coordinator.track import load_hand, run_track
 
     if listen is not None:
         check_listen(listen, auth_dir, insecure)  # before the sequence is read
     if workers < 0 or (expect_workers is not None and expect_workers < 1):
         raise ValueError("workers / expect_workers: expected positive counts")
+    if not (expect_workers or workers):
+        raise ValueError("give --workers N (spawn local workers) or --expect-workers N (wait for them)")
     seq_dir = Path(seq_dir)
     seq = Sequence.open(seq_dir)
     cameras = select_cameras(load_calibration(seq.calibration_path), settings.cameras or list(seq.info.cameras))
@@ -193,33 +239,10 @@ def run_distributed(seq_dir: str | Path, out: str | Path, settings, *, workers: 
     check_segmentable(seq, [c.name for c in cameras], segmenter)
     if settings.segment_on != "worker":
         segmenter = None
-    external = listen is not None  # workers of other processes may join
-    n = expect_workers or workers
-    if n < 1:
-        raise ValueError("give --workers N (spawn local workers) or --expect-workers N (wait for them)")
     with ExitStack() as stack:
-        stack.enter_context(_terminate_as_exit())
-        if listen is None:
-            listen = local_listen(stack)
-        remote = remote or RemoteSettings()
-        ev = stack.enter_context(RemoteEvaluator(listen, shape, cameras, settings.chamfer_settings(),
-                                                 remote, auth_dir, log, segmenter, insecure))
-        if address_file:
-            atomic_write_bytes(Path(address_file), (ev.connect_address + "\n").encode())
-            log(f"[coordinator] wrote the address {ev.connect_address} to {address_file}")
-        if workers:
-            local = ev.endpoint.replace("0.0.0.0", "127.0.0.1").replace("//*:", "//127.0.0.1:")
-            # the local workers spin as long as the coordinator does (None: each its "auto")
-            stack.enter_context(LocalWorkers(workers, local, settings.device, auth_dir, log,
-                                             spin_s=remote.spin_s, trace_dir=remote.trace_dir,
-                                             kernel=settings.kernel))
-            # BYE before the launcher waits for the workers to leave
-            stack.callback(ev.say_goodbye)
-        if settings.kernel and external:
-            # the kernel runs where the worker runs
-            log(f"[coordinator] the kernel overrides {settings.kernel} go to local workers only; workers that "
-                f"join {ev.connect_address} apply their own `phalanx worker --kernel`")
-        ev.wait_for_workers(n)
+        ev = render_service(stack, shape, cameras, settings, workers=workers, listen=listen,
+                            expect_workers=expect_workers, auth_dir=auth_dir, remote=remote,
+                            address_file=address_file, log=log, insecure=insecure, segmenter=segmenter)
         summary = run_track(seq_dir, out, settings, evaluator=ev, progress=progress, log=log, resume=resume)
         log(f"[coordinator] {ev.stats_line()}")
         return summary

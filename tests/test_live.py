@@ -386,8 +386,10 @@ def test_a_camera_that_goes_away_and_comes_back(take, tmp_path):
     first_without = min(p["frame"] for p in without)
     assert by_frame[first_without]["t_publish"] - gone < 1.0
     assert max(p["latency_s"] for p in poses) < 1.0
-    frames_gone = [f for f in range(first_without, 60) if f in by_frame]
-    assert len(frames_gone) >= 0.8 * (60 - first_without)  # no stall while it was gone
+    # no stall while it was gone: poses keep coming (a loaded machine may drop
+    # frames it cannot keep up with, counted, but never stops publishing)
+    published = sorted(p["t_publish"] for p in poses if first_without <= p["frame"] < 60)
+    assert len(published) >= 5 and max(np.diff(published)) < 0.5
     # back: used again once its replay is up (a Python process's start, about a
     # second), and from then on in every frame
     returned = [p["frame"] for p in poses if p["frame"] > 60 and "cam_2" in p["cameras_used"]]

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import json
 import time
+from collections import deque
 from concurrent.futures import ThreadPoolExecutor
 from contextlib import closing
 from dataclasses import asdict, dataclass, field
@@ -78,6 +79,11 @@ class TrackSettings:
     # a tracks file (a live run's) whose frames to track, each with the cameras it
     # used; None: the sequence's frames, by stride and max_frames
     frames_of: str | None = None
+    # frames the estimate may be lost (FrameTracker.lost) before the filter starts
+    # again, from the frame's keypoints where the sequence has them, else spread
+    # about the last good estimate; a lost frame with keypoints starts it at once;
+    # None: never
+    recover: int | None = None
 
     def __post_init__(self) -> None:
         if self.model not in MODELS:
@@ -97,6 +103,9 @@ class TrackSettings:
             raise ValueError(f"segment_on: expected one of {SEGMENT_ON}, got {self.segment_on!r}")
         if self.wrist_cut is not None and not (np.isfinite(self.wrist_cut) and self.wrist_cut >= 0):
             raise ValueError(f"wrist_cut: expected a non-negative number of world units, got {self.wrist_cut!r}")
+        if self.recover is not None and (isinstance(self.recover, bool) or not isinstance(self.recover, int)
+                                         or self.recover < 1):
+            raise ValueError(f"recover: expected a number of frames >= 1, got {self.recover!r}")
         if self.forearm is not None:
             self.chamfer_settings()  # a bad value fails here, by name
             if str(self.device).startswith("cuda"):
@@ -135,6 +144,8 @@ class TrackSummary:
     # each frame's latency in seconds, in frame order: from the tracker taking
     # its silhouettes (read, segmented, cut) to its pose appended to the tracks file
     latencies: list[float] = field(default_factory=list)
+    # times the filter started again after losing the hand (TrackSettings.recover)
+    recoveries: int = 0
 
     def latency_ms(self, q: float) -> float:
         """The q-th percentile of the frames' latencies after the first frame
@@ -160,6 +171,8 @@ class TrackSummary:
         latency = ""
         if len(self.latencies) > 1:
             latency = f"; latency p50 {self.latency_ms(50):.1f} ms, p99 {self.latency_ms(99):.1f} ms"
+        if self.recoveries:
+            latency += f"; {self.recoveries} recoveries"
         return (f"tracked {self.frames} frames in {self.seconds:.1f} s "
                 f"({self.frames / max(self.seconds, 1e-9):.2f} frames/s{steady}, "
                 f"{self.comparisons_per_second:,.0f} comparisons/s{latency}) -> {self.out}")
@@ -304,11 +317,38 @@ class FrameTracker:
     about the last estimate, the filter's step over a subset of the cameras, and
     the estimate's own distances (the diagnostics)."""
 
+    # lost: the estimate's mean distance over the cameras it used is above both
+    # LOST_PX and LOST_FACTOR times the median of the last GOOD_WINDOW good frames'
+    LOST_PX = 2.0
+    LOST_FACTOR = 3.0
+    GOOD_WINDOW = 30
+    # the spread about the last good estimate of a restart without keypoints:
+    # degrees for the 24 angles, world units for the position
+    SEARCH_SPREAD = np.r_[np.full(21, 10.0), np.full(3, 15.0), np.full(3, 2.0)]
+
     def __init__(self, pf: ParticleFilter, evaluator: Evaluator, settings: TrackSettings, shape: HandShape,
-                 cameras: list[Camera], pose0: np.ndarray):
+                 cameras: list[Camera], pose0: np.ndarray,
+                 keypoints_of: Callable[[int], np.ndarray | None] | None = None,
+                 log: Callable[[str], None] = print):
         self.pf, self.evaluator, self.settings = pf, evaluator, settings
         self.shape, self.cameras = shape, list(cameras)
         self.last = np.asarray(pose0, dtype=np.float64)
+        # recovery (settings.recover): the frame's labelled keypoints (C, 22, 3), or None
+        self.keypoints_of = keypoints_of
+        self.log = log
+        self.good: deque[float] = deque(maxlen=self.GOOD_WINDOW)
+        self.good_pose = self.last.copy()
+        self.lost_frames = 0  # consecutive
+        self.recoveries: list[tuple[int, str]] = []  # (frame, from what)
+
+    def lost(self, d_est: np.ndarray, used: np.ndarray) -> bool:
+        """Whether an estimate whose distances are ``d_est`` (over ``used``) has lost the hand."""
+        d = np.asarray(d_est, dtype=np.float64)[used]
+        if not len(d) or not np.all(np.isfinite(d)):
+            return True
+        score = float(d.mean())
+        floor = self.LOST_FACTOR * float(np.median(self.good)) if self.good else 0.0
+        return score > max(self.LOST_PX, floor)
 
     def step(self, frame: int, images: np.ndarray, mask: np.ndarray | None = None,
              after_set_frame: Callable[[], None] | None = None) -> Tracked:
@@ -318,16 +358,56 @@ class FrameTracker:
             # the forearm beyond the last estimate's wrist (common/wrist.py)
             images = cut_beyond_wrist(images, self.last, self.shape, self.cameras, self.settings.wrist_cut)
         res = self.pf.step(int(frame), images, cameras_mask=mask, after_set_frame=after_set_frame)
-        # the chamfer of the estimate itself, for the diagnostics
+        d_est, used = self._estimate_distances(res)
+        if self.settings.recover is not None:
+            if not self.lost(d_est, used):
+                self.good.append(float(np.asarray(d_est)[used].mean()))
+                self.good_pose = res.estimate.copy()
+                self.lost_frames = 0
+            else:
+                self.lost_frames += 1
+                labels = self.keypoints_of(int(frame)) if self.keypoints_of is not None else None
+                if labels is not None or self.lost_frames >= self.settings.recover:
+                    res = self._restart(int(frame), images, mask, labels)
+                    d_est, used = self._estimate_distances(res)
+        self.last = res.estimate
+        return Tracked(int(frame), res, d_est, used)
+
+    def _estimate_distances(self, res) -> tuple[np.ndarray, np.ndarray]:
+        # the chamfer of the estimate itself, for the diagnostics and the lost test
         d_est = np.asarray(self.evaluator.evaluate(res.estimate[None].astype(np.float32)))[:, 0]
         used = np.zeros(len(self.cameras), dtype=bool)
         used[list(res.cameras_used)] = True
-        self.last = res.estimate
-        return Tracked(int(frame), res, d_est, used)
+        return d_est, used
+
+    def _restart(self, frame: int, images: np.ndarray, mask, labels):
+        """The filter started again on this frame: from its keypoints (eq. 3.2) where
+        ``labels`` are given, else spread about the last good estimate."""
+        if labels is not None:
+            from coordinator.calibration.keypoint_pose import fit_pose
+
+            start, spread, how = fit_pose(self.cameras, labels, self.shape).pose, None, "keypoints"
+        else:
+            start, spread, how = self.good_pose, self.SEARCH_SPREAD, "a search about the last good estimate"
+        self.pf.initialize(start, spread=spread)
+        self.lost_frames = 0
+        self.recoveries.append((frame, "keypoints" if labels is not None else "search"))
+        self.log(f"frame {frame}: the hand was lost; the filter starts again from {how} "
+                 f"({len(self.recoveries)} so far)")
+        return self.pf.step(frame, images, cameras_mask=mask)
 
     def keypoints(self, tracked: Tracked) -> np.ndarray:
         """(22, 3) world keypoints of ``tracked``'s estimate."""
         return forward_kinematics(tracked.result.estimate, self.shape).keypoints[0]
+
+
+def keypoint_source(seq: Sequence, names: list[str]) -> Callable[[int], np.ndarray | None] | None:
+    """A frame's labelled keypoints (C, 22, 3) for ``FrameTracker``'s recovery,
+    None where the sequence has none; None for a sequence without labels."""
+    labelled = seq.keypoints2d()
+    if labelled is None:
+        return None
+    return lambda frame: labelled.stack(frame, names) if frame in labelled.frames else None
 
 
 def frames_to_track(seq: Sequence, settings: TrackSettings, names: list[str]):
@@ -409,7 +489,8 @@ def run_track(seq_dir: str | Path, out: str | Path, settings: TrackSettings,
     if evaluator is None:
         evaluator = local_evaluator(settings, shape, cameras)
     pf = make_filter(settings, dynamics, evaluator, rng, pose0)
-    tracker = FrameTracker(pf, evaluator, settings, shape, cameras, pose0)
+    keypoints_of = keypoint_source(seq, names) if settings.recover is not None else None
+    tracker = FrameTracker(pf, evaluator, settings, shape, cameras, pose0, keypoints_of, log)
     comparisons = 0
     first_frame = 0.0
     t0 = time.perf_counter()
@@ -484,4 +565,4 @@ def run_track(seq_dir: str | Path, out: str | Path, settings: TrackSettings,
                 record(to_record)
     seconds = time.perf_counter() - t0
     return TrackSummary(len(frames), seconds, comparisons, str(out), pf.arithmetic_seconds, first_frame,
-                        latencies)
+                        latencies, len(tracker.recoveries))

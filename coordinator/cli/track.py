@@ -68,6 +68,11 @@ def _track_option_list() -> list:
                           "with an error, the tracks file holding the frames done. 0: no checks."),
         wrist_cut_option("the last estimate's"),
         forearm_option(),
+        click.option("--recover", type=click.IntRange(1), default=None,
+                     help="When the estimate has lost the hand (its mean distance above 3 px and 3 times that of "
+                          "the last good frames) for N frames, start the filter again: from the frame's "
+                          "keypoints where the sequence has them (at once), else spread about the last good "
+                          "estimate. Default: never."),
         click.option("--resume", is_flag=True,
                      help="Where --out holds an interrupted run with these settings, go on after its last frame "
                           "(the filter restarts at that frame's estimate); a complete file is left as it is."),

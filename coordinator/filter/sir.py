@@ -407,14 +407,21 @@ class ParticleFilter:
         for h in helpers.values():
             h.close()
 
-    def initialize(self, pose0: np.ndarray) -> None:
-        """Algorithm 3, lines 1-4: x^i <- x_0 for every particle."""
+    def initialize(self, pose0: np.ndarray, spread: np.ndarray | None = None) -> None:
+        """Algorithm 3, lines 1-4: x^i <- x_0 for every particle; with ``spread``
+        (27,) standard deviations, x_0 plus Gaussian noise of those (from the
+        filter's generator), x_0 itself kept as the first particle."""
         x0 = np.asarray(pose0, dtype=np.float64)
         if x0.shape != (NUM_DOF,):
             raise ValueError(f"pose0: expected shape ({NUM_DOF},), got {x0.shape}")
         if not np.all(np.isfinite(x0)):
             raise ValueError("pose0: contains non-finite values")
         self._particles = np.tile(x0, (self.settings.particles, 1))
+        if spread is not None:
+            s = np.asarray(spread, dtype=np.float64)
+            if s.shape != (NUM_DOF,) or not np.all(np.isfinite(s)) or np.any(s < 0):
+                raise ValueError(f"spread: expected {NUM_DOF} finite standard deviations >= 0, got {s!r}")
+            self._particles[1:] += self.rng.normal(0.0, 1.0, (self.settings.particles - 1, NUM_DOF)) * s
         self._last_particles = None
         self._last_weights = None
 

@@ -429,3 +429,59 @@ def test_live_through_two_local_workers_tracks_as_in_process(take, tmp_path):
     np.testing.assert_array_equal(offline.frames, tracks.frames)
     np.testing.assert_array_equal(offline.cameras_used, tracks.cameras_used)
     np.testing.assert_allclose(offline.poses, tracks.poses, rtol=1e-6, atol=1e-6)
+
+
+def test_watch_counts_poses_latency_and_bad_messages():
+    """`watch` against a PUB socket of the test's: three poses, a message that
+    is no pose, the end; its counts and percentiles are those of what was sent."""
+    import threading
+
+    from coordinator.live.messages import encode_pose
+    from coordinator.live.watch import watch
+
+    address = f"tcp://127.0.0.1:{_port()}"
+    pub = zmq.Context.instance().socket(zmq.PUB)
+    pub.setsockopt(zmq.LINGER, 0)
+    pub.bind(address)
+    lines: list[str] = []
+    result = {}
+    t = threading.Thread(target=lambda: result.setdefault("s", watch(address, 0.2, echo=lines.append)))
+    t.start()
+    try:
+        time.sleep(0.5)  # the subscription reaches the publisher
+        for i, (lat, missing) in enumerate([(0.010, []), (0.030, ["cam_1"]), (0.020, [])]):
+            pub.send(encode_pose({"v": 1, "type": "pose", "frame": i, "latency_s": lat, "cameras_missing": missing,
+                                  "groups_dropped": i}))
+        pub.send(b"\x00 not msgpack")
+        pub.send(encode_pose({"v": 1, "type": "end", "frames_processed": 3, "groups_dropped": 2,
+                              "frames_never_received": 0}))
+        t.join(10)
+    finally:
+        pub.close(0)
+    s = result["s"]
+    assert not t.is_alive() and s.end is not None
+    assert s.poses == 3 and s.bad_messages == 1 and s.incomplete == 1 and s.groups_dropped == 2
+    assert "latency p50 20.0 ms" in s.line() and any(line.startswith("total: 3 poses") for line in lines)
+
+
+def test_watch_follows_a_live_session_to_its_end(take, tmp_path):
+    seq, _, pose0 = take
+    source, poses_at = f"tcp://127.0.0.1:{_port()}", f"tcp://127.0.0.1:{_port()}"
+    out = tmp_path / "live.npz"
+    live = _live(seq, pose0, [source], poses_at, "--out", out)  # waits for one subscriber: watch
+    procs = [live]
+    try:
+        watcher = _phalanx("watch", poses_at, "--interval", 0.5)
+        procs.append(watcher)
+        replay = _phalanx("replay", seq, "--fps", 30, "--publish", source)
+        procs.append(replay)
+        assert _finish(replay)[0] == 0
+        lrc, _, lerr = _finish(live)
+        assert lrc == 0, lerr
+        wrc, wout, werr = _finish(watcher)
+        assert wrc == 0, werr
+    finally:
+        _kill_all(procs)
+    n = len(load_tracks(out))
+    assert f"total: {n} poses" in wout and f"the session ended: {n} frames processed" in wout
+    assert "frames/s" in wout and "latency p50" in wout

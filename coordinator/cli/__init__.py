@@ -37,6 +37,7 @@ COMMANDS = {
     "experiment": "coordinator.cli.experiment:experiment",
     "live": "coordinator.cli.live:live",
     "replay": "coordinator.cli.live:replay",
+    "watch": "coordinator.cli.live:watch",
 }
 
 

@@ -126,3 +126,18 @@ def live(sources, publish, out, calibration, fps, group_by, tolerance_ms, wait_m
     click.echo(summary.line())
     if summary.interrupted:
         sys.exit(130)
+
+
+@click.command()
+@click.argument("address")
+@click.option("--interval", "interval_s", type=click.FloatRange(0, min_open=True), default=1.0, show_default=True,
+              help="Seconds between status lines.")
+@click.option("--count", type=click.IntRange(1), default=None, help="Stop after this many poses.")
+@click.option("--timeout", "timeout_s", type=click.FloatRange(0, min_open=True), default=None,
+              help="Stop after this many seconds without a message (default: wait for the end message).")
+@friendly
+def watch(address, interval_s, count, timeout_s):
+    """Show a live session's rate, latency and losses from its pose socket ADDRESS."""
+    from coordinator.live.watch import watch as run_watch
+
+    run_watch(address, interval_s, count, timeout_s, echo=click.echo)

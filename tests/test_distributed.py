@@ -46,18 +46,9 @@ from coordinator.service.launch import LocalWorkers, run_distributed, worker_com
 from coordinator.service.remote import RemoteEvaluator, RemoteSettings
 from coordinator.synthesis.synth import SynthSettings, synthesize
 from coordinator.track import TrackSettings, run_track
+from service_helpers import FAST, TRACK, Log
 
 pytestmark = pytest.mark.timeout(150)
-TRACK = dict(model="constrained", particles=24, repeat=2, init="truth", seed=3)
-FAST = RemoteSettings(heartbeat_s=0.2, heartbeat_timeout_s=5.0, deadline_s=20.0, wait_workers_s=60.0)
-
-
-class Log(list):
-    def __call__(self, line: str) -> None:
-        self.append(line)
-
-    def has(self, *parts: str) -> bool:
-        return any(all(p in line for p in parts) for line in self)
 
 
 @pytest.fixture(scope="module")

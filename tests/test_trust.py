@@ -46,21 +46,12 @@ from coordinator.service.remote import RemoteEvaluator, RemoteSettings, is_loopb
 from coordinator.synthesis.synth import SynthSettings, synthesize
 from coordinator.track import TrackSettings, run_track
 from worker.evaluators import LocalEvaluator
+from service_helpers import FAST, TRACK, Log
 
 pytestmark = pytest.mark.timeout(150)
 ROOT = Path(__file__).resolve().parents[1]
-TRACK = dict(model="constrained", particles=24, repeat=2, init="truth", seed=3)
 TRACK_ARGS = [a for k, v in TRACK.items() for a in (f"--{k.replace('_', '-')}", str(v))]
 FRAMES = 4
-FAST = RemoteSettings(heartbeat_s=0.2, heartbeat_timeout_s=5.0, deadline_s=20.0, wait_workers_s=60.0)
-
-
-class Log(list):
-    def __call__(self, line: str) -> None:
-        self.append(line)
-
-    def has(self, *parts: str) -> bool:
-        return any(all(p in line for p in parts) for line in self)
 
 
 @pytest.fixture(scope="module")

@@ -14,7 +14,7 @@ from pathlib import Path
 from typing import Callable
 
 from coordinator.live.messages import encode_end, encode_frame
-from coordinator.live.session import drain_subscriptions, wait_for_subscribers
+from coordinator.live.session import bind_publisher, drain_subscriptions, wait_for_subscribers
 from coordinator.live.sources import SequenceSource
 
 
@@ -47,15 +47,11 @@ def run_replay(seq_dir: str | Path, publish: str, fps: float | None = None, drop
     import zmq
 
     src = SequenceSource(seq_dir, cameras, fps, drop, seed, start_at=start_at)
-    sock = zmq.Context.instance().socket(zmq.XPUB)
-    sock.setsockopt(zmq.LINGER, 2000)
-    sock.setsockopt(zmq.SNDHWM, 100000)
     try:
-        sock.bind(publish)
-    except zmq.ZMQError as e:
-        sock.close(0)
+        sock = bind_publisher(publish, queue=100000)
+    except ValueError:
         src.close()
-        raise ValueError(f"--publish {publish}: {e}") from None
+        raise
     address = sock.getsockopt_string(zmq.LAST_ENDPOINT)
     interrupted = False
     t0 = time.perf_counter()

@@ -231,12 +231,15 @@ class LiveSummary:
                 f"{'; interrupted' if self.interrupted else ''}" + (f" -> {self.out}" if self.out else ""))
 
 
-def _bind_publisher(address: str):
+def bind_publisher(address: str, queue: int = 10000):
+    """An XPUB socket bound to ``address`` (a ValueError naming ``--publish`` if it
+    cannot be), queueing up to ``queue`` messages a subscriber, its last ones
+    delivered within 2 s of its close."""
     import zmq
 
     sock = zmq.Context.instance().socket(zmq.XPUB)
     sock.setsockopt(zmq.LINGER, 2000)
-    sock.setsockopt(zmq.SNDHWM, 10000)
+    sock.setsockopt(zmq.SNDHWM, queue)
     try:
         sock.bind(address)
     except zmq.ZMQError as e:
@@ -383,7 +386,7 @@ def run_live(source, cameras, shape, pose0: np.ndarray, settings, options: LiveO
         # the kernels' first launches before any frame is due
         evaluator.set_frame(-1, np.zeros((len(cameras), height, width), dtype=bool))
         evaluator.evaluate(np.tile(pose0, (settings.particles, 1)).astype(np.float32))
-        pub = _bind_publisher(options.publish)
+        pub = bind_publisher(options.publish)
         stack.callback(pub.close)
         if options.wait_subscribers:
             log(f"[live] waiting for {options.wait_subscribers} subscriber(s) on {options.publish}")

@@ -1,6 +1,12 @@
 """What the service tests share: a collecting log, fast remote settings, a small tracking setup."""
 from __future__ import annotations
 
+import subprocess
+
+import zmq
+
+from common.protocol import Register, decode
+from coordinator.service.launch import worker_command
 from coordinator.service.remote import RemoteSettings
 
 # a small, quick tracker whose runs through workers must equal the in-process one
@@ -16,3 +22,48 @@ class Log(list):
 
     def has(self, *parts: str) -> bool:
         return any(all(p in line for p in parts) for line in self)
+
+
+class RawWorker:
+    """A real worker process facing a bare ROUTER socket, so that a test speaks the
+    protocol itself (garbage, refusals, odd payloads) and reads the worker's log."""
+
+    session = "feedfacecafebeef"
+
+    def __init__(self) -> None:
+        self.ctx = zmq.Context()
+        self.router = self.ctx.socket(zmq.ROUTER)
+        self.router.setsockopt(zmq.LINGER, 0)
+        port = self.router.bind_to_random_port("tcp://127.0.0.1")
+        self.proc = subprocess.Popen(worker_command(f"tcp://127.0.0.1:{port}", "cpu", "w0", timeout_s=30),
+                                     stderr=subprocess.PIPE, text=True)
+        self.ident = b""
+        self.log = ""
+
+    def register(self) -> Register:
+        """The worker's first REGISTER (it repeats it until CONFIGURE comes)."""
+        assert self.router.poll(60000)
+        ident, *frames = self.router.recv_multipart(copy=False)
+        self.ident = ident.bytes
+        return decode(frames)[1]
+
+    def send(self, *frames) -> None:
+        self.router.send_multipart([self.ident, *frames], copy=False)
+
+    def recv(self, timeout_ms: int = 30000):
+        while True:
+            assert self.router.poll(timeout_ms), "the worker did not answer"
+            msg = decode(self.router.recv_multipart(copy=False)[1:])[1]
+            if not isinstance(msg, Register):
+                return msg
+
+    def __enter__(self) -> "RawWorker":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if self.proc.poll() is None:
+            self.proc.kill()
+            self.proc.wait()
+        self.router.close(0)
+        self.ctx.term()
+        self.log = self.proc.stderr.read()

@@ -46,7 +46,7 @@ from coordinator.service.launch import LocalWorkers, run_distributed, worker_com
 from coordinator.service.remote import RemoteEvaluator, RemoteSettings
 from coordinator.synthesis.synth import SynthSettings, synthesize
 from coordinator.track import TrackSettings, run_track
-from service_helpers import FAST, TRACK, Log
+from service_helpers import FAST, TRACK, Log, RawWorker
 
 pytestmark = pytest.mark.timeout(150)
 
@@ -303,51 +303,6 @@ def test_bad_peers_are_refused_and_the_coordinator_keeps_serving(seq):
     for code in ("garbage", "oversize", "truncated"):
         assert log.has("refused a malformed", f"({code})"), code
     assert [w.name for w in ev.workers] == [] and ev.comparisons == 2 * 10
-
-
-class RawWorker:
-    """A real worker process facing a bare ROUTER socket, so that a test speaks the
-    protocol itself (garbage, refusals, odd payloads) and reads the worker's log."""
-
-    session = "feedfacecafebeef"
-
-    def __init__(self) -> None:
-        self.ctx = zmq.Context()
-        self.router = self.ctx.socket(zmq.ROUTER)
-        self.router.setsockopt(zmq.LINGER, 0)
-        port = self.router.bind_to_random_port("tcp://127.0.0.1")
-        self.proc = subprocess.Popen(worker_command(f"tcp://127.0.0.1:{port}", "cpu", "w0", timeout_s=30),
-                                     stderr=subprocess.PIPE, text=True)
-        self.ident = b""
-        self.log = ""
-
-    def register(self) -> Register:
-        """The worker's first REGISTER (it repeats it until CONFIGURE comes)."""
-        assert self.router.poll(60000)
-        ident, *frames = self.router.recv_multipart(copy=False)
-        self.ident = ident.bytes
-        return decode(frames)[1]
-
-    def send(self, *frames) -> None:
-        self.router.send_multipart([self.ident, *frames], copy=False)
-
-    def recv(self, timeout_ms: int = 30000):
-        while True:
-            assert self.router.poll(timeout_ms), "the worker did not answer"
-            msg = decode(self.router.recv_multipart(copy=False)[1:])[1]
-            if not isinstance(msg, Register):
-                return msg
-
-    def __enter__(self) -> "RawWorker":
-        return self
-
-    def __exit__(self, *exc) -> None:
-        if self.proc.poll() is None:
-            self.proc.kill()
-            self.proc.wait()
-        self.router.close(0)
-        self.ctx.term()
-        self.log = self.proc.stderr.read()
 
 
 def test_worker_answers_malformed_messages_and_keeps_working(seq):

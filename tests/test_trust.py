@@ -46,7 +46,7 @@ from coordinator.service.remote import RemoteEvaluator, RemoteSettings, is_loopb
 from coordinator.synthesis.synth import SynthSettings, synthesize
 from coordinator.track import TrackSettings, run_track
 from worker.evaluators import LocalEvaluator
-from service_helpers import FAST, TRACK, Log
+from service_helpers import FAST, TRACK, Log, RawWorker
 
 pytestmark = pytest.mark.timeout(150)
 ROOT = Path(__file__).resolve().parents[1]
@@ -487,42 +487,16 @@ def test_a_worker_refuses_a_name_it_could_not_log(tmp_path):
                                "goes into log lines)", r.output
 
 
-class BareCoordinator:
-    """A real worker process facing a bare ROUTER socket, which the test speaks for."""
-
-    session = "feedfacecafebeef"
+class BareCoordinator(RawWorker):
+    """A real worker process facing a bare ROUTER socket, which the test speaks for,
+    registered; ``send`` encodes a message (of any protocol version)."""
 
     def __init__(self) -> None:
-        self.ctx = zmq.Context()
-        self.router = self.ctx.socket(zmq.ROUTER)
-        self.router.setsockopt(zmq.LINGER, 0)
-        port = self.router.bind_to_random_port("tcp://127.0.0.1")
-        self.proc = subprocess.Popen(worker_command(f"tcp://127.0.0.1:{port}", "cpu", "w0", timeout_s=30),
-                                     stderr=subprocess.PIPE, text=True)
-        assert self.router.poll(60000), "the worker never registered"
-        self.ident = self.router.recv_multipart()[0]
-        self.log = ""
+        super().__init__()
+        self.register()
 
     def send(self, msg, version: int = PROTOCOL_VERSION) -> None:
         self.router.send_multipart([self.ident, *encode(msg, self.session, version)], copy=False)
-
-    def recv(self, timeout_ms: int = 30000):
-        while True:
-            assert self.router.poll(timeout_ms), "the worker did not answer"
-            msg = decode(self.router.recv_multipart(copy=False)[1:])[1]
-            if not isinstance(msg, Register):
-                return msg
-
-    def __enter__(self) -> "BareCoordinator":
-        return self
-
-    def __exit__(self, *exc) -> None:
-        if self.proc.poll() is None:
-            self.proc.kill()
-            self.proc.wait()
-        self.router.close(0)
-        self.ctx.term()
-        self.log = self.proc.stderr.read()
 
 
 OTHER_VERSION = PROTOCOL_VERSION + 98

@@ -182,7 +182,10 @@ def _proc_of(ev, lw, camera):
     return lw.procs[int(w.name.rsplit("-", 1)[1])]
 
 
-def test_killed_worker_camera_is_recorded_missing(seq, tmp_path):
+def test_a_killed_workers_camera_is_taken_over_at_once(seq, tmp_path):
+    """Kill the worker of cam_1 at frame 2: the other worker takes cam_1 over in
+    the same iteration, no frame is finished without it, and the poses are the
+    fault-free run's."""
     def kill(ev, lw):
         p = _proc_of(ev, lw, 1)
         p.kill()
@@ -191,11 +194,44 @@ def test_killed_worker_camera_is_recorded_missing(seq, tmp_path):
     log, tracks = _hooked_run(seq, tmp_path / "tracks.npz", 2, 6, 2, kill)
     assert tracks.complete
     np.testing.assert_array_equal(tracks.frames, np.arange(6))
-    assert tracks.cameras_used[:2].all()
-    assert tracks.cameras_used[2:, 0].all() and not tracks.cameras_used[2:, 1].any()
-    assert np.all(np.isfinite(tracks.poses)) and np.all(np.isfinite(tracks.chamfer))
-    assert log.has("lost worker local-")
-    assert log.has("frame 2: completing without cameras ['cam_1']")
+    assert tracks.cameras_used.all()
+    assert log.has("lost worker local-") and log.has("takes over cameras ['cam_1']")
+    assert not log.has("completing without cameras")
+    out = tmp_path / "in_process.npz"
+    sq = Sequence.open(seq)
+    ev = LocalEvaluator(HandShape.load(seq / "hand.toml"), load_calibration(sq.calibration_path), threads=1)
+    run_track(seq, out, TrackSettings(max_frames=6, **TRACK), evaluator=ev, progress=False, log=lambda m: None)
+    _same_tracks(load_tracks(out), tracks)
+
+
+def test_a_worker_that_joins_later_takes_a_camera_back(seq, tmp_path):
+    """One worker serves both cameras; a second one registering at frame 2 takes
+    one of them (the first is reconfigured), and the numbers stay in-process ones."""
+    joined = []
+
+    def join(ev, lw):
+        proc = subprocess.Popen(worker_command(ev.endpoint, "cpu", "late"), stderr=subprocess.DEVNULL)
+        joined.append(proc)
+        end = time.monotonic() + 60
+        while len(ev.workers) < 2 and time.monotonic() < end:
+            ev._pump(0.1)
+
+    try:
+        log, tracks = _hooked_run(seq, tmp_path / "tracks.npz", 1, 6, 2, join)
+    finally:
+        for p in joined:  # the goodbye ends it; a stuck one is killed
+            try:
+                p.wait(30)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait()
+    assert tracks.complete and tracks.cameras_used.all()
+    assert log.has("late", "serves cameras ['cam_1']") and log.has("serves cameras ['cam_0']")
+    out = tmp_path / "in_process.npz"
+    sq = Sequence.open(seq)
+    ev = LocalEvaluator(HandShape.load(seq / "hand.toml"), load_calibration(sq.calibration_path), threads=1)
+    run_track(seq, out, TrackSettings(max_frames=6, **TRACK), evaluator=ev, progress=False, log=lambda m: None)
+    _same_tracks(load_tracks(out), tracks)
 
 
 def test_hung_worker_misses_the_deadline_and_its_work_is_resent(seq, local, tmp_path):

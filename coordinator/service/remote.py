@@ -8,8 +8,11 @@ Assignment: workers in registration order take the cameras nobody serves
 (``np.array_split`` of them, so one camera each when there are enough
 workers, several each when there are fewer); a worker that finds every camera
 served joins the camera with the fewest workers, and the workers of a camera
-split its particles.  A live worker keeps its cameras; a camera whose last
-worker is lost waits for the next worker to register.
+split its particles.  When a worker is lost, the live workers take over the
+cameras nobody serves any more (the one with the fewest cameras first; each is
+reconfigured and sent the current frame), so its open requests are re-sent at
+once; a worker that registers later takes a camera back from the worker with
+the most, if it has two or more, else shares the least-served camera.
 
 Failure handling (Paranoid Pirate): every request is numbered and remembered
 until answered; a RESULT that matches no open request is dropped.  A worker is
@@ -581,10 +584,41 @@ class RemoteEvaluator:
         groups = np.array_split(np.asarray(orphans, dtype=int), min(len(fresh), len(orphans))) if orphans else []
         for w, g in zip(fresh, groups):
             w.cameras = tuple(int(c) for c in g)
+        donors = []
         for w in fresh[len(groups):]:
+            donor = max((v for v in self._workers.values() if v.cameras),
+                        key=lambda v: (len(v.cameras), -v.order), default=None)
+            if donor is not None and len(donor.cameras) >= 2:
+                # rebalance: a worker that took over others' cameras gives one back
+                w.cameras, donor.cameras = donor.cameras[-1:], donor.cameras[:-1]
+                donors.append(donor)
+                continue
             load = [sum(c in v.cameras for v in self._workers.values()) for c in range(self.num_cameras)]
             w.cameras = (int(np.argmin(load)),)
-        for w in fresh:
+        for w in {v.ident: v for v in [*donors, *fresh]}.values():
+            if w.ident in self._workers:
+                self._configure(w)
+                self._send_frame(w)
+
+    def _adopt_orphans(self) -> None:
+        """Give the cameras no live worker serves to the live workers, the one with
+        the fewest cameras first, each reconfigured and sent the current frame:
+        a lost worker's cameras are served again within the iteration it was lost in."""
+        if not self._started:
+            return
+        adopters = [w for w in self.workers if w.cameras]
+        served = {c for w in adopters for c in w.cameras}
+        orphans = [c for c in range(self.num_cameras) if c not in served]
+        if not orphans or not adopters:
+            return
+        changed: dict[bytes, WorkerState] = {}
+        for c in orphans:
+            w = min(adopters, key=lambda v: (len(v.cameras), v.order))
+            w.cameras = tuple(sorted((*w.cameras, c)))
+            changed[w.ident] = w
+        for w in changed.values():
+            self.log(f"worker {w.label()} takes over cameras "
+                     f"{[self.cameras[c].name for c in w.cameras if c in orphans]}")
             self._configure(w)
             self._send_frame(w)
 
@@ -639,6 +673,7 @@ class RemoteEvaluator:
             return
         self._gone[w.ident] = w.name
         self.log(f"lost worker {w.label()}: {reason}")
+        self._adopt_orphans()
         for req in sorted(w.pending):
             part = self._pending.pop(req, None)
             if part is not None:

@@ -386,7 +386,7 @@ def test_a_bad_result_drops_its_worker_not_the_run(seq, local, tmp_path, kind, r
             p.close()
     assert any(isinstance(m, Eval) for m in peers[0].received)
     assert log.has("lost worker impostor (cpu)", reason), [line for line in log if "impostor" in line]
-    assert not log.has("lost worker local-") and not log.has("missed the")
+    assert not log.has("lost worker local-") and not log.has("deadline")
     _same_tracks(local, tracks)
 
 

@@ -35,6 +35,7 @@ import math
 import secrets
 import socket
 import time
+from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
@@ -76,6 +77,12 @@ class RemoteSettings:
     heartbeat_s: float = 1.0  # PING period
     heartbeat_timeout_s: float = 10.0  # an idle worker silent this long after a PING is lost
     deadline_s: float = 60.0  # a request unanswered this long: its worker is lost, the work re-sent
+    # once a worker has answered ADAPTIVE_AFTER requests (its first WARM_UP, the
+    # kernel compiles, left out), its deadline is this many times its slowest
+    # recent round trip, at least adaptive_min_s and at most deadline_s: a
+    # stopped or hung worker is found in about a second, not a minute
+    adaptive_factor: float = 10.0
+    adaptive_min_s: float = 1.0
     max_attempts: int = 3  # sends of one piece of work before its cameras count as missing
     wait_workers_s: float = 300.0  # how long to wait for workers to (re)appear
     # while results are due, poll without sleeping this long before blocking
@@ -86,7 +93,8 @@ class RemoteSettings:
     trace_dir: str | None = None
 
     def __post_init__(self) -> None:
-        for name in ("heartbeat_s", "heartbeat_timeout_s", "deadline_s", "wait_workers_s"):
+        for name in ("heartbeat_s", "heartbeat_timeout_s", "deadline_s", "wait_workers_s", "adaptive_factor",
+                     "adaptive_min_s"):
             v = getattr(self, name)
             if not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
                 raise ValueError(f"{name}: expected a finite number of seconds > 0, got {v!r}")
@@ -113,9 +121,22 @@ class WorkerState:
     segments: bool = False  # takes colour frames and segments them itself
     host: str = ""  # its REGISTER's host name
     key: str = ""  # under CURVE: its connection's client key (ZAP User-Id, z85), which every message must carry
+    answered: int = 0  # requests answered
+    round_trips: deque = field(default_factory=lambda: deque(maxlen=ROUND_TRIPS_KEPT))  # after the warm-up, s
 
     def label(self) -> str:
         return f"{self.name} ({self.device})"
+
+    def deadline(self, s: "RemoteSettings") -> float:
+        """Seconds this worker has to answer a request (RemoteSettings.adaptive_*)."""
+        if self.answered < ADAPTIVE_AFTER or not self.round_trips:
+            return s.deadline_s
+        return min(s.deadline_s, max(s.adaptive_min_s, s.adaptive_factor * max(self.round_trips)))
+
+
+WARM_UP = 2  # a worker's first answers (kernel compiles, graph captures) say nothing of its pace
+ADAPTIVE_AFTER = 8
+ROUND_TRIPS_KEPT = 32
 
 
 @dataclass
@@ -530,15 +551,20 @@ class RemoteEvaluator:
         spin = self.spin_s
         while self._pending:
             now = time.monotonic()
-            first_deadline = min(p.sent_at for p in self._pending.values()) + s.deadline_s
+            first_deadline = min(p.sent_at + self._deadline_of(p) for p in self._pending.values())
             self._pump(max(0.0, min(first_deadline - now, s.heartbeat_s)), spin)
             now = time.monotonic()
             for p in list(self._pending.values()):
-                if p.req in self._pending and now > p.sent_at + s.deadline_s:
+                limit = self._deadline_of(p)
+                if p.req in self._pending and now > p.sent_at + limit:
                     w = self._workers.get(p.worker)
                     if w is not None:
                         self._lose(w, f"request {p.req} (frame {self._frame}, cameras "
-                                      f"{list(p.cameras)}) missed the {s.deadline_s:g} s deadline")
+                                      f"{list(p.cameras)}) missed its {limit:.3g} s deadline")
+
+    def _deadline_of(self, p: "Part") -> float:
+        w = self._workers.get(p.worker)
+        return self.settings.deadline_s if w is None else w.deadline(self.settings)
 
     def _send_part(self, w: WorkerState, cams: tuple[int, ...], offset: int, count: int, attempt: int) -> None:
         self._req += 1
@@ -875,5 +901,8 @@ class RemoteEvaluator:
         del self._pending[msg.req]
         w.pending.discard(msg.req)
         w.served += 1
+        w.answered += 1
+        if w.answered > WARM_UP:
+            w.round_trips.append(time.monotonic() - part.sent_at)
         self._call_worker_seconds[w.ident] = self._call_worker_seconds.get(w.ident, 0.0) + msg.seconds
         self._out[list(part.cameras), part.offset:part.offset + part.count] = msg.distances

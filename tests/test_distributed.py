@@ -807,3 +807,23 @@ def test_local_workers_get_the_kernel_overrides(seq, local, tmp_path, capfd):
     # distance's sums, so its last float bits (test_pose_chamfer.test_tilings_agree), which
     # move the weighted estimate by about 3e-7 here, within _same_tracks' tolerance
     _same_tracks(local, in_process)
+
+
+def test_local_workers_take_the_gpus_in_turn():
+    """Worker i on GPU i mod the GPUs: all Warp sees (here a count of 3), or
+    --gpus; bad lists and --gpus off CUDA refused by name."""
+    from coordinator.service.launch import worker_devices
+
+    assert worker_devices(5, "cuda", count=3) == ["cuda:0", "cuda:1", "cuda:2", "cuda:0", "cuda:1"]
+    assert worker_devices(4, "cuda", [2, 0], count=3) == ["cuda:2", "cuda:0", "cuda:2", "cuda:0"]
+    assert worker_devices(2, "cpu") == ["cpu", "cpu"]
+    for gpus, match in (([3], "0 to 2"), ([1, 1], "distinct")):
+        with pytest.raises(ValueError, match=match):
+            worker_devices(2, "cuda", gpus, count=3)
+    with pytest.raises(ValueError, match="no CUDA device"):
+        worker_devices(2, "cuda", count=0)
+    with pytest.raises(ValueError, match="--gpus"):
+        worker_devices(2, "cpu", [0])
+    r = CliRunner().invoke(cli, ["track", "seq-that-is-not-there", "--out", "t.npz", "--workers", "2",
+                                 "--gpus", "0,x"])
+    assert r.exit_code == 2 and "--gpus" in r.output

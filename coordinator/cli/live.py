@@ -8,7 +8,7 @@ from contextlib import ExitStack, contextmanager
 import click
 
 from coordinator.cli.base import echo_err, friendly
-from coordinator.cli.options import kernel_option, kernel_overrides
+from coordinator.cli.options import gpus_option, kernel_option, kernel_overrides
 from coordinator.cli.track import NEEDS_MOTION_MODEL, _filter_options, _remote_options, _remote_settings
 
 
@@ -84,6 +84,7 @@ def replay(seq, publish, fps, drop, seed, cameras, start_at, wait_s):
 @_filter_options
 @click.option("--workers", type=click.IntRange(0), default=0, show_default=True,
               help="Render on N local worker processes over ZeroMQ (0: in this process).")
+@gpus_option()
 @click.option("--listen", default=None, help="Bind address for external workers, e.g. tcp://*:5555.")
 @click.option("--expect-workers", type=click.IntRange(1), default=None,
               help="With --listen: wait for this many workers before tracking.")
@@ -92,7 +93,7 @@ def replay(seq, publish, fps, drop, seed, cameras, start_at, wait_s):
 @_remote_options
 @friendly(warp=True)
 def live(sources, publish, out, calibration, fps, group_by, tolerance_ms, wait_ms, max_frames, idle_s,
-         wait_subscribers, video_kind, workers, listen, expect_workers, auth_dir, insecure, **kw):
+         wait_subscribers, video_kind, workers, gpus, listen, expect_workers, auth_dir, insecure, **kw):
     """Track the hand from live cameras and publish each pose as it is computed."""
     from coordinator.live.session import LiveOptions, open_source, run_live
     from coordinator.track import TrackSettings
@@ -120,7 +121,7 @@ def live(sources, publish, out, calibration, fps, group_by, tolerance_ms, wait_m
 
             evaluator = render_service(stack, shape, cameras, settings, workers=workers, listen=listen,
                                        expect_workers=expect_workers, auth_dir=auth_dir, remote=remote,
-                                       log=echo_err, insecure=insecure)
+                                       log=echo_err, insecure=insecure, gpus=gpus)
         # Ctrl-C and SIGTERM finish the frame at hand, then stop (run_live)
         summary = run_live(source, cameras, shape, pose0, settings, options, evaluator=evaluator, log=echo_err)
     click.echo(summary.line())

@@ -112,3 +112,22 @@ def kernel_arguments(overrides: dict) -> list[str]:
         return str(value).lower() if isinstance(value, bool) else str(value)
 
     return [arg for name, value in overrides.items() for arg in ("--kernel", f"{name}={text(value)}")]
+
+
+def _gpu_list(_ctx, _param, value):
+    if value is None:
+        return None
+    try:
+        ids = [int(v) for v in value.split(",") if v.strip()]
+    except ValueError:
+        raise click.BadParameter(f"{value!r}: expected GPU numbers separated by commas, e.g. 0,1") from None
+    if not ids or any(i < 0 for i in ids):
+        raise click.BadParameter(f"{value!r}: expected GPU numbers >= 0, e.g. 0,1")
+    return ids
+
+
+def gpus_option():
+    """``--gpus 0,1``: the GPUs that --workers' local workers take in turn."""
+    return click.option("--gpus", callback=_gpu_list, default=None, metavar="0,1,...",
+                        help="With --workers and --device cuda: the GPUs the local workers take in turn (worker "
+                             "i on the i-th mod their number); default every GPU Warp sees.")

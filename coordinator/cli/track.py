@@ -8,7 +8,7 @@ from pathlib import Path
 import click
 
 from coordinator.cli.base import echo_err, friendly
-from coordinator.cli.options import SPIN_MS, forearm_option, kernel_option, kernel_overrides, wrist_cut_option
+from coordinator.cli.options import SPIN_MS, forearm_option, gpus_option, kernel_option, kernel_overrides, wrist_cut_option
 
 
 # --- track ------------------------------------------------------------------------
@@ -174,6 +174,7 @@ def _remote_settings(kw: dict):
 @_track_options
 @click.option("--workers", type=click.IntRange(0), default=0, show_default=True,
               help="Render on N local worker processes over ZeroMQ (0: in this process).")
+@gpus_option()
 @click.option("--listen", default=None, help="Bind address for external workers, e.g. tcp://*:5555.")
 @click.option("--expect-workers", type=click.IntRange(1), default=None,
               help="With --listen: wait for this many workers before tracking.")
@@ -182,7 +183,7 @@ def _remote_settings(kw: dict):
                "where the worker runs.")
 @_remote_options
 @friendly(warp=True)
-def track(seq, out, workers, listen, expect_workers, auth_dir, insecure, **kw):
+def track(seq, out, workers, gpus, listen, expect_workers, auth_dir, insecure, **kw):
     """Track the hand through the sequence SEQ."""
     resume = kw.pop("resume")
     remote = _remote_settings(kw)
@@ -194,7 +195,7 @@ def track(seq, out, workers, listen, expect_workers, auth_dir, insecure, **kw):
             raise click.UsageError("--listen needs --expect-workers N (or --workers N to spawn them)")
         summary = run_distributed(seq, out, settings, workers=workers, listen=listen,
                                   expect_workers=expect_workers, auth_dir=auth_dir, remote=remote, log=echo_err,
-                                  insecure=insecure, resume=resume)
+                                  insecure=insecure, resume=resume, gpus=gpus)
     else:
         from coordinator.track import run_track
 

@@ -18,16 +18,26 @@ from pathlib import Path
 from typing import Callable
 
 
-def worker_devices(n: int, device: str) -> list[str]:
-    """Devices of ``n`` workers: ``cuda`` spreads them over the visible GPUs; others are used as given."""
+def worker_devices(n: int, device: str, gpus: list[int] | None = None, count: int | None = None) -> list[str]:
+    """Devices of ``n`` workers: ``cuda`` puts worker i on GPU i mod the GPUs
+    (``gpus``, e.g. ``--gpus 0,2``; default every GPU Warp sees, ``count`` of
+    them: Warp's count unless given); others are used as given."""
     if device != "cuda":
+        if gpus:
+            raise ValueError(f"--gpus: the workers render on {device}, not on --device cuda")
         return [device] * n
-    import warp as wp
+    if count is None:
+        import warp as wp
 
-    count = wp.get_cuda_device_count()
+        count = wp.get_cuda_device_count()
     if count < 1:
         raise ValueError("--device cuda: Warp sees no CUDA device here (use --device cpu)")
-    return [f"cuda:{i % count}" for i in range(n)]
+    ids = list(range(count)) if not gpus else [int(g) for g in gpus]
+    bad = [g for g in ids if not 0 <= g < count]
+    if bad or len(set(ids)) != len(ids):
+        raise ValueError(f"--gpus {','.join(map(str, ids))}: expected distinct GPUs of 0 to {count - 1} "
+                         f"(Warp sees {count})")
+    return [f"cuda:{ids[i % len(ids)]}" for i in range(n)]
 
 
 def worker_command(connect: str, device: str, name: str, auth_dir: str | None = None,
@@ -70,10 +80,11 @@ class LocalWorkers:
     def __init__(self, n: int, connect: str, device: str = "cpu", auth_dir: str | None = None,
                  log: Callable[[str], None] = print, grace_s: float = 5.0, prefix: str = "local",
                  timeout_s: float | None = None, spin_s: float | None = None,
-                 trace_dir: str | os.PathLike[str] | None = None, kernel: dict | None = None):
+                 trace_dir: str | os.PathLike[str] | None = None, kernel: dict | None = None,
+                 gpus: list[int] | None = None):
         if n < 1:
             raise ValueError(f"workers: expected at least 1, got {n}")
-        self.devices = worker_devices(n, device)
+        self.devices = worker_devices(n, device, gpus)
         self.spin_s = spin_s
         self.connect = connect
         self.auth_dir = auth_dir
@@ -163,7 +174,7 @@ def local_listen(stack: ExitStack) -> str:
 def render_service(stack: ExitStack, shape, cameras, settings, *, workers: int = 0, listen: str | None = None,
                    expect_workers: int | None = None, auth_dir: str | None = None, remote=None,
                    address_file: str | Path | None = None, log: Callable[[str], None] = print,
-                   insecure: bool = False, segmenter=None):
+                   insecure: bool = False, segmenter=None, gpus: list[int] | None = None):
     """A ``RemoteEvaluator`` on ``listen`` (None: a private local socket) with
     ``workers`` local worker processes or ``expect_workers`` registered, its
     shutdown (BYE, the workers' exit) on ``stack``: the render service of
@@ -194,7 +205,7 @@ def render_service(stack: ExitStack, shape, cameras, settings, *, workers: int =
         # the local workers spin as long as the coordinator does (None: each its "auto")
         stack.enter_context(LocalWorkers(workers, local, settings.device, auth_dir, log,
                                          spin_s=remote.spin_s, trace_dir=remote.trace_dir,
-                                         kernel=settings.kernel))
+                                         kernel=settings.kernel, gpus=gpus))
         # BYE before the launcher waits for the workers to leave
         stack.callback(ev.say_goodbye)
     if settings.kernel and external:
@@ -209,7 +220,7 @@ def run_distributed(seq_dir: str | Path, out: str | Path, settings, *, workers: 
                     listen: str | None = None, expect_workers: int | None = None,
                     auth_dir: str | None = None, remote=None, address_file: str | Path | None = None,
                     progress: bool = True, log: Callable[[str], None] = print, insecure: bool = False,
-                    resume: bool = False):
+                    resume: bool = False, gpus: list[int] | None = None):
     """``run_track`` with a ``RemoteEvaluator``: spawn ``workers`` local workers, or wait for
     ``expect_workers`` external ones on ``listen``; returns the TrackSummary.
 
@@ -242,7 +253,8 @@ def run_distributed(seq_dir: str | Path, out: str | Path, settings, *, workers: 
     with ExitStack() as stack:
         ev = render_service(stack, shape, cameras, settings, workers=workers, listen=listen,
                             expect_workers=expect_workers, auth_dir=auth_dir, remote=remote,
-                            address_file=address_file, log=log, insecure=insecure, segmenter=segmenter)
+                            address_file=address_file, log=log, insecure=insecure, segmenter=segmenter,
+                            gpus=gpus)
         summary = run_track(seq_dir, out, settings, evaluator=ev, progress=progress, log=log, resume=resume)
         log(f"[coordinator] {ev.stats_line()}")
         return summary

@@ -123,15 +123,19 @@ class WorkerState:
     key: str = ""  # under CURVE: its connection's client key (ZAP User-Id, z85), which every message must carry
     answered: int = 0  # requests answered
     round_trips: deque = field(default_factory=lambda: deque(maxlen=ROUND_TRIPS_KEPT))  # after the warm-up, s
+    deadline_s: float | None = None  # its own deadline (``answered``); None: RemoteSettings.deadline_s
 
     def label(self) -> str:
         return f"{self.name} ({self.device})"
 
-    def deadline(self, s: "RemoteSettings") -> float:
-        """Seconds this worker has to answer a request (RemoteSettings.adaptive_*)."""
-        if self.answered < ADAPTIVE_AFTER or not self.round_trips:
-            return s.deadline_s
-        return min(s.deadline_s, max(s.adaptive_min_s, s.adaptive_factor * max(self.round_trips)))
+    def answer(self, round_trip_s: float, s: "RemoteSettings") -> None:
+        """Count one answered request and set the deadline its pace gives
+        (RemoteSettings.adaptive_*), once per answer rather than per wait."""
+        self.answered += 1
+        if self.answered > WARM_UP:
+            self.round_trips.append(round_trip_s)
+        if self.answered >= ADAPTIVE_AFTER:
+            self.deadline_s = min(s.deadline_s, max(s.adaptive_min_s, s.adaptive_factor * max(self.round_trips)))
 
 
 WARM_UP = 2  # a worker's first answers (kernel compiles, graph captures) say nothing of its pace
@@ -564,7 +568,7 @@ class RemoteEvaluator:
 
     def _deadline_of(self, p: "Part") -> float:
         w = self._workers.get(p.worker)
-        return self.settings.deadline_s if w is None else w.deadline(self.settings)
+        return self.settings.deadline_s if w is None or w.deadline_s is None else w.deadline_s
 
     def _send_part(self, w: WorkerState, cams: tuple[int, ...], offset: int, count: int, attempt: int) -> None:
         self._req += 1
@@ -901,8 +905,6 @@ class RemoteEvaluator:
         del self._pending[msg.req]
         w.pending.discard(msg.req)
         w.served += 1
-        w.answered += 1
-        if w.answered > WARM_UP:
-            w.round_trips.append(time.monotonic() - part.sent_at)
+        w.answer(time.monotonic() - part.sent_at, self.settings)
         self._call_worker_seconds[w.ident] = self._call_worker_seconds.get(w.ident, 0.0) + msg.seconds
         self._out[list(part.cameras), part.offset:part.offset + part.count] = msg.distances

@@ -8,8 +8,9 @@ from contextlib import ExitStack, contextmanager
 import click
 
 from coordinator.cli.base import echo_err, friendly
-from coordinator.cli.options import gpus_option, kernel_option, kernel_overrides
-from coordinator.cli.track import NEEDS_MOTION_MODEL, _filter_options, _remote_options, _remote_settings
+from coordinator.cli.options import kernel_overrides
+from coordinator.cli.track import (NEEDS_MOTION_MODEL, _filter_options, _remote_options, _remote_settings,
+                                   _worker_options, check_worker_options)
 
 
 @contextmanager
@@ -82,14 +83,7 @@ def replay(seq, publish, fps, drop, seed, cameras, start_at, wait_s):
 @click.option("--video-kind", type=click.Choice(["rgb", "silhouette"]), default="rgb", show_default=True,
               help="What CAMERA=... captures show: colour frames (segmented with --segmenter) or silhouettes.")
 @_filter_options
-@click.option("--workers", type=click.IntRange(0), default=0, show_default=True,
-              help="Render on N local worker processes over ZeroMQ (0: in this process).")
-@gpus_option()
-@click.option("--listen", default=None, help="Bind address for external workers, e.g. tcp://*:5555.")
-@click.option("--expect-workers", type=click.IntRange(1), default=None,
-              help="With --listen: wait for this many workers before tracking.")
-@kernel_option("In this process, or on the local workers of --workers; a worker that joins --listen applies "
-               "its own `phalanx worker --kernel`.")
+@_worker_options
 @_remote_options
 @friendly(warp=True)
 def live(sources, publish, out, calibration, fps, group_by, tolerance_ms, wait_ms, max_frames, idle_s,
@@ -99,12 +93,11 @@ def live(sources, publish, out, calibration, fps, group_by, tolerance_ms, wait_m
     from coordinator.track import TrackSettings
 
     remote = _remote_settings(kw)
-    if listen and not workers and not expect_workers:
-        raise click.UsageError("--listen needs --expect-workers N (or --workers N to spawn them)")
-    if listen:
-        from coordinator.service.remote import check_listen
+    check_worker_options(workers, listen, expect_workers)
+    if workers or listen:
+        from coordinator.service.launch import check_service
 
-        check_listen(listen, auth_dir, insecure)  # before any camera is opened
+        check_service(workers, listen, expect_workers, auth_dir, insecure)  # before any camera is opened
     cams = kw.pop("cameras")
     names = [c.strip() for c in cams.split(",") if c.strip()] if cams else None
     if kw["model"] == "motion" and not kw["motion_model"]:

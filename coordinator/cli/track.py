@@ -161,6 +161,31 @@ def _remote_options(fn):
     return fn
 
 
+def _worker_options(fn):
+    """Where the rendering runs (track and live): local workers, their GPUs, a
+    --listen for external ones, and the kernel's flags."""
+    opts = [
+        click.option("--workers", type=click.IntRange(0), default=0, show_default=True,
+                     help="Render on N local worker processes over ZeroMQ (0: in this process)."),
+        gpus_option(),
+        click.option("--listen", default=None, help="Bind address for external workers, e.g. tcp://*:5555."),
+        click.option("--expect-workers", type=click.IntRange(1), default=None,
+                     help="With --listen: wait for this many workers before tracking."),
+        kernel_option("In this process, or on the local workers of --workers (the same flags on their command "
+                      "line); a worker that joins --listen applies its own `phalanx worker --kernel`: the kernel "
+                      "runs where the worker runs."),
+    ]
+    for o in reversed(opts):
+        fn = o(fn)
+    return fn
+
+
+def check_worker_options(workers: int, listen: str | None, expect_workers: int | None) -> None:
+    """--listen alone names no worker to wait for: a UsageError."""
+    if listen and not workers and not expect_workers:
+        raise click.UsageError("--listen needs --expect-workers N (or --workers N to spawn them)")
+
+
 def _remote_settings(kw: dict):
     from coordinator.service.remote import RemoteSettings
 
@@ -172,15 +197,7 @@ def _remote_settings(kw: dict):
 @click.argument("seq", type=click.Path(exists=True, file_okay=False))
 @click.option("--out", required=True, type=click.Path(dir_okay=False), help="Tracks file to write (.npz).")
 @_track_options
-@click.option("--workers", type=click.IntRange(0), default=0, show_default=True,
-              help="Render on N local worker processes over ZeroMQ (0: in this process).")
-@gpus_option()
-@click.option("--listen", default=None, help="Bind address for external workers, e.g. tcp://*:5555.")
-@click.option("--expect-workers", type=click.IntRange(1), default=None,
-              help="With --listen: wait for this many workers before tracking.")
-@kernel_option("In this process, or on the local workers of --workers (the same flags on their command "
-               "line); a worker that joins --listen applies its own `phalanx worker --kernel`: the kernel runs "
-               "where the worker runs.")
+@_worker_options
 @_remote_options
 @friendly(warp=True)
 def track(seq, out, workers, gpus, listen, expect_workers, auth_dir, insecure, **kw):
@@ -191,8 +208,7 @@ def track(seq, out, workers, gpus, listen, expect_workers, auth_dir, insecure, *
     if workers or listen:
         from coordinator.service.launch import run_distributed
 
-        if listen and not workers and not expect_workers:
-            raise click.UsageError("--listen needs --expect-workers N (or --workers N to spawn them)")
+        check_worker_options(workers, listen, expect_workers)
         summary = run_distributed(seq, out, settings, workers=workers, listen=listen,
                                   expect_workers=expect_workers, auth_dir=auth_dir, remote=remote, log=echo_err,
                                   insecure=insecure, resume=resume, gpus=gpus)

@@ -171,6 +171,21 @@ def local_listen(stack: ExitStack) -> str:
     return f"ipc://{folder}/coordinator"
 
 
+def check_service(workers: int, listen: str | None, expect_workers: int | None, auth_dir: str | None,
+                  insecure: bool) -> None:
+    """What ``render_service`` refuses, checked before any other work: a
+    reachable ``listen`` without keys (``remote.check_listen``), counts that
+    name no worker."""
+    from coordinator.service.remote import check_listen
+
+    if listen is not None:
+        check_listen(listen, auth_dir, insecure)
+    if workers < 0 or (expect_workers is not None and expect_workers < 1):
+        raise ValueError("workers / expect_workers: expected positive counts")
+    if not (expect_workers or workers):
+        raise ValueError("give --workers N (spawn local workers) or --expect-workers N (wait for them)")
+
+
 def render_service(stack: ExitStack, shape, cameras, settings, *, workers: int = 0, listen: str | None = None,
                    expect_workers: int | None = None, auth_dir: str | None = None, remote=None,
                    address_file: str | Path | None = None, log: Callable[[str], None] = print,
@@ -181,16 +196,11 @@ def render_service(stack: ExitStack, shape, cameras, settings, *, workers: int =
     ``run_distributed`` and ``phalanx live``."""
     from common.atomic import atomic_write_bytes
 
-    from coordinator.service.remote import RemoteEvaluator, RemoteSettings, check_listen
+    from coordinator.service.remote import RemoteEvaluator, RemoteSettings
 
-    if listen is not None:
-        check_listen(listen, auth_dir, insecure)
-    if workers < 0 or (expect_workers is not None and expect_workers < 1):
-        raise ValueError("workers / expect_workers: expected positive counts")
+    check_service(workers, listen, expect_workers, auth_dir, insecure)
     external = listen is not None  # workers of other processes may join
     n = expect_workers or workers
-    if n < 1:
-        raise ValueError("give --workers N (spawn local workers) or --expect-workers N (wait for them)")
     stack.enter_context(_terminate_as_exit())
     if listen is None:
         listen = local_listen(stack)
@@ -232,15 +242,9 @@ def run_distributed(seq_dir: str | Path, out: str | Path, settings, *, workers: 
     from common.segmentation import SkinSegmenter, check_segmentable
     from common.sequence import Sequence
 
-    from coordinator.service.remote import check_listen
     from coordinator.track import load_hand, run_track
 
-    if listen is not None:
-        check_listen(listen, auth_dir, insecure)  # before the sequence is read
-    if workers < 0 or (expect_workers is not None and expect_workers < 1):
-        raise ValueError("workers / expect_workers: expected positive counts")
-    if not (expect_workers or workers):
-        raise ValueError("give --workers N (spawn local workers) or --expect-workers N (wait for them)")
+    check_service(workers, listen, expect_workers, auth_dir, insecure)  # before the sequence is read
     seq_dir = Path(seq_dir)
     seq = Sequence.open(seq_dir)
     cameras = select_cameras(load_calibration(seq.calibration_path), settings.cameras or list(seq.info.cameras))

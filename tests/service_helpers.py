@@ -1,6 +1,7 @@
 """What the service tests share: a collecting log, fast remote settings, a small tracking setup."""
 from __future__ import annotations
 
+import socket
 import subprocess
 
 import zmq
@@ -67,3 +68,10 @@ class RawWorker:
         self.router.close(0)
         self.ctx.term()
         self.log = self.proc.stderr.read()
+
+
+def free_port() -> int:
+    """A TCP port of 127.0.0.1 that was free a moment ago."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]

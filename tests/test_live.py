@@ -1,10 +1,8 @@
 """``phalanx replay`` and ``phalanx live`` (docs/live.md) as real processes over real ZeroMQ sockets."""
 from __future__ import annotations
 
-import os
 import re
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -15,7 +13,6 @@ import pytest
 import zmq
 from click.testing import CliRunner
 
-from common.errors import FormatError
 from common.sequence import Sequence
 from common.tracks import load_tracks
 from coordinator.cli import main as cli
@@ -24,6 +21,7 @@ from coordinator.live.messages import (CameraFrame, MessageError, decode_message
 from coordinator.live.session import Grouper, LatestSlot
 from coordinator.live.sources import CaptureSource, SequenceSource, ZmqSource
 from coordinator.synthesis.synth import SynthSettings, synthesize
+from service_helpers import free_port
 
 FILTER = ["--model", "constrained", "--particles", "64", "--repeat", "3", "--seed", "3"]
 
@@ -38,12 +36,6 @@ def take(tmp_path_factory):
     pose0 = root / "pose0.npy"
     np.save(pose0, Sequence.open(seq).truth().poses[0])
     return seq, long, pose0
-
-
-def _port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def _phalanx(*args) -> subprocess.Popen:
@@ -262,7 +254,7 @@ def test_live_needs_a_calibration_and_an_initial_pose_for_network_sources(take, 
 
 def test_replay_live_and_subscriber_agree_with_track(take, tmp_path):
     seq, _, pose0 = take
-    source, poses_at = f"tcp://127.0.0.1:{_port()}", f"tcp://127.0.0.1:{_port()}"
+    source, poses_at = f"tcp://127.0.0.1:{free_port()}", f"tcp://127.0.0.1:{free_port()}"
     out = tmp_path / "live.npz"
     live = _live(seq, pose0, [source], poses_at, "--out", out)
     procs = [live]
@@ -315,7 +307,7 @@ def test_replay_live_and_subscriber_agree_with_track(take, tmp_path):
 
 def test_interrupting_live_leaves_a_valid_tracks_file(take, tmp_path):
     seq, long, pose0 = take
-    source, poses_at = f"tcp://127.0.0.1:{_port()}", f"tcp://127.0.0.1:{_port()}"
+    source, poses_at = f"tcp://127.0.0.1:{free_port()}", f"tcp://127.0.0.1:{free_port()}"
     out = tmp_path / "live.npz"
     live = _live(seq, pose0, [source], poses_at, "--out", out)
     procs = [live]
@@ -342,7 +334,7 @@ def test_interrupting_live_leaves_a_valid_tracks_file(take, tmp_path):
 
 def test_a_camera_that_goes_away_and_comes_back(take, tmp_path):
     _, long, pose0 = take
-    a, b, poses_at = (f"tcp://127.0.0.1:{_port()}" for _ in range(3))
+    a, b, poses_at = (f"tcp://127.0.0.1:{free_port()}" for _ in range(3))
     out = tmp_path / "live.npz"
     live = _live(long, pose0, [a, b], poses_at, "--out", out, "--wait-ms", 100)
     procs = [live]
@@ -404,7 +396,7 @@ def test_live_through_two_local_workers_tracks_as_in_process(take, tmp_path):
     """`phalanx live --workers 2`: the render service of `phalanx track --workers`,
     the poses those of the same frames tracked in process."""
     seq, _, pose0 = take
-    source, poses_at = f"tcp://127.0.0.1:{_port()}", f"tcp://127.0.0.1:{_port()}"
+    source, poses_at = f"tcp://127.0.0.1:{free_port()}", f"tcp://127.0.0.1:{free_port()}"
     out = tmp_path / "live.npz"
     live = _live(seq, pose0, [source], poses_at, "--out", out, "--workers", 2, "--heartbeat", 0.2)
     procs = [live]
@@ -439,7 +431,7 @@ def test_watch_counts_poses_latency_and_bad_messages():
     from coordinator.live.messages import encode_pose
     from coordinator.live.watch import watch
 
-    address = f"tcp://127.0.0.1:{_port()}"
+    address = f"tcp://127.0.0.1:{free_port()}"
     pub = zmq.Context.instance().socket(zmq.PUB)
     pub.setsockopt(zmq.LINGER, 0)
     pub.bind(address)
@@ -466,7 +458,7 @@ def test_watch_counts_poses_latency_and_bad_messages():
 
 def test_watch_follows_a_live_session_to_its_end(take, tmp_path):
     seq, _, pose0 = take
-    source, poses_at = f"tcp://127.0.0.1:{_port()}", f"tcp://127.0.0.1:{_port()}"
+    source, poses_at = f"tcp://127.0.0.1:{free_port()}", f"tcp://127.0.0.1:{free_port()}"
     out = tmp_path / "live.npz"
     live = _live(seq, pose0, [source], poses_at, "--out", out)  # waits for one subscriber: watch
     procs = [live]

@@ -16,6 +16,7 @@ from common.tracks import load_tracks
 from coordinator.cli import main as cli
 from coordinator.synthesis.synth import SynthSettings, synthesize
 from coordinator.track import TrackSettings, run_track
+from service_helpers import free_port
 
 ARGS = ["--model", "constrained", "--particles", "64", "--repeat", "3", "--init", "truth", "--seed", "3"]
 
@@ -86,20 +87,12 @@ def test_resume_without_a_file_starts_the_run(seq, tmp_path):
     assert load_tracks(tmp_path / "new.npz").complete and len(load_tracks(tmp_path / "new.npz")) == 3
 
 
-def _free_port() -> int:
-    import socket
-
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def test_a_killed_coordinator_resumes_and_its_worker_rejoins(seq, tmp_path):
     """SIGKILL `phalanx coordinator` mid-run and start it again with --resume on
     the same address: the worker that served it registers again by itself and
     the tracks file ends with every frame once."""
     out = tmp_path / "tracks.npz"
-    address = f"tcp://127.0.0.1:{_free_port()}"
+    address = f"tcp://127.0.0.1:{free_port()}"
     coordinator = [sys.executable, "-m", "coordinator.cli", "coordinator", str(seq), "--listen", address,
                    "--expect-workers", "1", "--out", str(out), "--heartbeat", "0.2", "--max-frames", "60", *ARGS]
     worker = subprocess.Popen([sys.executable, "-m", "coordinator.cli", "worker", "--connect", address,

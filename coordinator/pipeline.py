@@ -60,7 +60,7 @@ def run_pipeline(train_dir: str | Path, test_dir: str | Path, out_dir: str | Pat
                  particles: int = 256, repeat: int = 5, gamma: float = 6.0, seed: int = 0,
                  truth_particles: int = 64, truth_passes: int = 6, truth_iterations: int = 20,
                  truth_smooth: float = 2.0, fit_shape: bool = False, shape_frames: int = 40,
-                 wrist_cut: float | None = None,
+                 wrist_cut: float | None = None, forearm: float | None = None,
                  clusters: int = 3, log: Callable[[str], None] = print, progress: bool = True,
                  device: str = "cpu") -> dict:
     from common.camera import load_calibration, save_calibration, select_cameras
@@ -178,7 +178,7 @@ def run_pipeline(train_dir: str | Path, test_dir: str | Path, out_dir: str | Pat
     if not skip("track", tracks_path):
         settings = TrackSettings(model="motion", motion_model=str(motion_path), particles=particles,
                                  repeat=repeat, gamma=gamma, seed=seed, init="keypoints", hand=str(hand_path),
-                                 wrist_cut=wrist_cut, device=device,
+                                 wrist_cut=wrist_cut, forearm=forearm, device=device,
                                  segmenter=str(seg_path) if segmenter is not None else None)
         summary = run_track(test_seq_dir, tracks_path, settings, progress=progress, log=log)
         log("  " + summary.line())

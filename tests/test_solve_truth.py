@@ -77,6 +77,13 @@ def test_solve_truth_cli(tmp_path):
     assert r.exit_code == 0, r.output
     assert "pass 1" in r.output and "frames improved" in r.output
     assert len(Truth.from_npz(out).frames) == 6
+    # every candidate's forearm enters the solver's images: the same seed solves other poses
+    out_arm = tmp_path / "arm.npz"
+    r = CliRunner().invoke(solve_truth_cmd, [str(seq), "--hand", str(seq / "hand.toml"), "--out", str(out_arm),
+                                             "--particles", "8", "--iterations", "3", "--passes", "1",
+                                             "--forearm", "1.5"])
+    assert r.exit_code == 0, r.output
+    assert not np.allclose(Truth.from_npz(out_arm).poses, Truth.from_npz(out).poses)
 
 
 def test_pipeline_end_to_end_and_resume(tmp_path):
@@ -88,12 +95,13 @@ def test_pipeline_end_to_end_and_resume(tmp_path):
     _synth(test, 10, 1000, seed=12, kind="rgb")  # keypoints on the first frame only
     args = [str(train), str(test), "--out", str(out), "--particles", "16", "--repeat", "1",
             "--truth-particles", "12", "--truth-passes", "1", "--fit-shape", "--shape-frames", "3",
-            "--device", "cpu"]
+            "--device", "cpu", "--forearm", "1.5"]
     r = CliRunner().invoke(pipeline_cmd, args)
     assert r.exit_code == 0, r.output
     from common.tracks import load_tracks
 
     assert load_tracks(out / "tracks.npz").settings["device"] == "cpu"
+    assert load_tracks(out / "tracks.npz").settings["forearm"] == 1.5
     assert "smoothed over time (Gaussian, sigma 2 frames)" in r.output
     for name in ("segmenter.npz", "hand_keypoints.toml", "truth_train.npz", "hand.toml", "shape_report.json",
                  "motion.npz", "classifier.npz", "tracks.npz", "report.json", "summary.md", "overlays.png"):
@@ -177,3 +185,32 @@ def test_solve_truth_with_the_wrist_cut_sees_cut_silhouettes(tmp_path):
     assert r.exit_code == 0, r.output
     assert seen and all(m == 2.5 and after <= before for m, before, after in seen)
     assert len(Truth.from_npz(out).frames) == 4
+
+
+def test_the_wrist_cut_keeps_a_foreign_hands_solved_truth_on_its_keypoints(tmp_path):
+    """On a hand with a forearm stub that the model does not have (the foreign
+    renderer), the silhouettes' forearm pulls the solved poses along the arm;
+    cut at each frame's pose, the solved keypoints are nearer the truth."""
+    from common.camera import load_calibration, select_cameras
+    from common.sequence import Sequence
+    from coordinator.calibration.hand import calibrate_hand
+    from coordinator.calibration.truth import solve_truth_detailed
+    from coordinator.synthesis.foreign import ForeignSettings, synthesize_foreign
+
+    root = tmp_path / "seq"
+    synthesize_foreign(root, ForeignSettings(num_cameras=5, image_size=96, frames=16, transitions=6,
+                                             keypoints_every=5, seed=11), progress=False)
+    seq = Sequence.open(root)
+    names = list(seq.info.cameras)
+    cams = select_cameras(load_calibration(seq.calibration_path), names)
+    kp = seq.keypoints2d()
+    hand = calibrate_hand(cams, {int(f): kp.stack(int(f), names) for f in kp.frames}).shape
+    truth = seq.truth()
+
+    def error(cut):
+        r = solve_truth_detailed(root, hand, None, particles=32, iterations=10, max_passes=2, seed=0,
+                                 progress=False, wrist_cut=cut)
+        return float(np.linalg.norm(r.truth.keypoints3d - truth.keypoints3d, axis=-1).mean())
+
+    uncut, cut = error(None), error(1.5)
+    assert cut < 0.85 * uncut, (cut, uncut)

@@ -209,9 +209,10 @@ def solve_truth_detailed(seq_dir: str | Path, hand: HandShape, out_path: str | P
                          image_weight: float = IMAGE_WEIGHT, neighbour_weight: float = NEIGHBOUR_WEIGHT,
                          keypoint_weight: float = KEYPOINT_WEIGHT, anneal_to: float = 0.1,
                          smooth: float = 0.0, kernel: dict | None = None,
-                         wrist_cut: float | None = None) -> SolveResult:
+                         wrist_cut: float | None = None, forearm: float | None = None) -> SolveResult:
     """Solve eq. 3.6 for every frame of ``seq_dir``; write ``out_path`` (truth.npz) if given
-    (``kernel``: KernelConfig fields of the Warp evaluator, ``--kernel``)."""
+    (``kernel``: KernelConfig fields of the Warp evaluator, ``--kernel``; ``wrist_cut``
+    and ``forearm`` as the tracker's, ``common.wrist``)."""
     from worker.evaluators import LocalEvaluator
 
     if particles < 1 or iterations < 1 or max_passes < 0:
@@ -244,7 +245,7 @@ def solve_truth_detailed(seq_dir: str | Path, hand: HandShape, out_path: str | P
             """Frame i's silhouettes, without the forearm beyond its current pose's wrist (common/wrist.py)."""
             return raw[i] if wrist_cut is None else cut_beyond_wrist(raw[i], poses[i], hand, cameras, wrist_cut)
 
-        ev = LocalEvaluator(hand, cameras, ChamferSettings(), backend=backend, device=device, threads=threads,
+        ev = LocalEvaluator(hand, cameras, ChamferSettings(forearm=forearm), backend=backend, device=device, threads=threads,
                             kernel=kernel)
         obj = TruthObjective(ev, hand, cameras, image_weight, neighbour_weight, keypoint_weight)
         centre = np.mean([p[24:27] for p in fits.values()], axis=0)

@@ -6,7 +6,7 @@ from pathlib import Path
 import click
 
 from coordinator.cli.base import friendly
-from coordinator.cli.options import kernel_option, kernel_overrides, wrist_cut_option
+from coordinator.cli.options import forearm_option, kernel_option, kernel_overrides, wrist_cut_option
 
 
 def parse_frames(text: str | None) -> list[int] | None:
@@ -175,11 +175,12 @@ def shape(seq, hand_path, truth_path, out, frames, num_frames, calibration, segm
               help="Filter the solution over time with a Gaussian of this many frames (0: off).")
 @click.option("--seed", type=int, default=0, show_default=True, help="Random seed of the solver.")
 @wrist_cut_option("the frame's current pose's")
+@forearm_option()
 @click.option("--device", default="cpu", show_default=True, help="Warp device: cpu or cuda:N.")
 @kernel_option("Applies to the solver's chamfer evaluations on --device.")
 @friendly(warp=True)
 def solve_truth(seq, hand_path, out, segmenter, calibration, particles, iterations, passes, sigma, smooth,
-                seed, wrist_cut, device, kernel):
+                seed, wrist_cut, forearm, device, kernel):
     """Solve every frame's pose of SEQ from its keypoint labels and images (seed 3.5, eq. 3.6)."""
     from coordinator.calibration.truth import solve_truth_detailed
     from coordinator.track import load_hand
@@ -189,7 +190,7 @@ def solve_truth(seq, hand_path, out, segmenter, calibration, particles, iteratio
     res = solve_truth_detailed(seq, hand_shape, out, segmenter=segmenter, particles=particles,
                                iterations=iterations, max_passes=passes, seed=seed, sigma=sigma,
                                calibration=calibration, device=device, log=click.echo, smooth=smooth,
-                               kernel=overrides, wrist_cut=wrist_cut)
+                               kernel=overrides, wrist_cut=wrist_cut, forearm=forearm)
     click.echo(f"wrote {out} ({len(res.truth.frames)} frames, final objective total {res.pass_totals[-1]:.2f})")
 
 
@@ -206,6 +207,7 @@ def solve_truth(seq, hand_path, out, segmenter, calibration, particles, iteratio
                    "without it the test take is tracked with the keypoint hand's default widths (README, "
                    "\"Results\", has both measured).")
 @wrist_cut_option("the poses'")
+@forearm_option("Applies to the tracking step.")
 @click.option("--shape-frames", type=click.IntRange(1), default=40, show_default=True,
               help="TRAIN frames the widths are fitted on, as far apart in pose as possible.")
 @click.option("--particles", type=click.IntRange(1), default=256, show_default=True,
@@ -225,7 +227,7 @@ def solve_truth(seq, hand_path, out, segmenter, calibration, particles, iteratio
 @click.option("--device", default="cpu", show_default=True,
               help="Warp device of every step that renders (ground truth, shape fit, tracking): cpu, cuda or cuda:N.")
 @friendly(warp=True)
-def pipeline(train, test, out_dir, calibrate_cameras, segmenter_from_masks, fit_shape, wrist_cut, shape_frames,
+def pipeline(train, test, out_dir, calibrate_cameras, segmenter_from_masks, fit_shape, wrist_cut, forearm, shape_frames,
              particles, repeat, gamma,
              truth_particles, truth_passes, truth_smooth, seed, device):
     """Calibrate, solve the ground truth, train, track and evaluate: TRAIN -> TEST (seed ch. 3-4)."""
@@ -235,5 +237,5 @@ def pipeline(train, test, out_dir, calibrate_cameras, segmenter_from_masks, fit_
                  segmenter_from_masks=segmenter_from_masks, particles=particles, repeat=repeat,
                  gamma=gamma, seed=seed, truth_particles=truth_particles, truth_passes=truth_passes,
                  truth_smooth=truth_smooth, fit_shape=fit_shape, shape_frames=shape_frames, wrist_cut=wrist_cut,
-                 log=click.echo, device=check_device(device))
+                 forearm=forearm, log=click.echo, device=check_device(device))
     click.echo(f"pipeline finished: {Path(out_dir) / 'summary.md'}")

@@ -56,12 +56,14 @@ def wrist_cut_option(whose: str):
                              "camera's silhouette no part of the hand model explains. Default: off.")
 
 
-def forearm_option():
-    """``--forearm CM``: every candidate's own forearm in the camera half (ChamferSettings.forearm)."""
+def forearm_option(where: str = ""):
+    """``--forearm CM``: every candidate's own forearm in the camera half
+    (ChamferSettings.forearm), its help ending with ``where`` it applies."""
     return click.option("--forearm", type=click.FloatRange(0), default=None,
                         help="Let every candidate's own forearm, from this many world units (cm) proximal of its "
                              "wrist to beyond the image, explain the silhouette pixels it covers (the camera "
-                             "half of the chamfer; common/wrist.py). CPU kernels and numpy. Default: off.")
+                             "half of the chamfer; common/wrist.py). CPU kernels and numpy. Default: off."
+                             + (f"  {where}" if where else ""))
 
 
 def kernel_value(text: str):

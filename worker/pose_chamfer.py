@@ -58,18 +58,25 @@ LAYOUTS = {
     "sweep-raster-sil": Layout("chamfer_cuda", True, False, (RASTER_SCRATCH_WORDS, RASTER_ROW_WORDS)),
     "sweep-raster-mask": Layout("chamfer_cpu", False, False, (MASK_BAND_WORDS, 0)),
 }
-# one kernel a (layout, compile options), made on first use: a process compiles only the kernels it launches
+# one kernel a (layout, compile options, forearm), made on first use: a process compiles only the kernels it
+# launches
 _KERNELS: dict[tuple, wp.Kernel] = {}
 
 
-def layout_kernel(config: KernelConfig) -> wp.Kernel:
-    """The chamfer kernel of ``config``'s layout, compiled with its options."""
-    key = (config.layout, tuple(sorted(config.module_options().items())), config.max_registers)
+def layout_kernel(config: KernelConfig, forearm: bool = False) -> wp.Kernel:
+    """The chamfer kernel of ``config``'s layout, compiled with its options.
+    ``forearm``: the candidates' forearms enter the camera half
+    (``ChamferSettings.forearm_on``); the CPU kernel reads them at run time
+    (``CompactPrims.forearm_on``), the CUDA kernels have a variant of their own
+    (``chamfer_cuda.FOREARM_WALKS``), so that the one without keeps its code."""
+    module = importlib.import_module(f"{__package__}.{LAYOUTS[config.layout].module}")
+    # a module without FOREARM_WALKS (the CPU kernel's) has one kernel for both
+    forearm = bool(forearm) and hasattr(module, "FOREARM_WALKS")
+    key = (config.layout, tuple(sorted(config.module_options().items())), config.max_registers, forearm)
     if key not in _KERNELS:
-        module = importlib.import_module(f"{__package__}.{LAYOUTS[config.layout].module}")
-        walk, tile = module.WALKS[config.layout]
-        _KERNELS[key] = chamfer_kernel(walk, f"chamfer_{config.layout.replace('-', '_')}", tile,
-                                       config.module_options(), config.max_registers)
+        walk, tile = (module.FOREARM_WALKS if forearm else module.WALKS)[config.layout]
+        name = f"chamfer_{config.layout.replace('-', '_')}{'_forearm' if forearm else ''}"
+        _KERNELS[key] = chamfer_kernel(walk, name, tile, config.module_options(), config.max_registers)
     return _KERNELS[key]
 
 
@@ -131,13 +138,10 @@ class WarpPoseChamfer:
         self.penalty = self.settings.penalty_for(self.image_size)
         self.metric = METRICS.index(self.settings.metric)
         self.forearm = self.settings.forearm_on
-        if self.forearm and self.device.is_cuda:
-            raise ValueError("forearm: the CUDA kernels do not take candidates' forearms yet; track with "
-                             "--device cpu, or use --wrist-cut")
         with wp.ScopedDevice(self.device):
             self._hand = hand_model(shape, self.device)
             self._rig = camera_rig(self.cameras, self.device)
-        self._kernel = layout_kernel(self.config)
+        self._kernel = layout_kernel(self.config, self.forearm)
         self.frame = SilhouetteFrame(self.image_size, len(self.cameras), self.penalty, self.device, self.coarse,
                                      patches=self._layout.patches)
         for name in self._BATCH_STATE:

@@ -102,7 +102,8 @@ class CompactPrims:
     row_words: int
     # each (candidate, camera)'s forearm as a capsule record, row p * num_cameras
     # + c (``common.wrist.forearm_capsules``), read where forearm_on is 1 (the
-    # CPU kernel's camera half; ChamferSettings.forearm)
+    # camera half: the CPU kernel tests forearm_on, the CUDA kernels are built
+    # with or without the test, ``chamfer_cuda.camera_walks``; ChamferSettings.forearm)
     forearm: wp.array(dtype=vec8f)
     forearm_on: int
 
@@ -204,6 +205,13 @@ def nearest_offset2(ax: float, ay: float, ex: float, ey: float, inv: float, px: 
 def capsule_distance(q: vec8f, px: float, py: float) -> float:
     """Implicit distance of capsule record q at (px, py), as ``common.render`` computes a capsule's."""
     return wp.sqrt(nearest_offset2(q[0], q[1], q[2], q[3], q[4], px, py)) - q[5]
+
+
+@wp.func
+def forearm_covers(prims: CompactPrims, p: int, c: int, px: float, py: float) -> bool:
+    """Whether the forearm of (p, c) (its capsule record in ``prims.forearm``)
+    covers (px, py), as ``common.render.record_covers`` tests it."""
+    return capsule_distance(prims.forearm[p * prims.num_cameras + c], px, py) < 0.0
 
 
 @wp.func

@@ -22,13 +22,15 @@ float64; float32 there took 25 of the kernel's 121 registers.
 """
 from __future__ import annotations
 
+import functools
 from typing import Any
 
 import warp as wp
 
 from .frame_tables import PIXEL_MASK, PIXEL_SHIFT, FrameTables, tile_box_sum
 from .lanes import BlockLanes, SerialLane
-from .sdf import FAR, NUM_PRIMS, bit_index, box_of, masked_sdf, prim_covers, prim_distance, prims_of
+from .sdf import (FAR, NUM_PRIMS, CompactPrims, bit_index, box_of, forearm_covers, masked_sdf, prim_covers,
+                  prim_distance, prims_of)
 
 # forward-only kernels: no adjoint code to generate and compile
 wp.set_module_options({"enable_backward": False})
@@ -284,34 +286,6 @@ def tile_decision(prims: Any, p: int, c: int, lanes: Any, frame: FrameTables, u0
 
 
 @wp.func
-def decided_pixels(prims: Any, p: int, c: int, lanes: Any, frame: FrameTables, d: wp.vec4i, shift: int,
-                   box: wp.vec4i, rendered_on: int, camera_on: int, centres: Any) -> wp.vec4d:
-    """This lane's sums over the pixels of a visited tile's decision ``d``
-    (``list_pixels``); ``centres`` the bounds (``keep_centres``)."""
-    u0 = d[0] & 0xFFFF
-    v0 = d[0] >> 16
-    corner = tile_corner(u0, v0, shift, frame)
-    tile_rendered = int((d[1] & BOX_TILE) != 0) * rendered_on
-    inside = (d[1] & INSIDE) != 0
-    outside = (d[1] & OUTSIDE) != 0
-    first = d[1] >> FIRST
-    return list_pixels(prims, p, c, lanes, frame, u0, v0, corner[0], corner[1], shift, box, tile_rendered,
-                       camera_on, inside, outside, d[2], d[3], centres, first)
-
-
-@wp.func
-def sweep_tile(prims: Any, p: int, c: int, lanes: Any, frame: FrameTables, u0: int, v0: int,
-               shift: int, box: wp.vec4i, rendered_on: int, camera_on: int, centres: Any) -> wp.vec4d:
-    """This lane's (rendered sum, rendered count, camera sum, overlap count) over
-    its pixels of the tile at (u0, v0); ``box`` (x0, y0, x1, y1) is the hand's
-    bounding box in whole pixels (empty: x0 > x1)."""
-    d = tile_decision(prims, p, c, lanes, frame, u0, v0, shift, rendered_on, camera_on, centres)
-    if (d[1] & VISIT) == 0:
-        return wp.vec4d()
-    return decided_pixels(prims, p, c, lanes, frame, d, shift, box, rendered_on, camera_on, centres)
-
-
-@wp.func
 def walk_box(prims: Any, p: int, c: int, frame: FrameTables, rendered_on: int) -> wp.vec4i:
     """(x0, y0, x1, y1): the hand's bounding box in whole pixels, which the grid
     tiles cover; empty (1, 1, 0, 0) where the box is or only the camera half counts."""
@@ -321,67 +295,115 @@ def walk_box(prims: Any, p: int, c: int, frame: FrameTables, rendered_on: int) -
     return wp.vec4i(1, 1, 0, 0)
 
 
-@wp.func
-def list_pixels(prims: Any, p: int, c: int, lanes: Any, frame: FrameTables, u0: int, v0: int, u1: int, v1: int,
-                shift: int, box: wp.vec4i, rendered_on: int, camera_on: int, inside: bool, outside: bool,
-                covering: int, near: int, centres: Any, first: int) -> wp.vec4d:
-    """This lane's sums over a decided tile in two passes: the tile's silhouette
-    pixels from their list (``FrameTables.sil_coarse_at``), a lane each, every lane then busy with the
-    same test; then the rendered half over the tile's part of the hand's box,
-    its silhouette pixels left to the first pass.  A tile fully inside adds
-    sum(D) over that part from the summed-area table and counts its silhouette
-    pixels from the list, without a pixel visited."""
-    rendered_sum = float(0.0)
-    rendered_count = float(0.0)
-    camera_sum = float(0.0)
-    overlap = float(0.0)
-    whole = wp.vec4d()
-    cx = 0.5 * float(u0 + u1)
-    cy = 0.5 * float(v0 + v1)
-    entry = int(-1)
-    if camera_on == 1:
-        entry = frame.sil_coarse_at[c, (v0 >> shift) * frame.coarse_across + (u0 >> shift)]
-    if entry >= 0:
-        group = frame.sil_coarse[c, entry]
-        start = frame.sil_tiles[c, group[2]][2]
-        last = frame.sil_tiles[c, group[2] + group[3] - 1]
-        end = last[2] + last[3]
-        if inside:
-            if lanes.lane == 0:
-                overlap = float(end - start)
-        else:
-            for s in range(start + lanes.lane, end, lanes.count):
-                packed = frame.sil_pixels[c, s]
-                u = packed & PIXEL_MASK
-                v = packed >> PIXEL_SHIFT
-                r = bounded_sdf(prims, p, c, lanes, centres, first, near, float(u), float(v),
-                                pixel_reach(float(u), float(v), cx, cy))
-                if r < 0.0:
-                    overlap += 1.0
-                    if rendered_on == 1 and u >= box[0] and u <= box[2] and v >= box[1] and v <= box[3]:
-                        rendered_count += 1.0
-                else:
-                    camera_sum += r
-    x0 = wp.max(u0, box[0])
-    x1 = wp.min(u1, box[2])
-    y0 = wp.max(v0, box[1])
-    y1 = wp.min(v1, box[3])
-    if rendered_on == 1 and x0 <= x1 and y0 <= y1:
-        if inside:
-            if lanes.lane == 0:
-                whole[0] = tile_box_sum(frame.sat, c, x0, y0, x1, y1)
-                whole[1] = wp.float64((x1 - x0 + 1) * (y1 - y0 + 1))
-        elif not outside:
-            w = x1 - x0 + 1
-            for k in range(lanes.lane, w * (y1 - y0 + 1), lanes.count):
-                u = x0 + k % w
-                v = y0 + k // w
-                dist = frame.dist[c, v, u]
-                # D = 0 marks a silhouette pixel, the first pass's where the camera half is on
-                if dist != 0.0 or camera_on == 0:
-                    if bounded_covers(prims, p, c, lanes, centres, first, covering, float(u), float(v),
-                                      pixel_reach(float(u), float(v), cx, cy)):
-                        rendered_sum += dist
-                        rendered_count += 1.0
-    return whole + wp.vec4d(wp.float64(rendered_sum), wp.float64(rendered_count), wp.float64(camera_sum),
-                            wp.float64(overlap))
+@functools.cache
+def tile_sweep(forearm: bool):
+    """(``list_pixels``, ``decided_pixels``, ``sweep_tile``) of a tile walk; with
+    ``forearm``, a silhouette pixel the hand leaves uncovered (R >= 0) adds 0
+    to the camera sum where the candidate's forearm covers it
+    (``sdf.forearm_covers``; ``store`` the batch's records).  A switch at
+    compile time (``wp.static``): without it the walk has no forearm test."""
+
+    @wp.func
+    def list_pixels(prims: Any, p: int, c: int, lanes: Any, frame: FrameTables, u0: int, v0: int, u1: int,
+                    v1: int, shift: int, box: wp.vec4i, rendered_on: int, camera_on: int, inside: bool,
+                    outside: bool, covering: int, near: int, centres: Any, first: int,
+                    store: CompactPrims) -> wp.vec4d:
+        """This lane's sums over a decided tile in two passes: the tile's silhouette
+        pixels from their list (``FrameTables.sil_coarse_at``), a lane each, every lane then busy with the
+        same test; then the rendered half over the tile's part of the hand's box,
+        its silhouette pixels left to the first pass.  A tile fully inside adds
+        sum(D) over that part from the summed-area table and counts its silhouette
+        pixels from the list, without a pixel visited."""
+        rendered_sum = float(0.0)
+        rendered_count = float(0.0)
+        camera_sum = float(0.0)
+        overlap = float(0.0)
+        whole = wp.vec4d()
+        cx = 0.5 * float(u0 + u1)
+        cy = 0.5 * float(v0 + v1)
+        entry = int(-1)
+        if camera_on == 1:
+            entry = frame.sil_coarse_at[c, (v0 >> shift) * frame.coarse_across + (u0 >> shift)]
+        if entry >= 0:
+            group = frame.sil_coarse[c, entry]
+            start = frame.sil_tiles[c, group[2]][2]
+            last = frame.sil_tiles[c, group[2] + group[3] - 1]
+            end = last[2] + last[3]
+            if inside:
+                if lanes.lane == 0:
+                    overlap = float(end - start)
+            else:
+                for s in range(start + lanes.lane, end, lanes.count):
+                    packed = frame.sil_pixels[c, s]
+                    u = packed & PIXEL_MASK
+                    v = packed >> PIXEL_SHIFT
+                    r = bounded_sdf(prims, p, c, lanes, centres, first, near, float(u), float(v),
+                                    pixel_reach(float(u), float(v), cx, cy))
+                    if r < 0.0:
+                        overlap += 1.0
+                        if rendered_on == 1 and u >= box[0] and u <= box[2] and v >= box[1] and v <= box[3]:
+                            rendered_count += 1.0
+                    elif wp.static(forearm):
+                        # R first: a pixel the hand covers stays an overlap (and rendered, in a
+                        # tile of the rendered half); one it leaves inside the forearm adds 0
+                        if not forearm_covers(store, p, c, float(u), float(v)):
+                            camera_sum += r
+                    else:
+                        camera_sum += r
+        x0 = wp.max(u0, box[0])
+        x1 = wp.min(u1, box[2])
+        y0 = wp.max(v0, box[1])
+        y1 = wp.min(v1, box[3])
+        if rendered_on == 1 and x0 <= x1 and y0 <= y1:
+            if inside:
+                if lanes.lane == 0:
+                    whole[0] = tile_box_sum(frame.sat, c, x0, y0, x1, y1)
+                    whole[1] = wp.float64((x1 - x0 + 1) * (y1 - y0 + 1))
+            elif not outside:
+                w = x1 - x0 + 1
+                for k in range(lanes.lane, w * (y1 - y0 + 1), lanes.count):
+                    u = x0 + k % w
+                    v = y0 + k // w
+                    dist = frame.dist[c, v, u]
+                    # D = 0 marks a silhouette pixel, the first pass's where the camera half is on
+                    if dist != 0.0 or camera_on == 0:
+                        if bounded_covers(prims, p, c, lanes, centres, first, covering, float(u), float(v),
+                                          pixel_reach(float(u), float(v), cx, cy)):
+                            rendered_sum += dist
+                            rendered_count += 1.0
+        return whole + wp.vec4d(wp.float64(rendered_sum), wp.float64(rendered_count), wp.float64(camera_sum),
+                                wp.float64(overlap))
+
+    @wp.func
+    def decided_pixels(prims: Any, p: int, c: int, lanes: Any, frame: FrameTables, d: wp.vec4i, shift: int,
+                       box: wp.vec4i, rendered_on: int, camera_on: int, centres: Any,
+                       store: CompactPrims) -> wp.vec4d:
+        """This lane's sums over the pixels of a visited tile's decision ``d``
+        (``list_pixels``); ``centres`` the bounds (``keep_centres``)."""
+        u0 = d[0] & 0xFFFF
+        v0 = d[0] >> 16
+        corner = tile_corner(u0, v0, shift, frame)
+        tile_rendered = int((d[1] & BOX_TILE) != 0) * rendered_on
+        inside = (d[1] & INSIDE) != 0
+        outside = (d[1] & OUTSIDE) != 0
+        first = d[1] >> FIRST
+        return list_pixels(prims, p, c, lanes, frame, u0, v0, corner[0], corner[1], shift, box, tile_rendered,
+                           camera_on, inside, outside, d[2], d[3], centres, first, store)
+
+    @wp.func
+    def sweep_tile(prims: Any, p: int, c: int, lanes: Any, frame: FrameTables, u0: int, v0: int,
+                   shift: int, box: wp.vec4i, rendered_on: int, camera_on: int, centres: Any,
+                   store: CompactPrims) -> wp.vec4d:
+        """This lane's (rendered sum, rendered count, camera sum, overlap count) over
+        its pixels of the tile at (u0, v0); ``box`` (x0, y0, x1, y1) is the hand's
+        bounding box in whole pixels (empty: x0 > x1)."""
+        d = tile_decision(prims, p, c, lanes, frame, u0, v0, shift, rendered_on, camera_on, centres)
+        if (d[1] & VISIT) == 0:
+            return wp.vec4d()
+        return decided_pixels(prims, p, c, lanes, frame, d, shift, box, rendered_on, camera_on, centres, store)
+
+    return list_pixels, decided_pixels, sweep_tile
+
+
+# the walk without forearms (``chamfer_cuda.camera_walks``'s)
+list_pixels, decided_pixels, sweep_tile = tile_sweep(False)

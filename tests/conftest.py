@@ -14,12 +14,13 @@ SM90_COMPILES: dict = {}
 
 
 def start_sm90_compile(target: str):
-    """``deploy/gpu/cubin_sizes.py TARGET --json`` (a layout or a module) in the
-    background (stderr to a file: a pipe nobody reads could fill and stall it)."""
+    """``deploy/gpu/cubin_sizes.py TARGET --json`` (a layout or a module, then
+    any options: "sweep-raster-sil --forearm") in the background (stderr to a
+    file: a pipe nobody reads could fill and stall it)."""
     if target not in SM90_COMPILES:
         err = tempfile.TemporaryFile(mode="w+")
-        proc = subprocess.Popen([sys.executable, str(ROOT / "deploy" / "gpu" / "cubin_sizes.py"), target, "--json"],
-                                cwd=ROOT, stdout=subprocess.PIPE, stderr=err, text=True)
+        proc = subprocess.Popen([sys.executable, str(ROOT / "deploy" / "gpu" / "cubin_sizes.py"), *target.split(),
+                                 "--json"], cwd=ROOT, stdout=subprocess.PIPE, stderr=err, text=True)
         SM90_COMPILES[target] = (proc, err)
     return SM90_COMPILES[target]
 

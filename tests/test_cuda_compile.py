@@ -25,6 +25,9 @@ def nvrtc_archs() -> tuple:
     # the CUDA defaults: up to 256 px a side, and above
     ("sweep-raster-patch", ("chamfer_sweep_raster_patch",)),
     ("sweep-raster-sil", ("chamfer_sweep_raster_sil",)),
+    # their variants with the candidates' forearms (ChamferSettings.forearm)
+    ("sweep-raster-patch --forearm", ("chamfer_sweep_raster_patch_forearm",)),
+    ("sweep-raster-sil --forearm", ("chamfer_sweep_raster_sil_forearm",)),
     ("worker.kinematics", ("records_kernel",)),
     ("worker.distance_transform", ("column_distance_kernel", "row_distance_kernel", "sat_rows_kernel",
                                    "sat_columns_kernel")),

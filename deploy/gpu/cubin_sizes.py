@@ -9,6 +9,7 @@ split, a rename) did.
 
     python deploy/gpu/cubin_sizes.py sweep-raster-patch sweep-raster-sil    # the chamfer kernels, CUDA defaults
     python deploy/gpu/cubin_sizes.py sweep-raster-patch --set max_registers=80 --set fast_math=false
+    python deploy/gpu/cubin_sizes.py sweep-raster-patch sweep-raster-sil --forearm    # ChamferSettings.forearm's
     python deploy/gpu/cubin_sizes.py worker.kinematics worker.distance_transform   # a module's kernels
     PYTHONPATH=ab/measured:. python deploy/gpu/cubin_sizes.py sweep-raster-sil      # another copy first
 """
@@ -72,21 +73,22 @@ def parse_settings(settings: list[str]) -> dict:
     return values
 
 
-def target_module(target: str, settings: dict | None = None):
+def target_module(target: str, settings: dict | None = None, forearm: bool = False):
     """The Warp module of ``target``: a layout's chamfer kernel for a CUDA
-    device (``KernelConfig.from_dict`` with ``settings``), or a Python module's."""
+    device (``KernelConfig.from_dict`` with ``settings``; ``forearm``: its
+    variant with the candidates' forearms), or a Python module's."""
     from worker.kernel_config import LAYOUTS, KernelConfig
 
     if target in LAYOUTS:
         from worker.pose_chamfer import layout_kernel
 
         config = KernelConfig.from_dict({"layout": target, **(settings or {})}, device="cuda")
-        return layout_kernel(config).module, config.block_dim
+        return layout_kernel(config, forearm).module, config.block_dim
     return importlib.import_module(target), None
 
 
 def compile_sections(target: str, block_dim: int | None = None, arch: int = 90,
-                     settings: dict | None = None) -> tuple[str, dict[str, bytes]]:
+                     settings: dict | None = None, forearm: bool = False) -> tuple[str, dict[str, bytes]]:
     """(what was compiled, {kernel: its SASS}) of ``target`` (``target_module``) for
     sm_``arch`` with blocks of ``block_dim`` lanes (None: the config's, else 32;
     this process's module options change: run it alone)."""
@@ -94,7 +96,7 @@ def compile_sections(target: str, block_dim: int | None = None, arch: int = 90,
 
     wp.config.log_level = wp.LOG_WARNING
     wp.init()
-    module, config_lanes = target_module(target, settings)
+    module, config_lanes = target_module(target, settings, forearm)
     lanes = block_dim or config_lanes or 32
     wp.set_module_options({"block_dim": lanes}, module=module)
     with tempfile.TemporaryDirectory() as folder:
@@ -105,9 +107,9 @@ def compile_sections(target: str, block_dim: int | None = None, arch: int = 90,
 
 
 def compile_sizes(target: str, block_dim: int | None = None, arch: int = 90,
-                  settings: dict | None = None) -> tuple[str, dict[str, int]]:
+                  settings: dict | None = None, forearm: bool = False) -> tuple[str, dict[str, int]]:
     """(what was compiled, {kernel: SASS instructions}); see ``compile_sections``."""
-    what, sections = compile_sections(target, block_dim, arch, settings)
+    what, sections = compile_sections(target, block_dim, arch, settings, forearm)
     return what, {name: len(body) // 16 for name, body in sections.items()}
 
 
@@ -118,13 +120,15 @@ def main(argv: list[str] | None = None) -> int:
                     help="a KernelConfig field of the layouts' configs, e.g. max_registers=80")
     ap.add_argument("--block-dim", type=int, default=None, help="lanes a block (default: the config's, else 32)")
     ap.add_argument("--arch", type=int, default=90)
+    ap.add_argument("--forearm", action="store_true",
+                    help="the layouts' kernels with the candidates' forearms (ChamferSettings.forearm)")
     ap.add_argument("--hash", action="store_true", help="also a digest of each kernel's SASS")
     ap.add_argument("--json", action="store_true", help="print {kernel: instructions} as JSON")
     args = ap.parse_args(argv)
     settings = parse_settings(args.settings)
     results = {}
     for target in args.targets:
-        what, sections = compile_sections(target, args.block_dim, args.arch, settings)
+        what, sections = compile_sections(target, args.block_dim, args.arch, settings, args.forearm)
         sizes = {name: len(body) // 16 for name, body in sections.items()}
         results.update(sizes)
         if args.json:

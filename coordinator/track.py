@@ -108,9 +108,6 @@ class TrackSettings:
             raise ValueError(f"recover: expected a number of frames >= 1, got {self.recover!r}")
         if self.forearm is not None:
             self.chamfer_settings()  # a bad value fails here, by name
-            if str(self.device).startswith("cuda"):
-                raise ValueError("forearm: the CUDA kernels do not take candidates' forearms yet; track with "
-                                 "--device cpu, or use --wrist-cut")
         if self.kernel:
             if self.backend != "warp":
                 raise ValueError(f"kernel: the {self.backend} backend runs no Warp kernel to configure")

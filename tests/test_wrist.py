@@ -183,8 +183,8 @@ def test_forearm_settings_are_checked_and_travel():
     assert ChamferSettings.from_dict(s.to_dict()) == s and s.forearm_on
     assert not ChamferSettings(metric="half_rendered", forearm=1.5).forearm_on
     assert TrackSettings(model="constrained", forearm=2.0).chamfer_settings() == ChamferSettings(forearm=2.0)
-    with pytest.raises(ValueError, match="forearm: the CUDA kernels"):
-        TrackSettings(model="constrained", forearm=1.5, device="cuda")
+    # the CUDA kernels take forearms too
+    assert TrackSettings(model="constrained", forearm=1.5, device="cuda").forearm == 1.5
 
 
 def test_forearm_tracks_the_same_through_a_worker(tmp_path):

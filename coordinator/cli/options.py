@@ -62,7 +62,7 @@ def forearm_option(where: str = ""):
     return click.option("--forearm", type=click.FloatRange(0), default=None,
                         help="Let every candidate's own forearm, from this many world units (cm) proximal of its "
                              "wrist to beyond the image, explain the silhouette pixels it covers (the camera "
-                             "half of the chamfer; common/wrist.py). CPU kernels and numpy. Default: off."
+                             "half of the chamfer; common/wrist.py). CPU and CUDA kernels, and numpy. Default: off."
                              + (f"  {where}" if where else ""))
 
 

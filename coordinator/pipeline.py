@@ -6,14 +6,16 @@ Steps, each writing one product into DIR and skipped when it is already there
 1. segmenter.npz    skin histograms from TRAIN's masks (rgb sequences only; seed 3.1)
 2. calibration.toml the cameras from TRAIN's keypoints (only with --calibrate-cameras; eq. 3.1)
 3. hand_keypoints.toml the hand's lengths and joints from TRAIN's keypoints (eq. 3.5)
-4. truth_train.npz  TRAIN's ground truth (seed 3.5, eq. 3.6) with that hand
+4. truth_train.npz  TRAIN's ground truth (seed 3.5, eq. 3.6) with that hand, the
+                    forearm cut out of every silhouette at each frame's pose (``wrist_cut``)
 5. hand.toml        the hand the test take is tracked with: with ``fit_shape``, the
                     widths the silhouettes see (capsule radii, palm thickness, knuckle
                     and wrist width) fitted to TRAIN's silhouettes at those poses
                     (``calibration.shape``); without, the keypoint hand
 6. motion.npz       the motion model (eq. 4.8-4.10) on the truth
 7. classifier.npz   the rock/paper/scissors SVM (4.1) on the labelled truth poses
-8. tracks.npz       TEST tracked from its first-frame keypoints
+8. tracks.npz       TEST tracked from its first-frame keypoints, with the cut and
+                    every candidate's own forearm (``forearm``)
 9. report.json      the evaluation, with summary.md and overlay images
 
 Eq. 3.5 sees only keypoints, so it leaves every width at Buchholz's
@@ -36,7 +38,16 @@ from typing import Callable
 
 from common.atomic import atomic_write_bytes
 
-__all__ = ["run_pipeline", "STEPS"]
+__all__ = ["run_pipeline", "STEPS", "PIPELINE_WRIST_CUT", "PIPELINE_FOREARM"]
+
+# The forearm that every camera sees beyond the wrist, and the model lacks.
+# Cut out of the training take's silhouettes at each frame's pose, it no
+# longer pulls the solved poses along the arm (on the foreign renderer's
+# 350-frame training take: 1.90 -> 0.50 cm from the true keypoints); in
+# tracking, the cut and each candidate's own forearm together (README,
+# "Results").  World units (cm) proximal of the wrist; None: off.
+PIPELINE_WRIST_CUT = 1.5
+PIPELINE_FOREARM = 1.5
 
 STEPS = ("segmenter", "cameras", "hand", "truth", "shape", "motion", "classifier", "track", "report")
 
@@ -60,7 +71,7 @@ def run_pipeline(train_dir: str | Path, test_dir: str | Path, out_dir: str | Pat
                  particles: int = 256, repeat: int = 5, gamma: float = 6.0, seed: int = 0,
                  truth_particles: int = 64, truth_passes: int = 6, truth_iterations: int = 20,
                  truth_smooth: float = 2.0, fit_shape: bool = False, shape_frames: int = 40,
-                 wrist_cut: float | None = None, forearm: float | None = None,
+                 wrist_cut: float | None = PIPELINE_WRIST_CUT, forearm: float | None = PIPELINE_FOREARM,
                  clusters: int = 3, log: Callable[[str], None] = print, progress: bool = True,
                  device: str = "cpu") -> dict:
     from common.camera import load_calibration, save_calibration, select_cameras

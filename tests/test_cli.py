@@ -358,3 +358,22 @@ def test_a_bad_kernel_field_is_one_line_naming_it(command, workdir, tmp_path):
     assert r.output == ("Error: --kernel colour: unknown field; expected one of layout, block_dim, coarse, "
                         "max_registers, fast_math, lineinfo\n")
     assert not list(tmp_path.iterdir())
+
+
+@pytest.mark.parametrize("value, expected", [("off", None), ("OFF", None), ("2", 2.0), ("0", 0.0)])
+def test_a_forearm_length_is_centimetres_or_off(workdir, tmp_path, value, expected):
+    """track --wrist-cut / --forearm take a length or "off", and the tracks file records what was used."""
+    out = tmp_path / "t.npz"
+    r = run("track", workdir / "test", "--model", "constrained", "--particles", 8, "--repeat", 1,
+            "--max-frames", 2, "--wrist-cut", value, "--forearm", value, "--out", out)
+    assert r.exit_code == 0, r.output
+    settings = load_tracks(out).settings
+    assert settings["wrist_cut"] == expected and settings["forearm"] == expected
+
+
+@pytest.mark.parametrize("value", ["-1", "abc", "inf", "nan"])
+def test_a_bad_forearm_length_is_refused_by_name(workdir, tmp_path, value):
+    out = tmp_path / "t.npz"
+    r = run("track", workdir / "test", "--model", "constrained", "--wrist-cut", value, "--out", out)
+    assert r.exit_code == 2 and "--wrist-cut" in r.output and "or off" in r.output, r.output
+    assert not out.exists()

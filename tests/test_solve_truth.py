@@ -95,13 +95,15 @@ def test_pipeline_end_to_end_and_resume(tmp_path):
     _synth(test, 10, 1000, seed=12, kind="rgb")  # keypoints on the first frame only
     args = [str(train), str(test), "--out", str(out), "--particles", "16", "--repeat", "1",
             "--truth-particles", "12", "--truth-passes", "1", "--fit-shape", "--shape-frames", "3",
-            "--device", "cpu", "--forearm", "1.5"]
+            "--device", "cpu"]
     r = CliRunner().invoke(pipeline_cmd, args)
     assert r.exit_code == 0, r.output
     from common.tracks import load_tracks
 
     assert load_tracks(out / "tracks.npz").settings["device"] == "cpu"
+    # the defaults: the forearm cut out of the silhouettes, and every candidate's own in tracking
     assert load_tracks(out / "tracks.npz").settings["forearm"] == 1.5
+    assert load_tracks(out / "tracks.npz").settings["wrist_cut"] == 1.5
     assert "smoothed over time (Gaussian, sigma 2 frames)" in r.output
     for name in ("segmenter.npz", "hand_keypoints.toml", "truth_train.npz", "hand.toml", "shape_report.json",
                  "motion.npz", "classifier.npz", "tracks.npz", "report.json", "summary.md", "overlays.png"):

@@ -6,6 +6,7 @@ from pathlib import Path
 import click
 
 from coordinator.cli.base import friendly
+from coordinator.pipeline import PIPELINE_FOREARM, PIPELINE_WRIST_CUT
 from coordinator.cli.options import forearm_option, kernel_option, kernel_overrides, wrist_cut_option
 
 
@@ -174,7 +175,7 @@ def shape(seq, hand_path, truth_path, out, frames, num_frames, calibration, segm
 @click.option("--smooth", type=click.FloatRange(0), default=2.0, show_default=True,
               help="Filter the solution over time with a Gaussian of this many frames (0: off).")
 @click.option("--seed", type=int, default=0, show_default=True, help="Random seed of the solver.")
-@wrist_cut_option("the frame's current pose's")
+@wrist_cut_option("the frame's current pose's", default=PIPELINE_WRIST_CUT)
 @forearm_option()
 @click.option("--device", default="cpu", show_default=True, help="Warp device: cpu or cuda:N.")
 @kernel_option("Applies to the solver's chamfer evaluations on --device.")
@@ -206,8 +207,8 @@ def solve_truth(seq, hand_path, out, segmenter, calibration, particles, iteratio
               help="Fit the hand's widths to TRAIN's silhouettes at the solved poses (`phalanx calibrate shape`); "
                    "without it the test take is tracked with the keypoint hand's default widths (README, "
                    "\"Results\", has both measured).")
-@wrist_cut_option("the poses'")
-@forearm_option("Applies to the tracking step.")
+@wrist_cut_option("the poses'", default=PIPELINE_WRIST_CUT)
+@forearm_option("Applies to the tracking step.", default=PIPELINE_FOREARM)
 @click.option("--shape-frames", type=click.IntRange(1), default=40, show_default=True,
               help="TRAIN frames the widths are fitted on, as far apart in pose as possible.")
 @click.option("--particles", type=click.IntRange(1), default=256, show_default=True,

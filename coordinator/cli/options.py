@@ -47,23 +47,43 @@ def kernel_option(where: str):
                         help=f"{KERNEL_HELP}  {where}")
 
 
-def wrist_cut_option(whose: str):
-    """``--wrist-cut CM``: the forearm left out of the silhouettes (common/wrist.py),
-    beyond ``whose`` wrist."""
-    return click.option("--wrist-cut", type=click.FloatRange(0), default=None,
+class CentimetresOrOff(click.ParamType):
+    """A length in world units (cm) >= 0, or "off" (None)."""
+
+    name = "CM|off"
+
+    def convert(self, value, param, ctx):
+        if value is None or isinstance(value, float):
+            return value
+        if str(value).strip().lower() == "off":
+            return None
+        try:
+            cm = float(value)
+        except ValueError:
+            self.fail(f"{value!r}: expected a number of world units (cm) >= 0, or off", param, ctx)
+        if not (cm >= 0 and cm < float("inf")):
+            self.fail(f"{value!r}: expected a number of world units (cm) >= 0, or off", param, ctx)
+        return cm
+
+
+def wrist_cut_option(whose: str, default: float | None = None):
+    """``--wrist-cut CM|off``: the forearm left out of the silhouettes
+    (common/wrist.py), beyond ``whose`` wrist."""
+    return click.option("--wrist-cut", type=CentimetresOrOff(), default=default,
                         help="Leave out of each silhouette the forearm beyond this many world units (cm) proximal "
                              f"of {whose} wrist (a cylinder about the hand's axis, common/wrist.py): the part of a "
-                             "camera's silhouette no part of the hand model explains. Default: off.")
+                             "camera's silhouette no part of the hand model explains; off: keep every pixel. "
+                             f"Default: {'off' if default is None else f'{default:g}'}.")
 
 
-def forearm_option(where: str = ""):
-    """``--forearm CM``: every candidate's own forearm in the camera half
+def forearm_option(where: str = "", default: float | None = None):
+    """``--forearm CM|off``: every candidate's own forearm in the camera half
     (ChamferSettings.forearm), its help ending with ``where`` it applies."""
-    return click.option("--forearm", type=click.FloatRange(0), default=None,
+    return click.option("--forearm", type=CentimetresOrOff(), default=default,
                         help="Let every candidate's own forearm, from this many world units (cm) proximal of its "
                              "wrist to beyond the image, explain the silhouette pixels it covers (the camera "
-                             "half of the chamfer; common/wrist.py). CPU and CUDA kernels, and numpy. Default: off."
-                             + (f"  {where}" if where else ""))
+                             "half of the chamfer; common/wrist.py); off: none. CPU and CUDA kernels, and numpy. "
+                             f"Default: {'off' if default is None else f'{default:g}'}." + (f"  {where}" if where else ""))
 
 
 def kernel_value(text: str):

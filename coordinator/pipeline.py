@@ -23,10 +23,11 @@ defaults; a user's hand is never those, and the silhouette term of every
 later step (the tracker's likelihood, eq. 2.11) would pull correct poses
 towards a silhouette that is not the hand's.  The widths are fitted after
 the truth because they need poses; the truth is not solved again with them
-(it would double the pipeline's longest step).  Off by default: on the
-foreign renderer's takes the widths fitted at the solved training poses
-made the test take's keypoints worse, not better (README, "Results"), since
-those poses carry the same silhouette bias the widths should remove.
+(it would double the pipeline's longest step).  Fitted at poses solved
+without the forearm cut, the widths made the foreign renderer's test take
+worse (the poses carried the silhouette bias the widths should remove);
+fitted at poses solved with it, they bring the tracked keypoints nearer the
+truth (README, "Results"), so the fit is on by default.
 """
 from __future__ import annotations
 
@@ -70,7 +71,7 @@ def run_pipeline(train_dir: str | Path, test_dir: str | Path, out_dir: str | Pat
                  calibrate_cameras_too: bool = False, segmenter_from_masks: bool | None = None,
                  particles: int = 256, repeat: int = 5, gamma: float = 6.0, seed: int = 0,
                  truth_particles: int = 64, truth_passes: int = 6, truth_iterations: int = 20,
-                 truth_smooth: float = 2.0, fit_shape: bool = False, shape_frames: int = 40,
+                 truth_smooth: float = 2.0, fit_shape: bool = True, shape_frames: int = 40,
                  wrist_cut: float | None = PIPELINE_WRIST_CUT, forearm: float | None = PIPELINE_FOREARM,
                  clusters: int = 3, log: Callable[[str], None] = print, progress: bool = True,
                  device: str = "cpu") -> dict:

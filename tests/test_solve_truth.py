@@ -94,7 +94,7 @@ def test_pipeline_end_to_end_and_resume(tmp_path):
     (train / "truth.npz").unlink()  # the pipeline solves its own
     _synth(test, 10, 1000, seed=12, kind="rgb")  # keypoints on the first frame only
     args = [str(train), str(test), "--out", str(out), "--particles", "16", "--repeat", "1",
-            "--truth-particles", "12", "--truth-passes", "1", "--fit-shape", "--shape-frames", "3",
+            "--truth-particles", "12", "--truth-passes", "1", "--shape-frames", "3",
             "--device", "cpu"]
     r = CliRunner().invoke(pipeline_cmd, args)
     assert r.exit_code == 0, r.output
@@ -108,7 +108,7 @@ def test_pipeline_end_to_end_and_resume(tmp_path):
     for name in ("segmenter.npz", "hand_keypoints.toml", "truth_train.npz", "hand.toml", "shape_report.json",
                  "motion.npz", "classifier.npz", "tracks.npz", "report.json", "summary.md", "overlays.png"):
         assert (out / name).exists(), name
-    # the tracked hand's widths are fitted to the training silhouettes: the chamfer at the solved poses falls
+    # by default the tracked hand's widths are fitted to the training silhouettes: the chamfer at the solved poses falls
     shape = json.loads((out / "shape_report.json").read_text())
     assert shape["cost_after"] < shape["cost_before"]
     keypoint_hand, hand = HandShape.load(out / "hand_keypoints.toml"), HandShape.load(out / "hand.toml")

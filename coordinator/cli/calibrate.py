@@ -203,7 +203,7 @@ def solve_truth(seq, hand_path, out, segmenter, calibration, particles, iteratio
 @click.option("--calibrate-cameras", is_flag=True, help="Also calibrate the cameras from TRAIN's keypoints.")
 @click.option("--segmenter-from-masks/--no-segmenter-from-masks", default=None,
               help="Train the skin segmenter on TRAIN's masks (default: when a sequence is rgb).")
-@click.option("--fit-shape/--no-fit-shape", default=False, show_default=True,
+@click.option("--fit-shape/--no-fit-shape", default=True, show_default=True,
               help="Fit the hand's widths to TRAIN's silhouettes at the solved poses (`phalanx calibrate shape`); "
                    "without it the test take is tracked with the keypoint hand's default widths (README, "
                    "\"Results\", has both measured).")

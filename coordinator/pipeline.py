@@ -36,9 +36,6 @@ import os
 from pathlib import Path
 from typing import Callable
 
-
-from common.atomic import atomic_write_bytes
-
 __all__ = ["run_pipeline", "STEPS", "PIPELINE_WRIST_CUT", "PIPELINE_FOREARM"]
 
 # The forearm that every camera sees beyond the wrist, and the model lacks.
@@ -55,6 +52,8 @@ STEPS = ("segmenter", "cameras", "hand", "truth", "shape", "motion", "classifier
 
 def _test_view(test_dir: Path, calibration: Path, view: Path) -> Path:
     """TEST seen through other cameras: a folder of links to TEST's files with our calibration.toml."""
+    from common.atomic import atomic_write_bytes
+
     view.mkdir(parents=True, exist_ok=True)
     for entry in test_dir.iterdir():
         if entry.name == "calibration.toml":
@@ -75,6 +74,7 @@ def run_pipeline(train_dir: str | Path, test_dir: str | Path, out_dir: str | Pat
                  wrist_cut: float | None = PIPELINE_WRIST_CUT, forearm: float | None = PIPELINE_FOREARM,
                  clusters: int = 3, log: Callable[[str], None] = print, progress: bool = True,
                  device: str = "cpu") -> dict:
+    from common.atomic import atomic_write_bytes
     from common.camera import load_calibration, save_calibration, select_cameras
     from common.hand import HandShape
     from common.segmentation import SkinSegmenter, load_silhouettes

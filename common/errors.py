@@ -1,4 +1,4 @@
-"""The one exception every reader of phalanx's on-disk formats raises."""
+"""The exceptions a user can act on: a file's format, the service, a missing extra."""
 from __future__ import annotations
 
 import os
@@ -37,3 +37,8 @@ class ServiceError(RuntimeError):
     """The distributed service cannot go on, for a reason the user can act on:
     the expected workers did not register, no camera answered, no worker is
     left, the libzmq at hand cannot do CURVE."""
+
+
+class MissingExtra(RuntimeError):
+    """An optional part of phalanx (``pip install 'phalanx[NAME]'``) that a command
+    needs is not installed, or is too old; the message names the install command."""

@@ -15,11 +15,12 @@ from collections.abc import Callable
 
 import click
 
-from common.errors import FormatError, ServiceError
+from common.errors import FormatError, MissingExtra, ServiceError
 
 # the errors a user can act on: a file's format, a bad value, a file in the
-# way or missing, the distributed service giving up (no worker, no answer)
-EXPECTED = (FormatError, ValueError, FileExistsError, FileNotFoundError, ServiceError)
+# way or missing, the distributed service giving up (no worker, no answer),
+# an optional extra the command needs and does not find
+EXPECTED = (FormatError, ValueError, FileExistsError, FileNotFoundError, ServiceError, MissingExtra)
 
 
 class LazyGroup(click.Group):

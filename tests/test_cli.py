@@ -38,7 +38,7 @@ def test_help_lists_the_stages():
 
 
 ROOT = Path(__file__).resolve().parents[1]
-HEAVY = ("numpy", "scipy", "sklearn", "cv2", "warp", "zmq", "matplotlib")
+HEAVY = ("numpy", "scipy", "sklearn", "cv2", "warp", "zmq", "matplotlib", "rerun")
 
 
 def _python(*args, **kwargs):
@@ -49,7 +49,8 @@ def _python(*args, **kwargs):
 
 @pytest.mark.parametrize("argv", [["--help"], ["track", "--help"], ["train", "motion", "--help"],
                                   ["calibrate", "hand", "--help"], ["bench", "--help"], ["export", "--help"],
-                                  ["video", "--help"], ["experiment", "--help"], ["experiment", "run", "--help"],
+                                  ["video", "--help"], ["view", "--help"],
+                                  ["experiment", "--help"], ["experiment", "run", "--help"],
                                   ["--version"]])
 def test_help_imports_no_heavy_module(argv):
     # what --help loads, in a fresh interpreter: the modules, not the time, so it holds on a busy machine

@@ -2,7 +2,7 @@
 
 The commands live in one module per group (``data``: synth, train;
 ``track``: track, coordinator, worker, keys, evaluate, demo; ``calibrate``:
-calibrate, solve-truth, pipeline; ``export``: export, video; ``live``: live, replay;
+calibrate, solve-truth, pipeline; ``export``: export, video, view; ``live``: live, replay, watch;
 ``experiment``; ``bench``),
 loaded when a command is asked for; each imports its computation inside
 its function, so that ``--help`` is fast.  Errors in users' files and
@@ -34,6 +34,7 @@ COMMANDS = {
     "bench": "coordinator.cli.bench:bench",
     "export": "coordinator.cli.export:export",
     "video": "coordinator.cli.export:video",
+    "view": "coordinator.cli.export:view",
     "experiment": "coordinator.cli.experiment:experiment",
     "live": "coordinator.cli.live:live",
     "replay": "coordinator.cli.live:replay",

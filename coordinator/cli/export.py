@@ -1,4 +1,4 @@
-"""``phalanx export`` and ``phalanx video``: tracks in the formats other tools read, and overlay videos."""
+"""``phalanx export``, ``video`` and ``view``: tracks in the formats other tools read, overlay videos, rerun."""
 from __future__ import annotations
 
 import click
@@ -53,3 +53,24 @@ def video(tracks, seq, out, classifier, hand, scale):
 
     click.echo(overlay_video(tracks, seq, out, classifier=classifier, hand=hand, scale=scale,
                              progress=True).line())
+
+
+@click.command()
+@click.argument("tracks", type=click.Path(exists=True, dir_okay=False))
+@click.argument("seq", type=click.Path(exists=True, file_okay=False))
+@click.option("--save", type=click.Path(dir_okay=False), default=None,
+              help="Write the recording to this .rrd file (it appears only when complete; open it with `rerun FILE`).")
+@click.option("--spawn", is_flag=True,
+              help="Start a rerun viewer and stream to it (the default when neither --save nor --connect is given).")
+@click.option("--connect", default=None,
+              help="Stream to a rerun viewer already running at this gRPC URL, e.g. "
+                   "rerun+http://127.0.0.1:9876/relay.")
+@click.option("--hand", type=click.Path(exists=True, dir_okay=False), default=None,
+              help="Hand shape (hand.toml) the tracks were made with; default: SEQ's, else Buchholz's proportions.")
+@friendly
+def view(tracks, seq, save, spawn, connect, hand):
+    """Show TRACKS in 3D in rerun with the cameras and images of SEQ (needs `pip install 'phalanx[viewer]'`)."""
+    from coordinator.evaluation.viewer import view_tracks
+
+    spawn = spawn or not (save or connect)
+    click.echo(view_tracks(tracks, seq, save=save, spawn=spawn, connect=connect, hand=hand, progress=True).line())

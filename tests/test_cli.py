@@ -49,7 +49,7 @@ def _python(*args, **kwargs):
 
 @pytest.mark.parametrize("argv", [["--help"], ["track", "--help"], ["train", "motion", "--help"],
                                   ["calibrate", "hand", "--help"], ["bench", "--help"], ["export", "--help"],
-                                  ["video", "--help"], ["view", "--help"],
+                                  ["video", "--help"], ["view", "--help"], ["watch", "--help"],
                                   ["experiment", "--help"], ["experiment", "run", "--help"],
                                   ["--version"]])
 def test_help_imports_no_heavy_module(argv):

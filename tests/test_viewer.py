@@ -1,13 +1,16 @@
-"""`phalanx view`: recordings saved as .rrd and read back with rerun's reader."""
+"""`phalanx view` and `phalanx watch --rerun`: recordings saved as .rrd and read back with rerun's reader."""
 from __future__ import annotations
 
 import shutil
 import subprocess
 import sys
+import threading
+import time
 
 import cv2
 import numpy as np
 import pytest
+import zmq
 
 from common.camera import load_calibration, select_cameras
 from common.hand import forward_kinematics
@@ -15,6 +18,7 @@ from common.sequence import Sequence
 from common.tracks import load_tracks
 from export_tools import CAMERAS, NAN_AT, make_take, no_leftovers, one_line_error, run
 from rerun_tools import Recording, column_major
+from service_helpers import free_port
 
 KEYPOINTS = "/world/hand/keypoints"
 
@@ -147,11 +151,165 @@ def _blocked_rerun(*args) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-c", code, *map(str, args)], capture_output=True, text=True, timeout=60)
 
 
-def test_view_without_rerun_ends_in_one_line_naming_the_extra(take, tmp_path):
+def test_view_and_watch_without_rerun_end_in_one_line_naming_the_extra(take, tmp_path):
     out = tmp_path / "x.rrd"
-    r = _blocked_rerun("view", take["tracks"], take["seq"], "--save", out)
-    assert r.returncode == 1, (r.stdout, r.stderr)
-    lines = r.stderr.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith("Error: the viewer needs rerun-sdk"), r.stderr
-    assert "pip install 'phalanx[viewer]'" in lines[0]
-    assert not out.exists()
+    address = f"tcp://127.0.0.1:{free_port()}"
+    for args in (["view", take["tracks"], take["seq"], "--save", out], ["watch", address, "--rerun", "--save", out]):
+        r = _blocked_rerun(*args)
+        assert r.returncode == 1, (r.stdout, r.stderr)
+        lines = r.stderr.strip().splitlines()
+        assert len(lines) == 1 and lines[0].startswith("Error: the viewer needs rerun-sdk"), r.stderr
+        assert "pip install 'phalanx[viewer]'" in lines[0]
+        assert not out.exists() and "watching" not in r.stdout
+    # the terminal display needs no extra
+    r = _blocked_rerun("watch", address, "--timeout", 0.2)
+    assert r.returncode == 0 and "nothing from" in r.stdout, r.stderr
+
+
+def test_watch_options_of_rerun_need_rerun(tmp_path):
+    line = one_line_error(run("watch", "tcp://127.0.0.1:1", "--save", tmp_path / "x.rrd"), code=2)
+    assert "--save needs --rerun" in line
+
+
+# --------------------------------------------------------------------------- phalanx watch --rerun
+
+def test_watch_logs_the_poses_it_counts_and_skips_a_malformed_one(tmp_path):
+    """In process, against a PUB socket of the test's: the recording holds the
+    good poses' keypoints and metrics; one with bad keypoints is a bad message."""
+    from coordinator.evaluation.viewer import LiveLogger, close_recording, open_recording
+    from coordinator.live.messages import encode_pose
+    from coordinator.live.watch import watch
+
+    address = f"tcp://127.0.0.1:{free_port()}"
+    pub = zmq.Context.instance().socket(zmq.PUB)
+    pub.setsockopt(zmq.LINGER, 0)
+    pub.bind(address)
+    out = tmp_path / "live.rrd"
+    rec = open_recording("test", out)
+    result = {}
+    t = threading.Thread(target=lambda: result.setdefault(
+        "s", watch(address, 0.2, echo=lambda _: None, on_message=LiveLogger(rec))))
+    t.start()
+    rng = np.random.default_rng(0)
+    sent = {}
+    try:
+        time.sleep(0.5)  # the subscription reaches the publisher
+        for frame in range(4):
+            kp = rng.normal(0, 10, (22, 3))
+            msg = {"type": "pose", "frame": frame, "t_capture": 1.8e9 + frame, "t_publish": 1.8e9 + frame + 0.03,
+                   "latency_s": 0.02 + frame / 1e3, "pose": rng.normal(0, 1, 27).tolist(), "keypoints": kp.tolist(),
+                   "ess": 10.0 + frame, "chamfer": {"cam_0": 1.5, "cam_1": None}, "cameras_missing": ["cam_1"],
+                   "groups_dropped": 0}
+            if frame == 2:
+                msg["keypoints"] = kp[:21].tolist()
+            else:
+                sent[frame] = kp
+            pub.send(encode_pose(msg))
+        pub.send(encode_pose({"type": "end", "frames_processed": 4}))
+        t.join(10)
+    finally:
+        pub.close(0)
+        close_recording(rec)
+    s = result["s"]
+    assert not t.is_alive() and s.poses == 3 and s.bad_messages == 1 and s.end is not None
+    recording = Recording(out)
+    assert recording.frames(KEYPOINTS) == [0, 1, 3]
+    for frame, kp in sent.items():
+        np.testing.assert_array_equal(recording.component(KEYPOINTS, "Points3D:positions", frame),
+                                      kp.astype(np.float32))
+        latency = recording.component("/metrics/latency_ms", "Scalars:scalars", frame)[0]
+        assert latency == pytest.approx((0.02 + frame / 1e3) * 1e3)
+        assert recording.at[KEYPOINTS][frame]["capture"] / 1e9 == pytest.approx(1.8e9 + frame)
+    assert recording.frames("/metrics/chamfer/cam_0") == [0, 1, 3]
+    assert not recording.frames("/metrics/chamfer/cam_1")  # null: the camera was not used
+    texts = [row["TextLog:text"][0] for row in recording.rows["/log"]]
+    assert "frame 0: without cam_1" in texts and any(t.startswith("the session ended") for t in texts)
+
+
+def _phalanx(*args) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", "coordinator.cli", *map(str, args)], stdin=subprocess.DEVNULL,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def _finish(proc: subprocess.Popen, timeout_s: float = 60.0) -> tuple[int, str, str]:
+    try:
+        out, err = proc.communicate(timeout=timeout_s)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        out, err = proc.communicate()
+    return proc.returncode, out, err
+
+
+def test_watch_rerun_saves_a_live_sessions_poses_as_its_tracks_file_has_them(take, tmp_path):
+    """`phalanx live` playing the take at 30 fps (poses also into live.npz),
+    `phalanx watch --rerun --save` as its one subscriber: every tracked frame's
+    keypoints are in the recording as in the tracks file, with the rig's cameras."""
+    seq = take["seq"]
+    pose0 = tmp_path / "pose0.npy"
+    np.save(pose0, Sequence.open(seq).truth().poses[0])
+    poses_at = f"tcp://127.0.0.1:{free_port()}"
+    out, rrd = tmp_path / "live.npz", tmp_path / "live.rrd"
+    live = _phalanx("live", "--source", seq, "--fps", 30, "--hand", seq / "hand.toml", "--init", pose0,
+                    "--publish", poses_at, "--wait-subscribers", 1, "--out", out,
+                    "--model", "constrained", "--particles", 32, "--repeat", 2, "--seed", 3)
+    procs = [live]
+    try:
+        watcher = _phalanx("watch", poses_at, "--interval", 0.5, "--rerun", "--save", rrd,
+                           "--calibration", seq / "calibration.toml")
+        procs.append(watcher)
+        lrc, _, lerr = _finish(live)
+        assert lrc == 0, lerr
+        wrc, wout, werr = _finish(watcher)
+        assert wrc == 0, werr
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.kill()
+                p.wait()
+    tracks = load_tracks(out)
+    n = len(tracks)
+    assert n > 0 and f"total: {n} poses" in wout and f"recording -> {rrd}" in wout
+    rec = Recording(rrd)
+    assert rec.frames(KEYPOINTS) == [int(f) for f in tracks.frames]
+    for i, f in enumerate(tracks.frames):
+        np.testing.assert_array_equal(rec.component(KEYPOINTS, "Points3D:positions", int(f)),
+                                      tracks.keypoints3d[i].astype(np.float32))
+    assert rec.frames("/metrics/latency_ms") == rec.frames(KEYPOINTS)
+    for name in CAMERAS:
+        assert rec.frames(f"/metrics/chamfer/{name}")
+    _check_cameras(rec, _cameras(take), tracks.keypoints3d[0])
+
+
+def test_sigterm_ends_watch_rerun_with_a_complete_recording(tmp_path):
+    """SIGTERM mid-session: `watch --rerun --save` prints its total and closes
+    the .rrd with its footer (rerun's store() refuses a file without one)."""
+    import signal
+
+    from rerun.chunk import RrdReader
+
+    from coordinator.live.messages import encode_pose
+
+    address = f"tcp://127.0.0.1:{free_port()}"
+    pub = zmq.Context.instance().socket(zmq.XPUB)
+    pub.setsockopt(zmq.LINGER, 0)
+    pub.bind(address)
+    rrd = tmp_path / "live.rrd"
+    watcher = _phalanx("watch", address, "--rerun", "--save", rrd)
+    try:
+        assert pub.poll(30_000), "watch did not subscribe"
+        pub.recv()  # the subscription
+        for frame in range(2):
+            pub.send(encode_pose({"type": "pose", "frame": frame, "latency_s": 0.01,
+                                  "keypoints": np.full((22, 3), float(frame)).tolist()}))
+        time.sleep(0.5)
+        watcher.send_signal(signal.SIGTERM)
+        rc, out, err = _finish(watcher, 30)
+    finally:
+        pub.close(0)
+        if watcher.poll() is None:
+            watcher.kill()
+            watcher.wait()
+    assert rc == 0, err
+    assert "total: 2 poses" in out and f"recording -> {rrd}" in out
+    RrdReader(str(rrd)).store()  # raises for a file without its footer
+    assert Recording(rrd).frames(KEYPOINTS) == [0, 1]

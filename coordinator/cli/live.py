@@ -129,9 +129,42 @@ def live(sources, publish, out, calibration, fps, group_by, tolerance_ms, wait_m
 @click.option("--count", type=click.IntRange(1), default=None, help="Stop after this many poses.")
 @click.option("--timeout", "timeout_s", type=click.FloatRange(0, min_open=True), default=None,
               help="Stop after this many seconds without a message (default: wait for the end message).")
+@click.option("--rerun", "to_rerun", is_flag=True,
+              help="Also log every pose into rerun (keypoints, bones, pose, ESS, chamfer per camera, latency): "
+                   "a viewer started now, unless --save or --connect says where. Needs `pip install "
+                   "'phalanx[viewer]'`.")
+@click.option("--save", type=click.Path(dir_okay=False), default=None,
+              help="With --rerun: write the recording to this .rrd file as the poses come (readable after "
+                   "any interruption; complete once the watch ends).")
+@click.option("--spawn", is_flag=True, help="With --rerun and --save or --connect: start a viewer too.")
+@click.option("--connect", default=None,
+              help="With --rerun: stream to a rerun viewer already running at this gRPC URL, e.g. "
+                   "rerun+http://127.0.0.1:9876/relay.")
+@click.option("--calibration", type=click.Path(exists=True, dir_okay=False), default=None,
+              help="With --rerun: the rig's calibration.toml, to show its cameras.")
 @friendly
-def watch(address, interval_s, count, timeout_s):
-    """Show a live session's rate, latency and losses from its pose socket ADDRESS."""
+def watch(address, interval_s, count, timeout_s, to_rerun, save, spawn, connect, calibration):
+    """Show a live session's rate, latency and losses from its pose socket ADDRESS (and, with --rerun, its hand)."""
     from coordinator.live.watch import watch as run_watch
 
-    run_watch(address, interval_s, count, timeout_s, echo=click.echo)
+    if not to_rerun:
+        for name, value in (("--save", save), ("--spawn", spawn), ("--connect", connect),
+                            ("--calibration", calibration)):
+            if value:
+                raise click.UsageError(f"{name} needs --rerun")
+        run_watch(address, interval_s, count, timeout_s, echo=click.echo)
+        return
+    from common.camera import load_calibration
+    from coordinator.evaluation.viewer import LiveLogger, close_recording, open_recording, require_rerun
+
+    require_rerun()  # before the calibration is read: a missing extra is the first thing to fix
+    cameras = load_calibration(calibration) if calibration else None
+    rec = open_recording(f"watch {address}", save, spawn or not (save or connect), connect)
+    try:
+        # SIGTERM ends the watch as Ctrl-C does, so that the .rrd gets its footer
+        with _terminate_as_interrupt():
+            run_watch(address, interval_s, count, timeout_s, echo=click.echo, on_message=LiveLogger(rec, cameras))
+    finally:
+        close_recording(rec)
+    if save:
+        click.echo(f"recording -> {save}")

@@ -1,26 +1,32 @@
 """The tracked hand in the rerun viewer (``pip install 'phalanx[viewer]'``).
 
-``view_tracks`` logs a tracks file with the images of its sequence to a
-rerun recording (``open_recording``): a ``.rrd`` file, a viewer this process
-starts, or one already running.  The recording's entities:
+``view_tracks`` logs a tracks file with the images of its sequence;
+``LiveLogger`` logs the pose messages of a live session (docs/live.md) as
+``phalanx watch --rerun`` receives them.  Both write to a rerun recording
+(``open_recording``): a ``.rrd`` file, a viewer this process starts, or one
+already running.  The recording's entities:
 
     world                          view coordinates: the cameras' mean "up" points up
     world/cameras/NAME             Transform3D: the camera's pose in the world (static)
     world/cameras/NAME/image       Pinhole from the calibration (static), so that the viewer
                                    draws the frustum; the camera's image of each frame
-                                   (the silhouette as PNG, a colour frame as JPEG)
+                                   (recorded tracks: the silhouette as PNG, a colour frame as JPEG)
     world/hand/keypoints           Points3D: the 22 keypoints, KEYPOINT_NAMES order (keypoint_ids)
     world/hand/bones               LineStrips3D: the skeleton between the keypoints (BONES)
-    world/hand/model               Capsules3D: the 15 phalanges of the hand model
-    world/hand/palm                Mesh3D: the palm's two polygons
+    world/hand/model               Capsules3D: the 15 phalanges of the hand model (recorded tracks)
+    world/hand/palm                Mesh3D: the palm's two polygons (recorded tracks)
     pose/angles, pose/position     Scalars: the 27 pose values (degrees; world units)
     metrics/ess                    Scalars: effective sample size of the final weights
-    metrics/chamfer_total          Scalars: summed chamfer over the cameras
+    metrics/chamfer_total          Scalars: summed chamfer over the cameras (recorded tracks)
+    metrics/chamfer/NAME           Scalars: the chamfer of one camera (live)
+    metrics/latency_ms, metrics/age_ms, metrics/groups_dropped   Scalars (live)
+    log                            TextLog: cameras missing from a frame, the session's end (live)
 
-Timelines: ``frame`` (the frame number) and ``time`` (seconds into the take by
-the sequence's rate).  Positions are stored as float32, rerun's type for them.
-The viewer draws no lens distortion: the frusta are the pinholes of the
-calibrations' matrices.
+Timelines: ``frame`` (the frame number); ``time`` (recorded: seconds into the
+take by the sequence's rate); ``capture`` and ``published`` (live: the
+message's ``t_capture`` and ``t_publish``, seconds since the epoch).
+Positions are stored as float32, rerun's type for them.  The viewer draws no
+lens distortion: the frusta are the pinholes of the calibrations' matrices.
 """
 from __future__ import annotations
 
@@ -307,3 +313,101 @@ def view_tracks(tracks_path: str | os.PathLike[str], seq_dir: str | os.PathLike[
             os.replace(partial, out)
     return ViewSummary(len(tracks.frames), len(cameras), "silhouettes" if silhouettes else "colour frames", sinks)
 
+
+# --------------------------------------------------------------------------- live sessions
+
+def _message_error(text: str):
+    from coordinator.live.messages import MessageError
+
+    return MessageError(f"pose message: {text}")
+
+
+def _array(msg: dict, key: str, shape: tuple[int, ...], required: bool = False) -> np.ndarray | None:
+    if key not in msg:
+        if required:
+            raise _message_error(f"missing field {key!r}")
+        return None
+    try:
+        a = np.asarray(msg[key], dtype=np.float64)
+    except (TypeError, ValueError):
+        a = None
+    if a is None or a.shape != shape or not np.all(np.isfinite(a)):
+        raise _message_error(f"field {key!r}: expected finite numbers of shape {list(shape)}")
+    return a
+
+
+def _finite(value) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+
+
+def _number(msg: dict, key: str) -> float | None:
+    value = msg.get(key)
+    if value is None:
+        return None
+    if not _finite(value):
+        raise _message_error(f"field {key!r}: expected a finite number, got {value!r:.60}")
+    return float(value)
+
+
+class LiveLogger:
+    """Pose and end messages (docs/live.md) into a rerun recording, one call a
+    message; a pose message whose fields do not follow the schema raises
+    MessageError before anything of it is logged."""
+
+    def __init__(self, rec, cameras=None) -> None:
+        self.rec = rec
+        self.poses = 0
+        log_hand_legend(rec)
+        if cameras:
+            log_cameras(rec, cameras)
+
+    def __call__(self, msg: dict) -> None:
+        if msg.get("type") == "end":
+            self.end(msg)
+        else:
+            self.pose(msg)
+
+    def pose(self, msg: dict) -> None:
+        rr = require_rerun()
+        frame = msg.get("frame")
+        if isinstance(frame, bool) or not isinstance(frame, int):
+            raise _message_error(f"field 'frame': expected an integer, got {frame!r:.60}")
+        keypoints = _array(msg, "keypoints", (NUM_KEYPOINTS, 3), required=True)
+        pose = _array(msg, "pose", (NUM_DOF,))
+        numbers = {k: _number(msg, k) for k in ("t_capture", "t_publish", "latency_s", "age_s", "ess",
+                                                "groups_dropped")}
+        chamfer = msg.get("chamfer") or {}
+        if not isinstance(chamfer, dict) or not all(isinstance(k, str) and k and (v is None or _finite(v))
+                                                    for k, v in chamfer.items()):
+            raise _message_error("field 'chamfer': expected {camera: number or null}")
+        missing = msg.get("cameras_missing") or []
+        if not isinstance(missing, list) or not all(isinstance(c, str) for c in missing):
+            raise _message_error("field 'cameras_missing': expected a list of camera names")
+
+        rec = self.rec
+        rec.set_time("frame", sequence=frame)
+        if numbers["t_capture"] is not None:
+            rec.set_time("capture", timestamp=numbers["t_capture"])
+        if numbers["t_publish"] is not None:
+            rec.set_time("published", timestamp=numbers["t_publish"])
+        log_keypoints(rec, keypoints)
+        if pose is not None:
+            log_pose(rec, pose)
+        _scalar(rec, "metrics/ess", numbers["ess"])
+        for cam, value in chamfer.items():
+            _scalar(rec, f"metrics/chamfer/{rr.escape_entity_path_part(cam)}", value)
+        if numbers["latency_s"] is not None:
+            _scalar(rec, "metrics/latency_ms", numbers["latency_s"] * 1e3)
+        if numbers["age_s"] is not None:
+            _scalar(rec, "metrics/age_ms", numbers["age_s"] * 1e3)
+        _scalar(rec, "metrics/groups_dropped", numbers["groups_dropped"])
+        if missing:
+            rec.log("log", rr.TextLog(f"frame {frame}: without {', '.join(missing)}", level="WARN"))
+        self.poses += 1
+
+    def end(self, msg: dict) -> None:
+        rr = require_rerun()
+        fields = ("frames_processed", "frames_incomplete", "groups_dropped", "frames_never_received",
+                  "late_camera_frames", "bad_messages")
+        text = ", ".join(f"{k} {msg[k]}" for k in fields if k in msg)
+        self.rec.log("log", rr.TextLog(f"the session ended: {text}", level="INFO"))

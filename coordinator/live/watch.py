@@ -7,7 +7,10 @@ percentile, the frames tracked without a camera, and the frame groups the
 tracker dropped while behind (its own count, carried in every pose).  A message
 that is not a pose or end message (docs/live.md) is counted and skipped.  It
 stops at the session's end message, after ``count`` poses, or on Ctrl-C, with
-a summary line over the whole watch.
+a summary line over the whole watch.  ``on_message`` is handed every pose and
+the end message as they come (``phalanx watch --rerun``: into the viewer,
+``coordinator.evaluation.viewer.LiveLogger``); a pose it refuses with
+MessageError counts as a bad message.
 """
 from __future__ import annotations
 
@@ -43,7 +46,8 @@ class WatchStats:
 
 
 def watch(address: str, interval_s: float = 1.0, count: int | None = None, timeout_s: float | None = None,
-          echo: Callable[[str], None] = print) -> WatchStats:
+          echo: Callable[[str], None] = print,
+          on_message: Callable[[dict], None] | None = None) -> WatchStats:
     """Watch ``address`` until the end message, ``count`` poses, ``timeout_s``
     without a message, or Ctrl-C; returns what it saw."""
     import zmq
@@ -80,14 +84,21 @@ def watch(address: str, interval_s: float = 1.0, count: int | None = None, timeo
                 continue
             if msg["type"] == "end":
                 stats.end = msg
+                if on_message is not None:
+                    on_message(msg)
                 break
             try:
-                stats.latencies.append(float(msg["latency_s"]))
-                stats.incomplete += bool(msg.get("cameras_missing"))
-                stats.groups_dropped = int(msg.get("groups_dropped", stats.groups_dropped))
-            except (KeyError, TypeError, ValueError):
+                latency = float(msg["latency_s"])
+                incomplete = bool(msg.get("cameras_missing"))
+                dropped = int(msg.get("groups_dropped", stats.groups_dropped))
+                if on_message is not None:
+                    on_message(msg)
+            except (KeyError, TypeError, ValueError):  # MessageError is a ValueError
                 stats.bad_messages += 1
                 continue
+            stats.latencies.append(latency)
+            stats.incomplete += incomplete
+            stats.groups_dropped = dropped
             stats.poses += 1
             stats.first_at = stats.first_at if stats.first_at is not None else heard
             stats.last_at = heard

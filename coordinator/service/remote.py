@@ -16,9 +16,11 @@ the most, if it has two or more, else shares the least-served camera.
 
 Failure handling (Paranoid Pirate): every request is numbered and remembered
 until answered; a RESULT that matches no open request is dropped.  A worker is
-lost when a send to it fails (its connection is gone), when it leaves the
-PINGs of an idle period unanswered for ``heartbeat_timeout_s``, or when a
-request of its misses the per-iteration ``deadline_s``.  Its open requests are
+lost when its connection closes (the socket monitor's DISCONNECTED event names
+the connection's file descriptor, which the worker's REGISTER came in on:
+``ZMQ_SRCFD``), when a send to it fails, when it leaves the PINGs of an idle
+period unanswered for ``heartbeat_timeout_s``, or when a request of its misses
+its deadline (``deadline_s``, then its adaptive one).  Its open requests are
 re-sent to another worker of the same camera; a camera nobody else serves is
 returned as a row of NaN, which the filter leaves out of the weights and the
 tracks file records in ``cameras_used``.
@@ -117,6 +119,7 @@ class WorkerState:
     last_ping: float = -math.inf
     ping_sent_at: float | None = None  # the oldest unanswered PING
     ping_seq: int = 0
+    fd: int | None = None  # the file descriptor of its connection (ZMQ_SRCFD of its REGISTER)
     served: int = 0
     segments: bool = False  # takes colour frames and segments them itself
     host: str = ""  # its REGISTER's host name
@@ -165,6 +168,11 @@ _MONITOR_EVENTS = {
     zmq.EVENT_DISCONNECTED: "a connection closed (a worker left or died, or sent a frame over the "
                             "MAXMSGSIZE limit)",
 }
+# after a connection closed that names no worker (ZMQ_SRCFD unknown): PING the
+# workers now and again this long after, since the socket drops a closed
+# connection's routing id a moment after the monitor reports it (a send in
+# between still succeeds), and a send to a dropped id fails (ROUTER_MANDATORY)
+PROBE_AGAIN_S = (0.02, 0.2)
 
 
 def is_loopback(endpoint: str) -> bool:
@@ -260,6 +268,8 @@ class RemoteEvaluator:
         self._out: np.ndarray | None = None
         self._missing: set[int] = set()
         self._missing_logged: int | None = None
+        self._probes: list[float] = []  # when to PING the workers again (PROBE_AGAIN_S)
+        self._received_on = None  # the routing id frame of the message being handled
         self._closed = False
 
         self._ctx = zmq.Context()
@@ -731,13 +741,11 @@ class RemoteEvaluator:
     def _pump(self, timeout_s: float, spin_s: float = 0.0) -> None:
         """Wait up to ``timeout_s`` (the first ``spin_s`` of it awake) for traffic, handle
         all of it, then keep the heartbeats going."""
+        if self._probes:
+            timeout_s = max(0.0, min(timeout_s, self._probes[0] - time.monotonic()))
         events = dict(poll(self._poller, timeout_s, spin_s))
         if self._monitor in events:
-            from zmq.utils.monitor import recv_monitor_message
-
-            while self._monitor.poll(0):
-                ev = recv_monitor_message(self._monitor)
-                self.log(f"{_MONITOR_EVENTS.get(ev['event'], ev['event'])} on {ev['endpoint'].decode()}")
+            self._read_monitor()
         if self._sock in events:
             while True:
                 try:
@@ -745,8 +753,47 @@ class RemoteEvaluator:
                 except zmq.Again:
                     break
                 # under CURVE every message carries its connection's client key
-                self._on_message(frames[0].bytes, frames[1:], self._user_id(frames[0]))
+                self._received_on = frames[0]
+                try:
+                    self._on_message(frames[0].bytes, frames[1:], self._user_id(frames[0]))
+                finally:
+                    self._received_on = None
         self._heartbeat()
+
+    def _read_monitor(self) -> None:
+        """Handle the socket monitor's events: a closed connection loses the worker
+        it carried at once, not at its next PING."""
+        from zmq.utils.monitor import recv_monitor_message
+
+        while self._monitor.poll(0):
+            ev = recv_monitor_message(self._monitor)
+            what, where = _MONITOR_EVENTS.get(ev["event"], ev["event"]), ev["endpoint"].decode()
+            if ev["event"] != zmq.EVENT_DISCONNECTED:
+                self.log(f"{what} on {where}")
+                continue
+            # the event's value is the closed connection's file descriptor
+            fd = int(ev["value"])
+            w = next((v for v in self._workers.values() if v.fd == fd), None)
+            if w is not None:
+                self._lose(w, "its connection closed (the process died or left, or it sent a frame over the "
+                              "MAXMSGSIZE limit)")
+                continue
+            self.log(f"{what} on {where}")
+            unknown = [v for v in self.workers if v.fd is None]
+            if unknown:
+                # no known worker's connection: it may have been one whose descriptor is unknown
+                now = time.monotonic()
+                for v in unknown:
+                    self._ping(v, now)
+                self._probes = [now + d for d in PROBE_AGAIN_S]
+
+    def _source_fd(self, frame) -> int | None:
+        """The file descriptor of the connection a message came in on (None: unknown, e.g. inproc)."""
+        try:
+            fd = int(frame.get(zmq.SRCFD))
+        except (zmq.ZMQError, AttributeError, TypeError, ValueError):
+            return None
+        return fd if fd >= 0 else None
 
     def _user_id(self, frame) -> str:
         """The ZAP User-Id of a received message (CURVE: its client's public key, z85); "" without CURVE."""
@@ -767,17 +814,23 @@ class RemoteEvaluator:
     def _heartbeat(self) -> None:
         now = time.monotonic()
         s = self.settings
+        probe = bool(self._probes) and now >= self._probes[0]
+        if probe:
+            self._probes.pop(0)
         for w in self.workers:
             if w.ping_sent_at is not None and not w.pending and now - w.ping_sent_at > s.heartbeat_timeout_s:
                 self._lose(w, f"no heartbeat reply for {now - w.ping_sent_at:.1f} s")
                 continue
-            if now - w.last_ping >= s.heartbeat_s:
+            if now - w.last_ping >= s.heartbeat_s or (probe and w.fd is None):
                 # a ping to a busy worker is answered late, but a dead one fails
                 # the send at once (ROUTER_MANDATORY), which is news worth having
-                w.ping_seq += 1
-                w.last_ping = now
-                if self._send(w, Ping(w.ping_seq)) and w.ping_sent_at is None:
-                    w.ping_sent_at = now
+                self._ping(w, now)
+
+    def _ping(self, w: WorkerState, now: float) -> None:
+        w.ping_seq += 1
+        w.last_ping = now
+        if self._send(w, Ping(w.ping_seq)) and w.ping_sent_at is None:
+            w.ping_sent_at = now
 
     def _on_message(self, ident: bytes, frames: list, user_id: str = "") -> None:
         received_at = time.perf_counter()
@@ -805,7 +858,8 @@ class RemoteEvaluator:
                 self._lose(w, f"it sent a bad RESULT {e.req} ({e.code}: {shown(e.reason)})")
             return
         if isinstance(msg, Register):
-            self._on_register(ident, msg, user_id)
+            source = self._received_on  # the routing id frame, which knows its connection
+            self._on_register(ident, msg, user_id, None if source is None else self._source_fd(source))
             return
         if w is None:
             if isinstance(msg, Result):
@@ -846,7 +900,7 @@ class RemoteEvaluator:
             self.log(f"{msg.wire_name} from {who} refused: not a worker's message")
             self._reply(ident, Error("unexpected", f"a coordinator does not accept {msg.wire_name}"))
 
-    def _on_register(self, ident: bytes, reg: Register, user_id: str = "") -> None:
+    def _on_register(self, ident: bytes, reg: Register, user_id: str = "", fd: int | None = None) -> None:
         # whatever a worker calls itself ends up in log lines: printable text only
         for field, value in [("name", reg.name), ("device", reg.device),
                              *((f"capabilities.{k}", v) for k, v in reg.capabilities.items() if isinstance(v, str))]:
@@ -861,6 +915,10 @@ class RemoteEvaluator:
                     self._lose(old, f"it registered again with a bad {field}")
                 return
         instance = str(reg.capabilities.get("instance", ""))
+        if fd is not None:
+            # a closed connection's descriptor may be this one's now: its event,
+            # queued before this REGISTER came, must be handled before ``fd`` names a worker
+            self._read_monitor()
         old = self._workers.get(ident)
         if old is not None and old.instance == instance:
             # a repeated REGISTER (it had not heard back yet): repeat the answer
@@ -873,7 +931,7 @@ class RemoteEvaluator:
         self._order += 1
         w = WorkerState(ident, reg.name, reg.device, instance, self._order, last_seen=time.monotonic(),
                         segments=reg.capabilities.get("segmentation") == SEGMENTATION_CAPABILITY,
-                        host=str(reg.capabilities.get("host", "")), key=user_id)
+                        host=str(reg.capabilities.get("host", "")), key=user_id, fd=fd)
         self._workers[ident] = w
         host = reg.capabilities.get("host", "?")
         key = f", {self._key_label(user_id)}" if self._auth is not None else ""

@@ -1,5 +1,7 @@
 """The service under faults, with real worker processes on 127.0.0.1: a dead
-worker's connection loses it at once (the socket monitor)."""
+worker's connection loses it at once (the socket monitor), the heartbeat finds
+an idle one that stopped within its bound, and neither trips on the first
+frame's kernel compiles."""
 from __future__ import annotations
 
 import os
@@ -93,4 +95,97 @@ def test_a_killed_worker_is_lost_from_the_socket_monitor_at_once(seq, kind):
     assert reason in line, line
     assert log.first("takes over cameras ['cam_1']")
     assert answered.all()
+    np.testing.assert_array_equal(got, expected)
+
+
+def test_an_idle_stopped_worker_is_lost_within_the_default_heartbeat_bound(seq):
+    """With the default liveness settings, a worker SIGSTOPped while idle (between
+    frames) is lost within heartbeat_timeout_s + heartbeat_s, and its first
+    frame (kernel loads, its warm-up) tripped nothing."""
+    sq, cams, shape, poses = _rig(seq)
+    log = TimedLog()
+    s = RemoteSettings()
+    assert s.heartbeat_timeout_s <= 1.0 and s.heartbeat_s <= s.heartbeat_timeout_s / 2
+    with RemoteEvaluator("tcp://127.0.0.1:*", shape, cams, settings=s, log=log) as ev:
+        with LocalWorkers(2, ev.endpoint, "cpu", log=log, grace_s=3) as lw:
+            stopped = None
+            try:
+                ev.wait_for_workers(2)
+                for f in range(3):
+                    ev.set_frame(f, sq.read_silhouettes(f))
+                    for _ in range(3):
+                        ev.evaluate(poses)
+                assert not log.first("lost worker"), [line for _, line in log]
+                victim = next(w for w in ev.workers if w.cameras == (1,))
+                # idle: it has answered a PING sent after its last FRAME
+                _pump_until(ev, lambda: victim.setup_seq is None and victim.ping_sent_at is None, 5)
+                stopped = lw.procs[int(victim.name.rsplit("-", 1)[1])]
+                stopped_at = time.monotonic()
+                os.kill(stopped.pid, signal.SIGSTOP)
+                _pump_until(ev, lambda: log.first("lost worker", victim.name), 10)
+                lost_at, line = log.first("lost worker", victim.name)
+            finally:
+                if stopped is not None:
+                    os.kill(stopped.pid, signal.SIGCONT)
+                ev.say_goodbye()
+    assert "no heartbeat reply" in line, line
+    assert lost_at - stopped_at <= s.heartbeat_timeout_s + s.heartbeat_s + 0.3, (lost_at - stopped_at, line)
+    assert log.first("takes over cameras ['cam_1']")
+
+
+def test_the_liveness_options_default_to_the_settings_defaults():
+    from coordinator.cli.live import live
+    from coordinator.cli.track import coordinator, track
+
+    s = RemoteSettings()
+    for command in (track, coordinator, live):
+        defaults = {p.name: p.default for p in command.params}
+        for name in ("heartbeat_s", "heartbeat_timeout_s", "deadline_s", "wait_workers_s"):
+            assert defaults[name] == getattr(s, name), (command.name, name)
+
+
+def test_a_worker_compiling_its_kernels_is_not_taken_for_dead(seq, tmp_path):
+    """A worker that joins with an empty kernel cache compiles its kernels on its
+    CONFIGURE, seconds in which it answers no PING, while the coordinator, between
+    frames, has no request open to it: the default 1 s heartbeat timeout must not
+    lose it (it owes an answer, so its deadline applies), and it then serves."""
+    import subprocess
+
+    from coordinator.service.launch import worker_command
+
+    sq, cams, shape, poses = _rig(seq)
+    ref = LocalEvaluator(shape, cams, threads=1)
+    ref.set_frame(3, sq.read_silhouettes(3))
+    expected = ref.evaluate(poses)
+    log = TimedLog()
+    env = dict(os.environ, WARP_CACHE_PATH=str(tmp_path / "empty-kernel-cache"))
+    with RemoteEvaluator("tcp://127.0.0.1:*", shape, cams, settings=RemoteSettings(), log=log) as ev:
+        with LocalWorkers(1, ev.endpoint, "cpu", log=log, grace_s=3):
+            late = None
+            try:
+                ev.wait_for_workers(1)
+                ev.set_frame(3, sq.read_silhouettes(3))
+                ev.evaluate(poses)
+                # two kernel threads: the evaluator loads (here: compiles) its kernels when made
+                late = subprocess.Popen(worker_command(ev.endpoint, "cpu", "cold", timeout_s=30, threads=2),
+                                        env=env, stderr=subprocess.DEVNULL)
+                _pump_until(ev, lambda: log.first("worker cold (cpu) serves cameras"), 60)
+                configured_at = time.monotonic()
+                cold = next(w for w in ev.workers if w.name == "cold")
+                _pump_until(ev, lambda: cold.setup_seq is None or log.first("lost worker"), 90)
+                compiled_s = time.monotonic() - configured_at
+                ev.set_frame(3, sq.read_silhouettes(3))
+                got = ev.evaluate(poses)
+                answered = ev.last_cameras_answered
+            finally:
+                ev.say_goodbye()
+                if late is not None:
+                    try:
+                        late.wait(30)
+                    except subprocess.TimeoutExpired:
+                        late.kill()
+                        late.wait()
+    assert not log.first("lost worker"), [line for _, line in log if "lost" in line]
+    assert compiled_s > RemoteSettings().heartbeat_timeout_s, compiled_s  # it did keep quiet that long
+    assert answered.all() and cold.served > 0
     np.testing.assert_array_equal(got, expected)

@@ -76,8 +76,10 @@ from common.segmentation import SkinSegmenter, SkinTables, require_cameras
 
 @dataclass
 class RemoteSettings:
-    heartbeat_s: float = 1.0  # PING period
-    heartbeat_timeout_s: float = 10.0  # an idle worker silent this long after a PING is lost
+    heartbeat_s: float = 0.25  # PING period
+    # an idle worker silent this long after a PING is lost (one that owes an
+    # answer, to a request or to a CONFIGURE or FRAME, is judged by its deadline)
+    heartbeat_timeout_s: float = 1.0
     deadline_s: float = 60.0  # a request unanswered this long: its worker is lost, the work re-sent
     # once a worker has answered ADAPTIVE_AFTER requests (its first WARM_UP, the
     # kernel compiles, left out), its deadline is this many times its slowest
@@ -119,6 +121,9 @@ class WorkerState:
     last_ping: float = -math.inf
     ping_sent_at: float | None = None  # the oldest unanswered PING
     ping_seq: int = 0
+    # a CONFIGURE or FRAME sent and not yet known to be handled: the PONG of a
+    # PING with this seq or later (sent after it) says it was; None: nothing owed
+    setup_seq: int | None = None
     fd: int | None = None  # the file descriptor of its connection (ZMQ_SRCFD of its REGISTER)
     served: int = 0
     segments: bool = False  # takes colour frames and segments them itself
@@ -578,7 +583,11 @@ class RemoteEvaluator:
 
     def _deadline_of(self, p: "Part") -> float:
         w = self._workers.get(p.worker)
-        return self.settings.deadline_s if w is None or w.deadline_s is None else w.deadline_s
+        return self.settings.deadline_s if w is None else self._deadline_s(w)
+
+    def _deadline_s(self, w: WorkerState) -> float:
+        """``w``'s deadline: ``deadline_s`` during its warm-up, then its adaptive one."""
+        return self.settings.deadline_s if w.deadline_s is None else w.deadline_s
 
     def _send_part(self, w: WorkerState, cams: tuple[int, ...], offset: int, count: int, attempt: int) -> None:
         self._req += 1
@@ -671,6 +680,7 @@ class RemoteEvaluator:
                         [self.cameras[c] for c in w.cameras], self.image_size, self.chamfer,
                         (sharing.index(w), len(sharing)), self.settings.heartbeat_s, tables)
         if self._send(w, msg):
+            self._sent_setup(w)
             how = ""
             if self.segmenter is not None:
                 how = ", segmenting its colour frames" if w.segments else \
@@ -682,11 +692,13 @@ class RemoteEvaluator:
             return
         cams = list(w.cameras)
         if self._colour is None:
-            self._send(w, Frame(self._frame, w.cameras, self._sils[cams]))
+            msg = Frame(self._frame, w.cameras, self._sils[cams])
         elif w.segments:
-            self._send(w, Frame(self._frame, w.cameras, colour=self._colour[cams]))
+            msg = Frame(self._frame, w.cameras, colour=self._colour[cams])
         else:
-            self._send(w, Frame(self._frame, w.cameras, np.stack([self._segment_here(c) for c in cams])))
+            msg = Frame(self._frame, w.cameras, np.stack([self._segment_here(c) for c in cams]))
+        if self._send(w, msg):
+            self._sent_setup(w)
 
     def _segment_here(self, c: int) -> np.ndarray:
         """Camera ``c``'s silhouette of the current colour frame, segmented once per frame."""
@@ -818,9 +830,14 @@ class RemoteEvaluator:
         if probe:
             self._probes.pop(0)
         for w in self.workers:
-            if w.ping_sent_at is not None and not w.pending and now - w.ping_sent_at > s.heartbeat_timeout_s:
-                self._lose(w, f"no heartbeat reply for {now - w.ping_sent_at:.1f} s")
-                continue
+            if w.ping_sent_at is not None and not w.pending:
+                # an idle worker answers a PING at once; one still handling a CONFIGURE
+                # or FRAME (the first one's kernel compiles) has its deadline's time
+                limit = s.heartbeat_timeout_s if w.setup_seq is None else \
+                    max(s.heartbeat_timeout_s, self._deadline_s(w))
+                if now - w.ping_sent_at > limit:
+                    self._lose(w, f"no heartbeat reply for {now - w.ping_sent_at:.1f} s")
+                    continue
             if now - w.last_ping >= s.heartbeat_s or (probe and w.fd is None):
                 # a ping to a busy worker is answered late, but a dead one fails
                 # the send at once (ROUTER_MANDATORY), which is news worth having
@@ -831,6 +848,10 @@ class RemoteEvaluator:
         w.last_ping = now
         if self._send(w, Ping(w.ping_seq)) and w.ping_sent_at is None:
             w.ping_sent_at = now
+
+    def _sent_setup(self, w: WorkerState) -> None:
+        """``w`` was sent a CONFIGURE or FRAME: until the PONG of a later PING it may be busy with it."""
+        w.setup_seq = w.ping_seq + 1
 
     def _on_message(self, ident: bytes, frames: list, user_id: str = "") -> None:
         received_at = time.perf_counter()
@@ -879,7 +900,8 @@ class RemoteEvaluator:
             self._on_result(w, msg)
             self.trace.mark("c_done", msg.req)
         elif isinstance(msg, Pong):
-            pass
+            if w.setup_seq is not None and msg.seq >= w.setup_seq:
+                w.setup_seq = None  # it has handled what came before that PING
         elif isinstance(msg, Error):
             part = self._pending.get(msg.req)
             if part is not None and part.worker != ident:

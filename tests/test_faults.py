@@ -189,3 +189,44 @@ def test_a_worker_compiling_its_kernels_is_not_taken_for_dead(seq, tmp_path):
     assert compiled_s > RemoteSettings().heartbeat_timeout_s, compiled_s  # it did keep quiet that long
     assert answered.all() and cold.served > 0
     np.testing.assert_array_equal(got, expected)
+
+
+def _fault_runs():
+    import importlib.util
+
+    path = Path(__file__).resolve().parents[1] / "deploy" / "local" / "fault_runs.py"
+    spec = importlib.util.spec_from_file_location("fault_runs", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_the_kill_fault_run_at_a_small_size(tmp_path):
+    """deploy/local/fault_runs.py --runs kill, scaled down: every kill is seen at
+    once, no frame goes without a camera, the poses are the fault-free run's."""
+    import json
+
+    out = tmp_path / "faults.json"
+    status = _fault_runs().main(["--runs", "kill", "--frames", "24", "--events", "2", "--period", "1.5",
+                                 "--workers", "3", "--cameras", "2", "--size", "48", "--work", str(tmp_path),
+                                 "--json", str(out)])
+    kill = json.loads(out.read_text())["kill"]
+    assert status == 0, kill["checks"]
+    assert kill["events"] == 2 and kill["frames_finished"] == 24 and kill["camera_frames_missing"] == 0
+    assert kill["loss_after_s_max"] < 0.5 and kill["poses_equal_where_no_camera_missing"]
+    assert all("connection closed" in e["loss_reason"] for e in kill["per_event"])
+
+
+@pytest.mark.slow
+def test_every_fault_run_at_a_small_size(tmp_path):
+    """All three runs, scaled down (the faster tests above, test_distributed's
+    stopped worker and test_resume's killed coordinator cover what they check)."""
+    import json
+
+    out = tmp_path / "faults.json"
+    status = _fault_runs().main(["--frames", "60", "--events", "2", "--period", "2", "--workers", "3",
+                                 "--cameras", "2", "--size", "48", "--stop-s", "3", "--stop-after", "2",
+                                 "--stop-tail", "1", "--work", str(tmp_path), "--json", str(out)])
+    summary = json.loads(out.read_text())
+    assert status == 0, {r: summary[r]["checks"] for r in ("kill", "stop", "coordinator")}
+    assert summary["stop"]["detection_s"] <= 2.0 and summary["coordinator"]["every_frame_once"]

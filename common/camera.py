@@ -169,8 +169,17 @@ class Camera:
             dist = np.append(dist, 0.0)
         if dist.shape != (5,) or not np.all(np.isfinite(dist)):
             raise FormatError(path, f"{key}.distortions", f"expected 5 finite values, got {d.get('distortions')}")
-        return cls(str(d.get("name", key)), (int(size[0]), int(size[1])), K, dist,
-                   need("rotation", (3,)), need("translation", (3,)))
+        rotation = need("rotation", (3,))
+        # finite components whose angle overflows (above ~1e154) make no rotation matrix
+        with np.errstate(over="ignore", invalid="ignore"):
+            try:
+                R = rodrigues_to_matrix(rotation)
+            except ValueError:
+                R = None
+        if R is None or not np.all(np.isfinite(R)):
+            raise FormatError(path, f"{key}.rotation", f"not a rotation: its angle |{rotation.tolist()}| overflows")
+        return cls(str(d.get("name", key)), (int(size[0]), int(size[1])), K, dist, rotation,
+                   need("translation", (3,)))
 
 
 def load_calibration(path: str | Path) -> list[Camera]:

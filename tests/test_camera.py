@@ -75,6 +75,9 @@ def test_calibration_round_trip(tmp_path):
     ('[cam_0]\nname="cam_0"\nsize=[128,128]\nrotation=[0,0,0]\ntranslation=[0,0,1]\n', "cam_0.matrix"),
     ('[cam_0]\nsize=[128,-1]\nmatrix=[[1,0,0],[0,1,0],[0,0,1]]\nrotation=[0,0,0]\ntranslation=[0,0,1]\n', "cam_0.size"),
     ('[cam_0]\nsize=[8,8]\nmatrix=[[1,0,0],[0,1,0],[0,0,1]]\nrotation=[0,0]\ntranslation=[0,0,1]\n', "cam_0.rotation"),
+    # finite, but its angle overflows: no rotation matrix (a bit flip the protocol fuzz found)
+    ('[cam_0]\nsize=[8,8]\nmatrix=[[1,0,0],[0,1,0],[0,0,1]]\nrotation=[-3.2e154,0,0]\ntranslation=[0,0,1]\n',
+     "cam_0.rotation"),
     ('[cam_0]\nsize=[8,8]\nmatrix=[[1,0,0],[0,1,0],[0,0,1]]\ndistortions=[1,2]\nrotation=[0,0,0]\ntranslation=[0,0,1]\n', "cam_0.distortions"),
 ])
 def test_calibration_errors_name_file_and_field(tmp_path, text, field):

@@ -256,6 +256,10 @@ def test_bad_bodies_are_refused():
     with pytest.raises(ProtocolError, match="matrix"):
         decode([msgpack.packb(cfg)])
     cfg = _header(_wire(encode(_configure(), SESSION)))
+    cfg["body"]["cameras"][0]["rotation"][0] = -3.2e154  # finite, but no rotation: the worker could not use it
+    with pytest.raises(ProtocolError, match="rotation"):
+        decode([msgpack.packb(cfg)])
+    cfg = _header(_wire(encode(_configure(), SESSION)))
     cfg["body"]["chamfer"]["metric"] = "psnr"
     with pytest.raises(ProtocolError, match="metric"):
         decode([msgpack.packb(cfg)])

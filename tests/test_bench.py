@@ -182,3 +182,35 @@ def test_filter_bench_stand_in_answers_every_batch_of_the_filter() -> None:
         assert "kalman" in str(exc) and "motion" in str(exc)
     else:
         raise AssertionError("an unknown model was accepted")
+
+
+def test_fuzz_bench_sends_its_messages_and_finds_the_targets_well(tmp_path) -> None:
+    """A few hundred fuzzed messages at a live coordinator and a live worker: each
+    probe answered, neither process died, and the messages reached the decoders'
+    checks (their ERROR codes came back)."""
+    out = tmp_path / "fuzz.json"
+    result = CliRunner().invoke(bench, ["--fuzz", "300", "--probe-every", "100", "--json", str(out)])
+    assert result.exit_code == 0, result.output
+    report = json.loads(out.read_text())
+    assert report["mode"] == "fuzz"
+    by = {r["target"]: r for r in report["fuzz"]}
+    assert set(by) == {"coordinator", "worker"}
+    for target, r in by.items():
+        assert r["sent"] == 300 and r["ok"], (target, r["notes"])
+        assert (r["crashes"], r["hangs"], r["wrong_answers"]) == (0, 0, 0), target
+        assert r["probes"] == 4 and r["rss_start_mib"] > 0 and r["rss_end_mib"] > 0, target
+        codes = {k for k in r["replies"] if k.startswith("ERROR ")}
+        assert {"ERROR garbage", "ERROR truncated", "ERROR field"} <= codes, (target, codes)
+        assert set(r["mutations"]) == {"truncate", "bit flips", "field", "payload", "frames", "splice", "random"}
+    assert by["worker"]["replies"]["PONG"] >= 4 and by["coordinator"]["replies"]["CONFIGURE"] >= 4
+
+
+def test_fuzz_never_sends_a_worker_what_ends_it_by_design() -> None:
+    from common.protocol import Bye, Error, Ping, encode
+    from coordinator.bench.fuzz import worker_ending
+
+    assert worker_ending(encode(Bye("x"), "s"))
+    assert worker_ending(encode(Error("refused", "x"), "s"))
+    assert worker_ending(encode(Error("version", "x"), "s", version=2))
+    assert not worker_ending(encode(Error("state", "x"), "s"))
+    assert not worker_ending(encode(Ping(1), "s")) and not worker_ending([b"\xc1"])

@@ -4,8 +4,10 @@ Kernel mode (default) times, in one run so that ratios are honest, the numpy
 reference, the naive OpenCV pipeline, the Warp kernel on the CPU (one thread,
 and split over every core) and on CUDA when present, for each image size and
 batch, on the same bench scene (``coordinator.bench.scene``).  ``--end-to-end`` times
-``run_track`` instead (``coordinator.bench.e2e``).  Benchmarks are commands, not tests:
-nothing here asserts a speed.
+``run_track`` instead (``coordinator.bench.e2e``); ``--fuzz N`` sends N fuzzed
+messages to a live coordinator and a live worker (``coordinator.bench.fuzz``)
+and fails when one crashed, hung or answered wrong.  Benchmarks are commands,
+not tests: nothing here asserts a speed.
 """
 from __future__ import annotations
 
@@ -128,12 +130,24 @@ def _table(measurements: list, backends: list[str]) -> str:
                    "--cameras, --frames; --repeats trials).")
 @click.option("--busy-ms", type=click.FloatRange(0), default=1.2, show_default=True,
               help="--filter only: how long the stand-in evaluator sleeps a batch (not in the figure).")
+@click.option("--fuzz", "fuzz_n", type=click.IntRange(1), default=None,
+              help="Send N fuzzed messages (mutations of valid ones) to a live coordinator with a tracking loop "
+                   "and to a live worker; report crashes, hangs and their memory.")
+@click.option("--fuzz-targets", default="coordinator,worker", show_default=True,
+              help="--fuzz only: which processes to fuzz.")
+@click.option("--probe-every", type=click.IntRange(1), default=500, show_default=True,
+              help="--fuzz only: a valid request (REGISTER to the coordinator; PING and EVAL to the worker) "
+                   "after every this many messages, which must be answered within --timeout.")
+@click.option("--timeout", "timeout_s", type=click.FloatRange(0, min_open=True), default=10.0, show_default=True,
+              help="--fuzz only: seconds a probe may take before it counts as a hang.")
+@click.option("--fuzz-logs", type=click.Path(file_okay=False), default=None,
+              help="--fuzz only: keep the fuzzed processes' logs in DIR (coordinator.log, worker.log).")
 @kernel_option("Applies to every Warp backend timed (a field only CUDA takes, e.g. block_dim, wants --devices "
                "cuda), and --end-to-end to its evaluator or its --workers.")
 @friendly(warp=True)
 def bench(sizes, batches, cameras, devices, repeats, numpy_batch, opencv_batch, threads, json_out, quick,
           end_to_end, particles, repeat, size, frames, device, workers, seq, spin_s, trace_dir, transport,
-          filter_only, busy_ms, kernel):
+          filter_only, busy_ms, fuzz_n, fuzz_targets, probe_every, timeout_s, fuzz_logs, kernel):
     """Comparisons per second of the numpy reference, the naive OpenCV pipeline and the
     Warp kernel (CPU, CUDA), or with --end-to-end the tracker's frames per second."""
     import warp as wp
@@ -149,8 +163,8 @@ def bench(sizes, batches, cameras, devices, repeats, numpy_batch, opencv_batch, 
             size, particles, repeat, frames = 32, 16, 2, 2
     has_cuda = wp.get_cuda_device_count() > 0
     warp_devices = ["cpu"] + (["cuda:0"] if "cuda" in device_list and has_cuda else [])
-    if end_to_end + transport + filter_only > 1:
-        raise click.UsageError("--end-to-end, --transport and --filter are modes: give one")
+    if end_to_end + transport + filter_only + (fuzz_n is not None) > 1:
+        raise click.UsageError("--end-to-end, --transport, --filter and --fuzz are modes: give one")
     if trace_dir and not (end_to_end and workers):
         raise click.UsageError("--trace times the round trips to render workers: give --end-to-end --workers N")
     from common.netpoll import AUTO_SPIN_S
@@ -158,6 +172,22 @@ def bench(sizes, batches, cameras, devices, repeats, numpy_batch, opencv_batch, 
     overrides = {}
     for d in [device] if end_to_end else [d for d in ("cpu", "cuda") if d in device_list] or ["cpu"]:
         overrides = kernel_overrides(kernel, d)
+    if fuzz_n is not None:
+        from coordinator.bench.fuzz import run_fuzz
+
+        targets = tuple(t.strip() for t in fuzz_targets.split(",") if t.strip())
+        bad = [t for t in targets if t not in ("coordinator", "worker")]
+        if bad or not targets:
+            raise click.BadParameter(f"expected coordinator and/or worker, got {fuzz_targets!r}",
+                                     param_hint="--fuzz-targets")
+        report = {"schema": "phalanx-bench/1", "mode": "fuzz", "command": command, **environment(["cpu"])}
+        results = run_fuzz(fuzz_n, targets, probe_every, timeout_s, log=click.echo, log_dir=fuzz_logs)
+        report["fuzz"] = [r.to_dict() for r in results]
+        if json_out:
+            _write_json(json_out, report)
+        if not all(r.ok for r in results):
+            raise click.ClickException("the fuzz found a crash, a hang or a wrong answer (above)")
+        return
     if filter_only:
         from coordinator.bench.filter import run_filter
 
@@ -196,12 +226,16 @@ def bench(sizes, batches, cameras, devices, repeats, numpy_batch, opencv_batch, 
             _ints(sizes, "--sizes"), _ints(batches, "--batches"), cameras, device_list, repeats,
             numpy_batch, opencv_batch, threads, command, overrides)]
     if json_out:
-        from pathlib import Path
+        _write_json(json_out, report)
 
-        from common.atomic import atomic_write_bytes
 
-        atomic_write_bytes(Path(json_out), (json.dumps(report, indent=1) + "\n").encode())
-        click.echo(f"wrote {json_out}")
+def _write_json(path: str, report: dict) -> None:
+    from pathlib import Path
+
+    from common.atomic import atomic_write_bytes
+
+    atomic_write_bytes(Path(path), (json.dumps(report, indent=1) + "\n").encode())
+    click.echo(f"wrote {path}")
 
 
 def _kernels(sizes, batches, cameras, devices, repeats, numpy_batch, opencv_batch, threads, command, kernel):

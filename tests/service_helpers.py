@@ -31,13 +31,13 @@ class RawWorker:
 
     session = "feedfacecafebeef"
 
-    def __init__(self) -> None:
+    def __init__(self, timeout_s: float = 30, threads: int | None = None) -> None:
         self.ctx = zmq.Context()
         self.router = self.ctx.socket(zmq.ROUTER)
         self.router.setsockopt(zmq.LINGER, 0)
         port = self.router.bind_to_random_port("tcp://127.0.0.1")
-        self.proc = subprocess.Popen(worker_command(f"tcp://127.0.0.1:{port}", "cpu", "w0", timeout_s=30),
-                                     stderr=subprocess.PIPE, text=True)
+        self.proc = subprocess.Popen(worker_command(f"tcp://127.0.0.1:{port}", "cpu", "w0", timeout_s=timeout_s,
+                                                    threads=threads), stderr=subprocess.PIPE, text=True)
         self.ident = b""
         self.log = ""
 

@@ -230,3 +230,43 @@ def test_every_fault_run_at_a_small_size(tmp_path):
     summary = json.loads(out.read_text())
     assert status == 0, {r: summary[r]["checks"] for r in ("kill", "stop", "coordinator")}
     assert summary["stop"]["detection_s"] <= 2.0 and summary["coordinator"]["every_frame_once"]
+
+
+def test_a_worker_busy_longer_than_its_timeout_stays_while_the_coordinator_talks(seq):
+    """A request that keeps a worker busy longer than its --timeout (here 1 s; a
+    cold kernel compile can outlast the default 60 s) while the coordinator
+    goes on PINGing it: the PINGs wait in its socket, so it must not take the
+    coordinator for gone once it is done, but answer them and stay."""
+    from common.protocol import Configure, Eval, Frame, Ping, Pong, Result, encode
+    from common.render import ChamferSettings
+    from service_helpers import RawWorker
+
+    sq, cams, shape, poses = _rig(seq)
+    busy = np.repeat(poses, 40000 // len(poses), axis=0)
+    with RawWorker(timeout_s=1, threads=1) as w:
+        w.register()
+        w.send(*encode(Configure(w.session, "w0", shape, [c.name for c in cams], (0, 1), cams, cams[0].size,
+                                 ChamferSettings(), (0, 1), 0.001), w.session))
+        w.send(*encode(Frame(3, (0, 1), sq.read_silhouettes(3)), w.session))
+        w.send(*encode(Eval(1, 3, (0, 1), 0, busy), w.session))
+        result, pongs, seq_no = None, set(), 0
+        end = time.monotonic() + 90
+        while result is None:
+            assert time.monotonic() < end, "no RESULT"
+            seq_no += 1
+            w.send(*encode(Ping(seq_no), w.session))
+            if w.router.poll(200):
+                msg = w.recv()
+                if isinstance(msg, Result):
+                    result = msg
+                elif isinstance(msg, Pong):
+                    pongs.add(msg.seq)
+        assert result.seconds > 1.0, f"the request took {result.seconds:.2f} s: too quick to test the timeout"
+        while len(pongs) < seq_no:
+            msg = w.recv(5000)
+            assert isinstance(msg, Pong), msg
+            pongs.add(msg.seq)
+        w.send(*encode(Ping(seq_no + 1), w.session))
+        assert w.recv(5000).seq == seq_no + 1
+        assert w.proc.poll() is None
+    assert "nothing from the coordinator" not in w.log

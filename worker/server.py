@@ -305,7 +305,8 @@ class WorkerServer:
                 if self._send(sock, register, block=False):
                     last_register = now
             # awake for the rest of the spin window after the last message, then asleep
-            for s, _ in poll(poller, 0.1, spin_left(last_active, spin, now)):
+            events = poll(poller, 0.1, spin_left(last_active, spin, now))
+            for s, _ in events:
                 if s is monitor:
                     from zmq.utils.monitor import recv_monitor_message
 
@@ -329,7 +330,9 @@ class WorkerServer:
                 if status is not None:
                     return status
                 last_active = time.monotonic()
-            if time.monotonic() - last_heard > timeout:
+            # silent only when nothing is waiting: what came while this worker was busy
+            # (a request whose kernels compile can take longer than the timeout) is queued
+            if not events and time.monotonic() - last_heard > timeout:
                 self.log(f"nothing from the coordinator for {timeout:.0f} s; exiting "
                          f"({self.served} requests served)")
                 return EXIT_GONE

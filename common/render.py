@@ -261,6 +261,20 @@ def record_covers(record: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarra
     return np.sqrt(fx * fx + fy * fy) - q[5] < 0
 
 
+def forearm_covers(record: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Pixels (u, v) inside one forearm record (a capsule record's layout) in
+    float32 as the kernels test them (``worker.sdf.forearm_covers``): within r
+    of the segment and not before its start, a flat end across the arm."""
+    q = np.asarray(record, dtype=np.float32)
+    dx = np.asarray(u, dtype=np.float32) - q[0]
+    dy = np.asarray(v, dtype=np.float32) - q[1]
+    s = (dx * q[2] + dy * q[3]) * q[4]
+    t = np.minimum(s, np.float32(1))
+    fx = dx - t * q[2]
+    fy = dy - t * q[3]
+    return (s >= 0) & (np.sqrt(fx * fx + fy * fy) - q[5] < 0)
+
+
 def check_primitives(caps: np.ndarray, polys: np.ndarray, poly_r: np.ndarray) -> tuple[int, int]:
     """Validate batched primitive shapes; return (P, C)."""
     check_shape("caps", caps, (None, None, NUM_CAPSULES, 5))
@@ -297,6 +311,6 @@ def reference_distances(
         dist_camera = camera_distance_transform(sil, penalty)
         for p in range(num_candidates):
             sdf = render_sdf(caps[p, c], polys[p, c], poly_r[p, c], (width, height))
-            explained = record_covers(forearm[p, c], x, y) if settings.forearm_on else None
+            explained = forearm_covers(forearm[p, c], x, y) if settings.forearm_on else None
             out[c, p] = distance_from_sdf(sdf, dist_camera, sil, settings, explained)
     return out

@@ -126,12 +126,15 @@ def cut_beyond_wrist(silhouettes: np.ndarray, pose: np.ndarray, shape: HandShape
 # the forearm), the cut keeps the forearm under the estimate's rendering and
 # every candidate is scored on those pixels, the truth's too (README,
 # "Results").  ``ChamferSettings.forearm`` instead gives each candidate its own
-# forearm: in every camera, a capsule from ``margin`` world units proximal of
+# forearm: in every camera, a band from ``margin`` world units proximal of
 # the candidate's wrist along its hand axis to beyond the image, of the
-# cylinder's radius projected at its near end.  A silhouette pixel inside it is
-# explained (it adds 0 to the camera half of eq. 2.1, as a pixel of the hand
-# does); nothing of it is rendered, so the rendered half does not ask for a
-# forearm the camera does not see (a sleeve, the image border).
+# cylinder's radius projected at its near end, ending flat across the arm
+# where it starts (``common.render.forearm_covers``: a capsule's record, less
+# its round cap there, which would reach a forearm's radius, 3-5 cm, back
+# into the palm).  A silhouette pixel inside it is explained (it adds 0 to the
+# camera half of eq. 2.1, as a pixel of the hand does); nothing of it is
+# rendered, so the rendered half does not ask for a forearm the camera does
+# not see (a sleeve, the image border).
 
 
 def forearm_capsules(poses: np.ndarray, shape: HandShape, cameras: list[Camera], margin: float) -> np.ndarray:

@@ -9,7 +9,7 @@ import pytest
 from common.gestures import gesture_pose
 from common.hand import HandShape
 from common.primitives import pose_primitives
-from common.render import (ChamferSettings, capsule_records, primitive_sdfs, record_covers, reference_distances,
+from common.render import (ChamferSettings, capsule_records, forearm_covers, primitive_sdfs, reference_distances,
                            render_sdf)
 from common.rig import default_rig
 from common.wrist import forearm_capsules
@@ -40,7 +40,7 @@ def forearm_scene():
     prims = pose_primitives(pose[None], shape, cams)
     v, u = np.mgrid[0:SIZE[1], 0:SIZE[0]]
     sils = np.stack([(render_sdf(prims.caps[0, c], prims.polys[0, c], prims.poly_r[0, c], SIZE) < 0)
-                     | record_covers(capsule_records(own[c]), u, v) for c in range(len(cams))])
+                     | forearm_covers(capsule_records(own[c]), u, v) for c in range(len(cams))])
     rng = np.random.default_rng(21)
     poses = np.vstack([pose, pose + rng.normal(0.0, 4.0, (5, 27)) * np.r_[np.ones(24), 0.3 * np.ones(3)]])
     arms = forearm_capsules(poses, shape, cams, 1.5)
@@ -92,7 +92,7 @@ def test_the_scene_has_every_case() -> None:
     for p in range(6):
         for c in range(3):
             r = render_sdf(prims.caps[p, c], prims.polys[p, c], prims.poly_r[p, c], SIZE)
-            arm = record_covers(capsule_records(arms[p, c]), u, v)
+            arm = forearm_covers(capsule_records(arms[p, c]), u, v)
             explained[p, c] = np.count_nonzero(sils[c] & arm & (r >= 0))
             if p == 5:
                 decided[c] = decided_covered(prims, p, c, sils[c], arm)
@@ -127,7 +127,7 @@ def test_block_walks_take_the_candidates_forearms(monkeypatch, device: str, metr
     if metric == "half_camera":
         np.testing.assert_allclose(got["on"][:, 0], 0.0, atol=1e-6)
     np.testing.assert_array_equal(got["on"][:, [3, 4]], got["off"][:, [3, 4]])
-    assert np.all(got["on"][:, [0, 1, 2, 5]] < got["off"][:, [0, 1, 2, 5]] - 0.05), got
+    assert np.all(got["on"][:, [0, 1, 2, 5]] < got["off"][:, [0, 1, 2, 5]] - 0.02), got
 
 
 @pytest.mark.parametrize("layout", ["sweep-raster-patch", "sweep-raster-sil"])

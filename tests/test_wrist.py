@@ -144,7 +144,7 @@ def test_a_silhouette_of_hand_and_forearm_is_explained_only_with_the_forearm():
     with ChamferSettings.forearm (every silhouette pixel is its hand's or its
     forearm's), more without; the Warp CPU kernel gives the numpy reference's
     numbers for other candidates too; metrics without a camera half ignore it."""
-    from common.render import ChamferSettings, capsule_records, record_covers
+    from common.render import ChamferSettings, capsule_records, forearm_covers
     from common.wrist import forearm_capsules
     from worker.evaluators import LocalEvaluator
 
@@ -155,7 +155,7 @@ def test_a_silhouette_of_hand_and_forearm_is_explained_only_with_the_forearm():
     rec = capsule_records(forearm_capsules(pose, shape, cams, 1.5))[0]
     v, u = np.mgrid[0:SIZE[1], 0:SIZE[0]]
     sils = np.stack([(render_sdf(prims.caps[0, c], prims.polys[0, c], prims.poly_r[0, c], SIZE) < 0)
-                     | record_covers(rec[c], u, v) for c in range(len(cams))])
+                     | forearm_covers(rec[c], u, v) for c in range(len(cams))])
     rng = np.random.default_rng(8)
     poses = np.vstack([pose, pose + rng.normal(0, 3, (5, 27))]).astype(np.float32)
     out = {}
@@ -170,6 +170,20 @@ def test_a_silhouette_of_hand_and_forearm_is_explained_only_with_the_forearm():
     for name in ("off", "on", "ssd"):
         np.testing.assert_allclose(out[name, "warp"], out[name, "numpy"], rtol=1e-4, atol=1e-3)
     np.testing.assert_array_equal(out["ssd", "warp"], out["ssd off", "warp"])
+
+
+def test_the_forearm_ends_flat_where_it_starts():
+    """A forearm explains no pixel before its start: not the round cap of a
+    capsule, which would reach a forearm's radius back into the palm."""
+    from common.render import capsule_records, forearm_covers, record_covers
+
+    rec = capsule_records(np.array([20.0, 20.0, 60.0, 20.0, 8.0]))
+    v, u = np.mgrid[0:40, 0:80]
+    flat, round_ = forearm_covers(rec, u, v), record_covers(rec, u, v)
+    assert not flat[:, :20].any() and flat[20, 20:61].all() and flat[13, 30] and not flat[11, 30]
+    # beyond the start the two agree; before it only the capsule's cap covers
+    np.testing.assert_array_equal(flat[:, 20:], round_[:, 20:])
+    assert round_[20, 13:20].all()
 
 
 def test_forearm_settings_are_checked_and_travel():

@@ -26,7 +26,7 @@ from .chamfer import METRIC_HALF_CAMERA, METRIC_HALF_RENDERED
 from .frame_tables import PIXEL_MASK, PIXEL_SHIFT, TILE, FrameTables, span_shift
 from .lanes import SerialLane
 from .raster import WORD_BITS, mark_band, scratch_base, word_sums
-from .sdf import CompactPrims, capsule_distance
+from .sdf import CompactPrims, forearm_covers
 from .tiles import FIRST, bounded_sdf, pixel_reach, tile_corner, tile_decision, walk_box
 
 @wp.func
@@ -84,7 +84,7 @@ def queued_sums(prims: Any, p: int, c: int, lanes: Any, centres: Any, plan: wp.v
     v = float(packed >> PIXEL_SHIFT)
     if prims.forearm_on == 1:
         # the candidate's forearm explains it: 0 to the camera half, no overlap
-        if capsule_distance(prims.forearm[p * prims.num_cameras + c], u, v) < 0.0:
+        if forearm_covers(prims, p, c, u, v):
             return wp.vec2(0.0, 0.0)
     r = bounded_sdf(prims, p, c, lanes, centres, int(plan[0]), near, u, v, pixel_reach(u, v, plan[2], plan[3]))
     if r < 0.0:

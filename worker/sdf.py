@@ -209,9 +209,21 @@ def capsule_distance(q: vec8f, px: float, py: float) -> float:
 
 @wp.func
 def forearm_covers(prims: CompactPrims, p: int, c: int, px: float, py: float) -> bool:
-    """Whether the forearm of (p, c) (its capsule record in ``prims.forearm``)
-    covers (px, py), as ``common.render.record_covers`` tests it."""
-    return capsule_distance(prims.forearm[p * prims.num_cameras + c], px, py) < 0.0
+    """Whether the forearm of (p, c) (its record in ``prims.forearm``, a
+    capsule's layout) covers (px, py), as ``common.render.forearm_covers``
+    tests it: within r of the segment and not before its start a, so that the
+    forearm ends flat across the arm where it starts instead of reaching a
+    radius back into the palm."""
+    q = prims.forearm[p * prims.num_cameras + c]
+    dx = px - q[0]
+    dy = py - q[1]
+    s = (dx * q[2] + dy * q[3]) * q[4]
+    if s < 0.0:
+        return False
+    t = wp.min(s, 1.0)
+    fx = dx - t * q[2]
+    fy = dy - t * q[3]
+    return wp.sqrt(fx * fx + fy * fy) - q[5] < 0.0
 
 
 @wp.func

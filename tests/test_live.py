@@ -392,10 +392,14 @@ def test_a_camera_that_goes_away_and_comes_back(take, tmp_path):
     assert load_tracks(out).complete
 
 
-def test_live_through_two_local_workers_tracks_as_in_process(take, tmp_path):
-    """`phalanx live --workers 2`: the render service of `phalanx track --workers`,
-    the poses those of the same frames tracked in process."""
-    seq, _, pose0 = take
+def test_live_through_two_local_workers_tracks_as_in_process(tmp_path):
+    """`phalanx live --workers 2` on a 5-camera take replayed at 30 fps with 2%
+    of frames dropped: the render service of `phalanx track --workers`, every
+    processed frame's pose published, those of the same frames tracked in process."""
+    seq = tmp_path / "seq5"
+    synthesize(seq, SynthSettings(num_cameras=5, image_size=48, frames=40, seed=4), progress=False)
+    pose0 = tmp_path / "pose0.npy"
+    np.save(pose0, Sequence.open(seq).truth().poses[0])
     source, poses_at = f"tcp://127.0.0.1:{free_port()}", f"tcp://127.0.0.1:{free_port()}"
     out = tmp_path / "live.npz"
     live = _live(seq, pose0, [source], poses_at, "--out", out, "--workers", 2, "--heartbeat", 0.2)
@@ -421,6 +425,9 @@ def test_live_through_two_local_workers_tracks_as_in_process(take, tmp_path):
     np.testing.assert_array_equal(offline.frames, tracks.frames)
     np.testing.assert_array_equal(offline.cameras_used, tracks.cameras_used)
     np.testing.assert_allclose(offline.poses, tracks.poses, rtol=1e-6, atol=1e-6)
+    assert len(tracks.camera_names) == 5
+    # what the subscriber got is what was written, frame by frame
+    assert [p["frame"] for p in poses] == [int(f) for f in tracks.frames]
 
 
 def test_watch_counts_poses_latency_and_bad_messages():

@@ -13,7 +13,7 @@ from common.render import (ChamferSettings, capsule_records, forearm_covers, pri
                            render_sdf)
 from common.rig import default_rig
 from common.wrist import forearm_capsules
-from tests.test_pose_chamfer import DEVICES, cpu_blocks, layout_config
+from test_pose_chamfer import DEVICES, cpu_blocks, layout_config
 from worker import pose_chamfer
 from worker.evaluators import LocalEvaluator
 from worker.frame_tables import TilingOrder, silhouette_patches

@@ -74,6 +74,22 @@ def test_module_options_come_from_the_config() -> None:
                                        "lineinfo": True}
 
 
+
+def test_the_cpu_compiles_one_kernel_for_configs_that_differ_only_in_cuda_options() -> None:
+    from worker.pose_chamfer import layout_kernel
+
+    cuda = KernelConfig.from_dict({"lineinfo": True}, "cuda")
+    other = dataclasses.replace(cuda, fast_math=False, max_registers=None, lineinfo=False)
+    assert cuda.compiled_on("cuda") is cuda
+    assert cuda.compiled_on("cpu") == other.compiled_on("cpu") == other
+    # one Warp kernel (one module, one compile) on the CPU; two on CUDA, where the options change the code
+    assert layout_kernel(cuda, device="cpu") is layout_kernel(other, device="cpu")
+    assert layout_kernel(cuda, device="cuda") is not layout_kernel(other, device="cuda")
+    # a change that alters the CPU's code still makes a kernel of its own
+    wider = dataclasses.replace(other, layout="sweep-raster-sil")
+    assert layout_kernel(wider, device="cpu") is not layout_kernel(other, device="cpu")
+
+
 # --- --kernel NAME=VALUE: what the commands hand to KernelConfig.from_dict ----------
 
 def test_kernel_flags_parse_by_type_and_read_back() -> None:

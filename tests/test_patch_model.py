@@ -10,8 +10,8 @@ from gpu_tools import ROOT, load
 
 from common.primitives import pose_primitives
 from coordinator.bench.scene import bench_scene
-from tests.test_patch_walk import patch_decisions_kernel
-from tests.test_pixel_bounds import records_of
+from test_patch_walk import patch_decisions_kernel
+from test_pixel_bounds import records_of
 from worker.frame_tables import PATCH_WIDTH, SilhouetteFrame, TilingOrder, frame_patches
 
 model = load("patch_model")

@@ -15,9 +15,9 @@ from common.hand import HandShape
 from common.primitives import pose_primitives
 from common.render import METRICS, ChamferSettings, _pixel_grid, primitive_sdfs
 from worker.evaluators import LocalEvaluator
-from tests.test_pixel_bounds import records_of
-from tests.test_pose_chamfer import cpu_blocks, layout_config, odd_rig, random_poses, scene
-from tests.test_raster import framed
+from test_pixel_bounds import records_of
+from test_pose_chamfer import cpu_blocks, layout_config, odd_rig, random_poses, scene
+from test_raster import framed
 from worker.frame_tables import PATCH_PIXELS, PATCH_WIDTH, TILE_SIZE, FrameTables, SilhouetteFrame, TilingOrder, \
     frame_patches, silhouette_patches
 from worker.chamfer_cuda import patch_decision

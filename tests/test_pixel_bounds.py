@@ -15,7 +15,7 @@ import warp as wp
 from common.hand import HandShape
 from common.primitives import pose_primitives
 from common.render import METRICS
-from tests.test_pose_chamfer import cpu_blocks, layout_config, odd_rig, random_poses
+from test_pose_chamfer import cpu_blocks, layout_config, odd_rig, random_poses
 from worker.frame_tables import SilhouetteFrame
 from worker.lanes import BlockLanes
 from worker.pose_chamfer import LAYOUTS, layout_kernel
@@ -220,10 +220,11 @@ def test_coverage_and_overlap_are_one_test(coarse: int) -> None:
             inputs = [prims, frame.tables, METRICS.index(metric), 1.0, 1.0, 100.0]
             with cpu_blocks(spec.blocks):
                 if spec.blocks:
-                    wp.launch_tiled(layout_kernel(config), dim=(1, 1), inputs=inputs, outputs=[out], block_dim=32,
-                                    device="cpu")
+                    wp.launch_tiled(layout_kernel(config, device="cpu"), dim=(1, 1), inputs=inputs, outputs=[out],
+                                    block_dim=32, device="cpu")
                 else:
-                    wp.launch(layout_kernel(config), dim=(1, 1, 1), inputs=inputs, outputs=[out], device="cpu")
+                    wp.launch(layout_kernel(config, device="cpu"), dim=(1, 1, 1), inputs=inputs, outputs=[out],
+                              device="cpu")
             got.append(float(out.numpy()[0, 0]))
         if metric == "ssd":
             assert len(set(got)) == 1, got

@@ -13,7 +13,7 @@ import pytest
 import warp as wp
 
 from common.render import NUM_CAPSULES, _polygon_signed_distance
-from tests.test_pixel_bounds import load_prims
+from test_pixel_bounds import load_prims
 from worker.sdf import FAR, RECORDS, CompactPrims, box_of, masked_sdf, polygon_distance, prim_covers, vec8f, write_records
 
 DEVICES = ["cpu"] + (["cuda:0"] if wp.get_cuda_device_count() > 0 else [])

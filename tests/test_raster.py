@@ -12,9 +12,9 @@ from common.hand import HandShape
 from common.primitives import pose_primitives
 from common.render import ChamferSettings
 from worker.evaluators import LocalEvaluator
-from tests.test_pixel_bounds import masked_covers, records_of
-from tests.test_polygon_records import SHAPES, lone_polygon
-from tests.test_pose_chamfer import cpu_blocks, frame_silhouettes, layout_config, odd_rig, random_poses, scene
+from test_pixel_bounds import masked_covers, records_of
+from test_polygon_records import SHAPES, lone_polygon
+from test_pose_chamfer import cpu_blocks, frame_silhouettes, layout_config, odd_rig, random_poses, scene
 from worker.frame_tables import SilhouetteFrame
 from worker.kernel_config import KernelConfig
 from worker.lanes import block_lanes, serial_lane

@@ -191,8 +191,8 @@ def warp_distances(caps: np.ndarray, polys: np.ndarray, poly_r: np.ndarray, sils
     """(C, P) float32 of ``layout``'s chamfer kernel given primitives (not poses):
     their records, the frame's tables and one launch, as ``WarpPoseChamfer``
     makes them (a block layout on the CPU with ``enable_cpu_blocks``)."""
-    from tests.test_pixel_bounds import records_of
-    from tests.test_pose_chamfer import cpu_blocks
+    from test_pixel_bounds import records_of
+    from test_pose_chamfer import cpu_blocks
     from worker.frame_tables import SilhouetteFrame
     from worker.kernel_config import KernelConfig
     from worker.pose_chamfer import LAYOUTS, layout_kernel
@@ -213,10 +213,11 @@ def warp_distances(caps: np.ndarray, polys: np.ndarray, poly_r: np.ndarray, sils
               float(penalty)]
     with cpu_blocks(spec.blocks):
         if spec.blocks:
-            wp.launch_tiled(layout_kernel(config), dim=(num_p, num_cameras), inputs=inputs, outputs=[out],
-                            block_dim=config.block_dim, device=device)
+            wp.launch_tiled(layout_kernel(config, device=device), dim=(num_p, num_cameras), inputs=inputs,
+                            outputs=[out], block_dim=config.block_dim, device=device)
         else:
-            wp.launch(layout_kernel(config), dim=(num_p, num_cameras, 1), inputs=inputs, outputs=[out], device=device)
+            wp.launch(layout_kernel(config, device=device), dim=(num_p, num_cameras, 1), inputs=inputs,
+                      outputs=[out], device=device)
     return out.numpy()
 
 

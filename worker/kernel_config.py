@@ -142,6 +142,15 @@ class KernelConfig:
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
 
+    def compiled_on(self, device: Any) -> "KernelConfig":
+        """The config that ``device`` compiles: on the CPU, ``max_registers``,
+        ``fast_math`` and ``lineinfo`` reset, since Warp's CPU build takes none
+        of them, so that configs which differ only there share one compiled
+        module (each CPU compile costs tens of seconds)."""
+        if is_cuda(device):
+            return self
+        return dataclasses.replace(self, max_registers=None, fast_math=False, lineinfo=False)
+
     def module_options(self) -> dict:
         """The Warp module options the kernel compiles with (``chamfer.chamfer_kernel``):
         forward only, loops of at most 4 iterations unrolled (a loop over the

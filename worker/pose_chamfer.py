@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import importlib
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import warp as wp
@@ -63,12 +64,15 @@ LAYOUTS = {
 _KERNELS: dict[tuple, wp.Kernel] = {}
 
 
-def layout_kernel(config: KernelConfig, forearm: bool = False) -> wp.Kernel:
-    """The chamfer kernel of ``config``'s layout, compiled with its options.
+def layout_kernel(config: KernelConfig, forearm: bool = False, device: Any = None) -> wp.Kernel:
+    """The chamfer kernel of ``config``'s layout, compiled with its options
+    (those that ``device`` compiles, ``KernelConfig.compiled_on``; None: all).
     ``forearm``: the candidates' forearms enter the camera half
     (``ChamferSettings.forearm_on``); the CPU kernel reads them at run time
     (``CompactPrims.forearm_on``), the CUDA kernels have a variant of their own
     (``chamfer_cuda.FOREARM_WALKS``), so that the one without keeps its code."""
+    if device is not None:
+        config = config.compiled_on(device)
     module = importlib.import_module(f"{__package__}.{LAYOUTS[config.layout].module}")
     # a module without FOREARM_WALKS (the CPU kernel's) has one kernel for both
     forearm = bool(forearm) and hasattr(module, "FOREARM_WALKS")
@@ -141,7 +145,7 @@ class WarpPoseChamfer:
         with wp.ScopedDevice(self.device):
             self._hand = hand_model(shape, self.device)
             self._rig = camera_rig(self.cameras, self.device)
-        self._kernel = layout_kernel(self.config, self.forearm)
+        self._kernel = layout_kernel(self.config, self.forearm, self.device)
         self.frame = SilhouetteFrame(self.image_size, len(self.cameras), self.penalty, self.device, self.coarse,
                                      patches=self._layout.patches)
         for name in self._BATCH_STATE:

@@ -12,7 +12,9 @@ The four pose values of a digit (common.pose) are applied as
 ``R = R_hand R_rest Rot(abd_axis, abd) Rot(axis_0, flex_0)``, then
 ``Rot(axis_1, flex_1)`` and ``Rot(axis_2, flex_2)`` at the next two joints.
 The palm fold turns the middle, ring and little digits (their bases and their
-chains) about ``fold_axis`` through the thumb base.
+chains) about ``fold_axis`` through the thumb base.  A hand with ``fold =
+false`` lacks that joint (the seed's 4.6): its skeleton ignores the pose's
+palm fold, as if it were 0, and the tracker keeps that value at 0.
 """
 from __future__ import annotations
 
@@ -111,6 +113,7 @@ class HandShape:
     fold_axis: np.ndarray = field(default_factory=lambda: np.array([0.0, 1.0, 0.0]))
     hand_length: float = DEFAULT_HAND_LENGTH
     hand_width: float = DEFAULT_HAND_WIDTH
+    fold: bool = True  # False: the hand has no palm-fold joint (pose value 20 is ignored)
 
     _SHAPES = {"lengths": (5, 3), "bases": (5, 3), "wrist": (2, 3), "rest_rotation": (5, 3),
                "axes": (5, 4, 3), "radii": (5, 3), "fold_axis": (3,)}
@@ -130,6 +133,9 @@ class HandShape:
         self.axes = _unit(self.axes)
         self.fold_axis = _unit(self.fold_axis)
         self.palm_radius = float(self.palm_radius)
+        if not isinstance(self.fold, (bool, np.bool_)):
+            raise ValueError(f"HandShape.fold: expected true or false, got {self.fold!r}")
+        self.fold = bool(self.fold)
 
     # --- defaults -----------------------------------------------------------
     @classmethod
@@ -178,6 +184,8 @@ class HandShape:
         d = {"hand_length": self.hand_length, "hand_width": self.hand_width,
              "palm_radius": self.palm_radius, "fold_axis": self.fold_axis.tolist(),
              "wrist_radial": self.wrist[0].tolist(), "wrist_ulnar": self.wrist[1].tolist()}
+        if not self.fold:  # written only when off: every other hand file stays as it was
+            d["fold"] = False
         for i, name in enumerate(DIGITS):
             d[name] = {"lengths": self.lengths[i].tolist(), "base": self.bases[i].tolist(),
                        "rest_rotation_deg": self.rest_rotation[i].tolist(),
@@ -211,7 +219,7 @@ class HandShape:
                         np.stack(per["rest_rotation_deg"]), np.stack(per["axes"]), np.stack(per["radii"]),
                         float(arr(d, "palm_radius", (), "")), arr(d, "fold_axis", (3,), ""),
                         float(d.get("hand_length", DEFAULT_HAND_LENGTH)),
-                        float(d.get("hand_width", DEFAULT_HAND_WIDTH)))
+                        float(d.get("hand_width", DEFAULT_HAND_WIDTH)), d.get("fold", True))
         except ValueError as e:
             field_name = str(e).split(":")[0].replace("HandShape.", "")
             raise FormatError(path, field_name, str(e)) from None
@@ -247,7 +255,8 @@ def forward_kinematics(poses: np.ndarray, shape: HandShape) -> Skeleton:
     n = len(p)
     R_hand = euler_to_matrices(p[:, 21:24])  # (N,3,3)
     pos = p[:, 24:27]
-    fold = axis_angle_matrices(shape.fold_axis, p[:, 20])  # about an axis through the thumb base
+    # about an axis through the thumb base; a hand without the joint stays unfolded
+    fold = axis_angle_matrices(shape.fold_axis, p[:, 20] if shape.fold else np.zeros(n))
     kp_local = np.zeros((n, 22, 3))
     seg_local = np.zeros((n, 15, 2, 3))
     y = np.array([0.0, 1.0, 0.0])

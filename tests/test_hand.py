@@ -141,3 +141,35 @@ def test_shape_toml_errors_name_file_and_field(tmp_path, edit, field):
     with pytest.raises(FormatError) as e:
         HandShape.load(path)
     assert "bad_hand.toml" in str(e.value) and field in str(e.value)
+
+
+def test_a_hand_without_the_fold_joint_ignores_the_pose_fold(tmp_path):
+    """fold = false (seed 4.6): no pose value 20 moves any keypoint; the thumb, index and wrist
+    are where the folding hand puts them, the folded digits where it puts them unfolded."""
+    rng = np.random.default_rng(3)
+    folding = HandShape.default()
+    rigid = HandShape(folding.lengths, folding.bases, folding.wrist, folding.rest_rotation, folding.axes,
+                      folding.radii, folding.palm_radius, folding.fold_axis, folding.hand_length,
+                      folding.hand_width, fold=False)
+    p = random_poses(rng, 6)
+    p[:, 20] = rng.uniform(10, 30, 6)  # folded well away from 0
+    flat = p.copy()
+    flat[:, 20] = 0.0
+    kp = forward_kinematics(p, rigid).keypoints
+    np.testing.assert_allclose(kp, forward_kinematics(flat, rigid).keypoints)
+    np.testing.assert_allclose(kp, forward_kinematics(flat, folding).keypoints)
+    folded = forward_kinematics(p, folding).keypoints
+    np.testing.assert_allclose(kp[:, :8], folded[:, :8])
+    np.testing.assert_allclose(kp[:, 20:], folded[:, 20:])
+    assert np.linalg.norm(kp[:, 8:20] - folded[:, 8:20], axis=-1).min() > 0.05
+    # the file says fold = false, and only then
+    rigid.save(tmp_path / "rigid.toml")
+    folding.save(tmp_path / "folding.toml")
+    assert "fold = false" in (tmp_path / "rigid.toml").read_text()
+    assert "fold =" not in (tmp_path / "folding.toml").read_text()
+    assert HandShape.load(tmp_path / "rigid.toml").fold is False
+    assert HandShape.load(tmp_path / "folding.toml").fold is True
+    (tmp_path / "bad.toml").write_text((tmp_path / "rigid.toml").read_text().replace("fold = false", "fold = 0"))
+    with pytest.raises(FormatError) as e:
+        HandShape.load(tmp_path / "bad.toml")
+    assert e.value.field == "fold"

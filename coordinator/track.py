@@ -31,13 +31,14 @@ from common.segmentation import SegmentCheck, SkinSegmenter, check_segmentable, 
 from common.sequence import Sequence
 from common.tracks import TracksWriter
 
-from coordinator.filter.dynamics import make_dynamics
+from coordinator.filter.dynamics import PinnedDofs, make_dynamics
 from coordinator.filter.sir import Evaluator, FilterSettings, ParticleFilter
 from coordinator.progress import progress as progress_of
 
 MODELS = ("simple", "constrained", "motion")
 SEGMENT_ON = ("worker", "coordinator")
 WORKING_VOLUME_HALF = 40.0  # world units around the initial position
+FOLD_DOF = 20  # the palm fold's index in a pose (common.pose)
 
 
 @dataclass
@@ -256,13 +257,26 @@ def working_volume(pose0: np.ndarray) -> np.ndarray:
     return np.stack([pose0[24:27] - WORKING_VOLUME_HALF, pose0[24:27] + WORKING_VOLUME_HALF], axis=1)
 
 
-def tracking_dynamics(settings: TrackSettings, volume: np.ndarray):
-    """The system model of ``settings``, bounded to ``volume`` (all but the simple model)."""
+def tracking_dynamics(settings: TrackSettings, volume: np.ndarray, shape: HandShape | None = None):
+    """The system model of ``settings``, bounded to ``volume`` (all but the simple model);
+    for a hand without the palm-fold joint (``shape.fold`` false) the fold is held at 0."""
     dyn_kwargs = {}
     if settings.model != "simple":
         dyn_kwargs["position_bounds"] = volume
-    return make_dynamics(settings.model, sigma=settings.sigma, motion_model_path=settings.motion_model,
-                         **dyn_kwargs)
+    model = make_dynamics(settings.model, sigma=settings.sigma, motion_model_path=settings.motion_model,
+                          **dyn_kwargs)
+    if shape is not None and not shape.fold:
+        model = PinnedDofs(model, [FOLD_DOF])
+    return model
+
+
+def without_fold(pose: np.ndarray, shape: HandShape) -> np.ndarray:
+    """``pose`` with the palm fold at 0 for a hand that lacks the joint, else ``pose`` itself."""
+    if shape.fold:
+        return pose
+    pose = np.array(pose, dtype=np.float64)
+    pose[FOLD_DOF] = 0.0
+    return pose
 
 
 def local_evaluator(settings: TrackSettings, shape: HandShape, cameras: list[Camera]) -> Evaluator:
@@ -471,7 +485,7 @@ def run_track(seq_dir: str | Path, out: str | Path, settings: TrackSettings,
     if previous is not None and previous.complete:
         log(f"{out}: complete ({len(previous)} frames); nothing to resume")
         return TrackSummary(0, 0.0, 0, str(out))
-    pose0 = initial_pose(seq, int(frames[0]), settings.init, shape, cameras, log)
+    pose0 = without_fold(initial_pose(seq, int(frames[0]), settings.init, shape, cameras, log), shape)
     # the working volume is the run's, from its first frame, resumed or not
     volume = working_volume(pose0)
     rng = np.random.default_rng(settings.seed)
@@ -482,7 +496,7 @@ def run_track(seq_dir: str | Path, out: str | Path, settings: TrackSettings,
         masks = None if masks is None else masks[len(previous):]
         log(f"{out}: resuming after frame {int(previous.frames[-1])} ({len(previous)} frames done, "
             f"{len(frames)} to go)")
-    dynamics = tracking_dynamics(settings, volume)
+    dynamics = tracking_dynamics(settings, volume, shape)
     if evaluator is None:
         evaluator = local_evaluator(settings, shape, cameras)
     pf = make_filter(settings, dynamics, evaluator, rng, pose0)

@@ -360,3 +360,32 @@ def test_given_normals_replace_the_draw() -> None:
                                   simple.propagate(x, np.random.default_rng(99), normals=z))
     with pytest.raises(ValueError, match=r"normals: expected shape \(5, 27\)"):
         ConstrainedModel().propagate(x, np.random.default_rng(0), normals=z[:4])
+
+
+def test_pinned_dofs_hold_the_fold_and_keep_the_rest_of_the_step() -> None:
+    """A hand without the fold joint (seed 4.6): the step is the model's own, written out by
+    eq. 4.4 from the same deviates, with the fold at 0; the tracker builds it from the hand."""
+    from common.hand import HandShape
+    from coordinator.filter.dynamics import PinnedDofs
+    from coordinator.track import TrackSettings, tracking_dynamics
+
+    rng = np.random.default_rng(8)
+    x = np.tile(_mid_pose(), (6, 1)) + rng.normal(0, 2, (6, NUM_DOF))
+    x[:, 20] = 12.0
+    z = rng.standard_normal((6, NUM_DOF))
+    inner = ConstrainedModel(sigma=0.2)
+    pinned = PinnedDofs(inner, [20])
+    got = pinned.propagate(x, np.random.default_rng(0), normals=z, out=np.empty_like(x))
+    want = np.clip(x + z * np.sqrt(0.2 * DEFAULT_VARIANCE), HARD_LOWER, HARD_UPPER)  # K(x + v), joints
+    np.testing.assert_allclose(got[:, :20], want[:, :20])
+    np.testing.assert_allclose(got[:, 21:24], x[:, 21:24] + z[:, 21:24] * np.sqrt(0.2 * DEFAULT_VARIANCE[21:24]))
+    assert np.all(got[:, 20] == 0.0) and inner.propagate(x, np.random.default_rng(0), normals=z)[:, 20].std() > 0
+    assert pinned.sigma == 0.2 and pinned.to_dict()["pinned"] == {"palm_fold": 0.0}
+    with pytest.raises(ValueError, match="dofs"):
+        PinnedDofs(inner, [27])
+    shape = HandShape.default()
+    volume = np.array([[-100.0, 100.0]] * 3)
+    settings = TrackSettings(model="constrained")
+    assert isinstance(tracking_dynamics(settings, volume, shape), ConstrainedModel)
+    shape.fold = False
+    assert isinstance(tracking_dynamics(settings, volume, shape), PinnedDofs)

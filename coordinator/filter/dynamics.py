@@ -54,6 +54,7 @@ __all__ = [
     "SimpleModel",
     "ConstrainedModel",
     "MotionModel",
+    "PinnedDofs",
     "DYNAMICS_NAMES",
     "make_dynamics",
 ]
@@ -780,6 +781,46 @@ def _read_npz(path: str | os.PathLike) -> dict[str, np.ndarray]:
     except (OSError, ValueError, zipfile.BadZipFile, EOFError, KeyError) as exc:
         # ValueError here is also what allow_pickle=False raises on object arrays
         raise ValueError(f"{os.fspath(path)}: not a readable .npz file ({exc})") from exc
+
+
+class PinnedDofs:
+    """A system model with some pose values held fixed: ``inner``'s step, then
+    those columns set to ``values``.  A hand without the palm-fold joint (seed
+    4.6) is tracked as ``PinnedDofs(model, [20])``: the fold is no longer part of
+    the search.  The noise is drawn as ``inner`` draws it (its deviates for the
+    pinned columns are dropped), so a run shares its random numbers with the
+    same run of ``inner``."""
+
+    def __init__(self, inner, dofs: Sequence[int], values: Sequence[float] | float = 0.0):
+        idx = np.asarray(dofs, dtype=np.intp)
+        if idx.ndim != 1 or not idx.size or np.any((idx < 0) | (idx >= NUM_DOF)) or len(set(idx.tolist())) != idx.size:
+            raise ValueError(f"dofs: expected distinct pose indices in [0, {NUM_DOF}), got {list(dofs)!r}")
+        v = np.broadcast_to(np.asarray(values, dtype=np.float64), idx.shape).copy()
+        if not np.all(np.isfinite(v)):
+            raise ValueError("values: expected finite numbers")
+        self.inner, self.dofs, self.values = inner, idx, v
+        self.name = getattr(inner, "name", "model")
+
+    def __getattr__(self, attr):  # sigma, position_bounds, ... are the inner model's
+        if attr == "inner":
+            raise AttributeError(attr)
+        return getattr(self.inner, attr)
+
+    def propagate(self, particles: np.ndarray, rng: np.random.Generator,
+                  normals: np.ndarray | None = None, out: np.ndarray | None = None) -> np.ndarray:
+        kw = {}
+        if normals is not None:
+            kw["normals"] = normals
+        if out is not None:
+            kw["out"] = out
+        x = self.inner.propagate(particles, rng, **kw)
+        x[:, self.dofs] = self.values
+        return x
+
+    def to_dict(self) -> dict:
+        d = dict(self.inner.to_dict())
+        d["pinned"] = {DOF_NAMES[i]: float(v) for i, v in zip(self.dofs, self.values)}
+        return d
 
 
 DYNAMICS_NAMES = ("simple", "constrained", "motion")

@@ -380,7 +380,7 @@ def run_live(source, cameras, shape, pose0: np.ndarray, settings, options: LiveO
             evaluator = local_evaluator(settings, shape, cameras)
             if hasattr(evaluator, "close"):
                 stack.callback(evaluator.close)
-        pf = make_filter(settings, tracking_dynamics(settings, working_volume(pose0)), evaluator, rng, pose0)
+        pf = make_filter(settings, tracking_dynamics(settings, working_volume(pose0), shape), evaluator, rng, pose0)
         stack.enter_context(closing(pf))
         tracker = FrameTracker(pf, evaluator, settings, shape, cameras, pose0)
         # the kernels' first launches before any frame is due

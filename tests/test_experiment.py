@@ -156,6 +156,79 @@ def test_hand_variants():
     assert np.allclose(make_hand(base, "default").lengths, HandShape.default().lengths)
 
 
+def _digit_chain(shape, d: int, abd: float, flex: tuple) -> np.ndarray:
+    """Digit d's base and three joint ends in the hand frame, written out from the seed's 2.1:
+    R = R_rest Rot(abd axis, abd) Rot(flex axis 0, flex 0), then Rot(flex axis s, flex s) at each
+    further joint, each segment along the turned y (scipy's rotations, not common.hand's)."""
+    from scipy.spatial.transform import Rotation
+
+    def rot(axis, deg):
+        return Rotation.from_rotvec(np.radians(deg) * np.asarray(axis) / np.linalg.norm(axis)).as_matrix()
+
+    R = Rotation.from_rotvec(np.radians(shape.rest_rotation[d])).as_matrix()
+    R = R @ rot(shape.axes[d, 3], abd)
+    points = [shape.bases[d]]
+    for s in range(3):
+        R = R @ rot(shape.axes[d, s], flex[s])
+        points.append(points[-1] + R @ np.array([0.0, 1.0, 0.0]) * shape.lengths[d, s])
+    return np.stack(points)
+
+
+def test_the_horizontal_and_the_fold_free_hands_of_figure_4_9():
+    """Seed 4.6: "forcing all of the joint axes to be perfectly horizontal" and "a hand model that
+    lacks the palm-folding joint", each applied to the calibrated hand and changing nothing else."""
+    from common.hand import HandShape, forward_kinematics
+
+    base = HandShape.load(ROOT / "experiments" / "hands" / "figure_4_9.toml")
+    flat = make_hand(base, "horizontal")
+    x, z = np.array([1.0, 0, 0]), np.array([0, 0, 1.0])
+    np.testing.assert_array_equal(flat.axes[1:, :3], np.broadcast_to(x, (4, 3, 3)))
+    np.testing.assert_array_equal(flat.axes[1:, 3], np.broadcast_to(z, (4, 3)))
+    np.testing.assert_array_equal(flat.axes[0], [x, x, x, -z])  # the thumb's abduction keeps its sign
+    for name in ("lengths", "bases", "wrist", "rest_rotation", "radii", "fold_axis"):
+        np.testing.assert_array_equal(getattr(flat, name), getattr(base, name), err_msg=name)
+    assert flat.fold and flat.palm_radius == base.palm_radius
+    # the calibrated hand's axes are not horizontal, so the variant changes the skeleton
+    assert np.abs(base.axes[:, 1:3, 2]).max() > 0.1
+    pose = np.zeros(27)
+    for d, (abd, flex) in enumerate([(10.0, (20.0, 30.0, 25.0)), (-8.0, (40.0, 60.0, 30.0)),
+                                     (5.0, (30.0, 70.0, 45.0)), (6.0, (50.0, 80.0, 40.0)),
+                                     (12.0, (60.0, 90.0, 50.0))]):
+        pose[4 * d:4 * d + 4] = [*flex, abd]
+    kp = forward_kinematics(pose, flat).keypoints[0]
+    kp_base = forward_kinematics(pose, base).keypoints[0]
+    for d in range(2):  # the thumb and the index: the palm fold does not turn them
+        abd, flex = pose[4 * d + 3], tuple(pose[4 * d:4 * d + 3])
+        np.testing.assert_allclose(kp[4 * d:4 * d + 4], _digit_chain(flat, d, abd, flex), atol=1e-9)
+        np.testing.assert_allclose(kp_base[4 * d:4 * d + 4], _digit_chain(base, d, abd, flex), atol=1e-9)
+        assert np.linalg.norm(kp[4 * d + 3] - kp_base[4 * d + 3]) > 0.1
+    # no fold: the same hand whose pose value 20 moves nothing
+    rigid = make_hand(base, "nofold")
+    assert rigid.fold is False and base.fold is True
+    for name in ("lengths", "bases", "wrist", "rest_rotation", "axes", "radii", "fold_axis"):
+        np.testing.assert_array_equal(getattr(rigid, name), getattr(base, name), err_msg=name)
+    folded = pose.copy()
+    folded[20] = 25.0
+    np.testing.assert_allclose(forward_kinematics(folded, rigid).keypoints, forward_kinematics(pose, base).keypoints)
+    assert not np.allclose(forward_kinematics(folded, base).keypoints, forward_kinematics(pose, base).keypoints)
+    # the variants compose with the others' fields, and a size change keeps the missing joint
+    assert make_hand(rigid, "scaled-10").fold is False and make_hand(rigid, "proportions").fold is False
+
+
+def test_a_hand_without_the_fold_is_tracked_with_the_fold_at_0(tmp_path):
+    from common.tracks import load_tracks
+    from coordinator.experiment.run import run_experiment
+
+    text = TINY.format(fixed="repeat = 2\ninit = \"truth\"", grid='hand = ["calibrated", "nofold"]').replace("trials = 2", "trials = 1")
+    spec = load_spec(write_spec(tmp_path, text=text))
+    out = tmp_path / "out"
+    assert run_experiment(spec, out, keep_tracks=True, log=lambda _m: None)["run"] == 2
+    folding, rigid = (load_tracks(out / "tracks" / c.id / "000.npz").poses for c in spec.cells())
+    assert len(rigid) == len(folding) > 10
+    assert np.all(rigid[:, 20] == 0.0) and np.abs(folding[:, 20]).max() > 0.5
+    assert np.isfinite(rigid).all() and np.abs(rigid[:, :20]).max() > 1.0
+
+
 def test_seed_tables_hold_the_published_numbers():
     t = seed_tables()
     assert len(t["table_4_2"]["rows"]) == 16 and len(t["table_4_3"]["rows"]) == 31
@@ -253,7 +326,7 @@ def test_table_4_2_quick_killed_and_resumed(tmp_path):
 
 
 SHIPPED = {"table_4_2.toml": (64, "4.2"), "table_4_3.toml": (124, "4.3"), "figure_4_6_to_4_8.toml": (64, None),
-           "figure_4_9.toml": (25, None), "chapter_5.toml": (10, None)}
+           "figure_4_9.toml": (35, None), "chapter_5.toml": (10, None)}
 
 
 @pytest.mark.parametrize("name", sorted(SHIPPED))

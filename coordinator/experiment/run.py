@@ -108,11 +108,32 @@ def make_hand(base, value: str):
         # Buchholz's proportions (Table 1.1) with the calibrated digits' total length
         lengths = BUCHHOLZ_RATIOS[:, 1:] / BUCHHOLZ_RATIOS[:, 1:].sum() * base.lengths.sum()
         return HandShape(lengths, base.bases, base.wrist, base.rest_rotation, base.axes, base.radii,
-                         base.palm_radius, base.fold_axis, base.hand_length, base.hand_width)
+                         base.palm_radius, base.fold_axis, base.hand_length, base.hand_width, base.fold)
+    if value == "horizontal":
+        return HandShape(base.lengths, base.bases, base.wrist, base.rest_rotation, horizontal_axes(base.axes),
+                         base.radii, base.palm_radius, base.fold_axis, base.hand_length, base.hand_width,
+                         base.fold)
+    if value == "nofold":
+        return HandShape(base.lengths, base.bases, base.wrist, base.rest_rotation, base.axes, base.radii,
+                         base.palm_radius, base.fold_axis, base.hand_length, base.hand_width, fold=False)
     s = 1.0 + float(HAND_SCALED.match(value).group(1)) / 100.0
     return HandShape(base.lengths * s, base.bases * s, base.wrist * s, base.rest_rotation, base.axes,
                      base.radii * s, base.palm_radius * s, np.asarray(base.fold_axis), base.hand_length * s,
-                     base.hand_width * s)
+                     base.hand_width * s, base.fold)
+
+
+def horizontal_axes(axes):
+    """The seed's "joint axes forced to be perfectly horizontal" (4.6), in each digit's frame
+    (x across the digit, y along it, z towards the palm): every flexion axis along x, every
+    abduction axis along z, perpendicular to them; each keeps the sign of the component it
+    keeps, so that a pose angle turns the same way as on the calibrated hand."""
+    import numpy as np
+
+    a = np.asarray(axes, dtype=np.float64)
+    out = np.zeros_like(a)
+    out[:, 0:3, 0] = np.where(a[:, 0:3, 0] < 0, -1.0, 1.0)  # flex0, flex1, flex2
+    out[:, 3, 2] = np.where(a[:, 3, 2] < 0, -1.0, 1.0)  # abduction
+    return out
 
 
 def prepare(spec: Spec, out: Path, log: Callable[[str], None] = print) -> None:

@@ -39,7 +39,10 @@ gamma (a number, or "X/C": X over the cell's camera count, eq. 4.13), cameras
 of N cameras), stride, hand ("calibrated": the take's own, "default":
 Buchholz's proportions at the default size, "proportions": Buchholz's
 proportions at the calibrated hand's size, "scaled+10" / "scaled-10": the
-calibrated hand 10 % larger or smaller, or a hand.toml), metric; in
+calibrated hand 10 % larger or smaller, "horizontal": the calibrated hand
+with every joint axis horizontal in its digit's frame, flexion along x and
+abduction along z, "nofold": the calibrated hand without the palm-fold joint,
+which the tracker then holds at 0, or a hand.toml), metric; in
 ``[fixed]`` only: init, max_frames, resampling, wrist_cut, motion_model (a
 file; else trained from the `train` take per k), classifier (likewise).
 """
@@ -66,7 +69,7 @@ TOP_KEYS = ("title", "trials", "seed", "measure", "threshold", "seed_table", "tr
             "fixed", "grid", "quick")
 SYNTH_FIELDS = ("variant", "num_cameras", "image_size", "transitions", "frames_per_transition", "frames", "seed",
                 "faults", "first_frame", "fps", "label_every", "keypoints_every", "keypoint_noise", "kind")
-HAND_WORDS = ("calibrated", "default", "proportions")
+HAND_WORDS = ("calibrated", "default", "proportions", "horizontal", "nofold")
 HAND_SCALED = re.compile(r"^scaled([+-]\d+(?:\.\d+)?)$")
 GAMMA_PER_CAMERA = re.compile(r"^\s*(\d+(?:\.\d+)?)\s*/\s*C\s*$")
 SUBSETS = re.compile(r"^subsets:(\d+)$")
@@ -217,8 +220,8 @@ def check_value(path: Path, name: str, axis: str, v, takes: dict[str, Take], tes
             raise _error(path, name, f"expected one of {', '.join(METRICS)}, got {v!r}")
     elif axis == "hand":
         if not isinstance(v, str) or not (v in HAND_WORDS or HAND_SCALED.match(v) or v.endswith(".toml")):
-            raise _error(path, name, f"expected calibrated, default, proportions, scaled+X, scaled-X (percent) "
-                                     f"or a hand .toml file, got {v!r}")
+            raise _error(path, name, f"expected calibrated, default, proportions, horizontal, nofold, scaled+X, "
+                                     f"scaled-X (percent) or a hand .toml file, got {v!r}")
         m = HAND_SCALED.match(v)
         if m and not -100 < float(m.group(1)) < 1000:
             raise _error(path, name, f"expected a scale above -100 %, got {v!r}")

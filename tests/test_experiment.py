@@ -132,6 +132,40 @@ def test_the_grid_expands_camera_subsets_and_per_camera_gamma(tmp_path):
     assert sorted((c.id, t) for ch in chunks for c, t in ch) == sorted((c.id, t) for c, t in trials)
 
 
+NAMED = TINY.replace("[grid]\n{grid}\n", """\
+[grids.a]
+title = "particles x repeat"
+particles = [8, 16]
+repeat = [1, 2]
+
+[grids.b]
+repeat = [1, 2]
+sigma = [0.1, 0.3]
+""").format(fixed="sigma = 0.1", grid="")
+
+
+def test_named_grids_share_their_common_cells(tmp_path):
+    spec = load_spec(write_spec(tmp_path, text=NAMED))
+    cells = spec.cells()
+    assert spec.axes == ["particles", "repeat", "sigma"] and [g.name for g in spec.grids] == ["a", "b"]
+    # a: 4 cells at sigma 0.1; b: 4 cells at 16 particles (fixed), two of them a's
+    got = [(c.settings["particles"], c.settings["repeat"], c.settings["sigma"], c.grids) for c in cells]
+    assert got == [(8, 1, 0.1, ["a"]), (8, 2, 0.1, ["a"]), (16, 1, 0.1, ["a", "b"]), (16, 2, 0.1, ["a", "b"]),
+                   (16, 1, 0.3, ["b"]), (16, 2, 0.3, ["b"])]
+    assert all(set(c.axes) == {"particles", "repeat", "sigma"} for c in cells) and len({c.id for c in cells}) == 6
+    assert spec.to_dict()["grids"][0] == {"name": "a", "title": "particles x repeat", "axes": ["particles", "repeat"]}
+    # --quick's grids replace the spec's; a spec gives [grid] or [grids.*], not both
+    quick = write_spec(tmp_path, text=NAMED + "[quick]\ntrials = 1\n[quick.grid]\nrepeat = [3]\n", name="q.toml")
+    q = load_spec(quick, quick=True)
+    assert not q.named and [c.settings["repeat"] for c in q.cells()] == [3]
+    for text, field in [(NAMED + "[grid]\nrepeat = [1]\n", "grids"), (NAMED.replace("sigma = [", "frob = ["),
+                                                                     "grids.b.frob"),
+                        (NAMED.replace('title = "particles x repeat"', "title = 3"), "grids.a.title")]:
+        with pytest.raises(FormatError) as e:
+            load_spec(write_spec(tmp_path, text=text, name="bad.toml"))
+        assert e.value.field == field
+
+
 def test_quick_merges_over_the_spec_and_replaces_the_grid(tmp_path):
     spec = write_spec(tmp_path, grid="repeat = [1, 2]\nparticles = [8, 16]\n[quick]\ntrials = 1\n"
                                      "[quick.synth]\nimage_size = 24\n[quick.grid]\nrepeat = [3]")

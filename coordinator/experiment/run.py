@@ -178,7 +178,8 @@ def prepare(spec: Spec, out: Path, log: Callable[[str], None] = print) -> None:
             continue
         p.parent.mkdir(exist_ok=True)
         make_hand(load_hand(take_dir(spec, out, c.take), None), value).save(p)
-    plan = {**spec.to_dict(), "cells": [{"id": c.id, "axes": c.axes, "settings": c.settings} for c in cells]}
+    plan = {**spec.to_dict(), "cells": [{"id": c.id, "axes": c.axes, "settings": c.settings,
+                                         **({"grids": c.grids} if spec.named else {})} for c in cells]}
     text = json.dumps(plan, indent=1, sort_keys=True).encode()
     p = out / "plan.json"
     if not p.exists() or p.read_bytes() != text:

@@ -27,9 +27,16 @@ the tables, as TOML requires)::
     particles = [128, 256]
 
     [quick]                    # --quick: merged over the spec, except that
-    trials = 3                 # [quick.grid], when given, replaces [grid]
-    [quick.grid]
+    trials = 3                 # [quick.grid] or [quick.grids.*], when given,
+    [quick.grid]               # replaces [grid] and [grids.*]
     k = [3]
+
+Instead of ``[grid]``, a spec may give several named grids, ``[grids.NAME]``
+(each with an optional ``title``), as a seed figure that is two plots of one
+tracker: the cells are those of every grid, a cell that two grids share is run
+once, and the summary has a table and box plots per grid.  A cell shows every
+axis of every grid; an axis its own grid does not vary shows the cell's
+setting.
 
 Settings (in ``[fixed]`` or as grid axes): model (on the grid also a tracker:
 ``{model = "constrained", repeat = 20, sigma = 0.1}``, the model with settings
@@ -66,7 +73,7 @@ FIXED_ONLY = ("init", "max_frames", "resampling", "wrist_cut", "motion_model", "
 MEASURES = ("accuracy", "under_threshold", "rms_keypoint")
 SEED_TABLES = ("4.2", "4.3")
 TOP_KEYS = ("title", "trials", "seed", "measure", "threshold", "seed_table", "train", "test", "synth", "takes",
-            "fixed", "grid", "quick")
+            "fixed", "grid", "grids", "quick")
 SYNTH_FIELDS = ("variant", "num_cameras", "image_size", "transitions", "frames_per_transition", "frames", "seed",
                 "faults", "first_frame", "fps", "label_every", "keypoints_every", "keypoint_noise", "kind")
 HAND_WORDS = ("calibrated", "default", "proportions", "horizontal", "nofold")
@@ -84,7 +91,8 @@ DEFAULTS: dict[str, Any] = {"model": "motion", "k": 3, "particles": 256, "repeat
 
 
 def merge_quick(data: dict) -> dict:
-    """The spec with its ``[quick]`` table merged over it (``[quick.grid]`` replaces ``[grid]``)."""
+    """The spec with its ``[quick]`` table merged over it (``[quick.grid]`` or ``[quick.grids]``
+    replaces both ``[grid]`` and ``[grids]``)."""
     quick = data.get("quick") or {}
     out = copy.deepcopy({k: v for k, v in data.items() if k != "quick"})
 
@@ -95,9 +103,12 @@ def merge_quick(data: dict) -> dict:
             else:
                 into[k] = copy.deepcopy(v)
 
+    if "grid" in quick or "grids" in quick:
+        out.pop("grid", None)
+        out.pop("grids", None)
     for k, v in quick.items():
-        if k == "grid":
-            out["grid"] = copy.deepcopy(v)
+        if k in ("grid", "grids"):
+            out[k] = copy.deepcopy(v)
         elif isinstance(v, dict) and isinstance(out.get(k), dict):
             merge(out[k], v)
         else:
@@ -120,9 +131,17 @@ class Cell:
     axes: dict  # the grid's values, as the spec gives them
     settings: dict  # every setting, resolved: cameras as indices, gamma as a number
     take: str
+    grids: list[str] = field(default_factory=list)  # the named grids it belongs to
 
     def label(self) -> str:
         return ", ".join(f"{k}={format_value(v)}" for k, v in self.axes.items()) or "all"
+
+
+@dataclass
+class Grid:
+    name: str | None  # None: the spec's one [grid]
+    title: str | None
+    axes: list[tuple[str, list]]
 
 
 @dataclass
@@ -139,8 +158,20 @@ class Spec:
     tests: list[str]
     takes: dict[str, Take]
     fixed: dict
-    grid: list[tuple[str, list]]
+    grids: list[Grid]
     raw: dict
+
+    @property
+    def axes(self) -> list[str]:
+        """Every grid's axes, in the order they first appear."""
+        out: list[str] = []
+        for g in self.grids:
+            out += [a for a, _ in g.axes if a not in out]
+        return out
+
+    @property
+    def named(self) -> bool:
+        return self.grids[0].name is not None
 
     def cells(self) -> list[Cell]:
         return expand(self)
@@ -153,7 +184,9 @@ class Spec:
         return {"spec": str(self.path), "quick": self.quick, "title": self.title, "trials": self.trials,
                 "seed": self.seed, "measure": self.measure, "threshold": self.threshold,
                 "seed_table": self.seed_table, "train": self.train, "test": self.tests,
-                "axes": [a for a, _ in self.grid]}
+                "axes": self.axes,
+                **({"grids": [{"name": g.name, "title": g.title, "axes": [a for a, _ in g.axes]}
+                              for g in self.grids]} if self.named else {})}
 
 
 def format_value(v) -> str:
@@ -348,30 +381,50 @@ def load_spec(path: str | Path, quick: bool = False) -> Spec:
             raise _error(path, f"fixed.{k}", f"unknown setting; expected one of {', '.join(a for a in AXES if a != 'take')}, "
                                              f"{', '.join(FIXED_ONLY)}")
         check_value(path, f"fixed.{k}", k, v, takes, tests, grid=False)
-    grid_raw = data.get("grid", {})
-    if not isinstance(grid_raw, dict):
-        raise _error(path, "grid", "expected a table of axes")
-    grid = []
-    for k, vs in grid_raw.items():
-        if k not in AXES:
-            raise _error(path, f"grid.{k}", f"unknown axis; expected one of {', '.join(AXES)}")
-        if not isinstance(vs, list) or not vs:
-            raise _error(path, f"grid.{k}", f"expected a non-empty list of values, got {vs!r}")
-        for i, v in enumerate(vs):
-            if v in vs[:i]:
-                raise _error(path, f"grid.{k}[{i}]", f"{v!r} is given twice")
-        for i, v in enumerate(vs):
-            check_value(path, f"grid.{k}[{i}]", k, v, takes, tests, grid=True)
-        grid.append((k, vs))
-    if len(tests) > 1 and "take" not in grid_raw:
-        grid.insert(0, ("take", list(tests)))
-    models = [fixed.get("model", DEFAULTS["model"])] + dict(grid).get("model", [])
+    if "grid" in data and "grids" in data:
+        raise _error(path, "grids", "give one [grid] or named [grids.NAME] tables, not both")
+    if "grids" in data:
+        named = data["grids"]
+        if not isinstance(named, dict) or not named or not all(isinstance(g, dict) for g in named.values()):
+            raise _error(path, "grids", "expected one or more [grids.NAME] tables of axes")
+        grids = []
+        for name, g in named.items():
+            g_title = g.get("title")
+            if g_title is not None and not isinstance(g_title, str):
+                raise _error(path, f"grids.{name}.title", f"expected a string, got {g_title!r}")
+            axes = _grid_axes(path, f"grids.{name}", {k: v for k, v in g.items() if k != "title"}, takes, tests)
+            grids.append(Grid(str(name), g_title, axes))
+    else:
+        grids = [Grid(None, None, _grid_axes(path, "grid", data.get("grid", {}), takes, tests))]
+    models = [fixed.get("model", DEFAULTS["model"])] + [v for g in grids for v in dict(g.axes).get("model", [])]
     motion_needed = any((v.get("model") if isinstance(v, dict) else v) == "motion" for v in models)
     if motion_needed and train is None and not fixed.get("motion_model"):
         raise _error(path, "train", "model \"motion\" needs a train take (or fixed.motion_model)")
-    spec = Spec(path, quick, title, trials, seed, measure, threshold, seed_table, train, tests, takes, fixed, grid, raw)
+    spec = Spec(path, quick, title, trials, seed, measure, threshold, seed_table, train, tests, takes, fixed, grids,
+                raw)
     spec.cells()  # every cell resolves, or the message says which field does not
     return spec
+
+
+def _grid_axes(path: Path, where: str, grid_raw, takes: dict[str, Take], tests: list[str]) -> list[tuple[str, list]]:
+    """One grid's axes, checked; ``where`` is its field ("grid" or "grids.NAME")."""
+    if not isinstance(grid_raw, dict):
+        raise _error(path, where, "expected a table of axes")
+    grid = []
+    for k, vs in grid_raw.items():
+        if k not in AXES:
+            raise _error(path, f"{where}.{k}", f"unknown axis; expected one of {', '.join(AXES)}")
+        if not isinstance(vs, list) or not vs:
+            raise _error(path, f"{where}.{k}", f"expected a non-empty list of values, got {vs!r}")
+        for i, v in enumerate(vs):
+            if v in vs[:i]:
+                raise _error(path, f"{where}.{k}[{i}]", f"{v!r} is given twice")
+        for i, v in enumerate(vs):
+            check_value(path, f"{where}.{k}[{i}]", k, v, takes, tests, grid=True)
+        grid.append((k, vs))
+    if len(tests) > 1 and "take" not in grid_raw:
+        grid.insert(0, ("take", list(tests)))
+    return grid
 
 
 def cell_id(axes: dict, settings: dict) -> str:
@@ -391,12 +444,40 @@ def _camera_sets(value, names: list[str]) -> list[list[int]]:
     return [sorted({c if isinstance(c, int) else names.index(c) for c in value})]
 
 
+def _setting_shown(axis: str, s: dict, base: dict):
+    """What a cell shows for an axis its own grid does not vary: its setting (cameras and gamma as given)."""
+    if axis in ("cameras", "gamma"):
+        return base[axis]
+    return s["take"] if axis == "take" else s[axis]
+
+
 def expand(spec: Spec) -> list[Cell]:
-    """The grid's cells in order (the first axis slowest); "subsets:N" gives one cell a subset."""
+    """The grids' cells in order (grid by grid, the first axis slowest); "subsets:N" gives one cell
+    a subset; a cell of named grids that an earlier grid has is that cell, joining the later grid."""
+    union = spec.axes
+    cells: list[Cell] = []
+    by_settings: dict[str, Cell] = {}
+    for g in spec.grids:
+        for c in _expand_grid(spec, g):
+            if g.name is not None:
+                c.axes = {a: c.axes[a] if a in c.axes else _setting_shown(a, c.settings, {**DEFAULTS, **spec.fixed})
+                          for a in union}
+                c.id = cell_id(c.axes, c.settings)
+                key = json.dumps(c.settings, sort_keys=True)
+                if key in by_settings:
+                    by_settings[key].grids.append(g.name)
+                    continue
+                c.grids = [g.name]
+                by_settings[key] = c
+            cells.append(c)
+    return cells
+
+
+def _expand_grid(spec: Spec, grid: Grid) -> list[Cell]:
     base = {**DEFAULTS, **spec.fixed}
     cells: list[Cell] = []
-    axes = [a for a, _ in spec.grid]
-    for combo in itertools.product(*[vs for _, vs in spec.grid]):
+    axes = [a for a, _ in grid.axes]
+    for combo in itertools.product(*[vs for _, vs in grid.axes]):
         values = dict(zip(axes, combo))
         take = values.get("take", spec.tests[0])
         names = spec.takes[take].cameras
@@ -418,5 +499,6 @@ def expand(spec: Spec) -> list[Cell]:
     ids = [c.id for c in cells]
     if len(set(ids)) != len(ids):
         dup = next(i for i in ids if ids.count(i) > 1)
-        raise _error(spec.path, "grid", f"two cells have the same settings ({dup}): a value given twice?")
+        raise _error(spec.path, "grid" if grid.name is None else f"grids.{grid.name}",
+                     f"two cells have the same settings ({dup}): a value given twice?")
     return cells

@@ -80,6 +80,17 @@ def _fmt(x, digits=1) -> str:
     return "—" if x is None else f"{x:.{digits}f}"
 
 
+def plan_grids(plan: dict) -> list[dict]:
+    """The plan's grids: its named ones, or its one grid (name None) over every cell."""
+    return plan.get("grids") or [{"name": None, "title": None, "axes": list(plan["axes"])}]
+
+
+def grid_rows(rows: list[dict], grid: dict) -> list[dict]:
+    if grid["name"] is None:
+        return rows
+    return [r for r in rows if grid["name"] in r["cell"].get("grids", [])]
+
+
 def summarize(out: str | Path) -> dict:
     """Write DIR/summary.md, DIR/summary.csv and DIR/boxplot-AXIS.png; returns what was written."""
     out = Path(out)
@@ -105,7 +116,9 @@ def summarize(out: str | Path) -> dict:
     # --- csv ---
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
-    head = ["cell", *axes, "take", "trials", "expected"]
+    grids = plan_grids(plan)
+    named = grids[0]["name"] is not None
+    head = ["cell", *axes, "take", *(["grids"] if named else []), "trials", "expected"]
     for m in measures:
         head += [f"{m}_{s}" for s in ("median", "mean", "q1", "q3", "min", "max")]
     if table:
@@ -114,6 +127,7 @@ def summarize(out: str | Path) -> dict:
     for row in rows:
         c = row["cell"]
         line = [c["id"], *[format_value(c["axes"].get(a)) for a in axes], c["settings"]["take"],
+                *([";".join(c.get("grids", []))] if named else []),
                 row[measure]["n"] if row["trials"] else 0, plan["trials"]]
         for m in measures:
             line += ["" if row[m][s] is None else f"{row[m][s]:.4f}" for s in ("median", "mean", "q1", "q3", "min", "max")]
@@ -124,12 +138,14 @@ def summarize(out: str | Path) -> dict:
     atomic_write_bytes(out / "summary.csv", buf.getvalue().encode())
 
     # --- plots ---
-    plots = []
-    for a in axes:
-        if len({format_value(r["cell"]["axes"].get(a)) for r in rows}) > 1:
-            p = out / f"boxplot-{a}.png"
-            boxplot(rows, axes, a, measure, p, plan)
-            plots.append(p)
+    plots = []  # (grid, path)
+    for g in grids:
+        g_rows = grid_rows(rows, g)
+        for a in g["axes"]:
+            if len({format_value(r["cell"]["axes"].get(a)) for r in g_rows}) > 1:
+                p = out / (f"boxplot-{a}.png" if g["name"] is None else f"boxplot-{g['name']}-{a}.png")
+                boxplot(g_rows, g["axes"], a, measure, p, plan, g["title"] or g["name"])
+                plots.append((g["name"], p))
 
     # --- markdown ---
     name, _ = MEASURES[measure]
@@ -143,22 +159,26 @@ def summarize(out: str | Path) -> dict:
     devices = sorted({str(r.get("device")) for row in rows for r in row["trials"]})
     if commits:
         md += [f"- commit: {', '.join(commits)}; device: {', '.join(devices)}", ""]
-    hdr = [*axes, "trials", f"median/mean", "quartiles"]
-    if table:
-        hdr += [f"seed Table {table} median/mean (row)"]
-    hdr += ["frames/s (median)"]
-    md += [f"## {name}", "", "| " + " | ".join(hdr) + " |", "|" + "---|" * len(hdr)]
-    for row in rows:
-        c, s = row["cell"], row[measure]
-        line = [format_value(c["axes"].get(a)) for a in axes]
-        line += [f"{s['n']}/{plan['trials']}", f"{_fmt(s['median'])}/{_fmt(s['mean'], 2)}",
-                 f"{_fmt(s['q1'])}-{_fmt(s['q3'])}"]
+    for g in grids:
+        g_axes = axes if g["name"] is None else g["axes"]
+        hdr = [*g_axes, "trials", f"median/mean", "quartiles"]
         if table:
-            sv = row["seed"]
-            line += ["—" if sv is None else f"{sv[0]:.1f}/{sv[1]:.2f} ({sv[2]})"]
-        line += [_fmt(row["frames_per_second"]["median"], 2)]
-        md.append("| " + " | ".join(line) + " |")
-    md.append("")
+            hdr += [f"seed Table {table} median/mean (row)"]
+        hdr += ["frames/s (median)"]
+        heading = name if g["name"] is None else f"{g['title'] or g['name']}: {name}"
+        md += [f"## {heading}", "", "| " + " | ".join(hdr) + " |", "|" + "---|" * len(hdr)]
+        for row in grid_rows(rows, g):
+            c, s = row["cell"], row[measure]
+            line = [format_value(c["axes"].get(a)) for a in g_axes]
+            line += [f"{s['n']}/{plan['trials']}", f"{_fmt(s['median'])}/{_fmt(s['mean'], 2)}",
+                     f"{_fmt(s['q1'])}-{_fmt(s['q3'])}"]
+            if table:
+                sv = row["seed"]
+                line += ["—" if sv is None else f"{sv[0]:.1f}/{sv[1]:.2f} ({sv[2]})"]
+            line += [_fmt(row["frames_per_second"]["median"], 2)]
+            md.append("| " + " | ".join(line) + " |")
+        md.append("")
+        md += [f"![{p.stem}]({p.name})" + "\n" for gname, p in plots if named and gname == g["name"]]
     if table:
         src = seed_tables()[f"table_{table.replace('.', '_')}"]["source"]
         md += [f"Seed: {src} (coordinator/experiment/seed_tables.toml; row: the table's row).", ""]
@@ -170,14 +190,16 @@ def summarize(out: str | Path) -> dict:
         line += [f"{_fmt(row[m]['median'], 2)}/{_fmt(row[m]['mean'], 2)}" for m in others]
         md.append("| " + " | ".join(line) + " |")
     md.append("")
-    for p in plots:
-        md += [f"![{p.stem}]({p.name})", ""]
+    if not named:
+        for _, p in plots:
+            md += [f"![{p.stem}]({p.name})", ""]
     atomic_write_bytes(out / "summary.md", "\n".join(md).encode())
-    return {"summary.md": out / "summary.md", "summary.csv": out / "summary.csv", "plots": plots,
+    return {"summary.md": out / "summary.md", "summary.csv": out / "summary.csv", "plots": [p for _, p in plots],
             "trials": n_done, "expected": n_all}
 
 
-def boxplot(rows: list[dict], axes: list[str], axis: str, measure: str, path: Path, plan: dict) -> None:
+def boxplot(rows: list[dict], axes: list[str], axis: str, measure: str, path: Path, plan: dict,
+            grid_title: str | None = None) -> None:
     """One box per cell, grouped by ``axis``'s value, in the style of the seed's Figure 4.2:
     the median (red), the quartiles (the box), whiskers to the furthest trial within 1.5 IQR of
     the box, and the trials beyond as outliers (+)."""
@@ -217,7 +239,8 @@ def boxplot(rows: list[dict], axes: list[str], axis: str, measure: str, path: Pa
     top = ax.get_ylim()[1]
     for cx, v in centres:
         ax.text(cx, top, f"{axis}={v}", ha="center", va="bottom", fontsize=8)
-    ax.set_title(f"{plan['title']}: by {axis}", pad=16, fontsize=9)
+    where = f"{plan['title']}, {grid_title}" if grid_title else plan["title"]
+    ax.set_title(f"{where}: by {axis}", pad=16, fontsize=9)
     fig.tight_layout()
     buf = io.BytesIO()
     fig.savefig(buf, format="png")

@@ -359,17 +359,23 @@ def test_table_4_2_quick_killed_and_resumed(tmp_path):
     assert "![boxplot-repeat](boxplot-repeat.png)" in md
 
 
-SHIPPED = {"table_4_2.toml": (64, "4.2"), "table_4_3.toml": (124, "4.3"), "figure_4_6_to_4_8.toml": (64, None),
-           "figure_4_9.toml": (35, None), "chapter_5.toml": (10, None)}
+# spec: cells, seed table, cells of --quick
+SHIPPED = {"table_4_2.toml": (64, "4.2", 2), "table_4_3.toml": (124, "4.3", 2),
+           "figure_4_4_4_5.toml": (48, None, 3), "figure_4_6_to_4_8.toml": (64, None, 2),
+           "figure_4_9.toml": (35, None, 2), "chapter_5.toml": (10, None, 2)}
+
+
+def test_every_shipped_spec_is_tested():
+    assert sorted(p.name for p in (ROOT / "experiments").glob("*.toml")) == sorted([*SHIPPED, "table_4_2_reduced.toml"])
 
 
 @pytest.mark.parametrize("name", sorted(SHIPPED))
 def test_shipped_specs_load_and_have_a_small_quick_reduction(name):
-    cells, table = SHIPPED[name]
+    cells, table, quick_cells = SHIPPED[name]
     full = load_spec(ROOT / "experiments" / name)
     assert (len(full.cells()), full.trials, full.seed_table) == (cells, 31, table)
     quick = load_spec(ROOT / "experiments" / name, quick=True)
-    assert len(quick.cells()) == 2 and quick.trials == 3
+    assert len(quick.cells()) == quick_cells and quick.trials == 3
     for take in quick.takes.values():
         assert take.synth["image_size"] == 64
         from coordinator.synthesis.synth import SynthSettings
@@ -388,3 +394,37 @@ def test_table_4_3_cells_carry_their_trackers_settings():
     one = next(c for c in cells if c.settings["cameras"] == [3] and c.settings["gamma_rule"] == "per_camera")
     assert one.settings["gamma"] == 30.0
     assert seed_value("4.3", one.settings)[2] == 4
+
+
+def test_figures_4_4_and_4_5_quick_end_to_end(tmp_path):
+    """The shipped spec of the simple tracker's two figures: its quick cells run once each (the one both
+    figures share too), and the summary has each figure's table and box plot, its numbers the trials'."""
+    import csv
+
+    out = tmp_path / "f445"
+    r = run_cli("experiment", ROOT / "experiments" / "figure_4_4_4_5.toml", "--quick", "--out", out)
+    assert r.exit_code == 0, r.output
+    files = _trial_files(out)
+    assert len(files) == 9
+    trials = [json.loads(p.read_text()) for p in files]
+    assert {t["settings"]["model"] for t in trials} == {"simple"}
+    by_cell: dict = {}
+    for t in trials:
+        by_cell.setdefault((t["settings"]["particles"], t["settings"]["sigma"]), []).append(t)
+    assert sorted(by_cell) == [(16, 0.1), (32, 0.1), (32, 0.4)]
+    assert all(sorted(t["trial"] for t in ts) == [0, 1, 2] for ts in by_cell.values())
+    rows = {(int(r["particles"]), float(r["sigma"])): r for r in csv.DictReader((out / "summary.csv").open())}
+    assert {k: r["grids"] for k, r in rows.items()} == {(16, 0.1): "figure_4_4", (32, 0.1): "figure_4_4;figure_4_5",
+                                                        (32, 0.4): "figure_4_5"}
+    for k, ts in by_cell.items():
+        acc = [100 * t["accuracy"] for t in ts]
+        assert float(rows[k]["accuracy_median"]) == pytest.approx(np.median(acc), abs=1e-4)
+        assert float(rows[k]["accuracy_mean"]) == pytest.approx(np.mean(acc), abs=1e-4)
+    md = (out / "summary.md").read_text()
+    four, five = md.index("## Figure 4.4 (sigma = 0.1)"), md.index("## Figure 4.5 (state_size = 32 here)")
+    assert md.startswith("# Seed Figures 4.4-4.5: the simple tracker")
+    assert md[four:five].count("\n| 16 |") + md[four:five].count("\n| 32 |") == 2
+    assert md[five:].split("## Every measure")[0].count("\n| 32 | 1 |") == 2
+    for name in ("boxplot-figure_4_4-particles", "boxplot-figure_4_5-sigma"):
+        assert (out / f"{name}.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+        assert f"![{name}]({name}.png)" in md

@@ -361,7 +361,7 @@ def test_table_4_2_quick_killed_and_resumed(tmp_path):
 
 # spec: cells, seed table, cells of --quick
 SHIPPED = {"table_4_2.toml": (64, "4.2", 2), "table_4_3.toml": (124, "4.3", 2),
-           "figure_4_4_4_5.toml": (48, None, 3), "figure_4_6_to_4_8.toml": (64, None, 2),
+           "figure_4_4_4_5.toml": (48, None, 3), "figure_4_6_to_4_8.toml": (80, None, 2),
            "figure_4_9.toml": (35, None, 2), "chapter_5.toml": (10, None, 2)}
 
 

@@ -99,6 +99,8 @@ def test_a_bad_spec_names_its_file_and_field(tmp_path, fixed, grid, field):
     ("test = \"a\"\n[takes.a]\nzoom = 2\n", "takes.a.zoom"),
     ("test = \"a\"\n[takes.a]\npath = \"nowhere\"\n", "takes.a.path"),
     ("test = \"a\"\nseed_table = \"4.4\"\n[takes.a]\n", "seed_table"),
+    ("test = \"a\"\nseed_figures = [\"4.2\"]\n[takes.a]\n", "seed_figures"),
+    ("test = \"a\"\nseed_figures = 4.9\n[takes.a]\n", "seed_figures"),
     ("test = \"a\"\nmeasure = \"speed\"\n[takes.a]\n", "measure"),
     ("test = \"a\"\n[takes.a]\n", "train"),  # the default model is the motion model: it needs a train take
     ("test = \"a\"\n[takes.a]\n[fixed]\nmodel = \"simple\"\n", "quick"),  # --quick without [quick]
@@ -274,6 +276,62 @@ def test_seed_tables_hold_the_published_numbers():
     assert seed_value("4.3", {"model": "constrained", "gamma_rule": "fixed", "cameras": [0]}) == (42.7, 43.02, 1)
 
 
+def _rows(cells: list[dict], accuracy) -> list[dict]:
+    """Summary rows as summarize builds them, each cell's trials of accuracy ``accuracy(settings, t)``."""
+    from coordinator.experiment.summary import stats
+
+    rows = []
+    for c in cells:
+        trials = [{"trial": t, "accuracy": accuracy(c["settings"], t)} for t in range(3)]
+        rows.append({"cell": c, "trials": trials, "accuracy": stats([100 * r["accuracy"] for r in trials])})
+    return rows
+
+
+def test_the_seed_figures_statements_beside_ours():
+    from coordinator.experiment.summary import statement_value
+
+    def cell(hand, cams, sigma=0.1, repeat=5):
+        return {"axes": {"hand": hand, "cameras": cams}, "settings": {"hand": hand, "cameras": cams, "sigma": sigma,
+                                                                       "repeat": repeat, "model": "constrained"}}
+
+    acc = {("calibrated", 1): [0.6, 0.7, 0.8], ("horizontal", 1): [0.9, 0.9, 0.9],
+           ("calibrated", 3): [0.9, 0.95, 1.0], ("horizontal", 3): [0.8, 0.85, 0.9],
+           ("calibrated", 5): [1.0, 1.0, 1.0], ("horizontal", 5): [0.9, 0.92, 0.94]}
+    cells = [cell(h, list(range(n))) for h, n in acc]
+    rows = _rows(cells, lambda s, t: acc[(s["hand"], len(s["cameras"]))][t])
+    drop = {"kind": "drop", "of": {"hand": "horizontal"}, "against": {"hand": "calibrated"}}
+    # medians: calibrated 70, 95, 100; horizontal 90, 85, 92
+    value, text = statement_value({**drop, "min_cameras": 2}, rows, "accuracy")
+    assert value == pytest.approx(((95 - 85) + (100 - 92)) / 2)
+    assert text == "cameras={0,1,2}: +10.0; cameras={0,1,2,3,4}: +8.0 (mean +9.0)"
+    assert statement_value({**drop, "max_cameras": 1}, rows, "accuracy")[0] == pytest.approx(70 - 90)
+    assert statement_value({**drop, "of": {"hand": "nofold"}}, rows, "accuracy") == (None, "no such pair of cells here")
+    assert statement_value({"kind": "max", "where": {"hand": "horizontal"}}, rows, "accuracy")[0] == pytest.approx(92)
+    low = statement_value({"kind": "min_trial", "where": {"model": "constrained"}}, rows, "accuracy")
+    assert low[0] == pytest.approx(60) and low[1].endswith("trial 0)")
+    # argmax: the best sigma per repeat
+    sweep = [cell("calibrated", [0], sigma, repeat) for sigma in (0.1, 0.4) for repeat in (1, 20)]
+    best = {(0.1, 1): 0.5, (0.4, 1): 0.9, (0.1, 20): 0.95, (0.4, 20): 0.6}
+    rows = _rows(sweep, lambda s, t: best[(s["sigma"], s["repeat"])])
+    st = {"kind": "argmax", "where": {}, "per": "repeat", "over": "sigma"}
+    assert statement_value(st, rows, "accuracy") == (None, "repeat=1: sigma=0.4; repeat=20: sigma=0.1")
+
+
+@pytest.mark.parametrize("name", ["figure_4_4_4_5.toml", "figure_4_6_to_4_8.toml", "figure_4_9.toml"])
+def test_every_statement_of_a_named_figure_has_its_cells_in_the_spec(name):
+    from coordinator.experiment.summary import statement_value
+
+    spec = load_spec(ROOT / "experiments" / name)
+    assert spec.seed_figures
+    t = seed_tables()
+    cells = [{"id": c.id, "axes": c.axes, "settings": c.settings} for c in spec.cells()]
+    rows = _rows(cells, lambda s, i: 0.5 + 0.1 * i)
+    for fig in spec.seed_figures:
+        for st in t[f"figure_{fig.replace('.', '_')}"]["statements"]:
+            _, text = statement_value(st, rows, "accuracy")
+            assert not text.startswith("no "), (fig, st["row"], text)
+
+
 # --- real runs ---------------------------------------------------------------------
 
 def _trial_files(out: Path) -> list[Path]:
@@ -425,6 +483,12 @@ def test_figures_4_4_and_4_5_quick_end_to_end(tmp_path):
     assert md.startswith("# Seed Figures 4.4-4.5: the simple tracker")
     assert md[four:five].count("\n| 16 |") + md[four:five].count("\n| 32 |") == 2
     assert md[five:].split("## Every measure")[0].count("\n| 32 | 1 |") == 2
+    # the seed's words on Figure 4.4 beside our lowest trial at sigma 0.1
+    low = min(100 * t["accuracy"] for t in trials if t["settings"]["sigma"] == 0.1)
+    said = md.index("## What the seed's text says of Figure 4.4")
+    assert '| 1 | "In general, this tracker performs very poorly' in md[said:]
+    assert f"| 33.3 | {low:.1f} (particles=" in md[said:]
+    assert "## What the seed's text says of Figure 4.5" in md
     for name in ("boxplot-figure_4_4-particles", "boxplot-figure_4_5-sigma"):
         assert (out / f"{name}.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
         assert f"![{name}]({name}.png)" in md

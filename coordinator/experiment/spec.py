@@ -9,6 +9,7 @@ the tables, as TOML requires)::
     measure = "accuracy"       # the headline: accuracy | under_threshold | rms_keypoint
     threshold = 2.5            # world units, for under_threshold (seed 5.1)
     seed_table = "4.2"         # optional: the seed's published numbers beside ours
+    seed_figures = ["4.9"]     # optional: what the seed's text says of these figures, beside ours
     train = "train"            # the take the motion models and the classifier learn from
     test = ["test"]            # the takes tracked (several: the `take` axis)
 
@@ -72,7 +73,7 @@ AXES = ("model", "k", "particles", "repeat", "sigma", "gamma", "cameras", "strid
 FIXED_ONLY = ("init", "max_frames", "resampling", "wrist_cut", "motion_model", "classifier")
 MEASURES = ("accuracy", "under_threshold", "rms_keypoint")
 SEED_TABLES = ("4.2", "4.3")
-TOP_KEYS = ("title", "trials", "seed", "measure", "threshold", "seed_table", "train", "test", "synth", "takes",
+TOP_KEYS = ("title", "trials", "seed", "measure", "threshold", "seed_table", "seed_figures", "train", "test", "synth", "takes",
             "fixed", "grid", "grids", "quick")
 SYNTH_FIELDS = ("variant", "num_cameras", "image_size", "transitions", "frames_per_transition", "frames", "seed",
                 "faults", "first_frame", "fps", "label_every", "keypoints_every", "keypoint_noise", "kind")
@@ -160,6 +161,7 @@ class Spec:
     fixed: dict
     grids: list[Grid]
     raw: dict
+    seed_figures: list[str] = field(default_factory=list)
 
     @property
     def axes(self) -> list[str]:
@@ -185,6 +187,7 @@ class Spec:
                 "seed": self.seed, "measure": self.measure, "threshold": self.threshold,
                 "seed_table": self.seed_table, "train": self.train, "test": self.tests,
                 "axes": self.axes,
+                **({"seed_figures": self.seed_figures} if self.seed_figures else {}),
                 **({"grids": [{"name": g.name, "title": g.title, "axes": [a for a, _ in g.axes]}
                               for g in self.grids]} if self.named else {})}
 
@@ -358,6 +361,14 @@ def load_spec(path: str | Path, quick: bool = False) -> Spec:
         seed_table = str(seed_table)
         if seed_table not in SEED_TABLES:
             raise _error(path, "seed_table", f"expected one of {', '.join(SEED_TABLES)}, got {data['seed_table']!r}")
+    seed_figures = data.get("seed_figures", [])
+    if isinstance(seed_figures, str):
+        seed_figures = [seed_figures]
+    from coordinator.experiment.summary import seed_figure_names
+
+    known = seed_figure_names()
+    if not isinstance(seed_figures, list) or any(not isinstance(f, str) or f not in known for f in seed_figures):
+        raise _error(path, "seed_figures", f"expected figures of {', '.join(known)}, got {data['seed_figures']!r}")
     synth_defaults = data.get("synth", {})
     if not isinstance(synth_defaults, dict):
         raise _error(path, "synth", "expected a table of synthesis settings")
@@ -401,7 +412,7 @@ def load_spec(path: str | Path, quick: bool = False) -> Spec:
     if motion_needed and train is None and not fixed.get("motion_model"):
         raise _error(path, "train", "model \"motion\" needs a train take (or fixed.motion_model)")
     spec = Spec(path, quick, title, trials, seed, measure, threshold, seed_table, train, tests, takes, fixed, grids,
-                raw)
+                raw, seed_figures)
     spec.cells()  # every cell resolves, or the message says which field does not
     return spec
 

@@ -55,6 +55,65 @@ def seed_value(table: str, settings: dict) -> tuple[float, float, int] | None:
     raise ValueError(f"seed table {table!r}: expected 4.2 or 4.3")
 
 
+def seed_figure_names() -> list[str]:
+    """The figures whose statements seed_tables.toml holds ("4.9", ...)."""
+    return [k[len("figure_"):].replace("_", ".") for k in seed_tables() if k.startswith("figure_")]
+
+
+def _matches(settings: dict, where: dict) -> bool:
+    return all(settings.get(k) == v for k, v in where.items())
+
+
+def _label(cell: dict, leave_out) -> str:
+    return ", ".join(f"{a}={format_value(v)}" for a, v in cell["axes"].items() if a not in leave_out) or "all"
+
+
+def statement_value(st: dict, rows: list[dict], measure: str) -> tuple[float | None, str]:
+    """Our number for one of the seed's statements on a figure (seed_tables.toml, "kind"), and its
+    details; (None, why) where this experiment has no cell the statement speaks of."""
+    def med(r):
+        return r[measure]["median"]
+
+    done = [r for r in rows if r[measure]["n"]]
+    if st["kind"] == "drop":
+        of, against = st["of"], st["against"]
+        n_cams = {"min_cameras": lambda n: n >= st["min_cameras"], "max_cameras": lambda n: n <= st["max_cameras"]}
+        by_settings = {json.dumps(r["cell"]["settings"], sort_keys=True): r for r in done}
+        pairs = []
+        for r in done:
+            s = r["cell"]["settings"]
+            if not _matches(s, of) or not all(f(len(s["cameras"])) for k, f in n_cams.items() if k in st):
+                continue
+            twin = by_settings.get(json.dumps({**s, **against}, sort_keys=True))
+            if twin is not None:
+                pairs.append((_label(r["cell"], set(of) | set(against)), med(twin) - med(r)))
+        if not pairs:
+            return None, "no such pair of cells here"
+        mean = float(np.mean([d for _, d in pairs]))
+        return mean, "; ".join(f"{lab}: {d:+.1f}" for lab, d in pairs) + (f" (mean {mean:+.1f})" if len(pairs) > 1 else "")
+    cells = [r for r in done if _matches(r["cell"]["settings"], st.get("where", {}))]
+    if not cells:
+        return None, "no such cell here"
+    if st["kind"] == "max":
+        best = max(cells, key=med)
+        return med(best), f"{med(best):.1f} ({_label(best['cell'], ())})"
+    if st["kind"] == "min_trial":
+        scale = MEASURES[measure][1]
+        low = min(((t[measure] * scale, t["trial"], r) for r in cells for t in r["trials"] if t.get(measure) is not None),
+                  key=lambda x: x[0])
+        return low[0], f"{low[0]:.1f} ({_label(low[2]['cell'], ())}, trial {low[1]})"
+    if st["kind"] == "argmax":
+        per, over = st["per"], st["over"]
+        groups: dict = {}
+        for r in cells:
+            groups.setdefault(r["cell"]["settings"][per], []).append(r)
+        if not any(len(g) > 1 for g in groups.values()):
+            return None, f"no {per} with several {over} here"
+        parts = [f"{per}={k}: {over}={max(g, key=med)['cell']['settings'][over]}" for k, g in sorted(groups.items())]
+        return None, "; ".join(parts)
+    raise ValueError(f"seed statement kind {st['kind']!r}: expected drop, max, min_trial or argmax")
+
+
 def load_trials(out: Path) -> dict[str, list[dict]]:
     """Every finished trial, by cell id."""
     by_cell: dict[str, list[dict]] = {}
@@ -190,6 +249,22 @@ def summarize(out: str | Path) -> dict:
         line += [f"{_fmt(row[m]['median'], 2)}/{_fmt(row[m]['mean'], 2)}" for m in others]
         md.append("| " + " | ".join(line) + " |")
     md.append("")
+    for fig in plan.get("seed_figures", []):
+        t = seed_tables()[f"figure_{fig.replace('.', '_')}"]
+        if t["measure"] != measure:
+            continue
+        md += [f"## What the seed's text says of Figure {fig}", "",
+               f"{t['source']}; the figure is a box plot whose values the text does not give. Ours: "
+               f"medians of {name} (the lowest single trial where the seed speaks of one); a drop is the "
+               f"median of the cell compared with less that of the cell the statement speaks of, pair by pair "
+               f"(positive: worse).", "",
+               "| row | the seed | the seed's number | ours |", "|---|---|---|---|"]
+        for st in t["statements"]:
+            _, ours = statement_value(st, rows, measure)
+            seed_number = "—" if st.get("value") is None else f"{st['value']:g}"
+            md.append(f"| {st['row']} | \"{st['quote']}\" — {st['says']} | {seed_number} | {ours} |")
+        md += ["", f"(coordinator/experiment/seed_tables.toml, [figure_{fig.replace('.', '_')}]; row: the "
+                   f"statement's place in the text.)", ""]
     if not named:
         for _, p in plots:
             md += [f"![{p.stem}]({p.name})", ""]

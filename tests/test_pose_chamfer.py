@@ -114,6 +114,30 @@ def test_palm_fold_moves_only_the_ulnar_digits() -> None:
     assert moved[2:].all()  # middle, ring and little turn with the fold
 
 
+def test_a_hand_without_the_fold_joint_renders_unfolded() -> None:
+    """fold = false: the kernel's primitives and distances are those of the numpy reference, which
+    ignores pose value 20, for poses folded over the whole range; the folding hand's are not."""
+    shape, cams, sils, poses = scene(14, 8)
+    rigid = HandShape.default()
+    rigid.fold = False
+    flat = poses.copy()
+    flat[:, 20] = 0.0
+    chamfer = WarpPoseChamfer(rigid, cams)
+    got = chamfer.primitives(poses)
+    expected = pose_primitives(flat, shape, cams)  # the folding hand, unfolded
+    np.testing.assert_allclose(got.caps, expected.caps, rtol=1e-6, atol=1e-4)
+    chamfer.set_frame(sils)
+    reference = LocalEvaluator(rigid, cams, backend="numpy")
+    reference.set_frame(0, sils)
+    d = chamfer.evaluate_poses(poses)
+    np.testing.assert_allclose(d, reference.evaluate(poses), rtol=1e-4, atol=1e-3)
+    np.testing.assert_array_equal(d, chamfer.evaluate_poses(flat))
+    folding = WarpPoseChamfer(shape, cams)
+    folding.set_frame(sils)
+    assert np.abs(folding.evaluate_poses(poses) - d).max() > 1.0
+    assert poses[:, 20].std() > 10  # the caller's poses are left as they were
+
+
 def layout_config(device: str, layout: str, blocks: str = "", coarse: int | None = None) -> KernelConfig:
     """``layout``'s config on ``device`` (its own defaults), with blocks of
     ``blocks`` lanes and ``coarse`` where given."""

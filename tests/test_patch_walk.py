@@ -203,8 +203,10 @@ def rounds_scene(seed: int, count: int) -> tuple:
     return shape, cams, sils, poses
 
 
-ROUND_LAYOUTS = [("sweep-raster-patch", 32), ("sweep-raster-patch", 64), ("sweep-raster-patch", 25),
-                 ("sweep-raster-patch", 96)]
+# 25 lanes: rounds of fewer decisions than PATCH_ROUND; 64: lanes beyond a
+# round's, which decide nothing (any count above 32 takes that path, and
+# each count is a CPU compile of its own)
+ROUND_LAYOUTS = [("sweep-raster-patch", 32), ("sweep-raster-patch", 64), ("sweep-raster-patch", 25)]
 
 
 @pytest.mark.parametrize("device", DEVICES)
@@ -214,7 +216,7 @@ def test_many_rounds_of_patches_give_the_reference(metric: str, layout: str, lan
     """A camera whose silhouette is the whole image (three rounds of 32
     decisions, the last part-full, clipped patches along two borders), one of a
     random blob and one empty, with a hand far off to the side among the
-    candidates, blocks of 25 to 96 lanes: the reference's numbers."""
+    candidates, blocks of 25 to 64 lanes: the reference's numbers."""
     settings = ChamferSettings(metric=metric, w1=1.0, w2=0.5)
     shape, cams, sils, poses = rounds_scene(7, 5)
     reference = LocalEvaluator(shape, cams, settings, backend="numpy")

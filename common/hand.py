@@ -50,14 +50,25 @@ def _unit(v) -> np.ndarray:
     return v / np.linalg.norm(v, axis=-1, keepdims=True)
 
 
+_EYE3 = np.eye(3)
+_EYE3.setflags(write=False)
+
+
 def axis_angle_matrices(axis: np.ndarray, angle_deg: np.ndarray) -> np.ndarray:
-    """Rotation matrices (N, 3, 3) about a fixed unit ``axis`` (3,) by angles (N,) in degrees."""
+    """Rotation matrices (N, 3, 3) about a fixed unit ``axis`` (3,) by angles (N,) in degrees.
+
+    Rodrigues' formula I + sin(a) K + (1 - cos(a)) K^2; written out in
+    scalars where numpy's calls cost more than the arithmetic (forward
+    kinematics calls it 21 times a batch), with the same operations in the
+    same order as ``_unit`` and the matrix form, so the numbers are the same."""
     a = np.radians(np.asarray(angle_deg, dtype=np.float64))
-    k = _unit(axis)
-    K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    x, y, z = (float(v) for v in np.asarray(axis, dtype=np.float64))
+    norm = math.sqrt(x * x + y * y + z * z)
+    x, y, z = x / norm, y / norm, z / norm
+    K = np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
     s = np.sin(a)[:, None, None]
     c = np.cos(a)[:, None, None]
-    return np.eye(3) + s * K + (1 - c) * (K @ K)
+    return _EYE3 + s * K + (1 - c) * (K @ K)
 
 
 def euler_to_matrices(rot_deg: np.ndarray) -> np.ndarray:

@@ -200,7 +200,7 @@ def test_the_wrist_cut_keeps_a_foreign_hands_solved_truth_on_its_keypoints(tmp_p
     from coordinator.synthesis.foreign import ForeignSettings, synthesize_foreign
 
     root = tmp_path / "seq"
-    synthesize_foreign(root, ForeignSettings(num_cameras=3, image_size=96, frames=12, transitions=6,
+    synthesize_foreign(root, ForeignSettings(num_cameras=3, image_size=64, frames=12, transitions=6,
                                              keypoints_every=5, seed=11), progress=False)
     seq = Sequence.open(root)
     names = list(seq.info.cameras)

@@ -53,7 +53,15 @@ a frame's pixels that were hand), and a segmented frame is implausible when
   model trained on plates, allows ``[0, UNKNOWN_HIGH]``), or
 - more than ``UNSUPPORTED_LIMIT`` of its pixels have a colour that the
   histograms have no count for within one bin (skin kinds only): the scene is
-  not the one the histograms were trained on, whatever the masks say.
+  not the one the histograms were trained on, whatever the masks say, or
+- its hand fraction leaves ``[SIZE_LOW * p, SIZE_HIGH * p + SIZE_SLACK]``,
+  where ``p`` is the share of the camera's pixels that the hand model covers
+  at the tracker's last estimate (:func:`projected_fractions`): the hand's own
+  size in that camera, however broad the training masks' range (a background
+  model trained on plates knows none).  The model ends at the wrist, so the
+  bound above allows for a forearm (on the foreign renderer's takes the true
+  masks cover 1.05-1.4 times the model's pixels at the true pose); a model
+  that covers no pixel of a camera says nothing of it.
 
 Segmenter file (``.npz``, read without pickle), format version 2:
 
@@ -122,6 +130,11 @@ HIGH_SLACK = 0.05
 UNSUPPORTED_LIMIT = 0.25
 # the most of a camera's image a hand of unknown size may plausibly cover
 UNKNOWN_HIGH = 0.5
+# the plausible hand fraction relative to the share p of the camera's pixels
+# that the hand model covers at the last estimate: [SIZE_LOW p, SIZE_HIGH p + SIZE_SLACK]
+SIZE_LOW = 0.4
+SIZE_HIGH = 2.0
+SIZE_SLACK = 0.01
 
 
 def _bin_index(image: np.ndarray) -> np.ndarray:
@@ -252,10 +265,25 @@ class FrameCheck:
     low: float  # the plausible range of ``fraction``
     high: float
     unsupported: float  # share of pixels of colours the histograms never met; nan without histograms
+    # share of the camera's pixels the hand model covers at the last estimate
+    # (projected_fractions); nan: not known, or the model covers none
+    projected: float = float("nan")
 
     @property
     def fraction_plausible(self) -> bool:
         return self.low <= self.fraction <= self.high
+
+    @property
+    def size_range(self) -> tuple[float, float]:
+        """The hand fraction the model's projected size allows; (0, 1) where it is not known."""
+        if not self.projected > 0:  # nan or 0
+            return 0.0, 1.0
+        return SIZE_LOW * self.projected, min(1.0, SIZE_HIGH * self.projected + SIZE_SLACK)
+
+    @property
+    def size_plausible(self) -> bool:
+        low, high = self.size_range
+        return low <= self.fraction <= high
 
     @property
     def colours_plausible(self) -> bool:
@@ -263,7 +291,7 @@ class FrameCheck:
 
     @property
     def plausible(self) -> bool:
-        return self.fraction_plausible and self.colours_plausible
+        return self.fraction_plausible and self.colours_plausible and self.size_plausible
 
     def describe(self) -> str:
         """What is wrong, in one clause (or what was measured, when nothing is)."""
@@ -274,6 +302,11 @@ class FrameCheck:
         if not self.colours_plausible:
             parts.append(f"{100 * self.unsupported:.1f}% of its pixels of colours the histograms never met "
                          f"(at most {100 * UNSUPPORTED_LIMIT:.0f}%)")
+        if not self.size_plausible:
+            low, high = self.size_range
+            parts.append(f"{100 * self.fraction:.1f}% of its pixels segmented as hand where the hand model at "
+                         f"the last estimate covers {100 * self.projected:.1f}% (plausible "
+                         f"{100 * low:.1f}-{100 * high:.1f}% from the hand's projected size)")
         if not parts:
             parts.append(f"{100 * self.fraction:.1f}% hand pixels")
         return " and ".join(parts)
@@ -769,6 +802,31 @@ def segment_frame(seq: Sequence, frame: int, cameras: SequenceOf[str], segmenter
     return colour, masks, checks
 
 
+def model_sdfs(pose: np.ndarray, shape, cameras: SequenceOf) -> np.ndarray:
+    """(C, H, W) float64: the hand model's implicit rendering R (eq. 2.3; < 0
+    inside) at ``pose`` (27,) in every camera of ``cameras`` (common.camera.Camera)."""
+    from .primitives import pose_primitives
+    from .render import render_sdf
+
+    prims = pose_primitives(np.asarray(pose, dtype=np.float64)[None], shape, list(cameras))
+    return np.stack([render_sdf(prims.caps[0, c], prims.polys[0, c], prims.poly_r[0, c], tuple(cam.size))
+                     for c, cam in enumerate(cameras)])
+
+
+def projected_fractions(pose: np.ndarray, shape, cameras: SequenceOf) -> np.ndarray:
+    """(C,) the share of each camera's pixels that the hand model covers at ``pose``."""
+    return (model_sdfs(pose, shape, cameras) < 0).mean(axis=(1, 2))
+
+
+def with_projection(checks: SequenceOf[FrameCheck], projected: SequenceOf[float]) -> list[FrameCheck]:
+    """``checks`` judged also against the model's projected size (one fraction a check)."""
+    from dataclasses import replace
+
+    if len(checks) != len(projected):
+        raise ValueError(f"projected: expected {len(checks)} fractions, one a check, got {len(projected)}")
+    return [replace(c, projected=float(p)) for c, p in zip(checks, projected)]
+
+
 class SegmentationImplausible(ValueError):
     """The masks of a camera stayed implausible for too long and it could not be dropped."""
 
@@ -797,20 +855,29 @@ class SegmentCheck:
         self.history: dict[str, deque[bool]] = {c: deque(maxlen=self.window) for c in self.cameras}
         self.active = np.ones(len(self.cameras), dtype=bool)
         self.dropped: dict[str, int] = {}  # camera: the first frame without it
+        self.warned: dict[str, int] = {}  # camera: the frame of its first warning
+        self.implausible: dict[str, int] = dict.fromkeys(self.cameras, 0)  # frames judged implausible
         self._warned: set[str] = set()
 
     def observe(self, checks: SequenceOf[FrameCheck]) -> np.ndarray:
-        """Record one frame's checks (one a camera, rig order); the cameras still in use."""
-        if [c.camera for c in checks] != self.cameras:
-            raise ValueError(f"checks: expected the cameras {self.cameras}, got {[c.camera for c in checks]}")
+        """Record one frame's checks (at most one a camera, rig order: a live
+        frame may lack cameras, whose history waits); the cameras still in use."""
+        order = [self.cameras.index(c.camera) if c.camera in self.cameras else -1 for c in checks]
+        if -1 in order or order != sorted(set(order)):
+            raise ValueError(f"checks: expected cameras of {self.cameras}, each once in that order, "
+                             f"got {[c.camera for c in checks]}")
+        by_index = dict(zip(order, checks))
         failing = []
-        for i, chk in enumerate(checks):
+        for i, chk in by_index.items():
             if not self.active[i]:
                 continue
             h = self.history[chk.camera]
             h.append(chk.plausible)
+            if not chk.plausible:
+                self.implausible[chk.camera] += 1
             if not chk.plausible and chk.camera not in self._warned:
                 self._warned.add(chk.camera)
+                self.warned.setdefault(chk.camera, chk.frame)
                 self.log(f"warning: camera {chk.camera}, frame {chk.frame}: implausible segmentation, "
                          f"{chk.describe()}; {self.limit} such frames of {self.window} end the run "
                          f"or drop the camera (--segment-check)")
@@ -822,16 +889,19 @@ class SegmentCheck:
             return self.active.copy()
         rest = [i for i in np.flatnonzero(self.active) if i not in failing]
         enough = len(rest) >= max(2, -(-len(self.cameras) // 2))
-        if enough and all(checks[i].plausible for i in rest):
+        # a camera this frame lacks is as fine as its last frame was
+        fine = [by_index[i].plausible if i in by_index else
+                (not self.history[self.cameras[i]] or self.history[self.cameras[i]][-1]) for i in rest]
+        if enough and all(fine):
             for i in failing:
-                chk, h = checks[i], self.history[checks[i].camera]
+                chk, h = by_index[i], self.history[by_index[i].camera]
                 self.active[i] = False
                 self.dropped[chk.camera] = chk.frame
                 self.log(f"dropped camera {chk.camera} from frame {chk.frame} on: its segmentation was "
                          f"implausible on {h.count(False)} of its last {len(h)} frames ({chk.describe()}); "
                          f"tracking on with {[self.cameras[j] for j in rest]}")
             return self.active.copy()
-        chk = checks[failing[0]]
+        chk = by_index[failing[0]]
         h = self.history[chk.camera]
         raise SegmentationImplausible(
             f"{self.source}: camera {chk.camera}: implausible segmentation on {h.count(False)} of the last "

@@ -8,7 +8,8 @@ colour frames itself (``segments_colour``: remote workers given the segmenter,
 instead.  Every segmented frame of an rgb sequence is checked for plausibility
 (``segment_check``, common.segmentation.SegmentCheck): a camera's implausible
 masks are logged at once, and drop the camera or end the run once they
-persist, on the coordinator also when the workers segment.
+persist, on the coordinator also when the workers segment; a mask's size is
+judged also against the hand model's projected size at the last estimate.
 """
 from __future__ import annotations
 
@@ -27,7 +28,8 @@ from common.camera import Camera, load_calibration, select_cameras
 from common.hand import HandShape, forward_kinematics
 from common.render import ChamferSettings
 from common.wrist import cut_beyond_wrist
-from common.segmentation import SegmentCheck, SkinSegmenter, check_segmentable, load_silhouettes, segment_frame
+from common.segmentation import (SegmentCheck, SkinSegmenter, check_segmentable, load_silhouettes,
+                                 projected_fractions, segment_frame, with_projection)
 from common.sequence import Sequence
 from common.tracks import TracksWriter
 
@@ -555,7 +557,9 @@ def run_track(seq_dir: str | Path, out: str | Path, settings: TrackSettings,
             for i, f in enumerate(progress_of(frames, len(frames), "tracking", enabled=progress)):
                 images, checks = upcoming.result()
                 if checks is not None:
+                    # the masks' sizes against the hand model's at the last estimate, then
                     # warns, drops a camera, or ends the run on implausible masks
+                    checks = with_projection(checks, projected_fractions(tracker.last, shape, cameras))
                     active = checker.observe(checks)
                     in_use = None if active.all() else active
                 taken.append(time.perf_counter())

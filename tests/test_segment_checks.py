@@ -254,3 +254,38 @@ def test_background_of_another_size_is_refused_before_tracking(takes, tmp_path):
                                          r"the frames of .* 48x48"):
         _track(takes["shifted"], tmp_path / "x.npz", tmp_path / "small.npz", lambda m: None)
     assert not (tmp_path / "x.npz").exists()
+
+
+def test_a_mask_too_large_for_the_hand_is_caught_where_the_training_range_is_broad(takes, tmp_path):
+    """A background model of scene 2's plate knows no hand size (its range is
+    0-50% of a camera); on a take of scene 1 it labels cam_1's other cloth
+    partly hand: within that range, but far beyond the hand's projected size."""
+    from dataclasses import replace
+
+    from common.camera import load_calibration
+    from common.segmentation import projected_fractions
+
+    seg = SkinSegmenter.load(takes["background"])
+    seq = Sequence.open(takes["same"])
+    cams = load_calibration(seq.calibration_path)
+    truth = seq.truth()
+    for f in seq.frames:
+        image = seq.read_frame("cam_1", int(f))
+        mask = seg.predict("cam_1", image)
+        true = read_mask(seq, "cam_1", int(f))
+        assert mask.mean() > 2.5 * true.mean()  # the reference: the take's own masks
+        chk = seg.check("cam_1", image, mask, int(f))
+        assert chk.fraction_plausible and chk.plausible  # the training masks' range alone lets it pass
+        p = projected_fractions(truth.poses[int(f)], HandShape.load(takes["same"] / "hand.toml"), cams)[1]
+        assert abs(p - true.mean()) < 0.01  # the model covers what the hand does
+        sized = replace(chk, projected=p)
+        assert not sized.size_plausible and not sized.plausible
+        assert "the hand model at the last estimate covers" in sized.describe()
+    # tracking cam_1 alone: warned on frame 0, stopped once CHECK frames are implausible
+    logged = []
+    with pytest.raises(SegmentationImplausible, match="implausible segmentation on 3 of the last 3 frames") as e:
+        _track(takes["same"], tmp_path / "s.npz", takes["background"], logged.append, segment_check=CHECK,
+               cameras=["cam_1"])
+    assert "projected size" in str(e.value) and "from the training masks" not in str(e.value)
+    assert [m.split(":")[0] for m in logged if m.startswith("warning")] == ["warning"]
+    assert list(load_tracks(tmp_path / "s.npz").frames) == list(range(CHECK - 1))

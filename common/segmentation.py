@@ -516,6 +516,17 @@ class SkinSegmenter:
             np.zeros((0, BINS, BINS, BINS), dtype=bool)
         return SkinTables(tuple(cams), tables, self.median)
 
+    def prepare(self, cameras: SequenceOf[str] | None = None, checks: bool = True) -> None:
+        """Build the decision tables (and, with ``checks``, the colour supports) of
+        ``cameras`` (all by default) now, so that a live source's first frame is not
+        held up by them."""
+        if not _uses_skin(self.kind):
+            return
+        for camera in (self.cameras if cameras is None else cameras):
+            self._table(camera)
+            if checks:
+                self.support(camera)
+
     # ------------------------------------------------------------------ checks
 
     def support(self, camera: str) -> np.ndarray:
@@ -828,7 +839,13 @@ def with_projection(checks: SequenceOf[FrameCheck], projected: SequenceOf[float]
 
 
 class SegmentationImplausible(ValueError):
-    """The masks of a camera stayed implausible for too long and it could not be dropped."""
+    """The masks of a camera stayed implausible for too long and it could not be dropped:
+    ``camera``, up to ``frame``, on ``implausible`` of the last ``window`` frames."""
+
+    def __init__(self, message: str, camera: str = "", frame: int = -1, implausible: int = 0,
+                 window: int = 0) -> None:
+        super().__init__(message)
+        self.camera, self.frame, self.implausible, self.window = camera, frame, implausible, window
 
 
 class SegmentCheck:
@@ -907,4 +924,5 @@ class SegmentCheck:
             f"{self.source}: camera {chk.camera}: implausible segmentation on {h.count(False)} of the last "
             f"{len(h)} frames, up to frame {chk.frame} ({chk.describe()}), and too few cameras are left to "
             f"drop it: the segmenter does not fit this take (other light or background?); train one on "
-            f"this scene (`phalanx train segmenter`) or a background model (--kind background)")
+            f"this scene (`phalanx train segmenter`) or a background model (--kind background)",
+            chk.camera, chk.frame, h.count(False), len(h))

@@ -289,3 +289,75 @@ def test_a_mask_too_large_for_the_hand_is_caught_where_the_training_range_is_bro
     assert "projected size" in str(e.value) and "from the training masks" not in str(e.value)
     assert [m.split(":")[0] for m in logged if m.startswith("warning")] == ["warning"]
     assert list(load_tracks(tmp_path / "s.npz").frames) == list(range(CHECK - 1))
+
+
+# --- the same checks in `phalanx live`, fed by `phalanx replay` (real processes) -----------
+
+def _replay_into_live(take, segmenter, tmp_path, *extra):
+    """Replay ``take`` (colour frames) into `phalanx live --segmenter`; its pose and end
+    messages, exit status, stdout and stderr, and its tracks file."""
+    from service_helpers import free_port
+    from test_live import _collect, _finish, _kill_all, _phalanx, _subscriber
+
+    pose0 = tmp_path / "pose0.npy"
+    np.save(pose0, Sequence.open(take).truth().poses[0])
+    source, poses_at = f"tcp://127.0.0.1:{free_port()}", f"tcp://127.0.0.1:{free_port()}"
+    out = tmp_path / "live.npz"
+    live = _phalanx("live", "--source", source, "--calibration", take / "calibration.toml", "--hand",
+                    take / "hand.toml", "--init", pose0, "--publish", poses_at, "--wait-subscribers", "1",
+                    "--segmenter", segmenter, "--model", "constrained", "--particles", "16", "--repeat", "1",
+                    "--backend", "numpy", "--seed", "1", "--out", out, "--segment-check", str(CHECK), *extra)
+    procs = [live]
+    try:
+        sub = _subscriber(poses_at)
+        # slow enough that live, never behind, tracks every frame
+        procs.append(_phalanx("replay", take, "--fps", 6, "--publish", source))
+        poses, end = _collect(sub, procs)
+        rc, lout, lerr = _finish(live)
+    finally:
+        _kill_all(procs)
+    return poses, end, rc, lout, lerr, load_tracks(out)
+
+
+def test_live_drops_a_camera_whose_masks_are_implausible(takes, tmp_path):
+    seg = SkinSegmenter.load(takes["skin"])
+    seg.hand_fraction["cam_2"] = np.array([0.5, 0.6, 0.7])  # expects a hand five times its size
+    seg.save(tmp_path / "bad-cam2.npz")
+    poses, end, rc, lout, lerr, tracks = _replay_into_live(takes["same"], tmp_path / "bad-cam2.npz", tmp_path)
+    assert rc == 0, lerr
+    assert len(poses) == len(tracks) >= CHECK + 2 and end is not None
+    np.testing.assert_array_equal([p["frame"] for p in poses], tracks.frames)
+    # the frames live tracked (were it behind, it skipped some): the camera goes at the
+    # CHECK-th, its first one warned
+    first, gone = int(tracks.frames[0]), int(tracks.frames[CHECK - 1])
+    warnings = [ln for ln in lerr.splitlines() if ln.startswith("warning: camera")]
+    assert len(warnings) == 1
+    assert warnings[0].startswith(f"warning: camera cam_2, frame {first}: implausible segmentation")
+    assert f"dropped camera cam_2 from frame {gone} on" in lerr
+    seg_end = end["segmentation"]
+    assert seg_end["cameras_dropped"] == {"cam_2": gone} and seg_end["warned"] == {"cam_2": first}
+    assert seg_end["implausible_frames"] == {"cam_0": 0, "cam_1": 0, "cam_2": CHECK} and seg_end["stopped"] is None
+    assert f"dropped camera cam_2 from frame {gone}" in lout  # the summary line
+    for p in poses:
+        out = p["frame"] >= gone
+        assert p["cameras_dropped"] == (["cam_2"] if out else [])
+        assert p["cameras_used"] == (["cam_0", "cam_1"] if out else ["cam_0", "cam_1", "cam_2"])
+    np.testing.assert_array_equal(tracks.cameras_used[:, 2], tracks.frames < gone)
+
+
+def test_live_stops_on_a_scene_its_segmenter_was_not_trained_on(takes, tmp_path):
+    poses, end, rc, lout, lerr, tracks = _replay_into_live(takes["shifted"], takes["skin"], tmp_path)
+    assert rc == 1, lerr
+    errors = [ln for ln in lerr.splitlines() if ln.startswith("Error:")]
+    assert len(errors) == 1 and f"implausible segmentation on {CHECK} of the last {CHECK} frames" in errors[0]
+    warned = [ln.split(",")[0] for ln in lerr.splitlines() if ln.startswith("warning: camera")]
+    assert warned == ["warning: camera cam_0", "warning: camera cam_1", "warning: camera cam_2"]
+    # the frames before the stop were tracked, published and recorded; the end message says why it ended
+    assert len(poses) == len(tracks) == CHECK - 1 and not tracks.complete
+    first, last = int(tracks.frames[0]), int(tracks.frames[-1])
+    assert end is not None and end["segmentation"]["stopped"]["camera"] == "cam_0"
+    stop = end["segmentation"]["stopped"]
+    assert stop["frame"] > last and stop["implausible"] == stop["window"] == CHECK
+    assert f"cam_0: implausible segmentation on {CHECK} of the last {CHECK} frames, up to frame {stop['frame']}" \
+        in errors[0]
+    assert end["segmentation"]["warned"] == {"cam_0": first, "cam_1": first, "cam_2": first}

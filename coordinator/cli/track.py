@@ -15,7 +15,7 @@ from coordinator.cli.options import SPIN_MS, forearm_option, gpus_option, kernel
 
 # the options of a sequence directory's frames; the rest are the filter's and its
 # evaluator's, shared with `phalanx live` (_filter_options)
-SEQUENCE_OPTIONS = ("--stride", "--max-frames", "--frames-of", "--segment-on", "--segment-check", "--resume")
+SEQUENCE_OPTIONS = ("--stride", "--max-frames", "--frames-of", "--segment-on", "--resume")
 
 
 def _track_option_list() -> list:
@@ -61,8 +61,9 @@ def _track_option_list() -> list:
                           "worker (colour frames and the segmenter travel; skin segmenters only) or here "
                           "(silhouettes travel)."),
         click.option("--segment-check", type=click.IntRange(0), default=5, show_default=True,
-                     help="rgb sequences: check every segmented frame for plausibility (its hand fraction "
-                          "against the training masks', its colours against the histograms'); warn at a "
+                     help="Colour frames: check every segmented frame for plausibility (its hand fraction "
+                          "against the training masks' and the hand model's projected size at the last "
+                          "estimate, its colours against the histograms'); warn at a "
                           "camera's first implausible frame, and once N of its last 2N frames are "
                           "implausible drop it (when at least two and half the cameras remain fine) or stop "
                           "with an error, the tracks file holding the frames done. 0: no checks."),

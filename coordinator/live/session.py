@@ -18,7 +18,7 @@ import signal
 import threading
 import time
 from contextlib import ExitStack, closing, contextmanager
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Callable
 
 import numpy as np
@@ -206,6 +206,14 @@ class LiveSummary:
     publishers: dict = field(default_factory=dict)  # camera -> {"sent", "dropped"} from end messages
     interrupted: bool = False
     out: str | None = None
+    # the self-checks of colour frames (TrackSettings.segment_check): per camera the
+    # frames judged implausible, the frame of its first warning, the first frame
+    # without it once dropped; where they ended the run, if they did: the camera,
+    # its last frame, and its implausible frames of the window
+    implausible: dict = field(default_factory=dict)
+    warned: dict = field(default_factory=dict)
+    cameras_dropped: dict = field(default_factory=dict)
+    segmentation_stopped: dict | None = None
 
     def latency_ms(self, q: float) -> float:
         return float(np.percentile(self.latencies, q) * 1e3) if self.latencies else float("nan")
@@ -214,7 +222,10 @@ class LiveSummary:
         return {"frames_processed": self.processed, "frames_incomplete": self.incomplete,
                 "groups_dropped": self.dropped, "missing_camera_frames": dict(self.missing),
                 "frames_never_received": self.gaps, "late_camera_frames": self.late, "bad_messages": self.bad,
-                "publishers": dict(self.publishers), "interrupted": self.interrupted}
+                "publishers": dict(self.publishers), "interrupted": self.interrupted,
+                "segmentation": {"implausible_frames": dict(self.implausible), "warned": dict(self.warned),
+                                 "cameras_dropped": dict(self.cameras_dropped),
+                                 "stopped": self.segmentation_stopped}}
 
     def line(self) -> str:
         rate = self.processed / self.seconds if self.seconds > 0 else float("nan")
@@ -227,8 +238,19 @@ class LiveSummary:
                 f"{self.seconds:.1f} s ({rate:.1f} frames/s; latency p50 {self.latency_ms(50):.1f} ms, "
                 f"p99 {self.latency_ms(99):.1f} ms); dropped {self.dropped} frames while behind; "
                 f"{missing} camera-frames missing {dict(self.missing)}, {self.gaps} frames never received, "
-                f"{self.late} late, {self.bad} bad messages{pub}"
+                f"{self.late} late, {self.bad} bad messages{pub}{self._segmentation()}"
                 f"{'; interrupted' if self.interrupted else ''}" + (f" -> {self.out}" if self.out else ""))
+
+
+    def _segmentation(self) -> str:
+        if not (self.warned or self.cameras_dropped or self.segmentation_stopped):
+            return ""
+        out = f"; implausible segmentation {dict((c, n) for c, n in self.implausible.items() if n)} frames"
+        if self.cameras_dropped:
+            out += ", dropped " + ", ".join(f"camera {c} from frame {f}" for c, f in self.cameras_dropped.items())
+        if self.segmentation_stopped:
+            out += f", stopped at camera {self.segmentation_stopped['camera']}"
+        return out
 
 
 def bind_publisher(address: str, queue: int = 10000):
@@ -280,6 +302,7 @@ def pose_message(g: FrameGroup, t, tracker, cameras: list[str], summary: LiveSum
         "chamfer": {c: (float(d) if u else None) for c, d, u in zip(cameras, t.d_est, t.used)},
         "cameras_used": used, "cameras_missing": [c for c in cameras if c not in g.frames],
         "frames_processed": summary.processed + 1, "groups_dropped": summary.dropped,
+        "cameras_dropped": sorted(summary.cameras_dropped, key=cameras.index),
     }
 
 
@@ -364,7 +387,7 @@ def run_live(source, cameras, shape, pose0: np.ndarray, settings, options: LiveO
     """Track the camera-frames of ``source`` (a FrameSource) on the rig ``cameras``
     from ``pose0`` with ``settings`` (TrackSettings), publishing every pose."""
     from common.camera import rig_image_size
-    from common.segmentation import SkinSegmenter
+    from common.segmentation import SegmentationImplausible, SegmentCheck, SkinSegmenter, projected_fractions
     from common.tracks import TracksWriter
 
     from coordinator.track import (FrameTracker, local_evaluator, make_filter, recorded_settings,
@@ -374,6 +397,14 @@ def run_live(source, cameras, shape, pose0: np.ndarray, settings, options: LiveO
     width, height = rig_image_size(cameras)
     segmenter = SkinSegmenter.load(settings.segmenter) if settings.segmenter else None
     summary = LiveSummary(missing=dict.fromkeys(names, 0), out=options.out)
+    # colour frames are checked as `phalanx track` checks them (--segment-check)
+    checker = SegmentCheck(names, settings.segment_check, log, settings.segmenter) \
+        if segmenter is not None and settings.segment_check else None
+    if segmenter is not None:
+        segmenter.prepare(names, checker is not None)  # its tables before any frame is due
+    if checker is not None:
+        summary.implausible = checker.implausible
+        summary.warned, summary.cameras_dropped = checker.warned, checker.dropped
     rng = np.random.default_rng(settings.seed)
     with ExitStack() as stack:
         if evaluator is None:
@@ -441,6 +472,7 @@ def run_live(source, cameras, shape, pose0: np.ndarray, settings, options: LiveO
                     t0 = time.perf_counter()
                 images = np.zeros((len(names), height, width), dtype=bool)
                 mask = np.zeros(len(names), dtype=bool)
+                checks = []
                 for i, c in enumerate(names):
                     cf = g.frames.get(c)
                     if cf is None:
@@ -452,9 +484,25 @@ def run_live(source, cameras, shape, pose0: np.ndarray, settings, options: LiveO
                         if segmenter is None:
                             raise ValueError(f"camera {c} sends colour frames: give --segmenter FILE")
                         images[i] = segmenter.predict(c, cf.image)
+                        if checker is not None:
+                            checks.append(segmenter.check(c, cf.image, images[i], g.frame))
                     else:
                         images[i] = cf.silhouette()
                     mask[i] = True
+                if checks:
+                    # the masks' sizes against the hand model's at the last estimate; warns,
+                    # drops a camera or ends the run (SegmentationImplausible) as `track` does
+                    projected = projected_fractions(tracker.last, shape, cameras)
+                    checks = [replace(chk, projected=float(projected[names.index(chk.camera)]))
+                              for chk in checks]
+                    try:
+                        mask &= checker.observe(checks)
+                    except SegmentationImplausible as e:
+                        summary.segmentation_stopped = {"camera": e.camera, "frame": e.frame,
+                                                        "implausible": e.implausible, "window": e.window}
+                        raise
+                elif checker is not None:
+                    mask &= checker.active
                 t = tracker.step(g.frame, images, mask)
                 kp = tracker.keypoints(t)
                 summary.dropped = slot.dropped

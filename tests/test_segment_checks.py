@@ -361,3 +361,16 @@ def test_live_stops_on_a_scene_its_segmenter_was_not_trained_on(takes, tmp_path)
     assert f"cam_0: implausible segmentation on {CHECK} of the last {CHECK} frames, up to frame {stop['frame']}" \
         in errors[0]
     assert end["segmentation"]["warned"] == {"cam_0": first, "cam_1": first, "cam_2": first}
+
+
+def test_light_shift_warms_the_light_and_leaves_the_rest(tmp_path):
+    a = Sequence.open(_take(tmp_path, "a", 3, 1, frames=2))
+    b = Sequence.open(_take(tmp_path, "b", 3, 1, frames=2, light_shift=0.1))
+    for cam in a.info.cameras:
+        np.testing.assert_array_equal(read_mask(a, cam, 1), read_mask(b, cam, 1))
+        x, y = a.read_frame(cam, 1).astype(float), b.read_frame(cam, 1).astype(float)
+        # BGR means over the frame: red up by 10%, blue down by 10%, green as it was (sensor noise aside)
+        ratio = y.reshape(-1, 3).mean(axis=0) / x.reshape(-1, 3).mean(axis=0)
+        np.testing.assert_allclose(ratio, [0.9, 1.0, 1.1], atol=0.01)
+    with pytest.raises(ValueError, match="light_shift: lighting belongs to colour takes"):
+        SynthSettings(light_shift=0.1)

@@ -36,6 +36,9 @@ from coordinator.cli.base import friendly
 @click.option("--plate", is_flag=True, default=False,
               help="rgb only: the scene without the hand (a background plate, for `phalanx train segmenter "
                    "--kind background`); the masks are empty.")
+@click.option("--light-shift", type=click.FloatRange(-0.5, 0.5), default=0.0, show_default=True,
+              help="rgb only: the light turns warmer by this share on top of the scene's (red x (1 + S), blue "
+                   "x (1 - S); cooler where negative), as between two takes of one rig.")
 @click.option("--renderer", type=click.Choice(["phalanx", "foreign"]), default="phalanx", show_default=True,
               help="Who draws the hand: phalanx's own capsule model (the tracker's), or an independent mesh hand "
                    "with its own kinematics and surface (tapered elliptical fingers, a thick palm, webs, a "
@@ -44,14 +47,14 @@ from coordinator.cli.base import friendly
               help="Foreign renderer only: an object held in the hand (default: a pen for --variant pen, else none).")
 @friendly
 def synth(out, variant, kind, num_cameras, image_size, transitions, frames_per_transition, frames, faults,
-          keypoint_noise, seed, scene, plate, renderer, held_object):
+          keypoint_noise, seed, scene, plate, light_shift, renderer, held_object):
     """Write a synthetic multi-camera sequence to OUT (silhouettes, labels, keypoints, truth)."""
     from coordinator.synthesis.synth import SynthSettings, synthesize
 
     s = SynthSettings(variant=variant, kind=kind, num_cameras=num_cameras, image_size=image_size,
                       transitions=transitions, frames_per_transition=frames_per_transition,
                       frames=frames, faults=faults, keypoint_noise=keypoint_noise, seed=seed,
-                      scene=scene, plate=plate, name=Path(out).name)
+                      scene=scene, plate=plate, light_shift=light_shift, name=Path(out).name)
     if renderer == "foreign":
         from coordinator.synthesis.foreign import ForeignSettings, synthesize_foreign
 

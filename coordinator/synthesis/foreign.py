@@ -57,7 +57,7 @@ from common.rig import default_rig
 
 from coordinator.progress import progress as progress_of
 from coordinator.synthesis.synth import (AMBIENT, OCCLUDED_WEIGHT, PEN_BGR, SENSOR_NOISE, SKIN_BGR, VISIBLE_WEIGHT,
-                                         SynthSettings, add_faults, camera_looks, make_truth)
+                                         SynthSettings, add_faults, camera_looks, make_truth, relit)
 
 # --- anatomy -------------------------------------------------------------------
 # Hand frame as phalanx's (x radial for a right hand, y towards the fingers, z
@@ -941,7 +941,7 @@ def synthesize_foreign(out: str | Path, s: ForeignSettings | None = None, progre
                         kind=s.kind, cameras=tuple(c.name for c in cams), units="cm")
     noise_rng = np.random.default_rng((s.seed, 2))
     look_rng = np.random.default_rng((s.seed, 1))
-    looks = camera_looks(len(cams), size, look_rng, s.scene) if s.kind == "rgb" else []
+    looks = relit(camera_looks(len(cams), size, look_rng, s.scene), s.light_shift) if s.kind == "rgb" else []
     kp3d = np.zeros((T, 22, 3))
     kp2d: dict[int, dict[str, np.ndarray]] = {}
     t0 = time.perf_counter()

@@ -76,6 +76,10 @@ class SynthSettings:
     # records before the session, for training a background model): empty
     # masks; the motion, labels, keypoints and truth are the hand's all the same
     plate: bool = False
+    # rgb only: the take's light turns warmer by this share, on top of its scene's
+    # (``relit``: red x (1 + s), blue x (1 - s)), as a lamp warming up or daylight
+    # changing between two takes of one rig; 0 leaves the light as it was
+    light_shift: float = 0.0
 
     def __post_init__(self) -> None:
         if self.variant not in VARIANTS:
@@ -101,6 +105,10 @@ class SynthSettings:
             raise ValueError("plate: a background plate is a colour take (kind 'rgb')")
         if self.scene is not None and self.kind != "rgb":
             raise ValueError("scene: backgrounds and lighting belong to colour takes (kind 'rgb')")
+        if not (np.isfinite(self.light_shift) and -0.5 <= self.light_shift <= 0.5):
+            raise ValueError(f"light_shift: expected a share in [-0.5, 0.5], got {self.light_shift!r}")
+        if self.light_shift and self.kind != "rgb":
+            raise ValueError("light_shift: lighting belongs to colour takes (kind 'rgb')")
         if self.frames_per_transition < 3:
             raise ValueError(f"frames_per_transition: expected at least 3, got {self.frames_per_transition}")
 
@@ -417,6 +425,17 @@ def camera_looks(n: int, size: tuple[int, int], rng: np.random.Generator,
     return looks
 
 
+def relit(looks: list[CameraLook], shift: float) -> list[CameraLook]:
+    """``looks`` under a light warmer by ``shift`` (cooler where negative):
+    every camera's cast times (1 - shift, 1, 1 + shift), BGR; 0: ``looks`` as they are."""
+    if not shift:
+        return looks
+    from dataclasses import replace
+
+    tint = np.array([1.0 - shift, 1.0, 1.0 + shift])
+    return [replace(look, cast=look.cast * tint) for look in looks]
+
+
 def colour_frame(field: np.ndarray, caps: np.ndarray, look: CameraLook, occluder: np.ndarray | None,
                  rng: np.random.Generator) -> np.ndarray:
     """A BGR uint8 frame of the hand whose implicit rendering is ``field`` (R < 0 inside).
@@ -491,7 +510,7 @@ def synthesize(out: str | Path, s: SynthSettings, shape: HandShape | None = None
     pen = pen_segments(poses, shape) if s.variant == "pen" else None
     # a generator of its own keeps the truth and keypoint noise equal across kinds
     look_rng = np.random.default_rng((s.seed, 1))
-    looks = camera_looks(len(cams), size, look_rng, s.scene) if s.kind == "rgb" else []
+    looks = relit(camera_looks(len(cams), size, look_rng, s.scene), s.light_shift) if s.kind == "rgb" else []
     kp2d: dict[int, dict[str, np.ndarray]] = {}
     # built beside its destination and renamed into place at the end, so an
     # interrupted synth leaves no half-written sequence behind

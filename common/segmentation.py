@@ -63,6 +63,22 @@ a frame's pixels that were hand), and a segmented frame is implausible when
   masks cover 1.05-1.4 times the model's pixels at the true pose); a model
   that covers no pixel of a camera says nothing of it.
 
+Adaptation (off by default; ``phalanx track --adapt-segmenter RATE``):
+:meth:`SkinSegmenter.adapt` refits a camera's histograms online from the
+tracker's own estimate, as the light drifts during a session.  The pixels at
+least ``ADAPT_INSIDE_PX`` inside the hand model's outline at the estimate
+count as skin; those more than ``ADAPT_OUTSIDE`` of the image's size outside
+it, and outside the image of the forearm beyond the wrist (which the model
+lacks), as not (:func:`adaptation_regions`).  Each histogram becomes ``1 -
+RATE`` of itself plus ``RATE`` of the frame's, scaled to its own total, so
+the prior and the counts' scale stay those of training and old evidence
+fades geometrically.  The risk is drift: an estimate off the hand teaches
+the histograms background as skin, which makes the next masks worse and the
+next estimate too, so a camera adapts only on frames where the estimate's own
+chamfer distance to the camera's mask is at most ``ADAPT_CHAMFER_PX`` and the
+frame's checks found its mask plausible; once tracking is lost, adaptation
+stops until the estimate fits again.  Background models do not adapt.
+
 Segmenter file (``.npz``, read without pickle), format version 2:
 
     format_version  ()           int, 2 (version 1 files, the skin fields alone,
@@ -304,9 +320,10 @@ class FrameCheck:
                          f"(at most {100 * UNSUPPORTED_LIMIT:.0f}%)")
         if not self.size_plausible:
             low, high = self.size_range
-            parts.append(f"{100 * self.fraction:.1f}% of its pixels segmented as hand where the hand model at "
-                         f"the last estimate covers {100 * self.projected:.1f}% (plausible "
-                         f"{100 * low:.1f}-{100 * high:.1f}% from the hand's projected size)")
+            what = "" if parts and not self.fraction_plausible else \
+                f"{100 * self.fraction:.1f}% of its pixels segmented as hand where "
+            parts.append(f"{what}the hand model at the last estimate covers {100 * self.projected:.1f}% "
+                         f"(plausible {100 * low:.1f}-{100 * high:.1f}% from the hand's projected size)")
         if not parts:
             parts.append(f"{100 * self.fraction:.1f}% hand pixels")
         return " and ".join(parts)
@@ -516,6 +533,34 @@ class SkinSegmenter:
             np.zeros((0, BINS, BINS, BINS), dtype=bool)
         return SkinTables(tuple(cams), tables, self.median)
 
+    # ---------------------------------------------------------------- adaptation
+
+    def adapt(self, camera: str, image: np.ndarray, skin: np.ndarray, other: np.ndarray, rate: float) -> bool:
+        """Blend one frame's colours into ``camera``'s histograms (module docstring,
+        "Adaptation"): the pixels of ``skin`` (H, W) bool as skin, those of ``other``
+        as not, each histogram becoming ``(1 - rate)`` of itself plus ``rate`` of the
+        frame's, scaled to the histogram's own total.  False (and nothing changed)
+        where either set of pixels is empty."""
+        img = _check_image(camera, image)
+        if not (0.0 < float(rate) <= 1.0):
+            raise ValueError(f"rate: expected a share in (0, 1], got {rate!r}")
+        s_counts, o_counts = self._counts(camera)
+        skin, other = np.asarray(skin, dtype=bool), np.asarray(other, dtype=bool)
+        if skin.shape != img.shape[:2] or other.shape != img.shape[:2]:
+            raise ValueError(f"camera {camera!r}: region shapes {skin.shape}, {other.shape} do not match "
+                             f"the image {img.shape[:2]}")
+        if not skin.any() or not other.any():
+            return False
+        idx = _bin_index(img)
+        n = BINS ** 3
+        for counts, region, store in ((s_counts, skin, self.skin), (o_counts, other, self.other)):
+            seen = np.bincount(idx[region], minlength=n).astype(np.float64)
+            total = float(counts.sum())
+            store[camera] = (1.0 - rate) * counts + rate * total / seen.sum() * seen
+        self._lut.pop(camera, None)
+        self._support.pop(camera, None)
+        return True
+
     def prepare(self, cameras: SequenceOf[str] | None = None, checks: bool = True) -> None:
         """Build the decision tables (and, with ``checks``, the colour supports) of
         ``cameras`` (all by default) now, so that a live source's first frame is not
@@ -576,8 +621,9 @@ class SkinSegmenter:
         }
         if _uses_skin(self.kind):
             arrays.update({
-                "skin": np.stack([self.skin[c] for c in cams]).reshape(len(cams), BINS, BINS, BINS),
-                "other": np.stack([self.other[c] for c in cams]).reshape(len(cams), BINS, BINS, BINS),
+                # adapted counts are fractional: the file keeps them to the nearest count
+                "skin": _whole(np.stack([self.skin[c] for c in cams])).reshape(len(cams), BINS, BINS, BINS),
+                "other": _whole(np.stack([self.other[c] for c in cams])).reshape(len(cams), BINS, BINS, BINS),
                 "threshold": np.float64(self.threshold),
                 "prior_strength": np.float64(self.prior_strength),
                 "smoothing": np.float64(self.smoothing),
@@ -659,6 +705,11 @@ class SkinSegmenter:
                 seg.hand_fraction[cam] = fractions[i]
         seg.source = p
         return seg
+
+
+def _whole(counts: np.ndarray) -> np.ndarray:
+    """Counts as int64, fractional ones (adapted histograms) to the nearest whole count."""
+    return counts if counts.dtype.kind in "iu" else np.rint(counts).astype(np.int64)
 
 
 def _median_background(plates: SequenceOf[tuple[np.ndarray, np.ndarray | None]]) -> np.ndarray:
@@ -813,20 +864,68 @@ def segment_frame(seq: Sequence, frame: int, cameras: SequenceOf[str], segmenter
     return colour, masks, checks
 
 
-def model_sdfs(pose: np.ndarray, shape, cameras: SequenceOf) -> np.ndarray:
+def model_sdfs(pose: np.ndarray, shape, cameras: SequenceOf, reach: float = 1.0) -> np.ndarray:
     """(C, H, W) float64: the hand model's implicit rendering R (eq. 2.3; < 0
-    inside) at ``pose`` (27,) in every camera of ``cameras`` (common.camera.Camera)."""
+    inside) at ``pose`` (27,) in every camera of ``cameras`` (common.camera.Camera),
+    computed within ``reach`` pixels of the model's outline and +inf further out
+    (in the box about its primitives, so that small hands in large images cost little)."""
     from .primitives import pose_primitives
     from .render import render_sdf
 
     prims = pose_primitives(np.asarray(pose, dtype=np.float64)[None], shape, list(cameras))
-    return np.stack([render_sdf(prims.caps[0, c], prims.polys[0, c], prims.poly_r[0, c], tuple(cam.size))
-                     for c, cam in enumerate(cameras)])
+    out = []
+    for c, cam in enumerate(cameras):
+        w, h = cam.size
+        caps, polys, poly_r = (np.asarray(a[0, c], dtype=np.float64) for a in (prims.caps, prims.polys, prims.poly_r))
+        pts = np.concatenate([caps[:, 0:2], caps[:, 2:4], polys.reshape(-1, 2)])
+        pad = max(float(caps[:, 4].max()), float(poly_r.max())) + float(reach) + 1.0
+        lo = np.clip(np.floor(pts.min(axis=0) - pad), 0, [w, h]).astype(int)
+        hi = np.clip(np.ceil(pts.max(axis=0) + pad) + 1, 0, [w, h]).astype(int)
+        sdf = np.full((h, w), np.inf)
+        if np.all(hi > lo):
+            off = lo.astype(np.float64)
+            local = caps.copy()
+            local[:, 0:2] -= off
+            local[:, 2:4] -= off
+            sdf[lo[1]:hi[1], lo[0]:hi[0]] = render_sdf(local, polys - off, poly_r, tuple(hi - lo))
+        out.append(sdf)
+    return np.stack(out)
 
 
 def projected_fractions(pose: np.ndarray, shape, cameras: SequenceOf) -> np.ndarray:
     """(C,) the share of each camera's pixels that the hand model covers at ``pose``."""
     return (model_sdfs(pose, shape, cameras) < 0).mean(axis=(1, 2))
+
+
+# adaptation (module docstring): skin at least this many pixels inside the model's
+# outline; background beyond this share of the image's larger side outside it (at
+# least ADAPT_OUTSIDE_MIN_PX); the most chamfer (px) an estimate may have to teach
+ADAPT_INSIDE_PX = 1.0
+ADAPT_OUTSIDE = 0.15
+ADAPT_OUTSIDE_MIN_PX = 3.0
+ADAPT_CHAMFER_PX = 1.5
+
+
+def adaptation_regions(pose: np.ndarray, shape, cameras: SequenceOf) -> tuple[np.ndarray, np.ndarray]:
+    """(skin, other), each (C, H, W) bool: where the model at ``pose`` says skin
+    and background for :meth:`SkinSegmenter.adapt` (module docstring)."""
+    from .wrist import forearm_cylinder, forearm_outline
+
+    margins = [max(ADAPT_OUTSIDE_MIN_PX, ADAPT_OUTSIDE * max(cam.size)) for cam in cameras]
+    sdf = model_sdfs(pose, shape, cameras, reach=max(margins))
+    skin = sdf < -ADAPT_INSIDE_PX
+    other = np.empty_like(skin)
+    cylinder = forearm_cylinder(pose, shape, 0.0)
+    for c, cam in enumerate(cameras):
+        w, h = cam.size
+        other[c] = sdf[c] > margins[c]
+        outline = forearm_outline(cylinder, cam)
+        if outline is not None:
+            arm = np.zeros((h, w), dtype=np.uint8)
+            cv2.fillConvexPoly(arm, np.round(np.clip(outline, -1e4, 1e4) * 16).astype(np.int32), 1,
+                               lineType=cv2.LINE_8, shift=4)
+            other[c] &= arm == 0
+    return skin, other
 
 
 def with_projection(checks: SequenceOf[FrameCheck], projected: SequenceOf[float]) -> list[FrameCheck]:

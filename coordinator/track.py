@@ -70,6 +70,11 @@ class TrackSettings:
     # last 2N frames is dropped, or ends the run (common.segmentation.SegmentCheck);
     # 0: no checks
     segment_check: int = 5
+    # rgb sequences: refit the skin histograms online from the estimate's own
+    # silhouette at this rate a frame (SkinSegmenter.adapt, gated on the fit); None: off
+    adapt_segmenter: float | None = None
+    # with adapt_segmenter: write the adapted segmenter here at the end of the run
+    adapted_out: str | None = None
     # world units beyond the wrist where the silhouettes are cut (common/wrist.py:
     # the forearm no model part explains); None: the whole silhouette
     wrist_cut: float | None = None
@@ -102,6 +107,11 @@ class TrackSettings:
         if isinstance(self.segment_check, bool) or not isinstance(self.segment_check, int) \
                 or self.segment_check < 0:
             raise ValueError(f"segment_check: expected a number of frames >= 0, got {self.segment_check!r}")
+        if self.adapt_segmenter is not None and not (isinstance(self.adapt_segmenter, (int, float))
+                                                     and 0.0 < float(self.adapt_segmenter) <= 1.0):
+            raise ValueError(f"adapt_segmenter: expected a rate in (0, 1], got {self.adapt_segmenter!r}")
+        if self.adapted_out is not None and self.adapt_segmenter is None:
+            raise ValueError("adapted_out: nothing adapts without adapt_segmenter (--adapt-segmenter RATE)")
         if self.segment_on not in SEGMENT_ON:
             raise ValueError(f"segment_on: expected one of {SEGMENT_ON}, got {self.segment_on!r}")
         if self.wrist_cut is not None and not (np.isfinite(self.wrist_cut) and self.wrist_cut >= 0):
@@ -146,6 +156,9 @@ class TrackSummary:
     latencies: list[float] = field(default_factory=list)
     # times the filter started again after losing the hand (TrackSettings.recover)
     recoveries: int = 0
+    # camera-frames the segmenter adapted on (TrackSettings.adapt_segmenter), of those offered
+    adapted: int = 0
+    adaptable: int = 0
 
     def latency_ms(self, q: float) -> float:
         """The q-th percentile of the frames' latencies after the first frame
@@ -173,6 +186,8 @@ class TrackSummary:
             latency = f"; latency p50 {self.latency_ms(50):.1f} ms, p99 {self.latency_ms(99):.1f} ms"
         if self.recoveries:
             latency += f"; {self.recoveries} recoveries"
+        if self.adaptable:
+            latency += f"; segmenter adapted on {self.adapted} of {self.adaptable} camera-frames"
         return (f"tracked {self.frames} frames in {self.seconds:.1f} s "
                 f"({self.frames / max(self.seconds, 1e-9):.2f} frames/s{steady}, "
                 f"{self.comparisons_per_second:,.0f} comparisons/s{latency}) -> {self.out}")
@@ -414,6 +429,46 @@ class FrameTracker:
         return forward_kinematics(tracked.result.estimate, self.shape).keypoints[0]
 
 
+class SegmenterAdapter:
+    """Online adaptation of a skin segmenter (TrackSettings.adapt_segmenter; the
+    module docstring of common.segmentation, "Adaptation"): after each frame, every
+    camera whose estimate fits its mask (chamfer at most ADAPT_CHAMFER_PX, the mask
+    judged plausible, the camera used) blends the colours under the estimate's
+    silhouette into its histograms; the next frame is segmented with them."""
+
+    def __init__(self, segmenter: SkinSegmenter, rate: float, shape: HandShape, cameras: list[Camera]):
+        from common.segmentation import _uses_skin
+
+        if not _uses_skin(segmenter.kind):
+            raise ValueError(f"{segmenter.source or 'the segmenter'}: a {segmenter.kind!r} segmenter has no "
+                             f"colour histograms to adapt (--adapt-segmenter: kinds skin and both)")
+        self.segmenter, self.rate, self.shape, self.cameras = segmenter, float(rate), shape, list(cameras)
+        self.adapted = 0
+        self.offered = 0
+
+    def update(self, tracked: Tracked, colour: np.ndarray, plausible: list[bool] | None = None,
+               present: np.ndarray | None = None) -> int:
+        """Adapt on ``tracked``'s estimate and the frame's ``colour`` (C, H, W, 3);
+        ``plausible``: each camera's check (None: not checked); ``present``: the cameras
+        that sent a frame (None: all).  The number of cameras adapted."""
+        from common.segmentation import ADAPT_CHAMFER_PX, adaptation_regions
+
+        ok = np.asarray(tracked.used, dtype=bool) & (np.asarray(tracked.d_est) <= ADAPT_CHAMFER_PX)
+        if plausible is not None:
+            ok &= np.asarray(plausible, dtype=bool)
+        if present is not None:
+            ok &= present
+        self.offered += int(len(self.cameras) if present is None else np.count_nonzero(present))
+        if not ok.any():
+            return 0
+        skin, other = adaptation_regions(tracked.result.estimate, self.shape, self.cameras)
+        done = 0
+        for c in np.flatnonzero(ok):
+            done += self.segmenter.adapt(self.cameras[c].name, colour[c], skin[c], other[c], self.rate)
+        self.adapted += done
+        return done
+
+
 def keypoint_source(seq: Sequence, names: list[str]) -> Callable[[int], np.ndarray | None] | None:
     """A frame's labelled keypoints (C, 22, 3) for ``FrameTracker``'s recovery,
     None where the sequence has none; None for a sequence without labels."""
@@ -482,6 +537,12 @@ def run_track(seq_dir: str | Path, out: str | Path, settings: TrackSettings,
     checker = SegmentCheck(names, settings.segment_check, log, settings.segmenter) \
         if rgb and segmenter is not None and settings.segment_check else None
     shape = load_hand(seq_dir, settings.hand)
+    adapter = None
+    if settings.adapt_segmenter is not None and rgb and segmenter is not None:
+        if colour:
+            raise ValueError("adapt_segmenter: the segmenter adapts where the frames are segmented; with "
+                             "colour frames segmented on the workers, use --segment-on coordinator")
+        adapter = SegmenterAdapter(segmenter, settings.adapt_segmenter, shape, cameras)
     frames, masks = frames_to_track(seq, settings, names)
     previous = resumable(out, settings, names, frames) if resume else None
     if previous is not None and previous.complete:
@@ -512,7 +573,8 @@ def run_track(seq_dir: str | Path, out: str | Path, settings: TrackSettings,
         """The frame's images for the evaluator, and its cameras' self-checks (rgb)."""
         if not rgb:
             return load_silhouettes(seq, frame, names), None
-        if colour and checker is None:
+        if (colour and checker is None) or adapter is not None:
+            # adapting: segmented on this thread, after the last frame's adaptation
             from common.segmentation import load_colour
 
             return load_colour(seq, frame, names), None
@@ -556,6 +618,13 @@ def run_track(seq_dir: str | Path, out: str | Path, settings: TrackSettings,
             in_use = None  # every camera
             for i, f in enumerate(progress_of(frames, len(frames), "tracking", enabled=progress)):
                 images, checks = upcoming.result()
+                colour_frames = None
+                if adapter is not None:
+                    colour_frames = images
+                    images = np.stack([segmenter.predict(cam, colour_frames[k]) for k, cam in enumerate(names)])
+                    if checker is not None:
+                        checks = [segmenter.check(cam, colour_frames[k], images[k], int(f))
+                                  for k, cam in enumerate(names)]
                 if checks is not None:
                     # the masks' sizes against the hand model's at the last estimate, then
                     # warns, drops a camera, or ends the run on implausible masks
@@ -567,6 +636,8 @@ def run_track(seq_dir: str | Path, out: str | Path, settings: TrackSettings,
                 if in_use is not None:
                     mask = in_use if mask is None else mask & in_use
                 t = tracker.step(int(f), images, mask, after_set_frame=lambda i=i: start_io(i))
+                if adapter is not None:
+                    adapter.update(t, colour_frames, None if checks is None else [c.plausible for c in checks])
                 comparisons += t.result.comparisons
                 to_record = t
                 if i == 0:
@@ -579,5 +650,11 @@ def run_track(seq_dir: str | Path, out: str | Path, settings: TrackSettings,
             if to_record is not None:
                 record(to_record)
     seconds = time.perf_counter() - t0
+    adapted = adaptable = 0
+    if adapter is not None:
+        adapted, adaptable = adapter.adapted, adapter.offered
+        if settings.adapted_out:
+            segmenter.save(settings.adapted_out)
+            log(f"adapted segmenter ({adapted} of {adaptable} camera-frames) -> {settings.adapted_out}")
     return TrackSummary(len(frames), seconds, comparisons, str(out), pf.arithmetic_seconds, first_frame,
-                        latencies, len(tracker.recoveries))
+                        latencies, len(tracker.recoveries), adapted, adaptable)

@@ -293,7 +293,7 @@ def test_a_mask_too_large_for_the_hand_is_caught_where_the_training_range_is_bro
 
 # --- the same checks in `phalanx live`, fed by `phalanx replay` (real processes) -----------
 
-def _replay_into_live(take, segmenter, tmp_path, *extra):
+def _replay_into_live(take, segmenter, tmp_path, *extra, fps=6):
     """Replay ``take`` (colour frames) into `phalanx live --segmenter`; its pose and end
     messages, exit status, stdout and stderr, and its tracks file."""
     from service_helpers import free_port
@@ -306,12 +306,12 @@ def _replay_into_live(take, segmenter, tmp_path, *extra):
     live = _phalanx("live", "--source", source, "--calibration", take / "calibration.toml", "--hand",
                     take / "hand.toml", "--init", pose0, "--publish", poses_at, "--wait-subscribers", "1",
                     "--segmenter", segmenter, "--model", "constrained", "--particles", "16", "--repeat", "1",
-                    "--backend", "numpy", "--seed", "1", "--out", out, "--segment-check", str(CHECK), *extra)
+                    "--backend", "numpy", "--seed", "1", "--out", out, "--segment-check", str(CHECK), *map(str, extra))
     procs = [live]
     try:
         sub = _subscriber(poses_at)
         # slow enough that live, never behind, tracks every frame
-        procs.append(_phalanx("replay", take, "--fps", 6, "--publish", source))
+        procs.append(_phalanx("replay", take, "--fps", fps, "--publish", source))
         poses, end = _collect(sub, procs)
         rc, lout, lerr = _finish(live)
     finally:
@@ -323,9 +323,12 @@ def test_live_drops_a_camera_whose_masks_are_implausible(takes, tmp_path):
     seg = SkinSegmenter.load(takes["skin"])
     seg.hand_fraction["cam_2"] = np.array([0.5, 0.6, 0.7])  # expects a hand five times its size
     seg.save(tmp_path / "bad-cam2.npz")
-    poses, end, rc, lout, lerr, tracks = _replay_into_live(takes["same"], tmp_path / "bad-cam2.npz", tmp_path)
+    # adapting too: cam_0 and cam_1, whose masks are plausible, may; cam_2 never
+    poses, end, rc, lout, lerr, tracks = _replay_into_live(takes["same"], tmp_path / "bad-cam2.npz", tmp_path,
+                                                           "--max-frames", CHECK + 2, "--adapt-segmenter", 0.1,
+                                                           "--adapted-out", tmp_path / "adapted.npz")
     assert rc == 0, lerr
-    assert len(poses) == len(tracks) >= CHECK + 2 and end is not None
+    assert len(poses) == len(tracks) == CHECK + 2 and end is not None
     np.testing.assert_array_equal([p["frame"] for p in poses], tracks.frames)
     # the frames live tracked (were it behind, it skipped some): the camera goes at the
     # CHECK-th, its first one warned
@@ -338,6 +341,10 @@ def test_live_drops_a_camera_whose_masks_are_implausible(takes, tmp_path):
     assert seg_end["cameras_dropped"] == {"cam_2": gone} and seg_end["warned"] == {"cam_2": first}
     assert seg_end["implausible_frames"] == {"cam_0": 0, "cam_1": 0, "cam_2": CHECK} and seg_end["stopped"] is None
     assert f"dropped camera cam_2 from frame {gone}" in lout  # the summary line
+    assert 0 < seg_end["adapted"] <= 2 * (CHECK + 2) and seg_end["adaptable"] == 3 * (CHECK + 2)
+    assert f"segmenter adapted on {seg_end['adapted']} of {3 * (CHECK + 2)} camera-frames" in lout
+    a, b = _arrays_of(tmp_path / "bad-cam2.npz"), _arrays_of(tmp_path / "adapted.npz")
+    assert np.array_equal(a["skin"][2], b["skin"][2]) and not np.array_equal(a["skin"][0], b["skin"][0])
     for p in poses:
         out = p["frame"] >= gone
         assert p["cameras_dropped"] == (["cam_2"] if out else [])
@@ -374,3 +381,42 @@ def test_light_shift_warms_the_light_and_leaves_the_rest(tmp_path):
         np.testing.assert_allclose(ratio, [0.9, 1.0, 1.1], atol=0.01)
     with pytest.raises(ValueError, match="light_shift: lighting belongs to colour takes"):
         SynthSettings(light_shift=0.1)
+
+
+# --- online adaptation of the skin histograms ---------------------------------------
+
+WARM = 0.1  # the light shift of the adaptation test's take: the same scene, a warmer light
+ADAPT_FRAMES = 8
+
+
+def test_adaptation_follows_a_warmer_light_and_waits_while_the_estimate_is_off(takes, tmp_path):
+    warm = _take(tmp_path, "warm", 1, 1, frames=ADAPT_FRAMES, light_shift=WARM)
+    seq = Sequence.open(warm)
+    skin = SkinSegmenter.load(takes["skin"])
+    adapted = tmp_path / "adapted.npz"
+    summary = _track(warm, tmp_path / "a.npz", takes["skin"], lambda m: None, segment_check=0,
+                     adapt_segmenter=0.1, adapted_out=str(adapted))
+    assert load_tracks(summary.out).complete and 0 < summary.adapted <= summary.adaptable == 3 * ADAPT_FRAMES
+    assert f"segmenter adapted on {summary.adapted} of {3 * ADAPT_FRAMES} camera-frames" in summary.line()
+    # the masks against the take's true masks, over its second half: the histograms
+    # trained in the old light lose most of the hand, the adapted ones find it again
+    later = seq.frames[ADAPT_FRAMES // 2:]
+    before, after = score(skin, seq, later), score(SkinSegmenter.load(adapted), seq, later)
+    for cam in skin.cameras:
+        assert before[cam].iou < 0.75 and after[cam].iou > before[cam].iou + 0.15, (cam, before[cam], after[cam])
+    # an estimate 14 cm off the hand fits no mask: nothing adapts, the file is the trained one
+    pose = seq.truth().poses[0].copy()
+    pose[24:27] += 8.0
+    np.save(tmp_path / "off.npy", pose)
+    off = tmp_path / "off-adapted.npz"
+    r = CliRunner().invoke(track_command, [str(warm), "--out", str(tmp_path / "b.npz"), "--segmenter",
+                                           str(takes["skin"]), "--model", "constrained", "--particles", "16",
+                                           "--repeat", "1", "--init", str(tmp_path / "off.npy"), "--backend",
+                                           "numpy", "--segment-check", "0", "--max-frames", "2",
+                                           "--adapt-segmenter", "0.3", "--adapted-out", str(off)])
+    assert r.exit_code == 0, r.output
+    assert "segmenter adapted on 0 of 6 camera-frames" in r.output and f"adapted segmenter (0 of 6" in r.output
+    a, b = _arrays_of(takes["skin"]), _arrays_of(off)
+    assert all(np.array_equal(a[k], b[k]) for k in ("skin", "other"))
+    with pytest.raises(ValueError, match="'background' segmenter has no colour histograms to adapt"):
+        _track(warm, tmp_path / "c.npz", takes["background"], lambda m: None, adapt_segmenter=0.3)

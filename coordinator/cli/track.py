@@ -67,6 +67,15 @@ def _track_option_list() -> list:
                           "camera's first implausible frame, and once N of its last 2N frames are "
                           "implausible drop it (when at least two and half the cameras remain fine) or stop "
                           "with an error, the tracks file holding the frames done. 0: no checks."),
+        click.option("--adapt-segmenter", type=click.FloatRange(0, 1, min_open=True), default=None,
+                     help="Colour frames: refit the skin histograms online from the tracked hand's own "
+                          "silhouette (inside the model at the estimate: skin; far outside it: not), each "
+                          "frame blending in this share; only cameras whose estimate fits its mask (chamfer "
+                          "at most 1.5 px, mask plausible) adapt. Off by default: a lost track teaches the "
+                          "histograms background as skin (README, \"Choosing a segmenter\"). Segments on "
+                          "the coordinator."),
+        click.option("--adapted-out", type=click.Path(dir_okay=False), default=None,
+                     help="With --adapt-segmenter: write the adapted segmenter to this file at the end."),
         wrist_cut_option("the last estimate's"),
         forearm_option(),
         click.option("--recover", type=click.IntRange(1), default=None,

@@ -214,6 +214,9 @@ class LiveSummary:
     warned: dict = field(default_factory=dict)
     cameras_dropped: dict = field(default_factory=dict)
     segmentation_stopped: dict | None = None
+    # camera-frames the segmenter adapted on (--adapt-segmenter), of those offered
+    adapted: int = 0
+    adaptable: int = 0
 
     def latency_ms(self, q: float) -> float:
         return float(np.percentile(self.latencies, q) * 1e3) if self.latencies else float("nan")
@@ -225,7 +228,8 @@ class LiveSummary:
                 "publishers": dict(self.publishers), "interrupted": self.interrupted,
                 "segmentation": {"implausible_frames": dict(self.implausible), "warned": dict(self.warned),
                                  "cameras_dropped": dict(self.cameras_dropped),
-                                 "stopped": self.segmentation_stopped}}
+                                 "stopped": self.segmentation_stopped, "adapted": self.adapted,
+                                 "adaptable": self.adaptable}}
 
     def line(self) -> str:
         rate = self.processed / self.seconds if self.seconds > 0 else float("nan")
@@ -243,9 +247,10 @@ class LiveSummary:
 
 
     def _segmentation(self) -> str:
+        out = f"; segmenter adapted on {self.adapted} of {self.adaptable} camera-frames" if self.adaptable else ""
         if not (self.warned or self.cameras_dropped or self.segmentation_stopped):
-            return ""
-        out = f"; implausible segmentation {dict((c, n) for c, n in self.implausible.items() if n)} frames"
+            return out
+        out += f"; implausible segmentation {dict((c, n) for c, n in self.implausible.items() if n)} frames"
         if self.cameras_dropped:
             out += ", dropped " + ", ".join(f"camera {c} from frame {f}" for c, f in self.cameras_dropped.items())
         if self.segmentation_stopped:
@@ -400,8 +405,13 @@ def run_live(source, cameras, shape, pose0: np.ndarray, settings, options: LiveO
     # colour frames are checked as `phalanx track` checks them (--segment-check)
     checker = SegmentCheck(names, settings.segment_check, log, settings.segmenter) \
         if segmenter is not None and settings.segment_check else None
+    adapter = None
     if segmenter is not None:
         segmenter.prepare(names, checker is not None)  # its tables before any frame is due
+        if settings.adapt_segmenter is not None:
+            from coordinator.track import SegmenterAdapter
+
+            adapter = SegmenterAdapter(segmenter, settings.adapt_segmenter, shape, cameras)
     if checker is not None:
         summary.implausible = checker.implausible
         summary.warned, summary.cameras_dropped = checker.warned, checker.dropped
@@ -473,6 +483,8 @@ def run_live(source, cameras, shape, pose0: np.ndarray, settings, options: LiveO
                 images = np.zeros((len(names), height, width), dtype=bool)
                 mask = np.zeros(len(names), dtype=bool)
                 checks = []
+                colour = np.zeros((len(names), height, width, 3), dtype=np.uint8) if adapter is not None else None
+                coloured = np.zeros(len(names), dtype=bool)
                 for i, c in enumerate(names):
                     cf = g.frames.get(c)
                     if cf is None:
@@ -484,6 +496,9 @@ def run_live(source, cameras, shape, pose0: np.ndarray, settings, options: LiveO
                         if segmenter is None:
                             raise ValueError(f"camera {c} sends colour frames: give --segmenter FILE")
                         images[i] = segmenter.predict(c, cf.image)
+                        coloured[i] = True
+                        if colour is not None:
+                            colour[i] = cf.image
                         if checker is not None:
                             checks.append(segmenter.check(c, cf.image, images[i], g.frame))
                     else:
@@ -504,6 +519,12 @@ def run_live(source, cameras, shape, pose0: np.ndarray, settings, options: LiveO
                 elif checker is not None:
                     mask &= checker.active
                 t = tracker.step(g.frame, images, mask)
+                if adapter is not None and coloured.any():
+                    plausible = None
+                    if checks:
+                        judged = {chk.camera: chk.plausible for chk in checks}
+                        plausible = [judged.get(c, True) for c in names]
+                    adapter.update(t, colour, plausible, coloured)
                 kp = tracker.keypoints(t)
                 summary.dropped = slot.dropped
                 msg = pose_message(g, t, tracker, names, summary, kp)
@@ -533,6 +554,12 @@ def run_live(source, cameras, shape, pose0: np.ndarray, settings, options: LiveO
             stats = source.stats()
             summary.bad = int(stats.get("bad", 0))
             summary.publishers = dict(stats.get("ends", {}))
+            if adapter is not None:
+                summary.adapted, summary.adaptable = adapter.adapted, adapter.offered
+                if settings.adapted_out and (clean or summary.interrupted):
+                    segmenter.save(settings.adapted_out)
+                    log(f"adapted segmenter ({adapter.adapted} of {adapter.offered} camera-frames) -> "
+                        f"{settings.adapted_out}")
             pub.send(encode_pose({"type": END, **summary.counts()}))
             if writer is not None:
                 writer.close(complete=clean)

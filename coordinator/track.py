@@ -107,8 +107,8 @@ class TrackSettings:
         if isinstance(self.segment_check, bool) or not isinstance(self.segment_check, int) \
                 or self.segment_check < 0:
             raise ValueError(f"segment_check: expected a number of frames >= 0, got {self.segment_check!r}")
-        if self.adapt_segmenter is not None and not (isinstance(self.adapt_segmenter, (int, float))
-                                                     and 0.0 < float(self.adapt_segmenter) <= 1.0):
+        if self.adapt_segmenter is not None and (isinstance(self.adapt_segmenter, bool) or not (
+                isinstance(self.adapt_segmenter, (int, float)) and 0.0 < float(self.adapt_segmenter) <= 1.0)):
             raise ValueError(f"adapt_segmenter: expected a rate in (0, 1], got {self.adapt_segmenter!r}")
         if self.adapted_out is not None and self.adapt_segmenter is None:
             raise ValueError("adapted_out: nothing adapts without adapt_segmenter (--adapt-segmenter RATE)")
@@ -538,7 +538,10 @@ def run_track(seq_dir: str | Path, out: str | Path, settings: TrackSettings,
         if rgb and segmenter is not None and settings.segment_check else None
     shape = load_hand(seq_dir, settings.hand)
     adapter = None
-    if settings.adapt_segmenter is not None and rgb and segmenter is not None:
+    if settings.adapt_segmenter is not None:
+        if not rgb:
+            raise ValueError(f"adapt_segmenter: {seq.root} is a silhouette sequence; only colour frames "
+                             f"are segmented, and adapted to")
         if colour:
             raise ValueError("adapt_segmenter: the segmenter adapts where the frames are segmented; with "
                              "colour frames segmented on the workers, use --segment-on coordinator")

@@ -406,6 +406,8 @@ def run_live(source, cameras, shape, pose0: np.ndarray, settings, options: LiveO
     checker = SegmentCheck(names, settings.segment_check, log, settings.segmenter) \
         if segmenter is not None and settings.segment_check else None
     adapter = None
+    if settings.adapt_segmenter is not None and segmenter is None:
+        raise ValueError("--adapt-segmenter: adapts the skin histograms of --segmenter FILE; none is given")
     if segmenter is not None:
         segmenter.prepare(names, checker is not None)  # its tables before any frame is due
         if settings.adapt_segmenter is not None:

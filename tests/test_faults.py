@@ -100,12 +100,13 @@ def test_a_killed_worker_is_lost_from_the_socket_monitor_at_once(seq, kind):
 
 def test_an_idle_stopped_worker_is_lost_within_the_default_heartbeat_bound(seq):
     """With the default liveness settings, a worker SIGSTOPped while idle (between
-    frames) is lost within heartbeat_timeout_s + heartbeat_s, and its first
-    frame (kernel loads, its warm-up) tripped nothing."""
+    frames) is lost within heartbeat_timeout_s + heartbeat_s, at most 1 s (and
+    0.2 s for the scheduling of two busy cores), and its first frame (kernel
+    loads, its warm-up) tripped nothing."""
     sq, cams, shape, poses = _rig(seq)
     log = TimedLog()
     s = RemoteSettings()
-    assert s.heartbeat_timeout_s <= 1.0 and s.heartbeat_s <= s.heartbeat_timeout_s / 2
+    assert s.heartbeat_timeout_s + s.heartbeat_s <= 1.0 and s.heartbeat_s <= s.heartbeat_timeout_s / 2
     with RemoteEvaluator("tcp://127.0.0.1:*", shape, cams, settings=s, log=log) as ev:
         with LocalWorkers(2, ev.endpoint, "cpu", log=log, grace_s=3) as lw:
             stopped = None
@@ -129,7 +130,7 @@ def test_an_idle_stopped_worker_is_lost_within_the_default_heartbeat_bound(seq):
                     os.kill(stopped.pid, signal.SIGCONT)
                 ev.say_goodbye()
     assert "no heartbeat reply" in line, line
-    assert lost_at - stopped_at <= s.heartbeat_timeout_s + s.heartbeat_s + 0.3, (lost_at - stopped_at, line)
+    assert lost_at - stopped_at <= s.heartbeat_timeout_s + s.heartbeat_s + 0.2, (lost_at - stopped_at, line)
     assert log.first("takes over cameras ['cam_1']")
 
 
@@ -147,7 +148,7 @@ def test_the_liveness_options_default_to_the_settings_defaults():
 def test_a_worker_compiling_its_kernels_is_not_taken_for_dead(seq, tmp_path):
     """A worker that joins with an empty kernel cache compiles its kernels on its
     CONFIGURE, seconds in which it answers no PING, while the coordinator, between
-    frames, has no request open to it: the default 1 s heartbeat timeout must not
+    frames, has no request open to it: the default 0.8 s heartbeat timeout must not
     lose it (it owes an answer, so its deadline applies), and it then serves."""
     import subprocess
 

@@ -146,12 +146,13 @@ def _remote_options(fn):
                      help="Accept workers without --auth-dir on an address other machines can reach (tcp://*:PORT, "
                           "a host name): anyone who reaches it may join. Without it such a --listen is refused; "
                           "127.0.0.1 needs neither."),
-        click.option("--heartbeat", "heartbeat_s", type=click.FloatRange(0, min_open=True), default=0.25,
-                     show_default=True, help="Seconds between heartbeats to each worker."),
+        click.option("--heartbeat", "heartbeat_s", type=click.FloatRange(0, min_open=True), default=0.2,
+                     show_default=True, help="Seconds between heartbeats (PINGs) to each worker."),
         click.option("--heartbeat-timeout", "heartbeat_timeout_s", type=click.FloatRange(0, min_open=True),
-                     default=1.0, show_default=True,
-                     help="An idle worker silent this long after a heartbeat is lost (one busy with a request, "
-                          "a new frame or its set-up is judged by its deadline, below)."),
+                     default=0.8, show_default=True,
+                     help="An idle worker silent this long after a heartbeat is lost, so one that stops is lost "
+                          "within --heartbeat-timeout + --heartbeat (1 s by default); one busy with a request, a "
+                          "new frame or its set-up is judged by its deadline, below."),
         click.option("--deadline", "deadline_s", type=click.FloatRange(0, min_open=True), default=60.0,
                      show_default=True,
                      help="Seconds a worker has to answer one filter iteration before its work is re-sent."),

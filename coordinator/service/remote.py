@@ -76,10 +76,13 @@ from common.segmentation import SkinSegmenter, SkinTables, require_cameras
 
 @dataclass
 class RemoteSettings:
-    heartbeat_s: float = 0.25  # PING period
+    heartbeat_s: float = 0.2  # PING period
     # an idle worker silent this long after a PING is lost (one that owes an
-    # answer, to a request or to a CONFIGURE or FRAME, is judged by its deadline)
-    heartbeat_timeout_s: float = 1.0
+    # answer, to a request or to a CONFIGURE or FRAME, is judged by its deadline):
+    # a worker that stops is lost within heartbeat_timeout_s + heartbeat_s (the
+    # first PING it leaves unanswered goes out at most one period after its last
+    # answer), 0.8 + 0.2 = 1 s by default
+    heartbeat_timeout_s: float = 0.8
     deadline_s: float = 60.0  # a request unanswered this long: its worker is lost, the work re-sent
     # once a worker has answered ADAPTIVE_AFTER requests (its first WARM_UP, the
     # kernel compiles, left out), its deadline is this many times its slowest
@@ -274,6 +277,7 @@ class RemoteEvaluator:
         self._missing: set[int] = set()
         self._missing_logged: int | None = None
         self._probes: list[float] = []  # when to PING the workers again (PROBE_AGAIN_S)
+        self._beat_due = math.inf  # when _heartbeat next has a PING to send or a silence to judge
         self._received_on = None  # the routing id frame of the message being handled
         self._closed = False
 
@@ -755,6 +759,9 @@ class RemoteEvaluator:
         all of it, then keep the heartbeats going."""
         if self._probes:
             timeout_s = max(0.0, min(timeout_s, self._probes[0] - time.monotonic()))
+        if timeout_s > 0.0:
+            # wake for the next PING or heartbeat judgement (_heartbeat), not later
+            timeout_s = max(0.0, min(timeout_s, self._beat_due - time.monotonic()))
         events = dict(poll(self._poller, timeout_s, spin_s))
         if self._monitor in events:
             self._read_monitor()
@@ -829,6 +836,7 @@ class RemoteEvaluator:
         probe = bool(self._probes) and now >= self._probes[0]
         if probe:
             self._probes.pop(0)
+        due = math.inf
         for w in self.workers:
             if w.ping_sent_at is not None and not w.pending:
                 # an idle worker answers a PING at once; one still handling a CONFIGURE
@@ -838,10 +846,14 @@ class RemoteEvaluator:
                 if now - w.ping_sent_at > limit:
                     self._lose(w, f"no heartbeat reply for {now - w.ping_sent_at:.1f} s")
                     continue
+                due = min(due, w.ping_sent_at + limit)
             if now - w.last_ping >= s.heartbeat_s or (probe and w.fd is None):
                 # a ping to a busy worker is answered late, but a dead one fails
                 # the send at once (ROUTER_MANDATORY), which is news worth having
                 self._ping(w, now)
+            due = min(due, w.last_ping + s.heartbeat_s)
+        # a hair late, so that the judgement's "more than the limit" holds when it wakes
+        self._beat_due = due + 1e-3
 
     def _ping(self, w: WorkerState, now: float) -> None:
         w.ping_seq += 1

@@ -58,6 +58,13 @@ MSGPACK_LIMITS = dict(max_bin_len=0, max_ext_len=0, max_str_len=MAX_STR,
 # (64-bin skin tables) and colour FRAMEs; a coordinator sends silhouettes to
 # a worker without it
 SEGMENTATION_CAPABILITY = "skin64"
+# REGISTER capability "beats": asked to by its CONFIGURE (``beats``), a worker
+# busy with one message (an EVAL, a FRAME, a CONFIGURE and the kernel compiles
+# it brings) for longer than half a heartbeat period sends a PONG with seq
+# BEAT_SEQ every period from a thread of its own, so a busy worker is told
+# from a hung one
+BEATS_CAPABILITY = "busy"
+BEAT_SEQ = 0  # a PING's seq starts at 1: a PONG of seq 0 answers none, it beats
 HEADER_KEYS = ("op", "v", "session", "frame", "req", "attempt", "payloads", "body")
 DTYPES: dict[str, np.dtype] = {"float32": np.dtype(np.float32), "uint8": np.dtype(np.uint8),
                                "bool": np.dtype(np.bool_)}
@@ -245,6 +252,9 @@ class Configure:
     (optional): the skin decision tables of the worker's cameras, which lets
     it take colour FRAMEs; body ``segmenter = {cameras, bins, median}`` and one
     payload ``skin_tables`` (C_w, 64, 64, 64) bool or uint8, nonzero = skin.
+    ``beats`` (optional, body ``beats = true``, sent only to a worker whose
+    REGISTER has the ``beats`` capability): beat while busy (BEAT_SEQ), from
+    this CONFIGURE on.
     """
 
     wire_name: ClassVar[str] = "CONFIGURE"
@@ -260,6 +270,7 @@ class Configure:
     particle_slice: tuple[int, int] = (0, 1)
     heartbeat_s: float = 1.0
     segmenter: SkinTables | None = None
+    beats: bool = False
 
     @property
     def skin_tables(self) -> np.ndarray:
@@ -279,6 +290,8 @@ class Configure:
         if self.segmenter is not None:
             d["segmenter"] = {"cameras": list(self.segmenter.cameras), "bins": SKIN_BINS,
                               "median": int(self.segmenter.median)}
+        if self.beats:
+            d["beats"] = True
         return d
 
     @classmethod
@@ -321,8 +334,11 @@ class Configure:
             if tuple(c.size) != (w, h):
                 raise ProtocolError("field", f"cameras: {c.name} has size {c.size}, image_size is {(w, h)}")
         seg = _skin_tables(d, arrays, [names[i] for i in idx]) if "segmenter" in d else None
+        beats = d.get("beats", False)
+        if type(beats) is not bool:
+            raise ProtocolError("field", f"beats: expected true or false, got {beats!r}")
         return cls(session, _str(d, "worker_id", 64), shape, list(names), idx, cams, (w, h), chamfer,
-                   (k, n), _float(d, "heartbeat_s", 1e-3, 3600.0), seg)
+                   (k, n), _float(d, "heartbeat_s", 1e-3, 3600.0), seg, beats)
 
 
 @dataclass(slots=True)

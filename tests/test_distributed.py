@@ -205,9 +205,10 @@ def test_a_killed_workers_camera_is_taken_over_at_once(seq, tmp_path):
 
 
 def test_a_stopped_worker_is_found_by_its_own_pace_and_covered(seq, tmp_path):
-    """SIGSTOP cam_1's worker at frame 3 for 4 s, with a 20 s --deadline: its
-    deadline by then is its recent round trips' (at least 1 s), so it is lost
-    within 2 s, the other worker takes cam_1, and the poses are the in-process run's."""
+    """SIGSTOP cam_1's worker at frame 3 for 4 s, with a 20 s --deadline and the
+    default heartbeats: its deadline by then is its recent round trips' (at least
+    1 s) and it sends no beat, so it is lost within 2 s, the other worker takes
+    cam_1, and the poses are the in-process run's."""
     import threading
 
     stopped = []
@@ -219,9 +220,10 @@ def test_a_stopped_worker_is_found_by_its_own_pace_and_covered(seq, tmp_path):
         threading.Timer(4.0, os.kill, (p.pid, signal.SIGCONT)).start()
 
     t0 = time.monotonic()
-    log, tracks = _hooked_run(seq, tmp_path / "tracks.npz", 2, 6, 3, stop)
+    log, tracks = _hooked_run(seq, tmp_path / "tracks.npz", 2, 6, 3, stop,
+                              RemoteSettings(deadline_s=20.0, wait_workers_s=60.0))
     assert stopped and tracks.complete and tracks.cameras_used.all()
-    lost = [line for line in log if "missed its" in line]
+    lost = [line for line in log if "missed its" in line and "nothing came from it for" in line]
     assert lost, list(log)
     limit = float(lost[0].split("missed its ")[1].split(" s deadline")[0])
     assert 1.0 <= limit <= 2.0, lost[0]
@@ -280,7 +282,8 @@ def test_hung_worker_misses_the_deadline_and_its_work_is_resent(seq, local, tmp_
     settings = RemoteSettings(heartbeat_s=0.2, heartbeat_timeout_s=1.5, deadline_s=1.5, wait_workers_s=60.0)
     log, tracks = _hooked_run(seq, tmp_path / "tracks.npz", 4, 4, 1, hang, settings, finish)
     assert len(stopped) == 1
-    assert log.has("lost worker", "missed its 1.5 s deadline") or log.has("lost worker", "no heartbeat reply")
+    assert log.has("lost worker", "missed its 1.5 s deadline") or log.has("lost worker", "no heartbeat reply") \
+        or log.has("lost worker", "in its warm-up and nothing came from it for")
     assert log.has("re-sending poses", "cam_0", "attempt 2")
     # the other worker of camera 0 took the work over: nothing changes
     _same_tracks(local, tracks)

@@ -148,8 +148,9 @@ def test_the_liveness_options_default_to_the_settings_defaults():
 def test_a_worker_compiling_its_kernels_is_not_taken_for_dead(seq, tmp_path):
     """A worker that joins with an empty kernel cache compiles its kernels on its
     CONFIGURE, seconds in which it answers no PING, while the coordinator, between
-    frames, has no request open to it: the default 0.8 s heartbeat timeout must not
-    lose it (it owes an answer, so its deadline applies), and it then serves."""
+    frames, has no request open to it: neither the default 0.8 s heartbeat
+    timeout nor a 1 s --deadline, shorter than the compile, may lose it (it
+    beats while it compiles), and it then serves."""
     import subprocess
 
     from coordinator.service.launch import worker_command
@@ -160,7 +161,8 @@ def test_a_worker_compiling_its_kernels_is_not_taken_for_dead(seq, tmp_path):
     expected = ref.evaluate(poses)
     log = TimedLog()
     env = dict(os.environ, WARP_CACHE_PATH=str(tmp_path / "empty-kernel-cache"))
-    with RemoteEvaluator("tcp://127.0.0.1:*", shape, cams, settings=RemoteSettings(), log=log) as ev:
+    s = RemoteSettings(deadline_s=1.0)
+    with RemoteEvaluator("tcp://127.0.0.1:*", shape, cams, settings=s, log=log) as ev:
         with LocalWorkers(1, ev.endpoint, "cpu", log=log, grace_s=3):
             late = None
             try:
@@ -187,9 +189,74 @@ def test_a_worker_compiling_its_kernels_is_not_taken_for_dead(seq, tmp_path):
                         late.kill()
                         late.wait()
     assert not log.first("lost worker"), [line for _, line in log if "lost" in line]
-    assert compiled_s > RemoteSettings().heartbeat_timeout_s, compiled_s  # it did keep quiet that long
+    assert compiled_s > 2 * s.deadline_s, compiled_s  # it did work that long without answering a PING
     assert answered.all() and cold.served > 0
     np.testing.assert_array_equal(got, expected)
+
+
+def test_a_busy_worker_that_beats_is_kept_and_a_stopped_one_lost(seq):
+    """Requests that take far longer than the deadline: the first one of each
+    worker (its warm-up) with a fixed 0.3 s --deadline, then, the --deadline
+    raised to 30 s, one after the worker's own deadline has adapted to 0.3 s.
+    Each worker beats while it works, so neither is lost, as a compile or a
+    loaded machine must not lose a worker; then cam_1's worker is SIGSTOPped in
+    such a request: late and silent, it is lost within 2 s and cam_1 is served
+    by the other one."""
+    import threading
+
+    from coordinator.service.remote import ADAPTIVE_AFTER
+
+    sq, cams, shape, poses = _rig(seq)
+    ref = LocalEvaluator(shape, cams, threads=1)
+    ref.set_frame(3, sq.read_silhouettes(3))
+    expected = ref.evaluate(poses)
+    big = np.concatenate([poses, np.repeat(poses, 9000 // len(poses), axis=0)])  # about 1 s a camera
+    log = TimedLog()
+    s = RemoteSettings(deadline_s=0.3, adaptive_min_s=0.3, adaptive_factor=3.0)
+    with RemoteEvaluator("tcp://127.0.0.1:*", shape, cams, settings=s, log=log) as ev:
+        with LocalWorkers(2, ev.endpoint, "cpu", log=log, grace_s=3) as lw:
+            stopped = []
+            try:
+                ev.wait_for_workers(2)
+                assert all(w.beats for w in ev.workers)
+                ev.set_frame(3, sq.read_silhouettes(3))
+                t0 = time.monotonic()
+                first = ev.evaluate(big)
+                first_s = time.monotonic() - t0
+                s.deadline_s = 30.0  # now only the adaptive deadline is short
+                for _ in range(ADAPTIVE_AFTER):
+                    ev.evaluate(poses)
+                adapted = max(w.deadline_s for w in ev.workers)
+                t0 = time.monotonic()
+                later = ev.evaluate(big)
+                later_s = time.monotonic() - t0
+                assert not log.first("lost worker"), [line for _, line in log if "lost" in line]
+                victim = next(w for w in ev.workers if w.cameras == (1,))
+                proc = lw.procs[int(victim.name.rsplit("-", 1)[1])]
+
+                def stop():
+                    stopped.append(time.monotonic())
+                    os.kill(proc.pid, signal.SIGSTOP)
+
+                timer = threading.Timer(0.3, stop)
+                timer.start()
+                last = ev.evaluate(big)
+                timer.join()
+                lost = log.first("lost worker", victim.name)
+                answered = ev.last_cameras_answered
+            finally:
+                if stopped:
+                    os.kill(proc.pid, signal.SIGCONT)
+                ev.say_goodbye()
+    # longer than the heartbeat timeout: their beats, not their pace, kept them
+    assert min(first_s, later_s) > s.heartbeat_timeout_s and adapted < later_s / 2, (first_s, later_s, adapted)
+    assert log.first("is past its", "s deadline, but the worker beats")
+    assert lost is not None and "nothing came from it for" in lost[1], lost
+    # silent for twice the heartbeat timeout (1.6 s), and 0.4 s for busy cores' scheduling
+    assert lost[0] - stopped[0] <= 2 * s.heartbeat_timeout_s + 0.4, (lost[0] - stopped[0], lost[1])
+    assert log.first("takes over cameras ['cam_1']") and answered.all()
+    for got in (first, later, last):
+        np.testing.assert_array_equal(got[:, :len(poses)], expected)
 
 
 def _fault_runs():
@@ -237,7 +304,8 @@ def test_a_worker_busy_longer_than_its_timeout_stays_while_the_coordinator_talks
     """A request that keeps a worker busy longer than its --timeout (here 1 s; a
     cold kernel compile can outlast the default 60 s) while the coordinator
     goes on PINGing it: the PINGs wait in its socket, so it must not take the
-    coordinator for gone once it is done, but answer them and stay."""
+    coordinator for gone once it is done, but answer them and stay; meanwhile
+    it beats (PONGs of seq 0), at most every 50 ms however short the period."""
     from common.protocol import Configure, Eval, Frame, Ping, Pong, Result, encode
     from common.render import ChamferSettings
     from service_helpers import RawWorker
@@ -246,11 +314,12 @@ def test_a_worker_busy_longer_than_its_timeout_stays_while_the_coordinator_talks
     busy = np.repeat(poses, 40000 // len(poses), axis=0)
     with RawWorker(timeout_s=1, threads=1) as w:
         w.register()
+        started = time.monotonic()
         w.send(*encode(Configure(w.session, "w0", shape, [c.name for c in cams], (0, 1), cams, cams[0].size,
-                                 ChamferSettings(), (0, 1), 0.001), w.session))
+                                 ChamferSettings(), (0, 1), 0.001, beats=True), w.session))
         w.send(*encode(Frame(3, (0, 1), sq.read_silhouettes(3)), w.session))
         w.send(*encode(Eval(1, 3, (0, 1), 0, busy), w.session))
-        result, pongs, seq_no = None, set(), 0
+        result, pongs, seq_no, beats = None, set(), 0, 0
         end = time.monotonic() + 90
         while result is None:
             assert time.monotonic() < end, "no RESULT"
@@ -260,12 +329,16 @@ def test_a_worker_busy_longer_than_its_timeout_stays_while_the_coordinator_talks
                 msg = w.recv()
                 if isinstance(msg, Result):
                     result = msg
+                elif isinstance(msg, Pong) and msg.seq == 0:
+                    beats += 1
                 elif isinstance(msg, Pong):
                     pongs.add(msg.seq)
         assert result.seconds > 1.0, f"the request took {result.seconds:.2f} s: too quick to test the timeout"
+        # (the CONFIGURE's kernel loads beat too)
+        assert 1 <= beats <= (time.monotonic() - started) / 0.045 + 1, (beats, time.monotonic() - started)
         while len(pongs) < seq_no:
             msg = w.recv(5000)
-            assert isinstance(msg, Pong), msg
+            assert isinstance(msg, Pong) and msg.seq, msg
             pongs.add(msg.seq)
         w.send(*encode(Ping(seq_no + 1), w.session))
         assert w.recv(5000).seq == seq_no + 1

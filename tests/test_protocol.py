@@ -290,6 +290,21 @@ def test_optional_payloads_leave_the_old_messages_as_they_were():
         Frame(3, (0,))
 
 
+def test_configure_asks_for_beats_only_when_it_says_so():
+    """CONFIGURE's optional ``beats``: absent unless asked for (so the message is
+    what it was), true when asked for, and anything but a bool refused."""
+    import dataclasses
+
+    assert "beats" not in _header(_wire(encode(_configure(), SESSION)))["body"]
+    asked = _wire(encode(dataclasses.replace(_configure(), beats=True), SESSION))
+    assert _header(asked)["body"]["beats"] is True
+    assert decode(asked)[1].beats is True and decode(_wire(encode(_configure(), SESSION)))[1].beats is False
+    h = _header(asked)
+    h["body"]["beats"] = 1
+    with pytest.raises(ProtocolError, match="beats: expected true or false"):
+        decode([msgpack.packb(h)])
+
+
 def _tables_frames(dtype: str, shape: list[int]) -> list[bytes]:
     """A CONFIGURE with a segmenter whose tables are announced (and sent) as ``dtype``/``shape``."""
     frames = _wire(encode(_configure(segmenter=True), SESSION))

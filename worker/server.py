@@ -11,9 +11,13 @@ segmenter's decision tables, colour frames, which the worker segments with
 the very function the coordinator uses (``common.segmentation.apply_table``)
 before its distance transform.
 
-The worker is single-threaded: a PING is answered between requests, so a
-worker busy in a kernel answers late, which is exactly what the coordinator's
-per-iteration deadline measures (docs/distributed.md, "Failure handling").
+A PING is answered between requests, so a worker busy in a kernel answers it
+late, which is what the coordinator's per-iteration deadline measures; while
+one message keeps the worker busy (an EVAL, a FRAME, a CONFIGURE whose kernels
+compile) a second thread, which then holds the socket, sends a beat (a PONG of
+seq 0) every heartbeat period, when the CONFIGURE asked for beats, so the
+coordinator tells a busy worker from a hung one (docs/distributed.md,
+"Failure handling").
 """
 from __future__ import annotations
 
@@ -21,8 +25,10 @@ import os
 import secrets
 import socket
 import sys
+import threading
 import time
 import traceback
+from contextlib import contextmanager, nullcontext
 from dataclasses import dataclass, field
 from typing import Callable
 
@@ -32,6 +38,8 @@ import zmq
 from common.netpoll import check_spin, poll, spin_left, worker_auto_spin
 from common.trace import Trace
 from common.protocol import (
+    BEAT_SEQ,
+    BEATS_CAPABILITY,
     PROTOCOL_VERSION,
     SEGMENTATION_CAPABILITY,
     Bye,
@@ -57,6 +65,7 @@ EXIT_OK, EXIT_GONE, EXIT_REFUSED, EXIT_AUTH, EXIT_INTERRUPTED = 0, 1, 2, 3, 130
 # of five 8192 x 8192 cameras (3 bytes a pixel)
 WORKER_MAX_FRAME_BYTES = 1 << 30
 SEND_TIMEOUT_MS = 2000
+MIN_BEAT_S = 0.05  # beats of a busy worker at most this often, whatever the coordinator's heartbeat
 
 _HANDSHAKE_FAILURES = {
     zmq.EVENT_HANDSHAKE_FAILED_AUTH: "the coordinator refused our CURVE key (not in its clients/ allow-list)",
@@ -216,7 +225,63 @@ def capabilities(device: str) -> dict:
 
     return {"warp": wp.__version__, "cuda_devices": int(wp.get_cuda_device_count()),
             "host": socket.gethostname(), "pid": os.getpid(), "instance": secrets.token_hex(8),
-            "max_cameras": 64, "segmentation": SEGMENTATION_CAPABILITY}
+            "max_cameras": 64, "segmentation": SEGMENTATION_CAPABILITY, "beats": BEATS_CAPABILITY}
+
+
+class Beats:
+    """The beats of a busy worker: while the main thread is inside ``busy()`` it
+    does not touch the socket, and this thread sends a PONG of seq 0 on it every
+    ``period_s`` once the spell has lasted half a period.
+
+    The lock is the socket's: the main thread holds it except inside ``busy()``,
+    so the two threads never use the socket at once, and taking it over is the
+    memory barrier ZeroMQ asks of a socket that changes threads."""
+
+    def __init__(self, sock: zmq.Socket, encode_beat: Callable[[str], list], period_s: float = 0.2):
+        self.sock = sock
+        self.encode_beat = encode_beat
+        self.period_s = period_s
+        self.sent = 0
+        self.lock = threading.Lock()
+        self.lock.acquire()  # the main thread's
+        self._spell: tuple[float, str] | None = None  # (monotonic start, session) while busy
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="worker-beats", daemon=True)
+        self._thread.start()
+
+    @contextmanager
+    def busy(self, session: str):
+        self._spell = (time.monotonic(), session)
+        self.lock.release()
+        try:
+            yield
+        finally:
+            self.lock.acquire()
+            self._spell = None
+
+    def _run(self) -> None:
+        last = -np.inf
+        while not self._stop.wait(self.period_s / 2):
+            spell = self._spell
+            now = time.monotonic()
+            if spell is None or now - spell[0] < self.period_s / 2 or now - last < self.period_s * 0.9:
+                continue
+            if not self.lock.acquire(blocking=False):
+                continue
+            try:
+                if self._spell is spell:  # still the same spell: the main thread cannot end it without the lock
+                    self.sock.send_multipart(self.encode_beat(spell[1]), copy=False, flags=zmq.NOBLOCK)
+                    self.sent += 1
+                    last = now
+            except zmq.ZMQError:
+                pass  # no connection, or the coordinator stopped reading: the beat is only news
+            finally:
+                self.lock.release()
+
+    def close(self) -> None:
+        """Stop the thread (the main thread holds the socket again)."""
+        self._stop.set()
+        self._thread.join()
 
 
 class WorkerServer:
@@ -230,6 +295,8 @@ class WorkerServer:
         self.session = ""
         self.served = 0
         self.trace = Trace("worker")  # `phalanx worker --trace DIR` (common/trace.py: trace_to)
+        self.beats: Beats | None = None
+        self._beating = False  # the last CONFIGURE asked for beats
 
     def log(self, text: str) -> None:
         self._log(f"[worker {self.name}] {text}")
@@ -267,12 +334,15 @@ class WorkerServer:
             self.log(f"connecting to {self.opt.connect} (device {self.opt.device}, protocol "
                      f"{self.opt.protocol_version}{', CURVE' if self.opt.auth_dir else ''}"
                      f"{f', spinning {self.opt.spin_s * 1e3:g} ms' if self.opt.spin_s else ''})")
+            self.beats = Beats(sock, lambda session: encode(Pong(BEAT_SEQ), session, self.opt.protocol_version))
             return self._loop(sock, monitor, Register(self.name, self.opt.device, caps,
                                                       self.opt.protocol_version))
         except KeyboardInterrupt:
             self.log("interrupted")
             return EXIT_INTERRUPTED
         finally:
+            if self.beats is not None:
+                self.beats.close()
             self.worker.close()
             self.trace.close()
             if monitor is not None:
@@ -372,6 +442,12 @@ class WorkerServer:
                                    getattr(msg, "req", 0)))
         return None
 
+    def _busy(self, session: str | None = None):
+        """While handling one message: beats, under ``session`` (default: this worker's)."""
+        if self.beats is None or not self._beating:
+            return nullcontext()
+        return self.beats.busy(self.session if session is None else session)
+
     def _dispatch(self, sock: zmq.Socket, msg, received_at: float) -> int | None:
         """Act on one decoded message (``received_at``: its perf_counter, for the trace)."""
         if isinstance(msg, Ping):
@@ -380,7 +456,8 @@ class WorkerServer:
             t0 = time.perf_counter()
             self.trace.mark("w_recv", msg.req, received_at)
             self.trace.mark("w_eval_start", msg.req, t0)
-            d = self.worker.evaluate(msg)
+            with self._busy():
+                d = self.worker.evaluate(msg)
             self.served += 1
             t1 = time.perf_counter()
             self.trace.mark("w_eval_end", msg.req, t1)
@@ -388,10 +465,16 @@ class WorkerServer:
         elif isinstance(msg, Frame):
             self.trace.mark("w_frame_recv", msg.frame, received_at)
             self.trace.mark("w_frame_start", msg.frame)
-            self.worker.set_frame(msg)
+            with self._busy():
+                self.worker.set_frame(msg)
             self.trace.mark("w_frame_end", msg.frame)
         elif isinstance(msg, Configure):
-            self.worker.configure(msg)
+            self._beating = msg.beats
+            if self.beats is not None:
+                # beat as often as the coordinator PINGs, but not in a loop
+                self.beats.period_s = max(msg.heartbeat_s, MIN_BEAT_S)
+            with self._busy(msg.session):  # the first one loads, or compiles, the kernels
+                self.worker.configure(msg)
             self.session = msg.session
             # a coordinator with slow heartbeats must not look gone
             self.opt.coordinator_timeout_s = max(self.opt.coordinator_timeout_s, 10 * msg.heartbeat_s)

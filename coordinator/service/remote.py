@@ -19,8 +19,11 @@ until answered; a RESULT that matches no open request is dropped.  A worker is
 lost when its connection closes (the socket monitor's DISCONNECTED event names
 the connection's file descriptor, which the worker's REGISTER came in on:
 ``ZMQ_SRCFD``), when a send to it fails, when it leaves the PINGs of an idle
-period unanswered for ``heartbeat_timeout_s``, or when a request of its misses
-its deadline (``deadline_s``, then its adaptive one).  Its open requests are
+period unanswered for ``heartbeat_timeout_s``, or when a request of its is
+overdue (``_overdue``): a worker that beats while busy (PONGs of seq 0, its
+REGISTER's ``beats`` capability) when it is late and silent, one that does
+not when a request misses its deadline (``deadline_s``, then its adaptive
+one).  Its open requests are
 re-sent to another worker of the same camera; a camera nobody else serves is
 returned as a row of NaN, which the filter leaves out of the weights and the
 tracks file records in ``cameras_used``.
@@ -52,6 +55,7 @@ from common.netpoll import check_spin, coordinator_auto_spin, poll, usable_cores
 from common.trace import Trace
 from common.pose import NUM_DOF
 from common.protocol import (
+    BEATS_CAPABILITY,
     SEGMENTATION_CAPABILITY,
     Bye,
     Configure,
@@ -130,6 +134,7 @@ class WorkerState:
     fd: int | None = None  # the file descriptor of its connection (ZMQ_SRCFD of its REGISTER)
     served: int = 0
     segments: bool = False  # takes colour frames and segments them itself
+    beats: bool = False  # beats while busy (REGISTER capability "beats"): its silence means it is hung
     host: str = ""  # its REGISTER's host name
     key: str = ""  # under CURVE: its connection's client key (ZAP User-Id, z85), which every message must carry
     answered: int = 0  # requests answered
@@ -165,6 +170,7 @@ class Part:
     count: int
     attempt: int
     sent_at: float
+    late_logged: bool = False  # past its deadline while its worker beats: said once
 
 
 _MONITOR_EVENTS = {
@@ -574,24 +580,60 @@ class RemoteEvaluator:
         spin = self.spin_s
         while self._pending:
             now = time.monotonic()
-            first_deadline = min(p.sent_at + self._deadline_of(p) for p in self._pending.values())
+            # the next deadline still ahead (a request past its own is judged with
+            # its worker's beats, whose silence _heartbeat's wake-ups cover)
+            first_deadline = min((t for t in (p.sent_at + self._deadline_of(p) for p in self._pending.values())
+                                  if t > now), default=math.inf)
             self._pump(max(0.0, min(first_deadline - now, s.heartbeat_s)), spin)
             now = time.monotonic()
             for p in list(self._pending.values()):
-                limit = self._deadline_of(p)
-                if p.req in self._pending and now > p.sent_at + limit:
-                    w = self._workers.get(p.worker)
-                    if w is not None:
-                        self._lose(w, f"request {p.req} (frame {self._frame}, cameras "
-                                      f"{list(p.cameras)}) missed its {limit:.3g} s deadline")
+                w = self._workers.get(p.worker)
+                if p.req in self._pending and w is not None:
+                    why = self._overdue(w, p, now)
+                    if why is not None:
+                        self._lose(w, f"request {p.req} (frame {self._frame}, cameras {list(p.cameras)}) {why}")
 
     def _deadline_of(self, p: "Part") -> float:
         w = self._workers.get(p.worker)
         return self.settings.deadline_s if w is None else self._deadline_s(w)
 
     def _deadline_s(self, w: WorkerState) -> float:
-        """``w``'s deadline: ``deadline_s`` during its warm-up, then its adaptive one."""
-        return self.settings.deadline_s if w.deadline_s is None else w.deadline_s
+        """``w``'s deadline: during its warm-up ``deadline_s``, or none (0) for a
+        worker that beats (its beats alone judge it), then its adaptive one."""
+        if w.deadline_s is None:
+            return 0.0 if w.beats else self.settings.deadline_s
+        return w.deadline_s
+
+    def _overdue(self, w: WorkerState, p: "Part", now: float) -> str | None:
+        """Why open request ``p`` loses its worker ``w`` now (the end of a log
+        line), or None.  A worker that does not beat: past its deadline.  One that
+        beats is busy, not hung, while its beats come: it is lost when it is
+        silent (nothing came from it for ``heartbeat_timeout_s`` since the
+        request went out or since its last message, whichever is later) and
+        late: in its warm-up (no pace to judge by: a first request's compiles
+        take what they take) or past its adaptive deadline; silent for twice
+        that, it is lost however early (a stopped worker is found within
+        2 heartbeat_timeout_s, 1.6 s by default, whatever its pace); and past
+        its warm-up, a request that outlasts ``deadline_s`` loses it however
+        it beats."""
+        s = self.settings
+        limit = self._deadline_s(w)
+        late = now > p.sent_at + limit
+        if not w.beats:
+            return f"missed its {limit:.3g} s deadline" if late else None
+        waited = now - p.sent_at
+        silent = now - max(w.last_seen, p.sent_at)
+        if silent > s.heartbeat_timeout_s and (late or silent > 2 * s.heartbeat_timeout_s):
+            late_for = f"unanswered for {waited:.3g} s in its warm-up" if w.deadline_s is None else \
+                f"missed its {limit:.3g} s deadline" if late else f"unanswered for {waited:.3g} s"
+            return f"{late_for} and nothing came from it for {silent:.3g} s: hung"
+        if w.deadline_s is not None and waited > s.deadline_s:
+            return f"missed the {s.deadline_s:g} s --deadline, although it beats"
+        if late and w.deadline_s is not None and not p.late_logged:
+            p.late_logged = True
+            self.log(f"request {p.req} (frame {self._frame}) of {w.label()} is past its {limit:.3g} s deadline, "
+                     f"but the worker beats: busy, not hung; waiting")
+        return None
 
     def _send_part(self, w: WorkerState, cams: tuple[int, ...], offset: int, count: int, attempt: int) -> None:
         self._req += 1
@@ -682,7 +724,7 @@ class RemoteEvaluator:
         tables = self.segmenter.select(names) if self.segmenter is not None and w.segments else None
         msg = Configure(self.session, w.ident.hex(), self.shape, [c.name for c in self.cameras], w.cameras,
                         [self.cameras[c] for c in w.cameras], self.image_size, self.chamfer,
-                        (sharing.index(w), len(sharing)), self.settings.heartbeat_s, tables)
+                        (sharing.index(w), len(sharing)), self.settings.heartbeat_s, tables, w.beats)
         if self._send(w, msg):
             self._sent_setup(w)
             how = ""
@@ -840,13 +882,21 @@ class RemoteEvaluator:
         for w in self.workers:
             if w.ping_sent_at is not None and not w.pending:
                 # an idle worker answers a PING at once; one still handling a CONFIGURE
-                # or FRAME (the first one's kernel compiles) has its deadline's time
-                limit = s.heartbeat_timeout_s if w.setup_seq is None else \
+                # or FRAME (the first one's kernel compiles) beats meanwhile, or, if it
+                # does not, has its deadline's time
+                limit = s.heartbeat_timeout_s if w.setup_seq is None or w.beats else \
                     max(s.heartbeat_timeout_s, self._deadline_s(w))
                 if now - w.ping_sent_at > limit:
-                    self._lose(w, f"no heartbeat reply for {now - w.ping_sent_at:.1f} s")
+                    busy = "" if w.setup_seq is None else ", busy with a CONFIGURE or FRAME and no beat"
+                    self._lose(w, f"no heartbeat reply for {now - w.ping_sent_at:.1f} s{busy}")
                     continue
                 due = min(due, w.ping_sent_at + limit)
+            elif w.pending and w.beats:
+                # _gather judges its silence at one and at two heartbeat timeouts (_overdue)
+                since = max(w.last_seen, min((self._pending[r].sent_at for r in w.pending if r in self._pending),
+                                             default=now))
+                t1, t2 = since + s.heartbeat_timeout_s, since + 2 * s.heartbeat_timeout_s
+                due = min(due, t1 if t1 > now else t2 if t2 > now else now + s.heartbeat_s)
             if now - w.last_ping >= s.heartbeat_s or (probe and w.fd is None):
                 # a ping to a busy worker is answered late, but a dead one fails
                 # the send at once (ROUTER_MANDATORY), which is news worth having
@@ -965,6 +1015,7 @@ class RemoteEvaluator:
         self._order += 1
         w = WorkerState(ident, reg.name, reg.device, instance, self._order, last_seen=time.monotonic(),
                         segments=reg.capabilities.get("segmentation") == SEGMENTATION_CAPABILITY,
+                        beats=reg.capabilities.get("beats") == BEATS_CAPABILITY,
                         host=str(reg.capabilities.get("host", "")), key=user_id, fd=fd)
         self._workers[ident] = w
         host = reg.capabilities.get("host", "?")

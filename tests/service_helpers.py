@@ -70,6 +70,32 @@ class RawWorker:
         self.log = self.proc.stderr.read()
 
 
+# a peer that floods a coordinator with PINGs as fast as its socket takes them
+# (blocking while it has no connection), saying "flooding" once it has begun
+FLOODER = """
+import sys
+import zmq
+from common.protocol import Ping, encode
+sock = zmq.Context().socket(zmq.DEALER)
+sock.setsockopt(zmq.LINGER, 0)
+sock.connect(sys.argv[1])
+ping = encode(Ping(1), "")
+sock.send_multipart(ping, copy=False)
+print("flooding", flush=True)
+while True:
+    sock.send_multipart(ping, copy=False)
+"""
+
+
+def start_flooder(endpoint: str) -> subprocess.Popen:
+    """A real flooding process (FLOODER) at ``endpoint``, once it floods."""
+    import sys
+
+    proc = subprocess.Popen([sys.executable, "-c", FLOODER, endpoint], stdout=subprocess.PIPE, text=True)
+    assert proc.stdout.readline().strip() == "flooding", "the flooder did not start"
+    return proc
+
+
 def free_port() -> int:
     """A TCP port of 127.0.0.1 that was free a moment ago."""
     with socket.socket() as s:

@@ -141,7 +141,7 @@ def test_the_liveness_options_default_to_the_settings_defaults():
     s = RemoteSettings()
     for command in (track, coordinator, live):
         defaults = {p.name: p.default for p in command.params}
-        for name in ("heartbeat_s", "heartbeat_timeout_s", "deadline_s", "wait_workers_s"):
+        for name in ("heartbeat_s", "heartbeat_timeout_s", "deadline_s", "wait_workers_s", "peer_rate"):
             assert defaults[name] == getattr(s, name), (command.name, name)
 
 
@@ -257,6 +257,56 @@ def test_a_busy_worker_that_beats_is_kept_and_a_stopped_one_lost(seq):
     assert log.first("takes over cameras ['cam_1']") and answered.all()
     for got in (first, later, last):
         np.testing.assert_array_equal(got[:, :len(poses)], expected)
+
+
+def test_a_flooding_peer_is_cut_off_and_tracking_goes_on_as_without_it(seq, tmp_path):
+    """A peer on the loopback (let in without keys) floods the coordinator with
+    PINGs while it tracks: the messages beyond the peer's budget are dropped
+    unread, the peer is cut off (its connection closed) and reported, no worker
+    is lost, the tracks equal those of the same run without it and the run takes
+    about as long. Without the budget the flood (1.8 million log lines in 40 s
+    here) kept the coordinator from its workers, which were lost."""
+
+    from common.tracks import load_tracks
+    from coordinator.track import TrackSettings, run_track
+    from service_helpers import TRACK, start_flooder
+
+    cams = load_calibration(Sequence.open(seq).calibration_path)
+    shape = HandShape.load(seq / "hand.toml")
+    log = TimedLog()
+    times = {}
+    with RemoteEvaluator("tcp://127.0.0.1:*", shape, cams, settings=RemoteSettings(), log=log) as ev:
+        with LocalWorkers(2, ev.endpoint, "cpu", log=log, grace_s=3):
+            flooder = None
+            try:
+                ev.wait_for_workers(2)
+                run_track(seq, tmp_path / "warm.npz", TrackSettings(max_frames=2, **TRACK), evaluator=ev,
+                          progress=False, log=log)  # the kernels' first launches, untimed
+                for run in ("quiet", "flooded"):
+                    if run == "flooded":
+                        flooder = start_flooder(ev.endpoint)
+                    t0 = time.monotonic()
+                    run_track(seq, tmp_path / f"{run}.npz", TrackSettings(**TRACK), evaluator=ev, progress=False,
+                              log=log)
+                    times[run] = time.monotonic() - t0
+                still_flooding = flooder.poll() is None
+                stats = ev.stats_line()
+            finally:
+                if flooder is not None:
+                    flooder.kill()
+                    flooder.wait()
+                ev.say_goodbye()
+    quiet, flooded = load_tracks(tmp_path / "quiet.npz"), load_tracks(tmp_path / "flooded.npz")
+    assert still_flooding
+    assert log.first("cut off peer", "(--peer-rate) dropped", "its connection closed"), [line for _, line in log]
+    assert ev.peers_cut >= 1 and ev.flood_dropped >= RemoteSettings().peer_rate, stats
+    assert "flooding peers dropped" in stats
+    assert sum("ignored: not a registered worker" in line for _, line in log) <= 20
+    assert not log.first("lost worker"), [line for _, line in log if "lost" in line]
+    np.testing.assert_array_equal(flooded.poses, quiet.poses)
+    np.testing.assert_array_equal(flooded.cameras_used, quiet.cameras_used)
+    assert flooded.complete and flooded.cameras_used.all()
+    assert times["flooded"] <= 2 * times["quiet"] + 1.0, times
 
 
 def _fault_runs():

@@ -459,7 +459,8 @@ def serve_coordinator(seq: str, status: str) -> int:
                     {"endpoint": self.endpoint, "pid": os.getpid(), "frames": Counted.frames}).encode())
 
     with tempfile.TemporaryDirectory(prefix="phalanx-fuzz-") as tmp, \
-            Counted("tcp://127.0.0.1:*", shape, cams, settings.chamfer_settings(), RemoteSettings(), log=log) as ev:
+            Counted("tcp://127.0.0.1:*", shape, cams, settings.chamfer_settings(),
+                    RemoteSettings(peer_rate=0), log=log) as ev:  # every fuzzed message read: no per-peer limit
         with LocalWorkers(1, ev.endpoint, "cpu", log=log, grace_s=3):
             try:
                 ev.wait_for_workers(1)

@@ -156,6 +156,10 @@ def _remote_options(fn):
         click.option("--deadline", "deadline_s", type=click.FloatRange(0, min_open=True), default=60.0,
                      show_default=True,
                      help="Seconds a worker has to answer one filter iteration before its work is re-sent."),
+        click.option("--peer-rate", "peer_rate", type=click.FloatRange(0), default=50.0, show_default=True,
+                     help="Messages a second one peer may send beyond the answers it owes (one per request and "
+                          "per heartbeat), in bursts of as many: more are dropped unread, and a peer that goes "
+                          "on flooding is cut off (its connection closed; a worker is lost). 0: no limit."),
         click.option("--wait-workers", "wait_workers_s", type=click.FloatRange(0, min_open=True), default=300.0,
                      show_default=True,
                      help="Seconds to wait for the expected workers to register, and for a worker that answers "
@@ -203,7 +207,7 @@ def _remote_settings(kw: dict):
     from coordinator.service.remote import RemoteSettings
 
     return RemoteSettings(**{k: kw.pop(k) for k in ("heartbeat_s", "heartbeat_timeout_s", "deadline_s",
-                                                    "wait_workers_s", "spin_s", "trace_dir")})
+                                                    "wait_workers_s", "peer_rate", "spin_s", "trace_dir")})
 
 
 @click.command()

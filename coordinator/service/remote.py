@@ -37,6 +37,7 @@ older one) gets silhouettes segmented here, with the same tables.
 from __future__ import annotations
 
 import math
+import os
 import secrets
 import socket
 import time
@@ -102,6 +103,11 @@ class RemoteSettings:
     spin_s: float | None = None
     # per-request marks of the coordinator (common/trace.py) into this directory; None: off
     trace_dir: str | None = None
+    # messages a second one peer may send beyond the answers it owes (one per
+    # EVAL and per PING sent to it), in bursts of as many; what comes beyond is
+    # dropped unread, and a peer that goes on (another burst dropped before its
+    # budget refills) is cut off (PeerBudget); 0: no limit
+    peer_rate: float = 50.0
 
     def __post_init__(self) -> None:
         for name in ("heartbeat_s", "heartbeat_timeout_s", "deadline_s", "wait_workers_s", "adaptive_factor",
@@ -109,6 +115,8 @@ class RemoteSettings:
             v = getattr(self, name)
             if not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
                 raise ValueError(f"{name}: expected a finite number of seconds > 0, got {v!r}")
+        if not isinstance(self.peer_rate, (int, float)) or not math.isfinite(self.peer_rate) or self.peer_rate < 0:
+            raise ValueError(f"peer_rate: expected a finite number of messages a second >= 0, got {self.peer_rate!r}")
         if self.max_attempts < 1:
             raise ValueError(f"max_attempts: expected at least 1, got {self.max_attempts}")
         if self.spin_s is not None:
@@ -153,6 +161,27 @@ class WorkerState:
         if self.answered >= ADAPTIVE_AFTER:
             self.deadline_s = min(s.deadline_s, max(s.adaptive_min_s, s.adaptive_factor * max(self.round_trips)))
 
+
+@dataclass
+class PeerBudget:
+    """What one peer (routing id) may still send: ``owed`` answers (one per EVAL
+    and PING sent to it), then a token bucket of ``peer_rate`` messages a second
+    and as many at once; ``dropped`` counts what came beyond since the bucket
+    was last full."""
+
+    tokens: float
+    at: float
+    owed: int = 0
+    dropped: int = 0
+
+
+MAX_BUDGETS = 4096  # peers remembered (the idle, unregistered ones are forgotten first)
+MAX_CUT = 4096  # cut-off routing ids remembered, the oldest forgotten first
+# messages read in one _pump at most: the rest wait for the next one, so a flood
+# never keeps the iteration from seeing its results (the socket's fair queueing
+# gives every connection its turn)
+PUMP_MAX_MESSAGES = 1024
+QUIET_S = 1.0  # a log line of a kind that peers can cause at will: at most one a second
 
 WARM_UP = 2  # a worker's first answers (kernel compiles, graph captures) say nothing of its pace
 ADAPTIVE_AFTER = 8
@@ -257,6 +286,12 @@ class RemoteEvaluator:
         self.worker_seconds = 0.0
         self._call_worker_seconds: dict[bytes, float] = {}
         self.stale_replies = 0
+        self.flood_dropped = 0  # messages dropped unread: over their peer's budget, or from a cut-off peer
+        self.peers_cut = 0
+        self._budgets: dict[bytes, PeerBudget] = {}
+        self._cut: dict[bytes, int] = {}  # cut-off routing id -> messages dropped since
+        self._closed_fds: set[int] = set()  # connections the monitor saw close during this _pump
+        self._quiet: dict[str, tuple[float, int]] = {}  # kind of log line -> (last logged, suppressed since)
         self.resent = 0
         self.last_cameras_answered: np.ndarray | None = None
         self._workers: dict[bytes, WorkerState] = {}
@@ -443,9 +478,11 @@ class RemoteEvaluator:
         return {"workers' evaluation (slowest worker)": self.worker_seconds}
 
     def stats_line(self) -> str:
+        flood = f"; {self.flood_dropped} messages of {self.peers_cut} flooding peers dropped" \
+            if self.flood_dropped or self.peers_cut else ""
         return (f"{self.comparisons:,} comparisons in {self.eval_seconds:.1f} s of evaluation "
                 f"({self.comparisons_per_second:,.0f} comparisons/s over {len(self._workers)} workers; "
-                f"{self.resent} requests re-sent, {self.stale_replies} stale replies dropped)")
+                f"{self.resent} requests re-sent, {self.stale_replies} stale replies dropped{flood})")
 
     def say_goodbye(self, reason: str = "session over", wait_s: float = 3.0) -> None:
         """Tell every worker the session is over (they exit); idempotent.
@@ -642,6 +679,7 @@ class RemoteEvaluator:
         w.pending.add(part.req)
         msg = Eval(part.req, self._frame, cams, offset, self._poses[offset:offset + count], attempt)
         self.trace.mark("c_send", part.req)
+        self._owe(w.ident)
         self._send(w, msg)  # a failure loses w, which re-plans this part
 
     def _replan(self, cams: tuple[int, ...], offset: int, count: int, attempt: int,
@@ -807,12 +845,16 @@ class RemoteEvaluator:
         events = dict(poll(self._poller, timeout_s, spin_s))
         if self._monitor in events:
             self._read_monitor()
+        self._closed_fds.clear()
         if self._sock in events:
-            while True:
+            limited = bool(self.settings.peer_rate)
+            for _ in range(PUMP_MAX_MESSAGES):
                 try:
                     frames = self._sock.recv_multipart(copy=False, flags=zmq.NOBLOCK)
                 except zmq.Again:
                     break
+                if limited and not self._admit(frames[0]):
+                    continue
                 # under CURVE every message carries its connection's client key
                 self._received_on = frames[0]
                 try:
@@ -834,6 +876,7 @@ class RemoteEvaluator:
                 continue
             # the event's value is the closed connection's file descriptor
             fd = int(ev["value"])
+            self._closed_fds.add(fd)
             w = next((v for v in self._workers.values() if v.fd == fd), None)
             if w is not None:
                 self._lose(w, "its connection closed (the process died or left, or it sent a frame over the "
@@ -908,8 +951,109 @@ class RemoteEvaluator:
     def _ping(self, w: WorkerState, now: float) -> None:
         w.ping_seq += 1
         w.last_ping = now
+        self._owe(w.ident)
         if self._send(w, Ping(w.ping_seq)) and w.ping_sent_at is None:
             w.ping_sent_at = now
+
+    # --- per-peer budgets (RemoteSettings.peer_rate) --------------------------------
+
+    def _owe(self, ident: bytes) -> None:
+        """``ident`` is sent a message that it answers once (EVAL, PING): one more it may send."""
+        b = self._budgets.get(ident)
+        if b is not None:
+            b.owed += 1
+        elif self.settings.peer_rate:
+            self._budgets[ident] = PeerBudget(self.settings.peer_rate, time.monotonic(), owed=1)
+
+    def _admit(self, frame) -> bool:
+        """Whether the message whose routing id frame is ``frame`` is within its
+        peer's budget; one that is not is dropped unread and counted, and a peer
+        that keeps flooding is cut off."""
+        ident = frame.bytes
+        if ident in self._cut:
+            self._cut[ident] += 1
+            self.flood_dropped += 1
+            return False
+        b = self._budgets.get(ident)
+        if b is not None and b.owed > 0:
+            b.owed -= 1
+            return True
+        rate = self.settings.peer_rate
+        now = time.monotonic()
+        if b is None:
+            if len(self._budgets) >= MAX_BUDGETS:
+                self._forget_budgets(now)
+            b = self._budgets[ident] = PeerBudget(rate, now)
+        else:
+            b.tokens = min(rate, b.tokens + (now - b.at) * rate)
+            b.at = now
+            if b.tokens >= rate:
+                b.dropped = 0  # its budget filled up again: it had stopped
+        if b.tokens >= 1.0:
+            b.tokens -= 1.0
+            return True
+        b.dropped += 1
+        self.flood_dropped += 1
+        if b.dropped >= rate:
+            self._cut_off(ident, frame, b.dropped)
+        return False
+
+    def _forget_budgets(self, now: float) -> None:
+        """Forget the budgets of peers that are not workers, owe nothing and were quiet for 10 s."""
+        for ident in [i for i, b in self._budgets.items()
+                      if i not in self._workers and not b.owed and now - b.at > 10.0]:
+            del self._budgets[ident]
+
+    def _cut_off(self, ident: bytes, frame, dropped: int) -> None:
+        """Stop reading ``ident``: its later messages are dropped unread, its
+        connection is closed (ZMQ_SRCFD), and if it was a worker it is lost."""
+        self._budgets.pop(ident, None)
+        self._cut[ident] = 0
+        while len(self._cut) > MAX_CUT:
+            del self._cut[next(iter(self._cut))]
+        self.peers_cut += 1
+        closed = self._close_connection(frame)
+        w = self._workers.get(ident)
+        who = w.label() if w is not None else self._gone.get(ident, f"peer {ident.hex()[:12]}")
+        key = f" ({self._key_label(self._user_id(frame))})" if self._auth is not None else ""
+        self._log_quietly("cut", f"cut off {who}{key}: {dropped} messages beyond its budget of "
+                                 f"{self.settings.peer_rate:g} a second over its answers (--peer-rate) dropped; "
+                                 f"what it sends is dropped unread"
+                                 f"{', its connection closed' if closed else ''}")
+        if w is not None:
+            self._lose(w, "it flooded the coordinator (--peer-rate)")
+
+    def _close_connection(self, frame) -> bool:
+        """Shut down the TCP or IPC connection a message came in on; libzmq sees it
+        close and closes its descriptor (a peer that connects again is a new routing id)."""
+        fd = self._source_fd(frame)
+        if fd is None:
+            return False
+        self._read_monitor()
+        if fd in self._closed_fds:
+            return False  # closed since: the descriptor may be another connection's now
+        try:
+            conn = socket.socket(fileno=os.dup(fd))
+        except OSError:
+            return False
+        try:
+            conn.shutdown(socket.SHUT_RDWR)
+            return True
+        except OSError:
+            return False
+        finally:
+            conn.close()  # the duplicate only
+
+    def _log_quietly(self, kind: str, text: str) -> None:
+        """Log a line that peers can cause at will at most once a second per ``kind``,
+        saying how many were left out since."""
+        now = time.monotonic()
+        last, left_out = self._quiet.get(kind, (-math.inf, 0))
+        if now - last < QUIET_S:
+            self._quiet[kind] = (last, left_out + 1)
+            return
+        self._quiet[kind] = (now, 0)
+        self.log(text + (f" ({left_out} such lines left out in the last {now - last:.1f} s)" if left_out else ""))
 
     def _sent_setup(self, w: WorkerState) -> None:
         """``w`` was sent a CONFIGURE or FRAME: until the PONG of a later PING it may be busy with it."""
@@ -947,7 +1091,7 @@ class RemoteEvaluator:
         if w is None:
             if isinstance(msg, Result):
                 self.stale_replies += 1
-            self.log(f"{msg.wire_name} from {who} ignored: not a registered worker")
+            self._log_quietly("ignored", f"{msg.wire_name} from {who} ignored: not a registered worker")
             self._reply(ident, Error("not_registered", "register first (REGISTER)", getattr(msg, "req", 0)))
             return
         w.last_seen = time.monotonic()

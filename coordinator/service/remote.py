@@ -165,9 +165,9 @@ class WorkerState:
 @dataclass
 class PeerBudget:
     """What one peer (routing id) may still send: ``owed`` answers (one per EVAL
-    and PING sent to it), then a token bucket of ``peer_rate`` messages a second
-    and as many at once; ``dropped`` counts what came beyond since the bucket
-    was last full."""
+    and PING sent to it, and a beat per PING to a worker that beats), then a
+    token bucket of ``peer_rate`` messages a second and as many at once;
+    ``dropped`` counts what came beyond since the bucket was last full."""
 
     tokens: float
     at: float
@@ -951,19 +951,20 @@ class RemoteEvaluator:
     def _ping(self, w: WorkerState, now: float) -> None:
         w.ping_seq += 1
         w.last_ping = now
-        self._owe(w.ident)
+        # its PONG, and a worker that beats may beat once a period while busy
+        self._owe(w.ident, 2 if w.beats else 1)
         if self._send(w, Ping(w.ping_seq)) and w.ping_sent_at is None:
             w.ping_sent_at = now
 
     # --- per-peer budgets (RemoteSettings.peer_rate) --------------------------------
 
-    def _owe(self, ident: bytes) -> None:
-        """``ident`` is sent a message that it answers once (EVAL, PING): one more it may send."""
+    def _owe(self, ident: bytes, n: int = 1) -> None:
+        """``ident`` is sent a message that it answers (EVAL, PING): ``n`` more it may send."""
         b = self._budgets.get(ident)
         if b is not None:
-            b.owed += 1
+            b.owed += n
         elif self.settings.peer_rate:
-            self._budgets[ident] = PeerBudget(self.settings.peer_rate, time.monotonic(), owed=1)
+            self._budgets[ident] = PeerBudget(self.settings.peer_rate, time.monotonic(), owed=n)
 
     def _admit(self, frame) -> bool:
         """Whether the message whose routing id frame is ``frame`` is within its

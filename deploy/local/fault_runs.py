@@ -403,7 +403,7 @@ def run_stop(work: Path, a, log_line=print) -> dict:
         stop["continued"] = time.monotonic()
         os.kill(p.pid, signal.SIGCONT)
 
-    remote = RemoteSettings()
+    remote = RemoteSettings() if a.deadline is None else RemoteSettings(deadline_s=a.deadline)
     with PacedEvaluator("tcp://127.0.0.1:*", shape, cams, settings.chamfer_settings(), remote, log=log,
                         fps=a.stop_fps) as ev:
         pool = Workers(ev.endpoint, folder, env)
@@ -413,7 +413,8 @@ def run_stop(work: Path, a, log_line=print) -> dict:
                 pool.start(f"w{i}")
             ev.wait_for_workers(a.workers)
             stopper.start()
-            log_line(f"stop: {frames} frames at {a.stop_fps:g} frames/s, {a.workers} workers, defaults "
+            log_line(f"stop: {frames} frames at {a.stop_fps:g} frames/s, {a.workers} workers, "
+                     f"{'defaults' if a.deadline is None else '--deadline ' + format(a.deadline, 'g')} "
                      f"(heartbeat {remote.heartbeat_s:g} s, timeout {remote.heartbeat_timeout_s:g} s, deadline "
                      f"{remote.deadline_s:g} s then adaptive); a serving worker SIGSTOPped {a.stop_after:g} s "
                      f"into the take for {a.stop_s:g} s{', kernels compiled from nothing' if a.cold_cache else ''}")
@@ -429,7 +430,7 @@ def run_stop(work: Path, a, log_line=print) -> dict:
     log.close()
     tracks = load_tracks(out)
     result = {"frames": frames, "fps": a.stop_fps, "workers": a.workers, "stop_s": a.stop_s,
-              "cold_cache": bool(a.cold_cache),
+              "cold_cache": bool(a.cold_cache), "deadline_s": remote.deadline_s,
               "frames_finished": len(tracks), "complete": bool(tracks.complete),
               "camera_frames_missing": int((~tracks.cameras_used).sum()), **_gaps(ev.frame_starts),
               **_compare(tracks, ref)}
@@ -604,6 +605,9 @@ def parser() -> argparse.ArgumentParser:
     stop.add_argument("--stop-fps", type=float, default=10.0)
     stop.add_argument("--cold-cache", action="store_true",
                       help="the workers compile their kernels into a fresh Warp kernel cache")
+    stop.add_argument("--deadline", type=float, default=None,
+                      help="the coordinator's --deadline (default: RemoteSettings' 60 s); with --cold-cache, "
+                           "one shorter than the first frame's compiles")
     coord = p.add_argument_group("coordinator")
     coord.add_argument("--kill-at", type=int, default=None, help="frame to kill it at (default: half the frames)")
     coord.add_argument("--timeout", type=float, default=600.0, help="seconds a coordinator may take")

@@ -210,7 +210,13 @@ def test_a_busy_worker_that_beats_is_kept_and_a_stopped_one_lost(seq):
     ref = LocalEvaluator(shape, cams, threads=1)
     ref.set_frame(3, sq.read_silhouettes(3))
     expected = ref.evaluate(poses)
-    big = np.concatenate([poses, np.repeat(poses, 9000 // len(poses), axis=0)])  # about 1 s a camera
+    # a request of about 1.6 s a camera on this machine, whatever its speed or load:
+    # twice the heartbeat timeout, timed here on the reference's own kernel
+    trial = np.repeat(poses, 100, axis=0)
+    t0 = time.perf_counter()
+    ref.evaluate(trial)
+    per_pose_camera = (time.perf_counter() - t0) / (len(trial) * len(cams))
+    big = np.concatenate([poses, np.repeat(poses, int(np.ceil(1.6 / per_pose_camera / len(poses))), axis=0)])
     log = TimedLog()
     s = RemoteSettings(deadline_s=0.3, adaptive_min_s=0.3, adaptive_factor=3.0)
     with RemoteEvaluator("tcp://127.0.0.1:*", shape, cams, settings=s, log=log) as ev:

@@ -389,3 +389,26 @@ def test_pinned_dofs_hold_the_fold_and_keep_the_rest_of_the_step() -> None:
     assert isinstance(tracking_dynamics(settings, volume, shape), ConstrainedModel)
     shape.fold = False
     assert isinstance(tracking_dynamics(settings, volume, shape), PinnedDofs)
+
+
+@pytest.mark.parametrize("model", [SimpleModel(sigma=0.5), ConstrainedModel(sigma=2.0, position_bounds=[[-5, 5]] * 3)])
+def test_noise_scaled_ahead_is_the_noise_propagate_makes(model) -> None:
+    """propagate(noise=scale_normals(z)) is propagate(normals=z), bit for bit, in place or not."""
+    rng = np.random.default_rng(8)
+    x = _mid_pose() + rng.normal(0, 30, (40, NUM_DOF))
+    z = rng.standard_normal(x.shape)
+    want = model.propagate(x, np.random.default_rng(0), normals=z)
+    v = model.scale_normals(z)
+    np.testing.assert_array_equal(v, z * model._std)
+    np.testing.assert_array_equal(model.propagate(x, np.random.default_rng(0), noise=v), want)
+    zz = z.copy()
+    assert model.scale_normals(zz, out=zz) is zz
+    out = np.empty_like(x)
+    assert model.propagate(x, np.random.default_rng(0), noise=zz, out=out) is out
+    np.testing.assert_array_equal(out, want)
+    with pytest.raises(ValueError, match="either normals or noise"):
+        model.propagate(x, np.random.default_rng(0), normals=z, noise=v)
+    with pytest.raises(ValueError, match=r"noise: expected shape \(40, 27\)"):
+        model.propagate(x, np.random.default_rng(0), noise=v[:4])
+    with pytest.raises(ValueError, match=r"normals: expected shape \(N, 27\)"):
+        model.scale_normals(z[:, :4])

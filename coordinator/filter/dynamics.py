@@ -2,7 +2,10 @@
 
 Three models, each with ``propagate(particles (N,27) float64, rng, normals=None) -> (N,27)``;
 each draws one (N, 27) block of standard normal deviates a call, or takes it as
-``normals`` (the filter draws the next block ahead, while the evaluator works):
+``normals`` (the filter draws the next block ahead, while the evaluator works).
+The simple and constrained models' noise does not depend on the particles:
+``scale_normals`` makes it from the block ahead too, and ``propagate(noise=...)``
+adds it:
 
 - ``SimpleModel``      eq. 4.1-4.3: x + v, v ~ N(0, sigma * Sigma_global)
 - ``ConstrainedModel`` eq. 4.4-4.6: K(x + v), K clamps joints to the hard bounds
@@ -325,15 +328,43 @@ class SimpleModel:
         # v ~ N(0, sigma * Sigma_global)                       (eq. 4.3)
         return np.multiply(_standard_normals(n, rng, normals), _tiled(self._std, n, self._std_tiles), out=out)
 
+    def scale_normals(self, normals: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+        """v = sqrt(sigma Sigma_global) z of standard normal deviates z (N, 27) (eq. 4.3),
+        into ``out`` (which may be ``normals`` itself): the noise ``propagate(noise=v)``
+        adds, made ahead of it (the filter scales each block on the helper thread that
+        draws it, while the evaluator works)."""
+        z = np.asarray(normals, dtype=np.float64)
+        if z.ndim != 2 or z.shape[1] != NUM_DOF:
+            raise ValueError(f"normals: expected shape (N, {NUM_DOF}), got {z.shape}")
+        return np.multiply(z, _tiled(self._std, z.shape[0], self._std_tiles), out=out)
+
+    def _moved(self, x: np.ndarray, rng: np.random.Generator, normals: np.ndarray | None,
+               out: np.ndarray | None, noise: np.ndarray | None) -> np.ndarray:
+        """x + v into ``out`` (or a new array), v from ``noise`` or from ``normals``/``rng``."""
+        o = _output(out, x)
+        if noise is None:
+            v = self._noise_into(x.shape[0], rng, normals, o)
+            v += x
+            return v
+        if normals is not None:
+            raise ValueError("give either normals or noise, not both")
+        v = np.asarray(noise, dtype=np.float64)
+        if v.shape != x.shape:
+            raise ValueError(f"noise: expected shape {x.shape}, got {v.shape}")
+        # the same sum as v += x above (a + b is b + a, bit for bit)
+        return np.add(v, x, out=o)
+
     def propagate(self, particles: np.ndarray, rng: np.random.Generator,
-                  normals: np.ndarray | None = None, out: np.ndarray | None = None) -> np.ndarray:
-        """x_{k-1} (N, 27) -> x_k, into ``out`` when given (not overlapping the particles)."""
+                  normals: np.ndarray | None = None, out: np.ndarray | None = None,
+                  noise: np.ndarray | None = None) -> np.ndarray:
+        """x_{k-1} (N, 27) -> x_k, into ``out`` when given (not overlapping the particles).
+
+        ``noise``: v itself, as ``scale_normals`` made it, instead of ``normals``.
+        """
         x = _check_particles(particles)
         _check_rng(rng)
         # x_k = x_{k-1} + v_{k-1}                               (eq. 4.2)
-        v = self._noise_into(x.shape[0], rng, normals, _output(out, x))
-        v += x
-        return v
+        return self._moved(x, rng, normals, out, noise)
 
     def to_dict(self) -> dict:
         return {"name": self.name, "sigma": self.sigma, "variance": self.variance.tolist()}
@@ -354,13 +385,12 @@ class ConstrainedModel(SimpleModel):
         self.position_bounds = check_position_bounds(position_bounds)
 
     def propagate(self, particles: np.ndarray, rng: np.random.Generator,
-                  normals: np.ndarray | None = None, out: np.ndarray | None = None) -> np.ndarray:
+                  normals: np.ndarray | None = None, out: np.ndarray | None = None,
+                  noise: np.ndarray | None = None) -> np.ndarray:
         x = _check_particles(particles)
         _check_rng(rng)
         # x_k = K(x_{k-1} + v_{k-1})                            (eq. 4.4)
-        v = self._noise_into(x.shape[0], rng, normals, _output(out, x))
-        v += x
-        return _constraint_for(self).apply(v)
+        return _constraint_for(self).apply(self._moved(x, rng, normals, out, noise))
 
     def to_dict(self) -> dict:
         d = super().to_dict()

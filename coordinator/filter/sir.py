@@ -12,7 +12,9 @@ particles, taken before they are resampled.
 
 The system noise of the next propagate does not depend on this iteration's
 weights, so its standard normal deviates are drawn on a helper thread while
-the evaluator works (NumPy releases the GIL while it fills them). They come
+the evaluator works (NumPy releases the GIL while it fills them); a model
+whose noise does not depend on the particles either (``scale_normals``: the
+simple and constrained models) has them scaled there too. They come
 from their own stream, seeded from the filter's generator when the filter is
 made, so a seed still reproduces a run exactly, whatever the threads do.  In
 the same way the sines and cosines of the estimate (``weighted_mean_pose``'s
@@ -345,6 +347,11 @@ class ParticleFilter:
         # a model without ``normals`` draws from ``rng`` inside propagate instead
         self._takes_normals = _takes(dynamics.propagate, "normals")
         self._takes_out = _takes(dynamics.propagate, "out")
+        # a model whose noise does not depend on the particles scales each block
+        # where it is drawn, and propagate adds it as it is
+        self._scales = (self._takes_normals and _takes(dynamics.propagate, "noise")
+                        and callable(getattr(dynamics, "scale_normals", None)))
+        self._noise_kw = "noise" if self._scales else "normals"
         self._noise_rng = np.random.default_rng(rng.integers(0, 2**63)) if self._takes_normals else None
         self._helpers: dict[str, _Helper] = {}
         self._buffers: _Buffers | None = None
@@ -379,7 +386,10 @@ class ParticleFilter:
         # one; filling ``out`` draws what standard_normal((N, 27)) would
         if self._normals is None:
             self._normals = np.empty((self.settings.particles, NUM_DOF))
-        return self._noise_rng.standard_normal(out=self._normals)
+        z = self._noise_rng.standard_normal(out=self._normals)
+        if self._scales:  # the model's noise v, made here rather than in propagate
+            self.dynamics.scale_normals(z, out=z)
+        return z
 
     def _helper(self, name: str) -> _Helper:
         h = self._helpers.get(name)
@@ -389,7 +399,8 @@ class ParticleFilter:
         return h
 
     def _take_normals(self) -> np.ndarray | None:
-        """This propagate's deviates: the block drawn ahead, or drawn now."""
+        """This propagate's deviates (or the noise made of them, for a model that
+        scales them): the block drawn ahead, or drawn now."""
         if not self._takes_normals:
             return None
         h = self._helpers.get("noise")
@@ -471,7 +482,7 @@ class ParticleFilter:
             kw: dict = {}
             z = self._take_normals()
             if z is not None:
-                kw["normals"] = z
+                kw[self._noise_kw] = z
             if self._takes_out and x is not buf.propagated:
                 kw["out"] = buf.propagated
             x = np.asarray(dynamics.propagate(x, rng, **kw), dtype=np.float64)

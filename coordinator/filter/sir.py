@@ -18,9 +18,10 @@ simple and constrained models) has them scaled there too. They come
 from their own stream, seeded from the filter's generator when the filter is
 made, so a seed still reproduces a run exactly, whatever the threads do.  In
 the same way the sines and cosines of the estimate (``weighted_mean_pose``'s
-circular means, the most costly part of a frame's arithmetic) are taken on a
-helper thread while the last iteration's particles are evaluated: they do not
-depend on the weights.
+circular means, the most costly part of a frame's arithmetic) are taken on two
+helper threads while the last iteration's particles are evaluated: they do not
+depend on the weights.  The sines' helper wraps the angles and takes their
+radians once and hands them to the cosines'.
 
 The arrays of an iteration (particles before and after propagate, distances,
 weights, the resampler's) are made once per particle count and reused; only
@@ -208,13 +209,64 @@ def _angles(p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return angles, np.deg2rad(angles)
 
 
-def _sines(p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    angles, rad = _angles(p)
-    return angles, np.sin(rad)
+# ANGLE_MASK's columns, a leading run of them: a slice copies them faster than the mask
+_ANGLES = int(ANGLE_MASK.sum())
+_ANGLES_LEAD = bool(ANGLE_MASK[:_ANGLES].all())
 
 
-def _cosines(p: np.ndarray) -> np.ndarray:
-    return np.cos(_angles(p)[1])
+class _Trig:
+    """The estimate's angle terms of n particles, made on two helper threads into
+    arrays reused from frame to frame: the angles wrapped to [-180, 180) and their
+    radians (once, by the sines' helper, which hands the radians to the cosines'),
+    their sines and their cosines, (n, 24) each, laid out as the boolean index
+    ``p[:, ANGLE_MASK]`` lays out its copy (column-major, in NumPy 2): the
+    estimate's products with them then run the same BLAS kernel, which sums in
+    the same order."""
+
+    def __init__(self, n: int):
+        self.n = n
+        like = np.empty((n, NUM_DOF))[:, ANGLE_MASK]
+        self.angles, self.rad, self.sin, self.cos = (np.empty_like(like) for _ in range(4))
+        self.handoff: queue.SimpleQueue = queue.SimpleQueue()
+        self.round = 0  # which submission a handed-over array belongs to
+
+    def submit(self, p: np.ndarray, sines: "_Helper", cosines: "_Helper") -> None:
+        self.round += 1
+        sines.submit(_sines, p, self, self.round)
+        cosines.submit(_cosines, self, self.round)
+
+
+def _sines(p: np.ndarray, t: _Trig, token: int) -> tuple[np.ndarray, np.ndarray]:
+    """(angles, sines) of ``_angle_terms(p)``, the same values, into ``t``; hands the
+    radians to ``_cosines`` (or None, when they could not be had)."""
+    rad = None
+    try:
+        angles = t.angles
+        if _ANGLES_LEAD:
+            np.copyto(angles, p[:, :_ANGLES])
+        else:
+            angles[...] = p[:, ANGLE_MASK]
+        # in range already (the constrained models wrap the rotations and clamp
+        # the joints): two reductions, not wrap_in_place's comparisons an entry;
+        # a NaN fails both and takes wrap_in_place, which leaves it
+        if not (np.minimum.reduce(angles, axis=None) >= -180.0 and np.maximum.reduce(angles, axis=None) < 180.0):
+            wrap_in_place(angles)
+        rad = np.deg2rad(angles, out=t.rad)
+    finally:
+        t.handoff.put((token, rad))
+    return angles, np.sin(rad, out=t.sin)
+
+
+def _cosines(t: _Trig, token: int) -> np.ndarray:
+    """The cosines of the radians ``_sines`` hands over for the same ``token``, into ``t``
+    (what an earlier submission left, after a step that failed, is passed over)."""
+    while True:
+        got, rad = t.handoff.get()
+        if got == token:
+            break
+    if rad is None:
+        raise RuntimeError("the estimate's angles could not be taken (see the sines' error)")
+    return np.cos(rad, out=t.cos)
 
 
 def _weighted_mean_of_terms(p: np.ndarray, w: np.ndarray,
@@ -254,6 +306,7 @@ class _Buffers:
         self.weights = np.empty(n)
         self.spare_weights = np.empty(n)
         self.resample = ResampleWork(n)
+        self.trig = _Trig(n)
         self.distances: np.ndarray | None = None  # (C, n) float64, made at the first evaluation
 
     def keep_last(self, x: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -493,8 +546,7 @@ class ParticleFilter:
             self.arithmetic_seconds += time.perf_counter() - t_arith
             if last:
                 # the estimate's sines and cosines of these particles, while they are evaluated
-                sines.submit(_sines, x)
-                cosines.submit(_cosines, x)
+                buf.trig.submit(x, sines, cosines)
             self._draw_ahead()
             raw = np.asarray(self.evaluator.evaluate(poses))
             t_arith = time.perf_counter()

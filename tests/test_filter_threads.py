@@ -56,3 +56,78 @@ def test_a_failed_round_leaves_nothing_for_the_next():
     finally:
         sines.close()
         cosines.close()
+
+
+@pytest.mark.parametrize("repeat", [1, 2, 4])
+def test_no_noise_block_is_drawn_during_the_last_evaluation(repeat):
+    """Blocks ahead while each batch is evaluated: one, two in the evaluation before
+    the last (the last iteration's and the next frame's first), none in the last,
+    where the estimate's trigonometry runs; one a batch when repeat is 1."""
+    from coordinator.filter.dynamics import ConstrainedModel
+
+    seen = []
+
+    class Watch:
+        def set_frame(self, frame, silhouettes):
+            pass
+
+        def evaluate(self, poses):
+            seen.append(pf._helpers["noise"].pending)
+            return np.ones((2, poses.shape[0]))
+
+    pf = sir.ParticleFilter(sir.FilterSettings(particles=16, repeat=repeat), ConstrainedModel(), Watch(),
+                            np.random.default_rng(0))
+    pf.initialize(np.zeros(NUM_DOF))
+    try:
+        for f in range(3):
+            pf.step(f, None)
+    finally:
+        pf.close()
+    # pending counts the blocks submitted and not yet taken, drawn or not
+    want = [1] if repeat == 1 else [1] * (repeat - 2) + [2, 1]
+    assert seen == want * 3
+
+
+def test_noise_blocks_stay_in_order_and_whole_after_failed_steps():
+    """Steps that fail in the evaluation before the last (where two blocks are drawn
+    ahead) leave blocks behind: the next steps take them in order, none is written
+    over while it waits, and no more than two are ever ahead."""
+    from coordinator.filter.dynamics import ConstrainedModel
+
+    seen = []
+
+    class Recording(ConstrainedModel):
+        def propagate(self, particles, rng, normals=None, out=None, noise=None):
+            seen.append(noise.copy())
+            return super().propagate(particles, rng, normals=normals, out=out, noise=noise)
+
+    class Flaky:
+        failures = 0
+
+        def set_frame(self, frame, silhouettes):
+            pass
+
+        def evaluate(self, poses):
+            pending = pf._helpers["noise"].pending
+            assert pending <= 2
+            if pending == 2 and Flaky.failures < 3:  # the evaluation before the last, three frames running
+                Flaky.failures += 1
+                raise RuntimeError("lost")
+            return np.ones((2, poses.shape[0]))
+
+    model = Recording(sigma=0.5)
+    pf = sir.ParticleFilter(sir.FilterSettings(particles=32, repeat=3), model, Flaky(), np.random.default_rng(4))
+    pf.initialize(np.zeros(NUM_DOF))
+    try:
+        for f in range(8):
+            try:
+                pf.step(f, None)
+            except RuntimeError:
+                pass
+    finally:
+        pf.close()
+    rng = np.random.default_rng(4)
+    stream = np.random.default_rng(rng.integers(0, 2**63))
+    for got in seen:
+        np.testing.assert_array_equal(got, model.scale_normals(stream.standard_normal((32, NUM_DOF))))
+    assert Flaky.failures == 3 and len(seen) > 15

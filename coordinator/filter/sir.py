@@ -21,7 +21,9 @@ the same way the sines and cosines of the estimate (``weighted_mean_pose``'s
 circular means, the most costly part of a frame's arithmetic) are taken on two
 helper threads while the last iteration's particles are evaluated: they do not
 depend on the weights.  The sines' helper wraps the angles and takes their
-radians once and hands them to the cosines'.
+radians once and hands them to the cosines'.  The next frame's first noise
+block is drawn with the last iteration's, during the evaluation before the
+last, so that the last evaluation's wait is the trigonometry's alone.
 
 The arrays of an iteration (particles before and after propagate, distances,
 weights, the resampler's) are made once per particle count and reused; only
@@ -408,7 +410,7 @@ class ParticleFilter:
         self._noise_rng = np.random.default_rng(rng.integers(0, 2**63)) if self._takes_normals else None
         self._helpers: dict[str, _Helper] = {}
         self._buffers: _Buffers | None = None
-        self._normals: np.ndarray | None = None
+        self._free_blocks: list[np.ndarray] = []  # noise blocks propagate is done with
         # seconds of the filter's own arithmetic on the tracking thread (propagate,
         # weights, resample; the estimate), for benchmarks
         self.arithmetic_seconds = 0.0
@@ -434,12 +436,16 @@ class ParticleFilter:
         """The particles ``last_weights`` belong to."""
         return None if self._last_particles is None else self._last_particles.copy()
 
-    def _draw_normals(self) -> np.ndarray:
-        # one block reused: the next is drawn only once propagate is done with this
-        # one; filling ``out`` draws what standard_normal((N, 27)) would
-        if self._normals is None:
-            self._normals = np.empty((self.settings.particles, NUM_DOF))
-        z = self._noise_rng.standard_normal(out=self._normals)
+    def _block(self) -> np.ndarray:
+        """An array for the next block: one propagate is done with, or a new one (at
+        most two blocks are ahead and one in use, so three are ever made)."""
+        if self._free_blocks:
+            return self._free_blocks.pop()
+        return np.empty((self.settings.particles, NUM_DOF))
+
+    def _draw_normals(self, out: np.ndarray | None = None) -> np.ndarray:
+        # filling ``out`` draws what standard_normal((N, 27)) would
+        z = self._noise_rng.standard_normal(out=self._block() if out is None else out)
         if self._scales:  # the model's noise v, made here rather than in propagate
             self.dynamics.scale_normals(z, out=z)
         return z
@@ -459,11 +465,14 @@ class ParticleFilter:
         h = self._helpers.get("noise")
         return h.result() if h is not None and h.pending else self._draw_normals()
 
-    def _draw_ahead(self) -> None:
-        """Start the next block on the helper thread (called as the evaluator starts:
-        the helper then works while this thread waits, not beside its arithmetic)."""
+    def _draw_ahead(self, blocks: int = 1) -> None:
+        """Start the next ``blocks`` blocks on the helper thread (called as the evaluator
+        starts: the helper then works while this thread waits, not beside its arithmetic)."""
         if self._takes_normals:
-            self._helper("noise").submit(self._draw_normals)
+            h = self._helper("noise")
+            # never more than two ahead (after a step that failed, some may be)
+            for _ in range(min(blocks, 2 - h.pending)):
+                h.submit(self._draw_normals, self._block())
 
     def close(self) -> None:
         """Stop the helper threads (they also end with the filter)."""
@@ -539,6 +548,8 @@ class ParticleFilter:
             if self._takes_out and x is not buf.propagated:
                 kw["out"] = buf.propagated
             x = np.asarray(dynamics.propagate(x, rng, **kw), dtype=np.float64)
+            if z is not None:
+                self._free_blocks.append(z)  # the next draws may fill it
             if x.shape != (n, NUM_DOF):
                 raise ValueError(f"dynamics.propagate: expected shape ({n}, {NUM_DOF}), got {x.shape}")
             # d_{c,i} = d_cfr(r_c(x^i), c_c)                     (lines 11-15)
@@ -547,7 +558,9 @@ class ParticleFilter:
             if last:
                 # the estimate's sines and cosines of these particles, while they are evaluated
                 buf.trig.submit(x, sines, cosines)
-            self._draw_ahead()
+            # the next frame's first block comes with the last iteration's, so that
+            # the estimate's sines and cosines have the helpers' time to themselves
+            self._draw_ahead(1 if repeat == 1 else 2 if r == repeat - 2 else 0 if last else 1)
             raw = np.asarray(self.evaluator.evaluate(poses))
             t_arith = time.perf_counter()
             if raw.ndim != 2 or raw.shape[1] != n or raw.shape[0] < 1:

@@ -412,3 +412,39 @@ def test_noise_scaled_ahead_is_the_noise_propagate_makes(model) -> None:
         model.propagate(x, np.random.default_rng(0), noise=v[:4])
     with pytest.raises(ValueError, match=r"normals: expected shape \(N, 27\)"):
         model.scale_normals(z[:, :4])
+
+
+@pytest.mark.parametrize("n", [1, 2, 5, 256, 257, 300, 513, 700, 1024])
+def test_labels_looked_up_ahead_are_the_lookups_of_propagate(clustered, n):
+    """cluster_labels of the propagated particles, moved by the resampling's rows, are
+    the labels propagate's own lookup finds for the resampled ones: the distances
+    behind them are the same to the bit (every row the product's main kernel takes
+    is taken alike wherever it sits; the batch's last rows are looked up again)."""
+    from coordinator.filter import dynamics as D
+
+    centres, _, _ = clustered
+    model = MotionModel(n_clusters=3, random_state=0).fit(clustered[2])
+    rng = np.random.default_rng(n)
+    # near the boundaries between centres, with rotations to wrap
+    src = 0.5 * (centres[rng.integers(0, 3, n)] + centres[rng.integers(0, 3, n)]) + rng.normal(0, 30, (n, NUM_DOF))
+    src[:, ROT] = rng.uniform(-250.0, 250.0, (n, 3))
+    rows = rng.integers(0, n, n)
+    moved = src[rows]
+    labels = model.cluster_labels(src)
+    got = model.moved_labels(labels, rows, moved)
+    work = D._motion_work(n, 3)
+    np.testing.assert_array_equal(got, model._nearest_into(moved, work))
+    np.testing.assert_array_equal(got, model.predict_cluster(moved))
+    # the distances themselves
+    norms, ct = model._centre_terms()
+    want = norms - 2.0 * (D._cluster_features(moved) @ ct)
+    f, d = D._label_work(n, 3)
+    model.cluster_labels(src)
+    tail = n % 256 + (256 if n % 256 == 1 and n > 1 else 0)
+    np.testing.assert_array_equal(d[:n][rows][: n - tail], want[: n - tail])
+    # and propagate with them is propagate without
+    v = rng.standard_normal((n, NUM_DOF))
+    np.testing.assert_array_equal(model.propagate(moved, rng, normals=v, clusters=got),
+                                  model.propagate(moved, rng, normals=v))
+    with pytest.raises(ValueError, match="clusters: expected"):
+        model.propagate(moved, rng, normals=v, clusters=np.full(n, 3))

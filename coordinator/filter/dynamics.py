@@ -587,12 +587,57 @@ class MotionModel:
     def _nearest_into(self, x: np.ndarray, work: "_MotionWork") -> np.ndarray:
         """``predict_cluster(x)`` with the centre terms kept and the products in ``work``."""
         f = x if _rotations_in_range(x) else _cluster_features(x)
+        return self._argmin(f, work.distances)
+
+    def _argmin(self, f: np.ndarray, d: np.ndarray) -> np.ndarray:
+        """argmin_j ||c_j||^2 - 2 f.c_j of every row of the features f, the products
+        into d (as many rows), in blocks of ``_PRODUCT_ROWS`` (each on this thread)."""
         norms, centres_t = self._centre_terms()
         # ||c_j||^2 - 2 x.c_j, argmin over j                 (as _nearest)
-        d = np.matmul(f, centres_t, out=work.distances)
+        _product(f, centres_t, d)
         d *= 2.0
         np.subtract(norms, d, out=d)
         return d.argmin(axis=1)
+
+    def cluster_labels(self, particles: np.ndarray) -> np.ndarray:
+        """``predict_cluster`` of every row, with every row's products taken by the
+        matrix product's main kernel (the rows padded to whole blocks of
+        ``_PRODUCT_ROWS``): each row's label is then the one propagate's own lookup
+        finds for it at any place in a batch but the last few, whatever resampling
+        does to the rows (``moved_labels``).  The filter takes them on a helper
+        thread while the evaluator works: they do not depend on the weights."""
+        self._check_fitted()
+        x = _check_particles(particles)
+        n, k = x.shape[0], self.centers_.shape[0]
+        f, d = _label_work(n, k)
+        f[:n] = x
+        rot = f[:n, ROT_SLICE]
+        if not _rotations_in_range(f[:n]):  # the features _cluster_features gives
+            wrap_in_place(rot)
+        return self._argmin(f, d)[:n]
+
+    def moved_labels(self, labels: np.ndarray, rows: np.ndarray, particles: np.ndarray) -> np.ndarray:
+        """The labels propagate's lookup finds for ``particles`` = source[rows] (N, 27),
+        given ``labels = cluster_labels(source)``: each row's own, but for the batch's
+        last N % 256 rows (257 where that is 1).  One product of N rows takes those
+        last rows with its edge kernels, whose sums may round otherwise; they are
+        looked up again, in a product of their own, whose edge rows are the same
+        rows.  A new array."""
+        self._check_fitted()
+        x = _check_particles(particles)
+        n = x.shape[0]
+        c = np.asarray(labels).take(rows)
+        if c.shape != (n,):
+            raise ValueError(f"rows: expected {n} indices, got shape {c.shape}")
+        tail = n % _PRODUCT_ROWS
+        if tail == 1 and n > 1:  # a product of one row would be a vector-matrix one
+            tail += _PRODUCT_ROWS
+        if tail:
+            work = _motion_work(n, self.centers_.shape[0])
+            end = x[n - tail:]
+            f = end if _rotations_in_range(end) else _cluster_features(end)
+            c[n - tail:] = self._argmin(f, work.distances[:tail])
+        return c
 
     def _noise_into(self, c: np.ndarray, v: np.ndarray, m: np.ndarray, work: "_MotionWork") -> None:
         """m_i = L_{c_i} v_i for every particle (eq. 4.10 before sqrt(sigma))."""
@@ -619,13 +664,27 @@ class MotionModel:
         m[order] = ms
 
     def propagate(self, particles: np.ndarray, rng: np.random.Generator,
-                  normals: np.ndarray | None = None, out: np.ndarray | None = None) -> np.ndarray:
+                  normals: np.ndarray | None = None, out: np.ndarray | None = None,
+                  clusters: np.ndarray | None = None) -> np.ndarray:
+        """x_{k-1} (N, 27) -> x_k, into ``out`` when given (not overlapping the particles).
+
+        ``clusters``: the particles' nearest centres as ``moved_labels`` gives
+        them (the lookup propagate would make), instead of looking them up here.
+        """
         self._check_fitted()
         x = _check_particles(particles)
         _check_rng(rng)
         sigma = _check_sigma(self.sigma)
-        work = _motion_work(x.shape[0], self.centers_.shape[0])
-        c = self._nearest_into(x, work)
+        k = self.centers_.shape[0]
+        work = _motion_work(x.shape[0], k)
+        if clusters is None:
+            c = self._nearest_into(x, work)
+        else:
+            c = np.asarray(clusters)
+            if c.shape != (x.shape[0],) or c.dtype.kind not in "iu" or \
+                    (c.size and not (_MIN(c) >= 0 and _MAX(c) < k)):
+                raise ValueError(f"clusters: expected {x.shape[0]} cluster indices in [0, {k}), "
+                                 f"got {c.dtype} {c.shape}")
         v = _standard_normals(x.shape[0], rng, normals)
         m = _output(out, x)
         # m(x, v) = sqrt(sigma) * L_{argmin_j ||x - c_j||} v           (eq. 4.10),
@@ -772,6 +831,16 @@ def _motion_work(n: int, k: int) -> _MotionWork:
     if w is None or w.key != (n, k):
         w = _WORK.motion = _MotionWork(n, k)
     return w
+
+
+def _label_work(n: int, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """This thread's (features, distances) of ``cluster_labels``: n rows padded
+    to whole blocks of ``_PRODUCT_ROWS`` (the padding rows zero)."""
+    w = getattr(_WORK, "labels", None)
+    if w is None or w[0] != (n, k):
+        rows = -(-n // _PRODUCT_ROWS) * _PRODUCT_ROWS
+        w = _WORK.labels = ((n, k), np.zeros((rows, NUM_DOF)), np.empty((rows, k)))
+    return w[1], w[2]
 
 
 def _product(a: np.ndarray, b: np.ndarray, out: np.ndarray) -> np.ndarray:

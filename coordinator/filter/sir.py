@@ -407,6 +407,13 @@ class ParticleFilter:
         self._scales = (self._takes_normals and _takes(dynamics.propagate, "noise")
                         and callable(getattr(dynamics, "scale_normals", None)))
         self._noise_kw = "noise" if self._scales else "normals"
+        # a model that looks up a label a particle (the motion model's nearest
+        # centre) has the propagated particles' looked up on a helper thread while
+        # they are evaluated, and the resampled ones' taken from them
+        self._labels_ahead = (_takes(dynamics.propagate, "clusters")
+                              and callable(getattr(dynamics, "cluster_labels", None))
+                              and callable(getattr(dynamics, "moved_labels", None)))
+        self._labels: np.ndarray | None = None  # self._particles' labels, when known
         self._noise_rng = np.random.default_rng(rng.integers(0, 2**63)) if self._takes_normals else None
         self._helpers: dict[str, _Helper] = {}
         self._buffers: _Buffers | None = None
@@ -497,6 +504,7 @@ class ParticleFilter:
             self._particles[1:] += self.rng.normal(0.0, 1.0, (self.settings.particles - 1, NUM_DOF)) * s
         self._last_particles = None
         self._last_weights = None
+        self._labels = None
 
     def step(
         self, frame: int, silhouettes: Any, cameras_mask: Sequence[bool] | np.ndarray | None = None,
@@ -536,6 +544,12 @@ class ParticleFilter:
         sines, cosines = self._helper("sin"), self._helper("cos")
         sines.drain()
         cosines.drain()
+        labels = self._labels
+        if labels is not None and labels.shape[0] != x.shape[0]:
+            labels = None
+        labeller = self._helper("labels") if self._labels_ahead else None
+        if labeller is not None:
+            labeller.drain()
         n_used = 0
         t_arith = time.perf_counter()
         for r in range(repeat):
@@ -547,6 +561,8 @@ class ParticleFilter:
                 kw[self._noise_kw] = z
             if self._takes_out and x is not buf.propagated:
                 kw["out"] = buf.propagated
+            if labels is not None:
+                kw["clusters"] = labels
             x = np.asarray(dynamics.propagate(x, rng, **kw), dtype=np.float64)
             if z is not None:
                 self._free_blocks.append(z)  # the next draws may fill it
@@ -561,6 +577,8 @@ class ParticleFilter:
             # the next frame's first block comes with the last iteration's, so that
             # the estimate's sines and cosines have the helpers' time to themselves
             self._draw_ahead(1 if repeat == 1 else 2 if r == repeat - 2 else 0 if last else 1)
+            if labeller is not None:
+                labeller.submit(dynamics.cluster_labels, x)
             raw = np.asarray(self.evaluator.evaluate(poses))
             t_arith = time.perf_counter()
             if raw.ndim != 2 or raw.shape[1] != n or raw.shape[0] < 1:
@@ -631,7 +649,10 @@ class ParticleFilter:
                 x = x.take(idx, axis=0)
             else:
                 x = x.take(idx, axis=0, out=buf.resampled)
+            if labeller is not None:
+                labels = dynamics.moved_labels(labeller.result(), idx, x)
         self._particles = x
+        self._labels = labels
 
         angles, sin = sines.result()
         estimate = _weighted_mean_of_terms(self._last_particles, self._last_weights, (angles, sin, cosines.result()))

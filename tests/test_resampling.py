@@ -112,3 +112,17 @@ def test_effective_sample_size():
 def test_invalid_weights_raise(bad):
     with pytest.raises(ValueError, match="weights"):
         multinomial_resample(bad, np.random.default_rng(0))
+
+
+@pytest.mark.parametrize("resample", [multinomial_resample, systematic_resample])
+def test_checked_weights_draw_what_checked_ones_draw(resample):
+    """``checked`` skips the checks, not the normalisation: the same indices, and the
+    same random stream after them."""
+    from coordinator.filter.resampling import ResampleWork
+
+    w = np.random.default_rng(3).random(300) ** 4
+    for weights in (w, w / w.sum()):
+        a, b = np.random.default_rng(9), np.random.default_rng(9)
+        work = ResampleWork(300)
+        np.testing.assert_array_equal(resample(weights, a, ResampleWork(300)), resample(weights, b, work, checked=True))
+        assert a.random() == b.random()

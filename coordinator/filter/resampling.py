@@ -35,6 +35,9 @@ class ResampleWork:
         return self.n == n
 
 
+_SUM = np.add.reduce  # w.sum() without its Python wrapper
+
+
 def _usable(work: ResampleWork | None, weights) -> ResampleWork | None:
     """``work`` when it is for as many particles as ``weights`` has."""
     if work is None:
@@ -76,8 +79,16 @@ def cumulative_weights(weights: np.ndarray, work: ResampleWork | None = None) ->
     return _cumulative(weights, _usable(work, weights))
 
 
-def _cumulative(weights: np.ndarray, work: ResampleWork | None) -> np.ndarray:
-    w = check_weights(weights, None if work is None else work.normalised)
+def _cumulative(weights: np.ndarray, work: ResampleWork | None, checked: bool = False) -> np.ndarray:
+    if checked and work is not None:
+        # weights the caller made finite and non-negative with a positive sum (the
+        # filter's eq. 2.11): check_weights's normalisation without its checks
+        w = weights
+        total = _SUM(w)
+        if total != 1.0:  # w / 1 is w, bit for bit: no pass
+            w = np.divide(w, total, out=work.normalised)
+    else:
+        w = check_weights(weights, None if work is None else work.normalised)
     # c_i = c_{i-1} + w_i          (Algorithm 2, lines 2-4)
     c = w.cumsum(out=None if work is None else work.cumulative)
     # c_N = 1                      (Algorithm 2, comment after line 4);
@@ -91,10 +102,15 @@ def _cumulative(weights: np.ndarray, work: ResampleWork | None) -> np.ndarray:
 
 
 def multinomial_resample(weights: np.ndarray, rng: np.random.Generator,
-                         work: ResampleWork | None = None) -> np.ndarray:
-    """Algorithm 2: N independent draws from the discrete distribution ``weights``."""
+                         work: ResampleWork | None = None, checked: bool = False) -> np.ndarray:
+    """Algorithm 2: N independent draws from the discrete distribution ``weights``.
+
+    ``checked``: the caller vouches that ``weights`` is a float64 vector of finite,
+    non-negative values with a positive sum (the filter's weights): with ``work``
+    they are normalised without being checked again.
+    """
     work = _usable(work, weights)
-    c = _cumulative(weights, work)
+    c = _cumulative(weights, work, checked)
     n = c.shape[0]
     # r ~ U[0, 1)                  (Algorithm 2, line 6); the same stream as rng.random(n)
     r = rng.random(n) if work is None else rng.random(out=work.uniform)
@@ -105,14 +121,14 @@ def multinomial_resample(weights: np.ndarray, rng: np.random.Generator,
 
 
 def systematic_resample(weights: np.ndarray, rng: np.random.Generator,
-                        work: ResampleWork | None = None) -> np.ndarray:
+                        work: ResampleWork | None = None, checked: bool = False) -> np.ndarray:
     """Systematic resampling: one uniform offset, N evenly spaced positions.
 
     Lower variance than multinomial: particle i is kept floor(N w_i) or
-    ceil(N w_i) times.
+    ceil(N w_i) times.  ``checked``: as for ``multinomial_resample``.
     """
     work = _usable(work, weights)
-    c = _cumulative(weights, work)
+    c = _cumulative(weights, work, checked)
     n = c.shape[0]
     # u_j = (j + u) / N, u ~ U[0, 1)
     if work is None:

@@ -640,7 +640,8 @@ class ParticleFilter:
                 n_used = int(answered.sum())
             comparisons += n * n_used
             # resample (Algorithm 2)                                  (line 20)
-            idx = resample(w, rng, buf.resample)
+            # (the weights of either path are finite and non-negative with a positive sum)
+            idx = resample(w, rng, buf.resample, checked=True)
             if last:
                 # the estimate uses the weighted particles before resampling
                 # throws the weights away

@@ -72,6 +72,7 @@ DTYPES: dict[str, np.dtype] = {"float32": np.dtype(np.float32), "uint8": np.dtyp
 # costs more than encoding a header, a lookup by dtype does not
 _DTYPE_NAMES: dict[np.dtype, str] = {d: name for name, d in DTYPES.items()}
 _HEADER_KEY_SET = frozenset(HEADER_KEYS)
+_FLOAT32 = DTYPES["float32"]
 
 
 def max_message_bytes(image_size: tuple[int, int], cameras: int, colour: bool = False) -> int:
@@ -106,6 +107,9 @@ class VersionMismatch(ProtocolError):
 
 
 # --- field checks -----------------------------------------------------------------
+
+_INT_HI = 1 << 62
+
 
 def _int(d: dict, key: str, lo: int = -(1 << 62), hi: int = 1 << 62) -> int:
     v = d.get(key)
@@ -175,12 +179,14 @@ def _indices(d: dict, key: str) -> tuple[int, ...]:
     raise ProtocolError("field", f"{key}: expected distinct camera indices in increasing order, got {v!r}")
 
 
-_ALL = np.logical_and.reduce
+_MIN, _MAX = np.minimum.reduce, np.maximum.reduce
 
 
 def _finite(name: str, a: np.ndarray) -> None:
-    # isfinite then a reduction, both vectorised, without np.all's Python wrapper
-    if a.dtype.kind == "f" and not _ALL(np.isfinite(a), axis=None):
+    # every entry finite exactly when the least and the greatest are (both are
+    # NaN where any entry is): two vectorised reductions, no array of flags
+    if a.dtype.kind == "f" and a.size and not (math.isfinite(_MIN(a, axis=None))
+                                               and math.isfinite(_MAX(a, axis=None))):
         raise ProtocolError("nonfinite", f"{name}: contains NaN or infinite values")
 
 
@@ -417,7 +423,9 @@ class Eval:
         if not 1 <= n <= MAX_POSES:
             raise ProtocolError("shape", f"poses: expected shape (N, {NUM_DOF}) with 1 <= N <= {MAX_POSES}, "
                                          f"got {poses.shape}")
-        _check_array("poses", poses, ("float32",), (n, NUM_DOF))
+        if poses.dtype is not _FLOAT32 or poses.shape[1] != NUM_DOF:  # else _check_array's tests pass
+            _check_array("poses", poses, ("float32",), (n, NUM_DOF))
+        _finite("poses", poses)
         return cls(header["req"], header["frame"], _indices(d, "camera_indices"),
                    _int(d, "offset", 0, MAX_POSES), poses, header["attempt"])
 
@@ -447,11 +455,14 @@ class Result:
         n = dist.shape[1] if dist.ndim == 2 else -1
         if not 1 <= n <= MAX_POSES:
             raise ProtocolError("shape", f"distances: expected shape ({len(idx)}, N), got {dist.shape}")
-        _check_array("distances", dist, ("float32",), (len(idx), n))
-        # chamfer distances and pixel counts: a negative one is no distance at all
-        low = dist.min()
-        if low < 0:
-            raise ProtocolError("range", f"distances: expected values >= 0, got {float(low):g}")
+        if _DTYPE_NAMES.get(dist.dtype) != "float32" or dist.shape[0] != len(idx):
+            _check_array("distances", dist, ("float32",), (len(idx), n))
+        # finite, and chamfer distances and pixel counts: a negative one is no
+        # distance at all.  Both in two reductions: the least is NaN where any
+        # entry is (and -inf, or negative), the greatest +inf where one is
+        if not (_MIN(dist, axis=None) >= 0.0 and _MAX(dist, axis=None) < math.inf):
+            _finite("distances", dist)  # says which of the two is wrong, in this order
+            raise ProtocolError("range", f"distances: expected values >= 0, got {float(dist.min()):g}")
         return cls(header["req"], header["frame"], idx, _int(d, "offset", 0, MAX_POSES), dist,
                    header["attempt"], _float(d, "seconds", 0.0, 1e6))
 
@@ -543,7 +554,7 @@ def encode(msg: Message, session: str = "", version: int = PROTOCOL_VERSION) -> 
     """
     body = msg.to_dict()
     names = _payload_names(type(msg), body)
-    arrays = [np.ascontiguousarray(getattr(msg, name)) for name in names]
+    arrays = [_contiguous(getattr(msg, name)) for name in names]
     payloads = []
     for name, a in zip(names, arrays):
         dtype = _DTYPE_NAMES.get(a.dtype)
@@ -562,6 +573,13 @@ def encode(msg: Message, session: str = "", version: int = PROTOCOL_VERSION) -> 
         raise ProtocolError("oversize", f"{msg.wire_name}: header of {len(packed)} bytes exceeds "
                                         f"{MAX_HEADER_BYTES}")
     return [packed, *arrays]
+
+
+def _contiguous(a: Any) -> np.ndarray:
+    """``np.ascontiguousarray(a)``: ``a`` itself where it is a C-contiguous array already."""
+    if type(a) is np.ndarray and a.ndim and a.flags.c_contiguous:
+        return a
+    return np.ascontiguousarray(a)
 
 
 _PACKERS = threading.local()
@@ -621,12 +639,18 @@ def decode_header(frame: Any) -> dict:
         raise ProtocolError("header", f"header: expected keys {list(HEADER_KEYS)}, got {sorted(header)}", op)
     if op not in MESSAGES:
         raise ProtocolError("op", f"unknown op {header['op']!r}; expected one of {sorted(MESSAGES)}")
-    req = _int(header, "req", 0)
-    _str(header, "session", 64)
-    _int(header, "frame", -1)
-    _int(header, "attempt", 0, 1 << 20)
-    _dict(header, "body")
-    header["req"] = req
+    # each field as the checks below want it, tested inline (msgpack gives exact
+    # ints, strs and dicts); the checks themselves run only to name what is wrong
+    req, session, frame, attempt, body = (header["req"], header["session"], header["frame"],
+                                          header["attempt"], header["body"])
+    if not (type(req) is int and 0 <= req <= _INT_HI and type(session) is str and len(session) <= 64
+            and type(frame) is int and -1 <= frame <= _INT_HI and type(attempt) is int and 0 <= attempt <= 1 << 20
+            and type(body) is dict and all(map(_is_str, body))):
+        _int(header, "req", 0)
+        _str(header, "session", 64)
+        _int(header, "frame", -1)
+        _int(header, "attempt", 0, 1 << 20)
+        _dict(header, "body")
     return header
 
 

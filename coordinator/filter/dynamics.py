@@ -653,7 +653,9 @@ class MotionModel:
         # the particles grouped by cluster, in their own order within each
         # (a stable sort: the rows of v[c == j], as one product a cluster sees them)
         order = np.argsort(c.astype(np.uint8) if k <= 256 else c, kind="stable")
-        vs = np.take(v, order, axis=0, out=work.sorted_normals)
+        # mode "clip": a permutation is in range, and "raise" with ``out`` takes
+        # into a temporary array and copies it over
+        vs = np.take(v, order, axis=0, out=work.sorted_normals, mode="clip")
         ms = work.sorted_noise
         start = 0
         for j in np.flatnonzero(counts):

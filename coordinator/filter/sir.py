@@ -649,7 +649,11 @@ class ParticleFilter:
             if x is buf.resampled or np.may_share_memory(x, buf.resampled):
                 x = x.take(idx, axis=0)
             else:
-                x = x.take(idx, axis=0, out=buf.resampled)
+                # mode "clip": every index is in range (the resamplers' searches
+                # stay below N), and "raise" with ``out`` takes into a temporary
+                # array first and copies it over (NumPy keeps the input whole for
+                # the error it might raise): twice the time of the take itself
+                x = x.take(idx, axis=0, out=buf.resampled, mode="clip")
             if labeller is not None:
                 labels = dynamics.moved_labels(labeller.result(), idx, x)
         self._particles = x

@@ -217,7 +217,7 @@ def test_segmented_silhouettes_score_the_true_pose_like_the_true_silhouettes(twi
 def test_tracking_rgb_with_segmenter_tracks_like_silhouettes(twins, trained, tmp_path):
     seg_file = tmp_path / "seg.npz"
     trained.save(seg_file)
-    kw = dict(model="constrained", particles=48, repeat=2, init="truth", seed=3, backend="numpy")
+    kw = dict(model="constrained", particles=48, repeat=2, init="truth", seed=3)
     run_track(twins[1], tmp_path / "sil.npz", TrackSettings(**kw), **QUIET)
     run_track(twins[0], tmp_path / "rgb.npz", TrackSettings(segmenter=str(seg_file), **kw), **QUIET)
     a, b = load_tracks(tmp_path / "sil.npz"), load_tracks(tmp_path / "rgb.npz")

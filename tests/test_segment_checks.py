@@ -22,7 +22,7 @@ CHECK = 3  # --segment-check of the tracking tests
 # true masks of the shifted take by this much less IoU, per camera, than the skin
 # segmenter does on a take of its own scene
 IOU_MARGIN = 0.05
-TRACK = dict(model="constrained", particles=16, repeat=1, init="truth", seed=1, backend="numpy")
+TRACK = dict(model="constrained", particles=16, repeat=1, init="truth", seed=1)
 
 
 def _take(root, name, seed, scene, frames=FRAMES, **kw):

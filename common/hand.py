@@ -26,7 +26,7 @@ import numpy as np
 import tomli_w
 
 from .errors import FormatError
-from .pose import DIGITS, NUM_DOF, check_poses
+from .pose import DIGITS, NUM_DOF, PALM_FOLD, check_poses
 
 # Buchholz et al., seed Table 1.1: segment length ratios (times hand length).
 # Rows: digits I..V; columns: segments 1..4.
@@ -267,7 +267,7 @@ def forward_kinematics(poses: np.ndarray, shape: HandShape) -> Skeleton:
     R_hand = euler_to_matrices(p[:, 21:24])  # (N,3,3)
     pos = p[:, 24:27]
     # about an axis through the thumb base; a hand without the joint stays unfolded
-    fold = axis_angle_matrices(shape.fold_axis, p[:, 20] if shape.fold else np.zeros(n))
+    fold = axis_angle_matrices(shape.fold_axis, p[:, PALM_FOLD] if shape.fold else np.zeros(n))
     kp_local = np.zeros((n, 22, 3))
     seg_local = np.zeros((n, 15, 2, 3))
     y = np.array([0.0, 1.0, 0.0])
@@ -309,11 +309,21 @@ def forward_kinematics(poses: np.ndarray, shape: HandShape) -> Skeleton:
                     shape.radii.reshape(15).copy(), shape.palm_radius)
 
 
+def unfolded(poses: np.ndarray, shape: HandShape) -> np.ndarray:
+    """``poses`` (27,) or (N, 27) as ``shape`` moves: for a hand without the palm-fold
+    joint (``shape.fold`` false) a copy with the fold at 0, else ``poses`` itself."""
+    if shape.fold:
+        return poses
+    out = np.array(poses, copy=True)
+    out[..., PALM_FOLD] = 0
+    return out
+
+
 def keypoints3d(poses: np.ndarray, shape: HandShape) -> np.ndarray:
     """The 22 keypoints (N, 22, 3) (or (22, 3) for one pose)."""
     kp = forward_kinematics(poses, shape).keypoints
     return kp[0] if np.ndim(poses) == 1 else kp
 
 
-__all__ = ["HandShape", "Skeleton", "forward_kinematics", "keypoints3d", "euler_to_matrices",
+__all__ = ["HandShape", "Skeleton", "forward_kinematics", "keypoints3d", "unfolded", "euler_to_matrices",
            "matrix_to_euler", "axis_angle_matrices", "BUCHHOLZ_RATIOS", "NUM_DOF"]

@@ -25,7 +25,8 @@ from typing import Callable
 import numpy as np
 
 from common.camera import Camera, load_calibration, select_cameras
-from common.hand import HandShape, forward_kinematics
+from common.hand import HandShape, forward_kinematics, unfolded
+from common.pose import PALM_FOLD
 from common.render import ChamferSettings
 from common.wrist import cut_beyond_wrist
 from common.segmentation import (SegmentCheck, SkinSegmenter, check_segmentable, load_silhouettes,
@@ -40,7 +41,6 @@ from coordinator.progress import progress as progress_of
 MODELS = ("simple", "constrained", "motion")
 SEGMENT_ON = ("worker", "coordinator")
 WORKING_VOLUME_HALF = 40.0  # world units around the initial position
-FOLD_DOF = 20  # the palm fold's index in a pose (common.pose)
 
 
 @dataclass
@@ -283,17 +283,8 @@ def tracking_dynamics(settings: TrackSettings, volume: np.ndarray, shape: HandSh
     model = make_dynamics(settings.model, sigma=settings.sigma, motion_model_path=settings.motion_model,
                           **dyn_kwargs)
     if shape is not None and not shape.fold:
-        model = PinnedDofs(model, [FOLD_DOF])
+        model = PinnedDofs(model, [PALM_FOLD])
     return model
-
-
-def without_fold(pose: np.ndarray, shape: HandShape) -> np.ndarray:
-    """``pose`` with the palm fold at 0 for a hand that lacks the joint, else ``pose`` itself."""
-    if shape.fold:
-        return pose
-    pose = np.array(pose, dtype=np.float64)
-    pose[FOLD_DOF] = 0.0
-    return pose
 
 
 def local_evaluator(settings: TrackSettings, shape: HandShape, cameras: list[Camera]) -> Evaluator:
@@ -551,7 +542,7 @@ def run_track(seq_dir: str | Path, out: str | Path, settings: TrackSettings,
     if previous is not None and previous.complete:
         log(f"{out}: complete ({len(previous)} frames); nothing to resume")
         return TrackSummary(0, 0.0, 0, str(out))
-    pose0 = without_fold(initial_pose(seq, int(frames[0]), settings.init, shape, cameras, log), shape)
+    pose0 = unfolded(initial_pose(seq, int(frames[0]), settings.init, shape, cameras, log), shape)
     # the working volume is the run's, from its first frame, resumed or not
     volume = working_volume(pose0)
     rng = np.random.default_rng(settings.seed)

@@ -23,7 +23,7 @@ import numpy as np
 import warp as wp
 
 from common.camera import Camera, rig_image_size
-from common.hand import HandShape
+from common.hand import HandShape, unfolded
 from common.pose import NUM_DOF
 from common.primitives import Primitives
 from common.render import METRICS, ChamferSettings, capsule_records, check_shape
@@ -107,15 +107,6 @@ def checked_poses(poses) -> np.ndarray:
     if not np.isfinite(poses).all():
         raise ValueError("poses: contains non-finite values")
     return poses
-
-
-def unfolded(poses: np.ndarray) -> np.ndarray:
-    """A copy of ``poses`` with the palm fold at 0: what a hand without the fold
-    joint (``HandShape.fold`` false) renders, as ``common.hand.forward_kinematics``
-    reads it (the kernel itself always turns by pose value 20)."""
-    out = np.array(poses, copy=True)
-    out[:, 20] = 0
-    return out
 
 
 class WarpPoseChamfer:
@@ -238,8 +229,8 @@ class WarpPoseChamfer:
         check_shape("poses", poses, (None, NUM_DOF))
         # checked before any buffer is made or written: a refused batch leaves the kept ones as they were
         poses = checked_poses(poses)
-        if not self.shape.fold:
-            poses = unfolded(poses)
+        # the kernel always turns by the fold: a hand without the joint gets it at 0
+        poses = unfolded(poses, self.shape)
         num_poses = len(poses)
         if num_poses == 0:
             return np.zeros((self.num_cameras, 0), dtype=np.float32)
@@ -266,8 +257,8 @@ class WarpPoseChamfer:
         """The pixel primitives the kernel renders for poses (P, 27), as
         ``common.primitives.pose_primitives`` returns them (for tests and overlays)."""
         check_shape("poses", poses, (None, NUM_DOF))
-        if not self.shape.fold:
-            poses = unfolded(poses)
+        # the kernel always turns by the fold: a hand without the joint gets it at 0
+        poses = unfolded(poses, self.shape)
         num_poses, num_cameras = len(poses), self.num_cameras
         with wp.ScopedDevice(self.device):
             poses_dev = wp.array(np.asarray(poses, dtype=np.float64), dtype=wp.float64)

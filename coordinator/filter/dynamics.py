@@ -887,7 +887,7 @@ def _read_npz(path: str | os.PathLike) -> dict[str, np.ndarray]:
 class PinnedDofs:
     """A system model with some pose values held fixed: ``inner``'s step, then
     those columns set to ``values``.  A hand without the palm-fold joint (seed
-    4.6) is tracked as ``PinnedDofs(model, [20])``: the fold is no longer part of
+    4.6) is tracked as ``PinnedDofs(model, [PALM_FOLD])``: the fold is no longer part of
     the search.  The noise is drawn as ``inner`` draws it (its deviates for the
     pinned columns are dropped), so a run shares its random numbers with the
     same run of ``inner``."""

@@ -245,15 +245,21 @@ def _gaps(starts: list[float]) -> dict:
     }
 
 
+def run_folder(work: Path, a, name: str, frames: int | None = None) -> tuple:
+    """A run's take (its folder), its fault-free reference tracks (``frames`` of them) and its own folder."""
+    seq = take(work, a)
+    ref = reference(work, seq, a, frames)
+    folder = work / name
+    folder.mkdir(parents=True, exist_ok=True)
+    return seq, ref, folder
+
+
 # --- kill: SIGKILL and restart a serving worker every period ------------------------
 
 def run_kill(work: Path, a, log_line=print) -> dict:
     from coordinator.track import run_track
 
-    seq = take(work, a)
-    ref = reference(work, seq, a)
-    folder = work / "kill"
-    folder.mkdir(parents=True, exist_ok=True)
+    seq, ref, folder = run_folder(work, a, "kill")
     out = folder / "tracks.npz"
     out.unlink(missing_ok=True)
     fps = a.fps if a.fps is not None else (a.frames - 1) / (a.events * a.period + a.period)
@@ -367,10 +373,7 @@ def run_stop(work: Path, a, log_line=print) -> dict:
 
     # the first frame, then the frames of the time before the stop, the stop and after it
     frames = min(a.frames, int(math.ceil((a.stop_after + a.stop_s + a.stop_tail) * a.stop_fps)) + 1)
-    seq = take(work, a)
-    ref = reference(work, seq, a, frames)
-    folder = work / "stop"
-    folder.mkdir(parents=True, exist_ok=True)
+    seq, ref, folder = run_folder(work, a, "stop", frames)
     out = folder / "tracks.npz"
     out.unlink(missing_ok=True)
     settings = track_settings(a, frames)
@@ -480,10 +483,7 @@ def _free_port() -> int:
 
 
 def run_coordinator(work: Path, a, log_line=print) -> dict:
-    seq = take(work, a)
-    ref = reference(work, seq, a)
-    folder = work / "coordinator"
-    folder.mkdir(parents=True, exist_ok=True)
+    seq, ref, folder = run_folder(work, a, "coordinator")
     tracks_dir = folder / "out"
     if tracks_dir.exists():
         import shutil

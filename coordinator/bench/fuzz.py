@@ -42,6 +42,7 @@ import time
 from collections import Counter
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import Callable
 
 import msgpack
 import numpy as np
@@ -298,6 +299,37 @@ def _count_reply(result: FuzzResult, frames) -> object | None:
 
 # --- the worker target ----------------------------------------------------------------
 
+def _send_all(result: FuzzResult, n: int, proc: subprocess.Popen, who: str, timeout_s: float,
+              next_frames: Callable[[], list | None], send: Callable[[list], None], drain: Callable[[], None],
+              probe: Callable[[int], bool], probes_before: int, probe_every: int,
+              progress: Callable[[], str], log: Callable[[str], None]) -> None:
+    """Send ``n`` fuzzed messages to ``who`` (``next_frames``: the next one's frames,
+    None to skip one), ``drain`` after each, and ``probe`` every ``probe_every``
+    with the RSS sampled; stops at a send that times out, an exit or a failed probe."""
+    k = probes_before
+    while result.sent < n:
+        frames = next_frames()
+        if frames is None:
+            continue
+        try:
+            send(frames)
+        except zmq.Again:
+            result.hangs += 1
+            result.notes.append(f"message {result.sent}: the {who} stopped reading for {timeout_s:g} s")
+            return
+        result.sent += 1
+        drain()
+        if result.sent % probe_every == 0 or result.sent == n:
+            if proc.poll() is not None:
+                return
+            k += 1
+            if not probe(k):
+                return
+            result.samples.append((result.sent, rss_mib(proc.pid)))
+            if result.sent % (probe_every * 20) == 0:
+                log(progress())
+
+
 def fuzz_worker(seq: Path, logs: Path, n: int, probe_every: int = 500, timeout_s: float = 10.0, seed: int = 0,
                 log=print) -> FuzzResult:
     from common.render import ChamferSettings
@@ -369,30 +401,16 @@ def fuzz_worker(seq: Path, logs: Path, n: int, probe_every: int = 500, timeout_s
             raise RuntimeError("the worker did not answer before any fuzzing")
         result.rss_start_mib = rss_mib(proc.pid)
         result.samples.append((0, result.rss_start_mib))
-        t0 = time.monotonic()
-        req = 1
-        while result.sent < n:
-            kind, frames = mutate()
+        def next_frames() -> list | None:
+            _, frames = mutate()
             if worker_ending(frames):
                 result.skipped_session_enders += 1
-                continue
-            try:
-                send(frames)
-            except zmq.Again:
-                result.hangs += 1
-                result.notes.append(f"message {result.sent}: the worker stopped reading for {timeout_s:g} s")
-                break
-            result.sent += 1
-            drain()
-            if result.sent % probe_every == 0 or result.sent == n:
-                if proc.poll() is not None:
-                    break
-                req += 1
-                if not probe(req):
-                    break
-                result.samples.append((result.sent, rss_mib(proc.pid)))
-                if result.sent % (probe_every * 20) == 0:
-                    log(f"  worker: {result.sent:,} messages, RSS {result.samples[-1][1]:.1f} MiB")
+                return None
+            return frames
+
+        t0 = time.monotonic()
+        _send_all(result, n, proc, "worker", timeout_s, next_frames, send, drain, probe, 1, probe_every,
+                  lambda: f"  worker: {result.sent:,} messages, RSS {result.samples[-1][1]:.1f} MiB", log)
         result.rss_end_mib = rss_mib(proc.pid)
         if proc.poll() is not None:
             result.crashes += 1
@@ -543,28 +561,11 @@ def fuzz_coordinator(seq: Path, logs: Path, n: int, probe_every: int = 500, time
             result.rss_start_mib = rss_mib(proc.pid)
             result.samples.append((0, result.rss_start_mib))
             t0 = time.monotonic()
-            k = 0
-            while result.sent < n:
-                _, frames = mutate()
-                try:
-                    fuzzer.send_multipart(frames, copy=False)
-                except zmq.Again:
-                    result.hangs += 1
-                    result.notes.append(f"message {result.sent}: the coordinator stopped reading for "
-                                        f"{timeout_s:g} s")
-                    break
-                result.sent += 1
-                answer(fuzzer)
-                if result.sent % probe_every == 0 or result.sent == n:
-                    if proc.poll() is not None:
-                        break
-                    k += 1
-                    if not probe(k):
-                        break
-                    result.samples.append((result.sent, rss_mib(proc.pid)))
-                    if result.sent % (probe_every * 20) == 0:
-                        log(f"  coordinator: {result.sent:,} messages, RSS {result.samples[-1][1]:.1f} MiB, "
-                            f"{_status(status).get('frames', 0):,} frames tracked")
+            _send_all(result, n, proc, "coordinator", timeout_s, lambda: mutate()[1],
+                      lambda frames: fuzzer.send_multipart(frames, copy=False), lambda: answer(fuzzer), probe, 0,
+                      probe_every, lambda: f"  coordinator: {result.sent:,} messages, RSS "
+                                           f"{result.samples[-1][1]:.1f} MiB, "
+                                           f"{_status(status).get('frames', 0):,} frames tracked", log)
             result.rss_end_mib = rss_mib(proc.pid)
             time.sleep(1.1)  # one more status write
             tracked = _status(status).get("frames", 0) - frames_at_start

@@ -35,6 +35,9 @@ from common.sequence import Sequence
 from common.tracks import TracksWriter
 
 from coordinator.filter.dynamics import PinnedDofs, make_dynamics
+from coordinator.filter.refine import ROUNDS as REFINE_ROUNDS
+from coordinator.filter.refine import SHARE as REFINE_SHARE
+from coordinator.filter.refine import refine
 from coordinator.filter.sir import Evaluator, FilterSettings, ParticleFilter
 from coordinator.progress import progress as progress_of
 
@@ -92,6 +95,9 @@ class TrackSettings:
     # about the last good estimate; a lost frame with keypoints starts it at once;
     # None: never
     recover: int | None = None
+    # rounds of the local search about each frame's estimate (coordinator/filter/refine.py;
+    # phalanx's addition to Algorithm 3); 0: the seed's filter alone
+    refine: int = REFINE_ROUNDS
 
     def __post_init__(self) -> None:
         if self.model not in MODELS:
@@ -119,6 +125,8 @@ class TrackSettings:
         if self.recover is not None and (isinstance(self.recover, bool) or not isinstance(self.recover, int)
                                          or self.recover < 1):
             raise ValueError(f"recover: expected a number of frames >= 1, got {self.recover!r}")
+        if isinstance(self.refine, bool) or not isinstance(self.refine, int) or self.refine < 0:
+            raise ValueError(f"refine: expected a number of rounds >= 0, got {self.refine!r}")
         if self.forearm is not None:
             self.chamfer_settings()  # a bad value fails here, by name
         if self.kernel:
@@ -348,8 +356,10 @@ class FrameTracker:
     def __init__(self, pf: ParticleFilter, evaluator: Evaluator, settings: TrackSettings, shape: HandShape,
                  cameras: list[Camera], pose0: np.ndarray,
                  keypoints_of: Callable[[int], np.ndarray | None] | None = None,
-                 log: Callable[[str], None] = print):
+                 log: Callable[[str], None] = print, refine_rng: np.random.Generator | None = None):
         self.pf, self.evaluator, self.settings = pf, evaluator, settings
+        # the local search's own stream (settings.refine), apart from the filter's
+        self.refine_rng = refine_rng if refine_rng is not None else np.random.default_rng([settings.seed, 1])
         self.shape, self.cameras = shape, list(cameras)
         self.last = np.asarray(pose0, dtype=np.float64)
         # recovery (settings.recover): the frame's labelled keypoints (C, 22, 3), or None
@@ -389,11 +399,21 @@ class FrameTracker:
                 if labels is not None or self.lost_frames >= self.settings.recover:
                     res = self._restart(int(frame), images, mask, labels)
                     d_est, used = self._estimate_distances(res)
+        if self.settings.refine:
+            # the local search about the estimate the lost test saw (refine.py): its
+            # result is the frame's estimate, and a share of the next frame's particles
+            r = refine(self.evaluator.evaluate, res.estimate, used, self.refine_rng, self.settings.refine,
+                       distances=d_est)
+            if r.after < r.before:
+                res.estimate = r.pose
+                self.pf.inject(r.pose, REFINE_SHARE)
+                d_est = r.distances
         self.last = res.estimate
         return Tracked(int(frame), res, d_est, used)
 
     def _estimate_distances(self, res) -> tuple[np.ndarray, np.ndarray]:
-        # the chamfer of the estimate itself, for the diagnostics and the lost test
+        """The filter's estimate's distance to each camera's silhouette (for the
+        diagnostics and the lost test) and the cameras used."""
         d_est = np.asarray(self.evaluator.evaluate(res.estimate[None].astype(np.float32)))[:, 0]
         used = np.zeros(len(self.cameras), dtype=bool)
         used[list(res.cameras_used)] = True
@@ -546,9 +566,11 @@ def run_track(seq_dir: str | Path, out: str | Path, settings: TrackSettings,
     # the working volume is the run's, from its first frame, resumed or not
     volume = working_volume(pose0)
     rng = np.random.default_rng(settings.seed)
+    refine_rng = np.random.default_rng([settings.seed, 1])
     if previous is not None and len(previous):
         pose0 = previous.poses[-1]
         rng = np.random.default_rng([settings.seed, len(previous)])
+        refine_rng = np.random.default_rng([settings.seed, len(previous), 1])
         frames = frames[len(previous):]
         masks = None if masks is None else masks[len(previous):]
         log(f"{out}: resuming after frame {int(previous.frames[-1])} ({len(previous)} frames done, "
@@ -558,7 +580,7 @@ def run_track(seq_dir: str | Path, out: str | Path, settings: TrackSettings,
         evaluator = local_evaluator(settings, shape, cameras)
     pf = make_filter(settings, dynamics, evaluator, rng, pose0)
     keypoints_of = keypoint_source(seq, names) if settings.recover is not None else None
-    tracker = FrameTracker(pf, evaluator, settings, shape, cameras, pose0, keypoints_of, log)
+    tracker = FrameTracker(pf, evaluator, settings, shape, cameras, pose0, keypoints_of, log, refine_rng)
     comparisons = 0
     first_frame = 0.0
     t0 = time.perf_counter()

@@ -10,8 +10,10 @@ from common.protocol import Register, decode
 from coordinator.service.launch import worker_command
 from coordinator.service.remote import RemoteSettings
 
-# a small, quick tracker whose runs through workers must equal the in-process one
-TRACK = dict(model="constrained", particles=24, repeat=2, init="truth", seed=3)
+# a small, quick tracker whose runs through workers must equal the in-process one; the
+# filter alone (refine 0), so that a frame is `repeat` requests and one for its estimate
+# (test_distributed.py tracks with the local search through workers too)
+TRACK = dict(model="constrained", particles=24, repeat=2, init="truth", seed=3, refine=0)
 FAST = RemoteSettings(heartbeat_s=0.2, heartbeat_timeout_s=5.0, deadline_s=20.0, wait_workers_s=60.0)
 
 

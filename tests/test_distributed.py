@@ -117,6 +117,22 @@ def test_cluster_halves_one_camera_per_worker(seq, local, tmp_path):
     _same_tracks(local, load_tracks(out))
 
 
+def test_the_local_search_through_workers_refines_as_in_process(seq, local, tmp_path):
+    """refine's batches (every group's candidates, then their steps together) go to
+    the workers as the filter's do, and give the in-process numbers."""
+    settings = TrackSettings(max_frames=4, **{**TRACK, "refine": 3})
+    sq = Sequence.open(seq)
+    ev = LocalEvaluator(HandShape.load(seq / "hand.toml"), load_calibration(sq.calibration_path), threads=1)
+    run_track(seq, tmp_path / "here.npz", settings, evaluator=ev, progress=False, log=lambda m: None)
+    here = load_tracks(tmp_path / "here.npz")
+    run_distributed(seq, tmp_path / "there.npz", settings, workers=2, remote=FAST, progress=False, log=Log())
+    _same_tracks(here, load_tracks(tmp_path / "there.npz"))
+    assert here.settings["refine"] == 3
+    # and it searched: the estimates are not the filter's alone
+    assert not np.allclose(here.poses, local.poses)
+    assert here.chamfer.mean() < local.chamfer.mean()
+
+
 @pytest.mark.parametrize("spin_s", [None, 0.002])
 def test_two_cameras_per_worker(seq, local, tmp_path, spin_s):
     log = Log()

@@ -16,7 +16,7 @@ from click.testing import CliRunner
 
 from common.errors import FormatError
 from coordinator.cli import main
-from coordinator.experiment.run import chunk_of, make_hand
+from coordinator.experiment.run import chunk_of, make_hand, track_settings
 from coordinator.experiment.spec import load_spec
 from coordinator.experiment.summary import seed_tables, seed_value
 
@@ -132,6 +132,23 @@ def test_the_grid_expands_camera_subsets_and_per_camera_gamma(tmp_path):
     assert len(trials) == 6 * 2
     chunks = [chunk_of(trials, (i, 5)) for i in range(5)]
     assert sorted((c.id, t) for ch in chunks for c, t in ch) == sorted((c.id, t) for c, t in trials)
+
+
+def test_refine_is_an_axis_whose_seed_value_leaves_the_cells_names_as_they_were(tmp_path):
+    """refine (rounds of the local search) came after the first results: at 0, the
+    default (the seed's filter alone), a cell keeps the name it had without it."""
+    plain = load_spec(write_spec(tmp_path, grid="repeat = [1, 2]"))
+    given = load_spec(write_spec(tmp_path, fixed="refine = 0", name="b.toml"))
+    assert [c.id for c in given.cells()] == [c.id for c in plain.cells()]
+    assert all(c.settings["refine"] == 0 for c in plain.cells())
+    axis = load_spec(write_spec(tmp_path, grid="refine = [0, 3]", name="c.toml"))
+    by = {c.settings["refine"]: c for c in axis.cells()}
+    assert set(by) == {0, 3} and by[3].id != by[0].id and by[3].axes["refine"] == 3
+    out = tmp_path / "out"
+    assert track_settings(axis, out, by[3], 0, "cpu").refine == 3
+    assert track_settings(axis, out, by[0], 0, "cpu").refine == 0
+    with pytest.raises(FormatError, match=r"grid\.refine\[0\]"):
+        load_spec(write_spec(tmp_path, grid="refine = [-1]", name="d.toml"))
 
 
 NAMED = TINY.replace("[grid]\n{grid}\n", """\

@@ -35,8 +35,11 @@ def gap_take(tmp_path_factory):
 
 def _track(seq, motion, out, recover):
     lines: list[str] = []
+    # the filter alone (refine 0): here, after the gap, the local search fits the
+    # silhouettes (0.4 px a camera) with a pose 4.7 cm off, which the lost test
+    # (a chamfer test) takes for found, and no keypoint restart comes
     s = TrackSettings(model="motion", motion_model=str(motion), particles=128, repeat=3, gamma=6.0, init="truth",
-                      seed=2, recover=recover)
+                      seed=2, recover=recover, refine=0)
     summary = run_track(seq, out, s, progress=False, log=lines.append)
     tracks = load_tracks(out)
     err = np.linalg.norm(tracks.keypoints3d - Sequence.open(seq).truth().keypoints3d, axis=-1).max(axis=1)

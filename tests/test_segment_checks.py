@@ -306,7 +306,8 @@ def _replay_into_live(take, segmenter, tmp_path, *extra, fps=6):
     live = _phalanx("live", "--source", source, "--calibration", take / "calibration.toml", "--hand",
                     take / "hand.toml", "--init", pose0, "--publish", poses_at, "--wait-subscribers", "1",
                     "--segmenter", segmenter, "--model", "constrained", "--particles", "16", "--repeat", "1",
-                    "--backend", "numpy", "--seed", "1", "--out", out, "--segment-check", str(CHECK), *map(str, extra))
+                    "--backend", "numpy", "--seed", "1", "--out", out, "--segment-check", str(CHECK), "--refine", "0",
+                    *map(str, extra))
     procs = [live]
     try:
         sub = _subscriber(poses_at)

@@ -145,8 +145,9 @@ def run_end_to_end(*, size: int, cameras: int, particles: int, repeat: int, fram
     of every worker (``--kernel``)."""
     from coordinator.track import TrackSettings, run_track
 
+    # the seed's filter alone (refine 0): an iteration is Algorithm 3's, which the targets are stated for
     settings = TrackSettings(model="constrained", particles=particles, repeat=repeat, init="truth",
-                             device=device, max_frames=frames, seed=seed, kernel=dict(kernel or {}))
+                             device=device, max_frames=frames, seed=seed, kernel=dict(kernel or {}), refine=0)
     with tempfile.TemporaryDirectory(prefix="phalanx-bench-") as tmp:
         root = Path(tmp)
         seq_dir = Path(seq) if seq else make_sequence(root, size, cameras, frames, seed)

@@ -217,6 +217,8 @@ def solve_truth(seq, hand_path, out, segmenter, calibration, particles, iteratio
               help="Filter iterations per frame of the tracking step.")
 @click.option("--gamma", type=click.FloatRange(0, min_open=True), default=6.0, show_default=True,
               help="Likelihood scale of the tracking step (eq. 2.11); see `phalanx track --gamma`.")
+@click.option("--refine", type=click.IntRange(0), default=3, show_default=True,
+              help="Rounds of the tracking step's local search about each estimate; see `phalanx track --refine`.")
 @click.option("--truth-particles", type=click.IntRange(1), default=64, show_default=True,
               help="Particles of the ground-truth solver; see `phalanx solve-truth --particles`.")
 @click.option("--truth-passes", type=click.IntRange(0), default=6, show_default=True,
@@ -229,14 +231,14 @@ def solve_truth(seq, hand_path, out, segmenter, calibration, particles, iteratio
               help="Warp device of every step that renders (ground truth, shape fit, tracking): cpu, cuda or cuda:N.")
 @friendly(warp=True)
 def pipeline(train, test, out_dir, calibrate_cameras, segmenter_from_masks, fit_shape, wrist_cut, forearm, shape_frames,
-             particles, repeat, gamma,
+             particles, repeat, gamma, refine,
              truth_particles, truth_passes, truth_smooth, seed, device):
     """Calibrate, solve the ground truth, train, track and evaluate: TRAIN -> TEST (seed ch. 3-4)."""
     from coordinator.pipeline import run_pipeline
 
     run_pipeline(train, test, out_dir, calibrate_cameras_too=calibrate_cameras,
                  segmenter_from_masks=segmenter_from_masks, particles=particles, repeat=repeat,
-                 gamma=gamma, seed=seed, truth_particles=truth_particles, truth_passes=truth_passes,
+                 gamma=gamma, refine=refine, seed=seed, truth_particles=truth_particles, truth_passes=truth_passes,
                  truth_smooth=truth_smooth, fit_shape=fit_shape, shape_frames=shape_frames, wrist_cut=wrist_cut,
                  forearm=forearm, log=click.echo, device=check_device(device))
     click.echo(f"pipeline finished: {Path(out_dir) / 'summary.md'}")

@@ -216,7 +216,7 @@ def track_settings(spec: Spec, out: Path, cell: Cell, t: int, device: str):
                          gamma=s["gamma"], resampling=s["resampling"], cameras=[names[i] for i in s["cameras"]],
                          stride=s["stride"], seed=spec.seed + t, metric=s["metric"], motion_model=mm,
                          init=s["init"], hand=str(hand) if hand else None, device=device,
-                         max_frames=s["max_frames"], wrist_cut=s["wrist_cut"])
+                         max_frames=s["max_frames"], wrist_cut=s["wrist_cut"], refine=s["refine"])
 
 
 def run_trial(spec: Spec, out: Path, cell: Cell, t: int, device: str = "cpu", keep_tracks: bool = False) -> dict:

@@ -50,7 +50,9 @@ proportions at the calibrated hand's size, "scaled+10" / "scaled-10": the
 calibrated hand 10 % larger or smaller, "horizontal": the calibrated hand
 with every joint axis horizontal in its digit's frame, flexion along x and
 abduction along z, "nofold": the calibrated hand without the palm-fold joint,
-which the tracker then holds at 0, or a hand.toml), metric; in
+which the tracker then holds at 0, or a hand.toml), metric, refine (rounds of
+the local search about each estimate, coordinator/filter/refine.py; 0, the
+default here: the seed's filter alone, as its tables ran); in
 ``[fixed]`` only: init, max_frames, resampling, wrist_cut, motion_model (a
 file; else trained from the `train` take per k), classifier (likewise).
 """
@@ -69,7 +71,8 @@ from typing import Any
 from common.atomic import read_toml
 from common.errors import FormatError
 
-AXES = ("model", "k", "particles", "repeat", "sigma", "gamma", "cameras", "stride", "hand", "metric", "take")
+AXES = ("model", "k", "particles", "repeat", "sigma", "gamma", "cameras", "stride", "hand", "metric", "refine",
+        "take")
 FIXED_ONLY = ("init", "max_frames", "resampling", "wrist_cut", "motion_model", "classifier")
 MEASURES = ("accuracy", "under_threshold", "rms_keypoint")
 SEED_TABLES = ("4.2", "4.3")
@@ -88,7 +91,10 @@ DEFAULTS: dict[str, Any] = {"model": "motion", "k": 3, "particles": 256, "repeat
                             "gamma": 6.0, "cameras": "all", "stride": 1, "hand": "calibrated",
                             "metric": "chamfer", "init": "keypoints", "max_frames": None,
                             "resampling": "multinomial", "wrist_cut": None, "motion_model": None,
-                            "classifier": None}
+                            "classifier": None, "refine": 0}
+# settings that came after the first results were written: at these values a cell's
+# hash leaves them out, so that the cells of earlier runs keep their names (and resume)
+LATER: dict[str, Any] = {"refine": 0}
 
 
 def merge_quick(data: dict) -> dict:
@@ -236,6 +242,8 @@ def check_value(path: Path, name: str, axis: str, v, takes: dict[str, Take], tes
             raise _error(path, name, f"expected one of {', '.join(MODELS)}, got {v!r}")
     elif axis in ("k", "particles", "repeat", "stride"):
         _int(path, name, v)
+    elif axis == "refine":
+        _int(path, name, v, low=0)
     elif axis == "max_frames":
         if v is not None:
             _int(path, name, v)
@@ -442,7 +450,8 @@ def cell_id(axes: dict, settings: dict) -> str:
     """A readable, stable name: the axes' values and a hash of every setting."""
     slug = "-".join(f"{k}{format_value(v)}" for k, v in axes.items()) or "cell"
     slug = re.sub(r"[^A-Za-z0-9.+=_-]+", "_", slug.replace("{", "").replace("}", "").replace(",", "_"))[:80]
-    digest = hashlib.sha256(json.dumps(settings, sort_keys=True).encode()).hexdigest()[:8]
+    hashed = {k: v for k, v in settings.items() if not (k in LATER and v == LATER[k])}
+    digest = hashlib.sha256(json.dumps(hashed, sort_keys=True).encode()).hexdigest()[:8]
     return f"{slug}-{digest}"
 
 

@@ -506,6 +506,21 @@ class ParticleFilter:
         self._last_weights = None
         self._labels = None
 
+    def inject(self, pose: np.ndarray, share: float) -> None:
+        """``pose`` (27,) in place of ``share`` of the (equally weighted) particles,
+        every ``round(1 / share)``-th from the first: a refined estimate
+        (refine.py) that the next frame's cloud starts from."""
+        if self._particles is None:
+            raise RuntimeError("ParticleFilter: call initialize() first")
+        x = np.asarray(pose, dtype=np.float64)
+        if x.shape != (NUM_DOF,) or not np.all(np.isfinite(x)):
+            raise ValueError(f"pose: expected {NUM_DOF} finite values, got shape {x.shape}")
+        if not 0.0 < share <= 1.0:
+            raise ValueError(f"share: expected a fraction in (0, 1], got {share!r}")
+        self._particles[::max(1, int(round(1.0 / share)))] = x
+        # the motion model's nearest centres are looked up again by the next propagate
+        self._labels = None
+
     def step(
         self, frame: int, silhouettes: Any, cameras_mask: Sequence[bool] | np.ndarray | None = None,
         after_set_frame: Callable[[], None] | None = None,

@@ -171,13 +171,14 @@ def take(work: Path, a) -> Path:
 def track_settings(a, frames: int | None = None):
     from coordinator.track import TrackSettings
 
+    # the filter alone (refine 0): each frame is `repeat` requests a worker, as the faults are timed by
     return TrackSettings(model="constrained", particles=a.particles, repeat=a.repeat, init="truth", seed=a.seed,
-                         max_frames=frames or a.frames)
+                         max_frames=frames or a.frames, refine=0)
 
 
 def track_args(a, frames: int | None = None) -> list[str]:
     return ["--model", "constrained", "--particles", str(a.particles), "--repeat", str(a.repeat), "--init",
-            "truth", "--seed", str(a.seed), "--max-frames", str(frames or a.frames)]
+            "truth", "--seed", str(a.seed), "--max-frames", str(frames or a.frames), "--refine", "0"]
 
 
 def reference(work: Path, seq: Path, a, frames: int | None = None):

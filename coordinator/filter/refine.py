@@ -1,0 +1,118 @@
+"""A local search about each frame's estimate: phalanx's addition to Algorithm 3.
+
+The SIR filter (sir.py) moves its particles by the system model alone, so when
+the hand moves faster than the model's noise carries them (a finger opening
+out of a fist in a few frames), the cloud lags and its weighted mean sits in a
+pose whose chamfer is many times the true pose's. On a take of phalanx's own
+renderer (350 frames, 5 cameras, 128 px, 256 particles x 5, the true hand and
+a motion model of the true training poses) the estimate's summed chamfer rose
+from 0.8 to 4.9 over frames 190-216 while the true pose's stayed at 0.00: the
+likelihood was right and the search was not.
+
+``refine`` searches about the estimate for ``rounds`` rounds. A round
+perturbs one group of the pose at a time (the thumb's four angles, each
+finger's four, the global rotation, the position) by ``SAMPLES`` Gaussian steps
+of ``STEP`` (halved each round), evaluates every candidate of the round in one
+batch, keeps each group's best step where it lowers the summed chamfer, and
+takes the groups' steps together where that beats the round's single best
+candidate (the groups' pixels barely overlap, so their gains mostly add up).
+Finger angles stay within the soft limits of Table 3.1; the palm fold is left
+as the filter has it. The refined pose is the frame's estimate, and
+``ParticleFilter.inject`` puts it in place of ``SHARE`` of the particles, so
+that the next frame's cloud starts from it.
+
+One round costs ``len(GROUPS) * SAMPLES + 1`` evaluations (113), three rounds
+about a quarter of the filter's 256 x 5.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from common.pose import NUM_DOF, PALM_FOLD, SOFT_LOWER, SOFT_UPPER
+
+# the pose's groups, each perturbed on its own (common/pose.py's DOF_NAMES)
+GROUPS: tuple[tuple[int, ...], ...] = (
+    (0, 1, 2, 3),  # thumb
+    (4, 5, 6, 7),  # index
+    (8, 9, 10, 11),  # middle
+    (12, 13, 14, 15),  # ring
+    (16, 17, 18, 19),  # little
+    (21, 22, 23),  # global rotation
+    (24, 25, 26),  # position
+)
+# the first round's step (standard deviation): degrees for the finger angles
+# and the global rotation, world units for the position; each later round halves it
+STEP = np.r_[np.full(21, 12.0), np.full(3, 4.0), np.full(3, 0.4)]
+SAMPLES = 16  # candidates a group a round
+SHARE = 0.25  # of the particles the refined pose replaces (every 4th)
+ROUNDS = 3  # the default of TrackSettings.refine
+
+_ANGLES = slice(0, 21)
+
+
+@dataclass
+class Refined:
+    pose: np.ndarray  # (27,) float64
+    distances: np.ndarray  # (C,) the pose's distance to each camera's silhouette
+    before: float  # the summed distance (over the cameras used) of the pose refined
+    after: float  # and of ``pose``
+
+
+def _summed(d: np.ndarray, used: np.ndarray) -> np.ndarray:
+    """Each candidate's distance summed over the ``used`` cameras; +inf where one is not finite."""
+    s = d[used].sum(axis=0)
+    s[~np.isfinite(s)] = np.inf
+    return s
+
+
+def refine(evaluate, pose: np.ndarray, used: np.ndarray, rng: np.random.Generator,
+           rounds: int = ROUNDS, distances: np.ndarray | None = None) -> Refined:
+    """The local search of this module's docstring about ``pose`` (27,).
+
+    ``evaluate``: (N, 27) float32 -> (C, N) distances for the frame the
+    evaluator holds; ``used`` (C,) bool: the cameras whose distances count;
+    ``distances`` (C,): the pose's own, where known (else evaluated with the
+    first round's candidates).
+    """
+    x = np.array(pose, dtype=np.float64)
+    if x.shape != (NUM_DOF,):
+        raise ValueError(f"pose: expected shape ({NUM_DOF},), got {x.shape}")
+    used = np.asarray(used, dtype=bool)
+    if distances is None:
+        distances = np.asarray(evaluate(x[None].astype(np.float32)))[:, 0]
+    d_x = np.array(distances, dtype=np.float64).reshape(-1)
+    before = s_x = float(_summed(d_x[:, None], used)[0])
+    if not np.isfinite(s_x):
+        return Refined(x, d_x, before, s_x)  # no distance to search by (a camera did not answer)
+    per = SAMPLES
+    lower, upper = SOFT_LOWER[_ANGLES], SOFT_UPPER[_ANGLES]
+    for r in range(rounds):
+        step = STEP * 0.5 ** r
+        cand = np.repeat(x[None], len(GROUPS) * per, axis=0)
+        for g, dofs in enumerate(GROUPS):
+            block = cand[g * per:(g + 1) * per]
+            block[:, dofs] += rng.standard_normal((per, len(dofs))) * step[list(dofs)]
+        np.clip(cand[:, _ANGLES], lower, upper, out=cand[:, _ANGLES])
+        cand[:, PALM_FOLD] = x[PALM_FOLD]
+        d = np.asarray(evaluate(cand.astype(np.float32)), dtype=np.float64)
+        s = _summed(d, used)
+        # each group's best step, where it gains
+        combined = x.copy()
+        gained = False
+        for g, dofs in enumerate(GROUPS):
+            j = g * per + int(np.argmin(s[g * per:(g + 1) * per]))
+            if s[j] < s_x:
+                combined[list(dofs)] = cand[j, list(dofs)]
+                gained = True
+        if not gained:
+            continue
+        d_c = np.asarray(evaluate(combined[None].astype(np.float32)), dtype=np.float64)
+        s_c = float(_summed(d_c, used)[0])
+        j = int(np.argmin(s))
+        if s_c <= s[j]:  # the steps together, or the best one alone
+            x, d_x, s_x = combined, d_c[:, 0].copy(), s_c
+        else:
+            x, d_x, s_x = cand[j].copy(), d[:, j].copy(), float(s[j])
+    return Refined(x, d_x, before, s_x)

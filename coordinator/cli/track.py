@@ -86,7 +86,7 @@ def _track_option_list() -> list:
         click.option("--refine", type=click.IntRange(0), default=3, show_default=True,
                      help="Rounds of a local search about each frame's estimate (the thumb, each finger, the "
                           "global rotation and the position perturbed in turn, kept where the chamfer drops), "
-                          "whose result is the estimate and a quarter of the next frame's particles. 0: the "
+                          "whose result is the estimate and an eighth of the next frame's particles. 0: the "
                           "seed's filter alone (README, \"Results\")."),
         click.option("--resume", is_flag=True,
                      help="Where --out holds an interrupted run with these settings, go on after its last frame "

@@ -46,7 +46,9 @@ GROUPS: tuple[tuple[int, ...], ...] = (
 # and the global rotation, world units for the position; each later round halves it
 STEP = np.r_[np.full(21, 12.0), np.full(3, 4.0), np.full(3, 0.4)]
 SAMPLES = 16  # candidates a group a round
-SHARE = 0.25  # of the particles the refined pose replaces (every 4th)
+# of the particles the refined pose replaces (every 8th): on the foreign renderer's take,
+# seeds 0/1/2, a quarter gave 28.3/76.6/54.0% of frames under 2.5, an eighth 80.3/76.6/50.6%
+SHARE = 0.125
 ROUNDS = 3  # the default of TrackSettings.refine
 
 _ANGLES = slice(0, 21)

@@ -336,13 +336,16 @@ def test_a_camera_that_goes_away_and_comes_back(take, tmp_path):
     _, long, pose0 = take
     a, b, poses_at = (f"tcp://127.0.0.1:{free_port()}" for _ in range(3))
     out = tmp_path / "live.npz"
-    live = _live(long, pose0, [a, b], poses_at, "--out", out, "--wait-ms", 100)
+    # the filter alone (--refine 0): the frames' latencies are timed below
+    live = _live(long, pose0, [a, b], poses_at, "--out", out, "--wait-ms", 100, "--refine", 0)
     procs = [live]
     try:
         sub = _subscriber(poses_at)
         _ready(live)
-        # the replays' shared clock: two seconds for them to start
-        start = time.time() + 2.0
+        # the replays' shared clock: five seconds for them to start (a replay that
+        # starts after the take's 5 s skips every frame and ends before its SIGINT;
+        # two seconds were too few on a loaded 2-core machine)
+        start = time.time() + 5.0
         clock = ["--fps", 30, "--start-at", f"{start:.3f}"]
         procs.append(_phalanx("replay", long, "--publish", a, "--cameras", "cam_0,cam_1", *clock))
         cam2 = _phalanx("replay", long, "--publish", b, "--cameras", "cam_2", *clock)

@@ -362,8 +362,8 @@ def test_a_camera_that_goes_away_and_comes_back(take, tmp_path):
         gather_until(start + 1.0)  # frame 30
         cam2.send_signal(signal.SIGINT)
         gone = time.time()
-        rc, cout, _ = _finish(cam2)
-        assert rc == 130 and "interrupted" in cout
+        rc, cout, _err = _finish(cam2)
+        assert rc == 130 and "interrupted" in cout, (rc, cout, _err)
         gather_until(start + 2.0)  # frame 60
         back = time.time()
         procs.append(_phalanx("replay", long, "--publish", b, "--cameras", "cam_2", *clock))

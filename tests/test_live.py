@@ -32,7 +32,9 @@ def take(tmp_path_factory):
     seq = root / "seq"
     synthesize(seq, SynthSettings(num_cameras=3, image_size=48, frames=40, seed=4), progress=False)
     long = root / "long"
-    synthesize(long, SynthSettings(num_cameras=3, image_size=48, frames=150, seed=4), progress=False)
+    # 10 s at 30 fps: long enough that a replay is still playing when a test that was
+    # kept from the cores for seconds sends it its SIGINT (a CI run: "sent 150 in 9.4 s")
+    synthesize(long, SynthSettings(num_cameras=3, image_size=48, frames=300, seed=4), progress=False)
     pose0 = root / "pose0.npy"
     np.save(pose0, Sequence.open(seq).truth().poses[0])
     return seq, long, pose0

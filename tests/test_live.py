@@ -41,8 +41,12 @@ def take(tmp_path_factory):
 
 
 def _phalanx(*args) -> subprocess.Popen:
+    # SIGINT as a shell gives it: a pytest-xdist worker may ignore SIGINT, and a child
+    # that starts with it ignored never turns it into KeyboardInterrupt (a replay sent
+    # its SIGINT played on to its last frame and exited 0)
     return subprocess.Popen([sys.executable, "-m", "coordinator.cli", *map(str, args)], stdin=subprocess.DEVNULL,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
 
 
 def _live(seq, pose0, sources, publish, *extra) -> subprocess.Popen:

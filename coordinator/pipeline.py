@@ -69,7 +69,7 @@ def _test_view(test_dir: Path, calibration: Path, view: Path) -> Path:
 def run_pipeline(train_dir: str | Path, test_dir: str | Path, out_dir: str | Path,
                  calibrate_cameras_too: bool = False, segmenter_from_masks: bool | None = None,
                  particles: int = 256, repeat: int = 5, gamma: float = 6.0, seed: int = 0,
-                 refine: int | None = None, truth_particles: int = 64, truth_passes: int = 6, truth_iterations: int = 20,
+                 refine: int = 3, truth_particles: int = 64, truth_passes: int = 6, truth_iterations: int = 20,
                  truth_smooth: float = 2.0, fit_shape: bool = True, shape_frames: int = 40,
                  wrist_cut: float | None = PIPELINE_WRIST_CUT, forearm: float | None = PIPELINE_FOREARM,
                  clusters: int = 3, log: Callable[[str], None] = print, progress: bool = True,
@@ -190,7 +190,7 @@ def run_pipeline(train_dir: str | Path, test_dir: str | Path, out_dir: str | Pat
     if not skip("track", tracks_path):
         settings = TrackSettings(model="motion", motion_model=str(motion_path), particles=particles,
                                  repeat=repeat, gamma=gamma, seed=seed, init="keypoints", hand=str(hand_path),
-                                 **({} if refine is None else {"refine": refine}),
+                                 refine=refine,
                                  wrist_cut=wrist_cut, forearm=forearm, device=device,
                                  segmenter=str(seg_path) if segmenter is not None else None)
         summary = run_track(test_seq_dir, tracks_path, settings, progress=progress, log=log)

@@ -175,3 +175,11 @@ def test_the_commands_default_is_the_modules(command):
     cmd = main.get_command(click.Context(main), command)
     option = next(p for p in cmd.params if p.name == "refine")
     assert option.default == ROUNDS == TrackSettings(model="constrained").refine
+
+
+def test_the_pipelines_default_is_the_modules():
+    import inspect
+
+    from coordinator.pipeline import run_pipeline
+
+    assert inspect.signature(run_pipeline).parameters["refine"].default == ROUNDS

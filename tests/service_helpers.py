@@ -1,6 +1,7 @@
 """What the service tests share: a collecting log, fast remote settings, a small tracking setup."""
 from __future__ import annotations
 
+import signal
 import socket
 import subprocess
 
@@ -15,6 +16,14 @@ from coordinator.service.remote import RemoteSettings
 # (test_distributed.py tracks with the local search through workers too)
 TRACK = dict(model="constrained", particles=24, repeat=2, init="truth", seed=3, refine=0)
 FAST = RemoteSettings(heartbeat_s=0.2, heartbeat_timeout_s=5.0, deadline_s=20.0, wait_workers_s=60.0)
+
+
+def sigint_default() -> None:
+    """``preexec_fn`` for a child that Ctrl-C must reach: SIGINT at its default, as a shell
+    gives it.  A pytest-xdist worker (or a background job of a non-interactive shell) may
+    ignore SIGINT, and a child that starts with it ignored never turns it into
+    KeyboardInterrupt (a replay sent its SIGINT played on to its last frame and exited 0)."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
 
 
 class Log(list):

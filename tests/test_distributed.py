@@ -46,7 +46,7 @@ from coordinator.service.launch import LocalWorkers, run_distributed, worker_com
 from coordinator.service.remote import RemoteEvaluator, RemoteSettings
 from coordinator.synthesis.synth import SynthSettings, synthesize
 from coordinator.track import TrackSettings, run_track
-from service_helpers import FAST, TRACK, Log, RawWorker
+from service_helpers import FAST, TRACK, Log, RawWorker, sigint_default
 
 pytestmark = pytest.mark.timeout(150)
 
@@ -467,10 +467,8 @@ def test_curve_admits_only_holders_of_the_session_keys(seq, tmp_path):
 def test_ctrl_c_takes_the_local_workers_down(seq, tmp_path):
     cmd = [sys.executable, "-m", "coordinator.cli", "track", str(seq), "--out", str(tmp_path / "t.npz"),
            "--workers", "2", "--model", "constrained", "--particles", "2048", "--repeat", "5", "--init", "truth"]
-    # Ctrl-C's default action in the child even where this test runs with SIGINT
-    # ignored (a background job of a non-interactive shell inherits SIG_IGN)
     proc = subprocess.Popen(cmd, stderr=subprocess.PIPE, text=True, start_new_session=True,
-                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+                            preexec_fn=sigint_default)
     try:
         seen = []
         for line in proc.stderr:

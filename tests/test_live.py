@@ -21,7 +21,7 @@ from coordinator.live.messages import (CameraFrame, MessageError, decode_message
 from coordinator.live.session import Grouper, LatestSlot
 from coordinator.live.sources import CaptureSource, SequenceSource, ZmqSource
 from coordinator.synthesis.synth import SynthSettings, synthesize
-from service_helpers import free_port
+from service_helpers import free_port, sigint_default
 
 FILTER = ["--model", "constrained", "--particles", "64", "--repeat", "3", "--seed", "3"]
 
@@ -41,12 +41,9 @@ def take(tmp_path_factory):
 
 
 def _phalanx(*args) -> subprocess.Popen:
-    # SIGINT as a shell gives it: a pytest-xdist worker may ignore SIGINT, and a child
-    # that starts with it ignored never turns it into KeyboardInterrupt (a replay sent
-    # its SIGINT played on to its last frame and exited 0)
     return subprocess.Popen([sys.executable, "-m", "coordinator.cli", *map(str, args)], stdin=subprocess.DEVNULL,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+                            preexec_fn=sigint_default)
 
 
 def _live(seq, pose0, sources, publish, *extra) -> subprocess.Popen:

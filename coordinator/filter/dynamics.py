@@ -31,7 +31,6 @@ import zipfile
 from typing import Iterable, Protocol, Sequence, runtime_checkable
 
 import numpy as np
-from sklearn.cluster import KMeans
 
 from common.pose import (
     DOF_NAMES,
@@ -514,7 +513,10 @@ class MotionModel:
         if poses.shape[0] < k:
             raise ValueError(f"sequences: {poses.shape[0]} poses cannot form {k} clusters")
 
-        # c_1..c_k by k-means on all poses                        (eq. 4.8)
+        # c_1..c_k by k-means on all poses                        (eq. 4.8); scikit-learn
+        # imported here, not with the module: only fitting needs it (1.4 s a process)
+        from sklearn.cluster import KMeans
+
         km = KMeans(n_clusters=k, n_init=10, random_state=self.random_state)
         km.fit(_cluster_features(poses))
         centers = km.cluster_centers_.astype(np.float64)

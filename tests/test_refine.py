@@ -10,7 +10,7 @@ from common.sequence import Sequence
 from common.tracks import load_tracks
 from coordinator.evaluation.metrics import max_keypoint_distance
 from coordinator.filter.dynamics import MotionModel, make_dynamics
-from coordinator.filter.refine import GROUPS, ROUNDS, SAMPLES, refine
+from coordinator.filter.refine import GROUPS, ROUNDS, SAMPLES, jump_prototypes, refine
 from coordinator.filter.sir import FilterSettings, ParticleFilter
 from coordinator.synthesis.synth import SynthSettings, make_truth, synthesize
 from coordinator.track import TrackSettings, run_track
@@ -55,6 +55,69 @@ def test_a_bent_finger_and_a_shifted_hand_are_found_again(seq_dir):
         return np.linalg.norm(kp - truth.keypoints3d[frame], axis=1).max()
 
     assert tip_error(r.pose) < 0.5 * tip_error(start)
+
+
+def test_a_finger_left_in_a_fist_jumps_open_where_small_steps_do_not(seq_dir):
+    """The index finger held curled as in a fist where the hand shows it open: 90
+    degrees away, out of reach of the steps (12 degrees, halved each round); the
+    first round's jumps to the gestures' digits reach it."""
+    truth = Sequence.open(seq_dir).truth()
+    frame = int(np.argmin(truth.poses[:, INDEX].sum(axis=1)))  # the most open index finger
+    ev, shape, truth = _evaluator(seq_dir, frame)
+    true = truth.poses[frame].astype(np.float64)
+    assert true[INDEX].max() < 25.0
+    start = true.copy()
+    start[INDEX] = [80.0, 95.0, 55.0]  # common/gestures.py's curled finger
+    used = np.ones(4, dtype=bool)
+
+    def tip_error(pose):
+        kp = forward_kinematics(pose, shape).keypoints[0]
+        return np.linalg.norm(kp - truth.keypoints3d[frame], axis=1).max()
+
+    stepped = refine(ev.evaluate, start, used, np.random.default_rng(0))
+    jumped = refine(ev.evaluate, start, used, np.random.default_rng(0), prototypes=jump_prototypes())
+    assert tip_error(start) > 3.0
+    assert tip_error(stepped.pose) > 2.0  # the steps alone leave it curled
+    assert tip_error(jumped.pose) < 1.0 and jumped.after < 0.3 * stepped.after
+    np.testing.assert_allclose(jumped.distances, ev.evaluate(jumped.pose[None].astype(np.float32))[:, 0],
+                               rtol=1e-6)
+
+
+def test_jumps_are_the_gestures_and_the_motion_models_centres(seq_dir):
+    from common.gestures import GESTURES, gesture_pose
+
+    seeds = jump_prototypes()
+    np.testing.assert_array_equal(seeds, np.stack([gesture_pose(g) for g in GESTURES]))
+    poses = Sequence.open(seq_dir).truth().poses.astype(np.float64)
+    model = MotionModel(n_clusters=2).fit([poses])
+    both = jump_prototypes(make_dynamics("constrained", sigma=0.1))
+    np.testing.assert_array_equal(both, seeds)  # a model without centres adds none
+    np.testing.assert_array_equal(jump_prototypes(model)[3:], model.centers_)
+
+
+def test_the_first_round_adds_each_digits_jumps_and_the_whole_hands():
+    calls = []
+    bowl = _bowl(np.zeros(27), cameras=2)
+
+    def evaluate(poses):
+        calls.append(poses.copy())
+        return bowl(poses)
+
+    start = np.full(27, 3.0)
+    protos = np.stack([np.full(27, 10.0), np.full(27, 20.0)])
+    refine(evaluate, start, np.ones(2, dtype=bool), np.random.default_rng(1), rounds=2, prototypes=protos)
+    batch = len(GROUPS) * SAMPLES
+    first = calls[1]
+    assert len(first) == batch + 6 * len(protos)  # five digits' jumps and the whole hands
+    jumps = first[batch:]
+    for g, dofs in enumerate(GROUPS[:5]):
+        for k in range(len(protos)):
+            row = jumps[g * len(protos) + k]
+            np.testing.assert_array_equal(row[list(dofs)], protos[k, list(dofs)])
+            rest = np.setdiff1d(np.arange(27), dofs)
+            np.testing.assert_array_equal(row[rest], start[rest].astype(np.float32))
+    np.testing.assert_array_equal(jumps[-2:, :20], protos[:, :20])
+    assert len(calls[3]) == batch  # later rounds: the steps alone
 
 
 def _bowl(target, cameras=3):

@@ -21,8 +21,20 @@ as the filter has it. The refined pose is the frame's estimate, and
 ``ParticleFilter.inject`` puts it in place of ``SHARE`` of the particles, so
 that the next frame's cloud starts from it.
 
-One round costs ``len(GROUPS) * SAMPLES + 1`` evaluations (113), three rounds
-about a quarter of the filter's 256 x 5.
+Steps of a few degrees cannot open a finger that the cloud left curled (90
+degrees away), nor curl one it left open: on the foreign renderer's take the
+estimate kept an index finger curled for 150 frames (seed 2) at a summed
+chamfer four times the frame's before. So the first round also *jumps*: each
+digit (the thumb, each finger) set to its angles in each of a few hands
+(``jump_prototypes``: the seed's three gestures and the motion model's
+cluster centres), and all five digits at once; a digit's jumps compete with its
+steps. Seeds 0-3 of that take (350 frames, 256 x 5, three rounds): 80.3 / 76.6 /
+50.6 / - % of frames under 2.5 without the jumps, 86.0 / 91.4 / 91.7 / 87.7 %
+with them.
+
+One round costs ``len(GROUPS) * SAMPLES + 1`` evaluations (113), the first
+``6 * K`` more for K prototypes (36 with a three-cluster motion model); three
+rounds about a quarter of the filter's 256 x 5.
 """
 from __future__ import annotations
 
@@ -52,6 +64,8 @@ SHARE = 0.125
 ROUNDS = 3  # the default of TrackSettings.refine
 
 _ANGLES = slice(0, 21)
+_DIGITS = 5  # GROUPS[:5]: the thumb and the four fingers
+_FINGERS = slice(0, 20)  # their angles (the palm fold, 20, is left as the filter has it)
 
 
 @dataclass
@@ -69,14 +83,47 @@ def _summed(d: np.ndarray, used: np.ndarray) -> np.ndarray:
     return s
 
 
+def jump_prototypes(dynamics=None) -> np.ndarray:
+    """(K, 27) the hands the first round's digits jump to: the seed's three gestures
+    (common/gestures.py) and, where ``dynamics`` is a fitted motion model, its
+    cluster centres (eq. 4.8: the training take's own gestures, as its hand holds them)."""
+    from common.gestures import GESTURES, gesture_pose
+
+    poses = [gesture_pose(g) for g in GESTURES]
+    centres = getattr(dynamics, "centers_", None)
+    if centres is not None:
+        poses.extend(np.asarray(centres, dtype=np.float64).reshape(-1, NUM_DOF))
+    return np.stack(poses)
+
+
+def _with_jumps(x: np.ndarray, jumps: np.ndarray, cand: np.ndarray, group: np.ndarray):
+    """``cand`` and ``group`` with the first round's jumps added: each digit of ``x``
+    set to its angles in each of ``jumps`` (a candidate of that digit's group), and
+    all five digits at once (a whole hand, group -1)."""
+    extra, extra_group = [], []
+    for g, dofs in enumerate(GROUPS[:_DIGITS]):
+        block = np.repeat(x[None], len(jumps), axis=0)
+        block[:, dofs] = jumps[:, dofs]
+        extra.append(block)
+        extra_group.append(np.full(len(jumps), g))
+    hands = np.repeat(x[None], len(jumps), axis=0)
+    hands[:, _FINGERS] = jumps[:, _FINGERS]
+    extra.append(hands)
+    extra_group.append(np.full(len(jumps), -1))
+    return np.concatenate([cand, *extra]), np.concatenate([group, *extra_group])
+
+
 def refine(evaluate, pose: np.ndarray, used: np.ndarray, rng: np.random.Generator,
-           rounds: int = ROUNDS, distances: np.ndarray | None = None) -> Refined:
+           rounds: int = ROUNDS, distances: np.ndarray | None = None,
+           prototypes: np.ndarray | None = None) -> Refined:
     """The local search of this module's docstring about ``pose`` (27,).
 
     ``evaluate``: (N, 27) float32 -> (C, N) distances for the frame the
     evaluator holds; ``used`` (C,) bool: the cameras whose distances count;
     ``distances`` (C,): the pose's own, where known (else evaluated with the
-    first round's candidates).
+    first round's candidates); ``prototypes`` (K, 27): hand poses whose digits
+    the first round also jumps to (``_with_jumps``; their global pose and palm
+    fold are not used).
     """
     x = np.array(pose, dtype=np.float64)
     if x.shape != (NUM_DOF,):
@@ -90,12 +137,16 @@ def refine(evaluate, pose: np.ndarray, used: np.ndarray, rng: np.random.Generato
         return Refined(x, d_x, before, s_x)  # no distance to search by (a camera did not answer)
     per = SAMPLES
     lower, upper = SOFT_LOWER[_ANGLES], SOFT_UPPER[_ANGLES]
+    jumps = None if prototypes is None else np.asarray(prototypes, dtype=np.float64).reshape(-1, NUM_DOF)
     for r in range(rounds):
         step = STEP * 0.5 ** r
         cand = np.repeat(x[None], len(GROUPS) * per, axis=0)
+        group = np.repeat(np.arange(len(GROUPS)), per)  # each candidate's group; -1: a whole hand
         for g, dofs in enumerate(GROUPS):
             block = cand[g * per:(g + 1) * per]
             block[:, dofs] += rng.standard_normal((per, len(dofs))) * step[list(dofs)]
+        if r == 0 and jumps is not None and len(jumps):
+            cand, group = _with_jumps(x, jumps, cand, group)
         np.clip(cand[:, _ANGLES], lower, upper, out=cand[:, _ANGLES])
         cand[:, PALM_FOLD] = x[PALM_FOLD]
         d = np.asarray(evaluate(cand.astype(np.float32)), dtype=np.float64)
@@ -104,11 +155,15 @@ def refine(evaluate, pose: np.ndarray, used: np.ndarray, rng: np.random.Generato
         combined = x.copy()
         gained = False
         for g, dofs in enumerate(GROUPS):
-            j = g * per + int(np.argmin(s[g * per:(g + 1) * per]))
+            mine = np.flatnonzero(group == g)
+            j = int(mine[np.argmin(s[mine])])
             if s[j] < s_x:
                 combined[list(dofs)] = cand[j, list(dofs)]
                 gained = True
         if not gained:
+            j = int(np.argmin(s))
+            if s[j] < s_x:  # a whole hand's jump alone gains
+                x, d_x, s_x = cand[j].copy(), d[:, j].copy(), float(s[j])
             continue
         d_c = np.asarray(evaluate(combined[None].astype(np.float32)), dtype=np.float64)
         s_c = float(_summed(d_c, used)[0])

@@ -10,7 +10,8 @@ from common.sequence import Sequence
 from common.tracks import load_tracks
 from coordinator.evaluation.metrics import max_keypoint_distance
 from coordinator.filter.dynamics import MotionModel, make_dynamics
-from coordinator.filter.refine import GROUPS, ROUNDS, SAMPLES, jump_prototypes, refine
+from coordinator.filter.refine import (GROUPS, LIMIT_SPREAD, ROUNDS, SAMPLES, jump_prototypes, refine,
+                                      search_limits)
 from coordinator.filter.sir import FilterSettings, ParticleFilter
 from coordinator.synthesis.synth import SynthSettings, make_truth, synthesize
 from coordinator.track import TrackSettings, run_track
@@ -93,6 +94,36 @@ def test_jumps_are_the_gestures_and_the_motion_models_centres(seq_dir):
     both = jump_prototypes(make_dynamics("constrained", sigma=0.1))
     np.testing.assert_array_equal(both, seeds)  # a model without centres adds none
     np.testing.assert_array_equal(jump_prototypes(model)[3:], model.centers_)
+
+
+def test_the_search_box_is_the_training_poses_range_within_the_soft_limits(seq_dir):
+    lower, upper = search_limits(make_dynamics("constrained", sigma=0.1))
+    np.testing.assert_array_equal(lower, SOFT_LOWER[:21])
+    np.testing.assert_array_equal(upper, SOFT_UPPER[:21])
+    poses = Sequence.open(seq_dir).truth().poses.astype(np.float64)
+    model = MotionModel(n_clusters=3).fit([poses])
+    lower, upper = search_limits(model)
+    sd = np.sqrt(model.pose_variance_[:21])
+    c = model.centers_[:, :21]
+    np.testing.assert_allclose(lower, np.clip(c.min(0) - LIMIT_SPREAD * sd, SOFT_LOWER[:21], SOFT_UPPER[:21]))
+    np.testing.assert_allclose(upper, np.clip(c.max(0) + LIMIT_SPREAD * sd, SOFT_LOWER[:21], SOFT_UPPER[:21]))
+    assert np.all(lower <= upper)
+    # narrower than the soft limits where the take's fingers keep to a range
+    assert np.any(upper < SOFT_UPPER[:21] - 10) or np.any(lower > SOFT_LOWER[:21] + 10)
+    # the training poses' own angles lie in it
+    inside = (poses[:, :21] >= lower - 1e-9) & (poses[:, :21] <= upper + 1e-9)
+    assert inside.mean() > 0.95
+
+
+def test_the_search_keeps_to_its_box():
+    target = np.zeros(27)
+    target[:20] = 50.0  # the minimum outside the box
+    lower, upper = np.full(21, -10.0), np.full(21, 20.0)
+    start = np.zeros(27)
+    r = refine(_bowl(target), start, np.ones(3, dtype=bool), np.random.default_rng(0), limits=(lower, upper))
+    assert r.after < r.before
+    assert np.all(r.pose[:21] >= lower) and np.all(r.pose[:21] <= upper)
+    assert np.any(r.pose[:20] > 10.0)  # it moved towards the minimum, up to the box
 
 
 def test_the_first_round_adds_each_digits_jumps_and_the_whole_hands():

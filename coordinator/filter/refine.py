@@ -32,6 +32,14 @@ steps. Seeds 0-3 of that take (350 frames, 256 x 5, three rounds): 80.3 / 76.6 /
 50.6 / - % of frames under 2.5 without the jumps, 86.0 / 91.4 / 91.7 / 87.7 %
 with them.
 
+With a motion model the search also keeps the finger angles within the range
+its training poses span (``search_limits``: the hull of the cluster centres
+widened by two of the poses' standard deviations, within Table 3.1's soft
+limits): the wrong poses the foreign take's estimates held longest curled the
+ring finger 114-130 degrees at its MCP and abducted it 46-61 degrees over the
+little finger, where the training poses stop at 102 and 41. Seeds 0 / 3: 86.0 /
+87.7 % -> 90.0 / 90.0 %.
+
 One round costs ``len(GROUPS) * SAMPLES + 1`` evaluations (113), the first
 ``6 * K`` more for K prototypes (36 with a three-cluster motion model); three
 rounds about a quarter of the filter's 256 x 5.
@@ -96,6 +104,26 @@ def jump_prototypes(dynamics=None) -> np.ndarray:
     return np.stack(poses)
 
 
+# the search's box about a motion model's training poses: the hull of its cluster
+# centres widened by LIMIT_SPREAD of the poses' standard deviations, within the soft limits
+LIMIT_SPREAD = 2.0
+
+
+def search_limits(dynamics=None) -> tuple[np.ndarray, np.ndarray]:
+    """(lower, upper) (21,) the finger angles' box of the search: Table 3.1's soft
+    limits, narrowed where ``dynamics`` is a fitted motion model to the range its
+    training poses span (``LIMIT_SPREAD``)."""
+    lower, upper = SOFT_LOWER[_ANGLES].copy(), SOFT_UPPER[_ANGLES].copy()
+    centres = getattr(dynamics, "centers_", None)
+    variance = getattr(dynamics, "pose_variance_", None)
+    if centres is not None and variance is not None:
+        c = np.asarray(centres, dtype=np.float64)[:, _ANGLES]
+        sd = np.sqrt(np.asarray(variance, dtype=np.float64)[_ANGLES])
+        lower = np.clip(c.min(axis=0) - LIMIT_SPREAD * sd, lower, upper)
+        upper = np.clip(c.max(axis=0) + LIMIT_SPREAD * sd, lower, upper)
+    return lower, upper
+
+
 def _with_jumps(x: np.ndarray, jumps: np.ndarray, cand: np.ndarray, group: np.ndarray):
     """``cand`` and ``group`` with the first round's jumps added: each digit of ``x``
     set to its angles in each of ``jumps`` (a candidate of that digit's group), and
@@ -115,7 +143,8 @@ def _with_jumps(x: np.ndarray, jumps: np.ndarray, cand: np.ndarray, group: np.nd
 
 def refine(evaluate, pose: np.ndarray, used: np.ndarray, rng: np.random.Generator,
            rounds: int = ROUNDS, distances: np.ndarray | None = None,
-           prototypes: np.ndarray | None = None) -> Refined:
+           prototypes: np.ndarray | None = None,
+           limits: tuple[np.ndarray, np.ndarray] | None = None) -> Refined:
     """The local search of this module's docstring about ``pose`` (27,).
 
     ``evaluate``: (N, 27) float32 -> (C, N) distances for the frame the
@@ -136,7 +165,7 @@ def refine(evaluate, pose: np.ndarray, used: np.ndarray, rng: np.random.Generato
     if not np.isfinite(s_x):
         return Refined(x, d_x, before, s_x)  # no distance to search by (a camera did not answer)
     per = SAMPLES
-    lower, upper = SOFT_LOWER[_ANGLES], SOFT_UPPER[_ANGLES]
+    lower, upper = (SOFT_LOWER[_ANGLES], SOFT_UPPER[_ANGLES]) if limits is None else limits
     jumps = None if prototypes is None else np.asarray(prototypes, dtype=np.float64).reshape(-1, NUM_DOF)
     for r in range(rounds):
         step = STEP * 0.5 ** r

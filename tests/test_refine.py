@@ -139,7 +139,8 @@ def test_the_first_round_adds_each_digits_jumps_and_the_whole_hands():
     refine(evaluate, start, np.ones(2, dtype=bool), np.random.default_rng(1), rounds=2, prototypes=protos)
     batch = len(GROUPS) * SAMPLES
     first = calls[1]
-    assert len(first) == batch + 6 * len(protos)  # five digits' jumps and the whole hands
+    # five digits' jumps, three pairs of neighbouring fingers', and the whole hands
+    assert len(first) == batch + 9 * len(protos)
     jumps = first[batch:]
     for g, dofs in enumerate(GROUPS[:5]):
         for k in range(len(protos)):
@@ -147,6 +148,12 @@ def test_the_first_round_adds_each_digits_jumps_and_the_whole_hands():
             np.testing.assert_array_equal(row[list(dofs)], protos[k, list(dofs)])
             rest = np.setdiff1d(np.arange(27), dofs)
             np.testing.assert_array_equal(row[rest], start[rest].astype(np.float32))
+    for p, fingers in enumerate(((1, 2), (2, 3), (3, 4))):
+        dofs = [i for g in fingers for i in GROUPS[g]]
+        rows = jumps[(5 + p) * len(protos):(6 + p) * len(protos)]
+        np.testing.assert_array_equal(rows[:, dofs], protos[:, dofs])
+        rest = np.setdiff1d(np.arange(27), dofs)
+        np.testing.assert_array_equal(rows[:, rest], np.tile(start[rest].astype(np.float32), (len(protos), 1)))
     np.testing.assert_array_equal(jumps[-2:, :20], protos[:, :20])
     assert len(calls[3]) == batch  # later rounds: the steps alone
 

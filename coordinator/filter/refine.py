@@ -37,11 +37,16 @@ its training poses span (``search_limits``: the hull of the cluster centres
 widened by two of the poses' standard deviations, within Table 3.1's soft
 limits): the wrong poses the foreign take's estimates held longest curled the
 ring finger 114-130 degrees at its MCP and abducted it 46-61 degrees over the
-little finger, where the training poses stop at 102 and 41. Seeds 0 / 3: 86.0 /
-87.7 % -> 90.0 / 90.0 %.
+little finger, where the training poses stop at 102 and 41. And neighbouring
+fingers jump together too (index-middle, middle-ring, ring-little): one finger
+taken for its neighbour (a middle finger curled where the ring finger is, the
+ring straight) is two wrong fingers, which no single digit's jump undoes.
+Seeds 0-3, under 2.5 cm: jumps alone 86.0 / 91.4 / 91.7 / 87.7 %, with the box
+90.0 / 95.4 / 79.4 / 90.0 %, with the box and the pairs 90.9 / 95.4 / 86.9 /
+90.6 % (gestures 100% on all four).
 
 One round costs ``len(GROUPS) * SAMPLES + 1`` evaluations (113), the first
-``6 * K`` more for K prototypes (36 with a three-cluster motion model); three
+``9 * K`` more for K prototypes (54 with a three-cluster motion model); three
 rounds about a quarter of the filter's 256 x 5.
 """
 from __future__ import annotations
@@ -74,6 +79,8 @@ ROUNDS = 3  # the default of TrackSettings.refine
 _ANGLES = slice(0, 21)
 _DIGITS = 5  # GROUPS[:5]: the thumb and the four fingers
 _FINGERS = slice(0, 20)  # their angles (the palm fold, 20, is left as the filter has it)
+# neighbouring fingers, which hide each other: index-middle, middle-ring, ring-little
+_PAIRS = tuple(GROUPS[g] + GROUPS[g + 1] for g in (1, 2, 3))
 
 
 @dataclass
@@ -126,18 +133,20 @@ def search_limits(dynamics=None) -> tuple[np.ndarray, np.ndarray]:
 
 def _with_jumps(x: np.ndarray, jumps: np.ndarray, cand: np.ndarray, group: np.ndarray):
     """``cand`` and ``group`` with the first round's jumps added: each digit of ``x``
-    set to its angles in each of ``jumps`` (a candidate of that digit's group), and
-    all five digits at once (a whole hand, group -1)."""
+    set to its angles in each of ``jumps`` (a candidate of that digit's group), each
+    pair of neighbouring fingers together, and all five digits at once (the last
+    two of group -1)."""
     extra, extra_group = [], []
     for g, dofs in enumerate(GROUPS[:_DIGITS]):
         block = np.repeat(x[None], len(jumps), axis=0)
         block[:, dofs] = jumps[:, dofs]
         extra.append(block)
         extra_group.append(np.full(len(jumps), g))
-    hands = np.repeat(x[None], len(jumps), axis=0)
-    hands[:, _FINGERS] = jumps[:, _FINGERS]
-    extra.append(hands)
-    extra_group.append(np.full(len(jumps), -1))
+    for dofs in _PAIRS + (_FINGERS,):  # whole-hand candidates: they compete as the round's single best
+        block = np.repeat(x[None], len(jumps), axis=0)
+        block[:, dofs] = jumps[:, dofs]
+        extra.append(block)
+        extra_group.append(np.full(len(jumps), -1))
     return np.concatenate([cand, *extra]), np.concatenate([group, *extra_group])
 
 

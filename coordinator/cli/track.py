@@ -85,7 +85,8 @@ def _track_option_list() -> list:
                           "estimate. Default: never."),
         click.option("--refine", type=click.IntRange(0), default=3, show_default=True,
                      help="Rounds of a local search about each frame's estimate (the thumb, each finger, the "
-                          "global rotation and the position perturbed in turn, kept where the chamfer drops), "
+                          "global rotation and the position perturbed in turn, each digit also set to its angles in "
+                          "the gestures and the motion model's cluster centres, kept where the chamfer drops), "
                           "whose result is the estimate and an eighth of the next frame's particles. 0: the "
                           "seed's filter alone (README, \"Results\")."),
         click.option("--resume", is_flag=True,

@@ -37,7 +37,7 @@ from common.tracks import TracksWriter
 from coordinator.filter.dynamics import PinnedDofs, make_dynamics
 from coordinator.filter.refine import ROUNDS as REFINE_ROUNDS
 from coordinator.filter.refine import SHARE as REFINE_SHARE
-from coordinator.filter.refine import jump_prototypes, refine, search_limits
+from coordinator.filter.refine import gesture_prior, jump_prototypes, refine, search_limits
 from coordinator.filter.sir import Evaluator, FilterSettings, ParticleFilter
 from coordinator.progress import progress as progress_of
 
@@ -362,6 +362,7 @@ class FrameTracker:
         self.refine_rng = refine_rng if refine_rng is not None else np.random.default_rng([settings.seed, 1])
         self.prototypes = jump_prototypes(pf.dynamics)
         self.limits = search_limits(pf.dynamics)
+        self.prior = gesture_prior(pf.dynamics)
         self.shape, self.cameras = shape, list(cameras)
         self.last = np.asarray(pose0, dtype=np.float64)
         # recovery (settings.recover): the frame's labelled keypoints (C, 22, 3), or None
@@ -405,7 +406,7 @@ class FrameTracker:
             # the local search about the estimate the lost test saw (refine.py): its
             # result is the frame's estimate, and a share of the next frame's particles
             r = refine(self.evaluator.evaluate, res.estimate, used, self.refine_rng, self.settings.refine,
-                       distances=d_est, prototypes=self.prototypes, limits=self.limits)
+                       distances=d_est, prototypes=self.prototypes, limits=self.limits, prior=self.prior)
             if r.after < r.before:
                 res.estimate = r.pose
                 self.pf.inject(r.pose, REFINE_SHARE)

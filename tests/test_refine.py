@@ -10,8 +10,8 @@ from common.sequence import Sequence
 from common.tracks import load_tracks
 from coordinator.evaluation.metrics import max_keypoint_distance
 from coordinator.filter.dynamics import MotionModel, make_dynamics
-from coordinator.filter.refine import (GROUPS, LIMIT_SPREAD, ROUNDS, SAMPLES, jump_prototypes, refine,
-                                      search_limits)
+from coordinator.filter.refine import (GROUPS, LIMIT_SPREAD, PRIOR_WEIGHT, ROUNDS, SAMPLES, GesturePrior,
+                                      gesture_prior, jump_prototypes, refine, search_limits)
 from coordinator.filter.sir import FilterSettings, ParticleFilter
 from coordinator.synthesis.synth import SynthSettings, make_truth, synthesize
 from coordinator.track import TrackSettings, run_track
@@ -113,6 +113,53 @@ def test_the_search_box_is_the_training_poses_range_within_the_soft_limits(seq_d
     # the training poses' own angles lie in it
     inside = (poses[:, :21] >= lower - 1e-9) & (poses[:, :21] <= upper + 1e-9)
     assert inside.mean() > 0.95
+
+
+def test_the_gesture_prior_is_the_nearest_centres_weighted_distance(seq_dir):
+    assert gesture_prior(make_dynamics("constrained", sigma=0.1)) is None
+    poses = Sequence.open(seq_dir).truth().poses.astype(np.float64)
+    model = MotionModel(n_clusters=3).fit([poses])
+    prior = gesture_prior(model)
+    assert prior.weight == PRIOR_WEIGHT
+    rng = np.random.default_rng(4)
+    x = poses[rng.choice(len(poses), 5)] + rng.normal(0, 10, (5, 27))
+    # brute force: every centre, every angle
+    expected = [PRIOR_WEIGHT * min(sum((p[j] - c[j]) ** 2 / model.pose_variance_[j] for j in range(20))
+                                   for c in model.centers_) for p in x]
+    np.testing.assert_allclose(prior(x), expected, rtol=1e-12)
+    # zero at a centre, whatever its global pose and palm fold
+    at = model.centers_[1].copy()
+    at[20:] += 30.0
+    assert prior(at[None])[0] == 0.0
+
+
+def test_the_prior_settles_what_the_distances_cannot_see():
+    """Distances blind to the ring finger (as to a fingertip inside a fist): without the
+    prior the search leaves it where it is, with it the finger goes towards the centre."""
+    ring = list(GROUPS[3])
+    target = np.zeros(27)
+    bowl = _bowl(target, cameras=2)
+
+    def blind(poses):
+        p = np.array(poses, dtype=np.float64)
+        p[:, ring] = 0.0
+        return bowl(p)
+
+    centre = np.zeros((1, 20))
+    centre[0, ring] = [80.0, 90.0, 60.0, 10.0]
+    prior = GesturePrior(centre, np.full(20, 1 / 30.0 ** 2))
+    start = np.full(27, 2.0)
+    used = np.ones(2, dtype=bool)
+    plain = refine(blind, start, used, np.random.default_rng(0))
+    pulled = refine(blind, start, used, np.random.default_rng(0), prior=prior)
+    np.testing.assert_array_equal(plain.pose[ring], start[ring])
+    assert np.abs(pulled.pose[ring] - centre[0, ring]).sum() < np.abs(start[ring] - centre[0, ring]).sum() - 20
+    # the other angles still go to the distances' minimum
+    rest = [i for i in range(20) if i not in ring]
+    assert np.abs(pulled.pose[rest]).sum() < np.abs(start[rest]).sum()
+    # before / after are the objective: distances and prior
+    assert pulled.before == pytest.approx(blind(start[None].astype(np.float32)).sum() + prior(start[None])[0])
+    assert pulled.after == pytest.approx(pulled.distances.sum() + prior(pulled.pose[None])[0])
 
 
 def test_the_search_keeps_to_its_box():

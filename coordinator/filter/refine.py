@@ -45,6 +45,14 @@ Seeds 0-3, under 2.5 cm: jumps alone 86.0 / 91.4 / 91.7 / 87.7 %, with the box
 90.0 / 95.4 / 79.4 / 90.0 %, with the box and the pairs 90.9 / 95.4 / 86.9 /
 90.6 % (gestures 100% on all four).
 
+What the silhouettes cannot see, they cannot decide: a fingertip curled
+inside a fist, a finger behind its neighbour. With a motion model the search
+adds a weak prior to the summed chamfer, ``GesturePrior``: ``PRIOR_WEIGHT``
+times the finger angles' variance-weighted squared distance to the nearest
+cluster centre (the training take's gestures), so that among poses the
+chamfer scores alike it takes the one nearest a gesture. On the foreign take's
+seeds 0 / 2 it took frames under 2.5 cm from 90.9 / 86.9 % to 99.4 / 99.4 %.
+
 One round costs ``len(GROUPS) * SAMPLES + 1`` evaluations (113), the first
 ``9 * K`` more for K prototypes (54 with a three-cluster motion model); three
 rounds about a quarter of the filter's 256 x 5.
@@ -83,12 +91,44 @@ _FINGERS = slice(0, 20)  # their angles (the palm fold, 20, is left as the filte
 _PAIRS = tuple(GROUPS[g] + GROUPS[g + 1] for g in (1, 2, 3))
 
 
+# the prior's weight against the summed chamfer (see GesturePrior)
+PRIOR_WEIGHT = 0.005
+
+
 @dataclass
 class Refined:
     pose: np.ndarray  # (27,) float64
     distances: np.ndarray  # (C,) the pose's distance to each camera's silhouette
-    before: float  # the summed distance (over the cameras used) of the pose refined
+    before: float  # the objective of the pose refined: its summed distance (over the cameras used) + prior
     after: float  # and of ``pose``
+
+
+@dataclass
+class GesturePrior:
+    """A weak pull of the finger angles towards the nearest of a motion model's
+    cluster centres: ``weight * min_k sum_j (x_j - c_kj)^2 / var_j`` over the 20
+    digit angles, ``var`` the training poses' variances.  What the silhouettes
+    cannot tell apart (a fingertip curled inside a fist, a finger behind its
+    neighbour) then goes the way the training take's gestures hold it."""
+
+    centres: np.ndarray  # (k, 20)
+    inverse_variance: np.ndarray  # (20,)
+    weight: float = PRIOR_WEIGHT
+
+    def __call__(self, poses: np.ndarray) -> np.ndarray:
+        """(N,) the prior of each of ``poses`` (N, 27)."""
+        dev = np.asarray(poses, dtype=np.float64)[:, None, _FINGERS] - self.centres[None]
+        return self.weight * np.einsum("nkj,j->nk", dev * dev, self.inverse_variance).min(axis=1)
+
+
+def gesture_prior(dynamics=None) -> GesturePrior | None:
+    """The ``GesturePrior`` of a fitted motion model; None for a model without centres."""
+    centres = getattr(dynamics, "centers_", None)
+    variance = getattr(dynamics, "pose_variance_", None)
+    if centres is None or variance is None:
+        return None
+    return GesturePrior(np.asarray(centres, dtype=np.float64)[:, _FINGERS].copy(),
+                        1.0 / np.asarray(variance, dtype=np.float64)[_FINGERS])
 
 
 def _summed(d: np.ndarray, used: np.ndarray) -> np.ndarray:
@@ -153,7 +193,8 @@ def _with_jumps(x: np.ndarray, jumps: np.ndarray, cand: np.ndarray, group: np.nd
 def refine(evaluate, pose: np.ndarray, used: np.ndarray, rng: np.random.Generator,
            rounds: int = ROUNDS, distances: np.ndarray | None = None,
            prototypes: np.ndarray | None = None,
-           limits: tuple[np.ndarray, np.ndarray] | None = None) -> Refined:
+           limits: tuple[np.ndarray, np.ndarray] | None = None,
+           prior: GesturePrior | None = None) -> Refined:
     """The local search of this module's docstring about ``pose`` (27,).
 
     ``evaluate``: (N, 27) float32 -> (C, N) distances for the frame the
@@ -161,7 +202,8 @@ def refine(evaluate, pose: np.ndarray, used: np.ndarray, rng: np.random.Generato
     ``distances`` (C,): the pose's own, where known (else evaluated with the
     first round's candidates); ``prototypes`` (K, 27): hand poses whose digits
     the first round also jumps to (``_with_jumps``; their global pose and palm
-    fold are not used).
+    fold are not used); ``limits``: the finger angles' box (default: the soft
+    limits); ``prior``: added to the summed distance of every pose it compares.
     """
     x = np.array(pose, dtype=np.float64)
     if x.shape != (NUM_DOF,):
@@ -170,7 +212,11 @@ def refine(evaluate, pose: np.ndarray, used: np.ndarray, rng: np.random.Generato
     if distances is None:
         distances = np.asarray(evaluate(x[None].astype(np.float32)))[:, 0]
     d_x = np.array(distances, dtype=np.float64).reshape(-1)
-    before = s_x = float(_summed(d_x[:, None], used)[0])
+    def objective(d, poses):
+        s = _summed(d, used)
+        return s if prior is None else s + prior(poses)
+
+    before = s_x = float(objective(d_x[:, None], x[None])[0])
     if not np.isfinite(s_x):
         return Refined(x, d_x, before, s_x)  # no distance to search by (a camera did not answer)
     per = SAMPLES
@@ -188,7 +234,7 @@ def refine(evaluate, pose: np.ndarray, used: np.ndarray, rng: np.random.Generato
         np.clip(cand[:, _ANGLES], lower, upper, out=cand[:, _ANGLES])
         cand[:, PALM_FOLD] = x[PALM_FOLD]
         d = np.asarray(evaluate(cand.astype(np.float32)), dtype=np.float64)
-        s = _summed(d, used)
+        s = objective(d, cand)
         # each group's best step, where it gains
         combined = x.copy()
         gained = False
@@ -204,7 +250,7 @@ def refine(evaluate, pose: np.ndarray, used: np.ndarray, rng: np.random.Generato
                 x, d_x, s_x = cand[j].copy(), d[:, j].copy(), float(s[j])
             continue
         d_c = np.asarray(evaluate(combined[None].astype(np.float32)), dtype=np.float64)
-        s_c = float(_summed(d_c, used)[0])
+        s_c = float(objective(d_c, combined[None])[0])
         j = int(np.argmin(s))
         if s_c <= s[j]:  # the steps together, or the best one alone
             x, d_x, s_x = combined, d_c[:, 0].copy(), s_c

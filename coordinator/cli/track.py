@@ -86,7 +86,8 @@ def _track_option_list() -> list:
         click.option("--refine", type=click.IntRange(0), default=3, show_default=True,
                      help="Rounds of a local search about each frame's estimate (the thumb, each finger, the "
                           "global rotation and the position perturbed in turn, each digit also set to its angles in "
-                          "the gestures and the motion model's cluster centres, kept where the chamfer drops), "
+                          "the gestures and the motion model's cluster centres, kept where the chamfer drops; with "
+                          "a motion model, within its training range and weakly pulled towards its gestures), "
                           "whose result is the estimate and an eighth of the next frame's particles. 0: the "
                           "seed's filter alone (README, \"Results\")."),
         click.option("--resume", is_flag=True,

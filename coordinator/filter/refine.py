@@ -174,8 +174,8 @@ def search_limits(dynamics=None) -> tuple[np.ndarray, np.ndarray]:
 def _with_jumps(x: np.ndarray, jumps: np.ndarray, cand: np.ndarray, group: np.ndarray):
     """``cand`` and ``group`` with the first round's jumps added: each digit of ``x``
     set to its angles in each of ``jumps`` (a candidate of that digit's group), each
-    pair of neighbouring fingers together, and all five digits at once (the last
-    two of group -1)."""
+    pair of neighbouring fingers together, and all five digits at once (these two
+    of group -1)."""
     extra, extra_group = [], []
     for g, dofs in enumerate(GROUPS[:_DIGITS]):
         block = np.repeat(x[None], len(jumps), axis=0)

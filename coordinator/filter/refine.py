@@ -121,14 +121,22 @@ class GesturePrior:
         return self.weight * np.einsum("nkj,j->nk", dev * dev, self.inverse_variance).min(axis=1)
 
 
-def gesture_prior(dynamics=None) -> GesturePrior | None:
-    """The ``GesturePrior`` of a fitted motion model; None for a model without centres."""
+def _training_range(dynamics) -> tuple[np.ndarray, np.ndarray] | None:
+    """(centres (k, 27), pose variances (27,)) of a fitted motion model; None for others."""
     centres = getattr(dynamics, "centers_", None)
     variance = getattr(dynamics, "pose_variance_", None)
     if centres is None or variance is None:
         return None
-    return GesturePrior(np.asarray(centres, dtype=np.float64)[:, _FINGERS].copy(),
-                        1.0 / np.asarray(variance, dtype=np.float64)[_FINGERS])
+    return np.asarray(centres, dtype=np.float64), np.asarray(variance, dtype=np.float64)
+
+
+def gesture_prior(dynamics=None) -> GesturePrior | None:
+    """The ``GesturePrior`` of a fitted motion model; None for a model without centres."""
+    fitted = _training_range(dynamics)
+    if fitted is None:
+        return None
+    centres, variance = fitted
+    return GesturePrior(centres[:, _FINGERS].copy(), 1.0 / variance[_FINGERS])
 
 
 def _summed(d: np.ndarray, used: np.ndarray) -> np.ndarray:
@@ -161,11 +169,9 @@ def search_limits(dynamics=None) -> tuple[np.ndarray, np.ndarray]:
     limits, narrowed where ``dynamics`` is a fitted motion model to the range its
     training poses span (``LIMIT_SPREAD``)."""
     lower, upper = SOFT_LOWER[_ANGLES].copy(), SOFT_UPPER[_ANGLES].copy()
-    centres = getattr(dynamics, "centers_", None)
-    variance = getattr(dynamics, "pose_variance_", None)
-    if centres is not None and variance is not None:
-        c = np.asarray(centres, dtype=np.float64)[:, _ANGLES]
-        sd = np.sqrt(np.asarray(variance, dtype=np.float64)[_ANGLES])
+    fitted = _training_range(dynamics)
+    if fitted is not None:
+        c, sd = fitted[0][:, _ANGLES], np.sqrt(fitted[1][_ANGLES])
         lower = np.clip(c.min(axis=0) - LIMIT_SPREAD * sd, lower, upper)
         upper = np.clip(c.max(axis=0) + LIMIT_SPREAD * sd, lower, upper)
     return lower, upper

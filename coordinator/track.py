@@ -37,7 +37,8 @@ from common.tracks import TracksWriter
 from coordinator.filter.dynamics import PinnedDofs, make_dynamics
 from coordinator.filter.refine import ROUNDS as REFINE_ROUNDS
 from coordinator.filter.refine import SHARE as REFINE_SHARE
-from coordinator.filter.refine import gesture_prior, jump_prototypes, refine, search_limits
+from coordinator.filter.refine import (gesture_prior, jump_prototypes, keypoint_term, refine, search_limits,
+                                       summed_terms)
 from coordinator.filter.sir import Evaluator, FilterSettings, ParticleFilter
 from coordinator.progress import progress as progress_of
 
@@ -277,6 +278,13 @@ def initial_pose(seq: Sequence, frame: int, how: str, shape: HandShape,
                      f"frame in keypoints2d.json")
 
 
+def start_labels(seq: Sequence, frame: int, how: str, names: list[str]) -> np.ndarray | None:
+    """The labelled keypoints (C, 22, 3) that ``initial_pose`` fits the first frame to
+    (``how`` auto or keypoints, the frame labelled), else None."""
+    kp = seq.keypoints2d() if how in ("auto", "keypoints") else None
+    return kp.stack(frame, names) if kp is not None and frame in kp.frames else None
+
+
 def working_volume(pose0: np.ndarray) -> np.ndarray:
     """(3, 2) bounds of the hand's position: WORKING_VOLUME_HALF about the first pose's."""
     return np.stack([pose0[24:27] - WORKING_VOLUME_HALF, pose0[24:27] + WORKING_VOLUME_HALF], axis=1)
@@ -356,7 +364,8 @@ class FrameTracker:
     def __init__(self, pf: ParticleFilter, evaluator: Evaluator, settings: TrackSettings, shape: HandShape,
                  cameras: list[Camera], pose0: np.ndarray,
                  keypoints_of: Callable[[int], np.ndarray | None] | None = None,
-                 log: Callable[[str], None] = print, refine_rng: np.random.Generator | None = None):
+                 log: Callable[[str], None] = print, refine_rng: np.random.Generator | None = None,
+                 start_labels: np.ndarray | None = None):
         self.pf, self.evaluator, self.settings = pf, evaluator, settings
         # the local search's own stream (settings.refine), apart from the filter's
         self.refine_rng = refine_rng if refine_rng is not None else np.random.default_rng([settings.seed, 1])
@@ -367,6 +376,9 @@ class FrameTracker:
         self.last = np.asarray(pose0, dtype=np.float64)
         # recovery (settings.recover): the frame's labelled keypoints (C, 22, 3), or None
         self.keypoints_of = keypoints_of
+        # the first frame's labelled keypoints (C, 22, 3), where ``pose0`` is their
+        # eq. 3.2 fit: on that frame the search adds their reprojection term
+        self.start_labels = None if start_labels is None else np.asarray(start_labels, dtype=np.float64)
         self.log = log
         self.good: deque[float] = deque(maxlen=self.GOOD_WINDOW)
         self.good_pose = self.last.copy()
@@ -391,6 +403,10 @@ class FrameTracker:
             images = cut_beyond_wrist(images, self.last, self.shape, self.cameras, self.settings.wrist_cut)
         res = self.pf.step(int(frame), images, cameras_mask=mask, after_set_frame=after_set_frame)
         d_est, used = self._estimate_distances(res)
+        term = None  # eq. 3.2's term, on a frame started from its labels
+        if self.start_labels is not None:
+            term = keypoint_term(self.cameras, self.start_labels, self.shape, self.last, self.settings.gamma)
+            self.start_labels = None
         if self.settings.recover is not None:
             if not self.lost(d_est, used):
                 self.good.append(float(np.asarray(d_est)[used].mean()))
@@ -400,19 +416,36 @@ class FrameTracker:
                 self.lost_frames += 1
                 labels = self.keypoints_of(int(frame)) if self.keypoints_of is not None else None
                 if labels is not None or self.lost_frames >= self.settings.recover:
-                    res = self._restart(int(frame), images, mask, labels)
+                    res, start = self._restart(int(frame), images, mask, labels)
                     d_est, used = self._estimate_distances(res)
+                    if labels is not None:
+                        term = keypoint_term(self.cameras, labels, self.shape, start, self.settings.gamma)
         if self.settings.refine:
             # the local search about the estimate the lost test saw (refine.py): its
             # result is the frame's estimate, and a share of the next frame's particles
-            r = refine(self.evaluator.evaluate, res.estimate, used, self.refine_rng, self.settings.refine,
-                       distances=d_est, prototypes=self.prototypes, limits=self.limits, prior=self.prior)
-            if r.after < r.before:
+            objective = summed_terms(self.prior, term)
+            start, d_start = res.estimate, d_est
+            if term is not None:
+                start, d_start = self._better_start(res.estimate, d_est, term.pose, used, objective)
+            r = refine(self.evaluator.evaluate, start, used, self.refine_rng, self.settings.refine,
+                       distances=d_start, prototypes=self.prototypes, limits=self.limits, prior=objective)
+            if r.after < r.before or start is not res.estimate:
                 res.estimate = r.pose
                 self.pf.inject(r.pose, REFINE_SHARE)
                 d_est = r.distances
         self.last = res.estimate
         return Tracked(int(frame), res, d_est, used)
+
+    def _better_start(self, estimate: np.ndarray, d_est: np.ndarray, fit: np.ndarray, used: np.ndarray,
+                      objective) -> tuple[np.ndarray, np.ndarray]:
+        """(pose, its distances): the filter's estimate or the labels' fit, whichever
+        the search's objective scores lower (on the labelled first frame of the
+        foreign renderer's take the search from the estimate cannot reach the
+        fit's basin: the reprojection term is narrow)."""
+        d_fit = np.asarray(self.evaluator.evaluate(fit[None].astype(np.float32)), dtype=np.float64)[:, 0]
+        poses = np.stack([estimate, fit])
+        score = np.stack([d_est, d_fit], axis=1)[used].sum(axis=0) + objective(poses)
+        return (fit, d_fit) if score[1] < score[0] else (estimate, d_est)
 
     def _estimate_distances(self, res) -> tuple[np.ndarray, np.ndarray]:
         """The filter's estimate's distance to each camera's silhouette (for the
@@ -436,7 +469,7 @@ class FrameTracker:
         self.recoveries.append((frame, "keypoints" if labels is not None else "search"))
         self.log(f"frame {frame}: the hand was lost; the filter starts again from {how} "
                  f"({len(self.recoveries)} so far)")
-        return self.pf.step(frame, images, cameras_mask=mask)
+        return self.pf.step(frame, images, cameras_mask=mask), start
 
     def keypoints(self, tracked: Tracked) -> np.ndarray:
         """(22, 3) world keypoints of ``tracked``'s estimate."""
@@ -583,7 +616,9 @@ def run_track(seq_dir: str | Path, out: str | Path, settings: TrackSettings,
         evaluator = local_evaluator(settings, shape, cameras)
     pf = make_filter(settings, dynamics, evaluator, rng, pose0)
     keypoints_of = keypoint_source(seq, names) if settings.recover is not None else None
-    tracker = FrameTracker(pf, evaluator, settings, shape, cameras, pose0, keypoints_of, log, refine_rng)
+    labels0 = start_labels(seq, int(frames[0]), settings.init, names) if previous is None or not len(previous) \
+        else None
+    tracker = FrameTracker(pf, evaluator, settings, shape, cameras, pose0, keypoints_of, log, refine_rng, labels0)
     comparisons = 0
     first_frame = 0.0
     t0 = time.perf_counter()

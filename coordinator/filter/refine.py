@@ -60,6 +60,7 @@ rounds about a quarter of the filter's 256 x 5.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Callable
 
 import numpy as np
 
@@ -119,6 +120,67 @@ class GesturePrior:
         """(N,) the prior of each of ``poses`` (N, 27)."""
         dev = np.asarray(poses, dtype=np.float64)[:, None, _FINGERS] - self.centres[None]
         return self.weight * np.einsum("nkj,j->nk", dev * dev, self.inverse_variance).min(axis=1)
+
+
+# the labels' noise is taken as at least this (pixels), so that labels a model
+# reproduces exactly (a take of phalanx's own renderer without label noise) do
+# not make the term's weight unbounded
+MIN_LABEL_NOISE_PX = 0.1
+
+
+@dataclass
+class KeypointTerm:
+    """Eq. 3.2's reprojection term on a frame whose keypoints are labelled (the
+    frame the tracker starts from, a restart from keypoints), in the objective's
+    units: ``scale * sum_c,k w_ck |P_c(FK(x)_k) - u_ck|^2``.
+
+    The summed chamfer s enters the filter's weights as exp(-gamma s) (eq. 2.11);
+    labels with noise sigma (pixels, per keypoint) as exp(-sum w |r|^2 / (2 sigma^2)).
+    Both together, divided by gamma: s + sum w |r|^2 / (2 sigma^2 gamma), so
+    ``scale = 1 / (2 sigma^2 gamma)``, sigma the fit's own RMS residual
+    (``keypoint_term``).  ``pose`` is that fit: the search may start there."""
+
+    cameras: list
+    labels: np.ndarray  # (C, 22, 3) rows [x, y, w]
+    shape: object  # common.hand.HandShape
+    scale: float
+    pose: np.ndarray  # (27,) eq. 3.2's fit to ``labels``
+
+    def residual(self, poses: np.ndarray) -> np.ndarray:
+        """(N,) sum_c,k w_ck |P_c(FK(x)_k) - u_ck|^2 (pixels^2) of each of ``poses`` (N, 27)."""
+        from common.hand import forward_kinematics
+
+        kp = forward_kinematics(np.asarray(poses, dtype=np.float64).reshape(-1, NUM_DOF), self.shape).keypoints
+        total = np.zeros(len(kp))
+        for c, cam in enumerate(self.cameras):
+            r = cam.project(kp) - self.labels[c, :, :2]
+            total += np.einsum("nkd,nkd,k->n", r, r, np.clip(self.labels[c, :, 2], 0.0, None))
+        return total
+
+    def __call__(self, poses: np.ndarray) -> np.ndarray:
+        return self.scale * self.residual(poses)
+
+
+def keypoint_term(cameras: list, labels: np.ndarray, shape, pose: np.ndarray, gamma: float) -> KeypointTerm:
+    """The ``KeypointTerm`` of ``labels`` (C, 22, 3) about ``pose``, their eq. 3.2 fit:
+    the labels' noise is the fit's weighted RMS residual (at least ``MIN_LABEL_NOISE_PX``)."""
+    labels = np.asarray(labels, dtype=np.float64)
+    pose = np.asarray(pose, dtype=np.float64)
+    term = KeypointTerm(list(cameras), labels, shape, 1.0, pose)
+    weight = float(np.clip(labels[:, :, 2], 0.0, None).sum())
+    sigma = float(np.sqrt(term.residual(pose[None])[0] / weight)) if weight > 0 else 0.0
+    sigma = max(sigma, MIN_LABEL_NOISE_PX)
+    term.scale = 1.0 / (2.0 * sigma * sigma * float(gamma))
+    return term
+
+
+def summed_terms(*terms):
+    """One objective term (poses -> (N,)) that adds ``terms``, None among them left
+    out; None when all are."""
+    kept = [t for t in terms if t is not None]
+    if len(kept) <= 1:
+        return kept[0] if kept else None
+    return lambda poses: sum(t(poses) for t in kept)
 
 
 def _training_range(dynamics) -> tuple[np.ndarray, np.ndarray] | None:
@@ -200,7 +262,7 @@ def refine(evaluate, pose: np.ndarray, used: np.ndarray, rng: np.random.Generato
            rounds: int = ROUNDS, distances: np.ndarray | None = None,
            prototypes: np.ndarray | None = None,
            limits: tuple[np.ndarray, np.ndarray] | None = None,
-           prior: GesturePrior | None = None) -> Refined:
+           prior: Callable[[np.ndarray], np.ndarray] | None = None) -> Refined:
     """The local search of this module's docstring about ``pose`` (27,).
 
     ``evaluate``: (N, 27) float32 -> (C, N) distances for the frame the
@@ -209,7 +271,8 @@ def refine(evaluate, pose: np.ndarray, used: np.ndarray, rng: np.random.Generato
     first round's candidates); ``prototypes`` (K, 27): hand poses whose digits
     the first round also jumps to (``_with_jumps``; their global pose and palm
     fold are not used); ``limits``: the finger angles' box (default: the soft
-    limits); ``prior``: added to the summed distance of every pose it compares.
+    limits); ``prior``: poses (N, 27) -> (N,), added to the summed distance of
+    every pose it compares (``GesturePrior``, ``KeypointTerm``, ``summed_terms``).
     """
     x = np.array(pose, dtype=np.float64)
     if x.shape != (NUM_DOF,):

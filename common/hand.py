@@ -259,8 +259,25 @@ class Skeleton:
     palm_radius: float
 
 
+def _joint_rotations(axes: np.ndarray, angles_deg: np.ndarray) -> np.ndarray:
+    """``axis_angle_matrices`` for many axes at once: rotations (N, A, 3, 3) about
+    unit ``axes`` (A, 3) by ``angles_deg`` (N, A), element by element the same
+    operations (Rodrigues' I + sin(a) K + (1 - cos(a)) K^2)."""
+    u = np.asarray(axes, dtype=np.float64)
+    u = u / np.sqrt(u[:, 0] * u[:, 0] + u[:, 1] * u[:, 1] + u[:, 2] * u[:, 2])[:, None]
+    x, y, z = u[:, 0], u[:, 1], u[:, 2]
+    K = np.zeros((len(u), 3, 3))
+    K[:, 0, 1], K[:, 0, 2], K[:, 1, 0] = -z, y, z
+    K[:, 1, 2], K[:, 2, 0], K[:, 2, 1] = -x, -y, x
+    a = np.radians(np.asarray(angles_deg, dtype=np.float64))
+    s = np.sin(a)[..., None, None]
+    c = np.cos(a)[..., None, None]
+    return _EYE3 + s * K + (1 - c) * (K @ K)
+
+
 def forward_kinematics(poses: np.ndarray, shape: HandShape) -> Skeleton:
-    """Skeleton of poses (N, 27) or (27,) for ``shape`` (batched numpy)."""
+    """Skeleton of poses (N, 27) or (27,) for ``shape`` (batched numpy): the five
+    digits' chains side by side, (N, 5) stacks of 3 x 3 rotations."""
     p = check_poses(poses)
     p = np.atleast_2d(p).astype(np.float64)
     n = len(p)
@@ -268,29 +285,31 @@ def forward_kinematics(poses: np.ndarray, shape: HandShape) -> Skeleton:
     pos = p[:, 24:27]
     # about an axis through the thumb base; a hand without the joint stays unfolded
     fold = axis_angle_matrices(shape.fold_axis, p[:, PALM_FOLD] if shape.fold else np.zeros(n))
+    # every joint's rotation in its digit's frame: [d, j] turns about axes[d, j] by pose value 4 d + j
+    A = _joint_rotations(shape.axes.reshape(20, 3), p[:, :20]).reshape(n, 5, 4, 3, 3)
+    rest = np.stack([_rodrigues(np.radians(r)) for r in shape.rest_rotation])
+    base = np.broadcast_to(shape.bases, (n, 5, 3)).copy()
+    R = np.broadcast_to(rest, (n, 5, 3, 3)).copy()
+    # palm fold (digits 2-4): R_fold (x - c) + c, and the digit frame turns with it
+    c = shape.bases[0]
+    base[:, 2:] = np.einsum("nij,ndj->ndi", fold, base[:, 2:] - c) + c
+    R[:, 2:] = fold[:, None] @ R[:, 2:]
+    # abduction, then the first flexion; each phalanx runs along its frame's y
+    R = R @ A[:, :, 3] @ A[:, :, 0]
     kp_local = np.zeros((n, 22, 3))
     seg_local = np.zeros((n, 15, 2, 3))
-    y = np.array([0.0, 1.0, 0.0])
-    for d in range(5):
-        base = np.broadcast_to(shape.bases[d], (n, 3)).copy()
-        R = np.broadcast_to(_rodrigues(np.radians(shape.rest_rotation[d])), (n, 3, 3))
-        if d >= 2:
-            # palm fold: R_fold (x - c) + c, and the digit frame turns with it
-            c = shape.bases[0]
-            base = np.einsum("nij,nj->ni", fold, base - c) + c
-            R = fold @ R
-        q = p[:, 4 * d:4 * d + 4]
-        R = R @ axis_angle_matrices(shape.axes[d, 3], q[:, 3]) @ axis_angle_matrices(shape.axes[d, 0], q[:, 0])
-        kp_local[:, 4 * d] = base
-        joint = base
-        for s in range(3):
-            if s > 0:
-                R = R @ axis_angle_matrices(shape.axes[d, s], q[:, s])
-            nxt = joint + (R @ y) * shape.lengths[d, s]
-            seg_local[:, 3 * d + s, 0] = joint
-            seg_local[:, 3 * d + s, 1] = nxt
-            kp_local[:, 4 * d + s + 1] = nxt
-            joint = nxt
+    kp_digits = kp_local[:, :20].reshape(n, 5, 4, 3)
+    seg_digits = seg_local.reshape(n, 5, 3, 2, 3)
+    kp_digits[:, :, 0] = base
+    joint = base
+    for s in range(3):
+        if s > 0:
+            R = R @ A[:, :, s]
+        nxt = joint + R[..., 1] * shape.lengths[None, :, s, None]
+        seg_digits[:, :, s, 0] = joint
+        seg_digits[:, :, s, 1] = nxt
+        kp_digits[:, :, s + 1] = nxt
+        joint = nxt
     kp_local[:, 20] = shape.wrist[0]
     kp_local[:, 21] = shape.wrist[1]
     # palm polygons (2.4.1): wrist points to index and little MCPs; index MCP,

@@ -173,3 +173,45 @@ def test_a_hand_without_the_fold_joint_ignores_the_pose_fold(tmp_path):
     with pytest.raises(FormatError) as e:
         HandShape.load(tmp_path / "bad.toml")
     assert e.value.field == "fold"
+
+
+@pytest.mark.parametrize("fold", [True, False])
+def test_batched_chains_equal_one_pose_one_joint_at_a_time(fold):
+    """The five digits' chains computed side by side, held to each pose's chain
+    built joint by joint with scipy's rotations (eq. 2.1's product of joint
+    rotations along each digit)."""
+    from scipy.spatial.transform import Rotation
+
+    shape = HandShape.default()
+    shape.fold = fold
+    rng = np.random.default_rng(4)
+    poses = rng.uniform(-60, 60, (6, 27))
+    poses[:, 24:] = rng.normal(0, 10, (6, 3))
+    got = forward_kinematics(poses, shape).keypoints
+
+    def turn(axis, deg):
+        a = np.asarray(axis, dtype=float)
+        return Rotation.from_rotvec(np.radians(deg) * a / np.linalg.norm(a)).as_matrix()
+
+    for p, kp in zip(poses, got):
+        R_hand = Rotation.from_euler("ZYX", p[[23, 22, 21]], degrees=True).as_matrix()
+        fold_R = turn(shape.fold_axis, p[20] if fold else 0.0)
+        for d in range(5):
+            rv = np.radians(shape.rest_rotation[d])
+            R = Rotation.from_rotvec(rv).as_matrix() if np.linalg.norm(rv) > 1e-12 else np.eye(3)
+            base = shape.bases[d].astype(float)
+            if d >= 2:
+                base = fold_R @ (base - shape.bases[0]) + shape.bases[0]
+                R = fold_R @ R
+            q = p[4 * d:4 * d + 4]
+            R = R @ turn(shape.axes[d, 3], q[3]) @ turn(shape.axes[d, 0], q[0])
+            joint = base
+            expected = [joint]
+            for s in range(3):
+                if s:
+                    R = R @ turn(shape.axes[d, s], q[s])
+                joint = joint + R[:, 1] * shape.lengths[d, s]
+                expected.append(joint)
+            world = np.stack(expected) @ R_hand.T + p[24:27]
+            np.testing.assert_allclose(kp[4 * d:4 * d + 4], world, atol=1e-9)
+        np.testing.assert_allclose(kp[20:22], shape.wrist @ R_hand.T + p[24:27], atol=1e-9)

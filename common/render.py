@@ -129,19 +129,26 @@ def _segment_distance(x: np.ndarray, y: np.ndarray, a: np.ndarray, b: np.ndarray
 
 
 def _polygon_signed_distance(x: np.ndarray, y: np.ndarray, vertices: np.ndarray) -> np.ndarray:
-    """Signed distance to a closed polygon, negative inside (even-odd rule)."""
-    distance = np.full(x.shape, np.inf)
-    inside = np.zeros(x.shape, dtype=bool)
-    n = len(vertices)
-    for i in range(n):
-        a, b = vertices[i], vertices[(i + 1) % n]
-        distance = np.minimum(distance, _segment_distance(x, y, a, b))
+    """Signed distance to a closed polygon, negative inside (even-odd rule).
+
+    Every edge at once, (n,) + x.shape: the same operations a point and edge as
+    ``_segment_distance``, and a minimum and a parity, which no order changes."""
+    v = np.asarray(vertices, dtype=np.float64)
+    a, b = v, np.roll(v, -1, axis=0)
+    ab = b - a
+    length2 = np.array([float(e @ e) for e in ab])  # as _segment_distance takes it
+    shape = (len(v),) + (1,) * np.ndim(x)
+    ax, ay, bx, by = (c.reshape(shape) for c in (a[:, 0], a[:, 1], b[:, 0], b[:, 1]))
+    abx, aby, l2 = ab[:, 0].reshape(shape), ab[:, 1].reshape(shape), length2.reshape(shape)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = np.clip(((x - ax) * abx + (y - ay) * aby) / l2, 0.0, 1.0)
+        t = np.where(l2 > 0.0, t, 0.0)  # a point segment has t* = 0
+        distance = np.hypot(x - (ax + t * abx), y - (ay + t * aby)).min(axis=0)
         # a crossing of the ray to +x; the half-open test skips horizontal and
         # zero-length edges and counts a vertex on the ray once
-        straddles = (a[1] > y) != (b[1] > y)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            x_cross = a[0] + (y - a[1]) * (b[0] - a[0]) / (b[1] - a[1])
-        inside ^= straddles & (x < x_cross)
+        straddles = (ay > y) != (by > y)
+        x_cross = ax + (y - ay) * (bx - ax) / (by - ay)
+    inside = np.logical_xor.reduce(straddles & (x < x_cross), axis=0)
     return np.where(inside, -distance, distance)
 
 

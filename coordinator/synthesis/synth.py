@@ -228,6 +228,38 @@ def _hand_box(caps: np.ndarray, polys: np.ndarray, poly_r: np.ndarray, size: tup
     return max(x0, 0), max(y0, 0), min(x1, W - 1), min(y1, H - 1)
 
 
+def _capsules_into(local: np.ndarray, caps: np.ndarray) -> None:
+    """``local`` (h, w) |= each capsule's R_i < 0 over the pixels of its own box,
+    all capsules' pixels in one flat batch: the same float operations a pixel as
+    ``_segment_distance`` (render_sdf's), so the same R_i to the bit."""
+    h, w = local.shape
+    a, b, r = caps[:, 0:2], caps[:, 2:4], caps[:, 4]
+    lo = np.floor(np.minimum(a, b) - r[:, None] - 1).astype(int)
+    hi = np.ceil(np.maximum(a, b) + r[:, None] + 1).astype(int)
+    u0, v0 = np.maximum(lo[:, 0], 0), np.maximum(lo[:, 1], 0)
+    u1, v1 = np.minimum(hi[:, 0], w - 1), np.minimum(hi[:, 1], h - 1)
+    bw, bh = np.maximum(u1 - u0 + 1, 0), np.maximum(v1 - v0 + 1, 0)
+    counts = bw * bh
+    total = int(counts.sum())
+    if not total:
+        return
+    # each pixel's capsule and its place in that capsule's box
+    owner = np.repeat(np.arange(len(caps)), counts)
+    k = np.arange(total) - np.repeat(np.cumsum(counts) - counts, counts)
+    bw_o = bw[owner]
+    x = (u0[owner] + k % bw_o).astype(np.float64)
+    y = (v0[owner] + k // bw_o).astype(np.float64)
+    ab = b - a
+    length2 = np.array([float(v @ v) for v in ab])  # as _segment_distance takes it
+    ax, ay, abx, aby = a[owner, 0], a[owner, 1], ab[owner, 0], ab[owner, 1]
+    l2 = length2[owner]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = np.clip(((x - ax) * abx + (y - ay) * aby) / l2, 0.0, 1.0)
+    t[l2 == 0.0] = 0.0  # a point segment has t* = 0
+    inside = np.hypot(x - (ax + t * abx), y - (ay + t * aby)) - r[owner] < 0
+    local[y[inside].astype(int), x[inside].astype(int)] = True
+
+
 def rasterize(caps: np.ndarray, polys: np.ndarray, poly_r: np.ndarray, size: tuple[int, int]) -> np.ndarray:
     """Silhouette (H, W) bool of one candidate in one camera: ``render_field(...) < 0``
     to the bit, each primitive's R_i evaluated only in its own box (R < 0 needs
@@ -258,11 +290,7 @@ def rasterize(caps: np.ndarray, polys: np.ndarray, poly_r: np.ndarray, size: tup
         where = (slice(v0, v1 + 1), slice(u0, u1 + 1))
         return where, grid_x[where], grid_y[where]
 
-    for ax, ay, bx, by, r in np.asarray(c, dtype=np.float64):
-        b = box(np.array([[ax, ay], [bx, by]]), r)
-        if b is not None:
-            where, x, y = b
-            local[where] |= _segment_distance(x, y, np.array([ax, ay]), np.array([bx, by])) - r < 0
+    _capsules_into(local, np.asarray(c, dtype=np.float64))
     for vertices, r in zip(np.asarray(polys - off, dtype=np.float64), np.asarray(poly_r, dtype=np.float64)):
         b = box(vertices, r)
         if b is not None:

@@ -53,6 +53,14 @@ cluster centre (the training take's gestures), so that among poses the
 chamfer scores alike it takes the one nearest a gesture. On the foreign take's
 seeds 0 / 2 it took frames under 2.5 cm from 90.9 / 86.9 % to 99.4 / 99.4 %.
 
+On the frame the tracker starts from labelled keypoints (the first, a restart
+from keypoints) the objective also holds their reprojection error
+(``KeypointTerm``, eq. 3.2, weighted as a likelihood beside eq. 2.11's), and
+the search starts from their fit where that scores lower: on the foreign
+renderer's first frame the silhouettes alone pulled the estimate 0.12-0.20 cm
+from the truth where the fit is 0.117 (seeds 0-4); with the term it stays at
+the fit on every seed.
+
 One round costs ``len(GROUPS) * SAMPLES + 1`` evaluations (113), the first
 ``9 * K`` more for K prototypes (54 with a three-cluster motion model); three
 rounds about a quarter of the filter's 256 x 5.

@@ -22,7 +22,6 @@ from dataclasses import asdict, dataclass, fields
 from typing import Any
 
 import numpy as np
-from scipy import ndimage
 
 NUM_CAPSULES = 15
 NUM_POLYGONS = 2
@@ -207,6 +206,8 @@ def camera_distance_transform(sil: np.ndarray, penalty: float | None = None) -> 
     if not sil.any():
         value = empty_penalty((width, height)) if penalty is None else float(penalty)
         return np.full(sil.shape, value, dtype=np.float32)
+    from scipy import ndimage  # here: the worker and the CLI start without scipy's half second
+
     return ndimage.distance_transform_edt(~sil).astype(np.float32)
 
 

@@ -124,7 +124,6 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-from scipy import ndimage
 
 from .atomic import atomic_write_bytes
 from .errors import FormatError
@@ -462,6 +461,8 @@ class SkinSegmenter:
         o = other.reshape(BINS, BINS, BINS).astype(np.float64)
         total_s, total_o = s.sum(), o.sum()
         if self.smoothing > 0:
+            from scipy import ndimage
+
             s = ndimage.gaussian_filter(s, self.smoothing, mode="constant")
             o = ndimage.gaussian_filter(o, self.smoothing, mode="constant")
         prior = total_s / max(total_s + total_o, 1.0)
@@ -580,6 +581,8 @@ class SkinSegmenter:
         if sup is None:
             skin, other = self._counts(camera)
             seen = ((skin + other) > 0).reshape(BINS, BINS, BINS)
+            from scipy import ndimage
+
             sup = ndimage.maximum_filter(seen, size=3, mode="constant").reshape(-1)
             self._support[camera] = sup
         return sup

@@ -63,6 +63,16 @@ def test_help_imports_no_heavy_module(argv):
     assert not loaded & set(HEAVY), sorted(loaded & set(HEAVY))
 
 
+def test_a_worker_starts_without_scipy_sklearn_or_matplotlib():
+    # a CUDA worker takes its distance transforms on the device: scipy (half a
+    # second of start-up) is loaded only where a host transform is taken
+    code = "import sys, worker.server\nprint('MODULES', ' '.join(sorted({m.split('.')[0] for m in sys.modules})))"
+    r = _python("-c", code)
+    assert r.returncode == 0, r.stderr
+    loaded = set(r.stdout.rsplit("MODULES", 1)[1].split())
+    assert not loaded & {"scipy", "sklearn", "matplotlib"}, sorted(loaded & {"scipy", "sklearn", "matplotlib"})
+
+
 def test_every_command_loads_and_names_its_module():
     from coordinator.cli import COMMANDS
 

@@ -16,7 +16,6 @@ import zipfile
 from typing import Mapping, Sequence
 
 import numpy as np
-from sklearn.svm import SVC
 
 from common.pose import DOF_NAMES, NUM_DOF, NUM_KEYPOINTS, WRAP_MASK, wrap_degrees
 
@@ -91,6 +90,8 @@ class GestureClassifier:
             v = float(getattr(self, name))
             if not math.isfinite(v) or v <= 0:
                 raise ValueError(f"{name}: expected a finite value > 0, got {getattr(self, name)!r}")
+        from sklearn.svm import SVC  # here: scoring keypoints needs no scikit-learn (2-3 s to import)
+
         self.svc_ = SVC(
             kernel="rbf", gamma=float(self.gamma), C=float(self.C), decision_function_shape="ovo"
         ).fit(X, y)

@@ -141,13 +141,22 @@ def test_transport_bench_times_real_round_trips(tmp_path) -> None:
     report = _bench_report(tmp_path, ["--transport", "--quick", "--particles", "64", "--cameras", "3"])
     assert report["mode"] == "transport"
     rows = report["transport"]["round_trips"]
-    assert [(r["work_ms"] > 0, r["transport"], r["spin_ms"] > 0) for r in rows] == [
-        (w, t, s) for w in (False, True) for t in ("tcp", "ipc") for s in (False, True)]
+    assert [(r["raw"], r["work_ms"] > 0, r["transport"], r["spin_ms"] > 0) for r in rows] == [
+        (False, w, t, s) for w in (False, True) for t in ("tcp", "ipc") for s in (False, True)] + [
+        (True, False, t, False) for t in ("tcp", "ipc")]
+    # the bytes of an EVAL of 64 poses and its RESULT for 3 cameras: the header and the arrays
+    from common.protocol import Eval, Result, encode
+
+    sizes = [sum(memoryview(f).nbytes for f in encode(m, "bench")) for m in (
+        Eval(1, 0, (0, 1, 2), 0, np.zeros((64, 27), np.float32)),
+        Result(1, 0, (0, 1, 2), 0, np.zeros((3, 64), np.float32)))]
+    assert sizes[0] > 64 * 27 * 4 and sizes[1] > 3 * 64 * 4
     for r in rows:
         assert r["poses"] == 64 and r["cameras"] == 3 and r["round_trips"] == 30
-        # a round trip through another process costs more than the codec alone
+        assert [r["bytes_out"], r["bytes_back"]] == sizes
         assert 0 < r["p10_us"] <= r["median_us"] <= r["p90_us"]
-        assert r["median_us"] > report["transport"]["codec_us"] > 0
+        if not r["raw"]:  # a round trip through another process costs more than the codec alone
+            assert r["median_us"] > report["transport"]["codec_us"] > 0
     assert CliRunner().invoke(bench, ["--transport", "--end-to-end"]).exit_code != 0
     zero = CliRunner().invoke(bench, ["--transport", "--spin-ms", "0"])
     assert zero.exit_code != 0 and "window > 0" in zero.output

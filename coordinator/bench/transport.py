@@ -8,8 +8,10 @@ go to sleep); the rows give the round trip less that work, so what is timed
 is the transport alone (encode, ZeroMQ, the wake-ups of both processes,
 decode), for TCP on the loopback and IPC, with both sides blocking in
 ``poll`` or spinning first (``common.netpoll``).  The in-process encode +
-decode of the same two messages is timed too, so the rest is ZeroMQ and the
-scheduler.
+decode of the same two messages is timed too, and so is the floor: the same
+bytes sent and answered through the same sockets, both sides blocking in
+``recv``, with no codec and no poller (``raw`` rows), so that what phalanx
+adds reads off beside what ZeroMQ and the scheduler cost on the machine.
 """
 from __future__ import annotations
 
@@ -18,6 +20,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass
 
 import numpy as np
@@ -41,9 +44,35 @@ class TransportResult:
     median_us: float
     p10_us: float
     p90_us: float
+    bytes_out: int = 0  # an EVAL's frames, and its RESULT's
+    bytes_back: int = 0
+    raw: bool = False  # the floor: the same bytes, no codec, no poller
 
     def to_dict(self) -> dict:
         return asdict(self)
+
+
+def _result_frames(poses: int, cameras: int) -> list:
+    """A RESULT of zeros for ``poses`` poses and ``cameras`` cameras, encoded."""
+    return encode(Result(1, 0, tuple(range(cameras)), 0, np.zeros((cameras, poses), dtype=np.float32)), SESSION)
+
+
+def serve_raw(endpoint: str, poses: int, cameras: int) -> int:
+    """The floor's stand-in: answer every message of two or more frames with a
+    RESULT's frames encoded once, blocking in ``recv``; a one-frame message ends it."""
+    ctx = zmq.Context()
+    sock = ctx.socket(zmq.DEALER)
+    sock.setsockopt(zmq.LINGER, 0)
+    sock.connect(endpoint)
+    reply = _result_frames(poses, cameras)
+    try:
+        sock.send(b"ready")
+        while len(sock.recv_multipart(copy=False)) > 1:
+            sock.send_multipart(reply, copy=False)
+        return 0
+    finally:
+        sock.close(0)
+        ctx.term()
 
 
 def serve(endpoint: str, spin_s: float, work_s: float = 0.0) -> int:
@@ -93,10 +122,11 @@ def _codec_us(poses: np.ndarray, cameras: int, repeats: int) -> float:
     return float(np.median(times) * 1e6)
 
 
-def round_trips(transport: str, spin_s: float, poses: np.ndarray, cameras: int, repeats: int,
-                work_s: float = 0.0, warmup: int = 50) -> TransportResult:
-    """``repeats`` timed EVAL -> RESULT round trips to a fresh stand-in worker
-    that works ``work_s`` on each; the times are less that work."""
+@contextmanager
+def _stand_in(transport: str, *args: str):
+    """(ROUTER socket, its poller, the stand-in's routing id): a child process
+    ``python -m coordinator.bench.transport ENDPOINT *args`` connected to a fresh
+    socket over ``transport``; the child is reaped (or killed) on the way out."""
     with tempfile.TemporaryDirectory(prefix="phalanx-transport-") as tmp:
         ctx = zmq.Context()
         sock = ctx.socket(zmq.ROUTER)
@@ -108,28 +138,13 @@ def round_trips(transport: str, spin_s: float, poses: np.ndarray, cameras: int, 
         else:
             raise ValueError(f"transport: expected tcp or ipc, got {transport!r}")
         endpoint = sock.getsockopt(zmq.LAST_ENDPOINT).decode()
-        child = subprocess.Popen([sys.executable, "-m", "coordinator.bench.transport", endpoint, str(spin_s),
-                                  str(work_s)])
+        child = subprocess.Popen([sys.executable, "-m", "coordinator.bench.transport", endpoint, *args])
         poller = zmq.Poller()
         poller.register(sock, zmq.POLLIN)
         try:
             if not poll(poller, 60.0):
                 raise RuntimeError(f"the stand-in worker did not connect to {endpoint} within 60 s")
-            ident = sock.recv_multipart()[0]
-            cams = tuple(range(cameras))
-            times = []
-            for i in range(warmup + repeats):
-                t0 = time.perf_counter()
-                sock.send_multipart([ident, *encode(Eval(i + 1, 0, cams, 0, poses), SESSION)], copy=False)
-                if not poll(poller, 10.0, spin_s):
-                    raise RuntimeError(f"no RESULT from the stand-in worker within 10 s ({transport})")
-                frames = sock.recv_multipart(copy=False)
-                _, res = decode(frames[1:])
-                if not isinstance(res, Result) or res.req != i + 1:
-                    raise RuntimeError(f"unexpected reply {res!r}")
-                if i >= warmup:
-                    times.append(time.perf_counter() - t0 - work_s)
-            sock.send_multipart([ident, *encode(Bye("bench over"), SESSION)])
+            yield sock, poller, sock.recv_multipart()[0]
             child.wait(10)
         finally:
             if child.poll() is None:
@@ -137,9 +152,56 @@ def round_trips(transport: str, spin_s: float, poses: np.ndarray, cameras: int, 
                 child.wait()
             sock.close(0)
             ctx.term()
+
+
+def _result(transport: str, spin_s: float, work_s: float, poses: np.ndarray, cameras: int,
+            times: list[float], raw: bool = False) -> TransportResult:
     us = np.asarray(times) * 1e6
-    return TransportResult(transport, spin_s * 1e3, work_s * 1e3, poses.shape[0], cameras, repeats,
-                           float(np.median(us)), float(np.percentile(us, 10)), float(np.percentile(us, 90)))
+    size = lambda frames: sum(memoryview(f).nbytes for f in frames)  # noqa: E731
+    return TransportResult(transport, spin_s * 1e3, work_s * 1e3, poses.shape[0], cameras, len(times),
+                           float(np.median(us)), float(np.percentile(us, 10)), float(np.percentile(us, 90)),
+                           size(encode(Eval(1, 0, tuple(range(cameras)), 0, poses), SESSION)),
+                           size(_result_frames(poses.shape[0], cameras)), raw)
+
+
+def round_trips(transport: str, spin_s: float, poses: np.ndarray, cameras: int, repeats: int,
+                work_s: float = 0.0, warmup: int = 50) -> TransportResult:
+    """``repeats`` timed EVAL -> RESULT round trips to a fresh stand-in worker
+    that works ``work_s`` on each; the times are less that work."""
+    cams = tuple(range(cameras))
+    times = []
+    with _stand_in(transport, str(spin_s), str(work_s)) as (sock, poller, ident):
+        for i in range(warmup + repeats):
+            t0 = time.perf_counter()
+            sock.send_multipart([ident, *encode(Eval(i + 1, 0, cams, 0, poses), SESSION)], copy=False)
+            if not poll(poller, 10.0, spin_s):
+                raise RuntimeError(f"no RESULT from the stand-in worker within 10 s ({transport})")
+            frames = sock.recv_multipart(copy=False)
+            _, res = decode(frames[1:])
+            if not isinstance(res, Result) or res.req != i + 1:
+                raise RuntimeError(f"unexpected reply {res!r}")
+            if i >= warmup:
+                times.append(time.perf_counter() - t0 - work_s)
+        sock.send_multipart([ident, *encode(Bye("bench over"), SESSION)])
+    return _result(transport, spin_s, work_s, poses, cameras, times)
+
+
+def raw_round_trips(transport: str, poses: np.ndarray, cameras: int, repeats: int,
+                    warmup: int = 50) -> TransportResult:
+    """The floor: ``repeats`` round trips of an EVAL's frames (encoded once) and a
+    RESULT's, through the same sockets as ``round_trips``, both sides blocking
+    in ``recv``, nothing encoded, decoded or polled."""
+    out = encode(Eval(1, 0, tuple(range(cameras)), 0, poses), SESSION)
+    times = []
+    with _stand_in(transport, "raw", str(poses.shape[0]), str(cameras)) as (sock, _, ident):
+        for i in range(warmup + repeats):
+            t0 = time.perf_counter()
+            sock.send_multipart([ident, *out], copy=False)
+            sock.recv_multipart(copy=False)
+            if i >= warmup:
+                times.append(time.perf_counter() - t0)
+        sock.send_multipart([ident, b"bye"])
+    return _result(transport, 0.0, 0.0, poses, cameras, times, raw=True)
 
 
 def run_transport(poses: int = 1024, cameras: int = 5, repeats: int = 500, spin_ms: float = 5.0,
@@ -157,8 +219,15 @@ def run_transport(poses: int = 1024, cameras: int = 5, repeats: int = 500, spin_
                 how = f"spinning {spin * 1e3:g} ms" if spin else "blocking"
                 log(f"  worker busy {work:g} ms  {transport:<4} {how:<16} round trip less the work: median "
                     f"{r.median_us:7.0f} us (10%: {r.p10_us:.0f}, 90%: {r.p90_us:.0f}; {repeats} trips)")
+    for transport in ("tcp", "ipc"):
+        r = raw_round_trips(transport, p, cameras, repeats)
+        out["round_trips"].append(r.to_dict())
+        log(f"  floor: ZeroMQ alone  {transport:<4} blocking         the same {r.bytes_out:,} + {r.bytes_back:,} "
+            f"bytes: median {r.median_us:7.0f} us (10%: {r.p10_us:.0f}, 90%: {r.p90_us:.0f}; {repeats} trips)")
     return out
 
 
 if __name__ == "__main__":
+    if sys.argv[2] == "raw":
+        sys.exit(serve_raw(sys.argv[1], int(sys.argv[3]), int(sys.argv[4])))
     sys.exit(serve(sys.argv[1], float(sys.argv[2]), float(sys.argv[3])))

@@ -405,7 +405,7 @@ class FrameTracker:
         d_est, used = self._estimate_distances(res)
         term = None  # eq. 3.2's term, on a frame started from its labels
         if self.start_labels is not None:
-            term = keypoint_term(self.cameras, self.start_labels, self.shape, self.last, self.settings.gamma)
+            term = self._labels_term(self.start_labels, self.last)
             self.start_labels = None
         if self.settings.recover is not None:
             if not self.lost(d_est, used):
@@ -419,7 +419,7 @@ class FrameTracker:
                     res, start = self._restart(int(frame), images, mask, labels)
                     d_est, used = self._estimate_distances(res)
                     if labels is not None:
-                        term = keypoint_term(self.cameras, labels, self.shape, start, self.settings.gamma)
+                        term = self._labels_term(labels, start)
         if self.settings.refine:
             # the local search about the estimate the lost test saw (refine.py): its
             # result is the frame's estimate, and a share of the next frame's particles
@@ -435,6 +435,13 @@ class FrameTracker:
                 d_est = r.distances
         self.last = res.estimate
         return Tracked(int(frame), res, d_est, used)
+
+    def _labels_term(self, labels: np.ndarray, fit: np.ndarray):
+        """The search's reprojection term of ``labels`` about their fit ``fit`` (None
+        without a search: the filter's weights are the silhouettes' alone)."""
+        if not self.settings.refine:
+            return None
+        return keypoint_term(self.cameras, labels, self.shape, fit, self.settings.gamma)
 
     def _better_start(self, estimate: np.ndarray, d_est: np.ndarray, fit: np.ndarray, used: np.ndarray,
                       objective) -> tuple[np.ndarray, np.ndarray]:

@@ -16,8 +16,15 @@ from typing import Callable
 
 
 
-def run_demo(out_dir: str | None = None, seed: int = 0, particles: int = 128, repeat: int = 3,
-             transitions: int = 12, gamma: float = 6.0, image_size: int = 128, echo: Callable[[str], None] = print) -> dict:
+# the demo's filter and search: 128 x 2 and one round of the local search keep it within
+# 45 s warm on a 2-core machine (38-44 s, 99.6-100% of frames under 2.5); the tracker's
+# defaults (3 rounds) took 63-65 s there, the seed's filter alone (128 x 3) 39-42 s at 88.8%
+DEMO_PARTICLES, DEMO_REPEAT, DEMO_REFINE = 128, 2, 1
+
+
+def run_demo(out_dir: str | None = None, seed: int = 0, particles: int = DEMO_PARTICLES,
+             repeat: int = DEMO_REPEAT, transitions: int = 12, gamma: float = 6.0, image_size: int = 128,
+             echo: Callable[[str], None] = print, refine: int = DEMO_REFINE) -> dict:
     from common.camera import load_calibration
     from common.sequence import Sequence
 
@@ -56,7 +63,7 @@ def run_demo(out_dir: str | None = None, seed: int = 0, particles: int = 128, re
     echo(f"trained the motion model (k=3, {len(truth.poses)} poses) and the classifier "
          f"({len(y)} labelled poses)")
     settings = TrackSettings(model="motion", motion_model=str(root / "motion.npz"), particles=particles,
-                             repeat=repeat, gamma=gamma, seed=seed, init="keypoints")
+                             repeat=repeat, gamma=gamma, seed=seed, init="keypoints", refine=refine)
     summary = run_track(test_dir, root / "tracks.npz", settings, log=echo)
     echo(summary.line())
     report = evaluate_files(str(root / "tracks.npz"), str(test_dir), str(root / "classifier.npz"))

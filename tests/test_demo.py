@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from common.sequence import Sequence
-from coordinator.demo import run_demo
+from coordinator.demo import DEMO_PARTICLES, DEMO_REFINE, DEMO_REPEAT, run_demo
 from coordinator.synthesis.synth import SynthSettings, synthesize
 
 
@@ -27,4 +27,19 @@ def test_small_demo_makes_every_product(tmp_path):
     assert len(Sequence.open(root / "train").info.frames) > len(mine.info.frames)
     assert any("beside the training take" in line for line in lines)
     assert report["n_frames"] == len(mine.info.frames) and report["complete"]
+    # the demo's tracking runs its own rounds of the local search
+    from common.tracks import load_tracks
+
+    assert load_tracks(root / "tracks.npz").settings["refine"] == DEMO_REFINE
     assert 0.0 <= report["classification"]["accuracy"] <= 1.0
+
+
+def test_the_demo_commands_defaults_are_the_modules():
+    import click
+
+    from coordinator.cli import main
+
+    cmd = main.get_command(click.Context(main), "demo")
+    defaults = {p.name: p.default for p in cmd.params}
+    assert (defaults["particles"], defaults["repeat"], defaults["refine"]) == (DEMO_PARTICLES, DEMO_REPEAT,
+                                                                             DEMO_REFINE)

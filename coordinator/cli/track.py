@@ -365,14 +365,17 @@ def evaluate(tracks, seq, classifier, threshold, json_out, plot):
               help="Random seed of the sequences, the training and the filter.")
 @click.option("--particles", type=click.IntRange(1), default=128, show_default=True,
               help="Particles of the filter.")
-@click.option("--repeat", type=click.IntRange(1), default=3, show_default=True,
+@click.option("--repeat", type=click.IntRange(1), default=2, show_default=True,
               help="Filter iterations per frame.")
+@click.option("--refine", type=click.IntRange(0), default=1, show_default=True,
+              help="Rounds of the local search about each frame's estimate (phalanx track's default is 3; "
+                   "0: the seed's filter alone).")
 @click.option("--transitions", type=click.IntRange(6), default=12, show_default=True,
               help="Transitions of the test sequence (the training one has 3x as many).")
 @click.option("--gamma", type=click.FloatRange(0, min_open=True), default=6.0, show_default=True,
               help="Likelihood scale; at 128-pixel images the seed's 0.5 leaves the weights nearly uniform.")
 @friendly(warp=True)
-def demo(out_dir, seed, particles, repeat, transitions, gamma):
+def demo(out_dir, seed, particles, repeat, refine, transitions, gamma):
     """Synthesise, train, track and evaluate, end to end, with a contact sheet.
 
     Without --out everything goes to a new folder under the system's temporary
@@ -387,4 +390,4 @@ def demo(out_dir, seed, particles, repeat, transitions, gamma):
         out_dir = tempfile.mkdtemp(prefix="phalanx-demo-")
         click.echo(f"writing to a temporary folder: {out_dir} (kept; --out DIR chooses the folder)")
     run_demo(out_dir, seed=seed, particles=particles, repeat=repeat, transitions=transitions,
-             gamma=gamma, echo=click.echo)
+             gamma=gamma, echo=click.echo, refine=refine)

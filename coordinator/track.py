@@ -407,6 +407,9 @@ class FrameTracker:
         if self.start_labels is not None:
             term = self._labels_term(self.start_labels, self.last)
             self.start_labels = None
+            if term is not None:
+                self.log(f"frame {frame}: the search keeps its labelled keypoints (eq. 3.2's term, the labels' "
+                         f"noise taken as {term.noise_px:.2f} px)")
         if self.settings.recover is not None:
             if not self.lost(d_est, used):
                 self.good.append(float(np.asarray(d_est)[used].mean()))

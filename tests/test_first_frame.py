@@ -60,6 +60,7 @@ def test_the_term_is_eq_3_2s_weighted_reprojection_error(take):
     assert term.scale == pytest.approx(1.0 / (2.0 * sigma2 * GAMMA))
     np.testing.assert_allclose(term(poses), term.scale * np.asarray(expected), rtol=1e-9)
     np.testing.assert_array_equal(term.pose, fit.pose)
+    assert term.noise_px == pytest.approx(np.sqrt(sigma2))
 
 
 def test_labels_the_model_reproduces_exactly_get_a_bounded_weight(take):
@@ -102,8 +103,12 @@ def test_the_silhouettes_of_another_hand_do_not_pull_the_start_from_its_labels(t
 def test_track_keeps_the_first_frame_at_least_as_near_as_the_keypoint_fit(take, tmp_path):
     root, seq, _, _, shape, fit = take
     out = tmp_path / "tracks.npz"
+    lines: list[str] = []
     run_track(root, out, TrackSettings(model="constrained", particles=128, repeat=3, gamma=GAMMA, seed=1,
-                                       init="keypoints", max_frames=2), progress=False, log=lambda m: None)
+                                       init="keypoints", max_frames=2), progress=False, log=lines.append)
+    # said once, for the first frame
+    said = [line for line in lines if "keeps its labelled keypoints" in line]
+    assert len(said) == 1 and said[0].startswith("frame 0:"), lines
     tr = load_tracks(out)
     first = float(np.linalg.norm(tr.keypoints3d[0] - seq.truth().keypoints3d[0], axis=1).mean())
     assert first <= _error(fit.pose, shape, seq) + 1e-9

@@ -153,6 +153,7 @@ class KeypointTerm:
     shape: object  # common.hand.HandShape
     scale: float
     pose: np.ndarray  # (27,) eq. 3.2's fit to ``labels``
+    noise_px: float = 0.0  # the labels' noise sigma that ``scale`` was made from
 
     def residual(self, poses: np.ndarray) -> np.ndarray:
         """(N,) sum_c,k w_ck |P_c(FK(x)_k) - u_ck|^2 (pixels^2) of each of ``poses`` (N, 27)."""
@@ -177,7 +178,7 @@ def keypoint_term(cameras: list, labels: np.ndarray, shape, pose: np.ndarray, ga
     term = KeypointTerm(list(cameras), labels, shape, 1.0, pose)
     weight = float(np.clip(labels[:, :, 2], 0.0, None).sum())
     sigma = float(np.sqrt(term.residual(pose[None])[0] / weight)) if weight > 0 else 0.0
-    sigma = max(sigma, MIN_LABEL_NOISE_PX)
+    term.noise_px = sigma = max(sigma, MIN_LABEL_NOISE_PX)
     term.scale = 1.0 / (2.0 * sigma * sigma * float(gamma))
     return term
 

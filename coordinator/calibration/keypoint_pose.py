@@ -64,17 +64,32 @@ def kabsch(src: np.ndarray, dst: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return R, cd - R @ cs
 
 
+def _reprojection(flat: np.ndarray, shape: HandShape, cameras: list[Camera], labels: np.ndarray,
+                  sqrt_w: np.ndarray) -> np.ndarray:
+    """Eq. 3.2's weighted reprojection residuals of the poses ``flat`` (n, 27): (n, C, 22, 2)."""
+    kp = forward_kinematics(flat, shape).keypoints  # (n, 22, 3)
+    return np.stack([(cam.project(kp) - labels[c, :, :2]) * sqrt_w[c][:, None] for c, cam in enumerate(cameras)],
+                    axis=1)
+
+
 def _residuals(p: np.ndarray, shape: HandShape, cameras: list[Camera], labels: np.ndarray,
                sqrt_w: np.ndarray) -> np.ndarray:
     """Eq. 3.2's weighted reprojection residuals and eq. 3.3's soft penalty of
     the poses ``p`` (..., 27): (..., C * 22 * 2 + 27)."""
     p = np.asarray(p, dtype=np.float64)
     flat = p.reshape(-1, NUM_DOF)
-    kp = forward_kinematics(flat, shape).keypoints  # (n, 22, 3)
-    res = np.stack([(cam.project(kp) - labels[c, :, :2]) * sqrt_w[c][:, None] for c, cam in enumerate(cameras)],
-                   axis=1)
+    res = _reprojection(flat, shape, cameras, labels, sqrt_w)
     out = np.concatenate([res.reshape(len(flat), -1), soft_penalty_residuals(flat)], axis=1)
     return out.reshape(p.shape[:-1] + (-1,))
+
+
+def reprojection_cost(poses: np.ndarray, shape: HandShape, cameras: list[Camera], labels: np.ndarray) -> np.ndarray:
+    """(N,) eq. 3.2's sum_c,k w_ck |P_c(FK(x)_k) - u_ck|^2 (pixels^2) of each of ``poses``
+    (N, 27) against ``labels`` (C, 22, 3) rows [x, y, w] (negative weights count as 0)."""
+    labels = np.asarray(labels, dtype=np.float64)
+    flat = np.asarray(poses, dtype=np.float64).reshape(-1, NUM_DOF)
+    res = _reprojection(flat, shape, cameras, labels, np.sqrt(np.clip(labels[:, :, 2], 0, None)))
+    return (res * res).reshape(len(flat), -1).sum(axis=1)
 
 
 def _jacobian(p: np.ndarray, *args) -> np.ndarray:

@@ -136,7 +136,7 @@ class GesturePrior:
 MIN_LABEL_NOISE_PX = 0.1
 
 
-@dataclass
+@dataclass(frozen=True)
 class KeypointTerm:
     """Eq. 3.2's reprojection term on a frame whose keypoints are labelled (the
     frame the tracker starts from, a restart from keypoints), in the objective's
@@ -151,20 +151,19 @@ class KeypointTerm:
     cameras: list
     labels: np.ndarray  # (C, 22, 3) rows [x, y, w]
     shape: object  # common.hand.HandShape
-    scale: float
     pose: np.ndarray  # (27,) eq. 3.2's fit to ``labels``
-    noise_px: float = 0.0  # the labels' noise sigma that ``scale`` was made from
+    noise_px: float  # the labels' noise sigma
+    gamma: float = 1.0  # eq. 2.11's, of the weights the term stands beside
+
+    @property
+    def scale(self) -> float:
+        return 1.0 / (2.0 * self.noise_px * self.noise_px * self.gamma)
 
     def residual(self, poses: np.ndarray) -> np.ndarray:
         """(N,) sum_c,k w_ck |P_c(FK(x)_k) - u_ck|^2 (pixels^2) of each of ``poses`` (N, 27)."""
-        from common.hand import forward_kinematics
+        from coordinator.calibration.keypoint_pose import reprojection_cost
 
-        kp = forward_kinematics(np.asarray(poses, dtype=np.float64).reshape(-1, NUM_DOF), self.shape).keypoints
-        total = np.zeros(len(kp))
-        for c, cam in enumerate(self.cameras):
-            r = cam.project(kp) - self.labels[c, :, :2]
-            total += np.einsum("nkd,nkd,k->n", r, r, np.clip(self.labels[c, :, 2], 0.0, None))
-        return total
+        return reprojection_cost(poses, self.shape, self.cameras, self.labels)
 
     def __call__(self, poses: np.ndarray) -> np.ndarray:
         return self.scale * self.residual(poses)
@@ -173,14 +172,13 @@ class KeypointTerm:
 def keypoint_term(cameras: list, labels: np.ndarray, shape, pose: np.ndarray, gamma: float) -> KeypointTerm:
     """The ``KeypointTerm`` of ``labels`` (C, 22, 3) about ``pose``, their eq. 3.2 fit:
     the labels' noise is the fit's weighted RMS residual (at least ``MIN_LABEL_NOISE_PX``)."""
+    from coordinator.calibration.keypoint_pose import reprojection_cost
+
     labels = np.asarray(labels, dtype=np.float64)
     pose = np.asarray(pose, dtype=np.float64)
-    term = KeypointTerm(list(cameras), labels, shape, 1.0, pose)
     weight = float(np.clip(labels[:, :, 2], 0.0, None).sum())
-    sigma = float(np.sqrt(term.residual(pose[None])[0] / weight)) if weight > 0 else 0.0
-    term.noise_px = sigma = max(sigma, MIN_LABEL_NOISE_PX)
-    term.scale = 1.0 / (2.0 * sigma * sigma * float(gamma))
-    return term
+    sigma = float(np.sqrt(reprojection_cost(pose[None], shape, cameras, labels)[0] / weight)) if weight > 0 else 0.0
+    return KeypointTerm(list(cameras), labels, shape, pose, max(sigma, MIN_LABEL_NOISE_PX), float(gamma))
 
 
 def summed_terms(*terms):

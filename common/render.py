@@ -115,37 +115,41 @@ def _pixel_grid(size: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
     return x, y
 
 
+def _squared_lengths(ab: np.ndarray) -> np.ndarray:
+    """|ab|^2 of each row of ``ab`` (n, 2), each as one dot product (as ``_segment_distance`` takes it)."""
+    return np.array([float(e @ e) for e in ab])
+
+
+def _distance_to_segments(x, y, ax, ay, abx, aby, length2) -> np.ndarray:
+    """Euclidean distance of points (x, y) to the segments from (ax, ay) along
+    (abx, aby), ``length2`` = |ab|^2, every argument broadcast against the others."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        # t* = clamp(((p - a) . ab) / |ab|^2, 0, 1)
+        t = np.clip(((x - ax) * abx + (y - ay) * aby) / length2, 0.0, 1.0)
+    t = np.where(length2 > 0.0, t, 0.0)  # a point segment has t* = 0
+    return np.hypot(x - (ax + t * abx), y - (ay + t * aby))
+
+
 def _segment_distance(x: np.ndarray, y: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Euclidean distance of points (x, y) to the segment a-b (a == b allowed)."""
     ab = b - a
-    length2 = float(ab @ ab)
-    # t* = clamp(((p - a) . ab) / |ab|^2, 0, 1); a point segment has t* = 0
-    if length2 > 0.0:
-        t = np.clip(((x - a[0]) * ab[0] + (y - a[1]) * ab[1]) / length2, 0.0, 1.0)
-    else:
-        t = np.zeros_like(x)
-    return np.hypot(x - (a[0] + t * ab[0]), y - (a[1] + t * ab[1]))
+    return _distance_to_segments(x, y, a[0], a[1], ab[0], ab[1], float(ab @ ab))
 
 
 def _polygon_signed_distance(x: np.ndarray, y: np.ndarray, vertices: np.ndarray) -> np.ndarray:
-    """Signed distance to a closed polygon, negative inside (even-odd rule).
-
-    Every edge at once, (n,) + x.shape: the same operations a point and edge as
-    ``_segment_distance``, and a minimum and a parity, which no order changes."""
+    """Signed distance to a closed polygon, negative inside (even-odd rule): every
+    edge at once, then a minimum and a parity, which no order changes."""
     v = np.asarray(vertices, dtype=np.float64)
     a, b = v, np.roll(v, -1, axis=0)
     ab = b - a
-    length2 = np.array([float(e @ e) for e in ab])  # as _segment_distance takes it
     shape = (len(v),) + (1,) * np.ndim(x)
     ax, ay, bx, by = (c.reshape(shape) for c in (a[:, 0], a[:, 1], b[:, 0], b[:, 1]))
-    abx, aby, l2 = ab[:, 0].reshape(shape), ab[:, 1].reshape(shape), length2.reshape(shape)
+    distance = _distance_to_segments(x, y, ax, ay, ab[:, 0].reshape(shape), ab[:, 1].reshape(shape),
+                                     _squared_lengths(ab).reshape(shape)).min(axis=0)
+    # a crossing of the ray to +x; the half-open test skips horizontal and
+    # zero-length edges and counts a vertex on the ray once
+    straddles = (ay > y) != (by > y)
     with np.errstate(divide="ignore", invalid="ignore"):
-        t = np.clip(((x - ax) * abx + (y - ay) * aby) / l2, 0.0, 1.0)
-        t = np.where(l2 > 0.0, t, 0.0)  # a point segment has t* = 0
-        distance = np.hypot(x - (ax + t * abx), y - (ay + t * aby)).min(axis=0)
-        # a crossing of the ray to +x; the half-open test skips horizontal and
-        # zero-length edges and counts a vertex on the ray once
-        straddles = (ay > y) != (by > y)
         x_cross = ax + (y - ay) * (bx - ax) / (by - ay)
     inside = np.logical_xor.reduce(straddles & (x < x_cross), axis=0)
     return np.where(inside, -distance, distance)

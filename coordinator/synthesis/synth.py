@@ -41,7 +41,7 @@ from common.gestures import GESTURES, gesture_local
 from common.hand import HandShape, forward_kinematics
 from common.pose import HARD_LOWER, HARD_UPPER, NUM_DOF
 from common.primitives import project_skeleton
-from common.render import _polygon_signed_distance, _segment_distance, render_sdf
+from common.render import _distance_to_segments, _polygon_signed_distance, _squared_lengths, render_sdf
 from common.rig import default_rig
 
 from coordinator.progress import progress as progress_of
@@ -230,8 +230,8 @@ def _hand_box(caps: np.ndarray, polys: np.ndarray, poly_r: np.ndarray, size: tup
 
 def _capsules_into(local: np.ndarray, caps: np.ndarray) -> None:
     """``local`` (h, w) |= each capsule's R_i < 0 over the pixels of its own box,
-    all capsules' pixels in one flat batch: the same float operations a pixel as
-    ``_segment_distance`` (render_sdf's), so the same R_i to the bit."""
+    all capsules' pixels in one flat batch through render_sdf's own segment
+    distance, so the same R_i to the bit."""
     h, w = local.shape
     a, b, r = caps[:, 0:2], caps[:, 2:4], caps[:, 4]
     lo = np.floor(np.minimum(a, b) - r[:, None] - 1).astype(int)
@@ -250,13 +250,9 @@ def _capsules_into(local: np.ndarray, caps: np.ndarray) -> None:
     x = (u0[owner] + k % bw_o).astype(np.float64)
     y = (v0[owner] + k // bw_o).astype(np.float64)
     ab = b - a
-    length2 = np.array([float(v @ v) for v in ab])  # as _segment_distance takes it
-    ax, ay, abx, aby = a[owner, 0], a[owner, 1], ab[owner, 0], ab[owner, 1]
-    l2 = length2[owner]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        t = np.clip(((x - ax) * abx + (y - ay) * aby) / l2, 0.0, 1.0)
-    t[l2 == 0.0] = 0.0  # a point segment has t* = 0
-    inside = np.hypot(x - (ax + t * abx), y - (ay + t * aby)) - r[owner] < 0
+    d = _distance_to_segments(x, y, a[owner, 0], a[owner, 1], ab[owner, 0], ab[owner, 1],
+                              _squared_lengths(ab)[owner])
+    inside = d - r[owner] < 0
     local[y[inside].astype(int), x[inside].astype(int)] = True
 
 

@@ -54,21 +54,26 @@ _EYE3 = np.eye(3)
 _EYE3.setflags(write=False)
 
 
-def axis_angle_matrices(axis: np.ndarray, angle_deg: np.ndarray) -> np.ndarray:
-    """Rotation matrices (N, 3, 3) about a fixed unit ``axis`` (3,) by angles (N,) in degrees.
-
-    Rodrigues' formula I + sin(a) K + (1 - cos(a)) K^2; written out in
-    scalars where numpy's calls cost more than the arithmetic (forward
-    kinematics calls it 21 times a batch), with the same operations in the
-    same order as ``_unit`` and the matrix form, so the numbers are the same."""
-    a = np.radians(np.asarray(angle_deg, dtype=np.float64))
-    x, y, z = (float(v) for v in np.asarray(axis, dtype=np.float64))
-    norm = math.sqrt(x * x + y * y + z * z)
-    x, y, z = x / norm, y / norm, z / norm
-    K = np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
-    s = np.sin(a)[:, None, None]
-    c = np.cos(a)[:, None, None]
+def _joint_rotations(axes: np.ndarray, angles_deg: np.ndarray) -> np.ndarray:
+    """Rotations (N, A, 3, 3) about the axes (A, 3) (normalised here) by
+    ``angles_deg`` (N, A): Rodrigues' formula I + sin(a) K + (1 - cos(a)) K^2,
+    every axis at once (forward kinematics turns all 20 joints in one call)."""
+    u = np.asarray(axes, dtype=np.float64)
+    u = u / np.sqrt(u[:, 0] * u[:, 0] + u[:, 1] * u[:, 1] + u[:, 2] * u[:, 2])[:, None]
+    x, y, z = u[:, 0], u[:, 1], u[:, 2]
+    K = np.zeros((len(u), 3, 3))
+    K[:, 0, 1], K[:, 0, 2], K[:, 1, 0] = -z, y, z
+    K[:, 1, 2], K[:, 2, 0], K[:, 2, 1] = -x, -y, x
+    a = np.radians(np.asarray(angles_deg, dtype=np.float64))
+    s = np.sin(a)[..., None, None]
+    c = np.cos(a)[..., None, None]
     return _EYE3 + s * K + (1 - c) * (K @ K)
+
+
+def axis_angle_matrices(axis: np.ndarray, angle_deg: np.ndarray) -> np.ndarray:
+    """Rotation matrices (N, 3, 3) about a fixed ``axis`` (3,) by angles (N,) in degrees."""
+    angles = np.asarray(angle_deg, dtype=np.float64).reshape(-1, 1)
+    return _joint_rotations(np.asarray(axis, dtype=np.float64).reshape(1, 3), angles)[:, 0]
 
 
 def euler_to_matrices(rot_deg: np.ndarray) -> np.ndarray:
@@ -257,22 +262,6 @@ class Skeleton:
     polygons: np.ndarray  # (N, 2, 4, 3): palm quad, palm triangle (last vertex repeated)
     radii: np.ndarray  # (15,)
     palm_radius: float
-
-
-def _joint_rotations(axes: np.ndarray, angles_deg: np.ndarray) -> np.ndarray:
-    """``axis_angle_matrices`` for many axes at once: rotations (N, A, 3, 3) about
-    unit ``axes`` (A, 3) by ``angles_deg`` (N, A), element by element the same
-    operations (Rodrigues' I + sin(a) K + (1 - cos(a)) K^2)."""
-    u = np.asarray(axes, dtype=np.float64)
-    u = u / np.sqrt(u[:, 0] * u[:, 0] + u[:, 1] * u[:, 1] + u[:, 2] * u[:, 2])[:, None]
-    x, y, z = u[:, 0], u[:, 1], u[:, 2]
-    K = np.zeros((len(u), 3, 3))
-    K[:, 0, 1], K[:, 0, 2], K[:, 1, 0] = -z, y, z
-    K[:, 1, 2], K[:, 2, 0], K[:, 2, 1] = -x, -y, x
-    a = np.radians(np.asarray(angles_deg, dtype=np.float64))
-    s = np.sin(a)[..., None, None]
-    c = np.cos(a)[..., None, None]
-    return _EYE3 + s * K + (1 - c) * (K @ K)
 
 
 def forward_kinematics(poses: np.ndarray, shape: HandShape) -> Skeleton:

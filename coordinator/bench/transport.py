@@ -157,11 +157,15 @@ def _stand_in(transport: str, *args: str):
 def _result(transport: str, spin_s: float, work_s: float, poses: np.ndarray, cameras: int,
             times: list[float], raw: bool = False) -> TransportResult:
     us = np.asarray(times) * 1e6
-    size = lambda frames: sum(memoryview(f).nbytes for f in frames)  # noqa: E731
     return TransportResult(transport, spin_s * 1e3, work_s * 1e3, poses.shape[0], cameras, len(times),
                            float(np.median(us)), float(np.percentile(us, 10)), float(np.percentile(us, 90)),
-                           size(encode(Eval(1, 0, tuple(range(cameras)), 0, poses), SESSION)),
-                           size(_result_frames(poses.shape[0], cameras)), raw)
+                           _nbytes(encode(Eval(1, 0, tuple(range(cameras)), 0, poses), SESSION)),
+                           _nbytes(_result_frames(poses.shape[0], cameras)), raw)
+
+
+def _nbytes(frames: list) -> int:
+    """The bytes of a message's frames."""
+    return sum(memoryview(f).nbytes for f in frames)
 
 
 def round_trips(transport: str, spin_s: float, poses: np.ndarray, cameras: int, repeats: int,

@@ -42,6 +42,8 @@ DEFAULT_HAND_LENGTH = 5.0 / BUCHHOLZ_RATIOS[1, 1]
 DEFAULT_HAND_WIDTH = 0.45 * DEFAULT_HAND_LENGTH
 
 NUM_SEGMENTS = 15
+# the distal capsule keeps at least a tenth of its phalanx
+MAX_TIP_INSET = 0.9
 NUM_POLYGONS = 2
 
 
@@ -130,9 +132,14 @@ class HandShape:
     hand_length: float = DEFAULT_HAND_LENGTH
     hand_width: float = DEFAULT_HAND_WIDTH
     fold: bool = True  # False: the hand has no palm-fold joint (pose value 20 is ignored)
+    # (5,) how far each distal capsule's axis stops short of the tip keypoint:
+    # the capsule's cap then closes r - tip_inset past the keypoint, where the
+    # skin does (a keypoint at the distal phalanx's end sits inside the
+    # fingertip); 0 keeps the seed's capsule, whose cap reaches r past it
+    tip_inset: np.ndarray = field(default_factory=lambda: np.zeros(5))
 
     _SHAPES = {"lengths": (5, 3), "bases": (5, 3), "wrist": (2, 3), "rest_rotation": (5, 3),
-               "axes": (5, 4, 3), "radii": (5, 3), "fold_axis": (3,)}
+               "axes": (5, 4, 3), "radii": (5, 3), "fold_axis": (3,), "tip_inset": (5,)}
 
     def __post_init__(self) -> None:
         for name, shape in self._SHAPES.items():
@@ -146,6 +153,9 @@ class HandShape:
             raise ValueError("HandShape.lengths: every segment length must be positive")
         if np.any(self.radii <= 0) or self.palm_radius <= 0:
             raise ValueError("HandShape.radii: radii must be positive")
+        if np.any(self.tip_inset < 0) or np.any(self.tip_inset > MAX_TIP_INSET * self.lengths[:, 2]):
+            raise ValueError(f"HandShape.tip_inset: each must lie in [0, {MAX_TIP_INSET} x the distal "
+                             f"length], got {self.tip_inset.tolist()}")
         self.axes = _unit(self.axes)
         self.fold_axis = _unit(self.fold_axis)
         self.palm_radius = float(self.palm_radius)
@@ -205,7 +215,8 @@ class HandShape:
         for i, name in enumerate(DIGITS):
             d[name] = {"lengths": self.lengths[i].tolist(), "base": self.bases[i].tolist(),
                        "rest_rotation_deg": self.rest_rotation[i].tolist(),
-                       "axes": self.axes[i].tolist(), "radii": self.radii[i].tolist()}
+                       "axes": self.axes[i].tolist(), "radii": self.radii[i].tolist(),
+                       "tip_inset": float(self.tip_inset[i])}
         return d
 
     @classmethod
@@ -229,13 +240,16 @@ class HandShape:
                 raise FormatError(path, name, "missing digit table")
             for k in per:
                 per[k].append(arr(t, k, shapes[k], f"{name}."))
+        # a hand file from before the fingertips' insets: the seed's capsules
+        inset = np.array([float(arr(d[name], "tip_inset", (), f"{name}.")) if "tip_inset" in d[name] else 0.0
+                          for name in DIGITS])
         wrist = np.stack([arr(d, "wrist_radial", (3,), ""), arr(d, "wrist_ulnar", (3,), "")])
         try:
             shape = cls(np.stack(per["lengths"]), np.stack(per["base"]), wrist,
                         np.stack(per["rest_rotation_deg"]), np.stack(per["axes"]), np.stack(per["radii"]),
                         float(arr(d, "palm_radius", (), "")), arr(d, "fold_axis", (3,), ""),
                         float(d.get("hand_length", DEFAULT_HAND_LENGTH)),
-                        float(d.get("hand_width", DEFAULT_HAND_WIDTH)), d.get("fold", True))
+                        float(d.get("hand_width", DEFAULT_HAND_WIDTH)), d.get("fold", True), inset)
         except ValueError as e:
             field_name = str(e).split(":")[0].replace("HandShape.", "")
             raise FormatError(path, field_name, str(e)) from None
@@ -258,7 +272,8 @@ class Skeleton:
     """3D skeleton of a batch of poses, world coordinates."""
 
     keypoints: np.ndarray  # (N, 22, 3)
-    segments: np.ndarray  # (N, 15, 2, 3): start, end per phalanx (digit-major)
+    segments: np.ndarray  # (N, 15, 2, 3): capsule axis start, end per phalanx (digit-major; a
+    # distal one ends tip_inset short of its tip keypoint)
     polygons: np.ndarray  # (N, 2, 4, 3): palm quad, palm triangle (last vertex repeated)
     radii: np.ndarray  # (15,)
     palm_radius: float
@@ -297,6 +312,8 @@ def forward_kinematics(poses: np.ndarray, shape: HandShape) -> Skeleton:
         nxt = joint + R[..., 1] * shape.lengths[None, :, s, None]
         seg_digits[:, :, s, 0] = joint
         seg_digits[:, :, s, 1] = nxt
+        if s == 2 and np.any(shape.tip_inset):
+            seg_digits[:, :, s, 1] = nxt - R[..., 1] * shape.tip_inset[None, :, None]
         kp_digits[:, :, s + 1] = nxt
         joint = nxt
     kp_local[:, 20] = shape.wrist[0]

@@ -124,8 +124,36 @@ def test_shape_toml_round_trip(tmp_path):
     np.testing.assert_allclose(forward_kinematics(p, back).keypoints, forward_kinematics(p, shape).keypoints)
 
 
+def test_tip_insets_stop_the_distal_capsules_short_of_the_tips(tmp_path):
+    shape = HandShape.default()
+    inset = np.array([0.4, 0.3, 0.5, 0.2, 0.35])
+    shape.tip_inset = inset
+    shape.save(tmp_path / "hand.toml")
+    back = HandShape.load(tmp_path / "hand.toml")
+    np.testing.assert_allclose(back.tip_inset, inset)
+    poses = np.stack([gesture_pose(g) for g in GESTURES])
+    sk, seed = forward_kinematics(poses, back), forward_kinematics(poses, HandShape.default())
+    np.testing.assert_allclose(sk.keypoints, seed.keypoints)  # the keypoints stay at the phalanges' ends
+    seg = sk.segments.reshape(len(poses), 5, 3, 2, 3)
+    ref = seed.segments.reshape(len(poses), 5, 3, 2, 3)
+    np.testing.assert_allclose(seg[:, :, :2], ref[:, :, :2])
+    np.testing.assert_allclose(seg[:, :, 2, 0], ref[:, :, 2, 0])
+    # each distal axis ends inset short of its tip, along the phalanx
+    tip = sk.keypoints[:, 3::4][:, :5]
+    along = (ref[:, :, 2, 1] - ref[:, :, 2, 0]) / back.lengths[None, :, 2, None]
+    np.testing.assert_allclose(seg[:, :, 2, 1], tip - inset[None, :, None] * along, atol=1e-12)
+    # a hand file from before the insets: the seed's capsules
+    d = back.to_dict()
+    for name in ("thumb", "index", "middle", "ring", "little"):
+        d[name].pop("tip_inset")
+    assert not HandShape.from_dict(d).tip_inset.any()
+
+
 @pytest.mark.parametrize("edit, field", [
     (lambda d: d["index"].pop("lengths"), "index.lengths"),
+    (lambda d: d["ring"].__setitem__("tip_inset", -0.1), "tip_inset"),
+    (lambda d: d["ring"].__setitem__("tip_inset", 5.0), "tip_inset"),
+    (lambda d: d["ring"].__setitem__("tip_inset", "far"), "ring.tip_inset"),
     (lambda d: d["ring"].__setitem__("axes", [[1, 0, 0]] * 3), "ring.axes"),
     (lambda d: d.pop("palm_radius"), "palm_radius"),
     (lambda d: d["thumb"].__setitem__("radii", [1, -1, 1]), "radii"),

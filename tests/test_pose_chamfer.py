@@ -99,6 +99,26 @@ def test_primitives_equal_numpy_forward_kinematics() -> None:
     np.testing.assert_allclose(got.poly_r, expected.poly_r, rtol=1e-6)
 
 
+def test_fingertip_insets_shorten_only_the_distal_capsules_on_both_sides() -> None:
+    """Distal capsules that stop short of their tip keypoints (``tip_inset``):
+    the kernel's capsules equal the numpy reference's, and differ from the
+    seed's capsules only at the five distal ends, by the inset projected."""
+    rng = np.random.default_rng(12)
+    shape = HandShape.default(hand_length=19.0, hand_width=9.5)
+    shape.tip_inset = np.array([0.3, 0.5, 0.2, 0.6, 0.4])
+    cams = odd_rig()
+    poses = random_poses(rng, 12)
+    got = WarpPoseChamfer(shape, cams).primitives(poses)
+    expected = pose_primitives(poses, shape, cams)
+    np.testing.assert_allclose(got.caps, expected.caps, rtol=1e-6, atol=1e-4)
+    np.testing.assert_allclose(got.polys, expected.polys, rtol=1e-6, atol=1e-4)
+    seed = pose_primitives(poses, HandShape.default(hand_length=19.0, hand_width=9.5), cams)
+    moved = np.abs(got.caps - seed.caps) > 1e-3  # (N, C, 15, 5): ax, ay, bx, by, r
+    distal = np.arange(15) % 3 == 2
+    assert not moved[:, :, ~distal].any() and not moved[..., [0, 1]].any()
+    assert moved[:, :, distal][..., [2, 3]].any(axis=-1).all()
+
+
 def test_palm_fold_moves_only_the_ulnar_digits() -> None:
     # a guard on the test above: if the fold were ignored, both sides would
     # have to be wrong the same way for it to pass

@@ -43,7 +43,7 @@ class HandModel:
     rest: wp.array(dtype=wp.mat33d)  # (5,) hand -> digit frame
     axes: wp.array2d(dtype=wp.vec3d)  # (5, 4): flex0, flex1, flex2, abd
     bases: wp.array(dtype=wp.vec3d)  # (5,)
-    lengths: wp.array2d(dtype=wp.float64)  # (5, 3)
+    lengths: wp.array2d(dtype=wp.float64)  # (5, 3) capsule lengths: the distal ones less tip_inset
     wrist: wp.array(dtype=wp.vec3d)  # (2,) radial, ulnar
     radii: wp.array(dtype=wp.float64)  # (15,) digit-major
     palm_radius: wp.float64
@@ -66,7 +66,11 @@ def hand_model(shape: HandShape, device) -> HandModel:
     m.rest = wp.array(rest, dtype=wp.mat33d, device=device)
     m.axes = wp.array(shape.axes, dtype=wp.vec3d, device=device)
     m.bases = wp.array(shape.bases, dtype=wp.vec3d, device=device)
-    m.lengths = wp.array(shape.lengths, dtype=wp.float64, device=device)
+    # the chain ends with the distal capsules, so the kernels' distal lengths are
+    # the capsules' (the tip keypoints, tip_inset farther, are not rendered)
+    capsule_lengths = shape.lengths.copy()
+    capsule_lengths[:, 2] -= shape.tip_inset
+    m.lengths = wp.array(capsule_lengths, dtype=wp.float64, device=device)
     m.wrist = wp.array(shape.wrist, dtype=wp.vec3d, device=device)
     m.radii = wp.array(shape.radii.reshape(15), dtype=wp.float64, device=device)
     m.palm_radius = wp.float64(shape.palm_radius)

@@ -39,7 +39,8 @@ from scipy.sparse import lil_matrix
 
 from common.camera import Camera
 from common.gestures import GESTURES, gesture_local
-from common.hand import BUCHHOLZ_RATIOS, HandShape, axis_angle_matrices, forward_kinematics, matrix_to_euler
+from common.hand import (BUCHHOLZ_RATIOS, MAX_TIP_INSET, HandShape, axis_angle_matrices, forward_kinematics,
+                         matrix_to_euler)
 from common.pose import NUM_DOF, soft_penalty_residuals
 
 from coordinator.calibration.cameras import CalibrationError
@@ -130,8 +131,9 @@ class _ShapeModel:
         tilt = np.radians(theta[i:i + _N_FOLD])
         fold = h0.fold_axis + tilt @ self.fold_perp
         # |.|: a finite-difference step must not make a short phalanx negative
-        return HandShape(np.abs(lengths) + 1e-6, bases, wrist, rest, axes, h0.radii, h0.palm_radius,
-                         fold, h0.hand_length, h0.hand_width)
+        lengths = np.abs(lengths) + 1e-6
+        return HandShape(lengths, bases, wrist, rest, axes, h0.radii, h0.palm_radius, fold, h0.hand_length,
+                         h0.hand_width, tip_inset=np.minimum(h0.tip_inset, MAX_TIP_INSET * lengths[:, 2]))
 
 
 def _weighted_rms(res: np.ndarray, w: np.ndarray) -> float:

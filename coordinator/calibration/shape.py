@@ -18,6 +18,12 @@ start hand (eq. 3.5's result) with
 * the 15 capsule radii, ``r_ds = r0_ds exp(theta_ds)``;
 * the palm's rounding radius (half the palm's thickness seen edge-on),
   ``palm_radius = palm_radius0 exp(theta_p)``;
+* how far each fingertip closes past its tip keypoint, ``reach_d = reach0_d
+  exp(theta_t)`` (``tip_reach``): a capsule ends in a cap of its radius, while
+  a keypoint at the end of the distal phalanx sits some millimetres inside
+  the fingertip, so the distal capsule's axis stops ``r - reach`` short of the
+  keypoint (``HandShape.tip_inset``; never past it).  Without it the fit thins
+  the distal capsules until their caps stop where the skin does;
 * the palm's width: the x coordinates (across the hand) of the thumb and
   finger bases scaled about the wrist midpoint by ``exp(theta_w)`` (the fold
   axis and ``hand_width`` with them), and those of the two wrist points by
@@ -69,6 +75,7 @@ and wrist 15% narrower, 40 frames used:
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from dataclasses import dataclass
@@ -79,7 +86,7 @@ import numpy as np
 
 from common.camera import Camera, load_calibration, select_cameras
 from common.errors import FormatError
-from common.hand import HandShape
+from common.hand import MAX_TIP_INSET, HandShape
 from common.pose import DIGITS, HARD_LOWER, HARD_UPPER, NUM_DOF, WRAP_MASK, wrap_degrees
 from common.render import ChamferSettings
 from common.sequence import Sequence, Truth
@@ -96,6 +103,8 @@ WIDTH_PRIOR = 0.03
 STEP = 0.16
 MIN_STEP = 0.01
 MAX_EVALUATIONS = 1500
+# the least reach the fit starts from, times the distal radius
+MIN_REACH = 0.1
 # no width may leave [start / BOUND, start * BOUND]
 BOUND = 3.0
 # the local pose search's first spread: joint angles, global rotation (degrees), position (units)
@@ -117,12 +126,13 @@ class ShapeParameters:
 
     radii: bool = True
     palm_radius: bool = True
+    tips: bool = True  # how far each fingertip's skin closes past its keypoint
     width: bool = True  # the digit bases' spread across the hand
     wrist: bool = True  # the wrist points' spread, on its own: a wrist is narrower than the knuckles
 
     @property
     def size(self) -> int:
-        return 15 * self.radii + self.palm_radius + self.width + self.wrist
+        return 15 * self.radii + self.palm_radius + 5 * self.tips + self.width + self.wrist
 
     def names(self) -> list[str]:
         out: list[str] = []
@@ -130,6 +140,8 @@ class ShapeParameters:
             out += [f"{d}.radii[{s}]" for d in DIGITS for s in range(3)]
         if self.palm_radius:
             out.append("palm_radius")
+        if self.tips:
+            out += [f"{d}.tip_reach" for d in DIGITS]
         if self.width:
             out.append("width_scale")
         if self.wrist:
@@ -151,8 +163,7 @@ def width_scaled(shape: HandShape, scale: float, wrist_scale: float | None = Non
     wrist[:, 0] = mid + sw * (wrist[:, 0] - mid)
     bases[:, 0] = mid + s * (bases[:, 0] - mid)
     fold = shape.fold_axis * np.array([s, 1.0, 1.0])
-    return HandShape(shape.lengths.copy(), bases, wrist, shape.rest_rotation.copy(), shape.axes.copy(),
-                     shape.radii.copy(), shape.palm_radius, fold, shape.hand_length, shape.hand_width * s)
+    return dataclasses.replace(shape, bases=bases, wrist=wrist, fold_axis=fold, hand_width=shape.hand_width * s)
 
 
 def apply_parameters(h0: HandShape, which: ShapeParameters, theta: np.ndarray) -> HandShape:
@@ -167,8 +178,11 @@ def apply_parameters(h0: HandShape, which: ShapeParameters, theta: np.ndarray) -
     if which.palm_radius:
         palm = h0.palm_radius * math.exp(float(theta[i]))
         i += 1
-    h = HandShape(h0.lengths.copy(), h0.bases.copy(), h0.wrist.copy(), h0.rest_rotation.copy(),
-                  h0.axes.copy(), radii, palm, h0.fold_axis.copy(), h0.hand_length, h0.hand_width)
+    inset = h0.tip_inset
+    if which.tips:
+        inset = tip_inset(radii, start_reach(h0) * np.exp(theta[i:i + 5]), h0.lengths)
+        i += 5
+    h = dataclasses.replace(h0, radii=radii, palm_radius=palm, tip_inset=inset)
     scale = wrist_scale = 1.0
     if which.width:
         scale = math.exp(float(theta[i]))
@@ -179,6 +193,26 @@ def apply_parameters(h0: HandShape, which: ShapeParameters, theta: np.ndarray) -
     if which.width or which.wrist:
         h = width_scaled(h, scale, wrist_scale)
     return h
+
+
+def tip_reach(shape: HandShape) -> np.ndarray:
+    """How far (5,) each fingertip's capsule closes past its tip keypoint: the
+    distal radius less the capsule's inset."""
+    return shape.radii[:, 2] - shape.tip_inset
+
+
+def start_reach(shape: HandShape) -> np.ndarray:
+    """The reach the fit's log-ratios start from: ``tip_reach``, at least a
+    tenth of the distal radius (a reach of 0, a keypoint on the skin's end,
+    would pin a log-ratio)."""
+    return np.maximum(tip_reach(shape), MIN_REACH * shape.radii[:, 2])
+
+
+def tip_inset(radii: np.ndarray, reach: np.ndarray, lengths: np.ndarray) -> np.ndarray:
+    """The distal capsules' insets (5,) that close them ``reach`` past the tip
+    keypoints, within the hand's limits (none negative: a capsule does not
+    grow past its phalanx; none beyond MAX_TIP_INSET of the phalanx)."""
+    return np.clip(radii[:, 2] - reach, 0.0, MAX_TIP_INSET * lengths[:, 2])
 
 
 def palm_spread(shape: HandShape) -> float:
@@ -363,7 +397,8 @@ class ShapeReport:
                    f"hand_width {self.start['hand_width']:.3f} -> {self.fitted['hand_width']:.3f}")
         for d, name in enumerate(DIGITS):
             r0, r1 = self.start["radii"][d], self.fitted["radii"][d]
-            out.append(f"  {name} radii " + ", ".join(f"{a:.3f} -> {b:.3f}" for a, b in zip(r0, r1)))
+            out.append(f"  {name} radii " + ", ".join(f"{a:.3f} -> {b:.3f}" for a, b in zip(r0, r1))
+                       + f", tip reach {self.start['tip_reach'][d]:.3f} -> {self.fitted['tip_reach'][d]:.3f}")
         return out
 
     def to_dict(self) -> dict:
@@ -374,6 +409,7 @@ class ShapeReport:
 
 def _values(h: HandShape) -> dict[str, object]:
     return {"radii": h.radii.tolist(), "palm_radius": float(h.palm_radius), "hand_width": float(h.hand_width),
+            "tip_inset": h.tip_inset.tolist(), "tip_reach": tip_reach(h).tolist(),
             "palm_spread": palm_spread(h), "wrist_width": float(abs(h.wrist[0, 0] - h.wrist[1, 0]))}
 
 

@@ -98,28 +98,28 @@ def hand_path(spec: Spec, out: Path, take: str, value: str) -> Path | None:
 
 def make_hand(base, value: str):
     """A ``hand`` axis value applied to the calibrated hand ``base`` (seed 4.6)."""
+    import dataclasses
+
     import numpy as np
 
-    from common.hand import BUCHHOLZ_RATIOS, HandShape
+    from common.hand import BUCHHOLZ_RATIOS, MAX_TIP_INSET, HandShape
 
     if value == "default":
         return HandShape.default()
     if value == "proportions":
         # Buchholz's proportions (Table 1.1) with the calibrated digits' total length
         lengths = BUCHHOLZ_RATIOS[:, 1:] / BUCHHOLZ_RATIOS[:, 1:].sum() * base.lengths.sum()
-        return HandShape(lengths, base.bases, base.wrist, base.rest_rotation, base.axes, base.radii,
-                         base.palm_radius, base.fold_axis, base.hand_length, base.hand_width, base.fold)
+        return dataclasses.replace(base, lengths=lengths,
+                                   tip_inset=np.minimum(base.tip_inset, MAX_TIP_INSET * lengths[:, 2]))
     if value == "horizontal":
-        return HandShape(base.lengths, base.bases, base.wrist, base.rest_rotation, horizontal_axes(base.axes),
-                         base.radii, base.palm_radius, base.fold_axis, base.hand_length, base.hand_width,
-                         base.fold)
+        return dataclasses.replace(base, axes=horizontal_axes(base.axes))
     if value == "nofold":
-        return HandShape(base.lengths, base.bases, base.wrist, base.rest_rotation, base.axes, base.radii,
-                         base.palm_radius, base.fold_axis, base.hand_length, base.hand_width, fold=False)
+        return dataclasses.replace(base, fold=False)
     s = 1.0 + float(HAND_SCALED.match(value).group(1)) / 100.0
-    return HandShape(base.lengths * s, base.bases * s, base.wrist * s, base.rest_rotation, base.axes,
-                     base.radii * s, base.palm_radius * s, np.asarray(base.fold_axis), base.hand_length * s,
-                     base.hand_width * s, base.fold)
+    return dataclasses.replace(base, lengths=base.lengths * s, bases=base.bases * s, wrist=base.wrist * s,
+                               radii=base.radii * s, palm_radius=base.palm_radius * s,
+                               hand_length=base.hand_length * s, hand_width=base.hand_width * s,
+                               tip_inset=base.tip_inset * s)
 
 
 def horizontal_axes(axes):

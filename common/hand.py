@@ -44,6 +44,8 @@ DEFAULT_HAND_WIDTH = 0.45 * DEFAULT_HAND_LENGTH
 NUM_SEGMENTS = 15
 # the distal capsule keeps at least a tenth of its phalanx
 MAX_TIP_INSET = 0.9
+# the least 1 - cos^2 of the turn between a palm corner's edges in its mitre
+MITRE_FLOOR = 0.25
 NUM_POLYGONS = 2
 
 
@@ -137,6 +139,16 @@ class HandShape:
     # skin does (a keypoint at the distal phalanx's end sits inside the
     # fingertip); 0 keeps the seed's capsule, whose cap reaches r past it
     tip_inset: np.ndarray = field(default_factory=lambda: np.zeros(5))
+    # how far the palm quad's edges sit inside the keypoints' quad (wrist points,
+    # index and little MCPs): the radial, ulnar and wrist edges by palm_inset,
+    # the knuckle line (index to little MCP) by knuckle_inset; the rounded
+    # outline then reaches palm_radius less the inset past them across the
+    # palm, while edge-on the palm stays 2 palm_radius thick; 0 keeps the seed's
+    palm_inset: float = 0.0
+    knuckle_inset: float = 0.0
+    # the rounding radius of the palm's triangle (index MCP, thumb MCP, radial
+    # wrist point: the thenar and the web to the thumb); None: palm_radius
+    triangle_radius: float | None = None
 
     _SHAPES = {"lengths": (5, 3), "bases": (5, 3), "wrist": (2, 3), "rest_rotation": (5, 3),
                "axes": (5, 4, 3), "radii": (5, 3), "fold_axis": (3,), "tip_inset": (5,)}
@@ -159,9 +171,25 @@ class HandShape:
         self.axes = _unit(self.axes)
         self.fold_axis = _unit(self.fold_axis)
         self.palm_radius = float(self.palm_radius)
+        if self.triangle_radius is None:
+            self.triangle_radius = self.palm_radius
+        self.triangle_radius = float(self.triangle_radius)
+        if not self.triangle_radius > 0:
+            raise ValueError(f"HandShape.triangle_radius: must be positive, got {self.triangle_radius!r}")
+        for name in ("palm_inset", "knuckle_inset"):
+            v = float(getattr(self, name))
+            if not (0.0 <= v <= self.palm_radius):
+                raise ValueError(f"HandShape.{name}: must lie in [0, palm_radius {self.palm_radius:g}], got {v!r}")
+            setattr(self, name, v)
         if not isinstance(self.fold, (bool, np.bool_)):
             raise ValueError(f"HandShape.fold: expected true or false, got {self.fold!r}")
         self.fold = bool(self.fold)
+
+    @property
+    def quad_insets(self) -> np.ndarray:
+        """The palm quad's edge insets (4,), edge j from corner j to j + 1 of
+        (radial wrist, index MCP, little MCP, ulnar wrist)."""
+        return np.array([self.palm_inset, self.knuckle_inset, self.palm_inset, self.palm_inset])
 
     # --- defaults -----------------------------------------------------------
     @classmethod
@@ -210,6 +238,9 @@ class HandShape:
         d = {"hand_length": self.hand_length, "hand_width": self.hand_width,
              "palm_radius": self.palm_radius, "fold_axis": self.fold_axis.tolist(),
              "wrist_radial": self.wrist[0].tolist(), "wrist_ulnar": self.wrist[1].tolist()}
+        d["palm_inset"] = self.palm_inset
+        d["knuckle_inset"] = self.knuckle_inset
+        d["triangle_radius"] = self.triangle_radius
         if not self.fold:  # written only when off: every other hand file stays as it was
             d["fold"] = False
         for i, name in enumerate(DIGITS):
@@ -249,7 +280,10 @@ class HandShape:
                         np.stack(per["rest_rotation_deg"]), np.stack(per["axes"]), np.stack(per["radii"]),
                         float(arr(d, "palm_radius", (), "")), arr(d, "fold_axis", (3,), ""),
                         float(d.get("hand_length", DEFAULT_HAND_LENGTH)),
-                        float(d.get("hand_width", DEFAULT_HAND_WIDTH)), d.get("fold", True), inset)
+                        float(d.get("hand_width", DEFAULT_HAND_WIDTH)), d.get("fold", True), inset,
+                        *(float(arr(d, k, (), "")) if k in d else default
+                          for k, default in (("palm_inset", 0.0), ("knuckle_inset", 0.0),
+                                             ("triangle_radius", None))))
         except ValueError as e:
             field_name = str(e).split(":")[0].replace("HandShape.", "")
             raise FormatError(path, field_name, str(e)) from None
@@ -274,9 +308,10 @@ class Skeleton:
     keypoints: np.ndarray  # (N, 22, 3)
     segments: np.ndarray  # (N, 15, 2, 3): capsule axis start, end per phalanx (digit-major; a
     # distal one ends tip_inset short of its tip keypoint)
-    polygons: np.ndarray  # (N, 2, 4, 3): palm quad, palm triangle (last vertex repeated)
+    polygons: np.ndarray  # (N, 2, 4, 3): palm quad (its edges inset inside its keypoints), palm
+    # triangle (last vertex repeated)
     radii: np.ndarray  # (15,)
-    palm_radius: float
+    palm_radii: np.ndarray  # (2,): the quad's and the triangle's
 
 
 def forward_kinematics(poses: np.ndarray, shape: HandShape) -> Skeleton:
@@ -324,6 +359,8 @@ def forward_kinematics(poses: np.ndarray, shape: HandShape) -> Skeleton:
         np.stack([kp_local[:, 20], kp_local[:, 4], kp_local[:, 16], kp_local[:, 21]], axis=1),
         np.stack([kp_local[:, 4], kp_local[:, 1], kp_local[:, 20], kp_local[:, 20]], axis=1),
     ], axis=1)
+    if shape.palm_inset or shape.knuckle_inset:
+        poly_local[:, 0] = inset_quad(poly_local[:, 0], shape.quad_insets)
 
     def to_world(x: np.ndarray) -> np.ndarray:
         flat = x.reshape(n, -1, 3)
@@ -331,7 +368,28 @@ def forward_kinematics(poses: np.ndarray, shape: HandShape) -> Skeleton:
         return w.reshape(x.shape)
 
     return Skeleton(to_world(kp_local), to_world(seg_local), to_world(poly_local),
-                    shape.radii.reshape(15).copy(), shape.palm_radius)
+                    shape.radii.reshape(15).copy(), np.array([shape.palm_radius, shape.triangle_radius]))
+
+
+def inset_quad(q: np.ndarray, insets: np.ndarray) -> np.ndarray:
+    """Quads (N, 4, 3) with edge j (corner j to j + 1) moved ``insets[j]``
+    inwards in the quad's plane (normal to its diagonals' cross product, about
+    which the corners turn anticlockwise).  A corner moves by x = a n_a + b n_b,
+    n_a and n_b the inward unit normals of the edges that end and start there,
+    solving x . n_a = inset_a, x . n_b = inset_b: each edge stays parallel to
+    its own (1 - (n_a . n_b)^2 is held at MITRE_FLOOR or more, so a corner
+    sharper than 30 degrees or flatter than 150 cannot fly off)."""
+    normal = np.cross(q[:, 2] - q[:, 0], q[:, 3] - q[:, 1])
+    normal /= np.linalg.norm(normal, axis=-1, keepdims=True)
+    edge = np.roll(q, -1, axis=1) - q
+    inward = np.cross(normal[:, None], edge)  # in the plane of a planar quad (a folded one is not quite)
+    inward /= np.linalg.norm(inward, axis=-1, keepdims=True)
+    d_b = np.broadcast_to(np.asarray(insets, dtype=np.float64), (4,))
+    d_a = np.roll(d_b, 1)  # the edge that ends at corner j
+    n_a = np.roll(inward, 1, axis=1)
+    c = np.sum(n_a * inward, axis=-1, keepdims=True)
+    det = np.maximum(1.0 - c * c, MITRE_FLOOR)
+    return q + ((d_a[:, None] - c * d_b[:, None]) * n_a + (d_b[:, None] - c * d_a[:, None]) * inward) / det
 
 
 def unfolded(poses: np.ndarray, shape: HandShape) -> np.ndarray:

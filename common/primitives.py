@@ -47,7 +47,7 @@ def project_skeleton(skel: Skeleton, cameras: list[Camera]) -> Primitives:
         poly_cam = cam.to_camera(skel.polygons)  # (n,2,4,3)
         poly_cam[..., 2] = np.maximum(poly_cam[..., 2], MIN_DEPTH)
         polys[:, c] = cam.project_camera(poly_cam)
-        poly_r[:, c] = skel.palm_radius * cam.focal / poly_cam[..., 2].mean(axis=-1)
+        poly_r[:, c] = skel.palm_radii * cam.focal / poly_cam[..., 2].mean(axis=-1)
     return Primitives(caps, polys, poly_r)
 
 

@@ -149,8 +149,48 @@ def test_tip_insets_stop_the_distal_capsules_short_of_the_tips(tmp_path):
     assert not HandShape.from_dict(d).tip_inset.any()
 
 
+def test_palm_insets_move_each_quad_edge_inwards_by_its_inset(tmp_path):
+    shape = HandShape.default()
+    shape.palm_inset, shape.knuckle_inset, shape.triangle_radius = 0.5, 0.7, 0.45
+    shape.save(tmp_path / "hand.toml")
+    back = HandShape.load(tmp_path / "hand.toml")
+    assert (back.palm_inset, back.knuckle_inset, back.triangle_radius) == (0.5, 0.7, 0.45)
+    poses = np.stack([gesture_pose(g) for g in GESTURES])
+    poses[:, 20] = [-15.0, 0.0, 10.0]  # the fold turns the little MCP's corner out of the plane
+    sk, seed = forward_kinematics(poses, back), forward_kinematics(poses, HandShape.default())
+    np.testing.assert_allclose(sk.keypoints, seed.keypoints)
+    np.testing.assert_allclose(sk.polygons[:, 1], seed.polygons[:, 1])  # the thumb's triangle stays
+    quad, ref = sk.polygons[:, 0], seed.polygons[:, 0]
+    # each inset edge is parallel to its keypoints' edge, its inset inside it: the knuckle line
+    # (index to little MCP) 0.7, the others 0.5 (a folded quad is not planar: there within 1%)
+    normal = np.cross(ref[:, 2] - ref[:, 0], ref[:, 3] - ref[:, 1])
+    normal /= np.linalg.norm(normal, axis=-1, keepdims=True)
+    centre = ref.mean(axis=1)
+    for j in range(4):
+        a, b = ref[:, j], ref[:, (j + 1) % 4]
+        e = (b - a) / np.linalg.norm(b - a, axis=-1, keepdims=True)
+        inward = np.cross(normal, e)
+        inward /= np.linalg.norm(inward, axis=-1, keepdims=True)
+        assert (np.sum((centre - a) * inward, axis=-1) > 0).all()
+        for corner in (quad[:, j], quad[:, (j + 1) % 4]):
+            depth = np.sum((corner - a) * inward, axis=-1)
+            assert depth[1] == pytest.approx([0.5, 0.7, 0.5, 0.5][j], abs=1e-9)  # unfolded
+            np.testing.assert_allclose(depth, [0.5, 0.7, 0.5, 0.5][j], atol=7e-3)
+    np.testing.assert_allclose(sk.palm_radii, [back.palm_radius, 0.45])
+    # a hand file from before them: the seed's palm, one radius
+    d = back.to_dict()
+    for k in ("palm_inset", "knuckle_inset", "triangle_radius"):
+        d.pop(k)
+    old = HandShape.from_dict(d)
+    assert old.palm_inset == old.knuckle_inset == 0.0 and old.triangle_radius == old.palm_radius
+
+
 @pytest.mark.parametrize("edit, field", [
     (lambda d: d["index"].pop("lengths"), "index.lengths"),
+    (lambda d: d.__setitem__("palm_inset", -0.2), "palm_inset"),
+    (lambda d: d.__setitem__("palm_inset", 3.0), "palm_inset"),
+    (lambda d: d.__setitem__("knuckle_inset", -1.0), "knuckle_inset"),
+    (lambda d: d.__setitem__("triangle_radius", 0.0), "triangle_radius"),
     (lambda d: d["ring"].__setitem__("tip_inset", -0.1), "tip_inset"),
     (lambda d: d["ring"].__setitem__("tip_inset", 5.0), "tip_inset"),
     (lambda d: d["ring"].__setitem__("tip_inset", "far"), "ring.tip_inset"),

@@ -119,6 +119,27 @@ def test_fingertip_insets_shorten_only_the_distal_capsules_on_both_sides() -> No
     assert moved[:, :, distal][..., [2, 3]].any(axis=-1).all()
 
 
+def test_palm_insets_move_only_the_quads_corners_on_both_sides() -> None:
+    """A palm quad whose edges sit inside its keypoints (``palm_inset``,
+    ``knuckle_inset``) and a triangle of its own radius: the kernel's polygons
+    and radii equal the numpy reference's, folded or not; the triangle's
+    corners and the capsules stay the seed's."""
+    rng = np.random.default_rng(13)
+    shape = HandShape.default(hand_length=19.0, hand_width=9.5)
+    shape.palm_inset, shape.knuckle_inset, shape.triangle_radius = 0.6, 0.9, 0.5
+    cams = odd_rig()
+    poses = random_poses(rng, 12)
+    got = WarpPoseChamfer(shape, cams).primitives(poses)
+    expected = pose_primitives(poses, shape, cams)
+    np.testing.assert_allclose(got.polys, expected.polys, rtol=1e-6, atol=1e-4)
+    np.testing.assert_allclose(got.poly_r, expected.poly_r, rtol=1e-6)
+    seed = pose_primitives(poses, HandShape.default(hand_length=19.0, hand_width=9.5), cams)
+    np.testing.assert_allclose(got.caps, seed.caps, rtol=1e-6, atol=1e-4)
+    np.testing.assert_allclose(got.polys[:, :, 1], seed.polys[:, :, 1], rtol=1e-6, atol=1e-4)
+    np.testing.assert_allclose(got.poly_r[..., 1], seed.poly_r[..., 1] * 0.5 / shape.palm_radius, rtol=1e-5)
+    assert (np.abs(got.polys[:, :, 0] - seed.polys[:, :, 0]).max(axis=(-2, -1)) > 0.05).all()
+
+
 def test_palm_fold_moves_only_the_ulnar_digits() -> None:
     # a guard on the test above: if the fold were ignored, both sides would
     # have to be wrong the same way for it to pass

@@ -22,7 +22,7 @@ import numpy as np
 import warp as wp
 
 from common.camera import Camera
-from common.hand import HandShape, _rodrigues
+from common.hand import MITRE_FLOOR, HandShape, _rodrigues
 from common.primitives import MIN_DEPTH
 
 from .sdf import RECORDS, CompactPrims, HandPrims, vec8f, write_records
@@ -33,6 +33,7 @@ wp.set_module_options({"enable_backward": False, "max_unroll": 4})
 
 DEG_TO_RAD = wp.constant(wp.float64(math.pi / 180.0))
 DEPTH_FLOOR = wp.constant(wp.float64(MIN_DEPTH))
+MITRE = wp.constant(wp.float64(MITRE_FLOOR))
 vec5d = wp.types.vector(length=5, dtype=wp.float64)
 
 
@@ -47,6 +48,9 @@ class HandModel:
     wrist: wp.array(dtype=wp.vec3d)  # (2,) radial, ulnar
     radii: wp.array(dtype=wp.float64)  # (15,) digit-major
     palm_radius: wp.float64
+    palm_inset: wp.float64  # the palm quad's edges inside its keypoints (common.hand.inset_quad)
+    knuckle_inset: wp.float64
+    triangle_radius: wp.float64
     fold_axis: wp.vec3d
 
 
@@ -74,6 +78,9 @@ def hand_model(shape: HandShape, device) -> HandModel:
     m.wrist = wp.array(shape.wrist, dtype=wp.vec3d, device=device)
     m.radii = wp.array(shape.radii.reshape(15), dtype=wp.float64, device=device)
     m.palm_radius = wp.float64(shape.palm_radius)
+    m.palm_inset = wp.float64(shape.palm_inset)
+    m.knuckle_inset = wp.float64(shape.knuckle_inset)
+    m.triangle_radius = wp.float64(shape.triangle_radius)
     m.fold_axis = wp.vec3d(*shape.fold_axis.tolist())
     return m
 
@@ -167,22 +174,48 @@ def segment_end(hand: HandModel, d: int, s: int, R: wp.mat33d, joint: wp.vec3d) 
 
 
 @wp.func
+def inset_corner(before: wp.vec3d, corner: wp.vec3d, after: wp.vec3d, normal: wp.vec3d,
+                 inset_a: wp.float64, inset_b: wp.float64) -> wp.vec3d:
+    """``common.hand.inset_quad`` for one corner between its neighbours: the
+    edge from ``before`` moved ``inset_a`` inwards, the edge to ``after`` ``inset_b``."""
+    n_a = wp.normalize(wp.cross(normal, corner - before))
+    n_b = wp.normalize(wp.cross(normal, after - corner))
+    c = wp.dot(n_a, n_b)
+    det = wp.max(wp.float64(1.0) - c * c, MITRE)
+    return corner + (n_a * (inset_a - c * inset_b) + n_b * (inset_b - c * inset_a)) / det
+
+
+@wp.func
 def with_palm(h: HandPrims, rig: CameraRig, c: int, R_hand: wp.mat33d, pos: wp.vec3d, hand: HandModel,
               focal: wp.float64, kp1: wp.vec3d, kp4: wp.vec3d, kp16: wp.vec3d) -> HandPrims:
     """``h`` with the palm polygons (2.4.1) in camera c: wrist points to index
-    and little MCPs (kp4, kp16); index MCP, thumb MCP (kp1), radial wrist point
-    (repeated: a triangle)."""
+    and little MCPs (kp4, kp16), its edges inset inside them (the knuckle line
+    by ``knuckle_inset``, the others by ``palm_inset``); index MCP, thumb MCP
+    (kp1), radial wrist point (repeated: a triangle), rounded by ``triangle_radius``."""
+    q0 = hand.wrist[0]
+    q1 = kp4
+    q2 = kp16
+    q3 = hand.wrist[1]
+    side = hand.palm_inset
+    knuckles = hand.knuckle_inset
+    if side > wp.float64(0.0) or knuckles > wp.float64(0.0):
+        normal = wp.normalize(wp.cross(kp16 - hand.wrist[0], hand.wrist[1] - kp4))
+        q0 = inset_corner(hand.wrist[1], hand.wrist[0], kp4, normal, side, side)
+        q1 = inset_corner(hand.wrist[0], kp4, kp16, normal, side, knuckles)
+        q2 = inset_corner(kp4, kp16, hand.wrist[1], normal, knuckles, side)
+        q3 = inset_corner(kp16, hand.wrist[1], hand.wrist[0], normal, side, side)
     for k in range(2):
         depth_sum = wp.float64(0.0)
         for j in range(4):
             v = hand.wrist[0]
             if k == 0:
+                v = q0
                 if j == 1:
-                    v = kp4
+                    v = q1
                 elif j == 2:
-                    v = kp16
+                    v = q2
                 elif j == 3:
-                    v = hand.wrist[1]
+                    v = q3
             else:
                 if j == 0:
                     v = kp4
@@ -193,7 +226,10 @@ def with_palm(h: HandPrims, rig: CameraRig, c: int, R_hand: wp.mat33d, pos: wp.v
             h.px[4 * k + j] = v_px[0]
             h.py[4 * k + j] = v_px[1]
             depth_sum += v_cam[2]
-        h.pr[k] = wp.float32(hand.palm_radius * focal / (depth_sum / wp.float64(4.0)))
+        radius = hand.palm_radius
+        if k == 1:
+            radius = hand.triangle_radius
+        h.pr[k] = wp.float32(radius * focal / (depth_sum / wp.float64(4.0)))
     return h
 
 

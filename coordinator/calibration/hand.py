@@ -133,7 +133,9 @@ class _ShapeModel:
         # |.|: a finite-difference step must not make a short phalanx negative
         lengths = np.abs(lengths) + 1e-6
         return HandShape(lengths, bases, wrist, rest, axes, h0.radii, h0.palm_radius, fold, h0.hand_length,
-                         h0.hand_width, tip_inset=np.minimum(h0.tip_inset, MAX_TIP_INSET * lengths[:, 2]))
+                         h0.hand_width, tip_inset=np.minimum(h0.tip_inset, MAX_TIP_INSET * lengths[:, 2]),
+                         palm_inset=h0.palm_inset, knuckle_inset=h0.knuckle_inset,
+                         triangle_radius=h0.triangle_radius)
 
 
 def _weighted_rms(res: np.ndarray, w: np.ndarray) -> float:

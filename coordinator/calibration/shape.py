@@ -24,6 +24,15 @@ start hand (eq. 3.5's result) with
   the fingertip, so the distal capsule's axis stops ``r - reach`` short of the
   keypoint (``HandShape.tip_inset``; never past it).  Without it the fit thins
   the distal capsules until their caps stop where the skin does;
+* how far the palm's outline reaches past the quad of its keypoints (wrist
+  points, index and little MCPs), at its sides and wrist ``palm_reach`` and
+  past the knuckle line ``knuckle_reach`` (each ``reach0 exp(theta)``): the
+  quad's edges move ``palm_radius`` less the reach inwards
+  (``HandShape.palm_inset``, ``knuckle_inset``), so the palm can be as thick
+  as it is seen edge-on and still as broad and as long as it is seen face-on;
+* the rounding radius of the palm's triangle (the thenar and the web to the
+  thumb), ``triangle_radius = triangle_radius0 exp(theta)``, apart from the
+  quad's: the web is thin where the palm is thick;
 * the palm's width: the x coordinates (across the hand) of the thumb and
   finger bases scaled about the wrist midpoint by ``exp(theta_w)`` (the fold
   axis and ``hand_width`` with them), and those of the two wrist points by
@@ -127,12 +136,15 @@ class ShapeParameters:
     radii: bool = True
     palm_radius: bool = True
     tips: bool = True  # how far each fingertip's skin closes past its keypoint
+    palm_reach: bool = True  # how far the palm's outline reaches past its keypoints' quad: sides, knuckles
+    triangle_radius: bool = True  # the palm triangle's rounding (the thenar and the thumb's web)
     width: bool = True  # the digit bases' spread across the hand
     wrist: bool = True  # the wrist points' spread, on its own: a wrist is narrower than the knuckles
 
     @property
     def size(self) -> int:
-        return 15 * self.radii + self.palm_radius + 5 * self.tips + self.width + self.wrist
+        return (15 * self.radii + self.palm_radius + 5 * self.tips + 2 * self.palm_reach + self.triangle_radius
+                + self.width + self.wrist)
 
     def names(self) -> list[str]:
         out: list[str] = []
@@ -142,6 +154,10 @@ class ShapeParameters:
             out.append("palm_radius")
         if self.tips:
             out += [f"{d}.tip_reach" for d in DIGITS]
+        if self.palm_reach:
+            out += ["palm_reach", "knuckle_reach"]
+        if self.triangle_radius:
+            out.append("triangle_radius")
         if self.width:
             out.append("width_scale")
         if self.wrist:
@@ -182,7 +198,18 @@ def apply_parameters(h0: HandShape, which: ShapeParameters, theta: np.ndarray) -
     if which.tips:
         inset = tip_inset(radii, start_reach(h0) * np.exp(theta[i:i + 5]), h0.lengths)
         i += 5
-    h = dataclasses.replace(h0, radii=radii, palm_radius=palm, tip_inset=inset)
+    insets = [min(h0.palm_inset, palm), min(h0.knuckle_inset, palm)]
+    if which.palm_reach:
+        for k, start in enumerate((h0.palm_inset, h0.knuckle_inset)):
+            reach = max(h0.palm_radius - start, MIN_REACH * h0.palm_radius) * math.exp(float(theta[i]))
+            insets[k] = min(max(palm - reach, 0.0), palm)
+            i += 1
+    triangle = h0.triangle_radius
+    if which.triangle_radius:
+        triangle = h0.triangle_radius * math.exp(float(theta[i]))
+        i += 1
+    h = dataclasses.replace(h0, radii=radii, palm_radius=palm, tip_inset=inset, palm_inset=insets[0],
+                            knuckle_inset=insets[1], triangle_radius=triangle)
     scale = wrist_scale = 1.0
     if which.width:
         scale = math.exp(float(theta[i]))
@@ -392,6 +419,9 @@ class ShapeReport:
             out.append(f"  {c}: chamfer {self.residual_before[c]:.3f} -> {self.residual_after[c]:.3f} px"
                        + (f" ({self.residual_given_poses[c]:.3f} with the given poses)" if self.pose_rounds else ""))
         out.append(f"  palm_radius {self.start['palm_radius']:.3f} -> {self.fitted['palm_radius']:.3f}, "
+                   f"insets: sides {self.start['palm_inset']:.3f} -> {self.fitted['palm_inset']:.3f}, "
+                   f"knuckles {self.start['knuckle_inset']:.3f} -> {self.fitted['knuckle_inset']:.3f}, "
+                   f"triangle radius {self.start['triangle_radius']:.3f} -> {self.fitted['triangle_radius']:.3f}, "
                    f"palm spread {self.start['palm_spread']:.3f} -> {self.fitted['palm_spread']:.3f}, "
                    f"wrist width {self.start['wrist_width']:.3f} -> {self.fitted['wrist_width']:.3f}, "
                    f"hand_width {self.start['hand_width']:.3f} -> {self.fitted['hand_width']:.3f}")
@@ -410,6 +440,8 @@ class ShapeReport:
 def _values(h: HandShape) -> dict[str, object]:
     return {"radii": h.radii.tolist(), "palm_radius": float(h.palm_radius), "hand_width": float(h.hand_width),
             "tip_inset": h.tip_inset.tolist(), "tip_reach": tip_reach(h).tolist(),
+            "palm_inset": float(h.palm_inset), "knuckle_inset": float(h.knuckle_inset),
+            "triangle_radius": float(h.triangle_radius),
             "palm_spread": palm_spread(h), "wrist_width": float(abs(h.wrist[0, 0] - h.wrist[1, 0]))}
 
 

@@ -194,6 +194,18 @@ def test_dimensions_are_the_widths_the_cameras_see():
         assert np.mean(widths) == pytest.approx(dims.segment_breadth[d, 1], rel=0.04), d
 
 
+def test_round_digits_are_as_thick_as_broad():
+    """finger_flatness 0: every digit section as thick as broad, its mean caliper
+    half-width half that; the default's fingers are thinner than broad, the palm the same."""
+    flat, round_ = ForeignHand().dimensions(), ForeignHand(finger_flatness=0.0).dimensions()
+    np.testing.assert_allclose(round_.segment_thickness, round_.segment_breadth)
+    # (the palmar side a little deeper than the dorsal: not quite a circle)
+    np.testing.assert_allclose(round_.segment_radius, round_.segment_breadth / 2, rtol=1e-2)
+    np.testing.assert_allclose(round_.segment_breadth, flat.segment_breadth)
+    assert (flat.segment_thickness < 0.92 * flat.segment_breadth).all()
+    assert (round_.palm_thickness, round_.palm_breadth) == (flat.palm_thickness, flat.palm_breadth)
+
+
 def test_a_fist_hides_fingertips():
     cams = default_rig(5, (64, 64))
     hidden = {}
@@ -280,6 +292,7 @@ def test_rgb_take_and_settings_from_synth(tmp_path):
 
 @pytest.mark.parametrize("field, value", [("held_object", "cup"), ("contour_noise", -1.0), ("scale", 0.1),
                                           ("girth", float("nan")), ("forearm_length", -2.0), ("lens_k1", 3.0),
+                                          ("finger_flatness", -0.5),
                                           ("kind", "depth"), ("transitions", 5)])
 def test_bad_settings_are_refused_naming_the_field(field, value):
     with pytest.raises(ValueError, match=field):

@@ -203,3 +203,59 @@ def test_scorer_gives_each_frame_its_own_silhouettes_on_both_backends(take):
         assert np.all(warp.distances(hand, poses[[1, 2, 0]]).sum(axis=1) > 0)
     finally:
         warp.close()
+
+
+@pytest.fixture(scope="module")
+def foreign_fit(tmp_path_factory):
+    """A foreign take (the mesh hand of coordinator.synthesis.foreign, not
+    phalanx's capsules, with round digits: a circular section has one true
+    radius; 36 frames, 5 cameras, 192 px), its hand's lengths from six frames'
+    keypoints (eq. 3.5), each other frame's pose from its keypoints (eq. 3.2),
+    then the widths from 18 frames' silhouettes."""
+    from coordinator.calibration.hand import calibrate_hand
+    from coordinator.calibration.keypoint_pose import fit_pose
+    from coordinator.synthesis.foreign import ForeignSettings, synthesize_foreign
+
+    seq = tmp_path_factory.mktemp("foreign_shape") / "seq"
+    synthesize_foreign(seq, ForeignSettings(transitions=6, frames_per_transition=6, num_cameras=5, image_size=192,
+                                            seed=21, keypoints_every=1, finger_flatness=0.0), progress=False)
+    with Sequence.open(seq) as s:
+        cams = load_calibration(s.calibration_path)
+        labels = s.keypoints2d()
+    names = [c.name for c in cams]
+    frames = sorted(labels.frames)
+    start = calibrate_hand(cams, {f: labels.stack(f, names) for f in frames[::6]}).shape
+    poses = {f: fit_pose(cams, labels.stack(f, names), start).pose for f in frames[::2]}
+    fitted, report = calibrate_shape(seq, start, poses, num_frames=18, wrist_cut=1.5, pose_rounds=0)
+    return start, fitted, report
+
+
+def test_recovers_a_foreign_hands_widths(foreign_fit):
+    from coordinator.calibration.shape import tip_reach
+    from coordinator.synthesis.foreign import TIP_CAP, ForeignHand
+
+    start, fitted, report = foreign_fit
+    true = ForeignHand(finger_flatness=0.0)
+    dims = true.dimensions()
+    print("\n".join(report.lines()))
+    # every capsule radius within 10% of the digit's (the start, the default
+    # widths scaled with the lengths, is more than 20% off somewhere)
+    assert np.abs(start.radii / dims.segment_radius - 1).max() > 0.2
+    err = np.abs(fitted.radii / dims.segment_radius - 1)
+    print("radius errors per segment\n", np.round(err, 3))
+    assert err.max() < 0.10, np.round(err, 3)
+    # each fingertip's skin closes within 1.5 mm (under a pixel) of where the foreign one
+    # does; the seed's capsules, a radius past the tip keypoint, would close 2.5 mm or more beyond it
+    np.testing.assert_allclose(tip_reach(fitted), TIP_CAP * true.scale, atol=0.15)
+    assert (fitted.radii[:, 2] - TIP_CAP * true.scale > 0.25).all() and fitted.tip_inset.min() > 0.2
+    # the palm as broad as the foreign one at the knuckles, its knuckle line inside the MCPs
+    breadth = palm_spread(fitted) + 2 * (fitted.palm_radius - fitted.palm_inset)
+    assert breadth == pytest.approx(dims.palm_breadth, rel=0.05)
+    assert fitted.knuckle_inset > 0.3
+    # ... and thicker than the start's; but a slab rounded by one radius is not the foreign
+    # palm's boxy, tapering, arching section: edge-on it comes out 0.81-0.84 of its mid-palm
+    # thickness (2.9 cm)
+    assert 2 * start.palm_radius < 0.6 * dims.palm_thickness
+    assert 2 * fitted.palm_radius == pytest.approx(dims.palm_thickness, rel=0.25)
+    assert fitted.triangle_radius < 0.85 * fitted.palm_radius  # the thumb's web is thin
+    assert all(report.residual_after[c] < 0.7 * report.residual_before[c] for c in report.residual_before)

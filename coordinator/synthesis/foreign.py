@@ -176,11 +176,14 @@ class ForeignHand:
     """One foreign hand: this module's anatomy scaled by ``scale`` (every
     length) and ``girth`` (every cross-section: digits, palm breadth and
     thickness, forearm), with a forearm stub ``forearm_length`` cm long
-    (0: none)."""
+    (0: none).  ``finger_flatness`` scales how much thinner than broad each
+    digit is (1: this module's tables, fingers 15-20% broader than thick; 0:
+    round, as thick as broad)."""
 
     scale: float = 1.0
     girth: float = 1.0
     forearm_length: float = 5.0
+    finger_flatness: float = 1.0
 
     def __post_init__(self) -> None:
         for name in ("scale", "girth"):
@@ -189,6 +192,8 @@ class ForeignHand:
                 raise ValueError(f"{name}: expected a factor in [0.5, 2], got {v!r}")
         if not np.isfinite(self.forearm_length) or not 0.0 <= self.forearm_length <= 30.0:
             raise ValueError(f"forearm_length: expected 0 to 30 cm, got {self.forearm_length!r}")
+        if not np.isfinite(self.finger_flatness) or not 0.0 <= self.finger_flatness <= 2.0:
+            raise ValueError(f"finger_flatness: expected 0 to 2, got {self.finger_flatness!r}")
 
     @property
     def lengths(self) -> np.ndarray:
@@ -197,7 +202,7 @@ class ForeignHand:
     def station_dims(self) -> tuple[np.ndarray, np.ndarray]:
         """Full breadth and thickness (5, 4) at each digit's base, joints and tip."""
         k = self.scale * self.girth
-        return BREADTH * k, THICKNESS * k
+        return BREADTH * k, (BREADTH - self.finger_flatness * (BREADTH - THICKNESS)) * k
 
     def dimensions(self) -> "ForeignDimensions":
         """The surface's true sizes at rest (no joint bulges)."""
@@ -863,6 +868,7 @@ class ForeignSettings(SynthSettings):
     scale: float = 1.0
     girth: float = 1.0
     forearm_length: float = 5.0  # cm beyond the wrist, 0 for none
+    finger_flatness: float = 1.0  # 0: round digits (ForeignHand)
     lens_k1: float = 0.0  # radial distortion given to every camera of the rig
     chunk: int = 32  # frames meshed at once
     hand: ForeignHand = field(init=False, repr=False)
@@ -886,7 +892,7 @@ class ForeignSettings(SynthSettings):
             raise ValueError(f"keypoint_noise: expected a non-negative number of pixels, got {self.keypoint_noise!r}")
         if self.label_every < 1 or self.keypoints_every < 1:
             raise ValueError("label_every, keypoints_every: expected at least 1")
-        self.hand = ForeignHand(self.scale, self.girth, self.forearm_length)  # checks its fields
+        self.hand = ForeignHand(self.scale, self.girth, self.forearm_length, self.finger_flatness)  # checks its fields
 
 
     @classmethod

@@ -252,9 +252,10 @@ def test_recovers_a_foreign_hands_widths(foreign_fit):
     breadth = palm_spread(fitted) + 2 * (fitted.palm_radius - fitted.palm_inset)
     assert breadth == pytest.approx(dims.palm_breadth, rel=0.05)
     assert fitted.knuckle_inset > 0.3
-    # ... and thicker than the start's; but a slab rounded by one radius is not the foreign
-    # palm's boxy, tapering, arching section: edge-on it comes out 0.81-0.84 of its mid-palm
-    # thickness (2.9 cm)
+    # ... and thicker than the start's, but not as thick as the foreign palm (2.9 cm mid-palm):
+    # its section is a superellipse, the model's a stadium (a slab rounded by one radius), and
+    # a stadium as broad and as thick is some 4% too broad seen at 45 degrees, where most views
+    # are; the fit takes 0.81-0.84 of the thickness (at 0.97 the mean chamfer is 0.3% higher)
     assert 2 * start.palm_radius < 0.6 * dims.palm_thickness
     assert 2 * fitted.palm_radius == pytest.approx(dims.palm_thickness, rel=0.25)
     assert fitted.triangle_radius < 0.85 * fitted.palm_radius  # the thumb's web is thin

@@ -81,6 +81,16 @@ and wrist 15% narrower, 40 frames used:
   6.4% (up to 19%; the thumb's metacarpal, which lies along the palm, 17%
   thin), palm radius 4%, knuckle spread 5%, wrist 4%, and the poses' keypoints
   0.64 units off.
+
+On the foreign renderer's hand (``coordinator.synthesis.foreign``: a mesh of
+its own kinematics, sections and palm), 5 cameras, poses fitted to the
+labelled keypoints, no pose search: with round digits (36 frames, 192 px,
+18 used) every radius within 1.3-8.1% of the true one and each fingertip's
+reach within 1.5 mm; with its elliptical digits (72 frames, 128 px) 0.89-0.99
+of their mean caliper half-widths (side by side the fingers hide each
+other's breadth); the palm 1.01 of its breadth and 0.81 of its thickness
+(a stadium section fitted to a superellipse's).  Before the fingertips'
+reach, the distal radii came out 0.78-0.84.
 """
 from __future__ import annotations
 

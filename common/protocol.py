@@ -179,14 +179,24 @@ def _indices(d: dict, key: str) -> tuple[int, ...]:
     raise ProtocolError("field", f"{key}: expected distinct camera indices in increasing order, got {v!r}")
 
 
-_MIN, _MAX = np.minimum.reduce, np.maximum.reduce
+_MIN, _MAX, _VDOT = np.minimum.reduce, np.maximum.reduce, np.vdot
 
 
 def _finite(name: str, a: np.ndarray) -> None:
-    # every entry finite exactly when the least and the greatest are (both are
-    # NaN where any entry is): two vectorised reductions, no array of flags
-    if a.dtype.kind == "f" and a.size and not (math.isfinite(_MIN(a, axis=None))
-                                               and math.isfinite(_MAX(a, axis=None))):
+    if a.dtype.kind != "f" or not a.size:
+        return
+    # the sum of the squares, one BLAS pass, is finite only where every entry
+    # is (a NaN stays NaN, an infinity stays infinite, no square is negative to
+    # cancel one): finite, the array is.  Where it is not (or large finite
+    # entries overflow it, which numpy may warn of or raise as its error state
+    # says), the least and the greatest entry decide: every entry is finite
+    # exactly when both are (both are NaN where any entry is)
+    try:
+        if math.isfinite(_VDOT(a, a)):
+            return
+    except (ArithmeticError, RuntimeWarning):
+        pass
+    if not (math.isfinite(_MIN(a, axis=None)) and math.isfinite(_MAX(a, axis=None))):
         raise ProtocolError("nonfinite", f"{name}: contains NaN or infinite values")
 
 

@@ -1,6 +1,8 @@
 """The wire protocol: every message round-trips, every malformed message is refused clearly."""
 from __future__ import annotations
 
+import warnings
+
 import msgpack
 import numpy as np
 import pytest
@@ -213,6 +215,34 @@ def test_nonfinite_payload_is_refused():
     with pytest.raises(ProtocolError, match="NaN") as e:
         decode(_wire(encode(Eval(1, 0, (0,), 0, poses), SESSION)))
     assert e.value.code == "nonfinite" and e.value.req == 1
+
+
+@pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf])
+@pytest.mark.parametrize("where", [(0, 0), (511, 13), (1023, 26)])
+def test_each_nonfinite_value_anywhere_is_refused(bad, where):
+    poses = np.random.default_rng(3).uniform(-30, 30, (1024, 27)).astype(np.float32)
+    poses[where] = bad
+    with pytest.raises(ProtocolError, match="EVAL: poses: contains NaN or infinite values") as e:
+        decode(_wire(encode(Eval(1, 0, (0,), 0, poses), SESSION)))
+    assert e.value.code == "nonfinite"
+    d = np.zeros((5, 1024), np.float32)
+    d[where[0] % 5, where[0]] = bad
+    with pytest.raises(ProtocolError, match="RESULT: distances: contains NaN or infinite values") as e:
+        decode(_wire(encode(Result(4, 2, tuple(range(5)), 0, d), SESSION)))
+    assert e.value.code == "nonfinite"
+
+
+@pytest.mark.parametrize("raising", [False, True])
+def test_large_finite_payloads_are_accepted(raising):
+    # finite, but their squares overflow float32: whatever numpy's error state
+    # and the warning filters say, such entries are still accepted
+    poses = np.full((4, 27), -3e38, np.float32)
+    poses[::2] = 3.4e38
+    d = np.full((2, 3), np.finfo(np.float32).max, np.float32)
+    with warnings.catch_warnings(), np.errstate(all="raise" if raising else "ignore"):
+        warnings.simplefilter("error" if raising else "ignore")
+        assert np.array_equal(decode(_wire(encode(Eval(1, 0, (0,), 0, poses), SESSION)))[1].poses, poses)
+        assert np.array_equal(decode(_wire(encode(Result(4, 2, (0, 1), 0, d), SESSION)))[1].distances, d)
 
 
 def test_negative_distances_are_refused():

@@ -73,6 +73,8 @@ DTYPES: dict[str, np.dtype] = {"float32": np.dtype(np.float32), "uint8": np.dtyp
 _DTYPE_NAMES: dict[np.dtype, str] = {d: name for name, d in DTYPES.items()}
 _HEADER_KEY_SET = frozenset(HEADER_KEYS)
 _FLOAT32 = DTYPES["float32"]
+_UINT32 = np.dtype(np.uint32)
+_FLOAT32_MAX_BITS = int(np.array(np.finfo(np.float32).max, np.float32).view(np.uint32))  # 0x7f7fffff
 
 
 def max_message_bytes(image_size: tuple[int, int], cameras: int, colour: bool = False) -> int:
@@ -468,9 +470,14 @@ class Result:
         if _DTYPE_NAMES.get(dist.dtype) != "float32" or dist.shape[0] != len(idx):
             _check_array("distances", dist, ("float32",), (len(idx), n))
         # finite, and chamfer distances and pixel counts: a negative one is no
-        # distance at all.  Both in two reductions: the least is NaN where any
-        # entry is (and -inf, or negative), the greatest +inf where one is
-        if not (_MIN(dist, axis=None) >= 0.0 and _MAX(dist, axis=None) < math.inf):
+        # distance at all.  Both in one integer reduction where they hold with
+        # the sign bit clear: read as uint32, a float32 is at most that of the
+        # largest finite float exactly when its sign bit is clear and its
+        # exponent is not all ones (inf, NaN).  Else (-0.0 is a zero distance
+        # too) in two: the least is NaN where any entry is (and -inf, or
+        # negative), the greatest +inf where one is
+        if _MAX(dist.view(_UINT32), axis=None) > _FLOAT32_MAX_BITS and \
+                not (_MIN(dist, axis=None) >= 0.0 and _MAX(dist, axis=None) < math.inf):
             _finite("distances", dist)  # says which of the two is wrong, in this order
             raise ProtocolError("range", f"distances: expected values >= 0, got {float(dist.min()):g}")
         return cls(header["req"], header["frame"], idx, _int(d, "offset", 0, MAX_POSES), dist,

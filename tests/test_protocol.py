@@ -255,6 +255,25 @@ def test_negative_distances_are_refused():
     assert decode(_wire(encode(Result(4, 2, (0, 1), 0, d), SESSION)))[1].distances.min() == 0
 
 
+@pytest.mark.parametrize("value, code", [
+    (0.0, None), (-0.0, None), (1e-45, None), (float(np.finfo(np.float32).max), None),
+    (-1e-45, "range"), (-float(np.finfo(np.float32).max), "range"), (-np.inf, "nonfinite"),
+    (np.inf, "nonfinite"), (np.nan, "nonfinite"), (-np.nan, "nonfinite"),
+])
+def test_distances_at_the_edges_of_the_range(value, code):
+    # each value beside ordinary distances, first, in the middle and last
+    for where in (0, 2500, 5119):
+        d = np.random.default_rng(where).uniform(0, 40, (5, 1024)).astype(np.float32)
+        d.reshape(-1)[where] = value
+        frames = _wire(encode(Result(4, 2, tuple(range(5)), 0, d), SESSION))
+        if code is None:
+            assert np.array_equal(decode(frames)[1].distances, d)
+        else:
+            with pytest.raises(ProtocolError) as e:
+                decode(frames)
+            assert e.value.code == code
+
+
 def test_truncated_multipart_is_refused():
     frames = _wire(encode(Frame(3, (0,), np.ones((1, 8, 8), bool)), SESSION))
     with pytest.raises(ProtocolError, match="announces 1 payload frame") as e:

@@ -665,7 +665,11 @@ class MotionModel:
             # rows v_i L_j^T of the particles nearest c_j          (eq. 4.10)
             _product(vs[start:stop], chol[j].T, ms[start:stop])
             start = stop
-        m[order] = ms
+        # m[order] = ms, as a take through the inverse permutation: a fancy-index
+        # assignment of rows costs twice a take of them
+        inverse = work.inverse
+        inverse[order] = work.rows
+        np.take(ms, inverse, axis=0, out=m, mode="clip")
 
     def propagate(self, particles: np.ndarray, rng: np.random.Generator,
                   normals: np.ndarray | None = None, out: np.ndarray | None = None,
@@ -825,6 +829,8 @@ class _MotionWork:
         self.distances = np.empty((n, k))
         self.sorted_normals = np.empty((n, NUM_DOF))
         self.sorted_noise = np.empty((n, NUM_DOF))
+        self.inverse = np.empty(n, dtype=np.intp)  # the inverse of the cluster sort's order
+        self.rows = np.arange(n, dtype=np.intp)
 
 
 _WORK = threading.local()

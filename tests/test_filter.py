@@ -311,3 +311,57 @@ def test_a_model_without_normals_draws_from_the_filter_generator():
         runs.append(pf.step(0, None).estimate)
         assert "noise" not in pf._helpers  # nothing drawn ahead for it
     np.testing.assert_array_equal(runs[0], runs[1])
+
+
+def test_a_model_drawing_from_the_filter_generator_meets_the_resampling_draws_in_order():
+    """The resampling draws made ahead of each evaluation come after the propagate
+    that drew from the same generator and before the next one, as in a plain loop."""
+    class OwnNoise:
+        def propagate(self, particles, rng):
+            return particles + rng.standard_normal(particles.shape)
+
+    target = _target()
+    pf = ParticleFilter(FilterSettings(particles=32, repeat=3), OwnNoise(), BowlEvaluator(target),
+                        np.random.default_rng(8))
+    pf.initialize(target + 6.0)
+    got = [pf.step(f, None).estimate for f in range(3)]
+    pf.close()
+
+    rng = np.random.default_rng(8)
+    x = np.tile(target + 6.0, (32, 1))
+    ref = BowlEvaluator(target)
+    expected = []
+    for _ in range(3):
+        for r in range(3):
+            x = x + rng.standard_normal(x.shape)
+            w, _, _ = compute_weights(ref.evaluate(x.astype(np.float32)), 0.5)
+            if r == 2:
+                expected.append(weighted_mean_pose(x, w))
+            x = x[np.searchsorted(np.minimum(np.cumsum(w / w.sum()), 1.0), rng.random(32), side="right")]
+    np.testing.assert_array_equal(np.array(got), np.array(expected))
+
+
+def test_a_failed_evaluation_puts_the_resampling_draws_back():
+    """The draws of a resample that does not come (its evaluation failed) are put
+    back: the generator is where it would be had they been drawn after the evaluation."""
+    class FailsThird(ConstantEvaluator):
+        calls = 0
+
+        def evaluate(self, poses):
+            FailsThird.calls += 1
+            if FailsThird.calls == 3:
+                raise RuntimeError("lost")
+            return super().evaluate(poses)
+
+    pf = ParticleFilter(FilterSettings(particles=32, repeat=4), ConstrainedModel(), FailsThird(1.0),
+                        np.random.default_rng(6))
+    pf.initialize(_target())
+    with pytest.raises(RuntimeError, match="lost"):
+        pf.step(0, None)
+    rng = np.random.default_rng(6)
+    rng.integers(0, 2**63)  # the noise stream's seed
+    for _ in range(2):  # the two resamples before the failed evaluation
+        rng.random(32)
+    assert pf.rng.bit_generator.state == rng.bit_generator.state
+    pf.step(1, None)  # and the next step runs
+    pf.close()

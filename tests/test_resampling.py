@@ -126,3 +126,26 @@ def test_checked_weights_draw_what_checked_ones_draw(resample):
         work = ResampleWork(300)
         np.testing.assert_array_equal(resample(weights, a, ResampleWork(300)), resample(weights, b, work, checked=True))
         assert a.random() == b.random()
+
+
+def test_draws_made_ahead_and_sorted_resample_as_drawn_ones():
+    """``drawn``: the draws made by ``rng.random(out=work.uniform)`` and sorted by
+    ``sort_draws`` give the indices the resampler's own draws give, for flat,
+    peaked and mostly-zero weights; the generator is not drawn from again."""
+    from coordinator.filter.resampling import ResampleWork, sort_draws
+
+    n = 500
+    rng = np.random.default_rng(11)
+    sparse = rng.random(n) * (rng.random(n) < 0.2)
+    sparse[3] += 1e-3
+    for w in (rng.random(n) + 0.5, np.exp(-0.5 * (100.0 + 25.0 * rng.random(n))), sparse):
+        a, b = np.random.default_rng(2), np.random.default_rng(2)
+        work = ResampleWork(n)
+        b.random(out=work.uniform)
+        sort_draws(work)
+        after = b.bit_generator.state
+        np.testing.assert_array_equal(multinomial_resample(w, b, work, drawn=True),
+                                      multinomial_resample(w, a, ResampleWork(n)))
+        assert b.bit_generator.state == after == a.bit_generator.state
+    with pytest.raises(ValueError, match="drawn"):
+        multinomial_resample(np.ones(3), rng, ResampleWork(4), drawn=True)

@@ -18,6 +18,7 @@ __all__ = [
     "effective_sample_size",
     "RESAMPLERS",
     "ResampleWork",
+    "sort_draws",
 ]
 
 
@@ -30,6 +31,10 @@ class ResampleWork:
         self.cumulative = np.empty(n)
         self.uniform = np.empty(n)
         self.steps = np.arange(n, dtype=np.float64)
+        # ``sort_draws``: the draws in ``uniform`` in increasing order, and each one's place there
+        self.sorted_uniform = np.empty(n)
+        self.rank = np.empty(n, dtype=np.intp)
+        self.places = np.arange(n, dtype=np.intp)
 
     def fits(self, n: int) -> bool:
         return self.n == n
@@ -101,17 +106,39 @@ def _cumulative(weights: np.ndarray, work: ResampleWork | None, checked: bool = 
     return c
 
 
+def sort_draws(work: ResampleWork) -> ResampleWork:
+    """Sort the draws in ``work.uniform`` for ``multinomial_resample(drawn=True)``:
+    into ``work.sorted_uniform``, each draw's place among them into ``work.rank``.
+    They do not depend on the weights, so the filter sorts them while it waits."""
+    u = work.uniform
+    order = u.argsort()
+    np.take(u, order, out=work.sorted_uniform)
+    work.rank[order] = work.places
+    return work
+
+
 def multinomial_resample(weights: np.ndarray, rng: np.random.Generator,
-                         work: ResampleWork | None = None, checked: bool = False) -> np.ndarray:
+                         work: ResampleWork | None = None, checked: bool = False,
+                         drawn: bool = False) -> np.ndarray:
     """Algorithm 2: N independent draws from the discrete distribution ``weights``.
 
     ``checked``: the caller vouches that ``weights`` is a float64 vector of finite,
     non-negative values with a positive sum (the filter's weights): with ``work``
-    they are normalised without being checked again.
+    they are normalised without being checked again.  ``drawn``: the draws were
+    made already, by ``rng.random(out=work.uniform)`` (the stream's next numbers,
+    as here), and sorted by ``sort_draws``; ``rng`` is then not drawn from.
     """
     work = _usable(work, weights)
+    if drawn and work is None:
+        raise ValueError("drawn: the draws are read from work, which must be for len(weights) particles")
     c = _cumulative(weights, work, checked)
     n = c.shape[0]
+    if drawn:
+        # the s_j of the search below, each draw's own, found in increasing order
+        # of the draws: a binary search mispredicts about half its branches for
+        # random keys and few for sorted ones (a third of the time); ``rank`` puts
+        # them back in the order they were drawn
+        return c.searchsorted(work.sorted_uniform, side="right").take(work.rank)
     # r ~ U[0, 1)                  (Algorithm 2, line 6); the same stream as rng.random(n)
     r = rng.random(n) if work is None else rng.random(out=work.uniform)
     # s such that c_{s-1} <= r < c_s  (binary search, Algorithm 2, line 7);

@@ -25,6 +25,12 @@ radians once and hands them to the cosines'.  The next frame's first noise
 block is drawn with the last iteration's, during the evaluation before the
 last, so that the last evaluation's wait is the trigonometry's alone.
 
+The multinomial resampler's uniform draws are made just before each evaluation
+rather than after it (nothing draws from the filter's generator between the
+two, so the stream is the same; a step that fails puts the generator back) and
+sorted on a helper thread while the evaluator works: a binary search costs a
+third as much for sorted keys as for random ones.
+
 The arrays of an iteration (particles before and after propagate, distances,
 weights, the resampler's) are made once per particle count and reused; only
 the float32 poses handed to the evaluator are new each iteration (it may keep
@@ -46,7 +52,13 @@ import numpy as np
 
 from common.pose import ANGLE_MASK, NUM_DOF, WRAP_MASK, wrap_degrees, wrap_in_place
 from coordinator.filter.dynamics import Dynamics
-from coordinator.filter.resampling import RESAMPLERS, ResampleWork, effective_sample_size
+from coordinator.filter.resampling import (
+    RESAMPLERS,
+    ResampleWork,
+    effective_sample_size,
+    multinomial_resample,
+    sort_draws,
+)
 
 __all__ = [
     "Evaluator",
@@ -414,6 +426,10 @@ class ParticleFilter:
                               and callable(getattr(dynamics, "cluster_labels", None))
                               and callable(getattr(dynamics, "moved_labels", None)))
         self._labels: np.ndarray | None = None  # self._particles' labels, when known
+        # the multinomial resampler's uniform draws are made before each evaluation
+        # rather than after it (nothing draws from ``rng`` between the two, so the
+        # stream is the same) and sorted on a helper thread while it runs
+        self._draws_ahead = self._resample is multinomial_resample
         self._noise_rng = np.random.default_rng(rng.integers(0, 2**63)) if self._takes_normals else None
         self._helpers: dict[str, _Helper] = {}
         self._buffers: _Buffers | None = None
@@ -565,112 +581,134 @@ class ParticleFilter:
         labeller = self._helper("labels") if self._labels_ahead else None
         if labeller is not None:
             labeller.drain()
+        sorter = self._helper("draws") if self._draws_ahead else None
+        if sorter is not None:
+            sorter.drain()
+        # the generator as it was before draws made ahead and not yet resampled with:
+        # a step that fails puts it back, so that the stream goes on as it would have
+        before_draws = None
         n_used = 0
         t_arith = time.perf_counter()
-        for r in range(repeat):
-            last = r == repeat - 1
-            # x_k^i ~ p(x_k | x_{k-1}^i)                        (lines 8-10)
-            kw: dict = {}
-            z = self._take_normals()
-            if z is not None:
-                kw[self._noise_kw] = z
-            if self._takes_out and x is not buf.propagated:
-                kw["out"] = buf.propagated
-            if labels is not None:
-                kw["clusters"] = labels
-            x = np.asarray(dynamics.propagate(x, rng, **kw), dtype=np.float64)
-            if z is not None:
-                self._free_blocks.append(z)  # the next draws may fill it
-            if x.shape != (n, NUM_DOF):
-                raise ValueError(f"dynamics.propagate: expected shape ({n}, {NUM_DOF}), got {x.shape}")
-            # d_{c,i} = d_cfr(r_c(x^i), c_c)                     (lines 11-15)
-            poses = x.astype(np.float32)
-            self.arithmetic_seconds += time.perf_counter() - t_arith
-            if last:
-                # the estimate's sines and cosines of these particles, while they are evaluated
-                buf.trig.submit(x, sines, cosines)
-            # the next frame's first block comes with the last iteration's, so that
-            # the estimate's sines and cosines have the helpers' time to themselves
-            self._draw_ahead(1 if repeat == 1 else 2 if r == repeat - 2 else 0 if last else 1)
-            if labeller is not None:
-                labeller.submit(dynamics.cluster_labels, x)
-            raw = np.asarray(self.evaluator.evaluate(poses))
-            t_arith = time.perf_counter()
-            if raw.ndim != 2 or raw.shape[1] != n or raw.shape[0] < 1:
-                raise ValueError(f"evaluator.evaluate: expected shape (C, {n}), got {raw.shape}")
-            if mask is None:
-                mask = _camera_mask(cameras_mask, raw.shape[0])
-                every_camera = bool(mask.all())
-            elif raw.shape[0] != mask.shape[0]:
-                raise ValueError(
-                    f"evaluator.evaluate: camera count changed within frame {frame}: "
-                    f"{mask.shape[0]} then {raw.shape[0]}"
-                )
-            w = None
-            if every_camera and raw.dtype.kind == "f" and raw.flags.c_contiguous:
-                # as compute_weights with every camera selected, into the buffers
-                if raw.dtype == np.float64:
-                    d = raw
-                    # s_i = sum_c d_{c,i}                               (eq. 2.11)
-                    summed = add_reduce(d, axis=0, out=buf.summed)
-                elif last:  # the frame's statistics read this iteration's distances
-                    if buf.distances is None or buf.distances.shape != raw.shape:
-                        buf.distances = np.empty(raw.shape)
-                    d = buf.distances
-                    d[...] = raw
-                    summed = add_reduce(d, axis=0, out=buf.summed)
-                else:  # the same sums, cast to float64 as they are read
-                    summed = add_reduce(raw, axis=0, dtype=np.float64, out=buf.summed)
-                s_min = min_reduce(summed)
-                # no NaN (the minimum would be NaN: a camera's row of NaN, one
-                # that did not answer, makes every sum NaN) and not every sum
-                # infinite; a sum of +inf gets weight exp(-inf) = 0, as it does
-                # in compute_weights
-                if isfinite(s_min):
-                    answered = mask
-                    # w_i = exp(-gamma (s_i - min_j s_j)) / sum_j exp(...)  (lines 16-19)
-                    w = np.subtract(summed, s_min, out=buf.weights)
-                    np.multiply(w, -gamma, out=w)
-                    np.exp(w, out=w)
-                    total = add_reduce(w)
-                    if total != 1.0:  # w / 1 is w: no pass
-                        np.divide(w, total, out=w)
-                    mins[r] = s_min
-            if w is None:
-                d = np.asarray(raw, dtype=np.float64)
-                # a row of NaN is a camera that did not answer (a remote worker lost,
-                # docs/distributed.md, "Failure handling"): it leaves this iteration's
-                # weights, and the frame records only the cameras that entered every iteration
-                answered = mask & ~np.all(np.isnan(d), axis=1)
-                if not answered.any():
-                    raise RuntimeError(f"frame {frame}, iteration {r}: no selected camera answered")
-                # w_i ∝ exp(-gamma sum_c d_{c,i}), normalised         (lines 16-19)
-                w, summed, all_bad = compute_weights(d, gamma, answered)
-                finite = np.isfinite(summed)
-                mins[r] = summed[finite].min() if finite.any() else np.inf
-                if all_bad:
-                    uniform.append(r)
-            if answered is not used:
-                used = answered if used is None else used & answered
-                n_used = int(answered.sum())
-            comparisons += n * n_used
-            # resample (Algorithm 2)                                  (line 20)
-            # (the weights of either path are finite and non-negative with a positive sum)
-            idx = resample(w, rng, buf.resample, checked=True)
-            if last:
-                # the estimate uses the weighted particles before resampling
-                # throws the weights away
-                self._last_particles, self._last_weights = buf.keep_last(x, w)
-            if x is buf.resampled or np.may_share_memory(x, buf.resampled):
-                x = x.take(idx, axis=0)
-            else:
-                # mode "clip": every index is in range (the resamplers' searches
-                # stay below N), and "raise" with ``out`` takes into a temporary
-                # array first and copies it over (NumPy keeps the input whole for
-                # the error it might raise): twice the time of the take itself
-                x = x.take(idx, axis=0, out=buf.resampled, mode="clip")
-            if labeller is not None:
-                labels = dynamics.moved_labels(labeller.result(), idx, x)
+        try:
+            for r in range(repeat):
+                last = r == repeat - 1
+                # x_k^i ~ p(x_k | x_{k-1}^i)                        (lines 8-10)
+                kw: dict = {}
+                z = self._take_normals()
+                if z is not None:
+                    kw[self._noise_kw] = z
+                if self._takes_out and x is not buf.propagated:
+                    kw["out"] = buf.propagated
+                if labels is not None:
+                    kw["clusters"] = labels
+                x = np.asarray(dynamics.propagate(x, rng, **kw), dtype=np.float64)
+                if z is not None:
+                    self._free_blocks.append(z)  # the next draws may fill it
+                if x.shape != (n, NUM_DOF):
+                    raise ValueError(f"dynamics.propagate: expected shape ({n}, {NUM_DOF}), got {x.shape}")
+                # d_{c,i} = d_cfr(r_c(x^i), c_c)                     (lines 11-15)
+                poses = x.astype(np.float32)
+                if sorter is not None:
+                    # r ~ U[0, 1) of this iteration's resample   (Algorithm 2, line 6)
+                    before_draws = rng.bit_generator.state
+                    rng.random(out=buf.resample.uniform)
+                self.arithmetic_seconds += time.perf_counter() - t_arith
+                if last:
+                    # the estimate's sines and cosines of these particles, while they are evaluated
+                    buf.trig.submit(x, sines, cosines)
+                # the next frame's first block comes with the last iteration's, so that
+                # the estimate's sines and cosines have the helpers' time to themselves
+                self._draw_ahead(1 if repeat == 1 else 2 if r == repeat - 2 else 0 if last else 1)
+                if labeller is not None:
+                    labeller.submit(dynamics.cluster_labels, x)
+                if sorter is not None:
+                    sorter.submit(sort_draws, buf.resample)
+                raw = np.asarray(self.evaluator.evaluate(poses))
+                t_arith = time.perf_counter()
+                if raw.ndim != 2 or raw.shape[1] != n or raw.shape[0] < 1:
+                    raise ValueError(f"evaluator.evaluate: expected shape (C, {n}), got {raw.shape}")
+                if mask is None:
+                    mask = _camera_mask(cameras_mask, raw.shape[0])
+                    every_camera = bool(mask.all())
+                elif raw.shape[0] != mask.shape[0]:
+                    raise ValueError(
+                        f"evaluator.evaluate: camera count changed within frame {frame}: "
+                        f"{mask.shape[0]} then {raw.shape[0]}"
+                    )
+                w = None
+                if every_camera and raw.dtype.kind == "f" and raw.flags.c_contiguous:
+                    # as compute_weights with every camera selected, into the buffers
+                    if raw.dtype == np.float64:
+                        d = raw
+                        # s_i = sum_c d_{c,i}                               (eq. 2.11)
+                        summed = add_reduce(d, axis=0, out=buf.summed)
+                    elif last:  # the frame's statistics read this iteration's distances
+                        if buf.distances is None or buf.distances.shape != raw.shape:
+                            buf.distances = np.empty(raw.shape)
+                        d = buf.distances
+                        d[...] = raw
+                        summed = add_reduce(d, axis=0, out=buf.summed)
+                    else:  # the same sums, cast to float64 as they are read
+                        summed = add_reduce(raw, axis=0, dtype=np.float64, out=buf.summed)
+                    s_min = min_reduce(summed)
+                    # no NaN (the minimum would be NaN: a camera's row of NaN, one
+                    # that did not answer, makes every sum NaN) and not every sum
+                    # infinite; a sum of +inf gets weight exp(-inf) = 0, as it does
+                    # in compute_weights
+                    if isfinite(s_min):
+                        answered = mask
+                        # w_i = exp(-gamma (s_i - min_j s_j)) / sum_j exp(...)  (lines 16-19)
+                        w = np.subtract(summed, s_min, out=buf.weights)
+                        np.multiply(w, -gamma, out=w)
+                        np.exp(w, out=w)
+                        total = add_reduce(w)
+                        if total != 1.0:  # w / 1 is w: no pass
+                            np.divide(w, total, out=w)
+                        mins[r] = s_min
+                if w is None:
+                    d = np.asarray(raw, dtype=np.float64)
+                    # a row of NaN is a camera that did not answer (a remote worker lost,
+                    # docs/distributed.md, "Failure handling"): it leaves this iteration's
+                    # weights, and the frame records only the cameras that entered every iteration
+                    answered = mask & ~np.all(np.isnan(d), axis=1)
+                    if not answered.any():
+                        raise RuntimeError(f"frame {frame}, iteration {r}: no selected camera answered")
+                    # w_i ∝ exp(-gamma sum_c d_{c,i}), normalised         (lines 16-19)
+                    w, summed, all_bad = compute_weights(d, gamma, answered)
+                    finite = np.isfinite(summed)
+                    mins[r] = summed[finite].min() if finite.any() else np.inf
+                    if all_bad:
+                        uniform.append(r)
+                if answered is not used:
+                    used = answered if used is None else used & answered
+                    n_used = int(answered.sum())
+                comparisons += n * n_used
+                # resample (Algorithm 2)                                  (line 20)
+                # (the weights of either path are finite and non-negative with a positive sum)
+                if sorter is None:
+                    idx = resample(w, rng, buf.resample, checked=True)
+                else:
+                    sorter.result()
+                    idx = resample(w, rng, buf.resample, checked=True, drawn=True)
+                    before_draws = None
+                if last:
+                    # the estimate uses the weighted particles before resampling
+                    # throws the weights away
+                    self._last_particles, self._last_weights = buf.keep_last(x, w)
+                if x is buf.resampled or np.may_share_memory(x, buf.resampled):
+                    x = x.take(idx, axis=0)
+                else:
+                    # mode "clip": every index is in range (the resamplers' searches
+                    # stay below N), and "raise" with ``out`` takes into a temporary
+                    # array first and copies it over (NumPy keeps the input whole for
+                    # the error it might raise): twice the time of the take itself
+                    x = x.take(idx, axis=0, out=buf.resampled, mode="clip")
+                if labeller is not None:
+                    labels = dynamics.moved_labels(labeller.result(), idx, x)
+        except BaseException:
+            if before_draws is not None:  # drawn for a resample that did not come
+                rng.bit_generator.state = before_draws
+            raise
         self._particles = x
         self._labels = labels
 

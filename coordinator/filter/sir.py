@@ -283,11 +283,19 @@ def _cosines(t: _Trig, token: int) -> np.ndarray:
     return np.cos(rad, out=t.cos)
 
 
+# which of the angle entries are periodic (the global rotations)
+_WRAP_SEL = WRAP_MASK[ANGLE_MASK]
+
+
 def _weighted_mean_of_terms(p: np.ndarray, w: np.ndarray,
                             terms: tuple[np.ndarray, np.ndarray, np.ndarray]) -> np.ndarray:
-    if not np.all(np.isfinite(w)) or np.any(w < 0) or w.sum() <= 0:
+    total = np.add.reduce(w)  # w.sum() without its Python wrapper
+    # non-negative (a NaN fails the comparison) with a positive sum: a minimum and
+    # the sum; the elementwise check only where the sum is not finite
+    if not (w.shape[0] and np.minimum.reduce(w) >= 0.0 and total > 0
+            and (math.isfinite(total) or np.isfinite(w).all())):
         raise ValueError("weights: expected finite, non-negative values with a positive sum")
-    w = w / w.sum()
+    w = w / total
     angles, sin, cos = terms
 
     # linear mean: x_bar = sum_i w_i x_i
@@ -296,9 +304,12 @@ def _weighted_mean_of_terms(p: np.ndarray, w: np.ndarray,
     circ = np.rad2deg(np.arctan2(w @ sin, w @ cos))
     lin_wrapped = w @ angles
     # theta_bar + 360 round((lin - theta_bar) / 360): the branch nearest lin
-    unwrapped = circ + 360.0 * np.round((lin_wrapped - circ) / 360.0)
-    wrap_sel = WRAP_MASK[ANGLE_MASK]
-    mean[ANGLE_MASK] = np.where(wrap_sel, wrap_degrees(circ), unwrapped)
+    unwrapped = circ + 360.0 * np.rint((lin_wrapped - circ) / 360.0)
+    circ = np.where(_WRAP_SEL, wrap_degrees(circ), unwrapped)
+    if _ANGLES_LEAD:
+        mean[:_ANGLES] = circ
+    else:
+        mean[ANGLE_MASK] = circ
     return mean
 
 

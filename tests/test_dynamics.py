@@ -448,3 +448,30 @@ def test_labels_looked_up_ahead_are_the_lookups_of_propagate(clustered, n):
                                   model.propagate(moved, rng, normals=v))
     with pytest.raises(ValueError, match="clusters: expected"):
         model.propagate(moved, rng, normals=v, clusters=np.full(n, 3))
+
+
+@pytest.mark.parametrize("n", [1, 2, 5, 256, 257, 258, 300, 513, 700, 1024])
+@pytest.mark.parametrize("sigma", [1.0, 0.6])
+def test_noise_products_made_ahead_propagate_as_the_products_a_cluster(clustered, n, sigma):
+    """propagate with ``noise_products(v)`` moves the particles as propagate without:
+    for one cluster and several, clusters of one row and of a block and one row,
+    and products stale for another sigma (then not used)."""
+    model = MotionModel(n_clusters=3, sigma=sigma, random_state=0).fit(clustered[2])
+    rng = np.random.default_rng(n)
+    x = rng.normal(0.0, 30.0, (n, NUM_DOF))
+    v = rng.standard_normal((n, NUM_DOF))
+    products = model.noise_products(v)
+    compositions = [np.full(n, 1), rng.integers(0, 3, n), np.where(rng.random(n) < 0.02, 0, 2)]
+    if n > 3:
+        lone = np.full(n, 1)
+        lone[n // 2] = 0  # a cluster of one row; the other has n - 1
+        compositions.append(lone)
+    for labels in compositions:
+        np.testing.assert_array_equal(model.propagate(x, rng, normals=v, clusters=labels, products=products),
+                                      model.propagate(x, rng, normals=v, clusters=labels))
+    again = model.noise_products(v, into=products)
+    assert again is products
+    model.sigma = 0.25  # the products are for the old sigma: propagate makes its own
+    labels = rng.integers(0, 3, n)
+    np.testing.assert_array_equal(model.propagate(x, rng, normals=v, clusters=labels, products=products),
+                                  model.propagate(x, rng, normals=v, clusters=labels))

@@ -56,6 +56,7 @@ __all__ = [
     "SimpleModel",
     "ConstrainedModel",
     "MotionModel",
+    "NoiseProducts",
     "PinnedDofs",
     "DYNAMICS_NAMES",
     "make_dynamics",
@@ -671,13 +672,98 @@ class MotionModel:
         inverse[order] = work.rows
         np.take(ms, inverse, axis=0, out=m, mode="clip")
 
+    def noise_products(self, normals: np.ndarray, into: "NoiseProducts | None" = None) -> "NoiseProducts":
+        """sqrt(sigma) v L_j^T for every cluster j of standard normal deviates v (N, 27)
+        (eq. 4.10 for every factor), into ``into`` when it is for as many rows and
+        clusters: what ``propagate(normals=v, products=...)`` reads its noise from.
+
+        They do not depend on the particles, so the filter makes them on the thread
+        that draws v, while the evaluator works.  The rows are padded to whole blocks
+        of ``_PRODUCT_ROWS``, so every row meets the product's main kernel, as it
+        does in its cluster's product but for that product's last block, which
+        ``propagate`` takes again."""
+        self._check_fitted()
+        z = np.asarray(normals, dtype=np.float64)
+        if z.ndim != 2 or z.shape[1] != NUM_DOF:
+            raise ValueError(f"normals: expected shape (N, {NUM_DOF}), got {z.shape}")
+        chol = self.cholesky_
+        sigma = _check_sigma(self.sigma)
+        k, n = chol.shape[0], z.shape[0]
+        p = into if isinstance(into, NoiseProducts) and into.shape == (k, n) else NoiseProducts(k, n)
+        src = z
+        if p.padded is not None:  # the padding rows stay zero
+            p.padded[:n] = z
+            src = p.padded
+        for j in range(k):
+            _product(src, chol[j].T, p.products[j])
+            if sigma != 1.0:  # as propagate scales the assembled noise
+                p.products[j] *= math.sqrt(sigma)
+        p.normals = z
+        p.key = (chol.tobytes(), sigma)
+        return p
+
+    def _moved_by_products(self, c: np.ndarray, v: np.ndarray, x: np.ndarray, m: np.ndarray,
+                           products: "NoiseProducts", sigma: float) -> None:
+        """m = x + sqrt(sigma) L_{c_i} v_i for every row from ``products``, as
+        ``_noise_into`` and propagate's scaling and sum make it, bit for bit.
+
+        ``_noise_into`` takes a cluster's rows in blocks of ``_PRODUCT_ROWS``: each
+        row of a whole block meets the main kernel, as in ``products``; the rows of
+        the last block, which may meet the edge kernels, are taken again in that
+        same block."""
+        chol = self.cholesky_
+        k, n = chol.shape[0], c.shape[0]
+        if n == 0:
+            return
+        counts = np.bincount(c, minlength=k)
+        major = int(counts.argmax())
+        p = products.products
+        # every row as the largest cluster's, then the others' rows and the last
+        # blocks put right
+        np.add(p[major, :n], x, out=m)
+        scale = math.sqrt(sigma) if sigma != 1.0 else None
+        order = None
+        start = 0
+        for j in np.flatnonzero(counts):
+            j = int(j)
+            count = int(counts[j])
+            stop = start + count
+            # where _product's last block of the cluster's rows starts (a lone
+            # last row joins the block before it)
+            last = _PRODUCT_ROWS * max(0, (count - 2) // _PRODUCT_ROWS)
+            if count - last == _PRODUCT_ROWS:  # a whole block: the main kernel for each row
+                last = count
+            if j == major and last == count:
+                start = stop
+                continue
+            if count == n:
+                rows = None
+            else:
+                if order is None:  # the rows grouped by cluster, each in its own order
+                    order = np.argsort(c.astype(np.uint8) if k <= 256 else c, kind="stable")
+                rows = order[start:stop]
+            start = stop
+            if j != major and last:
+                whole = rows[:last]
+                m[whole] = np.add(p[j].take(whole, axis=0), x.take(whole, axis=0))
+            if last < count:
+                tail = np.arange(last, n) if rows is None else rows[last:]
+                t = _product(v.take(tail, axis=0), chol[j].T, np.empty((count - last, NUM_DOF)))
+                if scale is not None:
+                    t *= scale
+                t += x.take(tail, axis=0)
+                m[tail] = t
+
     def propagate(self, particles: np.ndarray, rng: np.random.Generator,
                   normals: np.ndarray | None = None, out: np.ndarray | None = None,
-                  clusters: np.ndarray | None = None) -> np.ndarray:
+                  clusters: np.ndarray | None = None,
+                  products: "NoiseProducts | None" = None) -> np.ndarray:
         """x_{k-1} (N, 27) -> x_k, into ``out`` when given (not overlapping the particles).
 
         ``clusters``: the particles' nearest centres as ``moved_labels`` gives
         them (the lookup propagate would make), instead of looking them up here.
+        ``products``: ``noise_products(normals)`` of these very ``normals``, left
+        as they were (ignored when the model's factors or sigma changed since).
         """
         self._check_fitted()
         x = _check_particles(particles)
@@ -695,13 +781,16 @@ class MotionModel:
                                  f"got {c.dtype} {c.shape}")
         v = _standard_normals(x.shape[0], rng, normals)
         m = _output(out, x)
-        # m(x, v) = sqrt(sigma) * L_{argmin_j ||x - c_j||} v           (eq. 4.10),
-        # a product a cluster (rows v L_j^T) rather than a factor gathered for
-        # every particle (an (N, 27, 27) copy)
-        self._noise_into(c, v, m, work)
-        if sigma != 1.0:  # x * 1.0 is x, bit for bit
-            m *= math.sqrt(sigma)
-        m += x
+        if products is not None and products.fits(v, self.cholesky_, sigma):
+            self._moved_by_products(c, v, x, m, products, sigma)
+        else:
+            # m(x, v) = sqrt(sigma) * L_{argmin_j ||x - c_j||} v           (eq. 4.10),
+            # a product a cluster (rows v L_j^T) rather than a factor gathered for
+            # every particle (an (N, 27, 27) copy)
+            self._noise_into(c, v, m, work)
+            if sigma != 1.0:  # x * 1.0 is x, bit for bit
+                m *= math.sqrt(sigma)
+            m += x
         # x_k = K(x_{k-1} + m(x_{k-1}, v_{k-1}))                        (eq. 4.11)
         return _constraint_for(self).apply(m)
 
@@ -819,6 +908,24 @@ class MotionModel:
         model.ridges_ = ridges.astype(np.float64)
         model.pose_variance_ = pose_var.astype(np.float64)
         return model
+
+
+class NoiseProducts:
+    """``MotionModel.noise_products`` of one block of deviates: ``products[j]`` the
+    block's rows times sqrt(sigma) L_j^T, padded to whole blocks of ``_PRODUCT_ROWS``."""
+
+    def __init__(self, k: int, n: int):
+        self.shape = (k, n)
+        rows = -(-n // _PRODUCT_ROWS) * _PRODUCT_ROWS
+        self.padded = np.zeros((rows, NUM_DOF)) if rows != n else None
+        self.products = np.empty((k, rows, NUM_DOF))
+        self.normals: np.ndarray | None = None  # the block they were made of
+        self.key: tuple | None = None  # the factors and sigma they were made with
+
+    def fits(self, normals: np.ndarray, cholesky: np.ndarray, sigma: float) -> bool:
+        """Whether these are the products of ``normals`` with these factors and sigma."""
+        return (normals is self.normals and self.shape == (cholesky.shape[0], normals.shape[0])
+                and self.key == (cholesky.tobytes(), sigma))
 
 
 class _MotionWork:

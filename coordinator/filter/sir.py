@@ -430,6 +430,11 @@ class ParticleFilter:
         self._scales = (self._takes_normals and _takes(dynamics.propagate, "noise")
                         and callable(getattr(dynamics, "scale_normals", None)))
         self._noise_kw = "noise" if self._scales else "normals"
+        # a model whose noise is a product a cluster of the deviates (the motion
+        # model) has each block's products with every cluster's factor made where
+        # the block is drawn, and propagate picks each particle's
+        self._products = (self._takes_normals and not self._scales and _takes(dynamics.propagate, "products")
+                          and callable(getattr(dynamics, "noise_products", None)))
         # a model that looks up a label a particle (the motion model's nearest
         # centre) has the propagated particles' looked up on a helper thread while
         # they are evaluated, and the resampled ones' taken from them
@@ -445,6 +450,7 @@ class ParticleFilter:
         self._helpers: dict[str, _Helper] = {}
         self._buffers: _Buffers | None = None
         self._free_blocks: list[np.ndarray] = []  # noise blocks propagate is done with
+        self._free_products: list = []  # and their products, for the model that makes them
         # seconds of the filter's own arithmetic on the tracking thread (propagate,
         # weights, resample; the estimate), for benchmarks
         self.arithmetic_seconds = 0.0
@@ -477,11 +483,17 @@ class ParticleFilter:
             return self._free_blocks.pop()
         return np.empty((self.settings.particles, NUM_DOF))
 
-    def _draw_normals(self, out: np.ndarray | None = None) -> np.ndarray:
+    def _draw_normals(self, out: np.ndarray | None = None, products=None):
+        """A block of deviates (or the noise made of them), with its products for a
+        model that makes them: (block, products)."""
         # filling ``out`` draws what standard_normal((N, 27)) would
         z = self._noise_rng.standard_normal(out=self._block() if out is None else out)
         if self._scales:  # the model's noise v, made here rather than in propagate
             self.dynamics.scale_normals(z, out=z)
+        if self._products:
+            if products is None and self._free_products:
+                products = self._free_products.pop()
+            return z, self.dynamics.noise_products(z, into=products)
         return z
 
     def _helper(self, name: str) -> _Helper:
@@ -506,7 +518,8 @@ class ParticleFilter:
             h = self._helper("noise")
             # never more than two ahead (after a step that failed, some may be)
             for _ in range(min(blocks, 2 - h.pending)):
-                h.submit(self._draw_normals, self._block())
+                h.submit(self._draw_normals, self._block(),
+                         self._free_products.pop() if self._free_products else None)
 
     def close(self) -> None:
         """Stop the helper threads (they also end with the filter)."""
@@ -606,7 +619,11 @@ class ParticleFilter:
                 # x_k^i ~ p(x_k | x_{k-1}^i)                        (lines 8-10)
                 kw: dict = {}
                 z = self._take_normals()
+                products = None
                 if z is not None:
+                    if self._products:
+                        z, products = z
+                        kw["products"] = products
                     kw[self._noise_kw] = z
                 if self._takes_out and x is not buf.propagated:
                     kw["out"] = buf.propagated
@@ -615,6 +632,8 @@ class ParticleFilter:
                 x = np.asarray(dynamics.propagate(x, rng, **kw), dtype=np.float64)
                 if z is not None:
                     self._free_blocks.append(z)  # the next draws may fill it
+                    if products is not None:
+                        self._free_products.append(products)
                 if x.shape != (n, NUM_DOF):
                     raise ValueError(f"dynamics.propagate: expected shape ({n}, {NUM_DOF}), got {x.shape}")
                 # d_{c,i} = d_cfr(r_c(x^i), c_c)                     (lines 11-15)

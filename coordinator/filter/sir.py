@@ -29,7 +29,10 @@ The multinomial resampler's uniform draws are made just before each evaluation
 rather than after it (nothing draws from the filter's generator between the
 two, so the stream is the same; a step that fails puts the generator back) and
 sorted on a helper thread while the evaluator works: a binary search costs a
-third as much for sorted keys as for random ones.
+third as much for sorted keys as for random ones.  A model whose noise is a
+product a cluster of the deviates (``noise_products``: the motion model) has
+each block's products with every cluster's factor made on the noise helper
+too, and its propagate picks each particle's row of them.
 
 The arrays of an iteration (particles before and after propagate, distances,
 weights, the resampler's) are made once per particle count and reused; only

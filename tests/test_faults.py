@@ -200,7 +200,7 @@ def test_a_busy_worker_that_beats_is_kept_and_a_stopped_one_lost(seq):
     raised to 30 s, one after the worker's own deadline has adapted to 0.3 s.
     Each worker beats while it works, so neither is lost, as a compile or a
     loaded machine must not lose a worker; then cam_1's worker is SIGSTOPped in
-    such a request: late and silent, it is lost within 2 s and cam_1 is served
+    such a request: late and silent, it is lost within 1.4 s and cam_1 is served
     by the other one."""
     import threading
 
@@ -210,15 +210,19 @@ def test_a_busy_worker_that_beats_is_kept_and_a_stopped_one_lost(seq):
     ref = LocalEvaluator(shape, cams, threads=1)
     ref.set_frame(3, sq.read_silhouettes(3))
     expected = ref.evaluate(poses)
-    # a request of about 1.6 s a camera on this machine, whatever its speed or load:
-    # twice the heartbeat timeout, timed here on the reference's own kernel
+    # a heartbeat timeout of 0.5 s (a PING every 0.125 s), and a request of about
+    # 1 s a camera on this machine, whatever its speed or load: twice that timeout,
+    # timed here on the reference's own kernel (a request holds at most 65,536
+    # poses: an idle machine draws 1.6 s out of no fewer than some 77,000)
+    s = RemoteSettings(deadline_s=0.3, adaptive_min_s=0.3, adaptive_factor=3.0, heartbeat_s=0.125,
+                       heartbeat_timeout_s=0.5)
     trial = np.repeat(poses, 100, axis=0)
     t0 = time.perf_counter()
     ref.evaluate(trial)
     per_pose_camera = (time.perf_counter() - t0) / (len(trial) * len(cams))
-    big = np.concatenate([poses, np.repeat(poses, int(np.ceil(1.6 / per_pose_camera / len(poses))), axis=0)])
+    copies = min(int(np.ceil(2 * s.heartbeat_timeout_s / per_pose_camera / len(poses))), (1 << 16) // len(poses) - 1)
+    big = np.concatenate([poses, np.repeat(poses, copies, axis=0)])
     log = TimedLog()
-    s = RemoteSettings(deadline_s=0.3, adaptive_min_s=0.3, adaptive_factor=3.0)
     with RemoteEvaluator("tcp://127.0.0.1:*", shape, cams, settings=s, log=log) as ev:
         with LocalWorkers(2, ev.endpoint, "cpu", log=log, grace_s=3) as lw:
             stopped = []
@@ -258,7 +262,7 @@ def test_a_busy_worker_that_beats_is_kept_and_a_stopped_one_lost(seq):
     assert min(first_s, later_s) > s.heartbeat_timeout_s and adapted < later_s / 2, (first_s, later_s, adapted)
     assert log.first("is past its", "s deadline, but the worker beats")
     assert lost is not None and "nothing came from it for" in lost[1], lost
-    # silent for twice the heartbeat timeout (1.6 s), and 0.4 s for busy cores' scheduling
+    # silent for twice the heartbeat timeout (1 s), and 0.4 s for busy cores' scheduling
     assert lost[0] - stopped[0] <= 2 * s.heartbeat_timeout_s + 0.4, (lost[0] - stopped[0], lost[1])
     assert log.first("takes over cameras ['cam_1']") and answered.all()
     for got in (first, later, last):

@@ -143,7 +143,7 @@ def test_transport_bench_times_real_round_trips(tmp_path) -> None:
     rows = report["transport"]["round_trips"]
     assert [(r["raw"], r["work_ms"] > 0, r["transport"], r["spin_ms"] > 0) for r in rows] == [
         (False, w, t, s) for w in (False, True) for t in ("tcp", "ipc") for s in (False, True)] + [
-        (True, False, t, False) for t in ("tcp", "ipc")]
+        (True, w, t, False) for w in (False, True) for t in ("tcp", "ipc")]
     # the bytes of an EVAL of 64 poses and its RESULT for 3 cameras: the header and the arrays
     from common.protocol import Eval, Result, encode
 

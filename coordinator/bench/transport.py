@@ -10,8 +10,10 @@ decode), for TCP on the loopback and IPC, with both sides blocking in
 ``poll`` or spinning first (``common.netpoll``).  The in-process encode +
 decode of the same two messages is timed too, and so is the floor: the same
 bytes sent and answered through the same sockets, both sides blocking in
-``recv``, with no codec and no poller (``raw`` rows), so that what phalanx
-adds reads off beside what ZeroMQ and the scheduler cost on the machine.
+``recv``, with no codec and no poller (``raw`` rows), the stand-in busy for
+the same times before it answers (a process that slept through the work
+wakes slower than one that did not), so that what phalanx adds reads off
+beside what ZeroMQ and the scheduler cost on the machine.
 """
 from __future__ import annotations
 
@@ -57,9 +59,17 @@ def _result_frames(poses: int, cameras: int) -> list:
     return encode(Result(1, 0, tuple(range(cameras)), 0, np.zeros((cameras, poses), dtype=np.float32)), SESSION)
 
 
-def serve_raw(endpoint: str, poses: int, cameras: int) -> int:
+def _busy(seconds: float) -> None:
+    """Keep this CPU busy for ``seconds``: a worker that waits on its kernel."""
+    until = time.perf_counter() + seconds
+    while time.perf_counter() < until:
+        pass
+
+
+def serve_raw(endpoint: str, poses: int, cameras: int, work_s: float = 0.0) -> int:
     """The floor's stand-in: answer every message of two or more frames with a
-    RESULT's frames encoded once, blocking in ``recv``; a one-frame message ends it."""
+    RESULT's frames encoded once, after ``work_s`` of busy CPU, blocking in
+    ``recv``; a one-frame message ends it."""
     ctx = zmq.Context()
     sock = ctx.socket(zmq.DEALER)
     sock.setsockopt(zmq.LINGER, 0)
@@ -68,6 +78,8 @@ def serve_raw(endpoint: str, poses: int, cameras: int) -> int:
     try:
         sock.send(b"ready")
         while len(sock.recv_multipart(copy=False)) > 1:
+            if work_s:
+                _busy(work_s)
             sock.send_multipart(reply, copy=False)
         return 0
     finally:
@@ -95,9 +107,7 @@ def serve(endpoint: str, spin_s: float, work_s: float = 0.0) -> int:
             if isinstance(msg, Bye):
                 return 0
             if isinstance(msg, Eval):
-                busy_until = time.perf_counter() + work_s
-                while time.perf_counter() < busy_until:
-                    pass
+                _busy(work_s)
                 d = np.zeros((len(msg.camera_indices), msg.poses.shape[0]), dtype=np.float32)
                 sock.send_multipart(encode(Result(msg.req, msg.frame, msg.camera_indices, msg.offset, d,
                                                   msg.attempt), SESSION), copy=False)
@@ -191,21 +201,22 @@ def round_trips(transport: str, spin_s: float, poses: np.ndarray, cameras: int, 
 
 
 def raw_round_trips(transport: str, poses: np.ndarray, cameras: int, repeats: int,
-                    warmup: int = 50) -> TransportResult:
+                    work_s: float = 0.0, warmup: int = 50) -> TransportResult:
     """The floor: ``repeats`` round trips of an EVAL's frames (encoded once) and a
-    RESULT's, through the same sockets as ``round_trips``, both sides blocking
-    in ``recv``, nothing encoded, decoded or polled."""
+    RESULT's, through the same sockets as ``round_trips``, the stand-in busy
+    ``work_s`` on each, both sides blocking in ``recv``, nothing encoded,
+    decoded or polled; the times are less that work."""
     out = encode(Eval(1, 0, tuple(range(cameras)), 0, poses), SESSION)
     times = []
-    with _stand_in(transport, "raw", str(poses.shape[0]), str(cameras)) as (sock, _, ident):
+    with _stand_in(transport, "raw", str(poses.shape[0]), str(cameras), str(work_s)) as (sock, _, ident):
         for i in range(warmup + repeats):
             t0 = time.perf_counter()
             sock.send_multipart([ident, *out], copy=False)
             sock.recv_multipart(copy=False)
             if i >= warmup:
-                times.append(time.perf_counter() - t0)
+                times.append(time.perf_counter() - t0 - work_s)
         sock.send_multipart([ident, b"bye"])
-    return _result(transport, 0.0, 0.0, poses, cameras, times, raw=True)
+    return _result(transport, 0.0, work_s, poses, cameras, times, raw=True)
 
 
 def run_transport(poses: int = 1024, cameras: int = 5, repeats: int = 500, spin_ms: float = 5.0,
@@ -223,15 +234,17 @@ def run_transport(poses: int = 1024, cameras: int = 5, repeats: int = 500, spin_
                 how = f"spinning {spin * 1e3:g} ms" if spin else "blocking"
                 log(f"  worker busy {work:g} ms  {transport:<4} {how:<16} round trip less the work: median "
                     f"{r.median_us:7.0f} us (10%: {r.p10_us:.0f}, 90%: {r.p90_us:.0f}; {repeats} trips)")
-    for transport in ("tcp", "ipc"):
-        r = raw_round_trips(transport, p, cameras, repeats)
-        out["round_trips"].append(r.to_dict())
-        log(f"  floor: ZeroMQ alone  {transport:<4} blocking         the same {r.bytes_out:,} + {r.bytes_back:,} "
-            f"bytes: median {r.median_us:7.0f} us (10%: {r.p10_us:.0f}, 90%: {r.p90_us:.0f}; {repeats} trips)")
+    for work in work_ms:
+        for transport in ("tcp", "ipc"):
+            r = raw_round_trips(transport, p, cameras, repeats, work / 1e3)
+            out["round_trips"].append(r.to_dict())
+            log(f"  floor, busy {work:g} ms: ZeroMQ alone  {transport:<4} blocking, the same {r.bytes_out:,} + "
+                f"{r.bytes_back:,} bytes: median {r.median_us:7.0f} us (10%: {r.p10_us:.0f}, 90%: {r.p90_us:.0f}; "
+                f"{repeats} trips)")
     return out
 
 
 if __name__ == "__main__":
     if sys.argv[2] == "raw":
-        sys.exit(serve_raw(sys.argv[1], int(sys.argv[3]), int(sys.argv[4])))
+        sys.exit(serve_raw(sys.argv[1], int(sys.argv[3]), int(sys.argv[4]), float(sys.argv[5])))
     sys.exit(serve(sys.argv[1], float(sys.argv[2]), float(sys.argv[3])))

@@ -13,7 +13,12 @@
 #   filter: phalanx bench --filter (the particle filter's own arithmetic, this host's CPU)
 #   halves: the default layouts' profile with each chamfer half alone (CONFIGS_HALVES)
 #   options: compile-option variants of the defaults (CONFIGS_OPTIONS, e.g. sweep-raster-sil+max_registers=96)
-#   STEPS="transport profile e2e tests workers bench ncu" (the default: all but source, filter and halves, about 10
+#   experiment: table_4_2.toml --quick on CUDA, then the first trial of table_4_2_reduced.toml (k 3, 128 x 1,
+#     the whole take) timed: the GPU trial time of README's "What a trial costs" (issue 19)
+#   live: a 300-frame 5-camera 128 px take played from its folder at 30 and 100 fps into `phalanx live`,
+#     constrained 1024 x 10 on CUDA, in process and through one local worker: rate and latency (issue 20)
+#   STEPS="transport profile e2e tests workers bench ncu" (the default: all but source, filter, halves,
+#   experiment and live, about 10
 #   minutes with first compiles; one device call runs at most 10, so split it over two:
 #   STEPS="transport e2e workers", then STEPS="profile tests bench ncu")
 set -u
@@ -87,6 +92,35 @@ if want source; then
   ncu -i "$OUT/source.ncu-rep" --page source --csv --print-source sass > "$OUT/source_sass.csv" 2>&1
   python3 deploy/gpu/source_profile.py "$OUT/source_sass.csv" --comparisons 20480 | tee "$OUT/source_profile.txt"
   rm -f "$OUT/source.ncu-rep"
+fi
+if want experiment; then
+  # the takes and models go to a scratch folder (hundreds of MB); the trials' JSON come back
+  scratch=$(mktemp -d)
+  log "experiment: table_4_2.toml --quick on CUDA"
+  timeout 240 python3 -m coordinator.cli experiment run experiments/table_4_2.toml --quick --out "$scratch/quick" \
+    --device cuda 2>&1 | quiet | tail -4
+  n=$(python3 -m coordinator.cli experiment run experiments/table_4_2_reduced.toml --out "$scratch/reduced" --count)
+  log "experiment: trial 0 of $n of table_4_2_reduced.toml on CUDA (k 3, 128 x 1, the whole take)"
+  /usr/bin/time -f "%e s wall for prepare + one trial" timeout 420 python3 -m coordinator.cli experiment run \
+    experiments/table_4_2_reduced.toml --out "$scratch/reduced" --device cuda --chunk "0/$n" 2>&1 | quiet | tail -4
+  mkdir -p "$OUT/experiment"
+  for d in quick reduced; do
+    [ -d "$scratch/$d/trials" ] && cp -r "$scratch/$d/trials" "$OUT/experiment/$d"
+    [ -f "$scratch/$d/summary.md" ] && cp "$scratch/$d/summary.md" "$OUT/experiment/$d-summary.md"
+  done
+  python3 -c "import json, glob, sys; [print(f, {k: v for k, v in json.load(open(f)).items() if k in ('cell', 'trial', 'frames', 'comparisons', 'seconds', 'frames_per_second', 'accuracy', 'device')}) for f in sorted(glob.glob(sys.argv[1] + '/**/*.json', recursive=True))]" "$OUT/experiment"
+  rm -rf "$scratch"
+fi
+if want live; then
+  scratch=$(mktemp -d)
+  python3 -m coordinator.cli synth "$scratch/take" --frames 300 --cameras 5 --size 128 --seed 4 > /dev/null 2>&1
+  for fps in 30 100; do for w in 0 1; do
+    log "live: the take at $fps fps, constrained 1024 x 10 on CUDA, $w local workers (0: in process)"
+    timeout 120 python3 -m coordinator.cli live --source "$scratch/take" --fps $fps --init truth --model constrained \
+      --particles 1024 --repeat 10 --device cuda $([ $w -gt 0 ] && echo --workers $w) \
+      --publish tcp://127.0.0.1:5570 --out "$OUT/live_${fps}_w$w.npz" 2>&1 | grep "^live:"
+  done; done
+  rm -rf "$scratch"
 fi
 if want ncu && [ "${NCU:-1}" = 1 ]; then
   log "ncu of the default layout"

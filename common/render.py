@@ -303,10 +303,13 @@ def reference_distances(
     sils: np.ndarray,
     settings: ChamferSettings | None = None,
     forearm: np.ndarray | None = None,
+    rendered_to: np.ndarray | None = None,
 ) -> np.ndarray:
     """Distances (C, P) float64 of every candidate to every camera silhouette;
     ``forearm``: (P, C, 8) capsule records (``capsule_records``) of the
-    candidates' forearms, used where ``settings.forearm_on``."""
+    candidates' forearms, used where ``settings.forearm_on``; ``rendered_to``:
+    the silhouettes (C, H, W) the rendered half's distances are measured to,
+    where they are not ``sils`` (the camera half's pixels)."""
     settings = ChamferSettings() if settings is None else settings
     num_candidates, num_cameras = check_primitives(caps, polys, poly_r)
     check_shape("sils", sils, (num_cameras, None, None))
@@ -317,10 +320,13 @@ def reference_distances(
         if forearm is None:
             raise ValueError("forearm: settings.forearm is set; pass the candidates' forearm records")
         check_shape("forearm", forearm, (num_candidates, num_cameras, 8))
+    if rendered_to is not None:
+        check_shape("rendered_to", rendered_to, np.shape(sils))
     x, y = _pixel_grid((width, height))
     for c in range(num_cameras):
         sil = np.asarray(sils[c], dtype=bool)
-        dist_camera = camera_distance_transform(sil, penalty)
+        dist_camera = camera_distance_transform(sil if rendered_to is None else np.asarray(rendered_to[c], bool),
+                                                penalty)
         for p in range(num_candidates):
             sdf = render_sdf(caps[p, c], polys[p, c], poly_r[p, c], (width, height))
             explained = forearm_covers(forearm[p, c], x, y) if settings.forearm_on else None

@@ -140,6 +140,37 @@ def test_palm_insets_move_only_the_quads_corners_on_both_sides() -> None:
     assert (np.abs(got.polys[:, :, 0] - seed.polys[:, :, 0]).max(axis=(-2, -1)) > 0.05).all()
 
 
+def test_the_rendered_half_can_measure_to_other_silhouettes() -> None:
+    """``rendered_to``: the rendered half's distances measured to one set of
+    silhouettes, the camera half's pixels from another (a silhouette with the
+    forearm cut out, and the whole one): the kernel equals the numpy reference,
+    which equals the two halves taken from the two chamfers by brute force."""
+    from common.render import reference_distances
+
+    rng = np.random.default_rng(15)
+    shape = HandShape.default()
+    cams = default_rig(3, SIZE)
+    poses = random_poses(rng, 6)
+    ref = pose_primitives(gesture_pose("paper")[None], shape, cams)
+    whole = np.stack([render_sdf(ref.caps[0, c], ref.polys[0, c], ref.poly_r[0, c], SIZE) < 0 for c in range(3)])
+    assert whole[:, SIZE[1] // 2:].any() and whole[:, :SIZE[1] // 2].any()
+    cut = whole.copy()
+    cut[:, SIZE[1] // 2:, :] = False  # the lower half taken out
+    prims = pose_primitives(poses, shape, cams)
+    split = reference_distances(prims.caps, prims.polys, prims.poly_r, cut, rendered_to=whole)
+    rendered_whole = reference_distances(prims.caps, prims.polys, prims.poly_r, whole,
+                                         ChamferSettings(metric="half_rendered"))
+    camera_cut = reference_distances(prims.caps, prims.polys, prims.poly_r, cut, ChamferSettings(metric="half_camera"))
+    np.testing.assert_allclose(split, rendered_whole + camera_cut, rtol=1e-12)
+    plain = reference_distances(prims.caps, prims.polys, prims.poly_r, cut)
+    assert (np.abs(split - plain) > 1e-3).any()
+    ev = LocalEvaluator(shape, cams, threads=1)
+    ev.set_frame(0, cut, rendered_to=whole)
+    np.testing.assert_allclose(ev.evaluate(poses), split, rtol=1e-4, atol=1e-3)
+    ev.set_frame(1, cut)
+    np.testing.assert_allclose(ev.evaluate(poses), plain, rtol=1e-4, atol=1e-3)
+
+
 def test_palm_fold_moves_only_the_ulnar_digits() -> None:
     # a guard on the test above: if the fold were ignored, both sides would
     # have to be wrong the same way for it to pass

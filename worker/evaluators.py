@@ -37,6 +37,7 @@ class LocalEvaluator:
         self.backend = backend
         self.device = device
         self._sils: np.ndarray | None = None
+        self._rendered_to: np.ndarray | None = None
         self._warp: list = []
         self._pool = None
         # the kernel and its compile options: the device's measured default for
@@ -79,15 +80,20 @@ class LocalEvaluator:
         """The Warp instances (one per thread) behind ``evaluate``; empty for numpy."""
         return tuple(self._warp)
 
-    def set_frame(self, frame: int, silhouettes: np.ndarray) -> None:
+    def set_frame(self, frame: int, silhouettes: np.ndarray, rendered_to: np.ndarray | None = None) -> None:
+        """``rendered_to``: the silhouettes the rendered half's distances are
+        measured to, where they are not ``silhouettes`` (those before a cut,
+        ``worker.frame_tables.SilhouetteFrame.upload``)."""
         sils = np.asarray(silhouettes, dtype=bool)
         W, H = self.image_size
-        if sils.shape != (len(self.cameras), H, W):
-            raise ValueError(f"frame {frame}: silhouettes: expected shape "
-                             f"({len(self.cameras)}, {H}, {W}), got {sils.shape}")
+        for name, s in (("silhouettes", sils), ("rendered_to", rendered_to)):
+            if s is not None and np.shape(s) != (len(self.cameras), H, W):
+                raise ValueError(f"frame {frame}: {name}: expected shape "
+                                 f"({len(self.cameras)}, {H}, {W}), got {np.shape(s)}")
         self._sils = sils
+        self._rendered_to = None if rendered_to is None else np.asarray(rendered_to, dtype=bool)
         if self._warp:
-            self._warp[0].set_frame(sils)
+            self._warp[0].set_frame(sils, self._rendered_to)
             for w in self._warp[1:]:
                 w.adopt_frame(self._warp[0])
 
@@ -101,7 +107,8 @@ class LocalEvaluator:
             forearm = None
             if self.settings.forearm_on:
                 forearm = capsule_records(forearm_capsules(poses, self.shape, self.cameras, self.settings.forearm))
-            return reference_distances(prims.caps, prims.polys, prims.poly_r, self._sils, self.settings, forearm)
+            return reference_distances(prims.caps, prims.polys, prims.poly_r, self._sils, self.settings, forearm,
+                                       self._rendered_to)
         if self._pool is None or len(poses) < 2 * len(self._warp):
             t0 = time.perf_counter()
             out = self._slice(self._warp[0], poses)

@@ -289,11 +289,20 @@ class SilhouetteFrame:
                 self._col = wp.zeros((num_cameras, height, width), dtype=wp.int32)
         self.loaded = False
 
-    def upload(self, sils: np.ndarray) -> None:
-        """Copy one frame's silhouettes (C, H, W) bool into the device tables."""
+    def upload(self, sils: np.ndarray, rendered_to: np.ndarray | None = None) -> None:
+        """Copy one frame's silhouettes (C, H, W) bool into the device tables.
+
+        ``rendered_to``: the silhouettes (C, H, W) that the rendered half's
+        distances are measured to, where they are not ``sils`` (the camera
+        half's pixels): a silhouette before pixels that no model explains were
+        taken out of it (``common.wrist.cut_beyond_wrist``), so that the model
+        drawn over them is not counted off the silhouette."""
         width, height = self.image_size
         check_shape("sils", sils, (self.num_cameras, height, width))
         sils = np.asarray(sils, dtype=bool)
+        if rendered_to is not None:
+            check_shape("rendered_to", rendered_to, (self.num_cameras, height, width))
+            rendered_to = np.asarray(rendered_to, dtype=bool)
         t = self.tables
         # the kernels read only the listed prefix of each camera's rows, so the
         # host copies are reused as they are, not cleared
@@ -334,17 +343,22 @@ class SilhouetteFrame:
         t.sil_coarse_count.assign(coarse_counts)
         t.sil_coarse_at.assign(at)
         if self.on_device:
-            self._sils.assign(sils.astype(np.uint8))
+            counts_to = t.sil_count
+            if rendered_to is not None:
+                counts_to = wp.array(rendered_to.reshape(self.num_cameras, -1).sum(axis=1).astype(np.int32),
+                                     dtype=wp.int32, device=self.device)
+            self._sils.assign((sils if rendered_to is None else rendered_to).astype(np.uint8))
             C = self.num_cameras
             far = width + height  # beyond any real distance: far^2 > W^2 + H^2
             wp.launch(distance_transform.column_distance_kernel, dim=(C, width), inputs=[self._sils, far], outputs=[self._col],
                       device=self.device)
-            wp.launch(distance_transform.row_distance_kernel, dim=(C, height, width), inputs=[self._col, t.sil_count, self.penalty],
+            wp.launch(distance_transform.row_distance_kernel, dim=(C, height, width), inputs=[self._col, counts_to, self.penalty],
                       outputs=[t.dist], device=self.device)
             wp.launch(distance_transform.sat_rows_kernel, dim=(C, height), inputs=[t.dist], outputs=[t.sat], device=self.device)
             wp.launch(distance_transform.sat_columns_kernel, dim=(C, width + 1), inputs=[t.sat], device=self.device)
         else:
-            dist = np.stack([camera_distance_transform(s, self.penalty) for s in sils])
+            dist = np.stack([camera_distance_transform(s, self.penalty)
+                             for s in (sils if rendered_to is None else rendered_to)])
             t.dist.assign(dist)
             t.sat.assign(np.stack([summed_area_table(d) for d in dist]))
         self.loaded = True

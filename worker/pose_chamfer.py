@@ -208,9 +208,11 @@ class WarpPoseChamfer:
         wp.load_module(self._kernel.module, device=self.device,
                        block_dim=self.block_dim if self._layout.blocks else None)
 
-    def set_frame(self, sils: np.ndarray) -> None:
-        """Upload one frame: sils (C, H, W) bool, one silhouette per camera."""
-        self.frame.upload(sils)
+    def set_frame(self, sils: np.ndarray, rendered_to: np.ndarray | None = None) -> None:
+        """Upload one frame: sils (C, H, W) bool, one silhouette per camera;
+        ``rendered_to``: those the rendered half measures to, where they differ
+        (``SilhouetteFrame.upload``)."""
+        self.frame.upload(sils, rendered_to)
 
     def adopt_frame(self, other: "WarpPoseChamfer") -> None:
         """Read the frame tables ``other`` uploaded (same device and rig; the kernel

@@ -266,10 +266,13 @@ class FrameScorer:
     The Warp evaluator holds the shape on the device, so a new shape needs a new
     evaluator; each frame's silhouettes are uploaded once, into an evaluator of
     their own, and the new shape's kernel reads them (``adopt_frame``) instead of
-    uploading them again (an upload costs some twenty launches at 128 px)."""
+    uploading them again (an upload costs some twenty launches at 128 px).
+    ``rendered_to``: each frame's silhouettes before the forearm was cut out of
+    them (``calibrate_shape``'s ``wrist_cut``), which the rendered half measures to."""
 
     def __init__(self, cameras: list[Camera], silhouettes: list[np.ndarray], settings: ChamferSettings | None = None,
-                 backend: str = "warp", device: str = "cpu", kernel: dict | None = None) -> None:
+                 backend: str = "warp", device: str = "cpu", kernel: dict | None = None,
+                 rendered_to: list[np.ndarray] | None = None) -> None:
         from worker.evaluators import LocalEvaluator
 
         self.kernel = kernel  # KernelConfig fields (``--kernel``)
@@ -278,13 +281,16 @@ class FrameScorer:
         self.backend = backend
         self.device = device
         self.silhouettes = [np.asarray(s, dtype=bool) for s in silhouettes]
+        if rendered_to is not None and len(rendered_to) != len(self.silhouettes):
+            raise ValueError(f"rendered_to: expected {len(self.silhouettes)} frames, got {len(rendered_to)}")
+        self.rendered_to = None if rendered_to is None else [np.asarray(s, dtype=bool) for s in rendered_to]
         self.evaluations = 0
         self._banks = []
         if backend == "warp":
             for j, sils in enumerate(self.silhouettes):
                 ev = LocalEvaluator(HandShape.default(), self.cameras, self.settings, backend="warp",
                                     device=device, threads=1, kernel=kernel)
-                ev.set_frame(j, sils)
+                ev.set_frame(j, sils, self._rendered_to(j))
                 self._banks.append(ev)
         else:
             LocalEvaluator(HandShape.default(), self.cameras, self.settings, backend=backend)  # checks the backend
@@ -292,6 +298,9 @@ class FrameScorer:
     @property
     def num_frames(self) -> int:
         return len(self.silhouettes)
+
+    def _rendered_to(self, j: int) -> np.ndarray | None:
+        return None if self.rendered_to is None else self.rendered_to[j]
 
     def evaluate(self, shape: HandShape, poses: list[np.ndarray] | np.ndarray,
                  frames: list[int] | None = None) -> list[np.ndarray]:
@@ -311,7 +320,7 @@ class FrameScorer:
             return out
         ev = LocalEvaluator(shape, self.cameras, self.settings, backend=self.backend)
         for j, p in zip(frames, poses):
-            ev.set_frame(j, self.silhouettes[j])
+            ev.set_frame(j, self.silhouettes[j], self._rendered_to(j))
             out.append(np.asarray(ev.evaluate(np.atleast_2d(p)), dtype=np.float64))
         return out
 

@@ -149,6 +149,12 @@ class HandShape:
     # the rounding radius of the palm's triangle (index MCP, thumb MCP, radial
     # wrist point: the thenar and the web to the thumb); None: palm_radius
     triangle_radius: float | None = None
+    # how far both palm polygons sit palmar (+) or dorsal (-) of their
+    # keypoints, along the quad's normal ((little MCP - radial wrist) x (ulnar
+    # wrist - index MCP), the hand frame's +z: palmar): a hand's joint centres
+    # lie dorsal of the middle of its palm, whose palmar pads are thicker than
+    # its back; at most palm_radius either way; 0 keeps the seed's palm
+    palm_offset: float = 0.0
 
     _SHAPES = {"lengths": (5, 3), "bases": (5, 3), "wrist": (2, 3), "rest_rotation": (5, 3),
                "axes": (5, 4, 3), "radii": (5, 3), "fold_axis": (3,), "tip_inset": (5,)}
@@ -181,6 +187,10 @@ class HandShape:
             if not (0.0 <= v <= self.palm_radius):
                 raise ValueError(f"HandShape.{name}: must lie in [0, palm_radius {self.palm_radius:g}], got {v!r}")
             setattr(self, name, v)
+        self.palm_offset = float(self.palm_offset)
+        if not abs(self.palm_offset) <= self.palm_radius:
+            raise ValueError(f"HandShape.palm_offset: must lie in [-palm_radius, palm_radius] "
+                             f"({self.palm_radius:g}), got {self.palm_offset!r}")
         if not isinstance(self.fold, (bool, np.bool_)):
             raise ValueError(f"HandShape.fold: expected true or false, got {self.fold!r}")
         self.fold = bool(self.fold)
@@ -241,6 +251,7 @@ class HandShape:
         d["palm_inset"] = self.palm_inset
         d["knuckle_inset"] = self.knuckle_inset
         d["triangle_radius"] = self.triangle_radius
+        d["palm_offset"] = self.palm_offset
         if not self.fold:  # written only when off: every other hand file stays as it was
             d["fold"] = False
         for i, name in enumerate(DIGITS):
@@ -283,7 +294,7 @@ class HandShape:
                         float(d.get("hand_width", DEFAULT_HAND_WIDTH)), d.get("fold", True), inset,
                         *(float(arr(d, k, (), "")) if k in d else default
                           for k, default in (("palm_inset", 0.0), ("knuckle_inset", 0.0),
-                                             ("triangle_radius", None))))
+                                             ("triangle_radius", None), ("palm_offset", 0.0))))
         except ValueError as e:
             field_name = str(e).split(":")[0].replace("HandShape.", "")
             raise FormatError(path, field_name, str(e)) from None
@@ -359,6 +370,12 @@ def forward_kinematics(poses: np.ndarray, shape: HandShape) -> Skeleton:
         np.stack([kp_local[:, 20], kp_local[:, 4], kp_local[:, 16], kp_local[:, 21]], axis=1),
         np.stack([kp_local[:, 4], kp_local[:, 1], kp_local[:, 20], kp_local[:, 20]], axis=1),
     ], axis=1)
+    if shape.palm_offset:
+        # both polygons along the quad's normal (inset_quad's), taken before the insets
+        q = poly_local[:, 0]
+        normal = np.cross(q[:, 2] - q[:, 0], q[:, 3] - q[:, 1])
+        normal /= np.linalg.norm(normal, axis=-1, keepdims=True)
+        poly_local += shape.palm_offset * normal[:, None, None, :]
     if shape.palm_inset or shape.knuckle_inset:
         poly_local[:, 0] = inset_quad(poly_local[:, 0], shape.quad_insets)
 

@@ -185,8 +185,40 @@ def test_palm_insets_move_each_quad_edge_inwards_by_its_inset(tmp_path):
     assert old.palm_inset == old.knuckle_inset == 0.0 and old.triangle_radius == old.palm_radius
 
 
+def test_palm_offset_moves_both_polygons_along_the_palms_normal(tmp_path):
+    """``palm_offset``: every corner of both palm polygons moves that far along
+    the quad's normal, which points palmar (the side fingers flex to); the
+    insets then act in the moved plane, and the keypoints stay."""
+    shape = HandShape.default()
+    shape.palm_offset, shape.palm_inset = 0.35, 0.4
+    shape.save(tmp_path / "hand.toml")
+    back = HandShape.load(tmp_path / "hand.toml")
+    assert back.palm_offset == 0.35
+    poses = np.stack([gesture_pose(g) for g in GESTURES])
+    poses[:, 20] = [-15.0, 0.0, 10.0]
+    inset_only = HandShape.default()
+    inset_only.palm_inset = 0.4
+    sk, ref, seed = (forward_kinematics(poses, h) for h in (back, inset_only, HandShape.default()))
+    np.testing.assert_allclose(sk.keypoints, seed.keypoints)
+    q = seed.polygons[:, 0]
+    normal = np.cross(q[:, 2] - q[:, 0], q[:, 3] - q[:, 1])
+    normal /= np.linalg.norm(normal, axis=-1, keepdims=True)
+    np.testing.assert_allclose(sk.polygons, ref.polygons + 0.35 * normal[:, None, None, :], atol=1e-12)
+    # palmar: towards where a curled index fingertip goes (the hand frame's +z at rest)
+    fist = forward_kinematics(gesture_pose("rock")[None], HandShape.default())
+    flat = forward_kinematics(gesture_pose("paper")[None], HandShape.default())
+    towards_tip = fist.keypoints[0, 7] - flat.keypoints[0, 4]
+    assert np.dot(towards_tip, np.cross(flat.polygons[0, 0, 2] - flat.polygons[0, 0, 0],
+                                        flat.polygons[0, 0, 3] - flat.polygons[0, 0, 1])) > 0
+    d = back.to_dict()
+    d.pop("palm_offset")
+    assert HandShape.from_dict(d).palm_offset == 0.0  # a hand file from before it: the seed's palm
+
+
 @pytest.mark.parametrize("edit, field", [
     (lambda d: d["index"].pop("lengths"), "index.lengths"),
+    (lambda d: d.__setitem__("palm_offset", 5.0), "palm_offset"),
+    (lambda d: d.__setitem__("palm_offset", -5.0), "palm_offset"),
     (lambda d: d.__setitem__("palm_inset", -0.2), "palm_inset"),
     (lambda d: d.__setitem__("palm_inset", 3.0), "palm_inset"),
     (lambda d: d.__setitem__("knuckle_inset", -1.0), "knuckle_inset"),

@@ -140,6 +140,25 @@ def test_palm_insets_move_only_the_quads_corners_on_both_sides() -> None:
     assert (np.abs(got.polys[:, :, 0] - seed.polys[:, :, 0]).max(axis=(-2, -1)) > 0.05).all()
 
 
+def test_palm_offset_moves_the_polygons_alike_on_both_sides() -> None:
+    """Both palm polygons moved along the palm's normal (``palm_offset``), with
+    and without insets: the kernel's polygons equal the numpy reference's, the
+    capsules stay the seed's, and the polygons move."""
+    rng = np.random.default_rng(14)
+    cams = odd_rig()
+    poses = random_poses(rng, 12)
+    seed = pose_primitives(poses, HandShape.default(hand_length=19.0, hand_width=9.5), cams)
+    for offset, inset in ((0.4, 0.0), (-0.3, 0.5)):
+        shape = HandShape.default(hand_length=19.0, hand_width=9.5)
+        shape.palm_offset, shape.palm_inset = offset, inset
+        got = WarpPoseChamfer(shape, cams).primitives(poses)
+        expected = pose_primitives(poses, shape, cams)
+        np.testing.assert_allclose(got.polys, expected.polys, rtol=1e-6, atol=1e-4)
+        np.testing.assert_allclose(got.poly_r, expected.poly_r, rtol=1e-6)
+        np.testing.assert_allclose(got.caps, seed.caps, rtol=1e-6, atol=1e-4)
+        assert (np.abs(got.polys - seed.polys).max(axis=(-2, -1)) > 0.05).all()
+
+
 def test_the_rendered_half_can_measure_to_other_silhouettes() -> None:
     """``rendered_to``: the rendered half's distances measured to one set of
     silhouettes, the camera half's pixels from another (a silhouette with the

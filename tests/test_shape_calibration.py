@@ -252,11 +252,12 @@ def test_recovers_a_foreign_hands_widths(foreign_fit):
     breadth = palm_spread(fitted) + 2 * (fitted.palm_radius - fitted.palm_inset)
     assert breadth == pytest.approx(dims.palm_breadth, rel=0.05)
     assert fitted.knuckle_inset > 0.3
-    # ... and thicker than the start's, but not as thick as the foreign palm (2.9 cm mid-palm):
-    # its section is a superellipse, the model's a stadium (a slab rounded by one radius), and
-    # a stadium as broad and as thick is some 4% too broad seen at 45 degrees, where most views
-    # are; the fit takes 0.81-0.84 of the thickness (at 0.97 the mean chamfer is 0.3% higher)
+    # ... and as thick as the foreign palm mid-palm (2.9 cm), the start's being under 0.6 of it:
+    # its middle lies palmar of the keypoints, and the fitted palm moves there (without the
+    # offset the fit took 0.87 of the thickness); the forearm is cut out of the camera half
+    # only (with the rendered half measured to the cut silhouette too, 0.89)
     assert 2 * start.palm_radius < 0.6 * dims.palm_thickness
-    assert 2 * fitted.palm_radius == pytest.approx(dims.palm_thickness, rel=0.25)
+    assert 2 * fitted.palm_radius == pytest.approx(dims.palm_thickness, rel=0.10)
+    assert 0.05 < fitted.palm_offset < 0.4
     assert fitted.triangle_radius < 0.85 * fitted.palm_radius  # the thumb's web is thin
     assert all(report.residual_after[c] < 0.7 * report.residual_before[c] for c in report.residual_before)

@@ -51,6 +51,7 @@ class HandModel:
     palm_inset: wp.float64  # the palm quad's edges inside its keypoints (common.hand.inset_quad)
     knuckle_inset: wp.float64
     triangle_radius: wp.float64
+    palm_offset: wp.float64  # both palm polygons along the quad's normal (common.hand.HandShape)
     fold_axis: wp.vec3d
 
 
@@ -81,6 +82,7 @@ def hand_model(shape: HandShape, device) -> HandModel:
     m.palm_inset = wp.float64(shape.palm_inset)
     m.knuckle_inset = wp.float64(shape.knuckle_inset)
     m.triangle_radius = wp.float64(shape.triangle_radius)
+    m.palm_offset = wp.float64(shape.palm_offset)
     m.fold_axis = wp.vec3d(*shape.fold_axis.tolist())
     return m
 
@@ -191,19 +193,26 @@ def with_palm(h: HandPrims, rig: CameraRig, c: int, R_hand: wp.mat33d, pos: wp.v
     """``h`` with the palm polygons (2.4.1) in camera c: wrist points to index
     and little MCPs (kp4, kp16), its edges inset inside them (the knuckle line
     by ``knuckle_inset``, the others by ``palm_inset``); index MCP, thumb MCP
-    (kp1), radial wrist point (repeated: a triangle), rounded by ``triangle_radius``."""
+    (kp1), radial wrist point (repeated: a triangle), rounded by ``triangle_radius``;
+    both ``palm_offset`` along the quad's normal."""
     q0 = hand.wrist[0]
     q1 = kp4
     q2 = kp16
     q3 = hand.wrist[1]
     side = hand.palm_inset
     knuckles = hand.knuckle_inset
-    if side > wp.float64(0.0) or knuckles > wp.float64(0.0):
+    shift = wp.vec3d(wp.float64(0.0), wp.float64(0.0), wp.float64(0.0))
+    if side > wp.float64(0.0) or knuckles > wp.float64(0.0) or hand.palm_offset != wp.float64(0.0):
         normal = wp.normalize(wp.cross(kp16 - hand.wrist[0], hand.wrist[1] - kp4))
-        q0 = inset_corner(hand.wrist[1], hand.wrist[0], kp4, normal, side, side)
-        q1 = inset_corner(hand.wrist[0], kp4, kp16, normal, side, knuckles)
-        q2 = inset_corner(kp4, kp16, hand.wrist[1], normal, knuckles, side)
-        q3 = inset_corner(kp16, hand.wrist[1], hand.wrist[0], normal, side, side)
+        shift = normal * hand.palm_offset
+        w0 = hand.wrist[0] + shift
+        w1 = hand.wrist[1] + shift
+        m4 = kp4 + shift
+        m16 = kp16 + shift
+        q0 = inset_corner(w1, w0, m4, normal, side, side)
+        q1 = inset_corner(w0, m4, m16, normal, side, knuckles)
+        q2 = inset_corner(m4, m16, w1, normal, knuckles, side)
+        q3 = inset_corner(m16, w1, w0, normal, side, side)
     for k in range(2):
         depth_sum = wp.float64(0.0)
         for j in range(4):
@@ -221,6 +230,7 @@ def with_palm(h: HandPrims, rig: CameraRig, c: int, R_hand: wp.mat33d, pos: wp.v
                     v = kp4
                 elif j == 1:
                     v = kp1
+                v = v + shift
             v_cam = to_camera(rig, c, R_hand, pos, v)
             v_px = project_camera(rig, c, v_cam)
             h.px[4 * k + j] = v_px[0]

@@ -33,6 +33,14 @@ start hand (eq. 3.5's result) with
 * the rounding radius of the palm's triangle (the thenar and the web to the
   thumb), ``triangle_radius = triangle_radius0 exp(theta)``, apart from the
   quad's: the web is thin where the palm is thick;
+* where the palm lies along its normal, ``palm_offset = palm_offset0 +
+  palm_radius0 theta`` (``HandShape.palm_offset``, within +-palm_radius): a
+  palm whose middle lies palmar of its keypoints (the joint centres sit nearer
+  the back of the hand than its palmar pads) is seen thinner from the back
+  and thicker from the front than a palm centred on them, and without the
+  offset the fit takes the thinner (a foreign palm with one true thickness,
+  its middle 0.05-0.3 cm palmar of the keypoints: 0.90 of that thickness;
+  its middle moved halfway to the keypoints: 1.01);
 * the palm's width: the x coordinates (across the hand) of the thumb and
   finger bases scaled about the wrist midpoint by ``exp(theta_w)`` (the fold
   axis and ``hand_width`` with them), and those of the two wrist points by
@@ -148,13 +156,14 @@ class ShapeParameters:
     tips: bool = True  # how far each fingertip's skin closes past its keypoint
     palm_reach: bool = True  # how far the palm's outline reaches past its keypoints' quad: sides, knuckles
     triangle_radius: bool = True  # the palm triangle's rounding (the thenar and the thumb's web)
+    palm_offset: bool = True  # where the palm lies along its normal, palmar or dorsal of its keypoints
     width: bool = True  # the digit bases' spread across the hand
     wrist: bool = True  # the wrist points' spread, on its own: a wrist is narrower than the knuckles
 
     @property
     def size(self) -> int:
         return (15 * self.radii + self.palm_radius + 5 * self.tips + 2 * self.palm_reach + self.triangle_radius
-                + self.width + self.wrist)
+                + self.palm_offset + self.width + self.wrist)
 
     def names(self) -> list[str]:
         out: list[str] = []
@@ -168,6 +177,8 @@ class ShapeParameters:
             out += ["palm_reach", "knuckle_reach"]
         if self.triangle_radius:
             out.append("triangle_radius")
+        if self.palm_offset:
+            out.append("palm_offset")
         if self.width:
             out.append("width_scale")
         if self.wrist:
@@ -193,7 +204,7 @@ def width_scaled(shape: HandShape, scale: float, wrist_scale: float | None = Non
 
 
 def apply_parameters(h0: HandShape, which: ShapeParameters, theta: np.ndarray) -> HandShape:
-    """h(theta): the start shape with the fitted widths (log-ratios to the start)."""
+    """h(theta): the start shape with the fitted widths (log-ratios to the start; the offset in start palm radii)."""
     theta = np.asarray(theta, dtype=np.float64)
     i = 0
     radii = h0.radii.copy()
@@ -218,8 +229,12 @@ def apply_parameters(h0: HandShape, which: ShapeParameters, theta: np.ndarray) -
     if which.triangle_radius:
         triangle = h0.triangle_radius * math.exp(float(theta[i]))
         i += 1
+    offset = min(max(h0.palm_offset, -palm), palm)
+    if which.palm_offset:
+        offset = min(max(h0.palm_offset + h0.palm_radius * float(theta[i]), -palm), palm)
+        i += 1
     h = dataclasses.replace(h0, radii=radii, palm_radius=palm, tip_inset=inset, palm_inset=insets[0],
-                            knuckle_inset=insets[1], triangle_radius=triangle)
+                            knuckle_inset=insets[1], triangle_radius=triangle, palm_offset=offset)
     scale = wrist_scale = 1.0
     if which.width:
         scale = math.exp(float(theta[i]))
@@ -441,6 +456,7 @@ class ShapeReport:
                    f"insets: sides {self.start['palm_inset']:.3f} -> {self.fitted['palm_inset']:.3f}, "
                    f"knuckles {self.start['knuckle_inset']:.3f} -> {self.fitted['knuckle_inset']:.3f}, "
                    f"triangle radius {self.start['triangle_radius']:.3f} -> {self.fitted['triangle_radius']:.3f}, "
+                   f"offset {self.start.get('palm_offset', 0.0):+.3f} -> {self.fitted.get('palm_offset', 0.0):+.3f}, "
                    f"palm spread {self.start['palm_spread']:.3f} -> {self.fitted['palm_spread']:.3f}, "
                    f"wrist width {self.start['wrist_width']:.3f} -> {self.fitted['wrist_width']:.3f}, "
                    f"hand_width {self.start['hand_width']:.3f} -> {self.fitted['hand_width']:.3f}")
@@ -460,7 +476,7 @@ def _values(h: HandShape) -> dict[str, object]:
     return {"radii": h.radii.tolist(), "palm_radius": float(h.palm_radius), "hand_width": float(h.hand_width),
             "tip_inset": h.tip_inset.tolist(), "tip_reach": tip_reach(h).tolist(),
             "palm_inset": float(h.palm_inset), "knuckle_inset": float(h.knuckle_inset),
-            "triangle_radius": float(h.triangle_radius),
+            "triangle_radius": float(h.triangle_radius), "palm_offset": float(h.palm_offset),
             "palm_spread": palm_spread(h), "wrist_width": float(abs(h.wrist[0, 0] - h.wrist[1, 0]))}
 
 
@@ -618,17 +634,25 @@ def calibrate_shape(sequence: str | Path | Sequence, shape: HandShape, poses, fr
 
         check_segmentable(seq, names, segmenter)
         sils = [load_silhouettes(seq, f, names, segmenter) for f in frames]
+        whole = None
         if wrist_cut is not None:
             from common.wrist import cut_beyond_wrist
 
-            # the forearm no width of the hand explains (common/wrist.py)
+            # the forearm no width of the hand explains (common/wrist.py), out of
+            # the camera half only: the cut keeps what the start's rendering
+            # covers, and a true palm thicker than the start's loses its edge in
+            # views along the arm, where the rendered half measured to the cut
+            # silhouette would count a thicker palm off it (a foreign palm with
+            # one true thickness: 0.92 of it with the cut in both halves, 1.01
+            # with the rendered half measured to the whole silhouette)
+            whole = sils
             sils = [cut_beyond_wrist(s, table[f], shape, cameras, wrist_cut) for s, f in zip(sils, frames)]
     finally:
         if not isinstance(sequence, Sequence):
             seq.close()
     P = np.stack([table[f] for f in frames])
     say(f"shape: {len(frames)} frames x {len(cameras)} cameras, {which.size} parameters ({backend})")
-    scorer = FrameScorer(cameras, sils, settings, backend=backend, device=device, kernel=kernel)
+    scorer = FrameScorer(cameras, sils, settings, backend=backend, device=device, kernel=kernel, rendered_to=whole)
     try:
         d0 = scorer.distances(shape, P)
         P0 = P.copy()

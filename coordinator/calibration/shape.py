@@ -92,13 +92,14 @@ and wrist 15% narrower, 40 frames used:
 
 On the foreign renderer's hand (``coordinator.synthesis.foreign``: a mesh of
 its own kinematics, sections and palm), 5 cameras, poses fitted to the
-labelled keypoints, no pose search: with round digits (36 frames, 192 px,
-18 used) every radius within 1.3-8.1% of the true one and each fingertip's
-reach within 1.5 mm; with its elliptical digits (72 frames, 128 px) 0.89-0.99
-of their mean caliper half-widths (side by side the fingers hide each
-other's breadth); the palm 1.01 of its breadth and 0.81 of its thickness
-(a stadium section fitted to a superellipse's).  Before the fingertips'
-reach, the distal radii came out 0.78-0.84.
+labelled keypoints, no pose search, 36 frames, 192 px, 18 used: with round
+digits every radius within 2.3-8.1% of the true one, each fingertip's reach
+within 1.5 mm, the palm 1.016 of its thickness and 1.03 of its breadth
+(offset 0.20 cm palmar); with its elliptical digits the radii 0.90-0.98 of
+their mean caliper half-widths (side by side the fingers hide each other's
+breadth), the palm 1.006 of its thickness.  Before the fingertips' reach the
+distal radii came out 0.78-0.84; before the palm's offset and the rendered
+half measured to the uncut silhouette, the palm 0.81-0.84 of its thickness.
 """
 from __future__ import annotations
 

@@ -159,7 +159,8 @@ def test_palm_offset_moves_the_polygons_alike_on_both_sides() -> None:
         assert (np.abs(got.polys - seed.polys).max(axis=(-2, -1)) > 0.05).all()
 
 
-def test_the_rendered_half_can_measure_to_other_silhouettes() -> None:
+@pytest.mark.parametrize("device", DEVICES)
+def test_the_rendered_half_can_measure_to_other_silhouettes(device) -> None:
     """``rendered_to``: the rendered half's distances measured to one set of
     silhouettes, the camera half's pixels from another (a silhouette with the
     forearm cut out, and the whole one): the kernel equals the numpy reference,
@@ -183,7 +184,8 @@ def test_the_rendered_half_can_measure_to_other_silhouettes() -> None:
     np.testing.assert_allclose(split, rendered_whole + camera_cut, rtol=1e-12)
     plain = reference_distances(prims.caps, prims.polys, prims.poly_r, cut)
     assert (np.abs(split - plain) > 1e-3).any()
-    ev = LocalEvaluator(shape, cams, threads=1)
+    # on CUDA the frame's distance transform is the device's (SilhouetteFrame.on_device)
+    ev = LocalEvaluator(shape, cams, device=device, threads=1)
     ev.set_frame(0, cut, rendered_to=whole)
     np.testing.assert_allclose(ev.evaluate(poses), split, rtol=1e-4, atol=1e-3)
     ev.set_frame(1, cut)

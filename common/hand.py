@@ -372,10 +372,7 @@ def forward_kinematics(poses: np.ndarray, shape: HandShape) -> Skeleton:
     ], axis=1)
     if shape.palm_offset:
         # both polygons along the quad's normal (inset_quad's), taken before the insets
-        q = poly_local[:, 0]
-        normal = np.cross(q[:, 2] - q[:, 0], q[:, 3] - q[:, 1])
-        normal /= np.linalg.norm(normal, axis=-1, keepdims=True)
-        poly_local += shape.palm_offset * normal[:, None, None, :]
+        poly_local += shape.palm_offset * quad_normals(poly_local[:, 0])[:, None, None, :]
     if shape.palm_inset or shape.knuckle_inset:
         poly_local[:, 0] = inset_quad(poly_local[:, 0], shape.quad_insets)
 
@@ -388,6 +385,14 @@ def forward_kinematics(poses: np.ndarray, shape: HandShape) -> Skeleton:
                     shape.radii.reshape(15).copy(), np.array([shape.palm_radius, shape.triangle_radius]))
 
 
+def quad_normals(q: np.ndarray) -> np.ndarray:
+    """Unit normals (N, 3) of quads (N, 4, 3): their diagonals' cross product,
+    about which the corners turn anticlockwise (palmar for the palm quad)."""
+    normal = np.cross(q[:, 2] - q[:, 0], q[:, 3] - q[:, 1])
+    normal /= np.linalg.norm(normal, axis=-1, keepdims=True)
+    return normal
+
+
 def inset_quad(q: np.ndarray, insets: np.ndarray) -> np.ndarray:
     """Quads (N, 4, 3) with edge j (corner j to j + 1) moved ``insets[j]``
     inwards in the quad's plane (normal to its diagonals' cross product, about
@@ -396,8 +401,7 @@ def inset_quad(q: np.ndarray, insets: np.ndarray) -> np.ndarray:
     solving x . n_a = inset_a, x . n_b = inset_b: each edge stays parallel to
     its own (1 - (n_a . n_b)^2 is held at MITRE_FLOOR or more, so a corner
     sharper than 30 degrees or flatter than 150 cannot fly off)."""
-    normal = np.cross(q[:, 2] - q[:, 0], q[:, 3] - q[:, 1])
-    normal /= np.linalg.norm(normal, axis=-1, keepdims=True)
+    normal = quad_normals(q)
     edge = np.roll(q, -1, axis=1) - q
     inward = np.cross(normal[:, None], edge)  # in the plane of a planar quad (a folded one is not quite)
     inward /= np.linalg.norm(inward, axis=-1, keepdims=True)

@@ -31,6 +31,7 @@ keypoints do not see them.
 """
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -132,10 +133,10 @@ class _ShapeModel:
         fold = h0.fold_axis + tilt @ self.fold_perp
         # |.|: a finite-difference step must not make a short phalanx negative
         lengths = np.abs(lengths) + 1e-6
-        return HandShape(lengths, bases, wrist, rest, axes, h0.radii, h0.palm_radius, fold, h0.hand_length,
-                         h0.hand_width, tip_inset=np.minimum(h0.tip_inset, MAX_TIP_INSET * lengths[:, 2]),
-                         palm_inset=h0.palm_inset, knuckle_inset=h0.knuckle_inset,
-                         triangle_radius=h0.triangle_radius)
+        # every other field (radii, the palm's widths and offset, the fold) as the start's
+        return dataclasses.replace(h0, lengths=lengths, bases=bases, wrist=wrist, rest_rotation=rest, axes=axes,
+                                   fold_axis=fold,
+                                   tip_inset=np.minimum(h0.tip_inset, MAX_TIP_INSET * lengths[:, 2]))
 
 
 def _weighted_rms(res: np.ndarray, w: np.ndarray) -> float:

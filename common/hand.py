@@ -19,6 +19,7 @@ palm fold, as if it were 0, and the tracker keeps that value at 0.
 from __future__ import annotations
 
 import math
+import dataclasses
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -194,6 +195,16 @@ class HandShape:
         if not isinstance(self.fold, (bool, np.bool_)):
             raise ValueError(f"HandShape.fold: expected true or false, got {self.fold!r}")
         self.fold = bool(self.fold)
+
+    def scaled(self, s: float) -> "HandShape":
+        """This hand ``s`` times as large: every length, position, radius, inset and
+        offset times ``s``; the joint axes, rest rotations and fold as they are."""
+        return dataclasses.replace(self, lengths=self.lengths * s, bases=self.bases * s, wrist=self.wrist * s,
+                                   radii=self.radii * s, palm_radius=self.palm_radius * s,
+                                   hand_length=self.hand_length * s, hand_width=self.hand_width * s,
+                                   tip_inset=self.tip_inset * s, palm_inset=self.palm_inset * s,
+                                   knuckle_inset=self.knuckle_inset * s, triangle_radius=self.triangle_radius * s,
+                                   palm_offset=self.palm_offset * s)
 
     @property
     def quad_insets(self) -> np.ndarray:

@@ -215,6 +215,24 @@ def test_palm_offset_moves_both_polygons_along_the_palms_normal(tmp_path):
     assert HandShape.from_dict(d).palm_offset == 0.0  # a hand file from before it: the seed's palm
 
 
+def test_a_scaled_hand_is_the_same_hand_larger():
+    """``HandShape.scaled``: every keypoint, capsule and palm corner of a pose at
+    the origin s times as far out, every radius s times, and a palm offset as
+    large as its radius still allowed when the hand shrinks."""
+    shape = HandShape.default()
+    shape.tip_inset = np.full(5, 0.2)
+    shape.palm_inset, shape.knuckle_inset, shape.triangle_radius = 0.3, 0.4, 0.5
+    shape.palm_offset = shape.palm_radius
+    poses = np.stack([gesture_pose(g) for g in GESTURES])
+    poses[:, 24:27] = 0.0
+    for s in (0.8, 1.25):
+        small = shape.scaled(s)
+        a, b = forward_kinematics(poses, shape), forward_kinematics(poses, small)
+        for name in ("keypoints", "segments", "polygons", "radii", "palm_radii"):
+            np.testing.assert_allclose(getattr(b, name), s * getattr(a, name), atol=1e-12)
+        assert small.fold == shape.fold and np.array_equal(small.axes, shape.axes)
+
+
 @pytest.mark.parametrize("edit, field", [
     (lambda d: d["index"].pop("lengths"), "index.lengths"),
     (lambda d: d.__setitem__("palm_offset", 5.0), "palm_offset"),

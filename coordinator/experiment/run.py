@@ -116,11 +116,7 @@ def make_hand(base, value: str):
     if value == "nofold":
         return dataclasses.replace(base, fold=False)
     s = 1.0 + float(HAND_SCALED.match(value).group(1)) / 100.0
-    return dataclasses.replace(base, lengths=base.lengths * s, bases=base.bases * s, wrist=base.wrist * s,
-                               radii=base.radii * s, palm_radius=base.palm_radius * s,
-                               hand_length=base.hand_length * s, hand_width=base.hand_width * s,
-                               tip_inset=base.tip_inset * s, palm_inset=base.palm_inset * s,
-                               knuckle_inset=base.knuckle_inset * s, triangle_radius=base.triangle_radius * s)
+    return base.scaled(s)
 
 
 def horizontal_axes(axes):

@@ -190,14 +190,12 @@ def _finite(name: str, a: np.ndarray) -> None:
     # the sum of the squares, one BLAS pass, is finite only where every entry
     # is (a NaN stays NaN, an infinity stays infinite, no square is negative to
     # cancel one): finite, the array is.  Where it is not (or large finite
-    # entries overflow it, which numpy may warn of or raise as its error state
-    # says), the least and the greatest entry decide: every entry is finite
-    # exactly when both are (both are NaN where any entry is)
-    try:
-        if math.isfinite(_VDOT(a, a)):
-            return
-    except (ArithmeticError, RuntimeWarning):
-        pass
+    # entries overflow it to inf: BLAS sets no floating-point error state, so
+    # numpy neither warns nor raises whatever np.errstate says), the least and
+    # the greatest entry decide: every entry is finite exactly when both are
+    # (both are NaN where any entry is)
+    if math.isfinite(_VDOT(a, a)):
+        return
     if not (math.isfinite(_MIN(a, axis=None)) and math.isfinite(_MAX(a, axis=None))):
         raise ProtocolError("nonfinite", f"{name}: contains NaN or infinite values")
 

@@ -8,6 +8,7 @@ from pathlib import Path
 import click
 
 from coordinator.cli.base import echo_err, friendly
+from coordinator.demo import DEMO_PARTICLES, DEMO_REFINE, DEMO_REPEAT
 from coordinator.cli.options import SPIN_MS, forearm_option, gpus_option, kernel_option, kernel_overrides, wrist_cut_option
 
 
@@ -363,11 +364,11 @@ def evaluate(tracks, seq, classifier, threshold, json_out, plot):
                    "and whose path the demo prints first).")
 @click.option("--seed", type=int, default=0, show_default=True,
               help="Random seed of the sequences, the training and the filter.")
-@click.option("--particles", type=click.IntRange(1), default=128, show_default=True,
+@click.option("--particles", type=click.IntRange(1), default=DEMO_PARTICLES, show_default=True,
               help="Particles of the filter.")
-@click.option("--repeat", type=click.IntRange(1), default=2, show_default=True,
+@click.option("--repeat", type=click.IntRange(1), default=DEMO_REPEAT, show_default=True,
               help="Filter iterations per frame.")
-@click.option("--refine", type=click.IntRange(0), default=1, show_default=True,
+@click.option("--refine", type=click.IntRange(0), default=DEMO_REFINE, show_default=True,
               help="Rounds of the local search about each frame's estimate (phalanx track's default is 3; "
                    "0: the seed's filter alone).")
 @click.option("--transitions", type=click.IntRange(6), default=12, show_default=True,

@@ -97,6 +97,14 @@ class Dynamics(Protocol):
 _PRODUCT_ROWS = 256
 
 
+def _edge_rows(n: int) -> int:
+    """How many of n rows (the last ones) ``_product``'s last block takes with
+    BLAS's edge kernels: n mod the block, and a whole block more where that
+    would leave one row alone (a product of one row would be a vector-matrix one)."""
+    tail = n % _PRODUCT_ROWS
+    return tail + _PRODUCT_ROWS if tail == 1 and n > 1 else tail
+
+
 def _output(out: np.ndarray | None, x: np.ndarray) -> np.ndarray:
     """Where a propagate writes: ``out`` (checked) or a new array like ``x``."""
     if out is None:
@@ -632,9 +640,7 @@ class MotionModel:
         c = np.asarray(labels).take(rows)
         if c.shape != (n,):
             raise ValueError(f"rows: expected {n} indices, got shape {c.shape}")
-        tail = n % _PRODUCT_ROWS
-        if tail == 1 and n > 1:  # a product of one row would be a vector-matrix one
-            tail += _PRODUCT_ROWS
+        tail = _edge_rows(n)
         if tail:
             work = _motion_work(n, self.centers_.shape[0])
             end = x[n - tail:]
@@ -728,11 +734,8 @@ class MotionModel:
             j = int(j)
             count = int(counts[j])
             stop = start + count
-            # where _product's last block of the cluster's rows starts (a lone
-            # last row joins the block before it)
-            last = _PRODUCT_ROWS * max(0, (count - 2) // _PRODUCT_ROWS)
-            if count - last == _PRODUCT_ROWS:  # a whole block: the main kernel for each row
-                last = count
+            # where _product's edge rows of the cluster's rows start (none: the main kernel for each row)
+            last = count - _edge_rows(count)
             if j == major and last == count:
                 start = stop
                 continue

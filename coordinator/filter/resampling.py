@@ -112,7 +112,7 @@ def sort_draws(work: ResampleWork) -> ResampleWork:
     They do not depend on the weights, so the filter sorts them while it waits."""
     u = work.uniform
     order = u.argsort()
-    np.take(u, order, out=work.sorted_uniform)
+    np.take(u, order, out=work.sorted_uniform, mode="clip")  # "raise" with out takes via a temporary
     work.rank[order] = work.places
     return work
 

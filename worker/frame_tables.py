@@ -300,9 +300,11 @@ class SilhouetteFrame:
         width, height = self.image_size
         check_shape("sils", sils, (self.num_cameras, height, width))
         sils = np.asarray(sils, dtype=bool)
+        # the silhouettes of the distance transform (the rendered half's)
+        measured = sils
         if rendered_to is not None:
             check_shape("rendered_to", rendered_to, (self.num_cameras, height, width))
-            rendered_to = np.asarray(rendered_to, dtype=bool)
+            measured = np.asarray(rendered_to, dtype=bool)
         t = self.tables
         # the kernels read only the listed prefix of each camera's rows, so the
         # host copies are reused as they are, not cleared
@@ -344,10 +346,10 @@ class SilhouetteFrame:
         t.sil_coarse_at.assign(at)
         if self.on_device:
             counts_to = t.sil_count
-            if rendered_to is not None:
-                counts_to = wp.array(rendered_to.reshape(self.num_cameras, -1).sum(axis=1).astype(np.int32),
+            if measured is not sils:
+                counts_to = wp.array(measured.reshape(self.num_cameras, -1).sum(axis=1).astype(np.int32),
                                      dtype=wp.int32, device=self.device)
-            self._sils.assign((sils if rendered_to is None else rendered_to).astype(np.uint8))
+            self._sils.assign(measured.astype(np.uint8))
             C = self.num_cameras
             far = width + height  # beyond any real distance: far^2 > W^2 + H^2
             wp.launch(distance_transform.column_distance_kernel, dim=(C, width), inputs=[self._sils, far], outputs=[self._col],
@@ -357,8 +359,7 @@ class SilhouetteFrame:
             wp.launch(distance_transform.sat_rows_kernel, dim=(C, height), inputs=[t.dist], outputs=[t.sat], device=self.device)
             wp.launch(distance_transform.sat_columns_kernel, dim=(C, width + 1), inputs=[t.sat], device=self.device)
         else:
-            dist = np.stack([camera_distance_transform(s, self.penalty)
-                             for s in (sils if rendered_to is None else rendered_to)])
+            dist = np.stack([camera_distance_transform(s, self.penalty) for s in measured])
             t.dist.assign(dist)
             t.sat.assign(np.stack([summed_area_table(d) for d in dist]))
         self.loaded = True

@@ -17,7 +17,7 @@
 #     the whole take) timed: the GPU trial time of README's "What a trial costs" (issue 19)
 #   live: a 300-frame 5-camera 128 px take played from its folder at 30 and 100 fps into `phalanx live`,
 #     constrained 1024 x 10 on CUDA, in process and through one local worker: rate and latency (issue 20)
-#   STEPS="transport profile e2e tests workers bench ncu" (the default: all but source, filter, halves,
+#   STEPS="transport profile e2e tests workers trace bench ncu" (the default: all but source, filter, halves,
 #   experiment and live, about 10
 #   minutes with first compiles; one device call runs at most 10, so split it over two:
 #   STEPS="transport e2e workers", then STEPS="profile tests bench ncu")

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import ast
 import re
+import warnings
 from pathlib import Path
 
 import pytest
@@ -86,3 +87,100 @@ def test_the_check_finds_a_missing_name():
     assert "calibrate_cameras_cmd" not in _defined("coordinator/calibration/cameras.py")
     assert ("coordinator/calibration/cameras.py", "calibrate_cameras_cmd") in _references(
         "`coordinator/calibration/cameras.py: calibrate_cameras` (inner `residuals`), `calibrate_cameras_cmd`")
+
+
+# --- the command lines of the docs -------------------------------------------
+
+DOCS = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md")), *sorted((ROOT / "deploy").rglob("*.md"))]
+
+
+def _command_lines(text: str) -> list[str]:
+    """The ``phalanx ...`` lines of a markdown file's indented code blocks,
+    continuation lines joined."""
+    out, lines, i = [], text.splitlines(), 0
+    while i < len(lines):
+        s = lines[i].strip() if lines[i].startswith("    ") else ""
+        while s.endswith("\\") and i + 1 < len(lines):
+            i += 1
+            s = s[:-1].rstrip() + " " + lines[i].strip()
+        if s.startswith("$ "):
+            s = s[2:]
+        if s.startswith("phalanx "):
+            out.append(s)
+        i += 1
+    return out
+
+
+def _options(command) -> set[str]:
+    return {"--help"} | {o for p in command.params for o in (*p.opts, *p.secondary_opts)}
+
+
+def _check_command_line(line: str) -> list[str]:
+    """The subcommand path of a documented command line; raises UsageError for an
+    unknown command or an option its command does not take (placeholders such as
+    ``[--spawn]`` and ``...`` and a trailing ``# comment`` are dropped)."""
+    import shlex
+
+    import click
+
+    from coordinator.cli import main
+
+    text = re.sub(r"\[[^\]]*\]", "", line.split("  #")[0]).replace("...", "")
+    args = shlex.split(text)[1:]
+    command, ctx, path = main, None, []
+    while True:
+        ctx = command.make_context(path[-1] if path else "phalanx", list(args), parent=ctx, resilient_parsing=True)
+        if not isinstance(command, click.Group):
+            break
+        # the group's own options stop at its first argument: the subcommand (or its default's)
+        while args and args[0].startswith("-"):
+            opt = args.pop(0).split("=")[0]
+            if opt not in _options(command):
+                raise click.UsageError(f"{' '.join(['phalanx', *path])}: no option {opt}")
+            param = next(p for p in command.params if opt in p.opts or opt in p.secondary_opts)
+            if not getattr(param, "is_flag", False) and "=" not in opt:
+                args.pop(0)
+        if not args:
+            break
+        # what the group's own parse_args leaves (a group may put a default subcommand first)
+        ctx = command.make_context(path[-1] if path else "phalanx", list(args), parent=ctx.parent,
+                                   resilient_parsing=True)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", DeprecationWarning)
+            args = [*ctx.protected_args, *ctx.args]
+        name, sub, args = command.resolve_command(ctx, args)
+        if sub is None:  # what resolve_command gives for an unknown name when parsing resiliently
+            raise click.UsageError(f"{' '.join(['phalanx', *path])}: no command {name}")
+        command = sub
+        path.append(name)
+    for token in args:
+        if token == "--":
+            break
+        if token.startswith("-") and not re.match(r"^-\d", token):
+            if token.split("=")[0] not in _options(command):
+                raise click.UsageError(f"{' '.join(['phalanx', *path])}: no option {token.split('=')[0]}")
+    return path
+
+
+@pytest.mark.parametrize("doc", DOCS, ids=lambda p: str(p.relative_to(ROOT)))
+def test_every_documented_command_line_names_real_commands_and_options(doc):
+    bad = []
+    for line in _command_lines(doc.read_text()):
+        try:
+            _check_command_line(line)
+        except Exception as exc:  # click.UsageError, or a line shlex cannot split
+            bad.append(f"{line}: {exc}")
+    assert bad == []
+
+
+def test_the_command_check_finds_what_is_wrong():
+    import click
+
+    assert _check_command_line("phalanx -v track SEQ --particles 128 --out t.npz") == ["track"]
+    assert _check_command_line("phalanx experiment experiments/table_4_2.toml --out r --jobs 2") == ["experiment", "run"]
+    assert _check_command_line("phalanx train motion a b --out m.npz") == ["train", "motion"]
+    for line in ("phalanx trak SEQ", "phalanx track SEQ --particle 128", "phalanx --verbosee track SEQ",
+                 "phalanx train motion a --bogus"):
+        with pytest.raises(click.UsageError):
+            _check_command_line(line)
+    assert _command_lines("text\n\n    phalanx track a \\\n      --out b\n    other\n") == ["phalanx track a --out b"]

@@ -95,9 +95,11 @@ DOCS = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md")), *sorted((ROOT
 
 
 def _command_lines(text: str) -> list[str]:
-    """The ``phalanx ...`` lines of a markdown file's indented code blocks,
-    continuation lines joined."""
-    out, lines, i = [], text.splitlines(), 0
+    """The ``phalanx ...`` lines of a markdown file's indented code blocks
+    (continuation lines joined) and its inline code spans (but those about any
+    command, ``phalanx -v CMD ...``)."""
+    out = [" ".join(s.split()) for s in re.findall(r"`(phalanx [^`]+)`", text) if "CMD" not in s.split()]
+    lines, i = text.splitlines(), 0
     while i < len(lines):
         s = lines[i].strip() if lines[i].startswith("    ") else ""
         while s.endswith("\\") and i + 1 < len(lines):
@@ -184,3 +186,4 @@ def test_the_command_check_finds_what_is_wrong():
         with pytest.raises(click.UsageError):
             _check_command_line(line)
     assert _command_lines("text\n\n    phalanx track a \\\n      --out b\n    other\n") == ["phalanx track a --out b"]
+    assert _command_lines("a `phalanx track\nSEQ --out t.npz` and `phalanx -v CMD ...`") == ["phalanx track SEQ --out t.npz"]

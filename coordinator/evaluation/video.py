@@ -54,6 +54,30 @@ def check_tracks_match(tracks: Tracks, tracks_path: str | os.PathLike[str], seq)
                           f"{first + n - 1}): the tracks are of another sequence")
 
 
+def tracks_scene(tracks: Tracks, tracks_path: str | os.PathLike[str], seq, seq_dir, hand: str | None):
+    """(cameras, hand shape, hand's name) to draw ``tracks`` over the opened
+    sequence ``seq``: its cameras as the tracks name them, each the size of the
+    sequence's images, and the hand the tracks were made with (``hand``, else
+    the one they name or the sequence's).  FormatError naming the tracks' or
+    the calibration's field that does not fit."""
+    from common.camera import load_calibration, select_cameras
+
+    from coordinator.evaluation.export import check_hand, resolve_hand
+
+    check_tracks_match(tracks, tracks_path, seq)
+    try:
+        cameras = select_cameras(load_calibration(seq.calibration_path), list(tracks.camera_names))
+    except ValueError as e:
+        raise FormatError(seq.calibration_path, None, str(e)) from None
+    for cam in cameras:
+        if tuple(cam.size) != tuple(seq.info.image_size):
+            raise FormatError(seq.calibration_path, f"{cam.name}.size",
+                              f"{list(cam.size)}, the images of {seq.root} are {list(seq.info.image_size)}")
+    shape, hand_name = resolve_hand(tracks, hand, str(seq_dir))
+    check_hand(tracks, shape, tracks_path, hand_name)
+    return cameras, shape, hand_name
+
+
 def frame_labels(tracks: Tracks, seq, classifier: str | None) -> tuple[list[str], str]:
     """The label of each tracked frame ("" where none) and where they came from."""
     labels = seq.labels()
@@ -77,11 +101,10 @@ def overlay_video(tracks_path: str | os.PathLike[str], seq_dir: str | os.PathLik
                   out: str | os.PathLike[str], classifier: str | None = None, hand: str | None = None,
                   scale: int | None = None, progress: bool = False) -> VideoSummary:
     """Write the overlay video of ``tracks_path`` over the images of ``seq_dir`` to ``out``."""
-    from common.camera import load_calibration, select_cameras
     from common.sequence import VIDEO_EXTENSIONS, Sequence, write_video
     from common.tracks import load_tracks
 
-    from coordinator.evaluation.export import check_hand, frame_step, resolve_hand
+    from coordinator.evaluation.export import frame_step
     from coordinator.evaluation.overlay import caption_bar, grid, overlay, put_text
     from coordinator.progress import progress as progress_of
 
@@ -92,17 +115,7 @@ def overlay_video(tracks_path: str | os.PathLike[str], seq_dir: str | os.PathLik
     if not len(tracks.frames):
         raise FormatError(tracks_path, "frames", "no tracked frames to draw")
     with Sequence.open(seq_dir) as seq:
-        check_tracks_match(tracks, tracks_path, seq)
-        try:
-            cameras = select_cameras(load_calibration(seq.calibration_path), list(tracks.camera_names))
-        except ValueError as e:
-            raise FormatError(seq.calibration_path, None, str(e)) from None
-        for cam in cameras:
-            if tuple(cam.size) != tuple(seq.info.image_size):
-                raise FormatError(seq.calibration_path, f"{cam.name}.size",
-                                  f"{list(cam.size)}, the images of {seq.root} are {list(seq.info.image_size)}")
-        shape, hand_name = resolve_hand(tracks, hand, str(seq_dir))
-        check_hand(tracks, shape, tracks_path, hand_name)
+        cameras, shape, hand_name = tracks_scene(tracks, tracks_path, seq, seq_dir, hand)
         labels, source = frame_labels(tracks, seq, classifier)
         s = scale or default_scale(seq.info.width)
         fps = float(seq.info.fps) / frame_step(tracks.frames)

@@ -249,13 +249,11 @@ def view_tracks(tracks_path: str | os.PathLike[str], seq_dir: str | os.PathLike[
                 hand: str | None = None, progress: bool = False) -> ViewSummary:
     """Log ``tracks_path`` with the cameras and images of ``seq_dir`` to the sinks
     (``open_recording``); ``save`` appears only when complete."""
-    from common.camera import load_calibration, select_cameras
     from common.hand import forward_kinematics
     from common.sequence import Sequence
     from common.tracks import load_tracks
 
-    from coordinator.evaluation.export import check_hand, resolve_hand
-    from coordinator.evaluation.video import check_tracks_match
+    from coordinator.evaluation.video import tracks_scene
     from coordinator.progress import progress as progress_of
 
     rr = require_rerun()  # before any file is read: a missing extra is the first thing to fix
@@ -263,18 +261,8 @@ def view_tracks(tracks_path: str | os.PathLike[str], seq_dir: str | os.PathLike[
     if not len(tracks.frames):
         raise FormatError(tracks_path, "frames", "no tracked frames to show")
     with Sequence.open(seq_dir) as seq:
-        check_tracks_match(tracks, tracks_path, seq)
+        cameras, shape, hand_name = tracks_scene(tracks, tracks_path, seq, seq_dir, hand)
         names = list(tracks.camera_names)
-        try:
-            cameras = select_cameras(load_calibration(seq.calibration_path), names)
-        except ValueError as e:
-            raise FormatError(seq.calibration_path, None, str(e)) from None
-        for cam in cameras:
-            if tuple(cam.size) != tuple(seq.info.image_size):
-                raise FormatError(seq.calibration_path, f"{cam.name}.size",
-                                  f"{list(cam.size)}, the images of {seq.root} are {list(seq.info.image_size)}")
-        shape, hand_name = resolve_hand(tracks, hand, str(seq_dir))
-        check_hand(tracks, shape, tracks_path, hand_name)
         skeleton = forward_kinematics(tracks.poses, shape)
         silhouettes = seq.info.kind == "silhouette"
 

@@ -480,6 +480,32 @@ def test_names_with_control_characters_are_refused_at_register(seq, field, regis
     assert all(line.isprintable() for line in log), log  # no forged log line
 
 
+def test_a_worker_that_registers_again_with_a_bad_name_is_lost_naming_the_field(seq):
+    shape, cams = _rig(seq)
+    log = Log()
+    ctx = zmq.Context()
+    try:
+        with RemoteEvaluator("tcp://127.0.0.1:*", shape, cams, settings=FAST, log=log) as ev:
+            peer = Peer(ctx, ev.endpoint)
+            try:
+                peer.register("fine")
+                _pump(ev, 10, lambda: bool(ev.workers))
+                assert [w.name for w in ev.workers] == ["fine"]
+                peer.register("fine\x1b[2J")
+                err, end = None, time.monotonic() + 10
+                while not isinstance(err, Error) and time.monotonic() < end:
+                    _pump(ev, 0.2, lambda: peer.sock.poll(0))
+                    while peer.sock.poll(0) and not isinstance(err, Error):
+                        err = peer.recv(0)
+            finally:
+                peer.close()
+            assert ev.workers == []
+    finally:
+        ctx.term()
+    assert isinstance(err, Error) and err.code == "refused" and err.reason.startswith("REGISTER: name "), err
+    assert log.has("lost worker fine", "it registered again with a bad name"), log
+
+
 def test_a_worker_refuses_a_name_it_could_not_log(tmp_path):
     r = CliRunner().invoke(cli, ["worker", "--connect", "tcp://127.0.0.1:1", "--name", "a\nb"])
     assert r.exit_code == 1

@@ -1131,17 +1131,17 @@ class RemoteEvaluator:
 
     def _on_register(self, ident: bytes, reg: Register, user_id: str = "", fd: int | None = None) -> None:
         # whatever a worker calls itself ends up in log lines: printable text only
-        for field, value in [("name", reg.name), ("device", reg.device),
-                             *((f"capabilities.{k}", v) for k, v in reg.capabilities.items() if isinstance(v, str))]:
-            problem = printable_problem(value) if value or field != "name" else "it is empty"
+        for what, value in [("name", reg.name), ("device", reg.device),
+                            *((f"capabilities.{k}", v) for k, v in reg.capabilities.items() if isinstance(v, str))]:
+            problem = printable_problem(value) if value or what != "name" else "it is empty"
             if problem is not None:
-                reason = f"REGISTER: {field} {value[:64]!r}: {problem}"
+                reason = f"REGISTER: {what} {value[:64]!r}: {problem}"
                 who = self._gone.get(ident, f"peer {ident.hex()[:12]}")
                 self.log(f"refused {who}: {reason}")
                 self._reply(ident, Error("refused", reason))
                 old = self._workers.get(ident)
                 if old is not None:
-                    self._lose(old, f"it registered again with a bad {field}")
+                    self._lose(old, f"it registered again with a bad {what}")
                 return
         instance = str(reg.capabilities.get("instance", ""))
         if fd is not None:

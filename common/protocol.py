@@ -177,7 +177,8 @@ def _indices(d: dict, key: str) -> tuple[int, ...]:
         prev = i
     else:
         return tuple(v)
-    out = tuple(_int({key: i}, key, 0, MAX_CAMERAS - 1) for i in v)
+    for i in v:  # an entry that is not an index in range is named by _int
+        _int({key: i}, key, 0, MAX_CAMERAS - 1)
     raise ProtocolError("field", f"{key}: expected distinct camera indices in increasing order, got {v!r}")
 
 

@@ -220,7 +220,7 @@ def summarize(out: str | Path) -> dict:
         md += [f"- commit: {', '.join(commits)}; device: {', '.join(devices)}", ""]
     for g in grids:
         g_axes = axes if g["name"] is None else g["axes"]
-        hdr = [*g_axes, "trials", f"median/mean", "quartiles"]
+        hdr = [*g_axes, "trials", "median/mean", "quartiles"]
         if table:
             hdr += [f"seed Table {table} median/mean (row)"]
         hdr += ["frames/s (median)"]

@@ -416,7 +416,7 @@ def test_adaptation_follows_a_warmer_light_and_waits_while_the_estimate_is_off(t
                                            "numpy", "--segment-check", "0", "--max-frames", "2",
                                            "--adapt-segmenter", "0.3", "--adapted-out", str(off)])
     assert r.exit_code == 0, r.output
-    assert "segmenter adapted on 0 of 6 camera-frames" in r.output and f"adapted segmenter (0 of 6" in r.output
+    assert "segmenter adapted on 0 of 6 camera-frames" in r.output and "adapted segmenter (0 of 6" in r.output
     a, b = _arrays_of(takes["skin"]), _arrays_of(off)
     assert all(np.array_equal(a[k], b[k]) for k in ("skin", "other"))
     with pytest.raises(ValueError, match="'background' segmenter has no colour histograms to adapt"):

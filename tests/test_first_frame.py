@@ -40,12 +40,8 @@ def _error(pose, shape, seq):
                                 axis=1).mean())
 
 
-def test_the_term_is_eq_3_2s_weighted_reprojection_error(take):
-    _, _, cams, labels, shape, fit = take
-    rng = np.random.default_rng(0)
-    poses = fit.pose + rng.normal(0, 3.0, (4, 27))
-    term = keypoint_term(cams, labels, shape, fit.pose, GAMMA)
-    # brute force: OpenCV's projection of every keypoint, weighted squared pixel errors
+def _brute_force_cost(poses, cams, labels, shape) -> list[float]:
+    """OpenCV's projection of every keypoint, weighted squared pixel errors, a pose at a time."""
     expected = []
     for p in poses:
         kp = forward_kinematics(p, shape).keypoints[0]
@@ -54,6 +50,15 @@ def test_the_term_is_eq_3_2s_weighted_reprojection_error(take):
             uv, _ = cv2.projectPoints(kp, cam.rotation, cam.translation, cam.matrix, cam.distortions)
             total += float((labels[c, :, 2] * ((uv[:, 0] - labels[c, :, :2]) ** 2).sum(axis=1)).sum())
         expected.append(total)
+    return expected
+
+
+def test_the_term_is_eq_3_2s_weighted_reprojection_error(take):
+    _, _, cams, labels, shape, fit = take
+    rng = np.random.default_rng(0)
+    poses = fit.pose + rng.normal(0, 3.0, (4, 27))
+    term = keypoint_term(cams, labels, shape, fit.pose, GAMMA)
+    expected = _brute_force_cost(poses, cams, labels, shape)
     np.testing.assert_allclose(term.residual(poses), expected, rtol=1e-9)
     # the labels' noise is the fit's RMS residual: scale = 1 / (2 sigma^2 gamma)
     sigma2 = term.residual(fit.pose[None])[0] / labels[:, :, 2].sum()
@@ -61,6 +66,19 @@ def test_the_term_is_eq_3_2s_weighted_reprojection_error(take):
     np.testing.assert_allclose(term(poses), term.scale * np.asarray(expected), rtol=1e-9)
     np.testing.assert_array_equal(term.pose, fit.pose)
     assert term.noise_px == pytest.approx(np.sqrt(sigma2))
+
+
+def test_the_truth_solvers_keypoint_term_is_the_same_sum(take):
+    from coordinator.calibration.truth import TruthObjective
+
+    _, _, cams, labels, shape, fit = take
+    poses = fit.pose + np.random.default_rng(1).normal(0, 3.0, (3, 27))
+    objective = TruthObjective(None, shape, cams)
+    objective._labels = np.asarray(labels, dtype=np.float64)  # set_frame's labels, without an evaluator
+    np.testing.assert_allclose(objective.keypoint_terms(poses), _brute_force_cost(poses, cams, labels, shape),
+                               rtol=1e-9)
+    objective._labels = None
+    np.testing.assert_array_equal(objective.keypoint_terms(poses), np.zeros(3))
 
 
 def test_labels_the_model_reproduces_exactly_get_a_bounded_weight(take):

@@ -58,7 +58,7 @@ from common.sequence import Sequence, Truth
 
 from coordinator.filter.dynamics import ConstrainedModel, apply_hard_constraints
 from coordinator.filter.sir import compute_weights, weighted_mean_pose
-from coordinator.calibration.keypoint_pose import fit_pose
+from coordinator.calibration.keypoint_pose import fit_pose, reprojection_cost
 
 LIKELIHOOD_SCALE = 0.1  # the 0.1 of eq. 3.6
 POSITION_HALF_RANGE = 40.0
@@ -141,17 +141,10 @@ class TruthObjective:
         return np.where(np.isfinite(s), s, np.inf)
 
     def keypoint_terms(self, poses: np.ndarray) -> np.ndarray:
-        n = len(poses)
         if self._labels is None:
-            return np.zeros(n)
-        kp = forward_kinematics(np.asarray(poses, dtype=np.float64), self.shape).keypoints  # (N, 22, 3)
-        total = np.zeros(n)
-        for c, cam in enumerate(self.cameras):
-            lab = self._labels[c]
-            proj = cam.project(kp.reshape(-1, 3)).reshape(n, 22, 2)
-            # w_ci ||C(P_i(p), theta_c) - x_ci||^2
-            total += np.sum(lab[None, :, 2] * np.sum((proj - lab[None, :, :2]) ** 2, axis=-1), axis=1)
-        return total
+            return np.zeros(len(poses))
+        # sum_c,i w_ci ||C(P_i(p), theta_c) - x_ci||^2, eq. 3.2's term
+        return reprojection_cost(poses, self.shape, self.cameras, self._labels)
 
     def __call__(self, poses: np.ndarray, neighbours: list[np.ndarray]) -> np.ndarray:
         poses = np.atleast_2d(np.asarray(poses, dtype=np.float64))

@@ -246,6 +246,32 @@ def test_config_file_sets_defaults(workdir, tmp_path):
     assert t.settings["particles"] == 8 and len(t) == 2
 
 
+@pytest.mark.parametrize("text, message", [
+    ("[track]\nparticle = 8\n", "[track]: no option 'particle' (did you mean 'particles'?)"),
+    ("[trak]\nparticles = 8\n", "[trak]: no such command"),
+    ("particles = 8\n", "the top level: 'particles' is not a table"),
+    ("[train.motoin]\nk = 3\n", "[train.motoin]: no such command; [train] has classifier, motion, segmenter"),
+    ("[train]\nk = 3\n", "[train]: 'k' is not a table"),
+])
+def test_a_config_key_no_command_reads_is_refused_naming_it(workdir, tmp_path, text, message):
+    cfg = tmp_path / "defaults.toml"
+    cfg.write_text(text)
+    r = run("--config", cfg, "track", workdir / "test", "--out", tmp_path / "t.npz")
+    assert r.exit_code == 2 and f"{cfg}: {message}" in r.output, r.output
+    assert not (tmp_path / "t.npz").exists()
+
+
+def test_a_config_key_may_be_an_option_as_written_or_its_parameter(workdir, tmp_path):
+    cfg = tmp_path / "defaults.toml"
+    # --out of `pipeline` is the parameter out_dir: both spellings are its default
+    from coordinator.cli import main
+
+    for key in ("out", "out_dir", "out-dir"):
+        cfg.write_text(f'[pipeline]\n{key} = "somewhere"\n[track]\nmotion-model = "m.npz"\n')
+        ctx = main.make_context("phalanx", ["--config", str(cfg), "track", "--help"], resilient_parsing=True)
+        assert ctx.default_map == {"pipeline": {"out_dir": "somewhere"}, "track": {"motion_model": "m.npz"}}
+
+
 def test_bad_sequence_file_names_file_and_field(workdir, tmp_path):
     import shutil
 

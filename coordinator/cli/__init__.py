@@ -51,12 +51,47 @@ def _load_config(ctx: click.Context, _param, value):
         raise click.BadParameter(f"{value}: {e}") from None
     # [track] particles = 512 becomes the default of `phalanx track --particles`;
     # tables are (sub)commands, keys are option names with - or _
-    def norm(d: dict) -> dict:
-        return {k if isinstance(v, dict) else k.replace("-", "_"): norm(v) if isinstance(v, dict) else v
-                for k, v in d.items()}
-
-    ctx.default_map = norm({k: v for k, v in data.items() if isinstance(v, dict)})
+    ctx.default_map = _config_defaults(ctx, ctx.command, data, value, [])
     return value
+
+
+def _config_defaults(ctx: click.Context, command: click.Command, table: dict, path: str, where: list[str]) -> dict:
+    """A --config file's table for ``command`` as click's default map (keys its
+    parameters' names), every table a (sub)command and every key one of its
+    options (by name, ``--out`` as ``out``, or as its parameter's name): a
+    misspelt key must not be a default silently left unused."""
+    here = f"[{'.'.join(where)}]" if where else "the top level"
+    out = {}
+    for key, value in table.items():
+        if isinstance(command, click.Group):
+            if not isinstance(value, dict):
+                raise click.BadParameter(f"{path}: {here}: {key!r} is not a table; settings go in a table named for "
+                                         "their command, e.g. [track] particles = 512")
+            sub = command.get_command(ctx, key)
+            if sub is None:
+                raise click.BadParameter(f"{path}: [{'.'.join([*where, key])}]: no such command; "
+                                         f"{here} has {', '.join(sorted(command.list_commands(ctx)))}")
+            out[key] = _config_defaults(ctx, sub, value, path, [*where, key])
+            continue
+        names = {}
+        for p in command.params:
+            if p.name is None or p.expose_value is False:
+                continue
+            names[p.name] = p.name
+            for opt in (*p.opts, *getattr(p, "secondary_opts", ())):
+                if opt.startswith("--"):
+                    names[opt[2:].replace("-", "_")] = p.name
+        name = names.get(key.replace("-", "_"))
+        if name is None:
+            import difflib
+
+            options = sorted(o[2:] for p in command.params for o in p.opts if o.startswith("--"))
+            close = difflib.get_close_matches(key.replace("_", "-"), options, n=1)
+            hint = f" (did you mean {close[0]!r}?)" if close else ""
+            raise click.BadParameter(f"{path}: {here}: no option {key!r}{hint}; `phalanx {' '.join(where)} --help` "
+                                     "lists them")
+        out[name] = value
+    return out
 
 
 @click.group(cls=LazyGroup, lazy_subcommands=COMMANDS)

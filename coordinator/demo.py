@@ -22,6 +22,42 @@ from typing import Callable
 DEMO_PARTICLES, DEMO_REPEAT, DEMO_REFINE = 128, 2, 1
 
 
+# the settings the demo folder's takes were drawn with (a rerun into the folder reuses them)
+TAKES_RECORD = "demo_takes.json"
+
+
+def _describe(s: dict) -> str:
+    return f"seed {s['seed']}, {s['transitions']} transitions, {s['image_size']} px"
+
+
+def _check_takes(root: Path, wanted: dict, echo: Callable[[str], None]) -> None:
+    """Record the takes' settings in ``root``, or check them against a record there:
+    a rerun reuses takes drawn with the same settings and refuses others (a
+    folder with takes but no record is refused too), so that a demo never tracks
+    a take its options did not ask for."""
+    import json
+
+    from common.atomic import atomic_write_bytes
+
+    record = root / TAKES_RECORD
+    present = [d.name for d in (root / "train", root / "test") if (d / "sequence.toml").exists()]
+    try:
+        have = json.loads(record.read_text()) if record.exists() else None
+    except (OSError, ValueError) as e:
+        raise ValueError(f"{record}: unreadable ({e}); remove it with the takes, or use another --out") from None
+    if have is not None and have != wanted:
+        raise ValueError(f"{root}: its takes are of {_describe(have)}, not {_describe(wanted)}: use another --out "
+                         "(or the same --seed, --transitions and size)")
+    if have is None and present:
+        raise ValueError(f"{root}: holds {' and '.join(present)} takes of unknown settings (no {TAKES_RECORD}): "
+                         "use another --out")
+    if have is None:
+        atomic_write_bytes(record, (json.dumps(wanted) + "\n").encode())
+    elif present:
+        echo(f"reusing the {' and '.join(present)} take{'s' if len(present) > 1 else ''} in {root} "
+             f"({_describe(have)})")
+
+
 def run_demo(out_dir: str | None = None, seed: int = 0, particles: int = DEMO_PARTICLES,
              repeat: int = DEMO_REPEAT, transitions: int = 12, gamma: float = 6.0, image_size: int = 128,
              echo: Callable[[str], None] = print, refine: int = DEMO_REFINE) -> dict:
@@ -40,6 +76,7 @@ def run_demo(out_dir: str | None = None, seed: int = 0, particles: int = DEMO_PA
     root.mkdir(parents=True, exist_ok=True)
     train_dir, test_dir = root / "train", root / "test"
     echo(f"demo folder: {root}")
+    _check_takes(root, {"seed": seed, "transitions": transitions, "image_size": image_size}, echo)
     takes = [(d, SynthSettings(transitions=n, image_size=image_size, seed=sd, name=d.name))
              for d, n, sd in ((train_dir, 3 * transitions, seed * 2 + 1), (test_dir, transitions, seed * 2 + 2))
              if not (d / "sequence.toml").exists()]

@@ -3,6 +3,7 @@ processes are the takes its settings name, and every product is on disk."""
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from common.sequence import Sequence
 from coordinator.demo import DEMO_PARTICLES, DEMO_REFINE, DEMO_REPEAT, run_demo
@@ -43,3 +44,27 @@ def test_the_demo_commands_defaults_are_the_modules():
     defaults = {p.name: p.default for p in cmd.params}
     assert (defaults["particles"], defaults["repeat"], defaults["refine"]) == (DEMO_PARTICLES, DEMO_REPEAT,
                                                                              DEMO_REFINE)
+
+
+def test_a_rerun_reuses_its_takes_and_refuses_others(tmp_path):
+    import coordinator.demo as demo
+
+    drawn: list[str] = []
+    root = tmp_path / "demo"
+    root.mkdir()
+    lines: list[str] = []
+    demo._check_takes(root, {"seed": 1, "transitions": 6, "image_size": 64}, lines.append)
+    assert (root / demo.TAKES_RECORD).exists() and lines == []  # nothing drawn yet: nothing to reuse
+    synthesize(root / "test", SynthSettings(frames=4, num_cameras=2, image_size=48, seed=4, name="test"), progress=False)
+    demo._check_takes(root, {"seed": 1, "transitions": 6, "image_size": 64}, lines.append)
+    assert lines == [f"reusing the test take in {root} (seed 1, 6 transitions, 64 px)"]
+    # other settings: refused before anything is drawn or tracked, naming both
+    with pytest.raises(ValueError, match=r"its takes are of seed 1, 6 transitions, 64 px, not seed 2, 6 "
+                                         r"transitions, 64 px: use another --out"):
+        run_demo(str(root), seed=2, transitions=6, image_size=64, echo=drawn.append)
+    assert not (root / "train").exists() and not (root / "tracks.npz").exists()
+    # takes whose settings are not recorded: refused as well
+    (root / demo.TAKES_RECORD).unlink()
+    with pytest.raises(ValueError, match="holds test takes of unknown settings"):
+        run_demo(str(root), seed=1, transitions=6, image_size=64, echo=drawn.append)
+    assert not (root / demo.TAKES_RECORD).exists()

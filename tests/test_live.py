@@ -492,3 +492,14 @@ def test_watch_follows_a_live_session_to_its_end(take, tmp_path):
     n = len(load_tracks(out))
     assert f"total: {n} poses" in wout and f"the session ended: {n} frames processed" in wout
     assert "frames/s" in wout and "latency p50" in wout
+
+
+def test_a_watch_lines_rate_is_its_windows_poses_over_its_length():
+    from coordinator.live.watch import WatchStats
+
+    s = WatchStats()
+    assert s.line(0, 1.0).startswith("0 poses (0.0 frames/s)")  # nothing yet: no rate below zero
+    s.poses, s.latencies, s.first_at, s.last_at = 5, [0.01] * 5, 10.0, 12.0
+    assert s.line(0, 0.5).startswith("5 poses (10.0 frames/s)")  # the first window counts every pose
+    assert s.line(3, 0.5).startswith("5 poses (4.0 frames/s)")
+    assert s.line().startswith("5 poses (2.0 frames/s)")  # the whole watch: 4 intervals in 2 s

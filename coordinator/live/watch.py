@@ -36,9 +36,11 @@ class WatchStats:
         """The figures of the poses from index ``since`` on (``seconds``: the window's length)."""
         lat = np.asarray(self.latencies[since:], dtype=float) * 1e3
         n = len(lat)
-        if seconds is None:
+        intervals = n  # poses a window of ``seconds`` received
+        if seconds is None:  # the whole watch: the intervals between its first and last pose
             seconds = (self.last_at - self.first_at) if self.first_at is not None and n > 1 else 0.0
-        rate = f"{(n - (1 if since == 0 else 0)) / seconds:.1f}" if seconds and seconds > 0 else "-"
+            intervals = n - 1
+        rate = f"{intervals / seconds:.1f}" if seconds and seconds > 0 else "-"
         latency = (f"latency p50 {np.percentile(lat, 50):.1f} ms, p99 {np.percentile(lat, 99):.1f} ms"
                    if n else "latency -")
         return (f"{self.poses} poses ({rate} frames/s), {latency}, {self.incomplete} without a camera, "

@@ -95,13 +95,17 @@ DOCS = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md")), *sorted((ROOT
 
 
 def _command_lines(text: str) -> list[str]:
-    """The ``phalanx ...`` lines of a markdown file's indented code blocks
-    (continuation lines joined) and its inline code spans (but those about any
+    """The ``phalanx ...`` lines of a markdown file's code blocks, indented or
+    fenced (continuation lines joined) and its inline code spans (but those about any
     command, ``phalanx -v CMD ...``)."""
-    out = [" ".join(s.split()) for s in re.findall(r"`(phalanx [^`]+)`", text) if "CMD" not in s.split()]
-    lines, i = text.splitlines(), 0
+    out = [" ".join(s.split()) for s in re.findall(r"(?<!`)`(phalanx [^`]+)`", text) if "CMD" not in s.split()]
+    lines, i, fenced = text.splitlines(), 0, False
     while i < len(lines):
-        s = lines[i].strip() if lines[i].startswith("    ") else ""
+        if lines[i].startswith("```"):
+            fenced = not fenced
+            i += 1
+            continue
+        s = lines[i].strip() if fenced or lines[i].startswith("    ") else ""
         while s.endswith("\\") and i + 1 < len(lines):
             i += 1
             s = s[:-1].rstrip() + " " + lines[i].strip()
@@ -187,3 +191,5 @@ def test_the_command_check_finds_what_is_wrong():
             _check_command_line(line)
     assert _command_lines("text\n\n    phalanx track a \\\n      --out b\n    other\n") == ["phalanx track a --out b"]
     assert _command_lines("a `phalanx track\nSEQ --out t.npz` and `phalanx -v CMD ...`") == ["phalanx track SEQ --out t.npz"]
+    assert _command_lines("```\nphalanx live --out a \\\n  --fps 3\n```\nphalanx not code\n") == [
+        "phalanx live --out a --fps 3"]

@@ -126,5 +126,11 @@ def read_toml(path: str | os.PathLike[str], missing: str = "file not found") -> 
         raise FormatError(p, None, missing) from None
     except tomllib.TOMLDecodeError as e:
         raise FormatError(p, None, f"invalid TOML: {e}") from None
-    except (OSError, UnicodeDecodeError) as e:
+    except UnicodeDecodeError:
+        from common.file_kinds import describe_bytes
+
+        with open(p, "rb") as f:
+            what = describe_bytes(f.read(16))
+        raise FormatError(p, None, f"not a TOML file: {what or 'not UTF-8 text'}") from None
+    except OSError as e:
         raise FormatError(p, None, f"unreadable: {e}") from None

@@ -17,6 +17,7 @@ from typing import Mapping, Sequence
 
 import numpy as np
 
+from common.file_kinds import describe_npz, wrong_kind
 from common.pose import DOF_NAMES, NUM_DOF, NUM_KEYPOINTS, WRAP_MASK, wrap_degrees
 
 __all__ = [
@@ -37,6 +38,7 @@ __all__ = [
 GESTURES: tuple[str, ...] = ("rock", "paper", "scissors")
 TRANSITION = "transition"
 CLASSIFIER_FORMAT_VERSION = 1
+CLASSIFIER_KIND = describe_npz((), "phalanx.gesture_classifier")
 _LABEL_DTYPE = "<U16"
 
 
@@ -159,6 +161,9 @@ class GestureClassifier:
         def fail(field: str, why: str):
             raise ValueError(f"{os.fspath(path)}: field {field!r}: {why}")
 
+        other = wrong_kind(fields, CLASSIFIER_KIND)
+        if other is not None:
+            raise ValueError(f"{os.fspath(path)}: {other}, not {CLASSIFIER_KIND}")
         for name in ("format_version", "kind", "gamma", "C", "poses", "labels", "dof_names"):
             if name not in fields:
                 fail(name, "missing")

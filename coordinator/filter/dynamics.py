@@ -32,6 +32,7 @@ from typing import Iterable, Protocol, Sequence, runtime_checkable
 
 import numpy as np
 
+from common.file_kinds import describe_npz, wrong_kind
 from common.pose import (
     DOF_NAMES,
     HARD_LOWER,
@@ -72,6 +73,7 @@ DEFAULT_VARIANCE[24:27] = 3.0**2  # global position
 DEFAULT_VARIANCE.setflags(write=False)
 
 MOTION_MODEL_FORMAT_VERSION = 1
+MOTION_MODEL_KIND = describe_npz((), "phalanx.motion_model")
 # A full 27x27 covariance needs at least 28 samples (ddof = 1) to have full rank.
 MIN_CLUSTER_SAMPLES = NUM_DOF + 1
 
@@ -836,6 +838,9 @@ class MotionModel:
     def load(cls, path: str | os.PathLike) -> "MotionModel":
         """Read a file written by ``save``; raise ValueError naming the file and bad field."""
         fields = _read_npz(path)
+        other = wrong_kind(fields, MOTION_MODEL_KIND)
+        if other is not None:
+            raise ValueError(f"{os.fspath(path)}: {other}, not {MOTION_MODEL_KIND}")
 
         def fail(field: str, why: str):
             raise ValueError(f"{os.fspath(path)}: field {field!r}: {why}")

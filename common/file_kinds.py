@@ -1,0 +1,55 @@
+"""What a phalanx file is, told from its content, so that a file given where
+another kind is expected is refused naming what it is (``classifier.npz`` given
+as a motion model says so, instead of naming a field the other kind lacks).
+
+The .npz files carry a ``kind`` array (motion models, gesture classifiers,
+segmenters) or are told by the arrays only they hold (tracks files:
+``settings_json``; ground truth: ``keypoints3d`` without it).
+"""
+from __future__ import annotations
+
+from typing import Iterable
+
+__all__ = ["describe_npz", "describe_bytes", "wrong_kind"]
+
+_BY_KIND = {
+    "phalanx.motion_model": "a motion model (`phalanx train motion`)",
+    "phalanx.gesture_classifier": "a gesture classifier (`phalanx train classifier`)",
+    "skin": "a segmenter (`phalanx train segmenter`)",
+    "background": "a segmenter (`phalanx train segmenter`)",
+    "both": "a segmenter (`phalanx train segmenter`)",
+}
+
+
+def describe_npz(names: Iterable[str], kind: str | None = None) -> str | None:
+    """What an .npz archive holding the arrays ``names`` (its ``kind`` array's
+    value, when it has one) is, or None for no kind phalanx writes."""
+    names = set(names)
+    if kind is not None and kind in _BY_KIND:
+        return _BY_KIND[kind]
+    if {"settings_json", "poses", "frames"} <= names:
+        return "a tracks file (`phalanx track`)"
+    if {"poses", "frames", "keypoints3d"} <= names:
+        return "a ground-truth file (truth.npz)"
+    return None
+
+
+def wrong_kind(fields: dict, expected: str) -> str | None:
+    """What the archive ``fields`` (name -> array) is when it is a known kind other
+    than ``expected`` (a ``describe_npz`` text); None when it is that kind or unknown."""
+    kind = fields.get("kind")
+    text = str(kind[()]) if kind is not None and getattr(kind, "shape", None) == () else None
+    found = describe_npz(fields, text)
+    return found if found is not None and found != expected else None
+
+
+def describe_bytes(head: bytes) -> str | None:
+    """What a file that starts with ``head`` is, where that tells (an archive, an
+    image), for a text file's reader to name; None otherwise."""
+    if head.startswith(b"PK\x03\x04"):
+        return "a zip archive (an .npz file?)"
+    if head.startswith(b"\x93NUMPY"):
+        return "a NumPy .npy array"
+    if head.startswith(b"\x89PNG"):
+        return "a PNG image"
+    return None

@@ -15,11 +15,17 @@ Images are returned as OpenCV decodes them (BGR channel order for colour).
 Every reader raises :class:`~common.errors.FormatError` naming the file and the
 field at fault; every writer goes through a temporary file in the target's
 directory and ``os.replace`` so that a crash never leaves a half-written file.
+
+:meth:`Sequence.identity` is what tells one take from another (a tracks file
+records it, ``common.tracks``): digests of ``sequence.toml``, of
+``calibration.toml`` and of the first frame's image files, cheap to take and
+the same wherever the folder is moved or copied to.
 """
 from __future__ import annotations
 
 import contextlib
 import csv
+import hashlib
 import io
 import json
 import math
@@ -54,6 +60,9 @@ FRAME_DIGITS = 6
 _FOURCC_BY_EXTENSION = {".avi": "FFV1", ".mkv": "FFV1", ".mp4": "mp4v"}
 # Lossy codecs smear a 0/255 edge into grey; mid-grey splits it back.
 VIDEO_SILHOUETTE_THRESHOLD = 127
+# a camera's video enters a sequence's identity by its first bytes (its header
+# and first frames): the whole file would be slow to read for a long take
+IDENTITY_VIDEO_BYTES = 1 << 20
 
 
 # atomic writes live in common.atomic; re-exported here for older imports
@@ -447,8 +456,10 @@ class Truth:
         return cls(frames, poses, kp)
 
 
-def load_npz(path: str | os.PathLike[str], keys: Iterable[str]) -> dict[str, np.ndarray]:
-    """Load ``keys`` from an ``.npz`` without unpickling; FormatError names the bad key."""
+def load_npz(path: str | os.PathLike[str], keys: Iterable[str],
+             optional: Iterable[str] = ()) -> dict[str, np.ndarray]:
+    """Load ``keys`` from an ``.npz`` without unpickling, and those of ``optional``
+    that it holds; FormatError names the bad key."""
     p = Path(path)
     try:
         npz = np.load(p, allow_pickle=False)
@@ -460,7 +471,8 @@ def load_npz(path: str | os.PathLike[str], keys: Iterable[str]) -> dict[str, np.
         raise FormatError(p, None, "expected an .npz archive, found a single .npy array")
     out: dict[str, np.ndarray] = {}
     with npz:
-        for key in keys:
+        wanted = list(keys) + [k for k in optional if k in npz.files]
+        for key in wanted:
             if key not in npz.files:
                 raise FormatError(p, key, "missing")
             try:
@@ -730,6 +742,42 @@ class Sequence:
                 out[i] = image > VIDEO_SILHOUETTE_THRESHOLD
         return out
 
+    def identity(self) -> dict[str, Any]:
+        """What tells this take from another (a JSON object; ``identity_differences``):
+        ``name`` (sequence.toml's) and ``root`` (the folder's absolute path), for
+        messages only; the SHA-256 of ``sequence.toml`` and of ``calibration.toml``;
+        ``first_images``, for every camera of the sequence the SHA-256 of its first
+        frame's image file ("png:..."), or of the first IDENTITY_VIDEO_BYTES of its
+        video ("video:..."); null where a file cannot be read."""
+
+        def digest(path: Path, limit: int = -1) -> str | None:
+            try:
+                with open(path, "rb") as f:
+                    return hashlib.sha256(f.read(limit)).hexdigest()
+            except OSError:
+                return None
+
+        images: dict[str, str | None] = {}
+        for cam in self.info.cameras:
+            try:
+                video = self.video_path(cam)
+            except FormatError:
+                images[cam] = None
+                continue
+            if video is None:
+                h = digest(self.image_path(cam, self.info.first_frame))
+                images[cam] = None if h is None else f"png:{h}"
+            else:
+                h = digest(video, IDENTITY_VIDEO_BYTES)
+                images[cam] = None if h is None else f"video:{h}"
+        return {
+            "name": self.info.name,
+            "root": os.fspath(self.root.resolve()),
+            "sequence_toml": digest(self.root / SEQUENCE_FILE),
+            "calibration_toml": digest(self.calibration_path),
+            "first_images": images,
+        }
+
     def labels(self) -> dict[int, str]:
         """``labels.csv`` as {frame: label}; empty when the sequence has no labels."""
         path = self.root / LABELS_FILE
@@ -756,6 +804,33 @@ class Sequence:
         if np.any(outside):
             raise FormatError(path, "frames", f"frame {int(truth.frames[outside][0])} outside the sequence")
         return truth
+
+
+def identity_differences(recorded: Mapping[str, Any], current: Mapping[str, Any],
+                         calibration: bool = True) -> list[str]:
+    """What differs between two ``Sequence.identity`` objects, in words
+    ("sequence.toml", "calibration.toml", "the first frame's images of cam_0");
+    empty for the same take.  A part either side could not read (null, absent)
+    is not compared; ``calibration`` False leaves the calibration out (a take
+    calibrated again is still the same take)."""
+
+    def known(value: Any) -> bool:
+        return isinstance(value, str) and bool(value)
+
+    out = []
+    parts = [("sequence_toml", SEQUENCE_FILE)] + ([("calibration_toml", CALIBRATION_FILE)] if calibration else [])
+    for key, what in parts:
+        a, b = recorded.get(key), current.get(key)
+        if known(a) and known(b) and a != b:
+            out.append(what)
+    mine, theirs = recorded.get("first_images"), current.get("first_images")
+    if isinstance(mine, Mapping) and isinstance(theirs, Mapping):
+        # a camera's folder against its video (the take converted) is not compared
+        cams = [c for c in mine if c in theirs and known(mine[c]) and known(theirs[c])
+                and mine[c].split(":", 1)[0] == theirs[c].split(":", 1)[0] and mine[c] != theirs[c]]
+        if cams:
+            out.append(f"the first frame's images of {', '.join(map(str, cams))}")
+    return out
 
 
 # --------------------------------------------------------------------------- writing

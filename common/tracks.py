@@ -14,6 +14,19 @@ Arrays (T frames, C cameras):
     settings_json   ()          str      JSON object of the run's settings, with "seed"
     format_version  ()          int64    1
     complete        ()          bool     True only once the run closed without error
+    sequence_json   ()          str      optional: JSON object identifying the sequence tracked
+                                         (``common.sequence.Sequence.identity``)
+
+``sequence_json`` holds the take's ``name`` and ``root`` (its folder's absolute
+path when tracked, for messages only) and the SHA-256 digests that tell it from
+another take, wherever its folder has moved: ``sequence_toml``,
+``calibration_toml`` and ``first_images`` (camera name to "png:" and the digest
+of its first frame's image file, or "video:" and that of its video's first
+MiB; null where unreadable).  ``phalanx track --resume`` refuses a file whose
+digests are not those of SEQ, ``phalanx evaluate``/``video``/``view`` refuse
+tracks of another take (``sequence_mismatch``).  Files written before the
+field, and those of ``phalanx live`` from cameras or a network source (no
+sequence folder), have none; they load as before and are not checked.
 
 The writer rewrites the whole archive through a temporary file and
 ``os.replace``, so the file on disk is always a complete tracks file holding
@@ -39,6 +52,7 @@ from .sequence import (
     check_array,
     check_names,
     check_unique_frames,
+    identity_differences,
     load_npz,
     npz_bytes,
 )
@@ -49,6 +63,7 @@ _KEYS = (
     "frames", "poses", "keypoints3d", "dof_names", "keypoint_names", "chamfer", "ess",
     "cameras_used", "camera_names", "settings_json", "format_version", "complete",
 )
+SEQUENCE_KEY = "sequence_json"  # optional
 
 
 def _json_default(value: Any) -> Any:
@@ -75,6 +90,26 @@ def settings_to_json(settings: Mapping[str, Any], seed: int | None) -> str:
     return json.dumps(merged, sort_keys=True, default=_json_default)
 
 
+def sequence_mismatch(recorded: Mapping[str, Any] | None, current: Mapping[str, Any],
+                      calibration: bool = True) -> str | None:
+    """None where the identity ``recorded`` in a tracks file (None: none recorded)
+    is that of the take ``current`` (``Sequence.identity``), else what differs,
+    in words, to follow "the file was ..."; ``calibration`` as for
+    ``identity_differences``."""
+    if recorded is None:
+        return None
+    differ = identity_differences(recorded, current, calibration)
+    if not differ:
+        return None
+    then, now = recorded.get("root"), current.get("root")
+    what = ", ".join(differ)
+    if then == now:
+        return f"made from {now} before it changed (they differ in {what})"
+    name = recorded.get("name")
+    made = f"sequence {name!r} at {then}" if name else f"the sequence at {then}"
+    return f"made from {made}, not {now} (they differ in {what})"
+
+
 @dataclass
 class Tracks:
     """A loaded tracks file; see the module docstring for the arrays."""
@@ -91,6 +126,8 @@ class Tracks:
     format_version: int = FORMAT_VERSION
     dof_names: tuple[str, ...] = DOF_NAMES
     keypoint_names: tuple[str, ...] = KEYPOINT_NAMES
+    # the take tracked (``sequence_json``); None: not recorded
+    sequence: dict[str, Any] | None = None
 
     @property
     def seed(self) -> int | None:
@@ -117,8 +154,9 @@ def _tracks_arrays(
     camera_names: SequenceABC[str],
     settings_json: str,
     complete: bool,
+    sequence_json: str | None = None,
 ) -> dict[str, np.ndarray]:
-    return {
+    arrays = {
         "frames": np.asarray(frames, dtype=np.int64),
         "poses": np.asarray(poses, dtype=np.float64),
         "keypoints3d": np.asarray(keypoints3d, dtype=np.float64),
@@ -132,12 +170,15 @@ def _tracks_arrays(
         "format_version": np.asarray(FORMAT_VERSION, dtype=np.int64),
         "complete": np.asarray(bool(complete)),
     }
+    if sequence_json is not None:
+        arrays[SEQUENCE_KEY] = np.asarray(sequence_json, dtype=str)
+    return arrays
 
 
 def load_tracks(path: str | os.PathLike[str]) -> Tracks:
     """Read and validate a tracks file; FormatError names the file and field."""
     p = os.fspath(path)
-    a = load_npz(p, _KEYS)
+    a = load_npz(p, _KEYS, optional=(SEQUENCE_KEY,))
 
     version = check_array(a, "format_version", (), p, "int")
     if int(version) != FORMAT_VERSION:
@@ -178,6 +219,19 @@ def load_tracks(path: str | os.PathLike[str]) -> Tracks:
 
     complete = check_array(a, "complete", (), p, "bool")
 
+    sequence = None
+    if SEQUENCE_KEY in a:
+        text = str(check_array(a, SEQUENCE_KEY, (), p, "str"))
+        try:
+            sequence = json.loads(text)
+        except json.JSONDecodeError as e:
+            raise FormatError(p, SEQUENCE_KEY, f"invalid JSON: {e.msg}") from None
+        if not isinstance(sequence, dict):
+            raise FormatError(p, SEQUENCE_KEY, f"expected a JSON object, got {type(sequence).__name__}")
+        images = sequence.get("first_images")
+        if images is not None and not isinstance(images, dict):
+            raise FormatError(p, SEQUENCE_KEY, f"'first_images' must be an object, got {type(images).__name__}")
+
     return Tracks(
         frames=frames.astype(np.int64),
         poses=poses.astype(np.float64),
@@ -189,6 +243,7 @@ def load_tracks(path: str | os.PathLike[str]) -> Tracks:
         settings=settings,
         complete=bool(complete),
         format_version=int(version),
+        sequence=sequence,
     )
 
 
@@ -209,9 +264,12 @@ class TracksWriter:
         camera_names: SequenceABC[str],
         min_interval_s: float = 0.5,
         previous: "Tracks | None" = None,
+        sequence: Mapping[str, Any] | None = None,
     ) -> None:
         """``previous``: the frames of an interrupted file to go on from (its
-        camera names must be these); they are written first, as they were."""
+        camera names must be these); they are written first, as they were.
+        ``sequence``: the identity of the take tracked (``Sequence.identity``),
+        recorded as ``sequence_json``; None: none (a live run's cameras)."""
         self.path = Path(path)
         names = [str(n) for n in camera_names]
         if not names or any(not n for n in names) or len(set(names)) != len(names):
@@ -220,6 +278,7 @@ class TracksWriter:
             raise ValueError(f"{path}: cameras {list(previous.camera_names)}, not {names}")
         self.camera_names = tuple(names)
         self.settings_json = settings_to_json(settings, seed)
+        self.sequence_json = None if sequence is None else json.dumps(dict(sequence), sort_keys=True)
         self.min_interval_s = float(min_interval_s)
         self._frames: list[int] = []
         self._seen: set[int] = set()
@@ -331,6 +390,7 @@ class TracksWriter:
             camera_names=self.camera_names,
             settings_json=self.settings_json,
             complete=complete,
+            sequence_json=self.sequence_json,
         )
         atomic_write_bytes(self.path, npz_bytes(arrays))
         self._last_write = time.monotonic()

@@ -202,15 +202,22 @@ class TrackSummary:
                 f"{self.comparisons_per_second:,.0f} comparisons/s{latency}) -> {self.out}")
 
 
-def resumable(out: str | Path, settings: TrackSettings, names: list[str], frames: np.ndarray):
+def resumable(out: str | Path, settings: TrackSettings, names: list[str], frames: np.ndarray,
+              sequence: dict | None = None):
     """The interrupted tracks file ``out`` to go on from (None if there is
-    none): its settings must be ``settings`` and its frames the first of
-    ``frames``; any difference is a ValueError naming it."""
-    from common.tracks import load_tracks
+    none): made from the take ``sequence`` (``Sequence.identity``; not checked
+    where either the file or the caller has none), its settings must be
+    ``settings`` and its frames the first of ``frames``; any difference is a
+    ValueError naming it."""
+    from common.tracks import load_tracks, sequence_mismatch
 
     if not Path(out).exists():
         return None
     previous = load_tracks(out)
+    if sequence is not None:
+        mismatch = sequence_mismatch(previous.sequence, sequence)
+        if mismatch:
+            raise ValueError(f"{out}: was {mismatch}; resume it on that sequence or track into another file")
     mine = json.loads(json.dumps(settings.to_dict(), default=str))
     theirs = {k: v for k, v in previous.settings.items() if k != "kernel_config"}
     differ = sorted(k for k in set(mine) | set(theirs) if mine.get(k) != theirs.get(k))
@@ -542,9 +549,13 @@ def frames_to_track(seq: Sequence, settings: TrackSettings, names: list[str]):
         frames = seq.frames[::settings.stride]
         masks = None
     else:
-        from common.tracks import load_tracks
+        from common.tracks import load_tracks, sequence_mismatch
 
         of = load_tracks(settings.frames_of)
+        # a live run from a sequence folder names it; one from cameras or the network does not
+        mismatch = sequence_mismatch(of.sequence, seq.identity(), calibration=False)
+        if mismatch:
+            raise ValueError(f"{settings.frames_of}: was {mismatch}; give the tracks file of a run on {seq.root}")
         if tuple(of.camera_names) != tuple(names):
             raise ValueError(f"{settings.frames_of}: cameras {list(of.camera_names)}, this run's {names}")
         missing = [int(f) for f in of.frames if not seq.info.has_frame(int(f))]
@@ -604,7 +615,9 @@ def run_track(seq_dir: str | Path, out: str | Path, settings: TrackSettings,
                              "colour frames segmented on the workers, use --segment-on coordinator")
         adapter = SegmenterAdapter(segmenter, settings.adapt_segmenter, shape, cameras)
     frames, masks = frames_to_track(seq, settings, names)
-    previous = resumable(out, settings, names, frames) if resume else None
+    # recorded in the tracks file: which take it is of, wherever the folder moves
+    identity = seq.identity()
+    previous = resumable(out, settings, names, frames, identity) if resume else None
     if previous is not None and previous.complete:
         log(f"{out}: complete ({len(previous)} frames); nothing to resume")
         return TrackSummary(0, 0.0, 0, str(out))
@@ -662,8 +675,8 @@ def run_track(seq_dir: str | Path, out: str | Path, settings: TrackSettings,
             != record_settings.get("kernel_config"):
         raise ValueError(f"{out}: was tracked with kernel config {previous.settings.get('kernel_config')}, "
                          f"this run's is {record_settings.get('kernel_config')}; resume it with the same kernel")
-    with TracksWriter(out, record_settings, settings.seed, names, previous=previous) as writer, closing(pf), \
-            ThreadPoolExecutor(1, thread_name_prefix="phalanx-io") as io:
+    with TracksWriter(out, record_settings, settings.seed, names, previous=previous, sequence=identity) as writer, \
+            closing(pf), ThreadPoolExecutor(1, thread_name_prefix="phalanx-io") as io:
         upcoming = io.submit(read, int(frames[0])) if len(frames) else None
         recorded = None
         to_record = None  # the last frame's Tracked, recorded after the next set_frame

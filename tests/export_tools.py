@@ -29,10 +29,11 @@ def calibrated_hand() -> HandShape:
     return shape
 
 
-def write_tracks(path, frames, poses, shape, cameras, chamfer=None):
-    """A tracks file of ``poses`` at ``frames``, its keypoints by ``shape``'s forward kinematics."""
+def write_tracks(path, frames, poses, shape, cameras, chamfer=None, sequence=None):
+    """A tracks file of ``poses`` at ``frames``, its keypoints by ``shape``'s forward kinematics;
+    ``sequence``: the take it records (``Sequence.identity``), None: none."""
     kp = forward_kinematics(poses, shape).keypoints
-    with TracksWriter(path, {"model": "constrained"}, 0, cameras) as w:
+    with TracksWriter(path, {"model": "constrained"}, 0, cameras, sequence=sequence) as w:
         for i, f in enumerate(frames):
             ch = 1.0 + 0.25 * i if chamfer is None else chamfer[i]
             w.append(int(f), poses[i], kp[i], ch, 20.0 + i, np.ones(len(cameras), bool))

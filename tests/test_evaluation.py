@@ -241,3 +241,30 @@ def test_labelled_poses_skips_transitions_and_frames_without_truth():
     np.testing.assert_array_equal(X, poses[[0, 2]])
     X, y = labelled_poses({15: "transition"}, frames, poses)
     assert X.shape == (0, 27) and y == []
+
+
+# --------------------------------------------------------------------------- phalanx evaluate
+
+
+def test_evaluate_refuses_tracks_of_another_take(tmp_path):
+    """`phalanx evaluate` of tracks that record their take, on a twin take (the same
+    sequence.toml and calibration, another first frame): one line naming the file;
+    tracks that record none are scored as before."""
+    import shutil
+
+    from common.sequence import Sequence
+    from export_tools import CAMERAS, make_take, one_line_error, run, write_tracks
+
+    take = make_take(tmp_path)
+    seq = take["seq"]
+    recorded = write_tracks(tmp_path / "recorded.npz", take["frames"], take["poses"], take["shape"], CAMERAS,
+                            sequence=Sequence.open(seq).identity())
+    twin = tmp_path / "twin"
+    shutil.copytree(seq, twin)
+    (twin / "cam_0" / "000000.png").write_bytes((seq / "cam_0" / "000002.png").read_bytes())
+    line = one_line_error(run("evaluate", recorded, twin))
+    assert "recorded.npz" in line and "'sequence_json'" in line and "cam_0" in line and "another sequence" in line
+    r = run("evaluate", recorded, seq)
+    assert r.exit_code == 0 and f"frames tracked: {len(take['frames'])}" in r.output, r.output
+    r = run("evaluate", take["tracks"], twin)  # no take recorded
+    assert r.exit_code == 0 and f"frames tracked: {len(take['frames'])}" in r.output, r.output

@@ -308,6 +308,37 @@ def test_replay_live_and_subscriber_agree_with_track(take, tmp_path):
     np.testing.assert_array_equal(offline.chamfer, tracks.chamfer)
 
 
+def test_live_from_a_sequence_folder_records_it_and_track_frames_of_checks_it(take, tmp_path):
+    """A live run whose source is a sequence folder records the take as `phalanx track`
+    does; `phalanx track SEQ --frames-of` goes on with that take, and refuses a twin
+    (the same sequence.toml and calibration, another first frame)."""
+    import shutil
+
+    seq, _, pose0 = take
+    out = tmp_path / "live.npz"
+    # as fast as read: live takes the latest frame, so some frames are left out
+    live = _phalanx("live", "--source", seq, "--fps", 0, "--publish", f"tcp://127.0.0.1:{free_port()}",
+                    "--out", out, "--init", pose0, *FILTER)
+    rc, lout, lerr = _finish(live, 120)
+    assert rc == 0, lerr
+    tracks = load_tracks(out)
+    assert tracks.complete and len(tracks) >= 1
+    assert tracks.sequence == Sequence.open(seq).identity()
+    ref = tmp_path / "ref.npz"
+    r = CliRunner().invoke(cli, ["track", str(seq), "--out", str(ref), "--frames-of", str(out), "--init",
+                                 str(pose0), *FILTER])
+    assert r.exit_code == 0, r.output
+    np.testing.assert_array_equal(load_tracks(ref).frames, tracks.frames)
+    twin = tmp_path / "twin"
+    shutil.copytree(seq, twin)
+    (twin / "cam_0" / "000000.png").write_bytes((seq / "cam_0" / "000003.png").read_bytes())
+    other = tmp_path / "other.npz"
+    r = CliRunner().invoke(cli, ["track", str(twin), "--out", str(other), "--frames-of", str(out), "--init",
+                                 str(pose0), *FILTER])
+    assert r.exit_code == 1 and "live.npz" in r.output and "cam_0" in r.output, r.output
+    assert len(r.output.strip().splitlines()) == 1 and not other.exists()
+
+
 def test_interrupting_live_leaves_a_valid_tracks_file(take, tmp_path):
     seq, long, pose0 = take
     source, poses_at = f"tcp://127.0.0.1:{free_port()}", f"tcp://127.0.0.1:{free_port()}"

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -131,3 +132,86 @@ def test_a_killed_coordinator_resumes_and_its_worker_rejoins(seq, tmp_path):
     assert done.complete and len(done) == 60 and len(set(done.frames.tolist())) == 60
     np.testing.assert_array_equal(done.poses[:len(killed)], killed.poses)
     assert not [p for p in tmp_path.iterdir() if ".tmp-" in p.name]
+
+
+# --- the take a tracks file is of ------------------------------------------------------
+
+SHORT = [*ARGS, "--max-frames", "8"]
+
+
+def _interrupted(whole, out, keep: int):
+    """``whole`` as a run interrupted after its first ``keep`` frames leaves it."""
+    with np.load(whole, allow_pickle=False) as z:
+        a = {k: z[k] for k in z.files}
+    for k in ("frames", "poses", "keypoints3d", "chamfer", "ess", "cameras_used"):
+        a[k] = a[k][:keep]
+    a["complete"] = np.array(False)
+    with open(out, "wb") as f:
+        np.savez(f, **a)
+    return load_tracks(out)
+
+
+@pytest.fixture(scope="module")
+def short(seq, tmp_path_factory):
+    """A complete 8-frame run of ``seq`` made with SHORT."""
+    out = tmp_path_factory.mktemp("short") / "whole.npz"
+    r = CliRunner().invoke(cli, ["track", str(seq), "--out", str(out), *SHORT])
+    assert r.exit_code == 0, r.output
+    return out
+
+
+def test_a_tracks_file_records_the_take_it_is_of(seq, short):
+    from common.sequence import Sequence
+
+    recorded = load_tracks(short).sequence
+    assert recorded == Sequence.open(seq).identity()
+    assert recorded["root"] == str(seq.resolve()) and set(recorded["first_images"]) == {"cam_0", "cam_1"}
+
+
+def test_resume_refuses_a_file_of_another_take(seq, short, tmp_path):
+    """The report's case: another take of the rig (another size and seed), the
+    same settings; and one whose sequence.toml and calibration are this take's,
+    only its images not."""
+    other = tmp_path / "r128"
+    synthesize(other, SynthSettings(num_cameras=2, image_size=64, frames=60, seed=9), progress=False)
+    out = tmp_path / "term_b.npz"
+    _interrupted(short, out, 3)
+    before = out.read_bytes()
+    r = CliRunner().invoke(cli, ["track", str(other), "--out", str(out), *SHORT, "--resume"])
+    assert r.exit_code == 1, r.output
+    lines = r.output.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("Error: ") and "term_b.npz" in lines[0], r.output
+    assert str(seq.resolve()) in lines[0] and "sequence.toml" in lines[0] and "calibration.toml" in lines[0]
+    assert "resuming" not in r.output and out.read_bytes() == before
+    # identical sequence.toml and calibration.toml, other images
+    twin = tmp_path / "twin"
+    shutil.copytree(seq, twin)
+    (twin / "cam_1" / "000000.png").write_bytes((seq / "cam_1" / "000005.png").read_bytes())
+    r = CliRunner().invoke(cli, ["track", str(twin), "--out", str(out), *SHORT, "--resume"])
+    assert r.exit_code == 1 and "first frame's images of cam_1" in r.output, r.output
+    assert "sequence.toml" not in r.output and out.read_bytes() == before
+    assert not [p for p in tmp_path.iterdir() if ".tmp-" in p.name]
+
+
+def test_a_moved_take_resumes_and_a_file_without_its_take_resumes_as_before(seq, short, tmp_path):
+    moved = tmp_path / "elsewhere" / "take"
+    shutil.copytree(seq, moved)
+    whole = load_tracks(short)
+    out = tmp_path / "moved.npz"
+    _interrupted(short, out, 3)
+    r = CliRunner().invoke(cli, ["track", str(moved), "--out", str(out), *SHORT, "--resume"])
+    assert r.exit_code == 0 and "resuming after frame 2" in r.output, r.output
+    done = load_tracks(out)
+    assert done.complete and len(done) == len(whole) and done.sequence["root"] == str(moved.resolve())
+    # a file written before the take was recorded: resumed as before, and then it records it
+    old = tmp_path / "old.npz"
+    _interrupted(short, old, 3)
+    with np.load(old, allow_pickle=False) as z:
+        a = {k: z[k] for k in z.files if k != "sequence_json"}
+    with open(old, "wb") as f:
+        np.savez(f, **a)
+    assert load_tracks(old).sequence is None
+    r = CliRunner().invoke(cli, ["track", str(seq), "--out", str(old), *SHORT, "--resume"])
+    assert r.exit_code == 0 and "resuming after frame 2" in r.output, r.output
+    done = load_tracks(old)
+    assert done.complete and len(done) == len(whole) and done.sequence == whole.sequence

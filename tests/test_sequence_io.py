@@ -321,6 +321,29 @@ def test_png_sequence_as_video(seq_dir: Path, ext: str, max_wrong: int):
         assert seq.labels() == LABELS
 
 
+def test_identity_tells_takes_apart_wherever_they_are(seq_dir: Path, tmp_path: Path):
+    from common.sequence import identity_differences
+
+    me = Sequence.open(seq_dir).identity()
+    assert me["name"] == "unit" and me["root"] == str(seq_dir.resolve())
+    assert me["calibration_toml"] is None  # this take has none: not compared
+    assert all(v.startswith("png:") for v in me["first_images"].values())
+    copy = tmp_path / "elsewhere" / "seq"
+    shutil.copytree(seq_dir, copy)
+    moved = Sequence.open(copy).identity()
+    assert moved["root"] != me["root"] and identity_differences(me, moved) == []
+    # a camera's video in place of its folder: the video's first bytes
+    png = Sequence.open(copy)
+    write_video(copy / "cam_1.avi", (png.read_frame("cam_1", int(f)) for f in png.frames), fps=30)
+    shutil.rmtree(copy / "cam_1")
+    video = Sequence.open(copy).identity()
+    assert video["first_images"]["cam_1"].startswith("video:")
+    assert identity_differences(me, video) == []  # a folder and a video are not compared
+    # another first frame on one camera
+    (copy / "cam_0" / f"{FIRST:06d}.png").write_bytes((seq_dir / "cam_0" / f"{FIRST + 1:06d}.png").read_bytes())
+    assert identity_differences(me, Sequence.open(copy).identity()) == ["the first frame's images of cam_0"]
+
+
 def test_video_too_short(seq_dir: Path):
     png = Sequence.open(seq_dir)
     write_video(seq_dir / "cam_0.avi", (png.read_frame("cam_0", f) for f in (FIRST, FIRST + 1)), fps=30)

@@ -166,6 +166,52 @@ def test_settings_handling(tmp_path: Path):
     assert t.settings == {"particles": 64, "sigma": [1.0, 2.0], "out": str(tmp_path), "seed": 5}
 
 
+IDENTITY = {"name": "take", "root": "/data/take", "sequence_toml": "ab" * 32, "calibration_toml": "cd" * 32,
+            "first_images": {"cam_0": "png:" + "ef" * 32, "cam_1": None, "cam_2": "video:" + "01" * 32}}
+
+
+def test_the_take_is_recorded_and_old_files_have_none(tmp_path: Path):
+    path = tmp_path / "tracks.npz"
+    with TracksWriter(path, SETTINGS, seed=7, camera_names=CAMERAS, sequence=IDENTITY) as w:
+        w.append(**result(0))
+    t = load_tracks(path)
+    assert t.sequence == IDENTITY and t.complete and len(t) == 1
+    with np.load(path, allow_pickle=False) as z:
+        assert json.loads(str(z["sequence_json"])) == IDENTITY
+    # resumed from such a file, the writer records the take it is given
+    again = tmp_path / "again.npz"
+    with TracksWriter(again, SETTINGS, seed=7, camera_names=CAMERAS, previous=t, sequence=IDENTITY) as w:
+        w.append(**result(1))
+    assert load_tracks(again).sequence == IDENTITY and len(load_tracks(again)) == 2
+    # without one (a file of before, a live run's cameras): no key, and None on load
+    bare = tmp_path / "bare.npz"
+    with TracksWriter(bare, SETTINGS, seed=7, camera_names=CAMERAS):
+        pass
+    with np.load(bare, allow_pickle=False) as z:
+        assert "sequence_json" not in z.files
+    assert load_tracks(bare).sequence is None
+
+
+def test_sequence_mismatch_says_what_differs():
+    from common.tracks import sequence_mismatch
+
+    assert sequence_mismatch(None, IDENTITY) is None
+    assert sequence_mismatch(IDENTITY, {**IDENTITY, "root": "/moved/take"}) is None
+    other = {**IDENTITY, "root": "/data/r128", "sequence_toml": "00" * 32,
+             "first_images": {**IDENTITY["first_images"], "cam_0": "png:" + "11" * 32}}
+    text = sequence_mismatch(IDENTITY, other)
+    assert text == ("made from sequence 'take' at /data/take, not /data/r128 (they differ in sequence.toml, "
+                    "the first frame's images of cam_0)")
+    # the same folder, changed since
+    assert "before it changed" in sequence_mismatch(IDENTITY, {**IDENTITY, "calibration_toml": "22" * 32})
+    # a take calibrated again is still the take where the calibration is left out
+    assert sequence_mismatch(IDENTITY, {**IDENTITY, "calibration_toml": "22" * 32}, calibration=False) is None
+    # what either side could not read, and a folder against a video, are not compared
+    unread = {**IDENTITY, "sequence_toml": None, "first_images": {"cam_0": None, "cam_1": "png:" + "33" * 32,
+                                                                  "cam_2": "png:" + "44" * 32}}
+    assert sequence_mismatch(IDENTITY, unread) is None
+
+
 # --------------------------------------------------------------------------- malformed files
 
 
@@ -224,6 +270,11 @@ BAD_TRACKS = [(f"missing_{k}", (lambda k: lambda a: a.pop(k))(k), k) for k in KE
     ("format_version_str", _set("format_version", lambda v: np.array("1")), "format_version"),
     ("complete_int", _set("complete", lambda v: np.array(1)), "complete"),
     ("complete_vector", _set("complete", lambda v: np.array([True])), "complete"),
+    ("sequence_not_json", lambda a: a.update(sequence_json=np.array("{name: x")), "sequence_json"),
+    ("sequence_not_object", lambda a: a.update(sequence_json=np.array('["take"]')), "sequence_json"),
+    ("sequence_not_str", lambda a: a.update(sequence_json=np.array(3)), "sequence_json"),
+    ("sequence_images_list", lambda a: a.update(sequence_json=np.array('{"first_images": [1]}')),
+     "sequence_json"),
 ]
 
 

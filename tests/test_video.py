@@ -114,6 +114,28 @@ def test_video_of_tracks_of_another_sequence_names_the_field(take, tmp_path):
     assert no_leftovers(tmp_path, "o.mp4") and no_leftovers(tmp_path, "o.gif")
 
 
+def test_video_of_tracks_of_another_take_names_the_take(take, tmp_path):
+    """Tracks that record their take: a twin take (the same sequence.toml,
+    calibration and cameras, another first frame) is refused, the take moved is not."""
+    seq = take["seq"]
+    tracks = write_tracks(tmp_path / "of_take.npz", take["frames"], take["poses"], take["shape"],
+                          ("cam_0", "cam_1", "cam_2"), sequence=Sequence.open(seq).identity())
+    twin = tmp_path / "twin"
+    shutil.copytree(seq, twin)
+    (twin / "cam_2" / "000000.png").write_bytes((seq / "cam_2" / "000001.png").read_bytes())
+    out = tmp_path / "o.mp4"
+    line = one_line_error(run("video", tracks, twin, "--out", out))
+    assert "of_take.npz" in line and "'sequence_json'" in line and "cam_2" in line and str(seq.resolve()) in line
+    assert no_leftovers(tmp_path, "o.mp4")
+    # calibrated again: still the take
+    with open(twin / "calibration.toml", "a") as f:
+        f.write("\n# calibrated again\n")
+    (twin / "cam_2" / "000000.png").write_bytes((seq / "cam_2" / "000000.png").read_bytes())
+    r = run("video", tracks, twin, "--out", out)
+    assert r.exit_code == 0, r.output
+    assert len(read_video(out)) == len(take["frames"])
+
+
 def test_video_that_fails_half_way_leaves_the_old_file_and_no_temporary(take, tmp_path):
     seq = tmp_path / "seq"
     shutil.copytree(take["seq"], seq)

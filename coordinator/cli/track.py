@@ -92,8 +92,9 @@ def _track_option_list() -> list:
                           "whose result is the estimate and an eighth of the next frame's particles. 0: the "
                           "seed's filter alone (README, \"Results\")."),
         click.option("--resume", is_flag=True,
-                     help="Where --out holds an interrupted run with these settings, go on after its last frame "
-                          "(the filter restarts at that frame's estimate); a complete file is left as it is."),
+                     help="Where --out holds an interrupted run of SEQ with these settings, go on after its last "
+                          "frame (the filter restarts at that frame's estimate); a complete file is left as it is, "
+                          "one of another take (the file names its take) is refused."),
         click.option("--backend", type=click.Choice(["warp", "numpy"]), default="warp", show_default=True,
                      help="Render and compare with the Warp kernels, or the (slow) numpy reference."),
         click.option("--device", default="cpu", show_default=True, help="Warp device: cpu, cuda, cuda:N."),

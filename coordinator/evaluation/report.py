@@ -11,8 +11,11 @@ from coordinator.evaluation.metrics import GestureClassifier, evaluate_tracks
 
 def evaluate_files(tracks_path: str, seq_dir: str, classifier_path: str | None = None,
                    threshold: float = 2.5) -> dict:
+    from coordinator.evaluation.video import check_same_take
+
     tracks = load_tracks(tracks_path)
     seq = Sequence.open(seq_dir)
+    check_same_take(tracks, tracks_path, seq)
     truth = seq.truth()
     clf = GestureClassifier.load(classifier_path) if classifier_path else None
     report = evaluate_tracks(tracks.frames, tracks.poses, tracks.keypoints3d,

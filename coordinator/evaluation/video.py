@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from common.errors import FormatError
-from common.tracks import Tracks
+from common.tracks import SEQUENCE_KEY, Tracks, sequence_mismatch
 
 # tiles are at least this many pixels wide by default
 MIN_TILE_WIDTH = 256
@@ -38,8 +38,19 @@ class VideoSummary:
                 f"(labels: {self.labels}) -> {self.out}")
 
 
+def check_same_take(tracks: Tracks, tracks_path: str | os.PathLike[str], seq) -> None:
+    """FormatError where the take the tracks record (``sequence_json``) is not the
+    opened sequence ``seq``: another take, or this one changed since (its
+    calibration aside: a take calibrated again is still the take).  Tracks that
+    record none pass."""
+    mismatch = sequence_mismatch(tracks.sequence, seq.identity(), calibration=False)
+    if mismatch:
+        raise FormatError(tracks_path, SEQUENCE_KEY, f"{mismatch}: the tracks are of another sequence")
+
+
 def check_tracks_match(tracks: Tracks, tracks_path: str | os.PathLike[str], seq) -> None:
     """FormatError naming the tracks' field that does not fit the sequence ``seq``."""
+    check_same_take(tracks, tracks_path, seq)
     seq_file = seq.root / "sequence.toml"
     missing = [c for c in tracks.camera_names if c not in seq.info.cameras]
     if missing:

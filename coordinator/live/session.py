@@ -436,8 +436,13 @@ def run_live(source, cameras, shape, pose0: np.ndarray, settings, options: LiveO
             wait_for_subscribers(pub, options.wait_subscribers, options.wait_subscribers_s, options.publish)
         writer = None
         if options.out:
+            from coordinator.live.sources import SequenceSource
+
+            # a sequence folder played live is named as `phalanx track` names it; cameras
+            # and network sources have no folder to name
+            identity = source.seq.identity() if isinstance(source, SequenceSource) else None
             writer = stack.enter_context(TracksWriter(options.out, recorded_settings(settings, evaluator),
-                                                      settings.seed, names))
+                                                      settings.seed, names, sequence=identity))
         grouper = Grouper(tuple(names), options.group_by, options.tolerance_s, options.wait_s)
         slot = LatestSlot()
         stop = threading.Event()

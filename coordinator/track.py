@@ -168,6 +168,8 @@ class TrackSummary:
     # camera-frames the segmenter adapted on (TrackSettings.adapt_segmenter), of those offered
     adapted: int = 0
     adaptable: int = 0
+    # the frames of an ``out`` that was complete already (``resume``): nothing was tracked
+    complete_before: int | None = None
 
     def latency_ms(self, q: float) -> float:
         """The q-th percentile of the frames' latencies after the first frame
@@ -186,6 +188,8 @@ class TrackSummary:
         return (self.frames - 1) / rest if self.frames > 1 and rest > 0 else float("nan")
 
     def line(self) -> str:
+        if self.complete_before is not None:
+            return f"{self.out} is complete ({self.complete_before} frames); nothing to do"
         steady = ""
         if self.frames > 1:
             steady = (f"; {self.steady_frames_per_second:.2f} after the first frame, which took "
@@ -619,8 +623,7 @@ def run_track(seq_dir: str | Path, out: str | Path, settings: TrackSettings,
     identity = seq.identity()
     previous = resumable(out, settings, names, frames, identity) if resume else None
     if previous is not None and previous.complete:
-        log(f"{out}: complete ({len(previous)} frames); nothing to resume")
-        return TrackSummary(0, 0.0, 0, str(out))
+        return TrackSummary(0, 0.0, 0, str(out), complete_before=len(previous))
     pose0 = unfolded(initial_pose(seq, int(frames[0]), settings.init, shape, cameras, log), shape)
     # the working volume is the run's, from its first frame, resumed or not
     volume = working_volume(pose0)

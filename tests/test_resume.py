@@ -78,7 +78,8 @@ def test_a_killed_track_resumes_with_every_frame_once(seq, tmp_path):
     # a complete file is left alone
     before = out.read_bytes()
     r = CliRunner().invoke(cli, ["track", str(seq), "--out", str(out), *ARGS, "--resume"])
-    assert r.exit_code == 0 and "nothing to resume" in r.output and out.read_bytes() == before
+    assert r.exit_code == 0 and out.read_bytes() == before
+    assert r.output.strip().splitlines() == [f"{out} is complete ({len(reference)} frames); nothing to do"]
     assert not [p for p in tmp_path.iterdir() if ".tmp-" in p.name]
 
 

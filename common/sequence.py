@@ -742,6 +742,31 @@ class Sequence:
                 out[i] = image > VIDEO_SILHOUETTE_THRESHOLD
         return out
 
+    def missing_images(self, frames: Iterable[int], cameras: Iterable[str]) -> tuple[Path | None, int]:
+        """The first image file of ``frames`` (in frame order, then camera order)
+        that is not in its camera's folder, and how many are not, from one
+        directory listing a camera (no file is opened); (None, 0) when every one
+        is there.  A camera whose video stands in for its folder is not checked
+        (its frames are decoded, not listed); one with neither is a FormatError."""
+        names = [f"{int(f):0{FRAME_DIGITS}d}.png" for f in frames]
+        cams = list(cameras)
+        first: tuple[int, int] | None = None  # (frame index, camera index)
+        count = 0
+        for c, cam in enumerate(cams):
+            if self.video_path(cam) is not None:
+                continue
+            try:
+                present = set(os.listdir(self.root / cam))
+            except OSError as e:
+                raise FormatError(self.root / cam, None, f"unreadable image folder: {e}") from None
+            gaps = [i for i, name in enumerate(names) if name not in present]
+            count += len(gaps)
+            if gaps and (first is None or (gaps[0], c) < first):
+                first = (gaps[0], c)
+        if first is None:
+            return None, 0
+        return self.root / cams[first[1]] / names[first[0]], count
+
     def identity(self) -> dict[str, Any]:
         """What tells this take from another (a JSON object; ``identity_differences``):
         ``name`` (sequence.toml's) and ``root`` (the folder's absolute path), for

@@ -25,6 +25,7 @@ from typing import Callable
 import numpy as np
 
 from common.camera import Camera, load_calibration, select_cameras
+from common.errors import FormatError
 from common.hand import HandShape, forward_kinematics, unfolded
 from common.pose import PALM_FOLD
 from common.render import ChamferSettings
@@ -574,6 +575,30 @@ def frames_to_track(seq: Sequence, settings: TrackSettings, names: list[str]):
     return frames, masks
 
 
+def check_images(seq: Sequence, names: list[str], frames: np.ndarray) -> None:
+    """FormatError naming the first image of ``frames`` that a camera of ``names``
+    lacks, and how many it lacks in all (``Sequence.missing_images``: a listing a
+    camera, image folders only), before anything is tracked or written."""
+    first, missing = seq.missing_images(frames, names)
+    if first is not None:
+        raise FormatError(first, None, f"missing image, the first of {missing} missing among the {len(frames)} "
+                                       f"frames to track (cameras {', '.join(names)})")
+
+
+def plan_run(seq: Sequence, out: str | Path, settings: TrackSettings, names: list[str], resume: bool):
+    """What a run of ``settings`` on ``seq`` into ``out`` does, checked before it
+    starts: (frames, camera masks, the take's identity, the file to go on from):
+    ``frames_to_track``, ``Sequence.identity`` (recorded in the tracks file: which
+    take it is of, wherever the folder moves), ``resumable`` where ``resume``
+    (None: none), and ``check_images`` on the frames left to track."""
+    frames, masks = frames_to_track(seq, settings, names)
+    identity = seq.identity()
+    previous = resumable(out, settings, names, frames, identity) if resume else None
+    if previous is None or not previous.complete:
+        check_images(seq, names, frames[0 if previous is None else len(previous):])
+    return frames, masks, identity, previous
+
+
 def run_track(seq_dir: str | Path, out: str | Path, settings: TrackSettings,
               evaluator: Evaluator | None = None, progress: bool = True,
               log: Callable[[str], None] = print, resume: bool = False) -> TrackSummary:
@@ -618,10 +643,7 @@ def run_track(seq_dir: str | Path, out: str | Path, settings: TrackSettings,
             raise ValueError("adapt_segmenter: the segmenter adapts where the frames are segmented; with "
                              "colour frames segmented on the workers, use --segment-on coordinator")
         adapter = SegmenterAdapter(segmenter, settings.adapt_segmenter, shape, cameras)
-    frames, masks = frames_to_track(seq, settings, names)
-    # recorded in the tracks file: which take it is of, wherever the folder moves
-    identity = seq.identity()
-    previous = resumable(out, settings, names, frames, identity) if resume else None
+    frames, masks, identity, previous = plan_run(seq, out, settings, names, resume)
     if previous is not None and previous.complete:
         return TrackSummary(0, 0.0, 0, str(out), complete_before=len(previous))
     pose0 = unfolded(initial_pose(seq, int(frames[0]), settings.init, shape, cameras, log), shape)

@@ -414,3 +414,47 @@ def test_a_bad_forearm_length_is_refused_by_name(workdir, tmp_path, value):
     r = run("track", workdir / "test", "--model", "constrained", "--wrist-cut", value, "--out", out)
     assert r.exit_code == 2 and "--wrist-cut" in r.output and "or off" in r.output, r.output
     assert not out.exists()
+
+
+def test_track_names_a_missing_image_before_it_tracks(workdir, tmp_path):
+    """Every image the run will read is looked for first (one listing a camera):
+    the first missing one and how many, one line, no tracks file; a run that
+    reads none of them tracks."""
+    import shutil
+
+    seq = tmp_path / "m"
+    shutil.copytree(workdir / "test", seq)
+    for cam, frame in (("cam_1", 10), ("cam_0", 12), ("cam_1", 30)):
+        (seq / cam / f"{frame:06d}.png").unlink()
+    out = tmp_path / "t.npz"
+    args = ["--model", "constrained", "--particles", 8, "--repeat", 1, "--init", "truth"]
+    for extra in ([], ["--workers", 1]):  # in process; before any worker starts
+        r = run("track", seq, "--out", out, *args, *extra)
+        lines = r.output.strip().splitlines()
+        assert r.exit_code == 1 and len(lines) == 1, r.output
+        assert lines[0].startswith(f"Error: {seq / 'cam_1' / '000010.png'}: missing image") and "3 missing" in lines[0]
+        assert not out.exists() and not [p for p in tmp_path.iterdir() if ".tmp-" in p.name]
+    # the frames before the gap need none of them
+    r = run("track", seq, "--out", out, *args, "--max-frames", 10)
+    assert r.exit_code == 0, r.output
+    assert len(load_tracks(out)) == 10
+    # resumed, only the frames left are looked for: a file stopped before frame 30 is
+    # refused and left as it was, one stopped after it goes on
+    whole = tmp_path / "whole.npz"
+    assert run("track", workdir / "test", "--out", whole, *args).exit_code == 0
+    for done, refused in ((20, True), (31, False)):
+        with np.load(whole, allow_pickle=False) as z:
+            a = {k: z[k] for k in z.files}
+        for k in ("frames", "poses", "keypoints3d", "chamfer", "ess", "cameras_used"):
+            a[k] = a[k][:done]
+        a["complete"] = np.array(False)
+        with open(out, "wb") as f:
+            np.savez(f, **a)
+        before = out.read_bytes()
+        r = run("track", seq, "--out", out, *args, "--resume")
+        if refused:
+            assert r.exit_code == 1 and "cam_1/000030.png: missing image, the first of 1 " in r.output, r.output
+            assert out.read_bytes() == before
+        else:
+            assert r.exit_code == 0 and f"resuming after frame {done - 1}" in r.output, r.output
+            assert load_tracks(out).complete and len(load_tracks(out)) == len(load_tracks(whole))

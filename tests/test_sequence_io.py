@@ -344,6 +344,24 @@ def test_identity_tells_takes_apart_wherever_they_are(seq_dir: Path, tmp_path: P
     assert identity_differences(me, Sequence.open(copy).identity()) == ["the first frame's images of cam_0"]
 
 
+def test_missing_images_are_listed_not_opened(seq_dir: Path):
+    seq = Sequence.open(seq_dir)
+    assert seq.missing_images(seq.frames, CAMERAS) == (None, 0)
+    (seq_dir / "cam_1" / f"{FIRST + 2:06d}.png").unlink()
+    (seq_dir / "cam_0" / f"{FIRST + 4:06d}.png").unlink()
+    (seq_dir / "cam_0" / f"{FIRST + 5:06d}.png").write_bytes(b"")  # there: its contents are the reader's to judge
+    assert seq.missing_images(seq.frames, CAMERAS) == (seq_dir / "cam_1" / f"{FIRST + 2:06d}.png", 2)
+    assert seq.missing_images(seq.frames[3:], CAMERAS) == (seq_dir / "cam_0" / f"{FIRST + 4:06d}.png", 1)
+    assert seq.missing_images(seq.frames[:2], CAMERAS) == (None, 0)
+    # a camera's video is not listed
+    write_video(seq_dir / "cam_1.avi", (make_mask(1, f) for f in range(FIRST, FIRST + NUM)), fps=30)
+    shutil.rmtree(seq_dir / "cam_1")
+    assert Sequence.open(seq_dir).missing_images(seq.frames, ["cam_1"]) == (None, 0)
+    shutil.rmtree(seq_dir / "cam_0")
+    with pytest.raises(FormatError, match="neither an image folder nor a video"):
+        Sequence.open(seq_dir).missing_images(seq.frames, CAMERAS)
+
+
 def test_video_too_short(seq_dir: Path):
     png = Sequence.open(seq_dir)
     write_video(seq_dir / "cam_0.avi", (png.read_frame("cam_0", f) for f in (FIRST, FIRST + 1)), fps=30)

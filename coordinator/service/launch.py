@@ -242,7 +242,7 @@ def run_distributed(seq_dir: str | Path, out: str | Path, settings, *, workers: 
     from common.segmentation import SkinSegmenter, check_segmentable
     from common.sequence import Sequence
 
-    from coordinator.track import load_hand, run_track
+    from coordinator.track import load_hand, plan_run, run_track
 
     check_service(workers, listen, expect_workers, auth_dir, insecure)  # before the sequence is read
     seq_dir = Path(seq_dir)
@@ -250,8 +250,10 @@ def run_distributed(seq_dir: str | Path, out: str | Path, settings, *, workers: 
     cameras = select_cameras(load_calibration(seq.calibration_path), settings.cameras or list(seq.info.cameras))
     shape = load_hand(seq_dir, settings.hand)
     segmenter = SkinSegmenter.load(settings.segmenter) if settings.segmenter and seq.info.kind == "rgb" else None
-    # before any worker starts: an rgb sequence needs a segmenter for every camera
+    # before any worker starts: an rgb sequence needs a segmenter for every camera,
+    # a file to resume must be of this take and run, every image to track must be there
     check_segmentable(seq, [c.name for c in cameras], segmenter)
+    plan_run(seq, out, settings, [c.name for c in cameras], resume)
     if settings.segment_on != "worker":
         segmenter = None
     with ExitStack() as stack:

@@ -17,7 +17,7 @@ from common.tracks import load_tracks
 from coordinator.cli import main as cli
 from coordinator.synthesis.synth import SynthSettings, synthesize
 from coordinator.track import TrackSettings, run_track
-from service_helpers import free_port
+from service_helpers import free_port, sigint_default
 
 ARGS = ["--model", "constrained", "--particles", "64", "--repeat", "3", "--init", "truth", "--seed", "3"]
 
@@ -52,6 +52,56 @@ def _partial(seq, out, at_least: int):
             proc.kill()
             proc.wait()
     return load_tracks(out)
+
+
+@pytest.mark.parametrize("sig, code, workers", [(signal.SIGINT, 130, []), (signal.SIGTERM, 143, []),
+                                                (signal.SIGTERM, 143, ["--workers", "1"])],
+                         ids=["SIGINT", "SIGTERM", "SIGTERM-workers"])
+def test_an_interrupted_track_says_what_it_holds_and_how_to_go_on(seq, tmp_path, sig, code, workers):
+    """Ctrl-C (SIGINT) or SIGTERM to a real `phalanx track` (in process, or with a
+    local worker, which is reaped): the file valid, holding every frame tracked,
+    one line saying so on stderr, exit 130 or 143; --resume then goes on."""
+    out = tmp_path / "tracks.npz"
+    args = [*ARGS, "--max-frames", "80"]
+    proc = subprocess.Popen([sys.executable, "-m", "coordinator.cli", "track", str(seq), "--out", str(out), *args,
+                             *workers], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=sigint_default)
+    try:
+        end = time.monotonic() + 120
+        while True:
+            assert time.monotonic() < end and proc.poll() is None, "the run never wrote 3 frames"
+            try:
+                if len(load_tracks(out)) >= 3:
+                    break
+            except (FormatError, OSError):
+                pass
+            time.sleep(0.02)
+        proc.send_signal(sig)
+        stdout, stderr = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    held = load_tracks(out)
+    assert proc.returncode == code, stderr
+    assert not held.complete and 3 <= len(held) < 80
+    last = stderr.strip().splitlines()[-1]
+    assert last == (f"interrupted after frame {int(held.frames[-1])}: {out} holds {len(held)} frames; "
+                    f"run the same command with --resume to go on"), stderr
+    assert "Aborted" not in stderr and "Traceback" not in stderr and stdout == ""
+    if workers:
+        import re
+
+        pids = [int(p) for p in re.search(r"\(pids \[([\d, ]+)\]\)", stderr).group(1).split(",")]
+        for pid in pids:  # the worker left (or was ended) and was waited for
+            with pytest.raises(ProcessLookupError):
+                os.kill(pid, 0)
+    assert not [p for p in tmp_path.iterdir() if ".tmp-" in p.name]
+    r = CliRunner().invoke(cli, ["track", str(seq), "--out", str(out), *args, "--resume"])
+    assert r.exit_code == 0 and f"resuming after frame {int(held.frames[-1])}" in r.output, r.output
+    done = load_tracks(out)
+    assert done.complete and done.frames.tolist() == list(range(80))
+    np.testing.assert_array_equal(done.poses[:len(held)], held.poses)
 
 
 def test_a_killed_track_resumes_with_every_frame_once(seq, tmp_path):

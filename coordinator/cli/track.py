@@ -219,6 +219,22 @@ def _remote_settings(kw: dict):
                                                     "wait_workers_s", "peer_rate", "spin_s", "trace_dir")})
 
 
+def _interruptible(out: str, resume: bool, run):
+    """``run()`` (a run into the tracks file ``out``) with Ctrl-C and SIGTERM ending
+    it as one line on stderr, the frames ``out`` holds and how to go on
+    (``coordinator.interrupt``), and exit status 130 (SIGINT) or 143 (SIGTERM);
+    the file is left valid, as after any error."""
+    from coordinator.interrupt import Terminated, file_state, interrupted_line, terminate_as_exit
+
+    before = file_state(out)
+    try:
+        with terminate_as_exit():
+            return run()
+    except (KeyboardInterrupt, Terminated) as e:
+        echo_err(interrupted_line(out, before, resume))
+        sys.exit(e.code if isinstance(e, Terminated) else 130)
+
+
 @click.command()
 @click.argument("seq", type=click.Path(exists=True, file_okay=False))
 @click.option("--out", required=True, type=click.Path(dir_okay=False), help="Tracks file to write (.npz).")
@@ -227,7 +243,11 @@ def _remote_settings(kw: dict):
 @_remote_options
 @friendly(warp=True)
 def track(seq, out, workers, gpus, listen, expect_workers, auth_dir, insecure, **kw):
-    """Track the hand through the sequence SEQ."""
+    """Track the hand through the sequence SEQ.
+
+    Ctrl-C or SIGTERM stops the run with the frames done in --out (valid, not
+    complete), says how many, and exits 130 or 143; --resume goes on from there.
+    """
     resume = kw.pop("resume")
     remote = _remote_settings(kw)
     settings = _track_settings(seq, kw)
@@ -235,15 +255,15 @@ def track(seq, out, workers, gpus, listen, expect_workers, auth_dir, insecure, *
         from coordinator.service.launch import run_distributed
 
         check_worker_options(workers, listen, expect_workers)
-        summary = run_distributed(seq, out, settings, workers=workers, listen=listen,
-                                  expect_workers=expect_workers, auth_dir=auth_dir, remote=remote, log=echo_err,
-                                  insecure=insecure, resume=resume, gpus=gpus)
+        summary = _interruptible(out, resume, lambda: run_distributed(
+            seq, out, settings, workers=workers, listen=listen, expect_workers=expect_workers, auth_dir=auth_dir,
+            remote=remote, log=echo_err, insecure=insecure, resume=resume, gpus=gpus))
     else:
         from coordinator.track import run_track
 
         if remote.trace_dir:
             raise click.UsageError("--trace times the round trips to render workers: give --workers N or --listen")
-        summary = run_track(seq, out, settings, log=echo_err, resume=resume)
+        summary = _interruptible(out, resume, lambda: run_track(seq, out, settings, log=echo_err, resume=resume))
     click.echo(summary.line())
 
 
@@ -267,9 +287,9 @@ def coordinator(seq, listen, expect_workers, out, address_file, auth_dir, insecu
     resume = kw.pop("resume")
     remote = _remote_settings(kw)
     settings = _track_settings(seq, kw)
-    summary = run_distributed(seq, out, settings, listen=listen, expect_workers=expect_workers,
-                              auth_dir=auth_dir, remote=remote, address_file=address_file,
-                              progress=False, log=echo_err, insecure=insecure, resume=resume)
+    summary = _interruptible(out, resume, lambda: run_distributed(
+        seq, out, settings, listen=listen, expect_workers=expect_workers, auth_dir=auth_dir, remote=remote,
+        address_file=address_file, progress=False, log=echo_err, insecure=insecure, resume=resume))
     click.echo(summary.line())
 
 

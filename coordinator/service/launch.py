@@ -8,12 +8,10 @@ same kernel at once do not corrupt it and need no pre-warming.
 from __future__ import annotations
 
 import os
-import signal
 import subprocess
 import sys
-import threading
 import time
-from contextlib import ExitStack, contextmanager
+from contextlib import ExitStack
 from pathlib import Path
 from typing import Callable
 
@@ -138,23 +136,6 @@ class LocalWorkers:
         self.stop()
 
 
-@contextmanager
-def _terminate_as_exit():
-    """SIGTERM (scancel, a service manager) unwinds like Ctrl-C, so workers get BYE and are reaped."""
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-
-    def handler(signum, _frame):
-        raise SystemExit(128 + signum)
-
-    previous = signal.signal(signal.SIGTERM, handler)
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGTERM, previous)
-
-
 def local_listen(stack: ExitStack) -> str:
     """Where a coordinator with only local workers binds: an ipc:// socket in a
     private folder of its own (removed with ``stack``), where this platform's
@@ -196,12 +177,14 @@ def render_service(stack: ExitStack, shape, cameras, settings, *, workers: int =
     ``run_distributed`` and ``phalanx live``."""
     from common.atomic import atomic_write_bytes
 
+    from coordinator.interrupt import terminate_as_exit
     from coordinator.service.remote import RemoteEvaluator, RemoteSettings
 
     check_service(workers, listen, expect_workers, auth_dir, insecure)
     external = listen is not None  # workers of other processes may join
     n = expect_workers or workers
-    stack.enter_context(_terminate_as_exit())
+    # SIGTERM (scancel, a service manager) unwinds like Ctrl-C, so workers get BYE and are reaped
+    stack.enter_context(terminate_as_exit())
     if listen is None:
         listen = local_listen(stack)
     remote = remote or RemoteSettings()

@@ -10,14 +10,17 @@ from __future__ import annotations
 
 from typing import Iterable
 
-__all__ = ["describe_npz", "describe_bytes", "wrong_kind"]
+__all__ = ["SEGMENTER", "TRACKS", "TRUTH", "describe_npz", "describe_bytes", "wrong_kind"]
 
+TRACKS = "a tracks file (`phalanx track`)"
+TRUTH = "a ground-truth file (truth.npz)"
+SEGMENTER = "a segmenter (`phalanx train segmenter`)"
 _BY_KIND = {
     "phalanx.motion_model": "a motion model (`phalanx train motion`)",
     "phalanx.gesture_classifier": "a gesture classifier (`phalanx train classifier`)",
-    "skin": "a segmenter (`phalanx train segmenter`)",
-    "background": "a segmenter (`phalanx train segmenter`)",
-    "both": "a segmenter (`phalanx train segmenter`)",
+    "skin": SEGMENTER,
+    "background": SEGMENTER,
+    "both": SEGMENTER,
 }
 
 
@@ -28,9 +31,9 @@ def describe_npz(names: Iterable[str], kind: str | None = None) -> str | None:
     if kind is not None and kind in _BY_KIND:
         return _BY_KIND[kind]
     if {"settings_json", "poses", "frames"} <= names:
-        return "a tracks file (`phalanx track`)"
+        return TRACKS
     if {"poses", "frames", "keypoints3d"} <= names:
-        return "a ground-truth file (truth.npz)"
+        return TRUTH
     return None
 
 

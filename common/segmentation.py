@@ -127,6 +127,7 @@ import numpy as np
 
 from .atomic import atomic_write_bytes
 from .errors import FormatError
+from .file_kinds import SEGMENTER, describe_npz
 from .sequence import FRAME_DIGITS, Sequence, check_array, load_npz, read_png
 
 FORMAT_VERSION = 2
@@ -646,18 +647,21 @@ class SkinSegmenter:
     def load(cls, path: str | os.PathLike[str]) -> "SkinSegmenter":
         """Read a segmenter file; every defect is a FormatError naming the file and field."""
         p = os.fspath(path)
-        version = int(check_array(load_npz(p, ("format_version",)), "format_version", (), p, "int"))
+        version = int(check_array(load_npz(p, ("format_version",), kind=SEGMENTER), "format_version", (), p, "int"))
         if version not in (1, FORMAT_VERSION):
             raise FormatError(p, "format_version", f"expected 1 or {FORMAT_VERSION}, got {version}")
         if version == 1:
-            a = load_npz(p, ("bins", "cameras", "median") + _SKIN_KEYS)
+            a = load_npz(p, ("bins", "cameras", "median") + _SKIN_KEYS, kind=SEGMENTER)
             kind = "skin"
         else:
-            kind = str(check_array(load_npz(p, ("kind",)), "kind", (), p, "str"))
+            kind = str(check_array(load_npz(p, ("kind",), kind=SEGMENTER), "kind", (), p, "str"))
             if kind not in KINDS:
+                other = describe_npz((), kind)
+                if other is not None:
+                    raise FormatError(p, None, f"{other}, not {SEGMENTER}")
                 raise FormatError(p, "kind", f"expected one of {list(KINDS)}, got {kind!r}")
             a = load_npz(p, _COMMON_KEYS + (_SKIN_KEYS if _uses_skin(kind) else ())
-                         + (_BACKGROUND_KEYS if _uses_background(kind) else ()))
+                         + (_BACKGROUND_KEYS if _uses_background(kind) else ()), kind=SEGMENTER)
         bins = check_array(a, "bins", (), p, "int")
         if int(bins) != BINS:
             raise FormatError(p, "bins", f"expected {BINS} bins a channel, got {int(bins)}")

@@ -42,6 +42,7 @@ import tomli_w
 
 from .atomic import atomic_path, atomic_write_bytes, npz_bytes, read_toml
 from .errors import FormatError
+from .file_kinds import TRUTH, describe_npz
 from .pose import DOF_NAMES, KEYPOINT_NAMES, NUM_DOF, NUM_KEYPOINTS
 
 SEQUENCE_FILE = "sequence.toml"
@@ -451,15 +452,18 @@ class Truth:
 
     @classmethod
     def from_npz(cls, path: str | os.PathLike[str]) -> "Truth":
-        arrays = load_npz(path, ("frames", "poses", "keypoints3d", "dof_names", "keypoint_names"))
+        arrays = load_npz(path, ("frames", "poses", "keypoints3d", "dof_names", "keypoint_names"),
+                          kind=TRUTH)
         frames, poses, kp = _checked_truth(arrays, os.fspath(path))
         return cls(frames, poses, kp)
 
 
 def load_npz(path: str | os.PathLike[str], keys: Iterable[str],
-             optional: Iterable[str] = ()) -> dict[str, np.ndarray]:
+             optional: Iterable[str] = (), kind: str | None = None) -> dict[str, np.ndarray]:
     """Load ``keys`` from an ``.npz`` without unpickling, and those of ``optional``
-    that it holds; FormatError names the bad key."""
+    that it holds; FormatError names the bad key.  ``kind``: what the file should
+    be (a ``common.file_kinds.describe_npz`` text): an archive of another kind
+    phalanx writes, lacking a key, is refused naming what it is instead."""
     p = Path(path)
     try:
         npz = np.load(p, allow_pickle=False)
@@ -474,6 +478,9 @@ def load_npz(path: str | os.PathLike[str], keys: Iterable[str],
         wanted = list(keys) + [k for k in optional if k in npz.files]
         for key in wanted:
             if key not in npz.files:
+                other = _other_kind(npz, kind)
+                if other is not None:
+                    raise FormatError(p, None, f"{other}, not {kind}")
                 raise FormatError(p, key, "missing")
             try:
                 out[key] = npz[key]
@@ -482,6 +489,19 @@ def load_npz(path: str | os.PathLike[str], keys: Iterable[str],
             except Exception as e:
                 raise FormatError(p, key, f"corrupt: {e}") from None
     return out
+
+
+def _other_kind(npz, expected: str | None) -> str | None:
+    """What the open archive ``npz`` is, where that is a kind other than ``expected``."""
+    if expected is None:
+        return None
+    try:
+        value = npz["kind"] if "kind" in npz.files else None
+        kind = str(value[()]) if value is not None and value.shape == () and value.dtype.kind == "U" else None
+    except Exception:  # an unreadable kind array tells nothing
+        kind = None
+    found = describe_npz(npz.files, kind)
+    return found if found is not None and found != expected else None
 
 
 def check_array(

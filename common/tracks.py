@@ -46,6 +46,7 @@ from typing import Any
 import numpy as np
 
 from .errors import FormatError
+from .file_kinds import TRACKS
 from .pose import DOF_NAMES, KEYPOINT_NAMES, NUM_DOF, NUM_KEYPOINTS
 from .sequence import (
     atomic_write_bytes,
@@ -178,7 +179,7 @@ def _tracks_arrays(
 def load_tracks(path: str | os.PathLike[str]) -> Tracks:
     """Read and validate a tracks file; FormatError names the file and field."""
     p = os.fspath(path)
-    a = load_npz(p, _KEYS, optional=(SEQUENCE_KEY,))
+    a = load_npz(p, _KEYS, optional=(SEQUENCE_KEY,), kind=TRACKS)
 
     version = check_array(a, "format_version", (), p, "int")
     if int(version) != FORMAT_VERSION:

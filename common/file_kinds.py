@@ -4,7 +4,8 @@ as a motion model says so, instead of naming a field the other kind lacks).
 
 The .npz files carry a ``kind`` array (motion models, gesture classifiers,
 segmenters) or are told by the arrays only they hold (tracks files:
-``settings_json``; ground truth: ``keypoints3d`` without it).
+``settings_json`` or the estimate's ``chamfer``, ``ess``, ``cameras_used``;
+ground truth: ``poses``, ``frames``, ``keypoints3d`` without those).
 """
 from __future__ import annotations
 
@@ -30,7 +31,7 @@ def describe_npz(names: Iterable[str], kind: str | None = None) -> str | None:
     names = set(names)
     if kind is not None and kind in _BY_KIND:
         return _BY_KIND[kind]
-    if {"settings_json", "poses", "frames"} <= names:
+    if "settings_json" in names or {"chamfer", "ess", "cameras_used"} <= names:
         return TRACKS
     if {"poses", "frames", "keypoints3d"} <= names:
         return TRUTH

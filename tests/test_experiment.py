@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import json
 import os
+import shlex
 import signal
 import subprocess
 import sys
@@ -385,6 +386,139 @@ def test_parallel_trials_match_serial_ones_and_a_rerun_runs_nothing(tmp_path):
     assert got["accuracy"] == json.loads(same.read_text())["accuracy"]
     r = run_cli("experiment", "summarize", chunked)
     assert r.exit_code == 0 and "1 of 4 trials" in r.output, r.output
+
+
+QUICK_GRID = "repeat = [1, 2]\n[quick]\ntrials = 1\n[quick.synth]\nimage_size = 24\n[quick.grid]\nrepeat = [1]"
+
+
+def _snapshot(out: Path) -> dict:
+    return {p.relative_to(out): p.read_bytes() for p in sorted(out.rglob("*")) if p.is_file()}
+
+
+def _refused(r, out: Path, *words: str) -> None:
+    assert r.exit_code == 1, r.output
+    last = r.output.strip().splitlines()[-1]
+    assert last.startswith(f"Error: {out} holds ") and all(w in last for w in words), r.output
+
+
+def test_a_run_into_the_dir_of_another_run_is_refused_before_it_writes(tmp_path):
+    """A --quick run's cells are cells of the full grid too, with the same names: without a check the
+    full run would take the quick run's 24-pixel takes and trials for its own."""
+    spec = write_spec(tmp_path, grid=QUICK_GRID)
+    quick = tmp_path / "quick"
+    r = run_cli("experiment", spec, "--out", quick, "--quick")
+    assert r.exit_code == 0, r.output
+    before = _snapshot(quick)
+    for extra in ([], ["--prepare-only"], ["--count"], ["--chunk", "0/2"], ["--jobs", "2"]):
+        r = run_cli("experiment", spec, "--out", quick, *extra)
+        _refused(r, quick, f"holds a --quick run of {spec.name}; use another --out, or --quick")
+        assert _snapshot(quick) == before, extra
+    assert json.loads((quick / "plan.json").read_text())["inputs"]["takes"]["test"]["image_size"] == 24
+    # the same spec and flags resume: nothing to run
+    r = run_cli("experiment", spec, "--out", quick, "--quick")
+    assert r.exit_code == 0 and "1 finished before, 0 to run" in r.output, r.output
+    # another spec (the same text under another name); the same name with other takes or another seed
+    other = write_spec(tmp_path, grid=QUICK_GRID, name="other.toml")
+    _refused(run_cli("experiment", other, "--out", quick, "--quick"), quick,
+             f"holds a --quick run of {spec.name}, not of other.toml; use another --out")
+    (tmp_path / "b").mkdir()
+    edited = write_spec(tmp_path / "b", text=spec.read_text().replace("image_size = 24", "image_size = 28"))
+    _refused(run_cli("experiment", edited, "--out", quick, "--quick"), quick,
+             "whose takes.test.image_size was 24, not 28")
+    edited.write_text(spec.read_text().replace("seed = 5", "seed = 6"))
+    _refused(run_cli("experiment", edited, "--out", quick, "--quick"), quick, "whose seed was 5, not 6")
+    # the spec by another path to the same file is the same spec
+    r = run_cli("experiment", Path(os.path.relpath(spec)), "--out", quick, "--quick")
+    assert r.exit_code == 0 and "1 finished before, 0 to run" in r.output, r.output
+    # the full run's DIR refuses --quick
+    full = tmp_path / "full"
+    r = run_cli("experiment", spec, "--out", full, "--prepare-only")
+    assert r.exit_code == 0, r.output
+    before = _snapshot(full)
+    _refused(run_cli("experiment", spec, "--out", full, "--quick"), full,
+             f"holds a run of {spec.name} without --quick; use another --out, or leave out --quick")
+    assert _snapshot(full) == before
+
+
+def test_a_dir_is_told_by_its_trial_files_or_an_older_plan(tmp_path):
+    """Without plan.json the trial files say which run they are of; a plan written before the takes
+    were recorded in it still tells --quick, the spec and the seed, and still resumes."""
+    spec = write_spec(tmp_path, grid=QUICK_GRID)
+    out = tmp_path / "out"
+    assert run_cli("experiment", spec, "--out", out, "--quick").exit_code == 0
+    trial = json.loads(_trial_files(out)[0].read_text())
+    assert trial["run"]["spec"] == "spec.toml" and trial["run"]["quick"] is True
+    plan = json.loads((out / "plan.json").read_text())
+    (out / "plan.json").unlink()
+    _refused(run_cli("experiment", spec, "--out", out), out, "holds a --quick run of spec.toml")
+    assert not (out / "plan.json").exists()
+    del plan["inputs"]
+    (out / "plan.json").write_text(json.dumps(plan))
+    _refused(run_cli("experiment", spec, "--out", out), out, "holds a --quick run of spec.toml")
+    (tmp_path / "b").mkdir()
+    edited = write_spec(tmp_path / "b", text=spec.read_text().replace("seed = 5", "seed = 6"))
+    _refused(run_cli("experiment", edited, "--out", out, "--quick"), out, "whose seed was 5, not 6")
+    r = run_cli("experiment", spec, "--out", out, "--quick")
+    assert r.exit_code == 0 and "1 finished before, 0 to run" in r.output, r.output
+    assert "inputs" in json.loads((out / "plan.json").read_text())
+
+
+def test_a_dir_of_other_contents_of_a_file_the_spec_names_is_refused(tmp_path):
+    from common.hand import HandShape
+
+    drawn, tracked = tmp_path / "drawn.toml", tmp_path / "tracked.toml"
+    HandShape.default().save(drawn)
+    HandShape.default().save(tracked)
+    text = TINY.format(fixed="", grid='hand = ["calibrated", "tracked.toml"]').replace(
+        "seed = 2\n", "seed = 2\nhand = \"drawn.toml\"\n")
+    spec = write_spec(tmp_path, text=text)
+    out = tmp_path / "out"
+    assert run_cli("experiment", spec, "--out", out, "--prepare-only").exit_code == 0
+    before = _snapshot(out)
+    HandShape.default().scaled(1.1).save(drawn)
+    for extra in ([], ["--prepare-only"]):
+        _refused(run_cli("experiment", spec, "--out", out, *extra), out,
+                 "holds a run of spec.toml made with another hand of take 'test' (the file differs)")
+    HandShape.default().save(drawn)
+    HandShape.default().scaled(1.1).save(tracked)
+    _refused(run_cli("experiment", spec, "--out", out), out,
+             "holds a run of spec.toml made with another tracked.toml (the file differs)")
+    assert _snapshot(out) == before
+    HandShape.default().save(tracked)
+    assert run_cli("experiment", spec, "--out", out, "--prepare-only").exit_code == 0
+
+
+def test_the_array_tasks_of_a_run_share_its_dir(tmp_path):
+    """deploy/slurm/experiment.sbatch's jobs: prepare, then the array's chunks into one DIR; a task or a
+    submission of the other --quick setting is refused, the submission before it submits anything."""
+    spec = write_spec(tmp_path, grid=QUICK_GRID)
+    out = tmp_path / "shared"
+    assert run_cli("experiment", spec, "--out", out, "--prepare-only").exit_code == 0
+    for i in range(2):
+        r = run_cli("experiment", spec, "--out", out, "--chunk", f"{i}/2")
+        assert r.exit_code == 0 and "2 trials (chunk" in r.output, r.output
+    assert len(_trial_files(out)) == 4
+    before = _snapshot(out)
+    _refused(run_cli("experiment", spec, "--out", out, "--chunk", "0/2", "--quick"), out,
+             "without --quick; use another --out, or leave out --quick")
+    assert _snapshot(out) == before
+    # the submission asks phalanx for the trial count, which refuses such a DIR
+    phalanx = tmp_path / "phalanx"
+    phalanx.write_text(f"#!/bin/sh\nPYTHONPATH={shlex.quote(str(ROOT))} exec {shlex.quote(sys.executable)} "
+                       f"-m coordinator.cli \"$@\"\n")
+    phalanx.chmod(0o755)
+    env = {k: v for k, v in os.environ.items() if not k.startswith(("SLURM_", "PHALANX_"))}
+    env.update(PHALANX_DRY_RUN="1", PHALANX_BIN=str(phalanx))
+    script = ROOT / "deploy" / "slurm" / "experiment.sbatch"
+    proc = subprocess.run(["bash", str(script), str(spec), str(out), "--quick"], env=env, cwd=tmp_path,
+                          capture_output=True, text=True, timeout=60)
+    assert proc.returncode != 0, proc.stderr
+    assert f"Error: {out} holds a run of spec.toml without --quick" in proc.stderr, proc.stderr
+    assert not any(line.startswith("sbatch ") for line in proc.stderr.splitlines())
+    assert _snapshot(out) == before and not (out / "slurm").exists()
+    proc = subprocess.run(["bash", str(script), str(spec), str(out)], env=env, cwd=tmp_path,
+                          capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 0 and proc.stdout.split() == ["1000", "1001", "1002"], proc.stderr
 
 
 def test_table_4_2_quick_killed_and_resumed(tmp_path):

@@ -39,7 +39,8 @@ def experiment() -> None:
 @click.argument("spec", type=click.Path(exists=True, dir_okay=False))
 @click.option("--out", "out_dir", required=True, type=click.Path(file_okay=False),
               help="Folder of the experiment: data/, trials/CELL/NNN.json, summary.md, summary.csv, box plots. "
-                   "A rerun skips the trials whose files exist.")
+                   "A rerun skips the trials whose files exist; a run into a folder that holds the run of "
+                   "another spec, --quick setting or takes is refused.")
 @click.option("--quick", is_flag=True, help="Apply the spec's [quick] reduction (few trials, cells, pixels, frames).")
 @click.option("--jobs", type=click.IntRange(1), default=1, show_default=True,
               help="Run this many trials at once, each in its own process (with --device cuda they share the GPU).")
@@ -50,7 +51,9 @@ def experiment() -> None:
                    "deploy/slurm/experiment.sbatch), and leave the summary to `phalanx experiment summarize`.")
 @click.option("--prepare-only", is_flag=True,
               help="Synthesise the takes, train the models and write plan.json; run no trial.")
-@click.option("--count", is_flag=True, help="Print the number of trials of the spec and exit (nothing is written).")
+@click.option("--count", is_flag=True,
+              help="Print the number of trials of the spec and exit (nothing is written; refused, as a run "
+                   "would be, where --out holds another run).")
 @click.option("--keep-tracks", is_flag=True, help="Keep every trial's tracks.npz under DIR/tracks/ (large).")
 @friendly(warp=True)
 def run(spec, out_dir, quick, jobs, device, chunk, prepare_only, count, keep_tracks):
@@ -61,10 +64,13 @@ def run(spec, out_dir, quick, jobs, device, chunk, prepare_only, count, keep_tra
 
     part = parse_chunk(chunk)
     s = load_spec(spec, quick)
+    out = Path(out_dir)
     if count:
+        from coordinator.experiment.run import check_out
+
+        check_out(s, out)
         click.echo(len(s.trial_list()))
         return
-    out = Path(out_dir)
     if prepare_only:
         from coordinator.experiment.run import prepare
 

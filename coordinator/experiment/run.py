@@ -5,12 +5,18 @@ gesture classifier, the hands of the ``hand`` axis.  ``DIR/trials/CELL/NNN.json`
 one trial, written atomically when it ends; a trial whose file exists is
 skipped, so a killed run loses at most the trials it was running and a rerun
 duplicates nothing.  ``DIR/plan.json``: the spec as resolved (for
-``phalanx experiment summarize``).  Trial ``t`` of every cell runs with seed
+``phalanx experiment summarize``) and what the trials' numbers depend on
+beside their cells' settings (``run_inputs``).  A trial's file is named by
+its cell's settings alone, so a run into a DIR that holds the run of another
+spec, of the other ``--quick`` setting or of other takes is refused
+(``check_out``) before it writes anything, rather than taking that run's
+data and trials for its own.  Trial ``t`` of every cell runs with seed
 ``spec.seed + t``: the cells share their random numbers, which makes their
 differences less noisy, and a trial gives the same numbers wherever it runs.
 """
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 import multiprocessing
@@ -49,6 +55,122 @@ def git_commit() -> str | None:
         return head.stdout.strip() + ("-dirty" if dirty.stdout.strip() else "")
     except (OSError, subprocess.SubprocessError):
         return None
+
+
+# --- which run a DIR holds ---------------------------------------------------------
+
+class OtherRun(ValueError):
+    """The DIR holds the run of another spec, --quick setting, takes, seed or files."""
+
+
+def _digest(path: Path) -> str:
+    return "sha256:" + hashlib.sha256(path.read_bytes()).hexdigest()[:16]
+
+
+def run_inputs(spec: Spec) -> dict:
+    """What a trial's numbers depend on beside its cell's settings (which name its file): the seed,
+    the takes it tracks or learns from (synthesis settings, or the recorded take's folder relative
+    to the spec) and the contents of the files the spec names."""
+    import dataclasses
+
+    from coordinator.synthesis.synth import SynthSettings
+
+    cells = spec.cells()
+    takes = {}
+    for name in sorted({c.take for c in cells} | ({spec.train} if spec.train else set())):
+        t = spec.takes[name]
+        if t.path is not None:
+            takes[name] = {"path": os.path.relpath(t.path, spec.path.resolve().parent)}
+        else:
+            takes[name] = dataclasses.asdict(SynthSettings(name=name, **t.synth))
+            if t.hand is not None:
+                takes[name]["hand"] = _digest(t.hand)
+    files = {}
+    for c in cells:
+        s = c.settings
+        named = [s["hand"] if str(s["hand"]).endswith(".toml") else None, s["motion_model"], s["classifier"]]
+        for value in filter(None, named):
+            files.setdefault(value, _digest(spec.path.parent / value))
+    return json.loads(json.dumps({"seed": spec.seed, "train": spec.train, "takes": takes,
+                                  **({"files": files} if files else {})}, sort_keys=True))
+
+
+def run_mark(spec: Spec) -> dict:
+    """The run a trial belongs to, in its file: the spec's name, --quick, a digest of ``run_inputs``."""
+    inputs = json.dumps(run_inputs(spec), sort_keys=True).encode()
+    return {"spec": spec.path.name, "quick": spec.quick, "inputs": hashlib.sha256(inputs).hexdigest()[:16]}
+
+
+_NONE = object()
+
+
+def _first_difference(held, now, where: str = ""):
+    """The first field (dotted) whose value differs, with both values; None where none does."""
+    if isinstance(held, dict) and isinstance(now, dict):
+        for k in sorted(set(held) | set(now)):
+            d = _first_difference(held.get(k, _NONE), now.get(k, _NONE), f"{where}.{k}" if where else k)
+            if d is not None:
+                return d
+        return None
+    return None if held == now else (where, held, now)
+
+
+def _shown(v) -> str:
+    return "none" if v is _NONE or v is None else json.dumps(v)
+
+
+def check_out(spec: Spec, out: Path) -> None:
+    """Refuse (OtherRun, one line) an ``out`` that holds another run than ``spec``'s: another spec,
+    the other --quick setting, or other takes, seed or files (``run_inputs``), as its plan.json says,
+    or where it has none, its trial files.  Writes nothing."""
+    out = Path(out)
+    name = spec.path.name
+    plan_path = out / "plan.json"
+    if plan_path.exists():
+        try:
+            plan = json.loads(plan_path.read_text())
+            held_name, held_quick = Path(plan["spec"]).name, bool(plan["quick"])
+        except (OSError, ValueError, KeyError, TypeError) as e:
+            raise OtherRun(f"{plan_path}: not an experiment's plan ({e}); use another --out") from None
+        if "inputs" in plan:
+            held_inputs, now_inputs = plan["inputs"], run_inputs(spec)
+        else:  # a plan of before inputs were recorded: what it has of them
+            held_inputs = {k: plan.get(k) for k in ("seed", "train")}
+            now_inputs = {"seed": spec.seed, "train": spec.train}
+    else:
+        mark = next((m for m in map(_trial_mark, sorted((out / "trials").glob("*/*.json"))) if m), None)
+        if mark is None:
+            return
+        held_name, held_quick = mark["spec"], mark["quick"]
+        held_inputs, now_inputs = {"inputs": mark["inputs"]}, {"inputs": run_mark(spec)["inputs"]}
+    held = f"a {'--quick ' if held_quick else ''}run of {held_name}"
+    if held_name != name:
+        raise OtherRun(f"{out} holds {held}, not of {name}; use another --out")
+    if held_quick != spec.quick:
+        if held_quick:
+            raise OtherRun(f"{out} holds {held}; use another --out, or --quick")
+        raise OtherRun(f"{out} holds {held} without --quick; use another --out, or leave out --quick")
+    d = _first_difference(held_inputs, now_inputs)
+    if d is None:
+        return
+    field, was, now = d
+    if field == "inputs":
+        raise OtherRun(f"{out} holds {held} of other takes, seed or files than {name} gives now; "
+                       f"use another --out, or the spec it ran")
+    if any(isinstance(v, str) and v.startswith("sha256:") for v in (was, now)):
+        what = field[len("files."):] if field.startswith("files.") else f"hand of take {field.split('.')[1]!r}"
+        raise OtherRun(f"{out} holds {held} made with another {what} (the file differs); "
+                       f"use another --out, or the file it ran with")
+    raise OtherRun(f"{out} holds {held} whose {field} was {_shown(was)}, not {_shown(now)}; "
+                   f"use another --out, or the spec it ran")
+
+
+def _trial_mark(p: Path) -> dict | None:
+    try:
+        mark = json.loads(p.read_text()).get("run")
+    except (OSError, ValueError, AttributeError):
+        return None
+    return mark if isinstance(mark, dict) and {"spec", "quick", "inputs"} <= set(mark) else None
 
 
 # --- the data --------------------------------------------------------------------
@@ -134,16 +256,26 @@ def horizontal_axes(axes):
 
 
 def prepare(spec: Spec, out: Path, log: Callable[[str], None] = print) -> None:
-    """Everything the trials read: takes, motion models, classifier, hands, plan.json (skipping what exists)."""
+    """Everything the trials read: plan.json, takes, motion models, classifier, hands (skipping what
+    exists); first of all ``check_out``, so that another run's DIR is refused before anything is written."""
     from common.sequence import Sequence
 
     from coordinator.filter.dynamics import MotionModel
     from coordinator.evaluation.metrics import GestureClassifier, labelled_poses
     from coordinator.track import load_hand
 
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "data").mkdir(exist_ok=True)
+    check_out(spec, out)
     cells = spec.cells()
+    out.mkdir(parents=True, exist_ok=True)
+    # the plan first: data a killed preparation leaves are marked as this run's
+    plan = {**spec.to_dict(), "inputs": run_inputs(spec),
+            "cells": [{"id": c.id, "axes": c.axes, "settings": c.settings,
+                       **({"grids": c.grids} if spec.named else {})} for c in cells]}
+    text = json.dumps(plan, indent=1, sort_keys=True).encode()
+    p = out / "plan.json"
+    if not p.exists() or p.read_bytes() != text:
+        atomic_write_bytes(p, text)
+    (out / "data").mkdir(exist_ok=True)
     for name in sorted({c.take for c in cells} | ({spec.train} if spec.train else set())):
         _synthesise(spec, out, name, log)
     if spec.train:
@@ -175,12 +307,6 @@ def prepare(spec: Spec, out: Path, log: Callable[[str], None] = print) -> None:
             continue
         p.parent.mkdir(exist_ok=True)
         make_hand(load_hand(take_dir(spec, out, c.take), None), value).save(p)
-    plan = {**spec.to_dict(), "cells": [{"id": c.id, "axes": c.axes, "settings": c.settings,
-                                         **({"grids": c.grids} if spec.named else {})} for c in cells]}
-    text = json.dumps(plan, indent=1, sort_keys=True).encode()
-    p = out / "plan.json"
-    if not p.exists() or p.read_bytes() != text:
-        atomic_write_bytes(p, text)
 
 
 def _train_truth(spec: Spec, out: Path):
@@ -253,6 +379,7 @@ def run_trial(spec: Spec, out: Path, cell: Cell, t: int, device: str = "cpu", ke
 
     record = {
         "format": TRIAL_FORMAT,
+        "run": run_mark(spec),
         "cell": cell.id,
         "trial": t,
         "seed": settings.seed,

@@ -19,8 +19,10 @@
 #
 #   Trial i of the spec's list runs in array task i mod TASKS; a task skips
 #   the trials whose files exist, so resubmitting after a failure or a time
-#   limit runs only what is missing. The summary job runs after the array
-#   whatever its tasks' states (afterany), and counts the trials that are in.
+#   limit runs only what is missing. A DIR that holds the run of another
+#   spec, --quick setting or takes is refused before anything is submitted.
+#   The summary job runs after the array whatever its tasks' states
+#   (afterany), and counts the trials that are in.
 #
 # Parameters (environment variables of the submitting shell):
 #   PHALANX_TRIALS_PER_TASK  trials an array task runs (default 31: about one
@@ -127,8 +129,10 @@ fi
 if [[ $dry_run -eq 1 && -n "${PHALANX_DRY_RUN_TRIALS:-}" ]]; then
     trials="$PHALANX_DRY_RUN_TRIALS"
 else
-    # a bad spec fails here, before anything is submitted, with phalanx's own message
-    trials="$("$bin" experiment run "$spec" --out "$dir" --count "$@")" || die "phalanx could not read the spec (above)"
+    # a bad spec, or a DIR that holds another run (another spec, --quick setting or takes), fails
+    # here, before anything is submitted, with phalanx's own message
+    trials="$("$bin" experiment run "$spec" --out "$dir" --count "$@")" \
+        || die "phalanx refused the spec or DIR (above)"
 fi
 is_uint "$trials" && [[ "$trials" -ge 1 ]] || die "the spec has no trials (got '$trials')"
 tasks=$(((trials + per_task - 1) / per_task))

@@ -521,6 +521,17 @@ def test_the_array_tasks_of_a_run_share_its_dir(tmp_path):
     assert proc.returncode == 0 and proc.stdout.split() == ["1000", "1001", "1002"], proc.stderr
 
 
+def test_the_summary_of_a_quick_run_says_so(tmp_path):
+    spec = write_spec(tmp_path, grid=QUICK_GRID)
+    quick, full = tmp_path / "quick", tmp_path / "full"
+    assert run_cli("experiment", spec, "--out", quick, "--quick").exit_code == 0
+    assert (quick / "summary.md").read_text().splitlines()[0] == "# tiny (--quick)"
+    assert run_cli("experiment", spec, "--out", full, "--prepare-only").exit_code == 0
+    r = run_cli("experiment", "summarize", full)
+    assert r.exit_code == 0 and "0 of 4 trials" in r.output, r.output
+    assert (full / "summary.md").read_text().splitlines()[0] == "# tiny"
+
+
 def test_table_4_2_quick_killed_and_resumed(tmp_path):
     """The shipped spec end to end: killed mid-run (SIGKILL) and rerun, every trial is there exactly once,
     the finished ones untouched; summary.md and .csv carry the seed's column; the box plot is a PNG."""
@@ -552,6 +563,7 @@ def test_table_4_2_quick_killed_and_resumed(tmp_path):
     assert len(set(keys)) == 6 and sorted(t for _, t in keys) == [0, 0, 1, 1, 2, 2]
     assert all(p.read_bytes() == b for p, b in first.items())
     md = (out / "summary.md").read_text()
+    assert md.startswith("# Seed Table 4.2: motion-model tracker, k x particles x repeat (--quick)\n")
     assert "seed Table 4.2 median/mean (row)" in md
     assert "| 3 | 128 | 1 | 3/3 |" in md and "93.3/92.89 (5)" in md and "98.8/97.71 (5)" in md
     import csv

@@ -144,6 +144,11 @@ def plan_grids(plan: dict) -> list[dict]:
     return plan.get("grids") or [{"name": None, "title": None, "axes": list(plan["axes"])}]
 
 
+def run_title(plan: dict) -> str:
+    """The spec's title, marked "(--quick)" for a run of its [quick] reduction: not the full experiment."""
+    return plan["title"] + (" (--quick)" if plan.get("quick") else "")
+
+
 def grid_rows(rows: list[dict], grid: dict) -> list[dict]:
     if grid["name"] is None:
         return rows
@@ -210,7 +215,7 @@ def summarize(out: str | Path) -> dict:
     name, _ = MEASURES[measure]
     n_done = sum(len(r["trials"]) for r in rows)
     n_all = len(rows) * plan["trials"]
-    md = [f"# {plan['title']}", "",
+    md = [f"# {run_title(plan)}", "",
           f"- spec: `{plan['spec']}`" + (" (--quick)" if plan.get("quick") else ""),
           f"- {len(rows)} cells x {plan['trials']} trials: {n_done} of {n_all} trials finished",
           f"- trial t of every cell runs with seed {plan['seed']} + t; headline: {name}", ""]
@@ -314,7 +319,7 @@ def boxplot(rows: list[dict], axes: list[str], axis: str, measure: str, path: Pa
     top = ax.get_ylim()[1]
     for cx, v in centres:
         ax.text(cx, top, f"{axis}={v}", ha="center", va="bottom", fontsize=8)
-    where = f"{plan['title']}, {grid_title}" if grid_title else plan["title"]
+    where = f"{run_title(plan)}, {grid_title}" if grid_title else run_title(plan)
     ax.set_title(f"{where}: by {axis}", pad=16, fontsize=9)
     fig.tight_layout()
     buf = io.BytesIO()

@@ -532,6 +532,16 @@ def test_the_summary_of_a_quick_run_says_so(tmp_path):
     assert (full / "summary.md").read_text().splitlines()[0] == "# tiny"
 
 
+@pytest.mark.parametrize("grid, said", [("repeat = [1]", "summary.csv\n"), ("repeat = [1, 2]", ", 1 box plot\n"),
+                                        ("repeat = [1, 2]\nparticles = [8, 16]", ", 2 box plots\n")])
+def test_the_summary_counts_its_box_plots(tmp_path, grid, said):
+    out = tmp_path / "out"
+    assert run_cli("experiment", write_spec(tmp_path, grid=grid), "--out", out, "--prepare-only").exit_code == 0
+    r = run_cli("experiment", "summarize", out)
+    assert r.exit_code == 0 and r.output.endswith(said) and r.output.count("box plot") == said.count("box plot"), \
+        r.output
+
+
 def test_table_4_2_quick_killed_and_resumed(tmp_path):
     """The shipped spec end to end: killed mid-run (SIGKILL) and rerun, every trial is there exactly once,
     the finished ones untouched; summary.md and .csv carry the seed's column; the box plot is a PNG."""

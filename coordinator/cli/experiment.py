@@ -90,8 +90,9 @@ def _summarize(out) -> None:
     from coordinator.experiment.summary import summarize
 
     r = summarize(out)
+    n = len(r["plots"])
     click.echo(f"{r['trials']} of {r['expected']} trials -> {r['summary.md']}, {r['summary.csv']}"
-               + (f", {len(r['plots'])} box plots" if r["plots"] else ""))
+               + (f", {n} box plot{'' if n == 1 else 's'}" if n else ""))
 
 
 @experiment.command("summarize")

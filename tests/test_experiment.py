@@ -589,6 +589,63 @@ def test_table_4_2_quick_killed_and_resumed(tmp_path):
     assert "![boxplot-repeat](boxplot-repeat.png)" in md
 
 
+def _running_in_group(pgid: int) -> list[int]:
+    """The processes of process group ``pgid`` that still run (a zombie has ended)."""
+    pids = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except (OSError, IndexError):
+            continue
+        if int(fields[2]) == pgid and fields[0] != "Z":
+            pids.append(int(stat.parent.name))
+    return pids
+
+
+@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="reads /proc")
+@pytest.mark.parametrize("jobs", [1, 2])
+def test_ctrl_c_says_how_many_trials_are_done_and_exits_130(tmp_path, jobs):
+    """Ctrl-C (SIGINT to the command's process group, as a terminal sends it) mid-run: one line with the
+    trials done and how to resume, exit status 130, no traceback, no trial process left, no temporary
+    left; the same command again runs only the rest."""
+    spec = write_spec(tmp_path, text=TINY.format(fixed="", grid="repeat = [1, 2]").replace("trials = 2",
+                                                                                          "trials = 4"))
+    out, tmp = tmp_path / "out", tmp_path / "tmp"
+    tmp.mkdir()
+    env = {**os.environ, "PYTHONPATH": str(ROOT), "TMPDIR": str(tmp)}
+    cmd = [sys.executable, "-m", "coordinator.cli", "experiment", str(spec), "--out", str(out), "--jobs", str(jobs)]
+    proc = subprocess.Popen(cmd, cwd=tmp_path, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                            text=True, start_new_session=True)
+    def finished() -> list[Path]:  # not the temporary a trial's file is written as
+        return [p for p in _trial_files(out) if not p.name.startswith(".")]
+
+    try:
+        deadline = time.monotonic() + 120
+        while not finished() and proc.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.02)
+        assert proc.poll() is None, proc.stderr.read()
+        os.killpg(proc.pid, signal.SIGINT)
+        _, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+    assert proc.returncode == 130, err
+    assert "Traceback" not in err and "Aborted" not in err, err
+    done = len(finished())
+    assert 1 <= done < 8 and len(_trial_files(out)) == done, err
+    assert err.strip().splitlines()[-1] == \
+        f"interrupted: {done} of 8 trials are done in {out}; run the same command again to resume", err
+    deadline = time.monotonic() + 30
+    while _running_in_group(proc.pid) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert not _running_in_group(proc.pid)
+    assert not list(tmp.iterdir())
+    r = run_cli(*cmd[3:])
+    assert r.exit_code == 0 and f"8 trials: {done} finished before, {8 - done} to run" in r.output, r.output
+    assert len(_trial_files(out)) == 8
+
+
 # spec: cells, seed table, cells of --quick
 SHIPPED = {"table_4_2.toml": (64, "4.2", 2), "table_4_3.toml": (124, "4.3", 2),
            "figure_4_4_4_5.toml": (48, None, 3), "figure_4_6_to_4_8.toml": (80, None, 2),

@@ -1,6 +1,9 @@
 """``phalanx experiment SPEC --out DIR`` and ``phalanx experiment summarize DIR``: the seed's experiments."""
 from __future__ import annotations
 
+import sys
+from typing import NoReturn
+
 import click
 
 from coordinator.cli.base import echo_err, friendly
@@ -71,19 +74,31 @@ def run(spec, out_dir, quick, jobs, device, chunk, prepare_only, count, keep_tra
         check_out(s, out)
         click.echo(len(s.trial_list()))
         return
-    if prepare_only:
-        from coordinator.experiment.run import prepare
+    from coordinator.experiment.run import prepare, run_experiment
 
-        prepare(s, out, log=echo_err)
-        click.echo(f"prepared {out}: {len(s.cells())} cells x {s.trials} trials")
-        return
-    from coordinator.experiment.run import run_experiment
-
-    res = run_experiment(s, out, jobs=jobs, device=device, chunk=part, keep_tracks=keep_tracks, log=echo_err)
-    if part is None:
-        _summarize(out)
+    try:
+        if prepare_only:
+            prepare(s, out, log=echo_err)
+            click.echo(f"prepared {out}: {len(s.cells())} cells x {s.trials} trials")
+            return
+        res = run_experiment(s, out, jobs=jobs, device=device, chunk=part, keep_tracks=keep_tracks, log=echo_err)
+        if part is None:
+            _summarize(out)
+    except KeyboardInterrupt:
+        _interrupted(s, out, part)
     if res["failed"]:
         raise click.ClickException(f"{res['failed']} trials failed (rerun to retry them): {res['errors'][0]}")
+
+
+def _interrupted(spec, out, part) -> NoReturn:
+    """Ctrl-C: say what is done and how to go on, and exit 130 (128 + SIGINT), as shells do."""
+    from coordinator.experiment.run import trials_done
+
+    done, total = trials_done(spec, out, part)
+    where = f" of chunk {part[0]}/{part[1]}" if part else ""
+    echo_err(f"interrupted: {done} of {total} trials{where} are done in {out}; "
+             "run the same command again to resume")
+    sys.exit(130)
 
 
 def _summarize(out) -> None:

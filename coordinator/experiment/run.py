@@ -22,6 +22,7 @@ import math
 import multiprocessing
 import os
 import platform
+import signal
 import socket
 import subprocess
 import tempfile
@@ -419,6 +420,31 @@ def _json_default(v):
     raise TypeError(f"not JSON: {type(v).__name__}")
 
 
+class _Ended(SystemExit):
+    """SIGTERM in a pool process (``_end_pool``): the trial under way unwinds, leaving no temporary."""
+
+
+def _pool_process_signals() -> None:
+    """A pool process leaves Ctrl-C to the main process, which ends the pool; SIGTERM ends it."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+    def end(signum, _frame):
+        raise _Ended(128 + signum)
+
+    signal.signal(signal.SIGTERM, end)
+
+
+def _end_pool(pool: ProcessPoolExecutor) -> None:
+    """Stop a pool at once: no further trial starts, and the trials under way end unwritten, as in a
+    killed run (a trial's file is written only when it ends)."""
+    processes = list((getattr(pool, "_processes", None) or {}).values())
+    pool.shutdown(wait=False, cancel_futures=True)
+    for p in processes:
+        p.terminate()
+    for p in processes:
+        p.join(30)
+
+
 def trial_done(p: Path) -> bool:
     try:
         return json.loads(p.read_text()).get("format") == TRIAL_FORMAT
@@ -432,12 +458,15 @@ def _pool_trial(spec_path: str, quick: bool, out: str, cell_id: str, t: int, dev
 
     from coordinator.experiment.spec import load_spec
 
-    configure_warp(False)
-    spec = _SPECS.get((spec_path, quick))
-    if spec is None:
-        spec = _SPECS[(spec_path, quick)] = load_spec(spec_path, quick)
-    cell = next(c for c in spec.cells() if c.id == cell_id)
-    r = run_trial(spec, Path(out), cell, t, device, keep)
+    try:
+        configure_warp(False)
+        spec = _SPECS.get((spec_path, quick))
+        if spec is None:
+            spec = _SPECS[(spec_path, quick)] = load_spec(spec_path, quick)
+        cell = next(c for c in spec.cells() if c.id == cell_id)
+        r = run_trial(spec, Path(out), cell, t, device, keep)
+    except _Ended as e:
+        os._exit(e.code)  # not back to the pool's loop, which would start the next trial
     return cell_id, t, r["seconds"]
 
 
@@ -450,6 +479,12 @@ def chunk_of(trials: list, chunk: tuple[int, int] | None) -> list:
         return trials
     i, n = chunk
     return [x for j, x in enumerate(trials) if j % n == i]
+
+
+def trials_done(spec: Spec, out: Path, chunk: tuple[int, int] | None = None) -> tuple[int, int]:
+    """How many trials of ``spec`` (of ``chunk``) have their files in ``out``, and of how many."""
+    mine = chunk_of(spec.trial_list(), chunk)
+    return sum(trial_done(trial_path(Path(out), c, t)) for c, t in mine), len(mine)
 
 
 def run_experiment(spec: Spec, out: str | Path, jobs: int = 1, device: str = "cpu",
@@ -487,7 +522,8 @@ def run_experiment(spec: Spec, out: str | Path, jobs: int = 1, device: str = "cp
             progress(c.id, t, r["seconds"])
     else:
         ctx = multiprocessing.get_context("spawn")
-        with ProcessPoolExecutor(min(jobs, len(todo)), mp_context=ctx) as pool:
+        pool = ProcessPoolExecutor(min(jobs, len(todo)), mp_context=ctx, initializer=_pool_process_signals)
+        try:
             futures = {pool.submit(_pool_trial, str(spec.path), spec.quick, str(out), c.id, t, device,
                                    keep_tracks): (c.id, t) for c, t in todo}
             pending = set(futures)
@@ -500,6 +536,10 @@ def run_experiment(spec: Spec, out: str | Path, jobs: int = 1, device: str = "cp
                     except Exception as e:  # noqa: BLE001 - one failed trial must not stop the others
                         errors.append(f"{cid} trial {t}: {e}")
                         log(f"{cid} trial {t} failed: {e}")
+        except BaseException:  # Ctrl-C: the pool's processes leave it to this one
+            _end_pool(pool)
+            raise
+        pool.shutdown()
     elapsed = time.perf_counter() - t0
     if todo:
         log(f"ran {len(todo) - len(errors)} trials in {elapsed:.1f} s"

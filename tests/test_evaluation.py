@@ -268,3 +268,26 @@ def test_evaluate_refuses_tracks_of_another_take(tmp_path):
     assert r.exit_code == 0 and f"frames tracked: {len(take['frames'])}" in r.output, r.output
     r = run("evaluate", take["tracks"], twin)  # no take recorded
     assert r.exit_code == 0 and f"frames tracked: {len(take['frames'])}" in r.output, r.output
+
+
+def test_evaluate_says_its_units_and_what_it_did_not_score(tmp_path):
+    """The keypoint error in the sequence's units; without a classifier or a
+    truth.npz, a line each saying that score was left out."""
+    from common.sequence import Sequence
+    from export_tools import make_take, run
+
+    take = make_take(tmp_path)
+    seq = take["seq"]
+    units = Sequence.open(seq).info.units
+    assert units == "cm"
+    r = run("evaluate", take["tracks"], seq)
+    assert r.exit_code == 0, r.output
+    assert "RMS keypoint error: " in r.output and r.output.split("RMS keypoint error: ")[1].split("\n")[0].endswith(
+        " cm")
+    assert "gesture accuracy: not scored (no --classifier)" in r.output
+    assert "keypoint errors: not scored" not in r.output
+    (seq / "truth.npz").unlink()
+    r = run("evaluate", take["tracks"], seq)
+    assert r.exit_code == 0, r.output
+    assert f"keypoint errors: not scored ({seq} has no truth.npz)" in r.output
+    assert "RMS keypoint error" not in r.output

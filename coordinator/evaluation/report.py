@@ -25,6 +25,8 @@ def evaluate_files(tracks_path: str, seq_dir: str, classifier_path: str | None =
     report["tracks"] = str(tracks_path)
     report["sequence"] = str(seq_dir)
     report["complete"] = bool(tracks.complete)
+    report["units"] = seq.info.units  # of the keypoint errors (None: the sequence does not say)
+    report["truth_file"] = truth is not None
     report["mean_ess"] = float(np.nanmean(tracks.ess)) if len(tracks) else None
     report["mean_chamfer"] = float(np.nanmean(tracks.chamfer)) if len(tracks) else None
     return report
@@ -39,7 +41,11 @@ def format_report(report: dict) -> str:
     cls = report.get("classification")
     if cls:
         lines.append(f"gesture accuracy: {_pct(cls.get('accuracy'))} of {cls.get('n_labelled')} labelled frames")
+    elif "units" in report:  # from evaluate_files
+        lines.append("gesture accuracy: not scored (no --classifier)")
     tr = report.get("truth")
+    if not tr and report.get("truth_file") is False:
+        lines.append(f"keypoint errors: not scored ({report.get('sequence', 'the sequence')} has no truth.npz)")
     if tr:
         d = np.asarray([np.nan if v is None else v for v in tr.get("max_keypoint_distance", [])], dtype=float)
         if d.size:
@@ -48,9 +54,9 @@ def format_report(report: dict) -> str:
         lines.append(f"frames under {report['threshold']:g}: {_pct(tr.get('share_under_threshold'))}")
         rk, rj = tr.get("rms_keypoint_error"), tr.get("rms_joint_error")
         if rk is not None:
-            lines.append(f"RMS keypoint error: {rk:.2f} units")
+            lines.append(f"RMS keypoint error: {rk:.2f} {report.get('units') or 'world units'}")
         if rj is not None:
-            lines.append(f"RMS joint error: {rj:.2f}")
+            lines.append(f"RMS joint error: {rj:.2f} (degrees and world units together, as the seed's)")
     if report.get("mean_ess") is not None:
         lines.append(f"mean ESS {report['mean_ess']:.1f}, mean chamfer of the estimate {report['mean_chamfer']:.2f}")
     return "\n".join(lines)

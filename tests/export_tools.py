@@ -69,3 +69,15 @@ def one_line_error(r, code=1) -> str:
     assert len(lines) == 1 or code == 2, r.output  # click's usage errors have a usage line above
     assert lines and lines[-1].startswith("Error:"), r.output
     return lines[-1]
+
+
+def interrupted_copy(whole, out, keep: int) -> None:
+    """Write ``out``: the tracks file ``whole`` as a run interrupted after its first
+    ``keep`` frames leaves it (those frames, ``complete`` false)."""
+    with np.load(whole, allow_pickle=False) as z:
+        a = {k: z[k] for k in z.files}
+    for k in ("frames", "poses", "keypoints3d", "chamfer", "ess", "cameras_used"):
+        a[k] = a[k][:keep]
+    a["complete"] = np.array(False)
+    with open(out, "wb") as f:
+        np.savez(f, **a)

@@ -442,14 +442,10 @@ def test_track_names_a_missing_image_before_it_tracks(workdir, tmp_path):
     # refused and left as it was, one stopped after it goes on
     whole = tmp_path / "whole.npz"
     assert run("track", workdir / "test", "--out", whole, *args).exit_code == 0
+    from export_tools import interrupted_copy
+
     for done, refused in ((20, True), (31, False)):
-        with np.load(whole, allow_pickle=False) as z:
-            a = {k: z[k] for k in z.files}
-        for k in ("frames", "poses", "keypoints3d", "chamfer", "ess", "cameras_used"):
-            a[k] = a[k][:done]
-        a["complete"] = np.array(False)
-        with open(out, "wb") as f:
-            np.savez(f, **a)
+        interrupted_copy(whole, out, done)
         before = out.read_bytes()
         r = run("track", seq, "--out", out, *args, "--resume")
         if refused:

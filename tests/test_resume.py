@@ -17,6 +17,7 @@ from common.tracks import load_tracks
 from coordinator.cli import main as cli
 from coordinator.synthesis.synth import SynthSettings, synthesize
 from coordinator.track import TrackSettings, run_track
+from export_tools import interrupted_copy
 from service_helpers import free_port, sigint_default
 
 ARGS = ["--model", "constrained", "--particles", "64", "--repeat", "3", "--init", "truth", "--seed", "3"]
@@ -192,13 +193,7 @@ SHORT = [*ARGS, "--max-frames", "8"]
 
 def _interrupted(whole, out, keep: int):
     """``whole`` as a run interrupted after its first ``keep`` frames leaves it."""
-    with np.load(whole, allow_pickle=False) as z:
-        a = {k: z[k] for k in z.files}
-    for k in ("frames", "poses", "keypoints3d", "chamfer", "ess", "cameras_used"):
-        a[k] = a[k][:keep]
-    a["complete"] = np.array(False)
-    with open(out, "wb") as f:
-        np.savez(f, **a)
+    interrupted_copy(whole, out, keep)
     return load_tracks(out)
 
 

@@ -19,6 +19,7 @@ from coordinator.cli import main
 from coordinator.experiment.run import chunk_of, make_hand, track_settings
 from coordinator.experiment.spec import load_spec
 from coordinator.experiment.summary import seed_tables, seed_value
+from service_helpers import sigint_default
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -614,8 +615,11 @@ def test_ctrl_c_says_how_many_trials_are_done_and_exits_130(tmp_path, jobs):
     tmp.mkdir()
     env = {**os.environ, "PYTHONPATH": str(ROOT), "TMPDIR": str(tmp)}
     cmd = [sys.executable, "-m", "coordinator.cli", "experiment", str(spec), "--out", str(out), "--jobs", str(jobs)]
+    # SIGINT at its default in the child: a background job of a non-interactive shell starts
+    # with it ignored, and so would the run (service_helpers.sigint_default)
     proc = subprocess.Popen(cmd, cwd=tmp_path, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
-                            text=True, start_new_session=True)
+                            text=True, start_new_session=True, preexec_fn=sigint_default)
+
     def finished() -> list[Path]:  # not the temporary a trial's file is written as
         return [p for p in _trial_files(out) if not p.name.startswith(".")]
 

@@ -463,7 +463,7 @@ def load_npz(path: str | os.PathLike[str], keys: Iterable[str],
     """Load ``keys`` from an ``.npz`` without unpickling, and those of ``optional``
     that it holds; FormatError names the bad key.  ``kind``: what the file should
     be (a ``common.file_kinds.describe_npz`` text): an archive of another kind
-    phalanx writes, lacking a key, is refused naming what it is instead."""
+    phalanx writes is refused naming what it is (not a key it lacks)."""
     p = Path(path)
     try:
         npz = np.load(p, allow_pickle=False)
@@ -475,12 +475,12 @@ def load_npz(path: str | os.PathLike[str], keys: Iterable[str],
         raise FormatError(p, None, "expected an .npz archive, found a single .npy array")
     out: dict[str, np.ndarray] = {}
     with npz:
+        other = _other_kind(npz, kind)
+        if other is not None:
+            raise FormatError(p, None, f"{other}, not {kind}")
         wanted = list(keys) + [k for k in optional if k in npz.files]
         for key in wanted:
             if key not in npz.files:
-                other = _other_kind(npz, kind)
-                if other is not None:
-                    raise FormatError(p, None, f"{other}, not {kind}")
                 raise FormatError(p, key, "missing")
             try:
                 out[key] = npz[key]

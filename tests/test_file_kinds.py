@@ -62,7 +62,7 @@ def test_a_segmenter_reader_names_what_it_was_given(files, given):
         SkinSegmenter.load(files[given])
 
 
-@pytest.mark.parametrize("given", ["motion", "classifier", "segmenter"])
+@pytest.mark.parametrize("given", ["motion", "classifier", "segmenter", "tracks"])
 def test_a_truth_reader_names_what_it_was_given(files, given):
     from common.sequence import Truth
 

@@ -38,11 +38,15 @@ def describe_npz(names: Iterable[str], kind: str | None = None) -> str | None:
     return None
 
 
-def wrong_kind(fields: dict, expected: str) -> str | None:
-    """What the archive ``fields`` (name -> array) is when it is a known kind other
-    than ``expected`` (a ``describe_npz`` text); None when it is that kind or unknown."""
-    kind = fields.get("kind")
-    text = str(kind[()]) if kind is not None and getattr(kind, "shape", None) == () else None
+def wrong_kind(fields, expected: str) -> str | None:
+    """What the archive ``fields`` (name -> array: a dict, or an open ``np.load``
+    archive) is when it is a known kind other than ``expected`` (a ``describe_npz``
+    text); None when it is that kind or unknown."""
+    try:
+        value = fields["kind"] if "kind" in fields else None
+        text = str(value[()]) if value is not None and value.shape == () and value.dtype.kind == "U" else None
+    except Exception:  # an unreadable kind array tells nothing
+        text = None
     found = describe_npz(fields, text)
     return found if found is not None and found != expected else None
 

@@ -42,7 +42,7 @@ import tomli_w
 
 from .atomic import atomic_path, atomic_write_bytes, npz_bytes, read_toml
 from .errors import FormatError
-from .file_kinds import TRUTH, describe_npz
+from .file_kinds import TRUTH, wrong_kind
 from .pose import DOF_NAMES, KEYPOINT_NAMES, NUM_DOF, NUM_KEYPOINTS
 
 SEQUENCE_FILE = "sequence.toml"
@@ -475,7 +475,7 @@ def load_npz(path: str | os.PathLike[str], keys: Iterable[str],
         raise FormatError(p, None, "expected an .npz archive, found a single .npy array")
     out: dict[str, np.ndarray] = {}
     with npz:
-        other = _other_kind(npz, kind)
+        other = None if kind is None else wrong_kind(npz, kind)
         if other is not None:
             raise FormatError(p, None, f"{other}, not {kind}")
         wanted = list(keys) + [k for k in optional if k in npz.files]
@@ -489,19 +489,6 @@ def load_npz(path: str | os.PathLike[str], keys: Iterable[str],
             except Exception as e:
                 raise FormatError(p, key, f"corrupt: {e}") from None
     return out
-
-
-def _other_kind(npz, expected: str | None) -> str | None:
-    """What the open archive ``npz`` is, where that is a kind other than ``expected``."""
-    if expected is None:
-        return None
-    try:
-        value = npz["kind"] if "kind" in npz.files else None
-        kind = str(value[()]) if value is not None and value.shape == () and value.dtype.kind == "U" else None
-    except Exception:  # an unreadable kind array tells nothing
-        kind = None
-    found = describe_npz(npz.files, kind)
-    return found if found is not None and found != expected else None
 
 
 def check_array(

@@ -24,6 +24,11 @@ class Terminated(SystemExit):
         self.signum = int(signum)
 
 
+def raise_terminated(signum, _frame) -> None:
+    """A signal handler: raise ``Terminated`` for ``signum``."""
+    raise Terminated(signum)
+
+
 @contextmanager
 def terminate_as_exit():
     """SIGTERM raises ``Terminated`` in the main thread while in the block (off the
@@ -32,10 +37,7 @@ def terminate_as_exit():
         yield
         return
 
-    def handler(signum, _frame):
-        raise Terminated(signum)
-
-    previous = signal.signal(signal.SIGTERM, handler)
+    previous = signal.signal(signal.SIGTERM, raise_terminated)
     try:
         yield
     finally:

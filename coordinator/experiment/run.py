@@ -420,18 +420,13 @@ def _json_default(v):
     raise TypeError(f"not JSON: {type(v).__name__}")
 
 
-class _Ended(SystemExit):
-    """SIGTERM in a pool process (``_end_pool``): the trial under way unwinds, leaving no temporary."""
-
-
 def _pool_process_signals() -> None:
-    """A pool process leaves Ctrl-C to the main process, which ends the pool; SIGTERM ends it."""
+    """A pool process leaves Ctrl-C to the main process, which ends the pool; SIGTERM (``_end_pool``)
+    raises ``Terminated``, so that the trial under way unwinds, leaving no temporary."""
+    from coordinator.interrupt import raise_terminated
+
     signal.signal(signal.SIGINT, signal.SIG_IGN)
-
-    def end(signum, _frame):
-        raise _Ended(128 + signum)
-
-    signal.signal(signal.SIGTERM, end)
+    signal.signal(signal.SIGTERM, raise_terminated)
 
 
 def _end_pool(pool: ProcessPoolExecutor) -> None:
@@ -457,6 +452,7 @@ def _pool_trial(spec_path: str, quick: bool, out: str, cell_id: str, t: int, dev
     from common.warp_setup import configure_warp
 
     from coordinator.experiment.spec import load_spec
+    from coordinator.interrupt import Terminated
 
     try:
         configure_warp(False)
@@ -465,7 +461,7 @@ def _pool_trial(spec_path: str, quick: bool, out: str, cell_id: str, t: int, dev
             spec = _SPECS[(spec_path, quick)] = load_spec(spec_path, quick)
         cell = next(c for c in spec.cells() if c.id == cell_id)
         r = run_trial(spec, Path(out), cell, t, device, keep)
-    except _Ended as e:
+    except Terminated as e:
         os._exit(e.code)  # not back to the pool's loop, which would start the next trial
     return cell_id, t, r["seconds"]
 

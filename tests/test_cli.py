@@ -252,6 +252,8 @@ def test_config_file_sets_defaults(workdir, tmp_path):
     ("particles = 8\n", "the top level: 'particles' is not a table"),
     ("[train.motoin]\nk = 3\n", "[train.motoin]: no such command; [train] has classifier, motion, segmenter"),
     ("[train]\nk = 3\n", "[train]: 'k' is not a table"),
+    # a flag's --no- form would set the flag's opposite: not a key
+    ("[pipeline]\nno-fit-shape = true\n", "[pipeline]: no option 'no-fit-shape' (did you mean 'fit-shape'?)"),
 ])
 def test_a_config_key_no_command_reads_is_refused_naming_it(workdir, tmp_path, text, message):
     cfg = tmp_path / "defaults.toml"

@@ -58,12 +58,13 @@ def _load_config(ctx: click.Context, _param, value):
 def _config_defaults(ctx: click.Context, command: click.Command, table: dict, path: str, where: list[str]) -> dict:
     """A --config file's table for ``command`` as click's default map (keys its
     parameters' names), every table a (sub)command and every key one of its
-    options (by name, ``--out`` as ``out``, or as its parameter's name): a
+    options (by name, ``--out`` as ``out``, or as its parameter's name; a flag's
+    ``--no-`` form is not a key, its value being the flag's opposite): a
     misspelt key must not be a default silently left unused."""
     here = f"[{'.'.join(where)}]" if where else "the top level"
-    out = {}
-    for key, value in table.items():
-        if isinstance(command, click.Group):
+    if isinstance(command, click.Group):
+        out = {}
+        for key, value in table.items():
             if not isinstance(value, dict):
                 raise click.BadParameter(f"{path}: {here}: {key!r} is not a table; settings go in a table named for "
                                          "their command, e.g. [track] particles = 512")
@@ -72,15 +73,14 @@ def _config_defaults(ctx: click.Context, command: click.Command, table: dict, pa
                 raise click.BadParameter(f"{path}: [{'.'.join([*where, key])}]: no such command; "
                                          f"{here} has {', '.join(sorted(command.list_commands(ctx)))}")
             out[key] = _config_defaults(ctx, sub, value, path, [*where, key])
-            continue
-        names = {}
-        for p in command.params:
-            if p.name is None or p.expose_value is False:
-                continue
+        return out
+    names = {}  # a key, - as _, -> its parameter's name
+    for p in command.params:
+        if p.name is not None and p.expose_value is not False:
             names[p.name] = p.name
-            for opt in (*p.opts, *getattr(p, "secondary_opts", ())):
-                if opt.startswith("--"):
-                    names[opt[2:].replace("-", "_")] = p.name
+            names.update((o[2:].replace("-", "_"), p.name) for o in p.opts if o.startswith("--"))
+    out = {}
+    for key, value in table.items():
         name = names.get(key.replace("-", "_"))
         if name is None:
             import difflib

@@ -13,7 +13,7 @@ from common.tracks import TracksWriter, load_tracks
 from coordinator.evaluation.metrics import GestureClassifier, labelled_poses
 from coordinator.filter.dynamics import MotionModel
 from coordinator.synthesis.synth import SynthSettings, synthesize
-from common.sequence import Sequence
+from common.sequence import Sequence, Truth
 
 
 @pytest.fixture(scope="module")
@@ -38,36 +38,17 @@ WHAT = {"motion": "a motion model", "classifier": "a gesture classifier", "track
         "truth": "a ground-truth file", "segmenter": "a segmenter"}
 
 
-@pytest.mark.parametrize("given", ["classifier", "tracks", "truth", "segmenter"])
-def test_a_motion_model_reader_names_what_it_was_given(files, given):
-    with pytest.raises(ValueError, match=rf"{files[given]}: {WHAT[given]} .*, not a motion model"):
-        MotionModel.load(files[given])
+# each reader, the kind it reads, and the error it raises
+READERS = {"motion": (MotionModel.load, ValueError), "classifier": (GestureClassifier.load, ValueError),
+           "tracks": (load_tracks, FormatError), "segmenter": (SkinSegmenter.load, FormatError),
+           "truth": (Truth.from_npz, FormatError)}
 
 
-@pytest.mark.parametrize("given", ["motion", "tracks", "truth", "segmenter"])
-def test_a_classifier_reader_names_what_it_was_given(files, given):
-    with pytest.raises(ValueError, match=rf"{files[given]}: {WHAT[given]} .*, not a gesture classifier"):
-        GestureClassifier.load(files[given])
-
-
-@pytest.mark.parametrize("given", ["motion", "classifier", "truth", "segmenter"])
-def test_a_tracks_reader_names_what_it_was_given(files, given):
-    with pytest.raises(FormatError, match=rf"{files[given]}: {WHAT[given]} .*, not a tracks file"):
-        load_tracks(files[given])
-
-
-@pytest.mark.parametrize("given", ["motion", "classifier", "tracks", "truth"])
-def test_a_segmenter_reader_names_what_it_was_given(files, given):
-    with pytest.raises(FormatError, match=rf"{files[given]}: {WHAT[given]} .*, not a segmenter"):
-        SkinSegmenter.load(files[given])
-
-
-@pytest.mark.parametrize("given", ["motion", "classifier", "segmenter", "tracks"])
-def test_a_truth_reader_names_what_it_was_given(files, given):
-    from common.sequence import Truth
-
-    with pytest.raises(FormatError, match=rf"{files[given]}: {WHAT[given]} .*, not a ground-truth file"):
-        Truth.from_npz(files[given])
+@pytest.mark.parametrize("reader, given", [(r, g) for r in READERS for g in WHAT if g != r])
+def test_a_reader_names_what_it_was_given(files, reader, given):
+    load, error = READERS[reader]
+    with pytest.raises(error, match=rf"{files[given]}: {WHAT[given]} .*, not {WHAT[reader]}"):
+        load(files[given])
 
 
 def test_each_reader_still_reads_its_own_kind(files):

@@ -650,6 +650,32 @@ def test_ctrl_c_says_how_many_trials_are_done_and_exits_130(tmp_path, jobs):
     assert len(_trial_files(out)) == 8
 
 
+def test_an_interrupt_in_a_trials_own_cleanup_leaves_no_temporary(tmp_path, monkeypatch):
+    """Ctrl-C landing as a trial's tracks folder is being removed (before, in the real run, a
+    rare race the test above met): the run still leaves no temporary."""
+    import tempfile
+
+    from coordinator.experiment import run as run_module
+    from coordinator.experiment.run import run_experiment
+
+    tmp = tmp_path / "tmp"
+    tmp.mkdir()
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp))
+    real, calls = run_module._remove_temporary, []
+
+    def interrupted(d):
+        calls.append(d)
+        if len(calls) == 1:
+            raise KeyboardInterrupt
+        real(d)
+
+    monkeypatch.setattr(run_module, "_remove_temporary", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        run_experiment(load_spec(write_spec(tmp_path)), tmp_path / "out", log=lambda _m: None)
+    assert calls and calls[0].parent == tmp and calls[0].name.startswith("phalanx-trial-")
+    assert not list(tmp.iterdir())
+
+
 # spec: cells, seed table, cells of --quick
 SHIPPED = {"table_4_2.toml": (64, "4.2", 2), "table_4_3.toml": (124, "4.3", 2),
            "figure_4_4_4_5.toml": (48, None, 3), "figure_4_6_to_4_8.toml": (80, None, 2),

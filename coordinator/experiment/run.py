@@ -22,11 +22,13 @@ import math
 import multiprocessing
 import os
 import platform
+import shutil
 import signal
 import socket
 import subprocess
 import tempfile
 import time
+import uuid
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from datetime import datetime, timezone
 from pathlib import Path
@@ -343,6 +345,30 @@ def track_settings(spec: Spec, out: Path, cell: Cell, t: int, device: str):
                          max_frames=s["max_frames"], wrist_cut=s["wrist_cut"], refine=s["refine"])
 
 
+_TEMPORARIES: set[Path] = set()
+
+
+def _trial_temporary() -> Path:
+    """A new private folder for a trial's tracks file, known to ``remove_temporaries`` before it
+    exists, so that an interrupt at any point leaves none behind."""
+    d = Path(tempfile.gettempdir()) / f"phalanx-trial-{uuid.uuid4().hex}"
+    _TEMPORARIES.add(d)
+    d.mkdir(mode=0o700)
+    return d
+
+
+def _remove_temporary(d: Path) -> None:
+    shutil.rmtree(d, ignore_errors=True)
+    _TEMPORARIES.discard(d)
+
+
+def remove_temporaries() -> None:
+    """Remove this process's trial folders (an interrupt may have come before a trial's own
+    cleanup, or in the middle of it)."""
+    for d in list(_TEMPORARIES):
+        _remove_temporary(d)
+
+
 def run_trial(spec: Spec, out: Path, cell: Cell, t: int, device: str = "cpu", keep_tracks: bool = False) -> dict:
     """Track one trial, evaluate it and write its JSON; returns the record."""
     import numpy as np
@@ -361,14 +387,14 @@ def run_trial(spec: Spec, out: Path, cell: Cell, t: int, device: str = "cpu", ke
         tracks.parent.mkdir(parents=True, exist_ok=True)
         tmpdir = None
     else:
-        tmpdir = tempfile.TemporaryDirectory(prefix="phalanx-trial-")
-        tracks = Path(tmpdir.name) / "tracks.npz"
+        tmpdir = _trial_temporary()
+        tracks = tmpdir / "tracks.npz"
     try:
         summary = run_track(seq, tracks, settings, progress=False, log=lambda _m: None)
         report = evaluate_files(str(tracks), str(seq), str(clf) if clf else None, spec.threshold)
     finally:
         if tmpdir is not None:
-            tmpdir.cleanup()
+            _remove_temporary(tmpdir)
     cls = report.get("classification") or {}
     tr = report.get("truth") or {}
     dist = np.asarray([np.nan if v is None else v for v in (tr.get("max_keypoint_distance") or [])], dtype=float)
@@ -462,6 +488,7 @@ def _pool_trial(spec_path: str, quick: bool, out: str, cell_id: str, t: int, dev
         cell = next(c for c in spec.cells() if c.id == cell_id)
         r = run_trial(spec, Path(out), cell, t, device, keep)
     except Terminated as e:
+        remove_temporaries()
         os._exit(e.code)  # not back to the pool's loop, which would start the next trial
     return cell_id, t, r["seconds"]
 
@@ -508,14 +535,17 @@ def run_experiment(spec: Spec, out: str | Path, jobs: int = 1, device: str = "cp
         log(f"[{done}/{len(todo)}] {cell_id} trial {t}: {seconds:.1f} s")
 
     if jobs <= 1 or len(todo) <= 1:
-        for c, t in todo:
-            try:
-                r = run_trial(spec, out, c, t, device, keep_tracks)
-            except (ValueError, RuntimeError, OSError) as e:
-                errors.append(f"{c.id} trial {t}: {e}")
-                log(f"{c.id} trial {t} failed: {e}")
-                continue
-            progress(c.id, t, r["seconds"])
+        try:
+            for c, t in todo:
+                try:
+                    r = run_trial(spec, out, c, t, device, keep_tracks)
+                except (ValueError, RuntimeError, OSError) as e:
+                    errors.append(f"{c.id} trial {t}: {e}")
+                    log(f"{c.id} trial {t} failed: {e}")
+                    continue
+                progress(c.id, t, r["seconds"])
+        finally:
+            remove_temporaries()
     else:
         ctx = multiprocessing.get_context("spawn")
         pool = ProcessPoolExecutor(min(jobs, len(todo)), mp_context=ctx, initializer=_pool_process_signals)

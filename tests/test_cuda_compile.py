@@ -2,17 +2,20 @@
 Warp's NVRTC builds it without a GPU, so a kernel that only the GPU path
 compiles (the block kernels, their tile operations) fails here instead of on
 the GPU machine.  ``deploy/gpu/cubin_sizes.py`` compiles each kernel (a
-layout's, with its CUDA defaults) or module in a process of its own, which keeps the compile's module settings out of the
-other tests; the processes start when the run's tests are known
-(``conftest.py``) and run beside the other tests."""
+layout's, with its CUDA defaults) or module in a process of its own, which
+keeps the compile's module settings out of the other tests."""
 from __future__ import annotations
 
 import json
+import subprocess
+import sys
+from pathlib import Path
 
 import pytest
 import warp as wp
-from conftest import start_sm90_compile
 from gpu_tools import load
+
+ROOT = Path(__file__).resolve().parents[1]
 
 
 def nvrtc_archs() -> tuple:
@@ -33,12 +36,10 @@ def nvrtc_archs() -> tuple:
                                    "sat_columns_kernel")),
 ])
 def test_worker_kernels_compile_for_sm90(target: str, kernels: tuple[str, ...]) -> None:
-    # started when the run's tests were known (conftest.py), on a core the tests leave idle
-    proc, err = start_sm90_compile(target)
-    stdout, _ = proc.communicate(timeout=600)
-    err.seek(0)
-    assert proc.returncode == 0, err.read()[-4000:]
-    sizes = json.loads(stdout.strip().splitlines()[-1])
+    r = subprocess.run([sys.executable, str(ROOT / "deploy" / "gpu" / "cubin_sizes.py"), *target.split(), "--json"],
+                       cwd=ROOT, capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr[-4000:]
+    sizes = json.loads(r.stdout.strip().splitlines()[-1])
     for kernel in kernels:
         (size,) = [v for k, v in sizes.items() if k.startswith(kernel + "_")]
         assert size > 0, kernel

@@ -553,7 +553,9 @@ def test_table_4_2_quick_killed_and_resumed(tmp_path):
     proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     try:
         deadline = time.monotonic() + 120
-        while not _trial_files(out) and proc.poll() is None and time.monotonic() < deadline:
+        # a finished trial's file, not the temporary it is written as
+        while not [p for p in _trial_files(out) if not p.name.startswith(".")] and proc.poll() is None \
+                and time.monotonic() < deadline:
             time.sleep(0.1)
         assert proc.poll() is None, proc.stderr.read().decode()
         proc.send_signal(signal.SIGKILL)
@@ -563,7 +565,8 @@ def test_table_4_2_quick_killed_and_resumed(tmp_path):
             proc.kill()
             proc.wait()
         proc.stderr.close()
-    first = {p: p.read_bytes() for p in _trial_files(out)}
+    # a trial's file killed while it was written is a hidden temporary, not a finished trial
+    first = {p: p.read_bytes() for p in _trial_files(out) if not p.name.startswith(".")}
     assert 1 <= len(first) < 6
     r = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr

@@ -211,16 +211,18 @@ def test_a_busy_worker_that_beats_is_kept_and_a_stopped_one_lost(seq):
     ref.set_frame(3, sq.read_silhouettes(3))
     expected = ref.evaluate(poses)
     # a heartbeat timeout of 0.5 s (a PING every 0.125 s), and a request of about
-    # 1 s a camera on this machine, whatever its speed or load: twice that timeout,
-    # timed here on the reference's own kernel (a request holds at most 65,536
-    # poses: an idle machine draws 1.6 s out of no fewer than some 77,000)
+    # 1.5 s a camera on this machine, whatever its speed or load: three times that
+    # timeout, timed here on the reference's own kernel (a request holds at most
+    # 65,536 poses: an idle machine draws 1.6 s out of no fewer than some 77,000);
+    # twice was not enough when the load fell between the timing and a request
+    # (0.48 s seen, a machine twice as fast as when timed)
     s = RemoteSettings(deadline_s=0.3, adaptive_min_s=0.3, adaptive_factor=3.0, heartbeat_s=0.125,
                        heartbeat_timeout_s=0.5)
     trial = np.repeat(poses, 100, axis=0)
     t0 = time.perf_counter()
     ref.evaluate(trial)
     per_pose_camera = (time.perf_counter() - t0) / (len(trial) * len(cams))
-    copies = min(int(np.ceil(2 * s.heartbeat_timeout_s / per_pose_camera / len(poses))), (1 << 16) // len(poses) - 1)
+    copies = min(int(np.ceil(3 * s.heartbeat_timeout_s / per_pose_camera / len(poses))), (1 << 16) // len(poses) - 1)
     big = np.concatenate([poses, np.repeat(poses, copies, axis=0)])
     log = TimedLog()
     with RemoteEvaluator("tcp://127.0.0.1:*", shape, cams, settings=s, log=log) as ev:

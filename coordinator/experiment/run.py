@@ -457,13 +457,20 @@ def _pool_process_signals() -> None:
 
 def _end_pool(pool: ProcessPoolExecutor) -> None:
     """Stop a pool at once: no further trial starts, and the trials under way end unwritten, as in a
-    killed run (a trial's file is written only when it ends)."""
+    killed run (a trial's file is written only when it ends).
+
+    The pool's manager thread is waited for too: until it has closed its wake-up pipe, the
+    interpreter's exit hook for process pools writes to that pipe unlocked, and may find it closed
+    under it ("Exception ignored ... Bad file descriptor" after the interrupted line)."""
     processes = list((getattr(pool, "_processes", None) or {}).values())
+    manager = getattr(pool, "_executor_manager_thread", None)
     pool.shutdown(wait=False, cancel_futures=True)
     for p in processes:
         p.terminate()
     for p in processes:
         p.join(30)
+    if manager is not None:
+        manager.join(30)
 
 
 def trial_done(p: Path) -> bool:

@@ -30,9 +30,9 @@ def seq(tmp_path_factory):
     return out
 
 
-def _partial(seq, out, at_least: int):
+def _partial(seq, out, at_least: int, args=ARGS):
     """A real `phalanx track` SIGKILLed once its file holds ``at_least`` frames."""
-    proc = subprocess.Popen([sys.executable, "-m", "coordinator.cli", "track", str(seq), "--out", str(out), *ARGS],
+    proc = subprocess.Popen([sys.executable, "-m", "coordinator.cli", "track", str(seq), "--out", str(out), *args],
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     try:
         end = time.monotonic() + 120
@@ -108,18 +108,21 @@ def test_an_interrupted_track_says_what_it_holds_and_how_to_go_on(seq, tmp_path,
 def test_a_killed_track_resumes_with_every_frame_once(seq, tmp_path):
     out = tmp_path / "tracks.npz"
     whole = tmp_path / "whole.npz"
-    run_track(seq, whole, TrackSettings(model="constrained", particles=64, repeat=3, init="truth", seed=3),
-              progress=False, log=lambda _m: None)
+    # 48 frames: the file is rewritten every 0.5 s, so the kill comes some 10 frames
+    # in, and the run has seconds of frames left when it does
+    args = [*ARGS, "--max-frames", "48"]
+    run_track(seq, whole, TrackSettings(model="constrained", particles=64, repeat=3, init="truth", seed=3,
+                                        max_frames=48), progress=False, log=lambda _m: None)
     reference = load_tracks(whole)
-    killed = _partial(seq, out, 5)
+    killed = _partial(seq, out, 5, args)
     assert not killed.complete and 5 <= len(killed) < len(reference)
     # the frames before the kill are the uninterrupted run's (same seed)
     np.testing.assert_array_equal(killed.poses, reference.poses[:len(killed)])
     # another setting is refused by name and leaves the file as it was
     before = out.read_bytes()
-    r = CliRunner().invoke(cli, ["track", str(seq), "--out", str(out), *ARGS[:3], "32", *ARGS[4:], "--resume"])
+    r = CliRunner().invoke(cli, ["track", str(seq), "--out", str(out), *args[:3], "32", *args[4:], "--resume"])
     assert r.exit_code != 0 and "particles" in r.output and out.read_bytes() == before
-    r = CliRunner().invoke(cli, ["track", str(seq), "--out", str(out), *ARGS, "--resume"])
+    r = CliRunner().invoke(cli, ["track", str(seq), "--out", str(out), *args, "--resume"])
     assert r.exit_code == 0, r.output
     assert f"resuming after frame {int(killed.frames[-1])}" in r.output
     done = load_tracks(out)
@@ -128,7 +131,7 @@ def test_a_killed_track_resumes_with_every_frame_once(seq, tmp_path):
     np.testing.assert_array_equal(done.poses[:len(killed)], killed.poses)
     # a complete file is left alone
     before = out.read_bytes()
-    r = CliRunner().invoke(cli, ["track", str(seq), "--out", str(out), *ARGS, "--resume"])
+    r = CliRunner().invoke(cli, ["track", str(seq), "--out", str(out), *args, "--resume"])
     assert r.exit_code == 0 and out.read_bytes() == before
     assert r.output.strip().splitlines() == [f"{out} is complete ({len(reference)} frames); nothing to do"]
     assert not [p for p in tmp_path.iterdir() if ".tmp-" in p.name]

@@ -63,7 +63,8 @@ def test_an_interrupted_track_says_what_it_holds_and_how_to_go_on(seq, tmp_path,
     local worker, which is reaped): the file valid, holding every frame tracked,
     one line saying so on stderr, exit 130 or 143; --resume then goes on."""
     out = tmp_path / "tracks.npz"
-    args = [*ARGS, "--max-frames", "80"]
+    frames = 40  # the signal comes some 5 to 11 frames in (the file is rewritten every 0.5 s)
+    args = [*ARGS, "--max-frames", str(frames)]
     proc = subprocess.Popen([sys.executable, "-m", "coordinator.cli", "track", str(seq), "--out", str(out), *args,
                              *workers], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             preexec_fn=sigint_default)
@@ -85,7 +86,7 @@ def test_an_interrupted_track_says_what_it_holds_and_how_to_go_on(seq, tmp_path,
             proc.wait()
     held = load_tracks(out)
     assert proc.returncode == code, stderr
-    assert not held.complete and 3 <= len(held) < 80
+    assert not held.complete and 3 <= len(held) < frames
     last = stderr.strip().splitlines()[-1]
     assert last == (f"interrupted after frame {int(held.frames[-1])}: {out} holds {len(held)} frames; "
                     f"run the same command with --resume to go on"), stderr
@@ -101,7 +102,7 @@ def test_an_interrupted_track_says_what_it_holds_and_how_to_go_on(seq, tmp_path,
     r = CliRunner().invoke(cli, ["track", str(seq), "--out", str(out), *args, "--resume"])
     assert r.exit_code == 0 and f"resuming after frame {int(held.frames[-1])}" in r.output, r.output
     done = load_tracks(out)
-    assert done.complete and done.frames.tolist() == list(range(80))
+    assert done.complete and done.frames.tolist() == list(range(frames))
     np.testing.assert_array_equal(done.poses[:len(held)], held.poses)
 
 

@@ -150,8 +150,10 @@ def test_a_killed_coordinator_resumes_and_its_worker_rejoins(seq, tmp_path):
     the tracks file ends with every frame once."""
     out = tmp_path / "tracks.npz"
     address = f"tcp://127.0.0.1:{free_port()}"
+    frames = 30  # the kill comes some 5 to 12 frames in (the file is rewritten every 0.5 s)
     coordinator = [sys.executable, "-m", "coordinator.cli", "coordinator", str(seq), "--listen", address,
-                   "--expect-workers", "1", "--out", str(out), "--heartbeat", "0.2", "--max-frames", "60", *ARGS]
+                   "--expect-workers", "1", "--out", str(out), "--heartbeat", "0.2", "--max-frames", str(frames),
+                   *ARGS]
     worker = subprocess.Popen([sys.executable, "-m", "coordinator.cli", "worker", "--connect", address,
                                "--name", "steady", "--timeout", "60"], stderr=subprocess.PIPE, text=True)
     first = second = None
@@ -185,7 +187,7 @@ def test_a_killed_coordinator_resumes_and_its_worker_rejoins(seq, tmp_path):
     log = worker.stderr.read()
     assert "went away; registering again" in log and log.count("session ") >= 2
     done = load_tracks(out)
-    assert done.complete and len(done) == 60 and len(set(done.frames.tolist())) == 60
+    assert done.complete and len(done) == frames and len(set(done.frames.tolist())) == frames
     np.testing.assert_array_equal(done.poses[:len(killed)], killed.poses)
     assert not [p for p in tmp_path.iterdir() if ".tmp-" in p.name]
 

@@ -40,6 +40,18 @@ def take(tmp_path_factory):
     return seq, long, pose0
 
 
+@pytest.fixture(scope="module")
+def medium(tmp_path_factory):
+    """5 s at 30 fps: test_a_camera_that_goes_away_and_comes_back's camera is back at
+    frame 60, used again within 2 s (frame 120), and then in at least 10 frames."""
+    root = tmp_path_factory.mktemp("live-medium")
+    seq = root / "seq"
+    synthesize(seq, SynthSettings(num_cameras=3, image_size=48, frames=150, seed=4), progress=False)
+    pose0 = root / "pose0.npy"
+    np.save(pose0, Sequence.open(seq).truth().poses[0])
+    return seq, pose0
+
+
 def _phalanx(*args) -> subprocess.Popen:
     return subprocess.Popen([sys.executable, "-m", "coordinator.cli", *map(str, args)], stdin=subprocess.DEVNULL,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
@@ -366,12 +378,12 @@ def test_interrupting_live_leaves_a_valid_tracks_file(take, tmp_path):
     np.testing.assert_array_equal(tracks.frames, [p["frame"] for p in seen + rest])
 
 
-def test_a_camera_that_goes_away_and_comes_back(take, tmp_path):
-    _, long, pose0 = take
+def test_a_camera_that_goes_away_and_comes_back(medium, tmp_path):
+    seq, pose0 = medium
     a, b, poses_at = (f"tcp://127.0.0.1:{free_port()}" for _ in range(3))
     out = tmp_path / "live.npz"
     # the filter alone (--refine 0): the frames' latencies are timed below
-    live = _live(long, pose0, [a, b], poses_at, "--out", out, "--wait-ms", 100, "--refine", 0)
+    live = _live(seq, pose0, [a, b], poses_at, "--out", out, "--wait-ms", 100, "--refine", 0)
     procs = [live]
     try:
         sub = _subscriber(poses_at)
@@ -381,8 +393,8 @@ def test_a_camera_that_goes_away_and_comes_back(take, tmp_path):
         # two seconds were too few on a loaded 2-core machine)
         start = time.time() + 5.0
         clock = ["--fps", 30, "--start-at", f"{start:.3f}"]
-        procs.append(_phalanx("replay", long, "--publish", a, "--cameras", "cam_0,cam_1", *clock))
-        cam2 = _phalanx("replay", long, "--publish", b, "--cameras", "cam_2", *clock)
+        procs.append(_phalanx("replay", seq, "--publish", a, "--cameras", "cam_0,cam_1", *clock))
+        cam2 = _phalanx("replay", seq, "--publish", b, "--cameras", "cam_2", *clock)
         procs.append(cam2)
         poses: list[dict] = []
 
@@ -400,7 +412,7 @@ def test_a_camera_that_goes_away_and_comes_back(take, tmp_path):
         assert rc == 130 and "interrupted" in cout, (rc, cout, _err)
         gather_until(start + 2.0)  # frame 60
         back = time.time()
-        procs.append(_phalanx("replay", long, "--publish", b, "--cameras", "cam_2", *clock))
+        procs.append(_phalanx("replay", seq, "--publish", b, "--cameras", "cam_2", *clock))
         rest, end = _collect(sub, procs)
         poses += rest
         _finish(live)

@@ -172,7 +172,9 @@ class Peer:
 class ScriptedWorker(threading.Thread):
     """An impostor that registers and then keeps answering, in a thread of its own:
     PING gets PONG, and every message also goes to ``answer(msg)``, whose
-    messages it sends back; ``forge`` (set from outside) is sent as soon as set."""
+    messages it sends back; ``forge`` (set from outside) is sent as soon as set.
+    A BYE ends it (its connection closes), as it ends a worker, so that a
+    coordinator saying goodbye does not wait out its bound for this one."""
 
     def __init__(self, endpoint: str, answer, name: str = "impostor"):
         super().__init__(daemon=True)
@@ -194,6 +196,8 @@ class ScriptedWorker(threading.Thread):
                 if msg is None:
                     continue
                 self.received.append(msg)
+                if isinstance(msg, Bye):
+                    break
                 if isinstance(msg, Configure):
                     peer.session = msg.session
                 if isinstance(msg, Ping):

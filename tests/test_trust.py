@@ -10,6 +10,7 @@ import subprocess
 import sys
 import threading
 import time
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -106,24 +107,46 @@ class Hooked(RemoteEvaluator):
         super().set_frame(frame, silhouettes)
 
 
-def _run(seq: Path, out: Path, hooks: dict, workers: int = 2, auth_dir: Path | None = None, cls=Hooked,
-         settings: RemoteSettings = FAST):
-    """Track FRAMES frames with ``workers`` real worker processes, running ``hooks``."""
+@contextmanager
+def _service(seq: Path, workers: int = 2, auth_dir: Path | None = None, cls=Hooked,
+             settings: RemoteSettings = FAST, timeout_s: float | None = None):
+    """A coordinator (``cls``) with ``workers`` real worker processes (``timeout_s``:
+    their --timeout), once they have registered: (the coordinator, its log)."""
     shape, cams = _rig(seq)
     log = Log()
     with cls("tcp://127.0.0.1:*", shape, cams, ChamferSettings(), settings, auth_dir=auth_dir, log=log) as ev:
-        ev.hooks = dict(hooks)
         with LocalWorkers(workers, ev.endpoint, "cpu", auth_dir=auth_dir and str(auth_dir), log=log,
-                          grace_s=3) as lw:
+                          grace_s=3, timeout_s=timeout_s) as lw:
             ev.local_workers = lw
             try:
                 ev.wait_for_workers(workers)
-                run_track(seq, out, TrackSettings(max_frames=FRAMES, **TRACK), evaluator=ev, progress=False,
-                          log=log)
+                yield ev, log
             finally:
                 ev.say_goodbye()
+
+
+def _track(ev, log: Log, seq: Path, out: Path, hooks: dict):
+    """Track FRAMES frames through ``ev``, running ``hooks``: (the log lines of this run, its tracks)."""
+    ev.hooks = dict(hooks)
+    start = len(log)
+    run_track(seq, out, TrackSettings(max_frames=FRAMES, **TRACK), evaluator=ev, progress=False, log=log)
     assert not ev.hooks, "a hook never ran"
-    return log, load_tracks(out)
+    return Log(log[start:]), load_tracks(out)
+
+
+def _run(seq: Path, out: Path, hooks: dict, **service):
+    """Track FRAMES frames with a coordinator and real worker processes of its own (``_service``),
+    running ``hooks``: (its whole log, the tracks)."""
+    with _service(seq, **service) as (ev, log):
+        _, tracks = _track(ev, log, seq, out, hooks)
+    return log, tracks
+
+
+def _shared_service(seq: Path, **kw):
+    """``_service`` for the cases of one test, which leave its workers as they found them:
+    the workers wait out the other tests of the module that run between those cases
+    (--timeout 600), as the coordinator does not talk to them meanwhile."""
+    return _service(seq, timeout_s=600, **kw)
 
 
 def _pump(ev: RemoteEvaluator, seconds: float, until=lambda: False) -> None:
@@ -287,8 +310,15 @@ def test_cli_listens_with_insecure(seq, tmp_path):
 # --- 2. under CURVE a worker is its connection's key ---------------------------------
 
 
+@pytest.fixture(scope="module")
+def curve_service(seq, keys):
+    """A CURVE coordinator and its two real workers, shared by the forged routing ids."""
+    with _shared_service(seq, auth_dir=keys) as service:
+        yield service
+
+
 @pytest.mark.parametrize("key_name", ["worker", "intruder"])
-def test_a_forged_routing_id_takes_no_worker_over(seq, local, keys, tmp_path, key_name):
+def test_a_forged_routing_id_takes_no_worker_over(seq, local, keys, curve_service, tmp_path, key_name):
     """An allowed key holder announces a real worker's routing id: libzmq ignores it,
     the real worker keeps its connection and the run is the run without it."""
     ctx = zmq.Context()
@@ -309,14 +339,15 @@ def test_a_forged_routing_id_takes_no_worker_over(seq, local, keys, tmp_path, ke
         finally:
             peer.close()
 
+    ev, service_log = curve_service
     try:
-        log, tracks = _run(seq, tmp_path / "tracks.npz", {1: forge}, auth_dir=keys)
+        log, tracks = _track(ev, service_log, seq, tmp_path / "tracks.npz", {1: forge})
     finally:
         ctx.term()
     assert seen["real"] in seen["workers"] and len(seen["workers"]) == 2, seen
     assert seen["got"] is None  # nothing was routed to the impostor
     assert not log.has("lost worker"), [line for line in log if "lost" in line]
-    assert log.has("registered from host", "key clients/worker.key")
+    assert service_log.has("registered from host", "key clients/worker.key")
     _same_tracks(local, tracks)
 
 
@@ -370,11 +401,19 @@ def _bad_result(kind: str):
     return answer
 
 
+@pytest.fixture(scope="module")
+def plain_service(seq):
+    """A coordinator and its two real workers, shared by the bad results: each
+    impostor is dropped and its share goes back to the real workers."""
+    with _shared_service(seq) as service:
+        yield service
+
+
 @pytest.mark.parametrize("kind, reason", [
     ("negative", "it sent a bad RESULT"), ("nan", "it sent a bad RESULT"),
     ("shape", "does not answer the request: shape"),
 ])
-def test_a_bad_result_drops_its_worker_not_the_run(seq, local, tmp_path, kind, reason):
+def test_a_bad_result_drops_its_worker_not_the_run(seq, local, plain_service, tmp_path, kind, reason):
     """An impostor joins camera 0 beside a real worker and answers with unusable
     distances: it is dropped at once, its share goes to the real worker."""
     peers = []
@@ -384,7 +423,7 @@ def test_a_bad_result_drops_its_worker_not_the_run(seq, local, tmp_path, kind, r
         _join(ev, peers[0])
 
     try:
-        log, tracks = _run(seq, tmp_path / "tracks.npz", {1: join})
+        log, tracks = _track(*plain_service, seq, tmp_path / "tracks.npz", {1: join})
     finally:
         for p in peers:
             p.close()

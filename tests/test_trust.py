@@ -637,10 +637,10 @@ def test_evaluate_waits_past_many_failed_tries_within_the_wait_bound(seq):
             for i in range(5):
                 peer = ScriptedWorker(endpoint, _bad_result("negative"), name=f"impostor-{i}")
                 peer.start()
+                # until the coordinator has dropped it for its answer
                 end = time.monotonic() + 30
-                while not any(isinstance(m, Eval) for m in peer.received) and time.monotonic() < end:
+                while not log.has(f"lost worker impostor-{i} (cpu)") and time.monotonic() < end:
                     time.sleep(0.01)
-                time.sleep(0.2)  # its answer on the way
                 peer.close()
             procs.append(subprocess.Popen(worker_command(endpoint, "cpu", "real", timeout_s=30)))
         except BaseException as e:  # noqa: BLE001

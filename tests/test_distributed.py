@@ -221,23 +221,25 @@ def test_a_killed_workers_camera_is_taken_over_at_once(seq, tmp_path):
 
 
 def test_a_stopped_worker_is_found_by_its_own_pace_and_covered(seq, tmp_path):
-    """SIGSTOP cam_1's worker at frame 3 for 4 s, with a 20 s --deadline and the
-    default heartbeats: its deadline by then is its recent round trips' (at least
-    1 s) and it sends no beat, so it is lost within 2 s, the other worker takes
-    cam_1, and the poses are the in-process run's."""
-    import threading
-
+    """SIGSTOP cam_1's worker at frame 3 until the run is over, with a 20 s
+    --deadline and the default heartbeats: its deadline by then is its recent
+    round trips' (at least 1 s) and it sends no beat, so it is lost within 2 s,
+    the other worker takes cam_1, and the poses are the in-process run's.  (It
+    is continued before the goodbye, which it then gets and leaves on.)"""
     stopped = []
 
     def stop(ev, lw):
         p = _proc_of(ev, lw, 1)
         os.kill(p.pid, signal.SIGSTOP)
         stopped.append((p, time.monotonic()))
-        threading.Timer(4.0, os.kill, (p.pid, signal.SIGCONT)).start()
+
+    def finish():
+        for p, _ in stopped:
+            os.kill(p.pid, signal.SIGCONT)
 
     t0 = time.monotonic()
     log, tracks = _hooked_run(seq, tmp_path / "tracks.npz", 2, 6, 3, stop,
-                              RemoteSettings(deadline_s=20.0, wait_workers_s=60.0))
+                              RemoteSettings(deadline_s=20.0, wait_workers_s=60.0), finish)
     assert stopped and tracks.complete and tracks.cameras_used.all()
     lost = [line for line in log if "missed its" in line and "nothing came from it for" in line]
     assert lost, list(log)

@@ -69,6 +69,16 @@ def local(seq, tmp_path_factory):
     return load_tracks(out)
 
 
+@pytest.fixture(scope="module")
+def local6(seq, tmp_path_factory):
+    """In-process tracking of 6 frames: what a run with a worker fault must reproduce."""
+    out = tmp_path_factory.mktemp("local6") / "tracks.npz"
+    sq = Sequence.open(seq)
+    ev = LocalEvaluator(HandShape.load(seq / "hand.toml"), load_calibration(sq.calibration_path), threads=1)
+    run_track(seq, out, TrackSettings(max_frames=6, **TRACK), evaluator=ev, progress=False, log=lambda m: None)
+    return load_tracks(out)
+
+
 def _same_tracks(a, b) -> None:
     np.testing.assert_array_equal(a.frames, b.frames)
     np.testing.assert_allclose(a.poses, b.poses, rtol=1e-6, atol=1e-6)
@@ -198,7 +208,7 @@ def _proc_of(ev, lw, camera):
     return lw.procs[int(w.name.rsplit("-", 1)[1])]
 
 
-def test_a_killed_workers_camera_is_taken_over_at_once(seq, tmp_path):
+def test_a_killed_workers_camera_is_taken_over_at_once(seq, local6, tmp_path):
     """Kill the worker of cam_1 at frame 2: the other worker takes cam_1 over in
     the same iteration, no frame is finished without it, and the poses are the
     fault-free run's."""
@@ -213,14 +223,10 @@ def test_a_killed_workers_camera_is_taken_over_at_once(seq, tmp_path):
     assert tracks.cameras_used.all()
     assert log.has("lost worker local-") and log.has("takes over cameras ['cam_1']")
     assert not log.has("completing without cameras")
-    out = tmp_path / "in_process.npz"
-    sq = Sequence.open(seq)
-    ev = LocalEvaluator(HandShape.load(seq / "hand.toml"), load_calibration(sq.calibration_path), threads=1)
-    run_track(seq, out, TrackSettings(max_frames=6, **TRACK), evaluator=ev, progress=False, log=lambda m: None)
-    _same_tracks(load_tracks(out), tracks)
+    _same_tracks(local6, tracks)
 
 
-def test_a_stopped_worker_is_found_by_its_own_pace_and_covered(seq, tmp_path):
+def test_a_stopped_worker_is_found_by_its_own_pace_and_covered(seq, local6, tmp_path):
     """SIGSTOP cam_1's worker at frame 3 until the run is over, with a 20 s
     --deadline and the default heartbeats: its deadline by then is its recent
     round trips' (at least 1 s) and it sends no beat, so it is lost within 2 s,
@@ -247,14 +253,10 @@ def test_a_stopped_worker_is_found_by_its_own_pace_and_covered(seq, tmp_path):
     assert 1.0 <= limit <= 2.0, lost[0]
     assert log.has("takes over cameras ['cam_1']")
     assert time.monotonic() - t0 < 60
-    out = tmp_path / "in_process.npz"
-    sq = Sequence.open(seq)
-    ev = LocalEvaluator(HandShape.load(seq / "hand.toml"), load_calibration(sq.calibration_path), threads=1)
-    run_track(seq, out, TrackSettings(max_frames=6, **TRACK), evaluator=ev, progress=False, log=lambda m: None)
-    _same_tracks(load_tracks(out), tracks)
+    _same_tracks(local6, tracks)
 
 
-def test_a_worker_that_joins_later_takes_a_camera_back(seq, tmp_path):
+def test_a_worker_that_joins_later_takes_a_camera_back(seq, local6, tmp_path):
     """One worker serves both cameras; a second one registering at frame 2 takes
     one of them (the first is reconfigured), and the numbers stay in-process ones."""
     joined = []
@@ -277,11 +279,7 @@ def test_a_worker_that_joins_later_takes_a_camera_back(seq, tmp_path):
                 p.wait()
     assert tracks.complete and tracks.cameras_used.all()
     assert log.has("late", "serves cameras ['cam_1']") and log.has("serves cameras ['cam_0']")
-    out = tmp_path / "in_process.npz"
-    sq = Sequence.open(seq)
-    ev = LocalEvaluator(HandShape.load(seq / "hand.toml"), load_calibration(sq.calibration_path), threads=1)
-    run_track(seq, out, TrackSettings(max_frames=6, **TRACK), evaluator=ev, progress=False, log=lambda m: None)
-    _same_tracks(load_tracks(out), tracks)
+    _same_tracks(local6, tracks)
 
 
 def test_hung_worker_misses_the_deadline_and_its_work_is_resent(seq, local, tmp_path):

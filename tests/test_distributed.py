@@ -296,7 +296,9 @@ def test_hung_worker_misses_the_deadline_and_its_work_is_resent(seq, local, tmp_
             p.wait()
 
     settings = RemoteSettings(heartbeat_s=0.2, heartbeat_timeout_s=1.5, deadline_s=1.5, wait_workers_s=60.0)
-    log, tracks = _hooked_run(seq, tmp_path / "tracks.npz", 4, 4, 1, hang, settings, finish)
+    # three workers: two share camera 0 (the third that registers gets the camera with
+    # the fewest workers, the first), and one of them hangs
+    log, tracks = _hooked_run(seq, tmp_path / "tracks.npz", 3, 4, 1, hang, settings, finish)
     assert len(stopped) == 1
     assert log.has("lost worker", "missed its 1.5 s deadline") or log.has("lost worker", "no heartbeat reply") \
         or log.has("lost worker", "in its warm-up and nothing came from it for")

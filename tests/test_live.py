@@ -42,11 +42,12 @@ def take(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def medium(tmp_path_factory):
-    """5 s at 30 fps: test_a_camera_that_goes_away_and_comes_back's camera is back at
-    frame 60, used again within 2 s (frame 120), and then in at least 10 frames."""
+    """6 s at 30 fps: test_a_camera_that_goes_away_and_comes_back's camera is back at
+    frame 60, used again within 2 s (by frame 120), and then in at least 10 frames,
+    of the 60 or more left (a loaded machine tracked 2 frames in 5 here)."""
     root = tmp_path_factory.mktemp("live-medium")
     seq = root / "seq"
-    synthesize(seq, SynthSettings(num_cameras=3, image_size=48, frames=150, seed=4), progress=False)
+    synthesize(seq, SynthSettings(num_cameras=3, image_size=48, frames=180, seed=4), progress=False)
     pose0 = root / "pose0.npy"
     np.save(pose0, Sequence.open(seq).truth().poses[0])
     return seq, pose0

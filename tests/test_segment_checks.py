@@ -124,7 +124,7 @@ def test_shifted_scene_warns_at_once_then_fails_with_the_frames_done_kept(takes,
     r = CliRunner().invoke(track_command, [str(takes["shifted"]), "--out", str(tmp_path / "c.npz"),
                                            "--segmenter", str(takes["skin"]), "--model", "constrained",
                                            "--particles", "8", "--repeat", "1", "--init", "truth",
-                                           "--backend", "numpy", "--segment-check", "2"])
+                                           "--backend", "numpy", "--segment-check", "2", "--refine", "0"])
     assert r.exit_code == 1
     err = [ln for ln in r.output.splitlines() if ln.startswith("Error:")]
     assert len(err) == 1 and "implausible segmentation on 2 of the last 2 frames, up to frame 1" in err[0]
@@ -413,7 +413,7 @@ def test_adaptation_follows_a_warmer_light_and_waits_while_the_estimate_is_off(t
     r = CliRunner().invoke(track_command, [str(warm), "--out", str(tmp_path / "b.npz"), "--segmenter",
                                            str(takes["skin"]), "--model", "constrained", "--particles", "16",
                                            "--repeat", "1", "--init", str(tmp_path / "off.npy"), "--backend",
-                                           "numpy", "--segment-check", "0", "--max-frames", "2",
+                                           "numpy", "--segment-check", "0", "--max-frames", "2", "--refine", "0",
                                            "--adapt-segmenter", "0.3", "--adapted-out", str(off)])
     assert r.exit_code == 0, r.output
     assert "segmenter adapted on 0 of 6 camera-frames" in r.output and "adapted segmenter (0 of 6" in r.output

@@ -12,14 +12,14 @@ from coordinator.synthesis.synth import SynthSettings, synthesize
 
 def test_small_demo_makes_every_product(tmp_path):
     lines: list[str] = []
-    report = run_demo(str(tmp_path / "demo"), seed=3, particles=48, repeat=1, transitions=6, image_size=64,
+    report = run_demo(str(tmp_path / "demo"), seed=3, particles=32, repeat=1, transitions=6, image_size=48,
                       echo=lines.append)
     root = tmp_path / "demo"
     for name in ("motion.npz", "classifier.npz", "tracks.npz", "contact_sheet.png"):
         assert (root / name).stat().st_size > 0, name
     assert not list(root.glob(".*partial"))
     # the test take from the second process is the one its seed draws here
-    synthesize(tmp_path / "again", SynthSettings(transitions=6, image_size=64, seed=3 * 2 + 2, name="test"),
+    synthesize(tmp_path / "again", SynthSettings(transitions=6, image_size=48, seed=3 * 2 + 2, name="test"),
                progress=False)
     mine, again = Sequence.open(root / "test"), Sequence.open(tmp_path / "again")
     np.testing.assert_array_equal(mine.truth().poses, again.truth().poses)

@@ -48,7 +48,7 @@ def test_warp_and_numpy_evaluators_agree(seq_dir):
 
 
 def test_motion_tracker_follows_the_hand(seq_dir, motion_file, tmp_path):
-    s = TrackSettings(model="motion", motion_model=str(motion_file), particles=96, repeat=3,
+    s = TrackSettings(model="motion", motion_model=str(motion_file), particles=32, repeat=2,
                       gamma=6.0, init="truth", seed=5)
     summary = run_track(seq_dir, tmp_path / "tracks.npz", s, **QUIET)
     tracks = load_tracks(tmp_path / "tracks.npz")
@@ -69,7 +69,8 @@ def test_motion_tracker_follows_the_hand(seq_dir, motion_file, tmp_path):
     # a frozen initial pose as the baseline the tracker must beat by far
     frozen = max_keypoint_distance(np.broadcast_to(truth.keypoints3d[0], truth.keypoints3d.shape),
                                    truth.keypoints3d)
-    # (64-pixel images and 96 particles: far coarser than the defaults)
+    # (64-pixel images, 32 particles and 2 iterations: far coarser than the defaults; the median
+    # comes to 0.05-0.06 of the frozen pose's over seeds 5-8, and every frame under 4 cm)
     assert np.median(err) < 0.25 * np.median(frozen)
     assert np.mean(err < 4.0) > 0.7
     assert tracks.cameras_used.all() and np.all(tracks.ess >= 1) and np.all(tracks.chamfer >= 0)

@@ -10,7 +10,7 @@ import pytest
 from common.sequence import Sequence
 from common.tracks import load_tracks
 from coordinator.filter.dynamics import MotionModel
-from coordinator.synthesis.synth import SynthSettings, synthesize
+from coordinator.synthesis.synth import SynthSettings, make_truth, synthesize
 from coordinator.track import TrackSettings, run_track
 
 GAP = range(40, 70)  # no hand in any camera, and no keypoints: it is out of view
@@ -21,9 +21,9 @@ def gap_take(tmp_path_factory):
     root = tmp_path_factory.mktemp("recover")
     seq = root / "seq"
     synthesize(seq, SynthSettings(num_cameras=5, image_size=96, frames=110, seed=5), progress=False)
-    synthesize(root / "train", SynthSettings(num_cameras=5, image_size=64, transitions=18, seed=6), progress=False)
-    MotionModel(n_clusters=3, random_state=0).fit([Sequence.open(root / "train").truth().poses]).save(
-        root / "motion.npz")
+    # the motion model is trained on a take's truth alone: its poses, without drawing its images
+    train = make_truth(SynthSettings(num_cameras=5, image_size=64, transitions=18, seed=6))[0]
+    MotionModel(n_clusters=3, random_state=0).fit([train]).save(root / "motion.npz")
     for f in GAP:
         for cam in Sequence.open(seq).info.cameras:
             cv2.imwrite(str(seq / cam / f"{f:06d}.png"), np.zeros((96, 96), np.uint8))

@@ -14,6 +14,9 @@ from coordinator.synthesis.synth import SynthSettings, make_truth, synthesize
 from coordinator.track import TrackSettings, run_track
 
 GAP = range(40, 70)  # no hand in any camera, and no keypoints: it is out of view
+# the frames tracked (of the take's 110): 20 after the gap; tracking is causal, so each of
+# them is what it is in a track of the whole take
+TRACKED = 90
 
 
 @pytest.fixture(scope="module")
@@ -39,10 +42,11 @@ def _track(seq, motion, out, recover):
     # silhouettes (0.4 px a camera) with a pose 4.7 cm off, which the lost test
     # (a chamfer test) takes for found, and no keypoint restart comes
     s = TrackSettings(model="motion", motion_model=str(motion), particles=128, repeat=3, gamma=6.0, init="truth",
-                      seed=2, recover=recover, refine=0)
+                      seed=2, recover=recover, refine=0, max_frames=TRACKED)
     summary = run_track(seq, out, s, progress=False, log=lines.append)
     tracks = load_tracks(out)
-    err = np.linalg.norm(tracks.keypoints3d - Sequence.open(seq).truth().keypoints3d, axis=-1).max(axis=1)
+    assert len(tracks.frames) == TRACKED
+    err = np.linalg.norm(tracks.keypoints3d - Sequence.open(seq).truth().keypoints3d[:TRACKED], axis=-1).max(axis=1)
     return summary, lines, err
 
 

@@ -211,7 +211,10 @@ def foreign_fit(tmp_path_factory):
     phalanx's capsules, with round digits: a circular section has one true
     radius; 36 frames, 5 cameras, 192 px), its hand's lengths from six frames'
     keypoints (eq. 3.5), each other frame's pose from its keypoints (eq. 3.2),
-    then the widths from 18 frames' silhouettes."""
+    then the widths from 18 frames' silhouettes.  Both fits stop short of their
+    defaults' ends: eq. 3.5 after 20 evaluations (the lengths then lie within
+    0.003 cm of 50's), the widths at steps of 0.02 (2%) rather than 0.01; the
+    fitted widths are as near the foreign hand's either way (seeds 21-23)."""
     from coordinator.calibration.hand import calibrate_hand
     from coordinator.calibration.keypoint_pose import fit_pose
     from coordinator.synthesis.foreign import ForeignSettings, synthesize_foreign
@@ -224,9 +227,9 @@ def foreign_fit(tmp_path_factory):
         labels = s.keypoints2d()
     names = [c.name for c in cams]
     frames = sorted(labels.frames)
-    start = calibrate_hand(cams, {f: labels.stack(f, names) for f in frames[::6]}).shape
+    start = calibrate_hand(cams, {f: labels.stack(f, names) for f in frames[::6]}, max_nfev=20).shape
     poses = {f: fit_pose(cams, labels.stack(f, names), start).pose for f in frames[::2]}
-    fitted, report = calibrate_shape(seq, start, poses, num_frames=18, wrist_cut=1.5, pose_rounds=0)
+    fitted, report = calibrate_shape(seq, start, poses, num_frames=18, wrist_cut=1.5, pose_rounds=0, min_step=0.02)
     return start, fitted, report
 
 

@@ -29,7 +29,9 @@ def solved(tmp_path_factory):
     (seq / "truth.npz").rename(root / "hidden_truth.npz")
     hand = HandShape.load(seq / "hand.toml")
     logs: list[str] = []
-    res = solve_truth_detailed(seq, hand, root / "out.npz", particles=48, iterations=20, max_passes=3,
+    # a forward and a backward pass: a third improved 1-2 of the 20 frames and moved the
+    # solved keypoints' mean error by 0.01 cm at most (solver seeds 0-2)
+    res = solve_truth_detailed(seq, hand, root / "out.npz", particles=48, iterations=20, max_passes=2,
                                seed=0, log=logs.append, threads=4)
     return root, seq, hand, res, logs
 

@@ -543,9 +543,11 @@ def test_the_summary_counts_its_box_plots(tmp_path, grid, said):
         r.output
 
 
-def test_table_4_2_quick_killed_and_resumed(tmp_path):
+def test_table_4_2_quick_killed_and_resumed(tmp_path, monkeypatch):
     """The shipped spec end to end: killed mid-run (SIGKILL) and rerun, every trial is there exactly once,
-    the finished ones untouched; summary.md and .csv carry the seed's column; the box plot is a PNG."""
+    the finished ones untouched; summary.md and .csv carry the seed's column; the box plot is a PNG.
+    The run that is killed is a process of its own; the rerun, the same command line in the same
+    folder, runs in this one."""
     out = tmp_path / "t42"
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
     cmd = [sys.executable, "-m", "coordinator.cli", "experiment", "experiments/table_4_2.toml", "--quick",
@@ -568,9 +570,10 @@ def test_table_4_2_quick_killed_and_resumed(tmp_path):
     # a trial's file killed while it was written is a hidden temporary, not a finished trial
     first = {p: p.read_bytes() for p in _trial_files(out) if not p.name.startswith(".")}
     assert 1 <= len(first) < 6
-    r = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
-    assert r.returncode == 0, r.stderr
-    assert f"{len(first)} finished before, {6 - len(first)} to run" in r.stderr
+    monkeypatch.chdir(ROOT)
+    r = run_cli(*cmd[3:])
+    assert r.exit_code == 0, r.output
+    assert f"{len(first)} finished before, {6 - len(first)} to run" in r.output
     files = _trial_files(out)
     assert len(files) == 6
     keys = [(json.loads(p.read_text())["cell"], json.loads(p.read_text())["trial"]) for p in files]

@@ -615,8 +615,14 @@ def test_ctrl_c_says_how_many_trials_are_done_and_exits_130(tmp_path, jobs):
     """Ctrl-C (SIGINT to the command's process group, as a terminal sends it) mid-run: one line with the
     trials done and how to resume, exit status 130, no traceback, no trial process left, no temporary
     left; the same command again runs only the rest."""
-    spec = write_spec(tmp_path, text=TINY.format(fixed="", grid="repeat = [1, 2]").replace("trials = 2",
-                                                                                          "trials = 4"))
+    # no training take, so no gesture classifier: the constrained tracker needs no motion model, the
+    # headline is the keypoints' share under the threshold, and neither the run nor its trial
+    # processes import scikit-learn (1-2 s a process) to train or to load a classifier
+    text = TINY.format(fixed="", grid="repeat = [1, 2]").replace("trials = 2", "trials = 4")
+    text = text.replace('train = "train"\n', 'measure = "under_threshold"\n').replace(
+        "[takes.train]\ntransitions = 12\nseed = 1\n\n", "")
+    assert "takes.train" not in text and "\ntrain" not in text
+    spec = write_spec(tmp_path, text=text)
     out, tmp = tmp_path / "out", tmp_path / "tmp"
     tmp.mkdir()
     env = {**os.environ, "PYTHONPATH": str(ROOT), "TMPDIR": str(tmp)}

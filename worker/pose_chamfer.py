@@ -204,7 +204,7 @@ class WarpPoseChamfer:
         """Compile (or read from the kernel cache) and load the records' and the
         chamfer kernel's modules now rather than at the first launch, so that
         instances launching from several threads find them loaded."""
-        wp.load_module(records_kernel.module, device=self.device)
+        wp.load_module(records_kernel.module, device=self.device, block_dim=self._records_block_dim)
         wp.load_module(self._kernel.module, device=self.device,
                        block_dim=self.block_dim if self._layout.blocks else None)
 
@@ -317,11 +317,18 @@ class WarpPoseChamfer:
         self._graph = capture.graph
         self._graph_key = key
 
+    @property
+    def _records_block_dim(self) -> int | None:
+        """The records kernel shares nothing within a block: on the CPU one thread a
+        block always, so that the CUDA layouts run there (``enable_cpu_blocks``)
+        read the same compiled module instead of one of 256-thread blocks."""
+        return 1 if self.device.is_cpu else None
+
     def launch(self) -> None:
         """Run the records and the chamfer kernel on the poses already on the device (no host transfer)."""
         dim = (self._poses.shape[0], self.num_cameras)
         wp.launch(records_kernel, dim=dim, inputs=[self._poses, self._hand, self._rig, self._prims],
-                  device=self.device)
+                  device=self.device, block_dim=self._records_block_dim)
         inputs = [self._prims, self.frame.tables, self.metric, float(self.settings.w1), float(self.settings.w2),
                   float(self.penalty)]
         if self._layout.blocks:

@@ -25,6 +25,8 @@ from worker.pose_chamfer import WarpPoseChamfer
 from worker.sdf import CompactPrims
 
 DEVICES = ["cpu"] + (["cuda:0"] if wp.get_cuda_device_count() > 0 else [])
+# the tests' kernels run forward only: no adjoints to compile
+wp.set_module_options({"enable_backward": False})
 
 
 def blob(rng: np.random.Generator, width: int, height: int, fill: float = 0.55) -> np.ndarray:

@@ -24,6 +24,8 @@ from worker.sdf import FAR, NUM_CAPS, NUM_POLYS, POLY_VERTS, RECORDS, CompactPri
 from worker.tiles import CENTRES, TILE_EPS, bounded_covers, bounded_sdf
 
 DEVICES = ["cpu"] + (["cuda:0"] if wp.get_cuda_device_count() > 0 else [])
+# the tests' kernels run forward only: no adjoints to compile
+wp.set_module_options({"enable_backward": False})
 NUM_PRIMS = 17
 
 

@@ -17,6 +17,8 @@ from test_pixel_bounds import load_prims
 from worker.sdf import FAR, RECORDS, CompactPrims, box_of, masked_sdf, polygon_distance, prim_covers, vec8f, write_records
 
 DEVICES = ["cpu"] + (["cuda:0"] if wp.get_cuda_device_count() > 0 else [])
+# the tests' kernels run forward only: no adjoints to compile
+wp.set_module_options({"enable_backward": False})
 
 
 @wp.kernel
@@ -40,7 +42,8 @@ def buffer_probe_kernel(prims: CompactPrims, k: int, points: wp.array(dtype=wp.v
     out[t] = probe_point(prims, k, points[t][0], points[t][1])
 
 
-@wp.kernel
+# a module of its own: its blocks of 8 compile it alone, not the file's other kernels again
+@wp.kernel(module="unique", module_options={"enable_backward": False})
 def tile_probe_kernel(prims: CompactPrims, k: int, points: wp.array(dtype=wp.vec2), out: wp.array(dtype=wp.vec4)):
     t, lane = wp.tid()
     # every lane loads, as in the CUDA kernels; one lane answers

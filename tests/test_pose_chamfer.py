@@ -20,6 +20,8 @@ from worker.pose_chamfer import WarpPoseChamfer
 from worker.sdf import bit_index
 
 DEVICES = ["cpu"] + (["cuda:0"] if wp.get_cuda_device_count() > 0 else [])
+# the tests' kernels run forward only: no adjoints to compile
+wp.set_module_options({"enable_backward": False})
 SIZE = (56, 44)  # not square, so a swapped width and height cannot pass
 
 

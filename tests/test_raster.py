@@ -23,6 +23,8 @@ from worker.raster import PIECE_SLOTS, mark_band, word_sums
 from worker.sdf import RECORDS, CompactPrims
 
 DEVICES = ["cpu"] + (["cuda:0"] if wp.get_cuda_device_count() > 0 else [])
+# the tests' kernels run forward only: no adjoints to compile
+wp.set_module_options({"enable_backward": False})
 
 
 def framed(shape, cams, sils, settings: ChamferSettings, device: str, layout: str, lanes: int,
@@ -51,7 +53,8 @@ def mark_serial_kernel(prims: CompactPrims, y0: int, y1: int, x0: int, x1: int, 
     mark_band(prims, p, c, serial_lane(), y0, y1, x0, x1, prims.scratch, base, shift, x0 >> 5, 0, 0)
 
 
-@wp.kernel
+# a module of its own: its blocks compile it alone, not the file's other kernels again
+@wp.kernel(module="unique", module_options={"enable_backward": False})
 def mark_block_kernel(prims: CompactPrims, y0: int, y1: int, x0: int, x1: int, shift: int, words: int):
     p, c, lane = wp.tid()
     starts = wp.tile_zeros(shape=PIECE_SLOTS, dtype=int, storage="shared")

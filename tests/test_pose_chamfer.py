@@ -233,6 +233,27 @@ def test_a_hand_without_the_fold_joint_renders_unfolded() -> None:
     assert poses[:, 20].std() > 10  # the caller's poses are left as they were
 
 
+@pytest.mark.parametrize("device", DEVICES)
+def test_a_kernel_given_a_new_shape_answers_as_one_made_for_it(device: str) -> None:
+    """``set_shape`` on a kernel that has evaluated: the distances of a kernel made
+    for that shape, bit for bit, at each batch size it keeps (on CUDA, where each
+    size has a captured graph, every graph is captured again), and back again."""
+    shape, cams, sils, poses = scene(21, 12)
+    kept = WarpPoseChamfer(shape, cams, device=device)
+    kept.set_frame(sils)
+    before = kept.evaluate_poses(poses)
+    kept.evaluate_poses(poses[:5])
+    for other in [HandShape.default(hand_length=19.0, hand_width=9.5), shape.scaled(1.1), shape]:
+        kept.set_shape(other)
+        fresh = WarpPoseChamfer(other, cams, device=device)
+        fresh.set_frame(sils)
+        for n in (12, 5, 1):
+            np.testing.assert_array_equal(kept.evaluate_poses(poses[:n]), fresh.evaluate_poses(poses[:n]))
+        if other is not shape:  # a shape the frame tells apart
+            assert np.abs(kept.evaluate_poses(poses) - before).max() > 0.1
+    np.testing.assert_array_equal(kept.evaluate_poses(poses), before)
+
+
 def layout_config(device: str, layout: str, blocks: str = "", coarse: int | None = None) -> KernelConfig:
     """``layout``'s config on ``device`` (its own defaults), with blocks of
     ``blocks`` lanes and ``coarse`` where given."""

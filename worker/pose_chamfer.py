@@ -208,6 +208,18 @@ class WarpPoseChamfer:
         wp.load_module(self._kernel.module, device=self.device,
                        block_dim=self.block_dim if self._layout.blocks else None)
 
+    def set_shape(self, shape: HandShape) -> None:
+        """Render ``shape`` from the next evaluation on: only the hand model is
+        uploaded again; the frame, the batch buffers and the compiled kernel stay
+        (a shape fit scores hundreds of shapes on the same frames).  A captured
+        graph holds the old model's arrays, so each batch size captures anew."""
+        with wp.ScopedDevice(self.device):
+            self._hand = hand_model(shape, self.device)
+        self.shape = shape
+        self._graph_key = None
+        for state in self._kept_batches.values():
+            state["_graph_key"] = None
+
     def set_frame(self, sils: np.ndarray, rendered_to: np.ndarray | None = None) -> None:
         """Upload one frame: sils (C, H, W) bool, one silhouette per camera;
         ``rendered_to``: those the rendered half measures to, where they differ

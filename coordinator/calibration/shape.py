@@ -279,10 +279,10 @@ def palm_spread(shape: HandShape) -> float:
 class FrameScorer:
     """Chamfer values (F, C) of fixed frames' poses for any hand shape.
 
-    The Warp evaluator holds the shape on the device, so a new shape needs a new
-    evaluator; each frame's silhouettes are uploaded once, into an evaluator of
-    their own, and the new shape's kernel reads them (``adopt_frame``) instead of
-    uploading them again (an upload costs some twenty launches at 128 px).
+    Each frame's silhouettes are uploaded once, into an evaluator of their own;
+    one kernel takes each new shape (``set_shape``: its hand model alone is
+    uploaded) and reads the frames' tables (``adopt_frame``) instead of uploading
+    them again (an upload costs some twenty launches at 128 px).
     ``rendered_to``: each frame's silhouettes before the forearm was cut out of
     them (``calibrate_shape``'s ``wrist_cut``), which the rendered half measures to."""
 
@@ -302,6 +302,7 @@ class FrameScorer:
         self.rendered_to = None if rendered_to is None else [np.asarray(s, dtype=bool) for s in rendered_to]
         self.evaluations = 0
         self._banks = []
+        self._kernel = None  # the Warp kernel that renders each shape asked for
         if backend == "warp":
             for j, sils in enumerate(self.silhouettes):
                 ev = LocalEvaluator(HandShape.default(), self.cameras, self.settings, backend="warp",
@@ -328,8 +329,11 @@ class FrameScorer:
         frames = list(range(len(poses))) if frames is None else list(frames)
         out = []
         if self.backend == "warp":
-            kernel = LocalEvaluator(shape, self.cameras, self.settings, backend="warp", device=self.device,
-                                    threads=1, kernel=self.kernel).kernels[0]
+            if self._kernel is None:
+                self._kernel = LocalEvaluator(shape, self.cameras, self.settings, backend="warp",
+                                              device=self.device, threads=1, kernel=self.kernel).kernels[0]
+            kernel = self._kernel
+            kernel.set_shape(shape)
             for j, p in zip(frames, poses):
                 kernel.adopt_frame(self._banks[j].kernels[0])
                 out.append(np.asarray(kernel.evaluate_poses(np.atleast_2d(p)), dtype=np.float64))
@@ -348,6 +352,7 @@ class FrameScorer:
         for ev in self._banks:
             ev.close()
         self._banks = []
+        self._kernel = None
 
 
 # --------------------------------------------------------------------------- frames and poses

@@ -107,7 +107,8 @@ def test_camera_calibration_fails_on_coplanar_points():
     rng = np.random.default_rng(3)
     cams = default_rig(5, SIZE)
     flat = np.c_[rng.uniform(-8, 8, (6, 22, 1)), rng.uniform(0, 18, (6, 22, 1)), np.zeros((6, 22, 1))]
-    with pytest.raises(CalibrationError):
+    # the essential matrices' start is wrong for a plane, and then so is the fit: the error says why
+    with pytest.raises(CalibrationError, match="coplanar"):
         calibrate_cameras(make_labels(cams, flat, 0.5, rng), [c.name for c in cams], SIZE)
 
 
@@ -117,8 +118,9 @@ def test_camera_calibration_fails_on_inconsistent_labels(rig_labels):
     mixed = {f: l.copy() for f, l in labels.items()}
     for l in mixed.values():
         l[2, :, :2] = rng.uniform(0, SIZE[0], (22, 2))  # camera 2's clicks belong to nothing
-    with pytest.raises(CalibrationError):
+    with pytest.raises(CalibrationError, match="consistent") as refused:
         calibrate_cameras(mixed, [c.name for c in cams], SIZE)
+    assert "coplanar" not in str(refused.value)  # a hand's keypoints, one camera's clicks wrong
 
 
 # --------------------------------------------------------------------------- hand

@@ -100,6 +100,41 @@ def _triangulate_points(P: np.ndarray, obs_cam: np.ndarray, obs_pt: np.ndarray, 
     return Xh[:, :3] / np.where(np.abs(Xh[:, 3:4]) < 1e-12, 1e-12, Xh[:, 3:4])
 
 
+FLAT = ("the labelled keypoints are (nearly) coplanar or collinear in 3D; label frames with the hand in "
+        "different poses and places")
+# a homography's median transfer error over the fundamental matrix's median Sampson
+# distance, camera 0 to each other camera: 2-6 for keypoints on one plane, 18-170 for a
+# hand's, at 0.5-2 px of label noise (tests/test_calibration.py's rigs); 10 lies between
+FLAT_RATIO = 10.0
+
+
+def _views_flat(L: np.ndarray, seen: np.ndarray) -> bool:
+    """Whether every camera's labels follow from camera 0's by a homography about as
+    well as by any relative pose: keypoints on (nearly) one plane, whose essential
+    matrices leave the relative poses ambiguous.  Asked only once a start from them
+    has failed, to say why."""
+    import cv2
+
+    ratios = []
+    for c in range(1, L.shape[1]):
+        both = seen[:, 0] & seen[:, c]
+        if both.sum() < 8:
+            continue
+        p0 = np.ascontiguousarray(L[:, 0][both][:, :2], dtype=np.float64)
+        pc = np.ascontiguousarray(L[:, c][both][:, :2], dtype=np.float64)
+        H, _ = cv2.findHomography(p0, pc, cv2.RANSAC, 3.0)
+        Fm, _ = cv2.findFundamentalMat(p0, pc, cv2.FM_RANSAC, 3.0, 0.9999)
+        if H is None or Fm is None or Fm.shape != (3, 3):
+            return False
+        transfer = np.linalg.norm(cv2.perspectiveTransform(p0[None], H)[0] - pc, axis=1)
+        h0, hc = np.c_[p0, np.ones(len(p0))], np.c_[pc, np.ones(len(pc))]
+        l0, lc = h0 @ Fm.T, hc @ Fm
+        sampson = np.abs(np.sum(hc * l0, axis=1)) / np.sqrt(
+            l0[:, 0] ** 2 + l0[:, 1] ** 2 + lc[:, 0] ** 2 + lc[:, 1] ** 2 + 1e-300)
+        ratios.append(np.median(transfer) / max(float(np.median(sampson)), 0.05))
+    return bool(ratios) and max(ratios) < FLAT_RATIO
+
+
 def _spread_px(xy: np.ndarray) -> float:
     """Smallest standard deviation of 2D points over all directions."""
     if len(xy) < 2:
@@ -234,8 +269,7 @@ def calibrate_cameras(labels: dict[int, np.ndarray], camera_names: list[str], im
     # a flat point set leaves the relative poses ambiguous (a homography fits too)
     sv = np.linalg.svd(X0 - X0.mean(axis=0), compute_uv=False)
     if sv[0] <= 0 or sv[2] / sv[0] < 1e-2:
-        raise CalibrationError("the labelled keypoints are (nearly) coplanar or collinear in 3D; label "
-                               "frames with the hand in different poses and places")
+        raise CalibrationError(FLAT)
 
     # ---- joint refinement
     n_cam = 6 * (C - 1)
@@ -301,14 +335,18 @@ def calibrate_cameras(labels: dict[int, np.ndarray], camera_names: list[str], im
     result = CalibrationResult(cameras, points, rms, {camera_names[c]: int(counts[c]) for c in range(C)},
                                np.linalg.norm(X[sa] - X[sb], axis=1), float(sol.cost), bool(sol.success),
                                str(sol.message), frames)
+    def refused(message: str) -> CalibrationError:
+        # keypoints on one plane pass the flatness test above when the essential
+        # matrices' start is wrong (its triangulation is not flat): say so here
+        return CalibrationError(FLAT if initial is None and _views_flat(L, seen) else message)
+
     if np.mean(depth <= 0) > 0.05:
-        raise CalibrationError(f"{np.mean(depth <= 0):.0%} of the solved keypoints lie behind a camera that "
-                               "labels them: the labels are inconsistent with any rig")
+        raise refused(f"{np.mean(depth <= 0):.0%} of the solved keypoints lie behind a camera that "
+                      "labels them: the labels are inconsistent with any rig")
     bad = {n: r for n, r in rms.items() if not np.isfinite(r) or r > max_rms_px}
     if bad:
-        raise CalibrationError(
-            "the labels are inconsistent with the camera model: RMS reprojection error "
-            + ", ".join(f"{n} {r:.2f} px" for n, r in bad.items()) + f" exceeds {max_rms_px} px")
+        raise refused("the labels are inconsistent with the camera model: RMS reprojection error "
+                      + ", ".join(f"{n} {r:.2f} px" for n, r in bad.items()) + f" exceeds {max_rms_px} px")
     return result
 
 

@@ -59,24 +59,23 @@ def seq(tmp_path_factory) -> Path:
     return out
 
 
+def _track_in_process(seq: Path, out: Path, frames: int):
+    sq = Sequence.open(seq)
+    ev = LocalEvaluator(HandShape.load(seq / "hand.toml"), load_calibration(sq.calibration_path), threads=1)
+    run_track(seq, out, TrackSettings(max_frames=frames, **TRACK), evaluator=ev, progress=False, log=lambda m: None)
+    return load_tracks(out)
+
+
 @pytest.fixture(scope="module")
 def local(seq, tmp_path_factory):
     """In-process tracking: what every distributed run must reproduce."""
-    out = tmp_path_factory.mktemp("local") / "tracks.npz"
-    sq = Sequence.open(seq)
-    ev = LocalEvaluator(HandShape.load(seq / "hand.toml"), load_calibration(sq.calibration_path), threads=1)
-    run_track(seq, out, TrackSettings(max_frames=4, **TRACK), evaluator=ev, progress=False, log=lambda m: None)
-    return load_tracks(out)
+    return _track_in_process(seq, tmp_path_factory.mktemp("local") / "tracks.npz", 4)
 
 
 @pytest.fixture(scope="module")
 def local6(seq, tmp_path_factory):
     """In-process tracking of 6 frames: what a run with a worker fault must reproduce."""
-    out = tmp_path_factory.mktemp("local6") / "tracks.npz"
-    sq = Sequence.open(seq)
-    ev = LocalEvaluator(HandShape.load(seq / "hand.toml"), load_calibration(sq.calibration_path), threads=1)
-    run_track(seq, out, TrackSettings(max_frames=6, **TRACK), evaluator=ev, progress=False, log=lambda m: None)
-    return load_tracks(out)
+    return _track_in_process(seq, tmp_path_factory.mktemp("local6") / "tracks.npz", 6)
 
 
 def _same_tracks(a, b) -> None:

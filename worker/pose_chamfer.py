@@ -212,13 +212,10 @@ class WarpPoseChamfer:
         """Render ``shape`` from the next evaluation on: only the hand model is
         uploaded again; the frame, the batch buffers and the compiled kernel stay
         (a shape fit scores hundreds of shapes on the same frames).  A captured
-        graph holds the old model's arrays, so each batch size captures anew."""
+        graph names the model it read in its key, so none is replayed with the old one."""
         with wp.ScopedDevice(self.device):
             self._hand = hand_model(shape, self.device)
         self.shape = shape
-        self._graph_key = None
-        for state in self._kept_batches.values():
-            state["_graph_key"] = None
 
     def set_frame(self, sils: np.ndarray, rendered_to: np.ndarray | None = None) -> None:
         """Upload one frame: sils (C, H, W) bool, one silhouette per camera;
@@ -258,9 +255,10 @@ class WarpPoseChamfer:
             # on the CPU numpy() is a view of the buffer the next launch overwrites
             return self._out.numpy().copy()
         self._host_poses.numpy()[...] = poses  # converted to float64 in the copy
-        # the frame object itself, not its id: the key keeps it alive, so a later
-        # frame can never reuse its address and match a graph captured on it
-        key = (num_poses, self.frame)
+        # the frame and hand model objects themselves, not their ids: the key keeps
+        # them alive, so a later one can never reuse an address and match a graph
+        # captured on another (a graph holds the arrays it read)
+        key = (num_poses, self.frame, self._hand)
         if self._graph_key != key:
             self._capture(key)
         wp.capture_launch(self._graph)

@@ -146,6 +146,10 @@ class WarpPoseChamfer:
             self._hand = hand_model(shape, self.device)
             self._rig = camera_rig(self.cameras, self.device)
         self._kernel = layout_kernel(self.config, self.forearm, self.device)
+        # the records kernel shares nothing within a block: on the CPU one thread a
+        # block always, so that the CUDA layouts run there (``enable_cpu_blocks``)
+        # read the same compiled module instead of one of 256-thread blocks
+        self._records_block_dim = 1 if self.device.is_cpu else None
         self.frame = SilhouetteFrame(self.image_size, len(self.cameras), self.penalty, self.device, self.coarse,
                                      patches=self._layout.patches)
         for name in self._BATCH_STATE:
@@ -326,13 +330,6 @@ class WarpPoseChamfer:
             wp.copy(self._host_out, self._out)
         self._graph = capture.graph
         self._graph_key = key
-
-    @property
-    def _records_block_dim(self) -> int | None:
-        """The records kernel shares nothing within a block: on the CPU one thread a
-        block always, so that the CUDA layouts run there (``enable_cpu_blocks``)
-        read the same compiled module instead of one of 256-thread blocks."""
-        return 1 if self.device.is_cpu else None
 
     def launch(self) -> None:
         """Run the records and the chamfer kernel on the poses already on the device (no host transfer)."""

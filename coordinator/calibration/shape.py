@@ -112,7 +112,7 @@ from typing import Callable, Mapping
 
 import numpy as np
 
-from common.camera import Camera, load_calibration, select_cameras
+from common.camera import Camera, load_calibration, rig_image_size, select_cameras
 from common.errors import FormatError
 from common.hand import MAX_TIP_INSET, HandShape
 from common.pose import DIGITS, HARD_LOWER, HARD_UPPER, NUM_DOF, WRAP_MASK, wrap_degrees
@@ -290,6 +290,8 @@ class FrameScorer:
                  backend: str = "warp", device: str = "cpu", kernel: dict | None = None,
                  rendered_to: list[np.ndarray] | None = None) -> None:
         from worker.evaluators import LocalEvaluator
+        from worker.kernel_config import KernelConfig
+        from worker.pose_chamfer import WarpPoseChamfer
 
         self.kernel = kernel  # KernelConfig fields (``--kernel``)
         self.cameras = list(cameras)
@@ -309,6 +311,13 @@ class FrameScorer:
                                     device=device, threads=1, kernel=kernel)
                 ev.set_frame(j, sils, self._rendered_to(j))
                 self._banks.append(ev)
+            # without CUDA graphs: a graph is captured for one frame, and this kernel moves
+            # to another frame on every call (two H200s: 6.2-7.8 ms a shape of 14 frames
+            # at 192 px without, 9.7-11.8 with)
+            self._kernel = WarpPoseChamfer(HandShape.default(), self.cameras, self.settings, device=device,
+                                           config=KernelConfig.from_dict(kernel or {}, device,
+                                                                         rig_image_size(self.cameras)),
+                                           use_graphs=False)
         else:
             LocalEvaluator(HandShape.default(), self.cameras, self.settings, backend=backend)  # checks the backend
 
@@ -329,9 +338,6 @@ class FrameScorer:
         frames = list(range(len(poses))) if frames is None else list(frames)
         out = []
         if self.backend == "warp":
-            if self._kernel is None:
-                self._kernel = LocalEvaluator(shape, self.cameras, self.settings, backend="warp",
-                                              device=self.device, threads=1, kernel=self.kernel).kernels[0]
             kernel = self._kernel
             kernel.set_shape(shape)
             for j, p in zip(frames, poses):

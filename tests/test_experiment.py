@@ -356,6 +356,11 @@ def _trial_files(out: Path) -> list[Path]:
     return sorted(p for p in (out / "trials").glob("*/*.json"))
 
 
+def _finished_trial_files(out: Path) -> list[Path]:
+    """The trials' files, not the hidden temporary a trial's file is written as."""
+    return [p for p in _trial_files(out) if not p.name.startswith(".")]
+
+
 def test_parallel_trials_match_serial_ones_and_a_rerun_runs_nothing(tmp_path):
     spec = write_spec(tmp_path, grid="repeat = [1, 2]")
     serial, parallel = tmp_path / "serial", tmp_path / "parallel"
@@ -555,9 +560,7 @@ def test_table_4_2_quick_killed_and_resumed(tmp_path, monkeypatch):
     proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     try:
         deadline = time.monotonic() + 120
-        # a finished trial's file, not the temporary it is written as
-        while not [p for p in _trial_files(out) if not p.name.startswith(".")] and proc.poll() is None \
-                and time.monotonic() < deadline:
+        while not _finished_trial_files(out) and proc.poll() is None and time.monotonic() < deadline:
             time.sleep(0.1)
         assert proc.poll() is None, proc.stderr.read().decode()
         proc.send_signal(signal.SIGKILL)
@@ -568,7 +571,7 @@ def test_table_4_2_quick_killed_and_resumed(tmp_path, monkeypatch):
             proc.wait()
         proc.stderr.close()
     # a trial's file killed while it was written is a hidden temporary, not a finished trial
-    first = {p: p.read_bytes() for p in _trial_files(out) if not p.name.startswith(".")}
+    first = {p: p.read_bytes() for p in _finished_trial_files(out)}
     assert 1 <= len(first) < 6
     monkeypatch.chdir(ROOT)
     r = run_cli(*cmd[3:])
@@ -632,12 +635,9 @@ def test_ctrl_c_says_how_many_trials_are_done_and_exits_130(tmp_path, jobs):
     proc = subprocess.Popen(cmd, cwd=tmp_path, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
                             text=True, start_new_session=True, preexec_fn=sigint_default)
 
-    def finished() -> list[Path]:  # not the temporary a trial's file is written as
-        return [p for p in _trial_files(out) if not p.name.startswith(".")]
-
     try:
         deadline = time.monotonic() + 120
-        while not finished() and proc.poll() is None and time.monotonic() < deadline:
+        while not _finished_trial_files(out) and proc.poll() is None and time.monotonic() < deadline:
             time.sleep(0.02)
         assert proc.poll() is None, proc.stderr.read()
         os.killpg(proc.pid, signal.SIGINT)
@@ -648,7 +648,7 @@ def test_ctrl_c_says_how_many_trials_are_done_and_exits_130(tmp_path, jobs):
             proc.wait()
     assert proc.returncode == 130, err
     assert "Traceback" not in err and "Aborted" not in err, err
-    done = len(finished())
+    done = len(_finished_trial_files(out))
     assert 1 <= done < 8 and len(_trial_files(out)) == done, err
     assert err.strip().splitlines()[-1] == \
         f"interrupted: {done} of 8 trials are done in {out}; run the same command again to resume", err

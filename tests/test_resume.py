@@ -111,9 +111,10 @@ def test_a_killed_track_resumes_with_every_frame_once(seq, tmp_path):
     whole = tmp_path / "whole.npz"
     # 48 frames: the file is rewritten every 0.5 s, so the kill comes some 10 frames
     # in, and the run has seconds of frames left when it does
-    args = [*ARGS, "--max-frames", "48"]
+    frames = 48
+    args = [*ARGS, "--max-frames", str(frames)]
     run_track(seq, whole, TrackSettings(model="constrained", particles=64, repeat=3, init="truth", seed=3,
-                                        max_frames=48), progress=False, log=lambda _m: None)
+                                        max_frames=frames), progress=False, log=lambda _m: None)
     reference = load_tracks(whole)
     killed = _partial(seq, out, 5, args)
     assert not killed.complete and 5 <= len(killed) < len(reference)
